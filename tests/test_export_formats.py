@@ -1,0 +1,144 @@
+"""Exporters: SDF validates with `ign sdf -k`, MJCF loads in MuJoCo with half-sizes, all formats agree."""
+import json
+import shutil
+import subprocess
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipelines.export import EXPORTERS, FILENAMES, export, write_exports
+from scanmap.errors import ScanmapError
+from scanmap.obstacles import Box, ObstacleScene, Plane
+
+
+def _T(rpy, t):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+@pytest.fixture
+def scene():
+    return ObstacleScene(
+        boxes=[
+            Box("table_top", _T([0, 0, 0.3], [1.0, 0.5, 0.74]), np.array([1.2, 0.8, 0.04])),
+            Box("leg 1", _T([0, 0, 0.3], [0.5, 0.2, 0.36]), np.array([0.05, 0.05, 0.72])),
+            Box("tilted", _T([0.2, -0.4, 1.0], [-1.0, 2.0, 0.5]), np.array([0.3, 0.2, 0.1])),
+        ],
+        planes=[Plane("floor", np.array([0.0, 0.0, 1.0]), 0.01)],
+        cylinders=[], spheres=[],
+    )
+
+
+def _ign():
+    return shutil.which("ign")
+
+
+@pytest.mark.skipif(_ign() is None, reason="ign (ignition-tools) not installed")
+def test_sdf_validates_with_ign(tmp_path, scene):
+    path = tmp_path / "obstacles.sdf"
+    path.write_text(export(scene, "sdf"))
+    r = subprocess.run([_ign(), "sdf", "-k", str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.skipif(_ign() is None, reason="ign (ignition-tools) not installed")
+def test_sdf_validator_rejects_broken_file(tmp_path, scene):
+    # guards the test above against a validator that accepts anything
+    path = tmp_path / "bad.sdf"
+    path.write_text(export(scene, "sdf").replace("<size>", "<size>x", 1))
+    r = subprocess.run([_ign(), "sdf", "-k", str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+
+
+def test_sdf_content_matches_boxes(scene):
+    root = ET.fromstring(export(scene, "sdf"))
+    assert root.get("version") == "1.9"
+    model = root.find("model")
+    assert model.find("static").text == "true"
+    cols = model.findall("link/collision")
+    vis = model.findall("link/visual")
+    assert len(cols) == len(vis) == 4  # 3 boxes + floor plane
+    sizes = [np.array(c.find("geometry/box/size").text.split(), float) for c in cols if c.find("geometry/box") is not None]
+    np.testing.assert_allclose(sizes[0], [1.2, 0.8, 0.04])  # full sizes
+    pose = np.array(cols[2].find("pose").text.split(), float)
+    np.testing.assert_allclose(pose[:3], [-1.0, 2.0, 0.5], atol=1e-6)
+    R = Rotation.from_euler("xyz", pose[3:]).as_matrix()
+    np.testing.assert_allclose(R, scene.boxes[2].T_world_box[:3, :3], atol=1e-5)
+    names = [c.get("name") for c in cols]
+    assert len(set(names)) == len(names) and all(" " not in n for n in names)
+
+
+def test_mjcf_loads_in_mujoco_with_half_sizes(scene):
+    mujoco = pytest.importorskip("mujoco")
+    model = mujoco.MjModel.from_xml_string(export(scene, "mjcf"))
+    assert model.ngeom == 4
+    box_ids = [i for i in range(model.ngeom) if model.geom_type[i] == mujoco.mjtGeom.mjGEOM_BOX]
+    np.testing.assert_allclose(model.geom_size[box_ids[0]], [0.6, 0.4, 0.02], atol=1e-9)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.geom_xpos[box_ids[2]], [-1.0, 2.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(data.geom_xmat[box_ids[2]].reshape(3, 3), scene.boxes[2].T_world_box[:3, :3], atol=1e-5)
+    plane = [i for i in range(model.ngeom) if model.geom_type[i] == mujoco.mjtGeom.mjGEOM_PLANE][0]
+    np.testing.assert_allclose(data.geom_xpos[plane], [0, 0, -0.01], atol=1e-9)
+
+
+def test_urdf_parses_with_full_sizes(scene):
+    root = ET.fromstring(export(scene, "urdf"))
+    boxes = root.findall("link/collision/geometry/box")
+    assert len(boxes) == 3
+    np.testing.assert_allclose(np.array(boxes[1].get("size").split(), float), [0.05, 0.05, 0.72])
+    origin = root.findall("link/collision/origin")[2]
+    np.testing.assert_allclose(np.array(origin.get("xyz").split(), float), [-1.0, 2.0, 0.5])
+    trimesh = pytest.importorskip("trimesh")  # noqa: F841  (URDF has no loader in trimesh; parse is enough)
+
+
+def test_moveit_scene_layout(scene):
+    lines = export(scene, "moveit").splitlines()
+    assert lines[0] == "scanmap_obstacles" and lines[-1] == "."
+    i = lines.index("* table_top")
+    assert lines[i + 1] == "1" and lines[i + 2] == "box"
+    np.testing.assert_allclose(np.array(lines[i + 3].split(), float), [1.2, 0.8, 0.04])
+    np.testing.assert_allclose(np.array(lines[i + 4].split(), float), [1.0, 0.5, 0.74])
+    q = np.array(lines[i + 5].split(), float)  # qx qy qz qw
+    np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), scene.boxes[0].T_world_box[:3, :3], atol=1e-5)
+    assert len(lines[i + 6].split()) == 4  # colour
+    assert "* leg_1" in lines
+
+
+def test_json_round_trip(scene):
+    d = json.loads(export(scene, "json"))
+    back = ObstacleScene.from_dict(d)
+    assert len(back.boxes) == 3
+    np.testing.assert_allclose(back.boxes[2].T_world_box, scene.boxes[2].T_world_box)
+
+
+@pytest.mark.parametrize("size", [[0.0, 1.0, 1.0], [-0.1, 1.0, 1.0], [np.nan, 1.0, 1.0]])
+def test_bad_sizes_refused_everywhere(tmp_path, scene, size):
+    scene.boxes[0].size = np.array(size)
+    for fmt in EXPORTERS:
+        with pytest.raises(ScanmapError):
+            export(scene, fmt)
+    with pytest.raises(ScanmapError):
+        write_exports(scene, tmp_path / "out")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_write_exports_writes_every_format(tmp_path, scene):
+    paths = write_exports(scene, tmp_path)
+    assert set(paths) == set(EXPORTERS)
+    for fmt, p in paths.items():
+        assert p.name == FILENAMES[fmt] and p.stat().st_size > 0
+    with pytest.raises(ScanmapError, match="nope"):
+        export(scene, "nope")
+
+
+def test_empty_scene_exports(tmp_path):
+    empty = ObstacleScene(boxes=[], planes=[], cylinders=[], spheres=[])
+    for fmt in EXPORTERS:
+        assert export(empty, fmt)
+    mujoco = pytest.importorskip("mujoco")
+    mujoco.MjModel.from_xml_string(export(empty, "mjcf"))
