@@ -1,0 +1,5 @@
+import sys
+
+from scanmap.cli import main
+
+sys.exit(main())

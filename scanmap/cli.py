@@ -1,0 +1,77 @@
+"""The ``scanmap`` command: a thin layer that maps options onto the pipelines.
+
+Each sub-command is a module in :mod:`scanmap.commands` (module ``tracker_check`` is the command
+``tracker-check``) with ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``. Command modules
+import heavy libraries inside ``run`` so that ``scanmap --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import pkgutil
+import sys
+
+from scanmap import __version__
+from scanmap.errors import ScanmapError
+
+
+class _StderrFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{record.levelname.lower()}: {record.getMessage()}"
+
+
+def _setup_logging(verbose: int) -> None:
+    logger = logging.getLogger("scanmap")
+    if not any(getattr(h, "_scanmap", False) for h in logger.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(_StderrFormatter())
+        h._scanmap = True  # type: ignore[attr-defined]
+        logger.addHandler(h)
+        logger.propagate = False
+    logger.setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+
+
+def _command_modules():
+    import scanmap.commands as pkg
+
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda i: i.name):
+        if not info.name.startswith("_"):
+            yield info.name.rstrip("_").replace("_", "-"), f"scanmap.commands.{info.name}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="scanmap", description="Map a robot cell with a tracked ToF camera "
+                                     "and export its obstacles for motion planners.")
+    parser.add_argument("--version", action="version", version=f"scanmap {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more messages (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, modname in _command_modules():
+        mod = importlib.import_module(modname)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    if not getattr(args, "_run", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except ScanmapError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

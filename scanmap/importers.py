@@ -1,0 +1,148 @@
+"""Readers of other RGB-D layouts, presented through the same :class:`~scanmap.session.Session`.
+
+- TUM RGB-D: ``depth.txt`` (``timestamp filename``), ``groundtruth.txt`` (``timestamp tx ty tz qx qy
+  qz qw``), ``depth/*.png`` (z-depth, factor 5000). Intrinsics come from ``camera.json`` /
+  ``intrinsics.json`` in the folder or from the caller.
+- Redwood / Open3D test data: ``trajectory.log`` (camera-to-world per frame), ``depth/*.png``
+  (z-depth in mm) and ``camera_primesense.json`` (column-major intrinsic matrix).
+
+Both are read in place. Their poses are camera poses, so the session's ``T_tracker_camera`` is the
+identity and the "tracker" stream is the dataset's trajectory.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from scanmap import geometry
+from scanmap.camera import CameraModel
+from scanmap.errors import SessionError, warn
+from scanmap.session import FrameRecord, PoseStream, Session, _read_png
+
+TUM_DEPTH_FACTOR = 5000.0
+REDWOOD_RATE_HZ = 30.0  # the log carries no times; frames were taken at the sensor's 30 Hz
+
+
+def load_intrinsics_json(path: Path, width: int | None = None, height: int | None = None,
+                         depth: str = "z", depth_scale: float = 0.001) -> CameraModel:
+    """Intrinsics from a small JSON: either ``fx fy cx cy [width height distortion]`` keys or Open3D's
+    ``intrinsic_matrix`` (column-major 3x3) with ``width``/``height``."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SessionError(f"cannot read intrinsics {path}: {exc}") from None
+    if "intrinsic_matrix" in d:
+        K = np.asarray(d["intrinsic_matrix"], dtype=float).reshape(3, 3).T
+        d = {**d, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+    d.setdefault("width", width)
+    d.setdefault("height", height)
+    d.setdefault("depth", depth)
+    d.setdefault("depth_scale", depth_scale)
+    if d["width"] is None or d["height"] is None:
+        raise SessionError(f"{path}: intrinsics need width and height")
+    return CameraModel.from_dict(d)
+
+
+def _read_table(path: Path, ncols: int) -> list[list[str]]:
+    rows = []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        cols = line.split()
+        if len(cols) < ncols:
+            warn(f"{path.name}:{lineno}: skipped a short line")
+            continue
+        rows.append(cols)
+    return rows
+
+
+def is_tum(path: Path) -> bool:
+    return (path / "depth.txt").is_file()
+
+
+def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
+    rows = _read_table(path / "depth.txt", 2)
+    frames = []
+    for i, (ts, rel) in enumerate((r[0], r[1]) for r in rows):
+        try:
+            t = float(ts)
+        except ValueError:
+            warn(f"depth.txt: skipped a line with time {ts!r}")
+            continue
+        if (path / rel).is_file():
+            frames.append(FrameRecord(i, t, rel))
+    if len(frames) < len(rows):
+        warn(f"{path.name}: {len(rows) - len(frames)} depth frames listed in depth.txt are missing or bad")
+    if not frames:
+        raise SessionError(f"{path} (TUM) has no usable depth frames")
+    if camera is None:
+        for name in ("camera.json", "intrinsics.json"):
+            if (path / name).is_file():
+                h, w = _read_png(path / frames[0].depth).shape
+                camera = load_intrinsics_json(path / name, w, h, depth="z", depth_scale=1.0 / TUM_DEPTH_FACTOR)
+                break
+    if camera is None:
+        raise SessionError(f"{path} (TUM) needs intrinsics: put camera.json beside depth.txt or pass --intrinsics")
+    gt = path / "groundtruth.txt"
+    poses = PoseStream(np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0, bool))
+    if gt.is_file():
+        vals = []
+        for cols in _read_table(gt, 8):
+            try:
+                vals.append([float(c) for c in cols[:8]])
+            except ValueError:
+                continue
+        a = np.asarray(vals).reshape(-1, 8)
+        a = a[np.all(np.isfinite(a), axis=1) & (np.linalg.norm(a[:, 4:8], axis=1) > 1e-6)]
+        a = a[np.argsort(a[:, 0])]
+        if len(a):
+            q = a[:, 4:8] / np.linalg.norm(a[:, 4:8], axis=1, keepdims=True)
+            poses = PoseStream(a[:, 0], geometry.T_from_pose7(a[:, 1:4], q), np.ones(len(a), bool))
+    else:
+        warn(f"{path.name}: no groundtruth.txt; frames have no poses")
+    return Session(path, camera, frames, poses, np.eye(4), "tum_world", {}, {"import": "tum"},
+                   kind="tum", depth_scale=camera.depth_scale)
+
+
+def is_redwood(path: Path) -> bool:
+    return (path / "trajectory.log").is_file() and (path / "depth").is_dir()
+
+
+def read_trajectory_log(path: Path) -> np.ndarray:
+    """Poses ``(n, 4, 4)`` of an Open3D/Redwood ``.log`` (a metadata line then four matrix rows each)."""
+    lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    n = len(lines) // 5
+    if n == 0 or len(lines) % 5:
+        warn(f"{Path(path).name}: {len(lines) % 5} trailing lines ignored")
+    try:
+        T = np.array([[[float(x) for x in lines[5 * i + 1 + r]] for r in range(4)] for i in range(n)])
+    except (ValueError, IndexError):
+        raise SessionError(f"{path} is not a trajectory log (metadata line then 4 rows of 4 numbers)") from None
+    return T.reshape(-1, 4, 4)
+
+
+def load_redwood(path: Path, camera: CameraModel | None = None) -> Session:
+    depth_files = sorted((path / "depth").glob("*.png"))
+    T_world_camera = read_trajectory_log(path / "trajectory.log")
+    if camera is None:
+        cam_json = next((p for p in (path / "camera_primesense.json", path / "camera.json") if p.is_file()), None)
+        if cam_json is None:
+            raise SessionError(f"{path} (Redwood) needs camera_primesense.json or --intrinsics")
+        camera = load_intrinsics_json(cam_json, depth="z", depth_scale=0.001)
+    n = min(len(depth_files), len(T_world_camera))
+    if len(depth_files) != len(T_world_camera):
+        warn(f"{path.name}: {len(depth_files)} depth frames but {len(T_world_camera)} poses; using {n}")
+    if n == 0:
+        raise SessionError(f"{path} (Redwood) has no usable frames")
+    t = np.arange(n) / REDWOOD_RATE_HZ
+    frames = [FrameRecord(i, float(t[i]), str(depth_files[i].relative_to(path))) for i in range(n)]
+    poses = PoseStream(t, T_world_camera[:n], np.ones(n, bool))
+    return Session(path, camera, frames, poses, np.eye(4), "redwood_world", {}, {"import": "redwood"},
+                   kind="redwood", depth_scale=camera.depth_scale)
+
+
+# (kind, detect, load), tried in order by scanmap.session.open_session
+IMPORTERS = [("tum", is_tum, load_tum), ("redwood", is_redwood, load_redwood)]

@@ -1,0 +1,25 @@
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def _find_shared() -> Path | None:
+    # CI and developers have shared/ beside the repository; git worktrees sit one level deeper
+    for base in (ROOT.parent, ROOT.parent.parent):
+        p = base / "shared" / "data"
+        if p.is_dir():
+            return p
+    return None
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    p = _find_shared()
+    if p is None:
+        pytest.skip("../shared/data is not available")
+    return p
