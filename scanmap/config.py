@@ -15,6 +15,7 @@ import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from scanmap.errors import ConfigError
 
@@ -27,9 +28,103 @@ else:  # pragma: no cover
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
 
 
+# ---- reconstruction stages (issue 3: pipelines.poses/clouds/registration/fusion/obstacles/export) ----
+
+
+@dataclass
+class PosesConfig:
+    """Tracker priors and fault flags (pipelines.poses)."""
+    frozen_min_s: float = 0.06          # identical raw samples for at least this long = frozen
+    frozen_tol_m: float = 1e-6          # "identical": position change below this
+    jump_step_m: float = 0.004          # a sample-to-sample step this much above the predicted motion = jump edge
+    jump_max_s: float = 3.0             # a jump must return within this; otherwise it is a switching bias
+    jump_pair_tol_m: float = 0.006      # onset and return steps must cancel within this to be one jump
+    max_pose_gap_s: float = 0.1         # frame further than this from valid samples = invalid
+    guard_s: float = 0.03               # frames this close to a fault edge are flagged too
+
+
+@dataclass
+class CloudConfig:
+    """Depth frame to cloud (pipelines.clouds)."""
+    min_range: float = 0.2
+    max_range: float = 4.5
+    flying_pixel_filter: bool = True
+    flying_rel: float = 0.04            # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
+    flying_abs: float = 0.01
+    flying_min_neighbours: int = 4      # of 8
+    normal_step: int = 2                # pixels between the differenced neighbours
+    normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
+    min_incidence_cos: float = 0.15     # drop points seen at grazing incidence
+
+
+@dataclass
+class RegistrationConfig:
+    """Fault repair by ICP and pose graph (pipelines.registration)."""
+    enabled: bool = True
+    voxels: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.01])   # coarse to fine
+    max_iterations: list[int] = field(default_factory=lambda: [30, 20, 15])
+    distance_factor: float = 2.5        # max correspondence distance = factor * voxel
+    kernel: Literal["tukey", "huber", "cauchy", "none"] = "tukey"
+    kernel_scale_factor: float = 1.0    # robust kernel scale = factor * voxel
+    min_fitness: float = 0.3            # share of points with a correspondence, else rejected
+    max_correction_m: float = 0.08      # corrections larger than this (beyond the prior's doubt) are rejected
+    max_correction_deg: float = 3.0
+    bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
+    bias_min_deg: float = 0.05
+    refine_healthy: bool = False        # also ICP healthy frames (off: the tracker beats ToF ICP there)
+    segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
+    pose_graph: bool = True             # bridge faulty stretches with a pose graph (odometry + tracker priors)
+
+
+@dataclass
+class FusionConfig:
+    """Weighted voxel fusion (pipelines.fusion)."""
+    voxel_size: float = 0.01
+    min_frames: int = 2                 # voxels seen by fewer frames are noise
+    buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
+    surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
+    projection_neighbours: int = 24
+    tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
+    tsdf_voxel: float = 0.01
+
+
+@dataclass
+class ObstaclesConfig:
+    """Floor and conservative boxes (pipelines.obstacles)."""
+    floor_distance: float = 0.015       # RANSAC inlier distance
+    floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_clearance: float = 0.02       # points this close above the floor belong to it
+    grid: float = 0.02                  # occupancy grid cell for clustering
+    min_cluster_points: int = 30        # smaller clusters are sparse noise
+    min_cluster_frames: int = 2
+    margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
+    max_empty_ratio: float = 0.35       # split a box when more than this share of its cells is empty
+    max_depth: int = 4                  # recursion depth of splitting
+    min_box_size: float = 0.01
+
+
+@dataclass
+class ReconstructConfig:
+    """Composition switches (pipelines.reconstruct)."""
+    stitching: bool = False             # slot for the 2D stitching stage (pipelines.stitching)
+    frame_step: int = 1                 # use every n-th frame
+    max_frames: int = 0                 # 0 = all
+    report: bool = True
+    exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
+
+# ---- end of reconstruction stages ----
+
+
 @dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
+    # reconstruction (issue 3)
+    poses: PosesConfig = field(default_factory=PosesConfig)
+    clouds: CloudConfig = field(default_factory=CloudConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
 
 
 # ---- loading ----

@@ -1,0 +1,190 @@
+"""Weighted voxel fusion of registered clouds, streaming with bounded memory, and an optional TSDF mesh.
+
+Each voxel keeps the weighted sums of positions and normals, the total weight, the number of points
+and the number of frames that saw it. Frames are reduced per voxel on arrival (np.unique + bincount
+on int64 voxel keys) and merged into the map in batches, so memory is the map plus one bounded buffer,
+never the raw frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanmap.errors import ScanmapError
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(n, 3) metres -> (n,) int64 keys of the voxel grid (21 bits per axis: +-1M voxels)."""
+    ijk = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
+    if ijk.size and (np.abs(ijk).max() >= _OFF):
+        raise ScanmapError(f"point {np.abs(points).max():.1f} m from the origin is outside the voxel grid "
+                           f"(voxel {voxel} m)")
+    ijk += _OFF
+    return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def key_centres(keys: np.ndarray, voxel: float) -> np.ndarray:
+    """Inverse of voxel_keys: (n,) int64 -> (n, 3) voxel centres."""
+    ijk = np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1) - _OFF
+    return (ijk + 0.5) * voxel
+
+
+@dataclass
+class FusedMap:
+    """points (n, 3) float64, normals (n, 3) unit, weights (n,), counts (n,) points, frames (n,) frames seen."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    counts: np.ndarray
+    frames: np.ndarray
+    voxel: float
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def to_open3d(self):
+        import open3d as o3d
+
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
+        pc.normals = o3d.utility.Vector3dVector(self.normals)
+        return pc
+
+
+def _reduce(keys, w, wp, wn, npts, nfr):
+    """Sum rows sharing a key. keys (n,), w (n,), wp/wn (n,3), npts/nfr (n,) -> reduced, keys sorted."""
+    uk, inv = np.unique(keys, return_inverse=True)
+    m = uk.shape[0]
+    out_w = np.bincount(inv, w, m)
+    out_wp = np.stack([np.bincount(inv, wp[:, i], m) for i in range(3)], axis=1)
+    out_wn = np.stack([np.bincount(inv, wn[:, i], m) for i in range(3)], axis=1)
+    out_np = np.bincount(inv, npts, m)
+    out_nf = np.bincount(inv, nfr, m)
+    return uk, out_w, out_wp, out_wn, out_np, out_nf
+
+
+class VoxelFusion:
+    """Streaming weighted voxel fusion (a class because it holds the growing map between frames)."""
+
+    def __init__(self, voxel: float, buffer_points: int = 1_000_000):
+        if not (voxel > 0 and np.isfinite(voxel)):
+            raise ScanmapError(f"voxel size must be positive, got {voxel}")
+        self.voxel = float(voxel)
+        self.buffer_points = int(buffer_points)
+        self._state = (np.empty(0, np.int64), np.empty(0), np.empty((0, 3)), np.empty((0, 3)),
+                       np.empty(0), np.empty(0))
+        self._pending: list[tuple] = []
+        self._pending_n = 0
+        self.frames_integrated = 0
+
+    def integrate(self, points: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """Add one frame's points (n, 3) and normals (n, 3) in the map frame with weights (n,)."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape[0] == 0:
+            self.frames_integrated += 1
+            return
+        normals = np.asarray(normals, dtype=np.float64)
+        w = np.ones(points.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+        keys = voxel_keys(points, self.voxel)
+        ones = np.ones(points.shape[0])
+        uk, sw, swp, swn, snp, _ = _reduce(keys, w, points * w[:, None], normals * w[:, None], ones, ones)
+        self._pending.append((uk, sw, swp, swn, snp, np.ones(uk.shape[0])))
+        self._pending_n += uk.shape[0]
+        self.frames_integrated += 1
+        if self._pending_n >= self.buffer_points:
+            self._consolidate()
+
+    def _consolidate(self) -> None:
+        if not self._pending:
+            return
+        parts = [self._state] + self._pending
+        cat = [np.concatenate([p[i] for p in parts]) for i in range(6)]
+        self._state = _reduce(*cat)
+        self._pending, self._pending_n = [], 0
+
+    @property
+    def n_voxels(self) -> int:
+        self._consolidate()
+        return int(self._state[0].shape[0])
+
+    def result(self, min_frames: int = 1, min_weight: float = 0.0) -> FusedMap:
+        """The fused map: weighted mean position and normal per voxel seen by >= min_frames frames."""
+        self._consolidate()
+        keys, w, wp, wn, npts, nfr = self._state
+        keep = (nfr >= min_frames) & (w > max(min_weight, 0.0))
+        w, wp, wn, npts, nfr = w[keep], wp[keep], wn[keep], npts[keep], nfr[keep]
+        p = wp / w[:, None]
+        nn = np.linalg.norm(wn, axis=1)
+        n = wn / np.maximum(nn, 1e-12)[:, None]
+        return FusedMap(p, n, w, npts.astype(np.int64), nfr.astype(np.int64), self.voxel)
+
+
+def fuse_clouds(clouds, voxel: float, min_frames: int = 1) -> FusedMap:
+    """Fuse an iterable of (points, normals, weights) in the map frame."""
+    f = VoxelFusion(voxel)
+    for p, n, w in clouds:
+        f.integrate(p, n, w)
+    return f.result(min_frames=min_frames)
+
+
+def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float | None = None) -> FusedMap:
+    """Pull each fused point onto the local plane through its k neighbours' weighted centroid.
+
+    Voxel averaging does not remove depth noise across the surface when the noise is wider than a
+    voxel (the noisy slab spans several voxel layers); the neighbourhood centroid along the normal does.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(fused) < k:
+        return fused
+    tree = cKDTree(fused.points)
+    _, nb = tree.query(fused.points, k=k, workers=1)
+    w = fused.weights[nb]
+    c = np.einsum("nk,nkc->nc", w, fused.points[nb]) / w.sum(axis=1, keepdims=True)
+    # average the normals in the neighbourhood too (sign-consistent with the point's own normal)
+    nbn = fused.normals[nb]
+    sgn = np.sign(np.einsum("nkc,nc->nk", nbn, fused.normals))
+    n = np.einsum("nk,nkc->nc", w * sgn, nbn)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    d = np.einsum("nc,nc->n", fused.points - c, n)
+    if max_shift is None:
+        max_shift = 2.0 * fused.voxel
+    d = np.clip(d, -max_shift, max_shift)
+    p = fused.points - d[:, None] * n
+    return FusedMap(p, n, fused.weights, fused.counts, fused.frames, fused.voxel)
+
+
+def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max: float = 5.0,
+              block_count: int = 40000):
+    """TSDF mesh with open3d.t.geometry.VoxelBlockGrid (the legacy ScalableTSDFVolume is empty in 0.20).
+
+    frames: iterable of (depth_m (H, W) float32 z- or radial depth as given by the camera model, T_world_camera (4, 4)).
+    Returns an open3d.geometry.TriangleMesh (legacy) or raises ScanmapError when empty.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from scanmap.camera import radial_to_z
+
+    device = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+                                        attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
+                                        block_count=block_count, device=device)
+    K = o3c.Tensor(np.asarray(camera.K, dtype=np.float64))
+    for depth_m, T_world_camera in frames:
+        z = depth_m if camera.depth == "z" else radial_to_z(depth_m, camera)
+        z = np.nan_to_num(np.asarray(z, dtype=np.float32), nan=0.0)
+        depth = o3d.t.geometry.Image(o3c.Tensor(z))
+        extr = o3c.Tensor(np.linalg.inv(T_world_camera))
+        coords = vbg.compute_unique_block_coordinates(depth, K, extr, 1.0, depth_max, trunc_voxels)
+        vbg.integrate(coords, depth, K, extr, 1.0, depth_max, trunc_voxels)
+    mesh = vbg.extract_triangle_mesh().to_legacy()
+    if len(mesh.triangles) == 0:
+        raise ScanmapError("TSDF mesh is empty (no depth integrated within range?)")
+    mesh.compute_vertex_normals()
+    return mesh
