@@ -98,9 +98,17 @@ class ObstaclesConfig:
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
-    max_empty_ratio: float = 0.35       # split a box when more than this share of its cells is empty
-    max_depth: int = 4                  # recursion depth of splitting
+    max_height: float = 3.0             # points higher above the floor are ignored
+    min_piece_points: int = 5
     min_box_size: float = 0.01
+    allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
+    oriented_gain: float = 0.7
+    walls: bool = True
+    wall_distance: float = 0.02
+    wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
+    wall_min_points: int = 400
+    wall_min_length: float = 1.0
+    max_walls: int = 8
 
 
 @dataclass

@@ -1,0 +1,318 @@
+"""Obstacles from the fused map: the floor as a plane, everything occupied above it as a few tight,
+conservative boxes.
+
+1. Floor: RANSAC planes (Open3D); the floor is the largest one whose normal is close to "up" (the
+   mean of the cameras' up axes, since a hand-held ToF camera is held roughly upright).
+2. Walls and fences: large vertical planes above the floor become thin boxes.
+3. The rest is clustered on an occupancy grid (26-connected); small clusters are noise.
+4. Each cluster is cut along the height where its horizontal footprint changes (a table's top from
+   its legs), each cut re-clustered (the legs fall apart), and each piece gets a gravity-aligned box
+   with the yaw of its minimum-area rectangle, or an oriented box where that is much smaller.
+5. Every box is inflated by a margin (half a voxel + the registration error + extra) and boxes that
+   stand on the floor are extended down to it (the points close to the floor were taken as floor).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanmap.config import ObstaclesConfig
+from scanmap.errors import ScanmapError, warn
+from scanmap.geometry import make_T
+from scanmap.obstacles import Box, ObstacleScene, Plane
+
+
+@dataclass
+class ObstacleResult:
+    scene: ObstacleScene
+    T_world_floor: np.ndarray          # floor frame: z up along the floor normal
+    margin: float
+    point_labels: np.ndarray           # (n,) int: -2 floor, -1 noise/below, >= 0 index of the box covering it
+    stats: dict = field(default_factory=dict)
+
+
+def _basis_from_up(up: np.ndarray) -> np.ndarray:
+    up = up / np.linalg.norm(up)
+    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(helper, up)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(up, x), up])
+
+
+def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
+    """RANSAC floor plane. Returns (normal (3,) pointing up, offset d: n.x + d = 0, inlier mask (n,))."""
+    import open3d as o3d
+
+    up_hint = np.asarray(up_hint, float) / np.linalg.norm(up_hint)
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(points))
+    best = None
+    cos_max = np.cos(np.radians(45.0))
+    for _ in range(6):
+        if len(remaining) < 100:
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
+        (a, b, c, d), inl = pc.segment_plane(cfg.floor_distance, 3, 500)
+        n = np.array([a, b, c])
+        inl = np.asarray(inl)
+        if n @ up_hint < 0:
+            n, d = -n, -d
+        if n @ up_hint >= cos_max:
+            # of the horizontal candidates, the floor is the lowest large one
+            if best is None or len(inl) > 0.3 * best[2]:
+                h = points @ n + d
+                if best is None or np.median(h) > np.median(points @ best[0] + best[1]) - 1e-9:
+                    best = (n, d, len(inl))
+        remaining = np.delete(remaining, inl)
+    if best is None:
+        raise ScanmapError("no floor plane found (no large plane within 45 degrees of the cameras' up direction)")
+    n, d, _ = best
+    # refine on all points within the inlier distance (least squares)
+    h = points @ n + d
+    sel = np.abs(h) <= cfg.floor_distance
+    c = points[sel].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
+    n2 = vt[2] if vt[2] @ n > 0 else -vt[2]
+    d2 = -n2 @ c
+    tilt = np.degrees(np.arccos(np.clip(n2 @ up_hint, -1, 1)))
+    if tilt > cfg.floor_max_tilt_deg:
+        warn(f"floor normal is {tilt:.1f} deg from the cameras' up direction")
+    return n2, float(d2), np.abs(points @ n2 + d2) <= cfg.floor_distance
+
+
+def _min_area_yaw(xy: np.ndarray) -> float:
+    import cv2
+
+    if len(xy) < 3:
+        return 0.0
+    (_, _), (_, _), ang = cv2.minAreaRect(xy.astype(np.float32))
+    return float(np.radians(ang))
+
+
+def _yaw_box(p_F: np.ndarray):
+    """Gravity-aligned box around points in the floor frame: (centre (3,), yaw, size (3,))."""
+    yaw = _min_area_yaw(p_F[:, :2])
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    uv = p_F[:, :2] @ R
+    lo = np.concatenate([uv.min(axis=0), [p_F[:, 2].min()]])
+    hi = np.concatenate([uv.max(axis=0), [p_F[:, 2].max()]])
+    mid = 0.5 * (lo + hi)
+    centre = np.concatenate([R @ mid[:2], [mid[2]]])
+    return centre, yaw, hi - lo
+
+
+def _label_cells(ijk: np.ndarray):
+    """26-connected components of occupied grid cells. ijk (n, 3) int -> labels (n,) int, count."""
+    from scipy import ndimage
+
+    lo = ijk.min(axis=0)
+    idx = ijk - lo
+    dims = idx.max(axis=0) + 1
+    grid = np.zeros(dims, dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    return lab[idx[:, 0], idx[:, 1], idx[:, 2]] - 1, n
+
+
+def _z_runs(p_F: np.ndarray, g: float) -> list[np.ndarray]:
+    """Cut a cluster where its horizontal footprint changes (a table top from its legs).
+
+    Footprint per height slice = summed min-area-rectangle areas of the slice's 2D components.
+    Returns index arrays into p_F, one per run of similar footprint.
+    """
+    import cv2
+    from scipy import ndimage
+
+    k = np.floor(p_F[:, 2] / g).astype(int)
+    k -= k.min()
+    nz = k.max() + 1
+    if nz < 4:
+        return [np.arange(len(p_F))]
+    ij = np.floor(p_F[:, :2] / g).astype(int)
+    ij -= ij.min(axis=0)
+    dims = ij.max(axis=0) + 1
+    area = np.zeros(nz)
+    for z in range(nz):  # one pass per height slice (tens), not per point
+        sel = k == z
+        if not sel.any():
+            continue
+        grid = np.zeros(dims, bool)
+        grid[ij[sel, 0], ij[sel, 1]] = True
+        lab, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
+        cl = lab[ij[sel, 0], ij[sel, 1]]
+        pts = p_F[sel, :2]
+        for c in range(1, n + 1):
+            q = pts[cl == c]
+            if len(q) >= 3:
+                (_, _), (w, h), _ = cv2.minAreaRect(q.astype(np.float32))
+                area[z] += (w + g) * (h + g)
+            else:
+                area[z] += g * g
+    # runs of slices whose footprint stays within a factor of 2.5 of the run's running median
+    cuts = [0]
+    run_vals: list[float] = []
+    for z in range(nz):
+        a = area[z]
+        if a <= 0:
+            continue
+        if run_vals:
+            m = float(np.median(run_vals))
+            if (a > 2.5 * m or a < m / 2.5) and z - cuts[-1] >= 2:
+                cuts.append(z)
+                run_vals = []
+        run_vals.append(a)
+    cuts.append(nz)
+    return [np.flatnonzero((k >= a) & (k < b)) for a, b in zip(cuts[:-1], cuts[1:]) if ((k >= a) & (k < b)).any()]
+
+
+def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
+    """Large vertical planes -> list of (indices into p_F, wall frame R (3,3) columns u, normal, z)."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(p_F))
+    walls = []
+    for _ in range(cfg.max_walls):
+        if len(remaining) < cfg.wall_min_points:
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_F[remaining]))
+        (a, b, c, d), inl = pc.segment_plane(cfg.wall_distance, 3, 500)
+        inl = np.asarray(inl)
+        n = np.array([a, b, c])
+        if len(inl) < cfg.wall_min_points:
+            break
+        if abs(n[2]) > np.sin(np.radians(10.0)):
+            break  # the largest remaining plane is not vertical: no more walls
+        n_h = n[:2] / np.linalg.norm(n[:2])
+        u = np.array([-n_h[1], n_h[0]])
+        q = p_F[remaining[inl]]
+        s = q[:, :2] @ u
+        # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
+        order = np.sort(s)
+        gaps = np.flatnonzero(np.diff(order) > 3 * cfg.grid)
+        bounds = np.concatenate([[order[0]], order[gaps + 1]]), np.concatenate([order[gaps], [order[-1]]])
+        lengths = bounds[1] - bounds[0]
+        j = int(np.argmax(lengths))
+        if lengths[j] < cfg.wall_min_length:
+            break
+        sel = (s >= bounds[0][j]) & (s <= bounds[1][j])
+        q = q[sel]
+        # the far face of a thick panel and points just off the plane belong to the same wall
+        r = p_F[remaining]
+        dist = r @ n + d
+        along = r[:, :2] @ u
+        grab = (np.abs(dist) <= cfg.wall_thickness) & (along >= bounds[0][j]) & (along <= bounds[1][j]) & \
+               (r[:, 2] >= q[:, 2].min() - cfg.grid) & (r[:, 2] <= q[:, 2].max() + cfg.grid)
+        walls.append(remaining[grab])
+        remaining = remaining[~grab]
+    return walls
+
+
+def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig):
+    """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
+    centre, yaw, size = _yaw_box(p_F)
+    T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
+    kind = "yaw"
+    if len(p_F) >= 10 and cfg.allow_oriented:
+        import open3d as o3d
+
+        try:
+            obb = o3d.geometry.OrientedBoundingBox.create_from_points(
+                o3d.utility.Vector3dVector(p_F), robust=True)
+            ext = np.asarray(obb.extent)
+            if np.prod(ext + cfg.grid) < cfg.oriented_gain * np.prod(size + cfg.grid):
+                R = np.asarray(obb.R).copy()
+                if np.linalg.det(R) < 0:
+                    R[:, 2] *= -1
+                c = np.asarray(obb.center)
+                # re-fit the extent exactly in that orientation (the robust OBB may be loose or tight)
+                q = (p_F - c) @ R
+                lo, hi = q.min(axis=0), q.max(axis=0)
+                T = make_T(R, c + R @ (0.5 * (lo + hi)))
+                size = hi - lo
+                kind = "oriented"
+        except RuntimeError:
+            pass
+    return T, size, kind
+
+
+def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: ObstaclesConfig, voxel: float,
+                   registration_error: float = 0.0, up_hint: np.ndarray | None = None) -> ObstacleResult:
+    """Floor plane and conservative boxes from fused map points (n, 3) (frames (n,) = frames that saw each)."""
+    points = np.asarray(points, dtype=float)
+    if len(points) < 100:
+        raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
+    if up_hint is None:
+        up_hint = np.array([0.0, 0.0, 1.0])
+    n, d, floor_in = find_floor(points, up_hint, cfg)
+    R_wf = _basis_from_up(n)
+    o = -d * n
+    T_world_floor = make_T(R_wf, o)
+    p_F = (points - o) @ R_wf
+    margin = 0.5 * voxel + registration_error + cfg.margin_extra
+    labels = np.full(len(points), -1, int)
+    labels[floor_in] = -2
+    above = (p_F[:, 2] > cfg.floor_clearance) & (p_F[:, 2] < cfg.max_height)
+    if frames is not None:
+        above &= np.asarray(frames) >= cfg.min_cluster_frames
+    idx_above = np.flatnonzero(above)
+    boxes: list[tuple[np.ndarray, np.ndarray, str, np.ndarray]] = []  # T_floor_box, size, kind, point indices
+
+    # walls and fences
+    wall_sets = _walls(p_F[idx_above], cfg) if cfg.walls and len(idx_above) else []
+    taken = np.zeros(len(idx_above), bool)
+    for w in wall_sets:
+        q = p_F[idx_above[w]]
+        T, size, _ = _box_from(q, cfg)
+        boxes.append((T, size, "wall", idx_above[w]))
+        taken[w] = True
+    rest = idx_above[~taken]
+
+    # clusters of the rest
+    n_noise = 0
+    if len(rest):
+        ijk = np.floor(p_F[rest] / cfg.grid).astype(np.int64)
+        lab, nlab = _label_cells(ijk)
+        for c in range(nlab):
+            members = rest[lab == c]
+            if len(members) < cfg.min_cluster_points:
+                n_noise += len(members)
+                continue
+            for run in _z_runs(p_F[members], cfg.grid):
+                part = members[run]
+                ijk2 = np.floor(p_F[part] / cfg.grid).astype(np.int64)
+                lab2, n2 = _label_cells(ijk2)
+                for c2 in range(n2):
+                    piece = part[lab2 == c2]
+                    if len(piece) < cfg.min_piece_points:
+                        # too small to stand alone (a leg's end, a fringe): still an observed surface
+                        piece_kind = "small"
+                    else:
+                        piece_kind = None
+                    T, size, kind = _box_from(p_F[piece], cfg)
+                    boxes.append((T, size, piece_kind or kind, piece))
+
+    # drop tiny isolated boxes made of few points far from everything else? they are observed
+    # surfaces, so keep them (conservative), but merge boxes fully inside another.
+    scene_boxes = []
+    for bi, (T, size, kind, members) in enumerate(boxes):
+        size = np.maximum(size, cfg.min_box_size) + 2 * margin
+        T = T.copy()
+        bottom = T[2, 3] - 0.5 * abs(T[2, :3]) @ size if kind != "oriented" else None
+        if kind != "oriented" and bottom is not None and bottom < cfg.floor_clearance + margin + cfg.grid:
+            # stands on the floor: extend it down to the floor surface
+            top = T[2, 3] + 0.5 * size[2]
+            new_bottom = 0.0
+            size[2] = top - new_bottom
+            T[2, 3] = 0.5 * (top + new_bottom)
+        T_world_box = T_world_floor @ T
+        scene_boxes.append(Box(f"{kind}_{bi}", T_world_box, size))
+        labels[members] = bi
+    floor = Plane("floor", n, d)
+    scene = ObstacleScene(boxes=scene_boxes, planes=[floor], cylinders=[], spheres=[], frame="map")
+    stats = {"boxes": len(scene_boxes), "walls": len(wall_sets), "noise_points": int(n_noise),
+             "floor_points": int(floor_in.sum()), "margin_m": margin,
+             "box_volume_m3": float(sum(b.volume for b in scene_boxes))}
+    return ObstacleResult(scene, T_world_floor, margin, labels, stats)
