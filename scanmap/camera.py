@@ -148,3 +148,35 @@ def z_to_radial(depth_m: np.ndarray, camera: CameraModel) -> np.ndarray:
     if camera.depth != "z":
         raise SessionError("z_to_radial needs a camera with z depth")
     return depth_m * np.linalg.norm(ray_directions(camera), axis=-1)
+
+
+def fit_ray_table(xyz: np.ndarray, radial: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel unit rays ``(H, W, 3)`` and the ray origin ``(3,)`` from a camera's own point cloud.
+
+    ToF cameras such as ifm's report XYZ ``(H, W, 3)`` in their housing frame, whose origin is a few
+    millimetres from the optical centre, beside the radial distance ``(H, W)`` measured from that centre.
+    The origin ``t`` is the point from which every pixel's distance equals its radial value
+    (``|xyz - t| = radial``, solved by Gauss-Newton); the rays are then ``(xyz - t) / radial``. Pixels
+    without a measurement get NaN rays.
+    """
+    xyz = np.asarray(xyz, dtype=float)
+    r = np.asarray(radial, dtype=float)
+    ok = np.isfinite(r) & (r > 0) & np.all(np.isfinite(xyz), axis=-1)
+    if valid is not None:
+        ok &= valid
+    P, d = xyz[ok], r[ok]
+    if len(d) < 10:
+        raise ValueError(f"fit_ray_table needs at least 10 valid pixels, got {len(d)}")
+    t = np.zeros(3)
+    for _ in range(20):
+        diff = P - t
+        n = np.linalg.norm(diff, axis=1)
+        res = n - d
+        J = -diff / n[:, None]
+        step = np.linalg.lstsq(J, -res, rcond=None)[0]
+        t += step
+        if np.linalg.norm(step) < 1e-9:
+            break
+    rays = np.full(xyz.shape, np.nan)
+    rays[ok] = (P - t) / d[:, None]
+    return rays, t
