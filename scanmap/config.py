@@ -27,9 +27,33 @@ else:  # pragma: no cover
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
 
 
+# -- simulator (devices/simulator; `scanmap simulate`) --
+@dataclass
+class SimulatorConfig:
+    """Ground-truth simulator of a tracked ToF scan (see docs/truth-format.md)."""
+
+    seed: int = 0
+    frames: int = 80
+    faults: typing.Literal["none", "jumps", "all"] = "all"
+    frame_rate: float = 5.0             # Hz (camera)
+    tracker_rate: float = 250.0         # Hz
+    speed_min: float = 0.2              # m/s, hand-held walking speed range
+    speed_max: float = 0.5
+    obstacles: int | None = None        # 4..8; None = random per seed
+    jitter_mm: float | None = None      # tracker jitter; None = random per seed in 0.1-0.8 mm
+    static: bool = False                # camera held still (tripod) for the whole recording
+    hand_eye_error_mm: float = 0.0      # perturbs the T_tracker_camera written to session.json
+    hand_eye_error_deg: float = 0.0
+    latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
+    surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+# -- end simulator --
+
+
 @dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
+
+    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
 
 # ---- loading ----

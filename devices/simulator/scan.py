@@ -1,0 +1,226 @@
+"""Simulate a whole scan: write OUT/session/ (through scanmap.session.SessionWriter) and OUT/truth/.
+
+The truth layout is documented in docs/truth-format.md. Frames: the truth's world frame = the map
+frame = the tracking frame before any switching bias; floor at z = 0.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from scanmap import geometry
+from scanmap.config import SimulatorConfig
+from scanmap.errors import ScanmapError
+from scanmap.session import SessionWriter, format_pose_rows, POSES_HEADER
+
+from devices.simulator.path import make_path
+from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
+from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
+from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+
+TRUTH_FORMAT = "scanmap-truth"
+TRUTH_VERSION = 1
+T_FIRST_FRAME = 1.0   # s after the tracker stream starts
+TRACKER_TAIL = 1.0    # s of tracker stream after the last frame
+
+
+@dataclass
+class SimulationResult:
+    out: Path
+    session: Path
+    truth: Path
+    frames: int
+    tracker_samples: int
+    valid_pixel_share: float
+    surface_samples: int
+    seconds: float
+
+
+def random_hand_eye(seed: int) -> np.ndarray:
+    """A non-trivial T_tracker_camera: the tracker screwed on the camera at 30-60 mm, its axes one of
+    the 24 axis-aligned orientations plus a 1-5 degree mounting error."""
+    rng = np.random.default_rng([seed, 707])
+    axis_aligned = Rotation.from_euler("xyz", np.deg2rad(90 * rng.integers(0, 4, 3)))
+    tilt = Rotation.from_rotvec(_unit(rng) * np.deg2rad(rng.uniform(1, 5)))
+    t = _unit(rng) * rng.uniform(0.03, 0.06)
+    return geometry.make_T((tilt * axis_aligned).as_matrix(), t)
+
+
+def _unit(rng) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def perturb_pose(T: np.ndarray, mm: float, deg: float, seed: int) -> np.ndarray:
+    """T @ dT with dT a translation of `mm` and a rotation of `deg` about random axes."""
+    if mm == 0 and deg == 0:
+        return T.copy()
+    rng = np.random.default_rng([seed, 808])
+    dT = geometry.make_T(Rotation.from_rotvec(_unit(rng) * np.deg2rad(deg)).as_matrix(), _unit(rng) * mm / 1000)
+    return T @ dT
+
+
+def write_tum(path: Path, t: np.ndarray, T: np.ndarray, header: str = "") -> None:
+    pos, q = geometry.pose7_from_T(T)
+    lines = [f"# {header}"] if header else []
+    lines += [f"{ti:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {qi[0]:.8f} {qi[1]:.8f} {qi[2]:.8f} {qi[3]:.8f}"
+              for ti, p, qi in zip(t, pos, q)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_labelled_ply(path: Path, points: np.ndarray, labels: np.ndarray) -> None:
+    """Binary little-endian PLY with float x y z and int label per vertex."""
+    rec = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<i4")])
+    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
+    rec["label"] = labels
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property int label\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
+def voxel_unique(points: np.ndarray, labels: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point (the first) per voxel of edge `voxel`. points (n,3), labels (n,) -> (m,3), (m,)."""
+    if len(points) == 0:
+        return points.reshape(0, 3), labels.reshape(0)
+    key = np.floor(points / voxel).astype(np.int64)
+    _, idx = np.unique(key, axis=0, return_index=True)
+    return points[idx], labels[idx]
+
+
+def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
+             progress=None) -> SimulationResult:
+    """Simulate a scan into `out` (must not hold a session yet). progress(i, n) is called per frame."""
+    t_wall = time.monotonic()
+    out = Path(out)
+    if cfg.frames < 1:
+        raise ScanmapError(f"--frames must be at least 1, got {cfg.frames}")
+    if cfg.speed_min <= 0 or cfg.speed_max < cfg.speed_min:
+        raise ScanmapError(f"speed range {cfg.speed_min}..{cfg.speed_max} m/s is invalid")
+    if cfg.frame_rate <= 0 or cfg.tracker_rate <= 0:
+        raise ScanmapError(f"rates must be positive (frame {cfg.frame_rate} Hz, tracker {cfg.tracker_rate} Hz)")
+    session_dir, truth_dir = out / "session", out / "truth"
+    if (session_dir / "frames.csv").exists() or (truth_dir / "truth.json").exists():
+        raise ScanmapError(f"{out} already holds a simulated scan; choose another output folder")
+    truth_dir.mkdir(parents=True, exist_ok=True)
+
+    seed = int(cfg.seed)
+    scene = make_scene(seed, cfg.obstacles)
+    camera = o3d301_camera()
+    t_frames_true = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
+    t_frames = t_frames_true + cfg.latency_ms / 1000.0
+    t_end = float(t_frames_true[-1] + TRACKER_TAIL)
+    path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
+                     (cfg.speed_min, cfg.speed_max), static=cfg.static)
+    T_world_camera = path.poses(t_frames_true)
+
+    T_tracker_camera = random_hand_eye(seed)
+    T_tracker_camera_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
+    T_camera_tracker = geometry.invert(T_tracker_camera)
+
+    t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / cfg.tracker_rate)
+    T_world_tracker_true = path.poses(t_trk) @ T_camera_tracker
+    pivot = np.array([0.0, 0.0, float(np.mean(T_world_camera[:, 2, 3]))])
+    events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]), pivot)
+    jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
+    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
+
+    rc = scene.raycasting_scene()
+    devices = {
+        "camera": {"kind": "simulated", "model": "ifm O3D301 (simulated)", "frame_rate_hz": cfg.frame_rate},
+        "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": cfg.tracker_rate},
+    }
+    extra = {"simulated": {"seed": seed, "faults": cfg.faults, "truth": "../truth"}}
+    surf_p: list[np.ndarray] = []
+    surf_l: list[np.ndarray] = []
+    valid_share = []
+    flying_total = 0
+    written_to = 0
+    with SessionWriter(session_dir, camera, T_tracker_camera_stored, tracking_frame="lighthouse",
+                       devices=devices, extra=extra) as writer:
+        for i in range(cfg.frames):
+            # stream the tracker up to a little past this frame, as a live recording would
+            upto = int(np.searchsorted(t_trk, t_frames[i] + 0.2))
+            if upto > written_to:
+                T_out, v_out = faults.apply(t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
+                writer.add_poses(t_trk[written_to:upto], T_out, v_out)
+                written_to = upto
+            fr = render_frame(rc, scene, camera, T_world_camera[i], np.random.default_rng([seed, 606, i]), noise)
+            writer.add_frame(float(t_frames[i]), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
+            valid_share.append(float(fr.valid.mean()))
+            flying_total += int(fr.flying.sum())
+            p, lab = voxel_unique(fr.hit_world[fr.valid].astype(np.float64), fr.label[fr.valid], cfg.surface_voxel)
+            surf_p.append(p)
+            surf_l.append(lab)
+            if progress:
+                progress(i + 1, cfg.frames)
+        if written_to < len(t_trk):
+            T_out, v_out = faults.apply(t_trk[written_to:], T_world_tracker_true[written_to:])
+            writer.add_poses(t_trk[written_to:], T_out, v_out)
+
+    pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
+    _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
+                 T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise or ToFNoise(),
+                 float(np.mean(valid_share)), flying_total)
+    return SimulationResult(out, session_dir, truth_dir, cfg.frames, len(t_trk), float(np.mean(valid_share)),
+                            len(pts), time.monotonic() - t_wall)
+
+
+def obstacle_planning_scene(scene: Scene):
+    """The true obstacles as a scanmap.obstacles.ObstacleScene (one primitive per part; floor as a plane)."""
+    from scanmap.obstacles import Box, Cylinder, ObstacleScene, Plane
+    boxes, cyls = [], []
+    for ob in scene.obstacles:
+        for k, part in enumerate(ob.parts):
+            name = ob.name if len(ob.parts) == 1 else f"{ob.name}_part{k}"
+            if part.kind == "box":
+                boxes.append(Box(name, part.T_world_part, part.size))
+            else:
+                cyls.append(Cylinder(name, part.T_world_part, part.radius, part.length))
+    return ObstacleScene(boxes=boxes, planes=[Plane("floor", [0, 0, 1], 0.0)], cylinders=cyls, frame="world")
+
+
+def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk, T_world_tracker, events,
+                 jitter_mm, T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise, valid_share,
+                 flying_total) -> None:
+    import open3d as o3d
+
+    write_tum(truth / "camera_poses.txt", t_frames, T_world_camera,
+              "true camera poses T_world_camera at the session's frame timestamps: t tx ty tz qx qy qz qw")
+    (truth / "tracker_poses.csv").write_text(POSES_HEADER + "\n" + format_pose_rows(
+        t_trk, T_world_tracker, np.ones(len(t_trk), bool)))
+    o3d.io.write_triangle_mesh(str(truth / "scene.ply"), scene.legacy_mesh(), write_ascii=False)
+    obstacles = {
+        "format": "scanmap-truth-obstacles", "version": 1, "frame": "world", "units": "m",
+        "floor": {"name": "floor", "label": FLOOR_LABEL, "normal": [0.0, 0.0, 1.0], "offset": 0.0},
+        "obstacles": [o.to_dict() for o in scene.obstacles],
+        "planning_scene": obstacle_planning_scene(scene).to_dict(),
+    }
+    (truth / "obstacles.json").write_text(json.dumps(obstacles, indent=1))
+    (truth / "faults.json").write_text(json.dumps({
+        "mode": cfg.faults, "jitter_mm": jitter_mm,
+        "events": [e.to_dict() for e in events]}, indent=1))
+    write_labelled_ply(truth / "surface_samples.ply", pts, labs)
+    meta = {
+        "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "seed": int(cfg.seed),
+        "settings": asdict(cfg), "session": "../session",
+        "world_frame": "map = truth world = tracking frame before any switching bias; floor z = 0",
+        "T_tracker_camera": T_tracker_camera.tolist(),
+        "T_tracker_camera_stored": T_tracker_camera_stored.tolist(),
+        "camera": camera.to_dict(), "tof_noise": asdict(noise),
+        "labels": {str(k): v for k, v in scene.label_names.items()},
+        "cell": {"half_extent_m": list(scene.half_extent), "obstacle_radius_m": scene.obstacle_radius},
+        "stats": {"frames": int(len(t_frames)), "tracker_samples": int(len(t_trk)),
+                  "valid_pixel_share": valid_share, "flying_pixels": int(flying_total),
+                  "surface_samples": int(len(pts))},
+        "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
+                  "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
+    }
+    (truth / "truth.json").write_text(json.dumps(meta, indent=1))

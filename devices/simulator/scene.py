@@ -1,0 +1,326 @@
+"""A random robot cell per seed: floor, fence walls, 4-8 obstacles, and a reflectivity texture.
+
+The reflectivity is a function of the WORLD position (and of the surface label), so a surface point
+looks the same from every view: amplitude images carry stable features (blobs, stripes, speckle at
+several scales) that SIFT can match across frames.
+
+Labels: 0 = floor, 1..n = obstacles (fence walls included). An obstacle is made of one or more parts
+(a table is a top and four legs), each a box or a cylinder.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+FLOOR_LABEL = 0
+
+
+@dataclass
+class Part:
+    """One solid primitive of an obstacle. kind "box": size (3,) full edges; kind "cylinder": radius, length
+    along the local z axis. T_world_part (4,4) places the centre."""
+    kind: str
+    T_world_part: np.ndarray
+    size: np.ndarray | None = None
+    radius: float = 0.0
+    length: float = 0.0
+
+    @property
+    def volume(self) -> float:
+        if self.kind == "box":
+            return float(np.prod(self.size))
+        return float(np.pi * self.radius ** 2 * self.length)
+
+    def to_dict(self) -> dict:
+        d = {"type": self.kind, "T_world_part": self.T_world_part.tolist()}
+        if self.kind == "box":
+            d["size"] = [float(s) for s in self.size]
+        else:
+            d["radius"] = float(self.radius)
+            d["length"] = float(self.length)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "Part":
+        T = np.asarray(d["T_world_part"], dtype=float)
+        if d["type"] == "box":
+            return Part("box", T, size=np.asarray(d["size"], dtype=float))
+        return Part("cylinder", T, radius=float(d["radius"]), length=float(d["length"]))
+
+
+@dataclass
+class Obstacle:
+    id: int
+    name: str
+    kind: str            # "box", "table", "pedestal", "wall"
+    parts: list[Part]
+
+    @property
+    def volume(self) -> float:
+        return sum(p.volume for p in self.parts)
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "name": self.name, "kind": self.kind, "volume_m3": self.volume,
+                "parts": [p.to_dict() for p in self.parts]}
+
+    @staticmethod
+    def from_dict(d: dict) -> "Obstacle":
+        return Obstacle(int(d["id"]), d["name"], d["kind"], [Part.from_dict(p) for p in d["parts"]])
+
+
+@dataclass
+class Texture:
+    """Per-label reflectivity parameters; evaluated by `reflectivity`."""
+    seed: int
+    base: np.ndarray          # (L,) base reflectivity per label
+    stripe_k: np.ndarray      # (L,3) stripe wave vector (rad/m); zero = no stripes
+    blob_scale: np.ndarray    # (L,) metres
+    speckle: np.ndarray       # (L,) speckle strength
+
+
+@dataclass
+class Scene:
+    seed: int
+    vertices: np.ndarray      # (V,3) float64, world frame (floor z = 0)
+    triangles: np.ndarray     # (F,3) int32
+    tri_label: np.ndarray     # (F,) int32
+    obstacles: list[Obstacle]
+    half_extent: tuple[float, float]   # fence half-lengths in x and y
+    obstacle_radius: float    # obstacles lie within this distance of the origin (xy)
+    texture: Texture
+    label_names: dict[int, str] = field(default_factory=dict)
+
+    def reflectivity(self, p_world: np.ndarray, label: np.ndarray) -> np.ndarray:
+        return reflectivity(self.texture, p_world, label)
+
+    def raycasting_scene(self):
+        import open3d as o3d
+        rc = o3d.t.geometry.RaycastingScene()
+        rc.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                         o3d.core.Tensor(self.triangles.astype(np.uint32)))
+        return rc
+
+    def legacy_mesh(self):
+        import open3d as o3d
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices),
+                                         o3d.utility.Vector3iVector(self.triangles))
+        mesh.compute_triangle_normals()
+        return mesh
+
+
+# ---------------------------------------------------------------------------------------------- meshes
+
+def _box_mesh(size: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed box, outward winding. Returns vertices (8,3), triangles (12,3)."""
+    h = np.asarray(size, float) / 2.0
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * h
+    tris = np.array([[0, 1, 3], [0, 3, 2],      # -x
+                     [4, 6, 7], [4, 7, 5],      # +x
+                     [0, 4, 5], [0, 5, 1],      # -y
+                     [2, 3, 7], [2, 7, 6],      # +y
+                     [0, 2, 6], [0, 6, 4],      # -z
+                     [1, 5, 7], [1, 7, 3]], np.int32)  # +z
+    v = corners @ T[:3, :3].T + T[:3, 3]
+    return v, tris
+
+
+def _cylinder_mesh(radius: float, length: float, T: np.ndarray, n: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], 1)
+    bottom = np.c_[ring, np.full(n, -length / 2)]
+    top = np.c_[ring, np.full(n, length / 2)]
+    v = np.vstack([bottom, top, [[0, 0, -length / 2]], [[0, 0, length / 2]]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    side = np.vstack([np.c_[i, j, n + j], np.c_[i, n + j, n + i]])
+    cb, ct = 2 * n, 2 * n + 1
+    caps = np.vstack([np.c_[np.full(n, cb), j, i], np.c_[np.full(n, ct), n + i, n + j]])
+    v = v @ T[:3, :3].T + T[:3, 3]
+    return v, np.vstack([side, caps]).astype(np.int32)
+
+
+def part_mesh(part: Part) -> tuple[np.ndarray, np.ndarray]:
+    if part.kind == "box":
+        return _box_mesh(part.size, part.T_world_part)
+    return _cylinder_mesh(part.radius, part.length, part.T_world_part)
+
+
+def _T(yaw: float = 0.0, t=(0.0, 0.0, 0.0)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+# ---------------------------------------------------------------------------------------------- layout
+
+def _footprint_radius(obst_kind: str, dims: dict) -> float:
+    if obst_kind == "pedestal":
+        return dims["radius"]
+    return 0.5 * float(np.hypot(dims["sx"], dims["sy"]))
+
+
+def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
+    """A random cell: obstacles near the origin, fence walls around, floor at z = 0.
+
+    The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
+    rng = np.random.default_rng([seed, 101])
+    n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
+    if not 4 <= n <= 8:
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"obstacle count must be 4..8, got {n}")
+    kinds = ["table", "pedestal"] + ["box"] * (n - 2)
+    specs = []
+    for k in kinds:
+        if k == "table":
+            d = {"sx": rng.uniform(0.8, 1.4), "sy": rng.uniform(0.55, 0.9), "h": rng.uniform(0.7, 0.8)}
+        elif k == "pedestal":
+            d = {"radius": rng.uniform(0.15, 0.3), "h": rng.uniform(0.6, 1.1)}
+        else:
+            d = {"sx": rng.uniform(0.25, 0.9), "sy": rng.uniform(0.25, 0.9), "h": rng.uniform(0.2, 1.3)}
+        specs.append((k, d))
+
+    # rejection-sample non-overlapping footprints (circles) in a disk that grows if crowded
+    placed: list[tuple[float, float, float]] = []
+    disk = 1.0
+    for k, d in specs:
+        r = _footprint_radius(k, d)
+        for attempt in range(2000):
+            if attempt and attempt % 200 == 0:
+                disk += 0.2
+            rho = disk * np.sqrt(rng.uniform())
+            phi = rng.uniform(0, 2 * np.pi)
+            x, y = rho * np.cos(phi), rho * np.sin(phi)
+            if all(np.hypot(x - px, y - py) > r + pr + 0.25 for px, py, pr in placed):
+                placed.append((x, y, r))
+                break
+        else:  # pragma: no cover - the disk keeps growing, so this cannot happen in practice
+            raise RuntimeError("could not place obstacles")
+    obstacle_radius = max(np.hypot(x, y) + r for x, y, r in placed)
+
+    obstacles: list[Obstacle] = []
+    for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed)):
+        oid = i + 1
+        yaw = rng.uniform(-np.pi, np.pi)
+        if k == "box":
+            parts = [Part("box", _T(yaw, (x, y, d["h"] / 2)), size=np.array([d["sx"], d["sy"], d["h"]]))]
+        elif k == "pedestal":
+            parts = [Part("cylinder", _T(0.0, (x, y, d["h"] / 2)), radius=d["radius"], length=d["h"])]
+        else:
+            top_t = 0.04
+            leg = 0.05
+            Tt = _T(yaw, (x, y, d["h"] - top_t / 2))
+            parts = [Part("box", Tt, size=np.array([d["sx"], d["sy"], top_t]))]
+            leg_h = d["h"] - top_t
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    off = np.array([sx * (d["sx"] / 2 - leg), sy * (d["sy"] / 2 - leg), 0.0])
+                    c = Tt[:3, :3] @ off + np.array([x, y, leg_h / 2])
+                    parts.append(Part("box", _T(yaw, c), size=np.array([leg, leg, leg_h])))
+        obstacles.append(Obstacle(oid, f"{k}_{oid}", k, parts))
+
+    # the fence: far enough that a path 1-2 m outside the obstacles fits with a margin
+    path_radius = obstacle_radius + 1.6
+    hx = path_radius + rng.uniform(0.8, 1.5)
+    hy = path_radius + rng.uniform(0.8, 1.5)
+    wall_h = rng.uniform(1.4, 2.2)
+    th = 0.04
+    walls = [("wall_south", (0.0, -hy - th / 2), (2 * hx, th)), ("wall_north", (0.0, hy + th / 2), (2 * hx, th)),
+             ("wall_west", (-hx - th / 2, 0.0), (th, 2 * hy)), ("wall_east", (hx + th / 2, 0.0), (th, 2 * hy))]
+    for name, (cx, cy), (sx, sy) in walls:
+        oid = len(obstacles) + 1
+        obstacles.append(Obstacle(oid, name, "wall",
+                                  [Part("box", _T(0.0, (cx, cy, wall_h / 2)), size=np.array([sx, sy, wall_h]))]))
+
+    # floor: one quad up to the fence (slightly beyond so no gap shows at the wall foot)
+    fx, fy = hx + 0.2, hy + 0.2
+    verts = [np.array([[-fx, -fy, 0], [fx, -fy, 0], [fx, fy, 0], [-fx, fy, 0]], float)]
+    tris = [np.array([[0, 1, 2], [0, 2, 3]], np.int32)]
+    labels = [np.zeros(2, np.int32)]
+    nv = 4
+    for ob in obstacles:
+        for p in ob.parts:
+            v, f = part_mesh(p)
+            verts.append(v)
+            tris.append(f + nv)
+            labels.append(np.full(len(f), ob.id, np.int32))
+            nv += len(v)
+
+    L = len(obstacles) + 1
+    texture = _make_texture(seed, L, [o.kind for o in obstacles])
+    names = {0: "floor", **{o.id: o.name for o in obstacles}}
+    return Scene(seed, np.vstack(verts), np.vstack(tris), np.concatenate(labels), obstacles,
+                 (float(hx), float(hy)), float(obstacle_radius), texture, names)
+
+
+# ---------------------------------------------------------------------------------------------- texture
+
+def _make_texture(seed: int, n_labels: int, kinds: list[str]) -> Texture:
+    rng = np.random.default_rng([seed, 202])
+    base = rng.uniform(0.3, 0.7, n_labels)
+    base[0] = rng.uniform(0.3, 0.45)      # concrete floor
+    stripe_k = np.zeros((n_labels, 3))
+    for lab in range(1, n_labels):
+        kind = kinds[lab - 1]
+        if kind == "wall" or rng.uniform() < 0.4:
+            d = rng.normal(size=3)
+            if kind == "wall":
+                d = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 2.0)])  # hazard tape
+            d /= np.linalg.norm(d)
+            stripe_k[lab] = d * 2 * np.pi / rng.uniform(0.08, 0.3)
+    blob_scale = rng.uniform(0.12, 0.35, n_labels)
+    speckle = rng.uniform(0.08, 0.2, n_labels)
+    return Texture(seed, base, stripe_k, blob_scale, speckle)
+
+
+def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, salt: int) -> np.ndarray:
+    """Deterministic pseudo-random value in [0,1) per integer lattice point (vectorised integer hash)."""
+    with np.errstate(over="ignore"):
+        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B185EBCA87)
+             ^ iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
+             ^ iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9)
+             ^ np.uint64(salt & 0xFFFFFFFF) * np.uint64(0x27D4EB2F165667C5))
+        h ^= h >> np.uint64(29)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def value_noise(p: np.ndarray, scale: float | np.ndarray, salt: int) -> np.ndarray:
+    """Smooth 3-D value noise in [0,1] with feature size `scale` metres. p (n,3) -> (n,)."""
+    q = p / np.asarray(scale, float).reshape(-1, 1)
+    q0 = np.floor(q)
+    f = q - q0
+    w = f * f * (3 - 2 * f)
+    i0 = q0.astype(np.int64)
+    out = np.zeros(len(p))
+    for dx in (0, 1):
+        wx = w[:, 0] if dx else 1 - w[:, 0]
+        for dy in (0, 1):
+            wy = w[:, 1] if dy else 1 - w[:, 1]
+            for dz in (0, 1):
+                wz = w[:, 2] if dz else 1 - w[:, 2]
+                out += wx * wy * wz * _hash01(i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz, salt)
+    return out
+
+
+def reflectivity(tex: Texture, p_world: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Reflectivity in [0.05, 0.95] of surface points. p_world (n,3), label (n,) int -> (n,)."""
+    p = np.asarray(p_world, float)
+    lab = np.asarray(label, np.int64)
+    base = tex.base[lab]
+    salt = tex.seed * 7919
+    # blobs: thresholded noise gives sharp-edged patches (labels, paint, dirt) - good SIFT corners
+    blob = value_noise(p, tex.blob_scale[lab], salt + 1)
+    blob = np.clip((blob - 0.5) * 6.0, -1, 1) * 0.22
+    # mid-scale mottling and fine speckle
+    mid = (value_noise(p, 0.06, salt + 2) - 0.5) * 0.25
+    fine = (value_noise(p, 0.015, salt + 3) - 0.5) * tex.speckle[lab] * 2
+    # stripes (fences' hazard tape, ribbed panels), broken up by the blobs so they stay distinctive
+    k = tex.stripe_k[lab]
+    has = np.any(k != 0, axis=1)
+    phase = np.einsum("ij,ij->i", k, p)
+    stripe = np.where(has, np.tanh(4 * np.sin(phase)) * 0.18, 0.0)
+    return np.clip(base + blob + mid + fine + stripe, 0.05, 0.95)

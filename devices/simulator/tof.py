@@ -1,0 +1,134 @@
+"""An ifm O3D301-like ToF camera, ray-cast with Open3D's RaycastingScene (open3d.t.geometry).
+
+Per pixel: radial distance along the ray (the native ToF quantity), amplitude from reflectivity,
+incidence and range (1/r^2), Gaussian range noise growing with range and with weaker returns
+(sigma ~ 1/sqrt(amplitude), i.e. ~ r / sqrt(reflectivity * cos)), flying pixels at depth edges
+(amplitude-weighted mixture of the two depths, as a ToF pixel straddling an edge measures), and invalid
+pixels (confidence bit 0 set, depth 0) at grazing incidence, low amplitude, no return and beyond range.
+All vectorised over the image.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanmap.camera import CameraModel, ray_directions
+
+WIDTH, HEIGHT = 352, 264
+HFOV_DEG, VFOV_DEG = 40.0, 30.0
+
+
+def o3d301_camera() -> CameraModel:
+    """352 x 264 pixels, 40 x 30 degrees, no distortion, radial depth in millimetres."""
+    fx = (WIDTH / 2) / np.tan(np.deg2rad(HFOV_DEG / 2))
+    fy = (HEIGHT / 2) / np.tan(np.deg2rad(VFOV_DEG / 2))
+    return CameraModel(width=WIDTH, height=HEIGHT, fx=float(fx), fy=float(fy),
+                       cx=(WIDTH - 1) / 2.0, cy=(HEIGHT - 1) / 2.0, depth="radial", depth_scale=0.001)
+
+
+@dataclass
+class ToFNoise:
+    sigma_1m: float = 0.003         # m, range noise at 1 m on a reflectivity-0.5 surface facing the camera
+    sigma_min: float = 0.0008       # m
+    amplitude_1m: float = 2000.0    # counts at 1 m, reflectivity 0.5, normal incidence
+    amplitude_noise: float = 0.03   # relative amplitude noise (plus shot noise)
+    min_amplitude: float = 25.0     # below: invalid (too weak)
+    min_cos_incidence: float = 0.17  # ~80 deg: grazing returns are invalid
+    max_range: float = 8.0          # m
+    flying_prob: float = 0.6        # share of edge pixels that become flying pixels
+    edge_jump: float = 0.05         # m (and 3 % of range): depth discontinuity that counts as an edge
+
+
+@dataclass
+class ToFFrame:
+    depth_m: np.ndarray       # (H,W) float32 measured radial depth, 0 = invalid
+    amplitude: np.ndarray     # (H,W) uint16
+    confidence: np.ndarray    # (H,W) uint8, bit 0 set = invalid
+    hit_world: np.ndarray     # (H,W,3) float32 noise-free hit point of the pixel's centre ray (nan: no hit)
+    label: np.ndarray         # (H,W) int32 surface label, -1 = no hit
+    valid: np.ndarray         # (H,W) bool
+    flying: np.ndarray        # (H,W) bool
+
+
+def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng: np.random.Generator,
+                 noise: ToFNoise | None = None) -> ToFFrame:
+    """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order)."""
+    import open3d as o3d
+    noise = noise or ToFNoise()
+    H, W = camera.height, camera.width
+    d_cam = ray_directions(camera).reshape(-1, 3)
+    d_cam = d_cam / np.linalg.norm(d_cam, axis=1, keepdims=True)
+    R, o = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    d_world = d_cam @ R.T
+    rays = np.hstack([np.broadcast_to(o, d_world.shape), d_world]).astype(np.float32)
+    ans = rc.cast_rays(o3d.core.Tensor(rays))
+    t_hit = ans["t_hit"].numpy().astype(np.float64)
+    prim = ans["primitive_ids"].numpy().astype(np.int64)
+    normal = ans["primitive_normals"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit) & (prim != rc.INVALID_ID) & (t_hit < noise.max_range)
+    prim = np.where(hit, prim, 0)
+    r = np.where(hit, t_hit, np.inf)
+    p_world = o + d_world * np.where(hit, t_hit, 0.0)[:, None]
+    label = np.where(hit, scene.tri_label[prim], -1)
+
+    cos_inc = np.abs(np.einsum("ij,ij->i", normal, d_world))
+    refl = np.zeros(len(r))
+    refl[hit] = scene.reflectivity(p_world[hit], label[hit])
+    ref = noise.amplitude_1m / 0.5
+    amp_true = np.where(hit, ref * refl * cos_inc / np.maximum(r, 0.05) ** 2, 0.0)
+    amp = amp_true * (1 + noise.amplitude_noise * rng.standard_normal(len(r))) \
+        + np.sqrt(np.maximum(amp_true, 0)) * rng.standard_normal(len(r))
+    amp = np.clip(amp, 0, 65535)
+
+    # range noise ~ 1/sqrt(SNR): sigma_1m at the reference amplitude at 1 m
+    sigma = noise.sigma_1m * np.sqrt(noise.amplitude_1m / np.maximum(amp_true, 1e-3))
+    sigma = np.maximum(sigma, noise.sigma_min)
+    depth = np.where(hit, r + sigma * rng.standard_normal(len(r)), 0.0)
+
+    # flying pixels: a pixel next to a depth discontinuity mixes both returns (amplitude-weighted)
+    rr = r.reshape(H, W)
+    aa = amp_true.reshape(H, W)
+    best_gap = np.zeros((H, W))
+    nb_r = np.zeros((H, W))
+    nb_a = np.zeros((H, W))
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        sh_r = np.full((H, W), np.inf)
+        sh_a = np.zeros((H, W))
+        ys = slice(max(dy, 0), H + min(dy, 0))
+        yd = slice(max(-dy, 0), H + min(-dy, 0))
+        xs = slice(max(dx, 0), W + min(dx, 0))
+        xd = slice(max(-dx, 0), W + min(-dx, 0))
+        sh_r[yd, xd] = rr[ys, xs]
+        sh_a[yd, xd] = aa[ys, xs]
+        both = np.isfinite(sh_r) & np.isfinite(rr)
+        gap = np.zeros((H, W))
+        gap[both] = np.abs(sh_r[both] - rr[both])
+        better = gap > best_gap
+        best_gap = np.where(better, gap, best_gap)
+        nb_r = np.where(better, sh_r, nb_r)
+        nb_a = np.where(better, sh_a, nb_a)
+    edge = best_gap > np.maximum(noise.edge_jump, 0.03 * np.where(np.isfinite(rr), rr, 0))
+    flying = edge & (rng.uniform(size=(H, W)) < noise.flying_prob)
+    frac = rng.uniform(0.15, 0.85, size=(H, W))       # share of the footprint on the neighbour surface
+    wa = (1 - frac) * aa
+    wb = frac * nb_a
+    mix = (wa * np.where(np.isfinite(rr), rr, 0) + wb * nb_r) / np.maximum(wa + wb, 1e-9)
+    depth = depth.reshape(H, W)
+    depth = np.where(flying, mix + sigma.reshape(H, W) * rng.standard_normal((H, W)), depth)
+    amp = amp.reshape(H, W)
+    amp = np.where(flying, wa + wb, amp)
+
+    valid = (hit.reshape(H, W) & (cos_inc.reshape(H, W) >= noise.min_cos_incidence)
+             & (amp >= noise.min_amplitude) & (depth > 0.05) & (depth < noise.max_range))
+    depth_m = np.where(valid, depth, 0.0).astype(np.float32)
+    conf = np.where(valid, 0, 1).astype(np.uint8)
+    hit_world = np.where(hit[:, None], p_world, np.nan).reshape(H, W, 3).astype(np.float32)
+    return ToFFrame(depth_m, np.round(amp).astype(np.uint16), conf, hit_world,
+                    label.reshape(H, W).astype(np.int32), valid, flying & valid)
+
+
+def depth_to_raw(depth_m: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """Metres -> stored uint16 units (0 stays invalid)."""
+    raw = np.round(depth_m / camera.depth_scale)
+    return np.clip(raw, 0, 65535).astype(np.uint16)

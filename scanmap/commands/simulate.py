@@ -1,0 +1,49 @@
+"""``scanmap simulate OUT``: a simulated tracked ToF scan of a random robot cell, with its ground truth."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = "simulate a tracked ToF scan of a robot cell: writes OUT/session and OUT/truth"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", help="output folder (gets session/ and truth/)")
+    parser.add_argument("--seed", type=int, help="scene, path and faults (default 0)")
+    parser.add_argument("--frames", type=int, help="camera frames at 5 Hz (default 80)")
+    parser.add_argument("--faults", choices=("none", "jumps", "all"),
+                        help="tracker faults: none (jitter only), jumps, all (jumps, frozen, loss + switching bias; default)")
+    parser.add_argument("--config", help="TOML config; its [simulator] section gives defaults")
+    parser.add_argument("--obstacles", type=int, help="obstacles 4..8 besides the fence (default: random per seed)")
+    parser.add_argument("--jitter-mm", type=float, help="tracker jitter (default: random per seed, 0.1-0.8 mm)")
+    parser.add_argument("--hand-eye-error-mm", type=float,
+                        help="perturb the T_tracker_camera written to session.json (the truth keeps the true one)")
+    parser.add_argument("--hand-eye-error-deg", type=float, help="rotation part of that perturbation")
+    parser.add_argument("--static", action="store_true", default=None, help="camera held still for the whole recording")
+    parser.add_argument("--latency-ms", type=float,
+                        help="frame timestamps lag the exposure by this much (a camera-tracker time offset)")
+    parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def run(args: argparse.Namespace) -> int:
+    from scanmap.config import load_config
+
+    from devices.simulator.scan import simulate
+
+    given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "hand_eye_error_mm",
+                                           "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm")}
+    sim: dict = {k: v for k, v in given.items() if v is not None}
+    if args.speed:
+        sim["speed_min"], sim["speed_max"] = args.speed
+    cfg = load_config(args.config, {"simulator": sim}).simulator
+
+    def progress(i: int, n: int) -> None:
+        if not args.quiet and (i == n or i % 20 == 0):
+            print(f"simulating frame {i}/{n}", file=sys.stderr, flush=True)
+
+    res = simulate(args.out, cfg, progress=progress)
+    print(f"wrote {res.session} ({res.frames} frames, {res.tracker_samples} tracker samples, "
+          f"{100 * res.valid_pixel_share:.0f}% valid pixels) and {res.truth} "
+          f"({res.surface_samples} surface samples) in {res.seconds:.1f} s", file=sys.stderr)
+    return 0
