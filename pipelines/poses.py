@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from scanmap import geometry
 from scanmap.config import PosesConfig
@@ -93,6 +94,7 @@ def _step_edges(stream: PoseStream, cfg: PosesConfig, exclude: list[tuple[float,
     if n < 8:
         return []
     t, p, valid = stream.t, stream.positions, stream.valid
+    Rt = stream.T_tracking_tracker[:, :3, :3]
     pair_ok = valid[1:] & valid[:-1]
     d = np.diff(p, axis=0)
     # predicted step from the local velocity (median of the neighbouring steps)
@@ -119,15 +121,20 @@ def _step_edges(stream: PoseStream, cfg: PosesConfig, exclude: list[tuple[float,
         t_edge = 0.5 * (t[i - 1] + t[i])
         step = _line_fit_at(t[hi], p[hi], t_edge) - _line_fit_at(t[lo], p[lo], t_edge)
         if np.linalg.norm(step) >= cfg.jump_step_m:
-            edges.append((i, step))
+            # rotation step: rotation vectors relative to the sample before the edge, fitted linearly
+            # in time on both sides (hand-held cameras turn ~0.1 deg per 4 ms sample)
+            R0 = Rt[i - 1]
+            rv = Rotation.from_matrix(Rt[np.concatenate([lo, hi])] @ R0.T).as_rotvec()
+            rstep = _line_fit_at(t[hi], rv[len(lo):], t_edge) - _line_fit_at(t[lo], rv[:len(lo)], t_edge)
+            edges.append((i, step, rstep))
     # one physical step is seen by every candidate whose fit windows straddle it: keep the largest
     kept: list = []
-    for i, step in edges:
-        if kept and i - kept[-1][0] < w:
-            if np.linalg.norm(step) > np.linalg.norm(kept[-1][1]):
-                kept[-1] = (i, step)
+    for e in edges:
+        if kept and e[0] - kept[-1][0] < w:
+            if np.linalg.norm(e[1]) > np.linalg.norm(kept[-1][1]):
+                kept[-1] = e
             continue
-        kept.append((i, step))
+        kept.append(e)
     edges = kept
     return edges
 
@@ -153,12 +160,12 @@ def analyse_stream(stream: PoseStream, cfg: PosesConfig):
     jumps: list[tuple[float, float]] = []
     boundaries = [b for _, b in losses]
     used = set()
-    for ei, (i, s1) in enumerate(edges):
+    for ei, (i, s1, r1) in enumerate(edges):
         if ei in used:
             continue
         partner = None
         for ej in range(ei + 1, len(edges)):
-            j, s2 = edges[ej]
+            j, s2, _ = edges[ej]
             if stream.t[j] - stream.t[i] > cfg.jump_max_s:
                 break
             if np.linalg.norm(s1 + s2) <= cfg.jump_pair_tol_m:
@@ -169,10 +176,12 @@ def analyse_stream(stream: PoseStream, cfg: PosesConfig):
             events.append(FaultEvent("step", float(stream.t[i - 1]), float(stream.t[i]), float(np.linalg.norm(s1))))
             used.add(ei)
             continue
-        j, s2 = edges[partner]
+        j, s2, r2 = edges[partner]
         used.update((ei, partner))
         offset = 0.5 * (s1 - s2)
+        R_off = Rotation.from_rotvec(0.5 * (r1 - r2)).as_matrix()
         T[i:j, :3, 3] -= offset
+        T[i:j, :3, :3] = R_off.T @ T[i:j, :3, :3]
         jumps.append((float(stream.t[i - 1]), float(stream.t[j])))
         events.append(FaultEvent("jump", float(stream.t[i - 1]), float(stream.t[j]), float(np.linalg.norm(offset))))
     corrected = PoseStream(stream.t, T, stream.valid)

@@ -93,9 +93,10 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
-    refine_healthy: bool = False        # also ICP healthy frames (off: the tracker beats ToF ICP there)
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
-    pose_graph: bool = True             # bridge faulty stretches with a pose graph (odometry + tracker priors)
+    jump_verify_m: float = 0.004        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.2
+    expected_pose_error: float = 0.002  # m, used for the obstacle margin
 
 
 @dataclass

@@ -45,6 +45,7 @@ def test_jump_frozen_loss_are_flagged_and_jump_is_removed():
     valid = np.ones(len(t), bool)
     jump = (t >= 5.0) & (t < 6.0)
     T[jump, :3, 3] += [0.02, -0.01, 0.005]
+    T[jump, :3, :3] = Rotation.from_euler("x", 0.25, degrees=True).as_matrix() @ T[jump, :3, :3]
     frozen = (t >= 9.0) & (t < 9.8)
     T[frozen] = T[np.flatnonzero(frozen)[0]]
     lost = (t >= 13.0) & (t < 13.5)
@@ -62,8 +63,8 @@ def test_jump_frozen_loss_are_flagged_and_jump_is_removed():
     assert pri.flags["invalid"][(ft > 13.05) & (ft < 13.45)].all()
     assert (pri.segment[ft > 13.6] == 1).all() and (pri.segment[ft < 12.9] == 0).all()
     # the jump offset is removed from the prior (to about a millimetre)
-    d, _ = pose_error(pri.T_world_camera[inj], _path(ft[inj]))
-    assert d.max() < 0.002, d
+    d, a = pose_error(pri.T_world_camera[inj], _path(ft[inj]))
+    assert d.max() < 0.002 and np.degrees(a).max() < 0.05, (d, np.degrees(a))
 
 
 def test_unreturned_step_starts_a_new_segment():

@@ -1,0 +1,232 @@
+"""Registration: trust the healthy tracker, use ICP to detect and repair its faults.
+
+A healthy Lighthouse pose (sub-millimetre jitter) beats point-to-plane ICP on ToF depth (millimetres
+of noise), so healthy frames keep their tracker pose. ICP (Open3D, point-to-plane, coarse to fine,
+robust kernel) is used where the tracker is known to be wrong:
+
+- switching bias: each segment after a loss of tracking is fused into a submap and registered to the
+  map of the segments before it; the one rigid correction is applied to every frame of the segment
+  (small corrections are noise and are not applied, implausible ones are rejected);
+- frozen / invalid stretches: frames are bridged by interpolating the neighbouring good poses, then
+  registered to the map of the healthy frames;
+- jumps: the offset measured from the stream (pipelines.poses) is checked by ICP; if ICP disagrees
+  by more than the repair's expected error, the ICP pose is used.
+A correction is rejected (the frame is not fused) when the fit is poor or the correction is larger
+than the prior's doubt allows.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanmap import geometry
+from scanmap.config import RegistrationConfig
+from scanmap.errors import warn
+
+from .fusion import VoxelFusion
+
+
+@dataclass
+class FrameCloud:
+    """A frame's cloud downsampled for registration: points (n, 3), normals (n, 3) in the camera frame."""
+
+    points: np.ndarray
+    normals: np.ndarray
+
+
+@dataclass
+class RegistrationResult:
+    T_world_camera: np.ndarray               # (m, 4, 4) final poses
+    used: np.ndarray                          # (m,) bool: frames to fuse and export
+    status: list[str]                         # per frame: tracker | segment | bridged | jump-kept | jump-icp | rejected
+    correction_m: np.ndarray                  # (m,) |final - prior| translation
+    correction_deg: np.ndarray                # (m,)
+    fitness: np.ndarray                       # (m,) ICP fitness where ICP ran, nan elsewhere
+    segments: list[dict] = field(default_factory=list)
+
+
+def _o3d_cloud(points, normals):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return pc
+
+
+def _kernel(cfg: RegistrationConfig, scale: float):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if cfg.kernel == "tukey":
+        return reg.TukeyLoss(k=scale)
+    if cfg.kernel == "huber":
+        return reg.HuberLoss(k=scale)
+    if cfg.kernel == "cauchy":
+        return reg.CauchyLoss(k=scale)
+    return None
+
+
+def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
+    """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
+    targets (one per cfg.voxels level). Returns (T (4,4), fitness, inlier_rmse) of the finest level."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.asarray(init, dtype=np.float64).copy()
+    fitness, rmse = 0.0, np.inf
+    for voxel, iters, target in zip(cfg.voxels, cfg.max_iterations, target_levels):
+        src = source.voxel_down_sample(voxel)
+        if len(src.points) < 20 or len(target.points) < 20:
+            return T, 0.0, np.inf
+        k = _kernel(cfg, cfg.kernel_scale_factor * voxel)
+        est = reg.TransformationEstimationPointToPlane(k) if k is not None else reg.TransformationEstimationPointToPlane()
+        res = reg.registration_icp(src, target, cfg.distance_factor * voxel, T, est,
+                                   reg.ICPConvergenceCriteria(max_iteration=iters, relative_fitness=1e-7,
+                                                              relative_rmse=1e-7))
+        T, fitness, rmse = np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse)
+    return T, fitness, rmse
+
+
+class _Model:
+    """The registration target: healthy frames fused at the finest ICP voxel, downsampled per level."""
+
+    def __init__(self, cfg: RegistrationConfig):
+        self.cfg = cfg
+        self.fusion = VoxelFusion(cfg.voxels[-1])
+        self._levels = None
+
+    def add(self, cloud: FrameCloud, T_world_camera: np.ndarray) -> None:
+        R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+        self.fusion.integrate(cloud.points @ R.T + t, cloud.normals @ R.T)
+        self._levels = None
+
+    def levels(self):
+        if self._levels is None:
+            m = self.fusion.result(min_frames=1)
+            pc = _o3d_cloud(m.points, m.normals)
+            self._levels = [pc.voxel_down_sample(v) if v > self.cfg.voxels[-1] else pc for v in self.cfg.voxels]
+            for lv in self._levels:
+                nn = np.asarray(lv.normals)
+                nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+                lv.normals = __import__("open3d").utility.Vector3dVector(nn)
+        return self._levels
+
+    def __len__(self) -> int:
+        return self.fusion.n_voxels
+
+
+def _submap(clouds, idx, T):
+    """Frames idx fused into one cloud in the world frame (source for a segment correction)."""
+    pts, nrm = [], []
+    for i in idx:
+        R, t = T[i][:3, :3], T[i][:3, 3]
+        pts.append(clouds[i].points @ R.T + t)
+        nrm.append(clouds[i].normals @ R.T)
+    return _o3d_cloud(np.concatenate(pts), np.concatenate(nrm))
+
+
+def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
+    d, a = geometry.pose_error(np.eye(4), dT)
+    return bool(d <= max_m and np.degrees(a) <= max_deg)
+
+
+def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, progress=None) -> RegistrationResult:
+    """Refine prior poses (pipelines.poses.PriorPoses) using frame clouds (None = unreadable frame)."""
+    m = len(priors.t)
+    T_prior = priors.T_world_camera
+    T = T_prior.copy()
+    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
+    healthy = priors.healthy & have
+    status = ["tracker" if healthy[i] else "pending" for i in range(m)]
+    fitness = np.full(m, np.nan)
+    segments_info: list[dict] = []
+    if not cfg.enabled:
+        used = have & ~priors.flags["invalid"] & ~priors.flags["frozen"]
+        status = ["tracker" if u else "rejected" for u in used]
+        d, a = np.zeros(m), np.zeros(m)
+        return RegistrationResult(T, used, status, d, a, fitness, segments_info)
+
+    seg = priors.segment
+    seg_ids = sorted(set(seg.tolist()))
+    counts = {s: int((healthy & (seg == s)).sum()) for s in seg_ids}
+    ref = 0 if counts.get(0, 0) >= 3 else max(counts, key=counts.get)
+    if ref != 0:
+        warn(f"too few healthy frames before the first loss of tracking; segment {ref} is the map frame")
+    model = _Model(cfg)
+    for i in np.flatnonzero(healthy & (seg == ref)):
+        model.add(clouds[i], T[i])
+    good = healthy & (seg == ref)
+
+    # 1. one rigid correction per later segment (switching bias), nearest segments first
+    order = sorted((s for s in seg_ids if s != ref), key=lambda s: abs(s - ref))
+    for s in order:
+        members = np.flatnonzero(seg == s)
+        idx = np.flatnonzero(healthy & (seg == s))
+        info = {"segment": int(s), "frames": int(len(members)), "healthy": int(len(idx))}
+        if len(idx) == 0 or len(model) == 0:
+            info["status"] = "no healthy frames"
+            segments_info.append(info)
+            continue
+        # frames of the segment nearest the reference segment overlap the map most
+        near = idx[np.argsort(np.abs(idx - (members[0] if s > ref else members[-1])))][:cfg.segment_frames]
+        sub = _submap(clouds, near, T)
+        C, fit, rmse = icp(sub, model.levels(), np.eye(4), cfg)
+        d, a = geometry.pose_error(np.eye(4), C)
+        info.update(fitness=fit, rmse_m=rmse, correction_m=float(d), correction_deg=float(np.degrees(a)))
+        if fit < cfg.min_fitness or not _plausible(C, cfg.max_correction_m, cfg.max_correction_deg):
+            info["status"] = "rejected"
+            warn(f"segment {s}: bias correction {1000 * d:.1f} mm / {np.degrees(a):.2f} deg (fitness {fit:.2f}) "
+                 "rejected; its frames are not fused")
+            healthy[members] = False
+            for i in members:
+                status[i] = "rejected"
+        else:
+            if d < cfg.bias_min_m and np.degrees(a) < cfg.bias_min_deg:
+                info["status"] = "no bias"
+                C = np.eye(4)
+            else:
+                info["status"] = "corrected"
+            T[members] = C @ T[members]
+            for i in idx:
+                status[i] = "segment" if info["status"] == "corrected" else "tracker"
+                model.add(clouds[i], T[i])
+            good |= healthy & (seg == s)
+        segments_info.append(info)
+        if progress:
+            progress("segments", len(segments_info), len(order))
+
+    # 2. bridge the faulty frames: interpolate the good neighbours, then ICP against the healthy map
+    todo = np.flatnonzero(~good & have)
+    todo = [i for i in todo if status[i] != "rejected"]
+    gi = np.flatnonzero(good)
+    for k, i in enumerate(todo):
+        if len(gi) == 0:
+            status[i] = "rejected"
+            continue
+        repaired_jump = priors.flags["jump"][i] and not (priors.flags["invalid"][i] or priors.flags["frozen"][i])
+        if repaired_jump:
+            init = T[i]
+        else:
+            init = geometry.interpolate_poses(priors.t[gi], T[gi], priors.t[i:i + 1])[0]
+        src = _o3d_cloud(clouds[i].points, clouds[i].normals)
+        Tc, fit, rmse = icp(src, model.levels(), init, cfg)
+        fitness[i] = fit
+        delta = Tc @ geometry.invert(init)
+        if fit < cfg.min_fitness or not _plausible(delta, cfg.max_correction_m, cfg.max_correction_deg):
+            if repaired_jump:
+                status[i] = "jump-kept"  # the stream repair stands; ICP could not check it
+            else:
+                status[i] = "rejected"
+            continue
+        if repaired_jump and _plausible(delta, cfg.jump_verify_m, cfg.jump_verify_deg):
+            status[i] = "jump-kept"
+        else:
+            T[i] = Tc
+            status[i] = "jump-icp" if repaired_jump else "bridged"
+        if progress:
+            progress("bridging", k + 1, len(todo))
+
+    used = np.array([have[i] and status[i] != "rejected" and status[i] != "pending" for i in range(m)])
+    d, a = geometry.pose_error(T_prior, T)
+    return RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
