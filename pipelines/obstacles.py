@@ -33,9 +33,10 @@ class ObstacleResult:
 
 
 def _basis_from_up(up: np.ndarray) -> np.ndarray:
+    """Rotation whose z is `up` and whose x is the map's x projected onto the floor (pictures stay readable)."""
     up = up / np.linalg.norm(up)
     helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(helper, up)
+    x = helper - (helper @ up) * up
     x /= np.linalg.norm(x)
     return np.column_stack([x, np.cross(up, x), up])
 

@@ -24,7 +24,7 @@ from scanmap import geometry
 from scanmap.config import RegistrationConfig
 from scanmap.errors import warn
 
-from .fusion import VoxelFusion
+from .fusion import VoxelFusion, project_to_surface
 
 
 @dataclass
@@ -104,6 +104,9 @@ class _Model:
     def levels(self):
         if self._levels is None:
             m = self.fusion.result(min_frames=1)
+            if len(m) > 50:
+                # a denoised target halves the ICP error on ToF depth (the raw slab is wider than a voxel)
+                m = project_to_surface(m)
             pc = _o3d_cloud(m.points, m.normals)
             self._levels = [pc.voxel_down_sample(v) if v > self.cfg.voxels[-1] else pc for v in self.cfg.voxels]
             for lv in self._levels:

@@ -94,8 +94,8 @@ class RegistrationConfig:
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
-    jump_verify_m: float = 0.004        # ICP agreeing with a repaired jump within this keeps the repair
-    jump_verify_deg: float = 0.2
+    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
 
 
