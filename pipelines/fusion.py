@@ -132,7 +132,7 @@ def fuse_clouds(clouds, voxel: float, min_frames: int = 1) -> FusedMap:
     return f.result(min_frames=min_frames)
 
 
-def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float | None = None) -> FusedMap:
+def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) -> FusedMap:
     """Pull each fused point onto the local plane through its k neighbours' weighted centroid.
 
     Voxel averaging does not remove depth noise across the surface when the noise is wider than a
@@ -152,8 +152,6 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float | None = N
     n = np.einsum("nk,nkc->nc", w * sgn, nbn)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     d = np.einsum("nc,nc->n", fused.points - c, n)
-    if max_shift is None:
-        max_shift = 2.0 * fused.voxel
     d = np.clip(d, -max_shift, max_shift)
     p = fused.points - d[:, None] * n
     return FusedMap(p, n, fused.weights, fused.counts, fused.frames, fused.voxel)

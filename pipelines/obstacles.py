@@ -91,17 +91,44 @@ def _min_area_yaw(xy: np.ndarray) -> float:
     return float(np.radians(ang))
 
 
-def _yaw_box(p_F: np.ndarray):
-    """Gravity-aligned box around points in the floor frame: (centre (3,), yaw, size (3,))."""
-    yaw = _min_area_yaw(p_F[:, :2])
+def _normal_yaw(n_F: np.ndarray | None) -> float | None:
+    """Dominant face direction (mod 90 deg) of horizontal-facing normals, or None if there is none."""
+    if n_F is None or len(n_F) < 10:
+        return None
+    side = np.abs(n_F[:, 2]) < 0.5
+    if side.sum() < 10:
+        return None
+    th = np.arctan2(n_F[side, 1], n_F[side, 0])
+    z = np.exp(4j * th).mean()
+    if abs(z) < 0.3:  # no dominant direction (a cylinder)
+        return None
+    return float(np.angle(z) / 4)
+
+
+def _rect(p_F: np.ndarray, yaw: float):
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.array([[c, -s], [s, c]])
     uv = p_F[:, :2] @ R
     lo = np.concatenate([uv.min(axis=0), [p_F[:, 2].min()]])
     hi = np.concatenate([uv.max(axis=0), [p_F[:, 2].max()]])
     mid = 0.5 * (lo + hi)
-    centre = np.concatenate([R @ mid[:2], [mid[2]]])
-    return centre, yaw, hi - lo
+    return np.concatenate([R @ mid[:2], [mid[2]]]), yaw, hi - lo
+
+
+def _yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None):
+    """Gravity-aligned box around points in the floor frame: (centre (3,), yaw, size (3,)).
+
+    The yaw is that of the minimum-area rectangle, unless the faces' normals give a dominant direction
+    whose rectangle is nearly as small: a box seen from one corner is an L, and the L's minimum-area
+    rectangle is as likely to lie along its diagonal, sweeping the free space in front of it.
+    """
+    best = _rect(p_F, _min_area_yaw(p_F[:, :2]))
+    ny = _normal_yaw(n_F)
+    if ny is not None:
+        cand = _rect(p_F, ny)
+        if np.prod(cand[2][:2]) <= 1.15 * np.prod(best[2][:2]):
+            best = cand
+    return best
 
 
 def _label_cells(ijk: np.ndarray):
@@ -117,7 +144,7 @@ def _label_cells(ijk: np.ndarray):
     return lab[idx[:, 0], idx[:, 1], idx[:, 2]] - 1, n
 
 
-def _z_runs(p_F: np.ndarray, g: float) -> list[np.ndarray]:
+def _z_runs(p_F: np.ndarray, g: float) -> list[tuple[np.ndarray, float, float]]:
     """Cut a cluster where its horizontal footprint changes (a table top from its legs).
 
     Footprint per height slice = summed min-area-rectangle areas of the slice's 2D components.
@@ -126,11 +153,12 @@ def _z_runs(p_F: np.ndarray, g: float) -> list[np.ndarray]:
     import cv2
     from scipy import ndimage
 
-    k = np.floor(p_F[:, 2] / g).astype(int)
-    k -= k.min()
+    k0 = np.floor(p_F[:, 2] / g).astype(int)
+    kmin = int(k0.min())
+    k = k0 - kmin
     nz = k.max() + 1
     if nz < 4:
-        return [np.arange(len(p_F))]
+        return [(np.arange(len(p_F)), -np.inf, np.inf)]
     ij = np.floor(p_F[:, :2] / g).astype(int)
     ij -= ij.min(axis=0)
     dims = ij.max(axis=0) + 1
@@ -165,7 +193,16 @@ def _z_runs(p_F: np.ndarray, g: float) -> list[np.ndarray]:
                 run_vals = []
         run_vals.append(a)
     cuts.append(nz)
-    return [np.flatnonzero((k >= a) & (k < b)) for a, b in zip(cuts[:-1], cuts[1:]) if ((k >= a) & (k < b)).any()]
+    # each run with the heights of its cuts (-inf/inf at the ends): pieces are extended to the cut
+    # planes so no sliver between two runs is left uncovered
+    out = []
+    for ci, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+        sel = np.flatnonzero((k >= a) & (k < b))
+        if len(sel):
+            lo = -np.inf if ci == 0 else (a + kmin) * g
+            hi = np.inf if ci == len(cuts) - 2 else (b + kmin) * g
+            out.append((sel, lo, hi))
+    return out
 
 
 def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
@@ -211,9 +248,9 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     return walls
 
 
-def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig):
+def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
-    centre, yaw, size = _yaw_box(p_F)
+    centre, yaw, size = _yaw_box(p_F, n_F)
     T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
     kind = "yaw"
     if len(p_F) >= 10 and cfg.allow_oriented:
@@ -240,8 +277,10 @@ def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig):
 
 
 def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: ObstaclesConfig, voxel: float,
-                   registration_error: float = 0.0, up_hint: np.ndarray | None = None) -> ObstacleResult:
-    """Floor plane and conservative boxes from fused map points (n, 3) (frames (n,) = frames that saw each)."""
+                   registration_error: float = 0.0, up_hint: np.ndarray | None = None,
+                   normals: np.ndarray | None = None) -> ObstacleResult:
+    """Floor plane and conservative boxes from fused map points (n, 3) (frames (n,) = frames that saw
+    each, normals (n, 3) optional: they give boxes their yaw)."""
     points = np.asarray(points, dtype=float)
     if len(points) < 100:
         raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
@@ -252,6 +291,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
     o = -d * n
     T_world_floor = make_T(R_wf, o)
     p_F = (points - o) @ R_wf
+    n_F = None if normals is None else np.asarray(normals, dtype=float) @ R_wf
     margin = 0.5 * voxel + registration_error + cfg.margin_extra
     labels = np.full(len(points), -1, int)
     labels[floor_in] = -2
@@ -266,7 +306,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:
         q = p_F[idx_above[w]]
-        T, size, _ = _box_from(q, cfg)
+        T, size, _ = _box_from(q, cfg, None if n_F is None else n_F[idx_above[w]])
         boxes.append((T, size, "wall", idx_above[w]))
         taken[w] = True
     rest = idx_above[~taken]
@@ -281,7 +321,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
             if len(members) < cfg.min_cluster_points:
                 n_noise += len(members)
                 continue
-            for run in _z_runs(p_F[members], cfg.grid):
+            for run, cut_lo, cut_hi in _z_runs(p_F[members], cfg.grid):
                 part = members[run]
                 ijk2 = np.floor(p_F[part] / cfg.grid).astype(np.int64)
                 lab2, n2 = _label_cells(ijk2)
@@ -292,7 +332,14 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
                         piece_kind = "small"
                     else:
                         piece_kind = None
-                    T, size, kind = _box_from(p_F[piece], cfg)
+                    T, size, kind = _box_from(p_F[piece], cfg, None if n_F is None else n_F[piece])
+                    if kind != "oriented":
+                        lo_z, hi_z = T[2, 3] - 0.5 * size[2], T[2, 3] + 0.5 * size[2]
+                        if np.isfinite(cut_lo) and lo_z - cut_lo < 2 * cfg.grid:
+                            lo_z = cut_lo
+                        if np.isfinite(cut_hi) and cut_hi - hi_z < 2 * cfg.grid:
+                            hi_z = cut_hi
+                        T[2, 3], size[2] = 0.5 * (lo_z + hi_z), hi_z - lo_z
                     boxes.append((T, size, piece_kind or kind, piece))
 
     # drop tiny isolated boxes made of few points far from everything else? they are observed

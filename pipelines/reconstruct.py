@@ -100,7 +100,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             continue
         c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid)
         n_points[k] = len(c)
-        p, n = downsample(c.points.astype(np.float64), c.normals.astype(np.float64), reg_voxel)
+        near = np.linalg.norm(c.points, axis=1) <= cfg.registration.max_range
+        p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), reg_voxel)
         reg_clouds.append(FrameCloud(p, n))
         prog("clouds", k + 1, len(records))
     timings["clouds"] = time.perf_counter() - t1
@@ -141,6 +142,11 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             tsdf_frames.append(k)
         prog("fusion", j + 1, len(used_idx))
     fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))))
+    # obstacles see every voxel: far surfaces (walls at 5 m) have noise wider than a voxel, so their
+    # voxels are rarely hit twice; isolated noise is dropped by the obstacle clustering instead
+    occupied = fusion.result(min_frames=1)
+    if fcfg.surface_projection:
+        occupied = project_to_surface(occupied, k=fcfg.projection_neighbours)
     if len(fused) == 0:
         raise ScanmapError(f"{session.name}: the fused map is empty (no valid depth in {len(used_idx)} frames)")
     if fcfg.surface_projection:
@@ -177,9 +183,9 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     t1 = time.perf_counter()
     obstacles = None
     try:
-        obstacles = find_obstacles(fused.points, fused.frames, cfg.obstacles, fused.voxel,
+        obstacles = find_obstacles(occupied.points, None, cfg.obstacles, occupied.voxel,
                                    registration_error=cfg.registration.expected_pose_error,
-                                   up_hint=_up_hint(reg.T_world_camera[used_idx]))
+                                   up_hint=_up_hint(reg.T_world_camera[used_idx]), normals=occupied.normals)
     except ScanmapError as exc:
         warn(f"{session.name}: no obstacles: {exc}")
     timings["obstacles"] = time.perf_counter() - t1

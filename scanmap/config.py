@@ -69,9 +69,9 @@ class PosesConfig:
 class CloudConfig:
     """Depth frame to cloud (pipelines.clouds)."""
     min_range: float = 0.2
-    max_range: float = 4.5
+    max_range: float = 8.0
     flying_pixel_filter: bool = True
-    flying_rel: float = 0.04            # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
+    flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
     normal_step: int = 2                # pixels between the differenced neighbours
@@ -93,6 +93,7 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
+    max_range: float = 4.0              # ICP uses the nearer, more precise points only
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
@@ -102,11 +103,11 @@ class RegistrationConfig:
 @dataclass
 class FusionConfig:
     """Weighted voxel fusion (pipelines.fusion)."""
-    voxel_size: float = 0.01
+    voxel_size: float = 0.015
     min_frames: int = 2                 # voxels seen by fewer frames are noise
     buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
     surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
-    projection_neighbours: int = 24
+    projection_neighbours: int = 64     # ~5 cm patches: ToF noise at 3-5 m is 1-2 cm per point
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
