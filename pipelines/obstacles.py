@@ -212,8 +212,9 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     o3d.utility.random.seed(seed)
     remaining = np.arange(len(p_F))
     walls = []
-    for _ in range(cfg.max_walls):
-        if len(remaining) < cfg.wall_min_points:
+    skipped = np.zeros(0, int)   # inliers of planes that are not walls: back in the pool afterwards
+    for _ in range(3 * cfg.max_walls):
+        if len(walls) >= cfg.max_walls or len(remaining) < cfg.wall_min_points:
             break
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_F[remaining]))
         (a, b, c, d), inl = pc.segment_plane(cfg.wall_distance, 3, 500)
@@ -222,7 +223,9 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
         if len(inl) < cfg.wall_min_points:
             break
         if abs(n[2]) > np.sin(np.radians(10.0)):
-            break  # the largest remaining plane is not vertical: no more walls
+            skipped = np.concatenate([skipped, remaining[inl]])  # a table top, a box face
+            remaining = np.delete(remaining, inl)
+            continue
         n_h = n[:2] / np.linalg.norm(n[:2])
         u = np.array([-n_h[1], n_h[0]])
         q = p_F[remaining[inl]]
@@ -234,7 +237,9 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
         lengths = bounds[1] - bounds[0]
         j = int(np.argmax(lengths))
         if lengths[j] < cfg.wall_min_length:
-            break
+            skipped = np.concatenate([skipped, remaining[inl]])
+            remaining = np.delete(remaining, inl)
+            continue
         sel = (s >= bounds[0][j]) & (s <= bounds[1][j])
         q = q[sel]
         # the far face of a thick panel and points just off the plane belong to the same wall

@@ -128,7 +128,7 @@ class ObstaclesConfig:
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True
-    wall_distance: float = 0.02
+    wall_distance: float = 0.03
     wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
     wall_min_points: int = 400
     wall_min_length: float = 1.0
