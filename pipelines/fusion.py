@@ -186,3 +186,67 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
         raise ScanmapError("TSDF mesh is empty (no depth integrated within range?)")
     mesh.compute_vertex_normals()
     return mesh
+
+
+def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
+                            max_curvature: float = 1.0, drop_beyond: float | None = None) -> FusedMap:
+    """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
+
+    Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
+    covariance over its 3x3x3 cell neighbourhood give a plane (smallest eigenvector), and the cell's
+    points are moved onto it along that normal (at most max_shift).
+    """
+    p = fused.points
+    if len(p) < 10:
+        return fused
+    w = fused.weights
+    keys = voxel_keys(p, cell)
+    uk, inv = np.unique(keys, return_inverse=True)
+    m = len(uk)
+    S0 = np.bincount(inv, w, m)
+    S1 = np.stack([np.bincount(inv, w * p[:, i], m) for i in range(3)], axis=1)
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    S2 = np.stack([np.bincount(inv, w * p[:, i] * p[:, j], m) for i, j in pairs], axis=1)
+    ijk = np.stack([(uk >> (2 * _BITS)) & _MASK, (uk >> _BITS) & _MASK, uk & _MASK], axis=1)
+    A0 = np.zeros(m)
+    A1 = np.zeros((m, 3))
+    A2 = np.zeros((m, 6))
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                nk = ((ijk[:, 0] + dx) << (2 * _BITS)) | ((ijk[:, 1] + dy) << _BITS) | (ijk[:, 2] + dz)
+                pos = np.searchsorted(uk, nk)
+                pos = np.minimum(pos, m - 1)
+                hit = uk[pos] == nk
+                A0[hit] += S0[pos[hit]]
+                A1[hit] += S1[pos[hit]]
+                A2[hit] += S2[pos[hit]]
+    c = A1 / A0[:, None]
+    cov = np.empty((m, 3, 3))
+    for k, (i, j) in enumerate(pairs):
+        cov[:, i, j] = cov[:, j, i] = A2[:, k] / A0 - c[:, i] * c[:, j]
+    vals, vecs = np.linalg.eigh(cov)
+    n_cell = vecs[:, :, 0]
+    # not a plane (an edge or a corner): leave the cell's points where the voxel means put them
+    curved = vals[:, 0] > max_curvature * np.maximum(vals[:, 1], 1e-12)
+    n_pt = n_cell[inv]
+    sgn = np.sign(np.einsum("nc,nc->n", n_pt, fused.normals))
+    sgn[sgn == 0] = 1
+    n_pt = n_pt * sgn[:, None]
+    d = np.einsum("nc,nc->n", p - c[inv], n_pt)
+    keep = curved[inv]
+    d[keep] = 0.0
+    n_pt[keep] = fused.normals[keep]
+    ok = np.ones(len(p), bool) if drop_beyond is None else np.abs(d) <= drop_beyond
+    d = np.clip(d, -max_shift, max_shift)
+    out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel)
+    if not ok.all():
+        out = FusedMap(out.points[ok], out.normals[ok], out.weights[ok], out.counts[ok], out.frames[ok], out.voxel)
+    return out
+
+
+def denoise(fused: FusedMap, cells, drop_beyond: float | None = None) -> FusedMap:
+    """Surface projection passes (project_to_surface_grid), coarse to fine; outliers dropped in the first."""
+    for i, c in enumerate(cells):
+        fused = project_to_surface_grid(fused, c, drop_beyond=drop_beyond if i == 0 else None)
+    return fused

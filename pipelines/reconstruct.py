@@ -20,7 +20,7 @@ from scanmap.config import Config, config_to_dict
 from scanmap.errors import ScanmapError, warn
 
 from . import clouds as clouds_mod
-from .fusion import VoxelFusion, project_to_surface, voxel_keys
+from .fusion import VoxelFusion, denoise, voxel_keys
 
 Progress = Callable[[str, int, int], None]
 
@@ -142,15 +142,13 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             tsdf_frames.append(k)
         prog("fusion", j + 1, len(used_idx))
     fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))))
-    # obstacles see every voxel: far surfaces (walls at 5 m) have noise wider than a voxel, so their
-    # voxels are rarely hit twice; isolated noise is dropped by the obstacle clustering instead
-    occupied = fusion.result(min_frames=1)
-    if fcfg.surface_projection:
-        occupied = project_to_surface(occupied, k=fcfg.projection_neighbours)
     if len(fused) == 0:
         raise ScanmapError(f"{session.name}: the fused map is empty (no valid depth in {len(used_idx)} frames)")
     if fcfg.surface_projection:
-        fused = project_to_surface(fused, k=fcfg.projection_neighbours)
+        # far surfaces (walls at 5 m) have noise wider than a voxel: averaging across the surface
+        # brings the map to millimetres; points far off their local plane are dropped as noise
+        fused = denoise(fused, fcfg.projection_cells, fcfg.projection_drop)
+    occupied = fused
     timings["fusion"] = time.perf_counter() - t1
 
     files: dict[str, str] = {}

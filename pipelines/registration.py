@@ -67,6 +67,18 @@ def _kernel(cfg: RegistrationConfig, scale: float):
     return None
 
 
+def _crop(target, source, T: np.ndarray, margin: float):
+    """The part of `target` near the source's bounding box under T (Open3D rebuilds the target's
+    k-d tree on every call: a small target is most of the speed)."""
+    p = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
+    lo, hi = p.min(axis=0) - margin, p.max(axis=0) + margin
+    q = np.asarray(target.points)
+    idx = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    if len(idx) == len(q):
+        return target
+    return target.select_by_index(idx)
+
+
 def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
     """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
     targets (one per cfg.voxels level). Returns (T (4,4), fitness, inlier_rmse) of the finest level."""
@@ -77,6 +89,7 @@ def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
     fitness, rmse = 0.0, np.inf
     for voxel, iters, target in zip(cfg.voxels, cfg.max_iterations, target_levels):
         src = source.voxel_down_sample(voxel)
+        target = _crop(target, src, T, 2 * cfg.distance_factor * voxel + 0.05)
         if len(src.points) < 20 or len(target.points) < 20:
             return T, 0.0, np.inf
         k = _kernel(cfg, cfg.kernel_scale_factor * voxel)
@@ -106,7 +119,7 @@ class _Model:
             m = self.fusion.result(min_frames=1)
             if len(m) > 50:
                 # a denoised target halves the ICP error on ToF depth (the raw slab is wider than a voxel)
-                m = project_to_surface(m)
+                m = project_to_surface(m, k=24)
             pc = _o3d_cloud(m.points, m.normals)
             self._levels = [pc.voxel_down_sample(v) if v > self.cfg.voxels[-1] else pc for v in self.cfg.voxels]
             for lv in self._levels:

@@ -104,10 +104,11 @@ class RegistrationConfig:
 class FusionConfig:
     """Weighted voxel fusion (pipelines.fusion)."""
     voxel_size: float = 0.015
-    min_frames: int = 2                 # voxels seen by fewer frames are noise
+    min_frames: int = 1                 # voxels seen by fewer frames are dropped
     buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
-    surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
-    projection_neighbours: int = 64     # ~5 cm patches: ToF noise at 3-5 m is 1-2 cm per point
+    surface_projection: bool = True     # pull fused points onto the local plane of their neighbourhood
+    projection_cells: list[float] = field(default_factory=lambda: [0.04, 0.025])  # passes, coarse to fine
+    projection_drop: float = 0.02       # points further than this off the local plane are noise
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
