@@ -1,0 +1,92 @@
+"""`scanmap reconstruct` end to end on a small simulated scan with every tracker fault."""
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from scanmap.cli import main
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    from devices.simulator.scan import simulate
+    from scanmap.config import SimulatorConfig
+
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, SimulatorConfig(seed=3, frames=40, faults="all"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def result(sim, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    rc = main(["reconstruct", str(sim / "session"), "-o", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+def _tum(path):
+    from scanmap import geometry
+
+    a = np.loadtxt(path, comments="#")
+    return a[:, 0], geometry.T_from_pose7(a[:, 1:4], a[:, 4:8])
+
+
+def test_outputs_exist_and_validate(result):
+    for name in ("map.ply", "camera_poses.txt", "obstacles.sdf", "obstacles.urdf", "obstacles.xml",
+                 "obstacles.scene", "obstacles.json", "report.json", "report.html", "report_top.png"):
+        assert (result / name).stat().st_size > 0, name
+    if shutil.which("ign"):
+        r = subprocess.run(["ign", "sdf", "-k", str(result / "obstacles.sdf")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+    mujoco = pytest.importorskip("mujoco")
+    model = mujoco.MjModel.from_xml_string((result / "obstacles.xml").read_text())
+    assert model.ngeom >= 3 and np.all(model.geom_size[:, 0] > 0)
+    rep = json.loads((result / "report.json").read_text())
+    assert set(rep["timings_s"]) >= {"poses", "clouds", "registration", "fusion", "obstacles", "export"}
+    assert rep["map_points"] > 10000 and rep["obstacles"]["boxes"] >= 3
+    html = (result / "report.html").read_text()
+    assert "report_top.png" in html and "Tracker faults" in html
+
+
+def test_faults_are_repaired(sim, result):
+    from scanmap import geometry
+
+    t, T = _tum(result / "camera_poses.txt")
+    tt, Tt = _tum(sim / "truth" / "camera_poses.txt")
+    idx = np.searchsorted(tt, t - 1e-6)
+    d, a = geometry.pose_error(T, Tt[idx])
+    rep = json.loads((result / "report.json").read_text())
+    assert {e["kind"] for e in rep["faults"]} >= {"jump", "loss"}
+    assert len(t) >= 0.85 * len(tt)
+    assert np.sqrt(np.mean(d ** 2)) < 0.004 and d.max() < 0.015, (np.sqrt(np.mean(d ** 2)), d.max())
+    assert np.degrees(a).mean() < 0.15
+
+
+def test_failing_session_is_reported_and_others_go_on(sim, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "session.json").write_text("{not json")
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(bad), str(sim / "session"), "-o", str(out), "--quiet",
+               "--config", str(_small_config(tmp_path))])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "error:" in err and "bad" in err
+    assert (out / sim.name / "obstacles.sdf").is_file()
+
+
+def _small_config(tmp_path):
+    p = tmp_path / "fast.toml"
+    p.write_text("[reconstruct]\nframe_step = 4\nreport = false\n")
+    return p
+
+
+def test_bad_options_fail_cleanly(sim, tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text("[fusion]\nvoxel_sise = 0.01\n")
+    assert main(["reconstruct", str(sim / "session"), "-o", str(tmp_path / "o"), "--config", str(p)]) == 2
+    assert "voxel_sise" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path / "missing"), "-o", str(tmp_path / "o2")]) == 2
