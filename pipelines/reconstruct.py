@@ -204,6 +204,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         "timings_s": timings,
         "faults": [e.to_dict() for e in priors.events],
         "segments": reg.segments,
+        "icp_check": reg.checks,
         "frames_detail": [
             {"index": int(records[k].index), "t": float(priors.t[k]), "flags": priors.flag_names(k),
              "segment": int(priors.segment[k]), "status": reg.status[k], "used": bool(reg.used[k]),

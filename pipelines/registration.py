@@ -44,6 +44,7 @@ class RegistrationResult:
     correction_deg: np.ndarray                # (m,)
     fitness: np.ndarray                       # (m,) ICP fitness where ICP ran, nan elsewhere
     segments: list[dict] = field(default_factory=list)
+    checks: list[dict] = field(default_factory=list)   # leave-one-out ICP of healthy frames
 
 
 def _o3d_cloud(points, normals):
@@ -243,6 +244,35 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         if progress:
             progress("bridging", k + 1, len(todo))
 
+    # 3. leave-one-out ICP check of healthy frames (what ICP would change where the tracker is trusted);
+    #    with refine_healthy the ICP poses are applied (sources without a tracker: TUM, Redwood)
+    checks: list[dict] = []
+    n_check = m if cfg.refine_healthy else cfg.check_frames
+    cand = np.flatnonzero(good & have)
+    if n_check > 0 and len(cand) >= 2:
+        pick = cand[np.unique(np.linspace(0, len(cand) - 1, min(n_check, len(cand))).round().astype(int))]
+        T_fixed = T.copy()
+        for i in pick:
+            others = cand[cand != i]
+            others = others[np.argsort(np.abs(others - i))][:20]
+            loo = _Model(cfg)
+            for j in others:
+                loo.add(clouds[j], T_fixed[j])
+            src = _o3d_cloud(clouds[i].points, clouds[i].normals)
+            Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
+            dT = Tc @ geometry.invert(T_fixed[i])
+            dd, da = geometry.pose_error(np.eye(4), dT)
+            ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
+            checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
+                           "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
+            if cfg.refine_healthy and ok:
+                T[i] = Tc
+                status[i] = "icp"
+            if progress:
+                progress("icp check", len(checks), len(pick))
+
     used = np.array([have[i] and status[i] != "rejected" and status[i] != "pending" for i in range(m)])
     d, a = geometry.pose_error(T_prior, T)
-    return RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
+    res = RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
+    res.checks = checks
+    return res

@@ -124,6 +124,8 @@ def write_report(out: Path, report: dict, fused, reg, priors, obstacles) -> None
                  f"{s.get('correction_deg', 0):.3f}", f"{s.get('fitness', 0):.2f}") for s in report["segments"]]
     flagged_rows = [(f["index"], f"{f['t']:.2f}", " ".join(f["flags"]), f["status"], f"{f['correction_mm']:.1f}",
                      f"{f['correction_deg']:.3f}") for f in report["frames_detail"] if f["flags"] or f["status"] != "tracker"]
+    check_rows = [(c["frame"], f"{c['icp_change_mm']:.2f}", f"{c['icp_change_deg']:.3f}", f"{c['fitness']:.2f}",
+                   "yes" if c["plausible"] else "no") for c in report.get("icp_check", [])]
     imgs = "".join(f'<figure><img src="{p}" alt="{p}"><figcaption>{p}</figcaption></figure>' for p in pics)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>scanmap report</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}} table{{border-collapse:collapse;margin:1em 0}}
@@ -135,6 +137,7 @@ img{{max-width:640px}}</style></head><body>
 <h2>Tracker faults found</h2>{table(fault_rows, ("kind", "t start", "t end", "size [mm]")) if fault_rows else "<p>none</p>"}
 <h2>Switching-bias segments</h2>{table(seg_rows, ("segment", "status", "healthy frames", "correction [mm]", "[deg]", "fitness")) if seg_rows else "<p>one segment</p>"}
 <h2>Flagged or corrected frames</h2>{table(flagged_rows, ("frame", "t", "flags", "status", "corr [mm]", "[deg]")) if flagged_rows else "<p>none</p>"}
+<h2>ICP check of healthy frames (leave-one-out)</h2>{table(check_rows, ("frame", "ICP change [mm]", "[deg]", "fitness", "plausible")) if check_rows else "<p>not run</p>"}
 <h2>Timings</h2>{table(timing_rows, ("stage", "time"))}
 <p>Machine-readable: <a href="report.json">report.json</a></p>
 </body></html>

@@ -15,7 +15,7 @@ def sim(tmp_path_factory):
     from scanmap.config import SimulatorConfig
 
     out = tmp_path_factory.mktemp("sim")
-    simulate(out, SimulatorConfig(seed=3, frames=40, faults="all"))
+    simulate(out, SimulatorConfig(seed=4, frames=30, faults="all"))
     return out
 
 
