@@ -133,16 +133,6 @@ class _Model:
         return self.fusion.n_voxels
 
 
-def _submap(clouds, idx, T):
-    """Frames idx fused into one cloud in the world frame (source for a segment correction)."""
-    pts, nrm = [], []
-    for i in idx:
-        R, t = T[i][:3, :3], T[i][:3, 3]
-        pts.append(clouds[i].points @ R.T + t)
-        nrm.append(clouds[i].normals @ R.T)
-    return _o3d_cloud(np.concatenate(pts), np.concatenate(nrm))
-
-
 def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
     d, a = geometry.pose_error(np.eye(4), dT)
     return bool(d <= max_m and np.degrees(a) <= max_deg)
@@ -185,13 +175,30 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
             info["status"] = "no healthy frames"
             segments_info.append(info)
             continue
-        # frames of the segment nearest the reference segment overlap the map most
+        # the frames of the segment nearest the loss overlap the map most: each is registered alone
+        # (a multi-frame submap drags in frames that see new ground) and their corrections, which
+        # are one and the same bias, are averaged
         near = idx[np.argsort(np.abs(idx - (members[0] if s > ref else members[-1])))][:cfg.segment_frames]
-        sub = _submap(clouds, near, T)
-        C, fit, rmse = icp(sub, model.levels(), np.eye(4), cfg)
+        Cs, fits, rmses = [], [], []
+        for i in near:
+            Ti, fit_i, rmse_i = icp(_o3d_cloud(clouds[i].points, clouds[i].normals), model.levels(), T[i], cfg)
+            Ci = Ti @ geometry.invert(T[i])
+            fitness[i] = fit_i
+            if fit_i >= cfg.min_fitness and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+                Cs.append(Ci)
+                fits.append(fit_i)
+                rmses.append(rmse_i)
+        if Cs:
+            C = geometry.average_poses(np.array(Cs), np.array(fits))
+            fit, rmse = float(np.mean(fits)), float(np.mean(rmses))
+            spread = geometry.pose_error(np.array(Cs), np.repeat(C[None], len(Cs), axis=0))[0]
+            info["spread_mm"] = float(1000 * np.median(spread))
+        else:
+            C, fit, rmse = np.eye(4), 0.0, float("inf")
+        info["frames_registered"] = len(Cs)
         d, a = geometry.pose_error(np.eye(4), C)
         info.update(fitness=fit, rmse_m=rmse, correction_m=float(d), correction_deg=float(np.degrees(a)))
-        if fit < cfg.min_fitness or not _plausible(C, cfg.max_correction_m, cfg.max_correction_deg):
+        if not Cs:
             info["status"] = "rejected"
             warn(f"segment {s}: bias correction {1000 * d:.1f} mm / {np.degrees(a):.2f} deg (fitness {fit:.2f}) "
                  "rejected; its frames are not fused")

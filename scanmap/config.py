@@ -96,7 +96,7 @@ class RegistrationConfig:
     max_range: float = 4.0              # ICP uses the nearer, more precise points only
     check_frames: int = 0               # healthy frames checked by leave-one-out ICP (reported, not applied)
     refine_healthy: bool = False        # apply ICP to healthy frames too (poses not from a Lighthouse)
-    segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
+    segment_frames: int = 6             # first frames of a segment registered alone; their corrections averaged
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
