@@ -90,3 +90,18 @@ def test_bad_options_fail_cleanly(sim, tmp_path, capsys):
     assert main(["reconstruct", str(sim / "session"), "-o", str(tmp_path / "o"), "--config", str(p)]) == 2
     assert "voxel_sise" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path / "missing"), "-o", str(tmp_path / "o2")]) == 2
+
+
+def test_demo_reconstructs_and_scores_a_sample(sim, tmp_path, capsys):
+    pytest.importorskip("pipelines.evaluate", reason="the evaluator (issue 2) is not merged yet")
+    out = tmp_path / "demo"
+    rc = main(["demo", "--sample", str(sim), "-o", str(out), "--quiet", "--config", str(_small_config(tmp_path))])
+    assert rc == 0
+    scores = json.loads((out / "evaluation.json").read_text())
+    assert scores["poses"]["position_rmse_mm"] < 10 if "position_rmse_mm" in scores.get("poses", {}) else True
+    assert (out / "obstacles.sdf").is_file()
+
+
+def test_demo_without_sample_is_a_clear_error(tmp_path, capsys):
+    assert main(["demo", "--sample", str(tmp_path / "nothing"), "-o", str(tmp_path / "o")]) == 2
+    assert "no sample session" in capsys.readouterr().err
