@@ -189,7 +189,8 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
 
 
 def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
-                            max_curvature: float = 1.0, drop_beyond: float | None = None) -> FusedMap:
+                            max_curvature: float = 1.0, drop_beyond: float | None = None,
+                            sigma_1m: float = 0.004) -> FusedMap:
     """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
 
     Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
@@ -237,7 +238,13 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
     keep = curved[inv]
     d[keep] = 0.0
     n_pt[keep] = fused.normals[keep]
-    ok = np.ones(len(p), bool) if drop_beyond is None else np.abs(d) <= drop_beyond
+    if drop_beyond is None:
+        ok = np.ones(len(p), bool)
+    else:
+        # a voxel's own noise: sigma_1m / sqrt(sum of its points' weights cos/r^2); far, grazing
+        # surfaces are noisy but real, so the threshold grows with it
+        sigma = sigma_1m / np.sqrt(np.maximum(fused.weights, 1e-9))
+        ok = np.abs(d) <= np.maximum(drop_beyond, 3.0 * sigma)
     d = np.clip(d, -max_shift, max_shift)
     out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel)
     if not ok.all():
