@@ -46,6 +46,14 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+
+
+@dataclass
+class BaselineConfig:
+    """The tracker-only baseline (pipelines/baseline.py) that `scanmap evaluate` scores beside a result."""
+
+    voxel_size: float = 0.01            # m, map voxel
+    max_range: float = 0.0              # m, drop points farther from the camera (0 = keep all)
 # -- end simulator --
 
 
@@ -54,6 +62,7 @@ class Config:
     """The whole configuration; each field is one stage's section."""
 
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
 
 
 # ---- loading ----

@@ -71,8 +71,8 @@ def make_path(seed: int, obstacle_radius: float, half_extent: tuple[float, float
     rng = np.random.default_rng([seed, 303])
     n_ctrl = 10
     theta_c = np.linspace(0, 2 * np.pi, n_ctrl + 1)
-    r0 = obstacle_radius + 1.5
-    radius = r0 + rng.uniform(-0.35, 0.35, n_ctrl + 1)
+    r0 = obstacle_radius + 1.3
+    radius = r0 + rng.uniform(-0.3, 0.3, n_ctrl + 1)
     radius = np.minimum(radius, min(half_extent) - 0.5)
     z = rng.uniform(1.0, 1.7, n_ctrl + 1)
     radius[-1], z[-1] = radius[0], z[0]

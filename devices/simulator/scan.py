@@ -22,9 +22,8 @@ from devices.simulator.path import make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, write_labelled_ply, write_tum
 
-TRUTH_FORMAT = "scanmap-truth"
-TRUTH_VERSION = 1
 T_FIRST_FRAME = 1.0   # s after the tracker stream starts
 TRACKER_TAIL = 1.0    # s of tracker stream after the last frame
 
@@ -65,33 +64,17 @@ def perturb_pose(T: np.ndarray, mm: float, deg: float, seed: int) -> np.ndarray:
     return T @ dT
 
 
-def write_tum(path: Path, t: np.ndarray, T: np.ndarray, header: str = "") -> None:
-    pos, q = geometry.pose7_from_T(T)
-    lines = [f"# {header}"] if header else []
-    lines += [f"{ti:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {qi[0]:.8f} {qi[1]:.8f} {qi[2]:.8f} {qi[3]:.8f}"
-              for ti, p, qi in zip(t, pos, q)]
-    path.write_text("\n".join(lines) + "\n")
-
-
-def write_labelled_ply(path: Path, points: np.ndarray, labels: np.ndarray) -> None:
-    """Binary little-endian PLY with float x y z and int label per vertex."""
-    rec = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<i4")])
-    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
-    rec["label"] = labels
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property int label\nend_header\n")
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(rec.tobytes())
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 key per voxel of edge `voxel` (points within +-10 km). points (n,3) -> (n,)."""
+    k = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
 def voxel_unique(points: np.ndarray, labels: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """One point (the first) per voxel of edge `voxel`. points (n,3), labels (n,) -> (m,3), (m,)."""
     if len(points) == 0:
         return points.reshape(0, 3), labels.reshape(0)
-    key = np.floor(points / voxel).astype(np.int64)
-    _, idx = np.unique(key, axis=0, return_index=True)
+    _, idx = np.unique(voxel_keys(points, voxel), return_index=True)
     return points[idx], labels[idx]
 
 
@@ -127,8 +110,11 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
 
     t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / cfg.tracker_rate)
     T_world_tracker_true = path.poses(t_trk) @ T_camera_tracker
-    pivot = np.array([0.0, 0.0, float(np.mean(T_world_camera[:, 2, 3]))])
-    events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]), pivot)
+    def tracker_position(t: float) -> np.ndarray:
+        return (path.poses(np.array([t])) @ T_camera_tracker)[0, :3, 3]
+
+    events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]),
+                         tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
     faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
 

@@ -189,11 +189,11 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
         r = _footprint_radius(k, d)
         for attempt in range(2000):
             if attempt and attempt % 200 == 0:
-                disk += 0.2
+                disk += 0.1
             rho = disk * np.sqrt(rng.uniform())
             phi = rng.uniform(0, 2 * np.pi)
             x, y = rho * np.cos(phi), rho * np.sin(phi)
-            if all(np.hypot(x - px, y - py) > r + pr + 0.25 for px, py, pr in placed):
+            if all(np.hypot(x - px, y - py) > r + pr + 0.2 for px, py, pr in placed):
                 placed.append((x, y, r))
                 break
         else:  # pragma: no cover - the disk keeps growing, so this cannot happen in practice
@@ -222,9 +222,9 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
         obstacles.append(Obstacle(oid, f"{k}_{oid}", k, parts))
 
     # the fence: far enough that a path 1-2 m outside the obstacles fits with a margin
-    path_radius = obstacle_radius + 1.6
-    hx = path_radius + rng.uniform(0.8, 1.5)
-    hy = path_radius + rng.uniform(0.8, 1.5)
+    path_radius = obstacle_radius + 1.5
+    hx = path_radius + rng.uniform(0.7, 1.2)
+    hy = path_radius + rng.uniform(0.7, 1.2)
     wall_h = rng.uniform(1.4, 2.2)
     th = 0.04
     walls = [("wall_south", (0.0, -hy - th / 2), (2 * hx, th)), ("wall_north", (0.0, hy + th / 2), (2 * hx, th)),
@@ -260,7 +260,7 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
 def _make_texture(seed: int, n_labels: int, kinds: list[str]) -> Texture:
     rng = np.random.default_rng([seed, 202])
     base = rng.uniform(0.3, 0.7, n_labels)
-    base[0] = rng.uniform(0.3, 0.45)      # concrete floor
+    base[0] = rng.uniform(0.35, 0.5)      # concrete floor
     stripe_k = np.zeros((n_labels, 3))
     for lab in range(1, n_labels):
         kind = kinds[lab - 1]
@@ -314,7 +314,7 @@ def reflectivity(tex: Texture, p_world: np.ndarray, label: np.ndarray) -> np.nda
     salt = tex.seed * 7919
     # blobs: thresholded noise gives sharp-edged patches (labels, paint, dirt) - good SIFT corners
     blob = value_noise(p, tex.blob_scale[lab], salt + 1)
-    blob = np.clip((blob - 0.5) * 6.0, -1, 1) * 0.22
+    blob = np.clip((blob - 0.5) * 6.0, -1, 1) * np.where(lab == FLOOR_LABEL, 0.12, 0.2)
     # mid-scale mottling and fine speckle
     mid = (value_noise(p, 0.06, salt + 2) - 0.5) * 0.25
     fine = (value_noise(p, 0.015, salt + 3) - 0.5) * tex.speckle[lab] * 2

@@ -33,7 +33,7 @@ class ToFNoise:
     sigma_min: float = 0.0008       # m
     amplitude_1m: float = 2000.0    # counts at 1 m, reflectivity 0.5, normal incidence
     amplitude_noise: float = 0.03   # relative amplitude noise (plus shot noise)
-    min_amplitude: float = 25.0     # below: invalid (too weak)
+    min_amplitude: float = 15.0     # below: invalid (too weak)
     min_cos_incidence: float = 0.17  # ~80 deg: grazing returns are invalid
     max_range: float = 8.0          # m
     flying_prob: float = 0.6        # share of edge pixels that become flying pixels

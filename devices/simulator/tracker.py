@@ -5,10 +5,10 @@ Faults (each a FaultEvent with absolute times, so a live wrapper can apply them 
 - "jump": the pose snaps by 10-30 mm (and up to 0.3 deg) for 0.5-1.5 s, then snaps back
   (reflections, a base station briefly mis-solved);
 - "frozen": while occluded the driver repeats the last pose with valid still 1 (the danger) for
-  0.3-1.0 s, then the pose snaps back to the moving truth;
+  0.2-0.8 s, then the pose snaps back to the moving truth;
 - "loss": valid 0 for 0.5-2 s (the last pose is repeated), and when tracking is regained the whole
-  tracking frame has shifted: a switching bias (~15 mm, ~0.3 deg, rotation about the middle of the
-  cell at camera height) applied to every later sample.
+  tracking frame has shifted: a switching bias (~15 mm, ~0.3 deg at the tracker's position when
+  tracking is regained) applied to every later sample.
 The map frame = the truth's world frame = the tracking frame before any switching bias.
 """
 from __future__ import annotations
@@ -51,8 +51,12 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
 
 
 def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generator,
-                pivot: np.ndarray | None = None) -> list[FaultEvent]:
-    """Fault schedule for a recording on [t_start, t_end]; events do not overlap. mode: none|jumps|all."""
+                position_at=None) -> list[FaultEvent]:
+    """Fault schedule for a recording on [t_start, t_end]; events do not overlap. mode: none|jumps|all.
+
+    position_at(t) -> (3,) true tracker position: the switching bias rotates about the tracker's position
+    when tracking is regained, so the pose is off by the stated ~15 mm / ~0.3 deg there (and the error
+    changes by ~5 mm per metre the tracker later moves away). None: rotate about the origin."""
     if mode not in FAULT_MODES:
         from scanmap.errors import ScanmapError
         raise ScanmapError(f"unknown fault mode {mode!r} (expected one of {', '.join(FAULT_MODES)})")
@@ -63,8 +67,7 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
     if mode == "all":
         kinds += ["frozen"] * max(1, int(round(dur / 20.0)))
         kinds += ["loss"]
-    lengths = {"jump": (0.5, 1.5), "frozen": (0.3, 1.0), "loss": (0.5, 2.0)}
-    pivot = np.zeros(3) if pivot is None else np.asarray(pivot, float)
+    lengths = {"jump": (0.5, 1.5), "frozen": (0.2, 0.8), "loss": (0.5, 2.0)}
 
     # the loss goes near the middle, so the bias affects a good part of the recording
     events: list[FaultEvent] = []
@@ -98,6 +101,7 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
         else:
             mm = float(np.clip(rng.normal(15, 3), 8, 25))
             deg = float(np.clip(rng.normal(0.3, 0.05), 0.15, 0.45))
+            pivot = np.zeros(3) if position_at is None else np.asarray(position_at(b), float)
             T = _rigid(_unit(rng) * np.deg2rad(deg), _unit(rng) * mm / 1000, pivot)
             events.append(FaultEvent("loss", a, b, mm, deg, T.tolist()))
     events.sort(key=lambda e: e.t_start)
@@ -123,8 +127,9 @@ class TrackerFaults:
         self._last_T: np.ndarray | None = None     # last output pose (for frozen / loss holds)
 
     def _jitter(self, n: int) -> np.ndarray:
-        white = self.rng.standard_normal((n, 6))
-        drive = self.rng.standard_normal((n, 6)) * np.sqrt(1 - self.alpha ** 2)
+        # one draw per sample (12 numbers) so chunked calls give the same stream as one call
+        z = self.rng.standard_normal((n, 12))
+        white, drive = z[:, :6], z[:, 6:] * np.sqrt(1 - self.alpha ** 2)
         corr, zf = lfilter([1.0], [1.0, -self.alpha], drive, axis=0, zi=self._zi * self.alpha)
         self._zi = zf / self.alpha if self.alpha > 0 else zf
         return np.sqrt(0.5) * (white + corr)
