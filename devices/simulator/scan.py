@@ -92,10 +92,9 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
     session_dir, truth_dir = out / "session", out / "truth"
     if (session_dir / "frames.csv").exists() or (truth_dir / "truth.json").exists():
         raise ScanmapError(f"{out} already holds a simulated scan; choose another output folder")
-    truth_dir.mkdir(parents=True, exist_ok=True)
-
     seed = int(cfg.seed)
     scene = make_scene(seed, cfg.obstacles)
+    truth_dir.mkdir(parents=True, exist_ok=True)
     camera = o3d301_camera()
     t_frames_true = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_frames = t_frames_true + cfg.latency_ms / 1000.0

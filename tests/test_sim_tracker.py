@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+from devices.simulator.path import make_path
+from devices.simulator.scan import T_FIRST_FRAME, TRACKER_TAIL, random_hand_eye
+from devices.simulator.scene import make_scene
+from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+from scanmap import geometry
+from scanmap.errors import ScanmapError
+from scanmap.session import PoseStream
+
+RATE = 250.0
+
+
+def _line(n=5000):
+    t = np.arange(n) / RATE
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = 0.3 * t                 # walking along x at 0.3 m/s
+    T[:, :3, :3] = geometry.exp_se3(np.c_[np.zeros((n, 3)), np.outer(0.1 * t, [0, 0, 1])])[:, :3, :3]
+    return t, T
+
+
+def test_plan_faults_modes():
+    rng = np.random.default_rng(0)
+    assert plan_faults("none", 0, 20, rng) == []
+    jumps = plan_faults("jumps", 0, 20, rng)
+    assert jumps and {e.type for e in jumps} == {"jump"}
+    ev = plan_faults("all", 0, 20, rng)
+    assert {e.type for e in ev} == {"jump", "frozen", "loss"}
+    for a, b in zip(ev, ev[1:]):
+        assert a.t_end < b.t_start                 # no overlap
+    for e in ev:
+        lo, hi = {"jump": (0.5, 1.5), "frozen": (0.2, 0.8), "loss": (0.5, 2.0)}[e.type]
+        assert lo <= e.t_end - e.t_start <= hi and 0 <= e.t_start and e.t_end <= 20
+        if e.type == "jump":
+            assert 10 <= e.magnitude_mm <= 30
+    with pytest.raises(ScanmapError, match="fault mode"):
+        plan_faults("sometimes", 0, 20, rng)
+
+
+def test_jitter_level():
+    t, T = _line()
+    out, valid = TrackerFaults([], jitter_mm=0.5, seed=1).apply(t, T)
+    err = np.linalg.norm(out[:, :3, 3] - T[:, :3, 3], axis=1) / np.sqrt(3)   # per-axis
+    assert valid.all()
+    assert 0.35e-3 < np.sqrt(np.mean(err ** 2)) < 0.65e-3
+    assert 0.1 <= jitter_for_seed(3) <= 0.8
+
+
+def test_faults_do_what_they_say():
+    t, T = _line()
+    ev = plan_faults("all", 0, t[-1], np.random.default_rng(5), position_at=lambda s: np.interp(s, t, T[:, 0, 3]) * np.array([1, 0, 0]))
+    out, valid = TrackerFaults(ev, jitter_mm=0.0, seed=0).apply(t, T)
+    d = np.linalg.norm(out[:, :3, 3] - T[:, :3, 3], axis=1)
+    for e in ev:
+        inside = (t >= e.t_start) & (t < e.t_end)
+        if e.type == "jump":
+            assert np.allclose(d[inside], e.magnitude_mm / 1000, atol=1e-6)
+            assert valid[inside].all()
+        elif e.type == "frozen":
+            assert valid[inside].all()                     # the danger: frozen but valid
+            assert np.allclose(out[inside], out[inside][0])
+        else:
+            assert not valid[inside].any()
+            after = np.flatnonzero(t >= e.t_end)
+            # switching bias: ~15 mm at the regain point, and it stays for the rest of the recording
+            assert abs(d[after[0]] - e.magnitude_mm / 1000) < 0.5e-3
+            assert np.all(d[after] > 0.004)
+            B = np.asarray(e.T_offset)
+            assert np.degrees(geometry.rotation_angle(B[:3, :3])) == pytest.approx(e.magnitude_deg, abs=1e-6)
+    # outside the faults and before any loss, only jitter (zero here)
+    loss = next(e for e in ev if e.type == "loss")
+    quiet = t < min(e.t_start for e in ev)
+    assert np.allclose(d[quiet], 0, atol=1e-12) and quiet.any() and loss.t_start > 0
+
+
+def test_streaming_in_chunks_equals_one_call():
+    t, T = _line()
+    ev = plan_faults("all", 0, t[-1], np.random.default_rng(2))
+    a, va = TrackerFaults(ev, 0.4, seed=9).apply(t, T)
+    live = TrackerFaults(ev, 0.4, seed=9)
+    parts = [live.apply(t[i:i + 97], T[i:i + 97]) for i in range(0, len(t), 97)]
+    assert np.array_equal(a, np.concatenate([p[0] for p in parts]))
+    assert np.array_equal(va, np.concatenate([p[1] for p in parts]))
+
+
+def _tracker_only_pose_errors(seed: int, mode: str, frames: int = 80):
+    sc = make_scene(seed)
+    t_f = T_FIRST_FRAME + np.arange(frames) / 5.0
+    t_end = t_f[-1] + TRACKER_TAIL
+    path = make_path(seed, sc.obstacle_radius, sc.half_extent, 0.0, t_end)
+    T_tracker_camera = random_hand_eye(seed)
+    T_camera_tracker = geometry.invert(T_tracker_camera)
+    t = np.arange(0, t_end + 1e-9, 1 / RATE)
+    T_true = path.poses(t) @ T_camera_tracker
+    ev = plan_faults(mode, 0, t[-1], np.random.default_rng([seed, 909]),
+                     lambda s: (path.poses(np.array([s])) @ T_camera_tracker)[0, :3, 3])
+    out, valid = TrackerFaults(ev, jitter_for_seed(seed), seed=seed).apply(t, T_true)
+    Tq, ok = PoseStream(t, out, valid).at(t_f)
+    dist, ang = geometry.pose_error(path.poses(t_f)[ok], (Tq @ T_tracker_camera)[ok])
+    return dist * 1000, np.degrees(ang)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_realism_of_tracker_only_errors(seed):
+    """Tracker-only camera poses under all faults land near the figures seen on real Lighthouse data
+    (RMSE ~20 mm, max > 100 mm, rotation ~0.2 deg); without faults only jitter remains."""
+    d, a = _tracker_only_pose_errors(seed, "all")
+    assert 12 < np.sqrt(np.mean(d ** 2)) < 45
+    assert d.max() > 60
+    assert 0.1 < a.mean() < 0.5
+    d0, a0 = _tracker_only_pose_errors(seed, "none")
+    assert np.sqrt(np.mean(d0 ** 2)) < 2.5 and a0.mean() < 0.08
