@@ -179,8 +179,20 @@ def _primitives(scene: ObstacleScene) -> list[tuple]:
     return prims
 
 
+def _bounding_radius(kind: str, dims: np.ndarray) -> float:
+    if kind == "box":
+        return float(np.linalg.norm(dims) / 2)
+    if kind == "cylinder":
+        return float(np.hypot(dims[0], dims[1] / 2))
+    return float(dims[0])
+
+
+def _local(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,jk->ik", p - T[:3, 3], T[:3, :3])
+
+
 def _inside(kind: str, T: np.ndarray, dims: np.ndarray, p: np.ndarray, tol: float) -> np.ndarray:
-    q = (p - T[:3, 3]) @ T[:3, :3]
+    q = _local(T, p)
     if kind == "box":
         return np.all(np.abs(q) <= dims / 2 + tol, axis=1)
     if kind == "cylinder":
@@ -188,31 +200,45 @@ def _inside(kind: str, T: np.ndarray, dims: np.ndarray, p: np.ndarray, tol: floa
     return np.linalg.norm(q, axis=1) <= dims[0] + tol
 
 
-def _distance_to_solids(p: np.ndarray, truth) -> np.ndarray:
-    """Distance (m) from points (n,3) to the nearest true obstacle solid (0 inside)."""
-    best = np.full(len(p), np.inf)
+def _true_parts(truth) -> list[tuple]:
+    """(kind, T, dims, centre, bounding radius) of every true obstacle part."""
+    out = []
     for ob in truth.obstacles:
         for part in ob.parts:
-            q = (p - part.T_world_part[:3, 3]) @ part.T_world_part[:3, :3]
-            if part.kind == "box":
-                e = np.maximum(np.abs(q) - part.size / 2, 0)
-            else:
-                e = np.maximum(np.c_[np.hypot(q[:, 0], q[:, 1]) - part.radius, np.abs(q[:, 2]) - part.length / 2], 0)
-            best = np.minimum(best, np.linalg.norm(e, axis=1))
+            dims = part.size if part.kind == "box" else np.array([part.radius, part.length])
+            out.append((part.kind, part.T_world_part, dims, part.T_world_part[:3, 3], _bounding_radius(part.kind, dims)))
+    return out
+
+
+def _distance_to_solids(p: np.ndarray, parts: list[tuple]) -> np.ndarray:
+    """Distance (m) from points (n,3) to the nearest of the given true solids (0 inside)."""
+    best = np.full(len(p), np.inf)
+    for kind, T, dims, _, _ in parts:
+        q = _local(T, p)
+        if kind == "box":
+            e = np.maximum(np.abs(q) - dims / 2, 0)
+        else:
+            e = np.maximum(np.c_[np.hypot(q[:, 0], q[:, 1]) - dims[0], np.abs(q[:, 2]) - dims[1] / 2], 0)
+        best = np.minimum(best, np.linalg.norm(e, axis=1))
     return best
 
 
-def _primitive_grid(kind: str, T: np.ndarray, dims: np.ndarray, h: float) -> np.ndarray:
+def _primitive_grid(kind: str, T: np.ndarray, dims: np.ndarray, h: float) -> tuple[np.ndarray, float]:
+    """Cell centres (n,3) of a grid of spacing ~h filling the primitive, and the volume of one cell.
+    Each axis gets a whole number of cells, so a box's volume is exact even when thinner than h."""
     ext = dims if kind == "box" else (np.array([2 * dims[0], 2 * dims[0], dims[1]]) if kind == "cylinder"
                                       else np.full(3, 2 * dims[0]))
-    axes = [(-e / 2 + h / 2 + np.arange(max(int(math.floor(e / h)), 1)) * h) if e >= h else np.array([0.0])
-            for e in ext]
+    n = np.maximum(np.ceil(ext / h).astype(int), 1)
+    step = ext / n
+    axes = [-e / 2 + s / 2 + np.arange(k) * s for e, s, k in zip(ext, step, n)]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     p = g @ T[:3, :3].T + T[:3, 3]
-    return p[_inside(kind, T, dims, p, 0.0)] if kind != "box" else p
+    if kind != "box":
+        p = p[_inside(kind, T, dims, p, 0.0)]
+    return p, float(np.prod(step))
 
 
-def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 3_000_000) -> dict:
+def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 1_000_000) -> dict:
     prims = _primitives(scene)
     true_volume = float(sum(o.volume for o in truth.obstacles))
     out: dict = {"primitives": len(prims), "true_obstacle_volume_m3": true_volume}
@@ -231,18 +257,23 @@ def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 3_000_000) 
     # earlier primitive already holds
     vol_est = sum(float(np.prod(d)) if k == "box" else (math.pi * d[0] ** 2 * d[1] if k == "cylinder"
                                                          else 4 / 3 * math.pi * d[0] ** 3) for k, _, d in prims)
-    h = max(0.015, (vol_est / max_samples) ** (1 / 3)) if vol_est > 0 else 0.015
+    h = max(0.015, (vol_est / max_samples) ** (1 / 3)) if vol_est > 0 else 0.015   # ~1.5-2 cm normally
     vol = excess = 0.0
+    parts = _true_parts(truth)
+    spheres = [(T[:3, 3], _bounding_radius(k, d)) for k, T, d in prims]
     for i, (kind, T, dims) in enumerate(prims):
-        g = _primitive_grid(kind, T, dims, h)
-        for kind2, T2, dims2 in prims[:i]:
-            if len(g) == 0:
-                break
-            g = g[~_inside(kind2, T2, dims2, g, 0.0)]
-        vol += len(g) * h ** 3
+        g, cell = _primitive_grid(kind, T, dims, h)
+        c, r = spheres[i]
+        # only primitives and true parts whose bounding spheres come near this one can matter
+        for (kind2, T2, dims2), (c2, r2) in zip(prims[:i], spheres[:i]):
+            if len(g) and np.linalg.norm(c2 - c) <= r + r2:
+                g = g[~_inside(kind2, T2, dims2, g, 0.0)]
+        vol += len(g) * cell
+        near = [pt for pt in parts if np.linalg.norm(pt[3] - c) <= r + pt[4] + EXCESS_DIST_M]
         if len(g):
-            excess += float(np.sum(_distance_to_solids(g, truth) > EXCESS_DIST_M)) * h ** 3
-    out.update(box_volume_m3=vol, excess_volume_m3=excess, volume_grid_m=h)
+            far = _distance_to_solids(g, near) > EXCESS_DIST_M if near else np.ones(len(g), bool)
+            excess += float(np.sum(far)) * cell
+    out.update(box_volume_m3=vol, excess_volume_m3=excess, volume_grid_m=float(h))
     return out
 
 
