@@ -123,3 +123,13 @@ def test_bad_inputs_give_one_line_errors(truth, tmp_path):
     (broken / "surface_samples.ply").write_bytes(data[: len(data) // 2])
     with pytest.raises(ScanmapError, match="truncated"):
         load_truth(broken)
+
+
+def test_sdf_from_the_exporter_round_trips():
+    export = pytest.importorskip("pipelines.export.sdf")
+    scene = obstacle_planning_scene(make_scene(2))
+    back = load_sdf_obstacles(export.export_sdf(scene))
+    assert len(back.boxes) == len(scene.boxes) and len(back.cylinders) == len(scene.cylinders)
+    for a, b in zip(scene.boxes, back.boxes):
+        assert np.allclose(a.size, b.size, atol=1e-5)
+        assert np.allclose(a.corners()[np.lexsort(a.corners().T)], b.corners()[np.lexsort(b.corners().T)], atol=1e-4)

@@ -22,7 +22,7 @@ from devices.simulator.path import make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
-from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, write_labelled_ply, write_tum
+from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply, write_tum
 
 T_FIRST_FRAME = 1.0   # s after the tracker stream starts
 TRACKER_TAIL = 1.0    # s of tracker stream after the last frame
@@ -188,10 +188,10 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "obstacles": [o.to_dict() for o in scene.obstacles],
         "planning_scene": obstacle_planning_scene(scene).to_dict(),
     }
-    (truth / "obstacles.json").write_text(json.dumps(obstacles, indent=1))
-    (truth / "faults.json").write_text(json.dumps({
+    (truth / "obstacles.json").write_text(dumps_compact(obstacles))
+    (truth / "faults.json").write_text(dumps_compact({
         "mode": cfg.faults, "jitter_mm": jitter_mm,
-        "events": [e.to_dict() for e in events]}, indent=1))
+        "events": [e.to_dict() for e in events]}))
     write_labelled_ply(truth / "surface_samples.ply", pts, labs)
     meta = {
         "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "seed": int(cfg.seed),
@@ -208,4 +208,4 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
                   "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
     }
-    (truth / "truth.json").write_text(json.dumps(meta, indent=1))
+    (truth / "truth.json").write_text(dumps_compact(meta))

@@ -15,6 +15,15 @@ TRUTH_FORMAT = "scanmap-truth"
 TRUTH_VERSION = 1
 
 
+def dumps_compact(obj) -> str:
+    """JSON with indentation, but lists of numbers on one line (4x4 matrices stay readable)."""
+    import re
+
+    text = json.dumps(obj, indent=1)
+    return re.sub(r"\[\s*(-?[\d.eE+-]+(?:,\s*-?[\d.eE+-]+)*)\s*\]",
+                  lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]", text)
+
+
 def format_tum(t: np.ndarray, T: np.ndarray, header: str = "") -> str:
     pos, q = geometry.pose7_from_T(np.asarray(T).reshape(-1, 4, 4))
     lines = [f"# {header}"] if header else []
