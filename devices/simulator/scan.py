@@ -78,37 +78,63 @@ def voxel_unique(points: np.ndarray, labels: np.ndarray, voxel: float) -> tuple[
     return points[idx], labels[idx]
 
 
-def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
-             progress=None) -> SimulationResult:
-    """Simulate a scan into `out` (must not hold a session yet). progress(i, n) is called per frame."""
-    t_wall = time.monotonic()
-    out = Path(out)
+@dataclass
+class Rig:
+    """One simulated world: scene, camera, hand-held path, hand-eye and the tracker's fault model.
+
+    Live use (a simulated device): ``rig = make_rig(cfg)``; ``rig.tracker.apply(t, rig.true_tracker(t))``
+    gives the faulty 250 Hz stream chunk by chunk, ``rig.render(i)`` frame i (exposure ``rig.t_exposure[i]``,
+    stored time ``rig.t_frames[i]``)."""
+    cfg: SimulatorConfig
+    scene: Scene
+    camera: object
+    path: object
+    t_exposure: np.ndarray          # (K,) true exposure times
+    t_frames: np.ndarray            # (K,) stored frame times (exposure + latency)
+    t_tracker: np.ndarray           # (N,) tracker sample times
+    T_tracker_camera: np.ndarray
+    T_tracker_camera_stored: np.ndarray
+    events: list
+    jitter_mm: float
+    tracker: TrackerFaults
+    noise: ToFNoise
+    _rc: object = None
+
+    def true_camera(self, t: np.ndarray) -> np.ndarray:
+        return self.path.poses(t)
+
+    def true_tracker(self, t: np.ndarray) -> np.ndarray:
+        """True T_world_tracker (n,4,4) at t (n,)."""
+        return self.path.poses(t) @ geometry.invert(self.T_tracker_camera)
+
+    def render(self, i: int):
+        if self._rc is None:
+            self._rc = self.scene.raycasting_scene()
+        return render_frame(self._rc, self.scene, self.camera, self.path.poses(self.t_exposure[i : i + 1])[0],
+                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise)
+
+
+def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
+    """Build the world of `cfg` (validated) without writing anything."""
     if cfg.frames < 1:
         raise ScanmapError(f"--frames must be at least 1, got {cfg.frames}")
     if cfg.speed_min <= 0 or cfg.speed_max < cfg.speed_min:
         raise ScanmapError(f"speed range {cfg.speed_min}..{cfg.speed_max} m/s is invalid")
     if cfg.frame_rate <= 0 or cfg.tracker_rate <= 0:
         raise ScanmapError(f"rates must be positive (frame {cfg.frame_rate} Hz, tracker {cfg.tracker_rate} Hz)")
-    session_dir, truth_dir = out / "session", out / "truth"
-    if (session_dir / "frames.csv").exists() or (truth_dir / "truth.json").exists():
-        raise ScanmapError(f"{out} already holds a simulated scan; choose another output folder")
+    if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
+        raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
     seed = int(cfg.seed)
     scene = make_scene(seed, cfg.obstacles)
-    truth_dir.mkdir(parents=True, exist_ok=True)
-    camera = o3d301_camera()
-    t_frames_true = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
-    t_frames = t_frames_true + cfg.latency_ms / 1000.0
-    t_end = float(t_frames_true[-1] + TRACKER_TAIL)
+    t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
+    t_end = float(t_exposure[-1] + TRACKER_TAIL)
     path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
                      (cfg.speed_min, cfg.speed_max), static=cfg.static)
-    T_world_camera = path.poses(t_frames_true)
-
     T_tracker_camera = random_hand_eye(seed)
-    T_tracker_camera_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
+    T_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
     T_camera_tracker = geometry.invert(T_tracker_camera)
-
     t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / cfg.tracker_rate)
-    T_world_tracker_true = path.poses(t_trk) @ T_camera_tracker
+
     def tracker_position(t: float) -> np.ndarray:
         return (path.poses(np.array([t])) @ T_camera_tracker)[0, :3, 3]
 
@@ -116,8 +142,27 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
                          tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
     faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
+    return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
+               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise())
 
-    rc = scene.raycasting_scene()
+
+def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
+             progress=None) -> SimulationResult:
+    """Simulate a scan into `out` (must not hold a session yet). progress(i, n) is called per frame."""
+    t_wall = time.monotonic()
+    out = Path(out)
+    session_dir, truth_dir = out / "session", out / "truth"
+    if (session_dir / "frames.csv").exists() or (truth_dir / "truth.json").exists():
+        raise ScanmapError(f"{out} already holds a simulated scan; choose another output folder")
+    rig = make_rig(cfg, noise)
+    truth_dir.mkdir(parents=True, exist_ok=True)
+    seed, scene, camera, faults = int(cfg.seed), rig.scene, rig.camera, rig.tracker
+    t_frames, t_trk = rig.t_frames, rig.t_tracker
+    T_world_camera = rig.true_camera(rig.t_exposure)
+    T_world_tracker_true = rig.true_tracker(t_trk)
+    T_tracker_camera, T_tracker_camera_stored = rig.T_tracker_camera, rig.T_tracker_camera_stored
+    events, jitter, noise = rig.events, rig.jitter_mm, rig.noise
+
     devices = {
         "camera": {"kind": "simulated", "model": "ifm O3D301 (simulated)", "frame_rate_hz": cfg.frame_rate},
         "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": cfg.tracker_rate},
@@ -137,7 +182,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
                 T_out, v_out = faults.apply(t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
                 writer.add_poses(t_trk[written_to:upto], T_out, v_out)
                 written_to = upto
-            fr = render_frame(rc, scene, camera, T_world_camera[i], np.random.default_rng([seed, 606, i]), noise)
+            fr = rig.render(i)
             writer.add_frame(float(t_frames[i]), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
             valid_share.append(float(fr.valid.mean()))
             flying_total += int(fr.flying.sum())
@@ -152,7 +197,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
 
     pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
     _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
-                 T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise or ToFNoise(),
+                 T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise,
                  float(np.mean(valid_share)), flying_total)
     return SimulationResult(out, session_dir, truth_dir, cfg.frames, len(t_trk), float(np.mean(valid_share)),
                             len(pts), time.monotonic() - t_wall)

@@ -276,34 +276,34 @@ def _make_texture(seed: int, n_labels: int, kinds: list[str]) -> Texture:
 
 
 def _hash01(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, salt: int) -> np.ndarray:
-    """Deterministic pseudo-random value in [0,1) per integer lattice point (vectorised integer hash)."""
+    """Deterministic pseudo-random value in [0,1) per integer lattice point (vectorised 32-bit hash)."""
     with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B185EBCA87)
-             ^ iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
-             ^ iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9)
-             ^ np.uint64(salt & 0xFFFFFFFF) * np.uint64(0x27D4EB2F165667C5))
-        h ^= h >> np.uint64(29)
-        h *= np.uint64(0xBF58476D1CE4E5B9)
-        h ^= h >> np.uint64(32)
-    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+        h = (ix.astype(np.uint32) * np.uint32(0x9E3779B1)) ^ (iy.astype(np.uint32) * np.uint32(0x85EBCA77)) \
+            ^ (iz.astype(np.uint32) * np.uint32(0xC2B2AE3D)) ^ np.uint32(salt & 0xFFFFFFFF)
+        h ^= h >> np.uint32(16)
+        h *= np.uint32(0x7FEB352D)
+        h ^= h >> np.uint32(15)
+        h *= np.uint32(0x846CA68B)
+        h ^= h >> np.uint32(16)
+    return h.astype(np.float32) * np.float32(1.0 / 4294967296.0)
 
 
 def value_noise(p: np.ndarray, scale: float | np.ndarray, salt: int) -> np.ndarray:
-    """Smooth 3-D value noise in [0,1] with feature size `scale` metres. p (n,3) -> (n,)."""
+    """Smooth 3-D value noise in [0,1] with feature size `scale` metres. p (n,3) -> (n,) float32."""
     q = p / np.asarray(scale, float).reshape(-1, 1)
     q0 = np.floor(q)
-    f = q - q0
+    f = (q - q0).astype(np.float32)
     w = f * f * (3 - 2 * f)
     i0 = q0.astype(np.int64)
-    out = np.zeros(len(p))
-    for dx in (0, 1):
-        wx = w[:, 0] if dx else 1 - w[:, 0]
-        for dy in (0, 1):
-            wy = w[:, 1] if dy else 1 - w[:, 1]
-            for dz in (0, 1):
-                wz = w[:, 2] if dz else 1 - w[:, 2]
-                out += wx * wy * wz * _hash01(i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz, salt)
-    return out
+    x0, y0, z0 = i0[:, 0], i0[:, 1], i0[:, 2]
+    x1, y1, z1 = x0 + 1, y0 + 1, z0 + 1
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+    # trilinear blend of the 8 lattice values
+    c00 = _hash01(x0, y0, z0, salt) * (1 - wx) + _hash01(x1, y0, z0, salt) * wx
+    c10 = _hash01(x0, y1, z0, salt) * (1 - wx) + _hash01(x1, y1, z0, salt) * wx
+    c01 = _hash01(x0, y0, z1, salt) * (1 - wx) + _hash01(x1, y0, z1, salt) * wx
+    c11 = _hash01(x0, y1, z1, salt) * (1 - wx) + _hash01(x1, y1, z1, salt) * wx
+    return (c00 * (1 - wy) + c10 * wy) * (1 - wz) + (c01 * (1 - wy) + c11 * wy) * wz
 
 
 def reflectivity(tex: Texture, p_world: np.ndarray, label: np.ndarray) -> np.ndarray:
@@ -323,4 +323,4 @@ def reflectivity(tex: Texture, p_world: np.ndarray, label: np.ndarray) -> np.nda
     has = np.any(k != 0, axis=1)
     phase = np.einsum("ij,ij->i", k, p)
     stripe = np.where(has, np.tanh(4 * np.sin(phase)) * 0.18, 0.0)
-    return np.clip(base + blob + mid + fine + stripe, 0.05, 0.95)
+    return np.clip(base + blob + mid + fine + stripe, 0.05, 0.95).astype(np.float64)

@@ -10,6 +10,7 @@ All vectorised over the image.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -51,17 +52,24 @@ class ToFFrame:
     flying: np.ndarray        # (H,W) bool
 
 
+@lru_cache(maxsize=4)
+def _unit_rays(camera: CameraModel) -> np.ndarray:
+    d = ray_directions(camera).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng: np.random.Generator,
                  noise: ToFNoise | None = None) -> ToFFrame:
     """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order)."""
     import open3d as o3d
     noise = noise or ToFNoise()
     H, W = camera.height, camera.width
-    d_cam = ray_directions(camera).reshape(-1, 3)
-    d_cam = d_cam / np.linalg.norm(d_cam, axis=1, keepdims=True)
+    d_cam = _unit_rays(camera)
     R, o = T_world_camera[:3, :3], T_world_camera[:3, 3]
-    d_world = d_cam @ R.T
-    rays = np.hstack([np.broadcast_to(o, d_world.shape), d_world]).astype(np.float32)
+    d_world = np.einsum("ij,kj->ik", d_cam, R)
+    rays = np.empty((len(d_world), 6), np.float32)
+    rays[:, :3] = o
+    rays[:, 3:] = d_world
     ans = rc.cast_rays(o3d.core.Tensor(rays))
     t_hit = ans["t_hit"].numpy().astype(np.float64)
     prim = ans["primitive_ids"].numpy().astype(np.int64)
