@@ -241,7 +241,8 @@ def _primitive_grid(kind: str, T: np.ndarray, dims: np.ndarray, h: float) -> tup
 def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 1_000_000) -> dict:
     prims = _primitives(scene)
     true_volume = float(sum(o.volume for o in truth.obstacles))
-    out: dict = {"primitives": len(prims), "true_obstacle_volume_m3": true_volume}
+    out: dict = {"primitives": len(prims), "true_obstacle_volume_m3": true_volume,
+                 "true_obstacle_volume_no_walls_m3": float(sum(o.volume for o in truth.obstacles if o.kind != "wall"))}
     obst = truth.labels > 0
     walls = np.isin(truth.labels, [k for k, v in truth.obstacle_kinds.items() if v == "wall"])
     pts = truth.samples[obst]
@@ -320,6 +321,7 @@ ROWS = [
     ("obstacles", "obstacle_coverage_no_walls", "  without fence walls (%)", "pct"),
     ("obstacles", "box_volume_m3", "box volume (m3)", "{:.3f}"),
     ("obstacles", "true_obstacle_volume_m3", "true obstacle volume (m3)", "{:.3f}"),
+    ("obstacles", "true_obstacle_volume_no_walls_m3", "  without fence walls (m3)", "{:.3f}"),
     ("obstacles", "excess_volume_m3", "box volume > 5 cm from obstacles (m3)", "{:.3f}"),
 ]
 

@@ -130,3 +130,22 @@ def test_refuses_an_existing_scan_and_bad_options(scan_none, capsys):
     assert "--frames" in capsys.readouterr().err
     assert main(["simulate", str(scan_none / "y"), "--obstacles", "9", "--quiet"]) == 2
     assert "4..8" in capsys.readouterr().err
+
+
+def test_rig_drives_a_live_tracker_like_the_recording(scan_all):
+    """A live wrapper (devices helper) feeding the rig's true stream chunk by chunk gets the recorded samples."""
+    from devices.simulator.scan import make_rig
+
+    rig = make_rig(SimulatorConfig(seed=3, frames=10, faults="all"))
+    s = open_session(scan_all / "session")
+    t = rig.t_tracker
+    chunks = [rig.tracker.apply(t[i:i + 50], rig.true_tracker(t[i:i + 50])) for i in range(0, len(t), 50)]
+    T = np.concatenate([c[0] for c in chunks])
+    valid = np.concatenate([c[1] for c in chunks])
+    assert np.array_equal(valid, s.poses.valid)
+    assert np.abs(T[:, :3, 3] - s.poses.T_tracking_tracker[:, :3, 3]).max() < 2e-6    # CSV rounding
+    fr = rig.render(2)
+    from devices.simulator.tof import depth_to_raw
+
+    stored = np.round(s.load_frame(2).depth_m.astype(np.float64) * 1000).astype(np.uint16)
+    assert np.array_equal(depth_to_raw(fr.depth_m, s.camera), stored)
