@@ -1,0 +1,128 @@
+"""Recorder and `scanmap record`: reconnects, gaps, latency, and kill -9 crash safety (subprocess)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from devices.ifm.camera import IfmCamera
+from devices.ifm.simulator import PcicSimulator, nominal_camera, synthetic_frames
+from devices.recorder import Recorder, TrackerMonitor
+from devices.trackers.sim import SimPoseSource
+from scanmap.cli import main
+from scanmap.session import open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def small_frames():
+    return synthetic_frames(nominal_camera(64, 48), n=6)
+
+
+def test_record_with_camera_disconnect_records_gap(tmp_path, small_frames):
+    frames, cam = small_frames
+    with PcicSimulator(frames, cam, fps=50, disconnect_after=10) as sim:
+        summary = Recorder(IfmCamera(sim.host, sim.port, timeout=0.5), tmp_path / "s",
+                           SimPoseSource(rate_hz=200, seed=1), frames=25).run()
+    assert summary.frames == 25
+    assert sim.connections >= 3
+    s = open_session(tmp_path / "s")
+    assert len(s.frames) == 25 and len(s.poses.t) > 50
+    gaps = s.meta["gaps"]
+    assert gaps and all(g["device"] == "camera" and g["t_end"] >= g["t_start"] for g in gaps)
+    assert s.meta["recording"]["complete"] is True
+    lat = s.meta["latency"]
+    assert lat["camera"]["latency_s"] >= 0 and lat["tracker"]["samples"] > 0
+    # frames keep their host-time order across reconnects
+    t = np.array([f.t for f in s.frames])
+    assert np.all(np.diff(t) > 0)
+
+
+def test_record_stalled_camera_reconnects(tmp_path, small_frames):
+    frames, cam = small_frames
+    with PcicSimulator(frames, cam, fps=50, stall_after=5) as sim:
+        summary = Recorder(IfmCamera(sim.host, sim.port, timeout=0.3), tmp_path / "s", frames=12).run()
+    assert summary.frames == 12 and any("stalled" in g["error"] or "slow" in g["error"] for g in summary.gaps)
+
+
+def test_no_camera_is_clear_error(tmp_path):
+    import socket
+
+    from scanmap.errors import DeviceError
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    with pytest.raises(DeviceError, match="no camera frame"):
+        Recorder(IfmCamera("127.0.0.1", port, timeout=0.2), tmp_path / "s", frames=1, first_frame_timeout=1.0).run()
+    assert not (tmp_path / "s" / "frames.csv").exists()
+
+
+def test_tracker_monitor_flags_frozen_and_jumps():
+    m = TrackerMonitor()
+    T = np.eye(4)
+    for i in range(100):                     # frozen: identical valid poses for 0.4 s
+        m.add(i * 0.004, T, True)
+    assert "tracker FROZEN (identical poses)" in m.warnings(0.4)
+    T2 = np.eye(4)
+    T2[0, 3] = 0.02                          # 20 mm in 4 ms
+    m.add(0.400, T2, True)
+    assert m.jumps == 1 and "tracker JUMPING" in m.warnings(0.5)
+
+
+def test_cli_record_sim(tmp_path, capsys):
+    rc = main(["record", "--camera", "sim", "--sim-fps", "50", "--tracker", "sim://2?rate=100",
+               "-o", str(tmp_path / "s"), "--frames", "10"])
+    assert rc == 0
+    assert main(["info", str(tmp_path / "s")]) == 0
+    err = capsys.readouterr().err
+    assert "recorded 10 frames" in err
+
+
+def test_cli_record_bad_inputs(tmp_path, capsys):
+    bad = tmp_path / "T.json"
+    bad.write_text("[[1,2],[3,4]]")
+    assert main(["record", "--camera", "sim", "-o", str(tmp_path / "x"), "--T-tracker-camera", str(bad)]) == 2
+    assert main(["record", "--camera", "tcp://nowhere", "-o", str(tmp_path / "y")]) == 2
+    assert main(["record", "--camera", "sim", "--tracker", "carrier-pigeon", "-o", str(tmp_path / "z")]) == 2
+    err = capsys.readouterr().err
+    assert "expected a finite 4x4" in err and "ifm://HOST" in err and "unknown tracker" in err
+    assert "Traceback" not in err
+
+
+def _kill_once(out: Path, delay: float) -> tuple[float, float]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
+                          "-o", str(out), "--duration", "60"], env=env, cwd=ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # wait for recording to start (frames.csv exists), then kill at a random moment
+    t_end = time.monotonic() + 30
+    while not (out / "frames.csv").exists() and time.monotonic() < t_end:
+        time.sleep(0.05)
+    time.sleep(delay)
+    t_kill = time.monotonic()
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    return t_kill, time.monotonic()
+
+
+def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
+    rng = np.random.default_rng(5)
+    for rep in range(5):
+        out = tmp_path / f"k{rep}"
+        delay = float(rng.uniform(0.3, 2.5))
+        t_kill, _ = _kill_once(out, delay)
+        s = open_session(out)                     # must load
+        t0 = s.meta["clock"]["t0_monotonic"]
+        lost_frames = (t_kill - t0) - s.frames[-1].t
+        lost_poses = (t_kill - t0) - s.poses.t[-1]
+        assert lost_frames < 1.0, (rep, delay, lost_frames)
+        assert lost_poses < 1.0, (rep, delay, lost_poses)
+        assert main(["info", str(out)]) == 0
