@@ -1,0 +1,62 @@
+"""Lighthouse 2.0 sweep model: angles of points seen by a base station, and time -> angle.
+
+Model per libsurvive's survive_reproject_gen2.c (facts only): two rotor planes tilted +/-30 deg
+(plus the per-axis `tilt`), with `curve`, `ogee` (sinusoidal curve modulation), `gibbous` and
+`phase` terms. Point coordinates are in the station frame (station looks along -z).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# channel (mode) -> rotor frequency in Hz
+CHANNEL_HZ = np.array([50.0521, 50.1567, 50.3673, 50.5796, 50.6864, 50.9014, 51.0096, 51.1182,
+                       51.2273, 51.6685, 52.2307, 52.6894, 52.9217, 53.2741, 53.7514, 54.1150])
+TICK_HZ = 48e6
+# polynomial correcting the curve term for the elevation (libsurvive's calibration series)
+_SERIES = (-8.0108022e-06, 0.0028679863, 5.3685255000000001e-06, 0.0076069798000000001, 0.0, 0.0)
+
+
+def _series(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = np.full_like(s, _SERIES[0])
+    a = np.zeros_like(s)
+    for f in _SERIES[1:]:
+        a = a * s + m
+        m = m * s + f
+    return m, a
+
+
+def reproject_axis(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray | int) -> np.ndarray:
+    """Sweep angle (rad) of points `p_lh` (n,3) on `axis` (n,) or scalar 0/1.
+
+    `cal_rows` (n,7) or (7,): the calibration row of that axis for each point (CAL_FIELDS order).
+    """
+    p_lh = np.asarray(p_lh, float)
+    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
+    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
+    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = (c[:, i] for i in range(7))
+    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
+    B = np.arctan2(Z, X)
+    ydeg = tilt + np.where(axis == 1, -1.0, 1.0) * (np.pi / 6.0)
+    tan_a = np.tan(ydeg)
+    norm_xz = np.hypot(X, Z)
+    asin_arg = np.clip(tan_a * Y / norm_xz, -1, 1)
+    sin_y, cos_y = np.sin(ydeg), np.cos(ydeg)
+    sin_part = np.sin(B - np.arcsin(asin_arg) + ogeephase) * ogeemag
+    norm_xyz = np.sqrt(X * X + Y * Y + Z * Z)
+    asin_out = np.arcsin(np.clip(Y / norm_xyz / cos_y, -1, 1))
+    mod, acc = _series(asin_out)
+    curved = sin_part + curve
+    asin_arg2 = np.clip(asin_arg + mod * curved / (cos_y - acc * curved * sin_y), -1, 1)
+    asin_out2 = np.arcsin(asin_arg2)
+    return B - asin_out2 + np.sin(B - asin_out2 + gibpha) * gibmag - phase - np.pi / 2.0
+
+
+def reproject(p_lh: np.ndarray, cal: np.ndarray) -> np.ndarray:
+    """Both axis angles (n,2) of points (n,3); cal (2,7)."""
+    return np.stack([reproject_axis(p_lh, cal[0], 0), reproject_axis(p_lh, cal[1], 1)], axis=1)
+
+
+def sweep_angle(dt_ticks: np.ndarray, channel: np.ndarray | int) -> np.ndarray:
+    """Angle (rad) of a sweep hit `dt_ticks` (48 MHz) after its channel's sync: 2*pi*(dt mod T)/T."""
+    period = TICK_HZ / CHANNEL_HZ[np.asarray(channel)]
+    return 2.0 * np.pi * np.mod(np.asarray(dt_ticks, float), period) / period

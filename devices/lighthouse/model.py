@@ -1,0 +1,75 @@
+"""Tracked objects from their device config: sensor positions in the pose frame libsurvive reports.
+
+The config's `lighthouse_config.modelPoints` are in the device's `trackref` frame. libsurvive
+reports poses of the `head` frame (config `head.plus_x/plus_z/position`, or the older
+`trackref_from_head` pose), so sensors are expressed in that frame by default: the recordings'
+reference poses then compare directly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanmap.errors import ScanmapError
+
+
+@dataclass
+class TrackedObject:
+    name: str
+    serial: str
+    points: np.ndarray            # (n,3) sensor positions in the pose frame
+    normals: np.ndarray           # (n,3)
+    T_trackref_pose: np.ndarray   # (4,4)
+    frame: str = "head"
+    imu: dict = field(default_factory=dict)
+
+    @property
+    def sensor_count(self) -> int:
+        return len(self.points)
+
+
+def _frame_from_axes(d: dict) -> np.ndarray:
+    from scanmap.geometry import make_T
+    px = np.asarray(d["plus_x"], float)
+    pz = np.asarray(d["plus_z"], float)
+    px = px / np.linalg.norm(px)
+    pz = pz - px * (px @ pz)
+    pz = pz / np.linalg.norm(pz)
+    return make_T(np.stack([px, np.cross(pz, px), pz], axis=1), np.asarray(d.get("position", [0, 0, 0]), float))
+
+
+def _frame_from_pose7(v) -> np.ndarray:
+    # older configs: [qw qx qy qz x y z]
+    from scanmap.geometry import T_from_pose7
+    v = np.asarray(v, float)
+    q = v[:4] / np.linalg.norm(v[:4])
+    return T_from_pose7(v[4:7], q[[1, 2, 3, 0]])
+
+
+def pose_frame(cfg: dict, frame: str = "head") -> np.ndarray:
+    """T_trackref_<frame> for frame in {"trackref", "head", "imu"} from a device config."""
+    if frame == "trackref":
+        return np.eye(4)
+    if frame in cfg and isinstance(cfg[frame], dict) and "plus_x" in cfg[frame]:
+        return _frame_from_axes(cfg[frame])
+    key = f"trackref_from_{frame}"
+    if key in cfg:
+        return _frame_from_pose7(cfg[key])
+    return np.eye(4)
+
+
+def object_from_config(name: str, cfg: dict, frame: str = "head") -> TrackedObject:
+    """TrackedObject from a device config dict (the zlib JSON of feature report 0x11)."""
+    from scanmap.geometry import invert, transform_points
+    try:
+        lc = cfg["lighthouse_config"]
+        pts = np.asarray(lc["modelPoints"], float).reshape(-1, 3)
+        nrm = np.asarray(lc.get("modelNormals", np.zeros_like(pts)), float).reshape(-1, 3)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ScanmapError(f"device config of {name} lacks lighthouse_config.modelPoints ({e})") from None
+    T = pose_frame(cfg, frame)
+    Ti = invert(T)
+    return TrackedObject(name=name, serial=str(cfg.get("device_serial_number", name)),
+                         points=transform_points(Ti, pts), normals=nrm @ Ti[:3, :3].T,
+                         T_trackref_pose=T, frame=frame, imu=cfg.get("imu", {}))

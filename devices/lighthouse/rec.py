@@ -1,0 +1,172 @@
+"""Reader of libsurvive text recordings (`.rec` / `.rec.gz`), tolerant of truncated streams.
+
+One event a line: `<seconds> <device> <op> <fields...>`. Only the events the solver and the
+comparisons need are decoded into arrays; the rest are counted. Malformed lines (the cut-off last
+line of a truncated stream, garbage) are skipped and counted in `Recording.warnings`.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from scanmap.errors import ScanmapError
+
+from .basestation import pose7_to_T
+from .gzio import read_gzip_tolerant
+
+# op -> (column names, number of numeric fields expected after the op)
+_NUMERIC_OPS = {
+    "i": ("mask", "timecode", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "id"),
+    "I": ("mask", "timecode", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "id"),
+    "B": ("channel", "sensor", "timecode", "plane", "angle"),
+    "W": ("channel", "sensor", "timecode", "half_clock"),
+    "Y": ("channel", "timecode", "ootx", "gen"),
+    "A": ("sensor", "acode", "timecode", "length", "angle", "lh"),
+    "C": ("sensor", "timecode", "length"),
+    "POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
+    "EXTERNAL_POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
+    "LH_POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
+    "IMU_SCALES": ("gyro_scale_mode", "acc_scale_mode"),
+}
+
+
+@dataclass
+class RecDevice:
+    name: str
+    config: dict | None = None
+    # op -> dict of column -> (n,) float64 array, plus "t" (the recording's seconds)
+    events: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+    def table(self, op: str) -> dict[str, np.ndarray]:
+        """Columns of one event type; empty arrays if the device never produced it."""
+        if op in self.events:
+            return self.events[op]
+        cols = ("t",) + _NUMERIC_OPS.get(op, ())
+        return {c: np.zeros(0) for c in cols}
+
+    def count(self, op: str) -> int:
+        return len(self.table(op)["t"])
+
+    def poses(self, op: str = "POSE") -> tuple[np.ndarray, np.ndarray]:
+        """(t (n,), T_world_device (n,4,4)) from POSE or EXTERNAL_POSE lines."""
+        tab = self.table(op)
+        if len(tab["t"]) == 0:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        v = np.stack([tab[c] for c in _NUMERIC_OPS["POSE"]], axis=1)
+        q = v[:, 3:7] / np.linalg.norm(v[:, 3:7], axis=1, keepdims=True)
+        from scanmap.geometry import T_from_pose7
+        return tab["t"].copy(), T_from_pose7(v[:, :3], q[:, [1, 2, 3, 0]])
+
+
+@dataclass
+class Recording:
+    path: Path
+    devices: dict[str, RecDevice]
+    lh_poses: dict[str, np.ndarray]     # "LH_POSE <index>" -> T; "previous_LH<channel>" -> T
+    options: dict[str, str]
+    warnings: list[str]
+    lines: int
+    bad_lines: int
+    op_counts: dict[tuple[str, str], int]
+
+    @property
+    def duration(self) -> float:
+        ts = [tab["t"] for d in self.devices.values() for tab in d.events.values() if len(tab["t"])]
+        if not ts:
+            return 0.0
+        return float(max(t.max() for t in ts) - min(t.min() for t in ts))
+
+
+def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
+    """Parse the decompressed text of a recording."""
+    rows: dict[tuple[str, str], list[list[float]]] = {}
+    configs: dict[str, dict] = {}
+    lh_poses: dict[str, np.ndarray] = {}
+    options: dict[str, str] = {}
+    counts: dict[tuple[str, str], int] = {}
+    warnings = list(problems or [])
+    n_lines = bad = 0
+    for line in text.splitlines():
+        n_lines += 1
+        parts = line.split()
+        if len(parts) < 3:
+            if parts:
+                bad += 1
+            continue
+        dev, op = parts[1], parts[2]
+        counts[(dev, op)] = counts.get((dev, op), 0) + 1
+        try:
+            t = float(parts[0])
+        except ValueError:
+            bad += 1
+            continue
+        if op == "CONFIG":
+            try:
+                configs[dev] = json.loads(line.split("CONFIG", 1)[1])
+            except (json.JSONDecodeError, IndexError):
+                bad += 1
+            continue
+        if dev == "OPTION":
+            options[op] = " ".join(parts[4:])
+            continue
+        cols = _NUMERIC_OPS.get(op)
+        if cols is None:
+            continue
+        vals = parts[3:3 + len(cols)]
+        # `i`/`I` lines may omit the magnetometer/id tail; L/R pulses are not needed here
+        if len(vals) < len(cols):
+            if op in ("i", "I") and len(vals) >= 8:
+                vals = vals + ["0"] * (len(cols) - len(vals))
+            else:
+                bad += 1
+                continue
+        try:
+            rowv = [t] + [float(x) for x in vals]
+        except ValueError:
+            bad += 1
+            continue
+        if op == "LH_POSE" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH")):
+            try:
+                key = f"LH_POSE {dev}" if op == "LH_POSE" else dev
+                lh_poses[key] = pose7_to_T(rowv[1:8])
+            except ScanmapError:
+                bad += 1
+            continue
+        if op == "EXTERNAL_POSE" and dev.startswith("replay_"):
+            dev = dev[len("replay_"):]
+        rows.setdefault((dev, op), []).append(rowv)
+
+    devices: dict[str, RecDevice] = {}
+    for (dev, op), r in rows.items():
+        a = np.asarray(r, dtype=np.float64)
+        d = devices.setdefault(dev, RecDevice(dev))
+        cols = ("t",) + _NUMERIC_OPS[op]
+        d.events[op] = {c: a[:, i] for i, c in enumerate(cols)}
+    for dev, cfg in configs.items():
+        devices.setdefault(dev, RecDevice(dev)).config = cfg
+    if bad:
+        warnings.append(f"{bad} malformed line(s) skipped")
+    return Recording(Path(path), devices, lh_poses, options, warnings, n_lines, bad, counts)
+
+
+def read_rec(path: str | Path) -> Recording:
+    """Read a libsurvive recording; a truncated gzip stream keeps every complete line before the cut."""
+    p = Path(path)
+    if not p.exists():
+        raise ScanmapError(f"recording not found: {p}")
+    problems: list[str] = []
+    try:
+        raw = read_gzip_tolerant(p, problems)
+    except OSError as e:
+        raise ScanmapError(f"cannot read recording {p}: {e.strerror}") from None
+    text = raw.decode("utf-8", errors="replace")
+    if problems and not text.endswith("\n"):
+        # the last line was cut mid-way: drop it rather than parse half a number
+        text = text[: text.rfind("\n") + 1]
+    rec = parse_rec_text(text, p, problems)
+    if rec.lines == 0:
+        raise ScanmapError(f"no readable lines in recording {p}")
+    return rec
