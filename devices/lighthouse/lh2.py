@@ -31,12 +31,14 @@ def reproject_axis(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray | in
     `cal_rows` (n,7) or (7,): the calibration row of that axis for each point (CAL_FIELDS order).
     """
     p_lh = np.asarray(p_lh, float)
-    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
-    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
-    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = (c[:, i] for i in range(7))
+    axis = np.asarray(axis)
+    c = np.asarray(cal_rows, float)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (len(p_lh), 7))
+    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = c.T
     X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
     B = np.arctan2(Z, X)
-    ydeg = tilt + np.where(axis == 1, -1.0, 1.0) * (np.pi / 6.0)
+    ydeg = tilt + (1.0 - 2.0 * (axis == 1)) * (np.pi / 6.0)
     tan_a = np.tan(ydeg)
     norm_xz = np.hypot(X, Z)
     asin_arg = np.clip(tan_a * Y / norm_xz, -1, 1)

@@ -40,11 +40,11 @@ def _frame_from_axes(d: dict) -> np.ndarray:
 
 
 def _frame_from_pose7(v) -> np.ndarray:
-    # older configs: [qw qx qy qz x y z]
+    # older configs: [qx qy qz qw x y z] (checked against the lh1 recording: HMD head frame)
     from scanmap.geometry import T_from_pose7
     v = np.asarray(v, float)
     q = v[:4] / np.linalg.norm(v[:4])
-    return T_from_pose7(v[4:7], q[[1, 2, 3, 0]])
+    return T_from_pose7(v[4:7], q)
 
 
 def pose_frame(cfg: dict, frame: str = "head") -> np.ndarray:

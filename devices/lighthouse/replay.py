@@ -82,25 +82,32 @@ class Comparison:
 
 
 def compare_to_reference(sol: PoseSolution, t_ref: np.ndarray, T_ref: np.ndarray,
-                         settle_s: float = 1.0, max_dt: float = 0.02) -> Comparison:
-    """Position/rotation errors of valid solved poses against the nearest reference pose in time.
+                         settle_s: float = 1.0, max_gap: float = 0.05) -> Comparison:
+    """Position/rotation errors of valid solved poses against the reference interpolated in time.
 
-    Poses within `settle_s` of the first valid solved pose, and those farther than `max_dt`
-    from any reference sample, are left out.
+    Poses within `settle_s` of the first valid solved pose, and those not bracketed by reference
+    samples less than `max_gap` apart, are left out.
     """
-    from scanmap.geometry import pose_error
+    from scanmap.geometry import interpolate_poses, pose_error
+    # references repeat time stamps (several lines a batch): keep the last sample of each time
+    t_ref = np.asarray(t_ref, float)
+    _, last = np.unique(t_ref[::-1], return_index=True)
+    keep = np.sort(len(t_ref) - 1 - last)
+    t_ref, T_ref = t_ref[keep], np.asarray(T_ref)[keep]
     v = np.flatnonzero(sol.valid)
-    if len(v) == 0 or len(t_ref) == 0:
+    if len(v) == 0 or len(t_ref) < 2:
         return Comparison(0, np.nan, np.nan, np.nan, np.nan, settle_s, np.nan)
     t0 = sol.t[v[0]] + settle_s
     v = v[sol.t[v] >= t0]
-    k = np.clip(np.searchsorted(t_ref, sol.t[v]), 1, len(t_ref) - 1)
-    k = np.where(np.abs(t_ref[k - 1] - sol.t[v]) < np.abs(t_ref[k] - sol.t[v]), k - 1, k)
-    near = np.abs(t_ref[k] - sol.t[v]) <= max_dt
-    v, k = v[near], k[near]
+    k = np.searchsorted(t_ref, sol.t[v])
+    inside = (k > 0) & (k < len(t_ref))
+    v, k = v[inside], k[inside]
+    near = (t_ref[k] - t_ref[k - 1]) <= max_gap
+    v = v[near]
     if len(v) == 0:
         return Comparison(0, np.nan, np.nan, np.nan, np.nan, settle_s, t0)
-    dist, ang = pose_error(T_ref[k], sol.T_world_obj[v])
+    T_i = interpolate_poses(t_ref, T_ref, sol.t[v])
+    dist, ang = pose_error(T_i, sol.T_world_obj[v])
     dmm = dist * 1000
     return Comparison(len(v), float(np.median(dmm)), float(np.percentile(dmm, 95)), float(dmm.max()),
                       float(np.degrees(np.median(ang))), settle_s, t0)

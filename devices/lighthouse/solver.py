@@ -69,6 +69,7 @@ class CycleProblem:
         self.cal = np.stack([s.cal for s in stations])[lh, axis]       # (m,7)
         gens = np.array([s.gen for s in stations])[lh]
         self.g2 = gens == 2
+        self.all_g2 = bool(self.g2.all())
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         R = _rotvec_to_R(x[:3])
@@ -88,10 +89,37 @@ class CycleProblem:
         d = self.predict(x) - self.angle
         return (d + np.pi) % (2 * np.pi) - np.pi
 
+    def jacobian(self, x: np.ndarray, h: float = 1e-7) -> np.ndarray:
+        """Forward-difference Jacobian (m,6), all six perturbations evaluated in one batch."""
+        X = np.tile(x, (7, 1))
+        X[1:] += np.eye(6) * h
+        F = self.predict_batch(X)
+        return ((F[1:] - F[0]) / h).T
+
+    def predict_batch(self, X: np.ndarray) -> np.ndarray:
+        """Angles (k,m) for k parameter vectors (k,6)."""
+        k, m = len(X), len(self.angle)
+        R = np.stack([_rotvec_to_R(x[:3]) for x in X])                       # (k,3,3)
+        p_world = np.einsum("kij,mj->kmi", R, self.p_obj) + X[:, None, 3:]    # (k,m,3)
+        p_lh = np.einsum("mij,kmj->kmi", self.R_lh, p_world) + self.t_lh
+        flat = p_lh.reshape(-1, 3)
+        cal = np.tile(self.cal, (k, 1))
+        axis = np.tile(self.axis, k)
+        if self.all_g2:
+            return lh2.reproject_axis(flat, cal, axis).reshape(k, m)
+        g2 = np.tile(self.g2, k)
+        out = np.empty(len(flat))
+        if g2.any():
+            out[g2] = lh2.reproject_axis(flat[g2], cal[g2], axis[g2])
+        if (~g2).any():
+            out[~g2] = lh1.reproject_axis(flat[~g2], cal[~g2], axis[~g2])
+        return out.reshape(k, m)
+
     def subset(self, keep: np.ndarray) -> "CycleProblem":
         c = object.__new__(CycleProblem)
         for k in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
             setattr(c, k, getattr(self, k)[keep])
+        c.all_g2 = self.all_g2
         return c
 
 
@@ -143,7 +171,9 @@ def seed_position(prob: CycleProblem, stations: list[BaseStation]) -> np.ndarray
 
 
 def _fit(prob: CycleProblem, x0: np.ndarray, max_nfev: int = 60):
-    r = least_squares(prob.residual, x0, method="lm", max_nfev=max_nfev, x_scale=1.0)
+    # tolerances of 1e-6 relative: micrometres on positions of metres, far below the sensor noise
+    r = least_squares(prob.residual, x0, jac=prob.jacobian, method="lm", max_nfev=max_nfev,
+                      ftol=1e-6, xtol=1e-6, gtol=1e-8)
     return r.x, r.fun
 
 

@@ -1,0 +1,156 @@
+"""Replay of usbmon captures (libpcap, link type 220 LINUX_USB_MMAPPED, gzip or plain).
+
+Every completed interrupt-IN transfer and every GET_REPORT feature response is handed to the
+same `reports.DeviceStream` methods the live USB reader calls, so a capture exercises exactly the
+live decoding path. Used by `--tracker pcap://capture.pcap.gz`.
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+from scanmap.errors import ScanmapError
+
+from .gzio import read_gzip_tolerant
+from .reports import CODENAMES, VALVE_VID, DeviceStream
+
+LINKTYPE_USB_LINUX_MMAPPED = 220
+LINKTYPE_USB_LINUX = 189
+_GLOBAL = struct.Struct("<IHHiIII")
+_REC = struct.Struct("<IIII")
+_USBMON = struct.Struct("<QBBBBHbbqiiII")     # first 40 bytes of the usbmon header
+USBMON_HEADER = 64
+
+
+@dataclass
+class UsbPacket:
+    t: float
+    urb_id: int
+    kind: str            # "S" submit, "C" complete, "E" error
+    xfer: int            # 0 iso, 1 interrupt, 2 control, 3 bulk
+    endpoint: int        # with direction bit 0x80
+    device: int
+    bus: int
+    status: int
+    setup: bytes         # 8 bytes for control submits, else b""
+    data: bytes
+
+
+@dataclass
+class Capture:
+    path: Path
+    packets: int = 0
+    warnings: list[str] = field(default_factory=list)
+    devices: dict[tuple[int, int], DeviceStream] = field(default_factory=dict)
+    t_first: float | None = None
+    t_last: float | None = None
+
+    @property
+    def duration(self) -> float:
+        return 0.0 if self.t_first is None else self.t_last - self.t_first
+
+
+def iter_usbmon(raw: bytes, warnings: list[str] | None = None) -> Iterator[UsbPacket]:
+    """Packets of a decompressed pcap byte string; stops (with a warning) at a damaged record."""
+    warn = warnings.append if warnings is not None else (lambda m: None)
+    if len(raw) < _GLOBAL.size:
+        raise ScanmapError(f"not a pcap capture: only {len(raw)} bytes")
+    magic = struct.unpack_from("<I", raw, 0)[0]
+    if magic not in (0xA1B2C3D4, 0xA1B23C4D):
+        raise ScanmapError(f"not a little-endian pcap capture (magic 0x{magic:08x})")
+    tscale = 1e-9 if magic == 0xA1B23C4D else 1e-6
+    _, _, _, _, _, snaplen, linktype = _GLOBAL.unpack_from(raw, 0)
+    if linktype not in (LINKTYPE_USB_LINUX_MMAPPED, LINKTYPE_USB_LINUX):
+        raise ScanmapError(f"pcap link type {linktype} is not usbmon (220)")
+    hdr = USBMON_HEADER if linktype == LINKTYPE_USB_LINUX_MMAPPED else 48
+    off = _GLOBAL.size
+    t0 = None
+    while off + _REC.size <= len(raw):
+        ts, tfrac, incl, _orig = _REC.unpack_from(raw, off)
+        off += _REC.size
+        if incl > max(snaplen, 65535) or off + incl > len(raw):
+            warn(f"capture truncated or damaged at byte {off} (record of {incl} bytes)")
+            return
+        pkt = raw[off:off + incl]
+        off += incl
+        if len(pkt) < hdr:
+            warn(f"short usbmon record ({len(pkt)} bytes) skipped")
+            continue
+        t = ts + tfrac * tscale
+        if t0 is None:
+            t0 = t
+        elif abs(t - t0) > 86400 * 7:
+            warn(f"record with implausible timestamp {t:.0f} s skipped")
+            continue
+        urb, typ, xfer, ep, dev, bus, flag_setup, _flag_data, _s, _us, status, _length, _cap = \
+            _USBMON.unpack_from(pkt, 0)
+        setup = bytes(pkt[40:48]) if flag_setup == 0 else b""
+        yield UsbPacket(t, urb, chr(typ) if 32 <= typ < 127 else "?", xfer, ep, dev, bus, status,
+                        setup, bytes(pkt[hdr:]))
+
+
+def read_usbdevs(path: Path) -> dict[tuple[int, int], tuple[int, int, str]]:
+    """The `.usbdevs` sidecar: `vid pid bus dev codename` per line (decimal)."""
+    out = {}
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        p = line.split()
+        if len(p) >= 4:
+            try:
+                vid, pid, bus, dev = (int(x) for x in p[:4])
+            except ValueError:
+                continue
+            out[(bus, dev)] = (vid, pid, p[4] if len(p) > 4 else CODENAMES.get(pid, "UNK"))
+    return out
+
+
+def replay_bytes(raw: bytes, path: Path | str = "<memory>",
+                 usbdevs: dict | None = None, warnings: list[str] | None = None) -> Capture:
+    cap = Capture(Path(path), warnings=list(warnings or []))
+    usbdevs = usbdevs or {}
+    submits: dict[int, bytes] = {}
+    for p in iter_usbmon(raw, cap.warnings):
+        cap.packets += 1
+        cap.t_first = p.t if cap.t_first is None else cap.t_first
+        cap.t_last = p.t
+        key = (p.bus, p.device)
+        stream = cap.devices.get(key)
+        if stream is None:
+            vid, pid, code = usbdevs.get(key, (0, 0, ""))
+            stream = cap.devices[key] = DeviceStream(product_id=pid, name=code or f"bus{p.bus}dev{p.device}")
+        if p.kind == "S" and p.xfer == 2 and p.setup:
+            submits[p.urb_id] = p.setup
+            continue
+        if p.kind != "C" or p.status != 0 or not p.data:
+            continue
+        if p.xfer == 1 and p.endpoint & 0x80:
+            stream.handle_interrupt(p.t, p.endpoint, p.data)
+        elif p.xfer == 2:
+            setup = submits.pop(p.urb_id, b"")
+            if len(setup) == 8:
+                rtype, req, wvalue = setup[0], setup[1], struct.unpack_from("<H", setup, 2)[0]
+                if rtype == 0xA1 and req == 0x01 and (wvalue >> 8) == 3:
+                    stream.handle_feature(p.data)
+                elif rtype == 0x80 and req == 0x06 and (wvalue >> 8) == 1 and len(p.data) >= 12:
+                    vid, pid = struct.unpack_from("<HH", p.data, 8)
+                    if vid == VALVE_VID and not stream.product_id:
+                        stream.product_id = pid
+                        if stream.name.startswith("bus"):
+                            stream.name = CODENAMES.get(pid, stream.name)
+    return cap
+
+
+def replay_pcap(path: str | Path) -> Capture:
+    """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about)."""
+    p = Path(str(path).removeprefix("pcap://"))
+    if not p.exists():
+        raise ScanmapError(f"capture not found: {p}")
+    problems: list[str] = []
+    raw = read_gzip_tolerant(p, problems)
+    side = Path(str(p) + ".usbdevs")
+    return replay_bytes(raw, p, read_usbdevs(side) if side.exists() else {}, problems)

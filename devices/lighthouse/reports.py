@@ -1,0 +1,286 @@
+"""Decoding of the Valve devices' HID reports, and the one handler that live USB and capture replay share.
+
+Pure functions decode one report's bytes (never raise on short or garbage input: they decode what
+is complete and count the rest); `DeviceStream` keeps the per-device state (IMU ring sequence,
+24-bit LH2 time expansion, config assembly, OOTX decoders) and accumulates decoded events.
+"""
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .ootx import OotxDecoder, OotxFrame
+
+VALVE_VID = 0x28DE
+PRODUCTS = {0x2300: "Tracker (2018)", 0x2022: "Tracker (2017)", 0x2101: "Watchman RF dongle",
+            0x2102: "Index RF dongle", 0x2012: "Wired wand", 0x2000: "HMD IMU & LH"}
+CODENAMES = {0x2300: "T20", 0x2022: "TR0", 0x2101: "WM0", 0x2102: "WW0", 0x2012: "WW0", 0x2000: "HMD"}
+
+REPORT_IMU = 0x20
+REPORT_LIGHT_21 = 0x21
+REPORT_RF_1 = 0x23
+REPORT_RF_2 = 0x24
+REPORT_LIGHT_LH1 = 0x25
+REPORT_LIGHT_LH2 = 0x28
+REPORT_CONFIG_LEN = 0x10
+REPORT_CONFIG_DATA = 0x11
+
+ACC_LSB_G = 2.0 / 8192.0                       # default scale (IMU_SCALES mode 0); the README's figure
+GYRO_LSB_RAD = np.radians(2000.0) / 32768.0    # 2000 deg/s full scale
+_IMU = struct.Struct("<6hIB")                  # 17 bytes per sample
+
+
+@dataclass
+class ImuSample:
+    acc: tuple[int, int, int]
+    gyro: tuple[int, int, int]
+    timecode: int
+    seq: int
+
+
+def decode_imu(data: bytes) -> list[ImuSample]:
+    """Report 0x20: id + 3 x {int16 acc[3], int16 gyro[3], uint32 timecode, uint8 seq}."""
+    out = []
+    for k in range(3):
+        off = 1 + 17 * k
+        if off + 17 > len(data):
+            break
+        v = _IMU.unpack_from(data, off)
+        out.append(ImuSample(v[0:3], v[3:6], v[6], v[7]))
+    return out
+
+
+class ImuRing:
+    """Keeps a sample only if it is newer than the last kept (int8 of the sequence difference > 0)."""
+
+    def __init__(self):
+        self.last_seq: int | None = None
+
+    def accept(self, samples: list[ImuSample]) -> list[ImuSample]:
+        out = []
+        for s in sorted(samples, key=lambda s: s.seq if self.last_seq is None
+                        else ((s.seq - self.last_seq + 128) & 0xFF)):
+            if self.last_seq is None or ((s.seq - self.last_seq + 128) & 0xFF) - 128 > 0:
+                out.append(s)
+                self.last_seq = s.seq
+        return out
+
+
+def decode_light_lh1(data: bytes) -> list[tuple[int, int, int]]:
+    """Report 0x25: 9 x {uint8 sensor, uint16 length, uint32 timestamp}; sensor > 0xFD = empty slot."""
+    out = []
+    for k in range(9):
+        off = 1 + 7 * k
+        if off + 7 > len(data):
+            break
+        s, length, ts = struct.unpack_from("<BHI", data, off)
+        if s <= 0xFD:
+            out.append((s, length, ts))
+    return out
+
+
+def decode_light_21(data: bytes) -> list[tuple[int, int, int]]:
+    """Report 0x21: 7 x {uint16 sensor, uint16 length, uint32 time}; sensor 0xFFFF = empty."""
+    out = []
+    for k in range(7):
+        off = 1 + 8 * k
+        if off + 8 > len(data):
+            break
+        s, length, ts = struct.unpack_from("<HHI", data, off)
+        if s < 0xFFFD:
+            out.append((s, length, ts))
+    return out
+
+
+@dataclass
+class Lh2Event:
+    """One LH2 raw word. kind "sync": ootx/gen set; kind "sweep": sensor/half_clock set."""
+    kind: str
+    channel: int
+    time24: int
+    sensor: int = -1
+    ootx: int = 0
+    gen: int = 0
+    half_clock: int = 0
+
+
+def decode_light_lh2(data: bytes) -> tuple[list[Lh2Event], int]:
+    """Report 0x28 (raw mode 1): byte 1 = length, then channel bytes (bit 0 set) and uint32 words.
+
+    Returns (events, number of leftover bytes that did not form a whole word).
+    """
+    if len(data) < 2:
+        return [], len(data)
+    end = min(len(data), 2 + data[1])
+    i, channel, out = 2, -1, []
+    while i < end:
+        b = data[i]
+        if b & 1:
+            channel = b >> 4
+            i += 1
+            continue
+        if i + 4 > end:
+            return out, end - i
+        w = struct.unpack_from("<I", data, i)[0]
+        i += 4
+        if w & 2:
+            out.append(Lh2Event("sweep", channel, (w >> 3) & 0xFFFFFF, sensor=w >> 27, half_clock=(w >> 2) & 1))
+        else:
+            out.append(Lh2Event("sync", channel, (w >> 2) & 0xFFFFFF, ootx=(w >> 26) & 1, gen=(w >> 27) & 1))
+    return out, 0
+
+
+def decode_rf(data: bytes) -> list[tuple[int, bytes]]:
+    """Reports 0x23 (one packet) / 0x24 (two; the second 29 bytes after the first's payload start).
+
+    Packet = [time_hi, size, time_lo, payload]; returns [(16-bit time, payload bytes)]. The payload
+    (the watchman protocol) is not decoded further here.
+    """
+    if not data:
+        return []
+    starts = [1] if data[0] == REPORT_RF_1 else [1, 30]
+    out = []
+    for off in starts:
+        if off + 3 > len(data):
+            break
+        t_hi, size, t_lo = data[off], data[off + 1], data[off + 2]
+        payload = data[off + 3: min(len(data), off + 3 + size, off + 29)]
+        out.append(((t_hi << 8) | t_lo, bytes(payload)))
+    return out
+
+
+class TimeUnwrapper:
+    """Expands wrapping device tick counters (24- or 32-bit) into monotonic 64-bit ticks."""
+
+    def __init__(self, bits: int):
+        self.mod = 1 << bits
+        self.last: int | None = None
+        self.base = 0
+
+    def __call__(self, v: int) -> int:
+        if self.last is not None:
+            d = (v - self.last) % self.mod
+            if d >= self.mod // 2:      # earlier than the last one (reordered): no wrap
+                d -= self.mod
+            self.base += d
+        else:
+            self.base = v
+        self.last = v
+        return self.base
+
+
+@dataclass
+class DeviceStream:
+    """Decoded data of one device, fed report by report from live USB or from a capture."""
+    product_id: int = 0
+    name: str = ""
+    config: dict | None = None
+    counts: dict = field(default_factory=dict)
+    errors: list = field(default_factory=list)
+    imu: list = field(default_factory=list)           # (t_host, timecode, ax, ay, az, gx, gy, gz)
+    light_lh1: list = field(default_factory=list)     # (t_host, sensor, length, timestamp)
+    lh2_sync: list = field(default_factory=list)      # (t_host, channel, ticks, ootx, gen)
+    lh2_sweep: list = field(default_factory=list)     # (t_host, channel, sensor, ticks, half_clock)
+    rf_packets: list = field(default_factory=list)    # (t_host, time16, payload)
+    ootx: dict = field(default_factory=dict)          # channel -> OotxDecoder
+    buttons: int = 0
+
+    def __post_init__(self):
+        self._ring = ImuRing()
+        self._t24 = TimeUnwrapper(24)
+        self._cfg_chunks: list[bytes] = []
+        self._cfg_len: int | None = None
+        self._last_sync: dict[int, int] = {}
+
+    def _count(self, key):
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def handle_interrupt(self, t: float, endpoint: int, data: bytes) -> None:
+        """One interrupt-IN transfer. Never raises on malformed data: counts it in `errors`."""
+        if not data:
+            self._count("empty")
+            return
+        rid = data[0]
+        self._count(rid)
+        try:
+            if rid == REPORT_IMU:
+                if len(data) < 52:
+                    self.errors.append(f"short IMU report ({len(data)} bytes)")
+                for s in self._ring.accept(decode_imu(data)):
+                    self.imu.append((t, s.timecode) + tuple(s.acc) + tuple(s.gyro))
+            elif rid == REPORT_LIGHT_LH1:
+                for s, length, ts in decode_light_lh1(data):
+                    self.light_lh1.append((t, s, length, ts))
+            elif rid == REPORT_LIGHT_21:
+                for s, length, ts in decode_light_21(data):
+                    self.light_lh1.append((t, s, length, ts))
+            elif rid == REPORT_LIGHT_LH2:
+                events, left = decode_light_lh2(data)
+                if left:
+                    self.errors.append(f"LH2 report with {left} trailing byte(s)")
+                for e in events:
+                    self._lh2(t, e)
+            elif rid in (REPORT_RF_1, REPORT_RF_2):
+                for tt, payload in decode_rf(data):
+                    self.rf_packets.append((t, tt, payload))
+            elif rid == 0x01:
+                self.buttons += 1
+        except (struct.error, IndexError, ValueError) as e:   # defensive: decoders are bounds-checked
+            self.errors.append(f"report 0x{rid:02x}: {e}")
+
+    def _lh2(self, t: float, e: Lh2Event) -> None:
+        if e.channel < 0:
+            self.errors.append("LH2 word before any channel byte")
+            return
+        ticks = self._t24(e.time24)
+        if e.kind == "sweep":
+            self.lh2_sweep.append((t, e.channel, e.sensor, ticks, e.half_clock))
+            return
+        self.lh2_sync.append((t, e.channel, ticks, e.ootx, e.gen))
+        # several sensors report the same sync: one OOTX bit per rotor turn (~20 ms apart)
+        last = self._last_sync.get(e.channel)
+        if last is not None and abs(ticks - last) < 400_000:
+            return
+        self._last_sync[e.channel] = ticks
+        dec = self.ootx.setdefault(e.channel, OotxDecoder())
+        dec.push(e.ootx)
+
+    def handle_feature(self, data: bytes) -> None:
+        """Response to a GET_REPORT of feature 0x10 (config length) or 0x11 (a config chunk)."""
+        if not data:
+            return
+        rid = data[0]
+        self._count(("feature", rid))
+        if rid == REPORT_CONFIG_LEN:
+            self._cfg_chunks = []
+            self._cfg_len = None
+        elif rid == REPORT_CONFIG_DATA and len(data) >= 2:
+            size = data[1]
+            if size == 0:
+                self._finish_config()
+            else:
+                self._cfg_chunks.append(bytes(data[2:2 + size]))
+                if size < 0x3E:     # a short chunk is the last one
+                    self._finish_config()
+
+    def _finish_config(self) -> None:
+        blob = b"".join(self._cfg_chunks)
+        self._cfg_chunks = []
+        if not blob:
+            return
+        try:
+            text = zlib.decompressobj().decompress(blob)
+            self.config = json.loads(text.decode("utf-8", errors="replace"))
+        except (zlib.error, json.JSONDecodeError, UnicodeDecodeError) as e:
+            self.errors.append(f"device config not decodable ({len(blob)} bytes): {e}")
+
+    def ootx_frames(self) -> dict[int, OotxFrame]:
+        """Latest decoded OOTX frame per LH2 channel."""
+        return {ch: d.frames[-1] for ch, d in self.ootx.items() if d.frames}
+
+    def imu_array(self) -> np.ndarray:
+        return np.asarray(self.imu, float).reshape(-1, 8)
