@@ -49,11 +49,96 @@ class SimulatorConfig:
 # -- end simulator --
 
 
+# -- calibration and tracker diagnostics (pipelines/calibration, pipelines/tracker_check; issue 7) --
+@dataclass
+class HandEyeConfig:
+    """``scanmap calibrate hand-eye``: T_base_tool_i X = Y T_vr_tracker_i."""
+
+    sigma_mm: float = 0.3               # tracker noise per reading: residual scale of the refinement
+    sigma_deg: float = 0.05
+    closed_form: str = "best"           # "best" (lowest median residual of all) or shah, li, park, tsai, horaud, andreff, daniilidis
+    robust: bool = True                 # soft-L1 refinement + outlier stations dropped
+    robust_scale: float = 3.0           # soft-L1 knee, in units of sigma
+    outlier_factor: float = 5.0         # station is an outlier above this many robust sigmas ...
+    outlier_mm: float = 2.0             # ... and above this absolute residual
+    outlier_deg: float = 0.3
+    reading_reject_mm: float = 2.0      # readings this far from their station's median are dropped
+    spread_warn_mm: float = 2.0         # note a station whose readings spread more
+
+
+@dataclass
+class StationsConfig:
+    """``scanmap calibrate stations``: robot poses in a spherical volume element about a centre."""
+
+    count: int = 20
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: tuple[float, float] = (0.55, 0.7)
+    azimuth_deg: tuple[float, float] = (-45.0, 45.0)
+    elevation_deg: tuple[float, float] = (20.0, 60.0)
+    tilt_deg: float = 25.0
+    roll_deg: float = 90.0
+    seed: int = 0
+
+
+@dataclass
+class CameraTrackerConfig:
+    """``scanmap calibrate camera-tracker``: T_tracker_camera from ICP camera motion vs tracker motion."""
+
+    voxel: float = 0.02                 # m, ICP downsampling
+    max_correspondence: float = 0.08    # m, ICP correspondence gate
+    frame_step: int = 1                 # use every n-th frame
+    pair_gap: int = 3                   # frames between the two frames of a motion pair
+    min_rotation_deg: float = 3.0       # pairs with less relative rotation carry no rotation information
+    min_fitness: float = 0.5            # ICP fitness below this: pair dropped
+    max_pairs: int = 60
+    bootstrap: int = 50                 # resamples for the uncertainty
+
+
+@dataclass
+class ProbeConfig:
+    """``scanmap probe``: pivot calibration and probed obstacles."""
+
+    rest_min_s: float = 0.5             # a probed point: the tip at rest this long ...
+    rest_radius_mm: float = 1.0         # ... within this radius
+    min_spread_deg: float = 20.0        # pivot: the probe must turn at least this much
+    margin: float = 0.0                 # m added to each side of probed boxes / radii
+
+
+@dataclass
+class TrackerCheckConfig:
+    """``scanmap tracker-check``: drift, noise, jumps and frozen stretches of a pose stream."""
+
+    jump_mm: float = 3.0                # step floor; the threshold rises with the stream's own noise
+    spike_mm: float = 4.0               # single-sample outlier floor
+    jump_deg: float = 0.5               # rotation step floor
+    n_sigma: float = 6.0                # threshold = max(floor, n_sigma * noise of the statistic)
+    spike_half_width: int = 3           # running median of 2*w+1 samples for spikes
+    step_window_s: float = 0.3          # local fits each side of a step (static: mean)
+    step_window_linear_s: float = 0.3   # (linear: local quadratic)
+    smooth_s: float = 1.0               # trend for drift; noise = deviation from it
+    frozen_min_samples: int = 3         # identical poses in a row that make a frozen stretch
+    frozen_min_s: float = 0.0
+    gap_factor: float = 5.0             # sample interval this many times the median = gap
+    settle_mm: float = 0.5              # settled = smoothed position within this of the final one
+    final_fraction: float = 0.25        # final position = mean over this last part of the recording
+    max_drift_rate_mm_per_min: float = 0.5
+    max_noise_rms_mm: float = 1.5
+    max_frozen_s: float = 0.5
+    max_cylinder_mm: float = 2.0        # linear: p99 distance to the fitted line
+    length_tol_mm: float = 2.0          # linear: |stroke - nominal|
+# -- end calibration --
+
+
 @dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
 
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    hand_eye: HandEyeConfig = field(default_factory=HandEyeConfig)
+    stations: StationsConfig = field(default_factory=StationsConfig)
+    camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    tracker_check: TrackerCheckConfig = field(default_factory=TrackerCheckConfig)
 
 
 # ---- loading ----
