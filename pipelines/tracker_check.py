@@ -149,14 +149,42 @@ def find_steps(y, k, order, floor, n_sigma, breaks=()):
     return out, thr, sig, y
 
 
-def find_spikes(y, half_width, floor, n_sigma):
-    """Samples far from the running median (outliers of up to half_width samples). Returns (runs, thr)."""
-    med = median_filter(y, size=(2 * half_width + 1, 1), mode="nearest")
+def find_spikes(y, half_width, floor, n_sigma, trend_window=0):
+    """Samples far from the running median (outliers of up to half_width samples). Returns (runs, thr, med).
+
+    trend_window > 0 (a moving tracker): the median is taken about a local quadratic trend (of the
+    median-filtered series), since a short excursion moves the plain median of a ramp by its own length."""
+    size = (2 * half_width + 1, 1)
+    trend = 0.0
+    if trend_window > 0 and len(y) > trend_window:
+        trend = savgol_filter(median_filter(y, size=size, mode="nearest"), trend_window | 1, 2, axis=0, mode="interp")
+    med = median_filter(y - trend, size=size, mode="nearest") + trend
     r = y - med
     sig = max(_mad_sigma(r[:, j]) for j in range(y.shape[1]))
     thr = max(floor, n_sigma * sig)
     mag = np.linalg.norm(r, axis=1)
     return [(a, b, float(mag[a:b + 1].max())) for a, b in _runs(mag > thr)], thr, med
+
+
+def _drift_rate(t, p_mm, block_s=2.0):
+    """Drift speed (mm/min) of p_mm (n,3) over t (n,) and its standard error, from a line fitted to block
+    means (blocks of block_s, longer than the jitter's correlation)."""
+    nb = int((t[-1] - t[0]) // block_s)
+    if nb < 4:
+        return 0.0, float("inf")
+    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
+    cnt = np.bincount(b, minlength=nb)
+    tb = np.bincount(b, t - t[0], nb) / cnt
+    pb = np.stack([np.bincount(b, p_mm[:, j], nb) for j in range(3)], axis=1) / cnt[:, None]
+    A = np.stack([tb, np.ones(nb)], axis=1)
+    coef, *_ = np.linalg.lstsq(A, pb, rcond=None)
+    res = pb - A @ coef
+    s2 = (res ** 2).sum(axis=0) / max(nb - 2, 1)
+    se_axis = np.sqrt(s2 / ((tb - tb.mean()) ** 2).sum())
+    v = coef[0]
+    speed = float(np.linalg.norm(v))
+    se = float(np.sqrt(np.sum((v / max(speed, 1e-12)) ** 2 * se_axis ** 2))) if speed > 0 else float(se_axis.max())
+    return 60.0 * speed, 60.0 * se
 
 
 def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: float | None = None) -> TrackerReport:
@@ -206,12 +234,27 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     win = cfg.step_window_s if motion == "static" else cfg.step_window_linear_s
     k = max(5, int(round(win * rate)))
     if motion == "static":
-        breaks = ()
+        breaks = np.zeros(0, int)
     else:
         # a moving tracker goes on moving while frozen or lost: no model bridges the gap
         breaks = np.flatnonzero(np.diff(tu) > cfg.gap_factor * dt_med) + 1
     steps, step_thr, step_sig, clean = find_steps(clean, k, order, cfg.jump_mm, cfg.n_sigma, breaks)
     rsteps, rot_thr, _, rv_deg = find_steps(rv_deg, k, order, cfg.jump_deg, cfg.n_sigma, breaks)
+    if motion == "linear":
+        # short excursions on a ramp shift its running median by their own length: look again about a
+        # local quadratic trend, now that the steps are out, segment by segment
+        cuts = [0, *breaks.tolist(), len(clean)]
+        seen = {a for a, _, _ in spikes}
+        for a0, b0 in zip(cuts[:-1], cuts[1:]):
+            if b0 - a0 <= 2 * k:
+                continue
+            sp2, thr2, med2 = find_spikes(clean[a0:b0], cfg.spike_half_width, cfg.spike_mm, cfg.n_sigma, k)
+            spike_thr = max(spike_thr, thr2)
+            for a, b, m in sp2:
+                if not any(abs(a0 + a - x) <= cfg.spike_half_width for x in seen):
+                    spikes.append((a0 + a, a0 + b, m))
+                    clean[a0 + a:a0 + b + 1] = med2[a:b + 1]
+        spikes.sort()
     jumps = []
     gap_bounds = set()
     for e in gaps + frozen + lost:
@@ -256,7 +299,11 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     if motion == "static":
         mean = clean.mean(axis=0)
         err = np.linalg.norm(clean - mean, axis=1)
-        tail = tu - tu[0] >= (tu[-1] - tu[0]) * (1 - cfg.final_fraction)
+        dur = tu[-1] - tu[0]
+        tail = tu - tu[0] >= dur * (1 - cfg.final_fraction)
+        # drift rate over a long final window; its standard error from 2 s block means, because over
+        # seconds the coloured part of the jitter looks like drift
+        rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
         final = clean[tail].mean(axis=0)
         dev = np.linalg.norm(trend - final, axis=1)
         outside = np.flatnonzero(dev > cfg.settle_mm)
@@ -266,24 +313,27 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
             settle_t = None
         else:
             settle_t = float(tu[outside[-1] + 1] - tu[0])
-        tt = tu[tail] - tu[tail][0]
-        slope = np.polyfit(tt, trend[tail], 1)[0] if len(tt) > 3 and tt[-1] > 0 else np.zeros(3)
-        drift_rate = float(np.linalg.norm(slope) * 60.0)
+        if settle_t is not None and settle_t > dur * (1 - cfg.final_fraction):
+            # "settled" only in the final window that defines the final position proves nothing
+            settle_t = None
+        drift_rate, drift_rate_se = _drift_rate(tu[rate_tail], clean[rate_tail])
+        if drift_rate - 2 * drift_rate_se > cfg.max_drift_rate_mm_per_min:
+            reasons.append(f"still drifting {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min at the end "
+                           f"(limit {cfg.max_drift_rate_mm_per_min})")
+        elif drift_rate_se > cfg.max_drift_rate_mm_per_min:
+            warnings.append(f"drift rate {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min: too uncertain to judge; "
+                            "record longer")
         stats.update({
             "std_about_mean_mm": np.std(clean, axis=0).tolist(),
             "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
                              "p95": float(np.percentile(err, 95)), "max": float(err.max())},
             "drift_mm": float(dev.max()), "settle_threshold_mm": cfg.settle_mm, "settling_time_s": settle_t,
-            "final_drift_rate_mm_per_min": drift_rate,
+            "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
             "mean_position_m": (mean / 1e3).tolist()})
         series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
         if settle_t is None:
             reasons.append(f"position has not settled within {cfg.settle_mm} mm by the end "
                            f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
-        if drift_rate > cfg.max_drift_rate_mm_per_min:
-            reasons.append(f"still drifting {drift_rate:.2f} mm/min at the end (limit {cfg.max_drift_rate_mm_per_min})")
-        if tu[-1] - tu[0] < 10:
-            warnings.append("static recording shorter than 10 s: drift and settling are not meaningful")
     else:
         c = clean.mean(axis=0)
         _, _, Vt = np.linalg.svd(clean - c, full_matrices=False)

@@ -109,10 +109,10 @@ class TrackerCheckConfig:
     """``scanmap tracker-check``: drift, noise, jumps and frozen stretches of a pose stream."""
 
     jump_mm: float = 3.0                # step floor; the threshold rises with the stream's own noise
-    spike_mm: float = 4.0               # single-sample outlier floor
+    spike_mm: float = 3.5               # single-sample outlier floor
     jump_deg: float = 0.5               # rotation step floor
     n_sigma: float = 6.0                # threshold = max(floor, n_sigma * noise of the statistic)
-    spike_half_width: int = 3           # running median of 2*w+1 samples for spikes
+    spike_half_width: int = 4           # running median of 2*w+1 samples for spikes
     step_window_s: float = 0.3          # local fits each side of a step (static: mean)
     step_window_linear_s: float = 0.3   # (linear: local quadratic)
     smooth_s: float = 1.0               # trend for drift; noise = deviation from it
@@ -122,6 +122,7 @@ class TrackerCheckConfig:
     settle_mm: float = 0.5              # settled = smoothed position within this of the final one
     final_fraction: float = 0.25        # final position = mean over this last part of the recording
     max_drift_rate_mm_per_min: float = 0.5
+    drift_rate_window_s: float = 60.0   # drift rate from at least this final window (at most half the recording)
     max_noise_rms_mm: float = 1.5
     max_frozen_s: float = 0.5
     max_cylinder_mm: float = 2.0        # linear: p99 distance to the fitted line
