@@ -27,9 +27,52 @@ else:  # pragma: no cover
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
 
 
+# ---- [stitch]: 2D stitching of amplitude images (pipelines/stitching) ----
+
+@dataclass
+class StitchConfig:
+    """2D stitching: binning by pose, SIFT + robust homographies, panoramas, decomposition vs tracker."""
+    # binning: "view" = position and viewing direction together (predicted overlap with the group's
+    # first frame >= min_overlap); "coordinate" = the original rule (|coordinate - first frame's| <= tolerance)
+    binning: typing.Literal["view", "coordinate"] = "view"
+    min_overlap: float = 0.5          # view binning: predicted overlap with the group's first frame
+    bin_axis: typing.Literal["x", "y", "z", "yaw"] = "x"   # coordinate binning: which coordinate
+    bin_tolerance: float = 0.1        # coordinate binning: metres (radians for yaw)
+    max_group_size: int = 12
+    frame_step: int = 1               # use every n-th frame
+    # amplitude to 8 bit
+    lo_percentile: float = 1.0
+    hi_percentile: float = 99.0
+    gamma: float = 0.7
+    clahe: bool = True
+    clahe_clip: float = 2.0
+    # features and homography
+    n_features: int = 2000
+    contrast_threshold: float = 0.02
+    ratio: float = 0.75
+    method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
+    threshold_px: float = 2.0
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.25
+    max_scale: float = 2.0
+    max_perspective: float = 0.6
+    # panoramas
+    merge_groups: bool = True
+    max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    # decomposition
+    use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
+    refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
+    ambiguity_deg: float = 5.0        # candidate normals closer than this: the tracker breaks the tie
+    # consistency against the tracker: a pair is flagged above either limit
+    flag_rotation_deg: float = 1.0
+    flag_translation_mm: float = 10.0
+    seed: int = 0
+
+
 @dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
+    stitch: StitchConfig = field(default_factory=StitchConfig)
 
 
 # ---- loading ----

@@ -1,0 +1,269 @@
+"""Relative camera motion from a homography, made metric and checked with the ToF depth.
+
+Convention: H maps pixels of frame i to pixels of frame j; the motion (R, t) maps camera-i coordinates
+into camera j, X_j = R X_i + t; n is the plane normal in camera i with n.X = d > 0 on the plane
+(it points from the camera towards the plane, i.e. the plane faces the camera).
+
+Why depth matters: a cell is not a plane. The RANSAC homography of a whole view mixes several
+surfaces and its decomposition is off by degrees even with an oracle pick. Here the matches are
+back-projected with the ToF depth, the dominant plane among them is found, the homography is re-fitted
+on that plane's matches only, decomposed, the physical candidate is picked by the measured plane
+normal (the tracker only breaks ties), t is scaled by the measured plane distance, and finally the
+motion is refined on all matches with valid depth (PnP on depth-i points seen in j), which uses the
+whole scene rather than one plane.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .homography import check_homography, transfer_error
+
+
+@dataclass
+class Candidate:
+    R: np.ndarray          # (3,3)
+    t_over_d: np.ndarray   # (3,)
+    n: np.ndarray          # (3,) in camera i
+
+
+@dataclass
+class MotionEstimate:
+    """Result of :func:`estimate_motion`. R, t_m: X_j = R X_i + t_m (metres); None when it failed."""
+    R: np.ndarray | None = None
+    t_m: np.ndarray | None = None
+    n: np.ndarray | None = None
+    R_decomp: np.ndarray | None = None        # the chosen decomposition before depth refinement
+    t_decomp_m: np.ndarray | None = None
+    candidates: list[Candidate] = field(default_factory=list)
+    visible: list[int] = field(default_factory=list)   # candidate indices passing the visibility test
+    chosen: int = -1
+    choice: str = ""                          # "depth-normal", "tracker", "normal-facing", "single"
+    H_plane: np.ndarray | None = None
+    n_plane: int = 0                          # matches on the plane used for H_plane
+    n_depth: np.ndarray | None = None         # plane normal measured in the ToF depth (camera i)
+    plane_d_m: float = float("nan")
+    n_refine: int = 0                         # matches used by the PnP refinement
+    refine_rms_px: float = float("nan")
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.R is not None and not self.reason
+
+
+def backproject(xy: np.ndarray, depth_m: np.ndarray, K: np.ndarray, depth_kind: str = "radial",
+                max_rel_spread: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points in the camera frame for (n,2) undistorted pixel coordinates.
+
+    depth_m (H,W) metres (<=0 invalid) is sampled at the nearest pixel. A pixel whose 3x3
+    neighbourhood spans more than max_rel_spread of its depth is rejected: SIFT likes depth edges,
+    and there ToF depth has flying pixels. Returns (X (n,3), ok (n,) bool).
+    """
+    h, w = depth_m.shape
+    xy = np.asarray(xy, np.float64)
+    u = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
+    d = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float64)
+    pad = np.pad(d, 1, mode="constant")
+    win = np.stack([pad[v + dv, u + du] for dv in range(3) for du in range(3)], axis=1)  # (n,9)
+    z = d[v, u]
+    ok = (z > 0) & np.all(win > 0, axis=1)
+    ok &= (win.max(axis=1) - win.min(axis=1)) <= max_rel_spread * np.maximum(z, 1e-9)
+    ray = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], axis=1)
+    if depth_kind == "radial":
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    return ray * z[:, None], ok
+
+
+def fit_plane(X: np.ndarray, *, abs_tol_m: float = 0.01, rel_tol: float = 0.012, iters: int = 300,
+              rng: np.random.Generator | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Dominant plane among (n,3) points by RANSAC, refined by least squares on its inliers.
+
+    The tolerance grows with range (ToF noise is ~1 % of range). Returns (normal (3,) oriented so
+    normal.X = d > 0, d, inliers (n,) bool); inliers all False when n < 3.
+    """
+    n = len(X)
+    if n < 3:
+        return np.array([0.0, 0.0, 1.0]), 0.0, np.zeros(n, bool)
+    rng = np.random.default_rng(0) if rng is None else rng
+    tol = abs_tol_m + rel_tol * np.linalg.norm(X, axis=1)
+    idx = rng.integers(0, n, size=(iters, 3))
+    a, b, c = X[idx[:, 0]], X[idx[:, 1]], X[idx[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    good = ln > 1e-9
+    nrm, a = nrm[good] / ln[good, None], a[good]
+    if len(nrm) == 0:
+        return np.array([0.0, 0.0, 1.0]), 0.0, np.zeros(n, bool)
+    dist = np.abs(X @ nrm.T - np.sum(nrm * a, axis=1))       # (n, k)
+    support = (dist <= tol[:, None]).sum(axis=0)
+    best = int(np.argmax(support))
+    inl = dist[:, best] <= tol
+    for _ in range(2):
+        if inl.sum() < 3:
+            break
+        c0 = X[inl].mean(axis=0)
+        _, _, vt = np.linalg.svd(X[inl] - c0, full_matrices=False)
+        normal = vt[2]
+        d = float(normal @ c0)
+        inl = np.abs(X @ normal - d) <= tol
+    else:
+        pass
+    if inl.sum() >= 3:
+        c0 = X[inl].mean(axis=0)
+        normal = np.linalg.svd(X[inl] - c0, full_matrices=False)[2][2]
+        d = float(normal @ c0)
+    else:
+        normal, d = nrm[best], float(nrm[best] @ a[best])
+    if d < 0:
+        normal, d = -normal, -d
+    return normal, d, inl
+
+
+def decompose(H: np.ndarray, K: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray
+              ) -> tuple[list[Candidate], list[int]]:
+    """cv2.decomposeHomographyMat + filterHomographyDecompByVisibleRefpoints.
+
+    The visibility filter gets normalised (K^-1) coordinates: its test is n.x > 0 on rays.
+    Returns (all candidates, indices of those keeping the points in front of both cameras).
+    """
+    import cv2
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(np.asarray(H, np.float64), np.asarray(K, np.float64))
+    cands = [Candidate(np.asarray(R), np.asarray(t).ravel(), np.asarray(n).ravel()) for R, t, n in zip(Rs, ts, ns)]
+    Kinv = np.linalg.inv(K)
+
+    def norm(xy):
+        p = np.hstack([np.asarray(xy, np.float64), np.ones((len(xy), 1))]) @ Kinv.T
+        return (p[:, :2] / p[:, 2:3]).reshape(-1, 1, 2).astype(np.float32)
+
+    vis = cv2.filterHomographyDecompByVisibleRefpoints(Rs, ns, norm(xy_i), norm(xy_j))
+    visible = [] if vis is None else [int(v) for v in np.asarray(vis).ravel()]
+    return cands, visible
+
+
+def _rot_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def choose_candidate(cands: list[Candidate], visible: list[int], n_depth: np.ndarray | None,
+                     R_prior: np.ndarray | None, *, ambiguity_deg: float = 5.0) -> tuple[int, str]:
+    """Pick the physical decomposition among the visible ones.
+
+    With a normal measured in the depth the candidate whose n agrees best wins; only if the two best
+    agree within ambiguity_deg of each other does the tracker's rotation decide (so the choice, and
+    hence the consistency figure, stays independent of the tracker whenever the depth can decide).
+    Without depth: the tracker, else the normal facing the camera most (largest n_z).
+    """
+    pool = visible if visible else list(range(len(cands)))
+    if not pool:
+        return -1, ""
+    if len(pool) == 1:
+        return pool[0], "single"
+    if n_depth is not None:
+        ang = np.array([np.degrees(np.arccos(np.clip(cands[k].n @ n_depth, -1, 1))) for k in pool])
+        order = np.argsort(ang)
+        if ang[order[1]] - ang[order[0]] > ambiguity_deg or R_prior is None:
+            return pool[int(order[0])], "depth-normal"
+        pool = [pool[int(order[0])], pool[int(order[1])]]
+    if R_prior is not None:
+        err = [_rot_angle_deg(cands[k].R, R_prior) for k in pool]
+        return pool[int(np.argmin(err))], "tracker"
+    nz = [cands[k].n[2] for k in pool]
+    return pool[int(np.argmax(nz))], "normal-facing"
+
+
+def refine_pnp(X_i: np.ndarray, xy_j: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray, *,
+               threshold_px: float = 2.0, rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Refine X_j = R X_i + t by Levenberg-Marquardt on the reprojection of depth-i points in j.
+
+    Inliers are re-selected each round with the current pose. Returns (R, t, inliers (n,) bool, rms px).
+    """
+    import cv2
+    R, t = np.asarray(R0, np.float64), np.asarray(t0, np.float64).ravel()
+    X = np.asarray(X_i, np.float64)
+    uv = np.asarray(xy_j, np.float64)
+    inl = np.zeros(len(X), bool)
+    rms = float("nan")
+    for _ in range(rounds):
+        Xc = X @ R.T + t
+        front = Xc[:, 2] > 1e-6
+        proj = (Xc[:, :2] / np.where(front, Xc[:, 2], 1.0)[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        err = np.linalg.norm(proj - uv, axis=1)
+        inl = front & (err <= threshold_px)
+        if inl.sum() < 6:
+            return R, t, inl, float("nan")
+        rvec, _ = cv2.Rodrigues(R)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl].reshape(-1, 1, 3), uv[inl].reshape(-1, 1, 2), K, None,
+                                          rvec.copy(), t.reshape(3, 1).copy())
+        R, t = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        rms = float(np.sqrt(np.mean(err[inl] ** 2)))
+    return R, t, inl, rms
+
+
+def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers: np.ndarray, K: np.ndarray,
+                    width: int, height: int, depth_i: np.ndarray | None = None, depth_kind: str = "radial",
+                    R_prior: np.ndarray | None = None, *, use_plane: bool = True, refine: bool = True,
+                    plane_min_matches: int = 12, plane_threshold_px: float = 1.5,
+                    refine_threshold_px: float = 2.0, ambiguity_deg: float = 5.0,
+                    seed: int = 0) -> MotionEstimate:
+    """Metric relative motion of camera j w.r.t. camera i for one stitched pair.
+
+    xy_i, xy_j: (m,2) all ratio-test matches (undistorted pixels); h_inliers (m,) bool: inliers of H.
+    depth_i (H,W) metres in frame i's undistorted pixel grid, or None (then t stays up to scale:
+    t_m is None).
+    """
+    import cv2
+    out = MotionEstimate()
+    xy_i = np.asarray(xy_i, np.float64)
+    xy_j = np.asarray(xy_j, np.float64)
+    H_use, sel = H, np.asarray(h_inliers, bool)
+    X, okd = (None, None)
+    if depth_i is not None:
+        X, okd = backproject(xy_i, depth_i, K, depth_kind)
+        if okd.sum() >= 3:
+            n_d, d_d, on_plane = fit_plane(X[okd], rng=np.random.default_rng(seed))
+            plane_idx = np.flatnonzero(okd)[on_plane]
+            out.n_depth, out.plane_d_m = n_d, d_d
+            if use_plane and len(plane_idx) >= plane_min_matches:
+                cv2.setRNGSeed(int(seed))
+                Hp, mask = cv2.findHomography(xy_i[plane_idx].astype(np.float32), xy_j[plane_idx].astype(np.float32),
+                                              cv2.RANSAC, float(plane_threshold_px), maxIters=2000, confidence=0.999)
+                if Hp is not None and mask is not None:
+                    Hp = Hp / Hp[2, 2]
+                    pin = plane_idx[(mask.ravel() > 0) & (transfer_error(Hp, xy_i[plane_idx], xy_j[plane_idx])
+                                                          <= plane_threshold_px * 1.5)]
+                    if len(pin) >= plane_min_matches and not check_homography(Hp, width, height):
+                        H_use, sel = Hp, np.zeros(len(xy_i), bool)
+                        sel[pin] = True
+                        out.H_plane, out.n_plane = Hp, int(len(pin))
+    cands, visible = decompose(H_use, K, xy_i[sel], xy_j[sel])
+    out.candidates, out.visible = cands, visible
+    if not cands:
+        out.reason = "decomposition failed"
+        return out
+    k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
+    out.chosen, out.choice = k, how
+    c = cands[k]
+    out.R_decomp, out.n = c.R, c.n
+    out.R = c.R
+    if X is None or okd.sum() < 3:
+        return out        # no depth: rotation and the direction of t only
+    # plane distance along the chosen normal, from the depth of the matches the homography used
+    use = sel & okd
+    if use.sum() >= 3:
+        d = float(np.median(X[use] @ c.n))
+    else:
+        d = out.plane_d_m
+    if not (d > 0 and np.isfinite(d)):
+        out.reason = f"plane distance {d} not positive"
+        return out
+    out.t_decomp_m = c.t_over_d * d
+    out.t_m = out.t_decomp_m
+    if refine and okd.sum() >= 6:
+        R, t, inl, rms = refine_pnp(X[okd], xy_j[okd], K, c.R, out.t_decomp_m, threshold_px=refine_threshold_px)
+        if inl.sum() >= max(6, plane_min_matches // 2) and np.isfinite(rms):
+            out.R, out.t_m, out.n_refine, out.refine_rms_px = R, t, int(inl.sum()), rms
+    return out

@@ -1,0 +1,179 @@
+"""Panoramas from a match graph: maximum spanning tree order, canvas from warped corners, feathering."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .homography import check_homography
+
+
+@dataclass
+class Panorama:
+    """image (h,w) uint8, mask (h,w) bool, members: frame keys placed, H_canvas: key -> (3,3)
+    mapping that frame's pixels to canvas pixels, dropped: key -> reason."""
+    image: np.ndarray
+    mask: np.ndarray
+    members: list
+    reference: object
+    H_canvas: dict = field(default_factory=dict)
+    dropped: dict = field(default_factory=dict)
+
+
+def maximum_spanning_forest(nodes: list, edges: dict) -> list[tuple]:
+    """Edges (a, b) of a maximum spanning forest of the graph {(a, b): weight > 0}.
+
+    One pass over the match graph (Kruskal on descending weight) replaces the original's repeated
+    search for the best match between the growing panorama and every remaining image.
+    """
+    parent = {n: n for n in nodes}
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    tree = []
+    for (a, b), w in sorted(edges.items(), key=lambda kv: (-kv[1], kv[0])):
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[ra] = rb
+            tree.append((a, b))
+    return tree
+
+
+def components(nodes: list, tree: list[tuple]) -> list[list]:
+    """Connected components (lists of nodes, largest first) of a forest."""
+    adj = {n: [] for n in nodes}
+    for a, b in tree:
+        adj[a].append(b)
+        adj[b].append(a)
+    seen, comps = set(), []
+    for n in nodes:
+        if n in seen:
+            continue
+        stack, comp = [n], []
+        seen.add(n)
+        while stack:
+            x = stack.pop()
+            comp.append(x)
+            for y in adj[x]:
+                if y not in seen:
+                    seen.add(y)
+                    stack.append(y)
+        comps.append(comp)
+    return sorted(comps, key=len, reverse=True)
+
+
+def tree_reference(comp: list, tree: list[tuple], edges: dict):
+    """The tree's centre (least eccentricity, so homography chains stay short; ties: strongest node)."""
+    adj = {n: [] for n in comp}
+    cs = set(comp)
+    for a, b in tree:
+        if a in cs:
+            adj[a].append(b)
+            adj[b].append(a)
+    strength = {n: 0.0 for n in comp}
+    for (a, b), w in edges.items():
+        if a in cs and b in cs:
+            strength[a] += w
+            strength[b] += w
+
+    def ecc(s):
+        depth, frontier, d = {s: 0}, [s], 0
+        while frontier:
+            d += 1
+            nxt = []
+            for x in frontier:
+                for y in adj[x]:
+                    if y not in depth:
+                        depth[y] = d
+                        nxt.append(y)
+            frontier = nxt
+        return max(depth.values())
+
+    return min(comp, key=lambda n: (ecc(n), -strength[n], str(n)))
+
+
+def chain_homographies(ref, tree: list[tuple], H_pairs: dict) -> dict:
+    """key -> H mapping that frame's pixels to the reference's, by walking the tree from ref.
+
+    H_pairs[(a, b)] maps pixels of a to pixels of b (its inverse is used for the other direction).
+    """
+    adj = {}
+    for a, b in tree:
+        adj.setdefault(a, []).append(b)
+        adj.setdefault(b, []).append(a)
+    out = {ref: np.eye(3)}
+    stack = [ref]
+    while stack:
+        x = stack.pop()
+        for y in adj.get(x, []):
+            if y in out:
+                continue
+            H_y_x = H_pairs[(y, x)] if (y, x) in H_pairs else np.linalg.inv(H_pairs[(x, y)])
+            H = out[x] @ H_y_x
+            out[y] = H / H[2, 2]
+            stack.append(y)
+    return out
+
+
+def _warped_corners(H: np.ndarray, w: int, h: int) -> np.ndarray:
+    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ H.T
+    return c[:, :2] / c[:, 2:3]
+
+
+def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max_canvas_factor: float = 4.0,
+                    max_scale: float = 3.0, max_perspective: float = 1.2, feather_px: float = 0.0) -> Panorama:
+    """Warp the images onto one canvas and blend them.
+
+    images/masks: key -> (h,w) uint8 / bool. The canvas is the bounding box of the warped corners.
+    A frame whose chained homography is degenerate (too much scale or perspective after several
+    hops) or that would blow the canvas beyond max_canvas_factor times the image size in either
+    direction is left out (recorded in .dropped), never forced in.
+    Blending: each pixel's weight is its distance to the frame's invalid pixels and border, so
+    overlaps fade smoothly (feathering) and no seam appears where frames meet.
+    """
+    import cv2
+    h, w = next(iter(images.values())).shape
+    dropped = {}
+    keep = {}
+    for k, H in H_to_ref.items():
+        why = "" if k == reference else check_homography(H, w, h, max_scale=max_scale, max_perspective=max_perspective)
+        if why:
+            dropped[k] = f"chained homography: {why}"
+        else:
+            keep[k] = H
+    cap_w, cap_h = max_canvas_factor * w, max_canvas_factor * h
+    while True:
+        corners = {k: _warped_corners(H, w, h) for k, H in keep.items()}
+        allc = np.vstack(list(corners.values()))
+        lo, hi = np.floor(allc.min(axis=0)), np.ceil(allc.max(axis=0))
+        if (hi[0] - lo[0]) <= cap_w and (hi[1] - lo[1]) <= cap_h or len(keep) <= 1:
+            break
+        # drop the frame reaching farthest from the reference's centre
+        far = max((k for k in keep if k != reference),
+                  key=lambda k: np.abs(corners[k] - [w / 2, h / 2]).max())
+        dropped[far] = "canvas would exceed the size limit"
+        del keep[far]
+    cw, ch = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+    offset = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]], np.float64)
+    acc = np.zeros((ch, cw), np.float32)
+    wsum = np.zeros((ch, cw), np.float32)
+    H_canvas = {}
+    for k, H in keep.items():
+        Hc = offset @ H
+        H_canvas[k] = Hc
+        m = np.pad(masks[k].astype(np.uint8), 1)      # image border counts as invalid
+        dist = cv2.distanceTransform(m, cv2.DIST_L2, 3)[1:-1, 1:-1]
+        if feather_px > 0:
+            dist = np.minimum(dist, feather_px)
+        wimg = cv2.warpPerspective(images[k].astype(np.float32), Hc, (cw, ch), flags=cv2.INTER_LINEAR)
+        wd = cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
+        acc += wimg * wd
+        wsum += wd
+    mask = wsum > 1e-3
+    pano = np.zeros((ch, cw), np.uint8)
+    pano[mask] = np.clip(np.round(acc[mask] / wsum[mask]), 0, 255).astype(np.uint8)
+    return Panorama(pano, mask, list(keep), reference, H_canvas, dropped)
