@@ -102,3 +102,39 @@ def box_corner_scene(seed: int = 0) -> list[TexturedPlane]:
         TexturedPlane(np.array([0.0, 1.0, 0.0]), e[0], e[1], make_texture(768, seed + 1), 0.005),
         TexturedPlane(np.array([1.2, 1.0, 1.0]), e[1], -e[2], make_texture(512, seed + 2), 0.005),
     ]
+
+
+def sweep_poses(n: int, *, eye=(0.3, 0.2, 0.9), target=(0.3, 2.0, 0.7), pan_m: float = 0.6,
+                tilt_m: float = 0.15, shift_m: float = 0.06) -> np.ndarray:
+    """(n,4,4) T_world_camera of a camera panning across the box corner scene (look-at target moves
+    by pan_m sideways, small sideways translation shift_m and a slight tilt)."""
+    out = []
+    for k in range(n):
+        s = k / max(n - 1, 1) - 0.5
+        e = np.asarray(eye, float) + [shift_m * s, 0.0, 0.02 * np.sin(3 * s)]
+        tg = np.asarray(target, float) + [pan_m * s, 0.0, tilt_m * np.sin(2 * np.pi * s)]
+        out.append(look_at(e, tg))
+    return np.array(out)
+
+
+def write_synthetic_session(path, T_world_camera: np.ndarray, *, width: int = 224, height: int = 172,
+                            f: float = 200.0, seed: int = 0, noise_depth_rel: float = 0.005,
+                            jump_from: int | None = None, jump_m=(0.0, 0.0, 0.0), dt: float = 0.1):
+    """Render a session of the box corner scene with SessionWriter; tracker = camera (identity
+    hand-eye). Tracker poses from frame jump_from on are shifted by jump_m (a Lighthouse jump).
+    Returns the CameraModel."""
+    from scanmap.camera import CameraModel
+    from scanmap.session import SessionWriter
+    cam = CameraModel(width, height, f, f, width / 2.0, height / 2.0, depth="radial", depth_scale=0.001)
+    scene = box_corner_scene(seed)
+    rng = np.random.default_rng(seed)
+    with SessionWriter(path, cam) as w:
+        for k, T in enumerate(T_world_camera):
+            amp, depth = render(scene, T, cam.K, width, height, noise_amp=15.0, noise_depth_rel=noise_depth_rel, rng=rng)
+            t = k * dt
+            w.add_frame(t, np.round(depth * 1000).astype(np.uint16), amp, None)
+            Tp = T.copy()
+            if jump_from is not None and k >= jump_from:
+                Tp[:3, 3] += np.asarray(jump_m, float)
+            w.add_pose(t, Tp, True)
+    return cam

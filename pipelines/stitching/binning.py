@@ -1,0 +1,110 @@
+"""Group frames by camera pose so that each group's frames overlap enough to stitch.
+
+Two rules:
+- ``bin_by_coordinate``: the original one. Walk the frames in time order; a frame joins the current
+  group while one chosen coordinate (x, y, z of the camera position or the yaw of its viewing
+  direction) stays within a tolerance of the group's first frame, else it starts a new group. Blind
+  to rotation about the other axes and to how far away the scene is.
+- ``bin_by_view`` (default): position and viewing direction together, through the overlap they imply.
+  The image of each frame is placed on a fronto-parallel plane at that frame's median scene depth and
+  projected into the other camera; the fraction that lands inside the image (the smaller of both
+  directions) is the predicted overlap. A frame joins the open group whose first frame it overlaps
+  most, if that is at least ``min_overlap``, so the frames of a group, revisits included, overlap.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def _grid(width: int, height: int, n: int = 9) -> np.ndarray:
+    u = np.linspace(0.5, width - 0.5, n)
+    v = np.linspace(0.5, height - 0.5, max(3, int(round(n * height / width))))
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarray, width: int, height: int,
+                      depth_a: float | np.ndarray, depth_b: float | np.ndarray | None = None) -> np.ndarray:
+    """Predicted overlap of camera a with cameras b, in [0, 1].
+
+    T_world_a (4,4); T_world_b (n,4,4) or (4,4); depth_a scene distance (m) of a, depth_b (n,) of each b
+    (default depth_a). Returns (n,) min(fraction of a seen by b, fraction of b seen by a).
+    """
+    Tb = np.asarray(T_world_b, float).reshape(-1, 4, 4)
+    n = len(Tb)
+    db = np.broadcast_to(np.asarray(depth_a if depth_b is None else depth_b, float), (n,))
+    g = _grid(width, height)
+    ray = np.stack([(g[:, 0] - K[0, 2]) / K[0, 0], (g[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(g))], 1)
+
+    def frac(T_src, d_src, T_dst):
+        # (m,4,4) sources at depth d_src (m,), destinations (m,4,4): fraction of src's grid seen by dst
+        p_src = ray[None] * d_src[:, None, None]                       # z = d (fronto-parallel plane)
+        p_w = np.einsum("mij,mkj->mki", T_src[:, :3, :3], p_src) + T_src[:, None, :3, 3]
+        T_dst_inv_R = np.transpose(T_dst[:, :3, :3], (0, 2, 1))
+        p_d = np.einsum("mij,mkj->mki", T_dst_inv_R, p_w - T_dst[:, None, :3, 3])
+        z = p_d[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * p_d[..., 0] / z + K[0, 2]
+            v = K[1, 1] * p_d[..., 1] / z + K[1, 2]
+        inside = (z > 1e-3) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        return inside.mean(axis=1)
+
+    Ta = np.broadcast_to(np.asarray(T_world_a, float), (n, 4, 4))
+    da = np.broadcast_to(np.asarray(depth_a, float), (n,))
+    return np.minimum(frac(Ta, da, Tb), frac(Tb, db, Ta))
+
+
+def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, width: int, height: int,
+                scene_depth: np.ndarray | float, *, min_overlap: float = 0.5,
+                max_group_size: int = 12) -> list[list[int]]:
+    """Groups (lists of positions into T_world_camera (n,4,4)) by predicted overlap with the group's
+    first frame. Frames with valid False are left out. scene_depth: (n,) or one value, metres."""
+    n = len(T_world_camera)
+    depth = np.broadcast_to(np.asarray(scene_depth, float), (n,))
+    groups: list[list[int]] = []
+    anchors: list[int] = []
+    for k in range(n):
+        if not valid[k] or not np.isfinite(depth[k]) or depth[k] <= 0:
+            continue
+        open_ = [g for g in range(len(groups)) if len(groups[g]) < max_group_size]
+        if open_:
+            a = np.array([anchors[g] for g in open_])
+            ov = np.array([predicted_overlap(T_world_camera[ai], T_world_camera[k], K, width, height,
+                                             depth[ai], depth[k:k + 1])[0] for ai in a])
+            best = int(np.argmax(ov))
+            if ov[best] >= min_overlap:
+                groups[open_[best]].append(k)
+                continue
+        groups.append([k])
+        anchors.append(k)
+    return groups
+
+
+def _coordinate(T_world_camera: np.ndarray, axis: str) -> np.ndarray:
+    if axis == "yaw":
+        z = T_world_camera[:, :3, 2]
+        return np.unwrap(np.arctan2(z[:, 1], z[:, 0]))
+    return T_world_camera[:, _AXES[axis], 3]
+
+
+def bin_by_coordinate(T_world_camera: np.ndarray, valid: np.ndarray, *, axis: str = "x",
+                      tolerance: float = 0.1, max_group_size: int = 12) -> list[list[int]]:
+    """The original rule: consecutive frames whose coordinate stays within tolerance of the group's
+    first frame's. axis: 'x', 'y', 'z' (m) or 'yaw' (rad). Frames with valid False are left out."""
+    if axis not in (*_AXES, "yaw"):
+        from scanmap.errors import ConfigError
+        raise ConfigError(f"bin axis {axis!r} must be one of x, y, z, yaw")
+    c = _coordinate(np.asarray(T_world_camera, float), axis)
+    groups: list[list[int]] = []
+    first = None
+    for k in range(len(c)):
+        if not valid[k]:
+            continue
+        if groups and abs(c[k] - c[first]) <= tolerance and len(groups[-1]) < max_group_size:
+            groups[-1].append(k)
+        else:
+            groups.append([k])
+            first = k
+    return groups

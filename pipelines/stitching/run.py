@@ -1,0 +1,447 @@
+"""The stitching stage: Session + StitchConfig -> StitchResult, and its outputs.
+
+run_stitching reads frames only through the Session it receives. write_outputs writes
+OUT/panoramas/*.png and OUT/stitching.json; report_items gives the reconstruction report what it
+shows (per-pair consistency figures, panorama paths).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from scanmap.config import StitchConfig
+from scanmap.errors import ScanmapError, SessionError, warn
+
+from . import binning, consistency
+from .amplitude import amplitude_range, amplitude_to_u8
+from .decompose import MotionEstimate, estimate_motion
+from .features import Features, detect_features, match_features
+from .homography import HomographyResult, estimate_homography
+from .panorama import (Panorama, chain_homographies, components, maximum_spanning_forest, render_panorama,
+                       tree_reference)
+
+FORMAT = "scanmap-stitching"
+VERSION = 1
+
+
+@dataclass
+class View:
+    """One frame prepared for stitching (undistorted pixel grid)."""
+    index: int
+    feat_img: np.ndarray      # (H,W) uint8, CLAHE'd if configured: what SIFT sees
+    pano_img: np.ndarray      # (H,W) uint8, one grey scale for the whole session: what panoramas show
+    mask: np.ndarray          # (H,W) bool
+    depth_m: np.ndarray       # (H,W) float32
+    features: Features | None = None
+
+
+@dataclass
+class PairResult:
+    i: int
+    j: int
+    hom: HomographyResult
+    motion: MotionEstimate | None = None
+    tracker_T: np.ndarray | None = None       # T_cj_ci from the tracker (None without valid poses)
+    rotation_deg: float = float("nan")
+    translation_mm: float = float("nan")
+    flagged: bool = False
+    cross_group: bool = False
+
+
+@dataclass
+class GroupResult:
+    id: int
+    frames: list[int]
+    panoramas: list[Panorama] = field(default_factory=list)
+    left_out: dict = field(default_factory=dict)     # frame index -> reason
+
+
+@dataclass
+class StitchResult:
+    session_name: str
+    K: np.ndarray
+    width: int
+    height: int
+    config: StitchConfig
+    groups: list[GroupResult]
+    pairs: list[PairResult]                 # accepted pairs (homography passed the checks)
+    rejected: list[tuple[int, int, str]]
+    merged: list[tuple[list[int], Panorama]] = field(default_factory=list)   # (group ids, panorama)
+    undistorted: bool = False
+
+    def consistency_summary(self) -> dict:
+        chk = [p for p in self.pairs if p.tracker_T is not None and p.motion is not None and p.motion.R is not None]
+        return consistency.summarize(np.array([p.rotation_deg for p in chk]),
+                                     np.array([p.translation_mm for p in chk]),
+                                     np.array([p.flagged for p in chk], bool))
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+class _Undistorter:
+    """Remaps images to the pinhole model of the same K, so homographies and rays are exact."""
+
+    def __init__(self, camera):
+        import cv2
+        self.K = np.asarray(camera.K, float)
+        dist = np.asarray(camera.distortion, float)
+        self.active = bool(np.any(dist != 0))
+        if self.active:
+            self.mx, self.my = cv2.initUndistortRectifyMap(self.K, dist, None, self.K,
+                                                           (camera.width, camera.height), cv2.CV_32FC1)
+
+    def __call__(self, img: np.ndarray, nearest: bool) -> np.ndarray:
+        if not self.active:
+            return img
+        import cv2
+        return cv2.remap(img, self.mx, self.my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _depth_as_radial(camera) -> str:
+    return "radial" if camera.depth == "radial" else "z"
+
+
+def _amp_mask(frame) -> np.ndarray:
+    m = frame.valid
+    if frame.amplitude is not None:
+        m = m & (frame.amplitude > 0)
+    return m
+
+
+def _prepare(session, rec_positions, und, cfg: StitchConfig, vrange) -> dict[int, View]:
+    views = {}
+    idx = [session.frames[p].index for p in rec_positions]
+    for fr in session.iter_frames(idx):
+        if fr.amplitude is None:
+            warn(f"frame {fr.index}: no amplitude image, left out of stitching")
+            continue
+        mask = und(_amp_mask(fr).astype(np.uint8), True) > 0
+        amp = und(fr.amplitude.astype(np.float32), False)
+        depth = und(np.where(fr.valid, fr.depth_m, 0).astype(np.float32), True)
+        kw = dict(value_range=vrange, gamma=cfg.gamma)
+        feat, _ = amplitude_to_u8(amp, mask, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip, **kw)
+        pano, _ = amplitude_to_u8(amp, mask, **kw)
+        views[fr.index] = View(fr.index, feat, pano, mask, depth)
+    return views
+
+
+def _features(v: View, cfg: StitchConfig) -> Features:
+    if v.features is None:
+        v.features = detect_features(v.feat_img, v.mask, n_features=cfg.n_features,
+                                     contrast_threshold=cfg.contrast_threshold)
+    return v.features
+
+
+def _match_pair(vi: View, vj: View, cfg: StitchConfig, K, w, h, depth_kind, T_prior: dict) -> PairResult:
+    fi, fj = _features(vi, cfg), _features(vj, cfg)
+    mm = match_features(fi, fj, ratio=cfg.ratio)
+    xi, xj = fi.xy[mm[:, 0]], fj.xy[mm[:, 1]]
+    hom = estimate_homography(xi, xj, w, h, method=cfg.method, threshold_px=cfg.threshold_px,
+                              min_inliers=cfg.min_inliers, min_inlier_ratio=cfg.min_inlier_ratio,
+                              max_scale=cfg.max_scale, max_perspective=cfg.max_perspective, seed=cfg.seed)
+    pr = PairResult(vi.index, vj.index, hom)
+    if not hom.ok:
+        return pr
+    if vi.index in T_prior and vj.index in T_prior:
+        pr.tracker_T = consistency.relative_motion(T_prior[vi.index], T_prior[vj.index])
+    R_prior = None if pr.tracker_T is None else pr.tracker_T[:3, :3]
+    depth_ok = np.count_nonzero(vi.depth_m > 0) > 0
+    pr.motion = estimate_motion(hom.H, xi, xj, hom.inliers, K, w, h,
+                                depth_i=vi.depth_m if depth_ok else None, depth_kind=depth_kind,
+                                R_prior=R_prior, use_plane=cfg.use_depth_plane, refine=cfg.refine_with_depth,
+                                ambiguity_deg=cfg.ambiguity_deg, seed=cfg.seed)
+    if pr.tracker_T is not None and pr.motion.R is not None:
+        pr.rotation_deg, pr.translation_mm = consistency.pair_consistency(pr.motion.R, pr.motion.t_m, pr.tracker_T)
+        pr.flagged = bool(pr.rotation_deg > cfg.flag_rotation_deg
+                          or (np.isfinite(pr.translation_mm) and pr.translation_mm > cfg.flag_translation_mm))
+    return pr
+
+
+def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, View], cfg: StitchConfig
+                  ) -> tuple[list[Panorama], dict]:
+    """Panoramas of the connected parts (>= 2 frames) of the match graph on nodes; singletons -> left_out."""
+    edges = {(p.i, p.j): float(p.hom.n_inliers) for p in pairs if p.i in views and p.j in views}
+    H_pairs = {(p.i, p.j): p.hom.H for p in pairs}
+    tree = maximum_spanning_forest(nodes, edges)
+    out, left = [], {}
+    for comp in components(nodes, tree):
+        if len(comp) < 2:
+            left[comp[0]] = "no accepted homography to any other frame of its group"
+            continue
+        ref = tree_reference(comp, tree, edges)
+        cs = set(comp)
+        H_ref = chain_homographies(ref, [e for e in tree if e[0] in cs], H_pairs)
+        pano = render_panorama({k: views[k].pano_img for k in comp}, {k: views[k].mask for k in comp}, H_ref, ref,
+                               max_canvas_factor=cfg.max_canvas_factor)
+        for k, why in pano.dropped.items():
+            left[k] = why
+        if len(pano.members) >= 2:
+            out.append(pano)
+    return out, left
+
+
+# ------------------------------------------------------------------------------------------ stage
+
+def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
+    """Stitch a session's amplitude images. Frames come only through session.load_frame/iter_frames.
+
+    Raises SessionError when the session has no amplitude images at all.
+    """
+    cfg = StitchConfig() if cfg is None else cfg
+    if cfg.frame_step < 1 or cfg.max_group_size < 2:
+        raise ScanmapError(f"stitch.frame_step = {cfg.frame_step} must be >= 1 and stitch.max_group_size = "
+                           f"{cfg.max_group_size} >= 2")
+    cam = session.camera
+    K, w, h = np.asarray(cam.K, float), cam.width, cam.height
+    if not any(r.amplitude for r in session.frames):
+        raise SessionError(f"{session.path}: no amplitude images; stitching needs them")
+    und = _Undistorter(cam)
+    depth_kind = _depth_as_radial(cam)
+    positions = list(range(0, len(session.frames), cfg.frame_step))
+    _, T_all, valid_all = session.camera_poses_prior()
+
+    # pass 1: scene depth per frame (for binning) and one amplitude range for the whole session
+    med_depth = np.full(len(session.frames), np.nan)
+    samples, smasks = [], []
+    pos_of = {r.index: p for p, r in enumerate(session.frames)}
+    for fr in session.iter_frames([session.frames[p].index for p in positions]):
+        p = pos_of[fr.index]
+        v = fr.valid
+        if v.any():
+            med_depth[p] = float(np.median(fr.depth_m[v]))
+        if fr.amplitude is not None:
+            m = _amp_mask(fr)
+            samples.append(fr.amplitude[::3, ::3])
+            smasks.append(m[::3, ::3])
+    if not samples:
+        raise SessionError(f"{session.path}: no readable frame with an amplitude image")
+    vrange = amplitude_range(samples, smasks, cfg.lo_percentile, cfg.hi_percentile)
+    loaded = np.isfinite(med_depth)
+    sel = np.zeros(len(session.frames), bool)
+    sel[positions] = True
+    sel &= loaded
+    have_pose = sel & valid_all
+    if have_pose.sum() == 0:
+        warn(f"{session.name}: no frame has a tracker pose; grouping consecutive frames "
+             f"{cfg.max_group_size} at a time")
+        p_ok = np.flatnonzero(sel)
+        groups_pos = [list(p_ok[k:k + cfg.max_group_size]) for k in range(0, len(p_ok), cfg.max_group_size)]
+    else:
+        if (sel & ~valid_all).any():
+            warn(f"{session.name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose left out of binning")
+        if cfg.binning == "coordinate":
+            groups_pos = binning.bin_by_coordinate(T_all, have_pose, axis=cfg.bin_axis, tolerance=cfg.bin_tolerance,
+                                                   max_group_size=cfg.max_group_size)
+        else:
+            groups_pos = binning.bin_by_view(T_all, have_pose, K, w, h, np.where(loaded, med_depth, 0.0),
+                                             min_overlap=cfg.min_overlap, max_group_size=cfg.max_group_size)
+    T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
+
+    groups: list[GroupResult] = []
+    pairs: list[PairResult] = []
+    rejected: list[tuple[int, int, str]] = []
+    all_views: dict[int, View] = {}
+    for gid, gp in enumerate(groups_pos):
+        frames_idx = [session.frames[p].index for p in gp]
+        g = GroupResult(gid, frames_idx)
+        groups.append(g)
+        if len(gp) < 2:
+            continue
+        views = _prepare(session, gp, und, cfg, vrange)
+        nodes = [k for k in frames_idx if k in views]
+        gpairs = []
+        for a in range(len(nodes)):
+            for b in range(a + 1, len(nodes)):
+                pr = _match_pair(views[nodes[a]], views[nodes[b]], cfg, K, w, h, depth_kind, T_prior)
+                if pr.hom.ok:
+                    gpairs.append(pr)
+                else:
+                    rejected.append((pr.i, pr.j, pr.hom.reason))
+        pairs.extend(gpairs)
+        g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg)
+        for k, why in g.left_out.items():
+            warn(f"group {gid}: frame {k} left out of the panorama ({why})")
+        for v in views.values():
+            v.features = None      # keep memory small; recomputed for the few cross-group pairs
+        all_views.update({k: v for k, v in views.items() if any(k in p.members for p in g.panoramas)})
+
+    res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active)
+    if cfg.merge_groups and T_prior:
+        res.merged = _merge_groups(res, all_views, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
+    return res
+
+
+def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_depth, pos_of, cfg, K, w, h,
+                  depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3) -> list:
+    """Join group panoramas that share a view: match the few cross-group frame pairs the tracker
+    predicts to overlap most, and render the union of the groups from the original frames (warping
+    panoramas into each other would compound their distortions)."""
+    owner = {}
+    for g in res.groups:
+        for p_i, p in enumerate(g.panoramas):
+            for k in p.members:
+                owner[k] = (g.id, p_i)
+    parts = sorted(set(owner.values()))
+    if len(parts) < 2:
+        return []
+    members = {pt: [k for k, o in owner.items() if o == pt] for pt in parts}
+    cross: list[PairResult] = []
+    for a in range(len(parts)):
+        for b in range(a + 1, len(parts)):
+            cand = []
+            for ki in members[parts[a]]:
+                for kj in members[parts[b]]:
+                    ov = binning.predicted_overlap(T_prior[ki], T_prior[kj], K, w, h,
+                                                   med_depth[pos_of[ki]], np.array([med_depth[pos_of[kj]]]))[0]
+                    if ov >= min_pred_overlap:
+                        cand.append((ov, min(ki, kj), max(ki, kj)))
+            for _, ki, kj in sorted(cand, reverse=True)[:per_pair]:
+                pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
+                if pr.hom.ok:
+                    pr.cross_group = True
+                    cross.append(pr)
+                else:
+                    res.rejected.append((pr.i, pr.j, "cross-group: " + pr.hom.reason))
+    res.pairs.extend(cross)
+    if not cross:
+        return []
+    # union of parts joined by cross edges
+    parent = {pt: pt for pt in parts}
+
+    def find(x):
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for pr in cross:
+        ra, rb = find(owner[pr.i]), find(owner[pr.j])
+        if ra != rb:
+            parent[ra] = rb
+    merged = []
+    for root in sorted({find(pt) for pt in parts}):
+        set_parts = [pt for pt in parts if find(pt) == root]
+        if len(set_parts) < 2:
+            continue
+        nodes = sorted(k for pt in set_parts for k in members[pt])
+        ns = set(nodes)
+        use = [p for p in res.pairs if p.i in ns and p.j in ns]
+        panos, left = _panoramas_of(nodes, use, views, cfg)
+        if panos:
+            merged.append((sorted({pt[0] for pt in set_parts}), panos[0]))
+        for v in views.values():
+            v.features = None
+    return merged
+
+
+# ------------------------------------------------------------------------------------------ outputs
+
+def _pair_dict(p: PairResult) -> dict:
+    m = p.motion
+    d = {"i": p.i, "j": p.j, "H": p.hom.H.tolist(), "inliers": p.hom.n_inliers, "matches": p.hom.n_matches,
+         "confidence": round(p.hom.confidence, 3),
+         "reproj_median_px": float(np.median(p.hom.reproj_px)) if p.hom.reproj_px.size else None,
+         "cross_group": p.cross_group}
+    if m is not None and m.R is not None:
+        d.update({"R": m.R.tolist(), "t_m": None if m.t_m is None else [float(x) for x in m.t_m],
+                  "n": [float(x) for x in m.n], "choice": m.choice,
+                  "R_decomposition": m.R_decomp.tolist(),
+                  "t_decomposition_m": None if m.t_decomp_m is None else [float(x) for x in m.t_decomp_m],
+                  "plane_matches": m.n_plane, "plane_distance_m": None if not np.isfinite(m.plane_d_m) else m.plane_d_m,
+                  "n_depth": None if m.n_depth is None else [float(x) for x in m.n_depth],
+                  "refined_matches": m.n_refine,
+                  "refined_rms_px": None if not np.isfinite(m.refine_rms_px) else m.refine_rms_px,
+                  "candidates": [{"R": c.R.tolist(), "t_over_d": c.t_over_d.tolist(), "n": c.n.tolist(),
+                                  "visible": k in m.visible} for k, c in enumerate(m.candidates)],
+                  "chosen": m.chosen})
+        if m.reason:
+            d["motion_problem"] = m.reason
+    if p.tracker_T is not None:
+        d["tracker"] = {"R": p.tracker_T[:3, :3].tolist(), "t_m": p.tracker_T[:3, 3].tolist()}
+        if m is not None and m.R is not None:
+            d["consistency"] = {"rotation_deg": p.rotation_deg,
+                                "translation_mm": None if not np.isfinite(p.translation_mm) else p.translation_mm,
+                                "flagged": p.flagged}
+    return d
+
+
+def result_to_dict(res: StitchResult, panorama_paths: dict | None = None) -> dict:
+    """The stitching.json content. panorama_paths: id -> relative path (from write_outputs)."""
+    panorama_paths = panorama_paths or {}
+    groups = []
+    for g in res.groups:
+        groups.append({"id": g.id, "frames": g.frames,
+                       "panoramas": [{"path": panorama_paths.get(("group", g.id, k)), "frames": sorted(p.members),
+                                      "reference": p.reference} for k, p in enumerate(g.panoramas)],
+                       "left_out": {str(k): v for k, v in g.left_out.items()}})
+    merged = [{"id": k, "groups": gids, "frames": sorted(p.members), "reference": p.reference,
+               "path": panorama_paths.get(("merged", k)), "left_out": {str(a): b for a, b in p.dropped.items()}}
+              for k, (gids, p) in enumerate(res.merged)]
+    chk = [p for p in res.pairs if p.tracker_T is not None and p.motion is not None and p.motion.R is not None]
+    return {
+        "format": FORMAT, "version": VERSION, "session": res.session_name,
+        "camera": {"K": res.K.tolist(), "width": res.width, "height": res.height,
+                   "pixels": "undistorted" if res.undistorted else "as recorded"},
+        "convention": "H maps pixels of frame i to pixels of frame j; X_j = R X_i + t_m (camera i to camera j); "
+                      "n is the plane normal in camera i, n.X = d > 0",
+        "config": dataclasses.asdict(res.config),
+        "groups": groups, "merged": merged,
+        "pairs": [_pair_dict(p) for p in res.pairs],
+        "rejected": [{"i": i, "j": j, "reason": r} for i, j, r in res.rejected],
+        "consistency": res.consistency_summary(),
+        "frames_flagged": {str(k): v for k, v in consistency.flag_frames([(p.i, p.j) for p in chk],
+                                                                         np.array([p.flagged for p in chk])).items()},
+    }
+
+
+def write_outputs(res: StitchResult, out_dir: str | Path) -> Path:
+    """Write OUT/panoramas/group_GGG[_k].png, OUT/panoramas/merged_MMM.png and OUT/stitching.json.
+    Returns the path of stitching.json."""
+    import cv2
+    out = Path(out_dir)
+    (out / "panoramas").mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for g in res.groups:
+        for k, p in enumerate(g.panoramas):
+            rel = f"panoramas/group_{g.id:03d}" + (f"_{k}" if k else "") + ".png"
+            if not cv2.imwrite(str(out / rel), p.image):
+                raise ScanmapError(f"could not write {out / rel}")
+            paths[("group", g.id, k)] = rel
+    for k, (_, p) in enumerate(res.merged):
+        rel = f"panoramas/merged_{k:03d}.png"
+        if not cv2.imwrite(str(out / rel), p.image):
+            raise ScanmapError(f"could not write {out / rel}")
+        paths[("merged", k)] = rel
+    js = out / "stitching.json"
+    tmp = js.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result_to_dict(res, paths), indent=1))
+    tmp.replace(js)
+    return js
+
+
+def report_items(out_dir: str | Path) -> dict:
+    """What the reconstruction report shows, read from a stitching stage's output folder.
+
+    Returns {"panoramas": [absolute png paths, groups then merged], "pairs": [{"i", "j", "inliers",
+    "rotation_deg", "translation_mm", "flagged"}], "summary": consistency summary, "frames_flagged": {...}}.
+    Raises ScanmapError if OUT/stitching.json is missing or not a stitching result.
+    """
+    out = Path(out_dir)
+    js = out / "stitching.json"
+    try:
+        d = json.loads(js.read_text())
+    except (OSError, ValueError) as exc:
+        raise ScanmapError(f"{js}: not readable as stitching output ({exc.__class__.__name__})") from None
+    if d.get("format") != FORMAT:
+        raise ScanmapError(f"{js}: format {d.get('format')!r} is not {FORMAT}")
+    pngs = [str(out / p["path"]) for g in d["groups"] for p in g["panoramas"] if p.get("path")]
+    pngs += [str(out / m["path"]) for m in d["merged"] if m.get("path")]
+    pairs = [{"i": p["i"], "j": p["j"], "inliers": p["inliers"],
+              "rotation_deg": p.get("consistency", {}).get("rotation_deg"),
+              "translation_mm": p.get("consistency", {}).get("translation_mm"),
+              "flagged": p.get("consistency", {}).get("flagged")} for p in d["pairs"]]
+    return {"panoramas": pngs, "pairs": pairs, "summary": d["consistency"], "frames_flagged": d["frames_flagged"]}
