@@ -1,0 +1,175 @@
+"""Evaluate a stitching result against a simulator's truth (OUT/truth of `scanmap simulate`).
+
+Figures (see issue 4):
+- stitched share of the in-group frame pairs whose true overlap is >= 30 %;
+- wrong pairs: accepted homographies whose transfer of frame i's surface points into j disagrees with
+  the truth by more than `wrong_px` (median) — these must not exist;
+- median inlier reprojection error (median over pairs of the per-pair median), pixels;
+- rotation error of the reported R, of the chosen decomposition before refinement, and of the best
+  candidate (oracle), against the true relative rotation;
+- share of pairs whose chosen candidate is the one nearest the truth;
+- tracker faults: pairs whose tracker relative motion is off the truth by more than the flag limits
+  are "affected"; the share of those flagged, and the share of unaffected pairs flagged.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from scanmap import geometry
+
+
+def read_truth_camera_poses(truth_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """camera_poses.txt (TUM rows t tx ty tz qx qy qz qw) -> (t (n,), T_world_camera (n,4,4))."""
+    rows = np.loadtxt(Path(truth_dir) / "camera_poses.txt", comments="#", ndmin=2)
+    return rows[:, 0], geometry.T_from_pose7(rows[:, 1:4], rows[:, 4:8])
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return float(np.degrees(geometry.rotation_angle(Ra.T @ Rb)))
+
+
+def true_overlap(session, i: int, j: int, T_true: dict, stride: int = 4) -> float:
+    """min(share of i's valid pixels that project into j, and vice versa) under the true poses."""
+    from scanmap.camera import depth_to_points
+    cam = session.camera
+    out = []
+    for a, b in ((i, j), (j, i)):
+        fr = session.load_frame(a)
+        m = fr.valid.copy()
+        sub = np.zeros_like(m)
+        sub[::stride, ::stride] = True
+        p, _ = depth_to_points(fr.depth_m, cam, m & sub)
+        if len(p) == 0:
+            return 0.0
+        T_b_a = np.linalg.inv(T_true[b]) @ T_true[a]
+        q = geometry.transform_points(T_b_a, p)
+        z = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = cam.fx * q[:, 0] / z + cam.cx
+            v = cam.fy * q[:, 1] / z + cam.cy
+        inside = (z > 0.05) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        out.append(float(inside.mean()))
+    return min(out)
+
+
+def h_truth_error(session, pair: dict, T_true: dict, stride: int = 6) -> float:
+    """Median |H x - true projection| over frame i's valid pixels that land inside j, pixels."""
+    from scanmap.camera import depth_to_points
+    cam = session.camera
+    i, j = pair["i"], pair["j"]
+    fr = session.load_frame(i)
+    m = fr.valid.copy()
+    sub = np.zeros_like(m)
+    sub[::stride, ::stride] = True
+    p, flat = depth_to_points(fr.depth_m, cam, m & sub)
+    if len(p) == 0:
+        return float("nan")
+    T_j_i = np.linalg.inv(T_true[j]) @ T_true[i]
+    q = geometry.transform_points(T_j_i, p)
+    uv_true = np.stack([cam.fx * q[:, 0] / q[:, 2] + cam.cx, cam.fy * q[:, 1] / q[:, 2] + cam.cy], 1)
+    uv_i = np.stack([flat % cam.width, flat // cam.width], 1).astype(float)
+    H = np.asarray(pair["H"])
+    ph = np.hstack([uv_i, np.ones((len(uv_i), 1))]) @ H.T
+    uv_h = ph[:, :2] / ph[:, 2:3]
+    inside = (q[:, 2] > 0.05) & (uv_true[:, 0] >= 0) & (uv_true[:, 0] < cam.width) & \
+             (uv_true[:, 1] >= 0) & (uv_true[:, 1] < cam.height)
+    if not inside.any():
+        return float("inf")
+    return float(np.median(np.linalg.norm(uv_h[inside] - uv_true[inside], axis=1)))
+
+
+def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overlap: float = 0.3,
+             wrong_px: float = 10.0, flag_rotation_deg: float | None = None,
+             flag_translation_mm: float | None = None) -> dict:
+    """All figures for one simulated scan. stitching: the stitching.json content."""
+    t_true, T_list = read_truth_camera_poses(truth_dir)
+    T_true = {}
+    for rec in session.frames:
+        k = int(np.argmin(np.abs(t_true - rec.t)))
+        if abs(t_true[k] - rec.t) < 1e-3:
+            T_true[rec.index] = T_list[k]
+    cfg = stitching.get("config", {})
+    frot = cfg.get("flag_rotation_deg", 1.0) if flag_rotation_deg is None else flag_rotation_deg
+    ftr = cfg.get("flag_translation_mm", 10.0) if flag_translation_mm is None else flag_translation_mm
+    accepted = {(p["i"], p["j"]): p for p in stitching["pairs"] if not p.get("cross_group")}
+
+    # stitched share among in-group pairs with enough true overlap
+    n_need = n_done = 0
+    missed = []
+    for g in stitching["groups"]:
+        fr = [k for k in g["frames"] if k in T_true]
+        for a in range(len(fr)):
+            for b in range(a + 1, len(fr)):
+                i, j = sorted((fr[a], fr[b]))
+                if true_overlap(session, i, j, T_true) >= min_true_overlap:
+                    n_need += 1
+                    if (i, j) in accepted:
+                        n_done += 1
+                    else:
+                        missed.append([i, j])
+
+    rot, rot_dec, rot_orc, reproj, herr, nearest, tr_err = [], [], [], [], [], [], []
+    affected, flagged = [], []
+    for p in stitching["pairs"]:
+        i, j = p["i"], p["j"]
+        if i not in T_true or j not in T_true:
+            continue
+        T_j_i = np.linalg.inv(T_true[j]) @ T_true[i]
+        herr.append(h_truth_error(session, p, T_true))
+        if p.get("reproj_median_px") is not None:
+            reproj.append(p["reproj_median_px"])
+        if "R" not in p:
+            continue
+        R_t = T_j_i[:3, :3]
+        rot.append(_angle_deg(np.asarray(p["R"]), R_t))
+        rot_dec.append(_angle_deg(np.asarray(p["R_decomposition"]), R_t))
+        if p.get("t_m") is not None:
+            tr_err.append(1000 * float(np.linalg.norm(np.asarray(p["t_m"]) - T_j_i[:3, 3])))
+        cands = p.get("candidates", [])
+        if cands:
+            errs = np.array([_angle_deg(np.asarray(c["R"]), R_t) for c in cands])
+            rot_orc.append(float(errs.min()))
+            # candidates come as (R, t, n) and (R, -t, -n): ties in R are broken by t's direction
+            tdir = T_j_i[:3, 3] / max(np.linalg.norm(T_j_i[:3, 3]), 1e-12)
+            tang = np.array([np.degrees(np.arccos(np.clip(np.dot(np.asarray(c["t_over_d"]) /
+                             max(np.linalg.norm(c["t_over_d"]), 1e-12), tdir), -1, 1))) for c in cands])
+            best = min(range(len(cands)), key=lambda k: (round(errs[k], 6), tang[k]))
+            ch = p["chosen"]
+            nearest.append(bool(ch == best or (abs(errs[ch] - errs[best]) < 1e-6 and abs(tang[ch] - tang[best]) < 1e-6)))
+        if "tracker" in p and "consistency" in p:
+            Rk, tk = np.asarray(p["tracker"]["R"]), np.asarray(p["tracker"]["t_m"])
+            e_rot = _angle_deg(Rk, R_t)
+            e_tr = 1000 * float(np.linalg.norm(tk - T_j_i[:3, 3]))
+            affected.append(bool(e_rot > frot or e_tr > ftr))
+            flagged.append(bool(p["consistency"]["flagged"]))
+
+    def med(x):
+        x = np.asarray(x, float)
+        x = x[np.isfinite(x)]
+        return None if x.size == 0 else float(np.median(x))
+
+    aff, flg = np.array(affected, bool), np.array(flagged, bool)
+    herr_a = np.asarray(herr, float)
+    return {
+        "pairs_true_overlap_ge": min_true_overlap,
+        "pairs_needed": n_need, "pairs_stitched": n_done,
+        "stitched_share": None if n_need == 0 else n_done / n_need,
+        "missed_pairs": missed,
+        "accepted_pairs": len(stitching["pairs"]),
+        "wrong_pairs": int(np.count_nonzero(~(herr_a <= wrong_px))) if herr_a.size else 0,
+        "h_truth_error_median_px": med(herr),
+        "inlier_reproj_median_px": med(reproj),
+        "rotation_err_median_deg": med(rot),
+        "rotation_err_p90_deg": None if not rot else float(np.percentile(rot, 90)),
+        "rotation_err_decomposition_median_deg": med(rot_dec),
+        "rotation_err_oracle_candidate_median_deg": med(rot_orc),
+        "translation_err_median_mm": med(tr_err),
+        "chosen_is_nearest_share": None if not nearest else float(np.mean(nearest)),
+        "tracker_affected_pairs": int(aff.sum()),
+        "affected_flagged_share": None if aff.sum() == 0 else float(flg[aff].mean()),
+        "unaffected_flagged_share": None if (~aff).sum() == 0 else float(flg[~aff].mean()),
+        "panoramas": sum(len(g["panoramas"]) for g in stitching["groups"]) + len(stitching["merged"]),
+    }
