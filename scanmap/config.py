@@ -36,6 +36,7 @@ class StitchConfig:
     # first frame >= min_overlap); "coordinate" = the original rule (|coordinate - first frame's| <= tolerance)
     binning: typing.Literal["view", "coordinate"] = "view"
     min_overlap: float = 0.5          # view binning: predicted overlap with the group's first frame
+    max_baseline_ratio: float = 0.15  # view binning: distance to the first frame / scene depth (parallax)
     bin_axis: typing.Literal["x", "y", "z", "yaw"] = "x"   # coordinate binning: which coordinate
     bin_tolerance: float = 0.1        # coordinate binning: metres (radians for yaw)
     max_group_size: int = 12
@@ -43,13 +44,13 @@ class StitchConfig:
     # amplitude to 8 bit
     lo_percentile: float = 1.0
     hi_percentile: float = 99.0
-    gamma: float = 0.7
-    clahe: bool = True
+    gamma: float = 1.0
+    clahe: bool = False
     clahe_clip: float = 2.0
     # features and homography
     n_features: int = 2000
-    contrast_threshold: float = 0.02
-    ratio: float = 0.75
+    contrast_threshold: float = 0.01
+    ratio: float = 0.8
     method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
     threshold_px: float = 2.0
     min_inliers: int = 20
@@ -63,9 +64,11 @@ class StitchConfig:
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
     ambiguity_deg: float = 5.0        # candidate normals closer than this: the tracker breaks the tie
-    # consistency against the tracker: a pair is flagged above either limit
+    # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
+    # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
     flag_rotation_deg: float = 1.0
-    flag_translation_mm: float = 10.0
+    flag_translation_mm: float = 8.0
+    flag_sigma: float = 3.5
     seed: int = 0
 # -- end stitch --
 

@@ -58,9 +58,13 @@ def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarra
 
 def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, width: int, height: int,
                 scene_depth: np.ndarray | float, *, min_overlap: float = 0.5,
-                max_group_size: int = 12) -> list[list[int]]:
+                max_baseline_ratio: float = 0.15, max_group_size: int = 12) -> list[list[int]]:
     """Groups (lists of positions into T_world_camera (n,4,4)) by predicted overlap with the group's
-    first frame. Frames with valid False are left out. scene_depth: (n,) or one value, metres."""
+    first frame. Frames with valid False are left out. scene_depth: (n,) or one value, metres.
+
+    max_baseline_ratio bounds the distance to the group's first frame relative to the scene depth:
+    a homography only maps a 3-D scene well while the parallax is small, so a walking camera's
+    frames are split into several groups even where their views still overlap."""
     n = len(T_world_camera)
     depth = np.broadcast_to(np.asarray(scene_depth, float), (n,))
     groups: list[list[int]] = []
@@ -73,6 +77,8 @@ def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, wi
             a = np.array([anchors[g] for g in open_])
             ov = np.array([predicted_overlap(T_world_camera[ai], T_world_camera[k], K, width, height,
                                              depth[ai], depth[k:k + 1])[0] for ai in a])
+            base = np.linalg.norm(T_world_camera[a, :3, 3] - T_world_camera[k, :3, 3], axis=1)
+            ov = np.where(base <= max_baseline_ratio * np.minimum(depth[a], depth[k]), ov, 0.0)
             best = int(np.argmax(ov))
             if ov[best] >= min_overlap:
                 groups[open_[best]].append(k)

@@ -18,6 +18,20 @@ def pair_consistency(R: np.ndarray, t_m: np.ndarray | None, T_cj_ci_tracker: np.
     return rot, tr
 
 
+def is_flagged(rot_deg: float, trans_mm: float, sigma_rot_deg: float, sigma_trans_mm: float,
+               flag_rot_deg: float, flag_trans_mm: float, k_sigma: float, tracker_noise_mm: float = 1.0) -> bool:
+    """A pair disagrees with the tracker when the difference exceeds both the fixed limit and
+    k_sigma times the image estimate's own uncertainty (plus the tracker's jitter): a weakly
+    constrained pair (few matches, far scene) must not raise a false alarm, a well-constrained one
+    catches jumps down to the fixed limit."""
+    lim_r = flag_rot_deg if not np.isfinite(sigma_rot_deg) else max(flag_rot_deg, k_sigma * sigma_rot_deg)
+    bad = rot_deg > lim_r
+    if np.isfinite(trans_mm):
+        s = np.hypot(sigma_trans_mm, tracker_noise_mm) if np.isfinite(sigma_trans_mm) else 0.0
+        bad = bad or trans_mm > max(flag_trans_mm, k_sigma * s)
+    return bool(bad)
+
+
 def summarize(rot_deg: np.ndarray, trans_mm: np.ndarray, flagged: np.ndarray) -> dict:
     """Median / 90th percentile / max of the disagreements and the number of flagged pairs."""
     rot = np.asarray(rot_deg, float)

@@ -46,11 +46,30 @@ class MotionEstimate:
     plane_d_m: float = float("nan")
     n_refine: int = 0                         # matches used by the PnP refinement
     refine_rms_px: float = float("nan")
+    # R, t_m above: the joint fit if it ran, else the PnP refinement, else the decomposition
+    R3: np.ndarray | None = None              # joint fit with both frames' depth (refine_joint)
+    t3_m: np.ndarray | None = None
+    n_3d: int = 0
+    cov: np.ndarray | None = None             # (6,6) of [rotation vector (rad), t (m)] of the joint fit
     reason: str = ""
 
     @property
     def ok(self) -> bool:
         return self.R is not None and not self.reason
+
+    @property
+    def sigma_rotation_deg(self) -> float:
+        """1-sigma of the rotation (largest axis) from the joint fit's covariance; nan without it."""
+        if self.cov is None:
+            return float("nan")
+        return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(self.cov[:3, :3]).max(), 0.0))))
+
+    @property
+    def sigma_translation_mm(self) -> float:
+        """1-sigma of t (largest axis) in mm from the joint fit's covariance; nan without it."""
+        if self.cov is None:
+            return float("nan")
+        return float(1000 * np.sqrt(max(np.linalg.eigvalsh(self.cov[3:, 3:]).max(), 0.0)))
 
 
 def backproject(xy: np.ndarray, depth_m: np.ndarray, K: np.ndarray, depth_kind: str = "radial",
@@ -203,9 +222,144 @@ def refine_pnp(X_i: np.ndarray, xy_j: np.ndarray, K: np.ndarray, R0: np.ndarray,
     return R, t, inl, rms
 
 
+def reprojection_errors(X_i: np.ndarray, xy_j: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """|project(R X_i + t) - xy_j| in pixels, (n,); inf for points behind camera j."""
+    Xc = X_i @ R.T + t
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Xc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+    e = np.hypot(u - xy_j[:, 0], v - xy_j[:, 1])
+    return np.where(z > 1e-6, e, np.inf)
+
+
+def _score(err: np.ndarray, cap_px: float = 20.0) -> float:
+    """Robust reprojection score: mean of the errors capped at cap_px (wrong motions score high)."""
+    return float(np.mean(np.minimum(err, cap_px))) if err.size else float("inf")
+
+
+def pnp_ransac(X_i: np.ndarray, xy_j: np.ndarray, K: np.ndarray, threshold_px: float = 2.0,
+               seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """Motion from depth-i points seen in j alone (no homography): RANSAC P3P/SQPnP, or None."""
+    import cv2
+    if len(X_i) < 6:
+        return None
+    cv2.setRNGSeed(int(seed))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(X_i.reshape(-1, 1, 3).astype(np.float64),
+                                             xy_j.reshape(-1, 1, 2).astype(np.float64), K, None,
+                                             iterationsCount=500, reprojectionError=float(threshold_px),
+                                             confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+
+
+def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising sum w |R A + t - B|^2 for (n,3) point sets."""
+    w = np.ones(len(A)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    ca, cb = w @ A, w @ B
+    M = ((A - ca) * w[:, None]).T @ (B - cb)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
+
+
+def refine_3d3d(X_i: np.ndarray, X_j: np.ndarray, R0: np.ndarray, t0: np.ndarray, *, abs_tol_m: float = 0.01,
+                rel_tol: float = 0.02, rounds: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align matched depth points of both frames, starting from (R0, t0).
+
+    A reprojection-only (PnP) fit of a narrow-field view trades a small rotation for a lateral
+    shift (0.2 deg at 3 m is 10 mm); matched 3-D points pin the translation down directly.
+    Weights fall with range (ToF noise grows with it). Returns (R, t, inliers (n,) bool).
+    """
+    R, t = np.asarray(R0, float), np.asarray(t0, float).ravel()
+    rng_j = np.linalg.norm(X_j, axis=1)
+    w = 1.0 / np.maximum(rng_j, 0.2) ** 2
+    inl = np.zeros(len(X_i), bool)
+    for _ in range(rounds):
+        r = np.linalg.norm(X_i @ R.T + t - X_j, axis=1)
+        inl = r <= abs_tol_m + rel_tol * rng_j
+        if inl.sum() < 6:
+            return R, t, inl
+        R, t = kabsch(X_i[inl], X_j[inl], w[inl])
+    return R, t, inl
+
+
+def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.ndarray, X_j: np.ndarray,
+                 ok_j: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray, *, sigma_px: float = 0.5,
+                 sigma_range_m: float = 0.003, sigma_range_rel: float = 0.006, gate_px: float = 2.5
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """Both frames' depth and both images at once: reprojection of depth-i points in j, of depth-j
+    points in i, and the range of each transformed point against the other frame's measured range.
+
+    Each residual is divided by its noise (pixels; ToF range noise grows with range), so the fit
+    weighs the well-measured lateral directions against the noisy depth; the 6x6 covariance of
+    [rotation vector, t] comes from the Gauss-Newton normal matrix. Returns (R, t, cov, n) or None.
+    """
+    import cv2
+    R0 = np.asarray(R0, float)
+    t0 = np.asarray(t0, float).ravel()
+    e_ij = reprojection_errors(X_i, xy_j, K, R0, t0)
+    e_ji = reprojection_errors((X_j - t0) @ R0, xy_i, K, R0.T, np.zeros(3))
+    a = ok_i & (e_ij <= gate_px)
+    b = ok_j & (e_ji <= gate_px)
+    c = a & ok_j
+    if a.sum() + b.sum() < 8:
+        return None
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    Xa, ua = X_i[a], xy_j[a]
+    Xb, ub = X_j[b], xy_i[b]
+    Xc, rc = X_i[c], np.linalg.norm(X_j[c], axis=1)
+    sr = sigma_range_m + sigma_range_rel * rc
+
+    def proj(P):
+        z = np.maximum(P[:, 2], 1e-6)
+        return np.stack([fx * P[:, 0] / z + cx, fy * P[:, 1] / z + cy], 1)
+
+    def res(R, t):
+        r1 = (proj(Xa @ R.T + t) - ua).ravel() / sigma_px
+        r2 = (proj((Xb - t) @ R) - ub).ravel() / sigma_px
+        r3 = (np.linalg.norm(Xc @ R.T + t, axis=1) - rc) / sr
+        return np.concatenate([r1, r2, r3])
+
+    # Gauss-Newton with Huber weights (IRLS) on a left perturbation R <- exp(dphi) R, t <- t + dt;
+    # a forward-difference Jacobian of 6 columns is cheap at ~100 matches
+    R, t = R0.copy(), t0.copy()
+    eps = 1e-6
+    for _ in range(8):
+        r = res(R, t)
+        J = np.empty((len(r), 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            Rk = cv2.Rodrigues(d[:3])[0] @ R
+            J[:, k] = (res(Rk, t + d[3:]) - r) / eps
+        w = np.where(np.abs(r) <= 2.0, 1.0, 2.0 / np.maximum(np.abs(r), 1e-12))
+        A = J.T @ (J * w[:, None])
+        try:
+            step = -np.linalg.solve(A, J.T @ (w * r))
+        except np.linalg.LinAlgError:
+            return None
+        R = cv2.Rodrigues(step[:3])[0] @ R
+        t = t + step[3:]
+        if np.linalg.norm(step) < 1e-9:
+            break
+    try:
+        cov = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return None
+    r = res(R, t)
+    dof = max(len(r) - 6, 1)
+    s2 = max(float(np.sum(np.minimum(r ** 2, 4.0))) / dof, 1.0)
+    return R, t, cov * s2, int(a.sum() + b.sum())
+
+
 def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers: np.ndarray, K: np.ndarray,
                     width: int, height: int, depth_i: np.ndarray | None = None, depth_kind: str = "radial",
-                    R_prior: np.ndarray | None = None, *, use_plane: bool = True, refine: bool = True,
+                    R_prior: np.ndarray | None = None, *, depth_j: np.ndarray | None = None,
+                    use_plane: bool = True, refine: bool = True,
                     plane_min_matches: int = 12, plane_threshold_px: float = 1.5,
                     refine_threshold_px: float = 2.0, ambiguity_deg: float = 5.0,
                     seed: int = 0) -> MotionEstimate:
@@ -213,7 +367,13 @@ def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers
 
     xy_i, xy_j: (m,2) all ratio-test matches (undistorted pixels); h_inliers (m,) bool: inliers of H.
     depth_i (H,W) metres in frame i's undistorted pixel grid, or None (then t stays up to scale:
-    t_m is None).
+    t_m is None and the choice falls back to the normal / the tracker).
+
+    With depth, each candidate's t is scaled by the plane distance along its own normal and the
+    candidate that best reprojects the depth-i points of all matches into j is chosen: this decides
+    both the sign ambiguity and the twin solution without the tracker, and does not depend on the
+    visibility test, which a noisy homography of a grazing plane (the floor) can fail for the true
+    candidate. The tracker only breaks a tie.
     """
     import cv2
     out = MotionEstimate()
@@ -244,26 +404,58 @@ def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers
     if not cands:
         out.reason = "decomposition failed"
         return out
-    k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
+    have_depth = X is not None and okd.sum() >= 6
+    t_scaled: dict[int, np.ndarray] = {}
+    if have_depth:
+        use = sel & okd
+        if use.sum() < 3:
+            use = okd
+        scores = {}
+        for k, c in enumerate(cands):
+            d = float(np.median(X[use] @ c.n))
+            if d > 0 and np.isfinite(d):
+                t_scaled[k] = c.t_over_d * d
+                scores[k] = _score(reprojection_errors(X[okd], xy_j[okd], K, c.R, t_scaled[k]))
+        if scores:
+            order = sorted(scores, key=scores.get)
+            k, how = order[0], "depth-reprojection"
+            if len(order) > 1 and scores[order[1]] - scores[k] < 0.05 * scores[k] + 0.05:
+                # both explain the depth equally (tiny baseline): the normal, then the tracker decides
+                k, how = choose_candidate(cands, order[:2], out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
+        else:
+            k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
+    else:
+        k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
     out.chosen, out.choice = k, how
     c = cands[k]
     out.R_decomp, out.n = c.R, c.n
     out.R = c.R
-    if X is None or okd.sum() < 3:
+    if not have_depth:
         return out        # no depth: rotation and the direction of t only
-    # plane distance along the chosen normal, from the depth of the matches the homography used
-    use = sel & okd
-    if use.sum() >= 3:
-        d = float(np.median(X[use] @ c.n))
-    else:
-        d = out.plane_d_m
-    if not (d > 0 and np.isfinite(d)):
-        out.reason = f"plane distance {d} not positive"
+    if k not in t_scaled:
+        out.reason = "plane distance along the chosen normal is not positive"
         return out
-    out.t_decomp_m = c.t_over_d * d
-    out.t_m = out.t_decomp_m
-    if refine and okd.sum() >= 6:
-        R, t, inl, rms = refine_pnp(X[okd], xy_j[okd], K, c.R, out.t_decomp_m, threshold_px=refine_threshold_px)
-        if inl.sum() >= max(6, plane_min_matches // 2) and np.isfinite(rms):
+    out.t_decomp_m = out.t_m = t_scaled[k]
+    if refine:
+        starts = [(c.R, t_scaled[k])]
+        alt = pnp_ransac(X[okd], xy_j[okd], K, refine_threshold_px, seed)
+        if alt is not None:
+            starts.append(alt)
+        best = None
+        for R0, t0 in starts:
+            R, t, inl, rms = refine_pnp(X[okd], xy_j[okd], K, R0, t0, threshold_px=refine_threshold_px)
+            if inl.sum() >= max(6, plane_min_matches // 2) and np.isfinite(rms):
+                key = (int(inl.sum()), -rms)
+                if best is None or key > best[0]:
+                    best = (key, R, t, inl, rms)
+        if best is not None:
+            _, R, t, inl, rms = best
             out.R, out.t_m, out.n_refine, out.refine_rms_px = R, t, int(inl.sum()), rms
+            if depth_j is not None:
+                Xj, okj = backproject(xy_j, depth_j, K, depth_kind)
+                jr = refine_joint(xy_i, xy_j, X, okd, Xj, okj, K, R, t)
+                if jr is not None:
+                    R3, t3, cov, n3 = jr
+                    out.R3, out.t3_m, out.n_3d, out.cov = R3, t3, n3, cov
+                    out.R, out.t_m = R3, t3
     return out

@@ -2,8 +2,11 @@
 
 Figures (see issue 4):
 - stitched share of the in-group frame pairs whose true overlap is >= 30 %;
-- wrong pairs: accepted homographies whose transfer of frame i's surface points into j disagrees with
-  the truth by more than `wrong_px` (median) — these must not exist;
+- wrong pairs: accepted pairs whose reported rotation is off the truth by more than `wrong_deg`
+  (a wrong match would be off by degrees; these must not exist); and, as a description of parallax
+  rather than of errors, how many accepted homographies transfer frame i's surface points into j
+  more than `parallax_px` (median) away from the truth (a homography cannot map a 3-D scene seen
+  from two places exactly);
 - median inlier reprojection error (median over pairs of the per-pair median), pixels;
 - rotation error of the reported R, of the chosen decomposition before refinement, and of the best
   candidate (oracle), against the true relative rotation;
@@ -82,7 +85,7 @@ def h_truth_error(session, pair: dict, T_true: dict, stride: int = 6) -> float:
 
 
 def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overlap: float = 0.3,
-             wrong_px: float = 10.0, flag_rotation_deg: float | None = None,
+             wrong_deg: float = 2.0, parallax_px: float = 10.0, flag_rotation_deg: float | None = None,
              flag_translation_mm: float | None = None) -> dict:
     """All figures for one simulated scan. stitching: the stitching.json content."""
     t_true, T_list = read_truth_camera_poses(truth_dir)
@@ -159,7 +162,9 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
         "stitched_share": None if n_need == 0 else n_done / n_need,
         "missed_pairs": missed,
         "accepted_pairs": len(stitching["pairs"]),
-        "wrong_pairs": int(np.count_nonzero(~(herr_a <= wrong_px))) if herr_a.size else 0,
+        "wrong_pairs": int(np.count_nonzero(np.asarray(rot, float) > wrong_deg)),
+        "rotation_err_max_deg": None if not rot else float(np.max(rot)),
+        "h_over_parallax_px_pairs": int(np.count_nonzero(~(herr_a <= parallax_px))) if herr_a.size else 0,
         "h_truth_error_median_px": med(herr),
         "inlier_reproj_median_px": med(reproj),
         "rotation_err_median_deg": med(rot),

@@ -8,7 +8,8 @@ import numpy as np
 
 @dataclass
 class Features:
-    """Keypoints of one image: xy (n,2) float32 pixel coordinates, desc (n,128) float32, size (n,)."""
+    """Keypoints of one image: xy (n,2) float32 pixel coordinates, desc (n,128) uint8 (SIFT's
+    descriptor entries are bytes; a quarter of float32's memory when many frames are cached), size (n,)."""
     xy: np.ndarray
     desc: np.ndarray
     size: np.ndarray
@@ -43,10 +44,10 @@ def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_featur
             m = cv2.erode(m, np.ones((k, k), np.uint8), borderValue=0)
     kps, desc = _sift(n_features, contrast_threshold).detectAndCompute(img, m)
     if desc is None or not kps:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), np.zeros(0, np.float32))
     xy = np.array([k.pt for k in kps], np.float32)
     size = np.array([k.size for k in kps], np.float32)
-    return Features(xy, desc.astype(np.float32), size)
+    return Features(xy, np.clip(np.round(desc), 0, 255).astype(np.uint8), size)
 
 
 def match_features(a: Features, b: Features, *, ratio: float = 0.75, mutual: bool = True) -> np.ndarray:
@@ -59,7 +60,8 @@ def match_features(a: Features, b: Features, *, ratio: float = 0.75, mutual: boo
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), int)
     bf = cv2.BFMatcher(cv2.NORM_L2)
-    knn = bf.knnMatch(a.desc, b.desc, k=2)
+    da, db = a.desc.astype(np.float32), b.desc.astype(np.float32)
+    knn = bf.knnMatch(da, db, k=2)
     ia, ib, ok = [], [], []
     for pair in knn:
         if len(pair) < 2:
@@ -72,7 +74,7 @@ def match_features(a: Features, b: Features, *, ratio: float = 0.75, mutual: boo
         return np.zeros((0, 2), int)
     pairs = np.stack([np.asarray(ia), np.asarray(ib)], axis=1)
     if mutual:
-        back = bf.match(b.desc[pairs[:, 1]], a.desc)
+        back = bf.match(db[pairs[:, 1]], da)
         best_a = np.array([m.trainIdx for m in back])
         pairs = pairs[best_a == pairs[:, 0]]
     # one match per keypoint of b (ratio test alone allows two a's on one b)

@@ -153,12 +153,13 @@ def _match_pair(vi: View, vj: View, cfg: StitchConfig, K, w, h, depth_kind, T_pr
     depth_ok = np.count_nonzero(vi.depth_m > 0) > 0
     pr.motion = estimate_motion(hom.H, xi, xj, hom.inliers, K, w, h,
                                 depth_i=vi.depth_m if depth_ok else None, depth_kind=depth_kind,
-                                R_prior=R_prior, use_plane=cfg.use_depth_plane, refine=cfg.refine_with_depth,
+                                R_prior=R_prior, depth_j=vj.depth_m if depth_ok else None, use_plane=cfg.use_depth_plane, refine=cfg.refine_with_depth,
                                 ambiguity_deg=cfg.ambiguity_deg, seed=cfg.seed)
     if pr.tracker_T is not None and pr.motion.R is not None:
         pr.rotation_deg, pr.translation_mm = consistency.pair_consistency(pr.motion.R, pr.motion.t_m, pr.tracker_T)
-        pr.flagged = bool(pr.rotation_deg > cfg.flag_rotation_deg
-                          or (np.isfinite(pr.translation_mm) and pr.translation_mm > cfg.flag_translation_mm))
+        pr.flagged = consistency.is_flagged(pr.rotation_deg, pr.translation_mm, pr.motion.sigma_rotation_deg,
+                                            pr.motion.sigma_translation_mm, cfg.flag_rotation_deg,
+                                            cfg.flag_translation_mm, cfg.flag_sigma)
     return pr
 
 
@@ -239,7 +240,8 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
                                                    max_group_size=cfg.max_group_size)
         else:
             groups_pos = binning.bin_by_view(T_all, have_pose, K, w, h, np.where(loaded, med_depth, 0.0),
-                                             min_overlap=cfg.min_overlap, max_group_size=cfg.max_group_size)
+                                             min_overlap=cfg.min_overlap,
+                                             max_baseline_ratio=cfg.max_baseline_ratio, max_group_size=cfg.max_group_size)
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
 
     groups: list[GroupResult] = []
@@ -266,8 +268,6 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg)
         for k, why in g.left_out.items():
             warn(f"group {gid}: frame {k} left out of the panorama ({why})")
-        for v in views.values():
-            v.features = None      # keep memory small; recomputed for the few cross-group pairs
         all_views.update({k: v for k, v in views.items() if any(k in p.members for p in g.panoramas)})
 
     res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active)
@@ -294,12 +294,16 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
     for a in range(len(parts)):
         for b in range(a + 1, len(parts)):
             cand = []
+            mb = members[parts[b]]
+            Tb = np.array([T_prior[k] for k in mb])
+            db = np.array([med_depth[pos_of[k]] for k in mb])
             for ki in members[parts[a]]:
-                for kj in members[parts[b]]:
-                    ov = binning.predicted_overlap(T_prior[ki], T_prior[kj], K, w, h,
-                                                   med_depth[pos_of[ki]], np.array([med_depth[pos_of[kj]]]))[0]
-                    if ov >= min_pred_overlap:
-                        cand.append((ov, min(ki, kj), max(ki, kj)))
+                ov = binning.predicted_overlap(T_prior[ki], Tb, K, w, h, med_depth[pos_of[ki]], db)
+                base = np.linalg.norm(Tb[:, :3, 3] - T_prior[ki][:3, 3], axis=1)
+                ov = np.where(base <= 2 * cfg.max_baseline_ratio * np.minimum(db, med_depth[pos_of[ki]]), ov, 0.0)
+                for kj, o in zip(mb, ov):
+                    if o >= min_pred_overlap:
+                        cand.append((float(o), min(ki, kj), max(ki, kj)))
             for _, ki, kj in sorted(cand, reverse=True)[:per_pair]:
                 pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
                 if pr.hom.ok:
@@ -333,8 +337,6 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
         panos, left = _panoramas_of(nodes, use, views, cfg)
         if panos:
             merged.append((sorted({pt[0] for pt in set_parts}), panos[0]))
-        for v in views.values():
-            v.features = None
     return merged
 
 
@@ -354,6 +356,10 @@ def _pair_dict(p: PairResult) -> dict:
                   "plane_matches": m.n_plane, "plane_distance_m": None if not np.isfinite(m.plane_d_m) else m.plane_d_m,
                   "n_depth": None if m.n_depth is None else [float(x) for x in m.n_depth],
                   "refined_matches": m.n_refine,
+                  "R_3d": None if m.R3 is None else m.R3.tolist(),
+                  "t_3d_m": None if m.t3_m is None else [float(x) for x in m.t3_m], "matches_3d": m.n_3d,
+                  "sigma_rotation_deg": None if not np.isfinite(m.sigma_rotation_deg) else m.sigma_rotation_deg,
+                  "sigma_translation_mm": None if not np.isfinite(m.sigma_translation_mm) else m.sigma_translation_mm,
                   "refined_rms_px": None if not np.isfinite(m.refine_rms_px) else m.refine_rms_px,
                   "candidates": [{"R": c.R.tolist(), "t_over_d": c.t_over_d.tolist(), "n": c.n.tolist(),
                                   "visible": k in m.visible} for k, c in enumerate(m.candidates)],
