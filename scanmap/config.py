@@ -226,9 +226,10 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
-    refine_healthy: bool = False        # also ICP healthy frames (off: the tracker beats ToF ICP there)
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
-    pose_graph: bool = True             # bridge faulty stretches with a pose graph (odometry + tracker priors)
+    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
+    expected_pose_error: float = 0.002  # m, used for the obstacle margin
 
 
 @dataclass
@@ -253,9 +254,17 @@ class ObstaclesConfig:
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
-    max_empty_ratio: float = 0.35       # split a box when more than this share of its cells is empty
-    max_depth: int = 4                  # recursion depth of splitting
+    max_height: float = 3.0             # points higher above the floor are ignored
+    min_piece_points: int = 5
     min_box_size: float = 0.01
+    allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
+    oriented_gain: float = 0.7
+    walls: bool = True
+    wall_distance: float = 0.02
+    wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
+    wall_min_points: int = 400
+    wall_min_length: float = 1.0
+    max_walls: int = 8
 
 
 @dataclass
