@@ -8,7 +8,8 @@ Faults (each a FaultEvent with absolute times, so a live wrapper can apply them 
   0.2-0.8 s, then the pose snaps back to the moving truth;
 - "loss": valid 0 for 0.5-2 s (the last pose is repeated), and when tracking is regained the whole
   tracking frame has shifted: a switching bias (~15 mm, ~0.3 deg at the tracker's position when
-  tracking is regained) applied to every later sample.
+  tracking is regained) applied to every later sample (until a next loss, in streams longer than
+  ~1.5 min, replaces it with its own bias).
 The map frame = the truth's world frame = the tracking frame before any switching bias.
 """
 from __future__ import annotations
@@ -30,7 +31,8 @@ class FaultEvent:
     magnitude_mm: float = 0.0     # translation of the jump / of the switching bias at the pivot
     magnitude_deg: float = 0.0    # rotation of the jump / of the switching bias
     T_offset: list = field(default_factory=lambda: np.eye(4).tolist())  # jump: T applied in tracking
-    # frame to the pose; loss: the switching bias T_tracking_new_tracking_old valid after t_end
+    # frame to the pose; loss: the switching bias B (T_tracking_tracker = B @ T_world_tracker from
+    # t_end until the next loss, if any, ends)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -66,19 +68,21 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
     kinds: list[str] = ["jump"] * max(1, int(round(dur / 10.0)))
     if mode == "all":
         kinds += ["frozen"] * max(1, int(round(dur / 20.0)))
-        kinds += ["loss"]
+        # one loss per recording of up to ~1.5 min (near its middle), about one a minute beyond
+        kinds += ["loss"] * max(1, int(round(dur / 60.0)))
     lengths = {"jump": (0.5, 1.5), "frozen": (0.2, 0.8), "loss": (0.5, 2.0)}
 
     # the loss goes near the middle, so the bias affects a good part of the recording
     events: list[FaultEvent] = []
     busy: list[tuple[float, float]] = []
     order = sorted(kinds, key=lambda k: k != "loss")
+    single_loss = kinds.count("loss") == 1
     margin = min(1.0, 0.1 * dur)
     for k in order:
         lo, hi = lengths[k]
         for _ in range(500):
             L = rng.uniform(lo, hi)
-            if k == "loss":
+            if k == "loss" and single_loss:
                 a = rng.uniform(t_start + 0.35 * dur, t_start + 0.55 * dur)
             else:
                 a = rng.uniform(t_start + margin, max(t_end - margin - L, t_start + margin))
@@ -155,8 +159,11 @@ class TrackerFaults:
                 T[inside, :3, :3] = Tj[:3, :3] @ T[inside, :3, :3]
                 T[inside, :3, 3] += Tj[:3, 3]
             elif e.type == "loss":
+                # the tracking frame after this loss is B relative to the world, until the next loss
+                # replaces it (biases do not accumulate: the solution flips, it does not random-walk)
                 B = np.asarray(e.T_offset)
-                after = t >= e.t_end
+                nxt = next((f.t_end for f in self.events if f.type == "loss" and f.t_start > e.t_start), np.inf)
+                after = (t >= e.t_end) & (t < nxt)
                 if after.any():
                     T[after] = B @ T[after]
             if e.type in ("frozen", "loss"):
