@@ -111,3 +111,17 @@ def test_realism_of_tracker_only_errors(seed):
     assert 0.1 < a.mean() < 0.5
     d0, a0 = _tracker_only_pose_errors(seed, "none")
     assert np.sqrt(np.mean(d0 ** 2)) < 2.5 and a0.mean() < 0.08
+
+
+def test_long_streams_lose_tracking_repeatedly_without_accumulating_bias():
+    t = np.arange(0, 300, 1 / RATE)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    ev = plan_faults("all", 0, t[-1], np.random.default_rng(4), position_at=lambda s: np.zeros(3))
+    losses = [e for e in ev if e.type == "loss"]
+    assert len(losses) >= 4
+    out, valid = TrackerFaults(ev, jitter_mm=0.0).apply(t, T)
+    last = losses[-1]
+    after = (t >= last.t_end) & ~np.any([(t >= e.t_start) & (t < e.t_end) for e in ev], axis=0)
+    # only the last loss's bias is in effect: ~15 mm at the pivot, not a sum of five
+    d = np.linalg.norm(out[after, :3, 3], axis=1)
+    assert np.allclose(d, last.magnitude_mm / 1000, atol=1e-6)
