@@ -72,3 +72,18 @@ def test_invalid_pixels_and_flying_pixels(setup):
     r_true = np.linalg.norm(fr.hit_world - T[:3, 3], axis=2)
     off = np.abs(fr.depth_m - r_true)
     assert np.median(off[fr.flying]) > 0.03 > np.median(off[fr.valid & ~fr.flying])
+
+
+def test_multipath_lengthens_range_in_corners(setup):
+    sc, rc, cam, T = setup
+    quiet = ToFNoise(sigma_1m=0.0, sigma_min=0.0, amplitude_noise=0.0, flying_prob=0.0)
+    fr = render_frame(rc, sc, cam, T, np.random.default_rng(0), quiet, sc.obstacle_raycasting_scene())
+    r_true = np.linalg.norm(fr.hit_world - T[:3, 3], axis=2)
+    err = (fr.depth_m - r_true)[fr.valid]
+    z = fr.hit_world[..., 2][fr.valid]
+    lab = fr.label[fr.valid]
+    foot = (lab > 0) & (z < 0.03)                # obstacle surface just above the floor
+    high = (lab > 0) & (z > 0.5)
+    assert foot.sum() > 20 and high.sum() > 100
+    assert err[foot].mean() > 0.005 and abs(err[high].mean()) < 0.0005
+    assert np.all(err > -1e-3)                   # multipath only ever lengthens the range

@@ -99,6 +99,7 @@ class Rig:
     tracker: TrackerFaults
     noise: ToFNoise
     _rc: object = None
+    _rc_obstacles: object = None
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -110,8 +111,9 @@ class Rig:
     def render(self, i: int):
         if self._rc is None:
             self._rc = self.scene.raycasting_scene()
+            self._rc_obstacles = self.scene.obstacle_raycasting_scene()
         return render_frame(self._rc, self.scene, self.camera, self.path.poses(self.t_exposure[i : i + 1])[0],
-                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise)
+                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise, self._rc_obstacles)
 
 
 def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:

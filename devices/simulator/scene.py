@@ -102,6 +102,15 @@ class Scene:
                          o3d.core.Tensor(self.triangles.astype(np.uint32)))
         return rc
 
+    def obstacle_raycasting_scene(self):
+        """RaycastingScene of the obstacle surfaces only (walls included, floor excluded)."""
+        import open3d as o3d
+        keep = self.tri_label > FLOOR_LABEL
+        rc = o3d.t.geometry.RaycastingScene()
+        rc.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                         o3d.core.Tensor(self.triangles[keep].astype(np.uint32)))
+        return rc
+
     def legacy_mesh(self):
         import open3d as o3d
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices),

@@ -39,6 +39,8 @@ class ToFNoise:
     max_range: float = 8.0          # m
     flying_prob: float = 0.6        # share of edge pixels that become flying pixels
     edge_jump: float = 0.05         # m (and 3 % of range): depth discontinuity that counts as an edge
+    multipath: float = 0.008        # m, extra range in a floor/obstacle corner (light bouncing off the
+    multipath_length: float = 0.15  # other surface), decaying exponentially over this distance (m)
 
 
 @dataclass
@@ -59,8 +61,9 @@ def _unit_rays(camera: CameraModel) -> np.ndarray:
 
 
 def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng: np.random.Generator,
-                 noise: ToFNoise | None = None) -> ToFFrame:
-    """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order)."""
+                 noise: ToFNoise | None = None, rc_obstacles=None) -> ToFFrame:
+    """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order);
+    rc_obstacles: the obstacle surfaces only (Scene.obstacle_raycasting_scene), for multipath."""
     import open3d as o3d
     noise = noise or ToFNoise()
     H, W = camera.height, camera.width
@@ -93,6 +96,17 @@ def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng
     sigma = noise.sigma_1m * np.sqrt(noise.amplitude_1m / np.maximum(amp_true, 1e-3))
     sigma = np.maximum(sigma, noise.sigma_min)
     depth = np.where(hit, r + sigma * rng.standard_normal(len(r)), 0.0)
+    if noise.multipath > 0 and rc_obstacles is not None:
+        # multipath: a concave corner sends light back over a longer second path; the measured range
+        # grows near floor/obstacle junctions (floor pixels near a wall, obstacle pixels near the floor)
+        gap = np.full(len(r), np.inf)
+        floor = hit & (label == 0)
+        if floor.any():
+            q = o3d.core.Tensor(p_world[floor].astype(np.float32))
+            gap[floor] = rc_obstacles.compute_distance(q).numpy()
+        ob = hit & (label > 0)
+        gap[ob] = np.maximum(p_world[ob, 2], 0.0)
+        depth = depth + np.where(hit, noise.multipath * np.exp(-gap / noise.multipath_length), 0.0)
 
     # flying pixels: a pixel next to a depth discontinuity mixes both returns (amplitude-weighted)
     rr = r.reshape(H, W)
