@@ -1,11 +1,12 @@
 """Live recording: one reader thread per device, one host clock, one writer.
 
 Every sample is stamped on the host monotonic clock when it arrives (``time.monotonic``); session
-times are ``t_host - t0`` with ``t0`` and the matching Unix time stored in ``session.json``
-(``clock``). The device's own timestamps are used only to estimate its delivery latency:
-``latency_s = median(t_host - t_device) - min(t_host - t_device) + nominal_s`` (the delay above the
-fastest delivery seen, plus the device's known fixed delay), stored per device in ``session.json``
-(``latency``).
+times are ``t_host - t0 - nominal_latency_s`` with ``t0`` and the matching Unix time stored in
+``session.json`` (``clock``); ``nominal_latency_s`` is the device's known fixed delay (0 unless the
+backend knows better) and is what ``devices.<name>.latency_s`` reports (subtracted already). The
+device's own timestamps are used to measure the delivery delay on top of it,
+``median(t_host - t_device) - min(t_host - t_device)`` (the delay above the fastest delivery seen),
+stored as ``devices.<name>.latency`` for diagnosis (not subtracted: it varies sample to sample).
 
 Only the main thread touches the :class:`scanmap.session.SessionWriter` (crash safe: frames renamed
 into place before their row, CSVs appended and flushed within 0.2 s). A device that raises
@@ -121,12 +122,12 @@ class LatencyEstimator:
 
     def to_dict(self) -> dict:
         if not self.off:
-            return {"latency_s": self.nominal, "nominal_s": self.nominal, "method": "nominal (no device clock)"}
+            return {"nominal_s": self.nominal, "method": "no device clock"}
         o = np.asarray(self.off)
         # the device clock may drift against ours; use the recent window's own minimum
-        lat = float(np.median(o) - o.min()) + self.nominal
-        return {"latency_s": round(lat, 6), "jitter_s": round(float(np.std(o)), 6), "nominal_s": self.nominal,
-                "samples": len(o), "method": "median(t_host - t_device) - min(t_host - t_device) + nominal"}
+        return {"delivery_delay_s": round(float(np.median(o) - o.min()), 6), "jitter_s": round(float(np.std(o)), 6),
+                "nominal_s": self.nominal, "samples": len(o),
+                "method": "median(t_host - t_device) - min(t_host - t_device) over the last samples"}
 
 
 class TrackerMonitor:
@@ -276,6 +277,15 @@ class Recorder:
                     if self.clock() > deadline:
                         raise DeviceError(f"no camera frame within {self.first_frame_timeout:.0f} s"
                                           + (f": {cam_r.last_error}" if cam_r.last_error else "")) from None
+            if pose_r is not None:
+                # start once the tracker delivers too, so a session does not begin without poses
+                while pose_q.empty() and self.clock() < deadline and not self.stop_event.is_set():
+                    if pose_r.fatal:
+                        raise DeviceError(f"tracker: {pose_r.fatal}")
+                    time.sleep(0.02)
+                if pose_q.empty():
+                    warn("tracker has not delivered a sample yet"
+                         + (f" ({pose_r.last_error})" if pose_r.last_error else "") + "; recording and retrying")
             model = first.camera
             if model is None:
                 h, w = first.depth_raw.shape
@@ -286,15 +296,24 @@ class Recorder:
             if model.depth_scale != first.depth_scale:
                 model = CameraModel(**{**model.to_dict(), "distortion": tuple(model.distortion),
                                        "depth_scale": first.depth_scale})
-            devices = {"camera": {**self.camera_info, "width": model.width, "height": model.height}}
+            self._devices = {"camera": {**self.camera_info, "width": model.width, "height": model.height,
+                                        "latency_s": cam_lat.nominal}}
             if self.tracker is not None:
-                devices["tracker"] = self.tracker.describe()
+                self._devices["tracker"] = {**self.tracker.describe(), "latency_s": trk_lat.nominal}
+            devices = self._devices
             writer = SessionWriter(self.out, model, T_tracker_camera=self.T_tracker_camera,
                                    tracking_frame=getattr(self.tracker, "tracking_frame", "lighthouse"),
                                    devices=devices,
                                    extra={"clock": {"kind": "host monotonic", "t0_monotonic": t0, "t0_unix": t0_unix},
                                           "recording": {"complete": False}})
+            # frames that queued up while waiting for the tracker are before the start: keep the newest
             pending_frames = [first]
+            while True:
+                try:
+                    pending_frames = [cam_q.get_nowait()]
+                except queue.Empty:
+                    break
+            last_fc = pending_frames[0].frame_count - 1
             t_status = self.clock()
             st_frames = st_poses = st_valid = 0
             st_bytes = 0
@@ -321,7 +340,7 @@ class Recorder:
                     except queue.Empty:
                         break
                 if batch:
-                    ts = np.array([s.t_host - t0 for s in batch])
+                    ts = np.array([s.t_host - t0 - trk_lat.nominal for s in batch])
                     Ts = np.stack([s.T_tracking_tracker for s in batch])
                     vs = np.array([s.valid for s in batch])
                     writer.add_poses(ts, Ts, vs)
@@ -345,7 +364,7 @@ class Recorder:
                         warn(f"skipping a {f.depth_raw.shape[1]}x{f.depth_raw.shape[0]} frame in a "
                              f"{model.width}x{model.height} recording")
                         continue
-                    writer.add_frame(f.t_host - t0, f.depth_raw, amp, conf)
+                    writer.add_frame(f.t_host - t0 - cam_lat.nominal, f.depth_raw, amp, conf)
                     cam_lat.add(f.t_host, f.t_device)
                     st_frames += 1
                 pending_frames = []
@@ -393,7 +412,7 @@ class Recorder:
                     except queue.Empty:
                         break
                 if rest:
-                    writer.add_poses(np.array([s.t_host - t0 for s in rest]),
+                    writer.add_poses(np.array([s.t_host - t0 - trk_lat.nominal for s in rest]),
                                      np.stack([s.T_tracking_tracker for s in rest]), np.array([s.valid for s in rest]))
                     n_poses += len(rest)
                 writer.update_meta(**self._meta(readers, t0, cam_lat, trk_lat, dropped + cam_r.overflow,
@@ -406,13 +425,16 @@ class Recorder:
                              dropped + cam_r.overflow, gaps, interrupted, all_warnings)
 
     def _meta(self, readers, t0, cam_lat, trk_lat, dropped, device_ids, monitor, complete) -> dict:
-        gaps = [{"device": g.device, "t_start": round(g.t_start - t0, 3),
-                 "t_end": None if g.t_end is None else round(g.t_end - t0, 3), "error": g.error}
-                for r in readers for g in r.gaps]
-        lat = {"camera": cam_lat.to_dict()}
+        devices = {k: dict(v) for k, v in self._devices.items()}
+        for r, lat in zip(readers, (cam_lat, trk_lat)):
+            d = devices.setdefault(r.dev, {})
+            d["latency"] = lat.to_dict()
+            d["gaps"] = [{"t_start": round(g.t_start - t0, 3),
+                          "t_end": None if g.t_end is None else round(g.t_end - t0, 3), "error": g.error}
+                         for g in r.gaps]
         if self.tracker is not None:
-            lat["tracker"] = trk_lat.to_dict()
-        return {"latency": lat, "gaps": gaps,
+            devices["tracker"]["ids"] = sorted(device_ids)
+            devices["tracker"].update(self.tracker.describe())
+        return {"devices": devices,
                 "recording": {"complete": complete, "dropped_frames": dropped,
-                              "tracker_ids": sorted(device_ids), "tracker_jumps": monitor.jumps,
-                              "tracker_frozen_events": monitor.frozen_events}}
+                              "tracker_jumps": monitor.jumps, "tracker_frozen_events": monitor.frozen_events}}

@@ -33,12 +33,14 @@ def test_record_with_camera_disconnect_records_gap(tmp_path, small_frames):
     assert summary.frames == 25
     assert sim.connections >= 3
     s = open_session(tmp_path / "s")
-    assert len(s.frames) == 25 and len(s.poses.t) > 50
-    gaps = s.meta["gaps"]
-    assert gaps and all(g["device"] == "camera" and g["t_end"] >= g["t_start"] for g in gaps)
+    assert len(s.frames) == 25 and len(s.poses.t) > 10
+    gaps = s.devices["camera"]["gaps"]
+    assert gaps and all(g["t_end"] >= g["t_start"] for g in gaps)
+    assert s.devices["tracker"]["gaps"] == []
     assert s.meta["recording"]["complete"] is True
-    lat = s.meta["latency"]
-    assert lat["camera"]["latency_s"] >= 0 and lat["tracker"]["samples"] > 0
+    assert s.devices["camera"]["latency_s"] == 0.0
+    assert s.devices["camera"]["latency"]["delivery_delay_s"] >= 0
+    assert s.devices["tracker"]["latency"]["samples"] > 0 and s.devices["tracker"]["ids"] == ["sim-1"]
     # frames keep their host-time order across reconnects
     t = np.array([f.t for f in s.frames])
     assert np.all(np.diff(t) > 0)

@@ -78,13 +78,37 @@ class _LocalFaults:
         return T, valid
 
 
-def make_fault_model(seed: int, horizon_s: float = 3600.0):
+class _PlannedFaults:
+    """The simulator's TrackerFaults fed with fault plans 2 minutes at a time as the stream advances
+    (plan_faults puts one loss per planned span); finished jumps and holds are pruned so each chunk
+    costs the same however long the recording runs. Losses stay: their switching bias persists."""
+
+    BLOCK = 120.0
+
+    def __init__(self, seed: int):
+        from devices.simulator.tracker import TrackerFaults, jitter_for_seed
+
+        self.rng = np.random.default_rng(seed)
+        self.model = TrackerFaults([], jitter_mm=jitter_for_seed(seed), seed=seed)
+        self.planned_to = 0.0
+
+    def apply(self, t: np.ndarray, T: np.ndarray):
+        from devices.simulator.tracker import plan_faults
+
+        while self.planned_to < t[-1] + 1.0:
+            new = plan_faults("all", self.planned_to, self.planned_to + self.BLOCK, self.rng)
+            self.model.events = sorted(self.model.events + new, key=lambda e: e.t_start)
+            self.planned_to += self.BLOCK
+        self.model.events = [e for e in self.model.events if e.type == "loss" or e.t_end >= t[0]]
+        return self.model.apply(t, T)
+
+
+def make_fault_model(seed: int):
     try:
-        from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+        import devices.simulator.tracker  # noqa: F401
     except ImportError:
         return _LocalFaults(seed), "local"
-    events = plan_faults("all", 0.0, horizon_s, np.random.default_rng(seed))
-    return TrackerFaults(events, jitter_mm=jitter_for_seed(seed), seed=seed), "devices.simulator.tracker"
+    return _PlannedFaults(seed), "devices.simulator.tracker"
 
 
 class SimPoseSource(PoseSource):
