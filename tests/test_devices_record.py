@@ -128,3 +128,41 @@ def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
         assert lost_frames < 1.0, (rep, delay, lost_frames)
         assert lost_poses < 1.0, (rep, delay, lost_poses)
         assert main(["info", str(out)]) == 0
+
+
+def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, small_frames, capsys):
+    """ifm:// with an unreachable XML-RPC port still records (warning); poses come over a pty."""
+    import socket
+    import threading
+
+    frames, cam = small_frames
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set():
+            os.write(master, f"{k * 0.01:.3f},0.1,0.2,{0.3 + k * 1e-4:.5f},0,0,0,1,1\n".encode())
+            k += 1
+            time.sleep(0.01)
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    dead = s.getsockname()[1]
+    s.close()
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--xmlrpc-port", str(dead),
+                   "--frame-rate", "25", "--tracker", f"serial://{os.ttyname(slave)}?format=csv",
+                   "-o", str(tmp_path / "s"), "--frames", "15"])
+    stop.set()
+    th.join()
+    os.close(master)
+    os.close(slave)
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "recording from PCIC alone" in err
+    ses = open_session(tmp_path / "s")
+    assert len(ses.frames) == 15 and len(ses.poses.t) >= 5 and ses.poses.valid.all()
+    assert ses.devices["tracker"]["format"] == "csv"
+    assert "error" in ses.devices["camera"]["config"]
