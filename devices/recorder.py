@@ -260,6 +260,7 @@ class Recorder:
         dropped = 0
         last_fc = None
         n_poses = n_valid = 0
+        last_pose_t = -np.inf
         device_ids: set[str] = set()
         all_warnings: list[str] = []
         try:
@@ -341,6 +342,11 @@ class Recorder:
                         break
                 if batch:
                     ts = np.array([s.t_host - t0 - trk_lat.nominal for s in batch])
+                    # readers deliver in order; guarantee strictly increasing rows whatever the backend
+                    for i in range(len(ts)):
+                        if ts[i] <= last_pose_t:
+                            ts[i] = last_pose_t + 1e-5
+                        last_pose_t = ts[i]
                     Ts = np.stack([s.T_tracking_tracker for s in batch])
                     vs = np.array([s.valid for s in batch])
                     writer.add_poses(ts, Ts, vs)

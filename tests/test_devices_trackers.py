@@ -141,3 +141,16 @@ def test_openvr_y_up_to_z_up():
     # a rotation about OpenVR's up axis is a rotation about z in the z-up frame: z stays fixed
     up_in_tracker = np.linalg.inv(T[:3, :3]) @ [0, 0, 1]
     assert np.allclose(up_in_tracker, [0, 1, 0])
+
+
+def test_burst_of_lines_gets_increasing_host_stamps():
+    src = SerialPoseSource("loop://", fmt="csv", timeout=0.05).open()
+    src._ser.write(b"".join(b"%.3f,0,0,0,0,0,0,1,1\n" % (k * 0.004) for k in range(20)))
+    time.sleep(0.05)
+    it = src.samples()
+    got = [next(it) for _ in range(20)]
+    t = np.array([g.t_host for g in got])
+    assert np.all(np.diff(t) > 0)
+    # back-dated by the device clock: 4 ms apart like the device says
+    assert np.allclose(np.diff(t), 0.004, atol=1e-4)
+    src.close()

@@ -163,8 +163,8 @@ class SerialPoseSource(PoseSource):
         if self.bad_lines % 100 == 1:
             warn(f"serial tracker {self.port}: skipping unparseable line {line[:60]!r} ({self.bad_lines} so far)")
 
-    def lines(self) -> Iterator[tuple[float, bytes]]:
-        """(t_host of the read that completed the line, line) for every complete line."""
+    def lines(self) -> Iterator[tuple[float, list[bytes]]]:
+        """(t_host of the read, complete lines it finished) for every read that completed lines."""
         if self._ser is None:
             raise DeviceError("serial tracker is not open")
         buf = b""
@@ -187,40 +187,59 @@ class SerialPoseSource(PoseSource):
             if len(buf) > MAX_LINE:
                 self._bad(buf)
                 buf = b""
+            good = []
             for ln in complete:
                 if len(ln) > MAX_LINE:
                     self._bad(ln)
-                    continue
-                yield now, ln
+                else:
+                    good.append(ln)
+            if good:
+                yield now, good
+
+    def _parse(self, raw: bytes):
+        try:
+            line = raw.decode("ascii").strip()
+        except UnicodeDecodeError:
+            self._bad(raw)
+            return None
+        if not line or (self.fmt == "csv" and line.startswith("t,")):
+            return None
+        if self.fmt == "csv":
+            r = parse_csv_line(line)
+            if r is None:
+                self._bad(raw)
+                return None
+            t_dev, valid, T = r
+            return f"serial:{self.port}", t_dev, valid, T
+        r = parse_diy_line(line)
+        if r is None:
+            self._bad(raw)
+            return None
+        dev, t_dev, valid, T, has_q = r
+        if self.obj is not None and dev != f"OBJ{self.obj}":
+            return None
+        if T is None:
+            T, valid = np.eye(4), False
+        elif valid:
+            self.has_orientation = has_q
+        return dev, t_dev, valid, T
 
     def samples(self) -> Iterator[PoseSample]:
-        for t_host, raw in self.lines():
-            try:
-                line = raw.decode("ascii").strip()
-            except UnicodeDecodeError:
-                self._bad(raw)
+        """Lines that arrive in one read share its host time; they are back-dated by their device-time
+        differences to the last one (or spread evenly since the previous read when the device times
+        are not usable), so host stamps stay strictly increasing."""
+        prev = -np.inf
+        for t_read, raws in self.lines():
+            parsed = [p for p in (self._parse(r) for r in raws) if p is not None]
+            if not parsed:
                 continue
-            if not line:
-                continue
-            if self.fmt == "csv":
-                if line.startswith("t,"):
-                    continue
-                r = parse_csv_line(line)
-                if r is None:
-                    self._bad(raw)
-                    continue
-                t_dev, valid, T = r
-                yield PoseSample(t_host, T, valid, f"serial:{self.port}", t_dev)
-            else:
-                r = parse_diy_line(line)
-                if r is None:
-                    self._bad(raw)
-                    continue
-                dev, t_dev, valid, T, has_q = r
-                if self.obj is not None and dev != f"OBJ{self.obj}":
-                    continue
-                if T is None:
-                    T, valid = np.eye(4), False
-                elif valid:
-                    self.has_orientation = has_q
-                yield PoseSample(t_host, T, valid, dev, t_dev)
+            n = len(parsed)
+            t_dev = np.array([p[1] for p in parsed])
+            back = t_dev[-1] - t_dev
+            if n > 1 and not (np.all(np.diff(t_dev) > 0) and back[0] < 0.5):
+                span = min(t_read - prev, 0.5) if np.isfinite(prev) else 0.0
+                back = np.linspace(span, 0.0, n + 1)[1:] if span > 0 else np.zeros(n)
+            for (dev, td, valid, T), b in zip(parsed, back):
+                t = max(t_read - float(b), prev + 1e-5)
+                prev = t
+                yield PoseSample(t, T, valid, dev, td)
