@@ -173,3 +173,48 @@ def test_connection_refused_is_device_error():
     s.close()
     with pytest.raises(PcicError, match="cannot connect"):
         PcicClient("127.0.0.1", port, timeout=0.3).connect()
+
+
+def test_fuzz_framing_over_a_socket(shared_data):
+    """Mutated/truncated PCIC streams through a real socket pair: each read returns a frame or raises
+    PcicError within the timeout; no read allocates more than max_frame."""
+    import resource
+
+    from devices.ifm.pcic import FrameSocket
+
+    good = (shared_data / "ifm" / "o3r_pcic_frame.data").read_bytes()
+    frame = b"0000L%09d\r\n" % len(good) + good
+    rng = np.random.default_rng(7)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    outcomes = {"frame": 0, "error": 0}
+    for i in range(300):
+        b = bytearray(frame)
+        if i % 3 == 0:
+            b = b[: int(rng.integers(0, len(b)))]
+        else:
+            for _ in range(int(rng.integers(1, 4))):
+                pos = int(rng.integers(0, 40)) if rng.random() < 0.7 else int(rng.integers(0, len(b)))
+                b[pos] = int(rng.integers(0, 256))
+        a, c = socket.socketpair()
+        fs = FrameSocket(c, timeout=0.05, max_frame=1 << 20)
+
+        def feed(data=bytes(b), sock=a):
+            try:
+                sock.sendall(data)
+                sock.shutdown(socket.SHUT_WR)
+            except OSError:
+                pass                     # the reader gave up and closed: expected for corrupt headers
+        th = threading.Thread(target=feed, daemon=True)
+        th.start()
+        t0 = time.monotonic()
+        try:
+            fs.read_frame()
+            outcomes["frame"] += 1
+        except PcicError:
+            outcomes["error"] += 1
+        assert time.monotonic() - t0 < 2.0
+        c.close()
+        th.join()
+        a.close()
+    assert outcomes["error"] > 100 and outcomes["frame"] > 10
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 100_000

@@ -166,3 +166,20 @@ def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, sma
     assert len(ses.frames) == 15 and len(ses.poses.t) >= 5 and ses.poses.valid.all()
     assert ses.devices["tracker"]["format"] == "csv"
     assert "error" in ses.devices["camera"]["config"]
+
+
+def test_ctrl_c_ends_cleanly(tmp_path):
+    out = tmp_path / "c"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
+                          "-o", str(out)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 30
+    while not (out / "frames.csv").exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    assert "(interrupted)" in err and "Traceback" not in err
+    s = open_session(out)
+    assert s.meta["recording"]["complete"] is True and len(s.frames) >= 10
