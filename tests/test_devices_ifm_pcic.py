@@ -218,3 +218,22 @@ def test_fuzz_framing_over_a_socket(shared_data):
         a.close()
     assert outcomes["error"] > 100 and outcomes["frame"] > 10
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 100_000
+
+
+def test_unit_vector_chunk_gives_camera_model_and_last_image():
+    from devices.ifm.simulator import chunk_types_from_schema  # noqa: F401
+    from devices.ifm.pcic import DEFAULT_SCHEMA
+
+    cam = nominal_camera(40, 30)
+    schema = {**DEFAULT_SCHEMA, "elements": [{"type": "string", "value": "star", "id": "start_string"},
+                                             {"type": "blob", "id": "distance_image"},
+                                             {"type": "blob", "id": "all_unit_vector_matrices"},
+                                             {"type": "string", "value": "stop", "id": "end_string"}]}
+    with PcicSimulator(_frames(w=40, h=30), cam, fps=100) as sim:
+        c = IfmCamera(sim.host, sim.port, schema=schema).open()
+        f = next(c.frames())
+        again = c.client.last_image()
+        c.close()
+    m = f.camera
+    assert (m.fx, m.fy, m.cx, m.cy) == pytest.approx((cam.fx, cam.fy, cam.cx, cam.cy), rel=1e-4, abs=1e-3)
+    assert f.amplitude is None and again.startswith(b"star")

@@ -187,3 +187,26 @@ def unit_vectors(chunk_image: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(n)) or np.any(n < 1e-6):
         raise CalibrationError("unit vector chunk holds zero or non-finite vectors")
     return v / n
+
+
+def camera_model_from_unit_vectors(rays: np.ndarray, *, depth_scale: float = 0.001):
+    """Pinhole fit (no distortion) to chunk 223's per-pixel rays (H, W, 3) -> (CameraModel, rms px).
+
+    Used only when a camera sends unit vectors but no inverse intrinsics; the residual says how much
+    distortion the pinhole leaves out.
+    """
+    from scanmap.camera import CameraModel
+
+    v = unit_vectors(rays)
+    H, W = v.shape[:2]
+    if np.any(v[..., 2] <= 1e-3):
+        raise CalibrationError("unit vectors reach 90 degrees off axis: not a pinhole camera")
+    iy, ix = np.indices((H, W), dtype=np.float64)
+    xn, yn = (v[..., 0] / v[..., 2]).ravel(), (v[..., 1] / v[..., 2]).ravel()
+    A = np.stack([xn, np.ones_like(xn)], -1)
+    (fx, cx), *_ = np.linalg.lstsq(A, ix.ravel(), rcond=None)
+    A = np.stack([yn, np.ones_like(yn)], -1)
+    (fy, cy), *_ = np.linalg.lstsq(A, iy.ravel(), rcond=None)
+    rms = float(np.sqrt(np.mean((fx * xn + cx - ix.ravel()) ** 2 + (fy * yn + cy - iy.ravel()) ** 2)))
+    return CameraModel(width=W, height=H, fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy),
+                       depth="radial", depth_scale=float(depth_scale)), rms

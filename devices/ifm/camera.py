@@ -76,6 +76,13 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
             camera = cal.camera_model_from_bouguet(shape[1], shape[0], info.inverse, depth_scale=scale)
         except cal.CalibrationError as e:
             warn(f"ignoring TOF_INFO chunk: {e}")
+    elif 223 in ch:
+        try:
+            camera, rms = cal.camera_model_from_unit_vectors(ch[223].image(), depth_scale=scale)
+            if rms > 0.5:
+                warn(f"camera model fitted to unit vectors leaves {rms:.2f} px rms (distortion not modelled)")
+        except (cal.CalibrationError, ValueError) as e:
+            warn(f"ignoring unit vector chunk: {e}")
     t_dev = d.timestamp_ns * 1e-9 if d.timestamp_ns else (d.timestamp_us * 1e-6 if d.timestamp_us else None)
     return CameraFrame(t_host, depth, amp, conf, scale, d.frame_count, t_dev, camera)
 
@@ -98,6 +105,7 @@ class IfmCamera:
         self.client.connect()
         self.client.output(False)
         self.client.set_schema(self.schema)
+        self.client._pending.clear()       # results in flight before the schema took effect
         self.client.output(True)
         return self
 

@@ -218,6 +218,13 @@ class PcicClient:
     def trigger(self) -> None:
         self._ok("t")
 
+    def last_image(self, image_id: int = 0) -> bytes:
+        """``I<id>?``: the last result again (content), e.g. to read calibration while output is off."""
+        reply = self.command(b"I%02d?" % image_id if image_id else b"I?")
+        if reply[:1] in (b"!", b"?"):
+            raise PcicError(f"camera has no last image: {reply[:20]!r}")
+        return reply
+
     def protocol_version(self) -> str:
         return self.command("V?").decode("latin-1").strip()
 

@@ -1,6 +1,7 @@
 """Tracker pose lines over a serial port (pyserial): the DIY Lighthouse receiver and a csv line format.
 
-Address: ``serial:///dev/ttyACM0?baud=115200&format=diy|csv[&obj=0]``; any pyserial URL works as
+Address: ``serial:///dev/ttyACM0?baud=115200&format=diy|csv[&obj=0][&frame=NAME]`` (``frame`` names
+the tracking frame for session.json, default ``lighthouse``); any pyserial URL works as
 the port too (``serial://loop://?format=csv`` for tests).
 
 ``diy`` (vive-diy-position-sensor on a Teensy), tab separated::
@@ -126,7 +127,9 @@ class SerialPoseSource(PoseSource):
             obj_i = None if obj in ("any", "") else int(obj)
         except ValueError:
             raise DeviceError(f"bad baud or obj in {url!r}") from None
-        return cls(port, baud, q.get("format", ["diy"])[0], obj_i)
+        src = cls(port, baud, q.get("format", ["diy"])[0], obj_i)
+        src.tracking_frame = q.get("frame", [src.tracking_frame])[0]
+        return src
 
     def describe(self) -> dict:
         return {**super().describe(), "port": self.port, "baud": self.baud, "format": self.fmt,
