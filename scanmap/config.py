@@ -44,7 +44,8 @@ class StitchConfig:
     # amplitude to 8 bit
     lo_percentile: float = 1.0
     hi_percentile: float = 99.0
-    gamma: float = 1.0
+    gamma: float = 1.0                # for the features
+    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
     clahe: bool = False
     clahe_clip: float = 2.0
     # features and homography
@@ -60,6 +61,7 @@ class StitchConfig:
     # panoramas
     merge_groups: bool = True
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth

@@ -119,9 +119,42 @@ def chain_homographies(ref, tree: list[tuple], H_pairs: dict) -> dict:
     return out
 
 
-def _warped_corners(H: np.ndarray, w: int, h: int) -> np.ndarray:
-    c = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ H.T
+def _warped_corners(H: np.ndarray, w: int, h: int, mask: np.ndarray | None = None) -> np.ndarray:
+    """Corners of the image (or of its valid pixels' bounding box) mapped by H, (4,2)."""
+    x0, y0, x1, y1 = 0, 0, w, h
+    if mask is not None and mask.any():
+        ys, xs = np.nonzero(mask)
+        x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+    c = np.array([[x0, y0, 1], [x1, y0, 1], [x1, y1, 1], [x0, y1, 1]], np.float64) @ H.T
     return c[:, :2] / c[:, 2:3]
+
+
+def alignment_residuals(H_ref: dict, H_pairs: dict, w: int, h: int, n: int = 7) -> dict:
+    """How well the chained homographies agree with every accepted pair, including the pairs that
+    are not tree edges (a loop that does not close shows as ghosting in the panorama).
+
+    For (a, b) with H_ab: grid points of a that H_ab maps inside b are placed on the canvas via a
+    and via b; returns {(a, b): median distance in reference pixels}.
+    """
+    g = np.stack(np.meshgrid(np.linspace(0, w, n), np.linspace(0, h, n)), -1).reshape(-1, 2)
+    gh = np.hstack([g, np.ones((len(g), 1))])
+
+    def mapped(H, p):
+        q = p @ H.T
+        return q[:, :2] / q[:, 2:3], q[:, 2]
+
+    out = {}
+    for (a, b), H in H_pairs.items():
+        if a not in H_ref or b not in H_ref:
+            continue
+        pb, wb = mapped(H, gh)
+        inside = (wb > 0) & (pb[:, 0] >= 0) & (pb[:, 0] <= w) & (pb[:, 1] >= 0) & (pb[:, 1] <= h)
+        if inside.sum() < 3:
+            continue
+        via_a, _ = mapped(H_ref[a], gh[inside])
+        via_b, _ = mapped(H_ref[b], np.hstack([pb[inside], np.ones((int(inside.sum()), 1))]))
+        out[(a, b)] = float(np.median(np.linalg.norm(via_a - via_b, axis=1)))
+    return out
 
 
 def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max_canvas_factor: float = 4.0,
@@ -147,7 +180,7 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
             keep[k] = H
     cap_w, cap_h = max_canvas_factor * w, max_canvas_factor * h
     while True:
-        corners = {k: _warped_corners(H, w, h) for k, H in keep.items()}
+        corners = {k: _warped_corners(H, w, h, masks[k]) for k, H in keep.items()}
         allc = np.vstack(list(corners.values()))
         lo, hi = np.floor(allc.min(axis=0)), np.ceil(allc.max(axis=0))
         if (hi[0] - lo[0]) <= cap_w and (hi[1] - lo[1]) <= cap_h or len(keep) <= 1:

@@ -21,7 +21,8 @@ from .amplitude import amplitude_range, amplitude_to_u8
 from .decompose import MotionEstimate, estimate_motion
 from .features import Features, detect_features, match_features
 from .homography import HomographyResult, estimate_homography
-from .panorama import (Panorama, chain_homographies, components, maximum_spanning_forest, render_panorama,
+from .panorama import (Panorama, alignment_residuals, chain_homographies, components, maximum_spanning_forest,
+                       render_panorama,
                        tree_reference)
 
 FORMAT = "scanmap-stitching"
@@ -123,9 +124,9 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, vrange) -> dict[int
         mask = und(_amp_mask(fr).astype(np.uint8), True) > 0
         amp = und(fr.amplitude.astype(np.float32), False)
         depth = und(np.where(fr.valid, fr.depth_m, 0).astype(np.float32), True)
-        kw = dict(value_range=vrange, gamma=cfg.gamma)
-        feat, _ = amplitude_to_u8(amp, mask, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip, **kw)
-        pano, _ = amplitude_to_u8(amp, mask, **kw)
+        feat, _ = amplitude_to_u8(amp, mask, value_range=vrange, gamma=cfg.gamma, clahe=cfg.clahe,
+                                  clahe_clip=cfg.clahe_clip)
+        pano, _ = amplitude_to_u8(amp, mask, value_range=vrange, gamma=cfg.panorama_gamma)
         views[fr.index] = View(fr.index, feat, pano, mask, depth)
     return views
 
@@ -165,18 +166,53 @@ def _match_pair(vi: View, vj: View, cfg: StitchConfig, K, w, h, depth_kind, T_pr
 
 def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, View], cfg: StitchConfig
                   ) -> tuple[list[Panorama], dict]:
-    """Panoramas of the connected parts (>= 2 frames) of the match graph on nodes; singletons -> left_out."""
-    edges = {(p.i, p.j): float(p.hom.n_inliers) for p in pairs if p.i in views and p.j in views}
-    H_pairs = {(p.i, p.j): p.hom.H for p in pairs}
-    tree = maximum_spanning_forest(nodes, edges)
+    """Panoramas of the connected parts (>= 2 frames) of the match graph on nodes; singletons -> left_out.
+
+    After chaining the tree's homographies, every accepted pair (tree edge or not) is checked
+    against the chain; the frame whose pairs disagree most (parallax, a bad match) is left out and
+    the tree rebuilt, until all frames agree within cfg.max_misalignment_px. So a panorama loses
+    images rather than shows ghosts.
+    """
+    h, w = next(iter(views.values())).mask.shape
+    H_all = {(p.i, p.j): p.hom.H for p in pairs if p.i in views and p.j in views}
+    E_all = {(p.i, p.j): float(p.hom.n_inliers) for p in pairs if p.i in views and p.j in views}
     out, left = [], {}
-    for comp in components(nodes, tree):
+    todo = [list(nodes)]
+    spare: list[int] = []        # frames dropped for misalignment get one more chance among themselves
+    second = False
+    while todo or (spare and not second):
+        if not todo:
+            todo, spare, second = [spare], [], True
+            for k in todo[0]:
+                left.pop(k, None)
+        cur = todo.pop(0)
+        cs = set(cur)
+        edges = {e: v for e, v in E_all.items() if e[0] in cs and e[1] in cs}
+        tree = maximum_spanning_forest(cur, edges)
+        comps = components(cur, tree)
+        for comp in comps[1:]:
+            todo.append(comp) if len(comp) > 1 else left.setdefault(comp[0], "no accepted homography to "
+                                                                              "any other frame of its group")
+        comp = comps[0]
         if len(comp) < 2:
-            left[comp[0]] = "no accepted homography to any other frame of its group"
+            left.setdefault(comp[0], "no accepted homography to any other frame of its group")
             continue
+        cc = set(comp)
         ref = tree_reference(comp, tree, edges)
-        cs = set(comp)
-        H_ref = chain_homographies(ref, [e for e in tree if e[0] in cs], H_pairs)
+        H_ref = chain_homographies(ref, [e for e in tree if e[0] in cc], H_all)
+        res = alignment_residuals(H_ref, {e: H for e, H in H_all.items() if e[0] in cc and e[1] in cc}, w, h)
+        per = {k: [] for k in comp}
+        for (a, b), r in res.items():
+            per[a].append(r)
+            per[b].append(r)
+        score = {k: (float(np.max(v)) if v else 0.0) for k, v in per.items()}
+        worst = max(comp, key=lambda k: score[k])
+        if score[worst] > cfg.max_misalignment_px:
+            left[worst] = f"misaligned by {score[worst]:.1f} px with its neighbours in the panorama"
+            if not second:
+                spare.append(worst)
+            todo.insert(0, [k for k in comp if k != worst])
+            continue
         pano = render_panorama({k: views[k].pano_img for k in comp}, {k: views[k].mask for k in comp}, H_ref, ref,
                                max_canvas_factor=cfg.max_canvas_factor)
         for k, why in pano.dropped.items():
@@ -335,8 +371,10 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
         ns = set(nodes)
         use = [p for p in res.pairs if p.i in ns and p.j in ns]
         panos, left = _panoramas_of(nodes, use, views, cfg)
-        if panos:
-            merged.append((sorted({pt[0] for pt in set_parts}), panos[0]))
+        for pano in panos:
+            gids = sorted({owner[k][0] for k in pano.members})
+            if len(gids) >= 2:
+                merged.append((gids, pano))
     return merged
 
 
@@ -410,6 +448,8 @@ def write_outputs(res: StitchResult, out_dir: str | Path) -> Path:
     import cv2
     out = Path(out_dir)
     (out / "panoramas").mkdir(parents=True, exist_ok=True)
+    for old in [*(out / "panoramas").glob("group_*.png"), *(out / "panoramas").glob("merged_*.png")]:
+        old.unlink()      # a previous run's panoramas must not pass for this run's
     paths = {}
     for g in res.groups:
         for k, p in enumerate(g.panoramas):
