@@ -1,0 +1,191 @@
+"""Unit behaviour of the stitching modules on exact synthetic geometry."""
+import numpy as np
+import pytest
+
+from pipelines.stitching import binning, consistency
+from pipelines.stitching.amplitude import amplitude_range, amplitude_to_u8
+from pipelines.stitching.decompose import decompose, estimate_motion, fit_plane
+from pipelines.stitching.homography import apply_homography, check_homography, estimate_homography
+from pipelines.stitching.panorama import (alignment_residuals, chain_homographies, components,
+                                          maximum_spanning_forest, render_panorama)
+from pipelines.stitching.synthetic import look_at
+
+K = np.array([[200.0, 0, 112], [0, 200.0, 86], [0, 0, 1]])
+W, H = 224, 172
+
+
+def rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float) / np.linalg.norm(axis)).as_matrix()
+
+
+def angle_deg(Ra, Rb):
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+def test_amplitude_percentile_scaling_masks_invalid():
+    rng = np.random.default_rng(0)
+    amp = rng.integers(100, 3000, (40, 50)).astype(np.uint16)
+    amp[0, 0] = 65000                      # one hot pixel must not set the scale
+    valid = np.ones_like(amp, bool)
+    valid[:5] = False
+    img, mask = amplitude_to_u8(amp, valid)
+    assert img.dtype == np.uint8 and img.shape == amp.shape
+    assert np.all(img[~valid] == 0) and not mask[:5].any()
+    assert img[valid].max() == 255 and np.percentile(img[valid], 50) > 80
+    lo, hi = amplitude_range([amp], [valid], 1, 99)
+    assert 100 <= lo < hi < 3000
+    img2, _ = amplitude_to_u8(amp, valid, clahe=True)
+    assert img2.dtype == np.uint8 and np.all(img2[~valid] == 0)
+
+
+@pytest.mark.parametrize("H_bad, why", [
+    (np.diag([-1.0, 1.0, 1.0]), "mirrored"),
+    (np.diag([1e-4, 1e-4, 1.0]), "singular"),
+    (np.diag([3.0, 3.0, 1.0]), "scale"),
+    (np.array([[1, 0, 0], [0, 1, 0], [0.004, 0, 1.0]]), "perspective"),
+    (np.array([[1, 0, 0], [0, 1, 0], [np.nan, 0, 1.0]]), "not finite"),
+])
+def test_degenerate_homographies_rejected(H_bad, why):
+    assert why in check_homography(H_bad, W, H)
+
+
+def test_plausible_homography_accepted_and_estimated():
+    Hm = np.array([[0.98, 0.05, 12.0], [-0.04, 1.01, -7.0], [1e-4, -5e-5, 1.0]])
+    assert check_homography(Hm, W, H) == ""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform([0, 0], [W, H], (150, 2))
+    xy_j = apply_homography(Hm, xy) + rng.normal(0, 0.3, (150, 2))
+    xy_j[:30] = rng.uniform([0, 0], [W, H], (30, 2))      # 20 % outliers
+    res = estimate_homography(xy, xy_j, W, H)
+    assert res.ok, res.reason
+    assert res.n_inliers >= 110 and not res.inliers[:30].any()
+    grid = np.array([[10, 10], [200, 20], [100, 150]], float)
+    assert np.abs(apply_homography(res.H, grid) - apply_homography(Hm, grid)).max() < 1.0
+
+
+def test_too_few_matches_rejected_with_reason():
+    res = estimate_homography(np.zeros((5, 2)), np.zeros((5, 2)), W, H)
+    assert not res.ok and "matches" in res.reason
+
+
+def plane_pair(R, t, n=np.array([0.1, -0.2, 1.0]), d=2.0, count=200, seed=0):
+    """Exact correspondences and depth maps of a plane n.X = d seen from camera i and camera j."""
+    n = n / np.linalg.norm(n)
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform([5, 5], [W - 5, H - 5], (count, 2))
+    ray = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(count)], 1)
+    X = ray * (d / (ray @ n))[:, None]
+    Xj = X @ R.T + t
+    xy_j = np.stack([K[0, 0] * Xj[:, 0] / Xj[:, 2] + K[0, 2], K[1, 1] * Xj[:, 1] / Xj[:, 2] + K[1, 2]], 1)
+    # dense radial depth of the plane in camera i and j
+    uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], -1)
+    rays_u = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    depth_i = (d / (rays_u @ n)).astype(np.float32)
+    n_j, d_j = R @ n, d + (R @ n) @ t
+    depth_j = (d_j / (rays_u @ n_j)).astype(np.float32)
+    return xy, xy_j, depth_i, depth_j, n
+
+
+def test_decomposition_of_a_plane_recovers_R_t_n():
+    R = rot([0.2, 1.0, 0.1], 6.0)
+    t = np.array([0.15, -0.03, 0.05])
+    xy, xy_j, depth_i, depth_j, n = plane_pair(R, t)
+    res = estimate_homography(xy, xy_j, W, H, threshold_px=1.0)
+    assert res.ok
+    cands, visible = decompose(res.H, K, xy, xy_j)
+    assert len(cands) == 4 and visible
+    best = min(range(4), key=lambda k: angle_deg(cands[k].R, R))
+    assert angle_deg(cands[best].R, R) < 0.05
+    m = estimate_motion(res.H, xy, xy_j, res.inliers, K, W, H, depth_i=depth_i, depth_j=depth_j)
+    assert m.ok, m.reason
+    assert angle_deg(m.R_decomp, R) < 0.05 and angle_deg(m.R, R) < 0.05
+    assert np.linalg.norm(m.t_m - t) < 0.002                       # metric: scaled by the ToF plane distance
+    assert np.degrees(np.arccos(np.clip(m.n @ n, -1, 1))) < 0.5    # n in camera i, n.X = d > 0
+    assert m.choice in ("depth-reprojection", "single", "depth-normal", "tracker")
+
+
+def test_without_depth_the_tracker_breaks_the_tie():
+    R = rot([0.0, 1.0, 0.0], 8.0)
+    t = np.array([0.2, 0.0, 0.02])
+    xy, xy_j, *_ = plane_pair(R, t)
+    res = estimate_homography(xy, xy_j, W, H, threshold_px=1.0)
+    m = estimate_motion(res.H, xy, xy_j, res.inliers, K, W, H, depth_i=None, R_prior=R)
+    assert m.R is not None and m.t_m is None
+    assert angle_deg(m.R, R) < 0.1
+
+
+def test_fit_plane_finds_dominant_plane():
+    rng = np.random.default_rng(3)
+    P = np.c_[rng.uniform(-1, 1, (200, 2)), np.full(200, 2.0)] + rng.normal(0, 0.002, (200, 3))
+    Q = rng.uniform(-1, 1, (60, 3)) + [0, 0, 1.2]
+    normal, d, inl = fit_plane(np.vstack([P, Q]))
+    assert abs(abs(normal[2]) - 1) < 1e-3 and abs(d - 2.0) < 0.01
+    assert inl[:200].mean() > 0.95 and inl[200:].mean() < 0.2
+
+
+def test_maximum_spanning_forest_and_components():
+    edges = {(0, 1): 50, (1, 2): 10, (0, 2): 40, (3, 4): 5}
+    tree = maximum_spanning_forest([0, 1, 2, 3, 4, 5], edges)
+    assert set(tree) == {(0, 1), (0, 2), (3, 4)}
+    comps = components([0, 1, 2, 3, 4, 5], tree)
+    assert sorted(map(sorted, comps)) == [[0, 1, 2], [3, 4], [5]]
+
+
+def test_chained_homographies_and_feathered_canvas():
+    T = lambda dx: np.array([[1, 0, dx], [0, 1, 0], [0, 0, 1.0]])
+    H_pairs = {(0, 1): T(-60.0), (1, 2): T(-60.0)}           # pixels of i -> pixels of j
+    H_ref = chain_homographies(1, [(0, 1), (1, 2)], H_pairs)
+    assert np.allclose(H_ref[0], T(-60)) and np.allclose(H_ref[2], T(60))
+    img = np.tile(np.linspace(0, 255, 160).astype(np.uint8), (100, 1))
+    ims = {0: img[:, 0:100].copy(), 1: img[:, 60:160].copy(), 2: np.zeros((100, 100), np.uint8)}
+    masks = {k: np.ones((100, 100), bool) for k in ims}
+    res = alignment_residuals(H_ref, {(0, 1): T(-60.0)}, 100, 100)
+    assert res[(0, 1)] < 1e-6
+    pano = render_panorama(ims, masks, H_ref, 1)
+    assert pano.image.shape == (100, 220) and pano.mask.all()
+    # frames 0 and 1 agree (canvas x = image x): the blend reproduces the content up to where frame 2 starts
+    assert np.abs(pano.image[50, 5:118].astype(int) - img[50, 5:118].astype(int)).max() <= 2
+
+
+def test_panorama_leaves_out_degenerate_chain():
+    Hbad = np.array([[1, 0, 0], [0, 1, 0], [0.03, 0, 1.0]])
+    ims = {0: np.full((50, 60), 100, np.uint8), 1: np.full((50, 60), 100, np.uint8)}
+    masks = {k: np.ones((50, 60), bool) for k in ims}
+    pano = render_panorama(ims, masks, {0: np.eye(3), 1: Hbad}, 0)
+    assert pano.members == [0] and 1 in pano.dropped
+
+
+def test_coordinate_binning_is_the_original_rule():
+    T = np.repeat(np.eye(4)[None], 7, 0)
+    T[:, 0, 3] = [0.0, 0.05, 0.09, 0.12, 0.2, 0.21, 0.5]
+    valid = np.ones(7, bool)
+    valid[5] = False
+    groups = binning.bin_by_coordinate(T, valid, axis="x", tolerance=0.1)
+    assert groups == [[0, 1, 2], [3, 4], [6]]
+
+
+def test_view_binning_uses_position_and_direction():
+    eye = np.array([0.0, 0.0, 1.0])
+    Ts = [look_at(eye, [0, 2, 1]), look_at(eye + [0.05, 0, 0], [0, 2, 1]),
+          look_at(eye, [2, 0.3, 1]),            # same place, looking 80 degrees away: no overlap
+          look_at(eye + [0.02, 0, 0], [1.9, 0.4, 1])]
+    Ts = np.array(Ts)
+    ov = binning.predicted_overlap(Ts[0], Ts, K, W, H, 2.0)
+    assert ov[0] == pytest.approx(1.0) and ov[1] > 0.8 and ov[2] == 0.0
+    groups = binning.bin_by_view(Ts, np.ones(4, bool), K, W, H, 2.0, min_overlap=0.5)
+    assert groups == [[0, 1], [2, 3]]
+    # coordinate binning on x alone would lump the two viewing directions together
+    assert binning.bin_by_coordinate(Ts, np.ones(4, bool), axis="x", tolerance=0.1) == [[0, 1, 2, 3]]
+
+
+def test_consistency_flags_only_real_disagreement():
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0, 0]
+    rot_d, tr_mm = consistency.pair_consistency(np.eye(3), np.array([0.1, 0.0, 0.02]), T)
+    assert rot_d == pytest.approx(0.0, abs=1e-6) and tr_mm == pytest.approx(20.0)
+    assert consistency.is_flagged(0.1, 20.0, 0.05, 2.0, 1.0, 8.0, 3.5)
+    assert not consistency.is_flagged(0.1, 20.0, 0.05, 8.0, 1.0, 8.0, 3.5)   # weak pair: 20 mm is within 3.5 sigma
+    assert not consistency.is_flagged(0.2, 4.0, 0.05, 1.0, 1.0, 8.0, 3.5)
+    assert consistency.is_flagged(2.0, float("nan"), float("nan"), float("nan"), 1.0, 8.0, 3.5)
