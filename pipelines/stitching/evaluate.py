@@ -12,7 +12,9 @@ Figures (see issue 4):
   candidate (oracle), against the true relative rotation;
 - share of pairs whose chosen candidate is the one nearest the truth;
 - tracker faults: pairs whose tracker relative motion is off the truth by more than the flag limits
-  are "affected"; the share of those flagged, and the share of unaffected pairs flagged.
+  are "affected" (jumps, but also the switching bias after a loss); the share of those flagged, and
+  the share of unaffected pairs flagged; and the share flagged of the pairs straddling a simulated
+  jump (one frame inside the jump's interval, the other outside).
 """
 from __future__ import annotations
 
@@ -154,6 +156,20 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
         x = x[np.isfinite(x)]
         return None if x.size == 0 else float(np.median(x))
 
+    # pairs straddling a simulated jump: one frame inside the jump's interval, the other outside
+    jumps = []
+    fj = Path(truth_dir) / "faults.json"
+    if fj.exists():
+        jumps = [(e["t_start"], e["t_end"]) for e in json.loads(fj.read_text()).get("events", [])
+                 if e.get("type") == "jump"]
+    t_of = {r.index: r.t for r in session.frames}
+    jump_flags = []
+    for p in stitching["pairs"]:
+        if "consistency" not in p or p["i"] not in t_of or p["j"] not in t_of:
+            continue
+        inside = [any(a <= t_of[k] <= b for a, b in jumps) for k in (p["i"], p["j"])]
+        if inside[0] != inside[1]:
+            jump_flags.append(bool(p["consistency"]["flagged"]))
     aff, flg = np.array(affected, bool), np.array(flagged, bool)
     herr_a = np.asarray(herr, float)
     return {
@@ -175,6 +191,8 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
         "chosen_is_nearest_share": None if not nearest else float(np.mean(nearest)),
         "tracker_affected_pairs": int(aff.sum()),
         "affected_flagged_share": None if aff.sum() == 0 else float(flg[aff].mean()),
+        "jump_pairs": len(jump_flags),
+        "jump_pairs_flagged_share": None if not jump_flags else float(np.mean(jump_flags)),
         "unaffected_flagged_share": None if (~aff).sum() == 0 else float(flg[~aff].mean()),
         "panoramas": sum(len(g["panoramas"]) for g in stitching["groups"]) + len(stitching["merged"]),
     }

@@ -327,8 +327,11 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
         return []
     members = {pt: [k for k, o in owner.items() if o == pt] for pt in parts}
     cross: list[PairResult] = []
+    tried = {(p.i, p.j) for p in res.pairs} | {(i, j) for i, j, _ in res.rejected}
     for a in range(len(parts)):
         for b in range(a + 1, len(parts)):
+            if parts[a][0] == parts[b][0]:
+                continue      # two parts of one group were split on purpose (misaligned): not re-joined
             cand = []
             mb = members[parts[b]]
             Tb = np.array([T_prior[k] for k in mb])
@@ -338,7 +341,7 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
                 base = np.linalg.norm(Tb[:, :3, 3] - T_prior[ki][:3, 3], axis=1)
                 ov = np.where(base <= 2 * cfg.max_baseline_ratio * np.minimum(db, med_depth[pos_of[ki]]), ov, 0.0)
                 for kj, o in zip(mb, ov):
-                    if o >= min_pred_overlap:
+                    if o >= min_pred_overlap and (min(ki, kj), max(ki, kj)) not in tried:
                         cand.append((float(o), min(ki, kj), max(ki, kj)))
             for _, ki, kj in sorted(cand, reverse=True)[:per_pair]:
                 pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
