@@ -328,7 +328,7 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
     # a forward-difference Jacobian of 6 columns is cheap at ~100 matches
     R, t = R0.copy(), t0.copy()
     eps = 1e-6
-    for _ in range(8):
+    for _ in range(6):
         r = res(R, t)
         J = np.empty((len(r), 6))
         for k in range(6):
@@ -344,7 +344,7 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
             return None
         R = cv2.Rodrigues(step[:3])[0] @ R
         t = t + step[3:]
-        if np.linalg.norm(step) < 1e-9:
+        if np.linalg.norm(step) < 1e-7:      # 0.1 um / 0.1 urad: converged
             break
     try:
         cov = np.linalg.inv(A)

@@ -1,7 +1,7 @@
 """SIFT keypoints on masked 8-bit images and k=2 nearest-neighbour matching with Lowe's ratio test."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -13,6 +13,7 @@ class Features:
     xy: np.ndarray
     desc: np.ndarray
     size: np.ndarray
+    _index: object = field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -50,33 +51,72 @@ def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_featur
     return Features(xy, np.clip(np.round(desc), 0, 255).astype(np.uint8), size)
 
 
-def match_features(a: Features, b: Features, *, ratio: float = 0.75, mutual: bool = True) -> np.ndarray:
+def _knn(index_owner: Features, query: np.ndarray, k: int, use_flann: bool) -> tuple[np.ndarray, np.ndarray]:
+    """k nearest descriptors of index_owner for each query row: (indices (q,k), L2 distances (q,k))."""
+    import cv2
+    if use_flann:
+        if index_owner._index is None:
+            # one kd-tree forest per image, built once and reused for all its pairs
+            index_owner._index = cv2.flann_Index(index_owner.desc.astype(np.float32), {"algorithm": 1, "trees": 4})
+        idx, d2 = index_owner._index.knnSearch(query, k, params={"checks": 64})
+        return idx.astype(int), np.sqrt(np.maximum(d2, 0))
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    res = bf.knnMatch(query, index_owner.desc.astype(np.float32), k=k)
+    idx = np.full((len(query), k), -1, int)
+    dist = np.full((len(query), k), np.inf)
+    for r, ms in enumerate(res):
+        for c, m in enumerate(ms[:k]):
+            idx[r, c], dist[r, c] = m.trainIdx, m.distance
+    return idx, dist
+
+
+def _match_dense(a: Features, b: Features, ratio: float, mutual: bool) -> np.ndarray:
+    """Exact matching through one (na, nb) distance matrix (a BLAS product): both directions'
+    nearest neighbours come from the same matrix, so the mutual check costs nothing extra."""
+    da = a.desc.astype(np.float32)
+    db = b.desc.astype(np.float32)
+    d2 = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * (da @ db.T)
+    np.maximum(d2, 0, out=d2)
+    two = np.argpartition(d2, 1, axis=1)[:, :2]
+    dd = np.take_along_axis(d2, two, axis=1)
+    order = np.argsort(dd, axis=1)
+    nn = np.take_along_axis(two, order, axis=1)
+    dd = np.sqrt(np.take_along_axis(dd, order, axis=1))
+    ok = dd[:, 0] < ratio * dd[:, 1]
+    ia = np.flatnonzero(ok)
+    ib = nn[ok, 0]
+    if mutual:
+        back = np.argmin(d2[:, ib], axis=0)
+        keep = back == ia
+        ia, ib = ia[keep], ib[keep]
+    pairs = np.stack([ia, ib], axis=1)
+    _, first = np.unique(pairs[:, 1], return_index=True)
+    return pairs[np.sort(first)]
+
+
+def match_features(a: Features, b: Features, *, ratio: float = 0.8, mutual: bool = True,
+                   flann_min: int = 3000, dense_max: int = 9_000_000) -> np.ndarray:
     """Match descriptors of a to b. Returns (m,2) int indices [ia, ib].
 
-    k=2 brute-force L2 neighbours, Lowe's ratio test; with mutual=True a match must also be b's
-    nearest neighbour in a (cuts the many-to-one matches repetitive texture produces).
+    k=2 nearest L2 neighbours, Lowe's ratio test; with mutual=True a match must also be b's
+    nearest neighbour in a (cuts the many-to-one matches repetitive texture produces). Up to
+    dense_max descriptor pairs the search is exact through one distance matrix; beyond, brute force
+    or (from flann_min descriptors) a FLANN kd-tree index per image, cached on the Features.
     """
-    import cv2
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), int)
-    bf = cv2.BFMatcher(cv2.NORM_L2)
-    da, db = a.desc.astype(np.float32), b.desc.astype(np.float32)
-    knn = bf.knnMatch(da, db, k=2)
-    ia, ib, ok = [], [], []
-    for pair in knn:
-        if len(pair) < 2:
-            continue
-        m, n = pair
-        if m.distance < ratio * n.distance:
-            ia.append(m.queryIdx)
-            ib.append(m.trainIdx)
-    if not ia:
+    if len(a) * len(b) <= dense_max:
+        return _match_dense(a, b, ratio, mutual)
+    use_flann = min(len(a), len(b)) >= flann_min
+    da = a.desc.astype(np.float32)
+    idx, dist = _knn(b, da, 2, use_flann)
+    ok = (idx[:, 0] >= 0) & (idx[:, 1] >= 0) & (dist[:, 0] < ratio * dist[:, 1])
+    pairs = np.stack([np.flatnonzero(ok), idx[ok, 0]], axis=1)
+    if len(pairs) == 0:
         return np.zeros((0, 2), int)
-    pairs = np.stack([np.asarray(ia), np.asarray(ib)], axis=1)
     if mutual:
-        back = bf.match(db[pairs[:, 1]], da)
-        best_a = np.array([m.trainIdx for m in back])
-        pairs = pairs[best_a == pairs[:, 0]]
+        back, _ = _knn(a, b.desc[pairs[:, 1]].astype(np.float32), 1, use_flann)
+        pairs = pairs[back[:, 0] == pairs[:, 0]]
     # one match per keypoint of b (ratio test alone allows two a's on one b)
     _, first = np.unique(pairs[:, 1], return_index=True)
     return pairs[np.sort(first)]
