@@ -494,3 +494,10 @@ def report_items(out_dir: str | Path) -> dict:
               "translation_mm": p.get("consistency", {}).get("translation_mm"),
               "flagged": p.get("consistency", {}).get("flagged")} for p in d["pairs"]]
     return {"panoramas": pngs, "pairs": pairs, "summary": d["consistency"], "frames_flagged": d["frames_flagged"]}
+
+
+def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path) -> dict:
+    """The stage as `scanmap reconstruct` embeds it: run, write OUT/panoramas + OUT/stitching.json,
+    and return :func:`report_items` (panorama paths and per-pair consistency figures)."""
+    write_outputs(run_stitching(session, cfg), out_dir)
+    return report_items(out_dir)
