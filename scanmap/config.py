@@ -15,6 +15,7 @@ import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from scanmap.errors import ConfigError
 
@@ -94,14 +95,211 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+
+
+@dataclass
+class BaselineConfig:
+    """The tracker-only baseline (pipelines/baseline.py) that `scanmap evaluate` scores beside a result."""
+
+    voxel_size: float = 0.01            # m, map voxel
+    max_range: float = 0.0              # m, drop points farther from the camera (0 = keep all)
 # -- end simulator --
+
+
+# -- calibration and tracker diagnostics (pipelines/calibration, pipelines/tracker_check; issue 7) --
+@dataclass
+class HandEyeConfig:
+    """``scanmap calibrate hand-eye``: T_base_tool_i X = Y T_vr_tracker_i."""
+
+    sigma_mm: float = 0.3               # tracker noise per reading: residual scale of the refinement
+    sigma_deg: float = 0.05
+    closed_form: str = "best"           # "best" (lowest median residual of all) or shah, li, park, tsai, horaud, andreff, daniilidis
+    robust: bool = True                 # soft-L1 refinement + outlier stations dropped
+    robust_scale: float = 3.0           # soft-L1 knee, in units of sigma
+    outlier_factor: float = 5.0         # station is an outlier above this many robust sigmas ...
+    outlier_mm: float = 2.0             # ... and above this absolute residual
+    outlier_deg: float = 0.3
+    reading_reject_mm: float = 2.0      # readings this far from their station's median are dropped
+    spread_warn_mm: float = 2.0         # note a station whose readings spread more
+
+
+@dataclass
+class StationsConfig:
+    """``scanmap calibrate stations``: robot poses in a spherical volume element about a centre."""
+
+    count: int = 20
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: tuple[float, float] = (0.55, 0.7)
+    azimuth_deg: tuple[float, float] = (-45.0, 45.0)
+    elevation_deg: tuple[float, float] = (20.0, 60.0)
+    tilt_deg: float = 25.0
+    roll_deg: float = 90.0
+    seed: int = 0
+
+
+@dataclass
+class CameraTrackerConfig:
+    """``scanmap calibrate camera-tracker``: T_tracker_camera from ICP camera motion vs tracker motion."""
+
+    voxel: float = 0.02                 # m, ICP downsampling
+    max_correspondence: float = 0.08    # m, ICP correspondence gate
+    frame_step: int = 1                 # use every n-th frame
+    pair_gap: int = 3                   # frames between the two frames of a motion pair
+    min_rotation_deg: float = 3.0       # pairs with less relative rotation carry no rotation information
+    min_fitness: float = 0.5            # ICP fitness below this: pair dropped
+    max_pairs: int = 60
+    bootstrap: int = 50                 # resamples for the uncertainty
+
+
+@dataclass
+class ProbeConfig:
+    """``scanmap probe``: pivot calibration and probed obstacles."""
+
+    rest_min_s: float = 0.5             # a probed point: the tip at rest this long ...
+    rest_radius_mm: float = 1.0         # ... within this radius
+    min_spread_deg: float = 20.0        # pivot: the probe must turn at least this much
+    margin: float = 0.0                 # m added to each side of probed boxes / radii
+
+
+@dataclass
+class TrackerCheckConfig:
+    """``scanmap tracker-check``: drift, noise, jumps and frozen stretches of a pose stream."""
+
+    jump_mm: float = 3.0                # step floor; the threshold rises with the stream's own noise
+    spike_mm: float = 3.5               # single-sample outlier floor
+    jump_deg: float = 0.5               # rotation step floor
+    n_sigma: float = 6.0                # threshold = max(floor, n_sigma * noise of the statistic)
+    spike_half_width: int = 4           # running median of 2*w+1 samples for spikes
+    step_window_s: float = 0.3          # local fits each side of a step (static: mean)
+    step_window_linear_s: float = 0.3   # (linear: local quadratic)
+    smooth_s: float = 1.0               # trend for drift; noise = deviation from it
+    frozen_min_samples: int = 3         # identical poses in a row that make a frozen stretch
+    frozen_min_s: float = 0.0
+    gap_factor: float = 5.0             # sample interval this many times the median = gap
+    settle_mm: float = 0.5              # settled = smoothed position within this of the final one
+    final_fraction: float = 0.25        # final position = mean over this last part of the recording
+    max_drift_rate_mm_per_min: float = 0.5
+    drift_rate_window_s: float = 60.0   # drift rate from at least this final window (at most half the recording)
+    max_noise_rms_mm: float = 1.5
+    max_frozen_s: float = 0.5
+    max_cylinder_mm: float = 2.0        # linear: p99 distance to the fitted line
+    length_tol_mm: float = 2.0          # linear: |stroke - nominal|
+# -- end calibration --
+# ---- reconstruction stages (issue 3: pipelines.poses/clouds/registration/fusion/obstacles/export) ----
+
+
+@dataclass
+class PosesConfig:
+    """Tracker priors and fault flags (pipelines.poses)."""
+    frozen_min_s: float = 0.06          # identical raw samples for at least this long = frozen
+    frozen_tol_m: float = 1e-6          # "identical": position change below this
+    jump_step_m: float = 0.004          # a sample-to-sample step this much above the predicted motion = jump edge
+    jump_max_s: float = 3.0             # a jump must return within this; otherwise it is a switching bias
+    jump_pair_tol_m: float = 0.006      # onset and return steps must cancel within this to be one jump
+    max_pose_gap_s: float = 0.1         # frame further than this from valid samples = invalid
+    guard_s: float = 0.03               # frames this close to a fault edge are flagged too
+
+
+@dataclass
+class CloudConfig:
+    """Depth frame to cloud (pipelines.clouds)."""
+    min_range: float = 0.2
+    max_range: float = 4.5
+    flying_pixel_filter: bool = True
+    flying_rel: float = 0.04            # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
+    flying_abs: float = 0.01
+    flying_min_neighbours: int = 4      # of 8
+    normal_step: int = 2                # pixels between the differenced neighbours
+    normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
+    min_incidence_cos: float = 0.15     # drop points seen at grazing incidence
+
+
+@dataclass
+class RegistrationConfig:
+    """Fault repair by ICP and pose graph (pipelines.registration)."""
+    enabled: bool = True
+    voxels: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.01])   # coarse to fine
+    max_iterations: list[int] = field(default_factory=lambda: [30, 20, 15])
+    distance_factor: float = 2.5        # max correspondence distance = factor * voxel
+    kernel: Literal["tukey", "huber", "cauchy", "none"] = "tukey"
+    kernel_scale_factor: float = 1.0    # robust kernel scale = factor * voxel
+    min_fitness: float = 0.3            # share of points with a correspondence, else rejected
+    max_correction_m: float = 0.08      # corrections larger than this (beyond the prior's doubt) are rejected
+    max_correction_deg: float = 3.0
+    bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
+    bias_min_deg: float = 0.05
+    segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
+    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
+    expected_pose_error: float = 0.002  # m, used for the obstacle margin
+
+
+@dataclass
+class FusionConfig:
+    """Weighted voxel fusion (pipelines.fusion)."""
+    voxel_size: float = 0.01
+    min_frames: int = 2                 # voxels seen by fewer frames are noise
+    buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
+    surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
+    projection_neighbours: int = 24
+    tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
+    tsdf_voxel: float = 0.01
+
+
+@dataclass
+class ObstaclesConfig:
+    """Floor and conservative boxes (pipelines.obstacles)."""
+    floor_distance: float = 0.015       # RANSAC inlier distance
+    floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_clearance: float = 0.02       # points this close above the floor belong to it
+    grid: float = 0.02                  # occupancy grid cell for clustering
+    min_cluster_points: int = 30        # smaller clusters are sparse noise
+    min_cluster_frames: int = 2
+    margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
+    max_height: float = 3.0             # points higher above the floor are ignored
+    min_piece_points: int = 5
+    min_box_size: float = 0.01
+    allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
+    oriented_gain: float = 0.7
+    walls: bool = True
+    wall_distance: float = 0.02
+    wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
+    wall_min_points: int = 400
+    wall_min_length: float = 1.0
+    max_walls: int = 8
+
+
+@dataclass
+class ReconstructConfig:
+    """Composition switches (pipelines.reconstruct)."""
+    stitching: bool = False             # slot for the 2D stitching stage (pipelines.stitching)
+    frame_step: int = 1                 # use every n-th frame
+    max_frames: int = 0                 # 0 = all
+    report: bool = True
+    exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
+
+# ---- end of reconstruction stages ----
 
 
 @dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
+    # reconstruction (issue 3)
+    poses: PosesConfig = field(default_factory=PosesConfig)
+    clouds: CloudConfig = field(default_factory=CloudConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+
     stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    hand_eye: HandEyeConfig = field(default_factory=HandEyeConfig)
+    stations: StationsConfig = field(default_factory=StationsConfig)
+    camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    tracker_check: TrackerCheckConfig = field(default_factory=TrackerCheckConfig)
 
 
 # ---- loading ----
