@@ -39,7 +39,9 @@ class MotionEstimate:
     candidates: list[Candidate] = field(default_factory=list)
     visible: list[int] = field(default_factory=list)   # candidate indices passing the visibility test
     chosen: int = -1
-    choice: str = ""                          # "depth-normal", "tracker", "normal-facing", "single"
+    choice: str = ""       # "depth-motion", "depth-reprojection", "depth-normal", "tracker", "normal-facing", "single"
+    chosen_initial: int = -1                  # the choice before the refined motion was known
+    choice_initial: str = ""
     H_plane: np.ndarray | None = None
     n_plane: int = 0                          # matches on the plane used for H_plane
     n_depth: np.ndarray | None = None         # plane normal measured in the ToF depth (camera i)
@@ -458,4 +460,20 @@ def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers
                     R3, t3, cov, n3 = jr
                     out.R3, out.t3_m, out.n_3d, out.cov = R3, t3, n3, cov
                     out.R, out.t_m = R3, t3
+        if out.n_refine:
+            # the refined motion uses every match with depth and is ~10x more accurate than any
+            # candidate: the decomposition's physical candidate is the one it agrees with (rotation
+            # first; the twin with the same R by the direction of t)
+            tr = out.t_m / max(np.linalg.norm(out.t_m), 1e-12)
+
+            def dist(kk):
+                tk = cands[kk].t_over_d / max(np.linalg.norm(cands[kk].t_over_d), 1e-12)
+                return (round(_rot_angle_deg(cands[kk].R, out.R), 6), float(-tk @ tr))
+
+            k2 = min(range(len(cands)), key=dist)
+            out.chosen_initial, out.choice_initial = out.chosen, out.choice
+            if k2 != out.chosen:
+                out.chosen, out.choice = k2, "depth-motion"
+                out.R_decomp, out.n = cands[k2].R, cands[k2].n
+                out.t_decomp_m = t_scaled.get(k2)
     return out

@@ -10,7 +10,8 @@ Figures (see issue 4):
 - median inlier reprojection error (median over pairs of the per-pair median), pixels;
 - rotation error of the reported R, of the chosen decomposition before refinement, and of the best
   candidate (oracle), against the true relative rotation;
-- share of pairs whose chosen candidate is the one nearest the truth;
+- share of pairs whose chosen candidate is the one nearest the truth (and of the choice made from
+  the depth reprojection alone, before the refined motion picks the candidate it agrees with);
 - tracker faults: pairs whose tracker relative motion is off the truth by more than the flag limits
   are "affected" (jumps, but also the switching bias after a loss); the share of those flagged, and
   the share of unaffected pairs flagged; and the share flagged of the pairs straddling a simulated
@@ -116,7 +117,7 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
                     else:
                         missed.append([i, j])
 
-    rot, rot_dec, rot_orc, reproj, herr, nearest, tr_err = [], [], [], [], [], [], []
+    rot, rot_dec, rot_orc, reproj, herr, nearest, tr_err, nearest0 = [], [], [], [], [], [], [], []
     affected, flagged = [], []
     for p in stitching["pairs"]:
         i, j = p["i"], p["j"]
@@ -142,8 +143,11 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
             tang = np.array([np.degrees(np.arccos(np.clip(np.dot(np.asarray(c["t_over_d"]) /
                              max(np.linalg.norm(c["t_over_d"]), 1e-12), tdir), -1, 1))) for c in cands])
             best = min(range(len(cands)), key=lambda k: (round(errs[k], 6), tang[k]))
-            ch = p["chosen"]
-            nearest.append(bool(ch == best or (abs(errs[ch] - errs[best]) < 1e-6 and abs(tang[ch] - tang[best]) < 1e-6)))
+            def is_best(ch):
+                return bool(ch == best or (abs(errs[ch] - errs[best]) < 1e-6 and abs(tang[ch] - tang[best]) < 1e-6))
+            nearest.append(is_best(p["chosen"]))
+            if p.get("chosen_before_refinement", -1) >= 0:
+                nearest0.append(is_best(p["chosen_before_refinement"]))
         if "tracker" in p and "consistency" in p:
             Rk, tk = np.asarray(p["tracker"]["R"]), np.asarray(p["tracker"]["t_m"])
             e_rot = _angle_deg(Rk, R_t)
@@ -189,6 +193,7 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
         "rotation_err_oracle_candidate_median_deg": med(rot_orc),
         "translation_err_median_mm": med(tr_err),
         "chosen_is_nearest_share": None if not nearest else float(np.mean(nearest)),
+        "chosen_before_refinement_is_nearest_share": None if not nearest0 else float(np.mean(nearest0)),
         "tracker_affected_pairs": int(aff.sum()),
         "affected_flagged_share": None if aff.sum() == 0 else float(flg[aff].mean()),
         "jump_pairs": len(jump_flags),

@@ -404,7 +404,8 @@ def _pair_dict(p: PairResult) -> dict:
                   "refined_rms_px": None if not np.isfinite(m.refine_rms_px) else m.refine_rms_px,
                   "candidates": [{"R": c.R.tolist(), "t_over_d": c.t_over_d.tolist(), "n": c.n.tolist(),
                                   "visible": k in m.visible} for k, c in enumerate(m.candidates)],
-                  "chosen": m.chosen})
+                  "chosen": m.chosen, "chosen_before_refinement": m.chosen_initial,
+                  "choice_before_refinement": m.choice_initial})
         if m.reason:
             d["motion_problem"] = m.reason
     if p.tracker_T is not None:
