@@ -87,13 +87,13 @@ def make_path(seed: int, obstacle_radius: float, half_extent: tuple[float, float
     th = np.linspace(0, 2 * np.pi, 4001)
     seg = np.linalg.norm(np.diff(loop(th), axis=0), axis=1)
     lap = float(seg.sum())
-    laps = 6
+    dur = max(t_end - t_start, 1e-3)
+    laps = int(np.ceil(speed_range[1] * (dur + 2.0) / lap)) + 2
     th_all = np.concatenate([th[:-1] + 2 * np.pi * k for k in range(laps)] + [[2 * np.pi * laps]])
     s_all = np.concatenate([[0.0], np.cumsum(np.tile(seg, laps))])
     s_all = s_all[: len(th_all)]
 
     # speed: smooth random profile in speed_range, knots every ~2 s
-    dur = max(t_end - t_start, 1e-3)
     n_k = max(int(np.ceil(dur / 2.0)) + 2, 3)
     tk = np.linspace(t_start - 1.0, t_end + 1.0, n_k)
     vk = rng.uniform(*speed_range, n_k)

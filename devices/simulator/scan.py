@@ -191,6 +191,9 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             p, lab = voxel_unique(fr.hit_world[fr.valid].astype(np.float64), fr.label[fr.valid], cfg.surface_voxel)
             surf_p.append(p)
             surf_l.append(lab)
+            if len(surf_p) >= 20:          # bound memory on long recordings
+                merged = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
+                surf_p, surf_l = [merged[0]], [merged[1]]
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
