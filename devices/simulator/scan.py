@@ -124,6 +124,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
         raise ScanmapError(f"speed range {cfg.speed_min}..{cfg.speed_max} m/s is invalid")
     if cfg.frame_rate <= 0 or cfg.tracker_rate <= 0:
         raise ScanmapError(f"rates must be positive (frame {cfg.frame_rate} Hz, tracker {cfg.tracker_rate} Hz)")
+    if not abs(cfg.latency_ms) < 500:
+        raise ScanmapError(f"latency {cfg.latency_ms} ms is out of range (|latency| < 500 ms)")
+    if not (np.isfinite(cfg.hand_eye_error_mm) and np.isfinite(cfg.hand_eye_error_deg)):
+        raise ScanmapError(f"hand-eye error {cfg.hand_eye_error_mm} mm / {cfg.hand_eye_error_deg} deg is not finite")
     if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
         raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
     seed = int(cfg.seed)
