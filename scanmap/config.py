@@ -62,6 +62,7 @@ class StitchConfig:
     # panoramas
     merge_groups: bool = True
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches

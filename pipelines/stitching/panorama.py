@@ -158,15 +158,18 @@ def alignment_residuals(H_ref: dict, H_pairs: dict, w: int, h: int, n: int = 7) 
 
 
 def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max_canvas_factor: float = 4.0,
-                    max_scale: float = 3.0, max_perspective: float = 1.2, feather_px: float = 0.0) -> Panorama:
+                    max_scale: float = 3.0, max_perspective: float = 1.2, feather_px: float = 0.0,
+                    sharpness: float = 1.0) -> Panorama:
     """Warp the images onto one canvas and blend them.
 
     images/masks: key -> (h,w) uint8 / bool. The canvas is the bounding box of the warped corners.
     A frame whose chained homography is degenerate (too much scale or perspective after several
     hops) or that would blow the canvas beyond max_canvas_factor times the image size in either
     direction is left out (recorded in .dropped), never forced in.
-    Blending: each pixel's weight is its distance to the frame's invalid pixels and border, so
-    overlaps fade smoothly (feathering) and no seam appears where frames meet.
+    Blending: each pixel's weight is its distance to the frame's invalid pixels and border raised to
+    `sharpness`, so overlaps fade smoothly (feathering) and no seam appears where frames meet. With
+    sharpness > 1 the frame whose centre is nearest dominates and the fade narrows: a homography maps
+    one plane, and objects off it (table legs over the floor) would otherwise show as double images.
     """
     import cv2
     h, w = next(iter(images.values())).shape
@@ -202,11 +205,16 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
         dist = cv2.distanceTransform(m, cv2.DIST_L2, 3)[1:-1, 1:-1]
         if feather_px > 0:
             dist = np.minimum(dist, feather_px)
+        dist = dist / max(float(dist.max()), 1e-6)
+        if sharpness != 1.0:
+            dist = dist ** sharpness
+        # every valid pixel keeps a small weight: no holes where all frames are near their borders
+        dist = np.where(masks[k], np.maximum(dist, 1e-4), 0.0).astype(np.float32)
         wimg = cv2.warpPerspective(images[k].astype(np.float32), Hc, (cw, ch), flags=cv2.INTER_LINEAR)
         wd = cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
         acc += wimg * wd
         wsum += wd
-    mask = wsum > 1e-3
+    mask = wsum > 1e-6
     pano = np.zeros((ch, cw), np.uint8)
     pano[mask] = np.clip(np.round(acc[mask] / wsum[mask]), 0, 255).astype(np.uint8)
     return Panorama(pano, mask, list(keep), reference, H_canvas, dropped)

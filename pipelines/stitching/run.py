@@ -214,7 +214,7 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
             todo.insert(0, [k for k in comp if k != worst])
             continue
         pano = render_panorama({k: views[k].pano_img for k in comp}, {k: views[k].mask for k in comp}, H_ref, ref,
-                               max_canvas_factor=cfg.max_canvas_factor)
+                               max_canvas_factor=cfg.max_canvas_factor, sharpness=cfg.blend_sharpness)
         for k, why in pano.dropped.items():
             left[k] = why
         if len(pano.members) >= 2:
