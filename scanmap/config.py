@@ -71,7 +71,7 @@ class StitchConfig:
     # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
     # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
     flag_rotation_deg: float = 1.0
-    flag_translation_mm: float = 8.0
+    flag_translation_mm: float = 7.0
     flag_sigma: float = 3.5
     seed: int = 0
 # -- end stitch --
