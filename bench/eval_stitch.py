@@ -1,7 +1,7 @@
 """Stitching figures against simulator truth, per seed.
 
     PYTHONPATH=. python bench/eval_stitch.py WORKDIR --seeds 0 1 2 [--frames 80] [--faults all]
-        [--variant full|plane|raw]
+        [--variant full|plane|raw] [--set KEY=VALUE ...] [--tag SUFFIX]
 
 Simulates each seed into WORKDIR/sim<seed> (reused if present), runs the stitching stage into
 WORKDIR/stitch<seed>[-variant], prints one JSON line of figures per seed and a summary.
@@ -28,6 +28,9 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=80)
     ap.add_argument("--faults", default="all")
     ap.add_argument("--variant", choices=["full", "plane", "raw"], default="full")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override [stitch] keys (values parsed as JSON, else strings)")
+    ap.add_argument("--tag", default="", help="suffix of the output folders")
     a = ap.parse_args()
     from scanmap.config import load_config
     from scanmap.session import open_session
@@ -44,12 +47,18 @@ def main() -> int:
             simulate(sim, scfg)
         over = {"full": {}, "plane": {"refine_with_depth": False},
                 "raw": {"refine_with_depth": False, "use_depth_plane": False}}[a.variant]
+        for kv in a.set:
+            k, v = kv.split("=", 1)
+            try:
+                over[k] = json.loads(v)
+            except ValueError:
+                over[k] = v
         cfg = load_config(None, {"stitch": over}).stitch
         session = open_session(sim / "session")
         t0 = time.perf_counter()
         res = run_stitching(session, cfg)
         dt = time.perf_counter() - t0
-        out = wd / (f"stitch{seed}" + ("" if a.variant == "full" else f"-{a.variant}"))
+        out = wd / (f"stitch{seed}" + ("" if a.variant == "full" else f"-{a.variant}") + a.tag)
         js = write_outputs(res, out)
         fig = evaluate(session, json.loads(js.read_text()), sim / "truth")
         fig.pop("missed_pairs")
