@@ -62,6 +62,7 @@ class StitchConfig:
     # panoramas
     merge_groups: bool = True
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
@@ -70,7 +71,7 @@ class StitchConfig:
     # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
     # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
     flag_rotation_deg: float = 1.0
-    flag_translation_mm: float = 8.0
+    flag_translation_mm: float = 7.0
     flag_sigma: float = 3.5
     seed: int = 0
 # -- end stitch --
