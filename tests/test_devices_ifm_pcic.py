@@ -237,3 +237,13 @@ def test_unit_vector_chunk_gives_camera_model_and_last_image():
     m = f.camera
     assert (m.fx, m.fy, m.cx, m.cy) == pytest.approx((cam.fx, cam.fy, cam.cx, cam.cy), rel=1e-4, abs=1e-3)
     assert f.amplitude is None and again.startswith(b"star")
+
+
+def test_non_mm_depth_unit_travels_in_v3_metadata():
+    cam = CameraModel(16, 12, 20.0, 20.0, 7.5, 5.5, depth_scale=0.0002)
+    fr = _frames(w=16, h=12)
+    with PcicSimulator(fr, cam, fps=100) as sim:
+        c = IfmCamera(sim.host, sim.port).open()
+        f = next(c.frames())
+        c.close()
+    assert f.depth_scale == pytest.approx(0.0002) and f.camera.depth_scale == pytest.approx(0.0002)

@@ -216,8 +216,11 @@ class PcicSimulator:
             if t in self._calib:
                 parts.append(self._calib[t])
             elif t == 100:
-                meta = {"DistanceResolution": self.camera.depth_scale} if hv >= 3 else None
-                parts.append(C.encode_chunk(100, f.depth_mm, header_version=hv, frame_count=fc, timestamp_ns=ts, meta=meta))
+                # a unit other than mm needs v3's DistanceResolution (as the O3R sends it)
+                scale = float(self.camera.depth_scale)
+                hv_d = hv if scale == 0.001 else max(hv, 3)
+                meta = {"DistanceResolution": scale} if hv_d >= 3 else None
+                parts.append(C.encode_chunk(100, f.depth_mm, header_version=hv_d, frame_count=fc, timestamp_ns=ts, meta=meta))
             elif t in (101, 103):
                 parts.append(C.encode_chunk(t, f.amplitude, header_version=hv, frame_count=fc, timestamp_ns=ts))
             elif t == 300:

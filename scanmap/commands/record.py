@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     x.add_argument("--resolution", choices=["23k", "100k"], help="imager resolution (100k = 352x264)")
     s = parser.add_argument_group("simulator (--camera sim)")
     s.add_argument("--sim-fps", type=float, default=25.0)
+    s.add_argument("--sim-frames", type=int, default=300, help="frames of sim://SESSION_DIR to load and loop (default 300)")
 
 
 def load_T(path: str):
@@ -102,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     info: dict = {}
     if args.camera == "sim" or args.camera.startswith("sim://"):
         src = args.camera[len("sim://"):] if args.camera.startswith("sim://") else ""
-        frames, cam_model = frames_from_session(src) if src else synthetic_frames()
+        frames, cam_model = frames_from_session(src, args.sim_frames) if src else synthetic_frames()
         sim = PcicSimulator(frames, cam_model, fps=args.sim_fps, triggered=args.triggered).start()
         host, port = sim.host, sim.port
         info = {"kind": "ifm-pcic-simulator", "source": src or "synthetic room", "address": sim.address}
