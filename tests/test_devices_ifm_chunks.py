@@ -177,3 +177,10 @@ def test_fuzz_mutated_and_truncated_frames(o3r_frame):
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     assert outcomes["error"] > 1000 and outcomes["ok"] > 50
     assert (rss1 - rss0) < 200_000          # KiB: no lying length allocated anything big
+
+
+@pytest.mark.parametrize("meta", [{"DistanceResolution": "x"}, {"DistanceResolution": None}, {"DistanceResolution": 5}])
+def test_bad_distance_resolution_is_chunk_error(meta):
+    res = C.encode_result([C.encode_chunk(100, np.ones((2, 2), np.uint16), header_version=3, meta=meta)])
+    with pytest.raises(C.ChunkError, match="DistanceResolution"):
+        decode_result(res)

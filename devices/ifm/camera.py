@@ -43,7 +43,10 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
         raise ChunkError(f"radial distance chunk is not a single-channel image: {img.shape}")
     if img.dtype == np.uint16:
         # O3D: mm; O3R: DistanceResolution metres per unit in the v3 metadata
-        scale = float(d.meta.get("DistanceResolution", 0.001))
+        try:
+            scale = float(d.meta.get("DistanceResolution", 0.001))
+        except (TypeError, ValueError):
+            raise ChunkError(f"DistanceResolution is not a number: {d.meta.get('DistanceResolution')!r}") from None
         if not (0 < scale < 1):
             raise ChunkError(f"implausible DistanceResolution {scale}")
         depth = img
