@@ -158,9 +158,13 @@ def run_kills(args) -> dict:
                 p.wait()
                 s = open_session(out)
                 t0 = s.meta["clock"]["t0_monotonic"]
-                lf = (t_kill - t0) - s.frames[-1].t
-                lp = (t_kill - t0) - float(s.poses.t[-1])
-                rc = main(["info", str(out)])
+                lf = (t_kill - t0) - (s.frames[-1].t if s.frames else 0.0)
+                lp = (t_kill - t0) - (float(s.poses.t[-1]) if len(s.poses.t) else 0.0)
+                import contextlib
+                import io
+
+                with contextlib.redirect_stdout(io.StringIO()):
+                    rc = main(["info", str(out)])
                 lost.append({"rep": rep, "frames": len(s.frames), "lost_frames_s": round(lf, 3),
                              "lost_poses_s": round(lp, 3), "info_rc": rc})
     finally:

@@ -320,6 +320,7 @@ class Recorder:
             st_bytes = 0
             t_meta = self.clock()
             t_start_rec = self.clock()
+            need_flush = True
             while True:
                 if self.stop_event.is_set():
                     interrupted = True
@@ -374,6 +375,11 @@ class Recorder:
                     cam_lat.add(f.t_host, f.t_device)
                     st_frames += 1
                 pending_frames = []
+                if need_flush and writer.frames_written and (writer.poses_written or self.tracker is None):
+                    # the first rows reach the OS at once: a kill right after the start still leaves
+                    # a session with a frame and a pose, which `scanmap info` accepts
+                    writer.flush()
+                    need_flush = False
                 now = self.clock()
                 if now - t_status >= self.status_interval:
                     dt = now - t_status

@@ -119,7 +119,7 @@ def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
     rng = np.random.default_rng(5)
     for rep in range(5):
         out = tmp_path / f"k{rep}"
-        delay = float(rng.uniform(0.3, 2.5))
+        delay = float(rng.uniform(0.05, 2.5))
         t_kill, _ = _kill_once(out, delay)
         s = open_session(out)                     # must load
         t0 = s.meta["clock"]["t0_monotonic"]

@@ -142,6 +142,11 @@ class SerialPoseSource(PoseSource):
             self._ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=self.timeout)
         except (serial.SerialException, OSError, ValueError) as e:
             raise DeviceError(f"cannot open serial tracker {self.port}: {e}") from None
+        try:
+            # lines the OS buffered while nobody was reading are stale: their host stamps would lie
+            self._ser.reset_input_buffer()
+        except Exception:  # noqa: BLE001 - some pyserial URL handlers do not support it
+            pass
         return self
 
     def close(self) -> None:

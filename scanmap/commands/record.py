@@ -62,9 +62,9 @@ def load_T(path: str):
 
 
 class _StatusPrinter:
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr      # looked up now: tests and callers swap sys.stderr
+        self.tty = self.stream.isatty()
         self.n = 0
 
     def __call__(self, status) -> None:
