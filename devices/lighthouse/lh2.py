@@ -58,7 +58,18 @@ def reproject(p_lh: np.ndarray, cal: np.ndarray) -> np.ndarray:
     return np.stack([reproject_axis(p_lh, cal[0], 0), reproject_axis(p_lh, cal[1], 1)], axis=1)
 
 
-def sweep_angle(dt_ticks: np.ndarray, channel: np.ndarray | int) -> np.ndarray:
-    """Angle (rad) of a sweep hit `dt_ticks` (48 MHz) after its channel's sync: 2*pi*(dt mod T)/T."""
+def sweep_phase(dt_ticks: np.ndarray, channel: np.ndarray | int) -> np.ndarray:
+    """Rotor phase 2*pi*(dt mod T)/T of a hit `dt_ticks` (48 MHz) after its channel's sync."""
     period = TICK_HZ / CHANNEL_HZ[np.asarray(channel)]
     return 2.0 * np.pi * np.mod(np.asarray(dt_ticks, float), period) / period
+
+
+def sweep_angle(dt_ticks: np.ndarray, channel: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+    """(plane (n,) int, angle (n,) rad) of sweep hits, in the convention of reproject_axis.
+
+    The first plane sweeps the first half turn after the sync, the second the other half; their
+    angles are the phase less 2*pi/3 and 4*pi/3 (checked against libsurvive's `B` lines).
+    """
+    ph = sweep_phase(dt_ticks, channel)
+    plane = (ph >= np.pi).astype(int)
+    return plane, ph - np.where(plane == 1, 4.0 * np.pi / 3.0, 2.0 * np.pi / 3.0)

@@ -23,6 +23,14 @@ class TrackedObject:
     T_trackref_pose: np.ndarray   # (4,4)
     frame: str = "head"
     imu: dict = field(default_factory=dict)
+    # raw sensor id on the USB wire -> index into `points` (-1 = unknown); config `channelMap`
+    # lists the raw id of each model point. libsurvive's recordings carry indices already.
+    raw_to_index: np.ndarray = field(default_factory=lambda: np.arange(64))
+
+    def map_raw_sensors(self, raw: np.ndarray) -> np.ndarray:
+        raw = np.asarray(raw, int)
+        ok = (raw >= 0) & (raw < len(self.raw_to_index))
+        return np.where(ok, self.raw_to_index[np.clip(raw, 0, len(self.raw_to_index) - 1)], -1)
 
     @property
     def sensor_count(self) -> int:
@@ -70,6 +78,16 @@ def object_from_config(name: str, cfg: dict, frame: str = "head") -> TrackedObje
         raise ScanmapError(f"device config of {name} lacks lighthouse_config.modelPoints ({e})") from None
     T = pose_frame(cfg, frame)
     Ti = invert(T)
+    lut = np.arange(64)
+    cmap = lc.get("channelMap")
+    if isinstance(cmap, list) and len(cmap) == len(pts):
+        try:
+            c = np.asarray(cmap, int)
+            if c.min() >= 0 and c.max() < 256:
+                lut = np.full(max(64, c.max() + 1), -1)
+                lut[c] = np.arange(len(c))
+        except (TypeError, ValueError):
+            pass
     return TrackedObject(name=name, serial=str(cfg.get("device_serial_number", name)),
                          points=transform_points(Ti, pts), normals=nrm @ Ti[:3, :3].T,
-                         T_trackref_pose=T, frame=frame, imu=cfg.get("imu", {}))
+                         T_trackref_pose=T, frame=frame, imu=cfg.get("imu", {}), raw_to_index=lut)

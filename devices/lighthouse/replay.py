@@ -58,6 +58,59 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
     return (np.zeros(0),) * 5
 
 
+def ootx_from_recording(rec: Recording) -> dict[int, "OotxFrame"]:
+    """Base-station calibration decoded from the OOTX bits of a recording's LH2 sync (`Y`) lines."""
+    from .ootx import OotxDecoder
+    frames = {}
+    for d in rec.devices.values():
+        Y = d.table("Y")
+        for ch in np.unique(Y["channel"]).astype(int):
+            if ch in frames:
+                continue
+            dec = OotxDecoder()
+            for b in Y["ootx"][Y["channel"] == ch]:
+                dec.push(int(b))
+            if dec.frames:
+                frames[ch] = dec.frames[-1]
+    return frames
+
+
+def measurements_from_stream(stream, stations: list[BaseStation], obj: TrackedObject):
+    """(t, lh, sensor, axis, angle) of a decoded USB stream's LH2 sweeps (t = host/capture time).
+
+    Raw sensor ids are mapped to model indices with the device's channelMap.
+    """
+    from . import lh2
+    sync = np.asarray(stream.lh2_sync, float).reshape(-1, 5)
+    sw = np.asarray(stream.lh2_sweep, float).reshape(-1, 5)
+    by_ch = {b.channel: i for i, b in enumerate(stations)}
+    out = [[] for _ in range(5)]
+    for ch, k in by_ch.items():
+        ys = np.unique(sync[sync[:, 1] == ch, 2])
+        m = sw[:, 1] == ch
+        if len(ys) == 0 or not m.any():
+            continue
+        ticks = sw[m, 3]
+        j = np.searchsorted(ys, ticks) - 1
+        ok = (j >= 0) & (ticks - ys[np.maximum(j, 0)] < lh2.TICK_HZ / lh2.CHANNEL_HZ[ch])
+        plane, ang = lh2.sweep_angle(ticks[ok] - ys[j[ok]], ch)
+        sensor = obj.map_raw_sensors(sw[m, 2][ok])
+        for lst, v in zip(out, (sw[m, 0][ok], np.full(ok.sum(), k), sensor, plane, ang)):
+            lst.append(v)
+    if not out[0]:
+        return (np.zeros(0),) * 5
+    return tuple(np.concatenate(v) for v in out)
+
+
+def solve_stream(stream, stations: list[BaseStation], cfg: SolverConfig | None = None,
+                 frame: str = "head") -> tuple[TrackedObject, PoseSolution]:
+    """Poses of a device decoded from USB (live or a capture): its config and LH2 sweeps."""
+    if stream.config is None:
+        raise ScanmapError(f"{stream.name}: no device config in the stream (feature report 0x11 not seen)")
+    obj = object_from_config(stream.name, stream.config, frame)
+    return obj, solve_measurements(obj, stations, *measurements_from_stream(stream, stations, obj), cfg)
+
+
 def solve_recording_device(rec: Recording, device: str, stations: list[BaseStation],
                            cfg: SolverConfig | None = None, frame: str = "head") -> tuple[TrackedObject, PoseSolution]:
     d = rec.devices.get(device)
