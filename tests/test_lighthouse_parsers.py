@@ -249,3 +249,23 @@ def test_rec_parser_survives_fuzzing(lh):
             chars[rng.randrange(len(chars))] = rng.choice(" \n-.e9xZ\t")
         rec = parse_rec_text("".join(chars))
         assert rec.lines > 0
+
+
+def test_lh1_pulses_give_libsurvive_angles_and_ootx_ids(lh):
+    """Raw LH1 pulses (`C` lines) -> sync classification, OOTX ids, sweep angles == the `A` lines."""
+    from devices.lighthouse.lh1 import PulseProcessor
+    from devices.lighthouse.model import object_from_config
+    rec = read_rec(lh / "lh1_test_cal.rec.gz")
+    d = rec.devices["HMD"]
+    C, A = d.table("C"), d.table("A")
+    obj = object_from_config("HMD", d.config)
+    pp = PulseProcessor()
+    for s, ts, ln in zip(obj.map_raw_sensors(C["sensor"]), C["timecode"].astype(np.int64), C["length"].astype(int)):
+        pp.push(int(s), int(ts), int(ln))
+    ids = {b.id for b in load_basestations(lh / "lh1_test_cal.rec.gz.json")}
+    assert set(pp.slot_ids().values()) == ids
+    ref = {(int(s), int(tc)): (a, int(ac) & 1) for s, tc, a, ac in zip(A["sensor"], A["timecode"], A["angle"], A["acode"])}
+    got = [(ang, ax) + ref[(s, tc)] for _, s, ax, ang, tc in pp.out if (s, tc) in ref]
+    assert len(got) >= 0.99 * len(ref)
+    g = np.array(got)
+    assert np.all(np.abs(g[:, 0] - g[:, 2]) < 1e-5) and np.all(g[:, 1] == g[:, 3])

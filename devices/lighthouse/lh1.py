@@ -48,3 +48,75 @@ def decode_sync_length(length_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """(skip, data, axis) bits of sync pulses from their length in 48 MHz ticks."""
     code = (np.asarray(length_ticks, np.int64) - 2501) // 500
     return (code >> 2) & 1, (code >> 1) & 1, code & 1
+
+
+SYNC_MIN_LENGTH = 2750           # ticks: shorter pulses are sweeps (libsurvive's threshold)
+SYNC_CLUSTER_TICKS = 1500        # sensors see one sync flash within this window
+SLAVE_GAP = (15000, 25000)       # ticks from the first station's sync to the second's
+
+
+def sync_code(length_ticks) -> tuple[int, int, int]:
+    """(skip, data, axis) of one sync pulse length; lengths run long, so round down from 2750."""
+    code = max(0, (int(length_ticks) - SYNC_MIN_LENGTH) // 500)
+    return (code >> 2) & 1, (code >> 1) & 1, code & 1
+
+
+class PulseProcessor:
+    """Turns raw LH1 light pulses (sensor, start timestamp, length; 48 MHz) into sweep angles.
+
+    Sync flashes seen by several sensors are merged; the sync right after a cycle start is slot 0,
+    the one ~20000 ticks later slot 1. The station whose sync says skip=0 sweeps next: a sweep
+    hit's angle is (hit centre - that sync's start) * pi / 400000 - pi / 2. Each slot's data bits
+    feed an OOTX decoder so slots can be matched to base stations by their ids.
+    """
+
+    def __init__(self):
+        from .ootx import OotxDecoder
+        self.ootx = {0: OotxDecoder(), 1: OotxDecoder()}
+        self._cluster: list[tuple[int, int]] = []      # (timestamp, length)
+        self._last_sync_start: int | None = None
+        self._sweeper: tuple[int, int, int] | None = None   # (slot, axis, start)
+        self.out: list[tuple[int, int, int, float, int]] = []  # (slot, sensor, axis, angle, timecode)
+        self.syncs = 0
+
+    def _close_cluster(self) -> None:
+        if not self._cluster:
+            return
+        # a sensor lit late sees a shortened pulse; the flash ends at the same time for all
+        start = min(ts for ts, _ in self._cluster)
+        length = max(ts + ln for ts, ln in self._cluster) - start
+        self._cluster = []
+        self.syncs += 1
+        # slot by phase in the 400000-tick cycle of the last first-slot sync, so that a missed
+        # first sync does not turn the second station's into a first
+        slot = 0
+        if self._last_sync_start is not None:
+            phase = (start - self._last_sync_start) % (2 * SWEEP_TICKS * 0.5)
+            if SLAVE_GAP[0] <= phase <= SLAVE_GAP[1]:
+                slot = 1
+        if slot == 0:
+            self._last_sync_start = start
+        skip, data, axis = sync_code(length)
+        self.ootx[slot].push(data)
+        if slot == 0:
+            self._sweeper = None
+        if not skip:
+            self._sweeper = (slot, axis, start)
+
+    def push(self, sensor: int, timestamp: int, length: int) -> None:
+        if length >= SYNC_MIN_LENGTH:
+            if self._cluster and abs(timestamp - self._cluster[0][0]) > SYNC_CLUSTER_TICKS:
+                self._close_cluster()
+            self._cluster.append((timestamp, length))
+            return
+        self._close_cluster()
+        if self._sweeper is None:
+            return
+        slot, axis, start = self._sweeper
+        ticks = timestamp + length / 2.0 - start
+        if 0 < ticks < 2 * SWEEP_TICKS * 0.5:
+            self.out.append((slot, sensor, axis, float(sweep_angle(ticks)), timestamp))
+
+    def slot_ids(self) -> dict[int, int]:
+        """Base-station id decoded per slot (only slots whose OOTX frame came through)."""
+        return {s: d.frames[-1].fields.get("id") for s, d in self.ootx.items() if d.frames}

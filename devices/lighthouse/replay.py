@@ -50,12 +50,59 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
         m = lh >= 0
         return B["t"][m], lh[m], B["sensor"][m].astype(int), B["plane"][m].astype(int), B["angle"][m]
     A = d.table("A")
+    if len(A["t"]) == 0 and len(d.table("C")["t"]) and d.config is not None:
+        from .model import object_from_config
+        others = {}
+        for name, od in rec.devices.items():
+            if name != device and od.config is not None and od.count("C"):
+                oo = object_from_config(name, od.config)
+                C2 = od.table("C")
+                _, ids = measurements_from_pulses(C2["t"], C2["sensor"], C2["timecode"], C2["length"], oo, stations)
+                if ids:
+                    others = ids
+                    break
+        C = d.table("C")
+        m5, _ = measurements_from_pulses(C["t"], C["sensor"], C["timecode"], C["length"],
+                                         object_from_config(device, d.config), stations, others)
+        return m5
     if len(A["t"]):
         by_idx = {b.index: i for i, b in enumerate(stations)}
         lh = np.array([by_idx.get(int(c), -1) for c in A["lh"]])
         m = lh >= 0
         return A["t"][m], lh[m], A["sensor"][m].astype(int), A["acode"][m].astype(int) & 1, A["angle"][m]
     return (np.zeros(0),) * 5
+
+
+def measurements_from_pulses(t_host: np.ndarray, sensor_raw: np.ndarray, timestamp: np.ndarray,
+                             length: np.ndarray, obj: TrackedObject, stations: list[BaseStation],
+                             slot_ids: dict[int, int] | None = None):
+    """(t, lh, sensor, axis, angle) from raw LH1 pulses (rec `C` lines or USB 0x25/0x21 reports).
+
+    Sync slots are matched to stations by the OOTX ids decoded from the pulses themselves, else by
+    `slot_ids` (e.g. decoded from another device of the same recording), else slot k -> station k.
+    Returns the five arrays and the slot -> id mapping used.
+    """
+    from .lh1 import PulseProcessor
+    pp = PulseProcessor()
+    sens = obj.map_raw_sensors(np.asarray(sensor_raw, int))
+    ts = np.asarray(timestamp, np.int64)
+    ln = np.asarray(length, np.int64)
+    t_of = {}
+    for th, s, a, b in zip(np.asarray(t_host, float), sens, ts, ln):
+        pp.push(int(s), int(a), int(b))
+        t_of[int(a)] = th
+    ids = pp.slot_ids() or dict(slot_ids or {})
+    by_id = {b.id: i for i, b in enumerate(stations)}
+    slot_to_lh = {s: by_id[i] for s, i in ids.items() if i in by_id}
+    for s in (0, 1):
+        slot_to_lh.setdefault(s, s if s < len(stations) and s not in slot_to_lh.values() else -1)
+    if not pp.out:
+        return (np.zeros(0),) * 5, ids
+    o = np.asarray(pp.out, float)
+    lh = np.array([slot_to_lh.get(int(k), -1) for k in o[:, 0]])
+    t = np.array([t_of.get(int(tc), np.nan) for tc in o[:, 4]])
+    m = (lh >= 0) & (o[:, 1] >= 0) & np.isfinite(t)
+    return (t[m], lh[m], o[m, 1].astype(int), o[m, 2].astype(int), o[m, 3]), ids
 
 
 def ootx_from_recording(rec: Recording) -> dict[int, "OotxFrame"]:
