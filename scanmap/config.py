@@ -28,6 +28,54 @@ else:  # pragma: no cover
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
 
 
+# ---- [stitch]: 2D stitching of amplitude images (pipelines/stitching) ----
+
+@dataclass
+class StitchConfig:
+    """2D stitching: binning by pose, SIFT + robust homographies, panoramas, decomposition vs tracker."""
+    # binning: "view" = position and viewing direction together (predicted overlap with the group's
+    # first frame >= min_overlap); "coordinate" = the original rule (|coordinate - first frame's| <= tolerance)
+    binning: typing.Literal["view", "coordinate"] = "view"
+    min_overlap: float = 0.5          # view binning: predicted overlap with the group's first frame
+    max_baseline_ratio: float = 0.15  # view binning: distance to the first frame / scene depth (parallax)
+    bin_axis: typing.Literal["x", "y", "z", "yaw"] = "x"   # coordinate binning: which coordinate
+    bin_tolerance: float = 0.1        # coordinate binning: metres (radians for yaw)
+    max_group_size: int = 12
+    frame_step: int = 1               # use every n-th frame
+    # amplitude to 8 bit
+    lo_percentile: float = 1.0
+    hi_percentile: float = 99.0
+    gamma: float = 1.0                # for the features
+    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    clahe: bool = False
+    clahe_clip: float = 2.0
+    # features and homography
+    n_features: int = 2000
+    contrast_threshold: float = 0.01
+    ratio: float = 0.8
+    method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
+    threshold_px: float = 2.0
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.25
+    max_scale: float = 2.0
+    max_perspective: float = 0.6
+    # panoramas
+    merge_groups: bool = True
+    max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    # decomposition
+    use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
+    refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
+    ambiguity_deg: float = 5.0        # candidate normals closer than this: the tracker breaks the tie
+    # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
+    # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
+    flag_rotation_deg: float = 1.0
+    flag_translation_mm: float = 8.0
+    flag_sigma: float = 3.5
+    seed: int = 0
+# -- end stitch --
+
+
 # -- simulator (devices/simulator; `scanmap simulate`) --
 @dataclass
 class SimulatorConfig:
@@ -47,9 +95,96 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+
+
+@dataclass
+class BaselineConfig:
+    """The tracker-only baseline (pipelines/baseline.py) that `scanmap evaluate` scores beside a result."""
+
+    voxel_size: float = 0.01            # m, map voxel
+    max_range: float = 0.0              # m, drop points farther from the camera (0 = keep all)
 # -- end simulator --
 
 
+# -- calibration and tracker diagnostics (pipelines/calibration, pipelines/tracker_check; issue 7) --
+@dataclass
+class HandEyeConfig:
+    """``scanmap calibrate hand-eye``: T_base_tool_i X = Y T_vr_tracker_i."""
+
+    sigma_mm: float = 0.3               # tracker noise per reading: residual scale of the refinement
+    sigma_deg: float = 0.05
+    closed_form: str = "best"           # "best" (lowest median residual of all) or shah, li, park, tsai, horaud, andreff, daniilidis
+    robust: bool = True                 # soft-L1 refinement + outlier stations dropped
+    robust_scale: float = 3.0           # soft-L1 knee, in units of sigma
+    outlier_factor: float = 5.0         # station is an outlier above this many robust sigmas ...
+    outlier_mm: float = 2.0             # ... and above this absolute residual
+    outlier_deg: float = 0.3
+    reading_reject_mm: float = 2.0      # readings this far from their station's median are dropped
+    spread_warn_mm: float = 2.0         # note a station whose readings spread more
+
+
+@dataclass
+class StationsConfig:
+    """``scanmap calibrate stations``: robot poses in a spherical volume element about a centre."""
+
+    count: int = 20
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: tuple[float, float] = (0.55, 0.7)
+    azimuth_deg: tuple[float, float] = (-45.0, 45.0)
+    elevation_deg: tuple[float, float] = (20.0, 60.0)
+    tilt_deg: float = 25.0
+    roll_deg: float = 90.0
+    seed: int = 0
+
+
+@dataclass
+class CameraTrackerConfig:
+    """``scanmap calibrate camera-tracker``: T_tracker_camera from ICP camera motion vs tracker motion."""
+
+    voxel: float = 0.02                 # m, ICP downsampling
+    max_correspondence: float = 0.08    # m, ICP correspondence gate
+    frame_step: int = 1                 # use every n-th frame
+    pair_gap: int = 3                   # frames between the two frames of a motion pair
+    min_rotation_deg: float = 3.0       # pairs with less relative rotation carry no rotation information
+    min_fitness: float = 0.5            # ICP fitness below this: pair dropped
+    max_pairs: int = 60
+    bootstrap: int = 50                 # resamples for the uncertainty
+
+
+@dataclass
+class ProbeConfig:
+    """``scanmap probe``: pivot calibration and probed obstacles."""
+
+    rest_min_s: float = 0.5             # a probed point: the tip at rest this long ...
+    rest_radius_mm: float = 1.0         # ... within this radius
+    min_spread_deg: float = 20.0        # pivot: the probe must turn at least this much
+    margin: float = 0.0                 # m added to each side of probed boxes / radii
+
+
+@dataclass
+class TrackerCheckConfig:
+    """``scanmap tracker-check``: drift, noise, jumps and frozen stretches of a pose stream."""
+
+    jump_mm: float = 3.0                # step floor; the threshold rises with the stream's own noise
+    spike_mm: float = 3.5               # single-sample outlier floor
+    jump_deg: float = 0.5               # rotation step floor
+    n_sigma: float = 6.0                # threshold = max(floor, n_sigma * noise of the statistic)
+    spike_half_width: int = 4           # running median of 2*w+1 samples for spikes
+    step_window_s: float = 0.3          # local fits each side of a step (static: mean)
+    step_window_linear_s: float = 0.3   # (linear: local quadratic)
+    smooth_s: float = 1.0               # trend for drift; noise = deviation from it
+    frozen_min_samples: int = 3         # identical poses in a row that make a frozen stretch
+    frozen_min_s: float = 0.0
+    gap_factor: float = 5.0             # sample interval this many times the median = gap
+    settle_mm: float = 0.5              # settled = smoothed position within this of the final one
+    final_fraction: float = 0.25        # final position = mean over this last part of the recording
+    max_drift_rate_mm_per_min: float = 0.5
+    drift_rate_window_s: float = 60.0   # drift rate from at least this final window (at most half the recording)
+    max_noise_rms_mm: float = 1.5
+    max_frozen_s: float = 0.5
+    max_cylinder_mm: float = 2.0        # linear: p99 distance to the fitted line
+    length_tol_mm: float = 2.0          # linear: |stroke - nominal|
+# -- end calibration --
 # ---- reconstruction stages (issue 3: pipelines.poses/clouds/registration/fusion/obstacles/export) ----
 
 
@@ -93,9 +228,10 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
-    refine_healthy: bool = False        # also ICP healthy frames (off: the tracker beats ToF ICP there)
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
-    pose_graph: bool = True             # bridge faulty stretches with a pose graph (odometry + tracker priors)
+    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
+    expected_pose_error: float = 0.002  # m, used for the obstacle margin
 
 
 @dataclass
@@ -120,9 +256,17 @@ class ObstaclesConfig:
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
-    max_empty_ratio: float = 0.35       # split a box when more than this share of its cells is empty
-    max_depth: int = 4                  # recursion depth of splitting
+    max_height: float = 3.0             # points higher above the floor are ignored
+    min_piece_points: int = 5
     min_box_size: float = 0.01
+    allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
+    oriented_gain: float = 0.7
+    walls: bool = True
+    wall_distance: float = 0.02
+    wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
+    wall_min_points: int = 400
+    wall_min_length: float = 1.0
+    max_walls: int = 8
 
 
 @dataclass
@@ -148,7 +292,14 @@ class Config:
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
 
+    stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    hand_eye: HandEyeConfig = field(default_factory=HandEyeConfig)
+    stations: StationsConfig = field(default_factory=StationsConfig)
+    camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    tracker_check: TrackerCheckConfig = field(default_factory=TrackerCheckConfig)
 
 
 # ---- loading ----
