@@ -85,14 +85,16 @@ class StationsConfig:
 class CameraTrackerConfig:
     """``scanmap calibrate camera-tracker``: T_tracker_camera from ICP camera motion vs tracker motion."""
 
-    voxel: float = 0.02                 # m, ICP downsampling
+    voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
     frame_step: int = 1                 # use every n-th frame
-    pair_gap: int = 3                   # frames between the two frames of a motion pair
-    min_rotation_deg: float = 3.0       # pairs with less relative rotation carry no rotation information
-    min_fitness: float = 0.5            # ICP fitness below this: pair dropped
-    max_pairs: int = 60
-    bootstrap: int = 50                 # resamples for the uncertainty
+    pair_gap: int = 8                   # a frame is paired with the next this many frames
+    min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
+    max_rotation_deg: float = 35.0      # wider turns overlap too little for a reliable ICP
+    outlier_factor: float = 4.0         # pairs with a residual above this many medians are dropped
+    min_fitness: float = 0.3            # ICP fitness (share of points within the final 2 cm gate) below this: dropped
+    max_pairs: int = 60                 # the pairs that turned most
+    bootstrap: int = 30                 # resamples for the uncertainty
 
 
 @dataclass

@@ -134,7 +134,7 @@ def _run_camera_tracker(args) -> int:
           f"1-sigma {u['translation_mm']:.2f} mm / {u['rotation_deg']:.3f} deg", file=sys.stderr)
     imp = out.get("improvement") or {}
     if imp:
-        print(f"map consistency (frame-to-map point distance, median): stored {imp['stored_mm']:.2f} mm -> "
+        print(f"map consistency (point-to-plane between frames, median): stored {imp['stored_mm']:.2f} mm -> "
               f"estimated {imp['estimated_mm']:.2f} mm", file=sys.stderr)
     print(f"wrote {args.output}", file=sys.stderr)
     return 0

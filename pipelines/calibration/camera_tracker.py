@@ -1,0 +1,238 @@
+"""Camera on the tracker (T_tracker_camera) from a recording of a static scene.
+
+For frames i, j the camera's motion A = T_ci_cj comes from depth registration (point-to-plane ICP) and
+the tracker's motion B = T_ti_tj from the pose stream; both describe one rigid body, so B X = X A with
+X = T_tracker_camera. Rotation from the rotation axes (Kabsch on log maps), translation by linear least
+squares, then a robust joint refinement; bootstrap over the motion pairs gives the uncertainty. The ICP
+is kept here on purpose (self-contained, initialised from the tracker): calibration must not depend on
+the reconstruction's registration stage it is meant to improve.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from scanmap import geometry as g
+from scanmap.camera import depth_to_points
+from scanmap.errors import ScanmapError, warn
+
+
+@dataclass
+class CameraTrackerResult:
+    T_tracker_camera: np.ndarray
+    T_tracker_camera_stored: np.ndarray
+    pairs_used: int
+    pairs_tried: int
+    sigma_translation_mm: float
+    sigma_rotation_deg: float
+    residual_mm: np.ndarray          # per pair, refined X
+    residual_deg: np.ndarray
+    improvement: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        d, a = g.pose_error(self.T_tracker_camera_stored, self.T_tracker_camera)
+        return {"T_tracker_camera": self.T_tracker_camera.tolist(),
+                "T_tracker_camera_stored": self.T_tracker_camera_stored.tolist(),
+                "change_from_stored_mm": 1e3 * float(d), "change_from_stored_deg": math.degrees(float(a)),
+                "uncertainty": {"translation_mm": self.sigma_translation_mm, "rotation_deg": self.sigma_rotation_deg,
+                                "method": "bootstrap over motion pairs, 1 sigma"},
+                "pairs_used": self.pairs_used, "pairs_tried": self.pairs_tried,
+                "residual_mm": float(np.median(self.residual_mm)) if len(self.residual_mm) else None,
+                "residual_deg": float(np.median(self.residual_deg)) if len(self.residual_deg) else None,
+                "improvement": self.improvement, "notes": self.notes}
+
+
+def _cloud(p, voxel):
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    pc.orient_normals_towards_camera_location(np.zeros(3))
+    return pc
+
+
+def icp_pair(src, dst, T_init, max_corr, iterations=40):
+    """Point-to-plane ICP of src onto dst from T_init; src/dst are (coarse, fine) open3d cloud pairs.
+    Coarse-to-fine: wide gates on the coarse clouds absorb the hand-measured X, a tight gate on the fine
+    clouds gives the accuracy. Returns (T_dst_src, fitness, rmse) of the last stage."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    T = np.asarray(T_init, float)
+    stages = ((0, max_corr), (0, max_corr / 2), (1, max_corr / 4))
+    for level, gate in stages:
+        r = reg.registration_icp(src[level], dst[level], gate, T, reg.TransformationEstimationPointToPlane(),
+                                 reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                                            max_iteration=iterations))
+        T = np.asarray(r.transformation)
+    return T, float(r.fitness), float(r.inlier_rmse)
+
+
+def solve_ax_xb(A: np.ndarray, B: np.ndarray, weights=None):
+    """Closed form X for B_k X = X A_k (A, B (m,4,4)): rotation by Kabsch on the rotation vectors
+    (beta = R_X alpha), translation from (R_B - I) t_X = R_X t_A - t_B."""
+    alpha = Rotation.from_matrix(A[:, :3, :3]).as_rotvec()
+    beta = Rotation.from_matrix(B[:, :3, :3]).as_rotvec()
+    w = np.ones(len(A)) if weights is None else np.asarray(weights, float)
+    H = (alpha * w[:, None]).T @ beta
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    M = (B[:, :3, :3] - np.eye(3)) * np.sqrt(w)[:, None, None]
+    rhs = (np.einsum("ij,mj->mi", R, A[:, :3, 3]) - B[:, :3, 3]) * np.sqrt(w)[:, None]
+    t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=None)
+    return g.make_T(R, t)
+
+
+def pair_residuals(X, A, B):
+    """(dist_m (m,), angle_rad (m,)) of X A_k against B_k X (the camera's motion seen both ways)."""
+    return g.pose_error(B @ X[None], X[None] @ A)
+
+
+def refine_ax_xb(X0, A, B, sigma_m=2e-3, sigma_rad=math.radians(0.1), f_scale=2.0, X_prior=None,
+                 prior_m=0.02, prior_rad=math.radians(3.0)):
+    """Robust least squares of B X = X A over X, starting at X0. X_prior (the stored, hand-measured X)
+    adds a weak prior of prior_m / prior_rad per axis: it decides only the directions the motion leaves
+    unobserved (the translation along the axis of a motion that turns about one axis only)."""
+    def unpack(x):
+        X = X0.copy()
+        X[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix() @ X0[:3, :3]
+        X[:3, 3] = X0[:3, 3] + x[3:]
+        return X
+
+    def fun(x):
+        X = unpack(x)
+        L = B @ X[None]
+        Rr = X[None] @ A
+        rt = (L[:, :3, 3] - Rr[:, :3, 3]) / sigma_m
+        rr = Rotation.from_matrix(np.swapaxes(L[:, :3, :3], 1, 2) @ Rr[:, :3, :3]).as_rotvec() / sigma_rad
+        r = np.hstack([rt, rr]).ravel()
+        if X_prior is not None:
+            dp = (X[:3, 3] - X_prior[:3, 3]) / prior_m
+            dr = Rotation.from_matrix(X_prior[:3, :3].T @ X[:3, :3]).as_rotvec() / prior_rad
+            r = np.r_[r, dp, dr]
+        return r
+
+    # Cauchy: an ICP slip (a wide turn over little overlap) costs its pair almost all influence
+    s = least_squares(fun, np.zeros(6), loss="cauchy", f_scale=f_scale, x_scale="jac")
+    return unpack(s.x)
+
+
+def _frame_clouds(session, indices, voxel, coarse_factor=1.0):
+    clouds, used = {}, []
+    for fr in session.iter_frames(indices):
+        p, _ = depth_to_points(fr.depth_m, session.camera, fr.valid)
+        if len(p) < 500:
+            warn(f"frame {fr.index}: only {len(p)} valid points; skipped")
+            continue
+        fine = _cloud(p, voxel)
+        clouds[fr.index] = (fine if coarse_factor == 1 else _cloud(p, coarse_factor * voxel), fine)
+        used.append(fr.index)
+    return clouds, used
+
+
+def map_consistency(clouds, T_world_camera: dict, pairs, gate=0.05, max_points=3000, rng=None):
+    """Median point-to-plane distance (m) of each frame's points to its pair partner's surface in the
+    world frame, over pairs: how well frames agree when placed with the tracker and a given X, which is
+    how the reconstruction places them."""
+    rng = rng or np.random.default_rng(0)
+    med = []
+    for i, j in pairs:
+        ci = clouds[i][1]
+        R_i = T_world_camera[i][:3, :3]
+        pi = g.transform_points(T_world_camera[i], np.asarray(ci.points))
+        ni = np.asarray(ci.normals) @ R_i.T
+        pj = np.asarray(clouds[j][1].points)
+        if len(pj) > max_points:
+            pj = pj[rng.choice(len(pj), max_points, replace=False)]
+        pj = g.transform_points(T_world_camera[j], pj)
+        d, k = cKDTree(pi).query(pj, distance_upper_bound=gate)
+        ok = np.isfinite(d)
+        if ok.sum() > 50:
+            med.append(np.median(np.abs(np.einsum("ni,ni->n", pj[ok] - pi[k[ok]], ni[k[ok]]))))
+    return float(np.median(med)) if med else float("nan")
+
+
+def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult:
+    """X = T_tracker_camera from a session of a static scene (cfg: CameraTrackerConfig)."""
+    X_stored = np.asarray(session.T_tracker_camera, float)
+    recs = session.frames[::max(1, cfg.frame_step)]
+    t_f = np.array([r.t for r in recs])
+    T_trk, ok = session.poses.at(t_f)
+    idx = [r.index for r, v in zip(recs, ok) if v]
+    if len(idx) < 4:
+        raise ScanmapError(f"camera-tracker: only {len(idx)} frames have a valid tracker pose")
+    T_tr = {r.index: T for r, T, v in zip(recs, T_trk, ok) if v}
+    clouds, used = _frame_clouds(session, idx, cfg.voxel)
+    # candidate pairs: every frame with the next few; keep those that turned enough to carry information
+    cand = []
+    for a, i in enumerate(used):
+        for j in used[a + 1:a + 1 + cfg.pair_gap]:
+            B = g.invert(T_tr[i]) @ T_tr[j]
+            ang = math.degrees(float(g.rotation_angle(B[:3, :3])))
+            if cfg.min_rotation_deg <= ang <= cfg.max_rotation_deg:
+                cand.append((ang, i, j))
+    if len(cand) < 3:
+        raise ScanmapError(f"camera-tracker: only {len(cand)} frame pairs turn by {cfg.min_rotation_deg}-"
+                           f"{cfg.max_rotation_deg} deg; "
+                           "turn the camera about different axes while recording")
+    cand.sort(reverse=True)
+    cand = cand[:cfg.max_pairs]
+    As, Bs, pairs = [], [], []
+    for n, (_, i, j) in enumerate(cand):
+        B = g.invert(T_tr[i]) @ T_tr[j]
+        A0 = g.invert(X_stored) @ B @ X_stored
+        A, fit, rmse = icp_pair(clouds[j], clouds[i], A0, cfg.max_correspondence)
+        if progress:
+            progress(n + 1, len(cand))
+        if fit < cfg.min_fitness:
+            continue
+        As.append(A)
+        Bs.append(B)
+        pairs.append((i, j))
+    if len(As) < 3:
+        raise ScanmapError(f"camera-tracker: ICP converged on only {len(As)} pairs (fitness >= {cfg.min_fitness}); "
+                           "is the scene static and in view?")
+    A, B = np.array(As), np.array(Bs)
+    X0 = solve_ax_xb(A, B)
+    X = refine_ax_xb(X0, A, B, X_prior=X_stored)
+    d, a = pair_residuals(X, A, B)
+    # drop pairs far off (a tracker jump, an ICP slip), then solve again
+    z = np.hypot(d / max(np.median(d), 1e-4), a / max(np.median(a), 1e-5))
+    keep = z < cfg.outlier_factor
+    notes = []
+    if (~keep).any() and keep.sum() >= 3:
+        notes.append(f"{int((~keep).sum())} motion pairs dropped as outliers")
+        A, B = A[keep], B[keep]
+        pairs = [p for p, k in zip(pairs, keep) if k]
+        X = refine_ax_xb(solve_ax_xb(A, B), A, B, X_prior=X_stored)
+        d, a = pair_residuals(X, A, B)
+    axes = Rotation.from_matrix(B[:, :3, :3]).as_rotvec()
+    sv = np.linalg.svd(axes / np.linalg.norm(axes, axis=1, keepdims=True), compute_uv=False)
+    if sv[-1] / sv[0] < 0.1:
+        notes.append("rotations were mostly about one axis: the translation along it is poorly determined")
+    rng = np.random.default_rng(0)
+    boots = []
+    for _ in range(cfg.bootstrap):
+        k = rng.integers(0, len(A), len(A))
+        Xb = refine_ax_xb(X, A[k], B[k], X_prior=X_stored)
+        boots.append(g.pose_error(X, Xb))
+    if boots:
+        bd = np.array([b[0] for b in boots])
+        ba = np.array([b[1] for b in boots])
+        sig_t, sig_r = 1e3 * float(np.sqrt(np.mean(bd ** 2))), math.degrees(float(np.sqrt(np.mean(ba ** 2))))
+    else:
+        sig_t = sig_r = float("nan")
+    # improvement to the reconstruction: do frames placed by the tracker agree better with the new X?
+    T_w_stored = {i: T_tr[i] @ X_stored for i in used}
+    T_w_new = {i: T_tr[i] @ X for i in used}
+    cons_pairs = [(i, j) for i, j in zip(used[:-1], used[1:])] + pairs
+    imp = {"metric": "median point-to-plane distance between paired frames placed by the tracker poses and X, mm",
+           "stored_mm": 1e3 * map_consistency(clouds, T_w_stored, cons_pairs),
+           "estimated_mm": 1e3 * map_consistency(clouds, T_w_new, cons_pairs)}
+    return CameraTrackerResult(X, X_stored, len(A), len(cand), sig_t, sig_r, 1e3 * d, np.degrees(a), imp, notes)
