@@ -28,6 +28,54 @@ else:  # pragma: no cover
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
 
 
+# ---- [stitch]: 2D stitching of amplitude images (pipelines/stitching) ----
+
+@dataclass
+class StitchConfig:
+    """2D stitching: binning by pose, SIFT + robust homographies, panoramas, decomposition vs tracker."""
+    # binning: "view" = position and viewing direction together (predicted overlap with the group's
+    # first frame >= min_overlap); "coordinate" = the original rule (|coordinate - first frame's| <= tolerance)
+    binning: typing.Literal["view", "coordinate"] = "view"
+    min_overlap: float = 0.5          # view binning: predicted overlap with the group's first frame
+    max_baseline_ratio: float = 0.15  # view binning: distance to the first frame / scene depth (parallax)
+    bin_axis: typing.Literal["x", "y", "z", "yaw"] = "x"   # coordinate binning: which coordinate
+    bin_tolerance: float = 0.1        # coordinate binning: metres (radians for yaw)
+    max_group_size: int = 12
+    frame_step: int = 1               # use every n-th frame
+    # amplitude to 8 bit
+    lo_percentile: float = 1.0
+    hi_percentile: float = 99.0
+    gamma: float = 1.0                # for the features
+    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    clahe: bool = False
+    clahe_clip: float = 2.0
+    # features and homography
+    n_features: int = 2000
+    contrast_threshold: float = 0.01
+    ratio: float = 0.8
+    method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
+    threshold_px: float = 2.0
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.25
+    max_scale: float = 2.0
+    max_perspective: float = 0.6
+    # panoramas
+    merge_groups: bool = True
+    max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    # decomposition
+    use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
+    refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
+    ambiguity_deg: float = 5.0        # candidate normals closer than this: the tracker breaks the tie
+    # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
+    # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
+    flag_rotation_deg: float = 1.0
+    flag_translation_mm: float = 8.0
+    flag_sigma: float = 3.5
+    seed: int = 0
+# -- end stitch --
+
+
 # -- simulator (devices/simulator; `scanmap simulate`) --
 @dataclass
 class SimulatorConfig:
@@ -47,6 +95,14 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+
+
+@dataclass
+class BaselineConfig:
+    """The tracker-only baseline (pipelines/baseline.py) that `scanmap evaluate` scores beside a result."""
+
+    voxel_size: float = 0.01            # m, map voxel
+    max_range: float = 0.0              # m, drop points farther from the camera (0 = keep all)
 # -- end simulator --
 
 
@@ -174,9 +230,10 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
-    refine_healthy: bool = False        # also ICP healthy frames (off: the tracker beats ToF ICP there)
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
-    pose_graph: bool = True             # bridge faulty stretches with a pose graph (odometry + tracker priors)
+    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
+    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
+    expected_pose_error: float = 0.002  # m, used for the obstacle margin
 
 
 @dataclass
@@ -201,9 +258,17 @@ class ObstaclesConfig:
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
-    max_empty_ratio: float = 0.35       # split a box when more than this share of its cells is empty
-    max_depth: int = 4                  # recursion depth of splitting
+    max_height: float = 3.0             # points higher above the floor are ignored
+    min_piece_points: int = 5
     min_box_size: float = 0.01
+    allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
+    oriented_gain: float = 0.7
+    walls: bool = True
+    wall_distance: float = 0.02
+    wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
+    wall_min_points: int = 400
+    wall_min_length: float = 1.0
+    max_walls: int = 8
 
 
 @dataclass
@@ -229,7 +294,9 @@ class Config:
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
 
+    stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
     hand_eye: HandEyeConfig = field(default_factory=HandEyeConfig)
     stations: StationsConfig = field(default_factory=StationsConfig)
     camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
