@@ -68,10 +68,13 @@ def _runs(mask: np.ndarray):
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1))
 
 
-def find_frozen(t, T, min_samples=3, tol=1e-9):
-    """Runs of >= min_samples identical poses. Returns (events, repeat_mask (n,) True on the repeats)."""
+def find_frozen(t, T, min_samples=3, tol=1e-9, valid=None):
+    """Runs of >= min_samples identical valid poses (a hold while flagged invalid is a loss, not a freeze).
+    Returns (events, repeat_mask (n,) True on the repeats)."""
     d = np.abs(np.diff(T.reshape(len(T), 16), axis=0)).max(axis=1)
     same = d <= tol
+    if valid is not None:
+        same &= valid[1:] & valid[:-1]
     rep = np.r_[False, same]
     events = []
     for a, b in _runs(same):
@@ -166,6 +169,17 @@ def find_spikes(y, half_width, floor, n_sigma, trend_window=0):
     return [(a, b, float(mag[a:b + 1].max())) for a, b in _runs(mag > thr)], thr, med
 
 
+def _block_sigma(t, p_mm, block_s):
+    """Per-axis noise (mm) of block_s means, from differences of neighbouring blocks (drift cancels)."""
+    nb = int((t[-1] - t[0]) // block_s)
+    if nb < 6:
+        return 0.0
+    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
+    cnt = np.bincount(b, minlength=nb)
+    pb = np.stack([np.bincount(b, p_mm[:, j], nb) for j in range(3)], axis=1)[cnt > 0] / cnt[cnt > 0, None]
+    return max(_mad_sigma(np.diff(pb[:, j])) for j in range(3)) / np.sqrt(2)
+
+
 def _drift_rate(t, p_mm, block_s=2.0):
     """Drift speed (mm/min) of p_mm (n,3) over t (n,) and its standard error, from a line fitted to block
     means (blocks of block_s, longer than the jitter's correlation)."""
@@ -174,8 +188,12 @@ def _drift_rate(t, p_mm, block_s=2.0):
         return 0.0, float("inf")
     b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
     cnt = np.bincount(b, minlength=nb)
-    tb = np.bincount(b, t - t[0], nb) / cnt
-    pb = np.stack([np.bincount(b, p_mm[:, j], nb) for j in range(3)], axis=1) / cnt[:, None]
+    ok = cnt > 0
+    nb = int(ok.sum())
+    if nb < 4:
+        return 0.0, float("inf")
+    tb = np.bincount(b, t - t[0], len(cnt))[ok] / cnt[ok]
+    pb = np.stack([np.bincount(b, p_mm[:, j], len(cnt)) for j in range(3)], axis=1)[ok] / cnt[ok, None]
     A = np.stack([tb, np.ones(nb)], axis=1)
     coef, *_ = np.linalg.lstsq(A, pb, rcond=None)
     res = pb - A @ coef
@@ -213,7 +231,7 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
             for a, b in _runs(~valid)]
     gaps = [Event("gap", float(t[i]), float(t[i + 1]), int(i), int(i + 1), note=f"{dt[i]:.3f} s without a sample")
             for i in np.flatnonzero(dt > cfg.gap_factor * dt_med)]
-    frozen, rep = find_frozen(t, T, cfg.frozen_min_samples)
+    frozen, rep = find_frozen(t, T, cfg.frozen_min_samples, valid=valid)
     frozen = [e for e in frozen if e.t_end - e.t_start >= cfg.frozen_min_s]
     use = valid & ~rep
     idx = np.flatnonzero(use)
@@ -306,7 +324,9 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
         rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
         final = clean[tail].mean(axis=0)
         dev = np.linalg.norm(trend - final, axis=1)
-        outside = np.flatnonzero(dev > cfg.settle_mm)
+        # the 1 s trend still carries jitter: a noisy tracker settles "within" what its own trend wanders
+        settle_thr = max(cfg.settle_mm, 3.5 * np.sqrt(3) * _block_sigma(tu, clean, cfg.smooth_s))
+        outside = np.flatnonzero(dev > settle_thr)
         if len(outside) == 0:
             settle_t = 0.0
         elif outside[-1] >= len(dev) - 1 - ks:
@@ -327,12 +347,12 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
             "std_about_mean_mm": np.std(clean, axis=0).tolist(),
             "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
                              "p95": float(np.percentile(err, 95)), "max": float(err.max())},
-            "drift_mm": float(dev.max()), "settle_threshold_mm": cfg.settle_mm, "settling_time_s": settle_t,
+            "drift_mm": float(dev.max()), "settle_threshold_mm": settle_thr, "settling_time_s": settle_t,
             "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
             "mean_position_m": (mean / 1e3).tolist()})
         series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
         if settle_t is None:
-            reasons.append(f"position has not settled within {cfg.settle_mm} mm by the end "
+            reasons.append(f"position has not settled within {settle_thr:.2f} mm by the end "
                            f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
     else:
         c = clean.mean(axis=0)
@@ -354,9 +374,12 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
             if abs(stroke - 1e3 * nominal_length_m) > cfg.length_tol_mm:
                 reasons.append(f"travelled {stroke:.2f} mm against a nominal {1e3 * nominal_length_m:.2f} mm "
                                f"(tolerance {cfg.length_tol_mm} mm): scale error")
-        if float(np.percentile(r, 99)) > cfg.max_cylinder_mm:
-            reasons.append(f"the line motion needs a cylinder of radius {np.percentile(r, 99):.2f} mm (p99; limit "
-                           f"{cfg.max_cylinder_mm} mm)")
+        # straightness is judged on the trend: jitter is judged as noise, not twice
+        r_tr = np.linalg.norm(uniform_filter1d(perp, ks, axis=0, mode="nearest"), axis=1)
+        stats["cylinder_radius_trend_mm"] = float(r_tr.max())
+        if float(r_tr.max()) > cfg.max_cylinder_mm:
+            reasons.append(f"the smoothed line motion needs a cylinder of radius {r_tr.max():.2f} mm (limit "
+                           f"{cfg.max_cylinder_mm} mm): the path is not straight")
         series.update({"along_mm": s_along, "dist_line_mm": r, "perp_mm": perp})
     if jumps:
         reasons.append(f"{len(jumps)} jump(s): " + ", ".join(
@@ -391,7 +414,8 @@ def format_summary(rep: TrackerReport) -> str:
                  ("drift", f"{s['drift_mm']:.3f} mm, final rate {s['final_drift_rate_mm_per_min']:.3f} mm/min"),
                  ("settling time", "not settled" if st is None else f"{st:.1f} s (within {s['settle_threshold_mm']} mm)")]
     else:
-        rows += [("cylinder radius", f"max {s['cylinder_radius_mm']:.3f}, p99 {s['cylinder_radius_p99_mm']:.3f} mm"),
+        rows += [("cylinder radius", f"max {s['cylinder_radius_mm']:.3f}, p99 {s['cylinder_radius_p99_mm']:.3f}, "
+                                     f"smoothed {s['cylinder_radius_trend_mm']:.3f} mm"),
                  ("stroke", f"{s['stroke_mm']:.2f} mm" + (f" (nominal {s['nominal_length_mm']:.2f}, error "
                                                            f"{s['length_error_mm']:+.2f} mm)" if "nominal_length_mm" in s else "")),
                  ("path length", f"{s['path_length_mm']:.1f} mm")]
