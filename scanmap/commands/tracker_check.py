@@ -6,7 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-HELP = "tracker diagnostics from a pose stream: drift, settling, noise, jumps, frozen stretches, verdict"
+HELP = ("tracker diagnostics from a pose stream: drift, settling, noise, jumps, frozen stretches, and a verdict "
+        "(exit 0 fit for a scan, 1 not fit)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
