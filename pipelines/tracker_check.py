@@ -471,7 +471,9 @@ def plot_report(rep: TrackerReport):
     ax[0].legend(loc="upper right", fontsize=8) if rep.motion == "static" else None
     ax[1].legend(loc="upper right", fontsize=8) if rep.motion == "static" else None
     ax[-1].set_xlabel("time (s)")
-    ax[0].set_title(f"tracker check ({rep.motion}): " + ("fit for a scan" if rep.fit_for_scan else "NOT fit for a scan"))
+    ax[0].set_title(f"tracker check ({rep.motion}): " + ("fit for a scan" if rep.fit_for_scan else "NOT fit for a scan")
+                    + ("\n(red: jumps, taken out of the curves; shaded: frozen / lost)" if s["events"] else ""),
+                    fontsize=10)
     fig.tight_layout()
     figs["error_over_time"] = fig
 
@@ -480,7 +482,7 @@ def plot_report(rep: TrackerReport):
         d = s["hp_mm"][:, j]
         ax[j].hist(d, bins=60, color=f"C{j}")
         ax[j].set_title(f"{nm}: std {np.std(d):.3f} mm")
-        ax[j].set_xlabel("deviation from the 1 s trend (mm)")
+        ax[j].set_xlabel("deviation from the local trend (mm)")
     fig.tight_layout()
     figs["histograms"] = fig
     return figs
