@@ -128,8 +128,10 @@ def load_result(path: str | Path) -> ResultData:
 
 # ------------------------------------------------------------------------------------------- metrics
 
-def pose_metrics(t_est: np.ndarray, T_est: np.ndarray, t_true: np.ndarray, T_true: np.ndarray) -> dict:
-    """Errors of estimated camera poses against the truth, matched by timestamp (nearest within 2 ms)."""
+def pose_metrics(t_est: np.ndarray, T_est: np.ndarray, t_true: np.ndarray, T_true: np.ndarray,
+                 segments: dict[str, np.ndarray] | None = None) -> dict:
+    """Errors of estimated camera poses against the truth, matched by timestamp (nearest within 2 ms).
+    segments: name -> mask over the truth frames; each gets its own frames / RMSE / max in "by_segment"."""
     out = {"frames_total": int(len(t_true)), "frames_posed": 0}
     if len(t_est) == 0:
         return out
@@ -148,6 +150,16 @@ def pose_metrics(t_est: np.ndarray, T_est: np.ndarray, t_true: np.ndarray, T_tru
     out.update(frames_posed=int(ok.sum()), position_rmse_mm=float(np.sqrt(np.mean(dp ** 2))),
                position_mean_mm=float(dp.mean()), position_max_mm=float(dp.max()),
                rotation_mean_deg=float(da.mean()), rotation_max_deg=float(da.max()))
+    if segments:
+        by = {}
+        for name, mask in segments.items():
+            m = np.asarray(mask, bool)[ok]
+            entry = {"frames": int(np.sum(mask)), "frames_posed": int(m.sum())}
+            if m.any():
+                entry.update(position_rmse_mm=float(np.sqrt(np.mean(dp[m] ** 2))), position_max_mm=float(dp[m].max()),
+                             rotation_mean_deg=float(da[m].mean()), rotation_max_deg=float(da[m].max()))
+            by[name] = entry
+        out["by_segment"] = by
     return out
 
 
@@ -282,7 +294,8 @@ def evaluate(result: ResultData, truth) -> dict:
     """All figures the result allows; keys of what it lacks are absent."""
     out: dict = {"source": result.source}
     if result.t is not None:
-        out["poses"] = pose_metrics(result.t, result.T_map_camera, truth.t, truth.T_world_camera)
+        segments = truth.frame_segments() if hasattr(truth, "frame_segments") else None
+        out["poses"] = pose_metrics(result.t, result.T_map_camera, truth.t, truth.T_world_camera, segments)
     if result.points is not None:
         out["map"] = map_metrics(result.points, truth)
     if result.obstacles is not None:
@@ -311,6 +324,11 @@ ROWS = [
     ("poses", "position_max_mm", "camera position max (mm)", "{:.1f}"),
     ("poses", "rotation_mean_deg", "camera rotation mean (deg)", "{:.3f}"),
     ("poses", "rotation_max_deg", "camera rotation max (deg)", "{:.3f}"),
+    ("poses", "by_segment.clean.position_rmse_mm", "  RMSE, tracker clean (mm)", "{:.1f}"),
+    ("poses", "by_segment.jump.position_rmse_mm", "  RMSE, during jumps (mm)", "{:.1f}"),
+    ("poses", "by_segment.frozen.position_rmse_mm", "  RMSE, tracker frozen (mm)", "{:.1f}"),
+    ("poses", "by_segment.loss.position_rmse_mm", "  RMSE, tracking lost (mm)", "{:.1f}"),
+    ("poses", "by_segment.after_loss.position_rmse_mm", "  RMSE, after the loss (mm)", "{:.1f}"),
     ("map", "map_points", "map points", "{:.0f}"),
     ("map", "accuracy_median_mm", "map accuracy median (mm)", "{:.1f}"),
     ("map", "accuracy_p95_mm", "map accuracy p95 (mm)", "{:.1f}"),
@@ -327,7 +345,9 @@ ROWS = [
 
 
 def _fmt(d: dict | None, section: str, key: str, fmt: str) -> str:
-    v = (d or {}).get(section, {}).get(key)
+    v = (d or {}).get(section, {})
+    for k in key.split("."):
+        v = v.get(k) if isinstance(v, dict) else None
     if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "-"
     return f"{100 * v:.1f}" if fmt == "pct" else fmt.format(v)

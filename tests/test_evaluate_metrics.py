@@ -133,3 +133,15 @@ def test_sdf_from_the_exporter_round_trips():
     for a, b in zip(scene.boxes, back.boxes):
         assert np.allclose(a.size, b.size, atol=1e-5)
         assert np.allclose(a.corners()[np.lexsort(a.corners().T)], b.corners()[np.lexsort(b.corners().T)], atol=1e-4)
+
+
+def test_pose_errors_by_tracker_condition(truth):
+    seg = truth.frame_segments()
+    assert set(seg) == {"clean", "jump", "frozen", "loss", "after_loss"}
+    stack = np.stack(list(seg.values()))
+    assert np.all(stack.sum(axis=0) == 1)           # every frame in exactly one segment
+    m = pose_metrics(truth.t, truth.T_world_camera, truth.t, truth.T_world_camera, seg)
+    assert sum(v["frames"] for v in m["by_segment"].values()) == len(truth.t)
+    for v in m["by_segment"].values():
+        if v["frames_posed"]:
+            assert v["position_rmse_mm"] < 1e-6

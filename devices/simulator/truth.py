@@ -108,6 +108,23 @@ class Truth:
     labels: np.ndarray            # (n,) 0 floor, >0 obstacle id
     obstacles: list               # list[devices.simulator.scene.Obstacle]
     obstacle_kinds: dict          # id -> kind ("box", "table", "pedestal", "wall")
+    faults: list | None = None    # fault events (dicts of faults.json), None if absent
+
+    def frame_segments(self) -> dict[str, np.ndarray]:
+        """Masks over the truth frames by tracker condition at exposure: "clean" (no fault, no bias yet),
+        "jump", "frozen", "loss" (during the event), "after_loss" (biased frame, no other event)."""
+        if self.faults is None:
+            return {}
+        t = self.t - float(self.meta.get("settings", {}).get("latency_ms", 0.0)) / 1000.0
+        seg = {k: np.zeros(len(t), bool) for k in ("jump", "frozen", "loss")}
+        for e in self.faults:
+            if e["type"] in seg:
+                seg[e["type"]] |= (t >= e["t_start"]) & (t < e["t_end"])
+        any_event = seg["jump"] | seg["frozen"] | seg["loss"]
+        first_regain = min((e["t_end"] for e in self.faults if e["type"] == "loss"), default=np.inf)
+        seg["after_loss"] = (t >= first_regain) & ~any_event
+        seg["clean"] = (t < first_regain) & ~any_event
+        return seg
 
     @property
     def session_path(self) -> Path:
@@ -143,4 +160,11 @@ def load_truth(path: str | Path) -> Truth:
         obstacles = [Obstacle.from_dict(o) for o in ob["obstacles"]]
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ScanmapError(f"{path}: cannot read the true obstacles: {exc}") from None
-    return Truth(path, meta, t, T, pts, labs, obstacles, {o.id: o.kind for o in obstacles})
+    faults = None
+    fp = path / files.get("faults", "faults.json")
+    if fp.exists():
+        try:
+            faults = json.loads(fp.read_text()).get("events", [])
+        except (json.JSONDecodeError, AttributeError) as exc:
+            raise ScanmapError(f"{fp} is not a faults file: {exc}") from None
+    return Truth(path, meta, t, T, pts, labs, obstacles, {o.id: o.kind for o in obstacles}, faults)
