@@ -149,3 +149,14 @@ def test_rig_drives_a_live_tracker_like_the_recording(scan_all):
 
     stored = np.round(s.load_frame(2).depth_m.astype(np.float64) * 1000).astype(np.uint16)
     assert np.array_equal(depth_to_raw(fr.depth_m, s.camera), stored)
+
+
+def test_config_file_gives_defaults_and_options_override(tmp_path, capsys):
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text('[simulator]\nseed = 4\nframes = 2\nfaults = "none"\njitter_mm = 0.3\n')
+    assert main(["simulate", str(tmp_path / "a"), "--config", str(cfg), "--frames", "3", "--quiet"]) == 0
+    truth = load_truth(tmp_path / "a" / "truth")
+    assert truth.meta["seed"] == 4 and len(truth.t) == 3 and truth.meta["settings"]["jitter_mm"] == 0.3
+    cfg.write_text("[simulator]\nframez = 2\n")
+    assert main(["simulate", str(tmp_path / "b"), "--config", str(cfg), "--quiet"]) == 2
+    assert "frames" in capsys.readouterr().err
