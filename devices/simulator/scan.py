@@ -5,7 +5,6 @@ frame = the tracking frame before any switching bias; floor at z = 0.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
