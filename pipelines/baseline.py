@@ -67,7 +67,7 @@ def write_result(out: str | Path, result: BaselineResult) -> Path:
     """Write ``camera_poses.txt`` (TUM, camera to map) and ``map.ply`` into ``out`` (a result folder)."""
     import open3d as o3d
 
-    from devices.simulator.truth import write_tum
+    from scanmap.trajectory import write_tum
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

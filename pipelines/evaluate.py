@@ -100,7 +100,7 @@ def load_result(path: str | Path) -> ResultData:
     """Read what a result folder has; raises ScanmapError if it is not a folder or holds nothing to score."""
     import open3d as o3d
 
-    from devices.simulator.truth import read_tum
+    from scanmap.trajectory import read_tum
 
     path = Path(path)
     if not path.is_dir():

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from devices.simulator.scan import simulate
-from devices.simulator.truth import load_truth, read_tum
+from devices.simulator.truth import load_truth
+from scanmap.trajectory import read_tum
 from pipelines.baseline import tracker_baseline
 from scanmap.cli import main
 from scanmap.config import SimulatorConfig

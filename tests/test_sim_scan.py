@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from devices.simulator.scan import simulate
-from devices.simulator.truth import load_truth, read_labelled_ply, read_tum
+from devices.simulator.truth import load_truth, read_labelled_ply
+from scanmap.trajectory import read_tum
 from scanmap import geometry
 from scanmap.camera import depth_to_points
 from scanmap.cli import main

@@ -21,7 +21,8 @@ from devices.simulator.path import make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
-from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply, write_tum
+from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
+from scanmap.trajectory import write_tum
 
 T_FIRST_FRAME = 1.0   # s after the tracker stream starts
 TRACKER_TAIL = 1.0    # s of tracker stream after the last frame

@@ -1,5 +1,5 @@
 """The truth folder of a simulated scan (docs/truth-format.md): writers used by the simulator, readers
-used by the evaluator. Also TUM trajectory I/O (``t tx ty tz qx qy qz qw``, one pose per line)."""
+used by the evaluator. Trajectories are TUM files (:mod:`scanmap.trajectory`)."""
 from __future__ import annotations
 
 import json
@@ -10,6 +10,7 @@ import numpy as np
 
 from scanmap import geometry
 from scanmap.errors import ScanmapError
+from scanmap.trajectory import read_tum
 
 TRUTH_FORMAT = "scanmap-truth"
 TRUTH_VERSION = 1
@@ -22,48 +23,6 @@ def dumps_compact(obj) -> str:
     text = json.dumps(obj, indent=1)
     return re.sub(r"\[\s*(-?[\d.eE+-]+(?:,\s*-?[\d.eE+-]+)*)\s*\]",
                   lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]", text)
-
-
-def format_tum(t: np.ndarray, T: np.ndarray, header: str = "") -> str:
-    pos, q = geometry.pose7_from_T(np.asarray(T).reshape(-1, 4, 4))
-    lines = [f"# {header}"] if header else []
-    lines += [f"{ti:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {qi[0]:.8f} {qi[1]:.8f} {qi[2]:.8f} {qi[3]:.8f}"
-              for ti, p, qi in zip(np.atleast_1d(t), pos, q)]
-    return "\n".join(lines) + "\n"
-
-
-def write_tum(path: str | Path, t: np.ndarray, T: np.ndarray, header: str = "") -> None:
-    Path(path).write_text(format_tum(t, T, header))
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """TUM trajectory -> (t (n,), T (n,4,4)). Comment lines (#) and blank lines are skipped; a line
-    with the wrong number of fields or non-finite values is an error naming the line."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ScanmapError(f"cannot read {path}: {exc.strerror}") from None
-    rows = []
-    for no, line in enumerate(text.splitlines(), 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        parts = s.replace(",", " ").split()
-        try:
-            vals = [float(v) for v in parts]
-        except ValueError:
-            raise ScanmapError(f"{path}:{no}: not a TUM pose line: {s[:60]!r}") from None
-        if len(vals) != 8 or not np.all(np.isfinite(vals)):
-            raise ScanmapError(f"{path}:{no}: expected 8 finite numbers (t tx ty tz qx qy qz qw), got {s[:60]!r}")
-        q = np.array(vals[4:8])
-        if abs(np.linalg.norm(q) - 1) > 0.01:
-            raise ScanmapError(f"{path}:{no}: quaternion {q.tolist()} is not unit length")
-        rows.append(vals)
-    if not rows:
-        return np.zeros(0), np.zeros((0, 4, 4))
-    a = np.array(rows)
-    return a[:, 0], geometry.T_from_pose7(a[:, 1:4], a[:, 4:8])
 
 
 def write_labelled_ply(path: str | Path, points: np.ndarray, labels: np.ndarray) -> None:
