@@ -134,6 +134,13 @@ def run_throughput(args) -> dict:
                 os.close(fd)
 
 
+def _has_frame(out: Path) -> bool:
+    try:
+        return (out / "frames.csv").read_text().count("\n") >= 2
+    except OSError:
+        return False
+
+
 def run_kills(args) -> dict:
     import numpy as np
 
@@ -150,13 +157,17 @@ def run_kills(args) -> dict:
                 out = Path(td) / f"k{rep}"
                 p = record(port, url, out, 600)
                 end = time.monotonic() + 30
-                while not (out / "frames.csv").exists() and time.monotonic() < end:
+                while not _has_frame(out) and time.monotonic() < end:
                     time.sleep(0.02)
                 time.sleep(float(rng.uniform(0.2, args.kill_max)))
                 t_kill = time.monotonic()
                 p.send_signal(signal.SIGKILL)
                 p.wait()
-                s = open_session(out)
+                try:
+                    s = open_session(out)
+                except Exception as e:  # noqa: BLE001 - a failure to load is the result to report
+                    lost.append({"rep": rep, "error": str(e), "info_rc": 2, "lost_frames_s": None, "lost_poses_s": None})
+                    continue
                 t0 = s.meta["clock"]["t0_monotonic"]
                 lf = (t_kill - t0) - (s.frames[-1].t if s.frames else 0.0)
                 lp = (t_kill - t0) - (float(s.poses.t[-1]) if len(s.poses.t) else 0.0)
@@ -176,7 +187,8 @@ def run_kills(args) -> dict:
             for fd in fds:
                 os.close(fd)
     return {"kill_reps": lost, "all_load": all(x["info_rc"] == 0 for x in lost),
-            "max_lost_s": max(max(x["lost_frames_s"], x["lost_poses_s"]) for x in lost)}
+            "max_lost_s": max((max(x["lost_frames_s"], x["lost_poses_s"]) for x in lost if x["lost_frames_s"] is not None),
+                              default=None)}
 
 
 def main() -> int:

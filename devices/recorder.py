@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from devices.trackers.base import BackendMissing
 from scanmap.errors import DeviceError, ScanmapError, warn
 
 BACKOFF_START, BACKOFF_MAX = 0.2, 5.0
@@ -85,6 +86,9 @@ class DeviceReader(threading.Thread):
                     self.push(item)
             except DeviceError as e:
                 self.last_error = str(e)
+                if isinstance(e, BackendMissing):
+                    self.fatal = self.last_error        # a missing package does not come back
+                    break
             except Exception as e:  # noqa: BLE001 - a reader must never take the recording down
                 self.last_error = f"{type(e).__name__}: {e}"
                 if first:

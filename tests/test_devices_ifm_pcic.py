@@ -81,10 +81,9 @@ def test_recorded_frame_is_pixel_identical_to_served(tmp_path):
         Recorder(IfmCamera(sim.host, sim.port), tmp_path / "rec", frames=12).run()
     s = open_session(tmp_path / "rec")
     assert len(s.frames) == 12
-    first_fc = None
     for rec in s.frames:
         fr = s.load_frame(rec)
-        # which served frame was it? the simulator logs the order it sent them in
+        # which served frame was it? amplitudes differ frame to frame (noise), so match on them
         k = None
         for j, f in enumerate(frames):
             if np.array_equal(fr.amplitude, f.amplitude):
@@ -94,7 +93,6 @@ def test_recorded_frame_is_pixel_identical_to_served(tmp_path):
         raw = np.round(fr.depth_m / s.camera.depth_scale).astype(np.uint16)
         assert np.array_equal(raw, frames[k].depth_mm)
         assert np.array_equal(fr.confidence, frames[k].confidence)
-        first_fc = k if first_fc is None else first_fc
     assert s.camera.fx == pytest.approx(cam.fx, rel=1e-6)
 
 

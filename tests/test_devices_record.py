@@ -99,6 +99,13 @@ def test_cli_record_bad_inputs(tmp_path, capsys):
     assert "Traceback" not in err
 
 
+def _has_frame(out: Path) -> bool:
+    try:
+        return (out / "frames.csv").read_text().count("\n") >= 2
+    except OSError:
+        return False
+
+
 def _kill_once(out: Path, delay: float) -> tuple[float, float]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
@@ -106,8 +113,10 @@ def _kill_once(out: Path, delay: float) -> tuple[float, float]:
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # wait for recording to start (frames.csv exists), then kill at a random moment
     t_end = time.monotonic() + 30
-    while not (out / "frames.csv").exists() and time.monotonic() < t_end:
-        time.sleep(0.05)
+    # recording has begun once the first frame row is on disk (before that the folder holds only
+    # session.json and a header, which open_session rightly calls "no usable frames")
+    while not _has_frame(out) and time.monotonic() < t_end:
+        time.sleep(0.02)
     time.sleep(delay)
     t_kill = time.monotonic()
     p.send_signal(signal.SIGKILL)
@@ -183,3 +192,13 @@ def test_ctrl_c_ends_cleanly(tmp_path):
     assert "(interrupted)" in err and "Traceback" not in err
     s = open_session(out)
     assert s.meta["recording"]["complete"] is True and len(s.frames) >= 10
+
+
+def test_missing_tracker_backend_fails_fast(tmp_path, small_frames, capsys):
+    frames, cam = small_frames
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        t0 = time.monotonic()
+        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--no-xmlrpc", "--tracker", "openvr",
+                   "-o", str(tmp_path / "s"), "--frames", "5"])
+    assert rc == 2 and time.monotonic() - t0 < 8
+    assert "pip install scanmap[openvr]" in capsys.readouterr().err

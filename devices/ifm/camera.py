@@ -1,7 +1,6 @@
 """ifm O3D3xx camera over PCIC: decoded frames and the camera model from the calibration chunks."""
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -140,9 +139,3 @@ class IfmCamera:
                 self.camera = f.camera
             yield f
 
-
-def wait_first_frame(cam: IfmCamera, timeout: float = 5.0) -> CameraFrame:
-    t0 = time.monotonic()
-    for f in cam.frames():
-        return f
-    raise DeviceError(f"{cam.address}: no frame within {timeout} s ({time.monotonic() - t0:.1f} s)")

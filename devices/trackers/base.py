@@ -25,6 +25,10 @@ import numpy as np
 from scanmap.errors import DeviceError
 
 
+class BackendMissing(DeviceError):
+    """The backend cannot work in this installation (missing package or module): retrying is useless."""
+
+
 @dataclass
 class PoseSample:
     t_host: float                 # host monotonic clock, seconds
@@ -90,7 +94,7 @@ def _usb(url):
         mod = importlib.import_module("devices.lighthouse")
         cls = getattr(mod, "UsbLighthouseSource")
     except (ImportError, AttributeError):
-        raise DeviceError("the USB Lighthouse backend (devices.lighthouse.UsbLighthouseSource) is not "
+        raise BackendMissing("the USB Lighthouse backend (devices.lighthouse.UsbLighthouseSource) is not "
                           "available in this build; use --tracker serial://... or openvr") from None
     return cls(serial=urlsplit(url).netloc or None)
 

@@ -16,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from devices.trackers.base import PoseSample, PoseSource
+from devices.trackers.base import BackendMissing, PoseSample, PoseSource
 from scanmap.errors import DeviceError
 
 C_ZUP_VR = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
@@ -34,7 +34,7 @@ def _import_openvr():
     try:
         import openvr  # noqa: PLC0415
     except ImportError:
-        raise DeviceError("the OpenVR tracker needs the optional 'openvr' package: pip install scanmap[openvr]") from None
+        raise BackendMissing("the OpenVR tracker needs the optional 'openvr' package: pip install scanmap[openvr]") from None
     return openvr
 
 
