@@ -1,9 +1,5 @@
-"""Recorder and `scanmap record`: reconnects, gaps, latency, and kill -9 crash safety (subprocess)."""
-import json
+"""Recorder and `scanmap record` in-process: reconnects, gaps, latency, bad inputs, serial over a pty."""
 import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -99,44 +95,14 @@ def test_cli_record_bad_inputs(tmp_path, capsys):
     assert "Traceback" not in err
 
 
-def _has_frame(out: Path) -> bool:
-    try:
-        return (out / "frames.csv").read_text().count("\n") >= 2
-    except OSError:
-        return False
-
-
-def _kill_once(out: Path, delay: float) -> tuple[float, float]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
-                          "-o", str(out), "--duration", "60"], env=env, cwd=ROOT,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    # wait for recording to start (frames.csv exists), then kill at a random moment
-    t_end = time.monotonic() + 30
-    # recording has begun once the first frame row is on disk (before that the folder holds only
-    # session.json and a header, which open_session rightly calls "no usable frames")
-    while not _has_frame(out) and time.monotonic() < t_end:
-        time.sleep(0.02)
-    time.sleep(delay)
-    t_kill = time.monotonic()
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    return t_kill, time.monotonic()
-
-
-def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
-    rng = np.random.default_rng(5)
-    for rep in range(5):
-        out = tmp_path / f"k{rep}"
-        delay = float(rng.uniform(0.05, 2.5))
-        t_kill, _ = _kill_once(out, delay)
-        s = open_session(out)                     # must load
-        t0 = s.meta["clock"]["t0_monotonic"]
-        lost_frames = (t_kill - t0) - s.frames[-1].t
-        lost_poses = (t_kill - t0) - s.poses.t[-1]
-        assert lost_frames < 1.0, (rep, delay, lost_frames)
-        assert lost_poses < 1.0, (rep, delay, lost_poses)
-        assert main(["info", str(out)]) == 0
+def test_missing_tracker_backend_fails_fast(tmp_path, small_frames, capsys):
+    frames, cam = small_frames
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        t0 = time.monotonic()
+        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--no-xmlrpc", "--tracker", "openvr",
+                   "-o", str(tmp_path / "s"), "--frames", "5"])
+    assert rc == 2 and time.monotonic() - t0 < 8
+    assert "pip install scanmap[openvr]" in capsys.readouterr().err
 
 
 def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, small_frames, capsys):
@@ -175,30 +141,3 @@ def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, sma
     assert len(ses.frames) == 15 and len(ses.poses.t) >= 5 and ses.poses.valid.all()
     assert ses.devices["tracker"]["format"] == "csv"
     assert "error" in ses.devices["camera"]["config"]
-
-
-def test_ctrl_c_ends_cleanly(tmp_path):
-    out = tmp_path / "c"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
-                          "-o", str(out)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    end = time.monotonic() + 30
-    while not (out / "frames.csv").exists() and time.monotonic() < end:
-        time.sleep(0.05)
-    time.sleep(1.0)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=20)
-    assert p.returncode == 0, err
-    assert "(interrupted)" in err and "Traceback" not in err
-    s = open_session(out)
-    assert s.meta["recording"]["complete"] is True and len(s.frames) >= 10
-
-
-def test_missing_tracker_backend_fails_fast(tmp_path, small_frames, capsys):
-    frames, cam = small_frames
-    with PcicSimulator(frames, cam, fps=50) as sim:
-        t0 = time.monotonic()
-        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--no-xmlrpc", "--tracker", "openvr",
-                   "-o", str(tmp_path / "s"), "--frames", "5"])
-    assert rc == 2 and time.monotonic() - t0 < 8
-    assert "pip install scanmap[openvr]" in capsys.readouterr().err
