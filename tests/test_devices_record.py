@@ -1,7 +1,6 @@
 """Recorder and `scanmap record` in-process: reconnects, gaps, latency, bad inputs, serial over a pty."""
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,6 @@ from devices.trackers.sim import SimPoseSource
 from scanmap.cli import main
 from scanmap.session import open_session
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
