@@ -245,3 +245,24 @@ def test_non_mm_depth_unit_travels_in_v3_metadata():
         f = next(c.frames())
         c.close()
     assert f.depth_scale == pytest.approx(0.0002) and f.camera.depth_scale == pytest.approx(0.0002)
+
+
+def test_real_o3d303_frames_survive_pcic_round_trip(shared_data, tmp_path):
+    """The three real O3D303 frames (h5) served over PCIC and recorded come back bit for bit."""
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(shared_data / "ifm" / "o3d303_3frames.h5", "r") as f:
+        g = f["o3d3xx/camera"]
+        keys = sorted(g["depth"].keys())
+        frames = [SimFrame(g["depth"][k][:], g["amplitude"][k][:], g["confidence"][k][:]) for k in keys]
+    for fr in frames:                      # the README's fact: bit 0 set <=> depth 0
+        assert np.array_equal((fr.confidence & 1) == 1, fr.depth_mm == 0)
+    with PcicSimulator(frames, nominal_camera(176, 132), fps=50) as sim:
+        Recorder(IfmCamera(sim.host, sim.port), tmp_path / "rec", frames=6).run()
+    s = open_session(tmp_path / "rec")
+    assert (s.camera.width, s.camera.height) == (176, 132)
+    for rec in s.frames:
+        got = s.load_frame(rec)
+        src = next(f for f in frames if np.array_equal(f.amplitude, got.amplitude))
+        assert np.array_equal(np.round(got.depth_m / 0.001).astype(np.uint16), src.depth_mm)
+        assert np.array_equal(got.confidence, src.confidence)
+        assert np.array_equal(got.valid, src.depth_mm > 0)
