@@ -99,6 +99,7 @@ class Rig:
     tracker: TrackerFaults
     noise: ToFNoise
     _rc: object = None
+    _rc_obstacles: object = None
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -110,8 +111,9 @@ class Rig:
     def render(self, i: int):
         if self._rc is None:
             self._rc = self.scene.raycasting_scene()
+            self._rc_obstacles = self.scene.obstacle_raycasting_scene()
         return render_frame(self._rc, self.scene, self.camera, self.path.poses(self.t_exposure[i : i + 1])[0],
-                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise)
+                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise, self._rc_obstacles)
 
 
 def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
@@ -189,6 +191,9 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             p, lab = voxel_unique(fr.hit_world[fr.valid].astype(np.float64), fr.label[fr.valid], cfg.surface_voxel)
             surf_p.append(p)
             surf_l.append(lab)
+            if len(surf_p) >= 20:          # bound memory on long recordings
+                merged = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
+                surf_p, surf_l = [merged[0]], [merged[1]]
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
