@@ -139,3 +139,35 @@ def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, sma
     assert len(ses.frames) == 15 and len(ses.poses.t) >= 5 and ses.poses.valid.all()
     assert ses.devices["tracker"]["format"] == "csv"
     assert "error" in ses.devices["camera"]["config"]
+
+
+def test_tracker_that_disappears_leaves_a_recorded_gap(tmp_path, small_frames):
+    import threading
+
+    from devices.trackers.serial import SerialPoseSource
+
+    frames, cam = small_frames
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set() and k < 40:          # 0.4 s of poses, then the bridge dies
+            os.write(master, f"{k * 0.01:.3f},0,0,0,0,0,0,1,1\n".encode())
+            k += 1
+            time.sleep(0.01)
+        os.close(master)
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        summary = Recorder(IfmCamera(sim.host, sim.port), tmp_path / "s",
+                           SerialPoseSource(name, fmt="csv", timeout=0.05, stale_after=0.3), frames=60).run()
+    stop.set()
+    th.join()
+    os.close(slave)
+    s = open_session(tmp_path / "s")
+    gaps = s.devices["tracker"]["gaps"]
+    assert summary.frames == 60 and gaps and gaps[0]["t_end"] is not None
+    assert s.poses.t[-1] <= gaps[0]["t_start"] + 0.05       # no poses were invented during the gap
+    assert s.meta["recording"]["complete"] is True
