@@ -55,7 +55,7 @@ class StitchConfig:
     ratio: float = 0.8
     method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
     threshold_px: float = 2.0
-    min_inliers: int = 20
+    min_inliers: int = 15
     min_inlier_ratio: float = 0.25
     max_scale: float = 2.0
     max_perspective: float = 0.6

@@ -24,7 +24,7 @@ def jump_session(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def jump_result(jump_session):
-    return run_stitching(open_session(jump_session), StitchConfig(min_inliers=15))
+    return run_stitching(open_session(jump_session), StitchConfig())
 
 
 def test_all_pairs_stitched_and_motion_matches_truth(jump_result):
@@ -82,7 +82,7 @@ def test_corrupt_and_missing_amplitude(jump_session, tmp_path, caplog):
     s2 = tmp_path / "s"
     shutil.copytree(jump_session, s2)
     (s2 / "amplitude" / "000002.png").write_bytes(b"not a png")
-    res = run_stitching(open_session(s2), StitchConfig(min_inliers=15))
+    res = run_stitching(open_session(s2), StitchConfig())
     frames = {k for p in res.pairs for k in (p.i, p.j)}
     assert 2 not in frames and frames == {0, 1, 3, 4, 5}
     assert any("000002" in r.getMessage() for r in caplog.records)

@@ -189,3 +189,16 @@ def test_consistency_flags_only_real_disagreement():
     assert not consistency.is_flagged(0.1, 20.0, 0.05, 8.0, 1.0, 8.0, 3.5)   # weak pair: 20 mm is within 3.5 sigma
     assert not consistency.is_flagged(0.2, 4.0, 0.05, 1.0, 1.0, 8.0, 3.5)
     assert consistency.is_flagged(2.0, float("nan"), float("nan"), float("nan"), 1.0, 8.0, 3.5)
+
+
+def test_unrelated_images_are_not_stitched():
+    """Two different textures: whatever the ratio test lets through must not become a homography."""
+    from pipelines.stitching.features import detect_features, match_features
+    from pipelines.stitching.synthetic import make_texture
+    a = (make_texture(256, seed=1) * 255).astype(np.uint8)
+    b = (make_texture(256, seed=2) * 255).astype(np.uint8)
+    fa, fb = detect_features(a), detect_features(b)
+    assert len(fa) > 100 and len(fb) > 100
+    mm = match_features(fa, fb)
+    res = estimate_homography(fa.xy[mm[:, 0]], fb.xy[mm[:, 1]], 256, 256, min_inliers=15)
+    assert not res.ok
