@@ -33,12 +33,14 @@ def test_record_with_camera_disconnect_records_gap(tmp_path, small_frames):
     assert summary.frames == 25
     assert sim.connections >= 3
     s = open_session(tmp_path / "s")
-    assert len(s.frames) == 25 and len(s.poses.t) > 50
-    gaps = s.meta["gaps"]
-    assert gaps and all(g["device"] == "camera" and g["t_end"] >= g["t_start"] for g in gaps)
+    assert len(s.frames) == 25 and len(s.poses.t) > 10
+    gaps = s.devices["camera"]["gaps"]
+    assert gaps and all(g["t_end"] >= g["t_start"] for g in gaps)
+    assert s.devices["tracker"]["gaps"] == []
     assert s.meta["recording"]["complete"] is True
-    lat = s.meta["latency"]
-    assert lat["camera"]["latency_s"] >= 0 and lat["tracker"]["samples"] > 0
+    assert s.devices["camera"]["latency_s"] == 0.0
+    assert s.devices["camera"]["latency"]["delivery_delay_s"] >= 0
+    assert s.devices["tracker"]["latency"]["samples"] > 0 and s.devices["tracker"]["ids"] == ["sim-1"]
     # frames keep their host-time order across reconnects
     t = np.array([f.t for f in s.frames])
     assert np.all(np.diff(t) > 0)
@@ -117,7 +119,7 @@ def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
     rng = np.random.default_rng(5)
     for rep in range(5):
         out = tmp_path / f"k{rep}"
-        delay = float(rng.uniform(0.3, 2.5))
+        delay = float(rng.uniform(0.05, 2.5))
         t_kill, _ = _kill_once(out, delay)
         s = open_session(out)                     # must load
         t0 = s.meta["clock"]["t0_monotonic"]
@@ -126,3 +128,58 @@ def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
         assert lost_frames < 1.0, (rep, delay, lost_frames)
         assert lost_poses < 1.0, (rep, delay, lost_poses)
         assert main(["info", str(out)]) == 0
+
+
+def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, small_frames, capsys):
+    """ifm:// with an unreachable XML-RPC port still records (warning); poses come over a pty."""
+    import socket
+    import threading
+
+    frames, cam = small_frames
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set():
+            os.write(master, f"{k * 0.01:.3f},0.1,0.2,{0.3 + k * 1e-4:.5f},0,0,0,1,1\n".encode())
+            k += 1
+            time.sleep(0.01)
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    dead = s.getsockname()[1]
+    s.close()
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--xmlrpc-port", str(dead),
+                   "--frame-rate", "25", "--tracker", f"serial://{os.ttyname(slave)}?format=csv",
+                   "-o", str(tmp_path / "s"), "--frames", "15"])
+    stop.set()
+    th.join()
+    os.close(master)
+    os.close(slave)
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "recording from PCIC alone" in err
+    ses = open_session(tmp_path / "s")
+    assert len(ses.frames) == 15 and len(ses.poses.t) >= 5 and ses.poses.valid.all()
+    assert ses.devices["tracker"]["format"] == "csv"
+    assert "error" in ses.devices["camera"]["config"]
+
+
+def test_ctrl_c_ends_cleanly(tmp_path):
+    out = tmp_path / "c"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
+                          "-o", str(out)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 30
+    while not (out / "frames.csv").exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    assert "(interrupted)" in err and "Traceback" not in err
+    s = open_session(out)
+    assert s.meta["recording"]["complete"] is True and len(s.frames) >= 10

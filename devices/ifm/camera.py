@@ -43,7 +43,10 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
         raise ChunkError(f"radial distance chunk is not a single-channel image: {img.shape}")
     if img.dtype == np.uint16:
         # O3D: mm; O3R: DistanceResolution metres per unit in the v3 metadata
-        scale = float(d.meta.get("DistanceResolution", 0.001))
+        try:
+            scale = float(d.meta.get("DistanceResolution", 0.001))
+        except (TypeError, ValueError):
+            raise ChunkError(f"DistanceResolution is not a number: {d.meta.get('DistanceResolution')!r}") from None
         if not (0 < scale < 1):
             raise ChunkError(f"implausible DistanceResolution {scale}")
         depth = img
@@ -76,6 +79,13 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
             camera = cal.camera_model_from_bouguet(shape[1], shape[0], info.inverse, depth_scale=scale)
         except cal.CalibrationError as e:
             warn(f"ignoring TOF_INFO chunk: {e}")
+    elif 223 in ch:
+        try:
+            camera, rms = cal.camera_model_from_unit_vectors(ch[223].image(), depth_scale=scale)
+            if rms > 0.5:
+                warn(f"camera model fitted to unit vectors leaves {rms:.2f} px rms (distortion not modelled)")
+        except (cal.CalibrationError, ValueError) as e:
+            warn(f"ignoring unit vector chunk: {e}")
     t_dev = d.timestamp_ns * 1e-9 if d.timestamp_ns else (d.timestamp_us * 1e-6 if d.timestamp_us else None)
     return CameraFrame(t_host, depth, amp, conf, scale, d.frame_count, t_dev, camera)
 
@@ -98,6 +108,7 @@ class IfmCamera:
         self.client.connect()
         self.client.output(False)
         self.client.set_schema(self.schema)
+        self.client._pending.clear()       # results in flight before the schema took effect
         self.client.output(True)
         return self
 

@@ -10,6 +10,7 @@ All vectorised over the image.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -38,6 +39,8 @@ class ToFNoise:
     max_range: float = 8.0          # m
     flying_prob: float = 0.6        # share of edge pixels that become flying pixels
     edge_jump: float = 0.05         # m (and 3 % of range): depth discontinuity that counts as an edge
+    multipath: float = 0.008        # m, extra range in a floor/obstacle corner (light bouncing off the
+    multipath_length: float = 0.15  # other surface), decaying exponentially over this distance (m)
 
 
 @dataclass
@@ -51,17 +54,25 @@ class ToFFrame:
     flying: np.ndarray        # (H,W) bool
 
 
+@lru_cache(maxsize=4)
+def _unit_rays(camera: CameraModel) -> np.ndarray:
+    d = ray_directions(camera).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng: np.random.Generator,
-                 noise: ToFNoise | None = None) -> ToFFrame:
-    """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order)."""
+                 noise: ToFNoise | None = None, rc_obstacles=None) -> ToFFrame:
+    """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order);
+    rc_obstacles: the obstacle surfaces only (Scene.obstacle_raycasting_scene), for multipath."""
     import open3d as o3d
     noise = noise or ToFNoise()
     H, W = camera.height, camera.width
-    d_cam = ray_directions(camera).reshape(-1, 3)
-    d_cam = d_cam / np.linalg.norm(d_cam, axis=1, keepdims=True)
+    d_cam = _unit_rays(camera)
     R, o = T_world_camera[:3, :3], T_world_camera[:3, 3]
-    d_world = d_cam @ R.T
-    rays = np.hstack([np.broadcast_to(o, d_world.shape), d_world]).astype(np.float32)
+    d_world = np.einsum("ij,kj->ik", d_cam, R)
+    rays = np.empty((len(d_world), 6), np.float32)
+    rays[:, :3] = o
+    rays[:, 3:] = d_world
     ans = rc.cast_rays(o3d.core.Tensor(rays))
     t_hit = ans["t_hit"].numpy().astype(np.float64)
     prim = ans["primitive_ids"].numpy().astype(np.int64)
@@ -85,6 +96,17 @@ def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng
     sigma = noise.sigma_1m * np.sqrt(noise.amplitude_1m / np.maximum(amp_true, 1e-3))
     sigma = np.maximum(sigma, noise.sigma_min)
     depth = np.where(hit, r + sigma * rng.standard_normal(len(r)), 0.0)
+    if noise.multipath > 0 and rc_obstacles is not None:
+        # multipath: a concave corner sends light back over a longer second path; the measured range
+        # grows near floor/obstacle junctions (floor pixels near a wall, obstacle pixels near the floor)
+        gap = np.full(len(r), np.inf)
+        floor = hit & (label == 0)
+        if floor.any():
+            q = o3d.core.Tensor(p_world[floor].astype(np.float32))
+            gap[floor] = rc_obstacles.compute_distance(q).numpy()
+        ob = hit & (label > 0)
+        gap[ob] = np.maximum(p_world[ob, 2], 0.0)
+        depth = depth + np.where(hit, noise.multipath * np.exp(-gap / noise.multipath_length), 0.0)
 
     # flying pixels: a pixel next to a depth discontinuity mixes both returns (amplitude-weighted)
     rr = r.reshape(H, W)
