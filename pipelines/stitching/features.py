@@ -75,7 +75,10 @@ def _match_dense(a: Features, b: Features, ratio: float, mutual: bool) -> np.nda
     nearest neighbours come from the same matrix, so the mutual check costs nothing extra."""
     da = a.desc.astype(np.float32)
     db = b.desc.astype(np.float32)
-    d2 = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * (da @ db.T)
+    import cv2
+    # cv2.gemm, not numpy's matmul: on a shared machine multithreaded BLAS spends ~10x the CPU here
+    d2 = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * cv2.gemm(da, db, 1.0, None, 0.0,
+                                                                                   flags=cv2.GEMM_2_T)
     np.maximum(d2, 0, out=d2)
     two = np.argpartition(d2, 1, axis=1)[:, :2]
     dd = np.take_along_axis(d2, two, axis=1)
