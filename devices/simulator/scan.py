@@ -5,7 +5,6 @@ frame = the tracking frame before any switching bias; floor at z = 0.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,7 +21,8 @@ from devices.simulator.path import make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
-from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply, write_tum
+from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
+from scanmap.trajectory import write_tum
 
 T_FIRST_FRAME = 1.0   # s after the tracker stream starts
 TRACKER_TAIL = 1.0    # s of tracker stream after the last frame
@@ -124,6 +124,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
         raise ScanmapError(f"speed range {cfg.speed_min}..{cfg.speed_max} m/s is invalid")
     if cfg.frame_rate <= 0 or cfg.tracker_rate <= 0:
         raise ScanmapError(f"rates must be positive (frame {cfg.frame_rate} Hz, tracker {cfg.tracker_rate} Hz)")
+    if not abs(cfg.latency_ms) < 500:
+        raise ScanmapError(f"latency {cfg.latency_ms} ms is out of range (|latency| < 500 ms)")
+    if not (np.isfinite(cfg.hand_eye_error_mm) and np.isfinite(cfg.hand_eye_error_deg)):
+        raise ScanmapError(f"hand-eye error {cfg.hand_eye_error_mm} mm / {cfg.hand_eye_error_deg} deg is not finite")
     if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
         raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
     seed = int(cfg.seed)
