@@ -7,10 +7,12 @@ into camera j, X_j = R X_i + t; n is the plane normal in camera i with n.X = d >
 Why depth matters: a cell is not a plane. The RANSAC homography of a whole view mixes several
 surfaces and its decomposition is off by degrees even with an oracle pick. Here the matches are
 back-projected with the ToF depth, the dominant plane among them is found, the homography is re-fitted
-on that plane's matches only, decomposed, the physical candidate is picked by the measured plane
-normal (the tracker only breaks ties), t is scaled by the measured plane distance, and finally the
-motion is refined on all matches with valid depth (PnP on depth-i points seen in j), which uses the
-whole scene rather than one plane.
+on that plane's matches only and decomposed; each candidate's t/d is scaled by the plane distance
+along its own normal, and the candidate that best reprojects the depth points of all matches is
+taken (the measured normal, then the tracker, only break ties). The motion is then refined on all
+matches with depth: PnP (depth-i points seen in j), then a joint fit of both images and both depth
+maps weighted by their noise, which also gives a covariance. Finally the candidate nearest the
+refined motion is reported as the decomposition's physical one.
 """
 from __future__ import annotations
 
@@ -254,39 +256,6 @@ def pnp_ransac(X_i: np.ndarray, xy_j: np.ndarray, K: np.ndarray, threshold_px: f
     if not ok or inl is None or len(inl) < 6:
         return None
     return cv2.Rodrigues(rvec)[0], tvec.ravel()
-
-
-def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R, t) minimising sum w |R A + t - B|^2 for (n,3) point sets."""
-    w = np.ones(len(A)) if w is None else np.asarray(w, float)
-    w = w / w.sum()
-    ca, cb = w @ A, w @ B
-    M = ((A - ca) * w[:, None]).T @ (B - cb)
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
-
-
-def refine_3d3d(X_i: np.ndarray, X_j: np.ndarray, R0: np.ndarray, t0: np.ndarray, *, abs_tol_m: float = 0.01,
-                rel_tol: float = 0.02, rounds: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Align matched depth points of both frames, starting from (R0, t0).
-
-    A reprojection-only (PnP) fit of a narrow-field view trades a small rotation for a lateral
-    shift (0.2 deg at 3 m is 10 mm); matched 3-D points pin the translation down directly.
-    Weights fall with range (ToF noise grows with it). Returns (R, t, inliers (n,) bool).
-    """
-    R, t = np.asarray(R0, float), np.asarray(t0, float).ravel()
-    rng_j = np.linalg.norm(X_j, axis=1)
-    w = 1.0 / np.maximum(rng_j, 0.2) ** 2
-    inl = np.zeros(len(X_i), bool)
-    for _ in range(rounds):
-        r = np.linalg.norm(X_i @ R.T + t - X_j, axis=1)
-        inl = r <= abs_tol_m + rel_tol * rng_j
-        if inl.sum() < 6:
-            return R, t, inl
-        R, t = kabsch(X_i[inl], X_j[inl], w[inl])
-    return R, t, inl
 
 
 def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.ndarray, X_j: np.ndarray,
