@@ -44,6 +44,7 @@ class RegistrationResult:
     correction_deg: np.ndarray                # (m,)
     fitness: np.ndarray                       # (m,) ICP fitness where ICP ran, nan elsewhere
     segments: list[dict] = field(default_factory=list)
+    checks: list[dict] = field(default_factory=list)   # leave-one-out ICP of healthy frames
 
 
 def _o3d_cloud(points, normals):
@@ -67,6 +68,18 @@ def _kernel(cfg: RegistrationConfig, scale: float):
     return None
 
 
+def _crop(target, source, T: np.ndarray, margin: float):
+    """The part of `target` near the source's bounding box under T (Open3D rebuilds the target's
+    k-d tree on every call: a small target is most of the speed)."""
+    p = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
+    lo, hi = p.min(axis=0) - margin, p.max(axis=0) + margin
+    q = np.asarray(target.points)
+    idx = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    if len(idx) == len(q):
+        return target
+    return target.select_by_index(idx)
+
+
 def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
     """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
     targets (one per cfg.voxels level). Returns (T (4,4), fitness, inlier_rmse) of the finest level."""
@@ -77,6 +90,7 @@ def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
     fitness, rmse = 0.0, np.inf
     for voxel, iters, target in zip(cfg.voxels, cfg.max_iterations, target_levels):
         src = source.voxel_down_sample(voxel)
+        target = _crop(target, src, T, 2 * cfg.distance_factor * voxel + 0.05)
         if len(src.points) < 20 or len(target.points) < 20:
             return T, 0.0, np.inf
         k = _kernel(cfg, cfg.kernel_scale_factor * voxel)
@@ -106,7 +120,7 @@ class _Model:
             m = self.fusion.result(min_frames=1)
             if len(m) > 50:
                 # a denoised target halves the ICP error on ToF depth (the raw slab is wider than a voxel)
-                m = project_to_surface(m)
+                m = project_to_surface(m, k=24)
             pc = _o3d_cloud(m.points, m.normals)
             self._levels = [pc.voxel_down_sample(v) if v > self.cfg.voxels[-1] else pc for v in self.cfg.voxels]
             for lv in self._levels:
@@ -117,16 +131,6 @@ class _Model:
 
     def __len__(self) -> int:
         return self.fusion.n_voxels
-
-
-def _submap(clouds, idx, T):
-    """Frames idx fused into one cloud in the world frame (source for a segment correction)."""
-    pts, nrm = [], []
-    for i in idx:
-        R, t = T[i][:3, :3], T[i][:3, 3]
-        pts.append(clouds[i].points @ R.T + t)
-        nrm.append(clouds[i].normals @ R.T)
-    return _o3d_cloud(np.concatenate(pts), np.concatenate(nrm))
 
 
 def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
@@ -171,13 +175,30 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
             info["status"] = "no healthy frames"
             segments_info.append(info)
             continue
-        # frames of the segment nearest the reference segment overlap the map most
+        # the frames of the segment nearest the loss overlap the map most: each is registered alone
+        # (a multi-frame submap drags in frames that see new ground) and their corrections, which
+        # are one and the same bias, are averaged
         near = idx[np.argsort(np.abs(idx - (members[0] if s > ref else members[-1])))][:cfg.segment_frames]
-        sub = _submap(clouds, near, T)
-        C, fit, rmse = icp(sub, model.levels(), np.eye(4), cfg)
+        Cs, fits, rmses = [], [], []
+        for i in near:
+            Ti, fit_i, rmse_i = icp(_o3d_cloud(clouds[i].points, clouds[i].normals), model.levels(), T[i], cfg)
+            Ci = Ti @ geometry.invert(T[i])
+            fitness[i] = fit_i
+            if fit_i >= cfg.min_fitness and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+                Cs.append(Ci)
+                fits.append(fit_i)
+                rmses.append(rmse_i)
+        if Cs:
+            C = geometry.average_poses(np.array(Cs), np.array(fits))
+            fit, rmse = float(np.mean(fits)), float(np.mean(rmses))
+            spread = geometry.pose_error(np.array(Cs), np.repeat(C[None], len(Cs), axis=0))[0]
+            info["spread_mm"] = float(1000 * np.median(spread))
+        else:
+            C, fit, rmse = np.eye(4), 0.0, float("inf")
+        info["frames_registered"] = len(Cs)
         d, a = geometry.pose_error(np.eye(4), C)
         info.update(fitness=fit, rmse_m=rmse, correction_m=float(d), correction_deg=float(np.degrees(a)))
-        if fit < cfg.min_fitness or not _plausible(C, cfg.max_correction_m, cfg.max_correction_deg):
+        if not Cs:
             info["status"] = "rejected"
             warn(f"segment {s}: bias correction {1000 * d:.1f} mm / {np.degrees(a):.2f} deg (fitness {fit:.2f}) "
                  "rejected; its frames are not fused")
@@ -230,6 +251,35 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         if progress:
             progress("bridging", k + 1, len(todo))
 
+    # 3. leave-one-out ICP check of healthy frames (what ICP would change where the tracker is trusted);
+    #    with refine_healthy the ICP poses are applied (sources without a tracker: TUM, Redwood)
+    checks: list[dict] = []
+    n_check = m if cfg.refine_healthy else cfg.check_frames
+    cand = np.flatnonzero(good & have)
+    if n_check > 0 and len(cand) >= 2:
+        pick = cand[np.unique(np.linspace(0, len(cand) - 1, min(n_check, len(cand))).round().astype(int))]
+        T_fixed = T.copy()
+        for i in pick:
+            others = cand[cand != i]
+            others = others[np.argsort(np.abs(others - i))][:20]
+            loo = _Model(cfg)
+            for j in others:
+                loo.add(clouds[j], T_fixed[j])
+            src = _o3d_cloud(clouds[i].points, clouds[i].normals)
+            Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
+            dT = Tc @ geometry.invert(T_fixed[i])
+            dd, da = geometry.pose_error(np.eye(4), dT)
+            ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
+            checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
+                           "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
+            if cfg.refine_healthy and ok:
+                T[i] = Tc
+                status[i] = "icp"
+            if progress:
+                progress("icp check", len(checks), len(pick))
+
     used = np.array([have[i] and status[i] != "rejected" and status[i] != "pending" for i in range(m)])
     d, a = geometry.pose_error(T_prior, T)
-    return RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
+    res = RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
+    res.checks = checks
+    return res

@@ -232,7 +232,9 @@ class RegistrationConfig:
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
     max_range: float = 4.0              # ICP uses the nearer, more precise points only
-    segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
+    check_frames: int = 0               # healthy frames checked by leave-one-out ICP (reported, not applied)
+    refine_healthy: bool = False        # apply ICP to healthy frames too (poses not from a Lighthouse)
+    segment_frames: int = 6             # first frames of a segment registered alone; their corrections averaged
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
@@ -242,10 +244,11 @@ class RegistrationConfig:
 class FusionConfig:
     """Weighted voxel fusion (pipelines.fusion)."""
     voxel_size: float = 0.015
-    min_frames: int = 2                 # voxels seen by fewer frames are noise
+    min_frames: int = 1                 # voxels seen by fewer frames are dropped
     buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
-    surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
-    projection_neighbours: int = 64     # ~5 cm patches: ToF noise at 3-5 m is 1-2 cm per point
+    surface_projection: bool = True     # pull fused points onto the local plane of their neighbourhood
+    projection_cells: list[float] = field(default_factory=lambda: [0.04, 0.025])  # passes, coarse to fine
+    projection_drop: float = 0.02       # points further than this off the local plane are noise
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
