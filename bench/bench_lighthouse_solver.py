@@ -2,7 +2,8 @@
 
 Run: PYTHONPATH=. /work/venv/bin/python bench/bench_lighthouse_solver.py [--data DIR]
 Prints poses per second for the whole recording (including the one-off seeded start) and the
-target ratio against 500 poses/s, measured in one run.
+target ratio against 500 poses/s, measured in one run, both per wall-clock second and per CPU
+second of this process (the machine is shared: the CPU figure is what one free core would give).
 """
 from __future__ import annotations
 
@@ -30,17 +31,21 @@ def main() -> int:
         f = Path("/work/shared/data/lighthouse/haagh-tracking.rec.gz")
     rec = read_rec(f)
     stations, _ = stations_for_recording(rec, load_basestations(str(f) + ".json"))
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(a.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         obj, sol = solve_recording_device(rec, a.device, stations)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         rates.append(len(sol) / dt)
+        cpu_rates.append(len(sol) / dc)
     t_ref, T_ref = rec.devices[a.device].poses("EXTERNAL_POSE")
     c = compare_to_reference(sol, t_ref, T_ref)
     best = max(rates)
-    print(f"poses={len(sol)} valid={int(sol.valid.sum())} runs={[round(r) for r in rates]} poses/s")
-    print(f"best {best:.0f} poses/s  ratio to target {TARGET:.0f}/s: {best / TARGET:.2f}")
+    best_cpu = max(cpu_rates)
+    print(f"poses={len(sol)} valid={int(sol.valid.sum())} wall runs={[round(r) for r in rates]} poses/s, "
+          f"cpu runs={[round(r) for r in cpu_rates]} poses/cpu-s")
+    print(f"best wall {best:.0f} poses/s (ratio to {TARGET:.0f}/s: {best / TARGET:.2f}); "
+          f"best cpu {best_cpu:.0f} poses/cpu-s (ratio {best_cpu / TARGET:.2f})")
     print(f"accuracy vs EXTERNAL_POSE: median {c.median_mm:.2f} mm, p95 {c.p95_mm:.2f} mm (n={c.n})")
     print(f"median angle rms {np.nanmedian(sol.rms_rad) * 1e3:.3f} mrad, median sensors {np.median(sol.sensors):.0f}")
     return 0

@@ -17,11 +17,12 @@ _SERIES = (-8.0108022e-06, 0.0028679863, 5.3685255000000001e-06, 0.0076069798000
 
 
 def _series(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    m = np.full_like(s, _SERIES[0])
-    a = np.zeros_like(s)
-    for f in _SERIES[1:]:
-        a = a * s + m
-        m = m * s + f
+    # Horner recurrences a_i = a_(i-1) s + m_(i-1), m_i = m_(i-1) s + f_i (f_4 = f_5 = 0),
+    # unrolled: m = f0 s^5 + f1 s^4 + f2 s^3 + f3 s^2, a = its derivative-like companion
+    f0, f1, f2, f3 = _SERIES[:4]
+    s2 = s * s
+    m = s2 * (f3 + s * (f2 + s * (f1 + s * f0)))
+    a = s * (2 * f3 + s * (3 * f2 + s * (4 * f1 + s * 5 * f0)))
     return m, a
 
 

@@ -56,18 +56,32 @@ def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
+def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
+    """Rodrigues for a batch of rotation vectors (k,3) -> (k,3,3)."""
+    th = np.sqrt(np.einsum("ki,ki->k", W, W))
+    small = th < 1e-12
+    k = W / np.where(small, 1.0, th)[:, None]
+    K = np.zeros((len(W), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
+    R = np.eye(3) + s * K + c * (K @ K)
+    R[small] = np.eye(3)
+    return R
+
+
 class CycleProblem:
     """Angles of one cycle, with the per-measurement station data gathered once."""
 
     def __init__(self, obj: TrackedObject, stations: list[BaseStation], lh: np.ndarray,
-                 sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray):
+                 sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray, arrays=None):
         self.lh, self.sensor, self.axis, self.angle = lh, sensor, axis, angle
         self.p_obj = obj.points[sensor]
-        T = np.stack([s.T_lh_world for s in stations])
+        T, cal, gens = arrays if arrays is not None else station_arrays(stations)
         self.R_lh = T[lh, :3, :3]
         self.t_lh = T[lh, :3, 3]
-        self.cal = np.stack([s.cal for s in stations])[lh, axis]       # (m,7)
-        gens = np.array([s.gen for s in stations])[lh]
+        self.cal = cal[lh, axis]       # (m,7)
+        gens = gens[lh]
         self.g2 = gens == 2
         self.all_g2 = bool(self.g2.all())
 
@@ -99,7 +113,7 @@ class CycleProblem:
     def predict_batch(self, X: np.ndarray) -> np.ndarray:
         """Angles (k,m) for k parameter vectors (k,6)."""
         k, m = len(X), len(self.angle)
-        R = np.stack([_rotvec_to_R(x[:3]) for x in X])                       # (k,3,3)
+        R = _rotvecs_to_R(X[:, :3])                                           # (k,3,3)
         p_world = np.einsum("kij,mj->kmi", R, self.p_obj) + X[:, None, 3:]    # (k,m,3)
         p_lh = np.einsum("mij,kmj->kmi", self.R_lh, p_world) + self.t_lh
         flat = p_lh.reshape(-1, 3)
@@ -121,6 +135,12 @@ class CycleProblem:
             setattr(c, k, getattr(self, k)[keep])
         c.all_g2 = self.all_g2
         return c
+
+
+def station_arrays(stations: list[BaseStation]):
+    """(T_lh_world (k,4,4), cal (k,2,7), gen (k,)) of stations; stations without a pose get identity."""
+    T = np.stack([s.T_lh_world if s.T_world_lh is not None else np.eye(4) for s in stations])
+    return T, np.stack([s.cal for s in stations]), np.array([s.gen for s in stations])
 
 
 def _ideal_ray(angle0: float, angle1: float, gen: int) -> np.ndarray:
@@ -220,46 +240,75 @@ def cycle_bounds(t: np.ndarray, cycle_s: float) -> np.ndarray:
     return np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
 
 
+@dataclass
+class CycleResult:
+    t: float
+    T_world_obj: np.ndarray
+    valid: bool
+    rms_rad: float
+    sensors: int
+    measurements: int
+    stations: int
+    rejected: int
+
+
+class CycleSolver:
+    """Solves consecutive cycles, warm-starting each from the last valid pose (state for live use)."""
+
+    def __init__(self, obj: TrackedObject, stations: list[BaseStation], cfg: SolverConfig | None = None):
+        self.obj, self.stations, self.cfg = obj, stations, cfg or SolverConfig()
+        self.x_prev: np.ndarray | None = None
+        self.t_prev = -np.inf
+        self.arrays = station_arrays(stations)
+
+    def filter(self, t, lh, sensor, axis, angle):
+        """Sorted arrays without unknown sensors, non-finite angles or stations without a pose."""
+        order = np.argsort(t, kind="stable")
+        t, lh, sensor, axis, angle = (np.asarray(a)[order] for a in (t, lh, sensor, axis, angle))
+        ok = (sensor >= 0) & (sensor < self.obj.sensor_count) & np.isfinite(angle) & (lh >= 0) & (lh < len(self.stations))
+        if len(lh):
+            has_pose = np.array([s.T_world_lh is not None for s in self.stations] + [False])
+            ok &= has_pose[np.where(ok, lh, -1).astype(int)]
+        return t[ok], lh[ok].astype(int), sensor[ok].astype(int), axis[ok].astype(int), angle[ok]
+
+    def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
+        """One cycle's (already filtered) measurements -> pose and quality."""
+        t_c = float(np.median(t)) if len(t) else float("nan")
+        # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
+        key = (lh * 64 + sensor) * 2 + axis
+        _, last = np.unique(key[::-1], return_index=True)
+        pick = np.sort(len(key) - 1 - last)
+        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        prior = self.x_prev if t_c - self.t_prev < self.cfg.reseed_after_s else None
+        x, res, keep = solve_cycle(prob, self.stations, self.cfg, prior)
+        if x is None:
+            return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0)
+        rms = float(np.sqrt(np.mean(res ** 2)))
+        T = np.eye(4)
+        T[:3, :3] = _rotvec_to_R(x[:3])
+        T[:3, 3] = x[3:]
+        sensors = len(np.unique(prob.sensor[keep]))
+        valid = rms <= self.cfg.max_rms_rad and sensors >= self.cfg.min_sensors
+        if valid:
+            self.x_prev, self.t_prev = x, t_c
+        return CycleResult(t_c, T, valid, rms, sensors, int(keep.sum()), len(np.unique(prob.lh[keep])),
+                           int((~keep).sum()))
+
+
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
                        sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray,
                        cfg: SolverConfig | None = None) -> PoseSolution:
     """Poses per cycle from angle measurements (all (m,) arrays; `lh` indexes `stations`)."""
-    cfg = cfg or SolverConfig()
-    order = np.argsort(t, kind="stable")
-    t, lh, sensor, axis, angle = (np.asarray(a)[order] for a in (t, lh, sensor, axis, angle))
-    ok = (sensor >= 0) & (sensor < obj.sensor_count) & np.isfinite(angle)
-    ok &= np.array([stations[int(k)].T_world_lh is not None for k in lh], bool) if len(lh) else ok
-    t, lh, sensor, axis, angle = t[ok], lh[ok].astype(int), sensor[ok].astype(int), axis[ok].astype(int), angle[ok]
-    starts = cycle_bounds(t, cfg.cycle_s)
+    cs = CycleSolver(obj, stations, cfg)
+    t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
+    starts = cycle_bounds(t, cs.cfg.cycle_s)
     ends = np.r_[starts[1:], len(t)]
     n = len(starts)
     out = PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int))
-    x_prev, t_prev = None, -np.inf
     for i, (a, b) in enumerate(zip(starts, ends)):
-        sl = slice(a, b)
-        out.t[i] = float(np.median(t[sl]))
-        # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
-        key = (lh[sl] * 64 + sensor[sl]) * 2 + axis[sl]
-        _, last = np.unique(key[::-1], return_index=True)
-        pick = a + (b - a - 1 - last)
-        pick.sort()
-        prob = CycleProblem(obj, stations, lh[pick], sensor[pick], axis[pick], angle[pick])
-        prior = x_prev if out.t[i] - t_prev < cfg.reseed_after_s else None
-        x, res, keep = solve_cycle(prob, stations, cfg, prior)
-        if x is None:
-            continue
-        rms = float(np.sqrt(np.mean(res ** 2)))
-        out.rms_rad[i] = rms
-        out.sensors[i] = len(np.unique(prob.sensor[keep]))
-        out.measurements[i] = int(keep.sum())
-        out.stations[i] = len(np.unique(prob.lh[keep]))
-        out.rejected[i] = int((~keep).sum())
-        T = np.eye(4)
-        T[:3, :3] = _rotvec_to_R(x[:3])
-        T[:3, 3] = x[3:]
-        out.T_world_obj[i] = T
-        out.valid[i] = rms <= cfg.max_rms_rad and out.sensors[i] >= cfg.min_sensors
-        if out.valid[i]:
-            x_prev, t_prev = x, out.t[i]
+        r = cs.solve(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
+        out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
+        out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
+            r.sensors, r.measurements, r.stations, r.rejected
     return out
