@@ -1,101 +1,14 @@
 """Live USB logic with a fake pyusb device that replays the reports of a real capture."""
 from __future__ import annotations
 
-import errno
 import types
 
 import pytest
 
 from devices.lighthouse import usb as lusb
-from devices.lighthouse.gzio import read_gzip_tolerant
-from devices.lighthouse.pcap import iter_usbmon, replay_pcap
+from devices.lighthouse.pcap import replay_pcap
 from scanmap.errors import DeviceError
-
-
-class FakeUSBError(Exception):
-    def __init__(self, msg, errno=None):
-        super().__init__(msg)
-        self.errno = errno
-
-
-class FakeTimeout(FakeUSBError):
-    pass
-
-
-core = types.SimpleNamespace(USBError=FakeUSBError, USBTimeoutError=FakeTimeout, NoBackendError=RuntimeError)
-
-
-class FakeUtil:
-    def __init__(self, deny=False):
-        self.deny, self.claimed, self.released = deny, [], []
-
-    def claim_interface(self, dev, i):
-        if self.deny:
-            raise FakeUSBError("Access denied", errno.EACCES)
-        self.claimed.append(i)
-
-    def release_interface(self, dev, i):
-        self.released.append(i)
-
-
-class Intf:
-    def __init__(self, n):
-        self.bInterfaceNumber = n
-
-
-class FakeDevice:
-    """Answers GET_REPORT 0x10/0x11 from captured responses, interrupt reads from captured reports."""
-
-    def __init__(self, pid, features, reports, unplug_after=None):
-        self.idVendor, self.idProduct = 0x28DE, pid
-        self.serial_number, self.bus, self.address = "LHR-FAKE0001", 1, 8
-        self.features = list(features)
-        self.reports = {ep: list(r) for ep, r in reports.items()}
-        self.unplug_after = unplug_after
-        self.reads = 0
-        self.writes = []
-        self.kernel = {0: True, 1: True, 2: False}
-        self.reattached = []
-
-    def get_active_configuration(self):
-        return [Intf(0), Intf(1), Intf(2)]
-
-    def is_kernel_driver_active(self, i):
-        return self.kernel[i]
-
-    def detach_kernel_driver(self, i):
-        self.kernel[i] = False
-
-    def attach_kernel_driver(self, i):
-        self.reattached.append(i)
-
-    def ctrl_transfer(self, rtype, req, wvalue, windex, data_or_len, timeout=None):
-        if rtype == 0xA1 and req == 0x01:
-            rid = wvalue & 0xFF
-            for k, f in enumerate(self.features):
-                if f[0] == rid:
-                    return bytearray(self.features.pop(k))
-            return bytearray([rid, 0])
-        self.writes.append((rtype, req, wvalue, bytes(data_or_len)))
-        return len(data_or_len)
-
-    def read(self, ep, size, timeout):
-        self.reads += 1
-        if self.unplug_after is not None and self.reads > self.unplug_after:
-            raise FakeUSBError("No such device", errno.ENODEV)
-        q = self.reports.get(ep)
-        if not q:
-            raise FakeTimeout("timeout", errno.ETIMEDOUT)
-        return bytearray(q.pop(0))
-
-
-class Clock:
-    def __init__(self):
-        self.t = 0.0
-
-    def __call__(self):
-        self.t += 0.0001
-        return self.t
+from lighthouse_fakes import Clock, FakeDevice, FakeUtil, captured_reports, core
 
 
 @pytest.fixture(scope="module")
@@ -103,16 +16,7 @@ def captured(shared_data):
     p = shared_data / "lighthouse" / "tracker-gen2-wired-buttons.pcap.gz"
     if not p.exists():
         pytest.skip("no capture")
-    raw = read_gzip_tolerant(p)
-    features, reports, submits = [], {}, {}
-    for pk in iter_usbmon(raw):
-        if pk.kind == "S" and pk.xfer == 2:
-            submits[pk.urb_id] = pk.setup
-        elif pk.kind == "C" and pk.data and pk.status == 0:
-            if pk.xfer == 1:
-                reports.setdefault(pk.endpoint, []).append(pk.data)
-            elif pk.xfer == 2 and submits.get(pk.urb_id, b"")[:2] == b"\xa1\x01":
-                features.append(pk.data)
+    features, reports = captured_reports(p)
     return p, features, reports
 
 
@@ -168,3 +72,36 @@ def test_find_and_open_by_serial(captured):
     empty = types.SimpleNamespace(**vars(core), find=lambda find_all, idVendor: [])
     with pytest.raises(DeviceError, match="no Valve"):
         lusb.open_tracker(core=empty, util=FakeUtil())
+
+
+def test_usb_pose_source_solves_live(shared_data):
+    """`--tracker usb://` path: fake device replaying lh2_test_cal's reports -> valid poses."""
+    import numpy as np
+
+    from devices.trackers.base import open_pose_source
+    p = shared_data / "lighthouse" / "lh2_test_cal.pcap.gz"
+    features, reports = captured_reports(p)
+    src = open_pose_source("usb://LHR-FAKE0001")
+    assert type(src).__name__ == "UsbLighthouseSource" and src.serial == "LHR-FAKE0001"
+    src.calibration = str(p) + ".json"
+    src._opener = lambda serial: lusb.UsbTracker(FakeDevice(0x2300, features, reports), core=core,
+                                                 util=FakeUtil(), clock=Clock()).open()
+    got = []
+    with src:
+        with pytest.raises(DeviceError, match="no reports"):     # the fake runs dry: device silent
+            for s in src.samples():
+                got.append(s)
+    valid = [s for s in got if s.valid]
+    assert len(valid) > 25 and valid[0].device_id == "LHR-FAKE0001"
+    pos = np.array([s.T_tracking_tracker[:3, 3] for s in valid])
+    assert np.all(np.linalg.norm(pos - np.median(pos, axis=0), axis=1) < 0.05)
+    assert src.describe()["kind"] == "lighthouse-usb"
+
+
+def test_usb_pose_source_needs_calibration(tmp_path, monkeypatch):
+    from devices.lighthouse.source import UsbLighthouseSource
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("SCANMAP_LIGHTHOUSE_CALIBRATION", raising=False)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(DeviceError, match="calibration"):
+        UsbLighthouseSource().open()
