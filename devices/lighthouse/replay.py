@@ -23,15 +23,15 @@ def stations_for_recording(rec: Recording, calib: list[BaseStation]) -> tuple[li
     """
     out, src = [], []
     for b in calib:
-        key_lh2 = f"previous_LH{b.channel}"
-        key_idx = f"LH_POSE {b.channel if b.gen == 2 else b.index}"
+        # LH_POSE lines name LH2 stations by channel in newer recordings, by index in older ones
+        keys = [f"previous_LH{b.channel}", f"LH_POSE {b.channel}" if b.gen == 2 else None, f"LH_POSE {b.index}"]
         nb = BaseStation(b.index, b.channel, b.id, b.T_world_lh, b.cal.copy(), b.gen, dict(b.extra))
-        if key_lh2 in rec.lh_poses:
-            nb.T_world_lh = rec.lh_poses[key_lh2]
-            src.append(f"LH ch{b.channel}: recording {key_lh2}")
-        elif key_idx in rec.lh_poses:
-            nb.T_world_lh = rec.lh_poses[key_idx]
-            src.append(f"LH ch{b.channel}: recording {key_idx}")
+        key = next((k for k in keys if k and k in rec.lh_poses), None)
+        if b.gen == 2 and key == f"LH_POSE {b.index}" and any(f"LH_POSE {o.channel}" in rec.lh_poses for o in calib):
+            key = None       # index keys collide with channel keys of other stations: ambiguous
+        if key is not None:
+            nb.T_world_lh = rec.lh_poses[key]
+            src.append(f"LH ch{b.channel}: recording {key}")
         else:
             src.append(f"LH ch{b.channel}: calibration file")
         out.append(nb)
@@ -211,3 +211,35 @@ def compare_to_reference(sol: PoseSolution, t_ref: np.ndarray, T_ref: np.ndarray
     dmm = dist * 1000
     return Comparison(len(v), float(np.median(dmm)), float(np.percentile(dmm, 95)), float(dmm.max()),
                       float(np.degrees(np.median(ang))), settle_s, t0)
+
+
+def reference_residuals(obj: TrackedObject, stations: list[BaseStation], meas, t_ref: np.ndarray,
+                        T_ref: np.ndarray, cycle_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cycle rms angle residual (rad) of the light data under the *reference* poses.
+
+    Evidence for when the reference, not the solver, is off: a reference pose that the sweep
+    angles contradict has a large residual where the solved pose's is small.
+    Returns (t (n,), rms (n,)) with NaN where no reference brackets the cycle.
+    """
+    from scanmap.geometry import interpolate_poses
+    from scipy.spatial.transform import Rotation
+    from .solver import CycleProblem, CycleSolver, cycle_bounds
+    cs = CycleSolver(obj, stations, SolverConfig(cycle_s=cycle_s))
+    t, lh, s, ax, ang = cs.filter(*meas)
+    _, last = np.unique(np.asarray(t_ref)[::-1], return_index=True)
+    k = np.sort(len(t_ref) - 1 - last)
+    t_ref, T_ref = np.asarray(t_ref)[k], np.asarray(T_ref)[k]
+    starts = cycle_bounds(t, cycle_s)
+    ends = np.r_[starts[1:], len(t)]
+    tc = np.array([np.median(t[a:b]) for a, b in zip(starts, ends)])
+    inside = (tc > t_ref[0]) & (tc < t_ref[-1]) if len(t_ref) > 1 else np.zeros(len(tc), bool)
+    rms = np.full(len(tc), np.nan)
+    if not inside.any():
+        return tc, rms
+    Ti = interpolate_poses(t_ref, T_ref, tc[inside])
+    for j, i in enumerate(np.flatnonzero(inside)):
+        a, b = starts[i], ends[i]
+        prob = CycleProblem(obj, stations, lh[a:b], s[a:b], ax[a:b], ang[a:b], cs.arrays)
+        x = np.r_[Rotation.from_matrix(Ti[j][:3, :3]).as_rotvec(), Ti[j][:3, 3]]
+        rms[i] = float(np.sqrt(np.mean(prob.residual(x) ** 2)))
+    return tc, rms

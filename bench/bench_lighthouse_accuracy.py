@@ -1,0 +1,61 @@
+"""Accuracy of the Lighthouse solver against the recordings' own reference poses, per device.
+
+Run: PYTHONPATH=. /work/venv/bin/python bench/bench_lighthouse_accuracy.py [--data DIR]
+Reference: EXTERNAL_POSE (haagh-tracking) or libsurvive's POSE (the others), interpolated at the
+solved times. Frame alignment: none is fitted; the solver uses the base-station poses the recording
+itself gives (previous_LH<ch> / LH_POSE lines, the frame its references are in) and reports the
+device's head frame, the frame libsurvive reports. Poses count once settled: from 1 s after the
+first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
+residual of the solved poses, `ref_rms` that of the same angles under the reference poses.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from devices.lighthouse.basestation import load_basestations
+from devices.lighthouse.rec import read_rec
+from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, reference_residuals,
+                                       solve_recording_device, stations_for_recording)
+
+CASES = [("haagh-tracking.rec.gz", "EXTERNAL_POSE"), ("lh1_test_cal.rec.gz", "POSE"),
+         ("lh2_test_cal.rec.gz", "POSE"), ("index-yank-up-down.rec.gz", "POSE")]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="/work/shared/data/lighthouse")
+    ap.add_argument("--settle", type=float, default=1.0)
+    a = ap.parse_args()
+    print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
+          f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s}")
+    for name, ref in CASES:
+        f = Path(a.data) / name
+        rec = read_rec(f)
+        stations, src = stations_for_recording(rec, load_basestations(str(f) + ".json"))
+        for dev, d in sorted(rec.devices.items()):
+            if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
+                continue
+            t_ref, T_ref = d.poses(ref)
+            if len(t_ref) < 2:
+                continue
+            obj, sol = solve_recording_device(rec, dev, stations)
+            # settle: from the first reference sample (libsurvive's own start-up) plus settle time
+            keep = sol.t >= t_ref[0]
+            sol_v = type(sol)(*(getattr(sol, k)[keep] for k in ("t", "T_world_obj", "valid", "rms_rad", "sensors",
+                                                                "measurements", "stations", "rejected")))
+            c = compare_to_reference(sol_v, t_ref, T_ref, settle_s=a.settle)
+            # the same light data under the reference poses: large where the reference is off
+            _, ref_rms = reference_residuals(obj, stations, measurements_from_recording(rec, dev, stations),
+                                             t_ref, T_ref, 0.02 if all(b.gen == 2 for b in stations) else 1 / 30)
+            print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
+                  f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
+                  f"{sol.valid.mean():6.1%}")
+        print(f"   base-station poses: {src}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
