@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -134,6 +133,13 @@ def run_throughput(args) -> dict:
                 os.close(fd)
 
 
+def _has_frame(out: Path) -> bool:
+    try:
+        return (out / "frames.csv").read_text().count("\n") >= 2
+    except OSError:
+        return False
+
+
 def run_kills(args) -> dict:
     import numpy as np
 
@@ -150,17 +156,25 @@ def run_kills(args) -> dict:
                 out = Path(td) / f"k{rep}"
                 p = record(port, url, out, 600)
                 end = time.monotonic() + 30
-                while not (out / "frames.csv").exists() and time.monotonic() < end:
+                while not _has_frame(out) and time.monotonic() < end:
                     time.sleep(0.02)
                 time.sleep(float(rng.uniform(0.2, args.kill_max)))
                 t_kill = time.monotonic()
                 p.send_signal(signal.SIGKILL)
                 p.wait()
-                s = open_session(out)
+                try:
+                    s = open_session(out)
+                except Exception as e:  # noqa: BLE001 - a failure to load is the result to report
+                    lost.append({"rep": rep, "error": str(e), "info_rc": 2, "lost_frames_s": None, "lost_poses_s": None})
+                    continue
                 t0 = s.meta["clock"]["t0_monotonic"]
-                lf = (t_kill - t0) - s.frames[-1].t
-                lp = (t_kill - t0) - float(s.poses.t[-1])
-                rc = main(["info", str(out)])
+                lf = (t_kill - t0) - (s.frames[-1].t if s.frames else 0.0)
+                lp = (t_kill - t0) - (float(s.poses.t[-1]) if len(s.poses.t) else 0.0)
+                import contextlib
+                import io
+
+                with contextlib.redirect_stdout(io.StringIO()):
+                    rc = main(["info", str(out)])
                 lost.append({"rep": rep, "frames": len(s.frames), "lost_frames_s": round(lf, 3),
                              "lost_poses_s": round(lp, 3), "info_rc": rc})
     finally:
@@ -172,7 +186,8 @@ def run_kills(args) -> dict:
             for fd in fds:
                 os.close(fd)
     return {"kill_reps": lost, "all_load": all(x["info_rc"] == 0 for x in lost),
-            "max_lost_s": max(max(x["lost_frames_s"], x["lost_poses_s"]) for x in lost)}
+            "max_lost_s": max((max(x["lost_frames_s"], x["lost_poses_s"]) for x in lost if x["lost_frames_s"] is not None),
+                              default=None)}
 
 
 def main() -> int:

@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from devices.trackers.base import BackendMissing
 from scanmap.errors import DeviceError, ScanmapError, warn
 
 BACKOFF_START, BACKOFF_MAX = 0.2, 5.0
@@ -85,6 +86,9 @@ class DeviceReader(threading.Thread):
                     self.push(item)
             except DeviceError as e:
                 self.last_error = str(e)
+                if isinstance(e, BackendMissing):
+                    self.fatal = self.last_error        # a missing package does not come back
+                    break
             except Exception as e:  # noqa: BLE001 - a reader must never take the recording down
                 self.last_error = f"{type(e).__name__}: {e}"
                 if first:
@@ -320,6 +324,7 @@ class Recorder:
             st_bytes = 0
             t_meta = self.clock()
             t_start_rec = self.clock()
+            need_flush = True
             while True:
                 if self.stop_event.is_set():
                     interrupted = True
@@ -374,6 +379,11 @@ class Recorder:
                     cam_lat.add(f.t_host, f.t_device)
                     st_frames += 1
                 pending_frames = []
+                if need_flush and writer.frames_written and (writer.poses_written or self.tracker is None):
+                    # the first rows reach the OS at once: a kill right after the start still leaves
+                    # a session with a frame and a pose, which `scanmap info` accepts
+                    writer.flush()
+                    need_flush = False
                 now = self.clock()
                 if now - t_status >= self.status_interval:
                     dt = now - t_status

@@ -81,10 +81,9 @@ def test_recorded_frame_is_pixel_identical_to_served(tmp_path):
         Recorder(IfmCamera(sim.host, sim.port), tmp_path / "rec", frames=12).run()
     s = open_session(tmp_path / "rec")
     assert len(s.frames) == 12
-    first_fc = None
     for rec in s.frames:
         fr = s.load_frame(rec)
-        # which served frame was it? the simulator logs the order it sent them in
+        # which served frame was it? amplitudes differ frame to frame (noise), so match on them
         k = None
         for j, f in enumerate(frames):
             if np.array_equal(fr.amplitude, f.amplitude):
@@ -94,7 +93,6 @@ def test_recorded_frame_is_pixel_identical_to_served(tmp_path):
         raw = np.round(fr.depth_m / s.camera.depth_scale).astype(np.uint16)
         assert np.array_equal(raw, frames[k].depth_mm)
         assert np.array_equal(fr.confidence, frames[k].confidence)
-        first_fc = k if first_fc is None else first_fc
     assert s.camera.fx == pytest.approx(cam.fx, rel=1e-6)
 
 
@@ -237,3 +235,34 @@ def test_unit_vector_chunk_gives_camera_model_and_last_image():
     m = f.camera
     assert (m.fx, m.fy, m.cx, m.cy) == pytest.approx((cam.fx, cam.fy, cam.cx, cam.cy), rel=1e-4, abs=1e-3)
     assert f.amplitude is None and again.startswith(b"star")
+
+
+def test_non_mm_depth_unit_travels_in_v3_metadata():
+    cam = CameraModel(16, 12, 20.0, 20.0, 7.5, 5.5, depth_scale=0.0002)
+    fr = _frames(w=16, h=12)
+    with PcicSimulator(fr, cam, fps=100) as sim:
+        c = IfmCamera(sim.host, sim.port).open()
+        f = next(c.frames())
+        c.close()
+    assert f.depth_scale == pytest.approx(0.0002) and f.camera.depth_scale == pytest.approx(0.0002)
+
+
+def test_real_o3d303_frames_survive_pcic_round_trip(shared_data, tmp_path):
+    """The three real O3D303 frames (h5) served over PCIC and recorded come back bit for bit."""
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(shared_data / "ifm" / "o3d303_3frames.h5", "r") as f:
+        g = f["o3d3xx/camera"]
+        keys = sorted(g["depth"].keys())
+        frames = [SimFrame(g["depth"][k][:], g["amplitude"][k][:], g["confidence"][k][:]) for k in keys]
+    for fr in frames:                      # the README's fact: bit 0 set <=> depth 0
+        assert np.array_equal((fr.confidence & 1) == 1, fr.depth_mm == 0)
+    with PcicSimulator(frames, nominal_camera(176, 132), fps=50) as sim:
+        Recorder(IfmCamera(sim.host, sim.port), tmp_path / "rec", frames=6).run()
+    s = open_session(tmp_path / "rec")
+    assert (s.camera.width, s.camera.height) == (176, 132)
+    for rec in s.frames:
+        got = s.load_frame(rec)
+        src = next(f for f in frames if np.array_equal(f.amplitude, got.amplitude))
+        assert np.array_equal(np.round(got.depth_m / 0.001).astype(np.uint16), src.depth_mm)
+        assert np.array_equal(got.confidence, src.confidence)
+        assert np.array_equal(got.valid, src.depth_mm > 0)

@@ -1,7 +1,6 @@
 """ifm O3D3xx camera over PCIC: decoded frames and the camera model from the calibration chunks."""
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -43,7 +42,10 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
         raise ChunkError(f"radial distance chunk is not a single-channel image: {img.shape}")
     if img.dtype == np.uint16:
         # O3D: mm; O3R: DistanceResolution metres per unit in the v3 metadata
-        scale = float(d.meta.get("DistanceResolution", 0.001))
+        try:
+            scale = float(d.meta.get("DistanceResolution", 0.001))
+        except (TypeError, ValueError):
+            raise ChunkError(f"DistanceResolution is not a number: {d.meta.get('DistanceResolution')!r}") from None
         if not (0 < scale < 1):
             raise ChunkError(f"implausible DistanceResolution {scale}")
         depth = img
@@ -137,9 +139,3 @@ class IfmCamera:
                 self.camera = f.camera
             yield f
 
-
-def wait_first_frame(cam: IfmCamera, timeout: float = 5.0) -> CameraFrame:
-    t0 = time.monotonic()
-    for f in cam.frames():
-        return f
-    raise DeviceError(f"{cam.address}: no frame within {timeout} s ({time.monotonic() - t0:.1f} s)")
