@@ -66,7 +66,9 @@ def icp_pair(src, dst, T_init, max_corr, iterations=40):
     T = np.asarray(T_init, float)
     stages = ((0, max_corr), (0, max_corr / 2), (1, max_corr / 4))
     for level, gate in stages:
-        r = reg.registration_icp(src[level], dst[level], gate, T, reg.TransformationEstimationPointToPlane(),
+        # a robust kernel: flying pixels and the edges of the overlap must not pull the fit
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2))
+        r = reg.registration_icp(src[level], dst[level], gate, T, est,
                                  reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                             max_iteration=iterations))
         T = np.asarray(r.transformation)
