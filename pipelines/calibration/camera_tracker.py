@@ -30,6 +30,7 @@ class CameraTrackerResult:
     pairs_tried: int
     sigma_translation_mm: float
     sigma_rotation_deg: float
+    sigma_axes: list
     residual_mm: np.ndarray          # per pair, refined X
     residual_deg: np.ndarray
     improvement: dict = field(default_factory=dict)
@@ -41,6 +42,7 @@ class CameraTrackerResult:
                 "T_tracker_camera_stored": self.T_tracker_camera_stored.tolist(),
                 "change_from_stored_mm": 1e3 * float(d), "change_from_stored_deg": math.degrees(float(a)),
                 "uncertainty": {"translation_mm": self.sigma_translation_mm, "rotation_deg": self.sigma_rotation_deg,
+                                "translation_axes": self.sigma_axes,
                                 "method": "bootstrap over motion pairs, 1 sigma"},
                 "pairs_used": self.pairs_used, "pairs_tried": self.pairs_tried,
                 "residual_mm": float(np.median(self.residual_mm)) if len(self.residual_mm) else None,
@@ -222,14 +224,24 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     boots = []
     for _ in range(cfg.bootstrap):
         k = rng.integers(0, len(A), len(A))
-        Xb = refine_ax_xb(X, A[k], B[k], X_prior=X_stored)
-        boots.append(g.pose_error(X, Xb))
-    if boots:
-        bd = np.array([b[0] for b in boots])
-        ba = np.array([b[1] for b in boots])
-        sig_t, sig_r = 1e3 * float(np.sqrt(np.mean(bd ** 2))), math.degrees(float(np.sqrt(np.mean(ba ** 2))))
-    else:
-        sig_t = sig_r = float("nan")
+        boots.append(refine_ax_xb(X, A[k], B[k], X_prior=X_stored))
+    sig_t = sig_r = float("nan")
+    sigma_axes = []
+    if len(boots) >= 3:
+        Xb = np.array(boots)
+        dt = Xb[:, :3, 3] - X[:3, 3]
+        C = dt.T @ dt / len(Xb)
+        w, V = np.linalg.eigh(C)
+        # directions the motion did not determine: keep the stored translation along them
+        for sd, u in zip(np.sqrt(np.maximum(w, 0)), V.T):
+            sigma_axes.append({"direction_tracker": u.tolist(), "sigma_mm": 1e3 * float(sd)})
+            if 1e3 * sd > cfg.max_sigma_mm:
+                X[:3, 3] -= u * (u @ (X[:3, 3] - X_stored[:3, 3]))
+                notes.append(f"translation along {np.round(u, 2).tolist()} (tracker frame) is uncertain to "
+                             f"{1e3 * sd:.1f} mm: kept the stored value there")
+        sig_t = 1e3 * float(np.sqrt(np.trace(C)))
+        sig_r = math.degrees(float(np.sqrt(np.mean(g.pose_error(Xb, np.broadcast_to(X, Xb.shape))[1] ** 2))))
+        d, a = pair_residuals(X, A, B)
     # improvement to the reconstruction: do frames placed by the tracker agree better with the new X?
     T_w_stored = {i: T_tr[i] @ X_stored for i in used}
     T_w_new = {i: T_tr[i] @ X for i in used}
@@ -237,4 +249,4 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     imp = {"metric": "median point-to-plane distance between paired frames placed by the tracker poses and X, mm",
            "stored_mm": 1e3 * map_consistency(clouds, T_w_stored, cons_pairs),
            "estimated_mm": 1e3 * map_consistency(clouds, T_w_new, cons_pairs)}
-    return CameraTrackerResult(X, X_stored, len(A), len(cand), sig_t, sig_r, 1e3 * d, np.degrees(a), imp, notes)
+    return CameraTrackerResult(X, X_stored, len(A), len(cand), sig_t, sig_r, sigma_axes, 1e3 * d, np.degrees(a), imp, notes)
