@@ -55,13 +55,14 @@ class StitchConfig:
     ratio: float = 0.8
     method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
     threshold_px: float = 2.0
-    min_inliers: int = 20
+    min_inliers: int = 15
     min_inlier_ratio: float = 0.25
     max_scale: float = 2.0
     max_perspective: float = 0.6
     # panoramas
     merge_groups: bool = True
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
@@ -70,7 +71,7 @@ class StitchConfig:
     # consistency against the tracker: a pair is flagged when its rotation or translation disagreement
     # exceeds both the limit and flag_sigma times the image estimate's own 1-sigma uncertainty
     flag_rotation_deg: float = 1.0
-    flag_translation_mm: float = 8.0
+    flag_translation_mm: float = 7.0
     flag_sigma: float = 3.5
     seed: int = 0
 # -- end stitch --
@@ -207,9 +208,9 @@ class PosesConfig:
 class CloudConfig:
     """Depth frame to cloud (pipelines.clouds)."""
     min_range: float = 0.2
-    max_range: float = 4.5
+    max_range: float = 8.0
     flying_pixel_filter: bool = True
-    flying_rel: float = 0.04            # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
+    flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
     normal_step: int = 2                # pixels between the differenced neighbours
@@ -231,6 +232,7 @@ class RegistrationConfig:
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
+    max_range: float = 4.0              # ICP uses the nearer, more precise points only
     segment_frames: int = 12            # frames of a segment fused into its submap for the bias estimate
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
@@ -240,11 +242,11 @@ class RegistrationConfig:
 @dataclass
 class FusionConfig:
     """Weighted voxel fusion (pipelines.fusion)."""
-    voxel_size: float = 0.01
+    voxel_size: float = 0.015
     min_frames: int = 2                 # voxels seen by fewer frames are noise
     buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
     surface_projection: bool = True     # pull fused points onto the local plane of their neighbours
-    projection_neighbours: int = 24
+    projection_neighbours: int = 64     # ~5 cm patches: ToF noise at 3-5 m is 1-2 cm per point
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
@@ -265,7 +267,7 @@ class ObstaclesConfig:
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True
-    wall_distance: float = 0.02
+    wall_distance: float = 0.03
     wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
     wall_min_points: int = 400
     wall_min_length: float = 1.0

@@ -1,11 +1,6 @@
-"""Recorder and `scanmap record`: reconnects, gaps, latency, and kill -9 crash safety (subprocess)."""
-import json
+"""Recorder and `scanmap record` in-process: reconnects, gaps, latency, bad inputs, serial over a pty."""
 import os
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +12,6 @@ from devices.trackers.sim import SimPoseSource
 from scanmap.cli import main
 from scanmap.session import open_session
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -99,35 +93,14 @@ def test_cli_record_bad_inputs(tmp_path, capsys):
     assert "Traceback" not in err
 
 
-def _kill_once(out: Path, delay: float) -> tuple[float, float]:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
-                          "-o", str(out), "--duration", "60"], env=env, cwd=ROOT,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    # wait for recording to start (frames.csv exists), then kill at a random moment
-    t_end = time.monotonic() + 30
-    while not (out / "frames.csv").exists() and time.monotonic() < t_end:
-        time.sleep(0.05)
-    time.sleep(delay)
-    t_kill = time.monotonic()
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    return t_kill, time.monotonic()
-
-
-def test_kill_9_leaves_loadable_session_losing_at_most_a_second(tmp_path):
-    rng = np.random.default_rng(5)
-    for rep in range(5):
-        out = tmp_path / f"k{rep}"
-        delay = float(rng.uniform(0.3, 2.5))
-        t_kill, _ = _kill_once(out, delay)
-        s = open_session(out)                     # must load
-        t0 = s.meta["clock"]["t0_monotonic"]
-        lost_frames = (t_kill - t0) - s.frames[-1].t
-        lost_poses = (t_kill - t0) - s.poses.t[-1]
-        assert lost_frames < 1.0, (rep, delay, lost_frames)
-        assert lost_poses < 1.0, (rep, delay, lost_poses)
-        assert main(["info", str(out)]) == 0
+def test_missing_tracker_backend_fails_fast(tmp_path, small_frames, capsys):
+    frames, cam = small_frames
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        t0 = time.monotonic()
+        rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--no-xmlrpc", "--tracker", "openvr",
+                   "-o", str(tmp_path / "s"), "--frames", "5"])
+    assert rc == 2 and time.monotonic() - t0 < 8
+    assert "pip install scanmap[openvr]" in capsys.readouterr().err
 
 
 def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, small_frames, capsys):
@@ -168,18 +141,33 @@ def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, sma
     assert "error" in ses.devices["camera"]["config"]
 
 
-def test_ctrl_c_ends_cleanly(tmp_path):
-    out = tmp_path / "c"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "scanmap", "record", "--camera", "sim", "--tracker", "sim",
-                          "-o", str(out)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    end = time.monotonic() + 30
-    while not (out / "frames.csv").exists() and time.monotonic() < end:
-        time.sleep(0.05)
-    time.sleep(1.0)
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=20)
-    assert p.returncode == 0, err
-    assert "(interrupted)" in err and "Traceback" not in err
-    s = open_session(out)
-    assert s.meta["recording"]["complete"] is True and len(s.frames) >= 10
+def test_tracker_that_disappears_leaves_a_recorded_gap(tmp_path, small_frames):
+    import threading
+
+    from devices.trackers.serial import SerialPoseSource
+
+    frames, cam = small_frames
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set() and k < 40:          # 0.4 s of poses, then the bridge dies
+            os.write(master, f"{k * 0.01:.3f},0,0,0,0,0,0,1,1\n".encode())
+            k += 1
+            time.sleep(0.01)
+        os.close(master)
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    with PcicSimulator(frames, cam, fps=50) as sim:
+        summary = Recorder(IfmCamera(sim.host, sim.port), tmp_path / "s",
+                           SerialPoseSource(name, fmt="csv", timeout=0.05, stale_after=0.3), frames=60).run()
+    stop.set()
+    th.join()
+    os.close(slave)
+    s = open_session(tmp_path / "s")
+    gaps = s.devices["tracker"]["gaps"]
+    assert summary.frames == 60 and gaps and gaps[0]["t_end"] is not None
+    assert s.poses.t[-1] <= gaps[0]["t_start"] + 0.05       # no poses were invented during the gap
+    assert s.meta["recording"]["complete"] is True

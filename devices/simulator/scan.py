@@ -5,7 +5,6 @@ frame = the tracking frame before any switching bias; floor at z = 0.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,7 +21,8 @@ from devices.simulator.path import make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
-from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply, write_tum
+from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
+from scanmap.trajectory import write_tum
 
 T_FIRST_FRAME = 1.0   # s after the tracker stream starts
 TRACKER_TAIL = 1.0    # s of tracker stream after the last frame
@@ -99,6 +99,7 @@ class Rig:
     tracker: TrackerFaults
     noise: ToFNoise
     _rc: object = None
+    _rc_obstacles: object = None
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -110,8 +111,9 @@ class Rig:
     def render(self, i: int):
         if self._rc is None:
             self._rc = self.scene.raycasting_scene()
+            self._rc_obstacles = self.scene.obstacle_raycasting_scene()
         return render_frame(self._rc, self.scene, self.camera, self.path.poses(self.t_exposure[i : i + 1])[0],
-                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise)
+                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise, self._rc_obstacles)
 
 
 def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
@@ -122,6 +124,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
         raise ScanmapError(f"speed range {cfg.speed_min}..{cfg.speed_max} m/s is invalid")
     if cfg.frame_rate <= 0 or cfg.tracker_rate <= 0:
         raise ScanmapError(f"rates must be positive (frame {cfg.frame_rate} Hz, tracker {cfg.tracker_rate} Hz)")
+    if not abs(cfg.latency_ms) < 500:
+        raise ScanmapError(f"latency {cfg.latency_ms} ms is out of range (|latency| < 500 ms)")
+    if not (np.isfinite(cfg.hand_eye_error_mm) and np.isfinite(cfg.hand_eye_error_deg)):
+        raise ScanmapError(f"hand-eye error {cfg.hand_eye_error_mm} mm / {cfg.hand_eye_error_deg} deg is not finite")
     if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
         raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
     seed = int(cfg.seed)
@@ -189,6 +195,9 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             p, lab = voxel_unique(fr.hit_world[fr.valid].astype(np.float64), fr.label[fr.valid], cfg.surface_voxel)
             surf_p.append(p)
             surf_l.append(lab)
+            if len(surf_p) >= 20:          # bound memory on long recordings
+                merged = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
+                surf_p, surf_l = [merged[0]], [merged[1]]
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
