@@ -3,6 +3,7 @@
     PYTHONPATH=. python bench/eval_calib.py handeye [--seeds 0 1 2 3 4]
     PYTHONPATH=. python bench/eval_calib.py tracker [--seeds 20]
     PYTHONPATH=. python bench/eval_calib.py camera-tracker WORKDIR [--seeds 0 1 2] [--frames 60] [--walk]
+        [--config CT.toml]
 
 handeye: 20 stations x 10 readings, tracker noise 0.3 mm / 0.05 deg per reading, clean and with one
 outlier station (shifted 15 mm, or a jump during its last readings); then 6 stations x 1 reading,
@@ -96,13 +97,13 @@ def tracker(n):
             print(json.dumps({"motion": motion, "jitter_mm_3d_rms": jit, **tot}))
 
 
-def camera_tracker(workdir, seeds, frames, walk):
+def camera_tracker(workdir, seeds, frames, walk, config=None):
     from calib_sim import calibration_session
     from scanmap import geometry as g
 
     workdir = Path(workdir)
     for seed in seeds:
-        d = workdir / (f"walk{seed}" if walk else f"cal{seed}")
+        d = workdir / (f"walk{seed}" if walk else f"cal{seed}" + ("" if frames == 60 else f"_{frames}f"))
         t0 = time.monotonic()
         if walk:
             if not (d / "session" / "session.json").exists():
@@ -121,7 +122,8 @@ def camera_tracker(workdir, seeds, frames, walk):
         t1 = time.monotonic()
         out = d / "T.json"
         subprocess.run([sys.executable, "-m", "scanmap", "calibrate", "camera-tracker", str(d / "session"), "-o",
-                        str(out)], check=True, cwd=ROOT, stderr=subprocess.DEVNULL)
+                        str(out)] + (["--config", config] if config else []), check=True, cwd=ROOT,
+                       stderr=subprocess.DEVNULL)
         res = json.loads(out.read_text())
         e, a = g.pose_error(X, np.array(res["T_tracker_camera"]))
         e0, a0 = g.pose_error(X, X_stored)
@@ -147,13 +149,14 @@ def main() -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--walk", action="store_true")
+    p.add_argument("--config", help="TOML passed to `scanmap calibrate camera-tracker`")
     a = ap.parse_args()
     if a.what == "handeye":
         handeye(a.seeds)
     elif a.what == "tracker":
         tracker(a.seeds)
     else:
-        camera_tracker(a.workdir, a.seeds, a.frames, a.walk)
+        camera_tracker(a.workdir, a.seeds, a.frames, a.walk, a.config)
     return 0
 
 

@@ -152,7 +152,7 @@ class CameraTrackerConfig:
     min_fitness: float = 0.3            # ICP fitness (share of points within the final 2 cm gate) below this: dropped
     max_pairs: int = 60                 # the pairs that turned most
     bootstrap: int = 30                 # resamples for the uncertainty
-    max_sigma_mm: float = 3.0           # translation directions less certain than this keep the stored value
+    max_sigma_mm: float = 5.0           # translation directions less certain than this keep the stored value
 
 
 @dataclass
