@@ -1,0 +1,245 @@
+"""Solve poses from a libsurvive recording's angles and compare them with its reference poses."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanmap.errors import ScanmapError
+
+from .basestation import BaseStation
+from .model import TrackedObject, object_from_config
+from .rec import Recording
+from .solver import PoseSolution, SolverConfig, solve_measurements
+
+
+def stations_for_recording(rec: Recording, calib: list[BaseStation]) -> tuple[list[BaseStation], str]:
+    """Base stations with the poses of the recording's own frame where it gives them.
+
+    libsurvive writes the station poses it used (`LH_POSE` lines, or `previous_LH<channel>`
+    EXTERNAL_POSE lines in recordings made against external references); the reference poses are
+    in that frame, so they take precedence over the poses in the calibration file.
+    Returns (stations, description of the pose source).
+    """
+    out, src = [], []
+    for b in calib:
+        # LH_POSE lines name LH2 stations by channel in newer recordings, by index in older ones
+        keys = [f"previous_LH{b.channel}", f"LH_POSE {b.channel}" if b.gen == 2 else None, f"LH_POSE {b.index}"]
+        nb = BaseStation(b.index, b.channel, b.id, b.T_world_lh, b.cal.copy(), b.gen, dict(b.extra))
+        key = next((k for k in keys if k and k in rec.lh_poses), None)
+        if b.gen == 2 and key == f"LH_POSE {b.index}" and any(f"LH_POSE {o.channel}" in rec.lh_poses for o in calib):
+            key = None       # index keys collide with channel keys of other stations: ambiguous
+        if key is not None:
+            nb.T_world_lh = rec.lh_poses[key]
+            src.append(f"LH ch{b.channel}: recording {key}")
+        else:
+            src.append(f"LH ch{b.channel}: calibration file")
+        out.append(nb)
+    return out, "; ".join(src)
+
+
+def measurements_from_recording(rec: Recording, device: str, stations: list[BaseStation]):
+    """(t, lh, sensor, axis, angle) arrays of the device's angle lines (`B` for LH2, `A` for LH1)."""
+    d = rec.devices.get(device)
+    if d is None:
+        raise ScanmapError(f"device {device!r} not in recording (have: {', '.join(sorted(rec.devices))})")
+    B = d.table("B")
+    if len(B["t"]):
+        by_ch = {b.channel: i for i, b in enumerate(stations)}
+        lh = np.array([by_ch.get(int(c), -1) for c in B["channel"]])
+        m = lh >= 0
+        return B["t"][m], lh[m], B["sensor"][m].astype(int), B["plane"][m].astype(int), B["angle"][m]
+    A = d.table("A")
+    if len(A["t"]) == 0 and len(d.table("C")["t"]) and d.config is not None:
+        from .model import object_from_config
+        others = {}
+        for name, od in rec.devices.items():
+            if name != device and od.config is not None and od.count("C"):
+                oo = object_from_config(name, od.config)
+                C2 = od.table("C")
+                _, ids = measurements_from_pulses(C2["t"], C2["sensor"], C2["timecode"], C2["length"], oo, stations)
+                if ids:
+                    others = ids
+                    break
+        C = d.table("C")
+        m5, _ = measurements_from_pulses(C["t"], C["sensor"], C["timecode"], C["length"],
+                                         object_from_config(device, d.config), stations, others)
+        return m5
+    if len(A["t"]):
+        by_idx = {b.index: i for i, b in enumerate(stations)}
+        lh = np.array([by_idx.get(int(c), -1) for c in A["lh"]])
+        m = lh >= 0
+        return A["t"][m], lh[m], A["sensor"][m].astype(int), A["acode"][m].astype(int) & 1, A["angle"][m]
+    return (np.zeros(0),) * 5
+
+
+def measurements_from_pulses(t_host: np.ndarray, sensor_raw: np.ndarray, timestamp: np.ndarray,
+                             length: np.ndarray, obj: TrackedObject, stations: list[BaseStation],
+                             slot_ids: dict[int, int] | None = None):
+    """(t, lh, sensor, axis, angle) from raw LH1 pulses (rec `C` lines or USB 0x25/0x21 reports).
+
+    Sync slots are matched to stations by the OOTX ids decoded from the pulses themselves, else by
+    `slot_ids` (e.g. decoded from another device of the same recording), else slot k -> station k.
+    Returns the five arrays and the slot -> id mapping used.
+    """
+    from .lh1 import PulseProcessor
+    pp = PulseProcessor()
+    sens = obj.map_raw_sensors(np.asarray(sensor_raw, int))
+    ts = np.asarray(timestamp, np.int64)
+    ln = np.asarray(length, np.int64)
+    t_of = {}
+    for th, s, a, b in zip(np.asarray(t_host, float), sens, ts, ln):
+        pp.push(int(s), int(a), int(b))
+        t_of[int(a)] = th
+    ids = pp.slot_ids() or dict(slot_ids or {})
+    by_id = {b.id: i for i, b in enumerate(stations)}
+    slot_to_lh = {s: by_id[i] for s, i in ids.items() if i in by_id}
+    for s in (0, 1):
+        slot_to_lh.setdefault(s, s if s < len(stations) and s not in slot_to_lh.values() else -1)
+    if not pp.out:
+        return (np.zeros(0),) * 5, ids
+    o = np.asarray(pp.out, float)
+    lh = np.array([slot_to_lh.get(int(k), -1) for k in o[:, 0]])
+    t = np.array([t_of.get(int(tc), np.nan) for tc in o[:, 4]])
+    m = (lh >= 0) & (o[:, 1] >= 0) & np.isfinite(t)
+    return (t[m], lh[m], o[m, 1].astype(int), o[m, 2].astype(int), o[m, 3]), ids
+
+
+def ootx_from_recording(rec: Recording) -> dict[int, "OotxFrame"]:
+    """Base-station calibration decoded from the OOTX bits of a recording's LH2 sync (`Y`) lines."""
+    from .ootx import OotxDecoder
+    frames = {}
+    for d in rec.devices.values():
+        Y = d.table("Y")
+        for ch in np.unique(Y["channel"]).astype(int):
+            if ch in frames:
+                continue
+            dec = OotxDecoder()
+            for b in Y["ootx"][Y["channel"] == ch]:
+                dec.push(int(b))
+            if dec.frames:
+                frames[ch] = dec.frames[-1]
+    return frames
+
+
+def measurements_from_stream(stream, stations: list[BaseStation], obj: TrackedObject):
+    """(t, lh, sensor, axis, angle) of a decoded USB stream's LH2 sweeps (t = host/capture time).
+
+    Raw sensor ids are mapped to model indices with the device's channelMap.
+    """
+    from . import lh2
+    sync = np.asarray(stream.lh2_sync, float).reshape(-1, 5)
+    sw = np.asarray(stream.lh2_sweep, float).reshape(-1, 5)
+    by_ch = {b.channel: i for i, b in enumerate(stations)}
+    out = [[] for _ in range(5)]
+    for ch, k in by_ch.items():
+        ys = np.unique(sync[sync[:, 1] == ch, 2])
+        m = sw[:, 1] == ch
+        if len(ys) == 0 or not m.any():
+            continue
+        ticks = sw[m, 3]
+        j = np.searchsorted(ys, ticks) - 1
+        ok = (j >= 0) & (ticks - ys[np.maximum(j, 0)] < lh2.TICK_HZ / lh2.CHANNEL_HZ[ch])
+        plane, ang = lh2.sweep_angle(ticks[ok] - ys[j[ok]], ch)
+        sensor = obj.map_raw_sensors(sw[m, 2][ok])
+        for lst, v in zip(out, (sw[m, 0][ok], np.full(ok.sum(), k), sensor, plane, ang)):
+            lst.append(v)
+    if not out[0]:
+        return (np.zeros(0),) * 5
+    return tuple(np.concatenate(v) for v in out)
+
+
+def solve_stream(stream, stations: list[BaseStation], cfg: SolverConfig | None = None,
+                 frame: str = "head") -> tuple[TrackedObject, PoseSolution]:
+    """Poses of a device decoded from USB (live or a capture): its config and LH2 sweeps."""
+    if stream.config is None:
+        raise ScanmapError(f"{stream.name}: no device config in the stream (feature report 0x11 not seen)")
+    obj = object_from_config(stream.name, stream.config, frame)
+    return obj, solve_measurements(obj, stations, *measurements_from_stream(stream, stations, obj), cfg)
+
+
+def solve_recording_device(rec: Recording, device: str, stations: list[BaseStation],
+                           cfg: SolverConfig | None = None, frame: str = "head") -> tuple[TrackedObject, PoseSolution]:
+    d = rec.devices.get(device)
+    if d is None or d.config is None:
+        raise ScanmapError(f"device {device!r} has no CONFIG line in {rec.path.name}")
+    obj = object_from_config(device, d.config, frame)
+    t, lh, s, ax, ang = measurements_from_recording(rec, device, stations)
+    if cfg is None:
+        cfg = SolverConfig(cycle_s=0.02 if all(b.gen == 2 for b in stations) else 1 / 30)
+    return obj, solve_measurements(obj, stations, t, lh, s, ax, ang, cfg)
+
+
+@dataclass
+class Comparison:
+    n: int
+    median_mm: float
+    p95_mm: float
+    max_mm: float
+    median_deg: float
+    settle_s: float
+    t_start: float
+
+
+def compare_to_reference(sol: PoseSolution, t_ref: np.ndarray, T_ref: np.ndarray,
+                         settle_s: float = 1.0, max_gap: float = 0.05) -> Comparison:
+    """Position/rotation errors of valid solved poses against the reference interpolated in time.
+
+    Poses within `settle_s` of the first valid solved pose, and those not bracketed by reference
+    samples less than `max_gap` apart, are left out.
+    """
+    from scanmap.geometry import interpolate_poses, pose_error
+    # references repeat time stamps (several lines a batch): keep the last sample of each time
+    t_ref = np.asarray(t_ref, float)
+    _, last = np.unique(t_ref[::-1], return_index=True)
+    keep = np.sort(len(t_ref) - 1 - last)
+    t_ref, T_ref = t_ref[keep], np.asarray(T_ref)[keep]
+    v = np.flatnonzero(sol.valid)
+    if len(v) == 0 or len(t_ref) < 2:
+        return Comparison(0, np.nan, np.nan, np.nan, np.nan, settle_s, np.nan)
+    t0 = sol.t[v[0]] + settle_s
+    v = v[sol.t[v] >= t0]
+    k = np.searchsorted(t_ref, sol.t[v])
+    inside = (k > 0) & (k < len(t_ref))
+    v, k = v[inside], k[inside]
+    near = (t_ref[k] - t_ref[k - 1]) <= max_gap
+    v = v[near]
+    if len(v) == 0:
+        return Comparison(0, np.nan, np.nan, np.nan, np.nan, settle_s, t0)
+    T_i = interpolate_poses(t_ref, T_ref, sol.t[v])
+    dist, ang = pose_error(T_i, sol.T_world_obj[v])
+    dmm = dist * 1000
+    return Comparison(len(v), float(np.median(dmm)), float(np.percentile(dmm, 95)), float(dmm.max()),
+                      float(np.degrees(np.median(ang))), settle_s, t0)
+
+
+def reference_residuals(obj: TrackedObject, stations: list[BaseStation], meas, t_ref: np.ndarray,
+                        T_ref: np.ndarray, cycle_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cycle rms angle residual (rad) of the light data under the *reference* poses.
+
+    Evidence for when the reference, not the solver, is off: a reference pose that the sweep
+    angles contradict has a large residual where the solved pose's is small.
+    Returns (t (n,), rms (n,)) with NaN where no reference brackets the cycle.
+    """
+    from scanmap.geometry import interpolate_poses
+    from scipy.spatial.transform import Rotation
+    from .solver import CycleProblem, CycleSolver, cycle_bounds
+    cs = CycleSolver(obj, stations, SolverConfig(cycle_s=cycle_s))
+    t, lh, s, ax, ang = cs.filter(*meas)
+    _, last = np.unique(np.asarray(t_ref)[::-1], return_index=True)
+    k = np.sort(len(t_ref) - 1 - last)
+    t_ref, T_ref = np.asarray(t_ref)[k], np.asarray(T_ref)[k]
+    starts = cycle_bounds(t, cycle_s)
+    ends = np.r_[starts[1:], len(t)]
+    tc = np.array([np.median(t[a:b]) for a, b in zip(starts, ends)])
+    inside = (tc > t_ref[0]) & (tc < t_ref[-1]) if len(t_ref) > 1 else np.zeros(len(tc), bool)
+    rms = np.full(len(tc), np.nan)
+    if not inside.any():
+        return tc, rms
+    Ti = interpolate_poses(t_ref, T_ref, tc[inside])
+    for j, i in enumerate(np.flatnonzero(inside)):
+        a, b = starts[i], ends[i]
+        prob = CycleProblem(obj, stations, lh[a:b], s[a:b], ax[a:b], ang[a:b], cs.arrays)
+        x = np.r_[Rotation.from_matrix(Ti[j][:3, :3]).as_rotvec(), Ti[j][:3, 3]]
+        rms[i] = float(np.sqrt(np.mean(prob.residual(x) ** 2)))
+    return tc, rms
