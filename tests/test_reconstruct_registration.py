@@ -1,0 +1,96 @@
+"""Registration: a switching bias is recovered as one rigid correction, frozen frames are bridged,
+healthy frames keep their tracker pose, implausible corrections are rejected."""
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipelines.poses import PriorPoses
+from pipelines.registration import FrameCloud, register
+from scanmap import geometry
+from scanmap.config import RegistrationConfig
+
+
+def _scene(rng):
+    """A floor, two walls and two boxes: (n, 3) points and normals in the world frame."""
+    parts = []
+
+    def plane(n, origin, u, v, lu, lv, normal):
+        a, b = rng.uniform(0, lu, n), rng.uniform(0, lv, n)
+        p = origin + a[:, None] * u + b[:, None] * v
+        parts.append((p, np.tile(normal, (n, 1))))
+
+    X, Y, Z = np.eye(3)
+    plane(6000, np.array([-1.5, -1.5, 0]), X, Y, 3, 3, Z)
+    plane(3000, np.array([-1.5, 1.5, 0]), X, Z, 3, 1.5, -Y)
+    plane(3000, np.array([1.5, -1.5, 0]), Y, Z, 3, 1.5, -X)
+    for c, s in (((-0.3, 0.2), 0.5), ((0.6, -0.6), 0.3)):
+        x0, y0 = c[0] - s / 2, c[1] - s / 2
+        plane(800, np.array([x0, y0, s]), X, Y, s, s, Z)
+        plane(600, np.array([x0, y0, 0]), X, Z, s, s, -Y)
+        plane(600, np.array([x0, y0, 0]), Y, Z, s, s, -X)
+    p = np.concatenate([q for q, _ in parts])
+    n = np.concatenate([m for _, m in parts])
+    return p, n
+
+
+def _setup(seed=0, m=14):
+    rng = np.random.default_rng(seed)
+    p_w, n_w = _scene(rng)
+    t = np.arange(m) * 0.2
+    T_true = []
+    for ti in t:
+        ang = 0.4 * ti
+        eye = np.array([-2.2 * np.cos(ang), -2.2 * np.sin(ang), 1.4])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        T_true.append(geometry.make_T(np.column_stack([x, y, z]), eye))
+    T_true = np.array(T_true)
+    clouds = []
+    for T in T_true:
+        Ti = geometry.invert(T)
+        pc = geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape)
+        clouds.append(FrameCloud(pc, n_w @ Ti[:3, :3].T))
+    return t, T_true, clouds
+
+
+def _priors(t, T, **flags):
+    m = len(t)
+    f = {k: np.zeros(m, bool) for k in ("invalid", "frozen", "jump", "after_loss")}
+    f.update(flags)
+    seg = np.cumsum(np.r_[0, np.diff(f["after_loss"].astype(int)) > 0])
+    return PriorPoses(t, T.copy(), f, seg.astype(int))
+
+
+def test_switching_bias_and_frozen_frames_are_repaired():
+    t, T_true, clouds = _setup()
+    T_prior = T_true.copy()
+    bias = geometry.make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0.012, -0.008, 0.004])
+    after = t >= 1.6
+    T_prior[after] = bias @ T_prior[after]
+    frozen = (t >= 0.6) & (t < 1.0)
+    T_prior[frozen] = T_prior[np.flatnonzero(frozen)[0] - 1]
+    pri = _priors(t, T_prior, after_loss=after, frozen=frozen)
+    res = register(pri, clouds, RegistrationConfig())
+    d, a = geometry.pose_error(res.T_world_camera, T_true)
+    assert res.used.all()
+    assert d[after].max() < 0.002 and np.degrees(a[after]).max() < 0.05, (d[after], np.degrees(a[after]))
+    assert d[frozen].max() < 0.005, d[frozen]
+    healthy = ~after & ~frozen
+    np.testing.assert_allclose(res.T_world_camera[healthy], T_true[healthy])  # tracker kept where healthy
+    assert res.segments[0]["status"] == "corrected"
+    assert all(res.status[i] == "bridged" for i in np.flatnonzero(frozen))
+
+
+def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
+    t, T_true, clouds = _setup(1, m=10)
+    after = t >= 1.0
+    pri = _priors(t, T_true, after_loss=after)
+    res = register(pri, clouds, RegistrationConfig())
+    assert res.segments[0]["status"] == "no bias"
+    np.testing.assert_allclose(res.T_world_camera, T_true)
+    # a bias far beyond what a Lighthouse does (30 cm) is not "repaired" into the map
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.3, 0, 0]) @ T_prior[after]
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
+    assert not res.used[after].any() and res.used[~after].all()
