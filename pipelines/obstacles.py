@@ -41,6 +41,20 @@ def _basis_from_up(up: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(up, x), up])
 
 
+def _ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 30000):
+    """RANSAC plane (Open3D) on at most max_points random points; inliers are then taken from all
+    points. Returns (normal (3,), d, inlier indices)."""
+    import open3d as o3d
+
+    sub = points
+    if len(points) > max_points:
+        sub = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+    (a, b, c, d), _ = pc.segment_plane(distance, 3, 500)
+    n = np.array([a, b, c])
+    return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
+
+
 def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     """RANSAC floor plane. Returns (normal (3,) pointing up, offset d: n.x + d = 0, inlier mask (n,))."""
     import open3d as o3d
@@ -53,10 +67,7 @@ def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, se
     for _ in range(6):
         if len(remaining) < 100:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        (a, b, c, d), inl = pc.segment_plane(cfg.floor_distance, 3, 500)
-        n = np.array([a, b, c])
-        inl = np.asarray(inl)
+        n, d, inl = _ransac_plane(points[remaining], cfg.floor_distance, seed)
         if n @ up_hint < 0:
             n, d = -n, -d
         if n @ up_hint >= cos_max:
@@ -216,10 +227,7 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     for _ in range(3 * cfg.max_walls):
         if len(walls) >= cfg.max_walls or len(remaining) < cfg.wall_min_points:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_F[remaining]))
-        (a, b, c, d), inl = pc.segment_plane(cfg.wall_distance, 3, 500)
-        inl = np.asarray(inl)
-        n = np.array([a, b, c])
+        n, d, inl = _ransac_plane(p_F[remaining], cfg.wall_distance, seed)
         if len(inl) < cfg.wall_min_points:
             break
         if abs(n[2]) > np.sin(np.radians(10.0)):

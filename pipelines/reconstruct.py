@@ -63,7 +63,7 @@ def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
 
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
-    from .export import FILENAMES, write_exports
+    from .export import write_exports
     from .obstacles import find_obstacles
     from .poses import prior_poses
     from .registration import FrameCloud, register

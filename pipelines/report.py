@@ -6,7 +6,6 @@ size of the registration correction, and the flagged frames marked.
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 
 import numpy as np
