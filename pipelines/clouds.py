@@ -49,7 +49,7 @@ def _shift(a: np.ndarray, dv: int, du: int, fill) -> np.ndarray:
 
 
 def flying_pixel_mask(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m: float,
-                      min_consistent: int) -> np.ndarray:
+                      min_consistent: int, sigma: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: True where a pixel agrees in depth with at least `min_consistent` of its 8 neighbours.
 
     Flying (mixed) pixels at depth edges sit between foreground and background and agree with
@@ -57,6 +57,9 @@ def flying_pixel_mask(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m:
     """
     d = np.where(valid, depth_m, np.nan).astype(np.float32)
     tol = np.maximum(rel * d, abs_m)
+    if sigma is not None:
+        # weak returns are noisy: two neighbours on one surface differ by ~sqrt(2) sigma
+        tol = np.maximum(tol, 3.0 * np.sqrt(2.0) * sigma)
     consistent = np.zeros(d.shape, dtype=np.int8)
     with np.errstate(invalid="ignore"):
         for dv, du in _NEIGHBOURS:  # 8 whole-image operations, not a pixel loop
@@ -105,7 +108,7 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int)
 
 
 def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
-                   valid: np.ndarray | None = None) -> Cloud:
+                   valid: np.ndarray | None = None, amplitude: np.ndarray | None = None) -> Cloud:
     """One depth frame (H, W) metres (0 / non-finite = invalid) -> Cloud in the camera frame.
 
     `valid` (H, W) bool is the frame's confidence mask (Frame.valid); None = depth > 0.
@@ -123,7 +126,10 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     rng = np.linalg.norm(P, axis=-1)
     ok &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
     if cfg.flying_pixel_filter:
-        ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours)
+        sigma = None
+        if amplitude is not None and cfg.noise_k > 0:
+            sigma = cfg.noise_k / np.sqrt(np.maximum(np.asarray(amplitude, dtype=np.float32), 1.0))
+        ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours, sigma)
     normals, nok = grid_normals(P, ok, cfg.normal_step, cfg.normal_smooth)
     keep = ok & nok
     idx = np.flatnonzero(keep)

@@ -98,7 +98,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             warn(f"{session.name}: skipped {exc}")
             reg_clouds.append(None)
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid)
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude)
         n_points[k] = len(c)
         near = np.linalg.norm(c.points, axis=1) <= cfg.registration.max_range
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), reg_voxel)
@@ -136,7 +136,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             fr = session.load_frame(records[k])
         except ScanmapError:
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid).transformed(reg.T_world_camera[k])
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude).transformed(reg.T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights)
         if tsdf_frames is not None:
             tsdf_frames.append(k)

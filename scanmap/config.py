@@ -213,6 +213,7 @@ class CloudConfig:
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
+    noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
     normal_step: int = 2                # pixels between the differenced neighbours
     normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
     min_incidence_cos: float = 0.15     # drop points seen at grazing incidence
