@@ -261,6 +261,24 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     return walls
 
 
+def _wall_box(q: np.ndarray, cfg: ObstaclesConfig):
+    """Thin gravity-aligned box of a wall's points (floor frame): full extent along the wall and in
+    height, but the thickness from the 2nd-98th percentile across it: a far wall's depth noise (cm)
+    is symmetric about the surface, and min/max would push the box several cm into free space."""
+    c = q[:, :2] - q[:, :2].mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    u = vt[0]
+    yaw = float(np.arctan2(u[1], u[0]))
+    R2 = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    uv = q[:, :2] @ R2
+    lo = np.array([uv[:, 0].min(), np.percentile(uv[:, 1], 2), q[:, 2].min()])
+    hi = np.array([uv[:, 0].max(), np.percentile(uv[:, 1], 98), q[:, 2].max()])
+    mid = 0.5 * (lo + hi)
+    centre = np.concatenate([R2 @ mid[:2], [mid[2]]])
+    T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
+    return T, hi - lo
+
+
 def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
     centre, yaw, size = _yaw_box(p_F, n_F)
@@ -319,7 +337,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:
         q = p_F[idx_above[w]]
-        T, size, _ = _box_from(q, cfg, None if n_F is None else n_F[idx_above[w]])
+        T, size = _wall_box(q, cfg)
         boxes.append((T, size, "wall", idx_above[w]))
         taken[w] = True
     rest = idx_above[~taken]
