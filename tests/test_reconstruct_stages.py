@@ -111,3 +111,14 @@ def test_redwood_frames_fuse_without_doubled_surfaces(shared_data):
     for p in per_frame:
         d, _ = tree.query(p, distance_upper_bound=0.1)
         assert np.median(d) < 0.01
+
+
+def test_tsdf_mesh_is_not_empty_on_redwood(shared_data):
+    from pipelines.fusion import tsdf_mesh
+    from scanmap.session import open_session
+
+    s = open_session(shared_data / "redwood")
+    _, T, _ = s.camera_poses_prior()
+    frames = [(fr.depth_m, Tw) for fr, Tw in zip(s.iter_frames([0, 2]), T[[0, 2]])]
+    mesh = tsdf_mesh(frames, s.camera, voxel=0.02)
+    assert len(mesh.triangles) > 5000 and len(mesh.vertices) > 3000
