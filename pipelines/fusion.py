@@ -174,14 +174,20 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
                                         attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
                                         block_count=block_count, device=device)
     K = o3c.Tensor(np.asarray(camera.K, dtype=np.float64))
+    n_frames = 0
     for depth_m, T_world_camera in frames:
+        n_frames += 1
         z = depth_m if camera.depth == "z" else radial_to_z(depth_m, camera)
         z = np.nan_to_num(np.asarray(z, dtype=np.float32), nan=0.0)
         depth = o3d.t.geometry.Image(o3c.Tensor(z))
         extr = o3c.Tensor(np.linalg.inv(T_world_camera))
         coords = vbg.compute_unique_block_coordinates(depth, K, extr, 1.0, depth_max, trunc_voxels)
         vbg.integrate(coords, depth, K, extr, 1.0, depth_max, trunc_voxels)
-    mesh = vbg.extract_triangle_mesh().to_legacy()
+    try:
+        # a surface seen by fewer frames than the default weight threshold (3) would vanish
+        mesh = vbg.extract_triangle_mesh(weight_threshold=float(min(3, max(n_frames, 1)))).to_legacy()
+    except RuntimeError as exc:  # Open3D raises on an empty extraction
+        raise ScanmapError(f"TSDF mesh is empty ({n_frames} frames integrated): {str(exc).splitlines()[0][:80]}") from None
     if len(mesh.triangles) == 0:
         raise ScanmapError("TSDF mesh is empty (no depth integrated within range?)")
     mesh.compute_vertex_normals()

@@ -119,6 +119,6 @@ def test_tsdf_mesh_is_not_empty_on_redwood(shared_data):
 
     s = open_session(shared_data / "redwood")
     _, T, _ = s.camera_poses_prior()
-    frames = [(fr.depth_m, Tw) for fr, Tw in zip(s.iter_frames([0, 2]), T[[0, 2]])]
+    frames = [(fr.depth_m, Tw) for fr, Tw in zip(s.iter_frames(), T)]
     mesh = tsdf_mesh(frames, s.camera, voxel=0.02)
     assert len(mesh.triangles) > 5000 and len(mesh.vertices) > 3000
