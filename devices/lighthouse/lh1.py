@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 TICK_HZ = 48e6
-SWEEP_TICKS = 400000.0           # 48 MHz ticks per half rotor turn (60 Hz rotors)
+SWEEP_TICKS = 400000.0           # 48 MHz ticks per half rotor turn (60 Hz rotors): one sweep window
 
 
 def reproject_axis(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray | int) -> np.ndarray:
@@ -44,19 +44,17 @@ def sweep_angle(ticks_since_sync: np.ndarray) -> np.ndarray:
     return np.asarray(ticks_since_sync, float) * (np.pi / SWEEP_TICKS) - np.pi / 2.0
 
 
-def decode_sync_length(length_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(skip, data, axis) bits of sync pulses from their length in 48 MHz ticks."""
-    code = (np.asarray(length_ticks, np.int64) - 2501) // 500
-    return (code >> 2) & 1, (code >> 1) & 1, code & 1
-
-
 SYNC_MIN_LENGTH = 2750           # ticks: shorter pulses are sweeps (libsurvive's threshold)
 SYNC_CLUSTER_TICKS = 1500        # sensors see one sync flash within this window
 SLAVE_GAP = (15000, 25000)       # ticks from the first station's sync to the second's
 
 
 def sync_code(length_ticks) -> tuple[int, int, int]:
-    """(skip, data, axis) of one sync pulse length; lengths run long, so round down from 2750."""
+    """(skip, data, axis) of one sync pulse length (nominal 3000 + axis*500 + data*1000 + skip*2000).
+
+    Measured lengths run up to ~100 ticks long, so the code is (length - 2750) // 500 (libsurvive's
+    offset); (length - 2501) / 500 misreads a 5049-tick skip pulse as code 5.
+    """
     code = max(0, (int(length_ticks) - SYNC_MIN_LENGTH) // 500)
     return (code >> 2) & 1, (code >> 1) & 1, code & 1
 
@@ -91,7 +89,7 @@ class PulseProcessor:
         # first sync does not turn the second station's into a first
         slot = 0
         if self._last_sync_start is not None:
-            phase = (start - self._last_sync_start) % (2 * SWEEP_TICKS * 0.5)
+            phase = (start - self._last_sync_start) % SWEEP_TICKS
             if SLAVE_GAP[0] <= phase <= SLAVE_GAP[1]:
                 slot = 1
         if slot == 0:
@@ -114,7 +112,7 @@ class PulseProcessor:
             return
         slot, axis, start = self._sweeper
         ticks = timestamp + length / 2.0 - start
-        if 0 < ticks < 2 * SWEEP_TICKS * 0.5:
+        if 0 < ticks < SWEEP_TICKS:
             self.out.append((slot, sensor, axis, float(sweep_angle(ticks)), timestamp))
 
     def slot_ids(self) -> dict[int, int]:

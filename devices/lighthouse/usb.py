@@ -79,8 +79,8 @@ def describe(dev) -> DeviceInfo:
     pid = int(dev.idProduct)
     try:
         serial = dev.serial_number or ""
-    except (ValueError, Exception) as e:   # pyusb raises ValueError when it may not read strings
-        serial = "" if not _is_permission(e) else "(no permission)"
+    except Exception as e:   # pyusb raises ValueError or USBError when it may not read strings
+        serial = "(no permission)" if _is_permission(e) or isinstance(e, ValueError) else ""
     return DeviceInfo(pid, PRODUCTS.get(pid, f"0x{pid:04x}"), CODENAMES.get(pid, "UNK"), serial,
                       int(getattr(dev, "bus", 0) or 0), int(getattr(dev, "address", 0) or 0))
 
