@@ -131,3 +131,41 @@ def test_lh1_tracker_matches_libsurvive_pose(lh):
     c = compare_to_reference(sol, t_ref, T_ref, settle_s=0.5)
     assert c.n > 50
     assert c.median_mm <= 5 and c.p95_mm <= 20
+
+
+def test_imu_fusion_gyro_frame_and_stationary_stream(lh):
+    from scipy.spatial.transform import Rotation as Rot
+
+    from devices.lighthouse.imu import device_to_host_time, fuse_imu, gyro_in_pose_frame
+    rec = read_rec(lh / "haagh-tracking.rec.gz")
+    stations, _ = stations_for_recording(rec, load_basestations(lh / "haagh-tracking.rec.gz.json"))
+    d = rec.devices["KN1"]                                   # a controller swung around: rotations to compare
+    obj, sol = solve_recording_device(rec, "KN1", stations)
+    imu = d.table("i")
+    t_imu = device_to_host_time(imu["timecode"], imu["t"])
+    w = gyro_in_pose_frame(d.config, np.stack([imu["gx"], imu["gy"], imu["gz"]], 1))
+    v = np.flatnonzero(sol.valid)
+    R = Rot.from_matrix(sol.T_world_obj[v][:, :3, :3])
+    diffs, flipped = [], []
+    for i in range(0, len(v) - 10, 10):
+        light = (R[i].inv() * R[i + 10]).as_rotvec()
+        m = (t_imu >= sol.t[v[i]]) & (t_imu < sol.t[v[i + 10]])
+        if np.linalg.norm(light) < 0.1 or m.sum() < 5:
+            continue
+        g = Rot.identity()
+        for ww, dt in zip(w[m], np.r_[np.diff(t_imu[m]), np.diff(t_imu[m])[-1:]]):
+            g = g * Rot.from_rotvec(ww * dt)
+        diffs.append(np.linalg.norm(light - g.as_rotvec()))
+        flipped.append(np.linalg.norm(light + g.as_rotvec()))
+    assert len(diffs) > 10 and np.median(diffs) < 0.15 < np.median(flipped)
+    # stationary tracker: the IMU-rate stream stays on the light poses
+    d = rec.devices["T20"]
+    obj, sol = solve_recording_device(rec, "T20", stations)
+    imu = d.table("i")
+    sel = slice(2000, 5000)
+    t_imu = device_to_host_time(imu["timecode"], imu["t"])[sel]
+    w = gyro_in_pose_frame(d.config, np.stack([imu["gx"], imu["gy"], imu["gz"]], 1)[sel])
+    t, T, ok = fuse_imu(sol, t_imu, w)
+    assert ok.mean() > 0.95
+    p_light = np.median(sol.T_world_obj[sol.valid][:, :3, 3], axis=0)
+    assert np.all(np.linalg.norm(T[ok][:, :3, 3] - p_light, axis=1) < 0.01)
