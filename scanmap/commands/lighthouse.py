@@ -120,6 +120,8 @@ def _print_info(out: dict) -> None:
             w(f"{k}: {out[k]}\n")
     for m in out.get("warnings", []):
         w(f"warning: {m}\n")
+    if "devices" in out and not out["devices"]:
+        w("no devices\n")
     for d in out.get("devices", []):
         w("device: " + ", ".join(f"{k}={v}" for k, v in d.items()) + "\n")
     for s in out.get("streams", []):
