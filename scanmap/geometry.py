@@ -61,16 +61,22 @@ def pose7_from_T(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def interpolate_poses(t_keys: np.ndarray, T_keys: np.ndarray, t_query: np.ndarray) -> np.ndarray:
-    """Poses at ``t_query (m,)`` from a stream ``t_keys (n,)`` (increasing), ``T_keys (n, 4, 4)``.
+    """Poses at ``t_query (m,)`` from a stream ``t_keys (n,)``, ``T_keys (n, 4, 4)``.
 
     Translation is interpolated linearly and rotation by SLERP; queries outside the key range take the
-    first or last pose.
+    first or last pose. Unsorted keys are sorted; of repeated times the last pose counts.
     """
     t_keys = np.asarray(t_keys, dtype=float)
     T_keys = np.asarray(T_keys, dtype=float)
     t_query = np.atleast_1d(np.asarray(t_query, dtype=float))
     if len(t_keys) == 0:
         raise ValueError("cannot interpolate an empty pose stream")
+    if np.any(np.diff(t_keys) <= 0):
+        # streams repeat time stamps (several samples per read): keep the last pose of each time
+        order = np.argsort(t_keys, kind="stable")
+        t_keys, T_keys = t_keys[order], T_keys[order]
+        last = np.append(np.diff(t_keys) > 0, True)
+        t_keys, T_keys = t_keys[last], T_keys[last]
     if len(t_keys) == 1:
         return np.repeat(T_keys[:1], len(t_query), axis=0)
     tq = np.clip(t_query, t_keys[0], t_keys[-1])

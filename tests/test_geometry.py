@@ -84,3 +84,11 @@ def test_average_rotations_of_noisy_copies_is_close():
     assert np.degrees(g.rotation_angle(mean.T @ R0.as_matrix())) < 0.2  # sample mean of this noise: 0.13 deg
     T = g.make_T((noise * R0).as_matrix(), rng.normal([1, 2, 3], 0.001, (200, 3)))
     assert np.allclose(g.average_poses(T)[:3, 3], [1, 2, 3], atol=3e-4)
+
+
+def test_interpolation_tolerates_repeated_and_unsorted_times():
+    T = g.make_T(np.eye(3)[None].repeat(4, 0), np.array([[0, 0, 0], [5, 0, 0], [1, 0, 0], [2, 0, 0.0]]))
+    out = g.interpolate_poses(np.array([0.0, 1.0, 1.0, 2.0]), T, np.array([0.5, 1.5]))
+    assert np.allclose(out[:, 0, 3], [0.5, 1.5])
+    out = g.interpolate_poses(np.array([2.0, 0.0]), T[[3, 0]], np.array([1.0]))
+    assert np.allclose(out[0, 0, 3], 1.0)
