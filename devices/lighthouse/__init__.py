@@ -6,4 +6,7 @@ def __getattr__(name):
     if name == "UsbLighthouseSource":
         from .source import UsbLighthouseSource
         return UsbLighthouseSource
+    if name == "PcapLighthouseSource":
+        from .source import PcapLighthouseSource
+        return PcapLighthouseSource
     raise AttributeError(name)

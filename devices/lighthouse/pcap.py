@@ -109,29 +109,37 @@ def read_usbdevs(path: Path) -> dict[tuple[int, int], tuple[int, int, str]]:
     return out
 
 
-def replay_bytes(raw: bytes, path: Path | str = "<memory>",
-                 usbdevs: dict | None = None, warnings: list[str] | None = None) -> Capture:
-    cap = Capture(Path(path), warnings=list(warnings or []))
-    usbdevs = usbdevs or {}
-    submits: dict[int, bytes] = {}
-    for p in iter_usbmon(raw, cap.warnings):
+class CaptureFeeder:
+    """Hands a capture's packets, one at a time, to per-device `DeviceStream`s (the live USB handlers).
+
+    Shared by the whole-file replay (`replay_bytes`) and the paced `pcap://` pose source, so both
+    decode exactly as live USB does.
+    """
+
+    def __init__(self, cap: Capture, usbdevs: dict | None = None):
+        self.cap, self.usbdevs = cap, usbdevs or {}
+        self._submits: dict[int, bytes] = {}
+
+    def feed(self, p: UsbPacket) -> DeviceStream:
+        """Decode one packet; returns the stream of the device it belongs to."""
+        cap = self.cap
         cap.packets += 1
         cap.t_first = p.t if cap.t_first is None else cap.t_first
         cap.t_last = p.t
         key = (p.bus, p.device)
         stream = cap.devices.get(key)
         if stream is None:
-            vid, pid, code = usbdevs.get(key, (0, 0, ""))
+            vid, pid, code = self.usbdevs.get(key, (0, 0, ""))
             stream = cap.devices[key] = DeviceStream(product_id=pid, name=code or f"bus{p.bus}dev{p.device}")
         if p.kind == "S" and p.xfer == 2 and p.setup:
-            submits[p.urb_id] = p.setup
-            continue
+            self._submits[p.urb_id] = p.setup
+            return stream
         if p.kind != "C" or p.status != 0 or not p.data:
-            continue
+            return stream
         if p.xfer == 1 and p.endpoint & 0x80:
             stream.handle_interrupt(p.t, p.endpoint, p.data)
         elif p.xfer == 2:
-            setup = submits.pop(p.urb_id, b"")
+            setup = self._submits.pop(p.urb_id, b"")
             if len(setup) == 8:
                 rtype, req, wvalue = setup[0], setup[1], struct.unpack_from("<H", setup, 2)[0]
                 if rtype == 0xA1 and req == 0x01 and (wvalue >> 8) == 3:
@@ -142,15 +150,36 @@ def replay_bytes(raw: bytes, path: Path | str = "<memory>",
                         stream.product_id = pid
                         if stream.name.startswith("bus"):
                             stream.name = CODENAMES.get(pid, stream.name)
+        return stream
+
+
+def replay_bytes(raw: bytes, path: Path | str = "<memory>",
+                 usbdevs: dict | None = None, warnings: list[str] | None = None) -> Capture:
+    cap = Capture(Path(path), warnings=list(warnings or []))
+    feeder = CaptureFeeder(cap, usbdevs)
+    for p in iter_usbmon(raw, cap.warnings):
+        feeder.feed(p)
     return cap
 
 
-def replay_pcap(path: str | Path) -> Capture:
-    """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about)."""
-    p = Path(str(path).removeprefix("pcap://"))
+def capture_path(path: str | Path) -> Path:
+    """The file of `pcap://FILE[?query]` (or a plain path)."""
+    s = str(path).removeprefix("pcap://")
+    return Path(s.split("?", 1)[0] if str(path).startswith("pcap://") else s)
+
+
+def open_capture(path: str | Path) -> tuple[bytes, dict, list[str], Path]:
+    """(decompressed bytes, .usbdevs map, read problems, path) of a capture file."""
+    p = capture_path(path)
     if not p.exists():
         raise ScanmapError(f"capture not found: {p}")
     problems: list[str] = []
     raw = read_gzip_tolerant(p, problems)
     side = Path(str(p) + ".usbdevs")
-    return replay_bytes(raw, p, read_usbdevs(side) if side.exists() else {}, problems)
+    return raw, (read_usbdevs(side) if side.exists() else {}), problems, p
+
+
+def replay_pcap(path: str | Path) -> Capture:
+    """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about)."""
+    raw, usbdevs, problems, p = open_capture(path)
+    return replay_bytes(raw, p, usbdevs, problems)

@@ -11,6 +11,8 @@ Backends are looked up by URL scheme in :data:`BACKENDS` (:func:`open_pose_sourc
 * ``sim[://SEED]`` -> devices.trackers.sim
 * ``usb[://SERIAL]`` -> devices.lighthouse (written in its own issue; it provides a PoseSource
   subclass named ``UsbLighthouseSource`` taking ``(serial: str | None)``).
+* ``pcap://CAPTURE.pcap.gz[?pace=0&calibration=FILE.json]`` -> devices.lighthouse.PcapLighthouseSource
+  (a usbmon capture replayed through the live USB decoding and solver).
 """
 from __future__ import annotations
 
@@ -99,12 +101,21 @@ def _usb(url):
     return cls(serial=urlsplit(url).netloc or None)
 
 
-BACKENDS = {"serial": _serial, "openvr": _openvr, "sim": _sim, "usb": _usb}
+def _pcap(url):
+    try:
+        cls = getattr(importlib.import_module("devices.lighthouse"), "PcapLighthouseSource")
+    except (ImportError, AttributeError):
+        raise BackendMissing("the Lighthouse capture replay (devices.lighthouse.PcapLighthouseSource) is not "
+                             "available in this build") from None
+    return cls.from_url(url)
+
+
+BACKENDS = {"serial": _serial, "openvr": _openvr, "sim": _sim, "usb": _usb, "pcap": _pcap}
 
 
 def open_pose_source(url: str) -> PoseSource:
     """Build (not open) the pose source for ``url``; bare ``openvr``/``sim``/``usb`` are accepted."""
     scheme = url.split(":", 1)[0] if ":" in url else url
     if scheme not in BACKENDS:
-        raise DeviceError(f"unknown tracker {url!r}; use serial://PORT?baud=..&format=diy|csv, openvr, sim or usb[://SERIAL]")
+        raise DeviceError(f"unknown tracker {url!r}; use serial://PORT?baud=..&format=diy|csv, openvr, sim, usb[://SERIAL] or pcap://CAPTURE.pcap.gz")
     return BACKENDS[scheme](url if ":" in url else url + "://")

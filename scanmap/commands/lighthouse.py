@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 def _kind(source: str) -> tuple[str, str]:
     from pathlib import Path
     if source.startswith("pcap://"):
-        return "pcap", source[len("pcap://"):]
+        return "pcap", source[len("pcap://"):].split("?", 1)[0]    # replay options (?pace=..) are for record
     if source == "usb" or source.startswith("usb://"):
         return "usb", source[len("usb://"):] if source.startswith("usb://") else ""
     name = Path(source).name

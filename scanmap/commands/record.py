@@ -11,7 +11,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", required=True,
                         help="ifm://HOST[:PCIC_PORT], or sim / sim://SESSION_DIR (PCIC simulator on loopback)")
     parser.add_argument("--tracker", help="serial://PORT?baud=115200&format=diy|csv, openvr[://SERIAL], "
-                                          "sim[://SEED][?rate=250], usb[://SERIAL]; omit to record frames only")
+                                          "sim[://SEED][?rate=250], usb[://SERIAL], "
+                                          "pcap://CAPTURE.pcap.gz[?pace=0&calibration=FILE.json]; omit to record frames only")
     parser.add_argument("-o", "--output", required=True, help="session directory to create")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, help="stop after N frames")
