@@ -133,6 +133,8 @@ class CaptureFeeder:
             stream = cap.devices[key] = DeviceStream(product_id=pid, name=code or f"bus{p.bus}dev{p.device}")
         if p.kind == "S" and p.xfer == 2 and p.setup:
             self._submits[p.urb_id] = p.setup
+            if p.setup[0] == 0x21 and p.setup[1] == 0x09 and p.data:     # SET_REPORT: mode switches
+                stream.handle_host_write(struct.unpack_from("<H", p.setup, 2)[0], p.data)
             return stream
         if p.kind != "C" or p.status != 0 or not p.data:
             return stream

@@ -108,24 +108,24 @@ class Lh2Event:
     half_clock: int = 0
 
 
-def decode_light_lh2(data: bytes) -> tuple[list[Lh2Event], int]:
-    """Report 0x28 (raw mode 1): byte 1 = length, then channel bytes (bit 0 set) and uint32 words.
+def decode_lh2_words(buf: bytes, channel: int = -1, strict_channel: bool = False) -> tuple[list[Lh2Event], int]:
+    """The raw-mode-1 byte stream: channel bytes (bit 0 set, channel = b >> 4) and uint32 words.
 
-    Returns (events, number of leftover bytes that did not form a whole word).
+    With `strict_channel`, a channel byte with bit 1 or 3 set (meaning unknown) ends the stream.
+    Returns (events, number of bytes left undecoded).
     """
-    if len(data) < 2:
-        return [], len(data)
-    end = min(len(data), 2 + data[1])
-    i, channel, out = 2, -1, []
+    i, end, out = 0, len(buf), []
     while i < end:
-        b = data[i]
+        b = buf[i]
         if b & 1:
+            if strict_channel and b & 0x0A:
+                return out, end - i
             channel = b >> 4
             i += 1
             continue
         if i + 4 > end:
             return out, end - i
-        w = struct.unpack_from("<I", data, i)[0]
+        w = struct.unpack_from("<I", buf, i)[0]
         i += 4
         if w & 2:
             out.append(Lh2Event("sweep", channel, (w >> 3) & 0xFFFFFF, sensor=w >> 27, half_clock=(w >> 2) & 1))
@@ -134,11 +134,21 @@ def decode_light_lh2(data: bytes) -> tuple[list[Lh2Event], int]:
     return out, 0
 
 
+def decode_light_lh2(data: bytes) -> tuple[list[Lh2Event], int]:
+    """Report 0x28 (raw mode 1): byte 1 = length, then channel bytes (bit 0 set) and uint32 words.
+
+    Returns (events, number of leftover bytes that did not form a whole word).
+    """
+    if len(data) < 2:
+        return [], len(data)
+    return decode_lh2_words(bytes(data[2:min(len(data), 2 + data[1])]))
+
+
 def decode_rf(data: bytes) -> list[tuple[int, bytes]]:
     """Reports 0x23 (one packet) / 0x24 (two; the second 29 bytes after the first's payload start).
 
-    Packet = [time_hi, size, time_lo, payload]; returns [(16-bit time, payload bytes)]. The payload
-    (the watchman protocol) is not decoded further here.
+    Packet = [time_hi, size, time_lo, payload of size - 1 bytes]; returns [(16-bit time, payload)].
+    The payload is decoded by `watchman.decode_payload`.
     """
     if not data:
         return []
@@ -148,7 +158,7 @@ def decode_rf(data: bytes) -> list[tuple[int, bytes]]:
         if off + 3 > len(data):
             break
         t_hi, size, t_lo = data[off], data[off + 1], data[off + 2]
-        payload = data[off + 3: min(len(data), off + 3 + size, off + 29)]
+        payload = data[off + 3: min(len(data), off + 2 + size, off + 29)]
         out.append(((t_hi << 8) | t_lo, bytes(payload)))
     return out
 
@@ -188,6 +198,8 @@ class DeviceStream:
     rf_packets: list = field(default_factory=list)    # (t_host, time16, payload)
     ootx: dict = field(default_factory=dict)          # channel -> OotxDecoder
     buttons: int = 0
+    battery: int | None = None                        # RF devices: last battery byte (bit 7 charging)
+    rf_mode: str | None = None                        # RF dongles: "raw0" / "raw1" / "raw2" as the host set it
 
     def __post_init__(self):
         self._ring = ImuRing()
@@ -195,6 +207,9 @@ class DeviceStream:
         self._cfg_chunks: list[bytes] = []
         self._cfg_len: int | None = None
         self._last_sync: dict[int, int] = {}
+        self._t32 = TimeUnwrapper(32)
+        self._wm_ref: int | None = None
+        self._rf_ignore = 0
 
     def _count(self, key):
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -227,16 +242,77 @@ class DeviceStream:
             elif rid in (REPORT_RF_1, REPORT_RF_2):
                 for tt, payload in decode_rf(data):
                     self.rf_packets.append((t, tt, payload))
+                    self._watchman(t, tt, payload)
             elif rid == 0x01:
                 self.buttons += 1
         except (struct.error, IndexError, ValueError) as e:   # defensive: decoders are bounds-checked
             self.errors.append(f"report 0x{rid:02x}: {e}")
 
-    def _lh2(self, t: float, e: Lh2Event) -> None:
+    def handle_host_write(self, wvalue: int, data: bytes) -> None:
+        """A SET_REPORT the host sent (live: our own writes; capture: the control submits).
+
+        The RF dongles' protocol switch (report 0xFF, command 0x87, length >= 6) sets the payload
+        layout: byte 4 = 0 -> raw mode 0, else byte 7 = 1 -> raw mode 2, else raw mode 1. The first
+        packets after a switch are of either layout and are skipped (10, as libsurvive does).
+        """
+        if wvalue == 0x03FF and len(data) >= 8 and data[1] == 0x87 and data[2] >= 6:
+            self.rf_mode = "raw0" if data[4] == 0 else "raw2" if data[7] == 1 else "raw1"
+            self._rf_ignore = 10
+            self._count(("rf mode", self.rf_mode))
+
+    def _watchman(self, t: float, time16: int, payload: bytes) -> None:
+        """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, LH2 light words.
+
+        Decoded only once the dongle is known to be in raw mode 1/2 (the v2 layout with LH2 words);
+        before (raw mode 0, or no switch seen) payloads are only framed into `rf_packets`.
+        """
+        from .watchman import decode_payload, fix_time24
+        if self._rf_ignore > 0:
+            self._rf_ignore -= 1
+            self._count(("watchman", "skipped after mode switch"))
+            return
+        if self.rf_mode not in ("raw1", "raw2"):
+            self._count(("watchman", "not in raw mode 1"))
+            return
+        w = decode_payload(time16, payload)
+        if w.problem:
+            # unknown metadata/input layouts (libsurvive drops the rest of such packets as well)
+            self._count(("watchman", w.problem.split(" 0x")[0]))
+        if w.heartbeat:
+            return
+        if w.imu is not None:
+            tc = w.imu[0]
+            ticks = self._t32(tc)
+            if self._wm_ref is not None and ticks < self._wm_ref - 48_000_000:
+                self._count(("watchman", "device clock restart"))
+                self._wm_ref = None
+            if self._wm_ref is None or ticks > self._wm_ref:
+                self._wm_ref = ticks
+                self.imu.append((t, tc) + tuple(w.imu[1:]))
+        if w.battery is not None:
+            self.battery = w.battery
+        if w.buttons is not None:
+            self.buttons += 1
+        if w.light:
+            if self._wm_ref is None:
+                self._count(("watchman", "light before any IMU time"))
+                return
+            events, left = decode_lh2_words(w.light, strict_channel=True)
+            if left:
+                self._count(("watchman", "light bytes left"))
+            for e in events:
+                if e.channel < 0:
+                    # libsurvive drops these too; RF packets start a new word stream without a channel
+                    self._count(("watchman", "word before any channel byte"))
+                    continue
+                self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
+
+    def _lh2(self, t: float, e: Lh2Event, ticks: int | None = None) -> None:
         if e.channel < 0:
             self.errors.append("LH2 word before any channel byte")
             return
-        ticks = self._t24(e.time24)
+        if ticks is None:
+            ticks = self._t24(e.time24)
         if e.kind == "sweep":
             self.lh2_sweep.append((t, e.channel, e.sensor, ticks, e.half_clock))
             return

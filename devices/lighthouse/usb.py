@@ -4,8 +4,11 @@ Finds Valve devices, claims their interfaces (detaching the kernel HID driver), 
 config (feature reports 0x10/0x11), switches wired trackers into raw light mode and reads the
 interrupt endpoints into a `reports.DeviceStream`, the same handler the capture replay feeds.
 
-Not done: the RF dongles' (0x2101/0x2102) mode switch and payload decoding; their reports are
-read and framed (reports.decode_rf) but not turned into light/IMU events.
+RF dongles (0x2101/0x2102): the protocol switch to raw mode 1 (report 0xFF, command 0x87, as
+libsurvive sends it and as the shared captures show) is written for Lighthouse 2 and handed to the
+stream, which then decodes the v2 payloads (`watchman`). Not verified on hardware here: whether the
+dongle answers the config reads without libsurvive's earlier 0xFF commands (0x96 ...); LH1 through
+a dongle (raw mode 0, compressed pulse layout) is not decoded.
 """
 from __future__ import annotations
 
@@ -125,6 +128,8 @@ class UsbTracker:
             self.read_config()
         if raw_mode and self.info.product_id not in RF_DONGLES:
             self.set_raw_light_mode()
+        elif raw_mode and self.lighthouse_gen == 2:
+            self.set_rf_raw1_mode()
         return self
 
     def get_feature(self, report_id: int, length: int = 64) -> bytes:
@@ -153,6 +158,13 @@ class UsbTracker:
         mode = MODE_RAW_LH2 if self.lighthouse_gen == 2 else MODE_RAW_LH1
         self.set_feature(bytes([REPORT_CHANGE_MODE, mode, 0, 0, 0]))
         self.set_feature(bytes([REPORT_LIGHTCAP_VERBOSITY, 0x03, 0, 0, 0]))
+
+    def set_rf_raw1_mode(self) -> None:
+        """RF dongle: switch the paired device's protocol to raw mode 1 (LH2 words, v2 payloads)."""
+        payload = bytes([0xFF, 0x87, 0x06, 0x01, 0x01, 0x00, 0x02, 0x00, 0x00])
+        self._guard("write feature report 0xff to", self.dev.ctrl_transfer,
+                    0x21, REQ_SET_REPORT, 0x03FF, 0, payload, 1000)
+        self.stream.handle_host_write(0x03FF, payload)
 
     # -- reading -----------------------------------------------------------------------------
     def poll(self, duration_s: float = 0.1, timeout_ms: int = 2) -> int:

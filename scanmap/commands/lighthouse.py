@@ -190,7 +190,7 @@ def _run_solve(args) -> int:
                 continue
             if d.config is None or not d.lh2_sweep:
                 warn(f"{d.name}: no device config or no LH2 raw sweeps in the capture; skipped "
-                     "(LH1 pulses and RF-dongle payloads are not solved from captures yet)")
+                     "(LH1 pulses, and RF-dongle payloads outside raw mode 1, are not solved from captures)")
                 continue
             obj, sol = solve_stream(d, stations, SolverConfig(cycle_s=args.cycle or 0.02), args.frame)
             results.append((d.name, serial, sol))
