@@ -197,3 +197,14 @@ def test_live_dongle_is_switched_to_raw1(shared_data):
     t.poll(duration_s=2.0)
     assert len(t.stream.imu) > 100 and len(t.stream.lh2_sweep) > 1000 and t.stream.errors == []
     t.close()
+
+
+def test_info_on_an_rf_capture(shared_data, capsys):
+    import json
+
+    from scanmap.cli import main
+    p = shared_data / "lighthouse" / "tracker-lh-move.pcap.gz"
+    assert main(["lighthouse", "info", f"pcap://{p}?pace=0", "--json"]) == 0
+    (s,) = json.loads(capsys.readouterr().out)["streams"]
+    assert s["product_id"] == "0x2101" and s["lh2_channels"] == [0, 3, 7, 11] and 240 < s["imu_hz"] < 252
+    assert s["rf"]["mode"] == "raw1" and s["rf"]["battery"] == 99 and s["errors"] == []

@@ -59,7 +59,12 @@ def _stream_summary(key, d) -> dict:
         "serial": cfg.get("device_serial_number"), "model": cfg.get("model_number"),
         "sensors": len(lc.get("modelPoints", [])),
         "reports": {(f"0x{k:02x}" if isinstance(k, int) else f"feature 0x{k[1]:02x}" if isinstance(k, tuple)
-                     else str(k)): v for k, v in d.counts.items()},
+                     else str(k)): v for k, v in d.counts.items()
+                    if not (isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature")},
+        # RF dongles: protocol switches seen and payloads skipped/cut short, by reason
+        "rf": {"mode": d.rf_mode, "battery": d.battery,
+               **{f"{k[0]}: {k[1]}": v for k, v in d.counts.items()
+                  if isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature"}} if d.rf_packets else None,
         "imu_samples": len(imu), "imu_hz": round(len(imu) / span, 1) if span > 0 else None,
         "lh1_pulses": len(d.light_lh1), "lh2_sweeps": len(d.lh2_sweep), "rf_packets": len(d.rf_packets),
         "lh2_channels": sorted(int(c) for c in np.unique(sync[:, 1])) if len(sync) else [],
@@ -128,6 +133,8 @@ def _print_info(out: dict) -> None:
         w(f"device {s['device']} ({s['product_id']}) serial {s['serial']} sensors {s['sensors']}: "
           f"IMU {s['imu_samples']} samples ({s['imu_hz']} Hz), LH1 pulses {s['lh1_pulses']}, "
           f"LH2 sweeps {s['lh2_sweeps']} on channels {s['lh2_channels']}, RF packets {s['rf_packets']}\n")
+        if s.get("rf"):
+            w("  RF: " + ", ".join(f"{k}={v}" for k, v in s["rf"].items()) + "\n")
         for ch, c in s["calibration"].items():
             w(f"  base station ch{ch} id {c.get('id')}: " + _cal_line(c) + "\n")
         for e in s["errors"]:
