@@ -8,7 +8,7 @@ import numpy as np
 
 from devices.ifm import calibration as cal
 from devices.ifm.chunks import ChunkError, parse_result
-from devices.ifm.pcic import DEFAULT_SCHEMA, PcicClient
+from devices.ifm.pcic import DEFAULT_SCHEMA, PcicClient, PcicError, PcicTimeout, schema_without_intrinsics
 from scanmap.errors import DeviceError, warn
 
 
@@ -106,9 +106,24 @@ class IfmCamera:
     def open(self) -> "IfmCamera":
         self.client.connect()
         self.client.output(False)
-        self.client.set_schema(self.schema)
+        try:
+            self.client.set_schema(self.schema)
+        except PcicError as e:
+            reduced = schema_without_intrinsics(self.schema)
+            if isinstance(e, PcicTimeout) or reduced == self.schema:
+                raise
+            # O3D firmware < 1.23 does not know the intrinsic chunks (ifm3d device.cpp)
+            warn(f"camera refused the result schema ({e}); retrying without the intrinsic chunks")
+            self.schema = reduced
+            self.client.set_schema(self.schema)
         self.client._pending.clear()       # results in flight before the schema took effect
-        self.client.output(True)
+        try:                               # results plus asynchronous errors and notifications
+            self.client.output(True, errors=True, notifications=True)
+        except PcicError as e:
+            if isinstance(e, PcicTimeout):
+                raise
+            warn(f"camera refused p7 ({e}); results only, no asynchronous errors/notifications")
+            self.client.output(True)
         return self
 
     def close(self) -> None:

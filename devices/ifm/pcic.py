@@ -2,8 +2,42 @@
 
 Frame: ``<4-digit ticket>L<9-digit length>\\r\\n<ticket><content>\\r\\n`` where the length counts the
 second ticket, the content and the trailing CRLF. Tickets: 0000 asynchronous result, 0001
-asynchronous error, 0010 notification; commands use tickets 1000-9999 and the reply repeats them.
-Replies: ``*`` ok, ``!`` error, ``?`` invalid command.
+asynchronous error, 0010 asynchronous notification (0020 is O3R algo-debug output); commands use
+any other 4-digit ticket and the reply repeats it. Replies start with ``*`` ok, ``!``
+application-level error, ``?`` invalid parameter id or syntax error.
+
+Where each fact was checked (ifm's own sources, read 2026-12-13; facts only, no code taken):
+
+* Port 50010 (device parameter ``PcicTcpPort``) -- ifm/libo3d3xx
+  ``modules/camera/src/libo3d3xx_camera/camera.cpp`` (DEFAULT_PCIC_PORT), ifm/ifm3d
+  ``modules/device/src/libifm3d_device/device.cpp`` and ``modules/framegrabber/src/frame_grabber_impl.hpp``.
+* 16-byte header (ticket at 0-4, ``L``, 9 length digits at 5-14, CRLF), length = 4 + content + 2,
+  reserved tickets 0000/0001/0010/0020, commands on 1000-9999 (ifm3d uses 1000 ``c``, 1001 ``t``,
+  1002 ``p`` and 1100+ for others), reply codes ``*``/``!``/``?`` -- ifm3d
+  ``modules/framegrabber/src/frame_grabber_impl.hpp``; ifm/o3d3xx-python ``o3d3xx/pcic/client.py``.
+* ``p<hex digit>`` is a bit mask: bit 0 asynchronous results, bit 1 asynchronous errors (0001),
+  bit 2 asynchronous notifications (0010), bit 3 O3R algo debug; ``p0`` stops output -- ifm3d
+  ``frame_grabber_impl.hpp`` (calculate_async_command, sent to O3D devices too); ``p0``/``p1``
+  around ``c`` -- o3d3xx-python ``o3d3xx/pcic/image_client.py``.
+* Asynchronous error / notification content: 9 digits (error code / message id), then optionally
+  ``:`` and a text -- ifm3d ``frame_grabber_impl.hpp`` (async_error_handler, async_notification_handler).
+* ``t`` software trigger, reply ``*`` then the result on ticket 0000 -- ifm3d ``frame_grabber_impl.hpp``.
+* ``c<9-digit length of the JSON><JSON>`` sets the result schema; the O3D schema layout is
+  ``{"layouter": "flexible", "format": {"dataencoding": "ascii"}, "elements": [...]}`` with a
+  ``string`` element ``star`` (id ``start_string``) first, ``blob`` elements by id
+  (``distance_image``, ``normalized_amplitude_image``, ``amplitude_image``, ``confidence_image``,
+  ``x_image``/``y_image``/``z_image``, ``all_unit_vector_matrices``, ``extrinsic_calibration``,
+  ``intrinsic_calibration``, ``inverse_intrinsic_calibration``) and a ``string`` ``stop`` (id
+  ``end_string``) last -- ifm3d ``modules/framegrabber/src/libifm3d_framegrabber/schema.cpp``
+  (make_schema), o3d3xx-python ``image_client.py``. ifm3d always adds confidence and extrinsics on
+  O3D; the intrinsic chunks need O3D firmware >= 1.23.0 and the inverse intrinsics >= 1.30.4123
+  (ifm3d ``device.cpp``), hence :func:`schema_without_intrinsics` as a fallback.
+* A result is ``star`` + chunks + ``stop`` before the CRLF -- ifm3d ``frame_grabber_impl.hpp``
+  (image_handler), o3d3xx-python ``image_client.py``.
+* ``V?`` protocol version, reply like ``03 01 04`` -- o3d3xx-python ``tests/test_pcic.py``.
+* ``I<id>?`` (last image) is NOT confirmed for the O3D in these four repositories; ifm's O2x5xx
+  library (ifm/o2x5xx-python) documents ``I<2-digit id>?`` there. :meth:`PcicClient.last_image`
+  is kept for the simulator and is unverified on a real O3D.
 
 Robustness: every socket operation has a timeout (a stalled peer raises :class:`PcicTimeout`), the
 length field is bounded by ``max_frame`` before any buffer is allocated, and framing errors raise
@@ -27,6 +61,8 @@ MAX_FRAME = 64 << 20          # bytes; a 100k-mode frame with every chunk is ~2 
 TICKET_RESULT = b"0000"
 TICKET_ERROR = b"0001"
 TICKET_NOTIFY = b"0010"
+TICKET_ALGO_DEBUG = b"0020"
+OUTPUT_RESULTS, OUTPUT_ERRORS, OUTPUT_NOTIFICATIONS = 1, 2, 4      # bits of the ``p`` command
 _HEADER = re.compile(rb"^(\d{4})L(\d{9})\r\n$")
 
 # the result schema asked for: radial distance, amplitude, confidence and the calibration chunks
@@ -44,6 +80,21 @@ DEFAULT_SCHEMA = {
         {"type": "string", "value": "stop", "id": "end_string"},
     ],
 }
+_INTRINSIC_IDS = ("intrinsic_calibration", "inverse_intrinsic_calibration")
+
+
+def schema_without_intrinsics(schema: dict) -> dict:
+    """The schema minus the intrinsic chunks (O3D firmware older than 1.23 refuses them)."""
+    out = dict(schema)
+    out["elements"] = [e for e in schema.get("elements", []) if e.get("id") not in _INTRINSIC_IDS]
+    return out
+
+
+def output_command(results: bool, errors: bool = False, notifications: bool = False) -> str:
+    """``p<hex>``: which asynchronous outputs the device sends."""
+    mask = (OUTPUT_RESULTS if results else 0) | (OUTPUT_ERRORS if errors else 0) | \
+        (OUTPUT_NOTIFICATIONS if notifications else 0)
+    return "p%X" % mask
 
 
 class PcicError(DeviceError):
@@ -130,8 +181,19 @@ class FrameSocket:
 
 @dataclass
 class AsyncMessage:
+    """An asynchronous error (0001) or notification (0010): 9 digits, then ``:text`` if any."""
     ticket: bytes
     content: bytes
+
+    @property
+    def code(self) -> int | None:
+        head = self.content[:9]
+        return int(head) if len(head) == 9 and head.isdigit() else None
+
+    @property
+    def text(self) -> str:
+        rest = self.content[9:]
+        return rest[1:].decode("latin-1", "replace") if rest[:1] == b":" else ""
 
 
 class PcicClient:
@@ -208,8 +270,9 @@ class PcicClient:
             c = cmd if isinstance(cmd, str) else cmd[:30].decode("latin-1")
             raise PcicError(f"PCIC command {c[:30]!r} refused: {reply[:40]!r}")
 
-    def output(self, on: bool) -> None:
-        self._ok("p1" if on else "p0")
+    def output(self, on: bool, *, errors: bool = False, notifications: bool = False) -> None:
+        """``p``: results on/off, optionally with asynchronous errors and notifications."""
+        self._ok(output_command(on, errors and on, notifications and on))
 
     def set_schema(self, schema: dict | None = None) -> None:
         js = json.dumps(schema or DEFAULT_SCHEMA, separators=(",", ":")).encode()

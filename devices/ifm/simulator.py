@@ -327,8 +327,10 @@ class PcicSimulator:
             conn.close()
 
     def _handle(self, cmd: bytes, state: dict) -> bytes:
-        if cmd in (b"p0", b"p1"):
-            state["output"] = cmd == b"p1"
+        if len(cmd) == 2 and cmd[:1] == b"p" and cmd[1:] in b"0123456789ABCDEF" and cmd[1:]:
+            mask = int(cmd[1:], 16)              # bit 0 results, 1 errors, 2 notifications
+            state["output"] = bool(mask & 1)
+            state["async_mask"] = mask
             return b"*"
         if cmd.startswith(b"c"):
             try:
@@ -341,7 +343,7 @@ class PcicSimulator:
         if cmd == b"t":
             return b"TRIGGER" if self.triggered else b"!"
         if cmd == b"V?":
-            return b"03 01 02 03"
+            return b"03 01 04"
         if cmd.startswith(b"I") and cmd.endswith(b"?"):
             return self.result_content(max(self.frame_count - 1, 0), state["types"])
         return b"?"
