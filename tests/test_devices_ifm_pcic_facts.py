@@ -5,7 +5,6 @@ import json
 import socket
 import threading
 
-import pytest
 
 from devices.ifm.camera import IfmCamera
 from devices.ifm.pcic import (DEFAULT_SCHEMA, AsyncMessage, FrameSocket, PcicClient, encode_frame,
