@@ -144,6 +144,7 @@ class CameraTrackerConfig:
 
     voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
+    robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
     frame_step: int = 1                 # use every n-th frame
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information

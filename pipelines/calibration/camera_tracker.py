@@ -59,7 +59,7 @@ def _cloud(p, voxel):
     return pc
 
 
-def icp_pair(src, dst, T_init, max_corr, iterations=40):
+def icp_pair(src, dst, T_init, max_corr, iterations=40, robust=True):
     """Point-to-plane ICP of src onto dst from T_init; src/dst are (coarse, fine) open3d cloud pairs.
     Coarse-to-fine: wide gates on the coarse clouds absorb the hand-measured X, a tight gate on the fine
     clouds gives the accuracy. Returns (T_dst_src, fitness, rmse) of the last stage."""
@@ -69,7 +69,8 @@ def icp_pair(src, dst, T_init, max_corr, iterations=40):
     stages = ((0, max_corr), (0, max_corr / 2), (1, max_corr / 4))
     for level, gate in stages:
         # a robust kernel: flying pixels and the edges of the overlap must not pull the fit
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2))
+        est = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2)) if robust
+               else reg.TransformationEstimationPointToPlane())
         r = reg.registration_icp(src[level], dst[level], gate, T, est,
                                  reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                             max_iteration=iterations))
@@ -191,7 +192,7 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     for n, (_, i, j) in enumerate(cand):
         B = g.invert(T_tr[i]) @ T_tr[j]
         A0 = g.invert(X_stored) @ B @ X_stored
-        A, fit, rmse = icp_pair(clouds[j], clouds[i], A0, cfg.max_correspondence)
+        A, fit, rmse = icp_pair(clouds[j], clouds[i], A0, cfg.max_correspondence, robust=cfg.robust_kernel)
         if progress:
             progress(n + 1, len(cand))
         if fit < cfg.min_fitness:
