@@ -59,7 +59,7 @@ def _cloud(p, voxel):
     return pc
 
 
-def icp_pair(src, dst, T_init, max_corr, iterations=40, robust=True):
+def icp_pair(src, dst, T_init, max_corr, iterations=40, robust=False):
     """Point-to-plane ICP of src onto dst from T_init; src/dst are (coarse, fine) open3d cloud pairs.
     Coarse-to-fine: wide gates on the coarse clouds absorb the hand-measured X, a tight gate on the fine
     clouds gives the accuracy. Returns (T_dst_src, fitness, rmse) of the last stage."""
@@ -68,7 +68,7 @@ def icp_pair(src, dst, T_init, max_corr, iterations=40, robust=True):
     T = np.asarray(T_init, float)
     stages = ((0, max_corr), (0, max_corr / 2), (1, max_corr / 4))
     for level, gate in stages:
-        # a robust kernel: flying pixels and the edges of the overlap must not pull the fit
+        # robust: a Tukey kernel against flying pixels and overlap edges (measured: not better on average)
         est = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2)) if robust
                else reg.TransformationEstimationPointToPlane())
         r = reg.registration_icp(src[level], dst[level], gate, T, est,
