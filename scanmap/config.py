@@ -154,6 +154,7 @@ class CameraTrackerConfig:
     max_pairs: int = 60                 # the pairs that turned most
     bootstrap: int = 30                 # resamples for the uncertainty
     max_sigma_mm: float = 5.0           # translation directions less certain than this keep the stored value
+    min_axis_spread: float = 0.1        # rotation axes spread less (smallest/largest singular value): keep the stored translation
 
 
 @dataclass

@@ -219,8 +219,14 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         d, a = pair_residuals(X, A, B)
     axes = Rotation.from_matrix(B[:, :3, :3]).as_rotvec()
     sv = np.linalg.svd(axes / np.linalg.norm(axes, axis=1, keepdims=True), compute_uv=False)
-    if sv[-1] / sv[0] < 0.1:
-        notes.append("rotations were mostly about one axis: the translation along it is poorly determined")
+    degenerate = sv[-1] / sv[0] < cfg.min_axis_spread
+    if degenerate:
+        # measured on `scanmap simulate` walks: the translation then comes out biased by several mm (up to
+        # 13 mm) while the bootstrap claims ~3 mm, so only the rotation is taken from such a recording
+        X[:3, 3] = X_stored[:3, 3]
+        notes.append(f"rotations were mostly about one axis (axis spread {sv[-1] / sv[0]:.2f} < "
+                     f"{cfg.min_axis_spread}): rotation updated, translation kept at the stored value; "
+                     "record again turning about all three axes to calibrate the translation")
     rng = np.random.default_rng(0)
     boots = []
     for _ in range(cfg.bootstrap):
@@ -236,7 +242,7 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         # directions the motion did not determine: keep the stored translation along them
         for sd, u in zip(np.sqrt(np.maximum(w, 0)), V.T):
             sigma_axes.append({"direction_tracker": u.tolist(), "sigma_mm": 1e3 * float(sd)})
-            if 1e3 * sd > cfg.max_sigma_mm:
+            if 1e3 * sd > cfg.max_sigma_mm and not degenerate:
                 X[:3, 3] -= u * (u @ (X[:3, 3] - X_stored[:3, 3]))
                 notes.append(f"translation along {np.round(u, 2).tolist()} (tracker frame) is uncertain to "
                              f"{1e3 * sd:.1f} mm: kept the stored value there")
