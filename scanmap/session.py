@@ -143,7 +143,12 @@ class Session:
 
     def load_frame(self, which: FrameRecord | int) -> Frame:
         """Load one frame (a record or a frame index); raises :class:`SessionError` if it is unreadable."""
-        rec = self._by_index[which] if isinstance(which, (int, np.integer)) else which
+        if isinstance(which, (int, np.integer)):
+            if int(which) not in self._by_index:
+                raise SessionError(f"{self.name} has no frame {int(which)}")
+            rec = self._by_index[int(which)]
+        else:
+            rec = which
         cam = self.camera
         raw = self._read_image(self._file(rec.depth))
         if raw.shape != (cam.height, cam.width) or raw.dtype != np.uint16:

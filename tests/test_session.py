@@ -82,6 +82,8 @@ def test_corrupt_frame_is_skipped_when_iterating(tmp_path, caplog):
     assert "frame 1" in caplog.text or "000001" in caplog.text
     with pytest.raises(SessionError):
         s.load_frame(1)
+    with pytest.raises(SessionError, match="no frame 99"):
+        s.load_frame(99)
 
 
 @pytest.mark.parametrize("change, message", [
