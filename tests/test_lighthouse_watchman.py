@@ -208,3 +208,16 @@ def test_info_on_an_rf_capture(shared_data, capsys):
     (s,) = json.loads(capsys.readouterr().out)["streams"]
     assert s["product_id"] == "0x2101" and s["lh2_channels"] == [0, 3, 7, 11] and 240 < s["imu_hz"] < 252
     assert s["rf"]["mode"] == "raw1" and s["rf"]["battery"] == 99 and s["errors"] == []
+
+
+def test_rf_imu_matches_the_same_tracker_wired(rf, shared_data):
+    """LHR-BAB3D7B1 is in the wired capture too: same gravity axis and scale, same gyro bias (counts)."""
+    from devices.lighthouse.pcap import replay_pcap
+    (wired,) = replay_pcap(shared_data / "lighthouse" / "tracker-gen2-wired-buttons.pcap.gz").devices.values()
+    w = wired.imu_array()
+    for name in rf:
+        st = rf[name][1]
+        assert st.config["device_serial_number"] == wired.config["device_serial_number"]
+        a = st.imu_array()
+        assert np.median(a[:, 4]) == pytest.approx(np.median(w[:, 4]), abs=30)         # z: -1 g
+        assert np.all(np.abs(np.median(a[:, 5:8], 0) - np.median(w[:, 5:8], 0)) < 10)  # gyro bias
