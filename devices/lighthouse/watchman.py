@@ -27,7 +27,7 @@ light-pulse deltas): there is no capture of it here to check a decoder against.
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 FLAG_IMU = 0x80
 FLAG_META = 0x40
@@ -110,7 +110,7 @@ def decode_payload(time16: int, p: bytes) -> WatchmanPayload:
         i = len(p)
     out.consumed = i
     if i < len(p) and not out.problem:
-        out.problem = f"{len(p) - i} byte(s) after the flagged parts"
+        out.problem = "bytes after the flagged parts"
     return out
 
 
