@@ -144,6 +144,7 @@ class CameraTrackerConfig:
 
     voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
+    robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
     frame_step: int = 1                 # use every n-th frame
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
@@ -153,6 +154,7 @@ class CameraTrackerConfig:
     max_pairs: int = 60                 # the pairs that turned most
     bootstrap: int = 30                 # resamples for the uncertainty
     max_sigma_mm: float = 5.0           # translation directions less certain than this keep the stored value
+    min_axis_spread: float = 0.1        # rotation axes spread less (smallest/largest singular value): keep the stored translation
 
 
 @dataclass

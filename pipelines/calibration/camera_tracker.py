@@ -59,7 +59,7 @@ def _cloud(p, voxel):
     return pc
 
 
-def icp_pair(src, dst, T_init, max_corr, iterations=40):
+def icp_pair(src, dst, T_init, max_corr, iterations=40, robust=False):
     """Point-to-plane ICP of src onto dst from T_init; src/dst are (coarse, fine) open3d cloud pairs.
     Coarse-to-fine: wide gates on the coarse clouds absorb the hand-measured X, a tight gate on the fine
     clouds gives the accuracy. Returns (T_dst_src, fitness, rmse) of the last stage."""
@@ -68,8 +68,9 @@ def icp_pair(src, dst, T_init, max_corr, iterations=40):
     T = np.asarray(T_init, float)
     stages = ((0, max_corr), (0, max_corr / 2), (1, max_corr / 4))
     for level, gate in stages:
-        # a robust kernel: flying pixels and the edges of the overlap must not pull the fit
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2))
+        # robust: a Tukey kernel against flying pixels and overlap edges (measured: not better on average)
+        est = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=gate / 2)) if robust
+               else reg.TransformationEstimationPointToPlane())
         r = reg.registration_icp(src[level], dst[level], gate, T, est,
                                  reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                             max_iteration=iterations))
@@ -191,7 +192,7 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     for n, (_, i, j) in enumerate(cand):
         B = g.invert(T_tr[i]) @ T_tr[j]
         A0 = g.invert(X_stored) @ B @ X_stored
-        A, fit, rmse = icp_pair(clouds[j], clouds[i], A0, cfg.max_correspondence)
+        A, fit, rmse = icp_pair(clouds[j], clouds[i], A0, cfg.max_correspondence, robust=cfg.robust_kernel)
         if progress:
             progress(n + 1, len(cand))
         if fit < cfg.min_fitness:
@@ -218,8 +219,14 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         d, a = pair_residuals(X, A, B)
     axes = Rotation.from_matrix(B[:, :3, :3]).as_rotvec()
     sv = np.linalg.svd(axes / np.linalg.norm(axes, axis=1, keepdims=True), compute_uv=False)
-    if sv[-1] / sv[0] < 0.1:
-        notes.append("rotations were mostly about one axis: the translation along it is poorly determined")
+    degenerate = sv[-1] / sv[0] < cfg.min_axis_spread
+    if degenerate:
+        # measured on `scanmap simulate` walks: the translation then comes out biased by several mm (up to
+        # 13 mm) while the bootstrap claims ~3 mm, so only the rotation is taken from such a recording
+        X[:3, 3] = X_stored[:3, 3]
+        notes.append(f"rotations were mostly about one axis (axis spread {sv[-1] / sv[0]:.2f} < "
+                     f"{cfg.min_axis_spread}): rotation updated, translation kept at the stored value; "
+                     "record again turning about all three axes to calibrate the translation")
     rng = np.random.default_rng(0)
     boots = []
     for _ in range(cfg.bootstrap):
@@ -235,7 +242,7 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         # directions the motion did not determine: keep the stored translation along them
         for sd, u in zip(np.sqrt(np.maximum(w, 0)), V.T):
             sigma_axes.append({"direction_tracker": u.tolist(), "sigma_mm": 1e3 * float(sd)})
-            if 1e3 * sd > cfg.max_sigma_mm:
+            if 1e3 * sd > cfg.max_sigma_mm and not degenerate:
                 X[:3, 3] -= u * (u @ (X[:3, 3] - X_stored[:3, 3]))
                 notes.append(f"translation along {np.round(u, 2).tolist()} (tracker frame) is uncertain to "
                              f"{1e3 * sd:.1f} mm: kept the stored value there")
