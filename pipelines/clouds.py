@@ -28,6 +28,7 @@ class Cloud:
     normals: np.ndarray
     weights: np.ndarray
     pixels: np.ndarray
+    tentative: np.ndarray | None = None   # (n,) bool: passed only the relaxed flying-pixel test (fusion gates them)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -35,7 +36,7 @@ class Cloud:
     def transformed(self, T_world_camera: np.ndarray) -> "Cloud":
         R = T_world_camera[:3, :3].astype(np.float32)
         t = T_world_camera[:3, 3].astype(np.float32)
-        return Cloud(self.points @ R.T + t, self.normals @ R.T, self.weights, self.pixels)
+        return Cloud(self.points @ R.T + t, self.normals @ R.T, self.weights, self.pixels, self.tentative)
 
 
 def _shift(a: np.ndarray, dv: int, du: int, fill) -> np.ndarray:
@@ -108,10 +109,15 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int)
 
 
 def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
-                   valid: np.ndarray | None = None, amplitude: np.ndarray | None = None) -> Cloud:
+                   valid: np.ndarray | None = None, amplitude: np.ndarray | None = None,
+                   tentative: bool = False) -> Cloud:
     """One depth frame (H, W) metres (0 / non-finite = invalid) -> Cloud in the camera frame.
 
     `valid` (H, W) bool is the frame's confidence mask (Frame.valid); None = depth > 0.
+    `tentative`: also return the points that fail the flying-pixel test but pass a relaxed one
+    (cfg.tentative_min_neighbours), flagged in Cloud.tentative. A far floor seen at grazing incidence
+    changes depth by centimetres per pixel and fails the strict test although it is real; fusion keeps
+    such points only where several frames agree and they lie on the local surface.
     """
     depth_m = np.asarray(depth_m, dtype=np.float32)
     if depth_m.shape != (camera.height, camera.width):
@@ -125,12 +131,25 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     P = rays * np.where(ok, depth_m, 0)[..., None]
     rng = np.linalg.norm(P, axis=-1)
     ok &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
+    strict = ok
     if cfg.flying_pixel_filter:
         sigma = None
         if amplitude is not None and cfg.noise_k > 0:
             sigma = cfg.noise_k / np.sqrt(np.maximum(np.asarray(amplitude, dtype=np.float32), 1.0))
-        ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours, sigma)
-    normals, nok = grid_normals(P, ok, cfg.normal_step, cfg.normal_smooth)
+        strict = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours, sigma)
+        if tentative and cfg.tentative_min_neighbours >= 0:
+            if cfg.tentative_min_neighbours > 0:
+                ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.tentative_min_neighbours, sigma)
+        else:
+            ok = strict
+    else:
+        ok = strict
+    normals, nok = grid_normals(P, strict, cfg.normal_step, cfg.normal_smooth)
+    if ok is not strict:
+        # tentative pixels get normals from the relaxed grid; strict ones keep theirs (mixed pixels bend normals)
+        n2, nok2 = grid_normals(P, ok, cfg.normal_step, cfg.normal_smooth)
+        t = ok & ~strict
+        normals[t], nok = n2[t], np.where(t, nok2, nok)
     keep = ok & nok
     idx = np.flatnonzero(keep)
     p = P.reshape(-1, 3)[idx]
@@ -140,5 +159,11 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     cos = np.abs(np.einsum("ij,ij->i", n, p)) / np.maximum(r, 1e-6)
     w = np.clip(cos, cfg.min_incidence_cos, 1.0) / np.maximum(r, 0.1) ** 2
     keep_angle = cos >= cfg.min_incidence_cos
+    tent = None
+    if ok is not strict:
+        t = ~strict.reshape(-1)[idx]
+        # mixed pixels form veils along the viewing rays (normal across the ray): not tentative points
+        keep_angle &= ~t | (cos >= cfg.tentative_min_incidence_cos)
+        tent = t[keep_angle]
     return Cloud(p[keep_angle].astype(np.float32), n[keep_angle], w[keep_angle].astype(np.float32),
-                 idx[keep_angle].astype(np.int64))
+                 idx[keep_angle].astype(np.int64), tent)

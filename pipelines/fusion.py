@@ -44,6 +44,11 @@ class FusedMap:
     counts: np.ndarray
     frames: np.ndarray
     voxel: float
+    tentative: np.ndarray | None = None   # (n,) bool: voxel made only of tentative points (see VoxelFusion)
+
+    def subset(self, keep: np.ndarray) -> "FusedMap":
+        return FusedMap(self.points[keep], self.normals[keep], self.weights[keep], self.counts[keep],
+                        self.frames[keep], self.voxel, None if self.tentative is None else self.tentative[keep])
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -81,9 +86,23 @@ class VoxelFusion:
         self._pending: list[tuple] = []
         self._pending_n = 0
         self.frames_integrated = 0
+        self._tentative: VoxelFusion | None = None
 
-    def integrate(self, points: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
-        """Add one frame's points (n, 3) and normals (n, 3) in the map frame with weights (n,)."""
+    def integrate(self, points: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
+                  tentative: np.ndarray | None = None) -> None:
+        """Add one frame's points (n, 3) and normals (n, 3) in the map frame with weights (n,).
+
+        tentative (n,) bool marks points that passed only a relaxed filter: they are fused apart and
+        enter the map (result) only in voxels no certain point reached and enough frames saw."""
+        if tentative is not None and np.any(tentative):
+            tentative = np.asarray(tentative, bool)
+            if self._tentative is None:
+                self._tentative = VoxelFusion(self.voxel, self.buffer_points)
+            self._tentative.integrate(points[tentative], normals[tentative],
+                                      None if weights is None else weights[tentative])
+            keep = ~tentative
+            points, normals = points[keep], normals[keep]
+            weights = None if weights is None else weights[keep]
         points = np.asarray(points, dtype=np.float64)
         if points.shape[0] == 0:
             self.frames_integrated += 1
@@ -112,8 +131,21 @@ class VoxelFusion:
         self._consolidate()
         return int(self._state[0].shape[0])
 
-    def result(self, min_frames: int = 1, min_weight: float = 0.0) -> FusedMap:
-        """The fused map: weighted mean position and normal per voxel seen by >= min_frames frames."""
+    def result(self, min_frames: int = 1, min_weight: float = 0.0, tentative_min_frames: int = 2) -> FusedMap:
+        """The fused map: weighted mean position and normal per voxel seen by >= min_frames frames,
+        plus tentative voxels seen by >= tentative_min_frames frames where no certain point fell
+        (flagged in FusedMap.tentative)."""
+        out = self._result(min_frames, min_weight)
+        if self._tentative is None:
+            return out
+        t = self._tentative._result(max(min_frames, tentative_min_frames), min_weight)
+        new = ~np.isin(voxel_keys(t.points, self.voxel), voxel_keys(out.points, self.voxel))
+        t = t.subset(new)
+        return FusedMap(*[np.concatenate([getattr(out, a), getattr(t, a)])
+                          for a in ("points", "normals", "weights", "counts", "frames")], self.voxel,
+                        np.r_[np.zeros(len(out), bool), np.ones(len(t), bool)])
+
+    def _result(self, min_frames: int, min_weight: float) -> FusedMap:
         self._consolidate()
         keys, w, wp, wn, npts, nfr = self._state
         keep = (nfr >= min_frames) & (w > max(min_weight, 0.0))
@@ -196,7 +228,7 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
 
 def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
                             max_curvature: float = 1.0, drop_beyond: float | None = None,
-                            sigma_1m: float = 0.004) -> FusedMap:
+                            sigma_1m: float = 0.004, tentative_drop: float | None = None) -> FusedMap:
     """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
 
     Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
@@ -251,15 +283,24 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
         # surfaces are noisy but real, so the threshold grows with it
         sigma = sigma_1m / np.sqrt(np.maximum(fused.weights, 1e-9))
         ok = np.abs(d) <= np.maximum(drop_beyond, 3.0 * sigma)
+    if tentative_drop is not None and fused.tentative is not None:
+        # tentative points stay only on a planar neighbourhood (not at an edge, where mixed pixels are)
+        # and close to it
+        t = fused.tentative
+        ok &= ~t | (~keep & (np.abs(d) <= tentative_drop))
     d = np.clip(d, -max_shift, max_shift)
-    out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel)
+    out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel,
+                   fused.tentative)
     if not ok.all():
-        out = FusedMap(out.points[ok], out.normals[ok], out.weights[ok], out.counts[ok], out.frames[ok], out.voxel)
+        out = out.subset(ok)
     return out
 
 
-def denoise(fused: FusedMap, cells, drop_beyond: float | None = None) -> FusedMap:
-    """Surface projection passes (project_to_surface_grid), coarse to fine; outliers dropped in the first."""
+def denoise(fused: FusedMap, cells, drop_beyond: float | None = None,
+            tentative_drop: float | None = None) -> FusedMap:
+    """Surface projection passes (project_to_surface_grid), coarse to fine; outliers dropped in the first
+    (tentative points further than tentative_drop off the local plane, or at an edge, too)."""
     for i, c in enumerate(cells):
-        fused = project_to_surface_grid(fused, c, drop_beyond=drop_beyond if i == 0 else None)
+        fused = project_to_surface_grid(fused, c, drop_beyond=drop_beyond if i == 0 else None,
+                                        tentative_drop=tentative_drop if i == 0 else None)
     return fused

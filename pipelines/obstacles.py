@@ -282,6 +282,19 @@ def _wall_box(q: np.ndarray, cfg: ObstaclesConfig):
 def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
     centre, yaw, size = _yaw_box(p_F, n_F)
+    if cfg.trim_share > 0 and len(p_F) >= cfg.trim_min_points:
+        # stray points (mixed-pixel veils at a vertical edge, a fringe) stretch a large box by many
+        # centimetres: drop the few points beyond the trim_share quantiles (+ trim_tolerance) across
+        # the box's horizontal axes and fit again
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        uv = (p_F[:, :2] - centre[:2]) @ np.array([[c, -s_], [s_, c]])
+        lo = np.quantile(uv, cfg.trim_share, axis=0) - cfg.trim_tolerance
+        hi = np.quantile(uv, 1 - cfg.trim_share, axis=0) + cfg.trim_tolerance
+        inl = np.all((uv >= lo) & (uv <= hi), axis=1)
+        if 0 < (~inl).sum() < len(p_F) and inl.sum() >= 3:
+            p_F = p_F[inl]
+            n_F = None if n_F is None else n_F[inl]
+            centre, yaw, size = _yaw_box(p_F, n_F)
     T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
     kind = "yaw"
     if len(p_F) >= 10 and cfg.allow_oriented:

@@ -136,18 +136,20 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             fr = session.load_frame(records[k])
         except ScanmapError:
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude).transformed(reg.T_world_camera[k])
-        fusion.integrate(c.points, c.normals, c.weights)
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude,
+                                      tentative=True).transformed(reg.T_world_camera[k])
+        fusion.integrate(c.points, c.normals, c.weights, c.tentative)
         if tsdf_frames is not None:
             tsdf_frames.append(k)
         prog("fusion", j + 1, len(used_idx))
-    fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))))
+    fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))),
+                          tentative_min_frames=fcfg.tentative_min_frames)
     if len(fused) == 0:
         raise ScanmapError(f"{session.name}: the fused map is empty (no valid depth in {len(used_idx)} frames)")
     if fcfg.surface_projection:
         # far surfaces (walls at 5 m) have noise wider than a voxel: averaging across the surface
         # brings the map to millimetres; points far off their local plane are dropped as noise
-        fused = denoise(fused, fcfg.projection_cells, fcfg.projection_drop)
+        fused = denoise(fused, fcfg.projection_cells, fcfg.projection_drop, fcfg.tentative_drop)
     occupied = fused
     timings["fusion"] = time.perf_counter() - t1
 

@@ -215,6 +215,8 @@ class CloudConfig:
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
+    tentative_min_neighbours: int = 0   # fusion also gets pixels failing the flying-pixel test but agreeing with this many neighbours (0 = any; -1 = off), flagged tentative
+    tentative_min_incidence_cos: float = 0.0  # tentative points seen more obliquely are dropped (mixed-pixel veils lie along the rays)
     noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
     normal_step: int = 2                # pixels between the differenced neighbours
     normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
@@ -253,6 +255,8 @@ class FusionConfig:
     surface_projection: bool = True     # pull fused points onto the local plane of their neighbourhood
     projection_cells: list[float] = field(default_factory=lambda: [0.04, 0.025])  # passes, coarse to fine
     projection_drop: float = 0.02       # points further than this off the local plane are noise
+    tentative_min_frames: int = 3       # tentative voxels (relaxed flying-pixel test) need this many frames ...
+    tentative_drop: float = 0.01        # ... and to lie this close to a planar neighbourhood (else dropped)
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
@@ -270,6 +274,9 @@ class ObstaclesConfig:
     max_height: float = 3.0             # points higher above the floor are ignored
     min_piece_points: int = 5
     min_box_size: float = 0.01
+    trim_share: float = 0.005             # pieces of >= trim_min_points: points beyond these quantiles (+ tolerance) across the box are strays
+    trim_min_points: int = 1000
+    trim_tolerance: float = 0.02
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True
