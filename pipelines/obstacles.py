@@ -320,6 +320,38 @@ def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = No
     return T, size, kind
 
 
+def _in_footprint(T: np.ndarray, size: np.ndarray, xy: np.ndarray, tol: float) -> bool:
+    q = T[:2, :2].T @ (xy - T[:2, 3])
+    return bool(np.all(np.abs(q) <= 0.5 * size[:2] + tol))
+
+
+def _bridge_gaps(boxes: list, cfg: ObstaclesConfig) -> None:
+    """Close vertical gaps above thin pieces (in place, floor frame, before the margin).
+
+    A thin table leg is nearly all depth edge: the map holds it in pieces, and the stretches between
+    them (and up to the table top) belong to the leg too. A thin piece (both horizontal sides <=
+    bridge_max_width) is extended up to the bottom of the nearest box above it, at most bridge_max_gap
+    away, that stands over it (either box's centre inside the other's footprint)."""
+    for i, (T, size, kind, _) in enumerate(boxes):
+        if kind not in ("yaw", "small") or max(size[0], size[1]) > cfg.bridge_max_width:
+            continue
+        top = T[2, 3] + 0.5 * size[2]
+        best = None
+        for j, (T2, size2, kind2, _) in enumerate(boxes):
+            if j == i or kind2 in ("oriented", "wall"):
+                continue
+            bottom2 = T2[2, 3] - 0.5 * size2[2]
+            gap = bottom2 - top
+            if not (0 < gap <= cfg.bridge_max_gap) or (best is not None and gap >= best):
+                continue
+            if _in_footprint(T2, size2, T[:2, 3], cfg.grid) or _in_footprint(T, size, T2[:2, 3], cfg.grid):
+                best = gap
+        if best is not None:
+            lo = T[2, 3] - 0.5 * size[2]
+            size[2] = top + best - lo
+            T[2, 3] = lo + 0.5 * size[2]
+
+
 def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: ObstaclesConfig, voxel: float,
                    registration_error: float = 0.0, up_hint: np.ndarray | None = None,
                    normals: np.ndarray | None = None) -> ObstacleResult:
@@ -385,6 +417,9 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
                             hi_z = cut_hi
                         T[2, 3], size[2] = 0.5 * (lo_z + hi_z), hi_z - lo_z
                     boxes.append((T, size, piece_kind or kind, piece))
+
+    if cfg.bridge_max_gap > 0:
+        _bridge_gaps(boxes, cfg)
 
     # drop tiny isolated boxes made of few points far from everything else? they are observed
     # surfaces, so keep them (conservative), but merge boxes fully inside another.

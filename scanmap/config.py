@@ -277,6 +277,8 @@ class ObstaclesConfig:
     trim_share: float = 0.005             # pieces of >= trim_min_points: points beyond these quantiles (+ tolerance) across the box are strays
     trim_min_points: int = 1000
     trim_tolerance: float = 0.02
+    bridge_max_gap: float = 0.3         # thin pieces (table legs, held in pieces by the map) extend up to the box above, if this close (0 = off)
+    bridge_max_width: float = 0.15
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True
