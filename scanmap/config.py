@@ -285,7 +285,7 @@ class ObstaclesConfig:
     wall_distance: float = 0.03
     wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
     wall_min_points: int = 400
-    wall_min_length: float = 1.0
+    wall_min_length: float = 1.5
     max_walls: int = 8
 
 
