@@ -112,17 +112,19 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     timings["registration"] = time.perf_counter() - t1
     del reg_clouds
 
-    # optional 2D stitching slot (pipelines.stitching, plugged in by the lead)
+    # 2D stitching: panoramas and an image-based witness of the tracker's relative motion
     stitching_info = None
     if cfg.reconstruct.stitching:
         t1 = time.perf_counter()
+        from pipelines.stitching.run import stitch_stage
+
+        prog("stitching", 0, 1)
         try:
-            from . import stitching  # noqa: F401
-        except ImportError:
-            warn("reconstruct.stitching is on but pipelines.stitching is not available; skipped")
-            stitching_info = {"status": "unavailable"}
-        else:
-            stitching_info = {"status": "not wired yet"}
+            stitching_info = stitch_stage(session, cfg.stitch, out)
+        except ScanmapError as exc:
+            warn(f"{session.name}: stitching skipped: {exc}")
+            stitching_info = {"status": f"failed: {exc}"}
+        prog("stitching", 1, 1)
         timings["stitching"] = time.perf_counter() - t1
 
     # 4. fusion (second pass over the frames with the final poses)

@@ -89,6 +89,29 @@ def _trajectory_plot(out: Path, t, corr_mm, corr_deg, flags: dict, status):
     return fn
 
 
+def _stitching_section(out: Path, info: dict | None, table) -> str:
+    """Contact sheet of the panoramas and the homography motions that disagree with the tracker."""
+    if not info or "panoramas" not in info:
+        status = (info or {}).get("status", "not run")
+        return f"<p>{html.escape(str(status))}</p>"
+    sheet = "".join(
+        f'<figure><img src="{html.escape(str(Path(p).relative_to(out)))}" style="max-width:320px">'
+        f"<figcaption>{html.escape(Path(p).name)}</figcaption></figure>" for p in info["panoramas"])
+    summ = info.get("summary") or {}
+    rows = [(k, f"{v:.3f}" if isinstance(v, float) else v) for k, v in summ.items() if not isinstance(v, (dict, list))]
+    pairs = info.get("pairs", [])
+    flagged = [p for p in pairs if p.get("flagged")]
+    worst = sorted(pairs, key=lambda p: -(p.get("translation_mm") or 0))[:15]
+    pair_rows = [(p["i"], p["j"], p["inliers"], f"{p['rotation_deg']:.2f}" if p.get("rotation_deg") is not None else "-",
+                  f"{p['translation_mm']:.1f}" if p.get("translation_mm") is not None else "-",
+                  "yes" if p.get("flagged") else "") for p in worst]
+    return (f"<p>{len(info['panoramas'])} panoramas, {len(pairs)} stitched pairs, {len(flagged)} pairs disagree with "
+            f"the tracker (see stitching.json).</p>{sheet}"
+            + (table(rows, ("consistency", "")) if rows else "")
+            + "<p>Pairs with the largest disagreement between homography motion and tracker motion:</p>"
+            + table(pair_rows, ("frame i", "frame j", "inliers", "rotation [deg]", "translation [mm]", "flagged")))
+
+
 def write_report(out: Path, report: dict, fused, reg, priors, obstacles) -> None:
     """Write the pictures and report.html into `out` (report.json is written by the caller)."""
     out = Path(out)
@@ -125,6 +148,7 @@ def write_report(out: Path, report: dict, fused, reg, priors, obstacles) -> None
                      f"{f['correction_deg']:.3f}") for f in report["frames_detail"] if f["flags"] or f["status"] != "tracker"]
     check_rows = [(c["frame"], f"{c['icp_change_mm']:.2f}", f"{c['icp_change_deg']:.3f}", f"{c['fitness']:.2f}",
                    "yes" if c["plausible"] else "no") for c in report.get("icp_check", [])]
+    stitch_html = _stitching_section(out, report.get("stitching"), table)
     imgs = "".join(f'<figure><img src="{p}" alt="{p}"><figcaption>{p}</figcaption></figure>' for p in pics)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>scanmap report</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}} table{{border-collapse:collapse;margin:1em 0}}
@@ -137,6 +161,7 @@ img{{max-width:640px}}</style></head><body>
 <h2>Switching-bias segments</h2>{table(seg_rows, ("segment", "status", "healthy frames", "correction [mm]", "[deg]", "fitness")) if seg_rows else "<p>one segment</p>"}
 <h2>Flagged or corrected frames</h2>{table(flagged_rows, ("frame", "t", "flags", "status", "corr [mm]", "[deg]")) if flagged_rows else "<p>none</p>"}
 <h2>ICP check of healthy frames (leave-one-out)</h2>{table(check_rows, ("frame", "ICP change [mm]", "[deg]", "fitness", "plausible")) if check_rows else "<p>not run</p>"}
+<h2>Panoramas and image-based motion check</h2>{stitch_html}
 <h2>Timings</h2>{table(timing_rows, ("stage", "time"))}
 <p>Machine-readable: <a href="report.json">report.json</a></p>
 </body></html>

@@ -283,7 +283,7 @@ class ObstaclesConfig:
 @dataclass
 class ReconstructConfig:
     """Composition switches (pipelines.reconstruct)."""
-    stitching: bool = False             # slot for the 2D stitching stage (pipelines.stitching)
+    stitching: bool = True              # 2D panoramas + homography motions vs the tracker (pipelines.stitching)
     frame_step: int = 1                 # use every n-th frame
     max_frames: int = 0                 # 0 = all
     report: bool = True

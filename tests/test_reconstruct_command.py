@@ -110,3 +110,21 @@ def test_demo_reconstructs_and_scores_a_sample(sim, tmp_path, capsys):
 def test_demo_without_sample_is_a_clear_error(tmp_path, capsys):
     assert main(["demo", "--sample", str(tmp_path / "nothing"), "-o", str(tmp_path / "o")]) == 2
     assert "no sample session" in capsys.readouterr().err
+
+
+def test_reconstruct_runs_the_stitching_stage(tmp_path):
+    """Stitching is on by default inside reconstruct: panoramas, stitching.json and a report section."""
+    import json
+
+    from scanmap.cli import main
+
+    sim = tmp_path / "sim"
+    assert main(["simulate", str(sim), "--seed", "2", "--frames", "10", "--faults", "jumps", "--quiet"]) == 0
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(sim / "session"), "-o", str(out)]) == 0
+    stitching = json.loads((out / "stitching.json").read_text())
+    assert stitching["pairs"], "no stitched pair"
+    assert list((out / "panoramas").glob("*.png"))
+    report = json.loads((out / "report.json").read_text())
+    assert report["stitching"]["panoramas"]
+    assert "Panoramas and image-based motion check" in (out / "report.html").read_text()
