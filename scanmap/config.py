@@ -96,6 +96,7 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+    png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
 
 
 @dataclass

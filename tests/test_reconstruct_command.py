@@ -95,16 +95,25 @@ def test_bad_options_fail_cleanly(sim, tmp_path, capsys):
 
 
 def test_demo_reconstructs_and_scores_a_sample(sim, tmp_path, capsys):
-    pytest.importorskip("pipelines.evaluate", reason="the evaluator (issue 2) is not merged yet")
     out = tmp_path / "demo"
     cfg = tmp_path / "demo.toml"
     cfg.write_text("[reconstruct]\nreport = false\n")
     rc = main(["demo", "--sample", str(sim), "-o", str(out), "--quiet", "--config", str(cfg)])
     assert rc == 0
     scores = json.loads((out / "evaluation.json").read_text())
-    assert set(scores) >= {"poses", "map", "obstacles"}, scores.keys()
+    assert set(scores["result"]) >= {"poses", "map", "obstacles"}, scores["result"].keys()
+    assert "poses" in scores["baseline"]
     assert (out / "obstacles.sdf").is_file()
-    assert "camera position RMSE" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "camera position RMSE" in table and "baseline" in table
+
+
+def test_bundled_sample_is_a_usable_session_with_truth():
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "data_samples" / "sample"
+    assert main(["info", str(sample / "session")]) == 0
+    assert (sample / "truth" / "truth.json").is_file()
 
 
 def test_demo_without_sample_is_a_clear_error(tmp_path, capsys):

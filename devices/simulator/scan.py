@@ -180,7 +180,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
     flying_total = 0
     written_to = 0
     with SessionWriter(session_dir, camera, T_tracker_camera_stored, tracking_frame="lighthouse",
-                       devices=devices, extra=extra) as writer:
+                       devices=devices, extra=extra, png_compression=cfg.png_compression) as writer:
         for i in range(cfg.frames):
             # stream the tracker up to a little past this frame, as a live recording would
             upto = int(np.searchsorted(t_trk, t_frames[i] + 0.2))

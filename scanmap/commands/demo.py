@@ -18,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample", help="sample folder with session/ and truth/ (default: data_samples/sample)")
     parser.add_argument("--config", help="TOML config for the reconstruction")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--no-baseline", action="store_true", help="do not score the tracker-only baseline beside the result")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,14 +37,16 @@ def run(args: argparse.Namespace) -> int:
     if not truth.is_dir():
         print(f"no truth at {truth}: skipped the evaluation", file=sys.stderr)
         return 0
-    try:
-        from pipelines import evaluate as ev
-    except ImportError:
-        raise ScanmapError("pipelines.evaluate is not installed; cannot score the demo") from None
     from devices.simulator.truth import load_truth
+    from pipelines.evaluate import evaluate, evaluate_baseline, format_table, load_result
+    from scanmap.config import load_config
 
-    scores = ev.evaluate(ev.load_result(out), load_truth(truth))
-    (out / "evaluation.json").write_text(json.dumps(scores, indent=1, default=float) + "\n")
-    table = ev.format_table({"result": scores}) if hasattr(ev, "format_table") else json.dumps(scores, indent=1)
-    print(table)
+    truth_data = load_truth(truth)
+    columns = {"result": evaluate(load_result(out), truth_data)}
+    if not args.no_baseline:
+        print("computing the tracker-only baseline ...", file=sys.stderr)
+        columns["baseline"] = evaluate_baseline(truth_data, load_config(args.config).baseline)
+    (out / "evaluation.json").write_text(json.dumps(columns, indent=1, default=float) + "\n")
+    print(format_table(columns))
+    print(f"report: {out / 'report.html'}", file=sys.stderr)
     return 0
