@@ -14,12 +14,8 @@ _EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4)
 
 
 def _plt():
-    try:
-        import matplotlib
-    except ImportError:  # pragma: no cover
-        from scanmap.errors import ScanmapError
+    import matplotlib
 
-        raise ScanmapError("report pictures need matplotlib: pip install 'scanmap[plots]'") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
