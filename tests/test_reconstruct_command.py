@@ -49,6 +49,11 @@ def test_outputs_exist_and_validate(result):
     assert rep["map_points"] > 10000 and rep["obstacles"]["boxes"] >= 3
     html = (result / "report.html").read_text()
     assert "report_top.png" in html and "Tracker faults" in html
+    # map.ply is standard PLY: another library (trimesh) reads the same points
+    import trimesh
+
+    cloud = trimesh.load(result / "map.ply")
+    assert len(cloud.vertices) == rep["map_points"] and np.all(np.isfinite(cloud.vertices))
 
 
 def test_faults_are_repaired(sim, result):
