@@ -132,13 +132,13 @@ def test_info_reports_tracker_faults(tmp_path, capsys):
     s = read_poses_csv(p / "poses.csv")
     T = s.T_tracking_tracker.copy()
     T[100:150] = T[100]              # frozen for 0.2 s
-    T[200:, 0, 3] += 0.02            # a 20 mm step
+    T[180:200, 1, 3] += 0.015        # a 15 mm jump for 80 ms
     valid = s.valid.copy()
-    valid[250:260] = False
+    valid[250:260] = False           # a loss of tracking
     write_poses_csv(p / "poses.csv", PoseStream(s.t, T, valid))
     assert main(["info", str(p)]) == 0
     out = capsys.readouterr().out
-    assert "1 invalid" in out and "1 frozen" in out and "1 jump" in out
+    assert "1 loss" in out and "1 frozen" in out and "1 jump" in out, out
 
 
 def test_writer_refuses_to_overwrite(tmp_path):

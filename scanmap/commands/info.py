@@ -28,11 +28,17 @@ def load_source(path: str, intrinsics: str | None = None):
 
 
 def run(args: argparse.Namespace) -> int:
+    from pipelines.poses import analyse_stream
+    from scanmap.config import PosesConfig
     from scanmap.errors import SessionError
-    from scanmap.summary import summarize
+    from scanmap.summary import StreamEvent, summarize
 
     session = load_source(args.session, args.intrinsics)
-    summary = summarize(session)
+    events = []
+    if len(session.poses) >= 3:
+        found = analyse_stream(session.poses, PosesConfig())[1]
+        events = [StreamEvent(e.kind, e.t_start, e.t_end, e.magnitude_m) for e in found]
+    summary = summarize(session, events)
     if args.json:
         print(json.dumps(summary.to_dict(), indent=2))
     else:
