@@ -32,7 +32,8 @@ def calibration_motion(t, standoff=2.2, height=1.3):
 
 
 def calibration_session(out: Path, seed=0, frames=45, frame_rate=5.0, jitter_mm=0.3, hand_eye_error_mm=5.0,
-                        hand_eye_error_deg=1.0, tracker_rate=250.0):
+                        hand_eye_error_deg=1.0, tracker_rate=250.0, noise=None):
+    """noise: a devices.simulator.tof.ToFNoise (None: the simulator's default)."""
     out = Path(out)
     scene = make_scene(seed)
     camera = o3d301_camera()
@@ -47,6 +48,6 @@ def calibration_session(out: Path, seed=0, frames=45, frame_rate=5.0, jitter_mm=
     with SessionWriter(out, camera, X_stored, tracking_frame="lighthouse") as w:
         w.add_poses(t_trk, T_trk, v)
         for i, (t, T) in enumerate(zip(t_f, calibration_motion(t_f))):
-            fr = render_frame(rc, scene, camera, T, np.random.default_rng([seed, 606, i]))
+            fr = render_frame(rc, scene, camera, T, np.random.default_rng([seed, 606, i]), noise)
             w.add_frame(float(t), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
     return X, X_stored

@@ -1,5 +1,5 @@
 """camera-tracker on a rendered static-scene recording with a known T_tracker_camera (small sizes; the
-target figures come from bench/calib_camera_tracker.py)."""
+target figures come from `bench/eval_calib.py camera-tracker`)."""
 import json
 import math
 
@@ -69,3 +69,31 @@ def test_camera_tracker_on_a_rendered_recording(tmp_path):
 def test_camera_tracker_errors(tmp_path, capsys):
     assert main(["calibrate", "camera-tracker", str(tmp_path / "nope"), "-o", str(tmp_path / "T.json")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_flying_pixels_bias_the_icp_motions_and_the_filter_removes_them(tmp_path):
+    # noise-free range, flying pixels on: what is left of the ICP error is the mixed pixels at depth
+    # edges (in the bench they biased X by 2.2 mm on seed 2 with a bootstrap sigma of 1 mm)
+    from calib_sim import calibration_motion, calibration_session
+    from devices.simulator.tof import ToFNoise
+    from pipelines.calibration.camera_tracker import _frame_clouds, icp_pair
+    from scanmap.config import CameraTrackerConfig
+    from scanmap.session import open_session
+
+    calibration_session(tmp_path / "s", seed=2, frames=16, jitter_mm=0.0,
+                        noise=ToFNoise(sigma_1m=0.0, sigma_min=0.0))
+    s = open_session(tmp_path / "s")
+    T_world_camera = calibration_motion(np.array([r.t for r in s.frames]))
+    c = CameraTrackerConfig()
+    pairs = [(i, i + 4) for i in range(0, 12, 2)]
+    mean_err = []
+    for flying in (None, (c.flying_rel, c.flying_abs, c.flying_min_neighbours)):
+        clouds, _ = _frame_clouds(s, range(16), c.voxel, flying=flying)
+        e = []
+        for i, j in pairs:
+            A_true = g.invert(T_world_camera[i]) @ T_world_camera[j]
+            A, _, _ = icp_pair(clouds[j], clouds[i], A_true, c.max_correspondence)
+            e.append(g.pose_error(A_true, A)[0])
+        mean_err.append(1e3 * float(np.mean(e)))
+    raw, filtered = mean_err
+    assert raw > 2.0 and filtered < 0.5 * raw, mean_err

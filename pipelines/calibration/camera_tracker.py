@@ -17,6 +17,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from pipelines.clouds import flying_pixel_mask
 from scanmap import geometry as g
 from scanmap.camera import depth_to_points
 from scanmap.errors import ScanmapError, warn
@@ -128,10 +129,17 @@ def refine_ax_xb(X0, A, B, sigma_m=2e-3, sigma_rad=math.radians(0.1), f_scale=2.
     return unpack(s.x)
 
 
-def _frame_clouds(session, indices, voxel, coarse_factor=1.0):
+def _frame_clouds(session, indices, voxel, coarse_factor=1.0, flying=None):
+    """{index: (coarse, fine) open3d clouds} and the indices used. flying: (rel, abs_m, min_neighbours)
+    of pipelines.clouds.flying_pixel_mask, or None to keep every valid pixel."""
     clouds, used = {}, []
     for fr in session.iter_frames(indices):
-        p, _ = depth_to_points(fr.depth_m, session.camera, fr.valid)
+        valid = fr.valid
+        if flying is not None:
+            # mixed pixels at depth edges lie on rays of their own frame: left in, they pull every pair's
+            # ICP the same way (measured: 2.2 mm of X bias on a noise-free render, see tests)
+            valid = flying_pixel_mask(fr.depth_m, valid, *flying)
+        p, _ = depth_to_points(fr.depth_m, session.camera, valid)
         if len(p) < 500:
             warn(f"frame {fr.index}: only {len(p)} valid points; skipped")
             continue
@@ -173,7 +181,8 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     if len(idx) < 4:
         raise ScanmapError(f"camera-tracker: only {len(idx)} frames have a valid tracker pose")
     T_tr = {r.index: T for r, T, v in zip(recs, T_trk, ok) if v}
-    clouds, used = _frame_clouds(session, idx, cfg.voxel)
+    flying = ((cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours) if cfg.flying_pixel_filter else None)
+    clouds, used = _frame_clouds(session, idx, cfg.voxel, flying=flying)
     # candidate pairs: every frame with the next few; keep those that turned enough to carry information
     cand = []
     for a, i in enumerate(used):
