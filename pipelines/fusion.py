@@ -174,14 +174,20 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
                                         attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
                                         block_count=block_count, device=device)
     K = o3c.Tensor(np.asarray(camera.K, dtype=np.float64))
+    n_frames = 0
     for depth_m, T_world_camera in frames:
+        n_frames += 1
         z = depth_m if camera.depth == "z" else radial_to_z(depth_m, camera)
         z = np.nan_to_num(np.asarray(z, dtype=np.float32), nan=0.0)
         depth = o3d.t.geometry.Image(o3c.Tensor(z))
         extr = o3c.Tensor(np.linalg.inv(T_world_camera))
         coords = vbg.compute_unique_block_coordinates(depth, K, extr, 1.0, depth_max, trunc_voxels)
         vbg.integrate(coords, depth, K, extr, 1.0, depth_max, trunc_voxels)
-    mesh = vbg.extract_triangle_mesh().to_legacy()
+    try:
+        # a surface seen by fewer frames than the default weight threshold (3) would vanish
+        mesh = vbg.extract_triangle_mesh(weight_threshold=float(min(3, max(n_frames, 1)))).to_legacy()
+    except RuntimeError as exc:  # Open3D raises on an empty extraction
+        raise ScanmapError(f"TSDF mesh is empty ({n_frames} frames integrated): {str(exc).splitlines()[0][:80]}") from None
     if len(mesh.triangles) == 0:
         raise ScanmapError("TSDF mesh is empty (no depth integrated within range?)")
     mesh.compute_vertex_normals()
@@ -189,7 +195,8 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
 
 
 def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
-                            max_curvature: float = 1.0, drop_beyond: float | None = None) -> FusedMap:
+                            max_curvature: float = 1.0, drop_beyond: float | None = None,
+                            sigma_1m: float = 0.004) -> FusedMap:
     """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
 
     Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
@@ -237,7 +244,13 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
     keep = curved[inv]
     d[keep] = 0.0
     n_pt[keep] = fused.normals[keep]
-    ok = np.ones(len(p), bool) if drop_beyond is None else np.abs(d) <= drop_beyond
+    if drop_beyond is None:
+        ok = np.ones(len(p), bool)
+    else:
+        # a voxel's own noise: sigma_1m / sqrt(sum of its points' weights cos/r^2); far, grazing
+        # surfaces are noisy but real, so the threshold grows with it
+        sigma = sigma_1m / np.sqrt(np.maximum(fused.weights, 1e-9))
+        ok = np.abs(d) <= np.maximum(drop_beyond, 3.0 * sigma)
     d = np.clip(d, -max_shift, max_shift)
     out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel)
     if not ok.all():

@@ -41,6 +41,20 @@ def _basis_from_up(up: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(up, x), up])
 
 
+def _ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 30000):
+    """RANSAC plane (Open3D) on at most max_points random points; inliers are then taken from all
+    points. Returns (normal (3,), d, inlier indices)."""
+    import open3d as o3d
+
+    sub = points
+    if len(points) > max_points:
+        sub = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+    (a, b, c, d), _ = pc.segment_plane(distance, 3, 500)
+    n = np.array([a, b, c])
+    return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
+
+
 def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     """RANSAC floor plane. Returns (normal (3,) pointing up, offset d: n.x + d = 0, inlier mask (n,))."""
     import open3d as o3d
@@ -53,10 +67,7 @@ def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, se
     for _ in range(6):
         if len(remaining) < 100:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        (a, b, c, d), inl = pc.segment_plane(cfg.floor_distance, 3, 500)
-        n = np.array([a, b, c])
-        inl = np.asarray(inl)
+        n, d, inl = _ransac_plane(points[remaining], cfg.floor_distance, seed)
         if n @ up_hint < 0:
             n, d = -n, -d
         if n @ up_hint >= cos_max:
@@ -216,10 +227,7 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     for _ in range(3 * cfg.max_walls):
         if len(walls) >= cfg.max_walls or len(remaining) < cfg.wall_min_points:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_F[remaining]))
-        (a, b, c, d), inl = pc.segment_plane(cfg.wall_distance, 3, 500)
-        inl = np.asarray(inl)
-        n = np.array([a, b, c])
+        n, d, inl = _ransac_plane(p_F[remaining], cfg.wall_distance, seed)
         if len(inl) < cfg.wall_min_points:
             break
         if abs(n[2]) > np.sin(np.radians(10.0)):
@@ -251,6 +259,24 @@ def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
         walls.append(remaining[grab])
         remaining = remaining[~grab]
     return walls
+
+
+def _wall_box(q: np.ndarray, cfg: ObstaclesConfig):
+    """Thin gravity-aligned box of a wall's points (floor frame): full extent along the wall and in
+    height, but the thickness from the 2nd-98th percentile across it: a far wall's depth noise (cm)
+    is symmetric about the surface, and min/max would push the box several cm into free space."""
+    c = q[:, :2] - q[:, :2].mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    u = vt[0]
+    yaw = float(np.arctan2(u[1], u[0]))
+    R2 = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    uv = q[:, :2] @ R2
+    lo = np.array([uv[:, 0].min(), np.percentile(uv[:, 1], 2), q[:, 2].min()])
+    hi = np.array([uv[:, 0].max(), np.percentile(uv[:, 1], 98), q[:, 2].max()])
+    mid = 0.5 * (lo + hi)
+    centre = np.concatenate([R2 @ mid[:2], [mid[2]]])
+    T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
+    return T, hi - lo
 
 
 def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
@@ -311,7 +337,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:
         q = p_F[idx_above[w]]
-        T, size, _ = _box_from(q, cfg, None if n_F is None else n_F[idx_above[w]])
+        T, size = _wall_box(q, cfg)
         boxes.append((T, size, "wall", idx_above[w]))
         taken[w] = True
     rest = idx_above[~taken]

@@ -63,7 +63,7 @@ def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
 
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
-    from .export import FILENAMES, write_exports
+    from .export import write_exports
     from .obstacles import find_obstacles
     from .poses import prior_poses
     from .registration import FrameCloud, register
@@ -98,7 +98,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             warn(f"{session.name}: skipped {exc}")
             reg_clouds.append(None)
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid)
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude)
         n_points[k] = len(c)
         near = np.linalg.norm(c.points, axis=1) <= cfg.registration.max_range
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), reg_voxel)
@@ -112,17 +112,19 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     timings["registration"] = time.perf_counter() - t1
     del reg_clouds
 
-    # optional 2D stitching slot (pipelines.stitching, plugged in by the lead)
+    # 2D stitching: panoramas and an image-based witness of the tracker's relative motion
     stitching_info = None
     if cfg.reconstruct.stitching:
         t1 = time.perf_counter()
+        from pipelines.stitching.run import stitch_stage
+
+        prog("stitching", 0, 1)
         try:
-            from . import stitching  # noqa: F401
-        except ImportError:
-            warn("reconstruct.stitching is on but pipelines.stitching is not available; skipped")
-            stitching_info = {"status": "unavailable"}
-        else:
-            stitching_info = {"status": "not wired yet"}
+            stitching_info = stitch_stage(session, cfg.stitch, out)
+        except ScanmapError as exc:
+            warn(f"{session.name}: stitching skipped: {exc}")
+            stitching_info = {"status": f"failed: {exc}"}
+        prog("stitching", 1, 1)
         timings["stitching"] = time.perf_counter() - t1
 
     # 4. fusion (second pass over the frames with the final poses)
@@ -136,7 +138,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
             fr = session.load_frame(records[k])
         except ScanmapError:
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid).transformed(reg.T_world_camera[k])
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude).transformed(reg.T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights)
         if tsdf_frames is not None:
             tsdf_frames.append(k)

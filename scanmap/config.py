@@ -96,6 +96,7 @@ class SimulatorConfig:
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
+    png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
 
 
 @dataclass
@@ -219,6 +220,7 @@ class CloudConfig:
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
+    noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
     normal_step: int = 2                # pixels between the differenced neighbours
     normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
     min_incidence_cos: float = 0.15     # drop points seen at grazing incidence
@@ -286,7 +288,7 @@ class ObstaclesConfig:
 @dataclass
 class ReconstructConfig:
     """Composition switches (pipelines.reconstruct)."""
-    stitching: bool = False             # slot for the 2D stitching stage (pipelines.stitching)
+    stitching: bool = True              # 2D panoramas + homography motions vs the tracker (pipelines.stitching)
     frame_step: int = 1                 # use every n-th frame
     max_frames: int = 0                 # 0 = all
     report: bool = True
