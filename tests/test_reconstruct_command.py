@@ -49,6 +49,11 @@ def test_outputs_exist_and_validate(result):
     assert rep["map_points"] > 10000 and rep["obstacles"]["boxes"] >= 3
     html = (result / "report.html").read_text()
     assert "report_top.png" in html and "Tracker faults" in html
+    # map.ply is standard PLY: another library (trimesh) reads the same points
+    import trimesh
+
+    cloud = trimesh.load(result / "map.ply")
+    assert len(cloud.vertices) == rep["map_points"] and np.all(np.isfinite(cloud.vertices))
 
 
 def test_faults_are_repaired(sim, result):
@@ -95,18 +100,45 @@ def test_bad_options_fail_cleanly(sim, tmp_path, capsys):
 
 
 def test_demo_reconstructs_and_scores_a_sample(sim, tmp_path, capsys):
-    pytest.importorskip("pipelines.evaluate", reason="the evaluator (issue 2) is not merged yet")
     out = tmp_path / "demo"
     cfg = tmp_path / "demo.toml"
     cfg.write_text("[reconstruct]\nreport = false\n")
     rc = main(["demo", "--sample", str(sim), "-o", str(out), "--quiet", "--config", str(cfg)])
     assert rc == 0
     scores = json.loads((out / "evaluation.json").read_text())
-    assert set(scores) >= {"poses", "map", "obstacles"}, scores.keys()
+    assert set(scores["result"]) >= {"poses", "map", "obstacles"}, scores["result"].keys()
+    assert "poses" in scores["baseline"]
     assert (out / "obstacles.sdf").is_file()
-    assert "camera position RMSE" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "camera position RMSE" in table and "baseline" in table
+
+
+def test_bundled_sample_is_a_usable_session_with_truth():
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "data_samples" / "sample"
+    assert main(["info", str(sample / "session")]) == 0
+    assert (sample / "truth" / "truth.json").is_file()
 
 
 def test_demo_without_sample_is_a_clear_error(tmp_path, capsys):
     assert main(["demo", "--sample", str(tmp_path / "nothing"), "-o", str(tmp_path / "o")]) == 2
     assert "no sample session" in capsys.readouterr().err
+
+
+def test_reconstruct_runs_the_stitching_stage(tmp_path):
+    """Stitching is on by default inside reconstruct: panoramas, stitching.json and a report section."""
+    import json
+
+    from scanmap.cli import main
+
+    sim = tmp_path / "sim"
+    assert main(["simulate", str(sim), "--seed", "2", "--frames", "10", "--faults", "jumps", "--quiet"]) == 0
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(sim / "session"), "-o", str(out)]) == 0
+    stitching = json.loads((out / "stitching.json").read_text())
+    assert stitching["pairs"], "no stitched pair"
+    assert list((out / "panoramas").glob("*.png"))
+    report = json.loads((out / "report.json").read_text())
+    assert report["stitching"]["panoramas"]
+    assert "Panoramas and image-based motion check" in (out / "report.html").read_text()
