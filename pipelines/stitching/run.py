@@ -313,10 +313,12 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
 
 
 def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_depth, pos_of, cfg, K, w, h,
-                  depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3) -> list:
+                  depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3, neighbours: int = 3) -> list:
     """Join group panoramas that share a view: match the few cross-group frame pairs the tracker
     predicts to overlap most, and render the union of the groups from the original frames (warping
-    panoramas into each other would compound their distortions)."""
+    panoramas into each other would compound their distortions). Each part is tried against its
+    ``neighbours`` best-overlapping other parts only, so the matching grows linearly with the
+    recording even where the path loops back over itself."""
     owner = {}
     for g in res.groups:
         for p_i, p in enumerate(g.panoramas):
@@ -328,6 +330,7 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
     members = {pt: [k for k, o in owner.items() if o == pt] for pt in parts}
     cross: list[PairResult] = []
     tried = {(p.i, p.j) for p in res.pairs} | {(i, j) for i, j, _ in res.rejected}
+    candidates: dict[tuple[int, int], list] = {}
     for a in range(len(parts)):
         for b in range(a + 1, len(parts)):
             if parts[a][0] == parts[b][0]:
@@ -343,13 +346,21 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
                 for kj, o in zip(mb, ov):
                     if o >= min_pred_overlap and (min(ki, kj), max(ki, kj)) not in tried:
                         cand.append((float(o), min(ki, kj), max(ki, kj)))
-            for _, ki, kj in sorted(cand, reverse=True)[:per_pair]:
-                pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
-                if pr.hom.ok:
-                    pr.cross_group = True
-                    cross.append(pr)
-                else:
-                    res.rejected.append((pr.i, pr.j, "cross-group: " + pr.hom.reason))
+            if cand:
+                candidates[(a, b)] = sorted(cand, reverse=True)[:per_pair]
+    best_of: dict[int, list] = {}
+    for (a, b), cand in candidates.items():
+        best_of.setdefault(a, []).append((cand[0][0], (a, b)))
+        best_of.setdefault(b, []).append((cand[0][0], (a, b)))
+    chosen = {ab for lst in best_of.values() for _, ab in sorted(lst, reverse=True)[:neighbours]}
+    for ab in sorted(chosen):
+        for _, ki, kj in candidates[ab]:
+            pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
+            if pr.hom.ok:
+                pr.cross_group = True
+                cross.append(pr)
+            else:
+                res.rejected.append((pr.i, pr.j, "cross-group: " + pr.hom.reason))
     res.pairs.extend(cross)
     if not cross:
         return []
