@@ -154,7 +154,13 @@ class CameraTrackerConfig:
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
     max_rotation_deg: float = 35.0      # wider turns overlap too little for a reliable ICP
-    outlier_factor: float = 4.0         # pairs with a residual above this many medians are dropped
+    outlier_factor: float = 4.0         # info_weighting off: pairs with a residual above this many medians are dropped
+    info_weighting: bool = True         # weight each pair by its ICP's 6x6 information matrix (Open3D's)
+    info_power: float = 0.5             # ... raised to this matrix power (1: as is, 0: unweighted); 0.5 fits the
+                                        # bench's true per-pair ICP errors better than 0 or 1 (t log-likelihood)
+    info_floor_mm: float = 0.63         # ... plus a covariance floor per axis the ICP does not see (tracker noise)
+    info_floor_deg: float = 0.032
+    chi2_reject_p: float = 1e-3         # info_weighting: pairs whose whitened residual has chi2(6) tail below this are dropped
     min_fitness: float = 0.3            # ICP fitness (share of points within the final 2 cm gate) below this: dropped
     max_pairs: int = 60                 # the pairs that turned most
     bootstrap: int = 30                 # resamples for the uncertainty

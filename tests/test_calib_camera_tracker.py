@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipelines.calibration.camera_tracker import pair_residuals, refine_ax_xb, solve_ax_xb
+from pipelines.calibration.camera_tracker import (camera_residuals, pair_residuals, pair_whiteners, refine_ax_xb,
+                                                   solve_ax_xb)
 from scanmap import geometry as g
 from scanmap.cli import main
 
@@ -30,6 +31,30 @@ def test_ax_xb_solver_on_exact_and_noisy_motions():
     assert d < 1e-3 and math.degrees(a) < 0.1
     dist, _ = pair_residuals(Xr, An, B)
     assert dist[:2].min() > 5 * np.median(dist[2:])
+
+
+def test_information_weighting_trusts_the_certain_pairs():
+    # half the pairs have 10x noisier camera translations (sliding ICP); their information says so
+    rng = np.random.default_rng(2)
+    X = g.make_T(Rotation.from_rotvec([0.3, -1.2, 0.5]).as_matrix(), [0.04, -0.03, 0.02])
+    m = 40
+    A = np.array([g.make_T(Rotation.from_rotvec(rng.normal(0, 0.4, 3)).as_matrix(), rng.normal(0, 0.3, 3))
+                  for _ in range(m)])
+    B = X[None] @ A @ g.invert(X)[None]
+    sig = np.where(np.arange(m) < m // 2, 0.3e-3, 3e-3)
+    An = A.copy()
+    An[:, :3, 3] += rng.normal(0, 1, (m, 3)) * sig[:, None]
+    info = np.array([np.diag([1e8] * 3 + [1 / s ** 2] * 3) for s in sig])
+    W = pair_whiteners(info)
+    r = camera_residuals(X, An, B)
+    C = np.linalg.inv(W[0].T @ W[0])
+    assert np.allclose(np.einsum("mij,mj->mi", W, r)[0] @ np.einsum("mij,mj->mi", W, r)[0], r[0] @ np.linalg.inv(C) @ r[0])
+    e_w = g.pose_error(X, refine_ax_xb(solve_ax_xb(An, B), An, B, W=W))[0]
+    e_u = g.pose_error(X, refine_ax_xb(solve_ax_xb(An, B), An, B))[0]
+    assert e_w < 0.6 * e_u and e_w < 0.5e-3
+    # power 0: every pair alike
+    W0 = pair_whiteners(info, power=0.0)
+    assert np.allclose(W0, W0[0])
 
 
 def test_degenerate_motion_keeps_the_unobserved_translation_at_the_prior():

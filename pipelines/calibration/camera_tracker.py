@@ -3,7 +3,9 @@
 For frames i, j the camera's motion A = T_ci_cj comes from depth registration (point-to-plane ICP) and
 the tracker's motion B = T_ti_tj from the pose stream; both describe one rigid body, so B X = X A with
 X = T_tracker_camera. Rotation from the rotation axes (Kabsch on log maps), translation by linear least
-squares, then a robust joint refinement; bootstrap over the motion pairs gives the uncertainty. The ICP
+squares, then a robust joint refinement, each pair weighted by its ICP's information matrix (range noise
+makes some pairs' ICP far less certain, and along some directions only) with a chi-square test against
+ICP slips; bootstrap over the motion pairs gives the uncertainty. The ICP
 is kept here on purpose (self-contained, initialised from the tracker): calibration must not depend on
 the reconstruction's registration stage it is meant to improve.
 """
@@ -16,6 +18,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from pipelines.clouds import flying_pixel_mask
 from scanmap import geometry as g
@@ -100,11 +103,41 @@ def pair_residuals(X, A, B):
     return g.pose_error(B @ X[None], X[None] @ A)
 
 
+def camera_residuals(X, A, B):
+    """(m, 6) [rotation vector, translation] of D_k = A_k (X^-1 B_k X)^-1: the ICP motion's error against
+    the tracker's, as a left perturbation in camera i's frame, which is the frame and the order of
+    Open3D's ICP information matrix (p -> p + w x p + t)."""
+    P = g.invert(X)[None] @ B @ X[None]
+    D = A @ np.linalg.inv(P)
+    return np.hstack([Rotation.from_matrix(D[:, :3, :3]).as_rotvec(), D[:, :3, 3]])
+
+
+def pair_whiteners(info, sigma_m=2e-3, sigma_rad=math.radians(0.1), power=1.0, floor_m=0.0, floor_rad=0.0):
+    """(m, 6, 6) W_k with |W_k r|^2 = r^T C_k^-1 r for the ICP information matrices info (m, 6, 6, Open3D's
+    [rotation, translation] order). C_k = info_k^-1 scaled so the median pair has sigma_m of translation
+    (a typical pair keeps the unweighted sigma), in units of (sigma_rad, sigma_m) raised to the matrix power
+    `power` (1: the information as is; 0: every pair alike), plus a floor (floor_rad, floor_m) for what
+    the ICP's information does not see (tracker noise, range bias)."""
+    C = np.linalg.inv(np.asarray(info, float) + 1e-9 * np.eye(6))
+    sc = sigma_m / np.median(np.sqrt(np.trace(C[:, 3:, 3:], axis1=1, axis2=2) / 3))
+    S = np.diag([sigma_rad] * 3 + [sigma_m] * 3)
+    Si = np.linalg.inv(S)
+    F = np.diag([floor_rad ** 2] * 3 + [floor_m ** 2] * 3)
+    W = []
+    for c in C:
+        w, V = np.linalg.eigh(Si @ (sc ** 2 * c) @ Si)
+        ck = S @ (V @ np.diag(np.maximum(w, 1e-12) ** power) @ V.T) @ S + F
+        W.append(np.linalg.cholesky(np.linalg.inv(ck)).T)
+    return np.array(W)
+
+
 def refine_ax_xb(X0, A, B, sigma_m=2e-3, sigma_rad=math.radians(0.1), f_scale=2.0, X_prior=None,
-                 prior_m=0.02, prior_rad=math.radians(3.0)):
+                 prior_m=0.02, prior_rad=math.radians(3.0), W=None):
     """Robust least squares of B X = X A over X, starting at X0. X_prior (the stored, hand-measured X)
     adds a weak prior of prior_m / prior_rad per axis: it decides only the directions the motion leaves
-    unobserved (the translation along the axis of a motion that turns about one axis only)."""
+    unobserved (the translation along the axis of a motion that turns about one axis only).
+    W (m, 6, 6, from pair_whiteners): whiten each pair's camera_residuals with it instead of dividing the
+    tracker-frame residual by sigma_m / sigma_rad."""
     def unpack(x):
         X = X0.copy()
         X[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix() @ X0[:3, :3]
@@ -113,11 +146,14 @@ def refine_ax_xb(X0, A, B, sigma_m=2e-3, sigma_rad=math.radians(0.1), f_scale=2.
 
     def fun(x):
         X = unpack(x)
-        L = B @ X[None]
-        Rr = X[None] @ A
-        rt = (L[:, :3, 3] - Rr[:, :3, 3]) / sigma_m
-        rr = Rotation.from_matrix(np.swapaxes(L[:, :3, :3], 1, 2) @ Rr[:, :3, :3]).as_rotvec() / sigma_rad
-        r = np.hstack([rt, rr]).ravel()
+        if W is not None:
+            r = np.einsum("mij,mj->mi", W, camera_residuals(X, A, B)).ravel()
+        else:
+            L = B @ X[None]
+            Rr = X[None] @ A
+            rt = (L[:, :3, 3] - Rr[:, :3, 3]) / sigma_m
+            rr = Rotation.from_matrix(np.swapaxes(L[:, :3, :3], 1, 2) @ Rr[:, :3, :3]).as_rotvec() / sigma_rad
+            r = np.hstack([rt, rr]).ravel()
         if X_prior is not None:
             dp = (X[:3, 3] - X_prior[:3, 3]) / prior_m
             dr = Rotation.from_matrix(X_prior[:3, :3].T @ X[:3, :3]).as_rotvec() / prior_rad
@@ -197,7 +233,8 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
                            "turn the camera about different axes while recording")
     cand.sort(reverse=True)
     cand = cand[:cfg.max_pairs]
-    As, Bs, pairs = [], [], []
+    import open3d as o3d
+    As, Bs, pairs, infos = [], [], [], []
     for n, (_, i, j) in enumerate(cand):
         B = g.invert(T_tr[i]) @ T_tr[j]
         A0 = g.invert(X_stored) @ B @ X_stored
@@ -209,22 +246,38 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         As.append(A)
         Bs.append(B)
         pairs.append((i, j))
+        if cfg.info_weighting:
+            # the fine stage's gate (icp_pair: max_corr / 4)
+            infos.append(np.asarray(o3d.pipelines.registration.get_information_matrix_from_point_clouds(
+                clouds[j][1], clouds[i][1], cfg.max_correspondence / 4, A)))
     if len(As) < 3:
         raise ScanmapError(f"camera-tracker: ICP converged on only {len(As)} pairs (fitness >= {cfg.min_fitness}); "
                            "is the scene static and in view?")
     A, B = np.array(As), np.array(Bs)
+    W = None
+    if cfg.info_weighting:
+        W = pair_whiteners(np.array(infos), power=cfg.info_power, floor_m=1e-3 * cfg.info_floor_mm,
+                           floor_rad=math.radians(cfg.info_floor_deg))
     X0 = solve_ax_xb(A, B)
-    X = refine_ax_xb(X0, A, B, X_prior=X_stored)
+    X = refine_ax_xb(X0, A, B, X_prior=X_stored, W=W)
     d, a = pair_residuals(X, A, B)
     # drop pairs far off (a tracker jump, an ICP slip), then solve again
-    z = np.hypot(d / max(np.median(d), 1e-4), a / max(np.median(a), 1e-5))
-    keep = z < cfg.outlier_factor
+    if W is not None:
+        # chi-square test of the whitened residual, its scale taken from the data (median against chi2(6)'s)
+        q = (np.einsum("mij,mj->mi", W, camera_residuals(X, A, B)) ** 2).sum(1)
+        k2 = max(float(np.median(q)) / float(chi2.median(6)), 1e-12)
+        keep = q / k2 < chi2.isf(cfg.chi2_reject_p, 6)
+        W = W / math.sqrt(k2)
+    else:
+        z = np.hypot(d / max(np.median(d), 1e-4), a / max(np.median(a), 1e-5))
+        keep = z < cfg.outlier_factor
     notes = []
     if (~keep).any() and keep.sum() >= 3:
         notes.append(f"{int((~keep).sum())} motion pairs dropped as outliers")
         A, B = A[keep], B[keep]
+        W = None if W is None else W[keep]
         pairs = [p for p, k in zip(pairs, keep) if k]
-        X = refine_ax_xb(solve_ax_xb(A, B), A, B, X_prior=X_stored)
+        X = refine_ax_xb(solve_ax_xb(A, B), A, B, X_prior=X_stored, W=W)
         d, a = pair_residuals(X, A, B)
     axes = Rotation.from_matrix(B[:, :3, :3]).as_rotvec()
     sv = np.linalg.svd(axes / np.linalg.norm(axes, axis=1, keepdims=True), compute_uv=False)
@@ -240,7 +293,7 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     boots = []
     for _ in range(cfg.bootstrap):
         k = rng.integers(0, len(A), len(A))
-        boots.append(refine_ax_xb(X, A[k], B[k], X_prior=X_stored))
+        boots.append(refine_ax_xb(X, A[k], B[k], X_prior=X_stored, W=None if W is None else W[k]))
     sig_t = sig_r = float("nan")
     sigma_axes = []
     if len(boots) >= 3:
