@@ -92,6 +92,7 @@ class SimulatorConfig:
     obstacles: int | None = None        # 4..8; None = random per seed
     jitter_mm: float | None = None      # tracker jitter; None = random per seed in 0.1-0.8 mm
     static: bool = False                # camera held still (tripod) for the whole recording
+    motion: typing.Literal["walk", "calibration"] = "walk"  # hand-held walk round the cell, or waved about three axes
     hand_eye_error_mm: float = 0.0      # perturbs the T_tracker_camera written to session.json
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)

@@ -4,13 +4,11 @@ about all three axes in front of a static cell, as a camera-to-tracker calibrati
 unobservable). Truth: T_tracker_camera; the session stores a perturbed one."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from devices.simulator.path import look_rotation
+from devices.simulator.path import CalibrationPath
 from devices.simulator.scan import perturb_pose, random_hand_eye
 from devices.simulator.scene import make_scene
 from devices.simulator.tof import depth_to_raw, o3d301_camera, render_frame
@@ -20,15 +18,8 @@ from scanmap.session import SessionWriter
 
 
 def calibration_motion(t, standoff=2.2, height=1.3):
-    """T_world_camera (n,4,4): an arc of +-35 deg about the cell at `standoff`, nodding +-15 deg and
-    rolling +-30 deg at unrelated frequencies, always looking near the cell's centre."""
-    az = np.radians(35) * np.sin(2 * np.pi * t / 9.0)
-    p = np.stack([standoff * np.cos(az), standoff * np.sin(az), height + 0.25 * np.sin(2 * np.pi * t / 5.3)], axis=1)
-    target = np.stack([0.3 * np.sin(2 * np.pi * t / 4.1), 0.3 * np.cos(2 * np.pi * t / 6.7),
-                       0.5 + 0.45 * np.sin(2 * np.pi * t / 3.7)], axis=1)
-    roll = np.radians(30) * np.sin(2 * np.pi * t / 3.1)
-    R = look_rotation(target - p, roll)
-    return g.make_T(R, p)
+    """T_world_camera (n,4,4) of the simulator's calibration motion (`scanmap simulate --motion calibration`)."""
+    return CalibrationPath(standoff, height).poses(t)
 
 
 def calibration_session(out: Path, seed=0, frames=45, frame_rate=5.0, jitter_mm=0.3, hand_eye_error_mm=5.0,

@@ -161,3 +161,30 @@ def test_config_file_gives_defaults_and_options_override(tmp_path, capsys):
     cfg.write_text("[simulator]\nframez = 2\n")
     assert main(["simulate", str(tmp_path / "b"), "--config", str(cfg), "--quiet"]) == 2
     assert "frames" in capsys.readouterr().err
+
+
+def _rotation_axes(T, lag):
+    from scanmap import geometry
+
+    R_rel = np.swapaxes(T[:-lag, :3, :3], 1, 2) @ T[lag:, :3, :3]
+    w = geometry.log_se3(geometry.make_T(R_rel, np.zeros((len(R_rel), 3))))[:, 3:]
+    big = np.linalg.norm(w, axis=1) > np.radians(2)
+    return w[big] / np.linalg.norm(w[big], axis=1, keepdims=True)
+
+
+def test_calibration_motion_turns_about_three_axes(tmp_path):
+    """`--motion calibration` waves the camera so that AX = XB sees rotation about every axis; the
+    hand-held walk turns mostly about the vertical."""
+    from devices.simulator.path import CalibrationPath, make_path
+    from scanmap.cli import main
+
+    t = np.arange(0, 12, 0.2)
+    sv_cal = np.linalg.svd(_rotation_axes(CalibrationPath().poses(t), 3), compute_uv=False)
+    sv_walk = np.linalg.svd(_rotation_axes(make_path(1, 1.5, (4.0, 4.0), 0.0, 12.0).poses(t), 3), compute_uv=False)
+    assert sv_cal[2] / sv_cal[0] > 0.2, sv_cal
+    assert sv_walk[2] / sv_walk[0] < sv_cal[2] / sv_cal[0], (sv_walk, sv_cal)
+    out = tmp_path / "cal"
+    assert main(["simulate", str(out), "--seed", "1", "--frames", "3", "--faults", "none",
+                 "--motion", "calibration", "--quiet"]) == 0
+    _, T = read_tum(out / "truth" / "camera_poses.txt")
+    assert len(T) == 3 and np.all(np.isfinite(T))

@@ -113,3 +113,33 @@ def make_path(seed: int, obstacle_radius: float, half_extent: tuple[float, float
     target = CubicSpline(tt, tgt, bc_type="natural")
     roll = CubicSpline(tt, np.deg2rad(rng.uniform(-4, 4, n_t)), bc_type="natural")
     return CameraPath(t_start, t_end, (s_all, th_all), (tg, s), loop, target, roll, static)
+
+
+@dataclass
+class CalibrationPath:
+    """The camera waved about all three axes in front of the cell, as a camera-to-tracker calibration
+    asks for: an arc of +-35 deg about the cell at ``standoff``, nodding +-15 deg and rolling +-30 deg at
+    unrelated frequencies, always looking near the cell's centre. (The hand-held walk turns mostly about
+    the vertical, which leaves one direction of T_tracker_camera's translation unobservable.)"""
+    standoff: float = 2.2
+    height: float = 1.3
+    static: bool = False
+
+    def poses(self, t: np.ndarray) -> np.ndarray:
+        """T_world_camera (n,4,4) at times t (n,)."""
+        t = np.atleast_1d(np.asarray(t, float))
+        if self.static:
+            t = np.zeros_like(t)
+        az = np.radians(35) * np.sin(2 * np.pi * t / 9.0)
+        p = np.stack([self.standoff * np.cos(az), self.standoff * np.sin(az),
+                      self.height + 0.25 * np.sin(2 * np.pi * t / 5.3)], axis=1)
+        target = np.stack([0.3 * np.sin(2 * np.pi * t / 4.1), 0.3 * np.cos(2 * np.pi * t / 6.7),
+                           0.5 + 0.45 * np.sin(2 * np.pi * t / 3.7)], axis=1)
+        R = look_rotation(target - p, np.radians(30) * np.sin(2 * np.pi * t / 3.1))
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = p
+        return T
+
+    def positions(self, t: np.ndarray) -> np.ndarray:
+        return self.poses(t)[:, :3, 3]

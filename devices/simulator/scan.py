@@ -17,7 +17,7 @@ from scanmap.config import SimulatorConfig
 from scanmap.errors import ScanmapError
 from scanmap.session import SessionWriter, format_pose_rows, POSES_HEADER
 
-from devices.simulator.path import make_path
+from devices.simulator.path import CalibrationPath, make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
@@ -134,8 +134,11 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     scene = make_scene(seed, cfg.obstacles)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
-    path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
-                     (cfg.speed_min, cfg.speed_max), static=cfg.static)
+    if cfg.motion == "calibration":
+        path = CalibrationPath(standoff=min(2.2, min(scene.half_extent) - 0.5), static=cfg.static)
+    else:
+        path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
+                         (cfg.speed_min, cfg.speed_max), static=cfg.static)
     T_tracker_camera = random_hand_eye(seed)
     T_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
     T_camera_tracker = geometry.invert(T_tracker_camera)

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="perturb the T_tracker_camera written to session.json (the truth keeps the true one)")
     parser.add_argument("--hand-eye-error-deg", type=float, help="rotation part of that perturbation")
     parser.add_argument("--static", action="store_true", default=None, help="camera held still for the whole recording")
+    parser.add_argument("--motion", choices=("walk", "calibration"),
+                        help="walk: hand-held walk round the cell (default); calibration: the camera waved about "
+                             "three axes in front of the cell, for `scanmap calibrate camera-tracker`")
     parser.add_argument("--latency-ms", type=float,
                         help="frame timestamps lag the exposure by this much (a camera-tracker time offset)")
     parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
@@ -31,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     from devices.simulator.scan import simulate
 
-    given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "hand_eye_error_mm",
+    given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
                                            "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if args.speed:
