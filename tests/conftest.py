@@ -23,3 +23,12 @@ def shared_data() -> Path:
     if p is None:
         pytest.skip("../shared/data is not available")
     return p
+
+
+@pytest.fixture(scope="session")
+def lh(shared_data) -> Path:
+    """The real Lighthouse captures and recordings (../shared/data/lighthouse)."""
+    d = shared_data / "lighthouse"
+    if not d.is_dir():
+        pytest.skip("no lighthouse data")
+    return d

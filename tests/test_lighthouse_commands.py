@@ -11,14 +11,6 @@ from scanmap.cli import main
 from scanmap.session import read_poses_csv
 
 
-@pytest.fixture(scope="module")
-def lh(shared_data):
-    d = shared_data / "lighthouse"
-    if not d.is_dir():
-        pytest.skip("no lighthouse data")
-    return d
-
-
 def test_info_pcap_json(lh, capsys):
     assert main(["lighthouse", "info", f"pcap://{lh / 'lh2_test_cal.pcap.gz'}", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

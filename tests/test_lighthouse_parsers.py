@@ -22,14 +22,6 @@ CAPTURES = ["tracker-gen2-wired-buttons.pcap.gz", "tracker-gen1-wired-buttons.pc
 
 
 @pytest.fixture(scope="module")
-def lh(shared_data):
-    d = shared_data / "lighthouse"
-    if not d.is_dir():
-        pytest.skip("no lighthouse data")
-    return d
-
-
-@pytest.fixture(scope="module")
 def lh2_capture(lh):
     return replay_pcap(lh / "lh2_test_cal.pcap.gz")
 

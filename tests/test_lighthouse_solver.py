@@ -15,14 +15,6 @@ from scanmap.geometry import T_from_pose7, invert, make_T, transform_points
 from scipy.spatial.transform import Rotation
 
 
-@pytest.fixture(scope="module")
-def lh(shared_data):
-    d = shared_data / "lighthouse"
-    if not d.is_dir():
-        pytest.skip("no lighthouse data")
-    return d
-
-
 def _object(n=20, seed=0):
     rng = np.random.default_rng(seed)
     d = rng.normal(size=(n, 3))
