@@ -5,7 +5,6 @@ import json
 import shutil
 
 import numpy as np
-import pytest
 
 from scanmap.cli import main
 from scanmap.session import read_poses_csv
