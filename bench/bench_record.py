@@ -27,6 +27,17 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
+
+def _stop(cam, trk, fds) -> None:
+    """End the camera simulator and the pty tracker feeder processes, close the pty."""
+    cam.terminate()
+    cam.wait()
+    if trk is not None:
+        trk.terminate()
+        trk.wait()
+        for fd in fds:
+            os.close(fd)
+
 def free_port() -> int:
     import socket
 
@@ -124,13 +135,7 @@ def run_throughput(args) -> dict:
             }
             return res
     finally:
-        cam.terminate()
-        cam.wait()
-        if trk is not None:
-            trk.terminate()
-            trk.wait()
-            for fd in fds:
-                os.close(fd)
+        _stop(cam, trk, fds)
 
 
 def _has_frame(out: Path) -> bool:
@@ -178,13 +183,7 @@ def run_kills(args) -> dict:
                 lost.append({"rep": rep, "frames": len(s.frames), "lost_frames_s": round(lf, 3),
                              "lost_poses_s": round(lp, 3), "info_rc": rc})
     finally:
-        cam.terminate()
-        cam.wait()
-        if trk is not None:
-            trk.terminate()
-            trk.wait()
-            for fd in fds:
-                os.close(fd)
+        _stop(cam, trk, fds)
     return {"kill_reps": lost, "all_load": all(x["info_rc"] == 0 for x in lost),
             "max_lost_s": max((max(x["lost_frames_s"], x["lost_poses_s"]) for x in lost if x["lost_frames_s"] is not None),
                               default=None)}

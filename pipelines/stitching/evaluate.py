@@ -37,51 +37,41 @@ def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(geometry.rotation_angle(Ra.T @ Rb)))
 
 
+def _project_into(session, a: int, b: int, T_true: dict, stride: int):
+    """Frame a's valid pixels (every `stride`-th) as pixel coordinates uv_a (n,2), where the true poses
+    project them in frame b, uv_b (n,2), and whether they land inside b's image, (n,) bool."""
+    from scanmap.camera import depth_to_points, project_points
+
+    cam = session.camera
+    fr = session.load_frame(a)
+    sub = np.zeros_like(fr.valid)
+    sub[::stride, ::stride] = True
+    p, flat = depth_to_points(fr.depth_m, cam, fr.valid & sub)
+    q = geometry.transform_points(np.linalg.inv(T_true[b]) @ T_true[a], p)
+    uv_b, _ = project_points(cam, q)
+    inside = (q[:, 2] > 0.05) & (uv_b[:, 0] >= 0) & (uv_b[:, 0] < cam.width) & (uv_b[:, 1] >= 0) & (uv_b[:, 1] < cam.height)
+    uv_a = np.stack([flat % cam.width, flat // cam.width], 1).astype(float)
+    return uv_a, uv_b, inside
+
+
 def true_overlap(session, i: int, j: int, T_true: dict, stride: int = 4) -> float:
     """min(share of i's valid pixels that project into j, and vice versa) under the true poses."""
-    from scanmap.camera import depth_to_points
-    cam = session.camera
     out = []
     for a, b in ((i, j), (j, i)):
-        fr = session.load_frame(a)
-        m = fr.valid.copy()
-        sub = np.zeros_like(m)
-        sub[::stride, ::stride] = True
-        p, _ = depth_to_points(fr.depth_m, cam, m & sub)
-        if len(p) == 0:
+        _, _, inside = _project_into(session, a, b, T_true, stride)
+        if len(inside) == 0:
             return 0.0
-        T_b_a = np.linalg.inv(T_true[b]) @ T_true[a]
-        q = geometry.transform_points(T_b_a, p)
-        z = q[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = cam.fx * q[:, 0] / z + cam.cx
-            v = cam.fy * q[:, 1] / z + cam.cy
-        inside = (z > 0.05) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         out.append(float(inside.mean()))
     return min(out)
 
 
 def h_truth_error(session, pair: dict, T_true: dict, stride: int = 6) -> float:
     """Median |H x - true projection| over frame i's valid pixels that land inside j, pixels."""
-    from scanmap.camera import depth_to_points
-    cam = session.camera
-    i, j = pair["i"], pair["j"]
-    fr = session.load_frame(i)
-    m = fr.valid.copy()
-    sub = np.zeros_like(m)
-    sub[::stride, ::stride] = True
-    p, flat = depth_to_points(fr.depth_m, cam, m & sub)
-    if len(p) == 0:
+    uv_i, uv_true, inside = _project_into(session, pair["i"], pair["j"], T_true, stride)
+    if len(inside) == 0:
         return float("nan")
-    T_j_i = np.linalg.inv(T_true[j]) @ T_true[i]
-    q = geometry.transform_points(T_j_i, p)
-    uv_true = np.stack([cam.fx * q[:, 0] / q[:, 2] + cam.cx, cam.fy * q[:, 1] / q[:, 2] + cam.cy], 1)
-    uv_i = np.stack([flat % cam.width, flat // cam.width], 1).astype(float)
-    H = np.asarray(pair["H"])
-    ph = np.hstack([uv_i, np.ones((len(uv_i), 1))]) @ H.T
+    ph = np.hstack([uv_i, np.ones((len(uv_i), 1))]) @ np.asarray(pair["H"]).T
     uv_h = ph[:, :2] / ph[:, 2:3]
-    inside = (q[:, 2] > 0.05) & (uv_true[:, 0] >= 0) & (uv_true[:, 0] < cam.width) & \
-             (uv_true[:, 1] >= 0) & (uv_true[:, 1] < cam.height)
     if not inside.any():
         return float("inf")
     return float(np.median(np.linalg.norm(uv_h[inside] - uv_true[inside], axis=1)))
