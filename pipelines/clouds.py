@@ -50,8 +50,9 @@ def _shift(a: np.ndarray, dv: int, du: int, fill) -> np.ndarray:
 
 
 def flying_pixel_mask(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m: float,
-                      min_consistent: int, sigma: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) bool: True where a pixel agrees in depth with at least `min_consistent` of its 8 neighbours.
+                      min_consistent: int, sigma: np.ndarray | None = None, min_share: float = 0.0) -> np.ndarray:
+    """(H, W) bool: True where a pixel agrees in depth with at least `min_consistent` of its 8 neighbours
+    (min_share > 0: with that share of its valid neighbours, at least 2 and at most min_consistent).
 
     Flying (mixed) pixels at depth edges sit between foreground and background and agree with
     almost none of their neighbours; a pixel on a straight edge of a real surface still agrees with 5.
@@ -62,10 +63,63 @@ def flying_pixel_mask(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m:
         # weak returns are noisy: two neighbours on one surface differ by ~sqrt(2) sigma
         tol = np.maximum(tol, 3.0 * np.sqrt(2.0) * sigma)
     consistent = np.zeros(d.shape, dtype=np.int8)
+    present = np.zeros(d.shape, dtype=np.int8)
     with np.errstate(invalid="ignore"):
         for dv, du in _NEIGHBOURS:  # 8 whole-image operations, not a pixel loop
-            consistent += np.abs(_shift(d, dv, du, np.nan) - d) <= tol
+            dn = _shift(d, dv, du, np.nan)
+            consistent += np.abs(dn - d) <= tol
+            present += np.isfinite(dn)
+    if min_share > 0:
+        # weak far returns (a floor at grazing incidence) are often invalid: a pixel there has few valid
+        # neighbours, and needing min_consistent of 8 would drop the whole far floor
+        need = np.clip(np.ceil(min_share * present), 2, min_consistent)
+        return valid & (consistent >= need)
     return valid & (consistent >= min_consistent)
+
+
+def consistent_plane_depth(P: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, radius: int, rel: float,
+                           abs_m: float, min_support: int = 6) -> np.ndarray:
+    """(H, W, 3): each masked pixel's point moved along its own ray onto the plane fitted to the points
+    of its (2r+1)^2 window that are in `mask` and agree with its depth (|d - d_n| <= max(rel * d, abs_m)).
+
+    ToF range noise lies along the rays, so a far floor seen at grazing incidence puts a pixel's point
+    centimetres from where its ray met the floor; the plane of its neighbours on the same surface
+    averages that down. A plane (1/z affine in the image) rather than the neighbours' mean, so a
+    pixel at a silhouette stays on its ray instead of being pulled into the object by the one-sided
+    window; the depth test keeps foreground and background apart. Pixels with fewer than min_support
+    agreeing neighbours, or whose neighbours are all in one row or column, keep their own point.
+    Whole-image shifts, one per window offset: no loop over pixels.
+    """
+    z = P[..., 2].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(mask & (z > 0), 1.0 / z, np.nan)
+    d = np.where(mask, depth_m, np.nan).astype(np.float32)
+    tol = np.maximum(rel * d, abs_m)
+    # sums of the least-squares fit f = a + b du + c dv over the agreeing neighbours (the pixel included)
+    s1 = np.where(np.isfinite(f), 1.0, 0.0)
+    su = np.zeros_like(s1); sv = np.zeros_like(s1)
+    suu = np.zeros_like(s1); suv = np.zeros_like(s1); svv = np.zeros_like(s1)
+    sf = np.nan_to_num(f); suf = np.zeros_like(s1); svf = np.zeros_like(s1)
+    with np.errstate(invalid="ignore"):
+        for dv in range(-radius, radius + 1):
+            for du in range(-radius, radius + 1):
+                if dv == 0 and du == 0:
+                    continue
+                fn = _shift(f, dv, du, np.nan)
+                ok = (np.abs(_shift(d, dv, du, np.nan) - d) <= tol) & np.isfinite(fn)
+                w = ok.astype(np.float64)
+                fw = np.where(ok, fn, 0.0)
+                s1 += w; su += du * w; sv += dv * w
+                suu += du * du * w; suv += du * dv * w; svv += dv * dv * w
+                sf += fw; suf += du * fw; svf += dv * fw
+    # intercept a of the 3x3 normal equations by Cramer's rule
+    det = s1 * (suu * svv - suv * suv) - su * (su * svv - suv * sv) + sv * (su * suv - suu * sv)
+    num = sf * (suu * svv - suv * suv) - su * (suf * svv - suv * svf) + sv * (suf * suv - suu * svf)
+    good = mask & (s1 >= min_support) & (det > 1e-6 * s1 ** 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = num / det
+        scale = np.where(good & (a > 0), 1.0 / (a * z), 1.0)
+    return (P * scale[..., None]).astype(P.dtype)
 
 
 def _smoothed_points(P: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray:
@@ -133,17 +187,26 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     ok &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
     strict = ok
     if cfg.flying_pixel_filter:
-        sigma = None
-        if amplitude is not None and cfg.noise_k > 0:
-            sigma = cfg.noise_k / np.sqrt(np.maximum(np.asarray(amplitude, dtype=np.float32), 1.0))
-        strict = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours, sigma)
+        def sigma(k):  # range noise of a pixel from its amplitude (shot noise), or None
+            if amplitude is None or k <= 0:
+                return None
+            return k / np.sqrt(np.maximum(np.asarray(amplitude, dtype=np.float32), 1.0))
+
+        strict = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours,
+                                   sigma(cfg.noise_k), cfg.flying_min_share)
         if tentative and cfg.tentative_min_neighbours >= 0:
             if cfg.tentative_min_neighbours > 0:
-                ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.tentative_min_neighbours, sigma)
+                ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.tentative_min_neighbours,
+                                       sigma(cfg.tentative_noise_k), cfg.flying_min_share)
         else:
             ok = strict
     else:
         ok = strict
+    if cfg.smooth_radius > 0:
+        far = ok & (rng >= cfg.smooth_min_range)
+        if far.any():
+            P = np.where(far[..., None], consistent_plane_depth(P, depth_m, ok, cfg.smooth_radius, cfg.flying_rel,
+                                                                cfg.flying_abs), P)
     normals, nok = grid_normals(P, strict, cfg.normal_step, cfg.normal_smooth)
     if ok is not strict:
         # tentative pixels get normals from the relaxed grid; strict ones keep theirs (mixed pixels bend normals)

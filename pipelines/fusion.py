@@ -189,6 +189,43 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) ->
     return FusedMap(p, n, fused.weights, fused.counts, fused.frames, fused.voxel)
 
 
+def free_space_votes(points: np.ndarray, frames, camera, tol_rel: float = 0.03, tol_abs: float = 0.05) -> np.ndarray:
+    """How many frames looked through each point: (n, 3) map points -> (n,) int votes.
+
+    frames: iterable of (depth_m (H, W), valid (H, W) bool, T_world_camera (4, 4)). A frame votes
+    against a point that projects into it where every valid pixel of the 3x3 around it measured a
+    surface farther away than the point (by max(tol_rel * depth, tol_abs)): its light passed through
+    where the point is. Mixed pixels at a silhouette and multipath ghosts are seen from one viewpoint
+    and looked through from the others; a real surface is not (the 3x3 minimum keeps thin structures
+    such as a table leg from being voted away by a neighbour pixel that just missed them).
+    """
+    import cv2
+
+    from scanmap.camera import project_points
+
+    pts = np.asarray(points, dtype=np.float64)
+    votes = np.zeros(len(pts), np.int32)
+    if len(pts) == 0:
+        return votes
+    H, W = camera.height, camera.width
+    kernel = np.ones((3, 3), np.uint8)
+    for depth_m, valid, T_world_camera in frames:
+        d = np.where(valid & np.isfinite(depth_m) & (depth_m > 0), depth_m, np.inf).astype(np.float32)
+        d_min = cv2.erode(d, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+        T_cw = np.linalg.inv(T_world_camera)
+        p_c = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+        uv, in_front = project_points(camera, p_c)
+        u = np.round(uv[:, 0]).astype(np.int64)
+        v = np.round(uv[:, 1]).astype(np.int64)
+        inside = in_front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        i = np.flatnonzero(inside)
+        rng = np.linalg.norm(p_c[i], axis=1) if camera.depth == "radial" else p_c[i, 2]
+        seen = d_min[v[i], u[i]]
+        through = np.isfinite(seen) & (seen > rng + np.maximum(tol_rel * rng, tol_abs))
+        votes[i[through]] += 1
+    return votes
+
+
 def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max: float = 5.0,
               block_count: int = 40000):
     """TSDF mesh with open3d.t.geometry.VoxelBlockGrid (the legacy ScalableTSDFVolume is empty in 0.20).
@@ -226,19 +263,12 @@ def tsdf_mesh(frames, camera, voxel: float, trunc_voxels: float = 4.0, depth_max
     return mesh
 
 
-def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
-                            max_curvature: float = 1.0, drop_beyond: float | None = None,
-                            sigma_1m: float = 0.004, tentative_drop: float | None = None) -> FusedMap:
-    """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
+def _cell_planes(p: np.ndarray, w: np.ndarray, cell: float):
+    """Weighted plane of every occupied cell's 3x3x3 cell neighbourhood.
 
-    Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
-    covariance over its 3x3x3 cell neighbourhood give a plane (smallest eigenvector), and the cell's
-    points are moved onto it along that normal (at most max_shift).
-    """
-    p = fused.points
-    if len(p) < 10:
-        return fused
-    w = fused.weights
+    p (n, 3), w (n,) -> (cell keys (m,) sorted, inv (n,) cell of each point, centroid (m, 3), normal
+    (m, 3), eigenvalues (m, 3) ascending, points in the neighbourhood (m,)). Linear in n: one
+    np.unique and 27 lookups."""
     keys = voxel_keys(p, cell)
     uk, inv = np.unique(keys, return_inverse=True)
     m = len(uk)
@@ -246,48 +276,109 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
     S1 = np.stack([np.bincount(inv, w * p[:, i], m) for i in range(3)], axis=1)
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     S2 = np.stack([np.bincount(inv, w * p[:, i] * p[:, j], m) for i, j in pairs], axis=1)
+    C = np.bincount(inv, None, m)
     ijk = np.stack([(uk >> (2 * _BITS)) & _MASK, (uk >> _BITS) & _MASK, uk & _MASK], axis=1)
-    A0 = np.zeros(m)
-    A1 = np.zeros((m, 3))
-    A2 = np.zeros((m, 6))
+    A0, A1, A2, AC = np.zeros(m), np.zeros((m, 3)), np.zeros((m, 6)), np.zeros(m)
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             for dz in (-1, 0, 1):
                 nk = ((ijk[:, 0] + dx) << (2 * _BITS)) | ((ijk[:, 1] + dy) << _BITS) | (ijk[:, 2] + dz)
-                pos = np.searchsorted(uk, nk)
-                pos = np.minimum(pos, m - 1)
+                pos = np.minimum(np.searchsorted(uk, nk), m - 1)
                 hit = uk[pos] == nk
                 A0[hit] += S0[pos[hit]]
                 A1[hit] += S1[pos[hit]]
                 A2[hit] += S2[pos[hit]]
+                AC[hit] += C[pos[hit]]
     c = A1 / A0[:, None]
     cov = np.empty((m, 3, 3))
     for k, (i, j) in enumerate(pairs):
         cov[:, i, j] = cov[:, j, i] = A2[:, k] / A0 - c[:, i] * c[:, j]
     vals, vecs = np.linalg.eigh(cov)
-    n_cell = vecs[:, :, 0]
+    return uk, inv, c, vecs[:, :, 0], vals, AC
+
+
+def _orientation_class(normals: np.ndarray) -> np.ndarray:
+    """(n, 3) unit normals -> (n,) int in 0..5: the signed axis the normal is closest to."""
+    a = np.argmax(np.abs(normals), axis=1)
+    return 2 * a + (np.take_along_axis(normals, a[:, None], 1)[:, 0] < 0)
+
+
+def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.03,
+                            max_curvature: float = 1.0, drop_beyond: float | None = None,
+                            sigma_1m: float = 0.004, tentative_drop: float | None = None,
+                            split_orientations: bool = True, min_face_points: int = 6,
+                            face_min_frames: int = 2) -> FusedMap:
+    """Grid version of project_to_surface, linear in the number of points (no k-NN queries).
+
+    Points are binned into cells of `cell` metres; for every occupied cell the weighted centroid and
+    covariance over its 3x3x3 cell neighbourhood give a plane (smallest eigenvector), and the cell's
+    points are moved onto it along that normal (at most max_shift).
+
+    split_orientations: neighbourhoods hold only points facing the same way (normals binned by their
+    closest signed axis). A 5 cm table leg or a 4 cm table top has several faces in one neighbourhood;
+    a plane through all of them is the dominant face's, and the other faces' points sit centimetres
+    off it: they were pulled onto it or dropped as noise. A point whose own-orientation neighbourhood
+    has fewer than min_face_points points is judged against the mixed neighbourhood instead (a lone
+    stray point must not escape the outlier test by having an odd normal).
+    """
+    p = fused.points
+    if len(p) < 10:
+        return fused
+    w = fused.weights
+    _, inv, c, n_cell, vals, _ = _cell_planes(p, w, cell)
     # not a plane (an edge or a corner): leave the cell's points where the voxel means put them
-    curved = vals[:, 0] > max_curvature * np.maximum(vals[:, 1], 1e-12)
-    n_pt = n_cell[inv]
+    curved = (vals[:, 0] > max_curvature * np.maximum(vals[:, 1], 1e-12))[inv]
+    c_pt, n_pt = c[inv], n_cell[inv]
+    d_mixed = np.abs(np.einsum("nc,nc->n", p - c_pt, n_pt))
+    t = fused.tentative
+    t_ok = None
+    if tentative_drop is not None and t is not None:
+        # tentative points are judged against the plane of the certain points around them: where
+        # mixed pixels make up a neighbourhood, the plane through it is theirs (a veil along the rays)
+        t_ok = np.zeros(len(p), bool)
+        cert, ti = np.flatnonzero(~t), np.flatnonzero(t)
+        if len(cert) >= min_face_points and len(ti):
+            keys_c, _, c_c, n_c, _, cnt_c = _cell_planes(p[cert], w[cert], cell)
+            kt = voxel_keys(p[ti], cell)
+            pos = np.minimum(np.searchsorted(keys_c, kt), len(keys_c) - 1)
+            hit = keys_c[pos] == kt
+            j = pos[hit]
+            dist = np.abs(np.einsum("nc,nc->n", p[ti[hit]] - c_c[j], n_c[j]))
+            t_ok[ti[hit]] = (cnt_c[j] >= min_face_points) & (dist <= tentative_drop)
+    if split_orientations:
+        cls = _orientation_class(fused.normals)
+        for k in np.unique(cls):
+            sel = np.flatnonzero(cls == k)
+            if len(sel) < min_face_points:
+                continue
+            _, inv_k, c_k, n_k, vals_k, cnt_k = _cell_planes(p[sel], w[sel], cell)
+            ok = (cnt_k >= min_face_points)[inv_k]
+            s = sel[ok]
+            c_pt[s], n_pt[s] = c_k[inv_k[ok]], n_k[inv_k[ok]]
+            curved[s] = (vals_k[:, 0] > max_curvature * np.maximum(vals_k[:, 1], 1e-12))[inv_k[ok]]
     sgn = np.sign(np.einsum("nc,nc->n", n_pt, fused.normals))
     sgn[sgn == 0] = 1
     n_pt = n_pt * sgn[:, None]
-    d = np.einsum("nc,nc->n", p - c[inv], n_pt)
-    keep = curved[inv]
-    d[keep] = 0.0
-    n_pt[keep] = fused.normals[keep]
+    d = np.einsum("nc,nc->n", p - c_pt, n_pt)
+    d[curved] = 0.0
+    n_pt[curved] = fused.normals[curved]
     if drop_beyond is None:
         ok = np.ones(len(p), bool)
     else:
         # a voxel's own noise: sigma_1m / sqrt(sum of its points' weights cos/r^2); far, grazing
         # surfaces are noisy but real, so the threshold grows with it
         sigma = sigma_1m / np.sqrt(np.maximum(fused.weights, 1e-9))
-        ok = np.abs(d) <= np.maximum(drop_beyond, 3.0 * sigma)
-    if tentative_drop is not None and fused.tentative is not None:
-        # tentative points stay only on a planar neighbourhood (not at an edge, where mixed pixels are)
-        # and close to it
-        t = fused.tentative
-        ok &= ~t | (~keep & (np.abs(d) <= tentative_drop))
+        limit = np.maximum(drop_beyond, 3.0 * sigma)
+        ok = np.abs(d) <= limit
+        if split_orientations and face_min_frames > 1:
+            # a point on its own face's plane but off the mixed neighbourhood's: a narrow face (a
+            # table leg's side) or a veil of mixed pixels hanging off a silhouette, which has normals
+            # of its own too. A veil moves with the viewpoint; a face is seen again from the next one.
+            ok &= (d_mixed <= limit) | (fused.frames >= face_min_frames)
+    if t_ok is not None:
+        # tentative points stay only on a planar neighbourhood (not at an edge, where mixed pixels are),
+        # close to its plane and to the certain points' plane
+        ok &= ~t | (~curved & (np.abs(d) <= tentative_drop) & t_ok)
     d = np.clip(d, -max_shift, max_shift)
     out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel,
                    fused.tentative)

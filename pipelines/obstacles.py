@@ -6,9 +6,12 @@ conservative boxes.
 2. Walls and fences: large vertical planes above the floor become thin boxes.
 3. The rest is clustered on an occupancy grid (26-connected); small clusters are noise.
 4. Each cluster is cut along the height where its horizontal footprint changes (a table's top from
-   its legs), each cut re-clustered (the legs fall apart), and each piece gets a gravity-aligned box
-   with the yaw of its minimum-area rectangle, or an oriented box where that is much smaller.
-5. Every box is inflated by a margin (half a voxel + the registration error + extra) and boxes that
+   its legs), each cut re-clustered (the legs fall apart), each piece cut again at the height that
+   most shrinks the boxes of what falls apart, and each piece gets a gravity-aligned box with the yaw
+   of its faces' normals or of its minimum-area rectangle (after a sparse fringe of stray points is
+   trimmed), or an oriented box where that is much smaller.
+5. Every box is inflated by a margin (half a voxel + the registration error + extra + a pixel's
+   footprint at the range it was seen from) and boxes that
    stand on the floor are extended down to it (the points close to the floor were taken as floor).
 """
 from __future__ import annotations
@@ -102,8 +105,9 @@ def _min_area_yaw(xy: np.ndarray) -> float:
     return float(np.radians(ang))
 
 
-def _normal_yaw(n_F: np.ndarray | None) -> float | None:
-    """Dominant face direction (mod 90 deg) of horizontal-facing normals, or None if there is none."""
+def _normal_yaw(n_F: np.ndarray | None) -> tuple[float, float] | None:
+    """Dominant face direction (mod 90 deg) of horizontal-facing normals and its strength (0..1: the
+    length of the mean of exp(4i yaw)), or None if there is none."""
     if n_F is None or len(n_F) < 10:
         return None
     side = np.abs(n_F[:, 2]) < 0.5
@@ -113,7 +117,7 @@ def _normal_yaw(n_F: np.ndarray | None) -> float | None:
     z = np.exp(4j * th).mean()
     if abs(z) < 0.3:  # no dominant direction (a cylinder)
         return None
-    return float(np.angle(z) / 4)
+    return float(np.angle(z) / 4), float(abs(z))
 
 
 def _rect(p_F: np.ndarray, yaw: float):
@@ -126,18 +130,19 @@ def _rect(p_F: np.ndarray, yaw: float):
     return np.concatenate([R @ mid[:2], [mid[2]]]), yaw, hi - lo
 
 
-def _yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None):
+def _yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: float = 0.8):
     """Gravity-aligned box around points in the floor frame: (centre (3,), yaw, size (3,)).
 
     The yaw is that of the minimum-area rectangle, unless the faces' normals give a dominant direction
-    whose rectangle is nearly as small: a box seen from one corner is an L, and the L's minimum-area
-    rectangle is as likely to lie along its diagonal, sweeping the free space in front of it.
+    that is strong (>= strong_normals) or whose rectangle is nearly as small: a box seen from one
+    corner is an L, and the L's minimum-area rectangle is as likely to lie along its diagonal,
+    sweeping the free space in front of it (a few stray points beside a face tip the balance too).
     """
     best = _rect(p_F, _min_area_yaw(p_F[:, :2]))
     ny = _normal_yaw(n_F)
     if ny is not None:
-        cand = _rect(p_F, ny)
-        if np.prod(cand[2][:2]) <= 1.15 * np.prod(best[2][:2]):
+        cand = _rect(p_F, ny[0])
+        if ny[1] >= strong_normals or np.prod(cand[2][:2]) <= 1.15 * np.prod(best[2][:2]):
             best = cand
     return best
 
@@ -216,6 +221,75 @@ def _z_runs(p_F: np.ndarray, g: float) -> list[tuple[np.ndarray, float, float]]:
     return out
 
 
+def _bbox_cells(grid: np.ndarray) -> int:
+    """Summed bounding-box volumes (in cells) of the 26-connected components of a 3D bool grid."""
+    from scipy import ndimage
+
+    lab, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    return sum(int(np.prod([s.stop - s.start for s in o])) for o in ndimage.find_objects(lab) if o is not None)
+
+
+def _split_heights(p_F: np.ndarray, g: float, gain: float, min_points: int, depth: int = 3,
+                   lo: float = -np.inf, hi: float = np.inf, max_candidates: int = 24
+                   ) -> list[tuple[np.ndarray, float, float]]:
+    """Recursively cut a piece at the height that most shrinks the boxes of what falls apart, while
+    the cut saves enough: the bounding boxes of the connected parts on both sides together below
+    `gain` times the piece's own.
+
+    _z_runs cuts where the summed footprint changes between height slices; a table top's sparse
+    underside edge (a strip of points along one side, centimetres below the top's slab) hardly
+    changes it, joins the legs under it, and turns two 5 cm legs into one box spanning both. Only
+    horizontal cuts: a box seen from two sides is an L in plan view, and cutting that would leave its
+    unseen inside free. p_F (n, 3) in the floor frame -> (indices into p_F, height of the cut below,
+    of the cut above) per connected part (lo/hi where there is none), covering every point.
+    """
+    n = len(p_F)
+    whole = [(np.arange(n), lo, hi)]
+    if depth <= 0 or n < 2 * min_points:
+        return whole
+    ijk = np.floor(p_F / g).astype(np.int64)
+    k0 = ijk.min(axis=0)
+    ijk -= k0
+    dims = ijk.max(axis=0) + 1
+    if dims[2] < 2:
+        return whole
+    occ = np.zeros(dims, bool)
+    occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    below_n = np.cumsum(np.bincount(ijk[:, 2], minlength=dims[2]))
+    cand = [c for c in range(1, dims[2]) if min_points <= below_n[c - 1] <= n - min_points]
+    if not cand:
+        return whole
+    cost = lambda c: _bbox_cells(occ[:, :, :c]) + _bbox_cells(occ[:, :, c:])
+    step = max(1, len(cand) // max_candidates)
+    tried = {c: cost(c) for c in cand[::step]}
+    c_best = min(tried, key=tried.get)
+    for c in cand:  # refine around the coarse optimum
+        if abs(c - c_best) < step and c not in tried:
+            tried[c] = cost(c)
+    c_best = min(tried, key=tried.get)
+    if tried[c_best] >= gain * _bbox_cells(occ):
+        return whole
+    z_cut = float((c_best + k0[2]) * g)
+    out = []
+    for side, a, b in ((ijk[:, 2] < c_best, lo, z_cut), (ijk[:, 2] >= c_best, z_cut, hi)):
+        idx = np.flatnonzero(side)
+        lab, nlab = _label_cells(ijk[idx])
+        sizes = np.bincount(lab, minlength=nlab)
+        big = sizes >= min_points
+        if big.any() and not big.all():
+            # crumbs the cut severed (they hung on through the other side) join the nearest part
+            from scipy.spatial import cKDTree
+
+            in_big = big[lab]
+            _, j = cKDTree(p_F[idx[in_big]]).query(p_F[idx[~in_big]])
+            lab[~in_big] = lab[in_big][j]
+        for comp in np.flatnonzero(np.bincount(lab, minlength=nlab)):
+            part = idx[lab == comp]
+            out += [(part[sub], a2, b2) for sub, a2, b2 in
+                    _split_heights(p_F[part], g, gain, min_points, depth - 1, a, b, max_candidates)]
+    return out
+
+
 def _walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
     """Large vertical planes -> list of (indices into p_F, wall frame R (3,3) columns u, normal, z)."""
     import open3d as o3d
@@ -279,9 +353,36 @@ def _wall_box(q: np.ndarray, cfg: ObstaclesConfig):
     return T, hi - lo
 
 
+def _fringe(p_F: np.ndarray, centre: np.ndarray, yaw: float, g: float, density: float, tol: float) -> np.ndarray:
+    """(n,) bool: the points inside the dense core of a piece along both horizontal box axes.
+
+    Along each axis the points are binned (g); the core runs from the first to the last bin holding
+    at least `density` times the median non-empty bin, and points more than tol beyond it are a
+    fringe: mixed pixels that veil a box's vertical edges from one viewpoint after another lie a few
+    centimetres outside its faces, a few per bin, while a face holds its points densely up to its edge.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    uv = (p_F[:, :2] - centre[:2]) @ np.array([[c, -s], [s, c]])
+    keep = np.ones(len(p_F), bool)
+    for ax in range(2):
+        x = uv[:, ax]
+        lo = x.min()
+        b = np.floor((x - lo) / g).astype(np.int64)
+        h = np.bincount(b)
+        dense = np.flatnonzero(h >= density * np.median(h[h > 0]))
+        keep &= (x >= lo + dense[0] * g - tol) & (x <= lo + (dense[-1] + 1) * g + tol)
+    return keep
+
+
 def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
     centre, yaw, size = _yaw_box(p_F, n_F)
+    if cfg.fringe_density > 0 and len(p_F) >= cfg.fringe_min_points:
+        inl = _fringe(p_F, centre, yaw, cfg.grid, cfg.fringe_density, cfg.fringe_tolerance)
+        if 0 < (~inl).sum() <= cfg.fringe_max_share * len(p_F):
+            p_F = p_F[inl]
+            n_F = None if n_F is None else n_F[inl]
+            centre, yaw, size = _yaw_box(p_F, n_F)
     if cfg.trim_share > 0 and len(p_F) >= cfg.trim_min_points:
         # stray points (mixed-pixel veils at a vertical edge, a fringe) stretch a large box by many
         # centimetres: drop the few points beyond the trim_share quantiles (+ trim_tolerance) across
@@ -354,9 +455,15 @@ def _bridge_gaps(boxes: list, cfg: ObstaclesConfig) -> None:
 
 def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: ObstaclesConfig, voxel: float,
                    registration_error: float = 0.0, up_hint: np.ndarray | None = None,
-                   normals: np.ndarray | None = None) -> ObstacleResult:
+                   normals: np.ndarray | None = None, camera_positions: np.ndarray | None = None,
+                   pixel_angle: float = 0.0) -> ObstacleResult:
     """Floor plane and conservative boxes from fused map points (n, 3) (frames (n,) = frames that saw
-    each, normals (n, 3) optional: they give boxes their yaw)."""
+    each, normals (n, 3) optional: they give boxes their yaw).
+
+    camera_positions (k, 3) and pixel_angle (rad, scanmap.camera.pixel_pitch) widen each box's margin
+    by cfg.edge_pixels pixel footprints at the range its points were seen from: the flying-pixel
+    filter takes the outermost pixel of every silhouette, so the surface reaches that far beyond
+    the map's last points (8 mm at 4 m)."""
     points = np.asarray(points, dtype=float)
     if len(points) < 100:
         raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
@@ -401,8 +508,15 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
                 part = members[run]
                 ijk2 = np.floor(p_F[part] / cfg.grid).astype(np.int64)
                 lab2, n2 = _label_cells(ijk2)
+                pieces = []
                 for c2 in range(n2):
                     piece = part[lab2 == c2]
+                    if cfg.height_split_gain > 0:
+                        pieces += [(piece[s], lo, hi) for s, lo, hi in _split_heights(
+                            p_F[piece], cfg.grid, cfg.height_split_gain, cfg.min_piece_points, lo=cut_lo, hi=cut_hi)]
+                    else:
+                        pieces.append((piece, cut_lo, cut_hi))
+                for piece, piece_lo, piece_hi in pieces:
                     if len(piece) < cfg.min_piece_points:
                         # too small to stand alone (a leg's end, a fringe): still an observed surface
                         piece_kind = "small"
@@ -411,24 +525,45 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
                     T, size, kind = _box_from(p_F[piece], cfg, None if n_F is None else n_F[piece])
                     if kind != "oriented":
                         lo_z, hi_z = T[2, 3] - 0.5 * size[2], T[2, 3] + 0.5 * size[2]
-                        if np.isfinite(cut_lo) and lo_z - cut_lo < 2 * cfg.grid:
-                            lo_z = cut_lo
-                        if np.isfinite(cut_hi) and cut_hi - hi_z < 2 * cfg.grid:
-                            hi_z = cut_hi
+                        if np.isfinite(piece_lo) and lo_z - piece_lo < 2 * cfg.grid:
+                            lo_z = piece_lo
+                        if np.isfinite(piece_hi) and piece_hi - hi_z < 2 * cfg.grid:
+                            hi_z = piece_hi
                         T[2, 3], size[2] = 0.5 * (lo_z + hi_z), hi_z - lo_z
                     boxes.append((T, size, piece_kind or kind, piece))
 
     if cfg.bridge_max_gap > 0:
         _bridge_gaps(boxes, cfg)
 
-    # drop tiny isolated boxes made of few points far from everything else? they are observed
-    # surfaces, so keep them (conservative), but merge boxes fully inside another.
+    margin_max = margin
+    # per box and box axis: margin + the footprint of the silhouette pixel the flying-pixel filter took
+    foot = None
+    if camera_positions is not None and len(camera_positions) and pixel_angle > 0 and cfg.edge_pixels > 0 and boxes:
+        from scipy.spatial import cKDTree
+
+        cams_F = (np.asarray(camera_positions, float) - o) @ R_wf
+        rng, j = cKDTree(cams_F).query(p_F)
+        ray = (p_F - cams_F[j]) / np.maximum(rng, 1e-9)[:, None]
+        foot = (rng * cfg.edge_pixels * pixel_angle, ray)
     scene_boxes = []
     for bi, (T, size, kind, members) in enumerate(boxes):
-        size = np.maximum(size, cfg.min_box_size) + 2 * margin
+        margin_v = np.full(3, margin)
+        if foot is not None and len(members):
+            base, ray = foot[0][members], foot[1][members]
+            along = np.ones((len(members), 3))
+            if n_F is not None:
+                # on a surface seen obliquely (a table top from 3 m) a pixel is stretched by 1 / cos
+                # along the ray's direction in the surface: the rim is lost farther out that way
+                nn = n_F[members]
+                cos = np.abs(np.einsum("ij,ij->i", ray, nn))
+                t = ray - np.einsum("ij,ij->i", ray, nn)[:, None] * nn
+                t /= np.maximum(np.linalg.norm(t, axis=1), 1e-9)[:, None]
+                along = np.maximum(1.0, np.abs(t @ T[:3, :3]) / np.maximum(cos, cfg.edge_min_cos)[:, None])
+            margin_v += np.percentile(base[:, None] * along, 90, axis=0)
+        size = np.maximum(size, cfg.min_box_size) + 2 * margin_v
         T = T.copy()
         bottom = T[2, 3] - 0.5 * abs(T[2, :3]) @ size if kind != "oriented" else None
-        if kind != "oriented" and bottom is not None and bottom < cfg.floor_clearance + margin + cfg.grid:
+        if kind != "oriented" and bottom is not None and bottom < cfg.floor_clearance + margin_v[2] + cfg.grid:
             # stands on the floor: extend it down to the floor surface
             top = T[2, 3] + 0.5 * size[2]
             new_bottom = 0.0
@@ -437,9 +572,11 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
         T_world_box = T_world_floor @ T
         scene_boxes.append(Box(f"{kind}_{bi}", T_world_box, size))
         labels[members] = bi
+        margin_max = max(margin_max, float(margin_v.max()))
     floor = Plane("floor", n, d)
     scene = ObstacleScene(boxes=scene_boxes, planes=[floor], cylinders=[], spheres=[], frame="map")
     stats = {"boxes": len(scene_boxes), "walls": len(wall_sets), "noise_points": int(n_noise),
              "floor_points": int(floor_in.sum()), "margin_m": margin,
+             "margin_max_m": margin_max,
              "box_volume_m3": float(sum(b.volume for b in scene_boxes))}
     return ObstacleResult(scene, T_world_floor, margin, labels, stats)

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from scanmap import geometry
+from scanmap.camera import pixel_pitch
 from scanmap.config import Config, config_to_dict
 from scanmap.errors import ScanmapError, warn
 
@@ -152,7 +153,32 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         # far surfaces (walls at 5 m) have noise wider than a voxel: averaging across the surface
         # brings the map to millimetres; points far off their local plane are dropped as noise
         fused = denoise(fused, fcfg.projection_cells, fcfg.projection_drop, fcfg.tentative_drop)
+    carved = 0
+    if fcfg.carve_max_frames > 0:
+        # third pass: voxels few frames saw, that other frames looked through, are ghosts
+        from .fusion import free_space_votes
+
+        cand = np.flatnonzero(fused.frames <= fcfg.carve_max_frames)
+
+        def depth_frames():
+            for j, k in enumerate(used_idx):
+                try:
+                    fr = session.load_frame(records[k])
+                except ScanmapError:
+                    continue
+                prog("free space", j + 1, len(used_idx))
+                yield fr.depth_m, fr.valid, reg.T_world_camera[k]
+        votes = free_space_votes(fused.points[cand], depth_frames(), session.camera, fcfg.carve_tol_rel,
+                                 fcfg.carve_tol_abs)
+        ghost = np.zeros(len(fused), bool)
+        ghost[cand[votes >= fcfg.carve_min_votes]] = True
+        carved = int(ghost.sum())
+        fused = fused.subset(~ghost)
     occupied = fused
+    if fused.tentative is not None and cfg.obstacles.tentative_min_frames > 1:
+        # a tentative voxel seen once is good enough to complete the map's surface, not to make a box
+        # (junk under a table would join its legs into one)
+        occupied = fused.subset(~fused.tentative | (fused.frames >= cfg.obstacles.tentative_min_frames))
     timings["fusion"] = time.perf_counter() - t1
 
     files: dict[str, str] = {}
@@ -187,7 +213,9 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     try:
         obstacles = find_obstacles(occupied.points, None, cfg.obstacles, occupied.voxel,
                                    registration_error=cfg.registration.expected_pose_error,
-                                   up_hint=_up_hint(reg.T_world_camera[used_idx]), normals=occupied.normals)
+                                   up_hint=_up_hint(reg.T_world_camera[used_idx]), normals=occupied.normals,
+                                   camera_positions=reg.T_world_camera[used_idx, :3, 3],
+                                   pixel_angle=pixel_pitch(session.camera))
     except ScanmapError as exc:
         warn(f"{session.name}: no obstacles: {exc}")
     timings["obstacles"] = time.perf_counter() - t1
@@ -204,7 +232,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         "session": str(session.path), "kind": getattr(session, "kind", "scanmap"),
         "frames": len(records), "frames_used": int(reg.used.sum()),
         "points_per_frame_mean": float(n_points.mean()) if len(n_points) else 0.0,
-        "map_points": len(fused), "voxel_size": fused.voxel,
+        "map_points": len(fused), "voxel_size": fused.voxel, "free_space_removed": carved,
         "timings_s": timings,
         "faults": [e.to_dict() for e in priors.events],
         "segments": reg.segments,

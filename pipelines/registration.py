@@ -220,19 +220,25 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         if progress:
             progress("segments", len(segments_info), len(order))
 
-    # 2. bridge the faulty frames: interpolate the good neighbours, then ICP against the healthy map
-    todo = np.flatnonzero(~good & have)
-    todo = [i for i in todo if status[i] != "rejected"]
-    gi = np.flatnonzero(good)
-    for k, i in enumerate(todo):
-        if len(gi) == 0:
-            status[i] = "rejected"
-            continue
+    # 2. bridge the faulty frames: interpolate the good neighbours, then ICP against the healthy map.
+    #    Nearest the good frames first, and every bridged frame becomes a neighbour for the next: a
+    #    hand-held camera curves away from the straight line across a loss of a second or more, and
+    #    the next frame in starts from its bridged neighbour instead of from that line.
+    todo = [i for i in np.flatnonzero(~good & have) if status[i] != "rejected"]
+    anchors = good.copy()
+    for k in range(len(todo)):
+        ai = np.flatnonzero(anchors)
+        if len(ai) == 0:
+            for i in todo:
+                status[i] = "rejected"
+            break
+        gap = [np.min(np.abs(priors.t[ai] - priors.t[j])) for j in todo]
+        i = todo.pop(int(np.argmin(gap)))
         repaired_jump = priors.flags["jump"][i] and not (priors.flags["invalid"][i] or priors.flags["frozen"][i])
         if repaired_jump:
             init = T[i]
         else:
-            init = geometry.interpolate_poses(priors.t[gi], T[gi], priors.t[i:i + 1])[0]
+            init = geometry.interpolate_poses(priors.t[ai], T[ai], priors.t[i:i + 1])[0]
         src = _o3d_cloud(clouds[i].points, clouds[i].normals)
         Tc, fit, rmse = icp(src, model.levels(), init, cfg)
         fitness[i] = fit
@@ -240,6 +246,7 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         if fit < cfg.min_fitness or not _plausible(delta, cfg.max_correction_m, cfg.max_correction_deg):
             if repaired_jump:
                 status[i] = "jump-kept"  # the stream repair stands; ICP could not check it
+                anchors[i] = True
             else:
                 status[i] = "rejected"
             continue
@@ -248,8 +255,9 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         else:
             T[i] = Tc
             status[i] = "jump-icp" if repaired_jump else "bridged"
+        anchors[i] = True
         if progress:
-            progress("bridging", k + 1, len(todo))
+            progress("bridging", k + 1, k + 1 + len(todo))
 
     # 3. leave-one-out ICP check of healthy frames (what ICP would change where the tracker is trusted);
     #    with refine_healthy the ICP poses are applied (sources without a tracker: TUM, Redwood)

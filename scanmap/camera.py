@@ -102,6 +102,15 @@ def ray_directions(camera: CameraModel) -> np.ndarray:
     return _rays(camera)
 
 
+def pixel_pitch(camera: CameraModel) -> float:
+    """Median angle (rad) between the rays of horizontally neighbouring pixels: one pixel's footprint
+    at range r is r * pixel_pitch."""
+    R = ray_directions(camera)
+    R = R / np.linalg.norm(R, axis=-1, keepdims=True)
+    cos = np.clip(np.einsum("hwc,hwc->hw", R[:, 1:], R[:, :-1]), -1.0, 1.0)
+    return float(np.median(np.arccos(cos)))
+
+
 def depth_to_points(depth_m: np.ndarray, camera: CameraModel,
                     mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points ``(n, 3)`` in the optical frame of the valid pixels of ``depth_m (H, W)`` (metres), and

@@ -227,12 +227,16 @@ class CloudConfig:
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
+    flying_min_share: float = 0.5       # ... or this share of the valid neighbours, if fewer (at least 2; 0 = off)
     tentative_min_neighbours: int = 0   # fusion also gets pixels failing the flying-pixel test but agreeing with this many neighbours (0 = any; -1 = off), flagged tentative
+    tentative_noise_k: float = 0.0      # >0: the tentative test's tolerance grows with sigma ~ tentative_noise_k / sqrt(amplitude) [m]
     tentative_min_incidence_cos: float = 0.0  # tentative points seen more obliquely are dropped (mixed-pixel veils lie along the rays)
     noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
+    smooth_radius: int = 2              # far pixels: mean of the depth-consistent points in this window radius (0 = off)
+    smooth_min_range: float = 2.5       # m: nearer pixels keep their own point (their noise is below the pixel footprint's detail)
     normal_step: int = 2                # pixels between the differenced neighbours
     normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
-    min_incidence_cos: float = 0.15     # drop points seen at grazing incidence
+    min_incidence_cos: float = 0.08     # drop points seen at grazing incidence (mixed-pixel veils lie along the rays: cos ~ 0)
 
 
 @dataclass
@@ -269,6 +273,10 @@ class FusionConfig:
     projection_drop: float = 0.02       # points further than this off the local plane are noise
     tentative_min_frames: int = 3       # tentative voxels (relaxed flying-pixel test) need this many frames ...
     tentative_drop: float = 0.01        # ... and to lie this close to a planar neighbourhood (else dropped)
+    carve_max_frames: int = 1           # voxels seen by at most this many frames are checked against free space (0 = off)
+    carve_min_votes: int = 2            # ... and dropped if this many other frames looked through them
+    carve_tol_rel: float = 0.03         # "through": the frame measured farther by max(rel * range, abs)
+    carve_tol_abs: float = 0.05
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
     tsdf_voxel: float = 0.01
 
@@ -282,15 +290,23 @@ class ObstaclesConfig:
     grid: float = 0.02                  # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
+    tentative_min_frames: int = 3       # tentative map voxels (relaxed flying-pixel test) are occupied only if this many frames saw them
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
+    edge_min_cos: float = 0.3           # ... on the surface, r * pitch / max(cos incidence, this) (from the nearest camera)
+    edge_pixels: float = 1.0            # ... and this many pixel footprints at the range a box was seen from (silhouette pixels the flying-pixel filter took)
     max_height: float = 3.0             # points higher above the floor are ignored
     min_piece_points: int = 5
     min_box_size: float = 0.01
-    trim_share: float = 0.005             # pieces of >= trim_min_points: points beyond these quantiles (+ tolerance) across the box are strays
+    fringe_density: float = 0.15        # pieces of >= fringe_min_points: bins along a box axis sparser than this share of the median bin, beyond the dense core, are a fringe of strays (0 = off)
+    fringe_min_points: int = 200
+    fringe_tolerance: float = 0.01
+    fringe_max_share: float = 0.05      # ... unless they are more than this share of the piece's points
+    trim_share: float = 0.02              # pieces of >= trim_min_points: points beyond these quantiles (+ tolerance) across the box are strays
     trim_min_points: int = 1000
     trim_tolerance: float = 0.02
     bridge_max_gap: float = 0.3         # thin pieces (table legs, held in pieces by the map) extend up to the box above, if this close (0 = off)
     bridge_max_width: float = 0.15
+    height_split_gain: float = 0.6      # a piece is cut at a height where its two boxes together take less than this share of its box (0 = off)
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True

@@ -28,8 +28,26 @@ def test_tentative_voxels_need_frames_and_do_not_duplicate():
     assert np.all(m.points[m.tentative, 0] > 0.55)           # the tentative surface is in, flagged
     assert not np.any(np.all(np.isclose(m.points, lone), axis=1))   # one frame is not enough
     assert f.result(tentative_min_frames=4).tentative.sum() == 0
-    # on a plane the gate keeps them; far off their neighbourhood's plane it drops them
-    assert denoise(m, [0.04], 0.02, tentative_drop=0.01).tentative.sum() > 0.9 * m.tentative.sum()
+    # alone (no certain points around them to say where the surface is) they are dropped
+    assert denoise(m, [0.04], 0.02, tentative_drop=0.01).tentative.sum() == 0
+
+
+def test_tentative_points_stay_on_the_certain_surface_and_go_off_it():
+    f = VoxelFusion(0.015)
+    strict, ns = _plane(n=4000)
+    on, n_on = _plane(n=400, seed=1)                 # tentative points extending the certain plane
+    on[:, 0] = 0.3 + 0.04 * on[:, 0] / 0.3
+    off, n_off = _plane(n=400, z=0.03, seed=2)       # ... and 3 cm above it (a veil)
+    for k in range(3):
+        p = np.r_[strict, on, off]
+        n = np.r_[ns, n_on, n_off]
+        t = np.r_[np.zeros(len(strict), bool), np.ones(len(on) + len(off), bool)]
+        f.integrate(p, n, np.ones(len(p)), t)
+    m = f.result(tentative_min_frames=3)
+    assert m.tentative.sum() > 0
+    out = denoise(m, [0.04], 0.02, tentative_drop=0.01)
+    kept = out.points[out.tentative]
+    assert len(kept) > 0 and np.all(np.abs(kept[:, 2]) < 0.01)
 
 
 def test_strict_only_fusion_is_unchanged():
@@ -49,7 +67,7 @@ def test_trim_drops_stray_points_but_keeps_the_box():
     cfg = ObstaclesConfig(allow_oriented=False)
     _, size, _ = _box_from(p, cfg)
     assert np.all(np.sort(size[:2]) < [0.45, 0.55])
-    _, size0, _ = _box_from(p, ObstaclesConfig(allow_oriented=False, trim_share=0.0))
+    _, size0, _ = _box_from(p, ObstaclesConfig(allow_oriented=False, trim_share=0.0, fringe_density=0.0))
     assert np.sort(size0[:2])[1] > 0.7
 
 
