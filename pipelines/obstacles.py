@@ -453,6 +453,67 @@ def _bridge_gaps(boxes: list, cfg: ObstaclesConfig) -> None:
             T[2, 3] = lo + 0.5 * size[2]
 
 
+def _corners_xy(T: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(4, 2) footprint corners of a gravity-aligned box (floor frame)."""
+    h = 0.5 * size[:2]
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * h
+    return local @ T[:2, :2].T + T[:2, 3]
+
+
+def _merge_stacked(boxes: list, cfg: ObstaclesConfig) -> list:
+    """Merge gravity-aligned boxes stacked on one another into one where the box around both is hardly
+    larger than the two (<= 1 + merge_gain times their volumes).
+
+    A face's base seen through multipath recedes a few centimetres, and a cut there leaves the lower
+    box narrower than the object; a leg held in pieces by the map is one leg. A table top over its legs
+    is not merged: the box around both is many times their volume. Greedy, best pair first.
+    """
+    boxes = list(boxes)
+
+    def z_range(b):
+        return b[0][2, 3] - 0.5 * b[1][2], b[0][2, 3] + 0.5 * b[1][2]
+
+    def merged(a, b):
+        big = a if np.prod(a[1]) >= np.prod(b[1]) else b
+        yaw = float(np.arctan2(big[0][1, 0], big[0][0, 0]))
+        xy = np.vstack([_corners_xy(a[0], a[1]), _corners_xy(b[0], b[1])])
+        lo_z, hi_z = min(z_range(a)[0], z_range(b)[0]), max(z_range(a)[1], z_range(b)[1])
+        pts = np.c_[xy, np.r_[np.full(4, lo_z), np.full(4, hi_z)]]
+        centre, yaw, size = _rect(pts, yaw)
+        T = make_T(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]), centre)
+        return (T, size, "yaw", np.concatenate([a[3], b[3]]))
+
+    def yaw_of(b):
+        return np.degrees(np.arctan2(b[0][1, 0], b[0][0, 0])) % 90
+
+    while True:
+        best = None
+        for i in range(len(boxes)):
+            a = boxes[i]
+            if a[2] not in ("yaw", "small"):
+                continue
+            for j in range(i + 1, len(boxes)):
+                b = boxes[j]
+                if b[2] not in ("yaw", "small"):
+                    continue
+                (a0, a1), (b0, b1) = z_range(a), z_range(b)
+                if a0 > b1 + cfg.grid or b0 > a1 + cfg.grid:
+                    continue
+                if not (_in_footprint(a[0], a[1], b[0][:2, 3], 0.0) or _in_footprint(b[0], b[1], a[0][:2, 3], 0.0)):
+                    continue
+                dy = abs(yaw_of(a) - yaw_of(b))
+                if min(dy, 90 - dy) > cfg.merge_max_yaw_deg:
+                    continue
+                m = merged(a, b)
+                ratio = np.prod(m[1] + cfg.grid) / (np.prod(a[1] + cfg.grid) + np.prod(b[1] + cfg.grid))
+                if ratio <= 1 + cfg.merge_gain and (best is None or ratio < best[0]):
+                    best = (ratio, i, j, m)
+        if best is None:
+            return boxes
+        _, i, j, m = best
+        boxes = [b for k, b in enumerate(boxes) if k not in (i, j)] + [m]
+
+
 def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: ObstaclesConfig, voxel: float,
                    registration_error: float = 0.0, up_hint: np.ndarray | None = None,
                    normals: np.ndarray | None = None, camera_positions: np.ndarray | None = None,
@@ -534,6 +595,8 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
 
     if cfg.bridge_max_gap > 0:
         _bridge_gaps(boxes, cfg)
+    if cfg.merge_gain >= 0:
+        boxes = _merge_stacked(boxes, cfg)
 
     margin_max = margin
     # per box and box axis: margin + the footprint of the silhouette pixel the flying-pixel filter took
@@ -559,7 +622,7 @@ def find_obstacles(points: np.ndarray, frames: np.ndarray | None, cfg: Obstacles
                 t = ray - np.einsum("ij,ij->i", ray, nn)[:, None] * nn
                 t /= np.maximum(np.linalg.norm(t, axis=1), 1e-9)[:, None]
                 along = np.maximum(1.0, np.abs(t @ T[:3, :3]) / np.maximum(cos, cfg.edge_min_cos)[:, None])
-            margin_v += np.percentile(base[:, None] * along, 90, axis=0)
+            margin_v += np.percentile(base[:, None] * along, cfg.edge_percentile, axis=0)
         size = np.maximum(size, cfg.min_box_size) + 2 * margin_v
         T = T.copy()
         bottom = T[2, 3] - 0.5 * abs(T[2, :3]) @ size if kind != "oriented" else None

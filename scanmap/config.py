@@ -293,6 +293,7 @@ class ObstaclesConfig:
     tentative_min_frames: int = 3       # tentative map voxels (relaxed flying-pixel test) are occupied only if this many frames saw them
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
     edge_min_cos: float = 0.3           # ... on the surface, r * pitch / max(cos incidence, this) (from the nearest camera)
+    edge_percentile: float = 75.0       # ... of the box's points' footprints
     edge_pixels: float = 1.0            # ... and this many pixel footprints at the range a box was seen from (silhouette pixels the flying-pixel filter took)
     max_height: float = 3.0             # points higher above the floor are ignored
     min_piece_points: int = 5
@@ -306,6 +307,8 @@ class ObstaclesConfig:
     trim_tolerance: float = 0.02
     bridge_max_gap: float = 0.3         # thin pieces (table legs, held in pieces by the map) extend up to the box above, if this close (0 = off)
     bridge_max_width: float = 0.15
+    merge_gain: float = 0.1             # stacked boxes merge where the box around both is at most this much larger (< 0 = off)
+    merge_max_yaw_deg: float = 5.0
     height_split_gain: float = 0.6      # a piece is cut at a height where its two boxes together take less than this share of its box (0 = off)
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7

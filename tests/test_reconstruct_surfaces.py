@@ -138,3 +138,20 @@ def test_box_margins_grow_with_the_range_the_box_was_seen_from():
     assert np.all(size_far > size_near + 2 * 0.002 * 2.5)
     plain = find_obstacles(pts, None, ObstaclesConfig(walls=False), voxel=0.01)
     assert np.all(np.sort(sorted(plain.scene.boxes, key=lambda b: b.T_world_box[0, 3])[0].size[:2]) < size_far)
+
+
+def test_stacked_boxes_of_one_object_merge_but_a_top_and_its_leg_do_not():
+    from pipelines.obstacles import _merge_stacked
+
+    def box(c, s):
+        return (make_T(np.eye(3), np.array(c, float)), np.array(s, float), "yaw", np.arange(3))
+
+    lower = box([0, 0, 0.2], [0.60, 0.80, 0.4])       # a face's base receded by multipath: narrower
+    upper = box([0, 0, 0.7], [0.62, 0.86, 0.6])
+    top = box([2, 0, 0.74], [1.2, 0.8, 0.04])
+    leg = box([2.5, 0.3, 0.36], [0.05, 0.05, 0.72])
+    out = _merge_stacked([lower, upper, top, leg], ObstaclesConfig())
+    assert len(out) == 3
+    m = next(b for b in out if abs(b[0][0, 3]) < 1)
+    assert np.allclose(m[1], [0.62, 0.86, 1.0], atol=1e-6) and np.isclose(m[0][2, 3], 0.5)
+    assert len(m[3]) == 6
