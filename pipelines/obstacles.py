@@ -377,10 +377,15 @@ def _fringe(p_F: np.ndarray, centre: np.ndarray, yaw: float, g: float, density: 
 def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """Best box around points in the floor frame: (T_floor_box (4,4), size (3,), kind)."""
     centre, yaw, size = _yaw_box(p_F, n_F)
+    # a top face keeps its rim: a disc's outermost chords are short, so a pedestal's top looks like a
+    # sparse fringe to the trims below (veils hang along the rays, not facing up). Its top only:
+    # floor points beside a box's base face up too.
+    top_face = np.zeros(len(p_F), bool) if n_F is None else \
+        (np.abs(n_F[:, 2]) > 0.9) & (p_F[:, 2] >= p_F[:, 2].max() - cfg.grid)
     if cfg.fringe_density > 0 and len(p_F) >= cfg.fringe_min_points:
-        inl = _fringe(p_F, centre, yaw, cfg.grid, cfg.fringe_density, cfg.fringe_tolerance)
+        inl = _fringe(p_F, centre, yaw, cfg.grid, cfg.fringe_density, cfg.fringe_tolerance) | top_face
         if 0 < (~inl).sum() <= cfg.fringe_max_share * len(p_F):
-            p_F = p_F[inl]
+            p_F, top_face = p_F[inl], top_face[inl]
             n_F = None if n_F is None else n_F[inl]
             centre, yaw, size = _yaw_box(p_F, n_F)
     if cfg.trim_share > 0 and len(p_F) >= cfg.trim_min_points:
@@ -391,7 +396,7 @@ def _box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = No
         uv = (p_F[:, :2] - centre[:2]) @ np.array([[c, -s_], [s_, c]])
         lo = np.quantile(uv, cfg.trim_share, axis=0) - cfg.trim_tolerance
         hi = np.quantile(uv, 1 - cfg.trim_share, axis=0) + cfg.trim_tolerance
-        inl = np.all((uv >= lo) & (uv <= hi), axis=1)
+        inl = np.all((uv >= lo) & (uv <= hi), axis=1) | top_face
         if 0 < (~inl).sum() < len(p_F) and inl.sum() >= 3:
             p_F = p_F[inl]
             n_F = None if n_F is None else n_F[inl]

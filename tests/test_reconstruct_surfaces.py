@@ -155,3 +155,19 @@ def test_stacked_boxes_of_one_object_merge_but_a_top_and_its_leg_do_not():
     m = next(b for b in out if abs(b[0][0, 3]) < 1)
     assert np.allclose(m[1], [0.62, 0.86, 1.0], atol=1e-6) and np.isclose(m[0][2, 3], 0.5)
     assert len(m[3]) == 6
+
+
+def test_the_stray_trim_keeps_a_round_top_whole():
+    from pipelines.obstacles import _box_from
+
+    rng = np.random.default_rng(7)
+    r = 0.25
+    a = rng.uniform(0, 2 * np.pi, 6000)
+    a[:4000] = rng.uniform(-np.pi / 3, np.pi / 3, 4000)    # the side seen from one direction only
+    side = np.c_[r * np.cos(a[:4000]), r * np.sin(a[:4000]), rng.uniform(0.03, 0.7, 4000)]
+    rr = r * np.sqrt(rng.uniform(0, 1, 2000))
+    top = np.c_[rr * np.cos(a[4000:]), rr * np.sin(a[4000:]), np.full(2000, 0.7)]
+    n = np.r_[np.c_[np.cos(a[:4000]), np.sin(a[:4000]), np.zeros(4000)], np.tile([0, 0, 1.0], (2000, 1))]
+    T, size, _ = _box_from(np.r_[side, top], ObstaclesConfig(allow_oriented=False), n)
+    q = (top - T[:3, 3]) @ T[:3, :3]
+    assert np.all(np.abs(q[:, :2]) <= size[:2] / 2 + 1e-9)
