@@ -197,7 +197,7 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
         if tentative and cfg.tentative_min_neighbours >= 0:
             if cfg.tentative_min_neighbours > 0:
                 ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.tentative_min_neighbours,
-                                       sigma(cfg.tentative_noise_k), cfg.flying_min_share)
+                                       sigma(cfg.noise_k), cfg.flying_min_share)
         else:
             ok = strict
     else:

@@ -229,10 +229,9 @@ class CloudConfig:
     flying_min_neighbours: int = 4      # of 8
     flying_min_share: float = 0.5       # ... or this share of the valid neighbours, if fewer (at least 2; 0 = off)
     tentative_min_neighbours: int = 0   # fusion also gets pixels failing the flying-pixel test but agreeing with this many neighbours (0 = any; -1 = off), flagged tentative
-    tentative_noise_k: float = 0.0      # >0: the tentative test's tolerance grows with sigma ~ tentative_noise_k / sqrt(amplitude) [m]
     tentative_min_incidence_cos: float = 0.0  # tentative points seen more obliquely are dropped (mixed-pixel veils lie along the rays)
     noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
-    smooth_radius: int = 2              # far pixels: mean of the depth-consistent points in this window radius (0 = off)
+    smooth_radius: int = 2              # far pixels move along their rays onto the plane of the depth-consistent points in this window radius (0 = off)
     smooth_min_range: float = 2.5       # m: nearer pixels keep their own point (their noise is below the pixel footprint's detail)
     normal_step: int = 2                # pixels between the differenced neighbours
     normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
@@ -292,9 +291,9 @@ class ObstaclesConfig:
     min_cluster_frames: int = 2
     tentative_min_frames: int = 3       # tentative map voxels (relaxed flying-pixel test) are occupied only if this many frames saw them
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
-    edge_min_cos: float = 0.3           # ... on the surface, r * pitch / max(cos incidence, this) (from the nearest camera)
-    edge_percentile: float = 75.0       # ... of the box's points' footprints
     edge_pixels: float = 1.0            # ... and this many pixel footprints at the range a box was seen from (silhouette pixels the flying-pixel filter took)
+    edge_min_cos: float = 0.3           # ... stretched on the surface to r * pitch / max(cos incidence, this) along the ray (nearest camera)
+    edge_percentile: float = 75.0       # ... this percentile over the box's points, per box axis
     max_height: float = 3.0             # points higher above the floor are ignored
     min_piece_points: int = 5
     min_box_size: float = 0.01
@@ -309,7 +308,7 @@ class ObstaclesConfig:
     bridge_max_width: float = 0.15
     merge_gain: float = 0.1             # stacked boxes merge where the box around both is at most this much larger (< 0 = off)
     merge_max_yaw_deg: float = 5.0
-    height_split_gain: float = 0.6      # a piece is cut at a height where its two boxes together take less than this share of its box (0 = off)
+    height_split_gain: float = 0.6      # a piece is cut at a height where the boxes of the parts that fall apart take less than this share of its box (0 = off)
     allow_oriented: bool = True         # oriented boxes where much smaller than the gravity-aligned one
     oriented_gain: float = 0.7
     walls: bool = True
