@@ -211,6 +211,16 @@ class RecordSummary:
     warnings: list[str]
 
 
+def _drain(q: queue.Queue) -> list:
+    """Everything queued right now, oldest first, without waiting."""
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
+
+
 def _camera_items(cam):
     return cam.frames()
 
@@ -312,12 +322,7 @@ class Recorder:
                                    extra={"clock": {"kind": "host monotonic", "t0_monotonic": t0, "t0_unix": t0_unix},
                                           "recording": {"complete": False}})
             # frames that queued up while waiting for the tracker are before the start: keep the newest
-            pending_frames = [first]
-            while True:
-                try:
-                    pending_frames = [cam_q.get_nowait()]
-                except queue.Empty:
-                    break
+            pending_frames = ([first] + _drain(cam_q))[-1:]
             last_fc = pending_frames[0].frame_count - 1
             t_status = self.clock()
             st_frames = st_poses = st_valid = 0
@@ -333,18 +338,9 @@ class Recorder:
                     pending_frames.append(cam_q.get(timeout=0.02))
                 except queue.Empty:
                     pass
-                while True:
-                    try:
-                        pending_frames.append(cam_q.get_nowait())
-                    except queue.Empty:
-                        break
+                pending_frames += _drain(cam_q)
                 # poses first: a frame's row should not land before the poses around it
-                batch = []
-                while True:
-                    try:
-                        batch.append(pose_q.get_nowait())
-                    except queue.Empty:
-                        break
+                batch = _drain(pose_q)
                 if batch:
                     ts = np.array([s.t_host - t0 - trk_lat.nominal for s in batch])
                     # readers deliver in order; guarantee strictly increasing rows whatever the backend
@@ -421,12 +417,7 @@ class Recorder:
                 r.join(timeout=3)
             if writer is not None:
                 # what the readers queued before stopping is recorded too
-                rest = []
-                while True:
-                    try:
-                        rest.append(pose_q.get_nowait())
-                    except queue.Empty:
-                        break
+                rest = _drain(pose_q)
                 if rest:
                     writer.add_poses(np.array([s.t_host - t0 - trk_lat.nominal for s in rest]),
                                      np.stack([s.T_tracking_tracker for s in rest]), np.array([s.valid for s in rest]))
