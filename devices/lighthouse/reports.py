@@ -70,30 +70,29 @@ class ImuRing:
         return out
 
 
-def decode_light_lh1(data: bytes) -> list[tuple[int, int, int]]:
-    """Report 0x25: 9 x {uint8 sensor, uint16 length, uint32 timestamp}; sensor > 0xFD = empty slot."""
+def _light_slots(data: bytes, slots: int, fmt: str, empty_from: int) -> list[tuple[int, int, int]]:
+    """Fixed-size (sensor, length, timestamp) slots after the report id; sensor >= empty_from = empty.
+    A short report ends at its last whole slot."""
+    size = struct.calcsize(fmt)
     out = []
-    for k in range(9):
-        off = 1 + 7 * k
-        if off + 7 > len(data):
+    for k in range(slots):
+        off = 1 + size * k
+        if off + size > len(data):
             break
-        s, length, ts = struct.unpack_from("<BHI", data, off)
-        if s <= 0xFD:
+        s, length, ts = struct.unpack_from(fmt, data, off)
+        if s < empty_from:
             out.append((s, length, ts))
     return out
+
+
+def decode_light_lh1(data: bytes) -> list[tuple[int, int, int]]:
+    """Report 0x25: 9 x {uint8 sensor, uint16 length, uint32 timestamp}; sensor > 0xFD = empty slot."""
+    return _light_slots(data, 9, "<BHI", 0xFE)
 
 
 def decode_light_21(data: bytes) -> list[tuple[int, int, int]]:
     """Report 0x21: 7 x {uint16 sensor, uint16 length, uint32 time}; sensor 0xFFFF = empty."""
-    out = []
-    for k in range(7):
-        off = 1 + 8 * k
-        if off + 8 > len(data):
-            break
-        s, length, ts = struct.unpack_from("<HHI", data, off)
-        if s < 0xFFFD:
-            out.append((s, length, ts))
-    return out
+    return _light_slots(data, 7, "<HHI", 0xFFFD)
 
 
 @dataclass
