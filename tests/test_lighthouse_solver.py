@@ -99,15 +99,21 @@ def _window(rec, dev, stations, t0, t1):
     return t[m], l[m], s[m], ax[m], a[m]
 
 
+def _t20_against_reference(rec, stations, t0, t1, reference, *cfg):
+    """Solve the T20 tracker over [t0, t1] s and compare with the recording's own poses of kind `reference`."""
+    from devices.lighthouse.model import object_from_config
+
+    obj = object_from_config("T20", rec.devices["T20"].config)
+    sol = solve_measurements(obj, stations, *_window(rec, "T20", stations, t0, t1), *cfg)
+    t_ref, T_ref = rec.devices["T20"].poses(reference)
+    return compare_to_reference(sol, t_ref, T_ref, settle_s=0.5)
+
+
 def test_haagh_tracker_matches_external_pose(lh):
     rec = read_rec(lh / "haagh-tracking.rec.gz")
     stations, src = stations_for_recording(rec, load_basestations(lh / "haagh-tracking.rec.gz.json"))
     assert "previous_LH8" in src and "previous_LH2" in src
-    from devices.lighthouse.model import object_from_config
-    obj = object_from_config("T20", rec.devices["T20"].config)
-    sol = solve_measurements(obj, stations, *_window(rec, "T20", stations, 2.0, 5.0))
-    t_ref, T_ref = rec.devices["T20"].poses("EXTERNAL_POSE")
-    c = compare_to_reference(sol, t_ref, T_ref, settle_s=0.5)
+    c = _t20_against_reference(rec, stations, 2.0, 5.0, "EXTERNAL_POSE")
     assert c.n > 80
     assert c.median_mm <= 5 and c.p95_mm <= 20
 
@@ -116,11 +122,7 @@ def test_lh1_tracker_matches_libsurvive_pose(lh):
     rec = read_rec(lh / "lh1_test_cal.rec.gz")
     stations, _ = stations_for_recording(rec, load_basestations(lh / "lh1_test_cal.rec.gz.json"))
     assert all(b.gen == 1 for b in stations)
-    from devices.lighthouse.model import object_from_config
-    obj = object_from_config("T20", rec.devices["T20"].config)
-    sol = solve_measurements(obj, stations, *_window(rec, "T20", stations, 6.4, 10.4), SolverConfig(cycle_s=1 / 30))
-    t_ref, T_ref = rec.devices["T20"].poses("POSE")
-    c = compare_to_reference(sol, t_ref, T_ref, settle_s=0.5)
+    c = _t20_against_reference(rec, stations, 6.4, 10.4, "POSE", SolverConfig(cycle_s=1 / 30))
     assert c.n > 50
     assert c.median_mm <= 5 and c.p95_mm <= 20
 
