@@ -46,6 +46,18 @@ def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
     return p, n
 
 
+def _readable_frames(session, records, indices, prog: Progress, stage: str):
+    """(index, Frame) of records[indices] that load, reporting progress per frame; a frame that does
+    not load is skipped here (the first pass over the frames already warned about it)."""
+    for j, k in enumerate(indices):
+        try:
+            fr = session.load_frame(records[k])
+        except ScanmapError:
+            continue
+        yield k, fr
+        prog(stage, j + 1, len(indices))
+
+
 def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
     """camera_poses.txt: one line `t tx ty tz qx qy qz qw` per pose (camera to map)."""
     p, q = geometry.pose7_from_T(T_map_camera)
@@ -134,17 +146,12 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     fusion = VoxelFusion(fcfg.voxel_size, fcfg.buffer_points)
     tsdf_frames = [] if fcfg.tsdf_mesh else None
     used_idx = np.flatnonzero(reg.used)
-    for j, k in enumerate(used_idx):
-        try:
-            fr = session.load_frame(records[k])
-        except ScanmapError:
-            continue
+    for k, fr in _readable_frames(session, records, used_idx, prog, "fusion"):
         c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude,
                                       tentative=True).transformed(reg.T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights, c.tentative)
         if tsdf_frames is not None:
             tsdf_frames.append(k)
-        prog("fusion", j + 1, len(used_idx))
     fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))),
                           tentative_min_frames=fcfg.tentative_min_frames)
     if len(fused) == 0:
@@ -159,16 +166,9 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         from .fusion import free_space_votes
 
         cand = np.flatnonzero(fused.frames <= fcfg.carve_max_frames)
-
-        def depth_frames():
-            for j, k in enumerate(used_idx):
-                try:
-                    fr = session.load_frame(records[k])
-                except ScanmapError:
-                    continue
-                prog("free space", j + 1, len(used_idx))
-                yield fr.depth_m, fr.valid, reg.T_world_camera[k]
-        votes = free_space_votes(fused.points[cand], depth_frames(), session.camera, fcfg.carve_tol_rel,
+        depth_frames = ((fr.depth_m, fr.valid, reg.T_world_camera[k])
+                        for k, fr in _readable_frames(session, records, used_idx, prog, "free space"))
+        votes = free_space_votes(fused.points[cand], depth_frames, session.camera, fcfg.carve_tol_rel,
                                  fcfg.carve_tol_abs)
         ghost = np.zeros(len(fused), bool)
         ghost[cand[votes >= fcfg.carve_min_votes]] = True
@@ -190,13 +190,10 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         t1 = time.perf_counter()
         from .fusion import tsdf_mesh
 
-        def gen():
-            for k in tsdf_frames:
-                fr = session.load_frame(records[k])
-                d = np.where(fr.valid, fr.depth_m, 0).astype(np.float32)
-                yield d, reg.T_world_camera[k]
+        frames = ((np.where(fr.valid, fr.depth_m, 0).astype(np.float32), reg.T_world_camera[k])
+                  for k, fr in _readable_frames(session, records, tsdf_frames, prog, "tsdf"))
         try:
-            mesh = tsdf_mesh(gen(), session.camera, fcfg.tsdf_voxel, depth_max=cfg.clouds.max_range)
+            mesh = tsdf_mesh(frames, session.camera, fcfg.tsdf_voxel, depth_max=cfg.clouds.max_range)
             o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
             files["mesh"] = "mesh.ply"
         except ScanmapError as exc:
