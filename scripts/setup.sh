@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Installs everything scanmap needs on a fresh Debian machine with Python 3.10+:
-# system packages (libusb for open3d/pyusb, the SDF validator for export tests) and a virtual
+# system packages (libusb for open3d/pyusb, the SDF and URDF validators and headless Chromium for the
+# export and report tests) and a virtual
 # environment in .venv with scanmap and its test dependencies.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SUDO=""
 [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-PKGS="libusb-1.0-0 ignition-tools libsdformat-dev ruby"
+PKGS="libusb-1.0-0 ignition-tools libsdformat-dev ruby liburdfdom-tools chromium"
 missing=""
 for p in $PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
 python3 -m venv --help >/dev/null 2>&1 || missing="$missing python3-venv"

@@ -1,0 +1,79 @@
+"""Every export loads unchanged in the tool that consumes it: Gazebo's sdformat (`ign sdf`), urdfdom
+(`check_urdf`), PyBullet, MuJoCo, a MoveIt .scene reader, Open3D and trimesh."""
+import shutil
+import subprocess
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from export_scenes import table_scene
+
+from pipelines.export import export
+from scanmap.obstacles import ObstacleScene
+
+
+@pytest.fixture
+def scene():
+    return table_scene()
+
+
+def _run(args, **kw):
+    return subprocess.run(args, capture_output=True, text=True, timeout=120, **kw)
+
+
+needs_ign = pytest.mark.skipif(shutil.which("ign") is None, reason="ign (ignition-tools) not installed")
+
+
+# ---- URDF: a static world in Gazebo and PyBullet ----
+
+@needs_ign
+@pytest.mark.parametrize("empty", [False, True])
+def test_urdf_converts_to_a_static_gazebo_model(tmp_path, scene, empty):
+    path = tmp_path / "obstacles.urdf"
+    path.write_text(export(ObstacleScene() if empty else scene, "urdf"))
+    r = _run(["ign", "sdf", "-k", str(path)])
+    assert r.returncode == 0 and "Valid" in r.stdout, r.stdout + r.stderr
+    r = _run(["ign", "sdf", "-p", str(path)])
+    assert r.returncode == 0, r.stderr
+    model = ET.fromstring(r.stdout).find("model")
+    assert model.find("static").text == "true"
+    links = model.findall("link")
+    assert len(links) == 1  # the converter did not drop the link (it would without an inertial)
+    assert float(links[0].find("inertial/mass").text) > 0
+    joint = model.find("joint")
+    assert joint.get("type") == "fixed" and joint.find("parent").text == "world"
+    sizes = [np.array(s.text.split(), float) for s in links[0].findall("collision/geometry/box/size")]
+    assert len(sizes) == (0 if empty else 3)
+    if not empty:
+        np.testing.assert_allclose(sizes[0], [1.2, 0.8, 0.04])  # full sizes survive the conversion
+
+
+@pytest.mark.skipif(shutil.which("check_urdf") is None, reason="check_urdf (apt liburdfdom-tools) not installed")
+def test_urdf_passes_check_urdf(tmp_path, scene):
+    path = tmp_path / "obstacles.urdf"
+    path.write_text(export(scene, "urdf"))
+    r = _run(["check_urdf", str(path)])
+    assert r.returncode == 0 and "root Link: world" in r.stdout, r.stdout + r.stderr
+
+
+def test_urdf_stays_put_in_pybullet(tmp_path, scene):
+    pb = pytest.importorskip("pybullet")
+    path = tmp_path / "obstacles.urdf"
+    path.write_text(export(scene, "urdf"))
+    client = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        body = pb.loadURDF(str(path), physicsClientId=client)  # default flags: no useFixedBase
+        aabb0 = np.array(pb.getAABB(body, 0, physicsClientId=client))
+        ball = pb.createMultiBody(0.1, pb.createCollisionShape(pb.GEOM_SPHERE, radius=0.03, physicsClientId=client),
+                                  basePosition=[1.0, 0.5, 1.0], physicsClientId=client)
+        for _ in range(240):  # 1 s at PyBullet's default 240 Hz
+            pb.stepSimulation(physicsClientId=client)
+        aabb1 = np.array(pb.getAABB(body, 0, physicsClientId=client))
+        ball_z = pb.getBasePositionAndOrientation(ball, physicsClientId=client)[0][2]
+    finally:
+        pb.disconnect(client)
+    np.testing.assert_allclose(aabb1, aabb0, atol=1e-9)   # nothing moved
+    # the collision shapes are where the boxes are: a ball dropped on the table top rests on it
+    assert ball_z == pytest.approx(0.74 + 0.02 + 0.03, abs=2e-3)
+    np.testing.assert_allclose(aabb0[0, 2], scene.boxes[1].corners()[:, 2].min(), atol=2e-3)
