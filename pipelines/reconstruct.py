@@ -220,7 +220,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     # 6. export
     t1 = time.perf_counter()
     if obstacles is not None:
-        paths = write_exports(obstacles.scene, out, cfg.reconstruct.exports)
+        paths = write_exports(obstacles.scene, out, cfg.reconstruct.exports,
+                              cfg.reconstruct.export_name or session.name, cfg.reconstruct.export_floor)
         files.update({f: p.name for f, p in paths.items()})
     timings["export"] = time.perf_counter() - t1
     timings["total"] = time.perf_counter() - t0

@@ -327,6 +327,8 @@ class ReconstructConfig:
     max_frames: int = 0                 # 0 = all
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
+    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
 
 # ---- end of reconstruction stages ----
 

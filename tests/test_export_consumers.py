@@ -2,6 +2,7 @@
 (`check_urdf`), PyBullet, MuJoCo, a MoveIt .scene reader, Open3D and trimesh."""
 import shutil
 import subprocess
+import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -77,3 +78,63 @@ def test_urdf_stays_put_in_pybullet(tmp_path, scene):
     # the collision shapes are where the boxes are: a ball dropped on the table top rests on it
     assert ball_z == pytest.approx(0.74 + 0.02 + 0.03, abs=2e-3)
     np.testing.assert_allclose(aabb0[0, 2], scene.boxes[1].corners()[:, 2].min(), atol=2e-3)
+
+
+# ---- MJCF: prefixed names, optional floor, into a scene that has its own floor ----
+
+HOST_SCENE = """<mujoco model="host">
+  <asset><material name="obstacle" rgba="0 0 1 1"/><material name="floor" rgba="1 1 1 1"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1" material="floor"/>
+    <body name="ball" pos="1 0.5 1.0"><freejoint/><geom name="ball" type="sphere" size="0.03" mass="0.1"/></body>
+  </worldbody>
+  {include}
+</mujoco>
+"""
+
+
+def _ball_after_1s(mujoco, model):
+    data = mujoco.MjData(model)
+    for _ in range(int(round(1.0 / model.opt.timestep))):
+        mujoco.mj_step(model, data)
+    return data.body("ball").xpos.copy()
+
+
+def test_mjcf_names_carry_the_prefix(scene):
+    root = ET.fromstring(export(scene, "mjcf", name="cell 7"))
+    assert root.get("model") == "cell_7"
+    names = [e.get("name") for e in root.iter() if e.get("name")]
+    assert names and all(n.startswith("cell_7_") for n in names if n != "cell_7")
+    assert "cell_7_table_top" in names and "cell_7_floor" in names
+    no_floor = ET.fromstring(export(scene, "mjcf", name="cell 7", floor=False))
+    assert not [g for g in no_floor.iter("geom") if g.get("type") == "plane"]
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_mjcf_included_into_a_scene_with_its_own_floor(tmp_path, scene, floor):
+    mujoco = pytest.importorskip("mujoco")
+    (tmp_path / "obstacles.xml").write_text(export(scene, "mjcf", name="scan", floor=floor))
+    (tmp_path / "scene.xml").write_text(HOST_SCENE.format(include='<include file="obstacles.xml"/>'))
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    assert model.geom("scan_table_top").size == pytest.approx([0.6, 0.4, 0.02])  # half-sizes
+    assert model.body("scan_obstacles").jntnum == 0  # welded to the world
+    assert model.ngeom == 2 + 3 + floor
+    # the ball falls onto the table top and rests there: the obstacles collide and do not move
+    np.testing.assert_allclose(_ball_after_1s(mujoco, model), [1.0, 0.5, 0.74 + 0.02 + 0.03], atol=3e-3)
+
+
+def test_mjcf_attached_twice_with_mjspec(scene):
+    mujoco = pytest.importorskip("mujoco")
+    host = mujoco.MjSpec.from_string(HOST_SCENE.format(include=""))
+    for name, dx in (("scan_a", 0.0), ("scan_b", 3.0)):
+        child = mujoco.MjSpec.from_string(export(scene, "mjcf", name=name))
+        frame = host.worldbody.add_frame(pos=[dx, 0, 0])
+        frame.attach_body(child.body(f"{name}_obstacles"), "", "")
+    with warnings.catch_warnings():  # our names are prefixed already; MuJoCo warns about the empty one
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        model = host.compile()
+    assert model.ngeom == 2 + 2 * 4
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.geom("scan_b_tilted").xpos, [2.0, 2.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(_ball_after_1s(mujoco, model)[2], 0.79, atol=3e-3)

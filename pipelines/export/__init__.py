@@ -33,23 +33,28 @@ FILENAMES: dict[str, str] = {
 }
 
 
-def export(scene, fmt: str) -> str:
-    """Text of `scene` in format `fmt` (one of EXPORTERS)."""
+def export(scene, fmt: str, name: str | None = None, floor: bool = True) -> str:
+    """Text of `scene` in format `fmt` (one of EXPORTERS).
+
+    name: prefix of the names in MJCF (MuJoCo scenes share one namespace); floor: MJCF includes the
+    scene's planes (False when the host scene brings its own floor)."""
     try:
         fn = EXPORTERS[fmt]
     except KeyError:
         raise ScanmapError(f"unknown export format {fmt!r} (known: {', '.join(EXPORTERS)})") from None
-    return fn(scene)
+    return fn(scene, name=name, floor=floor) if fmt == "mjcf" else fn(scene)
 
 
-def write_exports(scene, folder, formats: Iterable[str] | None = None) -> dict[str, Path]:
+def write_exports(scene, folder, formats: Iterable[str] | None = None, name: str | None = None,
+                  floor: bool = True) -> dict[str, Path]:
     """Write `scene` into `folder` in every format (or `formats`); returns {format: path}.
+    name, floor: as in `export`.
 
     Every text is produced before anything is written, so a bad scene leaves no half-written folder;
     each file is written to a temporary name and renamed (atomic on POSIX).
     """
     formats = list(EXPORTERS) if formats is None else list(formats)
-    texts = {f: export(scene, f) for f in formats}
+    texts = {f: export(scene, f, name, floor) for f in formats}
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}

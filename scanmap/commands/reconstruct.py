@@ -17,6 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--voxel", type=float, help="fusion voxel size in metres (overrides [fusion] voxel_size)")
     parser.add_argument("--workers", type=int, default=1, help="sessions processed in parallel (processes)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
+    parser.add_argument("--name", help="prefix of the names in the MuJoCo export (default: the session's name)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -46,6 +47,8 @@ def _overrides(args) -> dict:
         ov.setdefault("fusion", {})["voxel_size"] = args.voxel
     if args.mesh:
         ov.setdefault("fusion", {})["tsdf_mesh"] = True
+    if args.name:
+        ov.setdefault("reconstruct", {})["export_name"] = args.name
     return ov
 
 
