@@ -138,3 +138,79 @@ def test_mjcf_attached_twice_with_mjspec(scene):
     mujoco.mj_forward(model, data)
     np.testing.assert_allclose(data.geom("scan_b_tilted").xpos, [2.0, 2.0, 0.5], atol=1e-6)
     np.testing.assert_allclose(_ball_after_1s(mujoco, model)[2], 0.79, atol=3e-3)
+
+
+# ---- MoveIt .scene: a reader that follows PlanningScene::loadGeometryFromStream ----
+
+_SHAPE_DIMS = {"box": 3, "sphere": 1, "cylinder": 2, "cone": 2, "plane": 4}
+
+
+def _read_pose(tok):
+    from scipy.spatial.transform import Rotation
+
+    x = [float(next(tok)) for _ in range(7)]  # x y z, then qx qy qz qw
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(x[3:]).as_matrix()
+    T[:3, 3] = x[:3]
+    return T
+
+
+def load_moveit_scene(text: str):
+    """Parse a .scene the way moveit_core does: the scene name is the first line; the layout is the
+    current one when the line after the first `*` holds spaces (an object pose), the legacy one
+    (a bare shape count) otherwise; then tokens: `* id`, [pose], shape count, per shape its type,
+    dimensions, pose and colour, [subframe count, per subframe a name and a pose]; `.` ends it.
+    Returns (name, new_format, {id: [(type, dims, T_world_shape, rgba)]}, {id: subframe names})."""
+    lines = text.splitlines()
+    name = lines[0]
+    star = next(i for i, ln in enumerate(lines[1:], 1) if ln.startswith("*"))
+    new_format = " " in lines[star + 1].strip()
+    objects, subframes = {}, {}
+    i = 1
+    while True:
+        line = lines[i].strip()
+        i += 1
+        if line == ".":
+            return name, new_format, objects, subframes
+        assert line.startswith("* "), f"unknown marker {line!r}"
+        oid = line[2:].strip()
+        # the rest of the object is whitespace-separated tokens up to the next marker
+        j = next(k for k in range(i, len(lines)) if lines[k].startswith("*") or lines[k].strip() == ".")
+        tok = iter(" ".join(lines[i:j]).split())
+        i = j
+        T_obj = _read_pose(tok) if new_format else np.eye(4)
+        shapes = []
+        for _ in range(int(next(tok))):
+            kind = next(tok)
+            dims = np.array([float(next(tok)) for _ in range(_SHAPE_DIMS[kind])])
+            T_shape = _read_pose(tok)
+            rgba = [float(next(tok)) for _ in range(4)]
+            shapes.append((kind, dims, T_obj @ T_shape, rgba))
+        subframes[oid] = []
+        if new_format:
+            for _ in range(int(next(tok))):
+                subframes[oid].append(next(tok))
+                _read_pose(tok)
+        assert next(tok, None) is None, f"object {oid!r}: trailing tokens"
+        objects[oid] = shapes
+
+
+def test_moveit_scene_reads_back_in_the_current_layout(scene):
+    name, new_format, objects, subframes = load_moveit_scene(export(scene, "moveit"))
+    assert name == "scanmap_obstacles" and new_format
+    assert set(objects) == {"table_top", "leg_1", "tilted", "floor"} and not any(subframes.values())
+    for box in scene.boxes:
+        (kind, dims, T, rgba), = objects[box.name.replace(" ", "_")]
+        assert kind == "box" and 0 < rgba[3] <= 1
+        np.testing.assert_allclose(dims, box.size, atol=1e-6)  # full sizes
+        np.testing.assert_allclose(T, box.T_world_box, atol=1e-5)
+    (kind, dims, T, _), = objects["floor"]
+    assert kind == "plane"
+    np.testing.assert_allclose(dims, [0, 0, 1, 0.01])
+
+
+def test_moveit_reader_tells_the_legacy_layout():
+    legacy = "old\n* a\n1\nbox\n1 2 3\n0 0 0.5\n0 0 0 1\n0 0 0 0\n.\n"
+    name, new_format, objects, _ = load_moveit_scene(legacy)
+    assert not new_format
+    np.testing.assert_allclose(objects["a"][0][2][:3, 3], [0, 0, 0.5])

@@ -96,19 +96,6 @@ def test_urdf_parses_with_full_sizes(scene):
     trimesh = pytest.importorskip("trimesh")  # noqa: F841  (URDF has no loader in trimesh; parse is enough)
 
 
-def test_moveit_scene_layout(scene):
-    lines = export(scene, "moveit").splitlines()
-    assert lines[0] == "scanmap_obstacles" and lines[-1] == "."
-    i = lines.index("* table_top")
-    assert lines[i + 1] == "1" and lines[i + 2] == "box"
-    np.testing.assert_allclose(np.array(lines[i + 3].split(), float), [1.2, 0.8, 0.04])
-    np.testing.assert_allclose(np.array(lines[i + 4].split(), float), [1.0, 0.5, 0.74])
-    q = np.array(lines[i + 5].split(), float)  # qx qy qz qw
-    np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), scene.boxes[0].T_world_box[:3, :3], atol=1e-5)
-    assert len(lines[i + 6].split()) == 4  # colour
-    assert "* leg_1" in lines
-
-
 def test_json_round_trip(scene):
     d = json.loads(export(scene, "json"))
     back = ObstacleScene.from_dict(d)

@@ -1,6 +1,21 @@
-"""MoveIt `.scene` export (the text format of PlanningScene::saveGeometryToStream, one shape per object).
+"""MoveIt `.scene` export in the current layout of PlanningScene::saveGeometryToStream
+(moveit_core, since MoveIt 1.1 / MoveIt 2: object pose and subframe count per object).
 
-Per shape: type line, size line, position `x y z`, orientation `qx qy qz qw`, colour `r g b a`.
+    scene name
+    * object id
+    x y z                object pose (in the planning frame)
+    qx qy qz qw
+    1                    shape count
+    box                  shape type (geometric_shapes' saveAsText) ...
+    sx sy sz             ... and its dimensions (box = full sizes; plane = a b c d of ax+by+cz+d=0)
+    0 0 0                shape pose relative to the object
+    0 0 0 1
+    r g b a              shape colour
+    0                    subframe count
+    .                    end of the scene
+
+MoveIt tells this layout from the legacy one (no object pose, no subframes) by the spaces in the line
+after the first `*`, so the object pose line must come first.
 """
 from __future__ import annotations
 
@@ -10,28 +25,34 @@ from ._common import checked, fmt, quat_xyzw, unique_names
 
 SCENE_NAME = "scanmap_obstacles"
 _COLOUR = "0.8 0.3 0.2 0.6"
+_IDENTITY_POSE = ["0 0 0", "0 0 0 1"]
 
 
-def _shape(kind: str, dims, T) -> list[str]:
+def _pose(T) -> list[str]:
     T = np.asarray(T, dtype=float)
-    return [kind, fmt(dims), fmt(T[:3, 3]), fmt(quat_xyzw(T[:3, :3])), _COLOUR]
+    return [fmt(T[:3, 3]), fmt(quat_xyzw(T[:3, :3]))]
+
+
+def _object(name: str, kind: str, dims, T_world_object) -> list[str]:
+    """One object with one shape at the object's origin and no subframes."""
+    return [f"* {name}", *_pose(T_world_object), "1", kind, fmt(dims), *_IDENTITY_POSE, _COLOUR, "0"]
 
 
 def export_moveit(scene) -> str:
-    """ObstacleScene -> MoveIt .scene text (box = full sizes; plane = a b c d of ax+by+cz+d=0)."""
+    """ObstacleScene -> MoveIt .scene text (one object per obstacle)."""
     checked(scene)
     lines = [SCENE_NAME]
     for name, box in zip(unique_names(scene.boxes, "box"), scene.boxes):
-        lines += [f"* {name}", "1", *_shape("box", box.size, box.T_world_box)]
+        lines += _object(name, "box", box.size, box.T_world_box)
     for name, cyl in zip(unique_names(scene.cylinders, "cylinder"), scene.cylinders):
-        lines += [f"* {name}", "1", *_shape("cylinder", [cyl.radius, cyl.length], cyl.T_world_cyl)]
+        lines += _object(name, "cylinder", [cyl.radius, cyl.length], cyl.T_world_cyl)
     for name, sph in zip(unique_names(scene.spheres, "sphere"), scene.spheres):
         T = np.eye(4)
         T[:3, 3] = np.asarray(sph.center, dtype=float)
-        lines += [f"* {name}", "1", *_shape("sphere", [sph.radius], T)]
+        lines += _object(name, "sphere", [sph.radius], T)
     for name, plane in zip(unique_names(scene.planes, "plane"), scene.planes):
         n = np.asarray(plane.normal, dtype=float)
         norm = np.linalg.norm(n)
-        lines += [f"* {name}", "1", *_shape("plane", [*(n / norm), plane.offset / norm], np.eye(4))]
+        lines += _object(name, "plane", [*(n / norm), plane.offset / norm], np.eye(4))
     lines += ["."]
     return "\n".join(lines) + "\n"
