@@ -184,7 +184,9 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     files: dict[str, str] = {}
     import open3d as o3d
 
-    o3d.io.write_point_cloud(str(out / "map.ply"), fused.to_open3d(), write_ascii=False)
+    from .export.ply import write_map_ply
+
+    write_map_ply(out / "map.ply", fused)  # float32 with the fusion's fields (pipelines.export.ply)
     files["map"] = "map.ply"
     if tsdf_frames is not None:
         t1 = time.perf_counter()
