@@ -47,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
         print("computing the tracker-only baseline ...", file=sys.stderr)
         columns["baseline"] = evaluate_baseline(truth_data, load_config(args.config).baseline)
     (out / "evaluation.json").write_text(json.dumps(columns, indent=1, default=float) + "\n")
+    if (out / "report.html").exists():  # again, now with the evaluation in it
+        from pipelines.report_html import write_html
+
+        write_html(out, json.loads((out / "report.json").read_text()))
     print(format_table(columns))
     print(f"report: {out / 'report.html'}", file=sys.stderr)
     return 0

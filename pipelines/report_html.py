@@ -1,0 +1,276 @@
+"""report.html: a page a person reads to decide whether a scan can be handed to a planner.
+
+Rendered from the result folder alone (map.ply, camera_poses.txt, obstacles.json, report.json and,
+when a truth was scored, evaluation.json), so it can be rebuilt after the reconstruction, e.g. once
+the evaluation exists: a jinja2 template (templates/report.html.j2), matplotlib pictures in the floor
+frame (z up from the fitted floor) and an interactive 3D view (plotly, its JavaScript embedded so the
+page works offline) of the decimated map, the boxes and the camera path.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scanmap.errors import ScanmapError, warn
+
+# verdict: below these the scan is not handed to a planner
+MIN_USED_SHARE = 0.5
+MIN_MAP_POINTS = 1000
+MAX_IMPLAUSIBLE_SHARE = 0.3
+MIN_OBSTACLE_COVERAGE = 0.98
+MAX_POSITION_RMSE_MM = 15.0
+MAX_BELOW_FLOOR_SHARE = 0.02   # map points more than BELOW_FLOOR_M under the fitted floor: the floor is doubtful
+BELOW_FLOOR_M = 0.05
+
+
+@dataclass
+class ResultView:
+    """What the pictures draw, in the floor frame F (z up from the fitted floor, origin on it)."""
+
+    points_F: np.ndarray          # (n, 3) map points
+    boxes: list                   # scanmap.obstacles.Box in the map frame
+    boxes_F: list                 # (8, 3) corners per box
+    cams_F: np.ndarray            # (m, 3) camera positions of the used frames
+    cam_t: np.ndarray             # (m,) their times
+    corr_mm: np.ndarray           # (m,) registration correction of each used frame
+    flagged: np.ndarray           # (m,) bool: the tracker check flagged the frame
+    T_world_floor: np.ndarray     # (4, 4)
+    ply_comments: dict
+
+
+def floor_frame(normal, offset: float) -> np.ndarray:
+    """T_world_floor (4, 4) of the plane n.x + d = 0: z along n, origin the plane point nearest the map
+    origin, x the map's x projected onto the plane (the views stay close to the map's axes)."""
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    x = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = x - (x @ n) * n
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
+    T[:3, 3] = -float(offset) * n
+    return T
+
+
+def _to_F(T_world_floor: np.ndarray, p_world: np.ndarray) -> np.ndarray:
+    return (np.asarray(p_world, dtype=float) - T_world_floor[:3, 3]) @ T_world_floor[:3, :3]
+
+
+def load_result_view(out: Path, report: dict) -> ResultView:
+    """Read the folder's map, obstacles and camera path into a ResultView (floor frame)."""
+    from scanmap import geometry
+    from scanmap.obstacles import ObstacleScene
+
+    from .export.ply import load_ply
+
+    v, comments = load_ply(out / "map.ply")
+    points = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    scene = None
+    if (out / "obstacles.json").exists():
+        scene = ObstacleScene.from_dict(json.loads((out / "obstacles.json").read_text()))
+    floor = next((p for p in (scene.planes if scene else []) if p.name == "floor"), None)
+    T_wf = floor_frame(floor.normal, floor.offset) if floor is not None else np.eye(4)
+    cams = np.zeros((0, 8))
+    if (out / "camera_poses.txt").exists():
+        cams = np.loadtxt(out / "camera_poses.txt", comments="#", ndmin=2).reshape(-1, 8)
+    used = [f for f in report.get("frames_detail", []) if f.get("used")]
+    corr = np.array([f.get("correction_mm", 0.0) for f in used], float)
+    flagged = np.array([bool(f.get("flags")) for f in used], bool)
+    if len(used) != len(cams):  # an older or foreign report: draw the path without the per-frame data
+        corr, flagged = np.zeros(len(cams)), np.zeros(len(cams), bool)
+    p_cam = geometry.T_from_pose7(cams[:, 1:4], cams[:, 4:8])[:, :3, 3] if len(cams) else np.zeros((0, 3))
+    boxes = list(scene.boxes) if scene else []
+    return ResultView(_to_F(T_wf, points), boxes, [_to_F(T_wf, b.corners()) for b in boxes],
+                      _to_F(T_wf, p_cam), cams[:, 0], corr, flagged, T_wf, comments)
+
+
+def below_floor_share(view: ResultView) -> float:
+    """Share of the map more than BELOW_FLOOR_M under the fitted floor (boxes stand on the floor, so
+    nothing there is in a box)."""
+    if not len(view.points_F) or not view.boxes:
+        return 0.0
+    return float(np.mean(view.points_F[:, 2] < -BELOW_FLOOR_M))
+
+
+def verdict(report: dict, evaluation: dict | None, below_floor: float = 0.0) -> tuple[bool, list[str], list[str]]:
+    """(usable for planning, reasons it is not, notes a user should know either way).
+
+    below_floor: share of the map under the fitted floor (below_floor_share)."""
+    problems, notes = [], []
+    if below_floor > MAX_BELOW_FLOOR_SHARE:
+        problems.append(f"{100 * below_floor:.1f} % of the map lies more than {100 * BELOW_FLOOR_M:.0f} cm below the "
+                        "fitted floor: the floor is doubtful (a table top?) and nothing under it is in a box")
+    n, used = report.get("frames", 0), report.get("frames_used", 0)
+    if not report.get("obstacles"):
+        problems.append("no floor and no obstacles were found: there is nothing to plan around")
+    if n and used < MIN_USED_SHARE * n:
+        problems.append(f"only {used} of {n} frames could be placed: large parts of the cell may be missing")
+    if report.get("map_points", 0) < MIN_MAP_POINTS:
+        problems.append(f"the map has only {report.get('map_points', 0)} points")
+    checks = report.get("icp_check") or []
+    bad = sum(not c.get("plausible", True) for c in checks)
+    if checks and bad > MAX_IMPLAUSIBLE_SHARE * len(checks):
+        problems.append(f"{bad} of {len(checks)} leave-one-out ICP checks disagree with the poses")
+    ev = (evaluation or {}).get("result", evaluation or {})
+    cov = (ev.get("obstacles") or {}).get("obstacle_coverage")
+    if cov is not None and np.isfinite(cov) and cov < MIN_OBSTACLE_COVERAGE:
+        problems.append(f"the boxes hold only {100 * cov:.1f} % of the true obstacle surface (truth)")
+    rmse = (ev.get("poses") or {}).get("position_rmse_mm")
+    if rmse is not None and rmse > MAX_POSITION_RMSE_MM:
+        problems.append(f"camera positions are {rmse:.1f} mm RMS off the truth")
+    kinds: dict[str, int] = {}
+    for e in report.get("faults", []):
+        kinds[e.get("kind", "?")] = kinds.get(e.get("kind", "?"), 0) + 1
+    if kinds:
+        notes.append("tracker faults found and handled: " + ", ".join(f"{v} {k}" for k, v in kinds.items()))
+    rejected = (report.get("status_counts") or {}).get("rejected", 0)
+    if rejected:
+        notes.append(f"{rejected} frames rejected by the registration (left out of the map)")
+    ob = report.get("obstacles") or {}
+    if ob:
+        notes.append(f"boxes are conservative: grown by {1000 * ob.get('margin_m', 0):.1f} mm on each side")
+    if evaluation is None:
+        notes.append("no ground truth was given: the figures above are the pipeline's own checks")
+    return not problems, problems, notes
+
+
+def box_rows(view: ResultView, report: dict) -> tuple[list[str], list[list]]:
+    """Header and rows of the box table: the scene's geometry, joined by name with any per-box
+    list the obstacles stage put into report.json (its scalar fields become extra columns)."""
+    extra: dict[str, dict] = {}
+    for value in (report.get("obstacles") or {}).values():
+        if isinstance(value, list) and value and all(isinstance(x, dict) and "name" in x for x in value):
+            extra = {x["name"]: x for x in value}
+            break
+    keys = sorted({k for x in extra.values() for k, v in x.items()
+                   if k != "name" and isinstance(v, (int, float, str, bool)) and not isinstance(v, dict)})
+    header = ["name", "x [m]", "y [m]", "z [m]", "size x [m]", "size y [m]", "size z [m]", "volume [m3]",
+              "height above floor [m]", *keys]
+    rows = []
+    for box, c_F in zip(view.boxes, view.boxes_F):
+        e = extra.get(box.name, {})
+        rows.append([box.name, *np.round(box.center, 3).tolist(), *np.round(box.size, 3).tolist(),
+                     round(box.volume, 4), round(float(c_F[:, 2].max()), 3),
+                     *[_cell(e.get(k, "")) for k in keys]])
+    return header, rows
+
+
+def _cell(v):
+    return round(v, 4) if isinstance(v, float) else v
+
+
+def _export_links(out: Path, report: dict) -> list[dict]:
+    what = {"map": "fused map (PLY, float32, per-point fields)", "mesh": "TSDF mesh (PLY)",
+            "camera_poses": "camera path (TUM: t tx ty tz qx qy qz qw)", "sdf": "Gazebo (SDF 1.9)",
+            "urdf": "URDF (static world: Gazebo, PyBullet)", "mjcf": "MuJoCo (MJCF)",
+            "moveit": "MoveIt planning scene (.scene)", "json": "obstacles (scanmap JSON)",
+            "report_json": "this report, machine-readable", "stitching": "panorama stitching (JSON)"}
+    files = dict(report.get("files") or {})
+    files.setdefault("report_json", "report.json")
+    for extra in ("evaluation.json", "stitching.json"):
+        if (out / extra).exists():
+            files.setdefault(extra.split(".")[0], extra)
+    links = []
+    for key, name in files.items():
+        p = out / name
+        if key != "report" and p.exists():
+            links.append({"href": name, "what": what.get(key, key), "size": _size(p.stat().st_size)})
+    return links
+
+
+def _size(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e6 else f"{n / 1e3:.0f} kB"
+
+
+def _evaluation_rows(evaluation: dict | None) -> tuple[list[str], list[list]]:
+    if not evaluation:
+        return [], []
+    columns = {k: v for k, v in evaluation.items() if isinstance(v, dict)} or {"result": evaluation}
+    try:
+        from .evaluate import ROWS
+    except ImportError:
+        return [], []
+    rows = []
+    for section, key, label, fmt in ROWS:
+        cells = [_metric(columns[c], section, key, fmt) for c in columns]
+        if any(c != "-" for c in cells):
+            rows.append([label, *cells])
+    return ["metric", *columns], rows
+
+
+def _metric(d: dict, section: str, key: str, fmt: str) -> str:
+    v = d.get(section, {})
+    for k in key.split("."):
+        v = v.get(k) if isinstance(v, dict) else None
+    if not isinstance(v, (int, float)) or not np.isfinite(v):
+        return "-"
+    return f"{100 * v:.1f} %" if fmt == "pct" else fmt.format(v)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text()) if path.exists() else None
+    except json.JSONDecodeError as exc:
+        warn(f"{path}: not valid JSON, left out of the report ({exc})")
+        return None
+
+
+def write_html(out, report: dict) -> list[str]:
+    """Write report.html and its pictures into the result folder `out`; returns the picture files.
+
+    report: the content of report.json (it need not be written yet)."""
+    from scanmap import __version__
+
+    from .report_pictures import corrections_plot, map_views
+    from .report_view3d import view3d_div
+
+    out = Path(out)
+    if not (out / "map.ply").exists():
+        raise ScanmapError(f"{out}: no map.ply to report on")
+    view = load_result_view(out, report)
+    evaluation = _read_json(out / "evaluation.json")
+    pictures = map_views(out, view)
+    frames = report.get("frames_detail") or []
+    if frames:
+        pictures.append(corrections_plot(out, frames))
+    usable, problems, notes = verdict(report, evaluation, below_floor_share(view))
+    box_header, boxes = box_rows(view, report)
+    eval_header, eval_rows = _evaluation_rows(evaluation)
+    context = {
+        "report": report, "version": __version__, "ply": view.ply_comments,
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "usable": usable, "problems": problems, "notes": notes, "pictures": pictures,
+        "box_header": box_header, "boxes": boxes, "eval_header": eval_header, "eval_rows": eval_rows,
+        "links": _export_links(out, report), "view3d": view3d_div(view),
+        "stitching": _stitching(out, report.get("stitching")),
+        "config_json": json.dumps(report.get("config", {}), indent=1, default=str),
+    }
+    (out / "report.html").write_text(_template().render(**context))
+    return [p["file"] for p in pictures]
+
+
+def _stitching(out: Path, info: dict | None) -> dict:
+    """Panorama contact sheet and the pairs whose homography motion disagrees most with the tracker."""
+    if not info or "panoramas" not in info:
+        return {"status": str((info or {}).get("status", "not run"))}
+    pairs = info.get("pairs", [])
+    worst = sorted(pairs, key=lambda p: -(p.get("translation_mm") or 0))[:15]
+    summary = [(k, f"{v:.3f}" if isinstance(v, float) else v) for k, v in (info.get("summary") or {}).items()
+               if not isinstance(v, (dict, list))]
+    return {"panoramas": [str(Path(p).relative_to(out)) if Path(p).is_absolute() else str(p) for p in info["panoramas"]],
+            "pairs": len(pairs), "flagged": sum(bool(p.get("flagged")) for p in pairs), "summary": summary,
+            "worst": worst}
+
+
+def _template():
+    import jinja2
+
+    env = jinja2.Environment(loader=jinja2.PackageLoader("pipelines", "templates"),
+                             autoescape=jinja2.select_autoescape(["html", "j2"]),
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+    env.filters["num"] = lambda v, fmt="{:.2f}": fmt.format(v) if isinstance(v, (int, float)) else "-"
+    return env.get_template("report.html.j2")
