@@ -6,6 +6,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from export_scenes import table_scene
 from scipy.spatial.transform import Rotation
 
 from pipelines.export import EXPORTERS, FILENAMES, export, write_exports
@@ -129,3 +130,16 @@ def test_empty_scene_exports(tmp_path):
         assert export(empty, fmt)
     mujoco = pytest.importorskip("mujoco")
     mujoco.MjModel.from_xml_string(export(empty, "mjcf"))
+
+
+def test_name_option_reaches_the_mjcf_config():
+    import argparse
+
+    from scanmap.commands.reconstruct import _overrides, add_arguments
+    from scanmap.config import load_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = load_config(None, _overrides(parser.parse_args(["s", "-o", "o", "--name", "cell 7"])))
+    assert cfg.reconstruct.export_name == "cell 7" and cfg.reconstruct.export_floor
+    assert 'model="cell_7"' in export(table_scene(), "mjcf", name=cfg.reconstruct.export_name)

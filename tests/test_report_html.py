@@ -123,9 +123,11 @@ def test_chromium_renders_the_page_and_its_3d_view(result):
     out, report = result
     write_html(out, report)
     shot = out / "screenshot.png"
+    # --dump-dom prints the DOM after the load event; plotly draws during the inline script, before it.
+    # (--virtual-time-budget is no help: with a WebGL scene it can wait forever.)
     r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
                         "--hide-scrollbars", "--window-size=1300,1800", "--enable-logging=stderr", "--v=0",
-                        "--virtual-time-budget=5000", f"--screenshot={shot}", "--dump-dom",
+                        f"--screenshot={shot}", "--dump-dom",
                         (out / "report.html").as_uri()], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     dom = r.stdout
