@@ -11,27 +11,12 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.export import EXPORTERS, FILENAMES, export, write_exports
 from scanmap.errors import ScanmapError
-from scanmap.obstacles import Box, ObstacleScene, Plane
-
-
-def _T(rpy, t):
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
-    T[:3, 3] = t
-    return T
+from scanmap.obstacles import ObstacleScene
 
 
 @pytest.fixture
 def scene():
-    return ObstacleScene(
-        boxes=[
-            Box("table_top", _T([0, 0, 0.3], [1.0, 0.5, 0.74]), np.array([1.2, 0.8, 0.04])),
-            Box("leg 1", _T([0, 0, 0.3], [0.5, 0.2, 0.36]), np.array([0.05, 0.05, 0.72])),
-            Box("tilted", _T([0.2, -0.4, 1.0], [-1.0, 2.0, 0.5]), np.array([0.3, 0.2, 0.1])),
-        ],
-        planes=[Plane("floor", np.array([0.0, 0.0, 1.0]), 0.01)],
-        cylinders=[], spheres=[],
-    )
+    return table_scene()
 
 
 def _ign():
