@@ -1,27 +1,39 @@
 """The reconstruction: a Session in, a fused map, obstacles, exports and a report out.
 
-Stages (each in its own module, each with its config section): poses -> clouds -> registration ->
-fusion -> obstacles -> export -> report. The pipeline receives an opened Session and never opens
-devices. Frames are read twice (once for registration at a coarse resolution, once for fusion with
-the final poses) so memory stays bounded by the map, not by the recording.
+Stages, each a function below with its config section, its inputs and its outputs:
+
+    frames      Session, [reconstruct]           -> the Session restricted to the frames used
+    poses       Session, [poses]                 -> PriorPoses (tracker poses, fault flags)
+    clouds      Session, [clouds] [registration] -> RegistrationClouds (coarse clouds, camera frame)
+    registration PriorPoses, clouds              -> RegistrationResult (final T_world_camera)
+    stitching   Session, [stitch]                -> panoramas + homography check (a dict)
+    fusion      Session, poses, [fusion]         -> FusionOutput (the fused map)
+    tsdf        Session, poses, [fusion]         -> mesh.ply
+    obstacles   FusedMap, poses, [obstacles]     -> Obstacles (boxes, floor frame)
+    export      Obstacles, [reconstruct]         -> planner files
+    report      everything above                 -> report.json, report.html
+
+The pipeline receives an opened Session and never opens devices. Frames are read once per pass
+(coarse clouds, fusion, free space, TSDF) so memory stays bounded by the map, not by the recording.
 """
 from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
 from scanmap import geometry
 from scanmap.camera import pixel_pitch
-from scanmap.config import Config, config_to_dict
+from scanmap.config import CloudConfig, Config, FusionConfig, ObstaclesConfig, ReconstructConfig, RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
 from . import clouds as clouds_mod
-from .fusion import VoxelFusion, denoise, voxel_keys
+from .fusion import FusedMap, VoxelFusion, denoise, voxel_keys
 
 Progress = Callable[[str, int, int], None]
 
@@ -31,6 +43,37 @@ class ReconstructionResult:
     out: Path
     report: dict
     files: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class RegistrationClouds:
+    """Output of the clouds stage: one downsampled cloud per frame (None where the frame did not load)
+    and the number of valid points each frame gave before downsampling `(m,) int`."""
+    clouds: list
+    points_per_frame: np.ndarray
+
+
+@dataclass
+class FusionOutput:
+    """Output of the fusion stage: the map, the ghost voxels free space removed, and the positions
+    (into the session's frames) of the frames that were fused."""
+    fused: FusedMap
+    free_space_removed: int
+    fused_frames: list[int]
+
+
+@contextmanager
+def timed(timings: dict[str, float], name: str) -> Iterator[None]:
+    """Record the wall time of the block in ``timings[name]`` (seconds), also when it raises."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[name] = time.perf_counter() - t0
+
+
+def _no_progress(stage: str, i: int, n: int) -> None:
+    pass
 
 
 def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
@@ -46,16 +89,16 @@ def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
     return p, n
 
 
-def _readable_frames(session, records, indices, prog: Progress, stage: str):
-    """(index, Frame) of records[indices] that load, reporting progress per frame; a frame that does
-    not load is skipped here (the first pass over the frames already warned about it)."""
-    for j, k in enumerate(indices):
+def _readable_frames(session, positions, prog: Progress, stage: str):
+    """(position, Frame) of session.frames[positions] that load, reporting progress per frame; a frame
+    that does not load is skipped here (the clouds stage, the first pass, already warned about it)."""
+    for j, k in enumerate(positions):
         try:
-            fr = session.load_frame(records[k])
+            fr = session.load_frame(session.frames[k])
         except ScanmapError:
             continue
         yield k, fr
-        prog(stage, j + 1, len(indices))
+        prog(stage, j + 1, len(positions))
 
 
 def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
@@ -74,185 +117,205 @@ def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
     return up / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
 
 
-def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
-    """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
-    from .export import write_exports
-    from .obstacles import find_obstacles
-    from .poses import prior_poses
-    from .registration import FrameCloud, register
+# ---------------------------------------------------------------------------------------------- stages
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    prog = progress or (lambda stage, i, n: None)
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-
-    records = session.frames[::max(1, cfg.reconstruct.frame_step)]
-    if cfg.reconstruct.max_frames > 0:
-        records = records[:cfg.reconstruct.max_frames]
+def select_frames(session, cfg: ReconstructConfig):
+    """The session restricted to every ``frame_step``-th frame, at most ``max_frames`` of them."""
+    records = session.frames[::max(1, cfg.frame_step)]
+    if cfg.max_frames > 0:
+        records = records[:cfg.max_frames]
     if not records:
         raise ScanmapError(f"{session.path}: no frames to reconstruct")
-    sub = type("SessionView", (), {})()
-    sub.poses, sub.frames, sub.T_tracker_camera = session.poses, records, session.T_tracker_camera
+    return session.subset(records)
 
-    # 1. poses
-    priors = prior_poses(sub, cfg.poses)
-    timings["poses"] = time.perf_counter() - t0
 
-    # 2. clouds for registration (downsampled, camera frame)
-    t1 = time.perf_counter()
-    reg_voxel = cfg.registration.voxels[-1]
-    reg_clouds: list[FrameCloud | None] = []
-    n_points = np.zeros(len(records), int)
-    for k, rec in enumerate(records):
+def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Progress) -> RegistrationClouds:
+    """First pass over the frames: clouds within ``reg_cfg.max_range``, downsampled to the finest
+    registration voxel, in the camera frame. A frame that does not load is warned about and left None."""
+    from .registration import FrameCloud
+
+    voxel = reg_cfg.voxels[-1]
+    out: list[FrameCloud | None] = []
+    n_points = np.zeros(len(session.frames), int)
+    for k, rec in enumerate(session.frames):
         try:
             fr = session.load_frame(rec)
         except ScanmapError as exc:
             warn(f"{session.name}: skipped {exc}")
-            reg_clouds.append(None)
+            out.append(None)
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude)
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg, fr.valid, fr.amplitude)
         n_points[k] = len(c)
-        near = np.linalg.norm(c.points, axis=1) <= cfg.registration.max_range
-        p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), reg_voxel)
-        reg_clouds.append(FrameCloud(p, n))
-        prog("clouds", k + 1, len(records))
-    timings["clouds"] = time.perf_counter() - t1
+        near = np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range
+        p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
+        out.append(FrameCloud(p, n))
+        prog("clouds", k + 1, len(session.frames))
+    return RegistrationClouds(out, n_points)
 
-    # 3. registration
-    t1 = time.perf_counter()
-    reg = register(priors, reg_clouds, cfg.registration, progress=prog)
-    timings["registration"] = time.perf_counter() - t1
-    del reg_clouds
 
-    # 2D stitching: panoramas and an image-based witness of the tracker's relative motion
-    stitching_info = None
-    if cfg.reconstruct.stitching:
-        t1 = time.perf_counter()
-        from pipelines.stitching.run import stitch_stage
+def stitching_stage(session, cfg, out: Path, prog: Progress) -> dict:
+    """Panoramas of the amplitude images and an image-based witness of the tracker's relative motion
+    (pipelines.stitching); a session stitching cannot use gives a status, not an error."""
+    from .stitching.run import stitch_stage
 
-        prog("stitching", 0, 1)
-        try:
-            stitching_info = stitch_stage(session, cfg.stitch, out)
-        except ScanmapError as exc:
-            warn(f"{session.name}: stitching skipped: {exc}")
-            stitching_info = {"status": f"failed: {exc}"}
-        prog("stitching", 1, 1)
-        timings["stitching"] = time.perf_counter() - t1
+    prog("stitching", 0, 1)
+    try:
+        info = stitch_stage(session, cfg, out)
+    except ScanmapError as exc:
+        warn(f"{session.name}: stitching skipped: {exc}")
+        info = {"status": f"failed: {exc}"}
+    prog("stitching", 1, 1)
+    return info
 
-    # 4. fusion (second pass over the frames with the final poses)
-    t1 = time.perf_counter()
-    fcfg = cfg.fusion
-    fusion = VoxelFusion(fcfg.voxel_size, fcfg.buffer_points)
-    tsdf_frames = [] if fcfg.tsdf_mesh else None
-    used_idx = np.flatnonzero(reg.used)
-    for k, fr in _readable_frames(session, records, used_idx, prog, "fusion"):
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude,
-                                      tentative=True).transformed(reg.T_world_camera[k])
+
+def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: FusionConfig,
+                 cloud_cfg: CloudConfig, prog: Progress) -> FusionOutput:
+    """Second pass: the used frames' clouds (tentative points kept) fused at their final poses
+    ``T_world_camera (m, 4, 4)``; then surface projection and free-space carving."""
+    fusion = VoxelFusion(cfg.voxel_size, cfg.buffer_points)
+    used_idx = np.flatnonzero(used)
+    fused_frames = []
+    for k, fr in _readable_frames(session, used_idx, prog, "fusion"):
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cloud_cfg, fr.valid, fr.amplitude,
+                                      tentative=True).transformed(T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights, c.tentative)
-        if tsdf_frames is not None:
-            tsdf_frames.append(k)
-    fused = fusion.result(min_frames=min(fcfg.min_frames, max(1, len(used_idx))),
-                          tentative_min_frames=fcfg.tentative_min_frames)
+        fused_frames.append(k)
+    fused = fusion.result(min_frames=min(cfg.min_frames, max(1, len(used_idx))),
+                          tentative_min_frames=cfg.tentative_min_frames)
     if len(fused) == 0:
         raise ScanmapError(f"{session.name}: the fused map is empty (no valid depth in {len(used_idx)} frames)")
-    if fcfg.surface_projection:
+    if cfg.surface_projection:
         # far surfaces (walls at 5 m) have noise wider than a voxel: averaging across the surface
         # brings the map to millimetres; points far off their local plane are dropped as noise
-        fused = denoise(fused, fcfg.projection_cells, fcfg.projection_drop, fcfg.tentative_drop)
+        fused = denoise(fused, cfg.projection_cells, cfg.projection_drop, cfg.tentative_drop)
     carved = 0
-    if fcfg.carve_max_frames > 0:
-        # third pass: voxels few frames saw, that other frames looked through, are ghosts
-        from .fusion import free_space_votes
+    if cfg.carve_max_frames > 0:
+        fused, carved = carve_free_space(session, fused, T_world_camera, used_idx, cfg, prog)
+    return FusionOutput(fused, carved, fused_frames)
 
-        cand = np.flatnonzero(fused.frames <= fcfg.carve_max_frames)
-        depth_frames = ((fr.depth_m, fr.valid, reg.T_world_camera[k])
-                        for k, fr in _readable_frames(session, records, used_idx, prog, "free space"))
-        votes = free_space_votes(fused.points[cand], depth_frames, session.camera, fcfg.carve_tol_rel,
-                                 fcfg.carve_tol_abs)
-        ghost = np.zeros(len(fused), bool)
-        ghost[cand[votes >= fcfg.carve_min_votes]] = True
-        carved = int(ghost.sum())
-        fused = fused.subset(~ghost)
+
+def carve_free_space(session, fused: FusedMap, T_world_camera: np.ndarray, positions, cfg: FusionConfig,
+                     prog: Progress) -> tuple[FusedMap, int]:
+    """Third pass: voxels few frames saw, that other frames looked through, are ghosts; returns the
+    map without them and how many were removed."""
+    from .fusion import free_space_votes
+
+    cand = np.flatnonzero(fused.frames <= cfg.carve_max_frames)
+    depth_frames = ((fr.depth_m, fr.valid, T_world_camera[k])
+                    for k, fr in _readable_frames(session, positions, prog, "free space"))
+    votes = free_space_votes(fused.points[cand], depth_frames, session.camera, cfg.carve_tol_rel, cfg.carve_tol_abs)
+    ghost = np.zeros(len(fused), bool)
+    ghost[cand[votes >= cfg.carve_min_votes]] = True
+    return fused.subset(~ghost), int(ghost.sum())
+
+
+def tsdf_stage(session, T_world_camera: np.ndarray, positions: list[int], cfg: FusionConfig,
+               depth_max: float, out: Path, prog: Progress) -> str | None:
+    """Fourth pass: a TSDF mesh of the fused frames, written to mesh.ply; returns its name or None."""
+    import open3d as o3d
+
+    from .fusion import tsdf_mesh
+
+    frames = ((np.where(fr.valid, fr.depth_m, 0).astype(np.float32), T_world_camera[k])
+              for k, fr in _readable_frames(session, positions, prog, "tsdf"))
+    try:
+        mesh = tsdf_mesh(frames, session.camera, cfg.tsdf_voxel, depth_max=depth_max)
+    except ScanmapError as exc:
+        warn(f"{session.name}: {exc}")
+        return None
+    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
+    return "mesh.ply"
+
+
+def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, cfg: ObstaclesConfig,
+                   expected_pose_error: float):
+    """Conservative boxes from the map's occupied voxels, seen from the cameras ``T_world_camera
+    (k, 4, 4)``; None (with a warning) when the map gives none."""
+    from .obstacles import find_obstacles
+
     occupied = fused
-    if fused.tentative is not None and cfg.obstacles.tentative_min_frames > 1:
+    if fused.tentative is not None and cfg.tentative_min_frames > 1:
         # a tentative voxel seen once is good enough to complete the map's surface, not to make a box
         # (junk under a table would join its legs into one)
-        occupied = fused.subset(~fused.tentative | (fused.frames >= cfg.obstacles.tentative_min_frames))
-    timings["fusion"] = time.perf_counter() - t1
+        occupied = fused.subset(~fused.tentative | (fused.frames >= cfg.tentative_min_frames))
+    try:
+        return find_obstacles(occupied.points, None, cfg, occupied.voxel, registration_error=expected_pose_error,
+                              up_hint=_up_hint(T_world_camera), normals=occupied.normals,
+                              camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera))
+    except ScanmapError as exc:
+        warn(f"{session.name}: no obstacles: {exc}")
+        return None
 
-    files: dict[str, str] = {}
+
+def export_stage(obstacles, out: Path, cfg: ReconstructConfig) -> dict[str, str]:
+    """The planner exports of the obstacle scene; {format: file name}."""
+    from .export import write_exports
+
+    if obstacles is None:
+        return {}
+    return {f: p.name for f, p in write_exports(obstacles.scene, out, cfg.exports).items()}
+
+
+def write_map(fused: FusedMap, out: Path) -> str:
     import open3d as o3d
 
     o3d.io.write_point_cloud(str(out / "map.ply"), fused.to_open3d(), write_ascii=False)
-    files["map"] = "map.ply"
-    if tsdf_frames is not None:
-        t1 = time.perf_counter()
-        from .fusion import tsdf_mesh
+    return "map.ply"
 
-        frames = ((np.where(fr.valid, fr.depth_m, 0).astype(np.float32), reg.T_world_camera[k])
-                  for k, fr in _readable_frames(session, records, tsdf_frames, prog, "tsdf"))
-        try:
-            mesh = tsdf_mesh(frames, session.camera, fcfg.tsdf_voxel, depth_max=cfg.clouds.max_range)
-            o3d.io.write_triangle_mesh(str(out / "mesh.ply"), mesh)
-            files["mesh"] = "mesh.ply"
-        except ScanmapError as exc:
-            warn(f"{session.name}: {exc}")
-        timings["tsdf"] = time.perf_counter() - t1
 
-    t_used = priors.t[used_idx]
-    write_tum(out / "camera_poses.txt", t_used, reg.T_world_camera[used_idx])
+# ------------------------------------------------------------------------------------------ composition
+
+def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
+    """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
+    from .poses import prior_poses
+    from .registration import register
+    from .report import build_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = progress or _no_progress
+    timings: dict[str, float] = {}
+    files: dict[str, str] = {}
+    t0 = time.perf_counter()
+
+    view = select_frames(session, cfg.reconstruct)
+    with timed(timings, "poses"):
+        priors = prior_poses(view, cfg.poses)
+    with timed(timings, "clouds"):
+        clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog)
+    with timed(timings, "registration"):
+        reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
+    clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
+    stitching = None
+    if cfg.reconstruct.stitching:
+        with timed(timings, "stitching"):
+            stitching = stitching_stage(view, cfg.stitch, out, prog)
+    with timed(timings, "fusion"):
+        fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog)
+    files["map"] = write_map(fusion.fused, out)
+    if cfg.fusion.tsdf_mesh:
+        with timed(timings, "tsdf"):
+            mesh = tsdf_stage(view, reg.T_world_camera, fusion.fused_frames, cfg.fusion, cfg.clouds.max_range, out, prog)
+        if mesh:
+            files["mesh"] = mesh
+    used_idx = np.flatnonzero(reg.used)
+    write_tum(out / "camera_poses.txt", priors.t[used_idx], reg.T_world_camera[used_idx])
     files["camera_poses"] = "camera_poses.txt"
-
-    # 5. obstacles
-    t1 = time.perf_counter()
-    obstacles = None
-    try:
-        obstacles = find_obstacles(occupied.points, None, cfg.obstacles, occupied.voxel,
-                                   registration_error=cfg.registration.expected_pose_error,
-                                   up_hint=_up_hint(reg.T_world_camera[used_idx]), normals=occupied.normals,
-                                   camera_positions=reg.T_world_camera[used_idx, :3, 3],
-                                   pixel_angle=pixel_pitch(session.camera))
-    except ScanmapError as exc:
-        warn(f"{session.name}: no obstacles: {exc}")
-    timings["obstacles"] = time.perf_counter() - t1
-
-    # 6. export
-    t1 = time.perf_counter()
-    if obstacles is not None:
-        paths = write_exports(obstacles.scene, out, cfg.reconstruct.exports)
-        files.update({f: p.name for f, p in paths.items()})
-    timings["export"] = time.perf_counter() - t1
+    with timed(timings, "obstacles"):
+        obstacles = obstacle_stage(view, fusion.fused, reg.T_world_camera[used_idx], cfg.obstacles,
+                                   cfg.registration.expected_pose_error)
+    with timed(timings, "export"):
+        files.update(export_stage(obstacles, out, cfg.reconstruct))
     timings["total"] = time.perf_counter() - t0
 
-    report = {
-        "session": str(session.path), "kind": getattr(session, "kind", "scanmap"),
-        "frames": len(records), "frames_used": int(reg.used.sum()),
-        "points_per_frame_mean": float(n_points.mean()) if len(n_points) else 0.0,
-        "map_points": len(fused), "voxel_size": fused.voxel, "free_space_removed": carved,
-        "timings_s": timings,
-        "faults": [e.to_dict() for e in priors.events],
-        "segments": reg.segments,
-        "icp_check": reg.checks,
-        "frames_detail": [
-            {"index": int(records[k].index), "t": float(priors.t[k]), "flags": priors.flag_names(k),
-             "segment": int(priors.segment[k]), "status": reg.status[k], "used": bool(reg.used[k]),
-             "correction_mm": float(1000 * reg.correction_m[k]), "correction_deg": float(reg.correction_deg[k]),
-             "fitness": None if not np.isfinite(reg.fitness[k]) else float(reg.fitness[k])}
-            for k in range(len(records))],
-        "status_counts": {s: reg.status.count(s) for s in sorted(set(reg.status))},
-        "obstacles": obstacles.stats if obstacles is not None else None,
-        "stitching": stitching_info,
-        "files": files,
-        "config": config_to_dict(cfg),
-    }
+    report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,
+                          stitching=stitching, files=files, timings=timings)
     if cfg.reconstruct.report:
-        t1 = time.perf_counter()
         from .report import write_report
 
-        write_report(out, report, fused, reg, priors, obstacles)
+        with timed(timings, "report"):
+            write_report(out, report, fusion.fused, reg, priors, obstacles)
         files["report"] = "report.html"
-        timings["report"] = time.perf_counter() - t1
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
     files["report_json"] = "report.json"
     return ReconstructionResult(out, report, files)

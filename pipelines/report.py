@@ -10,6 +10,46 @@ from pathlib import Path
 
 import numpy as np
 
+from scanmap.config import config_to_dict
+
+
+def build_report(session, cfg, *, priors, clouds, reg, fusion, obstacles, stitching, files: dict,
+                 timings: dict) -> dict:
+    """The report dict (report.json) of one reconstruction: counts, timings, tracker faults, per-frame
+    registration detail, obstacle and stitching summaries, the files written and the config used.
+
+    ``session`` is the Session the stages saw (its frames are the frames used); the other arguments
+    are the stages' outputs (pipelines.reconstruct). ``files`` and ``timings`` are kept by reference,
+    so entries the caller adds later (the report's own) appear in the written JSON.
+    """
+    records = session.frames
+    n_points = clouds.points_per_frame
+    fused = fusion.fused
+    return {
+        "session": str(session.path), "kind": getattr(session, "kind", "scanmap"),
+        "frames": len(records), "frames_used": int(reg.used.sum()),
+        "points_per_frame_mean": float(n_points.mean()) if len(n_points) else 0.0,
+        "map_points": len(fused), "voxel_size": fused.voxel, "free_space_removed": fusion.free_space_removed,
+        "timings_s": timings,
+        "faults": [e.to_dict() for e in priors.events],
+        "segments": reg.segments,
+        "icp_check": reg.checks,
+        "frames_detail": [_frame_detail(records[k], k, priors, reg) for k in range(len(records))],
+        "status_counts": {s: reg.status.count(s) for s in sorted(set(reg.status))},
+        "obstacles": obstacles.stats if obstacles is not None else None,
+        "stitching": stitching,
+        "files": files,
+        "config": config_to_dict(cfg),
+    }
+
+
+def _frame_detail(record, k: int, priors, reg) -> dict:
+    return {"index": int(record.index), "t": float(priors.t[k]), "flags": priors.flag_names(k),
+            "segment": int(priors.segment[k]), "status": reg.status[k], "used": bool(reg.used[k]),
+            "correction_mm": float(1000 * reg.correction_m[k]), "correction_deg": float(reg.correction_deg[k]),
+            "fitness": None if not np.isfinite(reg.fitness[k]) else float(reg.fitness[k])}
+
+
 _EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 

@@ -13,6 +13,7 @@ or version, no ``session.json``, no usable frames: :class:`SessionError`). Unkno
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -136,6 +137,14 @@ class Session:
     def name(self) -> str:
         p = self.path.resolve()
         return p.parent.name if p.name == "session" else p.name
+
+    def subset(self, records: list[FrameRecord]) -> "Session":
+        """The same session (camera, poses, devices, reader) restricted to ``records``, in their order:
+        what a stage sees when the reconstruction uses every n-th frame or the first m."""
+        view = copy.copy(self)
+        view.frames = list(records)
+        view._by_index = {f.index: f for f in view.frames}
+        return view
 
     def _file(self, rel: str) -> Path:
         p = Path(rel)

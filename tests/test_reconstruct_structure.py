@@ -1,0 +1,71 @@
+"""The reconstruction's composition: the frame subset every stage sees, stage timing, the report dict."""
+import json
+
+import numpy as np
+import pytest
+
+from scanmap.config import Config
+from scanmap.errors import SessionError
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    from devices.simulator.scan import simulate
+    from scanmap.config import SimulatorConfig
+
+    out = tmp_path_factory.mktemp("sim")
+    simulate(out, SimulatorConfig(seed=3, frames=9, faults="jumps"))
+    return out
+
+
+def test_subset_is_the_same_session_with_fewer_frames(sim):
+    from scanmap.session import open_session
+
+    s = open_session(sim / "session")
+    view = s.subset(s.frames[1::3])
+    assert [f.index for f in view.frames] == [f.index for f in s.frames[1::3]]
+    assert view.camera is s.camera and view.poses is s.poses and view.path == s.path
+    assert len(s.frames) == 9, "the subset must not change the session it came from"
+    assert view.load_frame(view.frames[0].index).index == s.frames[1].index
+    with pytest.raises(SessionError, match="no frame 0"):
+        view.load_frame(0)
+    t, T, ok = view.camera_poses_prior()
+    assert len(t) == len(T) == len(ok) == 3 and np.allclose(t, [f.t for f in s.frames[1::3]])
+
+
+def test_timed_records_a_stage_that_raises():
+    from pipelines.reconstruct import timed
+
+    timings = {}
+    with pytest.raises(ValueError):
+        with timed(timings, "stage"):
+            raise ValueError("boom")
+    assert timings["stage"] >= 0
+
+
+def test_every_stage_sees_the_frame_subset(sim, tmp_path, monkeypatch):
+    """frame_step / max_frames apply to every stage, stitching included (it used to get the whole session)."""
+    import pipelines.stitching.run as stitch_run
+    from pipelines.reconstruct import reconstruct
+    from scanmap.session import open_session
+
+    seen = {}
+
+    def fake_stitch(session, cfg, out):
+        seen["stitching"] = [f.index for f in session.frames]
+        return {"status": "recorded by the test"}
+
+    monkeypatch.setattr(stitch_run, "stitch_stage", fake_stitch)
+    cfg = Config()
+    cfg.reconstruct.frame_step, cfg.reconstruct.max_frames = 2, 4
+    cfg.reconstruct.report, cfg.reconstruct.exports = False, []
+    session = open_session(sim / "session")
+    res = reconstruct(session, cfg, tmp_path / "out")
+    expected = [f.index for f in session.frames[::2][:4]]
+    assert seen["stitching"] == expected
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["frames"] == 4 and [d["index"] for d in rep["frames_detail"]] == expected
+    assert rep["stitching"] == {"status": "recorded by the test"}
+    assert set(rep["timings_s"]) >= {"poses", "clouds", "registration", "stitching", "fusion", "obstacles",
+                                     "export", "total"}
+    assert res.files["map"] == "map.ply" and (tmp_path / "out" / "map.ply").stat().st_size > 0
