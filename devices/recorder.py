@@ -229,6 +229,64 @@ def _pose_items(src):
     return src.samples()
 
 
+class _Live:
+    """One recording once its writer is open. The main loop and the final drain both write through
+    :meth:`write_poses` and :meth:`write_frames`, so the last rows keep every guarantee of the first:
+    strictly increasing times, latency measured, the live monitor fed, device ids collected."""
+
+    def __init__(self, writer, model, t0: float, cam_lat: LatencyEstimator, trk_lat: LatencyEstimator,
+                 monitor: TrackerMonitor, max_frames: int | None):
+        self.writer, self.model, self.t0 = writer, model, t0
+        self.cam_lat, self.trk_lat, self.monitor = cam_lat, trk_lat, monitor
+        self.max_frames = max_frames
+        self.last_pose_t = -np.inf
+        self.last_fc: int | None = None
+        self.dropped = 0
+        self.device_ids: set[str] = set()
+        self.n_poses = 0
+        self.window = {"frames": 0, "poses": 0, "valid": 0}   # counts since the last status line
+
+    def full(self) -> bool:
+        return self.max_frames is not None and self.writer.frames_written >= self.max_frames
+
+    def write_poses(self, batch: list) -> None:
+        if not batch:
+            return
+        ts = np.array([s.t_host - self.t0 - self.trk_lat.nominal for s in batch])
+        # readers deliver in order; guarantee strictly increasing rows whatever the backend
+        for i in range(len(ts)):
+            if ts[i] <= self.last_pose_t:
+                ts[i] = self.last_pose_t + 1e-5
+            self.last_pose_t = ts[i]
+        vs = np.array([s.valid for s in batch])
+        self.writer.add_poses(ts, np.stack([s.T_tracking_tracker for s in batch]), vs)
+        for s in batch:
+            self.trk_lat.add(s.t_host, s.t_device)
+            self.monitor.add(s.t_host, s.T_tracking_tracker, s.valid)
+            self.device_ids.add(s.device_id)
+        self.n_poses += len(batch)
+        self.window["poses"] += len(batch)
+        self.window["valid"] += int(vs.sum())
+
+    def write_frames(self, frames: list) -> None:
+        model = self.model
+        for f in frames:
+            if self.full():
+                break
+            if self.last_fc is not None and f.frame_count > self.last_fc + 1:
+                self.dropped += f.frame_count - self.last_fc - 1
+            self.last_fc = f.frame_count
+            if f.depth_raw.shape != (model.height, model.width):
+                warn(f"skipping a {f.depth_raw.shape[1]}x{f.depth_raw.shape[0]} frame in a "
+                     f"{model.width}x{model.height} recording")
+                continue
+            amp = f.amplitude if f.amplitude is not None and f.amplitude.shape == f.depth_raw.shape else None
+            conf = f.confidence if f.confidence is not None and f.confidence.shape == f.depth_raw.shape else None
+            self.writer.add_frame(f.t_host - self.t0 - self.cam_lat.nominal, f.depth_raw, amp, conf)
+            self.cam_lat.add(f.t_host, f.t_device)
+            self.window["frames"] += 1
+
+
 class Recorder:
     """Records ``camera`` (an object with open/frames/close, e.g. IfmCamera) and an optional pose source."""
 
@@ -250,186 +308,176 @@ class Recorder:
         self.stop_event.set()
 
     def run(self) -> RecordSummary:
-        from scanmap.camera import CameraModel
-        from scanmap.session import SessionWriter
-
         stop = threading.Event()
-        cam_q: queue.Queue = queue.Queue(maxsize=200)
-        pose_q: queue.Queue = queue.Queue(maxsize=250 * 60)
-        cam_r = DeviceReader("camera", self.camera, _camera_items, cam_q, stop, self.clock)
-        readers = [cam_r]
-        pose_r = None
-        if self.tracker is not None:
-            pose_r = DeviceReader("tracker", self.tracker, _pose_items, pose_q, stop, self.clock, drop_oldest=False)
-            readers.append(pose_r)
-        t0 = self.clock()
-        t0_unix = time.time()
+        self._cam_q: queue.Queue = queue.Queue(maxsize=200)
+        self._pose_q: queue.Queue = queue.Queue(maxsize=250 * 60)
+        self._pending: list = []     # frames taken from the camera queue, not yet written
+        readers = self._readers(stop)
+        t0, t0_unix = self.clock(), time.time()
         for r in readers:
             r.start()
-        writer = None
+        live = None
         interrupted = False
-        cam_lat = LatencyEstimator(getattr(self.camera, "nominal_latency_s", 0.0))
-        trk_lat = LatencyEstimator(getattr(self.tracker, "nominal_latency_s", 0.0))
-        monitor = TrackerMonitor()
-        dropped = 0
-        last_fc = None
-        n_poses = n_valid = 0
-        last_pose_t = -np.inf
-        device_ids: set[str] = set()
         all_warnings: list[str] = []
         try:
-            # the camera model comes with the first frame (calibration chunks): wait for it
-            first = None
             deadline = self.clock() + self.first_frame_timeout
-            while first is None:
-                if self.stop_event.is_set():
-                    raise KeyboardInterrupt
-                if cam_r.fatal:
-                    raise DeviceError(f"camera: {cam_r.fatal}")
-                try:
-                    first = cam_q.get(timeout=0.1)
-                except queue.Empty:
-                    if self.clock() > deadline:
-                        raise DeviceError(f"no camera frame within {self.first_frame_timeout:.0f} s"
-                                          + (f": {cam_r.last_error}" if cam_r.last_error else "")) from None
-            if pose_r is not None:
-                # start once the tracker delivers too, so a session does not begin without poses
-                while pose_q.empty() and self.clock() < deadline and not self.stop_event.is_set():
-                    if pose_r.fatal:
-                        raise DeviceError(f"tracker: {pose_r.fatal}")
-                    time.sleep(0.02)
-                if pose_q.empty():
-                    warn("tracker has not delivered a sample yet"
-                         + (f" ({pose_r.last_error})" if pose_r.last_error else "") + "; recording and retrying")
-            model = first.camera
-            if model is None:
-                h, w = first.depth_raw.shape
-                model = self.fallback_camera(w, h) if self.fallback_camera else None
-                if model is None:
-                    raise DeviceError("camera sent no calibration chunks and no fallback model was given")
-                warn("camera sent no calibration chunks: using the nominal O3D model (fx, fy from the datasheet field of view)")
-            if model.depth_scale != first.depth_scale:
-                model = CameraModel(**{**model.to_dict(), "distortion": tuple(model.distortion),
-                                       "depth_scale": first.depth_scale})
-            self._devices = {"camera": {**self.camera_info, "width": model.width, "height": model.height,
-                                        "latency_s": cam_lat.nominal}}
-            if self.tracker is not None:
-                self._devices["tracker"] = {**self.tracker.describe(), "latency_s": trk_lat.nominal}
-            devices = self._devices
-            writer = SessionWriter(self.out, model, T_tracker_camera=self.T_tracker_camera,
-                                   tracking_frame=getattr(self.tracker, "tracking_frame", "lighthouse"),
-                                   devices=devices,
-                                   extra={"clock": {"kind": "host monotonic", "t0_monotonic": t0, "t0_unix": t0_unix},
-                                          "recording": {"complete": False}})
-            # frames that queued up while waiting for the tracker are before the start: keep the newest
-            pending_frames = ([first] + _drain(cam_q))[-1:]
-            last_fc = pending_frames[0].frame_count - 1
-            t_status = self.clock()
-            st_frames = st_poses = st_valid = 0
-            st_bytes = 0
-            t_meta = self.clock()
-            t_start_rec = self.clock()
-            need_flush = True
-            while True:
-                if self.stop_event.is_set():
-                    interrupted = True
-                    break
-                try:
-                    pending_frames.append(cam_q.get(timeout=0.02))
-                except queue.Empty:
-                    pass
-                pending_frames += _drain(cam_q)
-                # poses first: a frame's row should not land before the poses around it
-                batch = _drain(pose_q)
-                if batch:
-                    ts = np.array([s.t_host - t0 - trk_lat.nominal for s in batch])
-                    # readers deliver in order; guarantee strictly increasing rows whatever the backend
-                    for i in range(len(ts)):
-                        if ts[i] <= last_pose_t:
-                            ts[i] = last_pose_t + 1e-5
-                        last_pose_t = ts[i]
-                    Ts = np.stack([s.T_tracking_tracker for s in batch])
-                    vs = np.array([s.valid for s in batch])
-                    writer.add_poses(ts, Ts, vs)
-                    for s in batch:
-                        trk_lat.add(s.t_host, s.t_device)
-                        monitor.add(s.t_host, s.T_tracking_tracker, s.valid)
-                        device_ids.add(s.device_id)
-                    n_poses += len(batch)
-                    n_valid += int(vs.sum())
-                    st_poses += len(batch)
-                    st_valid += int(vs.sum())
-                for f in pending_frames:
-                    if self.max_frames is not None and writer.frames_written >= self.max_frames:
-                        break
-                    if last_fc is not None and f.frame_count > last_fc + 1:
-                        dropped += f.frame_count - last_fc - 1
-                    last_fc = f.frame_count
-                    amp = f.amplitude if f.amplitude is not None and f.amplitude.shape == f.depth_raw.shape else None
-                    conf = f.confidence if f.confidence is not None and f.confidence.shape == f.depth_raw.shape else None
-                    if f.depth_raw.shape != (model.height, model.width):
-                        warn(f"skipping a {f.depth_raw.shape[1]}x{f.depth_raw.shape[0]} frame in a "
-                             f"{model.width}x{model.height} recording")
-                        continue
-                    writer.add_frame(f.t_host - t0 - cam_lat.nominal, f.depth_raw, amp, conf)
-                    cam_lat.add(f.t_host, f.t_device)
-                    st_frames += 1
-                pending_frames = []
-                if need_flush and writer.frames_written and (writer.poses_written or self.tracker is None):
-                    # the first rows reach the OS at once: a kill right after the start still leaves
-                    # a session with a frame and a pose, which `scanmap info` accepts
-                    writer.flush()
-                    need_flush = False
-                now = self.clock()
-                if now - t_status >= self.status_interval:
-                    dt = now - t_status
-                    warns = monitor.warnings(now)
-                    for r in readers:
-                        if not r.connected.is_set() and r.gaps:
-                            warns.append(f"{r.dev} disconnected ({r.last_error}); retrying")
-                    if cam_r.overflow:
-                        warns.append(f"writer behind: {cam_r.overflow} frames lost")
-                    if self.tracker is not None and st_poses == 0:
-                        warns.append("no tracker samples")
-                    all_warnings.extend(w for w in warns if w not in all_warnings)
-                    if self.status_cb:
-                        self.status_cb(Status(now - t0, writer.frames_written, st_frames / dt, st_poses / dt,
-                                              (st_valid / st_poses) if st_poses else 0.0,
-                                              dropped + cam_r.overflow, (writer.bytes_written - st_bytes) / dt / 1e6, warns))
-                    st_frames = st_poses = st_valid = 0
-                    st_bytes = writer.bytes_written
-                    t_status = now
-                if now - t_meta >= 5.0:
-                    writer.update_meta(**self._meta(readers, t0, cam_lat, trk_lat, dropped + cam_r.overflow,
-                                                    device_ids, monitor, False))
-                    t_meta = now
-                if self.max_frames is not None and writer.frames_written >= self.max_frames:
-                    break
-                if self.duration is not None and now - t_start_rec >= self.duration:
-                    break
-                if cam_r.fatal:
-                    raise DeviceError(f"camera: {cam_r.fatal}")
+            first = self._first_frame(readers[0], deadline)
+            self._wait_for_tracker(readers[1] if len(readers) > 1 else None, deadline)
+            live = self._open_writer(first, t0, t0_unix)
+            interrupted = self._loop(live, readers, all_warnings)
         except KeyboardInterrupt:
             interrupted = True
         finally:
             stop.set()
             for r in readers:
                 r.join(timeout=3)
-            if writer is not None:
-                # what the readers queued before stopping is recorded too
-                rest = _drain(pose_q)
-                if rest:
-                    writer.add_poses(np.array([s.t_host - t0 - trk_lat.nominal for s in rest]),
-                                     np.stack([s.T_tracking_tracker for s in rest]), np.array([s.valid for s in rest]))
-                    n_poses += len(rest)
-                writer.update_meta(**self._meta(readers, t0, cam_lat, trk_lat, dropped + cam_r.overflow,
-                                                device_ids, monitor, True))
-                writer.close()
-        if writer is None:
+            if live is not None:
+                self._finish(live, readers)
+        if live is None:
             raise ScanmapError("recording stopped before the first camera frame")
         gaps = [g.__dict__ for r in readers for g in r.gaps]
-        return RecordSummary(str(self.out), writer.frames_written, n_poses, self.clock() - t0,
-                             dropped + cam_r.overflow, gaps, interrupted, all_warnings)
+        return RecordSummary(str(self.out), live.writer.frames_written, live.n_poses, self.clock() - t0,
+                             live.dropped + readers[0].overflow, gaps, interrupted, all_warnings)
+
+    # -- the steps of run(), in order
+
+    def _readers(self, stop: threading.Event) -> list[DeviceReader]:
+        """The camera's reader, then the tracker's if there is one (not started)."""
+        readers = [DeviceReader("camera", self.camera, _camera_items, self._cam_q, stop, self.clock)]
+        if self.tracker is not None:
+            readers.append(DeviceReader("tracker", self.tracker, _pose_items, self._pose_q, stop, self.clock,
+                                        drop_oldest=False))
+        return readers
+
+    def _first_frame(self, cam_r: DeviceReader, deadline: float):
+        """The camera model comes with the first frame (calibration chunks): wait for it."""
+        while True:
+            if self.stop_event.is_set():
+                raise KeyboardInterrupt
+            if cam_r.fatal:
+                raise DeviceError(f"camera: {cam_r.fatal}")
+            try:
+                return self._cam_q.get(timeout=0.1)
+            except queue.Empty:
+                if self.clock() > deadline:
+                    raise DeviceError(f"no camera frame within {self.first_frame_timeout:.0f} s"
+                                      + (f": {cam_r.last_error}" if cam_r.last_error else "")) from None
+
+    def _wait_for_tracker(self, pose_r: DeviceReader | None, deadline: float) -> None:
+        """Start once the tracker delivers too, so a session does not begin without poses."""
+        if pose_r is None:
+            return
+        while self._pose_q.empty() and self.clock() < deadline and not self.stop_event.is_set():
+            if pose_r.fatal:
+                raise DeviceError(f"tracker: {pose_r.fatal}")
+            time.sleep(0.02)
+        if self._pose_q.empty():
+            warn("tracker has not delivered a sample yet"
+                 + (f" ({pose_r.last_error})" if pose_r.last_error else "") + "; recording and retrying")
+
+    def _camera_model(self, first):
+        from scanmap.camera import CameraModel
+
+        model = first.camera
+        if model is None:
+            h, w = first.depth_raw.shape
+            model = self.fallback_camera(w, h) if self.fallback_camera else None
+            if model is None:
+                raise DeviceError("camera sent no calibration chunks and no fallback model was given")
+            warn("camera sent no calibration chunks: using the nominal O3D model (fx, fy from the datasheet field of view)")
+        if model.depth_scale != first.depth_scale:
+            model = CameraModel(**{**model.to_dict(), "distortion": tuple(model.distortion),
+                                   "depth_scale": first.depth_scale})
+        return model
+
+    def _open_writer(self, first, t0: float, t0_unix: float) -> _Live:
+        from scanmap.session import SessionWriter
+
+        model = self._camera_model(first)
+        cam_lat = LatencyEstimator(getattr(self.camera, "nominal_latency_s", 0.0))
+        trk_lat = LatencyEstimator(getattr(self.tracker, "nominal_latency_s", 0.0))
+        self._devices = {"camera": {**self.camera_info, "width": model.width, "height": model.height,
+                                    "latency_s": cam_lat.nominal}}
+        if self.tracker is not None:
+            self._devices["tracker"] = {**self.tracker.describe(), "latency_s": trk_lat.nominal}
+        writer = SessionWriter(self.out, model, T_tracker_camera=self.T_tracker_camera,
+                               tracking_frame=getattr(self.tracker, "tracking_frame", "lighthouse"),
+                               devices=self._devices,
+                               extra={"clock": {"kind": "host monotonic", "t0_monotonic": t0, "t0_unix": t0_unix},
+                                      "recording": {"complete": False}})
+        live = _Live(writer, model, t0, cam_lat, trk_lat, TrackerMonitor(), self.max_frames)
+        # frames that queued up while waiting for the tracker are before the start: keep the newest
+        self._pending = ([first] + _drain(self._cam_q))[-1:]
+        live.last_fc = self._pending[0].frame_count - 1
+        return live
+
+    def _loop(self, live: _Live, readers: list[DeviceReader], all_warnings: list[str]) -> bool:
+        """Write until a limit, a stop or a fatal camera error; returns whether it was interrupted."""
+        cam_r = readers[0]
+        t_status = t_meta = t_start = self.clock()
+        st_bytes = 0
+        need_flush = True
+        while True:
+            if self.stop_event.is_set():
+                return True
+            try:
+                self._pending.append(self._cam_q.get(timeout=0.02))
+            except queue.Empty:
+                pass
+            self._pending += _drain(self._cam_q)
+            # poses first: a frame's row should not land before the poses around it
+            live.write_poses(_drain(self._pose_q))
+            live.write_frames(self._pending)
+            self._pending = []
+            writer = live.writer
+            if need_flush and writer.frames_written and (writer.poses_written or self.tracker is None):
+                # the first rows reach the OS at once: a kill right after the start still leaves
+                # a session with a frame and a pose, which `scanmap info` accepts
+                writer.flush()
+                need_flush = False
+            now = self.clock()
+            if now - t_status >= self.status_interval:
+                self._status(live, readers, now, now - t_status, writer.bytes_written - st_bytes, all_warnings)
+                st_bytes, t_status = writer.bytes_written, now
+            if now - t_meta >= 5.0:
+                writer.update_meta(**self._meta(readers, live.t0, live.cam_lat, live.trk_lat,
+                                                live.dropped + cam_r.overflow, live.device_ids, live.monitor, False))
+                t_meta = now
+            if live.full() or (self.duration is not None and now - t_start >= self.duration):
+                return False
+            if cam_r.fatal:
+                raise DeviceError(f"camera: {cam_r.fatal}")
+
+    def _status(self, live: _Live, readers: list[DeviceReader], now: float, dt: float, new_bytes: int,
+                all_warnings: list[str]) -> None:
+        """One status line (to the callback) for the last ``dt`` seconds; its warnings are kept."""
+        cam_r = readers[0]
+        w = live.window
+        warns = live.monitor.warnings(now)
+        for r in readers:
+            if not r.connected.is_set() and r.gaps:
+                warns.append(f"{r.dev} disconnected ({r.last_error}); retrying")
+        if cam_r.overflow:
+            warns.append(f"writer behind: {cam_r.overflow} frames lost")
+        if self.tracker is not None and w["poses"] == 0:
+            warns.append("no tracker samples")
+        all_warnings.extend(x for x in warns if x not in all_warnings)
+        if self.status_cb:
+            self.status_cb(Status(now - live.t0, live.writer.frames_written, w["frames"] / dt, w["poses"] / dt,
+                                  (w["valid"] / w["poses"]) if w["poses"] else 0.0,
+                                  live.dropped + cam_r.overflow, new_bytes / dt / 1e6, warns))
+        live.window = {"frames": 0, "poses": 0, "valid": 0}
+
+    def _finish(self, live: _Live, readers: list[DeviceReader]) -> None:
+        """What the readers queued before they stopped is recorded too, through the main loop's path
+        (poses first, then frames up to the frame limit); then the final metadata."""
+        live.write_poses(_drain(self._pose_q))
+        live.write_frames(self._pending + _drain(self._cam_q))
+        self._pending = []
+        live.writer.update_meta(**self._meta(readers, live.t0, live.cam_lat, live.trk_lat,
+                                             live.dropped + readers[0].overflow, live.device_ids, live.monitor,
+                                             True))
+        live.writer.close()
 
     def _meta(self, readers, t0, cam_lat, trk_lat, dropped, device_ids, monitor, complete) -> dict:
         devices = {k: dict(v) for k, v in self._devices.items()}
