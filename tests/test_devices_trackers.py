@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from devices.trackers.base import open_pose_source
+from devices.trackers.registry import open_pose_source
 from devices.trackers.serial import SerialPoseSource, parse_csv_line, parse_diy_line
 from devices.trackers.sim import SimPoseSource
 from scanmap.errors import DeviceError

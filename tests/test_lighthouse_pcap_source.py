@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from devices.lighthouse.source import PcapLighthouseSource
-from devices.trackers.base import open_pose_source
+from devices.trackers.registry import open_pose_source
 from scanmap.cli import main
 from scanmap.errors import DeviceError
 from scanmap.session import read_poses_csv

@@ -78,7 +78,7 @@ def test_usb_pose_source_solves_live(shared_data):
     """`--tracker usb://` path: fake device replaying lh2_test_cal's reports -> valid poses."""
     import numpy as np
 
-    from devices.trackers.base import open_pose_source
+    from devices.trackers.registry import open_pose_source
     p = shared_data / "lighthouse" / "lh2_test_cal.pcap.gz"
     features, reports = captured_reports(p)
     src = open_pose_source("usb://LHR-FAKE0001")

@@ -151,7 +151,7 @@ def test_captured_light(rf, name, channels, min_sweeps):
 
 
 def test_rf_capture_through_the_pcap_source(shared_data):
-    from devices.trackers.base import open_pose_source
+    from devices.trackers.registry import open_pose_source
     p = shared_data / "lighthouse" / "tracker-lh-move.pcap.gz"
     src = open_pose_source(f"pcap://{p}?pace=0").open()
     S = []

@@ -85,11 +85,9 @@ class _StatusPrinter:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from devices.ifm.camera import IfmCamera
-    from devices.ifm.pcic import parse_address
-    from devices.ifm.simulator import PcicSimulator, frames_from_session, nominal_camera, synthetic_frames
+    from devices.cameras import CameraOptions, open_camera
     from devices.recorder import Recorder
-    from devices.trackers.base import open_pose_source
+    from devices.trackers.registry import open_pose_source
     from scanmap.errors import ScanmapError, warn
 
     T = load_T(args.T_tracker_camera) if args.T_tracker_camera else None
@@ -100,36 +98,21 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if (out / "frames.csv").exists():
         raise ScanmapError(f"{out} already holds a session; choose another output folder")
-    sim = None
-    info: dict = {}
-    if args.camera == "sim" or args.camera.startswith("sim://"):
-        src = args.camera[len("sim://"):] if args.camera.startswith("sim://") else ""
-        frames, cam_model = frames_from_session(src, args.sim_frames) if src else synthetic_frames()
-        sim = PcicSimulator(frames, cam_model, fps=args.sim_fps, triggered=args.triggered).start()
-        host, port = sim.host, sim.port
-        info = {"kind": "ifm-pcic-simulator", "source": src or "synthetic room", "address": sim.address}
-    else:
-        host, port = parse_address(args.camera)
-        info = {"kind": "ifm-o3d", "address": f"ifm://{host}:{port}"}
-        if not args.no_xmlrpc:
-            from devices.ifm.xmlrpc import configure_for_recording
-
-            info["config"] = configure_for_recording(host, args.xmlrpc_port, frame_rate=args.frame_rate,
-                                                     exposure_us=args.exposure, imager_mode=args.imager_mode,
-                                                     resolution=args.resolution)
-    camera = IfmCamera(host, port, timeout=args.timeout, triggered=args.triggered)
     tracker = open_pose_source(args.tracker) if args.tracker else None
     if tracker is None:
         warn("no --tracker: recording frames without poses")
+    opened = open_camera(args.camera, CameraOptions(
+        timeout=args.timeout, triggered=args.triggered, xmlrpc=not args.no_xmlrpc, xmlrpc_port=args.xmlrpc_port,
+        frame_rate=args.frame_rate, exposure_us=args.exposure, imager_mode=args.imager_mode,
+        resolution=args.resolution, sim_fps=args.sim_fps, sim_frames=args.sim_frames))
     printer = _StatusPrinter()
-    rec = Recorder(camera, out, tracker, frames=args.frames, duration=args.duration, T_tracker_camera=T,
-                   status=printer, camera_info=info, fallback_camera=nominal_camera)
+    rec = Recorder(opened.camera, out, tracker, frames=args.frames, duration=args.duration, T_tracker_camera=T,
+                   status=printer, camera_info=opened.info, fallback_camera=opened.fallback_model)
     try:
         summary = rec.run()
     finally:
         printer.end()
-        if sim is not None:
-            sim.stop()
+        opened.close()
     sys.stderr.write(f"recorded {summary.frames} frames and {summary.poses} poses in {summary.duration_s:.1f} s "
                      f"to {summary.path}; dropped {summary.dropped_frames}; gaps {len(summary.gaps)}"
                      + (" (interrupted)" if summary.interrupted else "") + "\n")
