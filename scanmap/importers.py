@@ -19,7 +19,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
-from scanmap.session import FrameRecord, PoseStream, Session, _read_png
+from scanmap.session_base import FrameRecord, PoseStream, Session, read_png
 
 TUM_DEPTH_FACTOR = 5000.0
 REDWOOD_RATE_HZ = 30.0  # the log carries no times; frames were taken at the sensor's 30 Hz
@@ -81,7 +81,7 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
     if camera is None:
         for name in ("camera.json", "intrinsics.json"):
             if (path / name).is_file():
-                h, w = _read_png(path / frames[0].depth).shape
+                h, w = read_png(path / frames[0].depth).shape
                 camera = load_intrinsics_json(path / name, w, h, depth="z", depth_scale=1.0 / TUM_DEPTH_FACTOR)
                 break
     if camera is None:

@@ -10,202 +10,36 @@ A session is a directory (see ``docs/session-format.md``)::
 Readers are tolerant of what a crash or a bad device leaves (a truncated last line, a missing frame
 file, a NaN pose: warned and skipped) and strict about what makes a session unusable (a wrong format
 or version, no ``session.json``, no usable frames: :class:`SessionError`). Unknown fields are ignored.
+
+The reading interface every format shares (:class:`Session`, :class:`Frame`, :class:`FrameRecord`,
+:class:`PoseStream`, :func:`read_png`) is defined in :mod:`scanmap.session_base` and importable from
+here too; :func:`open_session` picks the format: this folder, or one of :mod:`scanmap.importers`.
 """
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 
-from scanmap import geometry
+from scanmap import geometry, importers
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
+# the reading interface lives in session_base (shared with the importers); it is this module's too
+from scanmap.session_base import (DEFAULT_MAX_POSE_GAP_S, Frame, FrameRecord, PoseStream, Session,  # noqa: F401
+                                  read_png)
 
 FORMAT_NAME = "scanmap-session"
 FORMAT_VERSION = 1
 FRAMES_HEADER = "index,t,depth,amplitude,confidence"
 POSES_HEADER = "t,tx,ty,tz,qx,qy,qz,qw,valid"
-# A pose query farther than this from the nearest valid samples has no trustworthy pose.
-MAX_POSE_GAP_S = 0.1
-
-
-@dataclass
-class FrameRecord:
-    """One row of ``frames.csv``; paths are relative to the session (or absolute for imports)."""
-
-    index: int
-    t: float
-    depth: str
-    amplitude: str = ""
-    confidence: str | None = None
-
-
-@dataclass
-class Frame:
-    """A loaded frame: depth in metres ``(H, W) float32`` (0 = invalid), amplitude ``(H, W) uint16``
-    and confidence ``(H, W) uint8`` (bit 0 set = invalid) where the session has them."""
-
-    index: int
-    t: float
-    depth_m: np.ndarray
-    amplitude: np.ndarray | None = None
-    confidence: np.ndarray | None = None
-
-    @property
-    def valid(self) -> np.ndarray:
-        """``(H, W) bool``: finite positive depth and, where known, confidence bit 0 clear."""
-        ok = np.isfinite(self.depth_m) & (self.depth_m > 0)
-        if self.confidence is not None:
-            ok &= (self.confidence & 1) == 0
-        return ok
-
-
-@dataclass
-class PoseStream:
-    """A tracker's pose stream: times ``(n,)`` s, poses ``T_tracking_tracker (n, 4, 4)``, valid ``(n,) bool``."""
-
-    t: np.ndarray
-    T_tracking_tracker: np.ndarray
-    valid: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.t = np.asarray(self.t, dtype=float).reshape(-1)
-        self.T_tracking_tracker = np.asarray(self.T_tracking_tracker, dtype=float).reshape(-1, 4, 4)
-        self.valid = np.asarray(self.valid, dtype=bool).reshape(-1)
-        if not (len(self.t) == len(self.T_tracking_tracker) == len(self.valid)):
-            raise SessionError(f"pose stream arrays differ in length: {len(self.t)}, {len(self.T_tracking_tracker)}, {len(self.valid)}")
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-    @property
-    def positions(self) -> np.ndarray:
-        """Tracker positions ``(n, 3)`` in the tracking frame."""
-        return self.T_tracking_tracker[:, :3, 3]
-
-    def at(self, t_query: np.ndarray, max_gap: float = MAX_POSE_GAP_S) -> tuple[np.ndarray, np.ndarray]:
-        """Interpolated poses ``(m, 4, 4)`` at ``t_query (m,)`` between valid samples, and whether each is
-        trustworthy ``(m,)``: bracketed by valid samples no more than ``max_gap`` apart (or within
-        ``max_gap`` of the first/last one)."""
-        t_query = np.atleast_1d(np.asarray(t_query, dtype=float))
-        keep = self.valid
-        t_ok, T_ok = self.t[keep], self.T_tracking_tracker[keep]
-        if len(t_ok) == 0:
-            return np.repeat(np.eye(4)[None], len(t_query), axis=0), np.zeros(len(t_query), bool)
-        T = geometry.interpolate_poses(t_ok, T_ok, t_query)
-        i = np.searchsorted(t_ok, t_query)
-        before = t_ok[np.clip(i - 1, 0, len(t_ok) - 1)]
-        after = t_ok[np.clip(i, 0, len(t_ok) - 1)]
-        gap = np.where((i > 0) & (i < len(t_ok)), after - before, np.minimum(np.abs(t_query - before), np.abs(after - t_query)))
-        exact = np.isin(t_query, t_ok)
-        return T, exact | (gap <= max_gap)
-
-
-class Session:
-    """A session opened for reading. Pipelines see only this interface, whatever the folder's layout."""
-
-    def __init__(self, path: Path, camera: CameraModel, frames: list[FrameRecord], poses: PoseStream,
-                 T_tracker_camera: np.ndarray | None = None, tracking_frame: str = "lighthouse",
-                 devices: dict | None = None, meta: dict | None = None, warnings: list[str] | None = None,
-                 kind: str = "scanmap", depth_scale: float | None = None,
-                 read_image: Callable[[Path], np.ndarray] | None = None) -> None:
-        self.path = Path(path)
-        self.camera = camera
-        self.frames = frames
-        self.poses = poses
-        self.T_tracker_camera = np.eye(4) if T_tracker_camera is None else np.asarray(T_tracker_camera, dtype=float)
-        self.tracking_frame = tracking_frame
-        self.devices = devices or {}
-        self.meta = meta or {}
-        self.warnings = warnings or []
-        self.kind = kind
-        self.depth_scale = camera.depth_scale if depth_scale is None else depth_scale
-        self._read_image = read_image or _read_png
-        self._by_index = {f.index: f for f in frames}
-
-    def __repr__(self) -> str:
-        return f"Session({str(self.path)!r}, kind={self.kind}, frames={len(self.frames)}, poses={len(self.poses)})"
-
-    @property
-    def name(self) -> str:
-        p = self.path.resolve()
-        return p.parent.name if p.name == "session" else p.name
-
-    def subset(self, records: list[FrameRecord]) -> "Session":
-        """The same session (camera, poses, devices, reader) restricted to ``records``, in their order:
-        what a stage sees when the reconstruction uses every n-th frame or the first m."""
-        view = copy.copy(self)
-        view.frames = list(records)
-        view._by_index = {f.index: f for f in view.frames}
-        return view
-
-    def _file(self, rel: str) -> Path:
-        p = Path(rel)
-        return p if p.is_absolute() else self.path / p
-
-    def load_frame(self, which: FrameRecord | int) -> Frame:
-        """Load one frame (a record or a frame index); raises :class:`SessionError` if it is unreadable."""
-        if isinstance(which, (int, np.integer)):
-            if int(which) not in self._by_index:
-                raise SessionError(f"{self.name} has no frame {int(which)}")
-            rec = self._by_index[int(which)]
-        else:
-            rec = which
-        cam = self.camera
-        raw = self._read_image(self._file(rec.depth))
-        if raw.shape != (cam.height, cam.width) or raw.dtype != np.uint16:
-            raise SessionError(f"frame {rec.index}: depth {rec.depth} is {raw.dtype} {raw.shape[::-1]}, expected uint16 {cam.width}x{cam.height}")
-        depth_m = raw.astype(np.float32) * np.float32(self.depth_scale)
-        amp = conf = None
-        if rec.amplitude:
-            amp = self._read_image(self._file(rec.amplitude))
-            if amp.shape != raw.shape:
-                raise SessionError(f"frame {rec.index}: amplitude {rec.amplitude} is {amp.shape[::-1]}, expected {cam.width}x{cam.height}")
-            amp = amp.astype(np.uint16, copy=False)
-        if rec.confidence:
-            conf = self._read_image(self._file(rec.confidence))
-            if conf.shape != raw.shape or conf.dtype != np.uint8:
-                raise SessionError(f"frame {rec.index}: confidence {rec.confidence} is {conf.dtype} {conf.shape[::-1]}, expected uint8 {cam.width}x{cam.height}")
-        return Frame(rec.index, rec.t, depth_m, amp, conf)
-
-    def iter_frames(self, indices: Iterable[int] | None = None) -> Iterator[Frame]:
-        """Yield frames in order, one at a time; an unreadable frame is warned about and skipped."""
-        records = self.frames if indices is None else [self._by_index[i] for i in indices if i in self._by_index]
-        for rec in records:
-            try:
-                yield self.load_frame(rec)
-            except SessionError as exc:
-                warn(f"{self.name}: skipped {exc}")
-
-    def camera_poses_prior(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Frame times ``(m,)``, camera poses from the tracker alone ``T_tracking_camera (m, 4, 4)`` and
-        their validity ``(m,)``, one per frame record."""
-        t = np.array([f.t for f in self.frames], dtype=float)
-        T_tracking_tracker, valid = self.poses.at(t)
-        return t, T_tracking_tracker @ self.T_tracker_camera, valid
 
 
 # --------------------------------------------------------------------------------------------- reading
-
-def _read_png(path: Path) -> np.ndarray:
-    import cv2
-
-    if not path.is_file():
-        raise SessionError(f"{path} is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise SessionError(f"{path} is not a readable image")
-    if img.ndim != 2:
-        raise SessionError(f"{path} has {img.shape[2]} channels, expected one")
-    return img
-
 
 def _parse_T(value, what: str) -> np.ndarray:
     try:
@@ -366,8 +200,6 @@ def open_session(path: str | Path, camera: CameraModel | None = None) -> Session
     ``camera`` gives the intrinsics of an imported folder that does not carry them (TUM).
     Raises :class:`SessionError` with a one-line message when the folder is unusable.
     """
-    from scanmap import importers
-
     path = Path(path)
     if not path.exists():
         raise SessionError(f"{path} does not exist")
