@@ -1,0 +1,115 @@
+"""Whole reconstruction against an Open3D-only baseline, on the same session in the same run.
+
+The baseline is what a user could write in twenty lines of Open3D: every frame's depth with its
+tracker pose (no fault repair, no registration) integrated into an ``open3d.t.geometry.VoxelBlockGrid``
+TSDF at 1 cm, then a point cloud extracted. ``scanmap reconstruct`` runs with the default config
+(stitching and report included) in this process, its per-stage times taken from report.json.
+Printed: both times, the recording's duration, and the ratios (scanmap / baseline, scanmap / recording).
+
+Sessions (default both): an 80-frame 352 x 264 simulated scan (``scanmap simulate``, seed 7, made
+once in --work, not timed) and the 129-frame 640 x 480 real TUM slice ``../shared/data/tum_fr1_rpy``.
+
+    PYTHONPATH=. python bench/bench_vs_open3d.py [--sessions sim tum] [--frames 80] [--work /tmp/scanmap-vs-o3d]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def open3d_baseline(session, voxel: float = 0.01, depth_max: float = 5.0) -> dict:
+    """Seconds to read every frame, integrate it at its tracker pose and extract the TSDF's points."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from scanmap.camera import radial_to_z
+
+    t0 = time.perf_counter()
+    cam = session.camera
+    _, T_world_camera, valid = session.camera_poses_prior()
+    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+                                        attr_channels=((1), (1)), voxel_size=voxel, block_resolution=16,
+                                        block_count=50000, device=o3c.Device("CPU:0"))
+    K = o3c.Tensor(np.asarray(cam.K, dtype=np.float64))
+    n = 0
+    for k, rec in enumerate(session.frames):
+        if not valid[k]:
+            continue
+        fr = session.load_frame(rec)
+        z = np.where(fr.valid, fr.depth_m, 0).astype(np.float32)
+        if cam.depth != "z":
+            z = np.nan_to_num(radial_to_z(z, cam).astype(np.float32), nan=0.0)
+        depth = o3d.t.geometry.Image(o3c.Tensor(z))
+        extr = o3c.Tensor(np.linalg.inv(T_world_camera[k]))
+        coords = vbg.compute_unique_block_coordinates(depth, K, extr, 1.0, depth_max)
+        vbg.integrate(coords, depth, K, extr, 1.0, depth_max)
+        n += 1
+    points = len(vbg.extract_point_cloud().point.positions)
+    return {"seconds": time.perf_counter() - t0, "frames": n, "points": points}
+
+
+def scanmap_reconstruct(session, out: Path) -> dict:
+    from pipelines.reconstruct import reconstruct
+    from scanmap.config import Config
+
+    t0 = time.perf_counter()
+    res = reconstruct(session, Config(), out)
+    return {"seconds": time.perf_counter() - t0, "stages_s": res.report["timings_s"],
+            "map_points": res.report["map_points"], "frames_used": res.report["frames_used"]}
+
+
+def _sim_session(work: Path, frames: int, seed: int) -> Path:
+    sim = work / f"sim{frames}-seed{seed}"
+    if not (sim / "session" / "session.json").is_file():
+        subprocess.run([sys.executable, "-m", "scanmap", "simulate", str(sim), "--seed", str(seed), "--frames",
+                        str(frames), "--quiet"], check=True, cwd=ROOT)
+    return sim / "session"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sessions", nargs="+", default=["sim", "tum"], help="sim, tum, or session folders")
+    ap.add_argument("--frames", type=int, default=80, help="frames of the simulated scan")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--work", default="/tmp/scanmap-vs-o3d")
+    ap.add_argument("--json", help="also write the figures here")
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT))
+    from scanmap.session import open_session
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    tum = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
+    if not tum.is_dir():
+        tum = ROOT.parents[1] / "shared" / "data" / "tum_fr1_rpy"
+    results = {}
+    for name in args.sessions:
+        path = _sim_session(work, args.frames, args.seed) if name == "sim" else tum if name == "tum" else Path(name)
+        session = open_session(path)
+        t = np.array([f.t for f in session.frames])
+        recording_s = float(t[-1] - t[0]) * len(t) / max(len(t) - 1, 1)   # n frame periods
+        base = open3d_baseline(session)
+        ours = scanmap_reconstruct(session, work / f"out-{Path(path).parent.name if name == 'sim' else name}")
+        r = {"session": str(path), "frames": len(session.frames),
+             "size": f"{session.camera.width}x{session.camera.height}", "recording_s": recording_s,
+             "open3d_baseline": base, "scanmap": ours,
+             "ratio_vs_baseline": ours["seconds"] / base["seconds"], "ratio_vs_recording": ours["seconds"] / recording_s}
+        results[name] = r
+        st = ", ".join(f"{k} {v:.1f}" for k, v in ours["stages_s"].items() if k != "total")
+        print(f"{name}: {r['frames']} frames {r['size']} ({recording_s:.1f} s recorded): open3d baseline "
+              f"{base['seconds']:.1f} s, scanmap {ours['seconds']:.1f} s ({st}); ratio {r['ratio_vs_baseline']:.2f}x "
+              f"the baseline, {r['ratio_vs_recording']:.2f}x the recording", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
