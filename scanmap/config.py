@@ -49,6 +49,9 @@ class StitchConfig:
     panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
     clahe: bool = False
     clahe_clip: float = 2.0
+    # each frame is scaled by its own valid pixels' percentiles, so no bright frame darkens the rest:
+    # "frame" linear, "log" on log amplitude (a gain is an offset; keeps the far field of a 100:1 frame)
+    feature_scaling: typing.Literal["frame", "log"] = "frame"
     # features and homography
     n_features: int = 2000
     contrast_threshold: float = 0.01
@@ -64,6 +67,7 @@ class StitchConfig:
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
     blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    gain_compensation: bool = True    # one gain per frame solved from the overlaps, so exposure changes leave no seams
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth

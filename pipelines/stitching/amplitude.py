@@ -50,3 +50,25 @@ def amplitude_to_u8(amplitude: np.ndarray, valid: np.ndarray | None = None, *,
         img = cv2.createCLAHE(clipLimit=float(clahe_clip), tileGridSize=(tiles, tiles)).apply(img)
     img[~mask] = 0
     return img, mask
+
+
+def feature_image(amplitude: np.ndarray, valid: np.ndarray, *, scaling: str = "frame", lo_pct: float = 1.0,
+                  hi_pct: float = 99.0, gamma: float = 1.0, clahe: bool = False,
+                  clahe_clip: float = 2.0) -> np.ndarray:
+    """The (H,W) uint8 image SIFT sees, scaled by this frame's own valid pixels only.
+
+    A session-wide range lets one bright frame (a close pass: amplitude falls with the square of
+    the range; or a longer exposure) darken every other frame to a few grey levels. Scaled by its
+    own percentiles, a frame looks the same whatever its exposure (a gain cancels out).
+    scaling "frame": linear between the frame's lo/hi percentiles; "log": the same on log amplitude,
+    which also keeps the far field of a frame that spans 100:1 (a gain is an offset there).
+    """
+    a = np.asarray(amplitude, np.float64)
+    m = np.asarray(valid, bool) & np.isfinite(a) & (a > 0)
+    if scaling == "log":
+        a = np.log(np.where(m, a, 1.0))
+    elif scaling != "frame":
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"stitch.feature_scaling = {scaling!r} is not 'frame' or 'log'")
+    img, _ = amplitude_to_u8(a, m, lo_pct=lo_pct, hi_pct=hi_pct, gamma=gamma, clahe=clahe, clahe_clip=clahe_clip)
+    return img

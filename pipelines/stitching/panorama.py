@@ -11,13 +11,15 @@ from .homography import check_homography
 @dataclass
 class Panorama:
     """image (h,w) uint8, mask (h,w) bool, members: frame keys placed, H_canvas: key -> (3,3)
-    mapping that frame's pixels to canvas pixels, dropped: key -> reason."""
+    mapping that frame's pixels to canvas pixels, dropped: key -> reason, gains: key -> the factor its
+    amplitude was multiplied by (gain compensation; empty when none was applied)."""
     image: np.ndarray
     mask: np.ndarray
     members: list
     reference: object
     H_canvas: dict = field(default_factory=dict)
     dropped: dict = field(default_factory=dict)
+    gains: dict = field(default_factory=dict)
 
 
 def maximum_spanning_forest(nodes: list, edges: dict) -> list[tuple]:

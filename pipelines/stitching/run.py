@@ -17,9 +17,10 @@ from scanmap.config import StitchConfig
 from scanmap.errors import ScanmapError, SessionError, warn
 
 from . import binning, consistency
-from .amplitude import amplitude_range, amplitude_to_u8
+from .amplitude import feature_image
 from .decompose import MotionEstimate, estimate_motion
 from .features import Features, detect_features, match_features
+from .gain import overlap_log_ratio, panorama_images, solve_gains
 from .homography import HomographyResult, estimate_homography
 from .panorama import (Panorama, alignment_residuals, chain_homographies, components, maximum_spanning_forest,
                        render_panorama,
@@ -33,8 +34,8 @@ VERSION = 1
 class View:
     """One frame prepared for stitching (undistorted pixel grid)."""
     index: int
-    feat_img: np.ndarray      # (H,W) uint8, CLAHE'd if configured: what SIFT sees
-    pano_img: np.ndarray      # (H,W) uint8, one grey scale for the whole session: what panoramas show
+    feat_img: np.ndarray      # (H,W) uint8 scaled by this frame's own pixels (CLAHE'd if configured): what SIFT sees
+    amp: np.ndarray           # (H,W) float32 amplitude: gain-compensated and scaled per panorama for display
     mask: np.ndarray          # (H,W) bool
     depth_m: np.ndarray       # (H,W) float32
     features: Features | None = None
@@ -108,13 +109,17 @@ def _depth_as_radial(camera) -> str:
 
 
 def _amp_mask(frame) -> np.ndarray:
-    m = frame.valid
-    if frame.amplitude is not None:
-        m = m & (frame.amplitude > 0)
-    return m
+    """Where the amplitude image is meaningful: with a ToF confidence image, where the pixel is valid
+    (an invalid ToF pixel's amplitude is saturated or noise); without one (a camera image imported as
+    amplitude, e.g. TUM grey), wherever it is positive: its texture does not depend on the depth's holes."""
+    if frame.amplitude is None:
+        return frame.valid
+    if frame.confidence is None:
+        return frame.amplitude > 0
+    return frame.valid & (frame.amplitude > 0)
 
 
-def _prepare(session, rec_positions, und, cfg: StitchConfig, vrange) -> dict[int, View]:
+def _prepare(session, rec_positions, und, cfg: StitchConfig) -> dict[int, View]:
     views = {}
     idx = [session.frames[p].index for p in rec_positions]
     for fr in session.iter_frames(idx):
@@ -124,10 +129,9 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, vrange) -> dict[int
         mask = und(_amp_mask(fr).astype(np.uint8), True) > 0
         amp = und(fr.amplitude.astype(np.float32), False)
         depth = und(np.where(fr.valid, fr.depth_m, 0).astype(np.float32), True)
-        feat, _ = amplitude_to_u8(amp, mask, value_range=vrange, gamma=cfg.gamma, clahe=cfg.clahe,
-                                  clahe_clip=cfg.clahe_clip)
-        pano, _ = amplitude_to_u8(amp, mask, value_range=vrange, gamma=cfg.panorama_gamma)
-        views[fr.index] = View(fr.index, feat, pano, mask, depth)
+        feat = feature_image(amp, mask, scaling=cfg.feature_scaling, lo_pct=cfg.lo_percentile,
+                             hi_pct=cfg.hi_percentile, gamma=cfg.gamma, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip)
+        views[fr.index] = View(fr.index, feat, amp, mask, depth)
     return views
 
 
@@ -213,13 +217,31 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
                 spare.append(worst)
             todo.insert(0, [k for k in comp if k != worst])
             continue
-        pano = render_panorama({k: views[k].pano_img for k in comp}, {k: views[k].mask for k in comp}, H_ref, ref,
+        images, gains = _display_images(comp, H_all, views, cfg)
+        pano = render_panorama(images, {k: views[k].mask for k in comp}, H_ref, ref,
                                max_canvas_factor=cfg.max_canvas_factor, sharpness=cfg.blend_sharpness)
+        pano.gains = {k: gains[k] for k in pano.members} if cfg.gain_compensation else {}
         for k, why in pano.dropped.items():
             left[k] = why
         if len(pano.members) >= 2:
             out.append(pano)
     return out, left
+
+
+def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: StitchConfig
+                    ) -> tuple[dict, dict]:
+    """The panorama's grey images: amplitudes times per-frame gains solved from the accepted pairs'
+    overlaps (so no seam shows where the exposure or the range changed), then one range for all."""
+    amps = {k: views[k].amp for k in comp}
+    masks = {k: views[k].mask for k in comp}
+    gains = {k: 1.0 for k in comp}
+    if cfg.gain_compensation:
+        cs = set(comp)
+        ratios = {(a, b): overlap_log_ratio(amps[a], masks[a], amps[b], masks[b], H)
+                  for (a, b), H in H_all.items() if a in cs and b in cs}
+        gains = solve_gains(comp, ratios)
+    return panorama_images(amps, masks, gains, lo_pct=cfg.lo_percentile, hi_pct=cfg.hi_percentile,
+                           gamma=cfg.panorama_gamma), gains
 
 
 # ------------------------------------------------------------------------------------------ stage
@@ -242,22 +264,18 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     positions = list(range(0, len(session.frames), cfg.frame_step))
     _, T_all, valid_all = session.camera_poses_prior()
 
-    # pass 1: scene depth per frame (for binning) and one amplitude range for the whole session
+    # pass 1: scene depth per frame (for binning); the amplitude is scaled per frame (features) and
+    # per panorama after gain compensation, never by one range for the session
     med_depth = np.full(len(session.frames), np.nan)
-    samples, smasks = [], []
+    any_amplitude = False
     pos_of = {r.index: p for p, r in enumerate(session.frames)}
     for fr in session.iter_frames([session.frames[p].index for p in positions]):
-        p = pos_of[fr.index]
         v = fr.valid
         if v.any():
-            med_depth[p] = float(np.median(fr.depth_m[v]))
-        if fr.amplitude is not None:
-            m = _amp_mask(fr)
-            samples.append(fr.amplitude[::3, ::3])
-            smasks.append(m[::3, ::3])
-    if not samples:
+            med_depth[pos_of[fr.index]] = float(np.median(fr.depth_m[v]))
+        any_amplitude |= fr.amplitude is not None
+    if not any_amplitude:
         raise SessionError(f"{session.path}: no readable frame with an amplitude image")
-    vrange = amplitude_range(samples, smasks, cfg.lo_percentile, cfg.hi_percentile)
     loaded = np.isfinite(med_depth)
     sel = np.zeros(len(session.frames), bool)
     sel[positions] = True
@@ -290,7 +308,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         groups.append(g)
         if len(gp) < 2:
             continue
-        views = _prepare(session, gp, und, cfg, vrange)
+        views = _prepare(session, gp, und, cfg)
         nodes = [k for k in frames_idx if k in views]
         gpairs = []
         for a in range(len(nodes)):
@@ -428,6 +446,10 @@ def _pair_dict(p: PairResult) -> dict:
     return d
 
 
+def _gains_dict(p: Panorama) -> dict:
+    return {str(k): round(float(g), 4) for k, g in sorted(p.gains.items())}
+
+
 def result_to_dict(res: StitchResult, panorama_paths: dict | None = None) -> dict:
     """The stitching.json content. panorama_paths: id -> relative path (from write_outputs)."""
     panorama_paths = panorama_paths or {}
@@ -435,10 +457,12 @@ def result_to_dict(res: StitchResult, panorama_paths: dict | None = None) -> dic
     for g in res.groups:
         groups.append({"id": g.id, "frames": g.frames,
                        "panoramas": [{"path": panorama_paths.get(("group", g.id, k)), "frames": sorted(p.members),
-                                      "reference": p.reference} for k, p in enumerate(g.panoramas)],
+                                      "reference": p.reference, "gains": _gains_dict(p)}
+                                     for k, p in enumerate(g.panoramas)],
                        "left_out": {str(k): v for k, v in g.left_out.items()}})
     merged = [{"id": k, "groups": gids, "frames": sorted(p.members), "reference": p.reference,
-               "path": panorama_paths.get(("merged", k)), "left_out": {str(a): b for a, b in p.dropped.items()}}
+               "path": panorama_paths.get(("merged", k)), "left_out": {str(a): b for a, b in p.dropped.items()},
+               "gains": _gains_dict(p)}
               for k, (gids, p) in enumerate(res.merged)]
     chk = [p for p in res.pairs if p.tracker_T is not None and p.motion is not None and p.motion.R is not None]
     return {

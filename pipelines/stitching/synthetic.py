@@ -43,8 +43,12 @@ def make_texture(size: int = 512, seed: int = 0) -> np.ndarray:
 
 def render(planes: list[TexturedPlane], T_world_camera: np.ndarray, K: np.ndarray, width: int, height: int,
            *, amp_scale: float = 3000.0, noise_amp: float = 0.0, noise_depth_rel: float = 0.0,
-           rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Render amplitude (H,W) uint16 and radial depth (H,W) float32 metres (0 = no surface)."""
+           rng: np.random.Generator | None = None, exposure: float = 1.0,
+           falloff: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Render amplitude (H,W) uint16 and radial depth (H,W) float32 metres (0 = no surface).
+
+    exposure multiplies the amplitude (a camera changing its exposure); falloff makes it fall with
+    the square of the range (amp_scale at 1 m), as a ToF camera's own illumination does."""
     import cv2
     rng = np.random.default_rng(0) if rng is None else rng
     uu, vv = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
@@ -70,7 +74,9 @@ def render(planes: list[TexturedPlane], T_world_camera: np.ndarray, K: np.ndarra
         amp = np.where(closer, val, amp)
         best = np.where(closer, s, best)
     depth = np.where(np.isfinite(best), best, 0.0)
-    a16 = (0.1 + amp) * amp_scale
+    a16 = (0.1 + amp) * amp_scale * exposure
+    if falloff:
+        a16 = a16 / np.maximum(depth, 0.05) ** 2
     if noise_amp > 0:
         a16 = a16 + rng.normal(0, noise_amp, a16.shape)
     if noise_depth_rel > 0:
@@ -119,9 +125,11 @@ def sweep_poses(n: int, *, eye=(0.3, 0.2, 0.9), target=(0.3, 2.0, 0.7), pan_m: f
 
 def write_synthetic_session(path, T_world_camera: np.ndarray, *, width: int = 224, height: int = 172,
                             f: float = 200.0, seed: int = 0, noise_depth_rel: float = 0.005,
-                            jump_from: int | None = None, jump_m=(0.0, 0.0, 0.0), dt: float = 0.1):
+                            jump_from: int | None = None, jump_m=(0.0, 0.0, 0.0), dt: float = 0.1,
+                            exposures=None, falloff: bool = False):
     """Render a session of the box corner scene with SessionWriter; tracker = camera (identity
     hand-eye). Tracker poses from frame jump_from on are shifted by jump_m (a Lighthouse jump).
+    exposures: (n,) amplitude factor per frame or None; falloff: amplitude ~ 1/range^2 (see render).
     Returns the CameraModel."""
     from scanmap.camera import CameraModel
     from scanmap.session import SessionWriter
@@ -130,7 +138,8 @@ def write_synthetic_session(path, T_world_camera: np.ndarray, *, width: int = 22
     rng = np.random.default_rng(seed)
     with SessionWriter(path, cam) as w:
         for k, T in enumerate(T_world_camera):
-            amp, depth = render(scene, T, cam.K, width, height, noise_amp=15.0, noise_depth_rel=noise_depth_rel, rng=rng)
+            amp, depth = render(scene, T, cam.K, width, height, noise_amp=15.0, noise_depth_rel=noise_depth_rel, rng=rng,
+                                exposure=1.0 if exposures is None else float(exposures[k]), falloff=falloff)
             t = k * dt
             w.add_frame(t, np.round(depth * 1000).astype(np.uint16), amp, None)
             Tp = T.copy()
