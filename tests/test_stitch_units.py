@@ -4,7 +4,7 @@ import pytest
 
 from pipelines.stitching import binning, consistency
 from pipelines.stitching.amplitude import amplitude_range, amplitude_to_u8
-from pipelines.stitching.decompose import decompose, estimate_motion, fit_plane
+from pipelines.stitching.decompose import PairMatches, decompose, estimate_motion, fit_plane
 from pipelines.stitching.homography import apply_homography, check_homography, estimate_homography
 from pipelines.stitching.panorama import (alignment_residuals, chain_homographies, components,
                                           maximum_spanning_forest, render_panorama)
@@ -98,7 +98,7 @@ def test_decomposition_of_a_plane_recovers_R_t_n():
     assert len(cands) == 4 and visible
     best = min(range(4), key=lambda k: angle_deg(cands[k].R, R))
     assert angle_deg(cands[best].R, R) < 0.05
-    m = estimate_motion(res.H, xy, xy_j, res.inliers, K, W, H, depth_i=depth_i, depth_j=depth_j)
+    m = estimate_motion(res.H, PairMatches(xy, xy_j, res.inliers, depth_i, depth_j), K, (W, H))
     assert m.ok, m.reason
     assert angle_deg(m.R_decomp, R) < 0.05 and angle_deg(m.R, R) < 0.05
     assert np.linalg.norm(m.t_m - t) < 0.002                       # metric: scaled by the ToF plane distance
@@ -111,7 +111,7 @@ def test_without_depth_the_tracker_breaks_the_tie():
     t = np.array([0.2, 0.0, 0.02])
     xy, xy_j, *_ = plane_pair(R, t)
     res = estimate_homography(xy, xy_j, W, H, threshold_px=1.0)
-    m = estimate_motion(res.H, xy, xy_j, res.inliers, K, W, H, depth_i=None, R_prior=R)
+    m = estimate_motion(res.H, PairMatches(xy, xy_j, res.inliers), K, (W, H), R_prior=R)
     assert m.R is not None and m.t_m is None
     assert angle_deg(m.R, R) < 0.1
 

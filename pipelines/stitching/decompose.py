@@ -327,50 +327,59 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
     return R, t, cov * s2, int(a.sum() + b.sum())
 
 
-def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers: np.ndarray, K: np.ndarray,
-                    width: int, height: int, depth_i: np.ndarray | None = None, depth_kind: str = "radial",
-                    R_prior: np.ndarray | None = None, *, depth_j: np.ndarray | None = None,
-                    use_plane: bool = True, refine: bool = True,
-                    plane_min_matches: int = 12, plane_threshold_px: float = 1.5,
-                    refine_threshold_px: float = 2.0, ambiguity_deg: float = 5.0,
-                    seed: int = 0) -> MotionEstimate:
-    """Metric relative motion of camera j w.r.t. camera i for one stitched pair.
+@dataclass
+class MotionSettings:
+    """How :func:`estimate_motion` works (StitchConfig's decomposition keys plus fixed thresholds)."""
+    use_plane: bool = True              # re-fit the homography on the dominant depth plane's matches
+    refine: bool = True                 # PnP / joint refinement on all matches with depth
+    plane_min_matches: int = 12
+    plane_threshold_px: float = 1.5
+    refine_threshold_px: float = 2.0
+    ambiguity_deg: float = 5.0          # candidate normals closer than this: the tracker breaks the tie
+    seed: int = 0
 
-    xy_i, xy_j: (m,2) all ratio-test matches (undistorted pixels); h_inliers (m,) bool: inliers of H.
-    depth_i (H,W) metres in frame i's undistorted pixel grid, or None (then t stays up to scale:
-    t_m is None and the choice falls back to the normal / the tracker).
+    @classmethod
+    def from_config(cls, cfg) -> "MotionSettings":
+        """From a StitchConfig."""
+        return cls(use_plane=cfg.use_depth_plane, refine=cfg.refine_with_depth, ambiguity_deg=cfg.ambiguity_deg,
+                   seed=cfg.seed)
+
+
+@dataclass
+class PairMatches:
+    """One pair's matches: xy_i, xy_j (m,2) all ratio-test matches in undistorted pixels, h_inliers
+    (m,) bool the inliers of H, depth_i / depth_j (H,W) metres in the frames' undistorted pixel grids
+    (None: no depth, then t stays up to scale)."""
+    xy_i: np.ndarray
+    xy_j: np.ndarray
+    h_inliers: np.ndarray
+    depth_i: np.ndarray | None = None
+    depth_j: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.xy_i = np.asarray(self.xy_i, np.float64)
+        self.xy_j = np.asarray(self.xy_j, np.float64)
+        self.h_inliers = np.asarray(self.h_inliers, bool)
+
+
+def estimate_motion(H: np.ndarray, m: PairMatches, K: np.ndarray, size: tuple[int, int],
+                    depth_kind: str = "radial", R_prior: np.ndarray | None = None,
+                    settings: MotionSettings | None = None) -> MotionEstimate:
+    """Metric relative motion of camera j w.r.t. camera i for one stitched pair (size = (width, height)).
 
     With depth, each candidate's t is scaled by the plane distance along its own normal and the
     candidate that best reprojects the depth-i points of all matches into j is chosen: this decides
     both the sign ambiguity and the twin solution without the tracker, and does not depend on the
     visibility test, which a noisy homography of a grazing plane (the floor) can fail for the true
-    candidate. The tracker only breaks a tie.
+    candidate. The tracker only breaks a tie. Without depth: rotation and the direction of t only.
     """
-    import cv2
+    s = MotionSettings() if settings is None else settings
     out = MotionEstimate()
-    xy_i = np.asarray(xy_i, np.float64)
-    xy_j = np.asarray(xy_j, np.float64)
-    H_use, sel = H, np.asarray(h_inliers, bool)
-    X, okd = (None, None)
-    if depth_i is not None:
-        X, okd = backproject(xy_i, depth_i, K, depth_kind)
-        if okd.sum() >= 3:
-            n_d, d_d, on_plane = fit_plane(X[okd], rng=np.random.default_rng(seed))
-            plane_idx = np.flatnonzero(okd)[on_plane]
-            out.n_depth, out.plane_d_m = n_d, d_d
-            if use_plane and len(plane_idx) >= plane_min_matches:
-                cv2.setRNGSeed(int(seed))
-                Hp, mask = cv2.findHomography(xy_i[plane_idx].astype(np.float32), xy_j[plane_idx].astype(np.float32),
-                                              cv2.RANSAC, float(plane_threshold_px), maxIters=2000, confidence=0.999)
-                if Hp is not None and mask is not None:
-                    Hp = Hp / Hp[2, 2]
-                    pin = plane_idx[(mask.ravel() > 0) & (transfer_error(Hp, xy_i[plane_idx], xy_j[plane_idx])
-                                                          <= plane_threshold_px * 1.5)]
-                    if len(pin) >= plane_min_matches and not check_homography(Hp, width, height):
-                        H_use, sel = Hp, np.zeros(len(xy_i), bool)
-                        sel[pin] = True
-                        out.H_plane, out.n_plane = Hp, int(len(pin))
-    cands, visible = decompose(H_use, K, xy_i[sel], xy_j[sel])
+    H_use, sel, X, okd = H, m.h_inliers, None, None
+    if m.depth_i is not None:
+        X, okd = backproject(m.xy_i, m.depth_i, K, depth_kind)
+        H_use, sel = _plane_homography(H, m, X, okd, size, s, out)
+    cands, visible = decompose(H_use, K, m.xy_i[sel], m.xy_j[sel])
     out.candidates, out.visible = cands, visible
     if not cands:
         out.reason = "decomposition failed"
@@ -378,71 +387,119 @@ def estimate_motion(H: np.ndarray, xy_i: np.ndarray, xy_j: np.ndarray, h_inliers
     have_depth = X is not None and okd.sum() >= 6
     t_scaled: dict[int, np.ndarray] = {}
     if have_depth:
-        use = sel & okd
-        if use.sum() < 3:
-            use = okd
-        scores = {}
-        for k, c in enumerate(cands):
-            d = float(np.median(X[use] @ c.n))
-            if d > 0 and np.isfinite(d):
-                t_scaled[k] = c.t_over_d * d
-                scores[k] = _score(reprojection_errors(X[okd], xy_j[okd], K, c.R, t_scaled[k]))
-        if scores:
-            order = sorted(scores, key=scores.get)
-            k, how = order[0], "depth-reprojection"
-            if len(order) > 1 and scores[order[1]] - scores[k] < 0.05 * scores[k] + 0.05:
-                # both explain the depth equally (tiny baseline): the normal, then the tracker decides
-                k, how = choose_candidate(cands, order[:2], out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
-        else:
-            k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
-    else:
-        k, how = choose_candidate(cands, visible, out.n_depth, R_prior, ambiguity_deg=ambiguity_deg)
+        t_scaled = _metric_translations(cands, X, sel & okd if (sel & okd).sum() >= 3 else okd)
+    k, how = _choose(out, t_scaled, (X[okd], m.xy_j[okd]) if have_depth else None, K, R_prior, s)
     out.chosen, out.choice = k, how
-    c = cands[k]
-    out.R_decomp, out.n = c.R, c.n
-    out.R = c.R
+    out.R_decomp, out.R, out.n = cands[k].R, cands[k].R, cands[k].n
     if not have_depth:
-        return out        # no depth: rotation and the direction of t only
+        return out
     if k not in t_scaled:
         out.reason = "plane distance along the chosen normal is not positive"
         return out
     out.t_decomp_m = out.t_m = t_scaled[k]
-    if refine:
-        starts = [(c.R, t_scaled[k])]
-        alt = pnp_ransac(X[okd], xy_j[okd], K, refine_threshold_px, seed)
-        if alt is not None:
-            starts.append(alt)
-        best = None
-        for R0, t0 in starts:
-            R, t, inl, rms = refine_pnp(X[okd], xy_j[okd], K, R0, t0, threshold_px=refine_threshold_px)
-            if inl.sum() >= max(6, plane_min_matches // 2) and np.isfinite(rms):
-                key = (int(inl.sum()), -rms)
-                if best is None or key > best[0]:
-                    best = (key, R, t, inl, rms)
-        if best is not None:
-            _, R, t, inl, rms = best
-            out.R, out.t_m, out.n_refine, out.refine_rms_px = R, t, int(inl.sum()), rms
-            if depth_j is not None:
-                Xj, okj = backproject(xy_j, depth_j, K, depth_kind)
-                jr = refine_joint(xy_i, xy_j, X, okd, Xj, okj, K, R, t)
-                if jr is not None:
-                    R3, t3, cov, n3 = jr
-                    out.R3, out.t3_m, out.n_3d, out.cov = R3, t3, n3, cov
-                    out.R, out.t_m = R3, t3
+    if s.refine:
+        _refine(out, X, okd, m, K, depth_kind, s)
         if out.n_refine:
-            # the refined motion uses every match with depth and is ~10x more accurate than any
-            # candidate: the decomposition's physical candidate is the one it agrees with (rotation
-            # first; the twin with the same R by the direction of t)
-            tr = out.t_m / max(np.linalg.norm(out.t_m), 1e-12)
-
-            def dist(kk):
-                tk = cands[kk].t_over_d / max(np.linalg.norm(cands[kk].t_over_d), 1e-12)
-                return (round(_rot_angle_deg(cands[kk].R, out.R), 6), float(-tk @ tr))
-
-            k2 = min(range(len(cands)), key=dist)
-            out.chosen_initial, out.choice_initial = out.chosen, out.choice
-            if k2 != out.chosen:
-                out.chosen, out.choice = k2, "depth-motion"
-                out.R_decomp, out.n = cands[k2].R, cands[k2].n
-                out.t_decomp_m = t_scaled.get(k2)
+            _relabel_candidate(out, cands, t_scaled)
     return out
+
+
+def _plane_homography(H, m: PairMatches, X, okd, size, s: MotionSettings, out: MotionEstimate):
+    """The homography re-fitted on the matches of the dominant depth plane (and the selection of
+    matches it holds for), or (H, m.h_inliers) when there is no such plane. Sets out's plane fields."""
+    import cv2
+    if okd.sum() < 3:
+        return H, m.h_inliers
+    n_d, d_d, on_plane = fit_plane(X[okd], rng=np.random.default_rng(s.seed))
+    plane_idx = np.flatnonzero(okd)[on_plane]
+    out.n_depth, out.plane_d_m = n_d, d_d
+    if not s.use_plane or len(plane_idx) < s.plane_min_matches:
+        return H, m.h_inliers
+    cv2.setRNGSeed(int(s.seed))
+    pi, pj = m.xy_i[plane_idx], m.xy_j[plane_idx]
+    Hp, mask = cv2.findHomography(pi.astype(np.float32), pj.astype(np.float32), cv2.RANSAC,
+                                  float(s.plane_threshold_px), maxIters=2000, confidence=0.999)
+    if Hp is None or mask is None:
+        return H, m.h_inliers
+    Hp = Hp / Hp[2, 2]
+    pin = plane_idx[(mask.ravel() > 0) & (transfer_error(Hp, pi, pj) <= s.plane_threshold_px * 1.5)]
+    if len(pin) < s.plane_min_matches or check_homography(Hp, *size):
+        return H, m.h_inliers
+    sel = np.zeros(len(m.xy_i), bool)
+    sel[pin] = True
+    out.H_plane, out.n_plane = Hp, int(len(pin))
+    return Hp, sel
+
+
+def _metric_translations(cands: list[Candidate], X: np.ndarray, use: np.ndarray) -> dict[int, np.ndarray]:
+    """Each candidate's t scaled by the plane distance along its own normal (median over the points
+    `use`); candidates whose plane would lie behind the camera get none."""
+    out = {}
+    for k, c in enumerate(cands):
+        d = float(np.median(X[use] @ c.n))
+        if d > 0 and np.isfinite(d):
+            out[k] = c.t_over_d * d
+    return out
+
+
+def _choose(out: MotionEstimate, t_scaled: dict, depth_points, K, R_prior, s: MotionSettings) -> tuple[int, str]:
+    """The candidate (of out.candidates) reprojecting the depth points best; depth_points: (X_i (n,3),
+    xy_j (n,2)) of the matches with depth, or None. A near tie (tiny baseline) or no metric candidate
+    goes to :func:`choose_candidate` (the measured normal, then the tracker)."""
+    cands = out.candidates
+    scores = {}
+    if depth_points is not None:
+        scores = {k: _score(reprojection_errors(*depth_points, K, cands[k].R, t)) for k, t in t_scaled.items()}
+    if not scores:
+        return choose_candidate(cands, out.visible, out.n_depth, R_prior, ambiguity_deg=s.ambiguity_deg)
+    order = sorted(scores, key=scores.get)
+    k = order[0]
+    if len(order) > 1 and scores[order[1]] - scores[k] < 0.05 * scores[k] + 0.05:
+        # both explain the depth equally (tiny baseline): the normal, then the tracker decides
+        return choose_candidate(cands, order[:2], out.n_depth, R_prior, ambiguity_deg=s.ambiguity_deg)
+    return k, "depth-reprojection"
+
+
+def _refine(out: MotionEstimate, X, okd, m: PairMatches, K, depth_kind, s: MotionSettings) -> None:
+    """PnP refinement from the chosen candidate's (out.R, out.t_m) and from a PnP RANSAC start (the
+    better is kept), then the joint fit with frame j's depth when there is one. Updates out."""
+    starts = [(out.R, out.t_m)]
+    alt = pnp_ransac(X[okd], m.xy_j[okd], K, s.refine_threshold_px, s.seed)
+    if alt is not None:
+        starts.append(alt)
+    best = None
+    for R0, t0 in starts:
+        R, t, inl, rms = refine_pnp(X[okd], m.xy_j[okd], K, R0, t0, threshold_px=s.refine_threshold_px)
+        if inl.sum() >= max(6, s.plane_min_matches // 2) and np.isfinite(rms):
+            key = (int(inl.sum()), -rms)
+            if best is None or key > best[0]:
+                best = (key, R, t, inl, rms)
+    if best is None:
+        return
+    _, R, t, inl, rms = best
+    out.R, out.t_m, out.n_refine, out.refine_rms_px = R, t, int(inl.sum()), rms
+    if m.depth_j is None:
+        return
+    Xj, okj = backproject(m.xy_j, m.depth_j, K, depth_kind)
+    jr = refine_joint(m.xy_i, m.xy_j, X, okd, Xj, okj, K, R, t)
+    if jr is not None:
+        out.R3, out.t3_m, out.cov, out.n_3d = jr[0], jr[1], jr[2], jr[3]
+        out.R, out.t_m = jr[0], jr[1]
+
+
+def _relabel_candidate(out: MotionEstimate, cands: list[Candidate], t_scaled: dict) -> None:
+    """The refined motion uses every match with depth and is ~10x more accurate than any candidate:
+    the decomposition's physical candidate is the one it agrees with (rotation first; the twin with
+    the same R by the direction of t)."""
+    tr = out.t_m / max(np.linalg.norm(out.t_m), 1e-12)
+
+    def dist(kk):
+        tk = cands[kk].t_over_d / max(np.linalg.norm(cands[kk].t_over_d), 1e-12)
+        return (round(_rot_angle_deg(cands[kk].R, out.R), 6), float(-tk @ tr))
+
+    k2 = min(range(len(cands)), key=dist)
+    out.chosen_initial, out.choice_initial = out.chosen, out.choice
+    if k2 != out.chosen:
+        out.chosen, out.choice = k2, "depth-motion"
+        out.R_decomp, out.n = cands[k2].R, cands[k2].n
+        out.t_decomp_m = t_scaled.get(k2)

@@ -18,7 +18,7 @@ from scanmap.errors import ScanmapError, SessionError, warn
 
 from . import binning, consistency
 from .amplitude import feature_image
-from .decompose import MotionEstimate, estimate_motion
+from .decompose import MotionEstimate, MotionSettings, PairMatches, estimate_motion
 from .features import Features, detect_features, match_features
 from .gain import overlap_log_ratio, panorama_images, solve_gains
 from .homography import HomographyResult, estimate_homography
@@ -156,10 +156,8 @@ def _match_pair(vi: View, vj: View, cfg: StitchConfig, K, w, h, depth_kind, T_pr
         pr.tracker_T = consistency.relative_motion(T_prior[vi.index], T_prior[vj.index])
     R_prior = None if pr.tracker_T is None else pr.tracker_T[:3, :3]
     depth_ok = np.count_nonzero(vi.depth_m > 0) > 0
-    pr.motion = estimate_motion(hom.H, xi, xj, hom.inliers, K, w, h,
-                                depth_i=vi.depth_m if depth_ok else None, depth_kind=depth_kind,
-                                R_prior=R_prior, depth_j=vj.depth_m if depth_ok else None, use_plane=cfg.use_depth_plane, refine=cfg.refine_with_depth,
-                                ambiguity_deg=cfg.ambiguity_deg, seed=cfg.seed)
+    matches = PairMatches(xi, xj, hom.inliers, vi.depth_m if depth_ok else None, vj.depth_m if depth_ok else None)
+    pr.motion = estimate_motion(hom.H, matches, K, (w, h), depth_kind, R_prior, MotionSettings.from_config(cfg))
     if pr.tracker_T is not None and pr.motion.R is not None:
         pr.rotation_deg, pr.translation_mm = consistency.pair_consistency(pr.motion.R, pr.motion.t_m, pr.tracker_T)
         pr.flagged = consistency.is_flagged(pr.rotation_deg, pr.translation_mm, pr.motion.sigma_rotation_deg,
