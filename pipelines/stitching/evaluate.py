@@ -2,6 +2,7 @@
 
 Figures (see issue 4):
 - stitched share of the in-group frame pairs whose true overlap is >= 30 %;
+- share of the frames (of those the stage was to use, every frame_step-th) in at least one accepted pair;
 - wrong pairs: accepted pairs whose reported rotation is off the truth by more than `wrong_deg`
   (a wrong match would be off by degrees; these must not exist); and, as a description of parallax
   rather than of errors, how many accepted homographies transfer frame i's surface points into j
@@ -75,6 +76,14 @@ def h_truth_error(session, pair: dict, T_true: dict, stride: int = 6) -> float:
     if not inside.any():
         return float("inf")
     return float(np.median(np.linalg.norm(uv_h[inside] - uv_true[inside], axis=1)))
+
+
+def frames_in_pairs_share(session, stitching: dict) -> float | None:
+    """Share of the frames the stage was to use (every frame_step-th) that are in an accepted pair."""
+    step = max(int(stitching.get("config", {}).get("frame_step", 1)), 1)
+    wanted = {r.index for r in session.frames[::step]}
+    paired = {k for p in stitching["pairs"] for k in (p["i"], p["j"])}
+    return None if not wanted else len(wanted & paired) / len(wanted)
 
 
 def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overlap: float = 0.3,
@@ -167,6 +176,7 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
     aff, flg = np.array(affected, bool), np.array(flagged, bool)
     herr_a = np.asarray(herr, float)
     return {
+        "frames_in_pairs_share": frames_in_pairs_share(session, stitching),
         "pairs_true_overlap_ge": min_true_overlap,
         "pairs_needed": n_need, "pairs_stitched": n_done,
         "stitched_share": None if n_need == 0 else n_done / n_need,
