@@ -102,6 +102,8 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
     png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    exposure_change: float = 1.0        # 1..4: max/min of the camera's per-frame exposure factor (1 = constant)
+    close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
 
 
 @dataclass

@@ -17,9 +17,10 @@ from scanmap.config import SimulatorConfig
 from scanmap.errors import ScanmapError
 from scanmap.session import SessionWriter, format_pose_rows, POSES_HEADER
 
+from devices.simulator.close_pass import ClosePassPath, plan_close_passes
 from devices.simulator.path import CalibrationPath, make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
-from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
+from devices.simulator.tof import ToFNoise, depth_to_raw, exposure_schedule, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
 from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
 from scanmap.trajectory import write_tum
@@ -98,6 +99,7 @@ class Rig:
     jitter_mm: float
     tracker: TrackerFaults
     noise: ToFNoise
+    exposure: np.ndarray | None = None   # (K,) exposure factor per frame (None: constant)
     _rc: object = None
     _rc_obstacles: object = None
 
@@ -113,7 +115,8 @@ class Rig:
             self._rc = self.scene.raycasting_scene()
             self._rc_obstacles = self.scene.obstacle_raycasting_scene()
         return render_frame(self._rc, self.scene, self.camera, self.path.poses(self.t_exposure[i : i + 1])[0],
-                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise, self._rc_obstacles)
+                            np.random.default_rng([int(self.cfg.seed), 606, i]), self.noise, self._rc_obstacles,
+                            1.0 if self.exposure is None else float(self.exposure[i]))
 
 
 def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
@@ -130,6 +133,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
         raise ScanmapError(f"hand-eye error {cfg.hand_eye_error_mm} mm / {cfg.hand_eye_error_deg} deg is not finite")
     if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
         raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
+    if not 1 <= cfg.exposure_change <= 4:
+        raise ScanmapError(f"exposure change {cfg.exposure_change} must be within 1..4 (max/min exposure factor)")
+    if not 0 <= cfg.close_passes <= 20:
+        raise ScanmapError(f"close passes {cfg.close_passes} must be within 0..20")
     seed = int(cfg.seed)
     scene = make_scene(seed, cfg.obstacles)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
@@ -139,6 +146,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     else:
         path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
                          (cfg.speed_min, cfg.speed_max), static=cfg.static)
+        if cfg.close_passes > 0 and not cfg.static:
+            path = ClosePassPath(path, plan_close_passes(path, scene.raycasting_scene(), o3d301_camera(),
+                                                         float(t_exposure[0]), float(t_exposure[-1]),
+                                                         cfg.close_passes, np.random.default_rng([seed, 1414])))
     T_tracker_camera = random_hand_eye(seed)
     T_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
     T_camera_tracker = geometry.invert(T_tracker_camera)
@@ -151,8 +162,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
                          tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
     faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
+    exposure = None if cfg.exposure_change == 1 else exposure_schedule(cfg.frames, cfg.exposure_change,
+                                                                       np.random.default_rng([seed, 1313]))
     return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
-               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise())
+               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure)
 
 
 def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,

@@ -4,8 +4,9 @@ Per pixel: radial distance along the ray (the native ToF quantity), amplitude fr
 incidence and range (1/r^2), Gaussian range noise growing with range and with weaker returns
 (sigma ~ 1/sqrt(amplitude), i.e. ~ r / sqrt(reflectivity * cos)), flying pixels at depth edges
 (amplitude-weighted mixture of the two depths, as a ToF pixel straddling an edge measures), and invalid
-pixels (confidence bit 0 set, depth 0) at grazing incidence, low amplitude, no return and beyond range.
-All vectorised over the image.
+pixels (confidence bit 0 set, depth 0) at grazing incidence, low amplitude, saturation, no return and
+beyond range. An exposure factor per frame scales the amplitude (and so the noise), as a real camera's
+changing exposure time does. All vectorised over the image.
 """
 from __future__ import annotations
 
@@ -61,9 +62,11 @@ def _unit_rays(camera: CameraModel) -> np.ndarray:
 
 
 def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng: np.random.Generator,
-                 noise: ToFNoise | None = None, rc_obstacles=None) -> ToFFrame:
+                 noise: ToFNoise | None = None, rc_obstacles=None, exposure: float = 1.0) -> ToFFrame:
     """Ray-cast one frame. rc: open3d.t.geometry.RaycastingScene of scene's mesh (same triangle order);
-    rc_obstacles: the obstacle surfaces only (Scene.obstacle_raycasting_scene), for multipath."""
+    rc_obstacles: the obstacle surfaces only (Scene.obstacle_raycasting_scene), for multipath.
+    exposure: this frame's exposure relative to the nominal one (more light: brighter, less noisy;
+    a close bright surface saturates the 16-bit pixel and is invalid)."""
     import open3d as o3d
     noise = noise or ToFNoise()
     H, W = camera.height, camera.width
@@ -87,9 +90,11 @@ def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng
     refl = np.zeros(len(r))
     refl[hit] = scene.reflectivity(p_world[hit], label[hit])
     ref = noise.amplitude_1m / 0.5
-    amp_true = np.where(hit, ref * refl * cos_inc / np.maximum(r, 0.05) ** 2, 0.0)
+    # the camera's own illumination falls with the square of the range
+    amp_true = np.where(hit, exposure * ref * refl * cos_inc / np.maximum(r, 0.05) ** 2, 0.0)
     amp = amp_true * (1 + noise.amplitude_noise * rng.standard_normal(len(r))) \
         + np.sqrt(np.maximum(amp_true, 0)) * rng.standard_normal(len(r))
+    saturated = (amp >= 65535).reshape(H, W)      # the pixel's 16-bit well is full: no phase, no range
     amp = np.clip(amp, 0, 65535)
 
     # range noise ~ 1/sqrt(SNR): sigma_1m at the reference amplitude at 1 m
@@ -142,12 +147,38 @@ def render_frame(rc, scene, camera: CameraModel, T_world_camera: np.ndarray, rng
     amp = np.where(flying, wa + wb, amp)
 
     valid = (hit.reshape(H, W) & (cos_inc.reshape(H, W) >= noise.min_cos_incidence)
-             & (amp >= noise.min_amplitude) & (depth > 0.05) & (depth < noise.max_range))
+             & (amp >= noise.min_amplitude) & ~saturated & (depth > 0.05) & (depth < noise.max_range))
     depth_m = np.where(valid, depth, 0.0).astype(np.float32)
     conf = np.where(valid, 0, 1).astype(np.uint8)
     hit_world = np.where(hit[:, None], p_world, np.nan).reshape(H, W, 3).astype(np.float32)
     return ToFFrame(depth_m, np.round(amp).astype(np.uint16), conf, hit_world,
                     label.reshape(H, W).astype(np.int32), valid, flying & valid)
+
+
+def exposure_schedule(n: int, max_factor: float, rng: np.random.Generator) -> np.ndarray:
+    """(n,) exposure factors of a camera that changes its exposure now and then: levels log-uniform
+    within max_factor of each other (max/min <= max_factor), held for 2-12 frames, reached in a jump
+    or a ramp of up to 3 frames (auto-exposure). max_factor 1: all ones."""
+    if not max_factor >= 1:
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"exposure change {max_factor} must be >= 1 (1 = constant exposure)")
+    if n < 1 or max_factor == 1:
+        return np.ones(max(n, 0))
+    out = np.empty(n)
+    level = rng.uniform(0.0, 1.0)
+    k = 0
+    while k < n:
+        hold = int(rng.integers(2, 13))
+        out[k:k + hold] = level
+        k += hold
+        new = rng.uniform(0.0, 1.0)
+        ramp = int(rng.integers(0, 4))
+        for s in range(1, ramp + 1):
+            if k < n:
+                out[k] = level + (new - level) * s / (ramp + 1)
+                k += 1
+        level = new
+    return max_factor ** (out - 0.5)
 
 
 def depth_to_raw(depth_m: np.ndarray, camera: CameraModel) -> np.ndarray:

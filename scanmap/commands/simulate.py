@@ -25,6 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "three axes in front of the cell, for `scanmap calibrate camera-tracker`")
     parser.add_argument("--latency-ms", type=float,
                         help="frame timestamps lag the exposure by this much (a camera-tracker time offset)")
+    parser.add_argument("--exposure-change", type=float, metavar="FACTOR",
+                        help="the camera changes its exposure now and then, by up to FACTOR (1..4) between "
+                             "the darkest and the brightest frame (default 1: constant)")
+    parser.add_argument("--close-passes", type=int, metavar="N",
+                        help="N times the camera leans in to 0.35-0.6 m of what it looks at (default 0)")
     parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
@@ -35,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
     from devices.simulator.scan import simulate
 
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
-                                           "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm")}
+                                           "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm",
+                                           "exposure_change", "close_passes")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if args.speed:
         sim["speed_min"], sim["speed_max"] = args.speed
