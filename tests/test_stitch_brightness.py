@@ -110,3 +110,12 @@ def test_gain_compensation_removes_the_seams(bright_session):
     step_on = _seam_step(run_stitching(bright_session, on), bright_session, on)
     step_off = _seam_step(run_stitching(bright_session, off), bright_session, off)
     assert step_on < 6 and step_off > 4 * step_on, (step_on, step_off)
+
+
+def test_frames_without_pose_are_grouped_by_time():
+    from pipelines.stitching.binning import group_by_time
+    groups = [[0, 1, 2], [3, 4], [9]]
+    new = group_by_time(np.array([5, 10, 11, 12, 13, 14, 20]), groups, max_group_size=3)
+    assert groups[1] == [3, 4, 5]                    # a lone frame joins its neighbour in time
+    assert new == [[10, 11, 12], [13, 14], [20]]     # runs by time, split at the group size
+    assert group_by_time(np.array([4, 6, 8]), [[0, 2]], 12, step=2) == [[4, 6, 8]]

@@ -114,3 +114,29 @@ def bin_by_coordinate(T_world_camera: np.ndarray, valid: np.ndarray, *, axis: st
             groups.append([k])
             first = k
     return groups
+
+
+def group_by_time(positions: np.ndarray, groups: list[list[int]], max_group_size: int = 12,
+                  step: int = 1) -> list[list[int]]:
+    """Put frames without a pose (positions, ascending) into groups by time: each run of consecutive
+    positions (step apart: the stage's frame_step) becomes groups of up to max_group_size (consecutive frames of a hand-held camera
+    overlap); a run of one frame joins the group of its neighbour in time (the frame before, else
+    the one after) if that has room, since alone it could not be stitched. Returns the new groups;
+    `groups` (lists of positions) may be extended in place."""
+    runs: list[list[int]] = []
+    for p in (int(x) for x in positions):
+        if runs and p == runs[-1][-1] + step:
+            runs[-1].append(p)
+        else:
+            runs.append([p])
+    owner = {p: g for g in groups for p in g}
+    out: list[list[int]] = []
+    for run in runs:
+        if len(run) == 1:
+            g = owner.get(run[0] - step) or owner.get(run[0] + step)
+            if g is not None and len(g) < max_group_size:
+                g.append(run[0])
+                g.sort()
+                continue
+        out.extend(run[k:k + max_group_size] for k in range(0, len(run), max_group_size))
+    return out

@@ -285,8 +285,6 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         p_ok = np.flatnonzero(sel)
         groups_pos = [list(p_ok[k:k + cfg.max_group_size]) for k in range(0, len(p_ok), cfg.max_group_size)]
     else:
-        if (sel & ~valid_all).any():
-            warn(f"{session.name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose left out of binning")
         if cfg.binning == "coordinate":
             groups_pos = binning.bin_by_coordinate(T_all, have_pose, axis=cfg.bin_axis, tolerance=cfg.bin_tolerance,
                                                    max_group_size=cfg.max_group_size)
@@ -294,6 +292,13 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
             groups_pos = binning.bin_by_view(T_all, have_pose, K, w, h, np.where(loaded, med_depth, 0.0),
                                              min_overlap=cfg.min_overlap,
                                              max_baseline_ratio=cfg.max_baseline_ratio, max_group_size=cfg.max_group_size)
+        if (sel & ~valid_all).any():
+            # a tracking loss must not cost the panorama its frames: they are stitched by time order;
+            # their pairs only go unchecked against the tracker
+            warn(f"{session.name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose "
+                 "grouped by time (their pairs are not checked against the tracker)")
+            groups_pos += binning.group_by_time(np.flatnonzero(sel & ~valid_all), groups_pos, cfg.max_group_size,
+                                                cfg.frame_step)
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
 
     groups: list[GroupResult] = []
@@ -344,6 +349,7 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
     if len(parts) < 2:
         return []
     members = {pt: [k for k, o in owner.items() if o == pt] for pt in parts}
+    posed = {pt: [k for k in ks if k in T_prior] for pt, ks in members.items()}     # candidates need poses
     cross: list[PairResult] = []
     tried = {(p.i, p.j) for p in res.pairs} | {(i, j) for i, j, _ in res.rejected}
     candidates: dict[tuple[int, int], list] = {}
@@ -352,10 +358,12 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
             if parts[a][0] == parts[b][0]:
                 continue      # two parts of one group were split on purpose (misaligned): not re-joined
             cand = []
-            mb = members[parts[b]]
+            mb = posed[parts[b]]
+            if not mb:
+                continue
             Tb = np.array([T_prior[k] for k in mb])
             db = np.array([med_depth[pos_of[k]] for k in mb])
-            for ki in members[parts[a]]:
+            for ki in posed[parts[a]]:
                 ov = binning.predicted_overlap(T_prior[ki], Tb, K, w, h, med_depth[pos_of[ki]], db)
                 base = np.linalg.norm(Tb[:, :3, 3] - T_prior[ki][:3, 3], axis=1)
                 ov = np.where(base <= 2 * cfg.max_baseline_ratio * np.minimum(db, med_depth[pos_of[ki]]), ov, 0.0)
