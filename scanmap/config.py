@@ -46,7 +46,8 @@ class StitchConfig:
     lo_percentile: float = 1.0
     hi_percentile: float = 99.0
     gamma: float = 1.0                # for the features
-    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    panorama_gamma: float = 0.0       # for the panoramas; 0 = automatic: the gamma in 0.4..1 putting the median grey
+                                      # mid-scale (lifts a ToF far field, leaves a camera image as it is)
     clahe: bool = False
     clahe_clip: float = 2.0
     # each frame is scaled by its own valid pixels' percentiles, so no bright frame darkens the rest:

@@ -2,7 +2,9 @@
 
 - TUM RGB-D: ``depth.txt`` (``timestamp filename``), ``groundtruth.txt`` (``timestamp tx ty tz qx qy
   qz qw``), ``depth/*.png`` (z-depth, factor 5000). Intrinsics come from ``camera.json`` /
-  ``intrinsics.json`` in the folder or from the caller.
+  ``intrinsics.json`` in the folder or from the caller. The camera images of ``gray.txt`` (8-bit grey)
+  or else ``rgb.txt`` (colour, turned grey) are the frames' amplitude images, each depth map taking
+  the image nearest in time (within TUM_MAX_IMAGE_DT_S, as TUM's associate.py).
 - Redwood / Open3D test data: ``trajectory.log`` (camera-to-world per frame), ``depth/*.png``
   (z-depth in mm) and ``camera_primesense.json`` (column-major intrinsic matrix).
 
@@ -22,6 +24,7 @@ from scanmap.errors import SessionError, warn
 from scanmap.session import FrameRecord, PoseStream, Session, _read_png
 
 TUM_DEPTH_FACTOR = 5000.0
+TUM_MAX_IMAGE_DT_S = 0.02  # associate.py's default: a depth map without an image this near has no amplitude
 REDWOOD_RATE_HZ = 30.0  # the log carries no times; frames were taken at the sensor's 30 Hz
 
 
@@ -78,6 +81,7 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
         warn(f"{path.name}: {len(rows) - len(frames)} depth frames listed in depth.txt are missing or bad")
     if not frames:
         raise SessionError(f"{path} (TUM) has no usable depth frames")
+    frames = _tum_images_as_amplitude(path, frames)
     if camera is None:
         for name in ("camera.json", "intrinsics.json"):
             if (path / name).is_file():
@@ -104,7 +108,48 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
     else:
         warn(f"{path.name}: no groundtruth.txt; frames have no poses")
     return Session(path, camera, frames, poses, np.eye(4), "tum_world", {}, {"import": "tum"},
-                   kind="tum", depth_scale=camera.depth_scale)
+                   kind="tum", depth_scale=camera.depth_scale, read_image=_read_png_grey)
+
+
+def _read_png_grey(path: Path) -> np.ndarray:
+    """A PNG as one channel: colour (TUM's rgb/) turned grey, anything else as stored."""
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    if img is not None and img.ndim == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    return _read_png(path)
+
+
+def _tum_images_as_amplitude(path: Path, frames: list[FrameRecord]) -> list[FrameRecord]:
+    """Frames with the nearest-in-time image of gray.txt (else rgb.txt) as amplitude; unchanged without either."""
+    listing = next((path / n for n in ("gray.txt", "rgb.txt") if (path / n).is_file()), None)
+    if listing is None:
+        return frames
+    t_img, rel_img = [], []
+    for cols in _read_table(listing, 2):
+        try:
+            t = float(cols[0])
+        except ValueError:
+            continue
+        if np.isfinite(t) and (path / cols[1]).is_file():
+            t_img.append(t)
+            rel_img.append(cols[1])
+    if not t_img:
+        warn(f"{path.name}: {listing.name} lists no existing images; frames have no amplitude")
+        return frames
+    order = np.argsort(t_img)
+    t_img = np.asarray(t_img)[order]
+    rel_img = [rel_img[k] for k in order]
+    t_depth = np.array([f.t for f in frames])
+    k = np.clip(np.searchsorted(t_img, t_depth), 1, len(t_img) - 1) if len(t_img) > 1 else np.zeros(len(frames), int)
+    if len(t_img) > 1:
+        k = np.where(np.abs(t_img[k - 1] - t_depth) <= np.abs(t_img[k] - t_depth), k - 1, k)
+    near = np.abs(t_img[k] - t_depth) <= TUM_MAX_IMAGE_DT_S
+    if not near.all():
+        warn(f"{path.name}: {int((~near).sum())} depth maps have no {listing.name} image within "
+             f"{TUM_MAX_IMAGE_DT_S * 1000:.0f} ms; they have no amplitude")
+    return [FrameRecord(f.index, f.t, f.depth, rel_img[kk] if ok else "", f.confidence)
+            for f, kk, ok in zip(frames, k, near)]
 
 
 def is_redwood(path: Path) -> bool:

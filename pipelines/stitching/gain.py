@@ -71,15 +71,27 @@ def panorama_images(amplitudes: dict, masks: dict, gains: dict, *, lo_pct: float
                     gamma: float = 1.0) -> dict:
     """Grey images (float32 0..255, what render_panorama blends) of the gain-compensated amplitudes,
     all scaled by one range: percentiles of every member's valid pixels together, so equal
-    compensated amplitudes get equal grey levels across the seams. amplitudes: key -> (H,W) float."""
+    compensated amplitudes get equal grey levels across the seams. gamma <= 0: :func:`auto_gamma`.
+    amplitudes: key -> (H,W) float."""
     from .amplitude import amplitude_range
     comp = {k: np.asarray(a, np.float32) * np.float32(gains.get(k, 1.0)) for k, a in amplitudes.items()}
     lo, hi = amplitude_range([a[::3, ::3] for a in comp.values()], [masks[k][::3, ::3] for k in comp],
                              lo_pct, hi_pct)
+    scaled = {k: np.clip((a - lo) / (hi - lo), 0.0, 1.0) for k, a in comp.items()}
+    if gamma <= 0:
+        gamma = auto_gamma(np.concatenate([x[::3, ::3][masks[k][::3, ::3]] for k, x in scaled.items()]))
     out = {}
-    for k, a in comp.items():
-        x = np.clip((a - lo) / (hi - lo), 0.0, 1.0)
+    for k, x in scaled.items():
         if gamma != 1.0:
             x = x ** np.float32(gamma)
         out[k] = np.where(masks[k], x * 255.0, 0.0).astype(np.float32)
     return out
+
+
+def auto_gamma(x: np.ndarray, target: float = 0.45, lo: float = 0.4, hi: float = 1.0) -> float:
+    """The gamma in [lo, hi] that maps the median of x (values in [0, 1]) to `target`: a ToF
+    amplitude image, dark but for the near field, is lifted; a camera image already mid-grey is not."""
+    m = float(np.median(x)) if x.size else 0.5
+    if not 0 < m < 1:
+        return 1.0
+    return float(np.clip(np.log(target) / np.log(m), lo, hi))

@@ -212,10 +212,10 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
             dist = dist ** sharpness
         # every valid pixel keeps a small weight: no holes where all frames are near their borders
         dist = np.where(masks[k], np.maximum(dist, 1e-4), 0.0).astype(np.float32)
-        wimg = cv2.warpPerspective(images[k].astype(np.float32), Hc, (cw, ch), flags=cv2.INTER_LINEAR)
-        wd = cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
-        acc += wimg * wd
-        wsum += wd
+        # weights premultiplied before warping: where interpolation mixes a frame's edge with the
+        # black outside, image and weight shrink together, so no dark line marks the frame's border
+        acc += cv2.warpPerspective(images[k].astype(np.float32) * dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
+        wsum += cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
     mask = wsum > 1e-6
     pano = np.zeros((ch, cw), np.uint8)
     pano[mask] = np.clip(np.round(acc[mask] / wsum[mask]), 0, 255).astype(np.uint8)
