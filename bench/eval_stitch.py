@@ -1,7 +1,7 @@
 """Stitching figures against simulator truth, per seed.
 
     PYTHONPATH=. python bench/eval_stitch.py WORKDIR --seeds 0 1 2 [--frames 80] [--faults all]
-        [--variant full|plane|raw] [--set KEY=VALUE ...] [--tag SUFFIX]
+        [--close-passes N] [--exposure-change F] [--variant full|plane|raw] [--set KEY=VALUE ...] [--tag SUFFIX]
 
 Simulates each seed into WORKDIR/sim<seed> (reused if present), runs the stitching stage into
 WORKDIR/stitch<seed>[-variant], prints one JSON line of figures per seed and a summary.
@@ -27,6 +27,8 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--frames", type=int, default=80)
     ap.add_argument("--faults", default="all")
+    ap.add_argument("--close-passes", type=int, default=0, help="simulator: close passes (issue 13)")
+    ap.add_argument("--exposure-change", type=float, default=1.0, help="simulator: exposure factor range (1..4)")
     ap.add_argument("--variant", choices=["full", "plane", "raw"], default="full")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override [stitch] keys (values parsed as JSON, else strings)")
@@ -43,7 +45,9 @@ def main() -> int:
     for seed in a.seeds:
         sim = wd / f"sim{seed}"
         if not (sim / "truth" / "truth.json").exists():
-            scfg = load_config(None, {"simulator": {"seed": seed, "frames": a.frames, "faults": a.faults}}).simulator
+            scfg = load_config(None, {"simulator": {"seed": seed, "frames": a.frames, "faults": a.faults,
+                                                    "close_passes": a.close_passes,
+                                                    "exposure_change": a.exposure_change}}).simulator
             simulate(sim, scfg)
         over = {"full": {}, "plane": {"refine_with_depth": False},
                 "raw": {"refine_with_depth": False, "use_depth_plane": False}}[a.variant]
