@@ -118,3 +118,43 @@ class PulseProcessor:
     def slot_ids(self) -> dict[int, int]:
         """Base-station id decoded per slot (only slots whose OOTX frame came through)."""
         return {s: d.frames[-1].fields.get("id") for s, d in self.ootx.items() if d.frames}
+
+
+def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(angle (n,), d angle / d p_lh (n,3)): `reproject_axis` and its analytic gradient."""
+    p_lh = np.asarray(p_lh, float)
+    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
+    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
+    phase, tilt, curve, gibpha, gibmag = (c[:, i] for i in range(5))
+    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
+    ax1 = axis == 1
+    a = np.where(ax1, Y, X)
+    o = np.where(ax1, X, Y)
+    sgn = np.where(ax1, -1.0, 1.0)
+    # gradients with respect to (a, o, Z), mapped back to (X, Y, Z) at the end
+    az2 = a * a + Z * Z
+    ang = np.pi / 2.0 - sgn * np.arctan2(a, Z) - phase
+    g_a = -sgn * Z / az2
+    g_z = sgn * a / az2
+    g_o = np.zeros_like(a)
+    mag = np.sqrt(az2)
+    q_raw = tilt * o / mag
+    inside = np.abs(q_raw) < 1
+    q = np.clip(q_raw, -1, 1)
+    dq = np.where(inside, 1.0 / np.sqrt(np.where(inside, 1 - q * q, 1.0)), 0.0)
+    # d(o / mag): (1/mag) do - o a / mag^3 da - o Z / mag^3 dZ
+    g_a += dq * tilt * o * a / mag ** 3
+    g_z += dq * tilt * o * Z / mag ** 3
+    g_o -= dq * tilt / mag
+    ang = ang - np.arcsin(q)
+    k = 1.0 + np.sin(gibpha + ang) * gibmag
+    ang = ang - np.cos(gibpha + ang) * gibmag
+    g_a, g_o, g_z = g_a * k, g_o * k, g_z * k
+    oz2 = o * o + Z * Z
+    e = np.arctan2(o, Z)
+    ang = ang + curve * e ** 2
+    g_o += curve * 2 * e * Z / oz2
+    g_z -= curve * 2 * e * o / oz2
+    gx = np.where(ax1, g_o, g_a)
+    gy = np.where(ax1, g_a, g_o)
+    return ang - np.pi / 2.0, np.stack([gx, gy, -g_z], 1)

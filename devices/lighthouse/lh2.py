@@ -74,3 +74,71 @@ def sweep_angle(dt_ticks: np.ndarray, channel: np.ndarray | int) -> tuple[np.nda
     ph = sweep_phase(dt_ticks, channel)
     plane = (ph >= np.pi).astype(int)
     return plane, ph - np.where(plane == 1, 4.0 * np.pi / 3.0, 2.0 * np.pi / 3.0)
+
+
+def _dasin(u: np.ndarray) -> np.ndarray:
+    """d asin(u) / du, 0 where the argument was clipped (the model is flat there)."""
+    inside = np.abs(u) < 1.0
+    return np.where(inside, 1.0 / np.sqrt(np.where(inside, 1.0 - u * u, 1.0)), 0.0)
+
+
+def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(angle (n,), d angle / d p_lh (n,3)): `reproject_axis` and its analytic gradient.
+
+    The chain rule through every term of the model (the solver's Jacobian); checked against finite
+    differences in the tests. Gradients are carried as (d/dX, d/dY, d/dZ) component arrays.
+    """
+    p_lh = np.asarray(p_lh, float)
+    c = np.asarray(cal_rows, float)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (len(p_lh), 7))
+    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = c.T
+    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
+    xz2 = X * X + Z * Z
+    B = np.arctan2(Z, X)
+    dB = (-Z / xz2, 0.0, X / xz2)
+    ydeg = tilt + (1.0 - 2.0 * (np.asarray(axis) == 1)) * (np.pi / 6.0)
+    tan_a, sin_y, cos_y = np.tan(ydeg), np.sin(ydeg), np.cos(ydeg)
+    nxz = np.sqrt(xz2)
+    u_raw = tan_a * Y / nxz
+    u = np.clip(u_raw, -1, 1)
+    f = tan_a / nxz * (np.abs(u_raw) < 1)
+    du = (-f * Y * X / xz2, f, -f * Y * Z / xz2)
+    asin_u = np.arcsin(u)
+    k = _dasin(u_raw)
+    dasin_u = tuple(k * d for d in du)
+    arg = B - asin_u + ogeephase
+    sin_part = np.sin(arg) * ogeemag
+    k = np.cos(arg) * ogeemag
+    dsin_part = tuple(k * (a - b) for a, b in zip(dB, dasin_u))
+    n2 = X * X + Y * Y + Z * Z
+    nxyz = np.sqrt(n2)
+    v_raw = Y / nxyz / cos_y
+    v = np.clip(v_raw, -1, 1)
+    k = _dasin(v_raw) / (nxyz * cos_y)
+    ky = k * Y / n2
+    ds = (-ky * X, k - ky * Y, -ky * Z)
+    f0, f1, f2, f3 = _SERIES[:4]
+    s = np.arcsin(v)
+    mod, acc = _series(s)
+    dmod_ds = s * (2 * f3 + s * (3 * f2 + s * (4 * f1 + s * 5 * f0)))
+    dacc_ds = 2 * f3 + s * (6 * f2 + s * (12 * f1 + s * 20 * f0))
+    curved = sin_part + curve
+    N = mod * curved
+    D = cos_y - acc * curved * sin_y
+    w_raw = u + N / D
+    w = np.clip(w_raw, -1, 1)
+    asin_out2 = np.arcsin(w)
+    arg2 = B - asin_out2 + gibpha
+    out = B - asin_out2 + np.sin(arg2) * gibmag - phase - np.pi / 2.0
+    # d(N/D) = (dN D - N dD) / D^2, dN = mod' ds curved + mod dsin, dD = -sin_y (acc' ds curved + acc dsin)
+    kw = _dasin(w_raw)
+    kg = 1.0 + np.cos(arg2) * gibmag
+    a_s = (dmod_ds * curved * D + N * sin_y * dacc_ds * curved) / (D * D)
+    a_p = (mod * D + N * sin_y * acc) / (D * D)
+    g = np.empty((len(X), 3))
+    for j in range(3):
+        dw = du[j] + a_s * ds[j] + a_p * dsin_part[j]
+        g[:, j] = (dB[j] - kw * dw) * kg
+    g[:, 2] = -g[:, 2]
+    return out, g

@@ -1,17 +1,24 @@
-"""6-DoF pose of a tracked object from sweep angles, one solve per sweep cycle.
+"""6-DoF pose of a tracked object from sweep angles, one solve per sweep cycle, in bounded time.
 
-Levenberg-Marquardt (scipy.optimize.least_squares, method "lm") on the angle reprojection error
-with the LH1/LH2 models, warm-started from the previous pose; a fresh start (first pose, or after
-tracking was lost) is seeded by triangulating the sensors' mean ray per base station and trying a
-set of orientations. Measurements with large residuals are dropped and the pose re-solved; each
-pose carries its quality (rms residual, sensors and measurements used, stations seen).
+Levenberg-Marquardt on the angle reprojection error with the LH1/LH2 models and their analytic
+Jacobians (`lh1/lh2.reproject_axis_grad`), vectorised over the measurements and over a batch of
+starting poses. A cycle is warm-started from the previous pose; a fresh start (first pose, or
+after tracking was lost) is seeded by triangulating the sensors' mean ray per base station and
+trying a set of orientations all at once. Measurements with large residuals are dropped and the
+pose re-solved; each pose carries its quality (rms residual, sensors and measurements used,
+stations seen, per-station residual) and a status saying why a cycle has no valid pose.
+
+Work is bounded whatever the input: a cycle whose residual is still far above the noise after a
+few iterations is given up, every cycle has a wall-clock budget, and the expensive seeded starts
+are only made while the solver has used less than `budget_ratio` seconds per second of data
+(otherwise the cycle is skipped and counted): bad data costs at most a fixed share of real time.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from . import lh1, lh2
@@ -29,6 +36,17 @@ class SolverConfig:
     max_outlier_rounds: int = 3
     reseed_after_s: float = 0.3        # no valid pose for this long: seed from scratch
     max_jump_m: float = 0.5            # a warm-started solve that moves farther is re-seeded
+    give_up_rms_rad: float = 0.05      # still above this after `give_up_iters` iterations: cannot fit
+    give_up_iters: int = 5
+    cycle_budget_s: float = 0.25       # wall-clock limit of one cycle's solve (a cap for pathological input)
+    budget_ratio: float = 0.2          # seeded starts only while solving used < this many s per s of data
+    budget_allowance_s: float = 1.0    # ... plus this much
+
+
+# why a cycle has no valid pose (PoseSolution.status)
+OK, TOO_FEW, GAVE_UP, ABOVE_RMS, OVER_BUDGET = 0, 1, 2, 3, 4
+STATUS_NAMES = {OK: "valid", TOO_FEW: "too few sensors", GAVE_UP: "given up (no fit)",
+                ABOVE_RMS: "residual above limit", OVER_BUDGET: "skipped (time budget)"}
 
 
 @dataclass
@@ -42,9 +60,24 @@ class PoseSolution:
     measurements: np.ndarray # (n,) angles used
     stations: np.ndarray     # (n,) stations seen
     rejected: np.ndarray     # (n,) angles rejected as outliers
+    status: np.ndarray | None = None        # (n,) int, STATUS_NAMES
+    station_rms: np.ndarray | None = None   # (n, n_stations) rms residual per station, NaN = not seen
+    solve_s: float = 0.0                    # wall-clock seconds spent solving
 
     def __len__(self) -> int:
         return len(self.t)
+
+    def status_counts(self) -> dict[str, int]:
+        if self.status is None:
+            return {}
+        return {STATUS_NAMES[k]: int(np.sum(self.status == k)) for k in STATUS_NAMES if np.any(self.status == k)}
+
+    def select(self, keep: np.ndarray) -> "PoseSolution":
+        """The cycles where `keep` (n,) bool is set."""
+        pick = lambda a: None if a is None else a[keep]
+        return PoseSolution(self.t[keep], self.T_world_obj[keep], self.valid[keep], self.rms_rad[keep],
+                            self.sensors[keep], self.measurements[keep], self.stations[keep],
+                            self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s)
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
@@ -85,49 +118,39 @@ class CycleProblem:
         self.g2 = gens == 2
         self.all_g2 = bool(self.g2.all())
 
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        R = _rotvec_to_R(x[:3])
-        p_world = self.p_obj @ R.T + x[3:]
-        p_lh = np.einsum("mij,mj->mi", self.R_lh, p_world) + self.t_lh
-        out = np.empty(len(p_lh))
-        g2 = self.g2
-        if g2.all():
-            return lh2.reproject_axis(p_lh, self.cal, self.axis)
-        if not g2.any():
-            return lh1.reproject_axis(p_lh, self.cal, self.axis)
-        out[g2] = lh2.reproject_axis(p_lh[g2], self.cal[g2], self.axis[g2])
-        out[~g2] = lh1.reproject_axis(p_lh[~g2], self.cal[~g2], self.axis[~g2])
-        return out
+    def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
+        """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
+
+        Jacobian columns: a rotation increment `d` applied on the left (R <- exp(d) R), then `t`.
+        """
+        k, m = len(R), len(self.angle)
+        q = np.einsum("kij,mj->kmi", R, self.p_obj)                          # R p_obj (k,m,3)
+        p_lh = np.einsum("mij,kmj->kmi", self.R_lh, q + t[:, None, :]) + self.t_lh
+        flat = p_lh.reshape(-1, 3)
+        cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
+        axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
+        g2 = np.broadcast_to(self.g2, (k, m)).reshape(-1)
+        ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
+        for mask, model in ((g2, lh2), (~g2, lh1)):
+            sel = slice(None) if mask.all() else mask
+            if mask.any():
+                if jac:
+                    ang[sel], g[sel] = model.reproject_axis_grad(flat[sel], cal[sel], axis[sel])
+                else:
+                    ang[sel] = model.reproject_axis(flat[sel], cal[sel], axis[sel])
+        d = ang.reshape(k, m) - self.angle
+        r = (d + np.pi) % (2 * np.pi) - np.pi
+        if not jac:
+            return r, None
+        g_world = np.einsum("mji,kmj->kmi", self.R_lh, g.reshape(k, m, 3))   # R_lh^T g
+        return r, np.concatenate([np.cross(q, g_world), g_world], axis=2)
 
     def residual(self, x: np.ndarray) -> np.ndarray:
-        d = self.predict(x) - self.angle
-        return (d + np.pi) % (2 * np.pi) - np.pi
+        """Wrapped residuals (m,) at x = (rotation vector, translation) (6,)."""
+        return self.residual_jac(_rotvec_to_R(x[:3])[None], np.asarray(x[3:], float)[None], jac=False)[0][0]
 
-    def jacobian(self, x: np.ndarray, h: float = 1e-7) -> np.ndarray:
-        """Forward-difference Jacobian (m,6), all six perturbations evaluated in one batch."""
-        X = np.tile(x, (7, 1))
-        X[1:] += np.eye(6) * h
-        F = self.predict_batch(X)
-        return ((F[1:] - F[0]) / h).T
-
-    def predict_batch(self, X: np.ndarray) -> np.ndarray:
-        """Angles (k,m) for k parameter vectors (k,6)."""
-        k, m = len(X), len(self.angle)
-        R = _rotvecs_to_R(X[:, :3])                                           # (k,3,3)
-        p_world = np.einsum("kij,mj->kmi", R, self.p_obj) + X[:, None, 3:]    # (k,m,3)
-        p_lh = np.einsum("mij,kmj->kmi", self.R_lh, p_world) + self.t_lh
-        flat = p_lh.reshape(-1, 3)
-        cal = np.tile(self.cal, (k, 1))
-        axis = np.tile(self.axis, k)
-        if self.all_g2:
-            return lh2.reproject_axis(flat, cal, axis).reshape(k, m)
-        g2 = np.tile(self.g2, k)
-        out = np.empty(len(flat))
-        if g2.any():
-            out[g2] = lh2.reproject_axis(flat[g2], cal[g2], axis[g2])
-        if (~g2).any():
-            out[~g2] = lh1.reproject_axis(flat[~g2], cal[~g2], axis[~g2])
-        return out.reshape(k, m)
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        return self.residual(x) + self.angle
 
     def subset(self, keep: np.ndarray) -> "CycleProblem":
         c = object.__new__(CycleProblem)
@@ -159,7 +182,7 @@ def _ideal_ray(angle0: float, angle1: float, gen: int) -> np.ndarray:
 
 _ORIENTATION_SEEDS = Rotation.from_euler(
     "zyx", [[a, b, c] for a in (0, 90, 180, 270) for b in (0, 90, 180, 270) for c in (0, 90)], degrees=True
-).as_rotvec()
+).as_matrix()
 
 
 def seed_position(prob: CycleProblem, stations: list[BaseStation]) -> np.ndarray:
@@ -190,46 +213,108 @@ def seed_position(prob: CycleProblem, stations: list[BaseStation]) -> np.ndarray
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-def _fit(prob: CycleProblem, x0: np.ndarray, max_nfev: int = 60):
-    # tolerances of 1e-6 relative: micrometres on positions of metres, far below the sensor noise
-    r = least_squares(prob.residual, x0, jac=prob.jacobian, method="lm", max_nfev=max_nfev,
-                      ftol=1e-6, xtol=1e-6, gtol=1e-8)
-    return r.x, r.fun
+def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadline: float = np.inf,
+             give_up_rms: float = np.inf, give_up_iters: int = 5):
+    """Levenberg-Marquardt from k starts at once: R (k,3,3), t (k,3) -> (R, t, residuals (k,m), iterations).
+
+    Stops when every start has converged (step below 1e-5), after `iters` iterations, at the
+    wall-clock `deadline`, or when after `give_up_iters` iterations no start is below `give_up_rms`.
+    """
+    R, t = R.copy(), t.copy()
+    k, m = len(R), len(prob.angle)
+    r, J = prob.residual_jac(R, t)
+    cost = np.einsum("km,km->k", r, r)
+    lam = np.full(k, 1e-3)
+    done = np.zeros(k, bool)
+    it = 0
+    eye6 = np.eye(6)
+    for it in range(1, iters + 1):
+        H = np.einsum("kmi,kmj->kij", J, J)
+        g = np.einsum("kmi,km->ki", J, r)
+        A = H + (lam[:, None] * np.diagonal(H, axis1=1, axis2=2) + 1e-12)[:, :, None] * eye6
+        step = -np.linalg.solve(A, g[..., None])[..., 0]
+        Rn = _rotvecs_to_R(step[:, :3]) @ R
+        tn = t + step[:, 3:]
+        rn, Jn = prob.residual_jac(Rn, tn)
+        cn = np.einsum("km,km->k", rn, rn)
+        better = (cn < cost) & ~done
+        R[better], t[better], r[better], J[better] = Rn[better], tn[better], rn[better], Jn[better]
+        # converged: steps of 10 micrometres / microradians (far below the sensor noise), or a cost that
+        # no longer moves
+        small = np.linalg.norm(step, axis=1) < 1e-5
+        done |= small | (better & (cost - cn <= 1e-4 * cost))
+        cost[better] = cn[better]
+        lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        if done.all() or time.perf_counter() > deadline:
+            break
+        if it == give_up_iters and np.sqrt(cost.min() / max(m, 1)) > give_up_rms:
+            break
+    return R, t, r, it
+
+
+def _x(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.r_[Rotation.from_matrix(R).as_rotvec(), t]
+
+
+@dataclass
+class CycleFit:
+    R: np.ndarray | None
+    t: np.ndarray | None
+    res: np.ndarray | None          # residuals of the kept measurements
+    keep: np.ndarray                # (m,) bool
+    status: int
+
+
+def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
+              prior: tuple[np.ndarray, np.ndarray] | None = None, allow_seed: bool = True,
+              deadline: float = np.inf) -> CycleFit:
+    """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds."""
+    m = len(prob.angle)
+    keep = np.ones(m, bool)
+    if m < cfg.min_measurements or len(np.unique(prob.sensor)) < cfg.min_sensors:
+        return CycleFit(None, None, None, keep, TOO_FEW)
+    R = t = None
+    gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
+    if prior is not None:
+        Rw, tw, r, _ = lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)
+        rms = np.sqrt(np.mean(r[0] ** 2))
+        if np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m and rms <= 4 * cfg.max_rms_rad:
+            R, t, r = Rw[0], tw[0], r[:1]
+    if R is None:
+        if not allow_seed:
+            return CycleFit(None, None, None, keep, OVER_BUDGET)
+        p0 = seed_position(prob, stations)
+        n = len(_ORIENTATION_SEEDS)
+        Rs, ts, r, _ = lm_batch(prob, _ORIENTATION_SEEDS, np.tile(p0, (n, 1)), 8, **gu)
+        best = int(np.argmin(np.einsum("km,km->k", r, r)))
+        Rs, ts, r, _ = lm_batch(prob, Rs[best:best + 1], ts[best:best + 1], 40, **gu)
+        R, t, r = Rs[0], ts[0], r[:1]
+        if np.sqrt(np.mean(r[0] ** 2)) > cfg.give_up_rms_rad:
+            return CycleFit(R, t, r[0], keep, GAVE_UP)
+    sub = prob
+    res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
+    for _ in range(cfg.max_outlier_rounds):
+        a = np.abs(res)
+        bad = a > max(cfg.outlier_rad, 4 * 1.4826 * np.median(a))
+        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or time.perf_counter() > deadline:
+            break
+        idx = np.flatnonzero(keep)
+        keep[idx[bad]] = False
+        sub = prob.subset(keep)
+        Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
+        R, t, res = Rs[0], ts[0], r[0]
+    ok = np.sqrt(np.mean(res ** 2)) <= cfg.max_rms_rad and len(np.unique(prob.sensor[keep])) >= cfg.min_sensors
+    return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
 
 
 def solve_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
                 x_prior: np.ndarray | None = None):
     """Solve one cycle. Returns (x (6,) rotvec+t or None, residuals, keep mask)."""
-    m = len(prob.angle)
-    keep = np.ones(m, bool)
-    if m < cfg.min_measurements or len(np.unique(prob.sensor)) < cfg.min_sensors:
-        return None, None, keep
-    x = None
-    if x_prior is not None:
-        x, f = _fit(prob, x_prior, max_nfev=40)
-        if np.linalg.norm(x[3:] - x_prior[3:]) > cfg.max_jump_m or np.sqrt(np.mean(f ** 2)) > 4 * cfg.max_rms_rad:
-            x = None
-    if x is None:
-        p0 = seed_position(prob, stations)
-        best = None
-        for w in _ORIENTATION_SEEDS:
-            xs, f = _fit(prob, np.concatenate([w, p0]), max_nfev=25)
-            c = float(np.sum(f ** 2))
-            if best is None or c < best[0]:
-                best = (c, xs)
-        x, f = _fit(prob, best[1], max_nfev=100)
-    sub = prob
-    for _ in range(cfg.max_outlier_rounds):
-        res = np.abs(sub.residual(x))
-        sigma = 1.4826 * np.median(res)
-        bad = res > max(cfg.outlier_rad, 4 * sigma)
-        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements:
-            break
-        idx = np.flatnonzero(keep)
-        keep[idx[bad]] = False
-        sub = prob.subset(keep)
-        x, _ = _fit(sub, x, max_nfev=40)
-    return x, sub.residual(x), keep
+    prior = None if x_prior is None else (_rotvec_to_R(x_prior[:3]), np.asarray(x_prior[3:], float))
+    f = fit_cycle(prob, stations, cfg, prior)
+    if f.R is None:
+        return None, None, f.keep
+    return _x(f.R, f.t), f.res, f.keep
 
 
 def cycle_bounds(t: np.ndarray, cycle_s: float) -> np.ndarray:
@@ -250,16 +335,30 @@ class CycleResult:
     measurements: int
     stations: int
     rejected: int
+    status: int = OK
+    station_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class CycleSolver:
-    """Solves consecutive cycles, warm-starting each from the last valid pose (state for live use)."""
+    """Solves consecutive cycles, warm-starting each from the last valid pose (state for live use).
+
+    Keeps the wall-clock spent (`spent_s`) against the data time seen, so seeded starts stop when
+    the solver falls behind `budget_ratio` of real time.
+    """
 
     def __init__(self, obj: TrackedObject, stations: list[BaseStation], cfg: SolverConfig | None = None):
         self.obj, self.stations, self.cfg = obj, stations, cfg or SolverConfig()
-        self.x_prev: np.ndarray | None = None
+        self.R_prev: np.ndarray | None = None
+        self.t_vec_prev: np.ndarray | None = None
         self.t_prev = -np.inf
+        self.t_first: float | None = None
+        self.spent_s = 0.0
         self.arrays = station_arrays(stations)
+        self.use_station = np.ones(len(stations), bool)   # stations dropped (wrong pose) are masked out
+
+    @property
+    def x_prev(self) -> np.ndarray | None:
+        return None if self.R_prev is None else _x(self.R_prev, self.t_vec_prev)
 
     def filter(self, t, lh, sensor, axis, angle):
         """Sorted arrays without unknown sensors, non-finite angles or stations without a pose."""
@@ -271,44 +370,73 @@ class CycleSolver:
             ok &= has_pose[np.where(ok, lh, -1).astype(int)]
         return t[ok], lh[ok].astype(int), sensor[ok].astype(int), axis[ok].astype(int), angle[ok]
 
+    def _station_rms(self, prob: CycleProblem, R, t) -> np.ndarray:
+        out = np.full(len(self.stations), np.nan)
+        if R is None:
+            return out
+        res = prob.residual_jac(R[None], t[None], jac=False)[0][0]
+        for k in np.unique(prob.lh):
+            out[k] = float(np.sqrt(np.median(res[prob.lh == k] ** 2)))
+        return out
+
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
+        w0 = time.perf_counter()
         t_c = float(np.median(t)) if len(t) else float("nan")
+        if self.t_first is None and np.isfinite(t_c):
+            self.t_first = t_c
+        use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
+        t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
         key = (lh * 64 + sensor) * 2 + axis
         _, last = np.unique(key[::-1], return_index=True)
         pick = np.sort(len(key) - 1 - last)
         prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
-        prior = self.x_prev if t_c - self.t_prev < self.cfg.reseed_after_s else None
-        x, res, keep = solve_cycle(prob, self.stations, self.cfg, prior)
-        if x is None:
-            return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0)
-        rms = float(np.sqrt(np.mean(res ** 2)))
+        recent = t_c - self.t_prev < self.cfg.reseed_after_s
+        allow_seed = self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
+        # behind budget: a warm start from an older pose is still cheap, a seed is not
+        prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
+        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, w0 + self.cfg.cycle_budget_s)
+        st_rms = self._station_rms(prob, f.R, f.t)
+        self.spent_s += time.perf_counter() - w0
+        if f.R is None or f.status == GAVE_UP:
+            return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
+        rms = float(np.sqrt(np.mean(f.res ** 2)))
         T = np.eye(4)
-        T[:3, :3] = _rotvec_to_R(x[:3])
-        T[:3, 3] = x[3:]
-        sensors = len(np.unique(prob.sensor[keep]))
-        valid = rms <= self.cfg.max_rms_rad and sensors >= self.cfg.min_sensors
+        T[:3, :3], T[:3, 3] = f.R, f.t
+        valid = f.status == OK
         if valid:
-            self.x_prev, self.t_prev = x, t_c
-        return CycleResult(t_c, T, valid, rms, sensors, int(keep.sum()), len(np.unique(prob.lh[keep])),
-                           int((~keep).sum()))
+            self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
+        keep = f.keep
+        return CycleResult(t_c, T, valid, rms, len(np.unique(prob.sensor[keep])), int(keep.sum()),
+                           len(np.unique(prob.lh[keep])), int((~keep).sum()), f.status, st_rms)
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
                        sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray,
-                       cfg: SolverConfig | None = None) -> PoseSolution:
-    """Poses per cycle from angle measurements (all (m,) arrays; `lh` indexes `stations`)."""
-    cs = CycleSolver(obj, stations, cfg)
+                       cfg: SolverConfig | None = None, progress=None,
+                       solver: CycleSolver | None = None) -> PoseSolution:
+    """Poses per cycle from angle measurements (all (m,) arrays; `lh` indexes `stations`).
+
+    `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
+    """
+    cs = solver or CycleSolver(obj, stations, cfg)
     t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
     starts = cycle_bounds(t, cs.cfg.cycle_s)
     ends = np.r_[starts[1:], len(t)]
     n = len(starts)
     out = PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
-                       np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int))
+                       np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
+                       np.zeros(n, int), np.full((n, len(stations)), np.nan))
+    w0 = w_last = time.perf_counter()
     for i, (a, b) in enumerate(zip(starts, ends)):
         r = cs.solve(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
         out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
         out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
             r.sensors, r.measurements, r.stations, r.rejected
+        out.status[i], out.station_rms[i] = r.status, r.station_rms
+        if progress is not None and time.perf_counter() - w_last > 1.0:
+            w_last = time.perf_counter()
+            progress(float(t[a] - t[0]), float(t[-1] - t[0]), w_last - w0)
+    out.solve_s = time.perf_counter() - w0
     return out
