@@ -118,14 +118,19 @@ class CycleProblem:
         self.g2 = gens == 2
         self.all_g2 = bool(self.g2.all())
 
+    w: np.ndarray | None = None       # (k,m) weights of a stacked batch (0 = padding), see stack_problems
+
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
 
         Jacobian columns: a rotation increment `d` applied on the left (R <- exp(d) R), then `t`.
+        A stacked problem (`stack_problems`) evaluates start i on its own problem i.
         """
-        k, m = len(R), len(self.angle)
-        q = np.einsum("kij,mj->kmi", R, self.p_obj)                          # R p_obj (k,m,3)
-        p_lh = np.einsum("mij,kmj->kmi", self.R_lh, q + t[:, None, :]) + self.t_lh
+        k = len(R)
+        bat = self.p_obj.ndim == 3
+        m = self.angle.shape[-1]
+        q = np.einsum("kij,kmj->kmi" if bat else "kij,mj->kmi", R, self.p_obj)          # R p_obj (k,m,3)
+        p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, q + t[:, None, :]) + self.t_lh
         flat = p_lh.reshape(-1, 3)
         cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
         axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
@@ -140,10 +145,17 @@ class CycleProblem:
                     ang[sel] = model.reproject_axis(flat[sel], cal[sel], axis[sel])
         d = ang.reshape(k, m) - self.angle
         r = (d + np.pi) % (2 * np.pi) - np.pi
+        if self.w is not None:
+            r = r * self.w
         if not jac:
             return r, None
-        g_world = np.einsum("mji,kmj->kmi", self.R_lh, g.reshape(k, m, 3))   # R_lh^T g
-        return r, np.concatenate([np.cross(q, g_world), g_world], axis=2)
+        g_world = np.einsum("kmji,kmj->kmi" if bat else "mji,kmj->kmi", self.R_lh, g.reshape(k, m, 3))
+        J = np.concatenate([np.cross(q, g_world), g_world], axis=2)
+        return r, (J if self.w is None else J * self.w[..., None])
+
+    def count(self) -> np.ndarray | int:
+        """Measurements per problem: (k,) for a stacked batch, else m."""
+        return len(self.angle) if self.w is None else self.w.sum(axis=1)
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         """Wrapped residuals (m,) at x = (rotation vector, translation) (6,)."""
@@ -156,8 +168,23 @@ class CycleProblem:
         c = object.__new__(CycleProblem)
         for k in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
             setattr(c, k, getattr(self, k)[keep])
-        c.all_g2 = self.all_g2
+        c.all_g2, c.w = self.all_g2, None
         return c
+
+
+def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
+    """One batch of k problems, padded to the longest with zero-weight copies of a measurement."""
+    m = max(len(p.angle) for p in probs)
+    c = object.__new__(CycleProblem)
+    for key in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
+        rows = []
+        for p in probs:
+            a = getattr(p, key)
+            rows.append(np.concatenate([a, np.repeat(a[:1], m - len(a), axis=0)]))
+        setattr(c, key, np.stack(rows))
+    c.w = np.stack([np.r_[np.ones(len(p.angle)), np.zeros(m - len(p.angle))] for p in probs])
+    c.all_g2 = all(p.all_g2 for p in probs)
+    return c
 
 
 def station_arrays(stations: list[BaseStation]):
@@ -218,10 +245,11 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
     """Levenberg-Marquardt from k starts at once: R (k,3,3), t (k,3) -> (R, t, residuals (k,m), iterations).
 
     Stops when every start has converged (step below 1e-5), after `iters` iterations, at the
-    wall-clock `deadline`, or when after `give_up_iters` iterations no start is below `give_up_rms`.
+    wall-clock `deadline`; a start still above `give_up_rms` after `give_up_iters` iterations stops there.
+    `prob` is one problem shared by all starts or a stack of k problems (`stack_problems`).
     """
     R, t = R.copy(), t.copy()
-    k, m = len(R), len(prob.angle)
+    k, m = len(R), np.maximum(prob.count(), 1)
     r, J = prob.residual_jac(R, t)
     cost = np.einsum("km,km->k", r, r)
     lam = np.full(k, 1e-3)
@@ -245,9 +273,9 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         done |= small | (better & (cost - cn <= 1e-4 * cost))
         cost[better] = cn[better]
         lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        if it == give_up_iters:
+            done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
         if done.all() or time.perf_counter() > deadline:
-            break
-        if it == give_up_iters and np.sqrt(cost.min() / max(m, 1)) > give_up_rms:
             break
     return R, t, r, it
 
@@ -267,8 +295,11 @@ class CycleFit:
 
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
               prior: tuple[np.ndarray, np.ndarray] | None = None, allow_seed: bool = True,
-              deadline: float = np.inf) -> CycleFit:
-    """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds."""
+              deadline: float = np.inf, warm: tuple | None = None) -> CycleFit:
+    """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds.
+
+    `warm` (R, t, residuals (1,m)): the result of a warm start already run (a batch of cycles).
+    """
     m = len(prob.angle)
     keep = np.ones(m, bool)
     if m < cfg.min_measurements or len(np.unique(prob.sensor)) < cfg.min_sensors:
@@ -276,7 +307,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     R = t = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
     if prior is not None:
-        Rw, tw, r, _ = lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)
+        Rw, tw, r = (warm[0][None], warm[1][None], warm[2]) if warm is not None else \
+            lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)[:3]
         rms = np.sqrt(np.mean(r[0] ** 2))
         if np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m and rms <= 4 * cfg.max_rms_rad:
             R, t, r = Rw[0], tw[0], r[:1]
@@ -379,9 +411,7 @@ class CycleSolver:
             out[k] = float(np.sqrt(np.median(res[prob.lh == k] ** 2)))
         return out
 
-    def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
-        """One cycle's (already filtered) measurements -> pose and quality."""
-        w0 = time.perf_counter()
+    def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
         t_c = float(np.median(t)) if len(t) else float("nan")
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
@@ -391,12 +421,16 @@ class CycleSolver:
         key = (lh * 64 + sensor) * 2 + axis
         _, last = np.unique(key[::-1], return_index=True)
         pick = np.sort(len(key) - 1 - last)
-        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        return t_c, CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+
+    def _fit(self, t_c: float, prob: CycleProblem, warm=None) -> CycleResult:
+        w0 = time.perf_counter()
         recent = t_c - self.t_prev < self.cfg.reseed_after_s
         allow_seed = self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
-        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, w0 + self.cfg.cycle_budget_s)
+        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, w0 + self.cfg.cycle_budget_s,
+                      warm if prior is not None else None)
         st_rms = self._station_rms(prob, f.R, f.t)
         self.spent_s += time.perf_counter() - w0
         if f.R is None or f.status == GAVE_UP:
@@ -411,13 +445,42 @@ class CycleSolver:
         return CycleResult(t_c, T, valid, rms, len(np.unique(prob.sensor[keep])), int(keep.sum()),
                            len(np.unique(prob.lh[keep])), int((~keep).sum()), f.status, st_rms)
 
+    def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
+        """One cycle's (already filtered) measurements -> pose and quality."""
+        return self._fit(*self._prepare(t, lh, sensor, axis, angle))
+
+    def solve_many(self, cycles: list[tuple]) -> list[CycleResult]:
+        """Consecutive cycles (each a (t, lh, sensor, axis, angle) tuple, filtered), in order.
+
+        All cycles are first warm-started together, as one batch from the last valid pose; a cycle
+        whose batch result does not hold goes the single-cycle way (warm start from the pose just
+        before it, else seeds). The results are those of `solve` on each in turn, at a fraction of
+        the per-cycle overhead.
+        """
+        preps = [self._prepare(*c) for c in cycles]
+        warm = {}
+        if self.R_prev is not None and len(preps) > 1:
+            w0 = time.perf_counter()
+            idx = [i for i, (t_c, p) in enumerate(preps) if len(p.angle) >= self.cfg.min_measurements
+                   and t_c - self.t_prev < self.cfg.reseed_after_s]
+            if len(idx) > 1:
+                big = stack_problems([preps[i][1] for i in idx])
+                k = len(idx)
+                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), np.repeat(self.t_vec_prev[None], k, 0),
+                                        20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
+                                        self.cfg.give_up_iters)
+                warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(preps[i][1].angle)]) for j, i in enumerate(idx)}
+            self.spent_s += time.perf_counter() - w0
+        return [self._fit(t_c, p, warm.get(i)) for i, (t_c, p) in enumerate(preps)]
+
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
                        sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray,
                        cfg: SolverConfig | None = None, progress=None,
-                       solver: CycleSolver | None = None) -> PoseSolution:
+                       solver: CycleSolver | None = None, chunk: int = 8) -> PoseSolution:
     """Poses per cycle from angle measurements (all (m,) arrays; `lh` indexes `stations`).
 
+    Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
     `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
     """
     cs = solver or CycleSolver(obj, stations, cfg)
@@ -429,14 +492,17 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
                        np.zeros(n, int), np.full((n, len(stations)), np.nan))
     w0 = w_last = time.perf_counter()
-    for i, (a, b) in enumerate(zip(starts, ends)):
-        r = cs.solve(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
-        out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
-        out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
-            r.sensors, r.measurements, r.stations, r.rejected
-        out.status[i], out.station_rms[i] = r.status, r.station_rms
+    for c0 in range(0, n, chunk):
+        idx = range(c0, min(n, c0 + chunk))
+        res = cs.solve_many([(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
+                             for a, b in zip(starts[idx], ends[idx])])
+        for i, r in zip(idx, res):
+            out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
+            out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
+                r.sensors, r.measurements, r.stations, r.rejected
+            out.status[i], out.station_rms[i] = r.status, r.station_rms
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
-            progress(float(t[a] - t[0]), float(t[-1] - t[0]), w_last - w0)
+            progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
     out.solve_s = time.perf_counter() - w0
     return out
