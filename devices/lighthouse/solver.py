@@ -41,6 +41,8 @@ class SolverConfig:
     cycle_budget_s: float = 0.25       # wall-clock limit of one cycle's solve (a cap for pathological input)
     budget_ratio: float = 0.2          # seeded starts only while solving used < this many s per s of data
     budget_allowance_s: float = 1.0    # ... plus this much
+    bad_station_rad: float = 0.02      # a station this far off the pose the others agree on is dropped
+    readmit_cycles: int = 10           # ... and taken back after this many cycles in agreement again
 
 
 # why a cycle has no valid pose (PoseSolution.status)
@@ -63,6 +65,7 @@ class PoseSolution:
     status: np.ndarray | None = None        # (n,) int, STATUS_NAMES
     station_rms: np.ndarray | None = None   # (n, n_stations) rms residual per station, NaN = not seen
     solve_s: float = 0.0                    # wall-clock seconds spent solving
+    station_events: list = field(default_factory=list)   # (t, station index, "dropped"|"readmitted", rms rad)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -77,7 +80,8 @@ class PoseSolution:
         pick = lambda a: None if a is None else a[keep]
         return PoseSolution(self.t[keep], self.T_world_obj[keep], self.valid[keep], self.rms_rad[keep],
                             self.sensors[keep], self.measurements[keep], self.stations[keep],
-                            self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s)
+                            self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s,
+                            list(self.station_events))
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
@@ -386,7 +390,11 @@ class CycleSolver:
         self.t_first: float | None = None
         self.spent_s = 0.0
         self.arrays = station_arrays(stations)
-        self.use_station = np.ones(len(stations), bool)   # stations dropped (wrong pose) are masked out
+        self.use_station = np.ones(len(stations), bool)   # stations left out from the start
+        # stations whose pose disagrees with the others (moved since calibration): index -> cycles
+        # in agreement since; their angles are only used to check whether they agree again
+        self.dropped: dict[int, int] = {}
+        self.events: list[tuple[float, int, str, float]] = []
 
     @property
     def x_prev(self) -> np.ndarray | None:
@@ -423,15 +431,71 @@ class CycleSolver:
         pick = np.sort(len(key) - 1 - last)
         return t_c, CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
 
-    def _fit(self, t_c: float, prob: CycleProblem, warm=None) -> CycleResult:
+    def _split(self, prob: CycleProblem) -> tuple[CycleProblem, CycleProblem | None]:
+        """(angles of the stations in use, angles of the dropped stations or None)."""
+        if not self.dropped:
+            return prob, None
+        out = np.isin(prob.lh, list(self.dropped))
+        if not out.any():
+            return prob, None
+        return prob.subset(~out), prob.subset(out)
+
+    def _drop_one(self, prob: CycleProblem, t_c: float, prior, deadline: float):
+        """A fit without the one station that contradicts the others, or None if there is no such single one.
+
+        Needs two stations left to agree on the pose (with two in all, either could be the wrong one).
+        """
+        sts = np.unique(prob.lh)
+        if len(sts) < 3:
+            return None
+        found = []
+        for k in sts:
+            sub = prob.subset(prob.lh != k)
+            g = fit_cycle(sub, self.stations, self.cfg, prior, True, deadline)
+            if g.status != OK:
+                continue
+            rk = prob.subset(prob.lh == k).residual_jac(g.R[None], g.t[None], jac=False)[0][0]
+            off = float(np.median(np.abs(rk)))
+            if off > self.cfg.bad_station_rad:
+                found.append((int(k), g, sub, off))
+        if len(found) != 1:
+            return None
+        k, g, sub, off = found[0]
+        self.dropped[k] = 0
+        self.events.append((t_c, k, "dropped", off))
+        return g, sub
+
+    def _check_dropped(self, aside: CycleProblem | None, R, t, t_c: float) -> None:
+        """Take back a dropped station once its angles agree with the poses of the others again."""
+        if aside is None:
+            return
+        r = aside.residual_jac(R[None], t[None], jac=False)[0][0]
+        for k in np.unique(aside.lh):
+            off = float(np.median(np.abs(r[aside.lh == k])))
+            self.dropped[int(k)] = self.dropped[int(k)] + 1 if off < self.cfg.max_rms_rad else 0
+            if self.dropped[int(k)] >= self.cfg.readmit_cycles:
+                del self.dropped[int(k)]
+                self.events.append((t_c, int(k), "readmitted", off))
+
+    def _fit(self, t_c: float, full: CycleProblem, warm=None, warm_key=None) -> CycleResult:
         w0 = time.perf_counter()
+        deadline = w0 + self.cfg.cycle_budget_s
+        prob, aside = self._split(full)
+        if warm_key != frozenset(self.dropped):
+            warm = None                 # the batch was solved with another set of stations
         recent = t_c - self.t_prev < self.cfg.reseed_after_s
         allow_seed = self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
-        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, w0 + self.cfg.cycle_budget_s,
-                      warm if prior is not None else None)
-        st_rms = self._station_rms(prob, f.R, f.t)
+        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, deadline, warm if prior is not None else None)
+        if f.status in (GAVE_UP, ABOVE_RMS) and allow_seed:
+            alt = self._drop_one(prob, t_c, prior, deadline)
+            if alt is not None:
+                f, prob = alt
+                aside = None
+        if f.status == OK:
+            self._check_dropped(aside, f.R, f.t, t_c)
+        st_rms = self._station_rms(full, f.R, f.t)
         self.spent_s += time.perf_counter() - w0
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
@@ -459,19 +523,21 @@ class CycleSolver:
         """
         preps = [self._prepare(*c) for c in cycles]
         warm = {}
+        key = frozenset(self.dropped)
         if self.R_prev is not None and len(preps) > 1:
             w0 = time.perf_counter()
-            idx = [i for i, (t_c, p) in enumerate(preps) if len(p.angle) >= self.cfg.min_measurements
+            used = [self._split(p)[0] for _, p in preps]
+            idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
             if len(idx) > 1:
-                big = stack_problems([preps[i][1] for i in idx])
+                big = stack_problems([used[i] for i in idx])
                 k = len(idx)
                 Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), np.repeat(self.t_vec_prev[None], k, 0),
                                         20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
                                         self.cfg.give_up_iters)
-                warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(preps[i][1].angle)]) for j, i in enumerate(idx)}
+                warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
             self.spent_s += time.perf_counter() - w0
-        return [self._fit(t_c, p, warm.get(i)) for i, (t_c, p) in enumerate(preps)]
+        return [self._fit(t_c, p, warm.get(i), key) for i, (t_c, p) in enumerate(preps)]
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
@@ -505,4 +571,5 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
             w_last = time.perf_counter()
             progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
     out.solve_s = time.perf_counter() - w0
+    out.station_events = list(cs.events)
     return out
