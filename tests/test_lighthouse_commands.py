@@ -48,7 +48,31 @@ def test_solve_pcap_and_several_devices(lh, tmp_path):
 
 
 def test_solve_errors_are_one_line(lh, tmp_path, capsys):
-    assert main(["lighthouse", "solve", str(lh / "tracker-gen2-buttons.pcap.gz"), "-o", str(tmp_path / "x.csv")]) == 2
+    rec = tmp_path / "lone.rec.gz"                          # a recording without its calibration beside it
+    shutil.copy(lh / "lh2_test_cal.rec.gz", rec)
+    assert main(["lighthouse", "solve", str(rec), "-o", str(tmp_path / "x.csv")]) == 2
+    assert "calibration not found" in capsys.readouterr().err
+    assert main(["lighthouse", "solve", str(rec), "--calibration", str(tmp_path / "no.json"),
+                 "-o", str(tmp_path / "x.csv")]) == 2
     assert "calibration not found" in capsys.readouterr().err
     assert main(["lighthouse", "solve", str(tmp_path / "nothing.txt"), "-o", str(tmp_path / "x.csv")]) == 2
     assert "unknown source" in capsys.readouterr().err
+
+
+def test_solve_rf_capture_without_calibration_and_merit(lh, tmp_path, capsys):
+    """The Watchman RF capture has no calibration file: its one base station is the world frame."""
+    out = tmp_path / "wm.csv"
+    assert main(["lighthouse", "solve", f"pcap://{lh / 'tracker-gen2-buttons.pcap.gz'}", "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "world = frame of base station ch15" in err and "usable with care" in err
+    s = read_poses_csv(out)
+    assert s.valid.sum() > 120
+    # a tracker lying still about 3.2 m in front of the station: millimetre spread across, more along the view
+    p = s.positions[s.valid]
+    assert 3.0 < np.median(np.linalg.norm(p, axis=1)) < 3.4
+    assert np.all(np.std(p, axis=0) < 0.05)
+    m = json.loads(out.with_suffix(".merit.json").read_text())
+    assert m["stations_used"] == ["ch15"] and m["valid_share"] > 0.8 and m["verdict"] == "usable with care"
+    assert main(["lighthouse", "info", str(lh / "tracker-gen2-buttons.pcap.gz"), "--merit", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["merit"][0]["device"] == "WM" and info["merit"][0]["valid"] == m["valid"]

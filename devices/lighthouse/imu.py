@@ -72,3 +72,59 @@ def fuse_imu(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_gap_s:
         T[i, :3, 3] = Tl[ki][:3, 3] + vel * (t_imu[i] - t_last)
         ok[i] = True
     return np.asarray(t_imu, float), T, ok
+
+
+def _hermite(t, t0, t1, p0, p1, m0, m1):
+    """Cubic Hermite between (t0, p0, velocity m0) and (t1, p1, m1); all (n,) / (n,3)."""
+    h = (t1 - t0)[:, None]
+    s = ((t - t0) / (t1 - t0))[:, None]
+    s2, s3 = s * s, s * s * s
+    return (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * h * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * h * m1
+
+
+def imu_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_gap_s: float = 0.1):
+    """Poses at the IMU sample times between optical fixes: (t (n,), T_world_obj (n,4,4), valid (n,)).
+
+    For a recording solved after the fact. Between two valid optical poses less than `max_gap_s`
+    apart, the orientation is the first one carried by the integrated body-frame gyro `omega`
+    (n,3) rad/s, with the mismatch at the second spread linearly over the interval (so it meets
+    both fixes and takes the gyro's shape in between); the position is the cubic Hermite curve
+    through the two with the velocities of the neighbouring fixes. After the last fix of a run
+    the gyro carries the orientation and the position is held, up to `max_gap_s`. Samples farther
+    from a fix are not valid. The gyro integral is a sum of rotation vectors: first order over an
+    interval, whose error the end correction removes.
+    """
+    order = np.argsort(np.asarray(t_imu, float), kind="stable")
+    t = np.asarray(t_imu, float)[order]
+    w = np.asarray(omega, float)[order]
+    n = len(t)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    v = np.flatnonzero(sol.valid)
+    if len(v) == 0 or n == 0:
+        return t, T, np.zeros(n, bool)
+    tl, Tl = sol.t[v], sol.T_world_obj[v]
+    pl = Tl[:, :3, 3]
+    k = np.searchsorted(tl, t, side="right") - 1
+    ok = (k >= 0) & (t - tl[np.maximum(k, 0)] <= max_gap_s)
+    kk = np.maximum(k, 0)
+    nxt = np.minimum(kk + 1, len(tl) - 1)
+    inter = ok & (kk + 1 < len(tl)) & (tl[nxt] - tl[kk] <= max_gap_s)
+    # integrated gyro S(t) (body frame, rotation-vector sum); the rotation since fix k is S(t) - S(t_k)
+    S = np.vstack([np.zeros(3), np.cumsum(w[1:] * np.diff(t)[:, None], axis=0)])
+    S_at = lambda tq: np.stack([np.interp(tq, t, S[:, j]) for j in range(3)], 1)
+    R_k = Rotation.from_matrix(Tl[kk][:, :3, :3])
+    S_k = S_at(tl[kk])
+    R_fwd = R_k * Rotation.from_rotvec(S - S_k)
+    R_end = R_k * Rotation.from_rotvec(S_at(tl[nxt]) - S_k)
+    corr = (R_end.inv() * Rotation.from_matrix(Tl[nxt][:, :3, :3])).as_rotvec()
+    s = np.where(inter, (t - tl[kk]) / np.maximum(tl[nxt] - tl[kk], 1e-9), 0.0)
+    R = R_fwd * Rotation.from_rotvec(corr * s[:, None])
+    # velocities at the fixes from their neighbours (one-sided at the ends of the list)
+    vel = np.gradient(pl, tl, axis=0) if len(tl) > 1 else np.zeros_like(pl)
+    p = pl[kk].copy()
+    if inter.any():
+        i = inter
+        p[i] = _hermite(t[i], tl[kk[i]], tl[nxt[i]], pl[kk[i]], pl[nxt[i]], vel[kk[i]], vel[nxt[i]])
+    T[:, :3, :3] = R.as_matrix()
+    T[:, :3, 3] = p
+    return t, T, ok

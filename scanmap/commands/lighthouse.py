@@ -15,6 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="usb[://SERIAL] (default: list USB devices), pcap://FILE, FILE.pcap.gz or FILE.rec.gz")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("--listen", type=float, default=1.0, help="seconds to read a live USB device (default 1)")
+    p.add_argument("--merit", action="store_true", help="also solve the file and give each device's figure of "
+                   "merit (share of time with a valid pose, residual, stations, jumps, verdict)")
+    p.add_argument("--calibration", help="with --merit: libsurvive base-station .json (default: SOURCE.json)")
     p.set_defaults(_lh=_run_info)
     s = sub.add_parser("solve", help="solve poses into poses.csv (one file per device)")
     s.add_argument("source", help="FILE.rec.gz, pcap://FILE or FILE.pcap.gz")
@@ -25,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--frame", choices=("head", "imu", "trackref"), default="head",
                    help="device frame the poses describe (default head, libsurvive's)")
     s.add_argument("--cycle", type=float, help="solve window in seconds (default: one rotor turn)")
+    s.add_argument("--imu", action="store_true", help="poses at the IMU rate: the gyro carries the orientation "
+                   "between optical fixes (default: one pose per optical cycle)")
     s.set_defaults(_lh=_run_solve)
 
 
@@ -110,6 +115,9 @@ def _run_info(args) -> int:
                    calibration={int(ch): {k: (round(v, 6) if isinstance(v, float) else v)
                                           for k, v in f.fields.items()}
                                 for ch, f in ootx_from_recording(rec).items()})
+    if args.merit and kind != "usb":
+        args.device = None
+        out["merit"] = [m.to_dict() for m in _merits(_solve(args, target))]
     if args.json:
         print(json.dumps(out, indent=2, default=str))
     else:
@@ -143,6 +151,10 @@ def _print_info(out: dict) -> None:
         w("base-station poses in recording: " + ", ".join(out["basestation_poses"]) + "\n")
     for ch, c in out.get("calibration", {}).items():
         w(f"base station ch{ch} id {c.get('id')}: " + _cal_line(c) + "\n")
+    if out.get("merit"):
+        from devices.lighthouse.merit import FigureOfMerit, format_merit
+        for m in out["merit"]:
+            w(format_merit(FigureOfMerit(**m)) + "\n")
 
 
 def _cal_line(c: dict) -> str:
@@ -150,70 +162,85 @@ def _cal_line(c: dict) -> str:
     return " ".join(f"{k}={c.get(k + '0', 0):+.6f}/{c.get(k + '1', 0):+.6f}" for k in keys)
 
 
+class _Progress:
+    """`progress` callback of offline.solve_file: one stderr line every few seconds with the time left."""
+
+    def __init__(self, every_s: float = 3.0):
+        import time
+        self.every, self.last, self.clock = every_s, time.perf_counter(), time.perf_counter
+
+    def __call__(self, device: str, done_s: float, total_s: float, wall_s: float) -> None:
+        if self.clock() - self.last < self.every or done_s <= 0:
+            return
+        self.last = self.clock()
+        left = wall_s * (total_s - done_s) / done_s
+        print(f"{device}: {done_s:.1f} of {total_s:.1f} s solved ({done_s / total_s:.0%}), "
+              f"about {left:.0f} s left", file=sys.stderr)
+
+
+def _solve(args, target: str):
+    from devices.lighthouse.offline import solve_file
+    from scanmap.errors import warn
+    from pathlib import Path
+    res = solve_file(f"pcap://{target}" if _kind(args.source)[0] == "pcap" else target, args.calibration,
+                     args.device, getattr(args, "frame", "head"), getattr(args, "cycle", None), progress=_Progress())
+    for m in res.warnings:
+        warn(f"{Path(target).name}: {m}")
+    print(f"base-station poses: {res.station_source}", file=sys.stderr)
+    if not res.devices:
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"no device with angles to solve in {target}")
+    return res
+
+
+def _merits(res):
+    from devices.lighthouse.merit import figure_of_merit
+    return [figure_of_merit(d.name, d.sol, res.stations, d.t_span, d.stations_seen) for d in res.devices]
+
+
 def _run_solve(args) -> int:
     from pathlib import Path
 
     import numpy as np
 
-    from devices.lighthouse.basestation import load_basestations
-    from devices.lighthouse.solver import SolverConfig
-    from scanmap.errors import ScanmapError, warn
+    from devices.lighthouse.merit import format_merit
+    from scanmap.errors import ScanmapError
     from scanmap.session import PoseStream, write_poses_csv
 
     kind, target = _kind(args.source)
     if kind == "usb":
         raise ScanmapError("live USB solving runs through `scanmap record --tracker usb://`; "
                            "give a FILE.rec.gz or pcap://FILE here")
-    calib_path = Path(args.calibration) if args.calibration else Path(target + ".json")
-    if not calib_path.exists():
-        raise ScanmapError(f"base-station calibration not found: {calib_path} (give --calibration FILE.json)")
-    stations = load_basestations(calib_path)
-    results = []
-    if kind == "rec":
-        from devices.lighthouse.rec import read_rec
-        from devices.lighthouse.replay import solve_recording_device, stations_for_recording
-        rec = read_rec(target)
-        for m in rec.warnings:
-            warn(f"{Path(target).name}: {m}")
-        stations, src = stations_for_recording(rec, stations)
-        print(f"base-station poses: {src}", file=sys.stderr)
-        names = [n for n, d in sorted(rec.devices.items()) if d.config is not None and (d.count("B") or d.count("A"))]
-        for name in names:
-            serial = str(rec.devices[name].config.get("device_serial_number", "") or "")
-            if args.device and name not in args.device and serial not in args.device:
-                continue
-            cfg = SolverConfig(cycle_s=args.cycle or (0.02 if all(b.gen == 2 for b in stations) else 1 / 30))
-            obj, sol = solve_recording_device(rec, name, stations, cfg, args.frame)
-            results.append((name, serial, sol))
-    else:
-        from devices.lighthouse.pcap import replay_pcap
-        from devices.lighthouse.replay import solve_stream
-        cap = replay_pcap(target)
-        for m in cap.warnings:
-            warn(f"{Path(target).name}: {m}")
-        for d in cap.devices.values():
-            serial = str((d.config or {}).get("device_serial_number", "") or "")
-            if args.device and d.name not in args.device and serial not in args.device:
-                continue
-            if d.config is None or not d.lh2_sweep:
-                warn(f"{d.name}: no device config or no LH2 raw sweeps in the capture; skipped "
-                     "(LH1 pulses, and RF-dongle payloads outside raw mode 1, are not solved from captures)")
-                continue
-            obj, sol = solve_stream(d, stations, SolverConfig(cycle_s=args.cycle or 0.02), args.frame)
-            results.append((d.name, serial, sol))
-    if not results:
-        raise ScanmapError(f"no device with angles to solve in {target}")
+    res = _solve(args, target)
+    merits = _merits(res)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    for name, serial, sol in results:
-        path = out if len(results) == 1 else out.with_name(f"{out.stem}_{serial or name}{out.suffix}")
-        write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
+    many = len(res.devices) > 1
+    for d, fm in zip(res.devices, merits):
+        sol = d.sol
+        path = out if not many else out.with_name(f"{out.stem}_{d.serial or d.name}{out.suffix}")
+        if args.imu:
+            from devices.lighthouse.imu import imu_rate_poses
+            if d.imu is None:
+                warn_imu = f"{d.name}: no IMU samples; poses at the optical rate"
+                from scanmap.errors import warn
+                warn(warn_imu)
+                write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
+            else:
+                t, T, ok = imu_rate_poses(sol, *d.imu)
+                write_poses_csv(path, PoseStream(t, T, ok))
+        else:
+            write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
         q = path.with_suffix(".quality.csv")
         rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
                        zip(sol.t, np.nan_to_num(sol.rms_rad, nan=-1), sol.sensors, sol.measurements,
                            sol.stations, sol.rejected))
         q.write_text("t,rms_rad,sensors,measurements,stations,rejected\n" + rows)
-        print(f"{name} ({serial or 'no serial'}): {len(sol)} poses, {int(sol.valid.sum())} valid, "
-              f"median residual {np.nanmedian(sol.rms_rad) * 1e3 if len(sol) else float('nan'):.3f} mrad "
+        path.with_suffix(".merit.json").write_text(json.dumps(fm.to_dict(), indent=2, default=float))
+        print(f"{d.name} ({d.serial or 'no serial'}): {len(sol)} poses, {int(sol.valid.sum())} valid, "
+              f"median residual {np.nanmedian(sol.rms_rad) * 1e3 if sol.valid.any() else float('nan'):.3f} mrad "
               f"-> {path}", file=sys.stderr)
+        print(format_merit(fm), file=sys.stderr)
+    print(f"solved {res.duration_s:.1f} s of data in {res.read_s + res.solve_s:.1f} s "
+          f"(read {res.read_s:.1f} s, solve {res.solve_s:.1f} s)", file=sys.stderr)
     return 0

@@ -1,0 +1,155 @@
+"""Figure of merit of one device's solved poses: can this recording be trusted, and if not, why.
+
+Share of time with a valid pose, median angle residual, base stations seen and used, jumps, the
+cycles without a pose by reason, stations dropped as contradicting the others; and a verdict with
+its reasons, in the manner of `scanmap tracker-check`.
+
+Jumps: the position of each valid pose against a straight line through the valid poses of the
+0.1 s before it; a miss of more than `jump_mm` (and of 8 times the stream's own robust miss) is a
+jump. At 50 Hz a hand-held tracker's acceleration moves it about 2 mm off such a line, a
+Lighthouse jump 5 to 30 mm.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .basestation import BaseStation
+from .solver import OK, PoseSolution
+
+
+@dataclass
+class MeritConfig:
+    cover_s: float = 0.05          # a valid pose vouches for this long either side of it
+    jump_mm: float = 5.0
+    history_s: float = 0.1
+    min_valid_share: float = 0.9   # verdicts: "good" needs this share of time ...
+    max_median_mrad: float = 2.0   # ... this median residual ...
+    max_jumps_per_min: float = 2.0 # ... and no more jumps than this
+    usable_share: float = 0.5      # below this share: "not usable"
+
+
+@dataclass
+class FigureOfMerit:
+    device: str
+    duration_s: float
+    poses: int
+    valid: int
+    valid_share: float               # share of the device's time span covered by valid poses
+    median_rms_mrad: float
+    p95_rms_mrad: float
+    rate_hz: float                   # valid poses per second of covered time
+    stations_seen: list[str]
+    stations_used: list[str]
+    jumps: list[dict] = field(default_factory=list)
+    no_pose: dict = field(default_factory=dict)     # reason -> cycles
+    station_events: list[str] = field(default_factory=list)
+    verdict: str = ""
+    reasons: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def covered_share(t_valid: np.ndarray, span: tuple[float, float], half: float) -> float:
+    """Share of [span] within `half` s of a valid pose time (the union of the intervals)."""
+    t0, t1 = span
+    if t1 <= t0 or len(t_valid) == 0:
+        return 0.0
+    t = np.sort(np.asarray(t_valid, float))
+    a = np.clip(t - half, t0, t1)
+    b = np.clip(t + half, t0, t1)
+    # union of sorted intervals: each adds its length less the overlap with the running end
+    end = np.maximum.accumulate(b)
+    prev_end = np.r_[t0, end[:-1]]
+    return float(np.sum(np.clip(b - np.maximum(a, prev_end), 0, None)) / (t1 - t0))
+
+
+def find_jumps(t: np.ndarray, p: np.ndarray, cfg: MeritConfig) -> list[dict]:
+    """Jumps in valid positions p (n,3) m at times t (n,): misses of a line through the recent past."""
+    n = len(t)
+    if n < 4:
+        return []
+    miss = np.full(n, np.nan)
+    lo = np.searchsorted(t, t - cfg.history_s)
+    for i in range(3, n):
+        a = lo[i]
+        if i - a < 3:
+            continue
+        tt, pp = t[a:i], p[a:i]
+        A = np.stack([np.ones(i - a), tt - t[i]], 1)
+        coef = np.linalg.lstsq(A, pp, rcond=None)[0]
+        miss[i] = np.linalg.norm(coef[0] - p[i])             # the line at t[i] (time centred there)
+    m = miss[np.isfinite(miss)]
+    if len(m) == 0:
+        return []
+    thr = max(cfg.jump_mm / 1000, 8 * 1.4826 * float(np.median(m)))
+    out = []
+    for i in np.flatnonzero(miss > thr):
+        if out and t[i] - out[-1]["t"] < cfg.history_s:
+            continue                                    # the line still leans on the jump itself
+        out.append({"t": float(t[i]), "size_mm": float(miss[i] * 1000)})
+    return out
+
+
+def _names(stations: list[BaseStation], idx) -> list[str]:
+    return [f"ch{stations[int(k)].channel}" for k in idx if 0 <= int(k) < len(stations)]
+
+
+def figure_of_merit(device: str, sol: PoseSolution, stations: list[BaseStation], span: tuple[float, float],
+                    stations_seen: list[int], cfg: MeritConfig | None = None) -> FigureOfMerit:
+    cfg = cfg or MeritConfig()
+    v = sol.valid
+    dur = float(span[1] - span[0])
+    share = covered_share(sol.t[v], span, cfg.cover_s)
+    rms = sol.rms_rad[v] * 1e3
+    used = []
+    if sol.station_rms is not None and v.any():
+        used = [k for k in range(sol.station_rms.shape[1]) if np.isfinite(sol.station_rms[v, k]).any()]
+    jumps = find_jumps(sol.t[v], sol.T_world_obj[v][:, :3, 3], cfg)
+    ev = [f"{kind} base station ch{stations[k].channel} at {t - span[0]:.2f} s "
+          f"(off the others by {off * 1e3:.1f} mrad)" for t, k, kind, off in sol.station_events]
+    no_pose = {k: n for k, n in sol.status_counts().items() if k != "valid"}
+    fm = FigureOfMerit(device, dur, len(sol), int(v.sum()), share,
+                       float(np.median(rms)) if len(rms) else float("nan"),
+                       float(np.percentile(rms, 95)) if len(rms) else float("nan"),
+                       float(v.sum() / (share * dur)) if share * dur > 0 else 0.0,
+                       _names(stations, stations_seen), _names(stations, used), jumps, no_pose, ev)
+    _verdict(fm, cfg)
+    return fm
+
+
+def _verdict(fm: FigureOfMerit, cfg: MeritConfig) -> None:
+    reasons = []
+    if fm.valid_share < cfg.min_valid_share:
+        reasons.append(f"valid poses over {fm.valid_share:.0%} of the time (want {cfg.min_valid_share:.0%})")
+    if not np.isfinite(fm.median_rms_mrad) or fm.median_rms_mrad > cfg.max_median_mrad:
+        reasons.append(f"median angle residual {fm.median_rms_mrad:.2f} mrad (want <= {cfg.max_median_mrad})")
+    per_min = len(fm.jumps) / max(fm.duration_s / 60, 1e-9)
+    if fm.jumps and per_min > cfg.max_jumps_per_min:
+        reasons.append(f"{len(fm.jumps)} jump(s) ({per_min:.1f}/min), largest "
+                       f"{max(j['size_mm'] for j in fm.jumps):.1f} mm")
+    if len(fm.stations_used) < 2:
+        reasons.append(f"{len(fm.stations_used)} base station(s) used: depth along the view is poorly constrained")
+    if fm.station_events:
+        reasons.append("base station(s) dropped for contradicting the others: " + "; ".join(fm.station_events))
+    if fm.valid_share < cfg.usable_share or not np.isfinite(fm.median_rms_mrad):
+        fm.verdict = "NOT usable"
+    elif reasons:
+        fm.verdict = "usable with care"
+    else:
+        fm.verdict = "trusted"
+    fm.reasons = reasons
+
+
+def format_merit(fm: FigureOfMerit) -> str:
+    """A few lines for the terminal."""
+    lines = [f"{fm.device}: {fm.verdict}: valid {fm.valid}/{fm.poses} poses over {fm.valid_share:.1%} of "
+             f"{fm.duration_s:.1f} s ({fm.rate_hz:.0f} Hz), residual median {fm.median_rms_mrad:.3f} / p95 "
+             f"{fm.p95_rms_mrad:.3f} mrad, stations seen {','.join(fm.stations_seen) or '-'} used "
+             f"{','.join(fm.stations_used) or '-'}, jumps {len(fm.jumps)}"]
+    if fm.no_pose:
+        lines.append("  no pose: " + ", ".join(f"{k} {n}" for k, n in fm.no_pose.items()))
+    lines += [f"  - {r}" for r in fm.reasons]
+    return "\n".join(lines)

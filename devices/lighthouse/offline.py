@@ -1,0 +1,202 @@
+"""Solve a whole libsurvive recording (`.rec.gz`) or usbmon capture (`.pcap.gz`): poses per device.
+
+The one path `scanmap lighthouse solve`/`info` and the benchmarks share: read the file, find the base
+stations (calibration file, the recording's own station poses, or, for a capture without a
+calibration file, the stations seen with the first one as the world frame), solve every device
+with angles, and keep what the figure of merit and the comparisons need (the device's data span,
+the stations it saw, its IMU stream and the reference poses the file carries).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from scanmap.errors import ScanmapError
+
+from .basestation import BaseStation, load_basestations
+from .model import TrackedObject, object_from_config
+from .solver import PoseSolution, SolverConfig, solve_measurements
+
+
+@dataclass
+class DeviceSolve:
+    name: str
+    serial: str
+    obj: TrackedObject
+    sol: PoseSolution
+    t_span: tuple[float, float]                  # first / last sample of the device (light or IMU), s
+    stations_seen: list[int]                     # indices into the stations with angles of this device
+    reference: tuple[str, np.ndarray, np.ndarray] | None = None   # (kind, t (n,), T_world_obj (n,4,4))
+    imu: tuple[np.ndarray, np.ndarray] | None = None              # (t (n,) s, gyro (n,3) rad/s, pose frame)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_span[1] - self.t_span[0])
+
+
+@dataclass
+class SourceSolve:
+    path: Path
+    kind: str                                    # "rec" | "pcap"
+    duration_s: float
+    stations: list[BaseStation]
+    station_source: str
+    devices: list[DeviceSolve] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    read_s: float = 0.0
+    solve_s: float = 0.0
+
+
+def default_cycle(stations: list[BaseStation]) -> float:
+    """One rotor turn: 20 ms for LH2 (50-54 Hz), a 30 Hz sweep pair for LH1."""
+    return 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
+
+
+def stations_from_capture(stream) -> tuple[list[BaseStation], str]:
+    """Base stations of a capture without a calibration file: the LH2 channels seen in its syncs.
+
+    Calibration from the OOTX frames decoded in the capture (else none: the ideal sweep model);
+    the station seen most becomes the world frame (identity pose), the others have no pose and
+    are left out. Returns (stations, description).
+    """
+    sync = np.asarray(stream.lh2_sync, float).reshape(-1, 5)
+    sweep = np.asarray(stream.lh2_sweep, float).reshape(-1, 5)
+    chans = sorted(int(c) for c in np.unique(sync[:, 1])) if len(sync) else []
+    if not chans:
+        raise ScanmapError(f"{stream.name}: no LH2 sync seen, and no base-station calibration file to go by")
+    counts = {c: int(np.sum(sweep[:, 1] == c)) for c in chans}
+    first = max(chans, key=lambda c: counts[c])
+    frames = stream.ootx_frames()
+    out = []
+    for i, c in enumerate(chans):
+        f = frames.get(c)
+        out.append(BaseStation(i, c, int(f.fields.get("id", 0)) if f else 0, np.eye(4) if c == first else None,
+                               f.cal if f else np.zeros((2, 7)), 2))
+    cal = "OOTX calibration" if frames else "no calibration received (ideal sweep model)"
+    desc = f"no calibration file: world = frame of base station ch{first}; {cal}"
+    if len(chans) > 1:
+        desc += "; stations " + ", ".join(f"ch{c}" for c in chans if c != first) + " have no pose and are not used"
+    return out, desc
+
+
+def _reference(d) -> tuple[str, np.ndarray, np.ndarray] | None:
+    for kind in ("EXTERNAL_POSE", "POSE"):
+        t, T = d.poses(kind)
+        if len(t) >= 2:
+            return kind, t, T
+    return None
+
+
+def _rec_imu(d, frame: str):
+    from .imu import device_to_host_time, gyro_in_pose_frame
+    imu = d.table("i")
+    if len(imu["t"]) < 2 or d.config is None:
+        return None
+    t = device_to_host_time(imu["timecode"], imu["t"])
+    return t, gyro_in_pose_frame(d.config, np.stack([imu["gx"], imu["gy"], imu["gz"]], 1), frame)
+
+
+def _stream_imu(st, frame: str):
+    from .imu import device_to_host_time, gyro_in_pose_frame
+    a = st.imu_array()
+    if len(a) < 2 or st.config is None:
+        return None
+    return device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame)
+
+
+def _span(*ts) -> tuple[float, float]:
+    ts = [np.asarray(t, float) for t in ts if t is not None and len(t)]
+    if not ts:
+        return (0.0, 0.0)
+    return float(min(t.min() for t in ts)), float(max(t.max() for t in ts))
+
+
+def _wanted(name: str, serial: str, devices) -> bool:
+    return not devices or name in devices or serial in devices
+
+
+def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve):
+    from .rec import read_rec
+    from .replay import measurements_from_recording, stations_for_recording
+    t0 = time.perf_counter()
+    rec = read_rec(path)
+    res.read_s = time.perf_counter() - t0
+    res.warnings += rec.warnings
+    res.duration_s = rec.duration
+    stations, res.station_source = stations_for_recording(rec, calib)
+    res.stations = stations
+    for name, d in sorted(rec.devices.items()):
+        if d.config is None or not (d.count("B") or d.count("A")):
+            continue
+        serial = str(d.config.get("device_serial_number", "") or "")
+        if not _wanted(name, serial, devices):
+            continue
+        obj = object_from_config(name, d.config, frame)
+        meas = measurements_from_recording(rec, name, stations)
+        sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
+                                 progress=(lambda a, b, w, n=name: progress(n, a, b, w)) if progress else None)
+        res.devices.append(DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
+                                       sorted(int(k) for k in np.unique(meas[1])), _reference(d), _rec_imu(d, frame)))
+
+
+def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve):
+    from .pcap import replay_pcap
+    from .replay import measurements_from_stream
+    t0 = time.perf_counter()
+    cap = replay_pcap(path)
+    res.read_s = time.perf_counter() - t0
+    res.warnings += cap.warnings
+    res.duration_s = cap.duration
+    res.station_source = "calibration file"
+    for d in cap.devices.values():
+        serial = str((d.config or {}).get("device_serial_number", "") or "")
+        if not _wanted(d.name, serial, devices):
+            continue
+        if d.config is None or not d.lh2_sweep:
+            res.warnings.append(f"{d.name}: no device config or no LH2 raw sweeps in the capture; skipped "
+                                "(LH1 pulses, and RF-dongle payloads outside raw mode 1, are not solved from captures)")
+            continue
+        stations = calib
+        if stations is None:
+            stations, res.station_source = stations_from_capture(d)
+            res.warnings.append(res.station_source)
+        res.stations = stations
+        obj = object_from_config(d.name, d.config, frame)
+        meas = measurements_from_stream(d, stations, obj)
+        sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
+                                 progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
+        imu = _stream_imu(d, frame)
+        res.devices.append(DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
+                                       sorted(int(k) for k in np.unique(meas[1])), None, imu))
+
+
+def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,
+               frame: str = "head", cycle_s: float | None = None, cfg: SolverConfig | None = None,
+               progress=None) -> SourceSolve:
+    """Solve every device of a recording/capture. `progress(device, done_s, total_s, wall_s)`.
+
+    Calibration: `calibration`, else SOURCE.json beside the file; a capture may go without one
+    (`stations_from_capture`), a recording may not.
+    """
+    s = str(source)
+    kind = "pcap" if s.startswith("pcap://") or ".pcap" in Path(s).name else "rec"
+    path = Path(s.removeprefix("pcap://").split("?", 1)[0])
+    calib_path = Path(calibration) if calibration else Path(str(path) + ".json")
+    calib = None
+    if calib_path.exists():
+        calib = load_basestations(calib_path)
+    elif calibration or kind == "rec":
+        raise ScanmapError(f"base-station calibration not found: {calib_path} (give --calibration FILE.json)")
+
+    def cfg_for(stations):
+        base = cfg or SolverConfig()
+        from dataclasses import replace
+        return replace(base, cycle_s=cycle_s or (base.cycle_s if cfg else default_cycle(stations)))
+
+    res = SourceSolve(path, kind, 0.0, calib or [], "calibration file")
+    (_solve_rec if kind == "rec" else _solve_pcap)(path, calib, devices, frame, cfg_for, progress, res)
+    res.solve_s = sum(d.sol.solve_s for d in res.devices)
+    return res
