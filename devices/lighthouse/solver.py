@@ -9,7 +9,7 @@ pose re-solved; each pose carries its quality (rms residual, sensors and measure
 stations seen, per-station residual) and a status saying why a cycle has no valid pose.
 
 Work is bounded whatever the input: a cycle whose residual is still far above the noise after a
-few iterations is given up, every cycle has a wall-clock budget, and the expensive seeded starts
+few iterations is given up, every cycle has a time budget, and the expensive seeded starts
 are only made while the solver has used less than `budget_ratio` seconds per second of data
 (otherwise the cycle is skipped and counted): bad data costs at most a fixed share of real time.
 """
@@ -25,6 +25,10 @@ from . import lh1, lh2
 from .basestation import BaseStation
 from .model import TrackedObject
 
+# the time budgets count this process's CPU time: on a shared machine the wall clock also counts the
+# others' work, and a budget on it would drop cycles that a free core solves in time
+_clock = time.process_time
+
 
 @dataclass
 class SolverConfig:
@@ -38,7 +42,7 @@ class SolverConfig:
     max_jump_m: float = 0.5            # a warm-started solve that moves farther is re-seeded
     give_up_rms_rad: float = 0.05      # still above this after `give_up_iters` iterations: cannot fit
     give_up_iters: int = 5
-    cycle_budget_s: float = 0.25       # wall-clock limit of one cycle's solve (a cap for pathological input)
+    cycle_budget_s: float = 0.25       # CPU-time limit of one cycle's solve (a cap for pathological input)
     budget_ratio: float = 0.2          # seeded starts only while solving used < this many s per s of data
     budget_allowance_s: float = 1.0    # ... plus this much
     bad_station_rad: float = 0.02      # a station this far off the pose the others agree on is dropped
@@ -65,6 +69,7 @@ class PoseSolution:
     status: np.ndarray | None = None        # (n,) int, STATUS_NAMES
     station_rms: np.ndarray | None = None   # (n, n_stations) rms residual per station, NaN = not seen
     solve_s: float = 0.0                    # wall-clock seconds spent solving
+    solve_cpu_s: float = 0.0                # CPU seconds of it
     station_events: list = field(default_factory=list)   # (t, station index, "dropped"|"readmitted", rms rad)
 
     def __len__(self) -> int:
@@ -81,7 +86,7 @@ class PoseSolution:
         return PoseSolution(self.t[keep], self.T_world_obj[keep], self.valid[keep], self.rms_rad[keep],
                             self.sensors[keep], self.measurements[keep], self.stations[keep],
                             self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s,
-                            list(self.station_events))
+                            self.solve_cpu_s, list(self.station_events))
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
@@ -279,7 +284,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
-        if done.all() or time.perf_counter() > deadline:
+        if done.all() or _clock() > deadline:
             break
     return R, t, r, it
 
@@ -332,7 +337,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     for _ in range(cfg.max_outlier_rounds):
         a = np.abs(res)
         bad = a > max(cfg.outlier_rad, 4 * 1.4826 * np.median(a))
-        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or time.perf_counter() > deadline:
+        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _clock() > deadline:
             break
         idx = np.flatnonzero(keep)
         keep[idx[bad]] = False
@@ -378,7 +383,7 @@ class CycleResult:
 class CycleSolver:
     """Solves consecutive cycles, warm-starting each from the last valid pose (state for live use).
 
-    Keeps the wall-clock spent (`spent_s`) against the data time seen, so seeded starts stop when
+    Keeps the CPU time spent (`spent_s`) against the data time seen, so seeded starts stop when
     the solver falls behind `budget_ratio` of real time.
     """
 
@@ -478,7 +483,7 @@ class CycleSolver:
                 self.events.append((t_c, int(k), "readmitted", off))
 
     def _fit(self, t_c: float, full: CycleProblem, warm=None, warm_key=None) -> CycleResult:
-        w0 = time.perf_counter()
+        w0 = _clock()
         deadline = w0 + self.cfg.cycle_budget_s
         prob, aside = self._split(full)
         if warm_key != frozenset(self.dropped):
@@ -496,7 +501,7 @@ class CycleSolver:
         if f.status == OK:
             self._check_dropped(aside, f.R, f.t, t_c)
         st_rms = self._station_rms(full, f.R, f.t)
-        self.spent_s += time.perf_counter() - w0
+        self.spent_s += _clock() - w0
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
         rms = float(np.sqrt(np.mean(f.res ** 2)))
@@ -525,7 +530,7 @@ class CycleSolver:
         warm = {}
         key = frozenset(self.dropped)
         if self.R_prev is not None and len(preps) > 1:
-            w0 = time.perf_counter()
+            w0 = _clock()
             used = [self._split(p)[0] for _, p in preps]
             idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
@@ -536,7 +541,7 @@ class CycleSolver:
                                         20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
                                         self.cfg.give_up_iters)
                 warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
-            self.spent_s += time.perf_counter() - w0
+            self.spent_s += _clock() - w0
         return [self._fit(t_c, p, warm.get(i), key) for i, (t_c, p) in enumerate(preps)]
 
 
@@ -558,6 +563,7 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
                        np.zeros(n, int), np.full((n, len(stations)), np.nan))
     w0 = w_last = time.perf_counter()
+    c0 = _clock()
     for c0 in range(0, n, chunk):
         idx = range(c0, min(n, c0 + chunk))
         res = cs.solve_many([(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
@@ -570,6 +576,6 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
             progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
-    out.solve_s = time.perf_counter() - w0
+    out.solve_s, out.solve_cpu_s = time.perf_counter() - w0, _clock() - c0
     out.station_events = list(cs.events)
     return out
