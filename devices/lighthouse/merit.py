@@ -71,16 +71,23 @@ def find_jumps(t: np.ndarray, p: np.ndarray, cfg: MeritConfig) -> list[dict]:
     n = len(t)
     if n < 4:
         return []
-    miss = np.full(n, np.nan)
+    # least-squares line through the valid poses of the last `history_s` before each one, from running
+    # sums (time taken relative to t[0] for conditioning), evaluated at its time
     lo = np.searchsorted(t, t - cfg.history_s)
-    for i in range(3, n):
-        a = lo[i]
-        if i - a < 3:
-            continue
-        tt, pp = t[a:i], p[a:i]
-        A = np.stack([np.ones(i - a), tt - t[i]], 1)
-        coef = np.linalg.lstsq(A, pp, rcond=None)[0]
-        miss[i] = np.linalg.norm(coef[0] - p[i])             # the line at t[i] (time centred there)
+    idx = np.arange(n)
+    cnt = idx - lo
+    tt = t - t[0]
+    c = lambda x: np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    S1, St, Stt = c(np.ones(n)), c(tt), c(tt * tt)
+    Sp, Stp = c(p), c(tt[:, None] * p)
+    win = lambda S: S[idx] - S[lo]
+    n_, st, stt, sp, stp = win(S1), win(St), win(Stt), win(Sp), win(Stp)
+    den = n_ * stt - st * st
+    ok = (cnt >= 3) & (np.abs(den) > 1e-12)
+    den = np.where(ok, den, 1.0)
+    slope = (n_[:, None] * stp - st[:, None] * sp) / den[:, None]
+    icpt = (sp - slope * st[:, None]) / np.where(ok, n_, 1.0)[:, None]
+    miss = np.where(ok, np.linalg.norm(icpt + slope * tt[:, None] - p, axis=1), np.nan)
     m = miss[np.isfinite(miss)]
     if len(m) == 0:
         return []

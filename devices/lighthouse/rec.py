@@ -80,6 +80,22 @@ class Recording:
         return float(max(t.max() for t in ts) - min(t.min() for t in ts))
 
 
+def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, int]:
+    """(rows as a float array, number of rows dropped for a field that is not a number)."""
+    ncol = len(rows[0])
+    a = np.fromstring(" ".join(" ".join(r) for r in rows), dtype=np.float64, sep=" ")
+    if a.size == len(rows) * ncol:
+        return a.reshape(len(rows), ncol), 0
+    else:
+        good = []
+        for r in rows:
+            try:
+                good.append([float(x) for x in r])
+            except ValueError:
+                pass
+        return np.asarray(good, np.float64).reshape(len(good), len(rows[0])), len(rows) - len(good)
+
+
 def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
     """Parse the decompressed text of a recording."""
     rows: dict[tuple[str, str], list[list[float]]] = {}
@@ -123,25 +139,25 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
             else:
                 bad += 1
                 continue
-        try:
-            rowv = [t] + [float(x) for x in vals]
-        except ValueError:
-            bad += 1
-            continue
         if op == "LH_POSE" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH")):
             try:
                 key = f"LH_POSE {dev}" if op == "LH_POSE" else dev
-                lh_poses[key] = pose7_to_T(rowv[1:8])
-            except ScanmapError:
+                lh_poses[key] = pose7_to_T([float(x) for x in vals[:7]])
+            except (ScanmapError, ValueError):
                 bad += 1
             continue
         if op == "EXTERNAL_POSE" and dev.startswith("replay_"):
             dev = dev[len("replay_"):]
-        rows.setdefault((dev, op), []).append(rowv)
+        # the numbers are converted per table at the end, in one numpy call (per-value float() was
+        # most of the reading time)
+        rows.setdefault((dev, op), []).append([parts[0]] + vals)
 
     devices: dict[str, RecDevice] = {}
     for (dev, op), r in rows.items():
-        a = np.asarray(r, dtype=np.float64)
+        a, n_bad = _to_float(r)
+        bad += n_bad
+        if not len(a):
+            continue
         d = devices.setdefault(dev, RecDevice(dev))
         cols = ("t",) + _NUMERIC_OPS[op]
         d.events[op] = {c: a[:, i] for i, c in enumerate(cols)}

@@ -25,9 +25,10 @@ from . import lh1, lh2
 from .basestation import BaseStation
 from .model import TrackedObject
 
-# the time budgets count this process's CPU time: on a shared machine the wall clock also counts the
-# others' work, and a budget on it would drop cycles that a free core solves in time
-_clock = time.process_time
+# the time budgets count this thread's CPU time: on a shared machine the wall clock also counts the
+# others' work, and a budget on it would drop cycles that a free core solves in time (thread_time:
+# process_time costs ~30 us a call here)
+_clock = time.thread_time
 
 
 @dataclass
@@ -336,6 +337,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
     for _ in range(cfg.max_outlier_rounds):
         a = np.abs(res)
+        if a.max() <= cfg.outlier_rad:
+            break                                   # the common case: nothing to reject, no median needed
         bad = a > max(cfg.outlier_rad, 4 * 1.4826 * np.median(a))
         if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _clock() > deadline:
             break
@@ -415,13 +418,16 @@ class CycleSolver:
             ok &= has_pose[np.where(ok, lh, -1).astype(int)]
         return t[ok], lh[ok].astype(int), sensor[ok].astype(int), axis[ok].astype(int), angle[ok]
 
-    def _station_rms(self, prob: CycleProblem, R, t) -> np.ndarray:
+    def _station_rms(self, prob: CycleProblem, f: CycleFit) -> np.ndarray:
+        """rms residual per station (n_stations,) of the measurements the fit kept; NaN = not used."""
         out = np.full(len(self.stations), np.nan)
-        if R is None:
+        if f.R is None or f.res is None or not len(f.res):
             return out
-        res = prob.residual_jac(R[None], t[None], jac=False)[0][0]
-        for k in np.unique(prob.lh):
-            out[k] = float(np.sqrt(np.median(res[prob.lh == k] ** 2)))
+        lh = prob.lh[f.keep]
+        n = np.bincount(lh, minlength=len(out))
+        ss = np.bincount(lh, weights=f.res ** 2, minlength=len(out))
+        seen = n > 0
+        out[seen] = np.sqrt(ss[seen] / n[seen])
         return out
 
     def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
@@ -500,7 +506,7 @@ class CycleSolver:
                 aside = None
         if f.status == OK:
             self._check_dropped(aside, f.R, f.t, t_c)
-        st_rms = self._station_rms(full, f.R, f.t)
+        st_rms = self._station_rms(prob, f)
         self.spent_s += _clock() - w0
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
@@ -563,7 +569,7 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
                        np.zeros(n, int), np.full((n, len(stations)), np.nan))
     w0 = w_last = time.perf_counter()
-    c0 = _clock()
+    cpu0 = _clock()
     for c0 in range(0, n, chunk):
         idx = range(c0, min(n, c0 + chunk))
         res = cs.solve_many([(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
@@ -576,6 +582,6 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
             progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
-    out.solve_s, out.solve_cpu_s = time.perf_counter() - w0, _clock() - c0
+    out.solve_s, out.solve_cpu_s = time.perf_counter() - w0, _clock() - cpu0
     out.station_events = list(cs.events)
     return out
