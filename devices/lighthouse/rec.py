@@ -82,8 +82,14 @@ class Recording:
 
 def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, int]:
     """(rows as a float array, number of rows dropped for a field that is not a number)."""
+    import warnings
     ncol = len(rows[0])
-    a = np.fromstring(" ".join(" ".join(r) for r in rows), dtype=np.float64, sep=" ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")       # numpy warns (or raises) where a field is not a number
+            a = np.fromstring(" ".join(" ".join(r) for r in rows), dtype=np.float64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        a = np.zeros(0)
     if a.size == len(rows) * ncol:
         return a.reshape(len(rows), ncol), 0
     else:
