@@ -114,6 +114,17 @@ def _span(*ts) -> tuple[float, float]:
     return float(min(t.min() for t in ts)), float(max(t.max() for t in ts))
 
 
+def _has_angles(name: str, meas, stations: list[BaseStation], channels_seen: list[int], res: "SourceSolve") -> bool:
+    """False (and a warning) when none of the device's angles belongs to a station with a pose."""
+    if len(meas[0]):
+        return True
+    have = ", ".join(f"ch{b.channel}" for b in stations if b.T_world_lh is not None) or "none"
+    seen = ", ".join(f"ch{c}" for c in channels_seen) or "none"
+    res.warnings.append(f"{name}: no angles from the calibrated base stations (calibration has {have}, the "
+                        f"device saw {seen}): wrong calibration file?")
+    return False
+
+
 def _wanted(name: str, serial: str, devices) -> bool:
     return not devices or name in devices or serial in devices
 
@@ -136,6 +147,8 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
             continue
         obj = object_from_config(name, d.config, frame)
         meas = measurements_from_recording(rec, name, stations)
+        if not _has_angles(name, meas, stations, sorted(set(d.table("B")["channel"].astype(int))), res):
+            continue
         sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
                                  progress=(lambda a, b, w, n=name: progress(n, a, b, w)) if progress else None)
         res.devices.append(DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
@@ -166,6 +179,9 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         res.stations = stations
         obj = object_from_config(d.name, d.config, frame)
         meas = measurements_from_stream(d, stations, obj)
+        seen = sorted(set(int(c) for c in np.asarray(d.lh2_sweep, float).reshape(-1, 5)[:, 1]))
+        if not _has_angles(d.name, meas, stations, seen, res):
+            continue
         sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
                                  progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
         imu = _stream_imu(d, frame)
