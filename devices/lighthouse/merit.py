@@ -73,7 +73,8 @@ def find_jumps(t: np.ndarray, p: np.ndarray, cfg: MeritConfig) -> list[dict]:
         return []
     # least-squares line through the valid poses of the last `history_s` before each one, from running
     # sums (time taken relative to t[0] for conditioning), evaluated at its time
-    lo = np.searchsorted(t, t - cfg.history_s)
+    dt = float(np.median(np.diff(t)))
+    lo = np.searchsorted(t, t - max(cfg.history_s, 5.5 * dt))       # at least five poses (30 Hz LH1)
     idx = np.arange(n)
     cnt = idx - lo
     tt = t - t[0]
@@ -94,7 +95,7 @@ def find_jumps(t: np.ndarray, p: np.ndarray, cfg: MeritConfig) -> list[dict]:
     thr = max(cfg.jump_mm / 1000, 8 * 1.4826 * float(np.median(m)))
     out = []
     for i in np.flatnonzero(miss > thr):
-        if out and t[i] - out[-1]["t"] < cfg.history_s:
+        if out and t[i] - out[-1]["t"] < max(cfg.history_s, 5.5 * dt):
             continue                                    # the line still leans on the jump itself
         out.append({"t": float(t[i]), "size_mm": float(miss[i] * 1000)})
     return out

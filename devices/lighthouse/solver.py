@@ -41,6 +41,10 @@ class SolverConfig:
     max_outlier_rounds: int = 3
     reseed_after_s: float = 0.3        # no valid pose for this long: seed from scratch
     max_jump_m: float = 0.5            # a warm-started solve that moves farther is re-seeded
+    # a pose farther from the constant-velocity prediction than max_accel * dt^2 / 2 + jump_margin is
+    # physically impossible (a wrong minimum, typically with one station or few sensors): rejected
+    max_accel_mps2: float = 200.0
+    jump_margin_m: float = 0.02
     give_up_rms_rad: float = 0.05      # still above this after `give_up_iters` iterations: cannot fit
     give_up_iters: int = 5
     cycle_budget_s: float = 0.25       # CPU-time limit of one cycle's solve (a cap for pathological input)
@@ -51,9 +55,10 @@ class SolverConfig:
 
 
 # why a cycle has no valid pose (PoseSolution.status)
-OK, TOO_FEW, GAVE_UP, ABOVE_RMS, OVER_BUDGET = 0, 1, 2, 3, 4
+OK, TOO_FEW, GAVE_UP, ABOVE_RMS, OVER_BUDGET, JUMP = 0, 1, 2, 3, 4, 5
 STATUS_NAMES = {OK: "valid", TOO_FEW: "too few sensors", GAVE_UP: "given up (no fit)",
-                ABOVE_RMS: "residual above limit", OVER_BUDGET: "skipped (time budget)"}
+                ABOVE_RMS: "residual above limit", OVER_BUDGET: "skipped (time budget)",
+                JUMP: "impossible jump"}
 
 
 @dataclass
@@ -285,7 +290,8 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
-        if done.all() or _clock() > deadline:
+        # the CPU clock is a system call: look at it every few iterations only
+        if done.all() or (it % 4 == 0 and _clock() > deadline):
             break
     return R, t, r, it
 
@@ -305,10 +311,12 @@ class CycleFit:
 
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
               prior: tuple[np.ndarray, np.ndarray] | None = None, allow_seed: bool = True,
-              deadline: float = np.inf, warm: tuple | None = None) -> CycleFit:
+              deadline: float = np.inf, warm: tuple | None = None,
+              expect: tuple[np.ndarray, float] | None = None) -> CycleFit:
     """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds.
 
     `warm` (R, t, residuals (1,m)): the result of a warm start already run (a batch of cycles).
+    `expect` (position (3,), bound m): where the object can be; a pose farther away is not valid.
     """
     m = len(prob.angle)
     keep = np.ones(m, bool)
@@ -320,7 +328,9 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         Rw, tw, r = (warm[0][None], warm[1][None], warm[2]) if warm is not None else \
             lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)[:3]
         rms = np.sqrt(np.mean(r[0] ** 2))
-        if np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m and rms <= 4 * cfg.max_rms_rad:
+        near = np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
+            np.linalg.norm(tw[0] - expect[0]) <= expect[1]
+        if near and rms <= 4 * cfg.max_rms_rad:
             R, t, r = Rw[0], tw[0], r[:1]
     if R is None:
         if not allow_seed:
@@ -348,6 +358,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
         R, t, res = Rs[0], ts[0], r[0]
     ok = np.sqrt(np.mean(res ** 2)) <= cfg.max_rms_rad and len(np.unique(prob.sensor[keep])) >= cfg.min_sensors
+    if ok and expect is not None and np.linalg.norm(t - expect[0]) > expect[1]:
+        return CycleFit(R, t, res, keep, JUMP)
     return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
 
 
@@ -403,6 +415,17 @@ class CycleSolver:
         # in agreement since; their angles are only used to check whether they agree again
         self.dropped: dict[int, int] = {}
         self.events: list[tuple[float, int, str, float]] = []
+        self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
+
+    def _expect(self, t_c: float) -> tuple[np.ndarray, float] | None:
+        """Constant-velocity prediction of the position at t_c and how far a real object can be from it."""
+        if self.t_vec_prev is None or t_c - self.t_prev >= self.cfg.reseed_after_s:
+            return None
+        dt = t_c - self.t_prev
+        v = np.zeros(3)
+        if self.p_prev2 is not None and 0 < self.t_prev - self.t_prev2 < 0.1:
+            v = (self.t_vec_prev - self.p_prev2) / (self.t_prev - self.t_prev2)
+        return self.t_vec_prev + v * dt, 0.5 * self.cfg.max_accel_mps2 * dt * dt + self.cfg.jump_margin_m
 
     @property
     def x_prev(self) -> np.ndarray | None:
@@ -498,7 +521,9 @@ class CycleSolver:
         allow_seed = self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
-        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, deadline, warm if prior is not None else None)
+        expect = self._expect(t_c)
+        f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, deadline, warm if prior is not None else None,
+                      expect)
         if f.status in (GAVE_UP, ABOVE_RMS) and allow_seed:
             alt = self._drop_one(prob, t_c, prior, deadline)
             if alt is not None:
@@ -515,6 +540,8 @@ class CycleSolver:
         T[:3, :3], T[:3, 3] = f.R, f.t
         valid = f.status == OK
         if valid:
+            if self.t_vec_prev is not None:
+                self.t_prev2, self.p_prev2 = self.t_prev, self.t_vec_prev
             self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
         keep = f.keep
         return CycleResult(t_c, T, valid, rms, len(np.unique(prob.sensor[keep])), int(keep.sum()),
