@@ -24,14 +24,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from scanmap.errors import ScanmapError
 
-    from scanmap.commands.reconstruct import reconstruct_one
+    from scanmap.commands.reconstruct import _Progress, reconstruct_one
+    from scanmap.config import load_config
 
     sample = Path(args.sample) if args.sample else _sample_dir()
     session, truth = sample / "session", sample / "truth"
     if not session.is_dir():
         raise ScanmapError(f"no sample session at {session} (regenerate it with `scanmap simulate {sample}`)")
     out = Path(args.out)
-    summary = reconstruct_one(str(session), str(out), args.config, {}, args.quiet)
+    summary = reconstruct_one(str(session), str(out), None if args.quiet else _Progress(sample.name, False),
+                              cfg=load_config(args.config))
     print(f"reconstructed {summary['used']}/{summary['frames']} frames, {summary['map_points']} map points, "
           f"{summary['boxes']} boxes in {summary['seconds']:.1f} s -> {out}", file=sys.stderr)
     if not truth.is_dir():
@@ -39,7 +41,6 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from devices.simulator.truth import load_truth
     from pipelines.evaluate import evaluate, evaluate_baseline, format_table, load_result
-    from scanmap.config import load_config
 
     truth_data = load_truth(truth)
     columns = {"result": evaluate(load_result(out), truth_data)}

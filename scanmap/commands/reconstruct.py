@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 HELP = "reconstruct sessions into a fused map, conservative obstacle boxes, planner exports and a report"
 
@@ -15,7 +14,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", required=True, help="output folder (one sub-folder per session if several)")
     parser.add_argument("--config", help="TOML config file (sections poses, clouds, registration, fusion, obstacles, reconstruct)")
     parser.add_argument("--voxel", type=float, help="fusion voxel size in metres (overrides [fusion] voxel_size)")
-    parser.add_argument("--workers", type=int, default=1, help="sessions processed in parallel (processes)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="Dask scheduler (tcp://HOST:8786) to run the sessions on; default: a local cluster")
+    parser.add_argument("--workers", type=int, help="local cluster: worker processes, one session each at a time "
+                        "(default: one per core, at most one per session)")
+    parser.add_argument("--worker-memory", metavar="SIZE",
+                        help="local cluster: memory limit per worker, e.g. 4GB (default: the memory shared out)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
@@ -49,86 +53,62 @@ def _overrides(args) -> dict:
     return ov
 
 
-def reconstruct_one(session_path: str, out: str, config: str | None, overrides: dict, quiet: bool) -> dict:
-    """Open and reconstruct one session; returns a small summary (runs in a worker process too)."""
-    from scanmap.config import load_config
+def session_options(args) -> dict:
+    """Per-session options beyond the config, the same for every session of a run: plain data (they
+    travel to Dask workers with each task) that :func:`reconstruct_one` applies to its session."""
+    return {}
+
+
+def reconstruct_one(source: str, out: str, progress=None, *, cfg, options: dict | None = None) -> dict:
+    """Open and reconstruct one session: the work of one batch task, on a Dask worker or in this
+    process (a single session); returns its figures and files."""
+    from scanmap.errors import warn
     from scanmap.session import open_session
 
     from pipelines.reconstruct import reconstruct
 
-    cfg = load_config(config, overrides)
-    session = open_session(session_path)
+    session = open_session(source)
     for w in session.warnings:
-        print(f"warning: {session.name}: {w}", file=sys.stderr)
-    res = reconstruct(session, cfg, out, progress=_Progress(session.name, quiet))
+        warn(f"{session.name}: {w}")
+    res = reconstruct(session, cfg, out, progress=progress)
     r = res.report
-    return {"session": session_path, "out": str(out), "frames": r["frames"], "used": r["frames_used"],
-            "map_points": r["map_points"], "boxes": (r["obstacles"] or {}).get("boxes", 0),
-            "seconds": r["timings_s"]["total"]}
+    return {"frames": r["frames"], "used": r["frames_used"], "map_points": r["map_points"],
+            "boxes": (r["obstacles"] or {}).get("boxes", 0), "seconds": r["timings_s"]["total"],
+            "files": dict(res.files)}
 
 
-def _worker(job):
-    from scanmap.errors import ScanmapError
-
-    try:
-        return job[0], reconstruct_one(*job), None
-    except ScanmapError as exc:
-        return job[0], None, str(exc)
-    except Exception as exc:  # a bug in one session must not stop the others; the message names it
-        return job[0], None, f"{type(exc).__name__}: {exc}"
+def _line(rec: dict) -> str:
+    f = rec["figures"]
+    return (f"{rec['source']}: {f['used']}/{f['frames']} frames, {f['map_points']} map points, {f['boxes']} boxes "
+            f"in {rec['seconds']:.1f} s -> {rec['out']}")
 
 
 def run(args: argparse.Namespace) -> int:
+    import functools
+    import os
+
+    from scanmap import batch
     from scanmap.config import load_config
     from scanmap.errors import ScanmapError
 
-    overrides = _overrides(args)
-    load_config(args.config, overrides)  # fail early on a bad config, before any work
+    cfg = load_config(args.config, _overrides(args))  # fail early on a bad config, before any work
     if args.voxel is not None and not args.voxel > 0:
         raise ScanmapError(f"--voxel must be positive, got {args.voxel}")
-    out = Path(args.out)
-    jobs = []
-    names: set[str] = set()
-    for s in args.sessions:
-        p = Path(s)
-        if len(args.sessions) == 1:
-            target = out
-        else:
-            name = p.resolve().parent.name if p.name == "session" else p.name
-            base, k = name, 1
-            while name in names:
-                k += 1
-                name = f"{base}-{k}"
-            names.add(name)
-            target = out / name
-        jobs.append((s, str(target), args.config, overrides, args.quiet))
-    if len(jobs) == 1:
-        summary = reconstruct_one(*jobs[0])
-        print(f"{summary['session']}: {summary['used']}/{summary['frames']} frames, {summary['map_points']} map "
-              f"points, {summary['boxes']} boxes in {summary['seconds']:.1f} s -> {summary['out']}", file=sys.stderr)
+    jobs = batch.plan_jobs(args.sessions, args.out)
+    work = functools.partial(reconstruct_one, cfg=cfg, options=session_options(args))
+    if len(jobs) == 1 and not args.scheduler:
+        # no cluster start-up for one session: the same task function, in this process
+        rec = batch.run_job(work, jobs[0], progress=None if args.quiet else _Progress(jobs[0].name, False))
+        if rec["status"] != "ok":
+            raise ScanmapError(rec["error"])
+        print(_line(rec), file=sys.stderr)
         return 0
-    failures = 0
-    workers = max(1, min(args.workers, len(jobs)))
-    if workers == 1:
-        results = map(_worker, jobs)
-    else:
-        import multiprocessing as mp
+    from scanmap.commands._batch_view import BatchView
 
-        pool = mp.get_context("spawn").Pool(workers)
-        results = pool.imap_unordered(_worker, jobs)
-    try:
-        for path, summary, err in results:
-            if err is not None:
-                failures += 1
-                print(f"error: {path}: {err}", file=sys.stderr)
-            else:
-                print(f"{path}: {summary['used']}/{summary['frames']} frames, {summary['map_points']} map points, "
-                      f"{summary['boxes']} boxes in {summary['seconds']:.1f} s -> {summary['out']}", file=sys.stderr)
-    finally:
-        if workers > 1:
-            pool.close()
-            pool.join()
-    if failures:
-        print(f"{failures} of {len(jobs)} sessions failed", file=sys.stderr)
-        return 1
-    return 0
+    view = BatchView(len(jobs), args.quiet, _line)
+    workers = args.workers or min(len(jobs), os.cpu_count() or 1)
+    with batch.dask_client(args.scheduler, workers, args.worker_memory) as client:
+        summary = batch.run_batch(client, jobs, work, on_progress=view.stage, on_done=view.done)
+    paths = batch.write_summary(summary, batch.location(args.out))
+    view.close(summary, paths["index"])
+    return 1 if summary["failed"] else 0
