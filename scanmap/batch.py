@@ -41,6 +41,7 @@ Work = Callable[[str, str, Progress], dict]
 EXTRA = "cluster"                       # pip install scanmap[cluster]
 PROGRESS_INTERVAL_S = 0.5               # a worker sends a session's stage progress at most this often
 CONNECT_TIMEOUT_S = 30.0
+WORKER_WAIT_S = 120.0                   # a scheduler with no worker joining by then is an error, not a hang
 
 
 @dataclass(frozen=True)
@@ -262,11 +263,19 @@ def dask_client(scheduler: str | None = None, workers: int = 2, memory_limit: st
         except (OSError, TimeoutError, ValueError) as exc:
             raise ScanmapError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
         with client:
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+            except TimeoutError as exc:
+                raise ScanmapError(f"no Dask worker joined the scheduler at {scheduler} within "
+                                   f"{WORKER_WAIT_S:.0f} s (start one with `dask worker {scheduler}`)") from exc
             yield client
         return
     if workers < 1:
         raise ScanmapError(f"--workers must be at least 1, got {workers}")
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+    # a worker holds only the task it runs: a task queued behind one that kills its worker would
+    # otherwise count that death against itself
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1,
+                          "distributed.scheduler.worker-saturation": 1.0}):
         try:
             cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                                memory_limit=memory_limit or "auto", dashboard_address=None,
@@ -306,11 +315,13 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
                                  retries=1, pure=False): job for job in jobs}
         records: dict[str, dict] = {}
         for fut in distributed.as_completed(futures):
-            job = futures[fut]
+            job = futures.pop(fut)
             try:
                 rec = fut.result()
             except Exception as exc:  # KilledWorker, an unpicklable result, a staging error twice
                 rec = _failed_task(job, exc)
+            # a result the client still holds is recomputed if its worker dies later: let it go
+            fut.release()
             records[job.name] = rec
             if on_done is not None:
                 on_done(rec)
