@@ -117,7 +117,7 @@ def _read_png_grey(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if img is not None and img.ndim == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return _read_png(path)
+    return read_png(path)
 
 
 def _tum_images_as_amplitude(path: Path, frames: list[FrameRecord]) -> list[FrameRecord]:
