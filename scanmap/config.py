@@ -154,10 +154,7 @@ class CameraTrackerConfig:
     voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
     robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
-    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike)
-    flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
-    flying_abs: float = 0.01
-    flying_min_neighbours: int = 4      # of 8
+    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike; what is one: [clouds] flying_*)
     frame_step: int = 1                 # use every n-th frame
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information

@@ -103,7 +103,7 @@ def test_flying_pixels_bias_the_icp_motions_and_the_filter_removes_them(tmp_path
     # edges (in the bench they biased X by 2.2 mm on seed 2 with a bootstrap sigma of 1 mm)
     from calib_sim import calibration_motion, calibration_session
     from devices.simulator.tof import ToFNoise
-    from pipelines.calibration.camera_tracker import _frame_clouds, icp_pair
+    from pipelines.calibration.camera_tracker import _frame_clouds, flying_pixel_test, icp_pair
     from scanmap.config import CameraTrackerConfig
     from scanmap.session import open_session
 
@@ -114,7 +114,7 @@ def test_flying_pixels_bias_the_icp_motions_and_the_filter_removes_them(tmp_path
     c = CameraTrackerConfig()
     pairs = [(i, i + 4) for i in range(0, 12, 2)]
     mean_err = []
-    for flying in (None, (c.flying_rel, c.flying_abs, c.flying_min_neighbours)):
+    for flying in (None, flying_pixel_test()):
         clouds, _ = _frame_clouds(s, range(16), c.voxel, flying=flying)
         e = []
         for i, j in pairs:

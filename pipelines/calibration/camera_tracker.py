@@ -23,6 +23,7 @@ from scipy.stats import chi2
 from pipelines.clouds import flying_pixel_mask
 from scanmap import geometry as g
 from scanmap.camera import depth_to_points
+from scanmap.config import CloudConfig
 from scanmap.errors import ScanmapError, warn
 
 
@@ -165,6 +166,13 @@ def refine_ax_xb(X0, A, B, sigma_m=2e-3, sigma_rad=math.radians(0.1), f_scale=2.
     return unpack(s.x)
 
 
+def flying_pixel_test(clouds: CloudConfig | None = None) -> tuple[float, float, int]:
+    """(rel, abs_m, min_neighbours) of pipelines.clouds.flying_pixel_mask from the [clouds] section: a
+    flying pixel is the same thing for the calibration as for the reconstruction."""
+    c = clouds or CloudConfig()
+    return c.flying_rel, c.flying_abs, c.flying_min_neighbours
+
+
 def _frame_clouds(session, indices, voxel, coarse_factor=1.0, flying=None):
     """{index: (coarse, fine) open3d clouds} and the indices used. flying: (rel, abs_m, min_neighbours)
     of pipelines.clouds.flying_pixel_mask, or None to keep every valid pixel."""
@@ -207,19 +215,9 @@ def map_consistency(clouds, T_world_camera: dict, pairs, gate=0.05, max_points=3
     return float(np.median(med)) if med else float("nan")
 
 
-def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult:
-    """X = T_tracker_camera from a session of a static scene (cfg: CameraTrackerConfig)."""
-    X_stored = np.asarray(session.T_tracker_camera, float)
-    recs = session.frames[::max(1, cfg.frame_step)]
-    t_f = np.array([r.t for r in recs])
-    T_trk, ok = session.poses.at(t_f)
-    idx = [r.index for r, v in zip(recs, ok) if v]
-    if len(idx) < 4:
-        raise ScanmapError(f"camera-tracker: only {len(idx)} frames have a valid tracker pose")
-    T_tr = {r.index: T for r, T, v in zip(recs, T_trk, ok) if v}
-    flying = ((cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours) if cfg.flying_pixel_filter else None)
-    clouds, used = _frame_clouds(session, idx, cfg.voxel, flying=flying)
-    # candidate pairs: every frame with the next few; keep those that turned enough to carry information
+def _turning_pairs(used: list[int], T_tr: dict, cfg) -> list[tuple[float, int, int]]:
+    """(angle_deg, i, j): every frame with the next ``pair_gap``, kept if the tracker turned enough
+    between them to carry information (and not so much that the views hardly overlap); widest first."""
     cand = []
     for a, i in enumerate(used):
         for j in used[a + 1:a + 1 + cfg.pair_gap]:
@@ -232,8 +230,14 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
                            f"{cfg.max_rotation_deg} deg; "
                            "turn the camera about different axes while recording")
     cand.sort(reverse=True)
-    cand = cand[:cfg.max_pairs]
+    return cand[:cfg.max_pairs]
+
+
+def _pair_motions(cand, clouds, T_tr: dict, X_stored: np.ndarray, cfg, progress=None):
+    """ICP camera motions A (m, 4, 4) and tracker motions B (m, 4, 4) of the pairs whose ICP converged,
+    the pairs (i, j), and the ICP information matrices (m, 6, 6) when ``info_weighting``."""
     import open3d as o3d
+
     As, Bs, pairs, infos = [], [], [], []
     for n, (_, i, j) in enumerate(cand):
         B = g.invert(T_tr[i]) @ T_tr[j]
@@ -253,24 +257,70 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
     if len(As) < 3:
         raise ScanmapError(f"camera-tracker: ICP converged on only {len(As)} pairs (fitness >= {cfg.min_fitness}); "
                            "is the scene static and in view?")
-    A, B = np.array(As), np.array(Bs)
-    W = None
-    if cfg.info_weighting:
-        W = pair_whiteners(np.array(infos), power=cfg.info_power, floor_m=1e-3 * cfg.info_floor_mm,
-                           floor_rad=math.radians(cfg.info_floor_deg))
-    X0 = solve_ax_xb(A, B)
-    X = refine_ax_xb(X0, A, B, X_prior=X_stored, W=W)
-    d, a = pair_residuals(X, A, B)
-    # drop pairs far off (a tracker jump, an ICP slip), then solve again
+    return np.array(As), np.array(Bs), pairs, infos
+
+
+def _inliers(X, A, B, W, cfg):
+    """Pairs to keep (a tracker jump or an ICP slip is far off) and W rescaled by the residuals' own scale."""
     if W is not None:
         # chi-square test of the whitened residual, its scale taken from the data (median against chi2(6)'s)
         q = (np.einsum("mij,mj->mi", W, camera_residuals(X, A, B)) ** 2).sum(1)
         k2 = max(float(np.median(q)) / float(chi2.median(6)), 1e-12)
-        keep = q / k2 < chi2.isf(cfg.chi2_reject_p, 6)
-        W = W / math.sqrt(k2)
-    else:
-        z = np.hypot(d / max(np.median(d), 1e-4), a / max(np.median(a), 1e-5))
-        keep = z < cfg.outlier_factor
+        return q / k2 < chi2.isf(cfg.chi2_reject_p, 6), W / math.sqrt(k2)
+    d, a = pair_residuals(X, A, B)
+    z = np.hypot(d / max(np.median(d), 1e-4), a / max(np.median(a), 1e-5))
+    return z < cfg.outlier_factor, W
+
+
+def _bootstrap(X, A, B, W, X_stored, cfg, degenerate: bool, notes: list[str]):
+    """(sigma_translation_mm, sigma_rotation_deg, per-axis sigmas) from refits on resampled pairs;
+    along a direction the motion did not determine, X keeps the stored translation (X is updated)."""
+    rng = np.random.default_rng(0)
+    boots = []
+    for _ in range(cfg.bootstrap):
+        k = rng.integers(0, len(A), len(A))
+        boots.append(refine_ax_xb(X, A[k], B[k], X_prior=X_stored, W=None if W is None else W[k]))
+    if len(boots) < 3:
+        return float("nan"), float("nan"), []
+    sigma_axes = []
+    Xb = np.array(boots)
+    dt = Xb[:, :3, 3] - X[:3, 3]
+    C = dt.T @ dt / len(Xb)
+    w, V = np.linalg.eigh(C)
+    for sd, u in zip(np.sqrt(np.maximum(w, 0)), V.T):
+        sigma_axes.append({"direction_tracker": u.tolist(), "sigma_mm": 1e3 * float(sd)})
+        if 1e3 * sd > cfg.max_sigma_mm and not degenerate:
+            X[:3, 3] -= u * (u @ (X[:3, 3] - X_stored[:3, 3]))
+            notes.append(f"translation along {np.round(u, 2).tolist()} (tracker frame) is uncertain to "
+                         f"{1e3 * sd:.1f} mm: kept the stored value there")
+    sig_t = 1e3 * float(np.sqrt(np.trace(C)))
+    sig_r = math.degrees(float(np.sqrt(np.mean(g.pose_error(Xb, np.broadcast_to(X, Xb.shape))[1] ** 2))))
+    return sig_t, sig_r, sigma_axes
+
+
+def calibrate_camera_tracker(session, cfg, progress=None, cloud_cfg=None) -> CameraTrackerResult:
+    """X = T_tracker_camera from a session of a static scene (cfg: CameraTrackerConfig; cloud_cfg: the
+    CloudConfig whose flying-pixel test is used, the reconstruction's by default)."""
+    X_stored = np.asarray(session.T_tracker_camera, float)
+    recs = session.frames[::max(1, cfg.frame_step)]
+    t_f = np.array([r.t for r in recs])
+    T_trk, ok = session.poses.at(t_f)
+    idx = [r.index for r, v in zip(recs, ok) if v]
+    if len(idx) < 4:
+        raise ScanmapError(f"camera-tracker: only {len(idx)} frames have a valid tracker pose")
+    T_tr = {r.index: T for r, T, v in zip(recs, T_trk, ok) if v}
+    flying = flying_pixel_test(cloud_cfg) if cfg.flying_pixel_filter else None
+    clouds, used = _frame_clouds(session, idx, cfg.voxel, flying=flying)
+    cand = _turning_pairs(used, T_tr, cfg)
+    A, B, pairs, infos = _pair_motions(cand, clouds, T_tr, X_stored, cfg, progress)
+    W = None
+    if cfg.info_weighting:
+        W = pair_whiteners(np.array(infos), power=cfg.info_power, floor_m=1e-3 * cfg.info_floor_mm,
+                           floor_rad=math.radians(cfg.info_floor_deg))
+    X = refine_ax_xb(solve_ax_xb(A, B), A, B, X_prior=X_stored, W=W)
+    d, a = pair_residuals(X, A, B)
+    # drop pairs far off (a tracker jump, an ICP slip), then solve again
+    keep, W = _inliers(X, A, B, W, cfg)
     notes = []
     if (~keep).any() and keep.sum() >= 3:
         notes.append(f"{int((~keep).sum())} motion pairs dropped as outliers")
@@ -289,27 +339,8 @@ def calibrate_camera_tracker(session, cfg, progress=None) -> CameraTrackerResult
         notes.append(f"rotations were mostly about one axis (axis spread {sv[-1] / sv[0]:.2f} < "
                      f"{cfg.min_axis_spread}): rotation updated, translation kept at the stored value; "
                      "record again turning about all three axes to calibrate the translation")
-    rng = np.random.default_rng(0)
-    boots = []
-    for _ in range(cfg.bootstrap):
-        k = rng.integers(0, len(A), len(A))
-        boots.append(refine_ax_xb(X, A[k], B[k], X_prior=X_stored, W=None if W is None else W[k]))
-    sig_t = sig_r = float("nan")
-    sigma_axes = []
-    if len(boots) >= 3:
-        Xb = np.array(boots)
-        dt = Xb[:, :3, 3] - X[:3, 3]
-        C = dt.T @ dt / len(Xb)
-        w, V = np.linalg.eigh(C)
-        # directions the motion did not determine: keep the stored translation along them
-        for sd, u in zip(np.sqrt(np.maximum(w, 0)), V.T):
-            sigma_axes.append({"direction_tracker": u.tolist(), "sigma_mm": 1e3 * float(sd)})
-            if 1e3 * sd > cfg.max_sigma_mm and not degenerate:
-                X[:3, 3] -= u * (u @ (X[:3, 3] - X_stored[:3, 3]))
-                notes.append(f"translation along {np.round(u, 2).tolist()} (tracker frame) is uncertain to "
-                             f"{1e3 * sd:.1f} mm: kept the stored value there")
-        sig_t = 1e3 * float(np.sqrt(np.trace(C)))
-        sig_r = math.degrees(float(np.sqrt(np.mean(g.pose_error(Xb, np.broadcast_to(X, Xb.shape))[1] ** 2))))
+    sig_t, sig_r, sigma_axes = _bootstrap(X, A, B, W, X_stored, cfg, degenerate, notes)
+    if sigma_axes:
         d, a = pair_residuals(X, A, B)
     # improvement to the reconstruction: do frames placed by the tracker agree better with the new X?
     T_w_stored = {i: T_tr[i] @ X_stored for i in used}

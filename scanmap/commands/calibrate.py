@@ -118,14 +118,15 @@ def _run_camera_tracker(args) -> int:
 
     ov = {k: v for k, v in (("frame_step", args.frame_step), ("pair_gap", args.pair_gap),
                             ("bootstrap", args.bootstrap)) if v is not None}
-    cfg = load_config(args.config, {"camera_tracker": ov}).camera_tracker
+    config = load_config(args.config, {"camera_tracker": ov})
+    cfg = config.camera_tracker
     session = open_session(args.session)
 
     def progress(i, n):
         if i == n or i % 10 == 0:
             print(f"ICP pair {i}/{n}", file=sys.stderr, flush=True)
 
-    res = calibrate_camera_tracker(session, cfg, progress=progress)
+    res = calibrate_camera_tracker(session, cfg, progress=progress, cloud_cfg=config.clouds)
     out = res.to_dict()
     _write_json(args.output, out)
     u = out["uncertainty"]
