@@ -69,3 +69,21 @@ def test_every_stage_sees_the_frame_subset(sim, tmp_path, monkeypatch):
     assert set(rep["timings_s"]) >= {"poses", "clouds", "registration", "stitching", "fusion", "obstacles",
                                      "export", "total"}
     assert res.files["map"] == "map.ply" and (tmp_path / "out" / "map.ply").stat().st_size > 0
+
+
+def test_progress_lines_estimate_the_time_left_per_stage():
+    import io
+
+    from scanmap.commands.reconstruct import _Progress
+
+    now = [100.0]
+    out = io.StringIO()
+    p = _Progress("s", False, stream=out, clock=lambda: now[0])
+    p("fusion", 1, 11)              # the stage's first report: no rate yet
+    now[0] += 10.0
+    p.last = ("fusion", -1e9)       # let the next line through the 5 s throttle
+    p("fusion", 6, 11)              # 5 frames in 10 s, 5 to go
+    now[0] += 1.0
+    p("tsdf", 1, 4)                 # a new stage starts its own estimate
+    lines = out.getvalue().splitlines()
+    assert lines == ["s: fusion 1/11", "s: fusion 6/11, 10 s left", "s: tsdf 1/4"]

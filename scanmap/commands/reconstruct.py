@@ -25,22 +25,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class _Progress:
-    """One status line per stage on stderr: `name: stage 12/80`, rewritten in place on a terminal."""
+    """One status line per stage on stderr, `name: stage 12/80, 34 s left`, rewritten in place on a
+    terminal. The time left is the stage's own rate so far (items done since its first report)."""
 
-    def __init__(self, name: str, quiet: bool):
+    def __init__(self, name: str, quiet: bool, stream=None, clock=time.monotonic):
         self.name, self.quiet = name, quiet
-        self.tty = sys.stderr.isatty()
+        self.stream, self.clock = stream, clock
+        self.tty = (stream or sys.stderr).isatty()
         self.last = ("", -1.0)
+        self.started: dict[str, tuple[float, int]] = {}   # stage -> (time, items) at its first report
+
+    def line(self, stage: str, i: int, n: int, now: float) -> str:
+        t0, i0 = self.started.setdefault(stage, (now, i))
+        text = f"{self.name}: {stage} {i}/{n}"
+        if i < n and i > i0 and now > t0:
+            left = (n - i) * (now - t0) / (i - i0)
+            text += f", {left:.0f} s left" if left < 600 else f", {left / 60:.0f} min left"
+        return text
 
     def __call__(self, stage: str, i: int, n: int) -> None:
         if self.quiet:
             return
-        now = time.monotonic()
+        out = self.stream or sys.stderr
+        now = self.clock()
+        text = self.line(stage, i, n, now)
         if self.tty:
-            end = "\n" if i == n else "\r"
-            print(f"{self.name}: {stage} {i}/{n}", end=end, file=sys.stderr, flush=True)
+            print(text + "\x1b[K", end="\n" if i == n else "\r", file=out, flush=True)
         elif i == n or stage != self.last[0] or now - self.last[1] > 5:
-            print(f"{self.name}: {stage} {i}/{n}", file=sys.stderr, flush=True)
+            print(text, file=out, flush=True)
             self.last = (stage, now)
 
 
