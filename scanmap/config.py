@@ -46,9 +46,13 @@ class StitchConfig:
     lo_percentile: float = 1.0
     hi_percentile: float = 99.0
     gamma: float = 1.0                # for the features
-    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    panorama_gamma: float = 0.0       # for the panoramas; 0 = automatic: the gamma in 0.4..1 putting the median grey
+                                      # mid-scale (lifts a ToF far field, leaves a camera image as it is)
     clahe: bool = False
     clahe_clip: float = 2.0
+    # each frame is scaled by its own valid pixels' percentiles, so no bright frame darkens the rest:
+    # "frame" linear, "log" on log amplitude (a gain is an offset; keeps the far field of a 100:1 frame)
+    feature_scaling: typing.Literal["frame", "log"] = "frame"
     # features and homography
     n_features: int = 2000
     contrast_threshold: float = 0.01
@@ -64,6 +68,7 @@ class StitchConfig:
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
     blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    gain_compensation: bool = True    # one gain per frame solved from the overlaps, so exposure changes leave no seams
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
@@ -98,6 +103,8 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
     png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    exposure_change: float = 1.0        # 1..4: max/min of the camera's per-frame exposure factor (1 = constant)
+    close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
 
 
 @dataclass
@@ -147,10 +154,7 @@ class CameraTrackerConfig:
     voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
     robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
-    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike)
-    flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
-    flying_abs: float = 0.01
-    flying_min_neighbours: int = 4      # of 8
+    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike; what is one: [clouds] flying_*)
     frame_step: int = 1                 # use every n-th frame
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
