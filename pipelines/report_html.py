@@ -261,9 +261,19 @@ def _stitching(out: Path, info: dict | None) -> dict:
     worst = sorted(pairs, key=lambda p: -(p.get("translation_mm") or 0))[:15]
     summary = [(k, f"{v:.3f}" if isinstance(v, float) else v) for k, v in (info.get("summary") or {}).items()
                if not isinstance(v, (dict, list))]
-    return {"panoramas": [str(Path(p).relative_to(out)) if Path(p).is_absolute() else str(p) for p in info["panoramas"]],
+    return {"panoramas": [_relative(out, Path(p)) for p in info["panoramas"]],
             "pairs": len(pairs), "flagged": sum(bool(p.get("flagged")) for p in pairs), "summary": summary,
             "worst": worst}
+
+
+def _relative(out: Path, p: Path) -> str:
+    """A link to `p` that works from report.html, also when the result folder was moved or copied."""
+    if not p.is_absolute():
+        return p.as_posix()
+    if p.is_relative_to(out.resolve()) or p.is_relative_to(out):
+        return p.relative_to(out.resolve() if p.is_relative_to(out.resolve()) else out).as_posix()
+    moved = out / p.parent.name / p.name
+    return moved.relative_to(out).as_posix() if moved.exists() else p.as_uri()
 
 
 def _template():

@@ -51,7 +51,7 @@ def _box_traces(go, boxes, boxes_F: list) -> list:
     return [mesh, lines, labels]
 
 
-def view3d_figure(view, max_points: int = 40_000):
+def view3d_figure(view, max_points: int = 30_000):
     import plotly.graph_objects as go
 
     keep = decimate(view.points_F, max_points)
@@ -84,7 +84,7 @@ _MARK_RENDERED = ("var el = document.getElementById('{plot_id}');"
                   "el.dataset.rendered = el.querySelector('.gl-container canvas') ? 'webgl' : 'no-webgl';")
 
 
-def view3d_div(view, max_points: int = 40_000) -> str:
+def view3d_div(view, max_points: int = 30_000) -> str:
     """HTML of the 3D view: a div plus plotly.js inlined (about 4.8 MB) and the figure's data."""
     fig = view3d_figure(view, max_points)
     return fig.to_html(full_html=False, include_plotlyjs=True, div_id=DIV_ID, post_script=_MARK_RENDERED,

@@ -140,3 +140,15 @@ def test_chromium_renders_the_page_and_its_3d_view(result):
 
     img = np.asarray(Image.open(shot).convert("L"), float)
     assert img.shape[1] == 1300 and img.std() > 10  # not a blank page
+
+
+def test_panorama_links_survive_a_moved_result_folder(tmp_path):
+    from pathlib import Path
+
+    from pipelines.report_html import _relative
+
+    (tmp_path / "panoramas").mkdir()
+    (tmp_path / "panoramas" / "g.png").write_bytes(b"png")
+    assert _relative(tmp_path, tmp_path / "panoramas" / "g.png") == "panoramas/g.png"
+    assert _relative(tmp_path, Path("/was/elsewhere/panoramas/g.png")) == "panoramas/g.png"
+    assert _relative(tmp_path, Path("panoramas/g.png")) == "panoramas/g.png"
