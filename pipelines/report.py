@@ -55,6 +55,14 @@ def write_report(out: Path, report: dict, fused, reg, priors, obstacles) -> None
 
     The map, camera path and obstacles are read back from the files the earlier stages wrote there
     (map.ply, camera_poses.txt, obstacles.json); the in-memory arguments are kept for the callers."""
+    import jinja2
+
+    from scanmap.errors import ScanmapError, warn
+
     from .report_html import write_html
 
-    report["pictures"] = write_html(out, report)
+    try:
+        report["pictures"] = write_html(out, report)
+    except (ScanmapError, OSError, jinja2.TemplateError) as exc:
+        # the map and the exports are written: a page that fails must not take report.json with it
+        warn(f"{out}: report.html not written: {type(exc).__name__}: {exc}")

@@ -40,6 +40,7 @@ class ResultView:
     flagged: np.ndarray           # (m,) bool: the tracker check flagged the frame
     T_world_floor: np.ndarray     # (4, 4)
     ply_comments: dict
+    scene_frame: str = "map"      # frame of obstacles.json (the box table's coordinates)
 
 
 def floor_frame(normal, offset: float) -> np.ndarray:
@@ -72,6 +73,8 @@ def load_result_view(out: Path, report: dict) -> ResultView:
     scene = None
     if (out / "obstacles.json").exists():
         scene = ObstacleScene.from_dict(json.loads((out / "obstacles.json").read_text()))
+    T_scene_map = _scene_from_map(scene, comments.get("frame", "map"), report)
+    points = points @ T_scene_map[:3, :3].T + T_scene_map[:3, 3]
     floor = next((p for p in (scene.planes if scene else []) if p.name == "floor"), None)
     T_wf = floor_frame(floor.normal, floor.offset) if floor is not None else np.eye(4)
     cams = np.zeros((0, 8))
@@ -83,9 +86,24 @@ def load_result_view(out: Path, report: dict) -> ResultView:
     if len(used) != len(cams):  # an older or foreign report: draw the path without the per-frame data
         corr, flagged = np.zeros(len(cams)), np.zeros(len(cams), bool)
     p_cam = geometry.T_from_pose7(cams[:, 1:4], cams[:, 4:8])[:, :3, 3] if len(cams) else np.zeros((0, 3))
+    p_cam = p_cam @ T_scene_map[:3, :3].T + T_scene_map[:3, 3]  # camera_poses.txt is in the map frame
     boxes = list(scene.boxes) if scene else []
     return ResultView(_to_F(T_wf, points), boxes, [_to_F(T_wf, b.corners()) for b in boxes],
-                      _to_F(T_wf, p_cam), cams[:, 0], corr, flagged, T_wf, comments)
+                      _to_F(T_wf, p_cam), cams[:, 0], corr, flagged, T_wf, comments,
+                      scene.frame if scene else "map")
+
+
+def _scene_from_map(scene, map_frame: str, report: dict) -> np.ndarray:
+    """T_scene_map (4, 4): the obstacles may be exported in another frame than the map (floor, robot);
+    the obstacles stage records the transform in report.json (obstacles.T_frame_map)."""
+    if scene is None or scene.frame == map_frame:
+        return np.eye(4)
+    T = (report.get("obstacles") or {}).get("T_frame_map")
+    if T is None:
+        warn(f"obstacles are in frame {scene.frame!r}, the map in {map_frame!r}, and report.json has no "
+             "obstacles.T_frame_map: the pictures draw them as if in one frame")
+        return np.eye(4)
+    return np.asarray(T, dtype=float).reshape(4, 4)
 
 
 def below_floor_share(view: ResultView) -> float:
@@ -147,7 +165,7 @@ def box_rows(view: ResultView, report: dict) -> tuple[list[str], list[list]]:
             extra = {x["name"]: x for x in value}
             break
     keys = sorted({k for x in extra.values() for k, v in x.items()
-                   if k != "name" and isinstance(v, (int, float, str, bool)) and not isinstance(v, dict)})
+                   if k not in _BOX_COLUMNS_SHOWN and isinstance(v, (int, float, str, bool))})
     header = ["name", "x [m]", "y [m]", "z [m]", "size x [m]", "size y [m]", "size z [m]", "volume [m3]",
               "height above floor [m]", *keys]
     rows = []
@@ -159,8 +177,11 @@ def box_rows(view: ResultView, report: dict) -> tuple[list[str], list[list]]:
     return header, rows
 
 
+_BOX_COLUMNS_SHOWN = {"name", "size", "centre", "center", "volume_m3"}  # the scene's own columns
+
+
 def _cell(v):
-    return round(v, 4) if isinstance(v, float) else v
+    return "" if v is None else round(v, 4) if isinstance(v, float) else v
 
 
 def _export_links(out: Path, report: dict) -> list[dict]:
@@ -244,7 +265,7 @@ def write_html(out, report: dict) -> list[str]:
         "report": report, "version": __version__, "ply": view.ply_comments,
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "usable": usable, "problems": problems, "notes": notes, "pictures": pictures,
-        "box_header": box_header, "boxes": boxes, "eval_header": eval_header, "eval_rows": eval_rows,
+        "box_header": box_header, "boxes": boxes, "scene_frame": view.scene_frame, "eval_header": eval_header, "eval_rows": eval_rows,
         "links": _export_links(out, report), "view3d": view3d_div(view),
         "stitching": _stitching(out, report.get("stitching")),
         "config_json": json.dumps(report.get("config", {}), indent=1, default=str),

@@ -49,7 +49,9 @@ def result(tmp_path):
               "t_end": 1.1, "magnitude_m": 0.012}], "segments": [], "icp_check": [], "frames_detail": frames,
               "status_counts": {"tracker": k - 1, "registered": 1},
               "obstacles": {"boxes": 3, "walls": 0, "box_volume_m3": 0.05, "margin_m": 0.012,
-                            "box_list": [{"name": "table_top", "points": 1234, "kind": "box"}]},
+                            "box_list": [{"name": "table_top", "points": 1234, "kind": "box", "size": [1.2, 0.8, 0.04],
+                                          "volume_m3": 0.0384, "frames": 7},
+                                         {"name": "tilted", "points": 5, "kind": "box", "frames": None}]},
               "stitching": None, "files": {"map": "map.ply", "sdf": "obstacles.sdf", "urdf": "obstacles.urdf",
                                            "camera_poses": "camera_poses.txt"}, "config": {"fusion": {"voxel_size": 0.01}}}
     return tmp_path, report
@@ -80,9 +82,35 @@ def test_floor_frame_levels_the_tilted_map(result):
 def test_box_table_joins_the_obstacles_list(result):
     out, report = result
     header, rows = box_rows(load_result_view(out, report), report)
-    assert header[-2:] == ["kind", "points"]
+    assert header[-3:] == ["frames", "kind", "points"]  # the scene's own columns are not repeated
     top = next(r for r in rows if r[0] == "table_top")
-    assert top[-1] == 1234 and top[4:7] == [1.2, 0.8, 0.04]
+    assert top[-1] == 1234 and top[-3] == 7 and top[4:7] == [1.2, 0.8, 0.04]
+    assert next(r for r in rows if r[0] == "tilted")[-3] == ""  # unknown stays empty, not "None"
+
+
+def test_obstacles_in_another_frame_are_drawn_with_the_map(result):
+    """--frame robot/floor exports the obstacles in that frame; report.json carries T_frame_map."""
+    from scanmap.obstacles import ObstacleScene
+
+    out, report = result
+    before = load_result_view(out, report)
+    T = np.eye(4)
+    T[:3, 3] = [10.0, -2.0, 0.5]  # robot base 10 m away from the map origin
+    d = json.loads((out / "obstacles.json").read_text())
+    scene = ObstacleScene.from_dict(d)
+    for b in scene.boxes:
+        b.T_world_box = T @ b.T_world_box
+    scene.planes[0].offset -= scene.planes[0].normal @ T[:3, 3]
+    scene.frame = "robot"
+    (out / "obstacles.json").write_text(json.dumps(scene.to_dict()))
+    after = load_result_view(out, dict(report, obstacles=dict(report["obstacles"], T_frame_map=T.tolist())))
+    assert after.scene_frame == "robot"
+    # the same picture: heights unchanged, map, boxes and cameras where they were relative to each other
+    # (the floor frame's origin is the floor point nearest the scene frame's origin, so it moves with it)
+    np.testing.assert_allclose(after.points_F[:, 2], before.points_F[:, 2], atol=1e-6)
+    corner_before, corner_after = before.boxes_F[0][0], after.boxes_F[0][0]
+    np.testing.assert_allclose(after.points_F - corner_after, before.points_F - corner_before, atol=1e-6)
+    np.testing.assert_allclose(after.cams_F - corner_after, before.cams_F - corner_before, atol=1e-6)
 
 
 def test_verdict_says_why():
