@@ -24,7 +24,7 @@ def test_map_ply_fields_and_header(tmp_path, fused):
     v, comments = load_ply(path)
     assert comments == {"scanmap": __version__, "content": "fused_map", "frame": "floor", "units": "m",
                         "voxel_size": "0.01"}
-    assert v.dtype["x"] == np.float32 and v.dtype["observations"] == np.uint32
+    assert v.dtype["x"] == np.float32 and v.dtype["observations"] == np.int32  # int: Open3D skips uint
     assert v.dtype.names == ("x", "y", "z", "nx", "ny", "nz", "weight", "observations", "frames_seen", "tentative")
     assert v.dtype.itemsize == 9 * 4 + 1  # 37 bytes a point (was 48: float64 x y z + normals only)
     np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), fused.points, atol=1e-6)
@@ -51,6 +51,8 @@ def test_open3d_reads_points_and_normals(tmp_path, fused):
     np.testing.assert_allclose(np.asarray(pc.normals), fused.normals, atol=1e-6)
     t = o3d.t.io.read_point_cloud(str(path))  # the tensor API keeps the extra fields
     assert t.point.positions.shape == (len(fused), 3)
+    assert {"weight", "observations", "frames_seen", "tentative"} <= set(t.point)
+    np.testing.assert_array_equal(t.point["frames_seen"].numpy().ravel(), fused.frames)
 
 
 def test_trimesh_reads_the_fields(tmp_path, fused):

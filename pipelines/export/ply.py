@@ -2,7 +2,7 @@
 per-voxel fields, readable by Open3D, trimesh, CloudCompare and PCL.
 
 Vertex properties: x y z (float32, metres), nx ny nz (float32, unit), weight (float32, summed
-fusion weight), observations (uint32, points fused into the voxel), frames_seen (uint32, frames that
+fusion weight), observations (int32, points fused into the voxel), frames_seen (int32, frames that
 saw it), then where the map has them: amplitude (float32, mean ToF amplitude) and tentative (uint8,
 1 = voxel made only of points that passed the relaxed filter). Header comments carry
 `key value` pairs: scanmap version, frame, units, voxel_size.
@@ -24,7 +24,7 @@ _NUMPY_TYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float32": "f4", "uint32
 def map_vertices(fused) -> np.ndarray:
     """FusedMap (pipelines.fusion) -> (n,) structured array of the PLY vertex properties."""
     cols = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
-            ("weight", "f4"), ("observations", "u4"), ("frames_seen", "u4")]
+            ("weight", "f4"), ("observations", "i4"), ("frames_seen", "i4")]
     amplitude = getattr(fused, "amplitude", None)
     tentative = getattr(fused, "tentative", None)
     if amplitude is not None:
