@@ -47,7 +47,7 @@ def _figsize(view, a: int, b: int) -> tuple[float, float]:
     """A figure whose plot area has the aspect of what it draws (no squeezed strips), 10 in wide."""
     parts = [p[:, [a, b]] for p in (view.points_F, view.cams_F) if len(p)]
     ext = np.ptp(np.concatenate(parts), axis=0) if parts else np.ones(2)
-    ratio = float(np.clip(ext[1] / max(ext[0], 1e-6), 0.2, 1.3))
+    ratio = float(np.clip(ext[1] / max(ext[0], 1e-6), 0.3, 1.3))
     return 10.0, 1.55 + 7.7 * ratio  # plot area 7.7 in wide; the rest: labels and colour bars
 
 
@@ -82,8 +82,8 @@ def _view(out: Path, view, name: str, a: int, b: int, max_pixels: int) -> dict:
         grid, extent = raster(P[:, [a, b]], P[:, c_axis], cell, "max" if c_axis == 2 else "min")
         im = ax.imshow(grid, origin="lower", extent=extent, interpolation="nearest",
                        cmap="viridis" if name == "top" else "cividis")
-        what = "height above the floor" if c_axis == 2 else f"{AXES[c_axis]} of the nearest point"
-        fig.colorbar(im, cax=cax_map, label=f"map: {what} [m]")
+        what = "height above floor" if c_axis == 2 else f"{AXES[c_axis]} of nearest point"
+        fig.colorbar(im, cax=cax_map).set_label(f"map: {what} [m]", fontsize=9)
     else:
         cax_map.remove()
     outlines = _outlines(view.boxes_F, a, b)
@@ -106,6 +106,7 @@ def _view(out: Path, view, name: str, a: int, b: int, max_pixels: int) -> dict:
     else:
         cax_cam.remove()
     ax.set_aspect("equal")
+    ax.set_anchor("S")  # equal aspect leaves room: keep it above the plot, not between plot and colour bar
     ax.set_xlabel(f"{AXES[a]} [m]")
     ax.set_ylabel(f"{AXES[b]} [m]")
     fn = f"report_{name}.png"
