@@ -32,7 +32,7 @@ class ResultView:
     """What the pictures draw, in the floor frame F (z up from the fitted floor, origin on it)."""
 
     points_F: np.ndarray          # (n, 3) map points
-    boxes: list                   # scanmap.obstacles.Box in the map frame
+    boxes: list                   # scanmap.obstacles.Box in the scene's frame (obstacles.json)
     boxes_F: list                 # (8, 3) corners per box
     cams_F: np.ndarray            # (m, 3) camera positions of the used frames
     cam_t: np.ndarray             # (m,) their times
