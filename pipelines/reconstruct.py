@@ -13,8 +13,10 @@ Stages, each a function below with its config section, its inputs and its output
     export      Obstacles, [reconstruct]         -> planner files
     report      everything above                 -> report.json, report.html
 
-The pipeline receives an opened Session and never opens devices. Frames are read once per pass
-(coarse clouds, fusion, free space, TSDF) so memory stays bounded by the map, not by the recording.
+The pipeline receives an opened Session and never opens devices. Every pass (coarse clouds,
+stitching, fusion, free space, TSDF) loads frames through the Session, which keeps the decoded
+frames in memory up to ``[reconstruct] frame_cache_mb``: a frame is read and decoded once, and
+memory stays bounded whatever the length of the recording.
 """
 from __future__ import annotations
 
@@ -47,10 +49,12 @@ class ReconstructionResult:
 
 @dataclass
 class RegistrationClouds:
-    """Output of the clouds stage: one downsampled cloud per frame (None where the frame did not load)
-    and the number of valid points each frame gave before downsampling `(m,) int`."""
+    """Output of the clouds stage: one downsampled cloud per frame (None where the frame did not load),
+    the number of certain points each frame gave before downsampling `(m,) int`, and the frames' full
+    clouds (camera frame, tentative points flagged) kept for fusion within a memory bound."""
     clouds: list
     points_per_frame: np.ndarray
+    camera_clouds: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -120,37 +124,53 @@ def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- stages
 
 def select_frames(session, cfg: ReconstructConfig):
-    """The session restricted to every ``frame_step``-th frame, at most ``max_frames`` of them."""
+    """The session restricted to every ``frame_step``-th frame, at most ``max_frames`` of them, its
+    decoded frames kept in memory (``frame_cache_mb``) so each is read once, not once per pass."""
     records = session.frames[::max(1, cfg.frame_step)]
     if cfg.max_frames > 0:
         records = records[:cfg.max_frames]
     if not records:
         raise ScanmapError(f"{session.path}: no frames to reconstruct")
-    return session.subset(records)
+    return session.subset(records).cache_frames(cfg.frame_cache_mb * 2 ** 20)
 
 
-def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Progress) -> RegistrationClouds:
-    """First pass over the frames: clouds within ``reg_cfg.max_range``, downsampled to the finest
-    registration voxel, in the camera frame. A frame that does not load is warned about and left None."""
+def fusion_cloud(session, frame, cfg: CloudConfig):
+    """A frame's full cloud in the camera frame, tentative points (the relaxed flying-pixel test)
+    flagged: what fusion integrates; its certain points are what registration aligns."""
+    return clouds_mod.frame_to_cloud(frame.depth_m, session.camera, cfg, frame.valid, frame.amplitude,
+                                     tentative=True)
+
+
+def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Progress,
+                keep_bytes: int = 0) -> RegistrationClouds:
+    """First pass over the frames: each frame's cloud is made once; its certain points within
+    ``reg_cfg.max_range``, downsampled to the finest registration voxel (camera frame), are for
+    registration, and the whole cloud is kept for fusion while the kept clouds stay under
+    ``keep_bytes``. A frame that does not load is warned about and left None."""
     from .registration import FrameCloud
 
     voxel = reg_cfg.voxels[-1]
-    out: list[FrameCloud | None] = []
-    n_points = np.zeros(len(session.frames), int)
+    out = RegistrationClouds([], np.zeros(len(session.frames), int))
+    kept = 0
     for k, rec in enumerate(session.frames):
         try:
             fr = session.load_frame(rec)
         except ScanmapError as exc:
             warn(f"{session.name}: skipped {exc}")
-            out.append(None)
+            out.clouds.append(None)
             continue
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg, fr.valid, fr.amplitude)
-        n_points[k] = len(c)
-        near = np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range
+        c = fusion_cloud(session, fr, cfg)
+        certain = np.ones(len(c), bool) if c.tentative is None else ~c.tentative
+        out.points_per_frame[k] = int(certain.sum())
+        near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
-        out.append(FrameCloud(p, n))
+        out.clouds.append(FrameCloud(p, n))
+        size = c.points.nbytes + c.normals.nbytes + c.weights.nbytes + c.pixels.nbytes
+        if kept + size <= keep_bytes:
+            out.camera_clouds[k] = c
+            kept += size
         prog("clouds", k + 1, len(session.frames))
-    return RegistrationClouds(out, n_points)
+    return out
 
 
 def stitching_stage(session, cfg, out: Path, prog: Progress) -> dict:
@@ -169,15 +189,16 @@ def stitching_stage(session, cfg, out: Path, prog: Progress) -> dict:
 
 
 def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: FusionConfig,
-                 cloud_cfg: CloudConfig, prog: Progress) -> FusionOutput:
-    """Second pass: the used frames' clouds (tentative points kept) fused at their final poses
-    ``T_world_camera (m, 4, 4)``; then surface projection and free-space carving."""
+                 cloud_cfg: CloudConfig, prog: Progress, camera_clouds: dict | None = None) -> FusionOutput:
+    """Second pass: the used frames' clouds (tentative points kept; from ``camera_clouds`` where the
+    clouds stage kept them, consumed here) fused at their final poses ``T_world_camera (m, 4, 4)``;
+    then surface projection and free-space carving."""
     fusion = VoxelFusion(cfg.voxel_size, cfg.buffer_points)
     used_idx = np.flatnonzero(used)
+    camera_clouds = {} if camera_clouds is None else camera_clouds
     fused_frames = []
-    for k, fr in _readable_frames(session, used_idx, prog, "fusion"):
-        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cloud_cfg, fr.valid, fr.amplitude,
-                                      tentative=True).transformed(T_world_camera[k])
+    for k, c in _fusion_clouds(session, used_idx, camera_clouds, cloud_cfg, prog):
+        c = c.transformed(T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights, c.tentative)
         fused_frames.append(k)
     fused = fusion.result(min_frames=min(cfg.min_frames, max(1, len(used_idx))),
@@ -192,6 +213,20 @@ def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: Fus
     if cfg.carve_max_frames > 0:
         fused, carved = carve_free_space(session, fused, T_world_camera, used_idx, cfg, prog)
     return FusionOutput(fused, carved, fused_frames)
+
+
+def _fusion_clouds(session, positions, camera_clouds: dict, cfg: CloudConfig, prog: Progress):
+    """(position, camera-frame Cloud) of the frames at ``positions`` that load: the kept cloud if there
+    is one (dropped from ``camera_clouds`` as it is used), else made again from the frame."""
+    for j, k in enumerate(positions):
+        c = camera_clouds.pop(k, None)
+        if c is None:
+            try:
+                c = fusion_cloud(session, session.load_frame(session.frames[k]), cfg)
+            except ScanmapError:
+                continue    # the clouds stage warned about it
+        yield k, c
+        prog("fusion", j + 1, len(positions))
 
 
 def carve_free_space(session, fused: FusedMap, T_world_camera: np.ndarray, positions, cfg: FusionConfig,
@@ -282,7 +317,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     with timed(timings, "poses"):
         priors = prior_poses(view, cfg.poses)
     with timed(timings, "clouds"):
-        clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog)
+        clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
@@ -291,7 +326,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         with timed(timings, "stitching"):
             stitching = stitching_stage(view, cfg.stitch, out, prog)
     with timed(timings, "fusion"):
-        fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog)
+        fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds)
+    clouds.camera_clouds = {}  # frames registration did not use
     files["map"] = write_map(fusion.fused, out)
     if cfg.fusion.tsdf_mesh:
         with timed(timings, "tsdf"):

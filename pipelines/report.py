@@ -38,9 +38,17 @@ def build_report(session, cfg, *, priors, clouds, reg, fusion, obstacles, stitch
         "status_counts": {s: reg.status.count(s) for s in sorted(set(reg.status))},
         "obstacles": obstacles.stats if obstacles is not None else None,
         "stitching": stitching,
+        "frame_cache": _cache_stats(getattr(session, "frame_cache", None)),
         "files": files,
         "config": config_to_dict(cfg),
     }
+
+
+def _cache_stats(cache) -> dict | None:
+    """How often the passes found a frame decoded already (pipelines read each frame once)."""
+    if cache is None:
+        return None
+    return {"hits": cache.hits, "misses": cache.misses, "mb": round(cache.bytes / 2 ** 20, 1)}
 
 
 def _frame_detail(record, k: int, priors, reg) -> dict:

@@ -56,6 +56,36 @@ class Frame:
         return ok
 
 
+class FrameCache:
+    """Decoded frames up to ``max_bytes``. Once full it keeps what it holds and adds nothing: the
+    passes of a reconstruction read the frames in the same order, and evicting the oldest for the
+    newest (LRU) would make every later pass miss them all."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
+        self.hits = self.misses = 0
+        self._frames: dict = {}
+
+    def get(self, key) -> Frame | None:
+        frame = self._frames.get(key)
+        if frame is None:
+            self.misses += 1
+        else:
+            self.hits += 1
+        return frame
+
+    def put(self, key, frame: Frame) -> None:
+        arrays = [a for a in (frame.depth_m, frame.amplitude, frame.confidence) if a is not None]
+        size = sum(a.nbytes for a in arrays)
+        if self.bytes + size > self.max_bytes:
+            return
+        for a in arrays:
+            a.flags.writeable = False     # shared by every pass: a caller that writes into one fails loudly
+        self._frames[key] = frame
+        self.bytes += size
+
+
 @dataclass
 class PoseStream:
     """A tracker's pose stream: times ``(n,)`` s, poses ``T_tracking_tracker (n, 4, 4)``, valid ``(n,) bool``."""
@@ -118,6 +148,7 @@ class Session:
         self.depth_scale = camera.depth_scale if depth_scale is None else depth_scale
         self._read_image = read_image or read_png
         self._by_index = {f.index: f for f in frames}
+        self.frame_cache: FrameCache | None = None
 
     def __repr__(self) -> str:
         return f"Session({str(self.path)!r}, kind={self.kind}, frames={len(self.frames)}, poses={len(self.poses)})"
@@ -139,6 +170,13 @@ class Session:
         p = Path(rel)
         return p if p.is_absolute() else self.path / p
 
+    def cache_frames(self, max_bytes: int) -> "Session":
+        """Keep decoded frames in memory, up to ``max_bytes`` (0: off), so that passes after the first
+        over the same frames do not read and decode them again; returns self. Cached frames are
+        read-only arrays shared by every caller."""
+        self.frame_cache = FrameCache(max_bytes) if max_bytes > 0 else None
+        return self
+
     def load_frame(self, which: FrameRecord | int) -> Frame:
         """Load one frame (a record or a frame index); raises :class:`SessionError` if it is unreadable."""
         if isinstance(which, (int, np.integer)):
@@ -147,6 +185,17 @@ class Session:
             rec = self._by_index[int(which)]
         else:
             rec = which
+        cache = self.frame_cache
+        if cache is None:
+            return self._decode(rec)
+        key = (rec.index, rec.depth)
+        frame = cache.get(key)
+        if frame is None:
+            frame = self._decode(rec)
+            cache.put(key, frame)
+        return frame
+
+    def _decode(self, rec: FrameRecord) -> Frame:
         cam = self.camera
         raw = self._read_image(self._file(rec.depth))
         if raw.shape != (cam.height, cam.width) or raw.dtype != np.uint16:

@@ -56,6 +56,16 @@ def test_every_stage_sees_the_frame_subset(sim, tmp_path, monkeypatch):
         return {"status": "recorded by the test"}
 
     monkeypatch.setattr(stitch_run, "stitch_stage", fake_stitch)
+    from scanmap.session_base import Session
+
+    decoded = []
+    decode = Session._decode
+    monkeypatch.setattr(Session, "_decode", lambda self, rec: decoded.append(rec.index) or decode(self, rec))
+    import pipelines.reconstruct as rec_mod
+
+    clouds_made = []
+    make = rec_mod.fusion_cloud
+    monkeypatch.setattr(rec_mod, "fusion_cloud", lambda s, fr, c: clouds_made.append(fr.index) or make(s, fr, c))
     cfg = Config()
     cfg.reconstruct.frame_step, cfg.reconstruct.max_frames = 2, 4
     cfg.reconstruct.report, cfg.reconstruct.exports = False, []
@@ -69,6 +79,10 @@ def test_every_stage_sees_the_frame_subset(sim, tmp_path, monkeypatch):
     assert set(rep["timings_s"]) >= {"poses", "clouds", "registration", "stitching", "fusion", "obstacles",
                                      "export", "total"}
     assert res.files["map"] == "map.ply" and (tmp_path / "out" / "map.ply").stat().st_size > 0
+    # clouds, fusion and free space each went over the frames: each was read and decoded once, and
+    # its cloud made once (the clouds stage's, kept for fusion)
+    assert sorted(decoded) == expected and rep["frame_cache"]["hits"] >= len(expected)
+    assert sorted(clouds_made) == expected
 
 
 def test_progress_lines_estimate_the_time_left_per_stage():
