@@ -92,12 +92,13 @@ def main() -> None:
         tum = ROOT.parents[1] / "shared" / "data" / "tum_fr1_rpy"
     results = {}
     for name in args.sessions:
-        path = _sim_session(work, args.frames, args.seed) if name == "sim" else tum if name == "tum" else Path(name)
+        path = _sim_session(work, args.frames, args.seed) if name == "sim" else tum if name == "tum" else Path(name).resolve()
         session = open_session(path)
         t = np.array([f.t for f in session.frames])
         recording_s = float(t[-1] - t[0]) * len(t) / max(len(t) - 1, 1)   # n frame periods
         base = open3d_baseline(session)
-        ours = scanmap_reconstruct(session, work / f"out-{Path(path).parent.name if name == 'sim' else name}")
+        label = name if name in ("sim", "tum") else (path.parent.name if path.name == "session" else path.name)
+        ours = scanmap_reconstruct(session, work / f"out-{label}")
         r = {"session": str(path), "frames": len(session.frames),
              "size": f"{session.camera.width}x{session.camera.height}", "recording_s": recording_s,
              "open3d_baseline": base, "scanmap": ours,
