@@ -293,12 +293,15 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
                                              min_overlap=cfg.min_overlap,
                                              max_baseline_ratio=cfg.max_baseline_ratio, max_group_size=cfg.max_group_size)
         if (sel & ~valid_all).any():
-            # a tracking loss must not cost the panorama its frames: they are stitched by time order;
-            # their pairs only go unchecked against the tracker
             warn(f"{session.name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose "
                  "grouped by time (their pairs are not checked against the tracker)")
-            groups_pos += binning.group_by_time(np.flatnonzero(sel & ~valid_all), groups_pos, cfg.max_group_size,
-                                                cfg.frame_step)
+        # a frame alone in its group could never be stitched: frames without a pose (a tracking loss)
+        # and those binning left alone (a fast close pass outruns the baseline limit) go by time order,
+        # as consecutive frames of a hand-held camera overlap most; the homography checks decide
+        alone = [g[0] for g in groups_pos if len(g) == 1]
+        groups_pos = [g for g in groups_pos if len(g) > 1]
+        loose = np.union1d(np.flatnonzero(sel & ~valid_all), np.asarray(alone, int))
+        groups_pos += binning.group_by_time(loose, groups_pos, cfg.max_group_size, cfg.frame_step)
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
 
     groups: list[GroupResult] = []
