@@ -1,6 +1,5 @@
 """Stitching real camera images: the TUM fr1_rpy slice (../shared/data/tum_fr1_rpy), its grey images
 imported as amplitude, its motion-capture trajectory as the tracker."""
-import copy
 import json
 
 import numpy as np
@@ -8,15 +7,6 @@ import pytest
 
 from scanmap.config import StitchConfig
 from scanmap.session import open_session
-
-
-def _subset(session, records):
-    if hasattr(session, "subset"):
-        return session.subset(records)
-    sub = copy.copy(session)
-    sub.frames = list(records)
-    sub._by_index = {r.index: r for r in records}
-    return sub
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +51,7 @@ def test_tum_rgb_turned_grey(shared_data, tmp_path):
 def test_tum_slice_stitches_and_decomposes_against_the_mocap(tum, tmp_path):
     from pipelines.stitching.evaluate import frames_in_pairs_share
     from pipelines.stitching.run import run_stitching, write_outputs
-    sub = _subset(tum, tum.frames[20:30])           # ~0.7 s of turning at up to 60 deg/s
+    sub = tum.subset(tum.frames[20:30])           # ~0.7 s of turning at up to 60 deg/s
     res = run_stitching(sub, StitchConfig(max_group_size=5, n_features=1000))
     d = json.loads(write_outputs(res, tmp_path).read_text())
     assert {k for g in d["groups"] for k in g["frames"]} <= {r.index for r in sub.frames}
