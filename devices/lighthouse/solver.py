@@ -25,10 +25,12 @@ from . import lh1, lh2
 from .basestation import BaseStation
 from .model import TrackedObject
 
-# the time budgets count this thread's CPU time: on a shared machine the wall clock also counts the
-# others' work, and a budget on it would drop cycles that a free core solves in time (thread_time:
-# process_time costs ~30 us a call here)
+# The budget of seeded starts counts this thread's CPU time: on a shared machine the wall clock also
+# counts the others' work, and a budget on it would drop cycles that a free core solves in time. The
+# CPU clock is a system call (slow on a loaded machine), so it is read once per call of solve /
+# solve_many; the per-cycle cap against pathological input is on the (cheap) wall clock.
 _clock = time.thread_time
+_wall = time.perf_counter
 
 
 @dataclass
@@ -47,7 +49,7 @@ class SolverConfig:
     jump_margin_m: float = 0.02
     give_up_rms_rad: float = 0.05      # still above this after `give_up_iters` iterations: cannot fit
     give_up_iters: int = 5
-    cycle_budget_s: float = 0.25       # CPU-time limit of one cycle's solve (a cap for pathological input)
+    cycle_budget_s: float = 0.5        # wall-clock cap of one cycle's solve (against pathological input)
     budget_ratio: float = 0.2          # seeded starts only while solving used < this many s per s of data
     budget_allowance_s: float = 1.0    # ... plus this much
     bad_station_rad: float = 0.02      # a station this far off the pose the others agree on is dropped
@@ -290,8 +292,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
-        # the CPU clock is a system call: look at it every few iterations only
-        if done.all() or (it % 4 == 0 and _clock() > deadline):
+        if done.all() or _wall() > deadline:
             break
     return R, t, r, it
 
@@ -350,7 +351,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         if a.max() <= cfg.outlier_rad:
             break                                   # the common case: nothing to reject, no median needed
         bad = a > max(cfg.outlier_rad, 4 * 1.4826 * np.median(a))
-        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _clock() > deadline:
+        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _wall() > deadline:
             break
         idx = np.flatnonzero(keep)
         keep[idx[bad]] = False
@@ -512,8 +513,7 @@ class CycleSolver:
                 self.events.append((t_c, int(k), "readmitted", off))
 
     def _fit(self, t_c: float, full: CycleProblem, warm=None, warm_key=None) -> CycleResult:
-        w0 = _clock()
-        deadline = w0 + self.cfg.cycle_budget_s
+        deadline = _wall() + self.cfg.cycle_budget_s
         prob, aside = self._split(full)
         if warm_key != frozenset(self.dropped):
             warm = None                 # the batch was solved with another set of stations
@@ -532,7 +532,6 @@ class CycleSolver:
         if f.status == OK:
             self._check_dropped(aside, f.R, f.t, t_c)
         st_rms = self._station_rms(prob, f)
-        self.spent_s += _clock() - w0
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
         rms = float(np.sqrt(np.mean(f.res ** 2)))
@@ -549,7 +548,10 @@ class CycleSolver:
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
-        return self._fit(*self._prepare(t, lh, sensor, axis, angle))
+        c0 = _clock()
+        r = self._fit(*self._prepare(t, lh, sensor, axis, angle))
+        self.spent_s += _clock() - c0
+        return r
 
     def solve_many(self, cycles: list[tuple]) -> list[CycleResult]:
         """Consecutive cycles (each a (t, lh, sensor, axis, angle) tuple, filtered), in order.
@@ -559,11 +561,12 @@ class CycleSolver:
         before it, else seeds). The results are those of `solve` on each in turn, at a fraction of
         the per-cycle overhead.
         """
+        c0 = _clock()
         preps = [self._prepare(*c) for c in cycles]
         warm = {}
         key = frozenset(self.dropped)
         if self.R_prev is not None and len(preps) > 1:
-            w0 = _clock()
+            w0 = _wall()
             used = [self._split(p)[0] for _, p in preps]
             idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
@@ -574,8 +577,13 @@ class CycleSolver:
                                         20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
                                         self.cfg.give_up_iters)
                 warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
-            self.spent_s += _clock() - w0
-        return [self._fit(t_c, p, warm.get(i), key) for i, (t_c, p) in enumerate(preps)]
+        out = []
+        for i, (t_c, p) in enumerate(preps):
+            out.append(self._fit(t_c, p, warm.get(i), key))
+            now = _clock()                      # the budget of the next cycle's seeding sees this one's cost
+            self.spent_s += now - c0
+            c0 = now
+        return out
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
