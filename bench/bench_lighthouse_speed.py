@@ -49,6 +49,16 @@ def agreement(d, settle_s: float = 1.0, imu: bool = False) -> tuple[str, float, 
     return kind, c.median_mm, c.p95_mm, cover, c.n
 
 
+def machine_speed() -> float:
+    """ns per iteration of a fixed pure-Python loop (a free modern core: about 30-60 ns): how loaded this
+    machine is while the figures are taken (the solver's per-cycle work is mostly Python-level numpy calls)."""
+    c0 = time.process_time()
+    x = 0
+    for i in range(1_000_000):
+        x += i
+    return (time.process_time() - c0) * 1e3
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lighthouse"))
@@ -58,6 +68,7 @@ def main() -> int:
     data = Path(a.data)
     if not data.exists():
         data = Path("/work/shared/data/lighthouse")
+    print(f"machine: {machine_speed():.0f} ns per reference loop iteration (free modern core: ~30-60)")
     print(f"{'recording':36s} {'dur_s':>6s} {'wall_s':>6s} {'cpu_s':>6s} {'x_rt':>6s} {'x_rt_cpu':>8s}  device "
           f"{'valid':>6s} {'verdict':17s} {'ref':13s} {'med_mm':>7s} {'p95_mm':>7s} {'cover':>6s}"
           + ("  imu_hz imu_med imu_p95" if a.imu else ""))

@@ -76,3 +76,14 @@ def test_solve_rf_capture_without_calibration_and_merit(lh, tmp_path, capsys):
     assert main(["lighthouse", "info", str(lh / "tracker-gen2-buttons.pcap.gz"), "--merit", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["merit"][0]["device"] == "WM" and info["merit"][0]["valid"] == m["valid"]
+
+
+def test_solve_imu_rate(lh, tmp_path, capsys):
+    out = tmp_path / "imu.csv"
+    assert main(["lighthouse", "solve", f"pcap://{lh / 'tracker-gen2-buttons.pcap.gz'}", "--imu", "-o", str(out)]) == 0
+    s = read_poses_csv(out)
+    dt = np.median(np.diff(s.t))
+    assert 0.003 < dt < 0.005                                # the Watchman's 250 Hz IMU, not the 54 Hz rotor
+    assert s.valid.sum() > 600
+    p = s.positions[s.valid]
+    assert np.all(np.std(p, axis=0) < 0.05)
