@@ -28,14 +28,23 @@ def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head") -> 
     return w_imu @ R.T
 
 
-def device_to_host_time(timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:
-    """Map 48 MHz device ticks (32-bit, wrapping) onto host seconds (lower envelope of the delay)."""
+def device_to_host_time(timecode: np.ndarray, t_host: np.ndarray, max_disagree_s: float = 0.25) -> np.ndarray:
+    """Map 48 MHz device ticks (32-bit, wrapping) onto host seconds (lower envelope of the delay).
+
+    Where the device clock steps (a restart, a mode switch) so that its advance disagrees with the
+    host's by more than `max_disagree_s`, a new stretch starts with its own offset.
+    """
     tc = np.asarray(timecode, np.int64)
+    th = np.asarray(t_host, float)
     d = np.diff(tc)
     d = np.where(d < -(1 << 31), d + (1 << 32), d)
     s = np.r_[0, np.cumsum(d)] / TICK_HZ
-    # USB only ever delays: the smallest host-minus-device offset is the closest to the truth
-    return s + np.min(np.asarray(t_host, float) - s)
+    brk = np.flatnonzero(np.abs(np.diff(s) - np.diff(th)) > max_disagree_s) + 1
+    out = np.empty(len(s))
+    for a, b in zip(np.r_[0, brk], np.r_[brk, len(s)]):
+        # USB only ever delays: the smallest host-minus-device offset is the closest to the truth
+        out[a:b] = s[a:b] + np.min(th[a:b] - s[a:b])
+    return out
 
 
 def fuse_imu(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_gap_s: float = 0.1,
