@@ -573,7 +573,9 @@ class CycleSolver:
             if len(idx) > 1:
                 big = stack_problems([used[i] for i in idx])
                 k = len(idx)
-                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), np.repeat(self.t_vec_prev[None], k, 0),
+                # each cycle starts where the last two valid poses say the object is by then
+                t0s = np.stack([self._expect(preps[i][0])[0] for i in idx])
+                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), t0s,
                                         20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
                                         self.cfg.give_up_iters)
                 warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
