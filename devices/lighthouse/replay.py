@@ -48,7 +48,11 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
         by_ch = {b.channel: i for i, b in enumerate(stations)}
         lh = np.array([by_ch.get(int(c), -1) for c in B["channel"]])
         m = lh >= 0
-        return B["t"][m], lh[m], B["sensor"][m].astype(int), B["plane"][m].astype(int), B["angle"][m]
+        # the device's own 48 MHz time of each hit (on the host clock): the line times lag it by a few
+        # ms and come in USB batches, which blurs a moving object's cycle
+        from .imu import device_to_host_time
+        t = device_to_host_time(B["timecode"], B["t"]) if len(B["timecode"]) > 1 else B["t"]
+        return t[m], lh[m], B["sensor"][m].astype(int), B["plane"][m].astype(int), B["angle"][m]
     A = d.table("A")
     if len(A["t"]) == 0 and len(d.table("C")["t"]) and d.config is not None:
         from .model import object_from_config

@@ -136,6 +136,9 @@ class CycleProblem:
         self.all_g2 = bool(self.g2.all())
 
     w: np.ndarray | None = None       # (k,m) weights of a stacked batch (0 = padding), see stack_problems
+    # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
+    # motion within a cycle, from the velocity of the last poses); None = a still object
+    dp: np.ndarray | None = None
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -147,7 +150,8 @@ class CycleProblem:
         bat = self.p_obj.ndim == 3
         m = self.angle.shape[-1]
         q = np.einsum("kij,kmj->kmi" if bat else "kij,mj->kmi", R, self.p_obj)          # R p_obj (k,m,3)
-        p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, q + t[:, None, :]) + self.t_lh
+        pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
+        p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
         cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
         axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
@@ -186,6 +190,7 @@ class CycleProblem:
         for k in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
             setattr(c, k, getattr(self, k)[keep])
         c.all_g2, c.w = self.all_g2, None
+        c.dp = None if self.dp is None else self.dp[keep]
         return c
 
 
@@ -200,6 +205,9 @@ def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
             rows.append(np.concatenate([a, np.repeat(a[:1], m - len(a), axis=0)]))
         setattr(c, key, np.stack(rows))
     c.w = np.stack([np.r_[np.ones(len(p.angle)), np.zeros(m - len(p.angle))] for p in probs])
+    if any(p.dp is not None for p in probs):
+        c.dp = np.stack([np.concatenate([p.dp if p.dp is not None else np.zeros((len(p.angle), 3)),
+                                         np.zeros((m - len(p.angle), 3))]) for p in probs])
     c.all_g2 = all(p.all_g2 for p in probs)
     return c
 
@@ -313,8 +321,11 @@ class CycleFit:
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
               prior: tuple[np.ndarray, np.ndarray] | None = None, allow_seed: bool = True,
               deadline: float = np.inf, warm: tuple | None = None,
-              expect: tuple[np.ndarray, float] | None = None) -> CycleFit:
+              expect: tuple[np.ndarray, float] | None = None, reseed: bool = True) -> CycleFit:
     """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds.
+
+    With `reseed` False (the prior is a moment old), a warm start that fails is not followed by
+    seeds: the cycle is invalid, and the seeds wait until tracking has been lost for a while.
 
     `warm` (R, t, residuals (1,m)): the result of a warm start already run (a batch of cycles).
     `expect` (position (3,), bound m): where the object can be; a pose farther away is not valid.
@@ -331,8 +342,10 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         rms = np.sqrt(np.mean(r[0] ** 2))
         near = np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
             np.linalg.norm(tw[0] - expect[0]) <= expect[1]
-        if near and rms <= 4 * cfg.max_rms_rad:
-            R, t, r = Rw[0], tw[0], r[:1]
+        if near and rms <= (4 * cfg.max_rms_rad if reseed else cfg.give_up_rms_rad):
+            R, t, r = Rw[0], tw[0], r[:1]            # (outliers are dealt with below)
+        elif not reseed:
+            return CycleFit(Rw[0], tw[0], r[0], keep, ABOVE_RMS if near else JUMP)
     if R is None:
         if not allow_seed:
             return CycleFit(None, None, None, keep, OVER_BUDGET)
@@ -418,14 +431,19 @@ class CycleSolver:
         self.events: list[tuple[float, int, str, float]] = []
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
 
+    def _velocity(self, t_c: float) -> np.ndarray | None:
+        """World velocity (3,) of the object from the last two valid poses, if they are recent."""
+        if self.p_prev2 is None or not (0 < self.t_prev - self.t_prev2 < 0.1) or t_c - self.t_prev > 0.1:
+            return None
+        return (self.t_vec_prev - self.p_prev2) / (self.t_prev - self.t_prev2)
+
     def _expect(self, t_c: float) -> tuple[np.ndarray, float] | None:
         """Constant-velocity prediction of the position at t_c and how far a real object can be from it."""
         if self.t_vec_prev is None or t_c - self.t_prev >= self.cfg.reseed_after_s:
             return None
         dt = t_c - self.t_prev
-        v = np.zeros(3)
-        if self.p_prev2 is not None and 0 < self.t_prev - self.t_prev2 < 0.1:
-            v = (self.t_vec_prev - self.p_prev2) / (self.t_prev - self.t_prev2)
+        v = self._velocity(t_c)
+        v = np.zeros(3) if v is None else v
         return self.t_vec_prev + v * dt, 0.5 * self.cfg.max_accel_mps2 * dt * dt + self.cfg.jump_margin_m
 
     @property
@@ -464,7 +482,11 @@ class CycleSolver:
         key = (lh * 64 + sensor) * 2 + axis
         _, last = np.unique(key[::-1], return_index=True)
         pick = np.sort(len(key) - 1 - last)
-        return t_c, CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        v = self._velocity(t_c)
+        if v is not None:
+            prob.dp = v * (t[pick] - t_c)[:, None]
+        return t_c, prob
 
     def _split(self, prob: CycleProblem) -> tuple[CycleProblem, CycleProblem | None]:
         """(angles of the stations in use, angles of the dropped stations or None)."""
@@ -522,8 +544,11 @@ class CycleSolver:
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
         expect = self._expect(t_c)
+        # a warm start that fails a moment after a valid pose (a reflection, a cycle of few sensors) is
+        # not worth 32 seeds, which on such a cycle find wrong minima as often as right ones
+        fresh = t_c - self.t_prev < 0.5 * self.cfg.reseed_after_s
         f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, deadline, warm if prior is not None else None,
-                      expect)
+                      expect, reseed=not fresh)
         if f.status in (GAVE_UP, ABOVE_RMS) and allow_seed:
             alt = self._drop_one(prob, t_c, prior, deadline)
             if alt is not None:
