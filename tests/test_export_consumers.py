@@ -123,8 +123,9 @@ def test_mjcf_included_into_a_scene_with_its_own_floor(tmp_path, scene, floor):
     np.testing.assert_allclose(_ball_after_1s(mujoco, model), [1.0, 0.5, 0.74 + 0.02 + 0.03], atol=3e-3)
 
 
-def test_mjcf_attached_twice_with_mjspec(scene):
+def test_mjcf_attached_twice_with_mjspec(scene, tmp_path, monkeypatch):
     mujoco = pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its empty-prefix warning to ./MUJOCO_LOG.TXT
     host = mujoco.MjSpec.from_string(HOST_SCENE.format(include=""))
     for name, dx in (("scan_a", 0.0), ("scan_b", 3.0)):
         child = mujoco.MjSpec.from_string(export(scene, "mjcf", name=name))
