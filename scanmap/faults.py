@@ -1,0 +1,194 @@
+"""The one vocabulary of tracker-stream faults: what a jump, a hold and a loss are, one event type and
+one convention for runs. Used by the reconstruction's stream analysis (pipelines.poses), the tracker
+diagnostics (pipelines.tracker_check) and the recorder's live monitor (devices.recorder).
+
+Definitions (on the raw stream of T_tracking_tracker samples):
+- loss: a run of samples flagged invalid;
+- hold: valid samples whose *position* repeats (within ``HOLD_TOL_M``) for at least a minimum time.
+  A tracker that lost its base stations may keep integrating its gyro, so the orientation may keep
+  moving: kind "hold" when it does, "frozen" when the orientation repeats too;
+- dead reckoning ("imu"): valid samples whose position moves without the optical jitter (third
+  differences below ``SMOOTH_TOL_M``): a pose integrated from the IMU, which drifts centimetres per second;
+- step: a sample-to-sample position change that departs from the local motion by more than a threshold
+  (the motion is predicted by the median of the neighbouring steps); a step that a later step of the
+  opposite sign cancels is a jump (a transient offset), an unreturned step a possible change of frame.
+Everything here is a hint: the reconstruction confirms or rejects it with the depth.
+
+Runs are (start, end_exclusive) index pairs everywhere.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+HOLD_TOL_M = 1e-6          # a live optical solution never repeats its position this closely
+SMOOTH_TOL_M = 2e-6        # third differences of a dead-reckoned position (no optical jitter)
+HOLD_KINDS = ("frozen", "hold", "imu")
+
+
+@dataclass
+class FaultEvent:
+    """One fault of a pose stream. kind: "jump" | "step" | "spike" | "frozen" | "hold" | "imu" | "loss" |
+    "gap"; times in seconds; i_start / i_end (inclusive) index the stream (-1 = not known)."""
+
+    kind: str
+    t_start: float
+    t_end: float
+    i_start: int = -1
+    i_end: int = -1
+    size_mm: float = 0.0
+    angle_deg: float = 0.0
+    note: str = ""
+
+    @property
+    def magnitude_m(self) -> float:
+        return self.size_mm / 1000.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["magnitude_m"] = self.magnitude_m
+        return d
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of True in a (n,) bool mask as (start, end_exclusive) index pairs."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]]).astype(np.int8)
+    d = np.diff(m)
+    return [(int(a), int(b)) for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1))]
+
+
+def position_held(p_prev: np.ndarray, p: np.ndarray, tol: float = HOLD_TOL_M) -> np.ndarray:
+    """True where position p (.., 3) repeats p_prev (.., 3) within tol: no live optical solution."""
+    return np.linalg.norm(np.asarray(p, float) - np.asarray(p_prev, float), axis=-1) <= tol
+
+
+def is_jump_step(step_m: float, dt_s: float, jump_m: float, jump_mps: float) -> bool:
+    """A single step too large and too fast for a hand-held camera (the live monitor's test)."""
+    return bool(step_m > jump_m and step_m / max(dt_s, 1e-4) > jump_mps)
+
+
+def find_losses(t: np.ndarray, valid: np.ndarray, inner_only: bool = True) -> list[FaultEvent]:
+    """Runs of invalid samples. Times: the last valid sample before to the first valid one after
+    (inner_only: only runs with valid samples on both sides)."""
+    n = len(t)
+    out = []
+    for a, b in runs(~np.asarray(valid, bool)):
+        if inner_only and (a == 0 or b >= n):
+            continue
+        t0 = float(t[a - 1]) if a > 0 else float(t[a])
+        t1 = float(t[b]) if b < n else float(t[b - 1])
+        out.append(FaultEvent("loss", t0, t1, a, b - 1, note=f"{b - a} invalid samples"))
+    return out
+
+
+def find_holds(t: np.ndarray, T: np.ndarray, valid: np.ndarray, min_s: float = 0.06, min_samples: int = 3,
+               pos_tol_m: float = HOLD_TOL_M, rot_tol: float = 1e-9, smooth_tol_m: float = SMOOTH_TOL_M,
+               dead_reckoning: bool = True) -> list[FaultEvent]:
+    """Holds of valid samples of a stream t (n,), T (n, 4, 4), valid (n,): "frozen" (position and
+    orientation repeat), "hold" (position repeats, orientation moves) and, with dead_reckoning, "imu"
+    (position moves without optical jitter). Each event spans the last live sample before the hold
+    (i_start) to the last held sample (i_end); t_end is the time of the next live sample."""
+    t = np.asarray(t, float)
+    n = len(t)
+    if n < 3:
+        return []
+    valid = np.asarray(valid, bool)
+    p = T[:, :3, 3]
+    pair_ok = valid[1:] & valid[:-1] & np.all(np.isfinite(p[1:]), axis=1) & np.all(np.isfinite(p[:-1]), axis=1)
+    same_p = position_held(p[:-1], p[1:], pos_tol_m) & pair_ok
+    same_R = np.abs(np.diff(T[:, :3, :3].reshape(n, 9), axis=0)).max(axis=1) <= rot_tol
+    out: list[FaultEvent] = []
+    masks = [("hold", same_p)]
+    if dead_reckoning and n >= 5:
+        d3 = np.linalg.norm(np.diff(p, n=3, axis=0), axis=1)              # d3[k] spans samples k..k+3
+        smooth = np.zeros(n - 1, bool)
+        ok3 = (d3 <= smooth_tol_m) & pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & ~same_p[1:-1]
+        for k in range(3):
+            smooth[k:k + len(ok3)] |= ok3
+        masks.append(("imu", smooth & ~same_p))
+    for kind, mask in masks:
+        for a, b in runs(mask):       # mask[k] compares samples k and k+1: run a..b covers samples a..b
+            if b - a + 1 < min_samples or t[b] - t[a] < min_s:
+                continue
+            k = kind
+            if kind == "hold" and same_R[a:b].all():
+                k = "frozen"
+            t_end = float(t[b + 1]) if b + 1 < n else float(t[b])
+            out.append(FaultEvent(k, float(t[a]), t_end, a, b, note=f"{b - a} held samples"))
+    out.sort(key=lambda e: e.t_start)
+    return out
+
+
+def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: float, window: int = 12,
+               exclude: list[tuple[float, float]] = (), guard_s: float = 0.03):
+    """Position steps of a stream: list of (i, step (3,)) with the step between samples i-1 and i,
+    measured between straight-line fits of `window` valid samples on either side (so the motion and the
+    jitter do not count). Candidates depart from the local motion (median of the neighbouring steps)
+    by 0.6 * threshold_m; steps near the (t0, t1) intervals of `exclude` are not looked for (their fit
+    windows would straddle a hold or a loss); one physical step keeps its largest candidate."""
+    n = len(t)
+    if n < 8:
+        return []
+    d = np.diff(p, axis=0)
+    pair_ok = valid[1:] & valid[:-1] & np.all(np.isfinite(d), axis=1)
+    d = np.where(pair_ok[:, None], d, 0.0)
+    k = 5
+    pad = np.pad(d, ((k, k), (0, 0)), mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * k + 1, axis=0)
+    pred = np.median(np.concatenate([win[..., :k], win[..., k + 1:]], axis=-1), axis=-1)
+    cand = np.flatnonzero(pair_ok & (np.linalg.norm(d - pred, axis=1) > 0.6 * threshold_m)) + 1
+    margin = max(guard_s, 1.5 * window * float(np.median(np.diff(t))))
+    edges: list[tuple[int, np.ndarray]] = []
+    for i in cand:
+        if any(a - margin <= t[i] <= b + margin for a, b in exclude):
+            continue
+        lo = np.arange(max(0, i - window), i)
+        hi = np.arange(i, min(n, i + window))
+        lo, hi = lo[valid[lo]], hi[valid[hi]]
+        if len(lo) < 3 or len(hi) < 3:
+            continue
+        t_edge = 0.5 * (t[i - 1] + t[i])
+        step = line_fit_at(t[hi], p[hi], t_edge) - line_fit_at(t[lo], p[lo], t_edge)
+        if np.linalg.norm(step) < threshold_m:
+            continue
+        if edges and i - edges[-1][0] < window:
+            if np.linalg.norm(step) > np.linalg.norm(edges[-1][1]):
+                edges[-1] = (i, step)
+            continue
+        edges.append((i, step))
+    return edges
+
+
+def line_fit_at(t: np.ndarray, y: np.ndarray, t0: float) -> np.ndarray:
+    """Value at t0 of a least-squares straight line through (t (k,), y (k, d))."""
+    if len(t) < 2:
+        return y.mean(axis=0)
+    A = np.stack([np.ones_like(t), t - t0], axis=1)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    return coef[0]
+
+
+def pair_jumps(t: np.ndarray, edges, max_s: float, pair_tol_m: float):
+    """Pair steps into jumps: a step cancelled (within pair_tol_m) by a later one within max_s.
+    Returns (jumps [(i_on, i_off)], unpaired [i])."""
+    used: set[int] = set()
+    jumps, single = [], []
+    for a, (i, s1) in enumerate(edges):
+        if a in used:
+            continue
+        partner = None
+        for b in range(a + 1, len(edges)):
+            j, s2 = edges[b]
+            if t[j] - t[i] > max_s:
+                break
+            if b not in used and np.linalg.norm(s1 + s2) <= pair_tol_m:
+                partner = b
+                break
+        used.add(a)
+        if partner is None:
+            single.append(i)
+        else:
+            used.add(partner)
+            jumps.append((i, edges[partner][0]))
+    return jumps, single
