@@ -1,28 +1,38 @@
-"""Registration: trust the healthy tracker, use ICP to detect and repair its faults.
+"""Registration: the depth decides which tracker poses stand, which are repaired and which are left out.
 
-A healthy Lighthouse pose (sub-millimetre jitter) beats point-to-plane ICP on ToF depth (millimetres
-of noise), so healthy frames keep their tracker pose. ICP (Open3D, point-to-plane, coarse to fine,
-robust kernel) is used where the tracker is known to be wrong:
+A healthy Lighthouse pose (sub-millimetre jitter) beats point-to-plane ICP on ToF depth (millimetres of
+noise), so frames the tracker has right keep their tracker pose. The stream's fault hints
+(pipelines.poses: holds, jumps, losses, steps) only say where to look. Every frame is checked against
+the geometry of trusted frames:
 
-- switching bias: each segment after a loss of tracking is fused into a submap and registered to the
-  map of the segments before it; the one rigid correction is applied to every frame of the segment
-  (small corrections are noise and are not applied, implausible ones are rejected);
-- frozen / invalid stretches: frames are bridged by interpolating the neighbouring good poses, then
-  registered to the map of the healthy frames;
-- jumps: the offset measured from the stream (pipelines.poses) is checked by ICP; if ICP disagrees
-  by more than the repair's expected error, the ICP pose is used.
-A correction is rejected (the frame is not fused) when the fit is poor or the correction is larger
-than the prior's doubt allows.
+1. screening: every trusted frame's cloud at its tracker pose is compared with its nearest trusted
+   frames (truncated point-to-plane residuals, leave-one-out); a frame clearly less consistent than the
+   others loses its trust and is checked like a hinted one (samples marked valid that are wrong);
+2. segments (a possible switching bias after a loss or an unreturned step): the first frames of the
+   segment are registered (ICP, Open3D point-to-plane, coarse to fine) to the trusted frames; a bias is
+   confirmed only if several frames agree on it, each correction clearly improves their consistency and
+   the corrections together constrain every direction (their point-to-plane information matrices
+   summed); if the tracker poses are consistent already there is no bias, else the segment's frames
+   are checked one by one;
+3. suspects (hinted, screened out, or in an unconfirmed segment): ICP from the prior, from the pose
+   bridged between trusted frames and (for a hold) the bridged position with the tracker's orientation;
+   the best is applied only when it is well constrained in every direction (smallest eigenvalue of the
+   scaled information matrix) and clearly improves the consistency with several trusted frames. A
+   tracker pose that is already consistent stands; anything else is left out and reported with the
+   reason, never fused at a guessed pose;
+4. optionally (check_frames / refine_healthy) the leave-one-out ICP check of healthy frames.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from scanmap import geometry
 from scanmap.config import RegistrationConfig
-from scanmap.errors import warn
+from scanmap.errors import ScanmapError, warn
 
 from .fusion import VoxelFusion, project_to_surface
 
@@ -39,12 +49,13 @@ class FrameCloud:
 class RegistrationResult:
     T_world_camera: np.ndarray               # (m, 4, 4) final poses
     used: np.ndarray                          # (m,) bool: frames to fuse and export
-    status: list[str]                         # per frame: tracker | segment | bridged | jump-kept | jump-icp | rejected
+    status: list[str]                         # per frame: tracker | verified | segment | repaired | bridged | rejected
     correction_m: np.ndarray                  # (m,) |final - prior| translation
     correction_deg: np.ndarray                # (m,)
     fitness: np.ndarray                       # (m,) ICP fitness where ICP ran, nan elsewhere
     segments: list[dict] = field(default_factory=list)
     checks: list[dict] = field(default_factory=list)   # leave-one-out ICP of healthy frames
+    decisions: list[dict] = field(default_factory=list)  # every frame not kept as tracker: what and why
 
 
 def _o3d_cloud(points, normals):
@@ -103,7 +114,7 @@ def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
 
 
 class _Model:
-    """The registration target: healthy frames fused at the finest ICP voxel, downsampled per level."""
+    """A registration target: frames fused at the finest ICP voxel, denoised, downsampled per level."""
 
     def __init__(self, cfg: RegistrationConfig):
         self.cfg = cfg
@@ -121,12 +132,10 @@ class _Model:
             if len(m) > 50:
                 # a denoised target halves the ICP error on ToF depth (the raw slab is wider than a voxel)
                 m = project_to_surface(m, k=24)
-            pc = _o3d_cloud(m.points, m.normals)
+            nn = np.asarray(m.normals, np.float64)
+            nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
+            pc = _o3d_cloud(m.points, nn)
             self._levels = [pc.voxel_down_sample(v) if v > self.cfg.voxels[-1] else pc for v in self.cfg.voxels]
-            for lv in self._levels:
-                nn = np.asarray(lv.normals)
-                nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
-                lv.normals = __import__("open3d").utility.Vector3dVector(nn)
         return self._levels
 
     def __len__(self) -> int:
@@ -138,156 +147,423 @@ def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
     return bool(d <= max_m and np.degrees(a) <= max_deg)
 
 
-def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, progress=None) -> RegistrationResult:
-    """Refine prior poses (pipelines.poses.PriorPoses) using frame clouds (None = unreadable frame)."""
-    m = len(priors.t)
-    T_prior = priors.T_world_camera
-    T = T_prior.copy()
-    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
-    healthy = priors.healthy & have
-    status = ["tracker" if healthy[i] else "pending" for i in range(m)]
-    fitness = np.full(m, np.nan)
-    segments_info: list[dict] = []
-    if not cfg.enabled:
-        used = have & ~priors.flags["invalid"] & ~priors.flags["frozen"]
-        status = ["tracker" if u else "rejected" for u in used]
-        d, a = np.zeros(m), np.zeros(m)
-        return RegistrationResult(T, used, status, d, a, fitness, segments_info)
+# ------------------------------------------------------------------ consistency and constraint
 
-    seg = priors.segment
-    seg_ids = sorted(set(seg.tolist()))
-    counts = {s: int((healthy & (seg == s)).sum()) for s in seg_ids}
+class _WorldFrames:
+    """World-frame points, normals and k-d tree of each frame at its current pose, built on demand."""
+
+    def __init__(self, clouds: list[FrameCloud | None], T: np.ndarray, cfg: RegistrationConfig):
+        self.clouds, self.T, self.cfg = clouds, T, cfg
+        self._cache: dict[int, tuple] = {}
+
+    def set_pose(self, i: int, T_world_camera: np.ndarray) -> None:
+        self.T[i] = T_world_camera
+        self._cache.pop(i, None)
+
+    def get(self, i: int):
+        if i not in self._cache:
+            c, T = self.clouds[i], self.T[i]
+            p = c.points @ T[:3, :3].T + T[:3, 3]
+            self._cache[i] = (p, c.normals @ T[:3, :3].T, cKDTree(p))
+        return self._cache[i]
+
+    def sample(self, i: int, n: int) -> np.ndarray:
+        """Up to n of frame i's camera-frame points (evenly spread over the array), (k, 3)."""
+        p = self.clouds[i].points
+        return p if len(p) <= n else p[np.linspace(0, len(p) - 1, n).astype(int)]
+
+
+def _costs(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg) -> np.ndarray:
+    """Consistency of a cloud (n, 3) camera frame under each candidate pose with each neighbour frame:
+    (n_poses, n_neigh) mean truncated squared point-to-plane distance over the points that overlap the
+    neighbour under any of the poses (no overlap under a pose counts as the truncation)."""
+    tau, r = cfg.consistency_tau_m, cfg.consistency_radius_m
+    out = np.full((len(poses), len(neigh)), np.nan)
+    for k, j in enumerate(neigh):
+        q, nq, tree = frames.get(j)
+        d2 = np.full((len(poses), len(src_cam)), tau ** 2)
+        hit = np.zeros((len(poses), len(src_cam)), bool)
+        for a, T in enumerate(poses):
+            p = src_cam @ T[:3, :3].T + T[:3, 3]
+            dist, idx = tree.query(p, distance_upper_bound=r)
+            h = np.isfinite(dist)
+            dd = np.abs(np.einsum("ij,ij->i", nq[idx[h]], p[h] - q[idx[h]]))
+            d2[a, h] = np.minimum(dd, tau) ** 2
+            hit[a] = h
+        union = hit.any(axis=0)
+        if union.sum() >= cfg.consistency_min_points:
+            out[:, k] = d2[:, union].mean(axis=1)
+    return out
+
+
+def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
+                 pivot: np.ndarray, max_dist: float):
+    """Point-to-plane information of a pose perturbation (rotation about `pivot`, then translation, in
+    the world frame): H (6, 6) = sum J^T J with J = [(p - pivot) x n, n] over the correspondences, their
+    count, and the rms residual. (Open3D's get_information_matrix_from_point_clouds is point-to-point:
+    it calls a plane's sliding direction constrained, which is what must be seen here.)"""
+    p = src_cam @ T[:3, :3].T + T[:3, 3]
+    dist, idx = tree.query(p, distance_upper_bound=max_dist)
+    h = np.isfinite(dist)
+    if h.sum() < 6:
+        return np.zeros((6, 6)), 0, np.inf
+    n = target_n[idx[h]]
+    J = np.concatenate([np.cross(p[h] - pivot, n), n], axis=1)
+    res = np.einsum("ij,ij->i", n, p[h] - target_p[idx[h]])
+    return J.T @ J, int(h.sum()), float(np.sqrt(np.mean(res ** 2)))
+
+
+def _constraint(H: np.ndarray, count: int, length: float) -> float:
+    """Smallest eigenvalue of the per-correspondence information, rotation scaled by `length` (a turn
+    of 1/length rad moves points as far as 1 m of translation): 0 = a direction the geometry leaves
+    free (a plane, a corridor), 1/6 = fully isotropic."""
+    if count == 0:
+        return 0.0
+    S = np.diag([1 / length] * 3 + [1.0] * 3)
+    return float(np.linalg.eigvalsh(S @ H @ S / count)[0])
+
+
+def _twist(C: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """(6,) rotation vector and translation of the world-frame correction C about `pivot`."""
+    R = C[:3, :3]
+    return np.r_[Rotation.from_matrix(R).as_rotvec(), R @ pivot + C[:3, 3] - pivot]
+
+
+def _from_twist(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    return geometry.make_T(R, x[3:] + pivot - R @ pivot)
+
+
+# ------------------------------------------------------------------ the decisions
+
+@dataclass
+class _State:
+    priors: object
+    clouds: list
+    cfg: RegistrationConfig
+    have: np.ndarray
+    frames: _WorldFrames
+    trusted: np.ndarray
+    status: list[str]
+    reason: list[str]
+    fitness: np.ndarray
+    notes: dict = field(default_factory=dict)     # frame -> figures of its check
+    floor: float = np.nan                          # typical consistency cost of trusted frames
+
+    @property
+    def T(self) -> np.ndarray:
+        return self.frames.T
+
+    def neighbours(self, i: int) -> np.ndarray:
+        """The trusted frames nearest frame i in time (not i itself), at most cfg.neighbours."""
+        c = np.flatnonzero(self.trusted)
+        c = c[c != i]
+        return c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")][:self.cfg.neighbours]
+
+    def consistent(self, cost: float) -> bool:
+        return bool(np.isfinite(cost) and cost <= self.cfg.accept_factor * self.floor)
+
+
+def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray]) -> dict:
+    """ICP of frame i to its trusted neighbours from each init; the best result (lowest consistency
+    cost) with its cost against the prior, the neighbours it clearly improves on and its constraint."""
+    cfg = st.cfg
+    neigh = st.neighbours(i)
+    out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
+           "compared": 0, "constraint": 0.0, "sigma_mm": np.inf, "fitness": 0.0}
+    if len(neigh) == 0:
+        return out
+    model = _Model(cfg)
+    for j in neigh:
+        model.add(st.clouds[j], st.T[j])
+    levels = model.levels()
+    src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
+    results = [icp(src, levels, T0, cfg) for T0 in inits]
+    poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
+    costs = _costs(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    med = np.nanmedian(np.where(np.isfinite(costs), costs, np.nan), axis=1) if np.isfinite(costs).any() \
+        else np.full(len(poses), np.nan)
+    k0 = 1 if T_prior is not None else 0
+    cand = np.nan_to_num(med[k0:], nan=np.inf)
+    b = int(np.argmin(cand))
+    T_best, fit = results[b][0], results[b][1]
+    st.fitness[i] = fit
+    pts, nrm = np.asarray(levels[-1].points), np.asarray(levels[-1].normals)
+    pivot = T_best[:3, 3]
+    H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, cKDTree(pts), pivot,
+                                 cfg.distance_factor * cfg.voxels[-1])
+    length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
+    out.update(T=T_best, cost=float(med[k0 + b]), fitness=fit,
+               constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
+    if count > 6 and np.linalg.matrix_rank(H) == 6:
+        cov = rms ** 2 / max(count / cfg.correlated_points, 1.0) * np.linalg.inv(H)
+        out["sigma_mm"] = float(1000 * np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1]))
+    if T_prior is not None:
+        cp, cb = costs[0], costs[k0 + b]
+        ok = np.isfinite(cp) & np.isfinite(cb)
+        out.update(cost_prior=float(med[0]), compared=int(ok.sum()),
+                   improved=int((cb[ok] <= cfg.improve_ratio * cp[ok]).sum()))
+    return out
+
+
+def _clearly_better(st: _State, r: dict) -> bool:
+    """ICP improves the consistency with several trusted frames and is constrained in every direction."""
+    need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
+    return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
+                and r["constraint"] >= st.cfg.min_constraint and st.consistent(r["cost"]))
+
+
+def _screen(st: _State, idx: np.ndarray) -> None:
+    """Leave-one-out consistency of trusted frames idx at their poses; a frame clearly worse than the
+    typical trusted frame loses its trust (its tracker pose will be checked like a hinted one)."""
+    cfg = st.cfg
+    score = np.full(len(idx), np.nan)
+    for k, i in enumerate(idx):
+        neigh = st.neighbours(i)
+        if len(neigh):
+            c = _costs(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)[0]
+            if np.isfinite(c).any():
+                score[k] = np.nanmedian(c)
+    if not np.isfinite(st.floor):
+        fin = score[np.isfinite(score)]
+        st.floor = float(np.median(fin)) if len(fin) else (cfg.consistency_tau_m / 4) ** 2
+    for k, i in enumerate(idx):
+        st.notes[int(i)] = {"cost_ratio": float(score[k] / st.floor) if np.isfinite(score[k]) else None}
+        if np.isfinite(score[k]) and score[k] > cfg.screen_factor * st.floor:
+            st.trusted[i] = False
+            st.status[i] = "pending"
+            st.reason[i] = f"inconsistent with the trusted frames ({score[k] / st.floor:.1f} x typical)"
+
+
+def _reference_segment(st: _State) -> int:
+    pri = st.priors
+    healthy = pri.healthy & st.have
+    counts = {int(s): int((healthy & (pri.segment == s)).sum()) for s in sorted(set(pri.segment.tolist()))}
     ref = 0 if counts.get(0, 0) >= 3 else max(counts, key=counts.get)
+    if counts[ref] < 2:
+        raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
+                           f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")
     if ref != 0:
         warn(f"too few healthy frames before the first loss of tracking; segment {ref} is the map frame")
-    model = _Model(cfg)
-    for i in np.flatnonzero(healthy & (seg == ref)):
-        model.add(clouds[i], T[i])
-    good = healthy & (seg == ref)
+    return ref
 
-    # 1. one rigid correction per later segment (switching bias), nearest segments first
-    order = sorted((s for s in seg_ids if s != ref), key=lambda s: abs(s - ref))
-    for s in order:
-        members = np.flatnonzero(seg == s)
-        idx = np.flatnonzero(healthy & (seg == s))
-        info = {"segment": int(s), "frames": int(len(members)), "healthy": int(len(idx))}
-        if len(idx) == 0 or len(model) == 0:
-            info["status"] = "no healthy frames"
-            segments_info.append(info)
+
+def _confirm_segment(st: _State, s: int, ref: int) -> dict:
+    """Is there a switching bias at the start of segment s? Frames nearest the boundary vote: a bias
+    (ICP clearly better, corrections fused by their information) or none (tracker poses consistent)."""
+    cfg, pri = st.cfg, st.priors
+    members = np.flatnonzero(pri.segment == s)
+    idx = np.flatnonzero(pri.healthy & st.have & (pri.segment == s))
+    info = {"segment": int(s), "frames": int(len(members)), "healthy": int(len(idx))}
+    if len(idx) == 0 or not st.trusted.any():
+        info["status"] = "no healthy frames"
+        return info
+    edge = members[0] if s > ref else members[-1]
+    near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
+    pivot = st.T[near, :3, 3].mean(axis=0)
+    votes_bias, votes_none, twists, Hs, fits, count = [], 0, [], np.zeros((6, 6)), [], 0
+    C_guess = np.eye(4)
+    for i in near:
+        inits = [st.T[i]] + ([C_guess @ st.T[i]] if twists else [])
+        r = _check_frame(st, i, st.T[i], inits)
+        fits.append(r["fitness"])
+        if r["T"] is None:
             continue
-        # the frames of the segment nearest the loss overlap the map most: each is registered alone
-        # (a multi-frame submap drags in frames that see new ground) and their corrections, which
-        # are one and the same bias, are averaged
-        near = idx[np.argsort(np.abs(idx - (members[0] if s > ref else members[-1])))][:cfg.segment_frames]
-        Cs, fits, rmses = [], [], []
-        for i in near:
-            Ti, fit_i, rmse_i = icp(_o3d_cloud(clouds[i].points, clouds[i].normals), model.levels(), T[i], cfg)
-            Ci = Ti @ geometry.invert(T[i])
-            fitness[i] = fit_i
-            if fit_i >= cfg.min_fitness and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
-                Cs.append(Ci)
-                fits.append(fit_i)
-                rmses.append(rmse_i)
-        if Cs:
-            C = geometry.average_poses(np.array(Cs), np.array(fits))
-            fit, rmse = float(np.mean(fits)), float(np.mean(rmses))
-            spread = geometry.pose_error(np.array(Cs), np.repeat(C[None], len(Cs), axis=0))[0]
-            info["spread_mm"] = float(1000 * np.median(spread))
-        else:
-            C, fit, rmse = np.eye(4), 0.0, float("inf")
-        info["frames_registered"] = len(Cs)
+        Ci = r["T"] @ geometry.invert(st.T[i])
+        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+            votes_bias.append(int(i))
+            H = _shift_information(r["H"], r["pivot"], pivot)
+            twists.append(H @ _twist(Ci, pivot))
+            Hs = Hs + H
+            count += r["count"]
+            C_guess = Ci
+        elif st.consistent(r["cost_prior"]):
+            votes_none += 1
+    info.update(frames_registered=len(votes_bias), frames_consistent=votes_none,
+                fitness=float(np.mean(fits)) if fits else 0.0)
+    if len(votes_bias) >= cfg.min_neighbours and len(votes_bias) > votes_none:
+        x = np.linalg.lstsq(Hs, np.sum(twists, axis=0), rcond=None)[0]
+        C = _from_twist(x, pivot)
+        length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
+        info["constraint"] = _constraint(Hs, count, length)
         d, a = geometry.pose_error(np.eye(4), C)
-        info.update(fitness=fit, rmse_m=rmse, correction_m=float(d), correction_deg=float(np.degrees(a)))
-        if not Cs:
-            info["status"] = "rejected"
-            warn(f"segment {s}: bias correction {1000 * d:.1f} mm / {np.degrees(a):.2f} deg (fitness {fit:.2f}) "
-                 "rejected; its frames are not fused")
-            healthy[members] = False
+        info.update(correction_m=float(d), correction_deg=float(np.degrees(a)))
+        if info["constraint"] >= cfg.min_constraint:
+            info["status"] = "corrected"
             for i in members:
-                status[i] = "rejected"
-        else:
-            if d < cfg.bias_min_m and np.degrees(a) < cfg.bias_min_deg:
-                info["status"] = "no bias"
-                C = np.eye(4)
-            else:
-                info["status"] = "corrected"
-            T[members] = C @ T[members]
+                st.frames.set_pose(i, C @ st.T[i])
             for i in idx:
-                status[i] = "segment" if info["status"] == "corrected" else "tracker"
-                model.add(clouds[i], T[i])
-            good |= healthy & (seg == s)
-        segments_info.append(info)
-        if progress:
-            progress("segments", len(segments_info), len(order))
+                st.trusted[i], st.status[i] = True, "segment"
+                st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
+                                f"{len(votes_bias)} frames")
+            _screen(st, idx)
+            return info
+    if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
+        info.update(status="no bias", correction_m=0.0, correction_deg=0.0)
+        st.trusted[idx] = True
+        _screen(st, idx)
+        return info
+    info["status"] = "unconfirmed"
+    warn(f"segment {s}: the depth neither confirms nor rules out a switching bias "
+         f"({len(votes_bias)} frames for, {votes_none} against); its frames are checked one by one")
+    for i in idx:
+        st.reason[i] = "in a segment whose bias the depth could not confirm"
+    return info
 
-    # 2. bridge the faulty frames: interpolate the good neighbours, then ICP against the healthy map.
-    #    Nearest the good frames first, and every bridged frame becomes a neighbour for the next: a
-    #    hand-held camera curves away from the straight line across a loss of a second or more, and
-    #    the next frame in starts from its bridged neighbour instead of from that line.
-    todo = [i for i in np.flatnonzero(~good & have) if status[i] != "rejected"]
-    anchors = good.copy()
-    for k in range(len(todo)):
-        ai = np.flatnonzero(anchors)
-        if len(ai) == 0:
-            for i in todo:
-                status[i] = "rejected"
+
+def _shift_information(H: np.ndarray, pivot_from: np.ndarray, pivot_to: np.ndarray) -> np.ndarray:
+    """The information H of a twist about pivot_from, re-expressed about pivot_to."""
+    # x_from = A x_to with rotation unchanged and translation t_from = t_to + w x (pivot_to - pivot_from)
+    A = np.eye(6)
+    d = pivot_to - pivot_from
+    A[3:, :3] = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+    return A.T @ H @ A
+
+
+def _bridge(st: _State, i: int) -> np.ndarray | None:
+    """The pose of frame i interpolated between the trusted frames around it in time."""
+    a = np.flatnonzero(st.trusted)
+    if len(a) == 0:
+        return None
+    return geometry.interpolate_poses(st.priors.t[a], st.T[a], st.priors.t[i:i + 1])[0]
+
+
+def _decide_suspect(st: _State, i: int) -> None:
+    """Frame i's pose: repaired by ICP, its tracker pose verified, bridged, or left out (with why)."""
+    cfg, pri = st.cfg, st.priors
+    has_prior = not pri.flags["invalid"][i]
+    prior = st.T[i].copy() if has_prior else None
+    bridge = _bridge(st, i)
+    inits = ([prior] if has_prior else []) + ([bridge] if bridge is not None else [])
+    if has_prior and bridge is not None and pri.flags["frozen"][i]:
+        # a held position with the gyro still turning: the tracker's orientation, the bridged position
+        inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
+    r = _check_frame(st, i, prior, inits)
+    st.notes[int(i)] = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
+                        if k in ("cost_prior", "cost", "improved", "compared", "constraint", "sigma_mm", "fitness")}
+    st.notes[int(i)].update(cost_ratio=float(r["cost"] / st.floor) if np.isfinite(r["cost"]) else None)
+    why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"
+    if r["T"] is None:
+        st.status[i], st.reason[i] = "rejected", f"{why}: no trusted frame to check it against"
+        return
+    # how far ICP moved from the init it started at (for a hold: the bridged pose, not the stale prior)
+    plausible = any(_plausible(r["T"] @ geometry.invert(T0), cfg.max_correction_m, cfg.max_correction_deg)
+                    for T0 in inits)
+    if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
+        st.frames.set_pose(i, r["T"])
+        st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
+    elif has_prior and st.consistent(r["cost_prior"]):
+        st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
+        st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
+    elif not has_prior and plausible and r["constraint"] >= cfg.min_constraint and st.consistent(r["cost"]) \
+            and r["neighbours"] >= cfg.min_neighbours:
+        st.frames.set_pose(i, r["T"])
+        st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
+    else:
+        st.status[i] = "rejected"
+        if r["constraint"] < cfg.min_constraint:
+            st.reason[i] = f"{why}: the geometry does not constrain a correction (constraint {r['constraint']:.4f})"
+        elif not plausible:
+            st.reason[i] = f"{why}: ICP moved it implausibly far"
+        else:
+            st.reason[i] = f"{why}: no pose consistent with the trusted frames"
+        return
+    st.trusted[i] = True
+
+
+def _same_pose(A: np.ndarray, B: np.ndarray, cfg: RegistrationConfig) -> bool:
+    d, a = geometry.pose_error(A, B)
+    return bool(d < cfg.bias_min_m and np.degrees(a) < cfg.bias_min_deg)
+
+
+def _repair_suspects(st: _State, progress=None) -> None:
+    """Every frame not trusted yet, nearest the trusted frames in time first (each accepted frame is a
+    neighbour for the next: across a long hold the next frame in starts from its checked neighbour)."""
+    todo = [int(i) for i in np.flatnonzero(~st.trusted & st.have)]
+    n = len(todo)
+    while todo:
+        a = np.flatnonzero(st.trusted)
+        if len(a) == 0:
             break
-        gap = [np.min(np.abs(priors.t[ai] - priors.t[j])) for j in todo]
+        gap = [np.min(np.abs(st.priors.t[a] - st.priors.t[j])) for j in todo]
         i = todo.pop(int(np.argmin(gap)))
-        repaired_jump = priors.flags["jump"][i] and not (priors.flags["invalid"][i] or priors.flags["frozen"][i])
-        if repaired_jump:
-            init = T[i]
-        else:
-            init = geometry.interpolate_poses(priors.t[ai], T[ai], priors.t[i:i + 1])[0]
-        src = _o3d_cloud(clouds[i].points, clouds[i].normals)
-        Tc, fit, rmse = icp(src, model.levels(), init, cfg)
-        fitness[i] = fit
-        delta = Tc @ geometry.invert(init)
-        if fit < cfg.min_fitness or not _plausible(delta, cfg.max_correction_m, cfg.max_correction_deg):
-            if repaired_jump:
-                status[i] = "jump-kept"  # the stream repair stands; ICP could not check it
-                anchors[i] = True
-            else:
-                status[i] = "rejected"
-            continue
-        if repaired_jump and _plausible(delta, cfg.jump_verify_m, cfg.jump_verify_deg):
-            status[i] = "jump-kept"
-        else:
-            T[i] = Tc
-            status[i] = "jump-icp" if repaired_jump else "bridged"
-        anchors[i] = True
+        _decide_suspect(st, i)
         if progress:
-            progress("bridging", k + 1, k + 1 + len(todo))
+            progress("verifying", n - len(todo), n)
+    for i in todo:
+        st.status[i], st.reason[i] = "rejected", "no trusted frame to check it against"
 
-    # 3. leave-one-out ICP check of healthy frames (what ICP would change where the tracker is trusted);
-    #    with refine_healthy the ICP poses are applied (sources without a tracker: TUM, Redwood)
+
+def _loo_check(st: _State, progress=None) -> list[dict]:
+    """Leave-one-out ICP of trusted frames: what ICP would change where the tracker is trusted; with
+    refine_healthy the ICP poses are applied (sources without a tracker: TUM, Redwood)."""
+    cfg = st.cfg
     checks: list[dict] = []
-    n_check = m if cfg.refine_healthy else cfg.check_frames
-    cand = np.flatnonzero(good & have)
-    if n_check > 0 and len(cand) >= 2:
-        pick = cand[np.unique(np.linspace(0, len(cand) - 1, min(n_check, len(cand))).round().astype(int))]
-        T_fixed = T.copy()
-        for i in pick:
-            others = cand[cand != i]
-            others = others[np.argsort(np.abs(others - i))][:20]
-            loo = _Model(cfg)
-            for j in others:
-                loo.add(clouds[j], T_fixed[j])
-            src = _o3d_cloud(clouds[i].points, clouds[i].normals)
-            Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
-            dT = Tc @ geometry.invert(T_fixed[i])
-            dd, da = geometry.pose_error(np.eye(4), dT)
-            ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
-            checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
-                           "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
-            if cfg.refine_healthy and ok:
-                T[i] = Tc
-                status[i] = "icp"
-            if progress:
-                progress("icp check", len(checks), len(pick))
+    n_check = len(st.status) if cfg.refine_healthy else cfg.check_frames
+    cand = np.flatnonzero(st.trusted & st.have)
+    if n_check <= 0 or len(cand) < 2:
+        return checks
+    pick = cand[np.unique(np.linspace(0, len(cand) - 1, min(n_check, len(cand))).round().astype(int))]
+    T_fixed = st.T.copy()
+    for i in pick:
+        others = cand[cand != i]
+        others = others[np.argsort(np.abs(others - i))][:20]
+        loo = _Model(cfg)
+        for j in others:
+            loo.add(st.clouds[j], T_fixed[j])
+        src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
+        Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
+        dT = Tc @ geometry.invert(T_fixed[i])
+        dd, da = geometry.pose_error(np.eye(4), dT)
+        ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
+        checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
+                       "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
+        if cfg.refine_healthy and ok:
+            st.frames.set_pose(i, Tc)
+            st.status[i] = "icp"
+        if progress:
+            progress("icp check", len(checks), len(pick))
+    return checks
 
-    used = np.array([have[i] and status[i] != "rejected" and status[i] != "pending" for i in range(m)])
-    d, a = geometry.pose_error(T_prior, T)
-    res = RegistrationResult(T, used, status, d, np.degrees(a), fitness, segments_info)
-    res.checks = checks
-    return res
+
+def _tracker_only(priors, have: np.ndarray) -> RegistrationResult:
+    m = len(priors.t)
+    used = have & ~priors.flags["invalid"] & ~priors.flags["frozen"]
+    status = ["tracker" if u else "rejected" for u in used]
+    return RegistrationResult(priors.T_world_camera.copy(), used, status, np.zeros(m), np.zeros(m),
+                              np.full(m, np.nan))
+
+
+def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, progress=None) -> RegistrationResult:
+    """Check the prior poses (pipelines.poses.PriorPoses) against the depth of frame clouds (None =
+    unreadable frame): keep, repair or leave out each frame (see the module docstring)."""
+    m = len(priors.t)
+    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
+    if not cfg.enabled:
+        return _tracker_only(priors, have)
+    st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
+                np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
+    ref = _reference_segment(st)
+    first = np.flatnonzero(priors.healthy & have & (priors.segment == ref))
+    st.trusted[first] = True
+    for i in first:
+        st.status[i] = "tracker"
+    _screen(st, first)
+    seg_ids = sorted(set(priors.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
+    segments = []
+    for k, s in enumerate(seg_ids):
+        segments.append(_confirm_segment(st, s, ref))
+        if progress:
+            progress("segments", k + 1, len(seg_ids))
+    _repair_suspects(st, progress)
+    checks = _loo_check(st, progress)
+    if not st.trusted.any():
+        raise ScanmapError(f"no frame of {m} has a pose the depth can verify")
+    used = np.array([have[i] and st.status[i] not in ("rejected", "pending") for i in range(m)])
+    T = st.T
+    d, a = geometry.pose_error(priors.T_world_camera, T)
+    decisions = [{"frame": int(i), "status": st.status[i], "reason": st.reason[i] or ", ".join(priors.flag_names(i)),
+                  "correction_mm": float(1000 * d[i]), "correction_deg": float(np.degrees(a[i])),
+                  **st.notes.get(int(i), {})}
+                 for i in range(m) if st.status[i] != "tracker" or not have[i]]
+    return RegistrationResult(T, used, st.status, d, np.degrees(a), st.fitness, segments, checks, decisions)

@@ -259,6 +259,17 @@ class RegistrationConfig:
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
+    neighbours: int = 6                 # trusted frames (nearest in time) a frame's pose is checked against
+    min_neighbours: int = 2             # a correction must clearly improve the consistency with this many
+    consistency_tau_m: float = 0.02     # point-to-plane residuals truncated here (outliers, new ground)
+    consistency_radius_m: float = 0.05  # a point overlaps a neighbour frame within this distance
+    consistency_min_points: int = 50    # overlapping points needed to compare with a neighbour
+    consistency_points: int = 1500      # points of a frame used for the consistency check
+    improve_ratio: float = 0.7          # "clearly improves": cost at most this share of the prior's
+    accept_factor: float = 3.0          # "consistent": cost at most this times the trusted frames' typical cost
+    screen_factor: float = 4.0          # a trusted frame above this times the typical cost is checked
+    min_constraint: float = 0.01        # smallest eigenvalue of the scaled point-to-plane information per point
+    correlated_points: float = 25.0     # points per independent residual (for the reported sigma)
 
 
 @dataclass

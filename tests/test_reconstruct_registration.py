@@ -79,7 +79,8 @@ def test_switching_bias_and_frozen_frames_are_repaired():
     healthy = ~after & ~frozen
     np.testing.assert_allclose(res.T_world_camera[healthy], T_true[healthy])  # tracker kept where healthy
     assert res.segments[0]["status"] == "corrected"
-    assert all(res.status[i] == "bridged" for i in np.flatnonzero(frozen))
+    assert all(res.status[i] == "repaired" for i in np.flatnonzero(frozen))   # held pose replaced by ICP
+    assert {d["frame"] for d in res.decisions} >= set(np.flatnonzero(frozen | after).tolist())
 
 
 def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
