@@ -27,6 +27,7 @@ import numpy as np
 
 from devices.trackers.base import BackendMissing
 from scanmap.errors import DeviceError, ScanmapError, warn
+from scanmap.faults import is_jump_step, position_held
 
 BACKOFF_START, BACKOFF_MAX = 0.2, 5.0
 
@@ -135,8 +136,9 @@ class LatencyEstimator:
 
 
 class TrackerMonitor:
-    """Flags a frozen tracker (identical valid poses for > ``frozen_s``) and jumps (speed > ``jump_mps``
-    over a step of more than ``jump_m``)."""
+    """Flags a frozen tracker (valid poses holding their position for > ``frozen_s``, even while the
+    orientation moves) and jumps (speed > ``jump_mps`` over a step of more than ``jump_m``), by the
+    definitions of scanmap.faults."""
 
     def __init__(self, frozen_s: float = 0.3, jump_m: float = 0.005, jump_mps: float = 3.0):
         self.frozen_s, self.jump_m, self.jump_mps = frozen_s, jump_m, jump_mps
@@ -158,7 +160,7 @@ class TrackerMonitor:
         if self.last_p is not None:
             step = float(np.linalg.norm(p - self.last_p))
             dt = max(t - self.last_t, 1e-4)
-            if step < 1e-7:
+            if position_held(self.last_p, p):     # a held position, whatever the gyro does
                 if self.same_since is None:
                     self.same_since = self.last_t
                 elif t - self.same_since > self.frozen_s and not self._frozen:
@@ -167,7 +169,7 @@ class TrackerMonitor:
             else:
                 self.same_since = None
                 self._frozen = False
-                if step > self.jump_m and step / dt > self.jump_mps:
+                if is_jump_step(step, dt, self.jump_m, self.jump_mps):
                     self.jumps += 1
                     self.last_jump_t = t
         self.last_p, self.last_t = p.copy(), t

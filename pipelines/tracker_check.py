@@ -4,8 +4,9 @@ for a linear motion the straightness (cylinder radius) and travelled distance; a
 Jumps are found as steps between two short local polynomial fits (before / after each sample boundary,
 order 0 for a static stream, order 2 for a moving one), thresholded at the larger of a floor and a
 multiple of the stream's own noise, so tracker jitter (0.1-1 mm) and slow drift do not raise alarms.
-Single-sample outliers ("spikes") are found against a running median. Frozen stretches are runs of
-bit-identical poses: a live tracker never repeats itself exactly.
+Single-sample outliers ("spikes") are found against a running median. Holds, losses and the event
+type are those of scanmap.faults: a held position is a hold even while the gyro keeps the orientation
+moving (a live tracker never repeats its position exactly).
 """
 from __future__ import annotations
 
@@ -19,18 +20,10 @@ from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from scanmap.errors import ScanmapError
+from scanmap.faults import FaultEvent, find_holds, find_losses, runs
 
 
-@dataclass
-class Event:
-    kind: str            # "step" | "spike" | "frozen" | "lost" | "gap"
-    t_start: float
-    t_end: float
-    i_start: int         # index into the input stream
-    i_end: int           # inclusive
-    size_mm: float = 0.0
-    angle_deg: float = 0.0
-    note: str = ""
+Event = FaultEvent   # the one event type of scanmap.faults (kinds "step" | "spike" | "frozen" | "hold" | "loss" | "gap")
 
 
 @dataclass
@@ -62,30 +55,19 @@ class TrackerReport:
 
 
 def _runs(mask: np.ndarray):
-    """(start, end_inclusive) of each run of True."""
-    m = np.r_[False, mask, False].astype(np.int8)
-    d = np.diff(m)
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1))
+    """(start, end_inclusive) of each run of True (scanmap.faults.runs, end made inclusive)."""
+    return [(a, b - 1) for a, b in runs(mask)]
 
 
 def find_frozen(t, T, min_samples=3, tol=1e-9, valid=None):
-    """Runs of >= min_samples identical valid poses (a hold while flagged invalid is a loss, not a freeze).
-    Returns (events, repeat_mask (n,) True on the repeats)."""
-    d = np.abs(np.diff(T.reshape(len(T), 16), axis=0)).max(axis=1)
-    same = d <= tol
-    if valid is not None:
-        same &= valid[1:] & valid[:-1]
-    rep = np.r_[False, same]
-    events = []
-    for a, b in _runs(same):
-        i0, i1 = a, b + 1            # a is the first repeat's predecessor: the last live sample
-        if i1 - i0 + 1 >= min_samples:
-            # the stretch lasts until the next live sample arrives
-            t_end = t[i1 + 1] if i1 + 1 < len(t) else t[i1]
-            events.append(Event("frozen", float(t[i0]), float(t_end), int(i0), int(i1),
-                                note=f"{i1 - i0 + 1} identical samples"))
-        else:
-            rep[a + 1:b + 2] = False
+    """Holds of >= min_samples valid samples whose position repeats (scanmap.faults.find_holds: kind
+    "frozen" when the orientation repeats too, "hold" when the gyro keeps it moving; a hold while
+    flagged invalid is a loss). Returns (events, repeat_mask (n,) True on the held samples)."""
+    valid = np.ones(len(t), bool) if valid is None else valid
+    events = find_holds(t, T, valid, min_s=0.0, min_samples=min_samples, rot_tol=tol, dead_reckoning=False)
+    rep = np.zeros(len(t), bool)
+    for e in events:
+        rep[e.i_start + 1:e.i_end + 1] = True
     return events, rep
 
 
@@ -227,8 +209,7 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     rate = 1.0 / dt_med
     warnings = []
 
-    lost = [Event("lost", float(t[a]), float(t[b]), int(a), int(b), note=f"{b - a + 1} invalid samples")
-            for a, b in _runs(~valid)]
+    lost = find_losses(t, valid, inner_only=False)
     gaps = [Event("gap", float(t[i]), float(t[i + 1]), int(i), int(i + 1), note=f"{dt[i]:.3f} s without a sample")
             for i in np.flatnonzero(dt > cfg.gap_factor * dt_med)]
     frozen, rep = find_frozen(t, T, cfg.frozen_min_samples, valid=valid)
@@ -464,8 +445,8 @@ def plot_report(rep: TrackerReport):
     t0 = s["t0"]
     for e in s["events"]:
         for a in ax:
-            if e.kind in ("frozen", "lost"):
-                a.axvspan(e.t_start - t0, e.t_end - t0, color="C3" if e.kind == "lost" else "C4", alpha=0.2)
+            if e.kind in ("frozen", "hold", "loss"):
+                a.axvspan(e.t_start - t0, e.t_end - t0, color="C3" if e.kind == "loss" else "C4", alpha=0.2)
             else:
                 a.axvline(e.t_start - t0, color="C3", lw=1, alpha=0.7)
     ax[0].legend(loc="upper right", fontsize=8) if rep.motion == "static" else None
