@@ -98,6 +98,7 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
     png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    draw_timing: bool = True            # faults "all": tracker rate (30-1000 Hz), stamp jitter, dropped samples per seed
 
 
 @dataclass

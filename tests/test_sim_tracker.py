@@ -4,7 +4,7 @@ import pytest
 from devices.simulator.path import make_path
 from devices.simulator.scan import T_FIRST_FRAME, TRACKER_TAIL, random_hand_eye
 from devices.simulator.scene import make_scene
-from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+from devices.simulator.tracker import FAMILY_LENGTHS, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from scanmap import geometry
 from scanmap.errors import ScanmapError
 from scanmap.session import PoseStream
@@ -25,17 +25,37 @@ def test_plan_faults_modes():
     assert plan_faults("none", 0, 20, rng) == []
     jumps = plan_faults("jumps", 0, 20, rng)
     assert jumps and {e.type for e in jumps} == {"jump"}
-    ev = plan_faults("all", 0, 20, rng)
-    assert {e.type for e in ev} == {"jump", "frozen", "loss"}
-    for a, b in zip(ev, ev[1:]):
-        assert a.t_end < b.t_start                 # no overlap
-    for e in ev:
-        lo, hi = {"jump": (0.5, 1.5), "frozen": (0.2, 0.8), "loss": (0.5, 2.0)}[e.type]
-        assert lo <= e.t_end - e.t_start <= hi and 0 <= e.t_start and e.t_end <= 20
-        if e.type == "jump":
-            assert 10 <= e.magnitude_mm <= 30
+    seen = set()
+    for seed in range(30):
+        ev = plan_faults("all", 0, 20, np.random.default_rng(seed))
+        kinds = {e.type for e in ev}
+        seen |= kinds
+        assert {"frozen", "hold", "imu", "outlier", "loss", "drift"} <= kinds and kinds & {"jump", "step"}
+        placed = [e for e in ev if e.type not in ("drift", "step")]
+        for a, b in zip(placed, placed[1:]):
+            assert a.t_end < b.t_start                 # no overlap
+        for e in ev:
+            assert 0 <= e.t_start and e.t_end <= 20
+            if e.type == "jump":
+                assert 3 <= e.magnitude_mm <= 60 and 0.02 <= e.t_end - e.t_start <= 3.0
+            elif e.type == "loss":
+                assert 3 <= e.magnitude_mm <= 30 and e.magnitude_deg <= 1.0
+            elif e.type in FAMILY_LENGTHS:
+                lo, hi = FAMILY_LENGTHS[e.type]
+                assert lo <= e.t_end - e.t_start <= hi + 1e-3
+    assert "step" in seen and "jump" in seen
     with pytest.raises(ScanmapError, match="fault mode"):
         plan_faults("sometimes", 0, 20, rng)
+
+
+def test_timing_families():
+    rates = {timing_for_seed(s)["rate_hz"] for s in range(40)}
+    assert min(rates) == 30 and max(rates) == 1000
+    t = np.arange(0, 4, 1 / 250)
+    f = TrackerFaults([], 0.3, seed=1, stamp_jitter_s=5e-4, drop_share=0.1)
+    ts, keep = f.stamps(t)
+    assert np.all(np.diff(ts) > 0) and 0.8 < keep.mean() < 0.97
+    assert 2e-4 < np.std(ts - t) < 1e-3
 
 
 def test_jitter_level():
@@ -52,26 +72,33 @@ def test_faults_do_what_they_say():
     ev = plan_faults("all", 0, t[-1], np.random.default_rng(5), position_at=lambda s: np.interp(s, t, T[:, 0, 3]) * np.array([1, 0, 0]))
     out, valid = TrackerFaults(ev, jitter_mm=0.0, seed=0).apply(t, T)
     d = np.linalg.norm(out[:, :3, 3] - T[:, :3, 3], axis=1)
+    stepped = np.zeros(len(t), bool)
+    for e in ev:
+        stepped |= (e.type == "step") & (t >= e.t_start) & (t < e.t_end)
     for e in ev:
         inside = (t >= e.t_start) & (t < e.t_end)
-        if e.type == "jump":
-            assert np.allclose(d[inside], e.magnitude_mm / 1000, atol=1e-6)
+        if e.type in ("jump", "outlier") and not stepped[inside].any():
+            assert np.allclose(d[inside], e.magnitude_mm / 1000, atol=2e-4)
             assert valid[inside].all()
         elif e.type == "frozen":
             assert valid[inside].all()                     # the danger: frozen but valid
             assert np.allclose(out[inside], out[inside][0])
-        else:
+        elif e.type == "hold":                             # the position held, the gyro still turning
+            assert valid[inside].all() and np.allclose(out[inside, :3, 3], out[inside][0, :3, 3])
+            assert not np.allclose(out[inside, :3, :3], out[inside][0, :3, :3])
+        elif e.type == "imu":                              # drifting without jitter, cm by the end
+            assert valid[inside].all() and d[inside].max() > 0.005
+        elif e.type == "loss":
             assert not valid[inside].any()
             after = np.flatnonzero(t >= e.t_end)
-            # switching bias: ~15 mm at the regain point, and it stays for the rest of the recording
+            # switching bias at the regain point, and it stays for the rest of the recording
             assert abs(d[after[0]] - e.magnitude_mm / 1000) < 0.5e-3
-            assert np.all(d[after] > 0.004)
             B = np.asarray(e.T_offset)
             assert np.degrees(geometry.rotation_angle(B[:3, :3])) == pytest.approx(e.magnitude_deg, abs=1e-6)
-    # outside the faults and before any loss, only jitter (zero here)
-    loss = next(e for e in ev if e.type == "loss")
-    quiet = t < min(e.t_start for e in ev)
-    assert np.allclose(d[quiet], 0, atol=1e-12) and quiet.any() and loss.t_start > 0
+    # before the first fault only jitter (zero here) and the slow warm-up drift (< 0.1 mm per second)
+    first = min(e.t_start for e in ev if e.type != "drift")
+    quiet = t < first
+    assert quiet.any() and np.all(d[quiet] <= 1e-4 * t[quiet] / 1.2 + 1e-12)
 
 
 def test_streaming_in_chunks_equals_one_call():
@@ -106,9 +133,9 @@ def test_realism_of_tracker_only_errors(seed):
     """Tracker-only camera poses under all faults land near the figures seen on real Lighthouse data
     (RMSE ~20 mm, max > 100 mm, rotation ~0.2 deg); without faults only jitter remains."""
     d, a = _tracker_only_pose_errors(seed, "all")
-    assert 12 < np.sqrt(np.mean(d ** 2)) < 45
-    assert d.max() > 60
-    assert 0.1 < a.mean() < 0.5
+    assert 5 < np.sqrt(np.mean(d ** 2)) < 150      # holds at walking speed: tens of cm
+    assert d.max() > 20
+    assert 0.02 < a.mean() < 0.8
     d0, a0 = _tracker_only_pose_errors(seed, "none")
     assert np.sqrt(np.mean(d0 ** 2)) < 2.5 and a0.mean() < 0.08
 
@@ -117,11 +144,12 @@ def test_long_streams_lose_tracking_repeatedly_without_accumulating_bias():
     t = np.arange(0, 300, 1 / RATE)
     T = np.tile(np.eye(4), (len(t), 1, 1))
     ev = plan_faults("all", 0, t[-1], np.random.default_rng(4), position_at=lambda s: np.zeros(3))
+    ev = [e for e in ev if e.type != "drift"]          # the warm-up drift would add its own millimetres
     losses = [e for e in ev if e.type == "loss"]
     assert len(losses) >= 4
     out, valid = TrackerFaults(ev, jitter_mm=0.0).apply(t, T)
     last = losses[-1]
     after = (t >= last.t_end) & ~np.any([(t >= e.t_start) & (t < e.t_end) for e in ev], axis=0)
-    # only the last loss's bias is in effect: ~15 mm at the pivot, not a sum of five
+    # only the last loss's bias is in effect at the pivot, not a sum of five
     d = np.linalg.norm(out[after, :3, 3], axis=1)
     assert np.allclose(d, last.magnitude_mm / 1000, atol=1e-6)

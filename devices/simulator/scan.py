@@ -6,7 +6,7 @@ frame = the tracking frame before any switching bias; floor at z = 0.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,7 @@ from scanmap.session import SessionWriter, format_pose_rows, POSES_HEADER
 from devices.simulator.path import CalibrationPath, make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, o3d301_camera, render_frame
-from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
 from scanmap.trajectory import write_tum
 
@@ -100,6 +100,7 @@ class Rig:
     noise: ToFNoise
     _rc: object = None
     _rc_obstacles: object = None
+    timing: dict = field(default_factory=dict)   # tracker rate_hz, stamp_jitter_s, drop_share
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -142,7 +143,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     T_tracker_camera = random_hand_eye(seed)
     T_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
     T_camera_tracker = geometry.invert(T_tracker_camera)
-    t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / cfg.tracker_rate)
+    timing = {"rate_hz": float(cfg.tracker_rate), "stamp_jitter_s": 0.0, "drop_share": 0.0}
+    if cfg.faults == "all" and cfg.draw_timing:
+        timing = timing_for_seed(seed)
+    t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / timing["rate_hz"])
 
     def tracker_position(t: float) -> np.ndarray:
         return (path.poses(np.array([t])) @ T_camera_tracker)[0, :3, 3]
@@ -150,9 +154,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]),
                          tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
-    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
+    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=timing["rate_hz"],
+                           stamp_jitter_s=timing["stamp_jitter_s"], drop_share=timing["drop_share"])
     return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
-               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise())
+               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), timing=timing)
 
 
 def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
@@ -174,7 +179,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
 
     devices = {
         "camera": {"kind": "simulated", "model": "ifm O3D301 (simulated)", "frame_rate_hz": cfg.frame_rate},
-        "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": cfg.tracker_rate},
+        "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": rig.timing["rate_hz"]},
     }
     extra = {"simulated": {"seed": seed, "faults": cfg.faults, "truth": "../truth"}}
     surf_p: list[np.ndarray] = []
@@ -188,8 +193,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             # stream the tracker up to a little past this frame, as a live recording would
             upto = int(np.searchsorted(t_trk, t_frames[i] + 0.2))
             if upto > written_to:
-                T_out, v_out = faults.apply(t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
-                writer.add_poses(t_trk[written_to:upto], T_out, v_out)
+                _add_poses(writer, faults, t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
                 written_to = upto
             fr = rig.render(i)
             writer.add_frame(float(t_frames[i]), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
@@ -204,15 +208,21 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
-            T_out, v_out = faults.apply(t_trk[written_to:], T_world_tracker_true[written_to:])
-            writer.add_poses(t_trk[written_to:], T_out, v_out)
+            _add_poses(writer, faults, t_trk[written_to:], T_world_tracker_true[written_to:])
 
     pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
     _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
                  T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise,
-                 float(np.mean(valid_share)), flying_total)
+                 float(np.mean(valid_share)), flying_total, rig.timing)
     return SimulationResult(out, session_dir, truth_dir, cfg.frames, len(t_trk), float(np.mean(valid_share)),
                             len(pts), time.monotonic() - t_wall)
+
+
+def _add_poses(writer, faults: TrackerFaults, t: np.ndarray, T_world_tracker: np.ndarray) -> None:
+    """The faulty stream of true times t as the host sees it: stamps jittered, some samples dropped."""
+    T_out, v_out = faults.apply(t, T_world_tracker)
+    ts, keep = faults.stamps(t)
+    writer.add_poses(ts[keep], T_out[keep], v_out[keep])
 
 
 def obstacle_planning_scene(scene: Scene):
@@ -231,7 +241,7 @@ def obstacle_planning_scene(scene: Scene):
 
 def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk, T_world_tracker, events,
                  jitter_mm, T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise, valid_share,
-                 flying_total) -> None:
+                 flying_total, timing: dict | None = None) -> None:
     import open3d as o3d
 
     write_tum(truth / "camera_poses.txt", t_frames, T_world_camera,
@@ -247,7 +257,7 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
     }
     (truth / "obstacles.json").write_text(dumps_compact(obstacles))
     (truth / "faults.json").write_text(dumps_compact({
-        "mode": cfg.faults, "jitter_mm": jitter_mm,
+        "mode": cfg.faults, "jitter_mm": jitter_mm, "timing": timing,
         "events": [e.to_dict() for e in events]}))
     write_labelled_ply(truth / "surface_samples.ply", pts, labs)
     meta = {

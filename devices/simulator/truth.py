@@ -76,9 +76,11 @@ class Truth:
             return {}
         t = self.t - float(self.meta.get("settings", {}).get("latency_ms", 0.0)) / 1000.0
         seg = {k: np.zeros(len(t), bool) for k in ("jump", "frozen", "loss")}
+        family = {"jump": "jump", "step": "jump", "outlier": "jump", "frozen": "frozen", "hold": "frozen",
+                  "imu": "frozen", "loss": "loss"}
         for e in self.faults:
-            if e["type"] in seg:
-                seg[e["type"]] |= (t >= e["t_start"]) & (t < e["t_end"])
+            if e["type"] in family:
+                seg[family[e["type"]]] |= (t >= e["t_start"]) & (t < e["t_end"])
         any_event = seg["jump"] | seg["frozen"] | seg["loss"]
         first_regain = min((e["t_end"] for e in self.faults if e["type"] == "loss"), default=np.inf)
         seg["after_loss"] = (t >= first_regain) & ~any_event
