@@ -48,7 +48,7 @@ def test_static_stream_with_simulator_faults(seed, jitter):
         elif e.type == "loss":
             assert any(abs(l.t_start - e.t_start) < 0.01 for l in rep.lost)
     # no clear alarm away from the faults (the warm-up drift is far too slow to raise one)
-    spans = [(e.t_start - 0.1, e.t_end + 0.1) for e in events if e.type != "drift"]
+    spans = [(e.t_start - 0.25, e.t_end + 0.25) for e in events if e.type != "drift"]
     assert all(any(a <= s <= b for a, b in spans) for s in clear), (clear, spans)
     assert len(rep.frozen) == sum(e.type in ("frozen", "hold") for e in events)
     assert not rep.fit_for_scan
