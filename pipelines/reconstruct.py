@@ -80,6 +80,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     from .obstacles import find_obstacles
     from .poses import prior_poses
     from .registration import FrameCloud, register
+    from .time_offset import resolve_time_offset
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -118,6 +119,11 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         reg_clouds.append(FrameCloud(p, n))
         prog("clouds", k + 1, len(records))
     timings["clouds"] = time.perf_counter() - t1
+
+    # 2b. camera-to-tracker time offset (the priors are resampled at the frame times + offset)
+    t1 = time.perf_counter()
+    priors, time_offset = resolve_time_offset(sub, priors, reg_clouds, cfg)
+    timings["time_offset"] = time.perf_counter() - t1
 
     # 3. registration
     t1 = time.perf_counter()
@@ -231,6 +237,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         "points_per_frame_mean": float(n_points.mean()) if len(n_points) else 0.0,
         "map_points": len(fused), "voxel_size": fused.voxel, "free_space_removed": carved,
         "timings_s": timings,
+        "time_offset_s": time_offset.offset_s, "time_offset_sigma_s": time_offset.sigma_s,
+        "time_offset": time_offset.to_dict(), "pose_decisions": reg.decisions,
         "faults": [e.to_dict() for e in priors.events],
         "segments": reg.segments,
         "icp_check": reg.checks,

@@ -173,26 +173,31 @@ class _WorldFrames:
         return p if len(p) <= n else p[np.linspace(0, len(p) - 1, n).astype(int)]
 
 
-def _costs(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg) -> np.ndarray:
-    """Consistency of a cloud (n, 3) camera frame under each candidate pose with each neighbour frame:
-    (n_poses, n_neigh) mean truncated squared point-to-plane distance over the points that overlap the
-    neighbour under any of the poses (no overlap under a pose counts as the truncation)."""
-    tau, r = cfg.consistency_tau_m, cfg.consistency_radius_m
-    out = np.full((len(poses), len(neigh)), np.nan)
+def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg) -> np.ndarray:
+    """How far each candidate pose is from agreeing with each neighbour frame: (n_poses, n_neigh) metres.
+
+    The misfit is the part of the point-to-plane residuals r that a pose change explains: the rms of
+    r projected onto the columns of J = [(p - c) x n, n], sqrt(r^T J (J^T J)^-1 J^T r / N). Random depth
+    noise barely projects (sigma * sqrt(6 / N)), a pose error does in full, and a direction the geometry
+    leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points."""
+    tau, r_c = cfg.consistency_tau_m, cfg.consistency_radius_m
+    out = np.full((len(poses), len(neigh)), np.inf)
     for k, j in enumerate(neigh):
         q, nq, tree = frames.get(j)
-        d2 = np.full((len(poses), len(src_cam)), tau ** 2)
-        hit = np.zeros((len(poses), len(src_cam)), bool)
-        for a, T in enumerate(poses):
+        for a_, T in enumerate(poses):
             p = src_cam @ T[:3, :3].T + T[:3, 3]
-            dist, idx = tree.query(p, distance_upper_bound=r)
-            h = np.isfinite(dist)
-            dd = np.abs(np.einsum("ij,ij->i", nq[idx[h]], p[h] - q[idx[h]]))
-            d2[a, h] = np.minimum(dd, tau) ** 2
-            hit[a] = h
-        union = hit.any(axis=0)
-        if union.sum() >= cfg.consistency_min_points:
-            out[:, k] = d2[:, union].mean(axis=1)
+            dist, idx = tree.query(p, distance_upper_bound=r_c)
+            h = np.flatnonzero(np.isfinite(dist))
+            n = nq[idx[h]]
+            r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
+            ok = np.abs(r) <= tau
+            if ok.sum() < cfg.consistency_min_points:
+                continue
+            J = np.concatenate([np.cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
+            H = J.T @ J
+            b = J.T @ r[ok]
+            H += 1e-9 * np.trace(H) * np.eye(6)
+            out[a_, k] = float(np.sqrt(max(b @ np.linalg.solve(H, b), 0.0) / ok.sum()))
     return out
 
 
@@ -248,7 +253,7 @@ class _State:
     reason: list[str]
     fitness: np.ndarray
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
-    floor: float = np.nan                          # typical consistency cost of trusted frames
+    floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
 
     @property
     def T(self) -> np.ndarray:
@@ -260,8 +265,12 @@ class _State:
         c = c[c != i]
         return c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")][:self.cfg.neighbours]
 
+    def accept_level(self) -> float:
+        """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""
+        return max(self.cfg.accept_factor * self.floor, self.cfg.accept_min_m)
+
     def consistent(self, cost: float) -> bool:
-        return bool(np.isfinite(cost) and cost <= self.cfg.accept_factor * self.floor)
+        return bool(np.isfinite(cost) and cost <= self.accept_level())
 
 
 def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray]) -> dict:
@@ -280,12 +289,10 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
     results = [icp(src, levels, T0, cfg) for T0 in inits]
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
-    costs = _costs(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
-    med = np.nanmedian(np.where(np.isfinite(costs), costs, np.nan), axis=1) if np.isfinite(costs).any() \
-        else np.full(len(poses), np.nan)
+    costs = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    med = np.median(costs, axis=1)
     k0 = 1 if T_prior is not None else 0
-    cand = np.nan_to_num(med[k0:], nan=np.inf)
-    b = int(np.argmin(cand))
+    b = int(np.argmin(med[k0:]))
     T_best, fit = results[b][0], results[b][1]
     st.fitness[i] = fit
     pts, nrm = np.asarray(levels[-1].points), np.asarray(levels[-1].normals)
@@ -300,9 +307,9 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         out["sigma_mm"] = float(1000 * np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1]))
     if T_prior is not None:
         cp, cb = costs[0], costs[k0 + b]
-        ok = np.isfinite(cp) & np.isfinite(cb)
-        out.update(cost_prior=float(med[0]), compared=int(ok.sum()),
-                   improved=int((cb[ok] <= cfg.improve_ratio * cp[ok]).sum()))
+        ok = np.isfinite(cb)
+        better = (cb <= cfg.improve_ratio * cp) & (cp > st.accept_level())
+        out.update(cost_prior=float(med[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
 
 
@@ -321,15 +328,15 @@ def _screen(st: _State, idx: np.ndarray) -> None:
     for k, i in enumerate(idx):
         neigh = st.neighbours(i)
         if len(neigh):
-            c = _costs(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)[0]
+            c = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)[0]
             if np.isfinite(c).any():
-                score[k] = np.nanmedian(c)
+                score[k] = np.median(c[np.isfinite(c)])
     if not np.isfinite(st.floor):
         fin = score[np.isfinite(score)]
-        st.floor = float(np.median(fin)) if len(fin) else (cfg.consistency_tau_m / 4) ** 2
+        st.floor = float(np.median(fin)) if len(fin) else cfg.accept_min_m
     for k, i in enumerate(idx):
-        st.notes[int(i)] = {"cost_ratio": float(score[k] / st.floor) if np.isfinite(score[k]) else None}
-        if np.isfinite(score[k]) and score[k] > cfg.screen_factor * st.floor:
+        st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None}
+        if np.isfinite(score[k]) and score[k] > max(cfg.screen_factor * st.floor, cfg.screen_min_m):
             st.trusted[i] = False
             st.status[i] = "pending"
             st.reason[i] = f"inconsistent with the trusted frames ({score[k] / st.floor:.1f} x typical)"
@@ -363,12 +370,16 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     pivot = st.T[near, :3, 3].mean(axis=0)
     votes_bias, votes_none, twists, Hs, fits, count = [], 0, [], np.zeros((6, 6)), [], 0
     C_guess = np.eye(4)
+    checked: list[dict] = []
+    info["checked"] = checked
     for i in near:
         inits = [st.T[i]] + ([C_guess @ st.T[i]] if twists else [])
         r = _check_frame(st, i, st.T[i], inits)
         fits.append(r["fitness"])
         if r["T"] is None:
             continue
+        checked.append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
+                        "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
         if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
             votes_bias.append(int(i))
@@ -401,6 +412,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
         info.update(status="no bias", correction_m=0.0, correction_deg=0.0)
         st.trusted[idx] = True
+        for i in idx:
+            st.status[i] = "tracker"
         _screen(st, idx)
         return info
     info["status"] = "unconfirmed"
@@ -440,8 +453,9 @@ def _decide_suspect(st: _State, i: int) -> None:
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
     r = _check_frame(st, i, prior, inits)
     st.notes[int(i)] = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
-                        if k in ("cost_prior", "cost", "improved", "compared", "constraint", "sigma_mm", "fitness")}
-    st.notes[int(i)].update(cost_ratio=float(r["cost"] / st.floor) if np.isfinite(r["cost"]) else None)
+                        if k in ("improved", "compared", "constraint", "sigma_mm", "fitness")}
+    st.notes[int(i)].update(misfit_mm=float(1000 * r["cost"]) if np.isfinite(r["cost"]) else None,
+                            misfit_prior_mm=float(1000 * r["cost_prior"]) if np.isfinite(r["cost_prior"]) else None)
     why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"
     if r["T"] is None:
         st.status[i], st.reason[i] = "rejected", f"{why}: no trusted frame to check it against"

@@ -217,6 +217,11 @@ class PosesConfig:
     jump_pair_tol_m: float = 0.006      # onset and return steps must cancel within this to be one jump
     max_pose_gap_s: float = 0.1         # frame further than this from valid samples = invalid
     guard_s: float = 0.03               # frames this close to a fault edge are flagged too
+    time_offset: typing.Union[float, typing.Literal["auto"]] = "auto"  # s (frame stamped t taken at tracker t + offset); auto = estimated
+    time_offset_search_s: float = 0.1   # auto: searched over +-this
+    time_offset_pairs: int = 60         # auto: frame pairs registered to each other (at most)
+    time_offset_max_sigma_s: float = 0.01  # auto: a less certain estimate means the motion cannot tell (stays 0)
+    time_offset_min_s: float = 0.001    # auto: applied when at least this and 3 sigma
 
 
 @dataclass
@@ -262,14 +267,16 @@ class RegistrationConfig:
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
     neighbours: int = 6                 # trusted frames (nearest in time) a frame's pose is checked against
     min_neighbours: int = 2             # a correction must clearly improve the consistency with this many
-    consistency_tau_m: float = 0.02     # point-to-plane residuals truncated here (outliers, new ground)
+    consistency_tau_m: float = 0.03     # point-to-plane residuals beyond this are not the same surface
     consistency_radius_m: float = 0.05  # a point overlaps a neighbour frame within this distance
     consistency_min_points: int = 50    # overlapping points needed to compare with a neighbour
     consistency_points: int = 1500      # points of a frame used for the consistency check
-    improve_ratio: float = 0.7          # "clearly improves": cost at most this share of the prior's
-    accept_factor: float = 3.0          # "consistent": cost at most this times the trusted frames' typical cost
-    screen_factor: float = 4.0          # a trusted frame above this times the typical cost is checked
-    min_constraint: float = 0.01        # smallest eigenvalue of the scaled point-to-plane information per point
+    improve_ratio: float = 0.6          # "clearly improves": misfit at most this share of the prior's
+    accept_factor: float = 2.5          # "consistent": misfit at most this times the trusted frames' typical ...
+    accept_min_m: float = 0.0015        # ... and at least this
+    screen_factor: float = 3.0          # a trusted frame above this times the typical misfit ...
+    screen_min_m: float = 0.002         # ... and above this is checked like a hinted frame
+    min_constraint: float = 0.002       # smallest eigenvalue of the scaled point-to-plane information per point (1/6 = isotropic)
     correlated_points: float = 25.0     # points per independent residual (for the reported sigma)
 
 

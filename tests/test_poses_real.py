@@ -1,0 +1,97 @@
+"""Fault repair on real depth with a real trajectory: the TUM slice with faults injected into its
+groundtruth.txt (tests/tum_faults.py), scored against the untouched trajectory."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipelines import clouds as clouds_mod
+from pipelines.poses import prior_poses
+from pipelines.reconstruct import downsample
+from pipelines.registration import FrameCloud, register
+from pipelines.time_offset import estimate_time_offset, resolve_time_offset
+from scanmap import geometry
+from scanmap.config import load_config
+from scanmap.importers import load_tum
+from scanmap.session import PoseStream
+
+from tum_faults import SHARED_TUM, inject, read_groundtruth
+
+pytestmark = pytest.mark.skipif(not (SHARED_TUM / "depth.txt").exists(), reason="shared TUM slice not present")
+STEP = 3          # every 3rd frame of the slice: 43 frames at 5 Hz
+
+
+def _view(session, step=STEP):
+    return SimpleNamespace(poses=session.poses, frames=session.frames[::step], T_tracker_camera=session.T_tracker_camera)
+
+
+def _clouds(session, view, cfg):
+    out = []
+    for rec in view.frames:
+        fr = session.load_frame(rec)
+        c = clouds_mod.frame_to_cloud(fr.depth_m, session.camera, cfg.clouds, fr.valid, fr.amplitude)
+        near = np.linalg.norm(c.points, axis=1) <= cfg.registration.max_range
+        p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64),
+                          cfg.registration.voxels[-1])
+        out.append(FrameCloud(p, n))
+    return out
+
+
+@pytest.fixture(scope="module")
+def faulted(tmp_path_factory):
+    dst = tmp_path_factory.mktemp("tum_faulted")
+    faults = inject(SHARED_TUM, dst)
+    session = load_tum(dst)
+    cfg = load_config(None, {})
+    view = _view(session)
+    clouds = _clouds(session, view, cfg)
+    return SimpleNamespace(session=session, view=view, clouds=clouds, cfg=cfg, faults=faults)
+
+
+def _reference(t):
+    a = read_groundtruth(SHARED_TUM / "groundtruth.txt")
+    ref = PoseStream(a[:, 0], geometry.T_from_pose7(a[:, 1:4], a[:, 4:8] / np.linalg.norm(a[:, 4:8], axis=1,
+                                                                                            keepdims=True)),
+                     np.ones(len(a), bool))
+    return ref.at(t)[0]
+
+
+def test_injected_faults_are_repaired_or_left_out(faulted):
+    f = faulted
+    pri = prior_poses(f.view, f.cfg.poses)
+    pri, off = resolve_time_offset(f.view, pri, f.clouds, f.cfg)
+    res = register(pri, f.clouds, f.cfg.registration)
+    T_ref = _reference(pri.t + pri.time_offset_s)
+    d, a = geometry.pose_error(res.T_world_camera, T_ref)
+    guard = 0.05
+    hit = np.zeros(len(pri.t), bool)
+    for kind in ("jump", "hold", "loss"):
+        for t0, t1 in f.faults[kind]:
+            hit |= (pri.t + pri.time_offset_s >= t0 - guard) & (pri.t + pri.time_offset_s <= t1 + guard)
+    right = ~hit & (pri.t + pri.time_offset_s < f.faults["biased_from"] - guard)
+    u = res.used
+    rmse_right = 1000 * np.sqrt(np.mean(d[right] ** 2))
+    rmse_used = 1000 * np.sqrt(np.mean(d[u] ** 2))
+    print(f"offset {1000 * off.offset_s:.1f} ms, used {u.sum()}/{len(u)}, right frames moved {rmse_right:.2f} mm, "
+          f"RMSE used {rmse_used:.2f} mm, max {1000 * d[u].max():.2f} mm, statuses "
+          f"{ {s: res.status.count(s) for s in set(res.status)} }")
+    assert rmse_right <= 1.0
+    assert rmse_used <= 5.0 and 1000 * d[u].max() <= 15.0
+    assert u.mean() >= 0.8
+    # every frame not kept at its tracker pose is reported with a reason
+    assert all(x["reason"] for x in res.decisions)
+
+
+def test_time_offset_halves_agree(faulted):
+    f = faulted
+    session = load_tum(SHARED_TUM)
+    est = []
+    for half in (slice(0, 64), slice(64, None)):
+        view = SimpleNamespace(poses=session.poses, frames=session.frames[half], T_tracker_camera=np.eye(4))
+        clouds = _clouds(session, view, f.cfg)
+        pri = prior_poses(view, f.cfg.poses)
+        o = estimate_time_offset(view, pri, clouds, f.cfg)
+        print(half, o.to_dict())
+        est.append(o)
+    assert all(o.estimate_s is not None and o.sigma_s is not None for o in est)
+    assert abs(est[0].estimate_s - est[1].estimate_s) <= 0.005
