@@ -187,12 +187,8 @@ def _drift_rate(t, p_mm, block_s=2.0):
     return 60.0 * speed, 60.0 * se
 
 
-def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: float | None = None) -> TrackerReport:
-    """Analyse a pose stream. t (n,) s, T (n,4,4) T_tracking_tracker, valid (n,) bool; cfg TrackerCheckConfig.
-
-    motion "static": tracker at rest; "linear": moved along a straight line (e.g. a robot's linear path)."""
-    if motion not in ("static", "linear"):
-        raise ScanmapError(f"tracker-check: unknown motion {motion!r} (static or linear)")
+def _prepare(t, T, valid):
+    """Arrays sorted by time, invalid where not finite; (t, T, valid, dt, dt_med)."""
     t = np.asarray(t, float)
     T = np.asarray(T, float)
     valid = np.asarray(valid, bool) & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
@@ -206,9 +202,11 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     dt_med = float(np.median(dt[dt > 0])) if np.any(dt > 0) else 0.0
     if dt_med <= 0:
         raise ScanmapError("tracker-check: timestamps do not advance")
-    rate = 1.0 / dt_med
-    warnings = []
+    return t, T, valid, dt, dt_med
 
+
+def _stream_events(t, T, valid, dt, dt_med, cfg):
+    """Losses, gaps, holds (scanmap.faults) and the live valid samples (idx) the rest is measured on."""
     lost = find_losses(t, valid, inner_only=False)
     gaps = [Event("gap", float(t[i]), float(t[i + 1]), int(i), int(i + 1), note=f"{dt[i]:.3f} s without a sample")
             for i in np.flatnonzero(dt > cfg.gap_factor * dt_med)]
@@ -217,7 +215,13 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     use = valid & ~rep
     idx = np.flatnonzero(use)
     if len(idx) < 20:
-        raise ScanmapError(f"tracker-check: only {len(idx)} live valid poses out of {n}")
+        raise ScanmapError(f"tracker-check: only {len(idx)} live valid poses out of {len(t)}")
+    return lost, gaps, frozen, idx
+
+
+def _jumps(t, T, idx, rate, dt_med, motion, cfg, gaps, frozen, lost):
+    """Spikes and steps of the live samples idx: (jumps, detection_limit_mm, clean (k, 3) mm with the
+    jumps taken out, rv_deg (k, 3) rotation vectors, steps, spikes, (step, spike) thresholds)."""
     tu = t[idx]
     p = T[idx, :3, 3]
     R = T[idx, :3, :3]
@@ -275,7 +279,13 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     jumps.sort(key=lambda e: e.t_start)
     detection_limit = float(max(step_thr, spike_thr))
 
+    return jumps, detection_limit, clean, rv_deg, steps, spikes, (step_thr, spike_thr)
+
+
+def _noise_stats(tu, clean, rv_deg, rate, motion, cfg, idx, steps, spikes, frozen, lost, thresholds):
+    """Trend and high-pass noise of the cleaned series: (stats, trend, hp)."""
     # smooth trend (drift) and high-pass noise, on the series with the detected jumps taken out
+    step_thr, spike_thr = thresholds
     ks = max(3, int(round(cfg.smooth_s * rate)))
     if motion == "static":
         trend = uniform_filter1d(clean, ks, axis=0, mode="nearest")
@@ -292,76 +302,83 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
              "step_threshold_mm": float(step_thr), "spike_threshold_mm": float(spike_thr),
              "frozen_total_s": float(sum(e.t_end - e.t_start for e in frozen)),
              "lost_total_s": float(sum(e.t_end - e.t_start for e in lost))}
-    series = {"t": tu - t[0], "p_mm": clean, "trend_mm": trend, "hp_mm": hp, "t0": float(t[0]),
-              "events": jumps + frozen + lost}
-    reasons = []
-    if motion == "static":
-        mean = clean.mean(axis=0)
-        err = np.linalg.norm(clean - mean, axis=1)
-        dur = tu[-1] - tu[0]
-        tail = tu - tu[0] >= dur * (1 - cfg.final_fraction)
-        # drift rate over a long final window; its standard error from 2 s block means, because over
-        # seconds the coloured part of the jitter looks like drift
-        rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
-        final = clean[tail].mean(axis=0)
-        dev = np.linalg.norm(trend - final, axis=1)
-        # the 1 s trend still carries jitter: a noisy tracker settles "within" what its own trend wanders
-        settle_thr = max(cfg.settle_mm, 3.5 * np.sqrt(3) * _block_sigma(tu, clean, cfg.smooth_s))
-        outside = np.flatnonzero(dev > settle_thr)
-        if len(outside) == 0:
-            settle_t = 0.0
-        elif outside[-1] >= len(dev) - 1 - ks:
-            settle_t = None
-        else:
-            settle_t = float(tu[outside[-1] + 1] - tu[0])
-        if settle_t is not None and settle_t > dur * (1 - cfg.final_fraction):
-            # "settled" only in the final window that defines the final position proves nothing
-            settle_t = None
-        drift_rate, drift_rate_se = _drift_rate(tu[rate_tail], clean[rate_tail])
-        if drift_rate - 2 * drift_rate_se > cfg.max_drift_rate_mm_per_min:
-            reasons.append(f"still drifting {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min at the end "
-                           f"(limit {cfg.max_drift_rate_mm_per_min})")
-        elif drift_rate_se > cfg.max_drift_rate_mm_per_min:
-            warnings.append(f"drift rate {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min: too uncertain to judge; "
-                            "record longer")
-        stats.update({
-            "std_about_mean_mm": np.std(clean, axis=0).tolist(),
-            "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
-                             "p95": float(np.percentile(err, 95)), "max": float(err.max())},
-            "drift_mm": float(dev.max()), "settle_threshold_mm": settle_thr, "settling_time_s": settle_t,
-            "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
-            "mean_position_m": (mean / 1e3).tolist()})
-        series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
-        if settle_t is None:
-            reasons.append(f"position has not settled within {settle_thr:.2f} mm by the end "
-                           f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
+    return stats, trend, hp
+
+
+def _static_verdict(tu, clean, trend, stats, series, reasons, warnings, ks, cfg):
+    """Drift, settling and absolute error of a tracker at rest (fills stats, series, reasons, warnings)."""
+    mean = clean.mean(axis=0)
+    err = np.linalg.norm(clean - mean, axis=1)
+    dur = tu[-1] - tu[0]
+    tail = tu - tu[0] >= dur * (1 - cfg.final_fraction)
+    # drift rate over a long final window; its standard error from 2 s block means, because over
+    # seconds the coloured part of the jitter looks like drift
+    rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
+    final = clean[tail].mean(axis=0)
+    dev = np.linalg.norm(trend - final, axis=1)
+    # the 1 s trend still carries jitter: a noisy tracker settles "within" what its own trend wanders
+    settle_thr = max(cfg.settle_mm, 3.5 * np.sqrt(3) * _block_sigma(tu, clean, cfg.smooth_s))
+    outside = np.flatnonzero(dev > settle_thr)
+    if len(outside) == 0:
+        settle_t = 0.0
+    elif outside[-1] >= len(dev) - 1 - ks:
+        settle_t = None
     else:
-        c = clean.mean(axis=0)
-        _, _, Vt = np.linalg.svd(clean - c, full_matrices=False)
-        d = Vt[0]
-        s_along = (clean - c) @ d
-        perp = (clean - c) - np.outer(s_along, d)
-        r = np.linalg.norm(perp, axis=1)
-        s_tr = uniform_filter1d(s_along, ks, mode="nearest")
-        stroke = float(np.percentile(s_tr, 99.9) - np.percentile(s_tr, 0.1))
-        path = float(np.abs(np.diff(s_tr)).sum())
-        stats.update({"direction": d.tolist(), "cylinder_radius_mm": float(r.max()),
-                      "cylinder_radius_p99_mm": float(np.percentile(r, 99)),
-                      "line_rms_mm": float(np.sqrt(np.mean(r ** 2))),
-                      "stroke_mm": stroke, "path_length_mm": path})
-        if nominal_length_m is not None:
-            stats["nominal_length_mm"] = 1e3 * nominal_length_m
-            stats["length_error_mm"] = stroke - 1e3 * nominal_length_m
-            if abs(stroke - 1e3 * nominal_length_m) > cfg.length_tol_mm:
-                reasons.append(f"travelled {stroke:.2f} mm against a nominal {1e3 * nominal_length_m:.2f} mm "
-                               f"(tolerance {cfg.length_tol_mm} mm): scale error")
-        # straightness is judged on the trend: jitter is judged as noise, not twice
-        r_tr = np.linalg.norm(uniform_filter1d(perp, ks, axis=0, mode="nearest"), axis=1)
-        stats["cylinder_radius_trend_mm"] = float(r_tr.max())
-        if float(r_tr.max()) > cfg.max_cylinder_mm:
-            reasons.append(f"the smoothed line motion needs a cylinder of radius {r_tr.max():.2f} mm (limit "
-                           f"{cfg.max_cylinder_mm} mm): the path is not straight")
-        series.update({"along_mm": s_along, "dist_line_mm": r, "perp_mm": perp})
+        settle_t = float(tu[outside[-1] + 1] - tu[0])
+    if settle_t is not None and settle_t > dur * (1 - cfg.final_fraction):
+        # "settled" only in the final window that defines the final position proves nothing
+        settle_t = None
+    drift_rate, drift_rate_se = _drift_rate(tu[rate_tail], clean[rate_tail])
+    if drift_rate - 2 * drift_rate_se > cfg.max_drift_rate_mm_per_min:
+        reasons.append(f"still drifting {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min at the end "
+                       f"(limit {cfg.max_drift_rate_mm_per_min})")
+    elif drift_rate_se > cfg.max_drift_rate_mm_per_min:
+        warnings.append(f"drift rate {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min: too uncertain to judge; "
+                        "record longer")
+    stats.update({
+        "std_about_mean_mm": np.std(clean, axis=0).tolist(),
+        "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
+                         "p95": float(np.percentile(err, 95)), "max": float(err.max())},
+        "drift_mm": float(dev.max()), "settle_threshold_mm": settle_thr, "settling_time_s": settle_t,
+        "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
+        "mean_position_m": (mean / 1e3).tolist()})
+    series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
+    if settle_t is None:
+        reasons.append(f"position has not settled within {settle_thr:.2f} mm by the end "
+                       f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
+
+
+def _linear_verdict(clean, stats, series, reasons, ks, nominal_length_m, cfg):
+    """Straightness and travelled distance of a linear motion (fills stats, series, reasons)."""
+    c = clean.mean(axis=0)
+    _, _, Vt = np.linalg.svd(clean - c, full_matrices=False)
+    d = Vt[0]
+    s_along = (clean - c) @ d
+    perp = (clean - c) - np.outer(s_along, d)
+    r = np.linalg.norm(perp, axis=1)
+    s_tr = uniform_filter1d(s_along, ks, mode="nearest")
+    stroke = float(np.percentile(s_tr, 99.9) - np.percentile(s_tr, 0.1))
+    path = float(np.abs(np.diff(s_tr)).sum())
+    stats.update({"direction": d.tolist(), "cylinder_radius_mm": float(r.max()),
+                  "cylinder_radius_p99_mm": float(np.percentile(r, 99)),
+                  "line_rms_mm": float(np.sqrt(np.mean(r ** 2))),
+                  "stroke_mm": stroke, "path_length_mm": path})
+    if nominal_length_m is not None:
+        stats["nominal_length_mm"] = 1e3 * nominal_length_m
+        stats["length_error_mm"] = stroke - 1e3 * nominal_length_m
+        if abs(stroke - 1e3 * nominal_length_m) > cfg.length_tol_mm:
+            reasons.append(f"travelled {stroke:.2f} mm against a nominal {1e3 * nominal_length_m:.2f} mm "
+                           f"(tolerance {cfg.length_tol_mm} mm): scale error")
+    # straightness is judged on the trend: jitter is judged as noise, not twice
+    r_tr = np.linalg.norm(uniform_filter1d(perp, ks, axis=0, mode="nearest"), axis=1)
+    stats["cylinder_radius_trend_mm"] = float(r_tr.max())
+    if float(r_tr.max()) > cfg.max_cylinder_mm:
+        reasons.append(f"the smoothed line motion needs a cylinder of radius {r_tr.max():.2f} mm (limit "
+                       f"{cfg.max_cylinder_mm} mm): the path is not straight")
+    series.update({"along_mm": s_along, "dist_line_mm": r, "perp_mm": perp})
+
+
+def _reasons(t, jumps, frozen, lost, stats, detection_limit, reasons, warnings, cfg):
     if jumps:
         reasons.append(f"{len(jumps)} jump(s): " + ", ".join(
             f"{e.size_mm:.1f} mm at {e.t_start - t[0]:.2f} s" if e.size_mm else f"{e.angle_deg:.2f} deg at "
@@ -377,6 +394,31 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
         reasons.append(f"tracking lost for {stats['lost_total_s']:.2f} s")
     if detection_limit > 5.0:
         warnings.append(f"noise too high to detect jumps below {detection_limit:.1f} mm")
+
+
+def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: float | None = None) -> TrackerReport:
+    """Analyse a pose stream. t (n,) s, T (n,4,4) T_tracking_tracker, valid (n,) bool; cfg TrackerCheckConfig.
+
+    motion "static": tracker at rest; "linear": moved along a straight line (e.g. a robot's linear path)."""
+    if motion not in ("static", "linear"):
+        raise ScanmapError(f"tracker-check: unknown motion {motion!r} (static or linear)")
+    t, T, valid, dt, dt_med = _prepare(t, T, valid)
+    n, rate = len(t), 1.0 / dt_med
+    warnings: list[str] = []
+    lost, gaps, frozen, idx = _stream_events(t, T, valid, dt, dt_med, cfg)
+    jumps, detection_limit, clean, rv_deg, steps, spikes, thr = _jumps(t, T, idx, rate, dt_med, motion, cfg, gaps,
+                                                                       frozen, lost)
+    tu = t[idx]
+    stats, trend, hp = _noise_stats(tu, clean, rv_deg, rate, motion, cfg, idx, steps, spikes, frozen, lost, thr)
+    series = {"t": tu - t[0], "p_mm": clean, "trend_mm": trend, "hp_mm": hp, "t0": float(t[0]),
+              "events": jumps + frozen + lost}
+    reasons: list[str] = []
+    ks = max(3, int(round(cfg.smooth_s * rate)))
+    if motion == "static":
+        _static_verdict(tu, clean, trend, stats, series, reasons, warnings, ks, cfg)
+    else:
+        _linear_verdict(clean, stats, series, reasons, ks, nominal_length_m, cfg)
+    _reasons(t, jumps, frozen, lost, stats, detection_limit, reasons, warnings, cfg)
     return TrackerReport(motion, n, float(t[-1] - t[0]), rate, stats, jumps, frozen, lost, gaps,
                          not reasons, reasons, warnings, detection_limit, series)
 
