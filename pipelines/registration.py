@@ -308,7 +308,8 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     if T_prior is not None:
         cp, cb = costs[0], costs[k0 + b]
         ok = np.isfinite(cb)
-        better = (cb <= cfg.improve_ratio * cp) & (cp > st.accept_level())
+        # a neighbour counts when ICP cuts the misfit clearly and the prior's was above the typical one
+        better = (cb <= cfg.improve_ratio * cp) & (cp > 1.5 * st.floor)
         out.update(cost_prior=float(med[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
 
