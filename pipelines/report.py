@@ -131,6 +131,10 @@ def write_report(out: Path, report: dict, fused, reg, priors, obstacles) -> None
     summary = [("session", report["session"]), ("frames / used", f"{report['frames']} / {report['frames_used']}"),
                ("map points", report["map_points"]), ("voxel", f"{report['voxel_size']} m"),
                ("frame status", ", ".join(f"{k}: {v}" for k, v in report["status_counts"].items()))]
+    if report.get("time_offset"):
+        to = report["time_offset"]
+        sig = f" +- {1000 * to['time_offset_sigma_s']:.1f}" if to.get("time_offset_sigma_s") is not None else ""
+        summary.append(("camera-tracker time offset", f"{1000 * to['time_offset_s']:.1f}{sig} ms ({to['status']})"))
     if report.get("obstacles"):
         ob = report["obstacles"]
         summary.append(("obstacles", f"{ob['boxes']} boxes ({ob['walls']} walls), {ob['box_volume_m3']:.3f} m3, "

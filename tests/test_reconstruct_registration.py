@@ -95,3 +95,14 @@ def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
     T_prior[after] = geometry.make_T(np.eye(3), [0.3, 0, 0]) @ T_prior[after]
     res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
     assert not res.used[after].any() and res.used[~after].all()
+
+
+def test_no_healthy_stretch_is_a_clear_error():
+    import pytest
+
+    from scanmap.errors import ScanmapError
+
+    t, T_true, clouds = _setup(2, m=6)
+    pri = _priors(t, T_true, frozen=np.ones(len(t), bool))
+    with pytest.raises(ScanmapError, match="no healthy stretch"):
+        register(pri, clouds, RegistrationConfig())
