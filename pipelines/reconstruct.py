@@ -16,7 +16,6 @@ from typing import Callable
 import numpy as np
 
 from scanmap import geometry
-from scanmap.camera import pixel_pitch
 from scanmap.config import Config, config_to_dict
 from scanmap.errors import ScanmapError, warn
 
@@ -67,17 +66,10 @@ def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
-    """Mean 'up' of the cameras (optical frame: y points down): a hand-held camera is held upright."""
-    up = -T_world_camera[:, :3, 1].mean(axis=0)
-    n = np.linalg.norm(up)
-    return up / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
-
-
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from .export import write_exports
-    from .obstacles import find_obstacles
+    from .obstacles.stage import obstacle_stage
     from .poses import prior_poses
     from .registration import FrameCloud, register
 
@@ -206,15 +198,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
 
     # 5. obstacles
     t1 = time.perf_counter()
-    obstacles = None
-    try:
-        obstacles = find_obstacles(occupied.points, None, cfg.obstacles, occupied.voxel,
-                                   registration_error=cfg.registration.expected_pose_error,
-                                   up_hint=_up_hint(reg.T_world_camera[used_idx]), normals=occupied.normals,
-                                   camera_positions=reg.T_world_camera[used_idx, :3, 3],
-                                   pixel_angle=pixel_pitch(session.camera))
-    except ScanmapError as exc:
-        warn(f"{session.name}: no obstacles: {exc}")
+    obstacles = obstacle_stage(session, occupied, reg.T_world_camera[used_idx], cfg)
     timings["obstacles"] = time.perf_counter() - t1
 
     # 6. export

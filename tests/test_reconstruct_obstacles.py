@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pipelines.obstacles import find_obstacles
+from pipelines.obstacles import MapInput, find_obstacles
 from scanmap.config import ObstaclesConfig
 
 
@@ -48,7 +48,7 @@ def _cell(rng, yaw=0.4):
 def test_table_is_split_and_everything_is_covered():
     rng = np.random.default_rng(0)
     pts, table = _cell(rng)
-    res = find_obstacles(pts, None, ObstaclesConfig(), voxel=0.01, registration_error=0.002)
+    res = find_obstacles(MapInput(pts, 0.01, registration_error=0.002), ObstaclesConfig())
     scene = res.scene
     assert len(scene.planes) == 1 and abs(scene.planes[0].normal[2]) > 0.999
     assert abs(scene.planes[0].offset) < 0.005
@@ -79,4 +79,4 @@ def test_too_few_points_is_a_clear_error():
     from scanmap.errors import ScanmapError
 
     with pytest.raises(ScanmapError, match="too few"):
-        find_obstacles(np.zeros((10, 3)), None, ObstaclesConfig(), voxel=0.01)
+        find_obstacles(MapInput(np.zeros((10, 3)), 0.01), ObstaclesConfig())

@@ -4,7 +4,8 @@ import numpy as np
 
 from pipelines.clouds import consistent_plane_depth, flying_pixel_mask, frame_to_cloud
 from pipelines.fusion import VoxelFusion, free_space_votes, project_to_surface_grid
-from pipelines.obstacles import _split_heights, _yaw_box, find_obstacles
+from pipelines.obstacles import MapInput, find_obstacles
+from pipelines.obstacles.pieces import split_heights, yaw_box
 from scanmap.camera import CameraModel, ray_directions
 from scanmap.config import CloudConfig, ObstaclesConfig
 from scanmap.geometry import make_T
@@ -103,14 +104,14 @@ def test_height_split_separates_two_legs_joined_by_a_strip_under_a_top():
     leg = lambda x: np.c_[x + rng.uniform(-0.025, 0.025, 800), rng.uniform(-0.025, 0.025, 800), rng.uniform(0, 0.68, 800)]
     strip = np.c_[rng.uniform(-0.4, 0.4, 300), rng.uniform(-0.02, 0.02, 300), rng.uniform(0.68, 0.72, 300)]
     p = np.r_[leg(-0.4), leg(0.4), strip]
-    parts = _split_heights(p, 0.02, 0.6, 5)
+    parts = split_heights(p, 0.02, 0.6, 5)
     assert len(parts) >= 3
     assert sum(len(i) for i, _, _ in parts) == len(p)
     vol = sum(np.prod(np.ptp(p[i], axis=0) + 0.02) for i, _, _ in parts)
     assert vol < 0.3 * np.prod(np.ptp(p, axis=0) + 0.02)
     # a plain box is left whole
     box = rng.uniform([0, 0, 0], [0.5, 0.4, 0.6], (2000, 3))
-    assert len(_split_heights(box, 0.02, 0.6, 5)) == 1
+    assert len(split_heights(box, 0.02, 0.6, 5)) == 1
 
 
 def test_strong_face_normals_set_the_yaw_against_a_few_strays():
@@ -120,7 +121,7 @@ def test_strong_face_normals_set_the_yaw_against_a_few_strays():
     b = np.c_[np.zeros(1000), rng.uniform(0, 0.3, 1000), rng.uniform(0, 0.5, 1000)]
     s = np.c_[rng.uniform(0.55, 0.75, 60), rng.uniform(0.2, 0.35, 60), rng.uniform(0, 0.5, 60)]
     n = np.r_[np.tile([0, -1.0, 0], (2000, 1)), np.tile([-1.0, 0, 0], (1000, 1)), np.tile([0, 1.0, 0], (60, 1))]
-    _, yaw, _ = _yaw_box(np.r_[a, b, s], n)
+    _, yaw, _ = yaw_box(np.r_[a, b, s], n)
     assert min(abs(np.degrees(yaw)) % 90, 90 - abs(np.degrees(yaw)) % 90) < 1.0
 
 
@@ -131,34 +132,35 @@ def test_box_margins_grow_with_the_range_the_box_was_seen_from():
     far = rng.uniform([-2.9, -0.2, 0.0], [-2.5, 0.2, 0.4], (3000, 3))
     pts = np.r_[floor, near, far]
     cams = np.array([[1.5, 0.0, 1.5]])
-    res = find_obstacles(pts, None, ObstaclesConfig(walls=False), voxel=0.01, camera_positions=cams,
-                         pixel_angle=0.002)
+    res = find_obstacles(MapInput(pts, 0.01, camera_positions=cams, pixel_angle=0.002),
+                         ObstaclesConfig(walls=False))
     by_x = sorted(res.scene.boxes, key=lambda b: b.T_world_box[0, 3])
     size_far, size_near = np.sort(by_x[0].size[:2]), np.sort(by_x[-1].size[:2])
     assert np.all(size_far > size_near + 2 * 0.002 * 2.5)
-    plain = find_obstacles(pts, None, ObstaclesConfig(walls=False), voxel=0.01)
+    plain = find_obstacles(MapInput(pts, 0.01), ObstaclesConfig(walls=False))
     assert np.all(np.sort(sorted(plain.scene.boxes, key=lambda b: b.T_world_box[0, 3])[0].size[:2]) < size_far)
 
 
 def test_stacked_boxes_of_one_object_merge_but_a_top_and_its_leg_do_not():
-    from pipelines.obstacles import _merge_stacked
+    from pipelines.obstacles.boxes import Box
+    from pipelines.obstacles.cover import merge_stacked
 
     def box(c, s):
-        return (make_T(np.eye(3), np.array(c, float)), np.array(s, float), "yaw", np.arange(3))
+        return Box(make_T(np.eye(3), np.array(c, float)), np.array(s, float), "yaw", np.arange(3))
 
     lower = box([0, 0, 0.2], [0.60, 0.80, 0.4])       # a face's base receded by multipath: narrower
     upper = box([0, 0, 0.7], [0.62, 0.86, 0.6])
     top = box([2, 0, 0.74], [1.2, 0.8, 0.04])
     leg = box([2.5, 0.3, 0.36], [0.05, 0.05, 0.72])
-    out = _merge_stacked([lower, upper, top, leg], ObstaclesConfig())
+    out = merge_stacked([lower, upper, top, leg], ObstaclesConfig())
     assert len(out) == 3
-    m = next(b for b in out if abs(b[0][0, 3]) < 1)
-    assert np.allclose(m[1], [0.62, 0.86, 1.0], atol=1e-6) and np.isclose(m[0][2, 3], 0.5)
-    assert len(m[3]) == 6
+    m = next(b for b in out if abs(b.T[0, 3]) < 1)
+    assert np.allclose(m.size, [0.62, 0.86, 1.0], atol=1e-6) and np.isclose(m.T[2, 3], 0.5)
+    assert len(m.members) == 6
 
 
 def test_the_stray_trim_keeps_a_round_top_whole():
-    from pipelines.obstacles import _box_from
+    from pipelines.obstacles.pieces import box_from
 
     rng = np.random.default_rng(7)
     r = 0.25
@@ -168,6 +170,7 @@ def test_the_stray_trim_keeps_a_round_top_whole():
     rr = r * np.sqrt(rng.uniform(0, 1, 2000))
     top = np.c_[rr * np.cos(a[4000:]), rr * np.sin(a[4000:]), np.full(2000, 0.7)]
     n = np.r_[np.c_[np.cos(a[:4000]), np.sin(a[:4000]), np.zeros(4000)], np.tile([0, 0, 1.0], (2000, 1))]
-    T, size, _ = _box_from(np.r_[side, top], ObstaclesConfig(allow_oriented=False), n)
+    b = box_from(np.r_[side, top], ObstaclesConfig(allow_oriented=False), n)
+    T, size = b.T, b.size
     q = (top - T[:3, 3]) @ T[:3, :3]
     assert np.all(np.abs(q[:, :2]) <= size[:2] / 2 + 1e-9)

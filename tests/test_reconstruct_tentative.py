@@ -2,7 +2,7 @@
 import numpy as np
 
 from pipelines.fusion import VoxelFusion, denoise
-from pipelines.obstacles import _box_from
+from pipelines.obstacles.pieces import box_from
 from scanmap.config import ObstaclesConfig
 
 
@@ -65,25 +65,26 @@ def test_trim_drops_stray_points_but_keeps_the_box():
     stray = np.array([[0.75, 0.2, 0.3], [0.2, -0.25, 0.1], [0.7, 0.5, 0.2]])
     p = np.r_[box, stray]
     cfg = ObstaclesConfig(allow_oriented=False)
-    _, size, _ = _box_from(p, cfg)
+    size = box_from(p, cfg).size
     assert np.all(np.sort(size[:2]) < [0.45, 0.55])
-    _, size0, _ = _box_from(p, ObstaclesConfig(allow_oriented=False, trim_share=0.0, fringe_density=0.0))
+    size0 = box_from(p, ObstaclesConfig(allow_oriented=False, trim_share=0.0, fringe_density=0.0)).size
     assert np.sort(size0[:2])[1] > 0.7
 
 
 def test_bridge_closes_the_gap_between_leg_pieces_and_top():
-    from pipelines.obstacles import _bridge_gaps
+    from pipelines.obstacles.boxes import Box
+    from pipelines.obstacles.cover import bridge_gaps
     from scanmap.geometry import make_T
 
     def box(c, s, kind="yaw"):
-        return (make_T(np.eye(3), np.array(c, float)), np.array(s, float), kind, np.zeros(0, int))
+        return Box(make_T(np.eye(3), np.array(c, float)), np.array(s, float), kind, np.zeros(0, int))
 
     top = box([0, 0, 0.72], [1.0, 0.8, 0.04])
     leg_lo = box([0.4, 0.3, 0.1], [0.05, 0.05, 0.2])
     leg_hi = box([0.4, 0.3, 0.4], [0.05, 0.05, 0.2])
     far = box([3.0, 0.0, 0.1], [0.05, 0.05, 0.2])      # nothing above it
     boxes = [top, leg_lo, leg_hi, far]
-    _bridge_gaps(boxes, ObstaclesConfig())
-    assert np.isclose(boxes[1][0][2, 3] + 0.5 * boxes[1][1][2], 0.3)     # up to the next piece
-    assert np.isclose(boxes[2][0][2, 3] + 0.5 * boxes[2][1][2], 0.70)    # up to the top's bottom
-    assert np.isclose(boxes[3][1][2], 0.2) and np.isclose(boxes[0][1][2], 0.04)
+    bridge_gaps(boxes, ObstaclesConfig())
+    assert np.isclose(boxes[1].z_range[1], 0.3)     # up to the next piece
+    assert np.isclose(boxes[2].z_range[1], 0.70)    # up to the top's bottom
+    assert np.isclose(boxes[3].size[2], 0.2) and np.isclose(boxes[0].size[2], 0.04)

@@ -1,0 +1,112 @@
+"""Obstacles from the fused map: the floor as a plane, everything occupied above it as a few tight,
+conservative boxes.
+
+1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one whose normal is close
+   to "up".
+2. Walls and fences (walls.py): large vertical planes above the floor become thin boxes.
+3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
+   noise), cut along the height where its footprint changes (a table's top from its legs), each cut
+   re-clustered and cut again at the height that most shrinks the boxes of what falls apart; each
+   piece gets a gravity-aligned box with a yaw, or an oriented box where that is much smaller.
+4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged.
+5. Margin (margin.py): every box is inflated by a margin and boxes that stand on the floor are
+   extended down to it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanmap import obstacles as scene_model
+from scanmap.config import ObstaclesConfig
+from scanmap.errors import ScanmapError
+from scanmap.geometry import make_T
+
+from .boxes import Box, yaw_pose
+from .cover import bridge_gaps, merge_stacked
+from .floor import basis_from_up, find_floor
+from .margin import box_margin, edge_footprints, inflate
+from .pieces import cluster_boxes
+from .walls import find_walls, wall_box
+
+__all__ = ["Box", "MapInput", "ObstacleResult", "find_obstacles", "yaw_pose"]
+
+
+@dataclass
+class MapInput:
+    """What the obstacle stage reads from the fused map (map frame).
+
+    points (n, 3); voxel: the map's voxel (m); normals (n, 3) give boxes their yaw; frames (n,) how
+    many frames saw each point; camera_positions (k, 3) and pixel_angle (rad,
+    scanmap.camera.pixel_pitch) widen margins by a pixel's footprint; registration_error (m) widens
+    them too; up_hint (3,) is the cameras' mean up."""
+    points: np.ndarray
+    voxel: float
+    normals: np.ndarray | None = None
+    frames: np.ndarray | None = None
+    camera_positions: np.ndarray | None = None
+    pixel_angle: float = 0.0
+    registration_error: float = 0.0
+    up_hint: np.ndarray | None = None
+
+
+@dataclass
+class ObstacleResult:
+    scene: scene_model.ObstacleScene
+    T_world_floor: np.ndarray          # floor frame: z up along the floor normal
+    margin: float
+    point_labels: np.ndarray           # (n,) int: -2 floor, -1 noise/below, >= 0 index of the box covering it
+    stats: dict = field(default_factory=dict)
+    boxes_F: list[Box] = field(default_factory=list)   # the scene's boxes in the floor frame, with members
+
+
+def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
+    """Floor plane and conservative boxes from the fused map points."""
+    points = np.asarray(m.points, dtype=float)
+    if len(points) < 100:
+        raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
+    up_hint = np.array([0.0, 0.0, 1.0]) if m.up_hint is None else m.up_hint
+    n, d, floor_in = find_floor(points, up_hint, cfg)
+    R_wf, o = basis_from_up(n), -d * n
+    T_world_floor = make_T(R_wf, o)
+    p_F = (points - o) @ R_wf
+    n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
+    above = (p_F[:, 2] > cfg.floor_clearance) & (p_F[:, 2] < cfg.max_height)
+    if m.frames is not None:
+        above &= np.asarray(m.frames) >= cfg.min_cluster_frames
+    idx_above = np.flatnonzero(above)
+
+    wall_sets = find_walls(p_F[idx_above], cfg) if cfg.walls and len(idx_above) else []
+    boxes = [wall_box(p_F[idx_above[w]], idx_above[w]) for w in wall_sets]
+    taken = np.zeros(len(idx_above), bool)
+    for w in wall_sets:
+        taken[w] = True
+    pieces, noise = cluster_boxes(p_F, n_F, idx_above[~taken], cfg)
+    boxes += pieces
+    if cfg.bridge_max_gap > 0:
+        bridge_gaps(boxes, cfg)
+    if cfg.merge_gain >= 0:
+        boxes = merge_stacked(boxes, cfg)
+
+    margin = 0.5 * m.voxel + m.registration_error + cfg.margin_extra
+    cams_F = None if m.camera_positions is None else (np.asarray(m.camera_positions, float) - o) @ R_wf
+    foot = edge_footprints(p_F, cams_F, m.pixel_angle, cfg) if boxes else None
+    margins = [box_margin(b, margin, foot, n_F, cfg) for b in boxes]
+    boxes = [inflate(b, mv, cfg) for b, mv in zip(boxes, margins)]
+    return _result(points, boxes, T_world_floor, scene_model.Plane("floor", n, d), floor_in, noise,
+                   margin, max([margin] + [float(mv.max()) for mv in margins]), len(wall_sets))
+
+
+def _result(points, boxes: list[Box], T_world_floor, floor, floor_in, noise, margin, margin_max, n_walls):
+    labels = np.full(len(points), -1, int)
+    labels[floor_in] = -2
+    scene_boxes = []
+    for bi, b in enumerate(boxes):
+        scene_boxes.append(scene_model.Box(f"{b.kind}_{bi}", T_world_floor @ b.T, b.size))
+        labels[b.members] = bi
+    scene = scene_model.ObstacleScene(boxes=scene_boxes, planes=[floor], cylinders=[], spheres=[], frame="map")
+    stats = {"boxes": len(scene_boxes), "walls": n_walls, "noise_points": int(len(noise)),
+             "floor_points": int(floor_in.sum()), "margin_m": margin, "margin_max_m": margin_max,
+             "box_volume_m3": float(sum(b.volume for b in scene_boxes))}
+    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)

@@ -1,0 +1,69 @@
+"""Walls and fences: large vertical planes above the floor become thin boxes."""
+from __future__ import annotations
+
+import numpy as np
+
+from scanmap.config import ObstaclesConfig
+
+from .boxes import Box, yaw_pose
+from .floor import ransac_plane
+
+
+def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
+    """The longest 1D-connected stretch (lo, hi) of positions s (n,) with no gap over `gap`."""
+    order = np.sort(s)
+    gaps = np.flatnonzero(np.diff(order) > gap)
+    lo = np.concatenate([[order[0]], order[gaps + 1]])
+    hi = np.concatenate([order[gaps], [order[-1]]])
+    j = int(np.argmax(hi - lo))
+    return float(lo[j]), float(hi[j])
+
+
+def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.ndarray]:
+    """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(p_F))
+    walls = []
+    for _ in range(3 * cfg.max_walls):
+        if len(walls) >= cfg.max_walls or len(remaining) < cfg.wall_min_points:
+            break
+        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed)
+        if len(inl) < cfg.wall_min_points:
+            break
+        if abs(n[2]) > np.sin(np.radians(10.0)):   # a table top, a box face
+            remaining = np.delete(remaining, inl)
+            continue
+        n_h = n[:2] / np.linalg.norm(n[:2])
+        u = np.array([-n_h[1], n_h[0]])
+        q = p_F[remaining[inl]]
+        s = q[:, :2] @ u
+        # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
+        lo, hi = _longest_stretch(s, 3 * cfg.grid)
+        if hi - lo < cfg.wall_min_length:
+            remaining = np.delete(remaining, inl)
+            continue
+        q = q[(s >= lo) & (s <= hi)]
+        # the far face of a thick panel and points just off the plane belong to the same wall
+        r = p_F[remaining]
+        along = r[:, :2] @ u
+        grab = (np.abs(r @ n + d) <= cfg.wall_thickness) & (along >= lo) & (along <= hi) & \
+               (r[:, 2] >= q[:, 2].min() - cfg.grid) & (r[:, 2] <= q[:, 2].max() + cfg.grid)
+        walls.append(remaining[grab])
+        remaining = remaining[~grab]
+    return walls
+
+
+def wall_box(q: np.ndarray, members: np.ndarray) -> Box:
+    """Thin gravity-aligned box of a wall's points q (m, 3) (floor frame): full extent along the wall
+    and in height, but the thickness from the 2nd-98th percentile across it: a far wall's depth noise
+    (cm) is symmetric about the surface, and min/max would push the box several cm into free space."""
+    _, _, vt = np.linalg.svd(q[:, :2] - q[:, :2].mean(axis=0), full_matrices=False)
+    yaw = float(np.arctan2(vt[0][1], vt[0][0]))
+    R2 = yaw_pose(yaw, np.zeros(3))[:2, :2]
+    uv = q[:, :2] @ R2
+    lo = np.array([uv[:, 0].min(), np.percentile(uv[:, 1], 2), q[:, 2].min()])
+    hi = np.array([uv[:, 0].max(), np.percentile(uv[:, 1], 98), q[:, 2].max()])
+    mid = 0.5 * (lo + hi)
+    return Box(yaw_pose(yaw, np.concatenate([R2 @ mid[:2], [mid[2]]])), hi - lo, "wall", members)
