@@ -285,6 +285,10 @@ class ObstaclesConfig:
     """Floor and conservative boxes (pipelines.obstacles)."""
     floor_distance: float = 0.015       # RANSAC inlier distance
     floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_normal_deg: float = 30.0      # floor candidates are fitted to the map points whose normals are this close to up or down
+    floor_min_area_m2: float = 0.5      # ... and must be this large (and a quarter of the largest level plane); the lowest is the floor
+    floor_planes: int = 8               # RANSAC planes tried
+    gravity_frames: list[str] = field(default_factory=lambda: ["lighthouse", "openvr_zup", "sim_world", "tum_world"])  # tracking frames whose z is up (else the cameras' mean up is a weak hint)
     floor_clearance: float = 0.02       # points this close above the floor belong to it
     grid: float = 0.02                  # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
@@ -317,6 +321,10 @@ class ObstaclesConfig:
     wall_min_points: int = 400
     wall_min_length: float = 1.5
     max_walls: int = 8
+    max_boxes: int = 64                 # box budget: the cheapest merges (least added volume) until at most this many boxes remain
+    max_excess_m3: float = 0.0          # ... unless reaching max_boxes would add more empty volume than this (0 = no limit)
+    merge_neighbours: int = 8           # ... candidate pairs: each box with its nearest boxes
+    cover_noise_points: int = 2         # occupied points no box holds get a box, unless in a clump of at most this many (isolated noise)
 
 
 @dataclass

@@ -1,8 +1,7 @@
 """Obstacles from the fused map: the floor as a plane, everything occupied above it as a few tight,
 conservative boxes.
 
-1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one whose normal is close
-   to "up".
+1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity.
 2. Walls and fences (walls.py): large vertical planes above the floor become thin boxes.
 3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
@@ -11,6 +10,8 @@ conservative boxes.
 4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged.
 5. Margin (margin.py): every box is inflated by a margin and boxes that stand on the floor are
    extended down to it.
+6. Budget (budget.py): occupied points no box holds (but isolated noise) get boxes, then the
+   cheapest merges bring the boxes down to [obstacles] max_boxes.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from scanmap.errors import ScanmapError
 from scanmap.geometry import make_T
 
 from .boxes import Box, yaw_pose
+from .budget import cover_rest, covered, merge_to_budget
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
 from .margin import box_margin, edge_footprints, inflate
@@ -40,7 +42,8 @@ class MapInput:
     points (n, 3); voxel: the map's voxel (m); normals (n, 3) give boxes their yaw; frames (n,) how
     many frames saw each point; camera_positions (k, 3) and pixel_angle (rad,
     scanmap.camera.pixel_pitch) widen margins by a pixel's footprint; registration_error (m) widens
-    them too; up_hint (3,) is the cameras' mean up."""
+    them too; up (3,) is gravity where the tracking frame knows it, up_hint (3,) the cameras' mean up
+    (a weak hint, used only without `up`)."""
     points: np.ndarray
     voxel: float
     normals: np.ndarray | None = None
@@ -48,6 +51,7 @@ class MapInput:
     camera_positions: np.ndarray | None = None
     pixel_angle: float = 0.0
     registration_error: float = 0.0
+    up: np.ndarray | None = None
     up_hint: np.ndarray | None = None
 
 
@@ -66,9 +70,16 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     points = np.asarray(m.points, dtype=float)
     if len(points) < 100:
         raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
-    up_hint = np.array([0.0, 0.0, 1.0]) if m.up_hint is None else m.up_hint
-    n, d, floor_in = find_floor(points, up_hint, cfg)
-    R_wf, o = basis_from_up(n), -d * n
+    up = m.up if m.up is not None else (np.array([0.0, 0.0, 1.0]) if m.up_hint is None else m.up_hint)
+    floor = find_floor(points, m.normals, up, m.up is not None, m.voxel ** 2, cfg)
+    if floor is None:
+        # no floor: the gravity frame with its origin at the lowest points (a percentile: not a stray)
+        R_wf = basis_from_up(np.asarray(up, float) / np.linalg.norm(up))
+        o = R_wf[:, 2] * np.percentile(points @ R_wf[:, 2], 0.5)
+        floor_in, planes = np.zeros(len(points), bool), []
+    else:
+        R_wf, o = basis_from_up(floor.normal), -floor.offset * floor.normal
+        floor_in, planes = floor.inliers, [scene_model.Plane("floor", floor.normal, floor.offset)]
     T_world_floor = make_T(R_wf, o)
     p_F = (points - o) @ R_wf
     n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
@@ -94,19 +105,31 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     foot = edge_footprints(p_F, cams_F, m.pixel_angle, cfg) if boxes else None
     margins = [box_margin(b, margin, foot, n_F, cfg) for b in boxes]
     boxes = [inflate(b, mv, cfg) for b, mv in zip(boxes, margins)]
-    return _result(points, boxes, T_world_floor, scene_model.Plane("floor", n, d), floor_in, noise,
-                   margin, max([margin] + [float(mv.max()) for mv in margins]), len(wall_sets))
+    # what the pieces' trims left out gets boxes of its own, then the budget
+    occ = np.setdiff1d(idx_above, noise, assume_unique=True)
+    extra, noise2 = cover_rest(p_F, occ, boxes, cfg)
+    margins += [box_margin(b, margin, foot, n_F, cfg) for b in extra]
+    boxes += [inflate(b, mv, cfg) for b, mv in zip(extra, margins[len(boxes):])]
+    boxes, budget = merge_to_budget(boxes, cfg)
+    noise = np.concatenate([noise, noise2])
+    budget.update({"cover_boxes": len(extra), "occupied_points": int(len(idx_above)),
+                   "noise_share": float(len(noise) / max(1, len(idx_above))),
+                   "covered_share": float(covered(p_F[idx_above], boxes, 1e-6).mean()) if len(idx_above) else 1.0})
+    res = _result(points, boxes, T_world_floor, planes, floor_in, noise,
+                  margin, max([margin] + [float(mv.max()) for mv in margins]), len(wall_sets))
+    res.stats.update(budget)
+    return res
 
 
-def _result(points, boxes: list[Box], T_world_floor, floor, floor_in, noise, margin, margin_max, n_walls):
+def _result(points, boxes: list[Box], T_world_floor, planes, floor_in, noise, margin, margin_max, n_walls):
     labels = np.full(len(points), -1, int)
     labels[floor_in] = -2
     scene_boxes = []
     for bi, b in enumerate(boxes):
         scene_boxes.append(scene_model.Box(f"{b.kind}_{bi}", T_world_floor @ b.T, b.size))
         labels[b.members] = bi
-    scene = scene_model.ObstacleScene(boxes=scene_boxes, planes=[floor], cylinders=[], spheres=[], frame="map")
+    scene = scene_model.ObstacleScene(boxes=scene_boxes, planes=planes, cylinders=[], spheres=[], frame="map")
     stats = {"boxes": len(scene_boxes), "walls": n_walls, "noise_points": int(len(noise)),
-             "floor_points": int(floor_in.sum()), "margin_m": margin, "margin_max_m": margin_max,
+             "floor_points": int(floor_in.sum()), "floor_found": bool(planes), "margin_m": margin, "margin_max_m": margin_max,
              "box_volume_m3": float(sum(b.volume for b in scene_boxes))}
     return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)

@@ -1,10 +1,28 @@
-"""The floor: the lowest large plane level with "up"."""
+"""The floor: the lowest large plane that is level with gravity.
+
+Gravity is the tracking frame's z where that frame is known to be z-up ([obstacles] gravity_frames:
+Lighthouse, OpenVR z-up, the mocap of TUM, the simulator); otherwise the cameras' mean up is a weak
+hint only (a hand-held camera is turned: on the TUM desk its mean up is 42 deg off). Candidates are
+RANSAC planes through the points whose normals face up or down (walls and monitors never enter),
+level within floor_max_tilt_deg (45 deg around a weak hint); of the large ones (floor_min_area_m2
+and a quarter of the largest) the lowest is the floor, so a desk top never is. None fits: a
+warning and no floor.
+"""
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from scanmap.config import ObstaclesConfig
-from scanmap.errors import ScanmapError, warn
+from scanmap.errors import warn
+
+
+@dataclass
+class Floor:
+    normal: np.ndarray   # (3,) unit, up
+    offset: float        # n.x + offset = 0
+    inliers: np.ndarray  # (n,) bool: map points on the floor
 
 
 def basis_from_up(up: np.ndarray) -> np.ndarray:
@@ -31,38 +49,6 @@ def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points:
     return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
 
 
-def find_floor(points: np.ndarray, up_hint: np.ndarray, cfg: ObstaclesConfig, seed: int = 0):
-    """RANSAC floor plane. Returns (normal (3,) pointing up, offset d: n.x + d = 0, inlier mask (n,))."""
-    import open3d as o3d
-
-    up_hint = np.asarray(up_hint, float) / np.linalg.norm(up_hint)
-    o3d.utility.random.seed(seed)
-    remaining = np.arange(len(points))
-    best = None
-    cos_max = np.cos(np.radians(45.0))
-    for _ in range(6):
-        if len(remaining) < 100:
-            break
-        n, d, inl = ransac_plane(points[remaining], cfg.floor_distance, seed)
-        if n @ up_hint < 0:
-            n, d = -n, -d
-        if n @ up_hint >= cos_max:
-            # of the horizontal candidates, the floor is the lowest large one
-            if best is None or len(inl) > 0.3 * best[2]:
-                h = points @ n + d
-                if best is None or np.median(h) > np.median(points @ best[0] + best[1]) - 1e-9:
-                    best = (n, d, len(inl))
-        remaining = np.delete(remaining, inl)
-    if best is None:
-        raise ScanmapError("no floor plane found (no large plane within 45 degrees of the cameras' up direction)")
-    n, d, _ = best
-    n2, d2 = refine_plane(points, n, d, cfg.floor_distance)
-    tilt = np.degrees(np.arccos(np.clip(n2 @ up_hint, -1, 1)))
-    if tilt > cfg.floor_max_tilt_deg:
-        warn(f"floor normal is {tilt:.1f} deg from the cameras' up direction")
-    return n2, float(d2), np.abs(points @ n2 + d2) <= cfg.floor_distance
-
-
 def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -> tuple[np.ndarray, float]:
     """Least-squares plane of the points within `distance` of n.x + d = 0, normal on n's side."""
     sel = np.abs(points @ n + d) <= distance
@@ -70,3 +56,51 @@ def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -
     _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
     n2 = vt[2] if vt[2] @ n > 0 else -vt[2]
     return n2, float(-n2 @ c)
+
+
+def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: ObstaclesConfig,
+                 seed: int = 0) -> list[tuple[np.ndarray, float, int]]:
+    """RANSAC planes through points (n, 3), largest first, kept where level with `up` (3,) within
+    max_tilt_deg: (normal (3,) up, d, inlier count) each."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(points))
+    out = []
+    cos_max = np.cos(np.radians(max_tilt_deg))
+    for _ in range(cfg.floor_planes):
+        if len(remaining) < 100:
+            break
+        n, d, inl = ransac_plane(points[remaining], cfg.floor_distance, seed)
+        if len(inl) < 50:
+            break
+        if n @ up < 0:
+            n, d = -n, -d
+        if n @ up >= cos_max:
+            n, d = refine_plane(points[remaining], n, d, cfg.floor_distance)
+            out.append((n, d, len(inl)))
+        remaining = np.delete(remaining, inl)
+    return out
+
+
+def find_floor(points: np.ndarray, normals: np.ndarray | None, up: np.ndarray, gravity: bool,
+               cell_area: float, cfg: ObstaclesConfig) -> Floor | None:
+    """The floor of points (n, 3) (normals (n, 3) optional), `up` (3,) being gravity (gravity=True)
+    or a weak hint; cell_area (m2) is the area one map point stands for. None (warned) if none fits."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    pick = np.ones(len(points), bool)
+    if normals is not None:
+        pick = np.abs(np.asarray(normals) @ up) >= np.cos(np.radians(cfg.floor_normal_deg))
+    tilt = cfg.floor_max_tilt_deg if gravity else max(cfg.floor_max_tilt_deg, 45.0)
+    planes = level_planes(points[pick], up, tilt, cfg)
+    areas = np.array([k * cell_area for _, _, k in planes])
+    large = [p for p, a in zip(planes, areas) if a >= cfg.floor_min_area_m2 and a >= 0.25 * areas.max()]
+    if not large:
+        what = "gravity (the tracking frame's z)" if gravity else "the cameras' mean up direction"
+        warn(f"no floor: no plane of at least {cfg.floor_min_area_m2} m2 within {tilt:.0f} deg of level "
+             f"with {what}; boxes reach down to the lowest points")
+        return None
+    # the lowest: the other planes' points lie above it
+    p_pick = points[pick]
+    n, d, _ = max(large, key=lambda p: np.median(p_pick @ p[0] + p[1]))
+    return Floor(n, float(d), np.abs(points @ n + d) <= cfg.floor_distance)
