@@ -288,6 +288,8 @@ class ObstaclesConfig:
     floor_normal_deg: float = 30.0      # floor candidates are fitted to the map points whose normals are this close to up or down
     floor_min_area_m2: float = 0.5      # ... and must be this large (and a quarter of the largest level plane); the lowest is the floor
     floor_planes: int = 8               # RANSAC planes tried
+    floor_max_below: float = 0.02       # share of the map allowed more than floor_below_depth below the floor (else it is a table top)
+    floor_below_depth: float = 0.05
     gravity_frames: list[str] = field(default_factory=lambda: ["lighthouse", "openvr_zup", "sim_world", "tum_world"])  # tracking frames whose z is up (else the cameras' mean up is a weak hint)
     floor_clearance: float = 0.02       # points this close above the floor belong to it
     grid: float = 0.02                  # occupancy grid cell for clustering

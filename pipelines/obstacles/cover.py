@@ -1,11 +1,22 @@
 """Boxes joined: thin pieces bridged up to what stands on them, stacked pieces of one object merged."""
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
 
 from scanmap.config import ObstaclesConfig
 
-from .boxes import GRAVITY_ALIGNED, Box, hull_box, yaw_of
+from .boxes import Box, hull_box, yaw_of
+
+
+def _footprints(boxes: list[Box], tol: float) -> np.ndarray:
+    """(n, n) bool: [i, j] whether box j's centre lies in box i's footprint grown by tol."""
+    C = np.array([b.T[:2, 3] for b in boxes])
+    R = np.array([b.T[:2, :2] for b in boxes])
+    half = np.array([0.5 * b.size[:2] for b in boxes])
+    q = np.einsum("iak,ija->ijk", R, C[None, :, :] - C[:, None, :])   # j's centre in i's axes
+    return np.all(np.abs(q) <= half[:, None, :] + tol, axis=2)
 
 
 def bridge_gaps(boxes: list[Box], cfg: ObstaclesConfig) -> None:
@@ -15,31 +26,28 @@ def bridge_gaps(boxes: list[Box], cfg: ObstaclesConfig) -> None:
     them (and up to the table top) belong to the leg too. A thin piece (both horizontal sides <=
     bridge_max_width) is extended up to the bottom of the nearest box above it, at most bridge_max_gap
     away, that stands over it (either box's centre inside the other's footprint)."""
+    if not boxes:
+        return
+    over = _footprints(boxes, cfg.grid)
+    over |= over.T
+    bottoms = np.array([b.z_range[0] for b in boxes])
+    above_ok = np.array([b.kind not in ("oriented", "wall") for b in boxes])
     for i, b in enumerate(boxes):
         if b.kind not in ("yaw", "small") or max(b.size[0], b.size[1]) > cfg.bridge_max_width:
             continue
         lo, top = b.z_range
-        best = None
-        for j, b2 in enumerate(boxes):
-            if j == i or b2.kind in ("oriented", "wall"):
-                continue
-            gap = b2.z_range[0] - top
-            if not (0 < gap <= cfg.bridge_max_gap) or (best is not None and gap >= best):
-                continue
-            if b2.footprint_holds(b.T[:2, 3], cfg.grid) or b.footprint_holds(b2.T[:2, 3], cfg.grid):
-                best = gap
-        if best is not None:
-            b.set_z_range(lo, top + best)
+        gap = bottoms - top
+        ok = above_ok & over[i] & (gap > 0) & (gap <= cfg.bridge_max_gap)
+        ok[i] = False
+        if ok.any():
+            b.set_z_range(lo, top + float(gap[ok].min()))
 
 
 def _stack_merge(a: Box, b: Box, cfg: ObstaclesConfig) -> tuple[float, Box] | None:
-    """(volume ratio, merged box) of two stacked gravity-aligned boxes of one object, or None."""
-    if a.kind not in ("yaw", "small") or b.kind not in ("yaw", "small"):
-        return None
+    """(volume ratio, merged box) of two stacked gravity-aligned boxes of one object, or None
+    (the footprint test is the caller's)."""
     (a0, a1), (b0, b1) = a.z_range, b.z_range
     if a0 > b1 + cfg.grid or b0 > a1 + cfg.grid:
-        return None
-    if not (a.footprint_holds(b.T[:2, 3], 0.0) or b.footprint_holds(a.T[:2, 3], 0.0)):
         return None
     dy = abs(np.degrees(yaw_of(a.T)) % 90 - np.degrees(yaw_of(b.T)) % 90)
     if min(dy, 90 - dy) > cfg.merge_max_yaw_deg:
@@ -56,17 +64,37 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
 
     A face's base seen through multipath recedes a few centimetres, and a cut there leaves the lower
     box narrower than the object; a leg held in pieces by the map is one leg. A table top over its legs
-    is not merged: the box around both is many times their volume. Greedy, best pair first.
+    is not merged: the box around both is many times their volume. Greedy, best pair first (a heap;
+    pairs are only those whose footprints hold each other's centre).
     """
-    boxes = list(boxes)
-    while True:
-        best = None
-        for i in range(len(boxes)):
-            for j in range(i + 1, len(boxes)):
-                m = _stack_merge(boxes[i], boxes[j], cfg)
-                if m is not None and (best is None or m[0] < best[0]):
-                    best = (m[0], i, j, m[1])
-        if best is None:
-            return boxes
-        _, i, j, m = best
-        boxes = [b for k, b in enumerate(boxes) if k not in (i, j)] + [m]
+    pool = list(boxes)
+    alive = [b.kind in ("yaw", "small") for b in pool]
+    heap: list[tuple[float, int, int, int]] = []
+    merged: dict[int, Box] = {}
+
+    def offer(i: int, js) -> None:
+        for j in js:
+            r = _stack_merge(pool[i], pool[int(j)], cfg)
+            if r is not None:
+                merged[len(merged)] = r[1]
+                heapq.heappush(heap, (r[0], min(i, int(j)), max(i, int(j)), len(merged) - 1))
+
+    if sum(alive) >= 2:
+        idx = np.flatnonzero(alive)
+        fp = _footprints([pool[i] for i in idx], 0.0)
+        fp |= fp.T
+        for a, b in zip(*np.nonzero(np.triu(fp, 1))):
+            offer(int(idx[a]), [idx[b]])
+    while heap:
+        _, i, j, key = heapq.heappop(heap)
+        if not (alive[i] and alive[j]):
+            continue
+        alive[i] = alive[j] = False
+        pool.append(merged.pop(key))
+        alive.append(True)
+        live = np.flatnonzero(alive[:-1])
+        if len(live):
+            fp = _footprints([pool[-1]] + [pool[k] for k in live], 0.0)
+            offer(len(pool) - 1, live[fp[0, 1:] | fp[1:, 0]])
+    keep = [b.kind not in ("yaw", "small") for b in boxes] + [False] * (len(pool) - len(boxes))
+    return [b for b, a, k in zip(pool, alive, keep) if a or k]

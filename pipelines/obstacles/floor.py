@@ -5,8 +5,9 @@ Lighthouse, OpenVR z-up, the mocap of TUM, the simulator); otherwise the cameras
 hint only (a hand-held camera is turned: on the TUM desk its mean up is 42 deg off). Candidates are
 RANSAC planes through the points whose normals face up or down (walls and monitors never enter),
 level within floor_max_tilt_deg (45 deg around a weak hint); of the large ones (floor_min_area_m2
-and a quarter of the largest) the lowest is the floor, so a desk top never is. None fits: a
-warning and no floor.
+and a quarter of the largest) the lowest is the floor, so a desk top never is, unless more than
+floor_max_below of the map lies below it (a table top seen without the floor). None fits: a warning
+and no floor.
 """
 from __future__ import annotations
 
@@ -103,4 +104,10 @@ def find_floor(points: np.ndarray, normals: np.ndarray | None, up: np.ndarray, g
     # the lowest: the other planes' points lie above it
     p_pick = points[pick]
     n, d, _ = max(large, key=lambda p: np.median(p_pick @ p[0] + p[1]))
+    below = float(np.mean(points @ n + d < -cfg.floor_below_depth))
+    if below > cfg.floor_max_below:
+        # a table top seen without the floor: its legs and the chairs stand below it
+        warn(f"no floor: {100 * below:.1f} % of the map lies below the lowest level plane, which is "
+             "therefore not the floor; boxes reach down to the lowest points")
+        return None
     return Floor(n, float(d), np.abs(points @ n + d) <= cfg.floor_distance)

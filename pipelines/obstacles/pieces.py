@@ -13,27 +13,24 @@ from .boxes import Box, rect, yaw_pose
 def label_cells(ijk: np.ndarray) -> tuple[np.ndarray, int]:
     """26-connected components of occupied grid cells. ijk (n, 3) int -> labels (n,) int, count.
 
-    Sparse: cells are keyed and joined by union-find over their 13 forward neighbours, so memory
-    and time grow with the occupied cells, not with their bounding box."""
+    Sparse: cells are keyed and joined with their 13 forward neighbours found by key, so memory and
+    time grow with the occupied cells, not with their bounding box."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     if len(ijk) == 0:
         return np.zeros(0, int), 0
-    cells, inv = np.unique(ijk, axis=0, return_inverse=True)
+    keys, inv = np.unique(cell_keys(ijk), return_inverse=True)
     inv = inv.reshape(-1)
-    keys = cell_keys(cells)
-    order = np.argsort(keys)
-    skeys = keys[order]
     rows, cols = [], []
-    for off in _FORWARD:
-        k = cell_keys(cells + off)
-        pos = np.clip(np.searchsorted(skeys, k), 0, len(skeys) - 1)
-        hit = skeys[pos] == k
+    for delta in cell_keys(_FORWARD) - cell_keys(np.zeros((1, 3), np.int64)):
+        k = keys + delta
+        pos = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+        hit = keys[pos] == k
         rows.append(np.flatnonzero(hit))
-        cols.append(order[pos[hit]])
+        cols.append(pos[hit])
     r, c = np.concatenate(rows), np.concatenate(cols)
-    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(cells), len(cells)))
+    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(keys), len(keys)))
     n, lab = connected_components(g, directed=False)
     return lab[inv], int(n)
 
@@ -43,7 +40,8 @@ _FORWARD = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in 
 
 
 def cell_keys(ijk: np.ndarray) -> np.ndarray:
-    """(n,) int64 key per cell (n, 3) int (21 bits per axis, offset so negatives fit)."""
+    """(n,) int64 key per cell (n, 3) int (21 bits per axis, offset so negatives fit; a key plus the
+    key difference of an offset is the key of the offset cell)."""
     o = ijk.astype(np.int64) + (1 << 20)
     return (o[:, 0] << 42) | (o[:, 1] << 21) | o[:, 2]
 
