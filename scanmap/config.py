@@ -284,10 +284,12 @@ class FusionConfig:
 class ObstaclesConfig:
     """Floor and conservative boxes (pipelines.obstacles)."""
     floor_distance: float = 0.015       # RANSAC inlier distance
-    floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_max_tilt_deg: float = 10.0    # the floor's normal must be this close to gravity (tracking z; 45 deg around the cameras' mean up where gravity is not known)
     floor_normal_deg: float = 30.0      # floor candidates are fitted to the map points whose normals are this close to up or down
     floor_min_area_m2: float = 0.5      # ... and must be this large (and a quarter of the largest level plane); the lowest is the floor
     floor_planes: int = 8               # RANSAC planes tried
+    floor_band: float = 0.05            # RANSAC inlier band of floor candidates (a far floor is cm thick in a real map)
+    floor_max_clearance: float = 0.05   # floor_clearance grows to the floor's own spread (90th percentile), at most this
     floor_max_below: float = 0.02       # share of the map allowed more than floor_below_depth below the floor (else it is a table top)
     floor_below_depth: float = 0.05
     gravity_frames: list[str] = field(default_factory=lambda: ["lighthouse", "openvr_zup", "sim_world", "tum_world"])  # tracking frames whose z is up (else the cameras' mean up is a weak hint)

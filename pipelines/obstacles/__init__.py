@@ -70,66 +70,73 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     points = np.asarray(m.points, dtype=float)
     if len(points) < 100:
         raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
-    up = m.up if m.up is not None else (np.array([0.0, 0.0, 1.0]) if m.up_hint is None else m.up_hint)
-    floor = find_floor(points, m.normals, up, m.up is not None, m.voxel ** 2, cfg)
-    if floor is None:
-        # no floor: the gravity frame with its origin at the lowest points (a percentile: not a stray)
-        R_wf = basis_from_up(np.asarray(up, float) / np.linalg.norm(up))
-        o = R_wf[:, 2] * np.percentile(points @ R_wf[:, 2], 0.5)
-        floor_in, planes = np.zeros(len(points), bool), []
-    else:
-        R_wf, o = basis_from_up(floor.normal), -floor.offset * floor.normal
-        floor_in, planes = floor.inliers, [scene_model.Plane("floor", floor.normal, floor.offset)]
-    T_world_floor = make_T(R_wf, o)
+    T_world_floor, planes, floor_in, clearance = _floor_frame(points, m, cfg)
+    R_wf, o = T_world_floor[:3, :3], T_world_floor[:3, 3]
     p_F = (points - o) @ R_wf
     n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
-    above = (p_F[:, 2] > cfg.floor_clearance) & (p_F[:, 2] < cfg.max_height)
+    above = (p_F[:, 2] > clearance) & (p_F[:, 2] < cfg.max_height)
     if m.frames is not None:
         above &= np.asarray(m.frames) >= cfg.min_cluster_frames
     idx_above = np.flatnonzero(above)
+    boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg)
 
+    margin = 0.5 * m.voxel + m.registration_error + cfg.margin_extra
+    cams_F = None if m.camera_positions is None else (np.asarray(m.camera_positions, float) - o) @ R_wf
+    foot = edge_footprints(p_F, cams_F, m.pixel_angle, cfg)
+
+    def grown(bs: list[Box]) -> tuple[list[Box], float]:
+        margins = [box_margin(b, margin, foot, n_F, cfg) for b in bs]
+        return [inflate(b, mv, clearance, cfg) for b, mv in zip(bs, margins)], max([margin] + [float(v.max()) for v in margins])
+
+    boxes, margin_max = grown(boxes)
+    # what the pieces' trims left out and the small clusters get boxes of their own (but isolated
+    # noise), then the budget
+    extra, noise = cover_rest(p_F, idx_above, boxes, cfg)
+    extra, margin_max2 = grown(extra)
+    boxes, stats = merge_to_budget(boxes + extra, cfg)
+
+    labels = np.full(len(points), -1, int)
+    labels[floor_in] = -2
+    for bi, b in enumerate(boxes):
+        labels[b.members] = bi
+    scene = scene_model.ObstacleScene(
+        boxes=[scene_model.Box(f"{b.kind}_{bi}", T_world_floor @ b.T, b.size) for bi, b in enumerate(boxes)],
+        planes=planes, cylinders=[], spheres=[], frame="map")
+    stats.update({
+        "boxes": len(boxes), "walls": n_walls, "cover_boxes": len(extra), "noise_points": int(len(noise)),
+        "occupied_points": int(len(idx_above)), "noise_share": float(len(noise) / max(1, len(idx_above))),
+        "covered_share": float(covered(p_F[idx_above], boxes, 1e-6).mean()) if len(idx_above) else 1.0,
+        "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_clearance_m": float(clearance),
+        "floor_tilt_deg": float(np.degrees(np.arccos(np.clip(R_wf[2, 2], -1, 1)))),
+        "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
+        "box_volume_m3": float(sum(b.volume for b in boxes))})
+    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)
+
+
+def _floor_frame(points: np.ndarray, m: MapInput, cfg: ObstaclesConfig):
+    """(T_world_floor (4, 4), [floor Plane] or [], floor inliers (n,) bool, clearance m)."""
+    up = m.up if m.up is not None else (np.array([0.0, 0.0, 1.0]) if m.up_hint is None else m.up_hint)
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    floor = find_floor(points, m.normals, up, m.up is not None, m.voxel ** 2, cfg)
+    if floor is None:
+        # no floor: the gravity frame with its origin at the lowest points (a percentile: not a stray)
+        R_wf = basis_from_up(up)
+        return make_T(R_wf, R_wf[:, 2] * np.percentile(points @ up, 0.5)), [], \
+            np.zeros(len(points), bool), cfg.floor_clearance
+    return make_T(basis_from_up(floor.normal), -floor.offset * floor.normal), \
+        [scene_model.Plane("floor", floor.normal, floor.offset)], floor.inliers, floor.clearance
+
+
+def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig):
+    """Wall boxes and the pieces' boxes (floor frame, not yet grown) of points p_F[idx_above]; (boxes, walls)."""
     wall_sets = find_walls(p_F[idx_above], cfg) if cfg.walls and len(idx_above) else []
     boxes = [wall_box(p_F[idx_above[w]], idx_above[w]) for w in wall_sets]
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:
         taken[w] = True
-    pieces, noise = cluster_boxes(p_F, n_F, idx_above[~taken], cfg)
-    boxes += pieces
+    boxes += cluster_boxes(p_F, n_F, idx_above[~taken], cfg)[0]
     if cfg.bridge_max_gap > 0:
         bridge_gaps(boxes, cfg)
     if cfg.merge_gain >= 0:
         boxes = merge_stacked(boxes, cfg)
-
-    margin = 0.5 * m.voxel + m.registration_error + cfg.margin_extra
-    cams_F = None if m.camera_positions is None else (np.asarray(m.camera_positions, float) - o) @ R_wf
-    foot = edge_footprints(p_F, cams_F, m.pixel_angle, cfg) if boxes else None
-    margins = [box_margin(b, margin, foot, n_F, cfg) for b in boxes]
-    boxes = [inflate(b, mv, cfg) for b, mv in zip(boxes, margins)]
-    # what the pieces' trims left out gets boxes of its own, then the budget
-    occ = np.setdiff1d(idx_above, noise, assume_unique=True)
-    extra, noise2 = cover_rest(p_F, occ, boxes, cfg)
-    margins += [box_margin(b, margin, foot, n_F, cfg) for b in extra]
-    boxes += [inflate(b, mv, cfg) for b, mv in zip(extra, margins[len(boxes):])]
-    boxes, budget = merge_to_budget(boxes, cfg)
-    noise = np.concatenate([noise, noise2])
-    budget.update({"cover_boxes": len(extra), "occupied_points": int(len(idx_above)),
-                   "noise_share": float(len(noise) / max(1, len(idx_above))),
-                   "covered_share": float(covered(p_F[idx_above], boxes, 1e-6).mean()) if len(idx_above) else 1.0})
-    res = _result(points, boxes, T_world_floor, planes, floor_in, noise,
-                  margin, max([margin] + [float(mv.max()) for mv in margins]), len(wall_sets))
-    res.stats.update(budget)
-    return res
-
-
-def _result(points, boxes: list[Box], T_world_floor, planes, floor_in, noise, margin, margin_max, n_walls):
-    labels = np.full(len(points), -1, int)
-    labels[floor_in] = -2
-    scene_boxes = []
-    for bi, b in enumerate(boxes):
-        scene_boxes.append(scene_model.Box(f"{b.kind}_{bi}", T_world_floor @ b.T, b.size))
-        labels[b.members] = bi
-    scene = scene_model.ObstacleScene(boxes=scene_boxes, planes=planes, cylinders=[], spheres=[], frame="map")
-    stats = {"boxes": len(scene_boxes), "walls": n_walls, "noise_points": int(len(noise)),
-             "floor_points": int(floor_in.sum()), "floor_found": bool(planes), "margin_m": margin, "margin_max_m": margin_max,
-             "box_volume_m3": float(sum(b.volume for b in scene_boxes))}
-    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)
+    return boxes, len(wall_sets)

@@ -16,25 +16,34 @@ import numpy as np
 from scanmap.config import ObstaclesConfig
 from scanmap.errors import warn
 
-from .boxes import Box, hull_box, rect, yaw_of, yaw_pose
-from .pieces import label_cells, min_area_yaw
+from .boxes import Box, rect, yaw_of, yaw_pose
+from .pieces import cell_keys, label_cells, min_area_yaw
 
 
-def covered(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9) -> np.ndarray:
-    """(n,) bool: points p_F (n, 3) inside any box (grown by tol). Each box tests only the points in
-    its axis-aligned bounds (points sorted by x once)."""
+def covered(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25) -> np.ndarray:
+    """(n,) bool: points p_F (n, 3) inside any box (grown by tol). Points are bucketed once by
+    coarse cells (cell, m); each box tests only the points of the cells its bounds touch."""
     out = np.zeros(len(p_F), bool)
-    if not len(p_F):
+    if not len(p_F) or not boxes:
         return out
-    order = np.argsort(p_F[:, 0])
-    xs = p_F[order, 0]
+    keys = cell_keys(np.floor(p_F / cell).astype(np.int64))
+    order = np.argsort(keys)
+    skeys = keys[order]
     for b in boxes:
         c = b.corners()
-        lo, hi = c.min(axis=0) - tol, c.max(axis=0) + tol
-        i0, i1 = np.searchsorted(xs, [lo[0], hi[0]])
-        idx = order[i0:i1]
-        q = p_F[idx]
-        idx = idx[np.all((q[:, 1:] >= lo[1:]) & (q[:, 1:] <= hi[1:]), axis=1)]
+        lo = np.floor((c.min(axis=0) - tol) / cell).astype(np.int64)
+        hi = np.floor((c.max(axis=0) + tol) / cell).astype(np.int64)
+        grid = np.stack(np.meshgrid(*[np.arange(a, z + 1) for a, z in zip(lo, hi)], indexing="ij"), -1)
+        k = cell_keys(grid.reshape(-1, 3))
+        start, end = np.searchsorted(skeys, k, "left"), np.searchsorted(skeys, k, "right")
+        nz = end > start
+        if not nz.any():
+            continue
+        start, end = start[nz], end[nz]
+        lens = end - start
+        # the concatenated ranges start..end of every touched cell
+        idx = np.repeat(start - np.cumsum(np.r_[0, lens[:-1]]), lens) + np.arange(lens.sum())
+        idx = order[idx]
         out[idx[b.contains(p_F[idx], tol)]] = True
     return out
 
@@ -59,34 +68,54 @@ def cover_rest(p_F: np.ndarray, occ: np.ndarray, boxes: list[Box], cfg: Obstacle
     return new, np.concatenate(noise) if noise else np.zeros(0, np.int64)
 
 
-def _merged(a: Box, b: Box) -> Box:
-    """The tightest of the gravity-aligned boxes around a and b with a's, b's or the floor frame's yaw."""
-    cands = [hull_box(a, b, yaw, "yaw") for yaw in {round(yaw_of(a.T), 6), round(yaw_of(b.T), 6), 0.0}]
-    return min(cands, key=lambda m: m.volume)
+def _merged(a: Box, b: Box, corners: np.ndarray) -> Box:
+    """The tightest of the gravity-aligned boxes around a and b (their corners (16, 3)) with a's,
+    b's or the floor frame's yaw."""
+    fits = [rect(corners, yaw) for yaw in {round(yaw_of(a.T), 6), round(yaw_of(b.T), 6), 0.0}]
+    centre, yaw, size = min(fits, key=lambda f: float(np.prod(f[2])))
+    return Box(yaw_pose(yaw, centre), size, "yaw", np.concatenate([a.members, b.members]))
 
 
-def _neighbours(centres: np.ndarray, i: int, alive: np.ndarray, k: int) -> np.ndarray:
-    d = np.linalg.norm(centres - centres[i], axis=1)
-    d[~alive] = np.inf
-    d[i] = np.inf
-    j = np.argsort(d)[:k]
-    return j[np.isfinite(d[j])]
+def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+    """(k,) smallest volume of the gravity-aligned boxes around corners (k, m, 3) with the yaws (k, y)."""
+    c, s = np.cos(yaws)[:, :, None], np.sin(yaws)[:, :, None]
+    x, y = corners[:, None, :, 0], corners[:, None, :, 1]
+    u, v = x * c + y * s, -x * s + y * c                                 # (k, y, m)
+    h = np.ptp(corners[:, :, 2], axis=1)
+    return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
 
 
 def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
     """Merge cheapest-first until len <= cfg.max_boxes (and pairs that cost no volume at all);
     returns (boxes, stats: boxes before, merges, added volume m3, whether the budget was met)."""
     n0, v0 = len(boxes), float(sum(b.volume for b in boxes))
-    pool: list[Box | None] = list(boxes)
-    centres = [b.T[:3, 3] for b in boxes]
-    alive = [True] * len(pool)
+    pool: list[Box] = list(boxes)
+    cap = 2 * len(pool) + 1                 # every merge adds one box: at most n - 1 of them
+    centres, alive = np.zeros((cap, 3)), np.zeros(cap, bool)
+    vols, yaws, corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
+
+    def enter(k: int, b: Box) -> None:
+        centres[k], alive[k], vols[k], yaws[k], corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), b.corners()
+
+    for k, b in enumerate(pool):
+        enter(k, b)
     heap: list[tuple[float, int, int]] = []
 
+    def merge(i: int, j: int) -> Box:
+        return _merged(pool[i], pool[j], np.vstack([corners[i], corners[j]]))
+
     def push(i: int) -> None:
-        C, A = np.array(centres), np.array(alive)
-        for j in _neighbours(C, i, A, cfg.merge_neighbours):
-            m = _merged(pool[i], pool[int(j)])
-            heapq.heappush(heap, (m.volume - pool[i].volume - pool[int(j)].volume, i, int(j)))
+        d = np.linalg.norm(centres[:len(pool)] - centres[i], axis=1)
+        d[~alive[:len(pool)]] = np.inf
+        d[i] = np.inf
+        js = np.argsort(d)[:cfg.merge_neighbours]
+        js = js[np.isfinite(d[js])]
+        if not len(js):
+            return
+        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+        hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+        for j, cost in zip(js, hull - vols[i] - vols[js]):
+            heapq.heappush(heap, (float(cost), i, int(j)))
 
     for i in range(len(pool)):
         push(i)
@@ -108,11 +137,10 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
             warn(f"{count} boxes: reaching max_boxes = {cfg.max_boxes} would add more than "
                  f"max_excess_m3 = {cfg.max_excess_m3} m3 of empty space")
             break
-        m = _merged(pool[i], pool[j])
+        m = merge(i, j)
         alive[i] = alive[j] = False
         pool.append(m)
-        centres.append(m.T[:3, 3])
-        alive.append(True)
+        enter(len(pool) - 1, m)
         added += max(cost, 0.0)
         merges += 1
         count -= 1

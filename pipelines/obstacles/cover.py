@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import heapq
+import itertools
 
 import numpy as np
 
@@ -10,13 +11,18 @@ from scanmap.config import ObstaclesConfig
 from .boxes import Box, hull_box, yaw_of
 
 
-def _footprints(boxes: list[Box], tol: float) -> np.ndarray:
-    """(n, n) bool: [i, j] whether box j's centre lies in box i's footprint grown by tol."""
+def _footprints(boxes: list[Box], tol: float, rows: list[Box] | None = None) -> np.ndarray:
+    """(m, n) bool: [i, j] whether box j's centre lies in the footprint (grown by tol) of box i of
+    `rows` (default: the boxes themselves)."""
+    rows = boxes if rows is None else rows
     C = np.array([b.T[:2, 3] for b in boxes])
-    R = np.array([b.T[:2, :2] for b in boxes])
-    half = np.array([0.5 * b.size[:2] for b in boxes])
-    q = np.einsum("iak,ija->ijk", R, C[None, :, :] - C[:, None, :])   # j's centre in i's axes
-    return np.all(np.abs(q) <= half[:, None, :] + tol, axis=2)
+    Ci = np.array([b.T[:2, 3] for b in rows])
+    R = np.array([b.T[:2, :2] for b in rows])
+    half = np.array([0.5 * b.size[:2] for b in rows])
+    d = C[None, :, :] - Ci[:, None, :]                              # (m, n, 2)
+    q0 = d[..., 0] * R[:, None, 0, 0] + d[..., 1] * R[:, None, 1, 0]  # j's centre along i's x axis
+    q1 = d[..., 0] * R[:, None, 0, 1] + d[..., 1] * R[:, None, 1, 1]
+    return (np.abs(q0) <= half[:, None, 0] + tol) & (np.abs(q1) <= half[:, None, 1] + tol)
 
 
 def bridge_gaps(boxes: list[Box], cfg: ObstaclesConfig) -> None:
@@ -71,13 +77,15 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
     alive = [b.kind in ("yaw", "small") for b in pool]
     heap: list[tuple[float, int, int, int]] = []
     merged: dict[int, Box] = {}
+    serial = itertools.count()
 
     def offer(i: int, js) -> None:
         for j in js:
             r = _stack_merge(pool[i], pool[int(j)], cfg)
             if r is not None:
-                merged[len(merged)] = r[1]
-                heapq.heappush(heap, (r[0], min(i, int(j)), max(i, int(j)), len(merged) - 1))
+                key = next(serial)
+                merged[key] = r[1]
+                heapq.heappush(heap, (r[0], min(i, int(j)), max(i, int(j)), key))
 
     if sum(alive) >= 2:
         idx = np.flatnonzero(alive)
@@ -94,7 +102,8 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         alive.append(True)
         live = np.flatnonzero(alive[:-1])
         if len(live):
-            fp = _footprints([pool[-1]] + [pool[k] for k in live], 0.0)
-            offer(len(pool) - 1, live[fp[0, 1:] | fp[1:, 0]])
+            others = [pool[k] for k in live]
+            holds = _footprints(others, 0.0, [pool[-1]])[0] | _footprints([pool[-1]], 0.0, others)[:, 0]
+            offer(len(pool) - 1, live[holds])
     keep = [b.kind not in ("yaw", "small") for b in boxes] + [False] * (len(pool) - len(boxes))
     return [b for b, a, k in zip(pool, alive, keep) if a or k]

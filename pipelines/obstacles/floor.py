@@ -3,7 +3,8 @@
 Gravity is the tracking frame's z where that frame is known to be z-up ([obstacles] gravity_frames:
 Lighthouse, OpenVR z-up, the mocap of TUM, the simulator); otherwise the cameras' mean up is a weak
 hint only (a hand-held camera is turned: on the TUM desk its mean up is 42 deg off). Candidates are
-RANSAC planes through the points whose normals face up or down (walls and monitors never enter),
+RANSAC planes (inlier band floor_band: a far floor is centimetres thick in a real map) through the
+points whose normals face up or down (walls and monitors never enter),
 level within floor_max_tilt_deg (45 deg around a weak hint); of the large ones (floor_min_area_m2
 and a quarter of the largest) the lowest is the floor, so a desk top never is, unless more than
 floor_max_below of the map lies below it (a table top seen without the floor). None fits: a warning
@@ -24,6 +25,7 @@ class Floor:
     normal: np.ndarray   # (3,) unit, up
     offset: float        # n.x + offset = 0
     inliers: np.ndarray  # (n,) bool: map points on the floor
+    clearance: float     # points up to this high above it belong to it (m)
 
 
 def basis_from_up(up: np.ndarray) -> np.ndarray:
@@ -36,7 +38,7 @@ def basis_from_up(up: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(up, x), up])
 
 
-def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 30000):
+def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000):
     """RANSAC plane (Open3D) on at most max_points random points; inliers are then taken from all
     points. Returns (normal (3,), d, inlier indices)."""
     import open3d as o3d
@@ -72,13 +74,13 @@ def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: O
     for _ in range(cfg.floor_planes):
         if len(remaining) < 100:
             break
-        n, d, inl = ransac_plane(points[remaining], cfg.floor_distance, seed)
+        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed)
         if len(inl) < 50:
             break
         if n @ up < 0:
             n, d = -n, -d
         if n @ up >= cos_max:
-            n, d = refine_plane(points[remaining], n, d, cfg.floor_distance)
+            n, d = refine_plane(points[remaining], n, d, cfg.floor_band)
             out.append((n, d, len(inl)))
         remaining = np.delete(remaining, inl)
     return out
@@ -110,4 +112,9 @@ def find_floor(points: np.ndarray, normals: np.ndarray | None, up: np.ndarray, g
         warn(f"no floor: {100 * below:.1f} % of the map lies below the lowest level plane, which is "
              "therefore not the floor; boxes reach down to the lowest points")
         return None
-    return Floor(n, float(d), np.abs(points @ n + d) <= cfg.floor_distance)
+    # a far floor's depth noise is centimetres (Kinect, ToF: ~1 % of range): what lies within the
+    # floor's own spread cannot be told from it
+    res = np.abs(p_pick @ n + d)
+    spread = float(np.percentile(res[res <= cfg.floor_band], 90))
+    clearance = max(cfg.floor_clearance, min(cfg.floor_max_clearance, spread))
+    return Floor(n, float(d), np.abs(points @ n + d) <= max(cfg.floor_distance, clearance), clearance)

@@ -40,11 +40,12 @@ def box_margin(box: Box, margin: float, foot, n_F: np.ndarray | None, cfg: Obsta
     return margin_v + np.percentile(base[:, None] * along, cfg.edge_percentile, axis=0)
 
 
-def inflate(box: Box, margin_v: np.ndarray, cfg: ObstaclesConfig) -> Box:
-    """The box grown by margin_v (3,) per axis; one that stands on the floor extends down to it."""
+def inflate(box: Box, margin_v: np.ndarray, clearance: float, cfg: ObstaclesConfig) -> Box:
+    """The box grown by margin_v (3,) per axis; one that stands on the floor (its bottom within the
+    floor's clearance, m) extends down to it."""
     out = Box(box.T.copy(), np.maximum(box.size, cfg.min_box_size) + 2 * margin_v, box.kind, box.members)
     if out.kind != "oriented":
         lo, hi = out.z_range
-        if lo < cfg.floor_clearance + margin_v[2] + cfg.grid:
+        if lo < clearance + margin_v[2] + cfg.grid:
             out.set_z_range(0.0, hi)   # the points close to the floor were taken as floor
     return out
