@@ -24,8 +24,8 @@ from scanmap.config import ObstaclesConfig
 from scanmap.errors import ScanmapError
 from scanmap.geometry import make_T
 
-from .boxes import Box, yaw_pose
-from .budget import cover_rest, covered, merge_to_budget
+from .boxes import Box, yaw_of, yaw_pose
+from .budget import cover_rest, covered, merge_to_budget, points_in_boxes
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
 from .margin import box_margin, edge_footprints, inflate
@@ -43,7 +43,7 @@ class MapInput:
     many frames saw each point; camera_positions (k, 3) and pixel_angle (rad,
     scanmap.camera.pixel_pitch) widen margins by a pixel's footprint; registration_error (m) widens
     them too; up (3,) is gravity where the tracking frame knows it, up_hint (3,) the cameras' mean up
-    (a weak hint, used only without `up`)."""
+    (a weak hint, used only without `up`); seen (n,) frames per point, for the box table only."""
     points: np.ndarray
     voxel: float
     normals: np.ndarray | None = None
@@ -51,6 +51,7 @@ class MapInput:
     camera_positions: np.ndarray | None = None
     pixel_angle: float = 0.0
     registration_error: float = 0.0
+    seen: np.ndarray | None = None
     up: np.ndarray | None = None
     up_hint: np.ndarray | None = None
 
@@ -110,7 +111,21 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         "floor_tilt_deg": float(np.degrees(np.arccos(np.clip(R_wf[2, 2], -1, 1)))),
         "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
         "box_volume_m3": float(sum(b.volume for b in boxes))})
+    stats["box_list"] = box_table(scene, boxes, p_F, m.seen)
     return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)
+
+
+def box_table(scene: scene_model.ObstacleScene, boxes: list[Box], p_F: np.ndarray, seen: np.ndarray | None) -> list[dict]:
+    """One row per box for report.json: name, kind, size and centre (scene frame, m), yaw about the
+    floor's up (deg), volume (m3), map points inside, and frames: the most frames that saw one of
+    its points (a lower bound of the frames that saw the box)."""
+    rows = []
+    for sb, b, idx in zip(scene.boxes, boxes, points_in_boxes(p_F, boxes, 1e-6)):
+        rows.append({"name": sb.name, "kind": b.kind, "size": sb.size.round(4).tolist(),
+                     "centre": sb.center.round(4).tolist(), "yaw_deg": round(float(np.degrees(yaw_of(b.T))), 2),
+                     "volume_m3": round(sb.volume, 5), "points": int(len(idx)),
+                     "frames": int(seen[idx].max()) if seen is not None and len(idx) else None})
+    return rows
 
 
 def _floor_frame(points: np.ndarray, m: MapInput, cfg: ObstaclesConfig):

@@ -20,12 +20,13 @@ from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw
 
 
-def covered(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25) -> np.ndarray:
-    """(n,) bool: points p_F (n, 3) inside any box (grown by tol). Points are bucketed once by
-    coarse cells (cell, m); each box tests only the points of the cells its bounds touch."""
-    out = np.zeros(len(p_F), bool)
-    if not len(p_F) or not boxes:
-        return out
+def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
+    """Per box, the indices (k,) of points p_F (n, 3) inside it (grown by tol). Points are bucketed
+    once by coarse cells (cell, m); each box tests only the points of the cells its bounds touch."""
+    if not len(p_F):
+        for _ in boxes:
+            yield np.zeros(0, np.int64)
+        return
     keys = cell_keys(np.floor(p_F / cell).astype(np.int64))
     order = np.argsort(keys)
     skeys = keys[order]
@@ -37,14 +38,18 @@ def covered(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 
         k = cell_keys(grid.reshape(-1, 3))
         start, end = np.searchsorted(skeys, k, "left"), np.searchsorted(skeys, k, "right")
         nz = end > start
-        if not nz.any():
-            continue
         start, end = start[nz], end[nz]
         lens = end - start
         # the concatenated ranges start..end of every touched cell
-        idx = np.repeat(start - np.cumsum(np.r_[0, lens[:-1]]), lens) + np.arange(lens.sum())
-        idx = order[idx]
-        out[idx[b.contains(p_F[idx], tol)]] = True
+        idx = order[np.repeat(start - np.cumsum(np.r_[0, lens[:-1]]), lens) + np.arange(lens.sum())]
+        yield idx[b.contains(p_F[idx], tol)]
+
+
+def covered(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9) -> np.ndarray:
+    """(n,) bool: points p_F (n, 3) inside any box (grown by tol)."""
+    out = np.zeros(len(p_F), bool)
+    for idx in points_in_boxes(p_F, boxes, tol):
+        out[idx] = True
     return out
 
 

@@ -21,7 +21,7 @@ def cameras_up(T_world_camera: np.ndarray) -> np.ndarray:
 def obstacle_stage(session, occupied, T_world_camera: np.ndarray, cfg: Config) -> ObstacleResult | None:
     """Obstacles of the fused map `occupied` (pipelines.fusion map: points, normals, voxel) seen by
     cameras at T_world_camera (k, 4, 4); None (with a warning) when there are none to find."""
-    m = MapInput(occupied.points, occupied.voxel, normals=occupied.normals,
+    m = MapInput(occupied.points, occupied.voxel, normals=occupied.normals, seen=occupied.frames,
                  camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera),
                  registration_error=cfg.registration.expected_pose_error, up_hint=cameras_up(T_world_camera),
                  up=np.array([0.0, 0.0, 1.0]) if session.tracking_frame in cfg.obstacles.gravity_frames else None)
