@@ -68,8 +68,7 @@ def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
 
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
-    from .export import write_exports
-    from .obstacles.stage import obstacle_stage
+    from .obstacles.stage import export_stage, obstacle_stage
     from .poses import prior_poses
     from .registration import FrameCloud, register
 
@@ -198,14 +197,13 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
 
     # 5. obstacles
     t1 = time.perf_counter()
-    obstacles = obstacle_stage(session, occupied, reg.T_world_camera[used_idx], cfg)
+    stage = obstacle_stage(session, occupied, reg.T_world_camera[used_idx], cfg, priors.t[used_idx])
+    obstacles = stage.result
     timings["obstacles"] = time.perf_counter() - t1
 
     # 6. export
     t1 = time.perf_counter()
-    if obstacles is not None:
-        paths = write_exports(obstacles.scene, out, cfg.reconstruct.exports)
-        files.update({f: p.name for f, p in paths.items()})
+    files.update(export_stage(stage, occupied.normals, out, cfg))
     timings["export"] = time.perf_counter() - t1
     timings["total"] = time.perf_counter() - t0
 

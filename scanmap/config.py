@@ -329,6 +329,15 @@ class ObstaclesConfig:
     max_excess_m3: float = 0.0          # ... unless reaching max_boxes would add more empty volume than this (0 = no limit)
     merge_neighbours: int = 8           # ... candidate pairs: each box with its nearest boxes
     cover_noise_points: int = 2         # occupied points no box holds get a box, unless in a clump of at most this many (isolated noise)
+    frame: str = "auto"                 # exports in: map, floor (z up from the fitted floor, origin on it), robot (base frame from calibration); auto = robot with a calibration, else map
+    calibration: str = ""               # CAL.json of `scanmap calibrate hand-eye` (holds T_base_vr)
+    crop: list[float] = field(default_factory=list)  # x0, y0, z0, x1, y1, z1 in the export frame: only this workspace makes obstacles
+    robot_urdf: str = ""                # the robot, carved out of its own map (needs the calibration)
+    robot_joints: str = ""              # CSV: a header of joint names (optionally t first), one line per configuration
+    robot_margin: float = 0.03          # robot links inflated by this much carve map points
+    octomap: bool = True                # obstacles.bt (needs octomap-python)
+    voxels: bool = True                 # obstacles.binvox
+    occupancy_resolution: float = 0.0   # cell of obstacles.bt / .binvox (0 = grid)
 
 
 @dataclass

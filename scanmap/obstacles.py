@@ -131,6 +131,20 @@ class ObstacleScene:
                              self.cylinders + other.cylinders, self.spheres + other.spheres, self.frame)
 
 
+def transform_scene(scene: ObstacleScene, T_new_old: np.ndarray, frame: str) -> ObstacleScene:
+    """The scene in another frame: every pose premultiplied by T_new_old (4, 4), planes moved with it."""
+    T = _T(T_new_old)
+    R, t = T[:3, :3], T[:3, 3]
+    planes = []
+    for p in scene.planes:
+        n = R @ p.normal
+        planes.append(Plane(p.name, n, p.offset - float(n @ t)))
+    return ObstacleScene(
+        boxes=[Box(b.name, T @ b.T_world_box, b.size.copy()) for b in scene.boxes], planes=planes,
+        cylinders=[Cylinder(c.name, T @ c.T_world_cyl, c.radius, c.length) for c in scene.cylinders],
+        spheres=[Sphere(s.name, R @ s.center + t, s.radius) for s in scene.spheres], frame=frame)
+
+
 def _check_T(T: np.ndarray, what: str) -> None:
     R = T[:3, :3]
     if not np.all(np.isfinite(T)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:

@@ -25,6 +25,7 @@ from scanmap.errors import ScanmapError
 from scanmap.geometry import make_T
 
 from .boxes import Box, yaw_of, yaw_pose
+from .cell import EmptyCropError
 from .budget import cover_rest, covered, merge_to_budget, points_in_boxes
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
@@ -43,7 +44,9 @@ class MapInput:
     many frames saw each point; camera_positions (k, 3) and pixel_angle (rad,
     scanmap.camera.pixel_pitch) widen margins by a pixel's footprint; registration_error (m) widens
     them too; up (3,) is gravity where the tracking frame knows it, up_hint (3,) the cameras' mean up
-    (a weak hint, used only without `up`); seen (n,) frames per point, for the box table only."""
+    (a weak hint, used only without `up`); seen (n,) frames per point, for the box table only;
+    keep (n,) bool: the points that may make obstacles (the floor is fitted to all: a workspace crop
+    or the robot's carve must not lose it); crop_F (6,) a crop box in the floor frame."""
     points: np.ndarray
     voxel: float
     normals: np.ndarray | None = None
@@ -52,6 +55,8 @@ class MapInput:
     pixel_angle: float = 0.0
     registration_error: float = 0.0
     seen: np.ndarray | None = None
+    keep: np.ndarray | None = None
+    crop_F: np.ndarray | None = None
     up: np.ndarray | None = None
     up_hint: np.ndarray | None = None
 
@@ -64,6 +69,7 @@ class ObstacleResult:
     point_labels: np.ndarray           # (n,) int: -2 floor, -1 noise/below, >= 0 index of the box covering it
     stats: dict = field(default_factory=dict)
     boxes_F: list[Box] = field(default_factory=list)   # the scene's boxes in the floor frame, with members
+    occupied: np.ndarray | None = None  # (n,) bool: the occupancy the boxes hold (floor, obstacles; not noise, not cropped)
 
 
 def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
@@ -78,6 +84,12 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     above = (p_F[:, 2] > clearance) & (p_F[:, 2] < cfg.max_height)
     if m.frames is not None:
         above &= np.asarray(m.frames) >= cfg.min_cluster_frames
+    keep = np.ones(len(points), bool) if m.keep is None else np.asarray(m.keep, bool).copy()
+    if m.crop_F is not None:
+        keep &= np.all((p_F >= m.crop_F[:3]) & (p_F <= m.crop_F[3:]), axis=1)
+    if not keep.any():
+        raise EmptyCropError(f"the crop box holds none of the {len(points)} map points")
+    above &= keep
     idx_above = np.flatnonzero(above)
     boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg)
 
@@ -97,7 +109,10 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     boxes, stats = merge_to_budget(boxes + extra, cfg)
 
     labels = np.full(len(points), -1, int)
-    labels[floor_in] = -2
+    labels[floor_in & keep] = -2
+    occupied = floor_in & keep
+    occupied[idx_above] = True
+    occupied[noise] = False
     for bi, b in enumerate(boxes):
         labels[b.members] = bi
     scene = scene_model.ObstacleScene(
@@ -112,7 +127,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
         "box_volume_m3": float(sum(b.volume for b in boxes))})
     stats["box_list"] = box_table(scene, boxes, p_F, m.seen)
-    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes)
+    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes, occupied)
 
 
 def box_table(scene: scene_model.ObstacleScene, boxes: list[Box], p_F: np.ndarray, seen: np.ndarray | None) -> list[dict]:

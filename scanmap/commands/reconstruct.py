@@ -18,6 +18,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="sessions processed in parallel (processes)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--calibration", metavar="CAL.json", help="`scanmap calibrate hand-eye` result (T_base_vr): exports in the robot base frame")
+    parser.add_argument("--frame", choices=["map", "floor", "robot"], help="frame of the exports (default: robot with --calibration, else map)")
+    parser.add_argument("--crop", metavar="x0,y0,z0,x1,y1,z1", help="only this box (export frame, m) makes obstacles")
+    parser.add_argument("--robot", metavar="ROBOT.urdf", help="the robot, carved out of its own map (with --joints and --calibration)")
+    parser.add_argument("--joints", metavar="JOINTS.csv", help="joint angles: header of joint names (t first optional), one line per configuration")
 
 
 class _Progress:
@@ -46,6 +51,17 @@ def _overrides(args) -> dict:
         ov.setdefault("fusion", {})["voxel_size"] = args.voxel
     if args.mesh:
         ov.setdefault("fusion", {})["tsdf_mesh"] = True
+    ob = {k: v for k, v in (("calibration", args.calibration), ("frame", args.frame), ("robot_urdf", args.robot),
+                            ("robot_joints", args.joints)) if v is not None}
+    if args.crop is not None:
+        from scanmap.errors import ScanmapError
+
+        try:
+            ob["crop"] = [float(v) for v in args.crop.split(",")]
+        except ValueError:
+            raise ScanmapError(f"--crop must be six numbers x0,y0,z0,x1,y1,z1, got {args.crop!r}") from None
+    if ob:
+        ov.setdefault("obstacles", {}).update(ob)
     return ov
 
 
@@ -83,7 +99,10 @@ def run(args: argparse.Namespace) -> int:
     from scanmap.errors import ScanmapError
 
     overrides = _overrides(args)
-    load_config(args.config, overrides)  # fail early on a bad config, before any work
+    cfg = load_config(args.config, overrides)  # fail early on a bad config, before any work
+    from pipelines.obstacles.cell import load_cell
+
+    load_cell(cfg.obstacles)  # ... and on a bad calibration, robot, joints or crop
     if args.voxel is not None and not args.voxel > 0:
         raise ScanmapError(f"--voxel must be positive, got {args.voxel}")
     out = Path(args.out)

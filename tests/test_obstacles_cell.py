@@ -1,0 +1,139 @@
+"""The cell around the obstacles: exports in the robot base frame, the workspace crop, OctoMap and
+binvox occupancy, the robot carved out of its own map, and one-line errors for bad cell files."""
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipelines.obstacles.stage import export_stage, obstacle_stage
+from scanmap.camera import CameraModel
+from scanmap.config import Config
+from scanmap.errors import ScanmapError
+from scanmap.geometry import make_T, transform_points
+from scipy.spatial.transform import Rotation
+from test_reconstruct_obstacles import _box_surface
+
+T_BASE_VR = make_T(Rotation.from_euler("zyx", [35, 2, -1], degrees=True).as_matrix(), [0.4, -1.2, 0.05])
+
+
+def _scene(rng):
+    floor = np.c_[rng.uniform(-1.6, 1.6, (12000, 2)), np.zeros(12000)]
+    a = _box_surface(rng, [0.3, 0.2, 0.0], [0.8, 0.6, 0.5])
+    b = _box_surface(rng, [-1.2, -0.9, 0.0], [-0.9, -0.3, 0.9])
+    p = np.r_[floor, a, b] + rng.normal(0, 0.001, (len(floor) + len(a) + len(b), 3))
+    n = np.r_[np.tile([0, 0, 1.0], (len(floor), 1)), np.tile([1.0, 0, 0], (len(a) + len(b), 1))]
+    return p, n
+
+
+def _fused(p, n):
+    return SimpleNamespace(points=p, normals=n, voxel=0.01, frames=np.full(len(p), 5))
+
+
+SESSION = SimpleNamespace(camera=CameraModel(224, 172, 200.0, 200.0, 112.0, 86.0), tracking_frame="sim_world", name="t")
+CAMS = make_T(np.tile(np.eye(3), (3, 1, 1)), np.array([[0, -2.5, 1.5], [2.5, 0, 1.5], [-2, 2, 1.6]]))
+
+
+def _run(tmp_path, name, p, n, **ob):
+    cfg = Config()
+    for k, v in ob.items():
+        setattr(cfg.obstacles, k, v)
+    out = tmp_path / name
+    out.mkdir()
+    stage = obstacle_stage(SESSION, _fused(p, n), CAMS, cfg)
+    files = export_stage(stage, n, out, cfg)
+    return stage, files, out
+
+
+def test_robot_frame_exports_are_the_map_exports_moved_by_T_base_vr(tmp_path):
+    from pipelines.export.octomap import occupied_cells
+    from pipelines.export.voxels import load_binvox_cells
+
+    rng = np.random.default_rng(21)
+    p, n = _scene(rng)
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps({"T_base_vr": T_BASE_VR.tolist()}))
+    s_map, f_map, out_map = _run(tmp_path, "map", p, n)
+    s_rob, f_rob, out_rob = _run(tmp_path, "robot", p, n, calibration=str(cal))
+    assert {"sdf", "json", "octomap", "voxels"} <= set(f_rob)
+    j_map = json.loads((out_map / "obstacles.json").read_text())
+    j_rob = json.loads((out_rob / "obstacles.json").read_text())
+    assert j_rob["frame"] == "robot" and len(j_rob["boxes"]) == len(j_map["boxes"])
+    for bm, br in zip(j_map["boxes"], j_rob["boxes"]):
+        assert np.allclose(T_BASE_VR @ np.array(bm["T_world_box"]), np.array(br["T_world_box"]), atol=1e-9)
+        assert np.allclose(bm["size"], br["size"])
+    (pm,), (pr,) = j_map["planes"], j_rob["planes"]
+    assert np.allclose(T_BASE_VR[:3, :3] @ pm["normal"], pr["normal"])
+    x_base = transform_points(T_BASE_VR, -pm["offset"] * np.array(pm["normal"])[None])[0]
+    assert abs(np.dot(pr["normal"], x_base) + pr["offset"]) < 1e-9
+    # the box table is in the robot frame too
+    assert np.allclose(s_rob.result.stats["box_list"][0]["centre"],
+                       transform_points(T_BASE_VR, np.array([s_map.result.stats["box_list"][0]["centre"]]))[0], atol=1e-3)
+    # occupancy: the same occupied cells in the .bt and the .binvox, those of the occupied points in the base frame
+    res = s_rob.result
+    want = np.unique(np.floor(transform_points(T_BASE_VR, p[res.occupied]) / 0.02).astype(np.int64), axis=0)
+    got_bt = np.unique(occupied_cells(out_rob / "obstacles.bt"), axis=0)
+    assert len(got_bt) == len(want) and (got_bt == want).all()
+    centres, _, r = load_binvox_cells(out_rob / "obstacles.binvox")
+    got_bv = np.unique(np.floor(centres / r + 1e-6).astype(np.int64), axis=0)
+    assert np.isclose(r, 0.02) and (got_bv == want).all()
+
+
+def test_octomap_has_free_space_between_the_cameras_and_the_surfaces(tmp_path):
+    import octomap
+
+    rng = np.random.default_rng(22)
+    p, n = _scene(rng)
+    _run(tmp_path, "m", p, n, occupancy_resolution=0.05)
+    tree = octomap.OcTree(0.1)
+    assert tree.readBinary(str(tmp_path / "m" / "obstacles.bt").encode())
+    assert tree.getResolution() == pytest.approx(0.05)
+    # the air between camera 1 and the face of box a it sees is free; the face is occupied; the
+    # inside of the box was never seen (unknown)
+    face = np.array([0.8, 0.4, 0.25])
+    mid = tree.search(0.5 * (face + CAMS[1, :3, 3]))
+    assert mid is not None and not tree.isNodeOccupied(mid)
+    hit = tree.search(face + [0.01, 0, 0])
+    assert hit is not None and tree.isNodeOccupied(hit)
+
+
+def test_crop_keeps_only_the_workspace_and_an_empty_crop_is_an_error(tmp_path):
+    rng = np.random.default_rng(23)
+    p, n = _scene(rng)
+    stage, _, _ = _run(tmp_path, "crop", p, n, crop=[0.0, 0.0, -0.1, 1.0, 1.0, 1.0])
+    boxes = stage.result.scene.boxes
+    assert boxes and all(b.center[0] > 0 for b in boxes)
+    assert not any(b.contains(np.array([[-1.05, -0.6, 0.5]]))[0] for b in boxes)
+    with pytest.raises(ScanmapError, match="crop box"):
+        _run(tmp_path, "empty", p, n, crop=[5.0, 5.0, 5.0, 6.0, 6.0, 6.0])
+    with pytest.raises(ScanmapError, match="empty"):
+        _run(tmp_path, "degenerate", p, n, crop=[0.0, 0.0, 0.0, 1.0, -1.0, 1.0])
+
+
+def test_bad_cell_files_are_one_line_errors(tmp_path):
+    from pipelines.obstacles.cell import load_cell
+    from pipelines.obstacles.robot import SHIPPED_ARM
+
+    cfg = Config().obstacles
+    bad = tmp_path / "cal.json"
+    bad.write_text(json.dumps({"T_tool_tracker": np.eye(4).tolist()}))
+    cfg.calibration = str(bad)
+    with pytest.raises(ScanmapError, match="no T_base_vr"):
+        load_cell(cfg)
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps({"T_base_vr": T_BASE_VR.tolist()}))
+    cfg.calibration = str(good)
+    urdf = tmp_path / "bad.urdf"
+    urdf.write_text("<robot name='x'><link name='a'><visual><geometry><box size='1 1'/>")
+    joints = tmp_path / "j.csv"
+    joints.write_text("j1,j2\n0,0\n")
+    cfg.robot_urdf, cfg.robot_joints = str(urdf), str(joints)
+    with pytest.raises(ScanmapError, match="does not parse"):
+        load_cell(cfg)
+    cfg.robot_urdf = str(SHIPPED_ARM)
+    joints.write_text("shoulder_pan,j2\n0,0\n")
+    with pytest.raises(ScanmapError, match="not joints of the robot"):
+        load_cell(cfg)
+    cfg.robot_joints = str(tmp_path / "missing.csv")
+    with pytest.raises(ScanmapError, match="does not exist"):
+        load_cell(cfg)
