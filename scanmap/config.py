@@ -98,6 +98,7 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
     png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    robot: bool = False                 # a robot arm in the cell (devices/simulator/robot_arm.py)
 
 
 @dataclass

@@ -131,7 +131,7 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     if cfg.jitter_mm is not None and not 0 <= cfg.jitter_mm < 100:
         raise ScanmapError(f"jitter {cfg.jitter_mm} mm is out of range")
     seed = int(cfg.seed)
-    scene = make_scene(seed, cfg.obstacles)
+    scene = make_scene(seed, cfg.obstacles, cfg.robot)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
     if cfg.motion == "calibration":
@@ -265,4 +265,12 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
                   "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
     }
+    if scene.robot is not None:
+        # the arm as `scanmap reconstruct --robot --joints --calibration` takes it
+        (truth / "robot_calibration.json").write_text(dumps_compact(
+            {"T_base_vr": np.linalg.inv(scene.robot.T_world_base).tolist(), "source": "simulator truth"}))
+        (truth / "robot_joints.csv").write_text(scene.robot.joints_csv())
+        meta["robot"] = {"urdf": scene.robot.urdf, "label": scene.robot_label, "joints": scene.robot.joints,
+                         "T_world_base": scene.robot.T_world_base.tolist()}
+        meta["files"].update({"robot_calibration": "robot_calibration.json", "robot_joints": "robot_joints.csv"})
     (truth / "truth.json").write_text(dumps_compact(meta))

@@ -91,6 +91,8 @@ class Scene:
     obstacle_radius: float    # obstacles lie within this distance of the origin (xy)
     texture: Texture
     label_names: dict[int, str] = field(default_factory=dict)
+    robot: object = None      # devices.simulator.robot_arm.RobotInCell (label robot_label), not an obstacle
+    robot_label: int = -1
 
     def reflectivity(self, p_world: np.ndarray, label: np.ndarray) -> np.ndarray:
         return reflectivity(self.texture, p_world, label)
@@ -166,16 +168,18 @@ def _T(yaw: float = 0.0, t=(0.0, 0.0, 0.0)) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- layout
 
 def _footprint_radius(obst_kind: str, dims: dict) -> float:
-    if obst_kind == "pedestal":
+    if obst_kind in ("pedestal", "robot"):
         return dims["radius"]
     return 0.5 * float(np.hypot(dims["sx"], dims["sy"]))
 
 
-def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
-    """A random cell: obstacles near the origin, fence walls around, floor at z = 0.
+def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -> Scene:
+    """A random cell: obstacles near the origin, fence walls around, floor at z = 0; with `robot`,
+    a robot arm among them (its own label, not an obstacle: the map must lose it).
 
     The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
     rng = np.random.default_rng([seed, 101])
+    rng_robot = np.random.default_rng([seed, 707])
     n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
     if not 4 <= n <= 8:
         from scanmap.errors import ScanmapError
@@ -190,6 +194,10 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
         else:
             d = {"sx": rng.uniform(0.25, 0.9), "sy": rng.uniform(0.25, 0.9), "h": rng.uniform(0.2, 1.3)}
         specs.append((k, d))
+    if robot:
+        from devices.simulator.robot_arm import REACH_RADIUS
+
+        specs.append(("robot", {"radius": REACH_RADIUS}))
 
     # rejection-sample non-overlapping footprints (circles) in a disk that grows if crowded
     placed: list[tuple[float, float, float]] = []
@@ -210,6 +218,15 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
     obstacle_radius = max(np.hypot(x, y) + r for x, y, r in placed)
 
     obstacles: list[Obstacle] = []
+    arm = None
+    if robot:
+        from devices.simulator.robot_arm import RobotInCell, arm_parts, random_joints
+
+        (x, y, _) = placed.pop()
+        specs.pop()
+        T_wb = _T(rng_robot.uniform(-np.pi, np.pi), (x, y, 0.0))
+        q = random_joints(rng_robot)
+        arm = RobotInCell(T_wb, q, arm_parts(T_wb, q))
     for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed)):
         oid = i + 1
         yaw = rng.uniform(-np.pi, np.pi)
@@ -257,11 +274,22 @@ def make_scene(seed: int, n_obstacles: int | None = None) -> Scene:
             labels.append(np.full(len(f), ob.id, np.int32))
             nv += len(v)
 
-    L = len(obstacles) + 1
-    texture = _make_texture(seed, L, [o.kind for o in obstacles])
+    kinds = [o.kind for o in obstacles]
     names = {0: "floor", **{o.id: o.name for o in obstacles}}
+    robot_label = -1
+    if arm is not None:
+        robot_label = len(obstacles) + 1
+        names[robot_label] = "robot"
+        kinds.append("box")
+        for p in arm.parts:
+            v, f = part_mesh(p)
+            verts.append(v)
+            tris.append(f + nv)
+            labels.append(np.full(len(f), robot_label, np.int32))
+            nv += len(v)
+    texture = _make_texture(seed, len(kinds) + 1, kinds)
     return Scene(seed, np.vstack(verts), np.vstack(tris), np.concatenate(labels), obstacles,
-                 (float(hx), float(hy)), float(obstacle_radius), texture, names)
+                 (float(hx), float(hy)), float(obstacle_radius), texture, names, arm, robot_label)
 
 
 # ---------------------------------------------------------------------------------------------- texture

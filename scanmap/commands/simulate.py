@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--latency-ms", type=float,
                         help="frame timestamps lag the exposure by this much (a camera-tracker time offset)")
     parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
+    parser.add_argument("--robot", action="store_true", default=None,
+                        help="a robot arm in the cell (truth/robot_*: its URDF, joints and base as a calibration)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from devices.simulator.scan import simulate
 
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
-                                           "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm")}
+                                           "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm", "robot")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if args.speed:
         sim["speed_min"], sim["speed_max"] = args.speed
