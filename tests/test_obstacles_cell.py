@@ -137,3 +137,49 @@ def test_bad_cell_files_are_one_line_errors(tmp_path):
     cfg.robot_joints = str(tmp_path / "missing.csv")
     with pytest.raises(ScanmapError, match="does not exist"):
         load_cell(cfg)
+
+
+def _surface(scene, labels, spacing, rng):
+    import trimesh
+
+    keep = np.isin(scene.tri_label, labels)
+    mesh = trimesh.Trimesh(scene.vertices, scene.triangles[keep], process=False)
+    pts, _ = trimesh.sample.sample_surface(mesh, int(mesh.area / spacing ** 2), seed=int(rng.integers(1 << 30)))
+    return pts
+
+
+def test_the_robot_arm_is_carved_from_its_cell_and_no_box_enters_it(tmp_path):
+    from devices.simulator.scene import make_scene
+
+    rng = np.random.default_rng(24)
+    scene = make_scene(5, robot=True)
+    arm = scene.robot
+    robot = _surface(scene, [scene.robot_label], 0.008, rng)
+    others = _surface(scene, [o.id for o in scene.obstacles if o.kind != "wall"], 0.015, rng)
+    floor = np.c_[rng.uniform(-3, 3, (40000, 2)), np.zeros(40000)]
+    p = np.r_[floor, others, robot]
+    p += rng.normal(0, 0.002, p.shape)
+    n = np.tile([0, 0, 1.0], (len(p), 1))
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps({"T_base_vr": np.linalg.inv(arm.T_world_base).tolist()}))
+    joints = tmp_path / "joints.csv"
+    joints.write_text(arm.joints_csv())
+    stage, _, _ = _run(tmp_path, "arm", p, n, calibration=str(cal), frame="map", robot_urdf=arm.urdf,
+                       robot_joints=str(joints), walls=False)
+    res = stage.result
+    is_robot = np.r_[np.zeros(len(floor) + len(others), bool), np.ones(len(robot), bool)]
+    held = np.zeros(len(p), bool)
+    for b in res.scene.boxes:
+        held |= b.contains(p, 1e-6)
+    assert 1 - held[is_robot].mean() >= 0.99 and stage.robot_points >= 0.99 * len(robot)
+    assert held[~is_robot & (p[:, 2] > 0.05)].mean() > 0.99          # the other obstacles stay covered
+    margin = Config().obstacles.robot_margin
+    for part in arm.parts:   # the links shrunk by the margin: no box reaches in there
+        if part.kind == "box":
+            q = rng.uniform(-0.5, 0.5, (2000, 3)) * np.maximum(part.size - 2 * margin, 0)
+        else:
+            r = np.sqrt(rng.uniform(0, 1, 2000)) * max(part.radius - margin, 0)
+            a = rng.uniform(0, 2 * np.pi, 2000)
+            q = np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(-0.5, 0.5, 2000) * max(part.length - 2 * margin, 0)]
+        q = transform_points(part.T_world_part, q)
+        assert not any(b.contains(q).any() for b in res.scene.boxes)
