@@ -338,7 +338,7 @@ class ObstaclesConfig:
     robot_margin: float = 0.03          # robot links inflated by this much carve map points
     octomap: bool = True                # obstacles.bt (needs octomap-python)
     voxels: bool = True                 # obstacles.binvox
-    occupancy_resolution: float = 0.0   # cell of obstacles.bt / .binvox (0 = grid)
+    occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
 
 
 @dataclass

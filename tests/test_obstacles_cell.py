@@ -71,12 +71,13 @@ def test_robot_frame_exports_are_the_map_exports_moved_by_T_base_vr(tmp_path):
                        transform_points(T_BASE_VR, np.array([s_map.result.stats["box_list"][0]["centre"]]))[0], atol=1e-3)
     # occupancy: the same occupied cells in the .bt and the .binvox, those of the occupied points in the base frame
     res = s_rob.result
-    want = np.unique(np.floor(transform_points(T_BASE_VR, p[res.occupied]) / 0.02).astype(np.int64), axis=0)
+    r0 = Config().obstacles.occupancy_resolution
+    want = np.unique(np.floor(transform_points(T_BASE_VR, p[res.occupied]) / r0).astype(np.int64), axis=0)
     got_bt = np.unique(occupied_cells(out_rob / "obstacles.bt"), axis=0)
     assert len(got_bt) == len(want) and (got_bt == want).all()
     centres, _, r = load_binvox_cells(out_rob / "obstacles.binvox")
     got_bv = np.unique(np.floor(centres / r + 1e-6).astype(np.int64), axis=0)
-    assert np.isclose(r, 0.02) and (got_bv == want).all()
+    assert np.isclose(r, r0) and (got_bv == want).all()
 
 
 def test_octomap_has_free_space_between_the_cameras_and_the_surfaces(tmp_path):
