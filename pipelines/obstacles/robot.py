@@ -101,28 +101,25 @@ def robot_surface(model: RobotModel, spacing: float = 0.01, times: np.ndarray | 
         rows = rows[np.linspace(0, len(rows) - 1, 50).round().astype(int)]
     robot = model.urdf
     pts = []
+    local: dict[str, np.ndarray] = {}   # per geometry, sampled once: configurations only move it
     for q in rows:
         robot.update_cfg(dict(zip(model.joint_names, q)))
         scene = robot.collision_scene if robot.collision_scene is not None and robot.collision_scene.geometry else robot.scene
         for node in scene.graph.nodes_geometry:
             T_base_geom, geom_name = scene.graph.get(node)
-            pts.append(_samples(scene.geometry[geom_name], spacing) @ T_base_geom[:3, :3].T + T_base_geom[:3, 3])
+            if geom_name not in local:
+                local[geom_name] = _samples(scene.geometry[geom_name], spacing)
+            pts.append(local[geom_name] @ T_base_geom[:3, :3].T + T_base_geom[:3, 3])
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
-_SAMPLE_CACHE: dict[tuple[int, float], np.ndarray] = {}
-
-
 def _samples(mesh, spacing: float) -> np.ndarray:
-    """Surface samples (m, 3) of a mesh in its own frame, about `spacing` apart (cached per mesh)."""
+    """Surface samples (m, 3) of a mesh in its own frame, about `spacing` apart, and its vertices."""
     import trimesh
 
-    key = (id(mesh), spacing)
-    if key not in _SAMPLE_CACHE:
-        n = int(np.clip(mesh.area / spacing ** 2 * 2, 200, 400000))
-        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
-        _SAMPLE_CACHE[key] = np.vstack([pts, mesh.vertices])
-    return _SAMPLE_CACHE[key]
+    n = int(np.clip(mesh.area / spacing ** 2 * 2, 200, 400000))
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+    return np.vstack([pts, mesh.vertices])
 
 
 def robot_points(points_base: np.ndarray, model: RobotModel, margin: float,
