@@ -184,3 +184,27 @@ def test_the_robot_arm_is_carved_from_its_cell_and_no_box_enters_it(tmp_path):
             q = np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(-0.5, 0.5, 2000) * max(part.length - 2 * margin, 0)]
         q = transform_points(part.T_world_part, q)
         assert not any(b.contains(q).any() for b in res.scene.boxes)
+
+
+@pytest.mark.parametrize("opts, msg", [
+    (["--calibration", "{cal}"], "no T_base_vr"),
+    (["--crop", "0,0,0,1,1"], "six numbers"),
+    (["--crop", "0,0,1,1,1,0"], "is empty"),
+    (["--robot", "{urdf}", "--joints", "{joints}", "--calibration", "{good}"], "does not parse"),
+    (["--frame", "robot"], "needs --calibration"),
+])
+def test_bad_cell_options_stop_the_command_before_anything_is_written(tmp_path, capsys, opts, msg):
+    from scanmap.cli import main
+
+    (tmp_path / "cal.json").write_text("{}")
+    (tmp_path / "good.json").write_text(json.dumps({"T_base_vr": np.eye(4).tolist()}))
+    (tmp_path / "bad.urdf").write_text("<robot><link")
+    (tmp_path / "j.csv").write_text("j1\n0\n")
+    names = {"cal": tmp_path / "cal.json", "good": tmp_path / "good.json", "urdf": tmp_path / "bad.urdf",
+             "joints": tmp_path / "j.csv"}
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(tmp_path / "no-session"), "-o", str(out), "--quiet"] +
+              [o.format(**names) for o in opts])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and msg in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
