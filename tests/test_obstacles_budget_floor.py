@@ -45,6 +45,12 @@ def test_the_floor_is_the_tilted_floor_not_the_larger_desk_top(caplog):
     assert np.degrees(np.arccos(floor.normal @ n_floor)) < 0.5
     assert abs(floor.offset) < 0.005
     assert not [r for r in caplog.records if "floor" in r.getMessage()]
+    # the floor frame (--frame floor): z up from the floor, origin on it
+    from scanmap.geometry import invert
+    from scanmap.obstacles import transform_scene
+
+    in_floor = transform_scene(res.scene, invert(res.T_world_floor), "floor")
+    assert np.allclose(in_floor.planes[0].normal, [0, 0, 1], atol=1e-9) and abs(in_floor.planes[0].offset) < 1e-9
 
 
 def test_no_floor_in_view_is_a_warning_not_the_desk_top(caplog):

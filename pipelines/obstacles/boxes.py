@@ -12,7 +12,6 @@ from scanmap.geometry import make_T
 # smaller; small: a piece too small to stand alone (still an observed surface); cover: made for
 # occupied cells no other box held
 Kind = Literal["wall", "yaw", "oriented", "small", "cover"]
-GRAVITY_ALIGNED: tuple[Kind, ...] = ("yaw", "small", "cover")
 
 
 def yaw_pose(yaw: float, centre: np.ndarray) -> np.ndarray:
@@ -43,10 +42,6 @@ class Box:
     @property
     def volume(self) -> float:
         return float(np.prod(self.size))
-
-    @property
-    def gravity_aligned(self) -> bool:
-        return self.kind in GRAVITY_ALIGNED or self.kind == "wall"
 
     def set_z_range(self, lo: float, hi: float) -> None:
         """Extend or cut a gravity-aligned box to span heights lo..hi."""
