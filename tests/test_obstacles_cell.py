@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pipelines.obstacles.stage import export_stage, obstacle_stage
+from pipelines.obstacles.stage import export_obstacles, run_obstacles
 from scanmap.camera import CameraModel
 from scanmap.config import Config
 from scanmap.errors import ScanmapError
@@ -40,8 +40,8 @@ def _run(tmp_path, name, p, n, **ob):
         setattr(cfg.obstacles, k, v)
     out = tmp_path / name
     out.mkdir()
-    stage = obstacle_stage(SESSION, _fused(p, n), CAMS, cfg)
-    files = export_stage(stage, n, out, cfg)
+    stage = run_obstacles(SESSION, _fused(p, n), CAMS, cfg)
+    files = export_obstacles(stage, out, cfg)
     return stage, files, out
 
 

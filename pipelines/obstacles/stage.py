@@ -25,6 +25,7 @@ class ObstacleStage:
     cell: Cell
     T_out_map: np.ndarray              # (4, 4) export frame <- map
     points: np.ndarray                 # (n, 3) the map points the stage saw (map frame)
+    normals: np.ndarray | None         # (n, 3)
     camera_positions: np.ndarray       # (k, 3) map frame
     robot_points: int = 0
 
@@ -55,8 +56,8 @@ def _keep(points: np.ndarray, cell: Cell, cfg: Config, t_frames: np.ndarray | No
     return keep, n_robot
 
 
-def obstacle_stage(session, occupied, T_world_camera: np.ndarray, cfg: Config,
-                   t_frames: np.ndarray | None = None) -> ObstacleStage:
+def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
+                  t_frames: np.ndarray | None = None) -> ObstacleStage:
     """Obstacles of the fused map `occupied` (pipelines.fusion map: points, normals, voxel, frames)
     seen by cameras at T_world_camera (k, 4, 4) at times t_frames (k,); result None (with a warning)
     when there are none to find. A bad cell (calibration, URDF, joints, an empty crop) raises."""
@@ -86,7 +87,7 @@ def obstacle_stage(session, occupied, T_world_camera: np.ndarray, cfg: Config,
         p_F = (occupied.points - res.T_world_floor[:3, 3]) @ res.T_world_floor[:3, :3]
         res.stats["box_list"] = box_table(transform_scene(res.scene, T_out_map, cell.frame), res.boxes_F,
                                           p_F, occupied.frames)
-    return ObstacleStage(res, cell, T_out_map, occupied.points, T_world_camera[:, :3, 3], n_robot)
+    return ObstacleStage(res, cell, T_out_map, occupied.points, occupied.normals, T_world_camera[:, :3, 3], n_robot)
 
 
 def facing_camera(points: np.ndarray, normals: np.ndarray | None, cams: np.ndarray, chunk: int = 4000) -> np.ndarray:
@@ -105,16 +106,17 @@ def facing_camera(points: np.ndarray, normals: np.ndarray | None, cams: np.ndarr
     return out
 
 
-def export_stage(stage: ObstacleStage, normals: np.ndarray | None, out: Path, cfg: Config) -> dict[str, str]:
+def export_obstacles(stage: ObstacleStage, out: Path, cfg: Config, name: str = "") -> dict[str, str]:
     """Write the obstacle exports (the planners' formats, obstacles.bt, obstacles.binvox) in the
-    cell's frame; returns {kind: file name}."""
+    cell's frame; returns {kind: file name}. name: prefix of the MJCF names."""
     from pipelines.export import write_exports
 
     res = stage.result
     if res is None:
         return {}
     scene = transform_scene(res.scene, stage.T_out_map, stage.cell.frame)
-    files = {f: p.name for f, p in write_exports(scene, out, cfg.reconstruct.exports).items()}
+    files = {f: p.name for f, p in write_exports(scene, out, cfg.reconstruct.exports, name,
+                                                  cfg.reconstruct.export_floor).items()}
     ocfg = cfg.obstacles
     if not (ocfg.octomap or ocfg.voxels) or res.occupied is None or not res.occupied.any():
         return files
@@ -129,6 +131,7 @@ def export_stage(stage: ObstacleStage, normals: np.ndarray | None, out: Path, cf
         from pipelines.export.octomap import export_octomap
 
         cams_out = geometry.transform_points(stage.T_out_map, stage.camera_positions)
+        normals = stage.normals
         seen_from = facing_camera(stage.points[occ], None if normals is None else normals[occ], stage.camera_positions)
         try:
             files["octomap"] = export_octomap(out / "obstacles.bt", p_out, cams_out, seen_from, resolution).name
