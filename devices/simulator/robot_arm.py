@@ -19,7 +19,7 @@ REACH_RADIUS = 0.75          # the posed arm's footprint stays within this of it
 class RobotInCell:
     T_world_base: np.ndarray                 # (4, 4)
     joints: dict[str, float]
-    parts: list = field(default_factory=list)   # scene.Part, world frame
+    parts: list = field(default_factory=list)   # scene.Part, world frame (the caller makes them)
     urdf: str = str(ARM_URDF)
 
     def joints_csv(self) -> str:
@@ -32,11 +32,10 @@ def random_joints(rng) -> dict[str, float]:
             "j3": float(rng.uniform(0.3, 1.1)), "j4": float(rng.uniform(-np.pi, np.pi))}
 
 
-def arm_parts(T_world_base: np.ndarray, joints: dict[str, float]) -> list:
-    """The arm's links as scene Parts (box, or cylinder along its local z) in the world frame."""
+def arm_parts(T_world_base: np.ndarray, joints: dict[str, float]) -> list[dict]:
+    """The arm's links as primitives in the world frame, in scene.Part's dict form (type box with
+    size, or cylinder along its local z with radius and length; T_world_part)."""
     import yourdfpy
-
-    from devices.simulator.scene import Part
 
     robot = yourdfpy.URDF.load(str(ARM_URDF))
     robot.update_cfg({k: np.float64(v) for k, v in joints.items()})
@@ -47,7 +46,8 @@ def arm_parts(T_world_base: np.ndarray, joints: dict[str, float]) -> list:
             T = T_world_link @ (np.eye(4) if c.origin is None else c.origin)
             g = c.geometry
             if g.box is not None:
-                parts.append(Part("box", T, size=np.asarray(g.box.size, float)))
+                parts.append({"type": "box", "T_world_part": T.tolist(), "size": np.asarray(g.box.size, float).tolist()})
             elif g.cylinder is not None:
-                parts.append(Part("cylinder", T, radius=float(g.cylinder.radius), length=float(g.cylinder.length)))
+                parts.append({"type": "cylinder", "T_world_part": T.tolist(), "radius": float(g.cylinder.radius),
+                              "length": float(g.cylinder.length)})
     return parts

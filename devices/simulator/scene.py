@@ -226,7 +226,7 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
         specs.pop()
         T_wb = _T(rng_robot.uniform(-np.pi, np.pi), (x, y, 0.0))
         q = random_joints(rng_robot)
-        arm = RobotInCell(T_wb, q, arm_parts(T_wb, q))
+        arm = RobotInCell(T_wb, q, [Part.from_dict(d) for d in arm_parts(T_wb, q)])
     for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed)):
         oid = i + 1
         yaw = rng.uniform(-np.pi, np.pi)
