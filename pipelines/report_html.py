@@ -83,6 +83,9 @@ def load_result_view(out: Path, report: dict) -> ResultView:
     if len(used) != len(cams):  # an older or foreign report: draw the path without the per-frame data
         corr, flagged = np.zeros(len(cams)), np.zeros(len(cams), bool)
     p_cam = geometry.T_from_pose7(cams[:, 1:4], cams[:, 4:8])[:, :3, 3] if len(cams) else np.zeros((0, 3))
+    # obstacles.* are in the export frame (--frame floor|robot), map.ply and the camera path in the map's
+    T_frame_map = np.asarray((report.get("obstacles") or {}).get("T_frame_map", np.eye(4)), float)
+    points, p_cam = geometry.transform_points(T_frame_map, points), geometry.transform_points(T_frame_map, p_cam)
     boxes = list(scene.boxes) if scene else []
     return ResultView(_to_F(T_wf, points), boxes, [_to_F(T_wf, b.corners()) for b in boxes],
                       _to_F(T_wf, p_cam), cams[:, 0], corr, flagged, T_wf, comments)
