@@ -4,7 +4,9 @@ The baseline is what a user could write in twenty lines of Open3D: every frame's
 tracker pose (no fault repair, no registration) integrated into an ``open3d.t.geometry.VoxelBlockGrid``
 TSDF at 1 cm, then a point cloud extracted. ``scanmap reconstruct`` runs with the default config
 (stitching and report included) in this process, its per-stage times taken from report.json.
-Printed: both times, the recording's duration, and the ratios (scanmap / baseline, scanmap / recording).
+Printed: both times, the recording's duration, and the ratios (scanmap / baseline, scanmap / recording),
+wall-clock and CPU (process time, all threads: on a shared, loaded machine the wall ratio measures the
+neighbours as much as the code).
 
 Sessions (default both): an 80-frame 352 x 264 simulated scan (``scanmap simulate``, seed 7, made
 once in --work, not timed) and the 129-frame 640 x 480 real TUM slice ``../shared/data/tum_fr1_rpy``.
@@ -32,7 +34,7 @@ def open3d_baseline(session, voxel: float = 0.01, depth_max: float = 5.0) -> dic
 
     from scanmap.camera import radial_to_z
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cam = session.camera
     _, T_world_camera, valid = session.camera_poses_prior()
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
@@ -53,16 +55,16 @@ def open3d_baseline(session, voxel: float = 0.01, depth_max: float = 5.0) -> dic
         vbg.integrate(coords, depth, K, extr, 1.0, depth_max)
         n += 1
     points = len(vbg.extract_point_cloud().point.positions)
-    return {"seconds": time.perf_counter() - t0, "frames": n, "points": points}
+    return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "frames": n, "points": points}
 
 
 def scanmap_reconstruct(session, out: Path) -> dict:
     from pipelines.reconstruct import reconstruct
     from scanmap.config import Config
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = reconstruct(session, Config(), out)
-    return {"seconds": time.perf_counter() - t0, "stages_s": res.report["timings_s"],
+    return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "stages_s": res.report["timings_s"],
             "map_points": res.report["map_points"], "frames_used": res.report["frames_used"]}
 
 
@@ -102,12 +104,14 @@ def main() -> None:
         r = {"session": str(path), "frames": len(session.frames),
              "size": f"{session.camera.width}x{session.camera.height}", "recording_s": recording_s,
              "open3d_baseline": base, "scanmap": ours,
-             "ratio_vs_baseline": ours["seconds"] / base["seconds"], "ratio_vs_recording": ours["seconds"] / recording_s}
+             "ratio_vs_baseline": ours["seconds"] / base["seconds"], "ratio_vs_recording": ours["seconds"] / recording_s,
+             "cpu_ratio_vs_baseline": ours["cpu_s"] / base["cpu_s"]}
         results[name] = r
         st = ", ".join(f"{k} {v:.1f}" for k, v in ours["stages_s"].items() if k != "total")
         print(f"{name}: {r['frames']} frames {r['size']} ({recording_s:.1f} s recorded): open3d baseline "
               f"{base['seconds']:.1f} s, scanmap {ours['seconds']:.1f} s ({st}); ratio {r['ratio_vs_baseline']:.2f}x "
-              f"the baseline, {r['ratio_vs_recording']:.2f}x the recording", flush=True)
+              f"the baseline, {r['ratio_vs_recording']:.2f}x the recording; CPU {ours['cpu_s']:.1f} s vs "
+              f"{base['cpu_s']:.1f} s ({r['cpu_ratio_vs_baseline']:.2f}x)", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
 

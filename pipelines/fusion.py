@@ -175,7 +175,7 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) ->
     if len(fused) < k:
         return fused
     tree = cKDTree(fused.points)
-    _, nb = tree.query(fused.points, k=k, workers=1)
+    _, nb = tree.query(fused.points, k=k, workers=-1)   # every core: the neighbours do not depend on it
     w = fused.weights[nb]
     c = np.einsum("nk,nkc->nc", w, fused.points[nb]) / w.sum(axis=1, keepdims=True)
     # average the normals in the neighbourhood too (sign-consistent with the point's own normal)
