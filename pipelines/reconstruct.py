@@ -282,19 +282,21 @@ def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, cfg: Ob
         return None
 
 
-def export_stage(obstacles, out: Path, cfg: ReconstructConfig) -> dict[str, str]:
-    """The planner exports of the obstacle scene; {format: file name}."""
+def export_stage(obstacles, out: Path, cfg: ReconstructConfig, name: str = "") -> dict[str, str]:
+    """The planner exports of the obstacle scene; {format: file name}. name: the session's, the default
+    prefix of the MJCF names."""
     from .export import write_exports
 
     if obstacles is None:
         return {}
-    return {f: p.name for f, p in write_exports(obstacles.scene, out, cfg.exports).items()}
+    paths = write_exports(obstacles.scene, out, cfg.exports, cfg.export_name or name, cfg.export_floor)
+    return {f: p.name for f, p in paths.items()}
 
 
 def write_map(fused: FusedMap, out: Path) -> str:
-    import open3d as o3d
+    from .export.ply import write_map_ply
 
-    o3d.io.write_point_cloud(str(out / "map.ply"), fused.to_open3d(), write_ascii=False)
+    write_map_ply(out / "map.ply", fused)  # float32 with the fusion's fields (pipelines.export.ply)
     return "map.ply"
 
 
@@ -341,7 +343,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         obstacles = obstacle_stage(view, fusion.fused, reg.T_world_camera[used_idx], cfg.obstacles,
                                    cfg.registration.expected_pose_error)
     with timed(timings, "export"):
-        files.update(export_stage(obstacles, out, cfg.reconstruct))
+        files.update(export_stage(obstacles, out, cfg.reconstruct, session.name))
     timings["total"] = time.perf_counter() - t0
 
     report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,

@@ -21,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-memory", metavar="SIZE",
                         help="local cluster: memory limit per worker, e.g. 4GB (default: the memory shared out)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
+    parser.add_argument("--name", help="prefix of the names in the MuJoCo export (default: the session's name)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -62,6 +63,8 @@ def _overrides(args) -> dict:
         ov.setdefault("fusion", {})["voxel_size"] = args.voxel
     if args.mesh:
         ov.setdefault("fusion", {})["tsdf_mesh"] = True
+    if args.name:
+        ov.setdefault("reconstruct", {})["export_name"] = args.name
     return ov
 
 
