@@ -54,6 +54,9 @@ class SolverConfig:
     budget_allowance_s: float = 1.0    # ... plus this much
     bad_station_rad: float = 0.02      # a station this far off the pose the others agree on is dropped
     readmit_cycles: int = 10           # ... and taken back after this many cycles in agreement again
+    # a (station, axis) sweep missing from a cycle is taken from the cycle before if it is at most this
+    # many cycles old (a window that cut a sweep sequence leaves that axis unconstrained otherwise)
+    carry_cycles: float = 1.5
 
 
 # why a cycle has no valid pose (PoseSolution.status)
@@ -430,6 +433,7 @@ class CycleSolver:
         self.dropped: dict[int, int] = {}
         self.events: list[tuple[float, int, str, float]] = []
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
+        self._last = None                                # the last cycle's hits (see _carry)
 
     def _velocity(self, t_c: float) -> np.ndarray | None:
         """World velocity (3,) of the object from the last two valid poses, if they are recent."""
@@ -472,12 +476,27 @@ class CycleSolver:
         out[seen] = np.sqrt(ss[seen] / n[seen])
         return out
 
+    def _carry(self, t, lh, sensor, axis, angle):
+        """This cycle's hits plus the last cycle's of the (station, axis) sweeps this one lacks."""
+        pair = lh * 2 + axis
+        prev = self._last
+        self._last = (t, lh, sensor, axis, angle, pair)
+        if prev is None or not len(t):
+            return t, lh, sensor, axis, angle
+        t0 = float(t.min())
+        old = ~np.isin(prev[5], pair) & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
+        if not old.any():
+            return t, lh, sensor, axis, angle
+        return tuple(np.concatenate([p[old], a]) for p, a in zip(prev[:5], (t, lh, sensor, axis, angle)))
+
     def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
         t_c = float(np.median(t)) if len(t) else float("nan")
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
         use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
         t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
+        if self.cfg.carry_cycles > 0:
+            t, lh, sensor, axis, angle = self._carry(t, lh, sensor, axis, angle)
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
         key = (lh * 64 + sensor) * 2 + axis
         _, last = np.unique(key[::-1], return_index=True)
