@@ -163,7 +163,7 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
     res.read_s = time.perf_counter() - t0
     res.warnings += cap.warnings
     res.duration_s = cap.duration
-    res.station_source = "calibration file"
+    res.station_source = "calibration file" if calib is not None else "no calibration file"
     for d in cap.devices.values():
         serial = str((d.config or {}).get("device_serial_number", "") or "")
         if not _wanted(d.name, serial, devices):
