@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .basestation import BaseStation
-from .solver import OK, PoseSolution
+from .solver import PoseSolution
 
 
 @dataclass

@@ -179,16 +179,16 @@ class _Progress:
 
 
 def _solve(args, target: str):
-    from devices.lighthouse.offline import solve_file
-    from scanmap.errors import warn
     from pathlib import Path
+
+    from devices.lighthouse.offline import solve_file
+    from scanmap.errors import ScanmapError, warn
     res = solve_file(f"pcap://{target}" if _kind(args.source)[0] == "pcap" else target, args.calibration,
                      args.device, getattr(args, "frame", "head"), getattr(args, "cycle", None), progress=_Progress())
     for m in res.warnings:
         warn(f"{Path(target).name}: {m}")
     print(f"base-station poses: {res.station_source}", file=sys.stderr)
     if not res.devices:
-        from scanmap.errors import ScanmapError
         raise ScanmapError(f"no device with angles to solve in {target}")
     return res
 
@@ -204,7 +204,7 @@ def _run_solve(args) -> int:
     import numpy as np
 
     from devices.lighthouse.merit import format_merit
-    from scanmap.errors import ScanmapError
+    from scanmap.errors import ScanmapError, warn
     from scanmap.session import PoseStream, write_poses_csv
 
     kind, target = _kind(args.source)
@@ -219,18 +219,13 @@ def _run_solve(args) -> int:
     for d, fm in zip(res.devices, merits):
         sol = d.sol
         path = out if not many else out.with_name(f"{out.stem}_{d.serial or d.name}{out.suffix}")
-        if args.imu:
+        stream = PoseStream(sol.t, sol.T_world_obj, sol.valid)
+        if args.imu and d.imu is None:
+            warn(f"{d.name}: no IMU samples; poses at the optical rate")
+        elif args.imu:
             from devices.lighthouse.imu import imu_rate_poses
-            if d.imu is None:
-                warn_imu = f"{d.name}: no IMU samples; poses at the optical rate"
-                from scanmap.errors import warn
-                warn(warn_imu)
-                write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
-            else:
-                t, T, ok = imu_rate_poses(sol, *d.imu)
-                write_poses_csv(path, PoseStream(t, T, ok))
-        else:
-            write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
+            stream = PoseStream(*imu_rate_poses(sol, *d.imu))
+        write_poses_csv(path, stream)
         q = path.with_suffix(".quality.csv")
         rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
                        zip(sol.t, np.nan_to_num(sol.rms_rad, nan=-1), sol.sensors, sol.measurements,
