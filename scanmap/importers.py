@@ -21,7 +21,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
-from scanmap.session import FrameRecord, PoseStream, Session, _read_png
+from scanmap.session_base import FrameRecord, PoseStream, Session, read_png
 
 TUM_DEPTH_FACTOR = 5000.0
 TUM_MAX_IMAGE_DT_S = 0.02  # associate.py's default: a depth map without an image this near has no amplitude
@@ -85,7 +85,7 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
     if camera is None:
         for name in ("camera.json", "intrinsics.json"):
             if (path / name).is_file():
-                h, w = _read_png(path / frames[0].depth).shape
+                h, w = read_png(path / frames[0].depth).shape
                 camera = load_intrinsics_json(path / name, w, h, depth="z", depth_scale=1.0 / TUM_DEPTH_FACTOR)
                 break
     if camera is None:
@@ -117,7 +117,7 @@ def _read_png_grey(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if img is not None and img.ndim == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return _read_png(path)
+    return read_png(path)
 
 
 def _tum_images_as_amplitude(path: Path, frames: list[FrameRecord]) -> list[FrameRecord]:

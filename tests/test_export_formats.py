@@ -6,31 +6,17 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from export_scenes import table_scene
 from scipy.spatial.transform import Rotation
 
 from pipelines.export import EXPORTERS, FILENAMES, export, write_exports
 from scanmap.errors import ScanmapError
-from scanmap.obstacles import Box, ObstacleScene, Plane
-
-
-def _T(rpy, t):
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
-    T[:3, 3] = t
-    return T
+from scanmap.obstacles import ObstacleScene
 
 
 @pytest.fixture
 def scene():
-    return ObstacleScene(
-        boxes=[
-            Box("table_top", _T([0, 0, 0.3], [1.0, 0.5, 0.74]), np.array([1.2, 0.8, 0.04])),
-            Box("leg 1", _T([0, 0, 0.3], [0.5, 0.2, 0.36]), np.array([0.05, 0.05, 0.72])),
-            Box("tilted", _T([0.2, -0.4, 1.0], [-1.0, 2.0, 0.5]), np.array([0.3, 0.2, 0.1])),
-        ],
-        planes=[Plane("floor", np.array([0.0, 0.0, 1.0]), 0.01)],
-        cylinders=[], spheres=[],
-    )
+    return table_scene()
 
 
 def _ign():
@@ -96,19 +82,6 @@ def test_urdf_parses_with_full_sizes(scene):
     trimesh = pytest.importorskip("trimesh")  # noqa: F841  (URDF has no loader in trimesh; parse is enough)
 
 
-def test_moveit_scene_layout(scene):
-    lines = export(scene, "moveit").splitlines()
-    assert lines[0] == "scanmap_obstacles" and lines[-1] == "."
-    i = lines.index("* table_top")
-    assert lines[i + 1] == "1" and lines[i + 2] == "box"
-    np.testing.assert_allclose(np.array(lines[i + 3].split(), float), [1.2, 0.8, 0.04])
-    np.testing.assert_allclose(np.array(lines[i + 4].split(), float), [1.0, 0.5, 0.74])
-    q = np.array(lines[i + 5].split(), float)  # qx qy qz qw
-    np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), scene.boxes[0].T_world_box[:3, :3], atol=1e-5)
-    assert len(lines[i + 6].split()) == 4  # colour
-    assert "* leg_1" in lines
-
-
 def test_json_round_trip(scene):
     d = json.loads(export(scene, "json"))
     back = ObstacleScene.from_dict(d)
@@ -142,3 +115,16 @@ def test_empty_scene_exports(tmp_path):
         assert export(empty, fmt)
     mujoco = pytest.importorskip("mujoco")
     mujoco.MjModel.from_xml_string(export(empty, "mjcf"))
+
+
+def test_name_option_reaches_the_mjcf_config():
+    import argparse
+
+    from scanmap.commands.reconstruct import _overrides, add_arguments
+    from scanmap.config import load_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = load_config(None, _overrides(parser.parse_args(["s", "-o", "o", "--name", "cell 7"])))
+    assert cfg.reconstruct.export_name == "cell 7" and cfg.reconstruct.export_floor
+    assert 'model="cell_7"' in export(table_scene(), "mjcf", name=cfg.reconstruct.export_name)
