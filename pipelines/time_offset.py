@@ -33,6 +33,10 @@ class TimeOffset:
     status: str = "not estimated"
     notes: list[str] = field(default_factory=list)
 
+    def report_fields(self) -> dict:
+        """What report.json carries: time_offset_s, time_offset_sigma_s and the whole estimate."""
+        return {"time_offset_s": self.offset_s, "time_offset_sigma_s": self.sigma_s, "time_offset": self.to_dict()}
+
     def to_dict(self) -> dict:
         return {"time_offset_s": self.offset_s, "time_offset_sigma_s": self.sigma_s, "estimate_s": self.estimate_s,
                 "pairs": self.pairs, "status": self.status, "notes": self.notes}

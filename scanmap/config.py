@@ -46,9 +46,13 @@ class StitchConfig:
     lo_percentile: float = 1.0
     hi_percentile: float = 99.0
     gamma: float = 1.0                # for the features
-    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    panorama_gamma: float = 0.0       # for the panoramas; 0 = automatic: the gamma in 0.4..1 putting the median grey
+                                      # mid-scale (lifts a ToF far field, leaves a camera image as it is)
     clahe: bool = False
     clahe_clip: float = 2.0
+    # each frame is scaled by its own valid pixels' percentiles, so no bright frame darkens the rest:
+    # "frame" linear, "log" on log amplitude (a gain is an offset; keeps the far field of a 100:1 frame)
+    feature_scaling: typing.Literal["frame", "log"] = "frame"
     # features and homography
     n_features: int = 2000
     contrast_threshold: float = 0.01
@@ -64,6 +68,7 @@ class StitchConfig:
     max_canvas_factor: float = 4.0    # canvas side <= this times the image side
     blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    gain_compensation: bool = True    # one gain per frame solved from the overlaps, so exposure changes leave no seams
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
@@ -98,6 +103,9 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
     png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    exposure_change: float = 1.0        # 1..4: max/min of the camera's per-frame exposure factor (1 = constant)
+    close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
+    robot: bool = False                 # a robot arm in the cell (devices/simulator/robot_arm.py)
     draw_timing: bool = True            # faults "all": tracker rate (30-1000 Hz), stamp jitter, dropped samples per seed
 
 
@@ -148,10 +156,7 @@ class CameraTrackerConfig:
     voxel: float = 0.03                 # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
     robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
-    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike)
-    flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
-    flying_abs: float = 0.01
-    flying_min_neighbours: int = 4      # of 8
+    flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike; what is one: [clouds] flying_*)
     frame_step: int = 1                 # use every n-th frame
     pair_gap: int = 8                   # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
@@ -303,7 +308,15 @@ class FusionConfig:
 class ObstaclesConfig:
     """Floor and conservative boxes (pipelines.obstacles)."""
     floor_distance: float = 0.015       # RANSAC inlier distance
-    floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_max_tilt_deg: float = 10.0    # the floor's normal must be this close to gravity (tracking z; 45 deg around the cameras' mean up where gravity is not known)
+    floor_normal_deg: float = 30.0      # floor candidates are fitted to the map points whose normals are this close to up or down
+    floor_min_area_m2: float = 0.5      # ... and must be this large (and a quarter of the largest level plane); the lowest is the floor
+    floor_planes: int = 8               # RANSAC planes tried
+    floor_band: float = 0.05            # RANSAC inlier band of floor candidates (a far floor is cm thick in a real map)
+    floor_max_clearance: float = 0.05   # floor_clearance grows to the floor's own spread (90th percentile), at most this
+    floor_max_below: float = 0.02       # share of the map allowed more than floor_below_depth below the floor (else it is a table top)
+    floor_below_depth: float = 0.05
+    gravity_frames: list[str] = field(default_factory=lambda: ["lighthouse", "openvr_zup", "sim_world", "tum_world"])  # tracking frames whose z is up (else the cameras' mean up is a weak hint)
     floor_clearance: float = 0.02       # points this close above the floor belong to it
     grid: float = 0.02                  # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
@@ -336,6 +349,19 @@ class ObstaclesConfig:
     wall_min_points: int = 400
     wall_min_length: float = 1.5
     max_walls: int = 8
+    max_boxes: int = 64                 # box budget: the cheapest merges (least added volume) until at most this many boxes remain
+    max_excess_m3: float = 0.0          # ... unless reaching max_boxes would add more empty volume than this (0 = no limit)
+    merge_neighbours: int = 8           # ... candidate pairs: each box with its nearest boxes
+    cover_noise_points: int = 2         # occupied points no box holds get a box, unless in a clump of at most this many (isolated noise)
+    frame: str = "auto"                 # exports in: map, floor (z up from the fitted floor, origin on it), robot (base frame from calibration); auto = robot with a calibration, else map
+    calibration: str = ""               # CAL.json of `scanmap calibrate hand-eye` (holds T_base_vr)
+    crop: list[float] = field(default_factory=list)  # x0, y0, z0, x1, y1, z1 in the export frame: only this workspace makes obstacles
+    robot_urdf: str = ""                # the robot, carved out of its own map (needs the calibration)
+    robot_joints: str = ""              # CSV: a header of joint names (optionally t first), one line per configuration
+    robot_margin: float = 0.03          # robot links inflated by this much carve map points
+    octomap: bool = True                # obstacles.bt (needs octomap-python)
+    voxels: bool = True                 # obstacles.binvox
+    occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
 
 
 @dataclass
@@ -344,8 +370,12 @@ class ReconstructConfig:
     stitching: bool = True              # 2D panoramas + homography motions vs the tracker (pipelines.stitching)
     frame_step: int = 1                 # use every n-th frame
     max_frames: int = 0                 # 0 = all
+    frame_cache_mb: int = 1024          # decoded frames kept in memory so each is read once, not once per pass (0 = off)
+    cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
+    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
 
 # ---- end of reconstruction stages ----
 

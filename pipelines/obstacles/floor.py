@@ -1,0 +1,120 @@
+"""The floor: the lowest large plane that is level with gravity.
+
+Gravity is the tracking frame's z where that frame is known to be z-up ([obstacles] gravity_frames:
+Lighthouse, OpenVR z-up, the mocap of TUM, the simulator); otherwise the cameras' mean up is a weak
+hint only (a hand-held camera is turned: on the TUM desk its mean up is 42 deg off). Candidates are
+RANSAC planes (inlier band floor_band: a far floor is centimetres thick in a real map) through the
+points whose normals face up or down (walls and monitors never enter),
+level within floor_max_tilt_deg (45 deg around a weak hint); of the large ones (floor_min_area_m2
+and a quarter of the largest) the lowest is the floor, so a desk top never is, unless more than
+floor_max_below of the map lies below it (a table top seen without the floor). None fits: a warning
+and no floor.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanmap.config import ObstaclesConfig
+from scanmap.errors import warn
+
+
+@dataclass
+class Floor:
+    normal: np.ndarray   # (3,) unit, up
+    offset: float        # n.x + offset = 0
+    inliers: np.ndarray  # (n,) bool: map points on the floor
+    clearance: float     # points up to this high above it belong to it (m)
+
+
+def basis_from_up(up: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) whose z is `up` and whose x is the map's x projected onto the floor (pictures
+    stay readable)."""
+    up = up / np.linalg.norm(up)
+    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = helper - (helper @ up) * up
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(up, x), up])
+
+
+def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000):
+    """RANSAC plane (Open3D) on at most max_points random points; inliers are then taken from all
+    points. Returns (normal (3,), d, inlier indices)."""
+    import open3d as o3d
+
+    sub = points
+    if len(points) > max_points:
+        sub = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+    (a, b, c, d), _ = pc.segment_plane(distance, 3, 500)
+    n = np.array([a, b, c])
+    return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
+
+
+def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -> tuple[np.ndarray, float]:
+    """Least-squares plane of the points within `distance` of n.x + d = 0, normal on n's side."""
+    sel = np.abs(points @ n + d) <= distance
+    c = points[sel].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
+    n2 = vt[2] if vt[2] @ n > 0 else -vt[2]
+    return n2, float(-n2 @ c)
+
+
+def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: ObstaclesConfig,
+                 seed: int = 0) -> list[tuple[np.ndarray, float, int]]:
+    """RANSAC planes through points (n, 3), largest first, kept where level with `up` (3,) within
+    max_tilt_deg: (normal (3,) up, d, inlier count) each."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(points))
+    out = []
+    cos_max = np.cos(np.radians(max_tilt_deg))
+    for _ in range(cfg.floor_planes):
+        if len(remaining) < 100:
+            break
+        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed)
+        if len(inl) < 50:
+            break
+        if n @ up < 0:
+            n, d = -n, -d
+        if n @ up >= cos_max:
+            n, d = refine_plane(points[remaining], n, d, cfg.floor_band)
+            out.append((n, d, len(inl)))
+        remaining = np.delete(remaining, inl)
+    return out
+
+
+def find_floor(points: np.ndarray, normals: np.ndarray | None, up: np.ndarray, gravity: bool,
+               cell_area: float, cfg: ObstaclesConfig) -> Floor | None:
+    """The floor of points (n, 3) (normals (n, 3) optional), `up` (3,) being gravity (gravity=True)
+    or a weak hint; cell_area (m2) is the area one map point stands for. None (warned) if none fits."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    pick = np.ones(len(points), bool)
+    if normals is not None:
+        pick = np.abs(np.asarray(normals) @ up) >= np.cos(np.radians(cfg.floor_normal_deg))
+    tilt = cfg.floor_max_tilt_deg if gravity else max(cfg.floor_max_tilt_deg, 45.0)
+    planes = level_planes(points[pick], up, tilt, cfg)
+    areas = np.array([k * cell_area for _, _, k in planes])
+    large = [p for p, a in zip(planes, areas) if a >= cfg.floor_min_area_m2 and a >= 0.25 * areas.max()]
+    if not large:
+        what = "gravity (the tracking frame's z)" if gravity else "the cameras' mean up direction"
+        warn(f"no floor: no plane of at least {cfg.floor_min_area_m2} m2 within {tilt:.0f} deg of level "
+             f"with {what}; boxes reach down to the lowest points")
+        return None
+    # the lowest: the other planes' points lie above it
+    p_pick = points[pick]
+    n, d, _ = max(large, key=lambda p: np.median(p_pick @ p[0] + p[1]))
+    below = float(np.mean(points @ n + d < -cfg.floor_below_depth))
+    if below > cfg.floor_max_below:
+        # a table top seen without the floor: its legs and the chairs stand below it
+        warn(f"no floor: {100 * below:.1f} % of the map lies below the lowest level plane, which is "
+             "therefore not the floor; boxes reach down to the lowest points")
+        return None
+    # a far floor's depth noise is centimetres (Kinect, ToF: ~1 % of range): what lies within the
+    # floor's own spread cannot be told from it
+    res = np.abs(p_pick @ n + d)
+    spread = float(np.percentile(res[res <= cfg.floor_band], 90))
+    clearance = max(cfg.floor_clearance, min(cfg.floor_max_clearance, spread))
+    return Floor(n, float(d), np.abs(points @ n + d) <= max(cfg.floor_distance, clearance), clearance)
