@@ -6,7 +6,7 @@ stamps frames L after their exposure: offset = -L).
 Method: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
 ICP, Open3D), which measures the camera's relative rotation without the tracker's clock. The tracker's
 relative rotation between the frame times shifted by a candidate offset must match it; the offset is the
-minimum of the summed squared rotation residuals over a grid of +-search_s (1 ms steps, then refined
+minimum of the summed squared rotation residuals over a grid of +-search_s (2 ms steps, then refined
 to 0.1 ms), with pairs whose residual is far beyond the median dropped (ICP failures). Its uncertainty
 is the Gauss-Newton one: sigma^2 = s^2 / sum |d r / d offset|^2. Only changes of the angular velocity
 reveal an offset (a constant turn gives the same relative rotations at any shift): when the motion
@@ -81,12 +81,12 @@ def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1):
         r = _residuals(stream, t_i[keep], t_j[keep], R_tc, R_meas[keep], o)
         return float(np.nansum(r ** 2))
 
-    grid = np.arange(-search_s, search_s + 1e-9, 0.001)
+    grid = np.arange(-search_s, search_s + 1e-9, 0.002)
     best = 0.0
     for _ in range(3):          # fit, drop the pairs far off, fit again
         c = np.array([cost(o, keep) for o in grid])
         best = float(grid[int(np.argmin(c))])
-        fine = best + np.arange(-0.0015, 0.0015 + 1e-9, 0.0001)
+        fine = best + np.arange(-0.0025, 0.0025 + 1e-9, 0.0001)
         best = float(fine[int(np.argmin([cost(o, keep) for o in fine]))])
         r = np.linalg.norm(_residuals(stream, t_i, t_j, R_tc, R_meas, best), axis=1)
         med = np.nanmedian(r[keep])

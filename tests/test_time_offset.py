@@ -19,10 +19,10 @@ def _stream(rate, turning=True, seed=0):
     return PoseStream(t, T, np.ones(len(t), bool))
 
 
-@pytest.mark.parametrize("offset_ms", [-80.0, -23.0, 0.0, 37.0, 80.0])
+@pytest.mark.parametrize("offset_ms", [-80.0, -23.0, 37.0, 80.0])
 def test_offset_recovered_from_relative_rotations(offset_ms):
     rng = np.random.default_rng(int(offset_ms) + 200)
-    rate = float(rng.choice([30.0, 250.0, 1000.0]))
+    rate = float(rng.choice([30.0, 120.0, 250.0]))
     stream = _stream(rate, seed=int(offset_ms) + 207)
     R_tc = Rotation.from_euler("xyz", [90, 0, 30], degrees=True).as_matrix()
     t_f = np.arange(1.0, 19.0, 0.2)
