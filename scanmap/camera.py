@@ -14,6 +14,7 @@ import numpy as np
 from scanmap.errors import SessionError
 
 DEPTH_KINDS = ("radial", "z")
+MAX_SIDE = 1 << 15          # no depth sensor is wider; a bigger size is a corrupt file (and a huge ray table)
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,8 @@ class CameraModel:
             raise SessionError(f"camera model {self.model!r} is not supported (only 'pinhole')")
         if self.depth not in DEPTH_KINDS:
             raise SessionError(f"camera depth {self.depth!r} must be 'radial' or 'z'")
-        if not (self.width > 0 and self.height > 0):
-            raise SessionError(f"camera size {self.width}x{self.height} must be positive")
+        if not (0 < self.width <= MAX_SIDE and 0 < self.height <= MAX_SIDE):
+            raise SessionError(f"camera size {self.width}x{self.height} must be positive and at most {MAX_SIDE} px a side")
         values = (self.fx, self.fy, self.cx, self.cy, self.depth_scale)
         if not all(np.isfinite(v) for v in values) or self.fx <= 0 or self.fy <= 0 or self.depth_scale <= 0:
             raise SessionError(f"camera intrinsics fx={self.fx} fy={self.fy} depth_scale={self.depth_scale} are invalid")
@@ -72,8 +73,8 @@ class CameraModel:
             )
         except KeyError as exc:
             raise SessionError(f"camera is missing the field {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise SessionError(f"camera has a bad value: {exc}") from None
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise SessionError(f"camera has a bad value: {str(exc)[:120]}") from None
 
 
 @lru_cache(maxsize=16)

@@ -18,11 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 from scanmap.errors import ConfigError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from scanmap.safeio import read_toml
 
 
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
@@ -425,12 +421,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     """The configuration from a TOML file (or the defaults) with ``overrides`` (nested dict) applied."""
     values: dict = {}
     if path is not None:
-        try:
-            values = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        values = read_toml(path, f"config file {path}", ConfigError)
     if overrides:
         values = _merge(values, overrides)
     return _build(Config, values, "")

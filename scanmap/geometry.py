@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from scanmap.errors import ScanmapError
+
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Build ``(..., 4, 4)`` poses from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
@@ -47,9 +49,23 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 def T_from_pose7(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     """Poses ``(..., 4, 4)`` from translations ``(..., 3)`` and quaternions ``(..., 4)`` as x y z w."""
     q = np.asarray(q_xyzw, dtype=float)
-    flat = q.reshape(-1, 4)
-    R = Rotation.from_quat(flat).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    R = Rotation.from_quat(unit_quaternions(q.reshape(-1, 4))).as_matrix().reshape(q.shape[:-1] + (3, 3))
     return make_T(R, t)
+
+
+def unit_quaternions(q: np.ndarray) -> np.ndarray:
+    """Quaternions ``(n, 4)`` scaled to unit norm; raises :class:`ScanmapError` for a zero or non-finite one.
+
+    Each is divided by its largest component first: the plain norm of components of 1e155 or more
+    overflows to inf and would normalise them to zero."""
+    q = np.asarray(q, dtype=float).reshape(-1, 4)
+    scale = np.max(np.abs(q), axis=1, keepdims=True) if len(q) else np.ones((0, 1))
+    bad = ~np.isfinite(scale[:, 0]) | (scale[:, 0] == 0) | ~np.all(np.isfinite(q), axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ScanmapError(f"quaternion {i} {q[i].tolist()} is zero or not finite")
+    q = q / scale
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def pose7_from_T(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from scanmap import geometry
+from scanmap import geometry, safeio
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
 
@@ -201,7 +201,7 @@ def _read_png(path: Path) -> np.ndarray:
 def _parse_T(value, what: str) -> np.ndarray:
     try:
         T = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise SessionError(f"{what} is not a 4x4 matrix of numbers") from None
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise SessionError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
@@ -326,12 +326,9 @@ def _read_frames_csv(session_dir: Path) -> tuple[list[FrameRecord], list[str]]:
 
 def load_session_dir(path: Path) -> Session:
     meta_path = path / "session.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(f"{path} has no session.json (not a scanmap session)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{meta_path} is not valid JSON: {exc}") from None
+    if not meta_path.exists() and not meta_path.is_symlink():
+        raise SessionError(f"{path} has no session.json (not a scanmap session)")
+    meta = safeio.read_json(meta_path, str(meta_path), expect=None, error=SessionError)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise SessionError(f"{meta_path}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT_NAME!r}")
     if meta.get("version") != FORMAT_VERSION:
@@ -347,8 +344,11 @@ def load_session_dir(path: Path) -> Session:
     if poses is None:
         warn(f"{path.name}: no poses.csv; frames have no tracker poses")
         poses = PoseStream(np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0, bool))
+    devices = meta.get("devices") or {}
+    if not isinstance(devices, dict):
+        raise SessionError(f"{meta_path}: devices must be an object, got {type(devices).__name__}")
     return Session(path, camera, frames, poses, T_tracker_camera, str(meta.get("tracking_frame", "lighthouse")),
-                   dict(meta.get("devices") or {}), meta, msgs, kind="scanmap")
+                   devices, meta, msgs, kind="scanmap")
 
 
 def open_session(path: str | Path, camera: CameraModel | None = None) -> Session:

@@ -9,7 +9,8 @@ import numpy as np
 from devices.ifm import calibration as cal
 from devices.ifm.chunks import ChunkError, parse_result
 from devices.ifm.pcic import DEFAULT_SCHEMA, PcicClient, PcicError, PcicTimeout, schema_without_intrinsics
-from scanmap.errors import DeviceError, warn
+from scanmap.errors import DeviceError, ScanmapError, warn
+from scanmap.safeio import finite_float
 
 
 @dataclass
@@ -42,10 +43,7 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
         raise ChunkError(f"radial distance chunk is not a single-channel image: {img.shape}")
     if img.dtype == np.uint16:
         # O3D: mm; O3R: DistanceResolution metres per unit in the v3 metadata
-        try:
-            scale = float(d.meta.get("DistanceResolution", 0.001))
-        except (TypeError, ValueError):
-            raise ChunkError(f"DistanceResolution is not a number: {d.meta.get('DistanceResolution')!r}") from None
+        scale = finite_float(d.meta.get("DistanceResolution", 0.001), "DistanceResolution", error=ChunkError)
         if not (0 < scale < 1):
             raise ChunkError(f"implausible DistanceResolution {scale}")
         depth = img
@@ -70,20 +68,20 @@ def decode_result(content, t_host: float = 0.0) -> CameraFrame:
         try:
             inv, _ = cal.parse_o3d_intrinsic(ch[402].data)
             camera = cal.camera_model_from_bouguet(shape[1], shape[0], inv, depth_scale=scale)
-        except cal.CalibrationError as e:
+        except ScanmapError as e:          # CalibrationError, or the CameraModel refuses the values
             warn(f"ignoring inverse intrinsic chunk: {e}")
     elif 420 in ch:
         try:
             info = cal.parse_tof_info(ch[420].data)
             camera = cal.camera_model_from_bouguet(shape[1], shape[0], info.inverse, depth_scale=scale)
-        except cal.CalibrationError as e:
+        except ScanmapError as e:          # CalibrationError, or the CameraModel refuses the values
             warn(f"ignoring TOF_INFO chunk: {e}")
     elif 223 in ch:
         try:
             camera, rms = cal.camera_model_from_unit_vectors(ch[223].image(), depth_scale=scale)
             if rms > 0.5:
                 warn(f"camera model fitted to unit vectors leaves {rms:.2f} px rms (distortion not modelled)")
-        except (cal.CalibrationError, ValueError) as e:
+        except (ScanmapError, ValueError) as e:     # a mirrored table gives a CameraModel SessionError
             warn(f"ignoring unit vector chunk: {e}")
     t_dev = d.timestamp_ns * 1e-9 if d.timestamp_ns else (d.timestamp_us * 1e-6 if d.timestamp_us else None)
     return CameraFrame(t_host, depth, amp, conf, scale, d.frame_count, t_dev, camera)

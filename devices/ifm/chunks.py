@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scanmap.errors import DeviceError
+from scanmap.safeio import loads_json
 
 
 class ChunkError(DeviceError):
@@ -119,12 +120,7 @@ def parse_chunk(buf, offset: int = 0) -> tuple[Chunk, int]:
     if hver >= 3 and hsize > HEADER_V2:
         raw = bytes(mv[offset + HEADER_V2: offset + hsize]).split(b"\0", 1)[0].strip()
         if raw:
-            try:
-                meta = json.loads(raw.decode("utf-8"))
-            except (UnicodeDecodeError, ValueError) as e:
-                raise ChunkError(f"chunk {ctype} at byte {offset}: bad v3 JSON metadata ({e})") from None
-            if not isinstance(meta, dict):
-                raise ChunkError(f"chunk {ctype} at byte {offset}: v3 metadata is not a JSON object: {raw[:40]!r}")
+            meta = loads_json(raw, f"chunk {ctype} at byte {offset}: v3 metadata", expect=dict, error=ChunkError)
     body = size - hsize
     if width > MAX_SIDE or height > MAX_SIDE:
         raise ChunkError(f"chunk {ctype} at byte {offset}: implausible size {width}x{height}")

@@ -6,7 +6,6 @@ between blocks); `parse_libsurvive_config` reads it.
 """
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from scanmap.errors import ScanmapError
+from scanmap.safeio import MAX_COORD_M, loads_json, read_text
 
 CAL_FIELDS = ("phase", "tilt", "curve", "gibpha", "gibmag", "ogeephase", "ogeemag")
 _JSON_KEYS = ("fcalphase", "fcaltilt", "fcalcurve", "fcalgibpha", "fcalgibmag",
@@ -42,10 +42,9 @@ def pose7_to_T(values) -> np.ndarray:
     from scanmap.geometry import T_from_pose7
     v = np.asarray(values, dtype=float)
     q = v[3:7]
-    n = np.linalg.norm(q)
-    if not np.all(np.isfinite(v)) or n < 1e-9:
-        raise ScanmapError(f"bad pose (x y z qw qx qy qz): {list(values)}")
-    return T_from_pose7(v[:3], np.array([q[1], q[2], q[3], q[0]]) / n)
+    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.abs(q).max() < 1e-9 or np.abs(v[:3]).max() > MAX_COORD_M:
+        raise ScanmapError(f"bad pose (x y z qw qx qy qz): {list(values)[:8]}")
+    return T_from_pose7(v[:3], np.array([q[1], q[2], q[3], q[0]]))
 
 
 def parse_libsurvive_config(text: str) -> dict:
@@ -56,10 +55,7 @@ def parse_libsurvive_config(text: str) -> dict:
     # a missing comma between `"x":"y"` or `}` and the next `"key":` at line start
     body = re.sub(r'(["}\]0-9])\s*\n\s*"', r'\1,\n"', body)
     body = re.sub(r",\s*([}\]])", r"\1", body)
-    try:
-        return json.loads(body)
-    except json.JSONDecodeError as e:
-        raise ScanmapError(f"cannot parse libsurvive config: {e}") from None
+    return loads_json(body, "libsurvive config", expect=dict)
 
 
 def basestations_from_config(cfg: dict, gen: int | None = None) -> list[BaseStation]:
@@ -87,8 +83,10 @@ def basestations_from_config(cfg: dict, gen: int | None = None) -> list[BaseStat
 def load_basestations(path: str | Path, gen: int | None = None) -> list[BaseStation]:
     """Base stations from a libsurvive `.json` config beside a recording."""
     p = Path(path)
+    text = read_text(p, f"calibration {p}")
     try:
-        text = p.read_text()
-    except OSError as e:
-        raise ScanmapError(f"cannot read calibration {p}: {e.strerror}") from None
-    return basestations_from_config(parse_libsurvive_config(text), gen)
+        return basestations_from_config(parse_libsurvive_config(text), gen)
+    except ScanmapError as e:
+        raise ScanmapError(f"calibration {p}: {e}") from None
+    except (TypeError, ValueError, OverflowError, IndexError, AttributeError) as e:
+        raise ScanmapError(f"calibration {p} has a malformed value: {str(e)[:120]}") from None

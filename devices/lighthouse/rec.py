@@ -6,13 +6,14 @@ line of a truncated stream, garbage) are skipped and counted in `Recording.warni
 """
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from scanmap.errors import ScanmapError
+from scanmap.safeio import loads_json
 
 from .basestation import pose7_to_T
 from .gzio import read_gzip_tolerant
@@ -105,8 +106,8 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
             continue
         if op == "CONFIG":
             try:
-                configs[dev] = json.loads(line.split("CONFIG", 1)[1])
-            except (json.JSONDecodeError, IndexError):
+                configs[dev] = loads_json(line.split("CONFIG", 1)[1], f"{dev} CONFIG", expect=dict)
+            except ScanmapError:
                 bad += 1
             continue
         if dev == "OPTION":
@@ -127,6 +128,9 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
             rowv = [t] + [float(x) for x in vals]
         except ValueError:
             bad += 1
+            continue
+        if not all(math.isfinite(x) for x in rowv):
+            bad += 1        # inf/NaN fields would reach int() and index arithmetic downstream
             continue
         if op == "LH_POSE" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH")):
             try:

@@ -6,12 +6,14 @@ is complete and count the rest); `DeviceStream` keeps the per-device state (IMU 
 """
 from __future__ import annotations
 
-import json
 import struct
 import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from scanmap.errors import ScanmapError
+from scanmap.safeio import loads_json
 
 from .ootx import OotxDecoder, OotxFrame
 
@@ -28,6 +30,7 @@ REPORT_LIGHT_LH1 = 0x25
 REPORT_LIGHT_LH2 = 0x28
 REPORT_CONFIG_LEN = 0x10
 REPORT_CONFIG_DATA = 0x11
+MAX_CONFIG_BYTES = 1 << 20                     # a device config is ~10 KB of JSON; more is a zlib bomb
 
 ACC_LSB_G = 2.0 / 8192.0                       # default scale (IMU_SCALES mode 0); the README's figure
 GYRO_LSB_RAD = np.radians(2000.0) / 32768.0    # 2000 deg/s full scale
@@ -348,9 +351,9 @@ class DeviceStream:
         if not blob:
             return
         try:
-            text = zlib.decompressobj().decompress(blob)
-            self.config = json.loads(text.decode("utf-8", errors="replace"))
-        except (zlib.error, json.JSONDecodeError, UnicodeDecodeError) as e:
+            text = zlib.decompressobj().decompress(blob, MAX_CONFIG_BYTES)
+            self.config = loads_json(text.decode("utf-8", errors="replace"), "device config", expect=dict)
+        except (zlib.error, ScanmapError) as e:
             self.errors.append(f"device config not decodable ({len(blob)} bytes): {e}")
 
     def ootx_frames(self) -> dict[int, OotxFrame]:

@@ -47,17 +47,23 @@ def _kind(source: str) -> tuple[str, str]:
     raise ScanmapError(f"unknown source {source!r}: expected usb[://SERIAL], pcap://FILE, FILE.pcap.gz or FILE.rec.gz")
 
 
+def _sensors(cfg: dict) -> int:
+    """Number of sensors a device config lists (0 when its lighthouse_config is malformed)."""
+    lc = cfg.get("lighthouse_config")
+    pts = lc.get("modelPoints") if isinstance(lc, dict) else None
+    return len(pts) if isinstance(pts, list) else 0
+
+
 def _stream_summary(key, d) -> dict:
     import numpy as np
     imu = d.imu_array()
     span = float(imu[-1, 0] - imu[0, 0]) if len(imu) > 1 else 0.0
     cfg = d.config or {}
-    lc = cfg.get("lighthouse_config", {})
     sync = np.asarray(d.lh2_sync).reshape(-1, 5)
     return {
         "device": d.name, "usb": list(key) if key else None, "product_id": f"0x{d.product_id:04x}",
         "serial": cfg.get("device_serial_number"), "model": cfg.get("model_number"),
-        "sensors": len(lc.get("modelPoints", [])),
+        "sensors": _sensors(cfg),
         "reports": {(f"0x{k:02x}" if isinstance(k, int) else f"feature 0x{k[1]:02x}" if isinstance(k, tuple)
                      else str(k)): v for k, v in d.counts.items()
                     if not (isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature")},
@@ -103,7 +109,7 @@ def _run_info(args) -> int:
                 continue
             cfg = d.config or {}
             devs.append({"device": name, "serial": cfg.get("device_serial_number"),
-                         "sensors": len(cfg.get("lighthouse_config", {}).get("modelPoints", [])),
+                         "sensors": _sensors(cfg),
                          "events": {op: len(tab["t"]) for op, tab in d.events.items()}})
         out.update(lines=rec.lines, duration_s=round(rec.duration, 3), warnings=rec.warnings, devices=devs,
                    basestation_poses=sorted(rec.lh_poses),
