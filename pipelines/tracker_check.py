@@ -169,14 +169,21 @@ def find_spikes(y, half_width, floor, n_sigma, trend_window=0):
     return [(a, b, float(mag[a:b + 1].max())) for a, b in _runs(mag > thr)], thr, med
 
 
+def _occupied_blocks(t, block_s, nb):
+    """Block number of each sample, renumbered over the occupied blocks only: (n,) int in [0, n). A time
+    gap of 1e9 s would otherwise ask bincount for 5e8 empty blocks (tens of GB)."""
+    b = np.minimum((t - t[0]) // block_s, nb - 1)
+    return np.unique(b, return_inverse=True)[1].reshape(-1)
+
+
 def _block_sigma(t, p_mm, block_s):
     """Per-axis noise (mm) of block_s means, from differences of neighbouring blocks (drift cancels)."""
     nb = int((t[-1] - t[0]) // block_s)
     if nb < 6:
         return 0.0
-    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
-    cnt = np.bincount(b, minlength=nb)
-    pb = np.stack([np.bincount(b, p_mm[:, j], nb) for j in range(3)], axis=1)[cnt > 0] / cnt[cnt > 0, None]
+    b = _occupied_blocks(t, block_s, nb)
+    cnt = np.bincount(b)
+    pb = np.stack([np.bincount(b, p_mm[:, j]) for j in range(3)], axis=1)[cnt > 0] / cnt[cnt > 0, None]
     return max(_mad_sigma(np.diff(pb[:, j])) for j in range(3)) / np.sqrt(2)
 
 
@@ -186,8 +193,8 @@ def _drift_rate(t, p_mm, block_s=2.0):
     nb = int((t[-1] - t[0]) // block_s)
     if nb < 4:
         return 0.0, float("inf")
-    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
-    cnt = np.bincount(b, minlength=nb)
+    b = _occupied_blocks(t, block_s, nb)
+    cnt = np.bincount(b)
     ok = cnt > 0
     nb = int(ok.sum())
     if nb < 4:
@@ -213,10 +220,10 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
         raise ScanmapError(f"tracker-check: unknown motion {motion!r} (static or linear)")
     t = np.asarray(t, float)
     T = np.asarray(T, float)
-    valid = np.asarray(valid, bool) & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
     n = len(t)
     if n < 20:
         raise ScanmapError(f"tracker-check: only {n} poses; need at least 20")
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
     if np.any(np.diff(t) <= 0):
         order_ = np.argsort(t, kind="stable")
         t, T, valid = t[order_], T[order_], valid[order_]
@@ -301,6 +308,7 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     else:
         # a local quadratic follows the robot's accelerations; a running mean would call them noise
         kq = max(5, int(round(cfg.step_window_linear_s * rate)) | 1)
+        kq = min(kq, len(clean) - 1 + len(clean) % 2)     # savgol's window must fit the series (odd)
         trend = savgol_filter(clean, kq, 2, axis=0, mode="interp")
     hp = clean - trend
     stats = {"rate_hz": rate, "samples_used": int(len(idx)), "jumps_removed_before_stats": len(steps) + len(spikes),

@@ -247,8 +247,10 @@ def parse_poses_csv_text(rows: Iterable[tuple[int, list[str]]], name: str = "pos
         if not all(math.isfinite(x) for x in vals) or vals[8] not in (0.0, 1.0):
             bad += 1
             continue
-        qn = math.sqrt(sum(x * x for x in vals[4:8]))
-        if qn < 1e-6:
+        # scale before the norm: components of 1e155 would overflow it to inf and normalise to zero
+        qs = max(abs(x) for x in vals[4:8])
+        qn = qs * math.sqrt(sum((x / qs) ** 2 for x in vals[4:8])) if qs > 0 else 0.0
+        if qn < 1e-6 or max(abs(x) for x in vals[1:4]) > safeio.MAX_COORD_M:
             bad += 1
             continue
         t.append(vals[0]); p.append(vals[1:4]); q.append([x / qn for x in vals[4:8]]); v.append(vals[8] > 0.5)

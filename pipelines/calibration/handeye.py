@@ -18,6 +18,10 @@ from scipy.spatial.transform import Rotation
 
 from scanmap import geometry as g
 from scanmap.errors import ScanmapError, warn
+from scanmap.safeio import MAX_COORD_M
+
+# stations whose rotations spread less than this (deg rms about either of the two main axes) are degenerate
+MIN_ROTATION_SPREAD_DEG = 1.0
 
 SAMPLES_HEADER = [
     "station",
@@ -94,7 +98,11 @@ class HandEyeResult:
 def parse_samples_csv(text: str, source: str = "samples") -> Samples:
     """Parse the hand-eye samples CSV (header ``SAMPLES_HEADER``); rows with NaN or bad numbers are skipped
     with a warning. Raises ScanmapError on a wrong header or no usable row."""
-    reader = csv.reader(io.StringIO(text))
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:       # e.g. a field over csv's 128 KiB limit
+        raise ScanmapError(f"{source}: not a readable CSV: {exc}") from None
+    reader = iter(rows)
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
@@ -113,10 +121,10 @@ def parse_samples_csv(text: str, source: str = "samples") -> Samples:
             warn(f"{source}:{lineno}: skipped malformed row {','.join(row)[:80]!r}")
             continue
         v = np.asarray(v)
-        if not np.all(np.isfinite(v)):
-            warn(f"{source}:{lineno}: skipped row with a non-finite value")
+        if not np.all(np.isfinite(v)) or np.abs(v[[0, 1, 2, 7, 8, 9]]).max() > MAX_COORD_M:
+            warn(f"{source}:{lineno}: skipped row with a non-finite or absurd value")
             continue
-        if np.linalg.norm(v[3:7]) < 1e-6 or np.linalg.norm(v[10:14]) < 1e-6:
+        if np.abs(v[3:7]).max() < 1e-6 or np.abs(v[10:14]).max() < 1e-6:
             warn(f"{source}:{lineno}: skipped row with a zero quaternion")
             continue
         stations.append(row[col["station"]].strip())
@@ -124,8 +132,8 @@ def parse_samples_csv(text: str, source: str = "samples") -> Samples:
     if not vals:
         raise ScanmapError(f"{source}: no usable sample row")
     v = np.array(vals)
-    T_base_tool = g.T_from_pose7(v[:, 0:3], v[:, 3:7] / np.linalg.norm(v[:, 3:7], axis=1, keepdims=True))
-    T_vr_tracker = g.T_from_pose7(v[:, 7:10], v[:, 10:14] / np.linalg.norm(v[:, 10:14], axis=1, keepdims=True))
+    T_base_tool = g.T_from_pose7(v[:, 0:3], v[:, 3:7])           # T_from_pose7 normalises
+    T_vr_tracker = g.T_from_pose7(v[:, 7:10], v[:, 10:14])
     return Samples(stations, T_base_tool, T_vr_tracker)
 
 
@@ -266,12 +274,29 @@ def refine(X0, Y0, T_base_tool, T_vr_tracker, sigma_m=3e-4, sigma_rad=math.radia
     return _unpack(sol.x, X0, Y0)
 
 
+def check_rotation_spread(T_base_tool: np.ndarray, min_deg: float = MIN_ROTATION_SPREAD_DEG) -> None:
+    """Raise ScanmapError unless the robot stations ``(n, 4, 4)`` turn about two independent axes.
+
+    AX = YB is solvable only then: identical stations fit any X with zero residual, and rotations about
+    one axis leave the tracker's offset along that axis unobservable."""
+    R0 = T_base_tool[0, :3, :3]
+    rv = Rotation.from_matrix(np.swapaxes(R0, 0, 1)[None] @ T_base_tool[:, :3, :3]).as_rotvec()
+    s = np.degrees(np.linalg.svd(rv - rv.mean(axis=0), compute_uv=False)) / np.sqrt(len(rv))
+    if s[0] < min_deg:
+        raise ScanmapError(f"hand-eye: the robot stations have no rotation spread ({s[0]:.2f} deg rms); "
+                           "the stations must turn the tool about two different axes")
+    if s[1] < min_deg:
+        raise ScanmapError(f"hand-eye: the robot stations rotate about one axis only (spread across it "
+                           f"{s[1]:.2f} deg rms); turn the tool about a second axis too")
+
+
 def calibrate(stations: Stations, cfg) -> HandEyeResult:
     """Full hand-eye solve on averaged stations. ``cfg`` is a HandEyeConfig (scanmap.config)."""
     A, B = stations.T_base_tool, stations.T_vr_tracker
     n = len(A)
     if n < 3:
         raise ScanmapError(f"hand-eye needs at least 3 stations, got {n}")
+    check_rotation_spread(A)
     sig_m = cfg.sigma_mm * 1e-3
     sig_r = math.radians(cfg.sigma_deg)
     notes = []
