@@ -24,6 +24,7 @@ from scanmap.config import ObstaclesConfig
 from scanmap.errors import ScanmapError, warn
 from scanmap.geometry import make_T
 from scanmap.obstacles import Box, ObstacleScene, Plane
+from scanmap.safeio import check_alloc
 
 
 @dataclass
@@ -154,6 +155,7 @@ def _label_cells(ijk: np.ndarray):
     lo = ijk.min(axis=0)
     idx = ijk - lo
     dims = idx.max(axis=0) + 1
+    check_alloc(tuple(dims), 5, "obstacle clustering grid (bool cells + int32 labels; raise [obstacles] grid)")
     grid = np.zeros(dims, dtype=bool)
     grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))

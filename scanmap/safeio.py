@@ -30,6 +30,8 @@ else:  # pragma: no cover
 DEFAULT_ARRAY_BUDGET = 1 << 30
 #: a position farther than this (m) from its frame's origin is a corrupt value, not a place in a robot cell
 MAX_COORD_M = 1e6
+#: one decoded image may take this many bytes (a 4096 x 4096 16-bit depth image is 32 MiB)
+MAX_IMAGE_BYTES = 256 << 20
 #: a text file read whole larger than this is refused (JSON metadata, configs, calibrations are small)
 MAX_TEXT_BYTES = 64 << 20
 
@@ -51,9 +53,9 @@ def _check_type(value, expect, what: str, error: type[ScanmapError]):
 
 
 def read_bytes(path: str | Path, what: str | None = None, error: type[ScanmapError] = ScanmapError,
-               max_bytes: int = MAX_TEXT_BYTES) -> bytes:
+               max_bytes: int = MAX_TEXT_BYTES, head: bool = False) -> bytes:
     """The bytes of a file; a missing file, a directory, a symlink loop, an unreadable or oversized file
-    raise ``error`` naming it."""
+    raise ``error`` naming it. ``head``: the first ``max_bytes`` only, whatever the file's size."""
     p = Path(path)
     what = what or str(p)
     try:
@@ -65,6 +67,8 @@ def read_bytes(path: str | Path, what: str | None = None, error: type[ScanmapErr
         raise error(f"{what} is a directory, not a file") from None
     except OSError as exc:
         raise error(f"cannot read {what}: {exc.strerror or exc}") from None
+    if head:
+        return data[:max_bytes]
     if len(data) > max_bytes:
         raise error(f"{what} is larger than {max_bytes >> 20} MiB; refusing to read it whole")
     return data
@@ -220,7 +224,7 @@ _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 
 def png_header(path: str | Path, error: type[ScanmapError] = ScanmapError) -> tuple[int, int, int, int]:
     """``(width, height, bit depth, channels)`` from a PNG's IHDR chunk, read without decoding."""
-    head = read_bytes(path, str(path), error, max_bytes=64)[:33]
+    head = read_bytes(path, str(path), error, max_bytes=33, head=True)
     if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
         raise error(f"{path} is not a PNG file")
     width, height, depth, color = struct.unpack(">IIBB", head[16:26])

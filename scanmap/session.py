@@ -190,6 +190,7 @@ def _read_png(path: Path) -> np.ndarray:
 
     if not path.is_file():
         raise SessionError(f"{path} is missing")
+    safeio.check_png(path, safeio.MAX_IMAGE_BYTES, SessionError)   # before decoding: a 876 KB PNG can be 1.8 GB
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise SessionError(f"{path} is not a readable image")

@@ -1,6 +1,10 @@
 """Helpers of the bad-input regression tests (issue 19): build hostile files, run the CLI on them."""
 from __future__ import annotations
 
+import resource
+import tracemalloc
+from contextlib import contextmanager
+
 import numpy as np
 
 from scanmap import geometry
@@ -33,3 +37,35 @@ def cli_error(capsys, argv, code=2) -> str:
     assert "Traceback" not in err
     assert any(line.startswith("error: ") for line in err.splitlines()), err
     return err
+
+
+@contextmanager
+def bounded_memory(peak_bytes: float = 500e6, safety_net_bytes: float = 2e9):
+    """Assert that the block allocates at most ``peak_bytes`` on the Python/numpy heap (tracemalloc) and
+    cap the address space ``safety_net_bytes`` above its current size, so that a regression is a
+    MemoryError in the test and not the kernel's OOM killer taking a process of the machine."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    vm = _vm_size()
+    if vm:
+        cap = int(vm + safety_net_bytes)
+        if hard != resource.RLIM_INFINITY:
+            cap = min(cap, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    tracemalloc.start()
+    try:
+        yield
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+    assert peak <= peak_bytes, f"peak allocation {peak / 1e6:.0f} MB > {peak_bytes / 1e6:.0f} MB"
+
+
+def _vm_size() -> int:
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0

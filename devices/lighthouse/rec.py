@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -16,7 +17,7 @@ from scanmap.errors import ScanmapError
 from scanmap.safeio import loads_json
 
 from .basestation import pose7_to_T
-from .gzio import read_gzip_tolerant
+from .gzio import MAX_LINE, LineCounter, iter_gzip_lines
 
 # op -> (column names, number of numeric fields expected after the op)
 _NUMERIC_OPS = {
@@ -83,6 +84,11 @@ class Recording:
 
 def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
     """Parse the decompressed text of a recording."""
+    return parse_rec_lines(text.splitlines(), path, problems)
+
+
+def parse_rec_lines(lines: Iterable[str], path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
+    """Parse the lines of a recording, one at a time (``lines`` may be a generator over a stream)."""
     rows: dict[tuple[str, str], list[list[float]]] = {}
     configs: dict[str, dict] = {}
     lh_poses: dict[str, np.ndarray] = {}
@@ -90,7 +96,7 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
     counts: dict[tuple[str, str], int] = {}
     warnings = list(problems or [])
     n_lines = bad = 0
-    for line in text.splitlines():
+    for line in lines:
         n_lines += 1
         parts = line.split()
         if len(parts) < 3:
@@ -162,15 +168,17 @@ def read_rec(path: str | Path) -> Recording:
     if not p.exists():
         raise ScanmapError(f"recording not found: {p}")
     problems: list[str] = []
+    counter = LineCounter()
     try:
-        raw = read_gzip_tolerant(p, problems)
+        # line by line from the stream: a 400 KB gzip bomb of newlines must not become 400 MB of text;
+        # a line cut by a truncated stream is dropped rather than parsed as half a number
+        rec = parse_rec_lines(iter_gzip_lines(p, problems, counter), p, problems)
     except OSError as e:
         raise ScanmapError(f"cannot read recording {p}: {e.strerror}") from None
-    text = raw.decode("utf-8", errors="replace")
-    if problems and not text.endswith("\n"):
-        # the last line was cut mid-way: drop it rather than parse half a number
-        text = text[: text.rfind("\n") + 1]
-    rec = parse_rec_text(text, p, problems)
+    rec.warnings = list(problems) + rec.warnings      # stream damage is known only once it is read
+    if counter.too_long:
+        rec.warnings.append(f"{counter.too_long} line(s) over {MAX_LINE} bytes skipped")
+    rec.lines = counter.lines
     if rec.lines == 0:
         raise ScanmapError(f"no readable lines in recording {p}")
     return rec
