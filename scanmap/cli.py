@@ -55,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "and export its obstacles for motion planners.")
     parser.add_argument("--version", action="version", version=f"scanmap {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more messages (-vv for debug)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, modname in _command_modules():
         mod = importlib.import_module(modname)
@@ -76,11 +77,25 @@ def main(argv: list[str] | None = None) -> int:
     except ScanmapError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError:
+        if args.debug:
+            raise
+        print("error: out of memory (rerun as scanmap --debug ... for the traceback; SCANMAP_MAX_ARRAY_BYTES "
+              "sets the budget input-sized arrays are checked against)", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0
+    except Exception as exc:  # the last line of defence: a bug, not bad input the code knows about
+        if args.debug:
+            raise
+        msg = " ".join(str(exc).split())
+        msg = msg if len(msg) <= 300 else msg[:300] + "..."
+        print(f"error: internal error: {type(exc).__name__}{': ' + msg if msg else ''} "
+              f"(rerun as scanmap --debug ... for the traceback; please report it)", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":  # pragma: no cover
