@@ -7,18 +7,39 @@ A TOML file holds one ``[section]`` per stage with the fields of that stage's da
 
 Unknown sections or keys are errors that name the key, so a typo never silently does nothing.
 Stages receive their own section (``run_fusion(clouds, cfg.fusion)``).
+
+Sections are pydantic dataclasses (``dataclass`` below): a TOML file is validated strictly (a string
+is not a number, 1 is not true), values are range-checked where a bad one would crash a stage or ask
+for unbounded work (``Annotated`` fields), and a section built in code is validated the same way.
 """
 from __future__ import annotations
 
 import dataclasses
-import sys
+import functools
 import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import pydantic.dataclasses
+from pydantic import ConfigDict, Field, ValidationError
+from pydantic_core import ArgsKwargs
 
 from scanmap.errors import ConfigError
 from scanmap.safeio import read_toml
+
+# every section: unknown keys are errors, inf/NaN are not numbers
+dataclass = functools.partial(pydantic.dataclasses.dataclass, config=ConfigDict(extra="forbid", allow_inf_nan=False))
+
+# ranges for the fields where a bad value crashes a stage or asks for unbounded work
+Pos = Annotated[float, Field(gt=0)]                 # a size, distance, rate or scale
+NonNeg = Annotated[float, Field(ge=0)]
+Share = Annotated[float, Field(ge=0, le=1)]
+Percent = Annotated[float, Field(ge=0, le=100)]
+Count = Annotated[int, Field(ge=0, le=1_000_000_000)]
+PosCount = Annotated[int, Field(ge=1, le=1_000_000_000)]
+Radius = Annotated[int, Field(ge=0, le=64)]         # an image window radius (px): work grows with its square
+Step = Annotated[int, Field(ge=1, le=100_000)]      # use every n-th frame, pixel steps
 
 
 # ---- stage sections: each stage adds its dataclass here and a field in Config below ----
@@ -32,32 +53,32 @@ class StitchConfig:
     # binning: "view" = position and viewing direction together (predicted overlap with the group's
     # first frame >= min_overlap); "coordinate" = the original rule (|coordinate - first frame's| <= tolerance)
     binning: typing.Literal["view", "coordinate"] = "view"
-    min_overlap: float = 0.5          # view binning: predicted overlap with the group's first frame
+    min_overlap: Share = 0.5          # view binning: predicted overlap with the group's first frame
     max_baseline_ratio: float = 0.15  # view binning: distance to the first frame / scene depth (parallax)
     bin_axis: typing.Literal["x", "y", "z", "yaw"] = "x"   # coordinate binning: which coordinate
     bin_tolerance: float = 0.1        # coordinate binning: metres (radians for yaw)
-    max_group_size: int = 12
-    frame_step: int = 1               # use every n-th frame
+    max_group_size: PosCount = 12
+    frame_step: Step = 1              # use every n-th frame
     # amplitude to 8 bit
-    lo_percentile: float = 1.0
-    hi_percentile: float = 99.0
+    lo_percentile: Percent = 1.0
+    hi_percentile: Percent = 99.0
     gamma: float = 1.0                # for the features
     panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
     clahe: bool = False
     clahe_clip: float = 2.0
     # features and homography
-    n_features: int = 2000
+    n_features: Annotated[int, Field(ge=1, le=1_000_000)] = 2000
     contrast_threshold: float = 0.01
-    ratio: float = 0.8
+    ratio: Share = 0.8
     method: typing.Literal["magsac", "ransac", "usac_accurate", "usac_default", "lmeds"] = "magsac"
-    threshold_px: float = 2.0
+    threshold_px: Pos = 2.0
     min_inliers: int = 15
     min_inlier_ratio: float = 0.25
     max_scale: float = 2.0
     max_perspective: float = 0.6
     # panoramas
     merge_groups: bool = True
-    max_canvas_factor: float = 4.0    # canvas side <= this times the image side
+    max_canvas_factor: Annotated[float, Field(gt=0, le=64)] = 4.0  # canvas side <= this times the image side
     blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
     # decomposition
@@ -79,10 +100,10 @@ class SimulatorConfig:
     """Ground-truth simulator of a tracked ToF scan (see docs/truth-format.md)."""
 
     seed: int = 0
-    frames: int = 80
+    frames: Annotated[int, Field(ge=1, le=1_000_000)] = 80
     faults: typing.Literal["none", "jumps", "all"] = "all"
-    frame_rate: float = 5.0             # Hz (camera)
-    tracker_rate: float = 250.0         # Hz
+    frame_rate: Pos = 5.0               # Hz (camera)
+    tracker_rate: Pos = 250.0           # Hz
     speed_min: float = 0.2              # m/s, hand-held walking speed range
     speed_max: float = 0.5
     obstacles: int | None = None        # 4..8; None = random per seed
@@ -92,15 +113,15 @@ class SimulatorConfig:
     hand_eye_error_mm: float = 0.0      # perturbs the T_tracker_camera written to session.json
     hand_eye_error_deg: float = 0.0
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
-    surface_voxel: float = 0.005        # m, voxel of the observed-surface samples in the truth
-    png_compression: int = 1            # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    surface_voxel: Pos = 0.005          # m, voxel of the observed-surface samples in the truth
+    png_compression: Annotated[int, Field(ge=0, le=9)] = 1  # 0-9: zlib level of the session's PNGs (9 for bundled samples)
 
 
 @dataclass
 class BaselineConfig:
     """The tracker-only baseline (pipelines/baseline.py) that `scanmap evaluate` scores beside a result."""
 
-    voxel_size: float = 0.01            # m, map voxel
+    voxel_size: Pos = 0.01              # m, map voxel
     max_range: float = 0.0              # m, drop points farther from the camera (0 = keep all)
 # -- end simulator --
 
@@ -110,8 +131,8 @@ class BaselineConfig:
 class HandEyeConfig:
     """``scanmap calibrate hand-eye``: T_base_tool_i X = Y T_vr_tracker_i."""
 
-    sigma_mm: float = 0.3               # tracker noise per reading: residual scale of the refinement
-    sigma_deg: float = 0.05
+    sigma_mm: Pos = 0.3                 # tracker noise per reading: residual scale of the refinement
+    sigma_deg: Pos = 0.05
     closed_form: str = "best"           # "best" (lowest median residual of all) or shah, li, park, tsai, horaud, andreff, daniilidis
     robust: bool = True                 # soft-L1 refinement + outlier stations dropped
     robust_scale: float = 3.0           # soft-L1 knee, in units of sigma
@@ -126,7 +147,7 @@ class HandEyeConfig:
 class StationsConfig:
     """``scanmap calibrate stations``: robot poses in a spherical volume element about a centre."""
 
-    count: int = 20
+    count: Annotated[int, Field(ge=1, le=100_000)] = 20
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
     radius: tuple[float, float] = (0.55, 0.7)
     azimuth_deg: tuple[float, float] = (-45.0, 45.0)
@@ -140,15 +161,15 @@ class StationsConfig:
 class CameraTrackerConfig:
     """``scanmap calibrate camera-tracker``: T_tracker_camera from ICP camera motion vs tracker motion."""
 
-    voxel: float = 0.03                 # m, ICP downsampling
+    voxel: Pos = 0.03                   # m, ICP downsampling
     max_correspondence: float = 0.08    # m, ICP correspondence gate
     robust_kernel: bool = False         # Tukey kernel in the point-to-plane ICP (not better on average in the bench)
     flying_pixel_filter: bool = True    # drop mixed pixels at depth edges before ICP (they bias every pair alike)
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
-    frame_step: int = 1                 # use every n-th frame
-    pair_gap: int = 8                   # a frame is paired with the next this many frames
+    frame_step: Step = 1                # use every n-th frame
+    pair_gap: Step = 8                  # a frame is paired with the next this many frames
     min_rotation_deg: float = 5.0       # pairs with less relative rotation carry little information
     max_rotation_deg: float = 35.0      # wider turns overlap too little for a reliable ICP
     outlier_factor: float = 4.0         # info_weighting off: pairs with a residual above this many medians are dropped
@@ -159,8 +180,8 @@ class CameraTrackerConfig:
     info_floor_deg: float = 0.032
     chi2_reject_p: float = 1e-3         # info_weighting: pairs whose whitened residual has chi2(6) tail below this are dropped
     min_fitness: float = 0.3            # ICP fitness (share of points within the final 2 cm gate) below this: dropped
-    max_pairs: int = 60                 # the pairs that turned most
-    bootstrap: int = 30                 # resamples for the uncertainty
+    max_pairs: PosCount = 60            # the pairs that turned most
+    bootstrap: Annotated[int, Field(ge=0, le=100_000)] = 30  # resamples for the uncertainty
     max_sigma_mm: float = 5.0           # translation directions less certain than this keep the stored value
     min_axis_spread: float = 0.1        # rotation axes spread less (smallest/largest singular value): keep the stored translation
 
@@ -183,17 +204,17 @@ class TrackerCheckConfig:
     spike_mm: float = 3.5               # single-sample outlier floor
     jump_deg: float = 0.5               # rotation step floor
     n_sigma: float = 6.0                # threshold = max(floor, n_sigma * noise of the statistic)
-    spike_half_width: int = 4           # running median of 2*w+1 samples for spikes
-    step_window_s: float = 0.3          # local fits each side of a step (static: mean)
-    step_window_linear_s: float = 0.3   # (linear: local quadratic)
-    smooth_s: float = 1.0               # trend for drift; noise = deviation from it
+    spike_half_width: Annotated[int, Field(ge=1, le=10_000)] = 4  # running median of 2*w+1 samples for spikes
+    step_window_s: Pos = 0.3            # local fits each side of a step (static: mean)
+    step_window_linear_s: Pos = 0.3     # (linear: local quadratic)
+    smooth_s: Pos = 1.0                 # trend for drift; noise = deviation from it
     frozen_min_samples: int = 3         # identical poses in a row that make a frozen stretch
     frozen_min_s: float = 0.0
-    gap_factor: float = 5.0             # sample interval this many times the median = gap
+    gap_factor: Pos = 5.0               # sample interval this many times the median = gap
     settle_mm: float = 0.5              # settled = smoothed position within this of the final one
-    final_fraction: float = 0.25        # final position = mean over this last part of the recording
+    final_fraction: Annotated[float, Field(gt=0, le=1)] = 0.25  # final position = mean over this last part of the recording
     max_drift_rate_mm_per_min: float = 0.5
-    drift_rate_window_s: float = 60.0   # drift rate from at least this final window (at most half the recording)
+    drift_rate_window_s: Pos = 60.0     # drift rate from at least this final window (at most half the recording)
     max_noise_rms_mm: float = 1.5
     max_frozen_s: float = 0.5
     max_cylinder_mm: float = 2.0        # linear: p99 distance to the fitted line
@@ -217,20 +238,20 @@ class PosesConfig:
 @dataclass
 class CloudConfig:
     """Depth frame to cloud (pipelines.clouds)."""
-    min_range: float = 0.2
-    max_range: float = 8.0
+    min_range: NonNeg = 0.2
+    max_range: Pos = 8.0
     flying_pixel_filter: bool = True
     flying_rel: float = 0.015           # neighbour agrees when |d - d_n| <= max(flying_rel * d, flying_abs)
     flying_abs: float = 0.01
     flying_min_neighbours: int = 4      # of 8
-    flying_min_share: float = 0.5       # ... or this share of the valid neighbours, if fewer (at least 2; 0 = off)
+    flying_min_share: Share = 0.5       # ... or this share of the valid neighbours, if fewer (at least 2; 0 = off)
     tentative_min_neighbours: int = 0   # fusion also gets pixels failing the flying-pixel test but agreeing with this many neighbours (0 = any; -1 = off), flagged tentative
     tentative_min_incidence_cos: float = 0.0  # tentative points seen more obliquely are dropped (mixed-pixel veils lie along the rays)
     noise_k: float = 0.0                # >0: flying-pixel tolerance grows with sigma ~ noise_k / sqrt(amplitude) [m] (0.134 fits the simulator; off: it let edge junk into the boxes)
-    smooth_radius: int = 2              # far pixels move along their rays onto the plane of the depth-consistent points in this window radius (0 = off)
+    smooth_radius: Radius = 2           # far pixels move along their rays onto the plane of the depth-consistent points in this window radius (0 = off)
     smooth_min_range: float = 2.5       # m: nearer pixels keep their own point (their noise is below the pixel footprint's detail)
-    normal_step: int = 2                # pixels between the differenced neighbours
-    normal_smooth: int = 2              # box-filter radius (pixels) of the grid used for normals
+    normal_step: Annotated[int, Field(ge=1, le=64)] = 2  # pixels between the differenced neighbours
+    normal_smooth: Radius = 2           # box-filter radius (pixels) of the grid used for normals
     min_incidence_cos: float = 0.08     # drop points seen at grazing incidence (mixed-pixel veils lie along the rays: cos ~ 0)
 
 
@@ -238,20 +259,20 @@ class CloudConfig:
 class RegistrationConfig:
     """Fault repair by ICP and pose graph (pipelines.registration)."""
     enabled: bool = True
-    voxels: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.01])   # coarse to fine
-    max_iterations: list[int] = field(default_factory=lambda: [30, 20, 15])
-    distance_factor: float = 2.5        # max correspondence distance = factor * voxel
+    voxels: Annotated[list[Pos], Field(min_length=1, max_length=8)] = field(default_factory=lambda: [0.04, 0.02, 0.01])  # coarse to fine
+    max_iterations: Annotated[list[PosCount], Field(min_length=1, max_length=8)] = field(default_factory=lambda: [30, 20, 15])
+    distance_factor: Pos = 2.5          # max correspondence distance = factor * voxel
     kernel: Literal["tukey", "huber", "cauchy", "none"] = "tukey"
-    kernel_scale_factor: float = 1.0    # robust kernel scale = factor * voxel
-    min_fitness: float = 0.3            # share of points with a correspondence, else rejected
+    kernel_scale_factor: Pos = 1.0      # robust kernel scale = factor * voxel
+    min_fitness: Share = 0.3            # share of points with a correspondence, else rejected
     max_correction_m: float = 0.08      # corrections larger than this (beyond the prior's doubt) are rejected
     max_correction_deg: float = 3.0
     bias_min_m: float = 0.0015          # a segment correction smaller than this is noise: keep the tracker
     bias_min_deg: float = 0.05
-    max_range: float = 4.0              # ICP uses the nearer, more precise points only
+    max_range: Pos = 4.0                # ICP uses the nearer, more precise points only
     check_frames: int = 0               # healthy frames checked by leave-one-out ICP (reported, not applied)
     refine_healthy: bool = False        # apply ICP to healthy frames too (poses not from a Lighthouse)
-    segment_frames: int = 6             # first frames of a segment registered alone; their corrections averaged
+    segment_frames: PosCount = 6        # first frames of a segment registered alone; their corrections averaged
     jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
     jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
@@ -260,11 +281,11 @@ class RegistrationConfig:
 @dataclass
 class FusionConfig:
     """Weighted voxel fusion (pipelines.fusion)."""
-    voxel_size: float = 0.015
+    voxel_size: Pos = 0.015
     min_frames: int = 1                 # voxels seen by fewer frames are dropped
-    buffer_points: int = 1_000_000      # reduced points buffered before merging into the map
+    buffer_points: Annotated[int, Field(ge=1000, le=100_000_000)] = 1_000_000  # reduced points buffered before merging into the map
     surface_projection: bool = True     # pull fused points onto the local plane of their neighbourhood
-    projection_cells: list[float] = field(default_factory=lambda: [0.04, 0.025])  # passes, coarse to fine
+    projection_cells: list[Pos] = field(default_factory=lambda: [0.04, 0.025])    # passes, coarse to fine
     projection_drop: float = 0.02       # points further than this off the local plane are noise
     tentative_min_frames: int = 3       # tentative voxels (relaxed flying-pixel test) need this many frames ...
     tentative_drop: float = 0.01        # ... and to lie this close to a planar neighbourhood (else dropped)
@@ -273,24 +294,24 @@ class FusionConfig:
     carve_tol_rel: float = 0.03         # "through": the frame measured farther by max(rel * range, abs)
     carve_tol_abs: float = 0.05
     tsdf_mesh: bool = False             # also write mesh.ply (open3d.t VoxelBlockGrid)
-    tsdf_voxel: float = 0.01
+    tsdf_voxel: Pos = 0.01
 
 
 @dataclass
 class ObstaclesConfig:
     """Floor and conservative boxes (pipelines.obstacles)."""
-    floor_distance: float = 0.015       # RANSAC inlier distance
+    floor_distance: Pos = 0.015         # RANSAC inlier distance
     floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
     floor_clearance: float = 0.02       # points this close above the floor belong to it
-    grid: float = 0.02                  # occupancy grid cell for clustering
+    grid: Pos = 0.02                    # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
     min_cluster_frames: int = 2
     tentative_min_frames: int = 3       # tentative map voxels (relaxed flying-pixel test) are occupied only if this many frames saw them
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
     edge_pixels: float = 1.0            # ... and this many pixel footprints at the range a box was seen from (silhouette pixels the flying-pixel filter took)
     edge_min_cos: float = 0.3           # ... stretched on the surface to r * pitch / max(cos incidence, this) along the ray (nearest camera)
-    edge_percentile: float = 75.0       # ... this percentile over the box's points, per box axis
-    max_height: float = 3.0             # points higher above the floor are ignored
+    edge_percentile: Percent = 75.0     # ... this percentile over the box's points, per box axis
+    max_height: Pos = 3.0               # points higher above the floor are ignored
     min_piece_points: int = 5
     min_box_size: float = 0.01
     fringe_density: float = 0.15        # pieces of >= fringe_min_points: bins along a box axis sparser than this share of the median bin, beyond the dense core, are a fringe of strays (0 = off)
@@ -311,7 +332,7 @@ class ObstaclesConfig:
     wall_distance: float = 0.03
     wall_thickness: float = 0.05        # points this close to a wall plane (either side) belong to the wall
     wall_min_points: int = 400
-    wall_min_length: float = 1.5
+    wall_min_length: Pos = 1.5
     max_walls: int = 8
 
 
@@ -319,8 +340,8 @@ class ObstaclesConfig:
 class ReconstructConfig:
     """Composition switches (pipelines.reconstruct)."""
     stitching: bool = True              # 2D panoramas + homography motions vs the tracker (pipelines.stitching)
-    frame_step: int = 1                 # use every n-th frame
-    max_frames: int = 0                 # 0 = all
+    frame_step: Step = 1                # use every n-th frame
+    max_frames: Count = 0               # 0 = all
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
 
@@ -350,64 +371,57 @@ class Config:
 
 # ---- loading ----
 
-def _coerce(value, typ, where: str):
-    origin = typing.get_origin(typ)
-    if dataclasses.is_dataclass(typ):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table")
-        return _build(typ, value, where)
-    if origin is typing.Union or (sys.version_info >= (3, 10) and origin is __import__("types").UnionType):
-        args = typing.get_args(typ)
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, where)
-            except ConfigError:
-                pass
-        raise ConfigError(f"{where} = {value!r} has the wrong type")
-    if origin is typing.Literal:
-        if value not in typing.get_args(typ):
-            raise ConfigError(f"{where} = {value!r} must be one of {list(typing.get_args(typ))}")
-        return value
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} = {value!r} must be a list")
-        args = typing.get_args(typ)
-        inner = args[0] if args else typing.Any
-        items = [_coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
-    if typ is typing.Any:
-        return value
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} = {value!r} must be true or false")
-        return value
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} = {value!r} must be a number")
-        return float(value)
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} = {value!r} must be an integer")
-        return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} = {value!r} must be a string")
-        return value
-    return value
-
-
-def _build(cls, values: dict, where: str):
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+def _build(cls, values, where: str):
+    """A section (or the whole Config) from a TOML table, validated strictly; ConfigError names the key."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where} must be a table")
+    names = [f.name for f in dataclasses.fields(cls)]
+    prefix = where + "." if where else ""
     for key in values:
         if key not in names:
-            raise ConfigError(f"unknown config key {where + '.' if where else ''}{key} (known: {', '.join(sorted(names))})")
-    kwargs = {k: _coerce(v, hints[k], f"{where + '.' if where else ''}{k}") for k, v in values.items()}
-    return cls(**kwargs)
+            raise ConfigError(f"unknown config key {prefix}{key} (known: {', '.join(sorted(names))})")
+    hints = typing.get_type_hints(cls, include_extras=True)
+    kwargs = {}
+    for key, value in values.items():
+        if dataclasses.is_dataclass(hints[key]):
+            value = _build(hints[key], value, prefix + key)
+        elif isinstance(value, list) and _is_tuple(hints[key]):
+            value = tuple(value)            # TOML has arrays only
+        kwargs[key] = value
+    self = cls.__new__(cls)
+    try:
+        # strict: TOML's "0.02" is not a number and 1 is not true (an int still passes for a float)
+        cls.__pydantic_validator__.validate_python(ArgsKwargs((), kwargs), self_instance=self, strict=True)
+    except ValidationError as exc:
+        raise ConfigError(_message(exc.errors()[0], prefix)) from None
+    return self
+
+
+def _is_tuple(typ) -> bool:
+    if typing.get_origin(typ) is Annotated:
+        typ = typing.get_args(typ)[0]
+    return typing.get_origin(typ) is tuple
+
+
+_TYPE_WORDS = {"float": "a number", "int": "an integer", "bool": "true or false", "string": "a string",
+               "list": "a list", "tuple": "a list", "finite": "finite"}
+
+
+def _message(err: dict, prefix: str) -> str:
+    """One line from pydantic's first error: ``key = value must be ...``."""
+    loc = [str(p) for p in err["loc"] if p != "__dataclass__"]
+    where = prefix + ".".join(p for p in loc if not p.isdigit()) + "".join(f"[{p}]" for p in loc if p.isdigit())
+    value = err.get("input")
+    shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:60] + "..."
+    kind = err["type"]
+    if kind == "missing" and loc and loc[-1].isdigit():      # a tuple given too few items
+        return f"{where.rsplit('[', 1)[0]} = {shown} has too few items"
+    if kind == "literal_error":
+        return f"{where} = {shown} must be one of {err['ctx']['expected']}"
+    for word, text in _TYPE_WORDS.items():
+        if kind.startswith(word):
+            return f"{where} = {shown} must be {text}"
+    return f"{where} = {shown} {err['msg'].replace('Input should', 'must').replace('List should', 'must').replace('Tuple should', 'must')}"
 
 
 def _merge(base: dict, extra: dict) -> dict:

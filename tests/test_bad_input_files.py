@@ -174,3 +174,25 @@ def test_pcic_chunk_metadata_hostile(meta):
     except ChunkError:
         return
     assert isinstance(chunk.meta, dict)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[registration]\nvoxels = []\n", "registration.voxels = \\[\\] must have at least 1 item"),
+    ("[registration]\nvoxels = [0.04, -0.01]\n", r"registration.voxels\[1\] = -0.01 must be greater than 0"),
+    ("[clouds]\nsmooth_radius = 100000\n", "clouds.smooth_radius = 100000 must be less than or equal to 64"),
+    ("[obstacles]\ngrid = 0.0\n", "obstacles.grid = 0.0 must be greater than 0"),
+    ("[fusion]\nvoxel_size = inf\n", "fusion.voxel_size = inf must be finite"),
+    ("[fusion]\ntsdf_mesh = 1\n", "fusion.tsdf_mesh = 1 must be true or false"),
+    ("[fusion]\nmin_frames = 1.5\n", "fusion.min_frames = 1.5 must be an integer"),
+    ("[fusion]\nvoxel_size = '0.02'\n", "must be a number"),
+    ("fusion = 3\n", "fusion must be a table"),
+    ("[stations]\ncenter = [1, 2]\n", "stations.center = \\(1, 2\\) has too few items"),
+    (f"[simulator]\nframes = {HUGE_INT[:4000]}\n", "simulator.frames = 9+... must be less than or equal to 1000000"),
+])
+def test_config_values_range_checked_when_loaded(tmp_path, text, message):
+    """issue 19: registration.voxels = [] was an IndexError in reconstruct, smooth_radius = 100000 ran
+    73 s before failing; now the config load names the key."""
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(p)
