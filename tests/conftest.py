@@ -1,3 +1,4 @@
+import os
 import sys
 from pathlib import Path
 
@@ -32,3 +33,25 @@ def lh(shared_data) -> Path:
     if not d.is_dir():
         pytest.skip("no lighthouse data")
     return d
+
+
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true",
+                     help="long fuzz campaigns: 10^4 inputs per parser (tests/test_fuzz_*.py)")
+
+
+def pytest_configure(config):
+    if config.getoption("--slow"):
+        os.environ["SCANMAP_FUZZ_SLOW"] = "1"
+
+
+def pytest_runtest_teardown(item):
+    harness = sys.modules.get("fuzz_harness")
+    if harness is not None and os.environ.get("SCANMAP_FUZZ_SLOW") == "1":
+        harness.write_report()
+
+
+def pytest_sessionfinish(session):
+    harness = sys.modules.get("fuzz_harness")
+    if harness is not None and os.environ.get("SCANMAP_FUZZ_SLOW") == "1":
+        harness.write_report()

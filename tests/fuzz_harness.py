@@ -1,0 +1,143 @@
+"""Fuzzing every parser (issue 19): mutations of real inputs, each case bounded in time and memory.
+
+A case passes when the parser returns or raises the project's own ScanmapError; any other exception is
+a bug that hypothesis shrinks to a small reproducer. CI runs a fixed, derandomised handful of cases per
+parser; ``pytest --slow`` runs 10^4 per parser and writes the figures to ``$SCANMAP_FUZZ_REPORT``
+(default ``fuzz-report.json`` in the working directory).
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+import tracemalloc
+from collections import Counter, defaultdict
+from contextlib import contextmanager
+
+from hypothesis import HealthCheck, settings
+from hypothesis import strategies as st
+
+from scanmap.errors import ScanmapError
+
+SLOW = os.environ.get("SCANMAP_FUZZ_SLOW") == "1"
+MAX_SECONDS = 2.0 if SLOW else 10.0      # CI shares its cores: the figure that counts is the --slow run's
+MAX_BYTES = 500e6
+SAFETY_NET_BYTES = 3e9                   # address space above the start: a regression is a MemoryError, not the OOM killer
+
+
+def fuzz_settings(ci_examples: int = 40, slow_examples: int = 10_000):
+    slow_examples = int(os.environ.get("SCANMAP_FUZZ_EXAMPLES", slow_examples))
+    return settings(max_examples=slow_examples if SLOW else ci_examples, derandomize=True, deadline=None,
+                    database=None, print_blob=True,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                           HealthCheck.filter_too_much])
+
+
+STATS: dict[str, dict] = defaultdict(lambda: {"cases": 0, "clean": 0, "errors": Counter(), "max_s": 0.0,
+                                              "max_mb": 0.0, "total_s": 0.0})
+
+
+_WARM: set[str] = set()
+
+
+def run_case(name: str, fn, *args):
+    """Run ``fn(*args)``: a clean result or a ScanmapError passes; time and traced memory are bounded."""
+    if name not in _WARM:
+        _WARM.add(name)       # the first call imports scipy, OpenCV, ...: not the parser's own time
+        try:
+            fn(*args)
+        except ScanmapError:
+            pass
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    outcome = "clean"
+    try:
+        fn(*args)
+    except ScanmapError as exc:
+        outcome = type(exc).__name__
+        assert "\n" not in str(exc).strip(), f"{name}: error message is not one line: {str(exc)[:200]!r}"
+    finally:
+        dt = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        s = STATS[name]
+        s["cases"] += 1
+        s["total_s"] += dt
+        s["max_s"] = max(s["max_s"], dt)
+        s["max_mb"] = max(s["max_mb"], peak / 1e6)
+        if outcome == "clean":
+            s["clean"] += 1
+        else:
+            s["errors"][outcome] += 1
+        if SLOW and s["cases"] % 250 == 0:
+            write_report()          # a campaign stopped early still leaves its figures
+    assert dt <= MAX_SECONDS, f"{name}: one case took {dt:.2f} s (limit {MAX_SECONDS} s)"
+    assert peak <= MAX_BYTES, f"{name}: one case allocated {peak / 1e6:.0f} MB (limit {MAX_BYTES / 1e6:.0f} MB)"
+
+
+def write_report(path: str | None = None) -> None:
+    if not STATS:
+        return
+    path = path or os.environ.get("SCANMAP_FUZZ_REPORT", "fuzz-report.json")
+    old = {}
+    if os.path.exists(path):
+        try:
+            old = json.loads(open(path).read())
+        except ValueError:
+            old = {}
+    for name, s in STATS.items():
+        old[name] = {**s, "errors": dict(s["errors"]), "mean_s": s["total_s"] / max(1, s["cases"])}
+    with open(path, "w") as f:
+        json.dump(old, f, indent=1, sort_keys=True)
+
+
+@contextmanager
+def address_space_cap(extra: float = SAFETY_NET_BYTES):
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    vm = 0
+    for line in open("/proc/self/status"):
+        if line.startswith("VmSize:"):
+            vm = int(line.split()[1]) * 1024
+    cap = int(vm + extra) if vm else soft
+    if hard != resource.RLIM_INFINITY:
+        cap = min(cap, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+# ---- mutations of a seed input ----
+
+TOKENS = [b"1e400", b"-1e400", b"nan", b"inf", b"-inf", b"9" * 5000, b"[" * 3000, b"{" * 3000, b"1e155",
+          b"1e300", b"-0", b"0", b"-1", b"4294967295", b"18446744073709551616", b"\x00", b"\xff\xfe",
+          b"\xc3\x28", b",", b";", b"\n", b"\r\n", b"\t", b" ", b'"', b"'", b"=", b"[", b"]", b"{}", b"[]",
+          b"true", b"null", b"e", b".", b"#", b"\\", b"\x1f\x8b"]
+
+
+@st.composite
+def mutated(draw, seeds: list[bytes], max_ops: int = 8):
+    """A seed (drawn from ``seeds``) with up to ``max_ops`` byte flips, token insertions or replacements,
+    deletions, truncations and duplications."""
+    data = bytearray(draw(st.sampled_from(seeds)))
+    for _ in range(draw(st.integers(0, max_ops))):
+        op = draw(st.integers(0, 6))
+        pos = draw(st.integers(0, max(0, len(data))))
+        if op == 0 and data:
+            data[min(pos, len(data) - 1)] ^= 1 << draw(st.integers(0, 7))
+        elif op == 1:
+            data[pos:pos] = draw(st.sampled_from(TOKENS))
+        elif op == 2:
+            n = draw(st.integers(1, 64))
+            data[pos:pos + n] = draw(st.sampled_from(TOKENS))
+        elif op == 3:
+            del data[pos:pos + draw(st.integers(1, 256))]
+        elif op == 4:
+            del data[pos:]
+        elif op == 5:
+            data[pos:pos] = data[pos:pos + draw(st.integers(1, 512))]
+        elif op == 6 and data:
+            data[min(pos, len(data) - 1)] = draw(st.integers(0, 255))
+    return bytes(data)

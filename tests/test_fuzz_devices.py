@@ -1,0 +1,201 @@
+"""Fuzz tests (issue 19) of the device parsers: PCIC frames and chunks, Lighthouse recordings, pcap
+captures, HID reports, OOTX, base-station calibration JSON, serial lines. See fuzz_harness."""
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from conftest import _find_shared
+from fuzz_harness import address_space_cap, fuzz_settings, mutated, run_case
+
+SHARED = _find_shared()
+LH = SHARED / "lighthouse" if SHARED else None
+needs_lh = pytest.mark.skipif(LH is None or not LH.is_dir(), reason="no ../shared/data/lighthouse")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _cap():
+    with address_space_cap():
+        yield
+
+
+# ---------------------------------------------------------------- PCIC (ifm)
+
+def _pcic_seeds() -> list[bytes]:
+    from devices.ifm import chunks as C
+    from devices.ifm.pcic import encode_frame
+    from devices.ifm.simulator import calibration_chunks, nominal_camera
+
+    H, W = 12, 16
+    rng = np.random.default_rng(0)
+    depth = rng.integers(300, 3000, (H, W)).astype(np.uint16)
+    amp = rng.integers(0, 4000, (H, W)).astype(np.uint16)
+    conf = np.zeros((H, W), np.uint8)
+    iy, ix = np.indices((H, W), dtype=float)
+    rays = np.stack([(ix - 7.5) / 20, (iy - 5.5) / 20, np.ones((H, W))], -1)
+    rays = (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).astype(np.float32)
+    cal = calibration_chunks(nominal_camera(W, H))
+    v2 = [C.encode_chunk(100, depth), C.encode_chunk(101, amp), C.encode_chunk(300, conf), cal[402]]
+    v3 = [C.encode_chunk(100, depth, header_version=3, meta={"DistanceResolution": 0.0002}),
+          C.encode_chunk(223, rays, header_version=3, meta={"k": [1, 2]})]
+    return [encode_frame(1, C.encode_result(v2)), encode_frame(1, C.encode_result(v3))]
+
+
+def _pcic_case(frame: bytes):
+    from devices.ifm.camera import decode_result
+    from devices.ifm.pcic import parse_header, split_frame
+
+    ticket, n = parse_header(frame[:16])
+    content = split_frame(ticket, frame[16:16 + n])
+    decode_result(bytes(content))
+
+
+@fuzz_settings(ci_examples=60)
+@given(mutated(_pcic_seeds()))
+def test_fuzz_pcic_frames_and_chunks(data):
+    run_case("pcic", _pcic_case, data)
+
+
+# ---------------------------------------------------------------- Lighthouse
+
+def _rec_seeds() -> list[bytes]:
+    from devices.lighthouse.gzio import read_gzip_tolerant
+
+    out = []
+    for name in ("lh2_test_cal.rec.gz", "lh1_test_cal.rec.gz"):
+        lines = read_gzip_tolerant(LH / name).splitlines(keepends=True)
+        cfg = [l for l in lines if b" CONFIG " in l][:1]
+        body = [l for l in lines[:4000] if b" CONFIG " not in l]
+        out.append(b"".join(cfg + body[::10][:300]))
+    return out
+
+
+def _rec_case(data: bytes):
+    from devices.lighthouse.basestation import load_basestations
+    from devices.lighthouse.model import object_from_config
+    from devices.lighthouse.rec import parse_rec_text
+    from devices.lighthouse.replay import measurements_from_recording, ootx_from_recording
+
+    rec = parse_rec_text(data.decode("utf-8", "replace"))
+    ootx_from_recording(rec)
+    stations = load_basestations(LH / "lh2_test_cal.rec.gz.json")
+    for name, d in rec.devices.items():
+        d.poses("POSE")
+        if d.config is not None:
+            object_from_config(name, d.config)
+            measurements_from_recording(rec, name, stations)
+
+
+@needs_lh
+@fuzz_settings(ci_examples=30)
+@given(st.data())
+def test_fuzz_lighthouse_rec(data):
+    run_case("lighthouse rec", _rec_case, data.draw(mutated(_REC_SEEDS, max_ops=12)))
+
+
+def _pcap_seed() -> list[bytes]:
+    from devices.lighthouse.gzio import read_gzip_tolerant
+    return [read_gzip_tolerant(LH / "tracker-gen2-wired-buttons.pcap.gz")[:20_000]]
+
+
+@needs_lh
+@fuzz_settings(ci_examples=25)
+@given(st.data())
+def test_fuzz_lighthouse_pcap(data):
+    from devices.lighthouse.pcap import replay_bytes
+    run_case("lighthouse pcap", replay_bytes, data.draw(mutated(_PCAP_SEEDS, max_ops=16)))
+
+
+def _report_seeds() -> list[bytes]:
+    rng = np.random.default_rng(7)
+    return [bytes([rid]) + rng.integers(0, 256, 63, dtype=np.uint8).tobytes()
+            for rid in (0x20, 0x21, 0x23, 0x24, 0x25, 0x27, 0x28, 0x01, 0x10, 0x11)]
+
+
+def _reports_case(reports: list[bytes]):
+    from devices.lighthouse.reports import REPORT_CONFIG_DATA, REPORT_CONFIG_LEN, DeviceStream
+
+    d = DeviceStream(name="fuzz")
+    for i, r in enumerate(reports):
+        d.handle_interrupt(0.001 * i, 0x81, r)
+    # a feature-report config: zlib JSON in 0x3E-byte pieces
+    blob = zlib.compress(b"".join(reports)[:4000])
+    d.handle_feature(bytes([REPORT_CONFIG_LEN]))
+    for i in range(0, len(blob), 0x3E):
+        d.handle_feature(bytes([REPORT_CONFIG_DATA, len(blob[i:i + 0x3E])]) + blob[i:i + 0x3E])
+    for r in reports:
+        d.handle_feature(r)
+    d.ootx_frames()
+    d.imu_array()
+
+
+@fuzz_settings(ci_examples=60)
+@given(st.lists(mutated(_report_seeds(), max_ops=6), min_size=1, max_size=20))
+def test_fuzz_lighthouse_hid_reports(reports):
+    run_case("lighthouse hid reports", _reports_case, reports)
+
+
+def _ootx_case(payload: bytes, bits: list[int]):
+    from devices.lighthouse.ootx import OotxDecoder, decode_payload
+
+    decode_payload(payload)
+    dec = OotxDecoder()
+    for b in bits:
+        dec.push(b)
+
+
+@fuzz_settings(ci_examples=60)
+@given(st.binary(max_size=80), st.lists(st.integers(0, 1), max_size=2000))
+def test_fuzz_ootx(payload, bits):
+    # a valid-looking preamble (17 zeros then a 1) makes the decoder read a length and payload
+    run_case("ootx", _ootx_case, payload, [0] * 17 + [1] + bits)
+
+
+def _calibration_seeds() -> list[bytes]:
+    return [(LH / n).read_bytes() for n in ("lh2_test_cal.rec.gz.json", "lh1_test_cal.rec.gz.json")]
+
+
+def _calibration_case(data: bytes, tmp):
+    from devices.lighthouse.basestation import load_basestations
+
+    tmp.write_bytes(data)
+    load_basestations(tmp)
+
+
+@needs_lh
+@fuzz_settings(ci_examples=60)
+@given(st.data())
+def test_fuzz_lighthouse_calibration_json(tmp_path_factory, data):
+    tmp = tmp_path_factory.getbasetemp() / "cal.json"
+    run_case("lighthouse calibration json", _calibration_case, data.draw(mutated(_CAL_SEEDS)), tmp)
+
+
+_REC_SEEDS = _rec_seeds() if LH is not None and LH.is_dir() else [b""]
+_PCAP_SEEDS = _pcap_seed() if LH is not None and LH.is_dir() else [b""]
+_CAL_SEEDS = _calibration_seeds() if LH is not None and LH.is_dir() else [b""]
+
+
+# ---------------------------------------------------------------- serial lines
+
+_SERIAL_SEEDS = [b"OBJ0\t123456\t1000\t0.1\t0.2\t0.3\t0\t0.7071\t0\t0\t0.7071\n",
+                 b"OBJ1\t5\t800\t1\t2\t3\t4\n", b"OBJ2\t5\t0\n",
+                 b"0.125,0.1,0.2,0.3,0,0,0.7071,0.7071,1\n"]
+
+
+def _serial_case(line: bytes):
+    from devices.trackers.serial import parse_csv_line, parse_diy_line
+
+    text = line.decode("utf-8", "replace")
+    parse_diy_line(text)
+    parse_csv_line(text)
+
+
+@fuzz_settings(ci_examples=100)
+@given(mutated(_SERIAL_SEEDS))
+def test_fuzz_serial_lines(line):
+    run_case("serial lines", _serial_case, line)
