@@ -19,6 +19,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
+from scanmap.safeio import MAX_COORD_M
 from scanmap.session import FrameRecord, PoseStream, Session, _read_png
 
 TUM_DEPTH_FACTOR = 5000.0
@@ -96,11 +97,11 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
             except ValueError:
                 continue
         a = np.asarray(vals).reshape(-1, 8)
-        a = a[np.all(np.isfinite(a), axis=1) & (np.linalg.norm(a[:, 4:8], axis=1) > 1e-6)]
+        finite = np.all(np.isfinite(a), axis=1)
+        a = a[finite & (np.abs(a[:, 4:8]).max(axis=1) > 1e-6) & (np.abs(a[:, 1:4]).max(axis=1) <= MAX_COORD_M)]
         a = a[np.argsort(a[:, 0])]
-        if len(a):
-            q = a[:, 4:8] / np.linalg.norm(a[:, 4:8], axis=1, keepdims=True)
-            poses = PoseStream(a[:, 0], geometry.T_from_pose7(a[:, 1:4], q), np.ones(len(a), bool))
+        if len(a):      # T_from_pose7 normalises (scaled first: the plain norm of 1e155 overflows)
+            poses = PoseStream(a[:, 0], geometry.T_from_pose7(a[:, 1:4], a[:, 4:8]), np.ones(len(a), bool))
     else:
         warn(f"{path.name}: no groundtruth.txt; frames have no poses")
     return Session(path, camera, frames, poses, np.eye(4), "tum_world", {}, {"import": "tum"},
