@@ -85,17 +85,21 @@ def read_text(path: str | Path, what: str | None = None, error: type[ScanmapErro
         raise error(f"{what} is not UTF-8 text (byte {exc.start}: {data[exc.start:exc.start + 1]!r})") from None
 
 
-def loads_json(text: str | bytes, what: str = "JSON", expect=None, error: type[ScanmapError] = ScanmapError) -> Any:
-    """Parse JSON text; any decode failure (syntax, huge integers, deep nesting, bad UTF-8) and, with
-    ``expect`` (a type or tuple of types), a top-level value of another type raise ``error``."""
+def _decode(parse, decode_error, kind: str, text, what: str, error: type[ScanmapError]):
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise error(f"{what} is not valid JSON: {exc}") from None
+        return parse(text)
+    except decode_error as exc:
+        raise error(f"{what} is not valid {kind}: {exc}") from None
     except RecursionError:
         raise error(f"{what} is nested too deeply") from None
     except _DECODE_ERRORS as exc:
-        raise error(f"{what} is not valid JSON: {_short(exc)}") from None
+        raise error(f"{what} is not valid {kind}: {_short(exc)}") from None
+
+
+def loads_json(text: str | bytes, what: str = "JSON", expect=None, error: type[ScanmapError] = ScanmapError) -> Any:
+    """Parse JSON text; any decode failure (syntax, huge integers, deep nesting, bad UTF-8) and, with
+    ``expect`` (a type or tuple of types), a top-level value of another type raise ``error``."""
+    value = _decode(json.loads, json.JSONDecodeError, "JSON", text, what, error)
     return _check_type(value, expect, what, error)
 
 
@@ -107,14 +111,7 @@ def read_json(path: str | Path, what: str | None = None, expect=dict, error: typ
 
 def loads_toml(text: str, what: str = "TOML", error: type[ScanmapError] = ScanmapError) -> dict:
     """Parse TOML text; syntax errors, huge integers and deep nesting raise ``error``."""
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{what} is not valid TOML: {exc}") from None
-    except RecursionError:
-        raise error(f"{what} is nested too deeply") from None
-    except _DECODE_ERRORS as exc:
-        raise error(f"{what} is not valid TOML: {_short(exc)}") from None
+    return _decode(tomllib.loads, tomllib.TOMLDecodeError, "TOML", text, what, error)
 
 
 def read_toml(path: str | Path, what: str | None = None, error: type[ScanmapError] = ScanmapError) -> dict:
