@@ -218,6 +218,8 @@ def _csv_rows(path: Path, header: str) -> Iterator[tuple[int, list[str]]]:
         text = path.read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         raise SessionError(f"{path} is missing") from None
+    except OSError as exc:          # a directory, a symlink loop, unreadable
+        raise SessionError(f"cannot read {path}: {exc.strerror or exc}") from None
     lines = text.split("\n")
     if not lines or lines[0].strip() != header:
         raise SessionError(f"{path.name}: header must be {header!r}, got {lines[0].strip()[:60]!r}")

@@ -47,6 +47,22 @@ def test_session_json_non_utf8_and_directory_and_loop(tmp_path, capsys):
     cli_error(capsys, ["info", s])
 
 
+@pytest.mark.parametrize("name", ["frames.csv", "poses.csv"])
+def test_session_csv_is_a_directory_or_a_loop(tmp_path, name):
+    s = write_session(tmp_path / "s")
+    (s / name).unlink()
+    (s / name).mkdir()
+    with pytest.raises(SessionError, match=name):
+        open_session(s)
+    (s / name).rmdir()
+    (s / name).symlink_to(s / name)
+    if name == "frames.csv":
+        with pytest.raises(SessionError, match=name):
+            open_session(s)
+    else:                   # a poses.csv that does not resolve is a session without poses (warned)
+        assert len(open_session(s).poses) == 0
+
+
 def test_session_json_wrong_types(tmp_path):
     s = write_session(tmp_path / "s")
     for field, value in [("devices", "camera"), ("devices", [1, 2]), ("camera", {"width": 32}),
