@@ -63,9 +63,13 @@ class StitchConfig:
     lo_percentile: Percent = 1.0
     hi_percentile: Percent = 99.0
     gamma: float = 1.0                # for the features
-    panorama_gamma: float = 0.6       # for the panoramas (amplitude falls with range: lift the far field)
+    panorama_gamma: float = 0.0       # for the panoramas; 0 = automatic: the gamma in 0.4..1 putting the median grey
+                                      # mid-scale (lifts a ToF far field, leaves a camera image as it is)
     clahe: bool = False
     clahe_clip: float = 2.0
+    # each frame is scaled by its own valid pixels' percentiles, so no bright frame darkens the rest:
+    # "frame" linear, "log" on log amplitude (a gain is an offset; keeps the far field of a 100:1 frame)
+    feature_scaling: typing.Literal["frame", "log"] = "frame"
     # features and homography
     n_features: Annotated[int, Field(ge=1, le=1_000_000)] = 2000
     contrast_threshold: float = 0.01
@@ -81,6 +85,7 @@ class StitchConfig:
     max_canvas_factor: Annotated[float, Field(gt=0, le=64)] = 4.0  # canvas side <= this times the image side
     blend_sharpness: float = 4.0      # feathering weight = (distance to the frame border)^this; 1 = plain feathering
     max_misalignment_px: float = 4.0  # a frame whose worst pair disagrees more with the chained homographies is left out
+    gain_compensation: bool = True    # one gain per frame solved from the overlaps, so exposure changes leave no seams
     # decomposition
     use_depth_plane: bool = True      # re-fit the homography on the dominant depth plane's matches
     refine_with_depth: bool = True    # PnP refinement on all matches with valid depth
@@ -115,6 +120,8 @@ class SimulatorConfig:
     latency_ms: float = 0.0             # frame timestamps = exposure time + latency (truth keeps the stored t)
     surface_voxel: Pos = 0.005          # m, voxel of the observed-surface samples in the truth
     png_compression: Annotated[int, Field(ge=0, le=9)] = 1  # 0-9: zlib level of the session's PNGs (9 for bundled samples)
+    exposure_change: float = 1.0        # 1..4: max/min of the camera's per-frame exposure factor (1 = constant)
+    close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
 
 
 @dataclass

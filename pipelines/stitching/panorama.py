@@ -11,13 +11,15 @@ from .homography import check_homography
 @dataclass
 class Panorama:
     """image (h,w) uint8, mask (h,w) bool, members: frame keys placed, H_canvas: key -> (3,3)
-    mapping that frame's pixels to canvas pixels, dropped: key -> reason."""
+    mapping that frame's pixels to canvas pixels, dropped: key -> reason, gains: key -> the factor its
+    amplitude was multiplied by (gain compensation; empty when none was applied)."""
     image: np.ndarray
     mask: np.ndarray
     members: list
     reference: object
     H_canvas: dict = field(default_factory=dict)
     dropped: dict = field(default_factory=dict)
+    gains: dict = field(default_factory=dict)
 
 
 def maximum_spanning_forest(nodes: list, edges: dict) -> list[tuple]:
@@ -210,10 +212,10 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
             dist = dist ** sharpness
         # every valid pixel keeps a small weight: no holes where all frames are near their borders
         dist = np.where(masks[k], np.maximum(dist, 1e-4), 0.0).astype(np.float32)
-        wimg = cv2.warpPerspective(images[k].astype(np.float32), Hc, (cw, ch), flags=cv2.INTER_LINEAR)
-        wd = cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
-        acc += wimg * wd
-        wsum += wd
+        # weights premultiplied before warping: where interpolation mixes a frame's edge with the
+        # black outside, image and weight shrink together, so no dark line marks the frame's border
+        acc += cv2.warpPerspective(images[k].astype(np.float32) * dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
+        wsum += cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
     mask = wsum > 1e-6
     pano = np.zeros((ch, cw), np.uint8)
     pano[mask] = np.clip(np.round(acc[mask] / wsum[mask]), 0, 255).astype(np.uint8)
