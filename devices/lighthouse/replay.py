@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanmap.errors import ScanmapError, warn
+from scanmap.errors import ScanmapError
 
 from .basestation import BaseStation
 from .model import TrackedObject, object_from_config
@@ -165,10 +165,6 @@ def solve_recording_device(rec: Recording, device: str, stations: list[BaseStati
         raise ScanmapError(f"device {device!r} has no CONFIG line in {rec.path.name}")
     obj = object_from_config(device, d.config, frame)
     t, lh, s, ax, ang = measurements_from_recording(rec, device, stations)
-    ok = (s >= 0) & (s < len(obj.points)) & ((ax == 0) | (ax == 1))
-    if not ok.all():    # bit flips: a sweep plane other than 0/1 or a sensor the device does not have
-        warn(f"{device}: skipped {int((~ok).sum())} angle lines with a sensor or sweep plane out of range")
-        t, lh, s, ax, ang = t[ok], lh[ok], s[ok], ax[ok], ang[ok]
     if cfg is None:
         cfg = SolverConfig(cycle_s=0.02 if all(b.gen == 2 for b in stations) else 1 / 30)
     return obj, solve_measurements(obj, stations, t, lh, s, ax, ang, cfg)

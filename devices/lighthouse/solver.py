@@ -436,6 +436,7 @@ class CycleSolver:
         order = np.argsort(t, kind="stable")
         t, lh, sensor, axis, angle = (np.asarray(a)[order] for a in (t, lh, sensor, axis, angle))
         ok = (sensor >= 0) & (sensor < self.obj.sensor_count) & np.isfinite(angle) & (lh >= 0) & (lh < len(self.stations))
+        ok &= (axis == 0) | (axis == 1)         # a bit-flipped sweep plane would index past the 2 axes
         if len(lh):
             has_pose = np.array([s.T_world_lh is not None for s in self.stations] + [False])
             ok &= has_pose[np.where(ok, lh, -1).astype(int)]
