@@ -28,7 +28,6 @@ def _cap():
 
 def _pcic_seeds() -> list[bytes]:
     from devices.ifm import chunks as C
-    from devices.ifm.pcic import encode_frame
     from devices.ifm.simulator import calibration_chunks, nominal_camera
 
     H, W = 12, 16
@@ -43,22 +42,24 @@ def _pcic_seeds() -> list[bytes]:
     v2 = [C.encode_chunk(100, depth), C.encode_chunk(101, amp), C.encode_chunk(300, conf), cal[402]]
     v3 = [C.encode_chunk(100, depth, header_version=3, meta={"DistanceResolution": 0.0002}),
           C.encode_chunk(223, rays, header_version=3, meta={"k": [1, 2]})]
-    return [encode_frame(1, C.encode_result(v2)), encode_frame(1, C.encode_result(v3))]
+    return [C.encode_result(v2), C.encode_result(v3)]
 
 
-def _pcic_case(frame: bytes):
+def _pcic_case(content: bytes, header_byte: tuple[int, int] | None):
     from devices.ifm.camera import decode_result
-    from devices.ifm.pcic import parse_header, split_frame
+    from devices.ifm.pcic import encode_frame, parse_header, split_frame
 
-    ticket, n = parse_header(frame[:16])
-    content = split_frame(ticket, frame[16:16 + n])
-    decode_result(bytes(content))
+    frame = bytearray(encode_frame(1, content))
+    if header_byte is not None:            # one byte of the 16-byte frame header changed too
+        frame[header_byte[0]] = header_byte[1]
+    ticket, n = parse_header(bytes(frame[:16]))
+    decode_result(bytes(split_frame(ticket, frame[16:16 + n])))
 
 
 @fuzz_settings(ci_examples=60)
-@given(mutated(_pcic_seeds()))
-def test_fuzz_pcic_frames_and_chunks(data):
-    run_case("pcic", _pcic_case, data)
+@given(mutated(_pcic_seeds()), st.one_of(st.none(), st.none(), st.none(), st.tuples(st.integers(0, 15), st.integers(0, 255))))
+def test_fuzz_pcic_frames_and_chunks(data, header_byte):
+    run_case("pcic", _pcic_case, data, header_byte)
 
 
 # ---------------------------------------------------------------- Lighthouse
