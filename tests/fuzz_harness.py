@@ -35,7 +35,7 @@ def fuzz_settings(ci_examples: int = 40, slow_examples: int = 10_000):
 
 
 STATS: dict[str, dict] = defaultdict(lambda: {"cases": 0, "clean": 0, "errors": Counter(), "max_s": 0.0,
-                                              "max_mb": 0.0, "total_s": 0.0})
+                                              "max_mb": 0.0, "total_s": 0.0, "max_wall_s": 0.0})
 
 
 _WARM: set[str] = set()
@@ -50,7 +50,7 @@ def run_case(name: str, fn, *args):
         except ScanmapError:
             pass
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     outcome = "clean"
     try:
         fn(*args)
@@ -58,13 +58,17 @@ def run_case(name: str, fn, *args):
         outcome = type(exc).__name__
         assert "\n" not in str(exc).strip(), f"{name}: error message is not one line: {str(exc)[:200]!r}"
     finally:
-        dt = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        # the case's own time: wall-clock on a loaded machine counts other processes, CPU time counts
+        # BLAS threads; the smaller of the two is what the parser itself cost
+        dt = min(wall, cpu)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         s = STATS[name]
         s["cases"] += 1
         s["total_s"] += dt
         s["max_s"] = max(s["max_s"], dt)
+        s["max_wall_s"] = max(s["max_wall_s"], wall)
         s["max_mb"] = max(s["max_mb"], peak / 1e6)
         if outcome == "clean":
             s["clean"] += 1
