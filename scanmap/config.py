@@ -122,6 +122,7 @@ class SimulatorConfig:
     png_compression: Annotated[int, Field(ge=0, le=9)] = 1  # 0-9: zlib level of the session's PNGs (9 for bundled samples)
     exposure_change: float = 1.0        # 1..4: max/min of the camera's per-frame exposure factor (1 = constant)
     close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
+    robot: bool = False                 # a robot arm in the cell (devices/simulator/robot_arm.py)
 
 
 @dataclass
@@ -305,7 +306,15 @@ class FusionConfig:
 class ObstaclesConfig:
     """Floor and conservative boxes (pipelines.obstacles)."""
     floor_distance: Pos = 0.015         # RANSAC inlier distance
-    floor_max_tilt_deg: float = 20.0    # the floor's normal must be this close to gravity (tracking z)
+    floor_max_tilt_deg: float = 10.0    # the floor's normal must be this close to gravity (tracking z; 45 deg around the cameras' mean up where gravity is not known)
+    floor_normal_deg: float = 30.0      # floor candidates are fitted to the map points whose normals are this close to up or down
+    floor_min_area_m2: float = 0.5      # ... and must be this large (and a quarter of the largest level plane); the lowest is the floor
+    floor_planes: int = 8               # RANSAC planes tried
+    floor_band: float = 0.05            # RANSAC inlier band of floor candidates (a far floor is cm thick in a real map)
+    floor_max_clearance: float = 0.05   # floor_clearance grows to the floor's own spread (90th percentile), at most this
+    floor_max_below: float = 0.02       # share of the map allowed more than floor_below_depth below the floor (else it is a table top)
+    floor_below_depth: float = 0.05
+    gravity_frames: list[str] = field(default_factory=lambda: ["lighthouse", "openvr_zup", "sim_world", "tum_world"])  # tracking frames whose z is up (else the cameras' mean up is a weak hint)
     floor_clearance: float = 0.02       # points this close above the floor belong to it
     grid: Pos = 0.02                    # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
@@ -338,6 +347,19 @@ class ObstaclesConfig:
     wall_min_points: int = 400
     wall_min_length: Pos = 1.5
     max_walls: int = 8
+    max_boxes: int = 64                 # box budget: the cheapest merges (least added volume) until at most this many boxes remain
+    max_excess_m3: float = 0.0          # ... unless reaching max_boxes would add more empty volume than this (0 = no limit)
+    merge_neighbours: int = 8           # ... candidate pairs: each box with its nearest boxes
+    cover_noise_points: int = 2         # occupied points no box holds get a box, unless in a clump of at most this many (isolated noise)
+    frame: str = "auto"                 # exports in: map, floor (z up from the fitted floor, origin on it), robot (base frame from calibration); auto = robot with a calibration, else map
+    calibration: str = ""               # CAL.json of `scanmap calibrate hand-eye` (holds T_base_vr)
+    crop: list[float] = field(default_factory=list)  # x0, y0, z0, x1, y1, z1 in the export frame: only this workspace makes obstacles
+    robot_urdf: str = ""                # the robot, carved out of its own map (needs the calibration)
+    robot_joints: str = ""              # CSV: a header of joint names (optionally t first), one line per configuration
+    robot_margin: float = 0.03          # robot links inflated by this much carve map points
+    octomap: bool = True                # obstacles.bt (needs octomap-python)
+    voxels: bool = True                 # obstacles.binvox
+    occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
 
 
 @dataclass
@@ -346,8 +368,12 @@ class ReconstructConfig:
     stitching: bool = True              # 2D panoramas + homography motions vs the tracker (pipelines.stitching)
     frame_step: Step = 1                # use every n-th frame
     max_frames: Count = 0               # 0 = all
+    frame_cache_mb: int = 1024          # decoded frames kept in memory so each is read once, not once per pass (0 = off)
+    cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
+    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
 
 # ---- end of reconstruction stages ----
 

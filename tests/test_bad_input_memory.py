@@ -76,16 +76,23 @@ def test_check_alloc():
         check_alloc((float("inf"), 2), 1, "x")
 
 
-def test_obstacles_fine_grid_is_refused_before_allocating():
-    import open3d  # noqa: F401  (imported lazily by find_floor: not under tracemalloc, which slows imports)
+def test_obstacles_fine_grid_is_bounded():
+    """[obstacles] grid = 0.002 asked for 21.5 GiB (a dense grid over the map's bounding box). The
+    labelling is sparse now; the per-piece grids left are checked against the budget (check_alloc)."""
+    import open3d  # noqa: F401  (imported lazily by the floor fit: not under tracemalloc, which slows imports)
 
-    from pipelines.obstacles import find_obstacles
+    from pipelines.obstacles import MapInput, find_obstacles
     from scanmap.config import ObstaclesConfig
 
     rng = np.random.default_rng(0)
     floor = np.column_stack([rng.uniform(0, 10, 3000), rng.uniform(0, 10, 3000), rng.normal(0, 1e-3, 3000)])
-    # 21.5 GiB in the issue: at 2 mm, clutter spread over 8 x 8 x 2.4 m is 2e10 cells
-    clutter = rng.uniform([1, 1, 0.05], [9, 9, 2.5], (500, 3))
-    pts = np.concatenate([floor, clutter])
-    with bounded_memory(500e6), pytest.raises(ScanmapError, match="memory budget"):
-        find_obstacles(pts, None, ObstaclesConfig(grid=0.002, walls=False), 0.01)
+    clutter = rng.uniform([1, 1, 0.05], [9, 9, 2.5], (500, 3))      # spread over 8 x 8 x 2.4 m
+    # one dense piece 1 m across (every 1 cm): at 2 mm its height-cut grid is 500^3 cells
+    g = np.arange(0, 1.0, 0.01)
+    face = np.array(np.meshgrid(g, g, [0.05, 1.05])).reshape(3, -1).T + [4, 4, 0]
+    pts = np.concatenate([floor, clutter, face])
+    with bounded_memory(500e6):
+        try:
+            find_obstacles(MapInput(pts, 0.01), ObstaclesConfig(grid=0.002, walls=False))
+        except ScanmapError as exc:
+            assert "memory budget" in str(exc) or "obstacle" in str(exc)

@@ -25,10 +25,12 @@ from . import lh1, lh2
 from .basestation import BaseStation
 from .model import TrackedObject
 
-# the time budgets count this thread's CPU time: on a shared machine the wall clock also counts the
-# others' work, and a budget on it would drop cycles that a free core solves in time (thread_time:
-# process_time costs ~30 us a call here)
+# The budget of seeded starts counts this thread's CPU time: on a shared machine the wall clock also
+# counts the others' work, and a budget on it would drop cycles that a free core solves in time. The
+# CPU clock is a system call (slow on a loaded machine), so it is read once per call of solve /
+# solve_many; the per-cycle cap against pathological input is on the (cheap) wall clock.
 _clock = time.thread_time
+_wall = time.perf_counter
 
 
 @dataclass
@@ -47,11 +49,14 @@ class SolverConfig:
     jump_margin_m: float = 0.02
     give_up_rms_rad: float = 0.05      # still above this after `give_up_iters` iterations: cannot fit
     give_up_iters: int = 5
-    cycle_budget_s: float = 0.25       # CPU-time limit of one cycle's solve (a cap for pathological input)
+    cycle_budget_s: float = 0.5        # wall-clock cap of one cycle's solve (against pathological input)
     budget_ratio: float = 0.2          # seeded starts only while solving used < this many s per s of data
     budget_allowance_s: float = 1.0    # ... plus this much
     bad_station_rad: float = 0.02      # a station this far off the pose the others agree on is dropped
     readmit_cycles: int = 10           # ... and taken back after this many cycles in agreement again
+    # a (station, axis) sweep missing from a cycle is taken from the cycle before if it is at most this
+    # many cycles old (a window that cut a sweep sequence leaves that axis unconstrained otherwise)
+    carry_cycles: float = 1.5
 
 
 # why a cycle has no valid pose (PoseSolution.status)
@@ -134,6 +139,9 @@ class CycleProblem:
         self.all_g2 = bool(self.g2.all())
 
     w: np.ndarray | None = None       # (k,m) weights of a stacked batch (0 = padding), see stack_problems
+    # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
+    # motion within a cycle, from the velocity of the last poses); None = a still object
+    dp: np.ndarray | None = None
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -145,7 +153,8 @@ class CycleProblem:
         bat = self.p_obj.ndim == 3
         m = self.angle.shape[-1]
         q = np.einsum("kij,kmj->kmi" if bat else "kij,mj->kmi", R, self.p_obj)          # R p_obj (k,m,3)
-        p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, q + t[:, None, :]) + self.t_lh
+        pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
+        p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
         cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
         axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
@@ -184,6 +193,7 @@ class CycleProblem:
         for k in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
             setattr(c, k, getattr(self, k)[keep])
         c.all_g2, c.w = self.all_g2, None
+        c.dp = None if self.dp is None else self.dp[keep]
         return c
 
 
@@ -198,6 +208,9 @@ def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
             rows.append(np.concatenate([a, np.repeat(a[:1], m - len(a), axis=0)]))
         setattr(c, key, np.stack(rows))
     c.w = np.stack([np.r_[np.ones(len(p.angle)), np.zeros(m - len(p.angle))] for p in probs])
+    if any(p.dp is not None for p in probs):
+        c.dp = np.stack([np.concatenate([p.dp if p.dp is not None else np.zeros((len(p.angle), 3)),
+                                         np.zeros((m - len(p.angle), 3))]) for p in probs])
     c.all_g2 = all(p.all_g2 for p in probs)
     return c
 
@@ -290,8 +303,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
-        # the CPU clock is a system call: look at it every few iterations only
-        if done.all() or (it % 4 == 0 and _clock() > deadline):
+        if done.all() or _wall() > deadline:
             break
     return R, t, r, it
 
@@ -312,8 +324,11 @@ class CycleFit:
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
               prior: tuple[np.ndarray, np.ndarray] | None = None, allow_seed: bool = True,
               deadline: float = np.inf, warm: tuple | None = None,
-              expect: tuple[np.ndarray, float] | None = None) -> CycleFit:
+              expect: tuple[np.ndarray, float] | None = None, reseed: bool = True) -> CycleFit:
     """One cycle's pose from a warm start (`prior` (R, t)) or, failing that, from seeds.
+
+    With `reseed` False (the prior is a moment old), a warm start that fails is not followed by
+    seeds: the cycle is invalid, and the seeds wait until tracking has been lost for a while.
 
     `warm` (R, t, residuals (1,m)): the result of a warm start already run (a batch of cycles).
     `expect` (position (3,), bound m): where the object can be; a pose farther away is not valid.
@@ -330,8 +345,10 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         rms = np.sqrt(np.mean(r[0] ** 2))
         near = np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
             np.linalg.norm(tw[0] - expect[0]) <= expect[1]
-        if near and rms <= 4 * cfg.max_rms_rad:
-            R, t, r = Rw[0], tw[0], r[:1]
+        if near and rms <= (4 * cfg.max_rms_rad if reseed else cfg.give_up_rms_rad):
+            R, t, r = Rw[0], tw[0], r[:1]            # (outliers are dealt with below)
+        elif not reseed:
+            return CycleFit(Rw[0], tw[0], r[0], keep, ABOVE_RMS if near else JUMP)
     if R is None:
         if not allow_seed:
             return CycleFit(None, None, None, keep, OVER_BUDGET)
@@ -350,7 +367,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         if a.max() <= cfg.outlier_rad:
             break                                   # the common case: nothing to reject, no median needed
         bad = a > max(cfg.outlier_rad, 4 * 1.4826 * np.median(a))
-        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _clock() > deadline:
+        if not bad.any() or keep.sum() - bad.sum() < cfg.min_measurements or _wall() > deadline:
             break
         idx = np.flatnonzero(keep)
         keep[idx[bad]] = False
@@ -416,15 +433,21 @@ class CycleSolver:
         self.dropped: dict[int, int] = {}
         self.events: list[tuple[float, int, str, float]] = []
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
+        self._last = None                                # the last cycle's hits (see _carry)
+
+    def _velocity(self, t_c: float) -> np.ndarray | None:
+        """World velocity (3,) of the object from the last two valid poses, if they are recent."""
+        if self.p_prev2 is None or not (0 < self.t_prev - self.t_prev2 < 0.1) or t_c - self.t_prev > 0.1:
+            return None
+        return (self.t_vec_prev - self.p_prev2) / (self.t_prev - self.t_prev2)
 
     def _expect(self, t_c: float) -> tuple[np.ndarray, float] | None:
         """Constant-velocity prediction of the position at t_c and how far a real object can be from it."""
         if self.t_vec_prev is None or t_c - self.t_prev >= self.cfg.reseed_after_s:
             return None
         dt = t_c - self.t_prev
-        v = np.zeros(3)
-        if self.p_prev2 is not None and 0 < self.t_prev - self.t_prev2 < 0.1:
-            v = (self.t_vec_prev - self.p_prev2) / (self.t_prev - self.t_prev2)
+        v = self._velocity(t_c)
+        v = np.zeros(3) if v is None else v
         return self.t_vec_prev + v * dt, 0.5 * self.cfg.max_accel_mps2 * dt * dt + self.cfg.jump_margin_m
 
     @property
@@ -454,17 +477,36 @@ class CycleSolver:
         out[seen] = np.sqrt(ss[seen] / n[seen])
         return out
 
+    def _carry(self, t, lh, sensor, axis, angle):
+        """This cycle's hits plus the last cycle's of the (station, axis) sweeps this one lacks."""
+        pair = lh * 2 + axis
+        prev = self._last
+        self._last = (t, lh, sensor, axis, angle, pair)
+        if prev is None or not len(t):
+            return t, lh, sensor, axis, angle
+        t0 = float(t.min())
+        old = ~np.isin(prev[5], pair) & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
+        if not old.any():
+            return t, lh, sensor, axis, angle
+        return tuple(np.concatenate([p[old], a]) for p, a in zip(prev[:5], (t, lh, sensor, axis, angle)))
+
     def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
         t_c = float(np.median(t)) if len(t) else float("nan")
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
         use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
         t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
+        if self.cfg.carry_cycles > 0:
+            t, lh, sensor, axis, angle = self._carry(t, lh, sensor, axis, angle)
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
         key = (lh * 64 + sensor) * 2 + axis
         _, last = np.unique(key[::-1], return_index=True)
         pick = np.sort(len(key) - 1 - last)
-        return t_c, CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        v = self._velocity(t_c)
+        if v is not None:
+            prob.dp = v * (t[pick] - t_c)[:, None]
+        return t_c, prob
 
     def _split(self, prob: CycleProblem) -> tuple[CycleProblem, CycleProblem | None]:
         """(angles of the stations in use, angles of the dropped stations or None)."""
@@ -513,8 +555,7 @@ class CycleSolver:
                 self.events.append((t_c, int(k), "readmitted", off))
 
     def _fit(self, t_c: float, full: CycleProblem, warm=None, warm_key=None) -> CycleResult:
-        w0 = _clock()
-        deadline = w0 + self.cfg.cycle_budget_s
+        deadline = _wall() + self.cfg.cycle_budget_s
         prob, aside = self._split(full)
         if warm_key != frozenset(self.dropped):
             warm = None                 # the batch was solved with another set of stations
@@ -523,8 +564,11 @@ class CycleSolver:
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
         expect = self._expect(t_c)
+        # a warm start that fails a moment after a valid pose (a reflection, a cycle of few sensors) is
+        # not worth 32 seeds, which on such a cycle find wrong minima as often as right ones
+        fresh = t_c - self.t_prev < 0.5 * self.cfg.reseed_after_s
         f = fit_cycle(prob, self.stations, self.cfg, prior, allow_seed, deadline, warm if prior is not None else None,
-                      expect)
+                      expect, reseed=not fresh)
         if f.status in (GAVE_UP, ABOVE_RMS) and allow_seed:
             alt = self._drop_one(prob, t_c, prior, deadline)
             if alt is not None:
@@ -533,7 +577,6 @@ class CycleSolver:
         if f.status == OK:
             self._check_dropped(aside, f.R, f.t, t_c)
         st_rms = self._station_rms(prob, f)
-        self.spent_s += _clock() - w0
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
         rms = float(np.sqrt(np.mean(f.res ** 2)))
@@ -550,7 +593,10 @@ class CycleSolver:
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
-        return self._fit(*self._prepare(t, lh, sensor, axis, angle))
+        c0 = _clock()
+        r = self._fit(*self._prepare(t, lh, sensor, axis, angle))
+        self.spent_s += _clock() - c0
+        return r
 
     def solve_many(self, cycles: list[tuple]) -> list[CycleResult]:
         """Consecutive cycles (each a (t, lh, sensor, axis, angle) tuple, filtered), in order.
@@ -560,23 +606,31 @@ class CycleSolver:
         before it, else seeds). The results are those of `solve` on each in turn, at a fraction of
         the per-cycle overhead.
         """
+        c0 = _clock()
         preps = [self._prepare(*c) for c in cycles]
         warm = {}
         key = frozenset(self.dropped)
         if self.R_prev is not None and len(preps) > 1:
-            w0 = _clock()
+            w0 = _wall()
             used = [self._split(p)[0] for _, p in preps]
             idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
             if len(idx) > 1:
                 big = stack_problems([used[i] for i in idx])
                 k = len(idx)
-                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), np.repeat(self.t_vec_prev[None], k, 0),
+                # each cycle starts where the last two valid poses say the object is by then
+                t0s = np.stack([self._expect(preps[i][0])[0] for i in idx])
+                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), t0s,
                                         20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
                                         self.cfg.give_up_iters)
                 warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
-            self.spent_s += _clock() - w0
-        return [self._fit(t_c, p, warm.get(i), key) for i, (t_c, p) in enumerate(preps)]
+        out = []
+        for i, (t_c, p) in enumerate(preps):
+            out.append(self._fit(t_c, p, warm.get(i), key))
+            now = _clock()                      # the budget of the next cycle's seeding sees this one's cost
+            self.spent_s += now - c0
+            c0 = now
+        return out
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,

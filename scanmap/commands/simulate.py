@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--close-passes", type=int, metavar="N",
                         help="N times the camera leans in to 0.35-0.6 m of what it looks at (default 0)")
     parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
+    parser.add_argument("--robot", action="store_true", default=None,
+                        help="a robot arm in the cell (truth/robot_*: its URDF, joints and base as a calibration)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -41,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
                                            "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm",
-                                           "exposure_change", "close_passes")}
+                                           "exposure_change", "close_passes", "robot")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if args.speed:
         sim["speed_min"], sim["speed_max"] = args.speed
