@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from scanmap.config import ObstaclesConfig
+from scanmap.safeio import check_alloc
 
 from .boxes import Box, rect, yaw_pose
 
@@ -95,6 +96,7 @@ def _slice_footprints(p_F: np.ndarray, k: np.ndarray, nz: int, g: float) -> np.n
     ij = np.floor(p_F[:, :2] / g).astype(int)
     ij -= ij.min(axis=0)
     dims = ij.max(axis=0) + 1
+    check_alloc(tuple(dims), 5, "obstacle footprint grid (bool cells + int32 labels; raise [obstacles] grid)")
     area = np.zeros(nz)
     for z in range(nz):  # one pass per height slice (tens), not per point
         sel = k == z
@@ -168,6 +170,7 @@ def _best_height_cut(p_F: np.ndarray, g: float, min_points: int, max_candidates:
     dims = ijk.max(axis=0) + 1
     if dims[2] < 2:
         return None
+    check_alloc(tuple(dims), 5, "obstacle height-cut grid (bool cells + int32 labels; raise [obstacles] grid)")
     occ = np.zeros(dims, bool)
     occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
     below_n = np.cumsum(np.bincount(ijk[:, 2], minlength=dims[2]))
