@@ -244,6 +244,37 @@ def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: S
 
 # ------------------------------------------------------------------------------------------ stage
 
+def _bin(name: str, sel, valid_all, T_all, depth, cfg: StitchConfig, K, size) -> list[list[int]]:
+    """Groups (lists of frame positions) of the selected frames `sel` (n,) bool: by pose where there
+    are poses (valid_all (n,), T_all (n,4,4), scene depth (n,) m), the rest by time order.
+    size: (width, height) of the images."""
+    have_pose = sel & valid_all
+    if have_pose.sum() == 0:
+        warn(f"{name}: no frame has a tracker pose; grouping consecutive frames "
+             f"{cfg.max_group_size} at a time")
+        p_ok = np.flatnonzero(sel)
+        groups_pos = [list(p_ok[k:k + cfg.max_group_size]) for k in range(0, len(p_ok), cfg.max_group_size)]
+    else:
+        if cfg.binning == "coordinate":
+            groups_pos = binning.bin_by_coordinate(T_all, have_pose, axis=cfg.bin_axis, tolerance=cfg.bin_tolerance,
+                                                   max_group_size=cfg.max_group_size)
+        else:
+            groups_pos = binning.bin_by_view(T_all, have_pose, K, *size, depth,
+                                             min_overlap=cfg.min_overlap,
+                                             max_baseline_ratio=cfg.max_baseline_ratio, max_group_size=cfg.max_group_size)
+        if (sel & ~valid_all).any():
+            warn(f"{name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose "
+                 "grouped by time (their pairs are not checked against the tracker)")
+        # a frame alone in its group could never be stitched: frames without a pose (a tracking loss)
+        # and those binning left alone (a fast close pass outruns the baseline limit) go by time order,
+        # as consecutive frames of a hand-held camera overlap most; the homography checks decide
+        alone = [g[0] for g in groups_pos if len(g) == 1]
+        groups_pos = [g for g in groups_pos if len(g) > 1]
+        loose = np.union1d(np.flatnonzero(sel & ~valid_all), np.asarray(alone, int))
+        groups_pos += binning.group_by_time(loose, groups_pos, cfg.max_group_size, cfg.frame_step)
+    return groups_pos
+
+
 def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     """Stitch a session's amplitude images. Frames come only through session.load_frame/iter_frames.
 
@@ -279,29 +310,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     sel[positions] = True
     sel &= loaded
     have_pose = sel & valid_all
-    if have_pose.sum() == 0:
-        warn(f"{session.name}: no frame has a tracker pose; grouping consecutive frames "
-             f"{cfg.max_group_size} at a time")
-        p_ok = np.flatnonzero(sel)
-        groups_pos = [list(p_ok[k:k + cfg.max_group_size]) for k in range(0, len(p_ok), cfg.max_group_size)]
-    else:
-        if cfg.binning == "coordinate":
-            groups_pos = binning.bin_by_coordinate(T_all, have_pose, axis=cfg.bin_axis, tolerance=cfg.bin_tolerance,
-                                                   max_group_size=cfg.max_group_size)
-        else:
-            groups_pos = binning.bin_by_view(T_all, have_pose, K, w, h, np.where(loaded, med_depth, 0.0),
-                                             min_overlap=cfg.min_overlap,
-                                             max_baseline_ratio=cfg.max_baseline_ratio, max_group_size=cfg.max_group_size)
-        if (sel & ~valid_all).any():
-            warn(f"{session.name}: {int((sel & ~valid_all).sum())} frames without a valid tracker pose "
-                 "grouped by time (their pairs are not checked against the tracker)")
-        # a frame alone in its group could never be stitched: frames without a pose (a tracking loss)
-        # and those binning left alone (a fast close pass outruns the baseline limit) go by time order,
-        # as consecutive frames of a hand-held camera overlap most; the homography checks decide
-        alone = [g[0] for g in groups_pos if len(g) == 1]
-        groups_pos = [g for g in groups_pos if len(g) > 1]
-        loose = np.union1d(np.flatnonzero(sel & ~valid_all), np.asarray(alone, int))
-        groups_pos += binning.group_by_time(loose, groups_pos, cfg.max_group_size, cfg.frame_step)
+    groups_pos = _bin(session.name, sel, valid_all, T_all, np.where(loaded, med_depth, 0.0), cfg, K, (w, h))
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
 
     groups: list[GroupResult] = []
