@@ -123,9 +123,13 @@ def _local_input(source: str) -> Iterator[str]:
     if not fs.isdir(path):
         raise ScanmapError(f"{source} does not exist or is not a folder")
     tmp = tempfile.mkdtemp(prefix="scanmap-in-")
+    # keep the folder's name (and its parent's, for NAME/session): the session is named after it
+    parts = path.rstrip("/").split("/")
+    local = os.path.join(tmp, *parts[-2 if parts[-1] == "session" and len(parts) > 1 else -1:])
     try:
-        fs.get(path.rstrip("/") + "/", tmp + "/", recursive=True)
-        yield tmp
+        os.makedirs(local)
+        fs.get(path.rstrip("/") + "/", local + "/", recursive=True)
+        yield local
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -175,15 +179,17 @@ class _Warnings(logging.Handler):
         self.messages.append(record.getMessage())
 
 
-def _worker_progress(topic: str, name: str) -> Progress | None:
-    """A progress callback that sends ``(name, stage, i, n)`` to the client as a Dask event, at most
-    every PROGRESS_INTERVAL_S per session (and at each stage's start and end); None outside a worker."""
+def _on_worker(topic: str, name: str) -> tuple[str | None, Progress | None]:
+    """On a Dask worker: announce the task's start (attempts are counted from these events) and return
+    (worker address, a progress callback sending ``(name, stage, i, n)`` events to the client at most
+    every PROGRESS_INTERVAL_S, and at each stage's start and end). (None, None) outside a worker."""
     try:
         from distributed import get_worker
 
         worker = get_worker()
     except (ImportError, ValueError):
-        return None
+        return None, None
+    worker.log_event(topic, {"kind": "start", "name": name, "worker": worker.address})
     last = {"stage": "", "t": 0.0}
 
     def progress(stage: str, i: int, n: int) -> None:
@@ -191,26 +197,20 @@ def _worker_progress(topic: str, name: str) -> Progress | None:
         if stage != last["stage"] or i >= n or now - last["t"] >= PROGRESS_INTERVAL_S:
             last.update(stage=stage, t=now)
             worker.log_event(topic, {"kind": "stage", "name": name, "stage": stage, "i": int(i), "n": int(n)})
-    return progress
+    return worker.address, progress
 
 
 def run_job(work: Work, job: Job, progress: Progress | None = None, topic: str | None = None) -> dict:
     """Run ``work`` on one job and return its record (status, seconds, figures, error, warnings...).
 
     An error of the session itself (a ScanmapError, or a bug: its traceback is kept) is a "failed"
-    record, not an exception: it would fail again on any worker. Staging errors (an upload to remote
-    storage) raise, so that Dask retries the task.
+    record, not an exception: it would fail again on any worker. An upload of the outputs that fails
+    raises, so that Dask retries the task. ``topic``: the batch's event topic, when run as a Dask task.
     """
     worker_address = None
     if topic is not None:
-        progress = _worker_progress(topic, job.name) or progress
-        try:
-            from distributed import get_worker
-
-            worker_address = get_worker().address
-            get_worker().log_event(topic, {"kind": "start", "name": job.name, "worker": worker_address})
-        except (ImportError, ValueError):
-            pass
+        worker_address, worker_progress = _on_worker(topic, job.name)
+        progress = worker_progress or progress
     record = {"name": job.name, "source": job.source, "out": job.out, "status": "failed", "seconds": 0.0,
               "figures": {}, "files": {}, "error": None, "traceback": None, "warnings": [],
               "worker": worker_address or f"local pid {os.getpid()}", "attempts": 1}
@@ -256,6 +256,7 @@ def dask_client(scheduler: str | None = None, workers: int = 2, memory_limit: st
     memory shared out). The local scheduler reschedules a task once if its worker dies."""
     distributed = _distributed()
     import dask
+    from dask.utils import parse_bytes
 
     if scheduler:
         try:
@@ -272,16 +273,21 @@ def dask_client(scheduler: str | None = None, workers: int = 2, memory_limit: st
         return
     if workers < 1:
         raise ScanmapError(f"--workers must be at least 1, got {workers}")
-    # a worker holds only the task it runs: a task queued behind one that kills its worker would
-    # otherwise count that death against itself
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1,
-                          "distributed.scheduler.worker-saturation": 1.0}):
+    if memory_limit is not None:
         try:
-            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                               memory_limit=memory_limit or "auto", dashboard_address=None,
-                                               silence_logs=logging.ERROR)
-        except ValueError as exc:            # a memory limit Dask cannot parse
-            raise ScanmapError(f"cannot start a local Dask cluster: {exc}") from exc
+            if parse_bytes(memory_limit) <= 0:
+                raise ValueError("not positive")
+        except (ValueError, TypeError) as exc:
+            raise ScanmapError(f"bad worker memory limit {memory_limit!r} (e.g. 4GB): {exc}") from exc
+    # The worker's statistical profiler (a thread taking the GIL every 10 ms) and glibc's trimming of
+    # freed memory at 64 KiB (every big numpy temporary goes back to the OS: the clouds stage ran 2x
+    # slower) are off: tasks here are few and long.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1,
+                          "distributed.worker.profile.enabled": False,
+                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           memory_limit=memory_limit or "auto", dashboard_address=None,
+                                           silence_logs=logging.ERROR)
     with cluster, distributed.Client(cluster) as client:
         yield client
 
@@ -308,23 +314,38 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
         if msg.get("kind") == "stage" and on_progress is not None:
             on_progress(msg["name"], msg["stage"], msg["i"], msg["n"])
 
+    def capacity() -> int:
+        return max(1, sum(client.nthreads().values()))
+
     t0 = time.perf_counter()
     client.subscribe_topic(topic, handler)
     try:
-        futures = {client.submit(run_job, work, job, None, topic, key=f"scanmap-{job.name}-{uuid.uuid4().hex[:8]}",
-                                 retries=1, pure=False): job for job in jobs}
-        records: dict[str, dict] = {}
-        for fut in distributed.as_completed(futures):
-            job = futures.pop(fut)
+        pending, in_flight, records = list(jobs), {}, {}
+        done = distributed.as_completed()
+
+        def top_up() -> None:
+            # no more tasks out than worker threads: a task waiting on a worker behind one that kills
+            # it would have that death counted against it too (and die "twice" without ever running)
+            while pending and len(in_flight) < capacity():
+                job = pending.pop(0)
+                fut = client.submit(run_job, work, job, None, topic, key=f"scanmap-session-{uuid.uuid4().hex}",
+                                    retries=1, pure=False)
+                in_flight[fut] = job
+                done.add(fut)
+
+        top_up()
+        for fut in done:
+            job = in_flight.pop(fut)
             try:
                 rec = fut.result()
-            except Exception as exc:  # KilledWorker, an unpicklable result, a staging error twice
+            except Exception as exc:  # KilledWorker, an unpicklable result, a failed upload twice
                 rec = _failed_task(job, exc)
             # a result the client still holds is recomputed if its worker dies later: let it go
             fut.release()
             records[job.name] = rec
             if on_done is not None:
                 on_done(rec)
+            top_up()
         # a worker's events travel on the same stream before its result: the scheduler has them all now
         counted: dict[str, int] = {}
         for _, msg in client.get_events(topic):
@@ -337,13 +358,12 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
         rec = records[job.name]
         rec["attempts"] = max(rec["attempts"], counted.get(job.name, 1))
         sessions.append(rec)
-    info = client.scheduler_info()
     return {"format": "scanmap-batch", "version": 1, "sessions": sessions,
             "total": len(sessions), "ok": sum(r["status"] == "ok" for r in sessions),
             "failed": sum(r["status"] != "ok" for r in sessions),
             "retried": sum(r["attempts"] > 1 for r in sessions),
-            "seconds": time.perf_counter() - t0, "workers": len(info.get("workers", {})),
-            "scheduler": info.get("address")}
+            "seconds": time.perf_counter() - t0, "workers": len(client.nthreads()),
+            "scheduler": client.scheduler.address}
 
 
 # ------------------------------------------------------------------------------------------- outputs

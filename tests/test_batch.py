@@ -2,6 +2,7 @@
 `dask scheduler` and `dask worker` on loopback, dead workers, fsspec URLs."""
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -95,7 +96,9 @@ def test_local_cluster_matches_the_sequential_run(sims, sequential, capsys):
     assert rc == 1
     assert "error:" in err and "broken" in err and "not valid JSON" in err
     assert "1 of 4 sessions failed" in err
-    assert "[" in err and "done" in err, err         # the batch progress line
+    # the batch's progress beside the running sessions' stages, and its time left once one is done
+    assert re.search(r"^\[\d/4 done[^\]]*\] cell3\d: \w[\w ]* \d+/\d+", err, re.M), err
+    assert re.search(r"^\[\d/4 done(, 1 failed)?, ~\d+:\d\d left\]", err, re.M), err
     summary = json.loads((out / "batch.json").read_text())
     assert (summary["total"], summary["ok"], summary["failed"], summary["workers"]) == (4, 3, 1, 2)
     by_name = {r["name"]: r for r in summary["sessions"]}
@@ -251,6 +254,8 @@ def test_sessions_and_outputs_at_fsspec_urls(sims):
 
     rec = batch.run_job(work, job)
     assert rec["status"] == "ok", rec["error"]
+    rep = json.loads(fs.cat("/bucket/out/cell32/report.json"))
+    assert Path(rep["session"]).parent.name == "cell32"     # staged under its own name
     assert fs.isfile("/bucket/out/cell32/obstacles.sdf") and fs.isfile("/bucket/out/cell32/map.ply")
     missing = batch.run_job(work, batch.Job("gone", "memory://bucket/nothing", "memory://bucket/out/gone"))
     assert missing["status"] == "failed" and "memory://bucket/nothing does not exist" in missing["error"]

@@ -1,0 +1,129 @@
+"""Batch of sessions on Dask: 8 sample-size sessions on a 2-worker LocalCluster vs one after the other.
+
+Figures (one run, ratios from the same run):
+- speed-up: wall time of the sequential run / wall time of `scanmap reconstruct S1 ... S8 --workers 2`
+  (cluster start-up included). Target >= 1.7x on 2 cores.
+- outputs: the batch's files against the sequential run's, byte for byte (map.ply, camera_poses.txt,
+  every export) and report.json without its timings.
+- overhead per session: (a) a no-op task through the same run_batch on a warm 2-worker cluster
+  (scheduler round trip, serialisation of the config and of the record); (b) in the real batch,
+  (wall x workers - sum of the tasks' own time) / sessions: start-up, imports, idle tail. Target < 1 s.
+
+The sequential run is one process that runs the sessions one after the other through the same task
+function (one import of the pipeline, as a loop over `scanmap reconstruct` in one process would).
+Sessions are simulated first (30 frames like data_samples/sample, seeds 101-108; not timed).
+
+    PYTHONPATH=. python bench/bench_batch.py [--sessions 8] [--frames 30] [--workers 2] [--config F.toml]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+_SEQUENTIAL = (
+    "import functools, json, sys\n"
+    "from scanmap import batch\n"
+    "from scanmap.commands.reconstruct import reconstruct_one\n"
+    "from scanmap.config import load_config\n"
+    "cfg = load_config(sys.argv[1] or None)\n"
+    "work = functools.partial(reconstruct_one, cfg=cfg, options={})\n"
+    "jobs = batch.plan_jobs(sys.argv[3:], sys.argv[2])\n"
+    "print(json.dumps([batch.run_job(work, j) for j in jobs], default=float))\n"
+)
+
+
+def _noop(source: str, out: str, progress, cfg=None) -> dict:
+    return {"files": {}}
+
+
+def _noop_overhead(workers: int, n: int) -> float:
+    """Seconds per no-op task through run_batch on a warm cluster (the config travels with each)."""
+    import functools
+
+    from scanmap import batch
+    from scanmap.config import load_config
+
+    work = functools.partial(_noop, cfg=load_config(None))
+    jobs = [batch.Job(f"noop{k}", "/nonexistent", "/nonexistent") for k in range(n)]
+    with batch.dask_client(None, workers) as client:
+        batch.run_batch(client, jobs[:workers], work)       # warm: workers started, modules imported
+        t = time.perf_counter()
+        batch.run_batch(client, jobs, work)
+        return (time.perf_counter() - t) * workers / n
+
+
+def _compare(a: Path, b: Path) -> dict:
+    """Files byte-identical between two output folders, and whether the reports agree without timings."""
+    same, differ = [], []
+    for f in sorted(p.name for p in b.iterdir() if p.is_file() and p.suffix != ".html" and p.name != "report.json"):
+        (same if (a / f).is_file() and (a / f).read_bytes() == (b / f).read_bytes() else differ).append(f)
+    ra, rb = (json.loads((d / "report.json").read_text()) for d in (a, b))
+    ra.pop("timings_s"), rb.pop("timings_s")
+    return {"identical": same, "different": differ, "report_equal": ra == rb,
+            "report_equal_but_obstacles": {k: v for k, v in ra.items() if k != "obstacles"}
+            == {k: v for k, v in rb.items() if k != "obstacles"}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--config", default="", help="reconstruction config (default: the defaults)")
+    ap.add_argument("--work", default="/tmp/scanmap-bench-batch")
+    args = ap.parse_args()
+    work = Path(args.work)
+    py = sys.executable
+    sessions = []
+    for k in range(args.sessions):
+        sim = work / f"cell{101 + k}"
+        if not (sim / "session" / "session.json").is_file():
+            subprocess.run([py, "-m", "scanmap", "simulate", str(sim), "--seed", str(101 + k), "--frames",
+                            str(args.frames), "--faults", "all", "--quiet"], check=True, env=ENV)
+        sessions.append(str(sim / "session"))
+
+    t = time.perf_counter()
+    r = subprocess.run([py, "-c", _SEQUENTIAL, args.config, str(work / "seq"), *sessions], check=True,
+                       capture_output=True, text=True, env=ENV)
+    seq_wall = time.perf_counter() - t
+    seq = json.loads(r.stdout.strip().splitlines()[-1])
+    assert all(x["status"] == "ok" for x in seq), [x["error"] for x in seq]
+
+    t = time.perf_counter()
+    cmd = [py, "-m", "scanmap", "reconstruct", *sessions, "-o", str(work / "batch"), "--workers",
+           str(args.workers), "--quiet"] + (["--config", args.config] if args.config else [])
+    subprocess.run(cmd, check=True, env=ENV)
+    batch_wall = time.perf_counter() - t
+    summary = json.loads((work / "batch" / "batch.json").read_text())
+
+    comparisons = {s["name"]: _compare(work / "batch" / s["name"], work / "seq" / s["name"]) for s in seq}
+    task_s = sum(s["seconds"] for s in summary["sessions"])
+    res = {
+        "sessions": args.sessions, "frames": args.frames, "workers": args.workers,
+        "sequential_wall_s": seq_wall, "batch_wall_s": batch_wall, "speedup": seq_wall / batch_wall,
+        "sequential_task_s": [round(s["seconds"], 2) for s in seq],
+        "batch_task_s": [round(s["seconds"], 2) for s in summary["sessions"]],
+        "overhead_per_session_in_batch_s": (batch_wall * args.workers - task_s) / args.sessions,
+        "overhead_per_noop_task_s": _noop_overhead(args.workers, 40),
+        "all_files_identical": all(not c["different"] for c in comparisons.values()),
+        "maps_and_poses_identical": all({"map.ply", "camera_poses.txt"} <= set(c["identical"])
+                                        for c in comparisons.values()),
+        "reports_equal": sum(c["report_equal"] for c in comparisons.values()),
+        "reports_equal_but_obstacles": sum(c["report_equal_but_obstacles"] for c in comparisons.values()),
+        "different_files": {n: c["different"] for n, c in comparisons.items() if c["different"]},
+        "loadavg_1min_at_end": os.getloadavg()[0],
+    }
+    print(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
