@@ -9,8 +9,8 @@ Stages, each a function below with its config section, its inputs and its output
     stitching   Session, [stitch]                -> panoramas + homography check (a dict)
     fusion      Session, poses, [fusion]         -> FusionOutput (the fused map)
     tsdf        Session, poses, [fusion]         -> mesh.ply
-    obstacles   FusedMap, poses, [obstacles]     -> Obstacles (boxes, floor frame)
-    export      Obstacles, [reconstruct]         -> planner files
+    obstacles   FusedMap, poses, [obstacles]     -> ObstacleStage (boxes, floor frame, the cell: frame, crop, robot)
+    export      ObstacleStage, [reconstruct]     -> planner files, obstacles.bt, obstacles.binvox (cell frame)
     report      everything above                 -> report.json, report.html
 
 The pipeline receives an opened Session and never opens devices. Every pass (coarse clouds,
@@ -30,8 +30,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from scanmap import geometry
-from scanmap.camera import pixel_pitch
-from scanmap.config import CloudConfig, Config, FusionConfig, ObstaclesConfig, ReconstructConfig, RegistrationConfig
+from scanmap.config import CloudConfig, Config, FusionConfig, ReconstructConfig, RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
 from . import clouds as clouds_mod
@@ -112,13 +111,6 @@ def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
     lines += [f"{ti:.6f} {x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {r[0]:.8f} {r[1]:.8f} {r[2]:.8f} {r[3]:.8f}"
               for ti, x, r in zip(t, p, q)]
     path.write_text("\n".join(lines) + "\n")
-
-
-def _up_hint(T_world_camera: np.ndarray) -> np.ndarray:
-    """Mean 'up' of the cameras (optical frame: y points down): a hand-held camera is held upright."""
-    up = -T_world_camera[:, :3, 1].mean(axis=0)
-    n = np.linalg.norm(up)
-    return up / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -262,35 +254,26 @@ def tsdf_stage(session, T_world_camera: np.ndarray, positions: list[int], cfg: F
     return "mesh.ply"
 
 
-def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, cfg: ObstaclesConfig,
-                   expected_pose_error: float):
+def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, t_frames: np.ndarray, cfg: Config):
     """Conservative boxes from the map's occupied voxels, seen from the cameras ``T_world_camera
-    (k, 4, 4)``; None (with a warning) when the map gives none."""
-    from .obstacles import find_obstacles
+    (k, 4, 4)`` at times ``t_frames (k,)``, for the cell of ``[obstacles]`` (frame, crop, robot):
+    a pipelines.obstacles.stage.ObstacleStage, its result None (with a warning) when the map gives none."""
+    from .obstacles.stage import run_obstacles
 
     occupied = fused
-    if fused.tentative is not None and cfg.tentative_min_frames > 1:
+    if fused.tentative is not None and cfg.obstacles.tentative_min_frames > 1:
         # a tentative voxel seen once is good enough to complete the map's surface, not to make a box
         # (junk under a table would join its legs into one)
-        occupied = fused.subset(~fused.tentative | (fused.frames >= cfg.tentative_min_frames))
-    try:
-        return find_obstacles(occupied.points, None, cfg, occupied.voxel, registration_error=expected_pose_error,
-                              up_hint=_up_hint(T_world_camera), normals=occupied.normals,
-                              camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera))
-    except ScanmapError as exc:
-        warn(f"{session.name}: no obstacles: {exc}")
-        return None
+        occupied = fused.subset(~fused.tentative | (fused.frames >= cfg.obstacles.tentative_min_frames))
+    return run_obstacles(session, occupied, T_world_camera, cfg, t_frames)
 
 
-def export_stage(obstacles, out: Path, cfg: ReconstructConfig, name: str = "") -> dict[str, str]:
-    """The planner exports of the obstacle scene; {format: file name}. name: the session's, the default
-    prefix of the MJCF names."""
-    from .export import write_exports
+def export_stage(stage, out: Path, cfg: Config, name: str = "") -> dict[str, str]:
+    """The planner exports of the obstacle scene (and obstacles.bt, obstacles.binvox) in the cell's
+    frame; {format: file name}. name: the session's, the default prefix of the MJCF names."""
+    from .obstacles.stage import export_obstacles
 
-    if obstacles is None:
-        return {}
-    paths = write_exports(obstacles.scene, out, cfg.exports, cfg.export_name or name, cfg.export_floor)
-    return {f: p.name for f, p in paths.items()}
+    return export_obstacles(stage, out, cfg, cfg.reconstruct.export_name or name)
 
 
 def write_map(fused: FusedMap, out: Path) -> str:
@@ -307,6 +290,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     from .poses import prior_poses
     from .registration import register
     from .report import build_report
+    from .time_offset import resolve_time_offset
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -320,6 +304,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         priors = prior_poses(view, cfg.poses)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
+    with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
+        priors, time_offset = resolve_time_offset(view, priors, clouds.clouds, cfg)
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
@@ -340,14 +326,15 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     write_tum(out / "camera_poses.txt", priors.t[used_idx], reg.T_world_camera[used_idx])
     files["camera_poses"] = "camera_poses.txt"
     with timed(timings, "obstacles"):
-        obstacles = obstacle_stage(view, fusion.fused, reg.T_world_camera[used_idx], cfg.obstacles,
-                                   cfg.registration.expected_pose_error)
+        stage = obstacle_stage(view, fusion.fused, reg.T_world_camera[used_idx], priors.t[used_idx], cfg)
+    obstacles = stage.result
     with timed(timings, "export"):
-        files.update(export_stage(obstacles, out, cfg.reconstruct, session.name))
+        files.update(export_stage(stage, out, cfg, session.name))
     timings["total"] = time.perf_counter() - t0
 
     report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,
                           stitching=stitching, files=files, timings=timings)
+    report.update(time_offset.report_fields(), pose_decisions=reg.decisions)
     if cfg.reconstruct.report:
         from .report import write_report
 

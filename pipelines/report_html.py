@@ -145,6 +145,10 @@ def verdict(report: dict, evaluation: dict | None, below_floor: float = 0.0) -> 
         kinds[e.get("kind", "?")] = kinds.get(e.get("kind", "?"), 0) + 1
     if kinds:
         notes.append("tracker faults found and handled: " + ", ".join(f"{v} {k}" for k, v in kinds.items()))
+    to = report.get("time_offset") or {}
+    if to:
+        sig = f" +- {1000 * to['time_offset_sigma_s']:.1f}" if to.get("time_offset_sigma_s") is not None else ""
+        notes.append(f"camera-tracker time offset {1000 * to.get('time_offset_s', 0.0):.1f}{sig} ms ({to.get('status')})")
     rejected = (report.get("status_counts") or {}).get("rejected", 0)
     if rejected:
         notes.append(f"{rejected} frames rejected by the registration (left out of the map)")
@@ -189,7 +193,8 @@ def _export_links(out: Path, report: dict) -> list[dict]:
             "camera_poses": "camera path (TUM: t tx ty tz qx qy qz qw)", "sdf": "Gazebo (SDF 1.9)",
             "urdf": "URDF (static world: Gazebo, PyBullet)", "mjcf": "MuJoCo (MJCF)",
             "moveit": "MoveIt planning scene (.scene)", "json": "obstacles (scanmap JSON)",
-            "report_json": "this report, machine-readable", "stitching": "panorama stitching (JSON)"}
+            "report_json": "this report, machine-readable", "stitching": "panorama stitching (JSON)",
+            "octomap": "OctoMap occupancy tree (.bt)", "voxels": "occupancy voxels (binvox)"}
     files = dict(report.get("files") or {})
     files.setdefault("report_json", "report.json")
     for extra in ("evaluation.json", "stitching.json"):

@@ -4,8 +4,9 @@ for a linear motion the straightness (cylinder radius) and travelled distance; a
 Jumps are found as steps between two short local polynomial fits (before / after each sample boundary,
 order 0 for a static stream, order 2 for a moving one), thresholded at the larger of a floor and a
 multiple of the stream's own noise, so tracker jitter (0.1-1 mm) and slow drift do not raise alarms.
-Single-sample outliers ("spikes") are found against a running median. Frozen stretches are runs of
-bit-identical poses: a live tracker never repeats itself exactly.
+Single-sample outliers ("spikes") are found against a running median. Holds, losses and the event
+type are those of scanmap.faults: a held position is a hold even while the gyro keeps the orientation
+moving (a live tracker never repeats its position exactly).
 """
 from __future__ import annotations
 
@@ -19,18 +20,10 @@ from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from scanmap.errors import ScanmapError
+from scanmap.faults import FaultEvent, find_holds, find_losses, runs
 
 
-@dataclass
-class Event:
-    kind: str            # "step" | "spike" | "frozen" | "lost" | "gap"
-    t_start: float
-    t_end: float
-    i_start: int         # index into the input stream
-    i_end: int           # inclusive
-    size_mm: float = 0.0
-    angle_deg: float = 0.0
-    note: str = ""
+Event = FaultEvent   # the one event type of scanmap.faults (kinds "step" | "spike" | "frozen" | "hold" | "loss" | "gap")
 
 
 @dataclass
@@ -62,30 +55,19 @@ class TrackerReport:
 
 
 def _runs(mask: np.ndarray):
-    """(start, end_inclusive) of each run of True."""
-    m = np.r_[False, mask, False].astype(np.int8)
-    d = np.diff(m)
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1))
+    """(start, end_inclusive) of each run of True (scanmap.faults.runs, end made inclusive)."""
+    return [(a, b - 1) for a, b in runs(mask)]
 
 
 def find_frozen(t, T, min_samples=3, tol=1e-9, valid=None):
-    """Runs of >= min_samples identical valid poses (a hold while flagged invalid is a loss, not a freeze).
-    Returns (events, repeat_mask (n,) True on the repeats)."""
-    d = np.abs(np.diff(T.reshape(len(T), 16), axis=0)).max(axis=1)
-    same = d <= tol
-    if valid is not None:
-        same &= valid[1:] & valid[:-1]
-    rep = np.r_[False, same]
-    events = []
-    for a, b in _runs(same):
-        i0, i1 = a, b + 1            # a is the first repeat's predecessor: the last live sample
-        if i1 - i0 + 1 >= min_samples:
-            # the stretch lasts until the next live sample arrives
-            t_end = t[i1 + 1] if i1 + 1 < len(t) else t[i1]
-            events.append(Event("frozen", float(t[i0]), float(t_end), int(i0), int(i1),
-                                note=f"{i1 - i0 + 1} identical samples"))
-        else:
-            rep[a + 1:b + 2] = False
+    """Holds of >= min_samples valid samples whose position repeats (scanmap.faults.find_holds: kind
+    "frozen" when the orientation repeats too, "hold" when the gyro keeps it moving; a hold while
+    flagged invalid is a loss). Returns (events, repeat_mask (n,) True on the held samples)."""
+    valid = np.ones(len(t), bool) if valid is None else valid
+    events = find_holds(t, T, valid, min_s=0.0, min_samples=min_samples, rot_tol=tol, dead_reckoning=False)
+    rep = np.zeros(len(t), bool)
+    for e in events:
+        rep[e.i_start + 1:e.i_end + 1] = True
     return events, rep
 
 
@@ -169,14 +151,21 @@ def find_spikes(y, half_width, floor, n_sigma, trend_window=0):
     return [(a, b, float(mag[a:b + 1].max())) for a, b in _runs(mag > thr)], thr, med
 
 
+def _occupied_blocks(t, block_s, nb):
+    """Block number of each sample, renumbered over the occupied blocks only: (n,) int in [0, n). A time
+    gap of 1e9 s would otherwise ask bincount for 5e8 empty blocks (tens of GB)."""
+    b = np.minimum((t - t[0]) // block_s, nb - 1)
+    return np.unique(b, return_inverse=True)[1].reshape(-1)
+
+
 def _block_sigma(t, p_mm, block_s):
     """Per-axis noise (mm) of block_s means, from differences of neighbouring blocks (drift cancels)."""
     nb = int((t[-1] - t[0]) // block_s)
     if nb < 6:
         return 0.0
-    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
-    cnt = np.bincount(b, minlength=nb)
-    pb = np.stack([np.bincount(b, p_mm[:, j], nb) for j in range(3)], axis=1)[cnt > 0] / cnt[cnt > 0, None]
+    b = _occupied_blocks(t, block_s, nb)
+    cnt = np.bincount(b)
+    pb = np.stack([np.bincount(b, p_mm[:, j]) for j in range(3)], axis=1)[cnt > 0] / cnt[cnt > 0, None]
     return max(_mad_sigma(np.diff(pb[:, j])) for j in range(3)) / np.sqrt(2)
 
 
@@ -186,8 +175,8 @@ def _drift_rate(t, p_mm, block_s=2.0):
     nb = int((t[-1] - t[0]) // block_s)
     if nb < 4:
         return 0.0, float("inf")
-    b = np.minimum(((t - t[0]) // block_s).astype(int), nb - 1)
-    cnt = np.bincount(b, minlength=nb)
+    b = _occupied_blocks(t, block_s, nb)
+    cnt = np.bincount(b)
     ok = cnt > 0
     nb = int(ok.sum())
     if nb < 4:
@@ -205,18 +194,14 @@ def _drift_rate(t, p_mm, block_s=2.0):
     return 60.0 * speed, 60.0 * se
 
 
-def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: float | None = None) -> TrackerReport:
-    """Analyse a pose stream. t (n,) s, T (n,4,4) T_tracking_tracker, valid (n,) bool; cfg TrackerCheckConfig.
-
-    motion "static": tracker at rest; "linear": moved along a straight line (e.g. a robot's linear path)."""
-    if motion not in ("static", "linear"):
-        raise ScanmapError(f"tracker-check: unknown motion {motion!r} (static or linear)")
+def _prepare(t, T, valid):
+    """Arrays sorted by time, invalid where not finite; (t, T, valid, dt, dt_med)."""
     t = np.asarray(t, float)
     T = np.asarray(T, float)
-    valid = np.asarray(valid, bool) & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
     n = len(t)
     if n < 20:
         raise ScanmapError(f"tracker-check: only {n} poses; need at least 20")
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
     if np.any(np.diff(t) <= 0):
         order_ = np.argsort(t, kind="stable")
         t, T, valid = t[order_], T[order_], valid[order_]
@@ -224,11 +209,12 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     dt_med = float(np.median(dt[dt > 0])) if np.any(dt > 0) else 0.0
     if dt_med <= 0:
         raise ScanmapError("tracker-check: timestamps do not advance")
-    rate = 1.0 / dt_med
-    warnings = []
+    return t, T, valid, dt, dt_med
 
-    lost = [Event("lost", float(t[a]), float(t[b]), int(a), int(b), note=f"{b - a + 1} invalid samples")
-            for a, b in _runs(~valid)]
+
+def _stream_events(t, T, valid, dt, dt_med, cfg):
+    """Losses, gaps, holds (scanmap.faults) and the live valid samples (idx) the rest is measured on."""
+    lost = find_losses(t, valid, inner_only=False)
     gaps = [Event("gap", float(t[i]), float(t[i + 1]), int(i), int(i + 1), note=f"{dt[i]:.3f} s without a sample")
             for i in np.flatnonzero(dt > cfg.gap_factor * dt_med)]
     frozen, rep = find_frozen(t, T, cfg.frozen_min_samples, valid=valid)
@@ -236,7 +222,13 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     use = valid & ~rep
     idx = np.flatnonzero(use)
     if len(idx) < 20:
-        raise ScanmapError(f"tracker-check: only {len(idx)} live valid poses out of {n}")
+        raise ScanmapError(f"tracker-check: only {len(idx)} live valid poses out of {len(t)}")
+    return lost, gaps, frozen, idx
+
+
+def _jumps(t, T, idx, rate, dt_med, motion, cfg, gaps, frozen, lost):
+    """Spikes and steps of the live samples idx: (jumps, detection_limit_mm, clean (k, 3) mm with the
+    jumps taken out, rv_deg (k, 3) rotation vectors, steps, spikes, (step, spike) thresholds)."""
     tu = t[idx]
     p = T[idx, :3, 3]
     R = T[idx, :3, :3]
@@ -294,13 +286,20 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
     jumps.sort(key=lambda e: e.t_start)
     detection_limit = float(max(step_thr, spike_thr))
 
+    return jumps, detection_limit, clean, rv_deg, steps, spikes, (step_thr, spike_thr)
+
+
+def _noise_stats(tu, clean, rv_deg, rate, motion, cfg, idx, steps, spikes, frozen, lost, thresholds):
+    """Trend and high-pass noise of the cleaned series: (stats, trend, hp)."""
     # smooth trend (drift) and high-pass noise, on the series with the detected jumps taken out
+    step_thr, spike_thr = thresholds
     ks = max(3, int(round(cfg.smooth_s * rate)))
     if motion == "static":
         trend = uniform_filter1d(clean, ks, axis=0, mode="nearest")
     else:
         # a local quadratic follows the robot's accelerations; a running mean would call them noise
         kq = max(5, int(round(cfg.step_window_linear_s * rate)) | 1)
+        kq = min(kq, len(clean) - 1 + len(clean) % 2)     # savgol's window must fit the series (odd)
         trend = savgol_filter(clean, kq, 2, axis=0, mode="interp")
     hp = clean - trend
     stats = {"rate_hz": rate, "samples_used": int(len(idx)), "jumps_removed_before_stats": len(steps) + len(spikes),
@@ -311,76 +310,83 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
              "step_threshold_mm": float(step_thr), "spike_threshold_mm": float(spike_thr),
              "frozen_total_s": float(sum(e.t_end - e.t_start for e in frozen)),
              "lost_total_s": float(sum(e.t_end - e.t_start for e in lost))}
-    series = {"t": tu - t[0], "p_mm": clean, "trend_mm": trend, "hp_mm": hp, "t0": float(t[0]),
-              "events": jumps + frozen + lost}
-    reasons = []
-    if motion == "static":
-        mean = clean.mean(axis=0)
-        err = np.linalg.norm(clean - mean, axis=1)
-        dur = tu[-1] - tu[0]
-        tail = tu - tu[0] >= dur * (1 - cfg.final_fraction)
-        # drift rate over a long final window; its standard error from 2 s block means, because over
-        # seconds the coloured part of the jitter looks like drift
-        rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
-        final = clean[tail].mean(axis=0)
-        dev = np.linalg.norm(trend - final, axis=1)
-        # the 1 s trend still carries jitter: a noisy tracker settles "within" what its own trend wanders
-        settle_thr = max(cfg.settle_mm, 3.5 * np.sqrt(3) * _block_sigma(tu, clean, cfg.smooth_s))
-        outside = np.flatnonzero(dev > settle_thr)
-        if len(outside) == 0:
-            settle_t = 0.0
-        elif outside[-1] >= len(dev) - 1 - ks:
-            settle_t = None
-        else:
-            settle_t = float(tu[outside[-1] + 1] - tu[0])
-        if settle_t is not None and settle_t > dur * (1 - cfg.final_fraction):
-            # "settled" only in the final window that defines the final position proves nothing
-            settle_t = None
-        drift_rate, drift_rate_se = _drift_rate(tu[rate_tail], clean[rate_tail])
-        if drift_rate - 2 * drift_rate_se > cfg.max_drift_rate_mm_per_min:
-            reasons.append(f"still drifting {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min at the end "
-                           f"(limit {cfg.max_drift_rate_mm_per_min})")
-        elif drift_rate_se > cfg.max_drift_rate_mm_per_min:
-            warnings.append(f"drift rate {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min: too uncertain to judge; "
-                            "record longer")
-        stats.update({
-            "std_about_mean_mm": np.std(clean, axis=0).tolist(),
-            "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
-                             "p95": float(np.percentile(err, 95)), "max": float(err.max())},
-            "drift_mm": float(dev.max()), "settle_threshold_mm": settle_thr, "settling_time_s": settle_t,
-            "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
-            "mean_position_m": (mean / 1e3).tolist()})
-        series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
-        if settle_t is None:
-            reasons.append(f"position has not settled within {settle_thr:.2f} mm by the end "
-                           f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
+    return stats, trend, hp
+
+
+def _static_verdict(tu, clean, trend, stats, series, reasons, warnings, ks, cfg):
+    """Drift, settling and absolute error of a tracker at rest (fills stats, series, reasons, warnings)."""
+    mean = clean.mean(axis=0)
+    err = np.linalg.norm(clean - mean, axis=1)
+    dur = tu[-1] - tu[0]
+    tail = tu - tu[0] >= dur * (1 - cfg.final_fraction)
+    # drift rate over a long final window; its standard error from 2 s block means, because over
+    # seconds the coloured part of the jitter looks like drift
+    rate_tail = tu - tu[0] >= dur - min(max(cfg.final_fraction * dur, cfg.drift_rate_window_s), dur / 2)
+    final = clean[tail].mean(axis=0)
+    dev = np.linalg.norm(trend - final, axis=1)
+    # the 1 s trend still carries jitter: a noisy tracker settles "within" what its own trend wanders
+    settle_thr = max(cfg.settle_mm, 3.5 * np.sqrt(3) * _block_sigma(tu, clean, cfg.smooth_s))
+    outside = np.flatnonzero(dev > settle_thr)
+    if len(outside) == 0:
+        settle_t = 0.0
+    elif outside[-1] >= len(dev) - 1 - ks:
+        settle_t = None
     else:
-        c = clean.mean(axis=0)
-        _, _, Vt = np.linalg.svd(clean - c, full_matrices=False)
-        d = Vt[0]
-        s_along = (clean - c) @ d
-        perp = (clean - c) - np.outer(s_along, d)
-        r = np.linalg.norm(perp, axis=1)
-        s_tr = uniform_filter1d(s_along, ks, mode="nearest")
-        stroke = float(np.percentile(s_tr, 99.9) - np.percentile(s_tr, 0.1))
-        path = float(np.abs(np.diff(s_tr)).sum())
-        stats.update({"direction": d.tolist(), "cylinder_radius_mm": float(r.max()),
-                      "cylinder_radius_p99_mm": float(np.percentile(r, 99)),
-                      "line_rms_mm": float(np.sqrt(np.mean(r ** 2))),
-                      "stroke_mm": stroke, "path_length_mm": path})
-        if nominal_length_m is not None:
-            stats["nominal_length_mm"] = 1e3 * nominal_length_m
-            stats["length_error_mm"] = stroke - 1e3 * nominal_length_m
-            if abs(stroke - 1e3 * nominal_length_m) > cfg.length_tol_mm:
-                reasons.append(f"travelled {stroke:.2f} mm against a nominal {1e3 * nominal_length_m:.2f} mm "
-                               f"(tolerance {cfg.length_tol_mm} mm): scale error")
-        # straightness is judged on the trend: jitter is judged as noise, not twice
-        r_tr = np.linalg.norm(uniform_filter1d(perp, ks, axis=0, mode="nearest"), axis=1)
-        stats["cylinder_radius_trend_mm"] = float(r_tr.max())
-        if float(r_tr.max()) > cfg.max_cylinder_mm:
-            reasons.append(f"the smoothed line motion needs a cylinder of radius {r_tr.max():.2f} mm (limit "
-                           f"{cfg.max_cylinder_mm} mm): the path is not straight")
-        series.update({"along_mm": s_along, "dist_line_mm": r, "perp_mm": perp})
+        settle_t = float(tu[outside[-1] + 1] - tu[0])
+    if settle_t is not None and settle_t > dur * (1 - cfg.final_fraction):
+        # "settled" only in the final window that defines the final position proves nothing
+        settle_t = None
+    drift_rate, drift_rate_se = _drift_rate(tu[rate_tail], clean[rate_tail])
+    if drift_rate - 2 * drift_rate_se > cfg.max_drift_rate_mm_per_min:
+        reasons.append(f"still drifting {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min at the end "
+                       f"(limit {cfg.max_drift_rate_mm_per_min})")
+    elif drift_rate_se > cfg.max_drift_rate_mm_per_min:
+        warnings.append(f"drift rate {drift_rate:.2f} +- {drift_rate_se:.2f} mm/min: too uncertain to judge; "
+                        "record longer")
+    stats.update({
+        "std_about_mean_mm": np.std(clean, axis=0).tolist(),
+        "abs_error_mm": {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err ** 2))),
+                         "p95": float(np.percentile(err, 95)), "max": float(err.max())},
+        "drift_mm": float(dev.max()), "settle_threshold_mm": settle_thr, "settling_time_s": settle_t,
+        "final_drift_rate_mm_per_min": drift_rate, "final_drift_rate_se_mm_per_min": drift_rate_se,
+        "mean_position_m": (mean / 1e3).tolist()})
+    series.update({"err_mm": err, "dev_mm": dev, "mean_mm": mean})
+    if settle_t is None:
+        reasons.append(f"position has not settled within {settle_thr:.2f} mm by the end "
+                       f"(drift {dev.max():.2f} mm); let the tracker warm up and record again")
+
+
+def _linear_verdict(clean, stats, series, reasons, ks, nominal_length_m, cfg):
+    """Straightness and travelled distance of a linear motion (fills stats, series, reasons)."""
+    c = clean.mean(axis=0)
+    _, _, Vt = np.linalg.svd(clean - c, full_matrices=False)
+    d = Vt[0]
+    s_along = (clean - c) @ d
+    perp = (clean - c) - np.outer(s_along, d)
+    r = np.linalg.norm(perp, axis=1)
+    s_tr = uniform_filter1d(s_along, ks, mode="nearest")
+    stroke = float(np.percentile(s_tr, 99.9) - np.percentile(s_tr, 0.1))
+    path = float(np.abs(np.diff(s_tr)).sum())
+    stats.update({"direction": d.tolist(), "cylinder_radius_mm": float(r.max()),
+                  "cylinder_radius_p99_mm": float(np.percentile(r, 99)),
+                  "line_rms_mm": float(np.sqrt(np.mean(r ** 2))),
+                  "stroke_mm": stroke, "path_length_mm": path})
+    if nominal_length_m is not None:
+        stats["nominal_length_mm"] = 1e3 * nominal_length_m
+        stats["length_error_mm"] = stroke - 1e3 * nominal_length_m
+        if abs(stroke - 1e3 * nominal_length_m) > cfg.length_tol_mm:
+            reasons.append(f"travelled {stroke:.2f} mm against a nominal {1e3 * nominal_length_m:.2f} mm "
+                           f"(tolerance {cfg.length_tol_mm} mm): scale error")
+    # straightness is judged on the trend: jitter is judged as noise, not twice
+    r_tr = np.linalg.norm(uniform_filter1d(perp, ks, axis=0, mode="nearest"), axis=1)
+    stats["cylinder_radius_trend_mm"] = float(r_tr.max())
+    if float(r_tr.max()) > cfg.max_cylinder_mm:
+        reasons.append(f"the smoothed line motion needs a cylinder of radius {r_tr.max():.2f} mm (limit "
+                       f"{cfg.max_cylinder_mm} mm): the path is not straight")
+    series.update({"along_mm": s_along, "dist_line_mm": r, "perp_mm": perp})
+
+
+def _reasons(t, jumps, frozen, lost, stats, detection_limit, reasons, warnings, cfg):
     if jumps:
         reasons.append(f"{len(jumps)} jump(s): " + ", ".join(
             f"{e.size_mm:.1f} mm at {e.t_start - t[0]:.2f} s" if e.size_mm else f"{e.angle_deg:.2f} deg at "
@@ -396,6 +402,31 @@ def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: floa
         reasons.append(f"tracking lost for {stats['lost_total_s']:.2f} s")
     if detection_limit > 5.0:
         warnings.append(f"noise too high to detect jumps below {detection_limit:.1f} mm")
+
+
+def check_poses(t, T, valid, cfg, motion: str = "static", nominal_length_m: float | None = None) -> TrackerReport:
+    """Analyse a pose stream. t (n,) s, T (n,4,4) T_tracking_tracker, valid (n,) bool; cfg TrackerCheckConfig.
+
+    motion "static": tracker at rest; "linear": moved along a straight line (e.g. a robot's linear path)."""
+    if motion not in ("static", "linear"):
+        raise ScanmapError(f"tracker-check: unknown motion {motion!r} (static or linear)")
+    t, T, valid, dt, dt_med = _prepare(t, T, valid)
+    n, rate = len(t), 1.0 / dt_med
+    warnings: list[str] = []
+    lost, gaps, frozen, idx = _stream_events(t, T, valid, dt, dt_med, cfg)
+    jumps, detection_limit, clean, rv_deg, steps, spikes, thr = _jumps(t, T, idx, rate, dt_med, motion, cfg, gaps,
+                                                                       frozen, lost)
+    tu = t[idx]
+    stats, trend, hp = _noise_stats(tu, clean, rv_deg, rate, motion, cfg, idx, steps, spikes, frozen, lost, thr)
+    series = {"t": tu - t[0], "p_mm": clean, "trend_mm": trend, "hp_mm": hp, "t0": float(t[0]),
+              "events": jumps + frozen + lost}
+    reasons: list[str] = []
+    ks = max(3, int(round(cfg.smooth_s * rate)))
+    if motion == "static":
+        _static_verdict(tu, clean, trend, stats, series, reasons, warnings, ks, cfg)
+    else:
+        _linear_verdict(clean, stats, series, reasons, ks, nominal_length_m, cfg)
+    _reasons(t, jumps, frozen, lost, stats, detection_limit, reasons, warnings, cfg)
     return TrackerReport(motion, n, float(t[-1] - t[0]), rate, stats, jumps, frozen, lost, gaps,
                          not reasons, reasons, warnings, detection_limit, series)
 
@@ -464,8 +495,8 @@ def plot_report(rep: TrackerReport):
     t0 = s["t0"]
     for e in s["events"]:
         for a in ax:
-            if e.kind in ("frozen", "lost"):
-                a.axvspan(e.t_start - t0, e.t_end - t0, color="C3" if e.kind == "lost" else "C4", alpha=0.2)
+            if e.kind in ("frozen", "hold", "loss"):
+                a.axvspan(e.t_start - t0, e.t_end - t0, color="C3" if e.kind == "loss" else "C4", alpha=0.2)
             else:
                 a.axvline(e.t_start - t0, color="C3", lw=1, alpha=0.7)
     ax[0].legend(loc="upper right", fontsize=8) if rep.motion == "static" else None

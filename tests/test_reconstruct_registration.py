@@ -79,7 +79,8 @@ def test_switching_bias_and_frozen_frames_are_repaired():
     healthy = ~after & ~frozen
     np.testing.assert_allclose(res.T_world_camera[healthy], T_true[healthy])  # tracker kept where healthy
     assert res.segments[0]["status"] == "corrected"
-    assert all(res.status[i] == "bridged" for i in np.flatnonzero(frozen))
+    assert all(res.status[i] == "repaired" for i in np.flatnonzero(frozen))   # held pose replaced by ICP
+    assert {d["frame"] for d in res.decisions} >= set(np.flatnonzero(frozen | after).tolist())
 
 
 def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
@@ -94,3 +95,14 @@ def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
     T_prior[after] = geometry.make_T(np.eye(3), [0.3, 0, 0]) @ T_prior[after]
     res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
     assert not res.used[after].any() and res.used[~after].all()
+
+
+def test_no_healthy_stretch_is_a_clear_error():
+    import pytest
+
+    from scanmap.errors import ScanmapError
+
+    t, T_true, clouds = _setup(2, m=6)
+    pri = _priors(t, T_true, frozen=np.ones(len(t), bool))
+    with pytest.raises(ScanmapError, match="no healthy stretch"):
+        register(pri, clouds, RegistrationConfig())

@@ -6,7 +6,7 @@ frame = the tracking frame before any switching bias; floor at z = 0.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from devices.simulator.close_pass import ClosePassPath, plan_close_passes
 from devices.simulator.path import CalibrationPath, make_path
 from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, exposure_schedule, o3d301_camera, render_frame
-from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults
+from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply
 from scanmap.trajectory import write_tum
 
@@ -102,6 +102,7 @@ class Rig:
     exposure: np.ndarray | None = None   # (K,) exposure factor per frame (None: constant)
     _rc: object = None
     _rc_obstacles: object = None
+    timing: dict = field(default_factory=dict)   # tracker rate_hz, stamp_jitter_s, drop_share
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -138,7 +139,7 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     if not 0 <= cfg.close_passes <= 20:
         raise ScanmapError(f"close passes {cfg.close_passes} must be within 0..20")
     seed = int(cfg.seed)
-    scene = make_scene(seed, cfg.obstacles)
+    scene = make_scene(seed, cfg.obstacles, cfg.robot)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
     if cfg.motion == "calibration":
@@ -153,7 +154,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     T_tracker_camera = random_hand_eye(seed)
     T_stored = perturb_pose(T_tracker_camera, cfg.hand_eye_error_mm, cfg.hand_eye_error_deg, seed)
     T_camera_tracker = geometry.invert(T_tracker_camera)
-    t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / cfg.tracker_rate)
+    timing = {"rate_hz": float(cfg.tracker_rate), "stamp_jitter_s": 0.0, "drop_share": 0.0}
+    if cfg.faults == "all" and cfg.draw_timing:
+        timing = timing_for_seed(seed)
+    t_trk = np.arange(0.0, t_end + 1e-9, 1.0 / timing["rate_hz"])
 
     def tracker_position(t: float) -> np.ndarray:
         return (path.poses(np.array([t])) @ T_camera_tracker)[0, :3, 3]
@@ -161,11 +165,12 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]),
                          tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
-    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=cfg.tracker_rate)
+    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=timing["rate_hz"],
+                           stamp_jitter_s=timing["stamp_jitter_s"], drop_share=timing["drop_share"])
     exposure = None if cfg.exposure_change == 1 else exposure_schedule(cfg.frames, cfg.exposure_change,
                                                                        np.random.default_rng([seed, 1313]))
     return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
-               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure)
+               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure, timing=timing)
 
 
 def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
@@ -187,7 +192,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
 
     devices = {
         "camera": {"kind": "simulated", "model": "ifm O3D301 (simulated)", "frame_rate_hz": cfg.frame_rate},
-        "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": cfg.tracker_rate},
+        "tracker": {"kind": "simulated", "model": "Lighthouse tracker (simulated)", "rate_hz": rig.timing["rate_hz"]},
     }
     extra = {"simulated": {"seed": seed, "faults": cfg.faults, "truth": "../truth"}}
     surf_p: list[np.ndarray] = []
@@ -201,8 +206,7 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             # stream the tracker up to a little past this frame, as a live recording would
             upto = int(np.searchsorted(t_trk, t_frames[i] + 0.2))
             if upto > written_to:
-                T_out, v_out = faults.apply(t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
-                writer.add_poses(t_trk[written_to:upto], T_out, v_out)
+                _add_poses(writer, faults, t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
                 written_to = upto
             fr = rig.render(i)
             writer.add_frame(float(t_frames[i]), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
@@ -217,15 +221,21 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
-            T_out, v_out = faults.apply(t_trk[written_to:], T_world_tracker_true[written_to:])
-            writer.add_poses(t_trk[written_to:], T_out, v_out)
+            _add_poses(writer, faults, t_trk[written_to:], T_world_tracker_true[written_to:])
 
     pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
     _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
                  T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise,
-                 float(np.mean(valid_share)), flying_total)
+                 float(np.mean(valid_share)), flying_total, rig.timing)
     return SimulationResult(out, session_dir, truth_dir, cfg.frames, len(t_trk), float(np.mean(valid_share)),
                             len(pts), time.monotonic() - t_wall)
+
+
+def _add_poses(writer, faults: TrackerFaults, t: np.ndarray, T_world_tracker: np.ndarray) -> None:
+    """The faulty stream of true times t as the host sees it: stamps jittered, some samples dropped."""
+    T_out, v_out = faults.apply(t, T_world_tracker)
+    ts, keep = faults.stamps(t)
+    writer.add_poses(ts[keep], T_out[keep], v_out[keep])
 
 
 def obstacle_planning_scene(scene: Scene):
@@ -244,7 +254,7 @@ def obstacle_planning_scene(scene: Scene):
 
 def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk, T_world_tracker, events,
                  jitter_mm, T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise, valid_share,
-                 flying_total) -> None:
+                 flying_total, timing: dict | None = None) -> None:
     import open3d as o3d
 
     write_tum(truth / "camera_poses.txt", t_frames, T_world_camera,
@@ -260,7 +270,7 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
     }
     (truth / "obstacles.json").write_text(dumps_compact(obstacles))
     (truth / "faults.json").write_text(dumps_compact({
-        "mode": cfg.faults, "jitter_mm": jitter_mm,
+        "mode": cfg.faults, "jitter_mm": jitter_mm, "timing": timing,
         "events": [e.to_dict() for e in events]}))
     write_labelled_ply(truth / "surface_samples.ply", pts, labs)
     meta = {
@@ -278,4 +288,12 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
                   "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
     }
+    if scene.robot is not None:
+        # the arm as `scanmap reconstruct --robot --joints --calibration` takes it
+        (truth / "robot_calibration.json").write_text(dumps_compact(
+            {"T_base_vr": np.linalg.inv(scene.robot.T_world_base).tolist(), "source": "simulator truth"}))
+        (truth / "robot_joints.csv").write_text(scene.robot.joints_csv())
+        meta["robot"] = {"urdf": scene.robot.urdf, "label": scene.robot_label, "joints": scene.robot.joints,
+                         "T_world_base": scene.robot.T_world_base.tolist()}
+        meta["files"].update({"robot_calibration": "robot_calibration.json", "robot_joints": "robot_joints.csv"})
     (truth / "truth.json").write_text(dumps_compact(meta))

@@ -52,17 +52,23 @@ def _kind(source: str) -> tuple[str, str]:
     raise ScanmapError(f"unknown source {source!r}: expected usb[://SERIAL], pcap://FILE, FILE.pcap.gz or FILE.rec.gz")
 
 
+def _sensors(cfg: dict) -> int:
+    """Number of sensors a device config lists (0 when its lighthouse_config is malformed)."""
+    lc = cfg.get("lighthouse_config")
+    pts = lc.get("modelPoints") if isinstance(lc, dict) else None
+    return len(pts) if isinstance(pts, list) else 0
+
+
 def _stream_summary(key, d) -> dict:
     import numpy as np
     imu = d.imu_array()
     span = float(imu[-1, 0] - imu[0, 0]) if len(imu) > 1 else 0.0
     cfg = d.config or {}
-    lc = cfg.get("lighthouse_config", {})
     sync = np.asarray(d.lh2_sync).reshape(-1, 5)
     return {
         "device": d.name, "usb": list(key) if key else None, "product_id": f"0x{d.product_id:04x}",
         "serial": cfg.get("device_serial_number"), "model": cfg.get("model_number"),
-        "sensors": len(lc.get("modelPoints", [])),
+        "sensors": _sensors(cfg),
         "reports": {(f"0x{k:02x}" if isinstance(k, int) else f"feature 0x{k[1]:02x}" if isinstance(k, tuple)
                      else str(k)): v for k, v in d.counts.items()
                     if not (isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature")},
@@ -108,7 +114,7 @@ def _run_info(args) -> int:
                 continue
             cfg = d.config or {}
             devs.append({"device": name, "serial": cfg.get("device_serial_number"),
-                         "sensors": len(cfg.get("lighthouse_config", {}).get("modelPoints", [])),
+                         "sensors": _sensors(cfg),
                          "events": {op: len(tab["t"]) for op, tab in d.events.items()}})
         out.update(lines=rec.lines, duration_s=round(rec.duration, 3), warnings=rec.warnings, devices=devs,
                    basestation_poses=sorted(rec.lh_poses),
@@ -179,16 +185,16 @@ class _Progress:
 
 
 def _solve(args, target: str):
-    from devices.lighthouse.offline import solve_file
-    from scanmap.errors import warn
     from pathlib import Path
+
+    from devices.lighthouse.offline import solve_file
+    from scanmap.errors import ScanmapError, warn
     res = solve_file(f"pcap://{target}" if _kind(args.source)[0] == "pcap" else target, args.calibration,
                      args.device, getattr(args, "frame", "head"), getattr(args, "cycle", None), progress=_Progress())
     for m in res.warnings:
         warn(f"{Path(target).name}: {m}")
     print(f"base-station poses: {res.station_source}", file=sys.stderr)
     if not res.devices:
-        from scanmap.errors import ScanmapError
         raise ScanmapError(f"no device with angles to solve in {target}")
     return res
 
@@ -204,7 +210,7 @@ def _run_solve(args) -> int:
     import numpy as np
 
     from devices.lighthouse.merit import format_merit
-    from scanmap.errors import ScanmapError
+    from scanmap.errors import ScanmapError, warn
     from scanmap.session import PoseStream, write_poses_csv
 
     kind, target = _kind(args.source)
@@ -219,18 +225,13 @@ def _run_solve(args) -> int:
     for d, fm in zip(res.devices, merits):
         sol = d.sol
         path = out if not many else out.with_name(f"{out.stem}_{d.serial or d.name}{out.suffix}")
-        if args.imu:
+        stream = PoseStream(sol.t, sol.T_world_obj, sol.valid)
+        if args.imu and d.imu is None:
+            warn(f"{d.name}: no IMU samples; poses at the optical rate")
+        elif args.imu:
             from devices.lighthouse.imu import imu_rate_poses
-            if d.imu is None:
-                warn_imu = f"{d.name}: no IMU samples; poses at the optical rate"
-                from scanmap.errors import warn
-                warn(warn_imu)
-                write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
-            else:
-                t, T, ok = imu_rate_poses(sol, *d.imu)
-                write_poses_csv(path, PoseStream(t, T, ok))
-        else:
-            write_poses_csv(path, PoseStream(sol.t, sol.T_world_obj, sol.valid))
+            stream = PoseStream(*imu_rate_poses(sol, *d.imu))
+        write_poses_csv(path, stream)
         q = path.with_suffix(".quality.csv")
         rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
                        zip(sol.t, np.nan_to_num(sol.rms_rad, nan=-1), sol.sensors, sol.measurements,
