@@ -64,7 +64,8 @@ def test_faults_are_repaired(sim, result):
     idx = np.searchsorted(tt, t - 1e-6)
     d, a = geometry.pose_error(T, Tt[idx])
     rep = json.loads((result / "report.json").read_text())
-    assert {e["kind"] for e in rep["faults"]} >= {"jump", "loss"}
+    kinds = {e["kind"] for e in rep["faults"]}
+    assert "loss" in kinds and kinds & {"jump", "step"}    # the simulator draws returning jumps or steps
     assert len(t) >= 0.85 * len(tt)
     # a 6 s recording (the tracker-only baseline is 20-30 mm RMSE): the bias after the loss is
     # estimated from few frames, so this is looser than the 80-frame targets (3 mm / 10 mm)

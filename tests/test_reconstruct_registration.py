@@ -94,7 +94,10 @@ def test_small_segment_offsets_are_not_applied_and_wild_ones_are_rejected():
     T_prior = T_true.copy()
     T_prior[after] = geometry.make_T(np.eye(3), [0.3, 0, 0]) @ T_prior[after]
     res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
-    assert not res.used[after].any() and res.used[~after].all()
+    assert res.used[~after].all()
+    # no frame is fused at the 30 cm guess: a frame of that segment is used only if the depth found its pose
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert d[after & res.used].max(initial=0.0) < 0.005, d[after]
 
 
 def test_no_healthy_stretch_is_a_clear_error():
