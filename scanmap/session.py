@@ -26,7 +26,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from scanmap import geometry, importers
+from scanmap import geometry, importers, safeio
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
 # the reading interface lives in session_base (shared with the importers); it is this module's too
@@ -44,7 +44,7 @@ POSES_HEADER = "t,tx,ty,tz,qx,qy,qz,qw,valid"
 def _parse_T(value, what: str) -> np.ndarray:
     try:
         T = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise SessionError(f"{what} is not a 4x4 matrix of numbers") from None
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise SessionError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}")
@@ -60,6 +60,8 @@ def _csv_rows(path: Path, header: str) -> Iterator[tuple[int, list[str]]]:
         text = path.read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         raise SessionError(f"{path} is missing") from None
+    except OSError as exc:          # a directory, a symlink loop, unreadable
+        raise SessionError(f"cannot read {path}: {exc.strerror or exc}") from None
     lines = text.split("\n")
     if not lines or lines[0].strip() != header:
         raise SessionError(f"{path.name}: header must be {header!r}, got {lines[0].strip()[:60]!r}")
@@ -90,8 +92,10 @@ def parse_poses_csv_text(rows: Iterable[tuple[int, list[str]]], name: str = "pos
         if not all(math.isfinite(x) for x in vals) or vals[8] not in (0.0, 1.0):
             bad += 1
             continue
-        qn = math.sqrt(sum(x * x for x in vals[4:8]))
-        if qn < 1e-6:
+        # scale before the norm: components of 1e155 would overflow it to inf and normalise to zero
+        qs = max(abs(x) for x in vals[4:8])
+        qn = qs * math.sqrt(sum((x / qs) ** 2 for x in vals[4:8])) if qs > 0 else 0.0
+        if qn < 1e-6 or max(abs(x) for x in vals[1:4]) > safeio.MAX_COORD_M:
             bad += 1
             continue
         t.append(vals[0]); p.append(vals[1:4]); q.append([x / qn for x in vals[4:8]]); v.append(vals[8] > 0.5)
@@ -169,12 +173,9 @@ def _read_frames_csv(session_dir: Path) -> tuple[list[FrameRecord], list[str]]:
 
 def load_session_dir(path: Path) -> Session:
     meta_path = path / "session.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(f"{path} has no session.json (not a scanmap session)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{meta_path} is not valid JSON: {exc}") from None
+    if not meta_path.exists() and not meta_path.is_symlink():
+        raise SessionError(f"{path} has no session.json (not a scanmap session)")
+    meta = safeio.read_json(meta_path, str(meta_path), expect=None, error=SessionError)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise SessionError(f"{meta_path}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT_NAME!r}")
     if meta.get("version") != FORMAT_VERSION:
@@ -190,8 +191,11 @@ def load_session_dir(path: Path) -> Session:
     if poses is None:
         warn(f"{path.name}: no poses.csv; frames have no tracker poses")
         poses = PoseStream(np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0, bool))
+    devices = meta.get("devices") or {}
+    if not isinstance(devices, dict):
+        raise SessionError(f"{meta_path}: devices must be an object, got {type(devices).__name__}")
     return Session(path, camera, frames, poses, T_tracker_camera, str(meta.get("tracking_frame", "lighthouse")),
-                   dict(meta.get("devices") or {}), meta, msgs, kind="scanmap")
+                   devices, meta, msgs, kind="scanmap")
 
 
 def open_session(path: str | Path, camera: CameraModel | None = None) -> Session:

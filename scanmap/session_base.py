@@ -15,7 +15,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from scanmap import geometry
+from scanmap import geometry, safeio
 from scanmap.camera import CameraModel
 from scanmap.config import PosesConfig
 from scanmap.errors import SessionError, warn
@@ -238,6 +238,7 @@ def read_png(path: Path) -> np.ndarray:
 
     if not path.is_file():
         raise SessionError(f"{path} is missing")
+    safeio.check_png(path, safeio.MAX_IMAGE_BYTES, SessionError)   # before decoding: a 876 KB PNG can be 1.8 GB
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise SessionError(f"{path} is not a readable image")

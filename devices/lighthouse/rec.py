@@ -6,16 +6,17 @@ line of a truncated stream, garbage) are skipped and counted in `Recording.warni
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
 from scanmap.errors import ScanmapError
+from scanmap.safeio import loads_json
 
 from .basestation import pose7_to_T
-from .gzio import read_gzip_tolerant
+from .gzio import MAX_LINE, LineCounter, iter_gzip_lines
 
 # op -> (column names, number of numeric fields expected after the op)
 _NUMERIC_OPS = {
@@ -104,6 +105,11 @@ def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, int]:
 
 def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
     """Parse the decompressed text of a recording."""
+    return parse_rec_lines(text.splitlines(), path, problems)
+
+
+def parse_rec_lines(lines: Iterable[str], path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
+    """Parse the lines of a recording, one at a time (``lines`` may be a generator over a stream)."""
     rows: dict[tuple[str, str], list[list[float]]] = {}
     configs: dict[str, dict] = {}
     lh_poses: dict[str, np.ndarray] = {}
@@ -111,7 +117,7 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
     counts: dict[tuple[str, str], int] = {}
     warnings = list(problems or [])
     n_lines = bad = 0
-    for line in text.splitlines():
+    for line in lines:
         n_lines += 1
         parts = line.split()
         if len(parts) < 3:
@@ -127,8 +133,8 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
             continue
         if op == "CONFIG":
             try:
-                configs[dev] = json.loads(line.split("CONFIG", 1)[1])
-            except (json.JSONDecodeError, IndexError):
+                configs[dev] = loads_json(line.split("CONFIG", 1)[1], f"{dev} CONFIG", expect=dict)
+            except ScanmapError:
                 bad += 1
             continue
         if dev == "OPTION":
@@ -161,7 +167,9 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
     devices: dict[str, RecDevice] = {}
     for (dev, op), r in rows.items():
         a, n_bad = _to_float(r)
-        bad += n_bad
+        finite = np.all(np.isfinite(a), axis=1)     # inf/NaN fields would reach int() and indexing downstream
+        a = a[finite]
+        bad += n_bad + int((~finite).sum())
         if not len(a):
             continue
         d = devices.setdefault(dev, RecDevice(dev))
@@ -180,15 +188,17 @@ def read_rec(path: str | Path) -> Recording:
     if not p.exists():
         raise ScanmapError(f"recording not found: {p}")
     problems: list[str] = []
+    counter = LineCounter()
     try:
-        raw = read_gzip_tolerant(p, problems)
+        # line by line from the stream: a 400 KB gzip bomb of newlines must not become 400 MB of text;
+        # a line cut by a truncated stream is dropped rather than parsed as half a number
+        rec = parse_rec_lines(iter_gzip_lines(p, problems, counter), p, problems)
     except OSError as e:
         raise ScanmapError(f"cannot read recording {p}: {e.strerror}") from None
-    text = raw.decode("utf-8", errors="replace")
-    if problems and not text.endswith("\n"):
-        # the last line was cut mid-way: drop it rather than parse half a number
-        text = text[: text.rfind("\n") + 1]
-    rec = parse_rec_text(text, p, problems)
+    rec.warnings = list(problems) + rec.warnings      # stream damage is known only once it is read
+    if counter.too_long:
+        rec.warnings.append(f"{counter.too_long} line(s) over {MAX_LINE} bytes skipped")
+    rec.lines = counter.lines
     if rec.lines == 0:
         raise ScanmapError(f"no readable lines in recording {p}")
     return rec
