@@ -83,15 +83,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--work", default="/tmp/scanmap-vs-o3d")
     ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--tum", help="the TUM slice (default: ../shared/data/tum_fr1_rpy)")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     from scanmap.session import open_session
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    tum = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
-    if not tum.is_dir():
-        tum = ROOT.parents[1] / "shared" / "data" / "tum_fr1_rpy"
+    # shared/ sits beside the repository, or one level up from a git worktree (as tests/conftest.py)
+    tum = Path(args.tum) if args.tum else next(
+        (p for p in (ROOT.parent / "shared" / "data" / "tum_fr1_rpy", ROOT.parents[1] / "shared" / "data" / "tum_fr1_rpy")
+         if p.is_dir()), ROOT.parent / "shared" / "data" / "tum_fr1_rpy")
     results = {}
     for name in args.sessions:
         path = _sim_session(work, args.frames, args.seed) if name == "sim" else tum if name == "tum" else Path(name).resolve()
