@@ -173,20 +173,10 @@ def _footprint_radius(obst_kind: str, dims: dict) -> float:
     return 0.5 * float(np.hypot(dims["sx"], dims["sy"]))
 
 
-def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -> Scene:
-    """A random cell: obstacles near the origin, fence walls around, floor at z = 0; with `robot`,
-    a robot arm among them (its own label, not an obstacle: the map must lose it).
-
-    The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
-    rng = np.random.default_rng([seed, 101])
-    rng_robot = np.random.default_rng([seed, 707])
-    n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
-    if not 4 <= n <= 8:
-        from scanmap.errors import ScanmapError
-        raise ScanmapError(f"obstacle count must be 4..8, got {n}")
-    kinds = ["table", "pedestal"] + ["box"] * (n - 2)
+def _obstacle_specs(rng, n: int, robot: bool) -> list[tuple[str, dict]]:
+    """(kind, dimensions) of each obstacle: a table, a pedestal, boxes; the robot's reach last."""
     specs = []
-    for k in kinds:
+    for k in ["table", "pedestal"] + ["box"] * (n - 2):
         if k == "table":
             d = {"sx": rng.uniform(0.8, 1.4), "sy": rng.uniform(0.55, 0.9), "h": rng.uniform(0.7, 0.8)}
         elif k == "pedestal":
@@ -198,8 +188,11 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
         from devices.simulator.robot_arm import REACH_RADIUS
 
         specs.append(("robot", {"radius": REACH_RADIUS}))
+    return specs
 
-    # rejection-sample non-overlapping footprints (circles) in a disk that grows if crowded
+
+def _place_footprints(rng, specs) -> list[tuple[float, float, float]]:
+    """(x, y, radius) per spec: rejection-sampled non-overlapping circles in a disk that grows if crowded."""
     placed: list[tuple[float, float, float]] = []
     disk = 1.0
     for k, d in specs:
@@ -215,9 +208,76 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
                 break
         else:  # pragma: no cover - the disk keeps growing, so this cannot happen in practice
             raise RuntimeError("could not place obstacles")
+    return placed
+
+
+def _obstacle_parts(kind: str, d: dict, x: float, y: float, yaw: float) -> list[Part]:
+    """The solid parts of one obstacle standing on the floor at (x, y), turned by yaw."""
+    if kind == "box":
+        return [Part("box", _T(yaw, (x, y, d["h"] / 2)), size=np.array([d["sx"], d["sy"], d["h"]]))]
+    if kind == "pedestal":
+        return [Part("cylinder", _T(0.0, (x, y, d["h"] / 2)), radius=d["radius"], length=d["h"])]
+    top_t = 0.04
+    leg = 0.05
+    Tt = _T(yaw, (x, y, d["h"] - top_t / 2))
+    parts = [Part("box", Tt, size=np.array([d["sx"], d["sy"], top_t]))]
+    leg_h = d["h"] - top_t
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            off = np.array([sx * (d["sx"] / 2 - leg), sy * (d["sy"] / 2 - leg), 0.0])
+            c = Tt[:3, :3] @ off + np.array([x, y, leg_h / 2])
+            parts.append(Part("box", _T(yaw, c), size=np.array([leg, leg, leg_h])))
+    return parts
+
+
+def _fence(rng, obstacle_radius: float, first_id: int) -> tuple[list[Obstacle], float, float]:
+    """The four fence walls, far enough that a path 1-2 m outside the obstacles fits with a margin;
+    returns them and the fence's half extents (hx, hy)."""
+    path_radius = obstacle_radius + 1.5
+    hx = path_radius + rng.uniform(0.7, 1.2)
+    hy = path_radius + rng.uniform(0.7, 1.2)
+    wall_h = rng.uniform(1.4, 2.2)
+    th = 0.04
+    walls = [("wall_south", (0.0, -hy - th / 2), (2 * hx, th)), ("wall_north", (0.0, hy + th / 2), (2 * hx, th)),
+             ("wall_west", (-hx - th / 2, 0.0), (th, 2 * hy)), ("wall_east", (hx + th / 2, 0.0), (th, 2 * hy))]
+    out = [Obstacle(first_id + i, name, "wall",
+                    [Part("box", _T(0.0, (cx, cy, wall_h / 2)), size=np.array([sx, sy, wall_h]))])
+           for i, (name, (cx, cy), (sx, sy)) in enumerate(walls)]
+    return out, hx, hy
+
+
+def _scene_mesh(hx: float, hy: float, labelled_parts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices (v, 3), triangles (f, 3) and triangle labels (f,) of the floor quad (label 0, reaching
+    slightly beyond the fence so no gap shows at the wall foot) and of (label, Part) pairs."""
+    fx, fy = hx + 0.2, hy + 0.2
+    verts = [np.array([[-fx, -fy, 0], [fx, -fy, 0], [fx, fy, 0], [-fx, fy, 0]], float)]
+    tris = [np.array([[0, 1, 2], [0, 2, 3]], np.int32)]
+    labels = [np.zeros(2, np.int32)]
+    nv = 4
+    for label, p in labelled_parts:
+        v, f = part_mesh(p)
+        verts.append(v)
+        tris.append(f + nv)
+        labels.append(np.full(len(f), label, np.int32))
+        nv += len(v)
+    return np.vstack(verts), np.vstack(tris), np.concatenate(labels)
+
+
+def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -> Scene:
+    """A random cell: obstacles near the origin, fence walls around, floor at z = 0; with `robot`,
+    a robot arm among them (its own label, not an obstacle: the map must lose it).
+
+    The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
+    rng = np.random.default_rng([seed, 101])
+    rng_robot = np.random.default_rng([seed, 707])
+    n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
+    if not 4 <= n <= 8:
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"obstacle count must be 4..8, got {n}")
+    specs = _obstacle_specs(rng, n, robot)
+    placed = _place_footprints(rng, specs)
     obstacle_radius = max(np.hypot(x, y) + r for x, y, r in placed)
 
-    obstacles: list[Obstacle] = []
     arm = None
     if robot:
         from devices.simulator.robot_arm import RobotInCell, arm_parts, random_joints
@@ -227,68 +287,23 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
         T_wb = _T(rng_robot.uniform(-np.pi, np.pi), (x, y, 0.0))
         q = random_joints(rng_robot)
         arm = RobotInCell(T_wb, q, [Part.from_dict(d) for d in arm_parts(T_wb, q)])
-    for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed)):
-        oid = i + 1
-        yaw = rng.uniform(-np.pi, np.pi)
-        if k == "box":
-            parts = [Part("box", _T(yaw, (x, y, d["h"] / 2)), size=np.array([d["sx"], d["sy"], d["h"]]))]
-        elif k == "pedestal":
-            parts = [Part("cylinder", _T(0.0, (x, y, d["h"] / 2)), radius=d["radius"], length=d["h"])]
-        else:
-            top_t = 0.04
-            leg = 0.05
-            Tt = _T(yaw, (x, y, d["h"] - top_t / 2))
-            parts = [Part("box", Tt, size=np.array([d["sx"], d["sy"], top_t]))]
-            leg_h = d["h"] - top_t
-            for sx in (-1, 1):
-                for sy in (-1, 1):
-                    off = np.array([sx * (d["sx"] / 2 - leg), sy * (d["sy"] / 2 - leg), 0.0])
-                    c = Tt[:3, :3] @ off + np.array([x, y, leg_h / 2])
-                    parts.append(Part("box", _T(yaw, c), size=np.array([leg, leg, leg_h])))
-        obstacles.append(Obstacle(oid, f"{k}_{oid}", k, parts))
-
-    # the fence: far enough that a path 1-2 m outside the obstacles fits with a margin
-    path_radius = obstacle_radius + 1.5
-    hx = path_radius + rng.uniform(0.7, 1.2)
-    hy = path_radius + rng.uniform(0.7, 1.2)
-    wall_h = rng.uniform(1.4, 2.2)
-    th = 0.04
-    walls = [("wall_south", (0.0, -hy - th / 2), (2 * hx, th)), ("wall_north", (0.0, hy + th / 2), (2 * hx, th)),
-             ("wall_west", (-hx - th / 2, 0.0), (th, 2 * hy)), ("wall_east", (hx + th / 2, 0.0), (th, 2 * hy))]
-    for name, (cx, cy), (sx, sy) in walls:
-        oid = len(obstacles) + 1
-        obstacles.append(Obstacle(oid, name, "wall",
-                                  [Part("box", _T(0.0, (cx, cy, wall_h / 2)), size=np.array([sx, sy, wall_h]))]))
-
-    # floor: one quad up to the fence (slightly beyond so no gap shows at the wall foot)
-    fx, fy = hx + 0.2, hy + 0.2
-    verts = [np.array([[-fx, -fy, 0], [fx, -fy, 0], [fx, fy, 0], [-fx, fy, 0]], float)]
-    tris = [np.array([[0, 1, 2], [0, 2, 3]], np.int32)]
-    labels = [np.zeros(2, np.int32)]
-    nv = 4
-    for ob in obstacles:
-        for p in ob.parts:
-            v, f = part_mesh(p)
-            verts.append(v)
-            tris.append(f + nv)
-            labels.append(np.full(len(f), ob.id, np.int32))
-            nv += len(v)
+    obstacles = [Obstacle(i + 1, f"{k}_{i + 1}", k, _obstacle_parts(k, d, x, y, rng.uniform(-np.pi, np.pi)))
+                 for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed))]
+    walls, hx, hy = _fence(rng, obstacle_radius, len(obstacles) + 1)
+    obstacles += walls
 
     kinds = [o.kind for o in obstacles]
     names = {0: "floor", **{o.id: o.name for o in obstacles}}
+    labelled = [(ob.id, p) for ob in obstacles for p in ob.parts]
     robot_label = -1
     if arm is not None:
         robot_label = len(obstacles) + 1
         names[robot_label] = "robot"
         kinds.append("box")
-        for p in arm.parts:
-            v, f = part_mesh(p)
-            verts.append(v)
-            tris.append(f + nv)
-            labels.append(np.full(len(f), robot_label, np.int32))
-            nv += len(v)
+        labelled += [(robot_label, p) for p in arm.parts]
+    verts, tris, labels = _scene_mesh(hx, hy, labelled)
     texture = _make_texture(seed, len(kinds) + 1, kinds)
-    return Scene(seed, np.vstack(verts), np.vstack(tris), np.concatenate(labels), obstacles,
+    return Scene(seed, verts, tris, labels, obstacles,
                  (float(hx), float(hy)), float(obstacle_radius), texture, names, arm, robot_label)
 
 

@@ -86,22 +86,20 @@ def frames_in_pairs_share(session, stitching: dict) -> float | None:
     return None if not wanted else len(wanted & paired) / len(wanted)
 
 
-def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overlap: float = 0.3,
-             wrong_deg: float = 2.0, parallax_px: float = 10.0, flag_rotation_deg: float | None = None,
-             flag_translation_mm: float | None = None) -> dict:
-    """All figures for one simulated scan. stitching: the stitching.json content."""
+def _true_poses(session, truth_dir) -> dict:
+    """{frame index: T_world_camera (4, 4)} of the truth, for frames whose time the truth holds."""
     t_true, T_list = read_truth_camera_poses(truth_dir)
     T_true = {}
     for rec in session.frames:
         k = int(np.argmin(np.abs(t_true - rec.t)))
         if abs(t_true[k] - rec.t) < 1e-3:
             T_true[rec.index] = T_list[k]
-    cfg = stitching.get("config", {})
-    frot = cfg.get("flag_rotation_deg", 1.0) if flag_rotation_deg is None else flag_rotation_deg
-    ftr = cfg.get("flag_translation_mm", 10.0) if flag_translation_mm is None else flag_translation_mm
-    accepted = {(p["i"], p["j"]): p for p in stitching["pairs"] if not p.get("cross_group")}
+    return T_true
 
-    # stitched share among in-group pairs with enough true overlap
+
+def _in_group_coverage(session, stitching: dict, T_true: dict, min_true_overlap: float):
+    """(needed, stitched, missed pairs) among in-group pairs with enough true overlap."""
+    accepted = {(p["i"], p["j"]) for p in stitching["pairs"] if not p.get("cross_group")}
     n_need = n_done = 0
     missed = []
     for g in stitching["groups"]:
@@ -115,66 +113,102 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
                         n_done += 1
                     else:
                         missed.append([i, j])
+    return n_need, n_done, missed
 
-    rot, rot_dec, rot_orc, reproj, herr, nearest, tr_err, nearest0 = [], [], [], [], [], [], [], []
-    affected, flagged = [], []
+
+def _nearest_candidate(p: dict, T_j_i: np.ndarray):
+    """(oracle rotation error deg, chosen is nearest, chosen before refinement is nearest or None)."""
+    cands = p["candidates"]
+    R_t = T_j_i[:3, :3]
+    errs = np.array([_angle_deg(np.asarray(c["R"]), R_t) for c in cands])
+    # candidates come as (R, t, n) and (R, -t, -n): ties in R are broken by t's direction
+    tdir = T_j_i[:3, 3] / max(np.linalg.norm(T_j_i[:3, 3]), 1e-12)
+    tang = np.array([np.degrees(np.arccos(np.clip(np.dot(np.asarray(c["t_over_d"]) /
+                     max(np.linalg.norm(c["t_over_d"]), 1e-12), tdir), -1, 1))) for c in cands])
+    best = min(range(len(cands)), key=lambda k: (round(errs[k], 6), tang[k]))
+
+    def is_best(ch):
+        return bool(ch == best or (abs(errs[ch] - errs[best]) < 1e-6 and abs(tang[ch] - tang[best]) < 1e-6))
+
+    before = p.get("chosen_before_refinement", -1)
+    return float(errs.min()), is_best(p["chosen"]), (is_best(before) if before >= 0 else None)
+
+
+def _pair_errors(session, stitching: dict, T_true: dict, frot: float, ftr: float) -> dict:
+    """Per accepted pair with a truth: lists of errors against it, and the tracker-check outcome."""
+    e = {k: [] for k in ("rot", "rot_dec", "rot_orc", "reproj", "herr", "nearest", "tr_err", "nearest0",
+                         "affected", "flagged")}
     for p in stitching["pairs"]:
         i, j = p["i"], p["j"]
         if i not in T_true or j not in T_true:
             continue
         T_j_i = np.linalg.inv(T_true[j]) @ T_true[i]
-        herr.append(h_truth_error(session, p, T_true))
+        e["herr"].append(h_truth_error(session, p, T_true))
         if p.get("reproj_median_px") is not None:
-            reproj.append(p["reproj_median_px"])
+            e["reproj"].append(p["reproj_median_px"])
         if "R" not in p:
             continue
         R_t = T_j_i[:3, :3]
-        rot.append(_angle_deg(np.asarray(p["R"]), R_t))
-        rot_dec.append(_angle_deg(np.asarray(p["R_decomposition"]), R_t))
+        e["rot"].append(_angle_deg(np.asarray(p["R"]), R_t))
+        e["rot_dec"].append(_angle_deg(np.asarray(p["R_decomposition"]), R_t))
         if p.get("t_m") is not None:
-            tr_err.append(1000 * float(np.linalg.norm(np.asarray(p["t_m"]) - T_j_i[:3, 3])))
-        cands = p.get("candidates", [])
-        if cands:
-            errs = np.array([_angle_deg(np.asarray(c["R"]), R_t) for c in cands])
-            rot_orc.append(float(errs.min()))
-            # candidates come as (R, t, n) and (R, -t, -n): ties in R are broken by t's direction
-            tdir = T_j_i[:3, 3] / max(np.linalg.norm(T_j_i[:3, 3]), 1e-12)
-            tang = np.array([np.degrees(np.arccos(np.clip(np.dot(np.asarray(c["t_over_d"]) /
-                             max(np.linalg.norm(c["t_over_d"]), 1e-12), tdir), -1, 1))) for c in cands])
-            best = min(range(len(cands)), key=lambda k: (round(errs[k], 6), tang[k]))
-            def is_best(ch):
-                return bool(ch == best or (abs(errs[ch] - errs[best]) < 1e-6 and abs(tang[ch] - tang[best]) < 1e-6))
-            nearest.append(is_best(p["chosen"]))
-            if p.get("chosen_before_refinement", -1) >= 0:
-                nearest0.append(is_best(p["chosen_before_refinement"]))
+            e["tr_err"].append(1000 * float(np.linalg.norm(np.asarray(p["t_m"]) - T_j_i[:3, 3])))
+        if p.get("candidates"):
+            orc, near, near0 = _nearest_candidate(p, T_j_i)
+            e["rot_orc"].append(orc)
+            e["nearest"].append(near)
+            if near0 is not None:
+                e["nearest0"].append(near0)
         if "tracker" in p and "consistency" in p:
             Rk, tk = np.asarray(p["tracker"]["R"]), np.asarray(p["tracker"]["t_m"])
-            e_rot = _angle_deg(Rk, R_t)
             e_tr = 1000 * float(np.linalg.norm(tk - T_j_i[:3, 3]))
-            affected.append(bool(e_rot > frot or e_tr > ftr))
-            flagged.append(bool(p["consistency"]["flagged"]))
+            e["affected"].append(bool(_angle_deg(Rk, R_t) > frot or e_tr > ftr))
+            e["flagged"].append(bool(p["consistency"]["flagged"]))
+    return e
 
-    def med(x):
-        x = np.asarray(x, float)
-        x = x[np.isfinite(x)]
-        return None if x.size == 0 else float(np.median(x))
 
-    # pairs straddling a simulated jump: one frame inside the jump's interval, the other outside
+def _jump_flags(session, stitching: dict, truth_dir) -> list[bool]:
+    """Flagged or not, per checked pair straddling a simulated jump (one frame inside its interval)."""
     jumps = []
     fj = Path(truth_dir) / "faults.json"
     if fj.exists():
         jumps = [(e["t_start"], e["t_end"]) for e in json.loads(fj.read_text()).get("events", [])
                  if e.get("type") == "jump"]
     t_of = {r.index: r.t for r in session.frames}
-    jump_flags = []
+    out = []
     for p in stitching["pairs"]:
         if "consistency" not in p or p["i"] not in t_of or p["j"] not in t_of:
             continue
         inside = [any(a <= t_of[k] <= b for a, b in jumps) for k in (p["i"], p["j"])]
         if inside[0] != inside[1]:
-            jump_flags.append(bool(p["consistency"]["flagged"]))
-    aff, flg = np.array(affected, bool), np.array(flagged, bool)
-    herr_a = np.asarray(herr, float)
+            out.append(bool(p["consistency"]["flagged"]))
+    return out
+
+
+def _med(x) -> float | None:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return None if x.size == 0 else float(np.median(x))
+
+
+def _share(x) -> float | None:
+    return None if len(x) == 0 else float(np.mean(x))
+
+
+def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overlap: float = 0.3,
+             wrong_deg: float = 2.0, parallax_px: float = 10.0, flag_rotation_deg: float | None = None,
+             flag_translation_mm: float | None = None) -> dict:
+    """All figures for one simulated scan. stitching: the stitching.json content."""
+    T_true = _true_poses(session, truth_dir)
+    cfg = stitching.get("config", {})
+    frot = cfg.get("flag_rotation_deg", 1.0) if flag_rotation_deg is None else flag_rotation_deg
+    ftr = cfg.get("flag_translation_mm", 10.0) if flag_translation_mm is None else flag_translation_mm
+    n_need, n_done, missed = _in_group_coverage(session, stitching, T_true, min_true_overlap)
+    e = _pair_errors(session, stitching, T_true, frot, ftr)
+    jump_flags = _jump_flags(session, stitching, truth_dir)
+    rot = e["rot"]
+    aff, flg = np.array(e["affected"], bool), np.array(e["flagged"], bool)
+    herr_a = np.asarray(e["herr"], float)
     return {
         "frames_in_pairs_share": frames_in_pairs_share(session, stitching),
         "pairs_true_overlap_ge": min_true_overlap,
@@ -185,19 +219,19 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
         "wrong_pairs": int(np.count_nonzero(np.asarray(rot, float) > wrong_deg)),
         "rotation_err_max_deg": None if not rot else float(np.max(rot)),
         "h_over_parallax_px_pairs": int(np.count_nonzero(~(herr_a <= parallax_px))) if herr_a.size else 0,
-        "h_truth_error_median_px": med(herr),
-        "inlier_reproj_median_px": med(reproj),
-        "rotation_err_median_deg": med(rot),
+        "h_truth_error_median_px": _med(e["herr"]),
+        "inlier_reproj_median_px": _med(e["reproj"]),
+        "rotation_err_median_deg": _med(rot),
         "rotation_err_p90_deg": None if not rot else float(np.percentile(rot, 90)),
-        "rotation_err_decomposition_median_deg": med(rot_dec),
-        "rotation_err_oracle_candidate_median_deg": med(rot_orc),
-        "translation_err_median_mm": med(tr_err),
-        "chosen_is_nearest_share": None if not nearest else float(np.mean(nearest)),
-        "chosen_before_refinement_is_nearest_share": None if not nearest0 else float(np.mean(nearest0)),
+        "rotation_err_decomposition_median_deg": _med(e["rot_dec"]),
+        "rotation_err_oracle_candidate_median_deg": _med(e["rot_orc"]),
+        "translation_err_median_mm": _med(e["tr_err"]),
+        "chosen_is_nearest_share": _share(e["nearest"]),
+        "chosen_before_refinement_is_nearest_share": _share(e["nearest0"]),
         "tracker_affected_pairs": int(aff.sum()),
         "affected_flagged_share": None if aff.sum() == 0 else float(flg[aff].mean()),
         "jump_pairs": len(jump_flags),
-        "jump_pairs_flagged_share": None if not jump_flags else float(np.mean(jump_flags)),
+        "jump_pairs_flagged_share": _share(jump_flags),
         "unaffected_flagged_share": None if (~aff).sum() == 0 else float(flg[~aff].mean()),
         "panoramas": sum(len(g["panoramas"]) for g in stitching["groups"]) + len(stitching["merged"]),
     }
