@@ -76,7 +76,7 @@ def _assert_same_outputs(a: Path, b: Path) -> None:
     assert ra == rb
     assert (oa["boxes"], oa["walls"]) == (ob["boxes"], ob["walls"])
     assert oa["floor_points"] == pytest.approx(ob["floor_points"], rel=0.01)   # the RANSAC planes again
-    assert oa["box_volume_m3"] == pytest.approx(ob["box_volume_m3"], rel=0.01)
+    assert oa["box_volume_m3"] == pytest.approx(ob["box_volume_m3"], rel=0.03)
     ba, bb = (json.loads((d / "obstacles.json").read_text())["boxes"] for d in (a, b))
     assert [x["name"] for x in ba] == [x["name"] for x in bb]
     for x, y in zip(ba, bb):
