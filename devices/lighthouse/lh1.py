@@ -12,19 +12,23 @@ TICK_HZ = 48e6
 SWEEP_TICKS = 400000.0           # 48 MHz ticks per half rotor turn (60 Hz rotors): one sweep window
 
 
+def _sweep_terms(p_lh: np.ndarray, cal_rows: np.ndarray, axis):
+    """The calibration terms (5 of (n,)) of each point's axis, the axis-1 mask (n,), and the point in the
+    sweep's frame: a (n,) along the swept axis, o (n,) along the other, Z (n,) towards the station."""
+    p_lh = np.asarray(p_lh, float)
+    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
+    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
+    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
+    ax1 = axis == 1
+    return tuple(c[:, i] for i in range(5)), ax1, np.where(ax1, Y, X), np.where(ax1, X, Y), Z
+
+
 def reproject_axis(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray | int) -> np.ndarray:
     """Sweep angle (rad) of points `p_lh` (n,3) on `axis` (n,) or scalar 0/1.
 
     `cal_rows` (n,7) or (7,): the calibration row of that axis for each point (CAL_FIELDS order).
     """
-    p_lh = np.asarray(p_lh, float)
-    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
-    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
-    phase, tilt, curve, gibpha, gibmag = (c[:, i] for i in range(5))
-    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
-    ax1 = axis == 1
-    a = np.where(ax1, Y, X)            # value along the swept axis
-    o = np.where(ax1, X, Y)            # the other axis
+    (phase, tilt, curve, gibpha, gibmag), ax1, a, o, Z = _sweep_terms(p_lh, cal_rows, axis)
     ang = np.pi / 2.0 - np.where(ax1, -1.0, 1.0) * np.arctan2(a, Z)
     mag = np.hypot(a, Z)
     ang = ang - phase
@@ -122,14 +126,7 @@ class PulseProcessor:
 
 def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(angle (n,), d angle / d p_lh (n,3)): `reproject_axis` and its analytic gradient."""
-    p_lh = np.asarray(p_lh, float)
-    axis = np.broadcast_to(np.asarray(axis), p_lh.shape[:1])
-    c = np.broadcast_to(np.asarray(cal_rows, float), (len(p_lh), 7))
-    phase, tilt, curve, gibpha, gibmag = (c[:, i] for i in range(5))
-    X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
-    ax1 = axis == 1
-    a = np.where(ax1, Y, X)
-    o = np.where(ax1, X, Y)
+    (phase, tilt, curve, gibpha, gibmag), ax1, a, o, Z = _sweep_terms(p_lh, cal_rows, axis)
     sgn = np.where(ax1, -1.0, 1.0)
     # gradients with respect to (a, o, Z), mapped back to (X, Y, Z) at the end
     az2 = a * a + Z * Z
