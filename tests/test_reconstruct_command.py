@@ -66,7 +66,11 @@ def test_faults_are_repaired(sim, result):
     rep = json.loads((result / "report.json").read_text())
     kinds = {e["kind"] for e in rep["faults"]}
     assert "loss" in kinds and kinds & {"jump", "step"}    # the simulator draws returning jumps or steps
-    assert len(t) >= 0.85 * len(tt)
+    # the fault families (issue 11) now cover most of this 6 s recording: frames whose correction the
+    # geometry cannot constrain are left out with a reason rather than fused at a guessed pose
+    assert len(t) >= 0.5 * len(tt)
+    left_out = [d for d in rep["pose_decisions"] if d["status"] == "rejected"]
+    assert len(left_out) == len(tt) - len(t) and all(d["reason"] for d in left_out)
     # a 6 s recording (the tracker-only baseline is 20-30 mm RMSE): the bias after the loss is
     # estimated from few frames, so this is looser than the 80-frame targets (3 mm / 10 mm)
     assert np.sqrt(np.mean(d ** 2)) < 0.008 and d.max() < 0.015, (np.sqrt(np.mean(d ** 2)), d.max())

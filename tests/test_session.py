@@ -131,6 +131,8 @@ def test_info_reports_tracker_faults(tmp_path, capsys):
     p = _write_session(tmp_path / "s")
     s = read_poses_csv(p / "poses.csv")
     T = s.T_tracking_tracker.copy()
+    # a Lighthouse's optical poses carry jitter (0.1-1 mm); a jitter-free stream reads as IMU-only
+    T[:, :3, 3] += np.random.default_rng(1).normal(0, 0.0003, (len(T), 3))
     T[100:150] = T[100]              # frozen for 0.2 s
     T[180:200, 1, 3] += 0.015        # a 15 mm jump for 80 ms
     valid = s.valid.copy()

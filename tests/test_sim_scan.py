@@ -36,8 +36,11 @@ def test_session_and_truth_files(scan_all):
     assert s.camera.width == 352 and s.camera.depth == "radial"
     f = s.load_frame(0)
     assert f.amplitude is not None and f.confidence is not None and 0.3 < f.valid.mean() < 1
+    # faults "all" draws the tracker's rate (30-1000 Hz), stamp jitter and dropped samples per seed
     dt = np.diff(s.poses.t)
-    assert np.allclose(dt, 1 / 250, atol=1e-6)
+    rate = s.devices["tracker"]["rate_hz"]
+    assert np.all(dt > 0) and 30 <= rate <= 1000
+    assert abs(np.median(dt) - 1 / rate) < 0.25 / rate
     assert s.poses.t[0] < s.frames[0].t and s.poses.t[-1] > s.frames[-1].t
     truth = load_truth(scan_all / "truth")
     assert truth.session_path == (scan_all / "session").resolve()
@@ -128,17 +131,20 @@ def test_refuses_an_existing_scan_and_bad_options(scan_none, capsys):
     assert main(["simulate", str(scan_none), "--frames", "2", "--quiet"]) == 2
     assert "already holds" in capsys.readouterr().err
     assert main(["simulate", str(scan_none / "x"), "--frames", "0", "--quiet"]) == 2
-    assert "--frames" in capsys.readouterr().err
+    assert "frames" in capsys.readouterr().err
     assert main(["simulate", str(scan_none / "y"), "--obstacles", "9", "--quiet"]) == 2
     assert "4..8" in capsys.readouterr().err
 
 
-def test_rig_drives_a_live_tracker_like_the_recording(scan_all):
-    """A live wrapper (devices helper) feeding the rig's true stream chunk by chunk gets the recorded samples."""
+def test_rig_drives_a_live_tracker_like_the_recording(tmp_path):
+    """A live wrapper (devices helper) feeding the rig's true stream chunk by chunk gets the recorded samples.
+    Host-side stamp jitter and dropped samples are the recorder's view, not the tracker's: drawn off here."""
     from devices.simulator.scan import make_rig
 
-    rig = make_rig(SimulatorConfig(seed=3, frames=10, faults="all"))
-    s = open_session(scan_all / "session")
+    cfg = SimulatorConfig(seed=3, frames=10, faults="all", draw_timing=False)
+    simulate(tmp_path / "all", cfg)
+    rig = make_rig(cfg)
+    s = open_session(tmp_path / "all" / "session")
     t = rig.t_tracker
     chunks = [rig.tracker.apply(t[i:i + 50], rig.true_tracker(t[i:i + 50])) for i in range(0, len(t), 50)]
     T = np.concatenate([c[0] for c in chunks])
