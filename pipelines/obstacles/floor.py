@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scanmap.config import ObstaclesConfig
-from scanmap.errors import warn
+from scanmap.errors import ScanmapError, warn
 
 
 @dataclass
@@ -38,18 +38,35 @@ def basis_from_up(up: np.ndarray) -> np.ndarray:
     return np.column_stack([x, np.cross(up, x), up])
 
 
-def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000):
-    """RANSAC plane (Open3D) on at most max_points random points; inliers are then taken from all
+def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000,
+                 iterations: int = 500):
+    """RANSAC plane on at most max_points random points; inliers are then taken from all
     points. Returns (normal (3,), d, inlier indices)."""
-    import open3d as o3d
-
+    rng = np.random.default_rng(seed)
     sub = points
     if len(points) > max_points:
-        sub = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
-    (a, b, c, d), _ = pc.segment_plane(distance, 3, 500)
-    n = np.array([a, b, c])
+        sub = points[rng.choice(len(points), max_points, replace=False)]
+    n, d = _best_plane(np.asarray(sub, float), distance, rng, iterations)
     return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
+
+
+def _best_plane(sub: np.ndarray, distance: float, rng, iterations: int) -> tuple[np.ndarray, float]:
+    """The plane through 3 of the points sub (k, 3) with the most within `distance`, over `iterations`
+    random triples drawn from rng: numpy, so the same input gives the same plane (Open3D's threaded
+    segment_plane did not, even seeded, and the obstacles differed from run to run)."""
+    tri = sub[rng.integers(0, len(sub), (iterations, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(nrm, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        raise ScanmapError(f"no plane through {len(sub)} points (all collinear)")
+    nrm = nrm[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", nrm, tri[ok, 0])
+    counts = np.zeros(len(nrm), int)
+    for k in range(0, len(nrm), 64):     # (64, k) distances at a time: bounded memory
+        counts[k:k + 64] = (np.abs(sub @ nrm[k:k + 64].T + d[k:k + 64]) <= distance).sum(axis=0)
+    best = int(np.argmax(counts))
+    return nrm[best], float(d[best])
 
 
 def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -> tuple[np.ndarray, float]:
@@ -65,9 +82,6 @@ def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: O
                  seed: int = 0) -> list[tuple[np.ndarray, float, int]]:
     """RANSAC planes through points (n, 3), largest first, kept where level with `up` (3,) within
     max_tilt_deg: (normal (3,) up, d, inlier count) each."""
-    import open3d as o3d
-
-    o3d.utility.random.seed(seed)
     remaining = np.arange(len(points))
     out = []
     cos_max = np.cos(np.radians(max_tilt_deg))

@@ -21,9 +21,6 @@ def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
 
 def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.ndarray]:
     """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall."""
-    import open3d as o3d
-
-    o3d.utility.random.seed(seed)
     remaining = np.arange(len(p_F))
     walls = []
     for _ in range(3 * cfg.max_walls):
