@@ -14,7 +14,6 @@ Figures (all in the map frame = the truth's world frame, no alignment):
 """
 from __future__ import annotations
 
-import json
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from scanmap import geometry
 from scanmap.errors import ScanmapError, warn
 from scanmap.obstacles import Box, Cylinder, ObstacleScene, Sphere
+from scanmap.safeio import read_json, read_text
 
 POSE_MATCH_TOL_S = 2e-3
 COVER_TOL_M = 0.005
@@ -47,7 +47,10 @@ class ResultData:
 def _pose_from_sdf(text: str | None) -> np.ndarray:
     if not text or not text.strip():
         return np.eye(4)
-    v = [float(x) for x in text.split()]
+    try:
+        v = [float(x) for x in text.split()]
+    except ValueError:
+        v = []
     if len(v) != 6 or not np.all(np.isfinite(v)):
         raise ScanmapError(f"SDF pose {text.strip()!r} must be 6 finite numbers (x y z roll pitch yaw)")
     # SDF: rotation = Rz(yaw) Ry(pitch) Rx(roll), i.e. extrinsic x-y-z
@@ -93,7 +96,7 @@ def load_sdf_obstacles(text: str) -> ObstacleScene:
     walk(root, np.eye(4))
     for world in root.findall("world"):
         walk(world, np.eye(4))
-    return scene
+    return scene.checked("obstacles.sdf")
 
 
 def load_result(path: str | Path) -> ResultData:
@@ -115,12 +118,9 @@ def load_result(path: str | Path) -> ResultData:
             warn(f"{path / 'map.ply'} has no points")
         res.points = pts[np.all(np.isfinite(pts), axis=1)]
     if (path / "obstacles.json").exists():
-        try:
-            res.obstacles = ObstacleScene.from_dict(json.loads((path / "obstacles.json").read_text()))
-        except json.JSONDecodeError as exc:
-            raise ScanmapError(f"{path / 'obstacles.json'} is not valid JSON: {exc}") from None
+        res.obstacles = ObstacleScene.from_dict(read_json(path / "obstacles.json", expect=dict))
     elif (path / "obstacles.sdf").exists():
-        res.obstacles = load_sdf_obstacles((path / "obstacles.sdf").read_text())
+        res.obstacles = load_sdf_obstacles(read_text(path / "obstacles.sdf"))
     if res.t is None and res.points is None and res.obstacles is None:
         raise ScanmapError(f"{path} has none of camera_poses.txt, map.ply, obstacles.json, obstacles.sdf")
     return res
@@ -235,11 +235,19 @@ def _distance_to_solids(p: np.ndarray, parts: list[tuple]) -> np.ndarray:
     return best
 
 
+def _extent(kind: str, dims: np.ndarray) -> np.ndarray:
+    return dims if kind == "box" else (np.array([2 * dims[0], 2 * dims[0], dims[1]]) if kind == "cylinder"
+                                       else np.full(3, 2 * dims[0]))
+
+
+def _grid_cells(kind: str, dims: np.ndarray, h: float) -> float:
+    return float(np.prod(np.maximum(np.ceil(_extent(kind, dims) / h), 1)))
+
+
 def _primitive_grid(kind: str, T: np.ndarray, dims: np.ndarray, h: float) -> tuple[np.ndarray, float]:
     """Cell centres (n,3) of a grid of spacing ~h filling the primitive, and the volume of one cell.
     Each axis gets a whole number of cells, so a box's volume is exact even when thinner than h."""
-    ext = dims if kind == "box" else (np.array([2 * dims[0], 2 * dims[0], dims[1]]) if kind == "cylinder"
-                                      else np.full(3, 2 * dims[0]))
+    ext = _extent(kind, dims)
     n = np.maximum(np.ceil(ext / h).astype(int), 1)
     step = ext / n
     axes = [-e / 2 + s / 2 + np.arange(k) * s for e, s, k in zip(ext, step, n)]
@@ -271,6 +279,10 @@ def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 1_000_000) 
     vol_est = sum(float(np.prod(d)) if k == "box" else (math.pi * d[0] ** 2 * d[1] if k == "cylinder"
                                                          else 4 / 3 * math.pi * d[0] ** 3) for k, _, d in prims)
     h = max(0.015, (vol_est / max_samples) ** (1 / 3)) if vol_est > 0 else 0.015   # ~1.5-2 cm normally
+    # every axis gets at least one cell, so thin primitives (a 1 km sheet 1 um thick) take far more
+    # cells than their volume says: widen the grid until the count is within the bound
+    while sum(_grid_cells(k, d, h) for k, _, d in prims) > 4 * max_samples:
+        h *= 1.5
     vol = excess = 0.0
     parts = _true_parts(truth)
     spheres = [(T[:3, 3], _bounding_radius(k, d)) for k, T, d in prims]

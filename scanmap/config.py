@@ -28,8 +28,27 @@ from pydantic_core import ArgsKwargs
 from scanmap.errors import ConfigError
 from scanmap.safeio import read_toml
 
-# every section: unknown keys are errors, inf/NaN are not numbers
-dataclass = functools.partial(pydantic.dataclasses.dataclass, config=ConfigDict(extra="forbid", allow_inf_nan=False))
+_pydantic_dataclass = functools.partial(pydantic.dataclasses.dataclass,
+                                        config=ConfigDict(extra="forbid", allow_inf_nan=False))
+
+
+def dataclass(cls):
+    """A section: a pydantic dataclass (unknown keys are errors, inf/NaN are not numbers) whose
+    constructor (``FusionConfig(voxel_size=-1)``, ``dataclasses.replace``) raises a one-line
+    :class:`ConfigError` naming the key and the value, like a TOML file does, not pydantic's
+    ``ValidationError``."""
+    cls = _pydantic_dataclass(cls)
+    validated_init = cls.__init__
+
+    @functools.wraps(validated_init)
+    def __init__(self, *args, **kwargs):
+        try:
+            validated_init(self, *args, **kwargs)
+        except ValidationError as exc:
+            raise ConfigError(_message(exc.errors()[0], _prefix(type(self)), type(self))) from None
+
+    cls.__init__ = __init__
+    return cls
 
 # ranges for the fields where a bad value crashes a stage or asks for unbounded work
 Pos = Annotated[float, Field(gt=0)]                 # a size, distance, rate or scale
@@ -446,6 +465,12 @@ def _build(cls, values, where: str):
     return self
 
 
+def _prefix(cls) -> str:
+    """``"fusion."`` for FusionConfig (the section's key in Config), ``""`` for Config and unknown classes."""
+    hints = typing.get_type_hints(Config)
+    return next((f"{f.name}." for f in dataclasses.fields(Config) if hints[f.name] is cls), "")
+
+
 def _is_tuple(typ) -> bool:
     if typing.get_origin(typ) is Annotated:
         typ = typing.get_args(typ)[0]
@@ -456,13 +481,21 @@ _TYPE_WORDS = {"float": "a number", "int": "an integer", "bool": "true or false"
                "list": "a list", "tuple": "a list", "finite": "finite"}
 
 
-def _message(err: dict, prefix: str) -> str:
+def _message(err: dict, prefix: str, cls=None) -> str:
     """One line from pydantic's first error: ``key = value must be ...``."""
     loc = [str(p) for p in err["loc"] if p != "__dataclass__"]
+    names = [f.name for f in dataclasses.fields(cls)] if cls is not None else []
+    if loc and loc[0].isdigit() and int(loc[0]) < len(names):     # a positional argument
+        loc[0] = names[int(loc[0])]
     where = prefix + ".".join(p for p in loc if not p.isdigit()) + "".join(f"[{p}]" for p in loc if p.isdigit())
     value = err.get("input")
     shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:60] + "..."
     kind = err["type"]
+    if kind == "unexpected_keyword_argument":
+        known = f" (known: {', '.join(sorted(names))})" if len(loc) == 1 and names else ""
+        return f"unknown config key {where}{known}"
+    if kind == "unexpected_positional_argument":
+        return f"{prefix.rstrip('.') or 'Config'}: too many positional values ({shown})"
     if kind == "missing" and loc and loc[-1].isdigit():      # a tuple given too few items
         return f"{where.rsplit('[', 1)[0]} = {shown} has too few items"
     if kind == "literal_error":

@@ -13,7 +13,6 @@ identity and the "tracker" stream is the dataset's trajectory.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.camera import CameraModel
 from scanmap.errors import SessionError, warn
-from scanmap.safeio import MAX_COORD_M, MAX_IMAGE_BYTES, check_png
+from scanmap.safeio import MAX_COORD_M, MAX_IMAGE_BYTES, check_png, is_file, read_json, read_text
 from scanmap.session_base import FrameRecord, PoseStream, Session, read_png
 
 TUM_DEPTH_FACTOR = 5000.0
@@ -33,12 +32,12 @@ def load_intrinsics_json(path: Path, width: int | None = None, height: int | Non
                          depth: str = "z", depth_scale: float = 0.001) -> CameraModel:
     """Intrinsics from a small JSON: either ``fx fy cx cy [width height distortion]`` keys or Open3D's
     ``intrinsic_matrix`` (column-major 3x3) with ``width``/``height``."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SessionError(f"cannot read intrinsics {path}: {exc}") from None
+    d = read_json(path, f"intrinsics {path}", expect=dict, error=SessionError)
     if "intrinsic_matrix" in d:
-        K = np.asarray(d["intrinsic_matrix"], dtype=float).reshape(3, 3).T
+        try:
+            K = np.asarray(d["intrinsic_matrix"], dtype=float).reshape(3, 3).T
+        except (TypeError, ValueError, OverflowError):
+            raise SessionError(f"{path}: intrinsic_matrix must be 9 numbers (column-major 3x3)") from None
         d = {**d, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
     d.setdefault("width", width)
     d.setdefault("height", height)
@@ -76,7 +75,7 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
         except ValueError:
             warn(f"depth.txt: skipped a line with time {ts!r}")
             continue
-        if (path / rel).is_file():
+        if is_file(path / rel):
             frames.append(FrameRecord(i, t, rel))
     if len(frames) < len(rows):
         warn(f"{path.name}: {len(rows) - len(frames)} depth frames listed in depth.txt are missing or bad")
@@ -115,9 +114,9 @@ def load_tum(path: Path, camera: CameraModel | None = None) -> Session:
 def _read_png_grey(path: Path) -> np.ndarray:
     """A PNG as one channel: colour (TUM's rgb/) turned grey, anything else as stored."""
     import cv2
-    if path.is_file():
+    if is_file(path):
         check_png(path, MAX_IMAGE_BYTES, SessionError)      # header first: no decoding a PNG bomb
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if is_file(path) else None
     if img is not None and img.ndim == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     return read_png(path)
@@ -134,7 +133,7 @@ def _tum_images_as_amplitude(path: Path, frames: list[FrameRecord]) -> list[Fram
             t = float(cols[0])
         except ValueError:
             continue
-        if np.isfinite(t) and (path / cols[1]).is_file():
+        if np.isfinite(t) and is_file(path / cols[1]):
             t_img.append(t)
             rel_img.append(cols[1])
     if not t_img:
@@ -160,16 +159,42 @@ def is_redwood(path: Path) -> bool:
 
 
 def read_trajectory_log(path: Path) -> np.ndarray:
-    """Poses ``(n, 4, 4)`` of an Open3D/Redwood ``.log`` (a metadata line then four matrix rows each)."""
-    lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    """Poses ``(n, 4, 4)`` of an Open3D/Redwood ``.log`` (a metadata line then four matrix rows each).
+    A matrix that is not a rigid transform (rotation orthonormal within RIGID_TOL, last row 0 0 0 1,
+    translation within MAX_COORD_M) is an error naming it: frames are matched to poses by their order,
+    so a pose cannot be skipped."""
+    lines = [ln.split() for ln in read_text(path, error=SessionError).splitlines() if ln.strip()]
     n = len(lines) // 5
     if n == 0 or len(lines) % 5:
         warn(f"{Path(path).name}: {len(lines) % 5} trailing lines ignored")
+    rows = [lines[5 * i + 1 + r] for i in range(n) for r in range(4)]
+    if any(len(r) != 4 for r in rows):
+        raise SessionError(f"{path} is not a trajectory log (metadata line then 4 rows of 4 numbers)")
     try:
-        T = np.array([[[float(x) for x in lines[5 * i + 1 + r]] for r in range(4)] for i in range(n)])
-    except (ValueError, IndexError):
+        T = np.array(rows, dtype=float).reshape(-1, 4, 4)
+    except ValueError:
         raise SessionError(f"{path} is not a trajectory log (metadata line then 4 rows of 4 numbers)") from None
-    return T.reshape(-1, 4, 4)
+    bad = ~_is_rigid(T)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise SessionError(f"{path}: pose {i} (after the line '{' '.join(lines[5 * i])[:40]}') is not a rigid "
+                           f"transform (orthonormal rotation, last row 0 0 0 1, translation within {MAX_COORD_M:g} m)")
+    return T
+
+
+RIGID_TOL = 1e-3    # |R^T R - I| of a rotation written with 6 or more digits is ~1e-6
+
+
+def _is_rigid(T: np.ndarray) -> np.ndarray:
+    """``(n,) bool`` over poses ``(n, 4, 4)``: a rotation (orthonormal, det +1), last row 0 0 0 1 and a
+    translation within MAX_COORD_M; NaN and inf fail every comparison."""
+    R = T[:, :3, :3]
+    with np.errstate(all="ignore"):
+        ok = np.abs(T[:, :3, 3]).max(axis=1) <= MAX_COORD_M
+        ok &= np.all(np.abs(T[:, 3] - [0, 0, 0, 1]) <= RIGID_TOL, axis=1)
+        ok &= np.all(np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)) <= RIGID_TOL, axis=(1, 2))
+        ok &= np.linalg.det(R) > 0
+    return ok
 
 
 def load_redwood(path: Path, camera: CameraModel | None = None) -> Session:

@@ -113,15 +113,32 @@ class ObstacleScene:
     @classmethod
     def from_dict(cls, d: dict) -> "ObstacleScene":
         try:
-            return cls(
+            scene = cls(
                 boxes=[Box(b["name"], b["T_world_box"], b["size"]) for b in d.get("boxes", [])],
                 planes=[Plane(p["name"], p["normal"], p["offset"]) for p in d.get("planes", [])],
                 cylinders=[Cylinder(c["name"], c["T_world_cyl"], c["radius"], c["length"]) for c in d.get("cylinders", [])],
                 spheres=[Sphere(s["name"], s["center"], s["radius"]) for s in d.get("spheres", [])],
                 frame=str(d.get("frame", "map")),
             )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ScanmapError(f"obstacles: bad or missing field {exc}") from None
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
+            raise ScanmapError(f"obstacles: bad or missing field {str(exc)[:80]}") from None
+        return scene.checked()
+
+    def checked(self, what: str = "obstacles") -> "ObstacleScene":
+        """This scene if every pose and size is finite and within MAX_COORD_M and no size is negative
+        (a scene read from a file); else ScanmapError naming the primitive."""
+        from scanmap.safeio import MAX_COORD_M
+
+        prims = [(b.name, b.T_world_box, b.size) for b in self.boxes]
+        prims += [(c.name, c.T_world_cyl, [c.radius, c.length]) for c in self.cylinders]
+        prims += [(s.name, s.center, [s.radius]) for s in self.spheres]
+        prims += [(p.name, [p.offset], []) for p in self.planes]
+        for name, at, dims in prims:
+            v = np.r_[np.ravel(at), np.ravel(dims)]
+            if not (np.all(np.isfinite(v)) and np.abs(v).max() <= MAX_COORD_M and np.all(np.asarray(dims) >= 0)):
+                raise ScanmapError(f"{what}: {str(name)[:40]!r} has a position or size that is not finite, "
+                                   f"negative or beyond {MAX_COORD_M:g} m")
+        return self
 
     def merged(self, other: "ObstacleScene") -> "ObstacleScene":
         """This scene and ``other`` in one (same frame required)."""

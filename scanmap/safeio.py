@@ -60,7 +60,7 @@ def read_bytes(path: str | Path, what: str | None = None, error: type[ScanmapErr
     what = what or str(p)
     try:
         with open(p, "rb") as f:
-            data = f.read(max_bytes + 1)
+            data = _read_at_most(f, max_bytes + 1)
     except FileNotFoundError:
         raise error(f"{what} does not exist") from None
     except IsADirectoryError:
@@ -72,6 +72,28 @@ def read_bytes(path: str | Path, what: str | None = None, error: type[ScanmapErr
     if len(data) > max_bytes:
         raise error(f"{what} is larger than {max_bytes >> 20} MiB; refusing to read it whole")
     return data
+
+
+def _read_at_most(f, n: int, chunk: int = 1 << 16) -> bytes:
+    """Up to ``n`` bytes of ``f``, in chunks: ``f.read(n)`` allocates all ``n`` bytes before reading (a
+    64 MiB limit cost 64 MiB for every 1 KB JSON file)."""
+    parts, total = [], 0
+    while total < n:
+        b = f.read(min(chunk, n - total))
+        if not b:
+            break
+        parts.append(b)
+        total += len(b)
+    return b"".join(parts)
+
+
+def is_file(path: str | Path) -> bool:
+    """``Path.is_file()`` that answers False instead of raising for a name too long for the file
+    system, a symlink loop or a directory that cannot be searched (names come from listings in files)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def read_text(path: str | Path, what: str | None = None, error: type[ScanmapError] = ScanmapError,

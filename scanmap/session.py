@@ -158,7 +158,7 @@ def _read_frames_csv(session_dir: Path) -> tuple[list[FrameRecord], list[str]]:
         if not math.isfinite(t) or index in seen or not cols[2]:
             warn(f"frames.csv:{lineno}: skipped frame {index} (bad time, repeated index or no depth)")
             continue
-        if not (session_dir / cols[2]).is_file():
+        if not safeio.is_file(session_dir / cols[2]):
             missing += 1
             continue
         seen.add(index)

@@ -236,8 +236,8 @@ def read_png(path: Path) -> np.ndarray:
     file is missing, unreadable or has several channels."""
     import cv2
 
-    if not path.is_file():
-        raise SessionError(f"{path} is missing")
+    if not safeio.is_file(path):
+        raise SessionError(f"{str(path)[:200]} is missing")
     safeio.check_png(path, safeio.MAX_IMAGE_BYTES, SessionError)   # before decoding: a 876 KB PNG can be 1.8 GB
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:

@@ -8,6 +8,7 @@ import numpy as np
 
 from scanmap import geometry
 from scanmap.errors import ScanmapError
+from scanmap.safeio import MAX_COORD_M, read_text
 
 
 def format_tum(t: np.ndarray, T: np.ndarray, header: str = "") -> str:
@@ -39,6 +40,8 @@ def parse_tum(text: str, name: str = "trajectory") -> tuple[np.ndarray, np.ndarr
             raise ScanmapError(f"{name}:{no}: not a TUM pose line: {s[:60]!r}") from None
         if len(vals) != 8 or not np.all(np.isfinite(vals)):
             raise ScanmapError(f"{name}:{no}: expected 8 finite numbers (t tx ty tz qx qy qz qw), got {s[:60]!r}")
+        if max(abs(v) for v in vals[1:4]) > MAX_COORD_M:
+            raise ScanmapError(f"{name}:{no}: position {vals[1:4]} is beyond {MAX_COORD_M:g} m (a corrupt value)")
         q = np.array(vals[4:8])
         if abs(np.linalg.norm(q) - 1) > 0.01:
             raise ScanmapError(f"{name}:{no}: quaternion {q.tolist()} is not unit length")
@@ -52,8 +55,4 @@ def parse_tum(text: str, name: str = "trajectory") -> tuple[np.ndarray, np.ndarr
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory file; see :func:`parse_tum`."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ScanmapError(f"cannot read {path}: {exc.strerror}") from None
-    return parse_tum(text, str(path))
+    return parse_tum(read_text(path, max_bytes=1 << 30), str(path))

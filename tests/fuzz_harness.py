@@ -145,3 +145,45 @@ def mutated(draw, seeds: list[bytes], max_ops: int = 8):
         elif op == 6 and data:
             data[min(pos, len(data) - 1)] = draw(st.integers(0, 255))
     return bytes(data)
+
+
+# ---- structure-aware mutations of a JSON document: hostile values where the readers expect others ----
+
+HOSTILE_VALUES = [None, True, False, 0, -1, 1, 2 ** 63, 10 ** 400, 1e300, -1e300, 1e-300, float("nan"),
+                  float("inf"), "", "x", "/etc/passwd", "../../x", [], {}, [[]], {"a": 1}, [1e300, 1e300, 1e300],
+                  [0, 0, 0], list(range(16)), "9" * 5000, [[[[[[[[]]]]]]]]]
+
+
+def _json_slots(obj, out: list) -> list:
+    """(container, key) of every value inside ``obj``."""
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        out.append((obj, k))
+        _json_slots(v, out)
+    return out
+
+
+@st.composite
+def json_mutated(draw, seed: bytes, max_ops: int = 4):
+    """The JSON document ``seed`` with up to ``max_ops`` values replaced by hostile ones (wrong types,
+    1e300, NaN, 400-digit integers, paths, empty containers) or keys deleted; encoded as JSON text
+    (NaN and Infinity as Python writes them, which Python's reader accepts)."""
+    import copy
+
+    root = [json.loads(seed)]
+    for _ in range(draw(st.integers(1, max_ops))):
+        slots = _json_slots(root, [])
+        container, key = draw(st.sampled_from(slots))
+        if isinstance(container, dict) and draw(st.integers(0, 4)) == 0:
+            del container[key]
+        else:
+            container[key] = copy.deepcopy(draw(st.sampled_from(HOSTILE_VALUES)))
+    return json.dumps(root[0]).encode()
+
+
+def file_mutation(name: str, seed: bytes, max_ops: int = 10):
+    """Byte mutations of a file's seed; for a JSON file, structure-aware mutations half of the time."""
+    byte_level = mutated([seed], max_ops=max_ops)
+    if name.endswith(".json"):
+        return st.one_of(byte_level, json_mutated(seed))
+    return byte_level

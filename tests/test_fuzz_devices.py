@@ -200,3 +200,158 @@ def _serial_case(line: bytes):
 @given(mutated(_SERIAL_SEEDS))
 def test_fuzz_serial_lines(line):
     run_case("serial lines", _serial_case, line)
+
+
+# ---------------------------------------------------------------- ifm XML-RPC (client and fake device)
+
+def _xmlrpc_case(plan: dict[int, bytes | None], settings: dict):
+    """configure_for_recording against the fake camera whose k-th response is replaced by ``plan[k]``
+    (a mutation of the real response drawn beforehand; None = the real one)."""
+    import json
+
+    from devices.ifm.xmlrpc import FakeO3DXmlRpc, configure_for_recording
+
+    with FakeO3DXmlRpc() as fake:
+        real = fake.srv._marshaled_dispatch
+        count = [0]
+
+        def dispatch(data, dispatch_method=None, path=None):
+            k, count[0] = count[0], count[0] + 1
+            body = real(data, dispatch_method, path)
+            return plan[k](body) if plan.get(k) is not None else body
+
+        fake.srv._marshaled_dispatch = dispatch
+        out = configure_for_recording("127.0.0.1", fake.port, timeout=2.0, **settings)
+    json.dumps(out)       # the summary goes into session.json
+
+
+def _response_mutation(ops: list[tuple[int, int, int]]):
+    """A deterministic mutation of a response body from ``(op, position share, token index)`` triples."""
+    from fuzz_harness import TOKENS
+
+    def apply(body: bytes) -> bytes:
+        b = bytearray(body)
+        for op, share, tok in ops:
+            pos = share * len(b) // 1000
+            t = TOKENS[tok % len(TOKENS)]
+            if op == 0 and b:
+                b[min(pos, len(b) - 1)] ^= 1 << (tok % 8)
+            elif op == 1:
+                b[pos:pos] = t
+            elif op == 2:
+                b[pos:pos + len(t)] = t
+            elif op == 3:
+                del b[pos:pos + 1 + tok]
+            else:
+                del b[pos:]
+        return bytes(b)
+    return apply
+
+
+_op = st.tuples(st.integers(0, 4), st.integers(0, 1000), st.integers(0, 200))
+_XMLRPC_SETTINGS = [{}, {"frame_rate": 10.0, "exposure_us": 2000},
+                    {"imager_mode": "under5m_moderate", "resolution": "100k", "frame_rate": 5}]
+
+
+@fuzz_settings(ci_examples=20, slow_examples=3000)
+@given(st.dictionaries(st.integers(0, 12), st.lists(_op, min_size=1, max_size=6).map(_response_mutation), max_size=3),
+       st.sampled_from(_XMLRPC_SETTINGS))
+def test_fuzz_ifm_xmlrpc_client(plan, settings):
+    run_case("ifm xml-rpc client", _xmlrpc_case, plan, settings)
+
+
+def _xmlrpc_requests() -> list[bytes]:
+    import xmlrpc.client as xc
+    return [xc.dumps(args, method, allow_none=True).encode() for method, args in [
+        ("getAllParameters", ()), ("requestSession", ("", "")), ("getParameter", ("ArticleNumber",)),
+        ("heartbeat", (30,)), ("setOperatingMode", (1,)), ("editApplication", (1,)),
+        ("setParameter", ("FrameRate", "10")), ("changeType", ("under5m_low",))]]
+
+
+def _xmlrpc_server_case(body: bytes, path_k: int):
+    """A hostile request to the fake camera: it answers (a response or a fault) and keeps serving."""
+    import http.client
+    import xmlrpc.client as xc
+
+    from devices.ifm.xmlrpc import RPC_PATH, FakeO3DXmlRpc
+
+    with FakeO3DXmlRpc() as fake:
+        sid = xc.ServerProxy(f"http://127.0.0.1:{fake.port}{RPC_PATH}").requestSession("", "")
+        path = RPC_PATH + ["", f"session_{sid}/", f"session_{sid}/edit/"][path_k]
+        conn = http.client.HTTPConnection("127.0.0.1", fake.port, timeout=5)
+        conn.request("POST", path, body, {"Content-Type": "text/xml"})
+        resp = conn.getresponse()
+        data = resp.read()
+        conn.close()
+        if resp.status == 200:
+            try:
+                xc.loads(data)
+            except xc.Fault:
+                pass
+        assert xc.ServerProxy(f"http://127.0.0.1:{fake.port}{RPC_PATH}").getParameter("Name") == "fake"
+
+
+@fuzz_settings(ci_examples=10, slow_examples=2000)
+@given(mutated(_xmlrpc_requests(), max_ops=8), st.integers(0, 2))
+def test_fuzz_ifm_xmlrpc_fake_server(body, path_k):
+    run_case("ifm xml-rpc fake server", _xmlrpc_server_case, body, path_k)
+
+
+# ---------------------------------------------------------------- Lighthouse RF dongle over USB (watchman)
+
+def _rf_seed():
+    from lighthouse_fakes import captured_reports
+
+    features, reports = captured_reports(LH / "tracker-lh-move.pcap.gz")
+    (ep, rep), = reports.items()
+    return features, ep, rep[:400]
+
+
+class _FastClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        self.t += 0.002
+        return self.t
+
+
+def _rf_case(features: list[bytes], reports: list[bytes]):
+    """The live `usb://` pose source on a fake RF dongle: config read, raw-mode switch, interrupt reads,
+    watchman payloads, LH2 words, measurements and the solver; ends when the reports run out."""
+    from devices.lighthouse import usb as lusb
+    from devices.lighthouse.source import UsbLighthouseSource
+    from lighthouse_fakes import FakeDevice, FakeUtil, core
+
+    clock = _FastClock()
+
+    def opener(serial):
+        dev = FakeDevice(0x2101, features, {_RF_EP: reports})
+        return lusb.UsbTracker(dev, core=core, util=FakeUtil(), clock=clock).open()
+
+    src = UsbLighthouseSource(calibration=LH / "tracker-lh-move.pcap.gz.json", opener=opener, clock=clock)
+    try:
+        for k, _ in enumerate(src.samples()):
+            if k >= 3:
+                break
+    finally:
+        src.describe()
+        src.close()
+
+
+@needs_lh
+@fuzz_settings(ci_examples=12, slow_examples=3000)
+@given(st.data())
+def test_fuzz_lighthouse_rf_dongle(data):
+    which = data.draw(st.sampled_from(["features", "reports", "both"]))
+    features = [data.draw(mutated([f], max_ops=3)) if which != "reports" and data.draw(st.booleans()) else f
+                for f in _RF_FEATURES]
+    reports = list(_RF_REPORTS)
+    if which != "features":
+        for _ in range(data.draw(st.integers(1, 12))):
+            k = data.draw(st.integers(0, len(reports) - 1))
+            reports[k] = data.draw(mutated([reports[k]], max_ops=4))
+    run_case("lighthouse rf dongle (usb)", _rf_case, features, reports)
+
+
+_RF_FEATURES, _RF_EP, _RF_REPORTS = _rf_seed() if LH is not None and LH.is_dir() else ([], 0x81, [])

@@ -10,6 +10,7 @@ import numpy as np
 
 from scanmap import geometry
 from scanmap.errors import ScanmapError
+from scanmap.safeio import MAX_COORD_M, finite_float, read_bytes, read_json
 from scanmap.trajectory import read_tum
 
 TRUTH_FORMAT = "scanmap-truth"
@@ -41,12 +42,13 @@ def write_labelled_ply(path: str | Path, points: np.ndarray, labels: np.ndarray)
 def read_labelled_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read what write_labelled_ply wrote -> points (n,3) float64, labels (n,) int."""
     path = Path(path)
-    data = path.read_bytes()
+    data = read_bytes(path, max_bytes=1 << 31)
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply") or end < 0:
         raise ScanmapError(f"{path} is not a PLY file")
     header = data[:end].decode("ascii", "replace").splitlines()
-    n = next((int(h.split()[2]) for h in header if h.startswith("element vertex")), None)
+    counts = [h.split()[2:3] for h in header if h.startswith("element vertex")]
+    n = int(counts[0][0]) if counts and counts[0] and counts[0][0].isdigit() else None
     if n is None or "format binary_little_endian 1.0" not in header:
         raise ScanmapError(f"{path}: expected a binary little-endian PLY with a vertex element")
     dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "<i4")])
@@ -54,7 +56,11 @@ def read_labelled_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if len(body) < n * dt.itemsize:
         raise ScanmapError(f"{path} is truncated: {len(body)} bytes for {n} vertices")
     rec = np.frombuffer(body, dtype=dt, count=n)
-    return np.c_[rec["x"], rec["y"], rec["z"]].astype(np.float64), rec["label"].astype(np.int64)
+    pts = np.c_[rec["x"], rec["y"], rec["z"]].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        if not np.all(np.abs(pts) <= MAX_COORD_M):
+            raise ScanmapError(f"{path}: a vertex is not finite or beyond {MAX_COORD_M:g} m")
+    return pts, rec["label"].astype(np.int64)
 
 
 @dataclass
@@ -96,6 +102,32 @@ class Truth:
         return self.path / self.meta.get("files", {}).get("mesh", "scene.ply")
 
 
+def _checked(ob):
+    """An obstacle whose parts have a rigid 4x4 placement and finite, bounded sizes (else ValueError)."""
+    for part in ob.parts:
+        T = part.T_world_part
+        dims = part.size if part.kind == "box" else np.array([part.radius, part.length])
+        if part.kind not in ("box", "cylinder") or T.shape != (4, 4) or np.shape(dims) != ((3,) if part.kind == "box" else (2,)):
+            raise ValueError(f"obstacle {ob.id}: a part of kind {str(part.kind)[:20]!r} with a bad shape")
+        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(dims)) and np.all(dims >= 0)
+                and np.abs(T[:3, 3]).max() <= MAX_COORD_M and dims.max(initial=0) <= MAX_COORD_M):
+            raise ValueError(f"obstacle {ob.id}: part placement or size not finite, negative or beyond {MAX_COORD_M:g} m")
+    return ob
+
+
+def _read_faults(fp: Path) -> list:
+    """faults.json's events: each with a type and finite t_start, t_end (the rest is kept as written)."""
+    events = read_json(fp, expect=dict).get("events", [])
+    if not isinstance(events, list) or not all(isinstance(e, dict) for e in events):
+        raise ScanmapError(f"{fp} is not a faults file: 'events' must be a list of objects")
+    for k, e in enumerate(events):
+        if not isinstance(e.get("type"), str):
+            raise ScanmapError(f"{fp}: event {k} has no type")
+        for key in ("t_start", "t_end"):
+            e[key] = finite_float(e.get(key), f"{fp}: event {k} {key}")
+    return events
+
+
 def load_truth(path: str | Path) -> Truth:
     """Read a truth folder (or its truth.json); raises ScanmapError (one line) if it is not one."""
     from devices.simulator.scene import Obstacle
@@ -106,26 +138,26 @@ def load_truth(path: str | Path) -> Truth:
     mf = path / "truth.json"
     if not mf.exists():
         raise ScanmapError(f"{path} is not a truth folder (no truth.json)")
-    try:
-        meta = json.loads(mf.read_text())
-    except json.JSONDecodeError as exc:
-        raise ScanmapError(f"{mf} is not valid JSON: {exc}") from None
+    meta = read_json(mf, expect=dict)
     if meta.get("format") != TRUTH_FORMAT or meta.get("version") != TRUTH_VERSION:
-        raise ScanmapError(f"{mf}: format {meta.get('format')!r} version {meta.get('version')!r} is not "
-                           f"{TRUTH_FORMAT!r} version {TRUTH_VERSION}")
+        raise ScanmapError(f"{mf}: format {str(meta.get('format'))[:40]!r} version {str(meta.get('version'))[:40]!r} "
+                           f"is not {TRUTH_FORMAT!r} version {TRUTH_VERSION}")
+    settings = meta.get("settings", {})
+    if not isinstance(settings, dict) or not isinstance(meta.get("session", ""), str):
+        raise ScanmapError(f"{mf}: 'settings' must be an object and 'session' a path")
+    finite_float(settings.get("latency_ms", 0.0), f"{mf}: settings.latency_ms")
     files = meta.get("files", {})
+    if not isinstance(files, dict) or not all(isinstance(v, str) and v for v in files.values()):
+        raise ScanmapError(f"{mf}: 'files' must map names to file names")
     t, T = read_tum(path / files.get("camera_poses", "camera_poses.txt"))
     pts, labs = read_labelled_ply(path / files.get("surface_samples", "surface_samples.ply"))
+    op = path / files.get("obstacles", "obstacles.json")
     try:
-        ob = json.loads((path / files.get("obstacles", "obstacles.json")).read_text())
-        obstacles = [Obstacle.from_dict(o) for o in ob["obstacles"]]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise ScanmapError(f"{path}: cannot read the true obstacles: {exc}") from None
+        obstacles = [_checked(Obstacle.from_dict(o)) for o in read_json(op, expect=dict)["obstacles"]]
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
+        raise ScanmapError(f"{path}: cannot read the true obstacles: {type(exc).__name__} {str(exc)[:80]}") from None
     faults = None
     fp = path / files.get("faults", "faults.json")
     if fp.exists():
-        try:
-            faults = json.loads(fp.read_text()).get("events", [])
-        except (json.JSONDecodeError, AttributeError) as exc:
-            raise ScanmapError(f"{fp} is not a faults file: {exc}") from None
+        faults = _read_faults(fp)
     return Truth(path, meta, t, T, pts, labs, obstacles, {o.id: o.kind for o in obstacles}, faults)

@@ -533,21 +533,45 @@ def report_items(out_dir: str | Path) -> dict:
     "rotation_deg", "translation_mm", "flagged"}], "summary": consistency summary, "frames_flagged": {...}}.
     Raises ScanmapError if OUT/stitching.json is missing or not a stitching result.
     """
+    from scanmap.safeio import read_json
+
     out = Path(out_dir)
     js = out / "stitching.json"
-    try:
-        d = json.loads(js.read_text())
-    except (OSError, ValueError) as exc:
-        raise ScanmapError(f"{js}: not readable as stitching output ({exc.__class__.__name__})") from None
+    d = read_json(js, f"{js} (stitching output)", expect=dict)
     if d.get("format") != FORMAT:
         raise ScanmapError(f"{js}: format {d.get('format')!r} is not {FORMAT}")
-    pngs = [str(out / p["path"]) for g in d["groups"] for p in g["panoramas"] if p.get("path")]
-    pngs += [str(out / m["path"]) for m in d["merged"] if m.get("path")]
-    pairs = [{"i": p["i"], "j": p["j"], "inliers": p["inliers"],
-              "rotation_deg": p.get("consistency", {}).get("rotation_deg"),
-              "translation_mm": p.get("consistency", {}).get("translation_mm"),
-              "flagged": p.get("consistency", {}).get("flagged")} for p in d["pairs"]]
-    return {"panoramas": pngs, "pairs": pairs, "summary": d["consistency"], "frames_flagged": d["frames_flagged"]}
+    try:     # a file edited or truncated by hand: a missing key or a value of another type
+        return _report_items(out, d)
+    except (KeyError, TypeError, AttributeError, ValueError, OverflowError) as exc:
+        raise ScanmapError(f"{js}: not a stitching result (bad or missing {type(exc).__name__}: "
+                           f"{str(exc)[:80]})") from None
+
+
+def _report_items(out: Path, d: dict) -> dict:
+    paths = [p.get("path") for g in d["groups"] for p in g["panoramas"]] + [m.get("path") for m in d["merged"]]
+    pngs = [str(out / p) for p in paths if p]
+    if any(not isinstance(p, str) for p in paths if p) or any(".." in Path(p).parts or Path(p).is_absolute()
+                                                              for p in paths if p):
+        raise ValueError("panorama paths must lie inside the output folder")
+    pairs = []
+    for p in d["pairs"]:
+        c = p.get("consistency") or {}
+        pairs.append({"i": int(p["i"]), "j": int(p["j"]), "inliers": int(p["inliers"]),
+                      "rotation_deg": _number_or_none(c.get("rotation_deg")),
+                      "translation_mm": _number_or_none(c.get("translation_mm")),
+                      "flagged": None if c.get("flagged") is None else bool(c["flagged"])})
+    summary, flagged = d["consistency"], d["frames_flagged"]
+    if not isinstance(summary, dict) or not isinstance(flagged, dict):
+        raise TypeError("consistency and frames_flagged must be objects")
+    return {"panoramas": pngs, "pairs": pairs, "summary": summary, "frames_flagged": flagged}
+
+
+def _number_or_none(v) -> float | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(f"{v!r} is not a number")
+    return float(v)
 
 
 def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path) -> dict:
