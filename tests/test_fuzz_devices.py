@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -204,14 +205,32 @@ def test_fuzz_serial_lines(line):
 
 # ---------------------------------------------------------------- ifm XML-RPC (client and fake device)
 
+@contextmanager
+def _fake_camera():
+    """The loopback fake camera, its server polling for shutdown every 10 ms (the default 0.5 s made
+    each case half a second)."""
+    import threading
+
+    from devices.ifm.xmlrpc import FakeO3DXmlRpc
+
+    fake = FakeO3DXmlRpc()
+    thread = threading.Thread(target=fake.srv.serve_forever, kwargs={"poll_interval": 0.01}, daemon=True)
+    thread.start()
+    try:
+        yield fake
+    finally:
+        fake.stop()
+        thread.join()
+
+
 def _xmlrpc_case(plan: dict[int, bytes | None], settings: dict):
     """configure_for_recording against the fake camera whose k-th response is replaced by ``plan[k]``
     (a mutation of the real response drawn beforehand; None = the real one)."""
     import json
 
-    from devices.ifm.xmlrpc import FakeO3DXmlRpc, configure_for_recording
+    from devices.ifm.xmlrpc import configure_for_recording
 
-    with FakeO3DXmlRpc() as fake:
+    with _fake_camera() as fake:
         real = fake.srv._marshaled_dispatch
         count = [0]
 
@@ -273,9 +292,9 @@ def _xmlrpc_server_case(body: bytes, path_k: int):
     import http.client
     import xmlrpc.client as xc
 
-    from devices.ifm.xmlrpc import RPC_PATH, FakeO3DXmlRpc
+    from devices.ifm.xmlrpc import RPC_PATH
 
-    with FakeO3DXmlRpc() as fake:
+    with _fake_camera() as fake:
         sid = xc.ServerProxy(f"http://127.0.0.1:{fake.port}{RPC_PATH}").requestSession("", "")
         path = RPC_PATH + ["", f"session_{sid}/", f"session_{sid}/edit/"][path_k]
         conn = http.client.HTTPConnection("127.0.0.1", fake.port, timeout=5)
@@ -316,24 +335,42 @@ class _FastClock:
         return self.t
 
 
+def _hostile_dongle(features, reports):
+    from lighthouse_fakes import FakeDevice
+
+    class HostileDongle(FakeDevice):
+        """Answers each GET_REPORT with the next captured (mutated) feature response, whatever was
+        asked, empty ones included; interrupt reads as the capture."""
+
+        def ctrl_transfer(self, rtype, req, wvalue, windex, data_or_len, timeout=None):
+            if rtype == 0xA1 and req == 0x01:
+                return bytearray(self.features.pop(0) if self.features else b"")
+            return super().ctrl_transfer(rtype, req, wvalue, windex, data_or_len, timeout)
+
+    return HostileDongle(0x2101, features, {_RF_EP: reports})
+
+
 def _rf_case(features: list[bytes], reports: list[bytes]):
     """The live `usb://` pose source on a fake RF dongle: config read, raw-mode switch, interrupt reads,
     watchman payloads, LH2 words, measurements and the solver; ends when the reports run out."""
     from devices.lighthouse import usb as lusb
     from devices.lighthouse.source import UsbLighthouseSource
-    from lighthouse_fakes import FakeDevice, FakeUtil, core
+    from lighthouse_fakes import FakeUtil, core
+    from scanmap.errors import DeviceError
 
     clock = _FastClock()
 
     def opener(serial):
-        dev = FakeDevice(0x2101, features, {_RF_EP: reports})
-        return lusb.UsbTracker(dev, core=core, util=FakeUtil(), clock=clock).open()
+        return lusb.UsbTracker(_hostile_dongle(features, reports), core=core, util=FakeUtil(), clock=clock).open()
 
     src = UsbLighthouseSource(calibration=LH / "tracker-lh-move.pcap.gz.json", opener=opener, clock=clock)
     try:
         for k, _ in enumerate(src.samples()):
             if k >= 3:
                 break
+    except DeviceError as exc:
+        if "no reports for" not in str(exc):      # the reports ran out: how a live stream ends too
+            raise
     finally:
         src.describe()
         src.close()

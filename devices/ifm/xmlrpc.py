@@ -49,13 +49,17 @@ and returns what it knows, because PCIC alone is enough to record.
 """
 from __future__ import annotations
 
+import gzip
 import http.client
+import io
 import re
 import secrets
 import socket
 import threading
 import xmlrpc.client
+import zlib
 from typing import Any
+from xml.parsers.expat import ExpatError
 
 from scanmap.errors import DeviceError, warn
 
@@ -64,6 +68,7 @@ RESOLUTIONS = {"23k": "0", "100k": "1"}          # imager parameter "Resolution"
 OPERATING_MODE_RUN, OPERATING_MODE_EDIT = 0, 1
 MAX_HEARTBEAT_S = 300
 SESSION_ID_LEN = 32
+MAX_RESPONSE_BYTES = 16 << 20     # the largest answer (getAllParameters) is a few kB
 FAULTS = {
     100000: "object not found (session expired or cancelled?)",
     100001: "method not found",
@@ -85,6 +90,11 @@ class XmlRpcError(DeviceError):
         self.code = code
 
 
+# what the standard library's XML-RPC parser raises on a malformed response besides its own errors
+_MALFORMED = (ExpatError, xmlrpc.client.ResponseError, ValueError, TypeError, IndexError, KeyError,
+              AttributeError, OverflowError, EOFError, zlib.error, gzip.BadGzipFile)
+
+
 class _Transport(xmlrpc.client.Transport):
     def __init__(self, timeout: float):
         super().__init__()
@@ -94,6 +104,33 @@ class _Transport(xmlrpc.client.Transport):
         conn = super().make_connection(host)
         conn.timeout = self._timeout
         return conn
+
+    def parse_response(self, response):
+        """``Transport.parse_response`` with the body read in bounded chunks (at most
+        MAX_RESPONSE_BYTES, compressed or not) and a malformed body raised as XmlRpcError; a
+        well-formed fault still raises ``xmlrpc.client.Fault``."""
+        p, u = self.getparser()
+        try:
+            if response.getheader("Content-Encoding", "") == "gzip":
+                body = gzip.GzipFile(fileobj=io.BytesIO(b"".join(_chunks(response))))
+                for data in _chunks(body):
+                    p.feed(data)
+            else:
+                for data in _chunks(response):
+                    p.feed(data)
+            p.close()
+            return u.close()
+        except _MALFORMED as e:
+            raise XmlRpcError(f"camera sent a malformed XML-RPC response ({type(e).__name__}: {str(e)[:100]})") from None
+
+
+def _chunks(stream, chunk: int = 1 << 16):
+    total = 0
+    while data := stream.read(chunk):
+        total += len(data)
+        if total > MAX_RESPONSE_BYTES:
+            raise XmlRpcError(f"camera sent an XML-RPC response larger than {MAX_RESPONSE_BYTES >> 20} MiB")
+        yield data
 
 
 class O3DConfig:
@@ -116,9 +153,10 @@ class O3DConfig:
             with self._lock:
                 return getattr(self._proxy(sub), method)(*args)
         except xmlrpc.client.Fault as e:
-            meaning = FAULTS.get(e.faultCode)
-            what = f" [{e.faultCode}: {meaning}]" if meaning else f" [{e.faultCode}]"
-            raise XmlRpcError(f"camera refused {method}{args!r}: {e.faultString}{what}", e.faultCode) from None
+            code = e.faultCode if isinstance(e.faultCode, int) else None
+            meaning = FAULTS.get(code)
+            what = f" [{code}: {meaning}]" if meaning else f" [{_plain(e.faultCode)}]"
+            raise XmlRpcError(f"camera refused {method}{args!r}: {_plain(e.faultString)}{what}", code) from None
         except (OSError, socket.timeout, http.client.HTTPException, xmlrpc.client.ProtocolError) as e:
             raise XmlRpcError(f"XML-RPC {method} at {self.base}{sub} failed: {e}") from None
 
@@ -212,6 +250,15 @@ class O3DConfig:
         self.close_session()
 
 
+def _plain(v, n: int = 200):
+    """A value the camera sent, as session.json can hold it: numbers, booleans and short one-line
+    strings as they are, anything else (dates, binary, nested values) as a short string."""
+    if v is None or isinstance(v, (bool, int)) and abs(v) < 1 << 63 or isinstance(v, float) and v == v and abs(v) < float("inf"):
+        return v
+    text = " ".join(str(v).split())
+    return text if len(text) <= n else text[:n] + "..."
+
+
 def _fmt_number(v) -> str:
     """25.0 -> "25", 12.5 -> "12.5" (values travel as strings)."""
     f = float(v)
@@ -222,7 +269,7 @@ def _imager_summary(cfg: O3DConfig) -> dict:
     got = {}
     for k in ("Type", "FrameRate", "ExposureTime", "Resolution"):
         try:
-            got[k] = cfg.get_imager(k)
+            got[k] = _plain(cfg.get_imager(k))
         except XmlRpcError as e:
             if e.code is None:
                 raise
@@ -241,7 +288,7 @@ def configure_for_recording(host: str, port: int = 80, *, frame_rate: float | No
     out: dict = {"xmlrpc": cfg.base}
     try:
         params = cfg.device_info()["parameters"]
-        out["device"] = {k: params.get(k) for k in ("ArticleNumber", "Name", "ActiveApplication", "PcicTcpPort")
+        out["device"] = {k: _plain(params.get(k)) for k in ("ArticleNumber", "Name", "ActiveApplication", "PcicTcpPort")
                          if isinstance(params, dict) and k in params}
     except XmlRpcError as e:
         warn(f"camera configuration skipped (recording from PCIC alone): {e}")
@@ -258,6 +305,8 @@ def configure_for_recording(host: str, port: int = 80, *, frame_rate: float | No
     try:
         with cfg:
             cfg.edit_mode()
+            if not str(app).isdigit() or len(str(app)) > 3:
+                raise XmlRpcError(f"camera reports the active application {app!r}, not an index")
             cfg.edit_application(int(app))
             if imager_mode is not None:
                 cfg.change_imager_type(imager_mode)      # before the other imager parameters
