@@ -43,7 +43,8 @@ def parse_tum(text: str, name: str = "trajectory") -> tuple[np.ndarray, np.ndarr
         if max(abs(v) for v in vals[1:4]) > MAX_COORD_M:
             raise ScanmapError(f"{name}:{no}: position {vals[1:4]} is beyond {MAX_COORD_M:g} m (a corrupt value)")
         q = np.array(vals[4:8])
-        if abs(np.linalg.norm(q) - 1) > 0.01:
+        scale = np.abs(q).max()        # the plain norm of 1e200 overflows
+        if scale == 0 or abs(scale * np.linalg.norm(q / scale) - 1) > 0.01:
             raise ScanmapError(f"{name}:{no}: quaternion {q.tolist()} is not unit length")
         rows.append(vals)
     if not rows:
