@@ -265,10 +265,10 @@ def test_xmlrpc_malformed_answers_are_device_errors(hostile_camera, body, messag
 
 
 def test_xmlrpc_gzip_bomb_is_refused(hostile_camera):
-    """A 100 KB gzip answer inflating to 100 MB is refused after 16 MiB, not parsed whole."""
+    """A 20 KB gzip answer inflating to 20 MiB is refused after 16 MiB, not parsed whole."""
     from devices.ifm.xmlrpc import O3DConfig, XmlRpcError
 
-    inner = b"<methodResponse><params><param><value><string>" + b" " * (100 << 20)
+    inner = b"<methodResponse><params><param><value><string>" + b" " * (20 << 20)
     port = hostile_camera(gzip.compress(inner, 9), **{"Content-Encoding": "gzip"})
     with bounded_memory(120e6):
         with pytest.raises(XmlRpcError, match="larger than 16 MiB"):

@@ -52,6 +52,7 @@ from __future__ import annotations
 import gzip
 import http.client
 import io
+import math
 import re
 import secrets
 import socket
@@ -253,7 +254,9 @@ class O3DConfig:
 def _plain(v, n: int = 200):
     """A value the camera sent, as session.json can hold it: numbers, booleans and short one-line
     strings as they are, anything else (dates, binary, nested values) as a short string."""
-    if v is None or isinstance(v, (bool, int)) and abs(v) < 1 << 63 or isinstance(v, float) and v == v and abs(v) < float("inf"):
+    if v is None or isinstance(v, bool):
+        return v
+    if (isinstance(v, int) and abs(v) < 1 << 63) or (isinstance(v, float) and math.isfinite(v)):
         return v
     text = " ".join(str(v).split())
     return text if len(text) <= n else text[:n] + "..."
