@@ -101,8 +101,11 @@ def test_fuzz_lighthouse_rec(data):
 
 
 def _pcap_seed() -> list[bytes]:
+    # a wired tracker, and an RF dongle (the first 120 kB hold its config, the switch to raw mode 1 and
+    # watchman packets with IMU samples and LH2 sweeps)
     from devices.lighthouse.gzio import read_gzip_tolerant
-    return [read_gzip_tolerant(LH / "tracker-gen2-wired-buttons.pcap.gz")[:20_000]]
+    return [read_gzip_tolerant(LH / "tracker-gen2-wired-buttons.pcap.gz")[:20_000],
+            read_gzip_tolerant(LH / "tracker-lh-move.pcap.gz")[:120_000]]
 
 
 @needs_lh
