@@ -308,3 +308,15 @@ def test_reading_a_small_file_allocates_little(tmp_path):
     assert len(read_bytes(tmp_path / "big")) == 3 << 20
     with pytest.raises(ScanmapError, match="larger than 2 MiB"):
         read_bytes(tmp_path / "big", max_bytes=2 << 20)
+
+
+def test_xmlrpc_session_id_that_is_a_path_is_refused(hostile_camera):
+    """The session id becomes part of every URL: '../x' or a 10 kB string is not one."""
+    import xmlrpc.client as xc
+
+    from devices.ifm.xmlrpc import O3DConfig, XmlRpcError
+
+    for sid in ["../../api", "a" * 10_000, ""]:
+        port = hostile_camera(xc.dumps((sid,), methodresponse=True).encode())
+        with pytest.raises(XmlRpcError, match="no usable session id"):
+            O3DConfig("127.0.0.1", port, timeout=2).open_session()

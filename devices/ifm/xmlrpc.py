@@ -83,6 +83,7 @@ FAULTS = {
     101016: "not editing an application",
 }
 _HEX32 = re.compile(r"^[0-9a-fA-F]{32}$")
+_SESSION_ID = re.compile(r"^[0-9a-zA-Z]{1,64}$")
 
 
 class XmlRpcError(DeviceError):
@@ -191,8 +192,8 @@ class O3DConfig:
         if session_id and not _HEX32.match(session_id):
             raise XmlRpcError(f"a session id is {SESSION_ID_LEN} hex digits, got {session_id!r}")
         got = self._call("", "requestSession", self.password, session_id)
-        if not isinstance(got, str) or not got:
-            raise XmlRpcError(f"camera returned no session id ({got!r})")
+        if not isinstance(got, str) or not _SESSION_ID.match(got):      # it becomes part of every URL
+            raise XmlRpcError(f"camera returned no usable session id ({_plain(got, 60)!r})")
         self.session_id = got
         self._call(self._session, "heartbeat", self._hb_seconds)
         self._hb_stop.clear()
