@@ -103,7 +103,8 @@ class Truth:
 
 
 def _checked(ob):
-    """An obstacle whose parts have a rigid 4x4 placement and finite, bounded sizes (else ValueError)."""
+    """An obstacle whose parts have a finite 4x4 placement within MAX_COORD_M and finite sizes in
+    [0, MAX_COORD_M] (else ValueError): the evaluator samples their volumes on a grid."""
     for part in ob.parts:
         T = part.T_world_part
         dims = part.size if part.kind == "box" else np.array([part.radius, part.length])

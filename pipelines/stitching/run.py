@@ -543,16 +543,15 @@ def report_items(out_dir: str | Path) -> dict:
     try:     # a file edited or truncated by hand: a missing key or a value of another type
         return _report_items(out, d)
     except (KeyError, TypeError, AttributeError, ValueError, OverflowError) as exc:
-        raise ScanmapError(f"{js}: not a stitching result (bad or missing {type(exc).__name__}: "
-                           f"{str(exc)[:80]})") from None
+        raise ScanmapError(f"{js}: not a stitching result ({type(exc).__name__}: {str(exc)[:80]})") from None
 
 
 def _report_items(out: Path, d: dict) -> dict:
     paths = [p.get("path") for g in d["groups"] for p in g["panoramas"]] + [m.get("path") for m in d["merged"]]
-    pngs = [str(out / p) for p in paths if p]
-    if any(not isinstance(p, str) for p in paths if p) or any(".." in Path(p).parts or Path(p).is_absolute()
-                                                              for p in paths if p):
+    paths = [p for p in paths if p]
+    if not all(isinstance(p, str) and ".." not in Path(p).parts and not Path(p).is_absolute() for p in paths):
         raise ValueError("panorama paths must lie inside the output folder")
+    pngs = [str(out / p) for p in paths]
     pairs = []
     for p in d["pairs"]:
         c = p.get("consistency") or {}
