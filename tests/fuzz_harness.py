@@ -76,8 +76,22 @@ def run_case(name: str, fn, *args):
             s["errors"][outcome] += 1
         if SLOW and s["cases"] % 250 == 0:
             write_report()          # a campaign stopped early still leaves its figures
+        if SLOW and dt > MAX_SECONDS / 2:
+            _keep_slow_case(name, dt, args)
     assert dt <= MAX_SECONDS, f"{name}: one case took {dt:.2f} s (limit {MAX_SECONDS} s)"
     assert peak <= MAX_BYTES, f"{name}: one case allocated {peak / 1e6:.0f} MB (limit {MAX_BYTES / 1e6:.0f} MB)"
+
+
+def _keep_slow_case(name: str, dt: float, args) -> None:
+    """Pickle the arguments of a case that took over half the bound beside the report, so that a slow
+    case seen once under load can be rerun alone (``pickle.load`` then ``fn(*args)``)."""
+    import pickle
+
+    d = os.path.join(os.path.dirname(os.path.abspath(os.environ.get("SCANMAP_FUZZ_REPORT", "fuzz-report.json"))),
+                     "slow-cases")
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, f"{name.replace(' ', '_')}-{dt:.2f}s-{time.time():.0f}.pickle"), "wb") as f:
+        pickle.dump(args, f)
 
 
 def write_report(path: str | None = None) -> None:
@@ -92,6 +106,7 @@ def write_report(path: str | None = None) -> None:
             old = {}
     for name, s in STATS.items():
         old[name] = {**s, "errors": dict(s["errors"]), "mean_s": s["total_s"] / max(1, s["cases"])}
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         json.dump(old, f, indent=1, sort_keys=True)
 
