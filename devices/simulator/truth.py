@@ -56,8 +56,8 @@ def read_labelled_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if len(body) < n * dt.itemsize:
         raise ScanmapError(f"{path} is truncated: {len(body)} bytes for {n} vertices")
     rec = np.frombuffer(body, dtype=dt, count=n)
-    pts = np.c_[rec["x"], rec["y"], rec["z"]].astype(np.float64)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"):      # NaN vertices are refused just below
+        pts = np.c_[rec["x"], rec["y"], rec["z"]].astype(np.float64)
         if not np.all(np.abs(pts) <= MAX_COORD_M):
             raise ScanmapError(f"{path}: a vertex is not finite or beyond {MAX_COORD_M:g} m")
     return pts, rec["label"].astype(np.int64)
