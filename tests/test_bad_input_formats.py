@@ -320,3 +320,16 @@ def test_xmlrpc_session_id_that_is_a_path_is_refused(hostile_camera):
         port = hostile_camera(xc.dumps((sid,), methodresponse=True).encode())
         with pytest.raises(XmlRpcError, match="no usable session id"):
             O3DConfig("127.0.0.1", port, timeout=2).open_session()
+
+
+@pytest.mark.parametrize("head", [{"plus_x": [1, 0, 0]}, {"plus_x": [0, 0, 0], "plus_z": [0, 0, 1]},
+                                  {"plus_x": "x", "plus_z": [0, 0, 1]}])
+def test_lighthouse_config_with_a_malformed_frame(head):
+    """issue 19 (rec fuzz, this session): a device config whose head frame lacks plus_z was a KeyError;
+    zero axes gave NaN sensor positions."""
+    from devices.lighthouse.model import object_from_config
+
+    cfg = {"lighthouse_config": {"modelPoints": [[0, 0, 0], [0.01, 0, 0]]}, "head": head}
+    with pytest.raises(ScanmapError, match="head frame .* is malformed"):
+        object_from_config("T20", cfg)
+    assert object_from_config("T20", {**cfg, "head": {"plus_x": [1, 0, 0], "plus_z": [0, 0, 1]}}).sensor_count == 2

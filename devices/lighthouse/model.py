@@ -76,7 +76,14 @@ def object_from_config(name: str, cfg: dict, frame: str = "head") -> TrackedObje
         nrm = np.asarray(lc.get("modelNormals", np.zeros_like(pts)), float).reshape(-1, 3)
     except (KeyError, TypeError, ValueError) as e:
         raise ScanmapError(f"device config of {name} lacks lighthouse_config.modelPoints ({e})") from None
-    T = pose_frame(cfg, frame)
+    try:        # a hostile config: a frame without plus_z, zero axes, a short pose
+        with np.errstate(all="ignore"):
+            T = pose_frame(cfg, frame)
+        ok = bool(np.all(np.isfinite(T)))
+    except (KeyError, TypeError, ValueError, IndexError):
+        ok = False
+    if not ok:
+        raise ScanmapError(f"device config of {name}: its {frame} frame (plus_x/plus_z or trackref_from_{frame}) is malformed")
     Ti = invert(T)
     lut = np.arange(64)
     cmap = lc.get("channelMap")
