@@ -333,3 +333,11 @@ def test_lighthouse_config_with_a_malformed_frame(head):
     with pytest.raises(ScanmapError, match="head frame .* is malformed"):
         object_from_config("T20", cfg)
     assert object_from_config("T20", {**cfg, "head": {"plus_x": [1, 0, 0], "plus_z": [0, 0, 1]}}).sensor_count == 2
+
+
+def test_lighthouse_config_with_an_infinite_channel_id():
+    """issue 19 (rec fuzz, this session): channelMap [0, Infinity] was an OverflowError."""
+    from devices.lighthouse.model import object_from_config
+
+    cfg = {"lighthouse_config": {"modelPoints": [[0, 0, 0], [0.01, 0, 0]], "channelMap": [0, float("inf")]}}
+    assert list(object_from_config("T20", cfg).raw_to_index[:2]) == [0, 1]

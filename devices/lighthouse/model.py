@@ -93,7 +93,7 @@ def object_from_config(name: str, cfg: dict, frame: str = "head") -> TrackedObje
             if c.min() >= 0 and c.max() < 256:
                 lut = np.full(max(64, c.max() + 1), -1)
                 lut[c] = np.arange(len(c))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):      # e.g. an infinite id: keep the identity map
             pass
     return TrackedObject(name=name, serial=str(cfg.get("device_serial_number", name)),
                          points=transform_points(Ti, pts), normals=nrm @ Ti[:3, :3].T,
