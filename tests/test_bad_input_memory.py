@@ -43,7 +43,8 @@ def test_pcap_gzip_bomb_is_refused(tmp_path, monkeypatch):
 
     monkeypatch.setenv("SCANMAP_MAX_ARRAY_BYTES", str(16 << 20))
     p = _gzip_bomb(tmp_path / "bomb.pcap.gz", 64 << 20, b"\0")
-    with bounded_memory(60e6), pytest.raises(ScanmapError, match="decompresses to more than"):
+    # (the capture is now read incrementally: refused at its header, never inflated whole)
+    with bounded_memory(60e6), pytest.raises(ScanmapError, match="decompresses to more than|not a little-endian pcap"):
         replay_pcap(p)
 
 

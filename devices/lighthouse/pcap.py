@@ -13,7 +13,7 @@ from typing import Iterator
 
 from scanmap.errors import ScanmapError
 
-from .gzio import read_gzip_tolerant
+from .gzio import iter_file_chunks
 from .reports import CODENAMES, VALVE_VID, DeviceStream
 
 LINKTYPE_USB_LINUX_MMAPPED = 220
@@ -52,43 +52,73 @@ class Capture:
         return 0.0 if self.t_first is None else self.t_last - self.t_first
 
 
-def iter_usbmon(raw: bytes, warnings: list[str] | None = None) -> Iterator[UsbPacket]:
-    """Packets of a decompressed pcap byte string; stops (with a warning) at a damaged record."""
+class _Buffer:
+    """Bytes of a chunk stream with a read position: holds one chunk and the record that spans two."""
+
+    def __init__(self, src):
+        self.chunks = iter([src]) if isinstance(src, (bytes, bytearray, memoryview)) else iter(src)
+        self.buf, self.pos, self.base = b"", 0, 0      # base: stream offset of buf[0]
+
+    def have(self, n: int) -> bool:
+        """True if `n` bytes are there from the read position (reading chunks as needed)."""
+        while len(self.buf) - self.pos < n:
+            more = next(self.chunks, None)
+            if more is None:
+                return False
+            self.base += self.pos
+            self.buf, self.pos = self.buf[self.pos:] + bytes(more), 0
+        return True
+
+    def take(self, n: int) -> memoryview:
+        v = memoryview(self.buf)[self.pos:self.pos + n]
+        self.pos += n
+        return v
+
+    @property
+    def offset(self) -> int:
+        return self.base + self.pos
+
+
+def iter_usbmon(src, warnings: list[str] | None = None) -> Iterator[UsbPacket]:
+    """Packets of a decompressed pcap (bytes, or an iterable of byte chunks read as it goes: a capture is
+    never held whole); stops (with a warning) at a damaged record."""
     warn = warnings.append if warnings is not None else (lambda m: None)
-    if len(raw) < _GLOBAL.size:
-        raise ScanmapError(f"not a pcap capture: only {len(raw)} bytes")
-    magic = struct.unpack_from("<I", raw, 0)[0]
+    b = _Buffer(src)
+    if not b.have(_GLOBAL.size):
+        raise ScanmapError(f"not a pcap capture: only {len(b.buf) - b.pos} bytes")
+    head = bytes(b.take(_GLOBAL.size))
+    magic = struct.unpack_from("<I", head, 0)[0]
     if magic not in (0xA1B2C3D4, 0xA1B23C4D):
         raise ScanmapError(f"not a little-endian pcap capture (magic 0x{magic:08x})")
     tscale = 1e-9 if magic == 0xA1B23C4D else 1e-6
-    _, _, _, _, _, snaplen, linktype = _GLOBAL.unpack_from(raw, 0)
+    _, _, _, _, _, snaplen, linktype = _GLOBAL.unpack_from(head, 0)
     if linktype not in (LINKTYPE_USB_LINUX_MMAPPED, LINKTYPE_USB_LINUX):
         raise ScanmapError(f"pcap link type {linktype} is not usbmon (220)")
     hdr = USBMON_HEADER if linktype == LINKTYPE_USB_LINUX_MMAPPED else 48
-    off = _GLOBAL.size
     t0 = None
-    while off + _REC.size <= len(raw):
-        ts, tfrac, incl, _orig = _REC.unpack_from(raw, off)
-        off += _REC.size
-        if incl > max(snaplen, 65535) or off + incl > len(raw):
-            warn(f"capture truncated or damaged at byte {off} (record of {incl} bytes)")
-            return
-        pkt = raw[off:off + incl]
-        off += incl
+    skipped = {}                 # one warning per kind of skipped record, with its count, at the end
+    while b.have(_REC.size):
+        ts, tfrac, incl, _orig = _REC.unpack_from(b.take(_REC.size))
+        if incl > max(snaplen, 65535) or not b.have(incl):
+            warn(f"capture truncated or damaged at byte {b.offset} (record of {incl} bytes)")
+            break
+        pkt = b.take(incl)
         if len(pkt) < hdr:
-            warn(f"short usbmon record ({len(pkt)} bytes) skipped")
+            skipped.setdefault("short usbmon record(s) skipped", [0, f"({len(pkt)} bytes)"])[0] += 1
             continue
         t = ts + tfrac * tscale
         if t0 is None:
             t0 = t
         elif abs(t - t0) > 86400 * 7:
-            warn(f"record with implausible timestamp {t:.0f} s skipped")
+            skipped.setdefault("record(s) with implausible timestamp skipped", [0, f"({t:.0f} s)"])[0] += 1
             continue
         urb, typ, xfer, ep, dev, bus, flag_setup, _flag_data, _s, _us, status, _length, _cap = \
             _USBMON.unpack_from(pkt, 0)
         setup = bytes(pkt[40:48]) if flag_setup == 0 else b""
         yield UsbPacket(t, urb, chr(typ) if 32 <= typ < 127 else "?", xfer, ep, dev, bus, status,
                         setup, bytes(pkt[hdr:]))
+    for what, (n, first) in skipped.items():
+        warn(f"{n} {what} (the first {first})")
 
 
 def read_usbdevs(path: Path) -> dict[tuple[int, int], tuple[int, int, str]]:
@@ -155,8 +185,9 @@ class CaptureFeeder:
         return stream
 
 
-def replay_bytes(raw: bytes, path: Path | str = "<memory>",
+def replay_bytes(raw, path: Path | str = "<memory>",
                  usbdevs: dict | None = None, warnings: list[str] | None = None) -> Capture:
+    """Decode a decompressed capture: bytes, or an iterable of byte chunks (see `iter_usbmon`)."""
     cap = Capture(Path(path), warnings=list(warnings or []))
     feeder = CaptureFeeder(cap, usbdevs)
     for p in iter_usbmon(raw, cap.warnings):
@@ -170,18 +201,39 @@ def capture_path(path: str | Path) -> Path:
     return Path(s.split("?", 1)[0] if str(path).startswith("pcap://") else s)
 
 
-def open_capture(path: str | Path) -> tuple[bytes, dict, list[str], Path]:
-    """(decompressed bytes, .usbdevs map, read problems, path) of a capture file."""
+class CaptureChunks:
+    """The decompressed bytes of a capture file as chunks, read from the file each time it is iterated
+    (a capture is never held whole); stream damage is appended to `problems` as it is met."""
+
+    def __init__(self, path: Path, problems: list[str]):
+        self.path, self.problems = path, problems
+
+    def __iter__(self):
+        return iter_file_chunks(self.path, self.problems)
+
+
+def open_capture(path: str | Path) -> tuple[CaptureChunks, dict, list[str], Path]:
+    """(decompressed chunks, .usbdevs map, read problems (filled while reading), path) of a capture file."""
     p = capture_path(path)
     if not p.exists():
         raise ScanmapError(f"capture not found: {p}")
-    problems: list[str] = []
-    raw = read_gzip_tolerant(p, problems)
+    if not p.is_file():
+        raise ScanmapError(f"capture is not a file: {p}")
     side = Path(str(p) + ".usbdevs")
-    return raw, (read_usbdevs(side) if side.exists() else {}), problems, p
+    chunks = CaptureChunks(p, [])
+    return chunks, (read_usbdevs(side) if side.exists() else {}), chunks.problems, p
 
 
 def replay_pcap(path: str | Path) -> Capture:
-    """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about)."""
-    raw, usbdevs, problems, p = open_capture(path)
-    return replay_bytes(raw, p, usbdevs, problems)
+    """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about),
+    reading it incrementally."""
+    chunks, usbdevs, _, p = open_capture(path)
+    cap = Capture(p)
+    chunks.problems = cap.warnings
+    feeder = CaptureFeeder(cap, usbdevs)
+    try:
+        for pk in iter_usbmon(chunks, cap.warnings):
+            feeder.feed(pk)
+    except OSError as e:
+        raise ScanmapError(f"cannot read capture {p}: {e.strerror}") from None
+    return cap

@@ -16,7 +16,7 @@ from scanmap.errors import ScanmapError
 from scanmap.safeio import loads_json
 
 from .basestation import pose7_to_T
-from .gzio import MAX_LINE, LineCounter, iter_gzip_lines
+from .gzio import MAX_LINE, LineCounter, iter_gzip_lines, iter_line_blocks
 
 # op -> (column names, number of numeric fields expected after the op)
 _NUMERIC_OPS = {
@@ -81,8 +81,9 @@ class Recording:
         return float(max(t.max() for t in ts) - min(t.min() for t in ts))
 
 
-def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, int]:
-    """(rows as a float array, number of rows dropped for a field that is not a number)."""
+def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
+    """(rows as a float array, (len(rows),) bool: the rows kept; a row with a field that is not a number
+    is dropped)."""
     import warnings
     ncol = len(rows[0])
     try:
@@ -92,15 +93,139 @@ def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, int]:
     except (ValueError, DeprecationWarning):
         a = np.zeros(0)
     if a.size == len(rows) * ncol:
-        return a.reshape(len(rows), ncol), 0
-    else:
-        good = []
-        for r in rows:
+        return a.reshape(len(rows), ncol), np.ones(len(rows), bool)
+    good, keep = [], np.zeros(len(rows), bool)
+    for i, r in enumerate(rows):
+        try:
+            good.append([float(x) for x in r])
+            keep[i] = True
+        except ValueError:
+            pass
+    return np.asarray(good, np.float64).reshape(len(good), ncol), keep
+
+
+def _special(dev: str, op: str) -> bool:
+    """Lines that are not rows of a numeric table (configs, options, base-station poses)."""
+    return op in ("CONFIG", "LH_POSE") or dev == "OPTION" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH"))
+
+
+def table_key(dev: str, op: str) -> tuple[str, str]:
+    """(device, op) of the table a numeric line goes to (reference poses `replay_<device>` -> the device)."""
+    if op == "EXTERNAL_POSE" and dev.startswith("replay_"):
+        return dev[len("replay_"):], op
+    return dev, op
+
+
+class RecBuilder:
+    """The parts of a recording as its lines are read: numeric rows per (device, op), configs, options,
+    base-station poses, counts of lines per (device, op) and of malformed lines.
+
+    Rows come one line at a time (`line`, the reference path) or as converted blocks of a table
+    (`add_rows`, the vectorised reader `recscan.scan_block`); each carries its line number, so the
+    tables keep the file's order whichever way their rows came.
+    """
+
+    def __init__(self) -> None:
+        self.blocks: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.rows: dict[tuple[str, str], list[tuple[int, list[str]]]] = {}
+        self.first: dict[tuple[str, str], int] = {}
+        self.configs: dict[str, dict] = {}
+        self.lh_poses: dict[str, np.ndarray] = {}
+        self.options: dict[str, str] = {}
+        self.counts: dict[tuple[str, str], int] = {}
+        self.bad = 0
+        self.lines = 0
+
+    def count(self, dev: str, op: str, n: int = 1) -> None:
+        self.counts[(dev, op)] = self.counts.get((dev, op), 0) + n
+
+    def add_rows(self, key: tuple[str, str], lineno: np.ndarray, a: np.ndarray) -> None:
+        """Rows (n, 1 + columns) float, the time first, of lines `lineno` (n,) int."""
+        if len(lineno):
+            self.blocks.setdefault(key, []).append((lineno, a))
+            self._seen(key, int(lineno[0]))
+
+    def _seen(self, key: tuple[str, str], lineno: int) -> None:
+        self.first[key] = min(self.first.get(key, lineno), lineno)
+
+    def line(self, line: str, lineno: int) -> None:
+        """One line of text (from its first non-blank character)."""
+        parts = line.split()
+        if len(parts) < 3:
+            if parts:
+                self.bad += 1
+            return
+        dev, op = parts[1], parts[2]
+        self.count(dev, op)
+        try:
+            float(parts[0])
+        except ValueError:
+            self.bad += 1
+            return
+        if op == "CONFIG":
             try:
-                good.append([float(x) for x in r])
-            except ValueError:
-                pass
-        return np.asarray(good, np.float64).reshape(len(good), len(rows[0])), len(rows) - len(good)
+                self.configs[dev] = loads_json(line.split("CONFIG", 1)[1], f"{dev} CONFIG", expect=dict)
+            except ScanmapError:
+                self.bad += 1
+            return
+        if dev == "OPTION":
+            self.options[op] = " ".join(parts[4:])
+            return
+        cols = _NUMERIC_OPS.get(op)
+        if cols is None:
+            return
+        vals = parts[3:3 + len(cols)]
+        # `i`/`I` lines may omit the magnetometer/id tail; L/R pulses are not needed here
+        if len(vals) < len(cols):
+            if op in ("i", "I") and len(vals) >= 8:
+                vals = vals + ["0"] * (len(cols) - len(vals))
+            else:
+                self.bad += 1
+                return
+        if _special(dev, op):
+            try:
+                key = f"LH_POSE {dev}" if op == "LH_POSE" else dev
+                self.lh_poses[key] = pose7_to_T([float(x) for x in vals[:7]])
+            except (ScanmapError, ValueError):
+                self.bad += 1
+            return
+        key = table_key(dev, op)
+        self.rows.setdefault(key, []).append((lineno, [parts[0]] + vals))
+        self._seen(key, lineno)
+
+    def _table(self, key: tuple[str, str]) -> np.ndarray:
+        """All rows of one table in line order (the line rows converted in one numpy call)."""
+        parts = list(self.blocks.get(key, []))
+        rows = self.rows.get(key)
+        if rows:
+            a, keep = _to_float([r for _, r in rows])
+            self.bad += int((~keep).sum())
+            parts.append((np.array([n for n, _ in rows])[keep], a))
+        if len(parts) == 1:
+            return parts[0][1]
+        lineno = np.concatenate([p[0] for p in parts])
+        a = np.concatenate([p[1] for p in parts])
+        return a if rows is None else a[np.argsort(lineno, kind="stable")]
+
+    def finish(self, path: Path | str, warnings: list[str]) -> "Recording":
+        devices: dict[str, RecDevice] = {}
+        for key in sorted(self.first, key=self.first.get):
+            a = self._table(key)
+            finite = np.all(np.isfinite(a), axis=1)     # inf/NaN fields would reach int() and indexing downstream
+            a = a[finite]
+            self.bad += int((~finite).sum())
+            if not len(a):
+                continue
+            dev, op = key
+            d = devices.setdefault(dev, RecDevice(dev))
+            cols = ("t",) + _NUMERIC_OPS[op]
+            d.events[op] = {c: a[:, i] for i, c in enumerate(cols)}
+        for dev, cfg in self.configs.items():
+            devices.setdefault(dev, RecDevice(dev)).config = cfg
+        warnings = list(warnings)
+        if self.bad:
+            warnings.append(f"{self.bad} malformed line(s) skipped")
+        return Recording(Path(path), devices, self.lh_poses, self.options, warnings, self.lines, self.bad, self.counts)
 
 
 def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
@@ -109,90 +234,43 @@ def parse_rec_text(text: str, path: Path | str = "<memory>", problems: list[str]
 
 
 def parse_rec_lines(lines: Iterable[str], path: Path | str = "<memory>", problems: list[str] | None = None) -> Recording:
-    """Parse the lines of a recording, one at a time (``lines`` may be a generator over a stream)."""
-    rows: dict[tuple[str, str], list[list[float]]] = {}
-    configs: dict[str, dict] = {}
-    lh_poses: dict[str, np.ndarray] = {}
-    options: dict[str, str] = {}
-    counts: dict[tuple[str, str], int] = {}
-    warnings = list(problems or [])
-    n_lines = bad = 0
+    """Parse the lines of a recording, one at a time (``lines`` may be a generator over a stream).
+
+    The reference reader: `read_rec` gives the same result, reading blocks of lines vectorised."""
+    b = RecBuilder()
     for line in lines:
-        n_lines += 1
-        parts = line.split()
-        if len(parts) < 3:
-            if parts:
-                bad += 1
-            continue
-        dev, op = parts[1], parts[2]
-        counts[(dev, op)] = counts.get((dev, op), 0) + 1
-        try:
-            t = float(parts[0])
-        except ValueError:
-            bad += 1
-            continue
-        if op == "CONFIG":
-            try:
-                configs[dev] = loads_json(line.split("CONFIG", 1)[1], f"{dev} CONFIG", expect=dict)
-            except ScanmapError:
-                bad += 1
-            continue
-        if dev == "OPTION":
-            options[op] = " ".join(parts[4:])
-            continue
-        cols = _NUMERIC_OPS.get(op)
-        if cols is None:
-            continue
-        vals = parts[3:3 + len(cols)]
-        # `i`/`I` lines may omit the magnetometer/id tail; L/R pulses are not needed here
-        if len(vals) < len(cols):
-            if op in ("i", "I") and len(vals) >= 8:
-                vals = vals + ["0"] * (len(cols) - len(vals))
-            else:
-                bad += 1
-                continue
-        if op == "LH_POSE" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH")):
-            try:
-                key = f"LH_POSE {dev}" if op == "LH_POSE" else dev
-                lh_poses[key] = pose7_to_T([float(x) for x in vals[:7]])
-            except (ScanmapError, ValueError):
-                bad += 1
-            continue
-        if op == "EXTERNAL_POSE" and dev.startswith("replay_"):
-            dev = dev[len("replay_"):]
-        # the numbers are converted per table at the end, in one numpy call (per-value float() was
-        # most of the reading time)
-        rows.setdefault((dev, op), []).append([parts[0]] + vals)
-
-    devices: dict[str, RecDevice] = {}
-    for (dev, op), r in rows.items():
-        a, n_bad = _to_float(r)
-        finite = np.all(np.isfinite(a), axis=1)     # inf/NaN fields would reach int() and indexing downstream
-        a = a[finite]
-        bad += n_bad + int((~finite).sum())
-        if not len(a):
-            continue
-        d = devices.setdefault(dev, RecDevice(dev))
-        cols = ("t",) + _NUMERIC_OPS[op]
-        d.events[op] = {c: a[:, i] for i, c in enumerate(cols)}
-    for dev, cfg in configs.items():
-        devices.setdefault(dev, RecDevice(dev)).config = cfg
-    if bad:
-        warnings.append(f"{bad} malformed line(s) skipped")
-    return Recording(Path(path), devices, lh_poses, options, warnings, n_lines, bad, counts)
+        b.line(line, b.lines)
+        b.lines += 1
+    return b.finish(path, list(problems or []))
 
 
-def read_rec(path: str | Path) -> Recording:
-    """Read a libsurvive recording; a truncated gzip stream keeps every complete line before the cut."""
+def read_rec_lines(path: str | Path) -> Recording:
+    """`read_rec` the line-by-line way (the reference the vectorised reader is tested against)."""
+    return read_rec(path, vectorised=False)
+
+
+def read_rec(path: str | Path, vectorised: bool = True) -> Recording:
+    """Read a libsurvive recording; a truncated gzip stream keeps every complete line before the cut.
+
+    Read incrementally, block by block of lines (`gzio.iter_line_blocks`): a gzip bomb of newlines
+    or a recording of hours never becomes one text in memory, and a line cut by a truncated stream
+    is dropped rather than parsed as half a number. Each block is split and converted vectorised
+    (`recscan.scan_block`); ``vectorised=False`` parses line by line (the reference, same result).
+    """
     p = Path(path)
     if not p.exists():
         raise ScanmapError(f"recording not found: {p}")
     problems: list[str] = []
     counter = LineCounter()
     try:
-        # line by line from the stream: a 400 KB gzip bomb of newlines must not become 400 MB of text;
-        # a line cut by a truncated stream is dropped rather than parsed as half a number
-        rec = parse_rec_lines(iter_gzip_lines(p, problems, counter), p, problems)
+        if vectorised:
+            from .recscan import scan_block
+            b = RecBuilder()
+            for block in iter_line_blocks(p, problems, counter):
+                counter.too_long += scan_block(block, b, MAX_LINE)
+            rec = b.finish(p, [])
+        else:
+            rec = parse_rec_lines(iter_gzip_lines(p, problems, counter), p)
     except OSError as e:
         raise ScanmapError(f"cannot read recording {p}: {e.strerror}") from None
     rec.warnings = list(problems) + rec.warnings      # stream damage is known only once it is read

@@ -193,7 +193,7 @@ class PcapLighthouseSource(PoseSource):
             except ScanmapError as e:
                 raise DeviceError(str(e)) from None
             self._usbdevs = usbdevs
-            self.warnings = list(problems)
+            self.warnings = problems          # (the stream's damage is added as it is read)
         cap = Capture(self.path, warnings=self.warnings)
         self._feeder = CaptureFeeder(cap, self._usbdevs)
         self._packets = iter_usbmon(self._raw, cap.warnings)
