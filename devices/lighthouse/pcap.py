@@ -66,13 +66,8 @@ class _Buffer:
             if more is None:
                 return False
             self.base += self.pos
-            self.buf, self.pos = self.buf[self.pos:] + bytes(more), 0
+            self.buf, self.pos = self.buf[self.pos:] + bytes(more), 0       # (the record spanning two)
         return True
-
-    def take(self, n: int) -> memoryview:
-        v = memoryview(self.buf)[self.pos:self.pos + n]
-        self.pos += n
-        return v
 
     @property
     def offset(self) -> int:
@@ -86,7 +81,8 @@ def iter_usbmon(src, warnings: list[str] | None = None) -> Iterator[UsbPacket]:
     b = _Buffer(src)
     if not b.have(_GLOBAL.size):
         raise ScanmapError(f"not a pcap capture: only {len(b.buf) - b.pos} bytes")
-    head = bytes(b.take(_GLOBAL.size))
+    head = b.buf[b.pos:b.pos + _GLOBAL.size]
+    b.pos += _GLOBAL.size
     magic = struct.unpack_from("<I", head, 0)[0]
     if magic not in (0xA1B2C3D4, 0xA1B23C4D):
         raise ScanmapError(f"not a little-endian pcap capture (magic 0x{magic:08x})")
@@ -97,28 +93,39 @@ def iter_usbmon(src, warnings: list[str] | None = None) -> Iterator[UsbPacket]:
     hdr = USBMON_HEADER if linktype == LINKTYPE_USB_LINUX_MMAPPED else 48
     t0 = None
     skipped = {}                 # one warning per kind of skipped record, with its count, at the end
-    while b.have(_REC.size):
-        ts, tfrac, incl, _orig = _REC.unpack_from(b.take(_REC.size))
-        if incl > max(snaplen, 65535) or not b.have(incl):
-            warn(f"capture truncated or damaged at byte {b.offset} (record of {incl} bytes)")
-            break
-        pkt = b.take(incl)
-        if len(pkt) < hdr:
-            skipped.setdefault("short usbmon record(s) skipped", [0, f"({len(pkt)} bytes)"])[0] += 1
+    limit = max(snaplen, 65535)
+    buf, pos = b.buf, b.pos
+    while True:
+        if len(buf) - pos < _REC.size:
+            b.pos = pos
+            if not b.have(_REC.size):
+                break
+            buf, pos = b.buf, b.pos
+        ts, tfrac, incl, _orig = _REC.unpack_from(buf, pos)
+        pos += _REC.size
+        if incl > limit or len(buf) - pos < incl:
+            b.pos = pos
+            if incl > limit or not b.have(incl):
+                warn(f"capture truncated or damaged at byte {b.offset} (record of {incl} bytes)")
+                break
+            buf, pos = b.buf, b.pos
+        at, pos = pos, pos + incl
+        if incl < hdr:
+            skipped.setdefault("short usbmon record(s) skipped", [0, f"{incl} bytes"])[0] += 1
             continue
         t = ts + tfrac * tscale
         if t0 is None:
             t0 = t
         elif abs(t - t0) > 86400 * 7:
-            skipped.setdefault("record(s) with implausible timestamp skipped", [0, f"({t:.0f} s)"])[0] += 1
+            skipped.setdefault("record(s) with implausible timestamp skipped", [0, f"{t:.0f} s"])[0] += 1
             continue
         urb, typ, xfer, ep, dev, bus, flag_setup, _flag_data, _s, _us, status, _length, _cap = \
-            _USBMON.unpack_from(pkt, 0)
-        setup = bytes(pkt[40:48]) if flag_setup == 0 else b""
+            _USBMON.unpack_from(buf, at)
+        setup = buf[at + 40:at + 48] if flag_setup == 0 else b""
         yield UsbPacket(t, urb, chr(typ) if 32 <= typ < 127 else "?", xfer, ep, dev, bus, status,
-                        setup, bytes(pkt[hdr:]))
+                        setup, buf[at + hdr:at + incl])
     for what, (n, first) in skipped.items():
-        warn(f"{n} {what} (the first {first})")
+        warn(f"{n} {what} (first: {first})")
 
 
 def read_usbdevs(path: Path) -> dict[tuple[int, int], tuple[int, int, str]]:
