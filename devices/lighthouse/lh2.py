@@ -86,7 +86,9 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     """(angle (n,), d angle / d p_lh (n,3)): `reproject_axis` and its analytic gradient.
 
     The chain rule through every term of the model (the solver's Jacobian); checked against finite
-    differences in the tests. Gradients are carried as (d/dX, d/dY, d/dZ) component arrays.
+    differences in the tests. Gradients are carried as (3, n) arrays of (d/dX, d/dY, d/dZ), one numpy
+    call for the three components: the solver calls this a few times per cycle on a few dozen
+    points, so the number of calls, not their size, is its cost.
     """
     p_lh = np.asarray(p_lh, float)
     c = np.asarray(cal_rows, float)
@@ -96,28 +98,26 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
     xz2 = X * X + Z * Z
     B = np.arctan2(Z, X)
-    dB = (-Z / xz2, 0.0, X / xz2)
+    zero = np.zeros_like(X)
+    dB = np.stack([-Z / xz2, zero, X / xz2])
     ydeg = tilt + (1.0 - 2.0 * (np.asarray(axis) == 1)) * (np.pi / 6.0)
     tan_a, sin_y, cos_y = np.tan(ydeg), np.sin(ydeg), np.cos(ydeg)
     nxz = np.sqrt(xz2)
     u_raw = tan_a * Y / nxz
     u = np.clip(u_raw, -1, 1)
     f = tan_a / nxz * (np.abs(u_raw) < 1)
-    du = (-f * Y * X / xz2, f, -f * Y * Z / xz2)
+    du = np.stack([-f * Y * X / xz2, f, -f * Y * Z / xz2])
     asin_u = np.arcsin(u)
-    k = _dasin(u_raw)
-    dasin_u = tuple(k * d for d in du)
     arg = B - asin_u + ogeephase
     sin_part = np.sin(arg) * ogeemag
-    k = np.cos(arg) * ogeemag
-    dsin_part = tuple(k * (a - b) for a, b in zip(dB, dasin_u))
+    dsin_part = (np.cos(arg) * ogeemag) * (dB - _dasin(u_raw) * du)
     n2 = X * X + Y * Y + Z * Z
     nxyz = np.sqrt(n2)
     v_raw = Y / nxyz / cos_y
     v = np.clip(v_raw, -1, 1)
     k = _dasin(v_raw) / (nxyz * cos_y)
     ky = k * Y / n2
-    ds = (-ky * X, k - ky * Y, -ky * Z)
+    ds = np.stack([-ky * X, k - ky * Y, -ky * Z])
     f0, f1, f2, f3 = _SERIES[:4]
     s = np.arcsin(v)
     mod, acc = _series(s)
@@ -132,13 +132,9 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     arg2 = B - asin_out2 + gibpha
     out = B - asin_out2 + np.sin(arg2) * gibmag - phase - np.pi / 2.0
     # d(N/D) = (dN D - N dD) / D^2, dN = mod' ds curved + mod dsin, dD = -sin_y (acc' ds curved + acc dsin)
-    kw = _dasin(w_raw)
-    kg = 1.0 + np.cos(arg2) * gibmag
-    a_s = (dmod_ds * curved * D + N * sin_y * dacc_ds * curved) / (D * D)
-    a_p = (mod * D + N * sin_y * acc) / (D * D)
-    g = np.empty((len(X), 3))
-    for j in range(3):
-        dw = du[j] + a_s * ds[j] + a_p * dsin_part[j]
-        g[:, j] = (dB[j] - kw * dw) * kg
-    g[:, 2] = -g[:, 2]
-    return out, g
+    D2 = D * D
+    a_s = (dmod_ds * curved * D + N * sin_y * dacc_ds * curved) / D2
+    a_p = (mod * D + N * sin_y * acc) / D2
+    g = (dB - _dasin(w_raw) * (du + a_s * ds + a_p * dsin_part)) * (1.0 + np.cos(arg2) * gibmag)
+    g[2] = -g[2]
+    return out, g.T

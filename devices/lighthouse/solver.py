@@ -15,6 +15,7 @@ are only made while the solver has used less than `budget_ratio` seconds per sec
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -123,6 +124,28 @@ def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
     return R
 
 
+def _rms(r: np.ndarray) -> float:
+    """rms of a (m,) vector (a dot product: np.mean's dispatch costs more than the sum on a cycle's residuals)."""
+    return math.sqrt(float(r @ r) / len(r)) if len(r) else float("nan")
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _n_distinct(a: np.ndarray) -> int:
+    """Distinct values of a (m,) array of small non-negative ints (sensors, stations): no sort."""
+    return int(np.count_nonzero(np.bincount(a))) if len(a) else 0
+
+
+def _sorted_median(t: np.ndarray) -> float:
+    """np.median of an already sorted (m,) array."""
+    n = len(t)
+    if n == 0:
+        return float("nan")
+    return float(t[n // 2]) if n % 2 else float((t[n // 2 - 1] + t[n // 2]) / 2)
+
+
 class CycleProblem:
     """Angles of one cycle, with the per-measurement station data gathered once."""
 
@@ -174,7 +197,14 @@ class CycleProblem:
         if not jac:
             return r, None
         g_world = np.einsum("kmji,kmj->kmi" if bat else "mji,kmj->kmi", self.R_lh, g.reshape(k, m, 3))
-        J = np.concatenate([np.cross(q, g_world), g_world], axis=2)
+        J = np.empty((k, m, 6))
+        J[..., 3:] = g_world
+        # q x g_world (np.cross costs more in its argument handling than in the product)
+        q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+        g0, g1, g2 = g_world[..., 0], g_world[..., 1], g_world[..., 2]
+        J[..., 0] = q1 * g2 - q2 * g1
+        J[..., 1] = q2 * g0 - q0 * g2
+        J[..., 2] = q0 * g1 - q1 * g0
         return r, (J if self.w is None else J * self.w[..., None])
 
     def count(self) -> np.ndarray | int:
@@ -198,19 +228,27 @@ class CycleProblem:
 
 
 def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
-    """One batch of k problems, padded to the longest with zero-weight copies of a measurement."""
+    """One batch of k problems, padded to the longest with zero-weight copies of a measurement.
+
+    Only what `residual_jac` reads is stacked (not `lh`/`sensor`: a batch is solved, never subset)."""
     m = max(len(p.angle) for p in probs)
+    n = [len(p.angle) for p in probs]
     c = object.__new__(CycleProblem)
-    for key in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
-        rows = []
-        for p in probs:
+    for key in ("axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
+        first = getattr(probs[0], key)
+        out = np.empty((len(probs), m) + first.shape[1:], first.dtype)
+        for i, p in enumerate(probs):
             a = getattr(p, key)
-            rows.append(np.concatenate([a, np.repeat(a[:1], m - len(a), axis=0)]))
-        setattr(c, key, np.stack(rows))
-    c.w = np.stack([np.r_[np.ones(len(p.angle)), np.zeros(m - len(p.angle))] for p in probs])
+            out[i, :n[i]] = a
+            out[i, n[i]:] = a[0]
+        setattr(c, key, out)
+    c.lh = c.sensor = None
+    c.w = (np.arange(m)[None, :] < np.array(n)[:, None]).astype(float)
     if any(p.dp is not None for p in probs):
-        c.dp = np.stack([np.concatenate([p.dp if p.dp is not None else np.zeros((len(p.angle), 3)),
-                                         np.zeros((m - len(p.angle), 3))]) for p in probs])
+        c.dp = np.zeros((len(probs), m, 3))
+        for i, p in enumerate(probs):
+            if p.dp is not None:
+                c.dp[i, :n[i]] = p.dp
     c.all_g2 = all(p.all_g2 for p in probs)
     return c
 
@@ -335,16 +373,16 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     """
     m = len(prob.angle)
     keep = np.ones(m, bool)
-    if m < cfg.min_measurements or len(np.unique(prob.sensor)) < cfg.min_sensors:
+    if m < cfg.min_measurements or _n_distinct(prob.sensor) < cfg.min_sensors:
         return CycleFit(None, None, None, keep, TOO_FEW)
     R = t = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
     if prior is not None:
         Rw, tw, r = (warm[0][None], warm[1][None], warm[2]) if warm is not None else \
             lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)[:3]
-        rms = np.sqrt(np.mean(r[0] ** 2))
-        near = np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
-            np.linalg.norm(tw[0] - expect[0]) <= expect[1]
+        rms = _rms(r[0])
+        near = _norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
+            _norm(tw[0] - expect[0]) <= expect[1]
         if near and rms <= (4 * cfg.max_rms_rad if reseed else cfg.give_up_rms_rad):
             R, t, r = Rw[0], tw[0], r[:1]            # (outliers are dealt with below)
         elif not reseed:
@@ -358,7 +396,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         best = int(np.argmin(np.einsum("km,km->k", r, r)))
         Rs, ts, r, _ = lm_batch(prob, Rs[best:best + 1], ts[best:best + 1], 40, **gu)
         R, t, r = Rs[0], ts[0], r[:1]
-        if np.sqrt(np.mean(r[0] ** 2)) > cfg.give_up_rms_rad:
+        if _rms(r[0]) > cfg.give_up_rms_rad:
             return CycleFit(R, t, r[0], keep, GAVE_UP)
     sub = prob
     res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
@@ -374,8 +412,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         sub = prob.subset(keep)
         Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
         R, t, res = Rs[0], ts[0], r[0]
-    ok = np.sqrt(np.mean(res ** 2)) <= cfg.max_rms_rad and len(np.unique(prob.sensor[keep])) >= cfg.min_sensors
-    if ok and expect is not None and np.linalg.norm(t - expect[0]) > expect[1]:
+    ok = _rms(res) <= cfg.max_rms_rad and _n_distinct(prob.sensor[keep]) >= cfg.min_sensors
+    if ok and expect is not None and _norm(t - expect[0]) > expect[1]:
         return CycleFit(R, t, res, keep, JUMP)
     return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
 
@@ -485,13 +523,15 @@ class CycleSolver:
         if prev is None or not len(t):
             return t, lh, sensor, axis, angle
         t0 = float(t.min())
-        old = ~np.isin(prev[5], pair) & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
+        present = np.zeros(2 * len(self.stations), bool)       # (a table, not np.isin: per cycle)
+        present[pair] = True
+        old = ~present[prev[5]] & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
         if not old.any():
             return t, lh, sensor, axis, angle
         return tuple(np.concatenate([p[old], a]) for p, a in zip(prev[:5], (t, lh, sensor, axis, angle)))
 
     def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
-        t_c = float(np.median(t)) if len(t) else float("nan")
+        t_c = _sorted_median(t)
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
         use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
@@ -500,8 +540,11 @@ class CycleSolver:
             t, lh, sensor, axis, angle = self._carry(t, lh, sensor, axis, angle)
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
         key = (lh * 64 + sensor) * 2 + axis
-        _, last = np.unique(key[::-1], return_index=True)
-        pick = np.sort(len(key) - 1 - last)
+        if len(key) and np.bincount(key).max() > 1:
+            _, last = np.unique(key[::-1], return_index=True)
+            pick = np.sort(len(key) - 1 - last)
+        else:
+            pick = np.arange(len(key))
         prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
         v = self._velocity(t_c)
         if v is not None:
@@ -579,7 +622,7 @@ class CycleSolver:
         st_rms = self._station_rms(prob, f)
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
-        rms = float(np.sqrt(np.mean(f.res ** 2)))
+        rms = _rms(f.res)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = f.R, f.t
         valid = f.status == OK
@@ -588,8 +631,8 @@ class CycleSolver:
                 self.t_prev2, self.p_prev2 = self.t_prev, self.t_vec_prev
             self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
         keep = f.keep
-        return CycleResult(t_c, T, valid, rms, len(np.unique(prob.sensor[keep])), int(keep.sum()),
-                           len(np.unique(prob.lh[keep])), int((~keep).sum()), f.status, st_rms)
+        return CycleResult(t_c, T, valid, rms, _n_distinct(prob.sensor[keep]), int(keep.sum()),
+                           _n_distinct(prob.lh[keep]), int((~keep).sum()), f.status, st_rms)
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
