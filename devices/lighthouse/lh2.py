@@ -99,14 +99,14 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     xz2 = X * X + Z * Z
     B = np.arctan2(Z, X)
     zero = np.zeros_like(X)
-    dB = np.stack([-Z / xz2, zero, X / xz2])
+    dB = np.array([-Z / xz2, zero, X / xz2])
     ydeg = tilt + (1.0 - 2.0 * (np.asarray(axis) == 1)) * (np.pi / 6.0)
     tan_a, sin_y, cos_y = np.tan(ydeg), np.sin(ydeg), np.cos(ydeg)
     nxz = np.sqrt(xz2)
     u_raw = tan_a * Y / nxz
-    u = np.clip(u_raw, -1, 1)
+    u = np.minimum(np.maximum(u_raw, -1.0), 1.0)
     f = tan_a / nxz * (np.abs(u_raw) < 1)
-    du = np.stack([-f * Y * X / xz2, f, -f * Y * Z / xz2])
+    du = np.array([-f * Y * X / xz2, f, -f * Y * Z / xz2])
     asin_u = np.arcsin(u)
     arg = B - asin_u + ogeephase
     sin_part = np.sin(arg) * ogeemag
@@ -114,10 +114,10 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     n2 = X * X + Y * Y + Z * Z
     nxyz = np.sqrt(n2)
     v_raw = Y / nxyz / cos_y
-    v = np.clip(v_raw, -1, 1)
+    v = np.minimum(np.maximum(v_raw, -1.0), 1.0)
     k = _dasin(v_raw) / (nxyz * cos_y)
     ky = k * Y / n2
-    ds = np.stack([-ky * X, k - ky * Y, -ky * Z])
+    ds = np.array([-ky * X, k - ky * Y, -ky * Z])
     f0, f1, f2, f3 = _SERIES[:4]
     s = np.arcsin(v)
     mod, acc = _series(s)
@@ -127,7 +127,7 @@ def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray
     N = mod * curved
     D = cos_y - acc * curved * sin_y
     w_raw = u + N / D
-    w = np.clip(w_raw, -1, 1)
+    w = np.minimum(np.maximum(w_raw, -1.0), 1.0)
     asin_out2 = np.arcsin(w)
     arg2 = B - asin_out2 + gibpha
     out = B - asin_out2 + np.sin(arg2) * gibmag - phase - np.pi / 2.0

@@ -110,6 +110,9 @@ def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
+_EYE3, _EYE6 = np.eye(3), np.eye(6)        # (read only)
+
+
 def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
     """Rodrigues for a batch of rotation vectors (k,3) -> (k,3,3)."""
     th = np.sqrt(np.einsum("ki,ki->k", W, W))
@@ -119,8 +122,8 @@ def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
     s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
-    R = np.eye(3) + s * K + c * (K @ K)
-    R[small] = np.eye(3)
+    R = _EYE3 + s * K + c * (K @ K)
+    R[small] = _EYE3
     return R
 
 
@@ -165,6 +168,7 @@ class CycleProblem:
     # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
     # motion within a cycle, from the velocity of the last poses); None = a still object
     dp: np.ndarray | None = None
+    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,)) of the last k evaluated
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -179,17 +183,21 @@ class CycleProblem:
         pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
         p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
-        cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
-        axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
-        g2 = np.broadcast_to(self.g2, (k, m)).reshape(-1)
-        ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
-        for mask, model in ((g2, lh2), (~g2, lh1)):
-            sel = slice(None) if mask.all() else mask
-            if mask.any():
-                if jac:
-                    ang[sel], g[sel] = model.reproject_axis_grad(flat[sel], cal[sel], axis[sel])
-                else:
-                    ang[sel] = model.reproject_axis(flat[sel], cal[sel], axis[sel])
+        if self._flat is None or self._flat[0] != k:         # the same k starts every LM iteration
+            self._flat = (k, np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7),
+                          np.broadcast_to(self.axis, (k, m)).reshape(-1), np.broadcast_to(self.g2, (k, m)).reshape(-1))
+        _, cal, axis, g2 = self._flat
+        if self.all_g2 or not g2.any():                      # one model: no masks
+            model = lh2 if self.all_g2 else lh1
+            ang, g = model.reproject_axis_grad(flat, cal, axis) if jac else (model.reproject_axis(flat, cal, axis), None)
+        else:
+            ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
+            for mask, model in ((g2, lh2), (~g2, lh1)):
+                if mask.any():
+                    if jac:
+                        ang[mask], g[mask] = model.reproject_axis_grad(flat[mask], cal[mask], axis[mask])
+                    else:
+                        ang[mask] = model.reproject_axis(flat[mask], cal[mask], axis[mask])
         d = ang.reshape(k, m) - self.angle
         r = (d + np.pi) % (2 * np.pi) - np.pi
         if self.w is not None:
@@ -321,7 +329,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
     lam = np.full(k, 1e-3)
     done = np.zeros(k, bool)
     it = 0
-    eye6 = np.eye(6)
+    eye6 = _EYE6
     for it in range(1, iters + 1):
         H = np.einsum("kmi,kmj->kij", J, J)
         g = np.einsum("kmi,km->ki", J, r)
