@@ -1,6 +1,6 @@
 """Benchmark: every shared Lighthouse recording solved end to end, speed against real time and agreement.
 
-Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_speed.py [--data DIR] [--only NAME] [--imu]
+Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_speed.py [--data DIR] [--only NAME] [--imu] [--bad]
 Per recording (the same path as `scanmap lighthouse solve`: read, stations, every device solved):
 duration of the data, wall-clock and CPU seconds of read + solve, their ratio to real time
 (duration / time: 10 = ten times faster than real time), and per device the share of its time with a
@@ -9,10 +9,18 @@ EXTERNAL_POSE where present, else its own POSE output): median and p95 position 
 a 1 s settle, and the share of the reference's time span covered by valid poses. `--imu` also
 compares the IMU-rate poses. Targets (issue #15): ratio >= 10 on every recording, never below 0.5;
 median <= 2 mm, p95 <= 10 mm, coverage >= 90 % where there is a reference.
+`--bad` also solves damaged copies of the recordings (truncated, corrupted gzip, garbled lines, station
+poses that are wrong, another setup's calibration): the same ratios, which must stay >= 0.5 (no input
+takes longer than twice its duration), with the share solved and the number of warnings.
 """
 from __future__ import annotations
 
 import argparse
+import gzip
+import random
+import re
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -59,11 +67,81 @@ def machine_speed() -> float:
     return (time.process_time() - c0) * 1e3
 
 
+def _wrong_poses(text: str) -> str:
+    """A libsurvive calibration whose station poses are off by 0.8 m and 70 degrees (a moved setup)."""
+    from scipy.spatial.transform import Rotation
+
+    def move(m):
+        v = [float(x) for x in re.findall(r'"([-0-9.e]+)"', m.group(1))]
+        q = Rotation.from_euler("z", 70, degrees=True) * Rotation.from_quat([v[4], v[5], v[6], v[3]])
+        x, y, z, w = q.as_quat()
+        p = [v[0] + 0.8, v[1] - 0.5, v[2] + 0.3, w, x, y, z]
+        return '"pose":[' + ",".join(f'"{a:.6f}"' for a in p) + "]"
+    return re.sub(r'"pose":\[([^\]]*)\]', move, text)
+
+
+def damaged_inputs(data: Path, tmp: Path) -> list[tuple[str, str, str | None]]:
+    """(label, source, calibration or None) of damaged copies of the shared files, written to `tmp`."""
+    rng = random.Random(7)
+    out = []
+    for name in ("haagh-tracking.rec.gz", "tracker-lh-move.pcap.gz"):
+        src = data / name
+        raw = src.read_bytes()
+        for label, blob in (("cut at 40 %", raw[: int(len(raw) * 0.4)]),
+                            ("40 bytes flipped", bytes(b ^ 0xFF if rng.random() < 40 / len(raw) else b for b in raw))):
+            dst = tmp / f"{label.replace(' ', '_').replace('%', '')}-{name}"
+            dst.write_bytes(blob)
+            for side in (".json", ".usbdevs"):
+                if Path(str(src) + side).exists():
+                    shutil.copy(str(src) + side, str(dst) + side)
+            out.append((f"{name} ({label})", f"pcap://{dst}" if ".pcap" in name else str(dst), None))
+    lines = _prefix_lines(data / "lh2_test_cal.rec.gz")
+    garbled = []
+    for line in lines:
+        p = line.split(" ")
+        if len(p) > 4 and rng.random() < 0.2:
+            rng.shuffle(p)
+        garbled.append(" ".join(p))
+    g = tmp / "garbled-lh2_test_cal.rec.gz"
+    g.write_bytes(gzip.compress("".join(garbled).encode()))
+    shutil.copy(data / "lh2_test_cal.rec.gz.json", str(g) + ".json")
+    out.append(("lh2_test_cal.rec.gz (20 % of lines shuffled)", str(g), None))
+    wrong = tmp / "wrong-poses.json"
+    wrong.write_text(_wrong_poses((data / "lh2_test_cal.pcap.gz.json").read_text()))
+    out.append(("lh2_test_cal.pcap.gz (station poses 0.8 m, 70 deg off)", f"pcap://{data / 'lh2_test_cal.pcap.gz'}", str(wrong)))
+    out.append(("haagh-tracking.rec.gz (another setup's calibration)", str(data / "haagh-tracking.rec.gz"),
+                str(data / "lh2_test_cal.rec.gz.json")))
+    return out
+
+
+def _prefix_lines(path: Path) -> list[str]:
+    from devices.lighthouse.gzio import iter_gzip_lines
+    return [line + "\n" for line in iter_gzip_lines(path, [])]
+
+
+def bench_damaged(data: Path) -> None:
+    print("\ndamaged inputs (target: x_rt_cpu >= 0.5, never longer than twice the data's duration)")
+    with tempfile.TemporaryDirectory() as d:
+        for label, src, cal in damaged_inputs(data, Path(d)):
+            w0, c0 = time.perf_counter(), time.process_time()
+            try:
+                res = solve_file(src, calibration=cal)
+            except ScanmapError as e:
+                print(f"{label:58s} error (one line): {e}")
+                continue
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            dur = res.duration_s
+            solved = ", ".join(f"{x.name} {np.mean(x.sol.valid) if len(x.sol) else 0:.0%}" for x in res.devices) or "none"
+            print(f"{label:58s} {dur:6.1f} {wall:6.2f} {cpu:6.2f} {dur / wall:6.1f} {dur / cpu:8.1f}  valid: {solved}; "
+                  f"{len(res.warnings)} warning(s)", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lighthouse"))
     ap.add_argument("--only", action="append", help="only this file (repeatable)")
     ap.add_argument("--imu", action="store_true", help="also compare the IMU-rate poses with the reference")
+    ap.add_argument("--bad", action="store_true", help="also time damaged copies of the recordings")
     a = ap.parse_args()
     data = Path(a.data)
     if not data.exists():
@@ -95,6 +173,8 @@ def main() -> int:
                 _, imed, ip95, _, ni = agreement(d, imu=True)
                 row += f"  {len(d.imu[0]) / max(d.duration_s, 1e-9):6.0f} {imed:7.2f} {ip95:7.2f}"
             print(row, flush=True)
+    if a.bad:
+        bench_damaged(data)
     return 0
 
 

@@ -173,6 +173,53 @@ def test_damaged_capture_gives_warnings_and_a_partial_result(lh, tmp_path, damag
     assert res.duration_s < 22.0
 
 
+def _damaged_rec(src, dst, damage: str) -> None:
+    raw = src.read_bytes()
+    rng = np.random.default_rng(3)
+    if damage == "truncated":
+        dst.write_bytes(raw[: int(len(raw) * 0.4)])
+    elif damage == "corrupted":
+        b = bytearray(raw)
+        for i in rng.integers(len(b) // 2, len(b), 20):
+            b[i] ^= 0xFF
+        dst.write_bytes(bytes(b))
+    else:                                      # a fifth of the lines with their fields in another order
+        lines = gzip.open(src, "rt").read(2_000_000).splitlines(keepends=True)[:-1]
+        for i in rng.choice(len(lines), len(lines) // 5, replace=False):
+            if " CONFIG " not in lines[i]:
+                p = lines[i].split()
+                rng.shuffle(p)
+                lines[i] = " ".join(p) + "\n"
+        dst.write_bytes(gzip.compress("".join(lines).encode()))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "corrupted", "garbled"])
+def test_damaged_recording_gives_warnings_and_a_partial_result(lh, tmp_path, damage):
+    """A cut, a byte-corrupted and a garbled (shuffled fields) recording: warnings, poses for what is left,
+    and neither the duration nor the figure of merit blown up by garbage times."""
+    src = lh / "lh2_test_cal.rec.gz"
+    dst = tmp_path / "rec.rec.gz"
+    _damaged_rec(src, dst, damage)
+    shutil.copy(str(src) + ".json", str(dst) + ".json")
+    res = solve_file(dst)
+    assert res.warnings
+    (d,) = res.devices
+    assert 2.0 < res.duration_s < 17.0
+    fm = figure_of_merit(d.name, d.sol, res.stations, d.t_span, d.stations_seen)
+    assert d.sol.valid.sum() > 50 and fm.valid_share > 0.8, (fm.valid_share, fm.verdict)
+    if damage == "garbled":
+        assert any("malformed line(s) skipped" in w for w in res.warnings)
+
+
+def test_out_of_sequence_times_are_dropped_and_pauses_kept():
+    from devices.lighthouse.rec import in_sequence
+    t = np.r_[np.arange(0, 1, 0.01), np.arange(5, 6, 0.01)]           # a 4 s pause of the recorder
+    bad = t.copy()
+    bad[[0, 30, 31, 150]] = [3e9, -7.0, 2e5, 17.0]                     # swapped fields, two of them adjacent
+    assert in_sequence(t).all()
+    assert np.flatnonzero(~in_sequence(bad)).tolist() == [0, 30, 31, 150]
+
+
 def test_wrong_calibration_file_is_one_line(lh, tmp_path):
     """The calibration of another setup: its channels are not the recording's, so there is nothing to solve."""
     res = solve_file(lh / "haagh-tracking.rec.gz", calibration=lh / "lh2_test_cal.rec.gz.json", devices=["T20"])

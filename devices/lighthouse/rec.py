@@ -75,7 +75,10 @@ class Recording:
 
     @property
     def duration(self) -> float:
-        ts = [tab["t"] for d in self.devices.values() for tab in d.events.values() if len(tab["t"])]
+        """Time span of the recording's tables; tables of fewer than 5 rows only if there is no other (a
+        damaged line can make a table of its own, under a garbled device name, with any time)."""
+        tabs = [tab["t"] for d in self.devices.values() for tab in d.events.values() if len(tab["t"])]
+        ts = [t for t in tabs if len(t) >= 5] or tabs
         if not ts:
             return 0.0
         return float(max(t.max() for t in ts) - min(t.min() for t in ts))
@@ -102,6 +105,20 @@ def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
         except ValueError:
             pass
     return np.asarray(good, np.float64).reshape(len(good), ncol), keep
+
+
+def in_sequence(t: np.ndarray, tol_s: float = 1.0) -> np.ndarray:
+    """(n,) bool: the rows (in file order) whose time is within `tol_s` of the median of the five around it.
+
+    A recording's line times only grow; a damaged line whose time field took another value (a swapped
+    field, a flipped digit: 3e11 s in a 16 s recording) is out of that sequence. A pause of the
+    recorder is not: the median sits on the side of the majority of the five.
+    """
+    if len(t) < 5:
+        return np.ones(len(t), bool)
+    from numpy.lib.stride_tricks import sliding_window_view
+    med = np.sort(sliding_window_view(np.pad(t, 2, mode="reflect"), 5), axis=1)[:, 2]
+    return np.abs(t - med) <= tol_s
 
 
 def _special(dev: str, op: str) -> bool:
@@ -213,7 +230,9 @@ class RecBuilder:
             a = self._table(key)
             finite = np.all(np.isfinite(a), axis=1)     # inf/NaN fields would reach int() and indexing downstream
             a = a[finite]
-            self.bad += int((~finite).sum())
+            ok = in_sequence(a[:, 0])                   # a garbled line's time would stretch the recording
+            a = a[ok]
+            self.bad += int((~finite).sum()) + int((~ok).sum())
             if not len(a):
                 continue
             dev, op = key
