@@ -17,22 +17,7 @@ from scanmap.safeio import loads_json
 
 from .basestation import pose7_to_T
 from .gzio import MAX_LINE, LineCounter, iter_gzip_lines, iter_line_blocks
-
-# op -> (column names, number of numeric fields expected after the op)
-_NUMERIC_OPS = {
-    "i": ("mask", "timecode", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "id"),
-    "I": ("mask", "timecode", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz", "id"),
-    "B": ("channel", "sensor", "timecode", "plane", "angle"),
-    "W": ("channel", "sensor", "timecode", "half_clock"),
-    "Y": ("channel", "timecode", "ootx", "gen"),
-    "A": ("sensor", "acode", "timecode", "length", "angle", "lh"),
-    "C": ("sensor", "timecode", "length"),
-    "POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
-    "EXTERNAL_POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
-    "LH_POSE": ("x", "y", "z", "qw", "qx", "qy", "qz"),
-    "IMU_SCALES": ("gyro_scale_mode", "acc_scale_mode"),
-}
-
+from .recformat import NUMERIC_OPS as _NUMERIC_OPS, special as _special, table_key
 
 @dataclass
 class RecDevice:
@@ -119,18 +104,6 @@ def in_sequence(t: np.ndarray, tol_s: float = 1.0) -> np.ndarray:
     from numpy.lib.stride_tricks import sliding_window_view
     med = np.sort(sliding_window_view(np.pad(t, 2, mode="reflect"), 5), axis=1)[:, 2]
     return np.abs(t - med) <= tol_s
-
-
-def _special(dev: str, op: str) -> bool:
-    """Lines that are not rows of a numeric table (configs, options, base-station poses)."""
-    return op in ("CONFIG", "LH_POSE") or dev == "OPTION" or (op == "EXTERNAL_POSE" and dev.startswith("previous_LH"))
-
-
-def table_key(dev: str, op: str) -> tuple[str, str]:
-    """(device, op) of the table a numeric line goes to (reference poses `replay_<device>` -> the device)."""
-    if op == "EXTERNAL_POSE" and dev.startswith("replay_"):
-        return dev[len("replay_"):], op
-    return dev, op
 
 
 class RecBuilder:

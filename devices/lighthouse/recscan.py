@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-from .rec import _NUMERIC_OPS, RecBuilder, _special, table_key
+from .recformat import NUMERIC_OPS, special, table_key
 
 _KEY = 24                                     # bytes of a device or op name the hash covers
 _MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x27D4EB2F165667C5,
@@ -150,7 +150,7 @@ def _decimals(a: np.ndarray, start: np.ndarray, stop: np.ndarray) -> tuple[np.nd
     return np.where(first == 45, -val, val), ok
 
 
-def _convert(tk: _Tokens, tables: list[_Table], out: RecBuilder, base: int) -> None:
+def _convert(tk: _Tokens, tables: list[_Table], out, base: int) -> None:
     """The rows of each table from the block's decimals; tokens that are not plain decimals through
     np.fromstring (as the reference reads them), a table with one it cannot read line by line."""
     for t in tables:
@@ -171,7 +171,7 @@ def _convert(tk: _Tokens, tables: list[_Table], out: RecBuilder, base: int) -> N
         out.add_rows(t.key, base + t.lines, rows)
 
 
-def _by_line(tk: _Tokens, t: _Table, out: RecBuilder, base: int) -> None:
+def _by_line(tk: _Tokens, t: _Table, out, base: int) -> None:
     """A table with a field numpy could not read: each line converted as the reference does."""
     lineno, rows = [], []
     for i, line in enumerate(t.lines):
@@ -189,8 +189,8 @@ def _by_line(tk: _Tokens, t: _Table, out: RecBuilder, base: int) -> None:
         out.add_rows(t.key, np.array(lineno), np.array(rows))
 
 
-def scan_block(block: bytes, out: RecBuilder, max_line: int) -> int:
-    """Add a block of whole lines (each ending in a newline, but perhaps the last) to `out`.
+def scan_block(block: bytes, out, max_line: int) -> int:
+    """Add a block of whole lines (each ending in a newline, but perhaps the last) to `out` (a rec.RecBuilder).
 
     Returns the number of lines over `max_line` bytes, which are skipped.
     """
@@ -214,11 +214,11 @@ def scan_block(block: bytes, out: RecBuilder, max_line: int) -> int:
     for lines in groups:
         f = tk.first[lines[0]]
         dev, op = tk.text(f + 1), tk.text(f + 2)
-        if _special(dev, op):
+        if special(dev, op):
             slow.append(lines)              # (counted there)
             continue
         out.count(dev, op, len(lines))
-        cols = _NUMERIC_OPS.get(op)
+        cols = NUMERIC_OPS.get(op)
         t = _Table(tk, table_key(dev, op) if cols else None, lines, len(cols) if cols else 0, op in ("i", "I"))
         out.bad += t.n_bad
         tables.append(t)

@@ -693,6 +693,13 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
     Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
     `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
     """
+    if solver is None:
+        cfg = cfg or SolverConfig()
+        span = float(np.ptp(t)) if len(t) else 0.0
+        if cfg.budget_allowance_s > 0.5 * span:
+            # a short recording: the fixed allowance of seeds would be most of the bound on its time
+            from dataclasses import replace
+            cfg = replace(cfg, budget_allowance_s=0.5 * span)
     cs = solver or CycleSolver(obj, stations, cfg)
     t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
     starts = cycle_bounds(t, cs.cfg.cycle_s)
