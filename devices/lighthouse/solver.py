@@ -542,8 +542,9 @@ class CycleSolver:
         t_c = _sorted_median(t)
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
-        use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
-        t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
+        if len(lh) and not self.use_station.all():
+            use = self.use_station[lh]
+            t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
         if self.cfg.carry_cycles > 0:
             t, lh, sensor, axis, angle = self._carry(t, lh, sensor, axis, angle)
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
@@ -551,12 +552,11 @@ class CycleSolver:
         if len(key) and np.bincount(key).max() > 1:
             _, last = np.unique(key[::-1], return_index=True)
             pick = np.sort(len(key) - 1 - last)
-        else:
-            pick = np.arange(len(key))
-        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+            t, lh, sensor, axis, angle = t[pick], lh[pick], sensor[pick], axis[pick], angle[pick]
+        prob = CycleProblem(self.obj, self.stations, lh, sensor, axis, angle, self.arrays)
         v = self._velocity(t_c)
         if v is not None:
-            prob.dp = v * (t[pick] - t_c)[:, None]
+            prob.dp = v * (t - t_c)[:, None]
         return t_c, prob
 
     def _split(self, prob: CycleProblem) -> tuple[CycleProblem, CycleProblem | None]:
