@@ -33,7 +33,8 @@ class _Tokens:
         edge = np.diff(ws.view(np.int8), prepend=np.int8(1), append=np.int8(1))
         self.start = np.flatnonzero(edge == -1)          # whitespace -> token
         self.stop = np.flatnonzero(edge == 1)            # token -> whitespace (exclusive end)
-        self.line = np.cumsum(is_nl, dtype=np.int32)[self.start]
+        line_of = np.cumsum(is_nl, dtype=np.int32)       # line of each byte
+        self.line = line_of[self.start]
         self.ntok = np.bincount(self.line, minlength=len(self.nl))
         self.first = np.cumsum(self.ntok) - self.ntok
         # lines with bytes str.split() may read otherwise (control characters such as \x1c are
@@ -41,7 +42,7 @@ class _Tokens:
         odd = ((a - np.uint8(32)) > 94) & ~ws
         self.odd = np.zeros(len(self.nl), bool)
         if odd.any():
-            self.odd[np.cumsum(is_nl, dtype=np.int32)[np.flatnonzero(odd)]] = True
+            self.odd[line_of[np.flatnonzero(odd)]] = True
         self.vals, self.ok = _decimals(a, self.start, self.stop)
 
     def fixed(self, tok: np.ndarray) -> np.ndarray:
