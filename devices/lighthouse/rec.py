@@ -18,6 +18,8 @@ from scanmap.safeio import loads_json
 from .basestation import pose7_to_T
 from .gzio import MAX_LINE, LineCounter, iter_gzip_lines, iter_line_blocks
 from .recformat import NUMERIC_OPS as _NUMERIC_OPS, special as _special, table_key
+from .recscan import scan_block
+
 
 @dataclass
 class RecDevice:
@@ -236,11 +238,6 @@ def parse_rec_lines(lines: Iterable[str], path: Path | str = "<memory>", problem
     return b.finish(path, list(problems or []))
 
 
-def read_rec_lines(path: str | Path) -> Recording:
-    """`read_rec` the line-by-line way (the reference the vectorised reader is tested against)."""
-    return read_rec(path, vectorised=False)
-
-
 def read_rec(path: str | Path, vectorised: bool = True) -> Recording:
     """Read a libsurvive recording; a truncated gzip stream keeps every complete line before the cut.
 
@@ -256,7 +253,6 @@ def read_rec(path: str | Path, vectorised: bool = True) -> Recording:
     counter = LineCounter()
     try:
         if vectorised:
-            from .recscan import scan_block
             b = RecBuilder()
             for block in iter_line_blocks(p, problems, counter):
                 counter.too_long += scan_block(block, b, MAX_LINE)
