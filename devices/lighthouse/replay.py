@@ -45,8 +45,12 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
         raise ScanmapError(f"device {device!r} not in recording (have: {', '.join(sorted(rec.devices))})")
     B = d.table("B")
     if len(B["t"]):
-        by_ch = {b.channel: i for i, b in enumerate(stations)}
-        lh = np.array([by_ch.get(int(c), -1) for c in B["channel"]])
+        ch = B["channel"].astype(np.int64)
+        table = np.full(max([b.channel for b in stations] + [0]) + 2, -1)    # channel -> station index
+        for i, b in enumerate(stations):
+            if b.channel >= 0:
+                table[b.channel] = i
+        lh = table[np.where((ch >= 0) & (ch < len(table)), ch, -1)]         # (-1: the last entry, unknown)
         m = lh >= 0
         # the device's own 48 MHz time of each hit (on the host clock): the line times lag it by a few
         # ms and come in USB batches, which blurs a moving object's cycle
