@@ -239,19 +239,17 @@ def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
     """One batch of k problems, padded to the longest with zero-weight copies of a measurement.
 
     Only what `residual_jac` reads is stacked (not `lh`/`sensor`: a batch is solved, never subset)."""
-    m = max(len(p.angle) for p in probs)
-    n = [len(p.angle) for p in probs]
+    n = np.array([len(p.angle) for p in probs])
+    m = int(n.max())
+    # row i of the batch: problem i's measurements, then copies of its first one (weight 0)
+    start = np.r_[0, np.cumsum(n)[:-1]]
+    col = np.arange(m)
+    idx = start[:, None] + np.where(col[None, :] < n[:, None], col[None, :], 0)
     c = object.__new__(CycleProblem)
     for key in ("axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
-        first = getattr(probs[0], key)
-        out = np.empty((len(probs), m) + first.shape[1:], first.dtype)
-        for i, p in enumerate(probs):
-            a = getattr(p, key)
-            out[i, :n[i]] = a
-            out[i, n[i]:] = a[0]
-        setattr(c, key, out)
+        setattr(c, key, np.concatenate([getattr(p, key) for p in probs])[idx])
     c.lh = c.sensor = None
-    c.w = (np.arange(m)[None, :] < np.array(n)[:, None]).astype(float)
+    c.w = (col[None, :] < n[:, None]).astype(float)
     if any(p.dp is not None for p in probs):
         c.dp = np.zeros((len(probs), m, 3))
         for i, p in enumerate(probs):
