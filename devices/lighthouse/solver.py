@@ -341,10 +341,10 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         R[better], t[better], r[better], J[better] = Rn[better], tn[better], rn[better], Jn[better]
         # converged: steps of 10 micrometres / microradians (far below the sensor noise), or a cost that
         # no longer moves
-        small = np.linalg.norm(step, axis=1) < 1e-5
+        small = np.einsum("ki,ki->k", step, step) < 1e-10          # |step| < 1e-5
         done |= small | (better & (cost - cn <= 1e-4 * cost))
         cost[better] = cn[better]
-        lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        lam = np.minimum(np.maximum(np.where(better, lam * 0.3, lam * 10.0), 1e-9), 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
         if done.all() or _wall() > deadline:
