@@ -270,7 +270,7 @@ def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, t_frame
 
 def export_stage(stage, out: Path, cfg: Config, name: str = "") -> dict[str, str]:
     """The planner exports of the obstacle scene (and obstacles.bt, obstacles.binvox) in the cell's
-    frame; {format: file name}. name: the session's, the default prefix of the MJCF names."""
+    frame; {format: file name}. name: the session's, the default model name and prefix of the export names."""
     from .obstacles.stage import export_obstacles
 
     return export_obstacles(stage, out, cfg, cfg.reconstruct.export_name or name)

@@ -391,7 +391,7 @@ class ReconstructConfig:
     cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
-    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
 
 # ---- end of reconstruction stages ----

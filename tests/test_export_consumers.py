@@ -110,6 +110,30 @@ def test_mjcf_names_carry_the_prefix(scene):
     assert not [g for g in no_floor.iter("geom") if g.get("type") == "plane"]
 
 
+def test_every_format_carries_the_same_names(tmp_path, scene):
+    """One name for the scan in every file: the model / robot / scene is `cell_7`, everything in it
+    `cell_7_...` (URDF's fixed root keeps `world`), and obstacles.json says which prefix that is."""
+    import json
+
+    for fmt in ("sdf", "urdf", "mjcf"):
+        root = ET.fromstring(export(scene, fmt, name="cell 7"))
+        model = root if fmt != "sdf" else root.find("model")
+        assert model.get("name" if fmt != "mjcf" else "model") == "cell_7", fmt
+        names = {e.get("name") for e in root.iter() if e.get("name") and e is not model} - {"world"}
+        assert names and all(n.startswith("cell_7_") for n in names), (fmt, names)
+        assert {"cell_7_obstacles"} <= names and any(n.startswith("cell_7_table_top") for n in names), fmt
+    name, _, objects, _ = load_moveit_scene(export(scene, "moveit", name="cell 7"))
+    assert name == "cell_7" and "cell_7_table_top" in objects and all(k.startswith("cell_7_") for k in objects)
+    doc = json.loads(export(scene, "json", name="cell 7"))
+    assert doc["model"] == "cell_7" and doc["prefix"] == "cell_7_" and doc["boxes"][0]["name"] == "table_top"
+    if shutil.which("ign") is not None:
+        for fmt in ("sdf", "urdf"):
+            path = tmp_path / f"obstacles.{fmt}"
+            path.write_text(export(scene, fmt, name="cell 7"))
+            r = _run(["ign", "sdf", "-k", str(path)])
+            assert r.returncode == 0 and "Valid" in r.stdout, r.stdout + r.stderr
+
+
 @pytest.mark.parametrize("floor", [True, False])
 def test_mjcf_included_into_a_scene_with_its_own_floor(tmp_path, scene, floor):
     mujoco = pytest.importorskip("mujoco")

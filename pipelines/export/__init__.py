@@ -36,13 +36,14 @@ FILENAMES: dict[str, str] = {
 def export(scene, fmt: str, name: str | None = None, floor: bool = True) -> str:
     """Text of `scene` in format `fmt` (one of EXPORTERS).
 
-    name: prefix of the names in MJCF (MuJoCo scenes share one namespace); floor: MJCF includes the
-    scene's planes (False when the host scene brings its own floor)."""
+    name: the model's name and the prefix of the names in every format (MuJoCo scenes and MoveIt
+    planning scenes share one namespace; `_common.model_names`); floor: MJCF includes the scene's planes
+    (False when the host scene brings its own floor)."""
     try:
         fn = EXPORTERS[fmt]
     except KeyError:
         raise ScanmapError(f"unknown export format {fmt!r} (known: {', '.join(EXPORTERS)})") from None
-    return fn(scene, name=name, floor=floor) if fmt == "mjcf" else fn(scene)
+    return fn(scene, name=name, floor=floor) if fmt == "mjcf" else fn(scene, name=name)
 
 
 def write_exports(scene, folder, formats: Iterable[str] | None = None, name: str | None = None,

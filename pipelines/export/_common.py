@@ -54,6 +54,19 @@ def plane_pose(normal, offset: float):
     return point, np.column_stack([x, y, n])
 
 
+MODEL_NAME = "scanmap_obstacles"  # the model / robot / scene name when no prefix is given
+
+
+def model_names(name: str | None) -> tuple[str, str]:
+    """(model name, prefix of every other name) of an export named `name`: ("cell_7", "cell_7_"), or
+    (MODEL_NAME, "") without a name. Every format uses the same pair, so one scan's obstacles carry the
+    same names in Gazebo, MuJoCo, PyBullet and MoveIt, and two scans loaded side by side do not clash."""
+    if not name:
+        return MODEL_NAME, ""
+    model = safe_name(name, MODEL_NAME)
+    return model, f"{model}_"
+
+
 def safe_name(name: str, fallback: str) -> str:
     """Names usable as XML attribute values and MoveIt ids (no whitespace)."""
     s = re.sub(r"[^A-Za-z0-9_.-]", "_", str(name or ""))

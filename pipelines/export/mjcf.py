@@ -12,9 +12,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from ._common import checked, fmt, plane_pose, quat_xyzw, safe_name, unique_names
-
-MODEL_NAME = "scanmap_obstacles"
+from ._common import checked, fmt, model_names, plane_pose, quat_xyzw, unique_names
 
 
 def _pos_quat(T) -> str:
@@ -53,8 +51,7 @@ def export_mjcf(scene, name: str | None = None, floor: bool = True) -> str:
     name: prefix of every name in the file (`{name}_table_top`); None gives the plain names under the
     model name scanmap_obstacles. floor: include the scene's planes."""
     checked(scene)
-    model = safe_name(name, MODEL_NAME) if name else MODEL_NAME
-    p = f"{model}_" if name else ""
+    model, p = model_names(name)
     lines = [
         f"<!-- scanmap obstacles, frame {getattr(scene, 'frame', 'map')}: box sizes are half-sizes; "
         f"names prefixed {p or '(none)'}; floor {'included' if floor else 'left out'} -->",

@@ -9,6 +9,8 @@ Consumers need more than the geometry to keep it still:
 - PyBullet treats a root link without mass as fixed, so ``loadURDF`` keeps it in place without
   ``useFixedBase``.
 URDF has no plane primitive, so planes (the floor) are left out; they are in obstacles.json / SDF / MJCF.
+Names follow the MJCF's (`model_names`): robot `{name}`, link `{name}_obstacles`, joint, material and
+elements prefixed the same way; only the root keeps the name ``world`` that consumers treat as fixed.
 """
 from __future__ import annotations
 
@@ -16,9 +18,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from ._common import checked, fmt, rpy, unique_names
+from ._common import checked, fmt, model_names, rpy, unique_names
 
-ROBOT_NAME = "scanmap_obstacles"
 NOMINAL_MASS_KG = 1.0  # static: the mass only has to be positive; the inertia is that of the boxes at this mass
 
 
@@ -58,36 +59,39 @@ def _inertial(scene) -> list[str]:
             f'iyy="{I[1, 1]:.9g}" iyz="{I[1, 2]:.9g}" izz="{I[2, 2]:.9g}"/>', "    </inertial>"]
 
 
-def export_urdf(scene) -> str:
-    """ObstacleScene -> URDF XML text (box sizes = full edge lengths)."""
+def export_urdf(scene, name: str | None = None) -> str:
+    """ObstacleScene -> URDF XML text (box sizes = full edge lengths).
+
+    name: the robot's name and the prefix of the other names (None: scanmap_obstacles, no prefix)."""
     checked(scene)
+    model, p = model_names(name)
     items: list[tuple[str, str, str]] = []
-    for name, box in zip(unique_names(scene.boxes, "box"), scene.boxes):
-        items.append((name, _origin(box.T_world_box), f'<box size="{fmt(box.size)}"/>'))
-    for name, cyl in zip(unique_names(scene.cylinders, "cylinder"), scene.cylinders):
-        items.append((name, _origin(cyl.T_world_cyl),
+    for obj, box in zip(unique_names(scene.boxes, "box"), scene.boxes):
+        items.append((p + obj, _origin(box.T_world_box), f'<box size="{fmt(box.size)}"/>'))
+    for obj, cyl in zip(unique_names(scene.cylinders, "cylinder"), scene.cylinders):
+        items.append((p + obj, _origin(cyl.T_world_cyl),
                       f'<cylinder radius="{fmt(cyl.radius)}" length="{fmt(cyl.length)}"/>'))
-    for name, sph in zip(unique_names(scene.spheres, "sphere"), scene.spheres):
+    for obj, sph in zip(unique_names(scene.spheres, "sphere"), scene.spheres):
         T = np.eye(4)
         T[:3, 3] = np.asarray(sph.center, dtype=float)
-        items.append((name, _origin(T), f'<sphere radius="{fmt(sph.radius)}"/>'))
+        items.append((p + obj, _origin(T), f'<sphere radius="{fmt(sph.radius)}"/>'))
     lines = [
         '<?xml version="1.0"?>',
         f"<!-- scanmap obstacles, frame {getattr(scene, 'frame', 'map')}; planes omitted (no URDF primitive);"
         " a static world: link 'world' is fixed, 'obstacles' is welded to it -->",
-        f"<robot name={quoteattr(ROBOT_NAME)}>",
-        '  <material name="obstacle"><color rgba="0.8 0.3 0.2 0.6"/></material>',
+        f"<robot name={quoteattr(model)}>",
+        f'  <material name="{p}obstacle"><color rgba="0.8 0.3 0.2 0.6"/></material>',
         '  <link name="world"/>',
-        '  <joint name="world_to_obstacles" type="fixed">',
-        '    <parent link="world"/>', '    <child link="obstacles"/>', '    <origin xyz="0 0 0" rpy="0 0 0"/>',
+        f'  <joint name="{p}world_to_obstacles" type="fixed">',
+        '    <parent link="world"/>', f'    <child link="{p}obstacles"/>', '    <origin xyz="0 0 0" rpy="0 0 0"/>',
         "  </joint>",
-        '  <link name="obstacles">',
+        f'  <link name="{p}obstacles">',
         *_inertial(scene),
     ]
-    for name, origin, geom in items:
-        lines += [f"    <collision name={quoteattr(name)}>", f"      {origin}",
+    for obj, origin, geom in items:
+        lines += [f"    <collision name={quoteattr(obj)}>", f"      {origin}",
                   f"      <geometry>{geom}</geometry>", "    </collision>",
-                  f"    <visual name={quoteattr(name)}>", f"      {origin}",
-                  f"      <geometry>{geom}</geometry>", '      <material name="obstacle"/>', "    </visual>"]
+                  f"    <visual name={quoteattr(obj)}>", f"      {origin}",
+                  f"      <geometry>{geom}</geometry>", f'      <material name="{p}obstacle"/>', "    </visual>"]
     lines += ["  </link>", "  <gazebo>", "    <static>true</static>", "  </gazebo>", "</robot>", ""]
     return "\n".join(lines)

@@ -108,7 +108,7 @@ def facing_camera(points: np.ndarray, normals: np.ndarray | None, cams: np.ndarr
 
 def export_obstacles(stage: ObstacleStage, out: Path, cfg: Config, name: str = "") -> dict[str, str]:
     """Write the obstacle exports (the planners' formats, obstacles.bt, obstacles.binvox) in the
-    cell's frame; returns {kind: file name}. name: prefix of the MJCF names."""
+    cell's frame; returns {kind: file name}. name: model name and prefix of the export names."""
     from pipelines.export import write_exports
 
     res = stage.result

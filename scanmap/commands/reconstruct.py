@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-memory", metavar="SIZE",
                         help="local cluster: memory limit per worker, e.g. 4GB (default: the memory shared out)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
-    parser.add_argument("--name", help="prefix of the names in the MuJoCo export (default: the session's name)")
+    parser.add_argument("--name", help="model name and prefix of the names in every obstacle export (default: the session's name)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--calibration", metavar="CAL.json", help="`scanmap calibrate hand-eye` result (T_base_vr): exports in the robot base frame")
     parser.add_argument("--frame", choices=["map", "floor", "robot"], help="frame of the exports (default: robot with --calibration, else map)")
