@@ -15,16 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from scanmap.config import ReportConfig
 from scanmap.errors import ScanmapError, warn
 
-# verdict: below these the scan is not handed to a planner
-MIN_USED_SHARE = 0.5
-MIN_MAP_POINTS = 1000
-MAX_IMPLAUSIBLE_SHARE = 0.3
-MIN_OBSTACLE_COVERAGE = 0.98
-MAX_POSITION_RMSE_MM = 15.0
-MAX_BELOW_FLOOR_SHARE = 0.02   # map points more than BELOW_FLOOR_M under the fitted floor: the floor is doubtful
-BELOW_FLOOR_M = 0.05
 
 
 @dataclass
@@ -106,39 +99,58 @@ def _scene_from_map(scene, map_frame: str, report: dict) -> np.ndarray:
     return np.asarray(T, dtype=float).reshape(4, 4)
 
 
-def below_floor_share(view: ResultView) -> float:
-    """Share of the map more than BELOW_FLOOR_M under the fitted floor (boxes stand on the floor, so
+def report_config(report: dict) -> ReportConfig:
+    """The [report] section the reconstruction ran with (report.json's config), or the defaults for a
+    report.json without one; a section this version cannot read warns and falls back to the defaults."""
+    values = (report.get("config") or {}).get("report")
+    if not isinstance(values, dict):
+        return ReportConfig()
+    from scanmap.config import load_config
+    from scanmap.errors import ConfigError
+
+    try:
+        return load_config(overrides={"report": values}).report
+    except ConfigError as exc:
+        warn(f"report.json's [report] section is not readable ({exc}): the verdict uses the default thresholds")
+        return ReportConfig()
+
+
+def below_floor_share(view: ResultView, depth: float) -> float:
+    """Share of the map more than `depth` (m) under the fitted floor (boxes stand on the floor, so
     nothing there is in a box)."""
     if not len(view.points_F) or not view.boxes:
         return 0.0
-    return float(np.mean(view.points_F[:, 2] < -BELOW_FLOOR_M))
+    return float(np.mean(view.points_F[:, 2] < -depth))
 
 
-def verdict(report: dict, evaluation: dict | None, below_floor: float = 0.0) -> tuple[bool, list[str], list[str]]:
+def verdict(report: dict, evaluation: dict | None, below_floor: float = 0.0,
+            cfg: ReportConfig | None = None) -> tuple[bool, list[str], list[str]]:
     """(usable for planning, reasons it is not, notes a user should know either way).
 
-    below_floor: share of the map under the fitted floor (below_floor_share)."""
+    below_floor: share of the map more than cfg.below_floor_m under the fitted floor (below_floor_share);
+    cfg: the thresholds ([report])."""
+    cfg = cfg or ReportConfig()
     problems, notes = [], []
-    if below_floor > MAX_BELOW_FLOOR_SHARE:
-        problems.append(f"{100 * below_floor:.1f} % of the map lies more than {100 * BELOW_FLOOR_M:.0f} cm below the "
-                        "fitted floor: the floor is doubtful (a table top?) and nothing under it is in a box")
+    if below_floor > cfg.max_below_floor_share:
+        problems.append(f"{100 * below_floor:.1f} % of the map lies more than {100 * cfg.below_floor_m:.0f} cm below "
+                        "the fitted floor: the floor is doubtful (a table top?) and nothing under it is in a box")
     n, used = report.get("frames", 0), report.get("frames_used", 0)
     if not report.get("obstacles"):
         problems.append("no floor and no obstacles were found: there is nothing to plan around")
-    if n and used < MIN_USED_SHARE * n:
+    if n and used < cfg.min_used_share * n:
         problems.append(f"only {used} of {n} frames could be placed: large parts of the cell may be missing")
-    if report.get("map_points", 0) < MIN_MAP_POINTS:
+    if report.get("map_points", 0) < cfg.min_map_points:
         problems.append(f"the map has only {report.get('map_points', 0)} points")
     checks = report.get("icp_check") or []
     bad = sum(not c.get("plausible", True) for c in checks)
-    if checks and bad > MAX_IMPLAUSIBLE_SHARE * len(checks):
+    if checks and bad > cfg.max_implausible_share * len(checks):
         problems.append(f"{bad} of {len(checks)} leave-one-out ICP checks disagree with the poses")
     ev = (evaluation or {}).get("result", evaluation or {})
     cov = (ev.get("obstacles") or {}).get("obstacle_coverage")
-    if cov is not None and np.isfinite(cov) and cov < MIN_OBSTACLE_COVERAGE:
+    if cov is not None and np.isfinite(cov) and cov < cfg.min_obstacle_coverage:
         problems.append(f"the boxes hold only {100 * cov:.1f} % of the true obstacle surface (truth)")
     rmse = (ev.get("poses") or {}).get("position_rmse_mm")
-    if rmse is not None and rmse > MAX_POSITION_RMSE_MM:
+    if rmse is not None and rmse > cfg.max_position_rmse_mm:
         problems.append(f"camera positions are {rmse:.1f} mm RMS off the truth")
     kinds: dict[str, int] = {}
     for e in report.get("faults", []):
@@ -245,10 +257,11 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def write_html(out, report: dict) -> list[str]:
+def write_html(out, report: dict, cfg: ReportConfig | None = None) -> list[str]:
     """Write report.html and its pictures into the result folder `out`; returns the picture files.
 
-    report: the content of report.json (it need not be written yet)."""
+    report: the content of report.json (it need not be written yet); cfg: the verdict's thresholds
+    (default: the [report] section in report.json's config)."""
     from scanmap import __version__
 
     from .report_pictures import corrections_plot, map_views
@@ -263,7 +276,8 @@ def write_html(out, report: dict) -> list[str]:
     frames = report.get("frames_detail") or []
     if frames:
         pictures.append(corrections_plot(out, frames))
-    usable, problems, notes = verdict(report, evaluation, below_floor_share(view))
+    cfg = cfg or report_config(report)
+    usable, problems, notes = verdict(report, evaluation, below_floor_share(view, cfg.below_floor_m), cfg)
     box_header, boxes = box_rows(view, report)
     eval_header, eval_rows = _evaluation_rows(evaluation)
     context = {
@@ -271,12 +285,36 @@ def write_html(out, report: dict) -> list[str]:
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "usable": usable, "problems": problems, "notes": notes, "pictures": pictures,
         "box_header": box_header, "boxes": boxes, "scene_frame": view.scene_frame, "eval_header": eval_header, "eval_rows": eval_rows,
-        "links": _export_links(out, report), "view3d": view3d_div(view),
+        "links": _export_links(out, report), "view3d": view3d_div(view, cfg.view3d_points),
         "stitching": _stitching(out, report.get("stitching")),
         "config_json": json.dumps(report.get("config", {}), indent=1, default=str),
     }
     (out / "report.html").write_text(_template().render(**context))
     return [p["file"] for p in pictures]
+
+
+def add_evaluation(out, doc: dict) -> Path | None:
+    """Write a scored truth `doc` (`scanmap evaluate`'s JSON: {"result": ..., "baseline": ...}) into the
+    result folder `out` as evaluation.json and rebuild its report.html with it; returns the page, or
+    None when there is none to rebuild (no report.json or no page: a foreign folder, `report = false`).
+    A folder that cannot be written warns: the evaluation itself is not lost (it is printed)."""
+    import os
+
+    import jinja2
+
+    out = Path(out)
+    try:
+        tmp = out / "evaluation.json.tmp"
+        tmp.write_text(json.dumps(doc, indent=1, default=float) + "\n")
+        os.replace(tmp, out / "evaluation.json")
+        report = _read_json(out / "report.json")
+        if report is None or not (out / "report.html").exists():
+            return None
+        write_html(out, report)
+    except (OSError, ScanmapError, jinja2.TemplateError) as exc:
+        warn(f"{out}: evaluation not added to the result folder: {type(exc).__name__}: {exc}")
+        return None
+    return out / "report.html"
 
 
 def _stitching(out: Path, info: dict | None) -> dict:

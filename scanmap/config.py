@@ -394,6 +394,19 @@ class ReconstructConfig:
     export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
 
+
+@dataclass
+class ReportConfig:
+    """The verdict of report.html (pipelines.report_html): below these a scan is not handed to a planner."""
+    min_used_share: Share = 0.5         # frames placed by the registration, share of all
+    min_map_points: Count = 1000
+    max_implausible_share: Share = 0.3  # leave-one-out ICP checks that disagree with the poses
+    min_obstacle_coverage: Share = 0.98  # with a truth: share of the true obstacle surface inside boxes
+    max_position_rmse_mm: Pos = 15.0    # with a truth: camera position RMSE
+    max_below_floor_share: Share = 0.02  # map points more than below_floor_m under the fitted floor: the floor is doubtful
+    below_floor_m: Pos = 0.05
+    view3d_points: Annotated[int, Field(ge=1000, le=1_000_000)] = 30_000  # map points drawn in the 3D view (decimated on a grid)
+
 # ---- end of reconstruction stages ----
 
 
@@ -407,6 +420,7 @@ class Config:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
     stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)

@@ -66,6 +66,8 @@ def test_evaluate_result_beside_baseline(scans, tmp_path, capsys):
     assert doc["result"]["poses"]["position_max_mm"] < 1e-3
     assert doc["result"]["obstacles"]["box_volume_m3"] == pytest.approx(0.25, rel=0.01)
     assert doc["baseline"]["poses"]["frames_posed"] <= 10
+    # the scores are kept beside the result (report.html shows them when the folder has one)
+    assert json.loads((res / "evaluation.json").read_text())["result"]["poses"]["position_max_mm"] < 1e-3
 
 
 def test_evaluate_errors(scans, tmp_path, capsys):

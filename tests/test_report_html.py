@@ -13,7 +13,8 @@ from pipelines.export import write_exports
 from pipelines.export.ply import write_map_ply
 from pipelines.fusion import FusedMap
 from pipelines.reconstruct import write_tum
-from pipelines.report_html import box_rows, floor_frame, load_result_view, verdict, write_html
+from pipelines.report_html import add_evaluation, box_rows, floor_frame, load_result_view, report_config, verdict, write_html
+from scanmap.config import ReportConfig
 from pipelines.report_view3d import decimate
 
 
@@ -121,6 +122,31 @@ def test_verdict_says_why():
     assert not usable and any("3 of 10 frames" in p for p in problems) and any("no floor" in p for p in problems)
     usable, problems, _ = verdict(good, {"result": {"obstacles": {"obstacle_coverage": 0.9}}})
     assert not usable and "90.0 %" in problems[0]
+
+
+def test_verdict_thresholds_come_from_the_config(result):
+    out, report = result
+    good = {"frames": 10, "frames_used": 6, "map_points": 5000, "obstacles": {"boxes": 3, "margin_m": 0.01}}
+    assert verdict(good, None, cfg=ReportConfig())[0]
+    usable, problems, _ = verdict(good, None, cfg=ReportConfig(min_used_share=0.8, min_map_points=10_000))
+    assert not usable and any("6 of 10" in p for p in problems) and any("5000 points" in p for p in problems)
+    # the page uses the thresholds the reconstruction ran with (report.json's config)
+    assert report_config(dict(report, config={"report": {"min_map_points": 10**9}})).min_map_points == 10**9
+    write_html(out, dict(report, config={"report": {"min_map_points": 10**9}}))
+    assert "Not usable for planning" in (out / "report.html").read_text()
+    assert report_config({"config": {"report": {"min_map_points": "many"}}}) == ReportConfig()  # warns
+
+
+def test_evaluation_is_added_to_the_folder_and_the_page(result):
+    out, report = result
+    (out / "report.json").write_text(json.dumps(report))
+    assert add_evaluation(out, {"truth": "t"}) is None          # no page yet: none is made
+    write_html(out, report)
+    doc = {"truth": "t", "seed": 3, "result": {"obstacles": {"obstacle_coverage": 0.9, "excess_volume_m3": 0.01}}}
+    assert add_evaluation(out, doc) == out / "report.html"
+    assert json.loads((out / "evaluation.json").read_text())["seed"] == 3
+    html = (out / "report.html").read_text()
+    assert "Not usable for planning" in html and "90.0 %" in html
 
 
 def test_decimate_keeps_even_coverage():

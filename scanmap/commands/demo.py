@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -47,11 +46,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_baseline:
         print("computing the tracker-only baseline ...", file=sys.stderr)
         columns["baseline"] = evaluate_baseline(truth_data, load_config(args.config).baseline)
-    (out / "evaluation.json").write_text(json.dumps(columns, indent=1, default=float) + "\n")
-    if (out / "report.html").exists():  # again, now with the evaluation in it
-        from pipelines.report_html import write_html
+    from pipelines.report_html import add_evaluation
 
-        write_html(out, json.loads((out / "report.json").read_text()))
+    add_evaluation(out, columns)  # evaluation.json, and report.html again with the evaluation in it
     print(format_table(columns))
     print(f"report: {out / 'report.html'}", file=sys.stderr)
     return 0

@@ -40,6 +40,11 @@ def run(args: argparse.Namespace) -> int:
     table = format_table(columns)
     doc = {"truth": str(truth.path), "seed": truth.meta.get("seed"),
            "faults": truth.meta.get("settings", {}).get("faults"), **columns}
+    if "result" in columns:
+        from pipelines.report_html import add_evaluation
+
+        page = add_evaluation(args.result, doc)   # evaluation.json beside the result; the report shows it
+        print(f"evaluation.json written to {args.result}" + (f"; {page} rebuilt" if page else ""), file=sys.stderr)
     if args.json == "-":
         print(json.dumps(doc, indent=2))
         print(table, file=sys.stderr)
