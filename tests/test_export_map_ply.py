@@ -35,11 +35,23 @@ def test_map_ply_fields_and_header(tmp_path, fused):
     assert not (tmp_path / "map.ply.tmp").exists()
 
 
-def test_amplitude_is_written_when_the_map_has_one(fused):
+def test_amplitude_is_written_when_the_map_has_one(tmp_path, fused):
+    """The fusion's mean ToF amplitude per voxel (FusedMap.amplitude) is a float32 field that the PLY
+    readers planners and viewers use pick up by name."""
     fused.amplitude = np.linspace(0, 1000, len(fused))
     v = map_vertices(fused)
-    assert "amplitude" in v.dtype.names
+    assert v.dtype.names[-2:] == ("amplitude", "tentative") and v.dtype["amplitude"] == np.float32
     np.testing.assert_allclose(v["amplitude"], fused.amplitude, rtol=1e-6)
+    path = write_map_ply(tmp_path / "map.ply", fused)
+    back, _ = load_ply(path)
+    np.testing.assert_allclose(back["amplitude"], fused.amplitude, rtol=1e-6)
+    o3d = pytest.importorskip("open3d")
+    t = o3d.t.io.read_point_cloud(str(path))
+    np.testing.assert_allclose(t.point["amplitude"].numpy().ravel(), fused.amplitude, rtol=1e-6)
+    assert len(o3d.io.read_point_cloud(str(path)).points) == len(fused)   # the legacy reader skips it
+    trimesh = pytest.importorskip("trimesh")
+    raw = trimesh.load(str(path)).metadata["_ply_raw"]["vertex"]["data"]
+    np.testing.assert_allclose(raw["amplitude"], fused.amplitude, rtol=1e-6)
 
 
 def test_open3d_reads_points_and_normals(tmp_path, fused):
