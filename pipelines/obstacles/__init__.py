@@ -7,7 +7,8 @@ conservative boxes.
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
    re-clustered and cut again at the height that most shrinks the boxes of what falls apart; each
    piece gets a gravity-aligned box with a yaw, or an oriented box where that is much smaller.
-4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged.
+4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged;
+   corners (corners.py): a piece whose four corners the cameras saw free becomes a cross of two boxes.
 5. Margin (margin.py): every box is inflated by a margin and boxes that stand on the floor are
    extended down to it.
 6. Budget (budget.py): occupied points no box holds (but isolated noise) get boxes, then the
@@ -27,6 +28,7 @@ from scanmap.geometry import make_T
 from .boxes import Box, yaw_of, yaw_pose
 from .cell import EmptyCropError
 from .budget import cover_rest, covered, merge_to_budget, points_in_boxes
+from .corners import cut_corners
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
 from .margin import box_margin, edge_footprints, inflate
@@ -169,4 +171,4 @@ def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray,
         bridge_gaps(boxes, cfg)
     if cfg.merge_gain >= 0:
         boxes = merge_stacked(boxes, cfg)
-    return boxes, len(wall_sets)
+    return cut_corners(boxes, p_F, n_F, cfg), len(wall_sets)

@@ -3,7 +3,7 @@
 cover_rest: the occupied points no box holds (a trimmed fringe, a wall's far percentile) get boxes of
 their own, unless they are isolated noise (a connected clump of at most cover_noise_points points).
 merge_to_budget: pairs of neighbouring boxes are replaced by the gravity-aligned box around both,
-cheapest first (least added volume), until at most max_boxes remain, or until the added volume would
+cheapest first (least volume added to their union), until at most max_boxes remain, or until the added volume would
 pass max_excess_m3. Candidate pairs are each box's nearest neighbours (a heap with lazy deletion):
 time grows with n log n in the boxes, not n^3.
 """
@@ -90,17 +90,35 @@ def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
     return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
 
 
+def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, yaws: np.ndarray,
+              upright: np.ndarray) -> np.ndarray:
+    """(k,) volume box i (corners (8, 3), yaw) shares with each of k boxes (corners (k, 8, 3)): exact for
+    gravity-aligned boxes whose yaw matches i's modulo 90 deg (upright (k,) and i's own), 0 otherwise
+    (merged, such a pair must pay for the volume it adds to their union, not to their sum)."""
+    c, s = np.cos(yaw_i), np.sin(yaw_i)
+    R = np.array([[c, -s], [s, c]])
+    q_i, q = corners_i[:, :2] @ R, corners[:, :, :2] @ R                    # (8, 2), (k, 8, 2)
+    lo = np.maximum(q_i.min(axis=0), q.min(axis=1))
+    hi = np.minimum(q_i.max(axis=0), q.max(axis=1))
+    z = np.minimum(corners_i[:, 2].max(), corners[:, :, 2].max(axis=1)) - \
+        np.maximum(corners_i[:, 2].min(), corners[:, :, 2].min(axis=1))
+    vol = np.prod(np.clip(hi - lo, 0, None), axis=1) * np.clip(z, 0, None)
+    d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+    return np.where(upright & (d < 1e-6), vol, 0.0)
+
+
 def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
     """Merge cheapest-first until len <= cfg.max_boxes (and pairs that cost no volume at all);
     returns (boxes, stats: boxes before, merges, added volume m3, whether the budget was met)."""
     n0, v0 = len(boxes), float(sum(b.volume for b in boxes))
     pool: list[Box] = list(boxes)
     cap = 2 * len(pool) + 1                 # every merge adds one box: at most n - 1 of them
-    centres, alive = np.zeros((cap, 3)), np.zeros(cap, bool)
+    centres, alive, upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
     vols, yaws, corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
 
     def enter(k: int, b: Box) -> None:
         centres[k], alive[k], vols[k], yaws[k], corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), b.corners()
+        upright[k] = abs(b.T[2, 2]) > 1 - 1e-9
 
     for k, b in enumerate(pool):
         enter(k, b)
@@ -119,7 +137,8 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
             return
         y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
         hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-        for j, cost in zip(js, hull - vols[i] - vols[js]):
+        shared = _overlaps(corners[i], yaws[i], corners[js], yaws[js], upright[js] & upright[i])
+        for j, cost in zip(js, hull - vols[i] - vols[js] + shared):
             heapq.heappush(heap, (float(cost), i, int(j)))
 
     for i in range(len(pool)):

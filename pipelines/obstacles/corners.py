@@ -1,0 +1,111 @@
+"""Empty corners cut off a piece's box: a round or chamfered object becomes a cross of two boxes.
+
+A box round a pedestal of radius r holds four corners of free space (each reaching r (sqrt 2 - 1) past
+the surface), the largest part of the box volume far from any obstacle on the simulated cells. The
+cross of two gravity-aligned boxes with the piece's yaw, [u0, u1] x [-hv, hv] and [-hu, hu] x [v0, v1]
+in the box frame, leaves the four corners out. A corner is cut only where
+- no point of the piece lies in it but a few strays (corner_strays; they get cover boxes), and
+- it is not behind the surface next to it: map normals point to the camera that saw them, and an L of
+  two faces of a box seen from one corner has its inside corner behind both (the box's unseen part:
+  it stays in). A corner beside a pedestal's unseen side is not behind anything the cameras saw: it is
+  cut like the others (a box around the seen points does not hold the unseen side either).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from scanmap.config import ObstaclesConfig
+
+from .boxes import Box, yaw_of, yaw_pose
+
+def best_cross(uv: np.ndarray, hu: float, hv: float, grid: float, strays: int = 0):
+    """The cross of least footprint area that holds points uv (n, 2) (box frame, inside [-hu, hu] x
+    [-hv, hv]) but at most 2 `strays` of them: (u0, u1, v0, v1, area) or None. Points with u outside
+    [u0, u1] must lie in [v0, v1]; u0 = -hu or u1 = hu keeps that side's corners (a T, for a piece
+    whose far side was not seen). Cuts lie on the cell edges of an occupancy grid of about `grid`
+    over the box, so every candidate costs a few sums of cell counts, not a pass over the points."""
+    nu, nv = max(1, int(np.ceil(2 * hu / grid))), max(1, int(np.ceil(2 * hv / grid)))
+    H, _, _ = np.histogram2d(uv[:, 0], uv[:, 1], bins=[nu, nv], range=[[-hu, hu], [-hv, hv]])
+    P = np.r_[np.zeros((1, nv)), np.cumsum(H, axis=0)]                    # (nu + 1, nv): columns left of i
+    i0, i1 = np.arange(0, nu // 2 + 1), np.arange((nu + 1) // 2, nu + 1)
+    out = P[i0][:, None, :] + (P[nu] - P[i1])[None, :, :]                 # (n0, n1, nv): counts outside the band
+    below = np.cumsum(out, axis=2)
+    above = np.cumsum(out[:, :, ::-1], axis=2)[:, :, ::-1]
+    j0 = np.argmax(below > strays, axis=2)                                # first row holding more than strays below it
+    j1 = nv - 1 - np.argmax((above > strays)[:, :, ::-1], axis=2)
+    gu, gv = 2 * hu / nu, 2 * hv / nv
+    u0, u1 = -hu + i0 * gu, -hu + i1 * gu
+    v0, v1 = -hv + j0 * gv, -hv + (j1 + 1) * gv
+    w = (u1[None, :] - u0[:, None])
+    h = v1 - v0
+    area = w * 2 * hv + 2 * hu * h - w * h
+    ok = (below[:, :, -1] > 2 * strays) & (h >= grid) & (w >= grid)
+    if not ok.any():
+        return None
+    area = np.where(ok, area, np.inf)
+    a, b = np.unravel_index(int(np.argmin(area)), area.shape)
+    return float(u0[a]), float(u1[b]), float(v0[a, b]), float(v1[a, b]), float(area[a, b])
+
+
+def _behind_surface(uv: np.ndarray, n_uv: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float,
+                    behind_cos: float) -> bool:
+    """Whether the corner [lo, hi] (2,) x (2,) (box frame) lies behind the surface next to it: the
+    side-facing points within `reach` of it (uv (n, 2), horizontal normals n_uv (n, 2)) face away
+    from its centre, the median cosine below -behind_cos."""
+    gap = np.maximum(np.maximum(lo - uv, uv - hi), 0.0)
+    near = np.hypot(gap[:, 0], gap[:, 1]) <= reach
+    if near.sum() < 5:
+        return False
+    d = 0.5 * (lo + hi) - uv[near]
+    cos = np.einsum("ij,ij->i", n_uv[near], d) / np.maximum(
+        np.linalg.norm(n_uv[near], axis=1) * np.linalg.norm(d, axis=1), 1e-9)
+    return bool(np.median(cos) < -behind_cos)
+
+
+def cross_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray, cfg: ObstaclesConfig) -> list[Box] | None:
+    """The two boxes of the cross that cuts the four free corners of `box` (gravity-aligned, floor
+    frame, its members' points p_F and normals n_F), or None where that does not save enough."""
+    hu, hv = 0.5 * box.size[:2]
+    R2 = box.T[:2, :2]
+    pts, nrm = p_F[box.members], n_F[box.members]
+    uv = (pts[:, :2] - box.T[:2, 3]) @ R2
+    inside = np.all(np.abs(uv) <= [hu + 1e-9, hv + 1e-9], axis=1)
+    cross = best_cross(uv[inside], hu, hv, cfg.grid, int(cfg.corner_strays * len(uv)))
+    if cross is None:
+        return None
+    u0, u1, v0, v1, area = cross
+    height = float(box.size[2])
+    if area > (1 - cfg.corner_cut_gain) * 4 * hu * hv or (4 * hu * hv - area) * height < cfg.corner_cut_min_m3:
+        return None
+    side = np.abs(nrm[:, 2]) < 0.7
+    n_uv = nrm[side, :2] @ R2
+    reach = max(2 * cfg.grid, 0.25 * min(hu, hv))
+    for lo_u, hi_u in ((-hu, u0), (u1, hu)):
+        for lo_v, hi_v in ((-hv, v0), (v1, hv)):
+            if min(hi_u - lo_u, hi_v - lo_v) > 1e-9 and _behind_surface(uv[side], n_uv, np.array([lo_u, lo_v]), np.array([hi_u, hi_v]), reach,
+                               cfg.corner_behind_cos):
+                return None
+    yaw, c = yaw_of(box.T), box.T[:3, 3]
+    # the strays left in the corners (and any point the piece's box had left out) are no member:
+    # cover_rest gives them boxes of their own
+    in_a = (uv[:, 0] >= u0) & (uv[:, 0] <= u1) & inside
+    in_b = ~in_a & (uv[:, 1] >= v0) & (uv[:, 1] <= v1) & inside
+    a = Box(yaw_pose(yaw, c + np.r_[R2 @ [0.5 * (u0 + u1), 0.0], 0.0]), np.array([u1 - u0, 2 * hv, height]),
+            box.kind, box.members[in_a])
+    b = Box(yaw_pose(yaw, c + np.r_[R2 @ [0.0, 0.5 * (v0 + v1)], 0.0]), np.array([2 * hu, v1 - v0, height]),
+            box.kind, box.members[in_b])
+    return [a, b]
+
+
+def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig) -> list[Box]:
+    """Every gravity-aligned piece box with four free corners replaced by its cross (boxes in the floor
+    frame before the margin; p_F (n, 3) and n_F (n, 3) the map points and normals in the floor frame)."""
+    if n_F is None or cfg.corner_cut_gain <= 0:
+        return boxes
+    out: list[Box] = []
+    for b in boxes:
+        cross = None
+        if b.kind in ("yaw", "small") and len(b.members) >= cfg.corner_cut_min_points:
+            cross = cross_boxes(b, p_F, n_F, cfg)
+        out += cross if cross is not None else [b]
+    return out
