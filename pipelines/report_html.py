@@ -20,6 +20,10 @@ from scanmap.errors import ScanmapError, warn
 
 
 
+# frame flags that mark a segment, not a fault of the frame (every frame after a first loss carries it)
+NOT_FAULTS = {"after_loss"}
+
+
 @dataclass
 class ResultView:
     """What the pictures draw, in the floor frame F (z up from the fitted floor, origin on it)."""
@@ -75,7 +79,7 @@ def load_result_view(out: Path, report: dict) -> ResultView:
         cams = np.loadtxt(out / "camera_poses.txt", comments="#", ndmin=2).reshape(-1, 8)
     used = [f for f in report.get("frames_detail", []) if f.get("used")]
     corr = np.array([f.get("correction_mm", 0.0) for f in used], float)
-    flagged = np.array([bool(f.get("flags")) for f in used], bool)
+    flagged = np.array([bool(set(f.get("flags") or []) - NOT_FAULTS) for f in used], bool)
     if len(used) != len(cams):  # an older or foreign report: draw the path without the per-frame data
         corr, flagged = np.zeros(len(cams)), np.zeros(len(cams), bool)
     p_cam = geometry.T_from_pose7(cams[:, 1:4], cams[:, 4:8])[:, :3, 3] if len(cams) else np.zeros((0, 3))
@@ -281,7 +285,8 @@ def write_html(out, report: dict, cfg: ReportConfig | None = None) -> list[str]:
     box_header, boxes = box_rows(view, report)
     eval_header, eval_rows = _evaluation_rows(evaluation)
     context = {
-        "report": report, "version": __version__, "ply": view.ply_comments,
+        "report": report, "version": __version__, "ply": view.ply_comments, "t0": frames[0]["t"] if frames else 0.0,
+        "max_boxes": ((report.get("config") or {}).get("obstacles") or {}).get("max_boxes"),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "usable": usable, "problems": problems, "notes": notes, "pictures": pictures,
         "box_header": box_header, "boxes": boxes, "scene_frame": view.scene_frame, "eval_header": eval_header, "eval_rows": eval_rows,

@@ -136,6 +136,7 @@ def corrections_plot(out: Path, frames: list[dict]) -> dict:
     """Registration correction per frame over time, tracker-check flags and rejected frames marked."""
     plt = _plt()
     t = np.array([f["t"] for f in frames], float)
+    t = t - t[0]  # recordings stamp frames in epoch seconds: an axis offset of 1.3e9 helps nobody
     mm = np.array([f.get("correction_mm", 0.0) for f in frames], float)
     deg = np.array([f.get("correction_deg", 0.0) for f in frames], float)
     fig, axes = plt.subplots(2, 1, figsize=(10, 5), dpi=100, sharex=True)
@@ -144,7 +145,10 @@ def corrections_plot(out: Path, frames: list[dict]) -> dict:
     axes[0].set_ylabel("correction [mm]")
     axes[1].plot(t, deg, ".-", lw=0.8, color="tab:orange")
     axes[1].set_ylabel("correction [deg]")
-    axes[1].set_xlabel("t [s]")
+    axes[1].set_xlabel("t since the first frame [s]")
+    # at least 1 mm / 0.05 deg tall: rounding noise of poses left alone is not drawn as a signal
+    axes[0].set_ylim(0, max(1.0, 1.1 * float(np.nanmax(mm, initial=0))))
+    axes[1].set_ylim(0, max(0.05, 1.1 * float(np.nanmax(deg, initial=0))))
     colours = {"invalid": "tab:red", "frozen": "tab:blue", "jump": "tab:green"}
     names = sorted({n for f in frames for n in f.get("flags", []) if n != "after_loss"})
     for name in names:

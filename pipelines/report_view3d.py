@@ -65,7 +65,7 @@ def view3d_figure(view, max_points: int = 30_000):
         c = view.cams_F.astype(np.float32)
         traces.append(go.Scatter3d(
             x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines+markers", name="camera path",
-            text=[f"t = {t:.2f} s, correction {m:.1f} mm" for t, m in zip(view.cam_t, view.corr_mm)],
+            text=[f"t = {t:.2f} s, correction {m:.1f} mm" for t, m in zip(view.cam_t - view.cam_t[0], view.corr_mm)],
             hoverinfo="text", line=dict(color="gray", width=2),
             marker=dict(size=3, color=view.corr_mm.astype(np.float32), colorscale="Plasma", cmin=0,
                         cmax=max(1.0, float(np.nanmax(view.corr_mm))) if len(view.corr_mm) else 1.0,
