@@ -18,8 +18,6 @@ import numpy as np
 from scanmap.config import ReportConfig
 from scanmap.errors import ScanmapError, warn
 
-
-
 # frame flags that mark a segment, not a fault of the frame (every frame after a first loss carries it)
 NOT_FAULTS = {"after_loss"}
 

@@ -379,7 +379,7 @@ class ObstaclesConfig:
     octomap: bool = True                # obstacles.bt (needs octomap-python)
     voxels: bool = True                 # obstacles.binvox
     occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
-    corner_cut_gain: float = 0.05       # a piece whose four corners the cameras saw free becomes a cross of two boxes where that saves this share of its footprint (0 = off)
+    corner_cut_gain: float = 0.05       # a piece whose corners are empty (and not behind a seen surface) becomes a cross of two boxes where that saves this share of its footprint (0 = off)
     corner_cut_min_m3: float = 0.003    # ... and at least this volume
     corner_cut_min_points: int = 200    # ... pieces of at least this many points
     corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)

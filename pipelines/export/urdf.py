@@ -78,7 +78,7 @@ def export_urdf(scene, name: str | None = None) -> str:
     lines = [
         '<?xml version="1.0"?>',
         f"<!-- scanmap obstacles, frame {getattr(scene, 'frame', 'map')}; planes omitted (no URDF primitive);"
-        " a static world: link 'world' is fixed, 'obstacles' is welded to it -->",
+        f" a static world: link 'world' is fixed, '{p}obstacles' is welded to it -->",
         f"<robot name={quoteattr(model)}>",
         f'  <material name="{p}obstacle"><color rgba="0.8 0.3 0.2 0.6"/></material>',
         '  <link name="world"/>',

@@ -18,6 +18,7 @@ from scanmap.config import ObstaclesConfig
 
 from .boxes import Box, yaw_of, yaw_pose
 
+
 def best_cross(uv: np.ndarray, hu: float, hv: float, grid: float, strays: int = 0):
     """The cross of least footprint area that holds points uv (n, 2) (box frame, inside [-hu, hu] x
     [-hv, hv]) but at most 2 `strays` of them: (u0, u1, v0, v1, area) or None. Points with u outside
@@ -82,8 +83,8 @@ def cross_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray, cfg: ObstaclesConfig
     reach = max(2 * cfg.grid, 0.25 * min(hu, hv))
     for lo_u, hi_u in ((-hu, u0), (u1, hu)):
         for lo_v, hi_v in ((-hv, v0), (v1, hv)):
-            if min(hi_u - lo_u, hi_v - lo_v) > 1e-9 and _behind_surface(uv[side], n_uv, np.array([lo_u, lo_v]), np.array([hi_u, hi_v]), reach,
-                               cfg.corner_behind_cos):
+            lo, hi = np.array([lo_u, lo_v]), np.array([hi_u, hi_v])
+            if np.all(hi - lo > 1e-9) and _behind_surface(uv[side], n_uv, lo, hi, reach, cfg.corner_behind_cos):
                 return None
     yaw, c = yaw_of(box.T), box.T[:3, 3]
     # the strays left in the corners (and any point the piece's box had left out) are no member:
@@ -98,7 +99,7 @@ def cross_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray, cfg: ObstaclesConfig
 
 
 def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig) -> list[Box]:
-    """Every gravity-aligned piece box with four free corners replaced by its cross (boxes in the floor
+    """Every gravity-aligned piece box whose corners are free replaced by its cross (boxes in the floor
     frame before the margin; p_F (n, 3) and n_F (n, 3) the map points and normals in the floor frame)."""
     if n_F is None or cfg.corner_cut_gain <= 0:
         return boxes
