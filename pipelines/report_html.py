@@ -282,7 +282,10 @@ def write_html(out, report: dict, cfg: ReportConfig | None = None) -> list[str]:
     usable, problems, notes = verdict(report, evaluation, below_floor_share(view, cfg.below_floor_m), cfg)
     box_header, boxes = box_rows(view, report)
     eval_header, eval_rows = _evaluation_rows(evaluation)
+    odd = [f for f in frames if f.get("status") != "tracker" or set(f.get("flags") or []) - NOT_FAULTS]
     context = {
+        "odd_frames": odd, "not_faults": sorted(NOT_FAULTS),
+        "segment_only": sum(bool(f.get("flags")) for f in frames) - sum(bool(f.get("flags")) for f in odd),
         "report": report, "version": __version__, "ply": view.ply_comments, "t0": frames[0]["t"] if frames else 0.0,
         "max_boxes": ((report.get("config") or {}).get("obstacles") or {}).get("max_boxes"),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
