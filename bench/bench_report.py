@@ -2,9 +2,10 @@
 
 Prints the CPU seconds of write_html (pictures + 3D view + template, imports excluded), the page size,
 and, when a headless Chromium is installed, the browser's CPU seconds for the page against a blank page
-(the same machine, the same run: the ratio is the figure that carries to other machines) and the
-page's own time to its drawn 3D view (data-render-ms). Targets (#16): report stage <= 3 s, page < 10 MB
-for a 500,000-point map, 3D view drawn in < 3 s.
+and against a page of plotly.js alone with a 2-point 3D scatter (the same machine, the same run: the
+ratios are the figures that carry to other machines), and the page's own time to its drawn 3D view
+(data-render-ms). Targets (#16): report stage <= 3 s, page < 10 MB for a 500,000-point map, 3D view
+drawn in < 3 s.
 
     PYTHONPATH=. python bench/bench_report.py [RESULT_FOLDER]   # default: a synthetic 500,000-point map
 """
@@ -65,6 +66,16 @@ def browser(page: Path) -> tuple[float, str]:
     return _children_cpu() - c0, r.stdout
 
 
+def _plotly_only(path: Path) -> Path:
+    """A page with plotly.js inlined and a 2-point 3D scatter: what any page with a WebGL plotly view
+    costs, so the report's own share (its data) is page minus this."""
+    import plotly.graph_objects as go
+
+    fig = go.Figure(go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1], mode="markers"))
+    path.write_text("<html><body>" + fig.to_html(full_html=False, include_plotlyjs=True) + "</body></html>")
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", nargs="?", help="a reconstruct result folder (default: synthetic 500k points)")
@@ -88,9 +99,11 @@ def main() -> None:
     if any(shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")):
         (tmp / "blank.html").write_text("<html><body>blank</body></html>")
         blank_cpu, _ = browser(tmp / "blank.html")
+        plotly_cpu, _ = browser(_plotly_only(tmp / "plotly_only.html"))
         page_cpu, dom = browser(out / "report.html")
         m = re.search(r'data-render-ms="(\d+)"', dom)
-        figures.update(browser_cpu_blank_s=round(blank_cpu, 2), browser_cpu_page_s=round(page_cpu, 2),
+        figures.update(browser_cpu_blank_s=round(blank_cpu, 2), browser_cpu_plotly_only_s=round(plotly_cpu, 2),
+                       browser_cpu_page_s=round(page_cpu, 2),
                        browser_cpu_ratio=round(page_cpu / max(blank_cpu, 1e-3), 2),
                        render_ms=int(m.group(1)) if m else None,
                        drawn="webgl" if 'data-rendered="webgl"' in dom else "no")
