@@ -29,6 +29,7 @@ class Cloud:
     weights: np.ndarray
     pixels: np.ndarray
     tentative: np.ndarray | None = None   # (n,) bool: passed only the relaxed flying-pixel test (fusion gates them)
+    amplitude: np.ndarray | None = None   # (n,) float32: the ToF amplitude of each point's pixel, if the frame has one
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -36,7 +37,8 @@ class Cloud:
     def transformed(self, T_world_camera: np.ndarray) -> "Cloud":
         R = T_world_camera[:3, :3].astype(np.float32)
         t = T_world_camera[:3, 3].astype(np.float32)
-        return Cloud(self.points @ R.T + t, self.normals @ R.T, self.weights, self.pixels, self.tentative)
+        return Cloud(self.points @ R.T + t, self.normals @ R.T, self.weights, self.pixels, self.tentative,
+                     self.amplitude)
 
 
 def _shift(a: np.ndarray, dv: int, du: int, fill) -> np.ndarray:
@@ -228,5 +230,7 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
         # mixed pixels form veils along the viewing rays (normal across the ray): not tentative points
         keep_angle &= ~t | (cos >= cfg.tentative_min_incidence_cos)
         tent = t[keep_angle]
+    idx = idx[keep_angle]
+    amp = None if amplitude is None else np.asarray(amplitude).reshape(-1)[idx].astype(np.float32)
     return Cloud(p[keep_angle].astype(np.float32), n[keep_angle], w[keep_angle].astype(np.float32),
-                 idx[keep_angle].astype(np.int64), tent)
+                 idx.astype(np.int64), tent, amp)

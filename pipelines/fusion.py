@@ -7,6 +7,7 @@ never the raw frames.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +37,9 @@ def key_centres(keys: np.ndarray, voxel: float) -> np.ndarray:
 
 @dataclass
 class FusedMap:
-    """points (n, 3) float64, normals (n, 3) unit, weights (n,), counts (n,) points, frames (n,) frames seen."""
+    """points (n, 3) float64, normals (n, 3) unit, weights (n,), counts (n,) points, frames (n,) frames seen;
+    amplitude (n,) float64: the mean ToF amplitude of the voxel's points (NaN where none had one), None
+    when no frame had an amplitude image."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -45,10 +48,16 @@ class FusedMap:
     frames: np.ndarray
     voxel: float
     tentative: np.ndarray | None = None   # (n,) bool: voxel made only of tentative points (see VoxelFusion)
+    amplitude: np.ndarray | None = None
 
     def subset(self, keep: np.ndarray) -> "FusedMap":
         return FusedMap(self.points[keep], self.normals[keep], self.weights[keep], self.counts[keep],
-                        self.frames[keep], self.voxel, None if self.tentative is None else self.tentative[keep])
+                        self.frames[keep], self.voxel, None if self.tentative is None else self.tentative[keep],
+                        None if self.amplitude is None else self.amplitude[keep])
+
+    def moved(self, points: np.ndarray, normals: np.ndarray) -> "FusedMap":
+        """The same voxels (weights, counts, flags, amplitude) at new positions (n, 3) with new normals (n, 3)."""
+        return dataclasses.replace(self, points=points, normals=normals)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -61,16 +70,20 @@ class FusedMap:
         return pc
 
 
-def _reduce(keys, w, wp, wn, npts, nfr):
-    """Sum rows sharing a key. keys (n,), w (n,), wp/wn (n,3), npts/nfr (n,) -> reduced, keys sorted."""
-    uk, inv = np.unique(keys, return_inverse=True)
-    m = uk.shape[0]
-    out_w = np.bincount(inv, w, m)
-    out_wp = np.stack([np.bincount(inv, wp[:, i], m) for i in range(3)], axis=1)
-    out_wn = np.stack([np.bincount(inv, wn[:, i], m) for i in range(3)], axis=1)
-    out_np = np.bincount(inv, npts, m)
-    out_nf = np.bincount(inv, nfr, m)
-    return uk, out_w, out_wp, out_wn, out_np, out_nf
+# columns of the fusion's per-voxel sums: weight, weighted position (3), weighted normal (3), points,
+# frames, amplitude sum, points with an amplitude
+_W, _WP, _WN, _NP, _NF, _AS, _AN, _NCOL = 0, slice(1, 4), slice(4, 7), 7, 8, 9, 10, 11
+
+
+def _reduce(keys: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum the rows sharing a key: keys (n,) int64, sums (n, c) -> (unique keys (m,) sorted, sums (m, c)).
+    One stable sort and one np.add.reduceat over all columns (each key's rows summed in input order)."""
+    if len(keys) == 0:
+        return keys, sums[:0]
+    order = np.argsort(keys, kind="stable")
+    k = keys[order]
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    return k[start], np.add.reduceat(sums[order], start, axis=0)
 
 
 class VoxelFusion:
@@ -81,16 +94,17 @@ class VoxelFusion:
             raise ScanmapError(f"voxel size must be positive, got {voxel}")
         self.voxel = float(voxel)
         self.buffer_points = int(buffer_points)
-        self._state = (np.empty(0, np.int64), np.empty(0), np.empty((0, 3)), np.empty((0, 3)),
-                       np.empty(0), np.empty(0))
+        self._state = (np.empty(0, np.int64), np.empty((0, _NCOL)))
         self._pending: list[tuple] = []
         self._pending_n = 0
         self.frames_integrated = 0
+        self.has_amplitude = False
         self._tentative: VoxelFusion | None = None
 
     def integrate(self, points: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
-                  tentative: np.ndarray | None = None) -> None:
-        """Add one frame's points (n, 3) and normals (n, 3) in the map frame with weights (n,).
+                  tentative: np.ndarray | None = None, amplitude: np.ndarray | None = None) -> None:
+        """Add one frame's points (n, 3) and normals (n, 3) in the map frame with weights (n,) and the
+        ToF amplitude of each point (n,) where the frame has one.
 
         tentative (n,) bool marks points that passed only a relaxed filter: they are fused apart and
         enter the map (result) only in voxels no certain point reached and enough frames saw."""
@@ -99,22 +113,31 @@ class VoxelFusion:
             if self._tentative is None:
                 self._tentative = VoxelFusion(self.voxel, self.buffer_points)
             self._tentative.integrate(points[tentative], normals[tentative],
-                                      None if weights is None else weights[tentative])
+                                      None if weights is None else weights[tentative],
+                                      amplitude=None if amplitude is None else amplitude[tentative])
             keep = ~tentative
             points, normals = points[keep], normals[keep]
             weights = None if weights is None else weights[keep]
-        points = np.asarray(points, dtype=np.float64)
-        if points.shape[0] == 0:
-            self.frames_integrated += 1
-            return
-        normals = np.asarray(normals, dtype=np.float64)
-        w = np.ones(points.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-        keys = voxel_keys(points, self.voxel)
-        ones = np.ones(points.shape[0])
-        uk, sw, swp, swn, snp, _ = _reduce(keys, w, points * w[:, None], normals * w[:, None], ones, ones)
-        self._pending.append((uk, sw, swp, swn, snp, np.ones(uk.shape[0])))
-        self._pending_n += uk.shape[0]
+            amplitude = None if amplitude is None else amplitude[keep]
         self.frames_integrated += 1
+        self.has_amplitude |= amplitude is not None
+        n = np.shape(points)[0]
+        if n == 0:
+            return
+        cols = np.empty((n, _NCOL))
+        cols[:, _W] = 1.0 if weights is None else weights
+        cols[:, _WP] = points
+        cols[:, _WP] *= cols[:, _W, None]
+        cols[:, _WN] = normals
+        cols[:, _WN] *= cols[:, _W, None]
+        cols[:, _NP] = 1.0
+        cols[:, _NF] = 0.0
+        cols[:, _AS] = 0.0 if amplitude is None else amplitude
+        cols[:, _AN] = 0.0 if amplitude is None else 1.0
+        uk, sums = _reduce(voxel_keys(points, self.voxel), cols)
+        sums[:, _NF] = 1.0     # one frame per voxel it reached
+        self._pending.append((uk, sums))
+        self._pending_n += uk.shape[0]
         if self._pending_n >= self.buffer_points:
             self._consolidate()
 
@@ -122,8 +145,7 @@ class VoxelFusion:
         if not self._pending:
             return
         parts = [self._state] + self._pending
-        cat = [np.concatenate([p[i] for p in parts]) for i in range(6)]
-        self._state = _reduce(*cat)
+        self._state = _reduce(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
         self._pending, self._pending_n = [], 0
 
     @property
@@ -135,25 +157,31 @@ class VoxelFusion:
         """The fused map: weighted mean position and normal per voxel seen by >= min_frames frames,
         plus tentative voxels seen by >= tentative_min_frames frames where no certain point fell
         (flagged in FusedMap.tentative)."""
-        out = self._result(min_frames, min_weight)
+        has_amplitude = self.has_amplitude or (self._tentative is not None and self._tentative.has_amplitude)
+        out = self._result(min_frames, min_weight, has_amplitude)
         if self._tentative is None:
             return out
-        t = self._tentative._result(max(min_frames, tentative_min_frames), min_weight)
+        t = self._tentative._result(max(min_frames, tentative_min_frames), min_weight, has_amplitude)
         new = ~np.isin(voxel_keys(t.points, self.voxel), voxel_keys(out.points, self.voxel))
         t = t.subset(new)
-        return FusedMap(*[np.concatenate([getattr(out, a), getattr(t, a)])
-                          for a in ("points", "normals", "weights", "counts", "frames")], self.voxel,
-                        np.r_[np.zeros(len(out), bool), np.ones(len(t), bool)])
+        fields = ("points", "normals", "weights", "counts", "frames")
+        return FusedMap(*[np.concatenate([getattr(out, a), getattr(t, a)]) for a in fields], self.voxel,
+                        np.r_[np.zeros(len(out), bool), np.ones(len(t), bool)],
+                        np.concatenate([out.amplitude, t.amplitude]) if has_amplitude else None)
 
-    def _result(self, min_frames: int, min_weight: float) -> FusedMap:
+    def _result(self, min_frames: int, min_weight: float, has_amplitude: bool) -> FusedMap:
         self._consolidate()
-        keys, w, wp, wn, npts, nfr = self._state
-        keep = (nfr >= min_frames) & (w > max(min_weight, 0.0))
-        w, wp, wn, npts, nfr = w[keep], wp[keep], wn[keep], npts[keep], nfr[keep]
-        p = wp / w[:, None]
-        nn = np.linalg.norm(wn, axis=1)
-        n = wn / np.maximum(nn, 1e-12)[:, None]
-        return FusedMap(p, n, w, npts.astype(np.int64), nfr.astype(np.int64), self.voxel)
+        s = self._state[1]
+        s = s[(s[:, _NF] >= min_frames) & (s[:, _W] > max(min_weight, 0.0))]
+        w = s[:, _W]
+        p = s[:, _WP] / w[:, None]
+        wn = s[:, _WN]
+        n = wn / np.maximum(np.linalg.norm(wn, axis=1), 1e-12)[:, None]
+        amp = None
+        if has_amplitude:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                amp = np.where(s[:, _AN] > 0, s[:, _AS] / s[:, _AN], np.nan)
+        return FusedMap(p, n, w, s[:, _NP].astype(np.int64), s[:, _NF].astype(np.int64), self.voxel, amplitude=amp)
 
 
 def fuse_clouds(clouds, voxel: float, min_frames: int = 1) -> FusedMap:
@@ -186,7 +214,7 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) ->
     d = np.einsum("nc,nc->n", fused.points - c, n)
     d = np.clip(d, -max_shift, max_shift)
     p = fused.points - d[:, None] * n
-    return FusedMap(p, n, fused.weights, fused.counts, fused.frames, fused.voxel)
+    return fused.moved(p, n)
 
 
 def free_space_votes(points: np.ndarray, frames, camera, tol_rel: float = 0.03, tol_abs: float = 0.05) -> np.ndarray:
@@ -380,8 +408,7 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
         # close to its plane and to the certain points' plane
         ok &= ~t | (~curved & (np.abs(d) <= tentative_drop) & t_ok)
     d = np.clip(d, -max_shift, max_shift)
-    out = FusedMap(p - d[:, None] * n_pt, n_pt, fused.weights, fused.counts, fused.frames, fused.voxel,
-                   fused.tentative)
+    out = fused.moved(p - d[:, None] * n_pt, n_pt)
     if not ok.all():
         out = out.subset(ok)
     return out

@@ -157,7 +157,7 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
-        size = c.points.nbytes + c.normals.nbytes + c.weights.nbytes + c.pixels.nbytes
+        size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.pixels, c.amplitude) if a is not None)
         if kept + size <= keep_bytes:
             out.camera_clouds[k] = c
             kept += size
@@ -191,7 +191,7 @@ def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: Fus
     fused_frames = []
     for k, c in _fusion_clouds(session, used_idx, camera_clouds, cloud_cfg, prog):
         c = c.transformed(T_world_camera[k])
-        fusion.integrate(c.points, c.normals, c.weights, c.tentative)
+        fusion.integrate(c.points, c.normals, c.weights, c.tentative, c.amplitude)
         fused_frames.append(k)
     fused = fusion.result(min_frames=min(cfg.min_frames, max(1, len(used_idx))),
                           tentative_min_frames=cfg.tentative_min_frames)
