@@ -41,46 +41,62 @@ class Cloud:
                      self.amplitude)
 
 
-def _shift(a: np.ndarray, dv: int, du: int, fill) -> np.ndarray:
-    """a shifted so that out[v, u] = a[v + dv, u + du] (fill outside)."""
-    out = np.full_like(a, fill)
-    H, W = a.shape[:2]
-    vs, vd = (slice(dv, H), slice(0, H - dv)) if dv >= 0 else (slice(0, H + dv), slice(-dv, H))
-    us, ud = (slice(du, W), slice(0, W - du)) if du >= 0 else (slice(0, W + du), slice(-du, W))
-    out[vd, ud] = a[vs, us]
-    return out
+def _padded(a: np.ndarray, r: int) -> np.ndarray:
+    """a (H, W[, C]) padded by r NaN pixels on every side; the window offset (dv, du) of the padded
+    array is then the view ``out[r + dv:r + dv + H, r + du:r + du + W]``, with no copy."""
+    pad = ((r, r), (r, r)) + ((0, 0),) * (a.ndim - 2)
+    return np.pad(a, pad, constant_values=np.nan)
+
+
+def _neighbour_agreement(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m: float,
+                         sigma: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(consistent, present) (H, W) int8: of a pixel's 8 neighbours, how many agree with its depth and
+    how many are valid."""
+    d = np.where(valid, depth_m, np.nan).astype(np.float32)
+    tol = np.maximum(rel * d, np.float32(abs_m))
+    if sigma is not None:
+        # weak returns are noisy: two neighbours on one surface differ by ~sqrt(2) sigma
+        tol = np.maximum(tol, np.float32(3.0 * np.sqrt(2.0)) * sigma)
+    H, W = d.shape
+    dp = _padded(d, 1)
+    consistent = np.zeros(d.shape, dtype=np.int8)
+    present = np.zeros(d.shape, dtype=np.int8)
+    diff = np.empty_like(d)
+    with np.errstate(invalid="ignore"):
+        for dv, du in _NEIGHBOURS:  # 8 whole-image operations on views, not a pixel loop
+            dn = dp[1 + dv:1 + dv + H, 1 + du:1 + du + W]
+            np.subtract(dn, d, out=diff)
+            np.abs(diff, out=diff)
+            consistent += diff <= tol
+            present += ~np.isnan(dn)
+    return consistent, present
 
 
 def flying_pixel_mask(depth_m: np.ndarray, valid: np.ndarray, rel: float, abs_m: float,
-                      min_consistent: int, sigma: np.ndarray | None = None, min_share: float = 0.0) -> np.ndarray:
+                      min_consistent, sigma: np.ndarray | None = None, min_share: float = 0.0):
     """(H, W) bool: True where a pixel agrees in depth with at least `min_consistent` of its 8 neighbours
     (min_share > 0: with that share of its valid neighbours, at least 2 and at most min_consistent).
+    `min_consistent` may be a tuple of such counts: then a tuple of masks, for one pass over the image.
 
     Flying (mixed) pixels at depth edges sit between foreground and background and agree with
     almost none of their neighbours; a pixel on a straight edge of a real surface still agrees with 5.
     """
-    d = np.where(valid, depth_m, np.nan).astype(np.float32)
-    tol = np.maximum(rel * d, abs_m)
-    if sigma is not None:
-        # weak returns are noisy: two neighbours on one surface differ by ~sqrt(2) sigma
-        tol = np.maximum(tol, 3.0 * np.sqrt(2.0) * sigma)
-    consistent = np.zeros(d.shape, dtype=np.int8)
-    present = np.zeros(d.shape, dtype=np.int8)
-    with np.errstate(invalid="ignore"):
-        for dv, du in _NEIGHBOURS:  # 8 whole-image operations, not a pixel loop
-            dn = _shift(d, dv, du, np.nan)
-            consistent += np.abs(dn - d) <= tol
-            present += np.isfinite(dn)
-    if min_share > 0:
-        # weak far returns (a floor at grazing incidence) are often invalid: a pixel there has few valid
-        # neighbours, and needing min_consistent of 8 would drop the whole far floor
-        need = np.clip(np.ceil(min_share * present), 2, min_consistent)
+    consistent, present = _neighbour_agreement(depth_m, valid, rel, abs_m, sigma)
+
+    def mask(need: int) -> np.ndarray:
+        if min_share > 0:
+            # weak far returns (a floor at grazing incidence) are often invalid: a pixel there has few valid
+            # neighbours, and needing min_consistent of 8 would drop the whole far floor
+            need = np.clip(np.ceil(min_share * present), 2, need)
         return valid & (consistent >= need)
-    return valid & (consistent >= min_consistent)
+
+    if isinstance(min_consistent, tuple):
+        return tuple(mask(n) for n in min_consistent)
+    return mask(min_consistent)
 
 
 def consistent_plane_depth(P: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, radius: int, rel: float,
-                           abs_m: float, min_support: int = 6) -> np.ndarray:
+                           abs_m: float, min_support: int = 6, at: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3): each masked pixel's point moved along its own ray onto the plane fitted to the points
     of its (2r+1)^2 window that are in `mask` and agree with its depth (|d - d_n| <= max(rel * d, abs_m)).
 
@@ -90,38 +106,58 @@ def consistent_plane_depth(P: np.ndarray, depth_m: np.ndarray, mask: np.ndarray,
     pixel at a silhouette stays on its ray instead of being pulled into the object by the one-sided
     window; the depth test keeps foreground and background apart. Pixels with fewer than min_support
     agreeing neighbours, or whose neighbours are all in one row or column, keep their own point.
-    Whole-image shifts, one per window offset: no loop over pixels.
+
+    at (H, W) bool: move only these pixels (the rest of the result is P); the work is done on their
+    bounding box only (with the window's margin), so the far floor of a near scene costs little.
+
+    One view per window offset of the padded image (no copies, float32), then the least-squares sums
+    of all offsets at once as two small matrix products: (6, k^2) moments of the offsets times the
+    (k^2, H W) agreement masks, (3, k^2) times the masked 1/z differences.
     """
-    z = P[..., 2].astype(np.float64)
+    if at is not None:
+        rows, cols = np.flatnonzero(at.any(axis=1)), np.flatnonzero(at.any(axis=0))
+        if len(rows) == 0:
+            return P
+        box = (slice(max(rows[0] - radius, 0), rows[-1] + radius + 1),
+               slice(max(cols[0] - radius, 0), cols[-1] + radius + 1))
+        moved = consistent_plane_depth(P[box], depth_m[box], mask[box], radius, rel, abs_m, min_support)
+        out = P.copy()
+        out[box] = np.where(at[box][..., None], moved, P[box])
+        return out
+    H, W = mask.shape
+    z = P[..., 2].astype(np.float32)
+    ok_px = mask & (z > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(mask & (z > 0), 1.0 / z, np.nan)
-    d = np.where(mask, depth_m, np.nan).astype(np.float32)
-    tol = np.maximum(rel * d, abs_m)
-    # sums of the least-squares fit f = a + b du + c dv over the agreeing neighbours (the pixel included)
-    s1 = np.where(np.isfinite(f), 1.0, 0.0)
-    su = np.zeros_like(s1); sv = np.zeros_like(s1)
-    suu = np.zeros_like(s1); suv = np.zeros_like(s1); svv = np.zeros_like(s1)
-    sf = np.nan_to_num(f); suf = np.zeros_like(s1); svf = np.zeros_like(s1)
+        f = np.where(ok_px, np.float32(1.0) / z, np.nan).astype(np.float32)
+    d = np.where(ok_px, depth_m, np.nan).astype(np.float32)
+    tol = np.maximum(rel * d, np.float32(abs_m))
+    offsets = [(dv, du) for dv in range(-radius, radius + 1) for du in range(-radius, radius + 1)]
+    dp, fp = _padded(d, radius), _padded(f, radius)
+    agree = np.empty((len(offsets), H, W), np.float32)   # 1 where the neighbour agrees (the pixel included)
+    df = np.zeros((len(offsets), H, W), np.float32)      # its 1/z minus the pixel's, 0 where it does not agree
+    diff = np.empty((H, W), np.float32)
     with np.errstate(invalid="ignore"):
-        for dv in range(-radius, radius + 1):
-            for du in range(-radius, radius + 1):
-                if dv == 0 and du == 0:
-                    continue
-                fn = _shift(f, dv, du, np.nan)
-                ok = (np.abs(_shift(d, dv, du, np.nan) - d) <= tol) & np.isfinite(fn)
-                w = ok.astype(np.float64)
-                fw = np.where(ok, fn, 0.0)
-                s1 += w; su += du * w; sv += dv * w
-                suu += du * du * w; suv += du * dv * w; svv += dv * dv * w
-                sf += fw; suf += du * fw; svf += dv * fw
-    # intercept a of the 3x3 normal equations by Cramer's rule
+        for k, (dv, du) in enumerate(offsets):
+            win = (slice(radius + dv, radius + dv + H), slice(radius + du, radius + du + W))
+            np.subtract(dp[win], d, out=diff)
+            np.abs(diff, out=diff)
+            ok = diff <= tol
+            agree[k] = ok
+            np.subtract(fp[win], f, out=df[k], where=ok)
+    du_, dv_ = np.array([o[1] for o in offsets], np.float32), np.array([o[0] for o in offsets], np.float32)
+    # sums of the least-squares fit f - f0 = a' + b du + c dv over the agreeing neighbours
+    s1, su, sv, suu, suv, svv = (np.stack([np.ones_like(du_), du_, dv_, du_ * du_, du_ * dv_, dv_ * dv_])
+                                 @ agree.reshape(len(offsets), -1)).reshape(6, H, W)
+    sf, suf, svf = (np.stack([np.ones_like(du_), du_, dv_]) @ df.reshape(len(offsets), -1)).reshape(3, H, W)
+    # intercept a' of the 3x3 normal equations by Cramer's rule: the moments and det are exact
+    # integers in float32 (< 2^24), and the 1/z differences are small, so float32 loses nothing
     det = s1 * (suu * svv - suv * suv) - su * (su * svv - suv * sv) + sv * (su * suv - suu * sv)
     num = sf * (suu * svv - suv * suv) - su * (suf * svv - suv * svf) + sv * (suf * suv - suu * svf)
     good = mask & (s1 >= min_support) & (det > 1e-6 * s1 ** 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = num / det
-        scale = np.where(good & (a > 0), 1.0 / (a * z), 1.0)
-    return (P * scale[..., None]).astype(P.dtype)
+        a = f + num / det                   # the plane's 1/z at the pixel
+        scale = np.where(good & (a > 0), np.float32(1.0) / (a * z), np.float32(1.0))
+    return (P * scale[..., None]).astype(P.dtype, copy=False)
 
 
 def _smoothed_points(P: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray:
@@ -143,25 +179,27 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int)
     the smoothed grid where both neighbours are valid, one-sided differences where only one is.
     """
     S = _smoothed_points(P, mask, smooth_radius) if smooth_radius > 0 else P
-    S = np.where(mask[..., None], S, np.nan)
+    S = np.where(mask[..., None], S, np.float32(np.nan)).astype(np.float32)
+    H, W = mask.shape
+    Sp = _padded(S, step)
 
-    def diff(dv, du):
-        fwd, bwd = _shift(S, dv, du, np.nan), _shift(S, -dv, -du, np.nan)
-        central, f1, b1 = fwd - bwd, fwd - S, S - bwd
-        d = np.where(np.isfinite(central[..., :1]), central, np.where(np.isfinite(f1[..., :1]), f1, b1))
-        return d
+    def diff(dv: int, du: int) -> np.ndarray:
+        # the neighbour where valid, else the pixel itself: central, one-sided or (neither) zero
+        fwd = Sp[step + dv:step + dv + H, step + du:step + du + W]
+        bwd = Sp[step - dv:step - dv + H, step - du:step - du + W]
+        return (np.where(np.isnan(fwd[..., 2:]), S, fwd) - np.where(np.isnan(bwd[..., 2:]), S, bwd))
 
-    du_vec = diff(0, step)
-    dv_vec = diff(step, 0)
-    n = np.cross(du_vec, dv_vec)
-    norm = np.linalg.norm(n, axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n = n / norm[..., None]
+    a, b = diff(0, step), diff(step, 0)
+    n = np.empty_like(a)
+    n[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    n[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    n[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
     ok = mask & np.isfinite(norm) & (norm > 0)
-    # face the camera: n . p < 0
-    flip = np.einsum("hwc,hwc->hw", np.nan_to_num(n), P) > 0
-    n[flip] *= -1
-    return n.astype(np.float32), ok
+    # unit, facing the camera (n . p < 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n *= (np.where(np.einsum("hwc,hwc->hw", n, P) > 0, -1.0, 1.0) / norm).astype(np.float32)[..., None]
+    return n, ok
 
 
 def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
@@ -194,21 +232,20 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
                 return None
             return k / np.sqrt(np.maximum(np.asarray(amplitude, dtype=np.float32), 1.0))
 
-        strict = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.flying_min_neighbours,
-                                   sigma(cfg.noise_k), cfg.flying_min_share)
-        if tentative and cfg.tentative_min_neighbours >= 0:
-            if cfg.tentative_min_neighbours > 0:
-                ok = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, cfg.tentative_min_neighbours,
-                                       sigma(cfg.noise_k), cfg.flying_min_share)
-        else:
+        relaxed = tentative and cfg.tentative_min_neighbours > 0
+        needs = (cfg.flying_min_neighbours,) + ((cfg.tentative_min_neighbours,) if relaxed else ())
+        masks = flying_pixel_mask(depth_m, ok, cfg.flying_rel, cfg.flying_abs, needs, sigma(cfg.noise_k),
+                                  cfg.flying_min_share)
+        strict = masks[0]
+        if relaxed:
+            ok = masks[1]
+        elif not (tentative and cfg.tentative_min_neighbours == 0):
             ok = strict
     else:
         ok = strict
     if cfg.smooth_radius > 0:
         far = ok & (rng >= cfg.smooth_min_range)
-        if far.any():
-            P = np.where(far[..., None], consistent_plane_depth(P, depth_m, ok, cfg.smooth_radius, cfg.flying_rel,
-                                                                cfg.flying_abs), P)
+        P = consistent_plane_depth(P, depth_m, ok, cfg.smooth_radius, cfg.flying_rel, cfg.flying_abs, at=far)
     normals, nok = grid_normals(P, strict, cfg.normal_step, cfg.normal_smooth)
     if ok is not strict:
         # tentative pixels get normals from the relaxed grid; strict ones keep theirs (mixed pixels bend normals)
