@@ -65,6 +65,11 @@ class FusionOutput:
     fused_frames: list[int]
 
 
+def _timed_call(timings: dict[str, float], name: str, fn: Callable, *args):
+    with timed(timings, name):
+        return fn(*args)
+
+
 @contextmanager
 def timed(timings: dict[str, float], name: str) -> Iterator[None]:
     """Record the wall time of the block in ``timings[name]`` (seconds), also when it raises."""
@@ -77,6 +82,22 @@ def timed(timings: dict[str, float], name: str) -> Iterator[None]:
 
 def _no_progress(stage: str, i: int, n: int) -> None:
     pass
+
+
+def _started(fn: Callable, workers: int) -> Callable:
+    """A callable returning ``fn()``: with ``workers`` >= 2 (0: one per core) computed from now on in
+    a thread, beside the caller's stages (numpy, OpenCV and Open3D release the GIL in their loops);
+    else when asked for."""
+    import os
+
+    if (workers or os.cpu_count() or 1) < 2:
+        return fn
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="scanmap-stage")
+    future = pool.submit(fn)
+    pool.shutdown(wait=False)
+    return future.result
 
 
 def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
@@ -302,6 +323,10 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     view = select_frames(session, cfg.reconstruct)
     with timed(timings, "poses"):
         priors = prior_poses(view, cfg.poses)
+    stitching = None
+    if cfg.reconstruct.stitching:    # needs only the frames and the tracker: independent of the stages below
+        stitched = _started(lambda: _timed_call(timings, "stitching", stitching_stage, view, cfg.stitch, out, prog),
+                            cfg.reconstruct.workers)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
     with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
@@ -309,10 +334,6 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
-    stitching = None
-    if cfg.reconstruct.stitching:
-        with timed(timings, "stitching"):
-            stitching = stitching_stage(view, cfg.stitch, out, prog)
     with timed(timings, "fusion"):
         fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds)
     clouds.camera_clouds = {}  # frames registration did not use
@@ -330,6 +351,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     obstacles = stage.result
     with timed(timings, "export"):
         files.update(export_stage(stage, out, cfg, session.name))
+    if cfg.reconstruct.stitching:
+        stitching = stitched()
     timings["total"] = time.perf_counter() - t0
 
     report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,

@@ -42,6 +42,8 @@ EXTRA = "cluster"                       # pip install scanmap[cluster]
 PROGRESS_INTERVAL_S = 0.5               # a worker sends a session's stage progress at most this often
 CONNECT_TIMEOUT_S = 30.0
 WORKER_WAIT_S = 120.0                   # a scheduler with no worker joining by then is an error, not a hang
+WORKER_LOST_S = 120.0                   # a batch whose scheduler has had no worker this long gives up
+HEALTH_CHECK_S = 5.0                    # the batch checks its cluster's health when no task finished this long
 
 
 @dataclass(frozen=True)
@@ -300,12 +302,45 @@ def _failed_task(job: Job, exc: BaseException) -> dict:
             "attempts": 2 if killed else 1}
 
 
+def _unfinished(job: Job, error: str) -> dict:
+    """The record of a session the batch gave up on (no worker left, or past the batch's timeout)."""
+    rec = _failed_task(job, RuntimeError(error))
+    rec["error"] = error
+    return rec
+
+
+class _Health:
+    """Whether a batch should stop waiting: past its ``timeout_s``, or its scheduler without any worker
+    for ``worker_lost_s`` (every worker gone: a local cluster whose nannies died, a remote one whose
+    machines went away). Checked only when no task finished for HEALTH_CHECK_S, one scheduler round
+    trip each time. ``verdict()`` is None while the batch should go on, else why it stops."""
+
+    def __init__(self, client, t0: float, timeout_s: float | None, worker_lost_s: float):
+        self.client, self.t0, self.timeout_s, self.worker_lost_s = client, t0, timeout_s, worker_lost_s
+        self.no_worker_since: float | None = None
+
+    def verdict(self) -> str | None:
+        now = time.perf_counter()
+        if self.timeout_s is not None and now - self.t0 >= self.timeout_s:
+            return f"not finished within the batch's timeout of {self.timeout_s:.0f} s"
+        if self.client.nthreads():
+            self.no_worker_since = None
+        elif self.no_worker_since is None:
+            self.no_worker_since = now
+        elif now - self.no_worker_since >= self.worker_lost_s:
+            return (f"not finished: the Dask scheduler {self.client.scheduler.address} has had no worker for "
+                    f"{now - self.no_worker_since:.0f} s (all workers gone)")
+        return None
+
+
 def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, str, int, int], None] | None = None,
-              on_done: Callable[[dict], None] | None = None) -> dict:
+              on_done: Callable[[dict], None] | None = None, *, timeout_s: float | None = None,
+              worker_lost_s: float = WORKER_LOST_S) -> dict:
     """Run every job on ``client`` (one task each, retried once) and return the batch summary:
     ``{"sessions": [record, ...] in job order, "ok", "failed", "retried", "seconds", "workers", "scheduler"}``.
     ``on_progress(name, stage, i, n)`` reports the stages of running sessions, ``on_done(record)`` each
-    finished one."""
+    finished one. The batch does not wait forever: sessions not finished after ``timeout_s`` (None: no
+    limit), or once the scheduler has had no worker for ``worker_lost_s``, are failed records."""
     distributed = _distributed()
     topic = f"scanmap-batch-{uuid.uuid4().hex[:12]}"
 
@@ -314,38 +349,10 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
         if msg.get("kind") == "stage" and on_progress is not None:
             on_progress(msg["name"], msg["stage"], msg["i"], msg["n"])
 
-    def capacity() -> int:
-        return max(1, sum(client.nthreads().values()))
-
     t0 = time.perf_counter()
     client.subscribe_topic(topic, handler)
     try:
-        pending, in_flight, records = list(jobs), {}, {}
-        done = distributed.as_completed()
-
-        def top_up() -> None:
-            # no more tasks out than worker threads: a task waiting on a worker behind one that kills
-            # it would have that death counted against it too (and die "twice" without ever running)
-            while pending and len(in_flight) < capacity():
-                job = pending.pop(0)
-                fut = client.submit(run_job, work, job, None, topic, key=f"scanmap-session-{uuid.uuid4().hex}",
-                                    retries=1, pure=False)
-                in_flight[fut] = job
-                done.add(fut)
-
-        top_up()
-        for fut in done:
-            job = in_flight.pop(fut)
-            try:
-                rec = fut.result()
-            except Exception as exc:  # KilledWorker, an unpicklable result, a failed upload twice
-                rec = _failed_task(job, exc)
-            # a result the client still holds is recomputed if its worker dies later: let it go
-            fut.release()
-            records[job.name] = rec
-            if on_done is not None:
-                on_done(rec)
-            top_up()
+        records = _gather(client, distributed, jobs, work, topic, on_done, _Health(client, t0, timeout_s, worker_lost_s))
         # a worker's events travel on the same stream before its result: the scheduler has them all now
         counted: dict[str, int] = {}
         for _, msg in client.get_events(topic):
@@ -364,6 +371,52 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
             "retried": sum(r["attempts"] > 1 for r in sessions),
             "seconds": time.perf_counter() - t0, "workers": len(client.nthreads()),
             "scheduler": client.scheduler.address}
+
+
+def _gather(client, distributed, jobs: list[Job], work: Work, topic: str, on_done, health: _Health) -> dict:
+    """Submit the jobs, at most one per worker thread at a time, and collect their records by name."""
+    pending, in_flight, records = list(jobs), {}, {}
+
+    def finish(job: Job, rec: dict) -> None:
+        records[job.name] = rec
+        if on_done is not None:
+            on_done(rec)
+
+    def top_up() -> None:
+        # no more tasks out than worker threads: a task waiting on a worker behind one that kills
+        # it would have that death counted against it too (and die "twice" without ever running)
+        while pending and len(in_flight) < max(1, sum(client.nthreads().values())):
+            job = pending.pop(0)
+            fut = client.submit(run_job, work, job, None, topic, key=f"scanmap-session-{uuid.uuid4().hex}",
+                                retries=1, pure=False)
+            in_flight[fut] = job
+
+    top_up()
+    while in_flight:
+        try:
+            finished, _ = distributed.wait(list(in_flight), timeout=HEALTH_CHECK_S, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            finished = set()
+        if not finished:
+            why = health.verdict()
+            if why is not None:
+                for fut, job in list(in_flight.items()) + [(None, j) for j in pending]:
+                    if fut is not None:
+                        fut.cancel()
+                    finish(job, _unfinished(job, why))
+                break
+            continue
+        for fut in [f for f in in_flight if f in finished]:
+            job = in_flight.pop(fut)
+            try:
+                rec = fut.result()
+            except Exception as exc:  # KilledWorker, an unpicklable result, a failed upload twice
+                rec = _failed_task(job, exc)
+            # a result the client still holds is recomputed if its worker dies later: let it go
+            fut.release()
+            finish(job, rec)
+        top_up()
+    return records
 
 
 # ------------------------------------------------------------------------------------------- outputs

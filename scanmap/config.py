@@ -96,6 +96,10 @@ class StitchConfig:
     flag_translation_mm: float = 7.0
     flag_sigma: float = 3.5
     seed: int = 0
+    # pairs matched in a group: each frame with the k frames the tracker predicts to overlap it most
+    # (by time without poses), not every pair of the group (0 = every pair): the matching and motion
+    # estimation grow as k n, not n^2 / 2
+    pair_neighbours: Count = 4
 # -- end stitch --
 
 
@@ -393,6 +397,7 @@ class ReconstructConfig:
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
     export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
+    workers: Count = 0                  # threads for the independent stages of one session (2: stitching runs beside the clouds, registration, fusion and obstacles); 0 = one per core, at most 2
 
 # ---- end of reconstruction stages ----
 

@@ -9,6 +9,7 @@ Imports run one way: session_base <- importers <- session.
 from __future__ import annotations
 
 import copy
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -66,24 +67,27 @@ class FrameCache:
         self.bytes = 0
         self.hits = self.misses = 0
         self._frames: dict = {}
+        self._lock = threading.Lock()     # stages of one session may read frames from two threads
 
     def get(self, key) -> Frame | None:
-        frame = self._frames.get(key)
-        if frame is None:
-            self.misses += 1
-        else:
-            self.hits += 1
-        return frame
+        with self._lock:
+            frame = self._frames.get(key)
+            if frame is None:
+                self.misses += 1
+            else:
+                self.hits += 1
+            return frame
 
     def put(self, key, frame: Frame) -> None:
         arrays = [a for a in (frame.depth_m, frame.amplitude, frame.confidence) if a is not None]
         size = sum(a.nbytes for a in arrays)
-        if self.bytes + size > self.max_bytes:
-            return
-        for a in arrays:
-            a.flags.writeable = False     # shared by every pass: a caller that writes into one fails loudly
-        self._frames[key] = frame
-        self.bytes += size
+        with self._lock:
+            if key in self._frames or self.bytes + size > self.max_bytes:
+                return
+            for a in arrays:
+                a.flags.writeable = False     # shared by every pass: a caller that writes into one fails loudly
+            self._frames[key] = frame
+            self.bytes += size
 
 
 @dataclass

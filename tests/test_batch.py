@@ -1,5 +1,6 @@
 """Batches on Dask (scanmap/batch.py): a 2-worker LocalCluster against the sequential run, a real
 `dask scheduler` and `dask worker` on loopback, dead workers, fsspec URLs."""
+import contextlib
 import json
 import os
 import re
@@ -134,13 +135,15 @@ def _wait_port(port: int, proc: subprocess.Popen, timeout: float) -> None:
     raise AssertionError(f"no dask scheduler on port {port} after {timeout} s")
 
 
-def test_real_scheduler_and_worker_on_loopback(sims, sequential, tmp_path, capsys):
-    base, cfg = sims
+@contextlib.contextmanager
+def _dask_processes(tmp_path: Path, *worker_args: str):
+    """A real `dask scheduler` and one `dask worker` (one thread) on loopback; yields the address.
+    Both are terminated (then killed) on the way out."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
     logs = tmp_path / "logs"
-    logs.mkdir()
+    logs.mkdir(exist_ok=True)
     procs = []
     try:
         procs.append(subprocess.Popen(
@@ -150,17 +153,9 @@ def test_real_scheduler_and_worker_on_loopback(sims, sequential, tmp_path, capsy
         _wait_port(port, procs[0], 60)
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "dask", "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-             "--nworkers", "1", "--no-dashboard", "--local-directory", str(tmp_path / "worker")],
+             "--no-dashboard", "--local-directory", str(tmp_path / "worker"), *worker_args],
             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(logs / "worker.log", "w")))
-        out = tmp_path / "out"
-        rc = main(["reconstruct", str(base / "cell31" / "session"), str(base / "cell33"), "-o", str(out),
-                   "--scheduler", address, "--config", str(cfg), "--quiet"])
-        err = capsys.readouterr().err
-        assert rc == 0, err + (logs / "worker.log").read_text()[-3000:]
-        summary = json.loads((out / "batch.json").read_text())
-        assert summary["scheduler"] == address and summary["ok"] == 2 and summary["workers"] == 1
-        for name in ("cell31", "cell33"):
-            _assert_same_outputs(out / name, sequential[name])
+        yield address
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -170,6 +165,20 @@ def test_real_scheduler_and_worker_on_loopback(sims, sequential, tmp_path, capsy
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout=10)
+
+
+def test_real_scheduler_and_worker_on_loopback(sims, sequential, tmp_path, capsys):
+    base, cfg = sims
+    with _dask_processes(tmp_path, "--nworkers", "1") as address:
+        out = tmp_path / "out"
+        rc = main(["reconstruct", str(base / "cell31" / "session"), str(base / "cell33"), "-o", str(out),
+                   "--scheduler", address, "--config", str(cfg), "--quiet"])
+        err = capsys.readouterr().err
+        assert rc == 0, err + (tmp_path / "logs" / "worker.log").read_text()[-3000:]
+        summary = json.loads((out / "batch.json").read_text())
+        assert summary["scheduler"] == address and summary["ok"] == 2 and summary["workers"] == 1
+        for name in ("cell31", "cell33"):
+            _assert_same_outputs(out / name, sequential[name])
 
 
 def test_unreachable_scheduler_is_a_clear_error(sims, tmp_path, capsys):
@@ -287,3 +296,174 @@ def test_missing_dask_names_the_extra(monkeypatch, sims, tmp_path, capsys):
                "--config", str(cfg)])
     assert rc == 2
     assert "pip install scanmap[cluster]" in capsys.readouterr().err
+
+
+# -------------------------------------------------------------------- a batch never waits forever
+
+def _kills_its_worker(source: str, out: str, progress) -> dict:
+    os._exit(1)
+
+
+def test_a_batch_whose_workers_are_all_gone_reports_its_sessions_failed(tmp_path, monkeypatch):
+    """A worker without a nanny dies with the first task: the scheduler is left with no worker, and the
+    batch gives up on both sessions (the running one and the one never started) instead of waiting."""
+    import cloudpickle
+    import distributed
+
+    from scanmap import batch
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    monkeypatch.setattr(batch, "HEALTH_CHECK_S", 0.5)
+    jobs = [batch.Job(n, str(tmp_path), str(tmp_path / n)) for n in ("first", "second")]
+    with _dask_processes(tmp_path, "--no-nanny") as address, distributed.Client(address, timeout=30) as client:
+        client.wait_for_workers(1, timeout=60)
+        t = time.monotonic()
+        summary = batch.run_batch(client, jobs, _kills_its_worker, worker_lost_s=2.0)
+        assert time.monotonic() - t < 30
+    assert summary["failed"] == 2 and summary["ok"] == 0
+    for rec in summary["sessions"]:
+        assert "has had no worker" in rec["error"] and "all workers gone" in rec["error"], rec
+
+
+def test_two_quick_deaths_on_a_one_worker_cluster_end_the_batch(tmp_path, monkeypatch):
+    """The task kills its worker at once, twice (the nanny restarts it in between): the session fails
+    as "died twice", or, if the restarted worker never comes back, as "no worker"; either way the
+    batch ends, and the other session still runs once a worker is there."""
+    import cloudpickle
+
+    from scanmap import batch
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    monkeypatch.setattr(batch, "HEALTH_CHECK_S", 0.5)
+    jobs = [batch.Job("dies", str(tmp_path), str(tmp_path / "dies")),
+            batch.Job("plain", str(tmp_path), str(tmp_path / "plain"))]
+
+    def work(source, out, progress):
+        if Path(out).name == "dies":
+            os._exit(1)
+        return {"answer": 1, "files": {}}
+
+    t = time.monotonic()
+    with batch.dask_client(None, workers=1) as client:
+        summary = batch.run_batch(client, jobs, work, worker_lost_s=20.0)
+    assert time.monotonic() - t < 90
+    recs = {r["name"]: r for r in summary["sessions"]}
+    assert recs["dies"]["status"] == "failed"
+    assert "died twice" in recs["dies"]["error"] or "no worker" in recs["dies"]["error"], recs["dies"]
+    assert recs["plain"]["status"] == "ok" or "no worker" in recs["plain"]["error"], recs["plain"]
+
+
+def test_a_batch_timeout_fails_the_unfinished_sessions(tmp_path, monkeypatch):
+    from scanmap import batch
+
+    monkeypatch.setattr(batch, "HEALTH_CHECK_S", 0.2)
+
+    def work(source, out, progress):
+        time.sleep(30 if Path(out).name == "slow" else 0)
+        return {"files": {}}
+
+    import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    jobs = [batch.Job(n, str(tmp_path), str(tmp_path / n)) for n in ("quick", "slow")]
+    with batch.dask_client(None, workers=2) as client:
+        summary = batch.run_batch(client, jobs, work, timeout_s=4.0)
+    recs = {r["name"]: r for r in summary["sessions"]}
+    assert recs["quick"]["status"] == "ok"
+    assert recs["slow"]["status"] == "failed" and "batch's timeout of 4 s" in recs["slow"]["error"]
+    assert summary["seconds"] < 20
+
+
+# -------------------------------------------------------------------- paths given relative
+
+def test_relative_paths_reach_the_tasks_absolute(sims, tmp_path, monkeypatch):
+    """--calibration relative to the working directory, and a config file's paths relative to its own
+    folder, are absolute in the config every task gets: a task run from another working directory
+    (a remote worker's) still finds them."""
+    from scanmap import batch
+
+    base, cheap = sims
+    cell = tmp_path / "cell"
+    cell.mkdir()
+    cal = {"T_base_vr": [[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}
+    (cell / "cal.json").write_text(json.dumps(cal))
+    (cell / "cell.toml").write_text(cheap.read_text() + '\n[obstacles]\ncalibration = "cal.json"\n')
+    sent = []
+
+    @contextlib.contextmanager
+    def no_cluster(*args):
+        yield None
+
+    def capture(client, jobs, work, **kw):
+        sent.append((jobs, work))
+        return {"sessions": [], "total": len(jobs), "ok": len(jobs), "failed": 0, "retried": 0, "seconds": 0.0,
+                "workers": 1, "scheduler": "-"}
+
+    monkeypatch.setattr(batch, "dask_client", no_cluster)
+    monkeypatch.setattr(batch, "run_batch", capture)
+    monkeypatch.chdir(tmp_path)
+    sessions = [str(base / "cell31"), str(base / "cell32")]
+    assert main(["reconstruct", *sessions, "-o", "out", "--config", "cell/cell.toml", "--quiet"]) == 0
+    monkeypatch.chdir(cell)
+    assert main(["reconstruct", *sessions, "-o", "out", "--config", str(cheap), "--calibration", "cal.json",
+                 "--quiet"]) == 0
+    for jobs, work in sent:
+        cfg = work.keywords["cfg"]
+        assert cfg.obstacles.calibration == str(cell / "cal.json")
+        assert cfg.reconstruct.workers == 1          # the cluster shares the cores out, not the session
+    # the task itself, from another working directory: the exports are in the robot base frame
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    jobs, work = sent[0]
+    rec = batch.run_job(work, jobs[0])
+    assert rec["status"] == "ok", rec["error"]
+    rep = json.loads((Path(jobs[0].out) / "report.json").read_text())
+    assert rep["obstacles"]["frame"] == "robot", rep["obstacles"]
+
+
+# -------------------------------------------------------------------- s3:// on a real (moto) server
+
+def test_a_batch_on_s3_against_a_moto_server(sims, tmp_path, monkeypatch, capsys):
+    """Sessions and outputs at s3:// URLs, through s3fs, on moto's S3 server on loopback; the workers
+    reach it the way a user points fsspec at an S3-compatible store: FSSPEC_S3_ENDPOINT_URL."""
+    pytest.importorskip("moto.server")
+    pytest.importorskip("s3fs")
+    import fsspec.config
+
+    base, cfg = sims
+    port = _free_port()
+    endpoint = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=open(tmp_path / "moto.log", "w"))
+    try:
+        _wait_port(port, server, 60)
+        for k, v in {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+                     "AWS_DEFAULT_REGION": "us-east-1", "FSSPEC_S3_ENDPOINT_URL": endpoint}.items():
+            monkeypatch.setenv(k, v)                     # the workers: fsspec reads it when imported
+        monkeypatch.setitem(fsspec.config.conf, "s3", {"endpoint_url": endpoint})   # this process
+        fs = fsspec.filesystem("s3", skip_instance_cache=True)
+        fs.mkdir("line")
+        fs.put(str(base / "cell31" / "session") + "/", "line/cell31/session/", recursive=True)
+        fs.put(str(base / "broken") + "/", "line/broken/", recursive=True)
+        rc = main(["reconstruct", "s3://line/cell31/session", "s3://line/broken", "-o", "s3://line/out",
+                   "--workers", "2", "--config", str(cfg), "--quiet"])
+        assert rc == 1                                   # the broken session failed, the other did not
+        fs.invalidate_cache()
+        summary = json.loads(fs.cat("line/out/batch.json"))
+        recs = {r["name"]: r for r in summary["sessions"]}
+        assert recs["cell31"]["status"] == "ok", recs["cell31"]["error"]
+        assert recs["broken"]["status"] == "failed" and "not valid JSON" in recs["broken"]["error"]
+        assert recs["cell31"]["out"] == "s3://line/out/cell31"
+        for name in ("map.ply", "camera_poses.txt", "obstacles.sdf", "report.json"):
+            assert fs.isfile(f"line/out/cell31/{name}"), name
+        rep = json.loads(fs.cat("line/out/cell31/report.json"))
+        assert rep["map_points"] == recs["cell31"]["figures"]["map_points"] > 0
+        assert 'href="cell31/report.json"' in fs.cat("line/out/index.html").decode()
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(timeout=10)

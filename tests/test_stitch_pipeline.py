@@ -24,7 +24,27 @@ def jump_session(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def jump_result(jump_session):
-    return run_stitching(open_session(jump_session), StitchConfig())
+    # every pair (not each frame's best partners only): the checks below are per pair, across the jump
+    return run_stitching(open_session(jump_session), StitchConfig(pair_neighbours=0))
+
+
+def test_each_frame_is_matched_with_its_best_overlapping_frames():
+    from pipelines.stitching.run import pairs_to_match
+
+    K = np.array([[140.0, 0, 79.5], [0, 140.0, 59.5], [0, 0, 1]])
+    T = sweep_poses(10, pan_m=0.9)            # a pan: overlap falls with the distance along it
+    nodes = list(range(10))
+    depth = {k: 1.5 for k in nodes}
+    pairs = pairs_to_match(nodes, dict(enumerate(T)), depth, K, 160, 120, 2)
+    assert {(k, k + 1) for k in range(9)} <= set(pairs)       # neighbours along the pan overlap most
+    assert all(j - i <= 2 for i, j in pairs) and len(pairs) < 45
+    # without poses for every frame: the nearest in time (one each side; the ends reach two ahead);
+    # k = 0 or a small group: every pair
+    no_pose = dict(enumerate(T[:5]))
+    assert set(pairs_to_match(nodes, no_pose, depth, K, 160, 120, 2)) == \
+        {(i, i + 1) for i in range(9)} | {(0, 2), (7, 9)}
+    assert len(pairs_to_match(nodes, {}, depth, K, 160, 120, 0)) == 45
+    assert len(pairs_to_match(nodes[:3], {}, depth, K, 160, 120, 2)) == 3
 
 
 def test_all_pairs_stitched_and_motion_matches_truth(jump_result):

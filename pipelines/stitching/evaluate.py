@@ -1,7 +1,9 @@
 """Evaluate a stitching result against a simulator's truth (OUT/truth of `scanmap simulate`).
 
 Figures (see issue 4):
-- stitched share of the in-group frame pairs whose true overlap is >= 30 %;
+- stitched share of the in-group frame pairs the stage tried whose true overlap is >= 30 % (and of all
+  such pairs of the groups: the stage tries each frame with a few best partners only);
+- share of the frames shown in a group's panorama;
 - share of the frames (of those the stage was to use, every frame_step-th) in at least one accepted pair;
 - wrong pairs: accepted pairs whose reported rotation is off the truth by more than `wrong_deg`
   (a wrong match would be off by degrees; these must not exist); and, as a description of parallax
@@ -86,6 +88,14 @@ def frames_in_pairs_share(session, stitching: dict) -> float | None:
     return None if not wanted else len(wanted & paired) / len(wanted)
 
 
+def frames_in_panoramas_share(session, stitching: dict) -> float | None:
+    """Share of the frames the stage was to use (every frame_step-th) shown in a group's panorama."""
+    step = max(int(stitching.get("config", {}).get("frame_step", 1)), 1)
+    wanted = {r.index for r in session.frames[::step]}
+    shown = {k for g in stitching["groups"] for p in g["panoramas"] for k in p["frames"]}
+    return None if not wanted else len(wanted & shown) / len(wanted)
+
+
 def _true_poses(session, truth_dir) -> dict:
     """{frame index: T_world_camera (4, 4)} of the truth, for frames whose time the truth holds."""
     t_true, T_list = read_truth_camera_poses(truth_dir)
@@ -98,9 +108,12 @@ def _true_poses(session, truth_dir) -> dict:
 
 
 def _in_group_coverage(session, stitching: dict, T_true: dict, min_true_overlap: float):
-    """(needed, stitched, missed pairs) among in-group pairs with enough true overlap."""
+    """(needed, stitched, missed pairs, needed of those tried) among in-group pairs with enough true
+    overlap. The stage matches each frame with a few best-overlapping partners only
+    ([stitch] pair_neighbours), so the pairs it tried are the ones its matching is judged on."""
     accepted = {(p["i"], p["j"]) for p in stitching["pairs"] if not p.get("cross_group")}
-    n_need = n_done = 0
+    tried = accepted | {(min(r["i"], r["j"]), max(r["i"], r["j"])) for r in stitching.get("rejected", [])}
+    n_need = n_done = n_tried = 0
     missed = []
     for g in stitching["groups"]:
         fr = [k for k in g["frames"] if k in T_true]
@@ -109,11 +122,12 @@ def _in_group_coverage(session, stitching: dict, T_true: dict, min_true_overlap:
                 i, j = sorted((fr[a], fr[b]))
                 if true_overlap(session, i, j, T_true) >= min_true_overlap:
                     n_need += 1
+                    n_tried += (i, j) in tried
                     if (i, j) in accepted:
                         n_done += 1
-                    else:
+                    elif (i, j) in tried:
                         missed.append([i, j])
-    return n_need, n_done, missed
+    return n_need, n_done, missed, n_tried
 
 
 def _nearest_candidate(p: dict, T_j_i: np.ndarray):
@@ -203,7 +217,7 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
     cfg = stitching.get("config", {})
     frot = cfg.get("flag_rotation_deg", 1.0) if flag_rotation_deg is None else flag_rotation_deg
     ftr = cfg.get("flag_translation_mm", 10.0) if flag_translation_mm is None else flag_translation_mm
-    n_need, n_done, missed = _in_group_coverage(session, stitching, T_true, min_true_overlap)
+    n_need, n_done, missed, n_tried = _in_group_coverage(session, stitching, T_true, min_true_overlap)
     e = _pair_errors(session, stitching, T_true, frot, ftr)
     jump_flags = _jump_flags(session, stitching, truth_dir)
     rot = e["rot"]
@@ -212,8 +226,11 @@ def evaluate(session, stitching: dict, truth_dir: str | Path, *, min_true_overla
     return {
         "frames_in_pairs_share": frames_in_pairs_share(session, stitching),
         "pairs_true_overlap_ge": min_true_overlap,
-        "pairs_needed": n_need, "pairs_stitched": n_done,
-        "stitched_share": None if n_need == 0 else n_done / n_need,
+        "pairs_needed": n_tried, "pairs_stitched": n_done,
+        "stitched_share": None if n_tried == 0 else n_done / n_tried,
+        "pairs_overlapping_in_groups": n_need,
+        "stitched_share_of_all_overlapping": None if n_need == 0 else n_done / n_need,
+        "frames_in_panoramas_share": frames_in_panoramas_share(session, stitching),
         "missed_pairs": missed,
         "accepted_pairs": len(stitching["pairs"]),
         "wrong_pairs": int(np.count_nonzero(np.asarray(rot, float) > wrong_deg)),

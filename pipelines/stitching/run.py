@@ -275,6 +275,32 @@ def _bin(name: str, sel, valid_all, T_all, depth, cfg: StitchConfig, K, size) ->
     return groups_pos
 
 
+def pairs_to_match(nodes: list[int], T_prior: dict, depth_of: dict, K, w: int, h: int, k: int) -> list[tuple[int, int]]:
+    """The pairs (i, j), i before j in ``nodes`` (a group's frame indices, in time order), to match:
+    each frame with its ``k`` partners of largest predicted overlap (tracker poses ``T_prior`` {index:
+    (4, 4)}, scene depths ``depth_of`` {index: m}), or nearest in time if a frame of the group has no
+    pose; every pair if ``k`` is 0 or the group is small. A frame's best partners are the pairs with
+    most inliers, which the panorama's spanning tree uses anyway; pairs of little overlap are the
+    ones most often rejected, after a full matching."""
+    n = len(nodes)
+    if k <= 0 or n <= k + 1:
+        return [(nodes[a], nodes[b]) for a in range(n) for b in range(a + 1, n)]
+    if all(i in T_prior for i in nodes):
+        Tb = np.array([T_prior[i] for i in nodes])
+        db = np.array([depth_of[i] for i in nodes])
+        score = np.array([binning.predicted_overlap(T_prior[i], Tb, K, w, h, depth_of[i], db) for i in nodes])
+    else:
+        pos = np.arange(n)
+        score = -np.abs(pos[:, None] - pos[None, :]).astype(float)
+    np.fill_diagonal(score, -np.inf)
+    chosen = set()
+    for a in range(n):
+        # ties (equal overlap) go to the nearer frame in time
+        order = sorted(range(n), key=lambda b: (-score[a, b], abs(a - b)))[:k]
+        chosen.update((min(a, b), max(a, b)) for b in order)
+    return [(nodes[a], nodes[b]) for a, b in sorted(chosen)]
+
+
 def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     """Stitch a session's amplitude images. Frames come only through session.load_frame/iter_frames.
 
@@ -326,13 +352,13 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         views = _prepare(session, gp, und, cfg)
         nodes = [k for k in frames_idx if k in views]
         gpairs = []
-        for a in range(len(nodes)):
-            for b in range(a + 1, len(nodes)):
-                pr = _match_pair(views[nodes[a]], views[nodes[b]], cfg, K, w, h, depth_kind, T_prior)
-                if pr.hom.ok:
-                    gpairs.append(pr)
-                else:
-                    rejected.append((pr.i, pr.j, pr.hom.reason))
+        depth_of = {k: med_depth[pos_of[k]] for k in nodes}
+        for a, b in pairs_to_match(nodes, T_prior, depth_of, K, w, h, cfg.pair_neighbours):
+            pr = _match_pair(views[a], views[b], cfg, K, w, h, depth_kind, T_prior)
+            if pr.hom.ok:
+                gpairs.append(pr)
+            else:
+                rejected.append((pr.i, pr.j, pr.hom.reason))
         pairs.extend(gpairs)
         g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg)
         for k, why in g.left_out.items():

@@ -17,9 +17,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="Dask scheduler (tcp://HOST:8786) to run the sessions on; default: a local cluster")
     parser.add_argument("--workers", type=int, help="local cluster: worker processes, one session each at a time "
-                        "(default: one per core, at most one per session)")
+                        "(default: one per core, at most one per session); one session: threads for its "
+                        "independent stages (default [reconstruct] workers: one per core)")
     parser.add_argument("--worker-memory", metavar="SIZE",
                         help="local cluster: memory limit per worker, e.g. 4GB (default: the memory shared out)")
+    parser.add_argument("--batch-timeout", type=float, metavar="SECONDS",
+                        help="several sessions: report the sessions not finished after this long as failed "
+                        "(default: no limit; a cluster left without workers for 2 min gives up anyway)")
     parser.add_argument("--mesh", action="store_true", help="also write mesh.ply (TSDF)")
     parser.add_argument("--name", help="prefix of the names in the MuJoCo export (default: the session's name)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -70,8 +74,10 @@ def _overrides(args) -> dict:
         ov.setdefault("fusion", {})["tsdf_mesh"] = True
     if args.name:
         ov.setdefault("reconstruct", {})["export_name"] = args.name
-    ob = {k: v for k, v in (("calibration", args.calibration), ("frame", args.frame), ("robot_urdf", args.robot),
-                            ("robot_joints", args.joints)) if v is not None}
+    # paths made absolute here: the sessions may run on Dask workers with another working directory
+    ob = {k: v if k == "frame" else _absolute(v) for k, v in (
+        ("calibration", args.calibration), ("frame", args.frame), ("robot_urdf", args.robot),
+        ("robot_joints", args.joints)) if v is not None}
     if args.crop is not None:
         from scanmap.errors import ScanmapError
 
@@ -82,6 +88,35 @@ def _overrides(args) -> dict:
     if ob:
         ov.setdefault("obstacles", {}).update(ob)
     return ov
+
+
+PATH_FIELDS = {"obstacles": ("calibration", "robot_urdf", "robot_joints")}   # config fields naming files
+
+
+def _absolute(path: str, base: str | None = None) -> str:
+    """``path`` made absolute against ``base`` (default: the working directory); "" and URLs as they are."""
+    from pathlib import Path
+
+    from scanmap.batch import is_url
+
+    if not path or is_url(path):
+        return path
+    p = Path(path).expanduser()
+    return str(p if p.is_absolute() else (Path(base) if base else Path.cwd()).resolve() / p)
+
+
+def absolute_paths(cfg, config_path: str | None = None):
+    """The config with its file paths made absolute: relative ones written in the config file are
+    relative to that file's folder (the command line's were made absolute against the working
+    directory already). Every task of a batch gets the same, wherever its worker runs."""
+    from pathlib import Path
+
+    base = str(Path(config_path).resolve().parent) if config_path else None
+    for section, names in PATH_FIELDS.items():
+        sec = getattr(cfg, section)
+        for name in names:
+            setattr(sec, name, _absolute(getattr(sec, name), base))
+    return cfg
 
 
 def session_options(args) -> dict:
@@ -122,15 +157,24 @@ def run(args: argparse.Namespace) -> int:
     from scanmap.config import load_config
     from scanmap.errors import ScanmapError
 
-    cfg = load_config(args.config, _overrides(args))  # fail early on a bad config, before any work
+    cfg = absolute_paths(load_config(args.config, _overrides(args)), args.config)  # fail early on a bad config
     from pipelines.obstacles.cell import load_cell
 
     load_cell(cfg.obstacles)  # ... and on a bad calibration, robot, joints or crop
     if args.voxel is not None and not args.voxel > 0:
         raise ScanmapError(f"--voxel must be positive, got {args.voxel}")
     jobs = batch.plan_jobs(args.sessions, args.out)
+    if args.batch_timeout is not None and not args.batch_timeout > 0:
+        raise ScanmapError(f"--batch-timeout must be positive, got {args.batch_timeout}")
+    if args.workers is not None and args.workers < 1:
+        raise ScanmapError(f"--workers must be at least 1, got {args.workers}")
+    single = len(jobs) == 1 and not args.scheduler
+    if single and args.workers is not None:
+        cfg.reconstruct.workers = args.workers
+    elif not single and cfg.reconstruct.workers == 0:
+        cfg.reconstruct.workers = 1     # the cluster's workers share the cores out already, a session each
     work = functools.partial(reconstruct_one, cfg=cfg, options=session_options(args))
-    if len(jobs) == 1 and not args.scheduler:
+    if single:
         # no cluster start-up for one session: the same task function, in this process
         rec = batch.run_job(work, jobs[0], progress=None if args.quiet else _Progress(jobs[0].name, False))
         if rec["status"] != "ok":
@@ -142,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
     view = BatchView(len(jobs), args.quiet, _line)
     workers = args.workers or min(len(jobs), os.cpu_count() or 1)
     with batch.dask_client(args.scheduler, workers, args.worker_memory) as client:
-        summary = batch.run_batch(client, jobs, work, on_progress=view.stage, on_done=view.done)
+        summary = batch.run_batch(client, jobs, work, on_progress=view.stage, on_done=view.done,
+                                  timeout_s=args.batch_timeout)
     paths = batch.write_summary(summary, batch.location(args.out))
     view.close(summary, paths["index"])
     return 1 if summary["failed"] else 0
