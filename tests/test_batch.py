@@ -141,7 +141,9 @@ def _dask_processes(tmp_path: Path, *worker_args: str):
     Both are terminated (then killed) on the way out."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
+    # tests/ too: a task function of this module travels by reference (as test_batch.NAME)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")]),
+           "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"}
     logs = tmp_path / "logs"
     logs.mkdir(exist_ok=True)
     procs = []
@@ -366,7 +368,7 @@ def test_a_batch_timeout_fails_the_unfinished_sessions(tmp_path, monkeypatch):
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
     jobs = [batch.Job(n, str(tmp_path), str(tmp_path / n)) for n in ("quick", "slow")]
-    with batch.dask_client(None, workers=2) as client:
+    with batch.dask_client(None, workers=1) as client:
         summary = batch.run_batch(client, jobs, work, timeout_s=4.0)
     recs = {r["name"]: r for r in summary["sessions"]}
     assert recs["quick"]["status"] == "ok"

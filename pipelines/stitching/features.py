@@ -80,17 +80,19 @@ def _match_dense(a: Features, b: Features, ratio: float, mutual: bool) -> np.nda
     d2 = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * cv2.gemm(da, db, 1.0, None, 0.0,
                                                                                    flags=cv2.GEMM_2_T)
     np.maximum(d2, 0, out=d2)
-    two = np.argpartition(d2, 1, axis=1)[:, :2]
-    dd = np.take_along_axis(d2, two, axis=1)
-    order = np.argsort(dd, axis=1)
-    nn = np.take_along_axis(two, order, axis=1)
-    dd = np.sqrt(np.take_along_axis(dd, order, axis=1))
-    ok = dd[:, 0] < ratio * dd[:, 1]
+    # the two nearest by two passes over the matrix (argmin, then the minimum with the first masked):
+    # half the time of an argpartition; equal distances fail the ratio test either way
+    rows = np.arange(len(d2))
+    nn = d2.argmin(axis=1)
+    d_1 = d2[rows, nn]
+    back = d2.argmin(axis=0) if mutual else None     # b's nearest in a, before the masking
+    d2[rows, nn] = np.inf
+    d_2 = d2.min(axis=1)
+    ok = np.sqrt(d_1) < ratio * np.sqrt(d_2)
     ia = np.flatnonzero(ok)
-    ib = nn[ok, 0]
+    ib = nn[ok]
     if mutual:
-        back = np.argmin(d2[:, ib], axis=0)
-        keep = back == ia
+        keep = back[ib] == ia
         ia, ib = ia[keep], ib[keep]
     pairs = np.stack([ia, ib], axis=1)
     _, first = np.unique(pairs[:, 1], return_index=True)
