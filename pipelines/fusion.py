@@ -70,20 +70,16 @@ class FusedMap:
         return pc
 
 
-# columns of the fusion's per-voxel sums: weight, weighted position (3), weighted normal (3), points,
-# frames, amplitude sum, points with an amplitude
-_W, _WP, _WN, _NP, _NF, _AS, _AN, _NCOL = 0, slice(1, 4), slice(4, 7), 7, 8, 9, 10, 11
+# rows of the fusion's per-voxel sums (one contiguous row per quantity): weight, weighted position (3),
+# weighted normal (3), points, frames, amplitude sum, points with an amplitude
+_W, _WP, _WN, _NP, _NF, _AS, _AN, _NROW = 0, slice(1, 4), slice(4, 7), 7, 8, 9, 10, 11
 
 
 def _reduce(keys: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sum the rows sharing a key: keys (n,) int64, sums (n, c) -> (unique keys (m,) sorted, sums (m, c)).
-    One stable sort and one np.add.reduceat over all columns (each key's rows summed in input order)."""
-    if len(keys) == 0:
-        return keys, sums[:0]
-    order = np.argsort(keys, kind="stable")
-    k = keys[order]
-    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    return k[start], np.add.reduceat(sums[order], start, axis=0)
+    """Sum the columns sharing a key: keys (n,) int64, sums (r, n) -> (unique keys (m,) sorted, sums (r, m)).
+    One np.unique, then one bincount (a scatter-add in input order) per contiguous row."""
+    uk, inv = np.unique(keys, return_inverse=True)
+    return uk, np.stack([np.bincount(inv, row, uk.shape[0]) for row in sums])
 
 
 class VoxelFusion:
@@ -94,7 +90,7 @@ class VoxelFusion:
             raise ScanmapError(f"voxel size must be positive, got {voxel}")
         self.voxel = float(voxel)
         self.buffer_points = int(buffer_points)
-        self._state = (np.empty(0, np.int64), np.empty((0, _NCOL)))
+        self._state = (np.empty(0, np.int64), np.empty((_NROW, 0)))
         self._pending: list[tuple] = []
         self._pending_n = 0
         self.frames_integrated = 0
@@ -121,23 +117,25 @@ class VoxelFusion:
             amplitude = None if amplitude is None else amplitude[keep]
         self.frames_integrated += 1
         self.has_amplitude |= amplitude is not None
-        n = np.shape(points)[0]
-        if n == 0:
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape[0] == 0:
             return
-        cols = np.empty((n, _NCOL))
-        cols[:, _W] = 1.0 if weights is None else weights
-        cols[:, _WP] = points
-        cols[:, _WP] *= cols[:, _W, None]
-        cols[:, _WN] = normals
-        cols[:, _WN] *= cols[:, _W, None]
-        cols[:, _NP] = 1.0
-        cols[:, _NF] = 0.0
-        cols[:, _AS] = 0.0 if amplitude is None else amplitude
-        cols[:, _AN] = 0.0 if amplitude is None else 1.0
-        uk, sums = _reduce(voxel_keys(points, self.voxel), cols)
-        sums[:, _NF] = 1.0     # one frame per voxel it reached
+        normals = np.asarray(normals, dtype=np.float64)
+        w = np.ones(points.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+        uk, inv = np.unique(voxel_keys(points, self.voxel), return_inverse=True)
+        m = uk.shape[0]
+        sums = np.zeros((_NROW, m))
+        sums[_W] = np.bincount(inv, w, m)
+        for i in range(3):
+            sums[1 + i] = np.bincount(inv, points[:, i] * w, m)
+            sums[4 + i] = np.bincount(inv, normals[:, i] * w, m)
+        sums[_NP] = np.bincount(inv, None, m)
+        sums[_NF] = 1.0     # one frame per voxel it reached
+        if amplitude is not None:
+            sums[_AS] = np.bincount(inv, np.asarray(amplitude, dtype=np.float64), m)
+            sums[_AN] = sums[_NP]
         self._pending.append((uk, sums))
-        self._pending_n += uk.shape[0]
+        self._pending_n += m
         if self._pending_n >= self.buffer_points:
             self._consolidate()
 
@@ -145,7 +143,7 @@ class VoxelFusion:
         if not self._pending:
             return
         parts = [self._state] + self._pending
-        self._state = _reduce(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+        self._state = _reduce(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts], axis=1))
         self._pending, self._pending_n = [], 0
 
     @property
@@ -172,16 +170,16 @@ class VoxelFusion:
     def _result(self, min_frames: int, min_weight: float, has_amplitude: bool) -> FusedMap:
         self._consolidate()
         s = self._state[1]
-        s = s[(s[:, _NF] >= min_frames) & (s[:, _W] > max(min_weight, 0.0))]
-        w = s[:, _W]
-        p = s[:, _WP] / w[:, None]
-        wn = s[:, _WN]
+        s = s[:, (s[_NF] >= min_frames) & (s[_W] > max(min_weight, 0.0))]
+        w = s[_W]
+        p = np.ascontiguousarray(s[_WP].T) / w[:, None]
+        wn = np.ascontiguousarray(s[_WN].T)
         n = wn / np.maximum(np.linalg.norm(wn, axis=1), 1e-12)[:, None]
         amp = None
         if has_amplitude:
             with np.errstate(invalid="ignore", divide="ignore"):
-                amp = np.where(s[:, _AN] > 0, s[:, _AS] / s[:, _AN], np.nan)
-        return FusedMap(p, n, w, s[:, _NP].astype(np.int64), s[:, _NF].astype(np.int64), self.voxel, amplitude=amp)
+                amp = np.where(s[_AN] > 0, s[_AS] / s[_AN], np.nan)
+        return FusedMap(p, n, w, s[_NP].astype(np.int64), s[_NF].astype(np.int64), self.voxel, amplitude=amp)
 
 
 def fuse_clouds(clouds, voxel: float, min_frames: int = 1) -> FusedMap:
