@@ -75,6 +75,8 @@ def _compare(a: Path, b: Path) -> dict:
         (same if (a / f).is_file() and (a / f).read_bytes() == (b / f).read_bytes() else differ).append(f)
     ra, rb = (json.loads((d / "report.json").read_text()) for d in (a, b))
     ra.pop("timings_s"), rb.pop("timings_s")
+    for r in (ra, rb):    # a batch's sessions run their stages on one thread, the in-process run on one per core
+        r.get("config", {}).get("reconstruct", {}).pop("workers", None)
     return {"identical": same, "different": differ, "report_equal": ra == rb,
             "report_equal_but_obstacles": {k: v for k, v in ra.items() if k != "obstacles"}
             == {k: v for k, v in rb.items() if k != "obstacles"}}

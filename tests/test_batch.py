@@ -66,6 +66,9 @@ def sequential(sims):
 def _figures(report_json: Path) -> dict:
     rep = json.loads(report_json.read_text())
     rep.pop("timings_s")
+    # threads for one session's independent stages: the single session takes one per core, a batch's
+    # sessions one each (the cluster shares the cores out); the outputs do not depend on it
+    rep["config"]["reconstruct"].pop("workers")
     return rep
 
 
