@@ -5,6 +5,7 @@ A session is a directory (see ``docs/session-format.md``)::
     session.json    format, version, camera, T_tracker_camera, tracking_frame, devices, ...
     frames.csv      index,t,depth,amplitude,confidence
     poses.csv       t,tx,ty,tz,qx,qy,qz,qw,valid      (raw tracker stream)
+    poses_reference.csv                              (optional: a static reference tracker, same layout)
     depth/NNNNNN.png  amplitude/NNNNNN.png  confidence/NNNNNN.png
 
 Readers are tolerant of what a crash or a bad device leaves (a truncated last line, a missing frame
@@ -37,6 +38,7 @@ FORMAT_NAME = "scanmap-session"
 FORMAT_VERSION = 1
 FRAMES_HEADER = "index,t,depth,amplitude,confidence"
 POSES_HEADER = "t,tx,ty,tz,qx,qy,qz,qw,valid"
+REFERENCE_POSES = "poses_reference.csv"     # the optional static reference tracker (issue 20)
 
 
 # --------------------------------------------------------------------------------------------- reading
@@ -194,8 +196,24 @@ def load_session_dir(path: Path) -> Session:
     devices = meta.get("devices") or {}
     if not isinstance(devices, dict):
         raise SessionError(f"{meta_path}: devices must be an object, got {type(devices).__name__}")
-    return Session(path, camera, frames, poses, T_tracker_camera, str(meta.get("tracking_frame", "lighthouse")),
-                   devices, meta, msgs, kind="scanmap")
+    session = Session(path, camera, frames, poses, T_tracker_camera, str(meta.get("tracking_frame", "lighthouse")),
+                      devices, meta, msgs, kind="scanmap")
+    session.reference_poses = _read_reference(path, meta)
+    return session
+
+
+def _read_reference(path: Path, meta: dict) -> PoseStream | None:
+    """The reference tracker's stream (``poses_reference.csv``), None when the session has none; an
+    unreadable one is warned about and ignored (the camera's stream still makes a map)."""
+    if not (path / REFERENCE_POSES).exists():
+        if isinstance(meta.get("reference"), dict):
+            warn(f"{path.name}: session.json names a reference tracker but {REFERENCE_POSES} is missing")
+        return None
+    try:
+        return read_poses_csv(path / REFERENCE_POSES)
+    except SessionError as exc:
+        warn(f"{path.name}: reference tracker ignored: {exc}")
+        return None
 
 
 def open_session(path: str | Path, camera: CameraModel | None = None) -> Session:
@@ -267,6 +285,8 @@ class SessionWriter:
         _atomic_write(self.path / "session.json", json.dumps(self.meta, indent=2))
         self._frames_f = self._open_csv("frames.csv", FRAMES_HEADER)
         self._poses_f = self._open_csv("poses.csv", POSES_HEADER)
+        self._reference_f = self._open_csv(REFERENCE_POSES, POSES_HEADER) if (self.path / REFERENCE_POSES).exists() else None
+        self.reference_poses_written = 0
         self._last_flush = self._last_sync = time.monotonic()
         self.frames_written = 0
         self.poses_written = 0
@@ -333,19 +353,38 @@ class SessionWriter:
     def add_poses(self, t: np.ndarray, T_tracking_tracker: np.ndarray, valid: np.ndarray) -> None:
         """Append tracker samples ``t (n,)``, ``T (n, 4, 4)``, ``valid (n,)``; non-finite poses are
         written as invalid identity rows so the stream keeps its timing."""
+        self.poses_written += self._append_poses(self._poses_f, t, T_tracking_tracker, valid)
+
+    def add_reference_poses(self, t: np.ndarray, T_tracking_reference: np.ndarray, valid: np.ndarray,
+                            serial: str | None = None) -> None:
+        """Append samples of the static reference tracker to ``poses_reference.csv`` (created on the
+        first call; ``serial`` is recorded in ``session.json`` as ``reference.serial``)."""
+        if self._reference_f is None:
+            self._reference_f = self._open_csv(REFERENCE_POSES, POSES_HEADER)
+            ref = dict(self.meta.get("reference") or {}, poses=REFERENCE_POSES)
+            if serial is not None:
+                ref["serial"] = str(serial)
+            self.update_meta(reference=ref)
+        self.reference_poses_written += self._append_poses(self._reference_f, t, T_tracking_reference, valid)
+
+    def _append_poses(self, f, t: np.ndarray, T_tracking_tracker: np.ndarray, valid: np.ndarray) -> int:
         T = np.array(T_tracking_tracker, dtype=float).reshape(-1, 4, 4)
         valid = np.array(valid, dtype=bool).reshape(-1)
         bad = ~np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
         if bad.any():
             T[bad] = np.eye(4)
             valid[bad] = False
-        self._poses_f.write(format_pose_rows(t, T, valid))
-        self.poses_written += len(T)
+        f.write(format_pose_rows(t, T, valid))
         now = time.monotonic()
         if now - self._last_flush >= self._flush_interval:
-            self._poses_f.flush()
+            for g in self._files():
+                g.flush()
             self._last_flush = now
         self._maybe_sync()
+        return len(T)
+
+    def _files(self) -> list:
+        return [f for f in (self._frames_f, self._poses_f, self._reference_f) if f is not None]
 
     def update_meta(self, **fields) -> None:
         """Merge fields into ``session.json`` (rewritten atomically), e.g. devices or latencies."""
@@ -358,7 +397,7 @@ class SessionWriter:
             self.flush(sync=True)
 
     def flush(self, sync: bool = False) -> None:
-        for f in (self._frames_f, self._poses_f):
+        for f in self._files():
             f.flush()
             if sync:
                 os.fsync(f.fileno())
@@ -368,8 +407,8 @@ class SessionWriter:
         if self._closed:
             return
         self.flush(sync=True)
-        self._frames_f.close()
-        self._poses_f.close()
+        for f in self._files():
+            f.close()
         self._closed = True
 
     def __enter__(self) -> "SessionWriter":

@@ -130,6 +130,8 @@ class PoseStream:
 class Session:
     """A session opened for reading. Pipelines see only this interface, whatever the folder's layout."""
 
+    reference_poses: PoseStream | None = None   # a static reference tracker's stream (scanmap sessions)
+
     def __init__(self, path: Path, camera: CameraModel, frames: list[FrameRecord], poses: PoseStream,
                  T_tracker_camera: np.ndarray | None = None, tracking_frame: str = "lighthouse",
                  devices: dict | None = None, meta: dict | None = None, warnings: list[str] | None = None,
