@@ -103,6 +103,7 @@ class Rig:
     _rc: object = None
     _rc_obstacles: object = None
     timing: dict = field(default_factory=dict)   # tracker rate_hz, stamp_jitter_s, drop_share
+    reference: object = None        # devices.simulator.reference.ReferenceRig (cfg.reference), else None
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -169,8 +170,14 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
                            stamp_jitter_s=timing["stamp_jitter_s"], drop_share=timing["drop_share"])
     exposure = None if cfg.exposure_change == 1 else exposure_schedule(cfg.frames, cfg.exposure_change,
                                                                        np.random.default_rng([seed, 1313]))
+    reference = None
+    if cfg.reference:
+        from devices.simulator.reference import make_reference
+        reference = make_reference(seed, scene.half_extent, events, float(t_trk[0]), float(t_trk[-1]), timing,
+                                   cfg.reference_moves_mm)
     return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
-               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure, timing=timing)
+               T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure, timing=timing,
+               reference=reference)
 
 
 def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
@@ -222,11 +229,14 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
             _add_poses(writer, faults, t_trk[written_to:], T_world_tracker_true[written_to:])
+        if rig.reference is not None:
+            from devices.simulator.reference import write_reference
+            write_reference(writer, rig.reference, t_trk)
 
     pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
     _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
                  T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise,
-                 float(np.mean(valid_share)), flying_total, rig.timing)
+                 float(np.mean(valid_share)), flying_total, rig.timing, rig.reference)
     return SimulationResult(out, session_dir, truth_dir, cfg.frames, len(t_trk), float(np.mean(valid_share)),
                             len(pts), time.monotonic() - t_wall)
 
@@ -254,7 +264,7 @@ def obstacle_planning_scene(scene: Scene):
 
 def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk, T_world_tracker, events,
                  jitter_mm, T_tracker_camera, T_tracker_camera_stored, pts, labs, camera, noise, valid_share,
-                 flying_total, timing: dict | None = None) -> None:
+                 flying_total, timing: dict | None = None, reference=None) -> None:
     import open3d as o3d
 
     write_tum(truth / "camera_poses.txt", t_frames, T_world_camera,
@@ -296,4 +306,7 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         meta["robot"] = {"urdf": scene.robot.urdf, "label": scene.robot_label, "joints": scene.robot.joints,
                          "T_world_base": scene.robot.T_world_base.tolist()}
         meta["files"].update({"robot_calibration": "robot_calibration.json", "robot_joints": "robot_joints.csv"})
+    if reference is not None:
+        from devices.simulator.reference import write_reference_truth
+        meta["files"].update(write_reference_truth(truth, reference, t_trk))
     (truth / "truth.json").write_text(dumps_compact(meta))

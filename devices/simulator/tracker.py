@@ -288,6 +288,16 @@ class TrackerFaults:
         return T
 
 
+def frame_biases(events: list[FaultEvent], t: np.ndarray) -> np.ndarray:
+    """The switching bias B (n, 4, 4) in force at times t (n,) (identity before the first loss): the
+    change of tracking frame every tracker of the same base stations sees (as TrackerFaults.apply)."""
+    t = np.asarray(t, float)
+    B = np.tile(np.eye(4), (len(t), 1, 1))
+    for e in sorted((e for e in events if e.type == "loss"), key=lambda e: e.t_end):
+        B[t >= e.t_end] = np.asarray(e.T_offset)     # in time order: a later loss replaces the bias
+    return B
+
+
 def jitter_for_seed(seed: int) -> float:
     """Per-recording jitter level (mm) drawn in 0.1-0.8 mm."""
     return float(np.random.default_rng([seed, 505]).uniform(0.1, 0.8))

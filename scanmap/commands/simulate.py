@@ -33,6 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, nargs=2, metavar=("MIN", "MAX"), help="walking speed range in m/s")
     parser.add_argument("--robot", action="store_true", default=None,
                         help="a robot arm in the cell (truth/robot_*: its URDF, joints and base as a calibration)")
+    parser.add_argument("--reference", action="store_true", default=None,
+                        help="a static reference tracker in the cell (session/poses_reference.csv): it sees the "
+                             "same base-station re-solves as the camera's tracker, plus its own jitter and jumps")
+    parser.add_argument("--reference-moves-mm", type=float, metavar="MM",
+                        help="bad input: the reference is pushed by MM during the recording")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -43,8 +48,11 @@ def run(args: argparse.Namespace) -> int:
 
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
                                            "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm",
-                                           "exposure_change", "close_passes", "robot")}
+                                           "exposure_change", "close_passes", "robot", "reference",
+                                           "reference_moves_mm")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
+    if sim.get("reference_moves_mm"):
+        sim["reference"] = True
     if args.speed:
         sim["speed_min"], sim["speed_max"] = args.speed
     cfg = load_config(args.config, {"simulator": sim}).simulator
