@@ -288,6 +288,7 @@ def write_map(fused: FusedMap, out: Path) -> str:
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from .poses import prior_poses
+    from .reference import apply_reference
     from .registration import register
     from .report import build_report
     from .time_offset import resolve_time_offset
@@ -301,6 +302,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
 
     view = select_frames(session, cfg.reconstruct)
     with timed(timings, "poses"):
+        view, reference = apply_reference(view, cfg)   # a static reference tracker cancels re-solves
         priors = prior_poses(view, cfg.poses)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
@@ -335,6 +337,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,
                           stitching=stitching, files=files, timings=timings)
     report.update(time_offset.report_fields(), pose_decisions=reg.decisions)
+    if reference is not None:
+        report["reference"] = reference.to_dict()
     if cfg.reconstruct.report:
         from .report import write_report
 

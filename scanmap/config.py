@@ -124,6 +124,8 @@ class SimulatorConfig:
     close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
     robot: bool = False                 # a robot arm in the cell (devices/simulator/robot_arm.py)
     draw_timing: bool = True            # faults "all": tracker rate (30-1000 Hz), stamp jitter, dropped samples per seed
+    reference: bool = False             # a static reference tracker in the cell (session/poses_reference.csv; issue 20)
+    reference_moves_mm: NonNeg = 0.0    # bad input: the reference is pushed this far during the recording (0 = static)
 
 
 @dataclass
@@ -398,6 +400,20 @@ class ReconstructConfig:
 
 
 @dataclass
+class ReferenceConfig:
+    """A static reference tracker's stream (pipelines.reference; issue 20): camera poses relative to it."""
+    enabled: bool = True                # use the session's poses_reference.csv when it has one
+    move_tol_mm: Pos = 1.0              # the reference moved: its smoothed position strays this far (or its noise, if larger) from its segment's pose
+    change_tol_mm: Pos = 0.3            # a change of the reference's pose smaller than this (at the camera) is not a change of tracking frame
+    explain_tol_mm: Pos = 1.5           # a change while the camera tracked is a change of frame if the camera's step agrees within this (or 30 %)
+    jump_step_mm: Pos = 2.0             # smallest step of the reference looked for (faults.step_edges; raised to 6x its noise)
+    outlier_mm: Pos = 2.0               # samples this far (or 5x the noise) from their segment's pose are not used for it
+    smooth_s: Pos = 0.5                 # window of the smoothed position of the motion test
+    min_samples: Annotated[int, Field(ge=3)] = 20  # a stretch with fewer clean samples has no pose of its own
+    regain_window_s: NonNeg = 0.5       # a camera loss ending this close to a change of the reference's pose explains it
+
+
+@dataclass
 class Config:
     """The whole configuration; each field is one stage's section."""
     # reconstruction (issue 3)
@@ -416,6 +432,7 @@ class Config:
     camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     tracker_check: TrackerCheckConfig = field(default_factory=TrackerCheckConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)   # issue 20
 
 
 # ---- loading ----

@@ -131,6 +131,7 @@ class Session:
     """A session opened for reading. Pipelines see only this interface, whatever the folder's layout."""
 
     reference_poses: PoseStream | None = None   # a static reference tracker's stream (scanmap sessions)
+    T_map_reference: np.ndarray | None = None   # (4, 4) set when the poses were taken relative to it (pipelines.reference)
 
     def __init__(self, path: Path, camera: CameraModel, frames: list[FrameRecord], poses: PoseStream,
                  T_tracker_camera: np.ndarray | None = None, tracking_frame: str = "lighthouse",

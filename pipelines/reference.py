@@ -1,0 +1,341 @@
+"""A static reference tracker fixed in the cell (issue 20): camera poses relative to it.
+
+When the base stations are re-solved after a loss of tracking, every tracker's pose moves by the
+same change of tracking frame B (``T_tracking'_x = B T_tracking_x``), so the camera's tracker relative
+to a reference that does not move, ``T_ref_tracker = inv(T_tracking_ref) T_tracking_tracker``, does not
+change: the switching bias cancels without registration. Here:
+
+- the reference's stream is cut into stretches at its own losses, holds and unreturned steps and at
+  the ends of the camera's losses (the moments a re-solve happens); its jumps (scanmap.faults:
+  step_edges, pair_jumps) and outlying samples are left out, and each stretch gets a robust pose;
+- neighbouring stretches whose poses agree (within their noise, and within ``change_tol_mm`` at the
+  camera) are one segment: one tracking frame;
+- a change between segments is a change of tracking frame when a loss of the camera's tracking ends
+  near it, or when the camera's own stream steps there by what the change predicts; otherwise the
+  reference itself was moved;
+- a reference whose smoothed position strays from its segment's pose by more than its noise (pushed,
+  sliding, knocked) is reported and not used: the single-tracker path (registration) takes over;
+- the camera's stream in the map frame: ``T_map_tracker = T_map_ref inv(T_k_ref) T_tracking_tracker``
+  in segment k. The map stays the tracking frame in force at the first frame (as without a reference);
+  ``T_map_ref``, the reference in it, is the exports' ``reference`` frame.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.spatial.transform import Rotation
+
+from scanmap import geometry
+from scanmap.config import Config, ReferenceConfig
+from scanmap.errors import ScanmapError, warn
+from scanmap.faults import FaultEvent, find_holds, find_losses, line_fit_at, pair_jumps, step_edges
+from scanmap.session import PoseStream
+
+STEP_WINDOW = 12        # samples of the straight-line fits either side of a step (as pipelines.poses)
+
+
+@dataclass
+class ReferenceSegment:
+    """One tracking frame as the reference saw it: its robust pose over its clean samples."""
+    t_start: float                  # first and last clean sample
+    t_end: float
+    T_tracking_reference: np.ndarray  # (4, 4)
+    samples: int
+    noise_mm: float                 # RMS of the clean samples' distance to the pose (robust)
+    noise_deg: float
+    moved_mm: float = 0.0           # largest distance of the smoothed position (smooth_s) to the pose
+    drift_mm_per_min: float = 0.0   # slope of a straight line through the clean positions
+    change_mm: float = 0.0          # the change of frame from the previous segment, largest at the camera
+    change_deg: float = 0.0
+    cause: str = ""                 # why it starts a new frame: "camera loss", "camera step"
+    t_change: float | None = None   # camera samples from this time on are in this frame
+    _idx: np.ndarray = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        d["T_tracking_reference"] = self.T_tracking_reference.tolist()
+        return d
+
+
+@dataclass
+class ReferenceAnalysis:
+    """What the poses stage did with the reference (the report's ``reference`` section)."""
+    used: bool
+    reason: str
+    serial: str | None = None
+    segments: list[ReferenceSegment] = field(default_factory=list)
+    events: list[FaultEvent] = field(default_factory=list)
+    noise_mm: float = float("nan")
+    noise_deg: float = float("nan")
+    moved_mm: float = 0.0
+    T_map_reference: np.ndarray | None = None
+
+    def to_dict(self) -> dict:
+        count = lambda kind: sum(e.kind == kind for e in self.events)
+        return {"used": self.used, "reason": self.reason, "serial": self.serial,
+                "noise_mm": _finite(self.noise_mm), "noise_deg": _finite(self.noise_deg),
+                "moved_mm": _finite(self.moved_mm), "jumps": count("jump"), "steps": count("step"),
+                "losses": count("loss"), "frame_changes": max(0, len(self.segments) - 1),
+                "segments": [s.to_dict() for s in self.segments], "events": [e.to_dict() for e in self.events],
+                "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist()}
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+# ------------------------------------------------------------------------------------ the reference's poses
+
+def _axis_sigma(x: np.ndarray) -> np.ndarray:
+    """Robust per-axis standard deviation (MAD) of x (n, d) about its median."""
+    return 1.4826 * np.median(np.abs(x - np.median(x, axis=0)), axis=0)
+
+
+def stream_noise_m(p: np.ndarray, window: int) -> float:
+    """Robust RMS (3D) jitter of a resting tracker's positions p (n, 3): deviations from a running
+    median of `window` samples, so a slow drift or an offset does not count."""
+    if len(p) < 5:
+        return 0.0
+    smooth = median_filter(p, size=(max(3, window), 1), mode="nearest")
+    return float(np.sqrt(np.sum(_axis_sigma(p - smooth) ** 2)))
+
+
+def robust_pose(T: np.ndarray, outlier_m: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Pose of a resting tracker from samples T (n, 4, 4): the mean of the samples within
+    max(outlier_m, 5 noise) of the median position. Returns (T (4, 4), inliers (n,) bool, noise_m, noise_deg)."""
+    p = T[:, :3, 3]
+    med = np.median(p, axis=0)
+    d = np.linalg.norm(p - med, axis=1)
+    noise = float(np.sqrt(np.sum(_axis_sigma(p) ** 2)))
+    inl = d <= max(outlier_m, 5 * noise)
+    R = Rotation.from_matrix(T[inl, :3, :3])
+    R_mean = R.mean()
+    ang = np.degrees(np.linalg.norm((R_mean.inv() * R).as_rotvec(), axis=1))
+    return (geometry.make_T(R_mean.as_matrix(), p[inl].mean(axis=0)), inl,
+            float(np.sqrt(np.sum(_axis_sigma(p[inl]) ** 2))), float(1.4826 * np.median(ang)))
+
+
+def _reference_faults(ref: PoseStream, cfg: ReferenceConfig, jump_max_s: float):
+    """(clean (n,) bool, events, break times) of the reference's stream: its losses, holds, jumps and
+    unreturned steps found with scanmap.faults; breaks are where a new tracking frame may begin."""
+    t, T, valid = ref.t, ref.T_tracking_tracker, ref.valid
+    rate = 1.0 / max(float(np.median(np.diff(t))), 1e-6) if len(t) > 1 else 1.0
+    noise = stream_noise_m(ref.positions[valid], int(cfg.smooth_s * rate))
+    thr = max(cfg.jump_step_mm / 1000, 4 * noise)
+    losses = find_losses(t, valid)
+    holds = find_holds(t, T, valid)
+    exclude = [(e.t_start, e.t_end) for e in losses + holds]
+    edges = step_edges(t, ref.positions, valid, thr, STEP_WINDOW, exclude)
+    pairs, single = pair_jumps(t, edges, jump_max_s, 1.5 * thr)
+    clean = valid.copy()
+    for e in holds:
+        clean[e.i_start + 1:e.i_end + 1] = False
+    step_of = dict(edges)
+    events = losses + holds
+    for i, j in pairs:
+        clean[i:j] = False
+        events.append(FaultEvent("jump", float(t[i - 1]), float(t[j]), i - 1, j,
+                                 float(1000 * np.linalg.norm(step_of[i]))))
+    for i in single:
+        events.append(FaultEvent("step", float(t[i - 1]), float(t[i]), i - 1, i,
+                                 float(1000 * np.linalg.norm(step_of[i]))))
+    breaks = [e.t_end for e in losses + holds] + [float(t[i]) for i in single]
+    return clean, sorted(events, key=lambda e: e.t_start), breaks
+
+
+def _segment(T: np.ndarray, t: np.ndarray, idx: np.ndarray, cfg: ReferenceConfig) -> ReferenceSegment:
+    T_est, inl, noise_m, noise_deg = robust_pose(T[idx], cfg.outlier_mm / 1000)
+    keep = idx[inl]
+    return ReferenceSegment(float(t[keep[0]]), float(t[keep[-1]]), T_est, len(keep), 1000 * noise_m, noise_deg,
+                            _idx=keep)
+
+
+def _standard_error(seg: ReferenceSegment) -> tuple[float, float]:
+    """Standard errors (mm, deg) of a segment's pose; the jitter is correlated over ~20 ms, so one
+    sample in five counts as independent."""
+    n_eff = max(1.0, seg.samples / 5.0)
+    return seg.noise_mm / np.sqrt(n_eff), seg.noise_deg / np.sqrt(n_eff)
+
+
+def frame_change(T_a: np.ndarray, T_b: np.ndarray, p_cam: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    """The change of tracking frame B = T_b inv(T_a) between two poses of the resting reference, its
+    largest displacement (mm) of the camera positions p_cam (k, 3), its displacement of the reference
+    (mm) and its angle (deg)."""
+    B = T_b @ geometry.invert(T_a)
+    at_cam = np.linalg.norm(geometry.transform_points(B, p_cam) - p_cam, axis=1) if len(p_cam) else np.zeros(1)
+    d_ref = 1000 * float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+    ang = float(np.degrees(np.linalg.norm(Rotation.from_matrix(B[:3, :3]).as_rotvec())))
+    return B, 1000 * float(at_cam.max(initial=0.0)), d_ref, ang
+
+
+def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceConfig) -> None:
+    """Fill the segment's moved_mm (smoothed position's largest distance to its pose) and drift."""
+    idx = seg._idx
+    p = T[idx, :3, 3]
+    ts = t[idx]
+    bins = np.floor((ts - ts[0]) / cfg.smooth_s).astype(int)
+    centres = [np.median(p[bins == b], axis=0) for b in np.unique(bins) if (bins == b).sum() >= 3]
+    if centres:
+        seg.moved_mm = 1000 * float(np.linalg.norm(np.asarray(centres) - seg.T_tracking_reference[:3, 3], axis=1).max())
+    if ts[-1] - ts[0] > 2 * cfg.smooth_s:
+        slope = np.polyfit(ts - ts[0], p, 1)[0]
+        seg.drift_mm_per_min = 60_000 * float(np.linalg.norm(slope))
+
+
+# ------------------------------------------------------------------------------ changes of tracking frame
+
+def _camera_step(cam: PoseStream, t_a: float, t_b: float, B: np.ndarray, cfg: ReferenceConfig):
+    """A step of the camera's stream in [t_a, t_b] (the reference's gap) that agrees with the change of
+    frame B: (time the camera enters the new frame, its step mm) or None."""
+    sel = np.flatnonzero((cam.t >= t_a - 0.3) & (cam.t <= t_b + 0.3))
+    if len(sel) < 2 * 3:
+        return None
+    t, p, valid = cam.t[sel], cam.positions[sel], cam.valid[sel]
+    ok = np.flatnonzero(valid)
+    before = ok[t[ok] <= t_a]
+    if len(before) < 3:
+        return None
+    p0 = line_fit_at(t[before[-STEP_WINDOW:]], p[before[-STEP_WINDOW:]], t_a)
+    pred = geometry.transform_points(B, p0[None])[0] - p0
+    tol = max(cfg.explain_tol_mm / 1000, 0.3 * float(np.linalg.norm(pred)))
+    if np.linalg.norm(pred) < 2 * tol:
+        return None     # a step this small in a moving camera's stream is not evidence either way
+    best = None
+    for i, step in step_edges(t, p, valid, 0.5 * float(np.linalg.norm(pred)), STEP_WINDOW):
+        err = float(np.linalg.norm(step - pred))
+        if t_a - 0.05 <= t[i] <= t_b + 0.05 and err <= tol and (best is None or err < best[2]):
+            best = (float(t[i]), 1000 * float(np.linalg.norm(step)), err)
+    return None if best is None else best[:2]
+
+
+def _explain(prev: ReferenceSegment, seg: ReferenceSegment, cam: PoseStream, cam_losses: list[FaultEvent],
+             B: np.ndarray, cfg: ReferenceConfig) -> str | None:
+    """Why the tracking frame changed between two segments: sets seg.t_change and returns the cause, or
+    None when nothing in the camera's stream explains it (then the reference itself moved)."""
+    w = cfg.regain_window_s
+    near = [e for e in cam_losses if prev.t_end - w <= e.t_end <= seg.t_start + w]
+    if near:
+        # the re-solve comes with the camera's regain: its samples from then on are in the new frame
+        seg.t_change = min(near, key=lambda e: abs(e.t_end - seg.t_start)).t_end
+        return "camera loss"
+    step = _camera_step(cam, prev.t_end, seg.t_start, B, cfg)
+    if step is not None:
+        seg.t_change = step[0]
+        return "camera step"
+    return None
+
+
+def _segments(ref: PoseStream, cam: PoseStream, clean: np.ndarray, breaks: list[float], cfg: ReferenceConfig,
+              p_cam: np.ndarray) -> tuple[list[ReferenceSegment], list[str]]:
+    """Merge the reference's clean stretches into segments (tracking frames); problems found (a change
+    nothing explains) are returned as messages."""
+    t, T = ref.t, ref.T_tracking_tracker
+    cam_losses = find_losses(cam.t, cam.valid)
+    cuts = np.asarray(sorted(set(breaks) | {e.t_end for e in cam_losses}), float)
+    piece = np.searchsorted(cuts, t, side="right")
+    pieces = [idx for k in np.unique(piece[clean]) if len(idx := np.flatnonzero(clean & (piece == k))) >= cfg.min_samples]
+    segs: list[ReferenceSegment] = []
+    problems: list[str] = []
+    for idx in pieces:
+        seg = _segment(T, t, idx, cfg)
+        if not segs:
+            segs.append(seg)
+            continue
+        prev = segs[-1]
+        B, at_cam, d_ref, ang = frame_change(prev.T_tracking_reference, seg.T_tracking_reference, p_cam)
+        (se_pa, se_ra), (se_pb, se_rb) = _standard_error(prev), _standard_error(seg)
+        se_p, se_r = np.hypot(se_pa, se_pb), np.hypot(se_ra, se_rb)
+        if at_cam < cfg.change_tol_mm or (d_ref < 4 * se_p and ang < 4 * se_r):
+            merged = _segment(T, t, np.concatenate([prev._idx, seg._idx]), cfg)   # the same frame
+            merged.change_mm, merged.change_deg, merged.cause, merged.t_change = (
+                prev.change_mm, prev.change_deg, prev.cause, prev.t_change)
+            segs[-1] = merged
+            continue
+        cause = _explain(prev, seg, cam, cam_losses, B, cfg)
+        if cause is None:
+            problems.append(f"it moved by {d_ref:.1f} mm / {ang:.2f} deg between t = {prev.t_end:.2f} s and "
+                            f"{seg.t_start:.2f} s while the camera's tracker kept its frame")
+            seg.t_change = 0.5 * (prev.t_end + seg.t_start)
+            cause = "reference moved"
+        seg.change_mm, seg.change_deg, seg.cause = at_cam, ang, cause
+        segs.append(seg)
+    return segs, problems
+
+
+# -------------------------------------------------------------------------------------------- the stage
+
+def analyse_reference(ref: PoseStream, cam: PoseStream, cfg: ReferenceConfig, t_first: float,
+                      jump_max_s: float = 3.0, serial: str | None = None) -> ReferenceAnalysis:
+    """The reference's segments, faults and stability, and whether the camera's poses can be taken
+    relative to it. ref, cam: raw streams (T_tracking_reference, T_tracking_tracker); t_first: the first
+    frame's time (its tracking frame is the map)."""
+    if len(ref) == 0 or int(ref.valid.sum()) < cfg.min_samples:
+        return ReferenceAnalysis(False, f"the reference stream has {int(ref.valid.sum())} valid samples", serial)
+    clean, events, breaks = _reference_faults(ref, cfg, jump_max_s)
+    p_cam = cam.positions[cam.valid][:: max(1, int(cam.valid.sum()) // 2000)]
+    segs, problems = _segments(ref, cam, clean, breaks, cfg, p_cam)
+    out = ReferenceAnalysis(False, "", serial, segs, events)
+    if not segs:
+        out.reason = f"no stretch of {cfg.min_samples} clean reference samples"
+        return out
+    for s in segs:
+        _motion(s, ref.T_tracking_tracker, ref.t, cfg)
+    w = np.array([s.samples for s in segs], float)
+    out.noise_mm = float(np.sqrt(np.average([s.noise_mm ** 2 for s in segs], weights=w)))
+    out.noise_deg = float(np.sqrt(np.average([s.noise_deg ** 2 for s in segs], weights=w)))
+    out.moved_mm = max(s.moved_mm for s in segs)
+    tol = max(cfg.move_tol_mm, out.noise_mm)
+    if out.moved_mm > tol:
+        s = max(segs, key=lambda s: s.moved_mm)
+        problems.append(f"its smoothed position strayed {s.moved_mm:.1f} mm from its pose between t = "
+                        f"{s.t_start:.2f} s and {s.t_end:.2f} s (noise {out.noise_mm:.2f} mm, tolerance {tol:.2f} mm)")
+    if problems:
+        out.reason = "the reference moved: " + "; ".join(problems)
+        return out
+    k0 = int(np.searchsorted(_change_times(segs), t_first, side="right"))
+    out.T_map_reference = segs[k0].T_tracking_reference.copy()
+    out.used = True
+    out.reason = f"{len(segs)} tracking frame(s), noise {out.noise_mm:.2f} mm"
+    return out
+
+
+def _change_times(segs: list[ReferenceSegment]) -> np.ndarray:
+    """Times from which camera samples are in segment 1, 2, ... ((len(segs) - 1,))."""
+    return np.asarray([s.t_change for s in segs[1:]], float)
+
+
+def relative_stream(cam: PoseStream, analysis: ReferenceAnalysis) -> PoseStream:
+    """The camera's tracker in the map frame, through the reference: T_map_ref inv(T_k_ref) T_tracking_tracker."""
+    k = np.searchsorted(_change_times(analysis.segments), cam.t, side="right")
+    T_map_tracking = np.stack([analysis.T_map_reference @ geometry.invert(s.T_tracking_reference)
+                               for s in analysis.segments])
+    return PoseStream(cam.t, T_map_tracking[k] @ cam.T_tracking_tracker, cam.valid)
+
+
+def apply_reference(session, cfg: Config):
+    """The session as the poses stage should see it: with its camera poses relative to the reference
+    tracker when it has a usable one ([reference], issue 20), else unchanged. Returns (session view,
+    ReferenceAnalysis or None when the session has no reference). A reference that moved is reported
+    (warning) and not used; ``--frame reference`` without a usable reference is an error."""
+    ref = session.reference_poses
+    wants_frame = cfg.obstacles.frame == "reference"
+    if ref is None or not cfg.reference.enabled:
+        if wants_frame:
+            raise ScanmapError(f"{session.name}: frame reference needs a reference tracker (poses_reference.csv"
+                               + (")" if ref is None else " and [reference] enabled = true)"))
+        return session, None
+    t_first = float(session.frames[0].t) if session.frames else 0.0
+    serial = (session.meta.get("reference") or {}).get("serial") if isinstance(session.meta, dict) else None
+    analysis = analyse_reference(ref, session.poses, cfg.reference, t_first, cfg.poses.jump_max_s, serial)
+    if not analysis.used:
+        if wants_frame:
+            raise ScanmapError(f"{session.name}: frame reference: the reference tracker is not usable ({analysis.reason})")
+        warn(f"{session.name}: reference tracker not used ({analysis.reason}); the camera's tracker alone gives the poses")
+        return session, analysis
+    view = copy.copy(session)
+    view.poses = relative_stream(session.poses, analysis)
+    view.T_map_reference = analysis.T_map_reference
+    return view, analysis
