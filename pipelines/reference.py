@@ -135,6 +135,8 @@ def _reference_faults(ref: PoseStream, cfg: ReferenceConfig, jump_max_s: float):
         clean[e.i_start + 1:e.i_end + 1] = False
     step_of = dict(edges)
     events = losses + holds
+    pairs = [(int(i), int(j)) for i, j in pairs]
+    single = [int(i) for i in single]
     for i, j in pairs:
         clean[i:j] = False
         events.append(FaultEvent("jump", float(t[i - 1]), float(t[j]), i - 1, j,

@@ -517,3 +517,57 @@ def plot_report(rep: TrackerReport):
     fig.tight_layout()
     figs["histograms"] = fig
     return figs
+
+
+# ------------------------------------------------------------------------------ a reference tracker (issue 20)
+
+def _spread_mm(p: np.ndarray) -> float:
+    """RMS distance (mm) of positions p (n, 3) from their mean: everything counts, re-solves included."""
+    return 1000 * float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
+
+
+def check_reference(ref, cam, cfg, ref_cfg, motion: str = "static") -> dict:
+    """A reference tracker's stability and the relative pose's noise. ref, cam: PoseStreams (the
+    reference's and the camera tracker's; cam may be None); cfg TrackerCheckConfig, ref_cfg ReferenceConfig;
+    motion: how the camera's tracker moved during the check.
+
+    The reference is diagnosed as a resting tracker (check_poses "static": drift, settling, jumps), then
+    as pipelines.reference sees it: its tracking-frame segments, how far it moved, whether the poses
+    stage would use it. With the camera's stream: the high-pass noise of the camera tracker's own pose and
+    of its pose relative to the reference (running median of 0.1 s), and for a camera tracker at rest the
+    spread of both over the whole recording, across re-solves (what the reference is for)."""
+    from pipelines.reference import analyse_reference, relative_stream, stream_noise_m
+
+    rep = check_poses(ref.t, ref.T_tracking_tracker, ref.valid, cfg, "static")
+    out = {"stability": rep.to_dict(), "summary": format_summary(rep)}
+    if cam is None or int(cam.valid.sum()) < 10:
+        return out
+    a = analyse_reference(ref, cam, ref_cfg, float(cam.t[cam.valid][0]))
+    out.update(usable=a.used, reason=a.reason, analysis=a.to_dict())
+    rate = 1.0 / max(float(np.median(np.diff(cam.t))), 1e-6)
+    w = max(5, int(round(0.1 * rate)))
+    rel = relative_stream(cam, a) if a.used else None
+    noise = {"camera_noise_mm": 1000 * stream_noise_m(cam.positions[cam.valid], w)}
+    if rel is not None:
+        noise["relative_noise_mm"] = 1000 * stream_noise_m(rel.positions[rel.valid], w)
+    if motion == "static":
+        noise["camera_spread_mm"] = _spread_mm(cam.positions[cam.valid])
+        if rel is not None:
+            noise["relative_spread_mm"] = _spread_mm(rel.positions[rel.valid])
+    out["relative"] = noise
+    return out
+
+
+def format_reference_summary(res: dict) -> str:
+    """Terminal lines of check_reference's result."""
+    s = res["stability"]["stats"]
+    lines = ["reference tracker:",
+             f"  noise RMS {s['noise_rms_mm']:.3f} mm, jumps {len(res['stability']['jumps'])}"
+             + (f", drift {s['drift_mm']:.3f} mm" if "drift_mm" in s else "")]
+    if "analysis" in res:
+        a = res["analysis"]
+        lines.append(f"  {len(a['segments'])} tracking frame(s), moved {a['moved_mm'] or 0:.2f} mm: "
+                     + ("usable as a reference" if res["usable"] else "NOT usable") + f" ({res['reason']})")
+    for k, v in res.get("relative", {}).items():
+        lines.append(f"  {k.replace('_mm', '').replace('_', ' ')}: {v:.3f} mm")
+    return "\n".join(lines)
