@@ -16,6 +16,7 @@ stream from here.
 """
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import time
@@ -231,6 +232,11 @@ def _pose_items(src):
     return src.samples()
 
 
+def _reference_items(src):
+    """A source of the reference tracker alone: every sample is the reference's."""
+    return (dataclasses.replace(s, reference=True) for s in src.samples())
+
+
 class _Live:
     """One recording once its writer is open. The main loop and the final drain both write through
     :meth:`write_poses` and :meth:`write_frames`, so the last rows keep every guarantee of the first:
@@ -247,19 +253,38 @@ class _Live:
         self.device_ids: set[str] = set()
         self.n_poses = 0
         self.window = {"frames": 0, "poses": 0, "valid": 0}   # counts since the last status line
+        self.reference: str | None = None     # the reference tracker's serial (record --reference)
+        self.last_ref_t = -np.inf
+        self.n_reference = 0
 
     def full(self) -> bool:
         return self.max_frames is not None and self.writer.frames_written >= self.max_frames
 
-    def write_poses(self, batch: list) -> None:
-        if not batch:
-            return
+    def _times(self, batch: list, last: float) -> np.ndarray:
         ts = np.array([s.t_host - self.t0 - self.trk_lat.nominal for s in batch])
         # readers deliver in order; guarantee strictly increasing rows whatever the backend
         for i in range(len(ts)):
-            if ts[i] <= self.last_pose_t:
-                ts[i] = self.last_pose_t + 1e-5
-            self.last_pose_t = ts[i]
+            if ts[i] <= last:
+                ts[i] = last + 1e-5
+            last = ts[i]
+        return ts
+
+    def write_reference(self, batch: list) -> None:
+        """The reference tracker's samples, into poses_reference.csv on the same clock."""
+        ts = self._times(batch, self.last_ref_t)
+        self.last_ref_t = float(ts[-1])
+        self.writer.add_reference_poses(ts, np.stack([s.T_tracking_tracker for s in batch]),
+                                        np.array([s.valid for s in batch]), serial=self.reference)
+        self.n_reference += len(batch)
+
+    def write_poses(self, batch: list) -> None:
+        if any(s.reference for s in batch):
+            self.write_reference([s for s in batch if s.reference])
+            batch = [s for s in batch if not s.reference]
+        if not batch:
+            return
+        ts = self._times(batch, self.last_pose_t)
+        self.last_pose_t = float(ts[-1])
         vs = np.array([s.valid for s in batch])
         self.writer.add_poses(ts, np.stack([s.T_tracking_tracker for s in batch]), vs)
         for s in batch:
@@ -295,7 +320,8 @@ class Recorder:
     def __init__(self, camera, out, tracker=None, *, frames: int | None = None, duration: float | None = None,
                  T_tracker_camera: np.ndarray | None = None, status: Callable[[Status], None] | None = None,
                  status_interval: float = 1.0, first_frame_timeout: float = 10.0, clock=time.monotonic,
-                 camera_info: dict | None = None, fallback_camera: Callable | None = None):
+                 camera_info: dict | None = None, fallback_camera: Callable | None = None,
+                 reference: str | None = None, reference_source=None):
         self.camera, self.tracker, self.out = camera, tracker, out
         self.max_frames, self.duration = frames, duration
         self.T_tracker_camera = T_tracker_camera
@@ -304,6 +330,9 @@ class Recorder:
         self.clock = clock
         self.camera_info = camera_info or {}
         self.fallback_camera = fallback_camera
+        # a static reference tracker: its samples come from the tracker's source (PoseSample.reference)
+        # or from a source of its own, read by a third reader
+        self.reference, self.reference_source = reference, reference_source
         self.stop_event = threading.Event()
 
     def stop(self) -> None:
@@ -349,6 +378,9 @@ class Recorder:
         if self.tracker is not None:
             readers.append(DeviceReader("tracker", self.tracker, _pose_items, self._pose_q, stop, self.clock,
                                         drop_oldest=False))
+        if self.reference_source is not None:
+            readers.append(DeviceReader("reference", self.reference_source, _reference_items, self._pose_q, stop,
+                                        self.clock, drop_oldest=False))
         return readers
 
     def _first_frame(self, cam_r: DeviceReader, deadline: float):
@@ -408,6 +440,10 @@ class Recorder:
                                extra={"clock": {"kind": "host monotonic", "t0_monotonic": t0, "t0_unix": t0_unix},
                                       "recording": {"complete": False}})
         live = _Live(writer, model, t0, cam_lat, trk_lat, TrackerMonitor(), self.max_frames)
+        live.reference = self.reference
+        if self.reference is not None:
+            self._devices["reference"] = {"serial": self.reference, **(self.reference_source.describe()
+                                                                      if self.reference_source is not None else {})}
         # frames that queued up while waiting for the tracker are before the start: keep the newest
         self._pending = ([first] + _drain(self._cam_q))[-1:]
         live.last_fc = self._pending[0].frame_count - 1
@@ -463,6 +499,8 @@ class Recorder:
             warns.append(f"writer behind: {cam_r.overflow} frames lost")
         if self.tracker is not None and w["poses"] == 0:
             warns.append("no tracker samples")
+        if self.reference is not None and live.n_reference == 0:
+            warns.append(f"no samples of the reference tracker {self.reference}")
         all_warnings.extend(x for x in warns if x not in all_warnings)
         if self.status_cb:
             self.status_cb(Status(now - live.t0, live.writer.frames_written, w["frames"] / dt, w["poses"] / dt,
@@ -476,6 +514,8 @@ class Recorder:
         live.write_poses(_drain(self._pose_q))
         live.write_frames(self._pending + _drain(self._cam_q))
         self._pending = []
+        if self.reference is not None and live.n_reference == 0:
+            warn(f"the reference tracker {self.reference} delivered no samples: the session has no poses_reference.csv")
         live.writer.update_meta(**self._meta(readers, live.t0, live.cam_lat, live.trk_lat,
                                              live.dropped + readers[0].overflow, live.device_ids, live.monitor,
                                              True))
@@ -483,9 +523,10 @@ class Recorder:
 
     def _meta(self, readers, t0, cam_lat, trk_lat, dropped, device_ids, monitor, complete) -> dict:
         devices = {k: dict(v) for k, v in self._devices.items()}
-        for r, lat in zip(readers, (cam_lat, trk_lat)):
+        for r, lat in zip(readers, (cam_lat, trk_lat, None)):
             d = devices.setdefault(r.dev, {})
-            d["latency"] = lat.to_dict()
+            if lat is not None:
+                d["latency"] = lat.to_dict()
             d["gaps"] = [{"t_start": round(g.t_start - t0, 3),
                           "t_end": None if g.t_end is None else round(g.t_end - t0, 3), "error": g.error}
                          for g in r.gaps]

@@ -341,3 +341,12 @@ def apply_reference(session, cfg: Config):
     view.poses = relative_stream(session.poses, analysis)
     view.T_map_reference = analysis.T_map_reference
     return view, analysis
+
+
+def T_reference_map(session) -> np.ndarray:
+    """(4, 4) the reference tracker's frame <- map, for exports in frame "reference"; raises when the
+    session's poses were not taken relative to a reference."""
+    T = session.T_map_reference
+    if T is None:
+        raise ScanmapError(f"{session.name}: frame reference needs a usable reference tracker (poses_reference.csv)")
+    return geometry.invert(T)

@@ -29,6 +29,7 @@ class PoseSample:
     valid: bool
     device_id: str
     t_device: float | None = None  # the device's own clock (s) when it sends one
+    reference: bool = False        # a sample of the static reference tracker (``record --reference``)
 
 
 class PoseSource:
@@ -37,6 +38,12 @@ class PoseSource:
     name = "tracker"
     tracking_frame = "lighthouse"    # written to session.json
     nominal_latency_s = 0.0          # device-side delay before the host sees a sample, if known
+    reference: str | None = None     # serial of a static reference tracker this source also yields
+
+    def set_reference(self, serial: str) -> bool:
+        """Also yield the samples of the reference tracker `serial` (``PoseSample.reference`` True).
+        False: this backend reads one device per source (the recorder opens a second one for it)."""
+        return False
 
     def __init__(self, clock=time.monotonic):
         self.clock = clock

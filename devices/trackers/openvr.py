@@ -51,6 +51,11 @@ class OpenVRPoseSource(PoseSource):
         self._vr = None
         self._ovr = None
 
+    def set_reference(self, serial: str) -> bool:
+        """One OpenVR runtime per process: the reference comes from the same poll as the camera's tracker."""
+        self.reference = serial
+        return True
+
     def open(self) -> "OpenVRPoseSource":
         ovr = _import_openvr()
         try:
@@ -69,6 +74,10 @@ class OpenVRPoseSource(PoseSource):
             found = ", ".join(self.serials.values())
             self.close()
             raise DeviceError(f"OpenVR tracker {self.serial!r} not found (connected: {found})")
+        if self.reference is not None and self.reference not in self.serials.values():
+            found = ", ".join(self.serials.values())
+            self.close()
+            raise DeviceError(f"OpenVR reference tracker {self.reference!r} not found (connected: {found})")
         return self
 
     def close(self) -> None:
@@ -87,7 +96,11 @@ class OpenVRPoseSource(PoseSource):
         ovr, vr = self._ovr, self._vr
         if vr is None:
             raise DeviceError("OpenVR source is not open")
-        idx = next(i for i, s in self.serials.items() if self.serial is None or s == self.serial)
+        idx = next((i for i, s in self.serials.items() if s == self.serial or (self.serial is None and s != self.reference)),
+                   None)
+        if idx is None:
+            raise DeviceError(f"OpenVR: no tracker besides the reference {self.reference!r}")
+        ref_idx = next((i for i, s in self.serials.items() if s == self.reference), None)
         dev = self.serials[idx]
         period = 1.0 / self.rate_hz
         t_next = self.clock()
@@ -107,3 +120,7 @@ class OpenVRPoseSource(PoseSource):
             if not p.bDeviceIsConnected:
                 raise DeviceError(f"OpenVR tracker {dev} disconnected")
             yield PoseSample(t, openvr_matrix_to_T(p.mDeviceToAbsoluteTracking), ok, dev)
+            if ref_idx is not None:     # a reference that drops out is recorded as invalid, not fatal
+                r = poses[ref_idx]
+                yield PoseSample(t, openvr_matrix_to_T(r.mDeviceToAbsoluteTracking),
+                                 bool(r.bPoseIsValid) and bool(r.bDeviceIsConnected), self.reference, reference=True)

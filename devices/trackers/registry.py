@@ -57,6 +57,19 @@ BACKENDS: dict[str, Callable[[str], PoseSource]] = {"serial": _serial, "openvr":
                                                      "pcap": _pcap}
 
 
+def open_reference_source(url: str, serial: str) -> PoseSource:
+    """The source of the static reference tracker `serial` alone, on the backend of the camera
+    tracker's `url`, for backends that read one device per source (``PoseSource.set_reference`` False)."""
+    scheme = url.split(":", 1)[0] if ":" in url else url
+    if scheme == "usb":
+        return _usb(f"usb://{serial}")
+    if scheme == "pcap":
+        path, _, query = url.partition("?")
+        keep = [kv for kv in query.split("&") if kv and not kv.startswith("device=")]
+        return _pcap(path + "?" + "&".join(keep + [f"device={serial}"]))
+    raise DeviceError(f"tracker {url!r} cannot record a reference tracker")
+
+
 def open_pose_source(url: str) -> PoseSource:
     """Build (not open) the pose source for ``url``; bare ``openvr``/``sim``/``usb`` are accepted."""
     scheme = url.split(":", 1)[0] if ":" in url else url

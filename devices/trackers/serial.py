@@ -135,6 +135,13 @@ class SerialPoseSource(PoseSource):
         return {**super().describe(), "port": self.port, "baud": self.baud, "format": self.fmt,
                 "obj": self.obj, "orientation": self.has_orientation}
 
+    def set_reference(self, serial: str) -> bool:
+        """DIY lines name their object: the reference is another object of the same receiver ("OBJ1" or "1")."""
+        if self.fmt != "diy":
+            raise DeviceError("serial csv lines carry one tracker; a reference tracker needs format=diy")
+        self.reference = f"OBJ{serial}" if str(serial).isdigit() else str(serial)
+        return True
+
     def open(self) -> "SerialPoseSource":
         import serial
 
@@ -224,7 +231,7 @@ class SerialPoseSource(PoseSource):
             self._bad(raw)
             return None
         dev, t_dev, valid, T, has_q = r
-        if self.obj is not None and dev != f"OBJ{self.obj}":
+        if self.obj is not None and dev != f"OBJ{self.obj}" and dev != self.reference:
             return None
         if T is None:
             T, valid = np.eye(4), False
@@ -250,4 +257,4 @@ class SerialPoseSource(PoseSource):
             for (dev, td, valid, T), b in zip(parsed, back):
                 t = max(t_read - float(b), prev + 1e-5)
                 prev = t
-                yield PoseSample(t, T, valid, dev, td)
+                yield PoseSample(t, T, valid, dev, td, reference=self.reference is not None and dev == self.reference)

@@ -77,6 +77,10 @@ class _LocalFaults:
             self.last = Ti
         return T, valid
 
+    def frame_bias(self, t: np.ndarray) -> np.ndarray:
+        """The change of tracking frame (n, 4, 4) every tracker of this world sees at t (the last chunk's)."""
+        return np.tile(self.bias, (len(t), 1, 1))
+
 
 class _PlannedFaults:
     """The simulator's TrackerFaults fed with fault plans 2 minutes at a time as the stream advances
@@ -101,6 +105,11 @@ class _PlannedFaults:
             self.planned_to += self.BLOCK
         self.model.events = [e for e in self.model.events if e.type == "loss" or e.t_end >= t[0]]
         return self.model.apply(t, T)
+
+    def frame_bias(self, t: np.ndarray) -> np.ndarray:
+        from devices.simulator.tracker import frame_biases
+
+        return frame_biases(self.model.events, t)
 
 
 def make_fault_model(seed: int):
@@ -134,6 +143,19 @@ class SimPoseSource(PoseSource):
     def describe(self) -> dict:
         return {**super().describe(), "rate_hz": self.rate_hz, "seed": self.seed, "fault_model": self.fault_source}
 
+    def set_reference(self, serial: str) -> bool:
+        """A static reference tracker 3 m from the path's centre, with its own jitter (0.2 mm), seeing the
+        same changes of tracking frame as the walking one."""
+        self.reference = serial
+        return True
+
+    def _reference_poses(self, t: np.ndarray) -> np.ndarray:
+        T_world_ref = np.eye(4)
+        T_world_ref[:3, 3] = [-3.0, 2.0, 1.5]
+        T = np.tile(T_world_ref, (len(t), 1, 1))
+        T[:, :3, 3] += np.random.default_rng([self.seed, 78, self._k]).normal(0, 2e-4, (len(t), 3))
+        return T if self.fault_model is None else self.fault_model.frame_bias(t) @ T
+
     def samples(self) -> Iterator[PoseSample]:
         dt = 1.0 / self.rate_hz
         per = max(1, int(round(self.chunk_s * self.rate_hz)))
@@ -145,10 +167,14 @@ class SimPoseSource(PoseSource):
             valid = np.ones(per, bool)
             if self.fault_model is not None:
                 T, valid = self.fault_model.apply(t_dev, T)
+            T_ref = self._reference_poses(t_dev) if self.reference is not None else None
             self._k += per
             for j in range(per):
                 due = self._t0 + t_dev[j]
                 now = self.clock()
                 if due > now:
                     time.sleep(due - now)
-                yield PoseSample(max(due, self.clock()) if due > now else now, T[j], bool(valid[j]), dev, float(t_dev[j]))
+                t_host = max(due, self.clock()) if due > now else now
+                yield PoseSample(t_host, T[j], bool(valid[j]), dev, float(t_dev[j]))
+                if T_ref is not None:
+                    yield PoseSample(t_host, T_ref[j], True, self.reference, float(t_dev[j]), reference=True)

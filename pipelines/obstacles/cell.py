@@ -13,7 +13,7 @@ from scanmap.errors import ScanmapError
 
 from .robot import RobotModel, load_robot
 
-FRAMES = ("map", "floor", "robot")
+FRAMES = ("map", "floor", "robot", "reference")
 
 
 class EmptyCropError(ScanmapError):
@@ -26,6 +26,7 @@ class Cell:
     T_base_map: np.ndarray | None       # (4, 4) robot base <- map (the tracking frame), from the calibration
     crop: np.ndarray | None             # (6,) x0 y0 z0 x1 y1 z1 in the export frame
     robot: RobotModel | None
+    T_reference_map: np.ndarray | None = None  # (4, 4) frame "reference": the reference tracker <- map (issue 20)
 
 
 def load_calibration(path: str | Path) -> np.ndarray:

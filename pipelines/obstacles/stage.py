@@ -49,6 +49,8 @@ def _keep(points: np.ndarray, cell: Cell, cfg: Config, t_frames: np.ndarray | No
         n_robot = int(robot.sum())
     if cell.crop is not None and cell.frame != "floor":
         T = cell.T_base_map if cell.frame == "robot" else np.eye(4)
+        if cell.frame == "reference":
+            T = cell.T_reference_map
         keep &= crop_mask(geometry.transform_points(T, points), cell.crop)
         if not keep.any():
             raise EmptyCropError(f"the crop box {cell.crop.tolist()} ({cell.frame} frame) holds none of the "
@@ -62,6 +64,9 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
     seen by cameras at T_world_camera (k, 4, 4) at times t_frames (k,); result None (with a warning)
     when there are none to find. A bad cell (calibration, URDF, joints, an empty crop) raises."""
     cell = load_cell(cfg.obstacles)
+    if cell.frame == "reference":
+        from ..reference import T_reference_map
+        cell.T_reference_map = T_reference_map(session)
     keep, n_robot = _keep(occupied.points, cell, cfg, t_frames)
     m = MapInput(occupied.points, occupied.voxel, normals=occupied.normals, seen=occupied.frames,
                  camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera),
@@ -78,6 +83,8 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
     T_out_map = np.eye(4)
     if cell.frame == "robot":
         T_out_map = cell.T_base_map
+    elif cell.frame == "reference":
+        T_out_map = cell.T_reference_map
     elif cell.frame == "floor" and res is not None:
         T_out_map = geometry.invert(res.T_world_floor)
     if res is not None:

@@ -24,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", help="prefix of the names in the MuJoCo export (default: the session's name)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--calibration", metavar="CAL.json", help="`scanmap calibrate hand-eye` result (T_base_vr): exports in the robot base frame")
-    parser.add_argument("--frame", choices=["map", "floor", "robot"], help="frame of the exports (default: robot with --calibration, else map)")
+    parser.add_argument("--frame", choices=["map", "floor", "robot", "reference"],
+                        help="frame of the exports (default: robot with --calibration, else map; reference: the "
+                             "session's static reference tracker, a cell origin that survives base-station re-solves)")
     parser.add_argument("--crop", metavar="x0,y0,z0,x1,y1,z1", help="only this box (export frame, m) makes obstacles")
     parser.add_argument("--robot", metavar="ROBOT.urdf", help="the robot, carved out of its own map (with --joints and --calibration)")
     parser.add_argument("--joints", metavar="JOINTS.csv", help="joint angles: header of joint names (t first optional), one line per configuration")

@@ -13,6 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tracker", help="serial://PORT?baud=115200&format=diy|csv, openvr[://SERIAL], "
                                           "sim[://SEED][?rate=250], usb[://SERIAL], "
                                           "pcap://CAPTURE.pcap.gz[?pace=0&calibration=FILE.json]; omit to record frames only")
+    parser.add_argument("--reference", metavar="SERIAL",
+                        help="also record a static reference tracker fixed in the cell (poses_reference.csv): its "
+                             "serial (OpenVR, usb, pcap device=), DIY object number (serial), or any name (sim)")
     parser.add_argument("-o", "--output", required=True, help="session directory to create")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, help="stop after N frames")
@@ -87,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
 
     from devices.cameras import CameraOptions, open_camera
     from devices.recorder import Recorder
-    from devices.trackers.registry import open_pose_source
+    from devices.trackers.registry import open_pose_source, open_reference_source
     from scanmap.errors import ScanmapError, warn
 
     T = load_T(args.T_tracker_camera) if args.T_tracker_camera else None
@@ -101,13 +104,20 @@ def run(args: argparse.Namespace) -> int:
     tracker = open_pose_source(args.tracker) if args.tracker else None
     if tracker is None:
         warn("no --tracker: recording frames without poses")
+    reference_source = None
+    if args.reference:
+        if tracker is None:
+            raise ScanmapError("--reference needs --tracker (the reference is read through the same tracking system)")
+        if not tracker.set_reference(args.reference):
+            reference_source = open_reference_source(args.tracker, args.reference)
     opened = open_camera(args.camera, CameraOptions(
         timeout=args.timeout, triggered=args.triggered, xmlrpc=not args.no_xmlrpc, xmlrpc_port=args.xmlrpc_port,
         frame_rate=args.frame_rate, exposure_us=args.exposure, imager_mode=args.imager_mode,
         resolution=args.resolution, sim_fps=args.sim_fps, sim_frames=args.sim_frames))
     printer = _StatusPrinter()
     rec = Recorder(opened.camera, out, tracker, frames=args.frames, duration=args.duration, T_tracker_camera=T,
-                   status=printer, camera_info=opened.info, fallback_camera=opened.fallback_model)
+                   status=printer, camera_info=opened.info, fallback_camera=opened.fallback_model,
+                   reference=args.reference, reference_source=reference_source)
     try:
         summary = rec.run()
     finally:

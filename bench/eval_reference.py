@@ -1,0 +1,121 @@
+"""Issue 20's evaluation: a static reference tracker against the switching bias.
+
+For each seed: `scanmap simulate --reference` (faults "all": a loss with a switching bias of 3-30 mm /
+0.05-1 deg, jumps, holds, drift, random timing), then four reconstructions: registration off / on,
+each with the reference used ([reference] enabled) and ignored. Figures per seed and variant:
+- after_loss_mm: the camera position error of the frames in the 2 s after each loss (max and median);
+- rmse_mm: the position RMSE over all frames the result kept (scanmap evaluate's pose metrics).
+
+    PYTHONPATH=. nice -n 10 python bench/eval_reference.py --seeds 101 102 103 104 105 --frames 60 \
+        --work /tmp/eval-reference [--moves-mm 5]
+
+Sessions are simulated once and reused from --work. Prints one table and writes WORK/results.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = {   # name: (registration enabled, reference enabled)
+    "tracker+ref": (False, True), "tracker": (False, False), "full+ref": (True, True), "full": (True, False)}
+
+
+def _scanmap(args: list[str]) -> float:
+    """Run `python -m scanmap ARGS` from this checkout; returns its CPU seconds (user + sys)."""
+    root = Path(__file__).resolve().parents[1]
+    before = os.times()
+    subprocess.run([sys.executable, "-m", "scanmap", *args], check=True, cwd=root,
+                   env={**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"},
+                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    after = os.times()
+    return (after.children_user - before.children_user) + (after.children_system - before.children_system)
+
+
+def _config(path: Path, registration: bool, reference: bool) -> Path:
+    path.write_text(f"[registration]\nenabled = {str(registration).lower()}\n[reference]\nenabled = {str(reference).lower()}\n"
+                    "[reconstruct]\nreport = false\nstitching = false\n")
+    return path
+
+
+def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> dict:
+    """Camera position errors (mm) of the result's frames in the window after each loss of tracking."""
+    from devices.simulator.truth import load_truth
+    from scanmap.trajectory import read_tum
+
+    truth = load_truth(truth_dir)
+    t_est, T_est = read_tum(result / "camera_poses.txt")
+    lat = float(truth.meta["settings"].get("latency_ms", 0.0)) / 1000
+    out = []
+    for e in (e for e in truth.faults if e["type"] == "loss"):
+        m_true = (truth.t - lat >= e["t_end"]) & (truth.t - lat < e["t_end"] + window_s)
+        t_sel = truth.t[m_true]
+        idx = np.searchsorted(t_est, t_sel)
+        ok = (idx < len(t_est)) & (np.abs(t_est[np.minimum(idx, len(t_est) - 1)] - t_sel) < 1e-4)
+        if not ok.any():
+            out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "frames": 0})
+            continue
+        err = 1000 * np.linalg.norm(T_est[idx[ok], :3, 3] - truth.T_world_camera[m_true][ok][:, :3, 3], axis=1)
+        out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "bias_deg": e["magnitude_deg"],
+                    "frames": int(ok.sum()), "max_mm": float(err.max()), "median_mm": float(np.median(err))})
+    return {"losses": out, "max_mm": max((o.get("max_mm", np.nan) for o in out), default=np.nan)}
+
+
+def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float) -> dict:
+    from devices.simulator.truth import load_truth
+    from pipelines.evaluate import evaluate, load_result
+
+    sim = work / (f"sim{seed}" + (f"_moves{moves_mm:g}" if moves_mm else ""))
+    cpu = {}
+    if not (sim / "truth" / "truth.json").exists():
+        args = ["simulate", str(sim), "--seed", str(seed), "--frames", str(frames), "--reference", "--quiet"]
+        cpu["simulate"] = _scanmap(args + (["--reference-moves-mm", str(moves_mm)] if moves_mm else []))
+    truth = load_truth(sim / "truth")
+    row = {"seed": seed, "frames": frames, "cpu_s": cpu, "variants": {}}
+    for name, (reg, ref) in VARIANTS.items():
+        out = work / f"out{seed}{'_m' if moves_mm else ''}_{name}"
+        cfg = _config(work / f"cfg_{name}.toml", reg, ref)
+        if not (out / "camera_poses.txt").exists():
+            cpu[name] = _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--config", str(cfg), "--quiet"])
+        ev = evaluate(load_result(out), truth)
+        rep = json.loads((out / "report.json").read_text())
+        row["variants"][name] = {"after_loss": after_loss_errors(out, sim / "truth"),
+                                 "rmse_mm": ev["poses"].get("position_rmse_mm"),
+                                 "after_loss_rmse_mm": ev["poses"].get("by_segment", {}).get("after_loss", {}).get("position_rmse_mm"),
+                                 "reference": {k: rep.get("reference", {}).get(k) for k in ("used", "reason", "noise_mm", "frame_changes")}}
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--moves-mm", type=float, default=0.0, help="push the reference (bad input)")
+    ap.add_argument("--work", default="/tmp/eval-reference")
+    args = ap.parse_args()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    t0 = time.monotonic()
+    for s in args.seeds:
+        rows.append(evaluate_seed(s, args.frames, work, args.moves_mm))
+        r = rows[-1]
+        cells = []
+        for name, v in r["variants"].items():
+            cells.append(f"{name}: after-loss max {v['after_loss']['max_mm']:.2f} mm, rmse {v['rmse_mm'] or float('nan'):.2f} mm"
+                         f"{' (ref used)' if v['reference']['used'] else ''}")
+        print(f"seed {s}: " + "; ".join(cells), flush=True)
+        print(f"   losses: {[(round(o['bias_mm'], 1), round(o.get('bias_deg', 0), 2)) for o in r['variants']['tracker']['after_loss']['losses']]}"
+              f"  cpu {r['cpu_s']}", flush=True)
+    (work / "results.json").write_text(json.dumps(rows, indent=1, default=float))
+    print(f"wall {time.monotonic() - t0:.0f} s; wrote {work / 'results.json'}")
+
+
+if __name__ == "__main__":
+    main()
