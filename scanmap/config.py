@@ -126,6 +126,7 @@ class SimulatorConfig:
     draw_timing: bool = True            # faults "all": tracker rate (30-1000 Hz), stamp jitter, dropped samples per seed
     reference: bool = False             # a static reference tracker in the cell (session/poses_reference.csv; issue 20)
     reference_moves_mm: NonNeg = 0.0    # bad input: the reference is pushed this far during the recording (0 = static)
+    resolve_seed: int | None = None     # the base stations re-solved since recording `seed`: same cell, path and reference; tracking frame, faults and jitter drawn from this
 
 
 @dataclass

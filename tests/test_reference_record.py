@@ -99,3 +99,57 @@ def test_pcap_reference_is_a_second_source(shared_data, tmp_path, capsys):
     s = open_session(out)
     assert s.meta["reference"]["serial"] == serial and s.devices["reference"]["kind"] == "lighthouse-pcap"
     assert "gaps" in s.devices["reference"]
+
+
+class _FakeOpenVR:
+    """The part of pyopenvr the OpenVR source calls: two generic trackers, the second a reference."""
+    VRApplication_Other, TrackedDeviceClass_GenericTracker, Prop_SerialNumber_String = 4, 3, 1000
+    TrackingUniverseStanding, k_unMaxTrackedDeviceCount = 1, 4
+
+    class _Pose:
+        def __init__(self, m, valid=True):
+            self.mDeviceToAbsoluteTracking, self.bPoseIsValid, self.bDeviceIsConnected = m, valid, True
+
+    class _System:
+        serials = {1: "LHR-CAM", 2: "LHR-REF"}
+
+        def getTrackedDeviceClass(self, i):
+            return 3 if i in self.serials else 0
+
+        def getStringTrackedDeviceProperty(self, i, prop):
+            return self.serials[i]
+
+        def getDeviceToAbsoluteTrackingPose(self, universe, predict, n):
+            cam = [[1, 0, 0, 0.5], [0, 1, 0, 1.2], [0, 0, 1, -1.0]]
+            ref = [[1, 0, 0, -2.0], [0, 1, 0, 1.5], [0, 0, 1, 0.5]]
+            return [None, _FakeOpenVR._Pose(cam), _FakeOpenVR._Pose(ref), None]
+
+    def init(self, kind):
+        pass
+
+    def VRSystem(self):
+        return self._System()
+
+    def shutdown(self):
+        pass
+
+
+def test_openvr_reference_from_the_same_poll(monkeypatch):
+    import sys
+
+    from devices.trackers.openvr import OpenVRPoseSource
+
+    monkeypatch.setitem(sys.modules, "openvr", _FakeOpenVR())
+    src = OpenVRPoseSource(rate_hz=1000)          # no serial: the first tracker that is not the reference
+    assert src.set_reference("LHR-REF")
+    src.open()
+    it = src.samples()
+    got = [next(it) for _ in range(6)]
+    cam = [s for s in got if not s.reference]
+    ref = [s for s in got if s.reference]
+    assert len(cam) == len(ref) == 3 and {s.device_id for s in cam} == {"LHR-CAM"}
+    assert np.allclose(ref[0].T_tracking_tracker[:3, 3], [-2.0, -0.5, 1.5])     # z-up: (x, -z, y)
+    bad = OpenVRPoseSource()
+    bad.set_reference("LHR-NOPE")
+    with pytest.raises(DeviceError, match="reference tracker 'LHR-NOPE' not found"):
+        bad.open()

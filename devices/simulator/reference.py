@@ -94,14 +94,16 @@ def _own_events(rng, t0: float, t1: float, camera_losses: list[FaultEvent]) -> l
 
 
 def make_reference(seed: int, half_extent, camera_events: list[FaultEvent], t0: float, t1: float,
-                   timing: dict, moves_mm: float = 0.0) -> ReferenceRig:
+                   timing: dict, moves_mm: float = 0.0, fault_seed: int | None = None) -> ReferenceRig:
     """The reference of simulated world `seed` over the tracker stream [t0, t1]; it shares the camera's
-    re-solves (its loss events) and the receiver's timing (rate, stamp jitter, dropped samples)."""
-    rng = np.random.default_rng([seed, 2022])
+    re-solves (its loss events) and the receiver's timing (rate, stamp jitter, dropped samples). Its
+    own faults and jitter are drawn from fault_seed (default: seed)."""
+    fault_seed = seed if fault_seed is None else int(fault_seed)
+    rng = np.random.default_rng([fault_seed, 2022])
     losses = [e for e in camera_events if e.type == "loss"]
     events = _own_events(rng, t0, t1, losses)
     jitter = float(rng.uniform(0.1, 0.8))
-    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed + 20_000, rate_hz=timing["rate_hz"],
+    faults = TrackerFaults(events, jitter_mm=jitter, seed=fault_seed + 20_000, rate_hz=timing["rate_hz"],
                            stamp_jitter_s=timing["stamp_jitter_s"], drop_share=timing["drop_share"])
     push = None
     if moves_mm > 0:
@@ -118,18 +120,22 @@ def make_reference(seed: int, half_extent, camera_events: list[FaultEvent], t0: 
                         losses)
 
 
-def reference_stream(ref: ReferenceRig, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def reference_stream(ref: ReferenceRig, t: np.ndarray, T_tracking_world: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The reference's stream as the host records it for true times t (n,): (stamps (k,),
-    T_tracking_reference (k, 4, 4), valid (k,)) with its own faults, then the shared change of frame."""
+    T_tracking_reference (k, 4, 4), valid (k,)) with its own faults, then the shared change of frame
+    (and the recording's tracking frame T_tracking_world, if given)."""
     T, valid = ref.faults.apply(t, ref.true_poses(t))
     T = frame_biases(ref.camera_losses, t) @ T
+    if T_tracking_world is not None:
+        T = T_tracking_world @ T
     ts, keep = ref.faults.stamps(t)
     return ts[keep], T[keep], valid[keep]
 
 
-def write_reference(writer, ref: ReferenceRig, t: np.ndarray) -> None:
+def write_reference(writer, ref: ReferenceRig, t: np.ndarray, T_tracking_world: np.ndarray | None = None) -> None:
     """Record the whole reference stream into the session being written (poses_reference.csv)."""
-    ts, T, valid = reference_stream(ref, t)
+    ts, T, valid = reference_stream(ref, t, T_tracking_world)
     writer.add_reference_poses(ts, T, valid, serial=ref.serial)
 
 

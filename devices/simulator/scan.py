@@ -104,6 +104,7 @@ class Rig:
     _rc_obstacles: object = None
     timing: dict = field(default_factory=dict)   # tracker rate_hz, stamp_jitter_s, drop_share
     reference: object = None        # devices.simulator.reference.ReferenceRig (cfg.reference), else None
+    T_tracking_world: np.ndarray = field(default_factory=lambda: np.eye(4))   # cfg.resolve_seed's frame
 
     def true_camera(self, t: np.ndarray) -> np.ndarray:
         return self.path.poses(t)
@@ -163,10 +164,11 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     def tracker_position(t: float) -> np.ndarray:
         return (path.poses(np.array([t])) @ T_camera_tracker)[0, :3, 3]
 
-    events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([seed, 909]),
+    fault_seed = seed if cfg.resolve_seed is None else int(cfg.resolve_seed)
+    events = plan_faults(cfg.faults, float(t_trk[0]), float(t_trk[-1]), np.random.default_rng([fault_seed, 909]),
                          tracker_position)
     jitter = jitter_for_seed(seed) if cfg.jitter_mm is None else float(cfg.jitter_mm)
-    faults = TrackerFaults(events, jitter_mm=jitter, seed=seed, rate_hz=timing["rate_hz"],
+    faults = TrackerFaults(events, jitter_mm=jitter, seed=fault_seed, rate_hz=timing["rate_hz"],
                            stamp_jitter_s=timing["stamp_jitter_s"], drop_share=timing["drop_share"])
     exposure = None if cfg.exposure_change == 1 else exposure_schedule(cfg.frames, cfg.exposure_change,
                                                                        np.random.default_rng([seed, 1313]))
@@ -174,10 +176,21 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     if cfg.reference:
         from devices.simulator.reference import make_reference
         reference = make_reference(seed, scene.half_extent, events, float(t_trk[0]), float(t_trk[-1]), timing,
-                                   cfg.reference_moves_mm)
+                                   cfg.reference_moves_mm, fault_seed)
     return Rig(cfg, scene, o3d301_camera(), path, t_exposure, t_exposure + cfg.latency_ms / 1000.0, t_trk,
                T_tracker_camera, T_stored, events, jitter, faults, noise or ToFNoise(), exposure, timing=timing,
-               reference=reference)
+               reference=reference, T_tracking_world=resolved_frame(cfg.resolve_seed))
+
+
+def resolved_frame(resolve_seed: int | None) -> np.ndarray:
+    """T_tracking_world of a recording made after the base stations were re-solved (identity for None):
+    turned 2-20 deg about the vertical, tilted up to 0.3 deg, moved 5-50 cm."""
+    if resolve_seed is None:
+        return np.eye(4)
+    rng = np.random.default_rng([int(resolve_seed), 2030])
+    yaw = Rotation.from_rotvec([0, 0, np.deg2rad(rng.uniform(2, 20) * rng.choice([-1, 1]))])
+    tilt = Rotation.from_rotvec(np.r_[_unit(rng)[:2], 0] * np.deg2rad(rng.uniform(0, 0.3)))
+    return geometry.make_T((tilt * yaw).as_matrix(), _unit(rng) * rng.uniform(0.05, 0.5))
 
 
 def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = None,
@@ -213,7 +226,8 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             # stream the tracker up to a little past this frame, as a live recording would
             upto = int(np.searchsorted(t_trk, t_frames[i] + 0.2))
             if upto > written_to:
-                _add_poses(writer, faults, t_trk[written_to:upto], T_world_tracker_true[written_to:upto])
+                _add_poses(writer, faults, t_trk[written_to:upto], T_world_tracker_true[written_to:upto],
+                           rig.T_tracking_world)
                 written_to = upto
             fr = rig.render(i)
             writer.add_frame(float(t_frames[i]), depth_to_raw(fr.depth_m, camera), fr.amplitude, fr.confidence)
@@ -228,10 +242,10 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
             if progress:
                 progress(i + 1, cfg.frames)
         if written_to < len(t_trk):
-            _add_poses(writer, faults, t_trk[written_to:], T_world_tracker_true[written_to:])
+            _add_poses(writer, faults, t_trk[written_to:], T_world_tracker_true[written_to:], rig.T_tracking_world)
         if rig.reference is not None:
             from devices.simulator.reference import write_reference
-            write_reference(writer, rig.reference, t_trk)
+            write_reference(writer, rig.reference, t_trk, rig.T_tracking_world)
 
     pts, labs = voxel_unique(np.vstack(surf_p), np.concatenate(surf_l), cfg.surface_voxel)
     _write_truth(truth_dir, cfg, scene, t_frames, T_world_camera, t_trk, T_world_tracker_true, events, jitter,
@@ -241,9 +255,12 @@ def simulate(out: str | Path, cfg: SimulatorConfig, noise: ToFNoise | None = Non
                             len(pts), time.monotonic() - t_wall)
 
 
-def _add_poses(writer, faults: TrackerFaults, t: np.ndarray, T_world_tracker: np.ndarray) -> None:
+def _add_poses(writer, faults: TrackerFaults, t: np.ndarray, T_world_tracker: np.ndarray,
+               T_tracking_world: np.ndarray | None = None) -> None:
     """The faulty stream of true times t as the host sees it: stamps jittered, some samples dropped."""
     T_out, v_out = faults.apply(t, T_world_tracker)
+    if T_tracking_world is not None:
+        T_out = T_tracking_world @ T_out
     ts, keep = faults.stamps(t)
     writer.add_poses(ts[keep], T_out[keep], v_out[keep])
 
@@ -288,6 +305,7 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "settings": asdict(cfg), "session": "../session",
         "world_frame": "map = truth world = tracking frame before any switching bias; floor z = 0",
         "T_tracker_camera": T_tracker_camera.tolist(),
+        "T_tracking_world": resolved_frame(cfg.resolve_seed).tolist(),
         "T_tracker_camera_stored": T_tracker_camera_stored.tolist(),
         "camera": camera.to_dict(), "tof_noise": asdict(noise),
         "labels": {str(k): v for k, v in scene.label_names.items()},

@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "same base-station re-solves as the camera's tracker, plus its own jitter and jumps")
     parser.add_argument("--reference-moves-mm", type=float, metavar="MM",
                         help="bad input: the reference is pushed by MM during the recording")
+    parser.add_argument("--resolve-seed", type=int, metavar="N",
+                        help="the base stations were re-solved since recording --seed: the same cell, path and "
+                             "reference in another tracking frame, with other faults (truth.json T_tracking_world)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
                                            "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm",
                                            "exposure_change", "close_passes", "robot", "reference",
-                                           "reference_moves_mm")}
+                                           "reference_moves_mm", "resolve_seed")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if sim.get("reference_moves_mm"):
         sim["reference"] = True

@@ -1,0 +1,85 @@
+"""The reference tracker through `scanmap reconstruct` (issue 20): poses relative to it at the entry of
+the poses stage, the report's reference section, exports in --frame reference, bad input."""
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from scanmap.cli import main
+from scanmap.config import Config
+from scanmap.session import PoseStream, open_session
+from scanmap.trajectory import read_tum
+
+from devices.simulator.truth import load_truth
+from pipelines.reference import apply_reference
+
+CFG = "[registration]\nenabled = false\n[reconstruct]\nreport = false\nstitching = false\n[reference]\nenabled = {}\n"
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "sim"
+    assert main(["simulate", str(out), "--seed", "8", "--frames", "14", "--reference", "--quiet"]) == 0
+    return out
+
+
+def _reconstruct(sim, out, reference: bool, *extra) -> int:
+    cfg = out.parent / f"cfg_{out.name}.toml"
+    cfg.write_text(CFG.format(str(reference).lower()))
+    return main(["reconstruct", str(sim / "session"), "-o", str(out), "--config", str(cfg), "--quiet", *extra])
+
+
+def _after_loss_error_mm(result, truth) -> np.ndarray:
+    t, T = read_tum(result / "camera_poses.txt")
+    loss = next(e for e in truth.faults if e["type"] == "loss")
+    err = []
+    for ti, Ti in zip(t, T):
+        k = int(np.argmin(np.abs(truth.t - ti)))
+        if ti >= loss["t_end"]:
+            err.append(1000 * np.linalg.norm(Ti[:3, 3] - truth.T_world_camera[k, :3, 3]))
+    return np.asarray(err)
+
+
+def test_reference_cancels_the_bias_without_registration(sim, tmp_path):
+    truth = load_truth(sim / "truth")
+    loss = next(e for e in truth.faults if e["type"] == "loss")
+    assert loss["magnitude_mm"] > 10          # seed 8: a 28 mm / 1 deg switching bias mid-scan
+    assert _reconstruct(sim, tmp_path / "with", True, "--frame", "reference") == 0
+    assert _reconstruct(sim, tmp_path / "without", False) == 0
+    rep = json.loads((tmp_path / "with" / "report.json").read_text())
+    assert rep["reference"]["used"] and rep["reference"]["frame_changes"] == 1
+    assert "reference" not in json.loads((tmp_path / "without" / "report.json").read_text())
+    with_ref = _after_loss_error_mm(tmp_path / "with", truth)
+    without = _after_loss_error_mm(tmp_path / "without", truth)
+    assert len(with_ref) >= 3 and np.median(with_ref) < 3.0 and np.median(without) > 10
+    # the exports are in the reference tracker's frame: the true reference sits at its origin
+    ob = json.loads((tmp_path / "with" / "obstacles.json").read_text())
+    assert ob["frame"] == "reference"
+    T_world_ref = np.asarray(json.loads((sim / "truth" / "reference.json").read_text())["T_world_reference"])
+    assert np.allclose(np.asarray(rep["reference"]["T_map_reference"]), T_world_ref, atol=3e-3)
+
+
+def test_moving_reference_is_warned_about_and_not_used(sim, caplog):
+    s = open_session(sim / "session")
+    ref = s.reference_poses
+    T = ref.T_tracking_tracker.copy()
+    T[:, 1, 3] += np.clip((ref.t - ref.t[len(ref.t) // 3]) / 1.5, 0, 1) * 0.006     # pushed 6 mm
+    s.reference_poses = PoseStream(ref.t, T, ref.valid)
+    with caplog.at_level(logging.WARNING):
+        view, analysis = apply_reference(s, Config())
+    assert view is s and not analysis.used and "moved" in analysis.reason
+    assert "reference tracker not used" in caplog.text
+
+
+def test_frame_reference_without_a_reference_is_one_line_error(sim, tmp_path, capsys):
+    cfg = Config()
+    cfg.obstacles.frame = "reference"
+    s = open_session(sim / "session")
+    s.reference_poses = None
+    with pytest.raises(Exception, match="frame reference needs a reference tracker"):
+        apply_reference(s, cfg)
+    assert _reconstruct(sim, tmp_path / "off", False, "--frame", "reference") != 0
+    err = capsys.readouterr().err
+    assert "frame reference" in err and "Traceback" not in err
+    assert not (tmp_path / "off" / "map.ply").exists()
