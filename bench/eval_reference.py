@@ -8,6 +8,10 @@ each with the reference used ([reference] enabled) and ignored. Figures per seed
 
     PYTHONPATH=. nice -n 10 python bench/eval_reference.py --seeds 101 102 103 104 105 --frames 60 \
         --work /tmp/eval-reference [--moves-mm 5]
+    PYTHONPATH=. nice -n 10 python bench/eval_reference.py --pair 201 9201 --frames 60 --work /tmp/eval-reference
+
+--pair: two sessions of cell SEED, the second recorded after a base-station re-solve (--resolve-seed):
+the largest corner distance between matched obstacle boxes in the reference frame (and in each map frame).
 
 Sessions are simulated once and reused from --work. Prints one table and writes WORK/results.json.
 """
@@ -92,15 +96,69 @@ def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float) -> dict:
     return row
 
 
+def _corners(box: dict) -> np.ndarray:
+    """(8, 3) corners of an obstacles.json box."""
+    T, h = np.asarray(box["T_world_box"]), 0.5 * np.asarray(box["size"])
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * h
+    return c @ T[:3, :3].T + T[:3, 3]
+
+
+def box_agreement(a: Path, b: Path) -> dict:
+    """Each box of a's obstacles.json matched to b's box with the nearest centre: the largest corner
+    distance (mm; corners matched to the nearest, so a box's symmetries do not count)."""
+    A = json.loads((a / "obstacles.json").read_text())["boxes"]
+    B = json.loads((b / "obstacles.json").read_text())["boxes"]
+    if not A or not B:
+        return {"boxes": [len(A), len(B)], "max_mm": float("nan")}
+    cb = np.array([np.asarray(x["T_world_box"])[:3, 3] for x in B])
+    per = []
+    for box in A:
+        k = int(np.argmin(np.linalg.norm(cb - np.asarray(box["T_world_box"])[:3, 3], axis=1)))
+        ca, cb_ = _corners(box), _corners(B[k])
+        d = np.linalg.norm(ca[:, None] - cb_[None], axis=2).min(axis=1)
+        per.append(1000 * float(d.max()))
+    return {"boxes": [len(A), len(B)], "max_mm": max(per), "median_mm": float(np.median(per)), "per_box_mm": per}
+
+
+def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict:
+    """Two sessions of cell `seed`, the second after a base-station re-solve: their boxes in the
+    reference frame (and, for contrast, in each one's map frame), registration on and off."""
+    sims = [work / f"pair{seed}_a", work / f"pair{seed}_r{resolve_seed}"]
+    for sim, extra in zip(sims, ([], ["--resolve-seed", str(resolve_seed)])):
+        if not (sim / "truth" / "truth.json").exists():
+            _scanmap(["simulate", str(sim), "--seed", str(seed), "--frames", str(frames), "--reference", "--quiet", *extra])
+    row = {"seed": seed, "resolve_seed": resolve_seed}
+    for reg in (False, True):
+        outs = {}
+        for frame in ("reference", "map"):
+            outs[frame] = []
+            for sim in sims:
+                out = work / f"{sim.name}_{'full' if reg else 'tracker'}_{frame}"
+                if not (out / "obstacles.json").exists():
+                    _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--frame", frame, "--quiet",
+                              "--config", str(_config(work / f"cfg_pair_{reg}.toml", reg, True))])
+                outs[frame].append(out)
+            row[f"{'full' if reg else 'tracker'}_{frame}"] = box_agreement(*outs[frame])
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105])
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--moves-mm", type=float, default=0.0, help="push the reference (bad input)")
     ap.add_argument("--work", default="/tmp/eval-reference")
+    ap.add_argument("--pair", type=int, nargs=2, metavar=("SEED", "RESOLVE_SEED"),
+                    help="instead: two sessions of one cell, the second after a base-station re-solve")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    if args.pair:
+        row = evaluate_pair(args.pair[0], args.pair[1], args.frames, work)
+        for k, v in row.items():
+            print(k, v if not isinstance(v, dict) else {x: v[x] for x in ("boxes", "max_mm", "median_mm") if x in v})
+        (work / f"pair{args.pair[0]}_{args.pair[1]}.json").write_text(json.dumps(row, indent=1))
+        return
     rows = []
     t0 = time.monotonic()
     for s in args.seeds:
