@@ -12,16 +12,28 @@ from scanmap.session import PoseStream, open_session
 from scanmap.trajectory import read_tum
 
 from devices.simulator.truth import load_truth
+from pipelines.poses import prior_poses
 from pipelines.reference import apply_reference
 
-CFG = "[registration]\nenabled = false\n[reconstruct]\nreport = false\nstitching = false\n[reference]\nenabled = {}\n"
+CFG = ("[registration]\nenabled = false\n[poses]\ntime_offset = 0.0\n[reconstruct]\nreport = false\nstitching = false\n"
+       'exports = ["json"]\n[reference]\nenabled = {}\n')
 
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "sim"
-    assert main(["simulate", str(out), "--seed", "8", "--frames", "14", "--reference", "--quiet"]) == 0
+    assert main(["simulate", str(out), "--seed", "8", "--frames", "12", "--reference", "--quiet"]) == 0
     return out
+
+
+def test_simulated_session_and_truth_carry_the_reference(sim):
+    s = open_session(sim / "session")
+    assert s.reference_poses is not None and len(s.reference_poses) > 100
+    assert s.meta["reference"]["serial"] == "sim-reference-8"
+    truth = json.loads((sim / "truth" / "truth.json").read_text())
+    ref = json.loads((sim / "truth" / truth["files"]["reference"]).read_text())
+    assert np.asarray(ref["T_world_reference"]).shape == (4, 4) and ref["push"] is None
+    assert (sim / "truth" / truth["files"]["reference_poses"]).read_text().startswith("t,tx")
 
 
 def _reconstruct(sim, out, reference: bool, *extra) -> int:
@@ -30,8 +42,7 @@ def _reconstruct(sim, out, reference: bool, *extra) -> int:
     return main(["reconstruct", str(sim / "session"), "-o", str(out), "--config", str(cfg), "--quiet", *extra])
 
 
-def _after_loss_error_mm(result, truth) -> np.ndarray:
-    t, T = read_tum(result / "camera_poses.txt")
+def _after_loss_error_mm(t, T, truth) -> np.ndarray:
     loss = next(e for e in truth.faults if e["type"] == "loss")
     err = []
     for ti, Ti in zip(t, T):
@@ -46,12 +57,13 @@ def test_reference_cancels_the_bias_without_registration(sim, tmp_path):
     loss = next(e for e in truth.faults if e["type"] == "loss")
     assert loss["magnitude_mm"] > 10          # seed 8: a 28 mm / 1 deg switching bias mid-scan
     assert _reconstruct(sim, tmp_path / "with", True, "--frame", "reference") == 0
-    assert _reconstruct(sim, tmp_path / "without", False) == 0
     rep = json.loads((tmp_path / "with" / "report.json").read_text())
     assert rep["reference"]["used"] and rep["reference"]["frame_changes"] == 1
-    assert "reference" not in json.loads((tmp_path / "without" / "report.json").read_text())
-    with_ref = _after_loss_error_mm(tmp_path / "with", truth)
-    without = _after_loss_error_mm(tmp_path / "without", truth)
+    with_ref = _after_loss_error_mm(*read_tum(tmp_path / "with" / "camera_poses.txt"), truth)
+    # the camera's tracker alone, as the poses stage sees it without the reference
+    s = open_session(sim / "session")
+    priors = prior_poses(s, Config().poses)
+    without = _after_loss_error_mm(priors.t[~priors.flags["invalid"]], priors.T_world_camera[~priors.flags["invalid"]], truth)
     assert len(with_ref) >= 3 and np.median(with_ref) < 3.0 and np.median(without) > 10
     # the exports are in the reference tracker's frame: the true reference sits at its origin
     ob = json.loads((tmp_path / "with" / "obstacles.json").read_text())

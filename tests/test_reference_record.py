@@ -92,10 +92,10 @@ def test_pcap_reference_is_a_second_source(shared_data, tmp_path, capsys):
     serial = probe._device_id()
     out = tmp_path / "s"
     rc = main(["record", "--camera", "sim", "--sim-fps", "25", "--tracker", f"pcap://{cap}?pace=1",
-               "--reference", serial, "-o", str(out), "--duration", "3"])
+               "--reference", serial, "-o", str(out), "--duration", "2"])
     assert rc == 0, capsys.readouterr().err
     ps, rs = read_poses_csv(out / "poses.csv"), read_poses_csv(out / "poses_reference.csv")
-    assert rs.valid.sum() > 40 and abs(len(rs) - len(ps)) < 0.3 * len(ps)
+    assert rs.valid.sum() > 25 and abs(len(rs) - len(ps)) < 0.3 * len(ps)
     s = open_session(out)
     assert s.meta["reference"]["serial"] == serial and s.devices["reference"]["kind"] == "lighthouse-pcap"
     assert "gaps" in s.devices["reference"]

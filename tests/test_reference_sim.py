@@ -1,12 +1,8 @@
 """The simulator's reference tracker (devices/simulator/reference.py, `simulate --reference`)."""
-import json
-
 import numpy as np
 
 from scanmap import geometry
-from scanmap.cli import main
 from scanmap.config import SimulatorConfig
-from scanmap.session import open_session
 
 from devices.simulator.reference import reference_stream
 from devices.simulator.scan import make_rig
@@ -55,14 +51,3 @@ def test_pushed_reference_truth():
     for e in (e for e in rig.events if e.type == "loss"):
         assert push["t_end"] < e.t_start or push["t_start"] > e.t_end    # pushed while it tracks
 
-
-def test_simulate_reference_cli(tmp_path):
-    out = tmp_path / "sim"
-    assert main(["simulate", str(out), "--frames", "3", "--seed", "4", "--reference", "--quiet"]) == 0
-    s = open_session(out / "session")
-    assert s.reference_poses is not None and len(s.reference_poses) > 100
-    assert s.meta["reference"]["serial"] == "sim-reference-4"
-    truth = json.loads((out / "truth" / "truth.json").read_text())
-    ref = json.loads((out / "truth" / truth["files"]["reference"]).read_text())
-    assert np.asarray(ref["T_world_reference"]).shape == (4, 4) and ref["push"] is None
-    assert (out / "truth" / truth["files"]["reference_poses"]).read_text().startswith("t,tx")

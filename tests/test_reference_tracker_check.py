@@ -13,22 +13,22 @@ from pipelines.tracker_check import check_reference, format_reference_summary
 
 
 def _pair(bias_mm=25.0, push_mm=0.0, seed=0, jitter_mm=0.3):
-    """A camera tracker and a reference, both at rest 3 m apart, for 60 s at 250 Hz, with a loss at 30 s
+    """A camera tracker and a reference, both at rest 3 m apart, for 30 s at 250 Hz, with a loss at 15 s
     after which both see the same change of frame."""
     rng = np.random.default_rng(seed)
-    t = np.arange(0, 60, 1 / 250)
+    t = np.arange(0, 30, 1 / 250)
     B = np.eye(4)
     B[:3, 3] = np.array([1.0, -0.5, 0.3]) / np.linalg.norm([1.0, -0.5, 0.3]) * bias_mm / 1000
     B[:3, :3] = Rotation.from_rotvec([0, 0, np.deg2rad(0.5)]).as_matrix()
-    after = (t >= 31.0)[:, None, None]
+    after = (t >= 16.0)[:, None, None]
     Bt = np.where(after, B, np.eye(4))
     cam = Bt @ np.tile(geometry.make_T(np.eye(3), [1.0, 0.5, 1.2]), (len(t), 1, 1))
     ref = Bt @ np.tile(geometry.make_T(np.eye(3), [-2.0, 1.5, 1.5]), (len(t), 1, 1))
     if push_mm:
-        ref[:, 1, 3] += np.clip((t - 40) / 2, 0, 1) * push_mm / 1000
+        ref[:, 1, 3] += np.clip((t - 20) / 2, 0, 1) * push_mm / 1000
     for T in (cam, ref):
         T[:, :3, 3] += rng.normal(0, jitter_mm / 1000, (len(t), 3))
-    valid = ~((t >= 30.0) & (t < 31.0))
+    valid = ~((t >= 15.0) & (t < 16.0))
     return PoseStream(t, cam, valid), PoseStream(t, ref, np.ones(len(t), bool))
 
 
