@@ -46,7 +46,8 @@ class ReferenceSegment:
     samples: int
     noise_mm: float                 # RMS of the clean samples' distance to the pose (robust)
     noise_deg: float
-    moved_mm: float = 0.0           # largest distance of the smoothed position (smooth_s) to the pose
+    moved_mm: float = 0.0           # largest distance of the smoothed position (smooth_s) to its median
+    jitter_mm: float = 0.0          # RMS of the clean samples about their running median (smooth_s): the noise
     drift_mm_per_min: float = 0.0   # slope of a straight line through the clean positions
     change_mm: float = 0.0          # the change of frame from the previous segment, largest at the camera
     change_deg: float = 0.0
@@ -71,13 +72,14 @@ class ReferenceAnalysis:
     noise_mm: float = float("nan")
     noise_deg: float = float("nan")
     moved_mm: float = 0.0
+    jitter_mm: float = float("nan")
     T_map_reference: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         count = lambda kind: sum(e.kind == kind for e in self.events)
         return {"used": self.used, "reason": self.reason, "serial": self.serial,
                 "noise_mm": _finite(self.noise_mm), "noise_deg": _finite(self.noise_deg),
-                "moved_mm": _finite(self.moved_mm), "jumps": count("jump"), "steps": count("step"),
+                "moved_mm": _finite(self.moved_mm), "jitter_mm": _finite(self.jitter_mm), "jumps": count("jump"), "steps": count("step"),
                 "losses": count("loss"), "frame_changes": max(0, len(self.segments) - 1),
                 "segments": [s.to_dict() for s in self.segments], "events": [e.to_dict() for e in self.events],
                 "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist()}
@@ -174,14 +176,18 @@ def frame_change(T_a: np.ndarray, T_b: np.ndarray, p_cam: np.ndarray) -> tuple[n
 
 
 def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceConfig) -> None:
-    """Fill the segment's moved_mm (smoothed position's largest distance to its pose) and drift."""
+    """Fill the segment's moved_mm (the smoothed position's largest distance to its median: a push
+    anywhere in the segment counts in full), its jitter and its drift."""
     idx = seg._idx
     p = T[idx, :3, 3]
     ts = t[idx]
     bins = np.floor((ts - ts[0]) / cfg.smooth_s).astype(int)
-    centres = [np.median(p[bins == b], axis=0) for b in np.unique(bins) if (bins == b).sum() >= 3]
-    if centres:
-        seg.moved_mm = 1000 * float(np.linalg.norm(np.asarray(centres) - seg.T_tracking_reference[:3, 3], axis=1).max())
+    counts = np.bincount(bins)
+    per_window = max(3, int(np.median(counts[counts > 0])))
+    seg.jitter_mm = 1000 * stream_noise_m(p, per_window)
+    centres = np.asarray([np.median(p[bins == b], axis=0) for b in np.flatnonzero(counts >= 3)])
+    if len(centres):
+        seg.moved_mm = 1000 * float(np.linalg.norm(centres - np.median(centres, axis=0), axis=1).max())
     if ts[-1] - ts[0] > 2 * cfg.smooth_s:
         slope = np.polyfit(ts - ts[0], p, 1)[0]
         seg.drift_mm_per_min = 60_000 * float(np.linalg.norm(slope))
@@ -289,18 +295,19 @@ def analyse_reference(ref: PoseStream, cam: PoseStream, cfg: ReferenceConfig, t_
     out.noise_mm = float(np.sqrt(np.average([s.noise_mm ** 2 for s in segs], weights=w)))
     out.noise_deg = float(np.sqrt(np.average([s.noise_deg ** 2 for s in segs], weights=w)))
     out.moved_mm = max(s.moved_mm for s in segs)
-    tol = max(cfg.move_tol_mm, out.noise_mm)
+    out.jitter_mm = float(np.sqrt(np.average([s.jitter_mm ** 2 for s in segs], weights=w)))
+    tol = max(cfg.move_tol_mm, out.jitter_mm)
     if out.moved_mm > tol:
         s = max(segs, key=lambda s: s.moved_mm)
-        problems.append(f"its smoothed position strayed {s.moved_mm:.1f} mm from its pose between t = "
-                        f"{s.t_start:.2f} s and {s.t_end:.2f} s (noise {out.noise_mm:.2f} mm, tolerance {tol:.2f} mm)")
+        problems.append(f"its smoothed position strayed {s.moved_mm:.1f} mm from its median between t = "
+                        f"{s.t_start:.2f} s and {s.t_end:.2f} s (noise {out.jitter_mm:.2f} mm, tolerance {tol:.2f} mm)")
     if problems:
         out.reason = "the reference moved: " + "; ".join(problems)
         return out
     k0 = int(np.searchsorted(_change_times(segs), t_first, side="right"))
     out.T_map_reference = segs[k0].T_tracking_reference.copy()
     out.used = True
-    out.reason = f"{len(segs)} tracking frame(s), noise {out.noise_mm:.2f} mm"
+    out.reason = f"{len(segs)} tracking frame(s), noise {out.jitter_mm:.2f} mm, moved at most {out.moved_mm:.2f} mm"
     return out
 
 
