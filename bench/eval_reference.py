@@ -43,8 +43,9 @@ def _scanmap(args: list[str]) -> float:
 
 
 def _config(path: Path, registration: bool, reference: bool) -> Path:
+    # the simulated camera has no time offset (latency 0): the estimate is skipped to save CPU
     path.write_text(f"[registration]\nenabled = {str(registration).lower()}\n[reference]\nenabled = {str(reference).lower()}\n"
-                    "[reconstruct]\nreport = false\nstitching = false\n")
+                    "[poses]\ntime_offset = 0.0\n[reconstruct]\nreport = false\nstitching = false\n")
     return path
 
 
@@ -71,7 +72,7 @@ def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> d
     return {"losses": out, "max_mm": max((o.get("max_mm", np.nan) for o in out), default=np.nan)}
 
 
-def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float) -> dict:
+def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float, variants=tuple(VARIANTS)) -> dict:
     from devices.simulator.truth import load_truth
     from pipelines.evaluate import evaluate, load_result
 
@@ -82,7 +83,8 @@ def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float) -> dict:
         cpu["simulate"] = _scanmap(args + (["--reference-moves-mm", str(moves_mm)] if moves_mm else []))
     truth = load_truth(sim / "truth")
     row = {"seed": seed, "frames": frames, "cpu_s": cpu, "variants": {}}
-    for name, (reg, ref) in VARIANTS.items():
+    for name in variants:
+        reg, ref = VARIANTS[name]
         out = work / f"out{seed}{'_m' if moves_mm else ''}_{name}"
         cfg = _config(work / f"cfg_{name}.toml", reg, ref)
         if not (out / "camera_poses.txt").exists():
@@ -148,6 +150,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--moves-mm", type=float, default=0.0, help="push the reference (bad input)")
     ap.add_argument("--work", default="/tmp/eval-reference")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--pair", type=int, nargs=2, metavar=("SEED", "RESOLVE_SEED"),
                     help="instead: two sessions of one cell, the second after a base-station re-solve")
     args = ap.parse_args()
@@ -162,14 +165,16 @@ def main() -> None:
     rows = []
     t0 = time.monotonic()
     for s in args.seeds:
-        rows.append(evaluate_seed(s, args.frames, work, args.moves_mm))
+        rows.append(evaluate_seed(s, args.frames, work, args.moves_mm, args.variants))
         r = rows[-1]
         cells = []
         for name, v in r["variants"].items():
             cells.append(f"{name}: after-loss max {v['after_loss']['max_mm']:.2f} mm, rmse {v['rmse_mm'] or float('nan'):.2f} mm"
-                         f"{' (ref used)' if v['reference']['used'] else ''}")
+                         f"{' (ref used)' if v['reference']['used'] else ''}"
+                         f"{'' if v['reference']['used'] or v['reference']['reason'] is None else ' (ref NOT used: ' + v['reference']['reason'][:90] + ')'}")
         print(f"seed {s}: " + "; ".join(cells), flush=True)
-        print(f"   losses: {[(round(o['bias_mm'], 1), round(o.get('bias_deg', 0), 2)) for o in r['variants']['tracker']['after_loss']['losses']]}"
+        first = next(iter(r["variants"].values()))
+        print(f"   losses: {[(round(o['bias_mm'], 1), round(o.get('bias_deg', 0), 2)) for o in first['after_loss']['losses']]}"
               f"  cpu {r['cpu_s']}", flush=True)
     (work / "results.json").write_text(json.dumps(rows, indent=1, default=float))
     print(f"wall {time.monotonic() - t0:.0f} s; wrote {work / 'results.json'}")
