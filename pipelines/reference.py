@@ -256,13 +256,15 @@ def _segments(ref: PoseStream, cam: PoseStream, clean: np.ndarray, breaks: list[
         B, at_cam, d_ref, ang = frame_change(prev.T_tracking_reference, seg.T_tracking_reference, p_cam)
         (se_pa, se_ra), (se_pb, se_rb) = _standard_error(prev), _standard_error(seg)
         se_p, se_r = np.hypot(se_pa, se_pb), np.hypot(se_ra, se_rb)
-        if at_cam < cfg.change_tol_mm or (d_ref < 4 * se_p and ang < 4 * se_r):
+        same = at_cam < cfg.change_tol_mm or (d_ref < 4 * se_p and ang < 4 * se_r)
+        cause = None if same else _explain(prev, seg, cam, cam_losses, B, cfg)
+        if same or (cause is None and at_cam <= cfg.move_tol_mm):
+            # one frame; an unexplained change this small is the reference's wander, not a move
             merged = _segment(T, t, np.concatenate([prev._idx, seg._idx]), cfg)   # the same frame
             merged.change_mm, merged.change_deg, merged.cause, merged.t_change = (
                 prev.change_mm, prev.change_deg, prev.cause, prev.t_change)
             segs[-1] = merged
             continue
-        cause = _explain(prev, seg, cam, cam_losses, B, cfg)
         if cause is None:
             problems.append(f"it moved by {d_ref:.1f} mm / {ang:.2f} deg between t = {prev.t_end:.2f} s and "
                             f"{seg.t_start:.2f} s while the camera's tracker kept its frame")

@@ -43,3 +43,14 @@ def test_a_real_tracker_pushed_is_reported(streams, push_mm):
     T[:, 0, 3] += np.clip((ref.t - t_mid) / 1.0, 0, 1) * push_mm / 1000
     a = analyse_reference(PoseStream(ref.t, T, ref.valid), cam, ReferenceConfig(), float(cam.t[0]))
     assert not a.used and "moved" in a.reason
+
+
+def test_an_occlusion_of_the_real_reference_is_no_change_of_frame(streams):
+    """Its pose before and after an occlusion differs by its wander: no re-solve, no move."""
+    ref, cam = streams["T20"], streams["HMD"]
+    valid = ref.valid.copy()
+    for a in (8.0, 12.5):
+        valid[(ref.t > a) & (ref.t < a + 0.8)] = False
+    a = analyse_reference(PoseStream(ref.t, ref.T_tracking_tracker, valid), cam, ReferenceConfig(), float(cam.t[0]))
+    assert a.used, a.reason
+    assert len(a.segments) == 1 and [e.kind for e in a.events].count("loss") == 2
