@@ -26,12 +26,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.ndimage import median_filter
+from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
 from scanmap import geometry
 from scanmap.config import Config, ReferenceConfig
 from scanmap.errors import ScanmapError, warn
-from scanmap.faults import FaultEvent, find_holds, find_losses, line_fit_at, pair_jumps, step_edges
+from scanmap.faults import FaultEvent, find_holds, find_losses, line_fit_at, pair_jumps, runs, step_edges
 from scanmap.session import PoseStream
 
 STEP_WINDOW = 12        # samples of the straight-line fits either side of a step (as pipelines.poses)
@@ -46,7 +47,8 @@ class ReferenceSegment:
     samples: int
     noise_mm: float                 # RMS of the clean samples' distance to the pose (robust)
     noise_deg: float
-    moved_mm: float = 0.0           # largest distance of the smoothed position (smooth_s) to its median
+    moved_mm: float = 0.0           # largest distance between two smoothed positions (smooth_s) of the segment
+    move_tol_mm: float = 0.0        # moved_mm above this is a move: move_tol, the jitter or the smoothed noise
     jitter_mm: float = 0.0          # RMS of the clean samples about their running median (smooth_s): the noise
     drift_mm_per_min: float = 0.0   # slope of a straight line through the clean positions
     change_mm: float = 0.0          # the change of frame from the previous segment, largest at the camera
@@ -175,22 +177,67 @@ def frame_change(T_a: np.ndarray, T_b: np.ndarray, p_cam: np.ndarray) -> tuple[n
     return B, 1000 * float(at_cam.max(initial=0.0)), d_ref, ang
 
 
-def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceConfig) -> None:
-    """Fill the segment's moved_mm (the smoothed position's largest distance to its median: a push
-    anywhere in the segment counts in full), its jitter and its drift."""
+def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceConfig,
+            jump_max_s: float) -> list[FaultEvent]:
+    """Fill the segment's jitter, drift and moved_mm: the largest distance between two of its smoothed
+    positions (windows of smooth_s), so a push anywhere in the segment counts in full. An excursion
+    beyond max(move_tol, jitter) that returns within jump_max_s and touches neither end of the segment is a
+    jump too small for the step test: returned as an event, not counted as a move."""
     idx = seg._idx
     p = T[idx, :3, 3]
     ts = t[idx]
-    bins = np.floor((ts - ts[0]) / cfg.smooth_s).astype(int)
+    # windows of smooth_s, or of 60 samples at low rates (the median of fewer wanders with the jitter)
+    win_s = max(cfg.smooth_s, 60 * float(np.median(np.diff(ts))) if len(ts) > 1 else cfg.smooth_s)
+    bins = np.floor((ts - ts[0]) / win_s).astype(int)
     counts = np.bincount(bins)
     per_window = max(3, int(np.median(counts[counts > 0])))
     seg.jitter_mm = 1000 * stream_noise_m(p, per_window)
-    centres = np.asarray([np.median(p[bins == b], axis=0) for b in np.flatnonzero(counts >= 3)])
-    if len(centres):
-        seg.moved_mm = 1000 * float(np.linalg.norm(centres - np.median(centres, axis=0), axis=1).max())
     if ts[-1] - ts[0] > 2 * cfg.smooth_s:
         slope = np.polyfit(ts - ts[0], p, 1)[0]
         seg.drift_mm_per_min = 60_000 * float(np.linalg.norm(slope))
+    full = np.flatnonzero(counts >= 3)
+    if not len(full):
+        return []
+    centres = np.asarray([np.median(p[bins == b], axis=0) for b in full])
+    dev = 1000 * np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
+    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres))
+    tol = seg.move_tol_mm
+    persistent = np.ones(len(dev), bool)
+    events = []
+    for a, b in runs(dev > tol):
+        t0, t1 = ts[0] + full[a] * win_s, ts[0] + (full[b - 1] + 1) * win_s
+        if a > 0 and b < len(dev) and t1 - t0 <= jump_max_s:
+            persistent[a:b] = False
+            events.append(FaultEvent("jump", float(t0), float(t1), size_mm=float(dev[a:b].max()),
+                                     note="smoothed excursion below the step threshold"))
+    # the diameter of the smoothed positions: a push counts in full wherever the median falls
+    c = centres[persistent][:: max(1, int(persistent.sum()) // 1500)]
+    seg.moved_mm = 1000 * float(pdist(c).max(initial=0.0)) if len(c) > 1 else 0.0
+    return events
+
+
+def _diameter_noise_mm(centres: np.ndarray) -> float:
+    """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone: their
+    scatter from consecutive differences (a push is one difference among many), grown with k as the
+    largest of k^2 / 2 distances does."""
+    if len(centres) < 4:
+        return 0.0
+    sigma = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
+    return 1000 * float(np.sqrt(np.sum(sigma ** 2)) * 2.5 * np.sqrt(np.log(len(centres)) + 1))
+
+
+def _refit_without(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, events: list[FaultEvent],
+                   cfg: ReferenceConfig) -> None:
+    """The segment's pose again, without the samples of its excursions (in place)."""
+    ts = t[seg._idx]
+    keep = np.ones(len(ts), bool)
+    for e in events:
+        keep &= ~((ts >= e.t_start) & (ts < e.t_end))
+    if keep.sum() >= cfg.min_samples:
+        T_est, inl, noise_m, noise_deg = robust_pose(T[seg._idx[keep]], cfg.outlier_mm / 1000)
+        seg.T_tracking_reference, seg.noise_mm, seg.noise_deg = T_est, 1000 * noise_m, noise_deg
+        seg._idx = seg._idx[keep][inl]
+        seg.samples = len(seg._idx)
 
 
 # ------------------------------------------------------------------------------ changes of tracking frame
@@ -292,16 +339,21 @@ def analyse_reference(ref: PoseStream, cam: PoseStream, cfg: ReferenceConfig, t_
         out.reason = f"no stretch of {cfg.min_samples} clean reference samples"
         return out
     for s in segs:
-        _motion(s, ref.T_tracking_tracker, ref.t, cfg)
+        excursions = _motion(s, ref.T_tracking_tracker, ref.t, cfg, jump_max_s)
+        if excursions:
+            _refit_without(s, ref.T_tracking_tracker, ref.t, excursions, cfg)
+        events += excursions
+    out.events = sorted(events, key=lambda e: e.t_start)
     w = np.array([s.samples for s in segs], float)
     out.noise_mm = float(np.sqrt(np.average([s.noise_mm ** 2 for s in segs], weights=w)))
     out.noise_deg = float(np.sqrt(np.average([s.noise_deg ** 2 for s in segs], weights=w)))
     out.moved_mm = max(s.moved_mm for s in segs)
     out.jitter_mm = float(np.sqrt(np.average([s.jitter_mm ** 2 for s in segs], weights=w)))
-    tol = max(cfg.move_tol_mm, out.jitter_mm)
-    if out.moved_mm > tol:
-        s = max(segs, key=lambda s: s.moved_mm)
-        problems.append(f"its smoothed position strayed {s.moved_mm:.1f} mm from its median between t = "
+    moving = [s for s in segs if s.moved_mm > s.move_tol_mm]
+    if moving:
+        s = max(moving, key=lambda s: s.moved_mm)
+        tol = s.move_tol_mm
+        problems.append(f"its smoothed position moved {s.moved_mm:.1f} mm between t = "
                         f"{s.t_start:.2f} s and {s.t_end:.2f} s (noise {out.jitter_mm:.2f} mm, tolerance {tol:.2f} mm)")
     if problems:
         out.reason = "the reference moved: " + "; ".join(problems)
