@@ -1,8 +1,10 @@
 """Issue 20's evaluation: a static reference tracker against the switching bias.
 
 For each seed: `scanmap simulate --reference` (faults "all": a loss with a switching bias of 3-30 mm /
-0.05-1 deg, jumps, holds, drift, random timing), then four reconstructions: registration off / on,
-each with the reference used ([reference] enabled) and ignored. Figures per seed and variant:
+0.05-1 deg, jumps, holds, drift, random timing), then four variants: registration off / on, each with the
+reference used ([reference] enabled) and ignored. Registration off is what `reconstruct` writes as
+camera_poses.txt then (the poses stage's priors), computed without building the map; registration on
+is the whole `scanmap reconstruct`. Figures per seed and variant:
 - after_loss_mm: the camera position error of the frames in the 2 s after each loss (max and median);
 - rmse_mm: the position RMSE over all frames the result kept (scanmap evaluate's pose metrics).
 
@@ -49,6 +51,28 @@ def _config(path: Path, registration: bool, reference: bool) -> Path:
     return path
 
 
+def tracker_only(session_dir: Path, out: Path, reference: bool) -> float:
+    """What `reconstruct` with registration off writes as camera_poses.txt (the poses stage's priors of
+    the frames with a pose), without building the map: camera_poses.txt and report.json's reference
+    section in `out`. Returns its CPU seconds."""
+    from pipelines.poses import prior_poses
+    from pipelines.reconstruct import select_frames, write_tum
+    from pipelines.reference import apply_reference
+    from scanmap.config import Config
+    from scanmap.session import open_session
+
+    t0 = time.process_time()
+    cfg = Config()
+    cfg.reference.enabled = reference
+    view, analysis = apply_reference(select_frames(open_session(session_dir), cfg.reconstruct), cfg)
+    priors = prior_poses(view, cfg.poses)
+    ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]      # as registration.py's tracker-only path
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "camera_poses.txt", priors.t[ok], priors.T_world_camera[ok])
+    (out / "report.json").write_text(json.dumps({"reference": analysis.to_dict() if analysis else {}}, default=float))
+    return time.process_time() - t0
+
+
 def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> dict:
     """Camera position errors (mm) of the result's frames in the window after each loss of tracking."""
     from devices.simulator.truth import load_truth
@@ -87,8 +111,11 @@ def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float, variants=
         reg, ref = VARIANTS[name]
         out = work / f"out{seed}{'_m' if moves_mm else ''}_{name}"
         cfg = _config(work / f"cfg_{name}.toml", reg, ref)
-        if not (out / "camera_poses.txt").exists():
-            cpu[name] = _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--config", str(cfg), "--quiet"])
+        if not (out / "report.json").exists():
+            if reg:
+                cpu[name] = _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--config", str(cfg), "--quiet"])
+            else:
+                cpu[name] = tracker_only(sim / "session", out, ref)
         ev = evaluate(load_result(out), truth)
         rep = json.loads((out / "report.json").read_text())
         row["variants"][name] = {"after_loss": after_loss_errors(out, sim / "truth"),
@@ -105,11 +132,19 @@ def _corners(box: dict) -> np.ndarray:
     return c @ T[:3, :3].T + T[:3, 3]
 
 
-def box_agreement(a: Path, b: Path) -> dict:
+def _boxes(result: Path, in_map: bool) -> list[dict]:
+    boxes = json.loads((result / "obstacles.json").read_text())["boxes"]
+    if not in_map:
+        return boxes
+    T_map_ref = np.asarray(json.loads((result / "report.json").read_text())["reference"]["T_map_reference"])
+    return [{**b, "T_world_box": (T_map_ref @ np.asarray(b["T_world_box"])).tolist()} for b in boxes]
+
+
+def box_agreement(a: Path, b: Path, in_map: bool = False) -> dict:
     """Each box of a's obstacles.json matched to b's box with the nearest centre: the largest corner
-    distance (mm; corners matched to the nearest, so a box's symmetries do not count)."""
-    A = json.loads((a / "obstacles.json").read_text())["boxes"]
-    B = json.loads((b / "obstacles.json").read_text())["boxes"]
+    distance (mm; corners matched to the nearest, so a box's symmetries do not count). in_map: both
+    moved from the reference frame into their own map frames first."""
+    A, B = _boxes(a, in_map), _boxes(b, in_map)
     if not A or not B:
         return {"boxes": [len(A), len(B)], "max_mm": float("nan")}
     cb = np.array([np.asarray(x["T_world_box"])[:3, 3] for x in B])
@@ -123,24 +158,23 @@ def box_agreement(a: Path, b: Path) -> dict:
 
 
 def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict:
-    """Two sessions of cell `seed`, the second after a base-station re-solve: their boxes in the
-    reference frame (and, for contrast, in each one's map frame), registration on and off."""
+    """Two sessions of cell `seed`, the second after a base-station re-solve, each through the whole
+    `scanmap reconstruct --frame reference`: their boxes in the reference frame, and for contrast in
+    each one's map frame (the same boxes moved by the report's T_map_reference)."""
     sims = [work / f"pair{seed}_a", work / f"pair{seed}_r{resolve_seed}"]
+    outs = []
     for sim, extra in zip(sims, ([], ["--resolve-seed", str(resolve_seed)])):
         if not (sim / "truth" / "truth.json").exists():
             _scanmap(["simulate", str(sim), "--seed", str(seed), "--frames", str(frames), "--reference", "--quiet", *extra])
-    row = {"seed": seed, "resolve_seed": resolve_seed}
-    for reg in (False, True):
-        outs = {}
-        for frame in ("reference", "map"):
-            outs[frame] = []
-            for sim in sims:
-                out = work / f"{sim.name}_{'full' if reg else 'tracker'}_{frame}"
-                if not (out / "obstacles.json").exists():
-                    _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--frame", frame, "--quiet",
-                              "--config", str(_config(work / f"cfg_pair_{reg}.toml", reg, True))])
-                outs[frame].append(out)
-            row[f"{'full' if reg else 'tracker'}_{frame}"] = box_agreement(*outs[frame])
+        out = work / f"{sim.name}_full_reference"
+        if not (out / "report.json").exists():
+            _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--frame", "reference", "--quiet",
+                      "--config", str(_config(work / "cfg_pair.toml", True, True))])
+        outs.append(out)
+    row = {"seed": seed, "resolve_seed": resolve_seed, "reference_frame": box_agreement(*outs),
+           "map_frame": box_agreement(*outs, in_map=True)}
+    row["references"] = [{k: json.loads((o / "report.json").read_text())["reference"][k]
+                          for k in ("used", "reason", "frame_changes")} for o in outs]
     return row
 
 
