@@ -157,6 +157,40 @@ def box_agreement(a: Path, b: Path, in_map: bool = False) -> dict:
     return {"boxes": [len(A), len(B)], "max_mm": max(per), "median_mm": float(np.median(per)), "per_box_mm": per}
 
 
+def _T_ref_map(result: Path) -> np.ndarray:
+    return np.linalg.inv(np.asarray(json.loads((result / "report.json").read_text())["reference"]["T_map_reference"]))
+
+
+def map_agreement(a: Path, b: Path) -> dict:
+    """Nearest-neighbour distances (mm) from a's map.ply to b's, in the reference frame and, for
+    contrast, each in its own map frame."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    pts = [np.asarray(o3d.io.read_point_cloud(str(r / "map.ply")).points) for r in (a, b)]
+    out = {}
+    for name, Ts in (("reference_frame", [_T_ref_map(a), _T_ref_map(b)]), ("map_frames", [np.eye(4)] * 2)):
+        pa, pb = (p @ T[:3, :3].T + T[:3, 3] for p, T in zip(pts, Ts))
+        d = 1000 * cKDTree(pb).query(pa)[0]
+        out[name] = {"median_mm": float(np.median(d)), "p90_mm": float(np.percentile(d, 90))}
+    return out
+
+
+def camera_error_in_reference(sim: Path, result: Path) -> dict:
+    """The result's camera positions in the reference frame against the truth's (mm)."""
+    from devices.simulator.truth import load_truth
+    from scanmap.trajectory import read_tum
+
+    truth = load_truth(sim / "truth")
+    T_world_ref = np.asarray(json.loads((sim / "truth" / "reference.json").read_text())["T_world_reference"])
+    t, T = read_tum(result / "camera_poses.txt")
+    idx = [int(np.argmin(np.abs(truth.t - ti))) for ti in t]
+    est = _T_ref_map(result) @ T
+    true = np.linalg.inv(T_world_ref) @ truth.T_world_camera[idx]
+    e = 1000 * np.linalg.norm(est[:, :3, 3] - true[:, :3, 3], axis=1)
+    return {"median_mm": float(np.median(e)), "max_mm": float(e.max())}
+
+
 def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict:
     """Two sessions of cell `seed`, the second after a base-station re-solve, each through the whole
     `scanmap reconstruct --frame reference`: their boxes in the reference frame, and for contrast in
@@ -172,7 +206,8 @@ def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict
                       "--config", str(_config(work / "cfg_pair.toml", True, True))])
         outs.append(out)
     row = {"seed": seed, "resolve_seed": resolve_seed, "reference_frame": box_agreement(*outs),
-           "map_frame": box_agreement(*outs, in_map=True)}
+           "map_frame": box_agreement(*outs, in_map=True), "maps": map_agreement(*outs),
+           "camera_in_reference_mm": [camera_error_in_reference(sim, out) for sim, out in zip(sims, outs)]}
     row["references"] = [{k: json.loads((o / "report.json").read_text())["reference"][k]
                           for k in ("used", "reason", "frame_changes")} for o in outs]
     return row
@@ -193,7 +228,7 @@ def main() -> None:
     if args.pair:
         row = evaluate_pair(args.pair[0], args.pair[1], args.frames, work)
         for k, v in row.items():
-            print(k, v if not isinstance(v, dict) else {x: v[x] for x in ("boxes", "max_mm", "median_mm") if x in v})
+            print(k, v if not isinstance(v, dict) or "boxes" not in v else {x: v[x] for x in ("boxes", "max_mm", "median_mm")})
         (work / f"pair{args.pair[0]}_{args.pair[1]}.json").write_text(json.dumps(row, indent=1))
         return
     rows = []
