@@ -5,7 +5,8 @@ For each seed: `scanmap simulate --reference` (faults "all": a loss with a switc
 reference used ([reference] enabled) and ignored. Registration off is what `reconstruct` writes as
 camera_poses.txt then (the poses stage's priors), computed without building the map; registration on
 is the whole `scanmap reconstruct`. Figures per seed and variant:
-- after_loss_mm: the camera position error of the frames in the 2 s after each loss (max and median);
+- after_loss: the camera position error of the frames in the 2 s after each loss (max and median), and
+  its max over those frames in no other fault of the camera's tracker (truth "after_loss" segment);
 - rmse_mm: the position RMSE over all frames the result kept (scanmap evaluate's pose metrics).
 
     PYTHONPATH=. nice -n 10 python bench/eval_reference.py --seeds 101 102 103 104 105 --frames 60 \
@@ -82,6 +83,7 @@ def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> d
     t_est, T_est = read_tum(result / "camera_poses.txt")
     lat = float(truth.meta["settings"].get("latency_ms", 0.0)) / 1000
     out = []
+    clean_after = truth.frame_segments()["after_loss"]     # biased frames in no other fault of the camera's
     for e in (e for e in truth.faults if e["type"] == "loss"):
         m_true = (truth.t - lat >= e["t_end"]) & (truth.t - lat < e["t_end"] + window_s)
         t_sel = truth.t[m_true]
@@ -91,9 +93,12 @@ def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> d
             out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "frames": 0})
             continue
         err = 1000 * np.linalg.norm(T_est[idx[ok], :3, 3] - truth.T_world_camera[m_true][ok][:, :3, 3], axis=1)
+        clean = clean_after[m_true][ok]
         out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "bias_deg": e["magnitude_deg"],
-                    "frames": int(ok.sum()), "max_mm": float(err.max()), "median_mm": float(np.median(err))})
-    return {"losses": out, "max_mm": max((o.get("max_mm", np.nan) for o in out), default=np.nan)}
+                    "frames": int(ok.sum()), "max_mm": float(err.max()), "median_mm": float(np.median(err)),
+                    "clean_frames": int(clean.sum()), "clean_max_mm": float(err[clean].max()) if clean.any() else np.nan})
+    return {"losses": out, "max_mm": max((o.get("max_mm", np.nan) for o in out), default=np.nan),
+            "clean_max_mm": max((o.get("clean_max_mm", np.nan) for o in out), default=np.nan)}
 
 
 def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float, variants=tuple(VARIANTS)) -> dict:
@@ -238,7 +243,7 @@ def main() -> None:
         r = rows[-1]
         cells = []
         for name, v in r["variants"].items():
-            cells.append(f"{name}: after-loss max {v['after_loss']['max_mm']:.2f} mm, rmse {v['rmse_mm'] or float('nan'):.2f} mm"
+            cells.append(f"{name}: after-loss max {v['after_loss']['max_mm']:.2f} mm (clean {v['after_loss']['clean_max_mm']:.2f}), rmse {v['rmse_mm'] or float('nan'):.2f} mm"
                          f"{' (ref used)' if v['reference']['used'] else ''}"
                          f"{'' if v['reference']['used'] or v['reference']['reason'] is None else ' (ref NOT used: ' + v['reference']['reason'][:90] + ')'}")
         print(f"seed {s}: " + "; ".join(cells), flush=True)
