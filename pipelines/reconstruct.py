@@ -65,6 +65,11 @@ class FusionOutput:
     fused_frames: list[int]
 
 
+def _timed_call(timings: dict[str, float], name: str, fn: Callable, *args):
+    with timed(timings, name):
+        return fn(*args)
+
+
 @contextmanager
 def timed(timings: dict[str, float], name: str) -> Iterator[None]:
     """Record the wall time of the block in ``timings[name]`` (seconds), also when it raises."""
@@ -77,6 +82,22 @@ def timed(timings: dict[str, float], name: str) -> Iterator[None]:
 
 def _no_progress(stage: str, i: int, n: int) -> None:
     pass
+
+
+def _started(fn: Callable, workers: int) -> Callable:
+    """A callable returning ``fn()``: with ``workers`` >= 2 (0: one per core) computed from now on in
+    a thread, beside the caller's stages (numpy, OpenCV and Open3D release the GIL in their loops);
+    else when asked for."""
+    import os
+
+    if (workers or os.cpu_count() or 1) < 2:
+        return fn
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="scanmap-stage")
+    future = pool.submit(fn)
+    pool.shutdown(wait=False)
+    return future.result
 
 
 def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
@@ -157,7 +178,7 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
-        size = c.points.nbytes + c.normals.nbytes + c.weights.nbytes + c.pixels.nbytes
+        size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.pixels, c.amplitude) if a is not None)
         if kept + size <= keep_bytes:
             out.camera_clouds[k] = c
             kept += size
@@ -191,7 +212,7 @@ def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: Fus
     fused_frames = []
     for k, c in _fusion_clouds(session, used_idx, camera_clouds, cloud_cfg, prog):
         c = c.transformed(T_world_camera[k])
-        fusion.integrate(c.points, c.normals, c.weights, c.tentative)
+        fusion.integrate(c.points, c.normals, c.weights, c.tentative, c.amplitude)
         fused_frames.append(k)
     fused = fusion.result(min_frames=min(cfg.min_frames, max(1, len(used_idx))),
                           tentative_min_frames=cfg.tentative_min_frames)
@@ -270,7 +291,7 @@ def obstacle_stage(session, fused: FusedMap, T_world_camera: np.ndarray, t_frame
 
 def export_stage(stage, out: Path, cfg: Config, name: str = "") -> dict[str, str]:
     """The planner exports of the obstacle scene (and obstacles.bt, obstacles.binvox) in the cell's
-    frame; {format: file name}. name: the session's, the default prefix of the MJCF names."""
+    frame; {format: file name}. name: the session's, the default model name and prefix of the export names."""
     from .obstacles.stage import export_obstacles
 
     return export_obstacles(stage, out, cfg, cfg.reconstruct.export_name or name)
@@ -288,6 +309,7 @@ def write_map(fused: FusedMap, out: Path) -> str:
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from .poses import prior_poses
+    from .reference import apply_reference
     from .registration import register
     from .report import build_report
     from .time_offset import resolve_time_offset
@@ -301,7 +323,12 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
 
     view = select_frames(session, cfg.reconstruct)
     with timed(timings, "poses"):
+        view, reference = apply_reference(view, cfg)   # a static reference tracker cancels re-solves
         priors = prior_poses(view, cfg.poses)
+    stitching = None
+    if cfg.reconstruct.stitching:    # needs only the frames and the tracker: independent of the stages below
+        stitched = _started(lambda: _timed_call(timings, "stitching", stitching_stage, view, cfg.stitch, out, prog),
+                            cfg.reconstruct.workers)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
     with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
@@ -309,10 +336,6 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
-    stitching = None
-    if cfg.reconstruct.stitching:
-        with timed(timings, "stitching"):
-            stitching = stitching_stage(view, cfg.stitch, out, prog)
     with timed(timings, "fusion"):
         fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds)
     clouds.camera_clouds = {}  # frames registration did not use
@@ -330,11 +353,15 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     obstacles = stage.result
     with timed(timings, "export"):
         files.update(export_stage(stage, out, cfg, session.name))
+    if cfg.reconstruct.stitching:
+        stitching = stitched()
     timings["total"] = time.perf_counter() - t0
 
     report = build_report(view, cfg, priors=priors, clouds=clouds, reg=reg, fusion=fusion, obstacles=obstacles,
                           stitching=stitching, files=files, timings=timings)
     report.update(time_offset.report_fields(), pose_decisions=reg.decisions)
+    if reference is not None:
+        report["reference"] = reference.to_dict()
     if cfg.reconstruct.report:
         from .report import write_report
 

@@ -115,6 +115,10 @@ class StitchConfig:
     flag_translation_mm: float = 7.0
     flag_sigma: float = 3.5
     seed: int = 0
+    # pairs matched in a group: each frame with the k frames the tracker predicts to overlap it most
+    # (by time without poses), not every pair of the group (0 = every pair): the matching and motion
+    # estimation grow as k n, not n^2 / 2
+    pair_neighbours: Count = 4
 # -- end stitch --
 
 
@@ -143,6 +147,9 @@ class SimulatorConfig:
     close_passes: int = 0               # times the camera leans in to 0.35-0.6 m of what it looks at
     robot: bool = False                 # a robot arm in the cell (devices/simulator/robot_arm.py)
     draw_timing: bool = True            # faults "all": tracker rate (30-1000 Hz), stamp jitter, dropped samples per seed
+    reference: bool = False             # a static reference tracker in the cell (session/poses_reference.csv; issue 20)
+    reference_moves_mm: NonNeg = 0.0    # bad input: the reference is pushed this far during the recording (0 = static)
+    resolve_seed: int | None = None     # the base stations re-solved since recording `seed`: same cell, path and reference; tracking frame, faults and jitter drawn from this
 
 
 @dataclass
@@ -398,6 +405,11 @@ class ObstaclesConfig:
     octomap: bool = True                # obstacles.bt (needs octomap-python)
     voxels: bool = True                 # obstacles.binvox
     occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
+    corner_cut_gain: float = 0.05       # a piece whose corners are empty (and not behind a seen surface) becomes a cross of two boxes where that saves this share of its footprint (0 = off)
+    corner_cut_min_m3: float = 0.003    # ... and at least this volume
+    corner_cut_min_points: int = 200    # ... pieces of at least this many points
+    corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)
+    corner_strays: Share = 0.002        # ... a few stray points in a corner (this share of the piece's) do not keep it: they get cover boxes
 
 
 @dataclass
@@ -410,10 +422,38 @@ class ReconstructConfig:
     cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
-    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
+    workers: Count = 0                  # threads for the independent stages of one session (2: stitching runs beside the clouds, registration, fusion and obstacles); 0 = one per core, at most 2
+
+
+@dataclass
+class ReportConfig:
+    """The verdict of report.html (pipelines.report_html): below these a scan is not handed to a planner."""
+    min_used_share: Share = 0.5         # frames placed by the registration, share of all
+    min_map_points: Count = 1000
+    max_implausible_share: Share = 0.3  # leave-one-out ICP checks that disagree with the poses
+    min_obstacle_coverage: Share = 0.98  # with a truth: share of the true obstacle surface inside boxes
+    max_position_rmse_mm: Pos = 15.0    # with a truth: camera position RMSE
+    max_below_floor_share: Share = 0.02  # map points more than below_floor_m under the fitted floor: the floor is doubtful
+    below_floor_m: Pos = 0.05
+    view3d_points: Annotated[int, Field(ge=1000, le=1_000_000)] = 30_000  # map points drawn in the 3D view (decimated on a grid)
 
 # ---- end of reconstruction stages ----
+
+
+@dataclass
+class ReferenceConfig:
+    """A static reference tracker's stream (pipelines.reference; issue 20): camera poses relative to it."""
+    enabled: bool = True                # use the session's poses_reference.csv when it has one
+    move_tol_mm: Pos = 1.0              # the reference moved: its smoothed position strays this far (or its jitter, if larger) from its median in a segment
+    change_tol_mm: Pos = 0.3            # a change of the reference's pose smaller than this (at the camera) is not a change of tracking frame
+    explain_tol_mm: Pos = 1.5           # a change while the camera tracked is a change of frame if the camera's step agrees within this (or 30 %)
+    jump_step_mm: Pos = 2.0             # smallest step of the reference looked for (faults.step_edges; raised to 6x its noise)
+    outlier_mm: Pos = 2.0               # samples this far (or 5x the noise) from their segment's pose are not used for it
+    smooth_s: Pos = 0.5                 # window of the smoothed position of the motion test
+    min_samples: Annotated[int, Field(ge=3)] = 20  # a stretch with fewer clean samples has no pose of its own
+    regain_window_s: NonNeg = 0.5       # a camera loss ending this close to a change of the reference's pose explains it
 
 
 @dataclass
@@ -426,6 +466,7 @@ class Config:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
     stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
@@ -435,6 +476,7 @@ class Config:
     camera_tracker: CameraTrackerConfig = field(default_factory=CameraTrackerConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     tracker_check: TrackerCheckConfig = field(default_factory=TrackerCheckConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)   # issue 20
 
 
 # ---- loading ----
