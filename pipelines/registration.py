@@ -173,15 +173,19 @@ class _WorldFrames:
         return p if len(p) <= n else p[np.linspace(0, len(p) - 1, n).astype(int)]
 
 
-def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg) -> np.ndarray:
-    """How far each candidate pose is from agreeing with each neighbour frame: (n_poses, n_neigh) metres.
+def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg):
+    """How far each candidate pose is from agreeing with each neighbour frame: misfit (n_poses, n_neigh)
+    metres and overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface.
 
     The misfit is the part of the point-to-plane residuals r that a pose change explains: the rms of
     r projected onto the columns of J = [(p - c) x n, n], sqrt(r^T J (J^T J)^-1 J^T r / N). Random depth
     noise barely projects (sigma * sqrt(6 / N)), a pose error does in full, and a direction the geometry
-    leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points."""
+    leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points. The misfit
+    sees only points with a correspondence (a frame slid 30 cm along the floor fits the floor): the
+    share says how much of the frame lies on the neighbour's surfaces at all."""
     tau, r_c = cfg.consistency_tau_m, cfg.consistency_radius_m
     out = np.full((len(poses), len(neigh)), np.inf)
+    share = np.zeros((len(poses), len(neigh)))
     for k, j in enumerate(neigh):
         q, nq, tree = frames.get(j)
         for a_, T in enumerate(poses):
@@ -191,6 +195,7 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
             n = nq[idx[h]]
             r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
             ok = np.abs(r) <= tau
+            share[a_, k] = ok.sum() / max(len(p), 1)
             if ok.sum() < cfg.consistency_min_points:
                 continue
             J = np.concatenate([np.cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
@@ -198,7 +203,7 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
             b = J.T @ r[ok]
             H += 1e-9 * np.trace(H) * np.eye(6)
             out[a_, k] = float(np.sqrt(max(b @ np.linalg.solve(H, b), 0.0) / ok.sum()))
-    return out
+    return out, share
 
 
 def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
@@ -254,6 +259,12 @@ class _State:
     fitness: np.ndarray
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
+    overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
+    segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
+
+    def __post_init__(self):
+        if self.segment is None:
+            self.segment = np.asarray(self.priors.segment, int).copy()
 
     @property
     def T(self) -> np.ndarray:
@@ -269,8 +280,11 @@ class _State:
         """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""
         return max(self.cfg.accept_factor * self.floor, self.cfg.accept_min_m)
 
-    def consistent(self, cost: float) -> bool:
-        return bool(np.isfinite(cost) and cost <= self.accept_level())
+    def consistent(self, cost: float, share: float) -> bool:
+        """A pose agrees with its neighbours: the misfit of the overlapping points is small and the
+        frame overlaps them about as much as trusted frames overlap theirs."""
+        enough = not np.isfinite(self.overlap) or share >= self.cfg.overlap_ratio * self.overlap
+        return bool(np.isfinite(cost) and cost <= self.accept_level() and enough)
 
 
 def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray]) -> dict:
@@ -289,8 +303,8 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
     results = [icp(src, levels, T0, cfg) for T0 in inits]
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
-    costs = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
-    med = np.median(costs, axis=1)
+    costs, shares = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    med, med_share = np.median(costs, axis=1), np.median(shares, axis=1)
     k0 = 1 if T_prior is not None else 0
     b = int(np.argmin(med[k0:]))
     T_best, fit = results[b][0], results[b][1]
@@ -300,7 +314,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, cKDTree(pts), pivot,
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
-    out.update(T=T_best, cost=float(med[k0 + b]), fitness=fit,
+    out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
     if count > 6 and np.linalg.matrix_rank(H) == 6:
         cov = rms ** 2 / max(count / cfg.correlated_points, 1.0) * np.linalg.inv(H)
@@ -310,7 +324,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         ok = np.isfinite(cb)
         # a neighbour counts when ICP cuts the misfit clearly and the prior's was above the typical one
         better = (cb <= cfg.improve_ratio * cp) & (cp > 1.5 * st.floor)
-        out.update(cost_prior=float(med[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
+        out.update(cost_prior=float(med[0]), share_prior=float(med_share[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
 
 
@@ -318,36 +332,99 @@ def _clearly_better(st: _State, r: dict) -> bool:
     """ICP improves the consistency with several trusted frames and is constrained in every direction."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
     return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
-                and r["constraint"] >= st.cfg.min_constraint and st.consistent(r["cost"]))
+                and r["constraint"] >= st.cfg.min_constraint and st.consistent(r["cost"], r["share"]))
+
+
+def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
+    """(len(idx),) median misfit (m) and overlap share of each frame of idx at its current pose with its
+    nearest frames in time of `pool` (default: the trusted frames), itself left out; misfit nan where
+    nothing overlaps."""
+    cfg = st.cfg
+    score, share = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+    for k, i in enumerate(idx):
+        if pool is None:
+            neigh = st.neighbours(i)
+        else:
+            c = pool[pool != i]
+            neigh = c[np.argsort(np.abs(st.priors.t[c] - st.priors.t[i]), kind="stable")][:cfg.neighbours]
+        if len(neigh):
+            c, sh = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)
+            share[k] = np.median(sh[0])
+            if np.isfinite(c[0]).any():
+                score[k] = np.median(c[0][np.isfinite(c[0])])
+    return score, share
 
 
 def _screen(st: _State, idx: np.ndarray) -> None:
     """Leave-one-out consistency of trusted frames idx at their poses; a frame clearly worse than the
     typical trusted frame loses its trust (its tracker pose will be checked like a hinted one)."""
     cfg = st.cfg
-    score = np.full(len(idx), np.nan)
-    for k, i in enumerate(idx):
-        neigh = st.neighbours(i)
-        if len(neigh):
-            c = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)[0]
-            if np.isfinite(c).any():
-                score[k] = np.median(c[np.isfinite(c)])
+    score, share = _loo_scores(st, idx)
     if not np.isfinite(st.floor):
         fin = score[np.isfinite(score)]
         st.floor = float(np.median(fin)) if len(fin) else cfg.accept_min_m
+    if not np.isfinite(st.overlap) and np.isfinite(share).any():
+        st.overlap = float(np.nanmedian(share))
     for k, i in enumerate(idx):
-        st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None}
+        st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None,
+                            "overlap": float(share[k])}
         if np.isfinite(score[k]) and score[k] > max(cfg.screen_factor * st.floor, cfg.screen_min_m):
             st.trusted[i] = False
             st.status[i] = "pending"
             st.reason[i] = f"inconsistent with the trusted frames ({score[k] / st.floor:.1f} x typical)"
+        elif share[k] < cfg.overlap_ratio * st.overlap:
+            st.trusted[i] = False
+            st.status[i] = "pending"
+            st.reason[i] = f"overlaps the trusted frames less than typical ({share[k]:.2f} vs {st.overlap:.2f})"
+
+
+def _merge_boundaries(st: _State) -> list[dict]:
+    """Merge segment boundaries the depth sees no bias at, before a map frame is chosen (a boundary is
+    a hint: a step at the end of a hold, a long jump, a loss that came back in the same frame).
+
+    The typical misfit of tracker poses within one segment (healthy frames with their neighbours of the
+    same segment) is the floor; a boundary is merged when the healthy frames of the later side nearest
+    it are, at their tracker poses, as consistent with the earlier side as frames within a segment are
+    (every one within 1.5 floors: no ICP could then count as a clear improvement, see _check_frame)."""
+    cfg = st.cfg
+    healthy = st.priors.healthy & st.have
+    ids = sorted(set(st.segment.tolist()))
+    within = [_loo_scores(st, ix, ix) for s in ids
+              if len(ix := np.flatnonzero(healthy & (st.segment == s))) >= 2]
+    fin = np.concatenate([w[0] for w in within]) if within else np.zeros(0)
+    fin = fin[np.isfinite(fin)]
+    if len(fin) == 0:
+        return []
+    st.floor = float(np.median(fin))
+    st.overlap = float(np.nanmedian(np.concatenate([w[1] for w in within])))
+    level = max(1.5 * st.floor, cfg.accept_min_m)
+    merged, cur = [], ids[0]
+    for s in ids[1:]:
+        left = np.flatnonzero(healthy & (st.segment == cur))
+        members = np.flatnonzero(st.segment == s)
+        right = np.flatnonzero(healthy & (st.segment == s))
+        right = right[np.argsort(np.abs(right - members[0]), kind="stable")][:cfg.segment_frames]
+        sc, sh = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0), np.zeros(0))
+        ok = sc[np.isfinite(sc)]
+        if len(ok) >= cfg.min_neighbours and len(ok) >= 0.6 * len(right) and np.all(ok <= level) \
+                and np.all(sh >= cfg.overlap_ratio * st.overlap):
+            st.segment[members] = cur
+            merged.append({"segment": int(s), "status": "no bias", "merged_into": int(cur),
+                           "frames": int(len(members)), "healthy": int(len(right)),
+                           "misfit_mm": float(1000 * np.max(ok)), "floor_mm": float(1000 * st.floor),
+                           "correction_m": 0.0, "correction_deg": 0.0})
+        else:
+            cur = s
+    return merged
 
 
 def _reference_segment(st: _State) -> int:
+    """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
+    fewer than 2 healthy frames after the merges (then the segment with most, with a warning)."""
     pri = st.priors
     healthy = pri.healthy & st.have
-    counts = {int(s): int((healthy & (pri.segment == s)).sum()) for s in sorted(set(pri.segment.tolist()))}
-    ref = 0 if counts.get(0, 0) >= 3 else max(counts, key=counts.get)
+    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))}
+    ref = 0 if counts.get(0, 0) >= 2 else max(counts, key=counts.get)
     if counts[ref] < 2:
         raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
                            f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")
@@ -360,8 +437,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     """Is there a switching bias at the start of segment s? Frames nearest the boundary vote: a bias
     (ICP clearly better, corrections fused by their information) or none (tracker poses consistent)."""
     cfg, pri = st.cfg, st.priors
-    members = np.flatnonzero(pri.segment == s)
-    idx = np.flatnonzero(pri.healthy & st.have & (pri.segment == s))
+    members = np.flatnonzero(st.segment == s)
+    idx = np.flatnonzero(pri.healthy & st.have & (st.segment == s))
     info = {"segment": int(s), "frames": int(len(members)), "healthy": int(len(idx))}
     if len(idx) == 0 or not st.trusted.any():
         info["status"] = "no healthy frames"
@@ -389,7 +466,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
             Hs = Hs + H
             count += r["count"]
             C_guess = Ci
-        elif st.consistent(r["cost_prior"]):
+        elif st.consistent(r["cost_prior"], r["share_prior"]):
             votes_none += 1
     info.update(frames_registered=len(votes_bias), frames_consistent=votes_none,
                 fitness=float(np.mean(fits)) if fits else 0.0)
@@ -454,7 +531,7 @@ def _decide_suspect(st: _State, i: int) -> None:
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
     r = _check_frame(st, i, prior, inits)
     st.notes[int(i)] = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
-                        if k in ("improved", "compared", "constraint", "sigma_mm", "fitness")}
+                        if k in ("improved", "compared", "constraint", "sigma_mm", "fitness", "share", "share_prior")}
     st.notes[int(i)].update(misfit_mm=float(1000 * r["cost"]) if np.isfinite(r["cost"]) else None,
                             misfit_prior_mm=float(1000 * r["cost_prior"]) if np.isfinite(r["cost_prior"]) else None)
     why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"
@@ -467,10 +544,10 @@ def _decide_suspect(st: _State, i: int) -> None:
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
-    elif has_prior and st.consistent(r["cost_prior"]):
+    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"]):
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
-    elif not has_prior and plausible and r["constraint"] >= cfg.min_constraint and st.consistent(r["cost"]) \
+    elif not has_prior and plausible and r["constraint"] >= cfg.min_constraint and st.consistent(r["cost"], r["share"]) \
             and r["neighbours"] >= cfg.min_neighbours:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
@@ -558,14 +635,15 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         return _tracker_only(priors, have)
     st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
                 np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
+    merged = _merge_boundaries(st)
     ref = _reference_segment(st)
-    first = np.flatnonzero(priors.healthy & have & (priors.segment == ref))
+    first = np.flatnonzero(priors.healthy & have & (st.segment == ref))
     st.trusted[first] = True
     for i in first:
         st.status[i] = "tracker"
     _screen(st, first)
-    seg_ids = sorted(set(priors.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
-    segments = []
+    seg_ids = sorted(set(st.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
+    segments = merged
     for k, s in enumerate(seg_ids):
         segments.append(_confirm_segment(st, s, ref))
         if progress:

@@ -300,6 +300,7 @@ class RegistrationConfig:
     screen_min_m: float = 0.002         # ... and above this is checked like a hinted frame
     min_constraint: float = 0.002       # smallest eigenvalue of the scaled point-to-plane information per point (1/6 = isotropic)
     correlated_points: float = 25.0     # points per independent residual (for the reported sigma)
+    overlap_ratio: Share = 0.7          # "consistent" also needs an overlap share at least this times the trusted frames' typical
 
 
 @dataclass

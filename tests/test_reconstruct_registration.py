@@ -84,6 +84,25 @@ def test_switching_bias_and_frozen_frames_are_repaired():
     assert {d["frame"] for d in res.decisions} >= set(np.flatnonzero(frozen | after).tolist())
 
 
+def test_boundaries_without_bias_are_merged_before_the_map_frame_is_chosen():
+    # one frame before a spurious boundary (a step the stream read as a new segment), a real switching
+    # bias later: the first frame's tracking frame stays the map frame, the biased frames are corrected
+    t, T_true, clouds = _setup(3)
+    T_prior = T_true.copy()
+    bias = geometry.make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0.010, 0.008, -0.006])
+    late = t >= 1.6
+    T_prior[late] = bias @ T_prior[late]
+    seg = np.where(late, 2, np.where(t >= 0.2, 1, 0))
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    merged = [s for s in res.segments if s.get("merged_into") is not None]
+    assert [(s["segment"], s["merged_into"]) for s in merged] == [(1, 0)]
+    np.testing.assert_allclose(res.T_world_camera[~late], T_true[~late])
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert res.used.all() and d[late].max() < 0.002, d[late]
+
+
 def test_small_segment_offsets_are_not_applied():
     t, T_true, clouds = _setup(1, m=10)
     after = t >= 1.0
@@ -93,8 +112,6 @@ def test_small_segment_offsets_are_not_applied():
     np.testing.assert_allclose(res.T_world_camera, T_true)
 
 
-@pytest.mark.xfail(reason="issue 11 open: the pose misfit ignores points without a correspondence, so a 30 cm "
-                          "slide along the floor looks consistent; an overlap-share check is missing", strict=False)
 def test_wild_segment_offsets_are_not_fused():
     t, T_true, clouds = _setup(1, m=10)
     after = t >= 1.0
@@ -106,6 +123,8 @@ def test_wild_segment_offsets_are_not_fused():
     # no frame is fused at the 30 cm guess: a frame of that segment is used only if the depth found its pose
     d, _ = geometry.pose_error(res.T_world_camera, T_true)
     assert d[after & res.used].max(initial=0.0) < 0.005, d[after]
+    # the misfit alone cannot see it (the floor and one wall still fit): the overlap share does
+    assert not any(res.status[i] in ("tracker", "verified", "segment") for i in np.flatnonzero(after))
 
 
 def test_no_healthy_stretch_is_a_clear_error():
