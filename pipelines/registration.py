@@ -91,15 +91,16 @@ def _crop(target, source, T: np.ndarray, margin: float):
     return target.select_by_index(idx)
 
 
-def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
+def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig, levels: slice = slice(None)):
     """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
-    targets (one per cfg.voxels level). Returns (T (4,4), fitness, inlier_rmse) of the finest level."""
+    targets (one per cfg.voxels level; `levels` selects which run). Returns (T (4,4), fitness,
+    inlier_rmse) of the last level run."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = np.asarray(init, dtype=np.float64).copy()
     fitness, rmse = 0.0, np.inf
-    for voxel, iters, target in zip(cfg.voxels, cfg.max_iterations, target_levels):
+    for voxel, iters, target in list(zip(cfg.voxels, cfg.max_iterations, target_levels))[levels]:
         src = source.voxel_down_sample(voxel)
         target = _crop(target, src, T, 2 * cfg.distance_factor * voxel + 0.05)
         if len(src.points) < 20 or len(target.points) < 20:
@@ -175,7 +176,8 @@ class _WorldFrames:
 
 def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg):
     """How far each candidate pose is from agreeing with each neighbour frame: misfit (n_poses, n_neigh)
-    metres and overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface.
+    metres, overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface, and
+    constraint (n_poses,): _constraint of the information summed over the neighbours.
 
     The misfit is the part of the point-to-plane residuals r that a pose change explains: the rms of
     r projected onto the columns of J = [(p - c) x n, n], sqrt(r^T J (J^T J)^-1 J^T r / N). Random depth
@@ -186,6 +188,7 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
     tau, r_c = cfg.consistency_tau_m, cfg.consistency_radius_m
     out = np.full((len(poses), len(neigh)), np.inf)
     share = np.zeros((len(poses), len(neigh)))
+    H_sum, count = np.zeros((len(poses), 6, 6)), np.zeros(len(poses), int)
     for k, j in enumerate(neigh):
         q, nq, tree = frames.get(j)
         for a_, T in enumerate(poses):
@@ -200,10 +203,13 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
                 continue
             J = np.concatenate([np.cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
             H = J.T @ J
+            H_sum[a_] += H
+            count[a_] += int(ok.sum())
             b = J.T @ r[ok]
             H += 1e-9 * np.trace(H) * np.eye(6)
             out[a_, k] = float(np.sqrt(max(b @ np.linalg.solve(H, b), 0.0) / ok.sum()))
-    return out, share
+    length = float(np.median(np.linalg.norm(src_cam, axis=1))) if len(src_cam) else 1.0
+    return out, share, np.array([_constraint(H_sum[a], count[a], length) for a in range(len(poses))])
 
 
 def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
@@ -296,14 +302,16 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
            "compared": 0, "constraint": 0.0, "sigma_mm": np.inf, "fitness": 0.0}
     if len(neigh) == 0:
         return out
+    if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
+        return out
     model = _Model(cfg)
     for j in neigh:
         model.add(st.clouds[j], st.T[j])
     levels = model.levels()
     src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
-    results = [icp(src, levels, T0, cfg) for T0 in inits]
+    results = _icp_inits(st, i, src, levels, inits, neigh)
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
-    costs, shares = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    costs, shares, cons = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
     med, med_share = np.median(costs, axis=1), np.median(shares, axis=1)
     k0 = 1 if T_prior is not None else 0
     b = int(np.argmin(med[k0:]))
@@ -315,6 +323,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
     out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
+               constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
     if count > 6 and np.linalg.matrix_rank(H) == 6:
         cov = rms ** 2 / max(count / cfg.correlated_points, 1.0) * np.linalg.inv(H)
@@ -328,6 +337,35 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     return out
 
 
+def _icp_inits(st: _State, i: int, src, levels, inits: list[np.ndarray], neigh: np.ndarray) -> list[tuple]:
+    """ICP from each init at the coarsest level; only the most consistent of them (median misfit with
+    the neighbours) is refined through the finer levels (inits in one basin converge together, inits
+    in different basins differ by centimetres, which the coarse level shows)."""
+    cfg = st.cfg
+    if len(inits) == 1 or len(cfg.voxels) == 1:
+        return [icp(src, levels, T0, cfg) for T0 in inits]
+    coarse = [icp(src, levels, T0, cfg, slice(0, 1)) for T0 in inits]
+    costs, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points // 3), [c[0] for c in coarse], st.frames,
+                        neigh, cfg)
+    b = int(np.argmin(np.median(costs, axis=1)))
+    return [icp(src, levels, coarse[b][0], cfg, slice(1, None))]
+
+
+def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: dict) -> bool:
+    """The cheap check first: is the prior already as consistent as trusted frames are with each other?
+    A neighbour counts as improved by ICP only where the prior's misfit is above 1.5 floors, so when
+    at most min_neighbours - 1 of them are (no overlap counts as above) no ICP result could be clearly
+    better, and the decision is the prior's consistency: fills `out` and says so, without ICP."""
+    costs, shares, _ = _misfits(st.frames.sample(i, st.cfg.consistency_points), [T_prior], st.frames, neigh, st.cfg)
+    above = int(np.sum(~(costs[0] <= 1.5 * st.floor)))
+    cost, share = float(np.median(costs[0])), float(np.median(shares[0]))
+    if above >= st.cfg.min_neighbours or not st.consistent(cost, share):
+        return False
+    out.update(T=T_prior, cost=cost, share=share, cost_prior=cost, share_prior=share,
+               compared=int(np.isfinite(costs[0]).sum()), improved=0, icp="skipped: prior at the floor")
+    return True
+
+
 def _clearly_better(st: _State, r: dict) -> bool:
     """ICP improves the consistency with several trusted frames and is constrained in every direction."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
@@ -336,11 +374,11 @@ def _clearly_better(st: _State, r: dict) -> bool:
 
 
 def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
-    """(len(idx),) median misfit (m) and overlap share of each frame of idx at its current pose with its
-    nearest frames in time of `pool` (default: the trusted frames), itself left out; misfit nan where
-    nothing overlaps."""
+    """(len(idx),) median misfit (m), overlap share and constraint of each frame of idx at its current
+    pose with its nearest frames in time of `pool` (default: the trusted frames), itself left out;
+    misfit nan where nothing overlaps."""
     cfg = st.cfg
-    score, share = np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+    score, share, cons = np.full(len(idx), np.nan), np.full(len(idx), np.nan), np.full(len(idx), np.nan)
     for k, i in enumerate(idx):
         if pool is None:
             neigh = st.neighbours(i)
@@ -348,18 +386,19 @@ def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
             c = pool[pool != i]
             neigh = c[np.argsort(np.abs(st.priors.t[c] - st.priors.t[i]), kind="stable")][:cfg.neighbours]
         if len(neigh):
-            c, sh = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)
+            c, sh, cp = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)
+            cons[k] = cp[0]
             share[k] = np.median(sh[0])
             if np.isfinite(c[0]).any():
                 score[k] = np.median(c[0][np.isfinite(c[0])])
-    return score, share
+    return score, share, cons
 
 
 def _screen(st: _State, idx: np.ndarray) -> None:
     """Leave-one-out consistency of trusted frames idx at their poses; a frame clearly worse than the
     typical trusted frame loses its trust (its tracker pose will be checked like a hinted one)."""
     cfg = st.cfg
-    score, share = _loo_scores(st, idx)
+    score, share, cons = _loo_scores(st, idx)
     if not np.isfinite(st.floor):
         fin = score[np.isfinite(score)]
         st.floor = float(np.median(fin)) if len(fin) else cfg.accept_min_m
@@ -367,7 +406,7 @@ def _screen(st: _State, idx: np.ndarray) -> None:
         st.overlap = float(np.nanmedian(share))
     for k, i in enumerate(idx):
         st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None,
-                            "overlap": float(share[k])}
+                            "overlap": float(share[k]), "constraint_pairs": float(cons[k])}
         if np.isfinite(score[k]) and score[k] > max(cfg.screen_factor * st.floor, cfg.screen_min_m):
             st.trusted[i] = False
             st.status[i] = "pending"
@@ -404,7 +443,7 @@ def _merge_boundaries(st: _State) -> list[dict]:
         members = np.flatnonzero(st.segment == s)
         right = np.flatnonzero(healthy & (st.segment == s))
         right = right[np.argsort(np.abs(right - members[0]), kind="stable")][:cfg.segment_frames]
-        sc, sh = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0), np.zeros(0))
+        sc, sh, _ = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0),) * 3
         ok = sc[np.isfinite(sc)]
         if len(ok) >= cfg.min_neighbours and len(ok) >= 0.6 * len(right) and np.all(ok <= level) \
                 and np.all(sh >= cfg.overlap_ratio * st.overlap):
@@ -531,7 +570,8 @@ def _decide_suspect(st: _State, i: int) -> None:
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
     r = _check_frame(st, i, prior, inits)
     st.notes[int(i)] = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
-                        if k in ("improved", "compared", "constraint", "sigma_mm", "fitness", "share", "share_prior")}
+                        if k in ("improved", "compared", "constraint", "constraint_pairs", "sigma_mm", "fitness",
+                                 "share", "share_prior", "icp")}
     st.notes[int(i)].update(misfit_mm=float(1000 * r["cost"]) if np.isfinite(r["cost"]) else None,
                             misfit_prior_mm=float(1000 * r["cost_prior"]) if np.isfinite(r["cost_prior"]) else None)
     why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"

@@ -94,11 +94,30 @@ def test_injected_faults_leave_right_frames_alone(faulted, repaired):
     assert all(x["reason"] for x in repaired[2].decisions)
 
 
-@pytest.mark.xfail(reason="issue 11 open: on the slice the stream hints cut segment 0 short, the map frame "
-                          "becomes a later segment and the biased frames are kept (RMSE 9.6 mm)", strict=False)
 def test_injected_faults_rmse_over_frames_used(faulted, repaired):
     _, rmse_used, _, _ = _scores(faulted, *repaired)
     assert rmse_used <= 5.0
+
+
+def _fused(clouds, T_world_camera, use):
+    from pipelines.fusion import fuse_clouds
+
+    parts = ((c.points @ T[:3, :3].T + T[:3, 3], c.normals @ T[:3, :3].T, None)
+             for c, T, u in zip(clouds, T_world_camera, use) if u)
+    return fuse_clouds(parts, 0.01).points
+
+
+def test_injected_faults_map_matches_the_untouched_one(faulted, repaired):
+    # the issue's map-level target: at most 2 % of the map's points more than 2 cm from the map fused
+    # (same registration clouds, 1 cm voxels) with the untouched trajectory at the same offset
+    from scipy.spatial import cKDTree
+
+    pri, _, res = repaired
+    ours = _fused(faulted.clouds, res.T_world_camera, res.used)
+    ref = _fused(faulted.clouds, _reference(pri.t + pri.time_offset_s), np.ones(len(pri.t), bool))
+    far = cKDTree(ref).query(ours, distance_upper_bound=0.02)[0] > 0.02
+    print(f"map points > 2 cm from the untouched map: {100 * far.mean():.2f} % of {len(ours)}")
+    assert far.mean() <= 0.02
 
 
 @pytest.mark.skipif(not os.environ.get("SCANMAP_SLOW"), reason="slow (every frame of the slice): SCANMAP_SLOW=1")
