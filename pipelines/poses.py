@@ -140,7 +140,7 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
     segment = np.searchsorted(np.asarray(boundaries, float), ts, side="right") if boundaries else np.zeros(len(t), int)
     # a loss or a step before the first frame divides nothing this session maps: the first frame's
     # tracking frame is the map frame (segment 0)
-    segment = segment - segment.min(initial=0)
+    segment = segment - (segment.min() if len(segment) else 0)
     flags["after_loss"] = segment > 0
     return PriorPoses(t, T_world_camera, flags, segment.astype(int), events, time_offset_s)
 

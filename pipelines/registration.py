@@ -266,6 +266,7 @@ class _State:
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
+    constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
     segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
 
     def __post_init__(self):
@@ -286,10 +287,12 @@ class _State:
         """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""
         return max(self.cfg.accept_factor * self.floor, self.cfg.accept_min_m)
 
-    def consistent(self, cost: float, share: float) -> bool:
+    def consistent(self, cost: float, share: float, share_ref: float | None = None) -> bool:
         """A pose agrees with its neighbours: the misfit of the overlapping points is small and the
-        frame overlaps them about as much as trusted frames overlap theirs."""
-        enough = not np.isfinite(self.overlap) or share >= self.cfg.overlap_ratio * self.overlap
+        frame overlaps them about as much as share_ref (the best of the poses ICP found for it; default
+        the trusted frames' typical share, stricter on real data where overlap varies with the motion)."""
+        ref = self.overlap if share_ref is None else share_ref
+        enough = not np.isfinite(ref) or share >= self.cfg.overlap_ratio * ref
         return bool(np.isfinite(cost) and cost <= self.accept_level() and enough)
 
 
@@ -299,7 +302,8 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     cfg = st.cfg
     neigh = st.neighbours(i)
     out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
-           "compared": 0, "constraint": 0.0, "sigma_mm": np.inf, "fitness": 0.0}
+           "compared": 0, "constraint": 0.0, "constraint_pairs": 0.0, "constraint_prior": 0.0,
+           "sigma_mm": np.inf, "fitness": 0.0}
     if len(neigh) == 0:
         return out
     if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
@@ -323,6 +327,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
     out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
+               share_ref=float(np.max(med_share)),
                constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
     if count > 6 and np.linalg.matrix_rank(H) == 6:
@@ -333,7 +338,8 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         ok = np.isfinite(cb)
         # a neighbour counts when ICP cuts the misfit clearly and the prior's was above the typical one
         better = (cb <= cfg.improve_ratio * cp) & (cp > 1.5 * st.floor)
-        out.update(cost_prior=float(med[0]), share_prior=float(med_share[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
+        out.update(cost_prior=float(med[0]), share_prior=float(med_share[0]), constraint_prior=float(cons[0]),
+                   compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
 
 
@@ -356,21 +362,40 @@ def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: d
     A neighbour counts as improved by ICP only where the prior's misfit is above 1.5 floors, so when
     at most min_neighbours - 1 of them are (no overlap counts as above) no ICP result could be clearly
     better, and the decision is the prior's consistency: fills `out` and says so, without ICP."""
-    costs, shares, _ = _misfits(st.frames.sample(i, st.cfg.consistency_points), [T_prior], st.frames, neigh, st.cfg)
+    costs, shares, cons = _misfits(st.frames.sample(i, st.cfg.consistency_points), [T_prior], st.frames, neigh,
+                                   st.cfg)
     above = int(np.sum(~(costs[0] <= 1.5 * st.floor)))
     cost, share = float(np.median(costs[0])), float(np.median(shares[0]))
     if above >= st.cfg.min_neighbours or not st.consistent(cost, share):
         return False
-    out.update(T=T_prior, cost=cost, share=share, cost_prior=cost, share_prior=share,
+    out.update(T=T_prior, cost=cost, share=share, cost_prior=cost, share_prior=share, share_ref=share,
+               constraint_pairs=float(cons[0]),
+               constraint_prior=float(cons[0]),
                compared=int(np.isfinite(costs[0]).sum()), improved=0, icp="skipped: prior at the floor")
     return True
+
+
+def _constrained(st: _State, c_pairs: float, c_model: float = np.nan) -> bool:
+    """Is a single frame's pose constrained in every direction? c_pairs: the constraint of its
+    information with its neighbour frames (_misfits), the measure the trusted frames have too; c_model:
+    against the fused model (_check_frame). Constrained: absolutely (c_model >= min_constraint) or as
+    well as the scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a
+    cell seen as a floor and a fence constrains every frame less), never with c_pairs below
+    constraint_floor (a plane, a corridor: a direction left free)."""
+    cfg = st.cfg
+    if not c_pairs >= cfg.constraint_floor:
+        return False
+    if c_model >= cfg.min_constraint:
+        return True
+    return bool(np.isfinite(st.constraint_typical) and c_pairs >= cfg.constraint_ratio * st.constraint_typical)
 
 
 def _clearly_better(st: _State, r: dict) -> bool:
     """ICP improves the consistency with several trusted frames and is constrained in every direction."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
     return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
-                and r["constraint"] >= st.cfg.min_constraint and st.consistent(r["cost"], r["share"]))
+                and _constrained(st, r["constraint_pairs"], r["constraint"])
+                and st.consistent(r["cost"], r["share"], r["share_ref"]))
 
 
 def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
@@ -404,6 +429,8 @@ def _screen(st: _State, idx: np.ndarray) -> None:
         st.floor = float(np.median(fin)) if len(fin) else cfg.accept_min_m
     if not np.isfinite(st.overlap) and np.isfinite(share).any():
         st.overlap = float(np.nanmedian(share))
+    if not np.isfinite(st.constraint_typical) and np.isfinite(cons).any():
+        st.constraint_typical = float(np.nanmedian(cons))
     for k, i in enumerate(idx):
         st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None,
                             "overlap": float(share[k]), "constraint_pairs": float(cons[k])}
@@ -411,10 +438,6 @@ def _screen(st: _State, idx: np.ndarray) -> None:
             st.trusted[i] = False
             st.status[i] = "pending"
             st.reason[i] = f"inconsistent with the trusted frames ({score[k] / st.floor:.1f} x typical)"
-        elif share[k] < cfg.overlap_ratio * st.overlap:
-            st.trusted[i] = False
-            st.status[i] = "pending"
-            st.reason[i] = f"overlaps the trusted frames less than typical ({share[k]:.2f} vs {st.overlap:.2f})"
 
 
 def _merge_boundaries(st: _State) -> list[dict]:
@@ -436,6 +459,7 @@ def _merge_boundaries(st: _State) -> list[dict]:
         return []
     st.floor = float(np.median(fin))
     st.overlap = float(np.nanmedian(np.concatenate([w[1] for w in within])))
+    st.constraint_typical = float(np.nanmedian(np.concatenate([w[2] for w in within])))
     level = max(1.5 * st.floor, cfg.accept_min_m)
     merged, cur = [], ids[0]
     for s in ids[1:]:
@@ -472,9 +496,75 @@ def _reference_segment(st: _State) -> int:
     return ref
 
 
+def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
+    """Frames near a segment boundary vote: "bias" (ICP from the prior or the bridged pose clearly more
+    consistent, a plausible correction) or "none" (the tracker pose consistent and ICP clearly better
+    with fewer than min_neighbours neighbours). The bias votes' corrections are summed by their
+    information about `pivot`."""
+    cfg = st.cfg
+    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": [],
+         "all_twists": [], "all_H": np.zeros((6, 6)), "all_count": 0}
+    C_guess = np.eye(4)
+    for i in near:
+        bridge = _bridge(st, i)
+        inits = [st.T[i]] + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
+        r = _check_frame(st, i, st.T[i], inits)
+        v["fits"].append(r["fitness"])
+        if r["T"] is None:
+            continue
+        v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
+                             "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
+        Ci = r["T"] @ geometry.invert(st.T[i])
+        if "H" in r and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+            H = _shift_information(r["H"], r["pivot"], pivot)
+            v["all_twists"].append(H @ _twist(Ci, pivot))
+            v["all_H"] = v["all_H"] + H
+            v["all_count"] += r["count"]
+        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+            v["bias"].append(int(i))
+            v["twists"].append(H @ _twist(Ci, pivot))
+            v["H"] = v["H"] + H
+            v["count"] += r["count"]
+            C_guess = Ci
+        elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours:
+            v["none"] += 1
+    return v
+
+
+def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, float]:
+    """How the correction C changes the checked frames' misfits with their neighbours: the share of
+    frames it lowers and the median ratio (after / before)."""
+    cfg = st.cfg
+    ratios = []
+    for i in frames:
+        c, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i], C @ st.T[i]], st.frames,
+                           st.neighbours(i), cfg)
+        before, after = np.median(c[0]), np.median(c[1])
+        if np.isfinite(before) and np.isfinite(after) and before > 0:
+            ratios.append(after / before)
+    if not ratios:
+        return 0.0, np.inf
+    r = np.array(ratios)
+    return float(np.mean(r < 1.0)), float(np.median(r))
+
+
+def _segment_correction(st: _State, info: dict, twists, H, count, pivot, near):
+    """The fused correction C of information-weighted twists about pivot, its size, and in `info` its
+    constraint and pooled gain (_pooled_gain) on the checked frames."""
+    x = np.linalg.lstsq(H, np.sum(twists, axis=0), rcond=None)[0]
+    C = _from_twist(x, pivot)
+    length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
+    d, a = geometry.pose_error(np.eye(4), C)
+    better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]], C)
+    info.update(constraint=_constraint(H, count, length), correction_m=float(d), correction_deg=float(np.degrees(a)),
+                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(twists))
+    return C, d, a
+
+
 def _confirm_segment(st: _State, s: int, ref: int) -> dict:
-    """Is there a switching bias at the start of segment s? Frames nearest the boundary vote: a bias
-    (ICP clearly better, corrections fused by their information) or none (tracker poses consistent)."""
+    """Is there a switching bias at the start of segment s? Frames nearest the boundary vote
+    (_segment_votes); the bias votes' fused correction is applied when it is constrained and lowers the
+    misfit of most checked frames clearly (pooled: a single frame's ICP on real depth is noisy)."""
     cfg, pri = st.cfg, st.priors
     members = np.flatnonzero(st.segment == s)
     idx = np.flatnonzero(pri.healthy & st.have & (st.segment == s))
@@ -485,45 +575,25 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     edge = members[0] if s > ref else members[-1]
     near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
     pivot = st.T[near, :3, 3].mean(axis=0)
-    votes_bias, votes_none, twists, Hs, fits, count = [], 0, [], np.zeros((6, 6)), [], 0
-    C_guess = np.eye(4)
-    checked: list[dict] = []
-    info["checked"] = checked
-    for i in near:
-        inits = [st.T[i]] + ([C_guess @ st.T[i]] if twists else [])
-        r = _check_frame(st, i, st.T[i], inits)
-        fits.append(r["fitness"])
-        if r["T"] is None:
-            continue
-        checked.append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
-                        "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
-        Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
-            votes_bias.append(int(i))
-            H = _shift_information(r["H"], r["pivot"], pivot)
-            twists.append(H @ _twist(Ci, pivot))
-            Hs = Hs + H
-            count += r["count"]
-            C_guess = Ci
-        elif st.consistent(r["cost_prior"], r["share_prior"]):
-            votes_none += 1
-    info.update(frames_registered=len(votes_bias), frames_consistent=votes_none,
-                fitness=float(np.mean(fits)) if fits else 0.0)
-    if len(votes_bias) >= cfg.min_neighbours and len(votes_bias) > votes_none:
-        x = np.linalg.lstsq(Hs, np.sum(twists, axis=0), rcond=None)[0]
-        C = _from_twist(x, pivot)
-        length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
-        info["constraint"] = _constraint(Hs, count, length)
-        d, a = geometry.pose_error(np.eye(4), C)
-        info.update(correction_m=float(d), correction_deg=float(np.degrees(a)))
-        if info["constraint"] >= cfg.min_constraint:
+    v = _segment_votes(st, near, pivot)
+    votes_bias, votes_none = v["bias"], v["none"]
+    info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
+                fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
+    # the bias votes' correction, else all checked frames' corrections pooled (single ICPs on real depth
+    # are noisy; together they may still show a bias clearly: then most frames must gain)
+    tries = [(v["twists"], v["H"], v["count"], 0.6)] if len(votes_bias) >= cfg.min_neighbours else []
+    tries += [(v["all_twists"], v["all_H"], v["all_count"], 0.8)] if len(v["all_twists"]) >= 3 else []
+    for twists, H, count, need in tries:
+        C, d, a = _segment_correction(st, info, twists, H, count, pivot, near)
+        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= need \
+                and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
             for i in members:
                 st.frames.set_pose(i, C @ st.T[i])
             for i in idx:
                 st.trusted[i], st.status[i] = True, "segment"
                 st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
-                                f"{len(votes_bias)} frames")
+                                f"{len(twists)} frames")
             _screen(st, idx)
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
@@ -584,17 +654,21 @@ def _decide_suspect(st: _State, i: int) -> None:
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
-    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"]):
+    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) \
+            and (not pri.flag_names(i) or _constrained(st, r["constraint_prior"])):
+        # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
-    elif not has_prior and plausible and r["constraint"] >= cfg.min_constraint and st.consistent(r["cost"], r["share"]) \
+    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"]) \
+            and st.consistent(r["cost"], r["share"], r["share_ref"]) \
             and r["neighbours"] >= cfg.min_neighbours:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
     else:
         st.status[i] = "rejected"
-        if r["constraint"] < cfg.min_constraint:
-            st.reason[i] = f"{why}: the geometry does not constrain a correction (constraint {r['constraint']:.4f})"
+        if not _constrained(st, r["constraint_pairs"], r["constraint"]):
+            st.reason[i] = (f"{why}: the geometry does not constrain its pose (constraint {r['constraint_pairs']:.4f}, "
+                            f"trusted frames {st.constraint_typical:.4f})")
         elif not plausible:
             st.reason[i] = f"{why}: ICP moved it implausibly far"
         else:

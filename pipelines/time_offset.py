@@ -42,12 +42,33 @@ class TimeOffset:
                 "pairs": self.pairs, "status": self.status, "notes": self.notes}
 
 
+def _rotation_information(clouds, i: int, j: int, T_ij: np.ndarray, reg_cfg) -> np.ndarray:
+    """(3, 3) information of the measured relative rotation R_ci_cj, as a right perturbation
+    (R_meas exp(r)), with the translation marginalised out (a rotation the geometry can trade for a
+    translation is worth little), per correspondence."""
+    from scipy.spatial import cKDTree
+
+    from .registration import _information
+
+    q = clouds[i].points
+    H, count, _ = _information(clouds[j].points, T_ij, q, clouds[i].normals, cKDTree(q), T_ij[:3, 3],
+                               reg_cfg.distance_factor * reg_cfg.voxels[-1])
+    if count < 50:
+        return np.zeros((3, 3))
+    H = H / count
+    Hm = H[:3, :3] - H[:3, 3:] @ np.linalg.pinv(H[3:, 3:]) @ H[3:, :3]
+    R = T_ij[:3, :3]
+    return R.T @ Hm @ R
+
+
 def measured_rotations(clouds, T_world_camera: np.ndarray, pairs: list[tuple[int, int]], reg_cfg):
     """Relative camera rotations R_ci_cj (k, 3, 3) of frame pairs registered to each other (ICP from the
-    tracker's relative pose), and which pairs registered (k,) bool."""
+    tracker's relative pose), which pairs registered (k,) bool and the rotations' information (k, 3, 3)
+    (_rotation_information)."""
     from .registration import _o3d_cloud, icp
 
     R = np.tile(np.eye(3), (len(pairs), 1, 1))
+    W = np.zeros((len(pairs), 3, 3))
     ok = np.zeros(len(pairs), bool)
     for k, (i, j) in enumerate(pairs):
         tgt = _o3d_cloud(clouds[i].points, clouds[i].normals)
@@ -58,7 +79,9 @@ def measured_rotations(clouds, T_world_camera: np.ndarray, pairs: list[tuple[int
         # a registration that lost the scene, or moved far from the tracker's guess, measures nothing
         ok[k] = fit >= reg_cfg.min_fitness and d < 0.1 and np.degrees(a) < 5.0
         R[k] = T_ij[:3, :3]
-    return R, ok
+        if ok[k]:
+            W[k] = _rotation_information(clouds, i, j, T_ij, reg_cfg)
+    return R, ok, W
 
 
 def _residuals(stream, t_i, t_j, R_tc: np.ndarray, R_meas: np.ndarray, offset: float) -> np.ndarray:
@@ -72,14 +95,28 @@ def _residuals(stream, t_i, t_j, R_tc: np.ndarray, R_meas: np.ndarray, offset: f
     return r
 
 
-def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1):
+def _weighted(r: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """(k, 3) residuals whitened by L (k, 3, 3) (W = L^T L): |out|^2 = r^T W r."""
+    return np.einsum("kij,kj->ki", L, r)
+
+
+def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1, W: np.ndarray | None = None):
     """Offset (s), sigma (s) and the pairs kept, matching measured relative rotations R_meas (k, 3, 3)
-    of frames stamped t_i, t_j (k,) to the tracker stream's. sigma is inf when the motion cannot tell."""
+    of frames stamped t_i, t_j (k,) to the tracker stream's, residuals weighted by W (k, 3, 3) (the
+    measurements' information; None = equal). sigma is inf when the motion cannot tell."""
     keep = np.ones(len(t_i), bool)
+    if W is None:
+        L = np.tile(np.eye(3), (len(t_i), 1, 1))
+    else:       # normalised so the typical pair weighs 1: sigma keeps its meaning from the scatter
+        Wn = W / max(float(np.median(np.trace(W, axis1=1, axis2=2))) / 3, 1e-12)
+        vals, vecs = np.linalg.eigh(Wn)
+        L = np.swapaxes(vecs * np.sqrt(np.clip(vals, 0, None))[:, None, :], 1, 2)
+
+    def res(sel, o):
+        return _weighted(_residuals(stream, t_i[sel], t_j[sel], R_tc, R_meas[sel], o), L[sel])
 
     def cost(o, keep):
-        r = _residuals(stream, t_i[keep], t_j[keep], R_tc, R_meas[keep], o)
-        return float(np.nansum(r ** 2))
+        return float(np.nansum(res(keep, o) ** 2))
 
     grid = np.arange(-search_s, search_s + 1e-9, 0.002)
     best = 0.0
@@ -88,16 +125,15 @@ def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1):
         best = float(grid[int(np.argmin(c))])
         fine = best + np.arange(-0.0025, 0.0025 + 1e-9, 0.0001)
         best = float(fine[int(np.argmin([cost(o, keep) for o in fine]))])
-        r = np.linalg.norm(_residuals(stream, t_i, t_j, R_tc, R_meas, best), axis=1)
+        r = np.linalg.norm(res(np.ones(len(t_i), bool), best), axis=1)
         med = np.nanmedian(r[keep])
         new = np.isfinite(r) & (r <= max(4.0 * med, np.radians(0.05)))
         if (new == keep).all():
             break
         keep = new
     h = 0.002
-    r0 = _residuals(stream, t_i[keep], t_j[keep], R_tc, R_meas[keep], best)
-    g = (_residuals(stream, t_i[keep], t_j[keep], R_tc, R_meas[keep], best + h)
-         - _residuals(stream, t_i[keep], t_j[keep], R_tc, R_meas[keep], best - h)) / (2 * h)
+    r0 = res(keep, best)
+    g = (res(keep, best + h) - res(keep, best - h)) / (2 * h)
     fin = np.all(np.isfinite(r0), axis=1) & np.all(np.isfinite(g), axis=1)
     dof = max(3 * int(fin.sum()) - 1, 1)
     s2 = float(np.sum(r0[fin] ** 2)) / dof
@@ -122,14 +158,15 @@ def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
     if len(pairs) < 5:
         out.status = "too few healthy frame pairs"
         return out
-    R_meas, reg_ok = measured_rotations(clouds, priors.T_world_camera, pairs, cfg.registration)
+    R_meas, reg_ok, W = measured_rotations(clouds, priors.T_world_camera, pairs, cfg.registration)
     p = np.array(pairs)[reg_ok]
     if len(p) < 5:
         out.status = "too few frame pairs registered"
         return out
     t = priors.t
     R_tc = session.T_tracker_camera[:3, :3]
-    est, sigma, keep = fit_offset(session.poses, t[p[:, 0]], t[p[:, 1]], R_tc, R_meas[reg_ok], pc.time_offset_search_s)
+    est, sigma, keep = fit_offset(session.poses, t[p[:, 0]], t[p[:, 1]], R_tc, R_meas[reg_ok], pc.time_offset_search_s,
+                                  W[reg_ok] if pc.time_offset_weighted else None)
     out.estimate_s, out.sigma_s, out.pairs = est, (sigma if np.isfinite(sigma) else None), int(keep.sum())
     if not np.isfinite(sigma) or sigma > pc.time_offset_max_sigma_s:
         out.status = "not observable"

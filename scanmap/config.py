@@ -244,6 +244,7 @@ class PosesConfig:
     time_offset_pairs: int = 60         # auto: frame pairs registered to each other (at most)
     time_offset_max_sigma_s: float = 0.01  # auto: a less certain estimate means the motion cannot tell (stays 0)
     time_offset_min_s: float = 0.001    # auto: applied when at least this and 3 sigma
+    time_offset_weighted: bool = True   # auto: pairs' rotations weighted by their information (translation marginalised)
 
 
 @dataclass
@@ -300,6 +301,9 @@ class RegistrationConfig:
     screen_min_m: float = 0.002         # ... and above this is checked like a hinted frame
     min_constraint: float = 0.002       # smallest eigenvalue of the scaled point-to-plane information per point (1/6 = isotropic)
     correlated_points: float = 25.0     # points per independent residual (for the reported sigma)
+    constraint_ratio: float = 0.5       # a frame is also constrained when its pair constraint is this share of the trusted frames' median ...
+    constraint_floor: float = 0.0005    # ... but never below this (a plane, a corridor)
+    pooled_ratio: Pos = 0.8             # a segment's correction must cut the checked frames' median misfit to this share
     overlap_ratio: Share = 0.7          # "consistent" also needs an overlap share at least this times the trusted frames' typical
 
 

@@ -127,6 +127,40 @@ def test_wild_segment_offsets_are_not_fused():
     assert not any(res.status[i] in ("tracker", "verified", "segment") for i in np.flatnonzero(after))
 
 
+def test_a_direction_the_geometry_leaves_free_is_not_repaired():
+    # a floor and one wall: sliding along the wall is free. Held frames whose error lies along it are
+    # left out (constraint below the floor), even though the scene's own frames are as weak
+    rng = np.random.default_rng(5)
+    X, Y, Z = np.eye(3)
+    a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
+    floor = np.c_[a, b, np.zeros_like(a)]
+    a, c = rng.uniform(-3, 3, 4000), rng.uniform(0, 1.5, 4000)
+    wall = np.c_[a, np.full_like(a, 1.5), c]
+    p_w = np.concatenate([floor, wall])
+    n_w = np.concatenate([np.tile(Z, (len(floor), 1)), np.tile(-Y, (len(wall), 1))])
+    t = np.arange(10) * 0.2
+    T_true = []
+    for ti in t:
+        eye = np.array([-1.0 + 0.3 * ti, -1.2, 1.4])
+        z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
+        x = np.cross(z, Z)
+        x /= np.linalg.norm(x)
+        T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    T_true = np.array(T_true)
+    clouds = []
+    for T in T_true:
+        Ti = geometry.invert(T)
+        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
+                                 n_w @ Ti[:3, :3].T))
+    frozen = (t >= 1.0) & (t < 1.5)
+    T_prior = T_true.copy()
+    T_prior[frozen] = T_prior[np.flatnonzero(frozen)[0] - 1]          # the held position lags along x
+    res = register(_priors(t, T_prior, frozen=frozen), clouds, RegistrationConfig())
+    dec = {d["frame"]: d for d in res.decisions}
+    for i in np.flatnonzero(frozen)[1:]:
+        assert dec[i]["status"] == "rejected" and "constrain" in dec[i]["reason"], dec[i]
+
+
 def test_no_healthy_stretch_is_a_clear_error():
     from scanmap.errors import ScanmapError
 
