@@ -244,7 +244,7 @@ class PosesConfig:
     time_offset_pairs: int = 60         # auto: frame pairs registered to each other (at most)
     time_offset_max_sigma_s: float = 0.01  # auto: a less certain estimate means the motion cannot tell (stays 0)
     time_offset_min_s: float = 0.001    # auto: applied when at least this and 3 sigma
-    time_offset_weighted: bool = True   # auto: pairs' rotations weighted by their information (translation marginalised)
+    time_offset_weighted: bool = False  # auto: pairs' rotations weighted by their information (translation marginalised)
 
 
 @dataclass
