@@ -384,6 +384,11 @@ class ObstaclesConfig:
     octomap: bool = True                # obstacles.bt (needs octomap-python)
     voxels: bool = True                 # obstacles.binvox
     occupancy_resolution: float = 0.04  # cell of obstacles.bt / .binvox (m; 0 = grid): rays cost ~1/res^2, MoveIt maps are 2.5-5 cm
+    corner_cut_gain: float = 0.05       # a piece whose corners are empty (and not behind a seen surface) becomes a cross of two boxes where that saves this share of its footprint (0 = off)
+    corner_cut_min_m3: float = 0.003    # ... and at least this volume
+    corner_cut_min_points: int = 200    # ... pieces of at least this many points
+    corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)
+    corner_strays: Share = 0.002        # ... a few stray points in a corner (this share of the piece's) do not keep it: they get cover boxes
 
 
 @dataclass
@@ -396,8 +401,21 @@ class ReconstructConfig:
     cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
-    export_name: str = ""               # prefix of the names in obstacles.xml (MuJoCo); "" = the session's name
+    export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
+
+
+@dataclass
+class ReportConfig:
+    """The verdict of report.html (pipelines.report_html): below these a scan is not handed to a planner."""
+    min_used_share: Share = 0.5         # frames placed by the registration, share of all
+    min_map_points: Count = 1000
+    max_implausible_share: Share = 0.3  # leave-one-out ICP checks that disagree with the poses
+    min_obstacle_coverage: Share = 0.98  # with a truth: share of the true obstacle surface inside boxes
+    max_position_rmse_mm: Pos = 15.0    # with a truth: camera position RMSE
+    max_below_floor_share: Share = 0.02  # map points more than below_floor_m under the fitted floor: the floor is doubtful
+    below_floor_m: Pos = 0.05
+    view3d_points: Annotated[int, Field(ge=1000, le=1_000_000)] = 30_000  # map points drawn in the 3D view (decimated on a grid)
 
 # ---- end of reconstruction stages ----
 
@@ -412,6 +430,7 @@ class Config:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
     stitch: StitchConfig = field(default_factory=StitchConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)

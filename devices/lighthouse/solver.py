@@ -15,6 +15,7 @@ are only made while the solver has used less than `budget_ratio` seconds per sec
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -109,6 +110,9 @@ def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
+_EYE3, _EYE6 = np.eye(3), np.eye(6)        # (read only)
+
+
 def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
     """Rodrigues for a batch of rotation vectors (k,3) -> (k,3,3)."""
     th = np.sqrt(np.einsum("ki,ki->k", W, W))
@@ -118,9 +122,31 @@ def _rotvecs_to_R(W: np.ndarray) -> np.ndarray:
     K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
     s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
-    R = np.eye(3) + s * K + c * (K @ K)
-    R[small] = np.eye(3)
+    R = _EYE3 + s * K + c * (K @ K)
+    R[small] = _EYE3
     return R
+
+
+def _rms(r: np.ndarray) -> float:
+    """rms of a (m,) vector (a dot product: np.mean's dispatch costs more than the sum on a cycle's residuals)."""
+    return math.sqrt(float(r @ r) / len(r)) if len(r) else float("nan")
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
+
+
+def _n_distinct(a: np.ndarray) -> int:
+    """Distinct values of a (m,) array of small non-negative ints (sensors, stations): no sort."""
+    return int(np.count_nonzero(np.bincount(a))) if len(a) else 0
+
+
+def _sorted_median(t: np.ndarray) -> float:
+    """np.median of an already sorted (m,) array."""
+    n = len(t)
+    if n == 0:
+        return float("nan")
+    return float(t[n // 2]) if n % 2 else float((t[n // 2 - 1] + t[n // 2]) / 2)
 
 
 class CycleProblem:
@@ -142,6 +168,7 @@ class CycleProblem:
     # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
     # motion within a cycle, from the velocity of the last poses); None = a still object
     dp: np.ndarray | None = None
+    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,)) of the last k evaluated
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -156,17 +183,21 @@ class CycleProblem:
         pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
         p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
-        cal = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7)
-        axis = np.broadcast_to(self.axis, (k, m)).reshape(-1)
-        g2 = np.broadcast_to(self.g2, (k, m)).reshape(-1)
-        ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
-        for mask, model in ((g2, lh2), (~g2, lh1)):
-            sel = slice(None) if mask.all() else mask
-            if mask.any():
-                if jac:
-                    ang[sel], g[sel] = model.reproject_axis_grad(flat[sel], cal[sel], axis[sel])
-                else:
-                    ang[sel] = model.reproject_axis(flat[sel], cal[sel], axis[sel])
+        if self._flat is None or self._flat[0] != k:         # the same k starts every LM iteration
+            self._flat = (k, np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7),
+                          np.broadcast_to(self.axis, (k, m)).reshape(-1), np.broadcast_to(self.g2, (k, m)).reshape(-1))
+        _, cal, axis, g2 = self._flat
+        if self.all_g2 or not g2.any():                      # one model: no masks
+            model = lh2 if self.all_g2 else lh1
+            ang, g = model.reproject_axis_grad(flat, cal, axis) if jac else (model.reproject_axis(flat, cal, axis), None)
+        else:
+            ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
+            for mask, model in ((g2, lh2), (~g2, lh1)):
+                if mask.any():
+                    if jac:
+                        ang[mask], g[mask] = model.reproject_axis_grad(flat[mask], cal[mask], axis[mask])
+                    else:
+                        ang[mask] = model.reproject_axis(flat[mask], cal[mask], axis[mask])
         d = ang.reshape(k, m) - self.angle
         r = (d + np.pi) % (2 * np.pi) - np.pi
         if self.w is not None:
@@ -174,7 +205,14 @@ class CycleProblem:
         if not jac:
             return r, None
         g_world = np.einsum("kmji,kmj->kmi" if bat else "mji,kmj->kmi", self.R_lh, g.reshape(k, m, 3))
-        J = np.concatenate([np.cross(q, g_world), g_world], axis=2)
+        J = np.empty((k, m, 6))
+        J[..., 3:] = g_world
+        # q x g_world (np.cross costs more in its argument handling than in the product)
+        q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+        g0, g1, g2 = g_world[..., 0], g_world[..., 1], g_world[..., 2]
+        J[..., 0] = q1 * g2 - q2 * g1
+        J[..., 1] = q2 * g0 - q0 * g2
+        J[..., 2] = q0 * g1 - q1 * g0
         return r, (J if self.w is None else J * self.w[..., None])
 
     def count(self) -> np.ndarray | int:
@@ -198,19 +236,25 @@ class CycleProblem:
 
 
 def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
-    """One batch of k problems, padded to the longest with zero-weight copies of a measurement."""
-    m = max(len(p.angle) for p in probs)
+    """One batch of k problems, padded to the longest with zero-weight copies of a measurement.
+
+    Only what `residual_jac` reads is stacked (not `lh`/`sensor`: a batch is solved, never subset)."""
+    n = np.array([len(p.angle) for p in probs])
+    m = int(n.max())
+    # row i of the batch: problem i's measurements, then copies of its first one (weight 0)
+    start = np.r_[0, np.cumsum(n)[:-1]]
+    col = np.arange(m)
+    idx = start[:, None] + np.where(col[None, :] < n[:, None], col[None, :], 0)
     c = object.__new__(CycleProblem)
-    for key in ("lh", "sensor", "axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
-        rows = []
-        for p in probs:
-            a = getattr(p, key)
-            rows.append(np.concatenate([a, np.repeat(a[:1], m - len(a), axis=0)]))
-        setattr(c, key, np.stack(rows))
-    c.w = np.stack([np.r_[np.ones(len(p.angle)), np.zeros(m - len(p.angle))] for p in probs])
+    for key in ("axis", "angle", "p_obj", "R_lh", "t_lh", "cal", "g2"):
+        setattr(c, key, np.concatenate([getattr(p, key) for p in probs])[idx])
+    c.lh = c.sensor = None
+    c.w = (col[None, :] < n[:, None]).astype(float)
     if any(p.dp is not None for p in probs):
-        c.dp = np.stack([np.concatenate([p.dp if p.dp is not None else np.zeros((len(p.angle), 3)),
-                                         np.zeros((m - len(p.angle), 3))]) for p in probs])
+        c.dp = np.zeros((len(probs), m, 3))
+        for i, p in enumerate(probs):
+            if p.dp is not None:
+                c.dp[i, :n[i]] = p.dp
     c.all_g2 = all(p.all_g2 for p in probs)
     return c
 
@@ -283,7 +327,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
     lam = np.full(k, 1e-3)
     done = np.zeros(k, bool)
     it = 0
-    eye6 = np.eye(6)
+    eye6 = _EYE6
     for it in range(1, iters + 1):
         H = np.einsum("kmi,kmj->kij", J, J)
         g = np.einsum("kmi,km->ki", J, r)
@@ -297,10 +341,10 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         R[better], t[better], r[better], J[better] = Rn[better], tn[better], rn[better], Jn[better]
         # converged: steps of 10 micrometres / microradians (far below the sensor noise), or a cost that
         # no longer moves
-        small = np.linalg.norm(step, axis=1) < 1e-5
+        small = np.einsum("ki,ki->k", step, step) < 1e-10          # |step| < 1e-5
         done |= small | (better & (cost - cn <= 1e-4 * cost))
         cost[better] = cn[better]
-        lam = np.clip(np.where(better, lam * 0.3, lam * 10.0), 1e-9, 1e9)
+        lam = np.minimum(np.maximum(np.where(better, lam * 0.3, lam * 10.0), 1e-9), 1e9)
         if it == give_up_iters:
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
         if done.all() or _wall() > deadline:
@@ -335,16 +379,16 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     """
     m = len(prob.angle)
     keep = np.ones(m, bool)
-    if m < cfg.min_measurements or len(np.unique(prob.sensor)) < cfg.min_sensors:
+    if m < cfg.min_measurements or _n_distinct(prob.sensor) < cfg.min_sensors:
         return CycleFit(None, None, None, keep, TOO_FEW)
     R = t = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
     if prior is not None:
         Rw, tw, r = (warm[0][None], warm[1][None], warm[2]) if warm is not None else \
             lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)[:3]
-        rms = np.sqrt(np.mean(r[0] ** 2))
-        near = np.linalg.norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
-            np.linalg.norm(tw[0] - expect[0]) <= expect[1]
+        rms = _rms(r[0])
+        near = _norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
+            _norm(tw[0] - expect[0]) <= expect[1]
         if near and rms <= (4 * cfg.max_rms_rad if reseed else cfg.give_up_rms_rad):
             R, t, r = Rw[0], tw[0], r[:1]            # (outliers are dealt with below)
         elif not reseed:
@@ -358,7 +402,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         best = int(np.argmin(np.einsum("km,km->k", r, r)))
         Rs, ts, r, _ = lm_batch(prob, Rs[best:best + 1], ts[best:best + 1], 40, **gu)
         R, t, r = Rs[0], ts[0], r[:1]
-        if np.sqrt(np.mean(r[0] ** 2)) > cfg.give_up_rms_rad:
+        if _rms(r[0]) > cfg.give_up_rms_rad:
             return CycleFit(R, t, r[0], keep, GAVE_UP)
     sub = prob
     res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
@@ -374,8 +418,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         sub = prob.subset(keep)
         Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
         R, t, res = Rs[0], ts[0], r[0]
-    ok = np.sqrt(np.mean(res ** 2)) <= cfg.max_rms_rad and len(np.unique(prob.sensor[keep])) >= cfg.min_sensors
-    if ok and expect is not None and np.linalg.norm(t - expect[0]) > expect[1]:
+    ok = _rms(res) <= cfg.max_rms_rad and _n_distinct(prob.sensor[keep]) >= cfg.min_sensors
+    if ok and expect is not None and _norm(t - expect[0]) > expect[1]:
         return CycleFit(R, t, res, keep, JUMP)
     return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
 
@@ -485,27 +529,32 @@ class CycleSolver:
         if prev is None or not len(t):
             return t, lh, sensor, axis, angle
         t0 = float(t.min())
-        old = ~np.isin(prev[5], pair) & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
+        present = np.zeros(2 * len(self.stations), bool)       # (a table, not np.isin: per cycle)
+        present[pair] = True
+        old = ~present[prev[5]] & (prev[0] >= t0 - self.cfg.carry_cycles * self.cfg.cycle_s)
         if not old.any():
             return t, lh, sensor, axis, angle
         return tuple(np.concatenate([p[old], a]) for p, a in zip(prev[:5], (t, lh, sensor, axis, angle)))
 
     def _prepare(self, t, lh, sensor, axis, angle) -> tuple[float, CycleProblem]:
-        t_c = float(np.median(t)) if len(t) else float("nan")
+        t_c = _sorted_median(t)
         if self.t_first is None and np.isfinite(t_c):
             self.t_first = t_c
-        use = self.use_station[lh] if len(lh) else np.zeros(0, bool)
-        t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
+        if len(lh) and not self.use_station.all():
+            use = self.use_station[lh]
+            t, lh, sensor, axis, angle = t[use], lh[use], sensor[use], axis[use], angle[use]
         if self.cfg.carry_cycles > 0:
             t, lh, sensor, axis, angle = self._carry(t, lh, sensor, axis, angle)
         # a sensor seen twice on one axis in a window (window straddles two turns): keep the last
         key = (lh * 64 + sensor) * 2 + axis
-        _, last = np.unique(key[::-1], return_index=True)
-        pick = np.sort(len(key) - 1 - last)
-        prob = CycleProblem(self.obj, self.stations, lh[pick], sensor[pick], axis[pick], angle[pick], self.arrays)
+        if len(key) and np.bincount(key).max() > 1:
+            _, last = np.unique(key[::-1], return_index=True)
+            pick = np.sort(len(key) - 1 - last)
+            t, lh, sensor, axis, angle = t[pick], lh[pick], sensor[pick], axis[pick], angle[pick]
+        prob = CycleProblem(self.obj, self.stations, lh, sensor, axis, angle, self.arrays)
         v = self._velocity(t_c)
         if v is not None:
-            prob.dp = v * (t[pick] - t_c)[:, None]
+            prob.dp = v * (t - t_c)[:, None]
         return t_c, prob
 
     def _split(self, prob: CycleProblem) -> tuple[CycleProblem, CycleProblem | None]:
@@ -579,7 +628,7 @@ class CycleSolver:
         st_rms = self._station_rms(prob, f)
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
-        rms = float(np.sqrt(np.mean(f.res ** 2)))
+        rms = _rms(f.res)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = f.R, f.t
         valid = f.status == OK
@@ -588,8 +637,8 @@ class CycleSolver:
                 self.t_prev2, self.p_prev2 = self.t_prev, self.t_vec_prev
             self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
         keep = f.keep
-        return CycleResult(t_c, T, valid, rms, len(np.unique(prob.sensor[keep])), int(keep.sum()),
-                           len(np.unique(prob.lh[keep])), int((~keep).sum()), f.status, st_rms)
+        return CycleResult(t_c, T, valid, rms, _n_distinct(prob.sensor[keep]), int(keep.sum()),
+                           _n_distinct(prob.lh[keep]), int((~keep).sum()), f.status, st_rms)
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
@@ -642,6 +691,13 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
     Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
     `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
     """
+    if solver is None:
+        cfg = cfg or SolverConfig()
+        span = float(np.ptp(t)) if len(t) else 0.0
+        if cfg.budget_allowance_s > 0.5 * span:
+            # a short recording: the fixed allowance of seeds would be most of the bound on its time
+            from dataclasses import replace
+            cfg = replace(cfg, budget_allowance_s=0.5 * span)
     cs = solver or CycleSolver(obj, stations, cfg)
     t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
     starts = cycle_bounds(t, cs.cfg.cycle_s)
