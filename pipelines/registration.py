@@ -502,8 +502,7 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
     with fewer than min_neighbours neighbours). The bias votes' corrections are summed by their
     information about `pivot`."""
     cfg = st.cfg
-    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": [],
-         "all_twists": [], "all_H": np.zeros((6, 6)), "all_count": 0}
+    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": []}
     C_guess = np.eye(4)
     for i in near:
         bridge = _bridge(st, i)
@@ -515,13 +514,9 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if "H" in r and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
-            H = _shift_information(r["H"], r["pivot"], pivot)
-            v["all_twists"].append(H @ _twist(Ci, pivot))
-            v["all_H"] = v["all_H"] + H
-            v["all_count"] += r["count"]
         if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
             v["bias"].append(int(i))
+            H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
             v["H"] = v["H"] + H
             v["count"] += r["count"]
@@ -579,13 +574,12 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     votes_bias, votes_none = v["bias"], v["none"]
     info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
                 fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
-    # the bias votes' correction, else all checked frames' corrections pooled (single ICPs on real depth
-    # are noisy; together they may still show a bias clearly: then most frames must gain)
-    tries = [(v["twists"], v["H"], v["count"], 0.6)] if len(votes_bias) >= cfg.min_neighbours else []
-    tries += [(v["all_twists"], v["all_H"], v["all_count"], 0.8)] if len(v["all_twists"]) >= 3 else []
-    for twists, H, count, need in tries:
-        C, d, a = _segment_correction(st, info, twists, H, count, pivot, near)
-        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= need \
+    # (pooling every checked frame's correction when no single vote is clear was tried: on the real
+    # slice it applied a wrong 39 mm / 1.4 deg correction at a pooled ratio of 0.799; not done)
+    if len(votes_bias) >= cfg.min_neighbours:
+        twists = v["twists"]
+        C, d, a = _segment_correction(st, info, twists, v["H"], v["count"], pivot, near)
+        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
             for i in members:
