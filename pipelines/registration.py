@@ -91,15 +91,16 @@ def _crop(target, source, T: np.ndarray, margin: float):
     return target.select_by_index(idx)
 
 
-def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig):
+def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig, levels: slice = slice(None)):
     """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
-    targets (one per cfg.voxels level). Returns (T (4,4), fitness, inlier_rmse) of the finest level."""
+    targets (one per cfg.voxels level; `levels` selects which run). Returns (T (4,4), fitness,
+    inlier_rmse) of the last level run."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = np.asarray(init, dtype=np.float64).copy()
     fitness, rmse = 0.0, np.inf
-    for voxel, iters, target in zip(cfg.voxels, cfg.max_iterations, target_levels):
+    for voxel, iters, target in list(zip(cfg.voxels, cfg.max_iterations, target_levels))[levels]:
         src = source.voxel_down_sample(voxel)
         target = _crop(target, src, T, 2 * cfg.distance_factor * voxel + 0.05)
         if len(src.points) < 20 or len(target.points) < 20:
@@ -173,15 +174,21 @@ class _WorldFrames:
         return p if len(p) <= n else p[np.linspace(0, len(p) - 1, n).astype(int)]
 
 
-def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg) -> np.ndarray:
-    """How far each candidate pose is from agreeing with each neighbour frame: (n_poses, n_neigh) metres.
+def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg):
+    """How far each candidate pose is from agreeing with each neighbour frame: misfit (n_poses, n_neigh)
+    metres, overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface, and
+    constraint (n_poses,): _constraint of the information summed over the neighbours.
 
     The misfit is the part of the point-to-plane residuals r that a pose change explains: the rms of
     r projected onto the columns of J = [(p - c) x n, n], sqrt(r^T J (J^T J)^-1 J^T r / N). Random depth
     noise barely projects (sigma * sqrt(6 / N)), a pose error does in full, and a direction the geometry
-    leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points."""
+    leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points. The misfit
+    sees only points with a correspondence (a frame slid 30 cm along the floor fits the floor): the
+    share says how much of the frame lies on the neighbour's surfaces at all."""
     tau, r_c = cfg.consistency_tau_m, cfg.consistency_radius_m
     out = np.full((len(poses), len(neigh)), np.inf)
+    share = np.zeros((len(poses), len(neigh)))
+    H_sum, count = np.zeros((len(poses), 6, 6)), np.zeros(len(poses), int)
     for k, j in enumerate(neigh):
         q, nq, tree = frames.get(j)
         for a_, T in enumerate(poses):
@@ -191,14 +198,18 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
             n = nq[idx[h]]
             r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
             ok = np.abs(r) <= tau
+            share[a_, k] = ok.sum() / max(len(p), 1)
             if ok.sum() < cfg.consistency_min_points:
                 continue
             J = np.concatenate([np.cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
             H = J.T @ J
+            H_sum[a_] += H
+            count[a_] += int(ok.sum())
             b = J.T @ r[ok]
             H += 1e-9 * np.trace(H) * np.eye(6)
             out[a_, k] = float(np.sqrt(max(b @ np.linalg.solve(H, b), 0.0) / ok.sum()))
-    return out
+    length = float(np.median(np.linalg.norm(src_cam, axis=1))) if len(src_cam) else 1.0
+    return out, share, np.array([_constraint(H_sum[a], count[a], length) for a in range(len(poses))])
 
 
 def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
@@ -254,6 +265,13 @@ class _State:
     fitness: np.ndarray
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
+    overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
+    constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
+    segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
+
+    def __post_init__(self):
+        if self.segment is None:
+            self.segment = np.asarray(self.priors.segment, int).copy()
 
     @property
     def T(self) -> np.ndarray:
@@ -269,8 +287,13 @@ class _State:
         """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""
         return max(self.cfg.accept_factor * self.floor, self.cfg.accept_min_m)
 
-    def consistent(self, cost: float) -> bool:
-        return bool(np.isfinite(cost) and cost <= self.accept_level())
+    def consistent(self, cost: float, share: float, share_ref: float | None = None) -> bool:
+        """A pose agrees with its neighbours: the misfit of the overlapping points is small and the
+        frame overlaps them about as much as share_ref (the best of the poses ICP found for it; default
+        the trusted frames' typical share, stricter on real data where overlap varies with the motion)."""
+        ref = self.overlap if share_ref is None else share_ref
+        enough = not np.isfinite(ref) or share >= self.cfg.overlap_ratio * ref
+        return bool(np.isfinite(cost) and cost <= self.accept_level() and enough)
 
 
 def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray]) -> dict:
@@ -279,18 +302,21 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     cfg = st.cfg
     neigh = st.neighbours(i)
     out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
-           "compared": 0, "constraint": 0.0, "sigma_mm": np.inf, "fitness": 0.0}
+           "compared": 0, "constraint": 0.0, "constraint_pairs": 0.0, "constraint_prior": 0.0,
+           "sigma_mm": np.inf, "fitness": 0.0}
     if len(neigh) == 0:
+        return out
+    if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
         return out
     model = _Model(cfg)
     for j in neigh:
         model.add(st.clouds[j], st.T[j])
     levels = model.levels()
     src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
-    results = [icp(src, levels, T0, cfg) for T0 in inits]
+    results = _icp_inits(st, i, src, levels, inits, neigh)
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
-    costs = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
-    med = np.median(costs, axis=1)
+    costs, shares, cons = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    med, med_share = np.median(costs, axis=1), np.median(shares, axis=1)
     k0 = 1 if T_prior is not None else 0
     b = int(np.argmin(med[k0:]))
     T_best, fit = results[b][0], results[b][1]
@@ -300,7 +326,9 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, cKDTree(pts), pivot,
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
-    out.update(T=T_best, cost=float(med[k0 + b]), fitness=fit,
+    out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
+               share_ref=float(np.max(med_share)),
+               constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
     if count > 6 and np.linalg.matrix_rank(H) == 6:
         cov = rms ** 2 / max(count / cfg.correlated_points, 1.0) * np.linalg.inv(H)
@@ -310,44 +338,156 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         ok = np.isfinite(cb)
         # a neighbour counts when ICP cuts the misfit clearly and the prior's was above the typical one
         better = (cb <= cfg.improve_ratio * cp) & (cp > 1.5 * st.floor)
-        out.update(cost_prior=float(med[0]), compared=int(ok.sum()), improved=int((better & ok).sum()))
+        out.update(cost_prior=float(med[0]), share_prior=float(med_share[0]), constraint_prior=float(cons[0]),
+                   compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
+
+
+def _icp_inits(st: _State, i: int, src, levels, inits: list[np.ndarray], neigh: np.ndarray) -> list[tuple]:
+    """ICP from each init at the coarsest level; only the most consistent of them (median misfit with
+    the neighbours) is refined through the finer levels (inits in one basin converge together, inits
+    in different basins differ by centimetres, which the coarse level shows)."""
+    cfg = st.cfg
+    if len(inits) == 1 or len(cfg.voxels) == 1:
+        return [icp(src, levels, T0, cfg) for T0 in inits]
+    coarse = [icp(src, levels, T0, cfg, slice(0, 1)) for T0 in inits]
+    costs, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points // 3), [c[0] for c in coarse], st.frames,
+                        neigh, cfg)
+    b = int(np.argmin(np.median(costs, axis=1)))
+    return [icp(src, levels, coarse[b][0], cfg, slice(1, None))]
+
+
+def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: dict) -> bool:
+    """The cheap check first: is the prior already as consistent as trusted frames are with each other?
+    A neighbour counts as improved by ICP only where the prior's misfit is above 1.5 floors, so when
+    at most min_neighbours - 1 of them are (no overlap counts as above) no ICP result could be clearly
+    better, and the decision is the prior's consistency: fills `out` and says so, without ICP."""
+    costs, shares, cons = _misfits(st.frames.sample(i, st.cfg.consistency_points), [T_prior], st.frames, neigh,
+                                   st.cfg)
+    above = int(np.sum(~(costs[0] <= 1.5 * st.floor)))
+    cost, share = float(np.median(costs[0])), float(np.median(shares[0]))
+    if above >= st.cfg.min_neighbours or not st.consistent(cost, share):
+        return False
+    out.update(T=T_prior, cost=cost, share=share, cost_prior=cost, share_prior=share, share_ref=share,
+               constraint_pairs=float(cons[0]),
+               constraint_prior=float(cons[0]),
+               compared=int(np.isfinite(costs[0]).sum()), improved=0, icp="skipped: prior at the floor")
+    return True
+
+
+def _constrained(st: _State, c_pairs: float, c_model: float = np.nan) -> bool:
+    """Is a single frame's pose constrained in every direction? c_pairs: the constraint of its
+    information with its neighbour frames (_misfits), the measure the trusted frames have too; c_model:
+    against the fused model (_check_frame). Constrained: absolutely (c_model >= min_constraint) or as
+    well as the scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a
+    cell seen as a floor and a fence constrains every frame less), never with c_pairs below
+    constraint_floor (a plane, a corridor: a direction left free)."""
+    cfg = st.cfg
+    if not c_pairs >= cfg.constraint_floor:
+        return False
+    if c_model >= cfg.min_constraint:
+        return True
+    return bool(np.isfinite(st.constraint_typical) and c_pairs >= cfg.constraint_ratio * st.constraint_typical)
 
 
 def _clearly_better(st: _State, r: dict) -> bool:
     """ICP improves the consistency with several trusted frames and is constrained in every direction."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
     return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
-                and r["constraint"] >= st.cfg.min_constraint and st.consistent(r["cost"]))
+                and _constrained(st, r["constraint_pairs"], r["constraint"])
+                and st.consistent(r["cost"], r["share"], r["share_ref"]))
+
+
+def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
+    """(len(idx),) median misfit (m), overlap share and constraint of each frame of idx at its current
+    pose with its nearest frames in time of `pool` (default: the trusted frames), itself left out;
+    misfit nan where nothing overlaps."""
+    cfg = st.cfg
+    score, share, cons = np.full(len(idx), np.nan), np.full(len(idx), np.nan), np.full(len(idx), np.nan)
+    for k, i in enumerate(idx):
+        if pool is None:
+            neigh = st.neighbours(i)
+        else:
+            c = pool[pool != i]
+            neigh = c[np.argsort(np.abs(st.priors.t[c] - st.priors.t[i]), kind="stable")][:cfg.neighbours]
+        if len(neigh):
+            c, sh, cp = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)
+            cons[k] = cp[0]
+            share[k] = np.median(sh[0])
+            if np.isfinite(c[0]).any():
+                score[k] = np.median(c[0][np.isfinite(c[0])])
+    return score, share, cons
 
 
 def _screen(st: _State, idx: np.ndarray) -> None:
     """Leave-one-out consistency of trusted frames idx at their poses; a frame clearly worse than the
     typical trusted frame loses its trust (its tracker pose will be checked like a hinted one)."""
     cfg = st.cfg
-    score = np.full(len(idx), np.nan)
-    for k, i in enumerate(idx):
-        neigh = st.neighbours(i)
-        if len(neigh):
-            c = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)[0]
-            if np.isfinite(c).any():
-                score[k] = np.median(c[np.isfinite(c)])
+    score, share, cons = _loo_scores(st, idx)
     if not np.isfinite(st.floor):
         fin = score[np.isfinite(score)]
         st.floor = float(np.median(fin)) if len(fin) else cfg.accept_min_m
+    if not np.isfinite(st.overlap) and np.isfinite(share).any():
+        st.overlap = float(np.nanmedian(share))
+    if not np.isfinite(st.constraint_typical) and np.isfinite(cons).any():
+        st.constraint_typical = float(np.nanmedian(cons))
     for k, i in enumerate(idx):
-        st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None}
+        st.notes[int(i)] = {"misfit_mm": float(1000 * score[k]) if np.isfinite(score[k]) else None,
+                            "overlap": float(share[k]), "constraint_pairs": float(cons[k])}
         if np.isfinite(score[k]) and score[k] > max(cfg.screen_factor * st.floor, cfg.screen_min_m):
             st.trusted[i] = False
             st.status[i] = "pending"
             st.reason[i] = f"inconsistent with the trusted frames ({score[k] / st.floor:.1f} x typical)"
 
 
+def _merge_boundaries(st: _State) -> list[dict]:
+    """Merge segment boundaries the depth sees no bias at, before a map frame is chosen (a boundary is
+    a hint: a step at the end of a hold, a long jump, a loss that came back in the same frame).
+
+    The typical misfit of tracker poses within one segment (healthy frames with their neighbours of the
+    same segment) is the floor; a boundary is merged when the healthy frames of the later side nearest
+    it are, at their tracker poses, as consistent with the earlier side as frames within a segment are
+    (every one within 1.5 floors: no ICP could then count as a clear improvement, see _check_frame)."""
+    cfg = st.cfg
+    healthy = st.priors.healthy & st.have
+    ids = sorted(set(st.segment.tolist()))
+    within = [_loo_scores(st, ix, ix) for s in ids
+              if len(ix := np.flatnonzero(healthy & (st.segment == s))) >= 2]
+    fin = np.concatenate([w[0] for w in within]) if within else np.zeros(0)
+    fin = fin[np.isfinite(fin)]
+    if len(fin) == 0:
+        return []
+    st.floor = float(np.median(fin))
+    st.overlap = float(np.nanmedian(np.concatenate([w[1] for w in within])))
+    st.constraint_typical = float(np.nanmedian(np.concatenate([w[2] for w in within])))
+    level = max(1.5 * st.floor, cfg.accept_min_m)
+    merged, cur = [], ids[0]
+    for s in ids[1:]:
+        left = np.flatnonzero(healthy & (st.segment == cur))
+        members = np.flatnonzero(st.segment == s)
+        right = np.flatnonzero(healthy & (st.segment == s))
+        right = right[np.argsort(np.abs(right - members[0]), kind="stable")][:cfg.segment_frames]
+        sc, sh, _ = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0),) * 3
+        ok = sc[np.isfinite(sc)]
+        if len(ok) >= cfg.min_neighbours and len(ok) >= 0.6 * len(right) and np.all(ok <= level) \
+                and np.all(sh >= cfg.overlap_ratio * st.overlap):
+            st.segment[members] = cur
+            merged.append({"segment": int(s), "status": "no bias", "merged_into": int(cur),
+                           "frames": int(len(members)), "healthy": int(len(right)),
+                           "misfit_mm": float(1000 * np.max(ok)), "floor_mm": float(1000 * st.floor),
+                           "correction_m": 0.0, "correction_deg": 0.0})
+        else:
+            cur = s
+    return merged
+
+
 def _reference_segment(st: _State) -> int:
+    """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
+    fewer than 2 healthy frames after the merges (then the segment with most, with a warning)."""
     pri = st.priors
     healthy = pri.healthy & st.have
-    counts = {int(s): int((healthy & (pri.segment == s)).sum()) for s in sorted(set(pri.segment.tolist()))}
-    ref = 0 if counts.get(0, 0) >= 3 else max(counts, key=counts.get)
+    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))}
+    ref = 0 if counts.get(0, 0) >= 2 else max(counts, key=counts.get)
     if counts[ref] < 2:
         raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
                            f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")
@@ -356,12 +496,73 @@ def _reference_segment(st: _State) -> int:
     return ref
 
 
+def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
+    """Frames near a segment boundary vote: "bias" (ICP from the prior or the bridged pose clearly more
+    consistent, a plausible correction) or "none" (the tracker pose consistent and ICP clearly better
+    with fewer than min_neighbours neighbours). The bias votes' corrections are summed by their
+    information about `pivot`."""
+    cfg = st.cfg
+    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": []}
+    C_guess = np.eye(4)
+    for i in near:
+        bridge = _bridge(st, i)
+        inits = [st.T[i]] + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
+        r = _check_frame(st, i, st.T[i], inits)
+        v["fits"].append(r["fitness"])
+        if r["T"] is None:
+            continue
+        v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
+                             "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
+        Ci = r["T"] @ geometry.invert(st.T[i])
+        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+            v["bias"].append(int(i))
+            H = _shift_information(r["H"], r["pivot"], pivot)
+            v["twists"].append(H @ _twist(Ci, pivot))
+            v["H"] = v["H"] + H
+            v["count"] += r["count"]
+            C_guess = Ci
+        elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours:
+            v["none"] += 1
+    return v
+
+
+def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, float]:
+    """How the correction C changes the checked frames' misfits with their neighbours: the share of
+    frames it lowers and the median ratio (after / before)."""
+    cfg = st.cfg
+    ratios = []
+    for i in frames:
+        c, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i], C @ st.T[i]], st.frames,
+                           st.neighbours(i), cfg)
+        before, after = np.median(c[0]), np.median(c[1])
+        if np.isfinite(before) and np.isfinite(after) and before > 0:
+            ratios.append(after / before)
+    if not ratios:
+        return 0.0, np.inf
+    r = np.array(ratios)
+    return float(np.mean(r < 1.0)), float(np.median(r))
+
+
+def _segment_correction(st: _State, info: dict, twists, H, count, pivot, near):
+    """The fused correction C of information-weighted twists about pivot, its size, and in `info` its
+    constraint and pooled gain (_pooled_gain) on the checked frames."""
+    x = np.linalg.lstsq(H, np.sum(twists, axis=0), rcond=None)[0]
+    C = _from_twist(x, pivot)
+    length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
+    d, a = geometry.pose_error(np.eye(4), C)
+    better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]], C)
+    info.update(constraint=_constraint(H, count, length), correction_m=float(d), correction_deg=float(np.degrees(a)),
+                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(twists))
+    return C, d, a
+
+
 def _confirm_segment(st: _State, s: int, ref: int) -> dict:
-    """Is there a switching bias at the start of segment s? Frames nearest the boundary vote: a bias
-    (ICP clearly better, corrections fused by their information) or none (tracker poses consistent)."""
+    """Is there a switching bias at the start of segment s? Frames nearest the boundary vote
+    (_segment_votes); the bias votes' fused correction is applied when it is constrained and lowers the
+    misfit of most checked frames clearly (pooled: a single frame's ICP on real depth is noisy)."""
     cfg, pri = st.cfg, st.priors
-    members = np.flatnonzero(pri.segment == s)
-    idx = np.flatnonzero(pri.healthy & st.have & (pri.segment == s))
+    members = np.flatnonzero(st.segment == s)
+    idx = np.flatnonzero(pri.healthy & st.have & (st.segment == s))
     info = {"segment": int(s), "frames": int(len(members)), "healthy": int(len(idx))}
     if len(idx) == 0 or not st.trusted.any():
         info["status"] = "no healthy frames"
@@ -369,45 +570,24 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     edge = members[0] if s > ref else members[-1]
     near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
     pivot = st.T[near, :3, 3].mean(axis=0)
-    votes_bias, votes_none, twists, Hs, fits, count = [], 0, [], np.zeros((6, 6)), [], 0
-    C_guess = np.eye(4)
-    checked: list[dict] = []
-    info["checked"] = checked
-    for i in near:
-        inits = [st.T[i]] + ([C_guess @ st.T[i]] if twists else [])
-        r = _check_frame(st, i, st.T[i], inits)
-        fits.append(r["fitness"])
-        if r["T"] is None:
-            continue
-        checked.append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
-                        "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
-        Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
-            votes_bias.append(int(i))
-            H = _shift_information(r["H"], r["pivot"], pivot)
-            twists.append(H @ _twist(Ci, pivot))
-            Hs = Hs + H
-            count += r["count"]
-            C_guess = Ci
-        elif st.consistent(r["cost_prior"]):
-            votes_none += 1
-    info.update(frames_registered=len(votes_bias), frames_consistent=votes_none,
-                fitness=float(np.mean(fits)) if fits else 0.0)
-    if len(votes_bias) >= cfg.min_neighbours and len(votes_bias) > votes_none:
-        x = np.linalg.lstsq(Hs, np.sum(twists, axis=0), rcond=None)[0]
-        C = _from_twist(x, pivot)
-        length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
-        info["constraint"] = _constraint(Hs, count, length)
-        d, a = geometry.pose_error(np.eye(4), C)
-        info.update(correction_m=float(d), correction_deg=float(np.degrees(a)))
-        if info["constraint"] >= cfg.min_constraint:
+    v = _segment_votes(st, near, pivot)
+    votes_bias, votes_none = v["bias"], v["none"]
+    info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
+                fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
+    # (pooling every checked frame's correction when no single vote is clear was tried: on the real
+    # slice it applied a wrong 39 mm / 1.4 deg correction at a pooled ratio of 0.799; not done)
+    if len(votes_bias) >= cfg.min_neighbours:
+        twists = v["twists"]
+        C, d, a = _segment_correction(st, info, twists, v["H"], v["count"], pivot, near)
+        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
+                and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
             for i in members:
                 st.frames.set_pose(i, C @ st.T[i])
             for i in idx:
                 st.trusted[i], st.status[i] = True, "segment"
                 st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
-                                f"{len(votes_bias)} frames")
+                                f"{len(twists)} frames")
             _screen(st, idx)
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
@@ -454,7 +634,8 @@ def _decide_suspect(st: _State, i: int) -> None:
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
     r = _check_frame(st, i, prior, inits)
     st.notes[int(i)] = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in r.items()
-                        if k in ("improved", "compared", "constraint", "sigma_mm", "fitness")}
+                        if k in ("improved", "compared", "constraint", "constraint_pairs", "sigma_mm", "fitness",
+                                 "share", "share_prior", "icp")}
     st.notes[int(i)].update(misfit_mm=float(1000 * r["cost"]) if np.isfinite(r["cost"]) else None,
                             misfit_prior_mm=float(1000 * r["cost_prior"]) if np.isfinite(r["cost_prior"]) else None)
     why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"
@@ -467,17 +648,21 @@ def _decide_suspect(st: _State, i: int) -> None:
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
-    elif has_prior and st.consistent(r["cost_prior"]):
+    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) \
+            and (not pri.flag_names(i) or _constrained(st, r["constraint_prior"])):
+        # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
-    elif not has_prior and plausible and r["constraint"] >= cfg.min_constraint and st.consistent(r["cost"]) \
+    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"]) \
+            and st.consistent(r["cost"], r["share"], r["share_ref"]) \
             and r["neighbours"] >= cfg.min_neighbours:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
     else:
         st.status[i] = "rejected"
-        if r["constraint"] < cfg.min_constraint:
-            st.reason[i] = f"{why}: the geometry does not constrain a correction (constraint {r['constraint']:.4f})"
+        if not _constrained(st, r["constraint_pairs"], r["constraint"]):
+            st.reason[i] = (f"{why}: the geometry does not constrain its pose (constraint {r['constraint_pairs']:.4f}, "
+                            f"trusted frames {st.constraint_typical:.4f})")
         elif not plausible:
             st.reason[i] = f"{why}: ICP moved it implausibly far"
         else:
@@ -558,14 +743,15 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         return _tracker_only(priors, have)
     st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
                 np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
+    merged = _merge_boundaries(st)
     ref = _reference_segment(st)
-    first = np.flatnonzero(priors.healthy & have & (priors.segment == ref))
+    first = np.flatnonzero(priors.healthy & have & (st.segment == ref))
     st.trusted[first] = True
     for i in first:
         st.status[i] = "tracker"
     _screen(st, first)
-    seg_ids = sorted(set(priors.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
-    segments = []
+    seg_ids = sorted(set(st.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
+    segments = merged
     for k, s in enumerate(seg_ids):
         segments.append(_confirm_segment(st, s, ref))
         if progress:

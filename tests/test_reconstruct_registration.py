@@ -84,6 +84,25 @@ def test_switching_bias_and_frozen_frames_are_repaired():
     assert {d["frame"] for d in res.decisions} >= set(np.flatnonzero(frozen | after).tolist())
 
 
+def test_boundaries_without_bias_are_merged_before_the_map_frame_is_chosen():
+    # one frame before a spurious boundary (a step the stream read as a new segment), a real switching
+    # bias later: the first frame's tracking frame stays the map frame, the biased frames are corrected
+    t, T_true, clouds = _setup(3)
+    T_prior = T_true.copy()
+    bias = geometry.make_T(Rotation.from_euler("z", 0.3, degrees=True).as_matrix(), [0.010, 0.008, -0.006])
+    late = t >= 1.6
+    T_prior[late] = bias @ T_prior[late]
+    seg = np.where(late, 2, np.where(t >= 0.2, 1, 0))
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    merged = [s for s in res.segments if s.get("merged_into") is not None]
+    assert [(s["segment"], s["merged_into"]) for s in merged] == [(1, 0)]
+    np.testing.assert_allclose(res.T_world_camera[~late], T_true[~late])
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert res.used.all() and d[late].max() < 0.002, d[late]
+
+
 def test_small_segment_offsets_are_not_applied():
     t, T_true, clouds = _setup(1, m=10)
     after = t >= 1.0
@@ -93,8 +112,6 @@ def test_small_segment_offsets_are_not_applied():
     np.testing.assert_allclose(res.T_world_camera, T_true)
 
 
-@pytest.mark.xfail(reason="issue 11 open: the pose misfit ignores points without a correspondence, so a 30 cm "
-                          "slide along the floor looks consistent; an overlap-share check is missing", strict=False)
 def test_wild_segment_offsets_are_not_fused():
     t, T_true, clouds = _setup(1, m=10)
     after = t >= 1.0
@@ -106,6 +123,42 @@ def test_wild_segment_offsets_are_not_fused():
     # no frame is fused at the 30 cm guess: a frame of that segment is used only if the depth found its pose
     d, _ = geometry.pose_error(res.T_world_camera, T_true)
     assert d[after & res.used].max(initial=0.0) < 0.005, d[after]
+    # the misfit alone cannot see it (the floor and one wall still fit): the overlap share does
+    assert not any(res.status[i] in ("tracker", "verified", "segment") for i in np.flatnonzero(after))
+
+
+def test_a_direction_the_geometry_leaves_free_is_not_repaired():
+    # a floor and one wall: sliding along the wall is free. Held frames whose error lies along it are
+    # left out (constraint below the floor), even though the scene's own frames are as weak
+    rng = np.random.default_rng(5)
+    X, Y, Z = np.eye(3)
+    a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
+    floor = np.c_[a, b, np.zeros_like(a)]
+    a, c = rng.uniform(-3, 3, 4000), rng.uniform(0, 1.5, 4000)
+    wall = np.c_[a, np.full_like(a, 1.5), c]
+    p_w = np.concatenate([floor, wall])
+    n_w = np.concatenate([np.tile(Z, (len(floor), 1)), np.tile(-Y, (len(wall), 1))])
+    t = np.arange(10) * 0.2
+    T_true = []
+    for ti in t:
+        eye = np.array([-1.0 + 0.3 * ti, -1.2, 1.4])
+        z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
+        x = np.cross(z, Z)
+        x /= np.linalg.norm(x)
+        T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    T_true = np.array(T_true)
+    clouds = []
+    for T in T_true:
+        Ti = geometry.invert(T)
+        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
+                                 n_w @ Ti[:3, :3].T))
+    frozen = (t >= 1.0) & (t < 1.5)
+    T_prior = T_true.copy()
+    T_prior[frozen] = T_prior[np.flatnonzero(frozen)[0] - 1]          # the held position lags along x
+    res = register(_priors(t, T_prior, frozen=frozen), clouds, RegistrationConfig())
+    dec = {d["frame"]: d for d in res.decisions}
+    for i in np.flatnonzero(frozen)[1:]:
+        assert dec[i]["status"] == "rejected" and "constrain" in dec[i]["reason"], dec[i]
 
 
 def test_no_healthy_stretch_is_a_clear_error():
