@@ -10,7 +10,7 @@ import numpy as np
 
 from scanmap import geometry
 from scanmap.errors import ScanmapError
-from scanmap.safeio import MAX_COORD_M, finite_float, read_bytes, read_json
+from scanmap.safeio import MAX_COORD_M, finite_float, is_file, read_bytes, read_json
 from scanmap.trajectory import read_tum
 
 TRUTH_FORMAT = "scanmap-truth"
@@ -159,6 +159,6 @@ def load_truth(path: str | Path) -> Truth:
         raise ScanmapError(f"{path}: cannot read the true obstacles: {type(exc).__name__} {str(exc)[:80]}") from None
     faults = None
     fp = path / files.get("faults", "faults.json")
-    if fp.exists():
+    if is_file(fp):
         faults = _read_faults(fp)
     return Truth(path, meta, t, T, pts, labs, obstacles, {o.id: o.kind for o in obstacles}, faults)
