@@ -184,6 +184,10 @@ def test_truth_folder_of_the_wrong_shape(tmp_path):
         with pytest.raises(ScanmapError, match=message):
             load_truth(d)
     (d / "faults.json").unlink()
+    # a faults name too long for the file system (the slow truth-folder campaign): no faults, no OSError
+    (d / "truth.json").write_text(json.dumps({**meta, "files": {"faults": "f" * 5000}}))
+    assert load_truth(d).faults is None
+    (d / "truth.json").write_text(json.dumps(meta))
     (d / "surface_samples.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex\nend_header\n")
     with pytest.raises(ScanmapError, match="expected a binary little-endian PLY"):
         load_truth(d)
