@@ -4,13 +4,20 @@ Convention: a frame stamped t was taken at tracker time t + offset (the simulato
 stamps frames L after their exposure: offset = -L).
 
 Method: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
-ICP, Open3D), which measures the camera's relative rotation without the tracker's clock. The tracker's
-relative rotation between the frame times shifted by a candidate offset must match it; the offset is the
-minimum of the summed squared rotation residuals over a grid of +-search_s (2 ms steps, then refined
-to 0.1 ms), with pairs whose residual is far beyond the median dropped (ICP failures). Its uncertainty
-is the Gauss-Newton one: sigma^2 = s^2 / sum |d r / d offset|^2. Only changes of the angular velocity
-reveal an offset (a constant turn gives the same relative rotations at any shift): when the motion
-does not, the offset stays 0 with a warning.
+ICP at the coarse levels, Open3D), which measures the camera's relative rotation without the tracker's
+clock. The tracker's relative rotation between the frame times shifted by a candidate offset must match
+it. The tracker is read only where its stream is healthy: a pair whose shifted times fall in a fault
+the stream analysis found (hold, jump, step, loss, IMU stretch) costs a fixed cap at that offset, as
+does a residual beyond the cap (a failed registration, a fault nobody found), so faults near some pairs
+cannot pull the minimum to the offsets where those pairs drop out (they did: errors up to 35 ms). The
+rotation is averaged over +-8 ms around each time (the jitter of a fast stream is as large as what the
+offset changes). The offset is the minimum of that truncated cost over +-search_s, refined as the vertex
+of a parabola through the least squares of the clean pairs; its sigma is the larger of the parabola's
+and the delete-a-block jackknife over five stretches of the session (what independent stretches show).
+It is applied only when the motion reveals it (sigma <= time_offset_max_sigma_s, a minimum inside the
+search), the first and the second half of the pairs agree and it is significant; otherwise it stays 0
+(with a warning). Only changes of the angular velocity reveal an offset (a constant turn gives the same
+relative rotations at any shift).
 """
 from __future__ import annotations
 
@@ -23,6 +30,9 @@ from scanmap import geometry
 from scanmap.config import Config
 from scanmap.errors import warn
 
+SMOOTH_HALF_S = 0.008      # the tracker's rotation is averaged over +-this around each sampled time
+REFINE_HALF_S = 0.012      # the least-squares parabola is fitted over +-this around the robust minimum
+
 
 @dataclass
 class TimeOffset:
@@ -31,6 +41,7 @@ class TimeOffset:
     estimate_s: float | None = None    # the estimate, applied or not
     pairs: int = 0
     status: str = "not estimated"
+    halves_s: list[float] | None = None  # the estimates of the first and the second half of the pairs
     notes: list[str] = field(default_factory=list)
 
     def report_fields(self) -> dict:
@@ -39,7 +50,7 @@ class TimeOffset:
 
     def to_dict(self) -> dict:
         return {"time_offset_s": self.offset_s, "time_offset_sigma_s": self.sigma_s, "estimate_s": self.estimate_s,
-                "pairs": self.pairs, "status": self.status, "notes": self.notes}
+                "pairs": self.pairs, "status": self.status, "halves_s": self.halves_s, "notes": self.notes}
 
 
 def _rotation_information(clouds, i: int, j: int, T_ij: np.ndarray, reg_cfg) -> np.ndarray:
@@ -61,10 +72,11 @@ def _rotation_information(clouds, i: int, j: int, T_ij: np.ndarray, reg_cfg) -> 
     return R.T @ Hm @ R
 
 
-def measured_rotations(clouds, T_world_camera: np.ndarray, pairs: list[tuple[int, int]], reg_cfg):
+def measured_rotations(clouds, T_world_camera: np.ndarray, pairs: list[tuple[int, int]], reg_cfg,
+                       information: bool = False, n_levels: int | None = None):
     """Relative camera rotations R_ci_cj (k, 3, 3) of frame pairs registered to each other (ICP from the
-    tracker's relative pose), which pairs registered (k,) bool and the rotations' information (k, 3, 3)
-    (_rotation_information)."""
+    tracker's relative pose at the n_levels coarsest voxels, None = all), which pairs registered (k,)
+    bool and (information=True) the rotations' information (k, 3, 3) (_rotation_information)."""
     from .registration import _o3d_cloud, icp
 
     R = np.tile(np.eye(3), (len(pairs), 1, 1))
@@ -72,23 +84,37 @@ def measured_rotations(clouds, T_world_camera: np.ndarray, pairs: list[tuple[int
     ok = np.zeros(len(pairs), bool)
     for k, (i, j) in enumerate(pairs):
         tgt = _o3d_cloud(clouds[i].points, clouds[i].normals)
-        levels = [tgt.voxel_down_sample(v) if v > reg_cfg.voxels[-1] else tgt for v in reg_cfg.voxels]
+        levels = [tgt.voxel_down_sample(v) if v > reg_cfg.voxels[-1] else tgt for v in reg_cfg.voxels[:n_levels]]
         init = geometry.invert(T_world_camera[i]) @ T_world_camera[j]
-        T_ij, fit, _ = icp(_o3d_cloud(clouds[j].points, clouds[j].normals), levels, init, reg_cfg)
+        T_ij, fit, _ = icp(_o3d_cloud(clouds[j].points, clouds[j].normals), levels, init, reg_cfg, slice(0, n_levels))
         d, a = geometry.pose_error(init, T_ij)
         # a registration that lost the scene, or moved far from the tracker's guess, measures nothing
         ok[k] = fit >= reg_cfg.min_fitness and d < 0.1 and np.degrees(a) < 5.0
         R[k] = T_ij[:3, :3]
-        if ok[k]:
+        if ok[k] and information:
             W[k] = _rotation_information(clouds, i, j, T_ij, reg_cfg)
     return R, ok, W
 
 
+def _smoothed_rotations(stream, t: np.ndarray, half_s: float = SMOOTH_HALF_S, taps: int = 5):
+    """Tracker rotations (n, 3, 3) at times t (n,), averaged over t +- half_s (`taps` samples of the
+    interpolated stream, rotation vectors about the central one), and whether all were valid (n,):
+    at 250-1000 Hz this averages the samples' jitter down (it was as large as the change an offset of
+    tens of milliseconds makes to slow motion); the average of a smooth motion's symmetric samples is
+    its centre to second order."""
+    d = np.linspace(-half_s, half_s, taps)
+    T, v = stream.at((np.asarray(t, float)[:, None] + d[None, :]).ravel())
+    R = T[:, :3, :3].reshape(len(t), taps, 3, 3)
+    c = R[:, taps // 2]
+    rv = Rotation.from_matrix(np.einsum("nji,ntjk->ntik", c, R).reshape(-1, 3, 3)).as_rotvec().reshape(len(t), taps, 3)
+    return c @ Rotation.from_rotvec(rv.mean(axis=1)).as_matrix(), v.reshape(len(t), taps).all(axis=1)
+
+
 def _residuals(stream, t_i, t_j, R_tc: np.ndarray, R_meas: np.ndarray, offset: float) -> np.ndarray:
     """(k, 3) rotation vectors of R_pred^T R_meas with the tracker sampled at t + offset."""
-    Ti, vi = stream.at(t_i + offset)
-    Tj, vj = stream.at(t_j + offset)
-    Ri, Rj = Ti[:, :3, :3] @ R_tc, Tj[:, :3, :3] @ R_tc
+    Ri, vi = _smoothed_rotations(stream, t_i + offset)
+    Rj, vj = _smoothed_rotations(stream, t_j + offset)
+    Ri, Rj = Ri @ R_tc, Rj @ R_tc
     R_pred = np.swapaxes(Ri, 1, 2) @ Rj
     r = Rotation.from_matrix(np.swapaxes(R_pred, 1, 2) @ R_meas).as_rotvec()
     r[~(vi & vj)] = np.nan
@@ -100,84 +126,208 @@ def _weighted(r: np.ndarray, L: np.ndarray) -> np.ndarray:
     return np.einsum("kij,kj->ki", L, r)
 
 
-def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1, W: np.ndarray | None = None):
-    """Offset (s), sigma (s) and the pairs kept, matching measured relative rotations R_meas (k, 3, 3)
-    of frames stamped t_i, t_j (k,) to the tracker stream's, residuals weighted by W (k, 3, 3) (the
-    measurements' information; None = equal). sigma is inf when the motion cannot tell."""
-    keep = np.ones(len(t_i), bool)
+@dataclass
+class OffsetFit:
+    """fit_offset's answer: offset_s, sigma_s (the honest one: max of sigma_gn_s and
+    sigma_jackknife_s), keep (k,) bool (the pairs the final least squares used), halves_s (offsets of
+    the first and the second half of the pairs in time)."""
+    offset_s: float
+    sigma_s: float
+    sigma_gn_s: float
+    keep: np.ndarray
+    halves_s: tuple[float, float] | None = None
+    sigma_jackknife_s: float | None = None
+
+
+def _whitening(W: np.ndarray | None, k: int) -> np.ndarray:
+    """(k, 3, 3) L with L^T L = W normalised so the typical pair weighs 1 (identity when W is None)."""
     if W is None:
-        L = np.tile(np.eye(3), (len(t_i), 1, 1))
-    else:       # normalised so the typical pair weighs 1: sigma keeps its meaning from the scatter
-        Wn = W / max(float(np.median(np.trace(W, axis1=1, axis2=2))) / 3, 1e-12)
-        vals, vecs = np.linalg.eigh(Wn)
-        L = np.swapaxes(vecs * np.sqrt(np.clip(vals, 0, None))[:, None, :], 1, 2)
+        return np.tile(np.eye(3), (k, 1, 1))
+    Wn = W / max(float(np.median(np.trace(W, axis1=1, axis2=2))) / 3, 1e-12)
+    vals, vecs = np.linalg.eigh(Wn)
+    return np.swapaxes(vecs * np.sqrt(np.clip(vals, 0, None))[:, None, :], 1, 2)
 
-    def res(sel, o):
-        return _weighted(_residuals(stream, t_i[sel], t_j[sel], R_tc, R_meas[sel], o), L[sel])
 
-    def cost(o, keep):
-        return float(np.nansum(res(keep, o) ** 2))
+def _in_events(times: np.ndarray, events, guard: float) -> np.ndarray:
+    """(n,) bool: tracker times within `guard` of a stream fault (scanmap.faults.FaultEvent)."""
+    out = np.zeros(len(times), bool)
+    for e in events:
+        out |= (times >= e.t_start - guard) & (times <= e.t_end + guard)
+    return out
 
-    grid = np.arange(-search_s, search_s + 1e-9, 0.002)
-    best = 0.0
-    for _ in range(3):          # fit, drop the pairs far off, fit again
-        c = np.array([cost(o, keep) for o in grid])
-        best = float(grid[int(np.argmin(c))])
-        fine = best + np.arange(-0.0025, 0.0025 + 1e-9, 0.0001)
-        best = float(fine[int(np.argmin([cost(o, keep) for o in fine]))])
-        r = np.linalg.norm(res(np.ones(len(t_i), bool), best), axis=1)
-        med = np.nanmedian(r[keep])
-        new = np.isfinite(r) & (r <= max(4.0 * med, np.radians(0.05)))
-        if (new == keep).all():
+
+class _Pairs:
+    """Frame pairs of a fit (stamps t_i, t_j (k,), measured R_meas (k, 3, 3), whitening L (k, 3, 3))
+    with their residual norms precomputed on a 1 ms lattice of offsets over +-reach_s (one stream
+    lookup: the stream's interpolation is rebuilt per lookup, and every fit of subsets, halves and
+    jackknife blocks reads the same table). NaN where the stream is invalid or in a fault event."""
+
+    STEP_S = 0.001
+
+    def __init__(self, stream, t_i, t_j, R_tc, R_meas, L, events, guard: float, reach_s: float):
+        n = int(round(reach_s / self.STEP_S))
+        self.lattice = np.arange(-n, n + 1) * self.STEP_S
+        k = len(t_i)
+        ti = (np.asarray(t_i, float)[None, :] + self.lattice[:, None]).ravel()
+        tj = (np.asarray(t_j, float)[None, :] + self.lattice[:, None]).ravel()
+        m = len(self.lattice)
+        r = _weighted(_residuals(stream, ti, tj, R_tc, np.tile(R_meas, (m, 1, 1)), 0.0), np.tile(L, (m, 1, 1)))
+        if events:
+            r[_in_events(ti, events, guard) | _in_events(tj, events, guard)] = np.nan
+        self.norms = np.linalg.norm(r, axis=1).reshape(m, k)
+
+    def on_lattice(self, o: float) -> float:
+        return float(np.round(o / self.STEP_S) * self.STEP_S)
+
+    def table(self, sel, offsets) -> np.ndarray:
+        """(len(offsets), k) residual norms at offsets (rounded to the lattice) of the pairs sel."""
+        idx = np.clip(np.round((np.asarray(offsets, float) - self.lattice[0]) / self.STEP_S).astype(int), 0,
+                      len(self.lattice) - 1)
+        return self.norms[idx][:, sel]
+
+
+def _robust_min(P: _Pairs, sel: np.ndarray, search_s: float) -> tuple[float, float]:
+    """Offset minimising the truncated cost sum(min(r, cap)^2) over +-search_s (a pair that is faulted
+    or invalid at an offset costs the cap there, so faults near some pairs cannot pull the minimum to
+    the offsets where those pairs drop out), and the cap (rad)."""
+    grid = np.arange(-search_s, search_s + 1e-9, 0.004)
+    tab = P.table(sel, grid)
+    cap = np.radians(0.3)
+    for _ in range(3):
+        b = int(np.argmin(np.sum(np.minimum(np.nan_to_num(tab, nan=cap), cap) ** 2, axis=1)))
+        row = tab[b][np.isfinite(tab[b])]
+        cap = max(4.0 * float(np.median(row)) if len(row) else cap, np.radians(0.05))
+    return float(grid[b]), cap
+
+
+def _refine(P: _Pairs, sel: np.ndarray, o0: float, cap: float, half_s: float | None = None):
+    """Least-squares offset near o0 and its sigma over the pairs clean and inlying (residual <= cap) all
+    across o0 +- half_s. The summed squares over that window are fitted with a parabola a o^2 + b o + c:
+    the offset is its vertex and sigma^2 = s^2 / a (a = sum |d r / d offset|^2, s^2 the scatter per
+    degree of freedom). A parabola over +-12 ms, not a difference quotient, because the stream's jitter
+    makes the cost rough on the scale of a sample (a 2 ms difference quotient of a 1000 Hz stream read
+    the jitter as signal and gave sigmas 30 times too small). Returns (offset, sigma, kept (k,) bool over
+    sel's pairs)."""
+    half_s = REFINE_HALF_S if half_s is None else half_s
+    keep = np.zeros(int(np.count_nonzero(sel)), bool)
+    o = o0
+    for _ in range(2):          # recentre once if the vertex lies off the window's centre
+        o = P.on_lattice(o)
+        grid = o + np.arange(-half_s, half_s + 1e-9, P.STEP_S)
+        tab = P.table(sel, grid)
+        keep = np.all(np.isfinite(tab), axis=0) & (tab[len(grid) // 2] <= cap)
+        if keep.sum() < 3:
+            return o0, np.inf, keep
+        c = np.sum(tab[:, keep] ** 2, axis=1)
+        qa, qb, _ = np.polyfit(grid - o, c, 2)
+        if qa <= 0:
+            return o0, np.inf, keep
+        vertex = float(np.clip(-qb / (2 * qa), -half_s, half_s))
+        o = o + vertex
+        if abs(vertex) < half_s / 2:
             break
-        keep = new
-    h = 0.002
-    r0 = res(keep, best)
-    g = (res(keep, best + h) - res(keep, best - h)) / (2 * h)
-    fin = np.all(np.isfinite(r0), axis=1) & np.all(np.isfinite(g), axis=1)
-    dof = max(3 * int(fin.sum()) - 1, 1)
-    s2 = float(np.sum(r0[fin] ** 2)) / dof
-    info = float(np.sum(g[fin] ** 2))
-    sigma = float(np.sqrt(s2 / info)) if info > 0 else np.inf
-    if abs(best) >= search_s - 0.002:
+    s2 = float(np.min(c)) / max(3 * int(keep.sum()) - 1, 1)
+    return o, float(np.sqrt(s2 / qa)), keep
+
+
+def _fit(P: _Pairs, sel: np.ndarray, search_s: float):
+    """(offset, Gauss-Newton sigma, kept (k,) bool) of the pairs sel (bool mask)."""
+    o0, cap = _robust_min(P, sel, search_s)
+    o, sigma, keep_sel = _refine(P, sel, o0, cap)
+    keep = np.zeros(len(sel), bool)
+    keep[np.flatnonzero(sel)[keep_sel]] = True
+    if abs(o0) >= search_s - 0.004:
         sigma = np.inf           # at the edge of the search: no minimum inside
-    return best, sigma, keep
+    return o, sigma, keep
+
+
+def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1, W: np.ndarray | None = None,
+               events=(), guard_s: float = 0.03, blocks: int = 5) -> OffsetFit:
+    """The offset that matches measured relative rotations R_meas (k, 3, 3) of frames stamped t_i, t_j
+    (k,) to the stream's, with residuals weighted by W (k, 3, 3) (None = equal) and the stream's fault
+    events (scanmap.faults.FaultEvent, tracker time) masked. OffsetFit.sigma_s is the larger of the
+    Gauss-Newton sigma and the delete-a-block jackknife over `blocks` stretches of time (what the
+    scatter of independent stretches shows, faults the model does not know included); halves_s are the
+    offsets of the first and the second half of the pairs on their own. sigma is inf when the motion
+    cannot tell."""
+    order = np.argsort(t_i, kind="stable")
+    P = _Pairs(stream, np.asarray(t_i, float)[order], np.asarray(t_j, float)[order], R_tc, R_meas[order],
+               _whitening(None if W is None else W[order], len(t_i)), list(events), guard_s,
+               search_s + 2 * REFINE_HALF_S + 0.002)
+    k = len(order)
+    every = np.ones(k, bool)
+    o, sigma_gn, keep = _fit(P, every, search_s)
+    out = OffsetFit(o, sigma_gn, sigma_gn, np.zeros(k, bool))
+    out.keep[order] = keep
+    if not np.isfinite(sigma_gn):
+        out.sigma_s = np.inf
+        return out
+    half = np.arange(k) < k // 2
+    out.halves_s = (_fit(P, half, search_s)[0], _fit(P, ~half, search_s)[0])
+    nb = min(blocks, k // 4)
+    if nb >= 3:
+        block = np.arange(k) * nb // k
+        loo = np.array([_fit(P, block != b, search_s)[0] for b in range(nb)])
+        out.sigma_jackknife_s = float(np.sqrt((nb - 1) / nb * np.sum((loo - loo.mean()) ** 2)))
+        out.sigma_s = max(sigma_gn, out.sigma_jackknife_s)
+    return out
+
+
+def _candidate_pairs(priors, clouds, limit: int) -> list[tuple[int, int]]:
+    """Frame pairs (gaps 1 and 2) of healthy frames with clouds in one segment, at most `limit`,
+    spread evenly over the session."""
+    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
+    ok = priors.healthy & have
+    pairs = sorted((i, i + k) for k in (1, 2) for i in range(len(ok) - k)
+                   if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k])
+    if len(pairs) > limit:
+        pairs = [pairs[int(q)] for q in np.linspace(0, len(pairs) - 1, limit).round()]
+    return pairs
+
+
+def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
+    """Apply the estimate only when the motion reveals it, the two halves agree and it is significant."""
+    out.estimate_s, out.pairs = fit.offset_s, int(fit.keep.sum())
+    out.sigma_s = fit.sigma_s if np.isfinite(fit.sigma_s) else None
+    out.halves_s = list(fit.halves_s) if fit.halves_s else None
+    if not np.isfinite(fit.sigma_s) or fit.sigma_s > pc.time_offset_max_sigma_s:
+        out.status = "not observable"
+        out.notes.append("the motion does not reveal the camera-tracker time offset (too little change of "
+                         "rotation between frames, or stretches that disagree); it stays 0")
+    elif fit.halves_s is None or abs(fit.halves_s[0] - fit.halves_s[1]) > max(pc.time_offset_halves_tol_s,
+                                                                              6 * fit.sigma_s):
+        out.status = "halves disagree"
+        h = "not enough pairs for two halves" if fit.halves_s is None else \
+            f"{1000 * fit.halves_s[0]:.1f} vs {1000 * fit.halves_s[1]:.1f} ms"
+        out.notes.append(f"the camera-tracker time offset of the two halves of the session disagree ({h}); "
+                         "it stays 0")
+    elif abs(fit.offset_s) >= max(3 * fit.sigma_s, pc.time_offset_min_s):
+        out.offset_s, out.status = fit.offset_s, "estimated, applied"
+    else:
+        out.status = "estimated, not significant"
+    return out
 
 
 def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
     """Estimate the offset from healthy frame pairs of `session` (priors: pipelines.poses.PriorPoses at
-    offset 0; clouds: the registration clouds)."""
+    offset 0, whose stream events are masked in the fit; clouds: the registration clouds)."""
     pc = cfg.poses
-    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
-    ok = priors.healthy & have
-    pairs = [(i, i + k) for k in (1, 2) for i in range(len(ok) - k)
-             if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
-    if len(pairs) > pc.time_offset_pairs:
-        pairs = [pairs[int(q)] for q in np.linspace(0, len(pairs) - 1, pc.time_offset_pairs).round()]
+    pairs = _candidate_pairs(priors, clouds, pc.time_offset_pairs)
     out = TimeOffset()
     if len(pairs) < 5:
         out.status = "too few healthy frame pairs"
         return out
-    R_meas, reg_ok, W = measured_rotations(clouds, priors.T_world_camera, pairs, cfg.registration)
+    R_meas, reg_ok, W = measured_rotations(clouds, priors.T_world_camera, pairs, cfg.registration,
+                                           pc.time_offset_weighted, pc.time_offset_icp_levels)
     p = np.array(pairs)[reg_ok]
     if len(p) < 5:
         out.status = "too few frame pairs registered"
         return out
     t = priors.t
-    R_tc = session.T_tracker_camera[:3, :3]
-    est, sigma, keep = fit_offset(session.poses, t[p[:, 0]], t[p[:, 1]], R_tc, R_meas[reg_ok], pc.time_offset_search_s,
-                                  W[reg_ok] if pc.time_offset_weighted else None)
-    out.estimate_s, out.sigma_s, out.pairs = est, (sigma if np.isfinite(sigma) else None), int(keep.sum())
-    if not np.isfinite(sigma) or sigma > pc.time_offset_max_sigma_s:
-        out.status = "not observable"
-        out.notes.append("the motion does not reveal the camera-tracker time offset (too little change of "
-                         "rotation between frames); it stays 0")
-        return out
-    if abs(est) >= max(3 * sigma, pc.time_offset_min_s):
-        out.offset_s, out.status = est, "estimated, applied"
-    else:
-        out.status = "estimated, not significant"
-    return out
+    fit = fit_offset(session.poses, t[p[:, 0]], t[p[:, 1]], session.T_tracker_camera[:3, :3], R_meas[reg_ok],
+                     pc.time_offset_search_s, W[reg_ok] if pc.time_offset_weighted else None,
+                     events=priors.events, guard_s=pc.guard_s)
+    return _decide(out, fit, pc)
 
 
 def resolve_time_offset(session, priors, clouds, cfg: Config):

@@ -33,10 +33,11 @@ def test_offset_recovered_from_relative_rotations(offset_ms):
     R_meas = np.swapaxes(Rc[pairs[:, 0]], 1, 2) @ Rc[pairs[:, 1]]
     R_meas = Rotation.from_rotvec(rng.normal(0, np.radians(0.05), (len(pairs), 3))).as_matrix() @ R_meas
     R_meas[3] = Rotation.from_euler("z", 4, degrees=True).as_matrix() @ R_meas[3]     # a failed registration
-    est, sigma, keep = fit_offset(stream, t_f[pairs[:, 0]], t_f[pairs[:, 1]], R_tc, R_meas)
-    print(rate, offset_ms, 1000 * est, 1000 * sigma)
-    assert abs(est - offset_ms / 1000) < 0.003 and sigma < 0.003
-    assert not keep[3]
+    fit = fit_offset(stream, t_f[pairs[:, 0]], t_f[pairs[:, 1]], R_tc, R_meas)
+    print(rate, offset_ms, 1000 * fit.offset_s, 1000 * fit.sigma_s, fit.halves_s)
+    assert abs(fit.offset_s - offset_ms / 1000) < 0.003 and fit.sigma_s < 0.003
+    assert not fit.keep[3]
+    assert abs(fit.halves_s[0] - fit.halves_s[1]) < 0.005
 
 
 def test_no_rotation_reveals_no_offset():
@@ -44,5 +45,5 @@ def test_no_rotation_reveals_no_offset():
     t_f = np.arange(1.0, 19.0, 0.2)
     pairs = np.array([(i, i + 1) for i in range(len(t_f) - 1)])
     R_meas = np.tile(np.eye(3), (len(pairs), 1, 1))
-    est, sigma, _ = fit_offset(stream, t_f[pairs[:, 0]], t_f[pairs[:, 1]], np.eye(3), R_meas)
-    assert not np.isfinite(sigma) or sigma > 0.01
+    fit = fit_offset(stream, t_f[pairs[:, 0]], t_f[pairs[:, 1]], np.eye(3), R_meas)
+    assert not np.isfinite(fit.sigma_s) or fit.sigma_s > 0.01
