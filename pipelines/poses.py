@@ -40,6 +40,13 @@ class PriorPoses:
     segment: np.ndarray
     events: list[FaultEvent] = field(default_factory=list)
     time_offset_s: float = 0.0
+    segment_causes: dict[int, str] = field(default_factory=dict)  # segment -> what began it: "loss" | "step"
+    referenced: bool = False        # the poses are relative to a static reference tracker (pipelines.reference)
+
+    def segment_cause(self, s: int) -> str:
+        """What began segment s: "start" (the first frames), "loss" (a loss of tracking) or "step" (an
+        unreturned step of the camera's tracker)."""
+        return "start" if s == 0 else self.segment_causes.get(int(s), "loss")
 
     @property
     def healthy(self) -> np.ndarray:
@@ -140,9 +147,13 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
     segment = np.searchsorted(np.asarray(boundaries, float), ts, side="right") if boundaries else np.zeros(len(t), int)
     # a loss or a step before the first frame divides nothing this session maps: the first frame's
     # tracking frame is the map frame (segment 0)
-    segment = segment - (segment.min() if len(segment) else 0)
+    first = int(segment.min()) if len(segment) else 0
+    segment = segment - first
     flags["after_loss"] = segment > 0
-    return PriorPoses(t, T_world_camera, flags, segment.astype(int), events, time_offset_s)
+    loss_ends = {e.t_end for e in events if e.kind == "loss"}
+    causes = {k - first: ("loss" if b in loss_ends else "step") for k, b in enumerate(boundaries, start=1) if k > first}
+    return PriorPoses(t, T_world_camera, flags, segment.astype(int), events, time_offset_s, causes,
+                      getattr(session, "T_map_reference", None) is not None)
 
 
 def camera_motion(T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

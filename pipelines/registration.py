@@ -483,11 +483,19 @@ def _merge_boundaries(st: _State) -> list[dict]:
 
 def _reference_segment(st: _State) -> int:
     """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
-    fewer than 2 healthy frames after the merges (then the segment with most, with a warning)."""
+    fewer than 2 healthy frames after the merges (then the segment with most, with a warning). With a
+    static reference tracker (priors.referenced) a segment begun by an unreturned step of the camera's
+    tracker is never the map frame: the reference cancels changes of tracking frame, so a step it did
+    not see is the camera tracker's own fault (bench/eval_reference.py --pair 311 9311 took one)."""
     pri = st.priors
     healthy = pri.healthy & st.have
     counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))}
-    ref = 0 if counts.get(0, 0) >= 2 else max(counts, key=counts.get)
+    allowed = {s: n for s, n in counts.items() if not pri.referenced or pri.segment_cause(s) != "step"}
+    if pri.referenced and max(allowed.values(), default=0) < 2:
+        warn("with the reference tracker, only segments after an unreturned step of the camera's tracker "
+             "have 2 healthy frames; one of them is the map frame")
+        allowed = counts
+    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get)
     if counts[ref] < 2:
         raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
                            f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")

@@ -168,3 +168,24 @@ def test_no_healthy_stretch_is_a_clear_error():
     pri = _priors(t, T_true, frozen=np.ones(len(t), bool))
     with pytest.raises(ScanmapError, match="no healthy stretch"):
         register(pri, clouds, RegistrationConfig())
+
+
+def test_with_a_reference_a_camera_step_segment_is_not_the_map_frame():
+    """bench/eval_reference.py --pair 311 9311: 1 healthy frame before an unreturned step of the camera's
+    tracker, 6 in the stepped segment, 4 after the next loss. Alone, the largest segment is the map
+    frame; with a reference (which cancels changes of tracking frame) the step is the camera tracker's
+    fault and the segment after the loss, in the reference's frame, is the map frame."""
+    from types import SimpleNamespace
+
+    from pipelines.registration import _reference_segment
+
+    seg = np.array([0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2])
+    t = np.arange(len(seg)) * 0.2
+    f = {k: np.zeros(len(seg), bool) for k in ("invalid", "frozen", "jump", "after_loss")}
+    f["frozen"][1] = True
+    f["after_loss"] = seg > 0
+    for referenced, want in ((False, 1), (True, 2)):
+        pri = PriorPoses(t, np.tile(np.eye(4), (len(seg), 1, 1)), f, seg, segment_causes={1: "step", 2: "loss"},
+                         referenced=referenced)
+        st = SimpleNamespace(priors=pri, have=np.ones(len(seg), bool), segment=seg.copy())
+        assert _reference_segment(st) == want
