@@ -153,9 +153,14 @@ def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: flo
         if np.linalg.norm(step) < threshold_m:
             continue
         if edges and i - edges[-1][0] < window:
-            if np.linalg.norm(step) > np.linalg.norm(edges[-1][1]):
-                edges[-1] = (i, step)
-            continue
+            prev = edges[-1][1]
+            # an excursion shorter than the fit window (a sample marked valid that is wrong, a 20 ms
+            # jump, any jump of a 30 Hz stream under 0.4 s) steps out and back inside one window: both
+            # edges stay, for pair_jumps (kept as the larger one, it was read as an unreturned step)
+            if np.linalg.norm(prev + step) > 0.5 * max(np.linalg.norm(prev), np.linalg.norm(step)):
+                if np.linalg.norm(step) > np.linalg.norm(prev):
+                    edges[-1] = (i, step)
+                continue
         edges.append((i, step))
     return edges
 

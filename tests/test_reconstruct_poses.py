@@ -2,6 +2,7 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from pipelines.poses import prior_poses
@@ -74,6 +75,24 @@ def test_unreturned_step_starts_a_new_segment():
     pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
     assert [e.kind for e in pri.events] == ["step"]
     assert (pri.segment[ft > 8.1] == 1).all() and (pri.segment[ft < 7.9] == 0).all()
+
+
+@pytest.mark.parametrize("rate, n_out", [(250, 1), (250, 3), (30, 6)])
+def test_an_excursion_shorter_than_the_step_window_is_no_new_segment(rate, n_out):
+    """A sample marked valid that is wrong (19 mm, simulate --seed 622) or a jump of a 30 Hz stream
+    shorter than the 12-sample fit window steps out and back inside one window: it was kept as one
+    unreturned step and started a segment (seed 622: a segment 0 of one frame, the map frame then a
+    stepped segment 34 mm off)."""
+    rng = np.random.default_rng(rate + n_out)
+    t = np.arange(0, 20, 1 / rate)
+    T = _path(t)
+    T[:, :3, 3] += rng.normal(0, 0.0005, (len(t), 3))
+    i0 = int(np.searchsorted(t, 1.15))
+    T[i0:i0 + n_out, :3, 3] += [0.019, 0.0, 0.0]
+    ft = np.arange(0.9, 19.8, 0.2)
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    assert not [e for e in pri.events if e.kind == "step"], pri.events
+    assert (pri.segment == 0).all()
 
 
 def test_nan_and_sparse_streams_do_not_crash():
