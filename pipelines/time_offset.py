@@ -128,8 +128,8 @@ def _weighted(r: np.ndarray, L: np.ndarray) -> np.ndarray:
 
 @dataclass
 class OffsetFit:
-    """fit_offset's answer: offset_s, sigma_s (the honest one: max of sigma_gn_s and
-    sigma_jackknife_s), keep (k,) bool (the pairs the final least squares used), halves_s (offsets of
+    """fit_offset's answer: offset_s, sigma_s (the honest one: max of sigma_gn_s, the least-squares
+    sigma from the parabola of _refine, and sigma_jackknife_s), keep (k,) bool (the pairs the final least squares used), halves_s (offsets of
     the first and the second half of the pairs in time)."""
     offset_s: float
     sigma_s: float
@@ -231,7 +231,7 @@ def _refine(P: _Pairs, sel: np.ndarray, o0: float, cap: float, half_s: float | N
 
 
 def _fit(P: _Pairs, sel: np.ndarray, search_s: float):
-    """(offset, Gauss-Newton sigma, kept (k,) bool) of the pairs sel (bool mask)."""
+    """(offset, least-squares sigma, kept (k,) bool) of the pairs sel (bool mask)."""
     o0, cap = _robust_min(P, sel, search_s)
     o, sigma, keep_sel = _refine(P, sel, o0, cap)
     keep = np.zeros(len(sel), bool)
@@ -246,7 +246,7 @@ def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1, W: np.ndar
     """The offset that matches measured relative rotations R_meas (k, 3, 3) of frames stamped t_i, t_j
     (k,) to the stream's, with residuals weighted by W (k, 3, 3) (None = equal) and the stream's fault
     events (scanmap.faults.FaultEvent, tracker time) masked. OffsetFit.sigma_s is the larger of the
-    Gauss-Newton sigma and the delete-a-block jackknife over `blocks` stretches of time (what the
+    least-squares sigma and the delete-a-block jackknife over `blocks` stretches of time (what the
     scatter of independent stretches shows, faults the model does not know included); halves_s are the
     offsets of the first and the second half of the pairs on their own. sigma is inf when the motion
     cannot tell."""
