@@ -293,10 +293,45 @@ def write_html(out, report: dict, cfg: ReportConfig | None = None) -> list[str]:
         "box_header": box_header, "boxes": boxes, "scene_frame": view.scene_frame, "eval_header": eval_header, "eval_rows": eval_rows,
         "links": _export_links(out, report), "view3d": view3d_div(view, cfg.view3d_points),
         "stitching": _stitching(out, report.get("stitching")),
+        "reference": reference_panel(report, evaluation),
         "config_json": json.dumps(report.get("config", {}), indent=1, default=str),
     }
     (out / "report.html").write_text(_template().render(**context))
     return [p["file"] for p in pictures]
+
+
+def reference_panel(report: dict, evaluation: dict | None, window_s: float = 2.0) -> dict | None:
+    """The reference tracker's panel (report_reference.html.j2) from report.json's reference section,
+    or None without one: its verdict and noise, one row per tracking frame it saw with the change of
+    frame it explained and registration's corrections of the frames in the `window_s` after that
+    change (small when the reference removed the switching bias; frames in a fault of their own left
+    out), and the evaluation's after-loss
+    camera errors when a truth was scored."""
+    ref = report.get("reference")
+    if not isinstance(ref, dict) or not ref:
+        return None
+    detail = report.get("frames_detail") or []
+    t0 = float(detail[0].get("t", 0.0)) if detail else 0.0
+    # frames in a fault of the camera tracker's own (a hold, a jump) are corrected for that, not for the bias
+    frames = [f for f in detail if f.get("used") and not set(f.get("flags") or []) - NOT_FAULTS]
+    t_f = np.array([f.get("t", np.nan) for f in frames], float)
+    corr = np.array([f.get("correction_mm") or 0.0 for f in frames], float)
+    segments = []
+    for s in ref.get("segments") or []:
+        tc = s.get("t_change")
+        m = (t_f >= tc) & (t_f < tc + window_s) if tc is not None else np.zeros(len(t_f), bool)
+        segments.append({**s, "t_start": s.get("t_start", t0) - t0, "t_end": s.get("t_end", t0) - t0,
+                         "frames_after": int(m.sum()) if tc is not None else "-",
+                         "corr_median_mm": float(np.median(corr[m])) if m.any() else None,
+                         "corr_max_mm": float(corr[m].max()) if m.any() else None})
+    poses = ((evaluation or {}).get("result", evaluation or {}) or {}).get("poses") or {}
+    after = (poses.get("by_segment") or {}).get("after_loss") or {}
+    after_loss = [(f"camera position error after the first loss, {name} (truth)", f"{after[k]:.2f} mm")
+                  for k, name in (("position_rmse_mm", "RMSE"), ("position_max_mm", "max"))
+                  if isinstance(after.get(k), (int, float))]
+    keys = ("used", "reason", "serial", "noise_mm", "noise_deg", "jitter_mm", "moved_mm", "jumps", "steps",
+            "losses", "frame_changes")
+    return {**{k: ref.get(k) for k in keys}, "segments": segments, "after_loss": after_loss, "window_s": window_s}
 
 
 def add_evaluation(out, doc: dict) -> Path | None:
