@@ -200,7 +200,7 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
         return []
     centres = np.asarray([np.median(p[bins == b], axis=0) for b in full])
     dev = 1000 * np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
-    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres))
+    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres, seg.jitter_mm, per_window))
     tol = seg.move_tol_mm
     persistent = np.ones(len(dev), bool)
     events = []
@@ -216,14 +216,21 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     return events
 
 
-def _diameter_noise_mm(centres: np.ndarray) -> float:
-    """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone: their
-    scatter from consecutive differences (a push is one difference among many), grown with k as the
-    largest of k^2 / 2 distances does."""
-    if len(centres) < 4:
+def _diameter_noise_mm(centres: np.ndarray, jitter_mm: float, per_window: int) -> float:
+    """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone, grown
+    with k as the largest of k^2 / 2 distances does. Their scatter: the median of per_window samples of
+    the high-pass jitter (3D RMS, mm; correlated over ~20 ms, one sample in five independent, as
+    _standard_error), or where there are enough windows to see it, their consecutive differences if
+    larger (a slow wander of real trackers; a push is one difference among many). Fewer than 8 windows:
+    a push over the whole segment would be most of its differences and hide itself."""
+    k = len(centres)
+    if k < 2:
         return 0.0
-    sigma = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
-    return 1000 * float(np.sqrt(np.sum(sigma ** 2)) * 2.5 * np.sqrt(np.log(len(centres)) + 1))
+    sigma = 1.2533 * jitter_mm / np.sqrt(max(1.0, per_window / 5.0))
+    if k >= 8:
+        d = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
+        sigma = max(sigma, 1000 * float(np.sqrt(np.sum(d ** 2))))
+    return float(sigma * 2.5 * np.sqrt(np.log(k) + 1))
 
 
 def _refit_without(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, events: list[FaultEvent],

@@ -88,6 +88,19 @@ def test_moving_reference_is_reported_and_not_used(push_mm):
     assert not a.used and "moved" in a.reason and a.moved_mm > 1.0
 
 
+def test_slow_push_over_a_whole_short_segment_is_a_move():
+    """A segment of 2 s (after a loss) during all of which the reference slides 2.5 mm: every window
+    differs from the next by the push, so their own scatter would hide it; the jitter (0.3 mm) does not."""
+    cam, ref, _ = _streams(change_at=10.0, loss=(9.5, 10.0))
+    T = ref.T_tracking_tracker.copy()
+    T[:, 0, 3] += np.clip((ref.t - 10.0) / 2.0, 0, 1) * 0.0025
+    a = analyse_reference(PoseStream(ref.t, T, ref.valid), cam, ReferenceConfig(), t_first=1.0)
+    assert not a.used and "moved" in a.reason and a.segments[-1].moved_mm > 1.5
+    assert a.segments[-1].move_tol_mm < 1.5
+    static = analyse_reference(ref, cam, ReferenceConfig(), t_first=1.0)
+    assert static.used, static.reason
+
+
 def test_knocked_reference_without_a_camera_event_is_not_used():
     cam, ref, _ = _streams(loss=None, change_at=1e9)
     T = ref.T_tracking_tracker.copy()

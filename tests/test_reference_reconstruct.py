@@ -95,3 +95,27 @@ def test_frame_reference_without_a_reference_is_one_line_error(sim, tmp_path, ca
     err = capsys.readouterr().err
     assert "frame reference" in err and "Traceback" not in err
     assert not (tmp_path / "off" / "map.ply").exists()
+
+
+def test_simulated_pushed_reference_through_reconstruct_is_reported_and_not_used(tmp_path, capsys, caplog):
+    """`simulate --reference-moves-mm` (bad input: the reference slid 5 mm while it tracked) through
+    `reconstruct`: a warning, report.json says why it was not used, the camera poses are the single
+    tracker's, and --frame reference is a one-line error before any work."""
+    sim = tmp_path / "pushed"
+    assert main(["simulate", str(sim), "--seed", "8", "--frames", "12", "--reference", "--reference-moves-mm", "5",
+                 "--quiet"]) == 0
+    push = json.loads((sim / "truth" / "reference.json").read_text())["push"]
+    assert abs(1000 * np.linalg.norm(push["offset_m"]) - 5.0) < 1e-6
+    with caplog.at_level(logging.WARNING):
+        assert _reconstruct(sim, tmp_path / "out", True) == 0
+    assert "reference tracker not used" in caplog.text
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())["reference"]
+    assert rep["used"] is False and "moved" in rep["reason"] and rep["moved_mm"] > 2.0
+    t, T = read_tum(tmp_path / "out" / "camera_poses.txt")
+    priors = prior_poses(open_session(sim / "session"), Config().poses)      # the camera's tracker alone
+    ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]
+    assert np.array_equal(t, priors.t[ok]) and np.allclose(T, priors.T_world_camera[ok], atol=1e-6)
+    capsys.readouterr()
+    assert _reconstruct(sim, tmp_path / "ref", True, "--frame", "reference") != 0
+    err = capsys.readouterr().err
+    assert "frame reference" in err and "Traceback" not in err and not (tmp_path / "ref" / "map.ply").exists()
