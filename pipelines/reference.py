@@ -55,7 +55,8 @@ class ReferenceSegment:
     change_deg: float = 0.0
     cause: str = ""                 # why it starts a new frame: "camera loss", "camera step"
     t_change: float | None = None   # camera samples from this time on are in this frame
-    _idx: np.ndarray = field(default=None, repr=False)
+    _idx: np.ndarray = field(default=None, repr=False)    # the samples of its pose (robust_pose's inliers)
+    _all: np.ndarray = field(default=None, repr=False)    # all its clean samples: the motion test's
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
@@ -156,7 +157,7 @@ def _segment(T: np.ndarray, t: np.ndarray, idx: np.ndarray, cfg: ReferenceConfig
     T_est, inl, noise_m, noise_deg = robust_pose(T[idx], cfg.outlier_mm / 1000)
     keep = idx[inl]
     return ReferenceSegment(float(t[keep[0]]), float(t[keep[-1]]), T_est, len(keep), 1000 * noise_m, noise_deg,
-                            _idx=keep)
+                            _idx=keep, _all=idx)
 
 
 def _standard_error(seg: ReferenceSegment) -> tuple[float, float]:
@@ -182,8 +183,10 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     """Fill the segment's jitter, drift and moved_mm: the largest distance between two of its smoothed
     positions (windows of smooth_s), so a push anywhere in the segment counts in full. An excursion
     beyond max(move_tol, jitter) that returns within jump_max_s and touches neither end of the segment is a
-    jump too small for the step test: returned as an event, not counted as a move."""
-    idx = seg._idx
+    jump too small for the step test: returned as an event, not counted as a move. All the segment's
+    clean samples count, not only its pose's inliers: a push of more than outlier_mm would leave the
+    samples before it out of the pose and hide itself."""
+    idx = seg._all
     p = T[idx, :3, 3]
     ts = t[idx]
     # windows of smooth_s, or of 60 samples at low rates (the median of fewer wanders with the jitter)
@@ -314,7 +317,7 @@ def _segments(ref: PoseStream, cam: PoseStream, clean: np.ndarray, breaks: list[
         cause = None if same else _explain(prev, seg, cam, cam_losses, B, cfg)
         if same or (cause is None and at_cam <= cfg.move_tol_mm):
             # one frame; an unexplained change this small is the reference's wander, not a move
-            merged = _segment(T, t, np.concatenate([prev._idx, seg._idx]), cfg)   # the same frame
+            merged = _segment(T, t, np.concatenate([prev._all, seg._all]), cfg)   # the same frame
             merged.change_mm, merged.change_deg, merged.cause, merged.t_change = (
                 prev.change_mm, prev.change_deg, prev.cause, prev.t_change)
             segs[-1] = merged

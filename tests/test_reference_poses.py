@@ -101,6 +101,16 @@ def test_slow_push_over_a_whole_short_segment_is_a_move():
     assert static.used, static.reason
 
 
+def test_push_beyond_the_pose_outliers_is_a_move():
+    """A push of 5 mm in 0.4 s (too smooth for the step test) early in a segment: the samples before it
+    are outliers of the segment's pose; the motion test still sees them."""
+    cam, ref, _ = _streams()
+    T = ref.T_tracking_tracker.copy()
+    T[:, 1, 3] += np.clip((ref.t - 7.0) / 0.4, 0, 1) * 0.005
+    a = analyse_reference(PoseStream(ref.t, T, ref.valid), cam, ReferenceConfig(), t_first=1.0)
+    assert not a.used and "moved" in a.reason and a.segments[-1].moved_mm > 4.0
+
+
 def test_knocked_reference_without_a_camera_event_is_not_used():
     cam, ref, _ = _streams(loss=None, change_at=1e9)
     T = ref.T_tracking_tracker.copy()
