@@ -48,7 +48,9 @@ class MapInput:
     them too; up (3,) is gravity where the tracking frame knows it, up_hint (3,) the cameras' mean up
     (a weak hint, used only without `up`); seen (n,) frames per point, for the box table only;
     keep (n,) bool: the points that may make obstacles (the floor is fitted to all: a workspace crop
-    or the robot's carve must not lose it); crop_F (6,) a crop box in the floor frame."""
+    or the robot's carve must not lose it); crop_F (6,) a crop box in the floor frame; T_world_anchor
+    (4, 4) a frame fixed in the cell (a reference tracker's): the floor frame's origin and x axis are
+    its own projected onto the floor, so two sessions of one cell cut it on the same grid."""
     points: np.ndarray
     voxel: float
     normals: np.ndarray | None = None
@@ -61,6 +63,7 @@ class MapInput:
     crop_F: np.ndarray | None = None
     up: np.ndarray | None = None
     up_hint: np.ndarray | None = None
+    T_world_anchor: np.ndarray | None = None
 
 
 @dataclass
@@ -152,11 +155,25 @@ def _floor_frame(points: np.ndarray, m: MapInput, cfg: ObstaclesConfig):
     floor = find_floor(points, m.normals, up, m.up is not None, m.voxel ** 2, cfg)
     if floor is None:
         # no floor: the gravity frame with its origin at the lowest points (a percentile: not a stray)
-        R_wf = basis_from_up(up)
-        return make_T(R_wf, R_wf[:, 2] * np.percentile(points @ up, 0.5)), [], \
-            np.zeros(len(points), bool), cfg.floor_clearance
-    return make_T(basis_from_up(floor.normal), -floor.offset * floor.normal), \
-        [scene_model.Plane("floor", floor.normal, floor.offset)], floor.inliers, floor.clearance
+        T = _anchored(basis_from_up(up), up * np.percentile(points @ up, 0.5), m.T_world_anchor)
+        return T, [], np.zeros(len(points), bool), cfg.floor_clearance
+    T = _anchored(basis_from_up(floor.normal), -floor.offset * floor.normal, m.T_world_anchor)
+    return T, [scene_model.Plane("floor", floor.normal, floor.offset)], floor.inliers, floor.clearance
+
+
+def _anchored(R_wf: np.ndarray, o_w: np.ndarray, T_world_anchor: np.ndarray | None) -> np.ndarray:
+    """The floor frame (4, 4) of rotation R_wf (z up) through the floor point o_w (3,); with an anchor
+    (4, 4), turned about z to the anchor's x (its y where x stands nearly upright) and moved along
+    the floor under the anchor's origin: fixed in the cell, not in this session's map frame."""
+    if T_world_anchor is None:
+        return make_T(R_wf, o_w)
+    up = R_wf[:, 2]
+    A = np.asarray(T_world_anchor, float)
+    x = A[:3, 0] if np.linalg.norm(np.cross(A[:3, 0], up)) > 0.5 else A[:3, 1]
+    x = x - (x @ up) * up
+    x /= np.linalg.norm(x)
+    o = A[:3, 3] - ((A[:3, 3] - o_w) @ up) * up
+    return make_T(np.column_stack([x, np.cross(up, x), up]), o)
 
 
 def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig):

@@ -10,6 +10,10 @@ from scanmap.config import ObstaclesConfig
 
 from .boxes import Box, hull_box, yaw_of
 
+# heights are multiples of the grid (the height cuts): boxes that touch must not differ by rounding,
+# or two map frames of one cell bridge differently (issue 20)
+EPS_M = 1e-9
+
 
 def _footprints(boxes: list[Box], tol: float, rows: list[Box] | None = None) -> np.ndarray:
     """(m, n) bool: [i, j] whether box j's centre lies in the footprint (grown by tol) of box i of
@@ -43,7 +47,7 @@ def bridge_gaps(boxes: list[Box], cfg: ObstaclesConfig) -> None:
             continue
         lo, top = b.z_range
         gap = bottoms - top
-        ok = above_ok & over[i] & (gap > 0) & (gap <= cfg.bridge_max_gap)
+        ok = above_ok & over[i] & (gap > EPS_M) & (gap <= cfg.bridge_max_gap)
         ok[i] = False
         if ok.any():
             b.set_z_range(lo, top + float(gap[ok].min()))
@@ -53,7 +57,7 @@ def _stack_merge(a: Box, b: Box, cfg: ObstaclesConfig) -> tuple[float, Box] | No
     """(volume ratio, merged box) of two stacked gravity-aligned boxes of one object, or None
     (the footprint test is the caller's)."""
     (a0, a1), (b0, b1) = a.z_range, b.z_range
-    if a0 > b1 + cfg.grid or b0 > a1 + cfg.grid:
+    if a0 > b1 + cfg.grid + EPS_M or b0 > a1 + cfg.grid + EPS_M:
         return None
     dy = abs(np.degrees(yaw_of(a.T)) % 90 - np.degrees(yaw_of(b.T)) % 90)
     if min(dy, 90 - dy) > cfg.merge_max_yaw_deg:

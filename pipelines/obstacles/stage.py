@@ -72,7 +72,8 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
                  camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera),
                  registration_error=cfg.registration.expected_pose_error, up_hint=cameras_up(T_world_camera),
                  up=np.array([0.0, 0.0, 1.0]) if session.tracking_frame in cfg.obstacles.gravity_frames else None,
-                 keep=keep, crop_F=cell.crop if cell.frame == "floor" else None)
+                 keep=keep, crop_F=cell.crop if cell.frame == "floor" else None,
+                 T_world_anchor=None if cell.T_reference_map is None else geometry.invert(cell.T_reference_map))
     try:
         res = find_obstacles(m, cfg.obstacles)
     except EmptyCropError:
