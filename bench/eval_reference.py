@@ -74,8 +74,19 @@ def tracker_only(session_dir: Path, out: Path, reference: bool) -> float:
     return time.process_time() - t0
 
 
-def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> dict:
-    """Camera position errors (mm) of the result's frames in the window after each loss of tracking."""
+def truth_bias(truth_dir: Path, t: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) the true switching bias B in force at the tracker times t (n,) (faults.json's losses)."""
+    faults = json.loads((truth_dir / "faults.json").read_text())["events"]
+    B = np.tile(np.eye(4), (len(t), 1, 1))
+    for e in sorted((e for e in faults if e["type"] == "loss"), key=lambda e: e["t_end"]):
+        B[t >= e["t_end"]] = np.asarray(e["T_offset"])
+    return B
+
+
+def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0, unbias: bool = False) -> dict:
+    """Camera position errors (mm) of the result's frames in the window after each loss of tracking.
+    unbias: the true switching bias taken off the result first (for the camera's tracker alone: what a
+    perfect reference would leave, its own jitter, drift and faults)."""
     from devices.simulator.truth import load_truth
     from scanmap.trajectory import read_tum
 
@@ -92,13 +103,45 @@ def after_loss_errors(result: Path, truth_dir: Path, window_s: float = 2.0) -> d
         if not ok.any():
             out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "frames": 0})
             continue
-        err = 1000 * np.linalg.norm(T_est[idx[ok], :3, 3] - truth.T_world_camera[m_true][ok][:, :3, 3], axis=1)
+        T_sel = T_est[idx[ok]]
+        if unbias:
+            T_sel = np.linalg.inv(truth_bias(truth_dir, t_sel[ok] - lat)) @ T_sel
+        err = 1000 * np.linalg.norm(T_sel[:, :3, 3] - truth.T_world_camera[m_true][ok][:, :3, 3], axis=1)
         clean = clean_after[m_true][ok]
         out.append({"t_end": e["t_end"], "bias_mm": e["magnitude_mm"], "bias_deg": e["magnitude_deg"],
                     "frames": int(ok.sum()), "max_mm": float(err.max()), "median_mm": float(np.median(err)),
                     "clean_frames": int(clean.sum()), "clean_max_mm": float(err[clean].max()) if clean.any() else np.nan})
     return {"losses": out, "max_mm": max((o.get("max_mm", np.nan) for o in out), default=np.nan),
             "clean_max_mm": max((o.get("clean_max_mm", np.nan) for o in out), default=np.nan)}
+
+
+def reference_correction_errors(result: Path, truth_dir: Path) -> dict | None:
+    """What the reference itself gets wrong (mm): its correction of each tracking frame,
+    T_map_ref inv(T_k_ref), against the truth's switching bias B_k, applied to the true camera positions
+    of the frames the result kept in that frame: |C_k B_k p - p|. The camera tracker's own faults and
+    jitter do not count; None when the reference was not used."""
+    from devices.simulator.truth import load_truth
+
+    from scanmap.trajectory import read_tum
+
+    ref = json.loads((result / "report.json").read_text()).get("reference") or {}
+    if not ref.get("used"):
+        return None
+    truth = load_truth(truth_dir)
+    kept = np.isin(np.round(truth.t, 4), np.round(read_tum(result / "camera_poses.txt")[0], 4))
+    T_tw = np.asarray(json.loads((truth_dir / "truth.json").read_text()).get("T_tracking_world") or np.eye(4), float)
+    lat = float(truth.meta["settings"].get("latency_ms", 0.0)) / 1000
+    t = truth.t - lat
+    B = truth_bias(truth_dir, t)
+    segs = ref["segments"]
+    C = np.stack([np.asarray(ref["T_map_reference"]) @ np.linalg.inv(np.asarray(s["T_tracking_reference"])) for s in segs])
+    k = np.searchsorted(np.asarray([s["t_change"] for s in segs[1:]], float), t, side="right")
+    p = truth.T_world_camera[:, :3, 3] @ T_tw[:3, :3].T + T_tw[:3, 3]
+    q = np.einsum("nij,nj->ni", C[k] @ B, np.c_[p, np.ones(len(p))])[:, :3]
+    err = 1000 * np.linalg.norm(q - p, axis=1)[kept]
+    after = k[kept] > 0
+    return {"max_mm": float(err.max()), "after_change_max_mm": float(err[after].max()) if after.any() else 0.0,
+            "after_change_median_mm": float(np.median(err[after])) if after.any() else 0.0}
 
 
 def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float, variants=tuple(VARIANTS)) -> dict:
@@ -125,6 +168,8 @@ def evaluate_seed(seed: int, frames: int, work: Path, moves_mm: float, variants=
         rep = json.loads((out / "report.json").read_text())
         row["variants"][name] = {"after_loss": after_loss_errors(out, sim / "truth"),
                                  "rmse_mm": ev["poses"].get("position_rmse_mm"),
+                                 "reference_correction": reference_correction_errors(out, sim / "truth"),
+                                 "after_loss_unbiased": after_loss_errors(out, sim / "truth", unbias=True) if not ref else None,
                                  "after_loss_rmse_mm": ev["poses"].get("by_segment", {}).get("after_loss", {}).get("position_rmse_mm"),
                                  "reference": {k: rep.get("reference", {}).get(k) for k in ("used", "reason", "noise_mm", "frame_changes")}}
     return row
@@ -145,21 +190,72 @@ def _boxes(result: Path, in_map: bool) -> list[dict]:
     return [{**b, "T_world_box": (T_map_ref @ np.asarray(b["T_world_box"])).tolist()} for b in boxes]
 
 
-def box_agreement(a: Path, b: Path, in_map: bool = False) -> dict:
-    """Each box of a's obstacles.json matched to b's box with the nearest centre: the largest corner
-    distance (mm; corners matched to the nearest, so a box's symmetries do not count). in_map: both
-    moved from the reference frame into their own map frames first."""
+def _box_arrays(boxes: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(k, 3) centres, (k, 3, 3) rotations, (k, 3) half sizes of obstacles.json boxes."""
+    T = np.array([np.asarray(b["T_world_box"], float) for b in boxes]).reshape(-1, 4, 4)
+    return T[:, :3, 3], T[:, :3, :3], 0.5 * np.array([b["size"] for b in boxes], float).reshape(-1, 3)
+
+
+def union_sdf(p: np.ndarray, boxes: list[dict], chunk: int = 20000) -> np.ndarray:
+    """(n,) signed distance (m) of points p (n, 3) to the union of the boxes: exact outside it (the
+    nearest box), inside the depth in the deepest box holding the point (a lower bound of the true
+    depth where boxes overlap)."""
+    c, R, h = _box_arrays(boxes)
+    out = np.empty(len(p))
+    for a in range(0, len(p), chunk):
+        q = np.abs(np.einsum("kji,nkj->nki", R, p[a:a + chunk, None, :] - c[None])) - h[None]   # (n, k, 3)
+        sd = np.linalg.norm(np.clip(q, 0, None), axis=2) + np.minimum(q.max(axis=2), 0)
+        out[a:a + chunk] = sd.min(axis=1)
+    return out
+
+
+def union_surface(boxes: list[dict], step: float = 0.02) -> np.ndarray:
+    """(n, 3) points on the surface of the union of the boxes: each face sampled every `step` (m),
+    less what lies inside another box."""
+    pts = []
+    for c, R, h in zip(*_box_arrays(boxes)):
+        for ax in range(3):
+            u, v = [a for a in range(3) if a != ax]
+            gu = np.linspace(-h[u], h[u], max(2, int(np.ceil(2 * h[u] / step)) + 1))
+            gv = np.linspace(-h[v], h[v], max(2, int(np.ceil(2 * h[v] / step)) + 1))
+            U, V = np.meshgrid(gu, gv, indexing="ij")
+            for sign in (-1, 1):
+                q = np.zeros((U.size, 3))
+                q[:, u], q[:, v], q[:, ax] = U.ravel(), V.ravel(), sign * h[ax]
+                pts.append(q @ R.T + c)
+    p = np.vstack(pts)
+    return p[union_sdf(p, boxes) > -1e-6]
+
+
+def _corner_distance(a: dict, b: dict) -> float:
+    """Largest distance (m) from a corner of box a to the nearest corner of box b and back (a box's
+    symmetries do not count)."""
+    d = np.linalg.norm(_corners(a)[:, None] - _corners(b)[None], axis=2)
+    return float(max(d.min(axis=1).max(), d.min(axis=0).max()))
+
+
+def box_agreement(a: Path, b: Path, in_map: bool = False, tol_mm: float = 3.0) -> dict:
+    """How far apart two sessions' obstacle boxes are (mm). per box: a one-to-one match (Hungarian, on
+    the corner distance) of a's boxes to b's, each pair's corner distance (boxes left over when the
+    counts differ are not matched); union: the distance from each point of one union of boxes' surface
+    to the other union (both ways, 2 cm samples): what a planner sees. in_map: both moved from the
+    reference frame into their own map frames first (the contrast)."""
+    from scipy.optimize import linear_sum_assignment
+
     A, B = _boxes(a, in_map), _boxes(b, in_map)
     if not A or not B:
         return {"boxes": [len(A), len(B)], "max_mm": float("nan")}
-    cb = np.array([np.asarray(x["T_world_box"])[:3, 3] for x in B])
-    per = []
-    for box in A:
-        k = int(np.argmin(np.linalg.norm(cb - np.asarray(box["T_world_box"])[:3, 3], axis=1)))
-        ca, cb_ = _corners(box), _corners(B[k])
-        d = np.linalg.norm(ca[:, None] - cb_[None], axis=2).min(axis=1)
-        per.append(1000 * float(d.max()))
-    return {"boxes": [len(A), len(B)], "max_mm": max(per), "median_mm": float(np.median(per)), "per_box_mm": per}
+    cost = 1000 * np.array([[_corner_distance(x, y) for y in B] for x in A])
+    ia, ib = linear_sum_assignment(cost)
+    per = cost[ia, ib]
+    d_ab = 1000 * np.abs(union_sdf(union_surface(A), B))
+    d_ba = 1000 * np.abs(union_sdf(union_surface(B), A))
+    d = np.concatenate([d_ab, d_ba])
+    return {"boxes": [len(A), len(B)], "max_mm": float(per.max()), "median_mm": float(np.median(per)),
+            f"within_{tol_mm:g}mm": int((per <= tol_mm).sum()), "per_box_mm": per.round(2).tolist(),
+            "union_mm": {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)),
+                         "p99": float(np.percentile(d, 99)), "max": float(d.max()),
+                         f"share_within_{tol_mm:g}mm": float((d <= tol_mm).mean())}}
 
 
 def _T_ref_map(result: Path) -> np.ndarray:
@@ -196,7 +292,34 @@ def camera_error_in_reference(sim: Path, result: Path) -> dict:
     return {"median_mm": float(np.median(e)), "max_mm": float(e.max())}
 
 
-def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict:
+def rerun_obstacles(sim: Path, result: Path, out: Path, cfg_path: Path) -> Path:
+    """The obstacle stage and its exports again on `result`'s map.ply and camera_poses.txt (frame
+    reference) into `out`, with this checkout's obstacle code: the decomposition's stability measured
+    on the same two maps. out/report.json holds the reference section (T_map_reference) of `result`."""
+    from pipelines.export.ply import load_ply
+    from pipelines.fusion import FusedMap
+    from pipelines.reconstruct import export_stage, obstacle_stage, select_frames
+    from pipelines.reference import apply_reference
+    from scanmap.config import load_config
+    from scanmap.session import open_session
+    from scanmap.trajectory import read_tum
+
+    cfg = load_config(cfg_path)
+    cfg.obstacles.frame = "reference"
+    view, _ = apply_reference(select_frames(open_session(sim / "session"), cfg.reconstruct), cfg)
+    v, comments = load_ply(result / "map.ply")
+    pts = np.column_stack([v["x"], v["y"], v["z"]]).astype(float)
+    fused = FusedMap(pts, np.column_stack([v["nx"], v["ny"], v["nz"]]).astype(float), v["weight"].astype(float),
+                     v["observations"].astype(np.int64), v["frames_seen"].astype(np.int64), float(comments["voxel_size"]),
+                     v["tentative"].astype(bool) if "tentative" in v.dtype.names else None)
+    t, T_map_camera = read_tum(result / "camera_poses.txt")
+    out.mkdir(parents=True, exist_ok=True)
+    export_stage(obstacle_stage(view, fused, T_map_camera, t, cfg), out, cfg, "cell")
+    (out / "report.json").write_text((result / "report.json").read_text())
+    return out
+
+
+def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path, obstacles_only: bool = False) -> dict:
     """Two sessions of cell `seed`, the second after a base-station re-solve, each through the whole
     `scanmap reconstruct --frame reference`: their boxes in the reference frame, and for contrast in
     each one's map frame (the same boxes moved by the report's T_map_reference)."""
@@ -210,8 +333,12 @@ def evaluate_pair(seed: int, resolve_seed: int, frames: int, work: Path) -> dict
             _scanmap(["reconstruct", str(sim / "session"), "-o", str(out), "--frame", "reference", "--quiet",
                       "--config", str(_config(work / "cfg_pair.toml", True, True))])
         outs.append(out)
-    row = {"seed": seed, "resolve_seed": resolve_seed, "reference_frame": box_agreement(*outs),
-           "map_frame": box_agreement(*outs, in_map=True), "maps": map_agreement(*outs),
+    box_outs = outs
+    if obstacles_only:
+        box_outs = [rerun_obstacles(sim, out, out.with_name(out.name + "_obstacles"), work / "cfg_pair.toml")
+                for sim, out in zip(sims, outs)]
+    row = {"seed": seed, "resolve_seed": resolve_seed, "reference_frame": box_agreement(*box_outs),
+           "map_frame": box_agreement(*box_outs, in_map=True), "maps": map_agreement(*outs),
            "camera_in_reference_mm": [camera_error_in_reference(sim, out) for sim, out in zip(sims, outs)]}
     row["references"] = [{k: json.loads((o / "report.json").read_text())["reference"][k]
                           for k in ("used", "reason", "frame_changes")} for o in outs]
@@ -227,11 +354,13 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--pair", type=int, nargs=2, metavar=("SEED", "RESOLVE_SEED"),
                     help="instead: two sessions of one cell, the second after a base-station re-solve")
+    ap.add_argument("--obstacles-only", action="store_true",
+                    help="with --pair: the obstacle stage again on the two sessions' maps (this checkout's obstacle code)")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     if args.pair:
-        row = evaluate_pair(args.pair[0], args.pair[1], args.frames, work)
+        row = evaluate_pair(args.pair[0], args.pair[1], args.frames, work, args.obstacles_only)
         for k, v in row.items():
             print(k, v if not isinstance(v, dict) or "boxes" not in v else {x: v[x] for x in ("boxes", "max_mm", "median_mm")})
         (work / f"pair{args.pair[0]}_{args.pair[1]}.json").write_text(json.dumps(row, indent=1))
