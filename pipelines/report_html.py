@@ -305,8 +305,7 @@ def reference_panel(report: dict, evaluation: dict | None, window_s: float = 2.0
     or None without one: its verdict and noise, one row per tracking frame it saw with the change of
     frame it explained and registration's corrections of the frames in the `window_s` after that
     change (small when the reference removed the switching bias; frames in a fault of their own left
-    out), and the evaluation's after-loss
-    camera errors when a truth was scored."""
+    out), and the evaluation's after-loss camera errors when a truth was scored."""
     ref = report.get("reference")
     if not isinstance(ref, dict) or not ref:
         return None
