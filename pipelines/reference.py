@@ -191,14 +191,18 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     ts = t[idx]
     # windows of smooth_s, or of 60 samples at low rates (the median of fewer wanders with the jitter)
     win_s = max(cfg.smooth_s, 60 * float(np.median(np.diff(ts))) if len(ts) > 1 else cfg.smooth_s)
-    bins = np.floor((ts - ts[0]) / win_s).astype(int)
+    # equal windows over the segment: no tail window of a few samples, whose median is as noisy as they are
+    k = max(1, int(round((ts[-1] - ts[0]) / win_s)))
+    win_s = max((ts[-1] - ts[0]) / k, 1e-9)
+    bins = np.minimum(np.floor((ts - ts[0]) / win_s).astype(int), k - 1)
     counts = np.bincount(bins)
     per_window = max(3, int(np.median(counts[counts > 0])))
     seg.jitter_mm = 1000 * stream_noise_m(p, per_window)
     if ts[-1] - ts[0] > 2 * cfg.smooth_s:
         slope = np.polyfit(ts - ts[0], p, 1)[0]
         seg.drift_mm_per_min = 60_000 * float(np.linalg.norm(slope))
-    full = np.flatnonzero(counts >= 3)
+    # a window of a few samples (a gap of the stream's) has a median as noisy as those few: not a full one
+    full = np.flatnonzero(counts >= max(3, per_window // 2))
     if not len(full):
         return []
     centres = np.asarray([np.median(p[bins == b], axis=0) for b in full])
