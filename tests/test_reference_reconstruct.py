@@ -110,7 +110,7 @@ def test_simulated_pushed_reference_through_reconstruct_is_reported_and_not_used
         assert _reconstruct(sim, tmp_path / "out", True) == 0
     assert "reference tracker not used" in caplog.text
     rep = json.loads((tmp_path / "out" / "report.json").read_text())["reference"]
-    assert rep["used"] is False and "moved" in rep["reason"] and rep["moved_mm"] > 2.0
+    assert rep["used"] is False and "moved" in rep["reason"] and rep["moved_mm"] > rep["jitter_mm"]   # by more than its noise
     t, T = read_tum(tmp_path / "out" / "camera_poses.txt")
     priors = prior_poses(open_session(sim / "session"), Config().poses)      # the camera's tracker alone
     ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]
