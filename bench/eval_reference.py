@@ -14,7 +14,10 @@ is the whole `scanmap reconstruct`. Figures per seed and variant:
     PYTHONPATH=. nice -n 10 python bench/eval_reference.py --pair 201 9201 --frames 60 --work /tmp/eval-reference
 
 --pair: two sessions of cell SEED, the second recorded after a base-station re-solve (--resolve-seed):
-the largest corner distance between matched obstacle boxes in the reference frame (and in each map frame).
+their obstacle boxes in the reference frame (and, for contrast, in each map frame), matched one to one
+(corner distances) and as two unions of boxes (surface distances); the maps' agreement and each
+session's camera error in the reference frame. --obstacles-only: the obstacle stage again on the two
+existing maps (this checkout's obstacle code), without simulating or reconstructing again.
 
 Sessions are simulated once and reused from --work. Prints one table and writes WORK/results.json.
 """
