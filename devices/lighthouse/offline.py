@@ -18,7 +18,8 @@ from scanmap.errors import ScanmapError
 
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
-from .solver import PoseSolution, SolverConfig, solve_measurements
+from .solver import (CycleSolver, PoseSolution, SolverConfig, short_recording_cfg, solve_devices,
+                     solve_measurements)
 
 
 @dataclass
@@ -139,6 +140,7 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
     res.duration_s = rec.duration
     stations, res.station_source = stations_for_recording(rec, calib)
     res.stations = stations
+    jobs = []
     for name, d in sorted(rec.devices.items()):
         if d.config is None or not (d.count("B") or d.count("A")):
             continue
@@ -149,8 +151,12 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         meas = measurements_from_recording(rec, name, stations)
         if not _has_angles(name, meas, stations, sorted(set(d.table("B")["channel"].astype(int))), res):
             continue
-        sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
-                                 progress=(lambda a, b, w, n=name: progress(n, a, b, w)) if progress else None)
+        jobs.append((name, serial, obj, meas, d))
+    # the devices' cycles are solved side by side: their warm starts share the LM batches
+    solvers = [(CycleSolver(obj, stations, short_recording_cfg(cfg_for(stations), meas[0])), meas)
+               for _, _, obj, meas, _ in jobs]
+    prog = (lambda k, a, b, w: progress(jobs[k][0], a, b, w)) if progress else None
+    for (name, serial, obj, meas, d), sol in zip(jobs, solve_devices(solvers, prog)):
         res.devices.append(DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
                                        sorted(int(k) for k in np.unique(meas[1])), _reference(d), _rec_imu(d, frame)))
 
@@ -168,18 +174,26 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         serial = str((d.config or {}).get("device_serial_number", "") or "")
         if not _wanted(d.name, serial, devices):
             continue
-        if d.config is None or not d.lh2_sweep:
-            res.warnings.append(f"{d.name}: no device config or no LH2 raw sweeps in the capture; skipped "
-                                "(LH1 pulses, and RF-dongle payloads outside raw mode 1, are not solved from captures)")
+        bare = d.config is not None and not d.lh2_sweep and len(d.light_lh1) > 0
+        if d.config is None or not (d.lh2_sweep or bare):
+            res.warnings.append(f"{d.name}: no device config or no light data in the capture; skipped "
+                                "(RF-dongle payloads outside raw mode 1 are not solved from captures)")
             continue
-        stations = calib
-        if stations is None:
-            stations, res.station_source = stations_from_capture(d)
-            res.warnings.append(res.station_source)
-        res.stations = stations
         obj = object_from_config(d.name, d.config, frame)
-        meas = measurements_from_stream(d, stations, obj)
-        seen = sorted(set(int(c) for c in np.asarray(d.lh2_sweep, float).reshape(-1, 5)[:, 1]))
+        if bare:
+            got = _bare_pulses(d, obj, cfg_for([BaseStation(0, 0)]), calib, res)
+            if got is None:
+                continue
+            meas, stations = got
+            seen = [stations[0].channel]
+        else:
+            stations = calib
+            if stations is None:
+                stations, res.station_source = stations_from_capture(d)
+                res.warnings.append(res.station_source)
+            meas = measurements_from_stream(d, stations, obj)
+            seen = sorted(set(int(c) for c in np.asarray(d.lh2_sweep, float).reshape(-1, 5)[:, 1]))
+        res.stations = stations
         if not _has_angles(d.name, meas, stations, seen, res):
             continue
         sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
@@ -187,6 +201,28 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         imu = _stream_imu(d, frame)
         res.devices.append(DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
                                        sorted(int(k) for k in np.unique(meas[1])), None, imu))
+
+
+def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):
+    """(measurements, [station]) of a device that reports bare light pulses (report 0x21/0x25), or None
+    with a warning: LH2 sweeps recovered without sync (`unsynced`); LH1 (sync pulses) is not solved here."""
+    from .unsynced import measurements_from_bare_pulses
+    light = np.asarray(d.light_lh1, float).reshape(-1, 4)
+    if np.any(light[:, 2] >= 2750):             # LH1 sync pulses are 3000-6500 ticks long
+        res.warnings.append(f"{d.name}: LH1 light pulses (with syncs): not solved from captures; skipped")
+        return None
+    got = measurements_from_bare_pulses(light, obj, cfg)
+    if got is None:
+        res.warnings.append(f"{d.name}: {len(light)} light pulses without sync that do not repeat like an LH2 "
+                            "rotor: nothing to solve; skipped")
+        return None
+    meas, station, rec = got
+    res.station_source = rec.describe()
+    note = f"{d.name}: {rec.describe()}"
+    if calib is not None:
+        note += "; the calibration file's station poses are not used (the sweep phase is unknown)"
+    res.warnings.append(note)
+    return meas, [station]
 
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,

@@ -653,33 +653,96 @@ class CycleSolver:
         All cycles are first warm-started together, as one batch from the last valid pose; a cycle
         whose batch result does not hold goes the single-cycle way (warm start from the pose just
         before it, else seeds). The results are those of `solve` on each in turn, at a fraction of
-        the per-cycle overhead.
+        the per-cycle overhead. (`solve_devices` batches the cycles of several devices at once.)
         """
         c0 = _clock()
+        chunk = self.begin_many(cycles)
+        warm = warm_start([chunk])[0]
+        return self.finish_many(chunk, warm, c0)
+
+    def begin_many(self, cycles: list[tuple]) -> "WarmChunk":
+        """The cycles prepared, and those of them to be warm-started in a batch (see `warm_start`)."""
         preps = [self._prepare(*c) for c in cycles]
-        warm = {}
-        key = frozenset(self.dropped)
+        chunk = WarmChunk(self, preps, frozenset(self.dropped))
         if self.R_prev is not None and len(preps) > 1:
-            w0 = _wall()
             used = [self._split(p)[0] for _, p in preps]
             idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
             if len(idx) > 1:
-                big = stack_problems([used[i] for i in idx])
-                k = len(idx)
+                chunk.idx, chunk.probs = idx, [used[i] for i in idx]
                 # each cycle starts where the last two valid poses say the object is by then
-                t0s = np.stack([self._expect(preps[i][0])[0] for i in idx])
-                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), t0s,
-                                        20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
-                                        self.cfg.give_up_iters)
-                warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
+                chunk.t0 = np.stack([self._expect(preps[i][0])[0] for i in idx])
+        return chunk
+
+    def finish_many(self, chunk: "WarmChunk", warm: dict, c0: float) -> list[CycleResult]:
+        """Solve the prepared cycles in order with their batch results `warm` (index -> (R, t, residuals)).
+        `c0`: the CPU clock this chunk's cost is counted from."""
         out = []
-        for i, (t_c, p) in enumerate(preps):
-            out.append(self._fit(t_c, p, warm.get(i), key))
+        for i, (t_c, p) in enumerate(chunk.preps):
+            out.append(self._fit(t_c, p, warm.get(i), chunk.key))
             now = _clock()                      # the budget of the next cycle's seeding sees this one's cost
             self.spent_s += now - c0
             c0 = now
         return out
+
+
+@dataclass
+class WarmChunk:
+    """A solver's prepared cycles (`preps`: (t_c, problem)) and which of them join a warm batch."""
+    solver: CycleSolver
+    preps: list
+    key: frozenset                          # the dropped stations the batch was solved without
+    idx: list = field(default_factory=list)         # indices into preps
+    probs: list = field(default_factory=list)       # their problems (the stations in use)
+    t0: np.ndarray | None = None                    # (k,3) start positions
+
+
+def warm_start(chunks: list[WarmChunk]) -> list[dict]:
+    """One LM batch over the warm-started cycles of all `chunks` (several devices at once: the numpy
+    calls per iteration are the cost, not the batch size). Each start runs on its own problem from its
+    solver's last valid pose, so a cycle's result does not depend on what else is in the batch (up to
+    the shared wall-clock deadline). Returns per chunk {cycle index: (R (3,3), t (3,), residuals (1,m))}."""
+    out = [dict() for _ in chunks]
+    groups: dict[tuple, list[int]] = {}
+    for j, c in enumerate(chunks):
+        if c.idx:
+            cfg = c.solver.cfg
+            groups.setdefault((cfg.give_up_rms_rad, cfg.give_up_iters, cfg.cycle_budget_s), []).append(j)
+    for (give_up_rms, give_up_iters, cap), js in groups.items():
+        w0 = _wall()
+        probs = [p for j in js for p in chunks[j].probs]
+        R0 = np.concatenate([np.repeat(chunks[j].solver.R_prev[None], len(chunks[j].idx), 0) for j in js])
+        t0 = np.concatenate([chunks[j].t0 for j in js])
+        Rs, ts, r, _ = lm_batch(stack_problems(probs), R0, t0, 20, w0 + cap * len(probs), give_up_rms, give_up_iters)
+        a = 0
+        for j in js:
+            for i, p in zip(chunks[j].idx, chunks[j].probs):
+                out[j][i] = (Rs[a], ts[a], r[a:a + 1, :len(p.angle)])
+                a += 1
+    return out
+
+
+def short_recording_cfg(cfg: SolverConfig | None, t: np.ndarray) -> SolverConfig:
+    """`cfg` for data at times `t` (m,): a short recording gets at most half its span as the allowance of seeds."""
+    cfg = cfg or SolverConfig()
+    span = float(np.ptp(t)) if len(t) else 0.0
+    if cfg.budget_allowance_s > 0.5 * span:
+        # (the fixed allowance would be most of the bound on a short recording's time)
+        from dataclasses import replace
+        cfg = replace(cfg, budget_allowance_s=0.5 * span)
+    return cfg
+
+
+def _empty_solution(n: int, n_stations: int) -> PoseSolution:
+    return PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
+                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
+                        np.zeros(n, int), np.full((n, n_stations), np.nan))
+
+
+def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
+    out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
+    out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = r.sensors, r.measurements, r.stations, r.rejected
+    out.status[i], out.station_rms[i] = r.status, r.station_rms
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
@@ -691,35 +754,60 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
     Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
     `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
     """
-    if solver is None:
-        cfg = cfg or SolverConfig()
-        span = float(np.ptp(t)) if len(t) else 0.0
-        if cfg.budget_allowance_s > 0.5 * span:
-            # a short recording: the fixed allowance of seeds would be most of the bound on its time
-            from dataclasses import replace
-            cfg = replace(cfg, budget_allowance_s=0.5 * span)
-    cs = solver or CycleSolver(obj, stations, cfg)
-    t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
-    starts = cycle_bounds(t, cs.cfg.cycle_s)
-    ends = np.r_[starts[1:], len(t)]
-    n = len(starts)
-    out = PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
-                       np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
-                       np.zeros(n, int), np.full((n, len(stations)), np.nan))
-    w0 = w_last = time.perf_counter()
-    cpu0 = _clock()
-    for c0 in range(0, n, chunk):
-        idx = range(c0, min(n, c0 + chunk))
-        res = cs.solve_many([(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
-                             for a, b in zip(starts[idx], ends[idx])])
-        for i, r in zip(idx, res):
-            out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
-            out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
-                r.sensors, r.measurements, r.stations, r.rejected
-            out.status[i], out.station_rms[i] = r.status, r.station_rms
+    cs = solver or CycleSolver(obj, stations, short_recording_cfg(cfg, t))
+    prog = None if progress is None else (lambda k, a, b, w: progress(a, b, w))
+    return solve_devices([(cs, (t, lh, sensor, axis, angle))], prog, chunk)[0]
+
+
+def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: int = 8) -> list[PoseSolution]:
+    """Poses of several devices over the same span: `jobs` = [(solver, (t, lh, sensor, axis, angle))].
+
+    Each device's cycles are solved in order by its own solver, `chunk` at a time, exactly as
+    `solve_measurements` does for one; the warm starts of the devices' chunks share one LM batch.
+    A device's `solve_s`/`solve_cpu_s` is its own cycles' time plus its share of the batches.
+    `progress(job index, done_s, total_s, wall_s)` is called about once a second of wall-clock time.
+    """
+    data, outs = [], []
+    for cs, meas in jobs:
+        t, lh, sensor, axis, angle = cs.filter(*meas)
+        starts = cycle_bounds(t, cs.cfg.cycle_s)
+        data.append((t, lh, sensor, axis, angle, starts, np.r_[starts[1:], len(t)]))
+        outs.append(_empty_solution(len(starts), len(cs.stations)))
+    wall, cpu = np.zeros(len(jobs)), np.zeros(len(jobs))
+    w_last = time.perf_counter()
+    w_start = w_last
+    n_max = max((len(d[5]) for d in data), default=0)
+    for c0 in range(0, n_max, chunk):
+        live = [k for k, d in enumerate(data) if c0 < len(d[5])]
+        t_c, w_c = _clock(), _wall()
+        chunks = [jobs[k][0].begin_many(_cycles(data[k], c0, chunk)) for k in live]
+        warm = warm_start(chunks)
+        share = np.array([max(len(c.idx), 1e-9) for c in chunks])
+        share = share / share.sum()
+        dc, dw = _clock() - t_c, _wall() - w_c
+        for j, k in enumerate(live):
+            cs = jobs[k][0]
+            a_c, a_w = _clock(), _wall()
+            cs.spent_s += dc * share[j]
+            res = cs.finish_many(chunks[j], warm[j], _clock())
+            for i, r in enumerate(res):
+                _store(outs[k], c0 + i, r)
+            cpu[k] += dc * share[j] + _clock() - a_c
+            wall[k] += dw * share[j] + _wall() - a_w
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
-            progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
-    out.solve_s, out.solve_cpu_s = time.perf_counter() - w0, _clock() - cpu0
-    out.station_events = list(cs.events)
-    return out
+            for k in live:
+                t, starts = data[k][0], data[k][5]
+                progress(k, float(t[starts[min(c0 + chunk, len(starts)) - 1]] - t[0]), float(t[-1] - t[0]),
+                         w_last - w_start)
+    for k, (cs, _) in enumerate(jobs):
+        outs[k].solve_s, outs[k].solve_cpu_s = float(wall[k]), float(cpu[k])
+        outs[k].station_events = list(cs.events)
+    return outs
+
+
+def _cycles(d: tuple, c0: int, chunk: int) -> list[tuple]:
+    """Cycles c0 .. c0 + chunk of a device's filtered arrays and cycle bounds `d`."""
+    t, lh, sensor, axis, angle, starts, ends = d
+    return [(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
+            for a, b in zip(starts[c0:c0 + chunk], ends[c0:c0 + chunk])]
