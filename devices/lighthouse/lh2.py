@@ -82,26 +82,38 @@ def _dasin(u: np.ndarray) -> np.ndarray:
     return np.where(inside, 1.0 / np.sqrt(np.where(inside, 1.0 - u * u, 1.0)), 0.0)
 
 
-def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def axis_constants(cal_rows: np.ndarray, axis: np.ndarray) -> tuple:
+    """The terms of `reproject_axis_grad` that depend on the measurement, not on the point: (phase,
+    curve, gibpha, gibmag, ogeephase, ogeemag, tan, sin, cos of the plane's tilt), each (n,) and
+    contiguous. `cal_rows` (n,7), `axis` (n,). A solver evaluates the same measurements at every
+    iteration and keeps these."""
+    c = np.asarray(cal_rows, float)
+    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = (np.ascontiguousarray(x) for x in c.T)
+    ydeg = tilt + (1.0 - 2.0 * (np.asarray(axis) == 1)) * (np.pi / 6.0)
+    return phase, curve, gibpha, gibmag, ogeephase, ogeemag, np.tan(ydeg), np.sin(ydeg), np.cos(ydeg)
+
+
+def reproject_axis_grad(p_lh: np.ndarray, cal_rows: np.ndarray, axis: np.ndarray,
+                        consts: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(angle (n,), d angle / d p_lh (n,3)): `reproject_axis` and its analytic gradient.
 
     The chain rule through every term of the model (the solver's Jacobian); checked against finite
     differences in the tests. Gradients are carried as (3, n) arrays of (d/dX, d/dY, d/dZ), one numpy
     call for the three components: the solver calls this a few times per cycle on a few dozen
-    points, so the number of calls, not their size, is its cost.
+    points, so the number of calls, not their size, is its cost. `consts`: `axis_constants` of
+    `cal_rows` and `axis`, if kept (then those two are not read).
     """
     p_lh = np.asarray(p_lh, float)
-    c = np.asarray(cal_rows, float)
-    if c.ndim == 1:
-        c = np.broadcast_to(c, (len(p_lh), 7))
-    phase, tilt, curve, gibpha, gibmag, ogeephase, ogeemag = c.T
+    if consts is None:
+        c = np.asarray(cal_rows, float)
+        consts = axis_constants(np.broadcast_to(c, (len(p_lh), 7)) if c.ndim == 1 else c,
+                                np.broadcast_to(axis, (len(p_lh),)))
+    phase, curve, gibpha, gibmag, ogeephase, ogeemag, tan_a, sin_y, cos_y = consts
     X, Y, Z = p_lh[:, 0], p_lh[:, 1], -p_lh[:, 2]
     xz2 = X * X + Z * Z
     B = np.arctan2(Z, X)
     zero = np.zeros_like(X)
     dB = np.array([-Z / xz2, zero, X / xz2])
-    ydeg = tilt + (1.0 - 2.0 * (np.asarray(axis) == 1)) * (np.pi / 6.0)
-    tan_a, sin_y, cos_y = np.tan(ydeg), np.sin(ydeg), np.cos(ydeg)
     nxz = np.sqrt(xz2)
     u_raw = tan_a * Y / nxz
     u = np.minimum(np.maximum(u_raw, -1.0), 1.0)

@@ -156,9 +156,9 @@ class CycleProblem:
                  sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray, arrays=None):
         self.lh, self.sensor, self.axis, self.angle = lh, sensor, axis, angle
         self.p_obj = obj.points[sensor]
-        T, cal, gens = arrays if arrays is not None else station_arrays(stations)
-        self.R_lh = T[lh, :3, :3]
-        self.t_lh = T[lh, :3, 3]
+        R, tr, cal, gens = arrays if arrays is not None else station_arrays(stations)
+        self.R_lh = R[lh]
+        self.t_lh = tr[lh]
         self.cal = cal[lh, axis]       # (m,7)
         gens = gens[lh]
         self.g2 = gens == 2
@@ -168,7 +168,7 @@ class CycleProblem:
     # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
     # motion within a cycle, from the velocity of the last poses); None = a still object
     dp: np.ndarray | None = None
-    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,)) of the last k evaluated
+    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,), lh2 constants) of the last k evaluated
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -179,17 +179,19 @@ class CycleProblem:
         k = len(R)
         bat = self.p_obj.ndim == 3
         m = self.angle.shape[-1]
-        q = np.einsum("kij,kmj->kmi" if bat else "kij,mj->kmi", R, self.p_obj)          # R p_obj (k,m,3)
+        q = self.p_obj @ R.transpose(0, 2, 1)           # R p_obj (k,m,3) (matmul: several times einsum's speed here)
         pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
         p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
         if self._flat is None or self._flat[0] != k:         # the same k starts every LM iteration
-            self._flat = (k, np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7),
-                          np.broadcast_to(self.axis, (k, m)).reshape(-1), np.broadcast_to(self.g2, (k, m)).reshape(-1))
-        _, cal, axis, g2 = self._flat
-        if self.all_g2 or not g2.any():                      # one model: no masks
-            model = lh2 if self.all_g2 else lh1
-            ang, g = model.reproject_axis_grad(flat, cal, axis) if jac else (model.reproject_axis(flat, cal, axis), None)
+            cal, axis = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7), np.broadcast_to(self.axis, (k, m)).reshape(-1)
+            self._flat = (k, cal, axis, np.broadcast_to(self.g2, (k, m)).reshape(-1),
+                          lh2.axis_constants(cal, axis) if self.all_g2 else None)
+        _, cal, axis, g2, consts = self._flat
+        if self.all_g2:                                      # one model: no masks
+            ang, g = lh2.reproject_axis_grad(flat, cal, axis, consts) if jac else (lh2.reproject_axis(flat, cal, axis), None)
+        elif not g2.any():
+            ang, g = lh1.reproject_axis_grad(flat, cal, axis) if jac else (lh1.reproject_axis(flat, cal, axis), None)
         else:
             ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
             for mask, model in ((g2, lh2), (~g2, lh1)):
@@ -260,9 +262,11 @@ def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
 
 
 def station_arrays(stations: list[BaseStation]):
-    """(T_lh_world (k,4,4), cal (k,2,7), gen (k,)) of stations; stations without a pose get identity."""
+    """(R_lh_world (k,3,3), t_lh_world (k,3), cal (k,2,7), gen (k,)) of stations; stations without a
+    pose get identity. (Contiguous: a cycle gathers its measurements' rows from them.)"""
     T = np.stack([s.T_lh_world if s.T_world_lh is not None else np.eye(4) for s in stations])
-    return T, np.stack([s.cal for s in stations]), np.array([s.gen for s in stations])
+    return (np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3]), np.stack([s.cal for s in stations]),
+            np.array([s.gen for s in stations]))
 
 
 def _ideal_ray(angle0: float, angle1: float, gen: int) -> np.ndarray:
@@ -329,8 +333,9 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
     it = 0
     eye6 = _EYE6
     for it in range(1, iters + 1):
-        H = np.einsum("kmi,kmj->kij", J, J)
-        g = np.einsum("kmi,km->ki", J, r)
+        Jt = J.transpose(0, 2, 1)
+        H = Jt @ J                                      # (batched matmul: several times einsum's speed)
+        g = (Jt @ r[..., None])[..., 0]
         A = H + (lam[:, None] * np.diagonal(H, axis1=1, axis2=2) + 1e-12)[:, :, None] * eye6
         step = -np.linalg.solve(A, g[..., None])[..., 0]
         Rn = _rotvecs_to_R(step[:, :3]) @ R
@@ -363,6 +368,8 @@ class CycleFit:
     res: np.ndarray | None          # residuals of the kept measurements
     keep: np.ndarray                # (m,) bool
     status: int
+    rms: float = float("nan")       # of `res` (when the fit went that far)
+    sensors: int = -1               # distinct sensors kept (-1: not counted)
 
 
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -379,7 +386,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     """
     m = len(prob.angle)
     keep = np.ones(m, bool)
-    if m < cfg.min_measurements or _n_distinct(prob.sensor) < cfg.min_sensors:
+    n_sensors = _n_distinct(prob.sensor)
+    if m < cfg.min_measurements or n_sensors < cfg.min_sensors:
         return CycleFit(None, None, None, keep, TOO_FEW)
     R = t = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
@@ -406,6 +414,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
             return CycleFit(R, t, r[0], keep, GAVE_UP)
     sub = prob
     res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
+    rejected = False
     for _ in range(cfg.max_outlier_rounds):
         a = np.abs(res)
         if a.max() <= cfg.outlier_rad:
@@ -415,13 +424,16 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
             break
         idx = np.flatnonzero(keep)
         keep[idx[bad]] = False
+        rejected = True
         sub = prob.subset(keep)
         Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
         R, t, res = Rs[0], ts[0], r[0]
-    ok = _rms(res) <= cfg.max_rms_rad and _n_distinct(prob.sensor[keep]) >= cfg.min_sensors
-    if ok and expect is not None and _norm(t - expect[0]) > expect[1]:
-        return CycleFit(R, t, res, keep, JUMP)
-    return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
+    rms = _rms(res)
+    if rejected:
+        n_sensors = _n_distinct(prob.sensor[keep])
+    ok = rms <= cfg.max_rms_rad and n_sensors >= cfg.min_sensors
+    status = JUMP if ok and expect is not None and _norm(t - expect[0]) > expect[1] else OK if ok else ABOVE_RMS
+    return CycleFit(R, t, res, keep, status, rms, n_sensors)
 
 
 def solve_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -628,7 +640,7 @@ class CycleSolver:
         st_rms = self._station_rms(prob, f)
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
-        rms = _rms(f.res)
+        rms = f.rms if f.rms == f.rms else _rms(f.res)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = f.R, f.t
         valid = f.status == OK
@@ -637,8 +649,10 @@ class CycleSolver:
                 self.t_prev2, self.p_prev2 = self.t_prev, self.t_vec_prev
             self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
         keep = f.keep
-        return CycleResult(t_c, T, valid, rms, _n_distinct(prob.sensor[keep]), int(keep.sum()),
-                           _n_distinct(prob.lh[keep]), int((~keep).sum()), f.status, st_rms)
+        n_kept = int(np.count_nonzero(keep))
+        n_sensors = f.sensors if f.sensors >= 0 else _n_distinct(prob.sensor[keep])
+        n_st = _n_distinct(prob.lh if n_kept == len(keep) else prob.lh[keep])
+        return CycleResult(t_c, T, valid, rms, n_sensors, n_kept, n_st, len(keep) - n_kept, f.status, st_rms)
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
