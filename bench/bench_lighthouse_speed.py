@@ -1,6 +1,7 @@
 """Benchmark: every shared Lighthouse recording solved end to end, speed against real time and agreement.
 
 Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_speed.py [--data DIR] [--only NAME] [--imu] [--bad]
+     [--repeat N]
 Per recording (the same path as `scanmap lighthouse solve`: read, stations, every device solved):
 duration of the data, wall-clock and CPU seconds of read + solve, their ratio to real time
 (duration / time: 10 = ten times faster than real time), and per device the share of its time with a
@@ -136,12 +137,36 @@ def bench_damaged(data: Path) -> None:
                   f"{len(res.warnings)} warning(s)", flush=True)
 
 
+def _warm_up() -> None:
+    """Import what `solve_file` imports lazily, so the first recording's time is not the imports'."""
+    import devices.lighthouse.imu  # noqa: F401
+    import devices.lighthouse.pcap  # noqa: F401
+    import devices.lighthouse.rec  # noqa: F401
+    import devices.lighthouse.replay  # noqa: F401
+    import devices.lighthouse.unsynced  # noqa: F401
+    import scanmap.geometry  # noqa: F401
+
+
+def _timed(src: str, repeat: int):
+    """(result, wall s, CPU s) of `solve_file(src)`, the run of least CPU time of `repeat`."""
+    best = None
+    for _ in range(max(repeat, 1)):
+        w0, c0 = time.perf_counter(), time.process_time()
+        res = solve_file(src)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if best is None or cpu < best[2]:
+            best = (res, wall, cpu)
+    return best
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lighthouse"))
     ap.add_argument("--only", action="append", help="only this file (repeatable)")
     ap.add_argument("--imu", action="store_true", help="also compare the IMU-rate poses with the reference")
     ap.add_argument("--bad", action="store_true", help="also time damaged copies of the recordings")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="solve each recording this many times and keep the least CPU time (a shared machine)")
     a = ap.parse_args()
     data = Path(a.data)
     if not data.exists():
@@ -150,16 +175,15 @@ def main() -> int:
     print(f"{'recording':36s} {'dur_s':>6s} {'wall_s':>6s} {'cpu_s':>6s} {'x_rt':>6s} {'x_rt_cpu':>8s}  device "
           f"{'valid':>6s} {'verdict':17s} {'ref':13s} {'med_mm':>7s} {'p95_mm':>7s} {'cover':>6s}"
           + ("  imu_hz imu_med imu_p95" if a.imu else ""))
+    _warm_up()
     for name in a.only or FILES:
         f = data / name
         src = f"pcap://{f}" if ".pcap" in name else str(f)
-        w0, c0 = time.perf_counter(), time.process_time()
         try:
-            res = solve_file(src)
+            res, wall, cpu = _timed(src, a.repeat)
         except ScanmapError as e:
             print(f"{name:36s} not solved: {e}")
             continue
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         dur = res.duration_s
         head = f"{name:36s} {dur:6.1f} {wall:6.2f} {cpu:6.2f} {dur / wall:6.1f} {dur / cpu:8.1f}"
         if not res.devices:

@@ -81,7 +81,8 @@ def test_haagh_devices_agree_with_external_pose(haagh, dev):
 
 def test_where_kn1_disagrees_the_reference_contradicts_the_light(haagh):
     """KN1 is swung fast: where libsurvive's reference is centimetres off our poses, the sweep angles
-    under the reference's poses miss by far more than under ours, i.e. the reference is off there."""
+    under the reference's poses miss by far more than under ours, i.e. the reference is off there; and
+    not only by a lag of its time stamps: shifted by -10..+20 ms it misses them as much."""
     rec, stations = haagh
     obj = object_from_config("KN1", rec.devices["KN1"].config)
     meas = _slice(rec, "KN1", stations, 2.0, 6.0)
@@ -99,6 +100,10 @@ def test_where_kn1_disagrees_the_reference_contradicts_the_light(haagh):
     assert far.sum() >= 5 and np.median(sol.rms_rad[v][far]) < 2e-3
     assert np.nanmedian(ref_rms[j][far]) > 4 * np.median(sol.rms_rad[v][far])
     assert np.median(dist[~far]) < 0.01
+    for shift in (-0.01, 0.01, 0.02):
+        tc, rr = reference_residuals(obj, stations, meas, t_ref + shift, T_ref, 0.02)
+        assert np.nanmedian(rr[np.clip(np.searchsorted(tc, sol.t[v]), 0, len(tc) - 1)][far]) \
+            > 4 * np.median(sol.rms_rad[v][far])
 
 
 def test_wrong_station_poses_end_quickly_and_are_counted(haagh):

@@ -130,7 +130,7 @@ def station_for(rec: SweepRecovery) -> BaseStation:
     return BaseStation(0, rec.channel, 0, np.eye(4), np.zeros((2, 7)), 2, {"unsynced": rec.describe()})
 
 
-def measurements_from_bare_pulses(light: np.ndarray, obj, cfg=None, probes: int = 12):
+def measurements_from_bare_pulses(light: np.ndarray, obj, cfg=None, probes: int = 6):
     """(t, lh, sensor, axis, angle) arrays, the station and the recovery, from bare pulses, or None.
 
     `light` (n,4): host time s, raw sensor id, length ticks, start tick (32-bit) per pulse (a USB
