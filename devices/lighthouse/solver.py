@@ -672,7 +672,7 @@ class CycleSolver:
         c0 = _clock()
         chunk = self.begin_many(cycles)
         warm = warm_start([chunk])[0]
-        return self.finish_many(chunk, warm, c0)
+        return self.finish_many(chunk, warm, c0)[0]
 
     def begin_many(self, cycles: list[tuple]) -> "WarmChunk":
         """The cycles prepared, and those of them to be warm-started in a batch (see `warm_start`)."""
@@ -688,16 +688,16 @@ class CycleSolver:
                 chunk.t0 = np.stack([self._expect(preps[i][0])[0] for i in idx])
         return chunk
 
-    def finish_many(self, chunk: "WarmChunk", warm: dict, c0: float) -> list[CycleResult]:
+    def finish_many(self, chunk: "WarmChunk", warm: dict, c0: float) -> tuple[list[CycleResult], float]:
         """Solve the prepared cycles in order with their batch results `warm` (index -> (R, t, residuals)).
-        `c0`: the CPU clock this chunk's cost is counted from."""
+        `c0`: the CPU clock this chunk's cost is counted from. Returns (results, the CPU clock at the end)."""
         out = []
         for i, (t_c, p) in enumerate(chunk.preps):
             out.append(self._fit(t_c, p, warm.get(i), chunk.key))
             now = _clock()                      # the budget of the next cycle's seeding sees this one's cost
             self.spent_s += now - c0
             c0 = now
-        return out
+        return out, c0
 
 
 @dataclass
@@ -793,21 +793,25 @@ def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: i
     n_max = max((len(d[5]) for d in data), default=0)
     for c0 in range(0, n_max, chunk):
         live = [k for k, d in enumerate(data) if c0 < len(d[5])]
+        # (the CPU clock is a system call, slow on a loaded machine: read it as seldom as the budget allows)
         t_c, w_c = _clock(), _wall()
         chunks = [jobs[k][0].begin_many(_cycles(data[k], c0, chunk)) for k in live]
         warm = warm_start(chunks)
         share = np.array([max(len(c.idx), 1e-9) for c in chunks])
         share = share / share.sum()
-        dc, dw = _clock() - t_c, _wall() - w_c
+        now, w_now = _clock(), _wall()
+        dc, dw = now - t_c, w_now - w_c
         for j, k in enumerate(live):
             cs = jobs[k][0]
-            a_c, a_w = _clock(), _wall()
+            spent0 = cs.spent_s
             cs.spent_s += dc * share[j]
-            res = cs.finish_many(chunks[j], warm[j], _clock())
+            res, now = cs.finish_many(chunks[j], warm[j], now)
             for i, r in enumerate(res):
                 _store(outs[k], c0 + i, r)
-            cpu[k] += dc * share[j] + _clock() - a_c
-            wall[k] += dw * share[j] + _wall() - a_w
+            cpu[k] += cs.spent_s - spent0
+            w_end = _wall()
+            wall[k] += dw * share[j] + w_end - w_now
+            w_now = w_end
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
             for k in live:
