@@ -338,19 +338,16 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
         g = (Jt @ r[..., None])[..., 0]
         A = H + (lam[:, None] * np.diagonal(H, axis1=1, axis2=2) + 1e-12)[:, :, None] * eye6
         step = -np.linalg.solve(A, g[..., None])[..., 0]
-        # converged: a step of 10 micrometres / microradians (far below the sensor noise) is not worth
-        # evaluating (when all starts are there, the model is not evaluated again), or a cost that no
-        # longer moves
-        done |= np.einsum("ki,ki->k", step, step) < 1e-10          # |step| < 1e-5
-        if done.all():
-            break
         Rn = _rotvecs_to_R(step[:, :3]) @ R
         tn = t + step[:, 3:]
         rn, Jn = prob.residual_jac(Rn, tn)
         cn = np.einsum("km,km->k", rn, rn)
         better = (cn < cost) & ~done
         R[better], t[better], r[better], J[better] = Rn[better], tn[better], rn[better], Jn[better]
-        done |= better & (cost - cn <= 1e-4 * cost)
+        # converged: steps of 10 micrometres / microradians (far below the sensor noise), or a cost that
+        # no longer moves
+        small = np.einsum("ki,ki->k", step, step) < 1e-10          # |step| < 1e-5
+        done |= small | (better & (cost - cn <= 1e-4 * cost))
         cost[better] = cn[better]
         lam = np.minimum(np.maximum(np.where(better, lam * 0.3, lam * 10.0), 1e-9), 1e9)
         if it == give_up_iters:
