@@ -208,7 +208,7 @@ def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSol
     with a warning: LH2 sweeps recovered without sync (`unsynced`); LH1 (sync pulses) is not solved here."""
     from .unsynced import measurements_from_bare_pulses
     light = np.asarray(d.light_lh1, float).reshape(-1, 4)
-    if np.any(light[:, 2] >= 2750):             # LH1 sync pulses are 3000-6500 ticks long
+    if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks) flash every sensor
         res.warnings.append(f"{d.name}: LH1 light pulses (with syncs): not solved from captures; skipped")
         return None
     got = measurements_from_bare_pulses(light, obj, cfg)

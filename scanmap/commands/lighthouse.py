@@ -145,7 +145,7 @@ def _print_info(out: dict) -> None:
         w("device: " + ", ".join(f"{k}={v}" for k, v in d.items()) + "\n")
     for s in out.get("streams", []):
         w(f"device {s['device']} ({s['product_id']}) serial {s['serial']} sensors {s['sensors']}: "
-          f"IMU {s['imu_samples']} samples ({s['imu_hz']} Hz), LH1 pulses {s['lh1_pulses']}, "
+          f"IMU {s['imu_samples']} samples ({s['imu_hz']} Hz), bare light pulses {s['lh1_pulses']}, "
           f"LH2 sweeps {s['lh2_sweeps']} on channels {s['lh2_channels']}, RF packets {s['rf_packets']}\n")
         if s.get("rf"):
             w("  RF: " + ", ".join(f"{k}={v}" for k, v in s["rf"].items()) + "\n")
