@@ -3,8 +3,10 @@
 Figures (one run, ratios from the same run):
 - speed-up: wall time one after the other (see below) / wall time of `scanmap reconstruct S1 ... S8
   --workers 2` (cluster start-up included). Target >= 1.7x on 2 cores.
-- outputs: the batch's files against the sequential run's, byte for byte (map.ply, camera_poses.txt,
-  every export) and report.json without its timings.
+- outputs: the batch's files against the `--workers 1` run's and the in-process run's, byte for byte
+  (map.ply, camera_poses.txt, every export) and report.json without its timings. Against `--workers 1`
+  (the same one-thread processes) they must be identical; the in-process run's BLAS threads may change
+  the last bits of a float.
 - overhead per session: (a) a no-op task through the same run_batch on a warm 2-worker cluster
   (scheduler round trip, serialisation of the config and of the record); (b) in the real batch,
   (wall x workers - sum of the tasks' own time) / sessions: start-up, imports, idle tail. Target < 1 s.
@@ -77,9 +79,19 @@ def _compare(a: Path, b: Path) -> dict:
     ra.pop("timings_s"), rb.pop("timings_s")
     for r in (ra, rb):    # a batch's sessions run their stages on one thread, the in-process run on one per core
         r.get("config", {}).get("reconstruct", {}).pop("workers", None)
-    return {"identical": same, "different": differ, "report_equal": ra == rb,
-            "report_equal_but_obstacles": {k: v for k, v in ra.items() if k != "obstacles"}
-            == {k: v for k, v in rb.items() if k != "obstacles"}}
+        r.pop("stitching", None)   # its panorama paths name the output folder
+    return {"identical": same, "different": differ, "report_equal": ra == rb, "report_close": _close(ra, rb)}
+
+
+def _close(a, b, rel: float = 1e-9) -> bool:
+    """Equal JSON values, floats within `rel` (numpy's alignment-dependent SIMD sums move last bits)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, (int, float)):
+        return abs(a - b) <= rel * max(abs(a), abs(b), 1e-300) or a == b
+    return a == b
 
 
 def main() -> None:
@@ -91,6 +103,8 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/scanmap-bench-batch")
     ap.add_argument("--no-one-worker", dest="one_worker", action="store_false",
                     help="skip the run with --workers 1")
+    ap.add_argument("--no-in-process", dest="in_process", action="store_false",
+                    help="skip the in-process run one after the other")
     args = ap.parse_args()
     work = Path(args.work)
     py = sys.executable
@@ -103,14 +117,16 @@ def main() -> None:
         sessions.append(str(sim / "session"))
 
     load = {}
-    t = time.perf_counter()
-    load["in_process_start"] = os.getloadavg()[0]
-    r = subprocess.run([py, "-c", _SEQUENTIAL, args.config, str(work / "seq"), *sessions], check=True,
-                       capture_output=True, text=True, env=ENV)
-    seq_wall = time.perf_counter() - t
-    load["in_process_end"] = os.getloadavg()[0]
-    seq = json.loads(r.stdout.strip().splitlines()[-1])
-    assert all(x["status"] == "ok" for x in seq), [x["error"] for x in seq]
+    seq_wall, seq = None, []
+    if args.in_process:
+        t = time.perf_counter()
+        load["in_process_start"] = os.getloadavg()[0]
+        r = subprocess.run([py, "-c", _SEQUENTIAL, args.config, str(work / "seq"), *sessions], check=True,
+                           capture_output=True, text=True, env=ENV)
+        seq_wall = time.perf_counter() - t
+        load["in_process_end"] = os.getloadavg()[0]
+        seq = json.loads(r.stdout.strip().splitlines()[-1])
+        assert all(x["status"] == "ok" for x in seq), [x["error"] for x in seq]
 
     def batch_run(workers: int, out: Path) -> float:
         load[f"{workers}_workers_start"] = os.getloadavg()[0]
@@ -125,13 +141,16 @@ def main() -> None:
     batch_wall = batch_run(args.workers, work / "batch")
     summary = json.loads((work / "batch" / "batch.json").read_text())
 
-    comparisons = {s["name"]: _compare(work / "batch" / s["name"], work / "seq" / s["name"]) for s in seq}
+    names = [s["name"] for s in summary["sessions"]]
+    comparisons = {n: _compare(work / "batch" / n, work / "seq" / n) for n in names} if seq else {}
+    # the same per-process thread settings on both sides: these must be byte-identical
+    vs_one = {n: _compare(work / "batch" / n, work / "batch1" / n) for n in names} if args.one_worker else {}
     task_s = sum(s["seconds"] for s in summary["sessions"])
     res = {
         "sessions": args.sessions, "frames": args.frames, "workers": args.workers,
         "sequential_wall_s": seq_wall, "one_worker_wall_s": one_wall, "batch_wall_s": batch_wall,
         "speedup_vs_one_worker": None if one_wall is None else one_wall / batch_wall,
-        "speedup_vs_in_process": seq_wall / batch_wall,
+        "speedup_vs_in_process": seq_wall / batch_wall if seq_wall else None,
         "sequential_task_s": [round(s["seconds"], 2) for s in seq],
         "batch_task_s": [round(s["seconds"], 2) for s in summary["sessions"]],
         "overhead_per_session_in_batch_s": (batch_wall * args.workers - task_s) / args.sessions,
@@ -140,8 +159,12 @@ def main() -> None:
         "maps_and_poses_identical": all({"map.ply", "camera_poses.txt"} <= set(c["identical"])
                                         for c in comparisons.values()),
         "reports_equal": sum(c["report_equal"] for c in comparisons.values()),
-        "reports_equal_but_obstacles": sum(c["report_equal_but_obstacles"] for c in comparisons.values()),
+        "reports_close": sum(c["report_close"] for c in comparisons.values()),
         "different_files": {n: c["different"] for n, c in comparisons.items() if c["different"]},
+        "vs_one_worker_all_files_identical": all(not c["different"] for c in vs_one.values()) if vs_one else None,
+        "vs_one_worker_reports_equal": sum(c["report_equal"] for c in vs_one.values()) if vs_one else None,
+        "vs_one_worker_reports_close": sum(c["report_close"] for c in vs_one.values()) if vs_one else None,
+        "vs_one_worker_different_files": {n: c["different"] for n, c in vs_one.items() if c["different"]},
         "loadavg_1min": load,
     }
     print(json.dumps(res, indent=1, default=float))

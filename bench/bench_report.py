@@ -71,8 +71,11 @@ def _plotly_only(path: Path) -> Path:
     costs, so the report's own share (its data) is page minus this."""
     import plotly.graph_objects as go
 
+    from pipelines.report_view3d import plotly_script
+
     fig = go.Figure(go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1], mode="markers"))
-    path.write_text("<html><body>" + fig.to_html(full_html=False, include_plotlyjs=True) + "</body></html>")
+    path.write_text("<html><body>" + plotly_script() + fig.to_html(full_html=False, include_plotlyjs=False)
+                    + "</body></html>")
     return path
 
 

@@ -1,9 +1,21 @@
 """The report's interactive 3D view: decimated map, boxes and camera path in the floor frame, as a
 plotly div with plotly.js embedded (the page works without a network). Arrays go in as float32 numpy
-so plotly writes them as compact typed arrays."""
+so plotly writes them as compact typed arrays.
+
+plotly.js is the gl3d partial bundle vendored in ``assets/`` (npm ``plotly.js-gl3d-dist-min``, MIT,
+scatter3d and mesh3d among its traces): 1.75 MB where the plotly package's full bundle is 4.8 MB, and
+the browser parses and compiles only that (less page weight, a faster first draw). It is used only when
+its version is the plotly.js the installed plotly package writes figures for; otherwise the full bundle.
+"""
 from __future__ import annotations
 
+import functools
+import re
+from pathlib import Path
+
 import numpy as np
+
+GL3D_BUNDLE = Path(__file__).with_name("assets") / "plotly-gl3d.min.js"
 
 _EDGES = np.array([(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)])
 # the 12 triangles of a box over Box.corners()' order (x, y, z each -/+ with z fastest)
@@ -84,8 +96,30 @@ _MARK_RENDERED = ("var el = document.getElementById('{plot_id}');"
                   "el.dataset.rendered = el.querySelector('.gl-container canvas') ? 'webgl' : 'no-webgl';")
 
 
+def bundle_version(js_head: str) -> str | None:
+    """The version in a plotly.js bundle's banner (``* plotly.js (gl3d - minified) v4.1.1``), or None."""
+    m = re.search(r"plotly\.js(?: \([^)]*\))? v(\d+\.\d+\.\d+)", js_head)
+    return m.group(1) if m else None
+
+
+@functools.lru_cache(maxsize=1)
+def plotly_script() -> str:
+    """``<script>`` elements defining ``window.Plotly``: the vendored gl3d bundle when its version is the
+    one the plotly package targets, else the package's full bundle."""
+    from plotly.offline import get_plotlyjs, get_plotlyjs_version
+
+    js = None
+    if GL3D_BUNDLE.is_file():
+        head = GL3D_BUNDLE.read_text(encoding="utf-8", errors="replace")
+        if bundle_version(head[:300]) == get_plotlyjs_version():
+            js = head
+    # plotly's own inline form: MathJax off the network, then the bundle
+    return ('<script type="text/javascript">window.PlotlyConfig = {MathJaxConfig: \'local\'};</script>\n'
+            f'<script type="text/javascript">{js or get_plotlyjs()}</script>')
+
+
 def view3d_div(view, max_points: int = 30_000) -> str:
-    """HTML of the 3D view: a div plus plotly.js inlined (about 4.8 MB) and the figure's data."""
+    """HTML of the 3D view: plotly.js inlined (1.75 MB, see the module's note), a div and the figure's data."""
     fig = view3d_figure(view, max_points)
-    return fig.to_html(full_html=False, include_plotlyjs=True, div_id=DIV_ID, post_script=_MARK_RENDERED,
-                       config={"displaylogo": False, "responsive": True})
+    return plotly_script() + fig.to_html(full_html=False, include_plotlyjs=False, div_id=DIV_ID,
+                                         post_script=_MARK_RENDERED, config={"displaylogo": False, "responsive": True})

@@ -15,6 +15,7 @@ from pipelines.fusion import FusedMap
 from pipelines.reconstruct import write_tum
 from pipelines.report_html import add_evaluation, box_rows, floor_frame, load_result_view, report_config, verdict, write_html
 from scanmap.config import ReportConfig
+from pipelines import report_view3d
 from pipelines.report_view3d import decimate
 
 
@@ -166,6 +167,30 @@ def test_page_stays_small_for_a_500k_point_map(tmp_path, result):
     write_map_ply(out / "map.ply", fused)
     write_html(out, report)
     assert (out / "report.html").stat().st_size < 10e6
+
+
+def test_page_inlines_the_gl3d_bundle_of_the_plotly_version_in_use(result):
+    from plotly.offline import get_plotlyjs_version
+
+    out, report = result
+    write_html(out, report)
+    page = (out / "report.html").read_text()
+    assert report_view3d.bundle_version(report_view3d.GL3D_BUNDLE.read_text()[:300]) == get_plotlyjs_version()
+    assert "plotly.js (gl3d - minified) v" + get_plotlyjs_version() in page
+    assert not re.search(r"<script[^>]*\bsrc=", page)  # every script inline: works offline
+    assert len(page) < 3e6
+
+
+def test_another_plotly_version_falls_back_to_the_full_bundle(tmp_path, monkeypatch):
+    fake = tmp_path / "plotly-gl3d.min.js"
+    fake.write_text("/**\n* plotly.js (gl3d - minified) v0.0.1\n*/\nwindow.Plotly = {};")
+    monkeypatch.setattr(report_view3d, "GL3D_BUNDLE", fake)
+    report_view3d.plotly_script.cache_clear()
+    try:
+        script = report_view3d.plotly_script()
+    finally:
+        report_view3d.plotly_script.cache_clear()
+    assert "v0.0.1" not in script and len(script) > 4e6  # the plotly package's own full bundle
 
 
 def _chromium():
