@@ -415,6 +415,8 @@ class ObstaclesConfig:
     corner_cut_min_points: int = 200    # ... pieces of at least this many points
     corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)
     corner_strays: Share = 0.002        # ... a few stray points in a corner (this share of the piece's) do not keep it: they get cover boxes
+    refine_min_m3: float = 0.0          # pieces whose box (+ grid) holds less than this skip the height cuts and the oriented box (all they could save; speed; 0 = all try)
+    budget_union: bool = True           # a budget merge costs the empty space it adds to the union of all boxes (what other boxes hold is free); false: over the pair's union only
 
 
 @dataclass

@@ -1,5 +1,6 @@
 """Free corners cut off: a pedestal seen all round becomes a cross of two boxes; a box seen from one
-corner (an L of two faces) keeps its unseen inside corner; the budget pays for union volume."""
+corner (an L of two faces) keeps its unseen inside corner; the budget pays for union volume, and
+nothing for what other boxes already hold."""
 import numpy as np
 
 from pipelines.obstacles import MapInput, find_obstacles
@@ -90,3 +91,19 @@ def test_budget_pays_for_the_union_not_the_sum():
     out, stats = merge_to_budget([a, inner], cfg)
     assert len(out) == 1                                            # a box inside another costs nothing
     assert cut_corners([a], np.zeros((0, 3)), None, cfg) == [a]     # no normals: nothing is cut
+
+
+def test_budget_merges_over_what_other_boxes_hold():
+    """Two boxes with a third over the gap between them: joining the two adds no empty space to the
+    union (the third holds the gap), so the budget merges them, not one of them with the third."""
+    def box(lo, hi):
+        lo, hi = np.array(lo, float), np.array(hi, float)
+        return Box(yaw_pose(0.0, 0.5 * (lo + hi)), hi - lo, "yaw", np.zeros(0, np.int64))
+
+    a, b, c = box([0, 0, 0], [1, 1, 1]), box([2, 0, 0], [3, 1, 1]), box([0.9, -0.5, 0], [2.1, 1.5, 1])
+    cfg = ObstaclesConfig(max_boxes=2)
+    out, stats = merge_to_budget([a, b, c], cfg)
+    assert len(out) == 2 and stats["budget_added_empty_m3"] < 1e-9
+    assert any(np.allclose(o.size, [3, 1, 1]) for o in out)
+    out, _ = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=False))
+    assert not any(np.allclose(o.size, [3, 1, 1]) for o in out)   # by volume alone: a or b joins c

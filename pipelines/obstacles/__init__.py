@@ -27,7 +27,7 @@ from scanmap.geometry import make_T
 
 from .boxes import Box, yaw_of, yaw_pose
 from .cell import EmptyCropError
-from .budget import cover_rest, covered, merge_to_budget, points_in_boxes
+from .budget import cover_rest, merge_to_budget, points_in_boxes
 from .corners import cut_corners
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
@@ -48,7 +48,11 @@ class MapInput:
     them too; up (3,) is gravity where the tracking frame knows it, up_hint (3,) the cameras' mean up
     (a weak hint, used only without `up`); seen (n,) frames per point, for the box table only;
     keep (n,) bool: the points that may make obstacles (the floor is fitted to all: a workspace crop
-    or the robot's carve must not lose it); crop_F (6,) a crop box in the floor frame."""
+    or the robot's carve must not lose it); crop_F (6,) a crop box in the floor frame;
+    T_world_grid (4, 4): the frame the boxes are made in (z up), where it must not follow this map's
+    floor fit: the floor frame of another session of the same cell (ObstacleResult.T_world_floor),
+    so both sessions cut their occupancy grids on the same cells (the fitted floor still labels the
+    floor's points and sets the clearance)."""
     points: np.ndarray
     voxel: float
     normals: np.ndarray | None = None
@@ -61,6 +65,7 @@ class MapInput:
     crop_F: np.ndarray | None = None
     up: np.ndarray | None = None
     up_hint: np.ndarray | None = None
+    T_world_grid: np.ndarray | None = None
 
 
 @dataclass
@@ -72,6 +77,7 @@ class ObstacleResult:
     stats: dict = field(default_factory=dict)
     boxes_F: list[Box] = field(default_factory=list)   # the scene's boxes in the floor frame, with members
     occupied: np.ndarray | None = None  # (n,) bool: the occupancy the boxes hold (floor, obstacles; not noise, not cropped)
+    box_counts: list = field(default_factory=list)  # per box (map points inside, most frames that saw one), box_counts
 
 
 def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
@@ -80,6 +86,8 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     if len(points) < 100:
         raise ScanmapError(f"map has only {len(points)} points: too few to find a floor and obstacles")
     T_world_floor, planes, floor_in, clearance = _floor_frame(points, m, cfg)
+    if m.T_world_grid is not None:
+        T_world_floor = np.asarray(m.T_world_grid, float)
     R_wf, o = T_world_floor[:3, :3], T_world_floor[:3, 3]
     p_F = (points - o) @ R_wf
     n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
@@ -117,31 +125,42 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     occupied[noise] = False
     for bi, b in enumerate(boxes):
         labels[b.members] = bi
+    inside, counts = box_counts(p_F, boxes, m.seen)
     scene = scene_model.ObstacleScene(
         boxes=[scene_model.Box(f"{b.kind}_{bi}", T_world_floor @ b.T, b.size) for bi, b in enumerate(boxes)],
         planes=planes, cylinders=[], spheres=[], frame="map")
     stats.update({
         "boxes": len(boxes), "walls": n_walls, "cover_boxes": len(extra), "noise_points": int(len(noise)),
         "occupied_points": int(len(idx_above)), "noise_share": float(len(noise) / max(1, len(idx_above))),
-        "covered_share": float(covered(p_F[idx_above], boxes, 1e-6).mean()) if len(idx_above) else 1.0,
+        "covered_share": float(inside[idx_above].mean()) if len(idx_above) else 1.0,
         "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_clearance_m": float(clearance),
         "floor_tilt_deg": float(np.degrees(np.arccos(np.clip(R_wf[2, 2], -1, 1)))),
         "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
         "box_volume_m3": float(sum(b.volume for b in boxes))})
-    stats["box_list"] = box_table(scene, boxes, p_F, m.seen)
-    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes, occupied)
+    stats["box_list"] = box_table(scene, boxes, counts)
+    return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes, occupied, counts)
 
 
-def box_table(scene: scene_model.ObstacleScene, boxes: list[Box], p_F: np.ndarray, seen: np.ndarray | None) -> list[dict]:
+def box_counts(p_F: np.ndarray, boxes: list[Box], seen: np.ndarray | None):
+    """One pass over the points p_F (n, 3): (n,) bool whether each lies in a box, and per box (map
+    points inside, the most frames (seen (n,)) that saw one of them or None)."""
+    inside = np.zeros(len(p_F), bool)
+    counts = []
+    for idx in points_in_boxes(p_F, boxes, 1e-6):
+        inside[idx] = True
+        counts.append((int(len(idx)), int(seen[idx].max()) if seen is not None and len(idx) else None))
+    return inside, counts
+
+
+def box_table(scene: scene_model.ObstacleScene, boxes: list[Box], counts: list[tuple[int, int | None]]) -> list[dict]:
     """One row per box for report.json: name, kind, size and centre (scene frame, m), yaw about the
     floor's up (deg), volume (m3), map points inside, and frames: the most frames that saw one of
-    its points (a lower bound of the frames that saw the box)."""
+    its points (a lower bound of the frames that saw the box); counts from box_counts."""
     rows = []
-    for sb, b, idx in zip(scene.boxes, boxes, points_in_boxes(p_F, boxes, 1e-6)):
+    for sb, b, (npts, frames) in zip(scene.boxes, boxes, counts):
         rows.append({"name": sb.name, "kind": b.kind, "size": sb.size.round(4).tolist(),
                      "centre": sb.center.round(4).tolist(), "yaw_deg": round(float(np.degrees(yaw_of(b.T))), 2),
-                     "volume_m3": round(sb.volume, 5), "points": int(len(idx)),
-                     "frames": int(seen[idx].max()) if seen is not None and len(idx) else None})
+                     "volume_m3": round(sb.volume, 5), "points": npts, "frames": frames})
     return rows
 
 

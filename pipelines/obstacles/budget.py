@@ -18,6 +18,7 @@ from scanmap.errors import warn
 
 from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw
+from .union import merge_costs
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -90,11 +91,16 @@ def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
     return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
 
 
-def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, yaws: np.ndarray,
-              upright: np.ndarray) -> np.ndarray:
+def _aligned(yaw_i: float, yaws: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """(k,) bool: gravity-aligned pairs (upright (k,): both are) whose yaws match modulo 90 deg."""
+    d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+    return upright & (d < 1e-6)
+
+
+def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, aligned: np.ndarray) -> np.ndarray:
     """(k,) volume box i (corners (8, 3), yaw) shares with each of k boxes (corners (k, 8, 3)): exact for
-    gravity-aligned boxes whose yaw matches i's modulo 90 deg (upright (k,) and i's own), 0 otherwise
-    (merged, such a pair must pay for the volume it adds to their union, not to their sum)."""
+    the aligned pairs (k,) (_aligned), 0 otherwise (merged, such a pair must pay for the volume it
+    adds to their union, not to their sum)."""
     c, s = np.cos(yaw_i), np.sin(yaw_i)
     R = np.array([[c, -s], [s, c]])
     q_i, q = corners_i[:, :2] @ R, corners[:, :, :2] @ R                    # (8, 2), (k, 8, 2)
@@ -103,8 +109,7 @@ def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, yaws: np
     z = np.minimum(corners_i[:, 2].max(), corners[:, :, 2].max(axis=1)) - \
         np.maximum(corners_i[:, 2].min(), corners[:, :, 2].min(axis=1))
     vol = np.prod(np.clip(hi - lo, 0, None), axis=1) * np.clip(z, 0, None)
-    d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
-    return np.where(upright & (d < 1e-6), vol, 0.0)
+    return np.where(aligned, vol, 0.0)
 
 
 def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
@@ -115,10 +120,13 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
     cap = 2 * len(pool) + 1                 # every merge adds one box: at most n - 1 of them
     centres, alive, upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
     vols, yaws, corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
+    Rs, halves, lo, hi = np.zeros((cap, 3, 3)), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3))
+    live = (alive, Rs, centres, halves, lo, hi)
 
     def enter(k: int, b: Box) -> None:
         centres[k], alive[k], vols[k], yaws[k], corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), b.corners()
         upright[k] = abs(b.T[2, 2]) > 1 - 1e-9
+        Rs[k], halves[k], lo[k], hi[k] = b.T[:3, :3], 0.5 * b.size, corners[k].min(axis=0), corners[k].max(axis=0)
 
     for k, b in enumerate(pool):
         enter(k, b)
@@ -135,10 +143,15 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
         js = js[np.isfinite(d[js])]
         if not len(js):
             return
-        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
-        hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-        shared = _overlaps(corners[i], yaws[i], corners[js], yaws[js], upright[js] & upright[i])
-        for j, cost in zip(js, hull - vols[i] - vols[js] + shared):
+        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+        shared = _overlaps(corners[i], yaws[i], corners[js], aligned)
+        if cfg.budget_union:
+            costs = merge_costs(i, js, vols, shared, aligned, corners, yaws, live)[0]
+        else:
+            y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+            hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+            costs = hull - vols[i] - vols[js] + shared
+        for j, cost in zip(js, costs):
             heapq.heappush(heap, (float(cost), i, int(j)))
 
     for i in range(len(pool)):
@@ -172,4 +185,5 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
     out = [b for b, a in zip(pool, alive) if a]
     v1 = float(sum(b.volume for b in out))
     return out, {"boxes_before_budget": n0, "merges": merges, "volume_before_budget_m3": v0,
-                 "budget_added_m3": v1 - v0, "budget_met": len(out) <= cfg.max_boxes}
+                 "budget_added_m3": v1 - v0,
+                 "budget_added_empty_m3": added, "budget_met": len(out) <= cfg.max_boxes}

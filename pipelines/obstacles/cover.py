@@ -79,8 +79,16 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
     merged: dict[int, Box] = {}
     serial = itertools.count()
 
+    z = np.array([b.z_range for b in pool] + [(0.0, 0.0)] * len(pool))    # room for the merged boxes
+    yaw = np.array([np.degrees(yaw_of(b.T)) % 90 for b in pool] + [0.0] * len(pool))
+
     def offer(i: int, js) -> None:
-        for j in js:
+        js = np.asarray(js, np.int64)
+        # _stack_merge's cheap tests first, on all the candidates at once
+        dy = np.abs(yaw[js] - yaw[i])
+        ok = (z[js, 0] <= z[i, 1] + cfg.grid) & (z[i, 0] <= z[js, 1] + cfg.grid) & \
+            (np.minimum(dy, 90 - dy) <= cfg.merge_max_yaw_deg)
+        for j in js[ok]:
             r = _stack_merge(pool[i], pool[int(j)], cfg)
             if r is not None:
                 key = next(serial)
@@ -91,8 +99,9 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         idx = np.flatnonzero(alive)
         fp = _footprints([pool[i] for i in idx], 0.0)
         fp |= fp.T
-        for a, b in zip(*np.nonzero(np.triu(fp, 1))):
-            offer(int(idx[a]), [idx[b]])
+        pairs = np.nonzero(np.triu(fp, 1))
+        for a in np.unique(pairs[0]):
+            offer(int(idx[a]), idx[pairs[1][pairs[0] == a]])
     while heap:
         _, i, j, key = heapq.heappop(heap)
         if not (alive[i] and alive[j]):
@@ -100,6 +109,7 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         alive[i] = alive[j] = False
         pool.append(merged.pop(key))
         alive.append(True)
+        z[len(pool) - 1], yaw[len(pool) - 1] = pool[-1].z_range, np.degrees(yaw_of(pool[-1].T)) % 90
         live = np.flatnonzero(alive[:-1])
         if len(live):
             others = [pool[k] for k in live]

@@ -309,7 +309,9 @@ def box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = Non
     """Best box around points p_F (n, 3) in the floor frame (normals n_F (n, 3) optional)."""
     members = np.zeros(0, np.int64) if members is None else members
     p_F, n_F, (centre, yaw, size) = _trim(p_F, n_F, cfg)
-    if len(p_F) >= 10 and cfg.allow_oriented:
+    # an oriented box saves less than the (small) volume of a small piece's box: not worth its convex hull
+    worth = np.prod(size + cfg.grid) >= cfg.refine_min_m3
+    if len(p_F) >= 10 and cfg.allow_oriented and worth:
         ob = _oriented(p_F, size, cfg)
         if ob is not None:
             return Box(ob[0], ob[1], "oriented", members)
@@ -336,13 +338,18 @@ def cluster_boxes(p_F: np.ndarray, n_F: np.ndarray | None, rest: np.ndarray, cfg
     return boxes, np.concatenate(noise) if noise else np.zeros(0, np.int64)
 
 
+def _split_worth(p_F: np.ndarray, cfg: ObstaclesConfig) -> bool:
+    """Whether height cuts could save refine_min_m3: they save less than the piece's axis-aligned box."""
+    return float(np.prod(np.ptp(p_F, axis=0) + cfg.grid)) >= cfg.refine_min_m3
+
+
 def _run_boxes(p_F, n_F, part: np.ndarray, cut_lo: float, cut_hi: float, cfg: ObstaclesConfig) -> list[Box]:
     """Boxes of the connected pieces of one height run (part: indices into p_F)."""
     lab2, n2 = label_cells(np.floor(p_F[part] / cfg.grid).astype(np.int64))
     pieces = []
     for c2 in range(n2):
         piece = part[lab2 == c2]
-        if cfg.height_split_gain > 0:
+        if cfg.height_split_gain > 0 and _split_worth(p_F[piece], cfg):
             pieces += [(piece[s], lo, hi) for s, lo, hi in split_heights(
                 p_F[piece], cfg.grid, cfg.height_split_gain, cfg.min_piece_points, lo=cut_lo, hi=cut_hi)]
         else:

@@ -91,9 +91,8 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
         res.stats["robot_points_removed"] = n_robot
         res.stats["frame"] = cell.frame
         res.stats["T_frame_map"] = T_out_map.tolist()
-        p_F = (occupied.points - res.T_world_floor[:3, 3]) @ res.T_world_floor[:3, :3]
         res.stats["box_list"] = box_table(transform_scene(res.scene, T_out_map, cell.frame), res.boxes_F,
-                                          p_F, occupied.frames)
+                                          res.box_counts)
     return ObstacleStage(res, cell, T_out_map, occupied.points, occupied.normals, T_world_camera[:, :3, 3], n_robot)
 
 

@@ -1,0 +1,91 @@
+"""What a merge costs the box set: the empty space it adds to the union of all the boxes, not its
+volume over the two boxes' volumes.
+
+Every occupied cell lies in a box (cover_rest), so a cell of the merged box is new empty space only
+where no live box holds it yet. The pair's own shared volume is exact for gravity-aligned boxes of
+matching yaw (mod 90 deg); the rest (the overlap of boxes at other yaws, what third boxes already
+hold) is counted on a fixed lattice of points in the merged box (the share of its points outside the
+pair that another box holds scales the pair's exact cost): deterministic, and a few hundred
+containment tests per candidate, not a pass over an occupancy grid.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_LATTICE = (8, 8, 4)     # points along the merged box's x, y, z
+
+
+def hull_fits(corners: np.ndarray, yaws: np.ndarray):
+    """The smallest gravity-aligned box around corners (k, m, 3) over the candidate yaws (k, y):
+    (yaw (k,), centre (k, 3), size (k, 3))."""
+    c, s = np.cos(yaws)[:, :, None], np.sin(yaws)[:, :, None]
+    x, y = corners[:, None, :, 0], corners[:, None, :, 1]
+    u, v = x * c + y * s, -x * s + y * c                                 # (k, y, m)
+    best = np.argmin(np.ptp(u, axis=2) * np.ptp(v, axis=2), axis=1)
+    r = np.arange(len(corners))
+    u, v, z = u[r, best], v[r, best], corners[:, :, 2]
+    lo = np.stack([u.min(axis=1), v.min(axis=1), z.min(axis=1)], axis=1)
+    hi = np.stack([u.max(axis=1), v.max(axis=1), z.max(axis=1)], axis=1)
+    yaw = yaws[r, best]
+    mu, mv = 0.5 * (lo[:, 0] + hi[:, 0]), 0.5 * (lo[:, 1] + hi[:, 1])
+    centre = np.stack([np.cos(yaw) * mu - np.sin(yaw) * mv, np.sin(yaw) * mu + np.cos(yaw) * mv,
+                       0.5 * (lo[:, 2] + hi[:, 2])], axis=1)
+    return yaw, centre, hi - lo
+
+
+def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(k, s, 3) points at the centres of a fixed split of each gravity-aligned box (yaw (k,), centre
+    (k, 3), size (k, 3)) into _LATTICE cells."""
+    axes = [(np.arange(n) + 0.5) / n - 0.5 for n in _LATTICE]
+    unit = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)     # (s, 3)
+    local = unit[None, :, :] * size[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    return np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1],
+                     local[..., 2]], axis=-1) + centre[:, None, :]
+
+
+def inside(points: np.ndarray, R: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(k, s) bool: points (k, s, 3) inside box k (rotation R (k, 3, 3), centre (k, 3), half sizes (k, 3))."""
+    q = np.einsum("ksj,kji->ksi", points - centre[:, None, :], R)
+    return np.all(np.abs(q) <= half[:, None, :] + 1e-9, axis=2)
+
+
+def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.ndarray, boxes) -> np.ndarray:
+    """(k, s) bool: lattice points (k, s, 3) of k merged boxes (bounds lo, hi (k, 3)) inside a live box
+    other than the candidate's pair (pair (k, 2) indices). boxes: (alive (N,), R (N, 3, 3), centre
+    (N, 3), half (N, 3), bounds lo (N, 3), hi (N, 3)) of the pool."""
+    alive, R, centre, half, blo, bhi = boxes
+    near = alive[None, :] & np.all((blo[None] <= hi[:, None]) & (bhi[None] >= lo[:, None]), axis=2)   # (k, N)
+    near[np.arange(len(pair)), pair[:, 0]] = False
+    near[np.arange(len(pair)), pair[:, 1]] = False
+    out = np.zeros(points.shape[:2], bool)
+    cand, box = np.nonzero(near)
+    if len(cand):
+        hit = inside(points[cand], R[box], centre[box], half[box])                     # (p, s)
+        np.logical_or.at(out, cand, hit)
+    return out
+
+
+def merge_costs(i: int, js: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
+                corners: np.ndarray, yaws: np.ndarray, boxes):
+    """Empty volume (k,) each merge of box i with boxes js (k,) adds to the union of the live boxes,
+    with the merged boxes (yaw (k,), centre (k, 3), size (k, 3)). shared (k,): the pair's exact shared
+    volume where upright_shared (k,) (gravity-aligned, matching yaw), else it is counted on the lattice.
+    corners (N, 8, 3), yaws (N,), vols (N,): the pool's; boxes: as held_elsewhere."""
+    k = len(js)
+    y = np.c_[np.full(k, yaws[i]), yaws[js], np.zeros(k)]
+    yaw, centre, size = hull_fits(np.concatenate([np.broadcast_to(corners[i], (k, 8, 3)), corners[js]], axis=1), y)
+    hull = np.prod(size, axis=1)
+    pts = lattice(yaw, centre, size)
+    _, R, c, half, _, _ = boxes
+    in_i = inside(pts, np.broadcast_to(R[i], (k, 3, 3)), np.broadcast_to(c[i], (k, 3)), np.broadcast_to(half[i], (k, 3)))
+    in_j = inside(pts, R[js], c[js], half[js])
+    c_, s_ = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+    reach = 0.5 * np.stack([c_ * size[:, 0] + s_ * size[:, 1], s_ * size[:, 0] + c_ * size[:, 1], size[:, 2]], axis=1)
+    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[np.full(k, i), js], boxes)
+    shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
+    # the share of the merged box outside the pair that third boxes hold, from the lattice points there
+    out = ~in_i & ~in_j
+    held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
+    cost = np.maximum(hull - vols[i] - vols[js] + shared, 0.0) * (1.0 - held)
+    return cost, (yaw, centre, size)

@@ -1,0 +1,46 @@
+"""Boxes of two sessions of the same cell agree: the stage is deterministic, a second session's map
+(moved by a millimetre, other depth noise) gives the same boxes within 3 mm when both cut their
+grids in the same frame, and the agreement measure itself."""
+import numpy as np
+
+from pipelines.obstacles import MapInput, find_obstacles
+from pipelines.obstacles.agreement import box_agreement, corner_distance
+from scanmap.config import ObstaclesConfig
+from scanmap.geometry import make_T
+from scanmap.obstacles import Box
+from test_reconstruct_obstacles import _cell
+
+
+def test_agreement_of_a_box_with_itself_turned_and_moved():
+    a = Box("a", make_T(np.eye(3), [1.0, 2.0, 0.5]), [0.4, 0.2, 1.0])
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    turned = Box("b", make_T(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), [1.0, 2.0, 0.5]), [0.2, 0.4, 1.0])
+    moved = Box("c", make_T(np.eye(3), [1.002, 2.0, 0.5]), [0.4, 0.2, 1.0])
+    assert corner_distance(a.corners(), turned.corners()[None])[0] < 1e-9
+    assert abs(corner_distance(a.corners(), moved.corners()[None])[0] - 0.002) < 1e-9
+    ag = box_agreement([a], [moved], tol=0.003)
+    assert ag["matched_share"] == 1.0
+    assert abs(ag["only_a_m3"] - 0.002 * 0.2 * 1.0) < 2e-4      # the 2 mm slab the other does not hold
+    assert box_agreement([a], [moved], tol=0.001)["matched_share"] == 0.0
+
+
+def test_the_stage_is_deterministic():
+    pts, _ = _cell(np.random.default_rng(3))
+    runs = [find_obstacles(MapInput(pts, 0.01, registration_error=0.002), ObstaclesConfig()) for _ in range(2)]
+    a, b = (r.scene.boxes for r in runs)
+    assert len(a) == len(b)
+    assert all(np.array_equal(x.T_world_box, y.T_world_box) and np.array_equal(x.size, y.size) for x, y in zip(a, b))
+
+
+def test_two_sessions_of_one_cell_agree_within_3_mm():
+    """Session B sees the same cell with other depth noise, its map moved by 1 mm (another re-solve of
+    the base stations, registered to the same reference frame) and cuts its grid in A's floor frame."""
+    pts, _ = _cell(np.random.default_rng(5))
+    res_a = find_obstacles(MapInput(pts, 0.01, registration_error=0.002), ObstaclesConfig())
+    rng = np.random.default_rng(6)
+    pts_b = pts + rng.normal(0, 0.0005, pts.shape) + [0.001, -0.0005, 0.0003]
+    res_b = find_obstacles(MapInput(pts_b, 0.01, registration_error=0.002, T_world_grid=res_a.T_world_floor),
+                           ObstaclesConfig())
+    ag = box_agreement(res_a.scene.boxes, res_b.scene.boxes, tol=0.003)
+    assert ag["matched_share"] == 1.0, ag
+    assert ag["only_a_m3"] < 0.01 * ag["union_a_m3"] and ag["only_b_m3"] < 0.01 * ag["union_b_m3"]
