@@ -26,6 +26,8 @@ import numpy as np
 
 
 def run(points, normals, voxel, up, cfg):
+    import open3d  # noqa: F401  (the stage's oriented boxes use it; reconstruct has it loaded: not timed)
+
     from pipelines.obstacles import MapInput, find_obstacles
 
     m = MapInput(points, voxel, normals=normals, up=up, registration_error=0.002)
@@ -76,6 +78,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="100000,500000", help="map sizes in points")
     ap.add_argument("--ref-idle", type=float, default=0.0,
                     help="the reference computation's CPU s on the idle machine (0: not rescaled)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="an [obstacles] field (JSON value), e.g. ransac_points=5000")
     ap.add_argument("--tiles", type=int, default=0, help="copies of the map side by side (0: as the sizes need)")
     a = ap.parse_args()
     v, comments = load_ply(a.map)
@@ -87,6 +91,9 @@ def main() -> None:
     p, n = tiled(p, n, tiles)
     up = np.array([float(x) for x in a.up.split(",")]) if a.up else None
     cfg = ObstaclesConfig()
+    for kv in a.set:
+        k, val = kv.split("=", 1)
+        setattr(cfg, k, type(getattr(cfg, k))(json.loads(val)))
     rows = []
     for size in sizes:
         idx = nearest(p, min(size, len(p)))
@@ -100,7 +107,7 @@ def main() -> None:
                      "cpu_us_per_cell": round(1e6 * cpu / cells, 1),
                      **{k: st[k] for k in ("boxes", "boxes_before_budget", "box_volume_m3", "budget_added_m3",
                                            "noise_share", "covered_share", "floor_found", "floor_tilt_deg")}})
-    print(json.dumps({"map": a.map, "map_points": len(v), "tiles": tiles, "runs": rows}, indent=1, default=float))
+    print(json.dumps({"map": a.map, "set": a.set, "map_points": len(v), "tiles": tiles, "runs": rows}, indent=1, default=float))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ agreement (pipelines.obstacles.agreement: share of boxes with a match within --t
 volume either union does not share). The same map twice first: the stage must be deterministic.
 
     PYTHONPATH=. python bench/eval_obstacle_stability.py OUT/map.ply [--shift-mm 1] [--turn-deg 0.01]
-        [--jitter-mm 0.5] [--drop 0.01] [--seeds 1,2,3] [--up 0,0,1]
+        [--jitter-mm 0.5] [--drop 0.01] [--seeds 1,2,3] [--up 0,0,1] [--fixed-grid] [--set max_boxes=100000]
 """
 from __future__ import annotations
 
@@ -33,17 +33,17 @@ def perturbed(p: np.ndarray, n: np.ndarray, shift: float, turn_deg: float, jitte
     return q, n[keep] @ R.T
 
 
-def boxes_of(p, n, voxel, up, cfg):
+def boxes_of(p, n, voxel, up, cfg, T_world_grid=None):
     from pipelines.obstacles import MapInput, find_obstacles
 
     c = time.process_time()
-    res = find_obstacles(MapInput(p, voxel, normals=n, up=up, registration_error=0.002), cfg)
-    return res.scene.boxes, time.process_time() - c, res.stats
+    res = find_obstacles(MapInput(p, voxel, normals=n, up=up, registration_error=0.002, T_world_grid=T_world_grid), cfg)
+    return res.scene.boxes, time.process_time() - c, res.stats, res.T_world_floor
 
 
 def main() -> None:
     from pipelines.export.ply import load_ply
-    from pipelines.obstacles.agreement import box_agreement
+    from pipelines.obstacles.agreement import best_matches, box_agreement
     from scanmap.config import ObstaclesConfig
 
     ap = argparse.ArgumentParser()
@@ -55,6 +55,10 @@ def main() -> None:
     ap.add_argument("--drop", type=float, default=0.01)
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--tol-mm", type=float, default=3.0)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="an [obstacles] field for both runs (e.g. max_boxes=100000: the pieces before the budget)")
+    ap.add_argument("--worst", type=int, default=5, help="list this many of the first map's least matched boxes")
+    ap.add_argument("--fixed-grid", action="store_true", help="the second map cuts its grid in the first's floor frame")
     a = ap.parse_args()
     v, comments = load_ply(a.map)
     p = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(float)
@@ -62,17 +66,24 @@ def main() -> None:
     voxel = float(comments.get("voxel_size", 0.015))
     up = np.array([float(x) for x in a.up.split(",")]) if a.up else None
     cfg = ObstaclesConfig()
+    for kv in a.set:
+        k, val = kv.split("=", 1)
+        setattr(cfg, k, type(getattr(cfg, k))(json.loads(val)))
     tol = 1e-3 * a.tol_mm
-    base, cpu, st = boxes_of(p, n, voxel, up, cfg)
-    again, _, _ = boxes_of(p, n, voxel, up, cfg)
+    base, cpu, st, T_grid = boxes_of(p, n, voxel, up, cfg)
+    again = boxes_of(p, n, voxel, up, cfg)[0]
     same = box_agreement(base, again, tol=1e-9)
-    out = {"map": a.map, "points": len(p), "boxes": len(base), "cpu_s": round(cpu, 2),
+    out = {"map": a.map, "set": a.set, "fixed_grid": a.fixed_grid, "points": len(p), "boxes": len(base), "cpu_s": round(cpu, 2),
            "box_volume_m3": st["box_volume_m3"], "deterministic": same["matched_share"] == 1.0, "runs": []}
     for seed in [int(s) for s in a.seeds.split(",")]:
         q, m = perturbed(p, n, 1e-3 * a.shift_mm, a.turn_deg, 1e-3 * a.jitter_mm, a.drop, seed)
-        other, _, _ = boxes_of(q, m, voxel, up, cfg)
+        other = boxes_of(q, m, voxel, up, cfg, T_grid if a.fixed_grid else None)[0]
+        d = best_matches(np.array([b.corners() for b in base]), np.array([b.corners() for b in other]))
+        worst = [{"name": base[i].name, "mm": round(1e3 * d[i], 1), "size": base[i].size.round(3).tolist(),
+                  "centre": base[i].center.round(2).tolist()} for i in np.argsort(-d)[:a.worst]]
         out["runs"].append({"seed": seed, **{k: (round(x, 4) if isinstance(x, float) else x)
-                                             for k, x in box_agreement(base, other, tol=tol).items()}})
+                                             for k, x in box_agreement(base, other, tol=tol).items()},
+                            "worst": worst})
     print(json.dumps(out, indent=1))
 
 

@@ -101,8 +101,7 @@ def test_budget_merges_over_what_other_boxes_hold():
         return Box(yaw_pose(0.0, 0.5 * (lo + hi)), hi - lo, "yaw", np.zeros(0, np.int64))
 
     a, b, c = box([0, 0, 0], [1, 1, 1]), box([2, 0, 0], [3, 1, 1]), box([0.9, -0.5, 0], [2.1, 1.5, 1])
-    cfg = ObstaclesConfig(max_boxes=2)
-    out, stats = merge_to_budget([a, b, c], cfg)
+    out, stats = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=True))
     assert len(out) == 2 and stats["budget_added_empty_m3"] < 1e-9
     assert any(np.allclose(o.size, [3, 1, 1]) for o in out)
     out, _ = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=False))

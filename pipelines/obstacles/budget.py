@@ -17,8 +17,8 @@ from scanmap.config import ObstaclesConfig
 from scanmap.errors import warn
 
 from .boxes import Box, rect, yaw_of, yaw_pose
-from .pieces import cell_keys, label_cells, min_area_yaw
-from .union import merge_costs
+from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
+from .union import hull_fits, merge_costs, third_bound
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -69,7 +69,8 @@ def cover_rest(p_F: np.ndarray, occ: np.ndarray, boxes: list[Box], cfg: Obstacle
         if len(members) <= cfg.cover_noise_points:
             noise.append(members)
             continue
-        centre, yaw, size = rect(p_F[members], min_area_yaw(p_F[members, :2]))
+        centre, yaw, size = snap_yaw(p_F[members], rect(p_F[members], min_area_yaw(p_F[members, :2])),
+                                     cfg.yaw_snap_gain)
         new.append(Box(yaw_pose(yaw, centre), size, "cover", members))
     return new, np.concatenate(noise) if noise else np.zeros(0, np.int64)
 
@@ -89,6 +90,16 @@ def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
     u, v = x * c + y * s, -x * s + y * c                                 # (k, y, m)
     h = np.ptp(corners[:, :, 2], axis=1)
     return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
+
+
+def _pair_volume_costs(i: int, js: np.ndarray, corners: np.ndarray, vols: np.ndarray, yaws: np.ndarray,
+                       upright: np.ndarray) -> np.ndarray:
+    """(k,) volume each merge of box i with boxes js (k,) adds to the pair's union (the pool's corners
+    (N, 8, 3), volumes, yaws, whether gravity-aligned (N,))."""
+    aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+    y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+    hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+    return hull - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
 
 
 def _aligned(yaw_i: float, yaws: np.ndarray, upright: np.ndarray) -> np.ndarray:
@@ -130,10 +141,19 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
 
     for k, b in enumerate(pool):
         enter(k, b)
-    heap: list[tuple[float, int, int]] = []
+    heap: list[tuple[float, int, int, bool]] = []    # (cost or a lower bound of it, i, j, whether exact)
 
     def merge(i: int, j: int) -> Box:
         return _merged(pool[i], pool[j], np.vstack([corners[i], corners[j]]))
+
+    def pair_costs(i: int, js: np.ndarray):
+        """(k,) cost over the pair's union, the merged boxes, whether that cost is exact (k,)."""
+        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+        fit = hull_fits(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+        cost = np.prod(fit[2], axis=1) - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
+        apart = np.any((lo[js] > hi[i]) | (hi[js] < lo[i]), axis=1)
+        return cost, fit, aligned | apart
 
     def push(i: int) -> None:
         d = np.linalg.norm(centres[:len(pool)] - centres[i], axis=1)
@@ -143,16 +163,23 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
         js = js[np.isfinite(d[js])]
         if not len(js):
             return
+        if not cfg.budget_union:
+            for j, cost in zip(js, _pair_volume_costs(i, js, corners, vols, yaws, upright)):
+                heapq.heappush(heap, (float(cost), i, int(j), True))
+            return
+        costs, fit, exact = pair_costs(i, js)
+        # what third boxes may hold of the merged box: a bound from bounding boxes; the exact cost
+        # (union.merge_costs) only for the candidates that come to the top of the heap
+        bound = third_bound(i, js, fit, live)
+        costs, exact = np.where(bound > 0, np.maximum(costs - bound, 0.0), costs), exact & (bound <= 0)
+        for j, cost, ex in zip(js, costs, exact):
+            heapq.heappush(heap, (float(cost), i, int(j), bool(ex)))
+
+    def refine(i: int, j: int) -> float:
+        js = np.array([j])
         aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
         shared = _overlaps(corners[i], yaws[i], corners[js], aligned)
-        if cfg.budget_union:
-            costs = merge_costs(i, js, vols, shared, aligned, corners, yaws, live)[0]
-        else:
-            y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
-            hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-            costs = hull - vols[i] - vols[js] + shared
-        for j, cost in zip(js, costs):
-            heapq.heappush(heap, (float(cost), i, int(j)))
+        return float(merge_costs(i, js, vols, shared, aligned, corners, yaws, live)[0][0])
 
     for i in range(len(pool)):
         push(i)
@@ -164,11 +191,14 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
                 push(int(i))
         if not heap:
             break
-        cost, i, j = heap[0]
+        cost, i, j, exact = heap[0]
         if count <= cfg.max_boxes and cost > 0:
             break
         heapq.heappop(heap)
         if not (alive[i] and alive[j]):
+            continue
+        if not exact:
+            heapq.heappush(heap, (refine(i, j), i, j, True))
             continue
         if cfg.max_excess_m3 > 0 and added + cost > cfg.max_excess_m3 and count > cfg.max_boxes:
             warn(f"{count} boxes: reaching max_boxes = {cfg.max_boxes} would add more than "

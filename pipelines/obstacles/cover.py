@@ -64,6 +64,15 @@ def _stack_merge(a: Box, b: Box, cfg: ObstaclesConfig) -> tuple[float, Box] | No
     return (float(ratio), m) if ratio <= 1 + cfg.merge_gain else None
 
 
+def _holds_either(C: np.ndarray, R: np.ndarray, H: np.ndarray, k: int, js: np.ndarray) -> np.ndarray:
+    """(m,) bool: whether box k's footprint holds box j's centre or j's holds k's, for the boxes js
+    (m,); C (n, 2) centres, R (n, 2, 2) footprint rotations, H (n, 2) half sizes (as _footprints)."""
+    d = C[js] - C[k]
+    in_k = np.all(np.abs(d @ R[k]) <= H[k], axis=1)
+    in_j = np.all(np.abs(np.einsum("mi,mij->mj", -d, R[js])) <= H[js], axis=1)
+    return in_k | in_j
+
+
 def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
     """Merge gravity-aligned boxes stacked on one another into one where the box around both is hardly
     larger than the two (<= 1 + merge_gain times their volumes).
@@ -81,6 +90,14 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
 
     z = np.array([b.z_range for b in pool] + [(0.0, 0.0)] * len(pool))    # room for the merged boxes
     yaw = np.array([np.degrees(yaw_of(b.T)) % 90 for b in pool] + [0.0] * len(pool))
+    C, R, H = np.zeros((2 * len(pool), 2)), np.zeros((2 * len(pool), 2, 2)), np.zeros((2 * len(pool), 2))
+
+    def enter(k: int, b: Box) -> None:
+        z[k], yaw[k] = b.z_range, np.degrees(yaw_of(b.T)) % 90
+        C[k], R[k], H[k] = b.T[:2, 3], b.T[:2, :2], 0.5 * b.size[:2]
+
+    for k, b in enumerate(pool):
+        enter(k, b)
 
     def offer(i: int, js) -> None:
         js = np.asarray(js, np.int64)
@@ -109,11 +126,10 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         alive[i] = alive[j] = False
         pool.append(merged.pop(key))
         alive.append(True)
-        z[len(pool) - 1], yaw[len(pool) - 1] = pool[-1].z_range, np.degrees(yaw_of(pool[-1].T)) % 90
+        k = len(pool) - 1
+        enter(k, pool[k])
         live = np.flatnonzero(alive[:-1])
         if len(live):
-            others = [pool[k] for k in live]
-            holds = _footprints(others, 0.0, [pool[-1]])[0] | _footprints([pool[-1]], 0.0, others)[:, 0]
-            offer(len(pool) - 1, live[holds])
+            offer(k, live[_holds_either(C, R, H, k, live)])
     keep = [b.kind not in ("yaw", "small") for b in boxes] + [False] * (len(pool) - len(boxes))
     return [b for b, a, k in zip(pool, alive, keep) if a or k]

@@ -53,7 +53,9 @@ def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points:
 def _best_plane(sub: np.ndarray, distance: float, rng, iterations: int) -> tuple[np.ndarray, float]:
     """The plane through 3 of the points sub (k, 3) with the most within `distance`, over `iterations`
     random triples drawn from rng: numpy, so the same input gives the same plane (Open3D's threaded
-    segment_plane did not, even seeded, and the obstacles differed from run to run)."""
+    segment_plane did not, even seeded, and the obstacles differed from run to run). The planes are
+    scored preemptively (Nister 2005): all on 1000 of the points, the 50 best on all of them; the
+    best plane of a cell is far ahead on any thousand points, and scoring costs a fifth."""
     tri = sub[rng.integers(0, len(sub), (iterations, 3))]
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(nrm, axis=1)
@@ -62,11 +64,25 @@ def _best_plane(sub: np.ndarray, distance: float, rng, iterations: int) -> tuple
         raise ScanmapError(f"no plane through {len(sub)} points (all collinear)")
     nrm = nrm[ok] / norm[ok, None]
     d = -np.einsum("ij,ij->i", nrm, tri[ok, 0])
+    # preemptive scoring: every plane on a first random share of the points, the best tenth on all
+    keep = np.arange(len(nrm))
+    if len(sub) > 4 * _PREEMPT_POINTS and len(nrm) > 4 * _PREEMPT_KEEP:
+        first = _inliers(sub[rng.choice(len(sub), _PREEMPT_POINTS, replace=False)], nrm, d, distance)
+        keep = np.sort(np.argsort(-first, kind="stable")[:_PREEMPT_KEEP])
+    counts = _inliers(sub, nrm[keep], d[keep], distance)
+    best = int(keep[np.argmax(counts)])
+    return nrm[best], float(d[best])
+
+
+_PREEMPT_POINTS, _PREEMPT_KEEP = 1000, 50
+
+
+def _inliers(sub: np.ndarray, nrm: np.ndarray, d: np.ndarray, distance: float) -> np.ndarray:
+    """(m,) points of sub (k, 3) within distance of each plane nrm (m, 3), d (m,)."""
     counts = np.zeros(len(nrm), int)
     for k in range(0, len(nrm), 64):     # (64, k) distances at a time: bounded memory
         counts[k:k + 64] = (np.abs(sub @ nrm[k:k + 64].T + d[k:k + 64]) <= distance).sum(axis=0)
-    best = int(np.argmax(counts))
-    return nrm[best], float(d[best])
+    return counts
 
 
 def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -> tuple[np.ndarray, float]:
@@ -88,7 +104,7 @@ def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: O
     for _ in range(cfg.floor_planes):
         if len(remaining) < 100:
             break
-        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed)
+        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed, cfg.ransac_points)
         if len(inl) < 50:
             break
         if n @ up < 0:

@@ -88,6 +88,19 @@ def yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: floa
     return best
 
 
+def snap_yaw(p_F: np.ndarray, fit: tuple, gain: float) -> tuple:
+    """The box fit (centre, yaw, size) of points p_F (n, 3) turned onto the grid's axes where that
+    makes its footprint at most `gain` larger: a round or ragged piece has no yaw of its own, and
+    one drawn from its noise differs from one session of the cell to the next (0 = off)."""
+    if gain <= 0:
+        return fit
+    d = abs((fit[1] + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+    if d < 1e-12:
+        return fit
+    cand = rect(p_F, 0.0)
+    return cand if np.prod(cand[2][:2]) <= (1 + gain) * np.prod(fit[2][:2]) else fit
+
+
 def _slice_footprints(p_F: np.ndarray, k: np.ndarray, nz: int, g: float) -> np.ndarray:
     """(nz,) summed min-area-rectangle areas of the 2D components of each height slice k."""
     import cv2
@@ -308,7 +321,8 @@ def box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = Non
              members: np.ndarray | None = None) -> Box:
     """Best box around points p_F (n, 3) in the floor frame (normals n_F (n, 3) optional)."""
     members = np.zeros(0, np.int64) if members is None else members
-    p_F, n_F, (centre, yaw, size) = _trim(p_F, n_F, cfg)
+    p_F, n_F, fit = _trim(p_F, n_F, cfg)
+    centre, yaw, size = snap_yaw(p_F, fit, cfg.yaw_snap_gain)
     # an oriented box saves less than the (small) volume of a small piece's box: not worth its convex hull
     worth = np.prod(size + cfg.grid) >= cfg.refine_min_m3
     if len(p_F) >= 10 and cfg.allow_oriented and worth:

@@ -66,6 +66,26 @@ def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.
     return out
 
 
+def _reach(yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(k, 3) half extents of the bounding boxes of gravity-aligned boxes (yaw (k,), size (k, 3))."""
+    c, s = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+    return 0.5 * np.stack([c * size[:, 0] + s * size[:, 1], s * size[:, 0] + c * size[:, 1], size[:, 2]], axis=1)
+
+
+def third_bound(i: int, js: np.ndarray, fit, boxes) -> np.ndarray:
+    """(k,) an upper bound of what live boxes other than i and js (k,) hold of the merged boxes
+    fit = (yaw, centre, size) (k,): the summed overlaps of their bounding boxes."""
+    alive, _, _, _, blo, bhi = boxes
+    yaw, centre, size = fit
+    r = _reach(yaw, size)
+    lo, hi = centre - r, centre + r
+    ov = np.prod(np.clip(np.minimum(bhi[None], hi[:, None]) - np.maximum(blo[None], lo[:, None]), 0, None), axis=2)
+    ov[:, ~alive] = 0.0
+    ov[:, i] = 0.0
+    ov[np.arange(len(js)), js] = 0.0
+    return ov.sum(axis=1)
+
+
 def merge_costs(i: int, js: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
                 corners: np.ndarray, yaws: np.ndarray, boxes):
     """Empty volume (k,) each merge of box i with boxes js (k,) adds to the union of the live boxes,
@@ -80,8 +100,7 @@ def merge_costs(i: int, js: np.ndarray, vols: np.ndarray, shared: np.ndarray, up
     _, R, c, half, _, _ = boxes
     in_i = inside(pts, np.broadcast_to(R[i], (k, 3, 3)), np.broadcast_to(c[i], (k, 3)), np.broadcast_to(half[i], (k, 3)))
     in_j = inside(pts, R[js], c[js], half[js])
-    c_, s_ = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
-    reach = 0.5 * np.stack([c_ * size[:, 0] + s_ * size[:, 1], s_ * size[:, 0] + c_ * size[:, 1], size[:, 2]], axis=1)
+    reach = _reach(yaw, size)
     third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[np.full(k, i), js], boxes)
     shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
     # the share of the merged box outside the pair that third boxes hold, from the lattice points there

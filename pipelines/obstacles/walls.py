@@ -20,36 +20,53 @@ def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
 
 
 def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.ndarray]:
-    """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall."""
-    remaining = np.arange(len(p_F))
+    """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall.
+
+    The planes are sought on a random subsample of at most wall_sample points (each try is then
+    a pass over that, not over the map); an accepted wall takes its points from all of them."""
+    n_all = len(p_F)
+    remaining = np.arange(n_all)
+    if 0 < cfg.wall_sample < n_all:
+        remaining = np.sort(np.random.default_rng(seed).choice(n_all, cfg.wall_sample, replace=False))
+    min_points = cfg.wall_min_points * len(remaining) / max(n_all, 1)
+    free = np.ones(n_all, bool)         # not in a wall, nor in a plane found not to be one
     walls = []
     for _ in range(3 * cfg.max_walls):
-        if len(walls) >= cfg.max_walls or len(remaining) < cfg.wall_min_points:
+        if len(walls) >= cfg.max_walls or len(remaining) < min_points:
             break
-        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed)
-        if len(inl) < cfg.wall_min_points:
+        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed, cfg.ransac_points)
+        if len(inl) < min_points:
             break
-        if abs(n[2]) > np.sin(np.radians(10.0)):   # a table top, a box face
+        q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
+        if q is None:   # a table top, a box face, or too short
+            free[remaining[inl]] = False
             remaining = np.delete(remaining, inl)
             continue
-        n_h = n[:2] / np.linalg.norm(n[:2])
-        u = np.array([-n_h[1], n_h[0]])
-        q = p_F[remaining[inl]]
-        s = q[:, :2] @ u
-        # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
-        lo, hi = _longest_stretch(s, 3 * cfg.grid)
-        if hi - lo < cfg.wall_min_length:
-            remaining = np.delete(remaining, inl)
-            continue
-        q = q[(s >= lo) & (s <= hi)]
         # the far face of a thick panel and points just off the plane belong to the same wall
-        r = p_F[remaining]
+        cand = np.flatnonzero(free)
+        r = p_F[cand]
         along = r[:, :2] @ u
         grab = (np.abs(r @ n + d) <= cfg.wall_thickness) & (along >= lo) & (along <= hi) & \
                (r[:, 2] >= q[:, 2].min() - cfg.grid) & (r[:, 2] <= q[:, 2].max() + cfg.grid)
-        walls.append(remaining[grab])
-        remaining = remaining[~grab]
+        walls.append(cand[grab])
+        free[cand[grab]] = False
+        remaining = remaining[free[remaining]]
     return walls
+
+
+def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
+    """(the points q (m, 3) of a plane of normal n along its longest stretch, its ends lo, hi along
+    the wall direction u (2,), u), or Nones if the plane is not level enough or too short for a wall."""
+    if abs(n[2]) > np.sin(np.radians(10.0)):   # a table top, a box face
+        return None, 0.0, 0.0, None
+    n_h = n[:2] / np.linalg.norm(n[:2])
+    u = np.array([-n_h[1], n_h[0]])
+    s = q[:, :2] @ u
+    # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
+    lo, hi = _longest_stretch(s, 3 * cfg.grid)
+    if hi - lo < cfg.wall_min_length:
+        return None, 0.0, 0.0, None
+    return q[(s >= lo) & (s <= hi)], lo, hi, u
 
 
 def wall_box(q: np.ndarray, members: np.ndarray) -> Box:
