@@ -415,7 +415,7 @@ class ObstaclesConfig:
     corner_cut_min_points: int = 200    # ... pieces of at least this many points
     corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)
     corner_strays: Share = 0.002        # ... a few stray points in a corner (this share of the piece's) do not keep it: they get cover boxes
-    refine_min_m3: float = 0.0          # pieces whose box (+ grid) holds less than this skip the height cuts and the oriented box (all they could save; speed; 0 = all try)
+    refine_min_m3: float = 0.002        # pieces whose box (+ grid) holds less than this skip the height cuts and the oriented box (all they could save; speed; 0 = all try)
     ransac_points: int = 10000          # floor and wall planes are scored on at most this many random points (their inliers then come from all)
     yaw_snap_gain: float = 0.0          # a piece's box turns onto the grid's axes where its footprint grows by at most this share (a yaw from noise differs between sessions; 0 = off)
     wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
