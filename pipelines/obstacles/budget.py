@@ -17,7 +17,8 @@ from scanmap.config import ObstaclesConfig
 from scanmap.errors import warn
 
 from .boxes import Box, rect, yaw_of, yaw_pose
-from .pieces import cell_keys, label_cells, min_area_yaw
+from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
+from .union import hull_fits, merge_costs, third_bound
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -68,7 +69,8 @@ def cover_rest(p_F: np.ndarray, occ: np.ndarray, boxes: list[Box], cfg: Obstacle
         if len(members) <= cfg.cover_noise_points:
             noise.append(members)
             continue
-        centre, yaw, size = rect(p_F[members], min_area_yaw(p_F[members, :2]))
+        centre, yaw, size = snap_yaw(p_F[members], rect(p_F[members], min_area_yaw(p_F[members, :2])),
+                                     cfg.yaw_snap_gain)
         new.append(Box(yaw_pose(yaw, centre), size, "cover", members))
     return new, np.concatenate(noise) if noise else np.zeros(0, np.int64)
 
@@ -90,11 +92,26 @@ def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
     return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
 
 
-def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, yaws: np.ndarray,
-              upright: np.ndarray) -> np.ndarray:
+def _pair_volume_costs(i: int, js: np.ndarray, corners: np.ndarray, vols: np.ndarray, yaws: np.ndarray,
+                       upright: np.ndarray) -> np.ndarray:
+    """(k,) volume each merge of box i with boxes js (k,) adds to the pair's union (the pool's corners
+    (N, 8, 3), volumes, yaws, whether gravity-aligned (N,))."""
+    aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+    y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+    hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+    return hull - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
+
+
+def _aligned(yaw_i: float, yaws: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """(k,) bool: gravity-aligned pairs (upright (k,): both are) whose yaws match modulo 90 deg."""
+    d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+    return upright & (d < 1e-6)
+
+
+def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, aligned: np.ndarray) -> np.ndarray:
     """(k,) volume box i (corners (8, 3), yaw) shares with each of k boxes (corners (k, 8, 3)): exact for
-    gravity-aligned boxes whose yaw matches i's modulo 90 deg (upright (k,) and i's own), 0 otherwise
-    (merged, such a pair must pay for the volume it adds to their union, not to their sum)."""
+    the aligned pairs (k,) (_aligned), 0 otherwise (merged, such a pair must pay for the volume it
+    adds to their union, not to their sum)."""
     c, s = np.cos(yaw_i), np.sin(yaw_i)
     R = np.array([[c, -s], [s, c]])
     q_i, q = corners_i[:, :2] @ R, corners[:, :, :2] @ R                    # (8, 2), (k, 8, 2)
@@ -103,8 +120,7 @@ def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, yaws: np
     z = np.minimum(corners_i[:, 2].max(), corners[:, :, 2].max(axis=1)) - \
         np.maximum(corners_i[:, 2].min(), corners[:, :, 2].min(axis=1))
     vol = np.prod(np.clip(hi - lo, 0, None), axis=1) * np.clip(z, 0, None)
-    d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
-    return np.where(upright & (d < 1e-6), vol, 0.0)
+    return np.where(aligned, vol, 0.0)
 
 
 def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
@@ -115,17 +131,29 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
     cap = 2 * len(pool) + 1                 # every merge adds one box: at most n - 1 of them
     centres, alive, upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
     vols, yaws, corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
+    Rs, halves, lo, hi = np.zeros((cap, 3, 3)), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3))
+    live = (alive, Rs, centres, halves, lo, hi)
 
     def enter(k: int, b: Box) -> None:
         centres[k], alive[k], vols[k], yaws[k], corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), b.corners()
         upright[k] = abs(b.T[2, 2]) > 1 - 1e-9
+        Rs[k], halves[k], lo[k], hi[k] = b.T[:3, :3], 0.5 * b.size, corners[k].min(axis=0), corners[k].max(axis=0)
 
     for k, b in enumerate(pool):
         enter(k, b)
-    heap: list[tuple[float, int, int]] = []
+    heap: list[tuple[float, int, int, bool]] = []    # (cost or a lower bound of it, i, j, whether exact)
 
     def merge(i: int, j: int) -> Box:
         return _merged(pool[i], pool[j], np.vstack([corners[i], corners[j]]))
+
+    def pair_costs(i: int, js: np.ndarray):
+        """(k,) cost over the pair's union, the merged boxes, whether that cost is exact (k,)."""
+        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
+        fit = hull_fits(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
+        cost = np.prod(fit[2], axis=1) - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
+        apart = np.any((lo[js] > hi[i]) | (hi[js] < lo[i]), axis=1)
+        return cost, fit, aligned | apart
 
     def push(i: int) -> None:
         d = np.linalg.norm(centres[:len(pool)] - centres[i], axis=1)
@@ -135,11 +163,23 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
         js = js[np.isfinite(d[js])]
         if not len(js):
             return
-        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
-        hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-        shared = _overlaps(corners[i], yaws[i], corners[js], yaws[js], upright[js] & upright[i])
-        for j, cost in zip(js, hull - vols[i] - vols[js] + shared):
-            heapq.heappush(heap, (float(cost), i, int(j)))
+        if not cfg.budget_union:
+            for j, cost in zip(js, _pair_volume_costs(i, js, corners, vols, yaws, upright)):
+                heapq.heappush(heap, (float(cost), i, int(j), True))
+            return
+        costs, fit, exact = pair_costs(i, js)
+        # what third boxes may hold of the merged box: a bound from bounding boxes; the exact cost
+        # (union.merge_costs) only for the candidates that come to the top of the heap
+        bound = third_bound(i, js, fit, live)
+        costs, exact = np.where(bound > 0, np.maximum(costs - bound, 0.0), costs), exact & (bound <= 0)
+        for j, cost, ex in zip(js, costs, exact):
+            heapq.heappush(heap, (float(cost), i, int(j), bool(ex)))
+
+    def refine(i: int, j: int) -> float:
+        js = np.array([j])
+        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
+        shared = _overlaps(corners[i], yaws[i], corners[js], aligned)
+        return float(merge_costs(i, js, vols, shared, aligned, corners, yaws, live)[0][0])
 
     for i in range(len(pool)):
         push(i)
@@ -151,11 +191,14 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
                 push(int(i))
         if not heap:
             break
-        cost, i, j = heap[0]
+        cost, i, j, exact = heap[0]
         if count <= cfg.max_boxes and cost > 0:
             break
         heapq.heappop(heap)
         if not (alive[i] and alive[j]):
+            continue
+        if not exact:
+            heapq.heappush(heap, (refine(i, j), i, j, True))
             continue
         if cfg.max_excess_m3 > 0 and added + cost > cfg.max_excess_m3 and count > cfg.max_boxes:
             warn(f"{count} boxes: reaching max_boxes = {cfg.max_boxes} would add more than "
@@ -172,4 +215,5 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
     out = [b for b, a in zip(pool, alive) if a]
     v1 = float(sum(b.volume for b in out))
     return out, {"boxes_before_budget": n0, "merges": merges, "volume_before_budget_m3": v0,
-                 "budget_added_m3": v1 - v0, "budget_met": len(out) <= cfg.max_boxes}
+                 "budget_added_m3": v1 - v0,
+                 "budget_added_empty_m3": added, "budget_met": len(out) <= cfg.max_boxes}

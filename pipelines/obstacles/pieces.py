@@ -88,6 +88,19 @@ def yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: floa
     return best
 
 
+def snap_yaw(p_F: np.ndarray, fit: tuple, gain: float) -> tuple:
+    """The box fit (centre, yaw, size) of points p_F (n, 3) turned onto the grid's axes where that
+    makes its footprint at most `gain` larger: a round or ragged piece has no yaw of its own, and
+    one drawn from its noise differs from one session of the cell to the next (0 = off)."""
+    if gain <= 0:
+        return fit
+    d = abs((fit[1] + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+    if d < 1e-12:
+        return fit
+    cand = rect(p_F, 0.0)
+    return cand if np.prod(cand[2][:2]) <= (1 + gain) * np.prod(fit[2][:2]) else fit
+
+
 def _slice_footprints(p_F: np.ndarray, k: np.ndarray, nz: int, g: float) -> np.ndarray:
     """(nz,) summed min-area-rectangle areas of the 2D components of each height slice k."""
     import cv2
@@ -308,8 +321,11 @@ def box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = Non
              members: np.ndarray | None = None) -> Box:
     """Best box around points p_F (n, 3) in the floor frame (normals n_F (n, 3) optional)."""
     members = np.zeros(0, np.int64) if members is None else members
-    p_F, n_F, (centre, yaw, size) = _trim(p_F, n_F, cfg)
-    if len(p_F) >= 10 and cfg.allow_oriented:
+    p_F, n_F, fit = _trim(p_F, n_F, cfg)
+    centre, yaw, size = snap_yaw(p_F, fit, cfg.yaw_snap_gain)
+    # an oriented box saves less than the (small) volume of a small piece's box: not worth its convex hull
+    worth = np.prod(size + cfg.grid) >= cfg.refine_min_m3
+    if len(p_F) >= 10 and cfg.allow_oriented and worth:
         ob = _oriented(p_F, size, cfg)
         if ob is not None:
             return Box(ob[0], ob[1], "oriented", members)
@@ -336,13 +352,18 @@ def cluster_boxes(p_F: np.ndarray, n_F: np.ndarray | None, rest: np.ndarray, cfg
     return boxes, np.concatenate(noise) if noise else np.zeros(0, np.int64)
 
 
+def _split_worth(p_F: np.ndarray, cfg: ObstaclesConfig) -> bool:
+    """Whether height cuts could save refine_min_m3: they save less than the piece's axis-aligned box."""
+    return float(np.prod(np.ptp(p_F, axis=0) + cfg.grid)) >= cfg.refine_min_m3
+
+
 def _run_boxes(p_F, n_F, part: np.ndarray, cut_lo: float, cut_hi: float, cfg: ObstaclesConfig) -> list[Box]:
     """Boxes of the connected pieces of one height run (part: indices into p_F)."""
     lab2, n2 = label_cells(np.floor(p_F[part] / cfg.grid).astype(np.int64))
     pieces = []
     for c2 in range(n2):
         piece = part[lab2 == c2]
-        if cfg.height_split_gain > 0:
+        if cfg.height_split_gain > 0 and _split_worth(p_F[piece], cfg):
             pieces += [(piece[s], lo, hi) for s, lo, hi in split_heights(
                 p_F[piece], cfg.grid, cfg.height_split_gain, cfg.min_piece_points, lo=cut_lo, hi=cut_hi)]
         else:
