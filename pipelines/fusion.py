@@ -196,18 +196,25 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) ->
     Voxel averaging does not remove depth noise across the surface when the noise is wider than a
     voxel (the noisy slab spans several voxel layers); the neighbourhood centroid along the normal does.
     """
+    from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
     if len(fused) < k:
         return fused
-    tree = cKDTree(fused.points)
-    _, nb = tree.query(fused.points, k=k, workers=-1)   # every core: the neighbours do not depend on it
+    pts, nrm = fused.points, fused.normals
+    m = len(pts)
+    tree = cKDTree(pts)
+    _, nb = tree.query(pts, k=k, workers=-1)   # every core: the neighbours do not depend on it
     w = fused.weights[nb]
-    c = np.einsum("nk,nkc->nc", w, fused.points[nb]) / w.sum(axis=1, keepdims=True)
+    # neighbourhood sums as sparse (m, m) products, one row of k weights per point: a third of the time
+    # of gathering (m, k, 3) neighbour arrays, and the same sums in the same order
+    cols, indptr = nb.ravel(), np.arange(0, m * k + 1, k)
+    c = (csr_matrix((w.ravel(), cols, indptr), shape=(m, m)) @ pts) / w.sum(axis=1, keepdims=True)
     # average the normals in the neighbourhood too (sign-consistent with the point's own normal)
-    nbn = fused.normals[nb]
-    sgn = np.sign(np.einsum("nkc,nc->nk", nbn, fused.normals))
-    n = np.einsum("nk,nkc->nc", w * sgn, nbn)
+    dots = nrm[:, 0][nb] * nrm[:, :1]
+    dots += nrm[:, 1][nb] * nrm[:, 1:2]
+    dots += nrm[:, 2][nb] * nrm[:, 2:3]
+    n = csr_matrix(((w * np.sign(dots)).ravel(), cols, indptr), shape=(m, m)) @ nrm
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     d = np.einsum("nc,nc->n", fused.points - c, n)
     d = np.clip(d, -max_shift, max_shift)
