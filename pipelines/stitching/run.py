@@ -418,11 +418,12 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
     for ab in sorted(chosen):
         for _, ki, kj in candidates[ab]:
             pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
-            if pr.hom.ok:
+            why = _cross_group_problem(pr, cfg)
+            if not why:
                 pr.cross_group = True
                 cross.append(pr)
             else:
-                res.rejected.append((pr.i, pr.j, "cross-group: " + pr.hom.reason))
+                res.rejected.append((pr.i, pr.j, "cross-group: " + why))
     res.pairs.extend(cross)
     if not cross:
         return []
@@ -452,6 +453,21 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
             if len(gids) >= 2:
                 merged.append((gids, pano))
     return merged
+
+
+def _cross_group_problem(pr: PairResult, cfg: StitchConfig) -> str:
+    """Why a cross-group pair may not join two panoramas ('' if it may). Inside a group every pair is
+    checked against the others through the chained homographies; a cross-group pair is mostly the only
+    link between its two parts, so its one check is the tracker's, which cannot catch a wrong match
+    whose own rotation uncertainty exceeds the flag limit (seed 7: a 19-inlier pair 3.2 deg off the
+    truth, sigma 1.6 deg, unflagged)."""
+    if not pr.hom.ok:
+        return pr.hom.reason
+    sigma = pr.motion.sigma_rotation_deg if pr.motion is not None else float("nan")
+    if np.isfinite(sigma) and sigma > cfg.flag_rotation_deg:
+        return (f"rotation uncertain by {sigma:.1f} deg, more than stitch.flag_rotation_deg = "
+                f"{cfg.flag_rotation_deg:g}: too weak to join panoramas")
+    return ""
 
 
 # ------------------------------------------------------------------------------------------ outputs
