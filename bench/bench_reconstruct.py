@@ -1,4 +1,4 @@
-"""Whole reconstruction: wall time for 80 and 160 frames (352 x 264) and peak RSS for 400 frames.
+"""Whole reconstruction: wall and CPU time for 80 and 160 frames (352 x 264) and peak RSS for 400 frames.
 
 Each reconstruction runs in its own process (`scanmap reconstruct`) so its peak RSS is measured
 alone (resource.getrusage of the child). Sessions are simulated first (not timed).
@@ -20,18 +20,20 @@ _CHILD = (
     "import resource, sys, json\n"
     "from scanmap.cli import main\n"
     "rc = main(sys.argv[1:])\n"
-    "print(json.dumps({'rc': rc, 'maxrss_kib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+    "ru = resource.getrusage(resource.RUSAGE_SELF)\n"
+    "print(json.dumps({'rc': rc, 'maxrss_kib': ru.ru_maxrss, 'cpu_s': ru.ru_utime + ru.ru_stime}))\n"
 )
 
 
-def _run(args: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS GiB) of `scanmap ARGS` in a fresh process (its own getrusage)."""
+def _run(args: list[str]) -> tuple[float, float, float]:
+    """(wall seconds, CPU seconds (user + sys, all threads), peak RSS GiB) of `scanmap ARGS` in a fresh
+    process (its own getrusage)."""
     t = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", _CHILD, *args], check=True, capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     wall = time.perf_counter() - t
     info = json.loads(r.stdout.strip().splitlines()[-1])
-    return wall, info["maxrss_kib"] / 2 ** 20
+    return wall, info["cpu_s"], info["maxrss_kib"] / 2 ** 20
 
 
 def main() -> None:
@@ -49,13 +51,16 @@ def main() -> None:
             subprocess.run([py, "-m", "scanmap", "simulate", str(sim), "--seed", str(args.seed), "--frames", str(n),
                             "--faults", "all", "--quiet"], check=True,
                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
-        wall, rss = _run(["reconstruct", str(sim / "session"), "-o", str(work / f"out{n}"), "--quiet"])
+        load = os.getloadavg()[0]
+        wall, cpu, rss = _run(["reconstruct", str(sim / "session"), "-o", str(work / f"out{n}"), "--quiet"])
         rep = json.loads((work / f"out{n}" / "report.json").read_text())
-        res[n] = {"wall_s": wall, "pipeline_s": rep["timings_s"]["total"], "peak_rss_gib": rss,
-                  "stages_s": rep["timings_s"]}
+        res[n] = {"wall_s": wall, "cpu_s": cpu, "pipeline_s": rep["timings_s"]["total"], "peak_rss_gib": rss,
+                  "load_before": load, "load_after": os.getloadavg()[0], "stages_s": rep["timings_s"]}
         print(json.dumps({n: res[n]}), flush=True)
     if 80 in res and 160 in res:
         res["ratio_160_vs_80"] = res[160]["pipeline_s"] / res[80]["pipeline_s"]
+        # the wall clock of a shared machine measures the neighbours too: CPU is the fair ratio
+        res["cpu_ratio_160_vs_80"] = res[160]["cpu_s"] / res[80]["cpu_s"]
     print(json.dumps(res, indent=1))
 
 

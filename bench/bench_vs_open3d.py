@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -100,6 +101,7 @@ def main() -> None:
         session = open_session(path)
         t = np.array([f.t for f in session.frames])
         recording_s = float(t[-1] - t[0]) * len(t) / max(len(t) - 1, 1)   # n frame periods
+        load0 = os.getloadavg()[0]
         base = open3d_baseline(session)
         label = name if name in ("sim", "tum") else (path.parent.name if path.name == "session" else path.name)
         ours = scanmap_reconstruct(session, work / f"out-{label}")
@@ -107,13 +109,14 @@ def main() -> None:
              "size": f"{session.camera.width}x{session.camera.height}", "recording_s": recording_s,
              "open3d_baseline": base, "scanmap": ours,
              "ratio_vs_baseline": ours["seconds"] / base["seconds"], "ratio_vs_recording": ours["seconds"] / recording_s,
-             "cpu_ratio_vs_baseline": ours["cpu_s"] / base["cpu_s"]}
+             "cpu_ratio_vs_baseline": ours["cpu_s"] / base["cpu_s"], "load_average": [load0, os.getloadavg()[0]]}
         results[name] = r
         st = ", ".join(f"{k} {v:.1f}" for k, v in ours["stages_s"].items() if k != "total")
         print(f"{name}: {r['frames']} frames {r['size']} ({recording_s:.1f} s recorded): open3d baseline "
               f"{base['seconds']:.1f} s, scanmap {ours['seconds']:.1f} s ({st}); ratio {r['ratio_vs_baseline']:.2f}x "
               f"the baseline, {r['ratio_vs_recording']:.2f}x the recording; CPU {ours['cpu_s']:.1f} s vs "
-              f"{base['cpu_s']:.1f} s ({r['cpu_ratio_vs_baseline']:.2f}x)", flush=True)
+              f"{base['cpu_s']:.1f} s ({r['cpu_ratio_vs_baseline']:.2f}x); load average {load0:.1f} -> "
+              f"{r['load_average'][1]:.1f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
 
