@@ -73,19 +73,26 @@ def _knn(index_owner: Features, query: np.ndarray, k: int, use_flann: bool) -> t
 def _match_dense(a: Features, b: Features, ratio: float, mutual: bool) -> np.ndarray:
     """Exact matching through one (na, nb) distance matrix (a BLAS product): both directions'
     nearest neighbours come from the same matrix, so the mutual check costs nothing extra."""
+    import cv2
     da = a.desc.astype(np.float32)
     db = b.desc.astype(np.float32)
-    import cv2
+    # |a|^2 + |b|^2 - 2 a.b as one product of descriptors with two extra columns, [a, |a|^2, 1] .
+    # [-2 b, 1, |b|^2]: no (na, nb) passes for the norms. Byte descriptors make every term and partial
+    # sum an integer below 2^24, exact in float32 in any order: the same matrix as the three-pass sum.
     # cv2.gemm, not numpy's matmul: on a shared machine multithreaded BLAS spends ~10x the CPU here
-    d2 = (da * da).sum(1)[:, None] + (db * db).sum(1)[None, :] - 2.0 * cv2.gemm(da, db, 1.0, None, 0.0,
-                                                                                   flags=cv2.GEMM_2_T)
+    ones_a, ones_b = np.ones((len(da), 1), np.float32), np.ones((len(db), 1), np.float32)
+    d2 = cv2.gemm(np.hstack([da, (da * da).sum(1, keepdims=True), ones_a]),
+                  np.hstack([-2.0 * db, ones_b, (db * db).sum(1, keepdims=True)]), 1.0, None, 0.0,
+                  flags=cv2.GEMM_2_T)
     np.maximum(d2, 0, out=d2)
     # the two nearest by two passes over the matrix (argmin, then the minimum with the first masked):
     # half the time of an argpartition; equal distances fail the ratio test either way
     rows = np.arange(len(d2))
     nn = d2.argmin(axis=1)
     d_1 = d2[rows, nn]
-    back = d2.argmin(axis=0) if mutual else None     # b's nearest in a, before the masking
+    # b's nearest in a, before the masking; OpenCV's column argmin (first index of a tie, as numpy's)
+    # reads the matrix in rows, numpy's axis-0 argmin strides down the columns at 4x the time
+    back = cv2.reduceArgMin(d2, 0).ravel() if mutual else None
     d2[rows, nn] = np.inf
     d_2 = d2.min(axis=1)
     ok = np.sqrt(d_1) < ratio * np.sqrt(d_2)
