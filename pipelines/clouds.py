@@ -181,19 +181,20 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int)
     S = _smoothed_points(P, mask, smooth_radius) if smooth_radius > 0 else P
     S = np.where(mask[..., None], S, np.float32(np.nan)).astype(np.float32)
     H, W = mask.shape
-    Sp = _padded(S, step)
+    # one contiguous (H, W) plane per coordinate: the selections and products below run on whole
+    # planes instead of strided (H, W, 3) views (half the time), with the same values
+    Sl = np.ascontiguousarray(np.moveaxis(S, -1, 0))
+    Sp = np.pad(Sl, ((0, 0), (step, step), (step, step)), constant_values=np.nan)
+    hole = np.isnan(Sp[2])
 
     def diff(dv: int, du: int) -> np.ndarray:
         # the neighbour where valid, else the pixel itself: central, one-sided or (neither) zero
-        fwd = Sp[step + dv:step + dv + H, step + du:step + du + W]
-        bwd = Sp[step - dv:step - dv + H, step - du:step - du + W]
-        return (np.where(np.isnan(fwd[..., 2:]), S, fwd) - np.where(np.isnan(bwd[..., 2:]), S, bwd))
+        fwd = (slice(step + dv, step + dv + H), slice(step + du, step + du + W))
+        bwd = (slice(step - dv, step - dv + H), slice(step - du, step - du + W))
+        return np.where(hole[fwd], Sl, Sp[:, fwd[0], fwd[1]]) - np.where(hole[bwd], Sl, Sp[:, bwd[0], bwd[1]])
 
     a, b = diff(0, step), diff(step, 0)
-    n = np.empty_like(a)
-    n[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    n[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    n[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    n = np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]], axis=-1)
     norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
     ok = mask & np.isfinite(norm) & (norm > 0)
     # unit, facing the camera (n . p < 0)
