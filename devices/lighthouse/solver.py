@@ -156,9 +156,9 @@ class CycleProblem:
                  sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray, arrays=None):
         self.lh, self.sensor, self.axis, self.angle = lh, sensor, axis, angle
         self.p_obj = obj.points[sensor]
-        T, cal, gens = arrays if arrays is not None else station_arrays(stations)
-        self.R_lh = T[lh, :3, :3]
-        self.t_lh = T[lh, :3, 3]
+        R, tr, cal, gens = arrays if arrays is not None else station_arrays(stations)
+        self.R_lh = R[lh]
+        self.t_lh = tr[lh]
         self.cal = cal[lh, axis]       # (m,7)
         gens = gens[lh]
         self.g2 = gens == 2
@@ -168,7 +168,7 @@ class CycleProblem:
     # (m,3) world displacement of the object at each measurement's time from the cycle's time (the
     # motion within a cycle, from the velocity of the last poses); None = a still object
     dp: np.ndarray | None = None
-    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,)) of the last k evaluated
+    _flat: tuple | None = None        # (k, cal (k*m,7), axis (k*m,), g2 (k*m,), lh2 constants) of the last k evaluated
 
     def residual_jac(self, R: np.ndarray, t: np.ndarray, jac: bool = True):
         """Wrapped residuals (k,m) and Jacobians (k,m,6) (None if not `jac`) at k poses R (k,3,3), t (k,3).
@@ -179,17 +179,19 @@ class CycleProblem:
         k = len(R)
         bat = self.p_obj.ndim == 3
         m = self.angle.shape[-1]
-        q = np.einsum("kij,kmj->kmi" if bat else "kij,mj->kmi", R, self.p_obj)          # R p_obj (k,m,3)
+        q = self.p_obj @ R.transpose(0, 2, 1)           # R p_obj (k,m,3) (matmul: several times einsum's speed here)
         pw = q + t[:, None, :] if self.dp is None else q + t[:, None, :] + self.dp
         p_lh = np.einsum("kmij,kmj->kmi" if bat else "mij,kmj->kmi", self.R_lh, pw) + self.t_lh
         flat = p_lh.reshape(-1, 3)
         if self._flat is None or self._flat[0] != k:         # the same k starts every LM iteration
-            self._flat = (k, np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7),
-                          np.broadcast_to(self.axis, (k, m)).reshape(-1), np.broadcast_to(self.g2, (k, m)).reshape(-1))
-        _, cal, axis, g2 = self._flat
-        if self.all_g2 or not g2.any():                      # one model: no masks
-            model = lh2 if self.all_g2 else lh1
-            ang, g = model.reproject_axis_grad(flat, cal, axis) if jac else (model.reproject_axis(flat, cal, axis), None)
+            cal, axis = np.broadcast_to(self.cal, (k, m, 7)).reshape(-1, 7), np.broadcast_to(self.axis, (k, m)).reshape(-1)
+            self._flat = (k, cal, axis, np.broadcast_to(self.g2, (k, m)).reshape(-1),
+                          lh2.axis_constants(cal, axis) if self.all_g2 else None)
+        _, cal, axis, g2, consts = self._flat
+        if self.all_g2:                                      # one model: no masks
+            ang, g = lh2.reproject_axis_grad(flat, cal, axis, consts) if jac else (lh2.reproject_axis(flat, cal, axis), None)
+        elif not g2.any():
+            ang, g = lh1.reproject_axis_grad(flat, cal, axis) if jac else (lh1.reproject_axis(flat, cal, axis), None)
         else:
             ang, g = np.empty(len(flat)), np.empty((len(flat), 3))
             for mask, model in ((g2, lh2), (~g2, lh1)):
@@ -260,9 +262,11 @@ def stack_problems(probs: list[CycleProblem]) -> CycleProblem:
 
 
 def station_arrays(stations: list[BaseStation]):
-    """(T_lh_world (k,4,4), cal (k,2,7), gen (k,)) of stations; stations without a pose get identity."""
+    """(R_lh_world (k,3,3), t_lh_world (k,3), cal (k,2,7), gen (k,)) of stations; stations without a
+    pose get identity. (Contiguous: a cycle gathers its measurements' rows from them.)"""
     T = np.stack([s.T_lh_world if s.T_world_lh is not None else np.eye(4) for s in stations])
-    return T, np.stack([s.cal for s in stations]), np.array([s.gen for s in stations])
+    return (np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3]), np.stack([s.cal for s in stations]),
+            np.array([s.gen for s in stations]))
 
 
 def _ideal_ray(angle0: float, angle1: float, gen: int) -> np.ndarray:
@@ -329,8 +333,9 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
     it = 0
     eye6 = _EYE6
     for it in range(1, iters + 1):
-        H = np.einsum("kmi,kmj->kij", J, J)
-        g = np.einsum("kmi,km->ki", J, r)
+        Jt = J.transpose(0, 2, 1)
+        H = Jt @ J                                      # (batched matmul: several times einsum's speed)
+        g = (Jt @ r[..., None])[..., 0]
         A = H + (lam[:, None] * np.diagonal(H, axis1=1, axis2=2) + 1e-12)[:, :, None] * eye6
         step = -np.linalg.solve(A, g[..., None])[..., 0]
         Rn = _rotvecs_to_R(step[:, :3]) @ R
@@ -363,6 +368,8 @@ class CycleFit:
     res: np.ndarray | None          # residuals of the kept measurements
     keep: np.ndarray                # (m,) bool
     status: int
+    rms: float = float("nan")       # of `res` (when the fit went that far)
+    sensors: int = -1               # distinct sensors kept (-1: not counted)
 
 
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -379,7 +386,8 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     """
     m = len(prob.angle)
     keep = np.ones(m, bool)
-    if m < cfg.min_measurements or _n_distinct(prob.sensor) < cfg.min_sensors:
+    n_sensors = _n_distinct(prob.sensor)
+    if m < cfg.min_measurements or n_sensors < cfg.min_sensors:
         return CycleFit(None, None, None, keep, TOO_FEW)
     R = t = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
@@ -406,6 +414,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
             return CycleFit(R, t, r[0], keep, GAVE_UP)
     sub = prob
     res = r[0] if r.ndim == 2 and len(r) == 1 else sub.residual_jac(R[None], t[None], jac=False)[0][0]
+    rejected = False
     for _ in range(cfg.max_outlier_rounds):
         a = np.abs(res)
         if a.max() <= cfg.outlier_rad:
@@ -415,13 +424,16 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
             break
         idx = np.flatnonzero(keep)
         keep[idx[bad]] = False
+        rejected = True
         sub = prob.subset(keep)
         Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
         R, t, res = Rs[0], ts[0], r[0]
-    ok = _rms(res) <= cfg.max_rms_rad and _n_distinct(prob.sensor[keep]) >= cfg.min_sensors
-    if ok and expect is not None and _norm(t - expect[0]) > expect[1]:
-        return CycleFit(R, t, res, keep, JUMP)
-    return CycleFit(R, t, res, keep, OK if ok else ABOVE_RMS)
+    rms = _rms(res)
+    if rejected:
+        n_sensors = _n_distinct(prob.sensor[keep])
+    ok = rms <= cfg.max_rms_rad and n_sensors >= cfg.min_sensors
+    status = JUMP if ok and expect is not None and _norm(t - expect[0]) > expect[1] else OK if ok else ABOVE_RMS
+    return CycleFit(R, t, res, keep, status, rms, n_sensors)
 
 
 def solve_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -628,7 +640,7 @@ class CycleSolver:
         st_rms = self._station_rms(prob, f)
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
-        rms = _rms(f.res)
+        rms = f.rms if f.rms == f.rms else _rms(f.res)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = f.R, f.t
         valid = f.status == OK
@@ -637,8 +649,10 @@ class CycleSolver:
                 self.t_prev2, self.p_prev2 = self.t_prev, self.t_vec_prev
             self.R_prev, self.t_vec_prev, self.t_prev = f.R, f.t, t_c
         keep = f.keep
-        return CycleResult(t_c, T, valid, rms, _n_distinct(prob.sensor[keep]), int(keep.sum()),
-                           _n_distinct(prob.lh[keep]), int((~keep).sum()), f.status, st_rms)
+        n_kept = int(np.count_nonzero(keep))
+        n_sensors = f.sensors if f.sensors >= 0 else _n_distinct(prob.sensor[keep])
+        n_st = _n_distinct(prob.lh if n_kept == len(keep) else prob.lh[keep])
+        return CycleResult(t_c, T, valid, rms, n_sensors, n_kept, n_st, len(keep) - n_kept, f.status, st_rms)
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
@@ -653,33 +667,96 @@ class CycleSolver:
         All cycles are first warm-started together, as one batch from the last valid pose; a cycle
         whose batch result does not hold goes the single-cycle way (warm start from the pose just
         before it, else seeds). The results are those of `solve` on each in turn, at a fraction of
-        the per-cycle overhead.
+        the per-cycle overhead. (`solve_devices` batches the cycles of several devices at once.)
         """
         c0 = _clock()
+        chunk = self.begin_many(cycles)
+        warm = warm_start([chunk])[0]
+        return self.finish_many(chunk, warm, c0)[0]
+
+    def begin_many(self, cycles: list[tuple]) -> "WarmChunk":
+        """The cycles prepared, and those of them to be warm-started in a batch (see `warm_start`)."""
         preps = [self._prepare(*c) for c in cycles]
-        warm = {}
-        key = frozenset(self.dropped)
+        chunk = WarmChunk(self, preps, frozenset(self.dropped))
         if self.R_prev is not None and len(preps) > 1:
-            w0 = _wall()
             used = [self._split(p)[0] for _, p in preps]
             idx = [i for i, (t_c, p) in enumerate(preps) if len(used[i].angle) >= self.cfg.min_measurements
                    and t_c - self.t_prev < self.cfg.reseed_after_s]
             if len(idx) > 1:
-                big = stack_problems([used[i] for i in idx])
-                k = len(idx)
+                chunk.idx, chunk.probs = idx, [used[i] for i in idx]
                 # each cycle starts where the last two valid poses say the object is by then
-                t0s = np.stack([self._expect(preps[i][0])[0] for i in idx])
-                Rs, ts, r, _ = lm_batch(big, np.repeat(self.R_prev[None], k, 0), t0s,
-                                        20, w0 + self.cfg.cycle_budget_s * k, self.cfg.give_up_rms_rad,
-                                        self.cfg.give_up_iters)
-                warm = {i: (Rs[j], ts[j], r[j:j + 1, :len(used[i].angle)]) for j, i in enumerate(idx)}
+                chunk.t0 = np.stack([self._expect(preps[i][0])[0] for i in idx])
+        return chunk
+
+    def finish_many(self, chunk: "WarmChunk", warm: dict, c0: float) -> tuple[list[CycleResult], float]:
+        """Solve the prepared cycles in order with their batch results `warm` (index -> (R, t, residuals)).
+        `c0`: the CPU clock this chunk's cost is counted from. Returns (results, the CPU clock at the end)."""
         out = []
-        for i, (t_c, p) in enumerate(preps):
-            out.append(self._fit(t_c, p, warm.get(i), key))
+        for i, (t_c, p) in enumerate(chunk.preps):
+            out.append(self._fit(t_c, p, warm.get(i), chunk.key))
             now = _clock()                      # the budget of the next cycle's seeding sees this one's cost
             self.spent_s += now - c0
             c0 = now
-        return out
+        return out, c0
+
+
+@dataclass
+class WarmChunk:
+    """A solver's prepared cycles (`preps`: (t_c, problem)) and which of them join a warm batch."""
+    solver: CycleSolver
+    preps: list
+    key: frozenset                          # the dropped stations the batch was solved without
+    idx: list = field(default_factory=list)         # indices into preps
+    probs: list = field(default_factory=list)       # their problems (the stations in use)
+    t0: np.ndarray | None = None                    # (k,3) start positions
+
+
+def warm_start(chunks: list[WarmChunk]) -> list[dict]:
+    """One LM batch over the warm-started cycles of all `chunks` (several devices at once: the numpy
+    calls per iteration are the cost, not the batch size). Each start runs on its own problem from its
+    solver's last valid pose, so a cycle's result does not depend on what else is in the batch (up to
+    the shared wall-clock deadline). Returns per chunk {cycle index: (R (3,3), t (3,), residuals (1,m))}."""
+    out = [dict() for _ in chunks]
+    groups: dict[tuple, list[int]] = {}
+    for j, c in enumerate(chunks):
+        if c.idx:
+            cfg = c.solver.cfg
+            groups.setdefault((cfg.give_up_rms_rad, cfg.give_up_iters, cfg.cycle_budget_s), []).append(j)
+    for (give_up_rms, give_up_iters, cap), js in groups.items():
+        w0 = _wall()
+        probs = [p for j in js for p in chunks[j].probs]
+        R0 = np.concatenate([np.repeat(chunks[j].solver.R_prev[None], len(chunks[j].idx), 0) for j in js])
+        t0 = np.concatenate([chunks[j].t0 for j in js])
+        Rs, ts, r, _ = lm_batch(stack_problems(probs), R0, t0, 20, w0 + cap * len(probs), give_up_rms, give_up_iters)
+        a = 0
+        for j in js:
+            for i, p in zip(chunks[j].idx, chunks[j].probs):
+                out[j][i] = (Rs[a], ts[a], r[a:a + 1, :len(p.angle)])
+                a += 1
+    return out
+
+
+def short_recording_cfg(cfg: SolverConfig | None, t: np.ndarray) -> SolverConfig:
+    """`cfg` for data at times `t` (m,): a short recording gets at most half its span as the allowance of seeds."""
+    cfg = cfg or SolverConfig()
+    span = float(np.ptp(t)) if len(t) else 0.0
+    if cfg.budget_allowance_s > 0.5 * span:
+        # (the fixed allowance would be most of the bound on a short recording's time)
+        from dataclasses import replace
+        cfg = replace(cfg, budget_allowance_s=0.5 * span)
+    return cfg
+
+
+def _empty_solution(n: int, n_stations: int) -> PoseSolution:
+    return PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
+                        np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
+                        np.zeros(n, int), np.full((n, n_stations), np.nan))
+
+
+def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
+    out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
+    out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = r.sensors, r.measurements, r.stations, r.rejected
+    out.status[i], out.station_rms[i] = r.status, r.station_rms
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
@@ -691,35 +768,64 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
     Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
     `progress(done_s, total_s, wall_s)` is called about once a second of wall-clock time.
     """
-    if solver is None:
-        cfg = cfg or SolverConfig()
-        span = float(np.ptp(t)) if len(t) else 0.0
-        if cfg.budget_allowance_s > 0.5 * span:
-            # a short recording: the fixed allowance of seeds would be most of the bound on its time
-            from dataclasses import replace
-            cfg = replace(cfg, budget_allowance_s=0.5 * span)
-    cs = solver or CycleSolver(obj, stations, cfg)
-    t, lh, sensor, axis, angle = cs.filter(t, lh, sensor, axis, angle)
-    starts = cycle_bounds(t, cs.cfg.cycle_s)
-    ends = np.r_[starts[1:], len(t)]
-    n = len(starts)
-    out = PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
-                       np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
-                       np.zeros(n, int), np.full((n, len(stations)), np.nan))
-    w0 = w_last = time.perf_counter()
-    cpu0 = _clock()
-    for c0 in range(0, n, chunk):
-        idx = range(c0, min(n, c0 + chunk))
-        res = cs.solve_many([(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
-                             for a, b in zip(starts[idx], ends[idx])])
-        for i, r in zip(idx, res):
-            out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
-            out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = \
-                r.sensors, r.measurements, r.stations, r.rejected
-            out.status[i], out.station_rms[i] = r.status, r.station_rms
+    cs = solver or CycleSolver(obj, stations, short_recording_cfg(cfg, t))
+    prog = None if progress is None else (lambda k, a, b, w: progress(a, b, w))
+    return solve_devices([(cs, (t, lh, sensor, axis, angle))], prog, chunk)[0]
+
+
+def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: int = 8) -> list[PoseSolution]:
+    """Poses of several devices over the same span: `jobs` = [(solver, (t, lh, sensor, axis, angle))].
+
+    Each device's cycles are solved in order by its own solver, `chunk` at a time, exactly as
+    `solve_measurements` does for one; the warm starts of the devices' chunks share one LM batch.
+    A device's `solve_s`/`solve_cpu_s` is its own cycles' time plus its share of the batches.
+    `progress(job index, done_s, total_s, wall_s)` is called about once a second of wall-clock time.
+    """
+    data, outs = [], []
+    for cs, meas in jobs:
+        t, lh, sensor, axis, angle = cs.filter(*meas)
+        starts = cycle_bounds(t, cs.cfg.cycle_s)
+        data.append((t, lh, sensor, axis, angle, starts, np.r_[starts[1:], len(t)]))
+        outs.append(_empty_solution(len(starts), len(cs.stations)))
+    wall, cpu = np.zeros(len(jobs)), np.zeros(len(jobs))
+    w_last = time.perf_counter()
+    w_start = w_last
+    n_max = max((len(d[5]) for d in data), default=0)
+    for c0 in range(0, n_max, chunk):
+        live = [k for k, d in enumerate(data) if c0 < len(d[5])]
+        # (the CPU clock is a system call, slow on a loaded machine: read it as seldom as the budget allows)
+        t_c, w_c = _clock(), _wall()
+        chunks = [jobs[k][0].begin_many(_cycles(data[k], c0, chunk)) for k in live]
+        warm = warm_start(chunks)
+        share = np.array([max(len(c.idx), 1e-9) for c in chunks])
+        share = share / share.sum()
+        now, w_now = _clock(), _wall()
+        dc, dw = now - t_c, w_now - w_c
+        for j, k in enumerate(live):
+            cs = jobs[k][0]
+            spent0 = cs.spent_s
+            cs.spent_s += dc * share[j]
+            res, now = cs.finish_many(chunks[j], warm[j], now)
+            for i, r in enumerate(res):
+                _store(outs[k], c0 + i, r)
+            cpu[k] += cs.spent_s - spent0
+            w_end = _wall()
+            wall[k] += dw * share[j] + w_end - w_now
+            w_now = w_end
         if progress is not None and time.perf_counter() - w_last > 1.0:
             w_last = time.perf_counter()
-            progress(float(t[starts[idx[-1]]] - t[0]), float(t[-1] - t[0]), w_last - w0)
-    out.solve_s, out.solve_cpu_s = time.perf_counter() - w0, _clock() - cpu0
-    out.station_events = list(cs.events)
-    return out
+            for k in live:
+                t, starts = data[k][0], data[k][5]
+                progress(k, float(t[starts[min(c0 + chunk, len(starts)) - 1]] - t[0]), float(t[-1] - t[0]),
+                         w_last - w_start)
+    for k, (cs, _) in enumerate(jobs):
+        outs[k].solve_s, outs[k].solve_cpu_s = float(wall[k]), float(cpu[k])
+        outs[k].station_events = list(cs.events)
+    return outs
+
+
+def _cycles(d: tuple, c0: int, chunk: int) -> list[tuple]:
+    """Cycles c0 .. c0 + chunk of a device's filtered arrays and cycle bounds `d`."""
+    t, lh, sensor, axis, angle, starts, ends = d
+    return [(t[a:b], lh[a:b], sensor[a:b], axis[a:b], angle[a:b])
+            for a, b in zip(starts[c0:c0 + chunk], ends[c0:c0 + chunk])]
