@@ -57,6 +57,9 @@ def run_case(name: str, fn, *args):
     except ScanmapError as exc:
         outcome = type(exc).__name__
         assert "\n" not in str(exc).strip(), f"{name}: error message is not one line: {str(exc)[:200]!r}"
+    except BaseException as exc:
+        outcome = f"other {type(exc).__name__}"     # counted apart from the project's errors, then raised
+        raise
     finally:
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         # the case's own time: wall-clock on a loaded machine counts other processes, CPU time counts
