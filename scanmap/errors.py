@@ -28,4 +28,6 @@ class ConfigError(ScanmapError):
 
 def warn(msg: str) -> None:
     """Report something that was skipped or repaired; the CLI shows it as ``warning: msg``."""
+    if "\n" in msg:      # a wrapped library message (OpenCV's carry a matrix): the warning stays one line
+        msg = " ".join(msg.split())
     logger.warning(msg)

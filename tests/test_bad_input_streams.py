@@ -136,6 +136,64 @@ def test_hand_eye_identical_stations_is_an_error(tmp_path, capsys):
         he.check_rotation_spread(T)
 
 
+def _count_residual_evaluations(monkeypatch):
+    from pipelines.calibration import handeye as he
+    calls = []
+
+    def counted(fun, *args, **kw):
+        return least_squares(lambda x: (calls.append(1), fun(x))[1], *args, **kw)
+    from scipy.optimize import least_squares
+    monkeypatch.setattr(he, "least_squares", counted)
+    return calls
+
+
+def _seed_rows():
+    from calib_synth import handeye_samples
+    from pipelines.calibration import handeye as he
+
+    s, _, _ = handeye_samples(5, n_stations=6, readings=2)       # the hand-eye fuzz seed
+    return he.format_samples_csv(s).splitlines()
+
+
+def test_hand_eye_station_metres_off_is_set_aside_in_bounded_work(monkeypatch):
+    """The slow hand-eye fuzz case: a field ``393`` inserted into station 1's first reading (tracker_tz =
+    393 m, its quaternion shifted). The closed forms land 23-126 m off; the robust refinement then crawled
+    for 1200 evaluations plus 12 per Jacobian (~15000 residuals, 5.5 s CPU) without converging. Now at most
+    MAX_REFINE_NFEV per refinement, the station is set aside and the answer is the one without it."""
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    rows = _seed_rows()
+    cols = rows[3].split(",")
+    rows[3] = ",".join(cols[:10] + ["393"] + cols[10:])
+    calls = _count_residual_evaluations(monkeypatch)
+    res = he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
+    assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
+    assert list(res.outlier) == [False, True, False, False, False, False]
+    assert any("station 1 excluded" in n and "did not converge" in n for n in res.notes), res.notes
+    clean = [r for r in _seed_rows() if not r.startswith("1,")]
+    ref = he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(clean) + "\n")), HandEyeConfig())
+    dp, da = geometry.pose_error(res.T_tool_tracker, ref.T_tool_tracker)
+    assert dp < 1e-5 and da < 1e-4, (dp, da)      # metres, radians: the least-squares tolerance
+
+
+def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
+    """Two stations far off (a quarter of six allows one to be set aside): a one-line error naming the
+    worst station after a bounded amount of work, not a fit that crawls or an answer metres off."""
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    rows = _seed_rows()
+    for i, z in ((3, "393"), (7, "-250")):
+        cols = rows[i].split(",")
+        rows[i] = ",".join(cols[:10] + [z] + cols[10:])
+    calls = _count_residual_evaluations(monkeypatch)
+    with pytest.raises(ScanmapError, match="did not converge") as exc:
+        he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
+    assert "\n" not in str(exc.value) and "station" in str(exc.value)
+    assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
+
+
 # ---- Lighthouse ----
 
 def test_bit_flipped_sweep_plane_and_sensor(lh, tmp_path, capsys):

@@ -22,6 +22,13 @@ from scanmap.safeio import MAX_COORD_M
 
 # stations whose rotations spread less than this (deg rms about either of the two main axes) are degenerate
 MIN_ROTATION_SPREAD_DEG = 1.0
+# evaluations of one refinement (scipy's count, the numerical Jacobian's 12 more per step not included):
+# consistent stations converge in under 15 (tests, bench/eval_calib.py); one station metres off drags the
+# closed form metres away and the robust fit crawls (scipy's default of 1200 took 5 s on 6 stations)
+MAX_REFINE_NFEV = 100
+# stations set aside, at most, when the robust refinement does not converge with them (a typo, a reading
+# in mm): each costs one more bounded refinement
+MAX_GROSS_DROPS = 1
 
 SAMPLES_HEADER = [
     "station",
@@ -255,10 +262,11 @@ def _unpack(x, X0, Y0):
 
 
 def refine(X0, Y0, T_base_tool, T_vr_tracker, sigma_m=3e-4, sigma_rad=math.radians(0.05),
-           loss="soft_l1", f_scale=3.0, weights=None):
+           loss="soft_l1", f_scale=3.0, weights=None, max_nfev=MAX_REFINE_NFEV):
     """Joint nonlinear least squares over SE(3) x SE(3): residual = measured vs predicted tracker pose,
     translation / sigma_m and rotation vector / sigma_rad; a robust loss keeps one bad station from
-    pulling the answer. Returns (X, Y)."""
+    pulling the answer. The work is bounded: at most ``max_nfev`` evaluations of the ``(6n,)`` residual
+    (plus the Jacobian's). Returns (X, Y, converged)."""
     Rm_T = np.swapaxes(T_vr_tracker[:, :3, :3], 1, 2)
     tm = T_vr_tracker[:, :3, 3]
     w = np.ones(len(T_base_tool)) if weights is None else np.asarray(weights, float)
@@ -270,8 +278,9 @@ def refine(X0, Y0, T_base_tool, T_vr_tracker, sigma_m=3e-4, sigma_rad=math.radia
         rr = Rotation.from_matrix(Rm_T @ P[:, :3, :3]).as_rotvec() / sigma_rad
         return (np.hstack([rt, rr]) * w[:, None]).ravel()
 
-    sol = least_squares(fun, np.zeros(12), loss=loss, f_scale=f_scale, x_scale="jac", method="trf")
-    return _unpack(sol.x, X0, Y0)
+    sol = least_squares(fun, np.zeros(12), loss=loss, f_scale=f_scale, x_scale="jac", method="trf",
+                        max_nfev=max_nfev)
+    return (*_unpack(sol.x, X0, Y0), bool(sol.status > 0))
 
 
 def check_rotation_spread(T_base_tool: np.ndarray, min_deg: float = MIN_ROTATION_SPREAD_DEG) -> None:
@@ -290,6 +299,58 @@ def check_rotation_spread(T_base_tool: np.ndarray, min_deg: float = MIN_ROTATION
                            f"{s[1]:.2f} deg rms); turn the tool about a second axis too")
 
 
+def _robust_fit(stations: Stations, cfg, sig_m: float, sig_r: float):
+    """Closed form, then the refinement. When the refinement does not converge within its budget (a station
+    metres off drags every closed form away and the robust fit crawls back), the station farthest from its
+    prediction is set aside and the fit restarts without it, ``MAX_GROSS_DROPS`` times at most (and never
+    more than a quarter of the stations); past that, a ScanmapError naming the worst station.
+    Returns (method, X_closed, Y_closed, X, Y, dropped (n,) bool)."""
+    A, B = stations.T_base_tool, stations.T_vr_tracker
+    n = len(A)
+    methods = CLOSED_FORM_METHODS if cfg.closed_form == "best" else (cfg.closed_form,)
+    loss = "soft_l1" if cfg.robust else "linear"
+    max_drop = min(MAX_GROSS_DROPS, n // 4) if cfg.robust and n >= 5 else 0
+    dropped = np.zeros(n, bool)
+    while True:
+        keep = ~dropped
+        if dropped.any():
+            check_rotation_spread(A[keep])
+        method, Xc, Yc = best_closed_form(A[keep], B[keep], methods, sig_m, sig_r)
+        X, Y, ok = refine(Xc, Yc, A[keep], B[keep], sig_m, sig_r, loss=loss, f_scale=cfg.robust_scale)
+        if ok:
+            return method, Xc, Yc, X, Y, dropped
+        d, a = station_residuals(X, Y, A, B)
+        worst = int(np.argmax(np.where(dropped, -np.inf, np.hypot(d / sig_m, a / sig_r))))
+        if dropped.sum() >= max_drop:
+            raise ScanmapError(_no_convergence(stations, dropped, worst, d, a))
+        dropped[worst] = True
+
+
+def _no_convergence(stations: Stations, dropped, worst: int, d, a) -> str:
+    aside = f" (set aside: station {', '.join(np.array(stations.station)[dropped])})" if dropped.any() else ""
+    return (f"hand-eye: the refinement did not converge within {MAX_REFINE_NFEV} evaluations{aside}; station "
+            f"{stations.station[worst]} is {1e3 * d[worst]:.0f} mm / {math.degrees(a[worst]):.1f} deg from its "
+            "prediction: check the readings of the stations")
+
+
+def _outliers(X, Y, A, B, cfg, sig_m: float, sig_r: float, notes: list) -> np.ndarray:
+    """(n,) bool: stations whose residual stays far above the others' (robust fit, n >= 5)."""
+    n = len(A)
+    d, a = station_residuals(X, Y, A, B)
+    z = np.hypot(d / sig_m, a / sig_r)
+    # threshold: several times the typical residual, never below the absolute floor
+    med = float(np.median(z))
+    thr = max(cfg.outlier_factor * 1.4826 * med, math.hypot(cfg.outlier_mm * 1e-3 / sig_m, cfg.outlier_deg / cfg.sigma_deg))
+    outlier = z > thr
+    if outlier.sum() > max(1, n // 4):
+        # too many to be outliers: the model or the data is wrong; keep all and say so
+        notes.append(f"{int(outlier.sum())} of {n} stations exceed the outlier threshold; none excluded")
+        outlier[:] = False
+    elif n - outlier.sum() < 3:
+        outlier[:] = False
+    return outlier
+
+
 def calibrate(stations: Stations, cfg) -> HandEyeResult:
     """Full hand-eye solve on averaged stations. ``cfg`` is a HandEyeConfig (scanmap.config)."""
     A, B = stations.T_base_tool, stations.T_vr_tracker
@@ -300,30 +361,19 @@ def calibrate(stations: Stations, cfg) -> HandEyeResult:
     sig_m = cfg.sigma_mm * 1e-3
     sig_r = math.radians(cfg.sigma_deg)
     notes = []
-    methods = CLOSED_FORM_METHODS if cfg.closed_form == "best" else (cfg.closed_form,)
-    method, Xc, Yc = best_closed_form(A, B, methods, sig_m, sig_r)
-    loss = "soft_l1" if cfg.robust else "linear"
-    X, Y = refine(Xc, Yc, A, B, sig_m, sig_r, loss=loss, f_scale=cfg.robust_scale)
+    method, Xc, Yc, X, Y, dropped = _robust_fit(stations, cfg, sig_m, sig_r)
     outlier = np.zeros(n, bool)
     if cfg.robust and n >= 5:
-        d, a = station_residuals(X, Y, A, B)
-        z = np.hypot(d / sig_m, a / sig_r)
-        # threshold: several times the typical residual, never below the absolute floor
-        med = float(np.median(z))
-        thr = max(cfg.outlier_factor * 1.4826 * med, math.hypot(cfg.outlier_mm * 1e-3 / sig_m, cfg.outlier_deg / cfg.sigma_deg))
-        outlier = z > thr
-        if outlier.sum() > max(1, n // 4):
-            # too many to be outliers: the model or the data is wrong; keep all and say so
-            notes.append(f"{int(outlier.sum())} of {n} stations exceed the outlier threshold; none excluded")
-            outlier[:] = False
-        elif outlier.any():
-            if n - outlier.sum() < 3:
-                outlier[:] = False
-            else:
-                inl = ~outlier
-                X, Y = refine(X, Y, A[inl], B[inl], sig_m, sig_r, loss="linear")
-                for s in np.array(stations.station)[outlier]:
-                    notes.append(f"station {s} excluded as an outlier")
+        outlier = _outliers(X, Y, A, B, cfg, sig_m, sig_r, notes) | dropped
+    if outlier.any():
+        inl = ~outlier
+        X, Y, ok = refine(X, Y, A[inl], B[inl], sig_m, sig_r, loss="linear")
+        if not ok:
+            d, a = station_residuals(X, Y, A, B)
+            raise ScanmapError(_no_convergence(stations, outlier, int(np.argmax(np.where(inl, d, -1))), d, a))
+        for s, gross in zip(np.array(stations.station)[outlier], dropped[outlier]):
+            notes.append(f"station {s} excluded as an outlier" + (
+                " (the refinement did not converge with it)" if gross else ""))
     d, a = station_residuals(X, Y, A, B)
     for s, sm in zip(stations.station, stations.spread_mm):
         if sm > cfg.spread_warn_mm:
