@@ -28,26 +28,40 @@ from pydantic_core import ArgsKwargs
 from scanmap.errors import ConfigError
 from scanmap.safeio import read_toml
 
+# validate_assignment: a value set after construction (a CLI option, a test, a bench) keeps the ranges a
+# stage relies on; the stages themselves never assign to their sections
 _pydantic_dataclass = functools.partial(pydantic.dataclasses.dataclass,
-                                        config=ConfigDict(extra="forbid", allow_inf_nan=False))
+                                        config=ConfigDict(extra="forbid", allow_inf_nan=False,
+                                                          validate_assignment=True))
 
 
 def dataclass(cls):
     """A section: a pydantic dataclass (unknown keys are errors, inf/NaN are not numbers) whose
-    constructor (``FusionConfig(voxel_size=-1)``, ``dataclasses.replace``) raises a one-line
+    constructor (``FusionConfig(voxel_size=-1)``, ``dataclasses.replace``) and attribute assignment
+    (``cfg.fusion.voxel_size = -1``, ``cfg.fusion.voxel_sise = 1``) raise a one-line
     :class:`ConfigError` naming the key and the value, like a TOML file does, not pydantic's
     ``ValidationError``."""
     cls = _pydantic_dataclass(cls)
-    validated_init = cls.__init__
+    validated_init, validated_setattr = cls.__init__, cls.__setattr__
+
+    def _config_error(self, exc: ValidationError) -> ConfigError:
+        return ConfigError(_message(exc.errors()[0], _prefix(type(self)), type(self)))
 
     @functools.wraps(validated_init)
     def __init__(self, *args, **kwargs):
         try:
             validated_init(self, *args, **kwargs)
         except ValidationError as exc:
-            raise ConfigError(_message(exc.errors()[0], _prefix(type(self)), type(self))) from None
+            raise _config_error(self, exc) from None
 
-    cls.__init__ = __init__
+    @functools.wraps(validated_setattr)
+    def __setattr__(self, name, value):
+        try:
+            validated_setattr(self, name, value)
+        except ValidationError as exc:
+            raise _config_error(self, exc) from None
+
+    cls.__init__, cls.__setattr__ = __init__, __setattr__
     return cls
 
 # ranges for the fields where a bad value crashes a stage or asks for unbounded work
@@ -538,7 +552,7 @@ def _message(err: dict, prefix: str, cls=None) -> str:
     value = err.get("input")
     shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:60] + "..."
     kind = err["type"]
-    if kind == "unexpected_keyword_argument":
+    if kind in ("unexpected_keyword_argument", "no_such_attribute"):
         known = f" (known: {', '.join(sorted(names))})" if len(loc) == 1 and names else ""
         return f"unknown config key {where}{known}"
     if kind == "unexpected_positional_argument":

@@ -39,6 +39,31 @@ def test_config_built_in_code_raises_config_error(build, message):
     assert c.FusionConfig(voxel_size="0.02").voxel_size == 0.02      # code may still pass a numeric string
 
 
+def test_config_assignment_is_validated():
+    """A value assigned after construction (a CLI option, a bench, a test) was not checked:
+    ``cfg.fusion.voxel_size = -1`` went through to the stage. Now the same one-line ConfigError as a
+    TOML file gives, the old value kept; a valid value is converted as the constructor converts it."""
+    import scanmap.config as c
+
+    cfg = c.load_config()
+    for target, key, value, message in [
+            (cfg.fusion, "voxel_size", -1, "fusion.voxel_size = -1 must be greater than 0"),
+            (cfg.fusion, "voxel_sise", 0.02, "unknown config key fusion.voxel_sise \\(known: buffer_points"),
+            (cfg.clouds, "smooth_radius", 100000, "clouds.smooth_radius = 100000 must be less"),
+            (cfg.registration, "voxels", [], "registration.voxels = \\[\\] must have at least 1 item"),
+            (cfg.simulator, "faults", "some", "simulator.faults = 'some' must be one of"),
+            (cfg, "fusion", {"voxel_size": float("nan")}, "fusion.voxel_size = nan must be finite"),
+            (cfg.reconstruct, "workers", -1, "reconstruct.workers = -1 must be greater than or equal to 0")]:
+        before = getattr(target, key, None)
+        with pytest.raises(ConfigError, match=message) as exc:
+            setattr(target, key, value)
+        assert "\n" not in str(exc.value)
+        assert getattr(target, key, None) == before
+    cfg.stations.center = [1, 2, 3]
+    cfg.fusion = {"voxel_size": 0.02}
+    assert cfg.stations.center == (1.0, 2.0, 3.0) and cfg.fusion == c.FusionConfig(voxel_size=0.02)
+
+
 # ------------------------------------------------------------------ TUM and Redwood imports
 
 def _redwood(tmp_path, matrices):
