@@ -1,5 +1,4 @@
 """Recorder and `scanmap record` in-process: reconnects, gaps, latency, bad inputs, serial over a pty."""
-import os
 import time
 
 import numpy as np
@@ -9,6 +8,7 @@ from devices.ifm.camera import IfmCamera
 from devices.ifm.simulator import PcicSimulator, nominal_camera, synthetic_frames
 from devices.recorder import Recorder, TrackerMonitor
 from devices.trackers.sim import SimPoseSource
+from pty_feed import pty_feeder
 from scanmap.cli import main
 from scanmap.session import open_session
 
@@ -106,32 +106,17 @@ def test_missing_tracker_backend_fails_fast(tmp_path, small_frames, capsys):
 def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, small_frames, capsys):
     """ifm:// with an unreachable XML-RPC port still records (warning); poses come over a pty."""
     import socket
-    import threading
 
     frames, cam = small_frames
-    master, slave = os.openpty()
-    stop = threading.Event()
-
-    def feed():
-        k = 0
-        while not stop.is_set():
-            os.write(master, f"{k * 0.01:.3f},0.1,0.2,{0.3 + k * 1e-4:.5f},0,0,0,1,1\n".encode())
-            k += 1
-            time.sleep(0.01)
-    th = threading.Thread(target=feed, daemon=True)
-    th.start()
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     dead = s.getsockname()[1]
     s.close()
-    with PcicSimulator(frames, cam, fps=50) as sim:
+    with pty_feeder(lambda k: f"{k * 0.01:.3f},0.1,0.2,{0.3 + k * 1e-4:.5f},0,0,0,1,1\n".encode()) as port, \
+            PcicSimulator(frames, cam, fps=50) as sim:
         rc = main(["record", "--camera", f"ifm://127.0.0.1:{sim.port}", "--xmlrpc-port", str(dead),
-                   "--frame-rate", "25", "--tracker", f"serial://{os.ttyname(slave)}?format=csv",
+                   "--frame-rate", "25", "--tracker", f"serial://{port}?format=csv",
                    "-o", str(tmp_path / "s"), "--frames", "15"])
-    stop.set()
-    th.join()
-    os.close(master)
-    os.close(slave)
     assert rc == 0
     err = capsys.readouterr().err
     assert "recording from PCIC alone" in err
@@ -142,30 +127,14 @@ def test_cli_record_ifm_without_xmlrpc_and_serial_tracker_over_pty(tmp_path, sma
 
 
 def test_tracker_that_disappears_leaves_a_recorded_gap(tmp_path, small_frames):
-    import threading
-
     from devices.trackers.serial import SerialPoseSource
 
     frames, cam = small_frames
-    master, slave = os.openpty()
-    name = os.ttyname(slave)
-    stop = threading.Event()
-
-    def feed():
-        k = 0
-        while not stop.is_set() and k < 40:          # 0.4 s of poses, then the bridge dies
-            os.write(master, f"{k * 0.01:.3f},0,0,0,0,0,0,1,1\n".encode())
-            k += 1
-            time.sleep(0.01)
-        os.close(master)
-    th = threading.Thread(target=feed, daemon=True)
-    th.start()
-    with PcicSimulator(frames, cam, fps=50) as sim:
+    # 0.4 s of poses, then the bridge dies
+    with pty_feeder(lambda k: f"{k * 0.01:.3f},0,0,0,0,0,0,1,1\n".encode(), count=40) as port, \
+            PcicSimulator(frames, cam, fps=50) as sim:
         summary = Recorder(IfmCamera(sim.host, sim.port), tmp_path / "s",
-                           SerialPoseSource(name, fmt="csv", timeout=0.05, stale_after=0.3), frames=60).run()
-    stop.set()
-    th.join()
-    os.close(slave)
+                           SerialPoseSource(port, fmt="csv", timeout=0.05, stale_after=0.3), frames=60).run()
     s = open_session(tmp_path / "s")
     gaps = s.devices["tracker"]["gaps"]
     assert summary.frames == 60 and gaps and gaps[0]["t_end"] is not None

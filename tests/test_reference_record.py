@@ -12,6 +12,7 @@ from devices.ifm.simulator import PcicSimulator, nominal_camera, synthetic_frame
 from devices.recorder import Recorder
 from devices.trackers.registry import open_pose_source, open_reference_source
 from devices.trackers.sim import SimPoseSource
+from pty_feed import pty_feeder
 from scanmap.cli import main
 from scanmap.errors import DeviceError
 from scanmap.session import open_session, read_poses_csv
@@ -44,29 +45,16 @@ def test_reference_needs_a_tracker(tmp_path, capsys):
 def test_serial_diy_reference_over_a_pty(tmp_path, small_frames):
     """The DIY receiver sends OBJ0 (the camera's) and OBJ1 (the reference) on one port."""
     frames, cam = small_frames
-    master, slave = os.openpty()
-    stop = threading.Event()
 
-    def feed():
-        k = 0
-        while not stop.is_set():
-            os.write(master, f"OBJ0\t{10 * k}\t1000\t{0.3 + k * 1e-4:.5f}\t0.2\t1.1\t0.001\t1\t0\t0\t0\n"
-                             f"OBJ1\t{10 * k + 1}\t1000\t-2.0\t1.5\t1.4\t0.001\t1\t0\t0\t0\n".encode())
-            k += 1
-            time.sleep(0.01)
-    th = threading.Thread(target=feed, daemon=True)
-    th.start()
-    try:
-        tracker = open_pose_source(f"serial://{os.ttyname(slave)}?format=diy&obj=0")
+    def line(k):
+        return (f"OBJ0\t{10 * k}\t1000\t{0.3 + k * 1e-4:.5f}\t0.2\t1.1\t0.001\t1\t0\t0\t0\n"
+                f"OBJ1\t{10 * k + 1}\t1000\t-2.0\t1.5\t1.4\t0.001\t1\t0\t0\t0\n").encode()
+    with pty_feeder(line) as port:
+        tracker = open_pose_source(f"serial://{port}?format=diy&obj=0")
         assert tracker.set_reference("1")
         with PcicSimulator(frames, cam, fps=50) as sim:
             Recorder(IfmCamera(sim.host, sim.port, timeout=0.5), tmp_path / "s", tracker, frames=15,
                      reference="1").run()
-    finally:
-        stop.set()
-        th.join()
-        os.close(master)
-        os.close(slave)
     s = open_session(tmp_path / "s")
     assert len(s.poses) >= 5 and len(s.reference_poses) >= 5
     assert np.allclose(s.reference_poses.positions, [-2.0, 1.5, 1.4]) and np.all(s.poses.positions[:, 0] >= 0.3)
