@@ -35,14 +35,16 @@ def fuzz_settings(ci_examples: int = 40, slow_examples: int = 10_000):
 
 
 STATS: dict[str, dict] = defaultdict(lambda: {"cases": 0, "clean": 0, "errors": Counter(), "max_s": 0.0,
-                                              "max_mb": 0.0, "total_s": 0.0, "max_wall_s": 0.0})
+                                              "max_mb": 0.0, "total_s": 0.0, "max_wall_s": 0.0,
+                                              "max_traced_s": 0.0})
 
 
 _WARM: set[str] = set()
 
 
 def run_case(name: str, fn, *args):
-    """Run ``fn(*args)``: a clean result or a ScanmapError passes; time and traced memory are bounded."""
+    """Run ``fn(*args)``: a clean result or a ScanmapError passes; time and traced memory are bounded (a
+    case slow under tracemalloc is timed again without it)."""
     if name not in _WARM:
         _WARM.add(name)       # the first call imports scipy, OpenCV, ...: not the parser's own time
         try:
@@ -68,6 +70,11 @@ def run_case(name: str, fn, *args):
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         s = STATS[name]
+        s["max_traced_s"] = max(s["max_traced_s"], dt)
+        if dt > MAX_SECONDS / 4 and not outcome.startswith("other"):
+            # tracemalloc hooks every allocation (3-4x on scipy's fits, measured): the time that counts
+            # is the parser's own, so a slow case is timed again untraced
+            dt = min(dt, _untraced_time(fn, args))
         s["cases"] += 1
         s["total_s"] += dt
         s["max_s"] = max(s["max_s"], dt)
@@ -83,6 +90,15 @@ def run_case(name: str, fn, *args):
             _keep_slow_case(name, dt, args)
     assert dt <= MAX_SECONDS, f"{name}: one case took {dt:.2f} s (limit {MAX_SECONDS} s)"
     assert peak <= MAX_BYTES, f"{name}: one case allocated {peak / 1e6:.0f} MB (limit {MAX_BYTES / 1e6:.0f} MB)"
+
+
+def _untraced_time(fn, args) -> float:
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        fn(*args)
+    except ScanmapError:
+        pass
+    return min(time.perf_counter() - t0, time.process_time() - c0)
 
 
 def _keep_slow_case(name: str, dt: float, args) -> None:

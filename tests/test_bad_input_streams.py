@@ -194,6 +194,51 @@ def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
     assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
 
 
+# ---- probed points ----
+
+def _post_and_ball():
+    ang = np.radians([0, 90, 180, 270, 45, 135, 225, 315])
+    post = np.c_[0.06 * np.cos(ang), 0.06 * np.sin(ang), np.r_[np.full(4, -0.4), np.full(4, 0.35)]] + [1.0, 0.5, 0.6]
+    d = np.random.default_rng(4).normal(size=(8, 3))
+    return post, [0.3, 0.3, 1.0] + 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_probe_points_far_apart_fail_in_bounded_work(monkeypatch):
+    """Probe fuzz: one coordinate's leading digits lost or gained (``2426`` for ``0.542426``, ``7106`` for
+    ``0.907106``) made the cylinder fit run scipy's 500 evaluations from each of its three axes, the sphere
+    fit 400 (1.3 s CPU alone, 14 s under the fuzz harness's tracemalloc). Now MAX_FIT_NFEV per fit, then
+    a one-line error naming the shape and the points' extent."""
+    from pipelines.calibration import pivot, probe
+
+    calls = []
+
+    def counted(fun, *args, **kw):
+        return least_squares(lambda x: (calls.append(1), fun(x))[1], *args, **kw)
+    from scipy.optimize import least_squares
+    monkeypatch.setattr(probe, "least_squares", counted)
+    monkeypatch.setattr(pivot, "least_squares", counted)
+    post, ball = _post_and_ball()
+    assert abs(probe.cylinder_from_points(post).radius - 0.06) < 1e-6      # the good ones still fit
+    assert abs(probe.sphere_from_points(ball).radius - 0.1) < 1e-6
+    post[7, 1], ball[2, 2] = 2426.0, 7106.0
+    calls.clear()
+    with pytest.raises(ScanmapError, match="cylinder 'post': the fit did not converge .* span 2.43e\\+03 m"):
+        probe.cylinder_from_points(post, "post")
+    assert len(calls) <= 3 * 6 * pivot.MAX_FIT_NFEV, len(calls)        # 3 axes, 5 parameters + 1 per step
+    calls.clear()
+    with pytest.raises(ScanmapError, match="sphere fit: no convergence .* span 7.11e\\+03 m"):
+        probe.sphere_from_points(ball)
+    assert len(calls) <= 5 * pivot.MAX_FIT_NFEV, len(calls)             # 4 parameters + 1 per step
+
+
+def test_probe_row_with_two_coordinates_is_a_bad_row():
+    """Probe fuzz: ``wall,plane,0.0,0.0`` (a field lost) reached np.array of ragged rows (ValueError)."""
+    from pipelines.calibration.probe import parse_points_csv
+
+    with pytest.raises(ScanmapError, match="points:3: bad row 'wall,plane,0.0,0.0'"):
+        parse_points_csv("object,kind,x,y,z\nwall,plane,2,0,0\nwall,plane,0.0,0.0\n", "points")
+
+
 # ---- Lighthouse ----
 
 def test_bit_flipped_sweep_plane_and_sensor(lh, tmp_path, capsys):

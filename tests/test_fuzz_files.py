@@ -1,5 +1,6 @@
 """Fuzz tests (issue 19) of the file parsers: session folders (session.json, frames.csv, poses.csv, PNG
-frames), config TOML, the hand-eye samples CSV and tracker-check's poses.csv. See fuzz_harness."""
+frames), config TOML, the hand-eye samples CSV, tracker-check's poses.csv and the probed points CSV of
+`scanmap probe build`. See fuzz_harness."""
 from __future__ import annotations
 
 import shutil
@@ -118,3 +119,29 @@ def test_fuzz_tracker_check_csv(data):
 
 _HANDEYE_SEEDS = [_handeye_seed()]
 _TRACKER_SEEDS = [_tracker_seed()]
+
+
+def _probe_seed() -> bytes:
+    from pipelines.calibration.probe import format_points_csv
+
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(8, 3))
+    ang = np.radians([0, 90, 180, 270, 45, 135, 225, 315])
+    ring = np.c_[0.06 * np.cos(ang), 0.06 * np.sin(ang), np.r_[np.full(4, -0.4), np.full(4, 0.35)]]
+    groups = [("table", "box", np.array([[0, 0, 0.7], [1.2, 0, 0.7], [1.2, 0.8, 0.7], [0, 0, 0]])),
+              ("wall", "plane", np.array([[2, 0, 0], [2, 1, 0], [2, 0, 1]])),
+              ("ball", "sphere", [0.3, 0.3, 1.0] + 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)),
+              ("post", "cylinder", ring + [1.0, 0.5, 0.6])]
+    return format_points_csv(groups).encode()
+
+
+def _probe_case(data: bytes):
+    from pipelines.calibration.probe import build_scene, parse_points_csv
+
+    build_scene(parse_points_csv(data.decode("utf-8", "replace"), "points.csv"))
+
+
+@fuzz_settings(ci_examples=20)
+@given(mutated([_probe_seed()], max_ops=10))
+def test_fuzz_probe_points_csv(data):
+    run_case("probe points csv", _probe_case, data)

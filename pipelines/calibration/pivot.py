@@ -13,6 +13,10 @@ from scipy.optimize import least_squares
 
 from scanmap.errors import ScanmapError
 
+# evaluations of one shape fit (sphere, cylinder axis): probed shapes converge in tens; points metres apart
+# (a typo in a coordinate) made the fits crawl through scipy's defaults (400-2000 evaluations, ~1 s)
+MAX_FIT_NFEV = 100
+
 
 def fit_sphere(p: np.ndarray):
     """Least-squares sphere through points p (n,3), n >= 4: algebraic fit, then geometric refinement.
@@ -33,7 +37,11 @@ def fit_sphere(p: np.ndarray):
     def fun(x):
         return np.linalg.norm(p - x[:3], axis=1) - x[3]
 
-    s = least_squares(fun, np.r_[c0, r0], method="lm")
+    # bounded: a point metres off the others ran 400 steps
+    s = least_squares(fun, np.r_[c0, r0], method="lm", max_nfev=MAX_FIT_NFEV)
+    if s.status <= 0:
+        raise ScanmapError(f"sphere fit: no convergence within {MAX_FIT_NFEV} evaluations; the {len(p)} points "
+                           f"span {float(np.ptp(p, axis=0).max()):.3g} m: check them")
     c, r = s.x[:3], abs(s.x[3])
     return c, float(r), float(np.sqrt(np.mean(fun(np.r_[c, r]) ** 2)))
 

@@ -15,7 +15,7 @@ from scanmap import geometry as g
 from scanmap.errors import ScanmapError
 from scanmap.obstacles import Box, Cylinder, ObstacleScene, Plane, Sphere, validate_scene
 
-from .pivot import fit_sphere
+from .pivot import MAX_FIT_NFEV, fit_sphere
 
 KINDS = {"box": 4, "plane": 3, "sphere": 4, "cylinder": 6}    # smallest number of points per kind
 POINTS_HEADER = ["object", "kind", "x", "y", "z"]
@@ -71,6 +71,11 @@ def sphere_from_points(p: np.ndarray, name: str = "sphere", margin: float = 0.0)
     return Sphere(name, c, r + margin)
 
 
+def _extent(p: np.ndarray) -> float:
+    """Largest side of the bounding box of points (n, 3), in metres."""
+    return float(np.max(p.max(axis=0) - p.min(axis=0)))
+
+
 def _circle2d(q):
     M = np.hstack([2 * q, np.ones((len(q), 1))])
     sol, *_ = np.linalg.lstsq(M, (q ** 2).sum(1), rcond=None)
@@ -96,9 +101,13 @@ def cylinder_from_points(p: np.ndarray, name: str = "cylinder", margin: float = 
             o = c0 + T0[:3, :3] @ np.array([x[2], x[3], 0.0])
             d = p - o
             return np.linalg.norm(d - np.outer(d @ ax, ax), axis=1) - x[4]
-        s = least_squares(fun, np.array([0.0, 0.0, cc[0], cc[1], r]))
-        if best is None or s.cost < best[0]:
+        # bounded: a point metres off the others (a typo) made each axis run scipy's 500 evaluations
+        s = least_squares(fun, np.array([0.0, 0.0, cc[0], cc[1], r]), max_nfev=MAX_FIT_NFEV)
+        if s.status > 0 and (best is None or s.cost < best[0]):
             best = (s.cost, s.x, T0)
+    if best is None:
+        raise ScanmapError(f"cylinder {name!r}: the fit did not converge within {MAX_FIT_NFEV} evaluations from any "
+                           f"axis; its points span {_extent(p):.3g} m: check them")
     _, x, T0 = best
     ax = _unit(np.array([x[0], x[1], 1.0]) @ T0[:3, :3].T, f"cylinder {name!r}")
     o = c0 + T0[:3, :3] @ np.array([x[2], x[3], 0.0])
@@ -121,19 +130,25 @@ def _frame_from_z(z):
 def parse_points_csv(text: str, source: str = "points") -> list[tuple[str, str, np.ndarray]]:
     """``object,kind,x,y,z`` rows (metres, tracking frame), grouped by object in first-seen order.
     Returns [(object, kind, points (n,3))]."""
-    r = csv.reader(io.StringIO(text))
-    header = [h.strip() for h in next(r, [])]
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:       # e.g. a field over csv's 128 KiB limit
+        raise ScanmapError(f"{source}: not a readable CSV: {exc}") from None
+    header = [h.strip() for h in (rows[0] if rows else [])]
     if header[:5] != POINTS_HEADER:
-        raise ScanmapError(f"{source}: header must be {','.join(POINTS_HEADER)}, got {','.join(header)}")
+        # repr: a quote left open makes the header one field holding every line
+        raise ScanmapError(f"{source}: header must be {','.join(POINTS_HEADER)}, got {','.join(header)[:80]!r}")
     groups: dict[str, tuple[str, list]] = {}
-    for lineno, row in enumerate(r, start=2):
+    for lineno, row in enumerate(rows[1:], start=2):
         if not row or not "".join(row).strip():
             continue
         try:
             obj, kind = row[0].strip(), row[1].strip().lower()
             xyz = [float(v) for v in row[2:5]]
+            if len(xyz) != 3:
+                raise ValueError
         except (ValueError, IndexError):
-            raise ScanmapError(f"{source}:{lineno}: bad row {','.join(row)!r}") from None
+            raise ScanmapError(f"{source}:{lineno}: bad row {','.join(row)[:80]!r}") from None
         if kind not in KINDS:
             raise ScanmapError(f"{source}:{lineno}: unknown kind {kind!r} (box, plane, sphere, cylinder)")
         if not np.all(np.isfinite(xyz)):
