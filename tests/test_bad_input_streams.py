@@ -136,14 +136,15 @@ def test_hand_eye_identical_stations_is_an_error(tmp_path, capsys):
         he.check_rotation_spread(T)
 
 
-def _count_residual_evaluations(monkeypatch):
-    from pipelines.calibration import handeye as he
+def _count_residual_evaluations(monkeypatch, *modules):
+    """A list that grows by one at each residual evaluation of ``least_squares`` in ``modules``."""
+    from scipy.optimize import least_squares
     calls = []
 
     def counted(fun, *args, **kw):
         return least_squares(lambda x: (calls.append(1), fun(x))[1], *args, **kw)
-    from scipy.optimize import least_squares
-    monkeypatch.setattr(he, "least_squares", counted)
+    for m in modules:
+        monkeypatch.setattr(m, "least_squares", counted)
     return calls
 
 
@@ -166,7 +167,7 @@ def test_hand_eye_station_metres_off_is_set_aside_in_bounded_work(monkeypatch):
     rows = _seed_rows()
     cols = rows[3].split(",")
     rows[3] = ",".join(cols[:10] + ["393"] + cols[10:])
-    calls = _count_residual_evaluations(monkeypatch)
+    calls = _count_residual_evaluations(monkeypatch, he)
     res = he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
     assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
     assert list(res.outlier) == [False, True, False, False, False, False]
@@ -187,7 +188,7 @@ def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
     for i, z in ((3, "393"), (7, "-250")):
         cols = rows[i].split(",")
         rows[i] = ",".join(cols[:10] + [z] + cols[10:])
-    calls = _count_residual_evaluations(monkeypatch)
+    calls = _count_residual_evaluations(monkeypatch, he)
     with pytest.raises(ScanmapError, match="did not converge") as exc:
         he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
     assert "\n" not in str(exc.value) and "station" in str(exc.value)
@@ -210,13 +211,7 @@ def test_probe_points_far_apart_fail_in_bounded_work(monkeypatch):
     a one-line error naming the shape and the points' extent."""
     from pipelines.calibration import pivot, probe
 
-    calls = []
-
-    def counted(fun, *args, **kw):
-        return least_squares(lambda x: (calls.append(1), fun(x))[1], *args, **kw)
-    from scipy.optimize import least_squares
-    monkeypatch.setattr(probe, "least_squares", counted)
-    monkeypatch.setattr(pivot, "least_squares", counted)
+    calls = _count_residual_evaluations(monkeypatch, probe, pivot)
     post, ball = _post_and_ball()
     assert abs(probe.cylinder_from_points(post).radius - 0.06) < 1e-6      # the good ones still fit
     assert abs(probe.sphere_from_points(ball).radius - 0.1) < 1e-6
