@@ -195,6 +195,35 @@ def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
     assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
 
 
+def test_hand_eye_many_stations_closed_forms_see_a_bounded_subset(monkeypatch):
+    """OpenCV's hand-eye closed forms take every pair of stations: 240 stations cost 2.6 s, 2000 several
+    minutes (a robot logging a station per reading). They now get at most MAX_HAND_EYE_STATIONS evenly
+    spread stations (the refinement uses all); grouping the readings by station is one pass."""
+    import cv2
+
+    from calib_synth import handeye_samples
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    seen = []
+    real = cv2.calibrateHandEye
+
+    def counted(R_g, *args, **kw):
+        seen.append(len(R_g))
+        return real(R_g, *args, **kw)
+    monkeypatch.setattr(cv2, "calibrateHandEye", counted)
+    s, X, _ = handeye_samples(1, n_stations=100, readings=1)
+    stations = he.average_stations(s)
+    res = he.calibrate(stations, HandEyeConfig())
+    assert seen and max(seen) <= he.MAX_HAND_EYE_STATIONS, seen
+    assert len(res.station) == 100 and geometry.pose_error(res.T_tool_tracker, X)[0] < 3e-4
+    monkeypatch.setattr(he, "MAX_HAND_EYE_STATIONS", 100)             # the closed forms on every station
+    full = he.calibrate(stations, HandEyeConfig())
+    assert max(seen) == 100
+    dp, da = geometry.pose_error(res.T_tool_tracker, full.T_tool_tracker)
+    assert dp < 1e-6 and da < 1e-6, (dp, da)        # only the start changed: the same refined answer
+
+
 # ---- probed points ----
 
 def _post_and_ball():

@@ -26,6 +26,8 @@ MIN_ROTATION_SPREAD_DEG = 1.0
 # consistent stations converge in under 15 (tests, bench/eval_calib.py); one station metres off drags the
 # closed form metres away and the robust fit crawls (scipy's default of 1200 took 5 s on 6 stations)
 MAX_REFINE_NFEV = 100
+# stations given to OpenCV's hand-eye closed forms (their work grows with the square of the count)
+MAX_HAND_EYE_STATIONS = 40
 # stations set aside, at most, when the robust refinement does not converge with them (a typo, a reading
 # in mm): each costs one more bounded refinement
 MAX_GROSS_DROPS = 1
@@ -159,11 +161,13 @@ def average_stations(samples: Samples, reject_mm: float | None = 2.0) -> Station
 
     Readings farther than ``reject_mm`` from the station's median tracker position are dropped first (a jump
     during the reading) as long as most readings remain; the spread is measured before that."""
-    order = list(dict.fromkeys(samples.station))
-    ids = np.array(samples.station)
+    rows: dict[str, list[int]] = {}          # one pass: a comparison per station was quadratic in the rows
+    for i, s in enumerate(samples.station):
+        rows.setdefault(s, []).append(i)
+    order = list(rows)
     A, B, n, sm, sd = [], [], [], [], []
     for s in order:
-        idx = np.flatnonzero(ids == s)
+        idx = np.array(rows[s])
         p = samples.T_vr_tracker[idx, :3, 3]
         dmed = np.linalg.norm(p - np.median(p, axis=0), axis=1)
         keep = idx
@@ -217,8 +221,11 @@ def closed_form(T_base_tool: np.ndarray, T_vr_tracker: np.ndarray, method: str =
         Y = g.invert(g.make_T(np.asarray(R_bw), np.asarray(t_bw).ravel()))
         X = g.invert(g.make_T(np.asarray(R_gc), np.asarray(t_gc).ravel()))
     elif method in _HAND_EYE:
-        Rg, tg = _cv_lists(T_base_tool)
-        Rt, tt = _cv_lists(g.invert(T_vr_tracker))
+        # OpenCV's hand-eye methods take every pair of stations (240 stations: 2.6 s, 2000: minutes); the
+        # closed form is the refinement's start, so evenly spread stations are enough
+        k = np.unique(np.linspace(0, n - 1, min(n, MAX_HAND_EYE_STATIONS)).round().astype(int))
+        Rg, tg = _cv_lists(T_base_tool[k])
+        Rt, tt = _cv_lists(g.invert(T_vr_tracker[k]))
         R_cg, t_cg = cv2.calibrateHandEye(Rg, tg, Rt, tt, method=getattr(cv2, _HAND_EYE[method]))
         X = g.make_T(np.asarray(R_cg), np.asarray(t_cg).ravel())
         Y = g.average_poses(T_base_tool @ X[None] @ g.invert(T_vr_tracker))
