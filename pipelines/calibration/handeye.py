@@ -24,8 +24,9 @@ from scanmap.safeio import MAX_COORD_M
 MIN_ROTATION_SPREAD_DEG = 1.0
 # evaluations of one refinement (scipy's count, the numerical Jacobian's 12 more per step not included):
 # consistent stations converge in under 15 (tests, bench/eval_calib.py); one station metres off drags the
-# closed form metres away and the robust fit crawls (scipy's default of 1200 took 5 s on 6 stations)
-MAX_REFINE_NFEV = 100
+# closed form metres away and the robust fit crawls (scipy's default of 1200 took 5 s on 6 stations).
+# 60 on 6 stations: 0.25-0.45 s CPU (idle to loaded machine), three refinements at most per calibration
+MAX_REFINE_NFEV = 60
 # stations given to OpenCV's hand-eye closed forms (their work grows with the square of the count)
 MAX_HAND_EYE_STATIONS = 40
 # stations set aside, at most, when the robust refinement does not converge with them (a typo, a reading
