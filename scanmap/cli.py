@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except ScanmapError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        # one line whatever a message carries (library messages are one line; the fuzz tests check them)
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except MemoryError:
         if args.debug:

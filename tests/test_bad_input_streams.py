@@ -118,6 +118,21 @@ def test_hand_eye_huge_field_huge_quaternion_huge_position(tmp_path, capsys):
         cli_error(capsys, ["calibrate", "hand-eye", _he_csv(tmp_path, rows), "-o", tmp_path / "c.json"])
 
 
+def test_hand_eye_header_inside_an_open_quote_is_one_line(tmp_path, capsys):
+    """Hand-eye fuzz: a quote before the header made the header one field holding every line of the file,
+    and the 'header lacks column' message held them all. The CLI folds any error message to one line too."""
+    from pipelines.calibration import handeye as he
+
+    text = '"' + "\n".join(_seed_rows()) + "\n"
+    with pytest.raises(ScanmapError, match="header lacks column 'station'") as exc:
+        he.parse_samples_csv(text, "q.csv")
+    assert "\n" not in str(exc.value) and len(str(exc.value)) < 300
+    f = tmp_path / "q.csv"
+    f.write_text(text)
+    err = cli_error(capsys, ["calibrate", "hand-eye", f, "-o", tmp_path / "c.json"])
+    assert not any(line.startswith("0,0.33") for line in err.splitlines()), err
+
+
 def test_hand_eye_identical_stations_is_an_error(tmp_path, capsys):
     from calib_synth import handeye_samples
     from pipelines.calibration import handeye as he

@@ -119,7 +119,8 @@ def parse_samples_csv(text: str, source: str = "samples") -> Samples:
         raise ScanmapError(f"{source}: empty file") from None
     missing = [h for h in SAMPLES_HEADER if h not in header]
     if missing:
-        raise ScanmapError(f"{source}: header lacks column {missing[0]!r} (got {','.join(header)})")
+        # repr: a quote left open makes the header one field holding every line
+        raise ScanmapError(f"{source}: header lacks column {missing[0]!r} (got {','.join(header)[:200]!r})")
     col = {h: header.index(h) for h in SAMPLES_HEADER}
     stations, vals = [], []
     for lineno, row in enumerate(reader, start=2):
