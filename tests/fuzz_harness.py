@@ -26,6 +26,49 @@ MAX_BYTES = 500e6
 SAFETY_NET_BYTES = 3e9                   # address space above the start: a regression is a MemoryError, not the OOM killer
 
 
+def _rss_peak_available() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+# a case's memory: the growth of the process's peak resident set (Linux resets the peak through
+# clear_refs), which counts C allocations (OpenCV, Open3D) too and costs nothing; tracemalloc where that
+# is not available or SCANMAP_FUZZ_TRACEMALLOC=1 (it hooks every allocation: 3-4x on scipy's fits)
+USE_RSS = os.environ.get("SCANMAP_FUZZ_TRACEMALLOC") != "1" and _rss_peak_available()
+
+
+def _status_kb(*keys: str) -> list[int]:
+    vals = dict.fromkeys(keys, 0)
+    for line in open("/proc/self/status"):
+        k = line.split(":", 1)[0]
+        if k in vals:
+            vals[k] = int(line.split()[1])
+    return [vals[k] for k in keys]
+
+
+class _Memory:
+    """Peak bytes a block adds to the process (RSS growth) or allocates (tracemalloc)."""
+
+    def start(self):
+        if USE_RSS:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")                 # VmHWM := VmRSS
+            self.rss0 = _status_kb("VmRSS")[0]
+        else:
+            tracemalloc.start()
+
+    def stop(self) -> float:
+        if USE_RSS:
+            return max(0, _status_kb("VmHWM")[0] - self.rss0) * 1024.0
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return float(peak)
+
+
 def fuzz_settings(ci_examples: int = 40, slow_examples: int = 10_000):
     slow_examples = int(os.environ.get("SCANMAP_FUZZ_EXAMPLES", slow_examples))
     return settings(max_examples=slow_examples if SLOW else ci_examples, derandomize=True, deadline=None,
@@ -43,7 +86,7 @@ _WARM: set[str] = set()
 
 
 def run_case(name: str, fn, *args):
-    """Run ``fn(*args)``: a clean result or a ScanmapError passes; time and traced memory are bounded (a
+    """Run ``fn(*args)``: a clean result or a ScanmapError passes; its time and memory are bounded (a
     case slow under tracemalloc is timed again without it)."""
     if name not in _WARM:
         _WARM.add(name)       # the first call imports scipy, OpenCV, ...: not the parser's own time
@@ -51,7 +94,8 @@ def run_case(name: str, fn, *args):
             fn(*args)
         except ScanmapError:
             pass
-    tracemalloc.start()
+    mem = _Memory()
+    mem.start()
     t0, c0 = time.perf_counter(), time.process_time()
     outcome = "clean"
     try:
@@ -67,11 +111,10 @@ def run_case(name: str, fn, *args):
         # the case's own time: wall-clock on a loaded machine counts other processes, CPU time counts
         # BLAS threads; the smaller of the two is what the parser itself cost
         dt = min(wall, cpu)
-        peak = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
+        peak = mem.stop()
         s = STATS[name]
         s["max_traced_s"] = max(s["max_traced_s"], dt)
-        if dt > MAX_SECONDS / 4 and not outcome.startswith("other"):
+        if not USE_RSS and dt > MAX_SECONDS / 4 and not outcome.startswith("other"):
             # tracemalloc hooks every allocation (3-4x on scipy's fits, measured): the time that counts
             # is the parser's own, so a slow case is timed again untraced
             dt = min(dt, _untraced_time(fn, args))
@@ -89,7 +132,7 @@ def run_case(name: str, fn, *args):
         if SLOW and dt > MAX_SECONDS / 2:
             _keep_slow_case(name, dt, args)
     assert dt <= MAX_SECONDS, f"{name}: one case took {dt:.2f} s (limit {MAX_SECONDS} s)"
-    assert peak <= MAX_BYTES, f"{name}: one case allocated {peak / 1e6:.0f} MB (limit {MAX_BYTES / 1e6:.0f} MB)"
+    assert peak <= MAX_BYTES, f"{name}: one case took {peak / 1e6:.0f} MB (limit {MAX_BYTES / 1e6:.0f} MB)"
 
 
 def _untraced_time(fn, args) -> float:
@@ -124,7 +167,8 @@ def write_report(path: str | None = None) -> None:
         except ValueError:
             old = {}
     for name, s in STATS.items():
-        old[name] = {**s, "errors": dict(s["errors"]), "mean_s": s["total_s"] / max(1, s["cases"])}
+        old[name] = {**s, "errors": dict(s["errors"]), "mean_s": s["total_s"] / max(1, s["cases"]),
+                     "memory": "peak RSS growth" if USE_RSS else "tracemalloc peak"}
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         json.dump(old, f, indent=1, sort_keys=True)

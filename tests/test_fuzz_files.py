@@ -145,3 +145,17 @@ def _probe_case(data: bytes):
 @given(mutated([_probe_seed()], max_ops=10))
 def test_fuzz_probe_points_csv(data):
     run_case("probe points csv", _probe_case, data)
+
+
+def test_harness_bounds_a_case_that_allocates_too_much(monkeypatch):
+    """The harness itself: a case over the memory bound fails whichever way memory is measured (the
+    growth of the peak resident set counts numpy's and C libraries' allocations, tracemalloc numpy's)."""
+    import fuzz_harness
+
+    monkeypatch.setattr(fuzz_harness, "MAX_BYTES", 50e6)
+    for rss in {fuzz_harness.USE_RSS, False}:
+        monkeypatch.setattr(fuzz_harness, "USE_RSS", rss)
+        with pytest.raises(AssertionError, match="one case took"):
+            run_case("harness self-test", lambda: np.ones(10_000_000).sum())       # 80 MB, touched
+        run_case("harness self-test", lambda: np.ones(1000).sum())
+    fuzz_harness.STATS.pop("harness self-test", None)
