@@ -18,6 +18,11 @@ from scanmap.errors import ScanmapError
 MAX_FIT_NFEV = 100
 
 
+def extent_m(p: np.ndarray) -> float:
+    """Largest side of the bounding box of points (n, 3), in metres (said when a fit fails)."""
+    return float(np.max(p.max(axis=0) - p.min(axis=0)))
+
+
 def fit_sphere(p: np.ndarray):
     """Least-squares sphere through points p (n,3), n >= 4: algebraic fit, then geometric refinement.
 
@@ -41,7 +46,7 @@ def fit_sphere(p: np.ndarray):
     s = least_squares(fun, np.r_[c0, r0], method="lm", max_nfev=MAX_FIT_NFEV)
     if s.status <= 0:
         raise ScanmapError(f"sphere fit: no convergence within {MAX_FIT_NFEV} evaluations; the {len(p)} points "
-                           f"span {float(np.ptp(p, axis=0).max()):.3g} m: check them")
+                           f"span {extent_m(p):.3g} m: check them")
     c, r = s.x[:3], abs(s.x[3])
     return c, float(r), float(np.sqrt(np.mean(fun(np.r_[c, r]) ** 2)))
 

@@ -15,7 +15,7 @@ from scanmap import geometry as g
 from scanmap.errors import ScanmapError
 from scanmap.obstacles import Box, Cylinder, ObstacleScene, Plane, Sphere, validate_scene
 
-from .pivot import MAX_FIT_NFEV, fit_sphere
+from .pivot import MAX_FIT_NFEV, extent_m, fit_sphere
 
 KINDS = {"box": 4, "plane": 3, "sphere": 4, "cylinder": 6}    # smallest number of points per kind
 POINTS_HEADER = ["object", "kind", "x", "y", "z"]
@@ -71,11 +71,6 @@ def sphere_from_points(p: np.ndarray, name: str = "sphere", margin: float = 0.0)
     return Sphere(name, c, r + margin)
 
 
-def _extent(p: np.ndarray) -> float:
-    """Largest side of the bounding box of points (n, 3), in metres."""
-    return float(np.max(p.max(axis=0) - p.min(axis=0)))
-
-
 def _circle2d(q):
     M = np.hstack([2 * q, np.ones((len(q), 1))])
     sol, *_ = np.linalg.lstsq(M, (q ** 2).sum(1), rcond=None)
@@ -107,7 +102,7 @@ def cylinder_from_points(p: np.ndarray, name: str = "cylinder", margin: float = 
             best = (s.cost, s.x, T0)
     if best is None:
         raise ScanmapError(f"cylinder {name!r}: the fit did not converge within {MAX_FIT_NFEV} evaluations from any "
-                           f"axis; its points span {_extent(p):.3g} m: check them")
+                           f"axis; its points span {extent_m(p):.3g} m: check them")
     _, x, T0 = best
     ax = _unit(np.array([x[0], x[1], 1.0]) @ T0[:3, :3].T, f"cylinder {name!r}")
     o = c0 + T0[:3, :3] @ np.array([x[2], x[3], 0.0])
