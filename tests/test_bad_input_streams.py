@@ -193,9 +193,10 @@ def test_hand_eye_station_metres_off_is_set_aside_in_bounded_work(monkeypatch):
     assert dp < 1e-5 and da < 1e-4, (dp, da)      # metres, radians: the least-squares tolerance
 
 
-def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
+def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch, recwarn):
     """Two stations far off (a quarter of six allows one to be set aside): a one-line error naming the
-    worst station after a bounded amount of work, not a fit that crawls or an answer metres off."""
+    worst station after a bounded amount of work, not a fit that crawls or an answer metres off (and no
+    numpy RuntimeWarning from a closed form that fails on it: the CLI would print it over two lines)."""
     from pipelines.calibration import handeye as he
     from scanmap.config import HandEyeConfig
 
@@ -208,6 +209,7 @@ def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch):
         he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
     assert "\n" not in str(exc.value) and "station" in str(exc.value)
     assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in recwarn]
 
 
 def test_hand_eye_many_stations_closed_forms_see_a_bounded_subset(monkeypatch):

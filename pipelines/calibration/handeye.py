@@ -247,7 +247,9 @@ def best_closed_form(T_base_tool, T_vr_tracker, methods=CLOSED_FORM_METHODS, sig
     best = None
     for m in methods:
         try:
-            X, Y = closed_form(T_base_tool, T_vr_tracker, m)
+            # a method that fails on degenerate input yields NaN (checked in closed_form): no numpy warning
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                X, Y = closed_form(T_base_tool, T_vr_tracker, m)
         except Exception as exc:  # an OpenCV method failing on degenerate input must not stop the others
             warn(f"hand-eye closed form {m} failed: {exc}")
             continue
