@@ -118,6 +118,21 @@ def test_hand_eye_huge_field_huge_quaternion_huge_position(tmp_path, capsys):
         cli_error(capsys, ["calibrate", "hand-eye", _he_csv(tmp_path, rows), "-o", tmp_path / "c.json"])
 
 
+def test_hand_eye_header_inside_an_open_quote_is_one_line(tmp_path, capsys):
+    """Hand-eye fuzz: a quote before the header made the header one field holding every line of the file,
+    and the 'header lacks column' message held them all. The CLI folds any error message to one line too."""
+    from pipelines.calibration import handeye as he
+
+    text = '"' + "\n".join(_seed_rows()) + "\n"
+    with pytest.raises(ScanmapError, match="header lacks column 'station'") as exc:
+        he.parse_samples_csv(text, "q.csv")
+    assert "\n" not in str(exc.value) and len(str(exc.value)) < 300
+    f = tmp_path / "q.csv"
+    f.write_text(text)
+    err = cli_error(capsys, ["calibrate", "hand-eye", f, "-o", tmp_path / "c.json"])
+    assert not any(line.startswith("0,0.33") for line in err.splitlines()), err
+
+
 def test_hand_eye_identical_stations_is_an_error(tmp_path, capsys):
     from calib_synth import handeye_samples
     from pipelines.calibration import handeye as he
@@ -134,6 +149,135 @@ def test_hand_eye_identical_stations_is_an_error(tmp_path, capsys):
     T[:, :3, :3] = Rotation.from_rotvec(np.outer(np.linspace(0, 1, 10), [0, 0, 1])).as_matrix() @ T[0, :3, :3]
     with pytest.raises(ScanmapError, match="one axis"):
         he.check_rotation_spread(T)
+
+
+def _count_residual_evaluations(monkeypatch, *modules):
+    """A list that grows by one at each residual evaluation of ``least_squares`` in ``modules``."""
+    from scipy.optimize import least_squares
+    calls = []
+
+    def counted(fun, *args, **kw):
+        return least_squares(lambda x: (calls.append(1), fun(x))[1], *args, **kw)
+    for m in modules:
+        monkeypatch.setattr(m, "least_squares", counted)
+    return calls
+
+
+def _seed_rows():
+    from calib_synth import handeye_samples
+    from pipelines.calibration import handeye as he
+
+    s, _, _ = handeye_samples(5, n_stations=6, readings=2)       # the hand-eye fuzz seed
+    return he.format_samples_csv(s).splitlines()
+
+
+def test_hand_eye_station_metres_off_is_set_aside_in_bounded_work(monkeypatch):
+    """The slow hand-eye fuzz case: a field ``393`` inserted into station 1's first reading (tracker_tz =
+    393 m, its quaternion shifted). The closed forms land 23-126 m off; the robust refinement then crawled
+    for 1200 evaluations plus 12 per Jacobian (~15000 residuals, 5.5 s CPU) without converging. Now at most
+    MAX_REFINE_NFEV per refinement, the station is set aside and the answer is the one without it."""
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    rows = _seed_rows()
+    cols = rows[3].split(",")
+    rows[3] = ",".join(cols[:10] + ["393"] + cols[10:])
+    calls = _count_residual_evaluations(monkeypatch, he)
+    res = he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
+    assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
+    assert list(res.outlier) == [False, True, False, False, False, False]
+    assert any("station 1 excluded" in n and "did not converge" in n for n in res.notes), res.notes
+    clean = [r for r in _seed_rows() if not r.startswith("1,")]
+    ref = he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(clean) + "\n")), HandEyeConfig())
+    dp, da = geometry.pose_error(res.T_tool_tracker, ref.T_tool_tracker)
+    assert dp < 1e-5 and da < 1e-4, (dp, da)      # metres, radians: the least-squares tolerance
+
+
+def test_hand_eye_refinement_that_does_not_converge_is_an_error(monkeypatch, recwarn):
+    """Two stations far off (a quarter of six allows one to be set aside): a one-line error naming the
+    worst station after a bounded amount of work, not a fit that crawls or an answer metres off (and no
+    numpy RuntimeWarning from a closed form that fails on it: the CLI would print it over two lines)."""
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    rows = _seed_rows()
+    for i, z in ((3, "393"), (7, "-250")):
+        cols = rows[i].split(",")
+        rows[i] = ",".join(cols[:10] + [z] + cols[10:])
+    calls = _count_residual_evaluations(monkeypatch, he)
+    with pytest.raises(ScanmapError, match="did not converge") as exc:
+        he.calibrate(he.average_stations(he.parse_samples_csv("\n".join(rows) + "\n")), HandEyeConfig())
+    assert "\n" not in str(exc.value) and "station" in str(exc.value)
+    assert len(calls) <= (he.MAX_GROSS_DROPS + 2) * 13 * he.MAX_REFINE_NFEV, len(calls)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in recwarn]
+
+
+def test_hand_eye_many_stations_closed_forms_see_a_bounded_subset(monkeypatch):
+    """OpenCV's hand-eye closed forms take every pair of stations: 240 stations cost 2.6 s, 2000 several
+    minutes (a robot logging a station per reading). They now get at most MAX_HAND_EYE_STATIONS evenly
+    spread stations (the refinement uses all); grouping the readings by station is one pass."""
+    import cv2
+
+    from calib_synth import handeye_samples
+    from pipelines.calibration import handeye as he
+    from scanmap.config import HandEyeConfig
+
+    seen = []
+    real = cv2.calibrateHandEye
+
+    def counted(R_g, *args, **kw):
+        seen.append(len(R_g))
+        return real(R_g, *args, **kw)
+    monkeypatch.setattr(cv2, "calibrateHandEye", counted)
+    s, X, _ = handeye_samples(1, n_stations=100, readings=1)
+    stations = he.average_stations(s)
+    res = he.calibrate(stations, HandEyeConfig())
+    assert seen and max(seen) <= he.MAX_HAND_EYE_STATIONS, seen
+    assert len(res.station) == 100 and geometry.pose_error(res.T_tool_tracker, X)[0] < 3e-4
+    monkeypatch.setattr(he, "MAX_HAND_EYE_STATIONS", 100)             # the closed forms on every station
+    full = he.calibrate(stations, HandEyeConfig())
+    assert max(seen) == 100
+    dp, da = geometry.pose_error(res.T_tool_tracker, full.T_tool_tracker)
+    assert dp < 1e-6 and da < 1e-6, (dp, da)        # only the start changed: the same refined answer
+
+
+# ---- probed points ----
+
+def _post_and_ball():
+    ang = np.radians([0, 90, 180, 270, 45, 135, 225, 315])
+    post = np.c_[0.06 * np.cos(ang), 0.06 * np.sin(ang), np.r_[np.full(4, -0.4), np.full(4, 0.35)]] + [1.0, 0.5, 0.6]
+    d = np.random.default_rng(4).normal(size=(8, 3))
+    return post, [0.3, 0.3, 1.0] + 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_probe_points_far_apart_fail_in_bounded_work(monkeypatch):
+    """Probe fuzz: one coordinate's leading digits lost or gained (``2426`` for ``0.542426``, ``7106`` for
+    ``0.907106``) made the cylinder fit run scipy's 500 evaluations from each of its three axes, the sphere
+    fit 400 (1.3 s CPU alone, 14 s under the fuzz harness's tracemalloc). Now MAX_FIT_NFEV per fit, then
+    a one-line error naming the shape and the points' extent."""
+    from pipelines.calibration import pivot, probe
+
+    calls = _count_residual_evaluations(monkeypatch, probe, pivot)
+    post, ball = _post_and_ball()
+    assert abs(probe.cylinder_from_points(post).radius - 0.06) < 1e-6      # the good ones still fit
+    assert abs(probe.sphere_from_points(ball).radius - 0.1) < 1e-6
+    post[7, 1], ball[2, 2] = 2426.0, 7106.0
+    calls.clear()
+    with pytest.raises(ScanmapError, match="cylinder 'post': the fit did not converge .* span 2.43e\\+03 m"):
+        probe.cylinder_from_points(post, "post")
+    assert len(calls) <= 3 * 6 * pivot.MAX_FIT_NFEV, len(calls)        # 3 axes, 5 parameters + 1 per step
+    calls.clear()
+    with pytest.raises(ScanmapError, match="sphere fit: no convergence .* span 7.11e\\+03 m"):
+        probe.sphere_from_points(ball)
+    assert len(calls) <= 5 * pivot.MAX_FIT_NFEV, len(calls)             # 4 parameters + 1 per step
+
+
+def test_probe_row_with_two_coordinates_is_a_bad_row():
+    """Probe fuzz: ``wall,plane,0.0,0.0`` (a field lost) reached np.array of ragged rows (ValueError)."""
+    from pipelines.calibration.probe import parse_points_csv
+
+    with pytest.raises(ScanmapError, match="points:3: bad row 'wall,plane,0.0,0.0'"):
+        parse_points_csv("object,kind,x,y,z\nwall,plane,2,0,0\nwall,plane,0.0,0.0\n", "points")
 
 
 # ---- Lighthouse ----
