@@ -1,8 +1,5 @@
 """`scanmap record --reference SERIAL`: a second, static tracker into poses_reference.csv (issue 20),
 against the peers the record tests use: the simulated tracker, the DIY receiver over a pty, a capture."""
-import os
-import threading
-import time
 
 import numpy as np
 import pytest
