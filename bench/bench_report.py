@@ -2,7 +2,7 @@
 
 Prints the CPU seconds of write_html (pictures + 3D view + template, imports excluded), the page size,
 and, when a headless Chromium is installed, the browser's CPU seconds for the page against a blank page
-and against a page of plotly.js alone with a 2-point 3D scatter (the same machine, the same run: the
+and against a page of the 3D view alone with 2 points and a box (the same machine, the same run: the
 ratios are the figures that carry to other machines), and the page's own time to its drawn 3D view
 (data-render-ms). Targets (#16): report stage <= 3 s, page < 10 MB for a 500,000-point map, 3D view
 drawn in < 3 s.
@@ -66,16 +66,18 @@ def browser(page: Path) -> tuple[float, str]:
     return _children_cpu() - c0, r.stdout
 
 
-def _plotly_only(path: Path) -> Path:
-    """A page with plotly.js inlined and a 2-point 3D scatter: what any page with a WebGL plotly view
-    costs, so the report's own share (its data) is page minus this."""
-    import plotly.graph_objects as go
+def _view_only(path: Path) -> Path:
+    """A page with only the 3D view of two points and one box: what any page with this WebGL view costs
+    (three.js parsed, a context, a first frame), so the report's own share is page minus this."""
+    from types import SimpleNamespace
 
-    from pipelines.report_view3d import plotly_script
+    from pipelines.report_view3d import view3d_div
+    from scanmap.obstacles import Box
 
-    fig = go.Figure(go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1], mode="markers"))
-    path.write_text("<html><body>" + plotly_script() + fig.to_html(full_html=False, include_plotlyjs=False)
-                    + "</body></html>")
+    box = Box("b", np.eye(4), np.ones(3))
+    view = SimpleNamespace(points_F=np.array([[0.0, 0, 0], [1, 1, 1]]), boxes=[box], boxes_F=[box.corners()],
+                           cams_F=np.zeros((1, 3)), cam_t=np.zeros(1), corr_mm=np.zeros(1))
+    path.write_text("<html><body>" + view3d_div(view) + "</body></html>")
     return path
 
 
@@ -93,7 +95,6 @@ def main() -> None:
         out = tmp
         report = synthetic_result(out)
     import matplotlib  # noqa: F401  (imports are not the stage's cost)
-    import plotly.graph_objects  # noqa: F401
 
     c0 = time.process_time()
     write_html(out, report)
@@ -102,10 +103,10 @@ def main() -> None:
     if any(shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")):
         (tmp / "blank.html").write_text("<html><body>blank</body></html>")
         blank_cpu, _ = browser(tmp / "blank.html")
-        plotly_cpu, _ = browser(_plotly_only(tmp / "plotly_only.html"))
+        view_cpu, _ = browser(_view_only(tmp / "view_only.html"))
         page_cpu, dom = browser(out / "report.html")
         m = re.search(r'data-render-ms="(\d+)"', dom)
-        figures.update(browser_cpu_blank_s=round(blank_cpu, 2), browser_cpu_plotly_only_s=round(plotly_cpu, 2),
+        figures.update(browser_cpu_blank_s=round(blank_cpu, 2), browser_cpu_view_only_s=round(view_cpu, 2),
                        browser_cpu_page_s=round(page_cpu, 2),
                        browser_cpu_ratio=round(page_cpu / max(blank_cpu, 1e-3), 2),
                        render_ms=int(m.group(1)) if m else None,

@@ -3,7 +3,7 @@
 Rendered from the result folder alone (map.ply, camera_poses.txt, obstacles.json, report.json and,
 when a truth was scored, evaluation.json), so it can be rebuilt after the reconstruction, e.g. once
 the evaluation exists: a jinja2 template (templates/report.html.j2), matplotlib pictures in the floor
-frame (z up from the fitted floor) and an interactive 3D view (plotly, its JavaScript embedded so the
+frame (z up from the fitted floor) and an interactive 3D view (three.js, vendored and embedded so the
 page works offline) of the decimated map, the boxes and the camera path.
 """
 from __future__ import annotations

@@ -1,22 +1,26 @@
-"""The report's interactive 3D view: decimated map, boxes and camera path in the floor frame, as a
-plotly div with plotly.js embedded (the page works without a network). Arrays go in as float32 numpy
-so plotly writes them as compact typed arrays.
+"""The report's interactive 3D view: decimated map, boxes and camera path in the floor frame, drawn with
+three.js (r149, vendored in ``assets/``, MIT) inlined in the page, so it works without a network.
 
-plotly.js is the gl3d partial bundle vendored in ``assets/`` (npm ``plotly.js-gl3d-dist-min``, MIT,
-scatter3d and mesh3d among its traces): 1.75 MB where the plotly package's full bundle is 4.8 MB, and
-the browser parses and compiles only that (less page weight, a faster first draw). It is used only when
-its version is the plotly.js the installed plotly package writes figures for; otherwise the full bundle.
+Why three.js and not plotly (which drew this view until session 5): on software WebGL (SwiftShader:
+headless Chromium, a VM, a browser without a GPU) plotly's gl3d scene held the page for 2.5 s before its
+first frame even for two points; this view needs four shader programs and draws in about half a second.
+Arrays travel as base64 float32 / uint8; colours are computed here with matplotlib's colormaps (those of
+the pictures), and the colour bars are CSS gradients of the same maps.
 """
 from __future__ import annotations
 
+import base64
 import functools
+import json
 import re
 from pathlib import Path
 
 import numpy as np
 
-GL3D_BUNDLE = Path(__file__).with_name("assets") / "plotly-gl3d.min.js"
-
+ASSETS = Path(__file__).with_name("assets")
+THREE_JS = ASSETS / "three.min.js"             # three.js r149 UMD build (window.THREE)
+ORBIT_JS = ASSETS / "OrbitControls.js"         # r149 examples/jsm/controls: an ES module importing 'three'
+VIEW_JS = ASSETS / "view3d.js"                 # ours: builds the scene from the page's data
 _EDGES = np.array([(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)])
 # the 12 triangles of a box over Box.corners()' order (x, y, z each -/+ with z fastest)
 _FACES = np.array([(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1),
@@ -41,85 +45,84 @@ def decimate(points: np.ndarray, target: int) -> np.ndarray:
         cell *= max(1.05, np.sqrt(len(first) / target))
 
 
-def _box_traces(go, boxes, boxes_F: list) -> list:
-    if not boxes_F:
-        return []
-    C = np.array(boxes_F, dtype=np.float32)           # (k, 8, 3)
-    k = len(C)
-    faces = (_FACES[None] + 8 * np.arange(k)[:, None, None]).reshape(-1, 3)
-    V = C.reshape(-1, 3)
-    mesh = go.Mesh3d(x=V[:, 0], y=V[:, 1], z=V[:, 2], i=faces[:, 0], j=faces[:, 1], k=faces[:, 2],
-                     color="firebrick", opacity=0.18, name="boxes", hoverinfo="skip", showlegend=True,
-                     flatshading=True)
-    seg = C[:, _EDGES]                                  # (k, 12, 2, 3)
-    gap = np.full((k, 12, 1, 3), np.nan, np.float32)
-    L = np.concatenate([seg, gap], axis=2).reshape(-1, 3)
-    lines = go.Scatter3d(x=L[:, 0], y=L[:, 1], z=L[:, 2], mode="lines", line=dict(color="firebrick", width=2),
-                         name="box edges", hoverinfo="skip", showlegend=False)
-    centres = C.mean(axis=1)
-    text = [f"{b.name}<br>{b.size[0]:.2f} x {b.size[1]:.2f} x {b.size[2]:.2f} m" for b in boxes]
-    labels = go.Scatter3d(x=centres[:, 0], y=centres[:, 1], z=centres[:, 2], mode="markers", text=text,
-                          hoverinfo="text", marker=dict(size=2, color="firebrick"), name="box centres")
-    return [mesh, lines, labels]
+def _b64(a: np.ndarray, dtype) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode("ascii")
 
 
-def view3d_figure(view, max_points: int = 30_000):
-    import plotly.graph_objects as go
+def _colours(values: np.ndarray, cmap: str, vmin: float, vmax: float) -> np.ndarray:
+    """(n, 3) uint8 RGB of `values` on matplotlib's `cmap` over [vmin, vmax]."""
+    import matplotlib
 
+    t = np.clip((np.asarray(values, float) - vmin) / max(vmax - vmin, 1e-9), 0.0, 1.0)
+    return (matplotlib.colormaps[cmap](np.nan_to_num(t))[:, :3] * 255).round().astype(np.uint8)
+
+
+def _colour_bar(cmap: str, title: str, vmin: float, vmax: float) -> dict:
+    stops = _colours(np.linspace(0, 1, 11), cmap, 0.0, 1.0)
+    return {"title": title, "min": float(vmin), "max": float(vmax),
+            "css": "linear-gradient(to top, " + ", ".join(f"rgb({r},{g},{b})" for r, g, b in stops) + ")"}
+
+
+def view3d_data(view, max_points: int = 30_000) -> dict:
+    """The view's arrays and labels, JSON-ready: points (decimated) coloured by height, box corners with
+    their names and sizes, the camera path coloured by its correction."""
     keep = decimate(view.points_F, max_points)
-    P = view.points_F[keep].astype(np.float32)
-    traces = [go.Scatter3d(
-        x=P[:, 0], y=P[:, 1], z=P[:, 2], mode="markers", name=f"map ({len(P):,} of {len(view.points_F):,} points)",
-        hoverinfo="skip", marker=dict(size=1.5, color=P[:, 2], colorscale="Viridis",
-                                      colorbar=dict(title=dict(text="map height [m]"), x=1.0, len=0.45, y=0.75)))]
-    traces += _box_traces(go, view.boxes, view.boxes_F)
-    if len(view.cams_F):
-        c = view.cams_F.astype(np.float32)
-        traces.append(go.Scatter3d(
-            x=c[:, 0], y=c[:, 1], z=c[:, 2], mode="lines+markers", name="camera path",
-            text=[f"t = {t:.2f} s, correction {m:.1f} mm" for t, m in zip(view.cam_t - view.cam_t[0], view.corr_mm)],
-            hoverinfo="text", line=dict(color="gray", width=2),
-            marker=dict(size=3, color=view.corr_mm.astype(np.float32), colorscale="Plasma", cmin=0,
-                        cmax=max(1.0, float(np.nanmax(view.corr_mm))) if len(view.corr_mm) else 1.0,
-                        colorbar=dict(title=dict(text="camera correction [mm]"), x=1.0, len=0.45, y=0.25))))
-    fig = go.Figure(traces)
-    fig.update_layout(height=720, margin=dict(l=0, r=0, t=30, b=0), legend=dict(x=0, y=1),
-                      scene=dict(aspectmode="data", xaxis_title="x [m]", yaxis_title="y [m]", zaxis_title="z [m]"),
-                      title=dict(text="floor frame: z up from the fitted floor", font=dict(size=13)))
-    return fig
-
-
-# runs after Plotly.newPlot resolves: marks the div so a headless browser (and the test) can tell a
-# drawn WebGL scene from plotly's "WebGL is not supported" fallback, with the time it took
-_MARK_RENDERED = ("var el = document.getElementById('{plot_id}');"
-                  "el.dataset.renderMs = Math.round(performance.now());"
-                  "el.dataset.rendered = el.querySelector('.gl-container canvas') ? 'webgl' : 'no-webgl';")
-
-
-def bundle_version(js_head: str) -> str | None:
-    """The version in a plotly.js bundle's banner (``* plotly.js (gl3d - minified) v4.1.1``), or None."""
-    m = re.search(r"plotly\.js(?: \([^)]*\))? v(\d+\.\d+\.\d+)", js_head)
-    return m.group(1) if m else None
+    P = np.asarray(view.points_F, float)[keep]
+    z0, z1 = (float(P[:, 2].min()), float(P[:, 2].max())) if len(P) else (0.0, 1.0)
+    C = np.array(view.boxes_F, dtype=np.float32).reshape(-1, 8, 3)
+    cams = np.asarray(view.cams_F, float).reshape(-1, 3)
+    corr = np.nan_to_num(np.asarray(view.corr_mm, float))
+    cmax = max(1.0, float(corr.max())) if len(corr) else 1.0
+    t = np.asarray(view.cam_t, float)
+    return {
+        "points": _b64(P, np.float32), "point_rgb": _b64(_colours(P[:, 2], "viridis", z0, z1), np.uint8),
+        "n_points": int(len(P)), "n_map": int(len(view.points_F)),
+        "boxes": _b64(C, np.float32), "n_boxes": int(len(C)),
+        "box_text": [f"{b.name}: {b.size[0]:.2f} x {b.size[1]:.2f} x {b.size[2]:.2f} m" for b in view.boxes],
+        "edges": _EDGES.tolist(), "faces": _FACES.tolist(),
+        "cams": _b64(cams, np.float32), "cam_rgb": _b64(_colours(corr, "plasma", 0.0, cmax), np.uint8),
+        "cam_text": [f"t = {s:.2f} s, correction {m:.1f} mm" for s, m in zip(t - (t[0] if len(t) else 0), corr)],
+        "bars": [_colour_bar("viridis", "map height [m]", z0, z1),
+                 _colour_bar("plasma", "camera correction [mm]", 0.0, cmax)],
+    }
 
 
 @functools.lru_cache(maxsize=1)
-def plotly_script() -> str:
-    """``<script>`` elements defining ``window.Plotly``: the vendored gl3d bundle when its version is the
-    one the plotly package targets, else the package's full bundle."""
-    from plotly.offline import get_plotlyjs, get_plotlyjs_version
+def _scripts() -> str:
+    """three.js as a classic script (window.THREE), and an import map under which OrbitControls' own
+    ``import {...} from 'three'`` resolves to a module re-exporting those names from window.THREE."""
+    orbit = ORBIT_JS.read_text(encoding="utf-8")
+    m = re.search(r"import\s*\{([^}]*)\}\s*from\s*'three';", orbit)
+    if m is None:
+        raise RuntimeError(f"{ORBIT_JS} does not import from 'three' as expected")
+    names = [n.strip() for n in m.group(1).split(",") if n.strip()]
+    shim = "const T = window.THREE;\n" + "".join(f"export const {n} = T.{n};\n" for n in names)
 
-    js = None
-    if GL3D_BUNDLE.is_file():
-        head = GL3D_BUNDLE.read_text(encoding="utf-8", errors="replace")
-        if bundle_version(head[:300]) == get_plotlyjs_version():
-            js = head
-    # plotly's own inline form: MathJax off the network, then the bundle
-    return ('<script type="text/javascript">window.PlotlyConfig = {MathJaxConfig: \'local\'};</script>\n'
-            f'<script type="text/javascript">{js or get_plotlyjs()}</script>')
+    def url(js: str) -> str:
+        return "data:text/javascript;base64," + base64.b64encode(js.encode("utf-8")).decode("ascii")
+
+    imports = {"three": url(shim), "scanmap-orbit": url(orbit)}
+    return (f'<script>{THREE_JS.read_text(encoding="utf-8")}</script>\n'
+            f'<script type="importmap">{json.dumps({"imports": imports})}</script>\n')
+
+
+_STYLE = """<style>
+#view3d { position: relative; width: 100%; height: 720px; border: 1px solid #ddd; background: #fff; }
+#view3d .v3-legend { position: absolute; left: 8px; top: 8px; font: 12px sans-serif; background: #fffc;
+  padding: 4px 8px; }
+#view3d .v3-bars { position: absolute; right: 8px; top: 8px; font: 12px sans-serif; display: flex; gap: 14px; }
+#view3d .v3-bar { display: flex; flex-direction: column; align-items: center; }
+#view3d .v3-bar div.g { width: 14px; height: 200px; border: 1px solid #999; }
+#view3d .v3-tip { position: absolute; pointer-events: none; font: 12px sans-serif; background: #fffe;
+  border: 1px solid #999; padding: 2px 6px; display: none; }
+</style>"""
 
 
 def view3d_div(view, max_points: int = 30_000) -> str:
-    """HTML of the 3D view: plotly.js inlined (1.75 MB, see the module's note), a div and the figure's data."""
-    fig = view3d_figure(view, max_points)
-    return plotly_script() + fig.to_html(full_html=False, include_plotlyjs=False, div_id=DIV_ID,
-                                         post_script=_MARK_RENDERED, config={"displaylogo": False, "responsive": True})
+    """HTML of the 3D view: three.js inlined, a div, the view's data and the script that draws it
+    (``assets/view3d.js``). The div gets ``data-rendered="webgl"`` and ``data-render-ms`` once drawn,
+    or ``data-rendered="no-webgl"`` with a notice when the browser has no WebGL."""
+    data = json.dumps(view3d_data(view, max_points)).replace("</", "<\\/")
+    return (_STYLE + _scripts() + f'<div id="{DIV_ID}"></div>\n'
+            f'<script type="application/json" id="{DIV_ID}-data">{data}</script>\n'
+            f'<script type="module">\n{VIEW_JS.read_text(encoding="utf-8")}\n</script>\n')

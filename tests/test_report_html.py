@@ -67,7 +67,7 @@ def test_page_has_its_sections(result):
     for text in ("Usable for planning", "Tracker faults", "Collision boxes (3)", 'id="view3d"', "sortable",
                  'href="obstacles.urdf"', "scanmap 0.", "Configuration", "map height [m]"):
         assert text in html, text
-    assert "Plotly.newPlot" in html and "cdn.plot.ly" not in html.split("<body>")[0]  # offline: JS inlined
+    assert "new THREE.WebGLRenderer" in html and not re.search(r"<script[^>]*\bsrc=", html)  # offline: JS inlined
     for p in pictures:
         assert (out / p).stat().st_size > 10_000
 
@@ -169,28 +169,15 @@ def test_page_stays_small_for_a_500k_point_map(tmp_path, result):
     assert (out / "report.html").stat().st_size < 10e6
 
 
-def test_page_inlines_the_gl3d_bundle_of_the_plotly_version_in_use(result):
-    from plotly.offline import get_plotlyjs_version
-
+def test_page_inlines_three_js_and_its_data(result):
     out, report = result
     write_html(out, report)
     page = (out / "report.html").read_text()
-    assert report_view3d.bundle_version(report_view3d.GL3D_BUNDLE.read_text()[:300]) == get_plotlyjs_version()
-    assert "plotly.js (gl3d - minified) v" + get_plotlyjs_version() in page
     assert not re.search(r"<script[^>]*\bsrc=", page)  # every script inline: works offline
+    assert "Three.js Authors" in page and 'type="importmap"' in page
+    data = json.loads(re.search(r'<script type="application/json" id="view3d-data">(.*?)</script>', page, re.S).group(1))
+    assert data["n_boxes"] == len(data["box_text"]) > 0 and data["n_points"] <= data["n_map"]
     assert len(page) < 3e6
-
-
-def test_another_plotly_version_falls_back_to_the_full_bundle(tmp_path, monkeypatch):
-    fake = tmp_path / "plotly-gl3d.min.js"
-    fake.write_text("/**\n* plotly.js (gl3d - minified) v0.0.1\n*/\nwindow.Plotly = {};")
-    monkeypatch.setattr(report_view3d, "GL3D_BUNDLE", fake)
-    report_view3d.plotly_script.cache_clear()
-    try:
-        script = report_view3d.plotly_script()
-    finally:
-        report_view3d.plotly_script.cache_clear()
-    assert "v0.0.1" not in script and len(script) > 4e6  # the plotly package's own full bundle
 
 
 def _chromium():
@@ -202,7 +189,7 @@ def test_chromium_renders_the_page_and_its_3d_view(result):
     out, report = result
     write_html(out, report)
     shot = out / "screenshot.png"
-    # --dump-dom prints the DOM after the load event; plotly draws during the inline script, before it.
+    # --dump-dom prints the DOM after the load event; the module script draws before it.
     # (--virtual-time-budget is no help: with a WebGL scene it can wait forever.)
     r = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
                         "--hide-scrollbars", "--window-size=1300,1800", "--enable-logging=stderr", "--v=0",
@@ -213,8 +200,8 @@ def test_chromium_renders_the_page_and_its_3d_view(result):
     assert "data-script-errors" not in dom, re.findall(r'data-script-errors="[^"]*"', dom)
     assert "Uncaught" not in r.stderr, [ln for ln in r.stderr.splitlines() if "Uncaught" in ln]
     div = re.search(r'<div[^>]*id="view3d"[^>]*>', dom).group(0)
-    assert 'data-rendered="webgl"' in div, div  # plotly drew a WebGL scene, not its "no WebGL" notice
-    assert 'class="gl-container"' in dom
+    assert 'data-rendered="webgl"' in div, div  # a WebGL scene was drawn, not the "no WebGL" notice
+    assert re.search(r'<div[^>]*id="view3d".*?<canvas', dom, re.S)
     from PIL import Image
 
     img = np.asarray(Image.open(shot).convert("L"), float)
