@@ -55,7 +55,8 @@ class ReferenceSegment:
     change_deg: float = 0.0
     cause: str = ""                 # why it starts a new frame: "camera loss", "camera step"
     t_change: float | None = None   # camera samples from this time on are in this frame
-    _idx: np.ndarray = field(default=None, repr=False)
+    _idx: np.ndarray = field(default=None, repr=False)    # the samples of its pose (robust_pose's inliers)
+    _all: np.ndarray = field(default=None, repr=False)    # all its clean samples: the motion test's
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if not k.startswith("_")}
@@ -156,7 +157,7 @@ def _segment(T: np.ndarray, t: np.ndarray, idx: np.ndarray, cfg: ReferenceConfig
     T_est, inl, noise_m, noise_deg = robust_pose(T[idx], cfg.outlier_mm / 1000)
     keep = idx[inl]
     return ReferenceSegment(float(t[keep[0]]), float(t[keep[-1]]), T_est, len(keep), 1000 * noise_m, noise_deg,
-                            _idx=keep)
+                            _idx=keep, _all=idx)
 
 
 def _standard_error(seg: ReferenceSegment) -> tuple[float, float]:
@@ -182,25 +183,31 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     """Fill the segment's jitter, drift and moved_mm: the largest distance between two of its smoothed
     positions (windows of smooth_s), so a push anywhere in the segment counts in full. An excursion
     beyond max(move_tol, jitter) that returns within jump_max_s and touches neither end of the segment is a
-    jump too small for the step test: returned as an event, not counted as a move."""
-    idx = seg._idx
+    jump too small for the step test: returned as an event, not counted as a move. All the segment's
+    clean samples count, not only its pose's inliers: a push of more than outlier_mm would leave the
+    samples before it out of the pose and hide itself."""
+    idx = seg._all
     p = T[idx, :3, 3]
     ts = t[idx]
     # windows of smooth_s, or of 60 samples at low rates (the median of fewer wanders with the jitter)
     win_s = max(cfg.smooth_s, 60 * float(np.median(np.diff(ts))) if len(ts) > 1 else cfg.smooth_s)
-    bins = np.floor((ts - ts[0]) / win_s).astype(int)
+    # equal windows over the segment: no tail window of a few samples, whose median is as noisy as they are
+    k = max(1, int(round((ts[-1] - ts[0]) / win_s)))
+    win_s = max((ts[-1] - ts[0]) / k, 1e-9)
+    bins = np.minimum(np.floor((ts - ts[0]) / win_s).astype(int), k - 1)
     counts = np.bincount(bins)
     per_window = max(3, int(np.median(counts[counts > 0])))
     seg.jitter_mm = 1000 * stream_noise_m(p, per_window)
     if ts[-1] - ts[0] > 2 * cfg.smooth_s:
         slope = np.polyfit(ts - ts[0], p, 1)[0]
         seg.drift_mm_per_min = 60_000 * float(np.linalg.norm(slope))
-    full = np.flatnonzero(counts >= 3)
+    # a window of a few samples (a gap of the stream's) has a median as noisy as those few: not a full one
+    full = np.flatnonzero(counts >= max(3, per_window // 2))
     if not len(full):
         return []
     centres = np.asarray([np.median(p[bins == b], axis=0) for b in full])
     dev = 1000 * np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
-    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres))
+    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres, seg.jitter_mm, per_window))
     tol = seg.move_tol_mm
     persistent = np.ones(len(dev), bool)
     events = []
@@ -216,14 +223,21 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     return events
 
 
-def _diameter_noise_mm(centres: np.ndarray) -> float:
-    """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone: their
-    scatter from consecutive differences (a push is one difference among many), grown with k as the
-    largest of k^2 / 2 distances does."""
-    if len(centres) < 4:
+def _diameter_noise_mm(centres: np.ndarray, jitter_mm: float, per_window: int) -> float:
+    """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone, grown
+    with k as the largest of k^2 / 2 distances does. Their scatter: the median of per_window samples of
+    the high-pass jitter (3D RMS, mm; correlated over ~20 ms, one sample in five independent, as
+    _standard_error), or where there are enough windows to see it, their consecutive differences if
+    larger (a slow wander of real trackers; a push is one difference among many). Fewer than 8 windows:
+    a push over the whole segment would be most of its differences and hide itself."""
+    k = len(centres)
+    if k < 2:
         return 0.0
-    sigma = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
-    return 1000 * float(np.sqrt(np.sum(sigma ** 2)) * 2.5 * np.sqrt(np.log(len(centres)) + 1))
+    sigma = 1.2533 * jitter_mm / np.sqrt(max(1.0, per_window / 5.0))
+    if k >= 8:
+        d = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
+        sigma = max(sigma, 1000 * float(np.sqrt(np.sum(d ** 2))))
+    return float(sigma * 2.5 * np.sqrt(np.log(k) + 1))
 
 
 def _refit_without(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, events: list[FaultEvent],
@@ -307,7 +321,7 @@ def _segments(ref: PoseStream, cam: PoseStream, clean: np.ndarray, breaks: list[
         cause = None if same else _explain(prev, seg, cam, cam_losses, B, cfg)
         if same or (cause is None and at_cam <= cfg.move_tol_mm):
             # one frame; an unexplained change this small is the reference's wander, not a move
-            merged = _segment(T, t, np.concatenate([prev._idx, seg._idx]), cfg)   # the same frame
+            merged = _segment(T, t, np.concatenate([prev._all, seg._all]), cfg)   # the same frame
             merged.change_mm, merged.change_deg, merged.cause, merged.t_change = (
                 prev.change_mm, prev.change_deg, prev.cause, prev.t_change)
             segs[-1] = merged

@@ -28,26 +28,40 @@ from pydantic_core import ArgsKwargs
 from scanmap.errors import ConfigError
 from scanmap.safeio import read_toml
 
+# validate_assignment: a value set after construction (a CLI option, a test, a bench) keeps the ranges a
+# stage relies on; the stages themselves never assign to their sections
 _pydantic_dataclass = functools.partial(pydantic.dataclasses.dataclass,
-                                        config=ConfigDict(extra="forbid", allow_inf_nan=False))
+                                        config=ConfigDict(extra="forbid", allow_inf_nan=False,
+                                                          validate_assignment=True))
 
 
 def dataclass(cls):
     """A section: a pydantic dataclass (unknown keys are errors, inf/NaN are not numbers) whose
-    constructor (``FusionConfig(voxel_size=-1)``, ``dataclasses.replace``) raises a one-line
+    constructor (``FusionConfig(voxel_size=-1)``, ``dataclasses.replace``) and attribute assignment
+    (``cfg.fusion.voxel_size = -1``, ``cfg.fusion.voxel_sise = 1``) raise a one-line
     :class:`ConfigError` naming the key and the value, like a TOML file does, not pydantic's
     ``ValidationError``."""
     cls = _pydantic_dataclass(cls)
-    validated_init = cls.__init__
+    validated_init, validated_setattr = cls.__init__, cls.__setattr__
+
+    def _config_error(self, exc: ValidationError) -> ConfigError:
+        return ConfigError(_message(exc.errors()[0], _prefix(type(self)), type(self)))
 
     @functools.wraps(validated_init)
     def __init__(self, *args, **kwargs):
         try:
             validated_init(self, *args, **kwargs)
         except ValidationError as exc:
-            raise ConfigError(_message(exc.errors()[0], _prefix(type(self)), type(self))) from None
+            raise _config_error(self, exc) from None
 
-    cls.__init__ = __init__
+    @functools.wraps(validated_setattr)
+    def __setattr__(self, name, value):
+        try:
+            validated_setattr(self, name, value)
+        except ValidationError as exc:
+            raise _config_error(self, exc) from None
+
+    cls.__init__, cls.__setattr__ = __init__, __setattr__
     return cls
 
 # ranges for the fields where a bad value crashes a stage or asks for unbounded work
@@ -417,6 +431,11 @@ class ObstaclesConfig:
     corner_cut_min_points: int = 200    # ... pieces of at least this many points
     corner_behind_cos: Share = 0.3      # ... unless the corner lies behind the surface next to it (median cosine between its side-facing points' normals and the way to it below -this: a box's unseen inside)
     corner_strays: Share = 0.002        # ... a few stray points in a corner (this share of the piece's) do not keep it: they get cover boxes
+    refine_min_m3: float = 0.002        # pieces whose box (+ grid) holds less than this skip the height cuts and the oriented box (all they could save; speed; 0 = all try)
+    ransac_points: int = 10000          # floor and wall planes are scored on at most this many random points (their inliers then come from all)
+    yaw_snap_gain: float = 0.0          # a piece's box turns onto the grid's axes where its footprint grows by at most this share (a yaw from noise differs between sessions; 0 = off)
+    wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
+    budget_union: bool = False          # a budget merge costs the empty space it adds to the union of all boxes (what other boxes hold is free: exact costs on a lattice, slow with 1000+ boxes); false: over the pair's union only
 
 
 @dataclass
@@ -540,7 +559,7 @@ def _message(err: dict, prefix: str, cls=None) -> str:
     value = err.get("input")
     shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:60] + "..."
     kind = err["type"]
-    if kind == "unexpected_keyword_argument":
+    if kind in ("unexpected_keyword_argument", "no_such_attribute"):
         known = f" (known: {', '.join(sorted(names))})" if len(loc) == 1 and names else ""
         return f"unknown config key {where}{known}"
     if kind == "unexpected_positional_argument":

@@ -22,6 +22,16 @@ from scanmap.safeio import MAX_COORD_M
 
 # stations whose rotations spread less than this (deg rms about either of the two main axes) are degenerate
 MIN_ROTATION_SPREAD_DEG = 1.0
+# evaluations of one refinement (scipy's count, the numerical Jacobian's 12 more per step not included):
+# consistent stations converge in under 15 (tests, bench/eval_calib.py); one station metres off drags the
+# closed form metres away and the robust fit crawls (scipy's default of 1200 took 5 s on 6 stations).
+# 60 on 6 stations: 0.25-0.45 s CPU (idle to loaded machine), three refinements at most per calibration
+MAX_REFINE_NFEV = 60
+# stations given to OpenCV's hand-eye closed forms (their work grows with the square of the count)
+MAX_HAND_EYE_STATIONS = 40
+# stations set aside, at most, when the robust refinement does not converge with them (a typo, a reading
+# in mm): each costs one more bounded refinement
+MAX_GROSS_DROPS = 1
 
 SAMPLES_HEADER = [
     "station",
@@ -109,7 +119,8 @@ def parse_samples_csv(text: str, source: str = "samples") -> Samples:
         raise ScanmapError(f"{source}: empty file") from None
     missing = [h for h in SAMPLES_HEADER if h not in header]
     if missing:
-        raise ScanmapError(f"{source}: header lacks column {missing[0]!r} (got {','.join(header)})")
+        # repr: a quote left open makes the header one field holding every line
+        raise ScanmapError(f"{source}: header lacks column {missing[0]!r} (got {','.join(header)[:200]!r})")
     col = {h: header.index(h) for h in SAMPLES_HEADER}
     stations, vals = [], []
     for lineno, row in enumerate(reader, start=2):
@@ -152,11 +163,13 @@ def average_stations(samples: Samples, reject_mm: float | None = 2.0) -> Station
 
     Readings farther than ``reject_mm`` from the station's median tracker position are dropped first (a jump
     during the reading) as long as most readings remain; the spread is measured before that."""
-    order = list(dict.fromkeys(samples.station))
-    ids = np.array(samples.station)
+    rows: dict[str, list[int]] = {}          # one pass: a comparison per station was quadratic in the rows
+    for i, s in enumerate(samples.station):
+        rows.setdefault(s, []).append(i)
+    order = list(rows)
     A, B, n, sm, sd = [], [], [], [], []
     for s in order:
-        idx = np.flatnonzero(ids == s)
+        idx = np.array(rows[s])
         p = samples.T_vr_tracker[idx, :3, 3]
         dmed = np.linalg.norm(p - np.median(p, axis=0), axis=1)
         keep = idx
@@ -210,8 +223,11 @@ def closed_form(T_base_tool: np.ndarray, T_vr_tracker: np.ndarray, method: str =
         Y = g.invert(g.make_T(np.asarray(R_bw), np.asarray(t_bw).ravel()))
         X = g.invert(g.make_T(np.asarray(R_gc), np.asarray(t_gc).ravel()))
     elif method in _HAND_EYE:
-        Rg, tg = _cv_lists(T_base_tool)
-        Rt, tt = _cv_lists(g.invert(T_vr_tracker))
+        # OpenCV's hand-eye methods take every pair of stations (240 stations: 2.6 s, 2000: minutes); the
+        # closed form is the refinement's start, so evenly spread stations are enough
+        k = np.unique(np.linspace(0, n - 1, min(n, MAX_HAND_EYE_STATIONS)).round().astype(int))
+        Rg, tg = _cv_lists(T_base_tool[k])
+        Rt, tt = _cv_lists(g.invert(T_vr_tracker[k]))
         R_cg, t_cg = cv2.calibrateHandEye(Rg, tg, Rt, tt, method=getattr(cv2, _HAND_EYE[method]))
         X = g.make_T(np.asarray(R_cg), np.asarray(t_cg).ravel())
         Y = g.average_poses(T_base_tool @ X[None] @ g.invert(T_vr_tracker))
@@ -231,7 +247,9 @@ def best_closed_form(T_base_tool, T_vr_tracker, methods=CLOSED_FORM_METHODS, sig
     best = None
     for m in methods:
         try:
-            X, Y = closed_form(T_base_tool, T_vr_tracker, m)
+            # a method that fails on degenerate input yields NaN (checked in closed_form): no numpy warning
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                X, Y = closed_form(T_base_tool, T_vr_tracker, m)
         except Exception as exc:  # an OpenCV method failing on degenerate input must not stop the others
             warn(f"hand-eye closed form {m} failed: {exc}")
             continue
@@ -255,10 +273,11 @@ def _unpack(x, X0, Y0):
 
 
 def refine(X0, Y0, T_base_tool, T_vr_tracker, sigma_m=3e-4, sigma_rad=math.radians(0.05),
-           loss="soft_l1", f_scale=3.0, weights=None):
+           loss="soft_l1", f_scale=3.0, weights=None, max_nfev=MAX_REFINE_NFEV):
     """Joint nonlinear least squares over SE(3) x SE(3): residual = measured vs predicted tracker pose,
     translation / sigma_m and rotation vector / sigma_rad; a robust loss keeps one bad station from
-    pulling the answer. Returns (X, Y)."""
+    pulling the answer. The work is bounded: at most ``max_nfev`` evaluations of the ``(6n,)`` residual
+    (plus the Jacobian's). Returns (X, Y, converged)."""
     Rm_T = np.swapaxes(T_vr_tracker[:, :3, :3], 1, 2)
     tm = T_vr_tracker[:, :3, 3]
     w = np.ones(len(T_base_tool)) if weights is None else np.asarray(weights, float)
@@ -270,8 +289,9 @@ def refine(X0, Y0, T_base_tool, T_vr_tracker, sigma_m=3e-4, sigma_rad=math.radia
         rr = Rotation.from_matrix(Rm_T @ P[:, :3, :3]).as_rotvec() / sigma_rad
         return (np.hstack([rt, rr]) * w[:, None]).ravel()
 
-    sol = least_squares(fun, np.zeros(12), loss=loss, f_scale=f_scale, x_scale="jac", method="trf")
-    return _unpack(sol.x, X0, Y0)
+    sol = least_squares(fun, np.zeros(12), loss=loss, f_scale=f_scale, x_scale="jac", method="trf",
+                        max_nfev=max_nfev)
+    return (*_unpack(sol.x, X0, Y0), bool(sol.status > 0))
 
 
 def check_rotation_spread(T_base_tool: np.ndarray, min_deg: float = MIN_ROTATION_SPREAD_DEG) -> None:
@@ -290,6 +310,58 @@ def check_rotation_spread(T_base_tool: np.ndarray, min_deg: float = MIN_ROTATION
                            f"{s[1]:.2f} deg rms); turn the tool about a second axis too")
 
 
+def _robust_fit(stations: Stations, cfg, sig_m: float, sig_r: float):
+    """Closed form, then the refinement. When the refinement does not converge within its budget (a station
+    metres off drags every closed form away and the robust fit crawls back), the station farthest from its
+    prediction is set aside and the fit restarts without it, ``MAX_GROSS_DROPS`` times at most (and never
+    more than a quarter of the stations); past that, a ScanmapError naming the worst station.
+    Returns (method, X_closed, Y_closed, X, Y, dropped (n,) bool)."""
+    A, B = stations.T_base_tool, stations.T_vr_tracker
+    n = len(A)
+    methods = CLOSED_FORM_METHODS if cfg.closed_form == "best" else (cfg.closed_form,)
+    loss = "soft_l1" if cfg.robust else "linear"
+    max_drop = min(MAX_GROSS_DROPS, n // 4) if cfg.robust and n >= 5 else 0
+    dropped = np.zeros(n, bool)
+    while True:
+        keep = ~dropped
+        if dropped.any():
+            check_rotation_spread(A[keep])
+        method, Xc, Yc = best_closed_form(A[keep], B[keep], methods, sig_m, sig_r)
+        X, Y, ok = refine(Xc, Yc, A[keep], B[keep], sig_m, sig_r, loss=loss, f_scale=cfg.robust_scale)
+        if ok:
+            return method, Xc, Yc, X, Y, dropped
+        d, a = station_residuals(X, Y, A, B)
+        worst = int(np.argmax(np.where(dropped, -np.inf, np.hypot(d / sig_m, a / sig_r))))
+        if dropped.sum() >= max_drop:
+            raise ScanmapError(_no_convergence(stations, dropped, worst, d, a))
+        dropped[worst] = True
+
+
+def _no_convergence(stations: Stations, dropped, worst: int, d, a) -> str:
+    aside = f" (set aside: station {', '.join(np.array(stations.station)[dropped])})" if dropped.any() else ""
+    return (f"hand-eye: the refinement did not converge within {MAX_REFINE_NFEV} evaluations{aside}; station "
+            f"{stations.station[worst]} is {1e3 * d[worst]:.0f} mm / {math.degrees(a[worst]):.1f} deg from its "
+            "prediction: check the readings of the stations")
+
+
+def _outliers(X, Y, A, B, cfg, sig_m: float, sig_r: float, notes: list) -> np.ndarray:
+    """(n,) bool: stations whose residual stays far above the others' (robust fit, n >= 5)."""
+    n = len(A)
+    d, a = station_residuals(X, Y, A, B)
+    z = np.hypot(d / sig_m, a / sig_r)
+    # threshold: several times the typical residual, never below the absolute floor
+    med = float(np.median(z))
+    thr = max(cfg.outlier_factor * 1.4826 * med, math.hypot(cfg.outlier_mm * 1e-3 / sig_m, cfg.outlier_deg / cfg.sigma_deg))
+    outlier = z > thr
+    if outlier.sum() > max(1, n // 4):
+        # too many to be outliers: the model or the data is wrong; keep all and say so
+        notes.append(f"{int(outlier.sum())} of {n} stations exceed the outlier threshold; none excluded")
+        outlier[:] = False
+    elif n - outlier.sum() < 3:
+        outlier[:] = False
+    return outlier
+
+
 def calibrate(stations: Stations, cfg) -> HandEyeResult:
     """Full hand-eye solve on averaged stations. ``cfg`` is a HandEyeConfig (scanmap.config)."""
     A, B = stations.T_base_tool, stations.T_vr_tracker
@@ -300,30 +372,19 @@ def calibrate(stations: Stations, cfg) -> HandEyeResult:
     sig_m = cfg.sigma_mm * 1e-3
     sig_r = math.radians(cfg.sigma_deg)
     notes = []
-    methods = CLOSED_FORM_METHODS if cfg.closed_form == "best" else (cfg.closed_form,)
-    method, Xc, Yc = best_closed_form(A, B, methods, sig_m, sig_r)
-    loss = "soft_l1" if cfg.robust else "linear"
-    X, Y = refine(Xc, Yc, A, B, sig_m, sig_r, loss=loss, f_scale=cfg.robust_scale)
+    method, Xc, Yc, X, Y, dropped = _robust_fit(stations, cfg, sig_m, sig_r)
     outlier = np.zeros(n, bool)
     if cfg.robust and n >= 5:
-        d, a = station_residuals(X, Y, A, B)
-        z = np.hypot(d / sig_m, a / sig_r)
-        # threshold: several times the typical residual, never below the absolute floor
-        med = float(np.median(z))
-        thr = max(cfg.outlier_factor * 1.4826 * med, math.hypot(cfg.outlier_mm * 1e-3 / sig_m, cfg.outlier_deg / cfg.sigma_deg))
-        outlier = z > thr
-        if outlier.sum() > max(1, n // 4):
-            # too many to be outliers: the model or the data is wrong; keep all and say so
-            notes.append(f"{int(outlier.sum())} of {n} stations exceed the outlier threshold; none excluded")
-            outlier[:] = False
-        elif outlier.any():
-            if n - outlier.sum() < 3:
-                outlier[:] = False
-            else:
-                inl = ~outlier
-                X, Y = refine(X, Y, A[inl], B[inl], sig_m, sig_r, loss="linear")
-                for s in np.array(stations.station)[outlier]:
-                    notes.append(f"station {s} excluded as an outlier")
+        outlier = _outliers(X, Y, A, B, cfg, sig_m, sig_r, notes) | dropped
+    if outlier.any():
+        inl = ~outlier
+        X, Y, ok = refine(X, Y, A[inl], B[inl], sig_m, sig_r, loss="linear")
+        if not ok:
+            d, a = station_residuals(X, Y, A, B)
+            raise ScanmapError(_no_convergence(stations, outlier, int(np.argmax(np.where(inl, d, -1))), d, a))
+        for s, gross in zip(np.array(stations.station)[outlier], dropped[outlier]):
+            notes.append(f"station {s} excluded as an outlier" + (
+                " (the refinement did not converge with it)" if gross else ""))
     d, a = station_residuals(X, Y, A, B)
     for s, sm in zip(stations.station, stations.spread_mm):
         if sm > cfg.spread_warn_mm:

@@ -10,6 +10,10 @@ from scanmap.config import ObstaclesConfig
 
 from .boxes import Box, hull_box, yaw_of
 
+# heights are multiples of the grid (the height cuts): boxes that touch must not differ by rounding,
+# or two map frames of one cell bridge differently (issue 20)
+EPS_M = 1e-9
+
 
 def _footprints(boxes: list[Box], tol: float, rows: list[Box] | None = None) -> np.ndarray:
     """(m, n) bool: [i, j] whether box j's centre lies in the footprint (grown by tol) of box i of
@@ -43,7 +47,7 @@ def bridge_gaps(boxes: list[Box], cfg: ObstaclesConfig) -> None:
             continue
         lo, top = b.z_range
         gap = bottoms - top
-        ok = above_ok & over[i] & (gap > 0) & (gap <= cfg.bridge_max_gap)
+        ok = above_ok & over[i] & (gap > EPS_M) & (gap <= cfg.bridge_max_gap)
         ok[i] = False
         if ok.any():
             b.set_z_range(lo, top + float(gap[ok].min()))
@@ -53,7 +57,7 @@ def _stack_merge(a: Box, b: Box, cfg: ObstaclesConfig) -> tuple[float, Box] | No
     """(volume ratio, merged box) of two stacked gravity-aligned boxes of one object, or None
     (the footprint test is the caller's)."""
     (a0, a1), (b0, b1) = a.z_range, b.z_range
-    if a0 > b1 + cfg.grid or b0 > a1 + cfg.grid:
+    if a0 > b1 + cfg.grid + EPS_M or b0 > a1 + cfg.grid + EPS_M:
         return None
     dy = abs(np.degrees(yaw_of(a.T)) % 90 - np.degrees(yaw_of(b.T)) % 90)
     if min(dy, 90 - dy) > cfg.merge_max_yaw_deg:
@@ -62,6 +66,15 @@ def _stack_merge(a: Box, b: Box, cfg: ObstaclesConfig) -> tuple[float, Box] | No
     m = hull_box(a, b, yaw_of(big.T))
     ratio = np.prod(m.size + cfg.grid) / (np.prod(a.size + cfg.grid) + np.prod(b.size + cfg.grid))
     return (float(ratio), m) if ratio <= 1 + cfg.merge_gain else None
+
+
+def _holds_either(C: np.ndarray, R: np.ndarray, H: np.ndarray, k: int, js: np.ndarray) -> np.ndarray:
+    """(m,) bool: whether box k's footprint holds box j's centre or j's holds k's, for the boxes js
+    (m,); C (n, 2) centres, R (n, 2, 2) footprint rotations, H (n, 2) half sizes (as _footprints)."""
+    d = C[js] - C[k]
+    in_k = np.all(np.abs(d @ R[k]) <= H[k], axis=1)
+    in_j = np.all(np.abs(np.einsum("mi,mij->mj", -d, R[js])) <= H[js], axis=1)
+    return in_k | in_j
 
 
 def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
@@ -79,8 +92,24 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
     merged: dict[int, Box] = {}
     serial = itertools.count()
 
+    z = np.array([b.z_range for b in pool] + [(0.0, 0.0)] * len(pool))    # room for the merged boxes
+    yaw = np.array([np.degrees(yaw_of(b.T)) % 90 for b in pool] + [0.0] * len(pool))
+    C, R, H = np.zeros((2 * len(pool), 2)), np.zeros((2 * len(pool), 2, 2)), np.zeros((2 * len(pool), 2))
+
+    def enter(k: int, b: Box) -> None:
+        z[k], yaw[k] = b.z_range, np.degrees(yaw_of(b.T)) % 90
+        C[k], R[k], H[k] = b.T[:2, 3], b.T[:2, :2], 0.5 * b.size[:2]
+
+    for k, b in enumerate(pool):
+        enter(k, b)
+
     def offer(i: int, js) -> None:
-        for j in js:
+        js = np.asarray(js, np.int64)
+        # _stack_merge's cheap tests first, on all the candidates at once
+        dy = np.abs(yaw[js] - yaw[i])
+        ok = (z[js, 0] <= z[i, 1] + cfg.grid) & (z[i, 0] <= z[js, 1] + cfg.grid) & \
+            (np.minimum(dy, 90 - dy) <= cfg.merge_max_yaw_deg)
+        for j in js[ok]:
             r = _stack_merge(pool[i], pool[int(j)], cfg)
             if r is not None:
                 key = next(serial)
@@ -91,8 +120,9 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         idx = np.flatnonzero(alive)
         fp = _footprints([pool[i] for i in idx], 0.0)
         fp |= fp.T
-        for a, b in zip(*np.nonzero(np.triu(fp, 1))):
-            offer(int(idx[a]), [idx[b]])
+        pairs = np.nonzero(np.triu(fp, 1))
+        for a in np.unique(pairs[0]):
+            offer(int(idx[a]), idx[pairs[1][pairs[0] == a]])
     while heap:
         _, i, j, key = heapq.heappop(heap)
         if not (alive[i] and alive[j]):
@@ -100,10 +130,10 @@ def merge_stacked(boxes: list[Box], cfg: ObstaclesConfig) -> list[Box]:
         alive[i] = alive[j] = False
         pool.append(merged.pop(key))
         alive.append(True)
+        k = len(pool) - 1
+        enter(k, pool[k])
         live = np.flatnonzero(alive[:-1])
         if len(live):
-            others = [pool[k] for k in live]
-            holds = _footprints(others, 0.0, [pool[-1]])[0] | _footprints([pool[-1]], 0.0, others)[:, 0]
-            offer(len(pool) - 1, live[holds])
+            offer(k, live[_holds_either(C, R, H, k, live)])
     keep = [b.kind not in ("yaw", "small") for b in boxes] + [False] * (len(pool) - len(boxes))
     return [b for b, a, k in zip(pool, alive, keep) if a or k]

@@ -72,7 +72,8 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
                  camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera),
                  registration_error=cfg.registration.expected_pose_error, up_hint=cameras_up(T_world_camera),
                  up=np.array([0.0, 0.0, 1.0]) if session.tracking_frame in cfg.obstacles.gravity_frames else None,
-                 keep=keep, crop_F=cell.crop if cell.frame == "floor" else None)
+                 keep=keep, crop_F=cell.crop if cell.frame == "floor" else None,
+                 T_world_anchor=None if cell.T_reference_map is None else geometry.invert(cell.T_reference_map))
     try:
         res = find_obstacles(m, cfg.obstacles)
     except EmptyCropError:
@@ -91,9 +92,8 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
         res.stats["robot_points_removed"] = n_robot
         res.stats["frame"] = cell.frame
         res.stats["T_frame_map"] = T_out_map.tolist()
-        p_F = (occupied.points - res.T_world_floor[:3, 3]) @ res.T_world_floor[:3, :3]
         res.stats["box_list"] = box_table(transform_scene(res.scene, T_out_map, cell.frame), res.boxes_F,
-                                          p_F, occupied.frames)
+                                          res.box_counts)
     return ObstacleStage(res, cell, T_out_map, occupied.points, occupied.normals, T_world_camera[:, :3, 3], n_robot)
 
 
