@@ -15,7 +15,7 @@ offset changes). The offset is the minimum of that truncated cost over +-search_
 of a parabola through the least squares of the clean pairs; its sigma is the larger of the parabola's
 and the delete-a-block jackknife over five stretches of the session (what independent stretches show).
 It is applied only when the motion reveals it (sigma <= time_offset_max_sigma_s, a minimum inside the
-search), the first and the second half of the pairs agree and it is significant; otherwise it stays 0
+search) and the first and the second half of the pairs agree, even within 3 sigma of 0; otherwise it stays 0
 (with a warning). Only changes of the angular velocity reveal an offset (a constant turn gives the same
 relative rotations at any shift).
 """
@@ -286,7 +286,8 @@ def _candidate_pairs(priors, clouds, limit: int) -> list[tuple[int, int]]:
 
 
 def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
-    """Apply the estimate only when the motion reveals it, the two halves agree and it is significant."""
+    """Apply the estimate only when the motion reveals it (sigma within time_offset_max_sigma_s) and the
+    two halves agree."""
     out.estimate_s, out.pairs = fit.offset_s, int(fit.keep.sum())
     out.sigma_s = fit.sigma_s if np.isfinite(fit.sigma_s) else None
     out.halves_s = list(fit.halves_s) if fit.halves_s else None
@@ -301,7 +302,9 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
             f"{1000 * fit.halves_s[0]:.1f} vs {1000 * fit.halves_s[1]:.1f} ms"
         out.notes.append(f"the camera-tracker time offset of the two halves of the session disagree ({h}); "
                          "it stays 0")
-    elif abs(fit.offset_s) >= max(3 * fit.sigma_s, pc.time_offset_min_s):
+    elif abs(fit.offset_s) >= pc.time_offset_min_s:
+        # observable and consistent: the estimate is the best guess even when it is within 3 sigma of
+        # 0 (an uncorrected 15-40 ms cost registration 11-28 mm RMSE on fresh seeds 623-627)
         out.offset_s, out.status = fit.offset_s, "estimated, applied"
     else:
         out.status = "estimated, not significant"

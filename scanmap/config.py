@@ -283,7 +283,7 @@ class PosesConfig:
     time_offset_search_s: float = 0.1   # auto: searched over +-this
     time_offset_pairs: int = 60         # auto: frame pairs registered to each other (at most)
     time_offset_max_sigma_s: float = 0.02  # auto: a less certain estimate means the motion cannot tell (stays 0); below it the 3-sigma test decides
-    time_offset_min_s: float = 0.001    # auto: applied when at least this and 3 sigma
+    time_offset_min_s: float = 0.001    # auto: applied when at least this (and observable, halves agreeing)
     time_offset_weighted: bool = False  # auto: pairs' rotations weighted by their information (translation marginalised)
     time_offset_halves_tol_s: float = 0.005  # auto: applied only if the first and the second half of the pairs agree within this or 6 sigma (a half's sigma is ~1.4 sigma)
     time_offset_icp_levels: int = 2     # auto: the frame pairs are registered at this many coarsest [registration] voxels (rotation only: the finest adds little)
