@@ -93,6 +93,7 @@ function build() {
   const bounds = new THREE.Box3().setFromBufferAttribute(map.geometry.getAttribute('position'));
   if (data.n_boxes) bounds.union(new THREE.Box3().setFromArray(corners));
   if (cams.length) bounds.union(new THREE.Box3().setFromArray(cams));
+  if (bounds.isEmpty()) bounds.set(new THREE.Vector3(-1, -1, 0), new THREE.Vector3(1, 1, 1));  // nothing to frame
   const centre = bounds.getCenter(new THREE.Vector3()), size = bounds.getSize(new THREE.Vector3());
   const extent = Math.max(size.x, size.y, size.z, 0.5);
   const grid = new THREE.GridHelper(Math.ceil(extent) + 2, Math.ceil(extent) + 2, 0xbbbbbb, 0xdddddd);
