@@ -83,14 +83,15 @@ def _compare(a: Path, b: Path) -> dict:
     return {"identical": same, "different": differ, "report_equal": ra == rb, "report_close": _close(ra, rb)}
 
 
-def _close(a, b, rel: float = 1e-9) -> bool:
-    """Equal JSON values, floats within `rel` (numpy's alignment-dependent SIMD sums move last bits)."""
+def _close(a, b, rel: float = 1e-9, abs_tol: float = 1e-9) -> bool:
+    """Equal JSON values, floats within `rel` or `abs_tol` (numpy's alignment-dependent SIMD sums move
+    last bits; a correction of 1e-13 mm, a numerical zero, is not relatively close to 4e-13)."""
     if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+        return a.keys() == b.keys() and all(_close(a[k], b[k], rel, abs_tol) for k in a)
     if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b))
+        return len(a) == len(b) and all(_close(x, y, rel, abs_tol) for x, y in zip(a, b))
     if isinstance(a, float) and isinstance(b, (int, float)):
-        return abs(a - b) <= rel * max(abs(a), abs(b), 1e-300) or a == b
+        return abs(a - b) <= max(rel * max(abs(a), abs(b)), abs_tol) or a == b
     return a == b
 
 
