@@ -103,10 +103,14 @@ def interpolate_poses(t_keys: np.ndarray, T_keys: np.ndarray, t_query: np.ndarra
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angles in radians of rotation matrices ``(..., 3, 3)``."""
+    """Rotation angles in radians of rotation matrices ``(..., 3, 3)``.
+
+    atan2 of the sine (from R - R^T) and the cosine (from the trace): arccos of the trace alone turns a
+    last-bit difference of an identity into 2e-8 rad (the square root of the float epsilon)."""
     R = np.asarray(R, dtype=float)
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(np.linalg.norm(w, axis=-1) / 2.0, cos)
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -92,3 +92,12 @@ def test_interpolation_tolerates_repeated_and_unsorted_times():
     assert np.allclose(out[:, 0, 3], [0.5, 1.5])
     out = g.interpolate_poses(np.array([2.0, 0.0]), T[[3, 0]], np.array([1.0]))
     assert np.allclose(out[0, 0, 3], 1.0)
+
+
+def test_rotation_angle_is_exact_near_identity_and_half_turn():
+    R = Rotation.random(500, random_state=3)
+    assert np.abs(g.rotation_angle(R.as_matrix()) - R.magnitude()).max() < 1e-12
+    I = np.eye(3)
+    I[0, 1] = 1e-16                    # a last-bit difference: arccos of the trace made it 2e-8 rad
+    assert g.rotation_angle(I) < 1e-15
+    assert abs(g.rotation_angle(Rotation.from_rotvec([0, np.pi, 0]).as_matrix()) - np.pi) < 1e-12
