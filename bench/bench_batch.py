@@ -95,6 +95,16 @@ def _close(a, b, rel: float = 1e-9, abs_tol: float = 1e-9) -> bool:
     return a == b
 
 
+def _outputs(batch: Path, other: Path, names: list[str]) -> dict:
+    """How the batch's output folders compare with another run's, session by session."""
+    c = {n: _compare(batch / n, other / n) for n in names}
+    return {"all_files_identical": all(not x["different"] for x in c.values()),
+            "maps_and_poses_identical": all({"map.ply", "camera_poses.txt"} <= set(x["identical"]) for x in c.values()),
+            "reports_equal": sum(x["report_equal"] for x in c.values()),
+            "reports_close": sum(x["report_close"] for x in c.values()),
+            "different_files": {n: x["different"] for n, x in c.items() if x["different"]}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sessions", type=int, default=8)
@@ -143,9 +153,9 @@ def main() -> None:
     summary = json.loads((work / "batch" / "batch.json").read_text())
 
     names = [s["name"] for s in summary["sessions"]]
-    comparisons = {n: _compare(work / "batch" / n, work / "seq" / n) for n in names} if seq else {}
-    # the same per-process thread settings on both sides: these must be byte-identical
-    vs_one = {n: _compare(work / "batch" / n, work / "batch1" / n) for n in names} if args.one_worker else {}
+    # against --workers 1 (the same one-thread processes) the files must be byte-identical
+    vs_one = _outputs(work / "batch", work / "batch1", names) if args.one_worker else None
+    vs_in_process = _outputs(work / "batch", work / "seq", names) if seq else None
     task_s = sum(s["seconds"] for s in summary["sessions"])
     res = {
         "sessions": args.sessions, "frames": args.frames, "workers": args.workers,
@@ -156,16 +166,7 @@ def main() -> None:
         "batch_task_s": [round(s["seconds"], 2) for s in summary["sessions"]],
         "overhead_per_session_in_batch_s": (batch_wall * args.workers - task_s) / args.sessions,
         "overhead_per_noop_task_s": _noop_overhead(args.workers, 40),
-        "all_files_identical": all(not c["different"] for c in comparisons.values()),
-        "maps_and_poses_identical": all({"map.ply", "camera_poses.txt"} <= set(c["identical"])
-                                        for c in comparisons.values()),
-        "reports_equal": sum(c["report_equal"] for c in comparisons.values()),
-        "reports_close": sum(c["report_close"] for c in comparisons.values()),
-        "different_files": {n: c["different"] for n, c in comparisons.items() if c["different"]},
-        "vs_one_worker_all_files_identical": all(not c["different"] for c in vs_one.values()) if vs_one else None,
-        "vs_one_worker_reports_equal": sum(c["report_equal"] for c in vs_one.values()) if vs_one else None,
-        "vs_one_worker_reports_close": sum(c["report_close"] for c in vs_one.values()) if vs_one else None,
-        "vs_one_worker_different_files": {n: c["different"] for n, c in vs_one.items() if c["different"]},
+        "outputs_vs_one_worker": vs_one, "outputs_vs_in_process": vs_in_process,
         "loadavg_1min": load,
     }
     print(json.dumps(res, indent=1, default=float))
