@@ -75,8 +75,8 @@ def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, wi
         open_ = [g for g in range(len(groups)) if len(groups[g]) < max_group_size]
         if open_:
             a = np.array([anchors[g] for g in open_])
-            ov = np.array([predicted_overlap(T_world_camera[ai], T_world_camera[k], K, width, height,
-                                             depth[ai], depth[k:k + 1])[0] for ai in a])
+            # one call for all anchors (the overlap is symmetric): groups that never fill stay open
+            ov = predicted_overlap(T_world_camera[k], T_world_camera[a], K, width, height, depth[k], depth[a])
             base = np.linalg.norm(T_world_camera[a, :3, 3] - T_world_camera[k, :3, 3], axis=1)
             ov = np.where(base <= max_baseline_ratio * np.minimum(depth[a], depth[k]), ov, 0.0)
             best = int(np.argmax(ov))

@@ -69,7 +69,10 @@ def components(nodes: list, tree: list[tuple]) -> list[list]:
 
 
 def tree_reference(comp: list, tree: list[tuple], edges: dict):
-    """The tree's centre (least eccentricity, so homography chains stay short; ties: strongest node)."""
+    """The tree's centre (least eccentricity, so homography chains stay short; ties: strongest node).
+
+    A tree's nodes of least eccentricity are its one or two centres, left when its leaves are peeled
+    layer by layer: O(n), where a search from every node would be O(n^2) per panorama round."""
     adj = {n: [] for n in comp}
     cs = set(comp)
     for a, b in tree:
@@ -81,21 +84,24 @@ def tree_reference(comp: list, tree: list[tuple], edges: dict):
         if a in cs and b in cs:
             strength[a] += w
             strength[b] += w
+    return min(tree_centres(adj), key=lambda n: (-strength[n], str(n)))
 
-    def ecc(s):
-        depth, frontier, d = {s: 0}, [s], 0
-        while frontier:
-            d += 1
-            nxt = []
-            for x in frontier:
-                for y in adj[x]:
-                    if y not in depth:
-                        depth[y] = d
-                        nxt.append(y)
-            frontier = nxt
-        return max(depth.values())
 
-    return min(comp, key=lambda n: (ecc(n), -strength[n], str(n)))
+def tree_centres(adj: dict) -> list:
+    """The one or two nodes of least eccentricity of a tree given as {node: [neighbours]}."""
+    degree = {n: len(v) for n, v in adj.items()}
+    layer = [n for n, d in degree.items() if d <= 1]
+    left = len(adj)
+    while left > 2:
+        left -= len(layer)
+        nxt = []
+        for x in layer:
+            for y in adj[x]:
+                degree[y] -= 1
+                if degree[y] == 1:
+                    nxt.append(y)
+        layer = nxt
+    return layer
 
 
 def chain_homographies(ref, tree: list[tuple], H_pairs: dict) -> dict:
@@ -136,27 +142,33 @@ def alignment_residuals(H_ref: dict, H_pairs: dict, w: int, h: int, n: int = 7) 
     are not tree edges (a loop that does not close shows as ghosting in the panorama).
 
     For (a, b) with H_ab: grid points of a that H_ab maps inside b are placed on the canvas via a
-    and via b; returns {(a, b): median distance in reference pixels}.
+    and via b; returns {(a, b): median distance in reference pixels}. All pairs in one batch: the
+    panorama's misalignment loop calls this once per left-out frame on every pair of the set.
     """
+    keys = [(a, b) for a, b in H_pairs if a in H_ref and b in H_ref]
+    if not keys:
+        return {}
     g = np.stack(np.meshgrid(np.linspace(0, w, n), np.linspace(0, h, n)), -1).reshape(-1, 2)
     gh = np.hstack([g, np.ones((len(g), 1))])
 
     def mapped(H, p):
-        q = p @ H.T
-        return q[:, :2] / q[:, 2:3], q[:, 2]
+        # (m, 3, 3) homographies of (m, k, 3) or (k, 3) points -> (m, k, 2) pixels, (m, k) weights
+        q = p @ np.transpose(H, (0, 2, 1))
+        return q[..., :2] / q[..., 2:3], q[..., 2]
 
-    out = {}
-    for (a, b), H in H_pairs.items():
-        if a not in H_ref or b not in H_ref:
-            continue
-        pb, wb = mapped(H, gh)
-        inside = (wb > 0) & (pb[:, 0] >= 0) & (pb[:, 0] <= w) & (pb[:, 1] >= 0) & (pb[:, 1] <= h)
-        if inside.sum() < 3:
-            continue
-        via_a, _ = mapped(H_ref[a], gh[inside])
-        via_b, _ = mapped(H_ref[b], np.hstack([pb[inside], np.ones((int(inside.sum()), 1))]))
-        out[(a, b)] = float(np.median(np.linalg.norm(via_a - via_b, axis=1)))
-    return out
+    H_ab = np.array([H_pairs[e] for e in keys])
+    pb, wb = mapped(H_ab, gh)
+    inside = (wb > 0) & (pb[..., 0] >= 0) & (pb[..., 0] <= w) & (pb[..., 1] >= 0) & (pb[..., 1] <= h)
+    via_a, _ = mapped(np.array([H_ref[a] for a, _ in keys]), gh)
+    via_b, _ = mapped(np.array([H_ref[b] for _, b in keys]), np.concatenate([pb, np.ones(wb.shape + (1,))], -1))
+    dist = np.where(inside, np.linalg.norm(via_a - via_b, axis=2), np.inf)
+    dist.sort(axis=1)
+    count = inside.sum(axis=1)
+    rows = np.arange(len(keys))
+    hi = dist[rows, np.minimum(count // 2, dist.shape[1] - 1)]
+    lo = dist[rows, np.maximum((count - 1) // 2, 0)]
+    med = np.where(count % 2 == 1, hi, (lo + hi) / 2)          # np.median's middle value(s)
+    return {e: float(m) for e, m, c in zip(keys, med, count) if c >= 3}
 
 
 def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max_canvas_factor: float = 4.0,

@@ -391,17 +391,20 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
     cross: list[PairResult] = []
     tried = {(p.i, p.j) for p in res.pairs} | {(i, j) for i, j, _ in res.rejected}
     candidates: dict[tuple[int, int], list] = {}
+    near = _near_cameras(posed, T_prior, med_depth, pos_of, 2 * cfg.max_baseline_ratio)
     for a in range(len(parts)):
         for b in range(a + 1, len(parts)):
             if parts[a][0] == parts[b][0]:
                 continue      # two parts of one group were split on purpose (misaligned): not re-joined
             cand = []
             mb = posed[parts[b]]
-            if not mb:
+            rows = near(parts[a], parts[b])
+            if not mb or not rows.any():
                 continue
             Tb = np.array([T_prior[k] for k in mb])
             db = np.array([med_depth[pos_of[k]] for k in mb])
-            for ki in posed[parts[a]]:
+            for ki in np.array(posed[parts[a]])[rows]:
+                ki = int(ki)
                 ov = binning.predicted_overlap(T_prior[ki], Tb, K, w, h, med_depth[pos_of[ki]], db)
                 base = np.linalg.norm(Tb[:, :3, 3] - T_prior[ki][:3, 3], axis=1)
                 ov = np.where(base <= 2 * cfg.max_baseline_ratio * np.minimum(db, med_depth[pos_of[ki]]), ov, 0.0)
@@ -453,6 +456,29 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
             if len(gids) >= 2:
                 merged.append((gids, pano))
     return merged
+
+
+def _near_cameras(posed: dict, T_prior: dict, med_depth, pos_of: dict, ratio: float):
+    """near(part_a, part_b) -> (len(posed[part_a]),) bool: which of a's cameras lie within ``ratio``
+    times the smaller scene depth of some camera of b, the baseline beyond which the cross-group
+    candidates' predicted overlap is zeroed anyway. Computed once for all cameras, so the parts that
+    cannot overlap cost no projection (the pairs of parts grow quadratically with the recording)."""
+    order = [k for ks in posed.values() for k in ks]
+    at = {k: n for n, k in enumerate(order)}
+    if not order:
+        return lambda pa, pb: np.zeros(len(posed[pa]), bool)
+    xyz = np.array([T_prior[k][:3, 3] for k in order])
+    depth = np.array([med_depth[pos_of[k]] for k in order])
+    base = np.linalg.norm(xyz[:, None, :] - xyz[None, :, :], axis=2)
+    ok = base <= ratio * np.minimum(depth[:, None], depth[None, :])
+
+    def near(pa, pb):
+        ia, ib = [at[k] for k in posed[pa]], [at[k] for k in posed[pb]]
+        if not ia or not ib:
+            return np.zeros(len(ia), bool)
+        return ok[np.ix_(ia, ib)].any(axis=1)
+
+    return near
 
 
 def _cross_group_problem(pr: PairResult, cfg: StitchConfig) -> str:
