@@ -90,3 +90,62 @@ def test_alignment_residuals_equal_the_pair_by_pair_medians():
         # bit-identical here (779 of 779 pairs over 20 draws); a BLAS of another CPU may round its 3-term
         # dot products otherwise
         assert max(abs(got[e] - want[e]) for e in want) <= 1e-9 * max(1.0, max(want.values()))
+
+
+def _refine_joint_column_by_column(xy_i, xy_j, X_i, ok_i, X_j, ok_j, K, R0, t0, gate_px=2.5):
+    """The original Gauss-Newton loop: seven residual evaluations per step, one per Jacobian column."""
+    import cv2
+    from pipelines.stitching.decompose import reprojection_errors
+    a = ok_i & (reprojection_errors(X_i, xy_j, K, R0, t0) <= gate_px)
+    b = ok_j & (reprojection_errors((X_j - t0) @ R0, xy_i, K, R0.T, np.zeros(3)) <= gate_px)
+    c = a & ok_j
+    Xa, ua, Xb, ub, Xc, rc = X_i[a], xy_j[a], X_j[b], xy_i[b], X_i[c], np.linalg.norm(X_j[c], axis=1)
+    sr = 0.003 + 0.006 * rc
+
+    def proj(P):
+        z = np.maximum(P[:, 2], 1e-6)
+        return np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], 1)
+
+    def res(R, t):
+        return np.concatenate([(proj(Xa @ R.T + t) - ua).ravel() / 0.5, (proj((Xb - t) @ R) - ub).ravel() / 0.5,
+                               (np.linalg.norm(Xc @ R.T + t, axis=1) - rc) / sr])
+
+    R, t = R0.copy(), t0.copy()
+    for _ in range(6):
+        r = res(R, t)
+        J = np.empty((len(r), 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = 1e-6
+            J[:, k] = (res(cv2.Rodrigues(d[:3])[0] @ R, t + d[3:]) - r) / 1e-6
+        w = np.where(np.abs(r) <= 2.0, 1.0, 2.0 / np.maximum(np.abs(r), 1e-12))
+        A = J.T @ (J * w[:, None])
+        step = -np.linalg.solve(A, J.T @ (w * r))
+        R, t = cv2.Rodrigues(step[:3])[0] @ R, t + step[3:]
+        if np.linalg.norm(step) < 1e-7:
+            break
+    return R, t
+
+
+def test_joint_refinement_equals_the_column_by_column_jacobian():
+    from scipy.spatial.transform import Rotation
+
+    from pipelines.stitching.decompose import refine_joint
+    K = np.array([[300.0, 0, 176], [0, 300, 132], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    for n in [40, 90, 400]:
+        X_i = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(1, 4, n)]
+        R = Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix()
+        t = rng.normal(0, 0.1, 3)
+        X_j = X_i @ R.T + t + rng.normal(0, 0.003, (n, 3))
+        xy_i = X_i[:, :2] / X_i[:, 2:] * 300 + [176, 132] + rng.normal(0, 0.5, (n, 2))
+        xy_j = X_j[:, :2] / X_j[:, 2:] * 300 + [176, 132] + rng.normal(0, 0.5, (n, 2))
+        xy_j[:n // 10] += rng.normal(0, 5, (n // 10, 2))        # outliers: Huber weights below 1
+        ok_i, ok_j = rng.random(n) < 0.9, rng.random(n) < 0.9
+        R0 = Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix() @ R
+        t0 = t + rng.normal(0, 0.002, 3)
+        R_got, t_got, _, _ = refine_joint(xy_i, xy_j, X_i, ok_i, X_j, ok_j, K, R0, t0)
+        R_want, t_want = _refine_joint_column_by_column(xy_i, xy_j, X_i, ok_i, X_j, ok_j, K, R0, t0)
+        # bit-identical here (200 of 200 random problems); another CPU's BLAS may round otherwise
+        assert np.abs(R_got - R_want).max() <= 1e-12 and np.abs(t_got - t_want).max() <= 1e-12
+        assert np.abs(R_got - R).max() < 0.01

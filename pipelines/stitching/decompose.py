@@ -286,27 +286,27 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
     sr = sigma_range_m + sigma_range_rel * rc
 
     def proj(P):
-        z = np.maximum(P[:, 2], 1e-6)
-        return np.stack([fx * P[:, 0] / z + cx, fy * P[:, 1] / z + cy], 1)
+        z = np.maximum(P[..., 2], 1e-6)
+        return np.stack([fx * P[..., 0] / z + cx, fy * P[..., 1] / z + cy], -1)
 
     def res(R, t):
-        r1 = (proj(Xa @ R.T + t) - ua).ravel() / sigma_px
-        r2 = (proj((Xb - t) @ R) - ub).ravel() / sigma_px
-        r3 = (np.linalg.norm(Xc @ R.T + t, axis=1) - rc) / sr
-        return np.concatenate([r1, r2, r3])
+        # (m, 3, 3) rotations, (m, 3) translations -> (m, n) residuals: the Jacobian's 7 evaluations in one
+        Rt = np.transpose(R, (0, 2, 1))
+        r1 = (proj(Xa @ Rt + t[:, None]) - ua).reshape(len(R), -1) / sigma_px
+        r2 = (proj((Xb - t[:, None]) @ R) - ub).reshape(len(R), -1) / sigma_px
+        r3 = (np.linalg.norm(Xc @ Rt + t[:, None], axis=2) - rc) / sr
+        return np.concatenate([r1, r2, r3], axis=1)
 
     # Gauss-Newton with Huber weights (IRLS) on a left perturbation R <- exp(dphi) R, t <- t + dt;
     # a forward-difference Jacobian of 6 columns is cheap at ~100 matches
     R, t = R0.copy(), t0.copy()
     eps = 1e-6
+    d = np.eye(6) * eps
     for _ in range(6):
-        r = res(R, t)
-        J = np.empty((len(r), 6))
-        for k in range(6):
-            d = np.zeros(6)
-            d[k] = eps
-            Rk = cv2.Rodrigues(d[:3])[0] @ R
-            J[:, k] = (res(Rk, t + d[3:]) - r) / eps
+        Rs = np.array([R] + [cv2.Rodrigues(dk[:3])[0] @ R for dk in d])
+        rs = res(Rs, np.vstack([t, t + d[:, 3:]]))
+        r = rs[0]
+        J = np.ascontiguousarray(((rs[1:] - r) / eps).T)     # the layout the sums of J.T J were made in
         w = np.where(np.abs(r) <= 2.0, 1.0, 2.0 / np.maximum(np.abs(r), 1e-12))
         A = J.T @ (J * w[:, None])
         try:
@@ -321,7 +321,7 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
         cov = np.linalg.inv(A)
     except np.linalg.LinAlgError:
         return None
-    r = res(R, t)
+    r = res(R[None], t[None])[0]
     dof = max(len(r) - 6, 1)
     s2 = max(float(np.sum(np.minimum(r ** 2, 4.0))) / dof, 1.0)
     return R, t, cov * s2, int(a.sum() + b.sum())
