@@ -149,3 +149,31 @@ def test_joint_refinement_equals_the_column_by_column_jacobian():
         # bit-identical here (200 of 200 random problems); another CPU's BLAS may round otherwise
         assert np.abs(R_got - R_want).max() <= 1e-12 and np.abs(t_got - t_want).max() <= 1e-12
         assert np.abs(R_got - R).max() < 0.01
+
+
+def test_merging_from_prepared_again_frames_equals_merging_from_the_groups_views(tmp_path, monkeypatch):
+    """The merge pass keeps the groups' features, not their images (3.3 MB a frame at 640 x 480): it
+    prepares the frames it uses again from the session. Same panoramas and pairs as when it reused
+    the groups' own views (what it did before)."""
+    from pipelines.stitching import run
+    from pipelines.stitching.synthetic import sweep_poses, write_synthetic_session
+    from scanmap.config import StitchConfig
+    from scanmap.session import open_session
+
+    write_synthetic_session(tmp_path / "s", sweep_poses(9, pan_m=0.5), width=160, height=120, f=140.0)
+    cfg = StitchConfig(binning="coordinate", bin_tolerance=10.0, max_group_size=3, pair_neighbours=0)
+    fresh = run.run_stitching(open_session(tmp_path / "s"), cfg)
+    kept, original = {}, run._prepare
+
+    def reuse(session, positions, und, cfg):
+        views = original(session, positions, und, cfg)
+        return {k: kept.setdefault(k, v) for k, v in views.items()}
+
+    monkeypatch.setattr(run, "_prepare", reuse)
+    reused = run.run_stitching(open_session(tmp_path / "s"), cfg)
+    assert [len(g.frames) for g in fresh.groups] == [3, 3, 3]
+    assert fresh.merged and len(fresh.merged) == len(reused.merged)
+    for (ga, a), (gb, b) in zip(fresh.merged, reused.merged):
+        assert ga == gb and a.members == b.members and np.array_equal(a.image, b.image) and len(a.members) >= 6
+    cross = [(p.i, p.j, p.hom.H.tobytes()) for p in fresh.pairs if p.cross_group]
+    assert cross and cross == [(p.i, p.j, p.hom.H.tobytes()) for p in reused.pairs if p.cross_group]

@@ -342,7 +342,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     groups: list[GroupResult] = []
     pairs: list[PairResult] = []
     rejected: list[tuple[int, int, str]] = []
-    all_views: dict[int, View] = {}
+    features: dict[int, Features] = {}      # of the panoramas' frames, for merging (not their images)
     for gid, gp in enumerate(groups_pos):
         frames_idx = [session.frames[p].index for p in gp]
         g = GroupResult(gid, frames_idx)
@@ -363,21 +363,30 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg)
         for k, why in g.left_out.items():
             warn(f"group {gid}: frame {k} left out of the panorama ({why})")
-        all_views.update({k: v for k, v in views.items() if any(k in p.members for p in g.panoramas)})
+        features.update({k: v.features for k, v in views.items() if any(k in p.members for p in g.panoramas)})
 
     res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active)
     if cfg.merge_groups and T_prior:
-        res.merged = _merge_groups(res, all_views, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
+        def views_of(frames):
+            # prepared again from the session (the same arrays), features kept: a long recording's
+            # images are not all held at once (3.3 MB a frame at 640 x 480)
+            views = _prepare(session, sorted(pos_of[k] for k in frames), und, cfg)
+            for k, v in views.items():
+                v.features = features.get(k)
+            return views
+
+        res.merged = _merge_groups(res, features, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
     return res
 
 
-def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_depth, pos_of, cfg, K, w, h,
+def _merge_groups(res: StitchResult, features: dict, views_of, T_prior: dict, med_depth, pos_of, cfg, K, w, h,
                   depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3, neighbours: int = 3) -> list:
     """Join group panoramas that share a view: match the few cross-group frame pairs the tracker
     predicts to overlap most, and render the union of the groups from the original frames (warping
     panoramas into each other would compound their distortions). Each part is tried against its
     ``neighbours`` best-overlapping other parts only, so the matching grows linearly with the
-    recording even where the path loops back over itself."""
+    recording even where the path loops back over itself. features: {frame index: Features} of the
+    panoramas' frames; views_of(frame indices) -> {index: View} prepares the frames' images."""
     owner = {}
     for g in res.groups:
         for p_i, p in enumerate(g.panoramas):
@@ -418,6 +427,7 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
         best_of.setdefault(a, []).append((cand[0][0], (a, b)))
         best_of.setdefault(b, []).append((cand[0][0], (a, b)))
     chosen = {ab for lst in best_of.values() for _, ab in sorted(lst, reverse=True)[:neighbours]}
+    views = views_of({k for ab in chosen for _, ki, kj in candidates[ab] for k in (ki, kj)})
     for ab in sorted(chosen):
         for _, ki, kj in candidates[ab]:
             pr = _match_pair(views[ki], views[kj], cfg, K, w, h, depth_kind, T_prior)
@@ -450,7 +460,7 @@ def _merge_groups(res: StitchResult, views: dict[int, View], T_prior: dict, med_
         nodes = sorted(k for pt in set_parts for k in members[pt])
         ns = set(nodes)
         use = [p for p in res.pairs if p.i in ns and p.j in ns]
-        panos, left = _panoramas_of(nodes, use, views, cfg)
+        panos, left = _panoramas_of(nodes, use, views_of(nodes), cfg)
         for pano in panos:
             gids = sorted({owner[k][0] for k in pano.members})
             if len(gids) >= 2:
