@@ -21,13 +21,14 @@ class Cloud:
     """Points of one frame in the camera frame.
 
     points (n, 3) float32, normals (n, 3) float32 (unit, facing the camera), weights (n,) float32
-    (inverse noise variance, relative), pixels (n,) int64 flat pixel index.
+    (inverse noise variance, relative), pixels (n,) int64 flat pixel index (None in the copies the
+    clouds stage keeps for fusion, which does not use them).
     """
 
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
-    pixels: np.ndarray
+    pixels: np.ndarray | None
     tentative: np.ndarray | None = None   # (n,) bool: passed only the relaxed flying-pixel test (fusion gates them)
     amplitude: np.ndarray | None = None   # (n,) float32: the ToF amplitude of each point's pixel, if the frame has one
 

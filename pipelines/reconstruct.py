@@ -20,6 +20,7 @@ memory stays bounded whatever the length of the recording.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from contextlib import contextmanager
@@ -178,7 +179,9 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
-        size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.pixels, c.amplitude) if a is not None)
+        # kept without its pixel indices (fusion does not use them): a fifth more frames fit the bound
+        c = dataclasses.replace(c, pixels=None)
+        size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.tentative, c.amplitude) if a is not None)
         if kept + size <= keep_bytes:
             out.camera_clouds[k] = c
             kept += size
