@@ -28,6 +28,12 @@ def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head") -> 
     return w_imu @ R.T
 
 
+def gyro_saturated(gyro_raw: np.ndarray, limit: int = 32000) -> np.ndarray:
+    """(n,) bool: raw int16 gyro samples (n,3) at full scale on any axis (the true rate is unknown)."""
+    g = np.asarray(gyro_raw, float).reshape(-1, 3)
+    return np.abs(g).max(axis=1, initial=0) >= limit
+
+
 def device_to_host_time(timecode: np.ndarray, t_host: np.ndarray, max_disagree_s: float = 0.25) -> np.ndarray:
     """Map 48 MHz device ticks (32-bit, wrapping) onto host seconds (lower envelope of the delay).
 

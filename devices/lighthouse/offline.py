@@ -18,6 +18,7 @@ from scanmap.errors import ScanmapError
 
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
+from .smooth import Smoothed, smooth_poses
 from .solver import (CycleSolver, PoseSolution, SolverConfig, short_recording_cfg, solve_devices,
                      solve_measurements)
 
@@ -32,6 +33,8 @@ class DeviceSolve:
     stations_seen: list[int]                     # indices into the stations with angles of this device
     reference: tuple[str, np.ndarray, np.ndarray] | None = None   # (kind, t (n,), T_world_obj (n,4,4))
     imu: tuple[np.ndarray, np.ndarray] | None = None              # (t (n,) s, gyro (n,3) rad/s, pose frame)
+    imu_saturated: np.ndarray | None = None                       # (n,) bool: gyro at full scale
+    smoothed: Smoothed | None = None    # the gyro fusion applied to sol's poses (None: light only)
 
     @property
     def duration_s(self) -> float:
@@ -92,20 +95,39 @@ def _reference(d) -> tuple[str, np.ndarray, np.ndarray] | None:
 
 
 def _rec_imu(d, frame: str):
-    from .imu import device_to_host_time, gyro_in_pose_frame
+    """(t (n,), gyro (n,3) rad/s in the pose frame, saturated (n,) bool) of a recording's device, or None."""
+    from .imu import device_to_host_time, gyro_in_pose_frame, gyro_saturated
     imu = d.table("i")
     if len(imu["t"]) < 2 or d.config is None:
         return None
     t = device_to_host_time(imu["timecode"], imu["t"])
-    return t, gyro_in_pose_frame(d.config, np.stack([imu["gx"], imu["gy"], imu["gz"]], 1), frame)
+    raw = np.stack([imu["gx"], imu["gy"], imu["gz"]], 1)
+    return t, gyro_in_pose_frame(d.config, raw, frame), gyro_saturated(raw)
 
 
 def _stream_imu(st, frame: str):
-    from .imu import device_to_host_time, gyro_in_pose_frame
+    from .imu import device_to_host_time, gyro_in_pose_frame, gyro_saturated
     a = st.imu_array()
     if len(a) < 2 or st.config is None:
         return None
-    return device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame)
+    return device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame), gyro_saturated(a[:, 5:8])
+
+
+def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
+    """Append `ds` with its IMU stream `imu` ((t, gyro, saturated) or None); with `smooth`, its poses
+    fused with the gyro (smooth.smooth_poses; its CPU time counts as solving), and the gyro rescaled
+    by the range factor the fusion found (so IMU-rate poses use it too)."""
+    if imu is not None:
+        ds.imu, ds.imu_saturated = (imu[0], imu[1]), imu[2]
+    if smooth and imu is not None and ds.sol.valid.any():
+        w0, c0 = time.perf_counter(), time.thread_time()
+        ds.smoothed = smooth_poses(ds.sol, imu[0], imu[1], saturated=imu[2])
+        ds.sol.T_world_obj = ds.smoothed.T_world_obj
+        if ds.smoothed.gyro_factor != 1.0:
+            ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor)
+        ds.sol.solve_s += time.perf_counter() - w0
+        ds.sol.solve_cpu_s += time.thread_time() - c0
+    res.devices.append(ds)
 
 
 def _span(*ts) -> tuple[float, float]:
@@ -130,7 +152,8 @@ def _wanted(name: str, serial: str, devices) -> bool:
     return not devices or name in devices or serial in devices
 
 
-def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve):
+def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve,
+               smooth: bool = True):
     from .rec import read_rec
     from .replay import measurements_from_recording, stations_for_recording
     t0 = time.perf_counter()
@@ -157,11 +180,13 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
                for _, _, obj, meas, _ in jobs]
     prog = (lambda k, a, b, w: progress(jobs[k][0], a, b, w)) if progress else None
     for (name, serial, obj, meas, d), sol in zip(jobs, solve_devices(solvers, prog)):
-        res.devices.append(DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
-                                       sorted(int(k) for k in np.unique(meas[1])), _reference(d), _rec_imu(d, frame)))
+        _add_device(res, DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
+                                     sorted(int(k) for k in np.unique(meas[1])), _reference(d)),
+                    _rec_imu(d, frame), smooth)
 
 
-def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve):
+def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
+                smooth: bool = True):
     from .pcap import replay_pcap
     from .replay import measurements_from_stream
     t0 = time.perf_counter()
@@ -199,8 +224,8 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
                                  progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
         imu = _stream_imu(d, frame)
-        res.devices.append(DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
-                                       sorted(int(k) for k in np.unique(meas[1])), None, imu))
+        _add_device(res, DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
+                                     sorted(int(k) for k in np.unique(meas[1]))), imu, smooth)
 
 
 def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):
@@ -227,8 +252,11 @@ def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSol
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,
                frame: str = "head", cycle_s: float | None = None, cfg: SolverConfig | None = None,
-               progress=None) -> SourceSolve:
+               progress=None, smooth: bool = True) -> SourceSolve:
     """Solve every device of a recording/capture. `progress(device, done_s, total_s, wall_s)`.
+
+    With `smooth`, a device with an IMU stream gets its light poses fused with the gyro
+    (`smooth.smooth_poses`: orientations from the light and the gyro together, positions moved to match).
 
     Calibration: `calibration`, else SOURCE.json beside the file; a capture may go without one
     (`stations_from_capture`), a recording may not.
@@ -249,6 +277,6 @@ def solve_file(source: str | Path, calibration: str | Path | None = None, device
         return replace(base, cycle_s=cycle_s or (base.cycle_s if cfg else default_cycle(stations)))
 
     res = SourceSolve(path, kind, 0.0, calib or [], "calibration file")
-    (_solve_rec if kind == "rec" else _solve_pcap)(path, calib, devices, frame, cfg_for, progress, res)
+    (_solve_rec if kind == "rec" else _solve_pcap)(path, calib, devices, frame, cfg_for, progress, res, smooth)
     res.solve_s = sum(d.sol.solve_s for d in res.devices)
     return res

@@ -83,6 +83,9 @@ class PoseSolution:
     solve_s: float = 0.0                    # wall-clock seconds spent solving
     solve_cpu_s: float = 0.0                # CPU seconds of it
     station_events: list = field(default_factory=list)   # (t, station index, "dropped"|"readmitted", rms rad)
+    # (n,6,6) J^T J of the kept angles at the pose (rotation increment on the left, then translation;
+    # zeros where there is no fit): with the rms it gives the pose covariance (see smooth.py)
+    jtj: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -98,7 +101,7 @@ class PoseSolution:
         return PoseSolution(self.t[keep], self.T_world_obj[keep], self.valid[keep], self.rms_rad[keep],
                             self.sensors[keep], self.measurements[keep], self.stations[keep],
                             self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s,
-                            self.solve_cpu_s, list(self.station_events))
+                            self.solve_cpu_s, list(self.station_events), pick(self.jtj))
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
@@ -318,7 +321,8 @@ def seed_position(prob: CycleProblem, stations: list[BaseStation]) -> np.ndarray
 
 def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadline: float = np.inf,
              give_up_rms: float = np.inf, give_up_iters: int = 5):
-    """Levenberg-Marquardt from k starts at once: R (k,3,3), t (k,3) -> (R, t, residuals (k,m), iterations).
+    """Levenberg-Marquardt from k starts at once: R (k,3,3), t (k,3) -> (R, t, residuals (k,m), iterations,
+    Jacobians (k,m,6) at the returned poses).
 
     Stops when every start has converged (step below 1e-5), after `iters` iterations, at the
     wall-clock `deadline`; a start still above `give_up_rms` after `give_up_iters` iterations stops there.
@@ -354,7 +358,7 @@ def lm_batch(prob: CycleProblem, R: np.ndarray, t: np.ndarray, iters: int, deadl
             done |= np.sqrt(cost / m) > give_up_rms      # far above the noise: this start cannot fit
         if done.all() or _wall() > deadline:
             break
-    return R, t, r, it
+    return R, t, r, it, J
 
 
 def _x(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -370,6 +374,7 @@ class CycleFit:
     status: int
     rms: float = float("nan")       # of `res` (when the fit went that far)
     sensors: int = -1               # distinct sensors kept (-1: not counted)
+    jac: np.ndarray | None = None   # (m_kept,6) Jacobian of `res` at (R, t) (see CycleProblem.residual_jac)
 
 
 def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -381,7 +386,7 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     With `reseed` False (the prior is a moment old), a warm start that fails is not followed by
     seeds: the cycle is invalid, and the seeds wait until tracking has been lost for a while.
 
-    `warm` (R, t, residuals (1,m)): the result of a warm start already run (a batch of cycles).
+    `warm` (R, t, residuals (1,m), Jacobians (1,m,6)): the result of a warm start already run (a batch of cycles).
     `expect` (position (3,), bound m): where the object can be; a pose farther away is not valid.
     """
     m = len(prob.angle)
@@ -389,16 +394,17 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     n_sensors = _n_distinct(prob.sensor)
     if m < cfg.min_measurements or n_sensors < cfg.min_sensors:
         return CycleFit(None, None, None, keep, TOO_FEW)
-    R = t = None
+    R = t = jac = None
     gu = dict(give_up_rms=cfg.give_up_rms_rad, give_up_iters=cfg.give_up_iters, deadline=deadline)
     if prior is not None:
-        Rw, tw, r = (warm[0][None], warm[1][None], warm[2]) if warm is not None else \
-            lm_batch(prob, prior[0][None], prior[1][None], 20, **gu)[:3]
+        Rw, tw, r, J = (warm[0][None], warm[1][None], warm[2], warm[3]) if warm is not None else \
+            _pick(lm_batch(prob, prior[0][None], prior[1][None], 20, **gu))
         rms = _rms(r[0])
         near = _norm(tw[0] - prior[1]) <= cfg.max_jump_m if expect is None else \
             _norm(tw[0] - expect[0]) <= expect[1]
         if near and rms <= (4 * cfg.max_rms_rad if reseed else cfg.give_up_rms_rad):
             R, t, r = Rw[0], tw[0], r[:1]            # (outliers are dealt with below)
+            jac = J[0]
         elif not reseed:
             return CycleFit(Rw[0], tw[0], r[0], keep, ABOVE_RMS if near else JUMP)
     if R is None:
@@ -406,10 +412,10 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
             return CycleFit(None, None, None, keep, OVER_BUDGET)
         p0 = seed_position(prob, stations)
         n = len(_ORIENTATION_SEEDS)
-        Rs, ts, r, _ = lm_batch(prob, _ORIENTATION_SEEDS, np.tile(p0, (n, 1)), 8, **gu)
+        Rs, ts, r, _, _ = lm_batch(prob, _ORIENTATION_SEEDS, np.tile(p0, (n, 1)), 8, **gu)
         best = int(np.argmin(np.einsum("km,km->k", r, r)))
-        Rs, ts, r, _ = lm_batch(prob, Rs[best:best + 1], ts[best:best + 1], 40, **gu)
-        R, t, r = Rs[0], ts[0], r[:1]
+        Rs, ts, r, _, J = lm_batch(prob, Rs[best:best + 1], ts[best:best + 1], 40, **gu)
+        R, t, r, jac = Rs[0], ts[0], r[:1], J[0]
         if _rms(r[0]) > cfg.give_up_rms_rad:
             return CycleFit(R, t, r[0], keep, GAVE_UP)
     sub = prob
@@ -426,14 +432,19 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
         keep[idx[bad]] = False
         rejected = True
         sub = prob.subset(keep)
-        Rs, ts, r, _ = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
-        R, t, res = Rs[0], ts[0], r[0]
+        Rs, ts, r, _, J = lm_batch(sub, R[None], t[None], 20, deadline=deadline)
+        R, t, res, jac = Rs[0], ts[0], r[0], J[0]
     rms = _rms(res)
     if rejected:
         n_sensors = _n_distinct(prob.sensor[keep])
     ok = rms <= cfg.max_rms_rad and n_sensors >= cfg.min_sensors
     status = JUMP if ok and expect is not None and _norm(t - expect[0]) > expect[1] else OK if ok else ABOVE_RMS
-    return CycleFit(R, t, res, keep, status, rms, n_sensors)
+    return CycleFit(R, t, res, keep, status, rms, n_sensors, jac)
+
+
+def _pick(out: tuple) -> tuple:
+    """(R, t, residuals, Jacobians) of an `lm_batch` result."""
+    return out[0], out[1], out[2], out[4]
 
 
 def solve_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig,
@@ -466,6 +477,7 @@ class CycleResult:
     rejected: int
     status: int = OK
     station_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    jtj: np.ndarray | None = None       # (6,6), see PoseSolution.jtj
 
 
 class CycleSolver:
@@ -652,7 +664,8 @@ class CycleSolver:
         n_kept = int(np.count_nonzero(keep))
         n_sensors = f.sensors if f.sensors >= 0 else _n_distinct(prob.sensor[keep])
         n_st = _n_distinct(prob.lh if n_kept == len(keep) else prob.lh[keep])
-        return CycleResult(t_c, T, valid, rms, n_sensors, n_kept, n_st, len(keep) - n_kept, f.status, st_rms)
+        jtj = None if f.jac is None else f.jac.T @ f.jac
+        return CycleResult(t_c, T, valid, rms, n_sensors, n_kept, n_st, len(keep) - n_kept, f.status, st_rms, jtj)
 
     def solve(self, t, lh, sensor, axis, angle) -> CycleResult:
         """One cycle's (already filtered) measurements -> pose and quality."""
@@ -715,7 +728,8 @@ def warm_start(chunks: list[WarmChunk]) -> list[dict]:
     """One LM batch over the warm-started cycles of all `chunks` (several devices at once: the numpy
     calls per iteration are the cost, not the batch size). Each start runs on its own problem from its
     solver's last valid pose, so a cycle's result does not depend on what else is in the batch (up to
-    the shared wall-clock deadline). Returns per chunk {cycle index: (R (3,3), t (3,), residuals (1,m))}."""
+    the shared wall-clock deadline). Returns per chunk {cycle index: (R (3,3), t (3,), residuals (1,m),
+    Jacobians (1,m,6))}."""
     out = [dict() for _ in chunks]
     groups: dict[tuple, list[int]] = {}
     for j, c in enumerate(chunks):
@@ -727,11 +741,11 @@ def warm_start(chunks: list[WarmChunk]) -> list[dict]:
         probs = [p for j in js for p in chunks[j].probs]
         R0 = np.concatenate([np.repeat(chunks[j].solver.R_prev[None], len(chunks[j].idx), 0) for j in js])
         t0 = np.concatenate([chunks[j].t0 for j in js])
-        Rs, ts, r, _ = lm_batch(stack_problems(probs), R0, t0, 20, w0 + cap * len(probs), give_up_rms, give_up_iters)
+        Rs, ts, r, _, J = lm_batch(stack_problems(probs), R0, t0, 20, w0 + cap * len(probs), give_up_rms, give_up_iters)
         a = 0
         for j in js:
             for i, p in zip(chunks[j].idx, chunks[j].probs):
-                out[j][i] = (Rs[a], ts[a], r[a:a + 1, :len(p.angle)])
+                out[j][i] = (Rs[a], ts[a], r[a:a + 1, :len(p.angle)], J[a:a + 1, :len(p.angle)])
                 a += 1
     return out
 
@@ -750,13 +764,15 @@ def short_recording_cfg(cfg: SolverConfig | None, t: np.ndarray) -> SolverConfig
 def _empty_solution(n: int, n_stations: int) -> PoseSolution:
     return PoseSolution(np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.zeros(n, bool), np.full(n, np.nan),
                         np.zeros(n, int), np.zeros(n, int), np.zeros(n, int), np.zeros(n, int),
-                        np.zeros(n, int), np.full((n, n_stations), np.nan))
+                        np.zeros(n, int), np.full((n, n_stations), np.nan), jtj=np.zeros((n, 6, 6)))
 
 
 def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
     out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
     out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = r.sensors, r.measurements, r.stations, r.rejected
     out.status[i], out.station_rms[i] = r.status, r.station_rms
+    if r.jtj is not None:
+        out.jtj[i] = r.jtj
 
 
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
