@@ -2,7 +2,8 @@
 
 Run: PYTHONPATH=. /work/venv/bin/python bench/bench_lighthouse_accuracy.py [--data DIR]
 Reference: EXTERNAL_POSE (haagh-tracking) or libsurvive's POSE (the others), interpolated at the
-solved times. Frame alignment: none is fitted; the solver uses the base-station poses the recording
+solved times; `smooth_*`: the same poses fused with the gyro (smooth.smooth_poses, what `lighthouse solve`
+writes), `gyro_x` the gyro range factor it found. Frame alignment: none is fitted; the solver uses the base-station poses the recording
 itself gives (previous_LH<ch> / LH_POSE lines, the frame its references are in) and reports the
 device's head frame, the frame libsurvive reports. Poses count once settled: from 1 s after the
 first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
@@ -11,12 +12,15 @@ residual of the solved poses, `ref_rms` that of the same angles under the refere
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from devices.lighthouse.basestation import load_basestations
+from devices.lighthouse.offline import _rec_imu
 from devices.lighthouse.rec import read_rec
+from devices.lighthouse.smooth import smooth_poses
 from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, reference_residuals,
                                        solve_recording_device, stations_for_recording)
 
@@ -30,7 +34,8 @@ def main() -> int:
     ap.add_argument("--settle", type=float, default=1.0)
     a = ap.parse_args()
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
-          f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s}")
+          f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
+          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s}")
     for name, ref in CASES:
         f = Path(a.data) / name
         rec = read_rec(f)
@@ -47,12 +52,18 @@ def main() -> int:
             sol_v = type(sol)(*(getattr(sol, k)[keep] for k in ("t", "T_world_obj", "valid", "rms_rad", "sensors",
                                                                 "measurements", "stations", "rejected")))
             c = compare_to_reference(sol_v, t_ref, T_ref, settle_s=a.settle)
+            imu = _rec_imu(d, "head")
+            sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
+            cs = compare_to_reference(replace(sol_v, T_world_obj=sm.T_world_obj), t_ref, T_ref, settle_s=a.settle) \
+                if sm is not None else None
+            smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
+                      if cs is not None else "")
             # the same light data under the reference poses: large where the reference is off
             _, ref_rms = reference_residuals(obj, stations, measurements_from_recording(rec, dev, stations),
                                              t_ref, T_ref, 0.02 if all(b.gen == 2 for b in stations) else 1 / 30)
             print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
                   f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
-                  f"{sol.valid.mean():6.1%}")
+                  f"{sol.valid.mean():6.1%}" + smooth)
         print(f"   base-station poses: {src}")
     return 0
 

@@ -44,6 +44,7 @@ class Smoothed:
     bias: np.ndarray                 # (3,) rad/s residual gyro bias estimated (added to the config's)
     moved_deg: np.ndarray            # (n,) rotation applied to each cycle, degrees (0 where not used)
     gyro_factor: float = 1.0         # the gyro's range correction found (see gyro_range_factor)
+    T_light: np.ndarray | None = None   # (n,4,4) the light-only poses it started from
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -190,11 +191,11 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     t_imu, omega = np.asarray(t_imu, float)[order], np.asarray(omega, float)[order]
     saturated = None if saturated is None else np.asarray(saturated, bool)[order]
     if sol.jtj is None or len(t_imu) < 2:
-        return Smoothed(T, used, np.zeros(3), moved)
+        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj.copy())
     ok = sol.valid & (np.abs(sol.jtj).sum(axis=(1, 2)) > 0) & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])
     v = np.flatnonzero(ok)
     if len(v) < 3:
-        return Smoothed(T, used, np.zeros(3), moved)
+        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj.copy())
     tv = sol.t[v]
     dt = np.diff(tv)
     link = _links(tv, t_imu, saturated, cfg)
@@ -219,4 +220,4 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     T[v, :3, 3] += np.einsum("kij,kj->ki", gain, delta)
     used[v] = True
     moved[v] = np.degrees(np.linalg.norm(delta, axis=1))
-    return Smoothed(T, used, b, moved, factor)
+    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy())
