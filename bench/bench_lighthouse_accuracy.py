@@ -49,8 +49,7 @@ def main() -> int:
             obj, sol = solve_recording_device(rec, dev, stations)
             # settle: from the first reference sample (libsurvive's own start-up) plus settle time
             keep = sol.t >= t_ref[0]
-            sol_v = type(sol)(*(getattr(sol, k)[keep] for k in ("t", "T_world_obj", "valid", "rms_rad", "sensors",
-                                                                "measurements", "stations", "rejected")))
+            sol_v = sol.select(keep)
             c = compare_to_reference(sol_v, t_ref, T_ref, settle_s=a.settle)
             imu = _rec_imu(d, "head")
             sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
