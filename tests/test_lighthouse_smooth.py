@@ -128,3 +128,67 @@ def test_haagh_kn0_closer_to_the_reference_when_fused():
     assert c_fused.median_mm < 0.8 * c_light.median_mm, (c_light, c_fused)
     assert c_fused.p95_mm < c_light.p95_mm, (c_light, c_fused)
 
+
+
+def _gyro_mismatch_deg(T, t, imu, sm):
+    """Median rotation (deg) between consecutive poses T (k,4,4) at t (k,) that the gyro does not explain."""
+    dR = gyro_between(imu[0], imu[1] * sm.gyro_factor, t)
+    R = Rotation.from_matrix(T[:, :3, :3])
+    e = (R[:-1] * dR * Rotation.from_rotvec(-sm.bias[None] * np.diff(t)[:, None])).inv() * R[1:]
+    return float(np.degrees(np.median(np.linalg.norm(e.as_rotvec()[np.diff(t) < 0.05], axis=1))))
+
+
+@pytest.mark.skipif(not (LH / "haagh-tracking.rec.gz").exists(), reason="shared lighthouse data missing")
+def test_fused_kn1_fits_light_and_gyro_better_than_its_reference():
+    """haagh KN1 (swung fast): the fused poses fit the sweep angles almost as well as the light-only ones and
+    follow the gyro; the reference (libsurvive's IMU filter) fits the light worse and the gyro less: the
+    6 mm median between them is not ours to remove."""
+    from devices.lighthouse.basestation import load_basestations
+    from devices.lighthouse.model import object_from_config
+    from devices.lighthouse.offline import _rec_imu
+    from devices.lighthouse.rec import read_rec
+    from devices.lighthouse.replay import measurements_from_recording, reference_residuals, stations_for_recording
+    from devices.lighthouse.solver import solve_measurements
+    from scanmap.geometry import interpolate_poses
+    rec = read_rec(LH / "haagh-tracking.rec.gz")
+    stations, _ = stations_for_recording(rec, load_basestations(LH / "haagh-tracking.rec.gz.json"))
+    d = rec.devices["KN1"]
+    obj = object_from_config("KN1", d.config)
+    meas = measurements_from_recording(rec, "KN1", stations)
+    m = (meas[0] >= meas[0][0] + 2.0) & (meas[0] < meas[0][0] + 7.0)
+    meas = tuple(a[m] for a in meas)
+    sol = solve_measurements(obj, stations, *meas)
+    imu = _rec_imu(d, "head")
+    sm = smooth_poses(sol, imu[0], imu[1], saturated=imu[2])
+    u = sm.used
+    rms = lambda t, T: float(np.nanmedian(reference_residuals(obj, stations, meas, t, T, 0.02)[1]))
+    t_ref, T_ref = d.poses("EXTERNAL_POSE")
+    _, last = np.unique(t_ref[::-1], return_index=True)
+    k = np.sort(len(t_ref) - 1 - last)
+    t_ref, T_ref = t_ref[k], T_ref[k]
+    light, fused, ref = rms(sol.t[u], sm.T_light[u]), rms(sol.t[u], sm.T_world_obj[u]), rms(t_ref, T_ref)
+    assert fused < 1.15 * light and ref > 1.3 * fused, (light, fused, ref)
+    tu = sol.t[u][(sol.t[u] > t_ref[0]) & (sol.t[u] < t_ref[-1])]
+    g_ref = _gyro_mismatch_deg(interpolate_poses(t_ref, T_ref, tu), tu, imu, sm)
+    g_fused = _gyro_mismatch_deg(sm.T_world_obj[u], sol.t[u], imu, sm)
+    g_light = _gyro_mismatch_deg(sm.T_light[u], sol.t[u], imu, sm)
+    assert g_fused < 0.05 < g_ref < g_light, (g_fused, g_ref, g_light)
+
+
+@pytest.mark.skipif(not (LH / "index-yank-up-down.rec.gz").exists(), reason="shared lighthouse data missing")
+def test_index_yank_reference_misses_the_light():
+    """index-yank's 20 mm from libsurvive's POSE: after the first yank that reference misses the sweep
+    angles by ten times what our poses do (it stays 10-20 deg off, at rest too)."""
+    from devices.lighthouse.basestation import load_basestations
+    from devices.lighthouse.rec import read_rec
+    from devices.lighthouse.replay import (measurements_from_recording, reference_residuals, solve_recording_device,
+                                           stations_for_recording)
+    f = LH / "index-yank-up-down.rec.gz"
+    rec = read_rec(f)
+    stations, _ = stations_for_recording(rec, load_basestations(str(f) + ".json"))
+    obj, sol = solve_recording_device(rec, "T20", stations)
+    t_ref, T_ref = rec.devices["T20"].poses("POSE")
+    tc, rr = reference_residuals(obj, stations, measurements_from_recording(rec, "T20", stations), t_ref, T_ref, 0.02)
+    late = tc > t_ref[0] + 2.0
+    ours = np.nanmedian(sol.rms_rad[sol.valid & (sol.t > t_ref[0] + 2.0)])
+    assert ours < 2e-3 and np.nanmedian(rr[late]) > 8 * ours, (ours, np.nanmedian(rr[late]))

@@ -33,7 +33,7 @@ class SmoothConfig:
     max_gap_s: float = 0.25         # no gyro link across a gap between valid cycles longer than this
     min_sigma_rad: float = 3e-4     # floor of a cycle's angle noise (a fit of few angles can have rms ~0)
     huber: float = 3.0              # light terms beyond this many sigma are down-weighted
-    iterations: int = 5
+    iterations: int = 4             # (converged after 3 on the shared recordings)
     fit_range: bool = True          # find the gyro's range mode from the light (gyro_range_factor)
 
 
@@ -213,7 +213,7 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
         step = -spl.spsolve(A, g)
         R = Rotation.from_rotvec(step[:-3].reshape(-1, 3)) * R
         b = b + step[-3:]
-        if np.abs(step).max() < 1e-7:
+        if np.abs(step[:-3]).max() < 1e-6:          # a microradian
             break
     delta = (R * R_light.inv()).as_rotvec()            # world-frame left increments
     T[v, :3, :3] = R.as_matrix()
