@@ -3,7 +3,8 @@
 Run: PYTHONPATH=. /work/venv/bin/python bench/bench_lighthouse_accuracy.py [--data DIR]
 Reference: EXTERNAL_POSE (haagh-tracking) or libsurvive's POSE (the others), interpolated at the
 solved times; `smooth_*`: the same poses fused with the gyro (smooth.smooth_poses, what `lighthouse solve`
-writes), `gyro_x` the gyro range factor it found. Frame alignment: none is fitted; the solver uses the base-station poses the recording
+writes), `gyro_x` the gyro range factor it found, `smooth_rms` the light's median residual under the fused
+poses (against `rms_mrad` for the light-only ones and `ref_rms` for the reference's). Frame alignment: none is fitted; the solver uses the base-station poses the recording
 itself gives (previous_LH<ch> / LH_POSE lines, the frame its references are in) and reports the
 device's head frame, the frame libsurvive reports. Poses count once settled: from 1 s after the
 first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
@@ -35,7 +36,7 @@ def main() -> int:
     a = ap.parse_args()
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
           f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
-          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s}")
+          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s}")
     for name, ref in CASES:
         f = Path(a.data) / name
         rec = read_rec(f)
@@ -55,11 +56,16 @@ def main() -> int:
             sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
             cs = compare_to_reference(replace(sol_v, T_world_obj=sm.T_world_obj), t_ref, T_ref, settle_s=a.settle) \
                 if sm is not None else None
-            smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
-                      if cs is not None else "")
             # the same light data under the reference poses: large where the reference is off
-            _, ref_rms = reference_residuals(obj, stations, measurements_from_recording(rec, dev, stations),
-                                             t_ref, T_ref, 0.02 if all(b.gen == 2 for b in stations) else 1 / 30)
+            meas = measurements_from_recording(rec, dev, stations)
+            cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
+            _, ref_rms = reference_residuals(obj, stations, meas, t_ref, T_ref, cyc)
+            smooth = ""
+            if cs is not None:
+                u = sm.used
+                _, sm_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_world_obj[u], cyc)
+                smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
+                          f" {np.nanmedian(sm_rms) * 1e3:10.3f}")
             print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
                   f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
                   f"{sol.valid.mean():6.1%}" + smooth)

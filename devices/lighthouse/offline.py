@@ -115,16 +115,16 @@ def _stream_imu(st, frame: str):
 
 def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
     """Append `ds` with its IMU stream `imu` ((t, gyro, saturated) or None); with `smooth`, its poses
-    fused with the gyro (smooth.smooth_poses; its CPU time counts as solving), and the gyro rescaled
-    by the range factor the fusion found (so IMU-rate poses use it too)."""
+    fused with the gyro (smooth.smooth_poses; its CPU time counts as solving), and the gyro corrected
+    by the range factor and residual bias the fusion found (so IMU-rate poses use them too)."""
     if imu is not None:
         ds.imu, ds.imu_saturated = (imu[0], imu[1]), imu[2]
     if smooth and imu is not None and ds.sol.valid.any():
         w0, c0 = time.perf_counter(), time.thread_time()
         ds.smoothed = smooth_poses(ds.sol, imu[0], imu[1], saturated=imu[2])
         ds.sol.T_world_obj = ds.smoothed.T_world_obj
-        if ds.smoothed.gyro_factor != 1.0:
-            ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor)
+        if ds.smoothed.used.any():
+            ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor - ds.smoothed.bias)
         ds.sol.solve_s += time.perf_counter() - w0
         ds.sol.solve_cpu_s += time.thread_time() - c0
     res.devices.append(ds)

@@ -242,6 +242,13 @@ def _run_solve(args) -> int:
               f"median residual {np.nanmedian(sol.rms_rad) * 1e3 if sol.valid.any() else float('nan'):.3f} mrad "
               f"-> {path}", file=sys.stderr)
         print(format_merit(fm), file=sys.stderr)
+        if d.smoothed is not None and d.smoothed.used.any():
+            sm = d.smoothed
+            print(f"  fused with the gyro: {int(sm.used.sum())} poses, orientation moved by "
+                  f"{np.median(sm.moved_deg[sm.used]):.2f} deg median, residual gyro bias "
+                  f"{np.linalg.norm(sm.bias) * 1e3:.1f} mrad/s"
+                  + (f", gyro range x{sm.gyro_factor:g} (the light turns {sm.gyro_factor:g} times as fast)"
+                     if sm.gyro_factor != 1.0 else ""), file=sys.stderr)
     print(f"solved {res.duration_s:.1f} s of data in {res.read_s + res.solve_s:.1f} s "
           f"(read {res.read_s:.1f} s, solve {res.solve_s:.1f} s)", file=sys.stderr)
     return 0
