@@ -3,8 +3,9 @@
 Run: PYTHONPATH=. /work/venv/bin/python bench/bench_lighthouse_accuracy.py [--data DIR]
 Reference: EXTERNAL_POSE (haagh-tracking) or libsurvive's POSE (the others), interpolated at the
 solved times; `smooth_*`: the same poses fused with the gyro (smooth.smooth_poses, what `lighthouse solve`
-writes), `gyro_x` the gyro range factor it found, `smooth_rms` the light's median residual under the fused
-poses (against `rms_mrad` for the light-only ones and `ref_rms` for the reference's). Frame alignment: none is fitted; the solver uses the base-station poses the recording
+writes), `gyro_x` the gyro range factor it found, `smooth_rms` / `light_rms` the light's median residual per
+cycle under the fused / light-only poses, all angles counted as for `ref_rms` (`rms_mrad` is the solver's own,
+after its outlier rejection). Frame alignment: none is fitted; the solver uses the base-station poses the recording
 itself gives (previous_LH<ch> / LH_POSE lines, the frame its references are in) and reports the
 device's head frame, the frame libsurvive reports. Poses count once settled: from 1 s after the
 first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
@@ -36,7 +37,7 @@ def main() -> int:
     a = ap.parse_args()
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
           f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
-          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s}")
+          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s} {'light_rms':>9s}")
     for name, ref in CASES:
         f = Path(a.data) / name
         rec = read_rec(f)
@@ -64,8 +65,9 @@ def main() -> int:
             if cs is not None:
                 u = sm.used
                 _, sm_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_world_obj[u], cyc)
+                _, li_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_light[u], cyc)
                 smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
-                          f" {np.nanmedian(sm_rms) * 1e3:10.3f}")
+                          f" {np.nanmedian(sm_rms) * 1e3:10.3f} {np.nanmedian(li_rms) * 1e3:9.3f}")
             print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
                   f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
                   f"{sol.valid.mean():6.1%}" + smooth)

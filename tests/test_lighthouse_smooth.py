@@ -192,3 +192,14 @@ def test_index_yank_reference_misses_the_light():
     late = tc > t_ref[0] + 2.0
     ours = np.nanmedian(sol.rms_rad[sol.valid & (sol.t > t_ref[0] + 2.0)])
     assert ours < 2e-3 and np.nanmedian(rr[late]) > 8 * ours, (ours, np.nanmedian(rr[late]))
+
+
+def test_a_gyro_that_contradicts_the_light_is_not_applied():
+    """A gyro in the wrong frame (axes swapped): the fusion would bend every cycle, so it is refused."""
+    t, w, R = _truth()
+    sol, idx = _light(t, R, sigma_deg=0.3)
+    sm = smooth_poses(sol, t, w[:, [1, 2, 0]])
+    assert sm.refused and sm.gyro_consistency > 10 and not sm.used.any()
+    assert np.array_equal(sm.T_world_obj, sol.T_world_obj)
+    ok = smooth_poses(sol, t, w)
+    assert not ok.refused and ok.consistency < 2 and ok.gyro_consistency < 0.5

@@ -125,6 +125,8 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
         ds.sol.T_world_obj = ds.smoothed.T_world_obj
         if ds.smoothed.used.any():
             ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor - ds.smoothed.bias)
+        if ds.smoothed.refused:
+            res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
         ds.sol.solve_s += time.perf_counter() - w0
         ds.sol.solve_cpu_s += time.thread_time() - c0
     res.devices.append(ds)

@@ -15,6 +15,11 @@ weights on the light terms (a cycle whose orientation the gyro chain contradicts
 The position of each cycle then moves by its fit's conditional shift Sigma_tr Sigma_rr^-1 delta_i:
 the translation that best explains the same angles under the new orientation (first order), so the
 well-fixed sensor centroid stays where the light put it.
+
+The gyro's range mode is found from the light (`gyro_range_factor`). Where light and gyro still
+disagree after the fusion (the corrections, or the gyro links' residuals, far above their sigmas:
+a gyro in the wrong frame, at the wrong scale, on another clock), the fusion is refused and the
+light-only poses are kept, with the reason in `Smoothed.refused`.
 """
 from __future__ import annotations
 
@@ -35,6 +40,14 @@ class SmoothConfig:
     huber: float = 3.0              # light terms beyond this many sigma are down-weighted
     iterations: int = 4             # (converged after 3 on the shared recordings)
     fit_range: bool = True          # find the gyro's range mode from the light (gyro_range_factor)
+    # the light and the gyro disagree (wrong gyro frame or scale, a clock off): the fusion is not applied
+    # when the median correction exceeds this many of the light's sigmas (shared recordings: 0.1-2.1;
+    # index-yank with its gyro read at the wrong range: 6.6) ...
+    max_consistency: float = 4.0
+    # ... or the gyro links still miss by this many of their sigmas at the median after it (shared
+    # recordings 0.16-0.18, KN1 with a 10 % gyro scale error 0.30, index-yank at the wrong range 3.0,
+    # a gyro with its axes swapped 71)
+    max_gyro_consistency: float = 1.5
 
 
 @dataclass
@@ -45,6 +58,9 @@ class Smoothed:
     moved_deg: np.ndarray            # (n,) rotation applied to each cycle, degrees (0 where not used)
     gyro_factor: float = 1.0         # the gyro's range correction found (see gyro_range_factor)
     T_light: np.ndarray | None = None   # (n,4,4) the light-only poses it started from
+    consistency: float = float("nan")   # median correction / the light's sigma (Mahalanobis) of the used cycles
+    gyro_consistency: float = float("nan")  # median residual of the gyro links after the fusion / their sigma
+    refused: str = ""                   # why the fusion was not applied ("" = applied or nothing to fuse)
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -216,8 +232,17 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
         if np.abs(step[:-3]).max() < 1e-6:          # a microradian
             break
     delta = (R * R_light.inv()).as_rotvec()            # world-frame left increments
+    cons = float(np.median(np.sqrt(np.einsum("ki,kij,kj->k", delta, W, delta))))
+    i = np.flatnonzero(link)
+    e = (R[i + 1] * Rotation.from_rotvec(b[None] * dt[i, None]) * dR[i].inv() * R[i].inv()).as_rotvec()
+    gcons = float(np.median(np.sqrt(np.einsum("ki,ki->k", e, e) * wq[i]))) if len(i) else 0.0
+    if not (cons <= cfg.max_consistency and gcons <= cfg.max_gyro_consistency):
+        return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons,
+                        f"the gyro contradicts the light (median correction {cons:.1f} sigma of the light's "
+                        f"orientation, limit {cfg.max_consistency:g}; median gyro link residual {gcons:.2f} of its "
+                        f"sigma, limit {cfg.max_gyro_consistency:g}): light-only poses kept")
     T[v, :3, :3] = R.as_matrix()
     T[v, :3, 3] += np.einsum("kij,kj->ki", gain, delta)
     used[v] = True
     moved[v] = np.degrees(np.linalg.norm(delta, axis=1))
-    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy())
+    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons)

@@ -245,7 +245,7 @@ def _run_solve(args) -> int:
         if d.smoothed is not None and d.smoothed.used.any():
             sm = d.smoothed
             print(f"  fused with the gyro: {int(sm.used.sum())} poses, orientation moved by "
-                  f"{np.median(sm.moved_deg[sm.used]):.2f} deg median, residual gyro bias "
+                  f"{np.median(sm.moved_deg[sm.used]):.2f} deg median ({sm.consistency:.2f} sigma), residual gyro bias "
                   f"{np.linalg.norm(sm.bias) * 1e3:.1f} mrad/s"
                   + (f", gyro range x{sm.gyro_factor:g} (the light turns {sm.gyro_factor:g} times as fast)"
                      if sm.gyro_factor != 1.0 else ""), file=sys.stderr)
