@@ -4,21 +4,21 @@ Figures (one run, ratios from the same run):
 - speed-up: wall time one after the other (see below) / wall time of `scanmap reconstruct S1 ... S8
   --workers 2` (cluster start-up included). Target >= 1.7x on 2 cores.
 - outputs: the batch's files against the `--workers 1` run's and the in-process run's, byte for byte
-  (map.ply, camera_poses.txt, every export) and report.json without its timings. Against `--workers 1`
-  (the same one-thread processes) they must be identical; the in-process run's BLAS threads may change
-  the last bits of a float.
+  (map.ply, camera_poses.txt, every export) and report.json without its timings and frame-cache counts
+  (the stitching thread's reads interleave with the other stages'). They must be identical: OpenMP
+  and BLAS run one thread in all three.
 - overhead per session: (a) a no-op task through the same run_batch on a warm 2-worker cluster
   (scheduler round trip, serialisation of the config and of the record); (b) in the real batch,
   (wall x workers - sum of the tasks' own time) / sessions: start-up, imports, idle tail. Target < 1 s.
 
 "One after the other" is measured two ways, both printed:
-- `speedup_vs_one_worker`: the same command with `--workers 1` (one session at a time on a one-worker
-  cluster, one thread for its numpy/Open3D loops, as every worker has): what the user gets by asking
-  for one worker instead of two; this is the figure of the target.
+- `speedup_vs_one_worker`: the same command with `--workers 1`: one session at a time on a one-worker
+  cluster, which has the whole machine (OpenCV's pool and the stitching thread on every core: a sample
+  session uses ~1.4 of 2 cores alone), so on 2 cores no batch can be 2x faster than this: what the
+  user gets by asking for one worker instead of two.
 - `speedup_vs_in_process`: one process running the sessions one after the other through the same task
-  function (one import of the pipeline, as a loop over `scanmap reconstruct` in one process would),
-  with the libraries' own threads (Open3D's ICP and numpy use ~1.5 of 2 cores): on 2 cores a
-  2-worker batch cannot be much faster than this.
+  function with the batch's own one-thread share (OMP/BLAS/OpenCV at 1, no stitching thread): the
+  batch's parallel efficiency, the same work and the same floats.
 Sessions are simulated first (30 frames like data_samples/sample, seeds 101-108; not timed). The
 machine's load average (1 min) is printed at the start and end of every run.
 
@@ -40,7 +40,8 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 _SEQUENTIAL = (
     "import functools, json, sys\n"
-    "from scanmap import batch\n"
+    "from scanmap import batch, threads\n"
+    "threads.set_share(1)\n"
     "from scanmap.commands.reconstruct import reconstruct_one\n"
     "from scanmap.config import load_config\n"
     "cfg = load_config(sys.argv[1] or None)\n"
@@ -76,7 +77,8 @@ def _compare(a: Path, b: Path) -> dict:
     for f in sorted(p.name for p in b.iterdir() if p.is_file() and p.suffix != ".html" and p.name != "report.json"):
         (same if (a / f).is_file() and (a / f).read_bytes() == (b / f).read_bytes() else differ).append(f)
     ra, rb = (json.loads((d / "report.json").read_text()) for d in (a, b))
-    ra.pop("timings_s"), rb.pop("timings_s")
+    for r in (ra, rb):
+        r.pop("timings_s"), r.pop("frame_cache", None)
     for r in (ra, rb):    # a batch's sessions run their stages on one thread, the in-process run on one per core
         r.get("config", {}).get("reconstruct", {}).pop("workers", None)
         r.pop("stitching", None)   # its panorama paths name the output folder
@@ -132,8 +134,9 @@ def main() -> None:
     if args.in_process:
         t = time.perf_counter()
         load["in_process_start"] = os.getloadavg()[0]
+        one_thread = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
         r = subprocess.run([py, "-c", _SEQUENTIAL, args.config, str(work / "seq"), *sessions], check=True,
-                           capture_output=True, text=True, env=ENV)
+                           capture_output=True, text=True, env={**ENV, **one_thread})
         seq_wall = time.perf_counter() - t
         load["in_process_end"] = os.getloadavg()[0]
         seq = json.loads(r.stdout.strip().splitlines()[-1])

@@ -199,12 +199,14 @@ def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03) ->
     from scipy.sparse import csr_matrix
     from scipy.spatial import cKDTree
 
+    from scanmap import threads
+
     if len(fused) < k:
         return fused
     pts, nrm = fused.points, fused.normals
     m = len(pts)
     tree = cKDTree(pts)
-    _, nb = tree.query(pts, k=k, workers=-1)   # every core: the neighbours do not depend on it
+    _, nb = tree.query(pts, k=k, workers=threads.available())   # the neighbours do not depend on it
     w = fused.weights[nb]
     # neighbourhood sums as sparse (m, m) products, one row of k weights per point: a third of the time
     # of gathering (m, k, 3) neighbour arrays, and the same sums in the same order

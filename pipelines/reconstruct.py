@@ -85,12 +85,12 @@ def _no_progress(stage: str, i: int, n: int) -> None:
 
 
 def _started(fn: Callable, workers: int) -> Callable:
-    """A callable returning ``fn()``: with ``workers`` >= 2 (0: one per core) computed from now on in
-    a thread, beside the caller's stages (numpy, OpenCV and Open3D release the GIL in their loops);
-    else when asked for."""
-    import os
+    """A callable returning ``fn()``: with ``workers`` >= 2 (0: the process's thread share, see
+    scanmap.threads) computed from now on in a thread, beside the caller's stages (numpy, OpenCV and
+    Open3D release the GIL in their loops); else when asked for."""
+    from scanmap import threads
 
-    if (workers or os.cpu_count() or 1) < 2:
+    if (workers or threads.available()) < 2:
         return fn
     from concurrent.futures import ThreadPoolExecutor
 

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from scanmap.errors import ScanmapError
+from scanmap.threads import set_share
 
 Progress = Callable[[str, int, int], None]
 Work = Callable[[str, str, Progress], dict]
@@ -202,17 +203,21 @@ def _on_worker(topic: str, name: str) -> tuple[str | None, Progress | None]:
     return worker.address, progress
 
 
-def run_job(work: Work, job: Job, progress: Progress | None = None, topic: str | None = None) -> dict:
+def run_job(work: Work, job: Job, progress: Progress | None = None, topic: str | None = None,
+            threads: dict[str, int] | None = None) -> dict:
     """Run ``work`` on one job and return its record (status, seconds, figures, error, warnings...).
 
     An error of the session itself (a ScanmapError, or a bug: its traceback is kept) is a "failed"
     record, not an exception: it would fail again on any worker. An upload of the outputs that fails
-    raises, so that Dask retries the task. ``topic``: the batch's event topic, when run as a Dask task.
+    raises, so that Dask retries the task. ``topic``: the batch's event topic, when run as a Dask task;
+    ``threads``: the threads a task may use on each worker (by address; 1 on a worker not listed).
     """
     worker_address = None
     if topic is not None:
         worker_address, worker_progress = _on_worker(topic, job.name)
         progress = worker_progress or progress
+    if threads is not None:
+        set_share(threads.get(worker_address or "", 1))
     record = {"name": job.name, "source": job.source, "out": job.out, "status": "failed", "seconds": 0.0,
               "figures": {}, "files": {}, "error": None, "traceback": None, "warnings": [],
               "worker": worker_address or f"local pid {os.getpid()}", "attempts": 1}
@@ -294,6 +299,17 @@ def dask_client(scheduler: str | None = None, workers: int = 2, memory_limit: st
         yield client
 
 
+def thread_shares(client) -> dict[str, int]:
+    """Threads per task on each worker (by address): its machine's cores shared out among the worker
+    threads on that machine, since each of them runs a session. Workers that join later get 1."""
+    cores = client.run(os.cpu_count, on_error="ignore")
+    workers = client.scheduler_info(n_workers=-1)["workers"]
+    per_host: dict[str, int] = {}
+    for w in workers.values():
+        per_host[w["host"]] = per_host.get(w["host"], 0) + max(1, w["nthreads"])
+    return {addr: max(1, (cores.get(addr) or 1) // per_host[w["host"]]) for addr, w in workers.items()}
+
+
 def _failed_task(job: Job, exc: BaseException) -> dict:
     killed = type(exc).__name__ == "KilledWorker"
     error = (f"the worker running it died twice ({exc})" if killed else f"{type(exc).__name__}: {exc}")
@@ -352,7 +368,9 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
     t0 = time.perf_counter()
     client.subscribe_topic(topic, handler)
     try:
-        records = _gather(client, distributed, jobs, work, topic, on_done, _Health(client, t0, timeout_s, worker_lost_s))
+        threads = thread_shares(client)
+        records = _gather(client, distributed, jobs, work, (topic, threads), on_done,
+                          _Health(client, t0, timeout_s, worker_lost_s))
         # a worker's events travel on the same stream before its result: the scheduler has them all now
         counted: dict[str, int] = {}
         for _, msg in client.get_events(topic):
@@ -373,8 +391,9 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
             "scheduler": client.scheduler.address}
 
 
-def _gather(client, distributed, jobs: list[Job], work: Work, topic: str, on_done, health: _Health) -> dict:
-    """Submit the jobs, at most one per worker thread at a time, and collect their records by name."""
+def _gather(client, distributed, jobs: list[Job], work: Work, task_args: tuple, on_done, health: _Health) -> dict:
+    """Submit the jobs, at most one per worker thread at a time, and collect their records by name.
+    ``task_args``: (event topic, thread shares) for :func:`run_job`."""
     pending, in_flight, records = list(jobs), {}, {}
 
     def finish(job: Job, rec: dict) -> None:
@@ -387,7 +406,7 @@ def _gather(client, distributed, jobs: list[Job], work: Work, topic: str, on_don
         # it would have that death counted against it too (and die "twice" without ever running)
         while pending and len(in_flight) < max(1, sum(client.nthreads().values())):
             job = pending.pop(0)
-            fut = client.submit(run_job, work, job, None, topic, key=f"scanmap-session-{uuid.uuid4().hex}",
+            fut = client.submit(run_job, work, job, None, *task_args, key=f"scanmap-session-{uuid.uuid4().hex}",
                                 retries=1, pure=False)
             in_flight[fut] = job
 

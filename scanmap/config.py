@@ -450,7 +450,7 @@ class ReconstructConfig:
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
     export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
     export_floor: bool = True           # obstacles.xml carries the floor plane (false to include it into a scene with its own)
-    workers: Count = 0                  # threads for the independent stages of one session (2: stitching runs beside the clouds, registration, fusion and obstacles); 0 = one per core, at most 2
+    workers: Count = 0                  # threads for the independent stages of one session (2: stitching runs beside the clouds, registration, fusion and obstacles); 0 = one per core (in a batch: the worker's share of them), at most 2
 
 
 @dataclass

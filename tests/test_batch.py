@@ -253,6 +253,43 @@ def test_a_task_whose_workers_died_twice_is_a_failed_record():
     assert rec["status"] == "failed" and rec["attempts"] == 2 and "died twice" in rec["error"]
 
 
+def _threads_seen(source: str, out: str, progress) -> dict:
+    import cv2
+
+    from scanmap import threads
+
+    return {"available": threads.available(), "opencv": cv2.getNumThreads(), "files": {}}
+
+
+def test_each_task_gets_its_share_of_the_cores(tmp_path):
+    """Two sessions side by side on a machine each get half of its cores (OpenCV's pool included):
+    two processes each with a pool of every core oversubscribe it."""
+    import cloudpickle
+
+    from scanmap import batch
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    jobs = [batch.Job(f"j{k}", str(tmp_path), str(tmp_path / f"j{k}")) for k in range(2)]
+    with batch.dask_client(None, workers=2) as client:
+        summary = batch.run_batch(client, jobs, _threads_seen)
+    share = max(1, (os.cpu_count() or 1) // 2)
+    for rec in summary["sessions"]:
+        assert rec["figures"] == {"available": share, "opencv": share}, rec
+
+
+def test_thread_shares_split_each_machine_among_its_workers():
+    from types import SimpleNamespace
+
+    from scanmap import batch
+
+    workers = {"tcp://a:1": {"host": "a", "nthreads": 1}, "tcp://a:2": {"host": "a", "nthreads": 1},
+               "tcp://b:1": {"host": "b", "nthreads": 2}, "tcp://c:1": {"host": "c", "nthreads": 4}}
+    cores = {"tcp://a:1": 8, "tcp://a:2": 8, "tcp://b:1": 8, "tcp://c:1": 2}
+    client = SimpleNamespace(run=lambda fn, on_error=None: cores,
+                             scheduler_info=lambda n_workers=-1: {"workers": workers})
+    assert batch.thread_shares(client) == {"tcp://a:1": 4, "tcp://a:2": 4, "tcp://b:1": 4, "tcp://c:1": 1}
+
+
 # -------------------------------------------------------------------- storage, naming, missing extra
 
 def test_sessions_and_outputs_at_fsspec_urls(sims):
@@ -415,7 +452,7 @@ def test_relative_paths_reach_the_tasks_absolute(sims, tmp_path, monkeypatch):
     for jobs, work in sent:
         cfg = work.keywords["cfg"]
         assert cfg.obstacles.calibration == str(cell / "cal.json")
-        assert cfg.reconstruct.workers == 1          # the cluster shares the cores out, not the session
+        assert cfg.reconstruct.workers == 0          # each task: its worker's share of the cores (batch.thread_shares)
     # the task itself, from another working directory: the exports are in the robot base frame
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()

@@ -173,8 +173,7 @@ def run(args: argparse.Namespace) -> int:
     single = len(jobs) == 1 and not args.scheduler
     if single and args.workers is not None:
         cfg.reconstruct.workers = args.workers
-    elif not single and cfg.reconstruct.workers == 0:
-        cfg.reconstruct.workers = 1     # the cluster's workers share the cores out already, a session each
+    # in a batch, [reconstruct] workers = 0 is each worker's share of its machine's cores (batch.thread_shares)
     work = functools.partial(reconstruct_one, cfg=cfg, options=session_options(args))
     if single:
         # no cluster start-up for one session: the same task function, in this process
