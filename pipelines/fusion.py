@@ -214,9 +214,11 @@ def _projected_rows(fused: FusedMap, tree, rows: slice, k: int, max_shift: float
     """project_to_surface's points and normals of fused.points[rows], (r, 3) each."""
     from scipy.sparse import csr_matrix
 
+    from scanmap import threads
+
     pts, nrm = fused.points, fused.normals
     m, r = len(pts), rows.stop - rows.start
-    _, nb = tree.query(pts[rows], k=k, workers=-1)   # every core: the neighbours do not depend on it
+    _, nb = tree.query(pts[rows], k=k, workers=threads.available())   # the neighbours do not depend on it
     w = fused.weights[nb]
     # neighbourhood sums as sparse (r, m) products, one row of k weights per point: a third of the time
     # of gathering (r, k, 3) neighbour arrays, and the same sums in the same order
