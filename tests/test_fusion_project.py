@@ -41,7 +41,7 @@ def test_equals_the_gathered_sums():
 def test_blocks_of_rows_give_the_same_result():
     fused = _slab(n=3000)
     whole = project_to_surface(fused, block=10 ** 6)
-    for block in (5, 1000, 2999):
+    for block in (97, 1000, 2999):
         out = project_to_surface(fused, block=block)
         assert np.array_equal(out.points, whole.points) and np.array_equal(out.normals, whole.normals)
 
