@@ -177,3 +177,22 @@ def test_merging_from_prepared_again_frames_equals_merging_from_the_groups_views
         assert ga == gb and a.members == b.members and np.array_equal(a.image, b.image) and len(a.members) >= 6
     cross = [(p.i, p.j, p.hom.H.tobytes()) for p in fresh.pairs if p.cross_group]
     assert cross and cross == [(p.i, p.j, p.hom.H.tobytes()) for p in reused.pairs if p.cross_group]
+
+
+def test_near_cameras_equal_the_baseline_test_of_every_pair():
+    from pipelines.stitching.run import _near_cameras
+    rng = np.random.default_rng(2)
+    n = 120
+    T = {k: np.eye(4) for k in range(n)}
+    for k in range(n):
+        T[k][:3, 3] = rng.uniform(0, 3, 3)
+    depth = rng.uniform(0.5, 3.0, n)
+    depth[::17] = np.nan                       # frames without a scene depth are never near
+    posed = {(g, 0): list(range(g * 10, g * 10 + 10)) for g in range(12)}
+    near = _near_cameras(posed, T, depth, {k: k for k in range(n)}, 0.3)
+    for pa in posed:
+        for pb in (p for p in posed if p != pa):         # parts are disjoint; a camera is not its own partner
+            want = [any(np.linalg.norm(T[j][:3, 3] - T[i][:3, 3]) <= 0.3 * np.minimum(depth[i], depth[j])
+                        for j in posed[pb])
+                    for i in posed[pa]]
+            assert near(pa, pb).tolist() == want

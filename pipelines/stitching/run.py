@@ -375,18 +375,18 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
                 v.features = features.get(k)
             return views
 
-        res.merged = _merge_groups(res, features, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
+        res.merged = _merge_groups(res, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
     return res
 
 
-def _merge_groups(res: StitchResult, features: dict, views_of, T_prior: dict, med_depth, pos_of, cfg, K, w, h,
+def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of, cfg, K, w, h,
                   depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3, neighbours: int = 3) -> list:
     """Join group panoramas that share a view: match the few cross-group frame pairs the tracker
     predicts to overlap most, and render the union of the groups from the original frames (warping
     panoramas into each other would compound their distortions). Each part is tried against its
     ``neighbours`` best-overlapping other parts only, so the matching grows linearly with the
-    recording even where the path loops back over itself. features: {frame index: Features} of the
-    panoramas' frames; views_of(frame indices) -> {index: View} prepares the frames' images."""
+    recording even where the path loops back over itself. views_of(frame indices) -> {index: View}
+    prepares the frames (with the features their groups found)."""
     owner = {}
     for g in res.groups:
         for p_i, p in enumerate(g.panoramas):
@@ -471,22 +471,26 @@ def _merge_groups(res: StitchResult, features: dict, views_of, T_prior: dict, me
 def _near_cameras(posed: dict, T_prior: dict, med_depth, pos_of: dict, ratio: float):
     """near(part_a, part_b) -> (len(posed[part_a]),) bool: which of a's cameras lie within ``ratio``
     times the smaller scene depth of some camera of b, the baseline beyond which the cross-group
-    candidates' predicted overlap is zeroed anyway. Computed once for all cameras, so the parts that
-    cannot overlap cost no projection (the pairs of parts grow quadratically with the recording)."""
+    candidates' predicted overlap is zeroed anyway. The close pairs come from one k-d tree of all
+    cameras, so the parts that cannot overlap cost no projection (the pairs of parts grow
+    quadratically with the recording) and no matrix of all camera pairs is made."""
+    from scipy.spatial import cKDTree
+
     order = [k for ks in posed.values() for k in ks]
-    at = {k: n for n, k in enumerate(order)}
-    if not order:
-        return lambda pa, pb: np.zeros(len(posed[pa]), bool)
-    xyz = np.array([T_prior[k][:3, 3] for k in order])
+    partners: dict[int, set] = {k: set() for k in order}
     depth = np.array([med_depth[pos_of[k]] for k in order])
-    base = np.linalg.norm(xyz[:, None, :] - xyz[None, :, :], axis=2)
-    ok = base <= ratio * np.minimum(depth[:, None], depth[None, :])
+    if len(order) > 1 and np.isfinite(depth).any():
+        xyz = np.array([T_prior[k][:3, 3] for k in order])
+        reach = ratio * float(np.nanmax(depth)) * (1 + 1e-9) + 1e-12
+        ij = cKDTree(xyz).query_pairs(reach, output_type="ndarray")
+        base = np.linalg.norm(xyz[ij[:, 1]] - xyz[ij[:, 0]], axis=1)
+        for i, j in ij[base <= ratio * np.minimum(depth[ij[:, 0]], depth[ij[:, 1]])]:
+            partners[order[i]].add(order[j])
+            partners[order[j]].add(order[i])
 
     def near(pa, pb):
-        ia, ib = [at[k] for k in posed[pa]], [at[k] for k in posed[pb]]
-        if not ia or not ib:
-            return np.zeros(len(ia), bool)
-        return ok[np.ix_(ia, ib)].any(axis=1)
+        others = set(posed[pb])
+        return np.array([not partners[k].isdisjoint(others) for k in posed[pa]], bool)
 
     return near
 
