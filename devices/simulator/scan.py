@@ -141,7 +141,7 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     if not 0 <= cfg.close_passes <= 20:
         raise ScanmapError(f"close passes {cfg.close_passes} must be within 0..20")
     seed = int(cfg.seed)
-    scene = make_scene(seed, cfg.obstacles, cfg.robot)
+    scene = make_scene(seed, cfg.obstacles, cfg.robot, cfg.scene)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
     if cfg.motion == "calibration":
@@ -309,13 +309,16 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "T_tracker_camera_stored": T_tracker_camera_stored.tolist(),
         "camera": camera.to_dict(), "tof_noise": asdict(noise),
         "labels": {str(k): v for k, v in scene.label_names.items()},
-        "cell": {"half_extent_m": list(scene.half_extent), "obstacle_radius_m": scene.obstacle_radius},
+        "cell": {"half_extent_m": list(scene.half_extent), "obstacle_radius_m": scene.obstacle_radius,
+                 "scene": scene.family},
         "stats": {"frames": int(len(t_frames)), "tracker_samples": int(len(t_trk)),
                   "valid_pixel_share": valid_share, "flying_pixels": int(flying_total),
                   "surface_samples": int(len(pts))},
         "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
                   "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
     }
+    if scene.fence is not None:
+        meta["cell"]["fence"] = scene.fence.tolist()
     if scene.robot is not None:
         # the arm as `scanmap reconstruct --robot --joints --calibration` takes it
         (truth / "robot_calibration.json").write_text(dumps_compact(

@@ -1,5 +1,9 @@
 """A random robot cell per seed: floor, fence walls, 4-8 obstacles, and a reflectivity texture.
 
+Scene families (`make_scene(..., family=)`): "classic" (this module: a table, a pedestal, upright boxes, a
+four-wall fence), "clutter" (scene_clutter.py: shelves, chairs, desks with monitors, pipes, tipped crates,
+machine guards, items against a fence that need not be square or closed), "mixed" (one of the two per seed).
+
 The reflectivity is a function of the WORLD position (and of the surface label), so a surface point
 looks the same from every view: amplitude images carry stable features (blobs, stripes, speckle at
 several scales) that SIFT can match across frames.
@@ -93,6 +97,8 @@ class Scene:
     label_names: dict[int, str] = field(default_factory=dict)
     robot: object = None      # devices.simulator.robot_arm.RobotInCell (label robot_label), not an obstacle
     robot_label: int = -1
+    family: str = "classic"   # the scene family drawn ("classic" or "clutter")
+    fence: np.ndarray | None = None   # clutter: (k,4) wall lines nx, ny, d, present (inside: n . xy <= d)
 
     def reflectivity(self, p_world: np.ndarray, label: np.ndarray) -> np.ndarray:
         return reflectivity(self.texture, p_world, label)
@@ -193,17 +199,22 @@ def _obstacle_specs(rng, n: int, robot: bool) -> list[tuple[str, dict]]:
 
 def _place_footprints(rng, specs) -> list[tuple[float, float, float]]:
     """(x, y, radius) per spec: rejection-sampled non-overlapping circles in a disk that grows if crowded."""
+    return place_circles(rng, [_footprint_radius(k, d) for k, d in specs])
+
+
+def place_circles(rng, radii, gap: float = 0.2, attempts: int = 2000) -> list[tuple[float, float, float]]:
+    """(x, y, radius) per radius: circles at least `gap` apart, rejection-sampled in a disk that grows
+    by 0.1 m every 200 failed attempts."""
     placed: list[tuple[float, float, float]] = []
     disk = 1.0
-    for k, d in specs:
-        r = _footprint_radius(k, d)
-        for attempt in range(2000):
+    for r in radii:
+        for attempt in range(attempts):
             if attempt and attempt % 200 == 0:
                 disk += 0.1
             rho = disk * np.sqrt(rng.uniform())
             phi = rng.uniform(0, 2 * np.pi)
             x, y = rho * np.cos(phi), rho * np.sin(phi)
-            if all(np.hypot(x - px, y - py) > r + pr + 0.2 for px, py, pr in placed):
+            if all(np.hypot(x - px, y - py) > r + pr + gap for px, py, pr in placed):
                 placed.append((x, y, r))
                 break
         else:  # pragma: no cover - the disk keeps growing, so this cannot happen in practice
@@ -246,10 +257,11 @@ def _fence(rng, obstacle_radius: float, first_id: int) -> tuple[list[Obstacle], 
     return out, hx, hy
 
 
-def _scene_mesh(hx: float, hy: float, labelled_parts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def scene_mesh(hx: float, hy: float, labelled_parts,
+               floor_margin: float = 0.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices (v, 3), triangles (f, 3) and triangle labels (f,) of the floor quad (label 0, reaching
-    slightly beyond the fence so no gap shows at the wall foot) and of (label, Part) pairs."""
-    fx, fy = hx + 0.2, hy + 0.2
+    `floor_margin` beyond the fence so no gap shows at the wall foot) and of (label, Part) pairs."""
+    fx, fy = hx + floor_margin, hy + floor_margin
     verts = [np.array([[-fx, -fy, 0], [fx, -fy, 0], [fx, fy, 0], [-fx, fy, 0]], float)]
     tris = [np.array([[0, 1, 2], [0, 2, 3]], np.int32)]
     labels = [np.zeros(2, np.int32)]
@@ -263,13 +275,40 @@ def _scene_mesh(hx: float, hy: float, labelled_parts) -> tuple[np.ndarray, np.nd
     return np.vstack(verts), np.vstack(tris), np.concatenate(labels)
 
 
-def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -> Scene:
-    """A random cell: obstacles near the origin, fence walls around, floor at z = 0; with `robot`,
-    a robot arm among them (its own label, not an obstacle: the map must lose it).
+SCENE_FAMILIES = ("classic", "clutter", "mixed")
+
+
+def scene_family(seed: int, family: str) -> str:
+    """The family a seed's cell is drawn from: `family` itself, or for "mixed" classic or clutter
+    (even odds, drawn from the seed)."""
+    if family not in SCENE_FAMILIES:
+        from scanmap.errors import ScanmapError
+        raise ScanmapError(f"scene family must be one of {', '.join(SCENE_FAMILIES)}, got {str(family)[:40]!r}")
+    if family == "mixed":
+        return ("classic", "clutter")[int(np.random.default_rng([seed, 111]).integers(2))]
+    return family
+
+
+def robot_in_cell(seed: int, x: float, y: float):
+    """The robot arm standing at (x, y), its yaw and joints drawn from the seed."""
+    from devices.simulator.robot_arm import RobotInCell, arm_parts, random_joints
+
+    rng_robot = np.random.default_rng([seed, 707])
+    T_wb = _T(rng_robot.uniform(-np.pi, np.pi), (x, y, 0.0))
+    q = random_joints(rng_robot)
+    return RobotInCell(T_wb, q, [Part.from_dict(d) for d in arm_parts(T_wb, q)])
+
+
+def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False, family: str = "classic") -> Scene:
+    """A random cell of the scene family `family` (classic, clutter, mixed): obstacles near the origin,
+    fence walls around, floor at z = 0; with `robot`, a robot arm among them (its own label, not an
+    obstacle: the map must lose it).
 
     The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
+    if scene_family(seed, family) == "clutter":
+        from devices.simulator.scene_clutter import make_clutter_scene
+        return make_clutter_scene(seed, n_obstacles, robot)
     rng = np.random.default_rng([seed, 101])
-    rng_robot = np.random.default_rng([seed, 707])
     n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
     if not 4 <= n <= 8:
         from scanmap.errors import ScanmapError
@@ -280,18 +319,19 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
 
     arm = None
     if robot:
-        from devices.simulator.robot_arm import RobotInCell, arm_parts, random_joints
-
         (x, y, _) = placed.pop()
         specs.pop()
-        T_wb = _T(rng_robot.uniform(-np.pi, np.pi), (x, y, 0.0))
-        q = random_joints(rng_robot)
-        arm = RobotInCell(T_wb, q, [Part.from_dict(d) for d in arm_parts(T_wb, q)])
+        arm = robot_in_cell(seed, x, y)
     obstacles = [Obstacle(i + 1, f"{k}_{i + 1}", k, _obstacle_parts(k, d, x, y, rng.uniform(-np.pi, np.pi)))
                  for i, ((k, d), (x, y, _)) in enumerate(zip(specs, placed))]
     walls, hx, hy = _fence(rng, obstacle_radius, len(obstacles) + 1)
-    obstacles += walls
+    return assemble_scene(seed, obstacles + walls, (hx, hy), obstacle_radius, arm)
 
+
+def assemble_scene(seed: int, obstacles: list[Obstacle], half_extent, obstacle_radius: float, arm=None,
+                   family: str = "classic", fence: np.ndarray | None = None, floor_margin: float = 0.2) -> Scene:
+    """The Scene of labelled obstacles (ids 1..n, walls included) and the robot arm (label n + 1):
+    the mesh with the floor quad, the texture, the label names."""
     kinds = [o.kind for o in obstacles]
     names = {0: "floor", **{o.id: o.name for o in obstacles}}
     labelled = [(ob.id, p) for ob in obstacles for p in ob.parts]
@@ -301,10 +341,11 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -
         names[robot_label] = "robot"
         kinds.append("box")
         labelled += [(robot_label, p) for p in arm.parts]
-    verts, tris, labels = _scene_mesh(hx, hy, labelled)
+    hx, hy = half_extent
+    verts, tris, labels = scene_mesh(hx, hy, labelled, floor_margin)
     texture = _make_texture(seed, len(kinds) + 1, kinds)
-    return Scene(seed, verts, tris, labels, obstacles,
-                 (float(hx), float(hy)), float(obstacle_radius), texture, names, arm, robot_label)
+    return Scene(seed, verts, tris, labels, obstacles, (float(hx), float(hy)), float(obstacle_radius), texture,
+                 names, arm, robot_label, family, fence)
 
 
 # ---------------------------------------------------------------------------------------------- texture

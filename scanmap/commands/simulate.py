@@ -14,7 +14,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--faults", choices=("none", "jumps", "all"),
                         help="tracker faults: none (jitter only), jumps, all (jumps, frozen, loss + switching bias; default)")
     parser.add_argument("--config", help="TOML config; its [simulator] section gives defaults")
-    parser.add_argument("--obstacles", type=int, help="obstacles 4..8 besides the fence (default: random per seed)")
+    parser.add_argument("--scene", choices=("classic", "clutter", "mixed"),
+                        help="scene family: classic (a table, a pedestal, upright boxes, a square fence; default), "
+                             "clutter (shelves, chairs, desks with monitors, pipes, cables, tipped crates, guards, "
+                             "items against a fence that need not be square or closed), mixed (one of them per seed)")
+    parser.add_argument("--obstacles", type=int, help="obstacles 4..8 besides the fence (default: random per seed); "
+                                                      "clutter: 3..15 groups")
     parser.add_argument("--jitter-mm", type=float, help="tracker jitter (default: random per seed, 0.1-0.8 mm)")
     parser.add_argument("--hand-eye-error-mm", type=float,
                         help="perturb the T_tracker_camera written to session.json (the truth keeps the true one)")
@@ -52,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     given = {k: getattr(args, k) for k in ("seed", "frames", "faults", "static", "motion", "hand_eye_error_mm",
                                            "hand_eye_error_deg", "latency_ms", "obstacles", "jitter_mm",
                                            "exposure_change", "close_passes", "robot", "reference",
-                                           "reference_moves_mm", "resolve_seed")}
+                                           "reference_moves_mm", "resolve_seed", "scene")}
     sim: dict = {k: v for k, v in given.items() if v is not None}
     if sim.get("reference_moves_mm"):
         sim["reference"] = True
