@@ -58,7 +58,7 @@ class Part:
 class Obstacle:
     id: int
     name: str
-    kind: str            # "box", "table", "pedestal", "wall"
+    kind: str            # classic: "box", "table", "pedestal", "wall"; clutter: scene_clutter.py's kinds, "wall"
     parts: list[Part]
 
     @property
