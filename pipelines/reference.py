@@ -77,6 +77,7 @@ class ReferenceAnalysis:
     moved_mm: float = 0.0
     jitter_mm: float = float("nan")
     T_map_reference: np.ndarray | None = None
+    camera_smoothing: dict | None = None     # smooth_at_frames' summary when the reference was used
 
     def to_dict(self) -> dict:
         count = lambda kind: sum(e.kind == kind for e in self.events)
@@ -85,7 +86,8 @@ class ReferenceAnalysis:
                 "moved_mm": _finite(self.moved_mm), "jitter_mm": _finite(self.jitter_mm), "jumps": count("jump"), "steps": count("step"),
                 "losses": count("loss"), "frame_changes": max(0, len(self.segments) - 1),
                 "segments": [s.to_dict() for s in self.segments], "events": [e.to_dict() for e in self.events],
-                "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist()}
+                "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist(),
+                "camera_smoothing": self.camera_smoothing}
 
 
 def _finite(x: float) -> float | None:
@@ -392,6 +394,90 @@ def relative_stream(cam: PoseStream, analysis: ReferenceAnalysis) -> PoseStream:
     return PoseStream(cam.t, T_map_tracking[k] @ cam.T_tracking_tracker, cam.valid)
 
 
+# ------------------------------------------------------------------------ the camera's jitter at its frames
+
+def _fault_pieces(stream: PoseStream, cuts: np.ndarray, poses_cfg) -> tuple[np.ndarray, np.ndarray]:
+    """(piece (n,) int, usable (n,) bool) of a camera stream: pieces between its faults (holds, losses,
+    jumps' and steps' edges, as the poses stage finds them) and the times `cuts` (samples from a cut on
+    are in a new piece); usable: valid and not held."""
+    from .poses import analyse_stream      # the poses stage's own reading of the stream: the same faults
+
+    events = analyse_stream(stream, poses_cfg)[1]
+    after = np.sort([e.t_start for e in events])          # a new piece after an event's first sample
+    before = np.sort(np.concatenate([[e.t_end for e in events], cuts]))   # ... and from its end on
+    piece = np.searchsorted(after, stream.t, side="left") + np.searchsorted(before, stream.t, side="right")
+    usable = stream.valid.copy()
+    for e in events:
+        if e.kind in ("frozen", "hold", "imu"):
+            usable[(stream.t > e.t_start) & (stream.t < e.t_end)] = False
+    return piece, usable
+
+
+def _local_fit(dt: np.ndarray, p: np.ndarray, tau_s: float) -> tuple[np.ndarray, float, float]:
+    """Quadratic fit of positions p (k, 3) at times dt (k,) s about the sample to smooth (dt = 0):
+    (its value at 0 (3,), residual RMS (m, 3D), variance of the value relative to one sample's). The
+    jitter is correlated over ~tau_s: samples closer than 2 tau_s count as one in the variance."""
+    X = np.column_stack([np.ones_like(dt), dt, dt * dt])
+    beta, *_ = np.linalg.lstsq(X, p, rcond=None)
+    res = p - X @ beta
+    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(dt) - 3)))
+    v_white = float(np.linalg.inv(X.T @ X)[0, 0])
+    n_eff = min(len(dt), 1.0 + (dt.max() - dt.min()) / (2 * tau_s))
+    return beta[0], rms, v_white * len(dt) / n_eff
+
+
+def _widest_agreeing(fits: list, kappa: float = 2.0) -> np.ndarray | None:
+    """The value of the widest of the fits (widest first; (value, rms, variance factor) or None) that
+    agrees with every narrower one within kappa of the narrower one's standard error (Lepski's rule: a
+    motion the wide window cannot follow moves its value away from the narrow windows'), and is less
+    noisy than the raw sample; None: keep the sample."""
+    for k, f in enumerate(fits):
+        if f is None or f[2] >= 1.0:
+            continue
+        if all(g is None or np.linalg.norm(f[0] - g[0]) <= kappa * g[1] * np.sqrt(g[2]) for g in fits[k + 1:]):
+            return f[0]
+    return None
+
+
+def smooth_at_frames(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray, cfg: ReferenceConfig,
+                     poses_cfg) -> tuple[PoseStream, dict]:
+    """The camera stream (in the map frame) with the two samples bracketing each frame time
+    t_frames (m,) moved onto a local quadratic fit of their piece's positions (pieces: _fault_pieces;
+    half-width camera_smooth_s, or a half or a quarter of it where the motion moves the wider fit away
+    from the narrower ones; kept raw where every fit would be noisier than the sample, e.g. at a
+    piece's end: _widest_agreeing), so that the poses stage's linear interpolation at the frame gives
+    the fitted position. Only these samples: a stream smoothed throughout has no optical jitter left
+    and would read as dead-reckoned (scanmap.faults.find_holds). The tracker's per-sample jitter is
+    what a reference cannot cancel; its drift and its own faults stay. Orientations are kept (their
+    jitter moves the camera by hundredths of a mm at the tracker's lever). Returns (stream, summary)."""
+    h0, n = cfg.camera_smooth_s, len(stream)
+    info = {"window_s": 2 * h0, "samples": 0, "frames": int(len(t_frames)), "median_shift_mm": 0.0}
+    if h0 <= 0 or n < 8 or not len(t_frames):
+        return stream, info
+    piece, usable = _fault_pieces(stream, cuts, poses_cfg)
+    i_hi = np.clip(np.searchsorted(stream.t, t_frames), 1, n - 1)
+    targets = np.unique(np.concatenate([i_hi - 1, i_hi]))
+    targets = targets[usable[targets]]
+    levels = [h0, h0 / 2, h0 / 4]
+    fits = {}       # (target, level) -> (value, rms, variance factor)
+    for k, h in enumerate(levels):
+        for i in targets:
+            lo, hi = np.searchsorted(stream.t, [stream.t[i] - h, stream.t[i] + h], side="left")
+            sel = lo + np.flatnonzero(usable[lo:hi + 1] & (piece[lo:hi + 1] == piece[i]))
+            sel = sel[stream.t[sel] <= stream.t[i] + h]
+            if len(sel) >= 6:
+                fits[i, k] = _local_fit(stream.t[sel] - stream.t[i], stream.positions[sel], cfg.camera_jitter_tau_s)
+    T = stream.T_tracking_tracker.copy()
+    shifts = []
+    for i in targets:
+        value = _widest_agreeing([fits.get((i, k)) for k in range(len(levels))])
+        if value is not None:
+            shifts.append(1000 * float(np.linalg.norm(value - T[i, :3, 3])))
+            T[i, :3, 3] = value
+    info.update(samples=len(shifts), median_shift_mm=float(np.median(shifts)) if shifts else 0.0)
+    return PoseStream(stream.t, T, stream.valid), info
+
+
 def apply_reference(session, cfg: Config):
     """The session as the poses stage should see it: with its camera poses relative to the reference
     tracker when it has a usable one ([reference], issue 20), else unchanged. Returns (session view,
@@ -413,7 +499,10 @@ def apply_reference(session, cfg: Config):
         warn(f"{session.name}: reference tracker not used ({analysis.reason}); the camera's tracker alone gives the poses")
         return session, analysis
     view = copy.copy(session)
-    view.poses = relative_stream(session.poses, analysis)
+    offset_s = cfg.poses.time_offset if isinstance(cfg.poses.time_offset, float) else 0.0
+    t_frames = np.array([f.t for f in session.frames], float) + offset_s
+    view.poses, analysis.camera_smoothing = smooth_at_frames(
+        relative_stream(session.poses, analysis), t_frames, _change_times(analysis.segments), cfg.reference, cfg.poses)
     view.T_map_reference = analysis.T_map_reference
     return view, analysis
 

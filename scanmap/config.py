@@ -480,6 +480,8 @@ class ReferenceConfig:
     smooth_s: Pos = 0.5                 # window of the smoothed position of the motion test
     min_samples: Annotated[int, Field(ge=3)] = 20  # a stretch with fewer clean samples has no pose of its own
     regain_window_s: NonNeg = 0.5       # a camera loss ending this close to a change of the reference's pose explains it
+    camera_smooth_s: NonNeg = 0.1       # the camera's positions at its frames: local quadratic fits over +-this (0 = raw samples)
+    camera_jitter_tau_s: Pos = 0.02     # the tracker's jitter is correlated over about this (samples closer count as one)
 
 
 @dataclass

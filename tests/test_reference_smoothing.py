@@ -1,0 +1,118 @@
+"""The camera's jitter at its frames (pipelines.reference.smooth_at_frames): with a reference, what is
+left after a loss is the camera tracker's own per-sample noise; local fits of its positions take most of
+it off where the motion allows, without changing what the poses stage reads as faults."""
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+from scipy.spatial.transform import Rotation
+
+from scanmap.config import PosesConfig, ReferenceConfig
+from scanmap.session import PoseStream
+
+from pipelines.poses import analyse_stream
+from pipelines.reference import smooth_at_frames
+
+
+def _jitter(n: int, rate_hz: float, jitter_mm: float, seed: int) -> np.ndarray:
+    """(n, 3) m: half white, half correlated over 20 ms (the simulator's model)."""
+    rng = np.random.default_rng(seed)
+    a = np.exp(-1.0 / (rate_hz * 0.02))
+    corr = lfilter([1.0], [1.0, -a], rng.standard_normal((n, 3)) * np.sqrt(1 - a * a), axis=0)
+    return np.sqrt(0.5) * (rng.standard_normal((n, 3)) + corr) * jitter_mm / 1000
+
+
+def _walk(t: np.ndarray) -> np.ndarray:
+    """(n, 3) m: a hand-held sweep, ~0.3 m/s."""
+    return np.column_stack([0.4 * np.sin(0.7 * t), 0.25 * np.cos(0.5 * t), 1.5 + 0.05 * np.sin(1.3 * t)])
+
+
+def _stream(t: np.ndarray, p: np.ndarray) -> PoseStream:
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.column_stack([0.1 * np.sin(t), 0.2 * t, np.zeros_like(t)])).as_matrix()
+    T[:, :3, 3] = p
+    return PoseStream(t, T, np.ones(len(t), bool))
+
+
+def _errors_mm(stream: PoseStream, truth: PoseStream, t_frames: np.ndarray) -> np.ndarray:
+    return 1000 * np.linalg.norm(stream.at(t_frames)[0][:, :3, 3] - truth.at(t_frames)[0][:, :3, 3], axis=1)
+
+
+def _events(stream: PoseStream) -> list[tuple[str, float, float]]:
+    return [(e.kind, round(e.t_start, 6), round(e.t_end, 6)) for e in analyse_stream(stream, PosesConfig())[1]]
+
+
+def test_jitter_at_frames_is_reduced_and_faults_read_the_same():
+    t = np.arange(0, 8, 1 / 250)
+    truth = _stream(t, _walk(t))
+    p = _walk(t) + _jitter(len(t), 250, 0.6, seed=3)
+    p[(t >= 3.0) & (t < 3.6)] += [0.010, 0, 0]            # a returning jump of 10 mm
+    held = (t >= 5.0) & (t < 5.2)                          # a hold: the position repeats
+    p[held] = p[np.flatnonzero(held)[0] - 1]
+    raw = _stream(t, p)
+    t_frames = np.arange(0.3, 7.7, 0.245)
+    out, info = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
+    assert info["samples"] > 40
+    assert np.array_equal(out.T_tracking_tracker[held], raw.T_tracking_tracker[held])
+    assert np.array_equal(out.T_tracking_tracker[:, :3, :3], raw.T_tracking_tracker[:, :3, :3])
+    assert _events(out) == _events(raw)          # no dead reckoning, no jump edge moved or added
+    clean = ~((t_frames > 2.95) & (t_frames < 3.65)) & ~((t_frames > 4.95) & (t_frames < 5.25))
+    e_raw, e_out = _errors_mm(raw, truth, t_frames[clean]), _errors_mm(out, truth, t_frames[clean])
+    assert np.sqrt(np.mean(e_out ** 2)) < 0.65 * np.sqrt(np.mean(e_raw ** 2))
+
+
+def test_a_motion_the_window_cannot_follow_is_not_smoothed_away():
+    """A quick flick of 30 mm over ~80 ms at a frame: the wide fits cut the corner; the narrow ones
+    (or the raw samples) are kept."""
+    t = np.arange(0, 4, 1 / 250)
+    clean_p = _walk(t) + np.outer(np.exp(-0.5 * ((t - 2.0) / 0.04) ** 2), [0.03, 0, 0])
+    truth = _stream(t, clean_p)
+    raw = _stream(t, clean_p + _jitter(len(t), 250, 0.3, seed=5))
+    t_frames = np.array([1.95, 1.98, 2.0, 2.02, 2.05])
+    out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
+    e_raw, e_out = _errors_mm(raw, truth, t_frames), _errors_mm(out, truth, t_frames)
+    assert e_out.max() < max(1.0, 1.2 * e_raw.max()), (e_raw, e_out)
+
+
+def test_a_cut_is_not_smoothed_across():
+    """Samples from a cut on (a change of tracking frame) are fitted apart from those before it."""
+    t = np.arange(0, 4, 1 / 250)
+    p = _walk(t) + _jitter(len(t), 250, 0.4, seed=7)
+    p[t >= 2.0] += [0.003, 0.002, 0]          # a 3.6 mm offset the step test does not see (below 4 mm)
+    raw = _stream(t, p)
+    truth = _stream(t, _walk(t) + np.outer(t >= 2.0, [0.003, 0.002, 0]))
+    t_frames = np.array([1.99, 2.004, 2.02])
+    out, _ = smooth_at_frames(raw, t_frames, np.array([2.0]), ReferenceConfig(), PosesConfig())
+    assert _errors_mm(out, truth, t_frames).max() < 1.2     # across the cut: 1.5 mm
+
+
+def test_no_smoothing_when_off():
+    t = np.arange(0, 2, 1 / 250)
+    raw = _stream(t, _walk(t) + _jitter(len(t), 250, 0.4, seed=1))
+    cfg = ReferenceConfig(camera_smooth_s=0.0)
+    out, info = smooth_at_frames(raw, np.array([0.5, 1.0]), np.array([]), cfg, PosesConfig())
+    assert info["samples"] == 0 and np.array_equal(out.T_tracking_tracker, raw.T_tracking_tracker)
+
+
+def test_real_hand_held_motion(shared_data):
+    """TUM fr1_rpy's motion-capture trajectory (a real hand-held camera, 100 Hz) with the simulator's
+    jitter added: at 0.5 mm the frames' error drops; at 0.2 mm (below the wider fits' motion error on
+    this trajectory) it is not made worse (the mocap's own noise counts against the smoothed poses)."""
+    p = shared_data / "tum_fr1_rpy"
+    if not (p / "groundtruth.txt").exists():
+        pytest.skip("no tum_fr1_rpy")
+    g = np.loadtxt(p / "groundtruth.txt")
+    t_frames = np.loadtxt(p / "depth.txt", usecols=0)
+    t = g[:, 0]
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(g[:, 4:8]).as_matrix()
+    T[:, :3, 3] = g[:, 1:4]
+    truth = PoseStream(t, T, np.ones(len(t), bool))
+    rms = {}
+    for jitter_mm in (0.2, 0.5):
+        Tn = T.copy()
+        Tn[:, :3, 3] += _jitter(len(t), 100, jitter_mm, seed=11)
+        raw = PoseStream(t, Tn, truth.valid)
+        out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
+        rms[jitter_mm] = [float(np.sqrt(np.mean(_errors_mm(s, truth, t_frames) ** 2))) for s in (raw, out)]
+    assert rms[0.5][1] < 0.8 * rms[0.5][0], rms
+    assert rms[0.2][1] < 1.1 * rms[0.2][0], rms
