@@ -445,7 +445,7 @@ def smooth_at_frames(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray,
     t_frames (m,) moved onto a local quadratic fit of their piece's positions (pieces: _fault_pieces;
     half-width camera_smooth_s, or a half or a quarter of it where the motion moves the wider fit away
     from the narrower ones; kept raw where every fit would be noisier than the sample, e.g. at a
-    piece's end: _widest_agreeing), so that the poses stage's linear interpolation at the frame gives
+    piece's end: _widest_agreeing, or where its residuals are thrice the usual), so that the poses stage's linear interpolation at the frame gives
     the fitted position. Only these samples: a stream smoothed throughout has no optical jitter left
     and would read as dead-reckoned (scanmap.faults.find_holds). The tracker's per-sample jitter is
     what a reference cannot cancel; its drift and its own faults stay. Orientations are kept (their
@@ -467,6 +467,10 @@ def smooth_at_frames(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray,
             sel = sel[stream.t[sel] <= stream.t[i] + h]
             if len(sel) >= 6:
                 fits[i, k] = _local_fit(stream.t[sel] - stream.t[i], stream.positions[sel], cfg.camera_jitter_tau_s)
+    # a fit whose residuals are far above the usual holds a fault the poses stage did not cut (an
+    # undetected snap back from dead reckoning, a small step): not used
+    usual = [np.median([f[1] for (_, kk), f in fits.items() if kk == k] or [np.inf]) for k in range(len(levels))]
+    fits = {key: f for key, f in fits.items() if f[1] <= 3 * usual[key[1]]}
     T = stream.T_tracking_tracker.copy()
     shifts = []
     for i in targets:

@@ -116,3 +116,25 @@ def test_real_hand_held_motion(shared_data):
         rms[jitter_mm] = [float(np.sqrt(np.mean(_errors_mm(s, truth, t_frames) ** 2))) for s in (raw, out)]
     assert rms[0.5][1] < 0.8 * rms[0.5][0], rms
     assert rms[0.2][1] < 1.1 * rms[0.2][0], rms
+
+
+def test_a_fault_the_poses_stage_misses_is_not_smoothed_in():
+    """30 Hz: a dead-reckoned stretch (no jitter, drifting 25 mm), the snap back to the optical pose and
+    a hold 0.45 s later, too close for the step test to look at the snap; the frames just after the
+    snap keep their raw poses (as simulate --seed 699 --frames 40 --reference at t = 7.0 s: 0.36 mm
+    raw, 3.76 mm when fitted across the snap)."""
+    t = np.arange(0, 5, 1 / 30)
+    truth_p = _walk(t)
+    p = truth_p + _jitter(len(t), 30, 0.4, seed=2)
+    imu = (t >= 2.0) & (t < 2.9)
+    s = t[imu] - 2.0
+    p[imu] = truth_p[imu] + np.outer(0.03 * s ** 2 + 0.002 * s ** 3, [1.0, 0.4, 0])
+    held = (t >= 3.35) & (t < 3.8)
+    p[held] = p[np.flatnonzero(held)[0] - 1]
+    raw, truth = _stream(t, p), _stream(t, truth_p)
+    assert "step" not in [e[0] for e in _events(raw)]
+    t_frames = np.sort(np.r_[np.arange(0.2, 4.9, 0.25), 2.93, 2.97])
+    out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
+    after = t_frames[(t_frames > 2.9) & (t_frames < 3.0)]
+    e_raw, e_out = _errors_mm(raw, truth, after), _errors_mm(out, truth, after)
+    assert e_out.max() < e_raw.max() + 0.3, (e_raw, e_out, _events(raw))
