@@ -202,16 +202,18 @@ def stitching_stage(session, cfg, out: Path, prog: Progress) -> dict:
 
 
 def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: FusionConfig,
-                 cloud_cfg: CloudConfig, prog: Progress, camera_clouds: dict | None = None) -> FusionOutput:
+                 cloud_cfg: CloudConfig, prog: Progress, camera_clouds: dict | None = None,
+                 T_grid_world: np.ndarray | None = None) -> FusionOutput:
     """Second pass: the used frames' clouds (tentative points kept; from ``camera_clouds`` where the
     clouds stage kept them, consumed here) fused at their final poses ``T_world_camera (m, 4, 4)``;
-    then surface projection and free-space carving."""
+    then surface projection and free-space carving. T_grid_world (4, 4): the frame the voxel grid and
+    the surface projection's cells are fixed to (None: the map frame)."""
     fusion = VoxelFusion(cfg.voxel_size, cfg.buffer_points)
     used_idx = np.flatnonzero(used)
     camera_clouds = {} if camera_clouds is None else camera_clouds
     fused_frames = []
     for k, c in _fusion_clouds(session, used_idx, camera_clouds, cloud_cfg, prog):
-        c = c.transformed(T_world_camera[k])
+        c = c.transformed(T_world_camera[k] if T_grid_world is None else T_grid_world @ T_world_camera[k])
         fusion.integrate(c.points, c.normals, c.weights, c.tentative, c.amplitude)
         fused_frames.append(k)
     fused = fusion.result(min_frames=min(cfg.min_frames, max(1, len(used_idx))),
@@ -222,6 +224,9 @@ def fusion_stage(session, T_world_camera: np.ndarray, used: np.ndarray, cfg: Fus
         # far surfaces (walls at 5 m) have noise wider than a voxel: averaging across the surface
         # brings the map to millimetres; points far off their local plane are dropped as noise
         fused = denoise(fused, cfg.projection_cells, cfg.projection_drop, cfg.tentative_drop)
+    if T_grid_world is not None:    # back into the map frame
+        T_world_grid = geometry.invert(T_grid_world)
+        fused = fused.moved(geometry.transform_points(T_world_grid, fused.points), fused.normals @ T_world_grid[:3, :3].T)
     carved = 0
     if cfg.carve_max_frames > 0:
         fused, carved = carve_free_space(session, fused, T_world_camera, used_idx, cfg, prog)
@@ -309,7 +314,7 @@ def write_map(fused: FusedMap, out: Path) -> str:
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from .poses import prior_poses
-    from .reference import apply_reference
+    from .reference import apply_reference, grid_frame
     from .registration import register
     from .report import build_report
     from .time_offset import resolve_time_offset
@@ -337,7 +342,8 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
     with timed(timings, "fusion"):
-        fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds)
+        fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds,
+                              grid_frame(view, cfg.reference))    # voxels fixed to a reference tracker
     clouds.camera_clouds = {}  # frames registration did not use
     files["map"] = write_map(fusion.fused, out)
     if cfg.fusion.tsdf_mesh:

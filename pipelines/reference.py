@@ -518,3 +518,12 @@ def T_reference_map(session) -> np.ndarray:
     if T is None:
         raise ScanmapError(f"{session.name}: frame reference needs a usable reference tracker (poses_reference.csv)")
     return geometry.invert(T)
+
+
+def grid_frame(session, cfg: ReferenceConfig) -> np.ndarray | None:
+    """(4, 4) T_reference_map, the frame the fusion's voxel grid is fixed to when the session's poses
+    were taken relative to a reference tracker and [reference] fixed_grid (else None: the map frame's
+    own grid). Fused each in its own map frame, two sessions of one cell sample a surface at points
+    up to half a voxel apart."""
+    T = getattr(session, "T_map_reference", None)
+    return None if T is None or not cfg.fixed_grid else geometry.invert(T)

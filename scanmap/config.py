@@ -482,6 +482,7 @@ class ReferenceConfig:
     regain_window_s: NonNeg = 0.5       # a camera loss ending this close to a change of the reference's pose explains it
     camera_smooth_s: NonNeg = 0.1       # the camera's positions at its frames: local quadratic fits over +-this (0 = raw samples)
     camera_jitter_tau_s: Pos = 0.02     # the tracker's jitter is correlated over about this (samples closer count as one)
+    fixed_grid: bool = True             # fuse the map on a voxel grid fixed to the reference (sessions of one cell sample alike)
 
 
 @dataclass
