@@ -329,7 +329,7 @@ def reference_panel(report: dict, evaluation: dict | None, window_s: float = 2.0
                   for k, name in (("position_rmse_mm", "RMSE"), ("position_max_mm", "max"))
                   if isinstance(after.get(k), (int, float))]
     keys = ("used", "reason", "serial", "noise_mm", "noise_deg", "jitter_mm", "moved_mm", "jumps", "steps",
-            "losses", "frame_changes")
+            "losses", "frame_changes", "camera_smoothing")
     return {**{k: ref.get(k) for k in keys}, "segments": segments, "after_loss": after_loss, "window_s": window_s}
 
 
