@@ -61,7 +61,7 @@ def tracker_only(session_dir: Path, out: Path, reference: bool) -> float:
     section in `out`. Returns its CPU seconds."""
     from pipelines.poses import prior_poses
     from pipelines.reconstruct import select_frames, write_tum
-    from pipelines.reference import apply_reference
+    from pipelines.reference import apply_reference, smooth_priors
     from scanmap.config import Config
     from scanmap.session import open_session
 
@@ -69,7 +69,7 @@ def tracker_only(session_dir: Path, out: Path, reference: bool) -> float:
     cfg = Config()
     cfg.reference.enabled = reference
     view, analysis = apply_reference(select_frames(open_session(session_dir), cfg.reconstruct), cfg)
-    priors = prior_poses(view, cfg.poses)
+    priors = smooth_priors(prior_poses(view, cfg.poses), view, analysis, cfg)
     ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]      # as registration.py's tracker-only path
     out.mkdir(parents=True, exist_ok=True)
     write_tum(out / "camera_poses.txt", priors.t[ok], priors.T_world_camera[ok])

@@ -314,7 +314,7 @@ def write_map(fused: FusedMap, out: Path) -> str:
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from .poses import prior_poses
-    from .reference import apply_reference, grid_frame
+    from .reference import apply_reference, grid_frame, smooth_priors
     from .registration import register
     from .report import build_report
     from .time_offset import resolve_time_offset
@@ -338,6 +338,7 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
     with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
         priors, time_offset = resolve_time_offset(view, priors, clouds.clouds, cfg)
+    priors = smooth_priors(priors, view, reference, cfg)    # with a reference: the camera tracker's jitter
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map

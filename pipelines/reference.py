@@ -22,6 +22,7 @@ change: the switching bias cancels without registration. Here:
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -77,7 +78,7 @@ class ReferenceAnalysis:
     moved_mm: float = 0.0
     jitter_mm: float = float("nan")
     T_map_reference: np.ndarray | None = None
-    camera_smoothing: dict | None = None     # smooth_at_frames' summary when the reference was used
+    camera_smoothing: dict | None = None     # frame_shifts' summary (smooth_priors) when the reference was used
 
     def to_dict(self) -> dict:
         count = lambda kind: sum(e.kind == kind for e in self.events)
@@ -439,47 +440,64 @@ def _widest_agreeing(fits: list, kappa: float = 2.0) -> np.ndarray | None:
     return None
 
 
-def smooth_at_frames(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray, cfg: ReferenceConfig,
-                     poses_cfg) -> tuple[PoseStream, dict]:
-    """The camera stream (in the map frame) with the two samples bracketing each frame time
-    t_frames (m,) moved onto a local quadratic fit of their piece's positions (pieces: _fault_pieces;
-    half-width camera_smooth_s, or a half or a quarter of it where the motion moves the wider fit away
-    from the narrower ones; kept raw where every fit would be noisier than the sample, e.g. at a
-    piece's end: _widest_agreeing, or where its residuals are thrice the usual), so that the poses stage's linear interpolation at the frame gives
-    the fitted position. Only these samples: a stream smoothed throughout has no optical jitter left
-    and would read as dead-reckoned (scanmap.faults.find_holds). The tracker's per-sample jitter is
-    what a reference cannot cancel; its drift and its own faults stay. Orientations are kept (their
-    jitter moves the camera by hundredths of a mm at the tracker's lever). Returns (stream, summary)."""
-    h0, n = cfg.camera_smooth_s, len(stream)
-    info = {"window_s": 2 * h0, "samples": 0, "frames": int(len(t_frames)), "median_shift_mm": 0.0}
-    if h0 <= 0 or n < 8 or not len(t_frames):
-        return stream, info
+def frame_shifts(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray, cfg: ReferenceConfig,
+                 poses_cfg) -> tuple[np.ndarray, dict]:
+    """(m, 3) m: how far a local quadratic fit of the camera stream's positions (in the map frame) at
+    each time t_frames (m,) lies from the stream's linear interpolation there, zero where it is not
+    used, and a summary. Fits over the samples of the frame's piece (_fault_pieces) within
+    +-camera_smooth_s, or a half or a quarter of it where the motion moves the wider fit away from the
+    narrower ones; none where every fit would be noisier than the raw samples (e.g. at a piece's end:
+    _widest_agreeing), where its residuals are thrice the usual (a fault the poses stage did not cut),
+    or at a frame between two pieces. What a reference cannot cancel is the camera tracker's own
+    per-sample jitter; its drift and its own faults stay. Orientations are left (their jitter moves
+    the camera by hundredths of a mm at the tracker's lever)."""
+    h0, n, m = cfg.camera_smooth_s, len(stream), len(t_frames)
+    shift = np.zeros((m, 3))
+    info = {"window_s": 2 * h0, "frames_fitted": 0, "frames": int(m), "median_shift_mm": 0.0}
+    if h0 <= 0 or n < 8 or not m:
+        return shift, info
     piece, usable = _fault_pieces(stream, cuts, poses_cfg)
     i_hi = np.clip(np.searchsorted(stream.t, t_frames), 1, n - 1)
-    targets = np.unique(np.concatenate([i_hi - 1, i_hi]))
-    targets = targets[usable[targets]]
+    inside = usable[i_hi - 1] & usable[i_hi] & (piece[i_hi - 1] == piece[i_hi])
+    inside &= (t_frames >= stream.t[0]) & (t_frames <= stream.t[-1])
     levels = [h0, h0 / 2, h0 / 4]
-    fits = {}       # (target, level) -> (value, rms, variance factor)
+    fits = {}       # (frame, level) -> (value, rms, variance factor)
     for k, h in enumerate(levels):
-        for i in targets:
-            lo, hi = np.searchsorted(stream.t, [stream.t[i] - h, stream.t[i] + h], side="left")
-            sel = lo + np.flatnonzero(usable[lo:hi + 1] & (piece[lo:hi + 1] == piece[i]))
-            sel = sel[stream.t[sel] <= stream.t[i] + h]
+        for f in np.flatnonzero(inside):
+            lo, hi = np.searchsorted(stream.t, [t_frames[f] - h, t_frames[f] + h], side="left")
+            sel = lo + np.flatnonzero(usable[lo:hi + 1] & (piece[lo:hi + 1] == piece[i_hi[f]]))
+            sel = sel[stream.t[sel] <= t_frames[f] + h]
             if len(sel) >= 6:
-                fits[i, k] = _local_fit(stream.t[sel] - stream.t[i], stream.positions[sel], cfg.camera_jitter_tau_s)
-    # a fit whose residuals are far above the usual holds a fault the poses stage did not cut (an
-    # undetected snap back from dead reckoning, a small step): not used
-    usual = [np.median([f[1] for (_, kk), f in fits.items() if kk == k] or [np.inf]) for k in range(len(levels))]
-    fits = {key: f for key, f in fits.items() if f[1] <= 3 * usual[key[1]]}
-    T = stream.T_tracking_tracker.copy()
-    shifts = []
-    for i in targets:
-        value = _widest_agreeing([fits.get((i, k)) for k in range(len(levels))])
+                fits[f, k] = _local_fit(stream.t[sel] - t_frames[f], stream.positions[sel], cfg.camera_jitter_tau_s)
+    usual = [np.median([x[1] for (_, kk), x in fits.items() if kk == k] or [np.inf]) for k in range(len(levels))]
+    fits = {key: x for key, x in fits.items() if x[1] <= 3 * usual[key[1]]}
+    p_raw = stream.at(t_frames)[0][:, :3, 3]
+    for f in np.flatnonzero(inside):
+        value = _widest_agreeing([fits.get((f, k)) for k in range(len(levels))])
         if value is not None:
-            shifts.append(1000 * float(np.linalg.norm(value - T[i, :3, 3])))
-            T[i, :3, 3] = value
-    info.update(samples=len(shifts), median_shift_mm=float(np.median(shifts)) if shifts else 0.0)
-    return PoseStream(stream.t, T, stream.valid), info
+            shift[f] = value - p_raw[f]
+    moved = np.linalg.norm(shift, axis=1) > 0
+    info.update(frames_fitted=int(moved.sum()),
+                median_shift_mm=1000 * float(np.median(np.linalg.norm(shift[moved], axis=1))) if moved.any() else 0.0)
+    return shift, info
+
+
+def smooth_priors(priors, session, analysis: ReferenceAnalysis | None, cfg: Config):
+    """The poses stage's priors (pipelines.poses.PriorPoses) with the camera tracker's jitter taken off
+    their positions (frame_shifts) when the session's poses are relative to a used reference: what
+    is left of the error after a loss is that jitter. The stream itself is left alone, so the poses
+    stage and registration read the same faults and segments (moving samples of it changed the step
+    test's verdict on a 4 mm jump: simulate --seed 2052 --reference, a segment registration then
+    mis-corrected by 7-15 mm). Frames without a pose or in a hold keep theirs."""
+    if analysis is None or not analysis.used:
+        return priors
+    t_frames = priors.t + priors.time_offset_s
+    shift, analysis.camera_smoothing = frame_shifts(session.poses, t_frames, _change_times(analysis.segments),
+                                                    cfg.reference, cfg.poses)
+    ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]
+    T = priors.T_world_camera.copy()
+    T[ok, :3, 3] += shift[ok]
+    return dataclasses.replace(priors, T_world_camera=T)
 
 
 def apply_reference(session, cfg: Config):
@@ -503,10 +521,7 @@ def apply_reference(session, cfg: Config):
         warn(f"{session.name}: reference tracker not used ({analysis.reason}); the camera's tracker alone gives the poses")
         return session, analysis
     view = copy.copy(session)
-    offset_s = cfg.poses.time_offset if isinstance(cfg.poses.time_offset, float) else 0.0
-    t_frames = np.array([f.t for f in session.frames], float) + offset_s
-    view.poses, analysis.camera_smoothing = smooth_at_frames(
-        relative_stream(session.poses, analysis), t_frames, _change_times(analysis.segments), cfg.reference, cfg.poses)
+    view.poses = relative_stream(session.poses, analysis)
     view.T_map_reference = analysis.T_map_reference
     return view, analysis
 

@@ -37,10 +37,10 @@ def test_panel_counts_the_frames_after_each_change_but_the_camera_trackers_own_f
     assert panel["after_loss"] == []                   # no truth scored
     html = _template().environment.get_template("report_reference.html.j2").render(reference=panel)
     assert "<b>used</b> (serial LHR-REF1)" in html and "camera loss" in html and "21.5" in html
-    assert "jitter at the frames" not in html           # a report without camera_smoothing (s5's)
-    report["reference"]["camera_smoothing"] = {"window_s": 0.2, "samples": 37, "frames": 20, "median_shift_mm": 0.42}
+    assert "frames fitted" not in html                  # a report without camera_smoothing (s5's)
+    report["reference"]["camera_smoothing"] = {"window_s": 0.2, "frames_fitted": 17, "frames": 20, "median_shift_mm": 0.42}
     html = _template().environment.get_template("report_reference.html.j2").render(reference=reference_panel(report, None))
-    assert "37 of 40, 0.42 mm" in html
+    assert "17 of 20, 0.42 mm" in html
 
 
 def test_panel_shows_the_evaluations_after_loss_errors_and_an_unused_reference():

@@ -1,6 +1,6 @@
-"""The camera's jitter at its frames (pipelines.reference.smooth_at_frames): with a reference, what is
-left after a loss is the camera tracker's own per-sample noise; local fits of its positions take most of
-it off where the motion allows, without changing what the poses stage reads as faults."""
+"""The camera's jitter at its frames (pipelines.reference.frame_shifts, smooth_priors): with a reference,
+what is left after a loss is the camera tracker's own per-sample noise; local fits of its positions take
+most of it off where the motion allows, and leave the frames at a fault alone."""
 import numpy as np
 import pytest
 from scipy.signal import lfilter
@@ -10,7 +10,7 @@ from scanmap.config import PosesConfig, ReferenceConfig
 from scanmap.session import PoseStream
 
 from pipelines.poses import analyse_stream
-from pipelines.reference import smooth_at_frames
+from pipelines.reference import frame_shifts
 
 
 def _jitter(n: int, rate_hz: float, jitter_mm: float, seed: int) -> np.ndarray:
@@ -33,15 +33,24 @@ def _stream(t: np.ndarray, p: np.ndarray) -> PoseStream:
     return PoseStream(t, T, np.ones(len(t), bool))
 
 
-def _errors_mm(stream: PoseStream, truth: PoseStream, t_frames: np.ndarray) -> np.ndarray:
-    return 1000 * np.linalg.norm(stream.at(t_frames)[0][:, :3, 3] - truth.at(t_frames)[0][:, :3, 3], axis=1)
+def _errors_mm(p_frames: np.ndarray, truth: PoseStream, t_frames: np.ndarray) -> np.ndarray:
+    return 1000 * np.linalg.norm(p_frames - truth.at(t_frames)[0][:, :3, 3], axis=1)
+
+
+def _raw(stream: PoseStream, t_frames: np.ndarray) -> np.ndarray:
+    return stream.at(t_frames)[0][:, :3, 3]
+
+
+def _smoothed(stream: PoseStream, t_frames: np.ndarray, cuts=(), cfg=None) -> tuple[np.ndarray, dict]:
+    shift, info = frame_shifts(stream, t_frames, np.asarray(cuts, float), cfg or ReferenceConfig(), PosesConfig())
+    return _raw(stream, t_frames) + shift, info
 
 
 def _events(stream: PoseStream) -> list[tuple[str, float, float]]:
     return [(e.kind, round(e.t_start, 6), round(e.t_end, 6)) for e in analyse_stream(stream, PosesConfig())[1]]
 
 
-def test_jitter_at_frames_is_reduced_and_faults_read_the_same():
+def test_jitter_at_frames_is_reduced_but_at_faults():
     t = np.arange(0, 8, 1 / 250)
     truth = _stream(t, _walk(t))
     p = _walk(t) + _jitter(len(t), 250, 0.6, seed=3)
@@ -49,15 +58,16 @@ def test_jitter_at_frames_is_reduced_and_faults_read_the_same():
     held = (t >= 5.0) & (t < 5.2)                          # a hold: the position repeats
     p[held] = p[np.flatnonzero(held)[0] - 1]
     raw = _stream(t, p)
+    assert [e[0] for e in _events(raw)] == ["jump", "hold"]
     t_frames = np.arange(0.3, 7.7, 0.245)
-    out, info = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
-    assert info["samples"] > 40
-    assert np.array_equal(out.T_tracking_tracker[held], raw.T_tracking_tracker[held])
-    assert np.array_equal(out.T_tracking_tracker[:, :3, :3], raw.T_tracking_tracker[:, :3, :3])
-    assert _events(out) == _events(raw)          # no dead reckoning, no jump edge moved or added
+    out, info = _smoothed(raw, t_frames)
+    assert info["frames_fitted"] > 20
+    in_hold = (t_frames > 5.0) & (t_frames < 5.2)
+    assert in_hold.any() and np.array_equal(out[in_hold], _raw(raw, t_frames[in_hold]))
     clean = ~((t_frames > 2.95) & (t_frames < 3.65)) & ~((t_frames > 4.95) & (t_frames < 5.25))
-    e_raw, e_out = _errors_mm(raw, truth, t_frames[clean]), _errors_mm(out, truth, t_frames[clean])
-    assert np.sqrt(np.mean(e_out ** 2)) < 0.65 * np.sqrt(np.mean(e_raw ** 2))
+    e_raw, e_out = _errors_mm(_raw(raw, t_frames), truth, t_frames), _errors_mm(out, truth, t_frames)
+    assert np.sqrt(np.mean(e_out[clean] ** 2)) < 0.65 * np.sqrt(np.mean(e_raw[clean] ** 2))
+    assert np.sqrt(np.mean(e_out ** 2)) < np.sqrt(np.mean(e_raw ** 2))   # the jump's frames too (its own offset)
 
 
 def test_a_motion_the_window_cannot_follow_is_not_smoothed_away():
@@ -68,8 +78,8 @@ def test_a_motion_the_window_cannot_follow_is_not_smoothed_away():
     truth = _stream(t, clean_p)
     raw = _stream(t, clean_p + _jitter(len(t), 250, 0.3, seed=5))
     t_frames = np.array([1.95, 1.98, 2.0, 2.02, 2.05])
-    out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
-    e_raw, e_out = _errors_mm(raw, truth, t_frames), _errors_mm(out, truth, t_frames)
+    out, _ = _smoothed(raw, t_frames)
+    e_raw, e_out = _errors_mm(_raw(raw, t_frames), truth, t_frames), _errors_mm(out, truth, t_frames)
     assert e_out.max() < max(1.0, 1.2 * e_raw.max()), (e_raw, e_out)
 
 
@@ -81,7 +91,7 @@ def test_a_cut_is_not_smoothed_across():
     raw = _stream(t, p)
     truth = _stream(t, _walk(t) + np.outer(t >= 2.0, [0.003, 0.002, 0]))
     t_frames = np.array([1.99, 2.004, 2.02])
-    out, _ = smooth_at_frames(raw, t_frames, np.array([2.0]), ReferenceConfig(), PosesConfig())
+    out, _ = _smoothed(raw, t_frames, [2.0])
     assert _errors_mm(out, truth, t_frames).max() < 1.2     # across the cut: 1.5 mm
 
 
@@ -89,8 +99,8 @@ def test_no_smoothing_when_off():
     t = np.arange(0, 2, 1 / 250)
     raw = _stream(t, _walk(t) + _jitter(len(t), 250, 0.4, seed=1))
     cfg = ReferenceConfig(camera_smooth_s=0.0)
-    out, info = smooth_at_frames(raw, np.array([0.5, 1.0]), np.array([]), cfg, PosesConfig())
-    assert info["samples"] == 0 and np.array_equal(out.T_tracking_tracker, raw.T_tracking_tracker)
+    shift, info = frame_shifts(raw, np.array([0.5, 1.0]), np.array([]), cfg, PosesConfig())
+    assert info["frames_fitted"] == 0 and not shift.any()
 
 
 def test_real_hand_held_motion(shared_data):
@@ -112,8 +122,8 @@ def test_real_hand_held_motion(shared_data):
         Tn = T.copy()
         Tn[:, :3, 3] += _jitter(len(t), 100, jitter_mm, seed=11)
         raw = PoseStream(t, Tn, truth.valid)
-        out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
-        rms[jitter_mm] = [float(np.sqrt(np.mean(_errors_mm(s, truth, t_frames) ** 2))) for s in (raw, out)]
+        out, _ = _smoothed(raw, t_frames)
+        rms[jitter_mm] = [float(np.sqrt(np.mean(_errors_mm(p, truth, t_frames) ** 2))) for p in (_raw(raw, t_frames), out)]
     assert rms[0.5][1] < 0.8 * rms[0.5][0], rms
     assert rms[0.2][1] < 1.1 * rms[0.2][0], rms
 
@@ -134,7 +144,8 @@ def test_a_fault_the_poses_stage_misses_is_not_smoothed_in():
     raw, truth = _stream(t, p), _stream(t, truth_p)
     assert "step" not in [e[0] for e in _events(raw)]
     t_frames = np.sort(np.r_[np.arange(0.2, 4.9, 0.25), 2.93, 2.97])
-    out, _ = smooth_at_frames(raw, t_frames, np.array([]), ReferenceConfig(), PosesConfig())
-    after = t_frames[(t_frames > 2.9) & (t_frames < 3.0)]
-    e_raw, e_out = _errors_mm(raw, truth, after), _errors_mm(out, truth, after)
+    out, _ = _smoothed(raw, t_frames)
+    after = (t_frames > 2.9) & (t_frames < 3.0)
+    e_raw = _errors_mm(_raw(raw, t_frames[after]), truth, t_frames[after])
+    e_out = _errors_mm(out[after], truth, t_frames[after])
     assert e_out.max() < e_raw.max() + 0.3, (e_raw, e_out, _events(raw))
