@@ -17,7 +17,11 @@ change: the switching bias cancels without registration. Here:
   sliding, knocked) is reported and not used: the single-tracker path (registration) takes over;
 - the camera's stream in the map frame: ``T_map_tracker = T_map_ref inv(T_k_ref) T_tracking_tracker``
   in segment k. The map stays the tracking frame in force at the first frame (as without a reference);
-  ``T_map_ref``, the reference in it, is the exports' ``reference`` frame.
+  ``T_map_ref``, the reference in it, is the exports' ``reference`` frame;
+- what the reference cannot cancel, the camera tracker's own jitter, is taken off the frames' prior
+  positions by local fits of the relative stream where the motion allows (smooth_priors), and the
+  map is fused on a voxel grid fixed to the reference (grid_frame), so that two sessions of one cell
+  sample its surfaces alike.
 """
 from __future__ import annotations
 
