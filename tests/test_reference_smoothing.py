@@ -149,3 +149,31 @@ def test_a_fault_the_poses_stage_misses_is_not_smoothed_in():
     e_raw = _errors_mm(_raw(raw, t_frames[after]), truth, t_frames[after])
     e_out = _errors_mm(out[after], truth, t_frames[after])
     assert e_out.max() < e_raw.max() + 0.3, (e_raw, e_out, _events(raw))
+
+
+def test_smooth_priors_moves_only_healthy_frames_of_a_used_reference():
+    from types import SimpleNamespace
+
+    from scanmap.config import Config
+
+    from pipelines.poses import PriorPoses
+    from pipelines.reference import ReferenceAnalysis, ReferenceSegment, smooth_priors
+
+    t = np.arange(0, 4, 1 / 250)
+    raw = _stream(t, _walk(t) + _jitter(len(t), 250, 0.6, seed=9))
+    t_frames = np.arange(0.5, 3.5, 0.25)
+    m = len(t_frames)
+    T = raw.at(t_frames)[0]
+    flags = {k: np.zeros(m, bool) for k in ("invalid", "frozen", "jump", "after_loss")}
+    flags["invalid"][2], flags["frozen"][5] = True, True
+    priors = PriorPoses(t_frames, T, flags, np.zeros(m, int))
+    seg = ReferenceSegment(0.0, 4.0, np.eye(4), 1000, 0.3, 0.01)
+    session = SimpleNamespace(poses=raw)
+    assert smooth_priors(priors, session, None, Config()) is priors
+    assert smooth_priors(priors, session, ReferenceAnalysis(False, "moved", segments=[seg]), Config()) is priors
+    analysis = ReferenceAnalysis(True, "", segments=[seg])
+    out = smooth_priors(priors, session, analysis, Config())
+    moved = np.linalg.norm(out.T_world_camera[:, :3, 3] - T[:, :3, 3], axis=1) > 0
+    assert not moved[2] and not moved[5] and moved.sum() >= m - 4
+    assert np.array_equal(out.T_world_camera[:, :3, :3], T[:, :3, :3])
+    assert analysis.camera_smoothing["frames_fitted"] >= m - 2 and analysis.to_dict()["camera_smoothing"]
