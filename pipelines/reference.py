@@ -17,11 +17,16 @@ change: the switching bias cancels without registration. Here:
   sliding, knocked) is reported and not used: the single-tracker path (registration) takes over;
 - the camera's stream in the map frame: ``T_map_tracker = T_map_ref inv(T_k_ref) T_tracking_tracker``
   in segment k. The map stays the tracking frame in force at the first frame (as without a reference);
-  ``T_map_ref``, the reference in it, is the exports' ``reference`` frame.
+  ``T_map_ref``, the reference in it, is the exports' ``reference`` frame;
+- what the reference cannot cancel, the camera tracker's own jitter, is taken off the frames' prior
+  positions by local fits of the relative stream where the motion allows (smooth_priors), and the
+  map is fused on a voxel grid fixed to the reference (grid_frame), so that two sessions of one cell
+  sample its surfaces alike.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -77,6 +82,7 @@ class ReferenceAnalysis:
     moved_mm: float = 0.0
     jitter_mm: float = float("nan")
     T_map_reference: np.ndarray | None = None
+    camera_smoothing: dict | None = None     # frame_shifts' summary (smooth_priors) when the reference was used
 
     def to_dict(self) -> dict:
         count = lambda kind: sum(e.kind == kind for e in self.events)
@@ -85,7 +91,8 @@ class ReferenceAnalysis:
                 "moved_mm": _finite(self.moved_mm), "jitter_mm": _finite(self.jitter_mm), "jumps": count("jump"), "steps": count("step"),
                 "losses": count("loss"), "frame_changes": max(0, len(self.segments) - 1),
                 "segments": [s.to_dict() for s in self.segments], "events": [e.to_dict() for e in self.events],
-                "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist()}
+                "T_map_reference": None if self.T_map_reference is None else self.T_map_reference.tolist(),
+                "camera_smoothing": self.camera_smoothing}
 
 
 def _finite(x: float) -> float | None:
@@ -392,6 +399,111 @@ def relative_stream(cam: PoseStream, analysis: ReferenceAnalysis) -> PoseStream:
     return PoseStream(cam.t, T_map_tracking[k] @ cam.T_tracking_tracker, cam.valid)
 
 
+# ------------------------------------------------------------------------ the camera's jitter at its frames
+
+def _fault_pieces(stream: PoseStream, cuts: np.ndarray, poses_cfg) -> tuple[np.ndarray, np.ndarray]:
+    """(piece (n,) int, usable (n,) bool) of a camera stream: pieces between its faults (holds, losses,
+    jumps' and steps' edges, as the poses stage finds them) and the times `cuts` (samples from a cut on
+    are in a new piece); usable: valid and not held."""
+    from .poses import analyse_stream      # the poses stage's own reading of the stream: the same faults
+
+    events = analyse_stream(stream, poses_cfg)[1]
+    after = np.sort([e.t_start for e in events])          # a new piece after an event's first sample
+    before = np.sort(np.concatenate([[e.t_end for e in events], cuts]))   # ... and from its end on
+    piece = np.searchsorted(after, stream.t, side="left") + np.searchsorted(before, stream.t, side="right")
+    usable = stream.valid.copy()
+    for e in events:
+        if e.kind in ("frozen", "hold", "imu"):
+            usable[(stream.t > e.t_start) & (stream.t < e.t_end)] = False
+    return piece, usable
+
+
+def _local_fit(dt: np.ndarray, p: np.ndarray, tau_s: float) -> tuple[np.ndarray, float, float]:
+    """Quadratic fit of positions p (k, 3) at times dt (k,) s about the sample to smooth (dt = 0):
+    (its value at 0 (3,), residual RMS (m, 3D), variance of the value relative to one sample's). The
+    jitter is correlated over ~tau_s: samples closer than 2 tau_s count as one in the variance."""
+    X = np.column_stack([np.ones_like(dt), dt, dt * dt])
+    beta, *_ = np.linalg.lstsq(X, p, rcond=None)
+    res = p - X @ beta
+    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(dt) - 3)))
+    v_white = float(np.linalg.inv(X.T @ X)[0, 0])
+    n_eff = min(len(dt), 1.0 + (dt.max() - dt.min()) / (2 * tau_s))
+    return beta[0], rms, v_white * len(dt) / n_eff
+
+
+def _widest_agreeing(fits: list, kappa: float = 2.0) -> np.ndarray | None:
+    """The value of the widest of the fits (widest first; (value, rms, variance factor) or None) that
+    agrees with every narrower one within kappa of the narrower one's standard error (Lepski's rule: a
+    motion the wide window cannot follow moves its value away from the narrow windows'), and is less
+    noisy than the raw sample; None: keep the sample."""
+    for k, f in enumerate(fits):
+        if f is None or f[2] >= 1.0:
+            continue
+        if all(g is None or np.linalg.norm(f[0] - g[0]) <= kappa * g[1] * np.sqrt(g[2]) for g in fits[k + 1:]):
+            return f[0]
+    return None
+
+
+def frame_shifts(stream: PoseStream, t_frames: np.ndarray, cuts: np.ndarray, cfg: ReferenceConfig,
+                 poses_cfg) -> tuple[np.ndarray, dict]:
+    """(m, 3) m: how far a local quadratic fit of the camera stream's positions (in the map frame) at
+    each time t_frames (m,) lies from the stream's linear interpolation there, zero where it is not
+    used, and a summary. Fits over the samples of the frame's piece (_fault_pieces) within
+    +-camera_smooth_s, or a half or a quarter of it where the motion moves the wider fit away from the
+    narrower ones; none where every fit would be noisier than the raw samples (e.g. at a piece's end:
+    _widest_agreeing), where its residuals are thrice the usual (a fault the poses stage did not cut),
+    or at a frame between two pieces. What a reference cannot cancel is the camera tracker's own
+    per-sample jitter; its drift and its own faults stay. Orientations are left (their jitter moves
+    the camera by hundredths of a mm at the tracker's lever)."""
+    h0, n, m = cfg.camera_smooth_s, len(stream), len(t_frames)
+    shift = np.zeros((m, 3))
+    info = {"window_s": 2 * h0, "frames_fitted": 0, "frames": int(m), "median_shift_mm": 0.0}
+    if h0 <= 0 or n < 8 or not m:
+        return shift, info
+    piece, usable = _fault_pieces(stream, cuts, poses_cfg)
+    i_hi = np.clip(np.searchsorted(stream.t, t_frames), 1, n - 1)
+    inside = usable[i_hi - 1] & usable[i_hi] & (piece[i_hi - 1] == piece[i_hi])
+    inside &= (t_frames >= stream.t[0]) & (t_frames <= stream.t[-1])
+    levels = [h0, h0 / 2, h0 / 4]
+    fits = {}       # (frame, level) -> (value, rms, variance factor)
+    for k, h in enumerate(levels):
+        for f in np.flatnonzero(inside):
+            lo, hi = np.searchsorted(stream.t, [t_frames[f] - h, t_frames[f] + h], side="left")
+            sel = lo + np.flatnonzero(usable[lo:hi + 1] & (piece[lo:hi + 1] == piece[i_hi[f]]))
+            sel = sel[stream.t[sel] <= t_frames[f] + h]
+            if len(sel) >= 6:
+                fits[f, k] = _local_fit(stream.t[sel] - t_frames[f], stream.positions[sel], cfg.camera_jitter_tau_s)
+    usual = [np.median([x[1] for (_, kk), x in fits.items() if kk == k] or [np.inf]) for k in range(len(levels))]
+    fits = {key: x for key, x in fits.items() if x[1] <= 3 * usual[key[1]]}
+    p_raw = stream.at(t_frames)[0][:, :3, 3]
+    for f in np.flatnonzero(inside):
+        value = _widest_agreeing([fits.get((f, k)) for k in range(len(levels))])
+        if value is not None:
+            shift[f] = value - p_raw[f]
+    moved = np.linalg.norm(shift, axis=1) > 0
+    info.update(frames_fitted=int(moved.sum()),
+                median_shift_mm=1000 * float(np.median(np.linalg.norm(shift[moved], axis=1))) if moved.any() else 0.0)
+    return shift, info
+
+
+def smooth_priors(priors, session, analysis: ReferenceAnalysis | None, cfg: Config):
+    """The poses stage's priors (pipelines.poses.PriorPoses) with the camera tracker's jitter taken off
+    their positions (frame_shifts) when the session's poses are relative to a used reference: what
+    is left of the error after a loss is that jitter. The stream itself is left alone, so the poses
+    stage and registration read the same faults and segments (moving samples of it changed the step
+    test's verdict on a 4 mm jump: simulate --seed 2052 --reference, a segment registration then
+    mis-corrected by 7-15 mm). Frames without a pose or in a hold keep theirs."""
+    if analysis is None or not analysis.used:
+        return priors
+    t_frames = priors.t + priors.time_offset_s
+    shift, analysis.camera_smoothing = frame_shifts(session.poses, t_frames, _change_times(analysis.segments),
+                                                    cfg.reference, cfg.poses)
+    ok = ~priors.flags["invalid"] & ~priors.flags["frozen"]
+    T = priors.T_world_camera.copy()
+    T[ok, :3, 3] += shift[ok]
+    return dataclasses.replace(priors, T_world_camera=T)
+
+
 def apply_reference(session, cfg: Config):
     """The session as the poses stage should see it: with its camera poses relative to the reference
     tracker when it has a usable one ([reference], issue 20), else unchanged. Returns (session view,
@@ -425,3 +537,12 @@ def T_reference_map(session) -> np.ndarray:
     if T is None:
         raise ScanmapError(f"{session.name}: frame reference needs a usable reference tracker (poses_reference.csv)")
     return geometry.invert(T)
+
+
+def grid_frame(session, cfg: ReferenceConfig) -> np.ndarray | None:
+    """(4, 4) T_reference_map, the frame the fusion's voxel grid is fixed to when the session's poses
+    were taken relative to a reference tracker and [reference] fixed_grid (else None: the map frame's
+    own grid). Fused each in its own map frame, two sessions of one cell sample a surface at points
+    up to half a voxel apart."""
+    T = getattr(session, "T_map_reference", None)
+    return None if T is None or not cfg.fixed_grid else geometry.invert(T)
