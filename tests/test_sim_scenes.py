@@ -135,3 +135,15 @@ def test_small_clutter_scan_reconstructs_and_evaluates(tmp_path):
     ev = json.loads((tmp_path / "ev.json").read_text())["result"]
     assert ev["poses"]["frames_total"] == 6 and ev["map"]["map_points"] > 1000
     assert 0 < ev["obstacles"]["obstacle_coverage"] <= 1 and np.isfinite(ev["obstacles"]["excess_volume_m3"])
+
+
+def test_scene_family_from_the_config(tmp_path):
+    from scanmap.config import load_config
+
+    cfg_file = tmp_path / "sim.toml"
+    cfg_file.write_text('[simulator]\nscene = "mixed"\n')
+    assert load_config(str(cfg_file)).simulator.scene == "mixed"
+    assert load_config(None).simulator.scene == "classic"
+    cfg_file.write_text('[simulator]\nscene = "forest"\n')
+    with pytest.raises(ScanmapError):
+        load_config(str(cfg_file))

@@ -312,7 +312,7 @@ def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False, f
     n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
     if not 4 <= n <= 8:
         from scanmap.errors import ScanmapError
-        raise ScanmapError(f"obstacle count must be 4..8, got {n}")
+        raise ScanmapError(f"obstacle count must be 4..8 in a classic scene (clutter: 3..15 groups), got {n}")
     specs = _obstacle_specs(rng, n, robot)
     placed = _place_footprints(rng, specs)
     obstacle_radius = max(np.hypot(x, y) + r for x, y, r in placed)
