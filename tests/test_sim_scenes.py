@@ -147,3 +147,16 @@ def test_scene_family_from_the_config(tmp_path):
     cfg_file.write_text('[simulator]\nscene = "forest"\n')
     with pytest.raises(ScanmapError):
         load_config(str(cfg_file))
+
+
+@pytest.mark.parametrize("seed", [40, 44, 47])
+def test_clutter_calibration_motion_keeps_clear(seed):
+    import open3d as o3d
+
+    from devices.simulator.scan import make_rig
+    from scanmap.config import SimulatorConfig
+
+    rig = make_rig(SimulatorConfig(seed=seed, frames=50, scene="clutter", motion="calibration", faults="none"))
+    p = rig.path.positions(np.linspace(0.0, 12.0, 300))
+    d = rig.scene.obstacle_raycasting_scene().compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+    assert d.min() > 0.5

@@ -145,7 +145,10 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
     if cfg.motion == "calibration":
-        path = CalibrationPath(standoff=min(2.2, min(scene.half_extent) - 0.5), static=cfg.static)
+        standoff = min(2.2, min(scene.half_extent) - 0.5)
+        if scene.family != "classic":     # clutter reaches farther out: stand where the walk's loop runs
+            standoff = min(scene.obstacle_radius + 1.3, min(scene.half_extent) - 0.5)
+        path = CalibrationPath(standoff=standoff, static=cfg.static)
     else:
         path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
                          (cfg.speed_min, cfg.speed_max), static=cfg.static)
