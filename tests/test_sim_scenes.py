@@ -96,7 +96,8 @@ def test_clutter_parts_are_valid_inside_the_fence_and_clear_of_the_path(seed):
         for p in o.parts:
             T = p.T_world_part
             R = T[:3, :3]
-            assert np.all(np.isfinite(T)) and np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1)
+            assert np.all(np.isfinite(T)) and np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+            assert np.isclose(np.linalg.det(R), 1)
             dims = p.size if p.kind == "box" else np.array([p.radius, p.length])
             assert np.all(np.isfinite(dims)) and np.all(dims > 0) and p.volume > 0
             if o.kind == "wall":

@@ -246,8 +246,8 @@ def _draw_wall_group(rng, max_depth: float = 0.9):
 
 def fence_lines(rng, outer: float, depth: np.ndarray) -> np.ndarray:
     """(4, 4) wall lines nx, ny, d, present (inside: n . xy <= d): the walls face the origin, turned by up
-    to 20 deg together and one of them (60 % of cells) 5-15 deg more; a wall with items of `depth` (m, 0 = none) stands far
-    enough behind them, and one wall without items is missing in 30 % of cells."""
+    to 20 deg together and one of them (60 % of cells) 5-15 deg more; a wall with items of `depth` (m,
+    0 = none) stands far enough behind them, and one wall without items is missing in 30 % of cells."""
     phi = rng.uniform(-0.35, 0.35) + np.pi / 2 * np.arange(4)
     if rng.uniform() < 0.6:       # one wall off square by 5-15 deg
         phi[rng.integers(4)] += np.deg2rad(rng.uniform(5, 15)) * rng.choice([-1, 1])
