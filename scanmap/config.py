@@ -436,6 +436,7 @@ class ObstaclesConfig:
     yaw_snap_gain: float = 0.0          # a piece's box turns onto the grid's axes where its footprint grows by at most this share (a yaw from noise differs between sessions; 0 = off)
     wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
     budget_union: bool = False          # a budget merge costs the empty space it adds to the union of all boxes (what other boxes hold is free: exact costs on a lattice, slow with 1000+ boxes); false: over the pair's union only
+    budget_cost_step: float = 0.25      # budget merges whose costs lie within this factor (1 + step) rank alike, a geometric tie-break orders them (a second session's slightly other costs keep the order; 0 = by cost alone)
 
 
 @dataclass

@@ -83,136 +83,175 @@ def _merged(a: Box, b: Box, corners: np.ndarray) -> Box:
     return Box(yaw_pose(yaw, centre), size, "yaw", np.concatenate([a.members, b.members]))
 
 
-def _hull_volumes(corners: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-    """(k,) smallest volume of the gravity-aligned boxes around corners (k, m, 3) with the yaws (k, y)."""
-    c, s = np.cos(yaws)[:, :, None], np.sin(yaws)[:, :, None]
-    x, y = corners[:, None, :, 0], corners[:, None, :, 1]
-    u, v = x * c + y * s, -x * s + y * c                                 # (k, y, m)
-    h = np.ptp(corners[:, :, 2], axis=1)
-    return (np.ptp(u, axis=2) * np.ptp(v, axis=2)).min(axis=1) * h
-
-
-def _pair_volume_costs(i: int, js: np.ndarray, corners: np.ndarray, vols: np.ndarray, yaws: np.ndarray,
-                       upright: np.ndarray) -> np.ndarray:
-    """(k,) volume each merge of box i with boxes js (k,) adds to the pair's union (the pool's corners
-    (N, 8, 3), volumes, yaws, whether gravity-aligned (N,))."""
-    aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
-    y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
-    hull = _hull_volumes(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-    return hull - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
-
-
-def _aligned(yaw_i: float, yaws: np.ndarray, upright: np.ndarray) -> np.ndarray:
-    """(k,) bool: gravity-aligned pairs (upright (k,): both are) whose yaws match modulo 90 deg."""
+def _aligned(yaw_i: np.ndarray, yaws: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """(k,) bool: gravity-aligned pairs (upright (k,): both are) whose yaws (k,) and (k,) match modulo 90 deg."""
     d = np.abs((yaws - yaw_i + np.pi / 4) % (np.pi / 2) - np.pi / 4)
     return upright & (d < 1e-6)
 
 
-def _overlaps(corners_i: np.ndarray, yaw_i: float, corners: np.ndarray, aligned: np.ndarray) -> np.ndarray:
-    """(k,) volume box i (corners (8, 3), yaw) shares with each of k boxes (corners (k, 8, 3)): exact for
-    the aligned pairs (k,) (_aligned), 0 otherwise (merged, such a pair must pay for the volume it
-    adds to their union, not to their sum)."""
+def _overlaps(corners_i: np.ndarray, yaw_i: np.ndarray, corners: np.ndarray, aligned: np.ndarray) -> np.ndarray:
+    """(k,) volume each of k boxes (corners (k, 8, 3), yaws (k,)) shares with its partner (corners
+    (k, 8, 3)): exact for the aligned pairs (k,) (_aligned), 0 otherwise (merged, such a pair must
+    pay for the volume it adds to their union, not to their sum)."""
     c, s = np.cos(yaw_i), np.sin(yaw_i)
-    R = np.array([[c, -s], [s, c]])
-    q_i, q = corners_i[:, :2] @ R, corners[:, :, :2] @ R                    # (8, 2), (k, 8, 2)
-    lo = np.maximum(q_i.min(axis=0), q.min(axis=1))
-    hi = np.minimum(q_i.max(axis=0), q.max(axis=1))
-    z = np.minimum(corners_i[:, 2].max(), corners[:, :, 2].max(axis=1)) - \
-        np.maximum(corners_i[:, 2].min(), corners[:, :, 2].min(axis=1))
+    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)                  # (k, 2, 2)
+    q_i = np.einsum("kmj,kji->kmi", corners_i[:, :, :2], R)
+    q = np.einsum("kmj,kji->kmi", corners[:, :, :2], R)
+    lo = np.maximum(q_i.min(axis=1), q.min(axis=1))
+    hi = np.minimum(q_i.max(axis=1), q.max(axis=1))
+    z = np.minimum(corners_i[:, :, 2].max(axis=1), corners[:, :, 2].max(axis=1)) - \
+        np.maximum(corners_i[:, :, 2].min(axis=1), corners[:, :, 2].min(axis=1))
     vol = np.prod(np.clip(hi - lo, 0, None), axis=1) * np.clip(z, 0, None)
     return np.where(aligned, vol, 0.0)
 
 
+# costs below this (m3) are all alike to the budget's ranking; the tie-break direction (unit)
+_COST_FLOOR, _TIE_DIR = 1e-5, np.array([0.8017, 0.5345, 0.2673])
+
+
+def merge_keys(cost: np.ndarray, mid: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Heap keys (rank (k,), tie-break (k,)) of merges of cost (k,) (m3) between boxes whose centres'
+    midpoints are mid (k, 3). step > 0: costs within a factor 1 + step rank alike, and a geometric
+    tie-break orders them, so that a second session's slightly other costs (a millimetre more or
+    less on a face) keep the merges' order (a different first merge reorders all later ones);
+    free merges (cost <= 0) rank first. step = 0: the cost itself."""
+    if step <= 0:
+        return cost, np.zeros(len(cost))
+    rank = np.floor(np.log1p(np.maximum(cost, 0.0) / _COST_FLOOR) / np.log1p(step))
+    return np.where(cost <= 0, -1.0, rank), mid @ _TIE_DIR
+
+
+class _Pool:
+    """The boxes of a budget run, live and merged (index = pool index), and their arrays."""
+
+    def __init__(self, boxes: list[Box]):
+        self.boxes = list(boxes)
+        cap = 2 * len(self.boxes) + 1            # every merge adds one box: at most n - 1 of them
+        self.centres, self.alive, self.upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
+        self.vols, self.yaws, self.corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
+        self.Rs, self.halves, self.lo, self.hi = np.zeros((cap, 3, 3)), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3))
+        for k, b in enumerate(self.boxes):
+            self._enter(k, b)
+
+    @property
+    def live(self):
+        """(alive, R, centre, half, lo, hi) as union.held_elsewhere reads them."""
+        return self.alive, self.Rs, self.centres, self.halves, self.lo, self.hi
+
+    def _enter(self, k: int, b: Box) -> None:
+        c = b.corners()
+        self.centres[k], self.alive[k], self.vols[k], self.yaws[k], self.corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), c
+        self.upright[k] = abs(b.T[2, 2]) > 1 - 1e-9
+        self.Rs[k], self.halves[k], self.lo[k], self.hi[k] = b.T[:3, :3], 0.5 * b.size, c.min(axis=0), c.max(axis=0)
+
+    def merge(self, i: int, j: int) -> int:
+        """Replace boxes i and j by the box around both; its pool index."""
+        m = _merged(self.boxes[i], self.boxes[j], np.vstack([self.corners[i], self.corners[j]]))
+        self.alive[i] = self.alive[j] = False
+        self.boxes.append(m)
+        self._enter(len(self.boxes) - 1, m)
+        return len(self.boxes) - 1
+
+    def neighbours(self, i: int, k: int) -> np.ndarray:
+        """The (at most) k live boxes nearest to box i, by centre."""
+        n = len(self.boxes)
+        d = np.linalg.norm(self.centres[:n] - self.centres[i], axis=1)
+        d[~self.alive[:n]] = np.inf
+        d[i] = np.inf
+        js = np.argsort(d, kind="stable")[:k]
+        return js[np.isfinite(d[js])]
+
+    def costs(self, I: np.ndarray, J: np.ndarray, union: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(k,) volume each merge of boxes I (k,) with J (k,) adds, and whether it is exact (k,): over
+        the pair's union; with union, a lower bound of what it adds to the union of all live boxes
+        (exact where no third box comes near and the pair's shared volume is exact: union.py)."""
+        aligned = _aligned(self.yaws[I], self.yaws[J], self.upright[I] & self.upright[J])
+        y = np.c_[self.yaws[I], self.yaws[J], np.zeros(len(I))]
+        fit = hull_fits(np.concatenate([self.corners[I], self.corners[J]], axis=1), y)
+        cost = np.prod(fit[2], axis=1) - self.vols[I] - self.vols[J] + \
+            _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
+        if not union:
+            return cost, np.ones(len(I), bool)
+        apart = np.any((self.lo[J] > self.hi[I]) | (self.hi[J] < self.lo[I]), axis=1)
+        # what third boxes may hold of the merged box: a bound from bounding boxes
+        bound = third_bound(I, J, fit, self.live)
+        return np.where(bound > 0, np.maximum(cost - bound, 0.0), cost), (aligned | apart) & (bound <= 0)
+
+    def exact_costs(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """(k,) empty volume each merge of I (k,) with J (k,) adds to the union of all live boxes."""
+        aligned = _aligned(self.yaws[I], self.yaws[J], self.upright[I] & self.upright[J])
+        shared = _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
+        return merge_costs(I, J, self.vols, shared, aligned, self.corners, self.yaws, self.live)[0]
+
+
+def _push(heap: list, pool: _Pool, I: np.ndarray, J: np.ndarray, cost: np.ndarray, exact: np.ndarray,
+          step: float) -> None:
+    rank, tie = merge_keys(cost, 0.5 * (pool.centres[I] + pool.centres[J]), step)
+    for r, t, c, i, j, ex in zip(rank.tolist(), tie.tolist(), cost.tolist(), I.tolist(), J.tolist(), exact.tolist()):
+        heapq.heappush(heap, (r, t, c, i, j, ex))
+
+
+_REFINE_BATCH = 64
+
+
+def _refine_top(heap: list, pool: _Pool, step: float) -> None:
+    """The exact costs of the inexact candidates at the top of the heap, a batch at a time (each of
+    them would be refined before any merge past it; one vectorised call for all)."""
+    I, J = [], []
+    while heap and not heap[0][5] and len(I) < _REFINE_BATCH:
+        _, _, _, i, j, _ = heapq.heappop(heap)
+        if pool.alive[i] and pool.alive[j]:
+            I.append(i)
+            J.append(j)
+    if I:
+        I, J = np.array(I), np.array(J)
+        _push(heap, pool, I, J, pool.exact_costs(I, J), np.ones(len(I), bool), step)
+
+
 def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
-    """Merge cheapest-first until len <= cfg.max_boxes (and pairs that cost no volume at all);
-    returns (boxes, stats: boxes before, merges, added volume m3, whether the budget was met)."""
+    """Merge cheapest-first (merge_keys: by cost classes of [obstacles] budget_cost_step) until
+    len <= cfg.max_boxes (and pairs that cost no volume at all); returns (boxes, stats: boxes
+    before, merges, added volume m3, whether the budget was met)."""
     n0, v0 = len(boxes), float(sum(b.volume for b in boxes))
-    pool: list[Box] = list(boxes)
-    cap = 2 * len(pool) + 1                 # every merge adds one box: at most n - 1 of them
-    centres, alive, upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
-    vols, yaws, corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
-    Rs, halves, lo, hi = np.zeros((cap, 3, 3)), np.zeros((cap, 3)), np.zeros((cap, 3)), np.zeros((cap, 3))
-    live = (alive, Rs, centres, halves, lo, hi)
-
-    def enter(k: int, b: Box) -> None:
-        centres[k], alive[k], vols[k], yaws[k], corners[k] = b.T[:3, 3], True, b.volume, yaw_of(b.T), b.corners()
-        upright[k] = abs(b.T[2, 2]) > 1 - 1e-9
-        Rs[k], halves[k], lo[k], hi[k] = b.T[:3, :3], 0.5 * b.size, corners[k].min(axis=0), corners[k].max(axis=0)
-
-    for k, b in enumerate(pool):
-        enter(k, b)
-    heap: list[tuple[float, int, int, bool]] = []    # (cost or a lower bound of it, i, j, whether exact)
-
-    def merge(i: int, j: int) -> Box:
-        return _merged(pool[i], pool[j], np.vstack([corners[i], corners[j]]))
-
-    def pair_costs(i: int, js: np.ndarray):
-        """(k,) cost over the pair's union, the merged boxes, whether that cost is exact (k,)."""
-        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
-        y = np.c_[np.full(len(js), yaws[i]), yaws[js], np.zeros(len(js))]
-        fit = hull_fits(np.concatenate([np.broadcast_to(corners[i], (len(js), 8, 3)), corners[js]], axis=1), y)
-        cost = np.prod(fit[2], axis=1) - vols[i] - vols[js] + _overlaps(corners[i], yaws[i], corners[js], aligned)
-        apart = np.any((lo[js] > hi[i]) | (hi[js] < lo[i]), axis=1)
-        return cost, fit, aligned | apart
+    pool = _Pool(boxes)
+    step = cfg.budget_cost_step
+    heap: list = []          # (rank, tie-break, cost or a lower bound of it, i, j, whether exact)
 
     def push(i: int) -> None:
-        d = np.linalg.norm(centres[:len(pool)] - centres[i], axis=1)
-        d[~alive[:len(pool)]] = np.inf
-        d[i] = np.inf
-        js = np.argsort(d)[:cfg.merge_neighbours]
-        js = js[np.isfinite(d[js])]
-        if not len(js):
-            return
-        if not cfg.budget_union:
-            for j, cost in zip(js, _pair_volume_costs(i, js, corners, vols, yaws, upright)):
-                heapq.heappush(heap, (float(cost), i, int(j), True))
-            return
-        costs, fit, exact = pair_costs(i, js)
-        # what third boxes may hold of the merged box: a bound from bounding boxes; the exact cost
-        # (union.merge_costs) only for the candidates that come to the top of the heap
-        bound = third_bound(i, js, fit, live)
-        costs, exact = np.where(bound > 0, np.maximum(costs - bound, 0.0), costs), exact & (bound <= 0)
-        for j, cost, ex in zip(js, costs, exact):
-            heapq.heappush(heap, (float(cost), i, int(j), bool(ex)))
+        js = pool.neighbours(i, cfg.merge_neighbours)
+        if len(js):
+            I = np.full(len(js), i)
+            _push(heap, pool, I, js, *pool.costs(I, js, cfg.budget_union), step)
 
-    def refine(i: int, j: int) -> float:
-        js = np.array([j])
-        aligned = _aligned(yaws[i], yaws[js], upright[js] & upright[i])
-        shared = _overlaps(corners[i], yaws[i], corners[js], aligned)
-        return float(merge_costs(i, js, vols, shared, aligned, corners, yaws, live)[0][0])
-
-    for i in range(len(pool)):
+    for i in range(len(pool.boxes)):
         push(i)
-    count, added, merges = len(pool), 0.0, 0
+    count, added, merges = len(pool.boxes), 0.0, 0
     while count > 1:
         if not heap and count > cfg.max_boxes:
             # every candidate of the live boxes went stale: pair them afresh
-            for i in np.flatnonzero(alive):
+            for i in np.flatnonzero(pool.alive):
                 push(int(i))
         if not heap:
             break
-        cost, i, j, exact = heap[0]
+        _, _, cost, i, j, exact = heap[0]
         if count <= cfg.max_boxes and cost > 0:
             break
-        heapq.heappop(heap)
-        if not (alive[i] and alive[j]):
-            continue
         if not exact:
-            heapq.heappush(heap, (refine(i, j), i, j, True))
+            _refine_top(heap, pool, step)
+            continue
+        heapq.heappop(heap)
+        if not (pool.alive[i] and pool.alive[j]):
             continue
         if cfg.max_excess_m3 > 0 and added + cost > cfg.max_excess_m3 and count > cfg.max_boxes:
             warn(f"{count} boxes: reaching max_boxes = {cfg.max_boxes} would add more than "
                  f"max_excess_m3 = {cfg.max_excess_m3} m3 of empty space")
             break
-        m = merge(i, j)
-        alive[i] = alive[j] = False
-        pool.append(m)
-        enter(len(pool) - 1, m)
+        k = pool.merge(i, j)
         added += max(cost, 0.0)
         merges += 1
         count -= 1
-        push(len(pool) - 1)
-    out = [b for b, a in zip(pool, alive) if a]
+        push(k)
+    out = [b for b, a in zip(pool.boxes, pool.alive) if a]
     v1 = float(sum(b.volume for b in out))
     return out, {"boxes_before_budget": n0, "merges": merges, "volume_before_budget_m3": v0,
                  "budget_added_m3": v1 - v0,

@@ -19,6 +19,8 @@ import numpy as np
 from scanmap.config import ObstaclesConfig
 from scanmap.errors import ScanmapError, warn
 
+from . import stable
+
 
 @dataclass
 class Floor:
@@ -39,24 +41,28 @@ def basis_from_up(up: np.ndarray) -> np.ndarray:
 
 
 def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000,
-                 iterations: int = 500):
-    """RANSAC plane on at most max_points random points; inliers are then taken from all
-    points. Returns (normal (3,), d, inlier indices)."""
-    rng = np.random.default_rng(seed)
-    sub = points
-    if len(points) > max_points:
-        sub = points[rng.choice(len(points), max_points, replace=False)]
-    n, d = _best_plane(np.asarray(sub, float), distance, rng, iterations)
+                 iterations: int = 500, hashes: np.ndarray | None = None):
+    """RANSAC plane on at most max_points of the points (n, 3); inliers are then taken from all
+    points. The sample and the triples are drawn by the hash of each point's cell (stable.py;
+    hashes (n,) uint64 where the caller has them, seed salts them): a second session's map of the
+    same cell draws the same ones. Returns (normal (3,), d, inlier indices)."""
+    h = stable.point_hashes(points) if hashes is None else hashes
+    sel = stable.subset(h, max_points, seed)
+    n, d = _best_plane(np.asarray(points[sel], float), h[sel], distance, iterations, seed)
     return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
 
 
-def _best_plane(sub: np.ndarray, distance: float, rng, iterations: int) -> tuple[np.ndarray, float]:
-    """The plane through 3 of the points sub (k, 3) with the most within `distance`, over `iterations`
-    random triples drawn from rng: numpy, so the same input gives the same plane (Open3D's threaded
-    segment_plane did not, even seeded, and the obstacles differed from run to run). The planes are
-    scored preemptively (Nister 2005): all on 1000 of the points, the 50 best on all of them; the
-    best plane of a cell is far ahead on any thousand points, and scoring costs a fifth."""
-    tri = sub[rng.integers(0, len(sub), (iterations, 3))]
+def _best_plane(sub: np.ndarray, h: np.ndarray, distance: float, iterations: int, seed: int = 0
+                ) -> tuple[np.ndarray, float]:
+    """The plane through 3 of the points sub (k, 3) (cell hashes h (k,)) with the most within
+    `distance`, over `iterations` triples drawn by hash: numpy, so the same input gives the same
+    plane (Open3D's threaded segment_plane did not, even seeded, and the obstacles differed from run
+    to run). The planes are scored preemptively (Nister 2005): all on 1000 of the points, the 50 best
+    on all of them; the best plane of a cell is far ahead on any thousand points, and scoring costs a
+    fifth."""
+    idx = stable.draws(h, 3 * iterations, seed).reshape(-1, 3)
+    idx = idx[np.all(idx >= 0, axis=1)]
+    tri = sub[idx]
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(nrm, axis=1)
     ok = norm > 1e-12
@@ -64,10 +70,10 @@ def _best_plane(sub: np.ndarray, distance: float, rng, iterations: int) -> tuple
         raise ScanmapError(f"no plane through {len(sub)} points (all collinear)")
     nrm = nrm[ok] / norm[ok, None]
     d = -np.einsum("ij,ij->i", nrm, tri[ok, 0])
-    # preemptive scoring: every plane on a first random share of the points, the best tenth on all
+    # preemptive scoring: every plane on a first share of the points, the best tenth on all
     keep = np.arange(len(nrm))
     if len(sub) > 4 * _PREEMPT_POINTS and len(nrm) > 4 * _PREEMPT_KEEP:
-        first = _inliers(sub[rng.choice(len(sub), _PREEMPT_POINTS, replace=False)], nrm, d, distance)
+        first = _inliers(sub[stable.subset(h, _PREEMPT_POINTS, seed + 1)], nrm, d, distance)
         keep = np.sort(np.argsort(-first, kind="stable")[:_PREEMPT_KEEP])
     counts = _inliers(sub, nrm[keep], d[keep], distance)
     best = int(keep[np.argmax(counts)])
@@ -85,11 +91,27 @@ def _inliers(sub: np.ndarray, nrm: np.ndarray, d: np.ndarray, distance: float) -
     return counts
 
 
-def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float) -> tuple[np.ndarray, float]:
-    """Least-squares plane of the points within `distance` of n.x + d = 0, normal on n's side."""
-    sel = np.abs(points @ n + d) <= distance
-    c = points[sel].mean(axis=0)
-    _, _, vt = np.linalg.svd(points[sel] - c, full_matrices=False)
+def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float, iterations: int = 1
+                 ) -> tuple[np.ndarray, float]:
+    """Least-squares plane of the points within `distance` of n.x + d = 0, normal on n's side; with
+    iterations > 1, fitted again to the band about that plane until it stays (a fixed point: two
+    RANSAC planes a little apart, as two sessions' draws give, end on the same plane)."""
+    for _ in range(iterations):
+        sel = np.abs(points @ n + d) <= distance
+        if sel.sum() < 3:
+            break
+        n2, d2 = _ls_plane(points[sel], n)
+        done = np.abs(n2 - n).max() < 1e-7 and abs(d2 - d) < 1e-7
+        n, d = n2, d2
+        if done:
+            break
+    return n, float(d)
+
+
+def _ls_plane(q: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane (normal on n's side, d) of the points q (m, 3)."""
+    c = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - c, full_matrices=False)
     n2 = vt[2] if vt[2] @ n > 0 else -vt[2]
     return n2, float(-n2 @ c)
 
@@ -99,18 +121,20 @@ def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: O
     """RANSAC planes through points (n, 3), largest first, kept where level with `up` (3,) within
     max_tilt_deg: (normal (3,) up, d, inlier count) each."""
     remaining = np.arange(len(points))
+    hashes = stable.point_hashes(points)
     out = []
     cos_max = np.cos(np.radians(max_tilt_deg))
     for _ in range(cfg.floor_planes):
         if len(remaining) < 100:
             break
-        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed, cfg.ransac_points)
+        n, d, inl = ransac_plane(points[remaining], cfg.floor_band, seed, cfg.ransac_points,
+                                 hashes=hashes[remaining])
         if len(inl) < 50:
             break
         if n @ up < 0:
             n, d = -n, -d
         if n @ up >= cos_max:
-            n, d = refine_plane(points[remaining], n, d, cfg.floor_band)
+            n, d = refine_plane(points[remaining], n, d, cfg.floor_band, 20)
             out.append((n, d, len(inl)))
         remaining = np.delete(remaining, inl)
     return out

@@ -72,8 +72,8 @@ def _reach(yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
     return 0.5 * np.stack([c * size[:, 0] + s * size[:, 1], s * size[:, 0] + c * size[:, 1], size[:, 2]], axis=1)
 
 
-def third_bound(i: int, js: np.ndarray, fit, boxes) -> np.ndarray:
-    """(k,) an upper bound of what live boxes other than i and js (k,) hold of the merged boxes
+def third_bound(I: np.ndarray, J: np.ndarray, fit, boxes) -> np.ndarray:
+    """(k,) an upper bound of what live boxes other than I (k,) and J (k,) hold of the merged boxes
     fit = (yaw, centre, size) (k,): the summed overlaps of their bounding boxes."""
     alive, _, _, _, blo, bhi = boxes
     yaw, centre, size = fit
@@ -81,30 +81,31 @@ def third_bound(i: int, js: np.ndarray, fit, boxes) -> np.ndarray:
     lo, hi = centre - r, centre + r
     ov = np.prod(np.clip(np.minimum(bhi[None], hi[:, None]) - np.maximum(blo[None], lo[:, None]), 0, None), axis=2)
     ov[:, ~alive] = 0.0
-    ov[:, i] = 0.0
-    ov[np.arange(len(js)), js] = 0.0
+    k = np.arange(len(I))
+    ov[k, I] = 0.0
+    ov[k, J] = 0.0
     return ov.sum(axis=1)
 
 
-def merge_costs(i: int, js: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
+def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
                 corners: np.ndarray, yaws: np.ndarray, boxes):
-    """Empty volume (k,) each merge of box i with boxes js (k,) adds to the union of the live boxes,
+    """Empty volume (k,) each merge of box I[t] with J[t] (k,) adds to the union of the live boxes,
     with the merged boxes (yaw (k,), centre (k, 3), size (k, 3)). shared (k,): the pair's exact shared
     volume where upright_shared (k,) (gravity-aligned, matching yaw), else it is counted on the lattice.
     corners (N, 8, 3), yaws (N,), vols (N,): the pool's; boxes: as held_elsewhere."""
-    k = len(js)
-    y = np.c_[np.full(k, yaws[i]), yaws[js], np.zeros(k)]
-    yaw, centre, size = hull_fits(np.concatenate([np.broadcast_to(corners[i], (k, 8, 3)), corners[js]], axis=1), y)
+    k = len(J)
+    y = np.c_[yaws[I], yaws[J], np.zeros(k)]
+    yaw, centre, size = hull_fits(np.concatenate([corners[I], corners[J]], axis=1), y)
     hull = np.prod(size, axis=1)
     pts = lattice(yaw, centre, size)
     _, R, c, half, _, _ = boxes
-    in_i = inside(pts, np.broadcast_to(R[i], (k, 3, 3)), np.broadcast_to(c[i], (k, 3)), np.broadcast_to(half[i], (k, 3)))
-    in_j = inside(pts, R[js], c[js], half[js])
+    in_i = inside(pts, R[I], c[I], half[I])
+    in_j = inside(pts, R[J], c[J], half[J])
     reach = _reach(yaw, size)
-    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[np.full(k, i), js], boxes)
+    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[I, J], boxes)
     shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
     # the share of the merged box outside the pair that third boxes hold, from the lattice points there
     out = ~in_i & ~in_j
     held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
-    cost = np.maximum(hull - vols[i] - vols[js] + shared, 0.0) * (1.0 - held)
+    cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * (1.0 - held)
     return cost, (yaw, centre, size)

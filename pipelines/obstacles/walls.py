@@ -5,6 +5,7 @@ import numpy as np
 
 from scanmap.config import ObstaclesConfig
 
+from . import stable
 from .boxes import Box, yaw_pose
 from .floor import ransac_plane, refine_plane
 
@@ -22,19 +23,22 @@ def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
 def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.ndarray]:
     """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall.
 
-    The planes are sought on a random subsample of at most wall_sample points (each try is then
-    a pass over that, not over the map); an accepted wall takes its points from all of them."""
+    The planes are sought on a subsample of at most wall_sample points (each try is then a pass
+    over that, not over the map), drawn by the hash of each point's cell (stable.py: a second
+    session draws the same); an accepted wall takes its points from all of them."""
     n_all = len(p_F)
+    hashes = stable.point_hashes(p_F)
     remaining = np.arange(n_all)
     if 0 < cfg.wall_sample < n_all:
-        remaining = np.sort(np.random.default_rng(seed).choice(n_all, cfg.wall_sample, replace=False))
+        remaining = stable.subset(hashes, cfg.wall_sample, seed + 2)
     min_points = cfg.wall_min_points * len(remaining) / max(n_all, 1)
     free = np.ones(n_all, bool)         # not in a wall, nor in a plane found not to be one
     walls = []
     for _ in range(3 * cfg.max_walls):
         if len(walls) >= cfg.max_walls or len(remaining) < min_points:
             break
-        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed, cfg.ransac_points)
+        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed, cfg.ransac_points,
+                                  hashes=hashes[remaining])
         if len(inl) < min_points:
             break
         q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
@@ -44,7 +48,7 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
             continue
         # the least-squares plane of the wall's points: the plane through RANSAC's best three points
         # tilts with the noise of those three, and the wall's box with it (from session to session)
-        n, d = refine_plane(q, n, d, cfg.wall_distance)
+        n, d = refine_plane(q, n, d, cfg.wall_distance, 20)
         # the far face of a thick panel and points just off the plane belong to the same wall
         cand = np.flatnonzero(free)
         r = p_F[cand]
