@@ -435,8 +435,8 @@ class ObstaclesConfig:
     ransac_points: int = 10000          # floor and wall planes are scored on at most this many random points (their inliers then come from all)
     yaw_snap_gain: float = 0.0          # a piece's box turns onto the grid's axes where its footprint grows by at most this share (a yaw from noise differs between sessions; 0 = off)
     wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
-    budget_union: bool = False          # a budget merge costs the empty space it adds to the union of all boxes (what other boxes hold is free: exact costs on a lattice, slow with 1000+ boxes); false: over the pair's union only
-    budget_cost_step: float = 0.25      # budget merges whose costs lie within this factor (1 + step) rank alike, a geometric tie-break orders them (a second session's slightly other costs keep the order; 0 = by cost alone)
+    budget_union: bool = True           # the budget's last merges (from 2 x max_boxes boxes on) cost the empty space they add to the union of all boxes (what other boxes hold is free; on a lattice); false: over the pair's union only
+    budget_cost_step: float = 0.0       # budget merges whose costs lie within this factor (1 + step) rank alike, a geometric tie-break orders them (a second session's slightly other costs keep the order; 0 = by cost alone)
 
 
 @dataclass

@@ -192,6 +192,7 @@ def _push(heap: list, pool: _Pool, I: np.ndarray, J: np.ndarray, cost: np.ndarra
 
 
 _REFINE_BATCH = 64
+_UNION_FROM = 2           # union-aware costs once at most this many times max_boxes are left
 
 
 def _refine_top(heap: list, pool: _Pool, step: float) -> None:
@@ -216,17 +217,24 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
     pool = _Pool(boxes)
     step = cfg.budget_cost_step
     heap: list = []          # (rank, tie-break, cost or a lower bound of it, i, j, whether exact)
+    # the union-aware cost where it matters: the last merges, of large boxes that crowd each other
+    # (early on, small boxes seldom overlap a third one, and the pair's union is the cost)
+    union_from = _UNION_FROM * cfg.max_boxes
+    union = cfg.budget_union and len(pool.boxes) <= union_from
 
     def push(i: int) -> None:
         js = pool.neighbours(i, cfg.merge_neighbours)
         if len(js):
             I = np.full(len(js), i)
-            _push(heap, pool, I, js, *pool.costs(I, js, cfg.budget_union), step)
+            _push(heap, pool, I, js, *pool.costs(I, js, union), step)
 
     for i in range(len(pool.boxes)):
         push(i)
     count, added, merges = len(pool.boxes), 0.0, 0
     while count > 1:
+        if cfg.budget_union and not union and count <= union_from:
+            union = True
+            heap.clear()
         if not heap and count > cfg.max_boxes:
             # every candidate of the live boxes went stale: pair them afresh
             for i in np.flatnonzero(pool.alive):

@@ -46,23 +46,34 @@ def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray) -> np.ndarray
 
 def inside(points: np.ndarray, R: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
     """(k, s) bool: points (k, s, 3) inside box k (rotation R (k, 3, 3), centre (k, 3), half sizes (k, 3))."""
-    q = np.einsum("ksj,kji->ksi", points - centre[:, None, :], R)
+    q = np.matmul(points - centre[:, None, :], R)
     return np.all(np.abs(q) <= half[:, None, :] + 1e-9, axis=2)
 
 
-def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.ndarray, boxes) -> np.ndarray:
+def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.ndarray, boxes,
+                   mask: np.ndarray) -> np.ndarray:
     """(k, s) bool: lattice points (k, s, 3) of k merged boxes (bounds lo, hi (k, 3)) inside a live box
-    other than the candidate's pair (pair (k, 2) indices). boxes: (alive (N,), R (N, 3, 3), centre
-    (N, 3), half (N, 3), bounds lo (N, 3), hi (N, 3)) of the pool."""
+    other than the candidate's pair (pair (k, 2) indices); only the points of mask (k, s) are tested
+    (False elsewhere). boxes: (alive (N,), R (N, 3, 3), centre (N, 3), half (N, 3), bounds lo (N, 3),
+    hi (N, 3)) of the pool."""
     alive, R, centre, half, blo, bhi = boxes
     near = alive[None, :] & np.all((blo[None] <= hi[:, None]) & (bhi[None] >= lo[:, None]), axis=2)   # (k, N)
     near[np.arange(len(pair)), pair[:, 0]] = False
     near[np.arange(len(pair)), pair[:, 1]] = False
     out = np.zeros(points.shape[:2], bool)
     cand, box = np.nonzero(near)
-    if len(cand):
-        hit = inside(points[cand], R[box], centre[box], half[box])                     # (p, s)
-        np.logical_or.at(out, cand, hit)
+    if not len(cand):
+        return out
+    # every (tested point, near box) of a candidate, flat: kk, ss index the points, grouped by candidate
+    kk, ss = np.nonzero(mask)
+    counts = np.bincount(kk, minlength=len(points))
+    reps = counts[cand]
+    pr = np.repeat(np.arange(len(cand)), reps)
+    pt = np.repeat(np.cumsum(counts)[cand] - reps, reps) + np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
+    b = box[pr]
+    q = np.matmul((points[kk[pt], ss[pt]] - centre[b])[:, None, :], R[b])[:, 0]
+    hit = pt[np.all(np.abs(q) <= half[b] + 1e-9, axis=1)]
+    out[kk[hit], ss[hit]] = True
     return out
 
 
@@ -102,10 +113,10 @@ def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarr
     in_i = inside(pts, R[I], c[I], half[I])
     in_j = inside(pts, R[J], c[J], half[J])
     reach = _reach(yaw, size)
-    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[I, J], boxes)
+    out = ~in_i & ~in_j
+    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[I, J], boxes, out)
     shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
     # the share of the merged box outside the pair that third boxes hold, from the lattice points there
-    out = ~in_i & ~in_j
     held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
     cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * (1.0 - held)
     return cost, (yaw, centre, size)
