@@ -57,11 +57,12 @@ def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.
     (False elsewhere). boxes: (alive (N,), R (N, 3, 3), centre (N, 3), half (N, 3), bounds lo (N, 3),
     hi (N, 3)) of the pool."""
     alive, R, centre, half, blo, bhi = boxes
-    near = alive[None, :] & np.all((blo[None] <= hi[:, None]) & (bhi[None] >= lo[:, None]), axis=2)   # (k, N)
-    near[np.arange(len(pair)), pair[:, 0]] = False
-    near[np.arange(len(pair)), pair[:, 1]] = False
+    live = np.flatnonzero(alive)
+    near = np.all((blo[live][None] <= hi[:, None]) & (bhi[live][None] >= lo[:, None]), axis=2)      # (k, live)
+    near &= (live[None, :] != pair[:, :1]) & (live[None, :] != pair[:, 1:])
     out = np.zeros(points.shape[:2], bool)
     cand, box = np.nonzero(near)
+    box = live[box]
     if not len(cand):
         return out
     # every (tested point, near box) of a candidate, flat: kk, ss index the points, grouped by candidate
@@ -90,11 +91,9 @@ def third_bound(I: np.ndarray, J: np.ndarray, fit, boxes) -> np.ndarray:
     yaw, centre, size = fit
     r = _reach(yaw, size)
     lo, hi = centre - r, centre + r
-    ov = np.prod(np.clip(np.minimum(bhi[None], hi[:, None]) - np.maximum(blo[None], lo[:, None]), 0, None), axis=2)
-    ov[:, ~alive] = 0.0
-    k = np.arange(len(I))
-    ov[k, I] = 0.0
-    ov[k, J] = 0.0
+    live = np.flatnonzero(alive)
+    ov = np.prod(np.clip(np.minimum(bhi[live][None], hi[:, None]) - np.maximum(blo[live][None], lo[:, None]), 0, None), axis=2)
+    ov[(live[None, :] == I[:, None]) | (live[None, :] == J[:, None])] = 0.0
     return ov.sum(axis=1)
 
 
