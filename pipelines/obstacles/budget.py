@@ -3,9 +3,12 @@
 cover_rest: the occupied points no box holds (a trimmed fringe, a wall's far percentile) get boxes of
 their own, unless they are isolated noise (a connected clump of at most cover_noise_points points).
 merge_to_budget: pairs of neighbouring boxes are replaced by the gravity-aligned box around both,
-cheapest first (least volume added to their union), until at most max_boxes remain, or until the added volume would
-pass max_excess_m3. Candidate pairs are each box's nearest neighbours (a heap with lazy deletion):
-time grows with n log n in the boxes, not n^3.
+cheapest first, until at most max_boxes remain, or until the added volume would pass max_excess_m3.
+A merge costs the volume it adds to the pair's union; from 2 x max_boxes boxes on ([obstacles]
+budget_union), the empty space it adds to the union of all live boxes (union.py: what third boxes
+hold is free). Candidate pairs are each box's nearest neighbours (a heap with lazy deletion; the
+union costs' exact values computed in batches as their lower bounds reach the top): time grows
+with n log n in the boxes, not n^3.
 """
 from __future__ import annotations
 
