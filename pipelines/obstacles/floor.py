@@ -91,6 +91,9 @@ def _inliers(sub: np.ndarray, nrm: np.ndarray, d: np.ndarray, distance: float) -
     return counts
 
 
+PLANE_ITERATIONS = 20     # refine_plane's refits to its own band at most (they stop where the plane stays)
+
+
 def refine_plane(points: np.ndarray, n: np.ndarray, d: float, distance: float, iterations: int = 1
                  ) -> tuple[np.ndarray, float]:
     """Least-squares plane of the points within `distance` of n.x + d = 0, normal on n's side; with
@@ -134,7 +137,7 @@ def level_planes(points: np.ndarray, up: np.ndarray, max_tilt_deg: float, cfg: O
         if n @ up < 0:
             n, d = -n, -d
         if n @ up >= cos_max:
-            n, d = refine_plane(points[remaining], n, d, cfg.floor_band, 20)
+            n, d = refine_plane(points[remaining], n, d, cfg.floor_band, PLANE_ITERATIONS)
             out.append((n, d, len(inl)))
         remaining = np.delete(remaining, inl)
     return out

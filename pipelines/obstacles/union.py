@@ -68,9 +68,11 @@ def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.
     # every (tested point, near box) of a candidate, flat: kk, ss index the points, grouped by candidate
     kk, ss = np.nonzero(mask)
     counts = np.bincount(kk, minlength=len(points))
+    start = np.cumsum(counts) - counts                  # candidate c's points: kk, ss[start[c]:][:counts[c]]
     reps = counts[cand]
-    pr = np.repeat(np.arange(len(cand)), reps)
-    pt = np.repeat(np.cumsum(counts)[cand] - reps, reps) + np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
+    first = np.cumsum(reps) - reps                      # the first combination of each near pair
+    pr = np.repeat(np.arange(len(cand)), reps)          # combination -> near pair
+    pt = start[cand][pr] + np.arange(len(pr)) - first[pr]
     b = box[pr]
     q = np.matmul((points[kk[pt], ss[pt]] - centre[b])[:, None, :], R[b])[:, 0]
     hit = pt[np.all(np.abs(q) <= half[b] + 1e-9, axis=1)]

@@ -7,7 +7,7 @@ from scanmap.config import ObstaclesConfig
 
 from . import stable
 from .boxes import Box, yaw_pose
-from .floor import ransac_plane, refine_plane
+from .floor import PLANE_ITERATIONS, ransac_plane, refine_plane
 
 
 def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
@@ -48,7 +48,7 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
             continue
         # the least-squares plane of the wall's points: the plane through RANSAC's best three points
         # tilts with the noise of those three, and the wall's box with it (from session to session)
-        n, d = refine_plane(q, n, d, cfg.wall_distance, 20)
+        n, d = refine_plane(q, n, d, cfg.wall_distance, PLANE_ITERATIONS)
         # the far face of a thick panel and points just off the plane belong to the same wall
         cand = np.flatnonzero(free)
         r = p_F[cand]
