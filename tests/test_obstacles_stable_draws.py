@@ -46,3 +46,22 @@ def test_merges_of_nearly_equal_cost_rank_alike_and_free_ones_first():
     assert tie[1] > tie[0]                              # ordered by where they are, not by cost
     rank0, _ = merge_keys(np.array([0.0100, 0.0101]), mid[:2], 0.0)
     assert rank0[0] < rank0[1]
+
+
+def test_a_wall_behind_many_table_tops_is_found():
+    """Larger horizontal and tilted planes (table tops, floor strips, planes through several tops)
+    neither use up the wall search's tries (3 x max_walls) nor take the wall's points first: the
+    wall search tries vertical planes only. Before, this wall came up last with 78 % of its points,
+    and on the real slice whether a smaller wall came up at all differed from session to session."""
+    from pipelines.obstacles.walls import find_walls
+
+    rng = np.random.default_rng(24)
+    corners = [(x, y) for x in (-3.0, -1.5, 0.0, 1.5) for y in (-2.0, 0.0)]
+    heights = [0.9, 0.3, 1.5, 0.6, 1.2, 1.8, 0.45, 1.05]      # apart, and on no common tilted plane
+    tops = [np.c_[rng.uniform(x, x + 0.8, 3000), rng.uniform(y, y + 0.8, 3000), np.full(3000, z)]
+            for (x, y), z in zip(corners, heights)]
+    wall = np.c_[rng.uniform(-0.8, 0.8, 2000), np.full(2000, 2.5), rng.uniform(0.0, 1.2, 2000)]
+    p = np.concatenate(tops + [wall]) + rng.normal(0, 0.003, (8 * 3000 + 2000, 3))
+    walls = find_walls(p, ObstaclesConfig(max_walls=2, wall_sample=0))
+    assert len(walls) == 1
+    assert np.mean(np.isin(np.arange(8 * 3000, len(p)), walls[0])) > 0.95

@@ -41,19 +41,20 @@ def basis_from_up(up: np.ndarray) -> np.ndarray:
 
 
 def ransac_plane(points: np.ndarray, distance: float, seed: int = 0, max_points: int = 10000,
-                 iterations: int = 500, hashes: np.ndarray | None = None):
+                 iterations: int = 500, hashes: np.ndarray | None = None, max_normal_z: float = 1.0):
     """RANSAC plane on at most max_points of the points (n, 3); inliers are then taken from all
     points. The sample and the triples are drawn by the hash of each point's cell (stable.py;
     hashes (n,) uint64 where the caller has them, seed salts them): a second session's map of the
-    same cell draws the same ones. Returns (normal (3,), d, inlier indices)."""
+    same cell draws the same ones. max_normal_z < 1: only planes whose unit normal's |z| is at most
+    that (vertical planes: walls). Returns (normal (3,), d, inlier indices)."""
     h = stable.point_hashes(points) if hashes is None else hashes
     sel = stable.subset(h, max_points, seed)
-    n, d = _best_plane(np.asarray(points[sel], float), h[sel], distance, iterations, seed)
+    n, d = _best_plane(np.asarray(points[sel], float), h[sel], distance, iterations, seed, max_normal_z)
     return n, float(d), np.flatnonzero(np.abs(points @ n + d) <= distance)
 
 
-def _best_plane(sub: np.ndarray, h: np.ndarray, distance: float, iterations: int, seed: int = 0
-                ) -> tuple[np.ndarray, float]:
+def _best_plane(sub: np.ndarray, h: np.ndarray, distance: float, iterations: int, seed: int = 0,
+                max_normal_z: float = 1.0) -> tuple[np.ndarray, float]:
     """The plane through 3 of the points sub (k, 3) (cell hashes h (k,)) with the most within
     `distance`, over `iterations` triples drawn by hash: numpy, so the same input gives the same
     plane (Open3D's threaded segment_plane did not, even seeded, and the obstacles differed from run
@@ -66,8 +67,9 @@ def _best_plane(sub: np.ndarray, h: np.ndarray, distance: float, iterations: int
     nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(nrm, axis=1)
     ok = norm > 1e-12
+    ok[ok] = np.abs(nrm[ok, 2]) <= max_normal_z * norm[ok]
     if not ok.any():
-        raise ScanmapError(f"no plane through {len(sub)} points (all collinear)")
+        raise ScanmapError(f"no plane through {len(sub)} points (all collinear, or none steep enough)")
     nrm = nrm[ok] / norm[ok, None]
     d = -np.einsum("ij,ij->i", nrm, tri[ok, 0])
     # preemptive scoring: every plane on a first share of the points, the best tenth on all

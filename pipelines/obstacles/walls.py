@@ -4,10 +4,13 @@ from __future__ import annotations
 import numpy as np
 
 from scanmap.config import ObstaclesConfig
+from scanmap.errors import ScanmapError
 
 from . import stable
 from .boxes import Box, yaw_pose
 from .floor import PLANE_ITERATIONS, ransac_plane, refine_plane
+
+_MAX_NORMAL_Z = float(np.sin(np.radians(10.0)))     # a wall stands within 10 deg of upright
 
 
 def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
@@ -37,8 +40,13 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
     for _ in range(3 * cfg.max_walls):
         if len(walls) >= cfg.max_walls or len(remaining) < min_points:
             break
-        n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed, cfg.ransac_points,
-                                  hashes=hashes[remaining])
+        # vertical planes only: table tops and floor strips would use up the tries (3 x max_walls)
+        # before a smaller wall came up, and whether one did differed from session to session
+        try:
+            n, d, inl = ransac_plane(p_F[remaining], cfg.wall_distance, seed, cfg.ransac_points,
+                                      hashes=hashes[remaining], max_normal_z=_MAX_NORMAL_Z)
+        except ScanmapError:     # no steep triple left
+            break
         if len(inl) < min_points:
             break
         q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
@@ -64,7 +72,7 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
 def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
     """(the points q (m, 3) of a plane of normal n along its longest stretch, its ends lo, hi along
     the wall direction u (2,), u), or Nones if the plane is not level enough or too short for a wall."""
-    if abs(n[2]) > np.sin(np.radians(10.0)):   # a table top, a box face
+    if abs(n[2]) > _MAX_NORMAL_Z:   # a table top, a box face
         return None, 0.0, 0.0, None
     n_h = n[:2] / np.linalg.norm(n[:2])
     u = np.array([-n_h[1], n_h[0]])
