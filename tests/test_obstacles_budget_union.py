@@ -55,3 +55,17 @@ def test_flat_lattice_test_agrees_with_a_loop():
             if t not in (I[k], J[k]):
                 want[k] |= b.contains(pts[k], 1e-9)
     assert np.array_equal(got, want & mask)
+
+
+def test_union_volume_counts_an_overlap_once_and_the_budget_reports_it():
+    from pipelines.obstacles.union import union_volume
+
+    a = Box(yaw_pose(0.0, np.array([0.0, 0.0, 0.5])), np.array([1.0, 1.0, 1.0]), "yaw")
+    b = Box(yaw_pose(0.0, np.array([0.5, 0.0, 0.5])), np.array([1.0, 1.0, 1.0]), "yaw")
+    turned = Box(yaw_pose(0.6, np.array([3.0, 0.0, 0.5])), np.array([0.8, 0.4, 1.0]), "yaw")
+    assert abs(union_volume([a, b], 0.02) - 1.5) < 0.01                  # summed: 2.0
+    assert abs(union_volume([turned], 0.02) - 0.32) < 0.01
+    out, st = budget.merge_to_budget(_pool(3), ObstaclesConfig(max_boxes=20))
+    assert abs(st["box_union_m3"] - union_volume(out, 0.04)) < 1e-9
+    assert abs(st["budget_added_m3"] - (st["box_union_m3"] - st["union_before_budget_m3"])) < 1e-9
+    assert 0 < st["budget_added_m3"] < sum(b.volume for b in out) - st["volume_before_budget_m3"]

@@ -21,7 +21,7 @@ from scanmap.errors import warn
 
 from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
-from .union import hull_fits, merge_costs, third_bound
+from .union import hull_fits, merge_costs, third_bound, union_volume
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -263,7 +263,11 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], 
         count -= 1
         push(k)
     out = [b for b, a in zip(pool.boxes, pool.alive) if a]
-    v1 = float(sum(b.volume for b in out))
+    # what the budget cost, as the report says it: the growth of the boxes' union (their summed
+    # volume counts the overlaps the union-aware merges make on purpose), on a 2-cell lattice
+    cell = 2 * cfg.grid
+    u0 = union_volume(boxes, cell)
+    u1 = union_volume(out, cell) if merges else u0
     return out, {"boxes_before_budget": n0, "merges": merges, "volume_before_budget_m3": v0,
-                 "budget_added_m3": v1 - v0,
+                 "union_before_budget_m3": u0, "box_union_m3": u1, "budget_added_m3": u1 - u0,
                  "budget_added_empty_m3": added, "budget_met": len(out) <= cfg.max_boxes}

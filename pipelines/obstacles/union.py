@@ -121,3 +121,25 @@ def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarr
     held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
     cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * (1.0 - held)
     return cost, (yaw, centre, size)
+
+
+_LATTICE_CHUNK = 1 << 20     # union_volume's cells per batch
+
+
+def union_volume(boxes, cell: float) -> float:
+    """Volume (m3) of the union of boxes (.corners(), .contains()), counted on a fixed lattice of cell
+    centres (cell, m): deterministic, and a box overlap counts once (a sum of volumes counts it
+    twice: the union-aware budget's merges overlap by design)."""
+    keys = []
+    for b in boxes:
+        c = b.corners()
+        lo = np.floor(c.min(axis=0) / cell).astype(np.int64)
+        hi = np.ceil(c.max(axis=0) / cell).astype(np.int64)
+        layer = max(1, int(hi[0] - lo[0]) * int(hi[1] - lo[1]))
+        step = max(1, _LATTICE_CHUNK // layer)            # z layers at a time: bounded memory
+        for z0 in range(int(lo[2]), int(hi[2]), step):
+            ijk = np.stack(np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]),
+                                       np.arange(z0, min(z0 + step, hi[2])), indexing="ij"), -1).reshape(-1, 3)
+            ijk = ijk[b.contains((ijk + 0.5) * cell)]
+            keys.append(((ijk[:, 0] + (1 << 20)) << 42) | ((ijk[:, 1] + (1 << 20)) << 21) | (ijk[:, 2] + (1 << 20)))
+    return float(len(np.unique(np.concatenate(keys)))) * cell ** 3 if keys else 0.0
