@@ -164,6 +164,7 @@ class SimulatorConfig:
     reference: bool = False             # a static reference tracker in the cell (session/poses_reference.csv; issue 20)
     reference_moves_mm: NonNeg = 0.0    # bad input: the reference is pushed this far during the recording (0 = static)
     resolve_seed: int | None = None     # the base stations re-solved since recording `seed`: same cell, path and reference; tracking frame, faults and jitter drawn from this
+    scene: typing.Literal["classic", "clutter", "mixed"] = "classic"  # scene family (devices/simulator/scene.py); mixed: drawn per seed
 
 
 @dataclass
@@ -435,7 +436,8 @@ class ObstaclesConfig:
     ransac_points: int = 10000          # floor and wall planes are scored on at most this many random points (their inliers then come from all)
     yaw_snap_gain: float = 0.0          # a piece's box turns onto the grid's axes where its footprint grows by at most this share (a yaw from noise differs between sessions; 0 = off)
     wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
-    budget_union: bool = False          # a budget merge costs the empty space it adds to the union of all boxes (what other boxes hold is free: exact costs on a lattice, slow with 1000+ boxes); false: over the pair's union only
+    budget_union: bool = True           # the budget's last merges (from 2 x max_boxes boxes on) cost the empty space they add to the union of all boxes (what other boxes hold is free; on a lattice); false: over the pair's union only
+    budget_cost_step: float = 0.0       # budget merges whose costs lie within this factor (1 + step) rank alike, a geometric tie-break orders them (a second session's slightly other costs keep the order; 0 = by cost alone)
 
 
 @dataclass
@@ -480,6 +482,9 @@ class ReferenceConfig:
     smooth_s: Pos = 0.5                 # window of the smoothed position of the motion test
     min_samples: Annotated[int, Field(ge=3)] = 20  # a stretch with fewer clean samples has no pose of its own
     regain_window_s: NonNeg = 0.5       # a camera loss ending this close to a change of the reference's pose explains it
+    camera_smooth_s: NonNeg = 0.1       # the camera's positions at its frames: local quadratic fits over +-this (0 = raw samples)
+    camera_jitter_tau_s: Pos = 0.02     # the tracker's jitter is correlated over about this (samples closer count as one)
+    fixed_grid: bool = True             # fuse the map on a voxel grid fixed to the reference (sessions of one cell sample alike)
 
 
 @dataclass

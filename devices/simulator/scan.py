@@ -141,11 +141,14 @@ def make_rig(cfg: SimulatorConfig, noise: ToFNoise | None = None) -> Rig:
     if not 0 <= cfg.close_passes <= 20:
         raise ScanmapError(f"close passes {cfg.close_passes} must be within 0..20")
     seed = int(cfg.seed)
-    scene = make_scene(seed, cfg.obstacles, cfg.robot)
+    scene = make_scene(seed, cfg.obstacles, cfg.robot, cfg.scene)
     t_exposure = T_FIRST_FRAME + np.arange(cfg.frames) / cfg.frame_rate
     t_end = float(t_exposure[-1] + TRACKER_TAIL)
     if cfg.motion == "calibration":
-        path = CalibrationPath(standoff=min(2.2, min(scene.half_extent) - 0.5), static=cfg.static)
+        standoff = min(2.2, min(scene.half_extent) - 0.5)
+        if scene.family != "classic":     # clutter reaches farther out: stand where the walk's loop runs
+            standoff = min(scene.obstacle_radius + 1.3, min(scene.half_extent) - 0.5)
+        path = CalibrationPath(standoff=standoff, static=cfg.static)
     else:
         path = make_path(seed, scene.obstacle_radius, scene.half_extent, 0.0, t_end,
                          (cfg.speed_min, cfg.speed_max), static=cfg.static)
@@ -309,13 +312,16 @@ def _write_truth(truth: Path, cfg, scene: Scene, t_frames, T_world_camera, t_trk
         "T_tracker_camera_stored": T_tracker_camera_stored.tolist(),
         "camera": camera.to_dict(), "tof_noise": asdict(noise),
         "labels": {str(k): v for k, v in scene.label_names.items()},
-        "cell": {"half_extent_m": list(scene.half_extent), "obstacle_radius_m": scene.obstacle_radius},
+        "cell": {"half_extent_m": list(scene.half_extent), "obstacle_radius_m": scene.obstacle_radius,
+                 "scene": scene.family},
         "stats": {"frames": int(len(t_frames)), "tracker_samples": int(len(t_trk)),
                   "valid_pixel_share": valid_share, "flying_pixels": int(flying_total),
                   "surface_samples": int(len(pts))},
         "files": {"camera_poses": "camera_poses.txt", "tracker_poses": "tracker_poses.csv", "mesh": "scene.ply",
                   "obstacles": "obstacles.json", "faults": "faults.json", "surface_samples": "surface_samples.ply"},
     }
+    if scene.fence is not None:
+        meta["cell"]["fence"] = scene.fence.tolist()
     if scene.robot is not None:
         # the arm as `scanmap reconstruct --robot --joints --calibration` takes it
         (truth / "robot_calibration.json").write_text(dumps_compact(
