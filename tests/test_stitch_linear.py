@@ -165,8 +165,8 @@ def test_merging_from_prepared_again_frames_equals_merging_from_the_groups_views
     fresh = run.run_stitching(open_session(tmp_path / "s"), cfg)
     kept, original = {}, run._prepare
 
-    def reuse(session, positions, und, cfg):
-        views = original(session, positions, und, cfg)
+    def reuse(session, positions, und, cfg, images_only=False):
+        views = original(session, positions, und, cfg)          # the full views, as the groups made them
         return {k: kept.setdefault(k, v) for k, v in views.items()}
 
     monkeypatch.setattr(run, "_prepare", reuse)

@@ -74,14 +74,20 @@ def panorama_images(amplitudes: dict, masks: dict, gains: dict, *, lo_pct: float
     compensated amplitudes get equal grey levels across the seams. gamma <= 0: :func:`auto_gamma`.
     amplitudes: key -> (H,W) float."""
     from .amplitude import amplitude_range
-    comp = {k: np.asarray(a, np.float32) * np.float32(gains.get(k, 1.0)) for k, a in amplitudes.items()}
-    lo, hi = amplitude_range([a[::3, ::3] for a in comp.values()], [masks[k][::3, ::3] for k in comp],
-                             lo_pct, hi_pct)
-    scaled = {k: np.clip((a - lo) / (hi - lo), 0.0, 1.0) for k, a in comp.items()}
+
+    def compensated(k):
+        return np.asarray(amplitudes[k], np.float32) * np.float32(gains.get(k, 1.0))
+
+    # two passes, one frame's full-size copies at a time (a merged panorama may have hundreds of
+    # frames): the range and gamma from every third pixel, then each frame's image
+    sub = {k: compensated(k)[::3, ::3] for k in amplitudes}
+    lo, hi = amplitude_range(list(sub.values()), [masks[k][::3, ::3] for k in sub], lo_pct, hi_pct)
     if gamma <= 0:
-        gamma = auto_gamma(np.concatenate([x[::3, ::3][masks[k][::3, ::3]] for k, x in scaled.items()]))
+        gamma = auto_gamma(np.concatenate([np.clip((x - lo) / (hi - lo), 0.0, 1.0)[masks[k][::3, ::3]]
+                                           for k, x in sub.items()]))
     out = {}
-    for k, x in scaled.items():
+    for k in amplitudes:
+        x = np.clip((compensated(k) - lo) / (hi - lo), 0.0, 1.0)
         if gamma != 1.0:
             x = x ** np.float32(gamma)
         out[k] = np.where(masks[k], x * 255.0, 0.0).astype(np.float32)

@@ -34,10 +34,10 @@ VERSION = 1
 class View:
     """One frame prepared for stitching (undistorted pixel grid)."""
     index: int
-    feat_img: np.ndarray      # (H,W) uint8 scaled by this frame's own pixels (CLAHE'd if configured): what SIFT sees
+    feat_img: np.ndarray | None   # (H,W) uint8 scaled by this frame's own pixels (CLAHE'd if configured): what SIFT sees
     amp: np.ndarray           # (H,W) float32 amplitude: gain-compensated and scaled per panorama for display
     mask: np.ndarray          # (H,W) bool
-    depth_m: np.ndarray       # (H,W) float32
+    depth_m: np.ndarray | None    # (H,W) float32 (feat_img and depth_m None: prepared for a panorama only)
     features: Features | None = None
 
 
@@ -119,7 +119,9 @@ def _amp_mask(frame) -> np.ndarray:
     return frame.valid & (frame.amplitude > 0)
 
 
-def _prepare(session, rec_positions, und, cfg: StitchConfig) -> dict[int, View]:
+def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool = False) -> dict[int, View]:
+    """{frame index: View} of the frames at rec_positions; images_only: amplitude and mask alone (no
+    feature image, no depth: all a panorama of matched frames needs; 1.5 of 3.3 MB at 640 x 480)."""
     views = {}
     idx = [session.frames[p].index for p in rec_positions]
     for fr in session.iter_frames(idx):
@@ -128,6 +130,9 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig) -> dict[int, View]:
             continue
         mask = und(_amp_mask(fr).astype(np.uint8), True) > 0
         amp = und(fr.amplitude.astype(np.float32), False)
+        if images_only:
+            views[fr.index] = View(fr.index, None, amp, mask, None)
+            continue
         depth = und(np.where(fr.valid, fr.depth_m, 0).astype(np.float32), True)
         feat = feature_image(amp, mask, scaling=cfg.feature_scaling, lo_pct=cfg.lo_percentile,
                              hi_pct=cfg.hi_percentile, gamma=cfg.gamma, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip)
@@ -367,10 +372,10 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
 
     res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active)
     if cfg.merge_groups and T_prior:
-        def views_of(frames):
+        def views_of(frames, images_only=False):
             # prepared again from the session (the same arrays), features kept: a long recording's
             # images are not all held at once (3.3 MB a frame at 640 x 480)
-            views = _prepare(session, sorted(pos_of[k] for k in frames), und, cfg)
+            views = _prepare(session, sorted(pos_of[k] for k in frames), und, cfg, images_only)
             for k, v in views.items():
                 v.features = features.get(k)
             return views
@@ -460,7 +465,7 @@ def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of,
         nodes = sorted(k for pt in set_parts for k in members[pt])
         ns = set(nodes)
         use = [p for p in res.pairs if p.i in ns and p.j in ns]
-        panos, left = _panoramas_of(nodes, use, views_of(nodes), cfg)
+        panos, left = _panoramas_of(nodes, use, views_of(nodes, images_only=True), cfg)
         for pano in panos:
             gids = sorted({owner[k][0] for k in pano.members})
             if len(gids) >= 2:
