@@ -3,7 +3,15 @@
 Convention: a frame stamped t was taken at tracker time t + offset (the simulator's `--latency-ms L`
 stamps frames L after their exposure: offset = -L).
 
-Method: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
+Method, first: the depth. Healthy frame pairs (up to 4 frames apart, one segment) are compared at
+their tracker poses, the stream read at frame time + each candidate offset (point-to-plane residuals,
+truncated; no registration): an offset error moves each frame by its velocity and turns it by its
+angular velocity times the error, so pairs whose motion differs disagree, through translation as well
+as rotation. The minimum of the summed cost over +-search_s, refined by a parabola, is the estimate;
+its sigma is the delete-a-block jackknife; it is taken when the cost rises clearly away from it, the
+sigma is within time_offset_depth_max_sigma_s and the two halves agree (depth_curve, fit_depth_offset).
+
+Where the depth cannot tell, the rotations: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
 ICP at the coarse levels, Open3D), which measures the camera's relative rotation without the tracker's
 clock. The tracker's relative rotation between the frame times shifted by a candidate offset must match
 it. The tracker is read only where its stream is healthy: a pair whose shifted times fall in a fault
@@ -43,6 +51,7 @@ class TimeOffset:
     status: str = "not estimated"
     halves_s: list[float] | None = None  # the estimates of the first and the second half of the pairs
     notes: list[str] = field(default_factory=list)
+    method: str = ""                     # "depth" (depth_curve) | "rotation" (fit_offset) | "" (not estimated)
 
     def report_fields(self) -> dict:
         """What report.json carries: time_offset_s, time_offset_sigma_s and the whole estimate."""
@@ -50,7 +59,8 @@ class TimeOffset:
 
     def to_dict(self) -> dict:
         return {"time_offset_s": self.offset_s, "time_offset_sigma_s": self.sigma_s, "estimate_s": self.estimate_s,
-                "pairs": self.pairs, "status": self.status, "halves_s": self.halves_s, "notes": self.notes}
+                "pairs": self.pairs, "status": self.status, "halves_s": self.halves_s, "notes": self.notes,
+                "method": self.method}
 
 
 def _rotation_information(clouds, i: int, j: int, T_ij: np.ndarray, reg_cfg) -> np.ndarray:
@@ -273,6 +283,137 @@ def fit_offset(stream, t_i, t_j, R_tc, R_meas, search_s: float = 0.1, W: np.ndar
     return out
 
 
+# ------------------------------------------------------------------ the depth's own estimate
+
+DEPTH_STEP_S = 0.004       # the depth consistency is evaluated on this grid of offsets
+DEPTH_TAU_M = 0.01         # point-to-plane residuals are truncated here (another surface, a flying pixel)
+DEPTH_RADIUS_M = 0.05      # a point has a correspondence within this distance
+DEPTH_POINTS = 600         # points of the source frame of a pair
+DEPTH_CONTRAST_S = 0.048    # the cost this far from the minimum ...
+DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 621-630: 11-34 %, a still camera 0.1-2 %)
+DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed to fit on those alone
+DEPTH_MAX_GAP = 4          # frame pairs up to this many frames apart (the velocity must change between them)
+
+
+@dataclass
+class DepthCurve:
+    """The depth consistency of healthy frame pairs at their tracker poses (the stream read at frame
+    time + offset): cost (n_offsets, n_pairs) mean truncated squared point-to-plane residual of the
+    pair's source points against its target frame, nan where the stream is invalid or in a fault at
+    that offset; offsets (n_offsets,); pair_t (n_pairs,) the pairs' times (for blocks and halves)."""
+
+    offsets: np.ndarray
+    cost: np.ndarray
+    pair_t: np.ndarray
+
+
+def _depth_pairs(priors, clouds, max_gap: int = DEPTH_MAX_GAP) -> list[tuple[int, int]]:
+    have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
+    ok = priors.healthy & have
+    return [(i, i + k) for k in range(1, max_gap + 1) for i in range(len(ok) - k)
+            if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
+
+
+def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | None:
+    """The consistency of every healthy frame pair (gaps 1 to DEPTH_MAX_GAP, one segment) as a function of
+    the offset over +-search_s. An offset error dt moves each frame by its velocity times dt (and turns
+    it by its angular velocity times dt, which the range multiplies): pairs whose motion differs
+    disagree by the difference, so the depth sees the offset through translation as well as rotation
+    (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion)."""
+    from scipy.spatial import cKDTree
+
+    from .poses import analyse_stream
+
+    pairs = _depth_pairs(priors, clouds)
+    if len(pairs) < 5:
+        return None
+    corrected, events = analyse_stream(session.poses, pc)[:2]
+    offsets = np.arange(-search_s, search_s + 1e-9, DEPTH_STEP_S)
+    frames = sorted({i for p in pairs for i in p})
+    col = {f: k for k, f in enumerate(frames)}
+    ts = (priors.t[frames][None, :] + offsets[:, None]).ravel()
+    T_tr, valid = corrected.at(ts, max_gap=pc.max_pose_gap_s)
+    T = (T_tr @ session.T_tracker_camera).reshape(len(offsets), len(frames), 4, 4)
+    bad = (~valid | _in_events(ts, events, pc.guard_s)).reshape(len(offsets), len(frames))
+    trees: dict[int, cKDTree] = {}
+    cost = np.full((len(offsets), len(pairs)), np.nan)
+    for k, (i, j) in enumerate(pairs):
+        if j not in trees:
+            trees[j] = cKDTree(clouds[j].points)
+        p = clouds[i].points
+        src = p if len(p) <= DEPTH_POINTS else p[np.linspace(0, len(p) - 1, DEPTH_POINTS).astype(int)]
+        T_ji = np.linalg.inv(T[:, col[j]]) @ T[:, col[i]]                       # (n_off, 4, 4)
+        q = np.einsum("oab,nb->ona", T_ji[:, :3, :3], src) + T_ji[:, None, :3, 3]
+        dist, nn = trees[j].query(q.reshape(-1, 3), distance_upper_bound=DEPTH_RADIUS_M)
+        hit = np.isfinite(dist)
+        r2 = np.zeros(len(dist))
+        nn_h = nn[hit]
+        r2[hit] = np.einsum("ij,ij->i", clouds[j].normals[nn_h], q.reshape(-1, 3)[hit] - clouds[j].points[nn_h]) ** 2
+        r2 = np.minimum(r2, DEPTH_TAU_M ** 2).reshape(len(offsets), -1)
+        n_hit = hit.reshape(len(offsets), -1).sum(axis=1)
+        c = np.where(n_hit >= 50, r2.sum(axis=1) / np.maximum(n_hit, 1), np.nan)
+        c[bad[:, col[i]] | bad[:, col[j]]] = np.nan
+        cost[:, k] = c
+    return DepthCurve(offsets, cost, 0.5 * (priors.t[[p[0] for p in pairs]] + priors.t[[p[1] for p in pairs]]))
+
+
+def _depth_fit(curve: DepthCurve, sel: np.ndarray) -> tuple[float, float]:
+    """(offset, contrast) of the pairs sel: the minimum of their summed cost on
+    the grid, refined as the vertex of a parabola through +-3 grid steps. Only pairs clean at every
+    offset of the search count (a pair that drops out at some offsets, or costs a cap there, pulls the
+    minimum to where it is clean: 16 ms on fresh seed 623); with fewer than DEPTH_MIN_CLEAN of them a
+    faulted pair costs its own worst there. contrast: how much more the pairs cost DEPTH_CONTRAST_S
+    away from the minimum (share of the minimum). nan offset: no minimum inside the search."""
+    c = curve.cost[:, sel]
+    clean = np.all(np.isfinite(c), axis=0)
+    if clean.sum() >= DEPTH_MIN_CLEAN:
+        total = np.sum(c[:, clean], axis=1)
+    elif np.isfinite(c).any():
+        worst = np.nanmax(np.where(np.isfinite(c), c, -np.inf), axis=0)
+        total = np.sum(np.where(np.isfinite(c), c, worst[None, :]), axis=1)
+    else:
+        return np.nan, 0.0
+    b = int(np.argmin(total))
+    if b < 3 or b > len(total) - 4:
+        return np.nan, 0.0
+    d = np.abs(curve.offsets - curve.offsets[b])
+    ring = (d >= DEPTH_CONTRAST_S - 0.0041) & (d <= DEPTH_CONTRAST_S + 0.0041)
+    contrast = float(np.mean(total[ring]) / total[b] - 1) if ring.any() and total[b] > 0 else 0.0
+    x = curve.offsets[b - 3:b + 4] - curve.offsets[b]
+    qa, qb, _ = np.polyfit(x, total[b - 3:b + 4], 2)
+    if qa <= 0:
+        return float(curve.offsets[b]), contrast
+    return float(curve.offsets[b] + np.clip(-qb / (2 * qa), x[0], x[-1])), contrast
+
+
+def fit_depth_offset(curve: DepthCurve, blocks: int = 5) -> OffsetFit:
+    """The offset at which the healthy frames' depth agrees best, its sigma (delete-a-block jackknife over
+    `blocks` stretches of time: the depth's misfit is not a likelihood whose curvature would give one)
+    and the offsets of the first and the second half of the pairs. sigma inf: no minimum inside, or one
+    the motion does not reveal (contrast below DEPTH_MIN_CONTRAST: a still camera's curve is the
+    stream's jitter, whose blocks can agree by chance)."""
+    k = curve.cost.shape[1]
+    order = np.argsort(curve.pair_t, kind="stable")
+    rank = np.empty(k, int)
+    rank[order] = np.arange(k)
+    o, contrast = _depth_fit(curve, np.ones(k, bool))
+    out = OffsetFit(o, np.inf, np.inf, np.ones(k, bool))
+    if not np.isfinite(o) or contrast < DEPTH_MIN_CONTRAST:
+        return out
+    half = rank < k // 2
+    out.halves_s = (_depth_fit(curve, half)[0], _depth_fit(curve, ~half)[0])
+    nb = min(blocks, k // 4)
+    if nb >= 3:
+        block = rank * nb // k
+        loo = np.array([_depth_fit(curve, block != b)[0] for b in range(nb)])
+        if np.all(np.isfinite(loo)):
+            out.sigma_jackknife_s = float(np.sqrt((nb - 1) / nb * np.sum((loo - loo.mean()) ** 2)))
+            out.sigma_s = out.sigma_gn_s = max(out.sigma_jackknife_s, DEPTH_STEP_S / np.sqrt(12))
+    if out.halves_s is not None and not np.all(np.isfinite(out.halves_s)):
+        out.halves_s = None
+    return out
+
+
 def _candidate_pairs(priors, clouds, limit: int) -> list[tuple[int, int]]:
     """Frame pairs (gaps 1 and 2) of healthy frames with clouds in one segment, at most `limit`,
     spread evenly over the session."""
@@ -311,12 +452,37 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
     return out
 
 
+def _depth_estimate(session, priors, clouds, pc) -> TimeOffset | None:
+    """The depth's estimate (fit_depth_offset) when it is observable and its halves agree, else None."""
+    curve = depth_curve(session, priors, clouds, pc, pc.time_offset_search_s)
+    if curve is None:
+        return None
+    fit = fit_depth_offset(curve)
+    out = TimeOffset(method="depth")
+    if not fit.sigma_s <= pc.time_offset_depth_max_sigma_s:
+        return None
+    _decide(out, fit, pc)
+    out.pairs = int(curve.cost.shape[1])
+    if out.status not in ("estimated, applied", "estimated, not significant"):
+        return None
+    out.notes = []
+    return out
+
+
 def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
     """Estimate the offset from healthy frame pairs of `session` (priors: pipelines.poses.PriorPoses at
-    offset 0, whose stream events are masked in the fit; clouds: the registration clouds)."""
+    offset 0, whose stream events are masked in the fit; clouds: the registration clouds): the depth's
+    consistency over the offset first (translation and rotation: errors within 4.3 ms on the 10 seeds
+    621-630, where the rotation fit was 4-19 ms off on slow motion); where the depth cannot tell
+    (no minimum, a sigma beyond time_offset_max_sigma_s, halves that disagree), the relative rotations
+    of registered frame pairs."""
     pc = cfg.poses
+    if pc.time_offset_depth:
+        found = _depth_estimate(session, priors, clouds, pc)
+        if found is not None:
+            return found
     pairs = _candidate_pairs(priors, clouds, pc.time_offset_pairs)
-    out = TimeOffset()
+    out = TimeOffset(method="rotation")
     if len(pairs) < 5:
         out.status = "too few healthy frame pairs"
         return out

@@ -287,6 +287,8 @@ class PosesConfig:
     time_offset_weighted: bool = False  # auto: pairs' rotations weighted by their information (translation marginalised)
     time_offset_halves_tol_s: float = 0.005  # auto: applied only if the first and the second half of the pairs agree within this or 6 sigma (a half's sigma is ~1.4 sigma)
     time_offset_icp_levels: int = 2     # auto: the frame pairs are registered at this many coarsest [registration] voxels (rotation only: the finest adds little)
+    time_offset_depth: bool = True      # auto: first the depth consistency of healthy frame pairs over the offset (translation too); the rotation fit where it cannot tell
+    time_offset_depth_max_sigma_s: float = 0.01  # auto: the depth's estimate is taken only this certain (jackknife; 1-7 ms on seeds 621-630 and the TUM slice, 16 ms for a still camera's jitter)
 
 
 @dataclass

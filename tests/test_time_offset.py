@@ -47,3 +47,81 @@ def test_no_rotation_reveals_no_offset():
     R_meas = np.tile(np.eye(3), (len(pairs), 1, 1))
     fit = fit_offset(stream, t_f[pairs[:, 0]], t_f[pairs[:, 1]], np.eye(3), R_meas)
     assert not np.isfinite(fit.sigma_s) or fit.sigma_s > 0.01
+
+
+def _scene(rng, n=60000):
+    """Points (n, 3) and normals of a cell: a floor, two walls and two boxes."""
+    parts = [(np.c_[rng.uniform(-2, 2, (n, 2)), np.zeros(n)], [0, 0, 1]),
+             (np.c_[np.full(n, 2.0), rng.uniform(-2, 2, n), rng.uniform(0, 2, n)], [-1, 0, 0]),
+             (np.c_[rng.uniform(-2, 2, n), np.full(n, 2.0), rng.uniform(0, 2, n)], [0, -1, 0]),
+             (np.c_[np.full(n // 4, 0.5), rng.uniform(0, 0.6, n // 4), rng.uniform(0, 0.8, n // 4)], [-1, 0, 0]),
+             (np.c_[rng.uniform(0.5, 1.1, n // 4), np.zeros(n // 4), rng.uniform(0, 0.8, n // 4)], [0, -1, 0]),
+             (np.c_[rng.uniform(0.5, 1.1, n // 4), rng.uniform(0, 0.6, n // 4), np.full(n // 4, 0.8)], [0, 0, 1])]
+    return np.concatenate([p for p, _ in parts]), np.concatenate([np.tile(nr, (len(p), 1)) for p, nr in parts])
+
+
+def _depth_session(offset_s, moving=True, seed=3):
+    """A hand-held-like walk through _scene (speed and turn rate changing over seconds), tracked at 120 Hz,
+    5 frames a second whose clouds (2 mm noise) were taken at stamp + offset_s."""
+    from types import SimpleNamespace
+
+    from pipelines.registration import FrameCloud
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 10, 1 / 120)
+    if moving:
+        pos = np.c_[-0.8 + 0.3 * np.sin(t / 1.3), -0.8 + 0.25 * np.sin(t / 0.9 + 1), 1.2 + 0.1 * np.sin(t / 0.7)]
+        ang = np.c_[0.15 * np.sin(t / 1.1), 0.1 * np.sin(t / 0.8 + 2), 0.4 * np.sin(t / 1.7)]
+    else:
+        pos, ang = np.tile([-0.8, -0.8, 1.2], (len(t), 1)), np.zeros((len(t), 3))
+    # camera looks along +x+y and down: R_tracker_camera fixed, the tracker turning about it
+    R_tc = Rotation.from_euler("zx", [-135, -120], degrees=True).as_matrix()
+    T_true = geometry.make_T(Rotation.from_rotvec(ang).as_matrix(), pos)
+    truth = PoseStream(t, T_true, np.ones(len(t), bool))
+    T_jit = T_true.copy()
+    T_jit[:, :3, 3] += rng.normal(0, 0.0003, (len(t), 3))     # a Lighthouse's jitter (a smooth stream reads as IMU)
+    stream = PoseStream(t, T_jit, np.ones(len(t), bool))
+    T_tc = geometry.make_T(R_tc, np.zeros(3))
+    pts, nrm = _scene(rng)
+    t_f = np.arange(1.0, 9.0, 0.2)
+    clouds = []
+    for T_wt in truth.at(t_f + offset_s)[0]:
+        T_cw = geometry.invert(T_wt @ T_tc)
+        p = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+        keep = np.flatnonzero((p[:, 2] > 0.3) & (np.linalg.norm(p, axis=1) < 3.5))
+        keep = rng.choice(keep, min(len(keep), 4000), replace=False)
+        n = nrm[keep] @ T_cw[:3, :3].T
+        clouds.append(FrameCloud(p[keep] + rng.normal(0, 0.002, (len(keep), 1)) * n, n))
+    view = SimpleNamespace(poses=stream, frames=[SimpleNamespace(t=float(x)) for x in t_f], T_tracker_camera=T_tc)
+    return view, clouds
+
+
+@pytest.mark.parametrize("offset_ms", [-60.0, 35.0])
+def test_offset_recovered_from_the_depth(offset_ms):
+    """The depth's consistency of healthy frame pairs over the offset finds it (translation and rotation),
+    without registering pairs."""
+    from pipelines.poses import prior_poses
+    from pipelines.time_offset import estimate_time_offset
+    from scanmap.config import load_config
+
+    view, clouds = _depth_session(offset_ms / 1000)
+    cfg = load_config(None, {})
+    out = estimate_time_offset(view, prior_poses(view, cfg.poses), clouds, cfg)
+    print(offset_ms, out.to_dict())
+    assert out.method == "depth" and out.status == "estimated, applied"
+    assert abs(out.offset_s - offset_ms / 1000) < 0.003 and out.sigma_s < 0.005
+    assert abs(out.halves_s[0] - out.halves_s[1]) < 0.005
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_a_still_camera_reveals_no_offset_to_the_depth(seed):
+    """Only the stream's jitter changes with the offset: the depth's estimate is not taken."""
+    from pipelines.poses import prior_poses
+    from pipelines.time_offset import depth_curve, fit_depth_offset
+    from scanmap.config import load_config
+
+    view, clouds = _depth_session(0.03, moving=False, seed=seed)
+    cfg = load_config(None, {})
+    fit = fit_depth_offset(depth_curve(view, prior_poses(view, cfg.poses), clouds, cfg.poses, 0.1))
+    print("STILL", seed, fit.offset_s, fit.sigma_s, fit.halves_s)
+    assert not fit.sigma_s <= cfg.poses.time_offset_depth_max_sigma_s
