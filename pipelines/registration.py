@@ -252,6 +252,9 @@ def _from_twist(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ the decisions
 
+ANCHORS = ("tracker", "verified", "segment")    # statuses of frames at a tracker pose (corrected or not)
+
+
 @dataclass
 class _State:
     priors: object
@@ -278,10 +281,20 @@ class _State:
         return self.frames.T
 
     def neighbours(self, i: int) -> np.ndarray:
-        """The trusted frames nearest frame i in time (not i itself), at most cfg.neighbours."""
+        """The trusted frames nearest frame i in time (not i itself), at most cfg.neighbours, of which the
+        nearest half (rounded up) are anchors: frames at a tracker pose (kept, verified, or moved by a
+        confirmed segment correction), not at one single-frame ICP gave. Without anchors a run of
+        repairs registers each frame to the ones repaired before it and drifts (seed 601: 21 chained
+        repairs, 9.7 growing to 18.1 mm)."""
         c = np.flatnonzero(self.trusted)
         c = c[c != i]
-        return c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")][:self.cfg.neighbours]
+        c = c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")]
+        k = self.cfg.neighbours
+        anchored = np.array([self.status[j] in ANCHORS for j in c], bool)
+        pick = np.zeros(len(c), bool)
+        pick[np.flatnonzero(anchored)[:(k + 1) // 2]] = True
+        pick[np.flatnonzero(~pick)[:k - int(pick.sum())]] = True
+        return c[pick]
 
     def accept_level(self) -> float:
         """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""

@@ -189,3 +189,24 @@ def test_with_a_reference_a_camera_step_segment_is_not_the_map_frame():
                          referenced=referenced)
         st = SimpleNamespace(priors=pri, have=np.ones(len(seg), bool), segment=seg.copy())
         assert _reference_segment(st) == want
+
+
+def test_a_run_of_repairs_stays_anchored_to_tracker_frames():
+    """A frame is checked against the nearest frames at a tracker pose as well as against frames repaired
+    by single-frame ICP just before it (a run of repairs registered only to each other drifts)."""
+    from pipelines.registration import _State, _WorldFrames
+
+    t, T_true, clouds = _setup(m=14)
+    pri = _priors(t, T_true)
+    cfg = RegistrationConfig()
+    st = _State(pri, clouds, cfg, np.ones(14, bool), _WorldFrames(clouds, T_true.copy(), cfg), np.ones(14, bool),
+                ["tracker"] * 4 + ["repaired"] * 9 + ["pending"], [""] * 14, np.full(14, np.nan))
+    st.trusted[13] = False
+    n = st.neighbours(13)
+    assert len(n) == cfg.neighbours
+    assert sum(st.status[j] == "tracker" for j in n) == (cfg.neighbours + 1) // 2      # 3, 2, 1 ...
+    assert set(n.tolist()) >= {3, 2, 1} and set(n.tolist()) >= {12, 11, 10}
+    st.status[:4] = ["verified", "segment", "tracker", "tracker"]
+    assert set(st.neighbours(13).tolist()) >= {3, 2, 1}
+    st.status = ["tracker"] * 13 + ["pending"]       # all anchors: simply the nearest in time
+    assert sorted(st.neighbours(13).tolist()) == list(range(7, 13))
