@@ -143,8 +143,12 @@ class _Model:
         return self.fusion.n_voxels
 
 
-def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
-    d, a = geometry.pose_error(np.eye(4), dT)
+def _plausible(T_new: np.ndarray, T_old: np.ndarray, max_m: float, max_deg: float) -> bool:
+    """Did a frame's pose move at most max_m (its origin) and max_deg? Measured on the frame, not as the
+    world-frame correction T_new T_old^-1, whose translation adds the turn times the frame's distance
+    from the map origin (1.7 deg at 3 m read as 9 cm: seed 651 left 7 frames of a loss out whose ICP
+    poses were consistent to 0.6 mm)."""
+    d, a = geometry.pose_error(T_old, T_new)
     return bool(d <= max_m and np.degrees(a) <= max_deg)
 
 
@@ -535,7 +539,7 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+        if _clearly_better(st, r) and _plausible(r["T"], st.T[i], cfg.max_correction_m, cfg.max_correction_deg):
             v["bias"].append(int(i))
             H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
@@ -664,7 +668,7 @@ def _decide_suspect(st: _State, i: int) -> None:
         st.status[i], st.reason[i] = "rejected", f"{why}: no trusted frame to check it against"
         return
     # how far ICP moved from the init it started at (for a hold: the bridged pose, not the stale prior)
-    plausible = any(_plausible(r["T"] @ geometry.invert(T0), cfg.max_correction_m, cfg.max_correction_deg)
+    plausible = any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
                     for T0 in inits)
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
@@ -736,7 +740,7 @@ def _loo_check(st: _State, progress=None) -> list[dict]:
         Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
         dT = Tc @ geometry.invert(T_fixed[i])
         dd, da = geometry.pose_error(np.eye(4), dT)
-        ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
+        ok = fit >= cfg.min_fitness and _plausible(Tc, T_fixed[i], cfg.max_correction_m, cfg.max_correction_deg)
         checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
                        "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
         if cfg.refine_healthy and ok:

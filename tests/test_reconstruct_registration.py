@@ -210,3 +210,26 @@ def test_a_run_of_repairs_stays_anchored_to_tracker_frames():
     assert set(st.neighbours(13).tolist()) >= {3, 2, 1}
     st.status = ["tracker"] * 13 + ["pending"]       # all anchors: simply the nearest in time
     assert sorted(st.neighbours(13).tolist()) == list(range(7, 13))
+
+
+def test_a_frame_without_tracker_pose_far_from_the_map_origin_is_bridged():
+    """A frame of a loss whose bridged guess is 2 deg off (the hand tilted): ICP finds it, and the move is
+    measured on the frame (2 deg, millimetres), not as a world-frame correction (2 deg times the
+    frame's 2.6 m from the map origin: 9 cm, which read as implausible)."""
+    t, T_true, clouds = _setup(5)
+    T_true = T_true.copy()
+    k = 7
+    twist = geometry.make_T(Rotation.from_euler("x", 2.0, degrees=True).as_matrix(), np.zeros(3))
+    T_true[k] = T_true[k] @ twist                 # a tilt about the camera's own origin
+    rng = np.random.default_rng(9)
+    p_w, n_w = _scene(np.random.default_rng(5))
+    Ti = geometry.invert(T_true[k])
+    clouds[k] = FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape), n_w @ Ti[:3, :3].T)
+    invalid = np.zeros(len(t), bool)
+    invalid[k] = True
+    T_prior = T_true.copy()
+    T_prior[k] = np.eye(4)
+    res = register(_priors(t, T_prior, invalid=invalid), clouds, RegistrationConfig())
+    d, a = geometry.pose_error(res.T_world_camera[k], T_true[k])
+    assert res.status[k] == "bridged", [x for x in res.decisions if x["frame"] == k]
+    assert d < 0.003 and np.degrees(a) < 0.1, (d, np.degrees(a))
