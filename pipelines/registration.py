@@ -271,6 +271,8 @@ class _State:
     reason: list[str]
     fitness: np.ndarray
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
+    corrections: dict = field(default_factory=dict)  # segment -> (4, 4) its applied correction (identity: none needed)
+    carried: dict = field(default_factory=dict)   # unconfirmed segment -> (4, 4) correction of its neighbour toward the map frame
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
@@ -521,17 +523,33 @@ def _reference_segment(st: _State) -> int:
     return ref
 
 
-def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
-    """Frames near a segment boundary vote: "bias" (ICP from the prior or the bridged pose clearly more
-    consistent, a plausible correction) or "none" (the tracker pose consistent and ICP clearly better
-    with fewer than min_neighbours neighbours). The bias votes' corrections are summed by their
-    information about `pivot`."""
+def _carried_correction(st: _State, s: int, ref: int) -> np.ndarray | None:
+    """The correction applied to the segment next to s on the map frame's side (identity for the map
+    frame or a segment without bias; None when that one is unconfirmed): a tracker that re-solves
+    after every loss can carry the earlier biases into the next tracking frame, so segment s's bias
+    from the map frame is that correction and its own step (a second loss took 2 x 45 mm beyond
+    max_correction_m: seed 652's segment 3, 7 frames out)."""
+    ids = sorted(set(st.segment.tolist()) | set(st.corrections))
+    side = [k for k in ids if (ref <= k < s if s > ref else s < k <= ref)]
+    if not side:
+        return None
+    return st.corrections.get(max(side) if s > ref else min(side))
+
+
+def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None = None) -> dict:
+    """Frames near a segment boundary vote: "bias" (ICP from the prior, the prior moved by the
+    neighbouring segment's correction C_prev or the bridged pose clearly more consistent, a
+    plausible move from the prior or from the prior moved by C_prev) or "none" (the tracker pose
+    consistent and ICP clearly better with fewer than min_neighbours neighbours). The bias votes'
+    corrections are summed by their information about `pivot`."""
     cfg = st.cfg
     v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": []}
     C_guess = np.eye(4)
+    carried = C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg)
     for i in near:
         bridge = _bridge(st, i)
-        inits = [st.T[i]] + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
+        starts = [st.T[i]] + ([C_prev @ st.T[i]] if carried else [])
+        inits = starts + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
         r = _check_frame(st, i, st.T[i], inits)
         v["fits"].append(r["fitness"])
         if r["T"] is None:
@@ -539,7 +557,8 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and _plausible(r["T"], st.T[i], cfg.max_correction_m, cfg.max_correction_deg):
+        if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
+                                          for T0 in starts):
             v["bias"].append(int(i))
             H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
@@ -595,7 +614,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     edge = members[0] if s > ref else members[-1]
     near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
     pivot = st.T[near, :3, 3].mean(axis=0)
-    v = _segment_votes(st, near, pivot)
+    C_prev = _carried_correction(st, s, ref)
+    v = _segment_votes(st, near, pivot, C_prev)
     votes_bias, votes_none = v["bias"], v["none"]
     info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
                 fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
@@ -607,6 +627,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
+            st.corrections[s] = C
             for i in members:
                 st.frames.set_pose(i, C @ st.T[i])
             for i in idx:
@@ -617,12 +638,15 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
         info.update(status="no bias", correction_m=0.0, correction_deg=0.0)
+        st.corrections[s] = np.eye(4)
         st.trusted[idx] = True
         for i in idx:
             st.status[i] = "tracker"
         _screen(st, idx)
         return info
     info["status"] = "unconfirmed"
+    if C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg):
+        st.carried[s] = C_prev
     warn(f"segment {s}: the depth neither confirms nor rules out a switching bias "
          f"({len(votes_bias)} frames for, {votes_none} against); its frames are checked one by one")
     for i in idx:
@@ -654,6 +678,9 @@ def _decide_suspect(st: _State, i: int) -> None:
     prior = st.T[i].copy() if has_prior else None
     bridge = _bridge(st, i)
     inits = ([prior] if has_prior else []) + ([bridge] if bridge is not None else [])
+    C_prev = st.carried.get(int(st.segment[i]))
+    if has_prior and C_prev is not None:
+        inits.append(C_prev @ prior)      # the neighbouring segment's correction carried over (_carried_correction)
     if has_prior and bridge is not None and pri.flags["frozen"][i]:
         # a held position with the gyro still turning: the tracker's orientation, the bridged position
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
@@ -771,6 +798,7 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
     merged = _merge_boundaries(st)
     ref = _reference_segment(st)
     first = np.flatnonzero(priors.healthy & have & (st.segment == ref))
+    st.corrections[ref] = np.eye(4)
     st.trusted[first] = True
     for i in first:
         st.status[i] = "tracker"

@@ -233,3 +233,20 @@ def test_a_frame_without_tracker_pose_far_from_the_map_origin_is_bridged():
     d, a = geometry.pose_error(res.T_world_camera[k], T_true[k])
     assert res.status[k] == "bridged", [x for x in res.decisions if x["frame"] == k]
     assert d < 0.003 and np.degrees(a) < 0.1, (d, np.degrees(a))
+
+
+def test_biases_carried_over_two_losses_are_corrected():
+    """Two losses, each re-solve adding 45 mm to the tracking frame's bias: the second segment is 90 mm off
+    the map frame, beyond max_correction_m, but only 45 mm off the first segment's corrected frame."""
+    t, T_true, clouds = _setup(7, m=16)
+    T_prior = T_true.copy()
+    step = geometry.make_T(Rotation.from_euler("z", 0.2, degrees=True).as_matrix(), [0.036, -0.027, 0.0])
+    seg = np.where(t >= 2.2, 2, np.where(t >= 1.2, 1, 0))
+    for s_ in (1, 2):
+        T_prior[seg >= s_] = step @ T_prior[seg >= s_]
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    d, a = geometry.pose_error(res.T_world_camera, T_true)
+    assert [s["status"] for s in res.segments] == ["corrected", "corrected"], res.segments
+    assert res.used.all() and d.max() < 0.003 and np.degrees(a).max() < 0.1, (d, np.degrees(a))
