@@ -500,7 +500,7 @@ def _merge_boundaries(st: _State) -> list[dict]:
     return merged
 
 
-def _reference_segment(st: _State) -> int:
+def _reference_segment(st: _State, exclude: frozenset = frozenset()) -> int:
     """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
     fewer than 2 healthy frames after the merges (then the segment with most, with a warning). With a
     static reference tracker (priors.referenced) a segment begun by an unreturned step of the camera's
@@ -508,16 +508,19 @@ def _reference_segment(st: _State) -> int:
     not see is the camera tracker's own fault (bench/eval_reference.py --pair 311 9311 took one)."""
     pri = st.priors
     healthy = pri.healthy & st.have
-    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))}
+    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))
+              if int(s) not in exclude}
     allowed = {s: n for s, n in counts.items() if not pri.referenced or pri.segment_cause(s) != "step"}
     if pri.referenced and max(allowed.values(), default=0) < 2:
         warn("with the reference tracker, only segments after an unreturned step of the camera's tracker "
              "have 2 healthy frames; one of them is the map frame")
         allowed = counts
-    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get)
-    if counts[ref] < 2:
+    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get, default=None)
+    if ref is None or counts[ref] < 2:
+        why = (f"; the healthy frames of segment(s) {', '.join(str(x) for x in sorted(exclude))} disagree with "
+               "each other") if exclude else ""
         raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
-                           f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")
+                           f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment{why})")
     if ref != 0:
         warn(f"too few healthy frames before the first loss of tracking; segment {ref} is the map frame")
     return ref
@@ -534,6 +537,29 @@ def _carried_correction(st: _State, s: int, ref: int) -> np.ndarray | None:
     if not side:
         return None
     return st.corrections.get(max(side) if s > ref else min(side))
+
+
+def _map_frame(st: _State) -> int:
+    """Choose the map frame's segment (_reference_segment) and trust its healthy frames that agree with
+    each other (_screen). When fewer than 2 of them do (an IMU stretch the stream analysis missed drifted
+    seed 660's 5 first frames by up to 35 mm), the next candidate segment is the map frame, with a
+    warning, instead of no frame to check the others against."""
+    tried: set[int] = set()
+    while True:
+        ref = _reference_segment(st, frozenset(tried))
+        first = np.flatnonzero(st.priors.healthy & st.have & (st.segment == ref))
+        st.trusted[first] = True
+        for i in first:
+            st.status[i] = "tracker"
+        _screen(st, first)
+        if st.trusted.sum() >= 2:
+            st.corrections[ref] = np.eye(4)
+            return ref
+        warn(f"the healthy frames of segment {ref} disagree with each other; another segment is the map frame")
+        st.trusted[first] = False
+        for i in first:
+            st.status[i] = "pending"
+        tried.add(ref)
 
 
 def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None = None) -> dict:
@@ -796,13 +822,7 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
     st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
                 np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
     merged = _merge_boundaries(st)
-    ref = _reference_segment(st)
-    first = np.flatnonzero(priors.healthy & have & (st.segment == ref))
-    st.corrections[ref] = np.eye(4)
-    st.trusted[first] = True
-    for i in first:
-        st.status[i] = "tracker"
-    _screen(st, first)
+    ref = _map_frame(st)
     seg_ids = sorted(set(st.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
     segments = merged
     for k, s in enumerate(seg_ids):

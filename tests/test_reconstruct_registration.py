@@ -250,3 +250,22 @@ def test_biases_carried_over_two_losses_are_corrected():
     d, a = geometry.pose_error(res.T_world_camera, T_true)
     assert [s["status"] for s in res.segments] == ["corrected", "corrected"], res.segments
     assert res.used.all() and d.max() < 0.003 and np.degrees(a).max() < 0.1, (d, np.degrees(a))
+
+
+def test_a_map_frame_segment_whose_frames_disagree_gives_way_to_the_next(caplog):
+    """The first segment's 3 healthy frames are each 15-25 mm off in another direction (a drift the stream
+    analysis missed): the next segment is the map frame, with a warning, instead of an error."""
+    t, T_true, clouds = _setup(2)
+    T_prior = T_true.copy()
+    for k, dx in enumerate(([0.015, 0, 0], [0, -0.02, 0.01], [-0.01, 0.02, -0.015])):
+        T_prior[k, :3, 3] += dx
+    seg = (t >= 0.6).astype(int)
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    assert "another segment is the map frame" in caplog.text
+    later = seg == 1
+    np.testing.assert_allclose(res.T_world_camera[later], T_true[later])
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert all(res.status[k] in ("repaired", "rejected") for k in range(3))
+    assert np.all(d[:3][res.used[:3]] < 0.005), d[:3]
