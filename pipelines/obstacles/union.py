@@ -46,23 +46,37 @@ def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray) -> np.ndarray
 
 def inside(points: np.ndarray, R: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
     """(k, s) bool: points (k, s, 3) inside box k (rotation R (k, 3, 3), centre (k, 3), half sizes (k, 3))."""
-    q = np.einsum("ksj,kji->ksi", points - centre[:, None, :], R)
+    q = np.matmul(points - centre[:, None, :], R)
     return np.all(np.abs(q) <= half[:, None, :] + 1e-9, axis=2)
 
 
-def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.ndarray, boxes) -> np.ndarray:
+def held_elsewhere(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, pair: np.ndarray, boxes,
+                   mask: np.ndarray) -> np.ndarray:
     """(k, s) bool: lattice points (k, s, 3) of k merged boxes (bounds lo, hi (k, 3)) inside a live box
-    other than the candidate's pair (pair (k, 2) indices). boxes: (alive (N,), R (N, 3, 3), centre
-    (N, 3), half (N, 3), bounds lo (N, 3), hi (N, 3)) of the pool."""
+    other than the candidate's pair (pair (k, 2) indices); only the points of mask (k, s) are tested
+    (False elsewhere). boxes: (alive (N,), R (N, 3, 3), centre (N, 3), half (N, 3), bounds lo (N, 3),
+    hi (N, 3)) of the pool."""
     alive, R, centre, half, blo, bhi = boxes
-    near = alive[None, :] & np.all((blo[None] <= hi[:, None]) & (bhi[None] >= lo[:, None]), axis=2)   # (k, N)
-    near[np.arange(len(pair)), pair[:, 0]] = False
-    near[np.arange(len(pair)), pair[:, 1]] = False
+    live = np.flatnonzero(alive)
+    near = np.all((blo[live][None] <= hi[:, None]) & (bhi[live][None] >= lo[:, None]), axis=2)      # (k, live)
+    near &= (live[None, :] != pair[:, :1]) & (live[None, :] != pair[:, 1:])
     out = np.zeros(points.shape[:2], bool)
     cand, box = np.nonzero(near)
-    if len(cand):
-        hit = inside(points[cand], R[box], centre[box], half[box])                     # (p, s)
-        np.logical_or.at(out, cand, hit)
+    box = live[box]
+    if not len(cand):
+        return out
+    # every (tested point, near box) of a candidate, flat: kk, ss index the points, grouped by candidate
+    kk, ss = np.nonzero(mask)
+    counts = np.bincount(kk, minlength=len(points))
+    start = np.cumsum(counts) - counts                  # candidate c's points: kk, ss[start[c]:][:counts[c]]
+    reps = counts[cand]
+    first = np.cumsum(reps) - reps                      # the first combination of each near pair
+    pr = np.repeat(np.arange(len(cand)), reps)          # combination -> near pair
+    pt = start[cand][pr] + np.arange(len(pr)) - first[pr]
+    b = box[pr]
+    q = np.matmul((points[kk[pt], ss[pt]] - centre[b])[:, None, :], R[b])[:, 0]
+    hit = pt[np.all(np.abs(q) <= half[b] + 1e-9, axis=1)]
+    out[kk[hit], ss[hit]] = True
     return out
 
 
@@ -72,39 +86,60 @@ def _reach(yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
     return 0.5 * np.stack([c * size[:, 0] + s * size[:, 1], s * size[:, 0] + c * size[:, 1], size[:, 2]], axis=1)
 
 
-def third_bound(i: int, js: np.ndarray, fit, boxes) -> np.ndarray:
-    """(k,) an upper bound of what live boxes other than i and js (k,) hold of the merged boxes
+def third_bound(I: np.ndarray, J: np.ndarray, fit, boxes) -> np.ndarray:
+    """(k,) an upper bound of what live boxes other than I (k,) and J (k,) hold of the merged boxes
     fit = (yaw, centre, size) (k,): the summed overlaps of their bounding boxes."""
     alive, _, _, _, blo, bhi = boxes
     yaw, centre, size = fit
     r = _reach(yaw, size)
     lo, hi = centre - r, centre + r
-    ov = np.prod(np.clip(np.minimum(bhi[None], hi[:, None]) - np.maximum(blo[None], lo[:, None]), 0, None), axis=2)
-    ov[:, ~alive] = 0.0
-    ov[:, i] = 0.0
-    ov[np.arange(len(js)), js] = 0.0
+    live = np.flatnonzero(alive)
+    ov = np.prod(np.clip(np.minimum(bhi[live][None], hi[:, None]) - np.maximum(blo[live][None], lo[:, None]), 0, None), axis=2)
+    ov[(live[None, :] == I[:, None]) | (live[None, :] == J[:, None])] = 0.0
     return ov.sum(axis=1)
 
 
-def merge_costs(i: int, js: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
+def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
                 corners: np.ndarray, yaws: np.ndarray, boxes):
-    """Empty volume (k,) each merge of box i with boxes js (k,) adds to the union of the live boxes,
+    """Empty volume (k,) each merge of box I[t] with J[t] (k,) adds to the union of the live boxes,
     with the merged boxes (yaw (k,), centre (k, 3), size (k, 3)). shared (k,): the pair's exact shared
     volume where upright_shared (k,) (gravity-aligned, matching yaw), else it is counted on the lattice.
     corners (N, 8, 3), yaws (N,), vols (N,): the pool's; boxes: as held_elsewhere."""
-    k = len(js)
-    y = np.c_[np.full(k, yaws[i]), yaws[js], np.zeros(k)]
-    yaw, centre, size = hull_fits(np.concatenate([np.broadcast_to(corners[i], (k, 8, 3)), corners[js]], axis=1), y)
+    k = len(J)
+    y = np.c_[yaws[I], yaws[J], np.zeros(k)]
+    yaw, centre, size = hull_fits(np.concatenate([corners[I], corners[J]], axis=1), y)
     hull = np.prod(size, axis=1)
     pts = lattice(yaw, centre, size)
     _, R, c, half, _, _ = boxes
-    in_i = inside(pts, np.broadcast_to(R[i], (k, 3, 3)), np.broadcast_to(c[i], (k, 3)), np.broadcast_to(half[i], (k, 3)))
-    in_j = inside(pts, R[js], c[js], half[js])
+    in_i = inside(pts, R[I], c[I], half[I])
+    in_j = inside(pts, R[J], c[J], half[J])
     reach = _reach(yaw, size)
-    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[np.full(k, i), js], boxes)
+    out = ~in_i & ~in_j
+    third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[I, J], boxes, out)
     shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
     # the share of the merged box outside the pair that third boxes hold, from the lattice points there
-    out = ~in_i & ~in_j
     held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
-    cost = np.maximum(hull - vols[i] - vols[js] + shared, 0.0) * (1.0 - held)
+    cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * (1.0 - held)
     return cost, (yaw, centre, size)
+
+
+_LATTICE_CHUNK = 1 << 20     # union_volume's cells per batch
+
+
+def union_volume(boxes, cell: float) -> float:
+    """Volume (m3) of the union of boxes (.corners(), .contains()), counted on a fixed lattice of cell
+    centres (cell, m): deterministic, and a box overlap counts once (a sum of volumes counts it
+    twice: the union-aware budget's merges overlap by design)."""
+    keys = []
+    for b in boxes:
+        c = b.corners()
+        lo = np.floor(c.min(axis=0) / cell).astype(np.int64)
+        hi = np.ceil(c.max(axis=0) / cell).astype(np.int64)
+        layer = max(1, int(hi[0] - lo[0]) * int(hi[1] - lo[1]))
+        step = max(1, _LATTICE_CHUNK // layer)            # z layers at a time: bounded memory
+        for z0 in range(int(lo[2]), int(hi[2]), step):
+            ijk = np.stack(np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]),
+                                       np.arange(z0, min(z0 + step, hi[2])), indexing="ij"), -1).reshape(-1, 3)
+            ijk = ijk[b.contains((ijk + 0.5) * cell)]
+            keys.append(((ijk[:, 0] + (1 << 20)) << 42) | ((ijk[:, 1] + (1 << 20)) << 21) | (ijk[:, 2] + (1 << 20)))
+    return float(len(np.unique(np.concatenate(keys)))) * cell ** 3 if keys else 0.0
