@@ -291,7 +291,7 @@ DEPTH_RADIUS_M = 0.05      # a point has a correspondence within this distance
 DEPTH_POINTS = 600         # points of the source frame of a pair
 DEPTH_CONTRAST_S = 0.048    # the cost this far from the minimum ...
 DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 621-630: 11-34 %, a still camera 0.1-2 %)
-DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed to fit on those alone
+DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
 DEPTH_MAX_GAP = 4          # frame pairs up to this many frames apart (the velocity must change between them)
 
 
@@ -357,22 +357,19 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     return DepthCurve(offsets, cost, 0.5 * (priors.t[[p[0] for p in pairs]] + priors.t[[p[1] for p in pairs]]))
 
 
-def _depth_fit(curve: DepthCurve, sel: np.ndarray) -> tuple[float, float]:
+def _depth_fit(curve: DepthCurve, sel: np.ndarray, min_clean: int = DEPTH_MIN_CLEAN) -> tuple[float, float]:
     """(offset, contrast) of the pairs sel: the minimum of their summed cost on
     the grid, refined as the vertex of a parabola through +-3 grid steps. Only pairs clean at every
     offset of the search count (a pair that drops out at some offsets, or costs a cap there, pulls the
-    minimum to where it is clean: 16 ms on fresh seed 623); with fewer than DEPTH_MIN_CLEAN of them a
-    faulted pair costs its own worst there. contrast: how much more the pairs cost DEPTH_CONTRAST_S
+    minimum to where it is clean: 16 ms on seed 623, and filling a faulted pair's cost with its worst put
+    a 30-frame session 20 ms off with a 2.3 ms sigma); with fewer than min_clean of them the depth cannot
+    tell (nan). contrast: how much more the pairs cost DEPTH_CONTRAST_S
     away from the minimum (share of the minimum). nan offset: no minimum inside the search."""
     c = curve.cost[:, sel]
     clean = np.all(np.isfinite(c), axis=0)
-    if clean.sum() >= DEPTH_MIN_CLEAN:
-        total = np.sum(c[:, clean], axis=1)
-    elif np.isfinite(c).any():
-        worst = np.nanmax(np.where(np.isfinite(c), c, -np.inf), axis=0)
-        total = np.sum(np.where(np.isfinite(c), c, worst[None, :]), axis=1)
-    else:
+    if clean.sum() < min_clean:
         return np.nan, 0.0
+    total = np.sum(c[:, clean], axis=1)
     b = int(np.argmin(total))
     if b < 3 or b > len(total) - 4:
         return np.nan, 0.0
@@ -401,7 +398,7 @@ def fit_depth_offset(curve: DepthCurve, blocks: int = 5) -> OffsetFit:
     if not np.isfinite(o) or contrast < DEPTH_MIN_CONTRAST:
         return out
     half = rank < k // 2
-    out.halves_s = (_depth_fit(curve, half)[0], _depth_fit(curve, ~half)[0])
+    out.halves_s = (_depth_fit(curve, half, DEPTH_MIN_CLEAN // 2)[0], _depth_fit(curve, ~half, DEPTH_MIN_CLEAN // 2)[0])
     nb = min(blocks, k // 4)
     if nb >= 3:
         block = rank * nb // k
