@@ -143,8 +143,12 @@ class _Model:
         return self.fusion.n_voxels
 
 
-def _plausible(dT: np.ndarray, max_m: float, max_deg: float) -> bool:
-    d, a = geometry.pose_error(np.eye(4), dT)
+def _plausible(T_new: np.ndarray, T_old: np.ndarray, max_m: float, max_deg: float) -> bool:
+    """Did a frame's pose move at most max_m (its origin) and max_deg? Measured on the frame, not as the
+    world-frame correction T_new T_old^-1, whose translation adds the turn times the frame's distance
+    from the map origin (1.7 deg at 3 m read as 9 cm: seed 651 left 7 frames of a loss out whose ICP
+    poses were consistent to 0.6 mm)."""
+    d, a = geometry.pose_error(T_old, T_new)
     return bool(d <= max_m and np.degrees(a) <= max_deg)
 
 
@@ -252,6 +256,9 @@ def _from_twist(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ the decisions
 
+ANCHORS = ("tracker", "verified", "segment")    # statuses of frames at a tracker pose (corrected or not)
+
+
 @dataclass
 class _State:
     priors: object
@@ -264,6 +271,8 @@ class _State:
     reason: list[str]
     fitness: np.ndarray
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
+    corrections: dict = field(default_factory=dict)  # segment -> (4, 4) its applied correction (identity: none needed)
+    carried: dict = field(default_factory=dict)   # unconfirmed segment -> (4, 4) correction of its neighbour toward the map frame
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
@@ -278,10 +287,20 @@ class _State:
         return self.frames.T
 
     def neighbours(self, i: int) -> np.ndarray:
-        """The trusted frames nearest frame i in time (not i itself), at most cfg.neighbours."""
+        """The trusted frames nearest frame i in time (not i itself), at most cfg.neighbours, of which the
+        nearest half (rounded up) are anchors: frames at a tracker pose (kept, verified, or moved by a
+        confirmed segment correction), not at one single-frame ICP gave. Without anchors a run of
+        repairs registers each frame to the ones repaired before it and drifts (seed 601: 21 chained
+        repairs, 9.7 growing to 18.1 mm)."""
         c = np.flatnonzero(self.trusted)
         c = c[c != i]
-        return c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")][:self.cfg.neighbours]
+        c = c[np.argsort(np.abs(self.priors.t[c] - self.priors.t[i]), kind="stable")]
+        k = self.cfg.neighbours
+        anchored = np.array([self.status[j] in ANCHORS for j in c], bool)
+        pick = np.zeros(len(c), bool)
+        pick[np.flatnonzero(anchored)[:(k + 1) // 2]] = True
+        pick[np.flatnonzero(~pick)[:k - int(pick.sum())]] = True
+        return c[pick]
 
     def accept_level(self) -> float:
         """Misfit (m) up to which a pose agrees with its neighbours: a few times the trusted frames' own."""
@@ -481,7 +500,7 @@ def _merge_boundaries(st: _State) -> list[dict]:
     return merged
 
 
-def _reference_segment(st: _State) -> int:
+def _reference_segment(st: _State, exclude: frozenset = frozenset()) -> int:
     """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
     fewer than 2 healthy frames after the merges (then the segment with most, with a warning). With a
     static reference tracker (priors.referenced) a segment begun by an unreturned step of the camera's
@@ -489,32 +508,74 @@ def _reference_segment(st: _State) -> int:
     not see is the camera tracker's own fault (bench/eval_reference.py --pair 311 9311 took one)."""
     pri = st.priors
     healthy = pri.healthy & st.have
-    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))}
+    counts = {int(s): int((healthy & (st.segment == s)).sum()) for s in sorted(set(st.segment.tolist()))
+              if int(s) not in exclude}
     allowed = {s: n for s, n in counts.items() if not pri.referenced or pri.segment_cause(s) != "step"}
     if pri.referenced and max(allowed.values(), default=0) < 2:
         warn("with the reference tracker, only segments after an unreturned step of the camera's tracker "
              "have 2 healthy frames; one of them is the map frame")
         allowed = counts
-    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get)
-    if counts[ref] < 2:
+    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get, default=None)
+    if ref is None or counts[ref] < 2:
+        why = (f"; the healthy frames of segment(s) {', '.join(str(x) for x in sorted(exclude))} disagree with "
+               "each other") if exclude else ""
         raise ScanmapError(f"no healthy stretch in the tracker stream: of {len(pri.t)} frames "
-                           f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment)")
+                           f"{int(healthy.sum())} have a pose without a fault hint (need 2 in one segment{why})")
     if ref != 0:
         warn(f"too few healthy frames before the first loss of tracking; segment {ref} is the map frame")
     return ref
 
 
-def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
-    """Frames near a segment boundary vote: "bias" (ICP from the prior or the bridged pose clearly more
-    consistent, a plausible correction) or "none" (the tracker pose consistent and ICP clearly better
-    with fewer than min_neighbours neighbours). The bias votes' corrections are summed by their
-    information about `pivot`."""
+def _carried_correction(st: _State, s: int, ref: int) -> np.ndarray | None:
+    """The correction applied to the segment next to s on the map frame's side (identity for the map
+    frame or a segment without bias; None when that one is unconfirmed): a tracker that re-solves
+    after every loss can carry the earlier biases into the next tracking frame, so segment s's bias
+    from the map frame is that correction and its own step (a second loss took 2 x 45 mm beyond
+    max_correction_m: seed 652's segment 3, 7 frames out)."""
+    ids = sorted(set(st.segment.tolist()) | set(st.corrections))
+    side = [k for k in ids if (ref <= k < s if s > ref else s < k <= ref)]
+    if not side:
+        return None
+    return st.corrections.get(max(side) if s > ref else min(side))
+
+
+def _map_frame(st: _State) -> int:
+    """Choose the map frame's segment (_reference_segment) and trust its healthy frames that agree with
+    each other (_screen). When fewer than 2 of them do (an IMU stretch the stream analysis missed drifted
+    seed 660's 5 first frames by up to 35 mm), the next candidate segment is the map frame, with a
+    warning, instead of no frame to check the others against."""
+    tried: set[int] = set()
+    while True:
+        ref = _reference_segment(st, frozenset(tried))
+        first = np.flatnonzero(st.priors.healthy & st.have & (st.segment == ref))
+        st.trusted[first] = True
+        for i in first:
+            st.status[i] = "tracker"
+        _screen(st, first)
+        if st.trusted.sum() >= 2:
+            st.corrections[ref] = np.eye(4)
+            return ref
+        warn(f"the healthy frames of segment {ref} disagree with each other; another segment is the map frame")
+        st.trusted[first] = False
+        for i in first:
+            st.status[i] = "pending"
+        tried.add(ref)
+
+
+def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None = None) -> dict:
+    """Frames near a segment boundary vote: "bias" (ICP from the prior, the prior moved by the
+    neighbouring segment's correction C_prev or the bridged pose clearly more consistent, a
+    plausible move from the prior or from the prior moved by C_prev) or "none" (the tracker pose
+    consistent and ICP clearly better with fewer than min_neighbours neighbours). The bias votes'
+    corrections are summed by their information about `pivot`."""
     cfg = st.cfg
     v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": []}
     C_guess = np.eye(4)
+    carried = C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg)
     for i in near:
         bridge = _bridge(st, i)
-        inits = [st.T[i]] + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
+        starts = [st.T[i]] + ([C_prev @ st.T[i]] if carried else [])
+        inits = starts + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
         r = _check_frame(st, i, st.T[i], inits)
         v["fits"].append(r["fitness"])
         if r["T"] is None:
@@ -522,7 +583,8 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray) -> dict:
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and _plausible(Ci, cfg.max_correction_m, cfg.max_correction_deg):
+        if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
+                                          for T0 in starts):
             v["bias"].append(int(i))
             H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
@@ -578,7 +640,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     edge = members[0] if s > ref else members[-1]
     near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
     pivot = st.T[near, :3, 3].mean(axis=0)
-    v = _segment_votes(st, near, pivot)
+    C_prev = _carried_correction(st, s, ref)
+    v = _segment_votes(st, near, pivot, C_prev)
     votes_bias, votes_none = v["bias"], v["none"]
     info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
                 fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
@@ -590,6 +653,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
+            st.corrections[s] = C
             for i in members:
                 st.frames.set_pose(i, C @ st.T[i])
             for i in idx:
@@ -600,12 +664,15 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
         info.update(status="no bias", correction_m=0.0, correction_deg=0.0)
+        st.corrections[s] = np.eye(4)
         st.trusted[idx] = True
         for i in idx:
             st.status[i] = "tracker"
         _screen(st, idx)
         return info
     info["status"] = "unconfirmed"
+    if C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg):
+        st.carried[s] = C_prev
     warn(f"segment {s}: the depth neither confirms nor rules out a switching bias "
          f"({len(votes_bias)} frames for, {votes_none} against); its frames are checked one by one")
     for i in idx:
@@ -637,6 +704,9 @@ def _decide_suspect(st: _State, i: int) -> None:
     prior = st.T[i].copy() if has_prior else None
     bridge = _bridge(st, i)
     inits = ([prior] if has_prior else []) + ([bridge] if bridge is not None else [])
+    C_prev = st.carried.get(int(st.segment[i]))
+    if has_prior and C_prev is not None:
+        inits.append(C_prev @ prior)      # the neighbouring segment's correction carried over (_carried_correction)
     if has_prior and bridge is not None and pri.flags["frozen"][i]:
         # a held position with the gyro still turning: the tracker's orientation, the bridged position
         inits.append(geometry.make_T(prior[:3, :3], bridge[:3, 3]))
@@ -651,7 +721,7 @@ def _decide_suspect(st: _State, i: int) -> None:
         st.status[i], st.reason[i] = "rejected", f"{why}: no trusted frame to check it against"
         return
     # how far ICP moved from the init it started at (for a hold: the bridged pose, not the stale prior)
-    plausible = any(_plausible(r["T"] @ geometry.invert(T0), cfg.max_correction_m, cfg.max_correction_deg)
+    plausible = any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
                     for T0 in inits)
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
@@ -723,7 +793,7 @@ def _loo_check(st: _State, progress=None) -> list[dict]:
         Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
         dT = Tc @ geometry.invert(T_fixed[i])
         dd, da = geometry.pose_error(np.eye(4), dT)
-        ok = fit >= cfg.min_fitness and _plausible(dT, cfg.max_correction_m, cfg.max_correction_deg)
+        ok = fit >= cfg.min_fitness and _plausible(Tc, T_fixed[i], cfg.max_correction_m, cfg.max_correction_deg)
         checks.append({"frame": int(i), "icp_change_mm": float(1000 * dd), "icp_change_deg": float(np.degrees(da)),
                        "fitness": float(fit), "rmse_mm": float(1000 * rmse), "plausible": bool(ok)})
         if cfg.refine_healthy and ok:
@@ -752,12 +822,7 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
     st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
                 np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
     merged = _merge_boundaries(st)
-    ref = _reference_segment(st)
-    first = np.flatnonzero(priors.healthy & have & (st.segment == ref))
-    st.trusted[first] = True
-    for i in first:
-        st.status[i] = "tracker"
-    _screen(st, first)
+    ref = _map_frame(st)
     seg_ids = sorted(set(st.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))
     segments = merged
     for k, s in enumerate(seg_ids):

@@ -189,3 +189,83 @@ def test_with_a_reference_a_camera_step_segment_is_not_the_map_frame():
                          referenced=referenced)
         st = SimpleNamespace(priors=pri, have=np.ones(len(seg), bool), segment=seg.copy())
         assert _reference_segment(st) == want
+
+
+def test_a_run_of_repairs_stays_anchored_to_tracker_frames():
+    """A frame is checked against the nearest frames at a tracker pose as well as against frames repaired
+    by single-frame ICP just before it (a run of repairs registered only to each other drifts)."""
+    from pipelines.registration import _State, _WorldFrames
+
+    t, T_true, clouds = _setup(m=14)
+    pri = _priors(t, T_true)
+    cfg = RegistrationConfig()
+    st = _State(pri, clouds, cfg, np.ones(14, bool), _WorldFrames(clouds, T_true.copy(), cfg), np.ones(14, bool),
+                ["tracker"] * 4 + ["repaired"] * 9 + ["pending"], [""] * 14, np.full(14, np.nan))
+    st.trusted[13] = False
+    n = st.neighbours(13)
+    assert len(n) == cfg.neighbours
+    assert sum(st.status[j] == "tracker" for j in n) == (cfg.neighbours + 1) // 2      # 3, 2, 1 ...
+    assert set(n.tolist()) >= {3, 2, 1} and set(n.tolist()) >= {12, 11, 10}
+    st.status[:4] = ["verified", "segment", "tracker", "tracker"]
+    assert set(st.neighbours(13).tolist()) >= {3, 2, 1}
+    st.status = ["tracker"] * 13 + ["pending"]       # all anchors: simply the nearest in time
+    assert sorted(st.neighbours(13).tolist()) == list(range(7, 13))
+
+
+def test_a_frame_without_tracker_pose_far_from_the_map_origin_is_bridged():
+    """A frame of a loss whose bridged guess is 2 deg off (the hand tilted): ICP finds it, and the move is
+    measured on the frame (2 deg, millimetres), not as a world-frame correction (2 deg times the
+    frame's 2.6 m from the map origin: 9 cm, which read as implausible)."""
+    t, T_true, clouds = _setup(5)
+    T_true = T_true.copy()
+    k = 7
+    twist = geometry.make_T(Rotation.from_euler("x", 2.0, degrees=True).as_matrix(), np.zeros(3))
+    T_true[k] = T_true[k] @ twist                 # a tilt about the camera's own origin
+    rng = np.random.default_rng(9)
+    p_w, n_w = _scene(np.random.default_rng(5))
+    Ti = geometry.invert(T_true[k])
+    clouds[k] = FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape), n_w @ Ti[:3, :3].T)
+    invalid = np.zeros(len(t), bool)
+    invalid[k] = True
+    T_prior = T_true.copy()
+    T_prior[k] = np.eye(4)
+    res = register(_priors(t, T_prior, invalid=invalid), clouds, RegistrationConfig())
+    d, a = geometry.pose_error(res.T_world_camera[k], T_true[k])
+    assert res.status[k] == "bridged", [x for x in res.decisions if x["frame"] == k]
+    assert d < 0.003 and np.degrees(a) < 0.1, (d, np.degrees(a))
+
+
+def test_biases_carried_over_two_losses_are_corrected():
+    """Two losses, each re-solve adding 45 mm to the tracking frame's bias: the second segment is 90 mm off
+    the map frame, beyond max_correction_m, but only 45 mm off the first segment's corrected frame."""
+    t, T_true, clouds = _setup(7, m=16)
+    T_prior = T_true.copy()
+    step = geometry.make_T(Rotation.from_euler("z", 0.2, degrees=True).as_matrix(), [0.036, -0.027, 0.0])
+    seg = np.where(t >= 2.2, 2, np.where(t >= 1.2, 1, 0))
+    for s_ in (1, 2):
+        T_prior[seg >= s_] = step @ T_prior[seg >= s_]
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    d, a = geometry.pose_error(res.T_world_camera, T_true)
+    assert [s["status"] for s in res.segments] == ["corrected", "corrected"], res.segments
+    assert res.used.all() and d.max() < 0.003 and np.degrees(a).max() < 0.1, (d, np.degrees(a))
+
+
+def test_a_map_frame_segment_whose_frames_disagree_gives_way_to_the_next(caplog):
+    """The first segment's 3 healthy frames are each 15-25 mm off in another direction (a drift the stream
+    analysis missed): the next segment is the map frame, with a warning, instead of an error."""
+    t, T_true, clouds = _setup(2)
+    T_prior = T_true.copy()
+    for k, dx in enumerate(([0.015, 0, 0], [0, -0.02, 0.01], [-0.01, 0.02, -0.015])):
+        T_prior[k, :3, 3] += dx
+    seg = (t >= 0.6).astype(int)
+    f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
+    f["after_loss"] = seg > 0
+    res = register(PriorPoses(t, T_prior, f, seg), clouds, RegistrationConfig())
+    assert "another segment is the map frame" in caplog.text
+    later = seg == 1
+    np.testing.assert_allclose(res.T_world_camera[later], T_true[later])
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert all(res.status[k] in ("repaired", "rejected") for k in range(3))
+    assert np.all(d[:3][res.used[:3]] < 0.005), d[:3]
