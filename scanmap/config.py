@@ -164,7 +164,7 @@ class SimulatorConfig:
     reference: bool = False             # a static reference tracker in the cell (session/poses_reference.csv; issue 20)
     reference_moves_mm: NonNeg = 0.0    # bad input: the reference is pushed this far during the recording (0 = static)
     resolve_seed: int | None = None     # the base stations re-solved since recording `seed`: same cell, path and reference; tracking frame, faults and jitter drawn from this
-    scene: typing.Literal["classic", "clutter", "mixed"] = "classic"  # scene family (devices/simulator/scene.py); mixed: drawn per seed
+    scene: typing.Literal["classic", "clutter", "mixed"] = "classic"  # scene family (devices/simulator/scenes.py); mixed: drawn per seed
 
 
 @dataclass

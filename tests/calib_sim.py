@@ -10,7 +10,7 @@ import numpy as np
 
 from devices.simulator.path import CalibrationPath
 from devices.simulator.scan import perturb_pose, random_hand_eye
-from devices.simulator.scene import make_scene
+from devices.simulator.scenes import make_scene
 from devices.simulator.tof import depth_to_raw, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults
 from scanmap import geometry as g

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from devices.simulator.scan import obstacle_planning_scene, simulate
-from devices.simulator.scene import make_scene
+from devices.simulator.scenes import make_scene
 from devices.simulator.truth import load_truth
 from scanmap.trajectory import read_tum, write_tum
 from pipelines.evaluate import (evaluate, load_result, load_sdf_obstacles, obstacle_metrics, pose_metrics)

@@ -150,7 +150,7 @@ def _surface(scene, labels, spacing, rng):
 
 
 def test_the_robot_arm_is_carved_from_its_cell_and_no_box_enters_it(tmp_path):
-    from devices.simulator.scene import make_scene
+    from devices.simulator.scenes import make_scene
 
     rng = np.random.default_rng(24)
     scene = make_scene(5, robot=True)

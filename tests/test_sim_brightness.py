@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from devices.simulator.path import look_rotation
-from devices.simulator.scene import make_scene
+from devices.simulator.scenes import make_scene
 from devices.simulator.tof import exposure_schedule, o3d301_camera, render_frame
 from scanmap import geometry
 from scanmap.config import load_config

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from devices.simulator.path import make_path
-from devices.simulator.scene import make_scene, reflectivity
+from devices.simulator.scene import reflectivity
+from devices.simulator.scenes import make_scene
 from scanmap.errors import ScanmapError
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from devices.simulator.path import make_path
-from devices.simulator.scene import make_scene, part_mesh, scene_family
+from devices.simulator.scene import part_mesh
+from devices.simulator.scenes import make_scene, scene_family
 from devices.simulator.scene_clutter import AGAINST_WALL, CENTRAL
 from scanmap.errors import ScanmapError
 

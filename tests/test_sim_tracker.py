@@ -3,7 +3,7 @@ import pytest
 
 from devices.simulator.path import make_path
 from devices.simulator.scan import T_FIRST_FRAME, TRACKER_TAIL, random_hand_eye
-from devices.simulator.scene import make_scene
+from devices.simulator.scenes import make_scene
 from devices.simulator.tracker import FAMILY_LENGTHS, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from scanmap import geometry
 from scanmap.errors import ScanmapError

@@ -19,7 +19,8 @@ from scanmap.session import SessionWriter, format_pose_rows, POSES_HEADER
 
 from devices.simulator.close_pass import ClosePassPath, plan_close_passes
 from devices.simulator.path import CalibrationPath, make_path
-from devices.simulator.scene import FLOOR_LABEL, Scene, make_scene
+from devices.simulator.scene import FLOOR_LABEL, Scene
+from devices.simulator.scenes import make_scene
 from devices.simulator.tof import ToFNoise, depth_to_raw, exposure_schedule, o3d301_camera, render_frame
 from devices.simulator.tracker import TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from devices.simulator.truth import TRUTH_FORMAT, TRUTH_VERSION, dumps_compact, write_labelled_ply

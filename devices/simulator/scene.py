@@ -1,6 +1,6 @@
 """A random robot cell per seed: floor, fence walls, 4-8 obstacles, and a reflectivity texture.
 
-Scene families (`make_scene(..., family=)`): "classic" (this module: a table, a pedestal, upright boxes, a
+Scene families (`scenes.make_scene(..., family=)`): "classic" (this module: a table, a pedestal, upright boxes, a
 four-wall fence), "clutter" (scene_clutter.py: shelves, chairs, desks with monitors, pipes, tipped crates,
 machine guards, items against a fence that need not be square or closed), "mixed" (one of the two per seed).
 
@@ -275,20 +275,6 @@ def scene_mesh(hx: float, hy: float, labelled_parts,
     return np.vstack(verts), np.vstack(tris), np.concatenate(labels)
 
 
-SCENE_FAMILIES = ("classic", "clutter", "mixed")
-
-
-def scene_family(seed: int, family: str) -> str:
-    """The family a seed's cell is drawn from: `family` itself, or for "mixed" classic or clutter
-    (even odds, drawn from the seed)."""
-    if family not in SCENE_FAMILIES:
-        from scanmap.errors import ScanmapError
-        raise ScanmapError(f"scene family must be one of {', '.join(SCENE_FAMILIES)}, got {str(family)[:40]!r}")
-    if family == "mixed":
-        return ("classic", "clutter")[int(np.random.default_rng([seed, 111]).integers(2))]
-    return family
-
-
 def robot_in_cell(seed: int, x: float, y: float):
     """The robot arm standing at (x, y), its yaw and joints drawn from the seed."""
     from devices.simulator.robot_arm import RobotInCell, arm_parts, random_joints
@@ -299,15 +285,12 @@ def robot_in_cell(seed: int, x: float, y: float):
     return RobotInCell(T_wb, q, [Part.from_dict(d) for d in arm_parts(T_wb, q)])
 
 
-def make_scene(seed: int, n_obstacles: int | None = None, robot: bool = False, family: str = "classic") -> Scene:
-    """A random cell of the scene family `family` (classic, clutter, mixed): obstacles near the origin,
-    fence walls around, floor at z = 0; with `robot`, a robot arm among them (its own label, not an
-    obstacle: the map must lose it).
+def make_classic_scene(seed: int, n_obstacles: int | None = None, robot: bool = False) -> Scene:
+    """A random cell of the classic family: a table, a pedestal and upright boxes near the origin, fence
+    walls around, floor at z = 0; with `robot`, a robot arm among them (its own label, not an
+    obstacle: the map must lose it). scenes.make_scene picks the family.
 
     The camera path (path.py) circles the obstacles at 1-3 m, inside the fence."""
-    if scene_family(seed, family) == "clutter":
-        from devices.simulator.scene_clutter import make_clutter_scene
-        return make_clutter_scene(seed, n_obstacles, robot)
     rng = np.random.default_rng([seed, 101])
     n = int(n_obstacles if n_obstacles is not None else rng.integers(4, 9))
     if not 4 <= n <= 8:
