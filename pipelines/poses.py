@@ -139,10 +139,12 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
     T_world_camera = T_tracker @ session.T_tracker_camera
     finite = np.all(np.isfinite(T_world_camera.reshape(len(t), -1)), axis=1)
     T_world_camera[~finite] = np.eye(4)
+    # a frame at an unreturned step's edge is posed between the two frames: as suspect as a jump's
+    step_edges_s = [(e.t_start, e.t_end) for e in events if e.kind == "step"]
     flags = {
         "invalid": ~valid | ~finite,
         "frozen": _in_intervals(ts, frozen, cfg.guard_s),
-        "jump": _in_intervals(ts, jumps, cfg.guard_s),
+        "jump": _in_intervals(ts, jumps + step_edges_s, cfg.guard_s),
     }
     segment = np.searchsorted(np.asarray(boundaries, float), ts, side="right") if boundaries else np.zeros(len(t), int)
     # a loss or a step before the first frame divides nothing this session maps: the first frame's

@@ -8,7 +8,8 @@ Definitions (on the raw stream of T_tracking_tracker samples):
   A tracker that lost its base stations may keep integrating its gyro, so the orientation may keep
   moving: kind "hold" when it does, "frozen" when the orientation repeats too;
 - dead reckoning ("imu"): valid samples whose position moves without the optical jitter (third
-  differences below ``SMOOTH_TOL_M``): a pose integrated from the IMU, which drifts centimetres per second;
+  differences over the sample number far below the stream's own, see ``smooth_pairs``): a pose
+  integrated from the IMU, which drifts centimetres per second;
 - step: a sample-to-sample position change that departs from the local motion by more than a threshold
   (the motion is predicted by the median of the neighbouring steps); a step that a later step of the
   opposite sign cancels is a jump (a transient offset), an unreturned step a possible change of frame.
@@ -23,7 +24,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 HOLD_TOL_M = 1e-6          # a live optical solution never repeats its position this closely
-SMOOTH_TOL_M = 2e-6        # third differences of a dead-reckoned position (no optical jitter)
+SMOOTH_TOL_M = 2e-6        # third differences of a dead-reckoned position (no optical jitter): the floor
+SMOOTH_REL = 0.1           # ... and relative to the stream's median (its jitter): 0.1 of it is chance 1 in 300
+SMOOTH_MIN_WINDOWS = 3     # consecutive 4-sample windows that must all be smooth
 HOLD_KINDS = ("frozen", "hold", "imu")
 
 
@@ -101,12 +104,7 @@ def find_holds(t: np.ndarray, T: np.ndarray, valid: np.ndarray, min_s: float = 0
     out: list[FaultEvent] = []
     masks = [("hold", same_p)]
     if dead_reckoning and n >= 5:
-        d3 = np.linalg.norm(np.diff(p, n=3, axis=0), axis=1)              # d3[k] spans samples k..k+3
-        smooth = np.zeros(n - 1, bool)
-        ok3 = (d3 <= smooth_tol_m) & pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & ~same_p[1:-1]
-        for k in range(3):
-            smooth[k:k + len(ok3)] |= ok3
-        masks.append(("imu", smooth & ~same_p))
+        masks.append(("imu", smooth_pairs(t, p, pair_ok & ~same_p, smooth_tol_m)))
     for kind, mask in masks:
         for a, b in runs(mask):       # mask[k] compares samples k and k+1: run a..b covers samples a..b
             if b - a + 1 < min_samples or t[b] - t[a] < min_s:
@@ -120,13 +118,55 @@ def find_holds(t: np.ndarray, T: np.ndarray, valid: np.ndarray, min_s: float = 0
     return out
 
 
+def sample_index(t: np.ndarray) -> np.ndarray:
+    """Sample numbers (n,) float of stream times t (n,) increasing: each gap counts as the whole number of
+    nominal intervals (the median one) it spans, at least one, so dropped samples and time-stamp jitter
+    do not bend a polynomial of the sample number."""
+    dt = np.diff(np.asarray(t, float))
+    pos = dt[dt > 0]
+    if len(pos) == 0:
+        return np.arange(len(t), dtype=float)
+    steps = np.maximum(1.0, np.rint(dt / float(np.median(pos))))
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def smooth_pairs(t: np.ndarray, p: np.ndarray, pair_ok: np.ndarray, smooth_tol_m: float = SMOOTH_TOL_M) -> np.ndarray:
+    """Dead reckoning: (n-1,) bool, True for the sample pairs k, k+1 of a stretch whose positions p (n, 3)
+    lack the optical jitter. The test is the third divided difference over the sample number
+    (`sample_index`, so a dropped sample does not break a stretch) of every 4 samples: for an optical
+    solution it is the jitter, for a pose integrated from the IMU the motion's jerk, which is 20x
+    smaller even at 30 Hz (the simulator's walks; real hand-held motion at 100 Hz likewise). Smooth
+    = below `SMOOTH_REL` of the stream's median (and at least smooth_tol_m), in at least
+    `SMOOTH_MIN_WINDOWS` windows in a row (a single small value is chance; three are not).
+    pair_ok (n-1,): pairs that may count (both valid, finite, not held)."""
+    n = len(p)
+    smooth = np.zeros(max(n - 1, 0), bool)
+    if n < 4 + SMOOTH_MIN_WINDOWS - 1:
+        return smooth
+    u = sample_index(t)
+    f = np.asarray(p, float)
+    for order in (1, 2, 3):
+        f = np.diff(f, axis=0) / (u[order:] - u[:-order])[:, None]
+    d3 = 6.0 * np.linalg.norm(f, axis=1)                 # window k spans samples k..k+3 (pairs k..k+2)
+    ok = pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & np.isfinite(d3)
+    if not ok.any():
+        return smooth
+    tol = max(smooth_tol_m, SMOOTH_REL * float(np.median(d3[ok])))
+    for a, b in runs(ok & (d3 <= tol)):
+        if b - a >= SMOOTH_MIN_WINDOWS:
+            smooth[a:b + 2] = True
+    return smooth & pair_ok
+
+
 def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: float, window: int = 12,
                exclude: list[tuple[float, float]] = (), guard_s: float = 0.03):
     """Position steps of a stream: list of (i, step (3,)) with the step between samples i-1 and i,
     measured between straight-line fits of `window` valid samples on either side (so the motion and the
     jitter do not count). Candidates depart from the local motion (median of the neighbouring steps)
-    by 0.6 * threshold_m; steps near the (t0, t1) intervals of `exclude` are not looked for (their fit
-    windows would straddle a hold or a loss); one physical step keeps its largest candidate."""
+    by 0.6 * threshold_m; steps within guard_s of the (t0, t1) intervals of `exclude` (holds, losses)
+    are not looked for, and the fit windows stop at them (a hold's samples are not the motion; a step
+    just before or after one is looked for all the same, on the samples between); one physical step
+    keeps its largest candidate."""
     n = len(t)
     if n < 8:
         return []
@@ -138,13 +178,13 @@ def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: flo
     win = np.lib.stride_tricks.sliding_window_view(pad, 2 * k + 1, axis=0)
     pred = np.median(np.concatenate([win[..., :k], win[..., k + 1:]], axis=-1), axis=-1)
     cand = np.flatnonzero(pair_ok & (np.linalg.norm(d - pred, axis=1) > 0.6 * threshold_m)) + 1
-    margin = max(guard_s, 1.5 * window * float(np.median(np.diff(t))))
+    lo_from, hi_to = _fit_limits(t, exclude)
     edges: list[tuple[int, np.ndarray]] = []
     for i in cand:
-        if any(a - margin <= t[i] <= b + margin for a, b in exclude):
+        if any(a - guard_s <= t[i] <= b + guard_s for a, b in exclude):
             continue
-        lo = np.arange(max(0, i - window), i)
-        hi = np.arange(i, min(n, i + window))
+        lo = np.arange(max(0, i - window, lo_from[i - 1]), i)
+        hi = np.arange(i, min(n, i + window, hi_to[i]))
         lo, hi = lo[valid[lo]], hi[valid[hi]]
         if len(lo) < 3 or len(hi) < 3:
             continue
@@ -163,6 +203,19 @@ def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: flo
                 continue
         edges.append((i, step))
     return edges
+
+
+def _fit_limits(t: np.ndarray, exclude) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample i of t (n,): the first index after the last sample inside an excluded (t0, t1)
+    interval at or before i, and the first index inside one after i (n if none)."""
+    n = len(t)
+    blocked = np.zeros(n, bool)
+    for a, b in exclude:
+        blocked |= (t > a) & (t < b)
+    idx = np.arange(n)
+    lo_from = np.maximum.accumulate(np.where(blocked, idx, -1)) + 1
+    hi_to = np.minimum.accumulate(np.where(blocked, idx, n)[::-1])[::-1]
+    return lo_from, hi_to
 
 
 def line_fit_at(t: np.ndarray, y: np.ndarray, t0: float) -> np.ndarray:
