@@ -143,11 +143,9 @@ def smooth_pairs(t: np.ndarray, p: np.ndarray, pair_ok: np.ndarray, smooth_tol_m
     smooth = np.zeros(max(n - 1, 0), bool)
     if n < 4 + SMOOTH_MIN_WINDOWS - 1:
         return smooth
-    u = sample_index(t)
-    f = np.asarray(p, float)
-    for order in (1, 2, 3):
-        f = np.diff(f, axis=0) / (u[order:] - u[:-order])[:, None]
-    d3 = 6.0 * np.linalg.norm(f, axis=1)                 # window k spans samples k..k+3 (pairs k..k+2)
+    # over the sample number as stamped, and with gaps counted: a dropped sample bends the first, a
+    # gap misread from jittered stamps (1000 Hz) the second; smooth in either counts
+    d3 = np.minimum(_third_differences(p, np.arange(n, dtype=float)), _third_differences(p, sample_index(t)))
     ok = pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & np.isfinite(d3)
     if not ok.any():
         return smooth
@@ -156,6 +154,15 @@ def smooth_pairs(t: np.ndarray, p: np.ndarray, pair_ok: np.ndarray, smooth_tol_m
         if b - a >= SMOOTH_MIN_WINDOWS:
             smooth[a:b + 2] = True
     return smooth & pair_ok
+
+
+def _third_differences(p: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """|6 x third divided difference| (n-3,) of positions p (n, 3) over sample numbers u (n,): window k
+    spans samples k..k+3; zero for any quadratic motion, however the samples are spaced."""
+    f = np.asarray(p, float)
+    for order in (1, 2, 3):
+        f = np.diff(f, axis=0) / (u[order:] - u[:-order])[:, None]
+    return 6.0 * np.linalg.norm(f, axis=1)
 
 
 def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: float, window: int = 12,
@@ -183,14 +190,9 @@ def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: flo
     for i in cand:
         if any(a - guard_s <= t[i] <= b + guard_s for a, b in exclude):
             continue
-        lo = np.arange(max(0, i - window, lo_from[i - 1]), i)
-        hi = np.arange(i, min(n, i + window, hi_to[i]))
-        lo, hi = lo[valid[lo]], hi[valid[hi]]
-        if len(lo) < 3 or len(hi) < 3:
-            continue
-        t_edge = 0.5 * (t[i - 1] + t[i])
-        step = line_fit_at(t[hi], p[hi], t_edge) - line_fit_at(t[lo], p[lo], t_edge)
-        if np.linalg.norm(step) < threshold_m:
+        step = _step_at(t, p, valid, i, max(0, i - window, lo_from[i - 1]), min(n, i + window, hi_to[i]),
+                        max(3, window // 2))
+        if step is None or np.linalg.norm(step) < threshold_m:
             continue
         if edges and i - edges[-1][0] < window:
             prev = edges[-1][1]
@@ -202,7 +204,39 @@ def step_edges(t: np.ndarray, p: np.ndarray, valid: np.ndarray, threshold_m: flo
                     edges[-1] = (i, step)
                 continue
         edges.append((i, step))
-    return edges
+    return _recheck(t, p, valid, edges, window, threshold_m, lo_from, hi_to)
+
+
+def _step_at(t, p, valid, i: int, lo_start: int, hi_end: int, min_side: int):
+    """Step (3,) between line fits of the valid samples lo_start..i-1 and i..hi_end-1 at the edge
+    between samples i-1 and i; None with fewer than min_side samples on a side (a noisy fit)."""
+    lo = np.arange(lo_start, i)
+    hi = np.arange(i, hi_end)
+    lo, hi = lo[valid[lo]], hi[valid[hi]]
+    if min(len(lo), len(hi)) < min_side:
+        return None
+    t_edge = 0.5 * (t[i - 1] + t[i])
+    return line_fit_at(t[hi], p[hi], t_edge) - line_fit_at(t[lo], p[lo], t_edge)
+
+
+def _recheck(t, p, valid, edges, window: int, threshold_m: float, lo_from, hi_to):
+    """Each edge measured again with its fit windows stopped at the neighbouring edges: a step in the far
+    part of a fit window tilts that side's line, which reads as a step of the opposite sign ahead of it
+    (seed 3095: a -7 mm edge 0.16 s before a 9 mm jump's onset, paired with it as a jump, the real return
+    then left unpaired). Edges that fall under the threshold go; with too few samples between two edges
+    (an excursion shorter than the window) the first measurement stands."""
+    n = len(t)
+    out = []
+    for k, (i, step) in enumerate(edges):
+        lo_start = max(0, i - window, lo_from[i - 1], edges[k - 1][0] if k > 0 else 0)
+        hi_end = min(n, i + window, hi_to[i], edges[k + 1][0] if k + 1 < len(edges) else n)
+        again = _step_at(t, p, valid, i, lo_start, hi_end, max(3, window // 2))
+        if again is not None:
+            if np.linalg.norm(again) < threshold_m:
+                continue
+            step = again
+        out.append((i, step))
+    return out
 
 
 def _fit_limits(t: np.ndarray, exclude) -> tuple[np.ndarray, np.ndarray]:
