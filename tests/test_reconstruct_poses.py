@@ -102,3 +102,111 @@ def test_nan_and_sparse_streams_do_not_crash():
     pri = prior_poses(_session(T, np.array([True, False, True]), t, np.array([0.0, 0.1, 0.5])), PosesConfig())
     assert pri.flags["invalid"][2]
     assert np.all(np.isfinite(pri.T_world_camera))
+
+
+def _timed_stream(rate, seed, drop=0.0, stamp_jitter=0.0, jitter=0.0005, t_end=12.0):
+    """_path sampled at `rate` with half white, half 20 ms-correlated jitter (the simulator's), time-stamp
+    jitter and a share of dropped samples: (t stamped, T true, T measured, keep, t true)."""
+    rng = np.random.default_rng([seed, int(rate)])
+    t = np.arange(0, t_end, 1 / rate)
+    T_true = _path(t)
+    a = np.exp(-1 / (rate * 0.02))
+    corr = np.zeros((len(t), 3))
+    drive = rng.normal(0, np.sqrt(1 - a * a), (len(t), 3))
+    for k in range(1, len(t)):
+        corr[k] = a * corr[k - 1] + drive[k]
+    T = T_true.copy()
+    T[:, :3, 3] += jitter * np.sqrt(0.5) * (rng.normal(size=(len(t), 3)) + corr)
+    ts = t + np.minimum(stamp_jitter, 0.2 / rate) * rng.normal(size=len(t))
+    ts = np.maximum.accumulate(ts) + 1e-9 * np.arange(len(t))
+    keep = rng.uniform(size=len(t)) >= drop
+    return ts, T_true, T, keep, t
+
+
+def _dead_reckon(t, T_true, T, t0, t1, drift_m):
+    """An IMU-only stretch as the simulator makes it: the true pose without jitter, drifting
+    quadratically to drift_m (over true times t), then back to the optical solution."""
+    m = (t >= t0) & (t < t1)
+    s = (t[m] - t0) / (t1 - t0)
+    T[m] = T_true[m]
+    T[m, :3, 3] += np.outer(s ** 2, [drift_m, 0.4 * drift_m, 0.0])
+    return m
+
+
+@pytest.mark.parametrize("rate, drop, stamp_jitter", [(30, 0.08, 1e-3), (120, 0.1, 1e-3), (500, 0.08, 4e-4),
+                                                      (1000, 0.06, 2e-4)])
+def test_dead_reckoning_is_found_with_dropped_samples_at_any_rate(rate, drop, stamp_jitter):
+    """Seed 660 (500 Hz, 8 % dropped): 35 mm of IMU drift over 1.35-1.81 s were found only over
+    1.72-1.79 s, its frames at 10 mm counted healthy; at 30 Hz (seed 699) not at all: a third difference
+    below 2 um was the test, and a dropped sample or the motion's jerk at 30 Hz exceed it."""
+    t, T_true, T, keep, t_true = _timed_stream(rate, 7, drop, stamp_jitter)
+    _dead_reckon(t_true, T_true, T, 4.0, 4.6, 0.035)
+    t, T = t[keep], T[keep]
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    imu = [e for e in pri.events if e.kind == "imu"]
+    assert imu and min(e.t_start for e in imu) < 4.1 and max(e.t_end for e in imu) > 4.55, pri.events
+    inside = (ft > 4.1) & (ft < 4.6)
+    assert pri.flags["frozen"][inside].all()
+    assert not pri.flags["frozen"][(ft < 3.8) | (ft > 4.9)].any(), pri.events
+    assert (pri.segment == 0).all(), pri.events
+
+
+@pytest.mark.parametrize("rate", [30, 90, 250, 1000])
+def test_jittered_streams_with_dropped_samples_read_as_optical(rate):
+    """The relative smoothness test does not call the jitter dead reckoning (0.1 mm, 10 % dropped)."""
+    for seed in range(3):
+        t, _, T, keep, _ = _timed_stream(rate, seed, 0.1, 1e-3, jitter=0.0001)
+        pri = prior_poses(_session(T[keep], np.ones(keep.sum(), bool), t[keep], np.arange(0.3, 11.8, 0.2)),
+                          PosesConfig())
+        assert not pri.events, (seed, pri.events)
+
+
+@pytest.mark.parametrize("rate", [30, 60])
+def test_a_jump_returning_just_before_a_loss_or_hold_is_one_jump(rate):
+    """Seed 3027 (30 Hz): a 44 mm jump returned 0.44 s before a loss; steps within 1.5 fit windows of a
+    hold or a loss were not looked for, so its return was missed and the frames after it were taken for
+    the jump's offset (44 mm off their segment). The fits now stop at the loss instead."""
+    t, _, T, _, _ = _timed_stream(rate, 3)
+    valid = np.ones(len(t), bool)
+    jump = (t >= 5.0) & (t < 5.7)
+    T[jump, :3, 3] += [0.03, -0.03, 0.01]
+    lost = (t >= 6.15) & (t < 6.8)
+    valid[lost] = False
+    T[lost] = np.nan
+    held = (t >= 8.4) & (t < 8.9)             # a second jump returning 0.3 s before a hold
+    T[(t >= 7.6) & (t < 8.1), :3, 3] += [0.0, 0.02, 0.02]
+    T[held] = T[np.flatnonzero(held)[0] - 1]
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T, valid, t, ft), PosesConfig())
+    assert sorted(e.kind for e in pri.events) == ["frozen", "jump", "jump", "loss"], pri.events
+    assert (pri.segment[ft < 6.1] == 0).all() and (pri.segment[ft > 6.9] == 1).all()
+    ok = pri.healthy
+    d, _ = pose_error(pri.T_world_camera[ok], _path(ft[ok]))
+    assert d[ft[ok] < 6.1].max() < 0.003, d
+
+
+def test_an_edge_read_ahead_of_a_jump_is_not_paired_with_it():
+    """Seed 3095 (60 Hz, 0.76 mm jitter): a 9 mm jump's onset tilted the line fit of an edge 0.16 s
+    earlier, which read -7 mm and was paired with the onset as a jump; the real return was then an
+    unreturned step and four frames of the jump were called healthy 9 mm off."""
+    t, _, T, _, _ = _timed_stream(60, 11, jitter=0.00076)
+    jump = (t >= 3.23) & (t < 4.04)
+    T[jump, :3, 3] += [0.0, 0.0089, 0.0]
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    jumps = [e for e in pri.events if e.kind in ("jump", "step")]
+    assert len(jumps) == 1 and jumps[0].kind == "jump", pri.events
+    assert abs(jumps[0].t_start - 3.22) < 0.03 and abs(jumps[0].t_end - 4.04) < 0.03, jumps
+    assert (pri.segment == 0).all()
+
+
+def test_a_frame_at_an_unreturned_steps_edge_is_flagged():
+    """Seed 3017: a frame 0.002 s after a 34 mm step's last sample before it was interpolated across the
+    step (35 mm off) and counted healthy in the segment before it."""
+    t, _, T, _, _ = _timed_stream(60, 5)
+    T[t >= 2.995, :3, 3] += [0.034, 0.0, 0.0]
+    ft = np.array([1.0, 1.5, 2.0, 2.5, 2.99, 3.5, 4.0, 4.5])
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    assert [e.kind for e in pri.events] == ["step"], pri.events
+    assert pri.flags["jump"][4] and pri.healthy[[0, 1, 2, 3, 5, 6, 7]].all()
