@@ -146,16 +146,32 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
         "frozen": _in_intervals(ts, frozen, cfg.guard_s),
         "jump": _in_intervals(ts, jumps + step_edges_s, cfg.guard_s),
     }
-    segment = np.searchsorted(np.asarray(boundaries, float), ts, side="right") if boundaries else np.zeros(len(t), int)
-    # a loss or a step before the first frame divides nothing this session maps: the first frame's
-    # tracking frame is the map frame (segment 0)
+    loss_ends = {e.t_end for e in events if e.kind == "loss"}
+    referenced = getattr(session, "T_map_reference", None) is not None
+    segment, causes = _segments(ts, boundaries, loss_ends, referenced)
+    flags["after_loss"] = segment > 0
+    return PriorPoses(t, T_world_camera, flags, segment, events, time_offset_s, causes, referenced)
+
+
+def _segments(ts: np.ndarray, boundaries: list[float], loss_ends: set, referenced: bool):
+    """Segment (m,) int of frames at tracker times ts (m,) and what began each segment ("loss" | "step").
+    A loss or a step before the first frame divides nothing this session maps: the first frame's
+    tracking frame is the map frame (segment 0). With the poses relative to a static reference
+    (`referenced`), a loss ends in the map frame: the reference took the re-solve's change of frame
+    out, and a re-solve also ends the camera tracker's own unreturned step (a mis-solve of that tracker),
+    so the frames after it are segment 0 again (seed 672 with the reference: its 14 frames after a loss
+    were a segment registration could not confirm, none kept, although they were within 0.8 mm)."""
+    b = np.asarray(boundaries, float)
+    segment = np.searchsorted(b, ts, side="right") if len(b) else np.zeros(len(ts), int)
     first = int(segment.min()) if len(segment) else 0
     segment = segment - first
-    flags["after_loss"] = segment > 0
-    loss_ends = {e.t_end for e in events if e.kind == "loss"}
-    causes = {k - first: ("loss" if b in loss_ends else "step") for k, b in enumerate(boundaries, start=1) if k > first}
-    return PriorPoses(t, T_world_camera, flags, segment.astype(int), events, time_offset_s, causes,
-                      getattr(session, "T_map_reference", None) is not None)
+    causes = {k - first: ("loss" if x in loss_ends else "step") for k, x in enumerate(boundaries, start=1) if k > first}
+    if referenced:      # a step of the camera's own after the loss still begins a segment of its own
+        for k in sorted(causes):
+            if causes[k] == "loss":
+                segment[segment == k] = 0
+                del causes[k]
+    return segment.astype(int), causes
 
 
 def camera_motion(T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

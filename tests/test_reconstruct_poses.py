@@ -210,3 +210,28 @@ def test_a_frame_at_an_unreturned_steps_edge_is_flagged():
     pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
     assert [e.kind for e in pri.events] == ["step"], pri.events
     assert pri.flags["jump"][4] and pri.healthy[[0, 1, 2, 3, 5, 6, 7]].all()
+
+
+def test_with_a_reference_a_loss_ends_in_the_map_frame():
+    """Poses relative to a used reference tracker (session.T_map_reference): the re-solve's change of
+    frame is already out of the stream and the re-solve ends the camera tracker's own unreturned step, so
+    the frames after a loss are segment 0 again; a step after the loss still begins a segment. Without
+    the reference the same stream keeps one segment per loss and step."""
+    t, _, T, _, _ = _timed_stream(250, 4, t_end=14.0)
+    valid = np.ones(len(t), bool)
+    T[(t >= 2.0) & (t < 6.0), :3, 3] += [0.043, 0.0, 0.0]      # the camera's own step, until the loss
+    lost = (t >= 6.0) & (t < 7.0)
+    valid[lost] = False
+    T[lost] = np.nan
+    T[t >= 10.0, :3, 3] += [0.0, 0.02, 0.0]                    # a step after the loss
+    ft = np.arange(0.5, 13.5, 0.2)
+    sess = _session(T, valid, t, ft)
+    plain = prior_poses(sess, PosesConfig())
+    assert sorted(set(plain.segment.tolist())) == [0, 1, 2, 3]
+    sess.T_map_reference = np.eye(4)
+    pri = prior_poses(sess, PosesConfig())
+    assert pri.referenced
+    assert (pri.segment[(ft > 2.1) & (ft < 5.9)] == 1).all()
+    assert (pri.segment[(ft > 7.1) & (ft < 9.9)] == 0).all() and (pri.segment[ft < 1.9] == 0).all()
+    assert (pri.segment[ft > 10.1] == 3).all() and pri.segment_cause(3) == "step"
+    assert not pri.flags["after_loss"][(ft > 7.1) & (ft < 9.9)].any()
