@@ -27,6 +27,7 @@ HOLD_TOL_M = 1e-6          # a live optical solution never repeats its position 
 SMOOTH_TOL_M = 2e-6        # third differences of a dead-reckoned position (no optical jitter): the floor
 SMOOTH_REL = 0.1           # ... and relative to the stream's median (its jitter): 0.1 of it is chance 1 in 300
 SMOOTH_MIN_WINDOWS = 3     # consecutive 4-sample windows that must all be smooth
+SMOOTH_MAX_SPAN = 6        # ... each spanning at most this many nominal intervals (3 samples dropped)
 HOLD_KINDS = ("frozen", "hold", "imu")
 
 
@@ -145,8 +146,11 @@ def smooth_pairs(t: np.ndarray, p: np.ndarray, pair_ok: np.ndarray, smooth_tol_m
         return smooth
     # over the sample number as stamped, and with gaps counted: a dropped sample bends the first, a
     # gap misread from jittered stamps (1000 Hz) the second; smooth in either counts
-    d3 = np.minimum(_third_differences(p, np.arange(n, dtype=float)), _third_differences(p, sample_index(t)))
-    ok = pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & np.isfinite(d3)
+    u = sample_index(t)
+    d3 = np.minimum(_third_differences(p, np.arange(n, dtype=float)), _third_differences(p, u))
+    # a window across a gap of more than a few samples says nothing about the jitter (the TUM slice's
+    # 0.4 s gap read as smooth, and the switching bias at its end was no step any more)
+    ok = pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & np.isfinite(d3) & (u[3:] - u[:-3] <= SMOOTH_MAX_SPAN)
     if not ok.any():
         return smooth
     tol = max(smooth_tol_m, SMOOTH_REL * float(np.median(d3[ok])))

@@ -235,3 +235,16 @@ def test_with_a_reference_a_loss_ends_in_the_map_frame():
     assert (pri.segment[(ft > 7.1) & (ft < 9.9)] == 0).all() and (pri.segment[ft < 1.9] == 0).all()
     assert (pri.segment[ft > 10.1] == 3).all() and pri.segment_cause(3) == "step"
     assert not pri.flags["after_loss"][(ft > 7.1) & (ft < 9.9)].any()
+
+
+def test_a_gap_in_the_stream_is_not_dead_reckoning():
+    """A gap without samples (the TUM slice's injected loss: 0.4 s, then a 15 mm bias) spans many nominal
+    intervals: its third divided differences are tiny and once read as a smooth stretch, which hid the
+    bias's step (the frames after it were segment 0, 15 mm off)."""
+    t, _, T, _, _ = _timed_stream(100, 2, jitter=0.0002)
+    keep = ~((t >= 5.0) & (t < 5.4))
+    T[t >= 5.4, :3, 3] += [0.010, 0.008, -0.006]
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T[keep], np.ones(keep.sum(), bool), t[keep], ft), PosesConfig())
+    assert not [e for e in pri.events if e.kind == "imu"], pri.events
+    assert (pri.segment[ft > 5.5] == 1).all() and (pri.segment[ft < 4.9] == 0).all(), pri.events
