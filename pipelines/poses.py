@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from scanmap import geometry
 from scanmap.config import PosesConfig
-from scanmap.faults import FaultEvent, find_holds, find_losses, line_fit_at, pair_jumps, step_edges
+from scanmap.faults import FaultEvent, find_holds, find_losses, line_fit_at, pair_jumps, pair_weak, step_edges
 from scanmap.session import PoseStream
 
 FLAG_NAMES = ("invalid", "frozen", "jump", "after_loss")
@@ -93,6 +93,11 @@ def analyse_stream(stream: PoseStream, cfg: PosesConfig):
     edges = step_edges(stream.t, stream.positions, stream.valid, cfg.jump_step_m, w, exclude, cfg.guard_s)
     pairs, single = pair_jumps(stream.t, edges, cfg.jump_max_s, cfg.jump_pair_tol_m)
     step_of = dict(edges)
+    if single:      # a jump near the threshold: its other edge may measure just under it
+        weak = step_edges(stream.t, stream.positions, stream.valid, 0.6 * cfg.jump_step_m, w, exclude, cfg.guard_s)
+        more, single, weak_steps = pair_weak(stream.t, single, step_of, weak, cfg.jump_max_s)
+        pairs = sorted(pairs + more)
+        step_of.update(weak_steps)
     T = stream.T_tracking_tracker.copy()
     Rt = stream.T_tracking_tracker[:, :3, :3]
     t = stream.t

@@ -288,3 +288,33 @@ def pair_jumps(t: np.ndarray, edges, max_s: float, pair_tol_m: float):
             used.add(partner)
             jumps.append((i, edges[partner][0]))
     return jumps, single
+
+
+def pair_weak(t: np.ndarray, single: list[int], step_of: dict, weak_edges, max_s: float, rel_tol: float = 0.35):
+    """Unreturned steps (indices `single`, steps in step_of) whose other edge measured under the step
+    threshold: a jump of 4-6 mm reads one edge at 4.3 mm and the other at 3.8 (seed 4089: the frames
+    between were called healthy 4-6 mm off, and the frames after it a new segment). `weak_edges` are
+    the edges found at a lower threshold; one of opposite step within max_s (before or after) that
+    cancels the strong one within rel_tol of its size pairs with it. A noise edge that cancels a real
+    step that closely is unlikely (the 3D cone is a few per cent of the directions), and this only
+    reaches steps a few mm large. Returns (jumps [(i_on, i_off)], still single [i], steps {i: step})."""
+    weak = dict(weak_edges)
+    taken = set(single)
+    jumps, rest, steps = [], [], {}
+    for i in single:
+        s1 = step_of[i]
+        best = None
+        for j, s2 in weak.items():
+            if j in taken or abs(t[j] - t[i]) > max_s or j == i:
+                continue
+            err = float(np.linalg.norm(s1 + s2))
+            if err <= rel_tol * float(np.linalg.norm(s1)) and (best is None or err < best[1]):
+                best = (j, err)
+        if best is None:
+            rest.append(i)
+            continue
+        j = best[0]
+        taken.add(j)
+        steps[j] = weak[j]
+        jumps.append((min(i, j), max(i, j)))
+    return jumps, rest, steps

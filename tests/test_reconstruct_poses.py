@@ -248,3 +248,19 @@ def test_a_gap_in_the_stream_is_not_dead_reckoning():
     pri = prior_poses(_session(T[keep], np.ones(keep.sum(), bool), t[keep], ft), PosesConfig())
     assert not [e for e in pri.events if e.kind == "imu"], pri.events
     assert (pri.segment[ft > 5.5] == 1).all() and (pri.segment[ft < 4.9] == 0).all(), pri.events
+
+
+def test_a_jump_near_the_threshold_with_one_edge_under_it_is_one_jump():
+    """Seed 4089 (60 Hz, 0.7 mm jitter): a 4.9 mm jump read 4.3 mm at its onset and under the 4 mm
+    threshold at its return: an unreturned step, its frames 4-6 mm off called healthy and the rest of the
+    session a new segment. Its other edge is now looked for at a lower threshold."""
+    t, _, T, _, _ = _timed_stream(250, 8, jitter=0.0003)
+    jump = (t >= 4.0) & (t < 5.2)
+    T[jump, :3, 3] += [0.0046, 0.0, 0.0]
+    T[(t >= 5.2) & (t < 5.3), :3, 3] += [0.0010, 0.0, 0.0]     # the return in two parts: 3.6 mm, then 1.0
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    assert [e.kind for e in pri.events if e.kind in ("jump", "step")] == ["jump"], pri.events
+    assert (pri.segment == 0).all()
+    inside = (ft > 4.05) & (ft < 5.15)
+    assert pri.flags["jump"][inside].all()

@@ -4,7 +4,7 @@ import pytest
 from devices.simulator.path import make_path
 from devices.simulator.scan import T_FIRST_FRAME, TRACKER_TAIL, random_hand_eye
 from devices.simulator.scenes import make_scene
-from devices.simulator.tracker import FAMILY_LENGTHS, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
+from devices.simulator.tracker import FAMILY_LENGTHS, FaultEvent, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from scanmap import geometry
 from scanmap.errors import ScanmapError
 from scanmap.session import PoseStream
@@ -99,6 +99,24 @@ def test_faults_do_what_they_say():
     first = min(e.t_start for e in ev if e.type != "drift")
     quiet = t < first
     assert quiet.any() and np.all(d[quiet] <= 1e-4 * t[quiet] / 1.2 + 1e-12)
+
+
+def test_dead_reckoning_starts_from_the_solution_in_force():
+    """An IMU stretch inside an unreturned step and after a loss's bias integrates from the last output,
+    as a real tracker does: no snap to the truth at its start (seed 4073: a 43 mm snap inside a step,
+    which the stream analysis paired with the step's onset as a jump)."""
+    t, T = _line()
+    T_step = geometry.make_T(np.eye(3), [0.0, 0.043, 0.0])
+    B = geometry.make_T(np.eye(3), [0.02, 0.0, -0.01])
+    ev = [FaultEvent("step", 2.0, 6.0, 43.0, 0.0, T_step.tolist()), FaultEvent("imu", 3.0, 3.8, 30.0, 0.0, np.eye(4).tolist()),
+          FaultEvent("loss", 6.0, 6.5, 22.0, 0.0, B.tolist()), FaultEvent("imu", 8.0, 8.6, 30.0, 0.0, np.eye(4).tolist())]
+    ev[1].T_offset = geometry.make_T(np.eye(3), [1.0, 0.0, 0.0]).tolist()
+    ev[3].T_offset = ev[1].T_offset
+    out, valid = TrackerFaults(ev, jitter_mm=0.0, seed=0).apply(t, T)
+    for a, off in ((3.0, T_step[:3, 3]), (8.0, B[:3, 3])):
+        i = int(np.searchsorted(t, a))
+        # the first dead-reckoned samples carry the offset in force, not the truth
+        assert np.allclose(out[i:i + 3, :3, 3] - T[i:i + 3, :3, 3], off, atol=2e-4)
 
 
 def test_streaming_in_chunks_equals_one_call():

@@ -214,14 +214,18 @@ class TrackerFaults:
         dR = Rotation.from_rotvec(j[:, 3:] * self.jitter_rad).as_matrix()
         T[:, :3, :3] = T[:, :3, :3] @ dR
         T[:, :3, 3] += j[:, :3] * self.jitter_m
+        # the solution without the jitter but with every offset in force (a step, a loss's bias, the
+        # drift): where dead reckoning starts from, as a real tracker integrates from its last output
+        T_clean = T_true.copy()
         hold_both, hold_pos = np.zeros(n, bool), np.zeros(n, bool)
         for e in self.events:
             inside = (t >= e.t_start) & (t < e.t_end)
             if e.type in ("jump", "step", "outlier") and inside.any():
                 Tj = np.asarray(e.T_offset)
                 # offset about the tracker's own position: the jump is magnitude_mm
-                T[inside, :3, :3] = Tj[:3, :3] @ T[inside, :3, :3]
-                T[inside, :3, 3] += Tj[:3, 3]
+                for X in (T, T_clean):
+                    X[inside, :3, :3] = Tj[:3, :3] @ X[inside, :3, :3]
+                    X[inside, :3, 3] += Tj[:3, 3]
             elif e.type == "loss":
                 # the tracking frame after this loss is B relative to the world, until the next loss
                 # replaces it (biases do not accumulate: the solution flips, it does not random-walk)
@@ -230,6 +234,7 @@ class TrackerFaults:
                 after = (t >= e.t_end) & (t < nxt)
                 if after.any():
                     T[after] = B @ T[after]
+                    T_clean[after] = B @ T_clean[after]
                 valid[inside] = False
                 hold_both |= inside
             elif e.type == "frozen":
@@ -237,9 +242,10 @@ class TrackerFaults:
             elif e.type == "hold":
                 hold_pos |= inside
             elif e.type == "imu" and inside.any():
-                T[inside] = self._dead_reckoned(e, t[inside], T_true[inside], T[inside])
+                T[inside] = self._dead_reckoned(e, t[inside], T_clean[inside], T[inside])
             elif e.type == "drift":
                 self._drift(e, t, T)
+                self._drift(e, t, T_clean)
         T = self._hold(T, hold_both, hold_pos)
         self._last_T = T[-1].copy()
         return T, valid
@@ -247,7 +253,10 @@ class TrackerFaults:
     @staticmethod
     def _dead_reckoned(e: FaultEvent, t: np.ndarray, T_true: np.ndarray, T_out: np.ndarray) -> np.ndarray:
         """IMU-only pose while occluded: no optical jitter, position drifting quadratically to
-        magnitude_mm at the end, orientation drifting linearly to magnitude_deg."""
+        magnitude_mm at the end, orientation drifting linearly to magnitude_deg, from T_true: the
+        solution with the offsets in force (inside an unreturned step, after a loss's bias: it used to
+        start from the truth itself, a snap of the step's or the bias's size the stream analysis then
+        paired with the step's onset as a jump, seed 4073)."""
         D = np.asarray(e.T_offset)
         s = (t - e.t_start) / max(e.t_end - e.t_start, 1e-9)
         axis = Rotation.from_matrix(D[:3, :3]).as_rotvec()
