@@ -291,6 +291,9 @@ DEPTH_RADIUS_M = 0.05      # a point has a correspondence within this distance
 DEPTH_POINTS = 600         # points of the source frame of a pair
 DEPTH_CONTRAST_S = 0.048    # the cost this far from the minimum ...
 DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 621-630: 11-34 %, a still camera 0.1-2 %)
+# the rotation fit on few pairs: 13 pairs of a 30-frame session (simulate --seed 4) gave -31 ms with a
+# jackknife sigma of 3.5 ms (true 0), their halves 16 ms apart; the depth needs as many clean pairs
+ROTATION_MIN_PAIRS = 20
 DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
 DEPTH_MAX_GAP = 4          # frame pairs up to this many frames apart (the velocity must change between them)
 
@@ -486,8 +489,10 @@ def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
     R_meas, reg_ok, W = measured_rotations(clouds, priors.T_world_camera, pairs, cfg.registration,
                                            pc.time_offset_weighted, pc.time_offset_icp_levels)
     p = np.array(pairs)[reg_ok]
-    if len(p) < 5:
+    if len(p) < ROTATION_MIN_PAIRS:
         out.status = "too few frame pairs registered"
+        out.notes.append(f"{len(p)} frame pairs registered, {ROTATION_MIN_PAIRS} needed for the camera-tracker "
+                         "time offset; it stays 0")
         return out
     t = priors.t
     fit = fit_offset(session.poses, t[p[:, 0]], t[p[:, 1]], session.T_tracker_camera[:3, :3], R_meas[reg_ok],
