@@ -440,6 +440,9 @@ class ObstaclesConfig:
     wall_sample: int = 100000           # walls are sought on at most this many random points of the map (0 = all; the walls then take their points from all)
     budget_union: bool = True           # the budget's last merges (from 2 x max_boxes boxes on) cost the empty space they add to the union of all boxes (what other boxes hold is free; on a lattice); false: over the pair's union only
     budget_cost_step: float = 0.0       # budget merges whose costs lie within this factor (1 + step) rank alike, a geometric tie-break orders them (a second session's slightly other costs keep the order; 0 = by cost alone)
+    footprint_max_parts: int = 4        # a piece box with the floor seen inside its footprint (an L, a U of panels) becomes at most this many boxes covering its footprint's cells (corners.py's cross first; 0 or 1 = off)
+    footprint_max_rects: int = 40       # ... unless the footprint takes more maximal rectangles than this to cover (ragged: not worth it)
+    footprint_seen_share: Share = 0.3   # ... a region of its footprint without points is free where the floor was seen in this share of it (the rest: its panels' shadow)
 
 
 @dataclass

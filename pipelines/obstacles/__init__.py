@@ -8,7 +8,8 @@ conservative boxes.
    re-clustered and cut again at the height that most shrinks the boxes of what falls apart; each
    piece gets a gravity-aligned box with a yaw, or an oriented box where that is much smaller.
 4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged;
-   corners (corners.py): a piece whose four corners the cameras saw free becomes a cross of two boxes.
+   corners (corners.py): a piece whose four corners the cameras saw free becomes a cross of two boxes;
+   footprints (footprint.py): an L or a U with the floor seen in its inside becomes a few boxes.
 5. Margin (margin.py): every box is inflated by a margin and boxes that stand on the floor are
    extended down to it.
 6. Budget (budget.py): occupied points no box holds (but isolated noise) get boxes, then the
@@ -31,6 +32,7 @@ from .budget import cover_rest, merge_to_budget, points_in_boxes
 from .corners import cut_corners
 from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
+from .footprint import LowGrid
 from .margin import box_margin, edge_footprints, inflate
 from .pieces import cluster_boxes
 from .walls import find_walls, wall_box
@@ -207,4 +209,5 @@ def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray,
         bridge_gaps(boxes, cfg)
     if cfg.merge_gain >= 0:
         boxes = merge_stacked(boxes, cfg)
-    return cut_corners(boxes, p_F, n_F, cfg), len(wall_sets)
+    low = LowGrid(p_F, cfg.grid) if cfg.footprint_max_parts > 1 else None
+    return cut_corners(boxes, p_F, n_F, cfg, low), len(wall_sets)

@@ -98,15 +98,39 @@ def cross_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray, cfg: ObstaclesConfig
     return [a, b]
 
 
-def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig) -> list[Box]:
-    """Every gravity-aligned piece box whose corners are free replaced by its cross (boxes in the floor
-    frame before the margin; p_F (n, 3) and n_F (n, 3) the map points and normals in the floor frame)."""
-    if n_F is None or cfg.corner_cut_gain <= 0:
+def footprint_area(parts: list[Box], box: Box, grid: float) -> float:
+    """Area (m2) of the union of the footprints of `parts` (boxes of the yaw of `box`, inside its
+    footprint), on a lattice of half `grid` cells over box's footprint."""
+    hu, hv = 0.5 * box.size[:2]
+    nu, nv = max(1, int(np.ceil(4 * hu / grid))), max(1, int(np.ceil(4 * hv / grid)))
+    u, v = np.meshgrid(-hu + (np.arange(nu) + 0.5) * 2 * hu / nu, -hv + (np.arange(nv) + 0.5) * 2 * hv / nv, indexing="ij")
+    xy = np.c_[u.ravel(), v.ravel()] @ box.T[:2, :2].T + box.T[:2, 3]
+    inside = np.zeros(len(xy), bool)
+    for p in parts:
+        q = (xy - p.T[:2, 3]) @ p.T[:2, :2]
+        inside |= np.all(np.abs(q) <= 0.5 * p.size[:2] + 1e-9, axis=1)
+    return float(inside.sum()) * 4 * hu * hv / (nu * nv)
+
+
+def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig,
+                low=None) -> list[Box]:
+    """Every gravity-aligned piece box whose corners are free replaced by its cross, or else (low: a
+    footprint.LowGrid of what the cameras saw) by the rectangle cover of its footprint, where that
+    leaves an L's or a U's open inside free (boxes in the floor frame before the margin; p_F (n, 3)
+    and n_F (n, 3) the map points and normals in the floor frame)."""
+    from .footprint import footprint_boxes
+
+    cross_on = n_F is not None and cfg.corner_cut_gain > 0
+    foot_on = low is not None and cfg.footprint_max_parts > 1 and cfg.corner_cut_gain > 0
+    if not (cross_on or foot_on):
         return boxes
     out: list[Box] = []
     for b in boxes:
-        cross = None
+        cut = None
         if b.kind in ("yaw", "small") and len(b.members) >= cfg.corner_cut_min_points:
-            cross = cross_boxes(b, p_F, n_F, cfg)
-        out += cross if cross is not None else [b]
+            cut = cross_boxes(b, p_F, n_F, cfg) if cross_on else None
+            foot = footprint_boxes(b, p_F, low, cfg) if foot_on else None
+            if foot is not None and (cut is None or footprint_area(foot, b, cfg.grid) < footprint_area(cut, b, cfg.grid)):
+                cut = foot
+        out += cut if cut is not None else [b]
     return out

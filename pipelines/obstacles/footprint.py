@@ -1,0 +1,195 @@
+"""A piece whose footprint is an L, a U or a ring of panels becomes a few boxes that leave its open
+inside free: a cover of its footprint by rectangles.
+
+The cross of corners.py cuts four free corners; a U of three panels round a machine, or an L with
+a machine in its corner, has its free space in the middle of a side, and its box holds all of it
+(0.56 of a clutter cell's 0.60 m3 of excess). Here the footprint is an occupancy grid of about
+[obstacles] grid in the piece's box frame:
+- must: the cells holding its points (a one-cell closing joins sparse samples; enclosed holes are
+  filled: the inside of a box seen all round is not free space a planner can reach);
+- free: the connected regions of the other cells where the cameras saw something lower than the
+  piece's bottom (the floor in a U's inside) in at least footprint_seen_share of them (the rest is
+  the shadow of the panels). The inside of a box seen from one corner has nothing seen under it: it
+  stays in, like every other region.
+The must cells are covered greedily by maximal rectangles (each the largest all-must rectangle of
+the cells still uncovered, grown while a whole row or column of must cells borders it), the
+rectangles merged by least added area down to [obstacles] footprint_max_parts, and the piece is
+replaced by their boxes (its full height) where that saves corner_cut_gain of its footprint.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from scanmap.config import ObstaclesConfig
+
+from .boxes import Box, yaw_of, yaw_pose
+from .pieces import cell_keys
+
+
+class LowGrid:
+    """The lowest height seen (floor frame) per horizontal cell of size `cell`, over all map points
+    p_F (n, 3): what the cameras saw under a piece, looked up by position."""
+
+    def __init__(self, p_F: np.ndarray, cell: float):
+        ij = np.floor(p_F[:, :2] / cell).astype(np.int64)
+        keys = cell_keys(np.c_[ij, np.zeros(len(ij), np.int64)])
+        order = np.lexsort((p_F[:, 2], keys))
+        k = keys[order]
+        first = np.r_[True, k[1:] != k[:-1]]
+        self.keys, self.low, self.cell = k[first], p_F[order[first], 2], cell
+
+    def lowest(self, xy: np.ndarray) -> np.ndarray:
+        """(m,) lowest height seen in the cell of each position xy (m, 2) (inf where nothing)."""
+        ij = np.floor(xy / self.cell).astype(np.int64)
+        k = cell_keys(np.c_[ij, np.zeros(len(ij), np.int64)])
+        pos = np.minimum(np.searchsorted(self.keys, k), max(0, len(self.keys) - 1))
+        hit = (self.keys[pos] == k) if len(self.keys) else np.zeros(len(k), bool)
+        return np.where(hit, self.low[pos] if len(self.low) else np.inf, np.inf)
+
+
+def largest_rect(A: np.ndarray) -> tuple[int, int, int, int, int]:
+    """The largest all-True rectangle of a 2D bool grid A (nu, nv): (i0, i1, j0, j1, area), rows
+    i0..i1-1 and columns j0..j1-1 (area 0 where A holds none). Every row pair at once: (nu, nu, nv)."""
+    nu, nv = A.shape
+    P = np.r_[np.zeros((1, nv), np.int32), np.cumsum(A, axis=0, dtype=np.int32)]
+    h = np.arange(1, nu + 1)
+    i0 = np.arange(nu)[:, None]
+    i1 = i0 + h[None, :]                                               # (nu, nu): exclusive end
+    valid = i1 <= nu
+    full = (P[np.minimum(i1, nu)] - P[:nu, None, :]) == h[None, :, None]      # (nu, nu, nv)
+    full &= valid[:, :, None]
+    run = np.zeros((nu, nu), np.int32)
+    best = (0, 0, 0, 0, 0)
+    best_area = np.zeros((nu, nu), np.int64)
+    best_end = np.zeros((nu, nu), np.int64)
+    for j in range(nv):   # runs of full columns, per row pair (nv steps, each over all pairs)
+        run = np.where(full[:, :, j], run + 1, 0)
+        area = run * h[None, :]
+        better = area > best_area
+        best_area = np.where(better, area, best_area)
+        best_end = np.where(better, j + 1, best_end)
+    a, k = np.unravel_index(int(np.argmax(best_area)), best_area.shape)
+    if best_area[a, k] > 0:
+        w = int(best_area[a, k] // h[k])
+        best = (int(a), int(a + h[k]), int(best_end[a, k] - w), int(best_end[a, k]), int(best_area[a, k]))
+    return best
+
+
+def _grow(r: list[int], must: np.ndarray) -> list[int]:
+    """Rectangle r = [i0, i1, j0, j1] grown on each side while the bordering row or column is all must."""
+    nu, nv = must.shape
+    grown = True
+    while grown:
+        grown = False
+        if r[0] > 0 and must[r[0] - 1, r[2]:r[3]].all():
+            r[0] -= 1; grown = True
+        if r[1] < nu and must[r[1], r[2]:r[3]].all():
+            r[1] += 1; grown = True
+        if r[2] > 0 and must[r[0]:r[1], r[2] - 1].all():
+            r[2] -= 1; grown = True
+        if r[3] < nv and must[r[0]:r[1], r[3]].all():
+            r[3] += 1; grown = True
+    return r
+
+
+def rect_cover(must: np.ndarray, max_rects: int) -> list[list[int]] | None:
+    """Maximal rectangles [i0, i1, j0, j1] covering every True cell of must (nu, nv), or None where
+    that takes more than max_rects (a ragged footprint: not worth the boxes)."""
+    todo = must.copy()
+    rects: list[list[int]] = []
+    while todo.any():
+        if len(rects) >= max_rects:
+            return None
+        i0, i1, j0, j1, _ = largest_rect(todo)
+        r = _grow([i0, i1, j0, j1], must)
+        todo[r[0]:r[1], r[2]:r[3]] = False
+        rects.append(r)
+    return rects
+
+
+def merge_rects(rects: list[list[int]], shape: tuple[int, int], max_parts: int, free_ok: float) -> list[list[int]]:
+    """Rectangles [i0, i1, j0, j1] (on a grid of `shape`) merged pairwise into their bounding
+    rectangle, the pair that adds the fewest cells to the union of all first, while more than
+    max_parts remain or a merge adds at most free_ok cells. Each step: every pair's cost at once
+    from a summed-area table of the uncovered cells."""
+    R = np.array(rects, np.int64).reshape(-1, 4)
+    while len(R) > 1:
+        cover = np.zeros(shape, bool)
+        for i0, i1, j0, j1 in R:
+            cover[i0:i1, j0:j1] = True
+        S = np.zeros((shape[0] + 1, shape[1] + 1), np.int64)
+        S[1:, 1:] = np.cumsum(np.cumsum(~cover, axis=0), axis=1)
+        a, b = np.triu_indices(len(R), 1)
+        H = np.c_[np.minimum(R[a, 0], R[b, 0]), np.maximum(R[a, 1], R[b, 1]),
+                  np.minimum(R[a, 2], R[b, 2]), np.maximum(R[a, 3], R[b, 3])]
+        cost = S[H[:, 1], H[:, 3]] - S[H[:, 0], H[:, 3]] - S[H[:, 1], H[:, 2]] + S[H[:, 0], H[:, 2]]
+        k = int(np.argmin(cost))
+        if len(R) <= max_parts and cost[k] > free_ok:
+            break
+        keep = np.ones(len(R), bool)
+        keep[[a[k], b[k]]] = False
+        R = np.vstack([R[keep], H[k:k + 1]])
+    return R.tolist()
+
+
+def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig, z_bottom: float):
+    """(must (nu, nv) bool, cell sizes (gu, gv)) of a piece's footprint in its box frame: uv (m, 2)
+    its points there; the cells are free where the cameras saw lower than z_bottom and no point."""
+    from scipy import ndimage
+
+    hu, hv = 0.5 * box.size[:2]
+    nu, nv = max(1, int(np.ceil(2 * hu / cfg.grid))), max(1, int(np.ceil(2 * hv / cfg.grid)))
+    H, _, _ = np.histogram2d(uv[:, 0], uv[:, 1], bins=[nu, nv], range=[[-hu, hu], [-hv, hv]])
+    occ = H > 0
+    pad = np.pad(occ, 1)
+    occ = ndimage.binary_closing(pad, np.ones((3, 3), bool))[1:-1, 1:-1] | occ
+    occ = ndimage.binary_fill_holes(occ)
+    gu, gv = 2 * hu / nu, 2 * hv / nv
+    cu, cv = np.meshgrid(-hu + (np.arange(nu) + 0.5) * gu, -hv + (np.arange(nv) + 0.5) * gv, indexing="ij")
+    xy = np.c_[cu.ravel(), cv.ravel()] @ box.T[:2, :2].T + box.T[:2, 3]
+    seen_below = (low.lowest(xy) < z_bottom - 0.5 * cfg.grid).reshape(nu, nv) & ~occ
+    # a region without points where the floor was seen in a good share of it is an open inside; its
+    # unseen rest is the shadow of its panels. A box's inside seen from one corner has none seen.
+    lab, n = ndimage.label(~occ)
+    share = ndimage.mean(seen_below, lab, np.arange(1, n + 1)) if n else np.zeros(0)
+    free = np.r_[False, share >= cfg.footprint_seen_share][lab]
+    return occ | ~free, (gu, gv)
+
+
+def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfig) -> list[Box] | None:
+    """The boxes of the rectangle cover of a gravity-aligned piece box's footprint (floor frame, its
+    members' points in p_F), or None where the cover does not save enough."""
+    hu, hv = 0.5 * box.size[:2]
+    R2 = box.T[:2, :2]
+    pts = p_F[box.members]
+    uv = (pts[:, :2] - box.T[:2, 3]) @ R2
+    inside = np.all(np.abs(uv) <= [hu + 1e-9, hv + 1e-9], axis=1)
+    if inside.sum() < 3:
+        return None
+    must, (gu, gv) = footprint_grid(box, uv[inside], low, cfg, float(pts[:, 2].min()))
+    if must.all():
+        return None
+    rects = rect_cover(must, cfg.footprint_max_rects)
+    if rects is None:
+        return None
+    rects = merge_rects(rects, must.shape, cfg.footprint_max_parts, 0.0)
+    if len(rects) < 2:
+        return None
+    cover = np.zeros(must.shape, bool)
+    for r in rects:
+        cover[r[0]:r[1], r[2]:r[3]] = True
+    saved = (must.size - cover.sum()) * gu * gv
+    if saved < cfg.corner_cut_gain * must.size * gu * gv or saved * box.size[2] < cfg.corner_cut_min_m3:
+        return None
+    yaw, c, height = yaw_of(box.T), box.T[:3, 3], float(box.size[2])
+    iu = np.clip(np.floor((uv[:, 0] + hu) / gu).astype(int), 0, must.shape[0] - 1)
+    iv = np.clip(np.floor((uv[:, 1] + hv) / gv).astype(int), 0, must.shape[1] - 1)
+    taken = ~inside   # what the box had left out stays out: cover_rest gives it boxes
+    out = []
+    for i0, i1, j0, j1 in rects:
+        mine = ~taken & (iu >= i0) & (iu < i1) & (iv >= j0) & (iv < j1)
+        taken |= mine
+        lo, hi = np.array([-hu + i0 * gu, -hv + j0 * gv]), np.array([-hu + i1 * gu, -hv + j1 * gv])
+        mid = 0.5 * (lo + hi)
+        out.append(Box(yaw_pose(yaw, c + np.r_[R2 @ mid, 0.0]), np.r_[hi - lo, height], box.kind, box.members[mine]))
+    return out
