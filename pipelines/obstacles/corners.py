@@ -129,8 +129,12 @@ def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: 
         cut = None
         if b.kind in ("yaw", "small") and len(b.members) >= cfg.corner_cut_min_points:
             cut = cross_boxes(b, p_F, n_F, cfg) if cross_on else None
-            foot = footprint_boxes(b, p_F, low, cfg) if foot_on else None
-            if foot is not None and (cut is None or footprint_area(foot, b, cfg.grid) < footprint_area(cut, b, cfg.grid)):
-                cut = foot
+            foot = footprint_boxes(b, p_F, low, cfg, n_F) if foot_on else None
+            if foot is not None:
+                # each box more costs the budget a merge: it must save corner_cut_gain of the footprint
+                base = cut if cut is not None else [b]
+                per_box = cfg.corner_cut_gain * float(np.prod(b.size[:2]))
+                if footprint_area(foot, b, cfg.grid) + (len(foot) - len(base)) * per_box < footprint_area(base, b, cfg.grid):
+                    cut = foot
         out += cut if cut is not None else [b]
     return out

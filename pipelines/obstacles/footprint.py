@@ -10,7 +10,8 @@ a machine in its corner, has its free space in the middle of a side, and its box
 - free: the connected regions of the other cells where the cameras saw something lower than the
   piece's bottom (the floor in a U's inside) in at least footprint_seen_share of them (the rest is
   the shadow of the panels). The inside of a box seen from one corner has nothing seen under it: it
-  stays in, like every other region.
+  stays in, like every other region (and were the floor seen there, its faces that border it face
+  away from it: corners.py's test of what lies behind a seen surface).
 The must cells are covered greedily by maximal rectangles (each the largest all-must rectangle of
 the cells still uncovered, grown while a whole row or column of must cells borders it), the
 rectangles merged by least added area down to [obstacles] footprint_max_parts, and the piece is
@@ -132,9 +133,31 @@ def merge_rects(rects: list[list[int]], shape: tuple[int, int], max_parts: int, 
     return R.tolist()
 
 
-def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig, z_bottom: float):
+def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray, half, cell, behind_cos: float) -> bool:
+    """Whether a region (nu, nv) bool of the footprint lies behind the surface that borders it: the
+    side-facing points (uv (m, 2), horizontal normals nrm (m, 2)) in the occupied cells next to it
+    face away from its centre (median cosine below -behind_cos), as a box's faces seen from outside do."""
+    from scipy import ndimage
+
+    rim = ndimage.binary_dilation(region, np.ones((3, 3), bool)) & occ
+    iu = np.clip(np.floor((uv[:, 0] + half[0]) / cell[0]).astype(int), 0, occ.shape[0] - 1)
+    iv = np.clip(np.floor((uv[:, 1] + half[1]) / cell[1]).astype(int), 0, occ.shape[1] - 1)
+    near = rim[iu, iv] & (np.linalg.norm(nrm, axis=1) > 0.7)
+    if near.sum() < 5:
+        return False
+    ci, cj = np.nonzero(region)
+    centre = np.array([-half[0] + (ci.mean() + 0.5) * cell[0], -half[1] + (cj.mean() + 0.5) * cell[1]])
+    d = centre - uv[near]
+    cos = np.einsum("ij,ij->i", nrm[near], d) / np.maximum(np.linalg.norm(nrm[near], axis=1) * np.linalg.norm(d, axis=1), 1e-9)
+    return bool(np.median(cos) < -behind_cos)
+
+
+def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig, z_bottom: float,
+                   nrm: np.ndarray | None = None):
     """(must (nu, nv) bool, cell sizes (gu, gv)) of a piece's footprint in its box frame: uv (m, 2)
-    its points there; the cells are free where the cameras saw lower than z_bottom and no point."""
+    its points there, nrm (m, 2) their normals' horizontal part there (optional); a region of cells
+    without points is free where the cameras saw lower than z_bottom in enough of it, and it is not
+    behind the surface next to it."""
     from scipy import ndimage
 
     hu, hv = 0.5 * box.size[:2]
@@ -152,11 +175,16 @@ def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
     # unseen rest is the shadow of its panels. A box's inside seen from one corner has none seen.
     lab, n = ndimage.label(~occ)
     share = ndimage.mean(seen_below, lab, np.arange(1, n + 1)) if n else np.zeros(0)
-    free = np.r_[False, share >= cfg.footprint_seen_share][lab]
+    free_lab = np.r_[False, share >= cfg.footprint_seen_share]
+    if nrm is not None:
+        for r in np.flatnonzero(free_lab):
+            free_lab[r] = not _behind(lab == r, occ, uv, nrm, (hu, hv), (gu, gv), cfg.corner_behind_cos)
+    free = free_lab[lab]
     return occ | ~free, (gu, gv)
 
 
-def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfig) -> list[Box] | None:
+def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
+                    n_F: np.ndarray | None = None) -> list[Box] | None:
     """The boxes of the rectangle cover of a gravity-aligned piece box's footprint (floor frame, its
     members' points in p_F), or None where the cover does not save enough."""
     hu, hv = 0.5 * box.size[:2]
@@ -166,7 +194,8 @@ def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfi
     inside = np.all(np.abs(uv) <= [hu + 1e-9, hv + 1e-9], axis=1)
     if inside.sum() < 3:
         return None
-    must, (gu, gv) = footprint_grid(box, uv[inside], low, cfg, float(pts[:, 2].min()))
+    nrm = None if n_F is None else (n_F[box.members[inside], :2] @ R2)
+    must, (gu, gv) = footprint_grid(box, uv[inside], low, cfg, float(pts[:, 2].min()), nrm)
     if must.all():
         return None
     rects = rect_cover(must, cfg.footprint_max_rects)

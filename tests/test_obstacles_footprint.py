@@ -1,0 +1,81 @@
+"""An L or a U of thin panels with the floor seen inside becomes a few boxes that leave its open
+inside free (pipelines/obstacles/footprint.py), and still hold every point; a box seen from one
+corner, whose inside floor nobody saw, keeps its inside."""
+import numpy as np
+
+from pipelines.obstacles import MapInput, find_obstacles
+from pipelines.obstacles.budget import covered
+from pipelines.obstacles.footprint import largest_rect, merge_rects, rect_cover
+from scanmap.config import ObstaclesConfig
+
+
+def _panel(rng, lo, hi, normal, n=6000):
+    """Points on the faces of an axis-aligned slab lo..hi (3,), each face's normal pointing out
+    along `normal` or its opposite (both sides seen)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    p = rng.uniform(lo, hi, (n, 3))
+    ax = int(np.argmax(np.abs(normal)))
+    side = rng.uniform(size=n) < 0.5
+    p[:, ax] = np.where(side, lo[ax], hi[ax])
+    nrm = np.zeros((n, 3))
+    nrm[:, ax] = np.where(side, -1.0, 1.0)
+    return p, nrm
+
+
+def _floor(rng, keep, n=40000, half=2.0):
+    p = np.c_[rng.uniform(-half, half, (n, 2)), np.zeros(n)]
+    p = p[keep(p)]
+    return p, np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+
+def _u_guard(rng):
+    """Three 3 cm panels 1 m long, 0.6 m high: x = 0 and x = 1 (along y), y = 1 (along x); open to -y."""
+    return [_panel(rng, [0, 0, 0.03], [0.03, 1, 0.6], [1, 0, 0]),
+            _panel(rng, [0.97, 0, 0.03], [1.0, 1, 0.6], [1, 0, 0]),
+            _panel(rng, [0, 0.97, 0.03], [1.0, 1.0, 0.6], [0, 1, 0])]
+
+
+def _find(parts):
+    p = np.concatenate([a for a, _ in parts])
+    n = np.concatenate([b for _, b in parts])
+    return find_obstacles(MapInput(p, 0.01, normals=n, up=np.array([0.0, 0.0, 1.0])), ObstaclesConfig(walls=False))
+
+
+def test_a_u_guard_leaves_its_open_inside_free():
+    rng = np.random.default_rng(7)
+    guard = _u_guard(rng)
+    # the floor inside the U is seen, but for a shadow of the panel at x = 1 (a strip 20 cm wide)
+    res = _find([_floor(rng, lambda q: ~((q[:, 0] > 0.75) & (q[:, 0] < 0.97) & (q[:, 1] > 0.2) & (q[:, 1] < 0.97)))] + guard)
+    pts = np.concatenate([a for a, _ in guard])
+    assert covered(pts, res.boxes_F, 1e-6).all()                      # every panel point in a box
+    tall = [b for b in res.boxes_F if b.z_range[1] > 0.3]
+    assert 3 <= len(tall) <= 4
+    centre = np.array([[0.4, 0.45, 0.3]])
+    assert not any(b.contains(centre).any() for b in tall)            # the U's inside is free
+    assert sum(b.volume for b in tall) < 0.45 * 1.0 * 1.0 * 0.6
+
+
+def test_a_box_seen_from_one_corner_keeps_its_inside():
+    """Two faces of a 0.8 m box seen from the (-, -) side; the floor round it seen, under it not."""
+    rng = np.random.default_rng(8)
+    faces = [_panel(rng, [0, 0, 0.03], [0.8, 0.0, 0.7], [0, 1, 0]), _panel(rng, [0, 0, 0.03], [0.0, 0.8, 0.7], [1, 0, 0])]
+    for p, nrm in faces:                                              # only the outer sides were seen
+        nrm[:] = -np.abs(nrm)
+    res = _find([_floor(rng, lambda q: ~((q[:, 0] > 0) & (q[:, 0] < 0.8) & (q[:, 1] > 0) & (q[:, 1] < 0.8)))] + faces)
+    tall = [b for b in res.boxes_F if b.z_range[1] > 0.3]
+    assert len(tall) == 1 and tall[0].contains(np.array([[0.7, 0.7, 0.4]])).all()
+
+
+def test_rectangles_of_a_u_and_their_merges():
+    U = np.zeros((10, 12), bool)
+    U[:, :2] = U[:, -2:] = U[-2:, :] = True
+    assert largest_rect(U) == (8, 10, 0, 12, 24)
+    rects = rect_cover(U, 12)
+    cover = np.zeros_like(U)
+    for i0, i1, j0, j1 in rects:
+        cover[i0:i1, j0:j1] = True
+    assert len(rects) == 3 and (cover == U).all()
+    assert rect_cover(np.eye(12, dtype=bool), 5) is None              # ragged: more rectangles than allowed
+    assert len(merge_rects(rects, U.shape, 3, 0.0)) == 3              # every merge would add the inside
+    merged = merge_rects(rects, U.shape, 2, 0.0)    # down to 2: the one that adds the inside, then a free one
+    assert merged == [[0, 10, 0, 12]]
