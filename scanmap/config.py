@@ -443,6 +443,8 @@ class ObstaclesConfig:
     footprint_max_parts: int = 4        # a piece box with the floor seen inside its footprint (an L, a U of panels) becomes at most this many boxes covering its footprint's cells (corners.py's cross first; 0 or 1 = off)
     footprint_max_rects: int = 40       # ... unless the footprint takes more maximal rectangles than this to cover (ragged: not worth it)
     footprint_seen_share: Share = 0.3   # ... a region of its footprint without points is free where the floor was seen in this share of it (the rest: its panels' shadow)
+    snap_grid: NonNeg = 0.0             # m: the final boxes grow outward to a grid of this pitch in the floor frame (fixed in the cell by a reference tracker), so two sessions' boxes coincide (#20; 0 = off)
+    snap_yaw_deg: NonNeg = 1.0          # ... and their yaw is rounded to this step (0 = kept)
 
 
 @dataclass

@@ -35,6 +35,7 @@ from .floor import basis_from_up, find_floor
 from .footprint import LowGrid
 from .margin import box_margin, edge_footprints, inflate
 from .pieces import cluster_boxes
+from .snap import snap_box
 from .walls import find_walls, wall_box
 
 __all__ = ["Box", "MapInput", "ObstacleResult", "find_obstacles", "yaw_pose"]
@@ -122,6 +123,8 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     extra, noise = cover_rest(p_F, idx_above, boxes, cfg)
     extra, margin_max2 = grown(extra)
     boxes, stats = merge_to_budget(boxes + extra, cfg)
+    if cfg.snap_grid > 0:
+        boxes = [snap_box(b, cfg.snap_grid, np.radians(cfg.snap_yaw_deg)) for b in boxes]
 
     labels = np.full(len(points), -1, int)
     labels[floor_in & keep] = -2
