@@ -24,7 +24,7 @@ def test_snapped_boxes_hold_their_box_and_agree_between_sessions():
         assert np.all(sa.size <= size + 2 * 0.02 + 2 * np.sin(np.radians(0.5)) * size.max() + 1e-9)   # a pitch, a half step of yaw
         assert abs(np.degrees(yaw_of(sa.T)) / 1.0 - round(np.degrees(yaw_of(sa.T)))) < 1e-6
         same += np.allclose(sa.corners(), sb.corners(), atol=1e-9)
-    assert same >= 0.4 * 200        # most pairs coincide exactly (before: none)
+    assert same >= 0.6 * 200        # most pairs coincide exactly (153 of 200; before: none)
 
 
 def test_a_box_on_the_grid_stays_and_an_oriented_one_is_left_alone():
