@@ -34,10 +34,11 @@ class LowGrid:
     def __init__(self, p_F: np.ndarray, cell: float):
         ij = np.floor(p_F[:, :2] / cell).astype(np.int64)
         keys = cell_keys(np.c_[ij, np.zeros(len(ij), np.int64)])
-        order = np.lexsort((p_F[:, 2], keys))
+        order = np.argsort(keys, kind="stable")
         k = keys[order]
-        first = np.r_[True, k[1:] != k[:-1]]
-        self.keys, self.low, self.cell = k[first], p_F[order[first], 2], cell
+        first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]]) if len(k) else np.zeros(0, np.int64)
+        self.keys, self.cell = k[first], cell
+        self.low = np.minimum.reduceat(p_F[order, 2], first) if len(k) else np.zeros(0)
 
     def lowest(self, xy: np.ndarray) -> np.ndarray:
         """(m,) lowest height seen in the cell of each position xy (m, 2) (inf where nothing)."""
@@ -101,8 +102,10 @@ def rect_cover(must: np.ndarray, max_rects: int) -> list[list[int]] | None:
     while todo.any():
         if len(rects) >= max_rects:
             return None
-        i0, i1, j0, j1, _ = largest_rect(todo)
-        r = _grow([i0, i1, j0, j1], must)
+        rows, cols = np.flatnonzero(todo.any(axis=1)), np.flatnonzero(todo.any(axis=0))
+        a, c = rows[0], cols[0]                 # on the bounding box of what is left: slivers are cheap
+        i0, i1, j0, j1, _ = largest_rect(todo[a:rows[-1] + 1, c:cols[-1] + 1])
+        r = _grow([i0 + a, i1 + a, j0 + c, j1 + c], must)
         todo[r[0]:r[1], r[2]:r[3]] = False
         rects.append(r)
     return rects
@@ -196,7 +199,9 @@ def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfi
         return None
     nrm = None if n_F is None else (n_F[box.members[inside], :2] @ R2)
     must, (gu, gv) = footprint_grid(box, uv[inside], low, cfg, float(pts[:, 2].min()), nrm)
-    if must.all():
+    free_area = (must.size - must.sum()) * gu * gv
+    # what the cover can save at most: the free cells (and it must save this much, below)
+    if free_area < cfg.corner_cut_gain * must.size * gu * gv or free_area * box.size[2] < cfg.corner_cut_min_m3:
         return None
     rects = rect_cover(must, cfg.footprint_max_rects)
     if rects is None:
