@@ -79,3 +79,20 @@ def test_rectangles_of_a_u_and_their_merges():
     assert len(merge_rects(rects, U.shape, 3, 0.0)) == 3              # every merge would add the inside
     merged = merge_rects(rects, U.shape, 2, 0.0)    # down to 2: the one that adds the inside, then a free one
     assert merged == [[0, 10, 0, 12]]
+
+
+def test_a_large_u_is_cut_on_coarser_cells():
+    """A 10 m U (500 x 500 cells of 2 cm): the cover runs on at most footprint._MAX_CELLS cells a side."""
+    from pipelines.obstacles.boxes import Box, yaw_pose
+    from pipelines.obstacles.footprint import LowGrid, footprint_boxes
+
+    rng = np.random.default_rng(1)
+    n = 20000
+    walls = np.r_[np.c_[rng.uniform(0, 10, n), rng.uniform(0, 0.05, n), rng.uniform(0.05, 1, n)],
+                  np.c_[rng.uniform(0, 0.05, n), rng.uniform(0, 10, n), rng.uniform(0.05, 1, n)],
+                  np.c_[rng.uniform(9.95, 10, n), rng.uniform(0, 10, n), rng.uniform(0.05, 1, n)]]
+    p = np.r_[walls, np.c_[rng.uniform(0, 10, (4 * n, 2)), np.zeros(4 * n)]]
+    box = Box(yaw_pose(0.0, np.array([5.0, 5.0, 0.525])), np.array([10.0, 10.0, 0.95]), "yaw", np.arange(len(walls)))
+    out = footprint_boxes(box, p, LowGrid(p, 0.02), ObstaclesConfig())
+    assert len(out) == 3 and covered(walls, out, 1e-6).all()
+    assert sum(b.volume for b in out) < 0.1 * box.volume

@@ -26,6 +26,8 @@ from scanmap.config import ObstaclesConfig
 from .boxes import Box, yaw_of, yaw_pose
 from .pieces import cell_keys
 
+_MAX_CELLS = 96      # footprint cells along a piece's longer side at most
+
 
 class LowGrid:
     """The lowest height seen (floor frame) per horizontal cell of size `cell`, over all map points
@@ -164,7 +166,9 @@ def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
     from scipy import ndimage
 
     hu, hv = 0.5 * box.size[:2]
-    nu, nv = max(1, int(np.ceil(2 * hu / cfg.grid))), max(1, int(np.ceil(2 * hv / cfg.grid)))
+    # largest_rect holds (nu, nu, nv) cells: a large piece gets coarser cells, not gigabytes
+    cell = max(cfg.grid, 2 * max(hu, hv) / _MAX_CELLS)
+    nu, nv = max(1, int(np.ceil(2 * hu / cell))), max(1, int(np.ceil(2 * hv / cell)))
     H, _, _ = np.histogram2d(uv[:, 0], uv[:, 1], bins=[nu, nv], range=[[-hu, hu], [-hv, hv]])
     occ = H > 0
     pad = np.pad(occ, 1)
