@@ -91,7 +91,8 @@ def test_a_large_u_is_cut_on_coarser_cells():
     walls = np.r_[np.c_[rng.uniform(0, 10, n), rng.uniform(0, 0.05, n), rng.uniform(0.05, 1, n)],
                   np.c_[rng.uniform(0, 0.05, n), rng.uniform(0, 10, n), rng.uniform(0.05, 1, n)],
                   np.c_[rng.uniform(9.95, 10, n), rng.uniform(0, 10, n), rng.uniform(0.05, 1, n)]]
-    p = np.r_[walls, np.c_[rng.uniform(0, 10, (4 * n, 2)), np.zeros(4 * n)]]
+    fx, fy = np.meshgrid(np.arange(0.01, 10, 0.02), np.arange(0.01, 10, 0.02))      # a voxel map's floor
+    p = np.r_[walls, np.c_[fx.ravel(), fy.ravel(), np.zeros(fx.size)]]
     box = Box(yaw_pose(0.0, np.array([5.0, 5.0, 0.525])), np.array([10.0, 10.0, 0.95]), "yaw", np.arange(len(walls)))
     out = footprint_boxes(box, p, LowGrid(p, 0.02), ObstaclesConfig())
     assert len(out) == 3 and covered(walls, out, 1e-6).all()
