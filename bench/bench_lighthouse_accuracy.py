@@ -7,7 +7,12 @@ writes), `gyro_x` the gyro range factor it found, `smooth_rms` / `light_rms` the
 cycle under the fused / light-only poses, all angles counted as for `ref_rms` (`rms_mrad` is the solver's own,
 after its outlier rejection). Frame alignment: none is fitted; the solver uses the base-station poses the recording
 itself gives (previous_LH<ch> / LH_POSE lines, the frame its references are in) and reports the
-device's head frame, the frame libsurvive reports. Poses count once settled: from 1 s after the
+device's head frame, the frame libsurvive reports (libsurvive solves in the IMU frame and writes
+head2world = imu2world * head2imu, src/poser.c). Time base: libsurvive stamps a pose with the host time of
+the data line that triggered it (a few ms after the device took the data); the solved poses carry the
+device's time, so the reference is put on the device's clock too (`replay.reference_device_times`;
+`--line-time` compares with the line times as written). `lag_ms`: how far the reference trails the
+light-only poses where they move faster than 0.3 m/s (`replay.reference_lag`). Poses count once settled: from 1 s after the
 first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
 residual of the solved poses, `ref_rms` that of the same angles under the reference poses.
 """
@@ -23,8 +28,9 @@ from devices.lighthouse.basestation import load_basestations
 from devices.lighthouse.offline import _rec_imu
 from devices.lighthouse.rec import read_rec
 from devices.lighthouse.smooth import smooth_poses
-from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, reference_residuals,
-                                       solve_recording_device, stations_for_recording)
+from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, reference_device_times,
+                                       reference_lag, reference_residuals, solve_recording_device,
+                                       stations_for_recording)
 
 CASES = [("haagh-tracking.rec.gz", "EXTERNAL_POSE"), ("lh1_test_cal.rec.gz", "POSE"),
          ("lh2_test_cal.rec.gz", "POSE"), ("index-yank-up-down.rec.gz", "POSE")]
@@ -34,10 +40,12 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="/work/shared/data/lighthouse")
     ap.add_argument("--settle", type=float, default=1.0)
+    ap.add_argument("--line-time", action="store_true", help="compare with the reference's line times as written")
     a = ap.parse_args()
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
           f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
-          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s} {'light_rms':>9s}")
+          f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s} {'light_rms':>9s}"
+          f" {'lag_ms':>6s}")
     for name, ref in CASES:
         f = Path(a.data) / name
         rec = read_rec(f)
@@ -48,6 +56,8 @@ def main() -> int:
             t_ref, T_ref = d.poses(ref)
             if len(t_ref) < 2:
                 continue
+            if not a.line_time:
+                t_ref = reference_device_times(d, t_ref)
             obj, sol = solve_recording_device(rec, dev, stations)
             # settle: from the first reference sample (libsurvive's own start-up) plus settle time
             keep = sol.t >= t_ref[0]
@@ -61,7 +71,7 @@ def main() -> int:
             meas = measurements_from_recording(rec, dev, stations)
             cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
             _, ref_rms = reference_residuals(obj, stations, meas, t_ref, T_ref, cyc)
-            smooth = ""
+            smooth, lag = "", reference_lag(sol_v, t_ref, T_ref) * 1e3
             if cs is not None:
                 u = sm.used
                 _, sm_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_world_obj[u], cyc)
@@ -70,7 +80,7 @@ def main() -> int:
                           f" {np.nanmedian(sm_rms) * 1e3:10.3f} {np.nanmedian(li_rms) * 1e3:9.3f}")
             print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
                   f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
-                  f"{sol.valid.mean():6.1%}" + smooth)
+                  f"{sol.valid.mean():6.1%}" + smooth + f" {lag:6.1f}")
         print(f"   base-station poses: {src}")
     return 0
 

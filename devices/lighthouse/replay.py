@@ -9,7 +9,7 @@ from scanmap.errors import ScanmapError
 
 from .basestation import BaseStation
 from .model import TrackedObject, object_from_config
-from .rec import Recording
+from .rec import RecDevice, Recording
 from .solver import PoseSolution, SolverConfig, solve_measurements
 
 
@@ -178,6 +178,66 @@ def solve_recording_device(rec: Recording, device: str, stations: list[BaseStati
     return obj, solve_measurements(obj, stations, t, lh, s, ax, ang, cfg)
 
 
+def _unique_times(t_ref: np.ndarray, T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The last reference sample of each time (libsurvive repeats time stamps, several lines a batch), in time order."""
+    t_ref = np.asarray(t_ref, float)
+    _, last = np.unique(t_ref[::-1], return_index=True)
+    keep = len(t_ref) - 1 - last
+    keep = keep[np.argsort(t_ref[keep], kind="stable")]
+    return t_ref[keep], np.asarray(T_ref)[keep]
+
+
+def reference_device_times(dev: RecDevice, t_ref: np.ndarray) -> np.ndarray:
+    """(n,) the times of a device's reference poses (line times `t_ref`) on the device's own clock.
+
+    libsurvive writes a pose right after the data line (sync, sweep, angle or IMU sample) whose
+    arrival triggered it, with that line's host time, i.e. a few ms (USB, batching) after the device
+    took the data. Solved poses carry the device's time of their light (`device_to_host_time`), so
+    a comparison puts the reference on that clock too: each sample takes the device time of the data
+    line at its host time (the latest if several). Samples at no data line's time keep theirs.
+    """
+    from .imu import device_to_host_time
+    t_ref = np.asarray(t_ref, float)
+    line, dev_t = [], []
+    for op in ("Y", "B", "A", "i"):
+        tab = dev.table(op)
+        if len(tab["t"]) > 1 and "timecode" in tab:
+            line.append(tab["t"])
+            dev_t.append(device_to_host_time(tab["timecode"], tab["t"]))
+    if not line:
+        return t_ref.copy()
+    line, dev_t = np.concatenate(line), np.concatenate(dev_t)
+    o = np.lexsort((dev_t, line))
+    line, dev_t = line[o], dev_t[o]
+    j = np.searchsorted(line, t_ref, side="right") - 1
+    jc = np.maximum(j, 0)
+    same = (j >= 0) & (np.abs(line[jc] - t_ref) < 2e-6)      # the recording's times have 1 us steps
+    return np.where(same, dev_t[jc], t_ref)
+
+
+def reference_lag(sol: PoseSolution, t_ref: np.ndarray, T_ref: np.ndarray, min_speed: float = 0.3,
+                  min_samples: int = 10) -> float:
+    """Median time (s) by which the reference trails the solved poses where they move faster than `min_speed` m/s.
+
+    From the reference's position error along the solved velocity (error / speed); NaN with fewer than
+    `min_samples` such poses. A filter lag or a late time stamp shows as a positive value at every speed.
+    """
+    from scanmap.geometry import interpolate_poses
+    t_ref, T_ref = _unique_times(t_ref, T_ref)
+    v = np.flatnonzero(sol.valid)
+    v = v[(sol.t[v] > t_ref[0]) & (sol.t[v] < t_ref[-1])] if len(t_ref) > 1 else v[:0]
+    if len(v) < 3:
+        return float("nan")
+    t, p = sol.t[v], sol.T_world_obj[v][:, :3, 3]
+    vel = np.gradient(p, t, axis=0)
+    speed = np.linalg.norm(vel, axis=1)
+    fast = speed > min_speed
+    if fast.sum() < min_samples:
+        return float("nan")
+    d = interpolate_poses(t_ref, T_ref, t[fast])[:, :3, 3] - p[fast]
+    return float(-np.median(np.sum(d * vel[fast], axis=1) / speed[fast] ** 2))
+
+
 @dataclass
 class Comparison:
     n: int
@@ -197,11 +257,7 @@ def compare_to_reference(sol: PoseSolution, t_ref: np.ndarray, T_ref: np.ndarray
     samples less than `max_gap` apart, are left out.
     """
     from scanmap.geometry import interpolate_poses, pose_error
-    # references repeat time stamps (several lines a batch): keep the last sample of each time
-    t_ref = np.asarray(t_ref, float)
-    _, last = np.unique(t_ref[::-1], return_index=True)
-    keep = np.sort(len(t_ref) - 1 - last)
-    t_ref, T_ref = t_ref[keep], np.asarray(T_ref)[keep]
+    t_ref, T_ref = _unique_times(t_ref, T_ref)
     v = np.flatnonzero(sol.valid)
     if len(v) == 0 or len(t_ref) < 2:
         return Comparison(0, np.nan, np.nan, np.nan, np.nan, settle_s, np.nan)
@@ -234,9 +290,7 @@ def reference_residuals(obj: TrackedObject, stations: list[BaseStation], meas, t
     from .solver import CycleProblem, CycleSolver, cycle_bounds
     cs = CycleSolver(obj, stations, SolverConfig(cycle_s=cycle_s))
     t, lh, s, ax, ang = cs.filter(*meas)
-    _, last = np.unique(np.asarray(t_ref)[::-1], return_index=True)
-    k = np.sort(len(t_ref) - 1 - last)
-    t_ref, T_ref = np.asarray(t_ref)[k], np.asarray(T_ref)[k]
+    t_ref, T_ref = _unique_times(t_ref, T_ref)
     starts = cycle_bounds(t, cycle_s)
     ends = np.r_[starts[1:], len(t)]
     tc = np.array([np.median(t[a:b]) for a, b in zip(starts, ends)])
