@@ -1,0 +1,84 @@
+"""What the recordings' libsurvive references are made of: their time base and their offset on still objects.
+
+Real recordings from ../shared/data/lighthouse (libsurvive's own regression data).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from devices.lighthouse.basestation import load_basestations
+from devices.lighthouse.imu import device_to_host_time
+from devices.lighthouse.model import pose_frame
+from devices.lighthouse.rec import read_rec
+from devices.lighthouse.replay import (compare_to_reference, reference_device_times, solve_recording_device,
+                                       stations_for_recording)
+from scanmap.geometry import interpolate_poses, invert
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "lighthouse"
+if not DATA.exists():
+    DATA = Path("/work/shared/data/lighthouse")
+G = 9.80665
+
+
+def _rec(name: str):
+    f = DATA / name
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    return read_rec(f)
+
+
+def test_reference_samples_take_the_device_time_of_their_trigger_line():
+    rec = _rec("haagh-tracking.rec.gz")
+    d = rec.devices["KN1"]
+    t_ref, _ = d.poses("EXTERNAL_POSE")
+    t_dev = reference_device_times(d, t_ref)
+    # every sample follows a data line at its host time, which the device took a few ms before
+    late = t_ref - t_dev
+    assert np.all(late >= 0) and np.all(late < 0.03)
+    assert 0.002 < np.median(late) < 0.008
+    assert np.count_nonzero(late > 0) > 0.95 * len(late)
+    # a time no data line has is kept
+    assert reference_device_times(d, np.array([1234.5]))[0] == 1234.5
+
+
+def _accel_in_pose_frame(cfg: dict, raw: np.ndarray) -> np.ndarray:
+    """(n,3) specific force in g in the head frame; controller scale 2/8192 g per count (IMU_SCALES mode 0)."""
+    imu = cfg.get("imu", {})
+    a = raw * (2 / 8192) * np.asarray(imu.get("acc_scale", [1, 1, 1]), float) - np.asarray(imu.get("acc_bias", [0, 0, 0]), float) * 1e-3
+    R_head_imu = (invert(pose_frame(cfg, "head")) @ pose_frame(cfg, "imu"))[:3, :3]
+    return a @ R_head_imu.T
+
+
+def test_still_reference_is_pulled_along_the_accelerometer_residual():
+    """lh2: the object lies still; libsurvive's POSE (use-imu, use-kalman) sits 3.3 mm from the light's pose, along
+    the accelerometer's residual (what is left of the measured specific force after gravity, 0.17 m/s^2 here),
+    with a gain of about 0.02 s^2 (lh1's HMD and T20 give 0.022 and 0.020). The light-only poses use no
+    accelerometer, so the offset is the reference's."""
+    rec = _rec("lh2_test_cal.rec.gz")
+    f = DATA / "lh2_test_cal.rec.gz"
+    stations, _ = stations_for_recording(rec, load_basestations(str(f) + ".json"))
+    d = rec.devices["T20"]
+    t_ref, T_ref = d.poses("POSE")
+    _, sol = solve_recording_device(rec, "T20", stations)
+    c = compare_to_reference(sol.select(sol.t >= t_ref[0]), t_ref, T_ref)
+    assert 2.5 < c.median_mm < 4.5
+    v = np.flatnonzero(sol.valid)
+    v = v[(sol.t[v] > t_ref[0] + 1.0) & (sol.t[v] < t_ref[-1])]
+    tab = d.table("i")
+    t_imu = device_to_host_time(tab["timecode"], tab["t"])
+    a_head = _accel_in_pose_frame(d.config, np.stack([tab["ax"], tab["ay"], tab["az"]], 1))
+    a_i = np.stack([np.interp(sol.t[v], t_imu, a_head[:, k]) for k in range(3)], 1)
+    T = sol.T_world_obj[v]
+    a_res = np.median((np.einsum("nij,nj->ni", T[:, :3, :3], a_i) - [0, 0, 1]) * G, axis=0)
+    # the still object's world frame has z up (libsurvive's calibration levels it with the accelerometer)
+    assert 0.1 < np.linalg.norm(a_res) < 0.3
+    off = np.median(interpolate_poses(t_ref, T_ref, sol.t[v])[:, :3, 3] - T[:, :3, 3], axis=0)
+    cos = off @ a_res / np.linalg.norm(off) / np.linalg.norm(a_res)
+    gain = off @ a_res / (a_res @ a_res)
+    assert cos > 0.95
+    assert 0.012 < gain < 0.03
+    # without the part along it, the reference would sit ~1 mm from the light's pose
+    assert np.linalg.norm(off - gain * a_res) < 1.5e-3
