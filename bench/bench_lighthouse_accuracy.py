@@ -36,11 +36,70 @@ CASES = [("haagh-tracking.rec.gz", "EXTERNAL_POSE"), ("lh1_test_cal.rec.gz", "PO
          ("lh2_test_cal.rec.gz", "POSE"), ("index-yank-up-down.rec.gz", "POSE")]
 
 
+SPEED_BINS_MPS = (0.0, 0.05, 0.2, 0.5, 1.0, 2.0, np.inf)
+
+
+def _by_speed(sol, T_world_obj: np.ndarray, t_ref: np.ndarray, T_ref: np.ndarray, settle_s: float) -> list[str]:
+    """Lines of the agreement binned by the solved poses' own speed (m/s): a lag shows as error growing with it."""
+    from scanmap.geometry import interpolate_poses, pose_error
+    o = np.argsort(t_ref, kind="stable")
+    t_ref, T_ref = t_ref[o], T_ref[o]
+    v = np.flatnonzero(sol.valid)
+    v = v[(sol.t[v] >= sol.t[v[0]] + settle_s) & (sol.t[v] > t_ref[0]) & (sol.t[v] < t_ref[-1])] if len(v) else v
+    if len(v) < 3:
+        return []
+    t, T = sol.t[v], T_world_obj[v]
+    speed = np.linalg.norm(np.gradient(T[:, :3, 3], t, axis=0), axis=1)
+    dist, _ = pose_error(interpolate_poses(t_ref, T_ref, t), T)
+    out = []
+    for lo, hi in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:]):
+        m = (speed >= lo) & (speed < hi)
+        if m.any():
+            out.append(f"      speed {lo:4.2f}-{hi:4.2f} m/s: n {m.sum():4d}  median {np.median(dist[m]) * 1e3:7.2f} mm"
+                       f"  p95 {np.percentile(dist[m], 95) * 1e3:7.2f} mm")
+    return out
+
+
+def _device(rec, dev: str, d, ref: str, stations, a) -> tuple[str, list[str]] | None:
+    """The bench's line for one device (None: no reference or no light) and its by-speed lines."""
+    t_ref, T_ref = d.poses(ref)
+    if len(t_ref) < 2:
+        return None
+    if not a.line_time:
+        t_ref = reference_device_times(d, t_ref)
+    obj, sol = solve_recording_device(rec, dev, stations)
+    # settle: from the first reference sample (libsurvive's own start-up) plus settle time
+    keep = sol.t >= t_ref.min()
+    sol_v = sol.select(keep)
+    c = compare_to_reference(sol_v, t_ref, T_ref, settle_s=a.settle)
+    imu = _rec_imu(d, "head")
+    sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
+    cs = compare_to_reference(replace(sol_v, T_world_obj=sm.T_world_obj), t_ref, T_ref, settle_s=a.settle) \
+        if sm is not None else None
+    # the same light data under the reference poses: large where the reference is off
+    meas = measurements_from_recording(rec, dev, stations)
+    cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
+    _, ref_rms = reference_residuals(obj, stations, meas, t_ref, T_ref, cyc)
+    smooth, lag = "", reference_lag(sol_v, t_ref, T_ref) * 1e3
+    if cs is not None:
+        u = sm.used
+        _, sm_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_world_obj[u], cyc)
+        _, li_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_light[u], cyc)
+        smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
+                  f" {np.nanmedian(sm_rms) * 1e3:10.3f} {np.nanmedian(li_rms) * 1e3:9.3f}")
+    bins = _by_speed(sol_v, sm.T_world_obj if sm is not None else sol_v.T_world_obj, t_ref, T_ref, a.settle) \
+        if a.by_speed else []
+    return (f"{rec.path.name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
+            f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
+            f"{sol.valid.mean():6.1%}" + smooth + f" {lag:6.1f}"), bins
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="/work/shared/data/lighthouse")
     ap.add_argument("--settle", type=float, default=1.0)
     ap.add_argument("--line-time", action="store_true", help="compare with the reference's line times as written")
+    ap.add_argument("--by-speed", action="store_true", help="also the fused agreement binned by speed")
     a = ap.parse_args()
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
           f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
@@ -53,34 +112,11 @@ def main() -> int:
         for dev, d in sorted(rec.devices.items()):
             if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
                 continue
-            t_ref, T_ref = d.poses(ref)
-            if len(t_ref) < 2:
-                continue
-            if not a.line_time:
-                t_ref = reference_device_times(d, t_ref)
-            obj, sol = solve_recording_device(rec, dev, stations)
-            # settle: from the first reference sample (libsurvive's own start-up) plus settle time
-            keep = sol.t >= t_ref[0]
-            sol_v = sol.select(keep)
-            c = compare_to_reference(sol_v, t_ref, T_ref, settle_s=a.settle)
-            imu = _rec_imu(d, "head")
-            sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
-            cs = compare_to_reference(replace(sol_v, T_world_obj=sm.T_world_obj), t_ref, T_ref, settle_s=a.settle) \
-                if sm is not None else None
-            # the same light data under the reference poses: large where the reference is off
-            meas = measurements_from_recording(rec, dev, stations)
-            cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
-            _, ref_rms = reference_residuals(obj, stations, meas, t_ref, T_ref, cyc)
-            smooth, lag = "", reference_lag(sol_v, t_ref, T_ref) * 1e3
-            if cs is not None:
-                u = sm.used
-                _, sm_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_world_obj[u], cyc)
-                _, li_rms = reference_residuals(obj, stations, meas, sol_v.t[u], sm.T_light[u], cyc)
-                smooth = (f" {cs.median_mm:10.2f} {cs.p95_mm:10.2f} {cs.median_deg:10.2f} {sm.gyro_factor:6.3g}"
-                          f" {np.nanmedian(sm_rms) * 1e3:10.3f} {np.nanmedian(li_rms) * 1e3:9.3f}")
-            print(f"{name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
-                  f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
-                  f"{sol.valid.mean():6.1%}" + smooth + f" {lag:6.1f}")
+            row = _device(rec, dev, d, ref, stations, a)
+            if row is not None:
+                print(row[0])
+                for line in row[1]:
+                    print(line)
         print(f"   base-station poses: {src}")
     return 0
 
