@@ -82,3 +82,23 @@ def test_still_reference_is_pulled_along_the_accelerometer_residual():
     assert 0.012 < gain < 0.03
     # without the part along it, the reference would sit ~1 mm from the light's pose
     assert np.linalg.norm(off - gain * a_res) < 1.5e-3
+
+
+def test_gyro_range_from_the_reported_mode_else_the_device_class():
+    from devices.lighthouse.imu import gyro_lsb_rad
+    deg = lambda lsb: np.degrees(lsb) * 32768
+    assert deg(gyro_lsb_rad({"device_class": "controller"}, 1)) == pytest.approx(500)
+    assert deg(gyro_lsb_rad({"device_class": "hmd"}, 3)) == pytest.approx(2000)
+    assert deg(gyro_lsb_rad({"device_class": "hmd"})) == pytest.approx(500)
+    for bad in (None, float("nan"), 7, -1, "x", 1e300):
+        assert deg(gyro_lsb_rad({"device_class": "controller"}, bad)) == pytest.approx(2000)
+    # lh1's HMD (no IMU_SCALES line): libsurvive's own calibrated gyro (`I` lines) is the raw counts at 500 deg/s
+    rec = _rec("lh1_test_cal.rec.gz")
+    d = rec.devices["HMD"]
+    raw, cal = d.table("i"), d.table("I")
+    n = min(len(raw["t"]), len(cal["t"]))
+    g = np.stack([raw["gx"], raw["gy"], raw["gz"]], 1)[:n]
+    G = np.stack([cal["gx"], cal["gy"], cal["gz"]], 1)[:n]
+    m = np.abs(g) > 20
+    assert m.sum() > 100
+    assert np.median(G[m] / g[m]) == pytest.approx(gyro_lsb_rad(d.config), rel=0.01)

@@ -102,11 +102,14 @@ def test_a_cycle_the_gyro_contradicts_is_not_followed():
 
 @pytest.mark.skipif(not (LH / "index-yank-up-down.rec.gz").exists(), reason="shared lighthouse data missing")
 def test_index_yank_gyro_range_and_saturation_real():
-    """index-yank's Index HMD: its gyro reads 4x (500 deg/s range), and saturates in the yanks."""
+    """index-yank's Index HMD: its gyro is on the 500 deg/s range (an HMD's, no IMU_SCALES line), which the
+    light confirms (read at 2000 deg/s it turns 4x too fast), and saturates in the yanks."""
     from devices.lighthouse.offline import solve_file
     res = solve_file(LH / "index-yank-up-down.rec.gz")
     d = res.devices[0]
-    assert d.smoothed is not None and d.smoothed.gyro_factor == 0.25
+    assert d.smoothed is not None and d.smoothed.gyro_factor == 1.0
+    light = replace(d.sol, T_world_obj=d.smoothed.T_light)
+    assert smooth_poses(light, d.imu[0], 4 * d.imu[1], saturated=d.imu_saturated).gyro_factor == 0.25
     assert d.imu_saturated.sum() > 20
     # the fusion moves the light's orientations by about their own noise, not by the yanks' turns
     assert np.median(d.smoothed.moved_deg[d.smoothed.used]) < 2.0

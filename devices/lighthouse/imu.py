@@ -4,8 +4,10 @@ Between two valid light poses the orientation is the last light orientation rota
 integrated body-frame gyro; the position is held (or, optionally, extrapolated with the velocity
 of the last two light poses: on the shared recordings that adds more noise than it removes).
 Every new light pose resets both, so no drift accumulates beyond one sweep cycle.
-Gyro scale: 2000 deg/s full scale over int16 (checked against the calibrated `I` lines of
-lh1_test_cal.rec.gz); gyro bias from the device config `imu.gyro_bias` (rad/s).
+Gyro scale: the range the device reports (`IMU_SCALES`, 250 * 2^mode deg/s full scale over int16),
+else its class's default (an HMD's 500 deg/s, other devices' 2000 deg/s: libsurvive's config loader;
+lh1_test_cal.rec.gz's calibrated `I` lines give 500 for its HMD); gyro bias from the device config
+`imu.gyro_bias` (rad/s).
 """
 from __future__ import annotations
 
@@ -13,17 +15,40 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .model import TrackedObject, pose_frame
-from .reports import GYRO_LSB_RAD
 from .solver import PoseSolution
 
 TICK_HZ = 48e6
 
 
-def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head") -> np.ndarray:
-    """Raw int16 gyro counts (n,3) in the IMU frame -> rad/s (n,3) in the object's pose frame."""
+GYRO_RANGE_DEG_S = (250.0, 500.0, 1000.0, 2000.0)     # by the device's gyro range mode (IMU_SCALES)
+
+
+def gyro_lsb_rad(cfg: dict, gyro_mode=None) -> float:
+    """rad/s per raw gyro count: from the range mode the device reports (0..3), else its class's default.
+
+    Devices report their range (feature report 0x01; a `.rec` keeps it as `IMU_SCALES g a`): haagh's Index
+    HMD reads mode 1 (500 deg/s), its controllers mode 3. Without it, libsurvive's defaults by the config's
+    `device_class`: "hmd" 500 deg/s (the Index's and the Vive's HMD), anything else 2000 deg/s.
+    """
+    try:
+        mode = int(gyro_mode) if gyro_mode is not None else -1
+    except (TypeError, ValueError, OverflowError):      # NaN, garbage: fall back to the class
+        mode = -1
+    if 0 <= mode < len(GYRO_RANGE_DEG_S):
+        deg = GYRO_RANGE_DEG_S[mode]
+    else:
+        deg = 500.0 if str(cfg.get("device_class", "")).lower() == "hmd" else 2000.0
+    return float(np.radians(deg) / 32768.0)
+
+
+def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head", gyro_mode=None) -> np.ndarray:
+    """Raw int16 gyro counts (n,3) in the IMU frame -> rad/s (n,3) in the object's pose frame.
+
+    `gyro_mode`: the device's reported range mode (see `gyro_lsb_rad`), None if unknown.
+    """
     from scanmap.geometry import invert
     bias = np.asarray(cfg.get("imu", {}).get("gyro_bias", [0, 0, 0]), float)
-    w_imu = np.asarray(gyro_raw, float) * GYRO_LSB_RAD - bias
+    w_imu = np.asarray(gyro_raw, float) * gyro_lsb_rad(cfg, gyro_mode) - bias
     R = (invert(pose_frame(cfg, frame)) @ pose_frame(cfg, "imu"))[:3, :3]
     return w_imu @ R.T
 

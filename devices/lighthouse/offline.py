@@ -102,7 +102,9 @@ def _rec_imu(d, frame: str):
         return None
     t = device_to_host_time(imu["timecode"], imu["t"])
     raw = np.stack([imu["gx"], imu["gy"], imu["gz"]], 1)
-    return t, gyro_in_pose_frame(d.config, raw, frame), gyro_saturated(raw)
+    modes = d.table("IMU_SCALES")["gyro_scale_mode"]
+    mode = modes[-1] if len(modes) else None
+    return t, gyro_in_pose_frame(d.config, raw, frame, mode), gyro_saturated(raw)
 
 
 def _stream_imu(st, frame: str):
