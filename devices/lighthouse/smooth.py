@@ -16,7 +16,8 @@ The position of each cycle then moves by its fit's conditional shift Sigma_tr Si
 the translation that best explains the same angles under the new orientation (first order), so the
 well-fixed sensor centroid stays where the light put it.
 
-The gyro's range mode is found from the light (`gyro_range_factor`). Where light and gyro still
+The gyro comes scaled for the range its device reports (imu.gyro_lsb_rad); the light checks it
+(`gyro_range_factor`) and rescales a gyro read at another range. Where light and gyro still
 disagree after the fusion (the corrections, or the gyro links' residuals, far above their sigmas:
 a gyro in the wrong frame, at the wrong scale, on another clock), the fusion is refused and the
 light-only poses are kept, with the reason in `Smoothed.refused`.
@@ -99,8 +100,8 @@ def gyro_range_factor(R_light: Rotation, dR: Rotation, link: np.ndarray, min_deg
                       min_links: int = 10) -> float:
     """The power of two (1/8 .. 2) that turns the gyro's rotation between linked cycles into the light's.
 
-    The raw rate is scaled for a 2000 deg/s range; an IMU set to 250/500/1000 deg/s reads 8/4/2 times
-    too fast (index-yank's Index HMD: a factor of 0.247 between light and gyro, i.e. 500 deg/s). The
+    A gyro scaled for a 2000 deg/s range that is set to 250/500/1000 deg/s reads 8/4/2 times too fast
+    (index-yank's Index HMD read at 2000: a factor of 0.247 between light and gyro, i.e. 500 deg/s). The
     range modes are powers of two apart, so the median ratio of the rotation angles over links that
     turn by more than `min_deg` is rounded to one. 1 where the object hardly turns.
     """
