@@ -19,6 +19,12 @@ Figures (one run, ratios from the same run):
 - `speedup_vs_in_process`: one process running the sessions one after the other through the same task
   function with the batch's own one-thread share (OMP/BLAS/OpenCV at 1, no stitching thread): the
   batch's parallel efficiency, the same work and the same floats.
+The machine's own ceiling is measured in the same run, before and after the batches
+(`machine_parallel_throughput`): a pure-Python loop alone, then one copy per worker at once; the
+ratio (copies x time alone / time of all at once) is what this VM gives two independent CPU-bound
+processes at that moment. On a VM whose vCPUs share a host core it is well below 2, and no batch can
+beat it; `efficiency_vs_in_process` is the speed-up over the
+one-thread in-process run divided by that ceiling (mean of before and after).
 Sessions are simulated first (30 frames like data_samples/sample, seeds 101-108; not timed). The
 machine's load average (1 min) is printed at the start and end of every run.
 
@@ -49,6 +55,22 @@ _SEQUENTIAL = (
     "jobs = batch.plan_jobs(sys.argv[3:], sys.argv[2])\n"
     "print(json.dumps([batch.run_job(work, j) for j in jobs], default=float))\n"
 )
+
+
+_SPIN = "import time\nt = time.process_time()\nsum(i * i for i in range(12_000_000))\nprint(time.process_time() - t)"
+
+
+def _ceiling(copies: int) -> dict:
+    """The VM's throughput for ``copies`` independent CPU-bound processes, against one alone."""
+    def run(k: int) -> float:
+        t = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-c", _SPIN], stdout=subprocess.PIPE) for _ in range(k)]
+        for p in procs:
+            p.communicate()
+        return time.perf_counter() - t
+    alone, together = run(1), run(copies)
+    return {"alone_s": round(alone, 2), "together_s": round(together, 2),
+            "throughput": round(copies * alone / together, 3)}
 
 
 def _noop(source: str, out: str, progress, cfg=None) -> dict:
@@ -130,6 +152,7 @@ def main() -> None:
         sessions.append(str(sim / "session"))
 
     load = {}
+    ceiling = {"before": _ceiling(args.workers)}
     seq_wall, seq = None, []
     if args.in_process:
         t = time.perf_counter()
@@ -153,18 +176,22 @@ def main() -> None:
 
     one_wall = batch_run(1, work / "batch1") if args.one_worker else None
     batch_wall = batch_run(args.workers, work / "batch")
+    ceiling["after"] = _ceiling(args.workers)
     summary = json.loads((work / "batch" / "batch.json").read_text())
 
     names = [s["name"] for s in summary["sessions"]]
     # against --workers 1 (the same one-thread processes) the files must be byte-identical
     vs_one = _outputs(work / "batch", work / "batch1", names) if args.one_worker else None
     vs_in_process = _outputs(work / "batch", work / "seq", names) if seq else None
+    ceiling_mean = sum(c["throughput"] for c in ceiling.values()) / len(ceiling)
     task_s = sum(s["seconds"] for s in summary["sessions"])
     res = {
         "sessions": args.sessions, "frames": args.frames, "workers": args.workers,
         "sequential_wall_s": seq_wall, "one_worker_wall_s": one_wall, "batch_wall_s": batch_wall,
         "speedup_vs_one_worker": None if one_wall is None else one_wall / batch_wall,
         "speedup_vs_in_process": seq_wall / batch_wall if seq_wall else None,
+        "machine_parallel_throughput": ceiling,
+        "efficiency_vs_in_process": seq_wall / batch_wall / ceiling_mean if seq_wall else None,
         "sequential_task_s": [round(s["seconds"], 2) for s in seq],
         "batch_task_s": [round(s["seconds"], 2) for s in summary["sessions"]],
         "overhead_per_session_in_batch_s": (batch_wall * args.workers - task_s) / args.sessions,

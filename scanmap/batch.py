@@ -157,6 +157,24 @@ def _local_output(out: str) -> Iterator[tuple[str, Callable[[], None]]]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def session_bytes(source: str) -> int:
+    """Bytes of a session's files: the cost estimate that orders a batch (0 if it cannot be read)."""
+    try:
+        if not is_url(source):
+            return sum(f.stat().st_size for f in Path(source).rglob("*") if f.is_file())
+        fs, path, _ = _fs(source)
+        return int(fs.du(path))
+    except (OSError, ValueError, ScanmapError):
+        return 0
+
+
+def largest_first(jobs: list[Job]) -> list[Job]:
+    """The jobs in submission order: largest session first (a long one started last would leave the
+    other workers idle at the end of the batch); equal sizes keep their order."""
+    size = {job.name: session_bytes(job.source) for job in jobs}
+    return sorted(jobs, key=lambda job: -size[job.name])
+
+
 def write_text(location: str, text: str) -> None:
     """Write a small text file to a path or an fsspec URL."""
     if not is_url(location):
@@ -392,9 +410,9 @@ def run_batch(client, jobs: list[Job], work: Work, on_progress: Callable[[str, s
 
 
 def _gather(client, distributed, jobs: list[Job], work: Work, task_args: tuple, on_done, health: _Health) -> dict:
-    """Submit the jobs, at most one per worker thread at a time, and collect their records by name.
-    ``task_args``: (event topic, thread shares) for :func:`run_job`."""
-    pending, in_flight, records = list(jobs), {}, {}
+    """Submit the jobs, largest first and at most one per worker thread at a time, and collect their
+    records by name. ``task_args``: (event topic, thread shares) for :func:`run_job`."""
+    pending, in_flight, records = largest_first(jobs), {}, {}
 
     def finish(job: Job, rec: dict) -> None:
         records[job.name] = rec

@@ -331,6 +331,18 @@ def test_job_names_and_locations(tmp_path):
     assert one[0].out == str(Path("out").resolve())
 
 
+def test_largest_session_goes_first(tmp_path):
+    from scanmap import batch
+
+    for name, size in (("small", 10), ("big", 3000), ("mid", 200), ("mid2", 200)):
+        (tmp_path / name / "frames").mkdir(parents=True)
+        (tmp_path / name / "frames" / "0.bin").write_bytes(b"x" * size)
+    sources = [str(tmp_path / n) for n in ("small", "mid", "missing", "big", "mid2")]
+    sources[1] = "file://" + sources[1]          # a URL is measured through fsspec
+    jobs = batch.plan_jobs(sources, str(tmp_path / "out"))
+    assert [j.name for j in batch.largest_first(jobs)] == ["big", "mid", "mid2", "small", "missing"]
+
+
 def test_missing_dask_names_the_extra(monkeypatch, sims, tmp_path, capsys):
     base, cfg = sims
     monkeypatch.setitem(sys.modules, "distributed", None)   # import distributed -> ImportError
