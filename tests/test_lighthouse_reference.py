@@ -102,3 +102,20 @@ def test_gyro_range_from_the_reported_mode_else_the_device_class():
     m = np.abs(g) > 20
     assert m.sum() > 100
     assert np.median(G[m] / g[m]) == pytest.approx(gyro_lsb_rad(d.config), rel=0.01)
+
+
+def test_reference_lag_sign_and_size_on_a_synthetic_swing():
+    from devices.lighthouse.replay import reference_lag
+    from devices.lighthouse.solver import PoseSolution
+    t = np.arange(0, 4, 0.02)
+    p = lambda tt: np.stack([0.3 * np.sin(3 * tt), 0.2 * np.cos(2 * tt), 0.1 * tt], 1)   # up to ~1 m/s
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, 3] = p(t)
+    z = np.zeros(len(t))
+    sol = PoseSolution(t, T, np.ones(len(t), bool), z, z, z, z, z)
+    t_ref = np.arange(-0.1, 4.1, 0.004)
+    for lag in (0.0, 0.01, -0.005):
+        T_ref = np.tile(np.eye(4), (len(t_ref), 1, 1))
+        T_ref[:, :3, 3] = p(t_ref - lag)          # the reference shows each pose `lag` seconds late
+        assert reference_lag(sol, t_ref, T_ref) == pytest.approx(lag, abs=1e-3)
+    assert np.isnan(reference_lag(sol, t_ref, T_ref, min_speed=10.0))   # nothing that fast
