@@ -119,3 +119,22 @@ def test_reference_lag_sign_and_size_on_a_synthetic_swing():
         T_ref[:, :3, 3] = p(t_ref - lag)          # the reference shows each pose `lag` seconds late
         assert reference_lag(sol, t_ref, T_ref) == pytest.approx(lag, abs=1e-3)
     assert np.isnan(reference_lag(sol, t_ref, T_ref, min_speed=10.0))   # nothing that fast
+
+
+def test_imu_range_modes_from_feature_report_0x01():
+    from devices.lighthouse.imu import gyro_lsb_rad
+    from devices.lighthouse.reports import DeviceStream
+    st = DeviceStream(name="X")
+    for junk in (b"", b"\x01", b"\x01\x03"):
+        st.handle_feature(junk)
+    assert st.imu_scale_modes is None
+    st.handle_feature(bytes([1, 1, 1, 0, 0]))
+    assert st.imu_scale_modes == (1, 1)
+    assert np.degrees(gyro_lsb_rad({}, st.imu_scale_modes[0])) * 32768 == pytest.approx(500)
+    f = DATA / "tracker-gen2-buttons.pcap.gz"
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    from devices.lighthouse.pcap import replay_pcap
+    streams = [s for s in replay_pcap(f).devices.values() if s.imu]
+    # the tracker behind the Watchman dongle answers 03 02: 2000 deg/s, 8 g
+    assert [s.imu_scale_modes for s in streams] == [(3, 2)]

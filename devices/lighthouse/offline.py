@@ -112,7 +112,9 @@ def _stream_imu(st, frame: str):
     a = st.imu_array()
     if len(a) < 2 or st.config is None:
         return None
-    return device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame), gyro_saturated(a[:, 5:8])
+    mode = st.imu_scale_modes[0] if st.imu_scale_modes else None
+    return (device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame, mode),
+            gyro_saturated(a[:, 5:8]))
 
 
 def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:

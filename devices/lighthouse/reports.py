@@ -28,6 +28,7 @@ REPORT_RF_1 = 0x23
 REPORT_RF_2 = 0x24
 REPORT_LIGHT_LH1 = 0x25
 REPORT_LIGHT_LH2 = 0x28
+REPORT_IMU_SCALES = 0x01
 REPORT_CONFIG_LEN = 0x10
 REPORT_CONFIG_DATA = 0x11
 MAX_CONFIG_BYTES = 1 << 20                     # a device config is ~10 KB of JSON; more is a zlib bomb
@@ -202,6 +203,7 @@ class DeviceStream:
     buttons: int = 0
     battery: int | None = None                        # RF devices: last battery byte (bit 7 charging)
     rf_mode: str | None = None                        # RF dongles: "raw0" / "raw1" / "raw2" as the host set it
+    imu_scale_modes: tuple[int, int] | None = None    # (gyro, acc) range modes of feature report 0x01
 
     def __post_init__(self):
         self._ring = ImuRing()
@@ -328,7 +330,7 @@ class DeviceStream:
         dec.push(e.ootx)
 
     def handle_feature(self, data: bytes) -> None:
-        """Response to a GET_REPORT of feature 0x10 (config length) or 0x11 (a config chunk)."""
+        """Response to a GET_REPORT of feature 0x10 (config length), 0x11 (a config chunk) or 0x01 (IMU ranges)."""
         if not data:
             return
         rid = data[0]
@@ -336,6 +338,9 @@ class DeviceStream:
         if rid == REPORT_CONFIG_LEN:
             self._cfg_chunks = []
             self._cfg_len = None
+        elif rid == REPORT_IMU_SCALES and len(data) >= 3:
+            # gyro 250 * 2^mode deg/s, acc 2 * 2^mode g full scale (libsurvive's survive_default_set_imu_scale_modes)
+            self.imu_scale_modes = (data[1], data[2])
         elif rid == REPORT_CONFIG_DATA and len(data) >= 2:
             size = data[1]
             if size == 0:
