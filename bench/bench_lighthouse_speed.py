@@ -6,8 +6,8 @@ Per recording (the same path as `scanmap lighthouse solve`: read, stations, ever
 duration of the data, wall-clock and CPU seconds of read + solve, their ratio to real time
 (duration / time: 10 = ten times faster than real time), and per device the share of its time with a
 valid pose, the verdict, and the agreement with the reference the file carries (libsurvive's
-EXTERNAL_POSE where present, else its own POSE output): median and p95 position error in mm after
-a 1 s settle, and the share of the reference's time span covered by valid poses. `--imu` also
+EXTERNAL_POSE where present, else its own POSE output, on the device's clock as in
+bench_lighthouse_accuracy): median and p95 position error in mm after a 1 s settle, and the share of the reference's time span covered by valid poses. `--imu` also
 compares the IMU-rate poses. Targets (issue #15): ratio >= 10 on every recording, never below 0.5;
 median <= 2 mm, p95 <= 10 mm, coverage >= 90 % where there is a reference.
 `--bad` also solves damaged copies of the recordings (truncated, corrupted gzip, garbled lines, station

@@ -87,10 +87,15 @@ def stations_from_capture(stream) -> tuple[list[BaseStation], str]:
 
 
 def _reference(d) -> tuple[str, np.ndarray, np.ndarray] | None:
+    """(kind, t (n,), T (n,4,4)) of the reference poses a recording's device carries, on the device's clock
+    (replay.reference_device_times: the clock of the solved poses), in time order; None if there are none."""
+    from .replay import reference_device_times
     for kind in ("EXTERNAL_POSE", "POSE"):
         t, T = d.poses(kind)
         if len(t) >= 2:
-            return kind, t, T
+            t = reference_device_times(d, t)
+            o = np.argsort(t, kind="stable")
+            return kind, t[o], T[o]
     return None
 
 
