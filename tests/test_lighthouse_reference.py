@@ -138,3 +138,32 @@ def test_imu_range_modes_from_feature_report_0x01():
     streams = [s for s in replay_pcap(f).devices.values() if s.imu]
     # the tracker behind the Watchman dongle answers 03 02: 2000 deg/s, 8 g
     assert [s.imu_scale_modes for s in streams] == [(3, 2)]
+
+
+def test_the_light_puts_kn1s_reference_earlier_than_its_stamps():
+    """haagh KN1 (swung fast): on the cycles moving faster than 0.3 m/s the sweeps fit the reference best
+    10-15 ms before its line times (4.3 ms of it the stamp, the rest its filter), and even there about 2x worse
+    than the light-only poses; slow cycles do not care."""
+    from devices.lighthouse.model import object_from_config
+    from devices.lighthouse.replay import measurements_from_recording, reference_residuals
+    from devices.lighthouse.solver import solve_measurements
+    rec = _rec("haagh-tracking.rec.gz")
+    f = DATA / "haagh-tracking.rec.gz"
+    stations, _ = stations_for_recording(rec, load_basestations(str(f) + ".json"))
+    d = rec.devices["KN1"]
+    obj = object_from_config("KN1", d.config)
+    meas = measurements_from_recording(rec, "KN1", stations)
+    m = (meas[0] >= 4.5) & (meas[0] < 9.0)           # the swings around 5.2-8.4 s
+    meas = tuple(a[m] for a in meas)
+    sol = solve_measurements(obj, stations, *meas)
+    v = np.flatnonzero(sol.valid)
+    speed = np.linalg.norm(np.gradient(sol.T_world_obj[v][:, :3, 3], sol.t[v], axis=0), axis=1)
+    t_ref, T_ref = d.poses("EXTERNAL_POSE")
+    rms = {sh: reference_residuals(obj, stations, meas, t_ref + sh, T_ref, 0.02) for sh in (0.0, -0.012)}
+    tc = rms[0.0][0]
+    fast = np.interp(tc, sol.t[v], speed) > 0.3
+    assert fast.sum() > 40
+    r0, r12 = (np.nanmedian(rms[sh][1][fast]) for sh in (0.0, -0.012))
+    assert r12 < 0.8 * r0, (r0, r12)                  # 4.5 against 6.6 mrad
+    _, ours = reference_residuals(obj, stations, meas, sol.t[v], sol.T_world_obj[v], 0.02)
+    assert np.nanmedian(ours[fast]) < 0.65 * r12      # 2.1 against 4.5 mrad
