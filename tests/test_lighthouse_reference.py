@@ -167,3 +167,14 @@ def test_the_light_puts_kn1s_reference_earlier_than_its_stamps():
     assert r12 < 0.8 * r0, (r0, r12)                  # 4.5 against 6.6 mrad
     _, ours = reference_residuals(obj, stations, meas, sol.t[v], sol.T_world_obj[v], 0.02)
     assert np.nanmedian(ours[fast]) < 0.65 * r12      # 2.1 against 4.5 mrad
+
+
+def test_reference_device_times_skip_damaged_timecodes():
+    import warnings
+    from devices.lighthouse.rec import RecDevice
+    y = {"t": np.array([0.0, 0.1, 0.2, 0.3]), "timecode": np.array([np.nan, 1e30, -5, np.inf]),
+         "channel": np.zeros(4), "ootx": np.zeros(4), "gen": np.zeros(4)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = reference_device_times(RecDevice("X", events={"Y": y}), np.array([0.1, 0.25]))
+    assert np.array_equal(t, [0.1, 0.25])      # nothing to map them with: kept

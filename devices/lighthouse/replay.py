@@ -201,9 +201,12 @@ def reference_device_times(dev: RecDevice, t_ref: np.ndarray) -> np.ndarray:
     line, dev_t = [], []
     for op in ("Y", "B", "A", "i"):
         tab = dev.table(op)
-        if len(tab["t"]) > 1 and "timecode" in tab:
-            line.append(tab["t"])
-            dev_t.append(device_to_host_time(tab["timecode"], tab["t"]))
+        if "timecode" not in tab:
+            continue
+        ok = np.isfinite(tab["timecode"]) & (tab["timecode"] >= 0) & (tab["timecode"] < 2.0 ** 32)
+        if ok.sum() > 1:                                  # a damaged line's timecode maps nothing
+            line.append(tab["t"][ok])
+            dev_t.append(device_to_host_time(tab["timecode"][ok], tab["t"][ok]))
     if not line:
         return t_ref.copy()
     line, dev_t = np.concatenate(line), np.concatenate(dev_t)
