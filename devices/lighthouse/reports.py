@@ -33,8 +33,8 @@ REPORT_CONFIG_LEN = 0x10
 REPORT_CONFIG_DATA = 0x11
 MAX_CONFIG_BYTES = 1 << 20                     # a device config is ~10 KB of JSON; more is a zlib bomb
 
-ACC_LSB_G = 2.0 / 8192.0                       # default scale (IMU_SCALES mode 0); the README's figure
-GYRO_LSB_RAD = np.radians(2000.0) / 32768.0    # 2000 deg/s full scale
+ACC_LSB_G = 2.0 / 8192.0                       # 8 g full scale (acc range mode 2, as trackers and controllers report); the README's figure
+# the gyro scale depends on the range mode the device reports: imu.gyro_lsb_rad
 _IMU = struct.Struct("<6hIB")                  # 17 bytes per sample
 
 
