@@ -294,18 +294,19 @@ def pair_weak(t: np.ndarray, single: list[int], step_of: dict, weak_edges, max_s
     """Unreturned steps (indices `single`, steps in step_of) whose other edge measured under the step
     threshold: a jump of 4-6 mm reads one edge at 4.3 mm and the other at 3.8 (seed 4089: the frames
     between were called healthy 4-6 mm off, and the frames after it a new segment). `weak_edges` are
-    the edges found at a lower threshold; one of opposite step within max_s (before or after) that
-    cancels the strong one within rel_tol of its size pairs with it. A noise edge that cancels a real
-    step that closely is unlikely (the 3D cone is a few per cent of the directions), and this only
-    reaches steps a few mm large. Returns (jumps [(i_on, i_off)], still single [i], steps {i: step})."""
-    weak = dict(weak_edges)
-    taken = set(single)
+    the edges found at a lower threshold; one of them that is no edge of step_of (every edge found at
+    the threshold, paired or not), within max_s (before or after), that cancels the strong one within
+    rel_tol of its size pairs with it. So only steps of up to threshold / (1 - rel_tol) (6 mm) are
+    reached, and a noise edge that cancels one that closely is unlikely (the 3D cone is a few per cent
+    of the directions). Returns (jumps [(i_on, i_off)], still single [i], steps {i: step})."""
+    weak = {j: s for j, s in weak_edges if j not in step_of}
+    taken: set[int] = set()
     jumps, rest, steps = [], [], {}
     for i in single:
         s1 = step_of[i]
         best = None
         for j, s2 in weak.items():
-            if j in taken or abs(t[j] - t[i]) > max_s or j == i:
+            if j in taken or abs(t[j] - t[i]) > max_s:
                 continue
             err = float(np.linalg.norm(s1 + s2))
             if err <= rel_tol * float(np.linalg.norm(s1)) and (best is None or err < best[1]):
