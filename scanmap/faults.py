@@ -227,14 +227,16 @@ def _recheck(t, p, valid, edges, window: int, threshold_m: float, lo_from, hi_to
     """Each edge measured again with its fit windows stopped at the neighbouring edges: a step in the far
     part of a fit window tilts that side's line, which reads as a step of the opposite sign ahead of it
     (seed 3095: a -7 mm edge 0.16 s before a 9 mm jump's onset, paired with it as a jump, the real return
-    then left unpaired). Edges that fall under the threshold go; with too few samples between two edges
-    (an excursion shorter than the window) the first measurement stands."""
+    then left unpaired). Edges that fall under the threshold go; with fewer than 3 samples between two
+    edges (a wrong sample or two marked valid) the first measurement stands."""
     n = len(t)
     out = []
     for k, (i, step) in enumerate(edges):
         lo_start = max(0, i - window, lo_from[i - 1], edges[k - 1][0] if k > 0 else 0)
         hi_end = min(n, i + window, hi_to[i], edges[k + 1][0] if k + 1 < len(edges) else n)
-        again = _step_at(t, p, valid, i, lo_start, hi_end, max(3, window // 2))
+        # between two edges closer than half a window, 3 samples a side still measure it without the
+        # neighbour (seed 5082: an edge 4 samples before a 55 mm onset read 8.7 mm, an unreturned step)
+        again = _step_at(t, p, valid, i, lo_start, hi_end, 3)
         if again is not None:
             if np.linalg.norm(again) < threshold_m:
                 continue
