@@ -24,6 +24,7 @@ the geometry of trusted frames:
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,21 +156,27 @@ def _plausible(T_new: np.ndarray, T_old: np.ndarray, max_m: float, max_deg: floa
 # ------------------------------------------------------------------ consistency and constraint
 
 class _WorldFrames:
-    """World-frame points, normals and k-d tree of each frame at its current pose, built on demand."""
+    """World-frame points, normals and k-d tree of each frame at its current pose, built on demand and
+    kept for the `keep` frames used last (every check looks at frames near in time, so the cost and
+    memory per frame stay bounded: keeping every frame took ~3.5 MB a frame, 1.4 GB at 400 frames)."""
 
-    def __init__(self, clouds: list[FrameCloud | None], T: np.ndarray, cfg: RegistrationConfig):
-        self.clouds, self.T, self.cfg = clouds, T, cfg
-        self._cache: dict[int, tuple] = {}
+    def __init__(self, clouds: list[FrameCloud | None], T: np.ndarray, cfg: RegistrationConfig, keep: int = 48):
+        self.clouds, self.T, self.cfg, self.keep = clouds, T, cfg, keep
+        self._cache: OrderedDict[int, tuple] = OrderedDict()
 
     def set_pose(self, i: int, T_world_camera: np.ndarray) -> None:
         self.T[i] = T_world_camera
         self._cache.pop(i, None)
 
     def get(self, i: int):
-        if i not in self._cache:
-            c, T = self.clouds[i], self.T[i]
-            p = c.points @ T[:3, :3].T + T[:3, 3]
-            self._cache[i] = (p, c.normals @ T[:3, :3].T, cKDTree(p))
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        c, T = self.clouds[i], self.T[i]
+        p = c.points @ T[:3, :3].T + T[:3, 3]
+        self._cache[i] = (p, c.normals @ T[:3, :3].T, cKDTree(p))
+        while len(self._cache) > self.keep:
+            self._cache.popitem(last=False)
         return self._cache[i]
 
     def sample(self, i: int, n: int) -> np.ndarray:
@@ -243,6 +250,21 @@ def _constraint(H: np.ndarray, count: int, length: float) -> float:
     return float(np.linalg.eigvalsh(S @ H @ S / count)[0])
 
 
+def _weak_sigma(H: np.ndarray, rss: float, count: int, length: float, correlated: float) -> float:
+    """Standard deviation (m) of a pose correction in its least constrained direction (rotation scaled
+    by `length`, as in _constraint) from the point-to-plane information H of `count` correspondences
+    whose squared residuals sum to rss; `correlated` neighbouring points count as one observation
+    (ToF noise is smooth over a few pixels). Unlike _constraint (per correspondence) it falls as more
+    surface is seen: a weak but well sampled direction is determined, a free one (a plane) is not."""
+    if count <= 6:
+        return np.inf
+    S = np.diag([1 / length] * 3 + [1.0] * 3)
+    lam = float(np.linalg.eigvalsh(S @ H @ S)[0])
+    if not lam > 0:
+        return np.inf
+    return float(np.sqrt(rss / count * max(correlated, 1.0) / lam))
+
+
 def _twist(C: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     """(6,) rotation vector and translation of the world-frame correction C about `pivot`."""
     R = C[:3, :3]
@@ -277,6 +299,7 @@ class _State:
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
     segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
+    models: OrderedDict = field(default_factory=OrderedDict)  # neighbour frames and poses -> ICP target levels (_model_levels)
 
     def __post_init__(self):
         if self.segment is None:
@@ -322,15 +345,12 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     neigh = st.neighbours(i)
     out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
            "compared": 0, "constraint": 0.0, "constraint_pairs": 0.0, "constraint_prior": 0.0,
-           "sigma_mm": np.inf, "fitness": 0.0}
+           "sigma_mm": np.inf, "sigma_weak": np.inf, "fitness": 0.0}
     if len(neigh) == 0:
         return out
     if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
         return out
-    model = _Model(cfg)
-    for j in neigh:
-        model.add(st.clouds[j], st.T[j])
-    levels = model.levels()
+    levels = _model_levels(st, neigh)
     src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
     results = _icp_inits(st, i, src, levels, inits, neigh)
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
@@ -349,9 +369,9 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
                share_ref=float(np.max(med_share)),
                constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
-    if count > 6 and np.linalg.matrix_rank(H) == 6:
-        cov = rms ** 2 / max(count / cfg.correlated_points, 1.0) * np.linalg.inv(H)
-        out["sigma_mm"] = float(1000 * np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])[-1]))
+    out["rss"] = rms ** 2 * count if count else 0.0
+    out["sigma_weak"] = _weak_sigma(H, out["rss"], count, length, cfg.correlated_points)
+    out["sigma_mm"] = 1000 * out["sigma_weak"]
     if T_prior is not None:
         cp, cb = costs[0], costs[k0 + b]
         ok = np.isfinite(cb)
@@ -360,6 +380,23 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         out.update(cost_prior=float(med[0]), share_prior=float(med_share[0]), constraint_prior=float(cons[0]),
                    compared=int(ok.sum()), improved=int((better & ok).sum()))
     return out
+
+
+def _model_levels(st: _State, neigh: np.ndarray) -> list:
+    """The ICP target levels of the neighbour frames `neigh` at their current poses (_Model), kept for
+    the last few neighbour sets: frames checked one after another (a segment's votes, a run of
+    suspects left out) often have the same neighbours, and the model is most of a check's cost."""
+    key = tuple((int(j), st.T[j].tobytes()) for j in neigh)
+    if key in st.models:
+        st.models.move_to_end(key)
+        return st.models[key]
+    model = _Model(st.cfg)
+    for j in neigh:
+        model.add(st.clouds[j], st.T[j])
+    st.models[key] = model.levels()
+    while len(st.models) > 4:
+        st.models.popitem(last=False)
+    return st.models[key]
 
 
 def _icp_inits(st: _State, i: int, src, levels, inits: list[np.ndarray], neigh: np.ndarray) -> list[tuple]:
@@ -394,26 +431,31 @@ def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: d
     return True
 
 
-def _constrained(st: _State, c_pairs: float, c_model: float = np.nan) -> bool:
+def _constrained(st: _State, c_pairs: float, c_model: float = np.nan, sigma: float = np.inf) -> bool:
     """Is a single frame's pose constrained in every direction? c_pairs: the constraint of its
     information with its neighbour frames (_misfits), the measure the trusted frames have too; c_model:
-    against the fused model (_check_frame). Constrained: absolutely (c_model >= min_constraint) or as
-    well as the scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a
-    cell seen as a floor and a fence constrains every frame less), never with c_pairs below
-    constraint_floor (a plane, a corridor: a direction left free)."""
+    against the fused model (_check_frame); sigma: the pose's uncertainty in its weakest direction
+    (_weak_sigma). Constrained: absolutely (c_model >= min_constraint, or sigma <= max_sigma_m: a weak
+    direction seen on enough surface is determined to the tracker's own noise) or as well as the
+    scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a cell seen as a
+    floor and a fence constrains every frame less), never with c_pairs below constraint_floor (a
+    plane, a corridor: a direction left free)."""
     cfg = st.cfg
     if not c_pairs >= cfg.constraint_floor:
         return False
-    if c_model >= cfg.min_constraint:
+    if c_model >= cfg.min_constraint or sigma <= cfg.max_sigma_m:
         return True
     return bool(np.isfinite(st.constraint_typical) and c_pairs >= cfg.constraint_ratio * st.constraint_typical)
 
 
-def _clearly_better(st: _State, r: dict) -> bool:
-    """ICP improves the consistency with several trusted frames and is constrained in every direction."""
+def _clearly_better(st: _State, r: dict, alone: bool = True) -> bool:
+    """ICP improves the consistency with several trusted frames and is constrained in every direction
+    (alone=False: a vote whose correction is fused with others', which decide the constraint together;
+    it must only not leave a direction free)."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
-    return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
-                and _constrained(st, r["constraint_pairs"], r["constraint"])
+    constrained = (_constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]) if alone
+                   else r["constraint_pairs"] >= st.cfg.constraint_floor)
+    return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need and constrained
                 and st.consistent(r["cost"], r["share"], r["share_ref"]))
 
 
@@ -569,7 +611,7 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
     consistent and ICP clearly better with fewer than min_neighbours neighbours). The bias votes'
     corrections are summed by their information about `pivot`."""
     cfg = st.cfg
-    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "fits": [], "checked": []}
+    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "rss": 0.0, "fits": [], "checked": []}
     C_guess = np.eye(4)
     carried = C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg)
     for i in near:
@@ -583,13 +625,14 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
-                                          for T0 in starts):
+        if _clearly_better(st, r, alone=False) and any(_plausible(r["T"], T0, cfg.max_correction_m,
+                                                                  cfg.max_correction_deg) for T0 in starts):
             v["bias"].append(int(i))
             H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
             v["H"] = v["H"] + H
             v["count"] += r["count"]
+            v["rss"] += r["rss"]
             C_guess = Ci
         elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours:
             v["none"] += 1
@@ -613,16 +656,19 @@ def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, f
     return float(np.mean(r < 1.0)), float(np.median(r))
 
 
-def _segment_correction(st: _State, info: dict, twists, H, count, pivot, near):
-    """The fused correction C of information-weighted twists about pivot, its size, and in `info` its
-    constraint and pooled gain (_pooled_gain) on the checked frames."""
-    x = np.linalg.lstsq(H, np.sum(twists, axis=0), rcond=None)[0]
+def _segment_correction(st: _State, info: dict, v: dict, pivot, near):
+    """The fused correction C of the bias votes' information-weighted twists about pivot, its size,
+    and in `info` its constraint, its sigma in the weakest direction and its pooled gain (_pooled_gain)
+    on the checked frames."""
+    H, count = v["H"], v["count"]
+    x = np.linalg.lstsq(H, np.sum(v["twists"], axis=0), rcond=None)[0]
     C = _from_twist(x, pivot)
     length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
     d, a = geometry.pose_error(np.eye(4), C)
     better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]], C)
     info.update(constraint=_constraint(H, count, length), correction_m=float(d), correction_deg=float(np.degrees(a)),
-                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(twists))
+                sigma_mm=1000 * _weak_sigma(H, v["rss"], count, length, st.cfg.correlated_points),
+                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(v["twists"]))
     return C, d, a
 
 
@@ -649,8 +695,9 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     # slice it applied a wrong 39 mm / 1.4 deg correction at a pooled ratio of 0.799; not done)
     if len(votes_bias) >= cfg.min_neighbours:
         twists = v["twists"]
-        C, d, a = _segment_correction(st, info, twists, v["H"], v["count"], pivot, near)
-        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
+        C, d, a = _segment_correction(st, info, v, pivot, near)
+        constrained = info["constraint"] >= cfg.min_constraint or info["sigma_mm"] <= 1000 * cfg.max_sigma_m
+        if constrained and info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
             st.corrections[s] = C
@@ -731,14 +778,14 @@ def _decide_suspect(st: _State, i: int) -> None:
         # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
-    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"]) \
+    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]) \
             and st.consistent(r["cost"], r["share"], r["share_ref"]) \
             and r["neighbours"] >= cfg.min_neighbours:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
     else:
         st.status[i] = "rejected"
-        if not _constrained(st, r["constraint_pairs"], r["constraint"]):
+        if not _constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]):
             st.reason[i] = (f"{why}: the geometry does not constrain its pose (constraint {r['constraint_pairs']:.4f}, "
                             f"trusted frames {st.constraint_typical:.4f})")
         elif not plausible:
