@@ -254,8 +254,9 @@ def _weak_sigma(H: np.ndarray, rss: float, count: int, length: float, correlated
     """Standard deviation (m) of a pose correction in its least constrained direction (rotation scaled
     by `length`, as in _constraint) from the point-to-plane information H of `count` correspondences
     whose squared residuals sum to rss; `correlated` neighbouring points count as one observation
-    (ToF noise is smooth over a few pixels). Unlike _constraint (per correspondence) it falls as more
-    surface is seen: a weak but well sampled direction is determined, a free one (a plane) is not."""
+    (ToF noise is smooth over a few pixels). Reported (sigma_mm), not a gate: it counts noise only, and
+    ICP that stops short along a weak direction, or depth inconsistent at the true poses (the real
+    Kinect slice), errs by far more than it says."""
     if count <= 6:
         return np.inf
     S = np.diag([1 / length] * 3 + [1.0] * 3)
@@ -431,31 +432,28 @@ def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: d
     return True
 
 
-def _constrained(st: _State, c_pairs: float, c_model: float = np.nan, sigma: float = np.inf) -> bool:
+def _constrained(st: _State, c_pairs: float, c_model: float = np.nan) -> bool:
     """Is a single frame's pose constrained in every direction? c_pairs: the constraint of its
     information with its neighbour frames (_misfits), the measure the trusted frames have too; c_model:
-    against the fused model (_check_frame); sigma: the pose's uncertainty in its weakest direction
-    (_weak_sigma). Constrained: absolutely (c_model >= min_constraint, or sigma <= max_sigma_m: a weak
-    direction seen on enough surface is determined to the tracker's own noise) or as well as the
-    scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a cell seen as a
-    floor and a fence constrains every frame less), never with c_pairs below constraint_floor (a
-    plane, a corridor: a direction left free)."""
+    against the fused model (_check_frame). Constrained: absolutely (c_model >= min_constraint) or as
+    well as the scene's trusted frames are observed (c_pairs >= constraint_ratio of their median: a
+    cell seen as a floor and a fence constrains every frame less), never with c_pairs below
+    constraint_floor (a plane, a corridor: a direction left free). (Also counting a pose whose
+    _weak_sigma is at most 2 mm as constrained was tried: on the 160-frame bench session it let 12
+    single-frame repairs ~30 mm off through, judged against neighbours that shared their error.)"""
     cfg = st.cfg
     if not c_pairs >= cfg.constraint_floor:
         return False
-    if c_model >= cfg.min_constraint or sigma <= cfg.max_sigma_m:
+    if c_model >= cfg.min_constraint:
         return True
     return bool(np.isfinite(st.constraint_typical) and c_pairs >= cfg.constraint_ratio * st.constraint_typical)
 
 
-def _clearly_better(st: _State, r: dict, alone: bool = True) -> bool:
-    """ICP improves the consistency with several trusted frames and is constrained in every direction
-    (alone=False: a vote whose correction is fused with others', which decide the constraint together;
-    it must only not leave a direction free)."""
+def _clearly_better(st: _State, r: dict) -> bool:
+    """ICP improves the consistency with several trusted frames and is constrained in every direction."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
-    constrained = (_constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]) if alone
-                   else r["constraint_pairs"] >= st.cfg.constraint_floor)
-    return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need and constrained
+    return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
+                and _constrained(st, r["constraint_pairs"], r["constraint"])
                 and st.consistent(r["cost"], r["share"], r["share_ref"]))
 
 
@@ -625,8 +623,8 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r, alone=False) and any(_plausible(r["T"], T0, cfg.max_correction_m,
-                                                                  cfg.max_correction_deg) for T0 in starts):
+        if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
+                                          for T0 in starts):
             v["bias"].append(int(i))
             H = _shift_information(r["H"], r["pivot"], pivot)
             v["twists"].append(H @ _twist(Ci, pivot))
@@ -696,8 +694,11 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     if len(votes_bias) >= cfg.min_neighbours:
         twists = v["twists"]
         C, d, a = _segment_correction(st, info, v, pivot, near)
-        constrained = info["constraint"] >= cfg.min_constraint or info["sigma_mm"] <= 1000 * cfg.max_sigma_m
-        if constrained and info["pooled_better"] >= 0.6 \
+        # (a gate on the correction's sigma in its weakest direction, _weak_sigma, instead of the
+        # per-correspondence constraint was tried: it fused a wrong 9.5 mm correction at sigma 2 mm in
+        # test_a_weakly_constrained_segment_is_not_fused_at_a_wrong_correction, where ICP stops short
+        # along the weak direction, a bias no noise model sees)
+        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
             info["status"] = "corrected"
             st.corrections[s] = C
@@ -778,14 +779,14 @@ def _decide_suspect(st: _State, i: int) -> None:
         # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
-    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]) \
+    elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"]) \
             and st.consistent(r["cost"], r["share"], r["share_ref"]) \
             and r["neighbours"] >= cfg.min_neighbours:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "bridged", f"{why}: no tracker pose; ICP pose constrained and consistent"
     else:
         st.status[i] = "rejected"
-        if not _constrained(st, r["constraint_pairs"], r["constraint"], r["sigma_weak"]):
+        if not _constrained(st, r["constraint_pairs"], r["constraint"]):
             st.reason[i] = (f"{why}: the geometry does not constrain its pose (constraint {r['constraint_pairs']:.4f}, "
                             f"trusted frames {st.constraint_typical:.4f})")
         elif not plausible:

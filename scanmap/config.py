@@ -350,7 +350,6 @@ class RegistrationConfig:
     constraint_floor: float = 0.0005    # ... but never below this (a plane, a corridor)
     pooled_ratio: Pos = 0.8             # a segment's correction must cut the checked frames' median misfit to this share
     overlap_ratio: Share = 0.7          # "consistent" also needs an overlap share at least this times the trusted frames' typical
-    max_sigma_m: float = 0.002          # ... or constrained: the standard deviation of a pose (or a segment correction) in its weakest direction at most this
 
 
 @dataclass

@@ -269,3 +269,62 @@ def test_a_map_frame_segment_whose_frames_disagree_gives_way_to_the_next(caplog)
     d, _ = geometry.pose_error(res.T_world_camera, T_true)
     assert all(res.status[k] in ("repaired", "rejected") for k in range(3))
     assert np.all(d[:3][res.used[:3]] < 0.005), d[:3]
+
+
+def _weak_scene(seed, m=14, face_points=10):
+    """A floor, one wall along x and a 5 cm box whose two small faces (face_points points each) are the only
+    surfaces facing along x: sliding along x is constrained, weakly."""
+    rng = np.random.default_rng(seed)
+    X, Y, Z = np.eye(3)
+    a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
+    parts = [(np.c_[a, b, np.zeros_like(a)], Z)]
+    a, c = rng.uniform(-3, 3, 4000), rng.uniform(0, 1.5, 4000)
+    parts.append((np.c_[a, np.full_like(a, 1.5), c], -Y))
+    for x0, normal in ((0.0, -X), (0.05, X)):
+        y, z = rng.uniform(0.3, 0.6, face_points), rng.uniform(0, 0.05, face_points)
+        parts.append((np.c_[np.full_like(y, x0), y, z], normal))
+    p_w = np.concatenate([p for p, _ in parts])
+    n_w = np.concatenate([np.tile(n, (len(p), 1)) for p, n in parts])
+    t = np.arange(m) * 0.2
+    T_true = []
+    for ti in t:
+        z = np.array([0.3, 1.0, -0.7]) / np.linalg.norm([0.3, 1.0, -0.7])
+        x = np.cross(z, Z)
+        x /= np.linalg.norm(x)
+        T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), [-0.6 + 0.1 * ti, -1.2, 1.4]))
+    T_true = np.array(T_true)
+    clouds = []
+    for T in T_true:
+        Ti = geometry.invert(T)
+        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
+                                 n_w @ Ti[:3, :3].T))
+    return t, T_true, clouds
+
+
+def test_a_weakly_constrained_segment_is_not_fused_at_a_wrong_correction():
+    # an 8 mm bias mostly along the weak direction: the votes' fused correction (constraint 0.0011, its
+    # noise-only sigma 2 mm) is 9.5 mm wrong, because ICP stops short along x. A gate on that sigma
+    # fused it into all 7 frames; the constraint test leaves the segment to the frame-by-frame checks
+    t, T_true, clouds = _weak_scene(4)
+    after = t >= 1.4
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.008, 0.002, -0.002]) @ T_prior[after]
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
+    assert res.segments[0]["status"] != "corrected", res.segments[0]
+    assert res.segments[0]["sigma_mm"] < 3.0       # the sigma looked convincing
+    np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+
+
+def test_the_frame_cache_is_bounded_and_rebuilds_evicted_frames_equal():
+    from pipelines.registration import _WorldFrames
+
+    t, T_true, clouds = _setup(1, m=6)
+    frames = _WorldFrames(clouds, T_true.copy(), RegistrationConfig(), keep=2)
+    first = [a.copy() for a in frames.get(0)[:2]]
+    for i in range(1, 6):
+        frames.get(i)
+    assert len(frames._cache) == 2
+    again = frames.get(0)
+    np.testing.assert_array_equal(again[0], first[0])
+    np.testing.assert_array_equal(again[1], first[1])
+    assert again[2].query(first[0][:5])[0].max() == 0.0
