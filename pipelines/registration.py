@@ -542,7 +542,8 @@ def _merge_boundaries(st: _State) -> list[dict]:
 
 def _reference_segment(st: _State, exclude: frozenset = frozenset()) -> int:
     """The map frame: the tracking frame of the first frames (segment 0) by contract, unless it has
-    fewer than 2 healthy frames after the merges (then the segment with most, with a warning). With a
+    fewer than 2 healthy frames after the merges (then the earliest segment with 2, with a warning;
+    with a reference tracker the one with most). With a
     static reference tracker (priors.referenced) a segment begun by an unreturned step of the camera's
     tracker is never the map frame: the reference cancels changes of tracking frame, so a step it did
     not see is the camera tracker's own fault (bench/eval_reference.py --pair 311 9311 took one)."""
@@ -555,7 +556,15 @@ def _reference_segment(st: _State, exclude: frozenset = frozenset()) -> int:
         warn("with the reference tracker, only segments after an unreturned step of the camera's tracker "
              "have 2 healthy frames; one of them is the map frame")
         allowed = counts
-    ref = 0 if allowed.get(0, 0) >= 2 else max(allowed, key=allowed.get, default=None)
+    if allowed.get(0, 0) >= 2:
+        ref = 0
+    elif pri.referenced:
+        ref = max(allowed, key=allowed.get, default=None)
+    else:
+        # the earliest segment with 2 healthy frames: every loss or step after it may add a bias, so it is
+        # the tracking frame nearest the first one (the one with most frames, after 2 unreturned steps of
+        # 40 and 4 mm, put seed 803's whole map 49 mm off)
+        ref = min((s for s, n in allowed.items() if n >= 2), default=None)
     if ref is None or counts[ref] < 2:
         why = (f"; the healthy frames of segment(s) {', '.join(str(x) for x in sorted(exclude))} disagree with "
                "each other") if exclude else ""

@@ -328,3 +328,20 @@ def test_the_frame_cache_is_bounded_and_rebuilds_evicted_frames_equal():
     np.testing.assert_array_equal(again[0], first[0])
     np.testing.assert_array_equal(again[1], first[1])
     assert again[2].query(first[0][:5])[0].max() == 0.0
+
+
+def test_without_segment_0_the_earliest_segment_is_the_map_frame():
+    """Each loss or step may add a bias to the tracking frame, so when segment 0 has too few healthy frames the
+    earliest segment with 2 is the map frame, not the largest (seed 803: the largest came after two unreturned
+    steps, 40 and 4 mm, and the whole map was 49 mm off)."""
+    from types import SimpleNamespace
+
+    from pipelines.registration import _reference_segment
+
+    seg = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2])
+    f = {k: np.zeros(len(seg), bool) for k in ("invalid", "frozen", "jump", "after_loss")}
+    f["after_loss"] = seg > 0
+    pri = PriorPoses(np.arange(len(seg)) * 0.2, np.tile(np.eye(4), (len(seg), 1, 1)), f, seg)
+    st = SimpleNamespace(priors=pri, have=np.ones(len(seg), bool), segment=seg.copy())
+    assert _reference_segment(st) == 1
+    assert _reference_segment(st, frozenset({1})) == 2
