@@ -94,10 +94,12 @@ def test_injected_faults_leave_right_frames_alone(faulted, repaired):
     assert all(x["reason"] for x in repaired[2].decisions)
 
 
-@pytest.mark.xfail(reason="issue 11 open: the map frame is now right (segment 0) and the frames the tracker had "
-                          "right stay put, but single-frame ICP on the slice's Kinect depth does not resolve the "
-                          "15 mm switching bias (the pooled correction comes out 40 mm / 1.5 deg and is refused), "
-                          "so the biased frames stay at their tracker pose (RMSE 9.6 mm)", strict=False)
+@pytest.mark.xfail(reason="issue 11 open: the frames the tracker had right stay put, but the depth cannot see the "
+                          "14 mm / 0.5 deg switching bias: at the untouched mocap poses the frames' misfit with their "
+                          "neighbours is already 3-9 mm (median 6.2; not a depth scale or offset error), ICP finds "
+                          "poses more consistent than the mocap's 7-103 mm / 1-3 deg from it, and the biased poses "
+                          "(misfit 8-10 mm) pass as consistent, so they stay at their tracker pose (RMSE 9.6 mm)",
+                   strict=False)
 def test_injected_faults_rmse_over_frames_used(faulted, repaired):
     _, rmse_used, _, _ = _scores(faulted, *repaired)
     assert rmse_used <= 5.0

@@ -55,6 +55,16 @@ def _setup(seed=0, m=14):
     return t, T_true, clouds
 
 
+def _observe(T_world_camera, p_w, n_w, rng):
+    """Each camera's view of the world points p_w (n, 3) and normals n_w (n, 3), with 3 mm noise."""
+    clouds = []
+    for T in T_world_camera:
+        Ti = geometry.invert(T)
+        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
+                                 n_w @ Ti[:3, :3].T))
+    return clouds
+
+
 def _priors(t, T, **flags):
     m = len(t)
     f = {k: np.zeros(m, bool) for k in ("invalid", "frozen", "jump", "after_loss")}
@@ -147,11 +157,7 @@ def test_a_direction_the_geometry_leaves_free_is_not_repaired():
         x /= np.linalg.norm(x)
         T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), eye))
     T_true = np.array(T_true)
-    clouds = []
-    for T in T_true:
-        Ti = geometry.invert(T)
-        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
-                                 n_w @ Ti[:3, :3].T))
+    clouds = _observe(T_true, p_w, n_w, rng)
     frozen = (t >= 1.0) & (t < 1.5)
     T_prior = T_true.copy()
     T_prior[frozen] = T_prior[np.flatnonzero(frozen)[0] - 1]          # the held position lags along x
@@ -293,11 +299,7 @@ def _weak_scene(seed, m=14, face_points=10):
         x /= np.linalg.norm(x)
         T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), [-0.6 + 0.1 * ti, -1.2, 1.4]))
     T_true = np.array(T_true)
-    clouds = []
-    for T in T_true:
-        Ti = geometry.invert(T)
-        clouds.append(FrameCloud(geometry.transform_points(Ti, p_w) + rng.normal(0, 0.003, p_w.shape),
-                                 n_w @ Ti[:3, :3].T))
+    clouds = _observe(T_true, p_w, n_w, rng)
     return t, T_true, clouds
 
 
