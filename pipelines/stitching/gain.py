@@ -10,6 +10,8 @@ weighted by its number of corresponding pixels as in OpenCV.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 
@@ -68,30 +70,46 @@ def solve_gains(nodes: list, ratios: dict, prior_weight: float = 1e-3) -> dict:
 
 
 def panorama_images(amplitudes: dict, masks: dict, gains: dict, *, lo_pct: float = 1.0, hi_pct: float = 99.0,
-                    gamma: float = 1.0) -> dict:
+                    gamma: float = 1.0) -> Mapping:
     """Grey images (float32 0..255, what render_panorama blends) of the gain-compensated amplitudes,
     all scaled by one range: percentiles of every member's valid pixels together, so equal
     compensated amplitudes get equal grey levels across the seams. gamma <= 0: :func:`auto_gamma`.
-    amplitudes: key -> (H,W) float."""
+    amplitudes: key -> (H,W) float. The result is a read-only mapping key -> (H,W) float32 that makes
+    each image when it is read: a merged panorama may have hundreds of frames, and the renderer
+    needs one at a time (381 images held at once took 0.46 GB at 640 x 480)."""
     from .amplitude import amplitude_range
 
-    def compensated(k):
-        return np.asarray(amplitudes[k], np.float32) * np.float32(gains.get(k, 1.0))
-
-    # two passes, one frame's full-size copies at a time (a merged panorama may have hundreds of
-    # frames): the range and gamma from every third pixel, then each frame's image
-    sub = {k: compensated(k)[::3, ::3] for k in amplitudes}
+    # the range and gamma from every third pixel, one frame's full-size copy at a time
+    sub = {k: _compensated(amplitudes[k], gains.get(k, 1.0))[::3, ::3] for k in amplitudes}
     lo, hi = amplitude_range(list(sub.values()), [masks[k][::3, ::3] for k in sub], lo_pct, hi_pct)
     if gamma <= 0:
         gamma = auto_gamma(np.concatenate([np.clip((x - lo) / (hi - lo), 0.0, 1.0)[masks[k][::3, ::3]]
                                            for k, x in sub.items()]))
-    out = {}
-    for k in amplitudes:
-        x = np.clip((compensated(k) - lo) / (hi - lo), 0.0, 1.0)
-        if gamma != 1.0:
-            x = x ** np.float32(gamma)
-        out[k] = np.where(masks[k], x * 255.0, 0.0).astype(np.float32)
-    return out
+    return _GreyImages(amplitudes, masks, gains, lo, hi, gamma)
+
+
+def _compensated(amp: np.ndarray, gain: float) -> np.ndarray:
+    return np.asarray(amp, np.float32) * np.float32(gain)
+
+
+class _GreyImages(Mapping):
+    """panorama_images' result: each frame's grey image made on reading (a class: a lazy mapping)."""
+
+    def __init__(self, amplitudes: dict, masks: dict, gains: dict, lo, hi, gamma: float):
+        self._amps, self._masks, self._gains = amplitudes, masks, gains
+        self._lo, self._hi, self._gamma = lo, hi, gamma
+
+    def __getitem__(self, k) -> np.ndarray:
+        x = np.clip((_compensated(self._amps[k], self._gains.get(k, 1.0)) - self._lo) / (self._hi - self._lo), 0.0, 1.0)
+        if self._gamma != 1.0:
+            x = x ** np.float32(self._gamma)
+        return np.where(self._masks[k], x * 255.0, 0.0).astype(np.float32)
+
+    def __iter__(self):
+        return iter(self._amps)
+
+    def __len__(self) -> int:
+        return len(self._amps)
 
 
 def auto_gamma(x: np.ndarray, target: float = 0.45, lo: float = 0.4, hi: float = 1.0) -> float:

@@ -35,7 +35,7 @@ class View:
     """One frame prepared for stitching (undistorted pixel grid)."""
     index: int
     feat_img: np.ndarray | None   # (H,W) uint8 scaled by this frame's own pixels (CLAHE'd if configured): what SIFT sees
-    amp: np.ndarray           # (H,W) float32 amplitude: gain-compensated and scaled per panorama for display
+    amp: np.ndarray           # (H,W) float32 amplitude (the recorded uint16 in a panorama-only view of undistorted pixels)
     mask: np.ndarray          # (H,W) bool
     depth_m: np.ndarray | None    # (H,W) float32 (feat_img and depth_m None: prepared for a panorama only)
     features: Features | None = None
@@ -129,6 +129,12 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool =
             warn(f"frame {fr.index}: no amplitude image, left out of stitching")
             continue
         mask = und(_amp_mask(fr).astype(np.uint8), True) > 0
+        if images_only and not und.active and fr.amplitude.dtype == np.uint16:
+            # the recorded array itself (the frame cache's, no copy): its users convert it to float32
+            # exactly as below (numpy's ufuncs take uint16 to float32 too), and a merged panorama
+            # of hundreds of frames would hold hundreds of float32 copies
+            views[fr.index] = View(fr.index, None, fr.amplitude, mask, None)
+            continue
         amp = und(fr.amplitude.astype(np.float32), False)
         if images_only:
             views[fr.index] = View(fr.index, None, amp, mask, None)
