@@ -4,7 +4,7 @@ Figures (see issue 4):
 - stitched share of the in-group frame pairs the stage tried whose true overlap is >= 30 % (and of all
   such pairs of the groups: the stage tries each frame with a few best partners only);
 - share of the frames shown in a group's panorama;
-- share of the frames (of those the stage was to use, every frame_step-th) in at least one accepted pair;
+- share of the frames (of those the stage was to use, every frame_step_used-th) in at least one accepted pair;
 - wrong pairs: accepted pairs whose reported rotation is off the truth by more than `wrong_deg`
   (a wrong match would be off by degrees; these must not exist); and, as a description of parallax
   rather than of errors, how many accepted homographies transfer frame i's surface points into j
@@ -80,17 +80,22 @@ def h_truth_error(session, pair: dict, T_true: dict, stride: int = 6) -> float:
     return float(np.median(np.linalg.norm(uv_h[inside] - uv_true[inside], axis=1)))
 
 
+def _step(stitching: dict) -> int:
+    """Every how many-th frame the stage stitched (older results: their config's frame_step)."""
+    return max(int(stitching.get("frame_step_used", stitching.get("config", {}).get("frame_step", 1))), 1)
+
+
 def frames_in_pairs_share(session, stitching: dict) -> float | None:
-    """Share of the frames the stage was to use (every frame_step-th) that are in an accepted pair."""
-    step = max(int(stitching.get("config", {}).get("frame_step", 1)), 1)
+    """Share of the frames the stage was to use (every frame_step_used-th) that are in an accepted pair."""
+    step = _step(stitching)
     wanted = {r.index for r in session.frames[::step]}
     paired = {k for p in stitching["pairs"] for k in (p["i"], p["j"])}
     return None if not wanted else len(wanted & paired) / len(wanted)
 
 
 def frames_in_panoramas_share(session, stitching: dict) -> float | None:
-    """Share of the frames the stage was to use (every frame_step-th) shown in a group's panorama."""
-    step = max(int(stitching.get("config", {}).get("frame_step", 1)), 1)
+    """Share of the frames the stage was to use (every frame_step_used-th) shown in a group's panorama."""
+    step = _step(stitching)
     wanted = {r.index for r in session.frames[::step]}
     shown = {k for g in stitching["groups"] for p in g["panoramas"] for k in p["frames"]}
     return None if not wanted else len(wanted & shown) / len(wanted)

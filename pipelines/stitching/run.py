@@ -74,6 +74,7 @@ class StitchResult:
     rejected: list[tuple[int, int, str]]
     merged: list[tuple[list[int], Panorama]] = field(default_factory=list)   # (group ids, panorama)
     undistorted: bool = False
+    frame_step: int = 1                     # every n-th frame was stitched (stitch_step)
 
     def consistency_summary(self) -> dict:
         chk = [p for p in self.pairs if p.tracker_T is not None and p.motion is not None and p.motion.R is not None]
@@ -255,10 +256,21 @@ def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: S
 
 # ------------------------------------------------------------------------------------------ stage
 
-def _bin(name: str, sel, valid_all, T_all, depth, cfg: StitchConfig, K, size) -> list[list[int]]:
+def stitch_step(t: np.ndarray, cfg: StitchConfig) -> int:
+    """Every how many-th frame is stitched: ``cfg.frame_step``, or more where the frames (times ``t``
+    (n,) s) come faster than ``cfg.max_rate_hz``."""
+    step = cfg.frame_step
+    dt = np.diff(np.asarray(t, float))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    if cfg.max_rate_hz > 0 and len(dt):
+        step = max(step, int(round(1.0 / (cfg.max_rate_hz * float(np.median(dt))))))
+    return step
+
+
+def _bin(name: str, sel, valid_all, T_all, depth, cfg: StitchConfig, K, size, step: int) -> list[list[int]]:
     """Groups (lists of frame positions) of the selected frames `sel` (n,) bool: by pose where there
     are poses (valid_all (n,), T_all (n,4,4), scene depth (n,) m), the rest by time order.
-    size: (width, height) of the images."""
+    size: (width, height) of the images; step: the positions' spacing (stitch_step)."""
     have_pose = sel & valid_all
     if have_pose.sum() == 0:
         warn(f"{name}: no frame has a tracker pose; grouping consecutive frames "
@@ -282,7 +294,7 @@ def _bin(name: str, sel, valid_all, T_all, depth, cfg: StitchConfig, K, size) ->
         alone = [g[0] for g in groups_pos if len(g) == 1]
         groups_pos = [g for g in groups_pos if len(g) > 1]
         loose = np.union1d(np.flatnonzero(sel & ~valid_all), np.asarray(alone, int))
-        groups_pos += binning.group_by_time(loose, groups_pos, cfg.max_group_size, cfg.frame_step)
+        groups_pos += binning.group_by_time(loose, groups_pos, cfg.max_group_size, step)
     return groups_pos
 
 
@@ -327,8 +339,9 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         raise SessionError(f"{session.path}: no amplitude images; stitching needs them")
     und = _Undistorter(cam)
     depth_kind = _depth_as_radial(cam)
-    positions = list(range(0, len(session.frames), cfg.frame_step))
-    _, T_all, valid_all = session.camera_poses_prior()
+    t_all, T_all, valid_all = session.camera_poses_prior()
+    step = stitch_step(t_all, cfg)
+    positions = list(range(0, len(session.frames), step))
 
     # pass 1: scene depth per frame (for binning); the amplitude is scaled per frame (features) and
     # per panorama after gain compensation, never by one range for the session
@@ -347,7 +360,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     sel[positions] = True
     sel &= loaded
     have_pose = sel & valid_all
-    groups_pos = _bin(session.name, sel, valid_all, T_all, np.where(loaded, med_depth, 0.0), cfg, K, (w, h))
+    groups_pos = _bin(session.name, sel, valid_all, T_all, np.where(loaded, med_depth, 0.0), cfg, K, (w, h), step)
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
 
     groups: list[GroupResult] = []
@@ -376,7 +389,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
             warn(f"group {gid}: frame {k} left out of the panorama ({why})")
         features.update({k: v.features for k, v in views.items() if any(k in p.members for p in g.panoramas)})
 
-    res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active)
+    res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active, frame_step=step)
     if cfg.merge_groups and T_prior:
         def views_of(frames, images_only=False):
             # prepared again from the session (the same arrays), features kept: a long recording's
@@ -582,7 +595,7 @@ def result_to_dict(res: StitchResult, panorama_paths: dict | None = None) -> dic
                    "pixels": "undistorted" if res.undistorted else "as recorded"},
         "convention": "H maps pixels of frame i to pixels of frame j; X_j = R X_i + t_m (camera i to camera j); "
                       "n is the plane normal in camera i, n.X = d > 0",
-        "config": dataclasses.asdict(res.config),
+        "config": dataclasses.asdict(res.config), "frame_step_used": res.frame_step,
         "groups": groups, "merged": merged,
         "pairs": [_pair_dict(p) for p in res.pairs],
         "rejected": [{"i": i, "j": j, "reason": r} for i, j, r in res.rejected],
