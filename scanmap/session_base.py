@@ -9,6 +9,7 @@ Imports run one way: session_base <- importers <- session.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,7 +61,11 @@ class Frame:
 class FrameCache:
     """Decoded frames up to ``max_bytes``. Once full it keeps what it holds and adds nothing: the
     passes of a reconstruction read the frames in the same order, and evicting the oldest for the
-    newest (LRU) would make every later pass miss them all."""
+    newest (LRU) would make every later pass miss them all.
+
+    A depth map that is its recorded integers times the depth scale (every format's) is kept as those
+    integers, uint16, and made float32 again when read: the same values in half the bytes (a
+    640 x 480 frame: 1.2 instead of 1.8 MB with its amplitude), for a multiplication per read."""
 
     def __init__(self, max_bytes: int):
         self.max_bytes = int(max_bytes)
@@ -71,23 +76,43 @@ class FrameCache:
 
     def get(self, key) -> Frame | None:
         with self._lock:
-            frame = self._frames.get(key)
-            if frame is None:
+            entry = self._frames.get(key)
+            if entry is None:
                 self.misses += 1
             else:
                 self.hits += 1
+        if entry is None:
+            return None
+        frame, raw, scale = entry
+        if raw is None:
             return frame
+        depth_m = raw.astype(np.float32) * np.float32(scale)
+        depth_m.flags.writeable = False
+        return Frame(frame.index, frame.t, depth_m, frame.amplitude, frame.confidence)
 
-    def put(self, key, frame: Frame) -> None:
-        arrays = [a for a in (frame.depth_m, frame.amplitude, frame.confidence) if a is not None]
+    def put(self, key, frame: Frame, depth_scale: float | None = None) -> None:
+        raw = _as_recorded(frame.depth_m, depth_scale)
+        arrays = [a for a in (frame.depth_m if raw is None else raw, frame.amplitude, frame.confidence) if a is not None]
         size = sum(a.nbytes for a in arrays)
         with self._lock:
             if key in self._frames or self.bytes + size > self.max_bytes:
                 return
-            for a in arrays:
+            for a in arrays + [frame.depth_m]:
                 a.flags.writeable = False     # shared by every pass: a caller that writes into one fails loudly
-            self._frames[key] = frame
+            self._frames[key] = (frame if raw is None else dataclasses.replace(frame, depth_m=None), raw, depth_scale)
             self.bytes += size
+
+
+def _as_recorded(depth_m: np.ndarray, depth_scale: float | None) -> np.ndarray | None:
+    """The uint16 image whose float32 product with depth_scale is exactly depth_m (H, W) float32, or None."""
+    if depth_scale is None or not depth_scale > 0 or depth_m.dtype != np.float32:
+        return None
+    with np.errstate(invalid="ignore", over="ignore"):
+        raw = np.rint(depth_m / np.float32(depth_scale))
+    if not (np.isfinite(raw).all() and raw.min(initial=0) >= 0 and raw.max(initial=0) <= 65535):
+        return None
+    raw = raw.astype(np.uint16)
+    return raw if np.array_equal(raw.astype(np.float32) * np.float32(depth_scale), depth_m) else None
 
 
 @dataclass
@@ -199,7 +224,7 @@ class Session:
         frame = cache.get(key)
         if frame is None:
             frame = self._decode(rec)
-            cache.put(key, frame)
+            cache.put(key, frame, self.depth_scale)
         return frame
 
     def _decode(self, rec: FrameRecord) -> Frame:
