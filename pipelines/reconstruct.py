@@ -33,6 +33,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.config import CloudConfig, Config, FusionConfig, ReconstructConfig, RegistrationConfig
 from scanmap.errors import ScanmapError, warn
+from scanmap.memory import trim_heap
 
 from . import clouds as clouds_mod
 from .fusion import FusedMap, VoxelFusion, denoise, voxel_keys
@@ -345,10 +346,12 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
+    trim_heap()         # ... and give their pages back (scanmap.memory)
     with timed(timings, "fusion"):
         fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds,
                               grid_frame(view, cfg.reference))    # voxels fixed to a reference tracker
     clouds.camera_clouds = {}  # frames registration did not use
+    trim_heap()
     files["map"] = write_map(fusion.fused, out)
     if cfg.fusion.tsdf_mesh:
         with timed(timings, "tsdf"):

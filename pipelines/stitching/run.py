@@ -682,5 +682,8 @@ def _number_or_none(v) -> float | None:
 def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path) -> dict:
     """The stage as `scanmap reconstruct` embeds it: run, write OUT/panoramas + OUT/stitching.json,
     and return :func:`report_items` (panorama paths and per-pair consistency figures)."""
+    from scanmap.memory import trim_heap
+
     write_outputs(run_stitching(session, cfg), out_dir)
+    trim_heap()     # a merged panorama's frames were freed: their pages back to the system
     return report_items(out_dir)
