@@ -6,7 +6,7 @@ TSDF at 1 cm, then a point cloud extracted. ``scanmap reconstruct`` runs with th
 (stitching and report included) in this process, its per-stage times taken from report.json.
 Printed: both times, the recording's duration, and the ratios (scanmap / baseline, scanmap / recording),
 wall-clock and CPU (process time, all threads: on a shared, loaded machine the wall ratio measures the
-neighbours as much as the code).
+neighbours as much as the code), and each stage's wall and CPU time (of the thread that ran it).
 
 Sessions (default both): an 80-frame 352 x 264 simulated scan (``scanmap simulate``, seed 7, made
 once in --work, not timed) and the 129-frame 640 x 480 real TUM slice ``../shared/data/tum_fr1_rpy``.
@@ -60,13 +60,34 @@ def open3d_baseline(session, voxel: float = 0.01, depth_max: float = 5.0) -> dic
 
 
 def scanmap_reconstruct(session, out: Path) -> dict:
-    from pipelines.reconstruct import reconstruct
+    """The default reconstruction's wall and CPU seconds, with each stage's wall time (report.json) and
+    the CPU time of the thread that ran it (``stage_cpu_s``: stitching runs in its own thread; the
+    worker threads of Open3D, OpenCV and BLAS are not counted there, only in the process's ``cpu_s``)."""
+    from contextlib import contextmanager
+
+    import pipelines.reconstruct as rec
     from scanmap.config import Config
 
+    stage_cpu: dict[str, float] = {}
+    plain = rec.timed
+
+    @contextmanager
+    def timed(timings, name):
+        c = time.thread_time()
+        try:
+            with plain(timings, name):
+                yield
+        finally:
+            stage_cpu[name] = time.thread_time() - c
+
     t0, c0 = time.perf_counter(), time.process_time()
-    res = reconstruct(session, Config(), out)
+    rec.timed = timed
+    try:
+        res = rec.reconstruct(session, Config(), out)
+    finally:
+        rec.timed = plain
     return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "stages_s": res.report["timings_s"],
-            "map_points": res.report["map_points"], "frames_used": res.report["frames_used"]}
+            "stage_cpu_s": stage_cpu, "map_points": res.report["map_points"], "frames_used": res.report["frames_used"]}
 
 
 def _sim_session(work: Path, frames: int, seed: int) -> Path:
@@ -111,9 +132,10 @@ def main() -> None:
              "ratio_vs_baseline": ours["seconds"] / base["seconds"], "ratio_vs_recording": ours["seconds"] / recording_s,
              "cpu_ratio_vs_baseline": ours["cpu_s"] / base["cpu_s"], "load_average": [load0, os.getloadavg()[0]]}
         results[name] = r
-        st = ", ".join(f"{k} {v:.1f}" for k, v in ours["stages_s"].items() if k != "total")
+        st = ", ".join(f"{k} {v:.1f}/{ours['stage_cpu_s'].get(k, float('nan')):.1f}"
+                       for k, v in ours["stages_s"].items() if k != "total")
         print(f"{name}: {r['frames']} frames {r['size']} ({recording_s:.1f} s recorded): open3d baseline "
-              f"{base['seconds']:.1f} s, scanmap {ours['seconds']:.1f} s ({st}); ratio {r['ratio_vs_baseline']:.2f}x "
+              f"{base['seconds']:.1f} s, scanmap {ours['seconds']:.1f} s (stages wall/thread CPU: {st}); ratio {r['ratio_vs_baseline']:.2f}x "
               f"the baseline, {r['ratio_vs_recording']:.2f}x the recording; CPU {ours['cpu_s']:.1f} s vs "
               f"{base['cpu_s']:.1f} s ({r['cpu_ratio_vs_baseline']:.2f}x); load average {load0:.1f} -> "
               f"{r['load_average'][1]:.1f}", flush=True)
