@@ -125,6 +125,15 @@ def _readable_frames(session, positions, prog: Progress, stage: str):
             continue
         yield k, fr
         prog(stage, j + 1, len(positions))
+        _trim_every(j)
+
+
+def _trim_every(j: int, frames: int = 16) -> None:
+    """trim_heap after every ``frames``-th frame of a pass: the frames' freed arrays are re-used from
+    the heap's free lists in no order, so without it the pass's resident set creeps up to all the
+    heap's free memory (measured: 0.6 GB used, 3.4 GB resident, fusion of 400 frames at 640 x 480)."""
+    if j % frames == frames - 1:
+        trim_heap()
 
 
 def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
@@ -187,6 +196,7 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
             out.camera_clouds[k] = c
             kept += size
         prog("clouds", k + 1, len(session.frames))
+        _trim_every(k)
     return out
 
 
@@ -249,6 +259,7 @@ def _fusion_clouds(session, positions, camera_clouds: dict, cfg: CloudConfig, pr
                 continue    # the clouds stage warned about it
         yield k, c
         prog("fusion", j + 1, len(positions))
+        _trim_every(j)
 
 
 def carve_free_space(session, fused: FusedMap, T_world_camera: np.ndarray, positions, cfg: FusionConfig,
@@ -340,9 +351,11 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
                             cfg.reconstruct.workers)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
+    trim_heap()     # the frames' temporaries: their pages back before registration builds its own
     with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
         priors, time_offset = resolve_time_offset(view, priors, clouds.clouds, cfg)
     priors = smooth_priors(priors, view, reference, cfg)    # with a reference: the camera tracker's jitter
+    trim_heap()
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
