@@ -189,8 +189,12 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
-        # kept without its pixel indices (fusion does not use them): a fifth more frames fit the bound
-        c = dataclasses.replace(c, pixels=None)
+        # kept without its pixel indices (fusion does not use them) and with the recorded amplitude's
+        # uint16 (fusion reads it as float64 either way, exactly): 31 instead of 41 bytes a point
+        amp = c.amplitude
+        if amp is not None and fr.amplitude is not None and fr.amplitude.dtype == np.uint16:
+            amp = amp.astype(np.uint16)
+        c = dataclasses.replace(c, pixels=None, amplitude=amp)
         size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.tentative, c.amplitude) if a is not None)
         if kept + size <= keep_bytes:
             out.camera_clouds[k] = c

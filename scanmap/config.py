@@ -453,7 +453,7 @@ class ReconstructConfig:
     frame_step: Step = 1                # use every n-th frame
     max_frames: Count = 0               # 0 = all
     frame_cache_mb: int = 1024          # decoded frames kept in memory so each is read once, not once per pass (0 = off)
-    cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
+    cloud_cache_mb: int = 768           # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
     export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
