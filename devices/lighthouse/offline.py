@@ -87,10 +87,15 @@ def stations_from_capture(stream) -> tuple[list[BaseStation], str]:
 
 
 def _reference(d) -> tuple[str, np.ndarray, np.ndarray] | None:
+    """(kind, t (n,), T (n,4,4)) of the reference poses a recording's device carries, on the device's clock
+    (replay.reference_device_times: the clock of the solved poses), in time order; None if there are none."""
+    from .replay import reference_device_times
     for kind in ("EXTERNAL_POSE", "POSE"):
         t, T = d.poses(kind)
         if len(t) >= 2:
-            return kind, t, T
+            t = reference_device_times(d, t)
+            o = np.argsort(t, kind="stable")
+            return kind, t[o], T[o]
     return None
 
 
@@ -102,7 +107,9 @@ def _rec_imu(d, frame: str):
         return None
     t = device_to_host_time(imu["timecode"], imu["t"])
     raw = np.stack([imu["gx"], imu["gy"], imu["gz"]], 1)
-    return t, gyro_in_pose_frame(d.config, raw, frame), gyro_saturated(raw)
+    modes = d.table("IMU_SCALES")["gyro_scale_mode"]
+    mode = modes[-1] if len(modes) else None
+    return t, gyro_in_pose_frame(d.config, raw, frame, mode), gyro_saturated(raw)
 
 
 def _stream_imu(st, frame: str):
@@ -110,7 +117,9 @@ def _stream_imu(st, frame: str):
     a = st.imu_array()
     if len(a) < 2 or st.config is None:
         return None
-    return device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame), gyro_saturated(a[:, 5:8])
+    mode = st.imu_scale_modes[0] if st.imu_scale_modes else None
+    return (device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame, mode),
+            gyro_saturated(a[:, 5:8]))
 
 
 def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
