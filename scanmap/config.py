@@ -133,10 +133,10 @@ class StitchConfig:
     # (by time without poses), not every pair of the group (0 = every pair): the matching and motion
     # estimation grow as k n, not n^2 / 2
     pair_neighbours: Count = 4
-    # frames stitched at most this many a second (0 = every frame_step-th frame; a 5 Hz ToF camera's are
-    # all stitched): a 15 Hz camera's neighbouring frames differ by a centimetre, so every third one
-    # gives the same panoramas, a better-conditioned motion check per pair, a third of SIFT and matching
-    max_rate_hz: NonNeg = 5.0
+    # frames stitched at most this many a second (0 = every frame_step-th frame): at 5, a 15 Hz camera's
+    # every third frame, a third of the SIFT and matching; off by default: on the 15 Hz TUM slice the
+    # pairs three frames apart disagree more with the mocap (median 1.0 instead of 0.6 deg)
+    max_rate_hz: NonNeg = 0.0
 # -- end stitch --
 
 

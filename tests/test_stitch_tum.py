@@ -52,8 +52,7 @@ def test_tum_slice_stitches_and_decomposes_against_the_mocap(tum, tmp_path):
     from pipelines.stitching.evaluate import frames_in_pairs_share
     from pipelines.stitching.run import run_stitching, write_outputs
     sub = tum.subset(tum.frames[20:30])           # ~0.7 s of turning at up to 60 deg/s
-    # every frame (no rate cap): this tests the method on the fastest frames, not the cap
-    res = run_stitching(sub, StitchConfig(max_group_size=5, n_features=1000, max_rate_hz=0))
+    res = run_stitching(sub, StitchConfig(max_group_size=5, n_features=1000))
     d = json.loads(write_outputs(res, tmp_path).read_text())
     assert {k for g in d["groups"] for k in g["frames"]} <= {r.index for r in sub.frames}
     assert frames_in_pairs_share(sub, d) >= 0.8
@@ -65,15 +64,16 @@ def test_tum_slice_stitches_and_decomposes_against_the_mocap(tum, tmp_path):
 
 
 def test_tum_15_hz_frames_are_stitched_at_5_hz(tum, tmp_path):
-    """stitch.max_rate_hz (5 by default): of the 15 Hz slice every third frame is stitched, and the
+    """stitch.max_rate_hz = 5: of the 15 Hz slice every third frame is stitched, and the
     coverage figures count the frames the stage was to use."""
     from pipelines.stitching.evaluate import frames_in_pairs_share
     from pipelines.stitching.run import run_stitching, stitch_step, write_outputs
     t = np.array([r.t for r in tum.frames])
-    assert stitch_step(t, StitchConfig()) == 3 and stitch_step(t, StitchConfig(max_rate_hz=0, frame_step=2)) == 2
-    assert stitch_step(t[::3], StitchConfig()) == 1        # 5 Hz: every frame
+    five = StitchConfig(max_rate_hz=5.0)
+    assert stitch_step(t, five) == 3 and stitch_step(t, StitchConfig(frame_step=2)) == 2
+    assert stitch_step(t[::3], five) == 1                  # 5 Hz: every frame
     sub = tum.subset(tum.frames[20:38])
-    res = run_stitching(sub, StitchConfig(max_group_size=5, n_features=1000))
+    res = run_stitching(sub, StitchConfig(max_group_size=5, n_features=1000, max_rate_hz=5.0))
     d = json.loads(write_outputs(res, tmp_path).read_text())
     assert res.frame_step == d["frame_step_used"] == 3
     assert {k for g in d["groups"] for k in g["frames"]} <= {r.index for r in sub.frames[::3]}
