@@ -15,6 +15,7 @@ import numpy as np
 
 from scanmap.config import StitchConfig
 from scanmap.errors import ScanmapError, SessionError, warn
+from scanmap.memory import trim_heap
 
 from . import binning, consistency
 from .amplitude import feature_image
@@ -461,6 +462,8 @@ def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of,
                 cross.append(pr)
             else:
                 res.rejected.append((pr.i, pr.j, "cross-group: " + why))
+    del views       # the cross pairs' full views (3.3 MB a frame at 640 x 480), before the merged panoramas
+    trim_heap()
     res.pairs.extend(cross)
     if not cross:
         return []
@@ -682,8 +685,6 @@ def _number_or_none(v) -> float | None:
 def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path) -> dict:
     """The stage as `scanmap reconstruct` embeds it: run, write OUT/panoramas + OUT/stitching.json,
     and return :func:`report_items` (panorama paths and per-pair consistency figures)."""
-    from scanmap.memory import trim_heap
-
     write_outputs(run_stitching(session, cfg), out_dir)
     trim_heap()     # a merged panorama's frames were freed: their pages back to the system
     return report_items(out_dir)
