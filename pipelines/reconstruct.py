@@ -33,6 +33,7 @@ import numpy as np
 from scanmap import geometry
 from scanmap.config import CloudConfig, Config, FusionConfig, ReconstructConfig, RegistrationConfig
 from scanmap.errors import ScanmapError, warn
+from scanmap.memory import trim_heap
 
 from . import clouds as clouds_mod
 from .fusion import FusedMap, VoxelFusion, denoise, voxel_keys
@@ -124,6 +125,15 @@ def _readable_frames(session, positions, prog: Progress, stage: str):
             continue
         yield k, fr
         prog(stage, j + 1, len(positions))
+        _trim_every(j)
+
+
+def _trim_every(j: int, frames: int = 16) -> None:
+    """trim_heap after every ``frames``-th frame of a pass: the frames' freed arrays are re-used from
+    the heap's free lists in no order, so without it the pass's resident set creeps up to all the
+    heap's free memory (measured: 0.6 GB used, 3.4 GB resident, fusion of 400 frames at 640 x 480)."""
+    if j % frames == frames - 1:
+        trim_heap()
 
 
 def write_tum(path: Path, t: np.ndarray, T_map_camera: np.ndarray) -> None:
@@ -179,13 +189,18 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
         p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
-        # kept without its pixel indices (fusion does not use them): a fifth more frames fit the bound
-        c = dataclasses.replace(c, pixels=None)
+        # kept without its pixel indices (fusion does not use them) and with the recorded amplitude's
+        # uint16 (fusion reads it as float64 either way, exactly): 31 instead of 41 bytes a point
+        amp = c.amplitude
+        if amp is not None and fr.amplitude is not None and fr.amplitude.dtype == np.uint16:
+            amp = amp.astype(np.uint16)
+        c = dataclasses.replace(c, pixels=None, amplitude=amp)
         size = sum(a.nbytes for a in (c.points, c.normals, c.weights, c.tentative, c.amplitude) if a is not None)
         if kept + size <= keep_bytes:
             out.camera_clouds[k] = c
             kept += size
         prog("clouds", k + 1, len(session.frames))
+        _trim_every(k)
     return out
 
 
@@ -248,6 +263,7 @@ def _fusion_clouds(session, positions, camera_clouds: dict, cfg: CloudConfig, pr
                 continue    # the clouds stage warned about it
         yield k, c
         prog("fusion", j + 1, len(positions))
+        _trim_every(j)
 
 
 def carve_free_space(session, fused: FusedMap, T_world_camera: np.ndarray, positions, cfg: FusionConfig,
@@ -339,16 +355,20 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
                             cfg.reconstruct.workers)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
+    trim_heap()     # the frames' temporaries: their pages back before registration builds its own
     with timed(timings, "time_offset"):   # the priors resampled at frame time + the camera-tracker offset
         priors, time_offset = resolve_time_offset(view, priors, clouds.clouds, cfg)
     priors = smooth_priors(priors, view, reference, cfg)    # with a reference: the camera tracker's jitter
+    trim_heap()
     with timed(timings, "registration"):
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
+    trim_heap()         # ... and give their pages back (scanmap.memory)
     with timed(timings, "fusion"):
         fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds,
                               grid_frame(view, cfg.reference))    # voxels fixed to a reference tracker
     clouds.camera_clouds = {}  # frames registration did not use
+    trim_heap()
     files["map"] = write_map(fusion.fused, out)
     if cfg.fusion.tsdf_mesh:
         with timed(timings, "tsdf"):

@@ -133,6 +133,10 @@ class StitchConfig:
     # (by time without poses), not every pair of the group (0 = every pair): the matching and motion
     # estimation grow as k n, not n^2 / 2
     pair_neighbours: Count = 4
+    # frames stitched at most this many a second (0 = every frame_step-th frame): at 5, a 15 Hz camera's
+    # every third frame, a third of the SIFT and matching; off by default: on the 15 Hz TUM slice the
+    # pairs three frames apart disagree more with the mocap (median 1.0 instead of 0.6 deg)
+    max_rate_hz: NonNeg = 0.0
 # -- end stitch --
 
 
@@ -454,7 +458,7 @@ class ReconstructConfig:
     frame_step: Step = 1                # use every n-th frame
     max_frames: Count = 0               # 0 = all
     frame_cache_mb: int = 1024          # decoded frames kept in memory so each is read once, not once per pass (0 = off)
-    cloud_cache_mb: int = 1024          # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
+    cloud_cache_mb: int = 768           # frames' clouds kept from the clouds stage for fusion, so each is made once (0 = off)
     report: bool = True
     exports: list[str] = field(default_factory=lambda: ["sdf", "urdf", "mjcf", "moveit", "json"])
     export_name: str = ""               # model name and name prefix of the obstacle exports (sdf, urdf, xml, scene); "" = the session's name
