@@ -346,7 +346,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     neigh = st.neighbours(i)
     out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
            "compared": 0, "constraint": 0.0, "constraint_pairs": 0.0, "constraint_prior": 0.0,
-           "sigma_mm": np.inf, "sigma_weak": np.inf, "fitness": 0.0}
+           "sigma_mm": np.inf, "fitness": 0.0}
     if len(neigh) == 0:
         return out
     if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
@@ -371,8 +371,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
                constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
     out["rss"] = rms ** 2 * count if count else 0.0
-    out["sigma_weak"] = _weak_sigma(H, out["rss"], count, length, cfg.correlated_points)
-    out["sigma_mm"] = 1000 * out["sigma_weak"]
+    out["sigma_mm"] = 1000 * _weak_sigma(H, out["rss"], count, length, cfg.correlated_points)
     if T_prior is not None:
         cp, cb = costs[0], costs[k0 + b]
         ok = np.isfinite(cb)
