@@ -317,6 +317,24 @@ def _depth_pairs(priors, clouds, max_gap: int = DEPTH_MAX_GAP) -> list[tuple[int
             if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
 
 
+def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
+    """(n_off,) mean truncated squared point-to-plane residual of src (n, 3) moved by each T_ji
+    (n_off, 4, 4) against cloud_j (its k-d tree `tree`), nan where fewer than 50 points have a
+    correspondence. The queries go point by point (each point's offsets one after another): neighbouring
+    queries then walk the same branches of the tree (a fifth of the time of going offset by offset)."""
+    n_off = len(T_ji)
+    R_cols = T_ji[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * n_off)   # one product for every offset
+    q = ((src @ R_cols).reshape(-1, n_off, 3) + T_ji[None, :, :3, 3]).reshape(-1, 3)   # (n * n_off, 3), point-major
+    dist, nn = tree.query(q, distance_upper_bound=DEPTH_RADIUS_M)
+    hit = np.flatnonzero(np.isfinite(dist))
+    r2 = np.zeros(len(dist))
+    nn_h = nn[hit]
+    r2[hit] = np.minimum(np.einsum("ij,ij->i", cloud_j.normals[nn_h], q[hit] - cloud_j.points[nn_h]) ** 2,
+                         DEPTH_TAU_M ** 2)
+    n_hit = np.bincount(hit % n_off, minlength=n_off)
+    return np.where(n_hit >= 50, r2.reshape(-1, n_off).sum(axis=0) / np.maximum(n_hit, 1), np.nan)
+
+
 def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | None:
     """The consistency of every healthy frame pair (gaps 1 to DEPTH_MAX_GAP, one segment) as a function of
     the offset over +-search_s. An offset error dt moves each frame by its velocity times dt (and turns
@@ -337,26 +355,19 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     ts = (priors.t[frames][None, :] + offsets[:, None]).ravel()
     T_tr, valid = corrected.at(ts, max_gap=pc.max_pose_gap_s)
     T = (T_tr @ session.T_tracker_camera).reshape(len(offsets), len(frames), 4, 4)
+    T_inv = np.linalg.inv(T)
     bad = (~valid | _in_events(ts, events, pc.guard_s)).reshape(len(offsets), len(frames))
     trees: dict[int, cKDTree] = {}
     cost = np.full((len(offsets), len(pairs)), np.nan)
     for k, (i, j) in enumerate(pairs):
-        if j not in trees:
-            trees[j] = cKDTree(clouds[j].points)
+        good = np.flatnonzero(~(bad[:, col[i]] | bad[:, col[j]]))   # the others stay nan: not queried
+        if not len(good):
+            continue
+        if j not in trees:     # unbalanced, 32 a leaf: half the build time, queries a tenth faster (exact either way)
+            trees[j] = cKDTree(clouds[j].points, leafsize=32, balanced_tree=False, compact_nodes=False)
         p = clouds[i].points
         src = p if len(p) <= DEPTH_POINTS else p[np.linspace(0, len(p) - 1, DEPTH_POINTS).astype(int)]
-        T_ji = np.linalg.inv(T[:, col[j]]) @ T[:, col[i]]                       # (n_off, 4, 4)
-        q = np.einsum("oab,nb->ona", T_ji[:, :3, :3], src) + T_ji[:, None, :3, 3]
-        dist, nn = trees[j].query(q.reshape(-1, 3), distance_upper_bound=DEPTH_RADIUS_M)
-        hit = np.isfinite(dist)
-        r2 = np.zeros(len(dist))
-        nn_h = nn[hit]
-        r2[hit] = np.einsum("ij,ij->i", clouds[j].normals[nn_h], q.reshape(-1, 3)[hit] - clouds[j].points[nn_h]) ** 2
-        r2 = np.minimum(r2, DEPTH_TAU_M ** 2).reshape(len(offsets), -1)
-        n_hit = hit.reshape(len(offsets), -1).sum(axis=1)
-        c = np.where(n_hit >= 50, r2.sum(axis=1) / np.maximum(n_hit, 1), np.nan)
-        c[bad[:, col[i]] | bad[:, col[j]]] = np.nan
-        cost[:, k] = c
+        cost[good, k] = _pair_cost(trees[j], clouds[j], src, T_inv[good, col[j]] @ T[good, col[i]])
     return DepthCurve(offsets, cost, 0.5 * (priors.t[[p[0] for p in pairs]] + priors.t[[p[1] for p in pairs]]))
 
 
