@@ -173,11 +173,14 @@ def _smoothed_points(P: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray
         return num / den[..., None]
 
 
-def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int) -> tuple[np.ndarray, np.ndarray]:
+def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int,
+                 at: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Normals of an organised point grid. P (H, W, 3) float32, mask (H, W) bool.
 
     Returns normals (H, W, 3) float32 facing the camera and ok (H, W) bool. Central differences of
     the smoothed grid where both neighbours are valid, one-sided differences where only one is.
+    at (H, W) bool: only these pixels' normals (k, 3) and ok (k,), in flat order, the same values as the
+    whole grid's there (the differences and products are per pixel; only the smoothing is whole-image).
     """
     S = _smoothed_points(P, mask, smooth_radius) if smooth_radius > 0 else P
     S = np.where(mask[..., None], S, np.float32(np.nan)).astype(np.float32)
@@ -187,20 +190,29 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int)
     Sl = np.ascontiguousarray(np.moveaxis(S, -1, 0))
     Sp = np.pad(Sl, ((0, 0), (step, step), (step, step)), constant_values=np.nan)
     hole = np.isnan(Sp[2])
+    if at is None:
+        def near(a: np.ndarray, dv: int, du: int) -> np.ndarray:   # a (..., H + 2 step, W + 2 step) at the offset
+            return a[..., step + dv:step + dv + H, step + du:step + du + W]
+        centre, P_at, mask_at = Sl, P, mask
+    else:
+        iv, iu = np.nonzero(at)
+
+        def near(a: np.ndarray, dv: int, du: int) -> np.ndarray:
+            return a[..., iv + step + dv, iu + step + du]
+        centre, P_at, mask_at = Sl[:, iv, iu], P[iv, iu], mask[iv, iu]
 
     def diff(dv: int, du: int) -> np.ndarray:
         # the neighbour where valid, else the pixel itself: central, one-sided or (neither) zero
-        fwd = (slice(step + dv, step + dv + H), slice(step + du, step + du + W))
-        bwd = (slice(step - dv, step - dv + H), slice(step - du, step - du + W))
-        return np.where(hole[fwd], Sl, Sp[:, fwd[0], fwd[1]]) - np.where(hole[bwd], Sl, Sp[:, bwd[0], bwd[1]])
+        return (np.where(near(hole, dv, du), centre, near(Sp, dv, du))
+                - np.where(near(hole, -dv, -du), centre, near(Sp, -dv, -du)))
 
     a, b = diff(0, step), diff(step, 0)
     n = np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]], axis=-1)
-    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
-    ok = mask & np.isfinite(norm) & (norm > 0)
+    norm = np.sqrt(np.einsum("...c,...c->...", n, n))
+    ok = mask_at & np.isfinite(norm) & (norm > 0)
     # unit, facing the camera (n . p < 0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        n *= (np.where(np.einsum("hwc,hwc->hw", n, P) > 0, -1.0, 1.0) / norm).astype(np.float32)[..., None]
+        n *= (np.where(np.einsum("...c,...c->...", n, P_at) > 0, -1.0, 1.0) / norm).astype(np.float32)[..., None]
     return n, ok
 
 
@@ -251,9 +263,8 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     normals, nok = grid_normals(P, strict, cfg.normal_step, cfg.normal_smooth)
     if ok is not strict:
         # tentative pixels get normals from the relaxed grid; strict ones keep theirs (mixed pixels bend normals)
-        n2, nok2 = grid_normals(P, ok, cfg.normal_step, cfg.normal_smooth)
-        t = ok & ~strict
-        normals[t], nok = n2[t], np.where(t, nok2, nok)
+        t = ok & ~strict     # computed at these pixels only: a fifth of a TUM frame's time for the whole grid
+        normals[t], nok[t] = grid_normals(P, ok, cfg.normal_step, cfg.normal_smooth, at=t)
     keep = ok & nok
     idx = np.flatnonzero(keep)
     p = P.reshape(-1, 3)[idx]
