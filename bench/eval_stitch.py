@@ -59,14 +59,14 @@ def main() -> int:
                 over[k] = v
         cfg = load_config(None, {"stitch": over}).stitch
         session = open_session(sim / "session")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = run_stitching(session, cfg)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         out = wd / (f"stitch{seed}" + ("" if a.variant == "full" else f"-{a.variant}") + a.tag)
         js = write_outputs(res, out)
         fig = evaluate(session, json.loads(js.read_text()), sim / "truth")
         fig.pop("missed_pairs")
-        fig = {"seed": seed, "variant": a.variant, "seconds": round(dt, 2), **fig}
+        fig = {"seed": seed, "variant": a.variant, "seconds": round(dt, 2), "cpu_s": round(cpu, 2), **fig}
         rows.append(fig)
         print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in fig.items()}), flush=True)
     return 0

@@ -202,3 +202,27 @@ def test_unrelated_images_are_not_stitched():
     mm = match_features(fa, fb)
     res = estimate_homography(fa.xy[mm[:, 0]], fb.xy[mm[:, 1]], 256, 256, min_inliers=15)
     assert not res.ok
+
+
+def test_backproject_windows_at_the_image_border_and_invalid_depth():
+    """The 3x3 windows read at the matches equal the zero-padded whole image's (invalid and non-finite
+    depth count as 0; a window over the border sees 0): a flat patch passes, edges and holes fail."""
+    from pipelines.stitching.decompose import backproject
+    rng = np.random.default_rng(2)
+    h, w = 60, 80
+    d = (2 + np.add.outer(np.linspace(0, 0.2, h), np.linspace(0, 0.1, w)) + rng.normal(0, 0.001, (h, w))).astype(np.float32)
+    d[rng.random((h, w)) < 0.03] = np.nan
+    d[rng.random((h, w)) < 0.03] = 0
+    d[20:30, 40:50] = 1.0                                        # a depth edge around it
+    xy = np.vstack([rng.uniform(-1.5, w + 0.5, (500, 2)), [[0, 0], [w - 1, h - 1], [45, 25], [39.6, 25]]])
+    K = np.array([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]])
+    X, ok = backproject(xy, d, K)
+    pad = np.pad(np.where(np.isfinite(d), d, 0).astype(np.float64), 1)
+    u = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
+    win = np.stack([pad[v + a, u + b] for a in range(3) for b in range(3)], axis=1)
+    z = win[:, 4]
+    want = (z > 0) & np.all(win > 0, axis=1) & (win.max(axis=1) - win.min(axis=1) <= 0.03 * np.maximum(z, 1e-9))
+    assert np.array_equal(ok, want) and 0.3 < ok.mean() < 0.95
+    assert ok[-2] and not ok[-1] and not ok[0]                   # inside the patch, on its edge, at the corner
+    assert np.array_equal(X[:, 2] > 0, z > 0) and np.allclose(np.linalg.norm(X[ok], axis=1), z[ok])

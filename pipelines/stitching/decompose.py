@@ -88,10 +88,14 @@ def backproject(xy: np.ndarray, depth_m: np.ndarray, K: np.ndarray, depth_kind: 
     xy = np.asarray(xy, np.float64)
     u = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
     v = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
-    d = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float64)
-    pad = np.pad(d, 1, mode="constant")
-    win = np.stack([pad[v + dv, u + du] for dv in range(3) for du in range(3)], axis=1)  # (n,9)
-    z = d[v, u]
+    # the 3x3 windows (n, 9), rows first; 0 outside the image and where the depth is not finite: read at
+    # the matches only (a whole-image copy and pad a call was a third of the decomposition's time at 640 x 480)
+    vv = v[:, None] + np.repeat(np.arange(-1, 2), 3)
+    uu = u[:, None] + np.tile(np.arange(-1, 2), 3)
+    inside = (vv >= 0) & (vv < h) & (uu >= 0) & (uu < w)
+    win = np.asarray(depth_m[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)], np.float64)
+    win = np.where(inside & np.isfinite(win), win, 0.0)
+    z = win[:, 4]
     ok = (z > 0) & np.all(win > 0, axis=1)
     ok &= (win.max(axis=1) - win.min(axis=1)) <= max_rel_spread * np.maximum(z, 1e-9)
     ray = np.stack([(xy[:, 0] - K[0, 2]) / K[0, 0], (xy[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(xy))], axis=1)
