@@ -137,6 +137,8 @@ class StitchConfig:
     # every third frame, a third of the SIFT and matching; off by default: on the 15 Hz TUM slice the
     # pairs three frames apart disagree more with the mocap (median 1.0 instead of 0.6 deg)
     max_rate_hz: NonNeg = 0.0
+    # SIFT on the feature image resized by this (1 = full size); keypoints in full-size pixels
+    feature_scale: Annotated[float, Field(gt=0, le=1)] = 1.0
 # -- end stitch --
 
 

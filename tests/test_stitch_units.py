@@ -226,3 +226,21 @@ def test_backproject_windows_at_the_image_border_and_invalid_depth():
     assert np.array_equal(ok, want) and 0.3 < ok.mean() < 0.95
     assert ok[-2] and not ok[-1] and not ok[0]                   # inside the patch, on its edge, at the corner
     assert np.array_equal(X[:, 2] > 0, z > 0) and np.allclose(np.linalg.norm(X[ok], axis=1), z[ok])
+
+
+def test_features_on_a_resized_image_are_in_full_size_pixels():
+    """feature_scale < 1: SIFT on the smaller image, keypoints mapped back onto the full image's pixels
+    (they land on the full-size keypoints of the same blobs)."""
+    import cv2
+
+    from pipelines.stitching.features import detect_features
+    rng = np.random.default_rng(4)
+    img = np.zeros((240, 320), np.uint8)
+    for x, y, r in zip(rng.uniform(20, 300, 60), rng.uniform(20, 220, 60), rng.uniform(3, 7, 60)):
+        cv2.circle(img, (int(x), int(y)), int(r), int(rng.uniform(120, 255)), -1)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    full = detect_features(img, np.ones(img.shape, bool))
+    half = detect_features(img, np.ones(img.shape, bool), scale=0.5)
+    assert 20 < len(half) < len(full)
+    d = np.linalg.norm(half.xy[:, None] - full.xy[None], axis=2).min(axis=1)
+    assert np.median(d) < 0.5 and half.xy.max(axis=0).tolist() < [320, 240]

@@ -25,13 +25,16 @@ def _sift(n_features: int, contrast_threshold: float):
 
 
 def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_features: int = 2000,
-                    contrast_threshold: float = 0.02, mask_erode_px: int = 3) -> Features:
+                    contrast_threshold: float = 0.02, mask_erode_px: int = 3, scale: float = 1.0) -> Features:
     """SIFT on a (H,W) uint8 image, keeping keypoints away from invalid pixels.
 
     The mask is eroded because the border between valid and invalid (zeroed) pixels is an
     artificial edge whose keypoints would match other images' invalid regions.
     ToF amplitude images are small and low-contrast, so the contrast threshold is lower than
     SIFT's default 0.04.
+    scale < 1: SIFT runs on the image resized by this (area averaging; OpenCV's SIFT doubles its input
+    first, so its cost goes with the pixels: 0.75 is ~0.55 of the time); the keypoints are returned in
+    the full image's pixel coordinates and sizes.
     """
     import cv2
     if img.dtype != np.uint8 or img.ndim != 2:
@@ -43,11 +46,18 @@ def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_featur
         if mask_erode_px > 0:
             k = 2 * int(mask_erode_px) + 1
             m = cv2.erode(m, np.ones((k, k), np.uint8), borderValue=0)
+    if scale != 1.0:
+        size_s = (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale)))
+        img = cv2.resize(img, size_s, interpolation=cv2.INTER_AREA)
+        m = None if m is None else cv2.resize(m, size_s, interpolation=cv2.INTER_NEAREST)
     kps, desc = _sift(n_features, contrast_threshold).detectAndCompute(img, m)
     if desc is None or not kps:
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), np.zeros(0, np.float32))
     xy = np.array([k.pt for k in kps], np.float32)
     size = np.array([k.size for k in kps], np.float32)
+    if scale != 1.0:     # pixel centres: x_full + 0.5 = (x_small + 0.5) / scale
+        xy = (xy + np.float32(0.5)) / np.float32(scale) - np.float32(0.5)
+        size = size / np.float32(scale)
     return Features(xy, np.clip(np.round(desc), 0, 255).astype(np.uint8), size)
 
 

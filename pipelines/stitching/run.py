@@ -151,7 +151,7 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool =
 def _features(v: View, cfg: StitchConfig) -> Features:
     if v.features is None:
         v.features = detect_features(v.feat_img, v.mask, n_features=cfg.n_features,
-                                     contrast_threshold=cfg.contrast_threshold)
+                                     contrast_threshold=cfg.contrast_threshold, scale=cfg.feature_scale)
     return v.features
 
 
