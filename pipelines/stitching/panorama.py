@@ -137,6 +137,19 @@ def _warped_corners(H: np.ndarray, w: int, h: int, mask: np.ndarray | None = Non
     return c[:, :2] / c[:, 2:3]
 
 
+def _canvas_box(H: np.ndarray, w: int, h: int, cw: int, ch: int) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the canvas (cw, ch) that a (w, h) image warped by H can reach: its pixels'
+    bilinear footprint (-1..w, -1..h) mapped by H, a pixel more on each side; the whole canvas where a
+    corner maps behind the horizon."""
+    c = np.array([[-1, -1, 1], [w, -1, 1], [w, h, 1], [-1, h, 1]], np.float64) @ H.T
+    if np.any(c[:, 2] <= 1e-9):
+        return 0, 0, cw, ch
+    xy = c[:, :2] / c[:, 2:3]
+    lo, hi = np.floor(xy.min(axis=0)) - 1, np.ceil(xy.max(axis=0)) + 2
+    return (int(np.clip(lo[0], 0, cw)), int(np.clip(lo[1], 0, ch)), int(np.clip(hi[0], 0, cw)),
+            int(np.clip(hi[1], 0, ch)))
+
+
 def alignment_residuals(H_ref: dict, H_pairs: dict, w: int, h: int, n: int = 7) -> dict:
     """How well the chained homographies agree with every accepted pair, including the pairs that
     are not tree edges (a loop that does not close shows as ghosting in the panorama).
@@ -225,9 +238,16 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
         # every valid pixel keeps a small weight: no holes where all frames are near their borders
         dist = np.where(masks[k], np.maximum(dist, 1e-4), 0.0).astype(np.float32)
         # weights premultiplied before warping: where interpolation mixes a frame's edge with the
-        # black outside, image and weight shrink together, so no dark line marks the frame's border
-        acc += cv2.warpPerspective(images[k].astype(np.float32) * dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
-        wsum += cv2.warpPerspective(dist, Hc, (cw, ch), flags=cv2.INTER_LINEAR)
+        # black outside, image and weight shrink together, so no dark line marks the frame's border.
+        # Warped into the frame's own box of the canvas (outside it the warp is 0): a merged panorama's
+        # canvas is many frames wide
+        bx0, by0, bx1, by1 = _canvas_box(Hc, w, h, cw, ch)
+        if bx1 <= bx0 or by1 <= by0:
+            continue
+        Hb = np.array([[1, 0, -bx0], [0, 1, -by0], [0, 0, 1]], np.float64) @ Hc
+        box, size = (slice(by0, by1), slice(bx0, bx1)), (bx1 - bx0, by1 - by0)
+        acc[box] += cv2.warpPerspective(images[k].astype(np.float32) * dist, Hb, size, flags=cv2.INTER_LINEAR)
+        wsum[box] += cv2.warpPerspective(dist, Hb, size, flags=cv2.INTER_LINEAR)
     mask = wsum > 1e-6
     pano = np.zeros((ch, cw), np.uint8)
     pano[mask] = np.clip(np.round(acc[mask] / wsum[mask]), 0, 255).astype(np.uint8)
