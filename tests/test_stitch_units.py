@@ -244,3 +244,27 @@ def test_features_on_a_resized_image_are_in_full_size_pixels():
     assert 20 < len(half) < len(full)
     d = np.linalg.norm(half.xy[:, None] - full.xy[None], axis=2).min(axis=1)
     assert np.median(d) < 0.5 and half.xy.max(axis=0).tolist() < [320, 240]
+
+
+def test_a_frame_warped_into_its_canvas_box_misses_nothing():
+    """render_panorama warps each frame into _canvas_box only: every canvas pixel the whole-canvas warp
+    reaches lies inside it (rotations, perspective, frames partly off the canvas)."""
+    import cv2
+
+    from pipelines.stitching.panorama import _canvas_box
+    rng = np.random.default_rng(6)
+    h, w, cw, ch = 30, 40, 160, 120
+    ones = np.ones((h, w), np.float32)
+    for _ in range(20):
+        a = rng.uniform(-0.5, 0.5)
+        H = np.array([[np.cos(a), -np.sin(a), rng.uniform(-30, 140)], [np.sin(a), np.cos(a), rng.uniform(-20, 100)],
+                      [rng.uniform(-2e-3, 2e-3), rng.uniform(-2e-3, 2e-3), 1.0]])
+        full = cv2.warpPerspective(ones, H, (cw, ch), flags=cv2.INTER_LINEAR)
+        x0, y0, x1, y1 = _canvas_box(H, w, h, cw, ch)
+        inside = np.zeros((ch, cw), bool)
+        inside[y0:y1, x0:x1] = True
+        assert not np.any(full[~inside]), H
+        if full.any():
+            part = cv2.warpPerspective(ones, np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ H, (x1 - x0, y1 - y0),
+                                       flags=cv2.INTER_LINEAR)
+            assert np.array_equal(part, full[y0:y1, x0:x1])
