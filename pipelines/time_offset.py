@@ -321,7 +321,7 @@ def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
     """(n_off,) mean truncated squared point-to-plane residual of src (n, 3) moved by each T_ji
     (n_off, 4, 4) against cloud_j (its k-d tree `tree`), nan where fewer than 50 points have a
     correspondence. The queries go point by point (each point's offsets one after another): neighbouring
-    queries then walk the same branches of the tree (a fifth of the time of going offset by offset)."""
+    queries then walk the same branches of the tree (a fifth less time than offset by offset)."""
     n_off = len(T_ji)
     R_cols = T_ji[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * n_off)   # one product for every offset
     q = ((src @ R_cols).reshape(-1, n_off, 3) + T_ji[None, :, :3, 3]).reshape(-1, 3)   # (n * n_off, 3), point-major
@@ -355,7 +355,6 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     ts = (priors.t[frames][None, :] + offsets[:, None]).ravel()
     T_tr, valid = corrected.at(ts, max_gap=pc.max_pose_gap_s)
     T = (T_tr @ session.T_tracker_camera).reshape(len(offsets), len(frames), 4, 4)
-    T_inv = np.linalg.inv(T)
     bad = (~valid | _in_events(ts, events, pc.guard_s)).reshape(len(offsets), len(frames))
     trees: dict[int, cKDTree] = {}
     cost = np.full((len(offsets), len(pairs)), np.nan)
@@ -367,7 +366,7 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
             trees[j] = cKDTree(clouds[j].points, leafsize=32, balanced_tree=False, compact_nodes=False)
         p = clouds[i].points
         src = p if len(p) <= DEPTH_POINTS else p[np.linspace(0, len(p) - 1, DEPTH_POINTS).astype(int)]
-        cost[good, k] = _pair_cost(trees[j], clouds[j], src, T_inv[good, col[j]] @ T[good, col[i]])
+        cost[good, k] = _pair_cost(trees[j], clouds[j], src, np.linalg.inv(T[good, col[j]]) @ T[good, col[i]])
     return DepthCurve(offsets, cost, 0.5 * (priors.t[[p[0] for p in pairs]] + priors.t[[p[1] for p in pairs]]))
 
 
