@@ -449,6 +449,8 @@ class ObstaclesConfig:
     footprint_seen_share: Share = 0.3   # ... a region of its footprint without points is free where the floor was seen in this share of it (the rest: its panels' shadow)
     snap_grid: NonNeg = 0.0             # m: the final boxes grow outward to a grid of this pitch in the floor frame (fixed in the cell by a reference tracker), so two sessions' boxes coincide (#20; 0 = off)
     snap_yaw_deg: NonNeg = 1.0          # ... and their yaw is rounded to this step (0 = kept)
+    budget_near_m: NonNeg = 0.03        # the budget's merges weigh the empty space they add within this of an occupied point by budget_near_weight (it hugs the obstacles; 0 = all counts in full)
+    budget_near_weight: Annotated[float, Field(gt=0, le=1)] = 0.1   # ... what such space costs against the space farther out (1 = all alike)
 
 
 @dataclass

@@ -34,6 +34,7 @@ from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
 from .footprint import LowGrid
 from .margin import box_margin, edge_footprints, inflate
+from .nearness import NearCells
 from .pieces import cluster_boxes
 from .snap import snap_box
 from .walls import find_walls, wall_box
@@ -122,7 +123,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     # noise), then the budget
     extra, noise = cover_rest(p_F, idx_above, boxes, cfg)
     extra, margin_max2 = grown(extra)
-    boxes, stats = merge_to_budget(boxes + extra, cfg)
+    boxes, stats = merge_to_budget(boxes + extra, cfg, _near_cells(p_F, idx_above, noise, cfg))
     if cfg.snap_grid > 0:
         boxes = [snap_box(b, cfg.snap_grid, np.radians(cfg.snap_yaw_deg)) for b in boxes]
 
@@ -147,6 +148,15 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         "box_volume_m3": float(sum(b.volume for b in boxes))})
     stats["box_list"] = box_table(scene, boxes, counts)
     return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes, occupied, counts)
+
+
+def _near_cells(p_F: np.ndarray, idx_above: np.ndarray, noise: np.ndarray, cfg: ObstaclesConfig) -> NearCells | None:
+    """The space within budget_near_m of the occupied points p_F[idx_above] but noise (nearness.py),
+    or None where that is off."""
+    occ = np.setdiff1d(idx_above, noise, assume_unique=True)
+    if cfg.budget_near_m <= 0 or cfg.budget_near_weight >= 1 or not len(occ):
+        return None
+    return NearCells(p_F[occ], cfg.grid, cfg.budget_near_m)
 
 
 def box_counts(p_F: np.ndarray, boxes: list[Box], seen: np.ndarray | None):

@@ -21,7 +21,8 @@ from scanmap.errors import warn
 
 from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
-from .union import hull_fits, merge_costs, third_bound, union_volume
+from .nearness import NearCells, weights
+from .union import hull_fits, inside, lattice, merge_costs, third_bound, union_volume
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -127,8 +128,9 @@ def merge_keys(cost: np.ndarray, mid: np.ndarray, step: float) -> tuple[np.ndarr
 class _Pool:
     """The boxes of a budget run, live and merged (index = pool index), and their arrays."""
 
-    def __init__(self, boxes: list[Box]):
+    def __init__(self, boxes: list[Box], near: NearCells | None = None, near_weight: float = 1.0):
         self.boxes = list(boxes)
+        self.weigh = None if near is None else (lambda pts: weights(near, pts, near_weight))
         cap = 2 * len(self.boxes) + 1            # every merge adds one box: at most n - 1 of them
         self.centres, self.alive, self.upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
         self.vols, self.yaws, self.corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
@@ -173,6 +175,8 @@ class _Pool:
         fit = hull_fits(np.concatenate([self.corners[I], self.corners[J]], axis=1), y)
         cost = np.prod(fit[2], axis=1) - self.vols[I] - self.vols[J] + \
             _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
+        if self.weigh is not None:
+            cost = cost * self._weighed_share(I, J, fit)
         if not union:
             return cost, np.ones(len(I), bool)
         apart = np.any((self.lo[J] > self.hi[I]) | (self.hi[J] < self.lo[I]), axis=1)
@@ -180,11 +184,21 @@ class _Pool:
         bound = third_bound(I, J, fit, self.live)
         return np.where(bound > 0, np.maximum(cost - bound, 0.0), cost), (aligned | apart) & (bound <= 0)
 
+    def _weighed_share(self, I: np.ndarray, J: np.ndarray, fit) -> np.ndarray:
+        """(k,) the mean weight (nearness.weights) of the lattice points of the merged boxes fit =
+        (yaw, centre, size) (k,) outside both boxes I (k,) and J (k,): what a unit of the volume
+        they add costs (1 where the lattice finds none outside)."""
+        pts = lattice(*fit)
+        out = ~inside(pts, self.Rs[I], self.centres[I], self.halves[I]) & \
+            ~inside(pts, self.Rs[J], self.centres[J], self.halves[J])
+        n_out = out.sum(axis=1)
+        return np.where(n_out > 0, np.sum(out * self.weigh(pts), axis=1) / np.maximum(n_out, 1), 1.0)
+
     def exact_costs(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
         """(k,) empty volume each merge of I (k,) with J (k,) adds to the union of all live boxes."""
         aligned = _aligned(self.yaws[I], self.yaws[J], self.upright[I] & self.upright[J])
         shared = _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
-        return merge_costs(I, J, self.vols, shared, aligned, self.corners, self.yaws, self.live)[0]
+        return merge_costs(I, J, self.vols, shared, aligned, self.corners, self.yaws, self.live, self.weigh)[0]
 
 
 def _push(heap: list, pool: _Pool, I: np.ndarray, J: np.ndarray, cost: np.ndarray, exact: np.ndarray,
@@ -212,12 +226,13 @@ def _refine_top(heap: list, pool: _Pool, step: float) -> None:
         _push(heap, pool, I, J, pool.exact_costs(I, J), np.ones(len(I), bool), step)
 
 
-def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig) -> tuple[list[Box], dict]:
+def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig, near: NearCells | None = None) -> tuple[list[Box], dict]:
     """Merge cheapest-first (merge_keys: by cost classes of [obstacles] budget_cost_step) until
     len <= cfg.max_boxes (and pairs that cost no volume at all); returns (boxes, stats: boxes
-    before, merges, added volume m3, whether the budget was met)."""
+    before, merges, added volume m3, whether the budget was met). near: where empty space costs
+    budget_near_weight (nearness.py; None: all alike)."""
     n0, v0 = len(boxes), float(sum(b.volume for b in boxes))
-    pool = _Pool(boxes)
+    pool = _Pool(boxes, near, cfg.budget_near_weight)
     step = cfg.budget_cost_step
     heap: list = []          # (rank, tie-break, cost or a lower bound of it, i, j, whether exact)
     # the union-aware cost where it matters: the last merges, of large boxes that crowd each other

@@ -100,11 +100,12 @@ def third_bound(I: np.ndarray, J: np.ndarray, fit, boxes) -> np.ndarray:
 
 
 def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarray, upright_shared: np.ndarray,
-                corners: np.ndarray, yaws: np.ndarray, boxes):
+                corners: np.ndarray, yaws: np.ndarray, boxes, weigh=None):
     """Empty volume (k,) each merge of box I[t] with J[t] (k,) adds to the union of the live boxes,
     with the merged boxes (yaw (k,), centre (k, 3), size (k, 3)). shared (k,): the pair's exact shared
     volume where upright_shared (k,) (gravity-aligned, matching yaw), else it is counted on the lattice.
-    corners (N, 8, 3), yaws (N,), vols (N,): the pool's; boxes: as held_elsewhere."""
+    corners (N, 8, 3), yaws (N,), vols (N,): the pool's; boxes: as held_elsewhere. weigh: points
+    (k, s, 3) -> (k, s) what a unit of empty volume there costs (nearness.weights; None: 1)."""
     k = len(J)
     y = np.c_[yaws[I], yaws[J], np.zeros(k)]
     yaw, centre, size = hull_fits(np.concatenate([corners[I], corners[J]], axis=1), y)
@@ -117,9 +118,14 @@ def merge_costs(I: np.ndarray, J: np.ndarray, vols: np.ndarray, shared: np.ndarr
     out = ~in_i & ~in_j
     third = held_elsewhere(pts, centre - reach, centre + reach, np.c_[I, J], boxes, out)
     shared = np.where(upright_shared, shared, hull * np.mean(in_i & in_j, axis=1))
-    # the share of the merged box outside the pair that third boxes hold, from the lattice points there
-    held = np.sum(third & out, axis=1) / np.maximum(np.sum(out, axis=1), 1)
-    cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * (1.0 - held)
+    # the share of the merged box outside the pair that no third box holds, from the lattice points
+    # there (each weighed by what empty space costs where it lies)
+    new = (out & ~third).astype(float)
+    if weigh is not None:
+        new *= weigh(pts)
+    n_out = np.sum(out, axis=1)
+    share = np.where(n_out > 0, np.sum(new, axis=1) / np.maximum(n_out, 1), 1.0)
+    cost = np.maximum(hull - vols[I] - vols[J] + shared, 0.0) * share
     return cost, (yaw, centre, size)
 
 
