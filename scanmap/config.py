@@ -451,6 +451,10 @@ class ObstaclesConfig:
     snap_yaw_deg: NonNeg = 1.0          # ... and their yaw is rounded to this step (0 = kept)
     budget_near_m: NonNeg = 0.03        # the budget's merges weigh the empty space they add within this of an occupied point by budget_near_weight (it hugs the obstacles; 0 = all counts in full)
     budget_near_weight: Annotated[float, Field(gt=0, le=1)] = 0.1   # ... what such space costs against the space farther out (1 = all alike)
+    floor_bump_sigma: NonNeg = 4.0      # low obstacles inside the floor's clearance (cables): floor cells this many local noise sigmas above their local background (0 = off) ...
+    floor_bump_min_m: NonNeg = 0.003    # ... and at least this high (the map's height resolution) ...
+    floor_bump_min_cells: PosCount = 12  # ... in connected runs of at least this many grid cells (noise raises cells one by one)
+    floor_bump_window: Pos = 0.18       # ... the background: a median over this square (wider than twice a cable)
 
 
 @dataclass

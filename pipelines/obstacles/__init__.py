@@ -1,7 +1,8 @@
 """Obstacles from the fused map: the floor as a plane, everything occupied above it as a few tight,
 conservative boxes.
 
-1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity.
+1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity;
+   low obstacles inside its clearance (bumps.py: cables) rise out of its local noise.
 2. Walls and fences (walls.py): large vertical planes above the floor become thin boxes.
 3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
@@ -27,6 +28,7 @@ from scanmap.errors import ScanmapError
 from scanmap.geometry import make_T
 
 from .boxes import Box, yaw_of, yaw_pose
+from .bumps import floor_bumps
 from .cell import EmptyCropError
 from .budget import cover_rest, merge_to_budget, points_in_boxes
 from .corners import cut_corners
@@ -99,6 +101,14 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     p_F = (points - o) @ R_wf
     n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
     above = (p_F[:, 2] > clearance) & (p_F[:, 2] < cfg.max_height)
+    bump = np.zeros(0, np.int64)
+    if planes:
+        # a cable inside the clearance is an obstacle, not floor
+        bases = np.flatnonzero((p_F[:, 2] > clearance) & (p_F[:, 2] < clearance + 2 * cfg.grid))
+        bump = floor_bumps(p_F, np.flatnonzero(floor_in), bases, cfg)
+        above[bump] = True
+        floor_in = floor_in.copy()
+        floor_in[bump] = False
     if m.frames is not None:
         above &= np.asarray(m.frames) >= cfg.min_cluster_frames
     keep = np.ones(len(points), bool) if m.keep is None else np.asarray(m.keep, bool).copy()
@@ -108,7 +118,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         raise EmptyCropError(f"the crop box holds none of the {len(points)} map points")
     above &= keep
     idx_above = np.flatnonzero(above)
-    boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg)
+    boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg, np.isin(idx_above, bump))
 
     margin = 0.5 * m.voxel + m.registration_error + cfg.margin_extra
     cams_F = None if m.camera_positions is None else (np.asarray(m.camera_positions, float) - o) @ R_wf
@@ -142,7 +152,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         "boxes": len(boxes), "walls": n_walls, "cover_boxes": len(extra), "noise_points": int(len(noise)),
         "occupied_points": int(len(idx_above)), "noise_share": float(len(noise) / max(1, len(idx_above))),
         "covered_share": float(inside[idx_above].mean()) if len(idx_above) else 1.0,
-        "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_clearance_m": float(clearance),
+        "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_bump_points": int(len(bump)), "floor_clearance_m": float(clearance),
         "floor_tilt_deg": float(np.degrees(np.arccos(np.clip(R_wf[2, 2], -1, 1)))),
         "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
         "box_volume_m3": float(sum(b.volume for b in boxes))})
@@ -210,9 +220,13 @@ def _anchored(R_wf: np.ndarray, o_w: np.ndarray, T_world_anchor: np.ndarray | No
     return make_T(np.column_stack([x, np.cross(up, x), up]), o)
 
 
-def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig):
-    """Wall boxes and the pieces' boxes (floor frame, not yet grown) of points p_F[idx_above]; (boxes, walls)."""
-    wall_sets = find_walls(p_F[idx_above], cfg) if cfg.walls and len(idx_above) else []
+def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig,
+                 low: np.ndarray):
+    """Wall boxes and the pieces' boxes (floor frame, not yet grown) of points p_F[idx_above]; (boxes, walls).
+    low (m,) bool: the points of idx_above on the floor (bumps.py), which no wall search sees (the
+    walls' random draws stay those of the map without them)."""
+    tall = idx_above[~low]
+    wall_sets = [np.flatnonzero(~low)[w] for w in find_walls(p_F[tall], cfg)] if cfg.walls and len(tall) else []
     boxes = [wall_box(p_F[idx_above[w]], idx_above[w]) for w in wall_sets]
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:

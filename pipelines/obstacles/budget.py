@@ -131,6 +131,7 @@ class _Pool:
     def __init__(self, boxes: list[Box], near: NearCells | None = None, near_weight: float = 1.0):
         self.boxes = list(boxes)
         self.weigh = None if near is None else (lambda pts: weights(near, pts, near_weight))
+        self.weigh_all = True
         cap = 2 * len(self.boxes) + 1            # every merge adds one box: at most n - 1 of them
         self.centres, self.alive, self.upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
         self.vols, self.yaws, self.corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
@@ -175,7 +176,7 @@ class _Pool:
         fit = hull_fits(np.concatenate([self.corners[I], self.corners[J]], axis=1), y)
         cost = np.prod(fit[2], axis=1) - self.vols[I] - self.vols[J] + \
             _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
-        if self.weigh is not None:
+        if self.weigh is not None and (union or self.weigh_all):
             cost = cost * self._weighed_share(I, J, fit)
         if not union:
             return cost, np.ones(len(I), bool)

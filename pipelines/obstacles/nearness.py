@@ -24,24 +24,25 @@ class NearCells:
             cell *= 2
         self.cell, self.lo = cell, lo - cell
         shape = (np.ceil((hi - lo) / cell) + 3).astype(np.int64)
-        self.bits = np.zeros(tuple(shape), bool)
-        occ = np.unique(np.floor((points - self.lo) / cell).astype(np.int64), axis=0)
+        self.shape = shape
+        self.bits = np.zeros(int(np.prod(shape)), bool)
+        ijk = np.floor((points - self.lo) / cell).astype(np.int64)
+        occ = np.unique(np.ravel_multi_index(ijk.T, shape))
         r = int(np.floor(radius / cell))
         grid = np.arange(-r, r + 1)
         offsets = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
-        # a cell is near when its centre lies within radius of an occupied cell's centre
+        # a cell is near when its centre lies within radius of an occupied cell's centre (the
+        # bitmap's border of 1 + r cells keeps every offset inside: flat offsets do not wrap)
         offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) * cell ** 2 <= radius ** 2 + 1e-12]
-        for o in offsets:
-            q = np.clip(occ + o, 0, shape - 1)
-            self.bits[q[:, 0], q[:, 1], q[:, 2]] = True
+        for o in offsets @ np.array([shape[1] * shape[2], shape[2], 1]):
+            self.bits[occ + o] = True
 
     def near(self, p: np.ndarray) -> np.ndarray:
         """(...) bool for points p (..., 3): near an occupied point (outside the bitmap: far)."""
         ijk = np.floor((p - self.lo) / self.cell).astype(np.int64)
-        ok = np.all((ijk >= 0) & (ijk < np.array(self.bits.shape)), axis=-1)
-        out = np.zeros(p.shape[:-1], bool)
-        out[ok] = self.bits[ijk[ok][:, 0], ijk[ok][:, 1], ijk[ok][:, 2]]
-        return out
+        ok = np.all((ijk >= 0) & (ijk < self.shape), axis=-1)
+        flat = np.ravel_multi_index(np.moveaxis(np.where(ok[..., None], ijk, 0), -1, 0), self.shape)
+        return ok & self.bits[flat]
 
 
 def weights(near: NearCells | None, points: np.ndarray, near_weight: float) -> np.ndarray:
