@@ -189,7 +189,7 @@ class _Pool:
         """(k,) the mean weight (nearness.weights) of the lattice points of the merged boxes fit =
         (yaw, centre, size) (k,) outside both boxes I (k,) and J (k,): what a unit of the volume
         they add costs (1 where the lattice finds none outside)."""
-        pts = lattice(*fit)
+        pts = lattice(*fit, shape=_WEIGH_LATTICE)
         out = ~inside(pts, self.Rs[I], self.centres[I], self.halves[I]) & \
             ~inside(pts, self.Rs[J], self.centres[J], self.halves[J])
         n_out = out.sum(axis=1)
@@ -210,6 +210,7 @@ def _push(heap: list, pool: _Pool, I: np.ndarray, J: np.ndarray, cost: np.ndarra
 
 
 _REFINE_BATCH = 64
+_WEIGH_LATTICE = (4, 4, 2)   # the candidates' near-space weights (the union's exact costs: union._LATTICE)
 _UNION_FROM = 2           # union-aware costs once at most this many times max_boxes are left
 
 

@@ -33,10 +33,10 @@ def hull_fits(corners: np.ndarray, yaws: np.ndarray):
     return yaw, centre, hi - lo
 
 
-def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray) -> np.ndarray:
+def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray, shape: tuple = _LATTICE) -> np.ndarray:
     """(k, s, 3) points at the centres of a fixed split of each gravity-aligned box (yaw (k,), centre
-    (k, 3), size (k, 3)) into _LATTICE cells."""
-    axes = [(np.arange(n) + 0.5) / n - 0.5 for n in _LATTICE]
+    (k, 3), size (k, 3)) into shape (3,) cells."""
+    axes = [(np.arange(n) + 0.5) / n - 0.5 for n in shape]
     unit = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)     # (s, 3)
     local = unit[None, :, :] * size[:, None, :]
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
