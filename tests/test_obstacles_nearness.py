@@ -30,12 +30,12 @@ def test_near_cells_radius_and_outside():
 
 @pytest.mark.parametrize("union", [True, False])
 def test_merges_spend_the_budget_on_space_near_the_points(union):
-    # pair 1: two slabs 4 cm apart (0.04 m3 between them, all of it within 2 cm of their faces);
-    # pair 2: two plates 35 cm apart (0.035 m3 between them, most of it open space)
-    boxes = [_box([0, 0, 0], [0.1, 1, 1], 0), _box([0.14, 0, 0], [0.24, 1, 1], 1),
-             _box([5, 0, 0], [5.1, 1, 0.1], 2), _box([5, 0, 0.45], [5.1, 1, 0.55], 3)]
-    pts = np.vstack([_face(0.1, (0, 1), (0, 1)), _face(0.14, (0, 1), (0, 1)),
-                     _face((5, 5.1), (0, 1), 0.1), _face((5, 5.1), (0, 1), 0.45)])
+    # pair 1: two slabs 5 cm apart (0.05 m3 between them, all of it within 2.5 cm of their faces);
+    # pair 2: two plates 45 cm apart (0.045 m3 between them, most of it open space)
+    boxes = [_box([0, 0, 0], [0.05, 1, 1], 0), _box([0.1, 0, 0], [0.15, 1, 1], 1),
+             _box([5, 0, 0], [5.1, 1, 0.1], 2), _box([5, 0, 0.55], [5.1, 1, 0.65], 3)]
+    pts = np.vstack([_face(0.05, (0, 1), (0, 1)), _face(0.1, (0, 1), (0, 1)),
+                     _face((5, 5.1), (0, 1), 0.1), _face((5, 5.1), (0, 1), 0.55)])
     cfg = ObstaclesConfig(max_boxes=3, budget_union=union)
     plain, _ = merge_to_budget(list(boxes), cfg)
     weighed, _ = merge_to_budget(list(boxes), cfg, NearCells(pts, cfg.grid, cfg.budget_near_m))

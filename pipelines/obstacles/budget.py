@@ -22,7 +22,7 @@ from scanmap.errors import warn
 from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
 from .nearness import NearCells, weights
-from .union import hull_fits, inside, lattice, merge_costs, third_bound, union_volume
+from .union import LATTICE, hull_fits, inside, lattice, merge_costs, third_bound, union_volume
 
 
 def points_in_boxes(p_F: np.ndarray, boxes: list[Box], tol: float = 1e-9, cell: float = 0.25):
@@ -177,7 +177,7 @@ class _Pool:
         cost = np.prod(fit[2], axis=1) - self.vols[I] - self.vols[J] + \
             _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
         if self.weigh is not None and (union or self.weigh_all):
-            cost = cost * self._weighed_share(I, J, fit)
+            cost = cost * self._weighed_share(I, J, fit, LATTICE if union else _WEIGH_LATTICE)
         if not union:
             return cost, np.ones(len(I), bool)
         apart = np.any((self.lo[J] > self.hi[I]) | (self.hi[J] < self.lo[I]), axis=1)
@@ -185,11 +185,11 @@ class _Pool:
         bound = third_bound(I, J, fit, self.live)
         return np.where(bound > 0, np.maximum(cost - bound, 0.0), cost), (aligned | apart) & (bound <= 0)
 
-    def _weighed_share(self, I: np.ndarray, J: np.ndarray, fit) -> np.ndarray:
-        """(k,) the mean weight (nearness.weights) of the lattice points of the merged boxes fit =
-        (yaw, centre, size) (k,) outside both boxes I (k,) and J (k,): what a unit of the volume
-        they add costs (1 where the lattice finds none outside)."""
-        pts = lattice(*fit, shape=_WEIGH_LATTICE)
+    def _weighed_share(self, I: np.ndarray, J: np.ndarray, fit, shape: tuple) -> np.ndarray:
+        """(k,) the mean weight (nearness.weights) of the lattice points (shape (3,)) of the merged
+        boxes fit = (yaw, centre, size) (k,) outside both boxes I (k,) and J (k,): what a unit of the
+        volume they add costs (1 where the lattice finds none outside: a gap thinner than its step)."""
+        pts = lattice(*fit, shape=shape)
         out = ~inside(pts, self.Rs[I], self.centres[I], self.halves[I]) & \
             ~inside(pts, self.Rs[J], self.centres[J], self.halves[J])
         n_out = out.sum(axis=1)
@@ -210,7 +210,7 @@ def _push(heap: list, pool: _Pool, I: np.ndarray, J: np.ndarray, cost: np.ndarra
 
 
 _REFINE_BATCH = 64
-_WEIGH_LATTICE = (4, 4, 2)   # the candidates' near-space weights (the union's exact costs: union._LATTICE)
+_WEIGH_LATTICE = (4, 4, 2)   # the pair phase's near-space weights (many candidates; the union phase: union.LATTICE)
 _UNION_FROM = 2           # union-aware costs once at most this many times max_boxes are left
 
 

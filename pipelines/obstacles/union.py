@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-_LATTICE = (8, 8, 4)     # points along the merged box's x, y, z
+LATTICE = (8, 8, 4)     # points along the merged box's x, y, z
 
 
 def hull_fits(corners: np.ndarray, yaws: np.ndarray):
@@ -33,7 +33,7 @@ def hull_fits(corners: np.ndarray, yaws: np.ndarray):
     return yaw, centre, hi - lo
 
 
-def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray, shape: tuple = _LATTICE) -> np.ndarray:
+def lattice(yaw: np.ndarray, centre: np.ndarray, size: np.ndarray, shape: tuple = LATTICE) -> np.ndarray:
     """(k, s, 3) points at the centres of a fixed split of each gravity-aligned box (yaw (k,), centre
     (k, 3), size (k, 3)) into shape (3,) cells."""
     axes = [(np.arange(n) + 0.5) / n - 0.5 for n in shape]
