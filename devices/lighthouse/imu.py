@@ -53,6 +53,31 @@ def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head", gyr
     return w_imu @ R.T
 
 
+ACC_RANGE_G = (2.0, 4.0, 8.0, 16.0)      # by the device's accelerometer range mode (IMU_SCALES)
+
+
+def acc_lsb_ms2(cfg: dict, acc_mode=None) -> float:
+    """m/s^2 per raw accelerometer count: 2 * 2^mode g full scale over int16, from the mode the device
+    reports, else its class's: an HMD's 4 g (mode 1: the Index and Vive HMDs read ~8192 counts at rest),
+    other devices' 8 g (mode 2: ~4096 counts; haagh's controllers report mode 2, its Index HMD mode 1)."""
+    try:
+        mode = int(acc_mode) if acc_mode is not None else -1
+    except (TypeError, ValueError, OverflowError):
+        mode = -1
+    if not 0 <= mode < len(ACC_RANGE_G):
+        mode = 1 if str(cfg.get("device_class", "")).lower() == "hmd" else 2
+    return float(ACC_RANGE_G[mode] * 9.80665 / 32768.0)
+
+
+def acc_in_imu_frame(cfg: dict, acc_raw: np.ndarray, acc_mode=None) -> np.ndarray:
+    """Raw int16 accelerometer counts (n,3) -> specific force (n,3) m/s^2 in the IMU frame, with the
+    config's per-axis `imu.acc_scale` and `imu.acc_bias` (m/s^2) applied."""
+    imu = cfg.get("imu", {}) or {}
+    scale = np.asarray(imu.get("acc_scale", [1, 1, 1]), float)
+    bias = np.asarray(imu.get("acc_bias", [0, 0, 0]), float)
+    return np.asarray(acc_raw, float) * acc_lsb_ms2(cfg, acc_mode) * scale - bias
+
+
 def gyro_saturated(gyro_raw: np.ndarray, limit: int = 32000) -> np.ndarray:
     """(n,) bool: raw int16 gyro samples (n,3) at full scale on any axis (the true rate is unknown)."""
     g = np.asarray(gyro_raw, float).reshape(-1, 3)

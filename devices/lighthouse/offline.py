@@ -16,6 +16,7 @@ import numpy as np
 
 from scanmap.errors import ScanmapError
 
+from .accel import AccelFused, fuse_positions
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
 from .smooth import Smoothed, smooth_poses
@@ -35,6 +36,7 @@ class DeviceSolve:
     imu: tuple[np.ndarray, np.ndarray] | None = None              # (t (n,) s, gyro (n,3) rad/s, pose frame)
     imu_saturated: np.ndarray | None = None                       # (n,) bool: gyro at full scale
     smoothed: Smoothed | None = None    # the gyro fusion applied to sol's poses (None: light only)
+    accel: AccelFused | None = None     # the accelerometer fusion of their positions after it (None: not run)
 
     @property
     def duration_s(self) -> float:
@@ -112,6 +114,25 @@ def _rec_imu(d, frame: str):
     return t, gyro_in_pose_frame(d.config, raw, frame, mode), gyro_saturated(raw)
 
 
+def _rec_acc(d, frame: str):
+    """(specific force (n,3) m/s^2 in the IMU frame, T_pose_imu (4,4), saturated (n,) bool) of a recording's
+    device, sample for sample with `_rec_imu`; or None."""
+    from .imu import acc_in_imu_frame, gyro_saturated
+    imu = d.table("i")
+    if len(imu["t"]) < 2 or d.config is None:
+        return None
+    raw = np.stack([imu["ax"], imu["ay"], imu["az"]], 1)
+    modes = d.table("IMU_SCALES")["acc_scale_mode"]
+    return (acc_in_imu_frame(d.config, raw, modes[-1] if len(modes) else None), _pose_imu(d.config, frame),
+            gyro_saturated(raw))
+
+
+def _pose_imu(cfg: dict, frame: str) -> np.ndarray:
+    from scanmap.geometry import invert
+    from .model import pose_frame
+    return invert(pose_frame(cfg, frame)) @ pose_frame(cfg, "imu")
+
+
 def _stream_imu(st, frame: str):
     from .imu import device_to_host_time, gyro_in_pose_frame, gyro_saturated
     a = st.imu_array()
@@ -122,10 +143,22 @@ def _stream_imu(st, frame: str):
             gyro_saturated(a[:, 5:8]))
 
 
-def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
+def _stream_acc(st, frame: str):
+    """As `_rec_acc`, for a decoded USB stream (the acc range mode of feature report 0x01 if seen)."""
+    from .imu import acc_in_imu_frame, gyro_saturated
+    a = st.imu_array()
+    if len(a) < 2 or st.config is None:
+        return None
+    mode = st.imu_scale_modes[1] if st.imu_scale_modes else None
+    return acc_in_imu_frame(st.config, a[:, 2:5], mode), _pose_imu(st.config, frame), gyro_saturated(a[:, 2:5])
+
+
+def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) -> None:
     """Append `ds` with its IMU stream `imu` ((t, gyro, saturated) or None); with `smooth`, its poses
     fused with the gyro (smooth.smooth_poses; its CPU time counts as solving), and the gyro corrected
-    by the range factor and residual bias the fusion found (so IMU-rate poses use them too)."""
+    by the range factor and residual bias the fusion found (so IMU-rate poses use them too); then,
+    with the accelerometer `acc` ((specific force, T_pose_imu, saturated) sample for sample, or None),
+    their positions (accel.fuse_positions)."""
     if imu is not None:
         ds.imu, ds.imu_saturated = (imu[0], imu[1]), imu[2]
     if smooth and imu is not None and ds.sol.valid.any():
@@ -136,6 +169,11 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool) -> None:
             ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor - ds.smoothed.bias)
         if ds.smoothed.refused:
             res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
+        elif acc is not None and len(acc[0]) == len(imu[0]):
+            ds.accel = fuse_positions(ds.sol, ds.imu[0], ds.imu[1], acc[0], acc[1], bad=imu[2] | acc[2])
+            ds.sol.T_world_obj = ds.accel.T_world_obj
+            if ds.accel.refused:
+                res.warnings.append(f"{ds.name}: {ds.accel.refused}")
         ds.sol.solve_s += time.perf_counter() - w0
         ds.sol.solve_cpu_s += time.thread_time() - c0
     res.devices.append(ds)
@@ -193,7 +231,7 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
     for (name, serial, obj, meas, d), sol in zip(jobs, solve_devices(solvers, prog)):
         _add_device(res, DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
                                      sorted(int(k) for k in np.unique(meas[1])), _reference(d)),
-                    _rec_imu(d, frame), smooth)
+                    _rec_imu(d, frame), smooth, _rec_acc(d, frame))
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
@@ -236,7 +274,7 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
                                  progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
         imu = _stream_imu(d, frame)
         _add_device(res, DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
-                                     sorted(int(k) for k in np.unique(meas[1]))), imu, smooth)
+                                     sorted(int(k) for k in np.unique(meas[1]))), imu, smooth, _stream_acc(d, frame))
 
 
 def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):

@@ -249,6 +249,12 @@ def _run_solve(args) -> int:
                   f"{np.linalg.norm(sm.bias) * 1e3:.1f} mrad/s"
                   + (f", gyro range x{sm.gyro_factor:g} (the light turns {sm.gyro_factor:g} times as fast)"
                      if sm.gyro_factor != 1.0 else ""), file=sys.stderr)
+        if d.accel is not None and d.accel.used.any():
+            af = d.accel
+            moved = np.linalg.norm(af.T_world_obj[af.used, :3, 3] - d.smoothed.T_world_obj[af.used, :3, 3], axis=1)
+            print(f"  positions fused with the accelerometer: {int(af.used.sum())} poses, moved by "
+                  f"{np.median(moved) * 1e3:.2f} mm median ({af.consistency:.2f} sigma), accelerometer bias "
+                  f"{np.linalg.norm(af.bias):.3f} m/s^2, gravity {np.linalg.norm(af.gravity):.3f} m/s^2", file=sys.stderr)
     print(f"solved {res.duration_s:.1f} s of data in {res.read_s + res.solve_s:.1f} s "
           f"(read {res.read_s:.1f} s, solve {res.solve_s:.1f} s)", file=sys.stderr)
     return 0

@@ -1,0 +1,255 @@
+"""Accelerometer-fused positions of a recording solved after the fact (a linear smoother).
+
+The light pins each cycle's position to its fit's covariance, and nothing ties one cycle to the
+next: a cycle with few sensors or a bad sweep moves the pose by millimetres that the motion does
+not support. The accelerometer measures the motion between the cycles. With the orientations
+known (the gyro-fused ones of `smooth.smooth_poses`, carried between the cycles by the gyro), the
+specific force rotated into the world is linear in everything else, so positions, velocities, a
+constant accelerometer bias b (IMU frame) and the world's gravity g are one sparse linear
+least-squares problem (the batch form of an error-state Kalman smoother over the cycles):
+
+    sum_i |p_i - p_i_light|^2_{Sigma_i^-1}
+    + sum_i |(p_i+1 - p_i - v_i dt - g dt^2/2 - dP_i + MP_i b,  v_i+1 - v_i - g dt - dV_i + MV_i b)|^2_{Q_i^-1}
+    + |b|^2 / sigma_b^2
+
+p_i is the IMU's own point (the accelerometer measures its acceleration, so no lever-arm terms),
+p_i_light the light's, Sigma_i the fit's position covariance given its orientation; dV_i, dP_i
+the single and double integrals of R_world_imu(t) f(t) over the link (f the measured specific
+force), MV_i, MP_i those of R_world_imu(t) (what the bias does to them); Q_i the white
+acceleration noise q over dt (dt^3/3, dt^2/2, dt). Huber weights on both kinds of term (a cycle
+the motion contradicts, an IMU glitch) by iterated reweighting. A link is cut where the IMU stream
+has a hole or the accelerometer or gyro is at full scale (the true value is unknown: index-yank's
+Index HMD clips at 4 g for 70 ms). The fusion is refused, light positions kept, where the light and
+the accelerometer disagree: the gravity found far from 9.81 m/s^2 (a wrong scale or frame), or the
+corrections far above the light's sigmas.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .solver import PoseSolution
+
+G0 = 9.80665
+
+
+@dataclass
+class AccelConfig:
+    acc_noise: float = 0.3          # m/s^2/sqrt(Hz): white acceleration noise of the links (sensor, orientation
+                                    # error x g, timing, vibration)
+    acc_scale_err: float = 0.01     # relative error of the measured acceleration (scale, misalignment)
+    bias_sigma: float = 0.5         # m/s^2: prior on the accelerometer bias left after the config's
+    max_gap_s: float = 0.1          # no link across a gap between cycles longer than this
+    huber: float = 3.0
+    iterations: int = 4
+    max_consistency: float = 4.0    # refused when the median light correction exceeds this many of its sigmas
+    max_gravity_err: float = 0.05   # ... or |g| found is this far (relative) from 9.81
+
+
+@dataclass
+class AccelFused:
+    T_world_obj: np.ndarray         # (n,4,4) all cycles; positions fused where `used`
+    used: np.ndarray                # (n,) bool
+    bias: np.ndarray                # (3,) m/s^2 accelerometer bias found (IMU frame)
+    gravity: np.ndarray             # (3,) m/s^2 world gravity found (points down)
+    consistency: float = float("nan")   # median light correction / its sigma (Mahalanobis)
+    link_consistency: float = float("nan")  # median whitened link residual per component
+    refused: str = ""
+    extra_T: np.ndarray | None = None   # (m,4,4) poses at the `extra_t` query times (no light of their own)
+
+
+def _cumulative(t: np.ndarray, F: np.ndarray):
+    """Single and double integrals V, P (n, c) at the sample times of the piecewise-constant F (n, c)
+    (sample j's value over the interval before it), and a function giving both at any times."""
+    dt = np.r_[0.0, np.diff(t)][:, None]
+    V = np.cumsum(F * dt, axis=0)
+    Vprev = V - F * dt
+    P = np.cumsum(Vprev * dt + 0.5 * F * dt * dt, axis=0)
+
+    def at(tq):
+        j = np.clip(np.searchsorted(t, tq, side="left"), 1, len(t) - 1)      # sample whose interval holds tq
+        s = (tq - t[j - 1])[:, None]
+        V0 = V[j - 1]
+        return V0 + F[j] * s, P[j - 1] + V0 * s + 0.5 * F[j] * s * s
+    return at
+
+
+def _link_ok(tn: np.ndarray, t_imu: np.ndarray, bad: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """(k-1,) bool: node pairs the IMU links (close in time, inside the stream, no bad sample on the way)."""
+    dt = np.diff(tn)
+    ok = (dt > 0) & (dt <= max_gap_s) & (tn[:-1] >= t_imu[0]) & (tn[1:] <= t_imu[-1])
+    bad_t = np.r_[t_imu[1:][np.diff(t_imu) > 0.05], t_imu[bad]]
+    if len(bad_t):
+        # a sample covers the interval before it: the first sample after a node's time belongs to its link
+        n = np.searchsorted(np.sort(bad_t), tn, side="left")
+        ok &= n[1:] == n[:-1]
+        j = np.searchsorted(t_imu, tn[1:], side="left")
+        ok &= ~np.isin(t_imu[np.minimum(j, len(t_imu) - 1)], bad_t)
+    return ok
+
+
+def _link_terms(tn, link, at_V, cfg: AccelConfig):
+    """Whitened rows of the links: (rows (L,6,18) over [p_i v_i p_i+1 v_i+1 b g], constants (L,6)), and the
+    link indices L."""
+    i = np.flatnonzero(link)
+    dt = (tn[i + 1] - tn[i])
+    V0, P0 = at_V(tn[i])
+    V1, P1 = at_V(tn[i + 1])
+    dV = V1 - V0
+    dP = P1 - P0 - V0 * dt[:, None]
+    f_dV, MV = dV[:, :3], dV[:, 3:].reshape(-1, 3, 3)
+    f_dP, MP = dP[:, :3], dP[:, 3:].reshape(-1, 3, 3)
+    I = np.eye(3)
+    L = len(i)
+    J = np.zeros((L, 6, 18))
+    J[:, :3, 0:3], J[:, :3, 3:6], J[:, :3, 6:9] = -I, -dt[:, None, None] * I, I
+    J[:, :3, 12:15], J[:, :3, 15:18] = MP, -0.5 * (dt ** 2)[:, None, None] * I
+    J[:, 3:, 3:6], J[:, 3:, 9:12] = -I, I
+    J[:, 3:, 12:15], J[:, 3:, 15:18] = MV, -dt[:, None, None] * I
+    c = np.concatenate([-f_dP, -f_dV], axis=1)                # residual = J x + c
+    # white acceleration noise q (plus a share of the measured change of velocity for the scale error)
+    q = cfg.acc_noise ** 2 + (cfg.acc_scale_err * np.linalg.norm(f_dV, axis=1) / dt) ** 2 * dt
+    C = np.stack([np.stack([dt ** 3 / 3, dt ** 2 / 2], -1), np.stack([dt ** 2 / 2, dt], -1)], -2) * q[:, None, None]
+    Wh = np.linalg.inv(np.linalg.cholesky(C))                  # (L,2,2): whitening of (position, velocity)
+    W6 = np.kron(Wh, I)                                        # (L,6,6)
+    return W6 @ J, np.einsum("lij,lj->li", W6, c), i
+
+
+def _position_information(sol: PoseSolution, v: np.ndarray, min_sigma_rad: float = 3e-4) -> np.ndarray:
+    """(k,3,3) information of the light's position of the cycles `v` given their orientation:
+    the inverse of Sigma_tt - Sigma_tr Sigma_rr^-1 Sigma_rt = (J^T J)_tt / sigma^2 (rms-based sigma)."""
+    m = np.maximum(sol.measurements[v], 7).astype(float)
+    s2 = np.maximum(np.nan_to_num(sol.rms_rad[v]) ** 2 * m / (m - 6), min_sigma_rad ** 2)
+    return sol.jtj[v][:, 3:, 3:] / s2[:, None, None]
+
+
+def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
+    """Positions, velocities (k,3) each, bias, gravity (3,) of the nodes at times `tn` (k,) from the light
+    positions `z` (k,3) with information `Wz` (k,3,3) where `has_light`, and the links' whitened rows."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spl
+    k = len(tn)
+    n = 6 * k + 6
+    Jl, cl, li = link_rows
+    cols_link = np.concatenate([6 * li[:, None] + np.arange(12)[None], np.broadcast_to(6 * k + np.arange(6), (len(li), 6))], 1)
+    h = np.flatnonzero(has_light)
+    Lz = np.linalg.cholesky(Wz[h] + 1e-9 * np.eye(3))            # W = L L^T: whitened residual L^T (p - z)
+    wl, wk = np.ones(len(h)), np.ones(len(li))
+    prior = np.zeros((6, n))
+    prior[:3, 6 * k:6 * k + 3] = np.eye(3) / cfg.bias_sigma
+    vel_prior = 1e-2     # 1/(100 m/s), and 1/(1000 km) on positions: only what no light or link holds
+    for _ in range(cfg.iterations):
+        rows, cols, vals, rhs = [], [], [], []
+        r0 = 0
+        # light: rows L^T p = L^T z (Huber-weighted)
+        A = np.transpose(Lz, (0, 2, 1)) * np.sqrt(wl)[:, None, None]
+        rows.append(np.repeat(r0 + 3 * np.arange(len(h))[:, None] + np.arange(3), 3, axis=1).ravel())
+        cols.append(np.tile(6 * h[:, None, None] + np.arange(3)[None, None], (1, 3, 1)).reshape(-1))
+        vals.append(A.ravel())
+        rhs.append(np.einsum("kij,kj->ki", A, z[h]).ravel())
+        r0 += 3 * len(h)
+        B = Jl * np.sqrt(wk)[:, None, None]
+        rows.append(np.repeat(r0 + 6 * np.arange(len(li))[:, None] + np.arange(6), 18, axis=1).ravel())
+        cols.append(np.broadcast_to(cols_link[:, None, :], B.shape).ravel())
+        vals.append(B.ravel())
+        rhs.append((-cl * np.sqrt(wk)[:, None]).ravel())
+        r0 += 6 * len(li)
+        vi = (6 * np.arange(k)[:, None] + np.arange(6)).ravel()
+        rows.append(r0 + np.arange(len(vi)))
+        cols.append(vi)
+        vals.append(np.tile(np.r_[np.full(3, 1e-6), np.full(3, vel_prior)], k))
+        rhs.append(np.zeros(len(vi)))
+        r0 += len(vi)
+        M = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
+        M = sp.vstack([M, sp.csr_matrix(prior)])
+        y = np.r_[np.concatenate(rhs), np.zeros(6)]
+        x = spl.spsolve((M.T @ M).tocsc(), M.T @ y)
+        p, v = x[:6 * k].reshape(k, 6)[:, :3], x[:6 * k].reshape(k, 6)[:, 3:]
+        dl = np.linalg.norm(np.einsum("kji,kj->ki", Lz, p[h] - z[h]), axis=1)
+        xl = np.concatenate([x[cols_link[:, :12]], np.broadcast_to(x[6 * k:], (len(li), 6))], 1)
+        dk = np.linalg.norm(np.einsum("lij,lj->li", Jl, xl) + cl, axis=1) / np.sqrt(6)
+        wl = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
+        wk = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
+    return p, v, x[6 * k:6 * k + 3], x[6 * k + 3:], dl, dk
+
+
+def _orientations(sol: PoseSolution, t_imu, omega, t_extra, max_gap_s: float):
+    """World-from-pose rotations (m,3,3) at the IMU samples and the extra times merged (sorted times (m,)),
+    from the light (smoothed) orientations carried by the gyro; and the index of each IMU sample in them."""
+    from .imu import imu_rate_poses
+    tm = np.r_[t_imu, t_extra]
+    o = np.argsort(tm, kind="stable")
+    tm = tm[o]
+    # an extra time splits a sample's interval: both parts turn at that sample's rate
+    j = np.clip(np.searchsorted(t_imu, tm, side="left"), 0, len(t_imu) - 1)
+    _, T, _ = imu_rate_poses(sol, tm, omega[j], max_gap_s)
+    return tm, T[:, :3, :3], j
+
+
+def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_imu: np.ndarray,
+                   T_pose_imu: np.ndarray, bad: np.ndarray | None = None, cfg: AccelConfig | None = None,
+                   extra_t: np.ndarray | None = None) -> AccelFused:
+    """The valid poses of `sol` with positions fused with the accelerometer (see the module docstring).
+
+    `t_imu` (n,) s on the light's clock; `omega` (n,3) rad/s in the pose frame; `acc_imu` (n,3) m/s^2
+    specific force in the IMU frame (imu.acc_in_imu_frame); `T_pose_imu` (4,4) the IMU in the pose frame;
+    `bad` (n,) bool samples not to integrate (accelerometer or gyro at full scale). The orientations are
+    sol's (fuse the gyro first: smooth.smooth_poses). `extra_t` (m,): times without light of their own at
+    which poses are predicted too (`AccelFused.extra_T`; NaN where no link reaches).
+    """
+    cfg = cfg or AccelConfig()
+    T = sol.T_world_obj.copy()
+    n_all = len(sol.t)
+    extra_t = np.zeros(0) if extra_t is None else np.asarray(extra_t, float)
+    o = np.argsort(np.asarray(t_imu, float), kind="stable")
+    t_imu, omega, acc = np.asarray(t_imu, float)[o], np.asarray(omega, float)[o], np.asarray(acc_imu, float)[o]
+    bad = np.zeros(len(t_imu), bool) if bad is None else np.asarray(bad, bool)[o]
+    none = AccelFused(T, np.zeros(n_all, bool), np.zeros(3), np.zeros(3), extra_T=np.full((len(extra_t), 4, 4), np.nan))
+    v = np.flatnonzero(sol.valid & (sol.jtj is not None and True) & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])) \
+        if sol.jtj is not None and len(t_imu) > 1 else np.zeros(0, int)
+    if len(v) < 3:
+        return none
+    tm, R_wp, j = _orientations(sol, t_imu, omega, extra_t, cfg.max_gap_s)
+    R_pi, r_p = T_pose_imu[:3, :3], T_pose_imu[:3, 3]
+    R_wi = R_wp @ R_pi
+    F = np.concatenate([np.einsum("mij,mj->mi", R_wi, acc[j]), R_wi.reshape(-1, 9)], 1)
+    at_V = _cumulative(tm, F)
+    tn = np.r_[sol.t[v], extra_t]
+    on = np.argsort(tn, kind="stable")
+    tn = tn[on]
+    has_light = on < len(v)
+    R_node = np.empty((len(tn), 3, 3))
+    R_node[has_light] = sol.T_world_obj[v[on[has_light]], :3, :3]
+    R_node[~has_light] = R_wp[np.searchsorted(tm, tn[~has_light])]
+    z = np.zeros((len(tn), 3))
+    z[has_light] = sol.T_world_obj[v[on[has_light]], :3, 3] + R_node[has_light] @ r_p
+    Wz = np.zeros((len(tn), 3, 3))
+    Wz[has_light] = _position_information(sol, v[on[has_light]])
+    link = _link_ok(tn, t_imu, bad, cfg.max_gap_s)
+    rows = _link_terms(tn, link, at_V, cfg)
+    if len(rows[2]) < 3:
+        return none
+    p, _, b, g, dl, dk = _solve(tn, z, Wz, has_light, rows, cfg)
+    cons, kcons = float(np.median(dl)), float(np.median(dk))
+    gerr = abs(np.linalg.norm(g) / G0 - 1)
+    # a node no link reaches keeps its light position (or has none)
+    linked = np.zeros(len(tn), bool)
+    linked[rows[2]] = linked[rows[2] + 1] = True
+    p_pose = p - R_node @ r_p
+    extra_T = np.full((len(extra_t), 4, 4), np.nan)
+    ex = ~has_light & linked
+    E = np.tile(np.eye(4), (ex.sum(), 1, 1))
+    E[:, :3, :3], E[:, :3, 3] = R_node[ex], p_pose[ex]
+    extra_T[on[ex] - len(v)] = E
+    if not (cons <= cfg.max_consistency and gerr <= cfg.max_gravity_err):
+        return AccelFused(T, np.zeros(n_all, bool), b, g, cons, kcons,
+                          f"the accelerometer contradicts the light (median correction {cons:.1f} sigma of the light's "
+                          f"position, limit {cfg.max_consistency:g}; gravity found {np.linalg.norm(g):.2f} m/s^2): "
+                          "light positions kept", extra_T)
+    use = has_light & linked
+    idx = v[on[use]]
+    T[idx, :3, 3] = p_pose[use]
+    used = np.zeros(n_all, bool)
+    used[idx] = True
+    return AccelFused(T, used, b, g, cons, kcons, "", extra_T)
