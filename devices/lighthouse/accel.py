@@ -36,8 +36,11 @@ G0 = 9.80665
 
 @dataclass
 class AccelConfig:
-    acc_noise: float = 0.3          # m/s^2/sqrt(Hz): white acceleration noise of the links (sensor, orientation
-                                    # error x g, timing, vibration)
+    # m/s^2/sqrt(Hz): white acceleration noise of the links (sensor, orientation error x g, timing, vibration).
+    # Chosen on held-out light (bench_lighthouse_heldout.py), never on a reference: from 1.0 down to 0.03 the
+    # left-out cycles' excess residual falls on every shared device but the two haagh controllers, whose
+    # optimum is 0.1-0.2; 0.1 is better than the Hermite curve on all seven.
+    acc_noise: float = 0.1
     acc_scale_err: float = 0.01     # relative error of the measured acceleration (scale, misalignment)
     bias_sigma: float = 0.5         # m/s^2: prior on the accelerometer bias left after the config's
     max_gap_s: float = 0.1          # no link across a gap between cycles longer than this
@@ -206,7 +209,7 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     t_imu, omega, acc = np.asarray(t_imu, float)[o], np.asarray(omega, float)[o], np.asarray(acc_imu, float)[o]
     bad = np.zeros(len(t_imu), bool) if bad is None else np.asarray(bad, bool)[o]
     none = AccelFused(T, np.zeros(n_all, bool), np.zeros(3), np.zeros(3), extra_T=np.full((len(extra_t), 4, 4), np.nan))
-    v = np.flatnonzero(sol.valid & (sol.jtj is not None and True) & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])) \
+    v = np.flatnonzero(sol.valid & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])) \
         if sol.jtj is not None and len(t_imu) > 1 else np.zeros(0, int)
     if len(v) < 3:
         return none
