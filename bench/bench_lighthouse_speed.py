@@ -45,8 +45,7 @@ def agreement(d, settle_s: float = 1.0, imu: bool = False) -> tuple[str, float, 
     kind, t_ref, T_ref = d.reference
     sol = d.sol
     if imu and d.imu is not None:
-        from devices.lighthouse.imu import imu_rate_poses
-        t, T, ok = imu_rate_poses(sol, *d.imu)
+        t, T, ok = d.imu_poses()
         z = np.zeros(len(t))
         sol = PoseSolution(t, T, ok, z, z, z, z, z)
     # libsurvive's own start-up: compare from its first reference sample on

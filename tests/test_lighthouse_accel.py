@@ -101,13 +101,17 @@ def test_clipped_samples_cut_the_links_across_them():
     (t, w, f), truth, sol, T_pi = _scene()
     clip = (t > 2.0) & (t < 2.08)
     f2 = f.copy()
-    f2[clip] = np.clip(f2[clip] * 3, -20, 20)                  # a stretch the sensor got wrong
-    near = (sol.t > 1.95) & (sol.t < 2.13)
-    bad = fuse_positions(sol, t, w, f2, T_pi)
+    f2[clip] = np.clip(f2[clip], -5, 5)                        # clipped at +-5 m/s^2 (gravity is 9.8)
     cut = fuse_positions(sol, t, w, f2, T_pi, bad=clip)
-    e_bad, e_cut = (np.linalg.norm(x.T_world_obj[near, :3, 3] - truth[near], axis=1).max() for x in (bad, cut))
-    assert e_cut < 0.7 * e_bad, (e_bad, e_cut)
-    assert e_cut * 1e3 < 5.0
+    inside = (sol.t > 2.0) & (sol.t < 2.08)                    # no link reaches them: the light's positions
+    assert inside.sum() >= 3 and not cut.used[inside].any()
+    assert np.array_equal(cut.T_world_obj[inside], sol.T_world_obj[inside])
+    away = np.abs(sol.t - 2.04) > 0.2
+    assert _err_mm(cut.T_world_obj[away], truth[away]) < 0.5 * _err_mm(sol.T_world_obj[away], truth[away])
+    # not marked: the Huber weights still keep the links that contradict the light from pulling it far
+    kept = fuse_positions(sol, t, w, f2, T_pi)
+    near = np.abs(sol.t - 2.04) < 0.1
+    assert np.abs(kept.T_world_obj[near, :3, 3] - truth[near]).max() < 0.005
 
 
 def test_accelerometer_ranges_by_mode_and_class():
@@ -156,3 +160,38 @@ def test_real_held_out_cycles_predicted_better_with_the_accelerometer():
     assert ok.sum() > 100 and fz.refused == ""
     assert np.linalg.norm(fz.gravity) == pytest.approx(9.81, rel=0.01)
     assert bench._excess(r_a[ok], r_l[ok]) < bench._excess(r_h[ok], r_l[ok])
+
+
+def test_imu_rate_positions_follow_the_accelerometer_between_fixes():
+    from devices.lighthouse.accel import accel_rate_poses
+    from devices.lighthouse.imu import imu_rate_poses
+    (t, w, f), truth, sol, T_pi = _scene(every=50)             # 20 Hz fixes: the curve has room to be wrong
+    fz = fuse_positions(sol, t, w, f, T_pi)
+    ta, Ta, oka = accel_rate_poses(sol, t, w, f, T_pi, fz)
+    th, Th, okh = imu_rate_poses(sol, t, w)
+    R_wp = Rotation.from_matrix(Ta[:, :3, :3])
+    p_true = _p_imu(ta)[0] - R_wp.apply(R_P_IMU)
+    m = oka & okh & (ta > sol.t[1]) & (ta < sol.t[-2])
+    e_a = np.linalg.norm(Ta[m, :3, 3] - p_true[m], axis=1)
+    e_h = np.linalg.norm(Th[m, :3, 3] - p_true[m], axis=1)
+    assert np.median(e_a) < 0.6 * np.median(e_h), (np.median(e_a), np.median(e_h))
+    # at the fixes themselves: the fused positions
+    at = np.searchsorted(ta, sol.t[fz.used])
+    hit = np.abs(ta[np.minimum(at, len(ta) - 1)] - sol.t[fz.used]) < 1e-9
+    assert np.allclose(Ta[at[hit], :3, 3], fz.T_world_obj[fz.used][hit][:, :3, 3], atol=1e-6)
+
+
+def test_imu_rate_positions_dead_reckoned_after_the_last_fix():
+    from devices.lighthouse.accel import accel_rate_poses
+    from devices.lighthouse.imu import imu_rate_poses
+    (t, w, f), truth, sol, T_pi = _scene()
+    sol = sol.select((sol.t < 2.0) | (sol.t > 2.3))             # an occlusion of 0.3 s
+    fz = fuse_positions(sol, t, w, f, T_pi)
+    ta, Ta, oka = accel_rate_poses(sol, t, w, f, T_pi, fz)
+    th, Th, okh = imu_rate_poses(sol, t, w)                      # holds the last position
+    gap = oka & (ta > 2.0) & (ta < 2.3)
+    assert gap.sum() > 50 and np.array_equal(oka, okh)           # the same 0.1 s after the last fix
+    p_true = _p_imu(ta)[0] - Rotation.from_matrix(Ta[:, :3, :3]).apply(R_P_IMU)
+    e_a = np.linalg.norm(Ta[gap, :3, 3] - p_true[gap], axis=1).max()
+    e_h = np.linalg.norm(Th[gap, :3, 3] - p_true[gap], axis=1).max()
+    assert e_a < 0.008 and e_a < 0.2 * e_h, (e_a, e_h)          # 5 mm against 56 mm held

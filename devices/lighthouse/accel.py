@@ -5,17 +5,20 @@ next: a cycle with few sensors or a bad sweep moves the pose by millimetres that
 not support. The accelerometer measures the motion between the cycles. With the orientations
 known (the gyro-fused ones of `smooth.smooth_poses`, carried between the cycles by the gyro), the
 specific force rotated into the world is linear in everything else, so positions, velocities, a
-constant accelerometer bias b (IMU frame) and the world's gravity g are one sparse linear
-least-squares problem (the batch form of an error-state Kalman smoother over the cycles):
+constant accelerometer bias b and per-axis scale error s (IMU frame) and the world's gravity g are
+one sparse linear least-squares problem (the batch form of an error-state Kalman smoother over the
+cycles):
 
     sum_i |p_i - p_i_light|^2_{Sigma_i^-1}
-    + sum_i |(p_i+1 - p_i - v_i dt - g dt^2/2 - dP_i + MP_i b,  v_i+1 - v_i - g dt - dV_i + MV_i b)|^2_{Q_i^-1}
-    + |b|^2 / sigma_b^2
+    + sum_i |(p_i+1 - p_i - v_i dt - g dt^2/2 - dP_i + MP_i b - SP_i s,
+              v_i+1 - v_i - g dt - dV_i + MV_i b - SV_i s)|^2_{Q_i^-1}
+    + |b|^2 / sigma_b^2 + |s|^2 / sigma_s^2
 
 p_i is the IMU's own point (the accelerometer measures its acceleration, so no lever-arm terms),
 p_i_light the light's, Sigma_i the fit's position covariance given its orientation; dV_i, dP_i
 the single and double integrals of R_world_imu(t) f(t) over the link (f the measured specific
-force), MV_i, MP_i those of R_world_imu(t) (what the bias does to them); Q_i the white
+force), MV_i, MP_i those of R_world_imu(t) (what the bias does to them), SV_i, SP_i those of
+R_world_imu(t) diag(f(t)) (what the scale error does); Q_i the white
 acceleration noise q over dt (dt^3/3, dt^2/2, dt). Huber weights on both kinds of term (a cycle
 the motion contradicts, an IMU glitch) by iterated reweighting. A link is cut where the IMU stream
 has a hole or the accelerometer or gyro is at full scale (the true value is unknown: index-yank's
@@ -32,6 +35,7 @@ import numpy as np
 from .solver import PoseSolution
 
 G0 = 9.80665
+NG = 9        # global unknowns: accelerometer bias (3, m/s^2), scale error per axis (3), world gravity (3, m/s^2)
 
 
 @dataclass
@@ -43,6 +47,7 @@ class AccelConfig:
     acc_noise: float = 0.1
     acc_scale_err: float = 0.01     # relative error of the measured acceleration (scale, misalignment)
     bias_sigma: float = 0.5         # m/s^2: prior on the accelerometer bias left after the config's
+    scale_sigma: float = 0.02       # prior on its relative scale error per axis left after the config's
     max_gap_s: float = 0.1          # no link across a gap between cycles longer than this
     huber: float = 3.0
     iterations: int = 4
@@ -60,6 +65,8 @@ class AccelFused:
     link_consistency: float = float("nan")  # median whitened link residual per component
     refused: str = ""
     extra_T: np.ndarray | None = None   # (m,4,4) poses at the `extra_t` query times (no light of their own)
+    scale: np.ndarray | None = None     # (3,) relative accelerometer scale error found per axis
+    nodes: tuple | None = None          # (t (k,), IMU-point p (k,3), v (k,3), linked node pairs (L,)) of the smoother
 
 
 def _cumulative(t: np.ndarray, F: np.ndarray):
@@ -93,7 +100,7 @@ def _link_ok(tn: np.ndarray, t_imu: np.ndarray, bad: np.ndarray, max_gap_s: floa
 
 
 def _link_terms(tn, link, at_V, cfg: AccelConfig):
-    """Whitened rows of the links: (rows (L,6,18) over [p_i v_i p_i+1 v_i+1 b g], constants (L,6)), and the
+    """Whitened rows of the links: (rows (L,6,21) over [p_i v_i p_i+1 v_i+1 b s g], constants (L,6)), and the
     link indices L."""
     i = np.flatnonzero(link)
     dt = (tn[i + 1] - tn[i])
@@ -101,15 +108,15 @@ def _link_terms(tn, link, at_V, cfg: AccelConfig):
     V1, P1 = at_V(tn[i + 1])
     dV = V1 - V0
     dP = P1 - P0 - V0 * dt[:, None]
-    f_dV, MV = dV[:, :3], dV[:, 3:].reshape(-1, 3, 3)
-    f_dP, MP = dP[:, :3], dP[:, 3:].reshape(-1, 3, 3)
+    f_dV, MV, SV = dV[:, :3], dV[:, 3:12].reshape(-1, 3, 3), dV[:, 12:].reshape(-1, 3, 3)
+    f_dP, MP, SP = dP[:, :3], dP[:, 3:12].reshape(-1, 3, 3), dP[:, 12:].reshape(-1, 3, 3)
     I = np.eye(3)
     L = len(i)
-    J = np.zeros((L, 6, 18))
+    J = np.zeros((L, 6, 6 + 6 + NG))
     J[:, :3, 0:3], J[:, :3, 3:6], J[:, :3, 6:9] = -I, -dt[:, None, None] * I, I
-    J[:, :3, 12:15], J[:, :3, 15:18] = MP, -0.5 * (dt ** 2)[:, None, None] * I
+    J[:, :3, 12:15], J[:, :3, 15:18], J[:, :3, 18:21] = MP, -SP, -0.5 * (dt ** 2)[:, None, None] * I
     J[:, 3:, 3:6], J[:, 3:, 9:12] = -I, I
-    J[:, 3:, 12:15], J[:, 3:, 15:18] = MV, -dt[:, None, None] * I
+    J[:, 3:, 12:15], J[:, 3:, 15:18], J[:, 3:, 18:21] = MV, -SV, -dt[:, None, None] * I
     c = np.concatenate([-f_dP, -f_dV], axis=1)                # residual = J x + c
     # white acceleration noise q (plus a share of the measured change of velocity for the scale error)
     q = cfg.acc_noise ** 2 + (cfg.acc_scale_err * np.linalg.norm(f_dV, axis=1) / dt) ** 2 * dt
@@ -133,14 +140,15 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
     import scipy.sparse as sp
     import scipy.sparse.linalg as spl
     k = len(tn)
-    n = 6 * k + 6
+    n = 6 * k + NG
     Jl, cl, li = link_rows
-    cols_link = np.concatenate([6 * li[:, None] + np.arange(12)[None], np.broadcast_to(6 * k + np.arange(6), (len(li), 6))], 1)
+    cols_link = np.concatenate([6 * li[:, None] + np.arange(12)[None], np.broadcast_to(6 * k + np.arange(NG), (len(li), NG))], 1)
     h = np.flatnonzero(has_light)
     Lz = np.linalg.cholesky(Wz[h] + 1e-9 * np.eye(3))            # W = L L^T: whitened residual L^T (p - z)
     wl, wk = np.ones(len(h)), np.ones(len(li))
     prior = np.zeros((6, n))
     prior[:3, 6 * k:6 * k + 3] = np.eye(3) / cfg.bias_sigma
+    prior[3:, 6 * k + 3:6 * k + 6] = np.eye(3) / cfg.scale_sigma
     vel_prior = 1e-2     # 1/(100 m/s), and 1/(1000 km) on positions: only what no light or link holds
     for _ in range(cfg.iterations):
         rows, cols, vals, rhs = [], [], [], []
@@ -153,7 +161,7 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
         rhs.append(np.einsum("kij,kj->ki", A, z[h]).ravel())
         r0 += 3 * len(h)
         B = Jl * np.sqrt(wk)[:, None, None]
-        rows.append(np.repeat(r0 + 6 * np.arange(len(li))[:, None] + np.arange(6), 18, axis=1).ravel())
+        rows.append(np.repeat(r0 + 6 * np.arange(len(li))[:, None] + np.arange(6), 12 + NG, axis=1).ravel())
         cols.append(np.broadcast_to(cols_link[:, None, :], B.shape).ravel())
         vals.append(B.ravel())
         rhs.append((-cl * np.sqrt(wk)[:, None]).ravel())
@@ -170,11 +178,18 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
         x = spl.spsolve((M.T @ M).tocsc(), M.T @ y)
         p, v = x[:6 * k].reshape(k, 6)[:, :3], x[:6 * k].reshape(k, 6)[:, 3:]
         dl = np.linalg.norm(np.einsum("kji,kj->ki", Lz, p[h] - z[h]), axis=1)
-        xl = np.concatenate([x[cols_link[:, :12]], np.broadcast_to(x[6 * k:], (len(li), 6))], 1)
+        xl = np.concatenate([x[cols_link[:, :12]], np.broadcast_to(x[6 * k:], (len(li), NG))], 1)
         dk = np.linalg.norm(np.einsum("lij,lj->li", Jl, xl) + cl, axis=1) / np.sqrt(6)
         wl = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
         wk = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
-    return p, v, x[6 * k:6 * k + 3], x[6 * k + 3:], dl, dk
+    return p, v, x[6 * k:6 * k + 3], x[6 * k + 3:6 * k + 6], x[6 * k + 6:], dl, dk
+
+
+def _integrand(R_wi: np.ndarray, f_imu: np.ndarray) -> np.ndarray:
+    """(m,21) what the links integrate: R_world_imu f (the specific force in the world), R_world_imu (the bias's
+    effect), R_world_imu diag(f) (the scale error's), from rotations (m,3,3) and specific forces (m,3)."""
+    return np.concatenate([np.einsum("mij,mj->mi", R_wi, f_imu), R_wi.reshape(-1, 9),
+                           (R_wi * f_imu[:, None, :]).reshape(-1, 9)], 1)
 
 
 def _orientations(sol: PoseSolution, t_imu, omega, t_extra, max_gap_s: float):
@@ -214,10 +229,8 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     if len(v) < 3:
         return none
     tm, R_wp, j = _orientations(sol, t_imu, omega, extra_t, cfg.max_gap_s)
-    R_pi, r_p = T_pose_imu[:3, :3], T_pose_imu[:3, 3]
-    R_wi = R_wp @ R_pi
-    F = np.concatenate([np.einsum("mij,mj->mi", R_wi, acc[j]), R_wi.reshape(-1, 9)], 1)
-    at_V = _cumulative(tm, F)
+    r_p = T_pose_imu[:3, 3]
+    at_V = _cumulative(tm, _integrand(R_wp @ T_pose_imu[:3, :3], acc[j]))
     tn = np.r_[sol.t[v], extra_t]
     on = np.argsort(tn, kind="stable")
     tn = tn[on]
@@ -233,7 +246,7 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     rows = _link_terms(tn, link, at_V, cfg)
     if len(rows[2]) < 3:
         return none
-    p, _, b, g, dl, dk = _solve(tn, z, Wz, has_light, rows, cfg)
+    p, vel, b, scale, g, dl, dk = _solve(tn, z, Wz, has_light, rows, cfg)
     cons, kcons = float(np.median(dl)), float(np.median(dk))
     gerr = abs(np.linalg.norm(g) / G0 - 1)
     # a node no link reaches keeps its light position (or has none)
@@ -249,10 +262,65 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
         return AccelFused(T, np.zeros(n_all, bool), b, g, cons, kcons,
                           f"the accelerometer contradicts the light (median correction {cons:.1f} sigma of the light's "
                           f"position, limit {cfg.max_consistency:g}; gravity found {np.linalg.norm(g):.2f} m/s^2): "
-                          "light positions kept", extra_T)
+                          "light positions kept", extra_T, scale)
     use = has_light & linked
     idx = v[on[use]]
     T[idx, :3, 3] = p_pose[use]
     used = np.zeros(n_all, bool)
     used[idx] = True
-    return AccelFused(T, used, b, g, cons, kcons, "", extra_T)
+    return AccelFused(T, used, b, g, cons, kcons, "", extra_T, scale, (tn, p, vel, rows[2]))
+
+
+def accel_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_imu: np.ndarray,
+                     T_pose_imu: np.ndarray, fused: AccelFused, max_gap_s: float = 0.1,
+                     bad: np.ndarray | None = None):
+    """Poses at the IMU sample times between the fixes: (t (n,) sorted, T_world_obj (n,4,4), valid (n,)).
+
+    Orientation as `imu.imu_rate_poses` (the gyro between the fixes of `sol`, which `fused` came from); the
+    position, between two nodes the accelerometer fusion linked, integrated from the first node's smoothed
+    position and velocity through the measured specific force with the bias, scale error and gravity it found,
+    the small mismatch at the second node spread linearly over the interval; after the last node of a linked
+    run, dead-reckoned the same way up to `max_gap_s` or the first `bad` (n,) sample (clipped). Elsewhere
+    imu_rate_poses' own (through the fused positions).
+    """
+    from dataclasses import replace
+    from .imu import imu_rate_poses
+    t, T, ok = imu_rate_poses(replace(sol, T_world_obj=fused.T_world_obj), t_imu, omega, max_gap_s)
+    if fused.nodes is None or fused.refused or len(t) < 2:
+        return t, T, ok
+    order = np.argsort(np.asarray(t_imu, float), kind="stable")
+    acc = np.asarray(acc_imu, float)[order]
+    tn, p, v, li = fused.nodes
+    R_wp, r_p = T[:, :3, :3], T_pose_imu[:3, 3]
+    at_V = _cumulative(t, _integrand(R_wp @ T_pose_imu[:3, :3], acc))
+    x = np.r_[fused.bias, fused.scale if fused.scale is not None else np.zeros(3), fused.gravity]
+
+    def forward(i, tq):                 # IMU-point positions at tq (m,) carried from node i (m,)
+        d = tq - tn[i]
+        V0, P0 = at_V(tn[i])
+        V1, P1 = at_V(tq)
+        dP = (P1 - P0 - V0 * d[:, None])
+        return (p[i] + v[i] * d[:, None] + 0.5 * x[6:] * d[:, None] ** 2 + dP[:, :3]
+                - dP[:, 3:12].reshape(-1, 3, 3) @ x[:3] + dP[:, 12:].reshape(-1, 3, 3) @ x[3:6])
+
+    linked = np.zeros(len(tn), bool)                 # node i -> i+1 linked
+    linked[li] = True
+    arrived = np.zeros(len(tn), bool)                # node i's velocity known from the link before it
+    arrived[li + 1] = True
+    i = np.searchsorted(tn, t, side="right") - 1
+    ic = np.maximum(i, 0)
+    m = ok & (i >= 0) & linked[ic]
+    # after the last fix of a run: dead-reckoned from its position and velocity (not held), up to max_gap_s
+    # and the first clipped sample
+    n_bad = np.cumsum(np.zeros(len(t), bool) if bad is None else np.asarray(bad, bool)[order])
+    tail = ok & (i >= 0) & ~linked[ic] & arrived[ic] & (n_bad == n_bad[np.searchsorted(t, tn[ic], side="left")])
+    if not (m.any() or tail.any()):
+        return t, T, ok
+    if m.any():
+        k = i[m]
+        miss = p[k + 1] - forward(k, tn[k + 1])
+        frac = ((t[m] - tn[k]) / (tn[k + 1] - tn[k]))[:, None]
+        T[m, :3, 3] = forward(k, t[m]) + miss * frac - np.einsum("mij,j->mi", R_wp[m], r_p)
+    if tail.any():
+        T[tail, :3, 3] = forward(i[tail], t[tail]) - np.einsum("mij,j->mi", R_wp[tail], r_p)
+    return t, T, ok

@@ -37,10 +37,21 @@ class DeviceSolve:
     imu_saturated: np.ndarray | None = None                       # (n,) bool: gyro at full scale
     smoothed: Smoothed | None = None    # the gyro fusion applied to sol's poses (None: light only)
     accel: AccelFused | None = None     # the accelerometer fusion of their positions after it (None: not run)
+    acc: tuple | None = None            # (specific force (n,3) m/s^2 IMU frame, T_pose_imu, saturated (n,)), as imu
 
     @property
     def duration_s(self) -> float:
         return float(self.t_span[1] - self.t_span[0])
+
+    def imu_poses(self):
+        """(t (n,), T_world_obj (n,4,4), valid (n,)) at the IMU rate: the gyro between the fixes, and the positions
+        through the accelerometer where its fusion ran (accel.accel_rate_poses), else imu.imu_rate_poses'."""
+        from .accel import accel_rate_poses
+        from .imu import imu_rate_poses
+        if self.accel is not None and self.accel.used.any() and self.acc is not None:
+            bad = self.acc[2] if self.imu_saturated is None else self.acc[2] | self.imu_saturated
+            return accel_rate_poses(self.sol, *self.imu, self.acc[0], self.acc[1], self.accel, bad=bad)
+        return imu_rate_poses(self.sol, *self.imu)
 
 
 @dataclass
@@ -170,6 +181,7 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) 
         if ds.smoothed.refused:
             res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
         elif acc is not None and len(acc[0]) == len(imu[0]):
+            ds.acc = acc
             ds.accel = fuse_positions(ds.sol, ds.imu[0], ds.imu[1], acc[0], acc[1], bad=imu[2] | acc[2])
             ds.sol.T_world_obj = ds.accel.T_world_obj
             if ds.accel.refused:

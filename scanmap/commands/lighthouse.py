@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="device frame the poses describe (default head, libsurvive's)")
     s.add_argument("--cycle", type=float, help="solve window in seconds (default: one rotor turn)")
     s.add_argument("--imu", action="store_true", help="poses at the IMU rate: the gyro carries the orientation "
-                   "between optical fixes (default: one pose per optical cycle)")
+                   "and the accelerometer the position between optical fixes (default: one pose per optical cycle)")
     s.set_defaults(_lh=_run_solve)
 
 
@@ -229,8 +229,7 @@ def _run_solve(args) -> int:
         if args.imu and d.imu is None:
             warn(f"{d.name}: no IMU samples; poses at the optical rate")
         elif args.imu:
-            from devices.lighthouse.imu import imu_rate_poses
-            stream = PoseStream(*imu_rate_poses(sol, *d.imu))
+            stream = PoseStream(*d.imu_poses())
         write_poses_csv(path, stream)
         q = path.with_suffix(".quality.csv")
         rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
