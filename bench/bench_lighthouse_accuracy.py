@@ -14,7 +14,11 @@ device's time, so the reference is put on the device's clock too (`replay.refere
 `--line-time` compares with the line times as written). `lag_ms`: how far the reference trails the
 light-only poses where they move faster than 0.3 m/s (`replay.reference_lag`). Poses count once settled: from 1 s after the
 first valid solved pose that also has a reference around it. `rms_mrad` is the median angle
-residual of the solved poses, `ref_rms` that of the same angles under the reference poses.
+residual of the solved poses, `ref_rms` that of the same angles under the reference poses. `accel_*`: the
+gyro-fused poses with their positions fused with the accelerometer too (accel.fuse_positions, what `lighthouse solve`
+writes now); `noclip_*` the same leaving out the half-seconds after an IMU sample at full scale (`clip`: the share
+of compared poses left out), where libsurvive's reference leaves the light (replay.after_clipping): an analysis
+figure, not the target's.
 """
 from __future__ import annotations
 
@@ -25,10 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from devices.lighthouse.basestation import load_basestations
-from devices.lighthouse.offline import _rec_imu
+from devices.lighthouse.accel import fuse_positions
+from devices.lighthouse.offline import _rec_acc, _rec_imu
 from devices.lighthouse.rec import read_rec
 from devices.lighthouse.smooth import smooth_poses
-from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, reference_device_times,
+from devices.lighthouse.replay import (after_clipping, compare_to_reference, measurements_from_recording, reference_device_times,
                                        reference_lag, reference_residuals, solve_recording_device,
                                        stations_for_recording)
 
@@ -60,6 +65,23 @@ def _by_speed(sol, T_world_obj: np.ndarray, t_ref: np.ndarray, T_ref: np.ndarray
     return out
 
 
+def _accel_columns(d, sol_v, sm, imu, t_ref, T_ref, settle: float) -> str:
+    """The accelerometer-fused poses' agreement (median / p95 mm), and the same outside the half-seconds after
+    an IMU sample at full scale (where the reference leaves the light: replay.after_clipping) with the share of
+    compared poses that leaves out."""
+    acc = _rec_acc(d, "head")
+    if acc is None:
+        return ""
+    fz = fuse_positions(replace(sol_v, T_world_obj=sm.T_world_obj), imu[0], imu[1] * sm.gyro_factor - sm.bias,
+                        acc[0], acc[1], bad=imu[2] | acc[2])
+    sol_a = replace(sol_v, T_world_obj=fz.T_world_obj)
+    ca = compare_to_reference(sol_a, t_ref, T_ref, settle_s=settle)
+    clip = after_clipping(imu[0], imu[2] | acc[2], sol_v.t)
+    co = compare_to_reference(replace(sol_a, valid=sol_a.valid & ~clip), t_ref, T_ref, settle_s=settle)
+    return (f" {ca.median_mm:9.2f} {ca.p95_mm:9.2f} {co.median_mm:8.2f} {co.p95_mm:8.2f} "
+            f"{1 - co.n / max(ca.n, 1):6.1%}{'  ' + fz.refused[:30] if fz.refused else ''}")
+
+
 def _device(rec, dev: str, d, ref: str, stations, a) -> tuple[str, list[str]] | None:
     """The bench's line for one device (None: no reference or no light) and its by-speed lines."""
     t_ref, T_ref = d.poses(ref)
@@ -76,6 +98,7 @@ def _device(rec, dev: str, d, ref: str, stations, a) -> tuple[str, list[str]] | 
     sm = smooth_poses(sol_v, imu[0], imu[1], saturated=imu[2]) if imu is not None else None
     cs = compare_to_reference(replace(sol_v, T_world_obj=sm.T_world_obj), t_ref, T_ref, settle_s=a.settle) \
         if sm is not None else None
+    acc_cols = _accel_columns(d, sol_v, sm, imu, t_ref, T_ref, a.settle) if sm is not None else ""
     # the same light data under the reference poses: large where the reference is off
     meas = measurements_from_recording(rec, dev, stations)
     cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
@@ -91,7 +114,7 @@ def _device(rec, dev: str, d, ref: str, stations, a) -> tuple[str, list[str]] | 
         if a.by_speed else []
     return (f"{rec.path.name:28s} {dev:6s} {ref:13s} {c.n:5d} {c.median_mm:9.2f} {c.p95_mm:7.2f} {c.max_mm:7.1f} "
             f"{c.median_deg:7.2f} {np.nanmedian(sol.rms_rad) * 1e3:8.3f} {np.nanmedian(ref_rms) * 1e3:7.3f} "
-            f"{sol.valid.mean():6.1%}" + smooth + f" {lag:6.1f}"), bins
+            f"{sol.valid.mean():6.1%}" + smooth + f" {lag:6.1f}" + acc_cols), bins
 
 
 def main() -> int:
@@ -104,7 +127,7 @@ def main() -> int:
     print(f"{'recording':28s} {'device':6s} {'ref':13s} {'n':>5s} {'median_mm':>9s} {'p95_mm':>7s} "
           f"{'max_mm':>7s} {'med_deg':>7s} {'rms_mrad':>8s} {'ref_rms':>7s} {'valid':>6s} "
           f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s} {'light_rms':>9s}"
-          f" {'lag_ms':>6s}")
+          f" {'lag_ms':>6s} {'accel_med':>9s} {'accel_p95':>9s} {'noclip_m':>8s} {'noclip95':>8s} {'clip':>6s}")
     for name, ref in CASES:
         f = Path(a.data) / name
         rec = read_rec(f)

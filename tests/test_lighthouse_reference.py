@@ -178,3 +178,28 @@ def test_reference_device_times_skip_damaged_timecodes():
         warnings.simplefilter("error")
         t = reference_device_times(RecDevice("X", events={"Y": y}), np.array([0.1, 0.25]))
     assert np.array_equal(t, [0.1, 0.25])      # nothing to map them with: kept
+
+
+@pytest.mark.parametrize("name,dev,kind", [("haagh-tracking.rec.gz", "KN1", "EXTERNAL_POSE"),
+                                           ("index-yank-up-down.rec.gz", "T20", "POSE")])
+def test_reference_leaves_the_light_after_the_imu_clips(name, dev, kind):
+    """libsurvive's reference (its filter integrates the IMU) misfits the sweeps within 0.5 s after an IMU sample at
+    full scale (KN1: 8 g / 2000 deg/s; index-yank's HMD: 4 g at 3.93-4.00 s) far more than elsewhere."""
+    from devices.lighthouse.offline import _rec_acc, _rec_imu
+    from devices.lighthouse.replay import after_clipping, measurements_from_recording, reference_residuals
+    from devices.lighthouse.model import object_from_config
+    rec = _rec(name)
+    d = rec.devices[dev]
+    t_imu, _, gyro_clip = _rec_imu(d, "head")
+    _, _, acc_clip = _rec_acc(d, "head")
+    clipped = gyro_clip | acc_clip
+    assert clipped.sum() > 50
+    stations, _ = stations_for_recording(rec, load_basestations(str(DATA / name) + ".json"))
+    t_ref, T_ref = d.poses(kind)
+    meas = measurements_from_recording(rec, dev, stations)
+    tc, rms = reference_residuals(object_from_config(dev, d.config), stations, meas,
+                                  reference_device_times(d, t_ref), T_ref, 0.02)
+    win = after_clipping(t_imu, clipped, tc)
+    ok = np.isfinite(rms)
+    inside, outside = np.median(rms[win & ok]), np.median(rms[~win & ok])
+    assert (win & ok).sum() > 50 and inside > 5 * outside and outside < 0.003, (inside, outside)

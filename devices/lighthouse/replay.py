@@ -308,3 +308,21 @@ def reference_residuals(obj: TrackedObject, stations: list[BaseStation], meas, t
         x = np.r_[Rotation.from_matrix(Ti[j][:3, :3]).as_rotvec(), Ti[j][:3, 3]]
         rms[i] = float(np.sqrt(np.mean(prob.residual(x) ** 2)))
     return tc, rms
+
+
+def after_clipping(t_imu: np.ndarray, clipped: np.ndarray, t: np.ndarray, before_s: float = 0.05,
+                   after_s: float = 0.5) -> np.ndarray:
+    """(m,) bool: the times `t` (m,) from `before_s` before to `after_s` after an IMU sample (times `t_imu` (n,))
+    at full scale (`clipped` (n,) bool).
+
+    Where libsurvive's references leave the light (its filter integrates the accelerometer and gyro, use-imu):
+    haagh KN1's three large episodes (to 274 mm) and index-yank's departure at 4.0 s start at such samples
+    (Index controllers' 8 g and 2000 deg/s, the Index HMD's 4 g), and there the reference misfits the sweeps
+    by 19-22 mrad (median) against 1.5-2.2 elsewhere.
+    """
+    c = np.sort(np.asarray(t_imu, float)[np.asarray(clipped, bool)])
+    t = np.asarray(t, float)
+    if not len(c):
+        return np.zeros(len(t), bool)
+    j = np.searchsorted(c, t + before_s, side="right") - 1          # last clipped sample at or before t + before
+    return (j >= 0) & (t - c[np.maximum(j, 0)] <= after_s)
