@@ -134,55 +134,61 @@ def _position_information(sol: PoseSolution, v: np.ndarray, min_sigma_rad: float
     return sol.jtj[v][:, 3:, 3:] / s2[:, None, None]
 
 
+def _normal_equations(k, h, Wzh, zh, wl, li, Jl, cl, wk, cfg: AccelConfig):
+    """The weighted normal equations, split for a banded solve: (node part in upper banded storage (12, 6k),
+    node-global coupling (6k, NG), global part (NG, NG), right-hand sides (6k,), (NG,))."""
+    n, u = 6 * k, 11
+    ab = np.zeros((u + 1, n))
+    B = np.zeros((n, NG))
+    g = np.zeros(n)
+    Hl = Wzh * wl[:, None, None]                                   # light: w W on the position block
+    for a in range(3):
+        for b in range(a, 3):
+            ab[u + a - b, 6 * h + b] += Hl[:, a, b]
+    g[(6 * h[:, None] + np.arange(3)).ravel()] += np.einsum("kij,kj->ki", Hl, zh).ravel()
+    Jw = Jl * np.sqrt(wk)[:, None, None]
+    H = np.einsum("lri,lrj->lij", Jw, Jw)                          # (L,21,21)
+    gl = -np.einsum("lri,lr->li", Jw, cl * np.sqrt(wk)[:, None])
+    for par in (0, 1):          # links of one parity share no node: plain (unbuffered) adds are safe
+        m = li % 2 == par
+        s0, Hm = 6 * li[m], H[m]
+        for a in range(12):
+            ab[u + a - np.arange(a, 12)[:, None], s0[None] + np.arange(a, 12)[:, None]] += Hm[:, a, a:12].T
+        idx = s0[:, None] + np.arange(12)
+        B[idx] += Hm[:, :12, 12:]
+        g[idx] += gl[m, :12]
+    C = H[:, 12:, 12:].sum(0) + np.diag(np.r_[np.full(3, cfg.bias_sigma ** -2), np.full(3, cfg.scale_sigma ** -2),
+                                              np.zeros(3)])
+    # weak priors (1/(1000 km)^2 on positions, 1/(100 m/s)^2 on velocities): only what no light or link holds
+    ab[u] += np.tile(np.r_[np.full(3, 1e-12), np.full(3, 1e-4)], k)
+    return ab, B, C, g, gl[:, 12:].sum(0)
+
+
 def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
-    """Positions, velocities (k,3) each, bias, gravity (3,) of the nodes at times `tn` (k,) from the light
-    positions `z` (k,3) with information `Wz` (k,3,3) where `has_light`, and the links' whitened rows."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spl
+    """Positions, velocities (k,3) each, bias, scale error, gravity (3,) of the nodes at times `tn` (k,) from the
+    light positions `z` (k,3) with information `Wz` (k,3,3) where `has_light`, and the links' whitened rows;
+    with the residuals (light Mahalanobis (h,), link rms per component (L,)) of the last reweighting.
+    A banded Cholesky solve of the node part and a Schur complement for the globals."""
+    from scipy.linalg import cho_solve, cho_factor, solveh_banded
     k = len(tn)
-    n = 6 * k + NG
     Jl, cl, li = link_rows
-    cols_link = np.concatenate([6 * li[:, None] + np.arange(12)[None], np.broadcast_to(6 * k + np.arange(NG), (len(li), NG))], 1)
     h = np.flatnonzero(has_light)
-    Lz = np.linalg.cholesky(Wz[h] + 1e-9 * np.eye(3))            # W = L L^T: whitened residual L^T (p - z)
+    Lz = np.linalg.cholesky(Wz[h] + 1e-9 * np.eye(3))
     wl, wk = np.ones(len(h)), np.ones(len(li))
-    prior = np.zeros((6, n))
-    prior[:3, 6 * k:6 * k + 3] = np.eye(3) / cfg.bias_sigma
-    prior[3:, 6 * k + 3:6 * k + 6] = np.eye(3) / cfg.scale_sigma
-    vel_prior = 1e-2     # 1/(100 m/s), and 1/(1000 km) on positions: only what no light or link holds
+    cols_link = 6 * li[:, None] + np.arange(12)[None]
     for _ in range(cfg.iterations):
-        rows, cols, vals, rhs = [], [], [], []
-        r0 = 0
-        # light: rows L^T p = L^T z (Huber-weighted)
-        A = np.transpose(Lz, (0, 2, 1)) * np.sqrt(wl)[:, None, None]
-        rows.append(np.repeat(r0 + 3 * np.arange(len(h))[:, None] + np.arange(3), 3, axis=1).ravel())
-        cols.append(np.tile(6 * h[:, None, None] + np.arange(3)[None, None], (1, 3, 1)).reshape(-1))
-        vals.append(A.ravel())
-        rhs.append(np.einsum("kij,kj->ki", A, z[h]).ravel())
-        r0 += 3 * len(h)
-        B = Jl * np.sqrt(wk)[:, None, None]
-        rows.append(np.repeat(r0 + 6 * np.arange(len(li))[:, None] + np.arange(6), 12 + NG, axis=1).ravel())
-        cols.append(np.broadcast_to(cols_link[:, None, :], B.shape).ravel())
-        vals.append(B.ravel())
-        rhs.append((-cl * np.sqrt(wk)[:, None]).ravel())
-        r0 += 6 * len(li)
-        vi = (6 * np.arange(k)[:, None] + np.arange(6)).ravel()
-        rows.append(r0 + np.arange(len(vi)))
-        cols.append(vi)
-        vals.append(np.tile(np.r_[np.full(3, 1e-6), np.full(3, vel_prior)], k))
-        rhs.append(np.zeros(len(vi)))
-        r0 += len(vi)
-        M = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n))
-        M = sp.vstack([M, sp.csr_matrix(prior)])
-        y = np.r_[np.concatenate(rhs), np.zeros(6)]
-        x = spl.spsolve((M.T @ M).tocsc(), M.T @ y)
-        p, v = x[:6 * k].reshape(k, 6)[:, :3], x[:6 * k].reshape(k, 6)[:, 3:]
+        ab, B, C, g, gg = _normal_equations(k, h, Wz[h], z[h], wl, li, Jl, cl, wk, cfg)
+        Y = solveh_banded(ab, np.column_stack([B, g]), check_finite=False)
+        AiB, Aig = Y[:, :NG], Y[:, NG]
+        xg = cho_solve(cho_factor(C - B.T @ AiB), gg - B.T @ Aig)
+        xn = Aig - AiB @ xg
+        p, v = xn.reshape(k, 6)[:, :3], xn.reshape(k, 6)[:, 3:]
         dl = np.linalg.norm(np.einsum("kji,kj->ki", Lz, p[h] - z[h]), axis=1)
-        xl = np.concatenate([x[cols_link[:, :12]], np.broadcast_to(x[6 * k:], (len(li), NG))], 1)
+        xl = np.concatenate([xn[cols_link], np.broadcast_to(xg, (len(li), NG))], 1)
         dk = np.linalg.norm(np.einsum("lij,lj->li", Jl, xl) + cl, axis=1) / np.sqrt(6)
         wl = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
         wk = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
-    return p, v, x[6 * k:6 * k + 3], x[6 * k + 3:6 * k + 6], x[6 * k + 6:], dl, dk
+    return p, v, xg[:3], xg[3:6], xg[6:], dl, dk
 
 
 def _integrand(R_wi: np.ndarray, f_imu: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .model import TrackedObject, pose_frame
-from .solver import PoseSolution
+from .solver import PoseSolution, _rotvecs_to_R
 
 TICK_HZ = 48e6
 
@@ -177,19 +177,20 @@ def imu_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_
     # integrated gyro S(t) (body frame, rotation-vector sum); the rotation since fix k is S(t) - S(t_k)
     S = np.vstack([np.zeros(3), np.cumsum(w[1:] * np.diff(t)[:, None], axis=0)])
     S_at = lambda tq: np.stack([np.interp(tq, t, S[:, j]) for j in range(3)], 1)
-    R_k = Rotation.from_matrix(Tl[kk][:, :3, :3])
-    S_k = S_at(tl[kk])
-    R_fwd = R_k * Rotation.from_rotvec(S - S_k)
-    R_end = R_k * Rotation.from_rotvec(S_at(tl[nxt]) - S_k)
-    corr = (R_end.inv() * Rotation.from_matrix(Tl[nxt][:, :3, :3])).as_rotvec()
+    # per fix: the gyro's rotation to the next fix and its mismatch there (body frame)
+    R_l = Tl[:, :3, :3]
+    S_l = S_at(tl)
+    nx = np.minimum(np.arange(len(tl)) + 1, len(tl) - 1)
+    R_end = R_l @ _rotvecs_to_R(S_l[nx] - S_l)
+    corr = Rotation.from_matrix(np.transpose(R_end, (0, 2, 1)) @ R_l[nx]).as_rotvec()
     s = np.where(inter, (t - tl[kk]) / np.maximum(tl[nxt] - tl[kk], 1e-9), 0.0)
-    R = R_fwd * Rotation.from_rotvec(corr * s[:, None])
+    R = R_l[kk] @ _rotvecs_to_R(S - S_l[kk]) @ _rotvecs_to_R(corr[kk] * s[:, None])
     # velocities at the fixes from their neighbours (one-sided at the ends of the list)
     vel = np.gradient(pl, tl, axis=0) if len(tl) > 1 else np.zeros_like(pl)
     p = pl[kk].copy()
     if inter.any():
         i = inter
         p[i] = _hermite(t[i], tl[kk[i]], tl[nxt[i]], pl[kk[i]], pl[nxt[i]], vel[kk[i]], vel[nxt[i]])
-    T[:, :3, :3] = R.as_matrix()
+    T[:, :3, :3] = R
     T[:, :3, 3] = p
     return t, T, ok
