@@ -147,8 +147,9 @@ def _normal_equations(k, h, Wzh, zh, wl, li, Jl, cl, wk, cfg: AccelConfig):
             ab[u + a - b, 6 * h + b] += Hl[:, a, b]
     g[(6 * h[:, None] + np.arange(3)).ravel()] += np.einsum("kij,kj->ki", Hl, zh).ravel()
     Jw = Jl * np.sqrt(wk)[:, None, None]
-    H = np.einsum("lri,lrj->lij", Jw, Jw)                          # (L,21,21)
-    gl = -np.einsum("lri,lr->li", Jw, cl * np.sqrt(wk)[:, None])
+    JwT = np.transpose(Jw, (0, 2, 1))
+    H = JwT @ Jw                                                   # (L,21,21)
+    gl = -(JwT @ (cl * np.sqrt(wk)[:, None])[:, :, None])[:, :, 0]
     for par in (0, 1):          # links of one parity share no node: plain (unbuffered) adds are safe
         m = li % 2 == par
         s0, Hm = 6 * li[m], H[m]
@@ -185,7 +186,7 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
         p, v = xn.reshape(k, 6)[:, :3], xn.reshape(k, 6)[:, 3:]
         dl = np.linalg.norm(np.einsum("kji,kj->ki", Lz, p[h] - z[h]), axis=1)
         xl = np.concatenate([xn[cols_link], np.broadcast_to(xg, (len(li), NG))], 1)
-        dk = np.linalg.norm(np.einsum("lij,lj->li", Jl, xl) + cl, axis=1) / np.sqrt(6)
+        dk = np.linalg.norm((Jl @ xl[:, :, None])[:, :, 0] + cl, axis=1) / np.sqrt(6)
         wl = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
         wk = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
     return p, v, xg[:3], xg[3:6], xg[6:], dl, dk
