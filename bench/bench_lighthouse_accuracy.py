@@ -28,14 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from devices.lighthouse.basestation import load_basestations
 from devices.lighthouse.accel import fuse_positions
 from devices.lighthouse.offline import _rec_acc, _rec_imu
-from devices.lighthouse.rec import read_rec
 from devices.lighthouse.smooth import smooth_poses
 from devices.lighthouse.replay import (after_clipping, compare_to_reference, measurements_from_recording, reference_device_times,
-                                       reference_lag, reference_residuals, solve_recording_device,
-                                       stations_for_recording)
+                                       reference_lag, reference_residuals, solvable_devices,
+                                       solve_recording_device)
 
 CASES = [("haagh-tracking.rec.gz", "EXTERNAL_POSE"), ("lh1_test_cal.rec.gz", "POSE"),
          ("lh2_test_cal.rec.gz", "POSE"), ("index-yank-up-down.rec.gz", "POSE")]
@@ -129,12 +127,8 @@ def main() -> int:
           f"{'smooth_med':>10s} {'smooth_p95':>10s} {'smooth_deg':>10s} {'gyro_x':>6s} {'smooth_rms':>10s} {'light_rms':>9s}"
           f" {'lag_ms':>6s} {'accel_med':>9s} {'accel_p95':>9s} {'noclip_m':>8s} {'noclip95':>8s} {'clip':>6s}")
     for name, ref in CASES:
-        f = Path(a.data) / name
-        rec = read_rec(f)
-        stations, src = stations_for_recording(rec, load_basestations(str(f) + ".json"))
-        for dev, d in sorted(rec.devices.items()):
-            if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
-                continue
+        rec, stations, src, devs = solvable_devices(Path(a.data) / name)
+        for dev, d in devs:
             row = _device(rec, dev, d, ref, stations, a)
             if row is not None:
                 print(row[0])

@@ -23,12 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from devices.lighthouse.accel import AccelConfig, fuse_positions
-from devices.lighthouse.basestation import load_basestations
 from devices.lighthouse.imu import imu_rate_poses
 from devices.lighthouse.offline import _rec_imu, _reference
-from devices.lighthouse.rec import read_rec
-from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, solve_recording_device,
-                                       stations_for_recording)
+from devices.lighthouse.replay import (compare_to_reference, measurements_from_recording, solvable_devices,
+                                       solve_recording_device)
 from devices.lighthouse.smooth import smooth_poses
 
 CASES = ["haagh-tracking.rec.gz", "lh1_test_cal.rec.gz", "lh2_test_cal.rec.gz", "index-yank-up-down.rec.gz"]
@@ -136,12 +134,8 @@ def main() -> int:
     for name in CASES:
         if a.only not in name:
             continue
-        f = Path(a.data) / name
-        rec = read_rec(f)
-        stations, _ = stations_for_recording(rec, load_basestations(str(f) + ".json"))
-        for dev, d in sorted(rec.devices.items()):
-            if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
-                continue
+        rec, stations, _, devs = solvable_devices(Path(a.data) / name)
+        for dev, d in devs:
             row = _row(name, dev, d, stations, rec, a, cfg)
             if row:
                 print(row, flush=True)

@@ -326,3 +326,17 @@ def after_clipping(t_imu: np.ndarray, clipped: np.ndarray, t: np.ndarray, before
         return np.zeros(len(t), bool)
     j = np.searchsorted(c, t + before_s, side="right") - 1          # last clipped sample at or before t + before
     return (j >= 0) & (t - c[np.maximum(j, 0)] <= after_s)
+
+
+def solvable_devices(path, calibration=None):
+    """(recording, stations, their pose source, [(name, RecDevice)]) of a `.rec.gz`: the devices with a config
+    and light data, with the base stations of the calibration file (`calibration`, else PATH.json) in the
+    recording's own frame (stations_for_recording)."""
+    from pathlib import Path
+    from .basestation import load_basestations
+    from .rec import read_rec
+    rec = read_rec(path)
+    stations, src = stations_for_recording(rec, load_basestations(str(calibration or str(Path(path)) + ".json")))
+    devs = [(n, d) for n, d in sorted(rec.devices.items())
+            if d.config is not None and (d.count("B") or d.count("A") or d.count("C"))]
+    return rec, stations, src, devs
