@@ -134,7 +134,7 @@ def _position_information(sol: PoseSolution, v: np.ndarray, min_sigma_rad: float
     return sol.jtj[v][:, 3:, 3:] / s2[:, None, None]
 
 
-def _normal_equations(k, h, Wzh, zh, wl, li, Jl, cl, wk, cfg: AccelConfig):
+def _normal_equations(k, h, Wzh, zh, wl, li, JtJ, Jtc, wk, cfg: AccelConfig):
     """The weighted normal equations, split for a banded solve: (node part in upper banded storage (12, 6k),
     node-global coupling (6k, NG), global part (NG, NG), right-hand sides (6k,), (NG,))."""
     n, u = 6 * k, 11
@@ -146,10 +146,8 @@ def _normal_equations(k, h, Wzh, zh, wl, li, Jl, cl, wk, cfg: AccelConfig):
         for b in range(a, 3):
             ab[u + a - b, 6 * h + b] += Hl[:, a, b]
     g[(6 * h[:, None] + np.arange(3)).ravel()] += np.einsum("kij,kj->ki", Hl, zh).ravel()
-    Jw = Jl * np.sqrt(wk)[:, None, None]
-    JwT = np.transpose(Jw, (0, 2, 1))
-    H = JwT @ Jw                                                   # (L,21,21)
-    gl = -(JwT @ (cl * np.sqrt(wk)[:, None])[:, :, None])[:, :, 0]
+    H = JtJ * wk[:, None, None]                                    # (L,21,21)
+    gl = -Jtc * wk[:, None]
     for par in (0, 1):          # links of one parity share no node: plain (unbuffered) adds are safe
         m = li % 2 == par
         s0, Hm = 6 * li[m], H[m]
@@ -177,8 +175,10 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
     Lz = np.linalg.cholesky(Wz[h] + 1e-9 * np.eye(3))
     wl, wk = np.ones(len(h)), np.ones(len(li))
     cols_link = 6 * li[:, None] + np.arange(12)[None]
-    for _ in range(cfg.iterations):
-        ab, B, C, g, gg = _normal_equations(k, h, Wz[h], z[h], wl, li, Jl, cl, wk, cfg)
+    JlT = np.transpose(Jl, (0, 2, 1))
+    JtJ, Jtc = JlT @ Jl, (JlT @ cl[:, :, None])[:, :, 0]
+    for it in range(cfg.iterations):
+        ab, B, C, g, gg = _normal_equations(k, h, Wz[h], z[h], wl, li, JtJ, Jtc, wk, cfg)
         Y = solveh_banded(ab, np.column_stack([B, g]), check_finite=False)
         AiB, Aig = Y[:, :NG], Y[:, NG]
         xg = cho_solve(cho_factor(C - B.T @ AiB), gg - B.T @ Aig)
@@ -187,8 +187,12 @@ def _solve(tn, z, Wz, has_light, link_rows, cfg: AccelConfig):
         dl = np.linalg.norm(np.einsum("kji,kj->ki", Lz, p[h] - z[h]), axis=1)
         xl = np.concatenate([xn[cols_link], np.broadcast_to(xg, (len(li), NG))], 1)
         dk = np.linalg.norm((Jl @ xl[:, :, None])[:, :, 0] + cl, axis=1) / np.sqrt(6)
-        wl = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
-        wk = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
+        wl_new = np.minimum(1.0, cfg.huber / np.maximum(dl, 1e-12))
+        wk_new = np.minimum(1.0, cfg.huber / np.maximum(dk, 1e-12))
+        settled = max(np.abs(wl_new - wl).max(initial=0), np.abs(wk_new - wk).max(initial=0)) < 0.02
+        wl, wk = wl_new, wk_new
+        if settled:                     # the weights no longer move: another solve would give the same
+            break
     return p, v, xg[:3], xg[3:6], xg[6:], dl, dk
 
 
