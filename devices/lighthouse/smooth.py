@@ -72,6 +72,22 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], -1)
 
 
+def _rmul(a: Rotation, b: Rotation) -> Rotation:
+    """a * b: scipy 1.17's Rotation product costs ~20x a Hamilton product of the quaternions (1.8 ms per 1000)."""
+    return Rotation.from_quat(_qmul(a.as_quat(), b.as_quat()))
+
+
+def _rotvec(r: Rotation) -> np.ndarray:
+    """r.as_rotvec() (k,3) (shortest rotation), without scipy 1.17's cost (0.7 ms per 1000)."""
+    q = r.as_quat()
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    n = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2 * np.arctan2(n, q[:, 3])
+    # small angles: angle / n -> 2 / w (the error is of order n^2, below double precision under 1e-8)
+    scale = np.where(n > 1e-8, angle / np.where(n > 1e-8, n, 1.0), 2.0 / q[:, 3])
+    return q[:, :3] * scale[:, None]
+
+
 def gyro_orientation(t_imu: np.ndarray, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The body's integrated rotation Q(t) (quaternions (n,4), xyzw, Q(t_0) = 1) at the sorted
     sample times `t_imu` (n,), from the body-frame rates `omega` (n,3) rad/s (sample i's rate over
@@ -92,8 +108,8 @@ def gyro_between(t_imu: np.ndarray, omega: np.ndarray, t_q: np.ndarray) -> Rotat
     j = np.clip(np.searchsorted(t, t_q, side="right") - 1, 0, len(t) - 1)
     # from sample j on to t_q at the rate of the sample after it
     w = np.asarray(omega, float)[np.minimum(j + 1, len(t) - 1)]
-    Q = Rotation.from_quat(q[j]) * Rotation.from_rotvec(w * np.clip(t_q - t[j], 0, None)[:, None])
-    return Q[:-1].inv() * Q[1:]
+    Q = _rmul(Rotation.from_quat(q[j]), Rotation.from_rotvec(w * np.clip(t_q - t[j], 0, None)[:, None]))
+    return _rmul(Q[:-1].inv(), Q[1:])
 
 
 def gyro_range_factor(R_light: Rotation, dR: Rotation, link: np.ndarray, min_deg: float = 3.0,
@@ -106,8 +122,8 @@ def gyro_range_factor(R_light: Rotation, dR: Rotation, link: np.ndarray, min_deg
     turn by more than `min_deg` is rounded to one. 1 where the object hardly turns.
     """
     i = np.flatnonzero(link)
-    g = np.linalg.norm(dR[i].as_rotvec(), axis=1)
-    o = np.linalg.norm((R_light[i].inv() * R_light[i + 1]).as_rotvec(), axis=1)
+    g = np.linalg.norm(_rotvec(dR[i]), axis=1)
+    o = np.linalg.norm(_rotvec(_rmul(R_light[i].inv(), R_light[i + 1])), axis=1)
     big = g > np.radians(min_deg)
     if big.sum() < min_links:
         return 1.0
@@ -141,7 +157,7 @@ def _chain_system(W: np.ndarray, wq: np.ndarray, dt: np.ndarray, link: np.ndarra
         vals.append(M.ravel())
 
     # light terms r = log(R R_light^T), d r / d eps = I (left increments)
-    r = (R * R_light.inv()).as_rotvec()
+    r = _rotvec(_rmul(R, R_light.inv()))
     d2 = np.einsum("ki,kij,kj->k", r, W, r)
     hw = np.minimum(1.0, huber / np.sqrt(np.maximum(d2, 1e-30)))
     Wh = W * hw[:, None, None]
@@ -151,8 +167,8 @@ def _chain_system(W: np.ndarray, wq: np.ndarray, dt: np.ndarray, link: np.ndarra
     # gyro terms e = log(R_i+1 exp(b dt) dR^T R_i^T); de/d eps_i+1 = I, de/d eps_i = -E, de/db = R_i+1 dt
     i = np.flatnonzero(link)
     Ri, Rn = R[i], R[i + 1]
-    E = Rn * Rotation.from_rotvec(b[None] * dt[i, None]) * dR[i].inv() * Ri.inv()
-    e = E.as_rotvec()
+    E = _rmul(_rmul(_rmul(Rn, Rotation.from_rotvec(b[None] * dt[i, None])), dR[i].inv()), Ri.inv())
+    e = _rotvec(E)
     Ji, Jn, Jb = -E.as_matrix(), np.broadcast_to(np.eye(3), (len(i), 3, 3)), Rn.as_matrix() * dt[i, None, None]
     # (a link the light contradicts counts less too: a gyro glitch, a time-base step)
     de = np.sqrt(np.einsum("ki,ki->k", e, e) * wq[i])
@@ -228,14 +244,14 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     for _ in range(cfg.iterations):
         A, g = _chain_system(W, wq, dt, link, R, R_light, dR, b, cfg.huber)
         step = -spl.spsolve(A, g)
-        R = Rotation.from_rotvec(step[:-3].reshape(-1, 3)) * R
+        R = _rmul(Rotation.from_rotvec(step[:-3].reshape(-1, 3)), R)
         b = b + step[-3:]
         if np.abs(step[:-3]).max() < 1e-6:          # a microradian
             break
-    delta = (R * R_light.inv()).as_rotvec()            # world-frame left increments
+    delta = _rotvec(_rmul(R, R_light.inv()))            # world-frame left increments
     cons = float(np.median(np.sqrt(np.einsum("ki,kij,kj->k", delta, W, delta))))
     i = np.flatnonzero(link)
-    e = (R[i + 1] * Rotation.from_rotvec(b[None] * dt[i, None]) * dR[i].inv() * R[i].inv()).as_rotvec()
+    e = _rotvec(_rmul(_rmul(_rmul(R[i + 1], Rotation.from_rotvec(b[None] * dt[i, None])), dR[i].inv()), R[i].inv()))
     gcons = float(np.median(np.sqrt(np.einsum("ki,ki->k", e, e) * wq[i]))) if len(i) else 0.0
     if not (cons <= cfg.max_consistency and gcons <= cfg.max_gyro_consistency):
         return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons,
