@@ -195,3 +195,17 @@ def test_imu_rate_positions_dead_reckoned_after_the_last_fix():
     e_a = np.linalg.norm(Ta[gap, :3, 3] - p_true[gap], axis=1).max()
     e_h = np.linalg.norm(Th[gap, :3, 3] - p_true[gap], axis=1).max()
     assert e_a < 0.008 and e_a < 0.2 * e_h, (e_a, e_h)          # 5 mm against 56 mm held
+
+
+def test_long_recordings_are_solved_in_windows():
+    from devices.lighthouse.accel import accel_rate_poses
+    (t, w, f), truth, sol, T_pi = _scene()
+    one = fuse_positions(sol, t, w, f, T_pi)
+    win = fuse_positions(sol, t, w, f, T_pi, cfg=AccelConfig(window_s=2.0))      # three windows
+    assert win.refused == "" and win.used.mean() > 0.95
+    assert _err_mm(win.T_world_obj, truth) < 1.2 * _err_mm(one.T_world_obj, truth)
+    assert np.linalg.norm(win.gravity - G_WORLD) < 0.3          # 2 s windows hold gravity and bias apart less well
+    # the IMU-rate poses: the same whatever the block of nodes their integrals are formed over
+    a = accel_rate_poses(sol, t, w, f, T_pi, win)
+    b = accel_rate_poses(sol, t, w, f, T_pi, win, block=37)
+    assert np.allclose(a[1], b[1], atol=1e-9) and np.array_equal(a[2], b[2])

@@ -51,6 +51,7 @@ class AccelConfig:
     max_gap_s: float = 0.1          # no link across a gap between cycles longer than this
     huber: float = 3.0
     iterations: int = 4
+    window_s: float = 60.0          # solved in windows this long (memory; a bias that drifts)
     max_consistency: float = 4.0    # refused when the median light correction exceeds this many of its sigmas
     max_gravity_err: float = 0.05   # ... or |g| found is this far (relative) from 9.81
 
@@ -66,7 +67,8 @@ class AccelFused:
     refused: str = ""
     extra_T: np.ndarray | None = None   # (m,4,4) poses at the `extra_t` query times (no light of their own)
     scale: np.ndarray | None = None     # (3,) relative accelerometer scale error found per axis
-    nodes: tuple | None = None          # (t (k,), IMU-point p (k,3), v (k,3), linked node pairs (L,)) of the smoother
+    nodes: tuple | None = None          # (t (k,), IMU-point p (k,3), v (k,3), linked node pairs (L,), bias, scale
+                                        # and gravity (k,9)) of the smoother, for accel_rate_poses
 
 
 def _cumulative(t: np.ndarray, F: np.ndarray):
@@ -226,14 +228,55 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     `bad` (n,) bool samples not to integrate (accelerometer or gyro at full scale). The orientations are
     sol's (fuse the gyro first: smooth.smooth_poses). `extra_t` (m,): times without light of their own at
     which poses are predicted too (`AccelFused.extra_T`; NaN where no link reaches).
+    Solved in windows of `cfg.window_s` (memory bounded on long recordings; each window its own bias, scale
+    and gravity: a bias drifts while the device warms up); the figures reported are the largest window's.
     """
     cfg = cfg or AccelConfig()
-    T = sol.T_world_obj.copy()
-    n_all = len(sol.t)
     extra_t = np.zeros(0) if extra_t is None else np.asarray(extra_t, float)
     o = np.argsort(np.asarray(t_imu, float), kind="stable")
     t_imu, omega, acc = np.asarray(t_imu, float)[o], np.asarray(omega, float)[o], np.asarray(acc_imu, float)[o]
     bad = np.zeros(len(t_imu), bool) if bad is None else np.asarray(bad, bool)[o]
+    if len(t_imu) < 2 or sol.jtj is None:
+        return _fuse_window(sol, t_imu, omega, acc, T_pose_imu, bad, cfg, extra_t)
+    edges = np.arange(t_imu[0], t_imu[-1] + cfg.window_s, cfg.window_s)
+    if len(edges) <= 2:
+        return _fuse_window(sol, t_imu, omega, acc, T_pose_imu, bad, cfg, extra_t)
+    parts = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        cyc, ex = (sol.t >= a) & (sol.t < b), (extra_t >= a) & (extra_t < b)
+        # (the samples a link's end reaches into: up to the first after the window)
+        m = (t_imu >= a) & (t_imu < b + cfg.max_gap_s)
+        if cyc.sum() >= 3 and m.sum() >= 2:
+            parts.append((cyc, ex, _fuse_window(sol.select(cyc), t_imu[m], omega[m], acc[m], T_pose_imu, bad[m], cfg,
+                                                extra_t[ex])))
+    return _merge_windows(sol, extra_t, parts)
+
+
+def _merge_windows(sol: PoseSolution, extra_t: np.ndarray, parts) -> AccelFused:
+    """One AccelFused from the windows' [(cycles (n,) bool, extra times (m,) bool, AccelFused)]."""
+    T, used = sol.T_world_obj.copy(), np.zeros(len(sol.t), bool)
+    extra_T = np.full((len(extra_t), 4, 4), np.nan)
+    nodes, refused, k0 = [], [], 0
+    for cyc, ex, r in parts:
+        T[cyc], used[cyc], extra_T[ex] = r.T_world_obj, r.used, r.extra_T
+        if r.refused:
+            refused.append(f"{sol.t[cyc][0]:.1f}-{sol.t[cyc][-1]:.1f} s: {r.refused}")
+        if r.nodes is not None:
+            tn, p, v, li, X = r.nodes
+            nodes.append((tn, p, v, li + k0, X))
+            k0 += len(tn)
+    if not parts:
+        return AccelFused(T, used, np.zeros(3), np.zeros(3), extra_T=extra_T)
+    big = max(parts, key=lambda q: q[2].used.sum())[2]
+    cat = tuple(np.concatenate([n[i] for n in nodes]) for i in range(5)) if nodes else None
+    return AccelFused(T, used, big.bias, big.gravity, big.consistency, big.link_consistency, "; ".join(refused),
+                      extra_T, big.scale, cat)
+
+
+def _fuse_window(sol: PoseSolution, t_imu, omega, acc, T_pose_imu, bad, cfg: AccelConfig, extra_t) -> AccelFused:
+    """fuse_positions over one window, on IMU samples sorted in time."""
+    T = sol.T_world_obj.copy()
+    n_all = len(sol.t)
     none = AccelFused(T, np.zeros(n_all, bool), np.zeros(3), np.zeros(3), extra_T=np.full((len(extra_t), 4, 4), np.nan))
     v = np.flatnonzero(sol.valid & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])) \
         if sol.jtj is not None and len(t_imu) > 1 else np.zeros(0, int)
@@ -279,12 +322,13 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     T[idx, :3, 3] = p_pose[use]
     used = np.zeros(n_all, bool)
     used[idx] = True
-    return AccelFused(T, used, b, g, cons, kcons, "", extra_T, scale, (tn, p, vel, rows[2]))
+    X = np.broadcast_to(np.r_[b, scale, g], (len(tn), NG))
+    return AccelFused(T, used, b, g, cons, kcons, "", extra_T, scale, (tn, p, vel, rows[2], X))
 
 
 def accel_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_imu: np.ndarray,
                      T_pose_imu: np.ndarray, fused: AccelFused, max_gap_s: float = 0.1,
-                     bad: np.ndarray | None = None):
+                     bad: np.ndarray | None = None, block: int = 3000):
     """Poses at the IMU sample times between the fixes: (t (n,) sorted, T_world_obj (n,4,4), valid (n,)).
 
     Orientation as `imu.imu_rate_poses` (the gyro between the fixes of `sol`, which `fused` came from); the
@@ -292,28 +336,16 @@ def accel_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, ac
     position and velocity through the measured specific force with the bias, scale error and gravity it found,
     the small mismatch at the second node spread linearly over the interval; after the last node of a linked
     run, dead-reckoned the same way up to `max_gap_s` or the first `bad` (n,) sample (clipped). Elsewhere
-    imu_rate_poses' own (through the fused positions).
+    imu_rate_poses' own (through the fused positions). The integrals are formed `block` nodes at a time.
     """
     from dataclasses import replace
     from .imu import imu_rate_poses
     t, T, ok = imu_rate_poses(replace(sol, T_world_obj=fused.T_world_obj), t_imu, omega, max_gap_s)
-    if fused.nodes is None or fused.refused or len(t) < 2:
+    if fused.nodes is None or len(t) < 2:
         return t, T, ok
     order = np.argsort(np.asarray(t_imu, float), kind="stable")
     acc = np.asarray(acc_imu, float)[order]
-    tn, p, v, li = fused.nodes
-    R_wp, r_p = T[:, :3, :3], T_pose_imu[:3, 3]
-    at_V = _cumulative(t, _integrand(R_wp @ T_pose_imu[:3, :3], acc))
-    x = np.r_[fused.bias, fused.scale if fused.scale is not None else np.zeros(3), fused.gravity]
-
-    def forward(i, tq):                 # IMU-point positions at tq (m,) carried from node i (m,)
-        d = tq - tn[i]
-        V0, P0 = at_V(tn[i])
-        V1, P1 = at_V(tq)
-        dP = (P1 - P0 - V0 * d[:, None])
-        return (p[i] + v[i] * d[:, None] + 0.5 * x[6:] * d[:, None] ** 2 + dP[:, :3]
-                - dP[:, 3:12].reshape(-1, 3, 3) @ x[:3] + dP[:, 12:].reshape(-1, 3, 3) @ x[3:6])
-
+    tn, p, v, li, X = fused.nodes
     linked = np.zeros(len(tn), bool)                 # node i -> i+1 linked
     linked[li] = True
     arrived = np.zeros(len(tn), bool)                # node i's velocity known from the link before it
@@ -324,14 +356,38 @@ def accel_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, ac
     # after the last fix of a run: dead-reckoned from its position and velocity (not held), up to max_gap_s
     # and the first clipped sample
     n_bad = np.cumsum(np.zeros(len(t), bool) if bad is None else np.asarray(bad, bool)[order])
-    tail = ok & (i >= 0) & ~linked[ic] & arrived[ic] & (n_bad == n_bad[np.searchsorted(t, tn[ic], side="left")])
-    if not (m.any() or tail.any()):
-        return t, T, ok
-    if m.any():
-        k = i[m]
-        miss = p[k + 1] - forward(k, tn[k + 1])
-        frac = ((t[m] - tn[k]) / (tn[k + 1] - tn[k]))[:, None]
-        T[m, :3, 3] = forward(k, t[m]) + miss * frac - np.einsum("mij,j->mi", R_wp[m], r_p)
-    if tail.any():
-        T[tail, :3, 3] = forward(i[tail], t[tail]) - np.einsum("mij,j->mi", R_wp[tail], r_p)
+    tail = (ok & (i >= 0) & ~linked[ic] & arrived[ic] & (t - tn[ic] <= max_gap_s)
+            & (n_bad == n_bad[np.searchsorted(t, tn[ic], side="left")]))
+    R_wp, r_p = T[:, :3, :3], T_pose_imu[:3, 3]
+    for k0 in range(0, len(tn), block):
+        sel = np.flatnonzero((m | tail) & (ic >= k0) & (ic < k0 + block))
+        if not len(sel):
+            continue
+        # the samples from before the block's first node to after its last sample
+        lo = max(int(np.searchsorted(t, tn[k0], side="left")) - 1, 0)
+        hi = min(int(sel[-1]) + 2, len(t))
+        hi = max(hi, min(int(np.searchsorted(t, tn[min(k0 + block, len(tn) - 1)], side="right")) + 1, len(t)))
+        at_V = _cumulative(t[lo:hi], _integrand(R_wp[lo:hi] @ T_pose_imu[:3, :3], acc[lo:hi]))
+        T[sel, :3, 3] = _carried(at_V, tn, p, v, X, ic[sel], t[sel], m[sel]) \
+            - np.einsum("mij,j->mi", R_wp[sel], r_p)
     return t, T, ok
+
+
+def _carried(at_V, tn, p, v, X, i, tq, between) -> np.ndarray:
+    """IMU-point positions (m,3) at `tq` (m,) carried from nodes `i` (m,) through the integrals `at_V`; where
+    `between`, with the mismatch at node i+1 spread linearly over the link."""
+    def forward(k, tt):
+        d = tt - tn[k]
+        V0, P0 = at_V(tn[k])
+        V1, P1 = at_V(tt)
+        dP = P1 - P0 - V0 * d[:, None]
+        x = X[k]
+        return (p[k] + v[k] * d[:, None] + 0.5 * x[:, 6:] * d[:, None] ** 2 + dP[:, :3]
+                - (dP[:, 3:12].reshape(-1, 3, 3) @ x[:, :3, None])[:, :, 0]
+                + (dP[:, 12:].reshape(-1, 3, 3) @ x[:, 3:6, None])[:, :, 0])
+    out = forward(i, tq)
+    if between.any():
+        k = i[between]
+        frac = ((tq[between] - tn[k]) / (tn[k + 1] - tn[k]))[:, None]
+        out[between] += (p[k + 1] - forward(k, tn[k + 1])) * frac
+    return out
