@@ -93,6 +93,8 @@ def _row(name, dev, d, stations, rec, a, cfg):
     imu, acc = _rec_imu(d, "head"), _rec_acc(d, "head")
     if imu is None or acc is None:
         return None
+    if a.imu_shift_ms:                  # the IMU's samples taken this much later than their time codes say
+        imu = (imu[0] + a.imu_shift_ms * 1e-3,) + tuple(imu[1:])
     obj, sol = solve_recording_device(rec, dev, stations)
     meas = measurements_from_recording(rec, dev, stations)
     cyc = 0.02 if all(b.gen == 2 for b in stations) else 1 / 30
@@ -127,6 +129,7 @@ def main() -> int:
     ap.add_argument("--folds", type=int, default=2, help="how many of the N offsets to run")
     ap.add_argument("--acc-noise", type=float, default=AccelConfig.acc_noise)
     ap.add_argument("--only", default="", help="only recordings whose name contains this")
+    ap.add_argument("--imu-shift-ms", type=float, default=0.0, help="shift the IMU samples' times by this much")
     a = ap.parse_args()
     cfg = AccelConfig(acc_noise=a.acc_noise)
     print(f"{'recording':26s} {'dev':4s} {'n_out':>5s} {'light':>7s} {'hermite':>8s} {'accel':>7s} {'better':>6s} {'ex_h':>6s} {'ex_a':>6s}   "
