@@ -22,7 +22,7 @@ R_world_imu(t) diag(f(t)) (what the scale error does); Q_i the white
 acceleration noise q over dt (dt^3/3, dt^2/2, dt). Huber weights on both kinds of term (a cycle
 the motion contradicts, an IMU glitch) by iterated reweighting. A link is cut where the IMU stream
 has a hole or the accelerometer or gyro is at full scale (the true value is unknown: index-yank's
-Index HMD clips at 4 g for 70 ms). The fusion is refused, light positions kept, where the light and
+Index HMD clips at 4 g for 70 ms), and across a gap between cycles over 0.1 s. The fusion is refused, light positions kept, where the light and
 the accelerometer disagree: the gravity found far from 9.81 m/s^2 (a wrong scale or frame), or the
 corrections far above the light's sigmas.
 """
@@ -316,7 +316,7 @@ def _fuse_window(sol: PoseSolution, t_imu, omega, acc, T_pose_imu, bad, cfg: Acc
         return AccelFused(T, np.zeros(n_all, bool), b, g, cons, kcons,
                           f"the accelerometer contradicts the light (median correction {cons:.1f} sigma of the light's "
                           f"position, limit {cfg.max_consistency:g}; gravity found {np.linalg.norm(g):.2f} m/s^2): "
-                          "light positions kept", extra_T, scale)
+                          "light positions kept", none.extra_T, scale)
     use = has_light & linked
     idx = v[on[use]]
     T[idx, :3, 3] = p_pose[use]
