@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .model import TrackedObject, pose_frame
-from .solver import PoseSolution
+from .solver import PoseSolution, _rotvecs_to_R
 
 TICK_HZ = 48e6
 
@@ -51,6 +51,31 @@ def gyro_in_pose_frame(cfg: dict, gyro_raw: np.ndarray, frame: str = "head", gyr
     w_imu = np.asarray(gyro_raw, float) * gyro_lsb_rad(cfg, gyro_mode) - bias
     R = (invert(pose_frame(cfg, frame)) @ pose_frame(cfg, "imu"))[:3, :3]
     return w_imu @ R.T
+
+
+ACC_RANGE_G = (2.0, 4.0, 8.0, 16.0)      # by the device's accelerometer range mode (IMU_SCALES)
+
+
+def acc_lsb_ms2(cfg: dict, acc_mode=None) -> float:
+    """m/s^2 per raw accelerometer count: 2 * 2^mode g full scale over int16, from the mode the device
+    reports, else its class's: an HMD's 4 g (mode 1: the Index and Vive HMDs read ~8192 counts at rest),
+    other devices' 8 g (mode 2: ~4096 counts; haagh's controllers report mode 2, its Index HMD mode 1)."""
+    try:
+        mode = int(acc_mode) if acc_mode is not None else -1
+    except (TypeError, ValueError, OverflowError):
+        mode = -1
+    if not 0 <= mode < len(ACC_RANGE_G):
+        mode = 1 if str(cfg.get("device_class", "")).lower() == "hmd" else 2
+    return float(ACC_RANGE_G[mode] * 9.80665 / 32768.0)
+
+
+def acc_in_imu_frame(cfg: dict, acc_raw: np.ndarray, acc_mode=None) -> np.ndarray:
+    """Raw int16 accelerometer counts (n,3) -> specific force (n,3) m/s^2 in the IMU frame, with the
+    config's per-axis `imu.acc_scale` and `imu.acc_bias` (m/s^2) applied."""
+    imu = cfg.get("imu", {}) or {}
+    scale = np.asarray(imu.get("acc_scale", [1, 1, 1]), float)
+    bias = np.asarray(imu.get("acc_bias", [0, 0, 0]), float)
+    return np.asarray(acc_raw, float) * acc_lsb_ms2(cfg, acc_mode) * scale - bias
 
 
 def gyro_saturated(gyro_raw: np.ndarray, limit: int = 32000) -> np.ndarray:
@@ -152,19 +177,20 @@ def imu_rate_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_
     # integrated gyro S(t) (body frame, rotation-vector sum); the rotation since fix k is S(t) - S(t_k)
     S = np.vstack([np.zeros(3), np.cumsum(w[1:] * np.diff(t)[:, None], axis=0)])
     S_at = lambda tq: np.stack([np.interp(tq, t, S[:, j]) for j in range(3)], 1)
-    R_k = Rotation.from_matrix(Tl[kk][:, :3, :3])
-    S_k = S_at(tl[kk])
-    R_fwd = R_k * Rotation.from_rotvec(S - S_k)
-    R_end = R_k * Rotation.from_rotvec(S_at(tl[nxt]) - S_k)
-    corr = (R_end.inv() * Rotation.from_matrix(Tl[nxt][:, :3, :3])).as_rotvec()
+    # per fix: the gyro's rotation to the next fix and its mismatch there (body frame)
+    R_l = Tl[:, :3, :3]
+    S_l = S_at(tl)
+    nx = np.minimum(np.arange(len(tl)) + 1, len(tl) - 1)
+    R_end = R_l @ _rotvecs_to_R(S_l[nx] - S_l)
+    corr = Rotation.from_matrix(np.transpose(R_end, (0, 2, 1)) @ R_l[nx]).as_rotvec()
     s = np.where(inter, (t - tl[kk]) / np.maximum(tl[nxt] - tl[kk], 1e-9), 0.0)
-    R = R_fwd * Rotation.from_rotvec(corr * s[:, None])
+    R = R_l[kk] @ _rotvecs_to_R(S - S_l[kk]) @ _rotvecs_to_R(corr[kk] * s[:, None])
     # velocities at the fixes from their neighbours (one-sided at the ends of the list)
     vel = np.gradient(pl, tl, axis=0) if len(tl) > 1 else np.zeros_like(pl)
     p = pl[kk].copy()
     if inter.any():
         i = inter
         p[i] = _hermite(t[i], tl[kk[i]], tl[nxt[i]], pl[kk[i]], pl[nxt[i]], vel[kk[i]], vel[nxt[i]])
-    T[:, :3, :3] = R.as_matrix()
+    T[:, :3, :3] = R
     T[:, :3, 3] = p
     return t, T, ok
