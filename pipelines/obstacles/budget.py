@@ -6,9 +6,10 @@ merge_to_budget: pairs of neighbouring boxes are replaced by the gravity-aligned
 cheapest first, until at most max_boxes remain, or until the added volume would pass max_excess_m3.
 A merge costs the volume it adds to the pair's union; from 2 x max_boxes boxes on ([obstacles]
 budget_union), the empty space it adds to the union of all live boxes (union.py: what third boxes
-hold is free). Candidate pairs are each box's nearest neighbours (a heap with lazy deletion; the
-union costs' exact values computed in batches as their lower bounds reach the top): time grows
-with n log n in the boxes, not n^3.
+hold is free). Empty space near occupied points weighs budget_near_weight of the space farther out
+(nearness.py; max_excess_m3 counts the weighed volume). Candidate pairs are each box's nearest
+neighbours (a heap with lazy deletion; the union costs' exact values computed in batches as their
+lower bounds reach the top): time grows with n log n in the boxes, not n^3.
 """
 from __future__ import annotations
 
@@ -131,7 +132,6 @@ class _Pool:
     def __init__(self, boxes: list[Box], near: NearCells | None = None, near_weight: float = 1.0):
         self.boxes = list(boxes)
         self.weigh = None if near is None else (lambda pts: weights(near, pts, near_weight))
-        self.weigh_all = True
         cap = 2 * len(self.boxes) + 1            # every merge adds one box: at most n - 1 of them
         self.centres, self.alive, self.upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
         self.vols, self.yaws, self.corners = np.zeros(cap), np.zeros(cap), np.zeros((cap, 8, 3))
@@ -176,7 +176,7 @@ class _Pool:
         fit = hull_fits(np.concatenate([self.corners[I], self.corners[J]], axis=1), y)
         cost = np.prod(fit[2], axis=1) - self.vols[I] - self.vols[J] + \
             _overlaps(self.corners[I], self.yaws[I], self.corners[J], aligned)
-        if self.weigh is not None and (union or self.weigh_all):
+        if self.weigh is not None:
             cost = cost * self._weighed_share(I, J, fit, LATTICE if union else _WEIGH_LATTICE)
         if not union:
             return cost, np.ones(len(I), bool)
