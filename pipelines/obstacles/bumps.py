@@ -5,10 +5,10 @@ A height map of the floor's points (mean height per grid cell, above the fitted 
 with its local background (a median over [obstacles] floor_bump_window: robust to a ridge narrower
 than half of it, and it follows a floor that is not quite flat). A cell is raised where it stands
 above its background by floor_bump_sigma times the local noise (1.4826 x the median absolute
-residual over twice the window) and by at least floor_bump_min_m (the map's height resolution).
-Depth noise raises cells one by one; an obstacle raises a connected run of them: only runs of at
-least floor_bump_min_cells cells are kept, and their points that stand out of the background (by
-half the threshold) become obstacle points.
+residual over twice the window: a smoothed cable fills less than half of it) and by at least
+floor_bump_min_m (the map's height resolution). Depth noise raises cells one by one; an obstacle
+raises a connected run of them: only runs of at least floor_bump_min_cells cells are kept, and
+their points that stand out of the background (by half the threshold) become obstacle points.
 """
 from __future__ import annotations
 
@@ -63,7 +63,9 @@ def floor_bumps(p_F: np.ndarray, floor: np.ndarray, bases: np.ndarray, cfg: Obst
     h = h[near[0], near[1]]
     w = max(3, int(round(cfg.floor_bump_window / cell)) | 1)
     resid = h - ndimage.median_filter(h, size=w, mode="nearest")
-    sigma = 1.4826 * ndimage.median_filter(np.abs(resid), size=2 * w + 1, mode="nearest")
+    # the noise over twice the window, on every other cell (it varies slowly; a sixteenth of the work)
+    half = ndimage.median_filter(np.abs(resid[::2, ::2]), size=w, mode="nearest")
+    sigma = 1.4826 * np.repeat(np.repeat(half, 2, axis=0), 2, axis=1)[:h.shape[0], :h.shape[1]]
     thr = np.maximum(cfg.floor_bump_sigma * sigma, cfg.floor_bump_min_m)
     raised = has & (resid > thr) & ~_footprint(p_F[bases], origin, cell, h.shape)
     lab, n = ndimage.label(raised, structure=np.ones((3, 3)))
