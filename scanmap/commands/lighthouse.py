@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="device frame the poses describe (default head, libsurvive's)")
     s.add_argument("--cycle", type=float, help="solve window in seconds (default: one rotor turn)")
     s.add_argument("--imu", action="store_true", help="poses at the IMU rate: the gyro carries the orientation "
-                   "between optical fixes (default: one pose per optical cycle)")
+                   "and the accelerometer the position between optical fixes (default: one pose per optical cycle)")
     s.set_defaults(_lh=_run_solve)
 
 
@@ -229,8 +229,7 @@ def _run_solve(args) -> int:
         if args.imu and d.imu is None:
             warn(f"{d.name}: no IMU samples; poses at the optical rate")
         elif args.imu:
-            from devices.lighthouse.imu import imu_rate_poses
-            stream = PoseStream(*imu_rate_poses(sol, *d.imu))
+            stream = PoseStream(*d.imu_poses())
         write_poses_csv(path, stream)
         q = path.with_suffix(".quality.csv")
         rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
@@ -249,6 +248,12 @@ def _run_solve(args) -> int:
                   f"{np.linalg.norm(sm.bias) * 1e3:.1f} mrad/s"
                   + (f", gyro range x{sm.gyro_factor:g} (the light turns {sm.gyro_factor:g} times as fast)"
                      if sm.gyro_factor != 1.0 else ""), file=sys.stderr)
+        if d.accel is not None and d.accel.used.any():
+            af = d.accel
+            moved = np.linalg.norm(af.T_world_obj[af.used, :3, 3] - d.smoothed.T_world_obj[af.used, :3, 3], axis=1)
+            print(f"  positions fused with the accelerometer: {int(af.used.sum())} poses, moved by "
+                  f"{np.median(moved) * 1e3:.2f} mm median ({af.consistency:.2f} sigma), accelerometer bias "
+                  f"{np.linalg.norm(af.bias):.3f} m/s^2, gravity {np.linalg.norm(af.gravity):.3f} m/s^2", file=sys.stderr)
     print(f"solved {res.duration_s:.1f} s of data in {res.read_s + res.solve_s:.1f} s "
           f"(read {res.read_s:.1f} s, solve {res.solve_s:.1f} s)", file=sys.stderr)
     return 0
