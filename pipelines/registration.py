@@ -35,7 +35,7 @@ from scanmap import geometry
 from scanmap.config import RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
-from .fusion import VoxelFusion, project_to_surface
+from .fusion import VoxelFusion
 
 
 @dataclass
@@ -133,7 +133,7 @@ class _Model:
             m = self.fusion.result(min_frames=1)
             if len(m) > 50:
                 # a denoised target halves the ICP error on ToF depth (the raw slab is wider than a voxel)
-                m = project_to_surface(m, k=24)
+                m = m.moved(*_project_faces(m.points, m.normals, m.weights))
             nn = np.asarray(m.normals, np.float64)
             nn = nn / np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-12)
             pc = _o3d_cloud(m.points, nn)
@@ -142,6 +142,31 @@ class _Model:
 
     def __len__(self) -> int:
         return self.fusion.n_voxels
+
+
+def _project_faces(points: np.ndarray, normals: np.ndarray, weights: np.ndarray, k: int = 24,
+                   min_cos: float = 0.7, max_shift: float = 0.03, block: int = 50_000):
+    """Each point (n, 3) pulled onto the plane through the weighted centroid of those of its k nearest
+    neighbours that face its way (normals (n, 3) within acos(min_cos)), along their mean normal:
+    (n, 3) points, (n, 3) unit normals. Averaging over every neighbour (fusion.project_to_surface)
+    pulls the two faces of a thin object (a 5 cm box, a table leg, a monitor) and a face and the floor
+    it stands on together, so the target of ICP lacks the few surfaces that constrain a weak direction,
+    and every frame's ICP lands off the truth by the same millimetres there (9.5 mm in
+    test_a_weakly_constrained_segment_is_corrected_where_a_thin_object_constrains_it)."""
+    tree = cKDTree(points)
+    p_out, n_out = np.empty_like(points), np.empty_like(normals)
+    for a in range(0, len(points), block):
+        rows = slice(a, min(a + block, len(points)))
+        _, nb = tree.query(points[rows], k=min(k, len(points)))
+        own = normals[rows]
+        w = weights[nb] * (np.einsum("nkc,nc->nk", normals[nb], own) >= min_cos)   # itself always counts
+        ws = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+        c = np.einsum("nk,nkc->nc", w, points[nb]) / ws
+        n = np.einsum("nk,nkc->nc", w, normals[nb])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        d = np.clip(np.einsum("nc,nc->n", points[rows] - c, n), -max_shift, max_shift)
+        p_out[rows], n_out[rows] = points[rows] - d[:, None] * n, n
+    return p_out, n_out
 
 
 def _plausible(T_new: np.ndarray, T_old: np.ndarray, max_m: float, max_deg: float) -> bool:
@@ -614,16 +639,16 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
     """Frames near a segment boundary vote: "bias" (ICP from the prior, the prior moved by the
     neighbouring segment's correction C_prev or the bridged pose clearly more consistent, a
     plausible move from the prior or from the prior moved by C_prev) or "none" (the tracker pose
-    consistent and ICP clearly better with fewer than min_neighbours neighbours). The bias votes'
-    corrections are summed by their information about `pivot`."""
+    consistent and ICP clearly better with fewer than min_neighbours neighbours). Each bias vote keeps
+    its correction and its information about `pivot`."""
     cfg = st.cfg
-    v = {"bias": [], "none": 0, "twists": [], "H": np.zeros((6, 6)), "count": 0, "rss": 0.0, "fits": [], "checked": []}
+    v = {"bias": [], "none": 0, "votes": [], "fits": [], "checked": []}
     C_guess = np.eye(4)
     carried = C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg)
     for i in near:
         bridge = _bridge(st, i)
         starts = [st.T[i]] + ([C_prev @ st.T[i]] if carried else [])
-        inits = starts + ([C_guess @ st.T[i]] if v["twists"] else []) + ([bridge] if bridge is not None else [])
+        inits = starts + ([C_guess @ st.T[i]] if v["votes"] else []) + ([bridge] if bridge is not None else [])
         r = _check_frame(st, i, st.T[i], inits)
         v["fits"].append(r["fitness"])
         if r["T"] is None:
@@ -634,11 +659,8 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
         if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
                                           for T0 in starts):
             v["bias"].append(int(i))
-            H = _shift_information(r["H"], r["pivot"], pivot)
-            v["twists"].append(H @ _twist(Ci, pivot))
-            v["H"] = v["H"] + H
-            v["count"] += r["count"]
-            v["rss"] += r["rss"]
+            v["votes"].append({"frame": int(i), "C": Ci, "H": _shift_information(r["H"], r["pivot"], pivot),
+                               "count": r["count"], "rss": r["rss"], "pairs": r["constraint_pairs"]})
             C_guess = Ci
         elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours:
             v["none"] += 1
@@ -662,19 +684,36 @@ def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, f
     return float(np.mean(r < 1.0)), float(np.median(r))
 
 
-def _segment_correction(st: _State, info: dict, v: dict, pivot, near):
-    """The fused correction C of the bias votes' information-weighted twists about pivot, its size,
-    and in `info` its constraint, its sigma in the weakest direction and its pooled gain (_pooled_gain)
-    on the checked frames."""
-    H, count = v["H"], v["count"]
-    x = np.linalg.lstsq(H, np.sum(v["twists"], axis=0), rcond=None)[0]
+def _agreeing_votes(st: _State, votes: list[dict]) -> list[dict]:
+    """The bias votes whose corrections agree, on their own frames, within vote_agree_m / vote_agree_deg
+    with the vote that agrees best with the others (the medoid). Information weighting does not guard
+    the fused correction against one wrong vote along a direction the geometry constrains weakly: all
+    votes are weak there, so a frame that slid 51 mm along a wall (ICP from a bridged init, seen by its
+    misfit as well as the truth) moved the whole segment 6 mm (test_a_weakly_constrained_segment_...)."""
+    cfg = st.cfg
+    D = np.zeros((len(votes), len(votes)))
+    for a, va in enumerate(votes):
+        for b, vb in enumerate(votes):
+            T_b = st.T[vb["frame"]]
+            d, ang = geometry.pose_error(va["C"] @ T_b, vb["C"] @ T_b)
+            D[a, b] = max(d / cfg.vote_agree_m, np.degrees(ang) / cfg.vote_agree_deg)
+    k = int(np.argmin(np.median(D, axis=1)))
+    return [votes[j] for j in range(len(votes)) if D[k, j] <= 1.0]
+
+
+def _segment_correction(st: _State, info: dict, votes: list[dict], pivot, near):
+    """The fused correction C of the votes' information-weighted twists about pivot, its size, and in
+    `info` its constraint, its sigma in the weakest direction and its pooled gain (_pooled_gain) on the
+    checked frames."""
+    H, count = sum(x["H"] for x in votes), sum(x["count"] for x in votes)
+    x = np.linalg.lstsq(H, np.sum([x["H"] @ _twist(x["C"], pivot) for x in votes], axis=0), rcond=None)[0]
     C = _from_twist(x, pivot)
     length = float(np.median(np.linalg.norm(st.clouds[near[0]].points, axis=1)))
     d, a = geometry.pose_error(np.eye(4), C)
     better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]], C)
     info.update(constraint=_constraint(H, count, length), correction_m=float(d), correction_deg=float(np.degrees(a)),
-                sigma_mm=1000 * _weak_sigma(H, v["rss"], count, length, st.cfg.correlated_points),
-                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(v["twists"]))
+                sigma_mm=1000 * _weak_sigma(H, sum(x["rss"] for x in votes), count, length, st.cfg.correlated_points),
+                pooled_better=better, pooled_ratio=ratio, pooled_frames=len(votes))
     return C, d, a
 
 
@@ -699,15 +738,17 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
                 fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)
     # (pooling every checked frame's correction when no single vote is clear was tried: on the real
     # slice it applied a wrong 39 mm / 1.4 deg correction at a pooled ratio of 0.799; not done)
-    if len(votes_bias) >= cfg.min_neighbours:
-        twists = v["twists"]
-        C, d, a = _segment_correction(st, info, v, pivot, near)
+    agree = _agreeing_votes(st, v["votes"]) if len(votes_bias) >= cfg.min_neighbours else []
+    info["frames_agreeing"] = len(agree)
+    if len(agree) >= cfg.min_neighbours:
+        C, d, a = _segment_correction(st, info, agree, pivot, near)
         # (a gate on the correction's sigma in its weakest direction, _weak_sigma, instead of the
         # per-correspondence constraint was tried: it fused a wrong 9.5 mm correction at sigma 2 mm in
         # test_a_weakly_constrained_segment_is_not_fused_at_a_wrong_correction, where ICP stops short
         # along the weak direction, a bias no noise model sees)
-        if info["constraint"] >= cfg.min_constraint and info["pooled_better"] >= 0.6 \
-                and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg):
+        if info["pooled_better"] >= 0.6 \
+                and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg) \
+                and _constrained(st, float(np.median([x["pairs"] for x in agree])), info["constraint"]):
             info["status"] = "corrected"
             st.corrections[s] = C
             for i in members:
@@ -715,7 +756,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
             for i in idx:
                 st.trusted[i], st.status[i] = True, "segment"
                 st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
-                                f"{len(twists)} frames")
+                                f"{len(agree)} frames")
             _screen(st, idx)
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):

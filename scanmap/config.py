@@ -354,6 +354,8 @@ class RegistrationConfig:
     constraint_floor: float = 0.0005    # ... but never below this (a plane, a corridor)
     pooled_ratio: Pos = 0.8             # a segment's correction must cut the checked frames' median misfit to this share
     overlap_ratio: Share = 0.7          # "consistent" also needs an overlap share at least this times the trusted frames' typical
+    vote_agree_m: Pos = 0.005           # a segment's bias votes fused only where they agree with the medoid vote within this ...
+    vote_agree_deg: Pos = 0.3           # ... and this, on their own frames
 
 
 @dataclass

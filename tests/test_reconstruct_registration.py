@@ -303,18 +303,37 @@ def _weak_scene(seed, m=14, face_points=10):
     return t, T_true, clouds
 
 
-def test_a_weakly_constrained_segment_is_not_fused_at_a_wrong_correction():
-    # an 8 mm bias mostly along the weak direction: the votes' fused correction (constraint 0.0011, its
-    # noise-only sigma 2 mm) is 9.5 mm wrong, because ICP stops short along x. A gate on that sigma
-    # fused it into all 7 frames; the constraint test leaves the segment to the frame-by-frame checks
+@pytest.mark.parametrize("bias", [[0.008, 0.002, -0.002], [0.002, 0.008, -0.002]])
+def test_a_weakly_constrained_segment_is_corrected_where_a_thin_object_constrains_it(bias):
+    # the 5 cm box's two faces are the only surfaces that hold x (constraint 0.0016, below min_constraint
+    # but as well as the scene's own frames are held). It used to go wrong two ways: the ICP target
+    # averaged the two faces (and the floor) into one and every vote came out 6-9.5 mm off along x; and
+    # one vote whose ICP slid 51 mm along the wall (from its bridged init) moved the fused correction 6 mm
     t, T_true, clouds = _weak_scene(4)
     after = t >= 1.4
     T_prior = T_true.copy()
-    T_prior[after] = geometry.make_T(np.eye(3), [0.008, 0.002, -0.002]) @ T_prior[after]
+    T_prior[after] = geometry.make_T(np.eye(3), bias) @ T_prior[after]
     res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
-    assert res.segments[0]["status"] != "corrected", res.segments[0]
-    assert res.segments[0]["sigma_mm"] < 3.0       # the sigma looked convincing
+    assert res.segments[0]["status"] == "corrected", res.segments[0]
+    assert res.segments[0]["constraint"] < RegistrationConfig().min_constraint
+    d, a = geometry.pose_error(res.T_world_camera, T_true)
+    assert res.used.all() and d.max() < 0.001 and np.degrees(a).max() < 0.05, (d, np.degrees(a))
     np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+
+
+def test_the_icp_target_keeps_the_two_faces_of_a_thin_object_apart():
+    from pipelines.registration import _project_faces
+
+    rng = np.random.default_rng(3)
+    X, Z = np.eye(3)[0], np.eye(3)[2]
+    floor = np.c_[rng.uniform(-0.3, 0.3, 2000), rng.uniform(-0.3, 0.3, 2000), rng.normal(0, 0.002, 2000)]
+    faces = [np.c_[np.full(40, x0) + rng.normal(0, 0.002, 40), rng.uniform(-0.1, 0.1, 40), rng.uniform(0, 0.05, 40)]
+             for x0 in (0.0, 0.03)]
+    p = np.concatenate([floor] + faces)
+    n = np.concatenate([np.tile(Z, (2000, 1)), np.tile(-X, (40, 1)), np.tile(X, (40, 1))])
+    q, m = _project_faces(p, n, np.ones(len(p)))
+    assert abs(np.median(q[2000:2040, 0]) - 0.0) < 0.002 and abs(np.median(q[2040:, 0]) - 0.03) < 0.002
+    assert np.abs(q[:2000, 2]).max() < 0.003 and np.all(m[:2000] @ Z > 0.99)   # the floor denoised, its normals kept
 
 
 def test_the_frame_cache_is_bounded_and_rebuilds_evicted_frames_equal():
