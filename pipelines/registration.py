@@ -10,10 +10,11 @@ the geometry of trusted frames:
    others loses its trust and is checked like a hinted one (samples marked valid that are wrong);
 2. segments (a possible switching bias after a loss or an unreturned step): the first frames of the
    segment are registered (ICP, Open3D point-to-plane, coarse to fine) to the trusted frames; a bias is
-   confirmed only if several frames agree on it, each correction clearly improves their consistency and
-   the corrections together constrain every direction (their point-to-plane information matrices
-   summed); if the tracker poses are consistent already there is no bias, else the segment's frames
-   are checked one by one;
+   confirmed only if several frames agree on it (their corrections within a few millimetres of the
+   medoid vote's), each correction clearly improves their consistency and the agreeing corrections
+   together constrain every direction (their point-to-plane information matrices summed, judged like a
+   single frame's: absolutely or as well as the scene's trusted frames are held); if the tracker poses
+   are consistent already there is no bias, else the segment's frames are checked one by one;
 3. suspects (hinted, screened out, or in an unconfirmed segment): ICP from the prior, from the pose
    bridged between trusted frames and (for a hold) the bridged position with the tracker's orientation;
    the best is applied only when it is well constrained in every direction (smallest eigenvalue of the
