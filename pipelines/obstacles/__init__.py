@@ -1,7 +1,8 @@
 """Obstacles from the fused map: the floor as a plane, everything occupied above it as a few tight,
 conservative boxes.
 
-1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity.
+1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity;
+   low obstacles inside its clearance (bumps.py: cables) rise out of its local noise.
 2. Walls and fences (walls.py): large vertical planes above the floor become thin boxes.
 3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
@@ -27,6 +28,7 @@ from scanmap.errors import ScanmapError
 from scanmap.geometry import make_T
 
 from .boxes import Box, yaw_of, yaw_pose
+from .bumps import floor_bumps
 from .cell import EmptyCropError
 from .budget import cover_rest, merge_to_budget, points_in_boxes
 from .corners import cut_corners
@@ -34,6 +36,7 @@ from .cover import bridge_gaps, merge_stacked
 from .floor import basis_from_up, find_floor
 from .footprint import LowGrid
 from .margin import box_margin, edge_footprints, inflate
+from .nearness import NearCells
 from .pieces import cluster_boxes
 from .snap import snap_box
 from .walls import find_walls, wall_box
@@ -98,6 +101,14 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     p_F = (points - o) @ R_wf
     n_F = None if m.normals is None else np.asarray(m.normals, dtype=float) @ R_wf
     above = (p_F[:, 2] > clearance) & (p_F[:, 2] < cfg.max_height)
+    bump = np.zeros(0, np.int64)
+    if planes:
+        # a cable inside the clearance is an obstacle, not floor
+        bases = np.flatnonzero((p_F[:, 2] > clearance) & (p_F[:, 2] < clearance + 2 * cfg.grid))
+        bump = floor_bumps(p_F, np.flatnonzero(floor_in), bases, cfg)
+        above[bump] = True
+        floor_in = floor_in.copy()
+        floor_in[bump] = False
     if m.frames is not None:
         above &= np.asarray(m.frames) >= cfg.min_cluster_frames
     keep = np.ones(len(points), bool) if m.keep is None else np.asarray(m.keep, bool).copy()
@@ -107,7 +118,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         raise EmptyCropError(f"the crop box holds none of the {len(points)} map points")
     above &= keep
     idx_above = np.flatnonzero(above)
-    boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg)
+    boxes, n_walls = _piece_boxes(p_F, n_F, idx_above, cfg, np.isin(idx_above, bump))
 
     margin = 0.5 * m.voxel + m.registration_error + cfg.margin_extra
     cams_F = None if m.camera_positions is None else (np.asarray(m.camera_positions, float) - o) @ R_wf
@@ -122,7 +133,7 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
     # noise), then the budget
     extra, noise = cover_rest(p_F, idx_above, boxes, cfg)
     extra, margin_max2 = grown(extra)
-    boxes, stats = merge_to_budget(boxes + extra, cfg)
+    boxes, stats = merge_to_budget(boxes + extra, cfg, _near_cells(p_F, idx_above, noise, cfg))
     if cfg.snap_grid > 0:
         boxes = [snap_box(b, cfg.snap_grid, np.radians(cfg.snap_yaw_deg)) for b in boxes]
 
@@ -141,12 +152,21 @@ def find_obstacles(m: MapInput, cfg: ObstaclesConfig) -> ObstacleResult:
         "boxes": len(boxes), "walls": n_walls, "cover_boxes": len(extra), "noise_points": int(len(noise)),
         "occupied_points": int(len(idx_above)), "noise_share": float(len(noise) / max(1, len(idx_above))),
         "covered_share": float(inside[idx_above].mean()) if len(idx_above) else 1.0,
-        "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_clearance_m": float(clearance),
+        "floor_found": bool(planes), "floor_points": int(floor_in.sum()), "floor_bump_points": int(len(bump)), "floor_clearance_m": float(clearance),
         "floor_tilt_deg": float(np.degrees(np.arccos(np.clip(R_wf[2, 2], -1, 1)))),
         "margin_m": margin, "margin_max_m": max(margin_max, margin_max2),
         "box_volume_m3": float(sum(b.volume for b in boxes))})
     stats["box_list"] = box_table(scene, boxes, counts)
     return ObstacleResult(scene, T_world_floor, margin, labels, stats, boxes, occupied, counts)
+
+
+def _near_cells(p_F: np.ndarray, idx_above: np.ndarray, noise: np.ndarray, cfg: ObstaclesConfig) -> NearCells | None:
+    """The space within budget_near_m of the occupied points p_F[idx_above] but noise (nearness.py),
+    or None where that is off."""
+    occ = np.setdiff1d(idx_above, noise, assume_unique=True)
+    if cfg.budget_near_m <= 0 or cfg.budget_near_weight >= 1 or not len(occ):
+        return None
+    return NearCells(p_F[occ], cfg.grid, cfg.budget_near_m)
 
 
 def box_counts(p_F: np.ndarray, boxes: list[Box], seen: np.ndarray | None):
@@ -200,9 +220,13 @@ def _anchored(R_wf: np.ndarray, o_w: np.ndarray, T_world_anchor: np.ndarray | No
     return make_T(np.column_stack([x, np.cross(up, x), up]), o)
 
 
-def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig):
-    """Wall boxes and the pieces' boxes (floor frame, not yet grown) of points p_F[idx_above]; (boxes, walls)."""
-    wall_sets = find_walls(p_F[idx_above], cfg) if cfg.walls and len(idx_above) else []
+def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray, cfg: ObstaclesConfig,
+                 low: np.ndarray):
+    """Wall boxes and the pieces' boxes (floor frame, not yet grown) of points p_F[idx_above]; (boxes, walls).
+    low (m,) bool: the points of idx_above on the floor (bumps.py), which no wall search sees (the
+    walls' random draws stay those of the map without them)."""
+    tall = idx_above[~low]
+    wall_sets = [np.flatnonzero(~low)[w] for w in find_walls(p_F[tall], cfg)] if cfg.walls and len(tall) else []
     boxes = [wall_box(p_F[idx_above[w]], idx_above[w]) for w in wall_sets]
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:
