@@ -79,11 +79,12 @@ def _rotation_step(Rt: np.ndarray, t: np.ndarray, valid: np.ndarray, i: int, w: 
     return line_fit_at(t[hi], rv[len(lo):], t_edge) - line_fit_at(t[lo], rv[:len(lo)], t_edge)
 
 
-def analyse_stream(stream: PoseStream, cfg: PosesConfig):
+def analyse_stream(stream: PoseStream, cfg: PosesConfig, referenced: bool = False):
     """Fault hints of the raw stream. Returns (corrected stream, events, holds, jumps, boundaries) where
     holds and jumps are (t_start, t_end) intervals, jumps have their offsets removed from the corrected
     stream and boundaries are the times at which a new segment may start (after a loss of tracking or
-    an unreturned step)."""
+    an unreturned step). referenced: the stream is relative to a static reference tracker
+    (pipelines.reference), so an unreturned step is the camera tracker's own error (_own_steps)."""
     holds = _holds(stream, cfg)
     losses = find_losses(stream.t, stream.valid)
     events: list[FaultEvent] = holds + losses
@@ -104,9 +105,13 @@ def analyse_stream(stream: PoseStream, cfg: PosesConfig):
     jumps: list[tuple[float, float]] = []
     boundaries = [e.t_end for e in losses]
     for i in single:
-        boundaries.append(float(t[i]))
+        if not referenced:
+            boundaries.append(float(t[i]))
         events.append(FaultEvent("step", float(t[i - 1]), float(t[i]), i - 1, i,
-                                 float(1000 * np.linalg.norm(step_of[i]))))
+                                 float(1000 * np.linalg.norm(step_of[i])),
+                                 note="the camera tracker's own: offset removed" if referenced else ""))
+    if referenced:
+        jumps += _own_steps(T, stream, single, step_of, losses, w)
     for i, j in pairs:
         offset = 0.5 * (step_of[i] - step_of[j])
         rv = 0.5 * (_rotation_step(Rt, t, stream.valid, i, w) - _rotation_step(Rt, t, stream.valid, j, w))
@@ -119,6 +124,31 @@ def analyse_stream(stream: PoseStream, cfg: PosesConfig):
     events.sort(key=lambda e: e.t_start)
     corrected = PoseStream(stream.t, T, stream.valid)
     return corrected, events, [(e.t_start, e.t_end) for e in holds], jumps, sorted(boundaries)
+
+
+def _own_steps(T: np.ndarray, stream: PoseStream, single: list[int], step_of: dict, losses: list[FaultEvent],
+               w: int) -> list[tuple[float, float]]:
+    """Remove (in place, from T (n, 4, 4)) the offsets of unreturned steps of a stream relative to a
+    static reference, and return their (t_start, t_end) intervals. The reference took every change of
+    tracking frame out (a re-solve moves both trackers alike), so a step the relative stream still shows
+    is the camera tracker's own error, a jump that did not return within jump_max_s: its offset is
+    measured at its edge (as a jump's) and removed up to the next loss, whose re-solve ends it, or to the
+    end; later steps add theirs (a long jump's return cancels its onset). Its frames are flagged "jump"
+    for registration to check, in the map frame's segment: a segment of its own asked registration to
+    confirm a correction from the depth (seed 672: a 43 mm step of 3 s, corrected with errors growing to
+    5.6 mm, where the edge measures it within a millimetre)."""
+    t, n = stream.t, len(stream)
+    Rt = stream.T_tracking_tracker[:, :3, :3]
+    loss_starts = np.array(sorted(e.i_start for e in losses), int)
+    out = []
+    for i in single:
+        later = loss_starts[loss_starts > i]
+        j = int(later[0]) if len(later) else n
+        R_off = Rotation.from_rotvec(_rotation_step(Rt, t, stream.valid, i, w)).as_matrix()
+        T[i:j, :3, 3] -= step_of[i]
+        T[i:j, :3, :3] = R_off.T @ T[i:j, :3, :3]
+        out.append((float(t[i - 1]), float(t[min(j, n - 1)])))
+    return out
 
 
 def _in_intervals(t: np.ndarray, intervals, guard: float) -> np.ndarray:
@@ -138,7 +168,8 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
         flags = {k: np.zeros(len(t), bool) for k in FLAG_NAMES}
         flags["invalid"][:] = True
         return PriorPoses(t, T, flags, np.zeros(len(t), int), [], time_offset_s)
-    corrected, events, frozen, jumps, boundaries = analyse_stream(stream, cfg)
+    referenced = getattr(session, "T_map_reference", None) is not None
+    corrected, events, frozen, jumps, boundaries = analyse_stream(stream, cfg, referenced)
     ts = t + time_offset_s
     T_tracker, valid = corrected.at(ts, max_gap=cfg.max_pose_gap_s)
     T_world_camera = T_tracker @ session.T_tracker_camera
@@ -152,7 +183,6 @@ def prior_poses(session, cfg: PosesConfig, time_offset_s: float = 0.0) -> PriorP
         "jump": _in_intervals(ts, jumps + step_edges_s, cfg.guard_s),
     }
     loss_ends = {e.t_end for e in events if e.kind == "loss"}
-    referenced = getattr(session, "T_map_reference", None) is not None
     segment, causes = _segments(ts, boundaries, loss_ends, referenced)
     flags["after_loss"] = segment > 0
     return PriorPoses(t, T_world_camera, flags, segment, events, time_offset_s, causes, referenced)

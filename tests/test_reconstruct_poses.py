@@ -214,10 +214,12 @@ def test_a_frame_at_an_unreturned_steps_edge_is_flagged():
 
 def test_with_a_reference_a_loss_ends_in_the_map_frame():
     """Poses relative to a used reference tracker (session.T_map_reference): the re-solve's change of
-    frame is already out of the stream and the re-solve ends the camera tracker's own unreturned step, so
-    the frames after a loss are segment 0 again; a step after the loss still begins a segment. Without
-    the reference the same stream keeps one segment per loss and step."""
-    t, _, T, _, _ = _timed_stream(250, 4, t_end=14.0)
+    frame is already out of the stream, so a step the stream still shows is the camera tracker's own:
+    its offset is measured at the edge and removed up to the next loss (whose re-solve ends it) or the
+    end, its frames flagged jump, and every frame stays in the map frame's segment 0 (seed 672: a
+    43 mm step registration corrected with errors growing to 5.6 mm). Without the reference the same
+    stream keeps one segment per loss and step, the stepped frames at their raw poses."""
+    t, T_true, T, _, _ = _timed_stream(250, 4, t_end=14.0)
     valid = np.ones(len(t), bool)
     T[(t >= 2.0) & (t < 6.0), :3, 3] += [0.043, 0.0, 0.0]      # the camera's own step, until the loss
     lost = (t >= 6.0) & (t < 7.0)
@@ -228,13 +230,19 @@ def test_with_a_reference_a_loss_ends_in_the_map_frame():
     sess = _session(T, valid, t, ft)
     plain = prior_poses(sess, PosesConfig())
     assert sorted(set(plain.segment.tolist())) == [0, 1, 2, 3]
+    stepped = ((ft > 2.1) & (ft < 5.9)) | (ft > 10.1)
+    truth = _path(ft)[:, :3, 3]
+    assert np.linalg.norm(plain.T_world_camera[stepped, :3, 3] - truth[stepped], axis=1).min() > 0.015
     sess.T_map_reference = np.eye(4)
     pri = prior_poses(sess, PosesConfig())
     assert pri.referenced
-    assert (pri.segment[(ft > 2.1) & (ft < 5.9)] == 1).all()
-    assert (pri.segment[(ft > 7.1) & (ft < 9.9)] == 0).all() and (pri.segment[ft < 1.9] == 0).all()
-    assert (pri.segment[ft > 10.1] == 3).all() and pri.segment_cause(3) == "step"
-    assert not pri.flags["after_loss"][(ft > 7.1) & (ft < 9.9)].any()
+    assert (pri.segment == 0).all() and not pri.flags["after_loss"].any()
+    assert pri.flags["jump"][stepped].all() and not pri.flags["jump"][(ft > 7.1) & (ft < 9.9)].any()
+    err = np.linalg.norm(pri.T_world_camera[:, :3, 3] - truth, axis=1)
+    ok = ~pri.flags["invalid"]
+    rms = lambda m: float(np.sqrt(np.mean(err[ok & m] ** 2)))
+    assert rms(stepped) < rms(~stepped) + 0.0005, (rms(stepped), rms(~stepped))   # the jitter (0.9 mm) + the edge's error
+    assert {e.kind for e in pri.events if e.t_start > 1.9} >= {"step", "loss"}
 
 
 def test_a_gap_in_the_stream_is_not_dead_reckoning():
