@@ -28,6 +28,7 @@ SMOOTH_TOL_M = 2e-6        # third differences of a dead-reckoned position (no o
 SMOOTH_REL = 0.1           # ... and relative to the stream's median (its jitter): 0.1 of it is chance 1 in 300
 SMOOTH_MIN_WINDOWS = 3     # consecutive 4-sample windows that must all be smooth
 SMOOTH_MAX_SPAN = 6        # ... each spanning at most this many nominal intervals (3 samples dropped)
+SMOOTH_BLIP = 4            # ... where a sample's 4 windows between smooth ones may be a time-stamp blip
 HOLD_KINDS = ("frozen", "hold", "imu")
 
 
@@ -153,11 +154,28 @@ def smooth_pairs(t: np.ndarray, p: np.ndarray, pair_ok: np.ndarray, smooth_tol_m
     ok = pair_ok[:-2] & pair_ok[1:-1] & pair_ok[2:] & np.isfinite(d3) & (u[3:] - u[:-3] <= SMOOTH_MAX_SPAN)
     if not ok.any():
         return smooth
-    tol = max(smooth_tol_m, SMOOTH_REL * float(np.median(d3[ok])))
-    for a, b in runs(ok & (d3 <= tol)):
-        if b - a >= SMOOTH_MIN_WINDOWS:
-            smooth[a:b + 2] = True
+    median = float(np.median(d3[ok]))
+    tol = max(smooth_tol_m, SMOOTH_REL * median)
+    for a, b in runs(_bridge_blips(ok & (d3 <= tol), ok & (d3 <= median))):
+        smooth[a:b + 2] = True
     return smooth & pair_ok
+
+
+def _bridge_blips(smooth: np.ndarray, small: np.ndarray) -> np.ndarray:
+    """Runs of at least SMOOTH_MIN_WINDOWS smooth (k,) bool windows, with gaps of at most SMOOTH_BLIP
+    windows between two such runs filled where every window of the gap is `small` (below the stream's
+    median): a time stamp one interval off at 1000 Hz bends the 3-4 windows of its sample by a fraction
+    of the jitter (seed 803: a 0.9 s IMU stretch cut there into pieces, its last 55 ms dropped as too
+    short and the snap back at its end read as a 49 mm step). A step bends them by more than the
+    jitter and is never bridged."""
+    out = np.zeros(len(smooth), bool)
+    for a, b in runs(smooth):
+        if b - a >= SMOOTH_MIN_WINDOWS:     # runs long enough to be dead reckoning on their own
+            out[a:b] = True
+    for a, b in runs(~out):
+        if 0 < a and b < len(out) and b - a <= SMOOTH_BLIP and small[a:b].all():
+            out[a:b] = True
+    return out
 
 
 def _third_differences(p: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -272,3 +272,21 @@ def test_a_jump_near_the_threshold_with_one_edge_under_it_is_one_jump():
     assert (pri.segment == 0).all()
     inside = (ft > 4.05) & (ft < 5.15)
     assert pri.flags["jump"][inside].all()
+
+
+def test_a_time_stamp_blip_inside_dead_reckoning_does_not_cut_it():
+    """Seed 803 (1000 Hz, stamps jittered): one sample's stamp an interval off bends the third
+    differences of its 3-4 windows by a fraction of the jitter; the 0.9 s IMU stretch was cut there, its
+    last 55 ms (under the 60 ms minimum) dropped, and the snap back to the optical solution at its end
+    was read as a 49 mm unreturned step: a segment for the rest of the session."""
+    t, T_true, T, keep, t_true = _timed_stream(1000, 11, 0.06, 2e-4)
+    _dead_reckon(t_true, T_true, T, 4.0, 4.6, 0.045)
+    k = int(np.searchsorted(t_true, 4.555))
+    T[k, :3, 3] += [0.0004, 0.0, 0.0]      # a blip of a third of the jitter's third differences
+    t, T = t[keep], T[keep]
+    ft = np.arange(0.3, 11.8, 0.2)
+    pri = prior_poses(_session(T, np.ones(len(t), bool), t, ft), PosesConfig())
+    imu = [e for e in pri.events if e.kind == "imu"]
+    assert imu and max(e.t_end for e in imu) > 4.59, pri.events
+    assert not [e for e in pri.events if e.kind in ("step", "jump")], pri.events
+    assert (pri.segment == 0).all(), pri.events
