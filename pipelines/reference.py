@@ -230,6 +230,47 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
     return events
 
 
+def _line_end(t: np.ndarray, p: np.ndarray, t_at: float, tau_s: float) -> tuple[np.ndarray, float]:
+    """Straight-line fit of positions p (k, 3) at times t (k,) evaluated at t_at: (value (3,), its
+    standard error (m, 3D) from the residuals; the jitter is correlated over ~tau_s, so samples closer
+    than 2 tau_s count as one, as _local_fit: at 1000 Hz one in five would be too many)."""
+    X = np.column_stack([np.ones_like(t), t - t_at])
+    beta, *_ = np.linalg.lstsq(X, p, rcond=None)
+    res = p - X @ beta
+    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(t) - 2)))
+    n_eff = min(len(t), 1.0 + (t.max() - t.min()) / (2 * tau_s))
+    return beta[0], rms * np.sqrt(float(np.linalg.inv(X.T @ X)[0, 0]) * len(t) / n_eff)
+
+
+def _moved_across(prev: ReferenceSegment, seg: ReferenceSegment, T: np.ndarray, t: np.ndarray,
+                  cfg: ReferenceConfig) -> str | None:
+    """A push that straddles a change of tracking frame: each segment holds a part of it, under its own
+    tolerance (simulator seeds 7 and 12 at 12 frames, 5 mm pushed across the camera's regain). The
+    change is estimated from the two segments' poses, which take the step between their means; with
+    seg's samples brought into prev's frame by it, a resting reference is one still stretch, while a
+    push, continuous across the re-solve, now steps back there by the part of it between the means.
+    Measured as step_edges does, by straight lines through smooth_s of samples either side extrapolated
+    to the middle of the gap; a step beyond 3 of its standard errors (and move_tol_mm) is a move. A
+    message, or None."""
+    a_idx, b_idx = prev._all, seg._all
+    a_idx = a_idx[t[a_idx] >= t[a_idx[-1]] - cfg.smooth_s]
+    b_idx = b_idx[t[b_idx] <= t[b_idx[0]] + cfg.smooth_s]
+    if len(a_idx) < 6 or len(b_idx) < 6:
+        return None
+    t_c = 0.5 * (t[a_idx[-1]] + t[b_idx[0]])
+    B_inv = prev.T_tracking_reference @ geometry.invert(seg.T_tracking_reference)
+    p_a, se_a = _line_end(t[a_idx], T[a_idx, :3, 3], t_c, cfg.camera_jitter_tau_s)
+    p_b, se_b = _line_end(t[b_idx], geometry.transform_points(B_inv, T[b_idx, :3, 3]), t_c,
+                           cfg.camera_jitter_tau_s)
+    step_mm = 1000 * float(np.linalg.norm(p_b - p_a))
+    tol = max(cfg.move_tol_mm, 3000 * float(np.hypot(se_a, se_b)) + 2 * float(np.hypot(_standard_error(prev)[0],
+                                                                                        _standard_error(seg)[0])))
+    if step_mm <= tol:
+        return None
+    return (f"it moved {step_mm:.1f} mm across the change of frame at t = {t_c:.2f} s "
+            f"(tolerance {tol:.2f} mm): a push over a re-solve")
+
+
 def _diameter_noise_mm(centres: np.ndarray, jitter_mm: float, per_window: int) -> float:
     """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone, grown
     with k as the largest of k^2 / 2 distances does. Their scatter: the median of per_window samples of
@@ -371,6 +412,9 @@ def analyse_reference(ref: PoseStream, cam: PoseStream, cfg: ReferenceConfig, t_
     out.moved_mm = max(s.moved_mm for s in segs)
     out.jitter_mm = float(np.sqrt(np.average([s.jitter_mm ** 2 for s in segs], weights=w)))
     moving = [s for s in segs if s.moved_mm > s.move_tol_mm]
+    if not moving:
+        across = [_moved_across(a, b, ref.T_tracking_tracker, ref.t, cfg) for a, b in zip(segs, segs[1:])]
+        problems += [m for m in across if m]
     if moving:
         s = max(moving, key=lambda s: s.moved_mm)
         tol = s.move_tol_mm

@@ -111,6 +111,23 @@ def test_push_beyond_the_pose_outliers_is_a_move():
     assert not a.used and "moved" in a.reason and a.segments[-1].moved_mm > 4.0
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_push_straddling_a_resolve_is_a_move(seed):
+    """A 4 mm push over 0.8 s across the camera's regain (where the re-solve changes the frame): each
+    segment holds half of it, under its own tolerance, and the change estimated from the two segments'
+    means takes the step between them (simulator seeds 7 and 12 at 12 frames were used). Continuous
+    across the regain, the push steps back there once the later samples are brought into the earlier
+    frame. A resting reference with the same change of frame is used."""
+    cam, ref, _ = _streams(change_at=6.0, loss=(5.0, 6.0), seed=seed)
+    T = ref.T_tracking_tracker.copy()
+    T[:, 2, 3] += np.clip((ref.t - 5.6) / 0.8, 0, 1) * 0.004
+    a = analyse_reference(PoseStream(ref.t, T, ref.valid), cam, ReferenceConfig(), t_first=1.0)
+    assert not a.used and "across the change of frame" in a.reason, a.reason
+    assert max(s.moved_mm - s.move_tol_mm for s in a.segments) < 0     # neither segment alone sees it
+    static = analyse_reference(ref, cam, ReferenceConfig(), t_first=1.0)
+    assert static.used and len(static.segments) == 2, static.reason
+
+
 def test_knocked_reference_without_a_camera_event_is_not_used():
     cam, ref, _ = _streams(loss=None, change_at=1e9)
     T = ref.T_tracking_tracker.copy()
