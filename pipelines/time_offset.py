@@ -296,6 +296,7 @@ DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 
 ROTATION_MIN_PAIRS = 20
 DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
 DEPTH_MAX_GAP = 4          # frame pairs up to this many frames apart (the velocity must change between them)
+DEPTH_FIT_HALF_S = 0.04    # the cost's minimum: a parabola through +-this (10 grid steps; chosen on s7's seeds 705-798)
 
 
 @dataclass
@@ -362,7 +363,7 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
 
 def _depth_fit(curve: DepthCurve, sel: np.ndarray, min_clean: int = DEPTH_MIN_CLEAN) -> tuple[float, float]:
     """(offset, contrast) of the pairs sel: the minimum of their summed cost on
-    the grid, refined as the vertex of a parabola through +-3 grid steps. Only pairs clean at every
+    the grid, refined as the vertex of a parabola through +-DEPTH_FIT_HALF_S (_vertex). Only pairs clean at every
     offset of the search count (a pair that drops out at some offsets, or costs a cap there, pulls the
     minimum to where it is clean: 16 ms on seed 623, and filling a faulted pair's cost with its worst put
     a 30-frame session 20 ms off with a 2.3 ms sigma); with fewer than min_clean of them the depth cannot
@@ -379,17 +380,32 @@ def _depth_fit(curve: DepthCurve, sel: np.ndarray, min_clean: int = DEPTH_MIN_CL
     d = np.abs(curve.offsets - curve.offsets[b])
     ring = (d >= DEPTH_CONTRAST_S - 0.0041) & (d <= DEPTH_CONTRAST_S + 0.0041)
     contrast = float(np.mean(total[ring]) / total[b] - 1) if ring.any() and total[b] > 0 else 0.0
-    x = curve.offsets[b - 3:b + 4] - curve.offsets[b]
-    qa, qb, _ = np.polyfit(x, total[b - 3:b + 4], 2)
-    if qa <= 0:
-        return float(curve.offsets[b]), contrast
-    return float(curve.offsets[b] + np.clip(-qb / (2 * qa), x[0], x[-1])), contrast
+    return _vertex(curve.offsets, total, b), contrast
 
 
-def fit_depth_offset(curve: DepthCurve, blocks: int = 5) -> OffsetFit:
+def _vertex(offsets: np.ndarray, total: np.ndarray, b: int, rounds: int = 3) -> float:
+    """The vertex of a least-squares parabola through the summed cost total (n,) over +-DEPTH_FIT_HALF_S
+    of the offsets (n,), centred on the grid point nearest the last vertex (first: the lowest point b).
+    The cost's floor is jagged at the grid's scale (5-10 % between neighbouring offsets on clutter and
+    slow motion, alike in every block of pairs, so the jackknife does not see it): the lowest point and
+    a parabola through +-3 of them wandered over the floor (seed 985: -44 ms for a true -25, outside
+    both halves' -28 and -14), while the cost's rise over tens of ms places the minimum."""
+    v = float(offsets[b])
+    for _ in range(rounds):
+        m = np.abs(offsets - offsets[b]) <= DEPTH_FIT_HALF_S + 1e-9
+        qa, qb, _ = np.polyfit(offsets[m] - offsets[b], total[m], 2)
+        if qa <= 0:
+            return v
+        v = float(offsets[b] + np.clip(-qb / (2 * qa), -DEPTH_FIT_HALF_S, DEPTH_FIT_HALF_S))
+        b = int(np.argmin(np.abs(offsets - v)))
+    return v
+
+
+def fit_depth_offset(curve: DepthCurve, blocks: int = 10) -> OffsetFit:
     """The offset at which the healthy frames' depth agrees best, its sigma (delete-a-block jackknife over
-    `blocks` stretches of time: the depth's misfit is not a likelihood whose curvature would give one)
-    and the offsets of the first and the second half of the pairs. sigma inf: no minimum inside, or one
+    `blocks` stretches of time: the depth's misfit is not a likelihood whose curvature would give one;
+    10 blocks, 9 degrees of freedom: with 5 the sigma that scales _decide's halves test was itself
+    uncertain by a third, and halves 7-9 ms apart read as disagreeing at 1.2 ms) and the offsets of the first and the second half of the pairs. sigma inf: no minimum inside, or one
     the motion does not reveal (contrast below DEPTH_MIN_CONTRAST: a still camera's curve is the
     stream's jitter, whose blocks can agree by chance)."""
     k = curve.cost.shape[1]

@@ -125,3 +125,22 @@ def test_a_still_camera_reveals_no_offset_to_the_depth(seed):
     fit = fit_depth_offset(depth_curve(view, prior_poses(view, cfg.poses), clouds, cfg.poses, 0.1))
     print("STILL", seed, fit.offset_s, fit.sigma_s, fit.halves_s)
     assert not fit.sigma_s <= cfg.poses.time_offset_depth_max_sigma_s
+
+
+def test_a_jagged_floor_of_the_depth_cost_does_not_move_its_minimum():
+    """Seed 985 (clutter, 25 ms latency): the summed depth cost was a floor from -64 to 0 ms, 5-10 %
+    jagged between neighbouring 4 ms offsets and alike in every block of pairs; its lowest point and a
+    parabola through +-3 grid steps gave -44 ms (halves -28 and -14, jackknife sigma 8 ms). A parabola
+    over +-40 ms places the minimum from the cost's rise (20 draws: RMS 2.5 ms; +-3 steps: 6.1 ms)."""
+    from pipelines.time_offset import DepthCurve, fit_depth_offset
+
+    offsets = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    true, k = -0.025, 200
+    err = []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        rise = 1.0 + 60.0 * (offsets - true) ** 2                       # +10 % at 40 ms
+        jag = 1.0 + 0.06 * rng.uniform(-1, 1, len(offsets))             # the same in every pair
+        cost = rise[:, None] * jag[:, None] * (1.0 + 0.02 * rng.normal(size=(len(offsets), k)))
+        err.append(fit_depth_offset(DepthCurve(offsets, cost, np.linspace(0, 16, k))).offset_s - true)
+    assert np.sqrt(np.mean(np.square(err))) < 0.0035, err
