@@ -98,7 +98,9 @@ def test_injected_faults_leave_right_frames_alone(faulted, repaired):
                           "14 mm / 0.5 deg switching bias: at the untouched mocap poses the frames' misfit with their "
                           "neighbours is already 3-9 mm (median 6.2; not a depth scale or offset error), ICP finds "
                           "poses more consistent than the mocap's 7-103 mm / 1-3 deg from it, and the biased poses "
-                          "(misfit 8-10 mm) pass as consistent, so they stay at their tracker pose (RMSE 9.6 mm)",
+                          "(misfit 8-10 mm) pass as consistent, so they stay at their tracker pose (RMSE 9.6 mm). Not the "
+                          "camera model (the ROS default intrinsics fit worse); the whole biased segment aligned at "
+                          "once does not find the bias either (16.1 mm after): two directions are nearly free",
                    strict=False)
 def test_injected_faults_rmse_over_frames_used(faulted, repaired):
     _, rmse_used, _, _ = _scores(faulted, *repaired)
