@@ -190,52 +190,6 @@ def fuse_clouds(clouds, voxel: float, min_frames: int = 1) -> FusedMap:
     return f.result(min_frames=min_frames)
 
 
-def project_to_surface(fused: FusedMap, k: int = 24, max_shift: float = 0.03, block: int = 100_000) -> FusedMap:
-    """Pull each fused point onto the local plane through its k neighbours' weighted centroid.
-
-    Voxel averaging does not remove depth noise across the surface when the noise is wider than a
-    voxel (the noisy slab spans several voxel layers); the neighbourhood centroid along the normal does.
-    ``block`` points at a time: each point's sums are its own row, so the result does not depend on it,
-    and the (block, k) neighbour arrays stay ~0.1 GB where a whole model's would take ~1 KB a point.
-    """
-    from scipy.spatial import cKDTree
-
-    if len(fused) < k:
-        return fused
-    tree = cKDTree(fused.points)
-    p, n = np.empty_like(fused.points), np.empty_like(fused.normals)
-    for a in range(0, len(fused), block):
-        rows = slice(a, min(a + block, len(fused)))
-        p[rows], n[rows] = _projected_rows(fused, tree, rows, k, max_shift)
-    return fused.moved(p, n)
-
-
-def _projected_rows(fused: FusedMap, tree, rows: slice, k: int, max_shift: float):
-    """project_to_surface's points and normals of fused.points[rows], (r, 3) each."""
-    from scipy.sparse import csr_matrix
-
-    from scanmap import threads
-
-    pts, nrm = fused.points, fused.normals
-    m, r = len(pts), rows.stop - rows.start
-    _, nb = tree.query(pts[rows], k=k, workers=threads.available())   # the neighbours do not depend on it
-    w = fused.weights[nb]
-    # neighbourhood sums as sparse (r, m) products, one row of k weights per point: a third of the time
-    # of gathering (r, k, 3) neighbour arrays, and the same sums in the same order
-    cols, indptr = nb.ravel(), np.arange(0, r * k + 1, k)
-    c = (csr_matrix((w.ravel(), cols, indptr), shape=(r, m)) @ pts) / w.sum(axis=1, keepdims=True)
-    # average the normals in the neighbourhood too (sign-consistent with the point's own normal)
-    own = nrm[rows]
-    dots = nrm[:, 0][nb] * own[:, :1]
-    dots += nrm[:, 1][nb] * own[:, 1:2]
-    dots += nrm[:, 2][nb] * own[:, 2:3]
-    n = csr_matrix(((w * np.sign(dots)).ravel(), cols, indptr), shape=(r, m)) @ nrm
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    d = np.einsum("nc,nc->n", pts[rows] - c, n)
-    d = np.clip(d, -max_shift, max_shift)
-    return pts[rows] - d[:, None] * n, n
-
-
 def free_space_votes(points: np.ndarray, frames, camera, tol_rel: float = 0.03, tol_abs: float = 0.05) -> np.ndarray:
     """How many frames looked through each point: (n, 3) map points -> (n,) int votes.
 

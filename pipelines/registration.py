@@ -149,7 +149,7 @@ def _project_faces(points: np.ndarray, normals: np.ndarray, weights: np.ndarray,
                    min_cos: float = 0.7, max_shift: float = 0.03, block: int = 50_000):
     """Each point (n, 3) pulled onto the plane through the weighted centroid of those of its k nearest
     neighbours that face its way (normals (n, 3) within acos(min_cos)), along their mean normal:
-    (n, 3) points, (n, 3) unit normals. Averaging over every neighbour (fusion.project_to_surface)
+    (n, 3) points, (n, 3) unit normals. Averaging over every neighbour (what the model did before)
     pulls the two faces of a thin object (a 5 cm box, a table leg, a monitor) and a face and the floor
     it stands on together, so the target of ICP lacks the few surfaces that constrain a weak direction,
     and every frame's ICP lands off the truth by the same millimetres there (9.5 mm in
