@@ -232,14 +232,10 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
 
 def _line_end(t: np.ndarray, p: np.ndarray, t_at: float, tau_s: float) -> tuple[np.ndarray, float]:
     """Straight-line fit of positions p (k, 3) at times t (k,) evaluated at t_at: (value (3,), its
-    standard error (m, 3D) from the residuals; the jitter is correlated over ~tau_s, so samples closer
-    than 2 tau_s count as one, as _local_fit: at 1000 Hz one in five would be too many)."""
-    X = np.column_stack([np.ones_like(t), t - t_at])
-    beta, *_ = np.linalg.lstsq(X, p, rcond=None)
-    res = p - X @ beta
-    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(t) - 2)))
-    n_eff = min(len(t), 1.0 + (t.max() - t.min()) / (2 * tau_s))
-    return beta[0], rms * np.sqrt(float(np.linalg.inv(X.T @ X)[0, 0]) * len(t) / n_eff)
+    standard error (m, 3D) from the residuals, the jitter's correlation over tau_s counted as _local_fit
+    does)."""
+    value, rms, var = _local_fit(t - t_at, p, tau_s, degree=1)
+    return value, rms * np.sqrt(var)
 
 
 def _moved_across(prev: ReferenceSegment, seg: ReferenceSegment, T: np.ndarray, t: np.ndarray,
@@ -462,14 +458,15 @@ def _fault_pieces(stream: PoseStream, cuts: np.ndarray, poses_cfg) -> tuple[np.n
     return piece, usable
 
 
-def _local_fit(dt: np.ndarray, p: np.ndarray, tau_s: float) -> tuple[np.ndarray, float, float]:
-    """Quadratic fit of positions p (k, 3) at times dt (k,) s about the sample to smooth (dt = 0):
-    (its value at 0 (3,), residual RMS (m, 3D), variance of the value relative to one sample's). The
-    jitter is correlated over ~tau_s: samples closer than 2 tau_s count as one in the variance."""
-    X = np.column_stack([np.ones_like(dt), dt, dt * dt])
+def _local_fit(dt: np.ndarray, p: np.ndarray, tau_s: float, degree: int = 2) -> tuple[np.ndarray, float, float]:
+    """Polynomial fit (quadratic unless degree says) of positions p (k, 3) at times dt (k,) s about the
+    sample to smooth (dt = 0): (its value at 0 (3,), residual RMS (m, 3D), variance of the value relative
+    to one sample's). The jitter is correlated over ~tau_s: samples closer than 2 tau_s count as one in
+    the variance."""
+    X = np.vander(dt, degree + 1, increasing=True)
     beta, *_ = np.linalg.lstsq(X, p, rcond=None)
     res = p - X @ beta
-    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(dt) - 3)))
+    rms = float(np.sqrt(np.sum(res ** 2) / max(1, len(dt) - degree - 1)))
     v_white = float(np.linalg.inv(X.T @ X)[0, 0])
     n_eff = min(len(dt), 1.0 + (dt.max() - dt.min()) / (2 * tau_s))
     return beta[0], rms, v_white * len(dt) / n_eff
