@@ -9,7 +9,9 @@ truncated; no registration): an offset error moves each frame by its velocity an
 angular velocity times the error, so pairs whose motion differs disagree, through translation as well
 as rotation. The minimum of the summed cost over +-search_s, refined by a parabola, is the estimate;
 its sigma is the delete-a-block jackknife; it is taken when the cost rises clearly away from it, the
-sigma is within time_offset_depth_max_sigma_s and the two halves agree (depth_curve, fit_depth_offset).
+sigma is within time_offset_depth_max_sigma_s and the two halves agree within their own sigmas
+(depth_curve, fit_depth_offset, _halves_tolerance); a depth estimate up to time_offset_max_sigma_s is
+the fallback where the rotations cannot tell either.
 
 Where the depth cannot tell, the rotations: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
 ICP at the coarse levels, Open3D), which measures the camera's relative rotation without the tracker's
@@ -147,6 +149,7 @@ class OffsetFit:
     keep: np.ndarray
     halves_s: tuple[float, float] | None = None
     sigma_jackknife_s: float | None = None
+    halves_sigma_s: tuple[float, float] | None = None   # each half's own jackknife sigma (the depth's fit)
 
 
 def _whitening(W: np.ndarray | None, k: int) -> np.ndarray:
@@ -411,11 +414,29 @@ def _vertex(offsets: np.ndarray, total: np.ndarray, b: int, rounds: int = 3) -> 
     return v
 
 
+def _depth_jackknife(curve: DepthCurve, sel: np.ndarray, rank: np.ndarray, blocks: int, min_clean: int) -> float:
+    """Delete-a-block jackknife sigma of the depth's estimate from the pairs sel (bool), in `blocks`
+    stretches of time (rank: the pairs' order in time); inf when a block's fit has no minimum."""
+    idx = np.flatnonzero(sel)
+    k = len(idx)
+    if blocks < 3 or k < blocks:
+        return np.inf
+    block = np.empty(len(sel), int)
+    block[idx[np.argsort(rank[idx], kind="stable")]] = np.arange(k) * blocks // k
+    loo = np.array([_depth_fit(curve, sel & (block != b), min_clean)[0] for b in range(blocks)])
+    if not np.all(np.isfinite(loo)):
+        return np.inf
+    return float(np.sqrt((blocks - 1) / blocks * np.sum((loo - loo.mean()) ** 2)))
+
+
 def fit_depth_offset(curve: DepthCurve, blocks: int = 10) -> OffsetFit:
     """The offset at which the healthy frames' depth agrees best, its sigma (delete-a-block jackknife over
     `blocks` stretches of time: the depth's misfit is not a likelihood whose curvature would give one;
     10 blocks, 9 degrees of freedom: with 5 the sigma that scales _decide's halves test was itself
-    uncertain by a third, and halves 7-9 ms apart read as disagreeing at 1.2 ms) and the offsets of the first and the second half of the pairs. sigma inf: no minimum inside, or one
+    uncertain by a third, and halves 7-9 ms apart read as disagreeing at 1.2 ms), the offsets of the first
+    and the second half of the pairs and each half's own jackknife sigma (over half the blocks: a half
+    whose cost barely rises tells little, and its distance from the other is no disagreement; seed 985's
+    second half rose 9 % over 50 ms and sat 50 ms from the first). sigma inf: no minimum inside, or one
     the motion does not reveal (contrast below DEPTH_MIN_CONTRAST: a still camera's curve is the
     stream's jitter, whose blocks can agree by chance)."""
     k = curve.cost.shape[1]
@@ -429,12 +450,11 @@ def fit_depth_offset(curve: DepthCurve, blocks: int = 10) -> OffsetFit:
     half = rank < k // 2
     out.halves_s = (_depth_fit(curve, half, DEPTH_MIN_CLEAN // 2)[0], _depth_fit(curve, ~half, DEPTH_MIN_CLEAN // 2)[0])
     nb = min(blocks, k // 4)
-    if nb >= 3:
-        block = rank * nb // k
-        loo = np.array([_depth_fit(curve, block != b)[0] for b in range(nb)])
-        if np.all(np.isfinite(loo)):
-            out.sigma_jackknife_s = float(np.sqrt((nb - 1) / nb * np.sum((loo - loo.mean()) ** 2)))
-            out.sigma_s = out.sigma_gn_s = max(out.sigma_jackknife_s, DEPTH_STEP_S / np.sqrt(12))
+    sigma = _depth_jackknife(curve, np.ones(k, bool), rank, nb, DEPTH_MIN_CLEAN)
+    if np.isfinite(sigma):
+        out.sigma_jackknife_s = sigma
+        out.sigma_s = out.sigma_gn_s = max(sigma, DEPTH_STEP_S / np.sqrt(12))
+        out.halves_sigma_s = tuple(_depth_jackknife(curve, h, rank, nb // 2, DEPTH_MIN_CLEAN // 4) for h in (half, ~half))
     if out.halves_s is not None and not np.all(np.isfinite(out.halves_s)):
         out.halves_s = None
     return out
@@ -452,6 +472,17 @@ def _candidate_pairs(priors, clouds, limit: int) -> list[tuple[int, int]]:
     return pairs
 
 
+def _halves_tolerance(fit: OffsetFit, pc) -> float:
+    """How far apart the two halves' offsets may be: time_offset_halves_tol_s, or 3 sd of their
+    difference: from the halves' own sigmas where the fit has them (the depth), else from the whole's
+    (a half has ~sqrt(2) of it: 6 sigma). The whole's sigma is no measure of the halves: a half whose
+    cost barely rises is far from the other by chance (seed 985: 50 ms, 31 ms its own sigma), and two
+    sharp halves 20 ms apart inflate the whole's jackknife until 6 of it covers them."""
+    if fit.halves_sigma_s is not None and np.all(np.isfinite(fit.halves_sigma_s)):
+        return max(pc.time_offset_halves_tol_s, 3 * float(np.hypot(*fit.halves_sigma_s)))
+    return max(pc.time_offset_halves_tol_s, 6 * fit.sigma_s)
+
+
 def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
     """Apply the estimate only when the motion reveals it (sigma within time_offset_max_sigma_s) and the
     two halves agree."""
@@ -462,8 +493,7 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
         out.status = "not observable"
         out.notes.append("the motion does not reveal the camera-tracker time offset (too little change of "
                          "rotation between frames, or stretches that disagree); it stays 0")
-    elif fit.halves_s is None or abs(fit.halves_s[0] - fit.halves_s[1]) > max(pc.time_offset_halves_tol_s,
-                                                                              6 * fit.sigma_s):
+    elif fit.halves_s is None or abs(fit.halves_s[0] - fit.halves_s[1]) > _halves_tolerance(fit, pc):
         out.status = "halves disagree"
         h = "not enough pairs for two halves" if fit.halves_s is None else \
             f"{1000 * fit.halves_s[0]:.1f} vs {1000 * fit.halves_s[1]:.1f} ms"
@@ -478,35 +508,32 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
     return out
 
 
-def _depth_estimate(session, priors, clouds, pc) -> TimeOffset | None:
-    """The depth's estimate (fit_depth_offset) when it is observable and its halves agree, else None."""
+def _depth_estimate(session, priors, clouds, pc) -> tuple[TimeOffset | None, TimeOffset | None]:
+    """The depth's estimate (fit_depth_offset) when it is observable within time_offset_depth_max_sigma_s
+    and its halves agree, else None; and, when it is less certain but still within time_offset_max_sigma_s
+    with halves that agree, that estimate as a fallback for where the rotations cannot tell either (seed
+    1161: 60 ms +- 15 ms, halves 62 and 64 ms, for a true 57 ms, where the rotations were not observable
+    and 0 was 57 ms off)."""
     curve = depth_curve(session, priors, clouds, pc, pc.time_offset_search_s)
     if curve is None:
-        return None
+        return None, None
     fit = fit_depth_offset(curve)
     out = TimeOffset(method="depth")
-    if not fit.sigma_s <= pc.time_offset_depth_max_sigma_s:
-        return None
     _decide(out, fit, pc)
     out.pairs = int(curve.cost.shape[1])
     if out.status not in ("estimated, applied", "estimated, not significant"):
-        return None
+        return None, None
     out.notes = []
-    return out
+    if fit.sigma_s <= pc.time_offset_depth_max_sigma_s:
+        return out, None
+    out.notes.append(f"the camera-tracker time offset is uncertain: {1000 * fit.offset_s:.1f} ms +- "
+                     f"{1000 * fit.sigma_s:.1f} ms (the depth; the rotations could not tell)")
+    return None, out
 
 
-def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
-    """Estimate the offset from healthy frame pairs of `session` (priors: pipelines.poses.PriorPoses at
-    offset 0, whose stream events are masked in the fit; clouds: the registration clouds): the depth's
-    consistency over the offset first (translation and rotation: errors within 4.3 ms on the 10 seeds
-    621-630, where the rotation fit was 4-19 ms off on slow motion); where the depth cannot tell
-    (no minimum, a sigma beyond time_offset_max_sigma_s, halves that disagree), the relative rotations
-    of registered frame pairs."""
+def _rotation_estimate(session, priors, clouds, cfg: Config) -> TimeOffset:
+    """The offset from the relative rotations of registered healthy frame pairs (fit_offset)."""
     pc = cfg.poses
-    if pc.time_offset_depth:
-        found = _depth_estimate(session, priors, clouds, pc)
-        if found is not None:
-            return found
     pairs = _candidate_pairs(priors, clouds, pc.time_offset_pairs)
     out = TimeOffset(method="rotation")
     if len(pairs) < 5:
@@ -525,6 +552,25 @@ def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
                      pc.time_offset_search_s, W[reg_ok] if pc.time_offset_weighted else None,
                      events=priors.events, guard_s=pc.guard_s)
     return _decide(out, fit, pc)
+
+
+def estimate_time_offset(session, priors, clouds, cfg: Config) -> TimeOffset:
+    """Estimate the offset from healthy frame pairs of `session` (priors: pipelines.poses.PriorPoses at
+    offset 0, whose stream events are masked in the fit; clouds: the registration clouds): the depth's
+    consistency over the offset first (translation and rotation: errors within 4.3 ms on the 10 seeds
+    621-630, where the rotation fit was 4-19 ms off on slow motion); where the depth cannot tell
+    (no minimum, a sigma beyond time_offset_depth_max_sigma_s, halves that disagree), the relative
+    rotations of registered frame pairs; where those cannot tell either, the depth's less certain
+    estimate (_depth_estimate's fallback), if any."""
+    fallback = None
+    if cfg.poses.time_offset_depth:
+        found, fallback = _depth_estimate(session, priors, clouds, cfg.poses)
+        if found is not None:
+            return found
+    out = _rotation_estimate(session, priors, clouds, cfg)
+    if fallback is not None and out.status not in ("estimated, applied", "estimated, not significant"):
+        return fallback
+    return out
 
 
 def resolve_time_offset(session, priors, clouds, cfg: Config):

@@ -144,3 +144,54 @@ def test_a_jagged_floor_of_the_depth_cost_does_not_move_its_minimum():
         cost = rise[:, None] * jag[:, None] * (1.0 + 0.02 * rng.normal(size=(len(offsets), k)))
         err.append(fit_depth_offset(DepthCurve(offsets, cost, np.linspace(0, 16, k))).offset_s - true)
     assert np.sqrt(np.mean(np.square(err))) < 0.0035, err
+
+
+def _two_halves_curve(seed, steep_second, shift_second=0.0, true=-0.025, k=200):
+    """A summed-cost-like DepthCurve of k pairs over 16 s in 10 blocks: the first half's cost rises by 10 %
+    at 40 ms from `true`, the second half's by steep_second * 0.04 ** 2 from true + shift_second; each
+    block has its own 3 % jag (its frames' tracker jitter) and each pair 1 % noise."""
+    from pipelines.time_offset import DepthCurve
+
+    rng = np.random.default_rng(seed)
+    offsets = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    cost = np.empty((len(offsets), k))
+    for b in range(10):
+        steep, centre = (60.0, true) if b < 5 else (steep_second, true + shift_second)
+        jag = 1.0 + 0.03 * rng.uniform(-1, 1, len(offsets))
+        block = (1.0 + steep * (offsets - centre) ** 2) * jag
+        cost[:, b * k // 10:(b + 1) * k // 10] = block[:, None] * (1 + 0.01 * rng.normal(size=(len(offsets), k // 10)))
+    return DepthCurve(offsets, cost, np.linspace(0, 16, k))
+
+
+def test_a_half_whose_cost_barely_rises_does_not_veto_the_offset():
+    """Seed 985 (clutter, 25 ms): the depth's estimate was 1.4 ms off, but its second half, whose cost rose
+    9 % over 50 ms (the first half's 33 %), sat 50 ms away; the halves test (6 sigma of the whole) refused
+    it, the rotations could not tell and the offset stayed 0 (25 ms off). A half's distance from the other
+    is measured against that half's own sigma: 10 draws of a sharp first half and a nearly flat second
+    (+0.6 % at 40 ms): main applied 1 of them."""
+    from pipelines.time_offset import TimeOffset, _decide, fit_depth_offset
+    from scanmap.config import load_config
+
+    pc = load_config(None, {}).poses
+    applied = 0
+    for seed in range(10):
+        fit = fit_depth_offset(_two_halves_curve(seed, 4.0))
+        out = _decide(TimeOffset(method="depth"), fit, pc)
+        print(seed, 1000 * (fit.offset_s + 0.025), fit.halves_s, fit.halves_sigma_s, out.status)
+        if out.status == "estimated, applied":
+            applied += 1
+            assert abs(out.offset_s + 0.025) < 0.003
+    assert applied >= 7
+
+
+def test_two_sharp_halves_that_disagree_still_leave_the_offset_at_0():
+    """Both halves well determined, 20 ms apart (a fault nobody found pulling one of them): refused."""
+    from pipelines.time_offset import TimeOffset, _decide, fit_depth_offset
+    from scanmap.config import load_config
+
+    pc = load_config(None, {}).poses
+    for seed in range(5):
+        fit = fit_depth_offset(_two_halves_curve(seed, 60.0, shift_second=0.02))
+        out = _decide(TimeOffset(method="depth"), fit, pc)
+        print(seed, fit.offset_s, fit.halves_s, fit.halves_sigma_s, out.status)
+        assert out.status == "halves disagree" and out.offset_s == 0.0
