@@ -195,3 +195,26 @@ def test_two_sharp_halves_that_disagree_still_leave_the_offset_at_0():
         out = _decide(TimeOffset(method="depth"), fit, pc)
         print(seed, fit.offset_s, fit.halves_s, fit.halves_sigma_s, out.status)
         assert out.status == "halves disagree" and out.offset_s == 0.0
+
+
+def test_an_uncertain_depth_estimate_is_the_fallback_where_the_rotations_cannot_tell(monkeypatch):
+    """Seed 1161 (clutter, 57 ms): the depth gave 60 +- 15 ms with halves at 62 and 64 ms, beyond
+    time_offset_depth_max_sigma_s (10 ms); the rotations were not observable and the offset stayed 0,
+    57 ms off. Where the rotations cannot tell (here: no clouds to register), an estimate within
+    time_offset_max_sigma_s whose halves agree is applied, with a warning note. (The depth cap is lowered
+    under the synthetic curve's sigma instead of building a 15 ms curve.)"""
+    from types import SimpleNamespace
+
+    import pipelines.time_offset as to
+    from scanmap.config import load_config
+
+    curve = _two_halves_curve(0, 60.0, true=0.057)
+    monkeypatch.setattr(to, "depth_curve", lambda *a, **k: curve)
+    cfg = load_config(None, {"poses": {"time_offset_depth_max_sigma_s": 0.0005}})
+    n = 40
+    priors = SimpleNamespace(t=np.arange(n) * 0.2, healthy=np.ones(n, bool), segment=np.zeros(n, int),
+                             T_world_camera=np.tile(np.eye(4), (n, 1, 1)), events=[])
+    out = to.estimate_time_offset(SimpleNamespace(), priors, [None] * n, cfg)
+    print(out.to_dict())
+    assert out.method == "depth" and out.status == "estimated, applied"
+    assert abs(out.offset_s - 0.057) < 0.003 and out.notes and "uncertain" in out.notes[0]
