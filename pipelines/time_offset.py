@@ -454,7 +454,8 @@ def fit_depth_offset(curve: DepthCurve, blocks: int = 10) -> OffsetFit:
     if np.isfinite(sigma):
         out.sigma_jackknife_s = sigma
         out.sigma_s = out.sigma_gn_s = max(sigma, DEPTH_STEP_S / np.sqrt(12))
-        out.halves_sigma_s = tuple(_depth_jackknife(curve, h, rank, nb // 2, DEPTH_MIN_CLEAN // 4) for h in (half, ~half))
+        out.halves_sigma_s = tuple(max(_depth_jackknife(curve, h, rank, nb // 2, DEPTH_MIN_CLEAN // 4),
+                                       DEPTH_STEP_S / np.sqrt(12)) for h in (half, ~half))
     if out.halves_s is not None and not np.all(np.isfinite(out.halves_s)):
         out.halves_s = None
     return out
@@ -473,13 +474,15 @@ def _candidate_pairs(priors, clouds, limit: int) -> list[tuple[int, int]]:
 
 
 def _halves_tolerance(fit: OffsetFit, pc) -> float:
-    """How far apart the two halves' offsets may be: time_offset_halves_tol_s, or 3 sd of their
-    difference: from the halves' own sigmas where the fit has them (the depth), else from the whole's
-    (a half has ~sqrt(2) of it: 6 sigma). The whole's sigma is no measure of the halves: a half whose
-    cost barely rises is far from the other by chance (seed 985: 50 ms, 31 ms its own sigma), and two
-    sharp halves 20 ms apart inflate the whole's jackknife until 6 of it covers them."""
+    """How far apart the two halves' offsets may be: time_offset_halves_tol_s, or a multiple of the sd
+    of their difference: from the halves' own sigmas where the fit has them (the depth; 4 of them: each
+    is a jackknife of 5 blocks, 4 degrees of freedom, whose 99 % quantile is 4.6 sd; on 27 cached depth
+    curves the halves were up to 3.2 of their sd apart), else from the whole's (a half has ~sqrt(2) of
+    it: 6 sigma). The whole's sigma is no measure of the halves: a half whose cost barely rises is far
+    from the other by chance (seed 985: 50 ms, 31 ms its own sigma), and two sharp halves 20 ms apart
+    inflate the whole's jackknife until 6 of it covers them."""
     if fit.halves_sigma_s is not None and np.all(np.isfinite(fit.halves_sigma_s)):
-        return max(pc.time_offset_halves_tol_s, 3 * float(np.hypot(*fit.halves_sigma_s)))
+        return max(pc.time_offset_halves_tol_s, 4 * float(np.hypot(*fit.halves_sigma_s)))
     return max(pc.time_offset_halves_tol_s, 6 * fit.sigma_s)
 
 
