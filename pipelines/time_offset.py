@@ -298,7 +298,7 @@ DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 
 # jackknife sigma of 3.5 ms (true 0), their halves 16 ms apart; the depth needs as many clean pairs
 ROTATION_MIN_PAIRS = 20
 DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
-DEPTH_MAX_GAP = 4          # frame pairs up to this many frames apart (the velocity must change between them)
+DEPTH_MAX_GAP = 8       # frame pairs up to this many frames apart (the velocity must change between them)
 DEPTH_FIT_HALF_S = 0.04    # the cost's minimum: a parabola through +-this (10 grid steps; chosen on s7's seeds 705-798)
 
 
