@@ -3,7 +3,7 @@
 Convention: a frame stamped t was taken at tracker time t + offset (the simulator's `--latency-ms L`
 stamps frames L after their exposure: offset = -L).
 
-Method, first: the depth. Healthy frame pairs (up to 4 frames apart, one segment) are compared at
+Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment) are compared at
 their tracker poses, the stream read at frame time + each candidate offset (point-to-plane residuals,
 truncated; no registration): an offset error moves each frame by its velocity and turns it by its
 angular velocity times the error, so pairs whose motion differs disagree, through translation as well
