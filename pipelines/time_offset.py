@@ -513,10 +513,10 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
 
 def _depth_estimate(session, priors, clouds, pc) -> tuple[TimeOffset | None, TimeOffset | None]:
     """The depth's estimate (fit_depth_offset) when it is observable within time_offset_depth_max_sigma_s
-    and its halves agree, else None; and, when it is less certain but still within time_offset_max_sigma_s
-    with halves that agree, that estimate as a fallback for where the rotations cannot tell either (seed
-    1161: 60 ms +- 15 ms, halves 62 and 64 ms, for a true 57 ms, where the rotations were not observable
-    and 0 was 57 ms off)."""
+    and its halves agree, else None; and, when it is less certain but still within time_offset_max_sigma_s,
+    with halves that agree and 3 sigma away from 0, that estimate as a fallback for where the rotations
+    cannot tell either (seed 1161: 60 ms +- 15 ms, halves 62 and 64 ms, for a true 57 ms, where the
+    rotations were not observable and 0 was 57 ms off)."""
     curve = depth_curve(session, priors, clouds, pc, pc.time_offset_search_s)
     if curve is None:
         return None, None
@@ -529,6 +529,8 @@ def _depth_estimate(session, priors, clouds, pc) -> tuple[TimeOffset | None, Tim
     out.notes = []
     if fit.sigma_s <= pc.time_offset_depth_max_sigma_s:
         return out, None
+    if abs(fit.offset_s) < 3 * fit.sigma_s:
+        return None, None       # this uncertain and not clearly off 0: 0 is as good a guess
     out.notes.append(f"the camera-tracker time offset is uncertain: {1000 * fit.offset_s:.1f} ms +- "
                      f"{1000 * fit.sigma_s:.1f} ms (the depth; the rotations could not tell)")
     return None, out
