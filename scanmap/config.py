@@ -459,6 +459,9 @@ class ObstaclesConfig:
     floor_bump_min_m: NonNeg = 0.003    # ... and at least this high (the map's height resolution) ...
     floor_bump_min_cells: PosCount = 12  # ... in connected runs of at least this many grid cells (noise raises cells one by one)
     floor_bump_window: Pos = 0.18       # ... the background: a median over this square (wider than twice a cable)
+    footprint_facing_share: Share = 0.15  # an empty region of a footprint cover (footprint.py) is not behind the surface next to it where this share of that surface's points face it (a thin panel's inner face, seen from inside)
+    oriented_faces: bool = True         # a piece's oriented box may take the frame of its faces' normals (orient.py: a tipped crate), where that is smaller than on its points' principal axes
+    oriented_faces_gain: float = 0.85   # ... where it holds less than this share of the gravity-aligned box's volume (oriented_gain: on the principal axes)
 
 
 @dataclass

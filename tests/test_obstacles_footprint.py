@@ -97,3 +97,25 @@ def test_a_large_u_is_cut_on_coarser_cells():
     out = footprint_boxes(box, p, LowGrid(p, 0.02), ObstaclesConfig())
     assert len(out) == 3 and covered(walls, out, 1e-6).all()
     assert sum(b.volume for b in out) < 0.1 * box.volume
+
+
+
+def test_a_thin_panels_inner_face_says_its_inside_was_looked_through():
+    """footprint._behind on a 20 x 20 cell footprint whose region x > 0.1 borders one column of
+    panel cells holding both faces (a thin panel; session 8's fresh cell 86690, an L guard: 31-36 %
+    of the rim's points faced its inside). Its inner face seen keeps the region free; a box's faces
+    seen from outside only put it behind them."""
+    from pipelines.obstacles.footprint import _behind
+
+    rng = np.random.default_rng(3)
+    cell = (0.02, 0.02)
+    occ = np.zeros((20, 20), bool)
+    occ[4] = True                                                   # the panel's cells: u in [-0.12, -0.1)
+    region = np.zeros((20, 20), bool)
+    region[5:] = True
+    n = 400
+    uv = np.c_[rng.uniform(-0.12, -0.10, n), rng.uniform(-0.2, 0.2, n)]
+    for inner, behind_15, behind_median in ((0.3, False, True), (0.0, True, True), (0.6, False, False)):
+        nrm = np.c_[np.where(rng.uniform(size=n) < inner, 1.0, -1.0), np.zeros(n)]
+        assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 0.15) == behind_15, inner
+        assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 1.0) == behind_median, inner

@@ -37,7 +37,7 @@ from .floor import basis_from_up, find_floor
 from .footprint import LowGrid
 from .margin import box_margin, edge_footprints, inflate
 from .nearness import NearCells
-from .pieces import cluster_boxes
+from .pieces import cluster_boxes, refit_oriented
 from .snap import snap_box
 from .walls import find_walls, wall_box
 
@@ -235,6 +235,6 @@ def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray,
     if cfg.bridge_max_gap > 0:
         bridge_gaps(boxes, cfg)
     if cfg.merge_gain >= 0:
-        boxes = merge_stacked(boxes, cfg)
+        boxes = refit_oriented(merge_stacked(boxes, cfg), boxes, p_F, n_F, cfg)
     low = LowGrid(p_F, cfg.grid) if cfg.footprint_max_parts > 1 else None
     return cut_corners(boxes, p_F, n_F, cfg, low), len(wall_sets)

@@ -138,10 +138,15 @@ def merge_rects(rects: list[list[int]], shape: tuple[int, int], max_parts: int, 
     return R.tolist()
 
 
-def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray, half, cell, behind_cos: float) -> bool:
+def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray, half, cell, behind_cos: float,
+            facing_share: float) -> bool:
     """Whether a region (nu, nv) bool of the footprint lies behind the surface that borders it: the
     side-facing points (uv (m, 2), horizontal normals nrm (m, 2)) in the occupied cells next to it
-    face away from its centre (median cosine below -behind_cos), as a box's faces seen from outside do."""
+    face away from its centre (median cosine below -behind_cos), as a box's faces seen from outside
+    do, and fewer than facing_share of them face it (cosine above behind_cos). A map normal points
+    to the camera that saw it: a thin panel's inner face, seen from the region, shares its cells
+    with the outer face, which is seen more often (from the camera's loop round the cell) and
+    carries the median; a box's unseen inside has no point that faces it."""
     from scipy import ndimage
 
     rim = ndimage.binary_dilation(region, np.ones((3, 3), bool)) & occ
@@ -154,7 +159,7 @@ def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray
     centre = np.array([-half[0] + (ci.mean() + 0.5) * cell[0], -half[1] + (cj.mean() + 0.5) * cell[1]])
     d = centre - uv[near]
     cos = np.einsum("ij,ij->i", nrm[near], d) / np.maximum(np.linalg.norm(nrm[near], axis=1) * np.linalg.norm(d, axis=1), 1e-9)
-    return bool(np.median(cos) < -behind_cos)
+    return bool(np.median(cos) < -behind_cos and np.mean(cos > behind_cos) < facing_share)
 
 
 def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig, z_bottom: float,
@@ -185,7 +190,8 @@ def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
     free_lab = np.r_[False, share >= cfg.footprint_seen_share]
     if nrm is not None:
         for r in np.flatnonzero(free_lab):
-            free_lab[r] = not _behind(lab == r, occ, uv, nrm, (hu, hv), (gu, gv), cfg.corner_behind_cos)
+            free_lab[r] = not _behind(lab == r, occ, uv, nrm, (hu, hv), (gu, gv), cfg.corner_behind_cos,
+                                       cfg.footprint_facing_share)
     free = free_lab[lab]
     return occ | ~free, (gu, gv)
 

@@ -254,9 +254,16 @@ def fringe(p_F: np.ndarray, centre: np.ndarray, yaw: float, g: float, density: f
     centimetres outside its faces, a few per bin, while a face holds its points densely up to its edge.
     """
     uv = (p_F[:, :2] - centre[:2]) @ yaw_pose(yaw, np.zeros(3))[:2, :2]
-    keep = np.ones(len(p_F), bool)
-    for ax in range(2):
-        x = uv[:, ax]
+    return dense_core(uv, g, density, tol)
+
+
+def dense_core(q: np.ndarray, g: float, density: float, tol: float) -> np.ndarray:
+    """(n,) bool: the points q (n, k) (box-frame coordinates) inside the dense core along each of the
+    k axes: binned by g, from the first to the last bin holding at least `density` times the median
+    non-empty bin, + tol (fringe's test)."""
+    keep = np.ones(len(q), bool)
+    for ax in range(q.shape[1]):
+        x = q[:, ax]
         lo = x.min()
         b = np.floor((x - lo) / g).astype(np.int64)
         h = np.bincount(b)
@@ -295,26 +302,38 @@ def _trim(p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig):
     return p_F, n_F, fit
 
 
-def _oriented(p_F: np.ndarray, size_yaw: np.ndarray, cfg: ObstaclesConfig):
-    """(T (4, 4), size (3,)) of an oriented box around p_F where it is much smaller than size_yaw, or None."""
+def _oriented(p_F: np.ndarray, size_yaw: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
+    """(T (4, 4), size (3,)) of an oriented box around p_F where it is much smaller than size_yaw, or
+    None: the smaller of the box on the points' principal axes (Open3D's robust OBB; it must save
+    1 - oriented_gain) and the box on the frame of its faces' normals n_F (orient.py: a tipped
+    crate; 1 - oriented_faces_gain: most normals lie on its axes, it is no guess)."""
     import open3d as o3d
 
+    from .orient import box_in_frame, face_frame
+
+    fits = []
     try:
         obb = o3d.geometry.OrientedBoundingBox.create_from_points(o3d.utility.Vector3dVector(p_F), robust=True)
+        R = np.asarray(obb.R).copy()
+        if np.linalg.det(R) < 0:
+            R[:, 2] *= -1
+        # the extent fitted exactly in that orientation (the robust OBB may be loose or tight)
+        fits.append((box_in_frame(p_F, R), cfg.oriented_gain))
     except RuntimeError:
-        return None
-    if np.prod(np.asarray(obb.extent) + cfg.grid) >= cfg.oriented_gain * np.prod(size_yaw + cfg.grid):
-        return None
-    R = np.asarray(obb.R).copy()
-    if np.linalg.det(R) < 0:
-        R[:, 2] *= -1
-    c = np.asarray(obb.center)
-    # re-fit the extent exactly in that orientation (the robust OBB may be loose or tight)
-    q = (p_F - c) @ R
-    lo, hi = q.min(axis=0), q.max(axis=0)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, c + R @ (0.5 * (lo + hi))
-    return T, hi - lo
+        pass
+    R = face_frame(n_F) if n_F is not None and cfg.oriented_faces else None
+    if R is not None:
+        fit = box_in_frame(p_F, R)
+        if cfg.fringe_density > 0:
+            # a sparse wedge of strays beyond a face (mixed pixels where the tipped box nears the
+            # floor) is a fringe, as beside a gravity-aligned box's faces; cover_rest boxes it
+            core = dense_core(p_F @ R, cfg.grid, cfg.fringe_density, cfg.fringe_tolerance)
+            if 0 < (~core).sum() <= cfg.fringe_max_share * len(p_F):
+                fit = box_in_frame(p_F[core], R)
+        fits.append((fit, cfg.oriented_faces_gain))
+    yaw_v = np.prod(size_yaw + cfg.grid)
+    ok = [f for f, gain in fits if np.prod(f[1] + cfg.grid) < gain * yaw_v]
+    return min(ok, key=lambda f: float(np.prod(f[1] + cfg.grid))) if ok else None
 
 
 def box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None,
@@ -326,7 +345,7 @@ def box_from(p_F: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = Non
     # an oriented box saves less than the (small) volume of a small piece's box: not worth its convex hull
     worth = np.prod(size + cfg.grid) >= cfg.refine_min_m3
     if len(p_F) >= 10 and cfg.allow_oriented and worth:
-        ob = _oriented(p_F, size, cfg)
+        ob = _oriented(p_F, size, cfg, n_F)
         if ob is not None:
             return Box(ob[0], ob[1], "oriented", members)
     return Box(yaw_pose(yaw, centre), size, "yaw", members)
@@ -380,5 +399,26 @@ def _run_boxes(p_F, n_F, part: np.ndarray, cut_lo: float, cut_hi: float, cfg: Ob
             b.set_z_range(lo_z, hi_z)
         if len(piece) < cfg.min_piece_points:
             b.kind = "small"   # too small to stand alone (a leg's end, a fringe): still an observed surface
+        out.append(b)
+    return out
+
+
+def refit_oriented(boxes: list[Box], made: list[Box], p_F: np.ndarray, n_F: np.ndarray | None,
+                   cfg: ObstaclesConfig) -> list[Box]:
+    """The boxes of `boxes` that are not in `made` (merge_stacked's joins of stacked pieces) refitted
+    as oriented boxes (box_from) where that is much smaller. z_runs cuts a tipped crate into height
+    runs (its footprint changes with the height), each a gravity-aligned slice, and the stack merge
+    joins them again into the gravity-aligned box round the whole crate: its oriented box is seen
+    only here, on all its points."""
+    if not (cfg.allow_oriented and cfg.oriented_faces) or n_F is None:
+        return boxes
+    old = {id(b) for b in made}
+    out = []
+    for b in boxes:
+        if id(b) not in old and b.kind == "yaw" and len(b.members) >= 10 and \
+                np.prod(b.size + cfg.grid) >= cfg.refine_min_m3:
+            new = box_from(p_F[b.members], cfg, n_F[b.members], b.members)
+            if new.kind == "oriented" and np.prod(new.size + cfg.grid) < cfg.oriented_faces_gain * np.prod(b.size + cfg.grid):
+                b = new
         out.append(b)
     return out
