@@ -212,10 +212,10 @@ def union_sdf(p: np.ndarray, boxes: list[dict], chunk: int = 20000) -> np.ndarra
     return out
 
 
-def union_surface(boxes: list[dict], step: float = 0.02) -> np.ndarray:
+def union_surface(boxes: list[dict], step: float = 0.02, normals: bool = False):
     """(n, 3) points on the surface of the union of the boxes: each face sampled every `step` (m),
-    less what lies inside another box."""
-    pts = []
+    less what lies inside another box; normals: also their faces' outward normals (n, 3)."""
+    pts, nrm = [], []
     for c, R, h in zip(*_box_arrays(boxes)):
         for ax in range(3):
             u, v = [a for a in range(3) if a != ax]
@@ -226,8 +226,31 @@ def union_surface(boxes: list[dict], step: float = 0.02) -> np.ndarray:
                 q = np.zeros((U.size, 3))
                 q[:, u], q[:, v], q[:, ax] = U.ravel(), V.ravel(), sign * h[ax]
                 pts.append(q @ R.T + c)
-    p = np.vstack(pts)
-    return p[union_sdf(p, boxes) > -1e-6]
+                nrm.append(np.tile(sign * R[:, ax], (len(q), 1)))
+    p, n = np.vstack(pts), np.vstack(nrm)
+    on = union_sdf(p, boxes) > -1e-6
+    return (p[on], n[on]) if normals else p[on]
+
+
+def face_matched(p: np.ndarray, n: np.ndarray, boxes: list[dict], tol: float, max_deg: float = 2.0,
+                 chunk: int = 4000) -> np.ndarray:
+    """(m,) bool: whether each surface sample p (m, 3) of one box set, on a face of outward normal
+    n (m, 3), lies on a face of one of `boxes` that faces the same way (within max_deg), its plane
+    within tol (m) and the sample inside the face (grown by tol): the same face in both sets."""
+    c, R, h = _box_arrays(boxes)
+    out = np.zeros(len(p), bool)
+    cos = np.cos(np.radians(max_deg))
+    for a in range(0, len(p), chunk):
+        q = np.einsum("kji,mkj->mki", R, p[a:a + chunk, None, :] - c[None])          # (m, k, 3) in box frames
+        nb = np.einsum("kji,mj->mki", R, n[a:a + chunk])                              # normals in box frames
+        for ax in range(3):
+            for sign in (-1.0, 1.0):
+                facing = sign * nb[:, :, ax] >= cos
+                plane = np.abs(q[:, :, ax] - sign * h[None, :, ax]) <= tol
+                others = [o for o in range(3) if o != ax]
+                within = np.all(np.abs(q[:, :, others]) <= h[None][:, :, others] + tol, axis=2)
+                out[a:a + chunk] |= np.any(facing & plane & within, axis=1)
+    return out
 
 
 def _corner_distance(a: dict, b: dict) -> float:
@@ -241,7 +264,9 @@ def box_agreement(a: Path, b: Path, in_map: bool = False, tol_mm: float = 3.0) -
     """How far apart two sessions' obstacle boxes are (mm). per box: a one-to-one match (Hungarian, on
     the corner distance) of a's boxes to b's, each pair's corner distance (boxes left over when the
     counts differ are not matched); union: the distance from each point of one union of boxes' surface
-    to the other union (both ways, 2 cm samples): what a planner sees. in_map: both moved from the
+    to the other union (both ways, 2 cm samples): what a planner sees; faces matched: the share of those
+    samples that lie on a face of the other set facing the same way (2 deg) within tol_mm (the same
+    face, not only a surface nearby: the decomposition agrees there). in_map: both moved from the
     reference frame into their own map frames first (the contrast)."""
     from scipy.optimize import linear_sum_assignment
 
@@ -251,14 +276,15 @@ def box_agreement(a: Path, b: Path, in_map: bool = False, tol_mm: float = 3.0) -
     cost = 1000 * np.array([[_corner_distance(x, y) for y in B] for x in A])
     ia, ib = linear_sum_assignment(cost)
     per = cost[ia, ib]
-    d_ab = 1000 * np.abs(union_sdf(union_surface(A), B))
-    d_ba = 1000 * np.abs(union_sdf(union_surface(B), A))
-    d = np.concatenate([d_ab, d_ba])
+    (sa, na), (sb, nb) = union_surface(A, normals=True), union_surface(B, normals=True)
+    d = 1000 * np.abs(np.concatenate([union_sdf(sa, B), union_sdf(sb, A)]))
+    faces = np.concatenate([face_matched(sa, na, B, 1e-3 * tol_mm), face_matched(sb, nb, A, 1e-3 * tol_mm)])
     return {"boxes": [len(A), len(B)], "max_mm": float(per.max()), "median_mm": float(np.median(per)),
             f"within_{tol_mm:g}mm": int((per <= tol_mm).sum()), "per_box_mm": per.round(2).tolist(),
             "union_mm": {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)),
                          "p99": float(np.percentile(d, 99)), "max": float(d.max()),
-                         f"share_within_{tol_mm:g}mm": float((d <= tol_mm).mean())}}
+                         f"share_within_{tol_mm:g}mm": float((d <= tol_mm).mean())},
+            f"faces_matched_within_{tol_mm:g}mm": float(faces.mean())}
 
 
 def _T_ref_map(result: Path) -> np.ndarray:
