@@ -81,7 +81,24 @@ def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
     lo, hi = _longest_stretch(s, 3 * cfg.grid)
     if hi - lo < cfg.wall_min_length:
         return None, 0.0, 0.0, None
-    return q[(s >= lo) & (s <= hi)], lo, hi, u
+    on = (s >= lo) & (s <= hi)
+    if filled_share(s[on] - lo, q[on, 2], _FILL_CELL) < cfg.wall_min_fill:
+        return None, 0.0, 0.0, None
+    return q[on], lo, hi, u
+
+
+_FILL_CELL = 0.05     # m: the cells of a wall's face its points must fill
+
+
+def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
+    """The share of the cells (cell, m) of the rectangle spanned by positions s (n,) along a plane
+    and heights z (n,) that hold a point. A fence seen from the cell fills most of its face (less the
+    shadows of what stands in front); the vertical plane through a pipe and its two posts holds
+    three lines of it, and its box would hold the whole rectangle under the pipe."""
+    i = np.floor(s / cell).astype(np.int64)
+    k = np.floor((z - z.min()) / cell).astype(np.int64)
+    ni, nk = int(i.max()) + 1, int(k.max()) + 1
+    return float(len(np.unique(i * nk + k))) / (ni * nk)
 
 
 def wall_box(q: np.ndarray, members: np.ndarray) -> Box:
