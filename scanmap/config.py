@@ -462,7 +462,7 @@ class ObstaclesConfig:
     footprint_facing_share: Share = 0.15  # an empty region of a footprint cover (footprint.py) is not behind the surface next to it where this share of that surface's points face it (a thin panel's inner face, seen from inside)
     oriented_faces: bool = True         # a piece's oriented box may take the frame of its faces' normals (orient.py: a tipped crate), where that is smaller than on its points' principal axes
     oriented_faces_gain: float = 0.85   # ... where it holds less than this share of the gravity-aligned box's volume (oriented_gain: on the principal axes)
-    wall_min_fill: Share = 0.4          # a wall's points fill at least this share of its face's 5 cm cells (a pipe on two posts is a plane, not a wall; 0 = off)
+    wall_min_fill: Share = 0.3          # a wall's points fill at least this share of its face's 10 cm cells (a pipe on two posts is a plane, not a wall; 0 = off)
 
 
 @dataclass

@@ -20,8 +20,8 @@ def test_a_pipe_on_posts_is_no_wall_and_a_fence_is():
     cfg = ObstaclesConfig()
     pipe = _pipe(rng)
     fence = np.c_[rng.uniform(-1.5, 1.5, 30000), 2.0 + rng.normal(0, 0.003, 30000), rng.uniform(0.03, 1.2, 30000)]
-    assert filled_share(pipe[:, 0] + 0.9, pipe[:, 2], 0.05) < 0.3
-    assert filled_share(fence[:, 0] + 1.5, fence[:, 2], 0.05) > 0.95
+    assert filled_share(pipe[:, 0] + 0.9, pipe[:, 2], 0.1) < 0.3
+    assert filled_share(fence[:, 0] + 1.5, fence[:, 2], 0.1) > 0.95
     walls = find_walls(np.r_[pipe, fence], cfg)
     assert len(walls) == 1 and np.all(walls[0] >= len(pipe))            # the fence alone
     planes = find_walls(pipe, ObstaclesConfig(wall_min_fill=0.0))

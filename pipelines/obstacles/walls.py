@@ -87,7 +87,7 @@ def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
     return q[on], lo, hi, u
 
 
-_FILL_CELL = 0.05     # m: the cells of a wall's face its points must fill
+_FILL_CELL = 0.1      # m: the cells of a wall's face its points must fill (a real wall seen in part, its map sparse: 5 cm cells left the real slice's walls 25-33 % filled, 10 cm 37-58 %)
 
 
 def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
