@@ -3,11 +3,12 @@ conservative boxes.
 
 1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity;
    low obstacles inside its clearance (bumps.py: cables) rise out of its local noise.
-2. Walls and fences (walls.py): large vertical planes above the floor become thin boxes.
+2. Walls and fences (walls.py): large vertical planes above the floor that fill their face become thin boxes.
 3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
    re-clustered and cut again at the height that most shrinks the boxes of what falls apart; each
-   piece gets a gravity-aligned box with a yaw, or an oriented box where that is much smaller.
+   piece gets a gravity-aligned box with a yaw, or an oriented box where that is much smaller (on
+   its faces' frame where its normals are a box's: orient.py, a tipped crate).
 4. Cover (cover.py): thin pieces bridged up to what stands on them, stacked pieces merged;
    corners (corners.py): a piece whose four corners the cameras saw free becomes a cross of two boxes;
    footprints (footprint.py): an L or a U with the floor seen in its inside becomes a few boxes.
