@@ -10,13 +10,16 @@ agree with; each refined to the mean of its normals and the three made orthonorm
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 _SPHERE = 600           # candidate directions over the half sphere
 _CIRCLE = 360           # candidate second axes round the first (every 0.5 deg of the half turn)
-_MAX_NORMALS = 1500     # normals voting at most (an even subsample)
+_MAX_NORMALS = 800      # normals voting at most (an even subsample)
 
 
+@functools.lru_cache(maxsize=2)
 def _half_sphere(k: int) -> np.ndarray:
     """(k, 3) unit directions spread evenly over the half sphere z >= 0 (Fibonacci lattice)."""
     i = np.arange(k) + 0.5

@@ -302,6 +302,9 @@ def _trim(p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig):
     return p_F, n_F, fit
 
 
+_FACES_MIN_M3 = 0.02      # m3: pieces whose gravity-aligned box holds less skip the faces' frame
+
+
 def _oriented(p_F: np.ndarray, size_yaw: np.ndarray, cfg: ObstaclesConfig, n_F: np.ndarray | None = None):
     """(T (4, 4), size (3,)) of an oriented box around p_F where it is much smaller than size_yaw, or
     None: the smaller of the box on the points' principal axes (Open3D's robust OBB; it must save
@@ -321,7 +324,10 @@ def _oriented(p_F: np.ndarray, size_yaw: np.ndarray, cfg: ObstaclesConfig, n_F: 
         fits.append((box_in_frame(p_F, R), cfg.oriented_gain))
     except RuntimeError:
         pass
-    R = face_frame(n_F) if n_F is not None and cfg.oriented_faces else None
+    # the faces' frame is voted (a few ms a piece, over a thousand pieces on a real map): only where
+    # what it can save counts (a tipped crate of 30 cm a side holds 0.027 m3)
+    faces_on = n_F is not None and cfg.oriented_faces and np.prod(size_yaw + cfg.grid) >= _FACES_MIN_M3
+    R = face_frame(n_F) if faces_on else None
     if R is not None:
         fit = box_in_frame(p_F, R)
         if cfg.fringe_density > 0:
@@ -410,13 +416,17 @@ def refit_oriented(boxes: list[Box], made: list[Box], p_F: np.ndarray, n_F: np.n
     runs (its footprint changes with the height), each a gravity-aligned slice, and the stack merge
     joins them again into the gravity-aligned box round the whole crate: its oriented box is seen
     only here, on all its points."""
+    from .orient import face_frame
+
     if not (cfg.allow_oriented and cfg.oriented_faces) or n_F is None:
         return boxes
     old = {id(b) for b in made}
     out = []
     for b in boxes:
+        # a merged box whose normals are no box's faces keeps its gravity-aligned box: the faces'
+        # frame is voted first (box_from's trims and Open3D's box are dearer)
         if id(b) not in old and b.kind == "yaw" and len(b.members) >= 10 and \
-                np.prod(b.size + cfg.grid) >= cfg.refine_min_m3:
+                np.prod(b.size + cfg.grid) >= _FACES_MIN_M3 and face_frame(n_F[b.members]) is not None:
             new = box_from(p_F[b.members], cfg, n_F[b.members], b.members)
             if new.kind == "oriented" and np.prod(new.size + cfg.grid) < cfg.oriented_faces_gain * np.prod(b.size + cfg.grid):
                 b = new
