@@ -50,7 +50,7 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
         if len(inl) < min_points:
             break
         q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
-        if q is None:   # a table top, a box face, or too short
+        if q is None:   # a table top, a box face, too short, or a plane through a few parts (a pipe on posts)
             free[remaining[inl]] = False
             remaining = np.delete(remaining, inl)
             continue
