@@ -95,15 +95,18 @@ def _crop(target, source, T: np.ndarray, margin: float):
 
 def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig, levels: slice = slice(None)):
     """Coarse-to-fine point-to-plane ICP of an Open3D cloud `source` (with normals) to pre-downsampled
-    targets (one per cfg.voxels level; `levels` selects which run). Returns (T (4,4), fitness,
-    inlier_rmse) of the last level run."""
+    targets (one per cfg.voxels level; `levels` selects which run). `source` is one cloud, downsampled
+    here per level, or its levels already downsampled (a list, _source_levels). Returns (T (4,4),
+    fitness, inlier_rmse) of the last level run."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     T = np.asarray(init, dtype=np.float64).copy()
     fitness, rmse = 0.0, np.inf
-    for voxel, iters, target in list(zip(cfg.voxels, cfg.max_iterations, target_levels))[levels]:
-        src = source.voxel_down_sample(voxel)
+    sources = source if isinstance(source, list) else [None] * len(cfg.voxels)
+    for voxel, iters, target, src in list(zip(cfg.voxels, cfg.max_iterations, target_levels, sources))[levels]:
+        if src is None:
+            src = source.voxel_down_sample(voxel)
         target = _crop(target, src, T, 2 * cfg.distance_factor * voxel + 0.05)
         if len(src.points) < 20 or len(target.points) < 20:
             return T, 0.0, np.inf
@@ -114,6 +117,13 @@ def icp(source, target_levels, init: np.ndarray, cfg: RegistrationConfig, levels
                                                               relative_rmse=1e-7))
         T, fitness, rmse = np.asarray(res.transformation), float(res.fitness), float(res.inlier_rmse)
     return T, fitness, rmse
+
+
+def _source_levels(cloud: FrameCloud, cfg: RegistrationConfig) -> list:
+    """A frame's ICP sources, one Open3D cloud per cfg.voxels level (a frame checked from several
+    inits is downsampled once)."""
+    pc = _o3d_cloud(cloud.points, cloud.normals)
+    return [pc.voxel_down_sample(voxel) for voxel in cfg.voxels]
 
 
 class _Model:
@@ -154,16 +164,23 @@ def _project_faces(points: np.ndarray, normals: np.ndarray, weights: np.ndarray,
     it stands on together, so the target of ICP lacks the few surfaces that constrain a weak direction,
     and every frame's ICP lands off the truth by the same millimetres there (9.5 mm in
     test_a_weakly_constrained_segment_is_corrected_where_a_thin_object_constrains_it)."""
-    tree = cKDTree(points)
+    import open3d as o3d
+
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(points, np.float64)))
+    nns.knn_index()     # Open3D's knn: 1.5 x faster than cKDTree's at k = 24, the same neighbours
+    P, N = np.ascontiguousarray(points.T), np.ascontiguousarray(normals.T)
     p_out, n_out = np.empty_like(points), np.empty_like(normals)
     for a in range(0, len(points), block):
         rows = slice(a, min(a + block, len(points)))
-        _, nb = tree.query(points[rows], k=min(k, len(points)))
+        nb = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points[rows], np.float64)),
+                            min(k, len(points)))[0].numpy()
         own = normals[rows]
-        w = weights[nb] * (np.einsum("nkc,nc->nk", normals[nb], own) >= min_cos)   # itself always counts
-        ws = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
-        c = np.einsum("nk,nkc->nc", w, points[nb]) / ws
-        n = np.einsum("nk,nkc->nc", w, normals[nb])
+        # per coordinate (m, k) gathers: a quarter of the memory traffic of (m, k, 3) ones
+        cos = N[0][nb] * own[:, :1] + N[1][nb] * own[:, 1:2] + N[2][nb] * own[:, 2:]
+        w = weights[nb] * (cos >= min_cos)   # itself always counts
+        ws = np.maximum(w.sum(axis=1), 1e-12)
+        c = np.stack([(w * P[x][nb]).sum(axis=1) for x in range(3)], axis=1) / ws[:, None]
+        n = np.stack([(w * N[x][nb]).sum(axis=1) for x in range(3)], axis=1)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         d = np.clip(np.einsum("nc,nc->n", points[rows] - c, n), -max_shift, max_shift)
         p_out[rows], n_out[rows] = points[rows] - d[:, None] * n, n
@@ -211,6 +228,13 @@ class _WorldFrames:
         return p if len(p) <= n else p[np.linspace(0, len(p) - 1, n).astype(int)]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays: np.cross's values without its axis handling, which
+    cost more than the product on the thousands of small calls of _misfits."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg):
     """How far each candidate pose is from agreeing with each neighbour frame: misfit (n_poses, n_neigh)
     metres, overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface, and
@@ -238,7 +262,7 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
             share[a_, k] = ok.sum() / max(len(p), 1)
             if ok.sum() < cfg.consistency_min_points:
                 continue
-            J = np.concatenate([np.cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
+            J = np.concatenate([_cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
             H = J.T @ J
             H_sum[a_] += H
             count[a_] += int(ok.sum())
@@ -261,7 +285,7 @@ def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, targe
     if h.sum() < 6:
         return np.zeros((6, 6)), 0, np.inf
     n = target_n[idx[h]]
-    J = np.concatenate([np.cross(p[h] - pivot, n), n], axis=1)
+    J = np.concatenate([_cross(p[h] - pivot, n), n], axis=1)
     res = np.einsum("ij,ij->i", n, p[h] - target_p[idx[h]])
     return J.T @ J, int(h.sum()), float(np.sqrt(np.mean(res ** 2)))
 
@@ -326,7 +350,7 @@ class _State:
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
     segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
-    models: OrderedDict = field(default_factory=OrderedDict)  # neighbour frames and poses -> ICP target levels (_model_levels)
+    models: OrderedDict = field(default_factory=OrderedDict)  # neighbour frames and poses -> ICP target levels, k-d tree (_model_levels)
 
     def __post_init__(self):
         if self.segment is None:
@@ -377,9 +401,8 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
         return out
     if T_prior is not None and _at_floor(st, i, T_prior, neigh, out):
         return out
-    levels = _model_levels(st, neigh)
-    src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
-    results = _icp_inits(st, i, src, levels, inits, neigh)
+    levels, tree = _model_levels(st, neigh)
+    results = _icp_inits(st, i, _source_levels(st.clouds[i], cfg), levels, inits, neigh)
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
     costs, shares, cons = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
     med, med_share = np.median(costs, axis=1), np.median(shares, axis=1)
@@ -389,7 +412,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     st.fitness[i] = fit
     pts, nrm = np.asarray(levels[-1].points), np.asarray(levels[-1].normals)
     pivot = T_best[:3, 3]
-    H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, cKDTree(pts), pivot,
+    H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, tree, pivot,
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
     out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
@@ -408,8 +431,9 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     return out
 
 
-def _model_levels(st: _State, neigh: np.ndarray) -> list:
-    """The ICP target levels of the neighbour frames `neigh` at their current poses (_Model), kept for
+def _model_levels(st: _State, neigh: np.ndarray) -> tuple[list, cKDTree]:
+    """The ICP target levels of the neighbour frames `neigh` at their current poses (_Model) and the
+    k-d tree of the finest (for _information), kept for
     the last few neighbour sets: frames checked one after another (a segment's votes, a run of
     suspects left out) often have the same neighbours, and the model is most of a check's cost."""
     key = tuple((int(j), st.T[j].tobytes()) for j in neigh)
@@ -419,7 +443,8 @@ def _model_levels(st: _State, neigh: np.ndarray) -> list:
     model = _Model(st.cfg)
     for j in neigh:
         model.add(st.clouds[j], st.T[j])
-    st.models[key] = model.levels()
+    levels = model.levels()
+    st.models[key] = levels, cKDTree(np.asarray(levels[-1].points))
     while len(st.models) > 4:
         st.models.popitem(last=False)
     return st.models[key]
@@ -887,8 +912,7 @@ def _loo_check(st: _State, progress=None) -> list[dict]:
         loo = _Model(cfg)
         for j in others:
             loo.add(st.clouds[j], T_fixed[j])
-        src = _o3d_cloud(st.clouds[i].points, st.clouds[i].normals)
-        Tc, fit, rmse = icp(src, loo.levels(), T_fixed[i], cfg)
+        Tc, fit, rmse = icp(_source_levels(st.clouds[i], cfg), loo.levels(), T_fixed[i], cfg)
         dT = Tc @ geometry.invert(T_fixed[i])
         dd, da = geometry.pose_error(np.eye(4), dT)
         ok = fit >= cfg.min_fitness and _plausible(Tc, T_fixed[i], cfg.max_correction_m, cfg.max_correction_deg)
