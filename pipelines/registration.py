@@ -663,7 +663,8 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
             v["votes"].append({"frame": int(i), "C": Ci, "H": _shift_information(r["H"], r["pivot"], pivot),
                                "count": r["count"], "rss": r["rss"], "pairs": r["constraint_pairs"]})
             C_guess = Ci
-        elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours:
+        elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours \
+                and not _contradicted(st, r, st.T[i]):
             v["none"] += 1
     return v
 
@@ -825,7 +826,7 @@ def _decide_suspect(st: _State, i: int) -> None:
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
     elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) \
-            and (not pri.flag_names(i) or _constrained(st, r["constraint_prior"])):
+            and (not pri.flag_names(i) or (_constrained(st, r["constraint_prior"]) and not _contradicted(st, r, prior))):
         # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
@@ -845,6 +846,17 @@ def _decide_suspect(st: _State, i: int) -> None:
             st.reason[i] = f"{why}: no pose consistent with the trusted frames"
         return
     st.trusted[i] = True
+
+
+def _contradicted(st: _State, r: dict, prior: np.ndarray) -> bool:
+    """Does the depth speak against a hinted tracker pose? ICP found another pose (beyond bias_min_m /
+    bias_min_deg) at a misfit clearly below the prior's (improve_ratio), though not clearly better with
+    enough neighbours to be applied. On real depth the trusted frames' own misfit is millimetres, so
+    "consistent" lets poses centimetres off along the surfaces pass (real slice: a held frame 31.6 mm
+    off at 8.8 mm misfit where ICP reached 3.1 mm); such a pose is neither verified nor a vote against
+    a bias."""
+    return bool(r["T"] is not None and np.isfinite(r["cost"]) and np.isfinite(r["cost_prior"])
+                and r["cost"] <= st.cfg.improve_ratio * r["cost_prior"] and not _same_pose(r["T"], prior, st.cfg))
 
 
 def _same_pose(A: np.ndarray, B: np.ndarray, cfg: RegistrationConfig) -> bool:

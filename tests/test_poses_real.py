@@ -94,6 +94,35 @@ def test_injected_faults_leave_right_frames_alone(faulted, repaired):
     assert all(x["reason"] for x in repaired[2].decisions)
 
 
+# a hold of 0.61 s while the camera turns, jumps of 3-53 mm and a loss (a plan drawn from the issue's ranges)
+HELD_PLAN = {
+    "jumps": [(3.794, 0.086, (0.0320, -0.0181, -0.0033), 0.25), (1.586, 0.296, (-0.0005, -0.0001, -0.0031), 0.21),
+              (2.118, 0.396, (0.0466, 0.0253, 0.0150), 0.34)],
+    "hold": (1.208, 0.612),
+    "loss": (4.282, 0.157, (-0.0059, 0.0055, 0.0006), 0.86),
+}
+
+
+def test_a_held_pose_the_depth_contradicts_is_not_fused(faulted, repaired, tmp_path):
+    # a held position 31.6 mm off passes as "consistent" on real depth (its misfit 8.8 mm, the trusted
+    # frames' own 3-9 mm), but ICP finds a pose at 3.1 mm: the depth speaks against it, so it is not verified
+    f = faulted
+    faults = inject(SHARED_TUM, tmp_path, HELD_PLAN)
+    session = load_tum(tmp_path)
+    cfg = load_config(None, {"poses": {"time_offset": repaired[1].offset_s}})
+    view = _view(session)
+    pri = prior_poses(view, cfg.poses, repaired[1].offset_s)
+    res = register(pri, f.clouds, cfg.registration)
+    t = pri.t + pri.time_offset_s
+    T_ref = _reference(t)
+    d_prior, _ = geometry.pose_error(pri.T_world_camera, T_ref)
+    d, _ = geometry.pose_error(res.T_world_camera, T_ref)
+    (h0, h1), = faults["hold"]
+    held = (t >= h0) & (t <= h1 + 0.05)
+    assert d_prior[held].max() > 0.025          # the plan does hold a frame far off
+    assert d[held & res.used].max() <= 0.02
+
+
 @pytest.mark.xfail(reason="issue 11 open: the frames the tracker had right stay put, but the depth cannot see the "
                           "14 mm / 0.5 deg switching bias: at the untouched mocap poses the frames' misfit with their "
                           "neighbours is already 3-9 mm (median 6.2; not a depth scale or offset error), ICP finds "
