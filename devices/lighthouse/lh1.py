@@ -49,7 +49,8 @@ def sweep_angle(ticks_since_sync: np.ndarray) -> np.ndarray:
 
 
 SYNC_MIN_LENGTH = 2750           # ticks: shorter pulses are sweeps (libsurvive's threshold)
-SYNC_CLUSTER_TICKS = 1500        # sensors see one sync flash within this window
+SYNC_CLUSTER_TICKS = 3000        # sensors see one sync flash within this window (a Tracker's rise up to 2400 apart)
+FLASH_END_TICKS = 300            # the pulses of one sync flash end within ~80 ticks of each other
 SLAVE_GAP = (15000, 25000)       # ticks from the first station's sync to the second's
 
 
@@ -80,13 +81,15 @@ class PulseProcessor:
         self._sweeper: tuple[int, int, int] | None = None   # (slot, axis, start)
         self.out: list[tuple[int, int, int, float, int]] = []  # (slot, sensor, axis, angle, timecode)
         self.syncs = 0
+        self._flash_end: int | None = None
 
     def _close_cluster(self) -> None:
         if not self._cluster:
             return
         # a sensor lit late sees a shortened pulse; the flash ends at the same time for all
         start = min(ts for ts, _ in self._cluster)
-        length = max(ts + ln for ts, ln in self._cluster) - start
+        self._flash_end = max(ts + ln for ts, ln in self._cluster)
+        length = self._flash_end - start
         self._cluster = []
         self.syncs += 1
         # slot by phase in the 400000-tick cycle of the last first-slot sync, so that a missed
@@ -112,6 +115,8 @@ class PulseProcessor:
             self._cluster.append((timestamp, length))
             return
         self._close_cluster()
+        if self._flash_end is not None and abs(timestamp + length - self._flash_end) < FLASH_END_TICKS:
+            return       # a sensor lit late by the flash: shorter than a sync, ends with it; not a sweep hit
         if self._sweeper is None:
             return
         slot, axis, start = self._sweeper

@@ -290,13 +290,13 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
 
 
 def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):
-    """(measurements, [station]) of a device that reports bare light pulses (report 0x21/0x25), or None
-    with a warning: LH2 sweeps recovered without sync (`unsynced`); LH1 (sync pulses) is not solved here."""
+    """(measurements, stations) of a device that reports bare light pulses (report 0x21/0x25, RF raw mode 0),
+    or None with a warning: LH1 through its sync pulses (`_lh1_pulses`), else LH2 sweeps recovered without
+    sync (`unsynced`)."""
     from .unsynced import measurements_from_bare_pulses
     light = np.asarray(d.light_lh1, float).reshape(-1, 4)
     if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks) flash every sensor
-        res.warnings.append(f"{d.name}: LH1 light pulses (with syncs): not solved from captures; skipped")
-        return None
+        return _lh1_pulses(d.name, light, obj, calib, res)
     got = measurements_from_bare_pulses(light, obj, cfg)
     if got is None:
         res.warnings.append(f"{d.name}: {len(light)} light pulses without sync that do not repeat like an LH2 "
@@ -309,6 +309,35 @@ def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSol
         note += "; the calibration file's station poses are not used (the sweep phase is unknown)"
     res.warnings.append(note)
     return meas, [station]
+
+
+def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: SourceSolve):
+    """(measurements, stations) of LH1 pulses with syncs (wired 0x21/0x25 reports, RF raw mode 0), or None
+    with a warning. `light` (n,4): host time, raw sensor, length, rise ticks (32-bit wrapping or unwrapped).
+
+    Sweep angles from the syncs (`replay.measurements_from_pulses`), sync slots matched to the calibration
+    file's stations by the OOTX ids in the syncs; each hit is put on the host clock through the device's.
+    """
+    from .imu import device_to_host_time
+    from .replay import measurements_from_pulses
+    if calib is None:
+        res.warnings.append(f"{name}: LH1 light pulses need the base stations' poses: give --calibration "
+                            "FILE.json (libsurvive's config of this setup); skipped")
+        return None
+    ts = light[:, 3].astype(np.int64)
+    step = np.diff(ts)
+    step = np.where(step < -(1 << 31), step + (1 << 32), step)      # wired timestamps wrap at 32 bits
+    ts = ts[0] + np.r_[0, np.cumsum(step)]
+    order = np.argsort(ts, kind="stable")
+    light, ts = light[order], ts[order]
+    t_host = device_to_host_time(ts, light[:, 0])
+    meas, ids = measurements_from_pulses(t_host, light[:, 1], ts, light[:, 2], obj, calib)
+    known = {b.id for b in calib}
+    res.station_source = ("calibration file; LH1 stations by OOTX id " +
+                          ", ".join(f"slot {k}: {i}{'' if i in known else ' (not in the file)'}"
+                                    for k, i in sorted(ids.items()))) if ids else \
+        "calibration file; no OOTX id decoded: LH1 sync slots taken as stations 0/1"
+    return meas, calib
 
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,

@@ -214,6 +214,7 @@ class DeviceStream:
         self._t32 = TimeUnwrapper(32)
         self._wm_ref: int | None = None
         self._rf_ignore = 0
+        self._raw0_marks: tuple[int, int] | None = None     # (imu, light_lh1) rows before raw mode 0 began
 
     def _count(self, key):
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -260,23 +261,35 @@ class DeviceStream:
         packets after a switch are of either layout and are skipped (10, as libsurvive does).
         """
         if wvalue == 0x03FF and len(data) >= 8 and data[1] == 0x87 and data[2] >= 6:
-            self.rf_mode = "raw0" if data[4] == 0 else "raw2" if data[7] == 1 else "raw1"
+            mode = "raw0" if data[4] == 0 else "raw2" if data[7] == 1 else "raw1"
+            if self.rf_mode == "raw0" and mode != "raw0" and self._raw0_marks is not None:
+                # raw mode 0 was the startup before the host found Lighthouse 2 (libsurvive resets its
+                # state there too): its samples are dropped so the device's span starts with raw mode 1
+                n_imu, n_light = self._raw0_marks
+                self._count(("watchman", "raw mode 0 startup dropped"))
+                del self.imu[n_imu:], self.light_lh1[n_light:]
+            if mode != "raw0":
+                self._raw0_marks = None
+            elif self.rf_mode != "raw0" or self._raw0_marks is None:
+                self._raw0_marks = (len(self.imu), len(self.light_lh1))
+            self.rf_mode = mode
             self._rf_ignore = 10
             self._count(("rf mode", self.rf_mode))
 
     def _watchman(self, t: float, time16: int, payload: bytes) -> None:
-        """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, LH2 light words.
+        """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, light.
 
-        Decoded only once the dongle is known to be in raw mode 1/2 (the v2 layout with LH2 words);
-        before (raw mode 0, or no switch seen) payloads are only framed into `rf_packets`.
+        The light is LH2 words in raw mode 1/2 and LH1 pulses (`watchman.decode_lh1_light`) in raw
+        mode 0; before any mode switch is seen the layout is unknown and payloads are only framed
+        into `rf_packets`.
         """
-        from .watchman import decode_payload, fix_time24
+        from .watchman import decode_payload
         if self._rf_ignore > 0:
             self._rf_ignore -= 1
             self._count(("watchman", "skipped after mode switch"))
             return
-        if self.rf_mode not in ("raw1", "raw2"):
-            self._count(("watchman", "not in raw mode 1"))
+        if self.rf_mode is None:
+            self._count(("watchman", "no mode switch seen"))
             return
         w = decode_payload(time16, payload)
         if w.problem:
@@ -300,16 +313,31 @@ class DeviceStream:
         if w.light:
             if self._wm_ref is None:
                 self._count(("watchman", "light before any IMU time"))
-                return
-            events, left = decode_lh2_words(w.light, strict_channel=True)
-            if left:
-                self._count(("watchman", "light bytes left"))
-            for e in events:
-                if e.channel < 0:
-                    # libsurvive drops these too; RF packets start a new word stream without a channel
-                    self._count(("watchman", "word before any channel byte"))
-                    continue
-                self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
+            elif self.rf_mode == "raw0":
+                self._watchman_lh1(t, w.light)
+            else:
+                self._watchman_lh2(t, w.light)
+
+    def _watchman_lh1(self, t: float, light: bytes) -> None:
+        from .watchman import decode_lh1_light
+        pulses, problem = decode_lh1_light(light, self._wm_ref)
+        if problem:
+            self._count(("watchman", problem))
+        for sensor, rise, length in pulses:
+            if length:
+                self.light_lh1.append((t, sensor, length, rise))
+
+    def _watchman_lh2(self, t: float, light: bytes) -> None:
+        from .watchman import fix_time24
+        events, left = decode_lh2_words(light, strict_channel=True)
+        if left:
+            self._count(("watchman", "light bytes left"))
+        for e in events:
+            if e.channel < 0:
+                # libsurvive drops these too; RF packets start a new word stream without a channel
+                self._count(("watchman", "word before any channel byte"))
+                continue
+            self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
 
     def _lh2(self, t: float, e: Lh2Event, ticks: int | None = None) -> None:
         if e.channel < 0:

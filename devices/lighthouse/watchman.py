@@ -21,13 +21,24 @@ to their last byte by this layout):
   bit 2 = two stations on one channel), uint32 sync/sweep words with 24-bit times (see
   `reports.decode_lh2_words`).
 
-Not decoded: the "v1" layout that LH1 trackers and wands use through the dongle (compressed
-light-pulse deltas): there is no capture of it here to check a decoder against.
+* Light data (raw mode 0, Lighthouse 1; `decode_lh1_light`): m sensor bytes (sensor id = b >> 3,
+  edges = b & 7), then the 2m - 1 time steps between the block's 2m pulse edges as reversed
+  7-bit variable-length numbers (read from the back: value = value << 7 | b & 0x7F, the byte with
+  bit 7 set is the last and least significant), then the newest edge's 24-bit time (little-endian;
+  its epoch is the one nearest the IMU's time). Edge times step back from the newest one; pulse i
+  (in sensor-byte order) ends at the newest edge no earlier pulse has claimed and starts `edges + 1`
+  edges further back. Facts from a byte-level description of libsurvive's `read_light_data`
+  (driver_vive.c) checked there on 981,653 RF lightcap elements; its worked example is a test here.
+
+Not decoded: the legacy "v1" event layout that a 2018 Tracker or a Vive wand (subtypes TRACKER /
+WAND) uses through the dongle on Lighthouse 1 (libsurvive's `read_event`): no facts or capture of it.
 """
 from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+
+import numpy as np
 
 FLAG_IMU = 0x80
 FLAG_META = 0x40
@@ -126,3 +137,71 @@ def fix_time24(time24: int, ref: int) -> int:
     elif ref - v > (1 << 23):
         v += 1 << 24
     return v
+
+
+LH1_MAX_EDGES = 16          # a 26-byte payload holds at most 6 pulses (12 edges)
+
+
+def _lh1_steps(block: bytes) -> tuple[list[int], list[int]]:
+    """Time steps (newest first) read from the back of a light block without its 3 time bytes, and
+    before each step the index of the last byte left in front of it (ends[j]: before step j)."""
+    steps: list[int] = []
+    ends = [len(block) - 1]              # index of the next byte to read, moving towards the front
+    end = ends[0]
+    # keep reading while more bytes are left than the sensor bytes the edges read so far need
+    while end >= 0 and end + 1 > len(steps) // 2 + 1:
+        v, k = 0, end
+        while k >= 0:
+            b = block[k]
+            v = (v << 7) | (b & 0x7F)
+            k -= 1
+            if b & 0x80:
+                break
+            if k + 1 < len(steps) // 2 + 1:      # ran into the sensor bytes: this step is not one
+                return steps, ends
+        else:
+            return steps, ends
+        steps.append(v)
+        end = k
+        ends.append(k)
+        if len(steps) >= LH1_MAX_EDGES:
+            break
+    return steps, ends
+
+
+def decode_lh1_light(block: bytes, ref_ticks: int) -> tuple[list[tuple[int, int, int]], str]:
+    """Pulses (sensor_raw, rise_ticks, length_ticks), ascending rise time, of one raw-mode-0 light block.
+
+    `ref_ticks`: the device's unwrapped 48 MHz time of the latest IMU sample (the block's 24-bit time is
+    put in the epoch nearest it). Returns ([], problem) when the block does not pair up (libsurvive drops
+    such blocks whole); lengths wrap at 16 bits as the format's do.
+    """
+    if len(block) <= 3:
+        return [], "" if not block else "short light block"
+    body, t24 = block[:-3], block[-3] | (block[-2] << 8) | (block[-1] << 16)
+    steps, ends = _lh1_steps(body)
+    if len(steps) % 2 == 0 and steps:
+        # an odd number of edges: the last step read was the sensor bytes' tail, give it back
+        steps.pop()
+    end = ends[len(steps)]
+    if not steps:
+        return [], "light block without pulses"
+    n_pulses = (len(steps) + 1) // 2
+    first = end - n_pulses + 1 if end + 1 > n_pulses else 0     # the sensor bytes next to the steps
+    sensors = body[first:first + n_pulses]
+    if len(sensors) < n_pulses:
+        return [], "light block: fewer sensor bytes than pulses"
+    edges = fix_time24(t24, ref_ticks) - np.concatenate([[0], np.cumsum(steps)])
+    claimed = np.zeros(len(edges), bool)
+    out, k = [], -1
+    for sb in sensors:
+        k += 1
+        while k < len(edges) and claimed[k]:
+            k += 1
+        s = k + (sb & 7) + 1
+        if s >= len(edges) or claimed[s]:
+            return [], "light block: pulse edges do not pair"
+        claimed[s] = True
+        out.append((sb >> 3, int(edges[s]), int(edges[k] - edges[s]) & 0xFFFF))
+    out.sort(key=lambda p: p[1])
+    return out, ""

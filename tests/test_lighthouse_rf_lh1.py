@@ -1,0 +1,127 @@
+"""Lighthouse 1 through the Watchman RF dongle (raw mode 0): the compressed light block and a capture solved."""
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+
+from devices.lighthouse.reports import DeviceStream, decode_rf
+from devices.lighthouse.watchman import decode_lh1_light, decode_payload
+
+from watchman_lh1_synth import RAW0, light_block, subpacket, thin_syncs, write_rf_capture
+
+# a real report and what libsurvive logged for it (C lines), from the byte-level description of its decoder
+EXAMPLE = bytes.fromhex("23801880" "10" "422a3298" "8718930a0db40b9c02b602a7019702" "310a85" "cec8")
+HOST_OFFSET = 100.0
+EXAMPLE_PULSES = [(19, 2155982675, 3079), (6, 2156200045, 2054), (5, 2156201505, 761), (8, 2156201789, 756)]
+
+
+def test_the_worked_example_decodes_to_libsurvive_pulses():
+    (t16, payload), = decode_rf(EXAMPLE)
+    w = decode_payload(t16, payload)
+    assert t16 == 0x8080 and w.flags == 0x10 and w.problem == ""
+    ref = (0x80 << 24) | 0x850A31
+    assert decode_lh1_light(w.light, ref + 2000) == (EXAMPLE_PULSES, "")
+    # the 24-bit time goes to the epoch nearest the IMU's unwrapped time, across the 32-bit wrap too
+    later = [(s, r + (3 << 32), n) for s, r, n in EXAMPLE_PULSES]
+    assert decode_lh1_light(w.light, ref + (3 << 32) - (1 << 22)) == (later, "")
+
+
+def test_encoded_blocks_round_trip():
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        m = int(rng.integers(1, 7))
+        rise = np.sort(rng.integers(10**6, 10**6 + 60000, m))
+        pulses = [(int(rng.integers(0, 32)), int(r), int(rng.integers(1, 4000))) for r in rise]
+        blk = light_block(pulses)
+        if blk is None:        # too many bytes or edges for one sub-packet
+            continue
+        got, problem = decode_lh1_light(blk, pulses[0][1])
+        assert problem == "" and sorted(got, key=lambda p: (p[1], p[0])) == sorted(pulses, key=lambda p: (p[1], p[0]))
+
+
+def test_garbage_blocks_never_raise():
+    rng = random.Random(8)
+    for _ in range(3000):
+        blk = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 27)))
+        pulses, problem = decode_lh1_light(blk, rng.randrange(1 << 34))
+        assert problem or all(0 <= s < 32 and 0 <= n < 65536 for s, _, n in pulses)
+
+
+def test_stream_decodes_raw_mode_0_light_after_an_imu_time():
+    st = DeviceStream(product_id=0x2101, name="WM0")
+    st.handle_host_write(0x03FF, RAW0)
+    (t16, payload), = decode_rf(EXAMPLE)
+    for k in range(10):
+        st.handle_interrupt(0.001 * k, 0x81, b"\x23" + subpacket(0, b"\xe2\x01"))
+    st.handle_interrupt(0.02, 0x81, EXAMPLE)             # no IMU time yet: the epoch is unknown
+    assert st.light_lh1 == [] and st.counts[("watchman", "light before any IMU time")] == 1
+    imu_tc = (0x80 << 24) | 0x840000
+    st.handle_interrupt(0.03, 0x81, b"\x23" + subpacket(imu_tc, b"\x80" + bytes([0x00]) + bytes(12)))
+    st.handle_interrupt(0.04, 0x81, EXAMPLE)
+    assert [(s, n, r) for _, s, n, r in st.light_lh1] == [(s, n, r) for s, r, n in EXAMPLE_PULSES]
+
+
+@pytest.fixture(scope="module")
+def lh1_rf(lh, tmp_path_factory):
+    """The wired Tracker (T20) of lh1_test_cal.rec.gz, its first 8 s of pulses and IMU as an RF capture."""
+    from devices.lighthouse.rec import read_rec
+    rec = read_rec(lh / "lh1_test_cal.rec.gz")
+    d = rec.devices["T20"]
+    C, i = d.table("C"), d.table("i")
+    t_end = C["t"][0] + 8.0
+    m, mi = C["t"] < t_end, i["t"] < t_end
+
+    def unwrap(tc):
+        step = np.diff(tc.astype(np.int64))
+        return int(tc[0]) + np.r_[0, np.cumsum(np.where(step < -(1 << 31), step + (1 << 32), step))]
+
+    light = thin_syncs(C["sensor"][m].astype(np.int64), unwrap(C["timecode"][m]), C["length"][m].astype(np.int64))
+    # host clock = the recording's (its lines lag the device clock by a few ms) + HOST_OFFSET
+    t0 = float(np.min(C["t"][m] - unwrap(C["timecode"][m]) / 48e6))
+    # the wired tracker's IMU timecodes run ~1.3 s behind its light's; over RF both are one clock
+    tc_imu = unwrap(i["timecode"][mi])
+    tc_imu += int(round((np.min(i["t"][mi] - tc_imu / 48e6) - t0) * 48e6))
+    imu = np.column_stack([tc_imu] + [i[k][mi] for k in ("ax", "ay", "az", "gx", "gy", "gz")])
+    path = tmp_path_factory.mktemp("rf") / "t20-lh1-rf.pcap.gz"
+    write_rf_capture(path, d.config, light, imu, t0 + HOST_OFFSET, seed=3)
+    return path, len(light[0]), int(m.sum())
+
+
+def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf):
+    from devices.lighthouse.offline import solve_file
+    path, n_light, n_wired = lh1_rf
+    assert n_light < 0.6 * n_wired                        # the syncs thinned to one sensor per flash
+    calib = lh / "lh1_test_cal.rec.gz.json"
+    rf = solve_file(path, calibration=calib)
+    dev, = rf.devices
+    assert "OOTX id" in rf.station_source and "not in the file" not in rf.station_source
+    assert dev.stations_seen == [0, 1]
+    wired = next(d for d in solve_file(lh / "lh1_test_cal.rec.gz", devices=["T20"]).devices if d.name == "T20")
+    ok = dev.sol.valid
+    t = dev.sol.t[ok] - HOST_OFFSET
+    assert ok.sum() / len(ok) > 0.9 and t[-1] - t[0] > 7.0
+    w_ok = wired.sol.valid & (wired.sol.t >= t[0]) & (wired.sol.t <= t[-1])
+    j = np.clip(np.searchsorted(wired.sol.t[w_ok], t), 0, w_ok.sum() - 1)
+    dp = np.linalg.norm(dev.sol.T_world_obj[ok, :3, 3] - wired.sol.T_world_obj[w_ok][j, :3, 3], axis=1)
+    # the same light: the wired fit's noise (sub-mm on this still tracker) apart
+    assert np.median(dp) < 1e-3 and np.percentile(dp, 95) < 3e-3
+
+
+def test_lh1_rf_capture_without_calibration_is_skipped_with_a_reason(lh1_rf):
+    from devices.lighthouse.offline import solve_file
+    res = solve_file(lh1_rf[0])
+    assert res.devices == [] and any("LH1 light pulses need the base stations' poses" in w for w in res.warnings)
+
+
+def test_raw_mode_0_startup_is_dropped_when_the_host_switches_to_lighthouse_2():
+    from watchman_lh1_synth import imu_payload
+    raw1 = bytes.fromhex("ff8706010100020000")
+    st = DeviceStream(product_id=0x2101, name="WM0")
+    st.handle_host_write(0x03FF, RAW0)
+    for k in range(14):
+        st.handle_interrupt(0.004 * k, 0x81, b"\x23" + subpacket(1000 + 192000 * k, imu_payload(1000 + 192000 * k, (0, 0, 4096), (0, 0, 0))))
+    assert len(st.imu) == 4
+    st.handle_host_write(0x03FF, raw1)
+    assert st.imu == [] and st.light_lh1 == [] and st.rf_mode == "raw1"
