@@ -64,29 +64,40 @@ def test_stream_decodes_raw_mode_0_light_after_an_imu_time():
 
 
 @pytest.fixture(scope="module")
-def lh1_rf(lh, tmp_path_factory):
-    """The wired Tracker (T20) of lh1_test_cal.rec.gz, its first 8 s of pulses and IMU as an RF capture."""
+def lh1_t20(lh):
     from devices.lighthouse.rec import read_rec
-    rec = read_rec(lh / "lh1_test_cal.rec.gz")
-    d = rec.devices["T20"]
+    return read_rec(lh / "lh1_test_cal.rec.gz").devices["T20"]
+
+
+def _unwrap(tc):
+    step = np.diff(tc.astype(np.int64))
+    return int(tc[0]) + np.r_[0, np.cumsum(np.where(step < -(1 << 31), step + (1 << 32), step))]
+
+
+def _rf_capture(d, path, seconds: float, ootx: bool = True):
+    """The first `seconds` of the recording's wired Tracker (pulses, IMU) as an RF capture; without
+    `ootx` every sync's data bit is cleared (no base-station id can be decoded)."""
     C, i = d.table("C"), d.table("i")
-    t_end = C["t"][0] + 8.0
+    t_end = C["t"][0] + seconds
     m, mi = C["t"] < t_end, i["t"] < t_end
-
-    def unwrap(tc):
-        step = np.diff(tc.astype(np.int64))
-        return int(tc[0]) + np.r_[0, np.cumsum(np.where(step < -(1 << 31), step + (1 << 32), step))]
-
-    light = thin_syncs(C["sensor"][m].astype(np.int64), unwrap(C["timecode"][m]), C["length"][m].astype(np.int64))
+    sensor, rise, length = thin_syncs(C["sensor"][m].astype(np.int64), _unwrap(C["timecode"][m]),
+                                      C["length"][m].astype(np.int64), late_lit=ootx)
+    if not ootx:
+        length = np.where((length >= 2750) & ((length - 2750) // 500 & 2 > 0), length - 1000, length)
     # host clock = the recording's (its lines lag the device clock by a few ms) + HOST_OFFSET
-    t0 = float(np.min(C["t"][m] - unwrap(C["timecode"][m]) / 48e6))
+    t0 = float(np.min(C["t"][m] - _unwrap(C["timecode"][m]) / 48e6))
     # the wired tracker's IMU timecodes run ~1.3 s behind its light's; over RF both are one clock
-    tc_imu = unwrap(i["timecode"][mi])
+    tc_imu = _unwrap(i["timecode"][mi])
     tc_imu += int(round((np.min(i["t"][mi] - tc_imu / 48e6) - t0) * 48e6))
     imu = np.column_stack([tc_imu] + [i[k][mi] for k in ("ax", "ay", "az", "gx", "gy", "gz")])
-    path = tmp_path_factory.mktemp("rf") / "t20-lh1-rf.pcap.gz"
-    write_rf_capture(path, d.config, light, imu, t0 + HOST_OFFSET, seed=3)
-    return path, len(light[0]), int(m.sum())
+    write_rf_capture(path, d.config, (sensor, rise, length), imu, t0 + HOST_OFFSET, seed=3)
+    return path, len(sensor), int(m.sum())
+
+
+@pytest.fixture(scope="module")
+def lh1_rf(lh1_t20, tmp_path_factory):
+    """The wired Tracker (T20) of lh1_test_cal.rec.gz, its first 8 s of pulses and IMU as an RF capture."""
+    return _rf_capture(lh1_t20, tmp_path_factory.mktemp("rf") / "t20-lh1-rf.pcap.gz", 8.0)
 
 
 def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf):
@@ -125,3 +136,14 @@ def test_raw_mode_0_startup_is_dropped_when_the_host_switches_to_lighthouse_2():
     assert len(st.imu) == 4
     st.handle_host_write(0x03FF, raw1)
     assert st.imu == [] and st.light_lh1 == [] and st.rf_mode == "raw1"
+
+
+def test_lh1_without_ootx_ids_puts_the_slots_on_the_stations_that_fit(lh, lh1_t20, tmp_path):
+    """In this setup slot 0 (the station flashing first) is the file's lighthouse1: slot k -> station k
+    would pair every sweep with the wrong station."""
+    from devices.lighthouse.offline import solve_file
+    path, _, _ = _rf_capture(lh1_t20, tmp_path / "no-ootx.pcap.gz", 4.0, ootx=False)
+    rf = solve_file(path, calibration=lh / "lh1_test_cal.rec.gz.json")
+    dev, = rf.devices
+    assert "no OOTX id decoded: LH1 sync slots on stations 1/0" in rf.station_source
+    assert dev.sol.valid.mean() > 0.9 and np.median(dev.sol.rms_rad[dev.sol.valid]) < 1e-3

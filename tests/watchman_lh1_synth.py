@@ -48,8 +48,9 @@ def light_block(pulses: list[tuple[int, int, int]]) -> bytes | None:
     return block if 1 + len(block) <= MAX_PAYLOAD else None
 
 
-def thin_syncs(sensor, rise, length, sync_min=2750, cluster=1500):
-    """Keep the earliest-rising pulse of each sync flash (and every sweep pulse). Arrays in, arrays out."""
+def thin_syncs(sensor, rise, length, sync_min=2750, cluster=1500, late_lit=True):
+    """Keep the earliest-rising pulse of each sync flash and every shorter pulse (without `late_lit`, not
+    those of sensors lit late by a flash: shorter than a sync, ending with it). Arrays in, arrays out."""
     o = np.argsort(rise, kind="stable")
     sensor, rise, length = sensor[o], rise[o], length[o]
     s = length >= sync_min
@@ -57,6 +58,12 @@ def thin_syncs(sensor, rise, length, sync_min=2750, cluster=1500):
     idx = np.flatnonzero(s)
     first = np.r_[True, np.diff(rise[idx]) > cluster]
     keep[idx[first]] = True
+    if not late_lit:
+        ends = np.sort(rise[idx] + length[idx])
+        end = rise + length
+        j = np.clip(np.searchsorted(ends, end), 1, len(ends) - 1)
+        near = np.minimum(np.abs(end - ends[j - 1]), np.abs(end - ends[j])) < 300
+        keep &= s | ~near
     return sensor[keep], rise[keep], length[keep]
 
 

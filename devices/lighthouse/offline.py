@@ -267,7 +267,7 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
             continue
         obj = object_from_config(d.name, d.config, frame)
         if bare:
-            got = _bare_pulses(d, obj, cfg_for([BaseStation(0, 0)]), calib, res)
+            got = _bare_pulses(d, obj, cfg_for, calib, res)
             if got is None:
                 continue
             meas, stations = got
@@ -289,15 +289,15 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
                                      sorted(int(k) for k in np.unique(meas[1]))), imu, smooth, _stream_acc(d, frame))
 
 
-def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):
+def _bare_pulses(d, obj: TrackedObject, cfg_for, calib, res: SourceSolve):
     """(measurements, stations) of a device that reports bare light pulses (report 0x21/0x25, RF raw mode 0),
     or None with a warning: LH1 through its sync pulses (`_lh1_pulses`), else LH2 sweeps recovered without
     sync (`unsynced`)."""
     from .unsynced import measurements_from_bare_pulses
     light = np.asarray(d.light_lh1, float).reshape(-1, 4)
     if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks) flash every sensor
-        return _lh1_pulses(d.name, light, obj, calib, res)
-    got = measurements_from_bare_pulses(light, obj, cfg)
+        return _lh1_pulses(d.name, light, obj, calib, res, cfg_for(calib) if calib else None)
+    got = measurements_from_bare_pulses(light, obj, cfg_for([BaseStation(0, 0)]))
     if got is None:
         res.warnings.append(f"{d.name}: {len(light)} light pulses without sync that do not repeat like an LH2 "
                             "rotor: nothing to solve; skipped")
@@ -311,7 +311,7 @@ def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSol
     return meas, [station]
 
 
-def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: SourceSolve):
+def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: SourceSolve, cfg: SolverConfig):
     """(measurements, stations) of LH1 pulses with syncs (wired 0x21/0x25 reports, RF raw mode 0), or None
     with a warning. `light` (n,4): host time, raw sensor, length, rise ticks (32-bit wrapping or unwrapped).
 
@@ -333,11 +333,32 @@ def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: So
     t_host = device_to_host_time(ts, light[:, 0])
     meas, ids = measurements_from_pulses(t_host, light[:, 1], ts, light[:, 2], obj, calib)
     known = {b.id for b in calib}
-    res.station_source = ("calibration file; LH1 stations by OOTX id " +
-                          ", ".join(f"slot {k}: {i}{'' if i in known else ' (not in the file)'}"
-                                    for k, i in sorted(ids.items()))) if ids else \
-        "calibration file; no OOTX id decoded: LH1 sync slots taken as stations 0/1"
+    if ids:
+        res.station_source = "calibration file; LH1 stations by OOTX id " + ", ".join(
+            f"slot {k}: {i}{'' if i in known else ' (not in the file)'}" for k, i in sorted(ids.items()))
+        return meas, calib
+    meas, how = _lh1_slot_order(meas, obj, calib, cfg)
+    res.station_source = f"calibration file; no OOTX id decoded: {how}"
+    res.warnings.append(f"{name}: {res.station_source}")
     return meas, calib
+
+
+def _lh1_slot_order(meas, obj: TrackedObject, calib: list[BaseStation], cfg: SolverConfig, probe_s: float = 3.0):
+    """Measurements with LH1 sync slots 0/1 on the stations 0/1 or swapped, whichever fits the light
+    better over the first `probe_s` seconds (which station flashes first is not in the file; without an
+    OOTX frame, e.g. in a short capture, only the residuals tell). Returns (measurements, description)."""
+    if len(calib) < 2 or not len(meas[0]) or not np.isin(meas[1], (0, 1)).all():
+        return meas, "LH1 sync slot k taken as station k"
+    swapped = (meas[0], np.where(meas[1] == 0, 1, np.where(meas[1] == 1, 0, meas[1]))) + tuple(meas[2:])
+    probe = meas[0] < meas[0].min() + probe_s
+    score = []
+    for m in (meas, swapped):
+        sol = solve_measurements(obj, calib, *(a[probe] for a in m), cfg)
+        rms = sol.rms_rad[sol.valid]
+        score.append((sol.valid.mean(), -np.median(rms) if len(rms) else -np.inf))
+    if score[1] > score[0]:
+        return swapped, f"LH1 sync slots on stations 1/0 (the better fit: valid {score[1][0]:.0%} of the first {probe_s:g} s against {score[0][0]:.0%})"
+    return meas, f"LH1 sync slots on stations 0/1 (the better fit: valid {score[0][0]:.0%} of the first {probe_s:g} s against {score[1][0]:.0%})"
 
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,
