@@ -235,15 +235,16 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         meas = measurements_from_recording(rec, name, stations)
         if not _has_angles(name, meas, stations, sorted(set(d.table("B")["channel"].astype(int))), res):
             continue
-        jobs.append((name, serial, obj, meas, d))
+        # what the fusion needs, taken out so the recording's tables (raw sweeps too) are freed before solving
+        jobs.append((name, serial, obj, meas, _span(meas[0], d.table("i")["t"]), _reference(d),
+                     _rec_imu(d, frame), _rec_acc(d, frame)))
+    rec = d = None
     # the devices' cycles are solved side by side: their warm starts share the LM batches
-    solvers = [(CycleSolver(obj, stations, short_recording_cfg(cfg_for(stations), meas[0])), meas)
-               for _, _, obj, meas, _ in jobs]
+    solvers = [(CycleSolver(job[2], stations, short_recording_cfg(cfg_for(stations), job[3][0])), job[3]) for job in jobs]
     prog = (lambda k, a, b, w: progress(jobs[k][0], a, b, w)) if progress else None
-    for (name, serial, obj, meas, d), sol in zip(jobs, solve_devices(solvers, prog)):
-        _add_device(res, DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
-                                     sorted(int(k) for k in np.unique(meas[1])), _reference(d)),
-                    _rec_imu(d, frame), smooth, _rec_acc(d, frame))
+    for (name, serial, obj, meas, span, ref, imu, acc), sol in zip(jobs, solve_devices(solvers, prog)):
+        _add_device(res, DeviceSolve(name, serial, obj, sol, span, sorted(int(k) for k in np.unique(meas[1])), ref),
+                    imu, smooth, acc)
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
@@ -263,7 +264,7 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         bare = d.config is not None and not d.lh2_sweep and len(d.light_lh1) > 0
         if d.config is None or not (d.lh2_sweep or bare):
             res.warnings.append(f"{d.name}: no device config or no light data in the capture; skipped "
-                                "(RF-dongle payloads outside raw mode 1 are not solved from captures)")
+                                "(RF-dongle payloads are decoded from the capture's mode switch on)")
             continue
         obj = object_from_config(d.name, d.config, frame)
         if bare:
@@ -295,7 +296,7 @@ def _bare_pulses(d, obj: TrackedObject, cfg_for, calib, res: SourceSolve):
     sync (`unsynced`)."""
     from .unsynced import measurements_from_bare_pulses
     light = np.asarray(d.light_lh1, float).reshape(-1, 4)
-    if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks) flash every sensor
+    if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks): 1 or 2 flashes per sweep
         return _lh1_pulses(d.name, light, obj, calib, res, cfg_for(calib) if calib else None)
     got = measurements_from_bare_pulses(light, obj, cfg_for([BaseStation(0, 0)]))
     if got is None:
@@ -356,9 +357,9 @@ def _lh1_slot_order(meas, obj: TrackedObject, calib: list[BaseStation], cfg: Sol
         sol = solve_measurements(obj, calib, *(a[probe] for a in m), cfg)
         rms = sol.rms_rad[sol.valid]
         score.append((sol.valid.mean(), -np.median(rms) if len(rms) else -np.inf))
-    if score[1] > score[0]:
-        return swapped, f"LH1 sync slots on stations 1/0 (the better fit: valid {score[1][0]:.0%} of the first {probe_s:g} s against {score[0][0]:.0%})"
-    return meas, f"LH1 sync slots on stations 0/1 (the better fit: valid {score[0][0]:.0%} of the first {probe_s:g} s against {score[1][0]:.0%})"
+    k = int(score[1] > score[0])
+    return (meas, swapped)[k], (f"LH1 sync slots on stations {'1/0' if k else '0/1'} (the better fit: valid "
+                                f"{score[k][0]:.0%} of the first {probe_s:g} s against {score[1 - k][0]:.0%})")
 
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,

@@ -187,8 +187,8 @@ class RecBuilder:
 
     def _table(self, key: tuple[str, str]) -> np.ndarray:
         """All rows of one table in line order (the line rows converted in one numpy call)."""
-        parts = list(self.blocks.get(key, []))
-        rows = self.rows.get(key)
+        parts = self.blocks.pop(key, [])       # freed as the table is built: a long recording's peak stays low
+        rows = self.rows.pop(key, None)
         if rows:
             a, keep = _to_float([r for _, r in rows])
             self.bad += int((~keep).sum())
@@ -204,9 +204,11 @@ class RecBuilder:
         for key in sorted(self.first, key=self.first.get):
             a = self._table(key)
             finite = np.all(np.isfinite(a), axis=1)     # inf/NaN fields would reach int() and indexing downstream
-            a = a[finite]
+            if not finite.all():
+                a = a[finite]
             ok = in_sequence(a[:, 0])                   # a garbled line's time would stretch the recording
-            a = a[ok]
+            if not ok.all():
+                a = a[ok]
             self.bad += int((~finite).sum()) + int((~ok).sum())
             if not len(a):
                 continue

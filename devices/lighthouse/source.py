@@ -37,13 +37,16 @@ def find_calibration(explicit: str | Path | None = None) -> Path:
 def take_measurements(st, stations, obj):
     """The measurements of a stream's pending LH2 sweeps; consumed sweeps are dropped from the stream.
 
-    A few syncs stay to anchor the next sweeps; the IMU list is bounded. Live USB and capture
-    replay (`pcap://`) both go through this and `solve_pending`.
+    A few syncs stay to anchor the next sweeps; the IMU and RF packet lists are bounded and LH1 pulses
+    (not solved live) are not kept, so a session of hours holds no more than a few seconds of data.
+    Live USB and capture replay (`pcap://`) both go through this and `solve_pending`.
     """
     m = measurements_from_stream(st, stations, obj)
     st.lh2_sweep = []
     st.lh2_sync = st.lh2_sync[-_KEEP_SYNCS:]
     st.imu = st.imu[-2000:]
+    st.rf_packets = st.rf_packets[-2000:]
+    st.light_lh1 = []
     return m
 
 

@@ -7,8 +7,9 @@ interrupt endpoints into a `reports.DeviceStream`, the same handler the capture 
 RF dongles (0x2101/0x2102): the protocol switch to raw mode 1 (report 0xFF, command 0x87, as
 libsurvive sends it and as the shared captures show) is written for Lighthouse 2 and handed to the
 stream, which then decodes the v2 payloads (`watchman`). Not verified on hardware here: whether the
-dongle answers the config reads without libsurvive's earlier 0xFF commands (0x96 ...); LH1 through
-a dongle (raw mode 0, compressed pulse layout) is not decoded.
+dongle answers the config reads without libsurvive's earlier 0xFF commands (0x96 ...). LH1 through
+a dongle (raw mode 0) is decoded by the stream (`watchman.decode_lh1_light`) but the live pose source
+solves LH2 sweeps only (captures of it are solved offline, `offline.solve_file`).
 """
 from __future__ import annotations
 

@@ -1,0 +1,112 @@
+"""Benchmark: a long recording (10+ minutes) solved in bounded time and memory, its quality steady over time.
+
+Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_long.py [--source haagh-tracking.rec.gz]
+     [--minutes 10] [--out /tmp/scanmap-long.rec.gz] [--reuse]
+The long recording is a shared libsurvive recording repeated back to back (each copy's line times and
+48 MHz timecodes moved on by the copy's duration plus a 0.5 s gap; config lines once), so it holds real
+light and IMU data. At each seam the devices jump back to where the copy starts (a tracking loss).
+Printed: wall and CPU seconds of `solve_file` (read + solve + fusion) and their ratio to real time, the
+process's peak resident memory, the progress lines `lighthouse solve` shows, and per device and per
+minute the share of the cycles with a valid pose and their median light residual (the solution's
+quality must not drift: the first and last minute alike).
+"""
+from __future__ import annotations
+
+import argparse
+import gzip
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from devices.lighthouse.offline import solve_file
+from devices.lighthouse.recformat import NUMERIC_OPS
+
+GAP_S = 0.5
+
+
+def _shift_line(parts: list[str], dt: float, dticks: int) -> str:
+    parts[0] = f"{float(parts[0]) + dt:.6f}"
+    cols = NUMERIC_OPS.get(parts[2])
+    if cols and "timecode" in cols:
+        k = 3 + cols.index("timecode")
+        if k < len(parts):
+            parts[k] = str((int(float(parts[k])) + dticks) % (1 << 32))
+    return " ".join(parts)
+
+
+def build_long(src: Path, out: Path, minutes: float) -> float:
+    """Write `src` repeated to at least `minutes`; returns the duration in seconds."""
+    lines = gzip.open(src, "rt", errors="replace").read().splitlines()
+    data = [ln.split() for ln in lines]
+    times = [float(p[0]) for p in data if len(p) >= 3 and p[0].replace(".", "", 1).isdigit()]
+    span = max(times) - min(times) + GAP_S
+    copies = int(np.ceil(minutes * 60 / span))
+    with gzip.open(out, "wt", compresslevel=1) as f:
+        for k in range(copies):
+            dt, dticks = k * span, int(round(k * span * 48e6))
+            for ln, p in zip(lines, data):
+                if len(p) < 3 or not p[0].replace(".", "", 1).isdigit():
+                    continue
+                if k and (p[2] not in NUMERIC_OPS or p[2] in ("LH_POSE",)):
+                    continue            # configs, options, logs, disconnects: once
+                f.write((_shift_line(list(p), dt, dticks) if k else ln) + "\n")
+    return copies * span
+
+
+def per_minute(d) -> list[tuple[float, float]]:
+    sol = d.sol
+    t0 = sol.t.min()
+    rows = []
+    for m in range(int((sol.t.max() - t0) // 60) + 1):
+        sel = (sol.t >= t0 + 60 * m) & (sol.t < t0 + 60 * (m + 1))
+        ok = sel & sol.valid
+        rows.append((ok.sum() / max(sel.sum(), 1), float(np.median(sol.rms_rad[ok])) * 1e3 if ok.any() else np.nan))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared/data/lighthouse"))
+    ap.add_argument("--source", default="haagh-tracking.rec.gz")
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--out", default="/tmp/scanmap-long.rec.gz")
+    ap.add_argument("--reuse", action="store_true", help="solve --out as it is (built by an earlier run)")
+    a = ap.parse_args()
+    data = Path(a.data)
+    if not data.is_dir():
+        data = Path("/work/shared/data/lighthouse")
+    src, out = data / a.source, Path(a.out)
+    side = out.with_name(out.name + ".duration")
+    if a.reuse and out.exists() and side.exists():
+        dur = float(side.read_text())
+    else:
+        dur = build_long(src, out, a.minutes)
+        side.write_text(f"{dur}\n")
+    out.with_name(out.name + ".json").write_bytes((data / (a.source + ".json")).read_bytes())
+    print(f"{out}: {dur / 60:.1f} min, {out.stat().st_size / 1e6:.0f} MB gzip", flush=True)
+    last = [0.0]
+
+    def progress(dev, done, total, wall):
+        if wall - last[0] >= 10:
+            last[0] = wall
+            print(f"  {dev}: {done:.0f}/{total:.0f} s, about {wall * (total - done) / max(done, 1e-9):.0f} s left", flush=True)
+
+    w0, c0 = time.perf_counter(), time.process_time()
+    res = solve_file(out, progress=progress)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"read {res.read_s:.1f} s, solve {res.solve_s:.1f} s; total wall {wall:.1f} s (x{dur / wall:.1f} real time), "
+          f"CPU {cpu:.1f} s (x{dur / cpu:.1f}); peak RSS {rss:.0f} MB; {len(res.warnings)} warnings")
+    for d in res.devices:
+        rows = per_minute(d)
+        share = " ".join(f"{v:.0%}" for v, _ in rows)
+        rms = " ".join(f"{r:.2f}" for _, r in rows)
+        print(f"  {d.name}: valid per minute {share}\n  {d.name}: median rms mrad per minute {rms}")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
