@@ -95,12 +95,19 @@ def _rf_capture(d, path, seconds: float, ootx: bool = True):
 
 
 @pytest.fixture(scope="module")
+def wired_t20(lh):
+    """The poses of the wired Tracker from the recording's own angles (`A` lines)."""
+    from devices.lighthouse.offline import solve_file
+    return next(d for d in solve_file(lh / "lh1_test_cal.rec.gz", devices=["T20"]).devices if d.name == "T20").sol
+
+
+@pytest.fixture(scope="module")
 def lh1_rf(lh1_t20, tmp_path_factory):
     """The wired Tracker (T20) of lh1_test_cal.rec.gz, its first 8 s of pulses and IMU as an RF capture."""
     return _rf_capture(lh1_t20, tmp_path_factory.mktemp("rf") / "t20-lh1-rf.pcap.gz", 8.0)
 
 
-def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf):
+def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf, wired_t20):
     from devices.lighthouse.offline import solve_file
     path, n_light, n_wired = lh1_rf
     assert n_light < 0.6 * n_wired                        # the syncs thinned to one sensor per flash
@@ -109,13 +116,12 @@ def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf):
     dev, = rf.devices
     assert "OOTX id" in rf.station_source and "not in the file" not in rf.station_source
     assert dev.stations_seen == [0, 1]
-    wired = next(d for d in solve_file(lh / "lh1_test_cal.rec.gz", devices=["T20"]).devices if d.name == "T20")
     ok = dev.sol.valid
     t = dev.sol.t[ok] - HOST_OFFSET
     assert ok.sum() / len(ok) > 0.9 and t[-1] - t[0] > 7.0
-    w_ok = wired.sol.valid & (wired.sol.t >= t[0]) & (wired.sol.t <= t[-1])
-    j = np.clip(np.searchsorted(wired.sol.t[w_ok], t), 0, w_ok.sum() - 1)
-    dp = np.linalg.norm(dev.sol.T_world_obj[ok, :3, 3] - wired.sol.T_world_obj[w_ok][j, :3, 3], axis=1)
+    w_ok = wired_t20.valid & (wired_t20.t >= t[0]) & (wired_t20.t <= t[-1])
+    j = np.clip(np.searchsorted(wired_t20.t[w_ok], t), 0, w_ok.sum() - 1)
+    dp = np.linalg.norm(dev.sol.T_world_obj[ok, :3, 3] - wired_t20.T_world_obj[w_ok][j, :3, 3], axis=1)
     # the same light: the wired fit's noise (sub-mm on this still tracker) apart
     assert np.median(dp) < 1e-3 and np.percentile(dp, 95) < 3e-3
 
@@ -147,3 +153,28 @@ def test_lh1_without_ootx_ids_puts_the_slots_on_the_stations_that_fit(lh, lh1_t2
     dev, = rf.devices
     assert "no OOTX id decoded: LH1 sync slots on stations 1/0" in rf.station_source
     assert dev.sol.valid.mean() > 0.9 and np.median(dev.sol.rms_rad[dev.sol.valid]) < 1e-3
+
+
+def test_lh1_recording_with_raw_pulses_only_is_solved_like_its_angles(lh, tmp_path, wired_t20):
+    """A recording with `C` lines and no `A` lines (libsurvive without angle output): its pulses give
+    the poses its angles give."""
+    import gzip
+    from devices.lighthouse.offline import solve_file
+    keep = []
+    for ln in gzip.open(lh / "lh1_test_cal.rec.gz", "rt", errors="replace"):
+        p = ln.split()
+        if len(p) >= 3 and p[2] == "A":
+            continue
+        if len(p) >= 3 and p[2] not in ("CONFIG", "LOG") and p[0][:1].isdigit() and float(p[0]) > 6.0:
+            break
+        keep.append(ln)
+    p = tmp_path / "t20-pulses.rec.gz"
+    p.write_bytes(gzip.compress("".join(keep).encode(), compresslevel=1))
+    (tmp_path / "t20-pulses.rec.gz.json").write_bytes((lh / "lh1_test_cal.rec.gz.json").read_bytes())
+    got = solve_file(p, devices=["T20"]).devices[0].sol
+    ref = wired_t20
+    assert got.valid.mean() > 0.9
+    ok = got.valid & (got.t > got.t[0] + 0.5)
+    j = np.clip(np.searchsorted(ref.t, got.t[ok]), 0, len(ref.t) - 1)
+    dp = np.linalg.norm(got.T_world_obj[ok, :3, 3] - ref.T_world_obj[j, :3, 3], axis=1)
+    assert np.median(dp) < 1e-3

@@ -226,7 +226,7 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
     res.stations = stations
     jobs = []
     for name, d in sorted(rec.devices.items()):
-        if d.config is None or not (d.count("B") or d.count("A")):
+        if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
             continue
         serial = str(d.config.get("device_serial_number", "") or "")
         if not _wanted(name, serial, devices):
@@ -326,12 +326,7 @@ def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: So
                             "FILE.json (libsurvive's config of this setup); skipped")
         return None
     ts = light[:, 3].astype(np.int64)
-    step = np.diff(ts)
-    step = np.where(step < -(1 << 31), step + (1 << 32), step)      # wired timestamps wrap at 32 bits
-    ts = ts[0] + np.r_[0, np.cumsum(step)]
-    order = np.argsort(ts, kind="stable")
-    light, ts = light[order], ts[order]
-    t_host = device_to_host_time(ts, light[:, 0])
+    t_host = device_to_host_time(ts, light[:, 0])      # unwraps 32-bit ticks; pulses a little out of order are fine
     meas, ids = measurements_from_pulses(t_host, light[:, 1], ts, light[:, 2], obj, calib)
     known = {b.id for b in calib}
     if ids:

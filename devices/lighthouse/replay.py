@@ -70,8 +70,9 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
                     others = ids
                     break
         C = d.table("C")
-        m5, _ = measurements_from_pulses(C["t"], C["sensor"], C["timecode"], C["length"],
-                                         object_from_config(device, d.config), stations, others)
+        from .imu import device_to_host_time
+        m5, _ = measurements_from_pulses(device_to_host_time(C["timecode"], C["t"]), C["sensor"], C["timecode"],
+                                         C["length"], object_from_config(device, d.config), stations, others)
         return m5
     if len(A["t"]):
         by_idx = {b.index: i for i, b in enumerate(stations)}
@@ -86,17 +87,23 @@ def measurements_from_pulses(t_host: np.ndarray, sensor_raw: np.ndarray, timesta
                              slot_ids: dict[int, int] | None = None):
     """(t, lh, sensor, axis, angle) from raw LH1 pulses (rec `C` lines or USB 0x25/0x21 reports).
 
-    Sync slots are matched to stations by the OOTX ids decoded from the pulses themselves, else by
-    `slot_ids` (e.g. decoded from another device of the same recording), else slot k -> station k.
-    Returns the five arrays and the slot -> id mapping used.
+    `timestamp`: rise ticks, 32-bit wrapping or unwrapped; the pulses are put in the device clock's order
+    (USB and RF deliver them a little out of it). Sync slots are matched to stations by the OOTX ids
+    decoded from the pulses themselves, else by `slot_ids` (e.g. decoded from another device of the
+    same recording), else slot k -> station k. Returns the five arrays and the slot -> id mapping used.
     """
     from .lh1 import PulseProcessor
     pp = PulseProcessor()
-    sens = obj.map_raw_sensors(np.asarray(sensor_raw, int))
     ts = np.asarray(timestamp, np.int64)
-    ln = np.asarray(length, np.int64)
+    if len(ts):
+        step = np.diff(ts)
+        ts = ts[0] + np.r_[0, np.cumsum(np.where(step < -(1 << 31), step + (1 << 32), step))]
+    order = np.argsort(ts, kind="stable")
+    ts = ts[order]
+    sens = obj.map_raw_sensors(np.asarray(sensor_raw, int)[order])
+    ln = np.asarray(length, np.int64)[order]
     t_of = {}
-    for th, s, a, b in zip(np.asarray(t_host, float), sens, ts, ln):
+    for th, s, a, b in zip(np.asarray(t_host, float)[order], sens, ts, ln):
         pp.push(int(s), int(a), int(b))
         t_of[int(a)] = th
     ids = pp.slot_ids() or dict(slot_ids or {})
