@@ -43,10 +43,15 @@ def test_encoded_blocks_round_trip():
 
 def test_garbage_blocks_never_raise():
     rng = random.Random(8)
-    for _ in range(3000):
+    st = DeviceStream(product_id=0x2101, name="WM0")
+    st.handle_host_write(0x03FF, RAW0)
+    for k in range(3000):
         blk = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 27)))
         pulses, problem = decode_lh1_light(blk, rng.randrange(1 << 34))
         assert problem or all(0 <= s < 32 and 0 <= n < 65536 for s, _, n in pulses)
+        flags = rng.choice((0x10, 0x90, 0x80, 0xD0, rng.randrange(256)))
+        st.handle_interrupt(k * 1e-3, 0x81, bytes([rng.choice((0x23, 0x24))]) + subpacket(rng.randrange(1 << 32), bytes([flags]) + blk[:25]))
+    assert st.errors == [] and len(st.light_lh1) > 0
 
 
 def test_stream_decodes_raw_mode_0_light_after_an_imu_time():
