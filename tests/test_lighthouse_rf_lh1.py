@@ -79,9 +79,10 @@ def _unwrap(tc):
     return int(tc[0]) + np.r_[0, np.cumsum(np.where(step < -(1 << 31), step + (1 << 32), step))]
 
 
-def _rf_capture(d, path, seconds: float, ootx: bool = True):
+def _rf_capture(d, path, seconds: float, ootx: bool = True, stretch: int = 0):
     """The first `seconds` of the recording's wired Tracker (pulses, IMU) as an RF capture; without
-    `ootx` every sync's data bit is cleared (no base-station id can be decoded)."""
+    `ootx` every sync's data bit is cleared (no base-station id can be decoded); sync pulses `stretch`
+    ticks longer."""
     C, i = d.table("C"), d.table("i")
     t_end = C["t"][0] + seconds
     m, mi = C["t"] < t_end, i["t"] < t_end
@@ -89,6 +90,7 @@ def _rf_capture(d, path, seconds: float, ootx: bool = True):
                                       C["length"][m].astype(np.int64), late_lit=ootx)
     if not ootx:
         length = np.where((length >= 2750) & ((length - 2750) // 500 & 2 > 0), length - 1000, length)
+    length = np.where(length >= 2750, length + stretch, length)
     # host clock = the recording's (its lines lag the device clock by a few ms) + HOST_OFFSET
     t0 = float(np.min(C["t"][m] - _unwrap(C["timecode"][m]) / 48e6))
     # the wired tracker's IMU timecodes run ~1.3 s behind its light's; over RF both are one clock
@@ -151,9 +153,11 @@ def test_raw_mode_0_startup_is_dropped_when_the_host_switches_to_lighthouse_2():
 
 def test_lh1_without_ootx_ids_puts_the_slots_on_the_stations_that_fit(lh, lh1_t20, tmp_path):
     """In this setup slot 0 (the station flashing first) is the file's lighthouse1: slot k -> station k
-    would pair every sweep with the wrong station."""
+    would pair every sweep with the wrong station. The syncs also read 185 ticks longer (the Tracker's
+    are ~50 over nominal already): with the code bins fixed at nominal lengths, the flashes over 250
+    ticks long read as the next code (the other sweep axis) and the share solved falls to 90 %."""
     from devices.lighthouse.offline import solve_file
-    path, _, _ = _rf_capture(lh1_t20, tmp_path / "no-ootx.pcap.gz", 4.0, ootx=False)
+    path, _, _ = _rf_capture(lh1_t20, tmp_path / "no-ootx.pcap.gz", 4.0, ootx=False, stretch=185)
     rf = solve_file(path, calibration=lh / "lh1_test_cal.rec.gz.json")
     dev, = rf.devices
     assert "no OOTX id decoded: LH1 sync slots on stations 1/0" in rf.station_source

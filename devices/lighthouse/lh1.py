@@ -54,6 +54,24 @@ FLASH_END_TICKS = 300            # the pulses of one sync flash end within ~80 t
 SLAVE_GAP = (15000, 25000)       # ticks from the first station's sync to the second's
 
 
+def length_offset(rise: np.ndarray, length: np.ndarray) -> float:
+    """How much longer than nominal (3000 + 500 code ticks) a device's sync flashes are: the median
+    deviation of the flashes' lengths (first rise to last fall of the pulses of one flash, as
+    `PulseProcessor` measures them) from the nearest nominal length; 0 with fewer than 20 flashes.
+    Wired trackers run ~+50..100 ticks, the RF dongle ~+80 (libsurvive's observation). Subtracted
+    before `sync_code`, it centres the codes' 500-tick bins on the device's own lengths."""
+    rise, length = np.asarray(rise, np.int64), np.asarray(length, np.int64)
+    s = (length >= SYNC_MIN_LENGTH) & (length < 6750)
+    o = np.argsort(rise[s], kind="stable")
+    r, e = rise[s][o], (rise + length)[s][o]
+    if len(r) < 20:
+        return 0.0
+    first = np.r_[True, np.diff(r) > SYNC_CLUSTER_TICKS]
+    start = r[first]
+    end = np.maximum.reduceat(e, np.flatnonzero(first))
+    return float(np.median((end - start - 3000 + 250) % 500 - 250))
+
+
 def sync_code(length_ticks) -> tuple[int, int, int]:
     """(skip, data, axis) of one sync pulse length (nominal 3000 + axis*500 + data*1000 + skip*2000).
 
@@ -73,8 +91,9 @@ class PulseProcessor:
     feed an OOTX decoder so slots can be matched to base stations by their ids.
     """
 
-    def __init__(self):
+    def __init__(self, length_offset: float = 0.0):
         from .ootx import OotxDecoder
+        self.length_offset = length_offset          # see `length_offset`
         self.ootx = {0: OotxDecoder(), 1: OotxDecoder()}
         self._cluster: list[tuple[int, int]] = []      # (timestamp, length)
         self._last_sync_start: int | None = None
@@ -101,7 +120,7 @@ class PulseProcessor:
                 slot = 1
         if slot == 0:
             self._last_sync_start = start
-        skip, data, axis = sync_code(length)
+        skip, data, axis = sync_code(length - self.length_offset)
         self.ootx[slot].push(data)
         if slot == 0:
             self._sweeper = None

@@ -92,8 +92,7 @@ def measurements_from_pulses(t_host: np.ndarray, sensor_raw: np.ndarray, timesta
     decoded from the pulses themselves, else by `slot_ids` (e.g. decoded from another device of the
     same recording), else slot k -> station k. Returns the five arrays and the slot -> id mapping used.
     """
-    from .lh1 import PulseProcessor
-    pp = PulseProcessor()
+    from .lh1 import PulseProcessor, length_offset
     ts = np.asarray(timestamp, np.int64)
     if len(ts):
         step = np.diff(ts)
@@ -102,6 +101,7 @@ def measurements_from_pulses(t_host: np.ndarray, sensor_raw: np.ndarray, timesta
     ts = ts[order]
     sens = obj.map_raw_sensors(np.asarray(sensor_raw, int)[order])
     ln = np.asarray(length, np.int64)[order]
+    pp = PulseProcessor(length_offset(ts, ln))
     t_of = {}
     for th, s, a, b in zip(np.asarray(t_host, float)[order], sens, ts, ln):
         pp.push(int(s), int(a), int(b))
