@@ -93,9 +93,10 @@ def _rf_capture(d, path, seconds: float, ootx: bool = True, stretch: int = 0):
     length = np.where(length >= 2750, length + stretch, length)
     # host clock = the recording's (its lines lag the device clock by a few ms) + HOST_OFFSET
     t0 = float(np.min(C["t"][m] - _unwrap(C["timecode"][m]) / 48e6))
-    # the wired tracker's IMU timecodes run ~1.3 s behind its light's; over RF both are one clock
-    tc_imu = _unwrap(i["timecode"][mi])
-    tc_imu += int(round((np.min(i["t"][mi] - tc_imu / 48e6) - t0) * 48e6))
+    # the wired tracker's IMU timecodes run behind its light's and step at the start; over RF both are one
+    # clock: each IMU stretch is put on the light's through the host clock
+    from devices.lighthouse.imu import device_to_host_time
+    tc_imu = np.round((device_to_host_time(i["timecode"][mi], i["t"][mi]) - t0) * 48e6).astype(np.int64)
     imu = np.column_stack([tc_imu] + [i[k][mi] for k in ("ax", "ay", "az", "gx", "gy", "gz")])
     write_rf_capture(path, d.config, (sensor, rise, length), imu, t0 + HOST_OFFSET, seed=3)
     return path, len(sensor), int(m.sum())
@@ -123,6 +124,8 @@ def test_lh1_rf_capture_is_solved_like_the_wired_recording(lh, lh1_rf, wired_t20
     dev, = rf.devices
     assert "OOTX id" in rf.station_source and "not in the file" not in rf.station_source
     assert dev.stations_seen == [0, 1]
+    # the RF IMU samples carry the device clock the light is on: both fusions run
+    assert dev.smoothed is not None and not dev.smoothed.refused and dev.accel is not None and not dev.accel.refused
     ok = dev.sol.valid
     t = dev.sol.t[ok] - HOST_OFFSET
     assert ok.sum() / len(ok) > 0.9 and t[-1] - t[0] > 7.0
