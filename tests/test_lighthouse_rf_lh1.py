@@ -190,3 +190,25 @@ def test_lh1_recording_with_raw_pulses_only_is_solved_like_its_angles(lh, tmp_pa
     j = np.clip(np.searchsorted(ref.t, got.t[ok]), 0, len(ref.t) - 1)
     dp = np.linalg.norm(got.T_world_obj[ok, :3, 3] - ref.T_world_obj[j, :3, 3], axis=1)
     assert np.median(dp) < 1e-3
+
+
+@pytest.mark.parametrize("name", ["tracker-gen2-buttons.pcap.gz", "lh1-rf"])
+def test_a_capture_started_after_the_mode_switch_is_read_in_the_layout_its_light_has(lh, lh1_rf, name):
+    """No protocol switch in the capture (usbmon started mid-stream): the light blocks decide LH2 (raw mode
+    1, the real RF capture) or LH1 (raw mode 0, the simulated one), and everything from the first packet on
+    is decoded as the capture with its switch decodes it."""
+    from lighthouse_fakes import captured_reports
+    from devices.lighthouse.pcap import replay_pcap
+    path = lh1_rf[0] if name == "lh1-rf" else lh / name
+    _, reports = captured_reports(path)
+    ref = next(d for d in replay_pcap(path).devices.values() if d.rf_packets)
+    st = DeviceStream(product_id=0x2101, name="WM0")
+    skip = len(reports[0x81]) // 3
+    for k, r in enumerate(reports[0x81][skip:]):
+        st.handle_interrupt(k * 2e-3, 0x81, r)
+    assert st.rf_mode == ref.rf_mode
+    if st.rf_mode == "raw1":
+        assert [e[1:] for e in st.lh2_sweep] == [e[1:] for e in ref.lh2_sweep[-len(st.lh2_sweep):]]
+    else:
+        assert [e[1:] for e in st.light_lh1] == [e[1:] for e in ref.light_lh1[-len(st.light_lh1):]]
+    assert 0.5 * len(ref.imu) < len(st.imu) < len(ref.imu)

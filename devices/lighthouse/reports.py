@@ -31,6 +31,7 @@ REPORT_LIGHT_LH2 = 0x28
 REPORT_IMU_SCALES = 0x01
 REPORT_CONFIG_LEN = 0x10
 REPORT_CONFIG_DATA = 0x11
+RF_GUESS_BLOCKS = 64                           # light blocks tried before an RF capture's unknown layout is decided
 MAX_CONFIG_BYTES = 1 << 20                     # a device config is ~10 KB of JSON; more is a zlib bomb
 
 ACC_LSB_G = 2.0 / 8192.0                       # 8 g full scale (acc range mode 2, as trackers and controllers report); the README's figure
@@ -215,6 +216,8 @@ class DeviceStream:
         self._wm_ref: int | None = None
         self._rf_ignore = 0
         self._raw0_marks: tuple[int, int] | None = None     # (imu, light_lh1) rows before raw mode 0 began
+        self._rf_held: list = []                             # payloads before the layout is known
+        self._rf_votes = [0, 0, 0]                           # light blocks read cleanly as LH2, as LH1; tried
 
     def _count(self, key):
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -289,7 +292,7 @@ class DeviceStream:
             self._count(("watchman", "skipped after mode switch"))
             return
         if self.rf_mode is None:
-            self._count(("watchman", "no mode switch seen"))
+            self._guess_rf_mode(t, time16, payload)
             return
         w = decode_payload(time16, payload)
         if w.problem:
@@ -317,6 +320,32 @@ class DeviceStream:
                 self._watchman_lh1(t, w.light)
             else:
                 self._watchman_lh2(t, w.light)
+
+    def _guess_rf_mode(self, t: float, time16: int, payload: bytes) -> None:
+        """A capture that starts after the host's mode switch: the light blocks tell the layout. Payloads
+        are held until RF_GUESS_BLOCKS light blocks have been tried both ways; the layout that reads
+        cleanly (LH2: channel byte first, words to the last byte; LH1: pulses that pair) at least
+        three times as often as the other is taken, and the held payloads are decoded with it."""
+        from .watchman import decode_lh1_light, decode_payload
+        self._rf_held.append((t, time16, payload))
+        w = decode_payload(time16, payload)
+        if w.light:
+            events, left = decode_lh2_words(w.light, strict_channel=True)
+            self._rf_votes[0] += not left and bool(events) and all(e.channel >= 0 for e in events)
+            self._rf_votes[1] += not decode_lh1_light(w.light, 0)[1]
+            self._rf_votes[2] += 1
+        lh2, lh1, n = self._rf_votes
+        if n < RF_GUESS_BLOCKS and len(self._rf_held) < 50 * RF_GUESS_BLOCKS:
+            return
+        held, self._rf_held, self._rf_votes = self._rf_held, [], [0, 0, 0]
+        mode = "raw1" if lh2 >= 3 * max(lh1, 1) else "raw0" if lh1 >= 3 * max(lh2, 1) else None
+        if mode is None:
+            self._count(("watchman", "no mode switch seen, layout undecided"))
+            return
+        self.rf_mode = mode
+        self._count(("rf mode", f"{mode} (from the light blocks: no switch seen)"))
+        for args in held:
+            self._watchman(*args)
 
     def _watchman_lh1(self, t: float, light: bytes) -> None:
         from .watchman import decode_lh1_light
