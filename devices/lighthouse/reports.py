@@ -277,14 +277,14 @@ class DeviceStream:
                 self._raw0_marks = (len(self.imu), len(self.light_lh1))
             self.rf_mode = mode
             self._rf_ignore = 10
+            self._rf_held, self._rf_votes = [], [0, 0, 0]     # held while the layout was unknown: of either
             self._count(("rf mode", self.rf_mode))
 
     def _watchman(self, t: float, time16: int, payload: bytes) -> None:
         """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, light.
 
         The light is LH2 words in raw mode 1/2 and LH1 pulses (`watchman.decode_lh1_light`) in raw
-        mode 0; before any mode switch is seen the layout is unknown and payloads are only framed
-        into `rf_packets`.
+        mode 0; with no mode switch seen the layout is inferred from the light (`_guess_rf_mode`).
         """
         from .watchman import decode_payload
         if self._rf_ignore > 0:
