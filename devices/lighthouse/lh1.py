@@ -49,8 +49,27 @@ def sweep_angle(ticks_since_sync: np.ndarray) -> np.ndarray:
 
 
 SYNC_MIN_LENGTH = 2750           # ticks: shorter pulses are sweeps (libsurvive's threshold)
-SYNC_CLUSTER_TICKS = 1500        # sensors see one sync flash within this window
+SYNC_CLUSTER_TICKS = 3000        # sensors see one sync flash within this window (a Tracker's rise up to 2400 apart)
+FLASH_END_TICKS = 300            # the pulses of one sync flash end within ~80 ticks of each other
 SLAVE_GAP = (15000, 25000)       # ticks from the first station's sync to the second's
+
+
+def length_offset(rise: np.ndarray, length: np.ndarray) -> float:
+    """How much longer than nominal (3000 + 500 code ticks) a device's sync flashes are: the median
+    deviation of the flashes' lengths (first rise to last fall of the pulses of one flash, as
+    `PulseProcessor` measures them) from the nearest nominal length; 0 with fewer than 20 flashes.
+    Wired trackers run ~+50..100 ticks, the RF dongle ~+80 (libsurvive's observation). Subtracted
+    before `sync_code`, it centres the codes' 500-tick bins on the device's own lengths."""
+    rise, length = np.asarray(rise, np.int64), np.asarray(length, np.int64)
+    s = (length >= SYNC_MIN_LENGTH) & (length < 6750)
+    o = np.argsort(rise[s], kind="stable")
+    r, e = rise[s][o], (rise + length)[s][o]
+    if len(r) < 20:
+        return 0.0
+    first = np.r_[True, np.diff(r) > SYNC_CLUSTER_TICKS]
+    start = r[first]
+    end = np.maximum.reduceat(e, np.flatnonzero(first))
+    return float(np.median((end - start - 3000 + 250) % 500 - 250))
 
 
 def sync_code(length_ticks) -> tuple[int, int, int]:
@@ -72,21 +91,24 @@ class PulseProcessor:
     feed an OOTX decoder so slots can be matched to base stations by their ids.
     """
 
-    def __init__(self):
+    def __init__(self, length_offset: float = 0.0):
         from .ootx import OotxDecoder
+        self.length_offset = length_offset          # see `length_offset`
         self.ootx = {0: OotxDecoder(), 1: OotxDecoder()}
         self._cluster: list[tuple[int, int]] = []      # (timestamp, length)
         self._last_sync_start: int | None = None
         self._sweeper: tuple[int, int, int] | None = None   # (slot, axis, start)
         self.out: list[tuple[int, int, int, float, int]] = []  # (slot, sensor, axis, angle, timecode)
         self.syncs = 0
+        self._flash_end: int | None = None
 
     def _close_cluster(self) -> None:
         if not self._cluster:
             return
         # a sensor lit late sees a shortened pulse; the flash ends at the same time for all
         start = min(ts for ts, _ in self._cluster)
-        length = max(ts + ln for ts, ln in self._cluster) - start
+        self._flash_end = max(ts + ln for ts, ln in self._cluster)
+        length = self._flash_end - start
         self._cluster = []
         self.syncs += 1
         # slot by phase in the 400000-tick cycle of the last first-slot sync, so that a missed
@@ -98,7 +120,7 @@ class PulseProcessor:
                 slot = 1
         if slot == 0:
             self._last_sync_start = start
-        skip, data, axis = sync_code(length)
+        skip, data, axis = sync_code(length - self.length_offset)
         self.ootx[slot].push(data)
         if slot == 0:
             self._sweeper = None
@@ -112,6 +134,8 @@ class PulseProcessor:
             self._cluster.append((timestamp, length))
             return
         self._close_cluster()
+        if self._flash_end is not None and abs(timestamp + length - self._flash_end) < FLASH_END_TICKS:
+            return       # a sensor lit late by the flash: shorter than a sync, ends with it; not a sweep hit
         if self._sweeper is None:
             return
         slot, axis, start = self._sweeper

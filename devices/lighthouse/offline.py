@@ -226,7 +226,7 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
     res.stations = stations
     jobs = []
     for name, d in sorted(rec.devices.items()):
-        if d.config is None or not (d.count("B") or d.count("A")):
+        if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
             continue
         serial = str(d.config.get("device_serial_number", "") or "")
         if not _wanted(name, serial, devices):
@@ -235,15 +235,16 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         meas = measurements_from_recording(rec, name, stations)
         if not _has_angles(name, meas, stations, sorted(set(d.table("B")["channel"].astype(int))), res):
             continue
-        jobs.append((name, serial, obj, meas, d))
+        # what the fusion needs, taken out so the recording's tables (raw sweeps too) are freed before solving
+        jobs.append((name, serial, obj, meas, _span(meas[0], d.table("i")["t"]), _reference(d),
+                     _rec_imu(d, frame), _rec_acc(d, frame)))
+    rec = d = None
     # the devices' cycles are solved side by side: their warm starts share the LM batches
-    solvers = [(CycleSolver(obj, stations, short_recording_cfg(cfg_for(stations), meas[0])), meas)
-               for _, _, obj, meas, _ in jobs]
+    solvers = [(CycleSolver(job[2], stations, short_recording_cfg(cfg_for(stations), job[3][0])), job[3]) for job in jobs]
     prog = (lambda k, a, b, w: progress(jobs[k][0], a, b, w)) if progress else None
-    for (name, serial, obj, meas, d), sol in zip(jobs, solve_devices(solvers, prog)):
-        _add_device(res, DeviceSolve(name, serial, obj, sol, _span(meas[0], d.table("i")["t"]),
-                                     sorted(int(k) for k in np.unique(meas[1])), _reference(d)),
-                    _rec_imu(d, frame), smooth, _rec_acc(d, frame))
+    for (name, serial, obj, meas, span, ref, imu, acc), sol in zip(jobs, solve_devices(solvers, prog)):
+        _add_device(res, DeviceSolve(name, serial, obj, sol, span, sorted(int(k) for k in np.unique(meas[1])), ref),
+                    imu, smooth, acc)
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
@@ -263,11 +264,11 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
         bare = d.config is not None and not d.lh2_sweep and len(d.light_lh1) > 0
         if d.config is None or not (d.lh2_sweep or bare):
             res.warnings.append(f"{d.name}: no device config or no light data in the capture; skipped "
-                                "(RF-dongle payloads outside raw mode 1 are not solved from captures)")
+                                "(RF-dongle payloads are decoded from the capture's mode switch on)")
             continue
         obj = object_from_config(d.name, d.config, frame)
         if bare:
-            got = _bare_pulses(d, obj, cfg_for([BaseStation(0, 0)]), calib, res)
+            got = _bare_pulses(d, obj, cfg_for, calib, res)
             if got is None:
                 continue
             meas, stations = got
@@ -289,15 +290,15 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
                                      sorted(int(k) for k in np.unique(meas[1]))), imu, smooth, _stream_acc(d, frame))
 
 
-def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSolve):
-    """(measurements, [station]) of a device that reports bare light pulses (report 0x21/0x25), or None
-    with a warning: LH2 sweeps recovered without sync (`unsynced`); LH1 (sync pulses) is not solved here."""
+def _bare_pulses(d, obj: TrackedObject, cfg_for, calib, res: SourceSolve):
+    """(measurements, stations) of a device that reports bare light pulses (report 0x21/0x25, RF raw mode 0),
+    or None with a warning: LH1 through its sync pulses (`_lh1_pulses`), else LH2 sweeps recovered without
+    sync (`unsynced`)."""
     from .unsynced import measurements_from_bare_pulses
     light = np.asarray(d.light_lh1, float).reshape(-1, 4)
-    if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks) flash every sensor
-        res.warnings.append(f"{d.name}: LH1 light pulses (with syncs): not solved from captures; skipped")
-        return None
-    got = measurements_from_bare_pulses(light, obj, cfg)
+    if np.mean(light[:, 2] >= 2750) > 0.05:     # LH1 sync pulses (3000-6500 ticks): 1 or 2 flashes per sweep
+        return _lh1_pulses(d.name, light, obj, calib, res, cfg_for(calib) if calib else None)
+    got = measurements_from_bare_pulses(light, obj, cfg_for([BaseStation(0, 0)]))
     if got is None:
         res.warnings.append(f"{d.name}: {len(light)} light pulses without sync that do not repeat like an LH2 "
                             "rotor: nothing to solve; skipped")
@@ -309,6 +310,51 @@ def _bare_pulses(d, obj: TrackedObject, cfg: SolverConfig, calib, res: SourceSol
         note += "; the calibration file's station poses are not used (the sweep phase is unknown)"
     res.warnings.append(note)
     return meas, [station]
+
+
+def _lh1_pulses(name: str, light: np.ndarray, obj: TrackedObject, calib, res: SourceSolve, cfg: SolverConfig):
+    """(measurements, stations) of LH1 pulses with syncs (wired 0x21/0x25 reports, RF raw mode 0), or None
+    with a warning. `light` (n,4): host time, raw sensor, length, rise ticks (32-bit wrapping or unwrapped).
+
+    Sweep angles from the syncs (`replay.measurements_from_pulses`), sync slots matched to the calibration
+    file's stations by the OOTX ids in the syncs; each hit is put on the host clock through the device's.
+    """
+    from .imu import device_to_host_time
+    from .replay import measurements_from_pulses
+    if calib is None:
+        res.warnings.append(f"{name}: LH1 light pulses need the base stations' poses: give --calibration "
+                            "FILE.json (libsurvive's config of this setup); skipped")
+        return None
+    ts = light[:, 3].astype(np.int64)
+    t_host = device_to_host_time(ts, light[:, 0])      # unwraps 32-bit ticks; pulses a little out of order are fine
+    meas, ids = measurements_from_pulses(t_host, light[:, 1], ts, light[:, 2], obj, calib)
+    known = {b.id for b in calib}
+    if ids:
+        res.station_source = "calibration file; LH1 stations by OOTX id " + ", ".join(
+            f"slot {k}: {i}{'' if i in known else ' (not in the file)'}" for k, i in sorted(ids.items()))
+        return meas, calib
+    meas, how = _lh1_slot_order(meas, obj, calib, cfg)
+    res.station_source = f"calibration file; no OOTX id decoded: {how}"
+    res.warnings.append(f"{name}: {res.station_source}")
+    return meas, calib
+
+
+def _lh1_slot_order(meas, obj: TrackedObject, calib: list[BaseStation], cfg: SolverConfig, probe_s: float = 3.0):
+    """Measurements with LH1 sync slots 0/1 on the stations 0/1 or swapped, whichever fits the light
+    better over the first `probe_s` seconds (which station flashes first is not in the file; without an
+    OOTX frame, e.g. in a short capture, only the residuals tell). Returns (measurements, description)."""
+    if len(calib) < 2 or not len(meas[0]) or not np.isin(meas[1], (0, 1)).all():
+        return meas, "LH1 sync slot k taken as station k"
+    swapped = (meas[0], np.where(meas[1] == 0, 1, np.where(meas[1] == 1, 0, meas[1]))) + tuple(meas[2:])
+    probe = meas[0] < meas[0].min() + probe_s
+    score = []
+    for m in (meas, swapped):
+        sol = solve_measurements(obj, calib, *(a[probe] for a in m), cfg)
+        rms = sol.rms_rad[sol.valid]
+        score.append((sol.valid.mean(), -np.median(rms) if len(rms) else -np.inf))
+    k = int(score[1] > score[0])
+    return (meas, swapped)[k], (f"LH1 sync slots on stations {'1/0' if k else '0/1'} (the better fit: valid "
+                                f"{score[k][0]:.0%} of the first {probe_s:g} s against {score[1 - k][0]:.0%})")
 
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,

@@ -31,6 +31,7 @@ REPORT_LIGHT_LH2 = 0x28
 REPORT_IMU_SCALES = 0x01
 REPORT_CONFIG_LEN = 0x10
 REPORT_CONFIG_DATA = 0x11
+RF_GUESS_BLOCKS = 64                           # light blocks tried before an RF capture's unknown layout is decided
 MAX_CONFIG_BYTES = 1 << 20                     # a device config is ~10 KB of JSON; more is a zlib bomb
 
 ACC_LSB_G = 2.0 / 8192.0                       # 8 g full scale (acc range mode 2, as trackers and controllers report); the README's figure
@@ -214,6 +215,9 @@ class DeviceStream:
         self._t32 = TimeUnwrapper(32)
         self._wm_ref: int | None = None
         self._rf_ignore = 0
+        self._raw0_marks: tuple[int, int] | None = None     # (imu, light_lh1) rows before raw mode 0 began
+        self._rf_held: list = []                             # payloads before the layout is known
+        self._rf_votes = [0, 0, 0]                           # light blocks read cleanly as LH2, as LH1; tried
 
     def _count(self, key):
         self.counts[key] = self.counts.get(key, 0) + 1
@@ -260,23 +264,35 @@ class DeviceStream:
         packets after a switch are of either layout and are skipped (10, as libsurvive does).
         """
         if wvalue == 0x03FF and len(data) >= 8 and data[1] == 0x87 and data[2] >= 6:
-            self.rf_mode = "raw0" if data[4] == 0 else "raw2" if data[7] == 1 else "raw1"
+            mode = "raw0" if data[4] == 0 else "raw2" if data[7] == 1 else "raw1"
+            if self.rf_mode == "raw0" and mode != "raw0" and self._raw0_marks is not None:
+                # raw mode 0 was the startup before the host found Lighthouse 2 (libsurvive resets its
+                # state there too): its samples are dropped so the device's span starts with raw mode 1
+                n_imu, n_light = self._raw0_marks
+                self._count(("watchman", "raw mode 0 startup dropped"))
+                del self.imu[n_imu:], self.light_lh1[n_light:]
+            if mode != "raw0":
+                self._raw0_marks = None
+            elif self.rf_mode != "raw0" or self._raw0_marks is None:
+                self._raw0_marks = (len(self.imu), len(self.light_lh1))
+            self.rf_mode = mode
             self._rf_ignore = 10
+            self._rf_held, self._rf_votes = [], [0, 0, 0]     # held while the layout was unknown: of either
             self._count(("rf mode", self.rf_mode))
 
     def _watchman(self, t: float, time16: int, payload: bytes) -> None:
-        """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, LH2 light words.
+        """One RF-dongle packet payload (watchman v2): IMU sample, battery, buttons, light.
 
-        Decoded only once the dongle is known to be in raw mode 1/2 (the v2 layout with LH2 words);
-        before (raw mode 0, or no switch seen) payloads are only framed into `rf_packets`.
+        The light is LH2 words in raw mode 1/2 and LH1 pulses (`watchman.decode_lh1_light`) in raw
+        mode 0; with no mode switch seen the layout is inferred from the light (`_guess_rf_mode`).
         """
-        from .watchman import decode_payload, fix_time24
+        from .watchman import decode_payload
         if self._rf_ignore > 0:
             self._rf_ignore -= 1
             self._count(("watchman", "skipped after mode switch"))
             return
-        if self.rf_mode not in ("raw1", "raw2"):
-            self._count(("watchman", "not in raw mode 1"))
+        if self.rf_mode is None:
+            self._guess_rf_mode(t, time16, payload)
             return
         w = decode_payload(time16, payload)
         if w.problem:
@@ -300,16 +316,57 @@ class DeviceStream:
         if w.light:
             if self._wm_ref is None:
                 self._count(("watchman", "light before any IMU time"))
-                return
+            elif self.rf_mode == "raw0":
+                self._watchman_lh1(t, w.light)
+            else:
+                self._watchman_lh2(t, w.light)
+
+    def _guess_rf_mode(self, t: float, time16: int, payload: bytes) -> None:
+        """A capture that starts after the host's mode switch: the light blocks tell the layout. Payloads
+        are held until RF_GUESS_BLOCKS light blocks have been tried both ways; the layout that reads
+        cleanly (LH2: channel byte first, words to the last byte; LH1: pulses that pair) at least
+        three times as often as the other is taken, and the held payloads are decoded with it."""
+        from .watchman import decode_lh1_light, decode_payload
+        self._rf_held.append((t, time16, payload))
+        w = decode_payload(time16, payload)
+        if w.light:
             events, left = decode_lh2_words(w.light, strict_channel=True)
-            if left:
-                self._count(("watchman", "light bytes left"))
-            for e in events:
-                if e.channel < 0:
-                    # libsurvive drops these too; RF packets start a new word stream without a channel
-                    self._count(("watchman", "word before any channel byte"))
-                    continue
-                self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
+            self._rf_votes[0] += not left and bool(events) and all(e.channel >= 0 for e in events)
+            self._rf_votes[1] += not decode_lh1_light(w.light, 0)[1]
+            self._rf_votes[2] += 1
+        lh2, lh1, n = self._rf_votes
+        if n < RF_GUESS_BLOCKS and len(self._rf_held) < 50 * RF_GUESS_BLOCKS:
+            return
+        held, self._rf_held, self._rf_votes = self._rf_held, [], [0, 0, 0]
+        mode = "raw1" if lh2 >= 3 * max(lh1, 1) else "raw0" if lh1 >= 3 * max(lh2, 1) else None
+        if mode is None:
+            self._count(("watchman", "no mode switch seen, layout undecided"))
+            return
+        self.rf_mode = mode
+        self._count(("rf mode", f"{mode} (from the light blocks: no switch seen)"))
+        for args in held:
+            self._watchman(*args)
+
+    def _watchman_lh1(self, t: float, light: bytes) -> None:
+        from .watchman import decode_lh1_light
+        pulses, problem = decode_lh1_light(light, self._wm_ref)
+        if problem:
+            self._count(("watchman", problem))
+        for sensor, rise, length in pulses:
+            if length:
+                self.light_lh1.append((t, sensor, length, rise))
+
+    def _watchman_lh2(self, t: float, light: bytes) -> None:
+        from .watchman import fix_time24
+        events, left = decode_lh2_words(light, strict_channel=True)
+        if left:
+            self._count(("watchman", "light bytes left"))
+        for e in events:
+            if e.channel < 0:
+                # libsurvive drops these too; RF packets start a new word stream without a channel
+                self._count(("watchman", "word before any channel byte"))
+                continue
+            self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
 
     def _lh2(self, t: float, e: Lh2Event, ticks: int | None = None) -> None:
         if e.channel < 0:
