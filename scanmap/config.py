@@ -139,6 +139,10 @@ class StitchConfig:
     max_rate_hz: NonNeg = 0.0
     # SIFT on the feature image resized by this (1 = full size); keypoints in full-size pixels
     feature_scale: Annotated[float, Field(gt=0, le=1)] = 1.0
+    # a posed frame is stitched only where at least this share of its view is new against the last
+    # stitched frame (predicted from the tracker at the scene depth; 0 = every frame): a panorama needs
+    # each view once, and SIFT and the matching cost go with the frames
+    min_new_view: Share = 0.0
 # -- end stitch --
 
 

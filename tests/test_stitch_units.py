@@ -268,3 +268,23 @@ def test_a_frame_warped_into_its_canvas_box_misses_nothing():
             part = cv2.warpPerspective(ones, np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ H, (x1 - x0, y1 - y0),
                                        flags=cv2.INTER_LINEAR)
             assert np.array_equal(part, full[y0:y1, x0:x1])
+
+
+def test_frames_adding_view_keeps_each_view_once():
+    # a camera panning 1 deg a frame (FOV ~59 deg: ~1.7 % new view a frame), frame 5 without a pose
+    n = 40
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    for k in range(n):
+        T[k, :3, :3] = rot([0, 1, 0], k)
+    valid = np.ones(n, bool)
+    valid[5] = False
+    depth = np.full(n, 2.0)
+    assert binning.frames_adding_view(T, valid, K, W, H, depth, 0.0).all()
+    keep = binning.frames_adding_view(T, valid, K, W, H, depth, 0.1)
+    assert keep[0] and keep[5]                    # the first frame, and a frame no pose can judge
+    kept = [k for k in np.flatnonzero(keep) if valid[k]]
+    assert 4 <= len(kept) <= 10                   # every ~6th frame (10 % of 59 deg)
+    new = lambda a, b: 1 - binning.predicted_overlap(T[a], T[b], K, W, H, 2.0, grid=41)[0]
+    for a, b in zip(kept, kept[1:]):
+        assert new(a, b) >= 0.1                   # each kept frame adds view ...
+        assert all(new(a, k) < 0.1 for k in range(a + 1, b) if valid[k])   # ... the dropped ones did not

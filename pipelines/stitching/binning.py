@@ -26,16 +26,19 @@ def _grid(width: int, height: int, n: int = 9) -> np.ndarray:
 
 
 def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarray, width: int, height: int,
-                      depth_a: float | np.ndarray, depth_b: float | np.ndarray | None = None) -> np.ndarray:
+                      depth_a: float | np.ndarray, depth_b: float | np.ndarray | None = None,
+                      grid: int = 9) -> np.ndarray:
     """Predicted overlap of camera a with cameras b, in [0, 1].
 
     T_world_a (4,4); T_world_b (n,4,4) or (4,4); depth_a scene distance (m) of a, depth_b (n,) of each b
-    (default depth_a). Returns (n,) min(fraction of a seen by b, fraction of b seen by a).
+    (default depth_a). grid: sample points across the image's width (the grid's outer points lie half a
+    pixel inside the border, so any motion moves some out: at 9, two distinct poses overlap < ~0.8).
+    Returns (n,) min(fraction of a seen by b, fraction of b seen by a).
     """
     Tb = np.asarray(T_world_b, float).reshape(-1, 4, 4)
     n = len(Tb)
     db = np.broadcast_to(np.asarray(depth_a if depth_b is None else depth_b, float), (n,))
-    g = _grid(width, height)
+    g = _grid(width, height, grid)
     ray = np.stack([(g[:, 0] - K[0, 2]) / K[0, 0], (g[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(g))], 1)
 
     def frac(T_src, d_src, T_dst):
@@ -86,6 +89,31 @@ def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, wi
         groups.append([k])
         anchors.append(k)
     return groups
+
+
+def frames_adding_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, width: int, height: int,
+                       scene_depth: np.ndarray, min_new_view: float, grid: int = 41) -> np.ndarray:
+    """Which frames (in time order) add view: (n,) bool, True where at least ``min_new_view`` of the
+    view is not in the last such frame's (predicted overlap on the fronto-parallel plane at the scene
+    depth, on a fine grid), and where there is no valid pose or depth to tell. A panorama needs the
+    view once; a 15 Hz camera's next frame shows ~9 % new view.
+    T_world_camera (n,4,4), valid (n,) bool, scene_depth (n,) m."""
+    n = len(T_world_camera)
+    keep = np.ones(n, bool)
+    if min_new_view <= 0:
+        return keep
+    last = None
+    for k in range(n):
+        if not valid[k] or not np.isfinite(scene_depth[k]) or scene_depth[k] <= 0:
+            continue
+        if last is not None:
+            ov = predicted_overlap(T_world_camera[last], T_world_camera[k], K, width, height,
+                                   scene_depth[last], scene_depth[k], grid=grid)[0]
+            if 1.0 - ov < min_new_view:
+                keep[k] = False
+                continue
+        last = k
+    return keep
 
 
 def _coordinate(T_world_camera: np.ndarray, axis: str) -> np.ndarray:

@@ -85,18 +85,24 @@ def _step(stitching: dict) -> int:
     return max(int(stitching.get("frame_step_used", stitching.get("config", {}).get("frame_step", 1))), 1)
 
 
+def _wanted(session, stitching: dict) -> set:
+    """The frames the stage was to use: frames_used (after [stitch] min_new_view), else every
+    frame_step_used-th (older results)."""
+    if stitching.get("frames_used") is not None:
+        return {int(k) for k in stitching["frames_used"]}
+    return {r.index for r in session.frames[::_step(stitching)]}
+
+
 def frames_in_pairs_share(session, stitching: dict) -> float | None:
     """Share of the frames the stage was to use (every frame_step_used-th) that are in an accepted pair."""
-    step = _step(stitching)
-    wanted = {r.index for r in session.frames[::step]}
+    wanted = _wanted(session, stitching)
     paired = {k for p in stitching["pairs"] for k in (p["i"], p["j"])}
     return None if not wanted else len(wanted & paired) / len(wanted)
 
 
 def frames_in_panoramas_share(session, stitching: dict) -> float | None:
     """Share of the frames the stage was to use (every frame_step_used-th) shown in a group's panorama."""
-    step = _step(stitching)
-    wanted = {r.index for r in session.frames[::step]}
+    wanted = _wanted(session, stitching)
     shown = {k for g in stitching["groups"] for p in g["panoramas"] for k in p["frames"]}
     return None if not wanted else len(wanted & shown) / len(wanted)
 

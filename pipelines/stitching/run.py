@@ -76,6 +76,7 @@ class StitchResult:
     merged: list[tuple[list[int], Panorama]] = field(default_factory=list)   # (group ids, panorama)
     undistorted: bool = False
     frame_step: int = 1                     # every n-th frame was stitched (stitch_step)
+    frames_used: list[int] | None = None    # the frames the stage was to stitch (after min_new_view)
 
     def consistency_summary(self) -> dict:
         chk = [p for p in self.pairs if p.tracker_T is not None and p.motion is not None and p.motion.R is not None]
@@ -360,6 +361,8 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     sel = np.zeros(len(session.frames), bool)
     sel[positions] = True
     sel &= loaded
+    if cfg.min_new_view > 0:
+        sel &= binning.frames_adding_view(T_all, sel & valid_all, K, w, h, med_depth, cfg.min_new_view)
     have_pose = sel & valid_all
     groups_pos = _bin(session.name, sel, valid_all, T_all, np.where(loaded, med_depth, 0.0), cfg, K, (w, h), step)
     T_prior = {session.frames[p].index: T_all[p] for p in np.flatnonzero(have_pose)}
@@ -390,7 +393,8 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
             warn(f"group {gid}: frame {k} left out of the panorama ({why})")
         features.update({k: v.features for k, v in views.items() if any(k in p.members for p in g.panoramas)})
 
-    res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active, frame_step=step)
+    res = StitchResult(session.name, K, w, h, cfg, groups, pairs, rejected, undistorted=und.active, frame_step=step,
+                       frames_used=[session.frames[p].index for p in np.flatnonzero(sel)])
     if cfg.merge_groups and T_prior:
         def views_of(frames, images_only=False):
             # prepared again from the session (the same arrays), features kept: a long recording's
@@ -599,6 +603,7 @@ def result_to_dict(res: StitchResult, panorama_paths: dict | None = None) -> dic
         "convention": "H maps pixels of frame i to pixels of frame j; X_j = R X_i + t_m (camera i to camera j); "
                       "n is the plane normal in camera i, n.X = d > 0",
         "config": dataclasses.asdict(res.config), "frame_step_used": res.frame_step,
+        "frames_used": res.frames_used,
         "groups": groups, "merged": merged,
         "pairs": [_pair_dict(p) for p in res.pairs],
         "rejected": [{"i": i, "j": j, "reason": r} for i, j, r in res.rejected],
