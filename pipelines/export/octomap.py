@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scanmap.arrays import unique_rows
 from scanmap.errors import ScanmapError
 
 
@@ -35,9 +36,9 @@ def occupancy_tree(occupied: np.ndarray, origins: np.ndarray | None, origin_of: 
         order = np.argsort(origin_of, kind="stable")
         bounds = np.searchsorted(origin_of[order], np.arange(len(origins) + 1))
         for k in np.flatnonzero(np.diff(bounds)):
-            ends = (np.unique(cells[order[bounds[k]:bounds[k + 1]]], axis=0) + 0.5) * resolution
+            ends = (unique_rows(cells[order[bounds[k]:bounds[k + 1]]]) + 0.5) * resolution
             tree.insertPointCloud(np.ascontiguousarray(ends), np.asarray(origins[k], float), lazy_eval=True)
-    centres = (np.unique(cells, axis=0) + 0.5) * resolution
+    centres = (unique_rows(cells) + 0.5) * resolution
     for _ in range(6):   # from the clamping minimum to past the occupancy threshold
         tree.updateNodes(centres, True, True)
     tree.updateInnerOccupancy()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scanmap.arrays import unique_rows
 from scanmap.errors import ScanmapError
 
 
@@ -28,7 +29,7 @@ def _runs(values: np.ndarray, lengths: np.ndarray) -> bytes:
 
 def binvox_bytes(cells: np.ndarray, resolution: float, max_dim: int = 2048) -> bytes:
     """The binvox file of occupied cells (n, 3) int (cell = floor(p / resolution))."""
-    cells = np.unique(np.asarray(cells, np.int64).reshape(-1, 3), axis=0)
+    cells = unique_rows(cells)
     if not len(cells):
         raise ScanmapError("no occupied cells to write as voxels")
     lo = cells.min(axis=0)

@@ -1,0 +1,37 @@
+"""Set operations on integer arrays with the results of numpy's, at the cost of one sort.
+
+numpy 2.4's ``np.unique`` without return_index/inverse/counts hashes, and on this project's
+machines that takes ~200 ms for 300k int64 (a sort and a comparison take 3 ms); with ``axis=0`` it
+sorts rows as structured values (~0.3 s for 200k cells). The voxel exports call them on every
+occupied cell.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def unique_ints(a: np.ndarray) -> np.ndarray:
+    """np.unique(a) of an integer array (flattened): its distinct values (m,), ascending."""
+    s = np.sort(np.asarray(a).ravel())
+    if s.size == 0:
+        return s
+    first = np.empty(s.size, bool)
+    first[0] = True
+    np.not_equal(s[1:], s[:-1], out=first[1:])
+    return s[first]
+
+
+def unique_rows(cells: np.ndarray) -> np.ndarray:
+    """np.unique(cells, axis=0) of (n, 3) integer cells: the distinct rows, lexicographically ascending,
+    through one int64 key a row (the box of the cells as a mixed-radix number: the same order)."""
+    cells = np.asarray(cells, np.int64).reshape(-1, 3)
+    if len(cells) == 0:
+        return cells
+    lo = cells.min(axis=0)
+    span = cells.max(axis=0) - lo + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0 ** 62:
+        return np.unique(cells, axis=0)
+    key = unique_ints(((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2]))
+    i, rest = np.divmod(key, span[1] * span[2])
+    j, k = np.divmod(rest, span[2])
+    return np.stack([i, j, k], axis=1) + lo
