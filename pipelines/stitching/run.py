@@ -180,14 +180,15 @@ def _match_pair(vi: View, vj: View, cfg: StitchConfig, K, w, h, depth_kind, T_pr
     return pr
 
 
-def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, View], cfg: StitchConfig
-                  ) -> tuple[list[Panorama], dict]:
+def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, View], cfg: StitchConfig,
+                  ratios: dict | None = None) -> tuple[list[Panorama], dict]:
     """Panoramas of the connected parts (>= 2 frames) of the match graph on nodes; singletons -> left_out.
 
     After chaining the tree's homographies, every accepted pair (tree edge or not) is checked
     against the chain; the frame whose pairs disagree most (parallax, a bad match) is left out and
     the tree rebuilt, until all frames agree within cfg.max_misalignment_px. So a panorama loses
-    images rather than shows ghosts.
+    images rather than shows ghosts. ratios: the pairs' overlap log ratios measured so far (see
+    _display_images), extended here.
     """
     h, w = next(iter(views.values())).mask.shape
     H_all = {(p.i, p.j): p.hom.H for p in pairs if p.i in views and p.j in views}
@@ -229,7 +230,7 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
                 spare.append(worst)
             todo.insert(0, [k for k in comp if k != worst])
             continue
-        images, gains = _display_images(comp, H_all, views, cfg)
+        images, gains = _display_images(comp, H_all, views, cfg, ratios)
         pano = render_panorama(images, {k: views[k].mask for k in comp}, H_ref, ref,
                                max_canvas_factor=cfg.max_canvas_factor, sharpness=cfg.blend_sharpness)
         pano.gains = {k: gains[k] for k in pano.members} if cfg.gain_compensation else {}
@@ -240,17 +241,25 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
     return out, left
 
 
-def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: StitchConfig
-                    ) -> tuple[dict, dict]:
+def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: StitchConfig,
+                    known: dict | None = None) -> tuple[dict, dict]:
     """The panorama's grey images: amplitudes times per-frame gains solved from the accepted pairs'
-    overlaps (so no seam shows where the exposure or the range changed), then one range for all."""
+    overlaps (so no seam shows where the exposure or the range changed), then one range for all.
+    known {(a, b, H bytes): ratio}: overlaps measured for another panorama of the same frames (a merged
+    panorama's pairs are its groups'; the frames' amplitudes are the same), read and extended."""
     amps = {k: views[k].amp for k in comp}
     masks = {k: views[k].mask for k in comp}
     gains = {k: 1.0 for k in comp}
     if cfg.gain_compensation:
         cs = set(comp)
-        ratios = {(a, b): overlap_log_ratio(amps[a], masks[a], amps[b], masks[b], H)
-                  for (a, b), H in H_all.items() if a in cs and b in cs}
+        known = {} if known is None else known
+        ratios = {}
+        for (a, b), H in H_all.items():
+            if a in cs and b in cs:
+                key = (a, b, np.asarray(H).tobytes())
+                if key not in known:
+                    known[key] = overlap_log_ratio(amps[a], masks[a], amps[b], masks[b], H)
+                ratios[(a, b)] = known[key]
         gains = solve_gains(comp, ratios)
     return panorama_images(amps, masks, gains, lo_pct=cfg.lo_percentile, hi_pct=cfg.hi_percentile,
                            gamma=cfg.panorama_gamma), gains
@@ -371,6 +380,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
     pairs: list[PairResult] = []
     rejected: list[tuple[int, int, str]] = []
     features: dict[int, Features] = {}      # of the panoramas' frames, for merging (not their images)
+    ratios: dict = {}                       # the pairs' overlap log ratios (gains), for merging too
     for gid, gp in enumerate(groups_pos):
         frames_idx = [session.frames[p].index for p in gp]
         g = GroupResult(gid, frames_idx)
@@ -388,7 +398,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
             else:
                 rejected.append((pr.i, pr.j, pr.hom.reason))
         pairs.extend(gpairs)
-        g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg)
+        g.panoramas, g.left_out = _panoramas_of(nodes, gpairs, views, cfg, ratios)
         for k, why in g.left_out.items():
             warn(f"group {gid}: frame {k} left out of the panorama ({why})")
         features.update({k: v.features for k, v in views.items() if any(k in p.members for p in g.panoramas)})
@@ -404,12 +414,13 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
                 v.features = features.get(k)
             return views
 
-        res.merged = _merge_groups(res, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind)
+        res.merged = _merge_groups(res, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind, ratios)
     return res
 
 
 def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of, cfg, K, w, h,
-                  depth_kind, per_pair: int = 3, min_pred_overlap: float = 0.3, neighbours: int = 3) -> list:
+                  depth_kind, ratios: dict | None = None, per_pair: int = 3, min_pred_overlap: float = 0.3,
+                  neighbours: int = 3) -> list:
     """Join group panoramas that share a view: match the few cross-group frame pairs the tracker
     predicts to overlap most, and render the union of the groups from the original frames (warping
     panoramas into each other would compound their distortions). Each part is tried against its
@@ -491,7 +502,7 @@ def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of,
         nodes = sorted(k for pt in set_parts for k in members[pt])
         ns = set(nodes)
         use = [p for p in res.pairs if p.i in ns and p.j in ns]
-        panos, left = _panoramas_of(nodes, use, views_of(nodes, images_only=True), cfg)
+        panos, left = _panoramas_of(nodes, use, views_of(nodes, images_only=True), cfg, ratios)
         for pano in panos:
             gids = sorted({owner[k][0] for k in pano.members})
             if len(gids) >= 2:
