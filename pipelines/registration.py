@@ -576,10 +576,12 @@ def _merge_boundaries(st: _State) -> list[dict]:
         members = np.flatnonzero(st.segment == s)
         right = np.flatnonzero(healthy & (st.segment == s))
         right = right[np.argsort(np.abs(right - members[0]), kind="stable")][:cfg.segment_frames]
-        sc, sh, _ = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0),) * 3
+        sc, sh, cn = _loo_scores(st, right, left) if len(left) and len(right) else (np.zeros(0),) * 3
         ok = sc[np.isfinite(sc)]
+        # (consistent says nothing where the geometry leaves a direction free: _prior_stands)
         if len(ok) >= cfg.min_neighbours and len(ok) >= 0.6 * len(right) and np.all(ok <= level) \
-                and np.all(sh >= cfg.overlap_ratio * st.overlap):
+                and np.all(sh >= cfg.overlap_ratio * st.overlap) \
+                and all(_constrained(st, float(c)) for c in cn[np.isfinite(sc)]):
             st.segment[members] = cur
             merged.append({"segment": int(s), "status": "no bias", "merged_into": int(cur),
                            "frames": int(len(members)), "healthy": int(len(right)),
@@ -689,7 +691,7 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
                                "count": r["count"], "rss": r["rss"], "pairs": r["constraint_pairs"]})
             C_guess = Ci
         elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours \
-                and not _contradicted(st, r, st.T[i]):
+                and _constrained(st, r["constraint_prior"]) and not _contradicted(st, r, st.T[i]):
             v["none"] += 1
     return v
 
@@ -850,9 +852,7 @@ def _decide_suspect(st: _State, i: int) -> None:
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
         st.frames.set_pose(i, r["T"])
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
-    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) \
-            and (not pri.flag_names(i) or (_constrained(st, r["constraint_prior"]) and not _contradicted(st, r, prior))):
-        # a hinted pose (a hold, a jump) stands only where the geometry could have seen it wrong
+    elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and _prior_stands(st, i, r, prior):
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
         st.reason[i] = f"{why}: tracker pose consistent with {r['neighbours']} trusted frames"
     elif not has_prior and plausible and _constrained(st, r["constraint_pairs"], r["constraint"]) \
@@ -871,6 +871,17 @@ def _decide_suspect(st: _State, i: int) -> None:
             st.reason[i] = f"{why}: no pose consistent with the trusted frames"
         return
     st.trusted[i] = True
+
+
+def _prior_stands(st: _State, i: int, r: dict, prior: np.ndarray) -> bool:
+    """May frame i's consistent tracker pose stand? Always for a frame nothing speaks against; for a
+    suspect one (hinted by the stream, screened out, in an unconfirmed segment) only where the geometry
+    could have seen it wrong (_constrained) and the depth does not speak against it (_contradicted). A
+    weakly constrained clutter scene (seed 4279: pair constraint 0.0003) passed a 14 mm switching bias
+    as consistent, both as the segment's "no bias" votes and frame by frame."""
+    if not st.priors.flag_names(i) and not st.reason[i]:
+        return True
+    return _constrained(st, r["constraint_prior"]) and not _contradicted(st, r, prior)
 
 
 def _contradicted(st: _State, r: dict, prior: np.ndarray) -> bool:

@@ -167,6 +167,34 @@ def test_a_direction_the_geometry_leaves_free_is_not_repaired():
         assert dec[i]["status"] == "rejected" and "constrain" in dec[i]["reason"], dec[i]
 
 
+def test_a_switching_bias_along_a_free_direction_is_not_passed_as_no_bias():
+    # a floor and one wall; after a loss every pose is 14 mm off along the wall, which the geometry leaves
+    # free: the tracker poses look consistent, but that says nothing there (seed 4279: a clutter scene
+    # at pair constraint 0.0003 kept a 14 mm bias as "no bias"). The segment's frames are left out
+    rng = np.random.default_rng(7)
+    X, Y, Z = np.eye(3)
+    a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
+    floor = np.c_[a, b, np.zeros_like(a)]
+    a, c = rng.uniform(-3, 3, 4000), rng.uniform(0, 1.5, 4000)
+    wall = np.c_[a, np.full_like(a, 1.5), c]
+    p_w = np.concatenate([floor, wall])
+    n_w = np.concatenate([np.tile(Z, (len(floor), 1)), np.tile(-Y, (len(wall), 1))])
+    t = np.arange(14) * 0.2
+    z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
+    x = np.cross(z, Z) / np.linalg.norm(np.cross(z, Z))
+    T_true = np.array([geometry.make_T(np.column_stack([x, np.cross(z, x), z]), [-1.0 + 0.3 * ti, -1.2, 1.4])
+                       for ti in t])
+    clouds = _observe(T_true, p_w, n_w, rng)
+    after = t >= 1.4
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.014, 0.0, 0.0]) @ T_prior[after]
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig())
+    assert res.segments[0]["status"] != "no bias", res.segments[0]
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert not res.used[after].any() and d[res.used].max() < 0.002, (res.used, d)
+    np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+
+
 def test_no_healthy_stretch_is_a_clear_error():
     from scanmap.errors import ScanmapError
 
