@@ -137,10 +137,9 @@ def test_wild_segment_offsets_are_not_fused():
     assert not any(res.status[i] in ("tracker", "verified", "segment") for i in np.flatnonzero(after))
 
 
-def test_a_direction_the_geometry_leaves_free_is_not_repaired():
-    # a floor and one wall: sliding along the wall is free. Held frames whose error lies along it are
-    # left out (constraint below the floor), even though the scene's own frames are as weak
-    rng = np.random.default_rng(5)
+def _floor_and_wall(seed, m):
+    """A floor and one wall along x (sliding along x is free), seen by a camera moving along x."""
+    rng = np.random.default_rng(seed)
     X, Y, Z = np.eye(3)
     a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
     floor = np.c_[a, b, np.zeros_like(a)]
@@ -148,16 +147,18 @@ def test_a_direction_the_geometry_leaves_free_is_not_repaired():
     wall = np.c_[a, np.full_like(a, 1.5), c]
     p_w = np.concatenate([floor, wall])
     n_w = np.concatenate([np.tile(Z, (len(floor), 1)), np.tile(-Y, (len(wall), 1))])
-    t = np.arange(10) * 0.2
-    T_true = []
-    for ti in t:
-        eye = np.array([-1.0 + 0.3 * ti, -1.2, 1.4])
-        z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
-        x = np.cross(z, Z)
-        x /= np.linalg.norm(x)
-        T_true.append(geometry.make_T(np.column_stack([x, np.cross(z, x), z]), eye))
-    T_true = np.array(T_true)
-    clouds = _observe(T_true, p_w, n_w, rng)
+    t = np.arange(m) * 0.2
+    z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
+    x = np.cross(z, Z) / np.linalg.norm(np.cross(z, Z))
+    T_true = np.array([geometry.make_T(np.column_stack([x, np.cross(z, x), z]), [-1.0 + 0.3 * ti, -1.2, 1.4])
+                       for ti in t])
+    return t, T_true, _observe(T_true, p_w, n_w, rng)
+
+
+def test_a_direction_the_geometry_leaves_free_is_not_repaired():
+    # a floor and one wall: sliding along the wall is free. Held frames whose error lies along it are
+    # left out (constraint below the floor), even though the scene's own frames are as weak
+    t, T_true, clouds = _floor_and_wall(5, 10)
     frozen = (t >= 1.0) & (t < 1.5)
     T_prior = T_true.copy()
     T_prior[frozen] = T_prior[np.flatnonzero(frozen)[0] - 1]          # the held position lags along x
@@ -168,23 +169,10 @@ def test_a_direction_the_geometry_leaves_free_is_not_repaired():
 
 
 def test_a_switching_bias_along_a_free_direction_is_not_passed_as_no_bias():
-    # a floor and one wall; after a loss every pose is 14 mm off along the wall, which the geometry leaves
-    # free: the tracker poses look consistent, but that says nothing there (seed 4279: a clutter scene
-    # at pair constraint 0.0003 kept a 14 mm bias as "no bias"). The segment's frames are left out
-    rng = np.random.default_rng(7)
-    X, Y, Z = np.eye(3)
-    a, b = rng.uniform(-3, 3, 8000), rng.uniform(-1.5, 1.5, 8000)
-    floor = np.c_[a, b, np.zeros_like(a)]
-    a, c = rng.uniform(-3, 3, 4000), rng.uniform(0, 1.5, 4000)
-    wall = np.c_[a, np.full_like(a, 1.5), c]
-    p_w = np.concatenate([floor, wall])
-    n_w = np.concatenate([np.tile(Z, (len(floor), 1)), np.tile(-Y, (len(wall), 1))])
-    t = np.arange(14) * 0.2
-    z = np.array([0.0, 1.0, -0.6]) / np.linalg.norm([0.0, 1.0, -0.6])
-    x = np.cross(z, Z) / np.linalg.norm(np.cross(z, Z))
-    T_true = np.array([geometry.make_T(np.column_stack([x, np.cross(z, x), z]), [-1.0 + 0.3 * ti, -1.2, 1.4])
-                       for ti in t])
-    clouds = _observe(T_true, p_w, n_w, rng)
+    # after a loss every pose is 14 mm off along the wall, which the geometry leaves free: the tracker
+    # poses look consistent, but that says nothing there (seed 4279: a clutter scene at pair constraint
+    # 0.0003 kept a 14 mm bias as "no bias"). The segment's frames are left out
+    t, T_true, clouds = _floor_and_wall(7, 14)
     after = t >= 1.4
     T_prior = T_true.copy()
     T_prior[after] = geometry.make_T(np.eye(3), [0.014, 0.0, 0.0]) @ T_prior[after]
