@@ -6,6 +6,7 @@ Python loop over pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -183,12 +184,14 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int,
     whole grid's there (the differences and products are per pixel; only the smoothing is whole-image).
     """
     S = _smoothed_points(P, mask, smooth_radius) if smooth_radius > 0 else P
-    S = np.where(mask[..., None], S, np.float32(np.nan)).astype(np.float32)
     H, W = mask.shape
-    # one contiguous (H, W) plane per coordinate: the selections and products below run on whole
-    # planes instead of strided (H, W, 3) views (half the time), with the same values
-    Sl = np.ascontiguousarray(np.moveaxis(S, -1, 0))
-    Sp = np.pad(Sl, ((0, 0), (step, step), (step, step)), constant_values=np.nan)
+    # one (H, W) plane per coordinate, NaN outside the mask and in a border of `step`: the selections
+    # and products below run on whole planes instead of strided (H, W, 3) views (half the time);
+    # written straight into the padded planes (one pass instead of a where, a copy and a pad)
+    Sp = np.full((3, H + 2 * step, W + 2 * step), np.nan, np.float32)
+    Sl = Sp[:, step:step + H, step:step + W]
+    for c in range(3):
+        np.copyto(Sl[c], S[..., c], where=mask)
     hole = np.isnan(Sp[2])
     if at is None:
         def near(a: np.ndarray, dv: int, du: int) -> np.ndarray:   # a (..., H + 2 step, W + 2 step) at the offset
@@ -216,6 +219,14 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int,
     return n, ok
 
 
+@lru_cache(maxsize=16)
+def _rays32(camera: CameraModel) -> np.ndarray:
+    """ray_directions(camera) in float32, made once a camera (a 640 x 480 copy is ~2 ms a frame)."""
+    rays = ray_directions(camera).astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
 def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
                    valid: np.ndarray | None = None, amplitude: np.ndarray | None = None,
                    tentative: bool = False) -> Cloud:
@@ -235,8 +246,7 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     ok = np.isfinite(depth_m) & (depth_m > 0)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)
-    rays = ray_directions(camera).astype(np.float32)
-    P = rays * np.where(ok, depth_m, 0)[..., None]
+    P = _rays32(camera) * np.where(ok, depth_m, 0)[..., None]
     rng = np.linalg.norm(P, axis=-1)
     ok &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
     strict = ok

@@ -1,7 +1,7 @@
 """Weighted voxel fusion of registered clouds, streaming with bounded memory, and an optional TSDF mesh.
 
 Each voxel keeps the weighted sums of positions and normals, the total weight, the number of points
-and the number of frames that saw it. Frames are reduced per voxel on arrival (np.unique + bincount
+and the number of frames that saw it. Frames are reduced per voxel on arrival (one sort + bincount
 on int64 voxel keys) and merged into the map in batches, so memory is the map plus one bounded buffer,
 never the raw frames.
 """
@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scanmap.arrays import unique_inverse
 from scanmap.errors import ScanmapError
 
 _BITS = 21
@@ -20,13 +21,29 @@ _MASK = (1 << _BITS) - 1
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(n, 3) metres -> (n,) int64 keys of the voxel grid (21 bits per axis: +-1M voxels)."""
+    """(n, 3) metres -> (n,) int64 keys of the voxel grid (21 bits per axis: +-1M voxels, each
+    index at least 2 from the field's ends)."""
     ijk = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
-    if ijk.size and (np.abs(ijk).max() >= _OFF):
+    if ijk.size and (np.abs(ijk).max() >= _OFF - 1):    # a cell's neighbours' keys stay in the grid too
         raise ScanmapError(f"point {np.abs(points).max():.1f} m from the origin is outside the voxel grid "
                            f"(voxel {voxel} m)")
     ijk += _OFF
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def unique_voxels(keys: np.ndarray):
+    """np.unique(keys, return_inverse=True, return_counts=True) of voxel keys (n,) int64: (keys (m,)
+    sorted, inverse (n,), counts (m,)), the same arrays. The keys renumbered over their box of voxels
+    (the same order: i, then j, then k) leave room for the index bits of unique_inverse's one sort."""
+    if len(keys) == 0:
+        return np.unique(keys, return_inverse=True, return_counts=True)
+    ijk = [(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK]
+    lo = [int(c.min()) for c in ijk]
+    span = [int(c.max()) - l + 1 for c, l in zip(ijk, lo)]
+    if span[0] * span[1] * span[2] >= 1 << 62:
+        return unique_inverse(keys)
+    renumbered = ((ijk[0] - lo[0]) * span[1] + (ijk[1] - lo[1])) * span[2] + (ijk[2] - lo[2])
+    return unique_inverse(keys, renumbered)
 
 
 def key_centres(keys: np.ndarray, voxel: float) -> np.ndarray:
@@ -77,8 +94,8 @@ _W, _WP, _WN, _NP, _NF, _AS, _AN, _NROW = 0, slice(1, 4), slice(4, 7), 7, 8, 9, 
 
 def _reduce(keys: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sum the columns sharing a key: keys (n,) int64, sums (r, n) -> (unique keys (m,) sorted, sums (r, m)).
-    One np.unique, then one bincount (a scatter-add in input order) per contiguous row."""
-    uk, inv = np.unique(keys, return_inverse=True)
+    One sort (unique_voxels), then one bincount (a scatter-add in input order) per contiguous row."""
+    uk, inv, _ = unique_voxels(keys)
     return uk, np.stack([np.bincount(inv, row, uk.shape[0]) for row in sums])
 
 
@@ -122,7 +139,7 @@ class VoxelFusion:
             return
         normals = np.asarray(normals, dtype=np.float64)
         w = np.ones(points.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-        uk, inv = np.unique(voxel_keys(points, self.voxel), return_inverse=True)
+        uk, inv, _ = unique_voxels(voxel_keys(points, self.voxel))
         m = uk.shape[0]
         sums = np.zeros((_NROW, m))
         sums[_W] = np.bincount(inv, w, m)
@@ -269,27 +286,26 @@ def _cell_planes(p: np.ndarray, w: np.ndarray, cell: float):
 
     p (n, 3), w (n,) -> (cell keys (m,) sorted, inv (n,) cell of each point, centroid (m, 3), normal
     (m, 3), eigenvalues (m, 3) ascending, points in the neighbourhood (m,)). Linear in n: one
-    np.unique and 27 lookups."""
-    keys = voxel_keys(p, cell)
-    uk, inv = np.unique(keys, return_inverse=True)
+    sort and 27 lookups."""
+    uk, inv, _ = unique_voxels(voxel_keys(p, cell))
     m = len(uk)
     S0 = np.bincount(inv, w, m)
     S1 = np.stack([np.bincount(inv, w * p[:, i], m) for i in range(3)], axis=1)
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     S2 = np.stack([np.bincount(inv, w * p[:, i] * p[:, j], m) for i, j in pairs], axis=1)
     C = np.bincount(inv, None, m)
-    ijk = np.stack([(uk >> (2 * _BITS)) & _MASK, (uk >> _BITS) & _MASK, uk & _MASK], axis=1)
-    A0, A1, A2, AC = np.zeros(m), np.zeros((m, 3)), np.zeros((m, 6)), np.zeros(m)
+    # one table of the cells' sums, so each of the 27 lookups is one gather; a cell the lookup misses adds
+    # 0.0, which leaves every sum as it was (the sums start at +0.0 and never become -0.0)
+    table = np.concatenate([S0[:, None], S1, S2, C[:, None]], axis=1)
+    A = np.zeros((m, 11))
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             for dz in (-1, 0, 1):
-                nk = ((ijk[:, 0] + dx) << (2 * _BITS)) | ((ijk[:, 1] + dy) << _BITS) | (ijk[:, 2] + dz)
+                # the fields' indices lie 2 from their ends (voxel_keys): adding to the key carries into no other field
+                nk = uk + ((dx << (2 * _BITS)) + (dy << _BITS) + dz)
                 pos = np.minimum(np.searchsorted(uk, nk), m - 1)
-                hit = uk[pos] == nk
-                A0[hit] += S0[pos[hit]]
-                A1[hit] += S1[pos[hit]]
-                A2[hit] += S2[pos[hit]]
-                AC[hit] += C[pos[hit]]
+                A += np.where((uk[pos] == nk)[:, None], table[pos], 0.0)
+    A0, A1, A2, AC = A[:, 0], A[:, 1:4], A[:, 4:10], A[:, 10]
     c = A1 / A0[:, None]
     cov = np.empty((m, 3, 3))
     for k, (i, j) in enumerate(pairs):
@@ -348,7 +364,7 @@ def project_to_surface_grid(fused: FusedMap, cell: float, max_shift: float = 0.0
             t_ok[ti[hit]] = (cnt_c[j] >= min_face_points) & (dist <= tentative_drop)
     if split_orientations:
         cls = _orientation_class(fused.normals)
-        for k in np.unique(cls):
+        for k in np.flatnonzero(np.bincount(cls, minlength=6)):     # np.unique(cls) (6 classes), without a hash
             sel = np.flatnonzero(cls == k)
             if len(sel) < min_face_points:
                 continue

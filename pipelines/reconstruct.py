@@ -36,7 +36,7 @@ from scanmap.errors import ScanmapError, warn
 from scanmap.memory import trim_heap
 
 from . import clouds as clouds_mod
-from .fusion import FusedMap, VoxelFusion, denoise, voxel_keys
+from .fusion import FusedMap, VoxelFusion, denoise, unique_voxels, voxel_keys
 
 Progress = Callable[[str, int, int], None]
 
@@ -103,11 +103,11 @@ def _started(fn: Callable, workers: int) -> Callable:
 
 
 def downsample(points: np.ndarray, normals: np.ndarray, voxel: float):
-    """Voxel means of points (n, 3) and normals (n, 3) (numpy, one np.unique)."""
+    """Voxel means of points (n, 3) and normals (n, 3) (numpy, one sort)."""
     if len(points) == 0:
         return points, normals
     keys = voxel_keys(points, voxel)
-    uk, inv, cnt = np.unique(keys, return_inverse=True, return_counts=True)
+    uk, inv, cnt = unique_voxels(keys)
     m = len(uk)
     p = np.stack([np.bincount(inv, points[:, i], m) for i in range(3)], axis=1) / cnt[:, None]
     n = np.stack([np.bincount(inv, normals[:, i], m) for i in range(3)], axis=1)

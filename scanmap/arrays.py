@@ -35,3 +35,31 @@ def unique_rows(cells: np.ndarray) -> np.ndarray:
     i, rest = np.divmod(key, span[1] * span[2])
     j, k = np.divmod(rest, span[2])
     return np.stack([i, j, k], axis=1) + lo
+
+
+def unique_inverse(a: np.ndarray, key: np.ndarray | None = None):
+    """np.unique(a, return_inverse=True, return_counts=True) of an integer array a (flattened, n):
+    (distinct values (m,) ascending, inverse (n,) intp, counts (m,) intp), the same arrays, through one
+    np.sort of ``key << b | index`` (b bits hold an index) instead of np.unique's argsort (~3x faster).
+
+    key (n,) int64 >= 0: an order-preserving renumbering of a's values with a smaller range (a voxel key
+    renumbered over its box, say); default a - a.min(). Where key and index do not fit in 63 bits,
+    np.unique."""
+    a = np.asarray(a).ravel()
+    n = a.size
+    b = max(1, (n - 1).bit_length())
+    if key is None and n:
+        lo = a.min()
+        key = None if int(a.max()) - int(lo) >= 1 << (63 - b) else a.astype(np.int64) - lo
+    if n == 0 or key is None or int(key.max()) >= 1 << (63 - b):
+        return np.unique(a, return_inverse=True, return_counts=True)
+    packed = np.sort((np.asarray(key, np.int64).ravel() << b) | np.arange(n, dtype=np.int64))
+    order = packed & ((1 << b) - 1)
+    packed >>= b
+    first = np.empty(n, bool)
+    first[0] = True
+    np.not_equal(packed[1:], packed[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    inv = np.empty(n, np.intp)
+    inv[order] = np.cumsum(first) - 1
+    return a[order[starts]], inv, np.diff(np.append(starts, n))

@@ -18,3 +18,21 @@ def test_unique_rows_and_ints_equal_numpy(n, lo, hi):
     assert np.array_equal(unique_ints(flat), np.unique(flat))
     assert np.array_equal(unique_ints(flat.astype(np.int32) if hi < 2 ** 31 else flat),
                           np.unique(flat.astype(np.int32) if hi < 2 ** 31 else flat))
+
+
+@pytest.mark.parametrize("n, scale", [(0, 1.0), (1, 1.0), (2, 0.001), (5000, 0.05), (20000, 2.0), (3000, 1500.0)])
+def test_unique_inverse_and_voxels_equal_numpy(n, scale):
+    """The same distinct values, inverse and counts (values and dtypes) as np.unique, on voxel keys of
+    clustered points (many repeats) and spread ones, and on plain integers of a range too wide to pack."""
+    from pipelines.fusion import unique_voxels, voxel_keys
+
+    from scanmap.arrays import unique_inverse
+
+    rng = np.random.default_rng(n)
+    keys = voxel_keys(rng.normal(size=(n, 3)) * scale, 0.01)
+    wide = rng.integers(-2 ** 62, 2 ** 62, n, dtype=np.int64)
+    for got, a in ((unique_voxels(keys), keys), (unique_inverse(keys), keys), (unique_inverse(wide), wide),
+                   (unique_inverse(keys[::-1] % 97), keys[::-1] % 97)):
+        want = np.unique(a, return_inverse=True, return_counts=True)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and g.shape == w.shape and np.array_equal(g, w)
