@@ -122,9 +122,12 @@ def _amp_mask(frame) -> np.ndarray:
     return frame.valid & (frame.amplitude > 0)
 
 
-def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool = False) -> dict[int, View]:
+def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool = False,
+             features: dict | None = None) -> dict[int, View]:
     """{frame index: View} of the frames at rec_positions; images_only: amplitude and mask alone (no
-    feature image, no depth: all a panorama of matched frames needs; 1.5 of 3.3 MB at 640 x 480)."""
+    feature image, no depth: all a panorama of matched frames needs; 1.5 of 3.3 MB at 640 x 480).
+    features {frame index: Features} found before: those frames' views hold them, and no feature image."""
+    features = {} if features is None else features
     views = {}
     idx = [session.frames[p].index for p in rec_positions]
     for fr in session.iter_frames(idx):
@@ -143,9 +146,11 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool =
             views[fr.index] = View(fr.index, None, amp, mask, None)
             continue
         depth = und(np.where(fr.valid, fr.depth_m, 0).astype(np.float32), True)
-        feat = feature_image(amp, mask, scaling=cfg.feature_scaling, lo_pct=cfg.lo_percentile,
-                             hi_pct=cfg.hi_percentile, gamma=cfg.gamma, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip)
-        views[fr.index] = View(fr.index, feat, amp, mask, depth)
+        found = features.get(fr.index)
+        feat = None if found is not None else feature_image(
+            amp, mask, scaling=cfg.feature_scaling, lo_pct=cfg.lo_percentile, hi_pct=cfg.hi_percentile,
+            gamma=cfg.gamma, clahe=cfg.clahe, clahe_clip=cfg.clahe_clip)
+        views[fr.index] = View(fr.index, feat, amp, mask, depth, found)
     return views
 
 
@@ -409,10 +414,7 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
         def views_of(frames, images_only=False):
             # prepared again from the session (the same arrays), features kept: a long recording's
             # images are not all held at once (3.3 MB a frame at 640 x 480)
-            views = _prepare(session, sorted(pos_of[k] for k in frames), und, cfg, images_only)
-            for k, v in views.items():
-                v.features = features.get(k)
-            return views
+            return _prepare(session, sorted(pos_of[k] for k in frames), und, cfg, images_only, features)
 
         res.merged = _merge_groups(res, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind, ratios)
     return res
