@@ -109,57 +109,47 @@ def consistent_plane_depth(P: np.ndarray, depth_m: np.ndarray, mask: np.ndarray,
     window; the depth test keeps foreground and background apart. Pixels with fewer than min_support
     agreeing neighbours, or whose neighbours are all in one row or column, keep their own point.
 
-    at (H, W) bool: move only these pixels (the rest of the result is P); the work is done on their
-    bounding box only (with the window's margin), so the far floor of a near scene costs little.
-
-    One view per window offset of the padded image (no copies, float32), then the least-squares sums
-    of all offsets at once as two small matrix products: (6, k^2) moments of the offsets times the
-    (k^2, H W) agreement masks, (3, k^2) times the masked 1/z differences.
+    at (H, W) bool: move only these pixels (the rest of the result is P; None: every masked pixel).
+    The work is done at those pixels only: their windows are gathered from the padded image as
+    (k^2, n) arrays (float32), then the least-squares sums of all offsets at once as two small matrix
+    products: (6, k^2) moments of the offsets times the agreement masks, (3, k^2) times the masked
+    1/z differences.
     """
-    if at is not None:
-        rows, cols = np.flatnonzero(at.any(axis=1)), np.flatnonzero(at.any(axis=0))
-        if len(rows) == 0:
-            return P
-        box = (slice(max(rows[0] - radius, 0), rows[-1] + radius + 1),
-               slice(max(cols[0] - radius, 0), cols[-1] + radius + 1))
-        moved = consistent_plane_depth(P[box], depth_m[box], mask[box], radius, rel, abs_m, min_support)
-        out = P.copy()
-        out[box] = np.where(at[box][..., None], moved, P[box])
-        return out
+    at = mask if at is None else at & mask
+    iv, iu = np.nonzero(at)
+    if len(iv) == 0:
+        return P
     H, W = mask.shape
     z = P[..., 2].astype(np.float32)
-    ok_px = mask & (z > 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(ok_px, np.float32(1.0) / z, np.nan).astype(np.float32)
-    d = np.where(ok_px, depth_m, np.nan).astype(np.float32)
-    tol = np.maximum(rel * d, np.float32(abs_m))
+    # depth NaN where a pixel is not in the mask or not in front: such a neighbour never agrees
+    d = np.where(mask & (z > 0), depth_m, np.nan).astype(np.float32)
     offsets = [(dv, du) for dv in range(-radius, radius + 1) for du in range(-radius, radius + 1)]
-    dp, fp = _padded(d, radius), _padded(f, radius)
-    agree = np.empty((len(offsets), H, W), np.float32)   # 1 where the neighbour agrees (the pixel included)
-    df = np.zeros((len(offsets), H, W), np.float32)      # its 1/z minus the pixel's, 0 where it does not agree
-    diff = np.empty((H, W), np.float32)
-    with np.errstate(invalid="ignore"):
-        for k, (dv, du) in enumerate(offsets):
-            win = (slice(radius + dv, radius + dv + H), slice(radius + du, radius + du + W))
-            np.subtract(dp[win], d, out=diff)
-            np.abs(diff, out=diff)
-            ok = diff <= tol
-            agree[k] = ok
-            np.subtract(fp[win], f, out=df[k], where=ok)
+    Wp = W + 2 * radius
+    # flat indices of each pixel's window in the padded image: (k^2, n)
+    win = ((iv + radius) * Wp + (iu + radius))[None, :] + np.array([dv * Wp + du for dv, du in offsets])[:, None]
+    d0, z0 = d[iv, iu], z[iv, iu]
+    tol = np.maximum(rel * d0, np.float32(abs_m))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f0 = np.float32(1.0) / z0
+        ok = np.abs(_padded(d, radius).ravel()[win] - d0) <= tol     # the neighbour agrees (the pixel included)
+        df = np.zeros(win.shape, np.float32)                          # its 1/z minus the pixel's, 0 where not
+        np.subtract(np.float32(1.0) / _padded(z, radius).ravel()[win], f0, out=df, where=ok)
+    agree = ok.astype(np.float32)
     du_, dv_ = np.array([o[1] for o in offsets], np.float32), np.array([o[0] for o in offsets], np.float32)
     # sums of the least-squares fit f - f0 = a' + b du + c dv over the agreeing neighbours
-    s1, su, sv, suu, suv, svv = (np.stack([np.ones_like(du_), du_, dv_, du_ * du_, du_ * dv_, dv_ * dv_])
-                                 @ agree.reshape(len(offsets), -1)).reshape(6, H, W)
-    sf, suf, svf = (np.stack([np.ones_like(du_), du_, dv_]) @ df.reshape(len(offsets), -1)).reshape(3, H, W)
+    s1, su, sv, suu, suv, svv = np.stack([np.ones_like(du_), du_, dv_, du_ * du_, du_ * dv_, dv_ * dv_]) @ agree
+    sf, suf, svf = np.stack([np.ones_like(du_), du_, dv_]) @ df
     # intercept a' of the 3x3 normal equations by Cramer's rule: the moments and det are exact
     # integers in float32 (< 2^24), and the 1/z differences are small, so float32 loses nothing
     det = s1 * (suu * svv - suv * suv) - su * (su * svv - suv * sv) + sv * (su * suv - suu * sv)
     num = sf * (suu * svv - suv * suv) - su * (suf * svv - suv * svf) + sv * (suf * suv - suu * svf)
-    good = mask & (s1 >= min_support) & (det > 1e-6 * s1 ** 3)
+    good = (s1 >= min_support) & (det > 1e-6 * s1 ** 3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = f + num / det                   # the plane's 1/z at the pixel
-        scale = np.where(good & (a > 0), np.float32(1.0) / (a * z), np.float32(1.0))
-    return (P * scale[..., None]).astype(P.dtype, copy=False)
+        a = f0 + num / det                  # the plane's 1/z at the pixel
+        scale = np.where(good & (a > 0), np.float32(1.0) / (a * z0), np.float32(1.0))
+    out = P.copy()
+    out[iv, iu] = (P[iv, iu] * scale[:, None]).astype(P.dtype, copy=False)
+    return out
 
 
 def _smoothed_points(P: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray:
@@ -210,13 +200,20 @@ def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int,
                 - np.where(near(hole, -dv, -du), centre, near(Sp, -dv, -du)))
 
     a, b = diff(0, step), diff(step, 0)
-    n = np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]], axis=-1)
-    norm = np.sqrt(np.einsum("...c,...c->...", n, n))
+    n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    norm = np.sqrt(dot3(n, n))
     ok = mask_at & np.isfinite(norm) & (norm > 0)
     # unit, facing the camera (n . p < 0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        n *= (np.where(np.einsum("...c,...c->...", n, P_at) > 0, -1.0, 1.0) / norm).astype(np.float32)[..., None]
-    return n, ok
+        scale = (np.where(dot3(n, np.moveaxis(P_at, -1, 0)) > 0, -1.0, 1.0) / norm).astype(np.float32)
+        return np.stack([c * scale for c in n], axis=-1), ok
+
+
+def dot3(a, b) -> np.ndarray:
+    """(x_a x_b + y_a y_b) + z_a z_b of two sequences of 3 coordinate planes (any shape): the values of
+    np.einsum('...c,...c->...') and np.linalg.norm's sum of squares over a last axis of 3 (the same
+    sums in the same order), at a sixth of the time of their reduction over a 3-long axis."""
+    return (a[0] * b[0] + a[1] * b[1]) + a[2] * b[2]
 
 
 @lru_cache(maxsize=16)
@@ -247,7 +244,8 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)
     P = _rays32(camera) * np.where(ok, depth_m, 0)[..., None]
-    rng = np.linalg.norm(P, axis=-1)
+    Pc = np.moveaxis(P, -1, 0)
+    rng = np.sqrt(dot3(Pc, Pc))      # np.linalg.norm(P, axis=-1)
     ok &= (rng >= cfg.min_range) & (rng <= cfg.max_range)
     strict = ok
     if cfg.flying_pixel_filter:
@@ -281,7 +279,7 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
     n = normals.reshape(-1, 3)[idx]
     r = rng.reshape(-1)[idx]
     # noise grows with range (sigma ~ range) and at grazing incidence: weight = cos / range^2
-    cos = np.abs(np.einsum("ij,ij->i", n, p)) / np.maximum(r, 1e-6)
+    cos = np.abs(dot3(n.T, p.T)) / np.maximum(r, 1e-6)
     w = np.clip(cos, cfg.min_incidence_cos, 1.0) / np.maximum(r, 0.1) ** 2
     keep_angle = cos >= cfg.min_incidence_cos
     tent = None
@@ -292,5 +290,6 @@ def frame_to_cloud(depth_m: np.ndarray, camera: CameraModel, cfg: CloudConfig,
         tent = t[keep_angle]
     idx = idx[keep_angle]
     amp = None if amplitude is None else np.asarray(amplitude).reshape(-1)[idx].astype(np.float32)
-    return Cloud(p[keep_angle].astype(np.float32), n[keep_angle], w[keep_angle].astype(np.float32),
+    return Cloud(np.compress(keep_angle, p, axis=0).astype(np.float32, copy=False), np.compress(keep_angle, n, axis=0),
+                 w[keep_angle].astype(np.float32),
                  idx.astype(np.int64), tent, amp)

@@ -125,11 +125,12 @@ class VoxelFusion:
             tentative = np.asarray(tentative, bool)
             if self._tentative is None:
                 self._tentative = VoxelFusion(self.voxel, self.buffer_points)
-            self._tentative.integrate(points[tentative], normals[tentative],
+            # np.compress: a boolean index of an (n, 3) array takes 3x its time
+            self._tentative.integrate(np.compress(tentative, points, axis=0), np.compress(tentative, normals, axis=0),
                                       None if weights is None else weights[tentative],
                                       amplitude=None if amplitude is None else amplitude[tentative])
             keep = ~tentative
-            points, normals = points[keep], normals[keep]
+            points, normals = np.compress(keep, points, axis=0), np.compress(keep, normals, axis=0)
             weights = None if weights is None else weights[keep]
             amplitude = None if amplitude is None else amplitude[keep]
         self.frames_integrated += 1

@@ -186,8 +186,9 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
         c = fusion_cloud(session, fr, cfg)
         certain = np.ones(len(c), bool) if c.tentative is None else ~c.tentative
         out.points_per_frame[k] = int(certain.sum())
-        near = certain & (np.linalg.norm(c.points, axis=1) <= reg_cfg.max_range)
-        p, n = downsample(c.points[near].astype(np.float64), c.normals[near].astype(np.float64), voxel)
+        near = certain & (np.sqrt(clouds_mod.dot3(c.points.T, c.points.T)) <= reg_cfg.max_range)
+        p, n = downsample(np.compress(near, c.points, axis=0).astype(np.float64),
+                          np.compress(near, c.normals, axis=0).astype(np.float64), voxel)
         out.clouds.append(FrameCloud(p, n))
         # kept without its pixel indices (fusion does not use them) and with the recorded amplitude's
         # uint16 (fusion reads it as float64 either way, exactly): 31 instead of 41 bytes a point
