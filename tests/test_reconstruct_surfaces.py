@@ -48,6 +48,25 @@ def test_plane_smoothing_denoises_along_the_rays_and_keeps_silhouettes_on_their_
     assert np.all(cos > 1 - 1e-6)
 
 
+def test_plane_smoothing_at_some_pixels_equals_the_whole_grid_there():
+    """at= moves exactly those pixels, to where the whole grid's smoothing puts them (the same windows,
+    sums and arithmetic), and leaves every other pixel's point as it was; masked-out holes and the
+    image border are neighbours that never agree."""
+    cam = _camera(depth="radial")
+    rng = np.random.default_rng(4)
+    depth = (4.0 + rng.normal(0, 0.03, (48, 64))).astype(np.float32)
+    depth[:, :20] += 2.0
+    mask = rng.uniform(size=depth.shape) > 0.2
+    P = ray_directions(cam).astype(np.float32) * depth[..., None]
+    whole = consistent_plane_depth(P, depth, mask, 2, 0.015, 0.01)
+    at = mask & (rng.uniform(size=depth.shape) > 0.5)
+    at[0, :], at[:, -1] = mask[0, :], mask[:, -1]        # border pixels: windows partly outside
+    part = consistent_plane_depth(P, depth, mask, 2, 0.015, 0.01, at=at)
+    assert part.dtype == np.float32 and np.array_equal(part[at], whole[at]) and np.array_equal(part[~at], P[~at])
+    assert np.abs(whole[mask] - P[mask]).max() > 1e-3                  # it did move points
+    assert np.array_equal(whole[~mask], P[~mask])
+
+
 def test_far_points_are_smoothed_near_points_are_not():
     cam = _camera(depth="radial")
     rng = np.random.default_rng(2)
