@@ -157,11 +157,14 @@ def _smoothed_points(P: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray
     import cv2
 
     k = 2 * radius + 1
-    m = mask.astype(np.float32)
-    num = cv2.boxFilter(P * m[..., None], -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    m = mask.astype(P.dtype if P.dtype in (np.float32, np.float64) else np.float32)
+    # three-channel copies of the mask and its sums: numpy broadcasting a 1-channel image over the 3
+    # coordinates takes twice the time of these products and quotient (the same values)
+    num = cv2.boxFilter(cv2.multiply(P.astype(m.dtype, copy=False), cv2.merge([m, m, m])), -1, (k, k),
+                        normalize=False, borderType=cv2.BORDER_CONSTANT)
     den = cv2.boxFilter(m, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return num / den[..., None]
+        return num / cv2.merge([den, den, den])
 
 
 def grid_normals(P: np.ndarray, mask: np.ndarray, step: int, smooth_radius: int,
