@@ -306,8 +306,9 @@ def refine_joint(xy_i: np.ndarray, xy_j: np.ndarray, X_i: np.ndarray, ok_i: np.n
     R, t = R0.copy(), t0.copy()
     eps = 1e-6
     d = np.eye(6) * eps
+    dR = [cv2.Rodrigues(dk[:3])[0] for dk in d]     # the perturbations' rotations, made once
     for _ in range(6):
-        Rs = np.array([R] + [cv2.Rodrigues(dk[:3])[0] @ R for dk in d])
+        Rs = np.array([R] + [r @ R for r in dR])
         rs = res(Rs, np.vstack([t, t + d[:, 3:]]))
         r = rs[0]
         J = np.ascontiguousarray(((rs[1:] - r) / eps).T)     # the layout the sums of J.T J were made in
