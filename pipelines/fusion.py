@@ -35,14 +35,14 @@ def unique_voxels(keys: np.ndarray):
     """np.unique(keys, return_inverse=True, return_counts=True) of voxel keys (n,) int64: (keys (m,)
     sorted, inverse (n,), counts (m,)), the same arrays. The keys renumbered over their box of voxels
     (the same order: i, then j, then k) leave room for the index bits of unique_inverse's one sort."""
-    if len(keys) == 0:
-        return np.unique(keys, return_inverse=True, return_counts=True)
-    ijk = [(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK]
-    lo = [int(c.min()) for c in ijk]
-    span = [int(c.max()) - l + 1 for c, l in zip(ijk, lo)]
-    if span[0] * span[1] * span[2] >= 1 << 62:
-        return unique_inverse(keys)
-    renumbered = ((ijk[0] - lo[0]) * span[1] + (ijk[1] - lo[1])) * span[2] + (ijk[2] - lo[2])
+    def renumbered(k: np.ndarray) -> np.ndarray:
+        ijk = [(k >> (2 * _BITS)) & _MASK, (k >> _BITS) & _MASK, k & _MASK]
+        lo = [int(c.min()) for c in ijk]
+        span = [int(c.max()) - l + 1 for c, l in zip(ijk, lo)]
+        if span[0] * span[1] * span[2] >= 1 << 62:
+            return np.full(len(k), 1 << 62)      # no room: unique_inverse falls back to np.unique
+        return ((ijk[0] - lo[0]) * span[1] + (ijk[1] - lo[1])) * span[2] + (ijk[2] - lo[2])
+
     return unique_inverse(keys, renumbered)
 
 

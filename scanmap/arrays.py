@@ -37,23 +37,37 @@ def unique_rows(cells: np.ndarray) -> np.ndarray:
     return np.stack([i, j, k], axis=1) + lo
 
 
-def unique_inverse(a: np.ndarray, key: np.ndarray | None = None):
+def unique_inverse(a: np.ndarray, key=None):
     """np.unique(a, return_inverse=True, return_counts=True) of an integer array a (flattened, n):
     (distinct values (m,) ascending, inverse (n,) intp, counts (m,) intp), the same arrays, through one
-    np.sort of ``key << b | index`` (b bits hold an index) instead of np.unique's argsort (~3x faster).
+    np.sort of ``key << b | index`` (b bits hold an index) instead of np.unique's argsort (~3x faster),
+    of the first elements of runs of equal values only where there are many.
 
-    key (n,) int64 >= 0: an order-preserving renumbering of a's values with a smaller range (a voxel key
-    renumbered over its box, say); default a - a.min(). Where key and index do not fit in 63 bits,
-    np.unique."""
+    key: a function of values (k,) -> (k,) int64 >= 0, an order-preserving renumbering with a smaller
+    range (voxel keys renumbered over their box, say); default a - a.min(). Where the renumbered values
+    and the index bits do not fit in 63 bits, np.unique."""
     a = np.asarray(a).ravel()
     n = a.size
+    if n > 64:
+        # runs of equal neighbours (an organised frame's pixels in raster order put 2-3 in a voxel, a map's
+        # points in key order their whole cell): only each run's first element is sorted
+        head = np.empty(n, bool)
+        head[0] = True
+        np.not_equal(a[1:], a[:-1], out=head[1:])
+        h = np.flatnonzero(head)
+        if len(h) <= 0.75 * n:
+            uk, inv_h, _ = unique_inverse(a[h], key)
+            runs = np.diff(np.append(h, n))
+            return uk, np.repeat(inv_h, runs), np.bincount(inv_h, runs, len(uk)).astype(np.intp)
     b = max(1, (n - 1).bit_length())
-    if key is None and n:
-        lo = a.min()
-        key = None if int(a.max()) - int(lo) >= 1 << (63 - b) else a.astype(np.int64) - lo
-    if n == 0 or key is None or int(key.max()) >= 1 << (63 - b):
+    r = None
+    if n and key is not None:
+        r = np.asarray(key(a), np.int64)
+    elif n and int(a.max()) - int(a.min()) < 1 << (63 - b):
+        r = a.astype(np.int64) - a.min()
+    if r is None or int(r.max()) >= 1 << (63 - b):
         return np.unique(a, return_inverse=True, return_counts=True)
-    packed = np.sort((np.asarray(key, np.int64).ravel() << b) | np.arange(n, dtype=np.int64))
+    packed = np.sort((r << b) | np.arange(n, dtype=np.int64))
     order = packed & ((1 << b) - 1)
     packed >>= b
     first = np.empty(n, bool)

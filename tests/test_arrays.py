@@ -31,8 +31,10 @@ def test_unique_inverse_and_voxels_equal_numpy(n, scale):
     rng = np.random.default_rng(n)
     keys = voxel_keys(rng.normal(size=(n, 3)) * scale, 0.01)
     wide = rng.integers(-2 ** 62, 2 ** 62, n, dtype=np.int64)
+    runs = np.repeat(keys, rng.integers(1, 5, n))        # runs of equal keys, as an organised frame's
     for got, a in ((unique_voxels(keys), keys), (unique_inverse(keys), keys), (unique_inverse(wide), wide),
-                   (unique_inverse(keys[::-1] % 97), keys[::-1] % 97)):
+                   (unique_inverse(keys[::-1] % 97), keys[::-1] % 97), (unique_voxels(runs), runs),
+                   (unique_inverse(np.repeat(wide, 3)), np.repeat(wide, 3))):
         want = np.unique(a, return_inverse=True, return_counts=True)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype and g.shape == w.shape and np.array_equal(g, w)
