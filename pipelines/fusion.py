@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanmap.arrays import unique_inverse
+from scanmap.arrays import isin_ints, unique_inverse
 from scanmap.errors import ScanmapError
 
 _BITS = 21
@@ -178,7 +178,7 @@ class VoxelFusion:
         if self._tentative is None:
             return out
         t = self._tentative._result(max(min_frames, tentative_min_frames), min_weight, has_amplitude)
-        new = ~np.isin(voxel_keys(t.points, self.voxel), voxel_keys(out.points, self.voxel))
+        new = ~isin_ints(voxel_keys(t.points, self.voxel), voxel_keys(out.points, self.voxel))
         t = t.subset(new)
         fields = ("points", "normals", "weights", "counts", "frames")
         return FusedMap(*[np.concatenate([getattr(out, a), getattr(t, a)]) for a in fields], self.voxel,
@@ -233,13 +233,15 @@ def free_space_votes(points: np.ndarray, frames, camera, tol_rel: float = 0.03, 
         d_min = cv2.erode(d, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
         T_cw = np.linalg.inv(T_world_camera)
         p_c = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
-        uv, in_front = project_points(camera, p_c)
+        front = np.flatnonzero(p_c[:, 2] > 1e-9)    # project_points' in_front: the rest never votes
+        uv, _ = project_points(camera, p_c[front])
         u = np.round(uv[:, 0]).astype(np.int64)
         v = np.round(uv[:, 1]).astype(np.int64)
-        inside = in_front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        i = np.flatnonzero(inside)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        i = front[inside]
+        u, v = u[inside], v[inside]
         rng = np.linalg.norm(p_c[i], axis=1) if camera.depth == "radial" else p_c[i, 2]
-        seen = d_min[v[i], u[i]]
+        seen = d_min[v, u]
         through = np.isfinite(seen) & (seen > rng + np.maximum(tol_rel * rng, tol_abs))
         votes[i[through]] += 1
     return votes

@@ -21,6 +21,17 @@ def unique_ints(a: np.ndarray) -> np.ndarray:
     return s[first]
 
 
+def isin_ints(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.isin(a, b) of integer arrays: (a.shape) bool, through one sort of b and a binary search
+    (np.isin's sort path runs the slow plain np.unique on both)."""
+    a = np.asarray(a)
+    s = np.sort(np.asarray(b).ravel())
+    if s.size == 0:
+        return np.zeros(a.shape, bool)
+    pos = np.minimum(np.searchsorted(s, a), s.size - 1)
+    return s[pos] == a
+
+
 def unique_rows(cells: np.ndarray) -> np.ndarray:
     """np.unique(cells, axis=0) of (n, 3) integer cells: the distinct rows, lexicographically ascending,
     through one int64 key a row (the box of the cells as a mixed-radix number: the same order)."""

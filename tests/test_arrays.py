@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from scanmap.arrays import unique_ints, unique_rows
+from scanmap.arrays import isin_ints, unique_ints, unique_rows
 
 
 @pytest.mark.parametrize("n, lo, hi", [(0, 0, 1), (1, 0, 1), (7, -2, 2), (20000, -300, 300), (5000, 0, 40),
@@ -38,3 +38,14 @@ def test_unique_inverse_and_voxels_equal_numpy(n, scale):
         want = np.unique(a, return_inverse=True, return_counts=True)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype and g.shape == w.shape and np.array_equal(g, w)
+
+
+def test_isin_ints_equals_numpy():
+    rng = np.random.default_rng(5)
+    for n, m, hi in ((0, 5, 10), (5, 0, 10), (1000, 300, 2000), (20000, 50000, 2 ** 62)):
+        a, b = rng.integers(-hi, hi, n), rng.integers(-hi, hi, m)
+        if n and m:
+            a[: n // 4] = b[rng.integers(0, m, n // 4)]          # some members
+        assert np.array_equal(isin_ints(a, b), np.isin(a, b))
+    a2 = rng.integers(0, 50, (7, 9))
+    assert np.array_equal(isin_ints(a2, [3, 7, 49]), np.isin(a2, [3, 7, 49]))
