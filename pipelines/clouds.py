@@ -126,7 +126,9 @@ def consistent_plane_depth(P: np.ndarray, depth_m: np.ndarray, mask: np.ndarray,
     offsets = [(dv, du) for dv in range(-radius, radius + 1) for du in range(-radius, radius + 1)]
     Wp = W + 2 * radius
     # flat indices of each pixel's window in the padded image: (k^2, n)
-    win = ((iv + radius) * Wp + (iu + radius))[None, :] + np.array([dv * Wp + du for dv, du in offsets])[:, None]
+    ix = np.int32 if (H + 2 * radius) * Wp < 2 ** 31 else np.int64    # half the memory of int64 indices
+    win = (((iv + radius) * Wp + (iu + radius)).astype(ix)[None, :]
+           + np.array([dv * Wp + du for dv, du in offsets], ix)[:, None])
     d0, z0 = d[iv, iu], z[iv, iu]
     tol = np.maximum(rel * d0, np.float32(abs_m))
     with np.errstate(invalid="ignore", divide="ignore"):
