@@ -208,3 +208,19 @@ def test_bad_cell_options_stop_the_command_before_anything_is_written(tmp_path, 
     err = capsys.readouterr().err.strip()
     assert rc == 2 and msg in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_facing_camera_is_the_camera_a_normal_faces_most_squarely():
+    """The matrix-product form picks the camera of the direct (c, k, 3) formula, far from the origin too."""
+    from pipelines.obstacles.stage import facing_camera
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-3, 3, (3000, 3)) + [40.0, -25.0, 1.0]
+    n = rng.normal(size=(3000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    cams = rng.uniform(-2, 2, (150, 3)) + [40.0, -25.0, 1.5]
+    d = cams[None] - p[:, None]
+    r = np.linalg.norm(d, axis=2)
+    direct = np.argmax(np.abs(np.einsum("ckj,cj->ck", d, n)) / r - 0.05 * r, axis=1)
+    assert np.mean(facing_camera(p, n, cams, chunk=700) == direct) > 0.999
+    assert np.array_equal(facing_camera(p, None, cams), np.argmin(r, axis=1))

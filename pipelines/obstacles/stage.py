@@ -104,12 +104,17 @@ def facing_camera(points: np.ndarray, normals: np.ndarray | None, cams: np.ndarr
 
     if normals is None:
         return cKDTree(cams).query(points)[1]
+    # (c, k) products by matrix multiplication, not a (c, k, 3) array of offsets: d.n = c.n - p.n and
+    # |d|^2 = |c|^2 - 2 c.p + |p|^2, about the cameras' mean so the expansion keeps its precision
+    o = cams.mean(axis=0)
+    C = np.asarray(cams, float) - o
+    cc = np.einsum("kj,kj->k", C, C)
     out = np.empty(len(points), np.int64)
     for a in range(0, len(points), chunk):
-        d = cams[None, :, :] - points[a:a + chunk, None, :]                 # (c, k, 3)
-        r = np.linalg.norm(d, axis=2)
-        cos = np.abs(np.einsum("ckj,cj->ck", d, normals[a:a + chunk])) / np.maximum(r, 1e-9)
-        out[a:a + chunk] = np.argmax(cos - 0.05 * r, axis=1)                # nearer breaks near-ties
+        P, N = np.asarray(points[a:a + chunk], float) - o, np.asarray(normals[a:a + chunk], float)
+        dn = N @ C.T - np.einsum("cj,cj->c", P, N)[:, None]                 # (c, k)
+        r = np.sqrt(np.maximum(cc[None, :] - 2.0 * (P @ C.T) + np.einsum("cj,cj->c", P, P)[:, None], 0.0))
+        out[a:a + chunk] = np.argmax(np.abs(dn) / np.maximum(r, 1e-9) - 0.05 * r, axis=1)   # nearer breaks near-ties
     return out
 
 
