@@ -467,6 +467,7 @@ class ObstaclesConfig:
     oriented_faces: bool = True         # a piece's oriented box may take the frame of its faces' normals (orient.py: a tipped crate), where that is smaller than on its points' principal axes
     oriented_faces_gain: float = 0.85   # ... where it holds less than this share of the gravity-aligned box's volume (oriented_gain: on the principal axes)
     wall_min_fill: Share = 0.3          # a wall's points fill at least this share of its face's 10 cm cells (a pipe on two posts is a plane, not a wall; 0 = off)
+    wall_min_facing: Share = 0.5        # ... and at least this share of its points' normals lie within 60 deg of its normal (a surface: a shelf's front plane is edges, board tops and post sides; 0 = off)
 
 
 @dataclass

@@ -27,3 +27,26 @@ def test_a_pipe_on_posts_is_no_wall_and_a_fence_is():
     planes = find_walls(pipe, ObstaclesConfig(wall_min_fill=0.0))
     assert len(planes) == 1                                              # as before: the pipe's plane was a "wall"
     assert find_walls(pipe, cfg) == []
+
+
+def test_a_shelfs_front_plane_is_no_wall_and_a_panel_seen_from_both_sides_is():
+    """A shelf's front plane (boards' edges with their tops and bottoms, posts' sides) fills its face
+    but its points' normals are not the plane's; a thin panel's two faces point both ways along it."""
+    rng = np.random.default_rng(5)
+    cfg = ObstaclesConfig()
+    pts, nrm = [], []
+    for z in (0.3, 0.6, 0.9, 1.2):           # 3 cm boards: the front edge, and 2.5 cm of top and bottom in the plane's band
+        m = 6000
+        face = rng.integers(0, 3, m)          # 0 front edge (normal -y), 1 top (+z), 2 bottom (-z)
+        y = np.where(face == 0, 0.0, rng.uniform(0, 0.025, m))
+        dz = np.where(face == 0, rng.uniform(-0.015, 0.015, m), np.where(face == 1, 0.015, -0.015))
+        pts.append(np.c_[rng.uniform(-0.9, 0.9, m), y, z + dz])
+        nrm.append(np.c_[np.zeros(m), np.where(face == 0, -1.0, 0.0), np.select([face == 1, face == 2], [1.0, -1.0], 0.0)])
+    p, n = np.concatenate(pts), np.concatenate(nrm)
+    assert len(find_walls(p, ObstaclesConfig(wall_min_facing=0.0), n_F=n)) == 1      # the plane passes the fill test
+    assert find_walls(p, cfg, n_F=n) == []
+    k = 30000
+    panel = np.c_[rng.uniform(-1.5, 1.5, k), 2.0 + np.where(rng.random(k) < 0.5, 0.0, 0.03), rng.uniform(0.03, 1.2, k)]
+    n_panel = np.zeros_like(panel)
+    n_panel[:, 1] = np.where(panel[:, 1] > 2.01, 1.0, -1.0)
+    assert len(find_walls(panel, cfg, n_F=n_panel)) == 1

@@ -3,7 +3,8 @@ conservative boxes.
 
 1. Floor (floor.py): RANSAC planes (Open3D); the floor is the lowest large one level with gravity;
    low obstacles inside its clearance (bumps.py: cables) rise out of its local noise.
-2. Walls and fences (walls.py): large vertical planes above the floor that fill their face become thin boxes.
+2. Walls and fences (walls.py): large vertical planes above the floor that fill their face, and whose
+   points face along their normal, become thin boxes.
 3. Pieces (pieces.py): the rest is clustered on an occupancy grid (26-connected; small clusters are
    noise), cut along the height where its footprint changes (a table's top from its legs), each cut
    re-clustered and cut again at the height that most shrinks the boxes of what falls apart; each
@@ -227,7 +228,7 @@ def _piece_boxes(p_F: np.ndarray, n_F: np.ndarray | None, idx_above: np.ndarray,
     low (m,) bool: the points of idx_above on the floor (bumps.py), which no wall search sees (the
     walls' random draws stay those of the map without them)."""
     tall = idx_above[~low]
-    wall_sets = [np.flatnonzero(~low)[w] for w in find_walls(p_F[tall], cfg)] if cfg.walls and len(tall) else []
+    wall_sets = [np.flatnonzero(~low)[w] for w in find_walls(p_F[tall], cfg, n_F=None if n_F is None else n_F[tall])] if cfg.walls and len(tall) else []
     boxes = [wall_box(p_F[idx_above[w]], idx_above[w]) for w in wall_sets]
     taken = np.zeros(len(idx_above), bool)
     for w in wall_sets:

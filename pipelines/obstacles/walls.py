@@ -23,8 +23,10 @@ def _longest_stretch(s: np.ndarray, gap: float) -> tuple[float, float]:
     return float(lo[j]), float(hi[j])
 
 
-def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.ndarray]:
+def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0, n_F: np.ndarray | None = None) -> list[np.ndarray]:
     """Large vertical planes of points p_F (n, 3) (floor frame) -> indices into p_F, one array per wall.
+    n_F (n, 3): the points' normals; a plane whose points do not face along its normal (facing_share)
+    is no wall.
 
     The planes are sought on a subsample of at most wall_sample points (each try is then a pass
     over that, not over the map), drawn by the hash of each point's cell (stable.py: a second
@@ -50,7 +52,9 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0) -> list[np.
         if len(inl) < min_points:
             break
         q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
-        if q is None:   # a table top, a box face, too short, or a plane through a few parts (a pipe on posts)
+        if q is not None and n_F is not None and facing_share(n_F[remaining[inl]], n) < cfg.wall_min_facing:
+            q = None
+        if q is None:   # a table top, a box face, too short, a plane through a few parts (a pipe on posts) or edges (a shelf's front)
             free[remaining[inl]] = False
             remaining = np.delete(remaining, inl)
             continue
@@ -99,6 +103,17 @@ def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
     k = np.floor((z - z.min()) / cell).astype(np.int64)
     ni, nk = int(i.max()) + 1, int(k.max()) + 1
     return float(len(np.unique(i * nk + k))) / (ni * nk)
+
+
+def facing_share(n_wall: np.ndarray, n: np.ndarray) -> float:
+    """The share of a plane's points (normals n_wall (m, 3)) whose normals lie within 60 deg of the
+    plane's normal n (3,), either way. A wall is a surface: its map normals are its own (a thin panel
+    seen from both sides: both ways). The plane through a shelf's front holds its boards' front edges
+    and their tops and bottoms (normals up and down) and its posts' sides: a plane, not a surface,
+    and its box would hold the open shelf between the boards."""
+    if not len(n_wall):
+        return 0.0
+    return float(np.mean(np.abs(n_wall @ n) > 0.5))
 
 
 def wall_box(q: np.ndarray, members: np.ndarray) -> Box:
