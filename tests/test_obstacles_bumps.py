@@ -57,3 +57,23 @@ def test_a_noisy_floor_alone_has_no_bumps():
     rng = np.random.default_rng(4)
     res = find_obstacles(MapInput(_floor(rng, sigma=0.003), 0.01, up=np.array([0, 0, 1.0])), ObstaclesConfig(walls=False))
     assert res.stats["floor_bump_points"] == 0 and res.stats["floor_found"]
+
+
+def test_a_cable_the_map_flattened_is_kept_where_it_rises_above_the_threshold_only_in_one_stretch():
+    # The fused map holds a thin cable as a ridge of a few mm (1.5 cm voxels): here 3.2 mm high, its
+    # 2 cm cells' mean about 2.3 mm (under the 3 mm threshold), and 5.5 mm only over 14 cm, fewer
+    # cells than a run needs. The low stretches join the high one's run (hysteresis at half the threshold).
+    rng = np.random.default_rng(5)
+    g = np.arange(-1.0, 1.0, 0.01)
+    xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    peak = np.where(np.abs(xy[:, 0]) < 0.07, 0.0055, 0.0032) * (np.abs(xy[:, 0]) < 0.6)
+    z = peak * np.exp(-0.5 * ((xy[:, 1] - 0.51) / 0.008) ** 2) + rng.normal(0, 0.0003, len(xy))
+    pts = np.c_[xy, z]
+    ridge = (np.abs(xy[:, 0]) < 0.58) & (np.abs(xy[:, 1] - 0.51) < 0.005)     # its crest
+    cfg = ObstaclesConfig(walls=False)
+    res = find_obstacles(MapInput(pts, 0.015, up=np.array([0, 0, 1.0])), cfg)
+    held = np.zeros(len(pts), bool)
+    for b in res.scene.boxes:
+        held |= b.contains(pts, 1e-6)
+    assert held[ridge].mean() > 0.95
+    assert held[np.abs(xy[:, 1] - 0.51) > 0.1].mean() < 0.001     # the floor away from it is no obstacle

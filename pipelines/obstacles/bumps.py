@@ -9,6 +9,9 @@ residual over twice the window: a smoothed cable fills less than half of it) and
 floor_bump_min_m (the map's height resolution). Depth noise raises cells one by one; an obstacle
 raises a connected run of them: only runs of at least floor_bump_min_cells cells are kept, and
 their points that stand out of the background (by half the threshold) become obstacle points.
+A run is grown through the cells above half the threshold from a cell above the full one
+(hysteresis): the fused map flattens a cable thinner than its voxel to a ridge of a few mm that
+clears the full threshold only here and there along its length.
 """
 from __future__ import annotations
 
@@ -43,6 +46,24 @@ def _footprint(p: np.ndarray, origin: np.ndarray, cell: float, shape) -> np.ndar
     return ndimage.binary_dilation(out, np.ones((3, 3), bool))
 
 
+def _runs(strong: np.ndarray, weak: np.ndarray, min_cells: int) -> np.ndarray:
+    """(a, b) bool: the connected runs (8-neighbours) of weak cells (a, b) that hold a strong cell
+    (a subset of weak) and at least min_cells cells (hysteresis, as Canny's edges). A cable the map
+    flattened to a few millimetres rises above the full threshold only here and there along its
+    length; noise at half the threshold does not join into long runs, and a run needs one cell
+    above the full threshold."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(weak, structure=np.ones((3, 3)))
+    if not n:
+        return np.zeros(weak.shape, bool)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    seeded = np.bincount(lab[strong], minlength=n + 1) > 0
+    ok = (sizes >= min_cells) & seeded
+    ok[0] = False
+    return ok[lab]
+
+
 def floor_bumps(p_F: np.ndarray, floor: np.ndarray, bases: np.ndarray, cfg: ObstaclesConfig) -> np.ndarray:
     """(k,) indices of the floor points floor (k0,) (into p_F (n, 3), floor frame) that belong to a
     low obstacle on the floor. bases (b,): the points just above the clearance (what stands on the
@@ -67,13 +88,10 @@ def floor_bumps(p_F: np.ndarray, floor: np.ndarray, bases: np.ndarray, cfg: Obst
     half = ndimage.median_filter(np.abs(resid[::2, ::2]), size=w, mode="nearest")
     sigma = 1.4826 * np.repeat(np.repeat(half, 2, axis=0), 2, axis=1)[:h.shape[0], :h.shape[1]]
     thr = np.maximum(cfg.floor_bump_sigma * sigma, cfg.floor_bump_min_m)
-    raised = has & (resid > thr) & ~_footprint(p_F[bases], origin, cell, h.shape)
-    lab, n = ndimage.label(raised, structure=np.ones((3, 3)))
-    if not n:
+    free = has & ~_footprint(p_F[bases], origin, cell, h.shape)
+    run = _runs(free & (resid > thr), free & (resid > 0.5 * thr), cfg.floor_bump_min_cells)
+    if not run.any():
         return np.zeros(0, np.int64)
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    sizes[0] = 0
-    run = sizes[lab] >= cfg.floor_bump_min_cells
     # a point joins its cell's run where it stands out of the background by half the threshold
     # (the floor's own points in the cell stay floor), above the plane (boxes stand on it)
     i, j = ij[:, 0], ij[:, 1]
