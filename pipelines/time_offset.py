@@ -3,9 +3,10 @@
 Convention: a frame stamped t was taken at tracker time t + offset (the simulator's `--latency-ms L`
 stamps frames L after their exposure: offset = -L).
 
-Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment) are compared at
-their tracker poses, the stream read at frame time + each candidate offset (point-to-plane residuals,
-truncated; no registration): an offset error moves each frame by its velocity and turns it by its
+Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment, at most
+DEPTH_PAIRS_PER_FRAME a frame) are compared at their tracker poses, the stream read at frame time + each
+candidate offset (point-to-plane residuals, truncated, correspondences found every DEPTH_REQUERY offsets;
+no registration): an offset error moves each frame by its velocity and turns it by its
 angular velocity times the error, so pairs whose motion differs disagree, through translation as well
 as rotation. The minimum of the summed cost over +-search_s, refined by a parabola, is the estimate;
 its sigma is the delete-a-block jackknife; it is taken when the cost rises clearly away from it, the
@@ -292,6 +293,7 @@ DEPTH_STEP_S = 0.004       # the depth consistency is evaluated on this grid of 
 DEPTH_TAU_M = 0.01         # point-to-plane residuals are truncated here (another surface, a flying pixel)
 DEPTH_RADIUS_M = 0.05      # a point has a correspondence within this distance
 DEPTH_POINTS = 600         # points of the source frame of a pair
+DEPTH_REQUERY = 5          # correspondences are found anew every this many grid offsets (_pair_cost)
 DEPTH_CONTRAST_S = 0.048    # the cost this far from the minimum ...
 DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 621-630: 11-34 %, a still camera 0.1-2 %)
 # the rotation fit on few pairs: 13 pairs of a 30-frame session (simulate --seed 4) gave -31 ms with a
@@ -299,6 +301,7 @@ DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 
 ROTATION_MIN_PAIRS = 20
 DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
 DEPTH_MAX_GAP = 8       # frame pairs up to this many frames apart (the velocity must change between them)
+DEPTH_PAIRS_PER_FRAME = 4  # at most this many pairs a frame (80-frame sims: 3.1-4.8 healthy ones; TUM 7.7)
 DEPTH_FIT_HALF_S = 0.04    # the cost's minimum: a parabola through +-this (10 grid steps; chosen on s7's seeds 705-798)
 
 
@@ -314,29 +317,53 @@ class DepthCurve:
     pair_t: np.ndarray
 
 
-def _depth_pairs(priors, clouds, max_gap: int = DEPTH_MAX_GAP) -> list[tuple[int, int]]:
+def _depth_pairs(priors, clouds, max_gap: int = DEPTH_MAX_GAP,
+                 per_frame: float | None = None) -> list[tuple[int, int]]:
+    """Healthy frame pairs with clouds, gaps 1 to max_gap, one segment; at most per_frame times the frames
+    (spread evenly over every gap and the session): a pair costs the same at any length of session,
+    and the healthy share grows with it (seed 7: 292 pairs of 80 frames, 884 of 160, 3x the time)."""
     have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
     ok = priors.healthy & have
-    return [(i, i + k) for k in range(1, max_gap + 1) for i in range(len(ok) - k)
-            if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
+    pairs = [(i, i + k) for k in range(1, max_gap + 1) for i in range(len(ok) - k)
+             if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
+    budget = int((DEPTH_PAIRS_PER_FRAME if per_frame is None else per_frame) * len(ok))
+    if len(pairs) > budget:
+        pairs = [pairs[int(q)] for q in np.linspace(0, len(pairs) - 1, budget).round()]
+    return pairs
 
 
 def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
     """(n_off,) mean truncated squared point-to-plane residual of src (n, 3) moved by each T_ji
-    (n_off, 4, 4) against cloud_j (its k-d tree `tree`), nan where fewer than 50 points have a
-    correspondence. The queries go point by point (each point's offsets one after another): neighbouring
-    queries then walk the same branches of the tree (a fifth less time than offset by offset)."""
-    n_off = len(T_ji)
-    R_cols = T_ji[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * n_off)   # one product for every offset
-    q = ((src @ R_cols).reshape(-1, n_off, 3) + T_ji[None, :, :3, 3]).reshape(-1, 3)   # (n * n_off, 3), point-major
-    dist, nn = tree.query(q, distance_upper_bound=DEPTH_RADIUS_M)
-    hit = np.flatnonzero(np.isfinite(dist))
-    r2 = np.zeros(len(dist))
-    nn_h = nn[hit]
-    r2[hit] = np.minimum(np.einsum("ij,ij->i", cloud_j.normals[nn_h], q[hit] - cloud_j.points[nn_h]) ** 2,
-                         DEPTH_TAU_M ** 2)
-    n_hit = np.bincount(hit % n_off, minlength=n_off)
-    return np.where(n_hit >= 50, r2.reshape(-1, n_off).sum(axis=0) / np.maximum(n_hit, 1), np.nan)
+    (n_off, 4, 4) (consecutive offsets) against cloud_j (its k-d tree `tree`), nan where fewer than 50
+    points have a correspondence. Correspondences are found only at anchors DEPTH_REQUERY offsets apart
+    (the k-d tree was most of the depth's time); between two anchors the cost blends the residuals to
+    both anchors' tangent planes, linearly in the offset (residuals to fixed planes are linear in T: one
+    product (n * n_anchor, 13) @ (13, n_off)). Between anchors a point moves by the pair's relative
+    motion over DEPTH_REQUERY grid steps (millimetres), along the surface it touches; with one anchor's
+    planes for a whole block the cost had a ripple of the block's period (up to 11 % near its minimum)."""
+    n_off, m = len(T_ji), DEPTH_REQUERY
+    pos = np.arange(m // 2, n_off, m) if n_off > m // 2 else np.array([n_off // 2])   # the anchors' offsets
+    T_a = T_ji[pos]
+    q = (src @ np.swapaxes(T_a[:, :3, :3], 1, 2) + T_a[:, None, :3, 3]).transpose(1, 0, 2)   # (n, n_a, 3), point-major
+    dist, nn = tree.query(q.reshape(-1, 3), distance_upper_bound=DEPTH_RADIUS_M)
+    hit = np.isfinite(dist)
+    nn = np.where(hit, nn, 0)
+    N, P = cloud_j.normals[nn], cloud_j.points[nn]                                # (n * n_a, 3)
+    S = np.repeat(src, len(pos), axis=0)
+    A = np.concatenate([(N[:, :, None] * S[:, None, :]).reshape(-1, 9), N, -(N * P).sum(axis=1, keepdims=True)], axis=1)
+    B = np.concatenate([T_ji[:, :3, :3].reshape(n_off, 9), T_ji[:, :3, 3], np.ones((n_off, 1))], axis=1).T
+    r2 = np.minimum((A @ B) ** 2, DEPTH_TAU_M ** 2).reshape(len(src), len(pos), n_off)   # every anchor's planes
+    hit = hit.reshape(len(src), len(pos))
+    # each offset between anchors a0 and a0 + 1: weights 1 - w and w (the nearest anchor's alone outside)
+    x = np.clip((np.arange(n_off) - pos[0]) / m, 0, len(pos) - 1)
+    a0 = np.minimum(np.floor(x).astype(int), len(pos) - 1)
+    a1 = np.minimum(a0 + 1, len(pos) - 1)
+    w = x - a0
+    cols = np.arange(n_off)
+    h0, h1 = hit[:, a0] * (1 - w), hit[:, a1] * w
+    num = (h0 * r2[:, a0, cols] + h1 * r2[:, a1, cols]).sum(axis=0)
+    n_hit = (h0 + h1).sum(axis=0)
+    return np.where(n_hit >= 50, num / np.maximum(n_hit, 1e-12), np.nan)
 
 
 def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | None:

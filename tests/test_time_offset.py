@@ -218,3 +218,50 @@ def test_an_uncertain_depth_estimate_is_the_fallback_where_the_rotations_cannot_
     print(out.to_dict())
     assert out.method == "depth" and out.status == "estimated, applied"
     assert abs(out.offset_s - 0.057) < 0.003 and out.notes and "uncertain" in out.notes[0]
+
+
+def test_correspondences_kept_across_a_block_of_offsets_give_the_exact_cost(monkeypatch):
+    """_pair_cost finds correspondences every DEPTH_REQUERY-th offset and blends the neighbouring anchors'
+    tangent planes between them (a fifth of the k-d tree queries): over +-100 ms the cost stays within 3 %
+    of its range from the cost with correspondences found at every offset, and the parabola's vertex
+    (what fit_depth_offset takes) within 0.5 ms."""
+    from scipy.spatial import cKDTree
+
+    import pipelines.time_offset as to
+
+    rng = np.random.default_rng(5)
+    pts, nrm = _scene(rng, 20000)
+    src = pts[rng.choice(len(pts), 600, replace=False)]
+    offsets = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    # the source frame as seen at each offset: 0.4 m/s and 30 deg/s relative motion, truth at -24 ms
+    T_ji = geometry.make_T(Rotation.from_rotvec(np.outer(offsets + 0.024, [0.1, 0.2, 0.5])).as_matrix(),
+                           np.outer(offsets + 0.024, [0.3, -0.2, 0.1]))
+    noisy = pts + rng.normal(0, 0.002, (len(pts), 1)) * nrm
+    cloud_j = type("C", (), {"points": noisy, "normals": nrm})()
+    tree = cKDTree(noisy)
+    fast = to._pair_cost(tree, cloud_j, src, T_ji)
+    monkeypatch.setattr(to, "DEPTH_REQUERY", 1)
+    exact = to._pair_cost(tree, cloud_j, src, T_ji)
+    assert np.all(np.isfinite(fast)) and np.all(np.isfinite(exact))
+    assert np.max(np.abs(fast - exact)) < 0.03 * np.ptp(exact), np.max(np.abs(fast - exact)) / np.ptp(exact)
+    v_fast, v_exact = (to._vertex(offsets, c, int(np.argmin(c))) for c in (fast, exact))
+    assert abs(v_fast - v_exact) < 0.0005 and abs(v_exact + 0.024) < 0.002, (v_fast, v_exact)
+
+
+def test_depth_pairs_stay_within_a_budget_linear_in_the_frames():
+    """The depth's pairs grow with the frames, not faster (seed 7: 292 healthy pairs of 80 frames, 884 of
+    160), and the budget keeps every gap and every stretch of the session."""
+    from types import SimpleNamespace
+
+    from pipelines.time_offset import DEPTH_MAX_GAP, DEPTH_PAIRS_PER_FRAME, _depth_pairs
+
+    cloud = SimpleNamespace(points=np.zeros((60, 3)))
+    for n in (80, 160):
+        priors = SimpleNamespace(healthy=np.ones(n, bool), segment=np.zeros(n, int))
+        pairs = _depth_pairs(priors, [cloud] * n)
+        assert len(pairs) == DEPTH_PAIRS_PER_FRAME * n and len(set(pairs)) == len(pairs)
+        gaps = np.array([j - i for i, j in pairs])
+        assert set(gaps) == set(range(1, DEPTH_MAX_GAP + 1))
+        for g in (1, DEPTH_MAX_GAP):     # each gap spread over the whole session
+            first = np.array([i for i, j in pairs if j - i == g])
+            assert first.min() < n // 8 and first.max() > n - n // 8 - g
