@@ -367,9 +367,10 @@ def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
 
 
 def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | None:
-    """The consistency of every healthy frame pair (gaps 1 to DEPTH_MAX_GAP, one segment) as a function of
-    the offset over +-search_s. An offset error dt moves each frame by its velocity times dt (and turns
-    it by its angular velocity times dt, which the range multiplies): pairs whose motion differs
+    """The consistency of the healthy frame pairs (_depth_pairs: gaps 1 to DEPTH_MAX_GAP, one segment, a
+    budget a frame) as a function of the offset over +-search_s. An offset error dt moves each frame by
+    its velocity times dt (and turns it by its angular velocity times dt, which the range multiplies):
+    pairs whose motion differs
     disagree by the difference, so the depth sees the offset through translation as well as rotation
     (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion)."""
     from scipy.spatial import cKDTree
