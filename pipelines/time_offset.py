@@ -370,9 +370,8 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     """The consistency of the healthy frame pairs (_depth_pairs: gaps 1 to DEPTH_MAX_GAP, one segment, a
     budget a frame) as a function of the offset over +-search_s. An offset error dt moves each frame by
     its velocity times dt (and turns it by its angular velocity times dt, which the range multiplies):
-    pairs whose motion differs
-    disagree by the difference, so the depth sees the offset through translation as well as rotation
-    (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion)."""
+    pairs whose motion differs disagree by the difference, so the depth sees the offset through
+    translation as well as rotation (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion)."""
     from scipy.spatial import cKDTree
 
     from .poses import analyse_stream
