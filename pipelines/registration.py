@@ -206,6 +206,9 @@ class _WorldFrames:
     def __init__(self, clouds: list[FrameCloud | None], T: np.ndarray, cfg: RegistrationConfig, keep: int = 48):
         self.clouds, self.T, self.cfg, self.keep = clouds, T, cfg, keep
         self._cache: OrderedDict[int, tuple] = OrderedDict()
+        # (frame, points, pose, neighbour, its pose) -> _pair_misfit: a check, the screening and a segment's
+        # pooled gain compare the same pose with the same neighbours again
+        self.pairs: OrderedDict[tuple, tuple] = OrderedDict()
 
     def set_pose(self, i: int, T_world_camera: np.ndarray) -> None:
         self.T[i] = T_world_camera
@@ -222,6 +225,11 @@ class _WorldFrames:
             self._cache.popitem(last=False)
         return self._cache[i]
 
+    def remember(self, key: tuple, value: tuple, keep: int = 20_000) -> None:
+        self.pairs[key] = value
+        while len(self.pairs) > keep:
+            self.pairs.popitem(last=False)
+
     def sample(self, i: int, n: int) -> np.ndarray:
         """Up to n of frame i's camera-frame points (evenly spread over the array), (k, 3)."""
         p = self.clouds[i].points
@@ -235,10 +243,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
-def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames, neigh, cfg):
-    """How far each candidate pose is from agreeing with each neighbour frame: misfit (n_poses, n_neigh)
-    metres, overlap share (n_poses, n_neigh): the share of src_cam's points on a neighbour's surface, and
-    constraint (n_poses,): _constraint of the information summed over the neighbours.
+def _misfits(frames: _WorldFrames, i: int, n_points: int, poses: list[np.ndarray], neigh, cfg):
+    """How far each candidate pose of frame i (its points: frames.sample(i, n_points)) is from agreeing
+    with each neighbour frame: misfit (n_poses, n_neigh) metres, overlap share (n_poses, n_neigh): the
+    share of the points on a neighbour's surface, and constraint (n_poses,): _constraint of the
+    information summed over the neighbours.
 
     The misfit is the part of the point-to-plane residuals r that a pose change explains: the rms of
     r projected onto the columns of J = [(p - c) x n, n], sqrt(r^T J (J^T J)^-1 J^T r / N). Random depth
@@ -246,31 +255,44 @@ def _misfits(src_cam: np.ndarray, poses: list[np.ndarray], frames: _WorldFrames,
     leaves free counts for nothing. inf: fewer than consistency_min_points overlapping points. The misfit
     sees only points with a correspondence (a frame slid 30 cm along the floor fits the floor): the
     share says how much of the frame lies on the neighbour's surfaces at all."""
-    tau, r_c = cfg.consistency_tau_m, cfg.consistency_radius_m
+    src_cam = frames.sample(i, n_points)
     out = np.full((len(poses), len(neigh)), np.inf)
     share = np.zeros((len(poses), len(neigh)))
     H_sum, count = np.zeros((len(poses), 6, 6)), np.zeros(len(poses), int)
-    for k, j in enumerate(neigh):
-        q, nq, tree = frames.get(j)
-        for a_, T in enumerate(poses):
-            p = src_cam @ T[:3, :3].T + T[:3, 3]
-            dist, idx = tree.query(p, distance_upper_bound=r_c)
-            h = np.flatnonzero(np.isfinite(dist))
-            n = nq[idx[h]]
-            r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
-            ok = np.abs(r) <= tau
-            share[a_, k] = ok.sum() / max(len(p), 1)
-            if ok.sum() < cfg.consistency_min_points:
-                continue
-            J = np.concatenate([_cross(p[h][ok] - T[:3, 3], n[ok]), n[ok]], axis=1)
-            H = J.T @ J
-            H_sum[a_] += H
-            count[a_] += int(ok.sum())
-            b = J.T @ r[ok]
-            H += 1e-9 * np.trace(H) * np.eye(6)
-            out[a_, k] = float(np.sqrt(max(b @ np.linalg.solve(H, b), 0.0) / ok.sum()))
+    for a_, T in enumerate(poses):
+        p = None
+        for k, j in enumerate(neigh):
+            key = (int(i), n_points, T.tobytes(), int(j), frames.T[j].tobytes())
+            hit = frames.pairs.get(key)
+            if hit is None:
+                p = src_cam @ T[:3, :3].T + T[:3, 3] if p is None else p
+                hit = _pair_misfit(p, T[:3, 3], frames.get(j), cfg)
+                frames.remember(key, hit)
+            out[a_, k], share[a_, k] = hit[0], hit[1]
+            if hit[2] is not None:
+                H_sum[a_] += hit[2]
+                count[a_] += hit[3]
     length = float(np.median(np.linalg.norm(src_cam, axis=1))) if len(src_cam) else 1.0
     return out, share, np.array([_constraint(H_sum[a], count[a], length) for a in range(len(poses))])
+
+
+def _pair_misfit(p: np.ndarray, pivot: np.ndarray, neighbour: tuple, cfg) -> tuple:
+    """_misfits of the world points p (n, 3) of one pose (its origin `pivot`) with one neighbour frame
+    (world points, normals, k-d tree): (misfit m, overlap share, information (6, 6) or None, count)."""
+    q, nq, tree = neighbour
+    dist, idx = tree.query(p, distance_upper_bound=cfg.consistency_radius_m)
+    h = np.flatnonzero(np.isfinite(dist))
+    n = nq[idx[h]]
+    r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
+    ok = np.abs(r) <= cfg.consistency_tau_m
+    share = ok.sum() / max(len(p), 1)
+    if ok.sum() < cfg.consistency_min_points:
+        return np.inf, share, None, 0
+    J = np.concatenate([_cross(p[h][ok] - pivot, n[ok]), n[ok]], axis=1)
+    H = J.T @ J
+    b = J.T @ r[ok]
+    Hr = H + 1e-9 * np.trace(H) * np.eye(6)
+    return float(np.sqrt(max(b @ np.linalg.solve(Hr, b), 0.0) / ok.sum())), share, H, int(ok.sum())
 
 
 def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
@@ -404,7 +426,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     levels, tree = _model_levels(st, neigh)
     results = _icp_inits(st, i, _source_levels(st.clouds[i], cfg), levels, inits, neigh)
     poses = ([T_prior] if T_prior is not None else []) + [r[0] for r in results]
-    costs, shares, cons = _misfits(st.frames.sample(i, cfg.consistency_points), poses, st.frames, neigh, cfg)
+    costs, shares, cons = _misfits(st.frames, i, cfg.consistency_points, poses, neigh, cfg)
     med, med_share = np.median(costs, axis=1), np.median(shares, axis=1)
     k0 = 1 if T_prior is not None else 0
     b = int(np.argmin(med[k0:]))
@@ -458,8 +480,7 @@ def _icp_inits(st: _State, i: int, src, levels, inits: list[np.ndarray], neigh: 
     if len(inits) == 1 or len(cfg.voxels) == 1:
         return [icp(src, levels, T0, cfg) for T0 in inits]
     coarse = [icp(src, levels, T0, cfg, slice(0, 1)) for T0 in inits]
-    costs, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points // 3), [c[0] for c in coarse], st.frames,
-                        neigh, cfg)
+    costs, _, _ = _misfits(st.frames, i, cfg.consistency_points // 3, [c[0] for c in coarse], neigh, cfg)
     b = int(np.argmin(np.median(costs, axis=1)))
     return [icp(src, levels, coarse[b][0], cfg, slice(1, None))]
 
@@ -469,8 +490,7 @@ def _at_floor(st: _State, i: int, T_prior: np.ndarray, neigh: np.ndarray, out: d
     A neighbour counts as improved by ICP only where the prior's misfit is above 1.5 floors, so when
     at most min_neighbours - 1 of them are (no overlap counts as above) no ICP result could be clearly
     better, and the decision is the prior's consistency: fills `out` and says so, without ICP."""
-    costs, shares, cons = _misfits(st.frames.sample(i, st.cfg.consistency_points), [T_prior], st.frames, neigh,
-                                   st.cfg)
+    costs, shares, cons = _misfits(st.frames, i, st.cfg.consistency_points, [T_prior], neigh, st.cfg)
     above = int(np.sum(~(costs[0] <= 1.5 * st.floor)))
     cost, share = float(np.median(costs[0])), float(np.median(shares[0]))
     if above >= st.cfg.min_neighbours or not st.consistent(cost, share):
@@ -520,7 +540,7 @@ def _loo_scores(st: _State, idx: np.ndarray, pool: np.ndarray | None = None):
             c = pool[pool != i]
             neigh = c[np.argsort(np.abs(st.priors.t[c] - st.priors.t[i]), kind="stable")][:cfg.neighbours]
         if len(neigh):
-            c, sh, cp = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i]], st.frames, neigh, cfg)
+            c, sh, cp = _misfits(st.frames, i, cfg.consistency_points, [st.T[i]], neigh, cfg)
             cons[k] = cp[0]
             share[k] = np.median(sh[0])
             if np.isfinite(c[0]).any():
@@ -702,7 +722,7 @@ def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, f
     cfg = st.cfg
     ratios = []
     for i in frames:
-        c, _, _ = _misfits(st.frames.sample(i, cfg.consistency_points), [st.T[i], C @ st.T[i]], st.frames,
+        c, _, _ = _misfits(st.frames, i, cfg.consistency_points, [st.T[i], C @ st.T[i]],
                            st.neighbours(i), cfg)
         before, after = np.median(c[0]), np.median(c[1])
         if np.isfinite(before) and np.isfinite(after) and before > 0:
