@@ -373,6 +373,7 @@ class _State:
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
     segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
     models: OrderedDict = field(default_factory=OrderedDict)  # neighbour frames and poses -> ICP target levels, k-d tree (_model_levels)
+    unconfirmed: set = field(default_factory=set)  # segments whose bias the depth neither confirmed nor ruled out
 
     def __post_init__(self):
         if self.segment is None:
@@ -817,6 +818,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         _screen(st, idx)
         return info
     info["status"] = "unconfirmed"
+    st.unconfirmed.add(int(s))
     if C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg):
         st.carried[s] = C_prev
     warn(f"segment {s}: the depth neither confirms nor rules out a switching bias "
@@ -922,16 +924,33 @@ def _same_pose(A: np.ndarray, B: np.ndarray, cfg: RegistrationConfig) -> bool:
 
 def _repair_suspects(st: _State, progress=None) -> None:
     """Every frame not trusted yet, nearest the trusted frames in time first (each accepted frame is a
-    neighbour for the next: across a long hold the next frame in starts from its checked neighbour)."""
+    neighbour for the next: across a long hold the next frame in starts from its checked neighbour).
+
+    A segment whose bias the depth could not confirm shares one unknown bias over all its frames: once
+    cfg.give_up_after of them, the nearest the trusted frames, found no pose consistent with the same
+    trusted neighbours, its further frames with those neighbours (further from them in time, seeing
+    less of what they saw) are left out unchecked. Each check costs a model, ICP from 3-4 inits and the
+    misfits: the 160-frame bench session's two unconfirmed segments (93 frames, 78 left out) were the
+    most of its registration time and what made it grow faster than the frames."""
     todo = [int(i) for i in np.flatnonzero(~st.trusted & st.have)]
     n = len(todo)
+    failed: dict[tuple, int] = {}     # (unconfirmed segment, its trusted neighbours) -> frames left out
     while todo:
         a = np.flatnonzero(st.trusted)
         if len(a) == 0:
             break
         gap = [np.min(np.abs(st.priors.t[a] - st.priors.t[j])) for j in todo]
         i = todo.pop(int(np.argmin(gap)))
-        _decide_suspect(st, i)
+        key = (int(st.segment[i]), tuple(sorted(st.neighbours(i).tolist()))) \
+            if int(st.segment[i]) in st.unconfirmed else None
+        if key is not None and 0 < st.cfg.give_up_after <= failed.get(key, 0):
+            st.status[i] = "rejected"
+            st.reason[i] = (f"{st.reason[i] or 'hinted'}: not checked: {failed[key]} frames of its segment nearer "
+                            "the same trusted frames had no pose consistent with them")
+        else:
+            _decide_suspect(st, i)
+            if key is not None and st.status[i] == "rejected":
+                failed[key] = failed.get(key, 0) + 1
         if progress:
             progress("verifying", n - len(todo), n)
     for i in todo:

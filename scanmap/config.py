@@ -362,6 +362,8 @@ class RegistrationConfig:
     overlap_ratio: Share = 0.7          # "consistent" also needs an overlap share at least this times the trusted frames' typical
     vote_agree_m: Pos = 0.005           # a segment's bias votes fused only where they agree with the medoid vote within this ...
     vote_agree_deg: Pos = 0.3           # ... and this, on their own frames
+    give_up_after: int = 3              # frames of an unconfirmed segment left out against the same trusted frames
+                                        # before its further frames with those neighbours are left out unchecked (0 = check all)
 
 
 @dataclass

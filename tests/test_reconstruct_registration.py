@@ -382,3 +382,21 @@ def test_without_segment_0_the_earliest_segment_is_the_map_frame():
     st = SimpleNamespace(priors=pri, have=np.ones(len(seg), bool), segment=seg.copy())
     assert _reference_segment(st) == 1
     assert _reference_segment(st, frozenset({1})) == 2
+
+
+def test_an_unconfirmed_segment_is_given_up_where_its_nearest_frames_found_no_pose():
+    """A 30 cm bias after a loss: no frame of the segment finds a pose consistent with the trusted frames.
+    Once give_up_after of them, the nearest the trusted frames, failed against the same neighbours, the
+    rest are left out unchecked, with why; the same frames are left out as when every one is checked."""
+    t, T_true, clouds = _setup(1, m=10)
+    after = t >= 1.2
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.3, 0, 0]) @ T_prior[after]
+    pri = _priors(t, T_prior, after_loss=after)
+    full = register(pri, clouds, RegistrationConfig(give_up_after=0))
+    res = register(pri, clouds, RegistrationConfig(give_up_after=2))
+    assert res.status == full.status and (res.used == full.used).all()
+    np.testing.assert_allclose(res.T_world_camera, full.T_world_camera)
+    skipped = [d for d in res.decisions if "not checked" in d["reason"]]
+    assert len(skipped) >= 2 and all(d["frame"] in np.flatnonzero(after) for d in skipped), res.decisions
+    assert not any("not checked" in d["reason"] for d in full.decisions)
