@@ -845,8 +845,10 @@ def _bridge(st: _State, i: int) -> np.ndarray | None:
     return geometry.interpolate_poses(st.priors.t[a], st.T[a], st.priors.t[i:i + 1])[0]
 
 
-def _decide_suspect(st: _State, i: int) -> None:
-    """Frame i's pose: repaired by ICP, its tracker pose verified, bridged, or left out (with why)."""
+def _decide_suspect(st: _State, i: int) -> bool:
+    """Frame i's pose: repaired by ICP, its tracker pose verified, bridged, or left out (with why).
+    True when it is left out because no pose ICP found agrees with the trusted frames (not because
+    its own view leaves a direction free or nothing was there to check it against)."""
     cfg, pri = st.cfg, st.priors
     has_prior = not pri.flags["invalid"][i]
     prior = st.T[i].copy() if has_prior else None
@@ -867,7 +869,7 @@ def _decide_suspect(st: _State, i: int) -> None:
     why = st.reason[i] or ", ".join(pri.flag_names(i)) or "hinted"
     if r["T"] is None:
         st.status[i], st.reason[i] = "rejected", f"{why}: no trusted frame to check it against"
-        return
+        return False
     # how far ICP moved from the init it started at (for a hold: the bridged pose, not the stale prior)
     plausible = any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
                     for T0 in inits)
@@ -891,8 +893,9 @@ def _decide_suspect(st: _State, i: int) -> None:
             st.reason[i] = f"{why}: ICP moved it implausibly far"
         else:
             st.reason[i] = f"{why}: no pose consistent with the trusted frames"
-        return
+        return _constrained(st, r["constraint_pairs"], r["constraint"])
     st.trusted[i] = True
+    return False
 
 
 def _prior_stands(st: _State, i: int, r: dict, prior: np.ndarray) -> bool:
@@ -929,7 +932,9 @@ def _repair_suspects(st: _State, progress=None) -> None:
     A segment whose bias the depth could not confirm shares one unknown bias over all its frames: once
     cfg.give_up_after of them, the nearest the trusted frames, found no pose consistent with the same
     trusted neighbours, its further frames with those neighbours (further from them in time, seeing
-    less of what they saw) are left out unchecked. Each check costs a model, ICP from 3-4 inits and the
+    less of what they saw) are left out unchecked. Frames left out as unconstrained do not count: that
+    is their own view (a plane), and a later frame of the segment that sees more is repaired (seeds
+    1125, 1186). Each check costs a model, ICP from 3-4 inits and the
     misfits: the 160-frame bench session's two unconfirmed segments (93 frames, 78 left out) were the
     most of its registration time and what made it grow faster than the frames."""
     todo = [int(i) for i in np.flatnonzero(~st.trusted & st.have)]
@@ -947,10 +952,8 @@ def _repair_suspects(st: _State, progress=None) -> None:
             st.status[i] = "rejected"
             st.reason[i] = (f"{st.reason[i] or 'hinted'}: not checked: {failed[key]} frames of its segment nearer "
                             "the same trusted frames had no pose consistent with them")
-        else:
-            _decide_suspect(st, i)
-            if key is not None and st.status[i] == "rejected":
-                failed[key] = failed.get(key, 0) + 1
+        elif _decide_suspect(st, i) and key is not None:
+            failed[key] = failed.get(key, 0) + 1
         if progress:
             progress("verifying", n - len(todo), n)
     for i in todo:
