@@ -934,9 +934,9 @@ def _repair_suspects(st: _State, progress=None) -> None:
     trusted neighbours, its further frames with those neighbours (further from them in time, seeing
     less of what they saw) are left out unchecked. Frames left out as unconstrained do not count: that
     is their own view (a plane), and a later frame of the segment that sees more is repaired (seeds
-    1125, 1186). Each check costs a model, ICP from 3-4 inits and the
-    misfits: the 160-frame bench session's two unconfirmed segments (93 frames, 78 left out) were the
-    most of its registration time and what made it grow faster than the frames."""
+    1125, 1186). Each check costs a model, ICP from 3-4 inits and the misfits: the 160-frame bench
+    session's two unconfirmed segments (93 frames, 78 left out) were most of its registration time and
+    what made it grow faster than the frames."""
     todo = [int(i) for i in np.flatnonzero(~st.trusted & st.have)]
     n = len(todo)
     failed: dict[tuple, int] = {}     # (unconfirmed segment, its trusted neighbours) -> frames left out
@@ -950,8 +950,9 @@ def _repair_suspects(st: _State, progress=None) -> None:
             if int(st.segment[i]) in st.unconfirmed else None
         if key is not None and 0 < st.cfg.give_up_after <= failed.get(key, 0):
             st.status[i] = "rejected"
-            st.reason[i] = (f"{st.reason[i] or 'hinted'}: not checked: {failed[key]} frames of its segment nearer "
-                            "the same trusted frames had no pose consistent with them")
+            why = st.reason[i] or ", ".join(st.priors.flag_names(i)) or "hinted"
+            st.reason[i] = (f"{why}: not checked: {failed[key]} frames of its segment nearer the same trusted "
+                            "frames had no pose consistent with them")
         elif _decide_suspect(st, i) and key is not None:
             failed[key] = failed.get(key, 0) + 1
         if progress:
