@@ -1,12 +1,13 @@
 """Benchmark: a long recording (10+ minutes) solved in bounded time and memory, its quality steady over time.
 
 Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_long.py [--source haagh-tracking.rec.gz]
-     [--minutes 10] [--out /tmp/scanmap-long.rec.gz] [--reuse]
+     [--minutes 10] [--out /tmp/scanmap-long.rec.gz] [--reuse] [--part-mb 32] [--whole]
 The long recording is a shared libsurvive recording repeated back to back (each copy's line times and
 48 MHz timecodes moved on by the copy's duration plus a 0.5 s gap; config lines once), so it holds real
 light and IMU data. At each seam the devices jump back to where the copy starts (a tracking loss).
 Printed: wall and CPU seconds of `solve_file` (read + solve + fusion) and their ratio to real time, the
-process's peak resident memory, the progress lines `lighthouse solve` shows, and per device and per
+process's peak resident memory (the recording is read and solved in parts of --part-mb of text; --whole: as
+one part, the way it was read before parts), the progress lines `lighthouse solve` shows, and per device and per
 minute the share of the cycles with a valid pose and their median light residual (the solution's
 quality must not drift: the first and last minute alike).
 """
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from devices.lighthouse.offline import solve_file
+from devices.lighthouse.offline import PART_BYTES as OFFLINE_PART_BYTES, solve_file
 from devices.lighthouse.recformat import NUMERIC_OPS
 
 GAP_S = 0.5
@@ -74,6 +75,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--out", default="/tmp/scanmap-long.rec.gz")
     ap.add_argument("--reuse", action="store_true", help="solve --out as it is (built by an earlier run)")
+    ap.add_argument("--part-mb", type=float, default=OFFLINE_PART_BYTES / 2 ** 20, help="text per part, MiB")
+    ap.add_argument("--whole", action="store_true", help="read and solve the recording as one part")
     a = ap.parse_args()
     data = Path(a.data)
     if not data.is_dir():
@@ -95,7 +98,8 @@ def main() -> None:
             print(f"  {dev}: {done:.0f}/{total:.0f} s, about {wall * (total - done) / max(done, 1e-9):.0f} s left", flush=True)
 
     w0, c0 = time.perf_counter(), time.process_time()
-    res = solve_file(out, progress=progress)
+    part = 1 << 62 if a.whole else int(a.part_mb * 2 ** 20)
+    res = solve_file(out, progress=progress, part_bytes=part)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"read {res.read_s:.1f} s, solve {res.solve_s:.1f} s; total wall {wall:.1f} s (x{dur / wall:.1f} real time), "

@@ -107,9 +107,13 @@ def iter_gzip_chunks(src: bytes | BinaryIO, problems: list[str] | None = None,
         buf, off = end
 
 
-def iter_file_chunks(path: str | Path, problems: list[str] | None = None) -> Iterator[bytes]:
-    """Decompressed pieces of a gzip file, or the pieces of a plain one, read incrementally."""
+def iter_file_chunks(path: str | Path, problems: list[str] | None = None, counter: "LineCounter | None" = None
+                     ) -> Iterator[bytes]:
+    """Decompressed pieces of a gzip file, or the pieces of a plain one, read incrementally; `counter.file`
+    is the open file (its `tell()` the share of the file read, for progress)."""
     with open(path, "rb") as f:
+        if counter is not None:
+            counter.file = f
         head = f.read(2)
         f.seek(0)
         if head == GZIP_MAGIC:
@@ -144,6 +148,7 @@ class LineCounter:
     def __init__(self) -> None:
         self.lines = 0
         self.too_long = 0
+        self.file = None        # the file being read (iter_file_chunks)
 
 
 def iter_line_blocks(path: str | Path, problems: list[str] | None = None, counter: LineCounter | None = None,
@@ -157,7 +162,7 @@ def iter_line_blocks(path: str | Path, problems: list[str] | None = None, counte
     counter = counter if counter is not None else LineCounter()
     carry = b""
     skipping = False            # inside an overlong line: drop bytes up to its newline
-    for chunk in iter_file_chunks(path, problems):
+    for chunk in iter_file_chunks(path, problems, counter):
         end = chunk.rfind(b"\n")
         if end < 0:
             if not skipping:

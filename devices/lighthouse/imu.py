@@ -90,17 +90,50 @@ def device_to_host_time(timecode: np.ndarray, t_host: np.ndarray, max_disagree_s
     Where the device clock steps (a restart, a mode switch) so that its advance disagrees with the
     host's by more than `max_disagree_s`, a new stretch starts with its own offset.
     """
-    tc = np.asarray(timecode, np.int64)
-    th = np.asarray(t_host, float)
-    d = np.diff(tc)
-    d = np.where(d < -(1 << 31), d + (1 << 32), d)
-    s = np.r_[0, np.cumsum(d)] / TICK_HZ
-    brk = np.flatnonzero(np.abs(np.diff(s) - np.diff(th)) > max_disagree_s) + 1
-    out = np.empty(len(s))
-    for a, b in zip(np.r_[0, brk], np.r_[brk, len(s)]):
-        # USB only ever delays: the smallest host-minus-device offset is the closest to the truth
-        out[a:b] = s[a:b] + np.min(th[a:b] - s[a:b])
-    return out
+    return HostClock(max_disagree_s).map(timecode, t_host)
+
+
+class HostClock:
+    """`device_to_host_time` over a stream read in parts: `map` each part in order; a stretch that goes on
+    from the last part keeps its offset, lowered where the new part's delays are smaller (the parts
+    already mapped keep theirs: on a clean stream the lower envelope is reached within seconds).
+    One part mapped alone gives exactly `device_to_host_time`."""
+
+    def __init__(self, max_disagree_s: float = 0.25):
+        self.max_disagree_s = max_disagree_s
+        self.last: tuple[int, float, float, float] | None = None     # (ticks, s, host s, offset) of the last sample
+
+    def map(self, timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:
+        tc = np.asarray(timecode, np.int64)
+        th = np.asarray(t_host, float)
+        if not len(tc):
+            return np.zeros(0)
+        prev = self.last
+        d = np.diff(tc if prev is None else np.r_[prev[0], tc])
+        d = np.where(d < -(1 << 31), d + (1 << 32), d)
+        s = np.cumsum(d) / TICK_HZ
+        s = np.r_[0, s] if prev is None else prev[1] + s
+        step_h = np.diff(th if prev is None else np.r_[prev[2], th])
+        step_s = np.diff(s) if prev is None else np.r_[s[0] - prev[1], np.diff(s)]
+        brk = np.flatnonzero(np.abs(step_s - step_h) > self.max_disagree_s) + (1 if prev is None else 0)
+        out = np.empty(len(s))
+        starts = np.unique(np.r_[0, brk])
+        for a, b in zip(starts, np.r_[starts[1:], len(s)]):
+            # USB only ever delays: the smallest host-minus-device offset is the closest to the truth
+            off = np.min(th[a:b] - s[a:b])
+            if a == 0 and prev is not None and not (len(brk) and brk[0] == 0):
+                off = min(off, prev[3])
+            out[a:b] = s[a:b] + off
+        self.last = (int(tc[-1]), float(s[-1]), float(th[-1]), float(out[-1] - s[-1]))
+        return out
+
+
+def host_time(clocks: dict | None, key, timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:
+    """`device_to_host_time`, or with `clocks` (a dict kept across the parts of a stream) the part mapped by its
+    `HostClock` under `key` (one clock per table: each table's delays are its own)."""
+    if clocks is None:
+        return device_to_host_time(timecode, t_host)
+    return clocks.setdefault(key, HostClock()).map(timecode, t_host)
 
 
 def fuse_imu(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, max_gap_s: float = 0.1,

@@ -8,6 +8,7 @@ the stations it saw, its IMU stream and the reference poses the file carries).
 """
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +21,8 @@ from .accel import AccelFused, fuse_positions
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
 from .smooth import Smoothed, smooth_poses
-from .solver import (CycleSolver, PoseSolution, SolverConfig, short_recording_cfg, solve_devices,
-                     solve_measurements)
+from .solver import (WARM_CHUNK, CycleSolver, PoseSolution, SolverConfig, concat_solutions, short_recording_cfg,
+                     solve_devices, solve_measurements)
 
 
 @dataclass
@@ -99,26 +100,26 @@ def stations_from_capture(stream) -> tuple[list[BaseStation], str]:
     return out, desc
 
 
-def _reference(d) -> tuple[str, np.ndarray, np.ndarray] | None:
+def _reference(d, clocks: dict | None = None) -> tuple[str, np.ndarray, np.ndarray] | None:
     """(kind, t (n,), T (n,4,4)) of the reference poses a recording's device carries, on the device's clock
     (replay.reference_device_times: the clock of the solved poses), in time order; None if there are none."""
     from .replay import reference_device_times
     for kind in ("EXTERNAL_POSE", "POSE"):
         t, T = d.poses(kind)
         if len(t) >= 2:
-            t = reference_device_times(d, t)
+            t = reference_device_times(d, t, clocks)
             o = np.argsort(t, kind="stable")
             return kind, t[o], T[o]
     return None
 
 
-def _rec_imu(d, frame: str):
+def _rec_imu(d, frame: str, clocks: dict | None = None):
     """(t (n,), gyro (n,3) rad/s in the pose frame, saturated (n,) bool) of a recording's device, or None."""
-    from .imu import device_to_host_time, gyro_in_pose_frame, gyro_saturated
+    from .imu import gyro_in_pose_frame, gyro_saturated, host_time
     imu = d.table("i")
     if len(imu["t"]) < 2 or d.config is None:
         return None
-    t = device_to_host_time(imu["timecode"], imu["t"])
+    t = host_time(clocks, "i", imu["timecode"], imu["t"])
     raw = np.stack([imu["gx"], imu["gy"], imu["gz"]], 1)
     modes = d.table("IMU_SCALES")["gyro_scale_mode"]
     mode = modes[-1] if len(modes) else None
@@ -213,38 +214,160 @@ def _wanted(name: str, serial: str, devices) -> bool:
     return not devices or name in devices or serial in devices
 
 
+PART_BYTES = 32 << 20       # a long recording is read in parts of this much text (~50 s of a 3-device LH2 one)
+
+
+@dataclass
+class _RecRun:
+    """One device of a recording read in parts (`_solve_rec`): its solver and clocks carried from part to part,
+    the measurements not solved yet, and what the fusion and the figure of merit need, part by part."""
+    name: str
+    serial: str
+    obj: TrackedObject
+    clocks: dict = field(default_factory=dict)
+    solver: CycleSolver | None = None
+    origin: float | None = None                  # cycles counted from the first measurement
+    pending: list = field(default_factory=list)  # measurement tuples not solved yet
+    sols: list = field(default_factory=list)
+    imu: list = field(default_factory=list)
+    acc: list = field(default_factory=list)
+    ref: list = field(default_factory=list)
+    lh_seen: set = field(default_factory=set)
+    channels: set = field(default_factory=set)
+    n_raw: int = 0                               # measurements read (before the solver's filter)
+    t_first: float = np.inf
+    t_last: float = -np.inf
+
+    def add(self, rec, d, stations: list[BaseStation], frame: str) -> None:
+        from .replay import measurements_from_recording
+        meas = measurements_from_recording(rec, self.name, stations, self.clocks)
+        self.channels.update(int(c) for c in np.unique(d.table("B")["channel"]))
+        imu, ref = _rec_imu(d, frame, self.clocks), _reference(d, self.clocks)
+        self.pending.append(meas)
+        self.n_raw += len(meas[0])
+        self.lh_seen.update(int(k) for k in np.unique(meas[1]))
+        if imu is not None:
+            self.imu.append(imu)
+            self.acc.append(_rec_acc(d, frame))
+        if ref is not None:
+            self.ref.append(ref)
+        self.t_first, self.t_last = (min(self.t_first, _span(meas[0], d.table("i")["t"])[0]),
+                                     max(self.t_last, _span(meas[0], d.table("i")["t"])[1]))
+
+    def take(self, stations: list[BaseStation], cfg: SolverConfig, final: bool):
+        """The pending measurements up to the last cycle begun (all of them when `final`), filtered and sorted;
+        the rest stay pending. None if there are none (when `final`: an empty set for a device whose angles
+        were all filtered out, solved as before to an empty solution)."""
+        if not self.n_raw or not self.pending:
+            return None
+        m = tuple(np.concatenate([p[i] for p in self.pending]) for i in range(5))
+        if self.solver is None:
+            self.solver = CycleSolver(self.obj, stations, short_recording_cfg(cfg, m[0]))
+        m = self.solver.filter(*m)
+        cut = len(m[0])
+        if not final and cut:
+            if self.origin is None:
+                self.origin = float(m[0][0])
+            # whole chunks of warm-started cycles only, the last one begun left out: the cycles are grouped
+            # as in one solve of the whole recording, so the poses are the same
+            k = np.floor((m[0] - self.origin) / self.solver.cfg.cycle_s)
+            first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            n = len(first) - 1
+            n -= n % WARM_CHUNK
+            cut = int(first[n])
+        self.pending = [tuple(a[cut:] for a in m)] if cut < len(m[0]) else []
+        if final:
+            return m if cut or not self.sols else None
+        return tuple(a[:cut] for a in m) if cut else None
+
+
 def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve,
-               smooth: bool = True):
-    from .rec import read_rec
-    from .replay import measurements_from_recording, stations_for_recording
-    t0 = time.perf_counter()
-    rec = read_rec(path)
-    res.read_s = time.perf_counter() - t0
-    res.warnings += rec.warnings
-    res.duration_s = rec.duration
-    stations, res.station_source = stations_for_recording(rec, calib)
-    res.stations = stations
-    jobs = []
+               smooth: bool = True, part_bytes: int = PART_BYTES):
+    """Read and solve a recording part by part (`rec.iter_rec_parts`): memory holds one part's tables and
+    the devices' results, however long the recording; a recording of one part is solved as a whole."""
+    from .gzio import LineCounter
+    from .rec import iter_rec_parts
+    from .replay import stations_for_recording
+    problems, counter, runs, bad, span = [], LineCounter(), {}, 0, [np.inf, -np.inf]
+    parts = iter_rec_parts(path, part_bytes, problems, counter)
+    stations = None
+    for k in itertools.count():
+        t0 = time.perf_counter()
+        rec = next(parts, None)
+        res.read_s += time.perf_counter() - t0
+        if rec is None:
+            break
+        if stations is None:        # (every part has the whole recording's station poses)
+            stations, res.station_source = stations_for_recording(rec, calib)
+            res.stations = stations
+        bad += rec.bad_lines
+        span = [min(span[0], rec.span[0]), max(span[1], rec.span[1])]
+        _read_part(rec, stations, runs, devices, frame)
+        rec = None
+        if k:
+            _solve_pending(runs, stations, cfg_for, progress, False, counter, path)
+    res.warnings[:0] = problems + ([f"{bad} malformed line(s) skipped"] if bad else [])
+    res.duration_s = float(span[1] - span[0]) if np.isfinite(span[0]) else 0.0
+    if stations is None:
+        return
+    _solve_pending(runs, stations, cfg_for, progress, True, counter, path)
+    for name, run in sorted(runs.items()):
+        if not run.sols:
+            _has_angles(name, (np.zeros(0),), stations, sorted(run.channels), res)
+            continue
+        _add_device(res, _run_solve(run), _cat_imu(run.imu), smooth, _cat_imu(run.acc, acc=True))
+
+
+def _read_part(rec, stations: list[BaseStation], runs: dict, devices, frame: str) -> None:
     for name, d in sorted(rec.devices.items()):
         if d.config is None or not (d.count("B") or d.count("A") or d.count("C")):
             continue
-        serial = str(d.config.get("device_serial_number", "") or "")
-        if not _wanted(name, serial, devices):
-            continue
-        obj = object_from_config(name, d.config, frame)
-        meas = measurements_from_recording(rec, name, stations)
-        if not _has_angles(name, meas, stations, sorted(set(d.table("B")["channel"].astype(int))), res):
-            continue
-        # what the fusion needs, taken out so the recording's tables (raw sweeps too) are freed before solving
-        jobs.append((name, serial, obj, meas, _span(meas[0], d.table("i")["t"]), _reference(d),
-                     _rec_imu(d, frame), _rec_acc(d, frame)))
-    rec = d = None
-    # the devices' cycles are solved side by side: their warm starts share the LM batches
-    solvers = [(CycleSolver(job[2], stations, short_recording_cfg(cfg_for(stations), job[3][0])), job[3]) for job in jobs]
-    prog = (lambda k, a, b, w: progress(jobs[k][0], a, b, w)) if progress else None
-    for (name, serial, obj, meas, span, ref, imu, acc), sol in zip(jobs, solve_devices(solvers, prog)):
-        _add_device(res, DeviceSolve(name, serial, obj, sol, span, sorted(int(k) for k in np.unique(meas[1])), ref),
-                    imu, smooth, acc)
+        run = runs.get(name)
+        if run is None:
+            serial = str(d.config.get("device_serial_number", "") or "")
+            if not _wanted(name, serial, devices):
+                continue
+            run = runs[name] = _RecRun(name, serial, object_from_config(name, d.config, frame))
+        run.add(rec, d, stations, frame)
+
+
+def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter, path: Path) -> None:
+    """Solve what the devices have pending (but each one's last cycle begun, unless `final`); the devices'
+    cycles side by side as their warm starts share the LM batches."""
+    jobs = [(run, m) for run in runs.values() if (m := run.take(stations, cfg_for(stations), final)) is not None]
+    if not jobs:
+        return
+    prog = None
+    if progress:
+        size = max(path.stat().st_size, 1)
+        share = 1.0 if final or counter.file is None or counter.file.closed else max(counter.file.tell() / size, 1e-3)
+
+        def prog(k, a, b, w):
+            run, m = jobs[k]
+            done = float(m[0][0]) - run.t_first + a
+            progress(run.name, done, max(done, (run.t_last - run.t_first) / share), w)
+    sols = solve_devices([(run.solver, m) for run, m in jobs], prog, origins=[run.origin for run, _ in jobs])
+    for (run, _), sol in zip(jobs, sols):
+        run.sols.append(sol)
+
+
+def _run_solve(run: _RecRun) -> DeviceSolve:
+    ref = None
+    if run.ref:
+        t = np.concatenate([r[1] for r in run.ref])
+        o = np.argsort(t, kind="stable")
+        ref = (run.ref[0][0], t[o], np.concatenate([r[2] for r in run.ref])[o])
+    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(run.sols), (run.t_first, run.t_last),
+                       sorted(run.lh_seen), ref)
+
+
+def _cat_imu(parts: list, acc: bool = False):
+    """The parts' (t or specific force, gyro or T_pose_imu, saturated) as one; None without any."""
+    if not parts or any(p is None for p in parts):
+        return None
+    if acc:
+        return np.concatenate([p[0] for p in parts]), parts[0][1], np.concatenate([p[2] for p in parts])
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
@@ -359,14 +482,15 @@ def _lh1_slot_order(meas, obj: TrackedObject, calib: list[BaseStation], cfg: Sol
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,
                frame: str = "head", cycle_s: float | None = None, cfg: SolverConfig | None = None,
-               progress=None, smooth: bool = True) -> SourceSolve:
+               progress=None, smooth: bool = True, part_bytes: int = PART_BYTES) -> SourceSolve:
     """Solve every device of a recording/capture. `progress(device, done_s, total_s, wall_s)`.
 
     With `smooth`, a device with an IMU stream gets its light poses fused with the gyro
     (`smooth.smooth_poses`: orientations from the light and the gyro together, positions moved to match).
 
     Calibration: `calibration`, else SOURCE.json beside the file; a capture may go without one
-    (`stations_from_capture`), a recording may not.
+    (`stations_from_capture`), a recording may not. A recording is read and solved in parts of
+    `part_bytes` of text (memory bounded on long recordings; `_solve_rec`).
     """
     s = str(source)
     kind = "pcap" if s.startswith("pcap://") or ".pcap" in Path(s).name else "rec"
@@ -384,6 +508,9 @@ def solve_file(source: str | Path, calibration: str | Path | None = None, device
         return replace(base, cycle_s=cycle_s or (base.cycle_s if cfg else default_cycle(stations)))
 
     res = SourceSolve(path, kind, 0.0, calib or [], "calibration file")
-    (_solve_rec if kind == "rec" else _solve_pcap)(path, calib, devices, frame, cfg_for, progress, res, smooth)
+    if kind == "rec":
+        _solve_rec(path, calib, devices, frame, cfg_for, progress, res, smooth, part_bytes)
+    else:
+        _solve_pcap(path, calib, devices, frame, cfg_for, progress, res, smooth)
     res.solve_s = sum(d.sol.solve_s for d in res.devices)
     return res

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -62,13 +62,20 @@ class Recording:
 
     @property
     def duration(self) -> float:
-        """Time span of the recording's tables; tables of fewer than 5 rows only if there is no other (a
-        damaged line can make a table of its own, under a garbled device name, with any time)."""
+        """Time span of the recording's tables (`span`)."""
+        a, b = self.span
+        return float(b - a) if np.isfinite(a) else 0.0
+
+    @property
+    def span(self) -> tuple[float, float]:
+        """(first, last) time of the recording's tables, (inf, -inf) without any; tables of fewer than 5 rows
+        only if there is no other (a damaged line can make a table of its own, under a garbled device name,
+        with any time)."""
         tabs = [tab["t"] for d in self.devices.values() for tab in d.events.values() if len(tab["t"])]
         ts = [t for t in tabs if len(t) >= 5] or tabs
         if not ts:
-            return 0.0
-        return float(max(t.max() for t in ts) - min(t.min() for t in ts))
+            return np.inf, -np.inf
+        return float(min(t.min() for t in ts)), float(max(t.max() for t in ts))
 
 
 def _to_float(rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
@@ -238,6 +245,72 @@ def parse_rec_lines(lines: Iterable[str], path: Path | str = "<memory>", problem
         b.line(line, b.lines)
         b.lines += 1
     return b.finish(path, list(problems or []))
+
+
+def iter_rec_parts(path: str | Path, part_bytes: int, problems: list[str], counter: LineCounter | None = None
+                   ) -> Iterator[Recording]:
+    """A recording read as consecutive parts of about `part_bytes` of text each (whole blocks of lines, in file
+    order): memory stays at one part's tables however long the recording. Each part is a `Recording` of its
+    lines with the configs and options of every line before it too (they come once, at the start) and the
+    whole recording's base-station poses (`station_poses`). A recording of fewer bytes is one part, equal to
+    `read_rec`'s. Stream damage is appended to
+    `problems` (known once the stream is read); `lines` and the malformed-line warning are the part's own.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ScanmapError(f"recording not found: {p}")
+    counter = counter if counter is not None else LineCounter()
+    b, size, lines, poses = RecBuilder(), 0, 0, None
+    try:
+        for block in iter_line_blocks(p, problems, counter):
+            counter.too_long += scan_block(block, b, MAX_LINE)
+            size += len(block)
+            if size >= part_bytes:
+                if poses is None:
+                    poses = station_poses(p)
+                yield _part(b, p, counter.lines - lines, poses)
+                lines, size, b = counter.lines, 0, _next_builder(b)
+    except OSError as e:
+        raise ScanmapError(f"cannot read recording {p}: {e.strerror}") from None
+    if counter.too_long:
+        problems.append(f"{counter.too_long} line(s) over {MAX_LINE} bytes skipped")
+    if counter.lines == 0:
+        raise ScanmapError(f"no readable lines in recording {p}")
+    if counter.lines > lines or not lines:
+        yield _part(b, p, counter.lines - lines, poses)
+
+
+def station_poses(path: Path) -> dict[str, np.ndarray]:
+    """The base-station poses of a whole recording (`Recording.lh_poses`: the last line of each wins) from one
+    pass over its text that parses only their lines: libsurvive writes them again as its calibration
+    improves, and a recording read in parts uses the final ones throughout, as one read as a whole does."""
+    b = RecBuilder()
+    for block in iter_line_blocks(path, []):
+        starts = set()
+        for key in (b"LH_POSE", b"previous_LH"):
+            i = block.find(key)
+            while i >= 0:
+                starts.add(block.rfind(b"\n", 0, i) + 1)
+                i = block.find(key, i + 1)
+        for a in sorted(starts):
+            end = block.find(b"\n", a)
+            b.line(block[a:end if end >= 0 else len(block)].decode("utf-8", errors="replace").lstrip(), 0)
+    return b.lh_poses
+
+
+def _part(b: RecBuilder, path: Path, lines: int, poses: dict | None) -> Recording:
+    rec = b.finish(path, [])
+    rec.lines = lines
+    if poses is not None:
+        rec.lh_poses = dict(poses)
+    return rec
+
+
+def _next_builder(b: RecBuilder) -> RecBuilder:
+    """A builder for the next part: the lines that come once (configs, options, station poses) carried on."""
+    nb = RecBuilder()
+    nb.configs, nb.lh_poses, nb.options = b.configs, b.lh_poses, b.options
+    return nb
 
 
 def read_rec(path: str | Path, vectorised: bool = True) -> Recording:

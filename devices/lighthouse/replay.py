@@ -38,8 +38,10 @@ def stations_for_recording(rec: Recording, calib: list[BaseStation]) -> tuple[li
     return out, "; ".join(src)
 
 
-def measurements_from_recording(rec: Recording, device: str, stations: list[BaseStation]):
-    """(t, lh, sensor, axis, angle) arrays of the device's angle lines (`B` for LH2, `A` for LH1)."""
+def measurements_from_recording(rec: Recording, device: str, stations: list[BaseStation], clocks: dict | None = None):
+    """(t, lh, sensor, axis, angle) arrays of the device's angle lines (`B` for LH2, `A` for LH1).
+
+    `clocks`: the device's clocks across the parts of a recording read in parts (imu.host_time)."""
     d = rec.devices.get(device)
     if d is None:
         raise ScanmapError(f"device {device!r} not in recording (have: {', '.join(sorted(rec.devices))})")
@@ -54,8 +56,8 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
         m = lh >= 0
         # the device's own 48 MHz time of each hit (on the host clock): the line times lag it by a few
         # ms and come in USB batches, which blurs a moving object's cycle
-        from .imu import device_to_host_time
-        t = device_to_host_time(B["timecode"], B["t"]) if len(B["timecode"]) > 1 else B["t"]
+        from .imu import host_time
+        t = host_time(clocks, "B", B["timecode"], B["t"]) if len(B["timecode"]) > 1 or clocks else B["t"]
         return t[m], lh[m], B["sensor"][m].astype(int), B["plane"][m].astype(int), B["angle"][m]
     A = d.table("A")
     if len(A["t"]) == 0 and len(d.table("C")["t"]) and d.config is not None:
@@ -70,8 +72,8 @@ def measurements_from_recording(rec: Recording, device: str, stations: list[Base
                     others = ids
                     break
         C = d.table("C")
-        from .imu import device_to_host_time
-        m5, _ = measurements_from_pulses(device_to_host_time(C["timecode"], C["t"]), C["sensor"], C["timecode"],
+        from .imu import host_time
+        m5, _ = measurements_from_pulses(host_time(clocks, "C", C["timecode"], C["t"]), C["sensor"], C["timecode"],
                                          C["length"], object_from_config(device, d.config), stations, others)
         return m5
     if len(A["t"]):
@@ -194,7 +196,7 @@ def _unique_times(t_ref: np.ndarray, T_ref: np.ndarray) -> tuple[np.ndarray, np.
     return t_ref[keep], np.asarray(T_ref)[keep]
 
 
-def reference_device_times(dev: RecDevice, t_ref: np.ndarray) -> np.ndarray:
+def reference_device_times(dev: RecDevice, t_ref: np.ndarray, clocks: dict | None = None) -> np.ndarray:
     """(n,) the times of a device's reference poses (line times `t_ref`) on the device's own clock.
 
     libsurvive writes a pose right after the data line (sync, sweep, angle or IMU sample) whose
@@ -203,7 +205,7 @@ def reference_device_times(dev: RecDevice, t_ref: np.ndarray) -> np.ndarray:
     a comparison puts the reference on that clock too: each sample takes the device time of the data
     line at its host time (the latest if several). Samples at no data line's time keep theirs.
     """
-    from .imu import device_to_host_time
+    from .imu import host_time
     t_ref = np.asarray(t_ref, float)
     line, dev_t = [], []
     for op in ("Y", "B", "A", "i"):
@@ -213,7 +215,7 @@ def reference_device_times(dev: RecDevice, t_ref: np.ndarray) -> np.ndarray:
         ok = np.isfinite(tab["timecode"]) & (tab["timecode"] >= 0) & (tab["timecode"] < 2.0 ** 32)
         if ok.sum() > 1:                                  # a damaged line's timecode maps nothing
             line.append(tab["t"][ok])
-            dev_t.append(device_to_host_time(tab["timecode"][ok], tab["t"][ok]))
+            dev_t.append(host_time(clocks, ("ref", op), tab["timecode"][ok], tab["t"][ok]))
     if not line:
         return t_ref.copy()
     line, dev_t = np.concatenate(line), np.concatenate(dev_t)

@@ -457,11 +457,12 @@ def solve_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConf
     return _x(f.R, f.t), f.res, f.keep
 
 
-def cycle_bounds(t: np.ndarray, cycle_s: float) -> np.ndarray:
-    """Start indices of consecutive windows of `cycle_s` over sorted times `t`."""
+def cycle_bounds(t: np.ndarray, cycle_s: float, t0: float | None = None) -> np.ndarray:
+    """Start indices of consecutive windows of `cycle_s` over sorted times `t`, counted from `t0` (default
+    t[0]; a recording solved in parts keeps its first time as the origin of every part)."""
     if len(t) == 0:
         return np.zeros(0, int)
-    k = np.floor((t - t[0]) / cycle_s).astype(np.int64)
+    k = np.floor((t - (t[0] if t0 is None else t0)) / cycle_s).astype(np.int64)
     return np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
 
 
@@ -750,6 +751,9 @@ def warm_start(chunks: list[WarmChunk]) -> list[dict]:
     return out
 
 
+WARM_CHUNK = 8      # cycles warm-started together (solve_devices); a recording solved in parts cuts at multiples
+
+
 def short_recording_cfg(cfg: SolverConfig | None, t: np.ndarray) -> SolverConfig:
     """`cfg` for data at times `t` (m,): a short recording gets at most half its span as the allowance of seeds."""
     cfg = cfg or SolverConfig()
@@ -767,6 +771,18 @@ def _empty_solution(n: int, n_stations: int) -> PoseSolution:
                         np.zeros(n, int), np.full((n, n_stations), np.nan), jtj=np.zeros((n, 6, 6)))
 
 
+def concat_solutions(parts: list[PoseSolution]) -> PoseSolution:
+    """One solution of consecutive parts' (a recording solved part by part by one CycleSolver: its station
+    events are the last part's, which holds them all); times and CPU summed."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate([getattr(p, k) for p in parts])
+    keys = ("t", "T_world_obj", "valid", "rms_rad", "sensors", "measurements", "stations", "rejected", "status",
+            "station_rms")
+    return PoseSolution(*(cat(k) for k in keys), sum(p.solve_s for p in parts), sum(p.solve_cpu_s for p in parts),
+                        list(parts[-1].station_events), cat("jtj"))
+
+
 def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
     out.t[i], out.T_world_obj[i], out.valid[i], out.rms_rad[i] = r.t, r.T_world_obj, r.valid, r.rms_rad
     out.sensors[i], out.measurements[i], out.stations[i], out.rejected[i] = r.sensors, r.measurements, r.stations, r.rejected
@@ -778,7 +794,7 @@ def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
 def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.ndarray, lh: np.ndarray,
                        sensor: np.ndarray, axis: np.ndarray, angle: np.ndarray,
                        cfg: SolverConfig | None = None, progress=None,
-                       solver: CycleSolver | None = None, chunk: int = 8) -> PoseSolution:
+                       solver: CycleSolver | None = None, chunk: int = WARM_CHUNK) -> PoseSolution:
     """Poses per cycle from angle measurements (all (m,) arrays; `lh` indexes `stations`).
 
     Cycles are warm-started `chunk` at a time (`CycleSolver.solve_many`).
@@ -789,18 +805,20 @@ def solve_measurements(obj: TrackedObject, stations: list[BaseStation], t: np.nd
     return solve_devices([(cs, (t, lh, sensor, axis, angle))], prog, chunk)[0]
 
 
-def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: int = 8) -> list[PoseSolution]:
+def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: int = WARM_CHUNK,
+                  origins: list[float | None] | None = None) -> list[PoseSolution]:
     """Poses of several devices over the same span: `jobs` = [(solver, (t, lh, sensor, axis, angle))].
 
     Each device's cycles are solved in order by its own solver, `chunk` at a time, exactly as
     `solve_measurements` does for one; the warm starts of the devices' chunks share one LM batch.
     A device's `solve_s`/`solve_cpu_s` is its own cycles' time plus its share of the batches.
     `progress(job index, done_s, total_s, wall_s)` is called about once a second of wall-clock time.
+    `origins`: per job, the time the cycles are counted from (None: its first measurement).
     """
     data, outs = [], []
-    for cs, meas in jobs:
+    for k, (cs, meas) in enumerate(jobs):
         t, lh, sensor, axis, angle = cs.filter(*meas)
-        starts = cycle_bounds(t, cs.cfg.cycle_s)
+        starts = cycle_bounds(t, cs.cfg.cycle_s, origins[k] if origins else None)
         data.append((t, lh, sensor, axis, angle, starts, np.r_[starts[1:], len(t)]))
         outs.append(_empty_solution(len(starts), len(cs.stations)))
     wall, cpu = np.zeros(len(jobs)), np.zeros(len(jobs))
