@@ -290,7 +290,7 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
     from .replay import stations_for_recording
     problems, counter, runs, bad, span = [], LineCounter(), {}, 0, [np.inf, -np.inf]
     parts = iter_rec_parts(path, part_bytes, problems, counter)
-    stations = None
+    stations, w0 = None, time.perf_counter()
     for k in itertools.count():
         t0 = time.perf_counter()
         rec = next(parts, None)
@@ -305,12 +305,12 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         _read_part(rec, stations, runs, devices, frame)
         rec = None
         if k:
-            _solve_pending(runs, stations, cfg_for, progress, False, counter, path)
+            _solve_pending(runs, stations, cfg_for, progress, False, counter, path, w0)
     res.warnings[:0] = problems + ([f"{bad} malformed line(s) skipped"] if bad else [])
     res.duration_s = float(span[1] - span[0]) if np.isfinite(span[0]) else 0.0
     if stations is None:
         return
-    _solve_pending(runs, stations, cfg_for, progress, True, counter, path)
+    _solve_pending(runs, stations, cfg_for, progress, True, counter, path, w0)
     for name, run in sorted(runs.items()):
         if not run.sols:
             _has_angles(name, (np.zeros(0),), stations, sorted(run.channels), res)
@@ -331,7 +331,7 @@ def _read_part(rec, stations: list[BaseStation], runs: dict, devices, frame: str
         run.add(rec, d, stations, frame)
 
 
-def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter, path: Path) -> None:
+def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter, path: Path, w0: float) -> None:
     """Solve what the devices have pending (but each one's last cycle begun, unless `final`); the devices'
     cycles side by side as their warm starts share the LM batches."""
     jobs = [(run, m) for run in runs.values() if (m := run.take(stations, cfg_for(stations), final)) is not None]
@@ -345,7 +345,8 @@ def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter
         def prog(k, a, b, w):
             run, m = jobs[k]
             done = float(m[0][0]) - run.t_first + a
-            progress(run.name, done, max(done, (run.t_last - run.t_first) / share), w)
+            # (the time since the recording's first part: reading counts, as it does for a whole read)
+            progress(run.name, done, max(done, (run.t_last - run.t_first) / share), time.perf_counter() - w0)
     sols = solve_devices([(run.solver, m) for run, m in jobs], prog, origins=[run.origin for run, _ in jobs])
     for (run, _), sol in zip(jobs, sols):
         run.sols.append(sol)
