@@ -251,8 +251,9 @@ class _RecRun:
             self.acc.append(_rec_acc(d, frame))
         if ref is not None:
             self.ref.append(ref)
-        self.t_first, self.t_last = (min(self.t_first, _span(meas[0], d.table("i")["t"])[0]),
-                                     max(self.t_last, _span(meas[0], d.table("i")["t"])[1]))
+        if len(meas[0]) or d.count("i"):
+            a, b = _span(meas[0], d.table("i")["t"])
+            self.t_first, self.t_last = min(self.t_first, a), max(self.t_last, b)
 
     def take(self, stations: list[BaseStation], cfg: SolverConfig, final: bool):
         """The pending measurements up to the last cycle begun (all of them when `final`), filtered and sorted;
@@ -301,7 +302,8 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
             stations, res.station_source = stations_for_recording(rec, calib)
             res.stations = stations
         bad += rec.bad_lines
-        span = [min(span[0], rec.span[0]), max(span[1], rec.span[1])]
+        a, b = rec.span
+        span = [min(span[0], a), max(span[1], b)]
         _read_part(rec, stations, runs, devices, frame)
         rec = None
         if k:
@@ -358,8 +360,8 @@ def _run_solve(run: _RecRun) -> DeviceSolve:
         t = np.concatenate([r[1] for r in run.ref])
         o = np.argsort(t, kind="stable")
         ref = (run.ref[0][0], t[o], np.concatenate([r[2] for r in run.ref])[o])
-    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(run.sols), (run.t_first, run.t_last),
-                       sorted(run.lh_seen), ref)
+    span = (run.t_first, run.t_last) if np.isfinite(run.t_first) else (0.0, 0.0)
+    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(run.sols), span, sorted(run.lh_seen), ref)
 
 
 def _cat_imu(parts: list, acc: bool = False):
