@@ -847,8 +847,9 @@ def _bridge(st: _State, i: int) -> np.ndarray | None:
 
 def _decide_suspect(st: _State, i: int) -> bool:
     """Frame i's pose: repaired by ICP, its tracker pose verified, bridged, or left out (with why).
-    True when it is left out because no pose ICP found agrees with the trusted frames (not because
-    its own view leaves a direction free or nothing was there to check it against)."""
+    True when it is left out because no pose ICP found agrees with the trusted frames, or ICP slid
+    beyond the prior's doubt (not because its own view leaves a direction free or nothing was there to
+    check it against)."""
     cfg, pri = st.cfg, st.priors
     has_prior = not pri.flags["invalid"][i]
     prior = st.T[i].copy() if has_prior else None
@@ -893,7 +894,9 @@ def _decide_suspect(st: _State, i: int) -> bool:
             st.reason[i] = f"{why}: ICP moved it implausibly far"
         else:
             st.reason[i] = f"{why}: no pose consistent with the trusted frames"
-        return _constrained(st, r["constraint_pairs"], r["constraint"])
+        # an ICP pose beyond the prior's doubt says nothing of the frame's own view: its constraint is
+        # measured at a wrong overlap (seed 65398: 15 frames slid 9 cm to metres at 1.3-1.8 mm misfit, 6/6 "improved")
+        return _constrained(st, r["constraint_pairs"], r["constraint"]) or not plausible
     st.trusted[i] = True
     return False
 
@@ -933,8 +936,12 @@ def _repair_suspects(st: _State, progress=None) -> None:
     cfg.give_up_after of them, the nearest the trusted frames, found no pose consistent with the same
     trusted neighbours, its further frames with those neighbours (further from them in time, seeing
     less of what they saw) are left out unchecked. Frames left out as unconstrained do not count: that
-    is their own view (a plane), and a later frame of the segment that sees more is repaired (seeds
-    1125, 1186). Each check costs a model, ICP from 3-4 inits and the misfits: the 160-frame bench
+    is their own view (a plane), and a later frame of the segment that sees more may be repaired;
+    unless ICP slid beyond the prior's doubt (max_correction_m / _deg from every init): then the
+    neighbours admit far poses at a low misfit, and a later frame that slides less passes (seed
+    65398: 15 frames slid 9 cm to metres, the 16th slid 57 mm and was repaired 47 mm off, 11 more against
+    it up to 46 mm off; seeds 1125 and 1186 lose 15 and 5 frames repaired 2-7 and 11-17 mm off).
+    Each check costs a model, ICP from 3-4 inits and the misfits: the 160-frame bench
     session's two unconfirmed segments (93 frames, 78 left out) were most of its registration time and
     what made it grow faster than the frames."""
     todo = [int(i) for i in np.flatnonzero(~st.trusted & st.have)]

@@ -400,3 +400,33 @@ def test_an_unconfirmed_segment_is_given_up_where_its_nearest_frames_found_no_po
     skipped = [d for d in res.decisions if "not checked" in d["reason"]]
     assert len(skipped) >= 2 and all(d["frame"] in np.flatnonzero(after) for d in skipped), res.decisions
     assert not any("not checked" in d["reason"] for d in full.decisions)
+
+
+
+def test_an_unconfirmed_segment_whose_icp_slides_beyond_the_priors_doubt_is_given_up(monkeypatch):
+    """Frames of an unconfirmed segment whose ICP pose lies beyond max_correction from every init count
+    toward giving the segment up even where their constraint is low: it is measured at a wrong overlap
+    and says nothing of their own view (seed 65398: 15 frames slid 9 cm to metres at 1.3-1.8 mm misfit, the
+    16th slid 57 mm and was repaired 47 mm off, 11 more against it). The slide is injected into the
+    real check (20 cm along the wall, which a floor and a wall leave free); a real one needs a scene
+    that repeats itself, as 65398's clutter does."""
+    import pipelines.registration as registration
+    real = registration._check_frame
+
+    def sliding(st, i, T_prior, inits):
+        r = real(st, i, T_prior, inits)
+        if r["T"] is not None and st.priors.flags["after_loss"][i]:
+            r["T"] = geometry.make_T(np.eye(3), [0.2, 0.0, 0.0]) @ r["T"]
+        return r
+    monkeypatch.setattr(registration, "_check_frame", sliding)
+    t, T_true, clouds = _floor_and_wall(3, 14)
+    after = t >= 1.2
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.0, -0.01, 0.01]) @ T_prior[after]
+    pri = _priors(t, T_prior, after_loss=after)
+    full = register(pri, clouds, RegistrationConfig(give_up_after=0))
+    res = register(pri, clouds, RegistrationConfig(give_up_after=2))
+    assert res.status == full.status and (res.used == full.used).all()
+    assert not res.used[after].any(), res.decisions
+    skipped = [d["frame"] for d in res.decisions if "not checked" in d["reason"]]
+    assert len(skipped) == after.sum() - 2 and set(skipped) <= set(np.flatnonzero(after)), res.decisions
