@@ -165,9 +165,13 @@ def test_merging_from_prepared_again_frames_equals_merging_from_the_groups_views
     fresh = run.run_stitching(open_session(tmp_path / "s"), cfg)
     kept, original = {}, run._prepare
 
-    def reuse(session, positions, und, cfg, images_only=False):
+    def reuse(session, positions, und, cfg, images_only=False, features=None):
         views = original(session, positions, und, cfg)          # the full views, as the groups made them
-        return {k: kept.setdefault(k, v) for k, v in views.items()}
+        views = {k: kept.setdefault(k, v) for k, v in views.items()}
+        for k, v in views.items():
+            if features is not None:                            # the merge pass hands the groups' features
+                v.features = features.get(k)
+        return views
 
     monkeypatch.setattr(run, "_prepare", reuse)
     reused = run.run_stitching(open_session(tmp_path / "s"), cfg)
