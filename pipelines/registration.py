@@ -328,7 +328,8 @@ def _weak_sigma(H: np.ndarray, rss: float, count: int, length: float, correlated
     whose squared residuals sum to rss; `correlated` neighbouring points count as one observation
     (ToF noise is smooth over a few pixels). Reported (sigma_mm), not a gate: it counts noise only, and
     ICP that stops short along a weak direction, or depth inconsistent at the true poses (the real
-    Kinect slice), errs by far more than it says."""
+    Kinect slice), errs by far more than it says. (So a direction it already calls less certain than
+    a jump frame's prior keeps the prior: _keep_prior_where_weak.)"""
     if count <= 6:
         return np.inf
     S = np.diag([1 / length] * 3 + [1.0] * 3)
@@ -438,7 +439,7 @@ def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.
     H, count, rms = _information(st.clouds[i].points, T_best, pts, nrm, tree, pivot,
                                  cfg.distance_factor * cfg.voxels[-1])
     length = float(np.median(np.linalg.norm(st.clouds[i].points, axis=1))) if len(st.clouds[i].points) else 1.0
-    out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit,
+    out.update(T=T_best, cost=float(med[k0 + b]), share=float(med_share[k0 + b]), fitness=fit, length=length,
                share_ref=float(np.max(med_share)),
                constraint_pairs=float(cons[k0 + b]),
                constraint=_constraint(H, count, length), H=H, count=count, pivot=pivot)
@@ -875,7 +876,7 @@ def _decide_suspect(st: _State, i: int) -> bool:
     plausible = any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
                     for T0 in inits)
     if has_prior and plausible and _clearly_better(st, r) and not _same_pose(r["T"], prior, cfg):
-        st.frames.set_pose(i, r["T"])
+        st.frames.set_pose(i, _keep_prior_where_weak(st, i, r, prior))
         st.status[i], st.reason[i] = "repaired", f"{why}: ICP clearly more consistent ({r['improved']}/{r['compared']} frames)"
     elif has_prior and st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and _prior_stands(st, i, r, prior):
         st.status[i] = "tracker" if st.status[i] == "pending" and not pri.flag_names(i) else "verified"
@@ -899,6 +900,23 @@ def _decide_suspect(st: _State, i: int) -> bool:
         return _constrained(st, r["constraint_pairs"], r["constraint"]) or not plausible
     st.trusted[i] = True
     return False
+
+
+def _keep_prior_where_weak(st: _State, i: int, r: dict, prior: np.ndarray) -> np.ndarray:
+    """The repaired pose of frame i: ICP's, except that a frame flagged only as a jump (whose offset the
+    stream removed: a tracker pose within cfg.jump_doubt_m) keeps its prior along the directions ICP
+    determines less well than that (_weak_sigma per eigen-direction of the information). Seed 65398:
+    jump frames 2-8 with priors 4.1-5.6 mm off were repaired 1.6-22.6 mm off, the move 45-98 % along
+    the one direction their trusted neighbours leave free (sigma 7-10 mm, the next 0.7 mm): at the
+    true pose the misfit with them was no lower than at the slide."""
+    if st.priors.flag_names(i) != ["jump"] or r["count"] <= 6:
+        return r["T"]
+    S = np.diag([1 / r["length"]] * 3 + [1.0] * 3)
+    lam, V = np.linalg.eigh(S @ r["H"] @ S)
+    sigma = np.sqrt(r["rss"] / r["count"] * max(st.cfg.correlated_points, 1.0) / np.maximum(lam, 1e-300))
+    move = V.T @ np.linalg.solve(S, _twist(r["T"] @ geometry.invert(prior), r["pivot"]))
+    move[sigma > st.cfg.jump_doubt_m] = 0.0
+    return _from_twist(S @ (V @ move), r["pivot"]) @ prior
 
 
 def _prior_stands(st: _State, i: int, r: dict, prior: np.ndarray) -> bool:

@@ -364,6 +364,8 @@ class RegistrationConfig:
     vote_agree_deg: Pos = 0.3           # ... and this, on their own frames
     give_up_after: int = 3              # frames of an unconfirmed segment left out against the same trusted frames
                                         # before its further frames with those neighbours are left out unchecked (0 = check all)
+    jump_doubt_m: Pos = 0.005           # a jump frame's prior (offset removed by the stream) is this certain: its repair keeps
+                                        # the prior along directions the depth determines less well (_keep_prior_where_weak)
 
 
 @dataclass

@@ -430,3 +430,31 @@ def test_an_unconfirmed_segment_whose_icp_slides_beyond_the_priors_doubt_is_give
     assert not res.used[after].any(), res.decisions
     skipped = [d["frame"] for d in res.decisions if "not checked" in d["reason"]]
     assert len(skipped) == after.sum() - 2 and set(skipped) <= set(np.flatnonzero(after)), res.decisions
+
+
+def test_a_jump_frames_repair_keeps_its_prior_along_a_direction_the_depth_leaves_free():
+    """A frame flagged only as a jump (offset removed by the stream: a tracker pose within a few mm)
+    takes ICP's correction where the depth determines it and keeps its prior along a direction it
+    leaves free (seed 65398: jump frames 4-6 mm off repaired up to 22.6 mm off by slides along the one
+    weak direction of their neighbours). A held frame's prior is no such pose and takes ICP's whole."""
+    from types import SimpleNamespace
+    from scipy.spatial import cKDTree
+    import pipelines.registration as registration
+    t, T_true, clouds = _floor_and_wall(4, 3)
+    p_w = geometry.transform_points(T_true[1], clouds[1].points)
+    n_w = clouds[1].normals @ T_true[1][:3, :3].T
+    prior = geometry.make_T(Rotation.from_euler("x", 0.3, degrees=True).as_matrix(), [0.0, 0.004, -0.003]) @ T_true[1]
+    T_icp = geometry.make_T(np.eye(3), [0.02, 0.0, 0.0]) @ T_true[1]          # right but for a 20 mm slide along x
+    pivot = T_icp[:3, 3]
+    H, count, rms = registration._information(clouds[1].points, T_icp, p_w, n_w, cKDTree(p_w), pivot, 0.05)
+    rss = (0.003 ** 2 + rms ** 2) * count
+    r = dict(T=T_icp, H=H, count=count, rss=rss, pivot=pivot,
+             length=float(np.median(np.linalg.norm(clouds[1].points, axis=1))))
+    for flag, x_want in (("jump", 0.0), ("frozen", 0.02)):
+        pri = _priors(t, T_true, **{flag: np.array([False, True, False])})
+        st = SimpleNamespace(priors=pri, cfg=RegistrationConfig())
+        T = registration._keep_prior_where_weak(st, 1, r, prior)
+        d_true = T[:3, 3] - T_true[1][:3, 3]
+        # x of the prior (jump) or of ICP (held); y, z and the turn from ICP, which the floor and wall fix
+        assert np.allclose(d_true, [x_want, 0, 0], atol=1e-4), (flag, d_true)
+        assert np.degrees(geometry.pose_error(T[None], T_true[1][None])[1][0]) < 0.01, flag
