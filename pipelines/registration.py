@@ -330,13 +330,19 @@ def _weak_sigma(H: np.ndarray, rss: float, count: int, length: float, correlated
     ICP that stops short along a weak direction, or depth inconsistent at the true poses (the real
     Kinect slice), errs by far more than it says. (So a direction it already calls less certain than
     a jump frame's prior keeps the prior: _keep_prior_where_weak.)"""
-    if count <= 6:
-        return np.inf
+    return float(_direction_sigmas(H, rss, count, length, correlated)[0][0])
+
+
+def _direction_sigmas(H: np.ndarray, rss: float, count: int, length: float, correlated: float):
+    """_weak_sigma of every eigen-direction of the scaled information: sigma (6,) m, least constrained
+    first (inf where nothing constrains it), the directions V (6, 6) (columns, in the scaled twist) and
+    the scaling S (6, 6) (rotation by `length`)."""
     S = np.diag([1 / length] * 3 + [1.0] * 3)
-    lam = float(np.linalg.eigvalsh(S @ H @ S)[0])
-    if not lam > 0:
-        return np.inf
-    return float(np.sqrt(rss / count * max(correlated, 1.0) / lam))
+    lam, V = np.linalg.eigh(S @ H @ S)
+    if count <= 6:
+        return np.full(6, np.inf), V, S
+    sigma = np.where(lam > 0, np.sqrt(rss / count * max(correlated, 1.0) / np.where(lam > 0, lam, 1.0)), np.inf)
+    return sigma, V, S
 
 
 def _twist(C: np.ndarray, pivot: np.ndarray) -> np.ndarray:
@@ -911,9 +917,7 @@ def _keep_prior_where_weak(st: _State, i: int, r: dict, prior: np.ndarray) -> np
     true pose the misfit with them was no lower than at the slide."""
     if st.priors.flag_names(i) != ["jump"] or r["count"] <= 6:
         return r["T"]
-    S = np.diag([1 / r["length"]] * 3 + [1.0] * 3)
-    lam, V = np.linalg.eigh(S @ r["H"] @ S)
-    sigma = np.sqrt(r["rss"] / r["count"] * max(st.cfg.correlated_points, 1.0) / np.maximum(lam, 1e-300))
+    sigma, V, S = _direction_sigmas(r["H"], r["rss"], r["count"], r["length"], st.cfg.correlated_points)
     move = V.T @ np.linalg.solve(S, _twist(r["T"] @ geometry.invert(prior), r["pivot"]))
     move[sigma > st.cfg.jump_doubt_m] = 0.0
     return _from_twist(S @ (V @ move), r["pivot"]) @ prior
