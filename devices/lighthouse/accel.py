@@ -233,9 +233,10 @@ def fuse_positions(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, acc_
     """
     cfg = cfg or AccelConfig()
     extra_t = np.zeros(0) if extra_t is None else np.asarray(extra_t, float)
-    o = np.argsort(np.asarray(t_imu, float), kind="stable")
-    t_imu, omega, acc = np.asarray(t_imu, float)[o], np.asarray(omega, float)[o], np.asarray(acc_imu, float)[o]
-    bad = np.zeros(len(t_imu), bool) if bad is None else np.asarray(bad, bool)[o]
+    from .smooth import sorted_imu
+    t_imu, omega, acc, bad = sorted_imu(t_imu, np.asarray(omega, float), np.asarray(acc_imu, float),
+                                        None if bad is None else np.asarray(bad, bool))
+    bad = np.zeros(len(t_imu), bool) if bad is None else bad
     if len(t_imu) < 2 or sol.jtj is None:
         return _fuse_window(sol, t_imu, omega, acc, T_pose_imu, bad, cfg, extra_t)
     edges = np.arange(t_imu[0], t_imu[-1] + cfg.window_s, cfg.window_s)

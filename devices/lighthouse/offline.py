@@ -21,8 +21,8 @@ from .accel import AccelFused, fuse_positions
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
 from .smooth import Smoothed, smooth_poses
-from .solver import (WARM_CHUNK, CycleSolver, PoseSolution, SolverConfig, concat_solutions, short_recording_cfg,
-                     solve_devices, solve_measurements)
+from .solver import (WARM_CHUNK, CycleSolver, PoseSolution, SolverConfig, concat_solutions, consume_concat,
+                     short_recording_cfg, solve_devices, solve_measurements)
 
 
 @dataclass
@@ -178,7 +178,7 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) 
         ds.smoothed = smooth_poses(ds.sol, imu[0], imu[1], saturated=imu[2])
         ds.sol.T_world_obj = ds.smoothed.T_world_obj
         if ds.smoothed.used.any():
-            ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor - ds.smoothed.bias)
+            ds.imu = (imu[0], ds.smoothed.corrected_gyro(imu[0], imu[1]))
         if ds.smoothed.refused:
             res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
         elif acc is not None and len(acc[0]) == len(imu[0]):
@@ -317,7 +317,9 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         if not run.sols:
             _has_angles(name, (np.zeros(0),), stations, sorted(run.channels), res)
             continue
-        _add_device(res, _run_solve(run), _cat_imu(run.imu), smooth, _cat_imu(run.acc, acc=True))
+        ds, imu, acc = _run_solve(run), _cat_imu(run.imu), _cat_imu(run.acc, acc=True)
+        run.sols, run.imu, run.acc, run.ref = [], [], [], []     # (the parts: freed before the fusion)
+        _add_device(res, ds, imu, smooth, acc)
 
 
 def _read_part(rec, stations: list[BaseStation], runs: dict, devices, frame: str) -> None:
@@ -354,23 +356,40 @@ def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter
         run.sols.append(sol)
 
 
+def _columns(parts: list, k: int) -> list:
+    """Column `k` of each part's tuple, the tuples' hold on it dropped (for solver.consume_concat)."""
+    col = []
+    for i, p in enumerate(parts):
+        col.append(p[k])
+        parts[i] = p[:k] + (None,) + p[k + 1:]
+    return col
+
+
 def _run_solve(run: _RecRun) -> DeviceSolve:
     ref = None
     if run.ref:
-        t = np.concatenate([r[1] for r in run.ref])
-        o = np.argsort(t, kind="stable")
-        ref = (run.ref[0][0], t[o], np.concatenate([r[2] for r in run.ref])[o])
+        kind = run.ref[0][0]
+        t = consume_concat(_columns(run.ref, 1))
+        T = consume_concat(_columns(run.ref, 2))
+        if not np.all(t[1:] >= t[:-1]):
+            o = np.argsort(t, kind="stable")
+            t, T = t[o], T[o]
+        ref = (kind, t, T)
     span = (run.t_first, run.t_last) if np.isfinite(run.t_first) else (0.0, 0.0)
-    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(run.sols), span, sorted(run.lh_seen), ref)
+    sols, run.sols = run.sols, []
+    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(sols, consume=True), span, sorted(run.lh_seen),
+                       ref)
 
 
 def _cat_imu(parts: list, acc: bool = False):
-    """The parts' (t or specific force, gyro or T_pose_imu, saturated) as one; None without any."""
+    """The parts' (t or specific force, gyro or T_pose_imu, saturated) as one, consuming the list; None without
+    any."""
     if not parts or any(p is None for p in parts):
         return None
     if acc:
-        return np.concatenate([p[0] for p in parts]), parts[0][1], np.concatenate([p[2] for p in parts])
-    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+        T_pose_imu = parts[0][1]
+        return consume_concat(_columns(parts, 0)), T_pose_imu, consume_concat(_columns(parts, 2))
+    return tuple(consume_concat(_columns(parts, i)) for i in range(3))
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,

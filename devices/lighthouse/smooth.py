@@ -49,6 +49,11 @@ class SmoothConfig:
     # recordings 0.16-0.18, KN1 with a 10 % gyro scale error 0.30, index-yank at the wrong range 3.0,
     # a gyro with its axes swapped 71)
     max_gyro_consistency: float = 1.5
+    # a long recording is fused in windows of this many seconds (memory: the chain's sparse system is ~6 KB a
+    # cycle while it is built), each solved with `margin_s` of its neighbours' cycles on both sides and its own
+    # gyro bias; a recording up to window_s + margin_s long is one window (every shared one)
+    window_s: float = 120.0
+    margin_s: float = 15.0
 
 
 @dataclass
@@ -62,6 +67,17 @@ class Smoothed:
     consistency: float = float("nan")   # median correction / the light's sigma (Mahalanobis) of the used cycles
     gyro_consistency: float = float("nan")  # median residual of the gyro links after the fusion / their sigma
     refused: str = ""                   # why the fusion was not applied ("" = applied or nothing to fuse)
+    # the windows' biases on a long recording (`bias` is their time-weighted mean): core edges (w+1,) s, biases (w,3)
+    bias_edges: np.ndarray | None = None
+    biases: np.ndarray | None = None
+
+    def corrected_gyro(self, t_imu: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """`omega` (n,3) rad/s at `t_imu` (n,) with the range factor and the residual bias found (each
+        window's own on a long recording): the gyro the fused poses agree with."""
+        if self.biases is None or len(self.biases) < 2:
+            return omega * self.gyro_factor - self.bias
+        w = np.clip(np.searchsorted(self.bias_edges, t_imu, side="right") - 1, 0, len(self.biases) - 1)
+        return omega * self.gyro_factor - self.biases[w]
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -205,6 +221,93 @@ def _links(tv: np.ndarray, t_imu: np.ndarray, saturated: np.ndarray | None, cfg:
     return link
 
 
+def _gyro_links(t_imu: np.ndarray, omega: np.ndarray, tv: np.ndarray, factor: float = 1.0,
+                block: int = 4096) -> Rotation:
+    """gyro_between(t_imu, omega * factor, tv) formed `block` cycles at a time over the IMU samples each block
+    reaches (the same rotations to rounding; memory of a block, not of the whole stream)."""
+    if len(tv) <= block + 1:
+        return gyro_between(t_imu, omega * factor, tv)
+    out = []
+    for j0 in range(0, len(tv) - 1, block):
+        j1 = min(j0 + block, len(tv) - 1)
+        # from the last sample at or before the block's first cycle to the one after its last (whose rate
+        # carries the interval's end)
+        s0 = max(int(np.searchsorted(t_imu, tv[j0], side="right")) - 1, 0)
+        s1 = int(np.searchsorted(t_imu, tv[j1], side="right")) + 1
+        out.append(gyro_between(t_imu[s0:s1], omega[s0:s1] * factor, tv[j0:j1 + 1]))
+    return Rotation.concatenate(out)
+
+
+def _windows(tv: np.ndarray, cfg: SmoothConfig) -> list[tuple[int, int, int, int]]:
+    """[(i0, i1, c0, c1)]: the cycles [i0, i1) each window solves and the core [c0, c1) it keeps, of the
+    valid cycles at times `tv` (k,); equal cores of at most cfg.window_s."""
+    k = len(tv)
+    span = float(tv[-1] - tv[0])
+    if span <= cfg.window_s + cfg.margin_s:
+        return [(0, k, 0, k)]
+    edges = np.linspace(tv[0], tv[-1], int(np.ceil(span / cfg.window_s)) + 1)
+    cuts = np.r_[0, np.searchsorted(tv, edges[1:-1]), k]
+    lo = np.searchsorted(tv, edges[:-1] - cfg.margin_s)
+    hi = np.searchsorted(tv, edges[1:] + cfg.margin_s)
+    return [(int(a), int(max(b, d)), int(c), int(d)) for a, b, c, d in zip(lo, hi, cuts[:-1], cuts[1:]) if d > c]
+
+
+def _solve_chain(W, wq, dt, link, R_light: Rotation, dR: Rotation, cfg: SmoothConfig):
+    """Gauss-Newton on the chain (module docstring) of one window: orientations R (k,), gyro bias b (3,)."""
+    import scipy.sparse.linalg as spl
+    R, b = R_light, np.zeros(3)
+    for _ in range(cfg.iterations):
+        A, g = _chain_system(W, wq, dt, link, R, R_light, dR, b, cfg.huber)
+        step = -spl.spsolve(A, g)
+        R = _rmul(Rotation.from_rotvec(step[:-3].reshape(-1, 3)), R)
+        b = b + step[-3:]
+        if np.abs(step[:-3]).max() < 1e-6:          # a microradian
+            break
+    return R, b
+
+
+def _fuse_windows(sol: PoseSolution, v: np.ndarray, wq, dt, link, R_light: Rotation, dR: Rotation,
+                  cfg: SmoothConfig):
+    """The chain solved window by window (`_windows`). Returns the fused orientations (k,) of the valid cycles
+    `v` (k,), their position shifts (k,3) and corrections (k,3) (world-frame rotation vectors), the corrections'
+    Mahalanobis distances (k,), the gyro links' whitened residuals (k-1,) (NaN where not linked), and the
+    windows' (core edges (w+1,) s, biases (w,3), cycles per core (w,))."""
+    k = len(v)
+    quat, shift, delta, d = np.empty((k, 4)), np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    e_link = np.full(k - 1, np.nan)
+    wins = _windows(sol.t[v], cfg)
+    biases = np.empty((len(wins), 3))
+    for w, (i0, i1, c0, c1) in enumerate(wins):
+        W, gain = _light_covariances(sol, v[i0:i1], cfg)
+        Rl = R_light[i0:i1]
+        R, b = _solve_chain(W, wq[i0:i1 - 1], dt[i0:i1 - 1], link[i0:i1 - 1], Rl, dR[i0:i1 - 1], cfg)
+        core = slice(c0 - i0, c1 - i0)
+        dl = _rotvec(_rmul(R[core], Rl[core].inv()))            # world-frame left increments
+        quat[c0:c1], delta[c0:c1], biases[w] = R[core].as_quat(), dl, b
+        shift[c0:c1] = np.einsum("kij,kj->ki", gain[core], dl)
+        d[c0:c1] = np.sqrt(np.einsum("ki,kij,kj->k", dl, W[core], dl))
+        # the gyro links that start in the core
+        i = c0 + np.flatnonzero(link[c0:min(c1, k - 1)])
+        li = i - i0
+        e = _rotvec(_rmul(_rmul(_rmul(R[li + 1], Rotation.from_rotvec(b[None] * dt[i, None])), dR[i].inv()),
+                          R[li].inv()))
+        e_link[i] = np.sqrt(np.einsum("ki,ki->k", e, e) * wq[i])
+    t = sol.t[v]
+    edges = np.r_[-np.inf, [t[c0] for _, _, c0, _ in wins[1:]], np.inf]
+    return Rotation.from_quat(quat), shift, delta, d, e_link, (edges, biases, [c1 - c0 for _, _, c0, c1 in wins])
+
+
+def sorted_imu(t_imu, *columns):
+    """(t (n,) float, *columns) of an IMU stream in time order; a column None stays None, the others as
+    given (float or bool arrays sample for sample). No copy when the stream already is in order (a long
+    recording's stream is most of its memory)."""
+    t_imu = np.asarray(t_imu, float)
+    if len(t_imu) < 2 or np.all(t_imu[1:] >= t_imu[:-1]):
+        return (t_imu, *columns)
+    order = np.argsort(t_imu, kind="stable")
+    return (t_imu[order], *(None if c is None else np.asarray(c)[order] for c in columns))
+
+
 def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: SmoothConfig | None = None,
                  saturated: np.ndarray | None = None) -> Smoothed:
     """Light poses of `sol` with their orientations fused with the gyro (see the module docstring).
@@ -212,17 +315,16 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     `t_imu` (n,) s on the light's clock, `omega` (n,3) rad/s in the pose frame (imu.gyro_in_pose_frame),
     `saturated` (n,) bool: samples at the gyro's full scale (the rotation between the cycles around
     them is unknown, so the chain is cut there).
-    Cycles outside the IMU's span or without a fit's J^T J are left as they are.
+    Cycles outside the IMU's span or without a fit's J^T J are left as they are. A recording longer than
+    cfg.window_s is fused in overlapping windows (`_windows`; memory bounded, each window its own bias).
     """
-    import scipy.sparse.linalg as spl
     cfg = cfg or SmoothConfig()
     T = sol.T_world_obj.copy()
     n_all = len(sol.t)
     used = np.zeros(n_all, bool)
     moved = np.zeros(n_all)
-    order = np.argsort(np.asarray(t_imu, float), kind="stable")
-    t_imu, omega = np.asarray(t_imu, float)[order], np.asarray(omega, float)[order]
-    saturated = None if saturated is None else np.asarray(saturated, bool)[order]
+    t_imu, omega, saturated = sorted_imu(t_imu, np.asarray(omega, float),
+                                         None if saturated is None else np.asarray(saturated, bool))
     if sol.jtj is None or len(t_imu) < 2:
         return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj.copy())
     ok = sol.valid & (np.abs(sol.jtj).sum(axis=(1, 2)) > 0) & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])
@@ -232,34 +334,25 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     tv = sol.t[v]
     dt = np.diff(tv)
     link = _links(tv, t_imu, saturated, cfg)
-    dR = gyro_between(t_imu, omega, tv)
+    dR = _gyro_links(t_imu, omega, tv)
     R_light = Rotation.from_matrix(sol.T_world_obj[v, :3, :3])
     factor = gyro_range_factor(R_light, dR, link) if cfg.fit_range else 1.0
     if factor != 1.0:
-        dR = gyro_between(t_imu, omega * factor, tv)
+        dR = _gyro_links(t_imu, omega, tv, factor)
     theta = np.linalg.norm(dR.as_rotvec(), axis=1)
     wq = 1.0 / (cfg.gyro_arw ** 2 * np.maximum(dt, 1e-4) + (cfg.gyro_scale * theta) ** 2)
-    W, gain = _light_covariances(sol, v, cfg)
-    R, b = R_light, np.zeros(3)
-    for _ in range(cfg.iterations):
-        A, g = _chain_system(W, wq, dt, link, R, R_light, dR, b, cfg.huber)
-        step = -spl.spsolve(A, g)
-        R = _rmul(Rotation.from_rotvec(step[:-3].reshape(-1, 3)), R)
-        b = b + step[-3:]
-        if np.abs(step[:-3]).max() < 1e-6:          # a microradian
-            break
-    delta = _rotvec(_rmul(R, R_light.inv()))            # world-frame left increments
-    cons = float(np.median(np.sqrt(np.einsum("ki,kij,kj->k", delta, W, delta))))
-    i = np.flatnonzero(link)
-    e = _rotvec(_rmul(_rmul(_rmul(R[i + 1], Rotation.from_rotvec(b[None] * dt[i, None])), dR[i].inv()), R[i].inv()))
-    gcons = float(np.median(np.sqrt(np.einsum("ki,ki->k", e, e) * wq[i]))) if len(i) else 0.0
+    R, shift, delta, d, e_link, (edges, biases, n_core) = _fuse_windows(sol, v, wq, dt, link, R_light, dR, cfg)
+    cons = float(np.median(d))
+    e_ok = e_link[link]
+    gcons = float(np.median(e_ok)) if len(e_ok) else 0.0
+    b = np.average(biases, axis=0, weights=n_core) if len(biases) > 1 else biases[0]
     if not (cons <= cfg.max_consistency and gcons <= cfg.max_gyro_consistency):
         return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons,
                         f"the gyro contradicts the light (median correction {cons:.1f} sigma of the light's "
                         f"orientation, limit {cfg.max_consistency:g}; median gyro link residual {gcons:.2f} of its "
-                        f"sigma, limit {cfg.max_gyro_consistency:g}): light-only poses kept")
+                        f"sigma, limit {cfg.max_gyro_consistency:g}): light-only poses kept", edges, biases)
     T[v, :3, :3] = R.as_matrix()
-    T[v, :3, 3] += np.einsum("kij,kj->ki", gain, delta)
+    T[v, :3, 3] += shift
     used[v] = True
     moved[v] = np.degrees(np.linalg.norm(delta, axis=1))
-    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons)
+    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons, "", edges, biases)

@@ -58,6 +58,11 @@ class SolverConfig:
     # a (station, axis) sweep missing from a cycle is taken from the cycle before if it is at most this
     # many cycles old (a window that cut a sweep sequence leaves that axis unconstrained otherwise)
     carry_cycles: float = 1.5
+    # a dropped station that still disagrees (moved) has its pose solved again from the poses the others give
+    # (`CycleSolver._relocate`) over the angles of this many such cycles, and is used again once the new pose
+    # fits them to `relocate_rms_rad` (and then `readmit_cycles` more in agreement); 0: never
+    relocate_cycles: int = 25
+    relocate_rms_rad: float = 0.0015
 
 
 # why a cycle has no valid pose (PoseSolution.status)
@@ -82,10 +87,12 @@ class PoseSolution:
     station_rms: np.ndarray | None = None   # (n, n_stations) rms residual per station, NaN = not seen
     solve_s: float = 0.0                    # wall-clock seconds spent solving
     solve_cpu_s: float = 0.0                # CPU seconds of it
-    station_events: list = field(default_factory=list)   # (t, station index, "dropped"|"readmitted", rms rad)
+    # (t, station index, "dropped"|"readmitted"|"relocalised", rms rad: off the others / of the new pose's fit)
+    station_events: list = field(default_factory=list)
     # (n,6,6) J^T J of the kept angles at the pose (rotation increment on the left, then translation;
     # zeros where there is no fit): with the rms it gives the pose covariance (see smooth.py)
     jtj: np.ndarray | None = None
+    station_poses: list = field(default_factory=list)    # (t, station index, T_world_lh (4,4)) found by relocalising
 
     def __len__(self) -> int:
         return len(self.t)
@@ -101,7 +108,7 @@ class PoseSolution:
         return PoseSolution(self.t[keep], self.T_world_obj[keep], self.valid[keep], self.rms_rad[keep],
                             self.sensors[keep], self.measurements[keep], self.stations[keep],
                             self.rejected[keep], pick(self.status), pick(self.station_rms), self.solve_s,
-                            self.solve_cpu_s, list(self.station_events), pick(self.jtj))
+                            self.solve_cpu_s, list(self.station_events), pick(self.jtj), list(self.station_poses))
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
@@ -489,7 +496,8 @@ class CycleSolver:
     """
 
     def __init__(self, obj: TrackedObject, stations: list[BaseStation], cfg: SolverConfig | None = None):
-        self.obj, self.stations, self.cfg = obj, stations, cfg or SolverConfig()
+        self.obj, self.stations, self.cfg = obj, list(stations), cfg or SolverConfig()
+        self._given = list(stations)
         self.R_prev: np.ndarray | None = None
         self.t_vec_prev: np.ndarray | None = None
         self.t_prev = -np.inf
@@ -501,6 +509,8 @@ class CycleSolver:
         # in agreement since; their angles are only used to check whether they agree again
         self.dropped: dict[int, int] = {}
         self.events: list[tuple[float, int, str, float]] = []
+        self.relocated: list[tuple[float, int, np.ndarray]] = []     # (t, station, T_world_lh) (see _relocate)
+        self._seen_off: dict[int, list] = {}    # dropped station -> its angles in world terms (see _relocate)
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
         self._last = None                                # the last cycle's hits (see _carry)
 
@@ -616,20 +626,80 @@ class CycleSolver:
         self.events.append((t_c, k, "dropped", off))
         return g, sub
 
-    def _check_dropped(self, aside: CycleProblem | None, R, t, t_c: float) -> None:
-        """Take back a dropped station once its angles agree with the poses of the others again."""
+    def _check_dropped(self, aside: CycleProblem | None, R, t, t_c: float, n_others: int) -> None:
+        """Take back a dropped station once its angles agree with the poses of the others again; one that
+        goes on disagreeing while `n_others` >= 2 stations fix the pose is relocalised (`_relocate`)."""
         if aside is None:
             return
+        aside.R_lh, aside.t_lh = self.arrays[0][aside.lh], self.arrays[1][aside.lh]    # (a pose relocalised since)
         r = aside.residual_jac(R[None], t[None], jac=False)[0][0]
         for k in np.unique(aside.lh):
-            off = float(np.median(np.abs(r[aside.lh == k])))
+            mine = aside.lh == k
+            off = float(np.median(np.abs(r[mine])))
             self.dropped[int(k)] = self.dropped[int(k)] + 1 if off < self.cfg.max_rms_rad else 0
             if self.dropped[int(k)] >= self.cfg.readmit_cycles:
                 del self.dropped[int(k)]
+                self._seen_off.pop(int(k), None)
                 self.events.append((t_c, int(k), "readmitted", off))
+            elif off >= self.cfg.max_rms_rad and self.cfg.relocate_cycles > 0 and n_others >= 2:
+                sub = aside.subset(mine)
+                pw = sub.p_obj @ R.T + t + (0 if sub.dp is None else sub.dp)
+                seen = self._seen_off.setdefault(int(k), [])
+                seen.append((pw, sub.axis, sub.angle))
+                if len(seen) >= self.cfg.relocate_cycles:
+                    self._relocate(int(k), t_c)
+
+    def _relocate(self, k: int, t_c: float) -> None:
+        """Solve station k's pose again from its angles of the last cycles seen while dropped, at the object
+        poses the other stations gave: the object-pose problem with the roles swapped (the hits' world
+        points as one rigid "object" seen by station k at the identity; its pose is T_lh_world). A pose the
+        station had before (the calibration's, an earlier relocalisation's) that fits the angles to
+        `relocate_rms_rad` is taken first (moved back: a pose from a few cycles of one object is less well
+        determined than a calibration). The station is readmitted as usual once later cycles agree with
+        its new pose. Nothing fits: the older half of the angles is let go, the next cycles tried with the rest."""
+        from dataclasses import replace
+        from scanmap.geometry import invert
+        seen = self._seen_off[k]
+        pw = np.concatenate([s[0] for s in seen])
+        axis, angle = np.concatenate([s[1] for s in seen]), np.concatenate([s[2] for s in seen])
+        c = pw.mean(axis=0)                 # the object's origin at the points' centre (seed_position's guess)
+        obj = TrackedObject("station", "", pw - c, np.zeros_like(pw), np.eye(4))
+        st = BaseStation(0, self.stations[k].channel, 0, np.eye(4), self.stations[k].cal, self.stations[k].gen)
+        prob = CycleProblem(obj, [st], np.zeros(len(pw), int), np.arange(len(pw)), axis, angle)
+
+        def virtual(T_world_lh):            # (R, t) of the "object" for station pose T_world_lh
+            T = invert(T_world_lh)
+            return T[:3, :3], T[:3, :3] @ c + T[:3, 3]
+        known = [T for kk, T in self._known_poses() if kk == k]
+        fits = [_rms(prob.residual_jac(*(a[None] for a in virtual(T)), jac=False)[0][0]) for T in known]
+        good = [i for i, r in enumerate(fits) if r <= self.cfg.relocate_rms_rad]
+        if good:
+            T_new, rms = known[good[0]], fits[good[0]]
+        else:
+            f = fit_cycle(prob, [st], self.cfg, virtual(self.stations[k].T_world_lh), True,
+                          _wall() + self.cfg.cycle_budget_s)
+            if f.status != OK or not f.rms <= self.cfg.relocate_rms_rad or f.keep.mean() < 0.8:
+                del seen[:len(seen) // 2]
+                return
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = f.R, f.t - f.R @ c
+            T_new, rms = invert(T), f.rms
+        self.stations[k] = replace(self.stations[k], T_world_lh=T_new)
+        self.arrays = station_arrays(self.stations)
+        self.dropped[k] = 0
+        del self._seen_off[k]
+        self.events.append((t_c, k, "relocalised", rms))
+        self.relocated.append((t_c, k, T_new))
+
+    def _known_poses(self) -> list[tuple[int, np.ndarray]]:
+        """(station, T_world_lh) of the poses the stations have had, first the ones given, then relocalised."""
+        return [(i, b.T_world_lh) for i, b in enumerate(self._given) if b.T_world_lh is not None] + \
+            [(k, T) for _, k, T in self.relocated]
 
     def _fit(self, t_c: float, full: CycleProblem, warm=None, warm_key=None) -> CycleResult:
         deadline = _wall() + self.cfg.cycle_budget_s
+        if self.relocated:                  # (a cycle prepared before its station was relocalised)
+            full.R_lh, full.t_lh = self.arrays[0][full.lh], self.arrays[1][full.lh]
         prob, aside = self._split(full)
         if warm_key != frozenset(self.dropped):
             warm = None                 # the batch was solved with another set of stations
@@ -648,9 +718,9 @@ class CycleSolver:
             if alt is not None:
                 f, prob = alt
                 aside = None
-        if f.status == OK:
-            self._check_dropped(aside, f.R, f.t, t_c)
         st_rms = self._station_rms(prob, f)
+        if f.status == OK:
+            self._check_dropped(aside, f.R, f.t, t_c, int(np.isfinite(st_rms).sum()))
         if f.R is None or f.status == GAVE_UP:
             return CycleResult(t_c, np.eye(4), False, float("nan"), 0, 0, 0, 0, f.status, st_rms)
         rms = f.rms if f.rms == f.rms else _rms(f.res)
@@ -771,16 +841,41 @@ def _empty_solution(n: int, n_stations: int) -> PoseSolution:
                         np.zeros(n, int), np.full((n, n_stations), np.nan), jtj=np.zeros((n, 6, 6)))
 
 
-def concat_solutions(parts: list[PoseSolution]) -> PoseSolution:
+def consume_concat(parts: list) -> np.ndarray:
+    """np.concatenate(parts), emptying the list as it copies: the peak is the result and one part, not both
+    whole (when the list is the only holder of its arrays)."""
+    if len(parts) == 1:
+        return parts.pop()
+    out = np.empty((sum(len(a) for a in parts),) + parts[0].shape[1:], parts[0].dtype)
+    k = 0
+    while parts:
+        a = parts.pop(0)
+        out[k:k + len(a)] = a
+        k += len(a)
+    return out
+
+
+def concat_solutions(parts: list[PoseSolution], consume: bool = False) -> PoseSolution:
     """One solution of consecutive parts' (a recording solved part by part by one CycleSolver: its station
-    events are the last part's, which holds them all); times and CPU summed."""
+    events are the last part's, which holds them all); times and CPU summed. With `consume`, each part's
+    arrays are dropped (set to None) as they are copied (`consume_concat`: memory of a long recording)."""
     if len(parts) == 1:
         return parts[0]
-    cat = lambda k: None if any(getattr(p, k) is None for p in parts) else np.concatenate([getattr(p, k) for p in parts])
+
+    def cat(k):
+        if any(getattr(p, k) is None for p in parts):
+            return None
+        col = [getattr(p, k) for p in parts]
+        if not consume:
+            return np.concatenate(col)
+        for p in parts:
+            setattr(p, k, None)
+        return consume_concat(col)
     keys = ("t", "T_world_obj", "valid", "rms_rad", "sensors", "measurements", "stations", "rejected", "status",
             "station_rms")
-    return PoseSolution(*(cat(k) for k in keys), sum(p.solve_s for p in parts), sum(p.solve_cpu_s for p in parts),
-                        list(parts[-1].station_events), cat("jtj"))
+    solve_s, cpu_s, events = sum(p.solve_s for p in parts), sum(p.solve_cpu_s for p in parts), parts[-1].station_events
+    poses = list(parts[-1].station_poses)
+    return PoseSolution(*(cat(k) for k in keys), solve_s, cpu_s, list(events), cat("jtj"), poses)
 
 
 def _store(out: PoseSolution, i: int, r: CycleResult) -> None:
@@ -854,7 +949,7 @@ def solve_devices(jobs: list[tuple[CycleSolver, tuple]], progress=None, chunk: i
                          w_last - w_start)
     for k, (cs, _) in enumerate(jobs):
         outs[k].solve_s, outs[k].solve_cpu_s = float(wall[k]), float(cpu[k])
-        outs[k].station_events = list(cs.events)
+        outs[k].station_events, outs[k].station_poses = list(cs.events), list(cs.relocated)
     return outs
 
 
