@@ -142,7 +142,8 @@ def test_moved_station_is_dropped_and_taken_back(lh):
     obj = object_from_config(d.name, d.config)
     meas = measurements_from_stream(d, stations, obj)
     m = (meas[0] >= meas[0].min() + 9.0) & (meas[0] < meas[0].min() + 16.0)
-    sol = solve_measurements(obj, stations, *(a[m] for a in meas))
+    # (not relocalised: test_lighthouse_relocate.py has the station's pose solved again)
+    sol = solve_measurements(obj, stations, *(a[m] for a in meas), SolverConfig(relocate_cycles=0))
     ch0 = [i for i, b in enumerate(stations) if b.channel == 0][0]
     kinds = [(k, kind) for _, k, kind, _ in sol.station_events]
     assert kinds == [(ch0, "dropped"), (ch0, "readmitted")]

@@ -26,32 +26,36 @@ def _scene(seed=3):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     obj = TrackedObject("SIM", "SIM", 0.07 * d, d, np.eye(4))
     stations = []
-    for k, (pos, yaw) in enumerate((([2.0, 0.0, 2.0], 90), ([-2.0, 0.5, 2.2], -90), ([0.3, 2.2, 2.4], 180))):
+    for k, (pos, yaw) in enumerate((([2.0, 0.0, 2.0], 90), ([-2.0, 0.5, 2.2], -90), ([0.3, 2.2, 2.4], 180),
+                                    ([-0.2, -2.3, 2.3], 0))):
         R = Rotation.from_euler("zx", [yaw, 60], degrees=True).as_matrix()
         stations.append(BaseStation(k, k, 0, make_T(R, np.array(pos, float)), CAL2.copy(), 2))
     return obj, stations
 
 
+def _pose(s: float) -> np.ndarray:
+    """The object's true pose at time s: walked through the room, turning."""
+    R = Rotation.from_euler("xyz", [25 * np.sin(0.7 * s), 40 * np.sin(0.4 * s), 60 * s], degrees=True)
+    return make_T(R.as_matrix(), np.array([0.4 * np.sin(0.5 * s), 0.3 * np.cos(0.6 * s), 1.0 + 0.1 * np.sin(s)]))
+
+
 def _measure(obj, stations_at, n_cycles, noise=2e-4, seed=5):
-    """Angles of an object walked through the room, cycle by cycle; `stations_at(i)` the true stations at
-    cycle i. Returns the measurements (t, lh, sensor, axis, angle) and the true poses (n,4,4)."""
+    """Angles of the object (`_pose`) cycle by cycle, each sweep at its own time in the 20 ms cycle;
+    `stations_at(i)` the true stations at cycle i. Returns the measurements (t, lh, sensor, axis, angle)
+    and the true poses at the cycles' middles (n,4,4)."""
     rng = np.random.default_rng(seed)
-    out, T_true = [], []
+    out = []
     for i in range(n_cycles):
-        s = i * 0.02
-        R = Rotation.from_euler("xyz", [25 * np.sin(0.7 * s), 40 * np.sin(0.4 * s), 60 * s], degrees=True)
-        T = make_T(R.as_matrix(), np.array([0.4 * np.sin(0.5 * s), 0.3 * np.cos(0.6 * s), 1.0 + 0.1 * np.sin(s)]))
-        T_true.append(T)
-        pw, nw = transform_points(T, obj.points), obj.normals @ T[:3, :3].T
         for k, st in enumerate(stations_at(i)):
-            facing = np.einsum("ij,ij->i", nw, st.T_world_lh[:3, 3] - pw) > 0.2
-            p = transform_points(st.T_lh_world, pw[facing])
             for ax in (0, 1):
-                a = lh2.reproject_axis(p, st.cal[ax], ax) + rng.normal(0, noise, len(p))
-                idx = np.flatnonzero(facing)
-                tt = s + 0.002 + 0.008 * k + 0.004 * ax + np.zeros(len(idx))
-                out.append((tt, np.full(len(idx), k), idx, np.full(len(idx), ax), a))
-    return tuple(np.concatenate([o[i] for o in out]) for i in range(5)), np.stack(T_true)
+                tt = i * 0.02 + 0.001 + 0.004 * k + 0.002 * ax
+                T = _pose(tt)
+                pw, nw = transform_points(T, obj.points), obj.normals @ T[:3, :3].T
+                idx = np.flatnonzero(np.einsum("ij,ij->i", nw, st.T_world_lh[:3, 3] - pw) > 0.2)
+                a = lh2.reproject_axis(transform_points(st.T_lh_world, pw[idx]), st.cal[ax], ax)
+                out.append((np.full(len(idx), tt), np.full(len(idx), k), idx, np.full(len(idx), ax),
+                            a + rng.normal(0, noise, len(idx))))
+    return tuple(np.concatenate([o[i] for o in out]) for i in range(5))
 
 
 def _moved(st: BaseStation, dp, deg) -> BaseStation:
@@ -63,9 +67,9 @@ def _moved(st: BaseStation, dp, deg) -> BaseStation:
 
 def test_a_moved_station_is_relocalised_and_readmitted_and_moved_back_to_its_calibration():
     obj, stations = _scene()
-    moved = stations[:2] + [_moved(stations[2], [0.35, -0.2, 0.05], 12.0)]
+    moved = stations[:2] + [_moved(stations[2], [0.35, -0.2, 0.05], 12.0)] + stations[3:]
     # cycles 0-99 in place, 100-299 moved (the calibration is wrong there), 300-399 back in place
-    meas, T_true = _measure(obj, lambda i: moved if 100 <= i < 300 else stations, 400)
+    meas = _measure(obj, lambda i: moved if 100 <= i < 300 else stations, 400)
     cfg = SolverConfig(cycle_s=0.02)
     sol = solve_measurements(obj, stations, *meas, cfg)
     kinds = [(k, kind) for _, k, kind, _ in sol.station_events]
@@ -77,16 +81,17 @@ def test_a_moved_station_is_relocalised_and_readmitted_and_moved_back_to_its_cal
     assert np.linalg.norm(T1[:3, 3] - moved[2].T_world_lh[:3, 3]) < 0.01                  # the new place, to 1 cm
     assert np.degrees(np.linalg.norm(Rotation.from_matrix(T1[:3, :3] @ moved[2].T_world_lh[:3, :3].T).as_rotvec())) < 0.3
     assert np.array_equal(T2, stations[2].T_world_lh)                # moved back: the calibration's pose again
-    # three stations in use but for the cycles between a move and its relocalisation
-    n3 = np.mean(sol.stations[sol.valid] == 3)
-    err = np.linalg.norm(sol.T_world_obj[sol.valid, :3, 3] - T_true[sol.valid, :3, 3], axis=1)
+    # four stations in use but for the cycles between a move and its relocalisation
+    n3 = np.mean(sol.stations[sol.valid] == 4)
+    T_true = np.stack([_pose(t) for t in sol.t[sol.valid]])
+    err = np.linalg.norm(sol.T_world_obj[sol.valid, :3, 3] - T_true[:, :3, 3], axis=1)
     assert sol.valid.mean() > 0.97 and n3 > 0.7 and np.median(err) < 1e-3 and err.max() < 0.01, (n3, np.median(err))
 
 
 def test_without_relocalising_the_moved_station_stays_out():
     obj, stations = _scene()
-    moved = stations[:2] + [_moved(stations[2], [0.35, -0.2, 0.05], 12.0)]
-    meas, _ = _measure(obj, lambda i: moved if i >= 100 else stations, 250)
+    moved = stations[:2] + [_moved(stations[2], [0.35, -0.2, 0.05], 12.0)] + stations[3:]
+    meas = _measure(obj, lambda i: moved if i >= 100 else stations, 250)
     sol = solve_measurements(obj, stations, *meas, SolverConfig(cycle_s=0.02, relocate_cycles=0))
     assert [kind for _, _, kind, _ in sol.station_events] == ["dropped"] and not sol.station_poses
 

@@ -117,7 +117,8 @@ def figure_of_merit(device: str, sol: PoseSolution, stations: list[BaseStation],
         used = [k for k in range(sol.station_rms.shape[1]) if np.isfinite(sol.station_rms[v, k]).any()]
     jumps = find_jumps(sol.t[v], sol.T_world_obj[v][:, :3, 3], cfg)
     ev = [f"{kind} base station ch{stations[k].channel} at {t - span[0]:.2f} s "
-          f"(off the others by {off * 1e3:.1f} mrad)" for t, k, kind, off in sol.station_events]
+          + (f"(its angles fit the new pose to {off * 1e3:.2f} mrad)" if kind == "relocalised" else
+             f"(off the others by {off * 1e3:.1f} mrad)") for t, k, kind, off in sol.station_events]
     no_pose = {k: n for k, n in sol.status_counts().items() if k != "valid"}
     fm = FigureOfMerit(device, dur, len(sol), int(v.sum()), share,
                        float(np.median(rms)) if len(rms) else float("nan"),

@@ -63,6 +63,12 @@ class SolverConfig:
     # fits them to `relocate_rms_rad` (and then `readmit_cycles` more in agreement); 0: never
     relocate_cycles: int = 25
     relocate_rms_rad: float = 0.0015
+    # ... and its position known to this (1 sigma, from the fit), else more cycles are gathered, up to
+    # relocate_max_cycles (then the latest ones); a pose it had before is taken back when it fits the angles
+    # within relocate_known_ratio of the new fit's rms (moved back into place)
+    relocate_sigma_m: float = 0.03
+    relocate_max_cycles: int = 250
+    relocate_known_ratio: float = 2.0
 
 
 # why a cycle has no valid pose (PoseSolution.status)
@@ -449,6 +455,17 @@ def fit_cycle(prob: CycleProblem, stations: list[BaseStation], cfg: SolverConfig
     return CycleFit(R, t, res, keep, status, rms, n_sensors, jac)
 
 
+def _station_sigma(f: CycleFit) -> float:
+    """Standard deviation (m, largest direction) of a relocalised station's position (`CycleSolver._relocate`)
+    from its fit f of the swapped problem (R, t = T_lh_virtual; position -R^T t), rms-based."""
+    H = f.jac.T @ f.jac
+    n = max(int(f.keep.sum()), 7)
+    cov = np.linalg.inv(H + 1e-12 * np.eye(6)) * f.rms ** 2 * n / (n - 6)
+    tx = np.array([[0, -f.t[2], f.t[1]], [f.t[2], 0, -f.t[0]], [-f.t[1], f.t[0], 0]])
+    A = np.hstack([-f.R.T @ tx, -f.R.T])
+    return float(np.sqrt(np.linalg.eigvalsh(A @ cov @ A.T).max()))
+
+
 def _pick(out: tuple) -> tuple:
     """(R, t, residuals, Jacobians) of an `lm_batch` result."""
     return out[0], out[1], out[2], out[4]
@@ -511,6 +528,7 @@ class CycleSolver:
         self.events: list[tuple[float, int, str, float]] = []
         self.relocated: list[tuple[float, int, np.ndarray]] = []     # (t, station, T_world_lh) (see _relocate)
         self._seen_off: dict[int, list] = {}    # dropped station -> its angles in world terms (see _relocate)
+        self._reloc_from: dict[int, np.ndarray] = {}    # dropped station -> T_world_lh of its last try
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
         self._last = None                                # the last cycle's hits (see _carry)
 
@@ -646,17 +664,19 @@ class CycleSolver:
                 pw = sub.p_obj @ R.T + t + (0 if sub.dp is None else sub.dp)
                 seen = self._seen_off.setdefault(int(k), [])
                 seen.append((pw, sub.axis, sub.angle))
-                if len(seen) >= self.cfg.relocate_cycles:
+                if len(seen) >= self.cfg.relocate_cycles and len(seen) % self.cfg.relocate_cycles == 0:
                     self._relocate(int(k), t_c)
 
     def _relocate(self, k: int, t_c: float) -> None:
         """Solve station k's pose again from its angles of the last cycles seen while dropped, at the object
         poses the other stations gave: the object-pose problem with the roles swapped (the hits' world
         points as one rigid "object" seen by station k at the identity; its pose is T_lh_world). A pose the
-        station had before (the calibration's, an earlier relocalisation's) that fits the angles to
-        `relocate_rms_rad` is taken first (moved back: a pose from a few cycles of one object is less well
-        determined than a calibration). The station is readmitted as usual once later cycles agree with
-        its new pose. Nothing fits: the older half of the angles is let go, the next cycles tried with the rest."""
+        station had before (the calibration's, an earlier relocalisation's) that fits the angles within
+        `relocate_known_ratio` of the new fit's rms is taken instead (moved back: a pose from a few cycles of
+        one object is less well determined than a calibration; a move of a centimetre or more misses by ten
+        times the noise). The station is readmitted as usual once later cycles agree with its new pose.
+        Nothing fits: the older half of the angles is let go, the next cycles tried with the rest; a fit that
+        leaves the position uncertain (`relocate_sigma_m`, a still object) waits for more cycles."""
         from dataclasses import replace
         from scanmap.geometry import invert
         seen = self._seen_off[k]
@@ -670,24 +690,32 @@ class CycleSolver:
         def virtual(T_world_lh):            # (R, t) of the "object" for station pose T_world_lh
             T = invert(T_world_lh)
             return T[:3, :3], T[:3, :3] @ c + T[:3, 3]
-        known = [T for kk, T in self._known_poses() if kk == k]
-        fits = [_rms(prob.residual_jac(*(a[None] for a in virtual(T)), jac=False)[0][0]) for T in known]
-        good = [i for i, r in enumerate(fits) if r <= self.cfg.relocate_rms_rad]
-        if good:
-            T_new, rms = known[good[0]], fits[good[0]]
-        else:
-            f = fit_cycle(prob, [st], self.cfg, virtual(self.stations[k].T_world_lh), True,
-                          _wall() + self.cfg.cycle_budget_s)
-            if f.status != OK or not f.rms <= self.cfg.relocate_rms_rad or f.keep.mean() < 0.8:
-                del seen[:len(seen) // 2]
-                return
+        # (from the last try's pose: seeds cost ~50 ms on a thousand angles)
+        f = fit_cycle(prob, [st], self.cfg, virtual(self._reloc_from.get(k, self.stations[k].T_world_lh)), True,
+                      _wall() + self.cfg.cycle_budget_s)
+        if f.R is not None and f.status != GAVE_UP:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = f.R, f.t - f.R @ c
-            T_new, rms = invert(T), f.rms
+            self._reloc_from[k] = invert(T)
+        if f.status != OK or not f.rms <= self.cfg.relocate_rms_rad or f.keep.mean() < 0.8:
+            del seen[:len(seen) // 2]           # (moving, or not a rigid station's light: try the next cycles)
+            return
+        known = [T for kk, T in self._known_poses() if kk == k]
+        fits = [_rms(prob.residual_jac(*(a[None] for a in virtual(T)), jac=False)[0][0]) for T in known]
+        good = [i for i, r in enumerate(fits) if r <= self.cfg.relocate_known_ratio * f.rms]
+        if good:
+            T_new, rms = known[good[0]], fits[good[0]]
+        elif _station_sigma(f) > self.cfg.relocate_sigma_m:
+            if len(seen) >= self.cfg.relocate_max_cycles:      # (a sliding window of the latest cycles)
+                del seen[:self.cfg.relocate_cycles // 2]
+            return
+        else:
+            T_new, rms = self._reloc_from[k], f.rms
         self.stations[k] = replace(self.stations[k], T_world_lh=T_new)
         self.arrays = station_arrays(self.stations)
         self.dropped[k] = 0
         del self._seen_off[k]
+        self._reloc_from.pop(k, None)
         self.events.append((t_c, k, "relocalised", rms))
         self.relocated.append((t_c, k, T_new))
 
