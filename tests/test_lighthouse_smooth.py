@@ -76,6 +76,31 @@ def test_smoothing_averages_light_noise_and_finds_the_bias():
     assert np.allclose(sm.T_world_obj[:, :3, 3], sol.T_world_obj[:, :3, 3])
 
 
+def test_windows_give_the_one_chain_result_and_each_its_own_bias():
+    """A long recording is fused in overlapping windows (memory), each with its own bias, which the corrected
+    gyro applies: as close to the truth as the one chain over the whole (windows of 6 s here, where a window's
+    bias is less well found than over 24 s: 0.02 deg median apart; 120 s on a recording, where they agree to
+    0.001-0.007 deg); the gyro links formed in blocks match the whole stream's."""
+    t, w, R = _truth(n_imu=12000)               # 24 s at 500 Hz
+    sol, idx = _light(t, R, sigma_deg=1.0)
+    bias = np.array([0.02, -0.01, 0.015])
+    whole = smooth_poses(sol, t, w + bias, SmoothConfig(window_s=1e9))
+    cfg = SmoothConfig(window_s=6.0, margin_s=3.0)
+    win = smooth_poses(sol, t, w + bias, cfg)
+    assert len(win.biases) == 4 and whole.biases.shape == (1, 3) and np.allclose(win.biases, bias, atol=5e-3)
+    diff = _angle_deg(win.T_world_obj, Rotation.from_matrix(whole.T_world_obj[:, :3, :3]))
+    assert win.used.all() and np.median(diff) < 0.04 and diff.max() < 0.15, (np.median(diff), diff.max())
+    err_win, err_whole = np.median(_angle_deg(win.T_world_obj, R[idx])), np.median(_angle_deg(whole.T_world_obj, R[idx]))
+    assert err_win < 1.05 * err_whole, (err_win, err_whole)
+    assert abs(win.consistency - whole.consistency) < 0.05 and abs(win.gyro_consistency - whole.gyro_consistency) < 0.05
+    # the gyro as the fused poses see it: each sample with its window's bias
+    k = np.searchsorted(win.bias_edges, t, side="right") - 1
+    assert np.allclose(win.corrected_gyro(t, w + bias), w + bias - win.biases[np.clip(k, 0, 3)])
+    from devices.lighthouse.smooth import _gyro_links
+    a, b = _gyro_links(t, w, sol.t, block=7), gyro_between(t, w, sol.t)
+    assert np.degrees(np.linalg.norm((a.inv() * b).as_rotvec(), axis=1)).max() < 1e-9
+
+
 def test_a_gyro_on_another_range_is_rescaled_and_saturated_samples_cut_the_chain():
     t, w, R = _truth()
     sol, idx = _light(t, R, sigma_deg=0.5)
