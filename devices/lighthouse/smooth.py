@@ -273,11 +273,13 @@ def _fuse_windows(sol: PoseSolution, v: np.ndarray, wq, dt, link, R_light: Rotat
     Mahalanobis distances (k,), the gyro links' whitened residuals (k-1,) (NaN where not linked), and the
     windows' (core edges (w+1,) s, biases (w,3), cycles per core (w,))."""
     k = len(v)
-    quat, shift, delta, d = np.empty((k, 4)), np.empty((k, 3)), np.empty((k, 3)), np.empty(k)
+    quat, shift, delta, d = R_light.as_quat(), np.zeros((k, 3)), np.zeros((k, 3)), np.zeros(k)
     e_link = np.full(k - 1, np.nan)
     wins = _windows(sol.t[v], cfg)
-    biases = np.empty((len(wins), 3))
+    biases = np.zeros((len(wins), 3))
     for w, (i0, i1, c0, c1) in enumerate(wins):
+        if i1 - i0 < 3:                     # (cycles alone in a window between gaps: kept as the light has them)
+            continue
         W, gain = _light_covariances(sol, v[i0:i1], cfg)
         Rl = R_light[i0:i1]
         R, b = _solve_chain(W, wq[i0:i1 - 1], dt[i0:i1 - 1], link[i0:i1 - 1], Rl, dR[i0:i1 - 1], cfg)

@@ -529,6 +529,7 @@ class CycleSolver:
         self.relocated: list[tuple[float, int, np.ndarray]] = []     # (t, station, T_world_lh) (see _relocate)
         self._seen_off: dict[int, list] = {}    # dropped station -> its angles in world terms (see _relocate)
         self._reloc_from: dict[int, np.ndarray] = {}    # dropped station -> T_world_lh of its last try
+        self._reloc_wait: dict[int, list] = {}          # dropped station -> [cycles between tries, since the last]
         self.t_prev2, self.p_prev2 = -np.inf, None      # the valid pose before the last one (velocity)
         self._last = None                                # the last cycle's hits (see _carry)
 
@@ -664,7 +665,10 @@ class CycleSolver:
                 pw = sub.p_obj @ R.T + t + (0 if sub.dp is None else sub.dp)
                 seen = self._seen_off.setdefault(int(k), [])
                 seen.append((pw, sub.axis, sub.angle))
-                if len(seen) >= self.cfg.relocate_cycles and len(seen) % self.cfg.relocate_cycles == 0:
+                wait = self._reloc_wait.setdefault(int(k), [self.cfg.relocate_cycles, 0])
+                wait[1] += 1
+                if len(seen) >= self.cfg.relocate_cycles and wait[1] >= wait[0] and self._within_budget(t_c):
+                    wait[1] = 0
                     self._relocate(int(k), t_c)
 
     def _relocate(self, k: int, t_c: float) -> None:
@@ -698,7 +702,9 @@ class CycleSolver:
             T[:3, :3], T[:3, 3] = f.R, f.t - f.R @ c
             self._reloc_from[k] = invert(T)
         if f.status != OK or not f.rms <= self.cfg.relocate_rms_rad or f.keep.mean() < 0.8:
-            del seen[:len(seen) // 2]           # (moving, or not a rigid station's light: try the next cycles)
+            # (moving, or not a rigid station's light: the next cycles tried, each time twice as many later)
+            del seen[:len(seen) // 2]
+            self._reloc_wait[k][0] = min(2 * self._reloc_wait[k][0], 16 * self.cfg.relocate_cycles)
             return
         known = [T for kk, T in self._known_poses() if kk == k]
         fits = [_rms(prob.residual_jac(*(a[None] for a in virtual(T)), jac=False)[0][0]) for T in known]
@@ -708,6 +714,7 @@ class CycleSolver:
         elif _station_sigma(f) > self.cfg.relocate_sigma_m:
             if len(seen) >= self.cfg.relocate_max_cycles:      # (a sliding window of the latest cycles)
                 del seen[:self.cfg.relocate_cycles // 2]
+            self._reloc_wait[k][0] = min(2 * self._reloc_wait[k][0], 16 * self.cfg.relocate_cycles)
             return
         else:
             T_new, rms = self._reloc_from[k], f.rms
@@ -716,8 +723,13 @@ class CycleSolver:
         self.dropped[k] = 0
         del self._seen_off[k]
         self._reloc_from.pop(k, None)
+        self._reloc_wait.pop(k, None)
         self.events.append((t_c, k, "relocalised", rms))
         self.relocated.append((t_c, k, T_new))
+
+    def _within_budget(self, t_c: float) -> bool:
+        """Solving has used less than its share of the data's time so far (seeds and relocalising allowed)."""
+        return self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
 
     def _known_poses(self) -> list[tuple[int, np.ndarray]]:
         """(station, T_world_lh) of the poses the stations have had, first the ones given, then relocalised."""
@@ -732,7 +744,7 @@ class CycleSolver:
         if warm_key != frozenset(self.dropped):
             warm = None                 # the batch was solved with another set of stations
         recent = t_c - self.t_prev < self.cfg.reseed_after_s
-        allow_seed = self.spent_s < self.cfg.budget_allowance_s + self.cfg.budget_ratio * (t_c - (self.t_first or t_c))
+        allow_seed = self._within_budget(t_c)
         # behind budget: a warm start from an older pose is still cheap, a seed is not
         prior = (self.R_prev, self.t_vec_prev) if self.R_prev is not None and (recent or not allow_seed) else None
         expect = self._expect(t_c)
