@@ -33,12 +33,23 @@ class DeviceSolve:
     sol: PoseSolution
     t_span: tuple[float, float]                  # first / last sample of the device (light or IMU), s
     stations_seen: list[int]                     # indices into the stations with angles of this device
-    reference: tuple[str, np.ndarray, np.ndarray] | None = None   # (kind, t (n,), T_world_obj (n,4,4))
+    # the reference poses the file carries, as (kind, t (n,), position + quaternion xyzw (n,7)): 64 bytes a pose
+    # where 4x4 matrices take 136 (a long recording's largest result); `reference` gives them as matrices
+    ref7: tuple[str, np.ndarray, np.ndarray] | None = None
     imu: tuple[np.ndarray, np.ndarray] | None = None              # (t (n,) s, gyro (n,3) rad/s, pose frame)
     imu_saturated: np.ndarray | None = None                       # (n,) bool: gyro at full scale
     smoothed: Smoothed | None = None    # the gyro fusion applied to sol's poses (None: light only)
     accel: AccelFused | None = None     # the accelerometer fusion of their positions after it (None: not run)
     acc: tuple | None = None            # (specific force (n,3) m/s^2 IMU frame, T_pose_imu, saturated (n,)), as imu
+
+    @property
+    def reference(self) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """(kind, t (n,), T_world_obj (n,4,4)) of the reference poses, or None."""
+        if self.ref7 is None:
+            return None
+        from scanmap.geometry import T_from_pose7
+        kind, t, p7 = self.ref7
+        return kind, t, T_from_pose7(p7[:, :3], p7[:, 3:])
 
     @property
     def duration_s(self) -> float:
@@ -250,7 +261,9 @@ class _RecRun:
             self.imu.append(imu)
             self.acc.append(_rec_acc(d, frame))
         if ref is not None:
-            self.ref.append(ref)
+            from scipy.spatial.transform import Rotation
+            kind, t, T = ref
+            self.ref.append((kind, t, np.hstack([T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat()])))
         if len(meas[0]) or d.count("i"):
             a, b = _span(meas[0], d.table("i")["t"])
             self.t_first, self.t_last = min(self.t_first, a), max(self.t_last, b)

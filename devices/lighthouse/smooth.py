@@ -63,7 +63,7 @@ class Smoothed:
     bias: np.ndarray                 # (3,) rad/s residual gyro bias estimated (added to the config's)
     moved_deg: np.ndarray            # (n,) rotation applied to each cycle, degrees (0 where not used)
     gyro_factor: float = 1.0         # the gyro's range correction found (see gyro_range_factor)
-    T_light: np.ndarray | None = None   # (n,4,4) the light-only poses it started from
+    T_light: np.ndarray | None = None   # (n,4,4) the light-only poses it started from (the input's array, not a copy)
     consistency: float = float("nan")   # median correction / the light's sigma (Mahalanobis) of the used cycles
     gyro_consistency: float = float("nan")  # median residual of the gyro links after the fusion / their sigma
     refused: str = ""                   # why the fusion was not applied ("" = applied or nothing to fuse)
@@ -328,11 +328,11 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     t_imu, omega, saturated = sorted_imu(t_imu, np.asarray(omega, float),
                                          None if saturated is None else np.asarray(saturated, bool))
     if sol.jtj is None or len(t_imu) < 2:
-        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj.copy())
+        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj)
     ok = sol.valid & (np.abs(sol.jtj).sum(axis=(1, 2)) > 0) & (sol.t >= t_imu[0]) & (sol.t <= t_imu[-1])
     v = np.flatnonzero(ok)
     if len(v) < 3:
-        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj.copy())
+        return Smoothed(T, used, np.zeros(3), moved, 1.0, sol.T_world_obj)
     tv = sol.t[v]
     dt = np.diff(tv)
     link = _links(tv, t_imu, saturated, cfg)
@@ -349,7 +349,7 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     gcons = float(np.median(e_ok)) if len(e_ok) else 0.0
     b = np.average(biases, axis=0, weights=n_core) if len(biases) > 1 else biases[0]
     if not (cons <= cfg.max_consistency and gcons <= cfg.max_gyro_consistency):
-        return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons,
+        return Smoothed(T, used, b, moved, factor, sol.T_world_obj, cons, gcons,
                         f"the gyro contradicts the light (median correction {cons:.1f} sigma of the light's "
                         f"orientation, limit {cfg.max_consistency:g}; median gyro link residual {gcons:.2f} of its "
                         f"sigma, limit {cfg.max_gyro_consistency:g}): light-only poses kept", edges, biases)
@@ -357,4 +357,4 @@ def smooth_poses(sol: PoseSolution, t_imu: np.ndarray, omega: np.ndarray, cfg: S
     T[v, :3, 3] += shift
     used[v] = True
     moved[v] = np.degrees(np.linalg.norm(delta, axis=1))
-    return Smoothed(T, used, b, moved, factor, sol.T_world_obj.copy(), cons, gcons, "", edges, biases)
+    return Smoothed(T, used, b, moved, factor, sol.T_world_obj, cons, gcons, "", edges, biases)
