@@ -6,7 +6,7 @@ The long recording is a shared libsurvive recording repeated back to back (each 
 48 MHz timecodes moved on by the copy's duration plus a 0.5 s gap; config lines once), so it holds real
 light and IMU data. At each seam the devices jump back to where the copy starts (a tracking loss).
 Printed: wall and CPU seconds of `solve_file` (read + solve + fusion) and their ratio to real time, the
-process's peak resident memory (the recording is read and solved in parts of --part-mb of text; --whole: as
+process's peak resident memory (and at the end, beside the arrays the results hold) (the recording is read and solved in parts of --part-mb of text; --whole: as
 one part, the way it was read before parts), the progress lines `lighthouse solve` shows, and per device and per
 minute the share of the cycles with a valid pose and their median light residual (the solution's
 quality must not drift: the first and last minute alike).
@@ -68,6 +68,34 @@ def per_minute(d) -> list[tuple[float, float]]:
     return rows
 
 
+def _rss_now_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return float(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _result_mb(res) -> float:
+    """The arrays the devices' results hold (each counted once), MB."""
+    seen, total = set(), 0
+
+    def walk(x):
+        nonlocal total
+        if isinstance(x, np.ndarray):
+            b = x if x.base is None else x.base
+            if id(b) not in seen and isinstance(b, np.ndarray):
+                seen.add(id(b))
+                total += b.nbytes
+        elif isinstance(x, (list, tuple)):
+            for y in x:
+                walk(y)
+        elif hasattr(x, "__dict__"):
+            for y in vars(x).values():
+                walk(y)
+    walk(res.devices)
+    return total / 1e6
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared/data/lighthouse"))
@@ -103,7 +131,8 @@ def main() -> None:
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"read {res.read_s:.1f} s, solve {res.solve_s:.1f} s; total wall {wall:.1f} s (x{dur / wall:.1f} real time), "
-          f"CPU {cpu:.1f} s (x{dur / cpu:.1f}); peak RSS {rss:.0f} MB; {len(res.warnings)} warnings")
+          f"CPU {cpu:.1f} s (x{dur / cpu:.1f}); peak RSS {rss:.0f} MB (at the end {_rss_now_mb():.0f} MB, the results "
+          f"{_result_mb(res):.0f} MB); {len(res.warnings)} warnings")
     for d in res.devices:
         rows = per_minute(d)
         share = " ".join(f"{v:.0%}" for v, _ in rows)
