@@ -143,6 +143,10 @@ class StitchConfig:
     # stitched frame (predicted from the tracker at the scene depth; 0 = every frame): a panorama needs
     # each view once, and SIFT and the matching cost go with the frames
     min_new_view: Share = 0.0
+    # SIFT on at most this many pixels: a larger feature image is resized (area averaging) to this many,
+    # keypoints in full-size pixels (0 = full size). 100 000 leaves a ToF camera's image (352 x 264,
+    # 176 x 132) as it is and takes a 640 x 480 one to 365 x 274: a third of SIFT's pixels
+    feature_max_pixels: Annotated[int, Field(ge=0)] = 100_000
 # -- end stitch --
 
 

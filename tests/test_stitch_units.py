@@ -246,6 +246,20 @@ def test_features_on_a_resized_image_are_in_full_size_pixels():
     assert np.median(d) < 0.5 and half.xy.max(axis=0).tolist() < [320, 240]
 
 
+def test_sift_sees_at_most_feature_max_pixels():
+    """A ToF camera's image is detected on at full size; a 640 x 480 one is resized to the pixel cap
+    (its aspect kept), and the cap never raises an explicit feature_scale."""
+    from pipelines.stitching.run import feature_scale
+    from scanmap.config import StitchConfig
+    cfg = StitchConfig()
+    assert feature_scale(352, 264, cfg) == feature_scale(176, 132, cfg) == 1.0
+    s = feature_scale(640, 480, cfg)
+    assert abs(640 * s * 480 * s - cfg.feature_max_pixels) < 1 and s < 0.6
+    assert feature_scale(640, 480, StitchConfig(feature_max_pixels=0)) == 1.0
+    assert feature_scale(352, 264, StitchConfig(feature_scale=0.5)) == 0.5
+    assert feature_scale(640, 480, StitchConfig(feature_scale=0.3)) == 0.3
+
+
 def test_a_frame_warped_into_its_canvas_box_misses_nothing():
     """render_panorama warps each frame into _canvas_box only: every canvas pixel the whole-canvas warp
     reaches lies inside it (rotations, perspective, frames partly off the canvas)."""

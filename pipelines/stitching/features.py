@@ -46,6 +46,7 @@ def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_featur
         if mask_erode_px > 0:
             k = 2 * int(mask_erode_px) + 1
             m = cv2.erode(m, np.ones((k, k), np.uint8), borderValue=0)
+    full_wh = np.array([img.shape[1], img.shape[0]], np.float32)
     if scale != 1.0:
         size_s = (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale)))
         img = cv2.resize(img, size_s, interpolation=cv2.INTER_AREA)
@@ -55,10 +56,21 @@ def detect_features(img: np.ndarray, mask: np.ndarray | None = None, *, n_featur
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), np.zeros(0, np.float32))
     xy = np.array([k.pt for k in kps], np.float32)
     size = np.array([k.size for k in kps], np.float32)
-    if scale != 1.0:     # pixel centres: x_full + 0.5 = (x_small + 0.5) / scale
-        xy = (xy + np.float32(0.5)) / np.float32(scale) - np.float32(0.5)
-        size = size / np.float32(scale)
+    if scale != 1.0:
+        xy, size = _to_full_pixels(xy, size, full_wh, np.array([img.shape[1], img.shape[0]], np.float32))
     return Features(xy, np.clip(np.round(desc), 0, 255).astype(np.uint8), size)
+
+
+def _to_full_pixels(xy: np.ndarray, size: np.ndarray, full_wh: np.ndarray, small_wh: np.ndarray):
+    """Keypoints (n,2) and sizes (n,) found on the resized image, in the full image's pixels, with the
+    offset full-size SIFT gives them. OpenCV's SIFT doubles its input and halves the coordinates found
+    there, so it reports a point a quarter pixel right of and below where pixel centres put it
+    (measured on TUM frames at scale 0.5: +0.25 px in x and y against full-size SIFT): x_full + 0.25 =
+    (x_small + 0.25) * full / small. The factor is each axis's own (the rounded sizes of the resize):
+    the nominal scale is off by up to a pixel's rounding, 0.7 px at the far edge of a 640-wide image."""
+    f = full_wh / small_wh
+    q = np.float32(0.25)
+    return (xy + q) * f - q, size * np.float32(f.mean())
 
 
 def _knn(index_owner: Features, query: np.ndarray, k: int, use_flann: bool) -> tuple[np.ndarray, np.ndarray]:

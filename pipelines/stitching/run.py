@@ -154,10 +154,20 @@ def _prepare(session, rec_positions, und, cfg: StitchConfig, images_only: bool =
     return views
 
 
+def feature_scale(width: int, height: int, cfg: StitchConfig) -> float:
+    """The resize factor of the feature image SIFT sees: stitch.feature_scale, lowered so that the
+    image has at most stitch.feature_max_pixels pixels (0: no cap)."""
+    cap = cfg.feature_max_pixels
+    if cap <= 0 or width * height <= cap:
+        return cfg.feature_scale
+    return min(cfg.feature_scale, float(np.sqrt(cap / (width * height))))
+
+
 def _features(v: View, cfg: StitchConfig) -> Features:
     if v.features is None:
+        h, w = v.feat_img.shape
         v.features = detect_features(v.feat_img, v.mask, n_features=cfg.n_features,
-                                     contrast_threshold=cfg.contrast_threshold, scale=cfg.feature_scale)
+                                     contrast_threshold=cfg.contrast_threshold, scale=feature_scale(w, h, cfg))
     return v.features
 
 
