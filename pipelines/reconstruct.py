@@ -333,6 +333,13 @@ def write_map(fused: FusedMap, out: Path) -> str:
 
 def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None = None) -> ReconstructionResult:
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
+    from scanmap.blas import one_blas_thread
+
+    with one_blas_thread():     # the stages' BLAS calls are small: a second thread only spins (scanmap.blas)
+        return _reconstruct(session, cfg, out, progress)
+
+
+def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None) -> ReconstructionResult:
     from .poses import prior_poses
     from .reference import apply_reference, grid_frame, smooth_priors
     from .registration import register
