@@ -244,6 +244,15 @@ def test_features_on_a_resized_image_are_in_full_size_pixels():
     assert 20 < len(half) < len(full)
     d = np.linalg.norm(half.xy[:, None] - full.xy[None], axis=2).min(axis=1)
     assert np.median(d) < 0.5 and half.xy.max(axis=0).tolist() < [320, 240]
+    # no offset and no scale error: SIFT's own quarter-pixel shift and each axis's rounded size taken
+    # into account (was +0.25 px at 0.5 and up to 0.7 px at a 640-wide image's edge)
+    for s in (0.5, 0.6, 0.7):
+        small = detect_features(img, np.ones(img.shape, bool), scale=s)
+        off = small.xy[:, None] - full.xy[None]
+        near = np.linalg.norm(off, axis=2).argmin(axis=1)
+        off = off[np.arange(len(near)), near]
+        off = off[np.linalg.norm(off, axis=1) < 1.5]
+        assert len(off) > 100 and np.all(np.abs(off.mean(axis=0)) < 0.06), (s, off.mean(axis=0))
 
 
 def test_sift_sees_at_most_feature_max_pixels():
