@@ -665,6 +665,8 @@ class CycleSolver:
                 pw = sub.p_obj @ R.T + t + (0 if sub.dp is None else sub.dp)
                 seen = self._seen_off.setdefault(int(k), [])
                 seen.append((pw, sub.axis, sub.angle))
+                if len(seen) > self.cfg.relocate_max_cycles:     # (no try while behind budget: bounded all the same)
+                    del seen[0]
                 wait = self._reloc_wait.setdefault(int(k), [self.cfg.relocate_cycles, 0])
                 wait[1] += 1
                 if len(seen) >= self.cfg.relocate_cycles and wait[1] >= wait[0] and self._within_budget(t_c):
