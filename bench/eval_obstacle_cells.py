@@ -20,21 +20,32 @@ from pathlib import Path
 import numpy as np
 
 
-def _stage(cell: Path, cfg):
+def load_map(res: Path):
+    """(FusedMap, T_map_camera (k, 4, 4), t (k,)) of a reconstruction directory (map.ply, camera_poses.txt)."""
     from pipelines.export.ply import load_ply
     from pipelines.fusion import FusedMap
-    from pipelines.reconstruct import obstacle_stage
     from scanmap.geometry import T_from_pose7
-    from scanmap.session import open_session
 
-    v, com = load_ply(cell / "res" / "map.ply")
+    v, com = load_ply(res / "map.ply")
     fused = FusedMap(np.stack([v["x"], v["y"], v["z"]], 1).astype(float), np.stack([v["nx"], v["ny"], v["nz"]], 1).astype(float),
                      v["weight"].astype(float), v["observations"].astype(int), v["frames_seen"].astype(int),
                      float(com["voxel_size"]), v["tentative"].astype(bool) if "tentative" in v.dtype.names else None)
-    cams = np.loadtxt(cell / "res" / "camera_poses.txt", comments="#", ndmin=2)
+    cams = np.loadtxt(res / "camera_poses.txt", comments="#", ndmin=2)
+    return fused, T_from_pose7(cams[:, 1:4], cams[:, 4:8]), cams[:, 0]
+
+
+def run_stage(cell: Path, fused, T_map_camera: np.ndarray, t: np.ndarray, cfg):
+    """(ObstacleStage, CPU s) of the obstacle stage on a map of the cell's session."""
+    from pipelines.reconstruct import obstacle_stage
+    from scanmap.session import open_session
+
     t0 = time.process_time()
-    stage = obstacle_stage(open_session(str(cell / "session")), fused, T_from_pose7(cams[:, 1:4], cams[:, 4:8]), cams[:, 0], cfg)
+    stage = obstacle_stage(open_session(str(cell / "session")), fused, T_map_camera, t, cfg)
     return stage, time.process_time() - t0
+
+
+def _stage(cell: Path, cfg):
+    return run_stage(cell, *load_map(cell / "res"), cfg)
 
 
 def _worst(scene, truth, top: int) -> None:
