@@ -119,3 +119,32 @@ def test_a_thin_panels_inner_face_says_its_inside_was_looked_through():
         nrm = np.c_[np.where(rng.uniform(size=n) < inner, 1.0, -1.0), np.zeros(n)]
         assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 0.15) == behind_15, inner
         assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 1.0) == behind_median, inner
+
+
+
+def test_a_u_guard_round_a_lower_machine_leaves_the_space_above_the_machine_free():
+    """The U's inside filled by a machine 0.3 m high (fresh cell 89758: guard_2 round machine_3, one
+    0.56 x 1.2 x 0.93 m box with 0.26 m3 of excess): the footprint is full, so its cover finds no
+    free inside. stepped_boxes: the box below the machine's top and the panels' cover above it; the
+    space over the machine is free, every point still in a box."""
+    from pipelines.obstacles.boxes import Box, yaw_pose
+    from pipelines.obstacles.footprint import LowGrid, footprint_boxes, stepped_boxes
+
+    rng = np.random.default_rng(11)
+    top = np.c_[rng.uniform(0.03, 0.97, (8000, 2)), np.full(8000, 0.3)]
+    parts = _u_guard(rng) + [(top, np.tile([0.0, 0.0, 1.0], (len(top), 1))),
+                             _panel(rng, [0.03, 0.0, 0.03], [0.97, 0.0, 0.3], [0, 1, 0])]
+    p = np.concatenate([a for a, _ in parts])
+    n = np.concatenate([b for _, b in parts])
+    floor, _ = _floor(rng, lambda q: ~((q[:, 0] > 0) & (q[:, 0] < 1) & (q[:, 1] > 0) & (q[:, 1] < 1)))
+    low, cfg = LowGrid(np.r_[p, floor], 0.02), ObstaclesConfig()
+    box = Box(yaw_pose(0.0, np.array([0.5, 0.5, 0.315])), np.array([1.0, 1.0, 0.57]), "yaw", np.arange(len(p)))
+    assert footprint_boxes(box, p, low, cfg, n) is None                # the machine fills the footprint
+    out = stepped_boxes(box, p, n, low, cfg)
+    assert out is not None and 3 <= len(out) <= 5
+    assert covered(p, out, 1e-6).all()
+    assert not any(b.contains(np.array([[0.5, 0.45, 0.45]])).any() for b in out)   # over the machine
+    assert sum(b.volume for b in out) < 0.75 * box.volume
+    # without the machine no inner top surface is there to step at (the footprint cover's case)
+    guard = Box(box.T.copy(), box.size.copy(), "yaw", np.arange(len(p) - 8000 - 6000))
+    assert stepped_boxes(guard, p, n, low, cfg) is None

@@ -118,7 +118,7 @@ def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: 
     footprint.LowGrid of what the cameras saw) by the rectangle cover of its footprint, where that
     leaves an L's or a U's open inside free (boxes in the floor frame before the margin; p_F (n, 3)
     and n_F (n, 3) the map points and normals in the floor frame)."""
-    from .footprint import footprint_boxes
+    from .footprint import footprint_boxes, stepped_boxes
 
     cross_on = n_F is not None and cfg.corner_cut_gain > 0
     foot_on = low is not None and cfg.footprint_max_parts > 1 and cfg.corner_cut_gain > 0
@@ -136,5 +136,11 @@ def cut_corners(boxes: list[Box], p_F: np.ndarray, n_F: np.ndarray | None, cfg: 
                 per_box = cfg.corner_cut_gain * float(np.prod(b.size[:2]))
                 if footprint_area(foot, b, cfg.grid) + (len(foot) - len(base)) * per_box < footprint_area(base, b, cfg.grid):
                     cut = foot
+            step = stepped_boxes(b, p_F, n_F, low, cfg) if foot_on else None
+            if step is not None:
+                base = cut if cut is not None else [b]
+                per_box = cfg.corner_cut_gain * b.volume
+                if sum(p.volume for p in step) + (len(step) - len(base)) * per_box < sum(p.volume for p in base):
+                    cut = step
         out += cut if cut is not None else [b]
     return out

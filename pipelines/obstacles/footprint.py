@@ -237,3 +237,52 @@ def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfi
         mid = 0.5 * (lo + hi)
         out.append(Box(yaw_pose(yaw, c + np.r_[R2 @ mid, 0.0]), np.r_[hi - lo, height], box.kind, box.members[mine]))
     return out
+
+
+_TOP_NORMAL_Z = 0.8       # a point of a top surface: its normal within ~37 deg of up
+_STEP_CANDIDATES = 3      # the heights of a piece's largest inner top surfaces tried as its step
+
+
+def step_heights(z: np.ndarray, nz: np.ndarray, lo: float, hi: float, grid: float) -> np.ndarray:
+    """Heights (k,) just above the largest top surfaces inside a piece spanning lo..hi: its points'
+    heights z (m,) where their normals' up part nz (m,) says they face up, binned by grid; the
+    piece's own top and bottom slices are not steps."""
+    top = (nz > _TOP_NORMAL_Z) & (z > lo + 2 * grid) & (z < hi - 2 * grid)
+    if not top.any():
+        return np.zeros(0)
+    k = np.floor((z[top] - lo) / grid).astype(np.int64)
+    counts = np.bincount(k)
+    best = np.argsort(-counts, kind="stable")[:_STEP_CANDIDATES]
+    best = best[counts[best] > 0]
+    return lo + (best + 1) * grid + 0.5 * grid
+
+
+def stepped_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray | None, low: LowGrid,
+                  cfg: ObstaclesConfig) -> list[Box] | None:
+    """A piece full up to an inner top surface and open above it (a guard's U of panels round a
+    machine lower than them: the machine fills the U's footprint, so the footprint cover finds no
+    free inside, and a height cut saves nothing, the panels' box above being as wide as the whole):
+    the box below the step and the footprint cover of the part above it, where that saves
+    corner_cut_gain of the box per box more; else None (gravity-aligned box, floor frame)."""
+    if n_F is None or box.kind not in ("yaw", "small"):
+        return None
+    z = p_F[box.members, 2]
+    lo, hi = box.z_range
+    best, best_cost = None, box.volume
+    per_box = cfg.corner_cut_gain * box.volume
+    for zc in step_heights(z, n_F[box.members, 2], lo, hi, cfg.grid):
+        above = z >= zc
+        if above.sum() < 3 or (~above).sum() < 3:
+            continue
+        upper = Box(box.T.copy(), box.size.copy(), box.kind, box.members[above])
+        upper.set_z_range(zc, hi)
+        foot = footprint_boxes(upper, p_F, low, cfg, n_F)
+        if foot is None:
+            continue
+        lower = Box(box.T.copy(), box.size.copy(), box.kind, box.members[~above])
+        lower.set_z_range(lo, zc)
+        parts = [lower] + foot
+        cost = sum(b.volume for b in parts) + (len(parts) - 1) * per_box
+        if cost < best_cost:
+            best, best_cost = parts, cost
+    return best
