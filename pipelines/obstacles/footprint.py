@@ -264,8 +264,8 @@ def stepped_boxes(box: Box, p_F: np.ndarray, n_F: np.ndarray | None, low: LowGri
     free inside, and a height cut saves nothing, the panels' box above being as wide as the whole):
     the box below the step and the footprint cover of the part above it, where that saves
     corner_cut_gain of the box per box more; else None (gravity-aligned box, floor frame)."""
-    if n_F is None or box.kind not in ("yaw", "small"):
-        return None
+    if n_F is None or box.kind not in ("yaw", "small") or box.volume < cfg.corner_cut_min_m3:
+        return None     # it could not save corner_cut_min_m3
     z = p_F[box.members, 2]
     lo, hi = box.z_range
     best, best_cost = None, box.volume
