@@ -240,7 +240,7 @@ def footprint_boxes(box: Box, p_F: np.ndarray, low: LowGrid, cfg: ObstaclesConfi
 
 
 _TOP_NORMAL_Z = 0.8       # a point of a top surface: its normal within ~37 deg of up
-_STEP_CANDIDATES = 3      # the heights of a piece's largest inner top surfaces tried as its step
+_STEP_CANDIDATES = 1      # the heights of a piece's largest inner top surfaces tried as its step (each costs a footprint cover: speed)
 
 
 def step_heights(z: np.ndarray, nz: np.ndarray, lo: float, hi: float, grid: float) -> np.ndarray:
