@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval_obstacle_cells import load_map, run_stage
+from eval_obstacle_cells import config_with, load_map, run_stage
 
 
 def true_pose_map(cell: Path, cfg):
@@ -101,17 +101,12 @@ def causes(cell: Path, cfg, artefact_m: float) -> dict:
 
 
 def main() -> None:
-    from scanmap.config import load_config
-
     ap = argparse.ArgumentParser()
     ap.add_argument("cells", nargs="+", type=Path)
     ap.add_argument("--artefact-m", type=float, default=0.03, help="map points farther from every true surface are artefacts")
     ap.add_argument("--set", action="append", default=[], help="[obstacles] field=value (JSON value; repeatable)")
     args = ap.parse_args()
-    cfg = load_config(None)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        setattr(cfg.obstacles, k, type(getattr(cfg.obstacles, k))(json.loads(v)))
+    cfg = config_with(args.set)
     for cell in args.cells:
         print(json.dumps(causes(cell, cfg, args.artefact_m)), flush=True)
 

@@ -44,6 +44,17 @@ def run_stage(cell: Path, fused, T_map_camera: np.ndarray, t: np.ndarray, cfg):
     return stage, time.process_time() - t0
 
 
+def config_with(sets: list[str]):
+    """The default Config with [obstacles] fields set from "field=value" strings (JSON values)."""
+    from scanmap.config import load_config
+
+    cfg = load_config(None)
+    for kv in sets:
+        k, v = kv.split("=", 1)
+        setattr(cfg.obstacles, k, type(getattr(cfg.obstacles, k))(json.loads(v)))
+    return cfg
+
+
 def _stage(cell: Path, cfg):
     return run_stage(cell, *load_map(cell / "res"), cfg)
 
@@ -79,17 +90,12 @@ def _worst(scene, truth, top: int) -> None:
 def main() -> None:
     from devices.simulator.truth import load_truth
     from pipelines.evaluate import obstacle_metrics
-    from scanmap.config import load_config
-
     ap = argparse.ArgumentParser()
     ap.add_argument("cells", nargs="+", type=Path)
     ap.add_argument("--top", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], help="[obstacles] field=value (JSON value; repeatable)")
     args = ap.parse_args()
-    cfg = load_config(None)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        setattr(cfg.obstacles, k, type(getattr(cfg.obstacles, k))(json.loads(v)))
+    cfg = config_with(args.set)
     for cell in args.cells:
         stage, cpu = _stage(cell, cfg)
         st, truth = stage.result.stats, load_truth(str(cell / "truth"))
