@@ -375,6 +375,7 @@ class _State:
     notes: dict = field(default_factory=dict)     # frame -> figures of its check
     corrections: dict = field(default_factory=dict)  # segment -> (4, 4) its applied correction (identity: none needed)
     carried: dict = field(default_factory=dict)   # unconfirmed segment -> (4, 4) correction of its neighbour toward the map frame
+    steps: dict = field(default_factory=dict)     # step segment -> (earlier segment, (6,) twist): its correction (_apply_correction)
     floor: float = np.nan                          # typical misfit (m) of trusted frames with their neighbours
     overlap: float = np.nan                        # typical overlap share of trusted frames with their neighbours
     constraint_typical: float = np.nan             # typical pair constraint of trusted frames at their poses
@@ -661,11 +662,18 @@ def _carried_correction(st: _State, s: int, ref: int) -> np.ndarray | None:
     after every loss can carry the earlier biases into the next tracking frame, so segment s's bias
     from the map frame is that correction and its own step (a second loss took 2 x 45 mm beyond
     max_correction_m: seed 652's segment 3, 7 frames out)."""
+    k = _carried_segment(st, s, ref)
+    return None if k is None else st.corrections[k]
+
+
+def _carried_segment(st: _State, s: int, ref: int) -> int | None:
+    """The segment next to s on the map frame's side, if its correction is known (_carried_correction)."""
     ids = sorted(set(st.segment.tolist()) | set(st.corrections))
     side = [k for k in ids if (ref <= k < s if s > ref else s < k <= ref)]
     if not side:
         return None
-    return st.corrections.get(max(side) if s > ref else min(side))
+    k = max(side) if s > ref else min(side)
+    return k if k in st.corrections else None
 
 
 def _map_frame(st: _State) -> int:
@@ -807,9 +815,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg) \
                 and _constrained(st, float(np.median([x["pairs"] for x in agree])), info["constraint"]):
             info["status"] = "corrected"
-            st.corrections[s] = C
-            for i in members:
-                st.frames.set_pose(i, C @ st.T[i])
+            _apply_correction(st, s, ref, C, pivot, members)
             for i in idx:
                 st.trusted[i], st.status[i] = True, "segment"
                 st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
@@ -833,6 +839,48 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     for i in idx:
         st.reason[i] = "in a segment whose bias the depth could not confirm"
     return info
+
+
+def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray) -> None:
+    """Move segment s's frames by its confirmed correction C (fused about `pivot`, near the boundary).
+
+    A loss re-solves the tracking frame: the bias is one rigid world transform, C @ T for every frame.
+    An unreturned step offsets the tracker's own pose (its position by a fixed vector, its orientation
+    turned about itself) on top of the bias of the segment before it (devices/simulator/tracker.py):
+    there the step's part of C, D (C = that segment's correction at the pivot, then D), turns each frame
+    about its own position and moves it by D's move at the pivot, before the earlier segment's
+    correction. Applied rigidly, D's turn moves the frames away from the pivot by the turn times their
+    distance from it (seed 5042: a 0.3 deg step, frames 1.4 m on left 9 mm off)."""
+    st.corrections[s] = C
+    prev = _carried_segment(st, s, ref) if s > ref and st.priors.segment_cause(s) == "step" else None
+    if prev is None:
+        for i in members:
+            st.frames.set_pose(i, C @ st.T[i])
+        return
+    st.steps[s] = (prev, _twist(geometry.invert(_rigid_at(st, prev, pivot)) @ C, pivot))
+    pri = st.priors
+    for o in sorted(set(pri.segment[members].tolist())):
+        own = members[pri.segment[members] == o]
+        # a loss merged into the step's segment (no bias seen at its boundary) re-solved the tracking
+        # frame: one rigid bias, the step's correction where that segment begins (seed 5894's segment 2)
+        first = own[np.argmax(pri.healthy[own])]
+        E = _rigid_at(st, s, st.T[first][:3, 3]) if o != s and pri.segment_cause(o) == "loss" else None
+        for i in own:
+            st.frames.set_pose(i, _corrected(st, s, st.T[i]) if E is None else E @ st.T[i])
+
+
+def _rigid_at(st: _State, s: int, point: np.ndarray) -> np.ndarray:
+    """Segment s's applied correction (_corrected) at a frame at `point` (3,), as a rigid (4, 4) transform."""
+    P = geometry.make_T(np.eye(3), point)
+    return _corrected(st, s, P) @ geometry.invert(P)
+
+
+def _corrected(st: _State, s: int, T: np.ndarray) -> np.ndarray:
+    """The pose T (4, 4) of a frame of segment s moved by s's applied correction (_apply_correction)."""
+    if s not in st.steps:
+        return st.corrections[s] @ T
+    prev, x = st.steps[s]
+    return _corrected(st, prev, _from_twist(x, T[:3, 3]) @ T)
 
 
 def _shift_information(H: np.ndarray, pivot_from: np.ndarray, pivot_to: np.ndarray) -> np.ndarray:

@@ -340,8 +340,6 @@ class RegistrationConfig:
     check_frames: int = 0               # healthy frames checked by leave-one-out ICP (reported, not applied)
     refine_healthy: bool = False        # apply ICP to healthy frames too (poses not from a Lighthouse)
     segment_frames: PosCount = 6        # first frames of a segment registered alone; their corrections averaged
-    jump_verify_m: float = 0.015        # ICP agreeing with a repaired jump within this keeps the repair
-    jump_verify_deg: float = 0.5        # (single-frame ToF ICP is worse than the stream repair)
     expected_pose_error: float = 0.002  # m, used for the obstacle margin
     neighbours: int = 6                 # trusted frames (nearest in time) a frame's pose is checked against
     min_neighbours: int = 2             # a correction must clearly improve the consistency with this many
