@@ -5,8 +5,8 @@ stamps frames L after their exposure: offset = -L).
 
 Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment, at most
 DEPTH_PAIRS_PER_FRAME a frame) are compared at their tracker poses, the stream read at frame time + each
-candidate offset (point-to-plane residuals, truncated, correspondences found every DEPTH_REQUERY offsets;
-no registration): an offset error moves each frame by its velocity and turns it by its
+candidate offset with its rotation averaged over +-DEPTH_SMOOTH_SAMPLES sample intervals (point-to-plane
+residuals, truncated, correspondences found every DEPTH_REQUERY offsets; no registration): an offset error moves each frame by its velocity and turns it by its
 angular velocity times the error, so pairs whose motion differs disagree, through translation as well
 as rotation. The minimum of the summed cost over +-search_s, refined by a parabola, is the estimate;
 its sigma is the delete-a-block jackknife; it is taken when the cost rises clearly away from it, the
@@ -114,13 +114,31 @@ def _smoothed_rotations(stream, t: np.ndarray, half_s: float = SMOOTH_HALF_S, ta
     interpolated stream, rotation vectors about the central one), and whether all were valid (n,):
     at 250-1000 Hz this averages the samples' jitter down (it was as large as the change an offset of
     tens of milliseconds makes to slow motion); the average of a smooth motion's symmetric samples is
-    its centre to second order."""
+    its centre to second order, and a symmetric window shifts nothing in time."""
+    T, v = _smoothed_poses(stream, t, half_s, taps)
+    return T[:, :3, :3], v
+
+
+def _smoothed_poses(stream, t: np.ndarray, half_s: float, taps: int = 5, max_gap: float | None = None):
+    """Tracker poses (n, 4, 4) at times t (n,): the position at t, the rotation averaged over t +- half_s
+    (_smoothed_rotations), and whether every tap was valid (n,) (max_gap: PoseStream.at's, None = its default)."""
     d = np.linspace(-half_s, half_s, taps)
-    T, v = stream.at((np.asarray(t, float)[:, None] + d[None, :]).ravel())
-    R = T[:, :3, :3].reshape(len(t), taps, 3, 3)
+    q = (np.asarray(t, float)[:, None] + d[None, :]).ravel()
+    T, v = stream.at(q) if max_gap is None else stream.at(q, max_gap=max_gap)
+    T = T.reshape(len(t), taps, 4, 4)
+    R = T[:, :, :3, :3]
     c = R[:, taps // 2]
     rv = Rotation.from_matrix(np.einsum("nji,ntjk->ntik", c, R).reshape(-1, 3, 3)).as_rotvec().reshape(len(t), taps, 3)
-    return c @ Rotation.from_rotvec(rv.mean(axis=1)).as_matrix(), v.reshape(len(t), taps).all(axis=1)
+    out = T[:, taps // 2].copy()
+    out[:, :3, :3] = c @ Rotation.from_rotvec(rv.mean(axis=1)).as_matrix()
+    return out, v.reshape(len(t), taps).all(axis=1)
+
+
+def _sample_half_window(stream, samples: float) -> float:
+    """+-this many of the stream's (median) sample intervals, at least SMOOTH_HALF_S (s)."""
+    dt = np.diff(stream.t[stream.valid])
+    dt = dt[dt > 0]
+    return max(SMOOTH_HALF_S, samples * float(np.median(dt))) if len(dt) else SMOOTH_HALF_S
 
 
 def _residuals(stream, t_i, t_j, R_tc: np.ndarray, R_meas: np.ndarray, offset: float) -> np.ndarray:
@@ -303,6 +321,10 @@ DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621
 DEPTH_MAX_GAP = 8       # frame pairs up to this many frames apart (the velocity must change between them)
 DEPTH_PAIRS_PER_FRAME = 4  # at most this many pairs a frame (80-frame sims: 3.1-4.8 healthy ones; TUM 7.7)
 DEPTH_FIT_HALF_S = 0.04    # the cost's minimum: a parabola through +-this (10 grid steps; chosen on s7's seeds 705-798)
+# the depth reads the tracker's rotation averaged over +-this many sample intervals (at least +-SMOOTH_HALF_S):
+# at 30-60 Hz a sample's rotation jitter (0.02-0.03 deg, times a range of metres) moved the estimate by a
+# spread of ~3 ms (seed 5930, 30 Hz: -6.0 ms); the window is symmetric, so it shifts nothing in time
+DEPTH_SMOOTH_SAMPLES = 2.0
 
 
 @dataclass
@@ -371,7 +393,9 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     budget a frame) as a function of the offset over +-search_s. An offset error dt moves each frame by
     its velocity times dt (and turns it by its angular velocity times dt, which the range multiplies):
     pairs whose motion differs disagree by the difference, so the depth sees the offset through
-    translation as well as rotation (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion)."""
+    translation as well as rotation (the rotation-only fit has sigmas of 5-20 ms on slow 5 fps motion).
+    The stream's rotation is read averaged over +-DEPTH_SMOOTH_SAMPLES sample intervals (_smoothed_poses),
+    and an offset whose window reaches a stream fault is masked like one inside it."""
     from scipy.spatial import cKDTree
 
     from .poses import analyse_stream
@@ -384,9 +408,10 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     frames = sorted({i for p in pairs for i in p})
     col = {f: k for k, f in enumerate(frames)}
     ts = (priors.t[frames][None, :] + offsets[:, None]).ravel()
-    T_tr, valid = corrected.at(ts, max_gap=pc.max_pose_gap_s)
+    half_s = _sample_half_window(corrected, DEPTH_SMOOTH_SAMPLES)
+    T_tr, valid = _smoothed_poses(corrected, ts, half_s, max_gap=pc.max_pose_gap_s)
     T = (T_tr @ session.T_tracker_camera).reshape(len(offsets), len(frames), 4, 4)
-    bad = (~valid | _in_events(ts, events, pc.guard_s)).reshape(len(offsets), len(frames))
+    bad = (~valid | _in_events(ts, events, pc.guard_s + half_s)).reshape(len(offsets), len(frames))
     trees: dict[int, cKDTree] = {}
     cost = np.full((len(offsets), len(pairs)), np.nan)
     for k, (i, j) in enumerate(pairs):

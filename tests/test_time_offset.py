@@ -60,15 +60,16 @@ def _scene(rng, n=60000):
     return np.concatenate([p for p, _ in parts]), np.concatenate([np.tile(nr, (len(p), 1)) for p, nr in parts])
 
 
-def _depth_session(offset_s, moving=True, seed=3):
-    """A hand-held-like walk through _scene (speed and turn rate changing over seconds), tracked at 120 Hz,
-    5 frames a second whose clouds (2 mm noise) were taken at stamp + offset_s."""
+def _depth_session(offset_s, moving=True, seed=3, rate=120.0, rot_jitter_deg=0.0):
+    """A hand-held-like walk through _scene (speed and turn rate changing over seconds), tracked at `rate`
+    (0.3 mm position jitter, rot_jitter_deg white rotation jitter a sample), 5 frames a second whose clouds
+    (2 mm noise) were taken at stamp + offset_s."""
     from types import SimpleNamespace
 
     from pipelines.registration import FrameCloud
 
     rng = np.random.default_rng(seed)
-    t = np.arange(0, 10, 1 / 120)
+    t = np.arange(0, 10, 1 / rate)
     if moving:
         pos = np.c_[-0.8 + 0.3 * np.sin(t / 1.3), -0.8 + 0.25 * np.sin(t / 0.9 + 1), 1.2 + 0.1 * np.sin(t / 0.7)]
         ang = np.c_[0.15 * np.sin(t / 1.1), 0.1 * np.sin(t / 0.8 + 2), 0.4 * np.sin(t / 1.7)]
@@ -80,6 +81,8 @@ def _depth_session(offset_s, moving=True, seed=3):
     truth = PoseStream(t, T_true, np.ones(len(t), bool))
     T_jit = T_true.copy()
     T_jit[:, :3, 3] += rng.normal(0, 0.0003, (len(t), 3))     # a Lighthouse's jitter (a smooth stream reads as IMU)
+    if rot_jitter_deg:
+        T_jit[:, :3, :3] = T_jit[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, np.radians(rot_jitter_deg), (len(t), 3))).as_matrix()
     stream = PoseStream(t, T_jit, np.ones(len(t), bool))
     T_tc = geometry.make_T(R_tc, np.zeros(3))
     pts, nrm = _scene(rng)
@@ -265,3 +268,56 @@ def test_depth_pairs_stay_within_a_budget_linear_in_the_frames():
         for g in (1, DEPTH_MAX_GAP):     # each gap spread over the whole session
             first = np.array([i for i, j in pairs if j - i == g])
             assert first.min() < n // 8 and first.max() > n - n // 8 - g
+
+
+def test_the_depth_reads_a_slow_streams_rotation_averaged_over_its_neighbouring_samples():
+    """At 30 Hz the depth reads the rotation averaged over +-2 sample intervals (symmetric: a smooth turn
+    is read where it is, no shift in time: only its amplitude, by its curvature over the window), so white
+    rotation jitter reaches it with about half its size (the recorded 30 Hz seed 5930 was 6.0 ms off from
+    it); a 1000 Hz stream's window stays +-8 ms."""
+    from pipelines.time_offset import DEPTH_SMOOTH_SAMPLES, SMOOTH_HALF_S, _sample_half_window, _smoothed_poses
+
+    smooth = _stream(30.0, seed=5)
+    rng = np.random.default_rng(6)
+    T = smooth.T_tracking_tracker.copy()
+    T[:, :3, :3] = T[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, np.radians(0.03), (len(T), 3))).as_matrix()
+    noisy = PoseStream(smooth.t, T, smooth.valid)
+    half = _sample_half_window(noisy, DEPTH_SMOOTH_SAMPLES)
+    assert half == pytest.approx(DEPTH_SMOOTH_SAMPLES / 30.0)
+    assert _sample_half_window(_stream(1000.0), DEPTH_SMOOTH_SAMPLES) == SMOOTH_HALF_S
+    t = np.linspace(2, 18, 400)
+    truth = smooth.at(t)[0]
+
+    def err_deg(T_read):
+        return np.degrees(np.linalg.norm(Rotation.from_matrix(np.swapaxes(truth[:, :3, :3], 1, 2) @ T_read[:, :3, :3]).as_rotvec(), axis=1))
+
+    read_smooth, ok = _smoothed_poses(smooth, t, half)
+    assert ok.all() and np.abs(read_smooth[:, :3, 3] - truth[:, :3, 3]).max() < 1e-12
+    # a turn of up to 70 deg/s^2 is read within its curvature over +-67 ms, and where it is in time
+    assert err_deg(read_smooth).max() < 0.1
+    lags = np.arange(-10, 11) * 0.001
+    lag_err = [np.mean(np.degrees(np.linalg.norm(Rotation.from_matrix(np.swapaxes(smooth.at(t + d)[0][:, :3, :3], 1, 2)
+                                                                       @ read_smooth[:, :3, :3]).as_rotvec(), axis=1)))
+               for d in lags]
+    assert abs(lags[int(np.argmin(lag_err))]) <= 0.001
+
+    def jitter_deg(T_read, T_clean):    # what the jitter adds to a read
+        return np.degrees(np.linalg.norm(Rotation.from_matrix(np.swapaxes(T_clean[:, :3, :3], 1, 2) @ T_read[:, :3, :3]).as_rotvec(), axis=1))
+
+    raw, smoothed = jitter_deg(noisy.at(t)[0], truth), jitter_deg(_smoothed_poses(noisy, t, half)[0], read_smooth)
+    print("rotation jitter in the read, deg, raw / smoothed:", raw.mean(), smoothed.mean())
+    assert smoothed.mean() < 0.6 * raw.mean()
+
+
+def test_offset_recovered_from_the_depth_of_a_slow_stream_whose_rotation_jitters():
+    """30 Hz, 0.03 deg rotation jitter a sample (seed 5930's drawn level): the depth still finds the offset."""
+    from pipelines.poses import prior_poses
+    from pipelines.time_offset import estimate_time_offset
+    from scanmap.config import load_config
+
+    view, clouds = _depth_session(-0.045, seed=4, rate=30.0, rot_jitter_deg=0.03)
+    cfg = load_config(None, {})
+    out = estimate_time_offset(view, prior_poses(view, cfg.poses), clouds, cfg)
+    print(out.to_dict())
+    assert out.method == "depth" and out.status == "estimated, applied"
+    assert abs(out.offset_s + 0.045) < 0.003
