@@ -8,11 +8,11 @@ DEPTH_PAIRS_PER_FRAME a frame) are compared at their tracker poses, the stream r
 candidate offset with its rotation averaged over +-DEPTH_SMOOTH_SAMPLES sample intervals (point-to-plane
 residuals, truncated, correspondences found every DEPTH_REQUERY offsets; no registration): an offset
 error moves each frame by its velocity and turns it by its angular velocity times the error, so pairs
-whose motion differs disagree, through translation as well as rotation. The minimum of the summed cost over +-search_s, refined by a parabola, is the estimate;
-its sigma is the delete-a-block jackknife; it is taken when the cost rises clearly away from it, the
-sigma is within time_offset_depth_max_sigma_s and the two halves agree within their own sigmas
-(depth_curve, fit_depth_offset, _halves_tolerance); a depth estimate up to time_offset_max_sigma_s is
-the fallback where the rotations cannot tell either.
+whose motion differs disagree, through translation as well as rotation. The minimum of the summed cost
+over +-search_s, refined by a parabola, is the estimate; its sigma is the delete-a-block jackknife; it is
+taken when the cost rises clearly away from it, the sigma is within time_offset_depth_max_sigma_s and the
+two halves agree within their own sigmas (depth_curve, fit_depth_offset, _halves_tolerance); a depth
+estimate up to time_offset_max_sigma_s is the fallback where the rotations cannot tell either.
 
 Where the depth cannot tell, the rotations: consecutive healthy frames (gaps of 1 and 2 frames) are registered to each other (point-to-plane
 ICP at the coarse levels, Open3D), which measures the camera's relative rotation without the tracker's
