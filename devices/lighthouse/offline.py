@@ -21,8 +21,8 @@ from .accel import AccelFused, fuse_positions
 from .basestation import BaseStation, load_basestations
 from .model import TrackedObject, object_from_config
 from .smooth import Smoothed, smooth_poses
-from .solver import (WARM_CHUNK, CycleSolver, PoseSolution, SolverConfig, concat_solutions, short_recording_cfg,
-                     solve_devices, solve_measurements)
+from .solver import (WARM_CHUNK, CycleSolver, PoseSolution, SolverConfig, concat_solutions, consume_concat,
+                     short_recording_cfg, solve_devices, solve_measurements)
 
 
 @dataclass
@@ -33,12 +33,23 @@ class DeviceSolve:
     sol: PoseSolution
     t_span: tuple[float, float]                  # first / last sample of the device (light or IMU), s
     stations_seen: list[int]                     # indices into the stations with angles of this device
-    reference: tuple[str, np.ndarray, np.ndarray] | None = None   # (kind, t (n,), T_world_obj (n,4,4))
+    # the reference poses the file carries, as (kind, t (n,), position + quaternion xyzw (n,7)): 64 bytes a pose
+    # where 4x4 matrices take 136 (a long recording's largest result); `reference` gives them as matrices
+    ref7: tuple[str, np.ndarray, np.ndarray] | None = None
     imu: tuple[np.ndarray, np.ndarray] | None = None              # (t (n,) s, gyro (n,3) rad/s, pose frame)
     imu_saturated: np.ndarray | None = None                       # (n,) bool: gyro at full scale
     smoothed: Smoothed | None = None    # the gyro fusion applied to sol's poses (None: light only)
     accel: AccelFused | None = None     # the accelerometer fusion of their positions after it (None: not run)
     acc: tuple | None = None            # (specific force (n,3) m/s^2 IMU frame, T_pose_imu, saturated (n,)), as imu
+
+    @property
+    def reference(self) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """(kind, t (n,), T_world_obj (n,4,4)) of the reference poses, or None."""
+        if self.ref7 is None:
+            return None
+        from scanmap.geometry import T_from_pose7
+        kind, t, p7 = self.ref7
+        return kind, t, T_from_pose7(p7[:, :3], p7[:, 3:])
 
     @property
     def duration_s(self) -> float:
@@ -178,7 +189,7 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) 
         ds.smoothed = smooth_poses(ds.sol, imu[0], imu[1], saturated=imu[2])
         ds.sol.T_world_obj = ds.smoothed.T_world_obj
         if ds.smoothed.used.any():
-            ds.imu = (imu[0], imu[1] * ds.smoothed.gyro_factor - ds.smoothed.bias)
+            ds.imu = (imu[0], ds.smoothed.corrected_gyro(imu[0], imu[1]))
         if ds.smoothed.refused:
             res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
         elif acc is not None and len(acc[0]) == len(imu[0]):
@@ -250,7 +261,9 @@ class _RecRun:
             self.imu.append(imu)
             self.acc.append(_rec_acc(d, frame))
         if ref is not None:
-            self.ref.append(ref)
+            from scipy.spatial.transform import Rotation
+            kind, t, T = ref
+            self.ref.append((kind, t, np.hstack([T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat()])))
         if len(meas[0]) or d.count("i"):
             a, b = _span(meas[0], d.table("i")["t"])
             self.t_first, self.t_last = min(self.t_first, a), max(self.t_last, b)
@@ -317,7 +330,9 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         if not run.sols:
             _has_angles(name, (np.zeros(0),), stations, sorted(run.channels), res)
             continue
-        _add_device(res, _run_solve(run), _cat_imu(run.imu), smooth, _cat_imu(run.acc, acc=True))
+        ds, imu, acc = _run_solve(run), _cat_imu(run.imu), _cat_imu(run.acc, acc=True)
+        run.sols, run.imu, run.acc, run.ref = [], [], [], []     # (the parts: freed before the fusion)
+        _add_device(res, ds, imu, smooth, acc)
 
 
 def _read_part(rec, stations: list[BaseStation], runs: dict, devices, frame: str) -> None:
@@ -354,23 +369,40 @@ def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter
         run.sols.append(sol)
 
 
+def _columns(parts: list, k: int) -> list:
+    """Column `k` of each part's tuple, the tuples' hold on it dropped (for solver.consume_concat)."""
+    col = []
+    for i, p in enumerate(parts):
+        col.append(p[k])
+        parts[i] = p[:k] + (None,) + p[k + 1:]
+    return col
+
+
 def _run_solve(run: _RecRun) -> DeviceSolve:
     ref = None
     if run.ref:
-        t = np.concatenate([r[1] for r in run.ref])
-        o = np.argsort(t, kind="stable")
-        ref = (run.ref[0][0], t[o], np.concatenate([r[2] for r in run.ref])[o])
+        kind = run.ref[0][0]
+        t = consume_concat(_columns(run.ref, 1))
+        T = consume_concat(_columns(run.ref, 2))
+        if not np.all(t[1:] >= t[:-1]):
+            o = np.argsort(t, kind="stable")
+            t, T = t[o], T[o]
+        ref = (kind, t, T)
     span = (run.t_first, run.t_last) if np.isfinite(run.t_first) else (0.0, 0.0)
-    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(run.sols), span, sorted(run.lh_seen), ref)
+    sols, run.sols = run.sols, []
+    return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(sols, consume=True), span, sorted(run.lh_seen),
+                       ref)
 
 
 def _cat_imu(parts: list, acc: bool = False):
-    """The parts' (t or specific force, gyro or T_pose_imu, saturated) as one; None without any."""
+    """The parts' (t or specific force, gyro or T_pose_imu, saturated) as one, consuming the list; None without
+    any."""
     if not parts or any(p is None for p in parts):
         return None
     if acc:
-        return np.concatenate([p[0] for p in parts]), parts[0][1], np.concatenate([p[2] for p in parts])
-    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+        T_pose_imu = parts[0][1]
+        return consume_concat(_columns(parts, 0)), T_pose_imu, consume_concat(_columns(parts, 2))
+    return tuple(consume_concat(_columns(parts, i)) for i in range(3))
 
 
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
