@@ -4,7 +4,8 @@ import pytest
 from devices.simulator.path import make_path
 from devices.simulator.scan import T_FIRST_FRAME, TRACKER_TAIL, random_hand_eye
 from devices.simulator.scenes import make_scene
-from devices.simulator.tracker import FAMILY_LENGTHS, FaultEvent, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
+from devices.simulator import tracker as sim_tracker
+from devices.simulator.tracker import FAMILY_LENGTHS, STEP_KINDS, FaultEvent, TrackerFaults, jitter_for_seed, plan_faults, timing_for_seed
 from scanmap import geometry
 from scanmap.errors import ScanmapError
 from scanmap.session import PoseStream
@@ -117,6 +118,76 @@ def test_dead_reckoning_starts_from_the_solution_in_force():
         i = int(np.searchsorted(t, a))
         # the first dead-reckoned samples carry the offset in force, not the truth
         assert np.allclose(out[i:i + 3, :3, 3] - T[i:i + 3, :3, 3], off, atol=2e-4)
+
+
+def _steps_over_seeds(seeds, position_at):
+    return [e for s in seeds for e in plan_faults("all", 0, 20, np.random.default_rng([s, 909]), position_at)
+            if e.type == "step"]
+
+
+def test_step_kinds_are_drawn_apart_from_every_other_draw(monkeypatch):
+    """Each unreturned step is a change of frame or an offset about the tracker, about half each; the
+    kind comes from its own stream, so the schedule (times, sizes, rotations) is the one drawn without kinds."""
+    def at(s):
+        return np.array([0.3 * s, 1.0, 1.2])
+    seeds = range(40)
+    steps = _steps_over_seeds(seeds, at)
+    kinds = [e.step_kind for e in steps]
+    assert set(kinds) == set(STEP_KINDS) and 0.3 < kinds.count("frame") / len(kinds) < 0.7, kinds
+    monkeypatch.setattr(sim_tracker, "STEP_FRAME_SHARE", 0.0)      # every step "device": today's model
+    for s in seeds:
+        drawn = plan_faults("all", 0, 20, np.random.default_rng([s, 909]), at)
+        device = plan_faults("all", 0, 20, np.random.default_rng([s, 909]), at)
+        assert [(e.type, e.t_start, e.t_end, e.magnitude_mm) for e in drawn] == \
+            [(e.type, e.t_start, e.t_end, e.magnitude_mm) for e in device]
+        for e, d in zip(drawn, device):
+            if e.step_kind == "frame":
+                J, Td = np.asarray(e.T_offset), np.asarray(d.T_offset)
+                assert np.allclose(J[:3, :3], Td[:3, :3], atol=1e-12)
+                # the same jump at the tracker's position at the onset
+                assert np.allclose(J[:3, :3] @ at(e.t_start) + J[:3, 3], at(e.t_start) + Td[:3, 3], atol=1e-12)
+                assert np.allclose(e.pivot, at(e.t_start))
+            else:
+                assert e.to_dict() == d.to_dict()
+
+
+def _relative(T):
+    """Poses of (n,4,4) relative to the first: (n,4,4)."""
+    return geometry.invert(T[:1]) @ T
+
+
+def test_a_frame_step_keeps_relative_poses_rigid_and_a_device_step_does_not():
+    """Inside a "frame" step the relative poses are the true ones (a rigid change of frame); inside a
+    "device" step the step's rotation turns the orientation but not the walk, so the walk seen from the
+    tracker turns by it (by up to rotation x distance walked). Both jump by magnitude_mm at the onset."""
+    t, T = _line()
+    def at(s):
+        return np.interp(s, t, T[:, 0, 3]) * np.array([1.0, 0, 0])
+    checked = {"frame": 0, "device": 0}
+    for e in _steps_over_seeds(range(12), at):
+        ev = FaultEvent(**e.to_dict())          # as faults.json stores it and reads it back
+        out, _ = TrackerFaults([ev], jitter_mm=0.0).apply(t, T)
+        inside = (t >= ev.t_start) & (t < ev.t_end)
+        i = int(np.argmax(inside))
+        assert abs(1000 * np.linalg.norm(out[i, :3, 3] - T[i, :3, 3]) - ev.magnitude_mm) < 0.05
+        bend = np.abs(_relative(out[inside]) - _relative(T[inside])).max()
+        if ev.step_kind == "frame":
+            assert bend < 1e-9, (ev.magnitude_deg, bend)
+        else:
+            # the walk is turned by the step's rotation in the tracker's relative frame: |(R_J^T - I) dp|
+            dp = T[inside, :3, 3] - T[inside][0, :3, 3]
+            R_J = np.asarray(ev.T_offset)[:3, :3]
+            expected = np.linalg.norm(dp @ R_J - dp, axis=1)
+            got = np.linalg.norm(_relative(out[inside])[:, :3, 3] - _relative(T[inside])[:, :3, 3], axis=1)
+            assert np.allclose(got, expected, atol=1e-9)
+            if expected.max() < 1e-4:
+                continue                    # too little rotation across the walk to call it bent
+            assert bend > 1e-4
+        checked[ev.step_kind] += 1
+    assert min(checked.values()) >= 2, checked
+    print("steps checked per kind", checked)
+    legacy = FaultEvent(**{k: v for k, v in e.to_dict().items() if k not in ("step_kind", "pivot")})
+    assert legacy.step_kind == ""           # an older faults.json: read as the device model
 
 
 def test_streaming_in_chunks_equals_one_call():

@@ -4,7 +4,13 @@ Faults (each a FaultEvent with absolute times, so a live wrapper can apply them 
 - jitter: always present, 0.1-0.8 mm (half white, half correlated over ~20 ms), ~0.01-0.03 deg;
 - "jump": the pose snaps by 3-60 mm (and up to 0.5 deg) for 20 ms to 3 s, then snaps back
   (reflections, a base station briefly mis-solved); "step": the same without the return, until the
-  next loss;
+  next loss, of one of two kinds drawn per step (STEP_FRAME_SHARE): "device", a persistent offset of
+  the solution about the moving tracker (the step's rotation turns the orientation, its translation is
+  added to the position, so relative poses inside the step are not rigid), or "frame", a change of
+  this tracker's tracking frame (it now solves against a base station whose calibrated pose is a little
+  off): one rigid transform of the world about the tracker's position at the step's onset, the same
+  jump there, relative poses inside the step unchanged. Only the camera's tracker sees a step (a
+  loss's bias is the shared change of frame);
 - "frozen": while occluded the driver repeats the last pose with valid still 1 (the danger);
   "hold": it repeats the position while the gyro keeps the orientation moving; "imu": it dead-reckons
   from the IMU (no optical jitter, centimetres of drift over the stretch); each then snaps back;
@@ -30,6 +36,10 @@ FAULT_MODES = ("none", "jumps", "all")
 FAMILY_LENGTHS = {"jump": (0.02, 3.0), "frozen": (0.1, 1.5), "hold": (0.1, 1.5), "imu": (0.3, 1.2),
                   "loss": (0.3, 2.0), "outlier": (0.0, 0.02)}
 RATES_HZ = (30.0, 60.0, 90.0, 120.0, 250.0, 500.0, 1000.0)
+# share of unreturned steps that are a change of tracking frame ("frame") rather than an offset about
+# the moving tracker ("device"): nobody has measured it on a real Lighthouse, so both are equally likely
+STEP_FRAME_SHARE = 0.5
+STEP_KINDS = ("frame", "device")
 
 
 @dataclass
@@ -39,10 +49,13 @@ class FaultEvent:
     t_end: float
     magnitude_mm: float = 0.0     # jump/step/outlier: offset; imu: drift at the end; loss: bias at the pivot;
     magnitude_deg: float = 0.0    # drift: mm per minute. Rotations likewise (drift: deg per minute)
-    T_offset: list = field(default_factory=lambda: np.eye(4).tolist())  # jump/step/outlier: T applied in
-    # tracking frame to the pose; loss: the switching bias B (T_tracking_tracker = B @ T_world_tracker from
-    # t_end until the next loss, if any, ends); imu/drift: the direction of the drift (translation unit
-    # vector, rotation 1 deg about the drift's axis)
+    T_offset: list = field(default_factory=lambda: np.eye(4).tolist())  # jump/outlier/"device" step: the
+    # offset about the tracker (R <- R_J R, p <- p + t_J); "frame" step: the rigid world transform J
+    # (T_tracking_tracker = J @ T, its pivot folded in); loss: the switching bias B (T_tracking_tracker =
+    # B @ T_world_tracker from t_end until the next loss, if any, ends); imu/drift: the direction of the
+    # drift (translation unit vector, rotation 1 deg about the drift's axis)
+    step_kind: str = ""           # step: "frame" | "device" (STEP_KINDS); "" for every other type
+    pivot: list | None = None     # "frame" step: the tracker's true position at the onset (J turns about it)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,7 +113,9 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
     with the gyro still turning, an IMU-only drift while occluded (1-5 cm over the stretch), a burst of
     wrong samples marked valid (5-50 mm), slow warm-up drift (0.5-5 mm per minute over the whole stream)
     and a loss with a switching bias up to 30 mm / 1 deg at the tracker's position when tracking is
-    regained (position_at(t) -> (3,) true tracker position; None: rotate about the origin)."""
+    regained (position_at(t) -> (3,) true tracker position; None: rotate about the origin). Each step's
+    kind ("frame" with probability STEP_FRAME_SHARE, else "device") comes from a child of rng's seed
+    (rng.spawn), so it takes no draw from rng: every other draw is as before the kinds existed."""
     if mode not in FAULT_MODES:
         from scanmap.errors import ScanmapError
         raise ScanmapError(f"unknown fault mode {mode!r} (expected one of {', '.join(FAULT_MODES)})")
@@ -111,6 +126,7 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
     events: list[FaultEvent] = []
     busy: list[tuple[float, float]] = []
     single_loss = kinds.count("loss") == 1
+    kind_rng = rng.spawn(1)[0]
     for k in sorted(kinds, key=lambda k: k != "loss"):    # the loss first, near the middle
         ab = _place(k, t_start, t_end, busy, rng, single_loss)
         if ab is None:
@@ -119,7 +135,7 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
         if k == "outlier":
             b = a + max(b - a, 1e-4)
         busy.append((a, b))
-        events.append(_make_event(k, a, b, mode, rng, position_at))
+        events.append(_make_event(k, a, b, mode, rng, position_at, kind_rng))
     if mode == "all":
         rate = rng.uniform(0.5, 5.0)
         T = _rigid(_unit(rng) * np.deg2rad(1.0), _unit(rng))
@@ -129,14 +145,19 @@ def plan_faults(mode: str, t_start: float, t_end: float, rng: np.random.Generato
     return events
 
 
-def _make_event(k: str, a: float, b: float, mode: str, rng, position_at) -> FaultEvent:
+def _make_event(k: str, a: float, b: float, mode: str, rng, position_at, kind_rng) -> FaultEvent:
     if k == "jump":
         mm = rng.uniform(3, 60)
         deg = rng.uniform(0.0, 0.5)
         T = _rigid(_unit(rng) * np.deg2rad(deg), _unit(rng) * mm / 1000)
         # jumps act about the current tracker position (a mis-solved pose, not a moved frame)
-        kind = "step" if mode == "all" and rng.uniform() < 1 / 3 else "jump"
-        return FaultEvent(kind, a, b, mm, deg, T.tolist())
+        if not (mode == "all" and rng.uniform() < 1 / 3):
+            return FaultEvent("jump", a, b, mm, deg, T.tolist())
+        if kind_rng.uniform() >= STEP_FRAME_SHARE:
+            return FaultEvent("step", a, b, mm, deg, T.tolist(), step_kind="device")
+        pivot = np.zeros(3) if position_at is None else np.asarray(position_at(a), float)
+        J = _rigid(Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3], pivot)   # the same jump at the pivot
+        return FaultEvent("step", a, b, mm, deg, J.tolist(), step_kind="frame", pivot=pivot.tolist())
     if k == "outlier":
         mm = rng.uniform(5, 50)
         return FaultEvent("outlier", a, b, mm, 0.0, _rigid(np.zeros(3), _unit(rng) * mm / 1000).tolist())
@@ -220,7 +241,11 @@ class TrackerFaults:
         hold_both, hold_pos = np.zeros(n, bool), np.zeros(n, bool)
         for e in self.events:
             inside = (t >= e.t_start) & (t < e.t_end)
-            if e.type in ("jump", "step", "outlier") and inside.any():
+            if e.type == "step" and e.step_kind == "frame" and inside.any():
+                J = np.asarray(e.T_offset)       # a change of frame: relative poses stay rigid
+                T[inside] = J @ T[inside]
+                T_clean[inside] = J @ T_clean[inside]
+            elif e.type in ("jump", "step", "outlier") and inside.any():
                 Tj = np.asarray(e.T_offset)
                 # offset about the tracker's own position: the jump is magnitude_mm
                 for X in (T, T_clean):
