@@ -302,12 +302,32 @@ def obstacle_metrics(scene: ObstacleScene, truth, max_samples: int = 1_000_000) 
     return out
 
 
+def step_kind_segments(truth) -> dict[str, np.ndarray]:
+    """Masks over the truth frames exposed while an unreturned step of each kind is in force: "frame" (a
+    rigid change of tracking frame) and "device" (an offset about the moving tracker; faults.json files
+    older than the kinds have only these). They overlap other segments, so they are scored apart."""
+    faults = getattr(truth, "faults", None)
+    if not faults:
+        return {}
+    t = truth.t - float(truth.meta.get("settings", {}).get("latency_ms", 0.0)) / 1000.0
+    masks = {k: np.zeros(len(t), bool) for k in ("frame", "device")}
+    for e in faults:
+        if e["type"] == "step":
+            kind = "frame" if e.get("step_kind") == "frame" else "device"
+            masks[kind] |= (t >= e["t_start"]) & (t < e["t_end"])
+    return {k: m for k, m in masks.items() if m.any()}
+
+
 def evaluate(result: ResultData, truth) -> dict:
     """All figures the result allows; keys of what it lacks are absent."""
     out: dict = {"source": result.source}
     if result.t is not None:
         segments = truth.frame_segments() if hasattr(truth, "frame_segments") else None
         out["poses"] = pose_metrics(result.t, result.T_map_camera, truth.t, truth.T_world_camera, segments)
+        steps = step_kind_segments(truth)
+        if steps:
+            out["poses"]["by_step_kind"] = pose_metrics(result.t, result.T_map_camera, truth.t, truth.T_world_camera,
+                                                        steps).get("by_segment", {})
     if result.points is not None:
         out["map"] = map_metrics(result.points, truth)
     if result.obstacles is not None:
@@ -341,6 +361,8 @@ ROWS = [
     ("poses", "by_segment.frozen.position_rmse_mm", "  RMSE, tracker frozen (mm)", "{:.1f}"),
     ("poses", "by_segment.loss.position_rmse_mm", "  RMSE, tracking lost (mm)", "{:.1f}"),
     ("poses", "by_segment.after_loss.position_rmse_mm", "  RMSE, after the loss (mm)", "{:.1f}"),
+    ("poses", "by_step_kind.frame.position_rmse_mm", "  RMSE, in a change-of-frame step (mm)", "{:.1f}"),
+    ("poses", "by_step_kind.device.position_rmse_mm", "  RMSE, in a device-offset step (mm)", "{:.1f}"),
     ("map", "map_points", "map points", "{:.0f}"),
     ("map", "accuracy_median_mm", "map accuracy median (mm)", "{:.1f}"),
     ("map", "accuracy_p95_mm", "map accuracy p95 (mm)", "{:.1f}"),

@@ -146,3 +146,26 @@ def test_pose_errors_by_tracker_condition(truth):
     for v in m["by_segment"].values():
         if v["frames_posed"]:
             assert v["position_rmse_mm"] < 1e-6
+
+
+def test_pose_errors_by_step_kind():
+    """Frames exposed inside an unreturned step are scored per kind (faults.json's step_kind; a step
+    without one, from an older file, is a device offset); no steps, no entry."""
+    from types import SimpleNamespace
+    from pipelines.evaluate import step_kind_segments
+    t = np.arange(20) * 0.2 + 0.15                     # stored times; exposure = t - latency (mid-steps)
+    faults = [{"type": "step", "t_start": 1.0, "t_end": 2.0, "step_kind": "frame"},
+              {"type": "step", "t_start": 3.0, "t_end": 4.0}, {"type": "jump", "t_start": 0.0, "t_end": 4.0}]
+    tr = SimpleNamespace(t=t, meta={"settings": {"latency_ms": 50.0}}, faults=faults)
+    seg = step_kind_segments(tr)
+    assert np.array_equal(np.flatnonzero(seg["frame"]), np.arange(5, 10))
+    assert np.array_equal(np.flatnonzero(seg["device"]), np.arange(15, 20))
+    assert step_kind_segments(SimpleNamespace(t=t, meta={}, faults=faults[2:])) == {}
+    T = np.tile(np.eye(4), (20, 1, 1))
+    off = T.copy()
+    off[5:10, 0, 3] = 0.004
+    tr.T_world_camera, tr.frame_segments = T, dict
+    from pipelines.evaluate import ResultData
+    ev = evaluate(ResultData(t, off, None, None, "test"), tr)
+    assert ev["poses"]["by_step_kind"]["frame"]["position_rmse_mm"] == pytest.approx(4.0)
+    assert ev["poses"]["by_step_kind"]["device"]["position_rmse_mm"] == pytest.approx(0.0)
