@@ -815,7 +815,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg) \
                 and _constrained(st, float(np.median([x["pairs"] for x in agree])), info["constraint"]):
             info["status"] = "corrected"
-            _apply_correction(st, s, ref, C, pivot, members)
+            info.update(_apply_correction(st, s, ref, C, pivot, members))
             for i in idx:
                 st.trusted[i], st.status[i] = True, "segment"
                 st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
@@ -841,24 +841,40 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     return info
 
 
-def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray) -> None:
-    """Move segment s's frames by its confirmed correction C (fused about `pivot`, near the boundary).
+def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray) -> dict:
+    """Move segment s's frames by its confirmed correction C (fused about `pivot`, near the boundary);
+    returns the model chosen for an unreturned step ({} for any other segment).
 
     A loss re-solves the tracking frame: the bias is one rigid world transform, C @ T for every frame.
-    An unreturned step offsets the tracker's own pose (its position by a fixed vector, its orientation
-    turned about itself) on top of the bias of the segment before it (devices/simulator/tracker.py):
-    there the step's part of C, D (C = that segment's correction at the pivot, then D), turns each frame
+    An unreturned step may be that too (a base station's solution switched), or an error of the
+    device's own estimate: its position offset by a fixed vector, its orientation turned about itself
+    (the simulator's step, devices/simulator/tracker.py), on top of the bias of the segment before it.
+    Then the step's part of C, D (C = that segment's correction at the pivot, then D), turns each frame
     about its own position and moves it by D's move at the pivot, before the earlier segment's
-    correction. Applied rigidly, D's turn moves the frames away from the pivot by the turn times their
-    distance from it (seed 5042: a 0.3 deg step, frames 1.4 m on left 9 mm off)."""
+    correction. The two agree near the pivot, where the votes are, and part by D's turn times the
+    distance from it (seed 5042: a 0.3 deg step, frames 1.4 m on 9 mm apart): the depth of the frames
+    far from it chooses (_step_model)."""
     st.corrections[s] = C
+    rigid = {int(i): C @ st.T[i] for i in members}
     prev = _carried_segment(st, s, ref) if s > ref and st.priors.segment_cause(s) == "step" else None
-    if prev is None:
-        for i in members:
-            st.frames.set_pose(i, C @ st.T[i])
-        return
-    st.steps[s] = (prev, _twist(geometry.invert(_rigid_at(st, prev, pivot)) @ C, pivot))
-    pri = st.priors
+    info = {}
+    if prev is not None:
+        st.steps[s] = (prev, _twist(geometry.invert(_rigid_at(st, prev, pivot)) @ C, pivot))
+        offset = _offset_poses(st, s, members)
+        info = _step_model(st, s, rigid, offset)
+        if info["step_model"] == "offset":
+            rigid = offset
+        else:
+            del st.steps[s]
+    for i, T in rigid.items():
+        st.frames.set_pose(i, T)
+    return info
+
+
+def _offset_poses(st: _State, s: int, members: np.ndarray) -> dict:
+    """Segment s's frames moved by its correction read as an offset of the device's own pose
+    (_apply_correction, st.steps[s] set): frame -> (4, 4)."""
+    pri, out = st.priors, {}
     for o in sorted(set(pri.segment[members].tolist())):
         own = members[pri.segment[members] == o]
         # a loss merged into the step's segment (no bias seen at its boundary) re-solved the tracking
@@ -866,7 +882,45 @@ def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.nda
         first = own[np.argmax(pri.healthy[own])]
         E = _rigid_at(st, s, st.T[first][:3, 3]) if o != s and pri.segment_cause(o) == "loss" else None
         for i in own:
-            st.frames.set_pose(i, _corrected(st, s, st.T[i]) if E is None else E @ st.T[i])
+            out[int(i)] = _corrected(st, s, st.T[i]) if E is None else E @ st.T[i]
+    return out
+
+
+def _step_model(st: _State, s: int, rigid: dict, offset: dict) -> dict:
+    """Which reading of a step segment's correction the depth supports: "rigid" (a change of tracking
+    frame, the poses `rigid`) unless "offset" (the device's own estimate, the poses `offset`) is clearly
+    more consistent on the frames where the two differ by more than the accept level. Those frames are
+    compared, at both poses, with the trusted frames that see the most of the same (nearest in position
+    and view direction; the trusted frames are outside s, at poses neither reading moves). Clearly: at
+    least 4 such frames compared, the offset's median misfit lower on step_model_share of them."""
+    cfg = st.cfg
+    frames = [i for i in rigid if st.priors.healthy[i] and st.have[i]]
+    apart = np.array([np.linalg.norm(rigid[i][:3, 3] - offset[i][:3, 3]) for i in frames])
+    far = [frames[k] for k in np.argsort(-apart) if apart[k] > st.accept_level()][:2 * cfg.segment_frames]
+    pool = np.setdiff1d(np.flatnonzero(st.trusted), list(rigid))
+    lower, ratios = [], []
+    for i in far:
+        neigh = _nearest_in_view(st, pool, offset[i], cfg.neighbours)
+        m, _, _ = _misfits(st.frames, i, cfg.consistency_points, [rigid[i], offset[i]], neigh, cfg)
+        ok = np.isfinite(m).all(axis=0)
+        if ok.sum() >= cfg.min_neighbours:
+            a, b = np.median(m[0][ok]), np.median(m[1][ok])
+            lower.append(b < a)
+            ratios.append(b / max(a, 1e-12))
+    share = float(np.mean(lower)) if lower else 0.0
+    model = "offset" if len(lower) >= 4 and share >= cfg.step_model_share else "rigid"
+    return {"step_model": model, "step_frames_apart": len(far), "step_frames_compared": len(lower),
+            "step_offset_better": share, "step_offset_ratio": float(np.median(ratios)) if ratios else np.nan,
+            "step_apart_mm": float(1000 * apart.max()) if len(apart) else 0.0}
+
+
+def _nearest_in_view(st: _State, pool: np.ndarray, T: np.ndarray, k: int) -> np.ndarray:
+    """The k frames of pool whose cameras are nearest the pose T (4, 4): distance (m) plus half a metre
+    per unit of 1 - cos of the angle between the optical axes, a cheap stand-in for the shared view."""
+    if len(pool) == 0:
+        return pool
+    d = np.linalg.norm(st.T[pool, :3, 3] - T[:3, 3], axis=1) + 0.5 * (1.0 - st.T[pool, :3, 2] @ T[:3, 2])
+    return pool[np.argsort(d, kind="stable")[:k]]
 
 
 def _rigid_at(st: _State, s: int, point: np.ndarray) -> np.ndarray:

@@ -368,6 +368,8 @@ class RegistrationConfig:
                                         # before its further frames with those neighbours are left out unchecked (0 = check all)
     jump_doubt_m: Pos = 0.005           # a jump frame's prior (offset removed by the stream) is this certain: its repair keeps
                                         # the prior along directions the depth determines less well (_keep_prior_where_weak)
+    step_model_share: Share = 0.75      # a step segment's correction turns each frame about itself only where that is more
+                                        # consistent on this share of its far frames, else it is one rigid transform (_step_model)
 
 
 @dataclass

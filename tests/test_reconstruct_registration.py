@@ -460,22 +460,29 @@ def test_a_jump_frames_repair_keeps_its_prior_along_a_direction_the_depth_leaves
         assert np.degrees(geometry.pose_error(T[None], T_true[1][None])[1][0]) < 0.01, flag
 
 
-def test_a_step_segments_correction_turns_each_frame_about_its_own_position():
-    """An unreturned step offsets the tracker's own pose: its position by a fixed vector, its orientation
-    turned about itself (devices/simulator/tracker.py), here after a loss's rigid world bias. The votes
-    near the step's start fix the correction there; applied as one rigid world transform its 0.6 deg
-    turn would move the frames 1-2 m on by 10-20 mm."""
+@pytest.mark.parametrize("kind", ["offset", "frame"])
+def test_a_step_segments_correction_follows_the_depth_on_its_far_frames(kind):
+    """An unreturned step, here after a loss's rigid world bias, is either an offset of the tracker's own
+    pose (its position by a fixed vector, its orientation turned about itself: the simulator's,
+    devices/simulator/tracker.py) or a change of tracking frame (one rigid world transform, a turn about
+    the cell's centre). The votes near the step's start fix the correction there; read the other way
+    its 0.6 deg turn would move the frames 1-2 m on by 10-20 mm, so the frames far from the votes,
+    compared with the trusted frames that see the same, choose the reading."""
     t, T_true, clouds = _setup(4, m=24)
     T_prior = T_true.copy()
     seg = np.where(t >= 1.4, 2, np.where(t >= 0.8, 1, 0))
     loss = geometry.make_T(Rotation.from_euler("z", 0.25, degrees=True).as_matrix(), [0.012, -0.006, 0.004])
     T_prior[seg >= 1] = loss @ T_prior[seg >= 1]
     R_step = Rotation.from_euler("xz", [0.3, -0.6], degrees=True).as_matrix()
-    T_prior[seg == 2, :3, :3] = R_step @ T_prior[seg == 2, :3, :3]
-    T_prior[seg == 2, :3, 3] += [-0.014, 0.010, 0.006]
+    if kind == "offset":
+        T_prior[seg == 2, :3, :3] = R_step @ T_prior[seg == 2, :3, :3]
+        T_prior[seg == 2, :3, 3] += [-0.014, 0.010, 0.006]
+    else:
+        T_prior[seg == 2] = geometry.make_T(R_step, [-0.014, 0.010, 0.006]) @ T_prior[seg == 2]
     f = {k: np.zeros(len(t), bool) for k in ("invalid", "frozen", "jump")}
     f["after_loss"] = seg > 0
     res = register(PriorPoses(t, T_prior, f, seg, segment_causes={1: "loss", 2: "step"}), clouds, RegistrationConfig())
     d, a = geometry.pose_error(res.T_world_camera, T_true)
     assert [s["status"] for s in res.segments] == ["corrected", "corrected"], res.segments
+    assert res.segments[1]["step_model"] == ("offset" if kind == "offset" else "rigid"), res.segments[1]
     assert res.used.all() and d.max() < 0.003 and np.degrees(a).max() < 0.1, (d, np.degrees(a))
