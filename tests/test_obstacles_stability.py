@@ -48,3 +48,31 @@ def test_two_sessions_of_one_cell_give_the_same_boxes_within_millimetres():
     assert ag["match_median_m"] <= 0.0025, ag
     # a millimetre's slab over the faces (the fence's 3.9 x 1.2 m alone: 0.005 m3 of 0.35)
     assert ag["only_a_m3"] < 0.03 * ag["union_a_m3"] and ag["only_b_m3"] < 0.03 * ag["union_b_m3"]
+
+
+
+def _half_cylinder(rng, stray_deg: float, r: float = 0.29, n: int = 4000, k: int = 15):
+    """Points (n + k, 3) and normals of a pedestal's near half (-90..90 deg round its axis) with k
+    flying pixels off the arc near stray_deg (a grazing end: 0 to 3 cm beyond the surface)."""
+    th = np.radians(np.r_[rng.uniform(-90.0, 90.0, n), rng.uniform(stray_deg - 4, stray_deg + 4, k)])
+    radius = np.r_[np.full(n, r), r + rng.uniform(0.0, 0.03, k)]
+    nrm = np.c_[np.cos(th), np.sin(th), np.zeros(n + k)]
+    p = np.c_[radius[:, None] * nrm[:, :2], rng.uniform(0.0, 0.76, n + k)] + rng.normal(0.0, 0.001, (n + k, 3))
+    return p, nrm
+
+
+def test_a_round_piece_seen_from_one_side_keeps_its_yaw_when_strays_move_the_ends_of_its_arc():
+    from pipelines.obstacles.pieces import min_area_yaw, yaw_box
+
+    rng = np.random.default_rng(12)
+    # two sessions see the same half of a pedestal; a few flying pixels sit at one grazing end or the other
+    (pa, na), (pb, nb) = _half_cylinder(rng, 92.0), _half_cylinder(rng, -92.0)
+
+    def turn(a, b):
+        d = abs(np.degrees(a - b)) % 90
+        return min(d, 90 - d)
+
+    assert turn(min_area_yaw(pa[:, :2]), min_area_yaw(pb[:, :2])) > 3.0   # the hull's yaw follows the strays
+    ya, yb = yaw_box(pa, na, facing=True)[1], yaw_box(pb, nb, facing=True)[1]
+    assert turn(ya, yb) < 1.5
+    assert turn(ya, 0.0) < 2.0 and turn(yb, 0.0) < 2.0                    # along the arc's chord

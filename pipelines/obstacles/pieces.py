@@ -71,16 +71,34 @@ def normal_yaw(n_F: np.ndarray | None) -> tuple[float, float] | None:
     return float(np.angle(z) / 4), float(abs(z))
 
 
-def yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: float = 0.8):
+def facing_yaw(n_F: np.ndarray | None, min_strength: float = 0.5) -> tuple[float, float] | None:
+    """The mean direction of horizontal-facing normals (n, 3) and its strength (0..1: the length of
+    the mean of exp(i yaw)), or None where they do not share one (a round piece seen all round)."""
+    if n_F is None or len(n_F) < 10:
+        return None
+    side = np.abs(n_F[:, 2]) < 0.5
+    if side.sum() < 10:
+        return None
+    z = np.exp(1j * np.arctan2(n_F[side, 1], n_F[side, 0])).mean()
+    return (float(np.angle(z)), float(abs(z))) if abs(z) >= min_strength else None
+
+
+def yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: float = 0.8, facing: bool = False):
     """Gravity-aligned box around points in the floor frame: (centre (3,), yaw, size (3,)).
 
     The yaw is that of the minimum-area rectangle, unless the faces' normals give a dominant direction
     that is strong (>= strong_normals) or whose rectangle is nearly as small: a box seen from one
     corner is an L, and the L's minimum-area rectangle is as likely to lie along its diagonal,
     sweeping the free space in front of it (a few stray points beside a face tip the balance too).
+    facing: without such a direction, the normals' mean direction may serve the same way (facing_yaw).
     """
     best = rect(p_F, min_area_yaw(p_F[:, :2]))
+    # a round piece seen from one side (a pedestal's near half) has no face direction, and its
+    # minimum-area yaw follows the ends of the seen arc, a few points that differ by degrees between
+    # two sessions of the cell (#20); the mean of its normals is an average over all of them
     ny = normal_yaw(n_F)
+    if ny is None and facing and (fy := facing_yaw(n_F)) is not None:
+        ny = (fy[0], 0.0)                # taken only where its rectangle is nearly as small
     if ny is not None:
         cand = rect(p_F, ny[0])
         if ny[1] >= strong_normals or np.prod(cand[2][:2]) <= 1.15 * np.prod(best[2][:2]):
@@ -275,7 +293,7 @@ def dense_core(q: np.ndarray, g: float, density: float, tol: float) -> np.ndarra
 def _trim(p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig):
     """Points and normals without the sparse fringe and the stray points beyond the trim quantiles;
     returns (p_F, n_F, (centre, yaw, size) of the box around what is left)."""
-    fit = yaw_box(p_F, n_F)
+    fit = yaw_box(p_F, n_F, facing=cfg.yaw_from_facing)
     # a top face keeps its rim: a disc's outermost chords are short, so a pedestal's top looks like a
     # sparse fringe to the trims below (veils hang along the rays, not facing up). Its top only:
     # floor points beside a box's base face up too.
@@ -286,7 +304,7 @@ def _trim(p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig):
         if 0 < (~inl).sum() <= cfg.fringe_max_share * len(p_F):
             p_F, top_face = p_F[inl], top_face[inl]
             n_F = None if n_F is None else n_F[inl]
-            fit = yaw_box(p_F, n_F)
+            fit = yaw_box(p_F, n_F, facing=cfg.yaw_from_facing)
     if cfg.trim_share > 0 and len(p_F) >= cfg.trim_min_points:
         # stray points (mixed-pixel veils at a vertical edge, a fringe) stretch a large box by many
         # centimetres: drop the few points beyond the trim_share quantiles (+ trim_tolerance) across
@@ -298,7 +316,7 @@ def _trim(p_F: np.ndarray, n_F: np.ndarray | None, cfg: ObstaclesConfig):
         if 0 < (~inl).sum() < len(p_F) and inl.sum() >= 3:
             p_F = p_F[inl]
             n_F = None if n_F is None else n_F[inl]
-            fit = yaw_box(p_F, n_F)
+            fit = yaw_box(p_F, n_F, facing=cfg.yaw_from_facing)
     return p_F, n_F, fit
 
 
