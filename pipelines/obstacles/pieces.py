@@ -71,6 +71,9 @@ def normal_yaw(n_F: np.ndarray | None) -> tuple[float, float] | None:
     return float(np.angle(z) / 4), float(abs(z))
 
 
+_FACING_NEAR = 1.25      # facing_yaw's rectangle may be this much larger than the minimum-area one
+
+
 def facing_yaw(n_F: np.ndarray | None, min_strength: float = 0.5) -> tuple[float, float] | None:
     """The mean direction of horizontal-facing normals (n, 3) and its strength (0..1: the length of
     the mean of exp(i yaw)), or None where they do not share one (a round piece seen all round)."""
@@ -96,12 +99,14 @@ def yaw_box(p_F: np.ndarray, n_F: np.ndarray | None = None, strong_normals: floa
     # a round piece seen from one side (a pedestal's near half) has no face direction, and its
     # minimum-area yaw follows the ends of the seen arc, a few points that differ by degrees between
     # two sessions of the cell (#20); the mean of its normals is an average over all of them
-    ny = normal_yaw(n_F)
+    ny, near = normal_yaw(n_F), 1.15
     if ny is None and facing and (fy := facing_yaw(n_F)) is not None:
-        ny = (fy[0], 0.0)                # taken only where its rectangle is nearly as small
+        # taken only where its rectangle is nearly as small; a half disc's minimum-area yaw has two
+        # near minima, the chord's and one about 40 deg off it, 15-20 % apart
+        ny, near = (fy[0], 0.0), _FACING_NEAR
     if ny is not None:
         cand = rect(p_F, ny[0])
-        if ny[1] >= strong_normals or np.prod(cand[2][:2]) <= 1.15 * np.prod(best[2][:2]):
+        if ny[1] >= strong_normals or np.prod(cand[2][:2]) <= near * np.prod(best[2][:2]):
             best = cand
     return best
 
