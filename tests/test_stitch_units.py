@@ -311,3 +311,34 @@ def test_frames_adding_view_keeps_each_view_once():
     for a, b in zip(kept, kept[1:]):
         assert new(a, b) >= 0.1                   # each kept frame adds view ...
         assert all(new(a, k) < 0.1 for k in range(a + 1, b) if valid[k])   # ... the dropped ones did not
+
+
+def _shifted_pairs(x_of: dict, pairs: dict):
+    """PairResults of frames placed at x_of {frame: px}: pairs {(i, j): (inliers, error px)}, each a
+    translation that maps i's pixels to j's, off by its error."""
+    from pipelines.stitching.homography import HomographyResult
+    from pipelines.stitching.run import PairResult
+    out = []
+    for (i, j), (n, err) in pairs.items():
+        H = np.eye(3)
+        H[0, 2] = x_of[i] - x_of[j] + err
+        out.append(PairResult(i, j, HomographyResult(H, np.ones(n, bool), n)))
+    return out
+
+
+def test_a_frame_dropped_before_the_culprit_of_its_misalignment_is_taken_back():
+    # frame 2 alone links {0, 1} to {3, 4, 5}; frame 6 disagrees with 2 by 10 px and with 0 by 8 px.
+    # 2 and 6 tie as worst and 2 goes first: the rule of dropping the worst frame of the moment cut the
+    # group {3, 4, 5} off (two panoramas, and 2 with 6 in a third); once 6 has gone, 2 agrees again
+    from pipelines.stitching.run import View, _panoramas_of
+    from scanmap.config import StitchConfig
+    rng = np.random.default_rng(0)
+    x_of = {k: 10.0 * k for k in range(6)} | {6: 15.0}
+    pairs = _shifted_pairs(x_of, {(0, 1): (100, 0), (1, 2): (100, 0), (0, 2): (50, 0), (2, 3): (100, 0),
+                                  (3, 4): (100, 0), (4, 5): (100, 0), (3, 5): (50, 0), (1, 6): (200, 0),
+                                  (2, 6): (30, 10.0), (0, 6): (30, 8.0)})
+    views = {k: View(k, None, rng.uniform(100, 200, (100, 100)).astype(np.float32), np.ones((100, 100), bool), None)
+             for k in x_of}
+    panos, left = _panoramas_of([2, 6, 0, 1, 3, 4, 5], pairs, views, StitchConfig(max_misalignment_px=4.0))
+    assert [sorted(p.members) for p in panos] == [[0, 1, 2, 3, 4, 5]]
+    assert set(left) == {6} and "misaligned" in left[6]

@@ -215,7 +215,7 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
     while todo or (spare and not second):
         if not todo:
             todo, spare, second = [spare], [], True
-            for k in todo[0]:
+            for k in todo[0] if len(todo[0]) > 1 else []:    # one frame alone keeps why it was dropped
                 left.pop(k, None)
         cur = todo.pop(0)
         cs = set(cur)
@@ -230,14 +230,7 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
             left.setdefault(comp[0], "no accepted homography to any other frame of its group")
             continue
         cc = set(comp)
-        ref = tree_reference(comp, tree, edges)
-        H_ref = chain_homographies(ref, [e for e in tree if e[0] in cc], H_all)
-        res = alignment_residuals(H_ref, {e: H for e, H in H_all.items() if e[0] in cc and e[1] in cc}, w, h)
-        per = {k: [] for k in comp}
-        for (a, b), r in res.items():
-            per[a].append(r)
-            per[b].append(r)
-        score = {k: (float(np.max(v)) if v else 0.0) for k, v in per.items()}
+        ref, H_ref, score = _chain_and_score(comp, E_all, H_all, w, h)
         worst = max(comp, key=lambda k: score[k])
         if score[worst] > cfg.max_misalignment_px:
             left[worst] = f"misaligned by {score[worst]:.1f} px with its neighbours in the panorama"
@@ -245,6 +238,8 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
                 spare.append(worst)
             todo.insert(0, [k for k in comp if k != worst])
             continue
+        if _take_back(comp, todo, spare, left, out, nodes, E_all, H_all, w, h, cfg.max_misalignment_px):
+            ref, H_ref, _ = _chain_and_score(comp, E_all, H_all, w, h)
         images, gains = _display_images(comp, H_all, views, cfg, ratios)
         pano = render_panorama(images, {k: views[k].mask for k in comp}, H_ref, ref,
                                max_canvas_factor=cfg.max_canvas_factor, sharpness=cfg.blend_sharpness)
@@ -255,6 +250,74 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
             out.append(pano)
     return out, left
 
+
+def _chain_and_score(comp: list[int], E_all: dict, H_all: dict, w: int, h: int) -> tuple:
+    """(reference, {frame: H to the reference}, {frame: its worst pair's misalignment px}) of the
+    frames comp (connected by the accepted pairs E_all {(a, b): inliers}, H_all {(a, b): (3, 3)})
+    through their maximum spanning tree."""
+    cc = set(comp)
+    edges = {e: v for e, v in E_all.items() if e[0] in cc and e[1] in cc}
+    tree = maximum_spanning_forest(comp, edges)
+    ref = tree_reference(comp, tree, edges)
+    H_ref = chain_homographies(ref, tree, H_all)
+    res = alignment_residuals(H_ref, {e: H for e, H in H_all.items() if e[0] in cc and e[1] in cc}, w, h)
+    score = {k: 0.0 for k in comp}
+    for (a, b), r in res.items():
+        score[a], score[b] = max(score[a], r), max(score[b], r)
+    return ref, H_ref, score
+
+
+def _take_back(comp: list[int], todo: list[list[int]], spare: list[int], left: dict, out: list[Panorama],
+               nodes: list[int], E_all: dict, H_all: dict, w: int, h: int, max_px: float) -> bool:
+    """Grow comp (frames that agree, about to be rendered) in place by the frames _regrow takes back
+    from the misalignment loop's state (todo, spare, left: updated in place), whether any was."""
+    cc = set(comp)
+    placed = {k for p in out for k in p.members}
+    pending = {k for t in todo for k in t}
+    # a frame alone, or a frame of a pending part of >= 3; a part of two is consistent by itself (one
+    # pair) and goes whole, so taking one frame never leaves the other in no panorama
+    units = [[k] for k in nodes if k not in cc and k not in placed and k not in pending]
+    units += [[k] for t in todo if len(t) > 2 for k in t] + [t for t in todo if len(t) == 2]
+    grown = _regrow(comp, units, E_all, H_all, w, h, max_px)
+    back = set(grown) - cc
+    if not back:
+        return False
+    comp[:] = grown
+    spare[:] = [k for k in spare if k not in back]
+    for k in back:
+        left.pop(k, None)
+    rest = [[k for k in t if k not in back] for t in todo]
+    for t in rest:
+        if len(t) == 1:       # its part's other frames joined the panorama; it did not fit
+            left[t[0]] = f"misaligned by more than {max_px:g} px with the panorama its pairs join"
+    todo[:] = [t for t in rest if len(t) > 1]
+    return True
+
+
+def _regrow(comp: list[int], units: list[list[int]], E_all: dict, H_all: dict, w: int, h: int,
+            max_px: float) -> list[int]:
+    """comp with those of units added back that keep it within max_px: comp is a
+    set of frames that agree; units are the parts the misalignment loop has not placed (a frame it
+    dropped, a part cut off when the frame linking it went), tried whole, one at a time, those with
+    most inliers to comp first. The loop drops the worst frame of the moment; once the culprit of a
+    disagreement has gone, a frame dropped before it, and the part only it linked, may fit again
+    (TUM: a group cut off the merged panorama by the drop of the frame that linked it). A unit is
+    taken whole or not at all."""
+    comp, units = list(comp), [list(u) for u in units]
+    while units:
+        cc = set(comp)
+        link = [sum(v for e, v in E_all.items() if (e[0] in cc) != (e[1] in cc) and (e[0] in u or e[1] in u))
+                for u in units]
+        for n in sorted(range(len(units)), key=lambda n: (-link[n], units[n])):
+            if link[n] <= 0:
+                return comp
+            _, _, score = _chain_and_score(comp + units[n], E_all, H_all, w, h)
+            if max(score.values()) <= max_px:
+                comp += units.pop(n)
+                break
+        else:
+            return comp
+    return comp
 
 def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: StitchConfig,
                     known: dict | None = None) -> tuple[dict, dict]:
