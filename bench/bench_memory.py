@@ -45,7 +45,8 @@ def _sampler(log, state: dict, every: float) -> None:
         m = libc.mallinfo2()
         s = state.get("session")
         cache = s.frame_cache.bytes if s is not None and s.frame_cache is not None else 0
-        log.write(json.dumps({"t": round(time.time() - t0, 1), "stage": state["stage"], **_status_gib(),
+        log.write(json.dumps({"t": round(time.time() - t0, 1), "stage": state["stage"],
+                              "stitch": state["stitch"], **_status_gib(),
                               "heap_used": round(m.uordblks / 2 ** 30, 3), "heap_free": round(m.fordblks / 2 ** 30, 3),
                               "mmapped": round(m.hblkhd / 2 ** 30, 3), "frame_cache": round(cache / 2 ** 30, 3),
                               "threads": threading.active_count()}) + "\n")
@@ -59,12 +60,14 @@ def main() -> None:
     ap.add_argument("out")
     ap.add_argument("log")
     ap.add_argument("--every", type=float, default=5.0, help="seconds between samples")
+    ap.add_argument("--workers", type=int, default=0, help="reconstruct.workers (1: stitching after the other stages)")
     a = ap.parse_args()
     import pipelines.reconstruct as rec
+    import pipelines.stitching.run as stitch_run
     from scanmap.config import Config
     from scanmap.session import open_session
 
-    state = {"stage": "start", "session": None}
+    state = {"stage": "start", "session": None, "stitch": ""}
     select = rec.select_frames
 
     def selected(session, cfg):         # the reconstruction's own view holds the frame cache
@@ -72,10 +75,22 @@ def main() -> None:
         return state["session"]
 
     rec.select_frames = selected
+    merge = stitch_run._merge_groups
+
+    def merging(*args, **kw):           # the stitching thread's merged-panorama phase, in the log
+        state["stitch"] = "merging"
+        try:
+            return merge(*args, **kw)
+        finally:
+            state["stitch"] = "merged"
+
+    stitch_run._merge_groups = merging
     log = open(a.log, "w")
     threading.Thread(target=_sampler, args=(log, state, a.every), daemon=True).start()
     t = time.time()
-    res = rec.reconstruct(open_session(a.session), Config(), a.out, lambda stage, i, n: state.update(stage=stage))
+    cfg = Config()
+    cfg.reconstruct.workers = a.workers
+    res = rec.reconstruct(open_session(a.session), cfg, a.out, lambda stage, i, n: state.update(stage=stage))
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(json.dumps({"wall_s": time.time() - t, "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_gib": ru.ru_maxrss / 2 ** 20,
                       "timings_s": res.report["timings_s"]}))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -205,14 +206,15 @@ def cloud_stage(session, cfg: CloudConfig, reg_cfg: RegistrationConfig, prog: Pr
     return out
 
 
-def stitching_stage(session, cfg, out: Path, prog: Progress) -> dict:
+def stitching_stage(session, cfg, out: Path, prog: Progress, merge_after=None) -> dict:
     """Panoramas of the amplitude images and an image-based witness of the tracker's relative motion
-    (pipelines.stitching); a session stitching cannot use gives a status, not an error."""
+    (pipelines.stitching); a session stitching cannot use gives a status, not an error. merge_after:
+    see pipelines.stitching.run.run_stitching."""
     from .stitching.run import stitch_stage
 
     prog("stitching", 0, 1)
     try:
-        info = stitch_stage(session, cfg, out)
+        info = stitch_stage(session, cfg, out, merge_after=merge_after)
     except ScanmapError as exc:
         warn(f"{session.name}: stitching skipped: {exc}")
         info = {"status": f"failed: {exc}"}
@@ -335,11 +337,16 @@ def reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None
     """Run every stage on `session` (scanmap.session.Session) and write the results into `out`."""
     from scanmap.blas import one_blas_thread
 
-    with one_blas_thread():     # the stages' BLAS calls are small: a second thread only spins (scanmap.blas)
-        return _reconstruct(session, cfg, out, progress)
+    registered = threading.Event()      # set after registration, or on any way out (no thread left waiting)
+    try:
+        with one_blas_thread():     # the stages' BLAS calls are small: a second thread only spins (scanmap.blas)
+            return _reconstruct(session, cfg, out, progress, registered)
+    finally:
+        registered.set()
 
 
-def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None) -> ReconstructionResult:
+def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | None,
+                 registered: threading.Event) -> ReconstructionResult:
     from .poses import prior_poses
     from .reference import apply_reference, grid_frame, smooth_priors
     from .registration import register
@@ -359,8 +366,10 @@ def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | Non
         priors = prior_poses(view, cfg.poses)
     stitching = None
     if cfg.reconstruct.stitching:    # needs only the frames and the tracker: independent of the stages below
-        stitched = _started(lambda: _timed_call(timings, "stitching", stitching_stage, view, cfg.stitch, out, prog),
-                            cfg.reconstruct.workers)
+        # its merged panoramas wait for registration: their images (0.6 GiB at 400 frames of 640 x 480)
+        # on top of the clouds' and registration's peak took it 2.9 -> 3.4 GiB
+        stitched = _started(lambda: _timed_call(timings, "stitching", stitching_stage, view, cfg.stitch, out, prog,
+                                                registered.wait), cfg.reconstruct.workers)
     with timed(timings, "clouds"):
         clouds = cloud_stage(view, cfg.clouds, cfg.registration, prog, cfg.reconstruct.cloud_cache_mb * 2 ** 20)
     trim_heap()     # the frames' temporaries: their pages back before registration builds its own
@@ -372,6 +381,7 @@ def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | Non
         reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
     trim_heap()         # ... and give their pages back (scanmap.memory)
+    registered.set()
     with timed(timings, "fusion"):
         fusion = fusion_stage(view, reg.T_world_camera, reg.used, cfg.fusion, cfg.clouds, prog, clouds.camera_clouds,
                               grid_frame(view, cfg.reference))    # voxels fixed to a reference tracker

@@ -51,7 +51,7 @@ def test_every_stage_sees_the_frame_subset(sim, tmp_path, monkeypatch):
 
     seen = {}
 
-    def fake_stitch(session, cfg, out):
+    def fake_stitch(session, cfg, out, merge_after=None):
         seen["stitching"] = [f.index for f in session.frames]
         return {"status": "recorded by the test"}
 

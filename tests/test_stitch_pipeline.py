@@ -113,3 +113,16 @@ def test_corrupt_and_missing_amplitude(jump_session, tmp_path, caplog):
     fixed = [rows[0]] + [",".join(c if n != k else "" for n, c in enumerate(r.split(","))) for r in rows[1:]]
     (s2 / "frames.csv").write_text("\n".join(fixed) + "\n")
     assert main(["stitch", str(s2), "-o", str(tmp_path / "o2")]) == 2
+
+
+def test_groups_merge_only_once_the_host_lets_them(jump_session, monkeypatch):
+    """merge_after is waited for before the merged panoramas, whose images of all their frames a
+    reconstruction holds back until registration is done (the memory peak of a long session)."""
+    import pipelines.stitching.run as run
+    from scanmap.session import open_session
+    order = []
+    merge = run._merge_groups
+    monkeypatch.setattr(run, "_merge_groups", lambda *a, **k: order.append("merge") or merge(*a, **k))
+    res = run.run_stitching(open_session(jump_session), StitchConfig(pair_neighbours=0, max_group_size=3),
+                            merge_after=lambda: order.append("allowed"))
+    assert order == ["allowed", "merge"] and res.merged

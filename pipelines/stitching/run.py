@@ -413,8 +413,11 @@ def pairs_to_match(nodes: list[int], T_prior: dict, depth_of: dict, K, w: int, h
     return [(nodes[a], nodes[b]) for a, b in sorted(chosen)]
 
 
-def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
+def run_stitching(session, cfg: StitchConfig | None = None, merge_after=None) -> StitchResult:
     """Stitch a session's amplitude images. Frames come only through session.load_frame/iter_frames.
+    merge_after: called (and waited for) before the groups are merged, whose panorama holds the images
+    of all its frames at once (0.6 GiB for 400 frames of 640 x 480): a host running stitching beside
+    stages of high memory holds it back until they are done.
 
     Raises SessionError when the session has no amplitude images at all.
     """
@@ -489,6 +492,8 @@ def run_stitching(session, cfg: StitchConfig | None = None) -> StitchResult:
             # images are not all held at once (3.3 MB a frame at 640 x 480)
             return _prepare(session, sorted(pos_of[k] for k in frames), und, cfg, images_only, features)
 
+        if merge_after is not None:
+            merge_after()
         res.merged = _merge_groups(res, views_of, T_prior, med_depth, pos_of, cfg, K, w, h, depth_kind, ratios)
     return res
 
@@ -773,9 +778,10 @@ def _number_or_none(v) -> float | None:
     return float(v)
 
 
-def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path) -> dict:
+def stitch_stage(session, cfg: StitchConfig | None, out_dir: str | Path, merge_after=None) -> dict:
     """The stage as `scanmap reconstruct` embeds it: run, write OUT/panoramas + OUT/stitching.json,
-    and return :func:`report_items` (panorama paths and per-pair consistency figures)."""
-    write_outputs(run_stitching(session, cfg), out_dir)
+    and return :func:`report_items` (panorama paths and per-pair consistency figures). merge_after:
+    see :func:`run_stitching`."""
+    write_outputs(run_stitching(session, cfg, merge_after), out_dir)
     trim_heap()     # a merged panorama's frames were freed: their pages back to the system
     return report_items(out_dir)
