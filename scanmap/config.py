@@ -473,8 +473,8 @@ class ObstaclesConfig:
     floor_bump_window: Pos = 0.18       # ... the background: a median over this square (wider than twice a cable)
     footprint_facing_share: Share = 0.15  # an empty region of a footprint cover (footprint.py) is not behind the surface next to it where this share of that surface's points face it (a thin panel's inner face, seen from inside)
     oriented_faces: bool = True         # a piece's oriented box may take the frame of its faces' normals (orient.py: a tipped crate), where that is smaller than on its points' principal axes
-    yaw_from_facing: bool = False       # a round piece seen from one side takes the yaw of its normals' mean direction where its footprint is at most 25 % larger than the minimum-area one (the hull's yaw follows a few strays at the arc's ends: #20's pairs 91.2 -> 93.0 and 86.4 -> 88.5 % within 3 mm; costs a little excess, so off)
     oriented_faces_gain: float = 0.85   # ... where it holds less than this share of the gravity-aligned box's volume (oriented_gain: on the principal axes)
+    yaw_from_facing: bool = False       # a round piece seen from one side takes the yaw of its normals' mean direction where its footprint is at most 25 % larger than the minimum-area one (the hull's yaw follows a few strays at the arc's ends: #20's pairs 91.2 -> 93.0 and 86.4 -> 88.5 % within 3 mm; costs a little excess, so off)
     wall_min_fill: Share = 0.3          # a wall's points fill at least this share of its face's 10 cm cells (a pipe on two posts is a plane, not a wall; 0 = off)
     wall_min_facing: Share = 0.5        # ... and at least this share of its points' normals lie within 60 deg of its normal (a surface: a shelf's front plane is edges, board tops and post sides; 0 = off)
 
