@@ -229,7 +229,6 @@ def _panoramas_of(nodes: list[int], pairs: list[PairResult], views: dict[int, Vi
         if len(comp) < 2:
             left.setdefault(comp[0], "no accepted homography to any other frame of its group")
             continue
-        cc = set(comp)
         ref, H_ref, score = _chain_and_score(comp, E_all, H_all, w, h)
         worst = max(comp, key=lambda k: score[k])
         if score[worst] > cfg.max_misalignment_px:
@@ -318,6 +317,7 @@ def _regrow(comp: list[int], units: list[list[int]], E_all: dict, H_all: dict, w
         else:
             return comp
     return comp
+
 
 def _display_images(comp: list[int], H_all: dict, views: dict[int, View], cfg: StitchConfig,
                     known: dict | None = None) -> tuple[dict, dict]:
