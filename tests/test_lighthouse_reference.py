@@ -203,3 +203,72 @@ def test_reference_leaves_the_light_after_the_imu_clips(name, dev, kind):
     ok = np.isfinite(rms)
     inside, outside = np.median(rms[win & ok]), np.median(rms[~win & ok])
     assert (win & ok).sum() > 50 and inside > 5 * outside and outside < 0.003, (inside, outside)
+
+
+@pytest.mark.parametrize("dev", ["HMD", "T20"])
+def test_lh1_reference_offset_is_libsurvives_accelerometer_residual(dev):
+    """lh1 (both devices lie still): libsurvive's POSE sits ~4 mm from the light's pose. The offset points along what
+    libsurvive's own calibrated accelerometer (its `I` lines, g) leaves after gravity in the light's orientation
+    (0.19 m/s^2), with a gain of ~0.02 s^2 (HMD 22, T20 20 mm per m/s^2; lh2's T20 19): its filter (use-imu) takes
+    the residual as an acceleration. Without the part along it, the reference sits < 1 mm from the light (0.68,
+    0.74 mm): the miss is the reference's, not the light's."""
+    rec = _rec("lh1_test_cal.rec.gz")
+    stations, _ = stations_for_recording(rec, load_basestations(str(DATA / "lh1_test_cal.rec.gz") + ".json"))
+    d = rec.devices[dev]
+    t_ref, T_ref = d.poses("POSE")
+    _, sol = solve_recording_device(rec, dev, stations)
+    v = np.flatnonzero(sol.valid)
+    v = v[(sol.t[v] > t_ref[0] + 1.0) & (sol.t[v] < t_ref[-1])]
+    tab = d.table("I")
+    t_imu = device_to_host_time(tab["timecode"], tab["t"])
+    R_head_imu = (invert(pose_frame(d.config, "head")) @ pose_frame(d.config, "imu"))[:3, :3]
+    a_head = np.stack([tab["ax"], tab["ay"], tab["az"]], 1) @ R_head_imu.T
+    a_i = np.stack([np.interp(sol.t[v], t_imu, a_head[:, k]) for k in range(3)], 1)
+    T = sol.T_world_obj[v]
+    a_res = np.median((np.einsum("nij,nj->ni", T[:, :3, :3], a_i) - [0, 0, 1]) * G, axis=0)
+    off = np.median(interpolate_poses(t_ref, T_ref, sol.t[v])[:, :3, 3] - T[:, :3, 3], axis=0)
+    assert 3e-3 < np.linalg.norm(off) < 5.5e-3
+    assert 0.1 < np.linalg.norm(a_res) < 0.3
+    assert off @ a_res / np.linalg.norm(off) / np.linalg.norm(a_res) > 0.95
+    gain = off @ a_res / (a_res @ a_res)
+    assert 0.015 < gain < 0.028
+    assert np.linalg.norm(off - gain * a_res) < 1.2e-3
+
+
+def test_kn1s_slow_offset_is_where_its_reference_misfits_the_sweeps():
+    """haagh KN1 outside the half-seconds after an IMU clip and slower than 0.1 m/s (neither the clipping nor the
+    timing): the light-only poses sit 4.3 mm (median) from the EXTERNAL_POSE reference, against 1.0-1.5 mm for KN0
+    and T20. Cycle by cycle the offset follows how much worse the sweeps fit the reference than our pose (correlation
+    0.89): where the reference fits them as well (excess < 0.1 mrad) the two agree to ~1 mm, where it misfits them
+    by > 1 mrad they are ~9 mm apart (2.7 mm below 0.3 mrad). The reference leaves the light there; our poses follow it."""
+    from devices.lighthouse.model import object_from_config
+    from devices.lighthouse.offline import _rec_acc, _rec_imu
+    from devices.lighthouse.replay import after_clipping, measurements_from_recording, reference_residuals
+    from devices.lighthouse.solver import solve_measurements
+    rec = _rec("haagh-tracking.rec.gz")
+    stations, _ = stations_for_recording(rec, load_basestations(str(DATA / "haagh-tracking.rec.gz") + ".json"))
+    d = rec.devices["KN1"]
+    obj = object_from_config("KN1", d.config)
+    meas = measurements_from_recording(rec, "KN1", stations)
+    sol = solve_measurements(obj, stations, *meas)
+    t_ref, T_ref = d.poses("EXTERNAL_POSE")
+    t_ref = reference_device_times(d, t_ref)
+    _, rms_ref = reference_residuals(obj, stations, meas, t_ref, T_ref, 0.02)
+    _, rms_ours = reference_residuals(obj, stations, meas, sol.t, sol.T_world_obj, 0.02)
+    assert len(rms_ref) == len(sol.t)                   # (the same cycles)
+    v = np.flatnonzero(sol.valid)
+    v = v[(sol.t[v] > t_ref[0] + 1) & (sol.t[v] < t_ref[-1])]
+    t, T = sol.t[v], sol.T_world_obj[v]
+    t_imu, _, gyro_clip = _rec_imu(d, "head")
+    _, _, acc_clip = _rec_acc(d, "head")
+    speed = np.linalg.norm(np.gradient(T[:, :3, 3], t, axis=0), axis=1)
+    excess = rms_ref[v] - rms_ours[v]
+    slow = ~after_clipping(t_imu, gyro_clip | acc_clip, t) & (speed < 0.1) & np.isfinite(excess)
+    err = np.linalg.norm(interpolate_poses(t_ref, T_ref, t)[:, :3, 3] - T[:, :3, 3], axis=1)
+    assert slow.sum() > 150
+    assert 3e-3 < np.median(err[slow]) < 6e-3
+    assert np.corrcoef(err[slow], excess[slow])[0, 1] > 0.7
+    fits, misfits = slow & (excess < 0.3e-3), slow & (excess > 1e-3)
+    assert fits.sum() > 30 and misfits.sum() > 30
+    assert np.median(err[fits]) < 3.5e-3 and np.median(err[misfits]) > 6e-3                # 2.7 and 9.4 mm
+    assert np.median(err[misfits]) > 2.5 * np.median(err[fits])
