@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .basestation import BaseStation
-from .solver import PoseSolution
+from .solver import STATUS_NAMES, PoseSolution
 
 
 @dataclass
@@ -107,26 +107,68 @@ def _names(stations: list[BaseStation], idx) -> list[str]:
 
 def figure_of_merit(device: str, sol: PoseSolution, stations: list[BaseStation], span: tuple[float, float],
                     stations_seen: list[int], cfg: MeritConfig | None = None) -> FigureOfMerit:
-    cfg = cfg or MeritConfig()
     v = sol.valid
-    dur = float(span[1] - span[0])
-    share = covered_share(sol.t[v], span, cfg.cover_s)
-    rms = sol.rms_rad[v] * 1e3
     used = []
     if sol.station_rms is not None and v.any():
         used = [k for k in range(sol.station_rms.shape[1]) if np.isfinite(sol.station_rms[v, k]).any()]
-    jumps = find_jumps(sol.t[v], sol.T_world_obj[v][:, :3, 3], cfg)
+    no_pose = {k: n for k, n in sol.status_counts().items() if k != "valid"}
+    return _figure(device, len(sol), sol.t[v], sol.rms_rad[v], sol.T_world_obj[v][:, :3, 3], used, no_pose,
+                   sol.station_events, stations, span, stations_seen, cfg)
+
+
+def _figure(device: str, n: int, t_valid: np.ndarray, rms_valid: np.ndarray, p_valid: np.ndarray, used: list[int],
+            no_pose: dict, events: list, stations: list[BaseStation], span: tuple[float, float],
+            stations_seen: list[int], cfg: MeritConfig | None) -> FigureOfMerit:
+    """The figure of `n` cycles from their valid ones' times (k,), residuals (k,) rad and positions (k,3) m."""
+    cfg = cfg or MeritConfig()
+    dur = float(span[1] - span[0])
+    share = covered_share(t_valid, span, cfg.cover_s)
+    rms = np.asarray(rms_valid, float) * 1e3
+    jumps = find_jumps(np.asarray(t_valid, float), np.asarray(p_valid, float), cfg)
     ev = [f"{kind} base station ch{stations[k].channel} at {t - span[0]:.2f} s "
           + (f"(its angles fit the new pose to {off * 1e3:.2f} mrad)" if kind == "relocalised" else
-             f"(off the others by {off * 1e3:.1f} mrad)") for t, k, kind, off in sol.station_events]
-    no_pose = {k: n for k, n in sol.status_counts().items() if k != "valid"}
-    fm = FigureOfMerit(device, dur, len(sol), int(v.sum()), share,
+             f"(off the others by {off * 1e3:.1f} mrad)") for t, k, kind, off in events]
+    fm = FigureOfMerit(device, dur, n, len(t_valid), share,
                        float(np.median(rms)) if len(rms) else float("nan"),
                        float(np.percentile(rms, 95)) if len(rms) else float("nan"),
-                       float(v.sum() / (share * dur)) if share * dur > 0 else 0.0,
-                       _names(stations, stations_seen), _names(stations, used), jumps, no_pose, ev)
+                       float(len(t_valid) / (share * dur)) if share * dur > 0 else 0.0,
+                       _names(stations, stations_seen), _names(stations, sorted(used)), jumps, no_pose, ev)
     _verdict(fm, cfg)
     return fm
+
+
+class MeritParts:
+    """What a device's figure of merit needs of its poses, gathered segment by segment (`add`), so that a long
+    recording streamed out (offline.solve_file's `sink`) need not hold its poses: per cycle 26 bytes (time,
+    residual, status; the valid ones' positions in float32, micrometres at a few metres), not the ~500 of a
+    solved cycle."""
+
+    def __init__(self):
+        self.t, self.rms, self.p, self.status, self.used = [], [], [], [], set()
+        self.n, self.counts, self.events, self.span = 0, {}, [], (np.inf, -np.inf)
+
+    def add(self, sol: PoseSolution, keep: np.ndarray, span: tuple[float, float]) -> None:
+        """The cycles of `sol` where `keep` (n,) bool, of a segment covering `span` of the device's time."""
+        s = sol.select(keep)
+        v = s.valid
+        self.n += len(s)
+        self.t.append(s.t[v])
+        self.rms.append(s.rms_rad[v].astype(np.float32))
+        self.p.append(s.T_world_obj[v][:, :3, 3].astype(np.float32))
+        for k, c in s.status_counts().items():
+            self.counts[k] = self.counts.get(k, 0) + c
+        if s.station_rms is not None and v.any():
+            self.used.update(int(k) for k in np.flatnonzero(np.isfinite(s.station_rms[v]).any(axis=0)))
+        self.events = list(sol.station_events)     # (cumulative: the solver's whole list so far)
+        self.span = (min(self.span[0], span[0]), max(self.span[1], span[1]))
+
+    def figure(self, device: str, stations: list[BaseStation], stations_seen: list[int],
+               cfg: MeritConfig | None = None) -> FigureOfMerit:
+        cat = lambda a, shape: np.concatenate(a) if a else np.zeros(shape)
+        no_pose = {k: self.counts[k] for k in STATUS_NAMES.values() if k in self.counts and k != "valid"}
+        span = self.span if np.isfinite(self.span[0]) else (0.0, 0.0)
+        return _figure(device, self.n, cat(self.t, 0), cat(self.rms, 0), cat(self.p, (0, 3)), sorted(self.used),
+                       no_pose, self.events, stations, span, stations_seen, cfg)
 
 
 def _verdict(fm: FigureOfMerit, cfg: MeritConfig) -> None:

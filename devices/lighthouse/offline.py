@@ -156,20 +156,22 @@ def _pose_imu(cfg: dict, frame: str) -> np.ndarray:
     return invert(pose_frame(cfg, frame)) @ pose_frame(cfg, "imu")
 
 
-def _stream_imu(st, frame: str):
-    from .imu import device_to_host_time, gyro_in_pose_frame, gyro_saturated
-    a = st.imu_array()
+def _stream_imu(st, frame: str, a: np.ndarray | None = None, clocks: dict | None = None):
+    """As `_rec_imu`, for a decoded USB stream, or of its IMU rows `a` (n,8) (st.imu_array()) taken out of it part
+    by part, their device clock carried across the parts in `clocks`."""
+    from .imu import gyro_in_pose_frame, gyro_saturated, host_time
+    a = st.imu_array() if a is None else a
     if len(a) < 2 or st.config is None:
         return None
     mode = st.imu_scale_modes[0] if st.imu_scale_modes else None
-    return (device_to_host_time(a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame, mode),
+    return (host_time(clocks, "imu", a[:, 1], a[:, 0]), gyro_in_pose_frame(st.config, a[:, 5:8], frame, mode),
             gyro_saturated(a[:, 5:8]))
 
 
-def _stream_acc(st, frame: str):
+def _stream_acc(st, frame: str, a: np.ndarray | None = None):
     """As `_rec_acc`, for a decoded USB stream (the acc range mode of feature report 0x01 if seen)."""
     from .imu import acc_in_imu_frame, gyro_saturated
-    a = st.imu_array()
+    a = st.imu_array() if a is None else a
     if len(a) < 2 or st.config is None:
         return None
     mode = st.imu_scale_modes[1] if st.imu_scale_modes else None
@@ -177,11 +179,18 @@ def _stream_acc(st, frame: str):
 
 
 def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) -> None:
-    """Append `ds` with its IMU stream `imu` ((t, gyro, saturated) or None); with `smooth`, its poses
+    """Append `ds` fused with its IMU (`_fuse_device`)."""
+    _fuse_device(res, ds, imu, smooth, acc)
+    res.devices.append(ds)
+
+
+def _fuse_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None, label: str = "") -> None:
+    """`ds` with its IMU stream `imu` ((t, gyro, saturated) or None); with `smooth`, its poses
     fused with the gyro (smooth.smooth_poses; its CPU time counts as solving), and the gyro corrected
     by the range factor and residual bias the fusion found (so IMU-rate poses use them too); then,
     with the accelerometer `acc` ((specific force, T_pose_imu, saturated) sample for sample, or None),
-    their positions (accel.fuse_positions)."""
+    their positions (accel.fuse_positions). A refusal is warned as `label` (default the device's name)."""
+    label = label or ds.name
     if imu is not None:
         ds.imu, ds.imu_saturated = (imu[0], imu[1]), imu[2]
     if smooth and imu is not None and ds.sol.valid.any():
@@ -191,16 +200,15 @@ def _add_device(res: SourceSolve, ds: DeviceSolve, imu, smooth: bool, acc=None) 
         if ds.smoothed.used.any():
             ds.imu = (imu[0], ds.smoothed.corrected_gyro(imu[0], imu[1]))
         if ds.smoothed.refused:
-            res.warnings.append(f"{ds.name}: {ds.smoothed.refused}")
+            res.warnings.append(f"{label}: {ds.smoothed.refused}")
         elif acc is not None and len(acc[0]) == len(imu[0]):
             ds.acc = acc
             ds.accel = fuse_positions(ds.sol, ds.imu[0], ds.imu[1], acc[0], acc[1], bad=imu[2] | acc[2])
             ds.sol.T_world_obj = ds.accel.T_world_obj
             if ds.accel.refused:
-                res.warnings.append(f"{ds.name}: {ds.accel.refused}")
+                res.warnings.append(f"{label}: {ds.accel.refused}")
         ds.sol.solve_s += time.perf_counter() - w0
         ds.sol.solve_cpu_s += time.thread_time() - c0
-    res.devices.append(ds)
 
 
 def _span(*ts) -> tuple[float, float]:
@@ -226,6 +234,8 @@ def _wanted(name: str, serial: str, devices) -> bool:
 
 
 PART_BYTES = 32 << 20       # a long recording is read in parts of this much text (~50 s of a 3-device LH2 one)
+PART_S = 30.0               # a capture streamed out (`solve_file`'s sink) is decoded in parts of this much time
+KEEP_SYNCS = 256            # ... its devices' last syncs kept from part to part (the next sweeps' anchors)
 
 
 @dataclass
@@ -248,24 +258,43 @@ class _RecRun:
     n_raw: int = 0                               # measurements read (before the solver's filter)
     t_first: float = np.inf
     t_last: float = -np.inf
+    seg_start: float | None = None               # streamed (`_stream_run`): where the next segment's core starts
+    segments: int = 0                            # ... and how many were handed on
+    stations: list | None = None                 # a capture's device: its own stations (else the recording's)
 
     def add(self, rec, d, stations: list[BaseStation], frame: str) -> None:
         from .replay import measurements_from_recording
         meas = measurements_from_recording(rec, self.name, stations, self.clocks)
         self.channels.update(int(c) for c in np.unique(d.table("B")["channel"]))
-        imu, ref = _rec_imu(d, frame, self.clocks), _reference(d, self.clocks)
+        imu = _rec_imu(d, frame, self.clocks)
+        self._add(meas, imu, None if imu is None else _rec_acc(d, frame), _reference(d, self.clocks),
+                  d.table("i")["t"] if d.count("i") else None)
+
+    def add_stream(self, st, frame: str) -> None:
+        """The sweeps and IMU samples a decoded USB stream `st` got since the last call, taken out of it (the
+        syncs of the last `KEEP_SYNCS` stay to anchor the next sweeps; its other lists are emptied)."""
+        from .replay import measurements_from_stream
+        meas = measurements_from_stream(st, self.stations, self.obj)
+        self.channels.update(int(c) for c in np.asarray(st.lh2_sweep, float).reshape(-1, 5)[:, 1])
+        a = st.imu_array()
+        st.lh2_sweep, st.lh2_sync, st.imu, st.light_lh1, st.rf_packets = [], st.lh2_sync[-KEEP_SYNCS:], [], [], []
+        imu = _stream_imu(st, frame, a, self.clocks)
+        self._add(meas, imu, None if imu is None else _stream_acc(st, frame, a), None,
+                  None if imu is None else imu[0])
+
+    def _add(self, meas, imu, acc, ref, t_imu) -> None:
         self.pending.append(meas)
         self.n_raw += len(meas[0])
         self.lh_seen.update(int(k) for k in np.unique(meas[1]))
         if imu is not None:
             self.imu.append(imu)
-            self.acc.append(_rec_acc(d, frame))
+            self.acc.append(acc)
         if ref is not None:
             from scipy.spatial.transform import Rotation
             kind, t, T = ref
             self.ref.append((kind, t, np.hstack([T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat()])))
-        if len(meas[0]) or d.count("i"):
-            a, b = _span(meas[0], d.table("i")["t"])
+        if len(meas[0]) or t_imu is not None:
+            a, b = _span(meas[0], t_imu)
             self.t_first, self.t_last = min(self.t_first, a), max(self.t_last, b)
 
     def take(self, stations: list[BaseStation], cfg: SolverConfig, final: bool):
@@ -296,9 +325,10 @@ class _RecRun:
 
 
 def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve,
-               smooth: bool = True, part_bytes: int = PART_BYTES):
+               smooth: bool = True, part_bytes: int = PART_BYTES, sink=None, segment: tuple | None = None):
     """Read and solve a recording part by part (`rec.iter_rec_parts`): memory holds one part's tables and
-    the devices' results, however long the recording; a recording of one part is solved as a whole."""
+    the devices' results, however long the recording; a recording of one part is solved as a whole. With
+    `sink`, the results are handed on segment by segment (`_stream_run`) and not held."""
     from .gzio import LineCounter
     from .rec import iter_rec_parts
     from .replay import stations_for_recording
@@ -321,14 +351,19 @@ def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, pr
         rec = None
         if k:
             _solve_pending(runs, stations, cfg_for, progress, False, counter, path, w0)
+            for run in runs.values() if sink else ():
+                _stream_run(run, res, smooth, sink, False, segment)
     res.warnings[:0] = problems + ([f"{bad} malformed line(s) skipped"] if bad else [])
     res.duration_s = float(span[1] - span[0]) if np.isfinite(span[0]) else 0.0
     if stations is None:
         return
     _solve_pending(runs, stations, cfg_for, progress, True, counter, path, w0)
     for name, run in sorted(runs.items()):
-        if not run.sols:
+        if not run.sols and not run.segments:
             _has_angles(name, (np.zeros(0),), stations, sorted(run.channels), res)
+            continue
+        if sink:
+            _stream_run(run, res, smooth, sink, True, segment)
             continue
         ds, imu, acc = _run_solve(run), _cat_imu(run.imu), _cat_imu(run.acc, acc=True)
         run.sols, run.imu, run.acc, run.ref = [], [], [], []     # (the parts: freed before the fusion)
@@ -351,7 +386,8 @@ def _read_part(rec, stations: list[BaseStation], runs: dict, devices, frame: str
 def _solve_pending(runs: dict, stations, cfg_for, progress, final: bool, counter, path: Path, w0: float) -> None:
     """Solve what the devices have pending (but each one's last cycle begun, unless `final`); the devices'
     cycles side by side as their warm starts share the LM batches."""
-    jobs = [(run, m) for run in runs.values() if (m := run.take(stations, cfg_for(stations), final)) is not None]
+    jobs = [(run, m) for run in runs.values()
+            if (m := run.take(run.stations or stations, cfg_for(run.stations or stations), final)) is not None]
     if not jobs:
         return
     prog = None
@@ -379,19 +415,92 @@ def _columns(parts: list, k: int) -> list:
 
 
 def _run_solve(run: _RecRun) -> DeviceSolve:
-    ref = None
-    if run.ref:
-        kind = run.ref[0][0]
-        t = consume_concat(_columns(run.ref, 1))
-        T = consume_concat(_columns(run.ref, 2))
-        if not np.all(t[1:] >= t[:-1]):
-            o = np.argsort(t, kind="stable")
-            t, T = t[o], T[o]
-        ref = (kind, t, T)
     span = (run.t_first, run.t_last) if np.isfinite(run.t_first) else (0.0, 0.0)
     sols, run.sols = run.sols, []
     return DeviceSolve(run.name, run.serial, run.obj, concat_solutions(sols, consume=True), span, sorted(run.lh_seen),
-                       ref)
+                       _cat_ref(run.ref))
+
+
+def _cat_ref(parts: list):
+    """The parts' reference poses (kind, t, pose7) as one, in time order, consuming the list; None without any."""
+    if not parts:
+        return None
+    kind = parts[0][0]
+    t = consume_concat(_columns(parts, 1))
+    T = consume_concat(_columns(parts, 2))
+    if not np.all(t[1:] >= t[:-1]):
+        o = np.argsort(t, kind="stable")
+        t, T = t[o], T[o]
+    return kind, t, T
+
+
+def segment_s() -> tuple[float, float]:
+    """(core, margin) s of a segment of a streamed recording (`solve_file`'s `sink`): a core with a margin on
+    either side is one window of the gyro fusion (smooth._windows), which has the same margins."""
+    from .smooth import SmoothConfig
+    sc = SmoothConfig()
+    return sc.window_s - sc.margin_s, sc.margin_s
+
+
+IMU_PAD_S = 0.5     # a segment's IMU stream reaches this far past its first and last cycle
+
+
+def _stream_run(run: _RecRun, res: SourceSolve, smooth: bool, sink, final: bool, segment: tuple | None = None) -> None:
+    """Hand `sink(DeviceSolve, core)` the device's poses segment by segment, each as soon as its core and the
+    margin after it are solved (all that is left when `final`), fused with the IMU (`_fuse_device`) over the
+    core and `margin` s of cycles either side; keep only the margin the next segment needs. Memory holds a
+    segment and a part, however long the recording. `core` (t0, t1): the segment's cycles that are its own
+    (t0 <= t < t1; the first segment's from -inf, the last one's to inf): the margins are its neighbours'.
+    `segment`: (core, margin) s, default `segment_s()`."""
+    if not run.sols:
+        return
+    core, margin = segment or segment_s()
+    sol = concat_solutions(run.sols, consume=True)
+    imu, acc, ref = _cat_imu(run.imu), _cat_imu(run.acc, acc=True), _cat_ref(run.ref)
+    run.sols = run.imu = run.acc = run.ref = None
+    if run.seg_start is None:
+        run.seg_start = float(sol.t[0]) if len(sol.t) else run.t_first
+    while True:
+        end = run.seg_start + core
+        last = final and not (len(sol.t) and sol.t[-1] >= end + margin)
+        if not last and not (len(sol.t) and sol.t[-1] >= end + margin):
+            break
+        lo, hi = run.seg_start - margin, np.inf if last else end + margin
+        a, b = -np.inf if not run.segments else run.seg_start, np.inf if last else end
+        seg = sol.select((sol.t >= lo) & (sol.t < hi))
+        sol.solve_s = sol.solve_cpu_s = 0.0          # (counted once: in the segment that had them)
+        m = None if imu is None else (imu[0] >= lo - IMU_PAD_S) & (imu[0] < hi + IMU_PAD_S)
+        ds = DeviceSolve(run.name, run.serial, run.obj, seg, (max(run.t_first, a), min(run.t_last, b)),
+                         sorted(run.lh_seen), _slice_ref(ref, lo, hi))
+        _fuse_device(res, ds, _mask_cols(imu, m, (0, 1, 2)), smooth, _mask_cols(acc, m, (0, 2)),
+                     f"{run.name} {max(run.t_first, a):.1f}-{min(run.t_last, b):.1f} s")
+        res.solve_s += ds.sol.solve_s
+        sink(ds, (a, b))
+        run.segments += 1
+        if last:
+            break
+        run.seg_start = end
+    lo = run.seg_start - margin
+    m = None if imu is None else imu[0] >= lo - IMU_PAD_S
+    run.sols = [] if final else [sol.select(sol.t >= lo)]
+    run.imu = [] if final or imu is None else [_mask_cols(imu, m, (0, 1, 2))]
+    run.acc = [] if final or acc is None else [_mask_cols(acc, m, (0, 2))]
+    run.ref = [] if final or ref is None else [_slice_ref(ref, lo, np.inf)]
+
+
+def _mask_cols(cols: tuple | None, m: np.ndarray | None, which: tuple[int, ...]) -> tuple | None:
+    """`cols` with the columns `which` taken where `m` (n,) bool (the others, e.g. a T_pose_imu, as they are)."""
+    if cols is None or m is None:
+        return cols
+    return tuple(c[m] if i in which else c for i, c in enumerate(cols))
+
+
+def _slice_ref(ref, lo: float, hi: float):
+    if ref is None:
+        return None
+    kind, t, p7 = ref
+    m = (t >= lo) & (t < hi)
+    return (kind, t[m], p7[m]) if m.sum() >= 2 else None
 
 
 def _cat_imu(parts: list, acc: bool = False):
@@ -408,7 +517,6 @@ def _cat_imu(parts: list, acc: bool = False):
 def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
                 smooth: bool = True):
     from .pcap import replay_pcap
-    from .replay import measurements_from_stream
     t0 = time.perf_counter()
     cap = replay_pcap(path)
     res.read_s = time.perf_counter() - t0
@@ -416,36 +524,119 @@ def _solve_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg
     res.duration_s = cap.duration
     res.station_source = "calibration file" if calib is not None else "no calibration file"
     for d in cap.devices.values():
-        serial = str((d.config or {}).get("device_serial_number", "") or "")
-        if not _wanted(d.name, serial, devices):
-            continue
-        bare = d.config is not None and not d.lh2_sweep and len(d.light_lh1) > 0
-        if d.config is None or not (d.lh2_sweep or bare):
-            res.warnings.append(f"{d.name}: no device config or no light data in the capture; skipped "
-                                "(RF-dongle payloads are decoded from the capture's mode switch on)")
-            continue
-        obj = object_from_config(d.name, d.config, frame)
-        if bare:
-            got = _bare_pulses(d, obj, cfg_for, calib, res)
-            if got is None:
+        _solve_capture_device(d, calib, devices, frame, cfg_for, progress, res, smooth)
+
+
+def _solve_capture_device(d, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
+                          smooth: bool) -> None:
+    """One decoded USB stream `d` of a capture, solved whole and appended to res.devices (or a warning)."""
+    from .replay import measurements_from_stream
+    serial = str((d.config or {}).get("device_serial_number", "") or "")
+    if not _wanted(d.name, serial, devices):
+        return
+    bare = d.config is not None and not d.lh2_sweep and len(d.light_lh1) > 0
+    if d.config is None or not (d.lh2_sweep or bare):
+        res.warnings.append(f"{d.name}: no device config or no light data in the capture; skipped "
+                            "(RF-dongle payloads are decoded from the capture's mode switch on)")
+        return
+    obj = object_from_config(d.name, d.config, frame)
+    if bare:
+        got = _bare_pulses(d, obj, cfg_for, calib, res)
+        if got is None:
+            return
+        meas, stations = got
+        seen = [stations[0].channel]
+    else:
+        stations = _capture_stations(d, calib, res)
+        meas = measurements_from_stream(d, stations, obj)
+        seen = sorted(set(int(c) for c in np.asarray(d.lh2_sweep, float).reshape(-1, 5)[:, 1]))
+    res.stations = stations
+    if not _has_angles(d.name, meas, stations, seen, res):
+        return
+    sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
+                             progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
+    imu = _stream_imu(d, frame)
+    _add_device(res, DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
+                                 sorted(int(k) for k in np.unique(meas[1]))), imu, smooth, _stream_acc(d, frame))
+
+
+def _capture_stations(d, calib: list[BaseStation] | None, res: SourceSolve) -> list[BaseStation]:
+    """The calibration file's stations, else the capture's own as device `d` has seen them (stations_from_capture)."""
+    if calib is not None:
+        return calib
+    stations, res.station_source = stations_from_capture(d)
+    res.warnings.append(res.station_source)
+    return stations
+
+
+def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cfg_for, progress, res: SourceSolve,
+                 smooth: bool, sink, segment: tuple | None = None, part_s: float | None = None) -> None:
+    """A capture decoded, solved and handed to `sink` part by part, as `_solve_rec` does a recording: every `part_s`
+    s of capture time each LH2 device's new sweeps and IMU samples are taken out of its stream (`_RecRun.add_stream`),
+    so memory holds a part and a segment, however long the capture. A device with bare light pulses (LH1, LH2
+    without syncs) needs its whole stream (the sync slots, the rotor's period): it is kept and solved at the end
+    (`_solve_capture_device`), as is a capture of one part. A capture without a calibration file takes its
+    stations from the first part with a device's sweeps (`stations_from_capture`)."""
+    from .gzio import LineCounter
+    from .pcap import Capture, CaptureFeeder, iter_usbmon, open_capture
+    part_s = part_s or PART_S
+    chunks, usbdevs, _, p = open_capture(path)
+    cap, counter = Capture(p), LineCounter()
+    chunks.problems, chunks.counter = cap.warnings, counter
+    feeder, runs, t_next, w0 = CaptureFeeder(cap, usbdevs), {}, None, time.perf_counter()
+    res.station_source = "calibration file" if calib is not None else "no calibration file"
+    parts = 0
+    try:
+        for pk in iter_usbmon(chunks, cap.warnings):
+            feeder.feed(pk)
+            t_next = pk.t + part_s if t_next is None else t_next
+            if pk.t >= t_next:
+                t_next, parts = pk.t + part_s, parts + 1
+                _capture_part(cap, runs, calib, devices, frame, res)
+                live = {k: r for k, r in runs.items() if r}
+                _solve_pending(live, None, cfg_for, progress, False, counter, path, w0)
+                for run in live.values():
+                    _stream_run(run, res, smooth, sink, False, segment)
+    except OSError as e:
+        raise ScanmapError(f"cannot read capture {p}: {e.strerror}") from None
+    res.warnings[:0] = cap.warnings
+    res.duration_s = cap.duration
+    if not parts:           # (one part: read whole, the way a short capture always was)
+        res.read_s = time.perf_counter() - w0
+        for d in cap.devices.values():
+            _solve_capture_device(d, calib, devices, frame, cfg_for, progress, res, smooth)
+        return
+    _capture_part(cap, runs, calib, devices, frame, res)
+    live = {k: r for k, r in runs.items() if r}
+    _solve_pending(live, None, cfg_for, progress, True, counter, path, w0)
+    for key, d in cap.devices.items():
+        run = runs.get(key)
+        if run is None:
+            _solve_capture_device(d, calib, devices, frame, cfg_for, progress, res, smooth)
+        elif run and not run.sols and not run.segments:
+            _has_angles(run.name, (np.zeros(0),), run.stations, sorted(run.channels), res)
+        elif run:
+            _stream_run(run, res, smooth, sink, True, segment)
+    res.read_s = max(time.perf_counter() - w0 - res.solve_s, 0.0)
+
+
+def _capture_part(cap, runs: dict, calib: list[BaseStation] | None, devices, frame: str, res: SourceSolve) -> None:
+    """Each LH2 device's new data taken out of its stream into its run; a device with sweeps and its config begins
+    one (False for a device not wanted: its lists are emptied). Others (no light yet, bare pulses) are left."""
+    for key, d in cap.devices.items():
+        run = runs.get(key)
+        if run is None:
+            if d.config is None or not d.lh2_sweep:
                 continue
-            meas, stations = got
-            seen = [stations[0].channel]
+            serial = str(d.config.get("device_serial_number", "") or "")
+            run = runs[key] = _wanted(d.name, serial, devices) and _RecRun(
+                d.name, serial, object_from_config(d.name, d.config, frame), stations=_capture_stations(d, calib, res))
+            if run:
+                res.stations = run.stations
+        if run:
+            run.add_stream(d, frame)
         else:
-            stations = calib
-            if stations is None:
-                stations, res.station_source = stations_from_capture(d)
-                res.warnings.append(res.station_source)
-            meas = measurements_from_stream(d, stations, obj)
-            seen = sorted(set(int(c) for c in np.asarray(d.lh2_sweep, float).reshape(-1, 5)[:, 1]))
-        res.stations = stations
-        if not _has_angles(d.name, meas, stations, seen, res):
-            continue
-        sol = solve_measurements(obj, stations, *meas, cfg_for(stations),
-                                 progress=(lambda a, b, w, n=d.name: progress(n, a, b, w)) if progress else None)
-        imu = _stream_imu(d, frame)
-        _add_device(res, DeviceSolve(d.name, serial, obj, sol, _span(meas[0], imu[0] if imu else None),
-                                     sorted(int(k) for k in np.unique(meas[1]))), imu, smooth, _stream_acc(d, frame))
+            d.lh2_sweep, d.lh2_sync, d.imu, d.light_lh1, d.rf_packets = [], d.lh2_sync[-KEEP_SYNCS:], [], [], []
 
 
 def _bare_pulses(d, obj: TrackedObject, cfg_for, calib, res: SourceSolve):
@@ -517,7 +708,8 @@ def _lh1_slot_order(meas, obj: TrackedObject, calib: list[BaseStation], cfg: Sol
 
 def solve_file(source: str | Path, calibration: str | Path | None = None, devices: list[str] | None = None,
                frame: str = "head", cycle_s: float | None = None, cfg: SolverConfig | None = None,
-               progress=None, smooth: bool = True, part_bytes: int = PART_BYTES) -> SourceSolve:
+               progress=None, smooth: bool = True, part_bytes: int = PART_BYTES, sink=None,
+               segment: tuple[float, float] | None = None) -> SourceSolve:
     """Solve every device of a recording/capture. `progress(device, done_s, total_s, wall_s)`.
 
     With `smooth`, a device with an IMU stream gets its light poses fused with the gyro
@@ -526,6 +718,13 @@ def solve_file(source: str | Path, calibration: str | Path | None = None, device
     Calibration: `calibration`, else SOURCE.json beside the file; a capture may go without one
     (`stations_from_capture`), a recording may not. A recording is read and solved in parts of
     `part_bytes` of text (memory bounded on long recordings; `_solve_rec`).
+
+    `sink(DeviceSolve, (t0, t1))`: the devices' results handed on as they are done instead of held in
+    `devices` (left empty): in segments of about two minutes (`_stream_run`: the cycles with t0 <= t < t1 are
+    the segment's own, the others its margins; memory stays flat however long the file), a recording's read in
+    parts of text, a capture's in parts of `PART_S` of capture time (`_stream_pcap`; a short capture, and a device
+    with bare light pulses, solved whole and handed on once, with (-inf, inf)). `segment`: (core, margin) s of those segments (default
+    `segment_s()`).
     """
     s = str(source)
     kind = "pcap" if s.startswith("pcap://") or ".pcap" in Path(s).name else "rec"
@@ -544,8 +743,13 @@ def solve_file(source: str | Path, calibration: str | Path | None = None, device
 
     res = SourceSolve(path, kind, 0.0, calib or [], "calibration file")
     if kind == "rec":
-        _solve_rec(path, calib, devices, frame, cfg_for, progress, res, smooth, part_bytes)
+        _solve_rec(path, calib, devices, frame, cfg_for, progress, res, smooth, part_bytes, sink, segment)
+    elif sink:
+        _stream_pcap(path, calib, devices, frame, cfg_for, progress, res, smooth, sink, segment)
     else:
         _solve_pcap(path, calib, devices, frame, cfg_for, progress, res, smooth)
-    res.solve_s = sum(d.sol.solve_s for d in res.devices)
+    res.solve_s += sum(d.sol.solve_s for d in res.devices)
+    if sink:
+        while res.devices:
+            sink(res.devices.pop(0), (-np.inf, np.inf))
     return res

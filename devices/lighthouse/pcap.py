@@ -214,9 +214,10 @@ class CaptureChunks:
 
     def __init__(self, path: Path, problems: list[str]):
         self.path, self.problems = path, problems
+        self.counter = None         # a gzio.LineCounter: its `file` the open file (progress by its tell())
 
     def __iter__(self):
-        return iter_file_chunks(self.path, self.problems)
+        return iter_file_chunks(self.path, self.problems, self.counter)
 
 
 def open_capture(path: str | Path) -> tuple[CaptureChunks, dict, list[str], Path]:

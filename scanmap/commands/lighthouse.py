@@ -123,7 +123,7 @@ def _run_info(args) -> int:
                                 for ch, f in ootx_from_recording(rec).items()})
     if args.merit and kind != "usb":
         args.device = None
-        out["merit"] = [m.to_dict() for m in _merits(_solve(args, target))]
+        out["merit"] = [m.to_dict() for m in _merits(args, target)]
     if args.json:
         print(json.dumps(out, indent=2, default=str))
     else:
@@ -184,76 +184,80 @@ class _Progress:
               f"about {left:.0f} s left", file=sys.stderr)
 
 
-def _solve(args, target: str):
+def _solve(args, target: str, sink):
+    """Solve `target`, its devices' results handed to `sink` (offline.solve_file) as they are done."""
     from pathlib import Path
 
     from devices.lighthouse.offline import solve_file
-    from scanmap.errors import ScanmapError, warn
+    from scanmap.errors import warn
     res = solve_file(f"pcap://{target}" if _kind(args.source)[0] == "pcap" else target, args.calibration,
-                     args.device, getattr(args, "frame", "head"), getattr(args, "cycle", None), progress=_Progress())
+                     args.device, getattr(args, "frame", "head"), getattr(args, "cycle", None), progress=_Progress(),
+                     sink=sink)
     for m in res.warnings:
         warn(f"{Path(target).name}: {m}")
     print(f"base-station poses: {res.station_source}", file=sys.stderr)
-    if not res.devices:
-        raise ScanmapError(f"no device with angles to solve in {target}")
     return res
 
 
-def _merits(res):
-    from devices.lighthouse.merit import figure_of_merit
-    return [figure_of_merit(d.name, d.sol, res.stations, d.t_span, d.stations_seen) for d in res.devices]
+def _no_device(target: str):
+    from scanmap.errors import ScanmapError
+    return ScanmapError(f"no device with angles to solve in {target}")
+
+
+def _merits(args, target: str) -> list:
+    """Each device's figure of merit, its poses streamed through (not held: a long recording's)."""
+    from devices.lighthouse.merit import MeritParts
+    from devices.lighthouse.poseout import in_core
+    parts: dict = {}
+
+    def sink(ds, core):
+        m, _ = parts.setdefault(ds.name, (MeritParts(), []))
+        m.add(ds.sol, in_core(ds.sol.t, core), ds.t_span)
+        parts[ds.name] = (m, ds.stations_seen)
+    res = _solve(args, target, sink)
+    if not parts:
+        raise _no_device(target)
+    return [m.figure(name, res.stations, seen) for name, (m, seen) in parts.items()]
 
 
 def _run_solve(args) -> int:
     from pathlib import Path
 
-    import numpy as np
-
     from devices.lighthouse.merit import format_merit
+    from devices.lighthouse.poseout import DeviceWriter
     from scanmap.errors import ScanmapError, warn
-    from scanmap.session import PoseStream, write_poses_csv
 
     kind, target = _kind(args.source)
     if kind == "usb":
         raise ScanmapError("live USB solving runs through `scanmap record --tracker usb://`; "
                            "give a FILE.rec.gz or pcap://FILE here")
-    res = _solve(args, target)
-    merits = _merits(res)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    many = len(res.devices) > 1
-    for d, fm in zip(res.devices, merits):
-        sol = d.sol
-        path = out if not many else out.with_name(f"{out.stem}_{d.serial or d.name}{out.suffix}")
-        stream = PoseStream(sol.t, sol.T_world_obj, sol.valid)
-        if args.imu and d.imu is None:
-            warn(f"{d.name}: no IMU samples; poses at the optical rate")
-        elif args.imu:
-            stream = PoseStream(*d.imu_poses())
-        write_poses_csv(path, stream)
-        q = path.with_suffix(".quality.csv")
-        rows = "".join(f"{t:.6f},{r:.6g},{s},{m},{k},{j}\n" for t, r, s, m, k, j in
-                       zip(sol.t, np.nan_to_num(sol.rms_rad, nan=-1), sol.sensors, sol.measurements,
-                           sol.stations, sol.rejected))
-        q.write_text("t,rms_rad,sensors,measurements,stations,rejected\n" + rows)
-        path.with_suffix(".merit.json").write_text(json.dumps(fm.to_dict(), indent=2, default=float))
-        print(f"{d.name} ({d.serial or 'no serial'}): {len(sol)} poses, {int(sol.valid.sum())} valid, "
-              f"median residual {np.nanmedian(sol.rms_rad) * 1e3 if sol.valid.any() else float('nan'):.3f} mrad "
-              f"-> {path}", file=sys.stderr)
+    writers: dict[str, DeviceWriter] = {}
+
+    def sink(ds, core):
+        if ds.name not in writers:
+            writers[ds.name] = DeviceWriter(ds.name, ds.serial, out, args.imu)
+        writers[ds.name].add(ds, core)
+    try:
+        res = _solve(args, target, sink)
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
+    if not writers:
+        raise _no_device(target)
+    many = len(writers) > 1
+    for w in writers.values():
+        path = out if not many else out.with_name(f"{out.stem}_{w.serial or w.name}{out.suffix}")
+        if w.no_imu:
+            warn(f"{w.name}: no IMU samples; poses at the optical rate")
+        fm = w.finish(path, res.stations)
+        print(f"{w.name} ({w.serial or 'no serial'}): {fm.poses} poses, {fm.valid} valid, "
+              f"median residual {fm.median_rms_mrad:.3f} mrad -> {path}", file=sys.stderr)
         print(format_merit(fm), file=sys.stderr)
-        if d.smoothed is not None and d.smoothed.used.any():
-            sm = d.smoothed
-            print(f"  fused with the gyro: {int(sm.used.sum())} poses, orientation moved by "
-                  f"{np.median(sm.moved_deg[sm.used]):.2f} deg median ({sm.consistency:.2f} sigma), residual gyro bias "
-                  f"{np.linalg.norm(sm.bias) * 1e3:.1f} mrad/s"
-                  + (f", gyro range x{sm.gyro_factor:g} (the light turns {sm.gyro_factor:g} times as fast)"
-                     if sm.gyro_factor != 1.0 else ""), file=sys.stderr)
-        if d.accel is not None and d.accel.used.any():
-            af = d.accel
-            moved = np.linalg.norm(af.T_world_obj[af.used, :3, 3] - d.smoothed.T_world_obj[af.used, :3, 3], axis=1)
-            print(f"  positions fused with the accelerometer: {int(af.used.sum())} poses, moved by "
-                  f"{np.median(moved) * 1e3:.2f} mm median ({af.consistency:.2f} sigma), accelerometer bias "
-                  f"{np.linalg.norm(af.bias):.3f} m/s^2, gravity {np.linalg.norm(af.gravity):.3f} m/s^2", file=sys.stderr)
+        for line in w.fusion.lines():
+            print(line, file=sys.stderr)
     print(f"solved {res.duration_s:.1f} s of data in {res.read_s + res.solve_s:.1f} s "
           f"(read {res.read_s:.1f} s, solve {res.solve_s:.1f} s)", file=sys.stderr)
     return 0

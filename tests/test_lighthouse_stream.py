@@ -1,0 +1,123 @@
+"""A recording streamed out segment by segment (offline.solve_file's `sink`, poseout.DeviceWriter): the same cycles
+and light poses as held whole, the fused ones close, the files as `lighthouse solve` writes them.
+
+Real recording from ../shared/data/lighthouse (libsurvive's haagh-tracking, 15 s, three devices), read in parts of
+1 MiB and cut into segments of 4 s with 1 s margins, so that a short file has the seams of a long one.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from devices.lighthouse.merit import figure_of_merit
+from devices.lighthouse.offline import solve_file
+from devices.lighthouse.poseout import DeviceWriter, in_core
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "lighthouse"
+if not DATA.exists():
+    DATA = Path("/work/shared/data/lighthouse")
+SEGMENT = (4.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def haagh():
+    f = DATA / "haagh-tracking.rec.gz"
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    return f
+
+
+def _streamed(f, smooth: bool):
+    got = {}
+
+    def sink(ds, core):
+        k = in_core(ds.sol.t, core)
+        got.setdefault(ds.name, []).append((ds.sol.t[k], ds.sol.T_world_obj[k], ds.sol.valid[k], core))
+    res = solve_file(f, part_bytes=1 << 20, smooth=smooth, sink=sink, segment=SEGMENT)
+    return res, got
+
+
+def test_light_poses_streamed_are_those_held_whole(haagh):
+    whole = solve_file(haagh, part_bytes=1 << 20, smooth=False)
+    res, got = _streamed(haagh, smooth=False)
+    assert not res.devices and sorted(got) == sorted(d.name for d in whole.devices)
+    for d in whole.devices:
+        parts = got[d.name]
+        assert len(parts) >= 3                                   # 15 s in 4 s cores
+        cores = [p[3] for p in parts]
+        assert cores[0][0] == -np.inf and cores[-1][1] == np.inf
+        assert all(a[1] == b[0] for a, b in zip(cores[:-1], cores[1:]))     # the cores tile the time
+        t = np.concatenate([p[0] for p in parts])
+        assert np.array_equal(t, d.sol.t)                        # every cycle once, in order
+        assert np.array_equal(np.concatenate([p[1] for p in parts]), d.sol.T_world_obj)
+        assert np.array_equal(np.concatenate([p[2] for p in parts]), d.sol.valid)
+
+
+def test_fused_poses_streamed_stay_near_those_held_whole(haagh):
+    """Each segment is fused with its own gyro bias (and accelerometer bias and gravity) over its core and margins:
+    the poses move a little from one fusion of the whole file, most near the seams."""
+    whole = solve_file(haagh, part_bytes=1 << 20)
+    _, got = _streamed(haagh, smooth=True)
+    for d in whole.devices:
+        T = np.concatenate([p[1] for p in got[d.name]])
+        v = d.sol.valid
+        dp = np.linalg.norm(T[v, :3, 3] - d.sol.T_world_obj[v, :3, 3], axis=1)
+        assert np.median(dp) < 1.5e-3 and np.percentile(dp, 95) < 5e-3, (d.name, np.median(dp))
+
+
+def test_writer_files_and_merit_match_the_whole_solution(haagh, tmp_path):
+    whole = solve_file(haagh, part_bytes=1 << 20, smooth=False)
+    writers = {}
+
+    def sink(ds, core):
+        if ds.name not in writers:
+            writers[ds.name] = DeviceWriter(ds.name, ds.serial, tmp_path / "poses.csv")
+        writers[ds.name].add(ds, core)
+    res = solve_file(haagh, part_bytes=1 << 20, smooth=False, sink=sink, segment=SEGMENT)
+    for d in whole.devices:
+        path = tmp_path / f"poses_{d.name}.csv"
+        fm = writers[d.name].finish(path, res.stations)
+        ref = figure_of_merit(d.name, d.sol, whole.stations, d.t_span, d.stations_seen)
+        assert (fm.poses, fm.valid, fm.no_pose, fm.stations_used) == (ref.poses, ref.valid, ref.no_pose, ref.stations_used)
+        assert fm.valid_share == pytest.approx(ref.valid_share, abs=1e-12)
+        assert fm.median_rms_mrad == pytest.approx(ref.median_rms_mrad, rel=1e-6)   # (kept as float32)
+        assert len(fm.jumps) == len(ref.jumps)
+        rows = [r.split(",") for r in path.read_text().splitlines()[1:]]
+        assert np.allclose([float(r[0]) for r in rows], d.sol.t, atol=1e-6)
+        assert np.array_equal([r[-1] == "1" for r in rows], d.sol.valid)
+        q = path.with_suffix(".quality.csv").read_text().splitlines()
+        assert len(q) == len(d.sol.t) + 1 and path.with_suffix(".merit.json").exists()
+    assert not list(tmp_path.glob(".*part"))                     # the hidden files moved into place
+
+
+def test_a_capture_streamed_in_parts_has_the_poses_of_one_read_whole(monkeypatch):
+    """tracker-lh-move (22.9 s, RF tracker, a base station moved and relocalised): decoded in parts of 2 s, each
+    part's sweeps and IMU samples taken out of the stream; the light poses are those of the whole capture (the
+    solver, its relocalisation and the sync anchors carried over), the fused ones within a few hundredths of a mm
+    but at the seams of the segments."""
+    import devices.lighthouse.offline as offline
+    f = DATA / "tracker-lh-move.pcap.gz"
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    monkeypatch.setattr(offline, "PART_S", 2.0)
+    for smooth in (False, True):
+        whole = solve_file(f"pcap://{f}", smooth=smooth)
+        got = []
+
+        def sink(ds, core):
+            k = in_core(ds.sol.t, core)
+            got.append((ds.sol.t[k], ds.sol.T_world_obj[k], ds.sol.valid[k], ds.sol.station_events))
+        res = solve_file(f"pcap://{f}", smooth=smooth, sink=sink, segment=SEGMENT)
+        (d,) = whole.devices
+        assert len(got) >= 4 and res.warnings == whole.warnings
+        assert np.array_equal(np.concatenate([g[0] for g in got]), d.sol.t)
+        assert np.array_equal(np.concatenate([g[2] for g in got]), d.sol.valid)
+        assert got[-1][3] == d.sol.station_events and any(e[2] == "relocalised" for e in got[-1][3])
+        T, v = np.concatenate([g[1] for g in got]), d.sol.valid
+        dp = np.linalg.norm(T[v, :3, 3] - d.sol.T_world_obj[v, :3, 3], axis=1)
+        if smooth:
+            assert np.median(dp) < 1e-4 and np.percentile(dp, 95) < 1e-3
+        else:
+            assert dp.max() == 0.0
