@@ -37,6 +37,7 @@ from scanmap.config import RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
 from .fusion import VoxelFusion
+from .pose_bridge import bridge_pose
 
 
 @dataclass
@@ -947,11 +948,12 @@ def _shift_information(H: np.ndarray, pivot_from: np.ndarray, pivot_to: np.ndarr
 
 
 def _bridge(st: _State, i: int) -> np.ndarray | None:
-    """The pose of frame i interpolated between the trusted frames around it in time."""
+    """Frame i's pose bridged from the trusted frames (pipelines.pose_bridge.bridge_pose)."""
     a = np.flatnonzero(st.trusted)
     if len(a) == 0:
         return None
-    return geometry.interpolate_poses(st.priors.t[a], st.T[a], st.priors.t[i:i + 1])[0]
+    P = None if st.priors.flags["invalid"][i] else st.priors.T_world_camera[i]
+    return bridge_pose(st.priors.t[a], st.T[a], st.priors.T_world_camera[a], float(st.priors.t[i]), P)
 
 
 def _decide_suspect(st: _State, i: int) -> bool:
