@@ -37,6 +37,7 @@ from scanmap.config import RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
 from .fusion import VoxelFusion
+from .map_anchor import first_segment_anchor
 from .pose_bridge import bridge_pose
 
 
@@ -1155,7 +1156,12 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
     if not st.trusted.any():
         raise ScanmapError(f"no frame of {m} has a pose the depth can verify")
     used = np.array([have[i] and st.status[i] not in ("rejected", "pending") for i in range(m)])
-    T = st.T
+    A = first_segment_anchor(st.T, priors.T_world_camera, st.status, st.segment, priors.healthy & have, ref)
+    T = st.T if A is None else A @ st.T     # segment 0's tracking frame is the map frame (pipelines.map_anchor)
+    if A is not None:
+        d0, a0 = geometry.pose_error(np.eye(4), A)
+        warn(f"the map is built in segment {ref}'s tracking frame and moved into segment 0's by its repaired "
+             f"frames ({1000 * d0:.1f} mm, {np.degrees(a0):.2f} deg)")
     d, a = geometry.pose_error(priors.T_world_camera, T)
     decisions = [{"frame": int(i), "status": st.status[i], "reason": st.reason[i] or ", ".join(priors.flag_names(i)),
                   "correction_mm": float(1000 * d[i]), "correction_deg": float(np.degrees(a[i])),
