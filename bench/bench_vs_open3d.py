@@ -12,6 +12,11 @@ Sessions (default both): an 80-frame 352 x 264 simulated scan (``scanmap simulat
 once in --work, not timed) and the 129-frame 640 x 480 real TUM slice ``../shared/data/tum_fr1_rpy``.
 
     PYTHONPATH=. python bench/bench_vs_open3d.py [--sessions sim tum] [--frames 80] [--work /tmp/scanmap-vs-o3d]
+
+``--profile DIR`` instead profiles each session's reconstruction (no baseline, no ratios): cProfile on
+process CPU time, with one worker so that stitching runs in the profiled thread (cProfile sees one
+thread only; the stages' CPU is then their sum, not the overlapped run timed above), written to
+``DIR/NAME.prof`` with its top lines printed by own and by cumulative time.
 """
 from __future__ import annotations
 
@@ -90,6 +95,31 @@ def scanmap_reconstruct(session, out: Path) -> dict:
             "stage_cpu_s": stage_cpu, "map_points": res.report["map_points"], "frames_used": res.report["frames_used"]}
 
 
+def profile_reconstruct(session, out: Path, prof: Path, top: int = 25) -> None:
+    """cProfile (process CPU time) of the default reconstruction with one worker, dumped to `prof`."""
+    import cProfile
+    import dataclasses
+    import pstats
+
+    import pipelines.reconstruct as rec
+    from scanmap.config import Config
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, reconstruct=dataclasses.replace(cfg.reconstruct, workers=1))
+    pr = cProfile.Profile(time.process_time)
+    c0 = time.process_time()
+    pr.enable()
+    try:
+        res = rec.reconstruct(session, cfg, out)
+    finally:
+        pr.disable()
+    pr.dump_stats(str(prof))
+    print(f"{prof.stem}: {time.process_time() - c0:.1f} s CPU; stages (wall s): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in res.report["timings_s"].items()), flush=True)
+    for key in ("tottime", "cumulative"):
+        pstats.Stats(str(prof)).sort_stats(key).print_stats(top)
+
+
 def _sim_session(work: Path, frames: int, seed: int) -> Path:
     sim = work / f"sim{frames}-seed{seed}"
     if not (sim / "session" / "session.json").is_file():
@@ -106,6 +136,7 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/scanmap-vs-o3d")
     ap.add_argument("--json", help="also write the figures here")
     ap.add_argument("--tum", help="the TUM slice (default: ../shared/data/tum_fr1_rpy)")
+    ap.add_argument("--profile", metavar="DIR", help="profile each session's reconstruction into DIR/NAME.prof instead")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     from scanmap.session import open_session
@@ -120,11 +151,15 @@ def main() -> None:
     for name in args.sessions:
         path = _sim_session(work, args.frames, args.seed) if name == "sim" else tum if name == "tum" else Path(name).resolve()
         session = open_session(path)
+        label = name if name in ("sim", "tum") else (path.parent.name if path.name == "session" else path.name)
+        if args.profile:
+            Path(args.profile).mkdir(parents=True, exist_ok=True)
+            profile_reconstruct(session, work / f"profile-{label}", Path(args.profile) / f"{label}.prof")
+            continue
         t = np.array([f.t for f in session.frames])
         recording_s = float(t[-1] - t[0]) * len(t) / max(len(t) - 1, 1)   # n frame periods
         load0 = os.getloadavg()[0]
         base = open3d_baseline(session)
-        label = name if name in ("sim", "tum") else (path.parent.name if path.name == "session" else path.name)
         ours = scanmap_reconstruct(session, work / f"out-{label}")
         r = {"session": str(path), "frames": len(session.frames),
              "size": f"{session.camera.width}x{session.camera.height}", "recording_s": recording_s,
