@@ -53,7 +53,7 @@ class ReferenceSegment:
     noise_mm: float                 # RMS of the clean samples' distance to the pose (robust)
     noise_deg: float
     moved_mm: float = 0.0           # largest distance between two smoothed positions (smooth_s) of the segment
-    move_tol_mm: float = 0.0        # moved_mm above this is a move: move_tol, the jitter or the smoothed noise
+    move_tol_mm: float = 0.0        # moved_mm above this is a move: move_tol or the smoothed positions' own noise
     jitter_mm: float = 0.0          # RMS of the clean samples about their running median (smooth_s): the noise
     drift_mm_per_min: float = 0.0   # slope of a straight line through the clean positions
     change_mm: float = 0.0          # the change of frame from the previous segment, largest at the camera
@@ -189,7 +189,7 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
             jump_max_s: float) -> list[FaultEvent]:
     """Fill the segment's jitter, drift and moved_mm: the largest distance between two of its smoothed
     positions (windows of smooth_s), so a push anywhere in the segment counts in full. An excursion
-    beyond max(move_tol, jitter) that returns within jump_max_s and touches neither end of the segment is a
+    beyond move_tol_mm that returns within jump_max_s and touches neither end of the segment is a
     jump too small for the step test: returned as an event, not counted as a move. All the segment's
     clean samples count, not only its pose's inliers: a push of more than outlier_mm would leave the
     samples before it out of the pose and hide itself."""
@@ -214,7 +214,8 @@ def _motion(seg: ReferenceSegment, T: np.ndarray, t: np.ndarray, cfg: ReferenceC
         return []
     centres = np.asarray([np.median(p[bins == b], axis=0) for b in full])
     dev = 1000 * np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
-    seg.move_tol_mm = max(cfg.move_tol_mm, seg.jitter_mm, _diameter_noise_mm(centres, seg.jitter_mm, per_window))
+    seg.move_tol_mm = max(cfg.move_tol_mm, _diameter_noise_mm(centres, _centre_noise_mm(p, bins, full),
+                                                              seg.jitter_mm, per_window))
     tol = seg.move_tol_mm
     persistent = np.ones(len(dev), bool)
     events = []
@@ -267,17 +268,35 @@ def _moved_across(prev: ReferenceSegment, seg: ReferenceSegment, T: np.ndarray, 
             f"(tolerance {tol:.2f} mm): a push over a re-solve")
 
 
-def _diameter_noise_mm(centres: np.ndarray, jitter_mm: float, per_window: int) -> float:
+def _centre_noise_mm(p: np.ndarray, bins: np.ndarray, full: np.ndarray) -> float:
+    """3D RMS noise (mm) of a window's median position, measured: half the robust scatter of the
+    difference between the medians of each full window's first and second half of samples (each half
+    has twice the centre's variance). It holds whatever the jitter's spectrum and the stream's rate, and
+    a push touches only the few windows it spans. nan with fewer than 3 windows of 6 samples."""
+    d = []
+    for b in full:
+        sel = np.flatnonzero(bins == b)
+        h = len(sel) // 2
+        if h >= 3:
+            d.append(np.median(p[sel[:h]], axis=0) - np.median(p[sel[h:2 * h]], axis=0))
+    if len(d) < 3:
+        return float("nan")
+    return 1000 * float(np.sqrt(np.sum(_axis_sigma(np.asarray(d)) ** 2))) / 2
+
+
+def _diameter_noise_mm(centres: np.ndarray, centre_mm: float, jitter_mm: float, per_window: int) -> float:
     """How far apart k smoothed positions (k, 3) of a resting tracker lie by their noise alone, grown
-    with k as the largest of k^2 / 2 distances does. Their scatter: the median of per_window samples of
-    the high-pass jitter (3D RMS, mm; correlated over ~20 ms, one sample in five independent, as
-    _standard_error), or where there are enough windows to see it, their consecutive differences if
+    with k as the largest of k^2 / 2 distances does. Their scatter: centre_mm, each window's own
+    (_centre_noise_mm), or where there are enough windows to see it, their consecutive differences if
     larger (a slow wander of real trackers; a push is one difference among many). Fewer than 8 windows:
-    a push over the whole segment would be most of its differences and hide itself."""
+    a push over the whole segment would be most of its differences and hide itself. Without centre_mm
+    (nan: windows of too few samples), the median of per_window samples of the high-pass jitter (3D
+    RMS, mm; one sample in five taken as independent, the ~20 ms correlation of a 250 Hz stream: at
+    60 Hz that put the tolerance 1.6 mm over a still reference's 0.4-0.6 mm, at 500 Hz under it)."""
     k = len(centres)
     if k < 2:
         return 0.0
-    sigma = 1.2533 * jitter_mm / np.sqrt(max(1.0, per_window / 5.0))
+    sigma = centre_mm if np.isfinite(centre_mm) else 1.2533 * jitter_mm / np.sqrt(max(1.0, per_window / 5.0))
     if k >= 8:
         d = 1.4826 * np.median(np.abs(np.diff(centres, axis=0)), axis=0) / np.sqrt(2)
         sigma = max(sigma, 1000 * float(np.sqrt(np.sum(d ** 2))))

@@ -513,7 +513,7 @@ class ReportConfig:
 class ReferenceConfig:
     """A static reference tracker's stream (pipelines.reference; issue 20): camera poses relative to it."""
     enabled: bool = True                # use the session's poses_reference.csv when it has one
-    move_tol_mm: Pos = 1.0              # the reference moved: its smoothed position strays this far (or its jitter, if larger) from its median in a segment
+    move_tol_mm: Pos = 1.0              # the reference moved: its smoothed positions lie this far apart (or their measured noise's spread, if larger) in a segment
     change_tol_mm: Pos = 0.3            # a change of the reference's pose smaller than this (at the camera) is not a change of tracking frame
     explain_tol_mm: Pos = 1.5           # a change while the camera tracked is a change of frame if the camera's step agrees within this (or 30 %)
     jump_step_mm: Pos = 2.0             # smallest step of the reference looked for (faults.step_edges; raised to 6x its noise)

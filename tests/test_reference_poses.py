@@ -174,3 +174,24 @@ def test_simulated_reference_cancels_the_switching_bias(seed):
         # the camera tracker's own warm-up drift is not the reference's to cancel
         allowed = 2e-3 + drift.magnitude_mm / 1000 * e.t_end / 60
         assert np.median(err) < allowed and np.median(raw) > 2 * np.median(err)
+
+
+def test_the_move_threshold_follows_the_smoothed_positions_measured_noise():
+    """A 60 Hz reference with 0.8 mm of white jitter a sample: its 1 s window medians scatter by ~0.2 mm,
+    which the threshold measures (each window's halves); the per-sample jitter (1.4 mm, 3D) and a model
+    that took one sample in five as independent (2.4 mm) hid a push of 1.5 mm."""
+    rate, rng = 60.0, np.random.default_rng(7)
+    t = np.arange(0, 18, 1 / rate)
+    T_world_ref = geometry.make_T(Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix(), [-3.0, 2.5, 1.6])
+    ref = np.tile(T_world_ref, (len(t), 1, 1))
+    ref[:, :3, 3] += rng.normal(0, 0.0008, (len(t), 3))
+    cam = _walk(t)
+    cam[:, :3, 3] += rng.normal(0, 0.0003, (len(t), 3))
+    valid = np.ones(len(t), bool)
+    still = analyse_reference(PoseStream(t, ref, valid), PoseStream(t, cam, valid), ReferenceConfig(), t_first=1.0)
+    assert still.used, still.reason
+    assert still.jitter_mm > 1.2 and max(s.move_tol_mm for s in still.segments) < 1.3
+    pushed = ref.copy()
+    pushed[:, 1, 3] += np.clip((t - 8.0) / 1.0, 0, 1) * 0.0015
+    a = analyse_reference(PoseStream(t, pushed, valid), PoseStream(t, cam, valid), ReferenceConfig(), t_first=1.0)
+    assert not a.used and "moved" in a.reason
