@@ -3,7 +3,8 @@
 Convention: a frame stamped t was taken at tracker time t + offset (the simulator's `--latency-ms L`
 stamps frames L after their exposure: offset = -L).
 
-Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment, at most
+Method, first: the depth. Healthy frame pairs (up to DEPTH_MAX_GAP = 8 frames apart, one segment, none in a
+segment an unreturned step began where enough others are (_outside_steps), at most
 DEPTH_PAIRS_PER_FRAME a frame) are compared at their tracker poses, the stream read at frame time + each
 candidate offset with its rotation averaged over +-DEPTH_SMOOTH_SAMPLES sample intervals (point-to-plane
 residuals, truncated, correspondences found every DEPTH_REQUERY offsets; no registration): an offset
@@ -319,6 +320,9 @@ DEPTH_MIN_CONTRAST = 0.05  # ... must exceed the minimum's by this share (seeds 
 ROTATION_MIN_PAIRS = 20
 DEPTH_MIN_CLEAN = 20       # pairs clean over the whole search needed (seeds 621-630: 136-162 of 157-216)
 DEPTH_MAX_GAP = 8       # frame pairs up to this many frames apart (the velocity must change between them)
+# pairs outside step segments needed to leave the step segments out (_outside_steps): 2.5 DEPTH_MIN_CLEAN, as
+# 60-75 % of the pairs are clean over the whole search (seed 909: 229 of 320)
+STEP_FREE_PAIRS = 50
 DEPTH_PAIRS_PER_FRAME = 4  # at most this many pairs a frame (80-frame sims: 3.1-4.8 healthy ones; TUM 7.7)
 DEPTH_FIT_HALF_S = 0.04    # the cost's minimum: a parabola through +-this (10 grid steps; chosen on s7's seeds 705-798)
 # the depth reads the tracker's rotation averaged over +-this many sample intervals (at least +-SMOOTH_HALF_S):
@@ -348,10 +352,26 @@ def _depth_pairs(priors, clouds, max_gap: int = DEPTH_MAX_GAP,
     ok = priors.healthy & have
     pairs = [(i, i + k) for k in range(1, max_gap + 1) for i in range(len(ok) - k)
              if ok[i] and ok[i + k] and priors.segment[i] == priors.segment[i + k]]
+    pairs = _outside_steps(priors, pairs)
     budget = int((DEPTH_PAIRS_PER_FRAME if per_frame is None else per_frame) * len(ok))
     if len(pairs) > budget:
         pairs = [pairs[int(q)] for q in np.linspace(0, len(pairs) - 1, budget).round()]
     return pairs
+
+
+def _outside_steps(priors, pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The pairs outside the segments an unreturned step began, when at least STEP_FREE_PAIRS are (else
+    all). A step that is an offset of the solution about the moving tracker (the simulator's "device"
+    kind) turns every relative pose inside it by the step's rotation: seed 909's step of 53 mm / 0.22 deg
+    put its segment's own minimum at 61 ms for a true 47 ms, and the whole at 51 ms (its other segments
+    48 ms; without the step segments 48.7 ms, and seed 985 25.6 for a true 27.1, where all gave 23.1).
+    Which kind a step is (that or a change of tracking frame, rigid inside) the stream cannot tell, so
+    the time offset reads the tracker where it is not in a step."""
+    cause = getattr(priors, "segment_cause", None)
+    if cause is None:
+        return pairs
+    free = [p for p in pairs if cause(int(priors.segment[p[0]])) != "step"]
+    return free if len(free) >= STEP_FREE_PAIRS else pairs
 
 
 def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
