@@ -93,6 +93,28 @@ def test_vectorised_reader_equals_line_reader_on_damaged_text(lh, tmp_path, seed
         assert fast.bad_lines > 10 and fast.devices
 
 
+def test_reused_work_buffers_leave_no_trace_between_blocks(lh):
+    """scan_block keeps its per-byte arrays from block to block (fresh ones were page-faulted in each time):
+    a short block after a long one, and a damaged one between clean ones, read as each does alone."""
+    from devices.lighthouse.gzio import iter_line_blocks
+    from devices.lighthouse.rec import RecBuilder
+    from devices.lighthouse.recscan import scan_block
+    blocks = list(iter_line_blocks(lh / "lh2_test_cal.rec.gz", []))[:3]
+    junk = random.Random(3)
+    bad = "".join(c if junk.random() > 0.02 else junk.choice(_JUNK) for c in blocks[1].decode()).encode()
+    order = [blocks[0], blocks[1][:5000].rsplit(b"\n", 1)[0] + b"\n", bad, blocks[2], b"1.5 KN0 i 1 2\n"]
+    shared = RecBuilder()
+    for k, block in enumerate(order):
+        alone = RecBuilder()
+        scan_block(block, alone, 4096)
+        before = {key: len(v) for key, v in shared.blocks.items()}, shared.bad, shared.lines
+        scan_block(block, shared, 4096)
+        assert shared.bad - before[1] == alone.bad, k
+        for key, parts in alone.blocks.items():
+            lineno, rows = shared.blocks[key][before[0].get(key, 0)]
+            assert np.array_equal(lineno - before[2], parts[0][0]) and rows.tobytes() == parts[0][1].tobytes(), (k, key)
+
+
 def test_plain_rec_is_read_incrementally(tmp_path):
     """A 36 MB uncompressed recording: peak memory well below the file (it was read whole), whatever its size."""
     p = tmp_path / "long.rec"

@@ -134,6 +134,7 @@ class RecBuilder:
         self.counts: dict[tuple[str, str], int] = {}
         self.bad = 0
         self.lines = 0
+        self.work = None        # the vectorised reader's buffers, kept from block to block
 
     def count(self, dev: str, op: str, n: int = 1) -> None:
         self.counts[(dev, op)] = self.counts.get((dev, op), 0) + n

@@ -21,29 +21,52 @@ _MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x2
                  0x94D049BB133111EB, 0xBF58476D1CE4E5B9], np.uint64)
 
 
+class _Work:
+    """Per-byte work arrays kept from block to block. Fresh ones (about 13 MB a 240 kB block) were
+    handed back to the system on free and page-faulted in again for the next block: half the reading's
+    CPU time (haagh 0.43 of 0.59 s in `_Tokens`, most of it system time)."""
+
+    def __init__(self) -> None:
+        self.n = -1
+
+    def views(self, n: int) -> "_Work":
+        if n > self.n:
+            m = int(n * 1.25) + 64
+            self.u8, self.b1, self.b2 = np.empty(m, np.uint8), np.empty(m + 2, bool), np.empty(m + 1, bool)
+            self.i1, self.i2, self.i3 = np.empty(m, np.int32), np.empty(m, np.int32), np.empty(m, np.int32)
+            self.f8 = np.empty(m, np.float64)
+            self.n = m
+        return self
+
+
 class _Tokens:
     """Token boundaries of a block: start/stop (k,) byte offsets, line (k,), per line: first token, count."""
 
-    def __init__(self, a: np.ndarray):
+    def __init__(self, a: np.ndarray, work: _Work | None = None):
         self.a = a
-        is_nl = a == 10
-        self.nl = np.flatnonzero(is_nl)
-        # the whitespace bytes.split() and str.split() agree on: space, \t \n \v \f \r
-        ws = (a == 32) | ((a - np.uint8(9)) < 5)
-        edge = np.diff(ws.view(np.int8), prepend=np.int8(1), append=np.int8(1))
-        self.start = np.flatnonzero(edge == -1)          # whitespace -> token
-        self.stop = np.flatnonzero(edge == 1)            # token -> whitespace (exclusive end)
-        line_of = np.cumsum(is_nl, dtype=np.int32)       # line of each byte
-        self.line = line_of[self.start]
+        n = len(a)
+        w = (work or _Work()).views(n)
+        self.nl = np.flatnonzero(np.equal(a, 10, out=w.b2[:n]))
+        # the whitespace bytes.split() and str.split() agree on: space, \t \n \v \f \r;
+        # kept with a whitespace byte on either side, so token edges are where it changes
+        wsp = w.b1[:n + 2]
+        wsp[0] = wsp[n + 1] = True
+        ws = wsp[1:n + 1]
+        np.less(np.subtract(a, np.uint8(9), out=w.u8[:n]), 5, out=ws)
+        np.logical_or(ws, np.equal(a, 32, out=w.b2[:n]), out=ws)
+        self.start = np.flatnonzero(np.greater(wsp[:-1], wsp[1:], out=w.b2[:n + 1]))   # whitespace -> token
+        self.stop = np.flatnonzero(np.less(wsp[:-1], wsp[1:], out=w.b2[:n + 1]))       # token -> whitespace (exclusive end)
+        self.line = np.searchsorted(self.nl, self.start)  # (a token never starts on a newline)
         self.ntok = np.bincount(self.line, minlength=len(self.nl))
         self.first = np.cumsum(self.ntok) - self.ntok
         # lines with bytes str.split() may read otherwise (control characters such as \x1c are
         # whitespace to it, UTF-8 is decoded first) or np.fromstring would stop at (NUL)
-        odd = ((a - np.uint8(32)) > 94) & ~ws
+        odd = np.greater(np.subtract(a, np.uint8(32), out=w.u8[:n]), 94, out=w.b2[:n])
+        odd &= ~ws
         self.odd = np.zeros(len(self.nl), bool)
         if odd.any():
-            self.odd[line_of[np.flatnonzero(odd)]] = True
-        self.vals, self.ok = _decimals(a, self.start, self.stop)
+            self.odd[np.searchsorted(self.nl, np.flatnonzero(odd))] = True
+        self.vals, self.ok = _decimals(a, self.start, self.stop, w)
 
     def fixed(self, tok: np.ndarray) -> np.ndarray:
         """(n, _KEY) uint8: the first _KEY bytes of tokens `tok`, zero-padded."""
@@ -118,35 +141,43 @@ def _gather(tk: _Tokens, tok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 _P10F = 10.0 ** np.arange(23)
 
 
-def _decimals(a: np.ndarray, start: np.ndarray, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _decimals(a: np.ndarray, start: np.ndarray, stop: np.ndarray, work: _Work | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """(values (k,), ok (k,) bool) of the tokens [start, stop) of `a` that are plain decimals
     ([+-]digits[.digits], at most 15 digits): the integer of the digits over a power of ten, both exact
     in float64, so the one rounding of the division gives the correctly rounded value, bit for bit
     what float() and np.fromstring give. Other tokens (exponents, nan, long digit strings, names,
-    garbage) are not ok."""
+    garbage) are not ok. Tokens are separated by whitespace (no digits, no dots), so the sums from one
+    start to the next are the token's own."""
     if not len(start):
         return np.zeros(0), np.zeros(0, bool)
-    dig = a - np.uint8(48)
-    is_d = dig < 10
-    cd = np.cumsum(is_d, dtype=np.int32)            # (int32: a bool cumsum to int64 is 5x slower)
-    is_dot = a == 46
-    cdot = np.cumsum(is_dot, dtype=np.int32)
+    n = len(a)
+    w = (work or _Work()).views(n)
+    dig = np.subtract(a, np.uint8(48), out=w.u8[:n])
+    is_d = np.less(dig, 10, out=w.b1[:n])
+    cd = np.cumsum(is_d, dtype=np.int32, out=w.i1[:n])    # (int32: a bool cumsum to int64 is 5x slower)
     # digits after each byte in its token: the digit count at the token's last byte, carried back
     # over the token (a running minimum from the right: the counts only grow)
-    last = np.full(len(a), np.iinfo(np.int32).max, np.int32)
+    last = w.i2[:n]
+    last.fill(np.iinfo(np.int32).max)
     last[stop - 1] = cd[stop - 1]
-    after = np.minimum.accumulate(last[::-1])[::-1] - cd
+    after = w.i3[:n]
+    np.minimum.accumulate(last[::-1], out=after[::-1])
+    np.subtract(after, cd, out=after)
     np.minimum(after, 22, out=after)
-    mant = np.add.reduceat((dig * is_d) * _P10F[after], start)    # exact below 2^53
+    np.multiply(dig, is_d, out=dig)
+    f = np.take(_P10F, after, out=w.f8[:n])
+    mant = np.add.reduceat(np.multiply(f, dig, out=f), start)    # exact below 2^53
 
     ndig = cd[stop - 1] - cd[start] + is_d[start]
-    ndot = cdot[stop - 1] - cdot[start] + is_dot[start]
+    is_dot = np.equal(a, 46, out=w.b2[:n])
+    ndot = np.add.reduceat(is_dot, start, dtype=np.int32)
     first = a[start]
     sign = (first == 45) | (first == 43)
     ok = (stop - start == ndig + ndot + sign) & (ndot <= 1) & (ndig >= 1) & (ndig <= 15)
-    # digits after the dot: the token's digit count less the count at its (one) dot
-    at_dot = np.add.reduceat(np.where(is_dot, cd, 0), start, dtype=np.int64)
-    frac = np.where(ok & (ndot == 1), cd[stop - 1] - at_dot, 0)
+    # digits after the dot: the digits after the (one) dot byte
+    frac = np.add.reduceat(np.multiply(after, is_dot, out=last), start)
+    frac[~(ok & (ndot == 1))] = 0
     val = mant / _P10F[frac]
     return np.where(first == 45, -val, val), ok
 
@@ -197,7 +228,9 @@ def scan_block(block: bytes, out, max_line: int) -> int:
     """
     if not block.endswith(b"\n"):
         block += b"\n"
-    tk = _Tokens(np.frombuffer(block, np.uint8))
+    if out.work is None:
+        out.work = _Work()
+    tk = _Tokens(np.frombuffer(block, np.uint8), out.work)
     base = out.lines
     out.lines += len(tk.nl)
     if not len(tk.start):
