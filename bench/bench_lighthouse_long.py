@@ -72,8 +72,11 @@ def build_long_pcap(src: Path, out: Path, minutes: float) -> float:
         ts, frac, incl, orig = struct.unpack_from("<IIII", raw, pos)
         if pos + 16 + incl > len(raw):
             break
-        recs.append((ts + frac * 1e-6, raw[pos + 8:pos + 16 + incl]))
+        t = ts + frac * 1e-6
         pos += 16 + incl
+        if recs and abs(t - recs[0][0]) > 86400 * 7:
+            continue            # trailing junk read as a record (iter_usbmon skips these too)
+        recs.append((t, raw[pos - 8 - incl:pos]))
     span = recs[-1][0] - recs[0][0] + GAP_S
     copies = int(np.ceil(minutes * 60 / span))
     with gzip.open(out, "wb", compresslevel=1) as f:

@@ -121,3 +121,64 @@ def test_a_capture_streamed_in_parts_has_the_poses_of_one_read_whole(monkeypatch
             assert np.median(dp) < 1e-4 and np.percentile(dp, 95) < 1e-3
         else:
             assert dp.max() == 0.0
+
+
+def _info(capsys, source: str) -> dict:
+    import json
+
+    from scanmap.cli import main
+    assert main(["lighthouse", "info", source, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("name", ["lh2_test_cal.pcap.gz", "tracker-lh-move.pcap.gz", "tracker-gen2-buttons.pcap.gz",
+                                  "tracker-gen2-wired-buttons.pcap.gz", "tracker-gen1-wired-buttons.pcap.gz"])
+def test_info_of_a_capture_taken_in_parts_is_that_of_one_read_whole(monkeypatch, capsys, name):
+    """`lighthouse info` takes each device's rows out of its stream every PART_S s of capture time: decoded in
+    parts of 0.5 s, every figure of the summary (counts, IMU rate, channels, calibration, RF modes) is the one
+    of the capture held whole (RF raw mode 0 startup, bare LH1 pulses, LH2 sweeps)."""
+    import devices.lighthouse.offline as offline
+    f = DATA / name
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    monkeypatch.setattr(offline, "PART_S", 1e9)
+    whole = _info(capsys, f"pcap://{f}")
+    monkeypatch.setattr(offline, "PART_S", 0.5)
+    assert _info(capsys, f"pcap://{f}") == whole
+    assert any(s["imu_samples"] > 1000 for s in whole["streams"])
+
+
+def _repeated_capture(src: Path, out: Path, copies: int) -> None:
+    """`src` repeated `copies` times, each copy's packet times moved on by its span (bench_lighthouse_long)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("bench_long", Path(__file__).resolve().parents[1] / "bench"
+                                                  / "bench_lighthouse_long.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    one = bench.build_long_pcap(src, out, 0.0001)
+    bench.build_long_pcap(src, out, copies * one / 60)
+    (out.parent / (out.name + ".usbdevs")).write_bytes((src.parent / (src.name + ".usbdevs")).read_bytes())
+
+
+def test_info_of_a_long_capture_holds_a_part_at_a_time(monkeypatch, capsys, tmp_path):
+    """tracker-gen1-wired-buttons (bare LH1 pulses) repeated 2 and 12 times, in parts of 5 s: the peak allocation
+    of `lighthouse info` does not grow with the capture (held whole: 3.1 -> 11.2 MB)."""
+    import tracemalloc
+
+    import devices.lighthouse.offline as offline
+    src = DATA / "tracker-gen1-wired-buttons.pcap.gz"
+    if not src.exists():
+        pytest.skip(f"{src} not available")
+    monkeypatch.setattr(offline, "PART_S", 5.0)
+    peak = {}
+    for copies in (2, 12):
+        f = tmp_path / f"x{copies}.pcap.gz"
+        _repeated_capture(src, f, copies)
+        tracemalloc.start()
+        try:
+            info = _info(capsys, f"pcap://{f}")
+            peak[copies] = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert info["streams"][0]["lh1_pulses"] > 4000 * copies
+    assert peak[12] < 1.3 * peak[2], peak

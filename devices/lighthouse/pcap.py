@@ -232,6 +232,26 @@ def open_capture(path: str | Path) -> tuple[CaptureChunks, dict, list[str], Path
     return chunks, (read_usbdevs(side) if side.exists() else {}), chunks.problems, p
 
 
+def iter_capture_parts(path: str | Path, part_s: float) -> Iterator[Capture]:
+    """A capture decoded incrementally, as `replay_pcap` does: the same `Capture` is yielded every `part_s` s of
+    capture time and once at the end, so the caller can take each device's rows out (`DeviceStream.take_rows`)
+    and hold a part at a time. Read problems are in its `warnings` by the last yield."""
+    chunks, usbdevs, _, p = open_capture(path)
+    cap = Capture(p)
+    chunks.problems = cap.warnings
+    feeder, t_next = CaptureFeeder(cap, usbdevs), None
+    try:
+        for pk in iter_usbmon(chunks, cap.warnings):
+            feeder.feed(pk)
+            t_next = pk.t + part_s if t_next is None else t_next
+            if pk.t >= t_next:
+                t_next = pk.t + part_s
+                yield cap
+    except OSError as e:
+        raise ScanmapError(f"cannot read capture {p}: {e.strerror}") from None
+    yield cap
+
+
 def replay_pcap(path: str | Path) -> Capture:
     """Decode a usbmon capture file (gzip tolerated, truncation and trailing junk warned about),
     reading it incrementally."""

@@ -418,6 +418,20 @@ class DeviceStream:
         except (zlib.error, ScanmapError) as e:
             self.errors.append(f"device config not decodable ({len(blob)} bytes): {e}")
 
+    def take_rows(self, keep_syncs: int = 0) -> dict[str, list]:
+        """The decoded rows taken out of the stream (`imu`, `light_lh1`, `lh2_sweep`, `rf_packets`, all `lh2_sync`
+        but the last `keep_syncs`), so a long capture is held a part at a time. In raw mode 0 the rows from its
+        start stay while it lasts: a switch to another mode drops them as the startup's."""
+        n_imu, n_light = self._raw0_marks or (len(self.imu), len(self.light_lh1))
+        n_sync = max(len(self.lh2_sync) - keep_syncs, 0)
+        out = {"imu": self.imu[:n_imu], "light_lh1": self.light_lh1[:n_light], "lh2_sweep": self.lh2_sweep,
+               "rf_packets": self.rf_packets, "lh2_sync": self.lh2_sync[:n_sync]}
+        del self.imu[:n_imu], self.light_lh1[:n_light], self.lh2_sync[:n_sync]
+        self.lh2_sweep, self.rf_packets = [], []
+        if self._raw0_marks is not None:
+            self._raw0_marks = (0, 0)
+        return out
+
     def ootx_frames(self) -> dict[int, OotxFrame]:
         """Latest decoded OOTX frame per LH2 channel."""
         return {ch: d.frames[-1] for ch, d in self.ootx.items() if d.frames}

@@ -59,12 +59,31 @@ def _sensors(cfg: dict) -> int:
     return len(pts) if isinstance(pts, list) else 0
 
 
-def _stream_summary(key, d) -> dict:
-    import numpy as np
-    imu = d.imu_array()
-    span = float(imu[-1, 0] - imu[0, 0]) if len(imu) > 1 else 0.0
+class _Tally:
+    """What a device's summary needs of the rows taken out of its stream, part by part (`DeviceStream.take_rows`):
+    counts, the first and last IMU sample's time, the LH2 channels seen."""
+
+    def __init__(self) -> None:
+        self.n = {"imu": 0, "light_lh1": 0, "lh2_sweep": 0, "rf_packets": 0}
+        self.t_imu: list[float] = []
+        self.channels: set[int] = set()
+
+    def take(self, d) -> "_Tally":
+        rows = d.take_rows()
+        for k in self.n:
+            self.n[k] += len(rows[k])
+        if rows["imu"]:
+            self.t_imu = [self.t_imu[0] if self.t_imu else float(rows["imu"][0][0]), float(rows["imu"][-1][0])]
+        self.channels.update(int(r[1]) for r in rows["lh2_sync"])
+        return self
+
+
+def _stream_summary(key, d, tally: _Tally | None = None) -> dict:
+    tally = tally if tally is not None else _Tally()
+    tally.take(d)
+    n = tally.n
+    span = tally.t_imu[1] - tally.t_imu[0] if n["imu"] > 1 else 0.0
     cfg = d.config or {}
-    sync = np.asarray(d.lh2_sync).reshape(-1, 5)
     return {
         "device": d.name, "usb": list(key) if key else None, "product_id": f"0x{d.product_id:04x}",
         "serial": cfg.get("device_serial_number"), "model": cfg.get("model_number"),
@@ -75,10 +94,10 @@ def _stream_summary(key, d) -> dict:
         # RF dongles: protocol switches seen and payloads skipped/cut short, by reason
         "rf": {"mode": d.rf_mode, "battery": d.battery,
                **{f"{k[0]}: {k[1]}": v for k, v in d.counts.items()
-                  if isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature"}} if d.rf_packets else None,
-        "imu_samples": len(imu), "imu_hz": round(len(imu) / span, 1) if span > 0 else None,
-        "lh1_pulses": len(d.light_lh1), "lh2_sweeps": len(d.lh2_sweep), "rf_packets": len(d.rf_packets),
-        "lh2_channels": sorted(int(c) for c in np.unique(sync[:, 1])) if len(sync) else [],
+                  if isinstance(k, tuple) and isinstance(k[0], str) and k[0] != "feature"}} if n["rf_packets"] else None,
+        "imu_samples": n["imu"], "imu_hz": round(n["imu"] / span, 1) if span > 0 else None,
+        "lh1_pulses": n["light_lh1"], "lh2_sweeps": n["lh2_sweep"], "rf_packets": n["rf_packets"],
+        "lh2_channels": sorted(tally.channels),
         "calibration": {int(ch): {k: (round(v, 6) if isinstance(v, float) else v) for k, v in f.fields.items()}
                         for ch, f in d.ootx_frames().items()},
         "errors": d.errors[:5],
@@ -100,10 +119,14 @@ def _run_info(args) -> int:
                 t.close()
             out["streams"] = [_stream_summary(None, t.stream)]
     elif kind == "pcap":
-        from devices.lighthouse.pcap import replay_pcap
-        cap = replay_pcap(target)
+        from devices.lighthouse.offline import PART_S
+        from devices.lighthouse.pcap import iter_capture_parts
+        tallies: dict = {}
+        for cap in iter_capture_parts(target, PART_S):      # a part at a time: flat memory on long captures
+            for k, d in cap.devices.items():
+                tallies.setdefault(k, _Tally()).take(d)
         out.update(packets=cap.packets, duration_s=round(cap.duration, 3), warnings=cap.warnings,
-                   streams=[_stream_summary(k, d) for k, d in cap.devices.items()])
+                   streams=[_stream_summary(k, d, tallies[k]) for k, d in cap.devices.items()])
     else:
         from devices.lighthouse.rec import read_rec
         from devices.lighthouse.replay import ootx_from_recording
