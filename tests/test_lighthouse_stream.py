@@ -182,3 +182,25 @@ def test_info_of_a_long_capture_holds_a_part_at_a_time(monkeypatch, capsys, tmp_
             tracemalloc.stop()
         assert info["streams"][0]["lh1_pulses"] > 4000 * copies
     assert peak[12] < 1.3 * peak[2], peak
+
+
+def test_bare_pulses_packed_part_by_part_solve_as_held_whole(monkeypatch):
+    """tracker-gen1-wired-buttons (a wired 2017 tracker, bare light pulses): decoded in parts of 1 s, its pulses
+    and IMU samples are taken out of the stream as arrays every part (`offline._Packed`) and solved at the end:
+    the poses, the fused ones too, are bit for bit those of the capture held whole."""
+    import devices.lighthouse.offline as offline
+    f = DATA / "tracker-gen1-wired-buttons.pcap.gz"
+    if not f.exists():
+        pytest.skip(f"{f} not available")
+    whole = solve_file(f"pcap://{f}")
+    monkeypatch.setattr(offline, "PART_S", 1.0)
+    taken = []
+    real = offline._Packed.take
+    monkeypatch.setattr(offline._Packed, "take", lambda self, d: (taken.append(len(d.light_lh1)), real(self, d)))
+    got = []
+    res = solve_file(f"pcap://{f}", sink=lambda ds, core: got.append(ds), segment=SEGMENT)
+    (d,) = whole.devices
+    assert len(taken) >= 4 and sum(taken) > 4000 and res.warnings == whole.warnings
+    (g,) = got
+    assert np.array_equal(g.sol.t, d.sol.t) and np.array_equal(g.sol.valid, d.sol.valid) and d.sol.valid.mean() > 0.9
+    assert np.array_equal(g.sol.T_world_obj, d.sol.T_world_obj)

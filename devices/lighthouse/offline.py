@@ -324,6 +324,34 @@ class _RecRun:
         return tuple(a[:cut] for a in m) if cut else None
 
 
+class _Packed:
+    """The rows a device without LH2 sweeps yet (bare light pulses, or no light so far) decoded, taken out of its
+    stream part by part as float64 arrays: (n,4) light pulses and (n,8) IMU samples, 32 and 64 B a row instead of
+    about 170 and 300 as lists of tuples. Solved whole at the end (`_solve_capture_device`), so memory still grows
+    with the capture, 5x slower."""
+
+    def __init__(self) -> None:
+        self.light: list[np.ndarray] = []
+        self.imu: list[np.ndarray] = []
+
+    def take(self, d) -> None:
+        rows = d.take_rows(KEEP_SYNCS)
+        if rows["light_lh1"]:
+            self.light.append(np.asarray(rows["light_lh1"], float).reshape(-1, 4))
+        if rows["imu"]:
+            self.imu.append(np.asarray(rows["imu"], float).reshape(-1, 8))
+
+    def give_back(self, d, whole: bool) -> None:
+        """The packed rows put back in front of `d`'s: the IMU samples to a run that begins (its light pulses are
+        not used); with `whole`, both as arrays, for the whole solve."""
+        if whole:
+            d.light_lh1 = np.concatenate(self.light + [np.asarray(d.light_lh1, float).reshape(-1, 4)])
+            d.imu = np.concatenate(self.imu + [d.imu_array()])
+        elif self.imu:
+            d.imu[:0] = list(np.concatenate(self.imu))
+        self.light, self.imu = [], []
+
+
 def _solve_rec(path: Path, calib: list[BaseStation], devices, frame, cfg_for, progress, res: SourceSolve,
                smooth: bool = True, part_bytes: int = PART_BYTES, sink=None, segment: tuple | None = None):
     """Read and solve a recording part by part (`rec.iter_rec_parts`): memory holds one part's tables and
@@ -574,8 +602,8 @@ def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cf
     """A capture decoded, solved and handed to `sink` part by part, as `_solve_rec` does a recording: every `part_s`
     s of capture time each LH2 device's new sweeps and IMU samples are taken out of its stream (`_RecRun.add_stream`),
     so memory holds a part and a segment, however long the capture. A device with bare light pulses (LH1, LH2
-    without syncs) needs its whole stream (the sync slots, the rotor's period): it is kept and solved at the end
-    (`_solve_capture_device`), as is a capture of one part. A capture without a calibration file takes its
+    without syncs) needs its whole stream (the sync slots, the rotor's period): its rows are packed part by part
+    (`_Packed`) and solved at the end (`_solve_capture_device`), as is a capture of one part. A capture without a calibration file takes its
     stations from the first part with a device's sweeps (`stations_from_capture`)."""
     from .gzio import LineCounter
     from .pcap import Capture, CaptureFeeder, iter_usbmon, open_capture
@@ -584,6 +612,7 @@ def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cf
     cap, counter = Capture(p), LineCounter()
     chunks.problems, chunks.counter = cap.warnings, counter
     feeder, runs, t_next, w0 = CaptureFeeder(cap, usbdevs), {}, None, time.perf_counter()
+    packed: dict = {}
     res.station_source = "calibration file" if calib is not None else "no calibration file"
     parts = 0
     try:
@@ -592,7 +621,7 @@ def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cf
             t_next = pk.t + part_s if t_next is None else t_next
             if pk.t >= t_next:
                 t_next, parts = pk.t + part_s, parts + 1
-                _capture_part(cap, runs, calib, devices, frame, res)
+                _capture_part(cap, runs, packed, calib, devices, frame, res)
                 live = {k: r for k, r in runs.items() if r}
                 _solve_pending(live, None, cfg_for, progress, False, counter, path, w0)
                 for run in live.values():
@@ -606,12 +635,14 @@ def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cf
         for d in cap.devices.values():
             _solve_capture_device(d, calib, devices, frame, cfg_for, progress, res, smooth)
         return
-    _capture_part(cap, runs, calib, devices, frame, res)
+    _capture_part(cap, runs, packed, calib, devices, frame, res)
     live = {k: r for k, r in runs.items() if r}
     _solve_pending(live, None, cfg_for, progress, True, counter, path, w0)
     for key, d in cap.devices.items():
         run = runs.get(key)
         if run is None:
+            if key in packed:
+                packed.pop(key).give_back(d, whole=True)
             _solve_capture_device(d, calib, devices, frame, cfg_for, progress, res, smooth)
         elif run and not run.sols and not run.segments:
             _has_angles(run.name, (np.zeros(0),), run.stations, sorted(run.channels), res)
@@ -620,14 +651,19 @@ def _stream_pcap(path: Path, calib: list[BaseStation] | None, devices, frame, cf
     res.read_s = max(time.perf_counter() - w0 - res.solve_s, 0.0)
 
 
-def _capture_part(cap, runs: dict, calib: list[BaseStation] | None, devices, frame: str, res: SourceSolve) -> None:
+def _capture_part(cap, runs: dict, packed: dict, calib: list[BaseStation] | None, devices, frame: str,
+                  res: SourceSolve) -> None:
     """Each LH2 device's new data taken out of its stream into its run; a device with sweeps and its config begins
-    one (False for a device not wanted: its lists are emptied). Others (no light yet, bare pulses) are left."""
+    one (False for a device not wanted: its lists are emptied). Others (no light yet, bare pulses) are packed
+    (`_Packed`), to be solved whole at the end."""
     for key, d in cap.devices.items():
         run = runs.get(key)
         if run is None:
             if d.config is None or not d.lh2_sweep:
+                packed.setdefault(key, _Packed()).take(d)
                 continue
+            if key in packed:
+                packed.pop(key).give_back(d, whole=False)
             serial = str(d.config.get("device_serial_number", "") or "")
             run = runs[key] = _wanted(d.name, serial, devices) and _RecRun(
                 d.name, serial, object_from_config(d.name, d.config, frame), stations=_capture_stations(d, calib, res))
