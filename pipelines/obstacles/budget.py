@@ -23,6 +23,7 @@ from scanmap.errors import warn
 from .boxes import Box, rect, yaw_of, yaw_pose
 from .pieces import cell_keys, label_cells, min_area_yaw, snap_yaw
 from .nearness import NearCells, weights
+from .regroup import regroup
 from .union import LATTICE, hull_fits, inside, lattice, merge_costs, third_bound, union_volume
 
 
@@ -131,6 +132,7 @@ class _Pool:
 
     def __init__(self, boxes: list[Box], near: NearCells | None = None, near_weight: float = 1.0):
         self.boxes = list(boxes)
+        self.groups = [np.array([k]) for k in range(len(self.boxes))]      # the boxes each pool box holds
         self.weigh = None if near is None else (lambda pts: weights(near, pts, near_weight))
         cap = 2 * len(self.boxes) + 1            # every merge adds one box: at most n - 1 of them
         self.centres, self.alive, self.upright = np.zeros((cap, 3)), np.zeros(cap, bool), np.zeros(cap, bool)
@@ -155,6 +157,7 @@ class _Pool:
         m = _merged(self.boxes[i], self.boxes[j], np.vstack([self.corners[i], self.corners[j]]))
         self.alive[i] = self.alive[j] = False
         self.boxes.append(m)
+        self.groups.append(np.concatenate([self.groups[i], self.groups[j]]))
         self._enter(len(self.boxes) - 1, m)
         return len(self.boxes) - 1
 
@@ -280,6 +283,9 @@ def merge_to_budget(boxes: list[Box], cfg: ObstaclesConfig, near: NearCells | No
         count -= 1
         push(k)
     out = [b for b, a in zip(pool.boxes, pool.alive) if a]
+    if merges and cfg.budget_regroup_rounds > 0:
+        out = regroup(boxes, [g for g, a in zip(pool.groups, pool.alive) if a], near, cfg.budget_near_weight,
+                      2 * cfg.grid, cfg.budget_regroup_rounds)
     # what the budget cost, as the report says it: the growth of the boxes' union (their summed
     # volume counts the overlaps the union-aware merges make on purpose), on a 2-cell lattice
     cell = 2 * cfg.grid
