@@ -152,7 +152,11 @@ def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
     others = gs.live()
     others = others[(others != g) & (others != a) & (others != b)]
     pairs = {(min(x, y), max(x, y)) for x in (a, b) for y in gs.nearest(x, others, near_k)}
-    pairs |= {(min(x, y), max(x, y)) for x in others for y in gs.nearest(x, others, 1)}
+    if len(others) > 1:
+        # each other box with its nearest other box, by centre (one distance matrix)
+        d = np.linalg.norm(gs.centres[others][:, None] - gs.centres[others][None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        pairs |= {(min(x, y), max(x, y)) for x, y in zip(others.tolist(), others[np.argmin(d, axis=1)].tolist())}
     # the pairs ranked by their boxes' hull over their volumes (one vectorised fit), the cheapest
     # _MERGE_TRIES tried exactly
     pairs = sorted(pairs)
