@@ -16,7 +16,8 @@ conservative boxes.
 5. Margin (margin.py): every box is inflated by a margin and boxes that stand on the floor are
    extended down to it.
 6. Budget (budget.py): occupied points no box holds (but isolated noise) get boxes, then the
-   cheapest merges bring the boxes down to [obstacles] max_boxes.
+   cheapest merges bring the boxes down to [obstacles] max_boxes; regroup.py refits the merged boxes
+   and moves pieces between them (one split, another pair merged) where that frees space.
 """
 from __future__ import annotations
 
