@@ -104,5 +104,5 @@ def test_budget_merges_over_what_other_boxes_hold():
     out, stats = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=True))
     assert len(out) == 2 and stats["budget_added_empty_m3"] < 1e-9
     assert any(np.allclose(o.size, [3, 1, 1]) for o in out)
-    out, _ = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=False))
-    assert not any(np.allclose(o.size, [3, 1, 1]) for o in out)   # by volume alone: a or b joins c
+    out, _ = merge_to_budget([a, b, c], ObstaclesConfig(max_boxes=2, budget_union=False, budget_regroup_rounds=0))
+    assert not any(np.allclose(o.size, [3, 1, 1]) for o in out)   # by volume alone: a or b joins c (regroup.py would undo it)

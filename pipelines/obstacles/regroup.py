@@ -159,6 +159,9 @@ def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
         pairs |= {(min(x, y), max(x, y)) for x, y in zip(others.tolist(), others[np.argmin(d, axis=1)].tolist())}
     # the pairs ranked by their boxes' hull over their volumes (one vectorised fit), the cheapest
     # _MERGE_TRIES tried exactly
+    if not pairs:                   # no other box to merge: a split would add one
+        gs.drop([a, b])
+        return False
     pairs = sorted(pairs)
     P, Q = [gs.boxes[p] for p, _ in pairs], [gs.boxes[q] for _, q in pairs]
     corners = np.stack([np.vstack([x.corners(), y.corners()]) for x, y in zip(P, Q)])
