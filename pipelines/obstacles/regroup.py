@@ -142,6 +142,14 @@ class _Groups:
             self.groups[s] = self.boxes[s] = self.cells[s] = None
 
 
+def _move_cells(gs: _Groups, g: int, halves: tuple[int, int], pair: tuple[int, int], m: int) -> tuple[list, list]:
+    """The lattice cells (removed, added) of the move: group g split into halves, pair merged into m.
+    A half merged at once was never counted: only g and the other groups leave."""
+    removed = [gs.cells[g]] + [gs.cells[s] for s in pair if s not in halves]
+    added = [gs.cells[s] for s in halves if s not in pair] + [gs.cells[m]]
+    return removed, added
+
+
 def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
     """Split group g and merge the pair that costs least instead, where that shrinks the weighed
     union; whether it did."""
@@ -171,9 +179,7 @@ def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
     best, best_pair = -1e-9, None
     for p, q in est:
         m = gs.add(np.concatenate([gs.groups[p], gs.groups[q]]))
-        # a half merged at once was never counted: only g and the other groups leave
-        removed = [gs.cells[g]] + [gs.cells[s] for s in (p, q) if s not in (a, b)]
-        added = [gs.cells[s] for s in (a, b) if s not in (p, q)] + [gs.cells[m]]
+        removed, added = _move_cells(gs, g, (a, b), (p, q), m)
         delta = gs.lat.change(removed, added)
         gs.lat.change(added, removed)
         if delta < best:
@@ -186,9 +192,7 @@ def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
         gs.drop([a, b])
         return False
     p, q, m = best_pair
-    removed = [gs.cells[g]] + [gs.cells[s] for s in (p, q) if s not in (a, b)]
-    added = [gs.cells[s] for s in (a, b) if s not in (p, q)] + [gs.cells[m]]
-    gs.lat.change(removed, added)
+    gs.lat.change(*_move_cells(gs, g, (a, b), (p, q), m))
     gs.drop({g, p, q})
     return True
 
