@@ -222,7 +222,7 @@ class _WorldFrames:
             return self._cache[i]
         c, T = self.clouds[i], self.T[i]
         p = c.points @ T[:3, :3].T + T[:3, 3]
-        self._cache[i] = (p, c.normals @ T[:3, :3].T, cKDTree(p))
+        self._cache[i] = (p, c.normals @ T[:3, :3].T, geometry.kd_tree(p))
         while len(self._cache) > self.keep:
             self._cache.popitem(last=False)
         return self._cache[i]
@@ -477,7 +477,7 @@ def _model_levels(st: _State, neigh: np.ndarray) -> tuple[list, cKDTree]:
     for j in neigh:
         model.add(st.clouds[j], st.T[j])
     levels = model.levels()
-    st.models[key] = levels, cKDTree(np.asarray(levels[-1].points))
+    st.models[key] = levels, geometry.kd_tree(np.asarray(levels[-1].points))
     while len(st.models) > 4:
         st.models.popitem(last=False)
     return st.models[key]

@@ -438,8 +438,8 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
         good = np.flatnonzero(~(bad[:, col[i]] | bad[:, col[j]]))   # the others stay nan: not queried
         if not len(good):
             continue
-        if j not in trees:     # unbalanced, 32 a leaf: half the build time, queries a tenth faster (exact either way)
-            trees[j] = cKDTree(clouds[j].points, leafsize=32, balanced_tree=False, compact_nodes=False)
+        if j not in trees:
+            trees[j] = geometry.kd_tree(clouds[j].points)
         p = clouds[i].points
         src = p if len(p) <= DEPTH_POINTS else p[np.linspace(0, len(p) - 1, DEPTH_POINTS).astype(int)]
         cost[good, k] = _pair_cost(trees[j], clouds[j], src, np.linalg.inv(T[good, col[j]]) @ T[good, col[i]])
