@@ -394,18 +394,33 @@ def _pair_cost(tree, cloud_j, src: np.ndarray, T_ji: np.ndarray) -> np.ndarray:
     S = np.repeat(src, len(pos), axis=0)
     A = np.concatenate([(N[:, :, None] * S[:, None, :]).reshape(-1, 9), N, -(N * P).sum(axis=1, keepdims=True)], axis=1)
     B = np.concatenate([T_ji[:, :3, :3].reshape(n_off, 9), T_ji[:, :3, 3], np.ones((n_off, 1))], axis=1).T
-    r2 = np.minimum((A @ B) ** 2, DEPTH_TAU_M ** 2).reshape(len(src), len(pos), n_off)   # every anchor's planes
     hit = hit.reshape(len(src), len(pos))
     # each offset between anchors a0 and a0 + 1: weights 1 - w and w (the nearest anchor's alone outside)
     x = np.clip((np.arange(n_off) - pos[0]) / m, 0, len(pos) - 1)
     a0 = np.minimum(np.floor(x).astype(int), len(pos) - 1)
     a1 = np.minimum(a0 + 1, len(pos) - 1)
     w = x - a0
-    cols = np.arange(n_off)
+    r0, r1 = _anchor_residuals(A.reshape(len(src), len(pos), 13), B, a0, a1)
     h0, h1 = hit[:, a0] * (1 - w), hit[:, a1] * w
-    num = (h0 * r2[:, a0, cols] + h1 * r2[:, a1, cols]).sum(axis=0)
+    num = (h0 * np.minimum(r0 ** 2, DEPTH_TAU_M ** 2) + h1 * np.minimum(r1 ** 2, DEPTH_TAU_M ** 2)).sum(axis=0)
     n_hit = (h0 + h1).sum(axis=0)
     return np.where(n_hit >= 50, num / np.maximum(n_hit, 1e-12), np.nan)
+
+
+def _anchor_residuals(A: np.ndarray, B: np.ndarray, a0: np.ndarray, a1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The residuals (n, n_off) of each point at each offset to the planes of the anchors a0 (n_off,) and
+    a1 (n_off,): A (n, n_anchor, 13) the points' plane rows at each anchor, B (13, n_off) the offsets'
+    motions. Only the two anchors an offset blends (about 2 DEPTH_REQUERY offsets an anchor), not
+    every anchor at every offset, which was 5x the products and most of _pair_cost's time after the
+    k-d tree (6000 x 13 by 13 x 51 a pair)."""
+    r0 = np.empty((A.shape[0], B.shape[1]))
+    r1 = np.empty_like(r0)
+    for a in np.unique(np.concatenate([a0, a1])):
+        cs = np.flatnonzero((a0 == a) | (a1 == a))
+        r = A[:, a] @ B[:, cs]
+        m0, m1 = a0[cs] == a, a1[cs] == a
+        r0[:, cs[m0]], r1[:, cs[m1]] = r[:, m0], r[:, m1]
+    return r0, r1
 
 
 def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | None:
