@@ -284,17 +284,19 @@ def _pair_misfit(p: np.ndarray, pivot: np.ndarray, neighbour: tuple, cfg) -> tup
     q, nq, tree = neighbour
     dist, idx = tree.query(p, distance_upper_bound=cfg.consistency_radius_m)
     h = np.flatnonzero(np.isfinite(dist))
-    n = nq[idx[h]]
-    r = np.einsum("ij,ij->i", n, p[h] - q[idx[h]])
-    ok = np.abs(r) <= cfg.consistency_tau_m
-    share = ok.sum() / max(len(p), 1)
-    if ok.sum() < cfg.consistency_min_points:
+    j, ph = idx[h], p[h]
+    n = nq[j]
+    r = np.einsum("ij,ij->i", n, ph - q[j])
+    ok = np.flatnonzero(np.abs(r) <= cfg.consistency_tau_m)
+    share = len(ok) / max(len(p), 1)
+    if len(ok) < cfg.consistency_min_points:
         return np.inf, share, None, 0
-    J = np.concatenate([_cross(p[h][ok] - pivot, n[ok]), n[ok]], axis=1)
+    n_ok = n[ok]
+    J = np.concatenate([_cross(ph[ok] - pivot, n_ok), n_ok], axis=1)
     H = J.T @ J
     b = J.T @ r[ok]
     Hr = H + 1e-9 * np.trace(H) * np.eye(6)
-    return float(np.sqrt(max(b @ np.linalg.solve(Hr, b), 0.0) / ok.sum())), share, H, int(ok.sum())
+    return float(np.sqrt(max(b @ np.linalg.solve(Hr, b), 0.0) / len(ok))), share, H, len(ok)
 
 
 def _information(src_cam: np.ndarray, T: np.ndarray, target_p: np.ndarray, target_n: np.ndarray, tree,
