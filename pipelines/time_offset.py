@@ -423,7 +423,7 @@ def depth_curve(session, priors, clouds, pc, search_s: float) -> DepthCurve | No
     pairs = _depth_pairs(priors, clouds)
     if len(pairs) < 5:
         return None
-    corrected, events = analyse_stream(session.poses, pc)[:2]
+    corrected, events = analyse_stream(session.poses, pc, priors.referenced)[:2]
     offsets = np.arange(-search_s, search_s + 1e-9, DEPTH_STEP_S)
     frames = sorted({i for p in pairs for i in p})
     col = {f: k for k, f in enumerate(frames)}
