@@ -125,22 +125,31 @@ class PcapWriter:
         return b"".join(self.out)
 
 
+def handshake(w: PcapWriter, config: dict, t: float, mode: bytes, imu_scales: tuple[int, int] | None = None) -> None:
+    """What the host reads and writes before the data, from host time `t`: the device config (features 0x10,
+    0x11), the IMU range modes (0x01, if given), the protocol switch `mode`, and the 10 packets after it that
+    a host drops."""
+    blob = zlib.compress(json.dumps(config).encode())
+    w.get_feature(t, 0x10, bytes([0x10, len(blob) >> 8, len(blob) & 0xFF]))
+    for k in range(0, len(blob) + 1, 62):
+        chunk = blob[k:k + 62]
+        w.get_feature(t + 1e-3 * (k // 62 + 1), 0x11, bytes([0x11, len(chunk)]) + chunk)
+    if imu_scales is not None:
+        w.get_feature(t + 0.4, 0x01, bytes([0x01, *imu_scales]))
+    w.set_feature(t + 0.5, mode)
+    for k in range(10):
+        w.interrupt(t + 0.6 + 1e-3 * k, b"\x23" + subpacket(0, b"\xe2\x01"))
+
+
 def write_rf_capture(path, config: dict, light, imu, t0_host: float, seed: int = 0) -> None:
     """Capture of a Watchman dongle in raw mode 0. `light` (sensor_raw, rise, length) int arrays (ticks,
     unwrapped), `imu` (n,7): timecode ticks (unwrapped), acc x3, gyro x3 counts. Host time =
     t0_host + ticks / 48 MHz + a USB delay of 0.2-2 ms."""
     rng = np.random.default_rng(seed)
     w = PcapWriter()
-    blob = zlib.compress(json.dumps(config).encode())
     t = t0_host + min(int(light[1][0]), int(imu[0, 0])) / 48e6 - 1.0     # the handshake, 1 s before the data
     assert t >= 0, "host times before the epoch"
-    w.get_feature(t, 0x10, bytes([0x10, len(blob) >> 8, len(blob) & 0xFF]))
-    for k in range(0, len(blob) + 1, 62):
-        chunk = blob[k:k + 62]
-        w.get_feature(t + 1e-3 * (k // 62 + 1), 0x11, bytes([0x11, len(chunk)]) + chunk)
-    w.set_feature(t + 0.5, RAW0)
-    for k in range(10):                                   # the packets right after a switch are dropped
-        w.interrupt(t + 0.6 + 1e-3 * k, b"\x23" + subpacket(0, b"\xe2\x01"))
+    handshake(w, config, t, RAW0)
     sub = [(int(r[0]), imu_payload(int(r[0]), r[1:4], r[4:7])) for r in imu]
     sub += [(tick + 4800, b"\x10" + blk) for tick, blk in pack_pulses(*light)]     # sent 0.1 ms after
     sub.sort(key=lambda s: s[0])

@@ -93,6 +93,14 @@ def device_to_host_time(timecode: np.ndarray, t_host: np.ndarray, max_disagree_s
     return HostClock(max_disagree_s).map(timecode, t_host)
 
 
+def _steps(timecode, t_host, last: tuple | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ticks (n,) int64, host s (n,), steps (n-1,) between the ticks, or (n,) from `last`'s (ticks first) when a
+    part goes on), 32-bit wraps undone."""
+    tc = np.asarray(timecode, np.int64)
+    d = np.diff(tc if last is None else np.r_[last[0], tc])
+    return tc, np.asarray(t_host, float), np.where(d < -(1 << 31), d + (1 << 32), d)
+
+
 class HostClock:
     """`device_to_host_time` over a stream read in parts: `map` each part in order; a stretch that goes on
     from the last part keeps its offset, lowered where the new part's delays are smaller (the parts
@@ -104,13 +112,10 @@ class HostClock:
         self.last: tuple[int, float, float, float] | None = None     # (ticks, s, host s, offset) of the last sample
 
     def map(self, timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:
-        tc = np.asarray(timecode, np.int64)
-        th = np.asarray(t_host, float)
-        if not len(tc):
+        if not len(timecode):
             return np.zeros(0)
         prev = self.last
-        d = np.diff(tc if prev is None else np.r_[prev[0], tc])
-        d = np.where(d < -(1 << 31), d + (1 << 32), d)
+        tc, th, d = _steps(timecode, t_host, prev)
         s = np.cumsum(d) / TICK_HZ
         s = np.r_[0, s] if prev is None else prev[1] + s
         step_h = np.diff(th if prev is None else np.r_[prev[2], th])
@@ -126,6 +131,39 @@ class HostClock:
             out[a:b] = s[a:b] + off
         self.last = (int(tc[-1]), float(s[-1]), float(th[-1]), float(out[-1] - s[-1]))
         return out
+
+
+class RunningClock:
+    """Device ticks onto host seconds causally: each sample takes the smallest host-minus-device offset of its
+    stretch (as `HostClock` cuts them) up to and including itself. Early samples of a stretch come a little late
+    (until a sample with the link's least delay has been seen: on the shared RF captures within a fraction of a
+    second), but a stream mapped in parts gets exactly the times of one mapped whole (integer ticks carried from
+    part to part), so a capture's light solved in parts is the one solved whole."""
+
+    def __init__(self, max_disagree_s: float = 0.25):
+        self.max_disagree_s = max_disagree_s
+        self.last: tuple[int, int, float, float] | None = None     # (ticks, ticks since the first, host s, offset)
+
+    def map(self, timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:
+        """(n,) host s of the ticks `timecode` (n,) (32-bit wrapping or unwrapped) that arrived at `t_host` (n,)."""
+        if not len(timecode):
+            return np.zeros(0)
+        prev = self.last
+        tc, th, d = _steps(timecode, t_host, prev)
+        cum = np.r_[0, np.cumsum(d)] if prev is None else prev[1] + np.cumsum(d)
+        s = cum / TICK_HZ
+        s_before, h_before = (s[0], th[0]) if prev is None else (prev[1] / TICK_HZ, prev[2])
+        new = np.abs(np.diff(np.r_[s_before, s]) - np.diff(np.r_[h_before, th])) > self.max_disagree_s
+        if prev is None:
+            new[0] = True
+        off = th - s
+        if prev is not None and not new[0]:
+            off[0] = min(off[0], prev[3])         # the stretch goes on from the last part: its least offset so far
+        starts = np.flatnonzero(new) if new[0] else np.r_[0, np.flatnonzero(new)]
+        for a, b in zip(starts, np.r_[starts[1:], len(s)]):
+            off[a:b] = np.minimum.accumulate(off[a:b])
+        self.last = (int(tc[-1]), int(cum[-1]), float(th[-1]), float(off[-1]))
+        return s + off
 
 
 def host_time(clocks: dict | None, key, timecode: np.ndarray, t_host: np.ndarray) -> np.ndarray:

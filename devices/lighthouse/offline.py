@@ -274,7 +274,7 @@ class _RecRun:
         """The sweeps and IMU samples a decoded USB stream `st` got since the last call, taken out of it (the
         syncs of the last `KEEP_SYNCS` stay to anchor the next sweeps; its other lists are emptied)."""
         from .replay import measurements_from_stream
-        meas = measurements_from_stream(st, self.stations, self.obj)
+        meas = measurements_from_stream(st, self.stations, self.obj, self.clocks)
         self.channels.update(int(c) for c in np.asarray(st.lh2_sweep, float).reshape(-1, 5)[:, 1])
         a = st.imu_array()
         st.lh2_sweep, st.lh2_sync, st.imu, st.light_lh1, st.rf_packets = [], st.lh2_sync[-KEEP_SYNCS:], [], [], []

@@ -139,14 +139,22 @@ def ootx_from_recording(rec: Recording) -> dict[int, "OotxFrame"]:
     return frames
 
 
-def measurements_from_stream(stream, stations: list[BaseStation], obj: TrackedObject):
-    """(t, lh, sensor, axis, angle) of a decoded USB stream's LH2 sweeps (t = host/capture time).
+def measurements_from_stream(stream, stations: list[BaseStation], obj: TrackedObject, clocks: dict | None = None):
+    """(t, lh, sensor, axis, angle) of a decoded USB stream's LH2 sweeps.
 
-    Raw sensor ids are mapped to model indices with the device's channelMap.
+    t: each hit's own 48 MHz time put on the host/capture clock (`imu.RunningClock`), as the recordings' are:
+    the reports' arrival times lag it by the link's delay, which over RF is 0-47 ms and varies with the light
+    queued in the tracker (tracker-lh-move.pcap.gz), so a moving device's cycle would mix sweeps of different
+    times. `clocks`: a dict kept across the calls of one stream read in parts (live, or a capture streamed), else
+    the stream's sweeps are mapped as a whole. Raw sensor ids are mapped to model indices with the channelMap.
     """
     from . import lh2
+    from .imu import RunningClock
     sync = np.asarray(stream.lh2_sync, float).reshape(-1, 5)
     sw = np.asarray(stream.lh2_sweep, float).reshape(-1, 5)
+    if len(sw):
+        clock = RunningClock() if clocks is None else clocks.setdefault("sweep", RunningClock())
+        sw[:, 0] = clock.map(np.array([e[3] for e in stream.lh2_sweep], np.int64), sw[:, 0])
     by_ch = {b.channel: i for i, b in enumerate(stations)}
     out = [[] for _ in range(5)]
     for ch, k in by_ch.items():

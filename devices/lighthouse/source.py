@@ -34,14 +34,15 @@ def find_calibration(explicit: str | Path | None = None) -> Path:
                       "config.json (set SCANMAP_LIGHTHOUSE_CALIBRATION or ~/.config/libsurvive/config.json)")
 
 
-def take_measurements(st, stations, obj):
+def take_measurements(st, stations, obj, clocks: dict | None = None):
     """The measurements of a stream's pending LH2 sweeps; consumed sweeps are dropped from the stream.
+    `clocks`: the stream's device clock, kept from call to call (`replay.measurements_from_stream`).
 
     A few syncs stay to anchor the next sweeps; the IMU and RF packet lists are bounded and LH1 pulses
     (not solved live) are not kept, so a session of hours holds no more than a few seconds of data.
     Live USB and capture replay (`pcap://`) both go through this and `solve_pending`.
     """
-    m = measurements_from_stream(st, stations, obj)
+    m = measurements_from_stream(st, stations, obj, clocks)
     st.lh2_sweep = []
     st.lh2_sync = st.lh2_sync[-_KEEP_SYNCS:]
     st.imu = st.imu[-2000:]
@@ -85,10 +86,11 @@ class UsbLighthouseSource(PoseSource):
             raise DeviceError(f"{self.tracker.info.name}: no device config read")
         self.obj = object_from_config(self.tracker.info.codename, self.tracker.stream.config, self.frame)
         self.solver = CycleSolver(self.obj, self.stations, self.cfg)
+        self._clocks = {}
         return self
 
     def _take(self):
-        return take_measurements(self.tracker.stream, self.stations, self.obj)
+        return take_measurements(self.tracker.stream, self.stations, self.obj, self._clocks)
 
     def samples(self) -> Iterator[PoseSample]:
         if self.tracker is None:
@@ -228,6 +230,7 @@ class PcapLighthouseSource(PoseSource):
                 self.stream = st
                 self.obj = object_from_config(st.name, st.config, self.frame)
                 self.solver = CycleSolver(self.obj, self.stations, self.cfg)
+                self._clocks = {}
                 for other in self._feeder.cap.devices.values():   # only this device is kept
                     if other is not st:
                         other.lh2_sweep, other.lh2_sync, other.imu = [], [], []
@@ -239,7 +242,7 @@ class PcapLighthouseSource(PoseSource):
             if p.t < t_next:
                 continue
             t_next = p.t + self.cfg.cycle_s
-            r = solve_pending(self.solver, take_measurements(self.stream, self.stations, self.obj))
+            r = solve_pending(self.solver, take_measurements(self.stream, self.stations, self.obj, self._clocks))
             if r is None:
                 continue
             t_host = t_open + (r.t - t_cap0) * scale
