@@ -124,9 +124,9 @@ def test_the_radio_drops_and_delays_what_the_shared_rf_captures_show(haagh, tmp_
 @pytest.mark.parametrize("seed", SEEDS)
 def test_a_moving_controller_over_rf_is_solved_as_its_wired_recording(haagh, tmp_path, seed):
     """KN1 (an Index controller swung at up to 2.8 m/s) over RF: valid poses over >= 80 % of its time and as much
-    as wired; its poses within the wired solve's own scatter (the wired light solve against itself with the 20 ms
-    cycles shifted in phase: 1.45 / 9.2 mm, 0.70 deg median / p95 / median); against the reference as the wired
-    solve is, within the RF poses' own difference from it (KN1's reference misfits its sweeps, by up to 274 mm in
+    as wired (less 2 points: 94.1-94.8 % on 40 seeds, wired 94.7 %); its poses within the wired solve's own
+    scatter (the wired light solve against itself with the 20 ms cycles shifted in phase: 1.45 / 9.2 mm, 0.70 deg
+    median / p95 / median); against the reference as the wired solve is, within the RF poses' own difference from it (KN1's reference misfits its sweeps, by up to 274 mm in
     three episodes: test_lighthouse_reference; which cycles are valid there moves its p95 by a quarter)."""
     from devices.lighthouse.merit import figure_of_merit
     from devices.lighthouse.offline import solve_file
@@ -140,7 +140,7 @@ def test_a_moving_controller_over_rf_is_solved_as_its_wired_recording(haagh, tmp
     assert rf.smoothed is not None and not rf.smoothed.refused
     share = figure_of_merit("KN1", rf.sol, res.stations, (info["t_first"], info["t_last"]), rf.stations_seen).valid_share
     wired_share = figure_of_merit("KN1", wired.sol, stations, wired.t_span, wired.stations_seen).valid_share
-    assert share >= 0.8 and share >= wired_share - 0.01
+    assert share >= 0.8 and share >= wired_share - 0.02
     dp, da = agreement(rf.sol, wired.sol)
     assert len(dp) > 0.9 * rf.sol.valid.sum()
     assert np.median(dp) < MEDIAN_MM * 1e-3 and np.percentile(dp, 95) < P95_MM * 1e-3 and np.degrees(np.median(da)) < MEDIAN_DEG

@@ -177,11 +177,20 @@ def _ticks(tab) -> np.ndarray:
     return tc + (np.round((off - off[0]) / (2 ** 32 / TICK_HZ)).astype(np.int64) << 32)
 
 
+def _on_imu_clock(tab, imu, within_s: float = 1.0) -> dict:
+    """The rows of a recording table whose device clock runs with the IMU's (haagh's T20 logs 6 sweeps and a sync
+    of an earlier clock, 45 s off, before its IMU starts): over RF both are one clock."""
+    ref = np.median(imu["t"] - imu["timecode"] / TICK_HZ)
+    off = tab["t"] - tab["timecode"] / TICK_HZ
+    keep = np.abs((off - ref + 2 ** 31 / TICK_HZ) % (2 ** 32 / TICK_HZ) - 2 ** 31 / TICK_HZ) < within_s
+    return {k: v[keep] for k, v in tab.items()}
+
+
 def rf_capture_of(d, path, seed: int, host_offset: float, lose: bool = True) -> dict:
     """Device `d` (a `rec.RecDevice` with LH2 `Y`/`W` lines and 250 Hz or faster `i` lines) as an RF capture at
     `path` (write_rf_lh2_capture). Host clock = the recording's (its device clock mapped by the least line delay
     of the sweeps) + `host_offset`. Returns the counts, with `t_first` / `t_last` of the data in recording time."""
-    Y, W, I = d.table("Y"), d.table("W"), d.table("i")
+    Y, W, I = (_on_imu_clock(d.table(op), d.table("i")) for op in ("Y", "W", "i"))
     ty, tw, ti = _ticks(Y), _ticks(W), _ticks(I)
     t0 = float(np.min(W["t"] - tw / TICK_HZ))
     syncs = np.column_stack([Y["channel"], ty, Y["ootx"], Y["gen"]]).astype(np.int64)
