@@ -473,6 +473,7 @@ class ObstaclesConfig:
     floor_bump_min_cells: PosCount = 12  # ... in connected runs of at least this many grid cells (noise raises cells one by one)
     floor_bump_window: Pos = 0.18       # ... the background: a median over this square (wider than twice a cable)
     footprint_facing_share: Share = 0.15  # an empty region of a footprint cover (footprint.py) is not behind the surface next to it where this share of that surface's points face it (a thin panel's inner face, seen from inside)
+    footprint_faced_share: Share = 0.25   # ... and a region without the floor seen is free where this share of that surface's points face into it (a tall guard's inside seen through its open side; 0 = off): a thin panel seen from both sides alike gives 0.5, from outside only 0
     oriented_faces: bool = True         # a piece's oriented box may take the frame of its faces' normals (orient.py: a tipped crate), where that is smaller than on its points' principal axes
     oriented_faces_gain: float = 0.85   # ... where it holds less than this share of the gravity-aligned box's volume (oriented_gain: on the principal axes)
     yaw_from_facing: bool = False       # a round piece seen from one side takes the yaw of its normals' mean direction where its footprint is at most 25 % larger than the minimum-area one (the hull's yaw follows a few strays at the arc's ends: #20's pairs 91.2 -> 93.0 and 86.4 -> 88.5 % within 3 mm; costs a little excess, so off)

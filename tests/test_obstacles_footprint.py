@@ -55,6 +55,47 @@ def test_a_u_guard_leaves_its_open_inside_free():
     assert sum(b.volume for b in tall) < 0.45 * 1.0 * 1.0 * 0.6
 
 
+def _tall_u_guard(rng, inner_share):
+    """The U of _u_guard 1.6 m high, its panels' inner faces seen in inner_share of their points (the
+    rest from outside), and the floor seen round it but nowhere inside it (looked into through its
+    open side from too far or too high)."""
+    guard = [_panel(rng, [0, 0, 0.03], [0.03, 1, 1.6], [1, 0, 0]),
+             _panel(rng, [0.97, 0, 0.03], [1.0, 1, 1.6], [1, 0, 0]),
+             _panel(rng, [0, 0.97, 0.03], [1.0, 1.0, 1.6], [0, 1, 0])]
+    centre = np.array([0.5, 0.5, 0.0])
+    for p, nrm in guard:
+        inward = rng.uniform(size=len(p)) < inner_share
+        towards = np.sign(np.einsum("ij,ij->i", nrm, centre - p))
+        nrm *= np.where(inward, towards, -towards)[:, None]
+    floor = _floor(rng, lambda q: ~((q[:, 0] > -0.02) & (q[:, 0] < 1.02) & (q[:, 1] > -0.02) & (q[:, 1] < 1.02)))
+    return guard, floor
+
+
+def test_a_tall_u_guard_looked_into_leaves_its_inside_free_without_its_floor_seen():
+    """Seeds with a tall guard (47521-like: 1.6 m panels, 48 % of its points facing in, no floor seen
+    inside) kept one box round the whole U, 0.5 m3 of it empty. Its inner faces seen say its inside
+    was looked through: the cover leaves it free; the panel points stay in boxes (but the few at its
+    open ends the piece's trim left to the budget, which calls some of them noise)."""
+    rng = np.random.default_rng(11)
+    guard, floor = _tall_u_guard(rng, 0.35)
+    res = _find([floor] + guard)
+    pts = np.concatenate([a for a, _ in guard])
+    assert covered(pts, res.boxes_F, 1e-6).mean() > 0.995
+    tall = [b for b in res.boxes_F if b.z_range[1] > 1.0]
+    assert not any(b.contains(np.array([[0.5, 0.45, 0.8]])).any() for b in tall)
+    assert sum(b.volume for b in tall) < 0.45 * 1.0 * 1.0 * 1.6
+
+
+def test_a_tall_u_guard_seen_from_outside_only_keeps_its_inside():
+    """The same U with only its outer faces seen (a few strays facing in) and no floor inside: nothing
+    says its inside was looked into, so it is not left free."""
+    rng = np.random.default_rng(12)
+    guard, floor = _tall_u_guard(rng, 0.05)
+    res = _find([floor] + guard)
+    tall = [b for b in res.boxes_F if b.z_range[1] > 1.0]
+    assert any(b.contains(np.array([[0.5, 0.45, 0.8]])).any() for b in tall)
+
+
 def test_a_box_seen_from_one_corner_keeps_its_inside():
     """Two faces of a 0.8 m box seen from the (-, -) side; the floor round it seen, under it not."""
     rng = np.random.default_rng(8)
@@ -105,7 +146,7 @@ def test_a_thin_panels_inner_face_says_its_inside_was_looked_through():
     panel cells holding both faces (a thin panel; session 8's fresh cell 86690, an L guard: 31-36 %
     of the rim's points faced its inside). Its inner face seen keeps the region free; a box's faces
     seen from outside only put it behind them."""
-    from pipelines.obstacles.footprint import _behind
+    from pipelines.obstacles.footprint import _behind, _rim_cosines
 
     rng = np.random.default_rng(3)
     cell = (0.02, 0.02)
@@ -117,8 +158,9 @@ def test_a_thin_panels_inner_face_says_its_inside_was_looked_through():
     uv = np.c_[rng.uniform(-0.12, -0.10, n), rng.uniform(-0.2, 0.2, n)]
     for inner, behind_15, behind_median in ((0.3, False, True), (0.0, True, True), (0.6, False, False)):
         nrm = np.c_[np.where(rng.uniform(size=n) < inner, 1.0, -1.0), np.zeros(n)]
-        assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 0.15) == behind_15, inner
-        assert _behind(region, occ, uv, nrm, (0.2, 0.2), cell, 0.3, 1.0) == behind_median, inner
+        cos = _rim_cosines(region, occ, uv, nrm, (0.2, 0.2), cell)
+        assert _behind(cos, 0.3, 0.15) == behind_15, inner
+        assert _behind(cos, 0.3, 1.0) == behind_median, inner
 
 
 

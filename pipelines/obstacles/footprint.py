@@ -9,9 +9,12 @@ a machine in its corner, has its free space in the middle of a side, and its box
   filled: the inside of a box seen all round is not free space a planner can reach);
 - free: the connected regions of the other cells where the cameras saw something lower than the
   piece's bottom (the floor in a U's inside) in at least footprint_seen_share of them (the rest is
-  the shadow of the panels). The inside of a box seen from one corner has nothing seen under it: it
-  stays in, like every other region (and were the floor seen there, its faces that border it face
-  away from it: corners.py's test of what lies behind a seen surface).
+  the shadow of the panels), or whose bordering surface faces into them in at least
+  footprint_faced_share of its side-facing points: a panel's inner face was seen from the region or
+  through it (a tall guard's inside, looked into through its open side from too far or too high
+  to see its floor). The inside of a box seen from one corner has nothing seen under it and no
+  face turned to it: it stays in, like every other region (and were the floor seen there, its faces
+  that border it face away from it: corners.py's test of what lies behind a seen surface).
 The must cells are covered greedily by maximal rectangles (each the largest all-must rectangle of
 the cells still uncovered, grown while a whole row or column of must cells borders it), the
 rectangles merged by least added area down to [obstacles] footprint_max_parts, and the piece is
@@ -138,15 +141,10 @@ def merge_rects(rects: list[list[int]], shape: tuple[int, int], max_parts: int, 
     return R.tolist()
 
 
-def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray, half, cell, behind_cos: float,
-            facing_share: float) -> bool:
-    """Whether a region (nu, nv) bool of the footprint lies behind the surface that borders it: the
-    side-facing points (uv (m, 2), horizontal normals nrm (m, 2)) in the occupied cells next to it
-    face away from its centre (median cosine below -behind_cos), as a box's faces seen from outside
-    do, and fewer than facing_share of them face it (cosine above behind_cos). A map normal points
-    to the camera that saw it: a thin panel's inner face, seen from the region, shares its cells
-    with the outer face, which is seen more often (from the camera's loop round the cell) and
-    carries the median; a box's unseen inside has no point that faces it."""
+def _rim_cosines(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray, half, cell) -> np.ndarray | None:
+    """Cosines between the horizontal normals of the side-facing points (uv (m, 2), nrm (m, 2)) in the
+    occupied cells next to a region (nu, nv) bool of the footprint and their directions to the
+    region's centre: (k,), or None where fewer than 5 such points border it."""
     from scipy import ndimage
 
     rim = ndimage.binary_dilation(region, np.ones((3, 3), bool)) & occ
@@ -154,12 +152,26 @@ def _behind(region: np.ndarray, occ: np.ndarray, uv: np.ndarray, nrm: np.ndarray
     iv = np.clip(np.floor((uv[:, 1] + half[1]) / cell[1]).astype(int), 0, occ.shape[1] - 1)
     near = rim[iu, iv] & (np.linalg.norm(nrm, axis=1) > 0.7)
     if near.sum() < 5:
-        return False
+        return None
     ci, cj = np.nonzero(region)
     centre = np.array([-half[0] + (ci.mean() + 0.5) * cell[0], -half[1] + (cj.mean() + 0.5) * cell[1]])
     d = centre - uv[near]
-    cos = np.einsum("ij,ij->i", nrm[near], d) / np.maximum(np.linalg.norm(nrm[near], axis=1) * np.linalg.norm(d, axis=1), 1e-9)
-    return bool(np.median(cos) < -behind_cos and np.mean(cos > behind_cos) < facing_share)
+    return np.einsum("ij,ij->i", nrm[near], d) / np.maximum(np.linalg.norm(nrm[near], axis=1) * np.linalg.norm(d, axis=1), 1e-9)
+
+
+def _behind(cos: np.ndarray | None, behind_cos: float, facing_share: float) -> bool:
+    """Whether a region lies behind the surface that borders it (cos: _rim_cosines): its side-facing
+    points face away from its centre (median cosine below -behind_cos), as a box's faces seen from
+    outside do, and fewer than facing_share of them face it (cosine above behind_cos). A map normal
+    points to the camera that saw it: a thin panel's inner face, seen from the region, shares its
+    cells with the outer face, which is seen more often (from the camera's loop round the cell) and
+    carries the median; a box's unseen inside has no point that faces it."""
+    return cos is not None and bool(np.median(cos) < -behind_cos and np.mean(cos > behind_cos) < facing_share)
+
+
+def _faced(cos: np.ndarray | None, behind_cos: float) -> float:
+    """The share of a region's bordering side-facing points that face it (cos: _rim_cosines)."""
+    return 0.0 if cos is None else float(np.mean(cos > behind_cos))
 
 
 def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig, z_bottom: float,
@@ -189,9 +201,12 @@ def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
     share = ndimage.mean(seen_below, lab, np.arange(1, n + 1)) if n else np.zeros(0)
     free_lab = np.r_[False, share >= cfg.footprint_seen_share]
     if nrm is not None:
-        for r in np.flatnonzero(free_lab):
-            free_lab[r] = not _behind(lab == r, occ, uv, nrm, (hu, hv), (gu, gv), cfg.corner_behind_cos,
-                                       cfg.footprint_facing_share)
+        for r in range(1, n + 1):
+            cos = _rim_cosines(lab == r, occ, uv, nrm, (hu, hv), (gu, gv))
+            if free_lab[r]:
+                free_lab[r] = not _behind(cos, cfg.corner_behind_cos, cfg.footprint_facing_share)
+            elif cfg.footprint_faced_share > 0:
+                free_lab[r] = _faced(cos, cfg.corner_behind_cos) >= cfg.footprint_faced_share
     free = free_lab[lab]
     return occ | ~free, (gu, gv)
 
