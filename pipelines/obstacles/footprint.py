@@ -201,11 +201,13 @@ def footprint_grid(box: Box, uv: np.ndarray, low: LowGrid, cfg: ObstaclesConfig,
     share = ndimage.mean(seen_below, lab, np.arange(1, n + 1)) if n else np.zeros(0)
     free_lab = np.r_[False, share >= cfg.footprint_seen_share]
     if nrm is not None:
-        for r in range(1, n + 1):
+        # a region under corner_cut_gain of the footprint cannot pay for a box more (footprint_boxes)
+        big = np.r_[False, np.bincount(lab.ravel(), minlength=n + 1)[1:] >= cfg.corner_cut_gain * occ.size]
+        for r in np.flatnonzero(free_lab | (big & (cfg.footprint_faced_share > 0))):
             cos = _rim_cosines(lab == r, occ, uv, nrm, (hu, hv), (gu, gv))
             if free_lab[r]:
                 free_lab[r] = not _behind(cos, cfg.corner_behind_cos, cfg.footprint_facing_share)
-            elif cfg.footprint_faced_share > 0:
+            else:
                 free_lab[r] = _faced(cos, cfg.corner_behind_cos) >= cfg.footprint_faced_share
     free = free_lab[lab]
     return occ | ~free, (gu, gv)
