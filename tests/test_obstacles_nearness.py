@@ -28,15 +28,18 @@ def test_near_cells_radius_and_outside():
     assert weights(None, q, 0.1).tolist() == [1.0] * 4
 
 
+@pytest.mark.parametrize("rounds", [0, 1])
 @pytest.mark.parametrize("union", [True, False])
-def test_merges_spend_the_budget_on_space_near_the_points(union):
+def test_merges_spend_the_budget_on_space_near_the_points(union, rounds):
     # pair 1: two slabs 5 cm apart (0.05 m3 between them, all of it within 2.5 cm of their faces);
     # pair 2: two plates 45 cm apart (0.045 m3 between them, most of it open space)
     boxes = [_box([0, 0, 0], [0.05, 1, 1], 0), _box([0.1, 0, 0], [0.15, 1, 1], 1),
              _box([5, 0, 0], [5.1, 1, 0.1], 2), _box([5, 0, 0.55], [5.1, 1, 0.65], 3)]
     pts = np.vstack([_face(0.05, (0, 1), (0, 1)), _face(0.1, (0, 1), (0, 1)),
                      _face((5, 5.1), (0, 1), 0.1), _face((5, 5.1), (0, 1), 0.55)])
-    cfg = ObstaclesConfig(max_boxes=3, budget_union=union)
+    # the regroup's moves (rounds 1) must not undo the right merges: its 4 cm lattice reads the
+    # slabs' 5 cm gap as 0.04 m3, the exact volumes as 0.05
+    cfg = ObstaclesConfig(max_boxes=3, budget_union=union, budget_regroup_rounds=rounds)
     plain, _ = merge_to_budget(list(boxes), cfg)
     weighed, _ = merge_to_budget(list(boxes), cfg, NearCells(pts, cfg.grid, cfg.budget_near_m))
     merged = lambda out: sorted(int(i) for b in out if len(b.members) == 2 for i in b.members)   # noqa: E731

@@ -49,11 +49,11 @@ def test_best_split_cuts_at_the_gap():
 def test_lattice_change_is_exact_and_reverts():
     lat = _Lattice(np.full(3, -1.0), np.full(3, 1.0), 0.05, None, 1.0)
     a, b = lat.cells(_box(0, 0, 0, 0.5)), lat.cells(_box(0.25, 0, 0, 0.5))
-    v = lat.change([], [a, b])
-    assert abs(v - 0.5 ** 3 * 1.5) < 1e-9
-    assert abs(lat.change([a], []) + 0.5 ** 3 * 0.5) < 1e-9
+    v, near = lat.change([], [a, b])
+    assert abs(v - 0.5 ** 3 * 1.5) < 1e-9 and near == 0.0
+    assert abs(lat.change([a], [])[0] + 0.5 ** 3 * 0.5) < 1e-9
     lat.change([], [a])
-    assert abs(lat.change([a, b], [])) - 0.5 ** 3 * 1.5 < 1e-9 and not lat.count.any()
+    assert abs(lat.change([a, b], [])[0]) - 0.5 ** 3 * 1.5 < 1e-9 and not lat.count.any()
 
 
 def test_budget_with_regroup_keeps_count_and_cover_and_shrinks_the_union():

@@ -17,7 +17,8 @@ conservative boxes.
    extended down to it.
 6. Budget (budget.py): occupied points no box holds (but isolated noise) get boxes, then the
    cheapest merges bring the boxes down to [obstacles] max_boxes; regroup.py refits the merged boxes
-   and moves pieces between them (one split, another pair merged) where that frees space.
+   and moves pieces between them (one split, another pair merged) where the exact volumes
+   (exact.py) say that frees space.
 """
 from __future__ import annotations
 

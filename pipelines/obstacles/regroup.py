@@ -8,19 +8,23 @@ gravity-aligned hull of its leaves' corners over its leaves' yaws and the floor 
 group is split in two (its leaves ordered along one axis, the cut that leaves the least volume) and
 two other neighbouring groups (or one half and a neighbour) are merged, so the count stays; a move
 is taken where it shrinks the weighed volume of the boxes' union (far space counts in full, space
-near an occupied point budget_near_weight: nearness.py), counted exactly on a lattice of cells
-with a count of the boxes holding each.
+near an occupied point budget_near_weight: nearness.py). A lattice of cells with a count of the
+boxes holding each ranks the candidate moves; a cell counts whole or not at all, so a gap thinner
+than a cell reads as less space than it holds, and a move is kept only where the exact volumes
+(exact.py) agree: the exact change of the union, its near share from the lattice.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .boxes import Box, yaw_of, yaw_pose
+from .exact import union_change_exact
 from .nearness import NearCells, weights
 from .union import hull_fits
 
 _MAX_CELLS = 1 << 24      # lattice cells at most (coarser cells above)
 _MERGE_TRIES = 4          # the cheapest merges (by their pair cost) tried exactly per split
+_SHRINK = -1e-9           # m3: a move must shrink the weighed union by more than this (float noise)
 
 
 def group_box(leaves: list[Box], group: np.ndarray) -> Box:
@@ -45,6 +49,7 @@ class _Lattice:
         self.count = np.zeros(int(np.prod(self.shape)), np.int32)
         # each cell's weight once, a z column at a time (bounded memory)
         self.weight = np.ones(len(self.count), np.float32)
+        self.near_weight = near_weight if near is not None else 1.0
         if near is not None:
             w = self.weight.reshape(self.shape)
             ij = np.stack(np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij"), -1)
@@ -62,17 +67,20 @@ class _Lattice:
         idx = np.ravel_multi_index(ijk.T, self.shape)
         return idx, self.weight[idx]
 
-    def change(self, removed: list, added: list) -> float:
+    def change(self, removed: list, added: list) -> tuple[float, float]:
         """Apply removing and adding boxes' cells ((idx, w) pairs of cells()) to the counts; the
-        weighed volume it adds to the boxes' union (m3; < 0: it shrinks)."""
-        delta = 0.0
+        weighed volume it adds to the boxes' union and the part of it near occupied points,
+        unweighed (m3 both; < 0: it shrinks)."""
+        delta, near = 0.0, 0.0
         for idx, w in removed:          # a box's cells are distinct: plain fancy indexing counts them
             self.count[idx] -= 1
-            delta -= float(np.sum(w[self.count[idx] == 0]))
+            freed = w[self.count[idx] == 0]
+            delta, near = delta - float(np.sum(freed)), near - float(np.sum(freed < 1))
         for idx, w in added:
-            delta += float(np.sum(w[self.count[idx] == 0]))
+            taken = w[self.count[idx] == 0]
+            delta, near = delta + float(np.sum(taken)), near + float(np.sum(taken < 1))
             self.count[idx] += 1
-        return delta * self.cell ** 3
+        return delta * self.cell ** 3, near * self.cell ** 3
 
 
 def _bounds_along(leaves: list[Box], group: np.ndarray, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,12 +150,29 @@ class _Groups:
             self.groups[s] = self.boxes[s] = self.cells[s] = None
 
 
-def _move_cells(gs: _Groups, g: int, halves: tuple[int, int], pair: tuple[int, int], m: int) -> tuple[list, list]:
-    """The lattice cells (removed, added) of the move: group g split into halves, pair merged into m.
+def _move_slots(g: int, halves: tuple[int, int], pair: tuple[int, int], m: int) -> tuple[list, list]:
+    """The slots (removed, added) of the move: group g split into halves, pair merged into m.
     A half merged at once was never counted: only g and the other groups leave."""
-    removed = [gs.cells[g]] + [gs.cells[s] for s in pair if s not in halves]
-    added = [gs.cells[s] for s in halves if s not in pair] + [gs.cells[m]]
-    return removed, added
+    return [g] + [s for s in pair if s not in halves], [s for s in halves if s not in pair] + [m]
+
+
+def _move_cells(gs: _Groups, g: int, halves: tuple[int, int], pair: tuple[int, int], m: int) -> tuple[list, list]:
+    """The lattice cells (removed, added) of the move (_move_slots)."""
+    removed, added = _move_slots(g, halves, pair, m)
+    return [gs.cells[s] for s in removed], [gs.cells[s] for s in added]
+
+
+def _exact_gain(gs: _Groups, g: int, halves: tuple[int, int], pair: tuple[int, int], m: int,
+                others: np.ndarray, near_delta: float) -> float | None:
+    """The weighed change (m3) of the boxes' union the move makes, from the exact change of the union
+    (exact.py) less what its near part (near_delta, from the lattice) saves by its lower weight;
+    None where it cannot be had exactly (a box that counts is not gravity-aligned)."""
+    removed, added = _move_slots(g, halves, pair, m)
+    rest = [gs.boxes[s] for s in others.tolist() if s not in pair]
+    exact = union_change_exact([gs.boxes[s] for s in removed], [gs.boxes[s] for s in added], rest)
+    if exact is None:
+        return None
+    return exact - (1.0 - gs.lat.near_weight) * near_delta
 
 
 def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
@@ -176,12 +201,16 @@ def _try_split(gs: _Groups, g: int, near_k: int) -> bool:
     yaws = np.array([[yaw_of(x.T), yaw_of(y.T), 0.0] for x, y in zip(P, Q)])
     cost = np.prod(hull_fits(corners, yaws)[2], axis=1) - np.array([x.volume + y.volume for x, y in zip(P, Q)])
     est = [pairs[k] for k in np.argsort(cost, kind="stable")[:_MERGE_TRIES]]
-    best, best_pair = -1e-9, None
+    best, best_pair = _SHRINK, None
     for p, q in est:
         m = gs.add(np.concatenate([gs.groups[p], gs.groups[q]]))
         removed, added = _move_cells(gs, g, (a, b), (p, q), m)
-        delta = gs.lat.change(removed, added)
+        delta, near_delta = gs.lat.change(removed, added)
         gs.lat.change(added, removed)
+        if delta < _SHRINK:
+            # the lattice screens; the exact volumes must agree that the move shrinks the union
+            delta = _exact_gain(gs, g, (a, b), (p, q), m, others, near_delta)
+            delta = np.inf if delta is None else delta
         if delta < best:
             if best_pair is not None:
                 gs.drop([best_pair[2]])
