@@ -439,7 +439,7 @@ class ObstaclesConfig:
     max_boxes: int = 64                 # box budget: the cheapest merges (least added volume) until at most this many boxes remain
     max_excess_m3: float = 0.0          # ... unless reaching max_boxes would add more empty volume than this (0 = no limit)
     merge_neighbours: int = 8           # ... candidate pairs: each box with its nearest boxes
-    budget_regroup_rounds: Count = 0    # ... then passes of moves between the merged boxes (a box split in two, another pair merged) that shrink the empty space, checked on exact volumes (regroup.py; 0 = off)
+    budget_regroup_rounds: Count = 1    # ... then passes of moves between the merged boxes (a box split in two, another pair merged) that shrink the empty space, checked on exact volumes (regroup.py; 0 = off)
     cover_noise_points: int = 2         # occupied points no box holds get a box, unless in a clump of at most this many (isolated noise)
     frame: str = "auto"                 # exports in: map, floor (z up from the fitted floor, origin on it), robot (base frame from calibration); auto = robot with a calibration, else map
     calibration: str = ""               # CAL.json of `scanmap calibrate hand-eye` (holds T_base_vr)
