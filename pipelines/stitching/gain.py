@@ -79,8 +79,8 @@ def panorama_images(amplitudes: dict, masks: dict, gains: dict, *, lo_pct: float
     needs one at a time (381 images held at once took 0.46 GB at 640 x 480)."""
     from .amplitude import amplitude_range
 
-    # the range and gamma from every third pixel, one frame's full-size copy at a time
-    sub = {k: _compensated(amplitudes[k], gains.get(k, 1.0))[::3, ::3] for k in amplitudes}
+    # the range and gamma from every third pixel (compensated after the subsampling: the same values)
+    sub = {k: _compensated(amplitudes[k][::3, ::3], gains.get(k, 1.0)) for k in amplitudes}
     lo, hi = amplitude_range(list(sub.values()), [masks[k][::3, ::3] for k in sub], lo_pct, hi_pct)
     if gamma <= 0:
         gamma = auto_gamma(np.concatenate([np.clip((x - lo) / (hi - lo), 0.0, 1.0)[masks[k][::3, ::3]]

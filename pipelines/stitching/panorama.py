@@ -236,8 +236,11 @@ def render_panorama(images: dict, masks: dict, H_to_ref: dict, reference, *, max
         dist = dist / max(float(dist.max()), 1e-6)
         if sharpness != 1.0:
             dist = dist ** sharpness
-        # every valid pixel keeps a small weight: no holes where all frames are near their borders
-        dist = np.where(masks[k], np.maximum(dist, 1e-4), 0.0).astype(np.float32)
+        # every valid pixel keeps a small weight: no holes where all frames are near their borders.
+        # In place on the float32 array the division made (np.where and a cast: two more image passes)
+        dist = dist.astype(np.float32, copy=False)
+        np.maximum(dist, np.float32(1e-4), out=dist)
+        dist[~masks[k]] = 0.0
         # weights premultiplied before warping: where interpolation mixes a frame's edge with the
         # black outside, image and weight shrink together, so no dark line marks the frame's border.
         # Warped into the frame's own box of the canvas (outside it the warp is 0): a merged panorama's
