@@ -180,6 +180,18 @@ def test_view_binning_uses_position_and_direction():
     assert binning.bin_by_coordinate(Ts, np.ones(4, bool), axis="x", tolerance=0.1) == [[0, 1, 2, 3]]
 
 
+def test_overlap_matrix_is_a_call_per_camera():
+    rng = np.random.default_rng(4)
+    eyes = rng.normal(0, 0.2, (7, 3)) + [0, 0, 1]
+    Ts = np.array([look_at(e, [rng.normal(0, 0.5), 2, 1 + rng.normal(0, 0.3)]) for e in eyes])
+    d = rng.uniform(1.0, 3.0, 7)
+    m = binning.overlap_matrix(Ts[:3], d[:3], Ts, d, K, W, H)
+    assert m.shape == (3, 7)
+    for i in range(3):
+        assert np.array_equal(m[i], binning.predicted_overlap(Ts[i], Ts, K, W, H, d[i], d))
+    assert m[0, 0] == pytest.approx(1.0) and 0 < m.min()
+
+
 def test_consistency_flags_only_real_disagreement():
     T = np.eye(4)
     T[:3, 3] = [0.1, 0, 0]

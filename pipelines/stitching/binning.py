@@ -30,7 +30,8 @@ def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarra
                       grid: int = 9) -> np.ndarray:
     """Predicted overlap of camera a with cameras b, in [0, 1].
 
-    T_world_a (4,4); T_world_b (n,4,4) or (4,4); depth_a scene distance (m) of a, depth_b (n,) of each b
+    T_world_a (4,4), or (n,4,4) for n pairs (a_k, b_k); T_world_b (n,4,4) or (4,4); depth_a scene distance
+    (m) of a ((n,) with n a), depth_b (n,) of each b
     (default depth_a). grid: sample points across the image's width (the grid's outer points lie half a
     pixel inside the border, so any motion moves some out: at 9, two distinct poses overlap < ~0.8).
     Returns (n,) min(fraction of a seen by b, fraction of b seen by a).
@@ -44,9 +45,9 @@ def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarra
     def frac(T_src, d_src, T_dst):
         # (m,4,4) sources at depth d_src (m,), destinations (m,4,4): fraction of src's grid seen by dst
         p_src = ray[None] * d_src[:, None, None]                       # z = d (fronto-parallel plane)
-        p_w = np.einsum("mij,mkj->mki", T_src[:, :3, :3], p_src) + T_src[:, None, :3, 3]
-        T_dst_inv_R = np.transpose(T_dst[:, :3, :3], (0, 2, 1))
-        p_d = np.einsum("mij,mkj->mki", T_dst_inv_R, p_w - T_dst[:, None, :3, 3])
+        # stacked matmuls, not einsum's generic loops (5x the time at these (m, 63, 3) sizes)
+        p_w = p_src @ np.transpose(T_src[:, :3, :3], (0, 2, 1)) + T_src[:, None, :3, 3]
+        p_d = (p_w - T_dst[:, None, :3, 3]) @ T_dst[:, :3, :3]
         z = p_d[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = K[0, 0] * p_d[..., 0] / z + K[0, 2]
@@ -57,6 +58,17 @@ def predicted_overlap(T_world_a: np.ndarray, T_world_b: np.ndarray, K: np.ndarra
     Ta = np.broadcast_to(np.asarray(T_world_a, float), (n, 4, 4))
     da = np.broadcast_to(np.asarray(depth_a, float), (n,))
     return np.minimum(frac(Ta, da, Tb), frac(Tb, db, Ta))
+
+
+def overlap_matrix(T_world_a: np.ndarray, depth_a: np.ndarray, T_world_b: np.ndarray, depth_b: np.ndarray,
+                   K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(na, nb) predicted_overlap of each camera a (T_world_a (na,4,4), scene depths depth_a (na,) m)
+    with each camera b (T_world_b (nb,4,4), depth_b (nb,)): all pairs in one call, the same values
+    as a call per camera a (whose setup cost more than its arithmetic: 720 calls on TUM's merge)."""
+    na, nb = len(T_world_a), len(T_world_b)
+    return predicted_overlap(np.repeat(T_world_a, nb, axis=0), np.tile(T_world_b, (na, 1, 1)), K, width, height,
+                             np.repeat(np.asarray(depth_a, float), nb),
+                             np.tile(np.asarray(depth_b, float), na)).reshape(na, nb)
 
 
 def bin_by_view(T_world_camera: np.ndarray, valid: np.ndarray, K: np.ndarray, width: int, height: int,

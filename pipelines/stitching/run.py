@@ -400,7 +400,7 @@ def pairs_to_match(nodes: list[int], T_prior: dict, depth_of: dict, K, w: int, h
     if all(i in T_prior for i in nodes):
         Tb = np.array([T_prior[i] for i in nodes])
         db = np.array([depth_of[i] for i in nodes])
-        score = np.array([binning.predicted_overlap(T_prior[i], Tb, K, w, h, depth_of[i], db) for i in nodes])
+        score = binning.overlap_matrix(Tb, db, Tb, db, K, w, h)
     else:
         pos = np.arange(n)
         score = -np.abs(pos[:, None] - pos[None, :]).astype(float)
@@ -525,21 +525,14 @@ def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of,
         for b in range(a + 1, len(parts)):
             if parts[a][0] == parts[b][0]:
                 continue      # two parts of one group were split on purpose (misaligned): not re-joined
-            cand = []
             mb = posed[parts[b]]
             rows = near(parts[a], parts[b])
             if not mb or not rows.any():
                 continue
-            Tb = np.array([T_prior[k] for k in mb])
-            db = np.array([med_depth[pos_of[k]] for k in mb])
-            for ki in np.array(posed[parts[a]])[rows]:
-                ki = int(ki)
-                ov = binning.predicted_overlap(T_prior[ki], Tb, K, w, h, med_depth[pos_of[ki]], db)
-                base = np.linalg.norm(Tb[:, :3, 3] - T_prior[ki][:3, 3], axis=1)
-                ov = np.where(base <= 2 * cfg.max_baseline_ratio * np.minimum(db, med_depth[pos_of[ki]]), ov, 0.0)
-                for kj, o in zip(mb, ov):
-                    if o >= min_pred_overlap and (min(ki, kj), max(ki, kj)) not in tried:
-                        cand.append((float(o), min(ki, kj), max(ki, kj)))
+            ma = [int(k) for k in np.array(posed[parts[a]])[rows]]
+            ov = _cross_overlap(ma, mb, T_prior, med_depth, pos_of, K, w, h, 2 * cfg.max_baseline_ratio)
+            cand = [(float(o), min(ki, kj), max(ki, kj)) for ki, row in zip(ma, ov) for kj, o in zip(mb, row)
+                    if o >= min_pred_overlap and (min(ki, kj), max(ki, kj)) not in tried]
             if cand:
                 candidates[(a, b)] = sorted(cand, reverse=True)[:per_pair]
     best_of: dict[int, list] = {}
@@ -588,6 +581,17 @@ def _merge_groups(res: StitchResult, views_of, T_prior: dict, med_depth, pos_of,
             if len(gids) >= 2:
                 merged.append((gids, pano))
     return merged
+
+
+def _cross_overlap(ma: list[int], mb: list[int], T_prior: dict, med_depth, pos_of: dict, K, w: int, h: int,
+                   ratio: float) -> np.ndarray:
+    """(len(ma), len(mb)) predicted overlap of cameras ma with cameras mb, 0 where their baseline
+    exceeds ``ratio`` times the smaller scene depth."""
+    Ta, Tb = np.array([T_prior[k] for k in ma]), np.array([T_prior[k] for k in mb])
+    da, db = np.array([med_depth[pos_of[k]] for k in ma]), np.array([med_depth[pos_of[k]] for k in mb])
+    ov = binning.overlap_matrix(Ta, da, Tb, db, K, w, h)
+    base = np.linalg.norm(Tb[None, :, :3, 3] - Ta[:, None, :3, 3], axis=2)
+    return np.where(base <= ratio * np.minimum(db[None, :], da[:, None]), ov, 0.0)
 
 
 def _near_cameras(posed: dict, T_prior: dict, med_depth, pos_of: dict, ratio: float):
