@@ -39,6 +39,7 @@ from scanmap.errors import ScanmapError, warn
 from .fusion import VoxelFusion
 from .map_anchor import first_segment_anchor
 from .pose_bridge import bridge_pose
+from .segment_partial import constrained_correction
 
 
 @dataclass
@@ -422,11 +423,13 @@ class _State:
         return bool(np.isfinite(cost) and cost <= self.accept_level() and enough)
 
 
-def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray]) -> dict:
-    """ICP of frame i to its trusted neighbours from each init; the best result (lowest consistency
-    cost) with its cost against the prior, the neighbours it clearly improves on and its constraint."""
+def _check_frame(st: _State, i: int, T_prior: np.ndarray | None, inits: list[np.ndarray],
+                 neigh: np.ndarray | None = None) -> dict:
+    """ICP of frame i to its trusted neighbours (default st.neighbours) from each init; the best result
+    (lowest consistency cost) with its cost against the prior, the neighbours it clearly improves on and
+    its constraint."""
     cfg = st.cfg
-    neigh = st.neighbours(i)
+    neigh = st.neighbours(i) if neigh is None else neigh
     out = {"neighbours": len(neigh), "T": None, "cost_prior": np.nan, "cost": np.nan, "improved": 0,
            "compared": 0, "constraint": 0.0, "constraint_pairs": 0.0, "constraint_prior": 0.0,
            "sigma_mm": np.inf, "fitness": 0.0}
@@ -532,9 +535,13 @@ def _constrained(st: _State, c_pairs: float, c_model: float = np.nan) -> bool:
 
 def _clearly_better(st: _State, r: dict) -> bool:
     """ICP improves the consistency with several trusted frames and is constrained in every direction."""
+    return _improves(st, r) and _constrained(st, r["constraint_pairs"], r["constraint"])
+
+
+def _improves(st: _State, r: dict) -> bool:
+    """ICP improves the consistency with several trusted frames (constrained or not)."""
     need = max(st.cfg.min_neighbours, int(np.ceil(0.6 * r["compared"])))
     return bool(r["compared"] >= st.cfg.min_neighbours and r["improved"] >= need
-                and _constrained(st, r["constraint_pairs"], r["constraint"])
                 and st.consistent(r["cost"], r["share"], r["share_ref"]))
 
 
@@ -701,33 +708,39 @@ def _map_frame(st: _State) -> int:
         tried.add(ref)
 
 
-def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None = None) -> dict:
+def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None = None,
+                   pool: np.ndarray | None = None) -> dict:
     """Frames near a segment boundary vote: "bias" (ICP from the prior, the prior moved by the
     neighbouring segment's correction C_prev or the bridged pose clearly more consistent, a
     plausible move from the prior or from the prior moved by C_prev) or "none" (the tracker pose
     consistent and ICP clearly better with fewer than min_neighbours neighbours). Each bias vote keeps
-    its correction and its information about `pivot`."""
+    its correction and its information about `pivot`. Checked against the trusted frames nearest in
+    time, or with `pool` against those of pool nearest in view (_nearest_in_view)."""
     cfg = st.cfg
-    v = {"bias": [], "none": 0, "votes": [], "fits": [], "checked": []}
+    v = {"bias": [], "none": 0, "votes": [], "weak": [], "fits": [], "checked": []}
     C_guess = np.eye(4)
     carried = C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg)
     for i in near:
         bridge = _bridge(st, i)
         starts = [st.T[i]] + ([C_prev @ st.T[i]] if carried else [])
         inits = starts + ([C_guess @ st.T[i]] if v["votes"] else []) + ([bridge] if bridge is not None else [])
-        r = _check_frame(st, i, st.T[i], inits)
+        neigh = None if pool is None else _nearest_in_view(st, pool, st.T[i], cfg.neighbours)
+        r = _check_frame(st, i, st.T[i], inits, neigh)
         v["fits"].append(r["fitness"])
         if r["T"] is None:
             continue
         v["checked"].append({"frame": int(i), "misfit_prior_mm": 1000 * r["cost_prior"], "misfit_mm": 1000 * r["cost"],
                              "improved": r["improved"], "compared": r["compared"], "constraint": r["constraint"]})
         Ci = r["T"] @ geometry.invert(st.T[i])
-        if _clearly_better(st, r) and any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg)
-                                          for T0 in starts):
+        vote = {"frame": int(i), "C": Ci, "H": _shift_information(r["H"], r["pivot"], pivot) if "H" in r else None,
+                "count": r.get("count", 0), "rss": r.get("rss", 0.0), "pairs": r["constraint_pairs"]}
+        plausible = any(_plausible(r["T"], T0, cfg.max_correction_m, cfg.max_correction_deg) for T0 in starts)
+        if _clearly_better(st, r) and plausible:
             v["bias"].append(int(i))
-            v["votes"].append({"frame": int(i), "C": Ci, "H": _shift_information(r["H"], r["pivot"], pivot),
-                               "count": r["count"], "rss": r["rss"], "pairs": r["constraint_pairs"]})
+            v["votes"].append(vote)
             C_guess = Ci
+        elif plausible and vote["H"] is not None and _improves(st, r):
+            v["weak"].append(vote)      # clearly better where the geometry holds it (_partial_segment)
         elif st.consistent(r["cost_prior"], r["share_prior"], r["share_ref"]) and r["improved"] < cfg.min_neighbours \
                 and _constrained(st, r["constraint_prior"]) and not _contradicted(st, r, st.T[i]):
             v["none"] += 1
@@ -816,13 +829,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         if info["pooled_better"] >= 0.6 \
                 and info["pooled_ratio"] <= cfg.pooled_ratio and not _same_pose(C, np.eye(4), cfg) \
                 and _constrained(st, float(np.median([x["pairs"] for x in agree])), info["constraint"]):
-            info["status"] = "corrected"
-            info.update(_apply_correction(st, s, ref, C, pivot, members))
-            for i in idx:
-                st.trusted[i], st.status[i] = True, "segment"
-                st.reason[i] = (f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg confirmed by "
-                                f"{len(agree)} frames")
-            _screen(st, idx)
+            _trust_corrected(st, s, ref, C, pivot, members, idx, info, f"confirmed by {len(agree)} frames")
             return info
     if votes_none >= cfg.min_neighbours and votes_none >= len(votes_bias):
         info.update(status="no bias", correction_m=0.0, correction_deg=0.0)
@@ -831,6 +838,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         for i in idx:
             st.status[i] = "tracker"
         _screen(st, idx)
+        return info
+    if _partial_segment(st, s, ref, v, pivot, members, idx, near, C_prev, info):
         return info
     info["status"] = "unconfirmed"
     st.unconfirmed.add(int(s))
@@ -841,6 +850,64 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     for i in idx:
         st.reason[i] = "in a segment whose bias the depth could not confirm"
     return info
+
+
+def _trust_corrected(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray,
+                     idx: np.ndarray, info: dict, how: str) -> None:
+    """Apply segment s's correction C (_apply_correction), trust its healthy frames idx and screen them."""
+    d, a = geometry.pose_error(np.eye(4), C)
+    info["status"] = "corrected"
+    info.update(_apply_correction(st, s, ref, C, pivot, members))
+    for i in idx:
+        st.trusted[i], st.status[i] = True, "segment"
+        st.reason[i] = f"switching bias {1000 * d:.1f} mm / {np.degrees(a):.2f} deg {how}"
+    _screen(st, idx)
+
+
+def _partial_segment(st: _State, s: int, ref: int, v: dict, pivot: np.ndarray, members: np.ndarray,
+                     idx: np.ndarray, near: np.ndarray, C_prev: np.ndarray | None, info: dict) -> bool:
+    """Segment s corrected in the directions its votes' pooled information constrains, the tracker's
+    pose kept in the others (pipelines.segment_partial), when the votes that ICP made clearly more
+    consistent but not constrained in every direction (v["weak"], with the bias votes) agree there and
+    their correction cuts the checked frames' misfits (_pooled_gain, as for a full correction). Where the
+    frames near the boundary (`near`) leave a direction too weak, frames spread over the rest of the
+    segment's healthy frames (idx) vote too, against the trusted frames nearest them in view: a loss's bias is
+    one rigid transform, and they see other surfaces.
+    (Seed 89195: the weakest direction held at 0.0005-0.001 per point, true bias 5-11 mm along it, the
+    votes 4-35 mm: the tracker's pose there is not to be kept.)"""
+    cfg, votes = st.cfg, v["votes"] + v["weak"]
+    if len(v["weak"]) == 0 or len(votes) < cfg.min_neighbours:
+        return False
+    length = float(np.median(np.linalg.norm(st.clouds[votes[0]["frame"]].points, axis=1)))
+
+    def pool(votes):
+        return constrained_correction([x["H"] for x in votes], [_twist(x["C"], pivot) for x in votes],
+                                      [x["count"] for x in votes], length, cfg.min_constraint, cfg.constraint_floor,
+                                      cfg.vote_agree_m, cfg.bias_min_m, cfg.min_neighbours)
+    p, rest = pool(votes), np.setdiff1d(idx, near)
+    if p["x"] is None and len(rest):
+        far = rest[np.unique(np.linspace(0, len(rest) - 1, min(cfg.segment_frames, len(rest))).round().astype(int))]
+        w = _segment_votes(st, far, pivot, C_prev, np.flatnonzero(st.trusted))
+        info["partial_first"] = p["why"]
+        votes, v = votes + w["votes"] + w["weak"], {**v, "checked": v["checked"] + w["checked"]}
+        p = pool(votes)
+    info.update(partial_directions=p["strong"], partial_constraint=p["constraint"],
+                partial_votes=len(p["votes"]), partial_weak_move_mm=p["weak_move_mm"])
+    if p["x"] is None:
+        info["partial_refused"] = p["why"]
+        return False
+    C = _from_twist(p["x"], pivot)
+    better, ratio = _pooled_gain(st, [c["frame"] for c in v["checked"]], C)
+    info.update(partial_pooled_better=better, partial_pooled_ratio=ratio)
+    if not (better >= 0.6 and ratio <= cfg.pooled_ratio) or _same_pose(C, np.eye(4), cfg):
+        info["partial_refused"] = f"no clear gain ({better:.2f} of the frames better, median ratio {ratio:.2f})"
+        return False
+    d, a = geometry.pose_error(np.eye(4), C)
+    info.update(correction_m=float(d), correction_deg=float(np.degrees(a)), frames_agreeing=len(p["votes"]))
+    _trust_corrected(st, s, ref, C, pivot, members, idx, info,
+                     f"corrected in the {p['strong']} of 6 directions the depth constrains, the tracker's pose "
+                     f"kept in the others ({len(p['votes'])} frames agree)")
+    return True
 
 
 def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray) -> dict:

@@ -486,3 +486,24 @@ def test_a_step_segments_correction_follows_the_depth_on_its_far_frames(kind):
     assert [s["status"] for s in res.segments] == ["corrected", "corrected"], res.segments
     assert res.segments[1]["step_model"] == ("offset" if kind == "offset" else "rigid"), res.segments[1]
     assert res.used.all() and d.max() < 0.003 and np.degrees(a).max() < 0.1, (d, np.degrees(a))
+
+
+@pytest.mark.parametrize("bias, corrected", [([0.0, 0.008, -0.003], True), ([0.008, 0.002, -0.002], False)])
+def test_a_segment_held_weakly_in_one_direction_is_corrected_in_the_others_only_if_its_bias_is_not_there(bias, corrected):
+    # the thin box holds x weakly; with the scene's own frames not counting as a measure (constraint_ratio 2)
+    # no vote is constrained in every direction. A bias in y and z is corrected there, x kept from the tracker
+    # (segment_partial); a bias along x, where the tracker's pose is the faulted one, leaves the segment out
+    t, T_true, clouds = _weak_scene(4)
+    after = t >= 1.4
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), bias) @ T_prior[after]
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(constraint_ratio=2.0))
+    seg = res.segments[0]
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    if corrected:
+        assert seg["status"] == "corrected" and seg["partial_directions"] < 6, seg
+        assert res.used.all() and d.max() < 0.001, d
+    else:
+        assert seg["status"] == "unconfirmed" and "weakly constrained" in seg["partial_refused"], seg
+        assert d[res.used].max() < 0.002, d
+    np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
