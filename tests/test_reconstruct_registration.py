@@ -413,8 +413,8 @@ def test_an_unconfirmed_segment_whose_icp_slides_beyond_the_priors_doubt_is_give
     import pipelines.registration as registration
     real = registration._check_frame
 
-    def sliding(st, i, T_prior, inits):
-        r = real(st, i, T_prior, inits)
+    def sliding(st, i, T_prior, inits, neigh=None):
+        r = real(st, i, T_prior, inits, neigh)
         if r["T"] is not None and st.priors.flags["after_loss"][i]:
             r["T"] = geometry.make_T(np.eye(3), [0.2, 0.0, 0.0]) @ r["T"]
         return r
