@@ -823,7 +823,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     agree = _agreeing_votes(st, v["votes"]) if len(votes_bias) >= cfg.min_neighbours else []
     info["frames_agreeing"] = len(agree)
     if len(agree) >= cfg.min_neighbours:
-        C, d, a = _segment_correction(st, info, agree, pivot, near)
+        C = _segment_correction(st, info, agree, pivot, near)[0]      # its size: _trust_corrected
         # (a gate on the correction's sigma in its weakest direction, _weak_sigma, instead of the
         # per-correspondence constraint was tried: it fused a wrong 9.5 mm correction at sigma 2 mm in
         # test_a_weakly_constrained_segment_is_not_fused_at_a_wrong_correction, where ICP stops short
