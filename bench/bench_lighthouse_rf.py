@@ -1,7 +1,7 @@
 """Benchmark: a moving device of a wired recording re-encoded as a Watchman RF capture (raw mode 1) and solved.
 
 Run: PYTHONPATH=. /work/main/.venv/bin/python bench/bench_lighthouse_rf.py [--device KN1] [--seeds N | --seed S ...]
-     [--light-only]
+     [--light-only] [--outages R]
 haagh-tracking.rec.gz's device (KN1: an Index controller swung at up to 2.8 m/s; T20 nearly still) is
 re-encoded with `tests/watchman_lh2_synth.py` (what the radio loses, as the shared RF captures show it, drawn
 with each seed; seeds drawn fresh unless given, and printed) and solved through the `pcap://` path like any
@@ -9,7 +9,8 @@ capture, with the station poses of the recording's frame. Per seed: the share of
 pose (the figure of merit's), the agreement with the recording's EXTERNAL_POSE reference (median / p95 mm, 1 s
 settle), and with the wired solve of the same device (median / p95 mm, median deg); the wired solve's own
 figures first, then the capture with no packet lost on the air (the radio's queue and
-packet sizes only), and each seed against it too. Target (issue #15): the RF capture of a moving tracker solved over >= 80 % of its duration.
+packet sizes only), and each seed against it too. --outages R: R outages a second (0.2-1.0 s, every packet lost;
+`watchman_lh2_synth.loss_runs`) on top of the short loss runs. Target (issue #15): the RF capture of a moving tracker solved over >= 80 % of its duration.
 """
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--seed", type=int, action="append")
     ap.add_argument("--light-only", action="store_true", help="no IMU fusion (light poses only)")
+    ap.add_argument("--outages", type=float, default=0.0, help="outages a second (0.2-1.0 s long)")
     a = ap.parse_args()
     data = Path(a.data)
     if not (data / REC).exists() and (Path("/work/shared/data/lighthouse") / REC).exists():
@@ -70,7 +72,8 @@ def main() -> None:
                                                 {b.channel: b.T_world_lh for b in stations}))
         for seed in [None] + seeds:            # first the capture with no packet lost on the air
             path = Path(tmp) / f"rf-{seed}.pcap.gz"
-            info = rf_capture_of(rec.devices[a.device], path, seed or 0, HOST_OFFSET, lose=seed is not None)
+            info = rf_capture_of(rec.devices[a.device], path, seed or 0, HOST_OFFSET, lose=seed is not None,
+                                 outages_per_s=a.outages)
             c0 = time.process_time()
             res = solve_file(f"pcap://{path}", calibration=calib, smooth=smooth)
             cpu = time.process_time() - c0

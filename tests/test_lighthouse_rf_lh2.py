@@ -121,6 +121,26 @@ def test_the_radio_drops_and_delays_what_the_shared_rf_captures_show(haagh, tmp_
     assert np.percentile(delay, 99) < 0.05
 
 
+def test_light_after_an_outage_keeps_its_epoch(haagh, tmp_path):
+    """Outages of 0.2-1.0 s (every packet lost, 0.5 a second): the last IMU sample before one is more than half a
+    24-bit turn (175 ms) older than the light in the packets sent before the next sample; that light is put in
+    the epoch of its own packet's time, so every decoded sweep is still one of the recording's."""
+    from devices.lighthouse.pcap import replay_pcap
+    from watchman_lh2_synth import _ticks, raw_sensor_ids
+    rec = haagh[0]
+    d = rec.devices["KN1"]
+    path = tmp_path / "kn1-rf-outages.pcap.gz"
+    rf_capture_of(d, path, SEEDS[1], HOST_OFFSET, outages_per_s=0.5)
+    st, = replay_pcap(path).devices.values()
+    tc = np.array([r[1] for r in st.imu], np.int64)
+    assert np.sum(np.diff(tc) > 0.2 * 48e6) >= 1        # an outage the light's 24 bits cannot span
+    W = d.table("W")
+    key = lambda ch, sensor, ticks: (np.asarray(ticks, np.int64) << 10) | (np.asarray(sensor, np.int64) << 4) | np.asarray(ch, np.int64)
+    sent = key(W["channel"], raw_sensor_ids(d.config, W["sensor"]), _ticks(W))
+    sw = np.array([e[1:4] for e in st.lh2_sweep], np.int64)
+    assert len(sw) > 0.4 * len(W["t"]) and np.isin(key(sw[:, 0], sw[:, 1], sw[:, 2]), sent).all()
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_a_moving_controller_over_rf_is_solved_as_its_wired_recording(haagh, tmp_path, seed):
     """KN1 (an Index controller swung at up to 2.8 m/s) over RF: valid poses over >= 80 % of its time and as much

@@ -74,7 +74,8 @@ def test_stream_decodes_only_after_the_raw1_switch():
         st.handle_interrupt(0.01 * k, 0x81, report(0x100 + 3 * k, b"\x80" + imu_part(lsb=k)))
     assert st.rf_mode == "raw1" and len(st.imu) == 2
     tc = st.imu[-1][1]
-    st.handle_interrupt(0.2, 0x81, report(0x200, b"\x10\x71" + sync_word((tc & 0xFFFFFF) + 480)
+    # the light's packet sent 1.4 ms after its words (its time16: bits 16..31 of the clock)
+    st.handle_interrupt(0.2, 0x81, report((tc >> 16) + 1, b"\x10\x71" + sync_word((tc & 0xFFFFFF) + 480)
                                           + sweep_word(9, (tc & 0xFFFFFF) + 9000)))
     assert [r[1:3] for r in st.lh2_sync] == [(7, (tc & ~0xFFFFFF) + (tc & 0xFFFFFF) + 480)]
     assert st.lh2_sweep[0][1:4] == (7, 9, tc + 9000)

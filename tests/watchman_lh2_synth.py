@@ -17,6 +17,9 @@ busier one, and `tracker-gen2-buttons.pcap.gz`):
 * Whole packets are lost in runs: lh-move's IMU stream misses samples 4.9 times a second, runs of 1 sample
   (73 of 113), 2 (22), 3 (8), 4 (2), 5 (3), 8 (3), 15 (1), 23 (1) x 4 ms. Runs start as a Poisson process at
   that rate, lengths drawn from those counts, every packet sent in a run lost.
+* Outages (optional, `outages_per_s`): runs of 0.2-1.0 s with every packet lost (the device out of the dongle's
+  range or shadowed by a body), longer than half a 24-bit turn of the clock (175 ms), which the shared captures
+  do not hold: light sent before the next IMU sample after one is where the light's epoch can go wrong.
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ MAX_AGE_S = 0.047
 LOSS_RUNS_PER_S = 113 / 22.9
 LOSS_RUN_SAMPLES = np.array([1] * 73 + [2] * 22 + [3] * 8 + [4] * 2 + [5] * 3 + [8] * 3 + [15, 23])
 MAX_PAYLOAD = 26
+OUTAGE_S = (0.2, 1.0)
 
 
 def sync_word(t24: int, ootx: int, gen: int) -> int:
@@ -80,23 +84,32 @@ def light_bytes(channels, words, room: int) -> tuple[bytes, int]:
     return out, n
 
 
-def loss_runs(t0: float, t1: float, rng) -> np.ndarray:
-    """(n,2) start, end s of the radio's loss runs between t0 and t1."""
+def loss_runs(t0: float, t1: float, rng, outages_per_s: float = 0.0) -> np.ndarray:
+    """(n,2) start, end s of the radio's loss runs between t0 and t1, start-sorted; with `outages_per_s`, outages
+    (OUTAGE_S long) among them, drawn after the short runs so that a seed's short runs stay as they were."""
     n = rng.poisson(LOSS_RUNS_PER_S * (t1 - t0))
     start = np.sort(rng.uniform(t0, t1, n))
-    return np.column_stack([start, start + IMU_S * rng.choice(LOSS_RUN_SAMPLES, n)])
+    runs = np.column_stack([start, start + IMU_S * rng.choice(LOSS_RUN_SAMPLES, n)])
+    if outages_per_s > 0:
+        m = rng.poisson(outages_per_s * (t1 - t0))
+        s = rng.uniform(t0, t1, m)
+        runs = np.vstack([runs, np.column_stack([s, s + rng.uniform(*OUTAGE_S, m)])])
+        runs = runs[np.argsort(runs[:, 0], kind="stable")]
+        runs[:, 1] = np.maximum.accumulate(runs[:, 1])      # overlapping runs: lost until the last one ends
+    return runs
 
 
-def radio_packets(light, imu, rng, lose: bool = True):
+def radio_packets(light, imu, rng, lose: bool = True, outages_per_s: float = 0.0):
     """[(send s, time32, payload)] of the device's packets, lost ones left out. `light` from `light_events`,
     `imu` (n,7): timecode ticks, acc x3, gyro x3 counts, 250 Hz. Times are device seconds (ticks / 48 MHz).
-    Without `lose`, no packet is lost on the air (the tracker's queue still drops light it cannot send)."""
+    Without `lose`, no packet is lost on the air (the tracker's queue still drops light it cannot send);
+    `outages_per_s`: see `loss_runs`."""
     from watchman_lh1_synth import imu_payload
     lt, lch, lw = light
     t_imu = imu[:, 0] / TICK_HZ
     t = min(lt[0], imu[0, 0]) / TICK_HZ
     t_end = max(lt[-1], imu[-1, 0]) / TICK_HZ + 0.05
-    runs = loss_runs(t, t_end, rng) if lose else np.zeros((0, 2))
+    runs = loss_runs(t, t_end, rng, outages_per_s) if lose else np.zeros((0, 2))
     out, i_l, i_i = [], 0, 0
     while t < t_end:
         while i_l < len(lt) and lt[i_l] / TICK_HZ < t - MAX_AGE_S:      # waited too long: dropped in the tracker
@@ -138,14 +151,15 @@ def usb_transfers(packets, rng):
 
 
 def write_rf_lh2_capture(path, config: dict, syncs, sweeps, imu, t0_host: float, seed: int = 0,
-                         imu_scales: tuple[int, int] | None = None, lose: bool = True) -> dict:
+                         imu_scales: tuple[int, int] | None = None, lose: bool = True,
+                         outages_per_s: float = 0.0) -> dict:
     """Capture of a Watchman dongle in raw mode 1 (see the module's docstring). `syncs`, `sweeps` as
     `light_events` takes them, `imu` (n,7) at 250 Hz; host time = t0_host + ticks / 48 MHz + the radio's
     and USB's delays. `imu_scales`: (gyro, acc) range modes, answered as feature report 0x01. Returns counts
-    of what was sent. `lose`: see `radio_packets`."""
+    of what was sent. `lose`, `outages_per_s`: see `radio_packets`."""
     rng = np.random.default_rng(seed)
     light = light_events(syncs, sweeps)
-    packets = radio_packets(light, imu, rng, lose)
+    packets = radio_packets(light, imu, rng, lose, outages_per_s)
     w = PcapWriter()
     t = t0_host + min(light[0][0], imu[0, 0]) / TICK_HZ - 1.0       # the handshake, 1 s before the data
     assert t >= 0, "host times before the epoch"
@@ -186,7 +200,7 @@ def _on_imu_clock(tab, imu, within_s: float = 1.0) -> dict:
     return {k: v[keep] for k, v in tab.items()}
 
 
-def rf_capture_of(d, path, seed: int, host_offset: float, lose: bool = True) -> dict:
+def rf_capture_of(d, path, seed: int, host_offset: float, lose: bool = True, outages_per_s: float = 0.0) -> dict:
     """Device `d` (a `rec.RecDevice` with LH2 `Y`/`W` lines and 250 Hz or faster `i` lines) as an RF capture at
     `path` (write_rf_lh2_capture). Host clock = the recording's (its device clock mapped by the least line delay
     of the sweeps) + `host_offset`. Returns the counts, with `t_first` / `t_last` of the data in recording time."""
@@ -200,7 +214,7 @@ def rf_capture_of(d, path, seed: int, host_offset: float, lose: bool = True) -> 
     imu = np.column_stack([ti] + [I[k] for k in ("ax", "ay", "az", "gx", "gy", "gz")]).astype(np.int64)[::step]
     sc = d.table("IMU_SCALES")
     scales = (int(sc["gyro_scale_mode"][-1]), int(sc["acc_scale_mode"][-1])) if len(sc["t"]) else None
-    info = write_rf_lh2_capture(path, d.config, syncs, sweeps, imu, t0 + host_offset, seed, scales, lose)
+    info = write_rf_lh2_capture(path, d.config, syncs, sweeps, imu, t0 + host_offset, seed, scales, lose, outages_per_s)
     info.update(t_first=t0 + min(tw.min(), ti.min()) / TICK_HZ, t_last=t0 + max(tw.max(), ti.max()) / TICK_HZ)
     return info
 

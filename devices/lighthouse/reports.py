@@ -316,10 +316,13 @@ class DeviceStream:
         if w.light:
             if self._wm_ref is None:
                 self._count(("watchman", "light before any IMU time"))
-            elif self.rf_mode == "raw0":
-                self._watchman_lh1(t, w.light)
             else:
-                self._watchman_lh2(t, w.light)
+                from .watchman import packet_ticks
+                ref = packet_ticks(time16, self._wm_ref)
+                if self.rf_mode == "raw0":
+                    self._watchman_lh1(t, w.light, ref)
+                else:
+                    self._watchman_lh2(t, w.light, ref)
 
     def _guess_rf_mode(self, t: float, time16: int, payload: bytes) -> None:
         """A capture that starts after the host's mode switch: the light blocks tell the layout. Payloads
@@ -347,16 +350,16 @@ class DeviceStream:
         for args in held:
             self._watchman(*args)
 
-    def _watchman_lh1(self, t: float, light: bytes) -> None:
+    def _watchman_lh1(self, t: float, light: bytes, ref: int) -> None:
         from .watchman import decode_lh1_light
-        pulses, problem = decode_lh1_light(light, self._wm_ref)
+        pulses, problem = decode_lh1_light(light, ref)
         if problem:
             self._count(("watchman", problem))
         for sensor, rise, length in pulses:
             if length:
                 self.light_lh1.append((t, sensor, length, rise))
 
-    def _watchman_lh2(self, t: float, light: bytes) -> None:
+    def _watchman_lh2(self, t: float, light: bytes, ref: int) -> None:
         from .watchman import fix_time24
         events, left = decode_lh2_words(light, strict_channel=True)
         if left:
@@ -366,7 +369,7 @@ class DeviceStream:
                 # libsurvive drops these too; RF packets start a new word stream without a channel
                 self._count(("watchman", "word before any channel byte"))
                 continue
-            self._lh2(t, e, fix_time24(e.time24, self._wm_ref))
+            self._lh2(t, e, fix_time24(e.time24, ref))
 
     def _lh2(self, t: float, e: Lh2Event, ticks: int | None = None) -> None:
         if e.channel < 0:

@@ -25,7 +25,7 @@ to their last byte by this layout):
   edges = b & 7), then the 2m - 1 time steps between the block's 2m pulse edges as reversed
   7-bit variable-length numbers (read from the back: value = value << 7 | b & 0x7F, the byte with
   bit 7 set is the last and least significant), then the newest edge's 24-bit time (little-endian;
-  its epoch is the one nearest the IMU's time). Edge times step back from the newest one; pulse i
+  its epoch is the one nearest the packet's time, `packet_ticks`). Edge times step back from the newest one; pulse i
   (in sensor-byte order) ends at the newest edge no earlier pulse has claimed and starts `edges + 1`
   edges further back. Facts from a byte-level description of libsurvive's `read_light_data`
   (driver_vive.c) checked there on 981,653 RF lightcap elements; its worked example is a test here.
@@ -125,18 +125,35 @@ def decode_payload(time16: int, p: bytes) -> WatchmanPayload:
     return out
 
 
-def fix_time24(time24: int, ref: int) -> int:
-    """The tick count nearest `ref` (unwrapped IMU ticks) whose low 24 bits are `time24`.
-
-    Light can be blocked for longer than a 24-bit turn (0.35 s at 48 MHz); the IMU clock, sampled
-    every few ms in the same packets, keeps the upper bits.
-    """
-    v = (ref & ~0xFFFFFF) | (time24 & 0xFFFFFF)
-    if v - ref > (1 << 23):
-        v -= 1 << 24
-    elif ref - v > (1 << 23):
-        v += 1 << 24
+def nearest_ticks(low: int, bits: int, ref: int) -> int:
+    """The tick count nearest `ref` (unwrapped ticks) whose low `bits` bits are `low`."""
+    turn = 1 << bits
+    v = (ref & ~(turn - 1)) | (low & (turn - 1))
+    if v - ref > turn >> 1:
+        v -= turn
+    elif ref - v > turn >> 1:
+        v += turn
     return v
+
+
+def fix_time24(time24: int, ref: int) -> int:
+    """The tick count nearest `ref` (unwrapped ticks) whose low 24 bits are `time24`.
+
+    Light can be blocked for longer than a 24-bit turn (0.35 s at 48 MHz); the reference keeps the upper bits
+    (`packet_ticks`: the packet's own time, as light is queued at most ~50 ms before its packet is sent).
+    """
+    return nearest_ticks(time24, 24, ref)
+
+
+def packet_ticks(time16: int, ref: int) -> int:
+    """A packet's send time in unwrapped ticks: its header's bits 16..31 (1.4 ms steps) in the 32-bit turn
+    nearest `ref` (the last IMU sample's ticks: a turn is 89 s, no loss run is that long).
+
+    The reference for the packet's light: the last IMU sample can be older than half a 24-bit turn (175 ms)
+    after a loss run, and light sent before the next sample would then land a turn (0.35 s) early; the
+    packet's own time is within -3.6..+22 ms of its light for 99 % of tracker-lh-move's 47k words.
+    """
+    return nearest_ticks((time16 & 0xFFFF) << 16, 32, ref)
 
 
 LH1_MAX_EDGES = 16          # a 26-byte payload holds at most 6 pulses (12 edges)
@@ -172,7 +189,7 @@ def _lh1_steps(block: bytes) -> tuple[list[int], list[int]]:
 def decode_lh1_light(block: bytes, ref_ticks: int) -> tuple[list[tuple[int, int, int]], str]:
     """Pulses (sensor_raw, rise_ticks, length_ticks), ascending rise time, of one raw-mode-0 light block.
 
-    `ref_ticks`: the device's unwrapped 48 MHz time of the latest IMU sample (the block's 24-bit time is
+    `ref_ticks`: the device's unwrapped 48 MHz time of the packet (`packet_ticks`; the block's 24-bit time is
     put in the epoch nearest it). Returns ([], problem) when the block does not pair up (libsurvive drops
     such blocks whole); lengths wrap at 16 bits as the format's do.
     """
