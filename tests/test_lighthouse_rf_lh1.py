@@ -68,6 +68,20 @@ def test_stream_decodes_raw_mode_0_light_after_an_imu_time():
     assert [(s, n, r) for _, s, n, r in st.light_lh1] == [(s, n, r) for s, r, n in EXAMPLE_PULSES]
 
 
+def test_raw_mode_0_light_after_a_long_loss_keeps_its_epoch():
+    """The last IMU sample 0.3 s before the light (packets lost in between: more than half a 24-bit turn): the
+    block's 24-bit time is put in the epoch of its own packet's time, not a turn early."""
+    st = DeviceStream(product_id=0x2101, name="WM0")
+    st.handle_host_write(0x03FF, RAW0)
+    for k in range(10):
+        st.handle_interrupt(0.001 * k, 0x81, b"\x23" + subpacket(0, b"\xe2\x01"))
+    imu_tc = (0x80 << 24) | 0x840000
+    early = imu_tc - (220 << 16)             # 14.4M ticks: 0.30 s before
+    st.handle_interrupt(0.03, 0x81, b"\x23" + subpacket(early, b"\x80" + bytes([0x00]) + bytes(12)))
+    st.handle_interrupt(0.34, 0x81, EXAMPLE)
+    assert [(s, n, r) for _, s, n, r in st.light_lh1] == [(s, n, r) for s, r, n in EXAMPLE_PULSES]
+
+
 @pytest.fixture(scope="module")
 def lh1_t20(lh):
     from devices.lighthouse.rec import read_rec
