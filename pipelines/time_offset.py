@@ -598,16 +598,42 @@ def _decide(out: TimeOffset, fit: OffsetFit, pc) -> TimeOffset:
     return out
 
 
+def _near_edge(fit: OffsetFit, search_s: float) -> bool:
+    """Is the whole's or a half's minimum missing, or nearer the search's end than the parabola's reach?"""
+    lim = search_s - DEPTH_FIT_HALF_S
+    return not (abs(fit.offset_s) <= lim and fit.halves_s is not None and max(map(abs, fit.halves_s)) <= lim)
+
+
+def _bracketed_depth_fit(session, priors, clouds, pc) -> tuple[DepthCurve | None, OffsetFit | None]:
+    """The depth's curve and fit (fit_depth_offset) over +-time_offset_search_s; where a minimum lies near
+    the search's end (_near_edge), again over a grid reaching DEPTH_FIT_HALF_S beyond it, so that the
+    parabola about a minimum near the end has support on both sides, and the minimum of a half whose
+    cost is flatter than the whole's can lie past the end (seed 23066: -79.1 ms latency, the whole
+    76.6 +- 2.0 ms, its first half no minimum inside +-100 ms: "halves disagree", and the rotation fit,
+    sigma 16 ms, applied 72.9). The estimate itself must still lie within the search."""
+    search_s = pc.time_offset_search_s
+    curve = depth_curve(session, priors, clouds, pc, search_s)
+    if curve is None:
+        return None, None
+    fit = fit_depth_offset(curve)
+    if not _near_edge(fit, search_s):
+        return curve, fit
+    wide = depth_curve(session, priors, clouds, pc, search_s + DEPTH_FIT_HALF_S)
+    fit = fit_depth_offset(wide)
+    if not abs(fit.offset_s) <= search_s + DEPTH_STEP_S:
+        fit.sigma_s = np.inf
+    return wide, fit
+
+
 def _depth_estimate(session, priors, clouds, pc) -> tuple[TimeOffset | None, TimeOffset | None]:
     """The depth's estimate (fit_depth_offset) when it is observable within time_offset_depth_max_sigma_s
     and its halves agree, else None; and, when it is less certain but still within time_offset_max_sigma_s,
     with halves that agree and 3 sigma away from 0, that estimate as a fallback for where the rotations
     cannot tell either (seed 1161: 60 ms +- 15 ms, halves 62 and 64 ms, for a true 57 ms, where the
     rotations were not observable and 0 was 57 ms off)."""
-    curve = depth_curve(session, priors, clouds, pc, pc.time_offset_search_s)
+    curve, fit = _bracketed_depth_fit(session, priors, clouds, pc)
     if curve is None:
         return None, None
-    fit = fit_depth_offset(curve)
     out = TimeOffset(method="depth")
     _decide(out, fit, pc)
     out.pairs = int(curve.cost.shape[1])

@@ -116,6 +116,36 @@ def test_offset_recovered_from_the_depth(offset_ms):
     assert abs(out.halves_s[0] - out.halves_s[1]) < 0.005
 
 
+@pytest.mark.parametrize("offset_ms", [88.0, -95.0])
+def test_an_offset_near_the_end_of_the_search_is_found_unbiased(offset_ms):
+    """Within DEPTH_FIT_HALF_S of the search's end the parabola about the minimum had support on one
+    side only (88 ms read 90.9-91.5) and from 95 ms no minimum lay inside (the offset stayed 0); the
+    depth's grid now reaches past the end there, the estimate still within the search."""
+    from pipelines.poses import prior_poses
+    from pipelines.time_offset import estimate_time_offset
+    from scanmap.config import load_config
+
+    view, clouds = _depth_session(offset_ms / 1000, seed=5)
+    cfg = load_config(None, {})
+    out = estimate_time_offset(view, prior_poses(view, cfg.poses), clouds, cfg)
+    print(offset_ms, out.to_dict())
+    assert out.method == "depth" and out.status == "estimated, applied"
+    assert abs(out.offset_s - offset_ms / 1000) < 0.002
+
+
+def test_a_minimum_beyond_the_search_is_not_taken():
+    """The grid reaches past the search's end only to bracket a minimum inside it: 130 ms is not found."""
+    from pipelines.poses import prior_poses
+    from pipelines.time_offset import estimate_time_offset
+    from scanmap.config import load_config
+
+    view, clouds = _depth_session(0.13, seed=5)
+    cfg = load_config(None, {})
+    out = estimate_time_offset(view, prior_poses(view, cfg.poses), clouds, cfg)
+    print(out.to_dict())
+    assert abs(out.offset_s) <= cfg.poses.time_offset_search_s
+
+
 @pytest.mark.parametrize("seed", [3, 11])
 def test_a_still_camera_reveals_no_offset_to_the_depth(seed):
     """Only the stream's jitter changes with the offset: the depth's estimate is not taken."""
