@@ -51,7 +51,7 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0, n_F: np.nda
             break
         if len(inl) < min_points:
             break
-        q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg)
+        q, lo, hi, u = _wall_extent(p_F[remaining[inl]], n, cfg, None if n_F is None else n_F[remaining[inl]])
         if q is not None and n_F is not None and facing_share(n_F[remaining[inl]], n) < cfg.wall_min_facing:
             q = None
         if q is None:   # a table top, a box face, too short, a plane through a few parts (a pipe on posts) or edges (a shelf's front)
@@ -73,9 +73,11 @@ def find_walls(p_F: np.ndarray, cfg: ObstaclesConfig, seed: int = 0, n_F: np.nda
     return walls
 
 
-def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
+def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig, n_q: np.ndarray | None = None):
     """(the points q (m, 3) of a plane of normal n along its longest stretch, its ends lo, hi along
-    the wall direction u (2,), u), or Nones if the plane is not level enough or too short for a wall."""
+    the wall direction u (2,), u), or Nones if the plane is not level enough or too short for a wall.
+    With the points' normals n_q (m, 3), the stretch is also the longest run of the wall's 10 cm
+    columns whose points face along n (facing_stretch)."""
     if abs(n[2]) > _MAX_NORMAL_Z:   # a table top, a box face
         return None, 0.0, 0.0, None
     n_h = n[:2] / np.linalg.norm(n[:2])
@@ -83,6 +85,8 @@ def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig):
     s = q[:, :2] @ u
     # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
     lo, hi = _longest_stretch(s, 3 * cfg.grid)
+    if n_q is not None and cfg.wall_min_facing > 0:
+        lo, hi = facing_stretch(s, np.abs(n_q @ n) > 0.5, lo, hi, cfg.wall_min_facing)
     if hi - lo < cfg.wall_min_length:
         return None, 0.0, 0.0, None
     on = (s >= lo) & (s <= hi)
@@ -103,6 +107,28 @@ def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
     k = np.floor((z - z.min()) / cell).astype(np.int64)
     ni, nk = int(i.max()) + 1, int(k.max()) + 1
     return float(len(np.unique(i * nk + k))) / (ni * nk)
+
+
+def facing_stretch(s: np.ndarray, facing: np.ndarray, lo: float, hi: float, min_share: float) -> tuple[float, float]:
+    """The longest run (lo, hi) inside [lo, hi] of the 10 cm columns along a plane (positions s (n,))
+    in which at least min_share of the points face along its normal (facing (n,) bool), empty columns
+    included. A machine's face in line with a shelf's front is one plane: the machine's columns face,
+    the shelf's hold its boards' edges and tops (simulated cell 12476: 1.0 in the machine's nine
+    columns, 0.0-0.4 in the shelf's; a box over both held 0.1 m3 of free space above the shelf)."""
+    on = (s >= lo) & (s <= hi)
+    k = np.floor((s[on] - lo) / _FILL_CELL).astype(np.int64)
+    nk = int(k.max()) + 1
+    count = np.bincount(k, minlength=nk)
+    good = np.concatenate([[False], count * min_share <= np.bincount(k, weights=facing[on], minlength=nk), [False]])
+    edges = np.flatnonzero(np.diff(good.astype(np.int8)))
+    starts, ends = edges[::2], edges[1::2]          # runs of good columns [start, end)
+    if not len(starts):
+        return lo, lo
+    j = int(np.argmax(ends - starts))
+    run = (k >= starts[j]) & (k < ends[j])
+    if not run.any():       # the longest run is a gap between two non-facing columns
+        return lo, lo
+    return float(s[on][run].min()), float(s[on][run].max())
 
 
 def facing_share(n_wall: np.ndarray, n: np.ndarray) -> float:
