@@ -407,7 +407,7 @@ class ObstaclesConfig:
     floor_clearance: float = 0.02       # points this close above the floor belong to it
     grid: Pos = 0.02                    # occupancy grid cell for clustering
     min_cluster_points: int = 30        # smaller clusters are sparse noise
-    min_cluster_frames: int = 2
+    min_cluster_frames: int = 1         # occupied points seen by fewer frames make no obstacle (2 on simulated cell 66619: excess 0.089 -> 0.070 m3, coverage 99.30 -> 98.68 %: a surface seen once is often real)
     tentative_min_frames: int = 3       # tentative map voxels (relaxed flying-pixel test) are occupied only if this many frames saw them
     margin_extra: float = 0.0           # added to the margin derived from voxel size and registration error
     edge_pixels: float = 1.0            # ... and this many pixel footprints at the range a box was seen from (silhouette pixels the flying-pixel filter took)

@@ -224,3 +224,21 @@ def test_facing_camera_is_the_camera_a_normal_faces_most_squarely():
     direct = np.argmax(np.abs(np.einsum("ckj,cj->ck", d, n)) / r - 0.05 * r, axis=1)
     assert np.mean(facing_camera(p, n, cams, chunk=700) == direct) > 0.999
     assert np.array_equal(facing_camera(p, None, cams), np.argmin(r, axis=1))
+
+
+def test_the_maps_frame_counts_reach_the_stage():
+    """[obstacles] min_cluster_frames reads the frames that saw each map point (the fused map's
+    `frames`): 1 (the default) keeps a surface seen by one frame, 2 leaves it out."""
+    p, n = _scene(np.random.default_rng(9))
+    frames = np.full(len(p), 5)
+    lone = (p[:, 0] < -0.85) & (p[:, 2] > 0.01)                 # box b, seen by one frame
+    frames[lone] = 1
+    fused = SimpleNamespace(points=p, normals=n, voxel=0.01, frames=frames)
+    for min_frames, held in ((1, True), (2, False)):
+        cfg = Config()
+        cfg.obstacles.min_cluster_frames = min_frames
+        scene = run_obstacles(SESSION, fused, CAMS, cfg).result.scene
+        inside = np.zeros(lone.sum(), bool)
+        for b in scene.boxes:
+            inside |= b.contains(p[lone], tolerance=0.005)
+        assert inside.mean() > 0.99 if held else inside.mean() < 0.01, (min_frames, inside.mean())

@@ -68,7 +68,7 @@ def run_obstacles(session, occupied, T_world_camera: np.ndarray, cfg: Config,
         from ..reference import T_reference_map
         cell.T_reference_map = T_reference_map(session)
     keep, n_robot = _keep(occupied.points, cell, cfg, t_frames)
-    m = MapInput(occupied.points, occupied.voxel, normals=occupied.normals, seen=occupied.frames,
+    m = MapInput(occupied.points, occupied.voxel, normals=occupied.normals, frames=occupied.frames, seen=occupied.frames,
                  camera_positions=T_world_camera[:, :3, 3], pixel_angle=pixel_pitch(session.camera),
                  registration_error=cfg.registration.expected_pose_error, up_hint=cameras_up(T_world_camera),
                  up=np.array([0.0, 0.0, 1.0]) if session.tracking_frame in cfg.obstacles.gravity_frames else None,
