@@ -109,19 +109,32 @@ def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
     return float(len(np.unique(i * nk + k))) / (ni * nk)
 
 
+_MIN_BAD_COLUMNS = 3   # a wall breaks at 30 cm of columns that do not face (real slice at 12 mm: one or two such columns at a wall's end, or one behind a chair leg, are clutter before a real wall)
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) of the runs [start, end) of True in mask (n,) bool."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return edges[::2], edges[1::2]
+
+
 def facing_stretch(s: np.ndarray, facing: np.ndarray, lo: float, hi: float, min_share: float) -> tuple[float, float]:
     """The longest run (lo, hi) inside [lo, hi] of the 10 cm columns along a plane (positions s (n,))
-    in which at least min_share of the points face along its normal (facing (n,) bool), empty columns
-    included. A machine's face in line with a shelf's front is one plane: the machine's columns face,
-    the shelf's hold its boards' edges and tops (simulated cell 12476: 1.0 in the machine's nine
-    columns, 0.0-0.4 in the shelf's; a box over both held 0.1 m3 of free space above the shelf)."""
+    between runs of at least _MIN_BAD_COLUMNS columns in which fewer than min_share of the points face
+    along its normal (facing (n,) bool). A machine's face in line with a shelf's front is one plane:
+    the machine's columns face, the shelf's hold its boards' edges and tops (simulated cell 12476:
+    1.0 in the machine's nine columns, 0.0-0.4 in the shelf's seven; a box over both held 0.1 m3 of
+    free space above the shelf)."""
     on = (s >= lo) & (s <= hi)
     k = np.floor((s[on] - lo) / _FILL_CELL).astype(np.int64)
     nk = int(k.max()) + 1
     count = np.bincount(k, minlength=nk)
-    good = np.concatenate([[False], count * min_share <= np.bincount(k, weights=facing[on], minlength=nk), [False]])
-    edges = np.flatnonzero(np.diff(good.astype(np.int8)))
-    starts, ends = edges[::2], edges[1::2]          # runs of good columns [start, end)
+    bad = count * min_share > np.bincount(k, weights=facing[on], minlength=nk)
+    starts, ends = _runs(bad)
+    for a, b in zip(starts, ends):
+        if b - a < _MIN_BAD_COLUMNS:
+            bad[a:b] = False
+    starts, ends = _runs(~bad)
     if not len(starts):
         return lo, lo
     j = int(np.argmax(ends - starts))
