@@ -40,6 +40,7 @@ from .fusion import VoxelFusion
 from .map_anchor import first_segment_anchor
 from .pose_bridge import bridge_pose
 from .segment_partial import constrained_correction
+from .stretch_drift import check_weight, fit_drift, move_sizes, moves, spread, stretches
 
 
 @dataclass
@@ -61,6 +62,7 @@ class RegistrationResult:
     segments: list[dict] = field(default_factory=list)
     checks: list[dict] = field(default_factory=list)   # leave-one-out ICP of healthy frames
     decisions: list[dict] = field(default_factory=list)  # every frame not kept as tracker: what and why
+    drift: list[dict] = field(default_factory=list)      # stretches of trusted frames checked for a slow drift
 
 
 def _o3d_cloud(points, normals):
@@ -1195,6 +1197,88 @@ def _loo_check(st: _State, progress=None) -> list[dict]:
     return checks
 
 
+def _check_drift(st: _State) -> list[dict]:
+    """Stretches of trusted frames posed by one estimate checked only near their start (a corrected
+    segment, the frames of a step or a jump whose offset the stream removed), each checked for a slow
+    drift against the trusted frames outside every stretch (pipelines.stretch_drift)."""
+    cfg, m = st.cfg, len(st.status)
+    if cfg.drift_frames <= 0:
+        return []
+    # every trusted frame of a corrected segment: its repaired frames were registered to its own frames
+    moved = [s for s, C in st.corrections.items() if not np.allclose(C, np.eye(4))] + list(st.steps)
+    eligible = st.have & (np.isin(st.segment, moved) | (st.priors.flags["jump"] & np.isin(st.status, ANCHORS)))
+    # checked against frames no stretch's estimate moved: another corrected segment may carry its own
+    # drift (seed 18275: segment 2 checked against segment 1's last frames, 4-5 mm off, moved 4 mm worse)
+    pool = np.array([i for i in np.flatnonzero(st.trusted & ~eligible) if st.status[i] in ANCHORS], int)
+    runs = stretches(eligible, st.trusted, st.segment, cfg.segment_frames)
+    return [_drift_stretch(st, r, pool) for r in runs] if len(pool) else []
+
+
+def _drift_votes(st: _State, far: np.ndarray, pool: np.ndarray, P: np.ndarray, length: float) -> list[dict]:
+    """ICP of each frame of far to the frames of pool nearest it in view: its correction as a twist about
+    P with its information (check_weight), where ICP's pose is plausible and consistent with them."""
+    cfg, out = st.cfg, []
+    for i in far:
+        neigh = _nearest_in_view(st, pool, st.T[i], cfg.neighbours)
+        r = _check_frame(st, i, None, [st.T[i]], neigh)
+        if r["T"] is None or r.get("count", 0) <= 6 or r["neighbours"] < cfg.min_neighbours \
+                or not st.consistent(r["cost"], r["share"], r["share_ref"]) \
+                or not _plausible(r["T"], st.T[i], cfg.max_correction_m, cfg.max_correction_deg):
+            continue
+        s2 = r["rss"] / r["count"] * cfg.correlated_points
+        out.append({"frame": int(i), "neigh": neigh, "x": _twist(r["T"] @ geometry.invert(st.T[i]), P),
+                    "W": check_weight(r["H"], s2, r["pivot"], P, length, cfg.drift_sigma_m)})
+    return out
+
+
+def _drift_stretch(st: _State, members: np.ndarray, pool: np.ndarray) -> dict:
+    """One stretch's drift check: fitted, and applied to all its frames when significant, larger than
+    the tracker's noise (bias_min_m) on some checked frame and cutting the misfits of the checked frames
+    it moves by more than half that with their outside neighbours (as a segment's pooled gain)."""
+    cfg = st.cfg
+    P = st.T[members[0], :3, 3].copy()
+    t = st.priors.t[members]
+    tau = (t - t[0]) / max(float(t[-1] - t[0]), 1e-9)
+    far = spread(members, cfg.drift_frames)
+    length = float(np.median([np.median(np.linalg.norm(st.clouds[i].points, axis=1)) for i in far]))
+    info = {"frames": [int(members[0]), int(members[-1])], "segment": int(st.segment[members[0]]),
+            "duration_s": float(t[-1] - t[0]), "pool": int(len(pool)), "applied": False}
+    votes = _drift_votes(st, far, pool, P, length)
+    info["checked"] = len(votes)
+    if len(votes) < 2 * cfg.min_neighbours:
+        info["why"] = "too few frames registered to frames outside the stretch"
+        return info
+    k = np.searchsorted(members, [v["frame"] for v in votes])
+    fit = fit_drift(np.array([v["x"] for v in votes]), np.array([v["W"] for v in votes]), tau[k], length,
+                    cfg.jump_doubt_m, cfg.drift_alpha)
+    x = moves(fit["theta"], tau[k])
+    size = move_sizes(x, P, st.T[members[k], :3, 3])
+    info.update(chi2=fit["chi2"], chi2_level=fit["chi2_level"], max_move_mm=float(1000 * size.max()))
+    if not fit["significant"] or size.max() < cfg.bias_min_m:
+        info["why"] = "no drift beyond the checks' uncertainty and the tracker's noise"
+        return info
+    ratios = []
+    for v, xi, sz in zip(votes, x, size):
+        if sz >= 0.5 * cfg.bias_min_m:
+            i = v["frame"]
+            c, _, _ = _misfits(st.frames, i, cfg.consistency_points, [st.T[i], _from_twist(xi, P) @ st.T[i]], v["neigh"], cfg)
+            ok = np.isfinite(c).all(axis=0)
+            if ok.any():
+                ratios.append(np.median(c[1][ok]) / max(np.median(c[0][ok]), 1e-12))
+    better = float(np.mean(np.array(ratios) < 1.0)) if ratios else 0.0
+    ratio = float(np.median(ratios)) if ratios else np.inf
+    info.update(gain_frames=len(ratios), gain_better=better, gain_ratio=ratio)
+    if len(ratios) < cfg.min_neighbours or better < 0.6 or ratio > cfg.pooled_ratio:
+        info["why"] = f"no clear gain ({better:.2f} of {len(ratios)} frames better, median ratio {ratio:.2f})"
+        return info
+    for i, xi in zip(members, moves(fit["theta"], tau)):
+        st.frames.set_pose(int(i), _from_twist(xi, P) @ st.T[i])
+        st.reason[i] = (st.reason[i] + "; " if st.reason[i] else "") + \
+            f"drift along its stretch corrected ({info['max_move_mm']:.1f} mm at most on the checked frames)"
+    info["applied"] = True
+    return info
+
+
 def _tracker_only(priors, have: np.ndarray) -> RegistrationResult:
     m = len(priors.t)
     used = have & ~priors.flags["invalid"] & ~priors.flags["frozen"]
@@ -1221,6 +1305,7 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
         if progress:
             progress("segments", k + 1, len(seg_ids))
     _repair_suspects(st, progress)
+    drift = _check_drift(st)
     checks = _loo_check(st, progress)
     if not st.trusted.any():
         raise ScanmapError(f"no frame of {m} has a pose the depth can verify")
@@ -1236,4 +1321,4 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
                   "correction_mm": float(1000 * d[i]), "correction_deg": float(np.degrees(a[i])),
                   **st.notes.get(int(i), {})}
                  for i in range(m) if st.status[i] != "tracker" or not have[i]]
-    return RegistrationResult(T, used, st.status, d, np.degrees(a), st.fitness, segments, checks, decisions)
+    return RegistrationResult(T, used, st.status, d, np.degrees(a), st.fitness, segments, checks, decisions, drift)

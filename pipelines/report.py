@@ -34,6 +34,7 @@ def build_report(session, cfg, *, priors, clouds, reg, fusion, obstacles, stitch
         "faults": [e.to_dict() for e in priors.events],
         "segments": reg.segments,
         "icp_check": reg.checks,
+        "drift_checks": reg.drift,
         "frames_detail": [_frame_detail(records[k], k, priors, reg) for k in range(len(records))],
         "status_counts": {s: reg.status.count(s) for s in sorted(set(reg.status))},
         "obstacles": obstacles.stats if obstacles is not None else None,
