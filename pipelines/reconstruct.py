@@ -351,6 +351,7 @@ def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | Non
     from .reference import apply_reference, grid_frame, smooth_priors
     from .registration import register
     from .report import build_report
+    from .texture import LazyKeypoints
     from .time_offset import resolve_time_offset
 
     out = Path(out)
@@ -378,7 +379,8 @@ def _reconstruct(session, cfg: Config, out: str | Path, progress: Progress | Non
     priors = smooth_priors(priors, view, reference, cfg)    # with a reference: the camera tracker's jitter
     trim_heap()
     with timed(timings, "registration"):
-        reg = register(priors, clouds.clouds, cfg.registration, progress=prog)
+        reg = register(priors, clouds.clouds, cfg.registration, progress=prog,
+                       keypoints=LazyKeypoints(view, cfg.stitch) if cfg.registration.texture else None)
     clouds.clouds = []  # the coarse clouds are done; keep memory bounded by the map
     trim_heap()         # ... and give their pages back (scanmap.memory)
     registered.set()

@@ -40,6 +40,7 @@ from .fusion import VoxelFusion
 from .map_anchor import first_segment_anchor
 from .pose_bridge import bridge_pose
 from .segment_partial import constrained_correction
+from .texture import decisive, segment_vote
 
 
 @dataclass
@@ -387,6 +388,7 @@ class _State:
     segment: np.ndarray | None = None              # (m,) segment labels, boundaries the depth sees no bias at merged
     models: OrderedDict = field(default_factory=OrderedDict)  # neighbour frames and poses -> ICP target levels, k-d tree (_model_levels)
     unconfirmed: set = field(default_factory=set)  # segments whose bias the depth neither confirmed nor ruled out
+    keypoints: object = None                       # frame -> pipelines.texture.Keypoints or None, made when asked (_texture_vote)
 
     def __post_init__(self):
         if self.segment is None:
@@ -843,6 +845,8 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
         return info
     if _partial_segment(st, s, ref, v, pivot, members, idx, near, C_prev, info):
         return info
+    if _texture_decides(st, s, ref, info, idx, members, pivot):
+        return info
     info["status"] = "unconfirmed"
     st.unconfirmed.add(int(s))
     if C_prev is not None and not _same_pose(C_prev, np.eye(4), cfg):
@@ -910,6 +914,47 @@ def _partial_segment(st: _State, s: int, ref: int, v: dict, pivot: np.ndarray, m
                      f"corrected in the {p['strong']} of 6 directions the depth constrains, the tracker's pose "
                      f"kept in the others ({len(p['votes'])} frames agree)")
     return True
+
+
+def _texture_decides(st: _State, s: int, ref: int, info: dict, idx: np.ndarray, members: np.ndarray,
+                     pivot: np.ndarray) -> bool:
+    """The last vote on segment s's bias, where the depth's did not decide: its healthy frames' keypoints
+    pooled against trusted frames' (pipelines.texture: points fix what planes leave free). Its correction
+    is applied when decisive (every direction fixed, the two halves of the frames agreeing), not noise
+    (_same_pose) and the depth does not speak against it (the checked frames' pooled misfit no higher)."""
+    cfg = st.cfg
+    vote = _texture_vote(st, idx, pivot)
+    if vote is None:
+        return False
+    info["texture"] = vote.summary()
+    if not decisive(vote, cfg, cfg.min_neighbours) or _same_pose(vote.fit.C, np.eye(4), cfg):
+        return False
+    better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]] or list(idx[:cfg.segment_frames]),
+                                 vote.fit.C)
+    info["texture"].update(pooled_better=better, pooled_ratio=ratio)
+    if not ratio <= 1.0:
+        return False
+    d, a = geometry.pose_error(np.eye(4), vote.fit.C)
+    info.update(by="texture", correction_m=float(d), correction_deg=float(np.degrees(a)))
+    _trust_corrected(st, s, ref, vote.fit.C, pivot, members, idx, info,
+                     f"from {vote.inliers} keypoint matches of {vote.frames} frames")
+    return True
+
+
+def _texture_vote(st: _State, idx: np.ndarray, pivot: np.ndarray):
+    """pipelines.texture.segment_vote of up to texture_frames of the frames idx (spread over them), each
+    matched with the texture_partners trusted frames nearest it in view; None without keypoints."""
+    cfg = st.cfg
+    if not cfg.texture or st.keypoints is None or len(idx) == 0:
+        return None
+    pool = np.flatnonzero(st.trusted)
+    pick = idx[np.unique(np.linspace(0, len(idx) - 1, min(cfg.texture_frames, len(idx))).round().astype(int))]
+    pairs = [(int(j), int(i)) for j in pick for i in _nearest_in_view(st, pool, st.T[j], cfg.texture_partners)]
+    kps = {k: st.keypoints(k) for k in sorted({k for p in pairs for k in p})}
+    if all(kps[int(j)] is None for j in pick):
+        return None
+    length = float(np.median(np.linalg.norm(st.clouds[pick[0]].points, axis=1)))
+    return segment_vote(kps, st.T, pairs, pivot, length, cfg)
 
 
 def _apply_correction(st: _State, s: int, ref: int, C: np.ndarray, pivot: np.ndarray, members: np.ndarray) -> dict:
@@ -1203,15 +1248,17 @@ def _tracker_only(priors, have: np.ndarray) -> RegistrationResult:
                               np.full(m, np.nan))
 
 
-def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, progress=None) -> RegistrationResult:
+def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, progress=None,
+             keypoints=None) -> RegistrationResult:
     """Check the prior poses (pipelines.poses.PriorPoses) against the depth of frame clouds (None =
-    unreadable frame): keep, repair or leave out each frame (see the module docstring)."""
+    unreadable frame): keep, repair or leave out each frame (see the module docstring). keypoints:
+    frame -> pipelines.texture.Keypoints or None (a LazyKeypoints), for the texture vote; None: no vote."""
     m = len(priors.t)
     have = np.array([c is not None and len(c.points) >= 50 for c in clouds])
     if not cfg.enabled:
         return _tracker_only(priors, have)
     st = _State(priors, clouds, cfg, have, _WorldFrames(clouds, priors.T_world_camera.copy(), cfg),
-                np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan))
+                np.zeros(m, bool), ["pending"] * m, [""] * m, np.full(m, np.nan), keypoints=keypoints)
     merged = _merge_boundaries(st)
     ref = _map_frame(st)
     seg_ids = sorted(set(st.segment.tolist()) - {ref}, key=lambda s: abs(s - ref))

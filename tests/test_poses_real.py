@@ -11,6 +11,7 @@ from pipelines import clouds as clouds_mod
 from pipelines.poses import prior_poses
 from pipelines.reconstruct import downsample
 from pipelines.registration import FrameCloud, register
+from pipelines.texture import LazyKeypoints
 from pipelines.time_offset import estimate_time_offset, resolve_time_offset
 from scanmap import geometry
 from scanmap.config import load_config
@@ -63,7 +64,10 @@ def repaired(faulted):
     f = faulted
     pri = prior_poses(f.view, f.cfg.poses)
     pri, off = resolve_time_offset(f.view, pri, f.clouds, f.cfg)
-    res = register(pri, f.clouds, f.cfg.registration)
+    # the TUM grey image is not one exposure with the depth: the texture vote is asked but must not decide
+    keypoints = LazyKeypoints(SimpleNamespace(frames=f.view.frames, camera=f.session.camera,
+                                              load_frame=f.session.load_frame, name="tum"), f.cfg.stitch)
+    res = register(pri, f.clouds, f.cfg.registration, keypoints=keypoints)
     return pri, off, res
 
 
