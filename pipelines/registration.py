@@ -929,16 +929,28 @@ def _texture_decides(st: _State, s: int, ref: int, info: dict, idx: np.ndarray, 
     info["texture"] = vote.summary()
     if not decisive(vote, cfg, cfg.min_neighbours) or _same_pose(vote.fit.C, np.eye(4), cfg):
         return False
-    better, ratio = _pooled_gain(st, [c["frame"] for c in info["checked"]] or list(idx[:cfg.segment_frames]),
-                                 vote.fit.C)
-    info["texture"].update(pooled_better=better, pooled_ratio=ratio)
-    if not ratio <= 1.0:
+    frames = [c["frame"] for c in info["checked"]] or list(idx[:cfg.segment_frames])
+    better, ratio = _pooled_gain(st, frames, vote.fit.C)
+    after = _misfit_after(st, frames, vote.fit.C)
+    info["texture"].update(pooled_better=better, pooled_ratio=ratio, misfit_after_mm=1000 * after)
+    # along a direction the depth leaves free the misfit is at its noise either way (ratio 1.8 of
+    # 0.2 mm for a right 14 mm correction): it speaks against the vote only where it rises above
+    # what counts as consistent
+    if not (ratio <= 1.0 or after <= st.accept_level()):
         return False
     d, a = geometry.pose_error(np.eye(4), vote.fit.C)
     info.update(by="texture", correction_m=float(d), correction_deg=float(np.degrees(a)))
     _trust_corrected(st, s, ref, vote.fit.C, pivot, members, idx, info,
                      f"from {vote.inliers} keypoint matches of {vote.frames} frames")
     return True
+
+
+def _misfit_after(st: _State, frames: list[int], C: np.ndarray) -> float:
+    """The median over frames of each one's median misfit (m) with its neighbours at C @ its pose."""
+    m = [np.median(_misfits(st.frames, i, st.cfg.consistency_points, [C @ st.T[i]], st.neighbours(i), st.cfg)[0][0])
+         for i in frames]
+    m = [x for x in m if np.isfinite(x)]
+    return float(np.median(m)) if m else np.inf
 
 
 def _texture_vote(st: _State, idx: np.ndarray, pivot: np.ndarray):

@@ -507,3 +507,52 @@ def test_a_segment_held_weakly_in_one_direction_is_corrected_in_the_others_only_
         assert seg["status"] == "unconfirmed" and "weakly constrained" in seg["partial_refused"], seg
         assert d[res.used].max() < 0.002, d
     np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+
+
+def _textured_keypoints(t, T_true, seed):
+    """frame -> texture.Keypoints of 400 textured points on the floor and the wall of _floor_and_wall, seen
+    by every camera (unique descriptors, 2 mm noise), and the frames asked for."""
+    from pipelines.stitching.features import Features
+    from pipelines.texture import Keypoints
+
+    rng = np.random.default_rng(seed)
+    a, b = rng.uniform(-1, 1.5, 400), rng.uniform(0, 1.5, 400)
+    on_wall = rng.random(400) < 0.5
+    pts = np.where(on_wall[:, None], np.c_[a, np.full_like(a, 1.5), b], np.c_[a, b - 0.5, np.zeros_like(a)])
+    desc = rng.integers(0, 256, size=(400, 128)).astype(np.uint8)
+    asked = []
+
+    def keypoints(i):
+        asked.append(i)
+        p = geometry.transform_points(geometry.invert(T_true[i]), pts) + rng.normal(0, 0.002, pts.shape)
+        return Keypoints(Features(np.zeros((len(p), 2), np.float32), desc, np.ones(len(p), np.float32)), p, 500.0)
+    return keypoints, asked
+
+
+def test_texture_fixes_a_switching_bias_along_the_direction_the_depth_leaves_free():
+    # as above (14 mm along the wall, free for the depth), with texture on the floor and the wall: the
+    # keypoints' vote fixes every direction and corrects the segment, within a few of its own sigma
+    t, T_true, clouds = _floor_and_wall(7, 14)
+    after = t >= 1.4
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(np.eye(3), [0.014, 0.0, 0.0]) @ T_prior[after]
+    keypoints, asked = _textured_keypoints(t, T_true, 3)
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(), keypoints=keypoints)
+    seg = res.segments[0]
+    assert seg["status"] == "corrected" and seg["by"] == "texture", seg
+    d, _ = geometry.pose_error(res.T_world_camera, T_true)
+    assert res.used.all() and d.max() < max(4 * seg["texture"]["sigma_mm"] / 1000, 0.001), d
+    np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+    assert len(set(asked)) < len(t)
+
+
+def test_texture_is_not_asked_where_the_depth_decides():
+    t, T_true, clouds = _setup()
+    after = t >= 1.4
+    T_prior = T_true.copy()
+    T_prior[after] = geometry.make_T(Rotation.from_euler("z", 0.4, degrees=True).as_matrix(), [0.012, -0.008, 0.004]) \
+        @ T_prior[after]
+    keypoints, asked = _textured_keypoints(t, T_true, 3)
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(), keypoints=keypoints)
+    assert res.segments[0]["status"] == "corrected" and "by" not in res.segments[0], res.segments[0]
+    assert asked == []
