@@ -370,7 +370,7 @@ class RegistrationConfig:
                                         # the prior along directions the depth determines less well (_keep_prior_where_weak)
     step_model_share: Share = 0.75      # a step segment's correction turns each frame about itself only where that is more
                                         # consistent on this share of its far frames, else it is one rigid transform (_step_model)
-    texture: bool = True                # keypoints of the amplitude image lifted by the depth: a last vote on a segment's bias the depth leaves unconfirmed (pipelines.texture)
+    texture: bool = False               # keypoints of the amplitude image lifted by the depth: a last vote on a segment's bias the depth leaves unconfirmed (pipelines.texture); off: decided on none of 5 fresh seeds at texture_max_sigma_m
     texture_partners: PosCount = 4      # trusted frames (nearest in view) each pooled segment frame is matched with
     texture_frames: PosCount = 12       # segment frames pooled, spread over the segment
     texture_inlier_m: Pos = 0.02        # a 3-D match agrees with a rigid motion (its pair's, then the segment's) within this

@@ -1,5 +1,6 @@
 """Fault repair on real depth with a real trajectory: the TUM slice with faults injected into its
 groundtruth.txt (tests/tum_faults.py), scored against the untouched trajectory."""
+import dataclasses
 from types import SimpleNamespace
 
 import os
@@ -67,7 +68,7 @@ def repaired(faulted):
     # the TUM grey image is not one exposure with the depth: the texture vote is asked but must not decide
     keypoints = LazyKeypoints(SimpleNamespace(frames=f.view.frames, camera=f.session.camera,
                                               load_frame=f.session.load_frame, name="tum"), f.cfg.stitch)
-    res = register(pri, f.clouds, f.cfg.registration, keypoints=keypoints)
+    res = register(pri, f.clouds, dataclasses.replace(f.cfg.registration, texture=True), keypoints=keypoints)
     return pri, off, res
 
 

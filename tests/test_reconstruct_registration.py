@@ -537,7 +537,7 @@ def test_texture_fixes_a_switching_bias_along_the_direction_the_depth_leaves_fre
     T_prior = T_true.copy()
     T_prior[after] = geometry.make_T(np.eye(3), [0.014, 0.0, 0.0]) @ T_prior[after]
     keypoints, asked = _textured_keypoints(t, T_true, 3)
-    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(), keypoints=keypoints)
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(texture=True), keypoints=keypoints)
     seg = res.segments[0]
     assert seg["status"] == "corrected" and seg["by"] == "texture", seg
     d, _ = geometry.pose_error(res.T_world_camera, T_true)
@@ -553,6 +553,6 @@ def test_texture_is_not_asked_where_the_depth_decides():
     T_prior[after] = geometry.make_T(Rotation.from_euler("z", 0.4, degrees=True).as_matrix(), [0.012, -0.008, 0.004]) \
         @ T_prior[after]
     keypoints, asked = _textured_keypoints(t, T_true, 3)
-    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(), keypoints=keypoints)
+    res = register(_priors(t, T_prior, after_loss=after), clouds, RegistrationConfig(texture=True), keypoints=keypoints)
     assert res.segments[0]["status"] == "corrected" and "by" not in res.segments[0], res.segments[0]
     assert asked == []
