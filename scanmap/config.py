@@ -374,6 +374,15 @@ class RegistrationConfig:
                                         # it for a slow drift (pipelines.stretch_drift; 0 = no check)
     drift_sigma_m: Pos = 0.0005         # ... each check's error beyond ICP's own (the tracker's noise, ICP on ToF depth)
     drift_alpha: Share = 0.001          # ... a drift is corrected only where its fit is significant at this level
+    texture: bool = False               # keypoints of the amplitude image lifted by the depth: a last vote on a segment's bias the depth leaves unconfirmed (pipelines.texture); off: decided on none of 5 fresh seeds at texture_max_sigma_m
+    texture_partners: PosCount = 4      # trusted frames (nearest in view) each pooled segment frame is matched with
+    texture_frames: PosCount = 12       # segment frames pooled, spread over the segment
+    texture_inlier_m: Pos = 0.02        # a 3-D match agrees with a rigid motion (its pair's, then the segment's) within this
+    texture_min_inliers: PosCount = 40
+    texture_max_sigma_m: Pos = 0.002    # the pooled fit decides only where no direction is less certain (rotation at the scene's distance)
+    texture_sigma_px: Pos = 1.0         # keypoint position noise across its ray ...
+    texture_sigma_range_m: Pos = 0.003  # ... and the depth's along it, plus a share of the range
+    texture_sigma_range_rel: Pos = 0.006
 
 
 @dataclass
