@@ -6,12 +6,21 @@ pose then carries that segment's switching bias (seed 9279: a 15.5 mm bias on al
 frame before the loss, 2 mm off at its tracker pose, repaired onto it). Where segment 0's healthy
 frames were repaired (ICP clearly more consistent and constrained in every direction), their repair is
 that bias seen from the map frame: moving every pose by its inverse gives back segment 0's frame.
+
+Where that frame's ICP clearly cuts its misfit but leaves a direction held too weakly for a repair
+(weak_anchor), the map is still moved, along the directions its information holds above the floor of
+a free one: a repair that is wrong leaves the frame out, but the map must be in some frame, and the
+alternative, the next segment's, carries the whole switching bias (3-30 mm) on every pose. Seed 47190:
+the frame's ICP 4.7 mm from its true pose in the map, sigma 3.4 mm in its weakest direction, the
+bias 26.5 mm on all 77 frames used.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from scanmap import geometry
+
+from .segment_partial import constrained_correction, from_twist, twist
 
 
 def first_segment_anchor(T_final: np.ndarray, T_prior: np.ndarray, status: list[str], segment: np.ndarray,
@@ -29,3 +38,19 @@ def first_segment_anchor(T_final: np.ndarray, T_prior: np.ndarray, status: list[
         return None
     k = int(first[0])
     return T_prior[k] @ geometry.invert(T_final[k]) if status[k] == "repaired" else None
+
+
+def weak_anchor(T_icp: np.ndarray, T_prior: np.ndarray, H: np.ndarray, count: int, length: float,
+                pivot: np.ndarray, floor: float) -> tuple[np.ndarray | None, dict]:
+    """The world transform A (4, 4) taking the map into segment 0's tracking frame from its single
+    healthy frame's ICP pose T_icp (4, 4) in the map, whose tracker pose T_prior (4, 4) is in segment
+    0's frame: ICP's move from T_prior is kept along the scaled eigen-directions of its information H
+    (6, 6) about `pivot` (3,) (from `count` correspondences, rotation scaled by `length` m) whose
+    per-point eigenvalue is at least `floor`, dropped along the free ones, and A undoes what is kept.
+    None when no direction reaches the floor; the figures (directions kept, constraint, the move
+    dropped in mm) in the dict."""
+    x = twist(T_icp @ geometry.invert(T_prior), pivot)
+    p = constrained_correction([H], [x], [count], length, floor, 0.0, np.inf, np.inf, 1)
+    info = {"anchor_directions": p["strong"], "anchor_constraint": p["constraint"],
+            "anchor_dropped_mm": p["weak_move_mm"]}
+    return (None if p["x"] is None else geometry.invert(from_twist(p["x"], pivot))), info

@@ -30,16 +30,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from scanmap import geometry
 from scanmap.config import RegistrationConfig
 from scanmap.errors import ScanmapError, warn
 
 from .fusion import VoxelFusion
-from .map_anchor import first_segment_anchor
+from .map_anchor import first_segment_anchor, weak_anchor
 from .pose_bridge import bridge_pose
-from .segment_partial import constrained_correction
+from .segment_partial import constrained_correction, from_twist as _from_twist, twist as _twist
 
 
 @dataclass
@@ -348,17 +347,6 @@ def _direction_sigmas(H: np.ndarray, rss: float, count: int, length: float, corr
         return np.full(6, np.inf), V, S
     sigma = np.where(lam > 0, np.sqrt(rss / count * max(correlated, 1.0) / np.where(lam > 0, lam, 1.0)), np.inf)
     return sigma, V, S
-
-
-def _twist(C: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """(6,) rotation vector and translation of the world-frame correction C about `pivot`."""
-    R = C[:3, :3]
-    return np.r_[Rotation.from_matrix(R).as_rotvec(), R @ pivot + C[:3, 3] - pivot]
-
-
-def _from_twist(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    R = Rotation.from_rotvec(x[:3]).as_matrix()
-    return geometry.make_T(R, x[3:] + pivot - R @ pivot)
 
 
 # ------------------------------------------------------------------ the decisions
@@ -1195,6 +1183,33 @@ def _loo_check(st: _State, progress=None) -> list[dict]:
     return checks
 
 
+def _segment0_anchor(st: _State, ref: int, segments: list[dict]) -> tuple[np.ndarray | None, str]:
+    """The transform (4, 4) moving a map built in segment ref's tracking frame into segment 0's, and how
+    it was found (pipelines.map_anchor): the repair of segment 0's single healthy frame, or, where that
+    frame was left out, its ICP against the trusted frames when it clearly improves their consistency
+    (weak_anchor: along the directions it holds at all; reported in segment 0's entry). None: no move."""
+    pri, cfg = st.priors, st.cfg
+    healthy = pri.healthy & st.have
+    A = first_segment_anchor(st.T, pri.T_world_camera, st.status, st.segment, healthy, ref)
+    first = np.flatnonzero(healthy & (st.segment == 0))
+    if A is not None or ref == 0 or len(first) != 1 or st.status[first[0]] != "rejected":
+        return A, "its repaired frame"
+    k = int(first[0])
+    bridge = _bridge(st, k)
+    r = _check_frame(st, k, st.T[k], [st.T[k]] + ([bridge] if bridge is not None else []))
+    if r["T"] is None or "H" not in r or not _improves(st, r) or _same_pose(r["T"], st.T[k], cfg) \
+            or not _plausible(r["T"], st.T[k], cfg.max_correction_m, cfg.max_correction_deg):
+        return None, ""
+    A, info = weak_anchor(r["T"], pri.T_world_camera[k], r["H"], r["count"], r["length"], r["pivot"],
+                          cfg.constraint_floor)
+    info.update(anchor_frame=k, anchor_improved=r["improved"], anchor_compared=r["compared"],
+                anchor_misfit_mm=1000 * r["cost"], anchor_misfit_prior_mm=1000 * r["cost_prior"])
+    for x in segments:
+        if x["segment"] == 0:
+            x.update(info)
+    return A, f"its frame {k}'s ICP in {info['anchor_directions']} of 6 directions"
+
+
 def _tracker_only(priors, have: np.ndarray) -> RegistrationResult:
     m = len(priors.t)
     used = have & ~priors.flags["invalid"] & ~priors.flags["frozen"]
@@ -1225,12 +1240,12 @@ def register(priors, clouds: list[FrameCloud | None], cfg: RegistrationConfig, p
     if not st.trusted.any():
         raise ScanmapError(f"no frame of {m} has a pose the depth can verify")
     used = np.array([have[i] and st.status[i] not in ("rejected", "pending") for i in range(m)])
-    A = first_segment_anchor(st.T, priors.T_world_camera, st.status, st.segment, priors.healthy & have, ref)
+    A, how = _segment0_anchor(st, ref, segments)
     T = st.T if A is None else A @ st.T     # segment 0's tracking frame is the map frame (pipelines.map_anchor)
     if A is not None:
         d0, a0 = geometry.pose_error(np.eye(4), A)
-        warn(f"the map is built in segment {ref}'s tracking frame and moved into segment 0's by its repaired "
-             f"frames ({1000 * d0:.1f} mm, {np.degrees(a0):.2f} deg)")
+        warn(f"the map is built in segment {ref}'s tracking frame and moved into segment 0's by {how} "
+             f"({1000 * d0:.1f} mm, {np.degrees(a0):.2f} deg)")
     d, a = geometry.pose_error(priors.T_world_camera, T)
     decisions = [{"frame": int(i), "status": st.status[i], "reason": st.reason[i] or ", ".join(priors.flag_names(i)),
                   "correction_mm": float(1000 * d[i]), "correction_deg": float(np.degrees(a[i])),

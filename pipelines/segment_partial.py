@@ -16,6 +16,21 @@ about one pivot, (6,) arrays, and (6, 6) information matrices about it.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+from scanmap import geometry
+
+
+def twist(C: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """(6,) rotation vector and translation of the world-frame correction C (4, 4) about `pivot` (3,)."""
+    R = C[:3, :3]
+    return np.r_[Rotation.from_matrix(R).as_rotvec(), R @ pivot + C[:3, 3] - pivot]
+
+
+def from_twist(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """The world-frame correction (4, 4) of the twist x (6,) about `pivot` (3,) (inverse of twist)."""
+    R = Rotation.from_rotvec(x[:3]).as_matrix()
+    return geometry.make_T(R, x[3:] + pivot - R @ pivot)
 
 
 def _scaled_eigen(H: np.ndarray, length: float):
