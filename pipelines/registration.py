@@ -737,6 +737,22 @@ def _segment_votes(st: _State, near: np.ndarray, pivot: np.ndarray, C_prev: np.n
     return v
 
 
+def _boundary_votes(st: _State, ref: int, near: np.ndarray, pivot: np.ndarray, C_prev: np.ndarray | None) -> dict:
+    """The votes of a segment's boundary frames `near` (_segment_votes), checked against the map frame's
+    own frames at their tracker poses nearest them in view; against the trusted frames nearest in time
+    (corrected segments' too) where that decides nothing (fewer than min_neighbours votes either way).
+    A correction measured against frames another correction placed inherits that one's error (seed
+    47141: segment 2, 6 agreeing votes at constraint 0.0028, checked against segment 1's frames 2-3 mm
+    off, was corrected 6 mm off on all its 37 frames)."""
+    cfg = st.cfg
+    own = np.flatnonzero(st.trusted & (st.segment == ref) & np.isin(st.status, ("tracker", "verified")))
+    if len(own) >= cfg.neighbours:
+        v = _segment_votes(st, near, pivot, C_prev, own)
+        if len(v["bias"]) >= cfg.min_neighbours or v["none"] >= cfg.min_neighbours:
+            return v
+    return _segment_votes(st, near, pivot, C_prev)
+
+
 def _pooled_gain(st: _State, frames: list[int], C: np.ndarray) -> tuple[float, float]:
     """How the correction C changes the checked frames' misfits with their neighbours: the share of
     frames it lowers and the median ratio (after / before)."""
@@ -802,7 +818,7 @@ def _confirm_segment(st: _State, s: int, ref: int) -> dict:
     near = idx[np.argsort(np.abs(idx - edge), kind="stable")][:cfg.segment_frames]
     pivot = st.T[near, :3, 3].mean(axis=0)
     C_prev = _carried_correction(st, s, ref)
-    v = _segment_votes(st, near, pivot, C_prev)
+    v = _boundary_votes(st, ref, near, pivot, C_prev)
     votes_bias, votes_none = v["bias"], v["none"]
     info.update(checked=v["checked"], frames_registered=len(votes_bias), frames_consistent=votes_none,
                 fitness=float(np.mean(v["fits"])) if v["fits"] else 0.0)

@@ -507,3 +507,34 @@ def test_a_segment_held_weakly_in_one_direction_is_corrected_in_the_others_only_
         assert seg["status"] == "unconfirmed" and "weakly constrained" in seg["partial_refused"], seg
         assert d[res.used].max() < 0.002, d
     np.testing.assert_allclose(res.T_world_camera[~after], T_true[~after])
+
+
+def test_a_segments_votes_are_checked_against_the_map_frames_own_tracker_poses_first(monkeypatch):
+    """A correction measured against frames another correction placed inherits its error (seed 47141):
+    the boundary frames vote against the map segment's frames at their tracker poses (nearest in view),
+    and against the trusted frames nearest in time only where those decide nothing."""
+    from types import SimpleNamespace
+
+    import pipelines.registration as R
+
+    calls = []
+
+    def votes(st, near, pivot, C_prev=None, pool=None):
+        calls.append(None if pool is None else sorted(pool.tolist()))
+        return answers.pop(0)
+    monkeypatch.setattr(R, "_segment_votes", votes)
+    st = SimpleNamespace(cfg=RegistrationConfig(), segment=np.array([0] * 8 + [1] * 4 + [2] * 4),
+                         trusted=np.array([True] * 7 + [False] + [True] * 4 + [False] * 4),
+                         status=["tracker"] * 5 + ["verified", "repaired", "pending"] + ["segment"] * 4 + ["pending"] * 4)
+    near = np.arange(12, 16)
+    answers = [{"bias": [12, 13], "none": 0}]
+    assert R._boundary_votes(st, 0, near, np.zeros(3), None)["bias"] == [12, 13]
+    assert calls == [[0, 1, 2, 3, 4, 5]]          # not the repaired frame, not segment 1's corrected ones
+    calls.clear()
+    answers = [{"bias": [12], "none": 1}, {"bias": [12, 13, 14], "none": 0}]
+    assert R._boundary_votes(st, 0, near, np.zeros(3), None)["bias"] == [12, 13, 14]
+    assert calls == [[0, 1, 2, 3, 4, 5], None]    # undecided: the trusted frames nearest in time vote
+    calls.clear()
+    st.status[5] = "repaired"                     # fewer own frames than neighbours: straight to time
+    answers = [{"bias": [], "none": 3}]
+    assert R._boundary_votes(st, 0, near, np.zeros(3), None)["none"] == 3 and calls == [None]
