@@ -1262,7 +1262,7 @@ def _check_drift(st: _State) -> list[dict]:
     """Stretches of trusted frames posed by one estimate checked only near their start (a corrected
     segment, the frames of a step or a jump whose offset the stream removed), each checked for a slow
     drift against the trusted frames outside every stretch (pipelines.stretch_drift)."""
-    cfg, m = st.cfg, len(st.status)
+    cfg = st.cfg
     if cfg.drift_frames <= 0:
         return []
     # every trusted frame of a corrected segment: its repaired frames were registered to its own frames

@@ -370,8 +370,10 @@ class RegistrationConfig:
                                         # the prior along directions the depth determines less well (_keep_prior_where_weak)
     step_model_share: Share = 0.75      # a step segment's correction turns each frame about itself only where that is more
                                         # consistent on this share of its far frames, else it is one rigid transform (_step_model)
-    drift_frames: int = 8               # frames spread along a stretch of trusted frames checked against trusted frames outside
-                                        # it for a slow drift (pipelines.stretch_drift; 0 = no check)
+    drift_frames: int = 0               # frames spread along a stretch of trusted frames checked against trusted frames outside
+                                        # it for a slow drift (pipelines.stretch_drift; 0 = no check; 8 fixed session 13's seed
+                                        # 39400 with a reference, 1.46 -> 0.84 mm, but applied on 0 of 17 stretches of 12 fresh
+                                        # seeds for +28 % reconstruct CPU: off until it pays)
     drift_sigma_m: Pos = 0.0005         # ... each check's error beyond ICP's own (the tracker's noise, ICP on ToF depth)
     drift_alpha: Share = 0.001          # ... a drift is corrected only where its fit is significant at this level
     texture: bool = False               # keypoints of the amplitude image lifted by the depth: a last vote on a segment's bias the depth leaves unconfirmed (pipelines.texture); off: decided on none of 5 fresh seeds at texture_max_sigma_m
