@@ -372,7 +372,7 @@ class RegistrationConfig:
                                         # consistent on this share of its far frames, else it is one rigid transform (_step_model)
     drift_frames: int = 0               # frames spread along a stretch of trusted frames checked against trusted frames outside
                                         # it for a slow drift (pipelines.stretch_drift; 0 = no check; 8 fixed session 13's seed
-                                        # 39400 with a reference, 1.46 -> 0.84 mm, but applied on 0 of 17 stretches of 12 fresh
+                                        # 39400 with a reference, 1.46 -> 0.84 mm, but applied on 0 of 16 stretches of 12 fresh
                                         # seeds for +28 % reconstruct CPU: off until it pays)
     drift_sigma_m: Pos = 0.0005         # ... each check's error beyond ICP's own (the tracker's noise, ICP on ToF depth)
     drift_alpha: Share = 0.001          # ... a drift is corrected only where its fit is significant at this level
