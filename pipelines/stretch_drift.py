@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
+from scanmap.geometry import skew
+
 
 def stretches(eligible: np.ndarray, trusted: np.ndarray, segment: np.ndarray, min_frames: int) -> list[np.ndarray]:
     """Runs (frame indices, increasing) of trusted frames that are `eligible` (m,) bool, in one `segment`
@@ -53,10 +55,8 @@ def spread(members: np.ndarray, n: int) -> np.ndarray:
 
 def _to_pivot(q: np.ndarray, P: np.ndarray) -> np.ndarray:
     """B (6, 6): a small twist about q as the same correction about P (x_P = B x_q)."""
-    d = P - q
     B = np.eye(6)
-    # t_P = t_q + w x (P - q) = t_q - [d]x w
-    B[3:, :3] = -np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+    B[3:, :3] = -skew(P - q)     # t_P = t_q + w x (P - q) = t_q - [P - q]x w
     return B
 
 

@@ -24,8 +24,9 @@ import numpy as np
 
 from scanmap.config import RegistrationConfig, StitchConfig
 from scanmap.errors import ScanmapError, warn
-from scanmap.geometry import make_T, pose_error, skew
+from scanmap.geometry import pose_error, skew
 
+from .segment_partial import from_twist
 from .stitching.amplitude import feature_image
 from .stitching.decompose import backproject
 from .stitching.features import Features, detect_features, match_features
@@ -175,11 +176,11 @@ def weighted_rigid(P: np.ndarray, Q: np.ndarray, cov_P: np.ndarray, cov_Q: np.nd
         Pw = P @ R.T + C[:3, 3]
         e = Pw - Q
         W = np.linalg.inv(R @ cov_P @ R.T + cov_Q)
-        J = np.concatenate([-skew_rows(Pw - pivot), np.tile(np.eye(3), (len(P), 1, 1))], axis=2)   # (n, 3, 6)
+        J = np.concatenate([-skew(Pw - pivot), np.tile(np.eye(3), (len(P), 1, 1))], axis=2)   # (n, 3, 6)
         A = np.einsum("nki,nkl,nlj->ij", J, W, J)
         g = np.einsum("nki,nkl,nl->i", J, W, e)
         step = -np.linalg.solve(A, g)
-        C = _twist_T(step, pivot) @ C
+        C = from_twist(step, pivot) @ C
         if np.linalg.norm(step) < 1e-9:
             break
     R = C[:3, :3]
@@ -189,18 +190,6 @@ def weighted_rigid(P: np.ndarray, Q: np.ndarray, cov_P: np.ndarray, cov_Q: np.nd
     cov = np.linalg.inv(A) * max(chi2, 1.0)
     return RigidFit(C, cov, pivot, float(np.sqrt(np.mean(np.sum((P - Q) ** 2, axis=1)))),
                     float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), len(P), chi2)
-
-
-def skew_rows(v: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) cross-product matrices of the rows of v (n, 3)."""
-    return np.stack([skew(x) for x in v]) if len(v) else np.zeros((0, 3, 3))
-
-
-def _twist_T(x: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """(4, 4) transform of the twist x (6,): the rotation exp(x[:3]) about pivot, then x[3:]."""
-    import cv2
-    R = cv2.Rodrigues(np.asarray(x[:3], float))[0]
-    return make_T(R, x[3:] + pivot - R @ pivot)
 
 
 @dataclass

@@ -137,16 +137,16 @@ def average_poses(T: np.ndarray, weights: np.ndarray | None = None) -> np.ndarra
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrix ``(3, 3)`` of a vector ``(3,)``."""
-    x, y, z = np.asarray(v, dtype=float)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """Cross-product matrices ``(..., 3, 3)`` of vectors ``(..., 3)``."""
+    v = np.asarray(v, dtype=float)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    return K - np.swapaxes(K, -1, -2)
 
 
 def _so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
     theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    K = np.zeros(phi.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
-    K = K - np.swapaxes(K, -1, -2)
+    K = skew(phi)
     small = theta < 1e-8
     th = np.where(small, 1.0, theta)
     a = np.where(small, 0.5, (1 - np.cos(th)) / th**2)

@@ -16,7 +16,7 @@ BOUND = chi2.ppf(1 - 1e-6, 6)
 
 
 def _mahalanobis(fit, C_true):
-    """x^T cov^-1 x of the twist x about fit.pivot that takes fit.C to C_true (texture._twist_T's convention)."""
+    """x^T cov^-1 x of the twist x about fit.pivot that takes fit.C to C_true (segment_partial.from_twist's convention)."""
     E = C_true @ np.linalg.inv(fit.C)
     R, p = E[:3, :3], fit.pivot
     x = np.r_[Rotation.from_matrix(R).as_rotvec(), E[:3, 3] - p + R @ p]

@@ -5,6 +5,7 @@ import numpy as np
 
 from scanmap.config import ObstaclesConfig
 from scanmap.errors import ScanmapError
+from scanmap.faults import runs
 
 from . import stable
 from .boxes import Box, yaw_pose
@@ -86,7 +87,7 @@ def _wall_extent(q: np.ndarray, n: np.ndarray, cfg: ObstaclesConfig, n_q: np.nda
     # the wall is the longest 1D-connected stretch along u (a plane fit also catches faces in line)
     lo, hi = _longest_stretch(s, 3 * cfg.grid)
     if n_q is not None and cfg.wall_min_facing > 0:
-        lo, hi = facing_stretch(s, np.abs(n_q @ n) > 0.5, lo, hi, cfg.wall_min_facing)
+        lo, hi = facing_stretch(s, _faces(n_q, n), lo, hi, cfg.wall_min_facing)
     if hi - lo < cfg.wall_min_length:
         return None, 0.0, 0.0, None
     on = (s >= lo) & (s <= hi)
@@ -112,12 +113,6 @@ def filled_share(s: np.ndarray, z: np.ndarray, cell: float) -> float:
 _MIN_BAD_COLUMNS = 3   # a wall breaks at 30 cm of columns that do not face (real slice at 12 mm: one or two such columns at a wall's end, or one behind a chair leg, are clutter before a real wall)
 
 
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(starts, ends) of the runs [start, end) of True in mask (n,) bool."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-    return edges[::2], edges[1::2]
-
-
 def facing_stretch(s: np.ndarray, facing: np.ndarray, lo: float, hi: float, min_share: float) -> tuple[float, float]:
     """The longest run (lo, hi) inside [lo, hi] of the 10 cm columns along a plane (positions s (n,))
     between runs of at least _MIN_BAD_COLUMNS columns in which fewer than min_share of the points face
@@ -130,15 +125,14 @@ def facing_stretch(s: np.ndarray, facing: np.ndarray, lo: float, hi: float, min_
     nk = int(k.max()) + 1
     count = np.bincount(k, minlength=nk)
     bad = count * min_share > np.bincount(k, weights=facing[on], minlength=nk)
-    starts, ends = _runs(bad)
-    for a, b in zip(starts, ends):
+    for a, b in runs(bad):
         if b - a < _MIN_BAD_COLUMNS:
             bad[a:b] = False
-    starts, ends = _runs(~bad)
-    if not len(starts):
+    good = runs(~bad)
+    if not good:
         return lo, lo
-    j = int(np.argmax(ends - starts))
-    run = (k >= starts[j]) & (k < ends[j])
+    a, b = max(good, key=lambda r: r[1] - r[0])    # the first of the longest, as argmax
+    run = (k >= a) & (k < b)
     if not run.any():       # the longest run is a gap between two non-facing columns
         return lo, lo
     return float(s[on][run].min()), float(s[on][run].max())
@@ -152,7 +146,12 @@ def facing_share(n_wall: np.ndarray, n: np.ndarray) -> float:
     and its box would hold the open shelf between the boards."""
     if not len(n_wall):
         return 0.0
-    return float(np.mean(np.abs(n_wall @ n) > 0.5))
+    return float(np.mean(_faces(n_wall, n)))
+
+
+def _faces(n_wall: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(m,) bool: the normals n_wall (m, 3) within 60 deg of n (3,), either way."""
+    return np.abs(n_wall @ n) > 0.5
 
 
 def wall_box(q: np.ndarray, members: np.ndarray) -> Box:
