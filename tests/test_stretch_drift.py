@@ -1,7 +1,8 @@
 """pipelines.stretch_drift: stretches of trusted frames, the checks' weights and the drift model's fit."""
 import numpy as np
+from scipy.stats import chi2
 
-from pipelines.stretch_drift import check_weight, fit_drift, move_sizes, moves, spread, stretches
+from pipelines.stretch_drift import _design, check_weight, fit_drift, move_sizes, moves, spread, stretches
 
 
 def test_stretches_break_at_trusted_frames_outside_them_and_at_segments():
@@ -76,11 +77,15 @@ def test_a_turn_about_the_start_and_a_linear_drift_are_found():
         tau, x, W = _draws(rng, theta)
         fit = fit_drift(x, W, tau, 2.0, 0.005, 0.001)
         P, pos = np.zeros(3), rng.normal(size=(len(tau), 3))
-        err = move_sizes(moves(fit["theta"] - theta, tau), P, pos)
         true = move_sizes(moves(theta, tau), P, pos)
         if true.max() > 0.003:
             assert fit["significant"]
-        assert err.max() < 0.5 * max(true.max(), 0.002)
+        # within the fit's own uncertainty: the checks' information about theta (the prior's pull is
+        # ~1 % of it); 30,000 draws: median 8.1 (chi2_9's 8.3), max 41.9. A bound in mm (half the drift
+        # or 1 mm) failed 28 of 9,000 draws: a turn's error grows with the distance from the start
+        N = sum(_design(s).T @ w @ _design(s) for s, w in zip(tau, W))
+        e = fit["theta"] - theta
+        assert e @ N @ e < chi2.ppf(1 - 1e-6, 9)
 
 
 def test_a_direction_the_geometry_leaves_free_keeps_the_tracker_pose():
